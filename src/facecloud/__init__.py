@@ -1,0 +1,61 @@
+"""facecloud: 3D facial-expression animation straight from point clouds.
+
+The pipeline, one module per stage, in the order data flows::
+
+    io            read scans: range image + colour + intrinsics, or a cloud file
+    preprocess    outliers, uniform density, unreliable boundaries
+    normals       local plane fitting (Hoppe 1992), consistent orientation
+    registration  global face motion: point-to-plane ICP, Cholesky (paper eq. 1)
+    correspondence, partition
+                  local face motion: correct corresponding points, face partition
+    interpolation RBF-weighted morph of position, normal, colour (paper eq. 2, 3)
+    render        surfel splatting, animations, HTML viewer
+
+``pipeline`` composes them; ``cli`` is the ``facecloud`` command.
+"""
+
+from __future__ import annotations
+
+import importlib
+from importlib.metadata import PackageNotFoundError, version
+from typing import Any
+
+from facecloud.cloud import Camera, PointCloud
+from facecloud.errors import ConvergenceError, DegenerateError, FaceCloudError, FormatError, InputError
+
+try:
+    __version__ = version("facecloud")
+except PackageNotFoundError:  # running from a source tree without install
+    __version__ = "0.0.0+unknown"
+
+# public functions, imported on first use so that `import facecloud` stays light
+_LAZY = {
+    "read": "facecloud.io",
+    "write": "facecloud.io",
+    "read_range_image": "facecloud.io",
+    "estimate_normals": "facecloud.normals",
+    "preprocess": "facecloud.preprocess",
+    "align": "facecloud.registration",
+    "match": "facecloud.pipeline",
+    "morph": "facecloud.pipeline",
+    "render": "facecloud.render",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'facecloud' has no attribute {name!r}")
+
+
+__all__ = [
+    "Camera",
+    "ConvergenceError",
+    "DegenerateError",
+    "FaceCloudError",
+    "FormatError",
+    "InputError",
+    "PointCloud",
+    "__version__",
+    *_LAZY,
+]

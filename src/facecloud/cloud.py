@@ -1,0 +1,265 @@
+"""The data model: one small immutable point cloud, and the pinhole camera that saw it.
+
+Frames and units: coordinates are in whatever unit the input had (mm for the
+shipped scanners and the synthetic face). A cloud from a range image is in its
+camera's frame, OpenCV convention: x right, y down, z forward (away from the
+sensor); the sensor sits at the origin and the face looks toward -z.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from facecloud.errors import InputError
+
+__all__ = ["Camera", "PointCloud", "as_points", "as_rng", "median_spacing"]
+
+
+def as_points(values: ArrayLike, name: str = "xyz", dim: int = 3) -> NDArray[np.float64]:
+    """Convert ``values`` to a C-contiguous ``(n, dim)`` float64 array or raise :class:`InputError`."""
+    arr = np.ascontiguousarray(values, dtype=np.float64)
+    if arr.ndim == 1 and arr.size == 0:
+        arr = arr.reshape(0, dim)
+    if arr.ndim != 2 or arr.shape[1] != dim:
+        raise InputError(f"{name} must have shape (n, {dim}), got {arr.shape}")
+    return arr
+
+
+def as_rng(rng: np.random.Generator | int | None) -> np.random.Generator:
+    """The one way randomness enters facecloud: a Generator, a seed, or None (fresh entropy)."""
+    return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+
+
+def _frozen(arr: NDArray[Any]) -> NDArray[Any]:
+    arr.flags.writeable = False
+    return arr
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole intrinsics of a range sensor plus its pose in the cloud frame.
+
+    ``T_cloud_camera`` maps camera coordinates (OpenCV: x right, y down, z
+    forward) into the cloud's frame; identity for a cloud fresh from its range
+    image.
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    T_cloud_camera: NDArray[np.float64] = field(default_factory=lambda: np.eye(4))
+
+    def __post_init__(self) -> None:
+        T = np.asarray(self.T_cloud_camera, dtype=np.float64)
+        if T.shape != (4, 4):
+            raise InputError(f"T_cloud_camera must be 4x4, got {T.shape}")
+        if not (self.fx > 0 and self.fy > 0 and self.width > 0 and self.height > 0):
+            raise InputError(
+                f"camera needs fx, fy, width, height > 0, got fx={self.fx} fy={self.fy} "
+                f"width={self.width} height={self.height}"
+            )
+        object.__setattr__(self, "T_cloud_camera", _frozen(T.copy()))
+
+    @property
+    def position(self) -> NDArray[np.float64]:
+        """(3,) the sensor's centre in the cloud frame."""
+        return self.T_cloud_camera[:3, 3].copy()
+
+    def transformed(self, T_new_cloud: ArrayLike) -> Camera:
+        """The same camera after the cloud is moved by ``T_new_cloud``."""
+        T = np.asarray(T_new_cloud, dtype=np.float64) @ self.T_cloud_camera
+        return dataclasses.replace(self, T_cloud_camera=T)
+
+
+@dataclass(frozen=True, eq=False)
+class PointCloud:
+    """An immutable point cloud.
+
+    xyz : (n, 3) float64
+        Positions.
+    normals : (n, 3) float64 or None
+        Unit normals, oriented outward (toward the sensor for a scan).
+    colors : (n, 3) float64 or None
+        RGB in [0, 1].
+    attributes : mapping of name -> (n, ...) array
+        Named per-point values that travel with the points through every
+        stage (``pixel`` for range images: (n, 2) int row, col; ``curvature``; ...).
+    camera : Camera or None
+        The sensor that took the scan, when known.
+
+    Arrays are stored read-only; every operation returns a new cloud.
+    """
+
+    xyz: NDArray[np.float64]
+    normals: NDArray[np.float64] | None = None
+    colors: NDArray[np.float64] | None = None
+    attributes: Mapping[str, NDArray[Any]] = field(default_factory=dict)
+    camera: Camera | None = None
+
+    def __post_init__(self) -> None:
+        xyz = as_points(self.xyz, "xyz")
+        n = len(xyz)
+        object.__setattr__(self, "xyz", _frozen(xyz.copy() if xyz is self.xyz else xyz))
+        for name in ("normals", "colors"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            arr = as_points(value, name)
+            if len(arr) != n:
+                raise InputError(f"{name} has {len(arr)} rows but xyz has {n} points")
+            if name == "colors" and arr.size and (arr.min() < 0.0 or arr.max() > 1.0):
+                raise InputError("colors must lie in [0, 1] (divide 8-bit colours by 255)")
+            object.__setattr__(self, name, _frozen(arr.copy() if arr is value else arr))
+        attrs: dict[str, NDArray[Any]] = {}
+        for key, value in dict(self.attributes).items():
+            arr = np.array(value)  # copy: the cloud owns its arrays
+            if arr.ndim == 0 or len(arr) != n:
+                raise InputError(f"attribute {key!r} has {arr.shape[:1] or 'no'} rows but xyz has {n} points")
+            attrs[str(key)] = _frozen(arr)
+        object.__setattr__(self, "attributes", MappingProxyType(attrs))
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    def __repr__(self) -> str:
+        has = [k for k in ("normals", "colors") if getattr(self, k) is not None]
+        has += list(self.attributes)
+        cam = ", camera" if self.camera is not None else ""
+        return f"PointCloud({len(self)} points, {', '.join(has) or 'xyz only'}{cam})"
+
+    # -- derived clouds -------------------------------------------------------------
+
+    def replace(self, **changes: Any) -> PointCloud:
+        """A copy with some fields replaced (``normals=...``, ``colors=None``, ...)."""
+        return dataclasses.replace(self, **changes)
+
+    def with_attributes(self, **attributes: ArrayLike) -> PointCloud:
+        """A copy with named per-point attributes added or replaced."""
+        return dataclasses.replace(self, attributes={**self.attributes, **attributes})
+
+    def select(self, kept: ArrayLike) -> PointCloud:
+        """The points chosen by ``kept`` (boolean mask or index array), every attribute in step."""
+        idx = np.asarray(kept)
+        if idx.dtype == bool and idx.shape != (len(self),):
+            raise InputError(f"mask has shape {idx.shape}, cloud has {len(self)} points")
+        return PointCloud(
+            xyz=self.xyz[idx],
+            normals=None if self.normals is None else self.normals[idx],
+            colors=None if self.colors is None else self.colors[idx],
+            attributes={k: v[idx] for k, v in self.attributes.items()},
+            camera=self.camera,
+        )
+
+    def transform(self, T: ArrayLike) -> PointCloud:
+        """The cloud moved by the rigid 4x4 transform ``T`` (points, normals and camera)."""
+        T = np.asarray(T, dtype=np.float64)
+        if T.shape != (4, 4):
+            raise InputError(f"transform must be 4x4, got {T.shape}")
+        R, t = T[:3, :3], T[:3, 3]
+        return dataclasses.replace(
+            self,
+            xyz=self.xyz @ R.T + t,
+            normals=None if self.normals is None else self.normals @ R.T,
+            camera=None if self.camera is None else self.camera.transformed(T),
+        )
+
+    # -- numpy and friends ----------------------------------------------------------
+
+    @classmethod
+    def from_arrays(
+        cls,
+        xyz: ArrayLike,
+        normals: ArrayLike | None = None,
+        colors: ArrayLike | None = None,
+        **attributes: ArrayLike,
+    ) -> PointCloud:
+        """Build a cloud from plain arrays; extra keyword arrays become attributes."""
+        return cls(xyz=xyz, normals=normals, colors=colors, attributes=attributes)  # type: ignore[arg-type]
+
+    def to_dict(self) -> dict[str, NDArray[Any]]:
+        """Plain arrays: ``xyz``, ``normals``/``colors`` when present, then the attributes."""
+        out: dict[str, NDArray[Any]] = {"xyz": self.xyz}
+        if self.normals is not None:
+            out["normals"] = self.normals
+        if self.colors is not None:
+            out["colors"] = self.colors
+        out.update(self.attributes)
+        return out
+
+    def to_open3d(self) -> Any:
+        """An ``open3d.geometry.PointCloud`` (needs the optional ``open3d`` package)."""
+        o3d = _optional_import("open3d", "facecloud[bench]")
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.xyz))
+        if self.normals is not None:
+            pc.normals = o3d.utility.Vector3dVector(self.normals)
+        if self.colors is not None:
+            pc.colors = o3d.utility.Vector3dVector(self.colors)
+        return pc
+
+    @classmethod
+    def from_open3d(cls, pc: Any) -> PointCloud:
+        """From an ``open3d.geometry.PointCloud``."""
+        xyz = np.asarray(pc.points)
+        normals = np.asarray(pc.normals) if pc.has_normals() else None
+        colors = np.asarray(pc.colors) if pc.has_colors() else None
+        return cls(xyz=xyz, normals=normals, colors=colors)
+
+    def to_trimesh(self) -> Any:
+        """A ``trimesh.PointCloud`` with 8-bit RGBA colours (needs the optional ``trimesh``)."""
+        trimesh = _optional_import("trimesh", "facecloud[interop]")
+        colors = None
+        if self.colors is not None:
+            rgb = np.round(self.colors * 255).astype(np.uint8)
+            colors = np.column_stack([rgb, np.full(len(rgb), 255, np.uint8)])
+        return trimesh.PointCloud(self.xyz, colors=colors)
+
+    @classmethod
+    def from_trimesh(cls, geom: Any) -> PointCloud:
+        """From a ``trimesh.PointCloud`` or ``trimesh.Trimesh`` (its vertices)."""
+        xyz = np.asarray(geom.vertices, dtype=np.float64)
+        colors = None
+        vc = getattr(getattr(geom, "visual", None), "vertex_colors", None)
+        if vc is None:
+            vc = getattr(geom, "colors", None)
+        if vc is not None and len(vc) == len(xyz):
+            colors = np.asarray(vc)[:, :3] / 255.0
+        normals = None
+        if hasattr(geom, "faces") and len(getattr(geom, "faces", [])):
+            normals = np.asarray(geom.vertex_normals, dtype=np.float64)
+        return cls(xyz=xyz, normals=normals, colors=colors)
+
+
+def median_spacing(xyz: ArrayLike, tree: cKDTree | None = None, sample: int = 20000) -> float:
+    """Median distance from a point to its nearest neighbour, in the cloud's unit.
+
+    Estimated on at most ``sample`` points (evenly strided, deterministic).
+    """
+    pts = as_points(xyz)
+    if len(pts) < 2:
+        raise InputError(f"need at least 2 points to measure spacing, got {len(pts)}")
+    tree = cKDTree(pts) if tree is None else tree
+    step = max(1, len(pts) // sample)
+    d, _ = tree.query(pts[::step], k=2)
+    return float(np.median(d[:, 1]))
+
+
+def _optional_import(module: str, extra: str) -> Any:
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        from facecloud.errors import FaceCloudError
+
+        raise FaceCloudError(f"this needs the optional package {module!r}: pip install '{extra}'") from exc

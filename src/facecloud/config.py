@@ -1,0 +1,183 @@
+"""Typed, nested configuration with defaults, loadable from TOML and dumpable.
+
+One dataclass per pipeline stage, in the order data flows. ``facecloud
+dump-config`` writes the defaults; ``--config FILE`` reads a file where any
+table or key may be left out. Lengths given as ``*_spacings`` are multiples of
+the cloud's median point spacing, so the defaults fit any unit and scanner.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import tomli_w
+
+from facecloud.errors import InputError
+
+__all__ = [
+    "Config",
+    "MatchConfig",
+    "MorphConfig",
+    "NormalsConfig",
+    "PreprocessConfig",
+    "RegistrationConfig",
+    "RenderConfig",
+    "dump_config",
+    "load_config",
+]
+
+
+@dataclass
+class PreprocessConfig:
+    """Stage 2: refinement and uniformity according to local density."""
+
+    outlier_k: int = 16
+    """neighbours for statistical outlier removal"""
+    outlier_std: float = 3.0
+    """drop points whose mean neighbour distance exceeds mean + outlier_std * std"""
+    spacing: float = 0.0
+    """target spacing for density-uniform resampling, in the cloud's unit; 0 = the scan's own median spacing"""
+    boundary_spacings: float = 2.0
+    """trim points within this many spacings of a border or depth discontinuity"""
+    depth_jump_spacings: float = 4.0
+    """a range-image neighbour farther than this many spacings in depth marks a discontinuity"""
+    crop_radius: float = 0.0
+    """keep only points within this distance of the face centre (0 = no crop)"""
+
+
+@dataclass
+class NormalsConfig:
+    """Stage 3: normals by local plane fitting (Hoppe 1992)."""
+
+    k: int = 16
+    orientation: Literal["auto", "viewpoint", "propagate", "none"] = "auto"
+
+
+@dataclass
+class RegistrationConfig:
+    """Stage 4: global face motion, point-to-plane ICP (paper eq. 1)."""
+
+    max_iterations: int = 30
+    tolerance: float = 1e-6
+    """stop when the update's rotation (rad) and translation (in spacings) fall below this"""
+    max_correspondence_spacings: float = 8.0
+    """initial correspondence distance, in spacings; shrinks coarse to fine"""
+    min_correspondence_spacings: float = 1.5
+    sample_points: int = 4000
+    """source points used per iteration (normal-space sampling)"""
+    kernel: Literal["tukey", "huber", "cauchy", "none"] = "tukey"
+    initial: Literal["centroid", "pca", "identity"] = "pca"
+
+
+@dataclass
+class MatchConfig:
+    """Stage 5: local face motion, correct corresponding points (paper section 3)."""
+
+    k: int = 8
+    """corresponding points per source point (paper: Kd-nearest neighbours of Qj)"""
+    eps1_spacings: float = 2.0
+    """mutual-check threshold eps1, in spacings"""
+    eps2_spacings: float = 3.0
+    """fallback threshold eps2, in spacings"""
+    search: Literal["grid", "kdtree"] = "grid"
+    landmarks: str = ""
+    """optional JSON file of landmarks instead of the curvature partition"""
+
+
+@dataclass
+class MorphConfig:
+    """Stage 6: RBF interpolation (paper eq. 2, 3) into intermediate clouds."""
+
+    frames: int = 30
+    weights: Literal["normalized", "printed"] = "normalized"
+    """'printed' is eq. 2 exactly as in the paper (1/k sum), which does not reach the target at t=1"""
+    h: float = 0.0
+    """RBF width h of eq. 3 (0 = from the data)"""
+    stabilize: bool = False
+    """frames in the source's head frame (no rigid motion)"""
+
+
+@dataclass
+class RenderConfig:
+    """Stage 7: surfel (splat) rendering."""
+
+    width: int = 512
+    height: int = 512
+    azimuth: float = 0.0
+    """degrees, positive turns the camera to the face's left"""
+    elevation: float = 0.0
+    """degrees, positive looks from above"""
+    fps: int = 15
+
+
+@dataclass
+class Config:
+    """Every stage's settings."""
+
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    normals: NormalsConfig = field(default_factory=NormalsConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+    morph: MorphConfig = field(default_factory=MorphConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+
+
+def _check(value: Any, hint: Any, where: str) -> Any:
+    origin = typing.get_origin(hint)
+    if origin is Literal:
+        if value not in typing.get_args(hint):
+            raise InputError(f"{where} must be one of {list(typing.get_args(hint))}, got {value!r}")
+        return value
+    if hint is float and isinstance(value, int | float) and not isinstance(value, bool):
+        return float(value)
+    if hint in (int, str, bool) and type(value) is hint:
+        return value
+    if isinstance(hint, types.UnionType | type) and isinstance(value, hint):
+        return value
+    raise InputError(f"{where} must be {getattr(hint, '__name__', hint)}, got {value!r}")
+
+
+def _build(cls: type, data: dict[str, Any], where: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise InputError(f"unknown setting(s) in [{where}]: {', '.join(sorted(unknown))}")
+    kwargs = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            if not isinstance(value, dict):
+                raise InputError(f"[{name}] must be a table")
+            kwargs[name] = _build(hint, value, name)
+        else:
+            kwargs[name] = _check(value, hint, f"{where}.{name}" if where else name)
+    return cls(**kwargs)
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """The defaults, overridden by the TOML file at ``path`` when given."""
+    if path is None:
+        return Config()
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError("config file not found", path) from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"not valid TOML: {exc}", path) from None
+    try:
+        return _build(Config, data, "")
+    except InputError as exc:
+        raise InputError(exc.reason, path) from None
+
+
+def dump_config(config: Config | None = None) -> str:
+    """The configuration as TOML text (the defaults when ``config`` is None)."""
+    return tomli_w.dumps(dataclasses.asdict(config or Config()))
