@@ -21,7 +21,13 @@ from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
 from facecloud.cloud import Camera, PointCloud
-from facecloud.errors import ConvergenceError, DegenerateError, FaceCloudError, FormatError, InputError
+from facecloud.errors import (
+    ConvergenceError,
+    DegenerateError,
+    FaceCloudError,
+    FormatError,
+    InputError,
+)
 
 try:
     __version__ = version("facecloud")

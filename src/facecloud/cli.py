@@ -37,7 +37,9 @@ app = typer.Typer(
 
 ConfigOption = Annotated[
     Path | None,
-    typer.Option("--config", "-c", help="TOML settings (see `facecloud dump-config`).", exists=False),
+    typer.Option(
+        "--config", "-c", help="TOML settings (see `facecloud dump-config`).", exists=False
+    ),
 ]
 
 
@@ -50,7 +52,10 @@ def _version(value: bool) -> None:
 @app.callback()
 def _root(
     version: Annotated[
-        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")
+        bool,
+        typer.Option(
+            "--version", callback=_version, is_eager=True, help="Print the version and exit."
+        ),
     ] = False,
 ) -> None:
     """3D facial-expression animation straight from point clouds."""
@@ -76,7 +81,9 @@ def info(
 
 @app.command("dump-config")
 def dump_config_cmd(
-    out: Annotated[Path | None, typer.Option("--out", "-o", help="Write here instead of stdout.")] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Write here instead of stdout.")
+    ] = None,
 ) -> None:
     """Print (or write) the default settings as TOML, ready to edit and pass with --config."""
     from facecloud._atomic import atomic_open

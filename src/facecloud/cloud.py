@@ -125,7 +125,9 @@ class PointCloud:
         for key, value in dict(self.attributes).items():
             arr = np.array(value)  # copy: the cloud owns its arrays
             if arr.ndim == 0 or len(arr) != n:
-                raise InputError(f"attribute {key!r} has {arr.shape[:1] or 'no'} rows but xyz has {n} points")
+                raise InputError(
+                    f"attribute {key!r} has {arr.shape[:1] or 'no'} rows but xyz has {n} points"
+                )
             attrs[str(key)] = _frozen(arr)
         object.__setattr__(self, "attributes", MappingProxyType(attrs))
 
@@ -262,4 +264,6 @@ def _optional_import(module: str, extra: str) -> Any:
     except ImportError as exc:
         from facecloud.errors import FaceCloudError
 
-        raise FaceCloudError(f"this needs the optional package {module!r}: pip install '{extra}'") from exc
+        raise FaceCloudError(
+            f"this needs the optional package {module!r}: pip install '{extra}'"
+        ) from exc

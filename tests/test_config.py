@@ -1,0 +1,60 @@
+"""Configuration: defaults dump and load back; bad files get clear errors."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from facecloud.config import Config, dump_config, load_config
+from facecloud.errors import InputError
+
+
+def test_dump_and_load_round_trip(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text(dump_config())
+    assert load_config(path) == Config()
+
+
+def test_partial_file_overrides_only_its_keys(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text("[morph]\nframes = 7\nweights = 'printed'\n[render]\nazimuth = 30\n")
+    config = load_config(path)
+    assert config.morph.frames == 7 and config.morph.weights == "printed"
+    assert config.render.azimuth == 30.0 and isinstance(config.render.azimuth, float)
+    assert config.normals == Config().normals
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("[morph]\nframes = 'many'\n", "morph.frames"),
+        ("[morph]\nweights = 'mean'\n", "morph.weights"),
+        ("[morph]\nfram = 3\n", "fram"),
+        ("[nope]\n", "nope"),
+        ("morph = 3\n", "[morph]"),
+        ("[morph\n", "not valid TOML"),
+    ],
+)
+def test_bad_files_name_file_and_field(tmp_path, text, needle):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(InputError) as info:
+        load_config(path)
+    assert str(path) in str(info.value) and needle in str(info.value)
+
+
+def test_cli_dump_config_and_version(tmp_path):
+    out = tmp_path / "cfg" / "defaults.toml"
+    run = subprocess.run(
+        [sys.executable, "-m", "facecloud", "dump-config", "--out", str(out)],
+        capture_output=True,
+        text=True,
+    )
+    assert run.returncode == 0, run.stderr
+    assert load_config(out) == Config()
+    run = subprocess.run(
+        [sys.executable, "-m", "facecloud", "--version"], capture_output=True, text=True
+    )
+    assert run.returncode == 0 and run.stdout.startswith("facecloud ")
