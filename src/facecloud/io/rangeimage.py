@@ -1,0 +1,350 @@
+"""Range images: depth (+ registered colour) + pinhole intrinsics -> a cloud in the camera frame.
+
+Backprojection, OpenCV convention (x right, y down, z forward, sensor at the
+origin, the face looking toward -z)::
+
+    z = depth[row, col] * depth_scale
+    x = (col - cx) * z / fx
+    y = (row - cy) * z / fy
+
+Pixels with depth 0, negative or non-finite carry no data and give no point.
+Each point keeps its pixel as the ``pixel`` attribute ((n, 2) int32, row and
+col), so later stages can use the image grid.
+
+Files: a depth image is a 16-bit PNG (integer units, mm for the shipped
+Kinect data), a float or integer TIFF, or a 2-d ``.npy``. Intrinsics come
+from a JSON file (``fx fy cx cy width height`` as in ``rap3df``; or Open3D's
+``intrinsic_matrix`` (column-major 3x3); or ``K`` (row-major 3x3)), a mapping
+with those keys, or a :class:`~facecloud.cloud.Camera`. Next to
+``<name>_depth.png`` the colour image ``<name>_color.png`` and
+``<name>_intrinsics.json`` are found by name.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from facecloud.cloud import Camera, PointCloud
+from facecloud.errors import FaceCloudError, FormatError, InputError
+from facecloud.io import _common as c
+
+__all__ = ["find_siblings", "from_depth", "load_intrinsics", "read_range_image", "read_scan"]
+
+_COLOR_WORDS = ("color", "colour", "rgb")
+_IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
+
+
+def from_depth(
+    depth: ArrayLike,
+    camera: Camera,
+    color: ArrayLike | None = None,
+    depth_scale: float = 1.0,
+    *,
+    min_depth: float = 0.0,
+    max_depth: float = math.inf,
+) -> PointCloud:
+    """Backproject an in-memory depth image to a cloud.
+
+    depth : (h, w) numbers
+        Depth along the optical axis (z, not ray length); 0, negative or
+        non-finite = no data. Multiplied by ``depth_scale`` to give the
+        cloud's unit.
+    camera : Camera
+        Pinhole intrinsics, ``width == w`` and ``height == h``. Points are
+        returned in the cloud frame: ``camera.T_cloud_camera`` applied.
+    color : (h, w, 3|4) or (h, w), optional
+        Registered colour (uint8 / 255, uint16 / 65535, float in [0, 1]);
+        alpha is dropped, grey is repeated to RGB.
+    min_depth, max_depth :
+        Keep only points with ``min_depth < z <= max_depth`` (scaled units).
+
+    Returns a cloud with ``camera`` set and the ``pixel`` attribute.
+    """
+    d = np.asarray(depth)
+    if d.ndim != 2:
+        raise InputError(f"depth must be a single-channel (h, w) image, got shape {d.shape}")
+    if d.dtype.kind not in "iuf":
+        raise InputError(f"depth must be numeric, got dtype {d.dtype}")
+    h, w = d.shape
+    if (camera.width, camera.height) != (w, h):
+        raise InputError(
+            f"intrinsics are for a {camera.width}x{camera.height} image but the depth image is {w}x{h} (width x height)"
+        )
+    if not (np.isfinite(depth_scale) and depth_scale > 0):
+        raise InputError(f"depth_scale must be a positive number, got {depth_scale}")
+    z = d.astype(np.float64) * float(depth_scale)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(z) & (z > max(0.0, min_depth)) & (z <= max_depth)
+    rows, cols = np.nonzero(valid)
+    zv = z[rows, cols]
+    xyz = np.column_stack(
+        [(cols - camera.cx) * zv / camera.fx, (rows - camera.cy) * zv / camera.fy, zv]
+    )
+    T = camera.T_cloud_camera
+    if not np.array_equal(T, np.eye(4)):
+        xyz = xyz @ T[:3, :3].T + T[:3, 3]
+    colors = None
+    if color is not None:
+        col = np.asarray(color)
+        if col.ndim == 2:
+            col = np.repeat(col[:, :, None], 3, axis=2)
+        if col.ndim != 3 or col.shape[2] not in (3, 4):
+            raise InputError(
+                f"colour image must be (h, w, 3), (h, w, 4) or (h, w), got shape {col.shape}"
+            )
+        if col.shape[:2] != (h, w):
+            raise InputError(
+                f"colour image is {col.shape[1]}x{col.shape[0]} but the depth image is {w}x{h} (width x height)"
+            )
+        colors = c.colors_to_unit(col[rows, cols, :3], Path("<colour image>"), "colour")
+    pixel = np.column_stack([rows, cols]).astype(np.int32)
+    return PointCloud(xyz=xyz, colors=colors, attributes={"pixel": pixel}, camera=camera)
+
+
+# -- files ---------------------------------------------------------------------------
+
+
+def find_siblings(depth_path: str | Path) -> tuple[Path | None, Path | None]:
+    """(colour image, intrinsics JSON) found next to a depth image by name, or None.
+
+    ``front_depth.png`` -> ``front_color.png`` (or ``_colour``, ``_rgb``; png/jpg)
+    and ``front_intrinsics.json`` (or ``front_camera.json``, or ``intrinsics.json``
+    in the same folder).
+    """
+    p = Path(depth_path)
+    stem = p.stem
+    base = stem[: -len("depth")] if stem.lower().endswith("depth") else stem + "_"
+    color = next(
+        (
+            p.with_name(base + word + ext)
+            for word in _COLOR_WORDS
+            for ext in _IMAGE_EXTS
+            if p.with_name(base + word + ext).is_file()
+        ),
+        None,
+    )
+    names = [base + "intrinsics.json", base + "camera.json", "intrinsics.json"]
+    intr = next((p.with_name(n) for n in names if p.with_name(n).is_file()), None)
+    return color, intr
+
+
+def _number(spec: Mapping[str, Any], key: str, where: str) -> float:
+    try:
+        v = float(spec[key])
+    except KeyError:
+        raise InputError(f"intrinsics have no {key!r} (need fx, fy, cx, cy)", where) from None
+    except (TypeError, ValueError):
+        raise InputError(
+            f"intrinsics field {key!r} = {spec[key]!r}: expected a number", where
+        ) from None
+    if not math.isfinite(v):
+        raise InputError(f"intrinsics field {key!r} is not finite", where)
+    return v
+
+
+def load_intrinsics(
+    spec: str | Path | Mapping[str, Any] | Camera, size: tuple[int, int] | None = None
+) -> tuple[Camera, dict[str, Any]]:
+    """A :class:`Camera` from a JSON file, a mapping or a Camera; also the raw mapping.
+
+    ``size`` = (width, height) of the depth image fills in a missing width/height.
+    """
+    if isinstance(spec, Camera):
+        return spec, {}
+    where = "<intrinsics>"
+    if isinstance(spec, str | Path):
+        where = str(spec)
+        raw = c.file_bytes(Path(spec))
+        try:
+            spec = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise FormatError(f"intrinsics are not valid JSON: {exc}", where) from None
+    if not isinstance(spec, Mapping):
+        raise InputError(
+            "intrinsics must be a JSON object with fx, fy, cx, cy, width, height", where
+        )
+    flat = dict(spec)
+    matrix = flat.get("intrinsic_matrix")  # Open3D: column-major 3x3
+    if matrix is not None and "fx" not in flat:
+        try:
+            K = np.asarray(matrix, dtype=np.float64).reshape(3, 3).T
+        except (TypeError, ValueError):
+            raise InputError(f"intrinsic_matrix {matrix!r}: expected 9 numbers", where) from None
+        flat.update(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2])
+    K_rows = flat.get("K", flat.get("camera_matrix"))
+    if K_rows is not None and "fx" not in flat:
+        try:
+            K = np.asarray(K_rows, dtype=np.float64).reshape(3, 3)
+        except (TypeError, ValueError):
+            raise InputError(f"K {K_rows!r}: expected a 3x3 matrix", where) from None
+        flat.update(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2])
+    fx, fy, cx, cy = (_number(flat, k, where) for k in ("fx", "fy", "cx", "cy"))
+    if size is not None:
+        flat.setdefault("width", size[0])
+        flat.setdefault("height", size[1])
+    try:
+        width, height = int(flat["width"]), int(flat["height"])
+    except KeyError as exc:
+        raise InputError(f"intrinsics have no {exc.args[0]!r}", where) from None
+    except (TypeError, ValueError):
+        raise InputError("intrinsics width/height must be integers", where) from None
+    try:
+        camera = Camera(fx, fy, cx, cy, width, height)
+    except InputError as exc:
+        raise InputError(exc.reason, where) from None
+    return camera, flat
+
+
+def _read_image(path: Path, what: str) -> NDArray[Any]:
+    c.check_exists(path)
+    ext = path.suffix.lower()
+    try:
+        if ext in (".tif", ".tiff"):
+            import tifffile
+
+            return np.asarray(tifffile.imread(path))
+        if ext == ".npy":
+            return np.array(np.load(path, mmap_mode="r", allow_pickle=False))
+        import imageio.v3 as iio
+
+        return np.asarray(iio.imread(path))
+    except FaceCloudError:
+        raise
+    except MemoryError:
+        raise
+    except Exception as exc:  # imageio/Pillow/tifffile raise many types on corrupt files
+        raise FormatError(
+            f"cannot read the {what} image: {type(exc).__name__}: {exc}", path
+        ) from None
+
+
+def read_range_image(
+    depth_path: str | Path,
+    color: str | Path | Literal["auto"] | None = "auto",
+    intrinsics: str | Path | Mapping[str, Any] | Camera | None = None,
+    depth_scale: float | None = None,
+    *,
+    min_depth: float = 0.0,
+    max_depth: float = math.inf,
+    color_path: str | Path | None = None,
+) -> PointCloud:
+    """Read a depth image (+ colour) and backproject it (see :func:`from_depth`).
+
+    depth_path : 16-bit PNG (0 = no data), float/int TIFF, or 2-d .npy.
+    color : colour image path, ``"auto"`` (``<name>_color.png`` beside the depth
+        image, when it exists) or None (no colours). ``color_path`` is an alias.
+    intrinsics : JSON path, mapping, Camera, or None for ``<name>_intrinsics.json``
+        beside the depth image. Missing -> InputError.
+    depth_scale : multiplies the stored depth; default: ``depth_unit_m * 1000``
+        when the intrinsics JSON gives ``depth_unit_m`` (so the cloud is in mm),
+        else 1 (the image's own unit).
+    """
+    depth_path = Path(depth_path)
+    if color_path is not None:
+        color = color_path
+    auto_color, auto_intr = find_siblings(depth_path)
+    depth = _read_image(depth_path, "depth")
+    if depth.ndim == 3 and depth.shape[2] == 1:
+        depth = depth[:, :, 0]
+    if depth.ndim != 2:
+        raise FormatError(
+            f"depth image has shape {depth.shape}; expected one channel (h, w)", depth_path
+        )
+    if depth.dtype.kind not in "iuf":
+        raise FormatError(
+            f"depth image has dtype {depth.dtype}; expected integer or float depth", depth_path
+        )
+    h, w = depth.shape
+    if intrinsics is None:
+        if auto_intr is None:
+            raise InputError(
+                f"depth image without intrinsics: no {depth_path.stem.removesuffix('depth')}intrinsics.json "
+                "beside it; pass intrinsics=... (JSON with fx, fy, cx, cy) or use a scan descriptor",
+                depth_path,
+            )
+        intrinsics = auto_intr
+    camera, raw = load_intrinsics(intrinsics, size=(w, h))
+    where = str(intrinsics) if isinstance(intrinsics, str | Path) else "intrinsics"
+    if (camera.width, camera.height) != (w, h):
+        raise InputError(
+            f"depth image is {w}x{h} but the intrinsics ({where}) are for {camera.width}x{camera.height}",
+            depth_path,
+        )
+    if depth_scale is None:
+        unit = raw.get("depth_unit_m")
+        depth_scale = float(unit) * 1000.0 if isinstance(unit, int | float) and unit > 0 else 1.0
+    color_img = None
+    color_file = auto_color if color == "auto" else (None if color is None else Path(color))
+    if color_file is not None:
+        color_img = _read_image(color_file, "colour")
+        if color_img.shape[:2] != (h, w):
+            raise InputError(
+                f"colour image {color_file} is {color_img.shape[1] if color_img.ndim > 1 else '?'}x"
+                f"{color_img.shape[0]} but the depth image {depth_path.name} is {w}x{h} (width x height)",
+                depth_path,
+            )
+    try:
+        cloud = from_depth(
+            depth, camera, color_img, depth_scale, min_depth=min_depth, max_depth=max_depth
+        )
+    except InputError as exc:
+        raise InputError(exc.reason, depth_path) from None
+    if len(cloud) == 0:
+        raise FormatError("depth image has no valid pixels (all 0, negative or NaN)", depth_path)
+    return cloud
+
+
+def read_scan(path: str | Path, **options: Any) -> PointCloud:
+    """Read a scan descriptor: JSON or TOML naming the parts of a range image.
+
+    Keys: ``depth`` (required), ``color``, ``intrinsics`` (path, or an inline
+    table with fx, fy, cx, cy[, width, height]), ``depth_scale``,
+    ``min_depth``, ``max_depth``. Paths are relative to the descriptor.
+    Keyword ``options`` override the file.
+    """
+    path = Path(path)
+    raw = c.file_bytes(path)
+    try:
+        text = raw.decode("utf-8")
+        spec = tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
+    except (UnicodeDecodeError, json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise FormatError(
+            f"scan descriptor is not valid {path.suffix[1:].upper()}: {exc}", path
+        ) from None
+    if not isinstance(spec, dict) or "depth" not in spec:
+        raise InputError(
+            "not a scan descriptor: expected keys depth (required), color, intrinsics, depth_scale",
+            path,
+        )
+    known = {"depth", "color", "intrinsics", "depth_scale", "min_depth", "max_depth"}
+    extra = set(spec) - known
+    if extra:
+        raise InputError(
+            f"unknown key(s) {sorted(extra)} in scan descriptor; known: {sorted(known)}", path
+        )
+
+    def rel(value: Any, key: str) -> Any:
+        if isinstance(value, str):
+            return path.parent / value
+        if key == "intrinsics" and isinstance(value, Mapping):
+            return value
+        raise InputError(f"{key!r} must be a path string", path)
+
+    kwargs: dict[str, Any] = {"color": rel(spec["color"], "color") if "color" in spec else None}
+    if "intrinsics" in spec:
+        kwargs["intrinsics"] = rel(spec["intrinsics"], "intrinsics")
+    for key in ("depth_scale", "min_depth", "max_depth"):
+        if key in spec:
+            if not isinstance(spec[key], int | float):
+                raise InputError(f"{key!r} must be a number, got {spec[key]!r}", path)
+            kwargs[key] = float(spec[key])
+    kwargs.update(options)
+    return read_range_image(rel(spec["depth"], "depth"), **kwargs)
