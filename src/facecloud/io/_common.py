@@ -166,12 +166,15 @@ def restore_attribute(value: NDArray[Any], spec: Mapping[str, Any]) -> NDArray[A
 # -- building the cloud --------------------------------------------------------------
 
 
-def colors_to_unit(values: NDArray[Any], path: Path, field: str) -> NDArray[np.float64]:
+def colors_to_unit(
+    values: NDArray[Any], path: Path, field: str, warn: bool = True
+) -> NDArray[np.float64]:
     """(n, 3) colours of any dtype to float64 in [0, 1].
 
     Integers are divided by their type's maximum (255 for uchar, 65535 for
     ushort); floats already in [0, 1] stay; floats up to 255 are taken as 8-bit
-    values (with a warning).
+    values (with a warning unless ``warn=False``, for text formats where
+    0-255 is the documented convention).
     """
     if values.dtype.kind in "ui":
         top = 255.0 if values.dtype.itemsize == 1 else float(np.iinfo(values.dtype).max)
@@ -191,7 +194,10 @@ def colors_to_unit(values: NDArray[Any], path: Path, field: str) -> NDArray[np.f
             f"{field}: colours must be in [0, 1] or [0, 255], got [{lo:g}, {hi:g}]", path
         )
     if hi > 1.0:
-        warnings.warn(f"{path}: {field}: float colours up to {hi:g}, read as 0-255", stacklevel=3)
+        if warn:
+            warnings.warn(
+                f"{path}: {field}: float colours up to {hi:g}, read as 0-255", stacklevel=3
+            )
         out = out / 255.0
     return out
 

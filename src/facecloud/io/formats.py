@@ -157,7 +157,7 @@ def _columns_cloud(path: Path, table: NDArray[np.float64], columns: str | None) 
         if kind == "n":
             normals = block
         else:
-            colors = c.colors_to_unit(block, path, f"columns {3 * i + 1}-{3 * i + 3}")
+            colors = c.colors_to_unit(block, path, f"columns {3 * i + 1}-{3 * i + 3}", warn=False)
     return c.build_cloud(path, table[:, :3], normals, colors)
 
 
@@ -202,7 +202,7 @@ def _read_obj(path: Path) -> PointCloud:
     if table.shape[1] in (3, 4):
         return c.build_cloud(path, table[:, :3])
     if table.shape[1] in (6, 7):
-        colors = c.colors_to_unit(table[:, 3:6], path, "vertex colours")
+        colors = c.colors_to_unit(table[:, 3:6], path, "vertex colours", warn=False)
         return c.build_cloud(path, table[:, :3], colors=colors)
     raise FormatError(
         f"vertex lines have {table.shape[1]} values, expected 3 (x y z), 4 (x y z w) or 6 (x y z r g b)",
