@@ -171,7 +171,8 @@ def _loadtxt(text: str, path: Path) -> NDArray[np.float64]:
         )
     except ValueError as exc:
         raise FormatError(
-            f"not a table of numbers with the same count on every line: {exc}", path
+            f"not a table of numbers with the same count on every line: {str(exc).split('; use')[0]}",
+            path,
         ) from None
     return table
 

@@ -220,7 +220,9 @@ def _read_ascii(
             comments="#",
         )
     except ValueError as exc:
-        raise FormatError(f"ascii data is not {ncols} numbers per line: {exc}", path) from None
+        raise FormatError(
+            f"ascii data is not {ncols} numbers per line: {str(exc).split('; use')[0]}", path
+        ) from None
     if points and rows.shape != (points, ncols):
         raise FormatError(
             f"header declares {points} points of {ncols} values, found {rows.shape[0]} rows "

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import io
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -149,7 +150,7 @@ def _check_sizes(header: _Header, data: bytes, path: Path) -> None:
         if need > lines:
             raise FormatError(
                 f"header declares {need} element rows "
-                f"({', '.join(f'{e.count} {e.name}' for e in header.elements)}) "
+                f"({', '.join(f'{e.count} {e.name!r}' for e in header.elements)}) "
                 f"but only {lines} lines follow: truncated file or wrong header",
                 path,
             )
@@ -157,7 +158,7 @@ def _check_sizes(header: _Header, data: bytes, path: Path) -> None:
         need = sum(e.count * e.min_bytes() for e in header.elements)
         if need > body:
             raise FormatError(
-                f"header declares {', '.join(f'{e.count} {e.name}' for e in header.elements)}, "
+                f"header declares {', '.join(f'{e.count} {e.name!r}' for e in header.elements)}, "
                 f"needing at least {need} bytes, but only {body} bytes follow the header: "
                 "truncated file or wrong header",
                 path,
@@ -187,7 +188,8 @@ def _read_ascii_vertices(
         )
     except ValueError as exc:
         raise FormatError(
-            f"vertex data is not {len(el.order)} numbers per line: {exc}", path
+            f"vertex data is not {len(el.order)} numbers per line: {str(exc).split('; use')[0]}",
+            path,
         ) from None
     if rows.shape != (el.count, len(el.props)) and el.count:
         raise FormatError(
@@ -224,6 +226,10 @@ def _read_with_plyfile(data: bytes, el: _Element, path: Path) -> dict[str, NDArr
             try:
                 col = np.stack([np.asarray(v) for v in col]) if len(col) else np.empty((0, 0))
             except ValueError:
+                warnings.warn(
+                    f"{path}: vertex list property {name!r} has rows of different lengths; dropped",
+                    stacklevel=4,
+                )
                 continue
         out[name] = col.astype(col.dtype.newbyteorder("="))
     return out
