@@ -61,18 +61,44 @@ class NormalsConfig:
 
 @dataclass
 class RegistrationConfig:
-    """Stage 4: global face motion, point-to-plane ICP (paper eq. 1)."""
+    """Stage 4: global face motion, robust point-to-plane ICP (paper eq. 1, facecloud.registration)."""
 
-    max_iterations: int = 30
+    max_iterations: int = 40
+    """fine-stage ICP iterations at most"""
     tolerance: float = 1e-6
     """stop when the update's rotation (rad) and translation (in spacings) fall below this"""
     max_correspondence_spacings: float = 8.0
-    """initial correspondence distance, in spacings; shrinks coarse to fine"""
+    """fine-stage initial correspondence distance, in target spacings; shrinks coarse to fine"""
     min_correspondence_spacings: float = 1.5
+    """final correspondence distance, in target spacings (also defines fitness)"""
+    shrink: float = 0.7
+    """factor applied to the correspondence distance per iteration until it reaches the minimum"""
     sample_points: int = 4000
-    """source points used per iteration (normal-space sampling)"""
-    kernel: Literal["tukey", "huber", "cauchy", "none"] = "tukey"
-    initial: Literal["centroid", "pca", "identity"] = "pca"
+    """source points used per iteration"""
+    sampling: Literal["normal_space", "uniform"] = "normal_space"
+    """how the source points are chosen (normal-space: Rusinkiewicz & Levoy 2001)"""
+    kernel: Literal["tukey", "huber", "cauchy", "geman_mcclure", "none"] = "tukey"
+    """robust kernel on point-to-plane residuals, scale from their MAD"""
+    rigid_weighting: bool = True
+    """also weight by the kernel of neighbour-averaged residuals: favours the parts of the face that did not move"""
+    smoothing_k: int = 16
+    """sample neighbours averaged for the rigid weighting"""
+    rigid_quantile: float = 0.25
+    """the rigid weighting's scale comes from this quantile of the averaged residuals (0.5 = MAD): lower tolerates more moving skin"""
+    max_normal_angle_deg: float = 60.0
+    """reject pairs whose normals differ by more than this (sign ignored)"""
+    degenerate_ratio: float = 1e-3
+    """smallest/largest eigenvalue of the radius-normalised 6x6 system below this = degenerate geometry (faces: >= 0.01; plane, cylinder, sphere: <= 2e-4)"""
+    initial: Literal["centroid", "identity"] = "centroid"
+    """first start: source centroid onto target centroid, or the identity"""
+    min_fitness: float = 0.5
+    """a result with a lower fitness is not satisfactory: try another start"""
+    max_rmse_spacings: float = 0.8
+    """a result with a larger inlier RMSE (in spacings) is not satisfactory: try another start"""
+    max_restarts: int = 4
+    """extra starts (principal axes, turned centroid starts) refined at most"""
+    restart_angle_deg: float = 25.0
+    """turn of the turned centroid starts"""
 
 
 @dataclass

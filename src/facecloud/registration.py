@@ -1,0 +1,834 @@
+"""Stage 4: global face motion, robust point-to-plane ICP (paper eq. 1, solved by Cholesky).
+
+The head moves rigidly between two scans; the expression moves the skin on
+top of it. :func:`align` estimates the rigid part ``T_target_source`` (maps
+source points into the target frame) and :func:`interpolate_rigid` turns it
+into the in-between frames.
+
+Equation (1), corrected
+-----------------------
+The paper prints
+
+    epsilon = sum_i [ (R p_i + t - q_i) x n_i ]^2,   n_i the normal of p_i,
+
+with a cross product. That is not the point-to-plane metric its references
+(Rusinkiewicz & Levoy 2001, Chen & Medioni) use: the cross product measures
+the *tangential* part of the offset, which is exactly the part a plane does
+not constrain, and it takes the normal from the moving cloud. We implement the
+standard metric: the offset projected on the **target** normal (a dot product)
+
+    epsilon = sum_i w_i [ ((R p_i + t) - q_i) . n_i ]^2,   n_i the normal of q_i,
+
+linearised for a small rotation ``R ~ I + [omega]_x`` into ``C x = b`` with
+``x = (omega, t)``, ``C`` symmetric positive definite 6x6, solved by Cholesky
+as the paper says. The one place this equation lives is
+:func:`point_to_plane_system`.
+
+What makes it robust to faces
+-----------------------------
+An expression moves part of the skin; an unweighted ICP spreads that motion
+into the rigid estimate (0.2-0.5 degrees, 0.6-1.5 mm on smile or jaw-open
+pairs). Three mechanisms, in the order they act:
+
+1. **Correspondence rejection**: a distance threshold in multiples of the
+   target's median spacing, shrinking coarse to fine; normal compatibility
+   (angle between the moved source normal and the target normal); and target
+   boundary points (the scan's rim, where the nearest point is not the true
+   match) are dropped.
+2. **Robust kernel** (Tukey by default) on the point-to-plane residuals, with
+   the scale from their median absolute value (MAD), re-estimated every
+   iteration (iteratively reweighted least squares).
+3. **Rigid-region weighting**: in the fine stage the kernel is evaluated on
+   the residual *averaged over each sample point's neighbours* in the source.
+   Scanner noise averages away, an expression's displacement field (smooth
+   over the skin) does not, so the kernel can tell a 0.2 mm skin motion from
+   0.15 mm noise and the estimate locks onto the parts of the face that did
+   not move (forehead, nose bridge, temples).
+
+Start and restarts
+------------------
+Without ``init``, the first candidate start maps the source centroid onto the
+target centroid. A result is *satisfactory* when its ``fitness`` is at least
+``config.min_fitness`` and its ``inlier_rmse`` at most
+``config.max_rmse_spacings`` target spacings. When it is not (the paper: "if
+the result is not satisfactory, another iteration of Global face motion
+should be made"), further candidates are tried, ranked by a quick coarse ICP:
+the principal-axes alignments (four sign choices) and the centroid start
+turned by +-``restart_angle_deg`` about the two in-plane axes, up to
+``config.max_restarts``. The best result by the robust score is returned; its
+``restarts`` field says how many extra candidates were refined.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import cho_factor, cho_solve
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+from scipy.special import ndtri
+
+from facecloud.cloud import PointCloud, as_rng
+from facecloud.config import RegistrationConfig
+from facecloud.errors import DegenerateError, InputError
+from facecloud.normals import fit_planes
+
+__all__ = [
+    "PreparedTarget",
+    "RegistrationResult",
+    "align",
+    "interpolate_rigid",
+    "normal_space_sample",
+    "point_to_plane_system",
+    "prepare_target",
+    "robust_weights",
+    "rotation_angle_deg",
+]
+
+MIN_POINTS = 6
+"""fewer points than unknowns cannot determine a rigid motion"""
+
+
+# -- result ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class RegistrationResult:
+    """The rigid motion found by :func:`align` and how well it fits.
+
+    Attributes
+    ----------
+    T_target_source : (4, 4) float64
+        Maps source points into the target frame: ``x_t = R x_s + t``.
+    converged : bool
+        The last update fell below ``config.tolerance`` (rotation in radians,
+        translation in target spacings) before ``config.max_iterations``.
+    iterations : int
+        ICP iterations of the returned result's fine stage.
+    fitness : float
+        Fraction of ALL source points whose nearest target point, after the
+        motion, lies within the final correspondence distance
+        ``config.min_correspondence_spacings * spacing``.
+    inlier_rmse : float
+        Root mean square point-to-plane distance ``(x_s' - q) . n_q`` over
+        those inlier pairs, in the cloud unit (0 when there are none).
+    correspondences : (m, 2) intp
+        ``(source index, target index)`` of those inlier pairs.
+    spacing : float
+        The target's median point spacing, the unit of the thresholds.
+    restarts : int
+        Extra candidate starts refined because a result was not satisfactory.
+    """
+
+    T_target_source: NDArray[np.float64]
+    converged: bool
+    iterations: int
+    fitness: float
+    inlier_rmse: float
+    correspondences: NDArray[np.intp]
+    spacing: float = 0.0
+    restarts: int = 0
+
+    @property
+    def rotation(self) -> NDArray[np.float64]:
+        """(3, 3) the rotation part of ``T_target_source``."""
+        return self.T_target_source[:3, :3].copy()
+
+    @property
+    def translation(self) -> NDArray[np.float64]:
+        """(3,) the translation part of ``T_target_source``, cloud unit."""
+        return self.T_target_source[:3, 3].copy()
+
+    @property
+    def rotation_deg(self) -> float:
+        """Angle of the rotation part, degrees."""
+        return rotation_angle_deg(self.T_target_source)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (the correspondences as a count only)."""
+        return {
+            "T_target_source": self.T_target_source.tolist(),
+            "converged": bool(self.converged),
+            "iterations": int(self.iterations),
+            "fitness": float(self.fitness),
+            "inlier_rmse": float(self.inlier_rmse),
+            "correspondences": len(self.correspondences),
+            "rotation_deg": self.rotation_deg,
+            "translation": self.translation.tolist(),
+            "spacing": float(self.spacing),
+            "restarts": int(self.restarts),
+        }
+
+
+# -- the target, prepared once ---------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedTarget:
+    """A target cloud with what every ICP iteration needs: kd-tree, normals, spacing.
+
+    Build it with :func:`prepare_target` and pass it to :func:`align` instead
+    of a :class:`PointCloud` when aligning several sources to one target.
+    ``boundary`` is filled lazily (-1 unknown, 0 interior, 1 rim) for the
+    target points that get matched.
+    """
+
+    xyz: NDArray[np.float64]
+    normals: NDArray[np.float64]
+    tree: cKDTree
+    spacing: float
+    boundary: NDArray[np.int8]
+    k: int = 16
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    def is_boundary(self, idx: NDArray[np.intp]) -> NDArray[np.bool_]:
+        """Whether target points ``idx`` lie on the scan's rim (computed once per point)."""
+        todo = np.unique(idx[self.boundary[idx] < 0])
+        if len(todo):
+            k = min(self.k, len(self.xyz))
+            dist, nb = self.tree.query(self.xyz[todo], k=k, workers=-1)
+            off = self.xyz[nb].mean(axis=1) - self.xyz[todo]
+            n = self.normals[todo]
+            off -= np.einsum("ij,ij->i", off, n)[:, None] * n
+            # an interior point sits at the centre of its neighbours; a rim
+            # point has them all on one side
+            rim = np.linalg.norm(off, axis=1) > 0.35 * dist.mean(axis=1)
+            self.boundary[todo] = rim.astype(np.int8)
+        return self.boundary[idx] == 1
+
+
+def prepare_target(target: PointCloud, k: int = 16) -> PreparedTarget:
+    """Tree, unit normals (Hoppe plane fits over ``k`` neighbours when the cloud has none) and spacing.
+
+    Normal signs do not matter for the point-to-plane metric.
+    """
+    xyz = _checked_xyz(target, "target")
+    tree = cKDTree(xyz)
+    if target.normals is not None:
+        normals = _unit(np.asarray(target.normals, dtype=np.float64), "target normals")
+    else:
+        normals, _, _ = fit_planes(xyz, k=k, tree=tree)
+    d, _ = tree.query(xyz[:: max(1, len(xyz) // 20000)], k=2, workers=-1)
+    spacing = float(np.median(d[:, 1]))
+    if not spacing > 0:
+        raise DegenerateError("target points coincide (median spacing 0): nothing to align to")
+    return PreparedTarget(xyz, normals, tree, spacing, np.full(len(xyz), -1, np.int8), k)
+
+
+# -- eq. (1) ---------------------------------------------------------------------------
+
+
+def point_to_plane_system(
+    src: ArrayLike, dst: ArrayLike, normals: ArrayLike, weights: ArrayLike | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    r"""The linearised point-to-plane normal equations ``C x = b`` (paper eq. 1, corrected).
+
+    Energy, for source points ``p_i`` (already moved by the current estimate),
+    their target points ``q_i`` with target normals ``n_i``, weights ``w_i``:
+
+    .. math::
+
+        E(R, t) = \sum_i w_i \, [((R p_i + t) - q_i) \cdot n_i]^2
+
+    With ``R ~ I + [\omega]_\times`` the residual is
+    ``r_i + a_i . x`` where ``r_i = (p_i - q_i) . n_i``,
+    ``a_i = [p_i \times n_i ; n_i]`` and ``x = (\omega, t)``, so
+
+    .. math::
+
+        C = \sum_i w_i a_i a_i^T, \qquad b = -\sum_i w_i a_i r_i .
+
+    Parameters
+    ----------
+    src, dst : (m, 3) float
+        Corresponding points; express them relative to a nearby centre
+        (e.g. the centroid) for a well-conditioned ``C``: the rotation is
+        about the origin of these coordinates.
+    normals : (m, 3) float
+        Unit normals at ``dst``.
+    weights : (m,) float or None
+        Non-negative weights (None = all 1).
+
+    Returns
+    -------
+    C : (6, 6) float64, symmetric positive semi-definite
+    b : (6,) float64
+    """
+    p = np.asarray(src, dtype=np.float64)
+    q = np.asarray(dst, dtype=np.float64)
+    n = np.asarray(normals, dtype=np.float64)
+    w = np.ones(len(p)) if weights is None else np.asarray(weights, dtype=np.float64)
+    a = np.hstack([np.cross(p, n), n])  # (m, 6)
+    r = np.einsum("ij,ij->i", p - q, n)
+    aw = a * w[:, None]
+    return aw.T @ a, -(aw.T @ r)
+
+
+def solve_system(
+    C: NDArray[np.float64], b: NDArray[np.float64], radius: float, min_ratio: float
+) -> NDArray[np.float64]:
+    """Solve ``C x = b`` by Cholesky after checking that all six motions are constrained.
+
+    Rotation and translation are made comparable by measuring rotation as the
+    arc length it moves a point at distance ``radius`` (the cloud's RMS
+    radius). If the smallest eigenvalue of that normalised ``C`` is below
+    ``min_ratio`` times the largest, the geometry leaves a motion free (a
+    plane: in-plane slide and spin; a cylinder: slide along and turn about
+    its axis) and :class:`DegenerateError` names it.
+    """
+    d = np.array([1.0 / radius] * 3 + [1.0] * 3)
+    Cn = C * d[:, None] * d[None, :]
+    evals, evecs = np.linalg.eigh(Cn)
+    top = evals[-1]
+    if not (top > 0) or evals[0] < min_ratio * top:
+        free = [evecs[:, i] for i in range(6) if not (top > 0) or evals[i] < min_ratio * top]
+        raise DegenerateError(
+            "the geometry does not constrain the rigid motion: free "
+            + "; ".join(_describe_direction(v) for v in free)
+            + f" (eigenvalue ratio {max(evals[0], 0.0) / top if top > 0 else 0.0:.1e} < {min_ratio:.0e}; "
+            "a plane, sphere or cylinder cannot be aligned uniquely)"
+        )
+    return cho_solve(cho_factor(C), b)
+
+
+def _describe_direction(v: NDArray[np.float64]) -> str:
+    rot, tra = v[:3], v[3:]
+    kind, u = (
+        ("rotation about axis", rot)
+        if np.linalg.norm(rot) >= np.linalg.norm(tra)
+        else ("translation along", tra)
+    )
+    u = u / np.linalg.norm(u)
+    u = np.round(u * np.sign(u[np.argmax(np.abs(u))]), 2) + 0.0  # canonical sign, no "-0.00"
+    return f"{kind} ({u[0]:+.2f}, {u[1]:+.2f}, {u[2]:+.2f})"
+
+
+# -- robust weights and sampling ---------------------------------------------------------
+
+_KERNEL_C = {"tukey": 4.685, "huber": 1.345, "cauchy": 2.385, "geman_mcclure": 2.0}
+
+
+def robust_weights(
+    residuals: ArrayLike, kernel: str, scale: float | None = None
+) -> NDArray[np.float64]:
+    """IRLS weights in [0, 1] of a robust kernel applied to ``residuals`` (m,).
+
+    ``scale`` is the residuals' standard deviation; by default
+    ``1.4826 * median(|r|)`` (MAD about zero: residuals of a good fit centre
+    on zero). Tuning constants (95% efficiency): Tukey 4.685, Huber 1.345,
+    Cauchy 2.385, Geman-McClure 2.0 scales.
+    """
+    r = np.abs(np.asarray(residuals, dtype=np.float64))
+    if kernel == "none" or len(r) == 0:
+        return np.ones(len(r))
+    if kernel not in _KERNEL_C:
+        raise InputError(
+            f"registration.kernel must be one of {[*_KERNEL_C, 'none']}, got {kernel!r}"
+        )
+    if scale is None:
+        scale = 1.4826 * float(np.median(r))
+    c = _KERNEL_C[kernel] * scale
+    if not c > 0:
+        return np.ones(len(r))
+    u = r / c
+    if kernel == "tukey":
+        return np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+    if kernel == "huber":
+        return np.minimum(1.0, 1.0 / np.maximum(u, 1e-300))
+    if kernel == "cauchy":
+        return 1.0 / (1.0 + u * u)
+    return 1.0 / (1.0 + u * u) ** 2
+
+
+def normal_space_sample(
+    normals: ArrayLike, m: int, rng: np.random.Generator | int | None = None, bins: int = 8
+) -> NDArray[np.intp]:
+    """Indices of ``m`` points spread evenly over normal directions (Rusinkiewicz & Levoy 2001).
+
+    The unit ``normals`` (n, 3) (sign ignored) are put in ``bins`` x ``bins``
+    cells per cube face; points are drawn round-robin over the cells, so rare
+    orientations (the nose's flanks, the brow) that constrain the rotation are
+    not drowned by the many front-facing points.
+    """
+    nrm = np.asarray(normals, dtype=np.float64)
+    n = len(nrm)
+    if m >= n:
+        return np.arange(n)
+    gen = as_rng(rng)
+    # sign-agnostic: fold onto the hemisphere of the dominant normal direction
+    mean_dir = np.linalg.svd(nrm[:: max(1, n // 2000)], full_matrices=False)[2][0]
+    nrm = np.where((nrm @ mean_dir)[:, None] < 0, -nrm, nrm)
+    face = np.argmax(np.abs(nrm), axis=1)
+    major = np.abs(nrm[np.arange(n), face])
+    uv = np.delete(nrm, 0, axis=1), np.delete(nrm, 1, axis=1), np.delete(nrm, 2, axis=1)
+    coords = np.choose(face[:, None], uv) / np.maximum(major, 1e-12)[:, None]  # in [-1, 1]
+    cell = np.clip(((coords + 1.0) * 0.5 * bins).astype(np.intp), 0, bins - 1)
+    sign = (nrm[np.arange(n), face] > 0).astype(np.intp)
+    key = ((face * 2 + sign) * bins + cell[:, 0]) * bins + cell[:, 1]
+    # rank of each point within its cell, in random order; take the lowest ranks first
+    order = gen.permutation(n)
+    k_sorted = key[order]
+    srt = np.argsort(k_sorted, kind="stable")
+    ks = k_sorted[srt]
+    starts = np.r_[0, np.flatnonzero(np.diff(ks)) + 1]
+    rank_sorted = np.arange(n) - np.repeat(starts, np.diff(np.r_[starts, n]))
+    rank = np.empty(n, np.intp)
+    rank[order[srt]] = rank_sorted
+    pick = np.lexsort((gen.random(n), rank))[:m]
+    return np.sort(pick)
+
+
+# -- the ICP -----------------------------------------------------------------------------
+
+
+class _RunFailed(DegenerateError):
+    """One start failed (no overlap, degenerate overlap); another start may work."""
+
+
+def _check_shape(
+    xyz: NDArray[np.float64], normals: NDArray[np.float64], min_ratio: float, name: str
+) -> None:
+    """Raise DegenerateError if the surface itself leaves a rigid motion free (plane, cylinder, ...)."""
+    c = xyz.mean(axis=0)
+    radius = float(np.sqrt(np.mean(np.sum((xyz - c) ** 2, axis=1))))
+    C, _ = point_to_plane_system(xyz - c, xyz - c, normals)
+    try:
+        solve_system(C, np.zeros(6), radius, min_ratio)
+    except DegenerateError as exc:
+        raise DegenerateError(f"{name} shape cannot be aligned uniquely: {exc}") from None
+
+
+@dataclass
+class _Source:
+    xyz: NDArray[np.float64]  # (m, 3) the sample, source frame
+    normals: NDArray[np.float64]  # (m, 3)
+    smooth_nb: NDArray[np.intp]  # (m, ks) sample neighbours for residual averaging
+    radius: float
+
+
+@dataclass
+class _Run:
+    T: NDArray[np.float64]
+    iterations: int
+    converged: bool
+    score: float
+
+
+def align(
+    source: PointCloud,
+    target: PointCloud | PreparedTarget,
+    config: RegistrationConfig | None = None,
+    *,
+    init: ArrayLike | None = None,
+    rng: np.random.Generator | int | None = None,
+) -> RegistrationResult:
+    """Rigid motion ``T_target_source`` taking ``source`` onto ``target`` (robust point-to-plane ICP).
+
+    Parameters
+    ----------
+    source : PointCloud
+        The moving cloud, (n, 3) in any unit; its normals are used when present.
+    target : PointCloud or PreparedTarget
+        The fixed cloud; normals are estimated (Hoppe) when missing.
+    config : RegistrationConfig
+        Thresholds in multiples of the target's median spacing, kernel,
+        sample size, restart criterion (see the module docstring).
+    init : (4, 4) array, optional
+        Initial guess of ``T_target_source``; replaces the centroid start.
+    rng : Generator, seed or None
+        Drives the source sampling.
+
+    Raises
+    ------
+    InputError
+        Empty clouds, non-finite coordinates, malformed ``init``.
+    DegenerateError
+        Fewer than 6 points, or geometry that leaves a motion free (plane,
+        cylinder, sphere); the message names the free motion.
+    """
+    cfg = config or RegistrationConfig()
+    _check_config(cfg)
+    gen = as_rng(rng)
+    src_xyz = _checked_xyz(source, "source")
+    tgt = target if isinstance(target, PreparedTarget) else prepare_target(target)
+    if len(tgt) < MIN_POINTS:
+        raise DegenerateError(
+            f"target has {len(tgt)} points; a rigid motion needs at least {MIN_POINTS}"
+        )
+    T_init = None
+    if init is not None:
+        T_init = np.asarray(init, dtype=np.float64)
+        if T_init.shape != (4, 4) or not np.all(np.isfinite(T_init)):
+            raise InputError(f"init must be a finite 4x4 transform, got shape {T_init.shape}")
+        T_init = _orthonormalize(T_init)
+
+    s = tgt.spacing
+    fine = _make_source(source, src_xyz, min(cfg.sample_points, len(src_xyz)), cfg, gen)
+    # the shapes themselves must pin all six motions, whatever the start
+    _check_shape(fine.xyz, fine.normals, cfg.degenerate_ratio, "source")
+    probe = np.unique(
+        np.linspace(0, len(tgt) - 1, min(len(tgt), cfg.sample_points)).astype(np.intp)
+    )
+    _check_shape(tgt.xyz[probe], tgt.normals[probe], cfg.degenerate_ratio, "target")
+    coarse_m = min(len(fine.xyz), max(300, cfg.sample_points // 4))
+    coarse_sel = (
+        np.sort(gen.choice(len(fine.xyz), coarse_m, replace=False))
+        if coarse_m < len(fine.xyz)
+        else np.arange(len(fine.xyz))
+    )
+    coarse = _Source(
+        fine.xyz[coarse_sel], fine.normals[coarse_sel], fine.smooth_nb[coarse_sel], fine.radius
+    )
+    d_coarse = max(cfg.max_correspondence_spacings * s, 0.5 * fine.radius)
+    d_fine, d_end = cfg.max_correspondence_spacings * s, cfg.min_correspondence_spacings * s
+
+    def quick(T0: NDArray[np.float64]) -> _Run:
+        return _icp(coarse, tgt, T0, cfg, d_coarse, d_fine, 12, rigid=False)
+
+    def refine(T0: NDArray[np.float64], restarts: int) -> RegistrationResult:
+        run = _icp(fine, tgt, T0, cfg, d_fine, d_end, cfg.max_iterations, rigid=cfg.rigid_weighting)
+        return _finish(run, src_xyz, tgt, cfg, restarts)
+
+    if T_init is not None:
+        first = T_init
+    elif cfg.initial == "identity":
+        first = np.eye(4)
+    else:
+        first = _translation(tgt.xyz.mean(axis=0) - src_xyz.mean(axis=0))
+    result: RegistrationResult | None = None
+    failure: _RunFailed | None = None
+    try:
+        result = refine(quick(first).T, 0)
+    except _RunFailed as exc:
+        failure = exc
+    restarts = 0
+    if (result is None or not _satisfactory(result, cfg)) and cfg.max_restarts > 0:
+        # "if the result is not satisfactory, another iteration of Global face motion should be made"
+        runs = []
+        for T0 in _candidates(src_xyz, tgt.xyz, first, cfg.restart_angle_deg):
+            try:
+                runs.append(quick(T0))
+            except _RunFailed as exc:
+                failure = exc
+        for run in sorted(runs, key=lambda r: r.score)[: cfg.max_restarts]:
+            restarts += 1
+            try:
+                res = refine(run.T, restarts)
+            except _RunFailed as exc:
+                failure = exc
+                continue
+            if result is None or _better(res, result, cfg):
+                result = res
+            if _satisfactory(result, cfg):
+                break
+    if result is None:
+        assert failure is not None
+        raise DegenerateError(f"no start led to an alignment: {failure}")
+    return dataclasses.replace(result, restarts=restarts)
+
+
+def _icp(
+    src: _Source,
+    tgt: PreparedTarget,
+    T: NDArray[np.float64],
+    cfg: RegistrationConfig,
+    d_start: float,
+    d_end: float,
+    max_iter: int,
+    *,
+    rigid: bool,
+) -> _Run:
+    """Iterate correspondences -> robust weights -> Cholesky step from ``T``, distance ``d_start`` shrinking to ``d_end``."""
+    T = T.copy()
+    s = tgt.spacing
+    cos_max = np.cos(np.radians(cfg.max_normal_angle_deg))
+    d_max = d_start
+    converged = False
+    score = np.inf
+    it = 0
+    for it in range(1, max_iter + 1):
+        R, t = T[:3, :3], T[:3, 3]
+        X = src.xyz @ R.T + t
+        dist, j = tgt.tree.query(X, distance_upper_bound=d_max, workers=-1)
+        ok = np.isfinite(dist)
+        jj = np.where(ok, j, 0)
+        nq = tgt.normals[jj]
+        ok &= np.abs(np.einsum("ij,ij->i", src.normals @ R.T, nq)) >= cos_max
+        ok[ok] &= ~tgt.is_boundary(jj[ok])
+        if ok.sum() < MIN_POINTS:
+            raise _RunFailed(
+                f"only {int(ok.sum())} source points found a target point within {d_max:.3g} "
+                "(do the clouds overlap? give init=)"
+            )
+        q = tgt.xyz[jj]
+        r = np.einsum("ij,ij->i", X - q, nq)
+        w = np.zeros(len(X))
+        w[ok] = robust_weights(r[ok], cfg.kernel, _scale(r[ok], s))
+        if rigid:
+            # kernel on neighbour-averaged residuals: noise averages out, skin motion does not
+            rv = np.where(ok, r, 0.0)
+            nb = src.smooth_nb
+            cnt = ok[nb].sum(axis=1)
+            rs = rv[nb].sum(axis=1) / np.maximum(cnt, 1)
+            w[ok] *= robust_weights(rs[ok], cfg.kernel, _scale(rs[ok], s, cfg.rigid_quantile))
+        score = float(np.sum(np.minimum(np.where(ok, r * r, np.inf), d_max * d_max))) / len(X)
+        c = (X[ok] * w[ok, None]).sum(axis=0) / max(w[ok].sum(), 1e-300)
+        C, b = point_to_plane_system(X[ok] - c, q[ok] - c, nq[ok], w[ok])
+        try:
+            x = solve_system(C, b, src.radius, cfg.degenerate_ratio)
+        except DegenerateError as exc:  # the overlap, not the shape, is degenerate from this start
+            raise _RunFailed(str(exc)) from None
+        dR = Rotation.from_rotvec(x[:3]).as_matrix()
+        step = np.eye(4)
+        step[:3, :3] = dR
+        step[:3, 3] = c - dR @ c + x[3:]
+        T = step @ T
+        small = np.linalg.norm(x[:3]) < cfg.tolerance and np.linalg.norm(x[3:]) < cfg.tolerance * s
+        if d_max <= d_end * (1 + 1e-9) and small:
+            converged = True
+            break
+        # coarse to fine: shrink every iteration after the first two; settled early = go to the finest
+        d_max = d_end if small else max(d_end, d_max * cfg.shrink) if it > 2 else d_max
+    return _Run(_orthonormalize(T), it, converged, score)
+
+
+def _scale(r: NDArray[np.float64], spacing: float, quantile: float = 0.5) -> float:
+    """Robust standard deviation from a quantile of |r| (0.5: the MAD about zero).
+
+    A lower quantile tolerates more moving points: with 0.25 the estimate
+    stands while up to 75% of the face moves. Floored so that a perfect fit
+    does not weight by round-off.
+    """
+    z = float(ndtri(0.5 + 0.5 * quantile))  # quantile of |N(0, 1)|
+    return max(float(np.quantile(np.abs(r), quantile)) / z, 1e-3 * spacing)
+
+
+def _finish(
+    run: _Run,
+    src_xyz: NDArray[np.float64],
+    tgt: PreparedTarget,
+    cfg: RegistrationConfig,
+    restarts: int,
+) -> RegistrationResult:
+    d_end = cfg.min_correspondence_spacings * tgt.spacing
+    X = src_xyz @ run.T[:3, :3].T + run.T[:3, 3]
+    dist, j = tgt.tree.query(X, distance_upper_bound=d_end, workers=-1)
+    ok = np.isfinite(dist)
+    idx = np.flatnonzero(ok)
+    jj = j[ok]
+    r = np.einsum("ij,ij->i", X[idx] - tgt.xyz[jj], tgt.normals[jj])
+    return RegistrationResult(
+        T_target_source=run.T,
+        converged=run.converged,
+        iterations=run.iterations,
+        fitness=len(idx) / len(src_xyz),
+        inlier_rmse=float(np.sqrt(np.mean(r * r))) if len(r) else 0.0,
+        correspondences=np.column_stack([idx, jj]).astype(np.intp),
+        spacing=tgt.spacing,
+        restarts=restarts,
+    )
+
+
+def _satisfactory(res: RegistrationResult, cfg: RegistrationConfig) -> bool:
+    return res.fitness >= cfg.min_fitness and res.inlier_rmse <= cfg.max_rmse_spacings * res.spacing
+
+
+def _better(a: RegistrationResult, b: RegistrationResult, cfg: RegistrationConfig) -> bool:
+    sa, sb = _satisfactory(a, cfg), _satisfactory(b, cfg)
+    if sa != sb:
+        return sa
+    return a.fitness > b.fitness
+
+
+def _candidates(
+    src: NDArray[np.float64], tgt: NDArray[np.float64], first: NDArray[np.float64], angle_deg: float
+) -> list[NDArray[np.float64]]:
+    """Alternative starts: principal axes (4 sign choices) and ``first`` turned about its centroid."""
+    cs, ct = src.mean(axis=0), tgt.mean(axis=0)
+    Vs = np.linalg.eigh(np.cov((src - cs).T))[1]
+    Vt = np.linalg.eigh(np.cov((tgt - ct).T))[1]
+    out = []
+    for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        D = np.diag([sx, sy, sx * sy * np.linalg.det(Vs) * np.linalg.det(Vt)])
+        R = Vt @ D @ Vs.T
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = ct - R @ cs
+        out.append(T)
+    c = first[:3, :3] @ cs + first[:3, 3]
+    for axis in np.eye(3)[:2]:
+        for sign in (1, -1):
+            dR = Rotation.from_rotvec(sign * np.radians(angle_deg) * axis).as_matrix()
+            step = np.eye(4)
+            step[:3, :3] = dR
+            step[:3, 3] = c - dR @ c
+            out.append(step @ first)
+    return out
+
+
+def _make_source(
+    source: PointCloud,
+    xyz: NDArray[np.float64],
+    m: int,
+    cfg: RegistrationConfig,
+    gen: np.random.Generator,
+) -> _Source:
+    n = len(xyz)
+    if n < MIN_POINTS:
+        raise DegenerateError(f"source has {n} points; a rigid motion needs at least {MIN_POINTS}")
+    tree = cKDTree(xyz)
+    # candidate pool: normals only where we might sample
+    pool = np.arange(n) if n <= 3 * m else np.sort(gen.choice(n, 3 * m, replace=False))
+    if source.normals is not None:
+        nrm = _unit(np.asarray(source.normals, dtype=np.float64)[pool], "source normals")
+    else:
+        nrm = _local_normals(xyz, tree, pool, k=16)
+    if cfg.sampling == "normal_space":
+        sel = normal_space_sample(nrm, m, gen)
+    else:
+        sel = (
+            np.arange(len(pool))
+            if m >= len(pool)
+            else np.sort(gen.choice(len(pool), m, replace=False))
+        )
+    pts = xyz[pool[sel]]
+    centre = pts.mean(axis=0)
+    radius = float(np.sqrt(np.mean(np.sum((pts - centre) ** 2, axis=1))))
+    if not radius > 0:
+        raise DegenerateError("source points coincide: nothing to align")
+    ks = min(cfg.smoothing_k, len(pts))
+    _, nb = cKDTree(pts).query(pts, k=ks, workers=-1)
+    return _Source(pts, nrm[sel], nb.reshape(len(pts), ks), radius)
+
+
+def _local_normals(
+    xyz: NDArray[np.float64], tree: cKDTree, idx: NDArray[np.intp], k: int
+) -> NDArray[np.float64]:
+    k = min(k, len(xyz))
+    _, nb = tree.query(xyz[idx], k=k, workers=-1)
+    P = xyz[nb.reshape(len(idx), k)]
+    P -= P.mean(axis=1, keepdims=True)
+    return np.linalg.eigh(np.einsum("mki,mkj->mij", P, P))[1][:, :, 0]
+
+
+# -- helpers -----------------------------------------------------------------------------
+
+
+def _checked_xyz(cloud: PointCloud, name: str) -> NDArray[np.float64]:
+    if not isinstance(cloud, PointCloud):
+        raise InputError(f"{name} must be a PointCloud, got {type(cloud).__name__}")
+    xyz = cloud.xyz
+    if len(xyz) == 0:
+        raise InputError(f"{name} cloud is empty: xyz has 0 points")
+    bad = ~np.all(np.isfinite(xyz), axis=1)
+    if bad.any():
+        raise InputError(
+            f"{name} xyz has {int(bad.sum())} non-finite rows (first at index {int(np.argmax(bad))}); expected finite coordinates"
+        )
+    return xyz
+
+
+def _unit(n: NDArray[np.float64], name: str) -> NDArray[np.float64]:
+    norm = np.linalg.norm(n, axis=1)
+    if not np.all(np.isfinite(norm)) or np.any(norm == 0):
+        raise InputError(f"{name} must be finite and non-zero")
+    return n / norm[:, None]
+
+
+def _check_config(cfg: RegistrationConfig) -> None:
+    if not (0 < cfg.min_correspondence_spacings <= cfg.max_correspondence_spacings):
+        raise InputError(
+            "registration: need 0 < min_correspondence_spacings <= max_correspondence_spacings"
+        )
+    if cfg.sample_points < MIN_POINTS or cfg.max_iterations < 1:
+        raise InputError(
+            f"registration: sample_points must be >= {MIN_POINTS} and max_iterations >= 1"
+        )
+    if not 0 < cfg.shrink <= 1:
+        raise InputError("registration.shrink must be in (0, 1]")
+
+
+def _translation(t: NDArray[np.float64]) -> NDArray[np.float64]:
+    T = np.eye(4)
+    T[:3, 3] = t
+    return T
+
+
+def _orthonormalize(T: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Nearest proper rotation (SVD polar factor) with the translation kept."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    out = np.eye(4)
+    out[:3, :3] = R
+    out[:3, 3] = T[:3, 3]
+    return out
+
+
+def rotation_angle_deg(T: ArrayLike) -> float:
+    """Angle of the rotation part of a 4x4 (or 3x3) transform, degrees in [0, 180]."""
+    R = np.asarray(T, dtype=np.float64)[:3, :3]
+    return float(np.degrees(np.linalg.norm(Rotation.from_matrix(R).as_rotvec())))
+
+
+# -- interpolation -----------------------------------------------------------------------
+
+
+def interpolate_rigid(
+    T: ArrayLike, t: float, *, center: ArrayLike | None = None
+) -> NDArray[np.float64]:
+    """The rigid motion a fraction ``t`` of the way from identity to ``T`` (4, 4).
+
+    Default: the **screw motion** (exponential map of SE(3)): ``exp(t log T)``.
+    Every point turns about one fixed axis at constant angular velocity while
+    sliding along it, and the path does not depend on where the coordinate
+    origin is (a scan's origin is the sensor, a metre from the face, where a
+    "rotate about the origin, translate linearly" path would swing the face
+    sideways).
+
+    With ``center`` (3,), e.g. the source face's centroid: that point moves
+    on a straight line while the rotation is slerped about it (also constant
+    angular velocity).
+
+    ``t = 0`` gives the identity and ``t = 1`` gives ``T`` exactly; other
+    ``t`` (also outside [0, 1]) extrapolate along the same motion.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise InputError(f"T must be a finite 4x4 transform, got shape {T.shape}")
+    t = float(t)
+    if t == 0.0:
+        return np.eye(4)
+    if t == 1.0:
+        return T.copy()
+    omega = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(t * omega).as_matrix()
+    if center is not None:
+        c = np.asarray(center, dtype=np.float64).reshape(3)
+        moved = T[:3, :3] @ c + T[:3, 3]
+        ct = c + t * (moved - c)
+        out[:3, 3] = ct - out[:3, :3] @ c
+        return out
+    u = np.linalg.solve(_left_jacobian(omega), T[:3, 3])  # log: translation part of the twist
+    out[:3, 3] = _left_jacobian(t * omega) @ (t * u)
+    return out
+
+
+def _left_jacobian(omega: NDArray[np.float64]) -> NDArray[np.float64]:
+    """V(omega) of the SE(3) exponential: exp((omega, u)) has translation V u."""
+    th = float(np.linalg.norm(omega))
+    W = np.array(
+        [[0.0, -omega[2], omega[1]], [omega[2], 0.0, -omega[0]], [-omega[1], omega[0], 0.0]]
+    )
+    if th < 1e-6:
+        return np.eye(3) + 0.5 * W + W @ W / 6.0
+    return np.eye(3) + (1 - np.cos(th)) / th**2 * W + (th - np.sin(th)) / th**3 * (W @ W)

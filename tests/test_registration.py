@@ -1,0 +1,382 @@
+"""Global face motion: robust point-to-plane ICP and rigid interpolation."""
+
+from __future__ import annotations
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from conftest import DATA, need
+from facecloud.cloud import PointCloud
+from facecloud.config import RegistrationConfig
+from facecloud.errors import DegenerateError, InputError
+from facecloud.registration import (
+    align,
+    interpolate_rigid,
+    normal_space_sample,
+    point_to_plane_system,
+    prepare_target,
+    robust_weights,
+    rotation_angle_deg,
+)
+
+# -- fixtures: a face-like analytic surface ------------------------------------------------
+
+
+def face_surface(
+    spacing: float = 1.5, rng: np.random.Generator | None = None, noise: float = 0.0
+) -> np.ndarray:
+    """A face-sized height field (mm): a dome, a nose, two eye sockets, a mouth crease."""
+    x, y = np.meshgrid(np.arange(-60, 60, spacing), np.arange(-75, 75, spacing))
+    x, y = x.ravel(), y.ravel()
+    z = (
+        40 * np.exp(-(x**2 + y**2) / (2 * 55**2))
+        + 18 * np.exp(-(x**2 / (2 * 7**2) + (y - 5) ** 2 / (2 * 18**2)))
+        - 8 * np.exp(-((x - 30) ** 2 + (y - 28) ** 2) / (2 * 10**2))
+        - 8 * np.exp(-((x + 30) ** 2 + (y - 28) ** 2) / (2 * 10**2))
+        - 4 * np.exp(-(x**2 / (2 * 20**2) + (y + 35) ** 2 / (2 * 3**2)))
+    )
+    # the face looks toward -z, a metre from the sensor
+    pts = np.column_stack([x, -y, 1000.0 - z])
+    if noise:
+        pts = pts + (rng or np.random.default_rng(0)).normal(scale=noise, size=pts.shape)
+    return pts
+
+
+def random_motion(
+    rng: np.random.Generator, max_deg: float = 30.0, max_mm: float = 50.0
+) -> np.ndarray:
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(axis * np.radians(rng.uniform(0.3, 1.0) * max_deg)).as_matrix()
+    d = rng.normal(size=3)
+    T[:3, 3] = d / np.linalg.norm(d) * rng.uniform(0.3, 1.0) * max_mm
+    return T
+
+
+def motion_error(T: np.ndarray, T_true: np.ndarray, centre: np.ndarray) -> tuple[float, float]:
+    """(rotation error in degrees, translation error in mm measured at ``centre`` of the target)."""
+    E = T @ np.linalg.inv(T_true)
+    return rotation_angle_deg(E), float(np.linalg.norm(E[:3, :3] @ centre + E[:3, 3] - centre))
+
+
+def moved(xyz: np.ndarray, T: np.ndarray) -> np.ndarray:
+    return xyz @ T[:3, :3].T + T[:3, 3]
+
+
+# -- eq. (1): the normal equations ----------------------------------------------------------
+
+
+def _energy(x: np.ndarray, p, q, n, w) -> float:
+    """The exact (non-linearised) point-to-plane energy after the motion x = (omega, t)."""
+    R = Rotation.from_rotvec(x[:3]).as_matrix()
+    r = np.einsum("ij,ij->i", p @ R.T + x[3:] - q, n)
+    return float(np.sum(w * r * r))
+
+
+def test_normal_equations_match_explicit_loops(rng):
+    m = 25
+    p, q = rng.normal(size=(m, 3)), rng.normal(size=(m, 3))
+    n = rng.normal(size=(m, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    w = rng.uniform(0.1, 2.0, m)
+    C, b = point_to_plane_system(p, q, n, w)
+    C_ref, b_ref = np.zeros((6, 6)), np.zeros(6)
+    for i in range(m):
+        a = [
+            p[i][1] * n[i][2] - p[i][2] * n[i][1],
+            p[i][2] * n[i][0] - p[i][0] * n[i][2],
+            p[i][0] * n[i][1] - p[i][1] * n[i][0],
+            *n[i],
+        ]
+        r = sum((p[i][k] - q[i][k]) * n[i][k] for k in range(3))
+        for u in range(6):
+            b_ref[u] -= w[i] * a[u] * r
+            for v in range(6):
+                C_ref[u, v] += w[i] * a[u] * a[v]
+    np.testing.assert_allclose(C, C_ref, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(b, b_ref, rtol=1e-12, atol=1e-12)
+    assert np.allclose(C, C.T)
+
+
+def test_normal_equations_are_the_energy_derivatives(rng):
+    """b = -grad E / 2 at x = 0 (any residuals); C = Hessian / 2 where residuals vanish."""
+    m = 30
+    p = rng.normal(size=(m, 3))
+    n = rng.normal(size=(m, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    w = rng.uniform(0.5, 1.5, m)
+    q = p + rng.normal(size=(m, 3))
+    _, b = point_to_plane_system(p, q, n, w)
+    h = 1e-6
+    grad = np.array(
+        [(_energy(h * e, p, q, n, w) - _energy(-h * e, p, q, n, w)) / (2 * h) for e in np.eye(6)]
+    )
+    np.testing.assert_allclose(b, -grad / 2, rtol=1e-6, atol=1e-6)
+
+    # zero residual: q offset from p only tangentially
+    tang = np.cross(n, rng.normal(size=(m, 3)))
+    q0 = p + tang
+    C0, b0 = point_to_plane_system(p, q0, n, w)
+    np.testing.assert_allclose(b0, 0.0, atol=1e-12)
+    h = 1e-4
+    H = np.zeros((6, 6))
+    for i, ei in enumerate(np.eye(6)):
+        for j, ej in enumerate(np.eye(6)):
+            H[i, j] = (
+                _energy(h * (ei + ej), p, q0, n, w)
+                - _energy(h * (ei - ej), p, q0, n, w)
+                - _energy(h * (ej - ei), p, q0, n, w)
+                + _energy(-h * (ei + ej), p, q0, n, w)
+            ) / (4 * h * h)
+    np.testing.assert_allclose(C0, H / 2, rtol=1e-4, atol=1e-5)
+
+
+def test_robust_weights_downweight_outliers():
+    r = np.r_[np.random.default_rng(3).normal(scale=0.1, size=200), 5.0, -8.0]
+    for kernel in ("tukey", "huber", "cauchy", "geman_mcclure"):
+        w = robust_weights(r, kernel)
+        assert np.all((w >= 0) & (w <= 1))
+        assert w[-2:].max() < 0.1 * np.median(w[:200]), kernel
+    assert np.all(robust_weights(r, "none") == 1)
+    assert np.all(robust_weights(r, "tukey")[-2:] == 0)
+    with pytest.raises(InputError):
+        robust_weights(r, "bogus")
+
+
+def test_normal_space_sample_favours_rare_orientations(rng):
+    # 95% of normals face +z, 5% face +x: an even draw over orientations takes far more +x
+    n = np.zeros((4000, 3))
+    n[:3800, 2] = 1
+    n[3800:, 0] = 1
+    n += rng.normal(scale=0.01, size=n.shape)
+    pick = normal_space_sample(n, 400, rng)
+    assert len(pick) == len(np.unique(pick)) == 400
+    assert np.mean(pick >= 3800) > 0.3
+    assert np.array_equal(normal_space_sample(n, 10_000, rng), np.arange(4000))
+
+
+# -- properties of align -------------------------------------------------------------------
+
+
+def test_self_alignment_is_identity():
+    xyz = face_surface()
+    res = align(PointCloud(xyz), PointCloud(xyz), rng=0)
+    assert res.converged
+    assert rotation_angle_deg(res.T_target_source) < 1e-6
+    assert np.linalg.norm(res.translation) < 1e-6
+    assert res.fitness == 1.0
+    assert res.inlier_rmse < 1e-6
+    assert res.correspondences.shape == (len(xyz), 2)
+    assert np.array_equal(res.correspondences[:, 0], res.correspondences[:, 1])
+
+
+def test_known_motions_recovered_from_random_starts(rng):
+    src_clean = face_surface()
+    src = src_clean + rng.normal(scale=0.1, size=src_clean.shape)
+    for _ in range(6):
+        T_true = random_motion(rng)
+        tgt = moved(src_clean, T_true) + rng.normal(scale=0.1, size=src_clean.shape)
+        res = align(PointCloud(src), PointCloud(tgt), rng=rng)
+        rot_err, tr_err = motion_error(res.T_target_source, T_true, tgt.mean(axis=0))
+        assert rot_err < 0.05 and tr_err < 0.05, (rot_err, tr_err, res)
+        assert res.fitness > 0.95
+        R = res.rotation
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.isclose(np.linalg.det(R), 1.0)
+
+
+def test_swapping_source_and_target_inverts(rng):
+    a = face_surface(rng=rng, noise=0.1)
+    T_true = random_motion(rng, 20, 30)
+    b = moved(face_surface(rng=rng, noise=0.1), T_true)
+    ab = align(PointCloud(a), PointCloud(b), rng=1).T_target_source
+    ba = align(PointCloud(b), PointCloud(a), rng=1).T_target_source
+    rot_err, tr_err = motion_error(ab @ ba, np.eye(4), b.mean(axis=0))
+    assert rot_err < 0.02 and tr_err < 0.03
+
+
+def test_init_is_used_and_prepared_target_reused(rng):
+    src = face_surface()
+    T_true = random_motion(rng)
+    tgt = PointCloud(moved(src, T_true))
+    prepared = prepare_target(tgt)
+    res = align(PointCloud(src), prepared, init=T_true, rng=0)
+    assert res.iterations <= 3 and res.restarts == 0
+    assert motion_error(res.T_target_source, T_true, tgt.xyz.mean(axis=0))[0] < 1e-6
+    again = align(PointCloud(src), prepared, rng=0)
+    assert motion_error(again.T_target_source, T_true, tgt.xyz.mean(axis=0))[0] < 1e-3
+
+
+def test_bad_start_is_repaired_by_restart():
+    src = face_surface()
+    T_true = np.eye(4)
+    T_true[:3, :3] = Rotation.from_euler("y", 28, degrees=True).as_matrix()
+    tgt = moved(src, T_true)
+    # a start turned 60 degrees the wrong way lands in a poor minimum first
+    wrong = np.eye(4)
+    c = src.mean(axis=0)
+    wrong[:3, :3] = Rotation.from_euler("y", -35, degrees=True).as_matrix()
+    wrong[:3, 3] = c - wrong[:3, :3] @ c
+    res = align(PointCloud(src), PointCloud(tgt), init=wrong, rng=0)
+    assert res.fitness > 0.9
+    assert motion_error(res.T_target_source, T_true, tgt.mean(axis=0))[0] < 0.05
+
+
+def test_result_json_summary():
+    xyz = face_surface(spacing=3.0)
+    res = align(PointCloud(xyz), PointCloud(xyz), rng=0)
+    d = json.loads(json.dumps(res.to_dict()))
+    assert np.allclose(d["T_target_source"], np.eye(4), atol=1e-9)
+    assert d["correspondences"] == len(xyz)
+    assert d["fitness"] == 1.0 and d["converged"] is True
+
+
+# -- degenerate and bad input --------------------------------------------------------------
+
+
+def test_plane_is_degenerate(rng):
+    x, y = np.meshgrid(np.linspace(0, 100, 40), np.linspace(0, 100, 40))
+    plane = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+    with pytest.raises(DegenerateError, match=r"translation along|rotation about"):
+        align(PointCloud(plane), PointCloud(plane + np.array([1.0, 2.0, 0.5])), rng=0)
+
+
+def test_cylinder_is_degenerate():
+    th, h = np.meshgrid(np.linspace(0, np.pi, 60), np.linspace(0, 120, 60))
+    cyl = np.column_stack([50 * np.cos(th.ravel()), h.ravel(), 50 * np.sin(th.ravel())])
+    with pytest.raises(DegenerateError) as info:
+        align(PointCloud(cyl), PointCloud(cyl + np.array([0.5, 0.0, 0.5])), rng=0)
+    msg = str(info.value)
+    # the free motions are the slide along and the turn about the cylinder's axis (y)
+    assert "translation along (+0.00, +1.00, +0.00)" in msg
+    assert "rotation about axis" in msg
+
+
+def test_too_few_points_is_degenerate():
+    three = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    with pytest.raises(DegenerateError, match="at least 6"):
+        align(PointCloud(three), PointCloud(three))
+
+
+def test_bad_inputs_raise_input_error():
+    good = PointCloud(face_surface(spacing=4.0))
+    with pytest.raises(InputError, match="empty"):
+        align(PointCloud(np.zeros((0, 3))), good)
+    with pytest.raises(InputError, match="empty"):
+        align(good, PointCloud(np.zeros((0, 3))))
+    nan = good.xyz.copy()
+    nan[7] = np.nan
+    with pytest.raises(InputError, match="non-finite"):
+        align(PointCloud(nan), good)
+    with pytest.raises(InputError, match="4x4"):
+        align(good, good, init=np.eye(3))
+    with pytest.raises(InputError, match="PointCloud"):
+        align(good.xyz, good)  # type: ignore[arg-type]
+    with pytest.raises(InputError, match="min_correspondence"):
+        align(good, good, RegistrationConfig(min_correspondence_spacings=0))
+
+
+# -- real faces ----------------------------------------------------------------------------
+
+
+def _ict(name: str) -> tuple[np.ndarray, np.ndarray]:
+    data = np.load(need(DATA / "ict_facekit" / "ict_face_region_expressions.npz"))
+    names = list(data["expression_names"])
+    return data["neutral"] * 10.0, data["expressions"][names.index(name)] * 10.0  # cm -> mm
+
+
+def test_ict_face_motions_recovered(rng):
+    neutral, _ = _ict("jawOpen")
+    for _ in range(3):
+        T_true = random_motion(rng)
+        src = neutral + rng.normal(scale=0.15, size=neutral.shape)
+        tgt = moved(neutral, T_true) + rng.normal(scale=0.15, size=neutral.shape)
+        res = align(PointCloud(src), PointCloud(tgt), rng=rng)
+        rot_err, tr_err = motion_error(res.T_target_source, T_true, tgt.mean(axis=0))
+        assert rot_err < 0.05 and tr_err < 0.05, (rot_err, tr_err)
+
+
+def test_ict_expression_barely_moves_the_rigid_estimate(rng):
+    """The skull is fixed in ICT blendshapes: the true head motion is the applied one."""
+    neutral, smile = _ict("mouthSmile_L")
+    T_true = random_motion(rng, 20, 30)
+    src = neutral + rng.normal(scale=0.15, size=neutral.shape)
+    tgt = moved(smile, T_true) + rng.normal(scale=0.15, size=neutral.shape)
+    res = align(PointCloud(src), PointCloud(tgt), rng=rng)
+    rot_err, tr_err = motion_error(res.T_target_source, T_true, tgt.mean(axis=0))
+    assert rot_err < 0.2 and tr_err < 0.5, (rot_err, tr_err)
+    assert 0.8 < res.fitness < 1.0
+
+
+def test_spacetime_scans_swap_consistently():
+    from plyfile import PlyData
+
+    def load(name: str) -> np.ndarray:
+        v = PlyData.read(need(DATA / "spacetime_faces" / f"{name}.ply"))["vertex"]
+        return np.column_stack([v["x"], v["y"], v["z"]]).astype(np.float64)
+
+    a, b = load("neutral"), load("smile")
+    ab = align(PointCloud(a), PointCloud(b), rng=0)
+    ba = align(PointCloud(b), PointCloud(a), rng=0)
+    rot_err, tr_err = motion_error(
+        ab.T_target_source @ ba.T_target_source, np.eye(4), b.mean(axis=0)
+    )
+    # real capture: the meshes differ by more than the expression (inlier RMSE ~1.2 mm, fitness ~0.65
+    # at 2.7 mm), so this checks consistency at the degree level only; Open3D is off by 0.2-2.5 deg here
+    assert rot_err < 1.5 and tr_err < 3.0, (rot_err, tr_err)
+    assert ab.fitness > 0.55 and ba.fitness > 0.55
+
+
+# -- interpolation -------------------------------------------------------------------------
+
+
+def test_interpolate_rigid_endpoints(rng):
+    T = random_motion(rng)
+    assert np.array_equal(interpolate_rigid(T, 0.0), np.eye(4))
+    assert np.array_equal(interpolate_rigid(T, 1.0), T)
+    c = rng.normal(size=3) * 100
+    assert np.array_equal(interpolate_rigid(T, 1.0, center=c), T)
+    np.testing.assert_allclose(interpolate_rigid(T, 1.0 - 1e-12), T, atol=1e-9)
+    with pytest.raises(InputError):
+        interpolate_rigid(np.eye(3), 0.5)
+
+
+def test_interpolate_rigid_constant_angular_velocity(rng):
+    T = random_motion(rng, 40, 50)
+    axis = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    angle = np.linalg.norm(axis)
+    ts = np.linspace(0, 1, 11)
+    for center in (None, rng.normal(size=3) * 100):
+        frames = [interpolate_rigid(T, t, center=center) for t in ts]
+        for t, F in zip(ts, frames, strict=True):
+            v = Rotation.from_matrix(F[:3, :3]).as_rotvec()
+            np.testing.assert_allclose(v, t * axis, atol=1e-12)
+            assert np.allclose(F[:3, :3] @ F[:3, :3].T, np.eye(3))
+        # equal steps: consecutive frames differ by the same motion
+        steps = [b @ np.linalg.inv(a) for a, b in itertools.pairwise(frames)]
+        for S in steps:
+            assert np.isclose(rotation_angle_deg(S), np.degrees(angle) / 10, atol=1e-9)
+    # screw motion: a half step applied twice is the whole motion
+    half = interpolate_rigid(T, 0.5)
+    np.testing.assert_allclose(half @ half, T, atol=1e-9)
+
+
+def test_interpolate_rigid_screw_does_not_depend_on_the_origin(rng):
+    T = random_motion(rng)
+    A = random_motion(rng, 90, 1000)  # another coordinate frame
+    lhs = interpolate_rigid(A @ T @ np.linalg.inv(A), 0.3)
+    rhs = A @ interpolate_rigid(T, 0.3) @ np.linalg.inv(A)
+    np.testing.assert_allclose(lhs, rhs, atol=1e-8)
+
+
+def test_interpolate_rigid_center_moves_straight(rng):
+    T = random_motion(rng)
+    c = np.array([10.0, -20.0, 1200.0])
+    end = T[:3, :3] @ c + T[:3, 3]
+    for t in (0.25, 0.5, 0.75):
+        F = interpolate_rigid(T, t, center=c)
+        np.testing.assert_allclose(F[:3, :3] @ c + F[:3, 3], c + t * (end - c), atol=1e-9)
