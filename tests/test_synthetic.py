@@ -1,0 +1,350 @@
+"""Synthetic faces, the virtual range scanner and scan pairs against their ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import DATA, need
+from facecloud import synthetic as syn
+from facecloud.errors import InputError
+
+RES = 120  # a coarser face keeps the suite fast; the code paths are the same
+
+
+@pytest.fixture(scope="module")
+def faces() -> dict[str, syn.FaceMesh]:
+    return {name: syn.face_mesh(name, resolution=RES) for name in syn.EXPRESSIONS}
+
+
+def _lm(mesh: syn.FaceMesh, name: str) -> np.ndarray:
+    return mesh.vertices[mesh.landmarks[name]]
+
+
+# -- the face ---------------------------------------------------------------------
+
+
+def test_topology_is_shared_across_expressions(faces):
+    ref = faces["neutral"]
+    for mesh in faces.values():
+        assert mesh.vertices.shape == ref.vertices.shape
+        assert np.array_equal(mesh.triangles, ref.triangles)
+        assert np.array_equal(mesh.colors, ref.colors)
+        assert dict(mesh.landmarks) == dict(ref.landmarks)
+    assert not np.allclose(faces["smile"].vertices, ref.vertices)
+
+
+def test_face_size_and_landmarks(faces):
+    m = faces["neutral"]
+    skin = m.vertices[m.part == 0]
+    height, width = np.ptp(skin[:, 1]), np.ptp(skin[:, 0])
+    assert 170 < height < 200 and 125 < width < 150
+    assert m.triangles.min() >= 0 and m.triangles.max() < len(m.vertices)
+    assert m.colors.min() >= 0 and m.colors.max() <= 1
+    for name in (
+        "eye_left_inner",
+        "eye_left_outer",
+        "eye_right_inner",
+        "eye_right_outer",
+        "mouth_left",
+        "mouth_right",
+        "nose_tip",
+        "chin",
+    ):
+        assert name in m.landmarks
+    # the subject's left is +x; inner corners are nearer the midline than outer ones
+    assert _lm(m, "eye_left_outer")[0] > _lm(m, "eye_left_inner")[0] > 0
+    assert _lm(m, "eye_right_outer")[0] < _lm(m, "eye_right_inner")[0] < 0
+    assert _lm(m, "mouth_left")[0] > 0 > _lm(m, "mouth_right")[0]
+    # the nose tip is the most forward skin point
+    assert _lm(m, "nose_tip")[2] > np.percentile(skin[:, 2], 99.9) - 1.0
+    assert (
+        _lm(m, "chin")[1]
+        < _lm(m, "mouth_left")[1]
+        < _lm(m, "nose_tip")[1]
+        < _lm(m, "eye_left_inner")[1]
+    )
+
+
+def test_default_resolution_size_and_outward_normals():
+    m = syn.face_mesh()
+    assert 20_000 <= len(m.vertices) <= 60_000
+    v, t = m.vertices, m.triangles
+    n = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    skin = m.part[t[:, 0]] == 0
+    # skin triangles face the viewer (+z) far more often than not
+    assert np.mean(n[skin, 2] > 0) > 0.97
+
+
+def test_jaw_open_moves_chin_down_and_leaves_forehead(faces):
+    n, j = faces["neutral"], faces["jaw_open"]
+    assert _lm(n, "chin")[1] - _lm(j, "chin")[1] > 10.0
+    d = np.linalg.norm(j.vertices - n.vertices, axis=1)
+    forehead = (n.part == 0) & (n.vertices[:, 1] > 40)
+    assert d[forehead].max() < 0.1
+    # the lips separate: a gap of more than 10 mm between the lip centres
+    gap = _lm(j, "upper_lip")[1] - _lm(j, "lower_lip")[1]
+    assert gap > (_lm(n, "upper_lip")[1] - _lm(n, "lower_lip")[1]) + 10.0
+
+
+def test_smile_moves_mouth_corners_up_and_outward(faces):
+    n, s = faces["neutral"], faces["smile"]
+    for name, sign in (("mouth_left", 1), ("mouth_right", -1)):
+        d = _lm(s, name) - _lm(n, name)
+        assert d[1] > 2.0  # up
+        assert sign * d[0] > 2.0  # outward
+    assert np.abs(_lm(s, "forehead") - _lm(n, "forehead")).max() < 0.1
+
+
+def test_brow_raise_and_eye_close_move_their_regions(faces):
+    n, b, e = faces["neutral"], faces["brow_raise"], faces["eye_close"]
+    skin = n.part == 0
+    brow = skin & (np.abs(np.abs(n.vertices[:, 0]) - 30) < 8) & (np.abs(n.vertices[:, 1] - 28) < 3)
+    assert (b.vertices[brow, 1] - n.vertices[brow, 1]).mean() > 4.0
+    chin = skin & (n.vertices[:, 1] < -75)
+    assert np.abs(b.vertices[chin] - n.vertices[chin]).max() < 0.1
+    # closing the eyes moves the lids (near the eye centres) and nothing below the nose
+    lid = (
+        skin
+        & (np.abs(np.abs(n.vertices[:, 0]) - syn.X_EYE) < 4)
+        & (np.abs(n.vertices[:, 1] - syn.Y_EYE) < 6)
+    )
+    assert np.abs(e.vertices[lid, 1] - n.vertices[lid, 1]).max() > 3.0
+    low = skin & (n.vertices[:, 1] < -40)
+    assert np.abs(e.vertices[low] - n.vertices[low]).max() < 1e-9
+
+
+def test_expression_validation():
+    with pytest.raises(InputError, match="smile"):
+        syn.Expression(smile=1.5)
+    with pytest.raises(InputError, match="grin"):
+        syn.Expression.of({"grin": 0.5})
+    with pytest.raises(InputError, match="preset"):
+        syn.Expression.of("nope")
+    assert syn.Expression.of({"smile": 1}) == syn.Expression(smile=1.0)
+
+
+# -- the rasteriser ----------------------------------------------------------------
+
+
+def _ray_triangle_oracle(P: np.ndarray, tri: np.ndarray, cam) -> tuple[np.ndarray, np.ndarray]:
+    """Brute force: every pixel ray against every triangle (Möller-Trumbore), nearest z wins."""
+    depth = np.full((cam.height, cam.width), np.nan)
+    face = np.full((cam.height, cam.width), -1)
+    for r in range(cam.height):
+        for c in range(cam.width):
+            d = np.array([(c - cam.cx) / cam.fx, (r - cam.cy) / cam.fy, 1.0])
+            best = np.inf
+            for f, (i, j, k) in enumerate(tri):
+                e1, e2 = P[j] - P[i], P[k] - P[i]
+                h = np.cross(d, e2)
+                a = e1 @ h
+                if abs(a) < 1e-12:
+                    continue
+                s = -P[i]
+                u = (s @ h) / a
+                q = np.cross(s, e1)
+                v = (d @ q) / a
+                t = (e2 @ q) / a
+                if u >= 0 and v >= 0 and u + v <= 1 and 0 < t < best:
+                    best, face[r, c] = t, f
+            if np.isfinite(best):
+                depth[r, c] = best  # d has z = 1, so t is the depth
+    return depth, face
+
+
+def test_rasteriser_matches_brute_force_ray_casting():
+    rng = np.random.default_rng(3)
+    cam = syn.default_camera(24, 20, focal=30.0)
+    # random overlapping triangles in front of the camera, some partly off-image
+    centres = rng.uniform([-6, -5, 15], [6, 5, 30], size=(25, 1, 3))
+    P = (centres + rng.normal(0, 3.0, size=(25, 3, 3))).reshape(-1, 3)
+    tri = np.arange(75).reshape(25, 3)
+    ri = syn.render_range_image(P, tri, cam)
+    depth, face = _ray_triangle_oracle(P, tri, cam)
+    hit = face >= 0
+    assert hit.sum() > 100
+    assert np.array_equal(hit, ri.face_index >= 0)
+    assert np.array_equal(face[hit], ri.face_index[hit])
+    assert np.allclose(depth[hit], ri.depth[hit], atol=1e-9)
+    # exact barycentrics: they rebuild the ray's hit point
+    pts = syn.surface_points(P, tri, ri.face_index[hit], ri.barycentric[hit])
+    assert np.allclose(pts, ri.points()[hit], atol=1e-9)
+
+
+def test_render_respects_T_camera_mesh(faces):
+    m = faces["neutral"]
+    T = syn.default_face_pose()
+    a = syn.render_range_image(m.vertices, m.triangles, T_camera_mesh=T)
+    moved = m.vertices @ T[:3, :3].T + T[:3, 3]
+    b = syn.render_range_image(moved, m.triangles)
+    assert np.array_equal(a.face_index, b.face_index)
+    assert np.allclose(a.depth, b.depth, equal_nan=True, atol=1e-9)
+    # the face fills most of the image and sits ~1.5 m away
+    assert a.valid.mean() > 0.4
+    assert 1420 < np.nanmin(a.depth) < 1500 < np.nanmax(a.depth) < 1600
+
+
+# -- scans and truth ---------------------------------------------------------------
+
+
+def test_noiseless_scan_equals_surface_points(faces):
+    m = faces["smile"]
+    c = syn.scan(m, noise=0.0, outlier_fraction=0.0, holes=0, rng=0)
+    T = syn.default_face_pose()
+    V = m.vertices @ T[:3, :3].T + T[:3, 3]
+    pts = syn.surface_points(
+        V, m.triangles, c.attributes["face_index"], c.attributes["barycentric"]
+    )
+    assert np.abs(pts - c.xyz).max() < 1e-6
+    assert c.attributes["pixel"].dtype == np.int32
+    assert c.colors is not None and c.camera is not None
+
+
+def test_scan_noise_outliers_holes_and_determinism(faces):
+    m = faces["neutral"]
+    clean = syn.scan(m, noise=0.0, outlier_fraction=0.0, holes=0, rng=0)
+    noisy = syn.scan(m, noise=0.5, outlier_fraction=0.0, holes=0, rng=1)
+    assert np.array_equal(clean.attributes["pixel"], noisy.attributes["pixel"])
+    ray = clean.xyz / np.linalg.norm(clean.xyz, axis=1, keepdims=True)
+    delta = noisy.xyz - clean.xyz
+    along = np.einsum("nc,nc->n", delta, ray)
+    assert abs(along.std() - 0.5) < 0.02
+    assert np.abs(delta - along[:, None] * ray).max() < 1e-9  # noise is along the ray only
+
+    c = syn.scan(m, noise=0.15, outlier_fraction=0.01, holes=3, rng=7)
+    out = c.attributes["outlier"]
+    assert abs(out.sum() - 0.01 * len(c)) <= 1
+    assert np.all(c.attributes["face_index"][out] == -1)
+    assert np.all(c.attributes["face_index"][~out] >= 0)
+    # outliers float off the surface, the others stay within a few noise std
+    T = syn.default_face_pose()
+    V = m.vertices @ T[:3, :3].T + T[:3, 3]
+    truth = syn.surface_points(
+        V, m.triangles, c.attributes["face_index"], c.attributes["barycentric"]
+    )
+    err = np.linalg.norm(c.xyz - truth, axis=1)
+    assert np.all(np.isnan(err[out])) and np.nanmax(err) < 0.15 * 6
+    # holes: pixels hit in the clean scan are missing
+    assert len(clean) - len(c) > 3 * 10
+    again = syn.scan(m, noise=0.15, outlier_fraction=0.01, holes=3, rng=7)
+    assert np.array_equal(again.xyz, c.xyz)
+    other = syn.scan(m, noise=0.15, outlier_fraction=0.01, holes=3, rng=8)
+    assert len(other) != len(c) or not np.array_equal(other.xyz, c.xyz)
+
+
+def test_open_mouth_shows_surfaces_hidden_when_closed(faces):
+    closed = syn.scan(faces["neutral"], noise=0, outlier_fraction=0, holes=0)
+    opened = syn.scan(faces["jaw_open"], noise=0, outlier_fraction=0, holes=0)
+    part = faces["neutral"].part[faces["neutral"].triangles[:, 0]]
+    assert np.sum(part[closed.attributes["face_index"]] == 2) == 0
+    inner = part[opened.attributes["face_index"]] == 2
+    assert inner.sum() > 200
+    assert opened.colors[inner].mean() < 0.5  # a dark cavity
+
+
+def test_true_normals_face_the_camera(faces):
+    m = faces["neutral"]
+    c = syn.scan(m, noise=0, outlier_fraction=0, holes=0)
+    T = syn.default_face_pose()
+    V = m.vertices @ T[:3, :3].T + T[:3, 3]
+    fi, bc = c.attributes["face_index"], c.attributes["barycentric"]
+    n = syn.true_normals(V, m.triangles, fi, bc)
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
+    to_cam = -c.xyz / np.linalg.norm(c.xyz, axis=1, keepdims=True)
+    assert np.mean(np.einsum("nc,nc->n", n, to_cam) > 0) > 0.99
+    flat = syn.true_normals(V, m.triangles, fi, bc, smooth=False, viewpoint=np.zeros(3))
+    assert np.all(np.einsum("nc,nc->n", flat, to_cam) >= 0)
+    assert np.median(np.einsum("nc,nc->n", n, flat)) > 0.999
+
+
+def test_scan_pair_truth(rng):
+    src, tgt, truth = syn.scan_pair(
+        "neutral", "smile", head_motion=(8.0, 15.0), rng=rng, resolution=RES
+    )
+    M = truth.T_target_source
+    assert np.allclose(M @ truth.T_source_target, np.eye(4))
+    assert np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3))
+    fi = src.attributes["face_index"]
+    ok = fi >= 0
+    assert np.all(np.isnan(truth.source_in_target[~ok]))
+    # a point that does not move with the expression (forehead) moves exactly by M
+    m0 = syn.face_mesh("neutral", resolution=RES)
+    still = (
+        ok
+        & (m0.vertices[m0.triangles[np.maximum(fi, 0), 0], 1] > 45)
+        & (m0.part[m0.triangles[np.maximum(fi, 0), 0]] == 0)
+    )
+    clean_src = syn.surface_points(
+        truth.source_vertices, truth.triangles, fi[still], src.attributes["barycentric"][still]
+    )
+    rigid = clean_src @ M[:3, :3].T + M[:3, 3]
+    assert np.abs(rigid - truth.source_in_target[still]).max() < 1e-4  # Gaussian tails of the smile
+    # truth lands on the target scan's surface: the nearest target point is within ~a spacing
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(tgt.xyz).query(truth.source_in_target[ok])
+    assert np.median(d) < 1.0
+    # both ways are consistent: target -> source truth matches the source surface
+    d2, _ = cKDTree(src.xyz).query(truth.target_in_source[tgt.attributes["face_index"] >= 0])
+    assert np.median(d2) < 1.0
+    assert set(truth.source_landmarks) == set(m0.landmarks)
+    lm_moved = truth.source_landmarks["forehead"] @ M[:3, :3].T + M[:3, 3]
+    assert np.allclose(lm_moved, truth.target_landmarks["forehead"], atol=1e-6)
+    err = truth.correspondence_error(truth.source_in_target)
+    assert np.nanmax(err) == 0.0
+
+
+def test_scan_pair_exact_motion_and_no_motion():
+    T = np.eye(4)
+    src, tgt, truth = syn.scan_pair(
+        "neutral",
+        "neutral",
+        head_motion=T,
+        noise=0,
+        outlier_fraction=0,
+        holes=0,
+        rng=0,
+        resolution=RES,
+    )
+    assert np.array_equal(src.xyz, tgt.xyz)
+    assert np.allclose(truth.source_in_target, src.xyz, atol=1e-6)
+
+
+# -- real meshes -------------------------------------------------------------------
+
+
+def test_spacetime_meshes_scan_into_plausible_clouds(rng):
+    neutral = need(DATA / "spacetime_faces" / "neutral.ply")
+    smile = need(DATA / "spacetime_faces" / "smile.ply")
+    Vn, F = syn.load_mesh_ply(neutral)
+    Vs, F2 = syn.load_mesh_ply(smile)
+    assert Vn.shape == (7118, 3) and np.array_equal(F, F2)
+    src, tgt, truth = syn.scan_pair(Vn, Vs, F, head_motion=(5.0, 5.0), rng=rng)
+    for c in (src, tgt):
+        assert 8_000 < len(c) < 40_000
+        z = c.xyz[~c.attributes["outlier"], 2]
+        assert 1400 < np.median(z) < 1600
+    from scipy.spatial import cKDTree
+
+    ok = src.attributes["face_index"] >= 0
+    d, _ = cKDTree(tgt.xyz).query(truth.source_in_target[ok])
+    assert np.median(d) < 1.5
+
+
+def test_ict_mesh_scans_into_plausible_cloud(rng):
+    path = need(DATA / "ict_facekit" / "ict_face_region_expressions.npz")
+    V, F = syn.load_ict(path)
+    Vj, _ = syn.load_ict(path, "jawOpen")
+    assert np.ptp(V[:, 0]) > 150  # cm scaled to mm
+    T = syn.pose_in_front(V, frame="y_up")
+    c = syn.scan(V, F, T_camera_mesh=T, rng=rng)
+    assert 8_000 < len(c) < 40_000
+    ri = syn.render_range_image(V, F, T_camera_mesh=T)
+    # facing the camera: the nose (max +z in the model) is the nearest hit
+    nose = V[:, 2].argmax()
+    assert (T[:3, :3] @ V[nose] + T[:3, 3])[2] - np.nanmin(ri.depth) < 2.0
+    src, _tgt, truth = syn.scan_pair(V, Vj, F, T_camera_mesh=T, head_motion=np.eye(4), rng=rng)
+    ok = src.attributes["face_index"] >= 0
+    moved = np.linalg.norm(truth.source_in_target[ok] - src.xyz[ok], axis=1)
+    assert np.percentile(moved, 99) > 5.0  # the jaw really moves
