@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import struct
 import subprocess
 import sys
@@ -242,6 +243,7 @@ def test_cli_one_line_exit_2(tmp_path: Path, case: str) -> None:
     assert len(lines) == 1, res.stderr
     assert lines[0].startswith("facecloud: error: ")
     assert path.name in lines[0]
+    assert re.search(fragment, lines[0]), lines[0]
     assert res.stdout == ""
 
 

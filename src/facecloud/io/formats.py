@@ -19,6 +19,7 @@ from __future__ import annotations
 import io
 import zipfile
 from pathlib import Path
+from tokenize import TokenError
 from typing import Any
 
 import numpy as np
@@ -219,7 +220,7 @@ def _read_npy(path: Path, columns: str | None) -> PointCloud:
     try:
         # memory-mapped: a header that claims more than the file holds fails here, unallocated
         arr = np.load(path, mmap_mode="r", allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
+    except (ValueError, OSError, EOFError, SyntaxError, TokenError) as exc:
         raise FormatError(
             f"not a readable .npy array (truncated or corrupt?): {exc}", path
         ) from None
@@ -255,7 +256,7 @@ def _check_npz_members(zf: zipfile.ZipFile, path: Path) -> None:
                     else npformat.read_array_header_2_0
                 )
                 shape, _, dtype = reader(f)
-            except (ValueError, OSError, EOFError) as exc:
+            except (ValueError, OSError, EOFError, SyntaxError, TokenError) as exc:
                 raise FormatError(
                     f"member {info.filename!r} is not a .npy array: {exc}", path
                 ) from None
@@ -280,7 +281,15 @@ def _read_npz(path: Path) -> PointCloud:
             arrays = {k: npz[k] for k in npz.files}
     except FaceCloudError:
         raise
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+    except (
+        ValueError,
+        OSError,
+        EOFError,
+        SyntaxError,
+        TokenError,
+        zipfile.BadZipFile,
+        KeyError,
+    ) as exc:
         raise FormatError(
             f"not a readable .npz archive (truncated or corrupt?): {exc}", path
         ) from None
