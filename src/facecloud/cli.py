@@ -97,6 +97,66 @@ def dump_config_cmd(
             f.write(text)
 
 
+@app.command("match")
+def match_cmd(
+    source: Annotated[Path, typer.Argument(help="Source scan (t=0).")],
+    target: Annotated[Path, typer.Argument(help="Target scan (t=1).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output .npz: kept, target_xyz, weight, T_target_source.")],
+    config: ConfigOption = None,
+) -> None:
+    """Where every source point lands on the target (correct corresponding points, paper section 3).
+
+    Example: facecloud match neutral.ply smile.ply --out match.npz
+    """
+    from facecloud.config import load_config
+    from facecloud.io import read
+    from facecloud.pipeline import match, write_match
+
+    result = match(read(source), read(target), load_config(config))
+    write_match(out, result)
+
+
+@app.command("morph")
+def morph_cmd(
+    keyframes: Annotated[list[Path], typer.Argument(help="SOURCE TARGET [MORE...]: two or more scans of one face.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder: PLY frames + frames.json.")],
+    frames: Annotated[int | None, typer.Option("--frames", "-n", help="Number of frames, evenly over t in [0, K-1].")] = None,
+    at: Annotated[str | None, typer.Option("--at", help="Comma-separated frame times in [0, K-1], e.g. 0,0.5,1.")] = None,
+    config: ConfigOption = None,
+    render: Annotated[Path | None, typer.Option("--render", help="Also render the frames into this video.")] = None,
+) -> None:
+    """Intermediate point clouds through the keyframes (global + local motion, paper eq. 2, 3).
+
+    With K keyframes time runs from 0 to K-1; frame t lies between keyframes
+    floor(t) and floor(t)+1.
+
+    Example: facecloud morph neutral.ply smile.ply --frames 30 --out frames/
+    """
+    from rich.progress import Progress
+
+    from facecloud.config import load_config
+    from facecloud.io import read
+    from facecloud.pipeline import frame_times, morph, write_frames
+
+    cfg = load_config(config)
+    if frames is None and at is None:
+        frames = cfg.morph.frames
+    times = frame_times(len(keyframes), frames, at)
+    clouds = [read(p) for p in keyframes]
+    with Progress(transient=True) as bar:
+        task = bar.add_task("morph", total=None)
+        result = morph(clouds, times, cfg, progress=lambda done, total: bar.update(task, completed=done, total=total))
+    write_frames(result, times, out)
+    if render is not None:
+        try:
+            from facecloud.render import AnimationWriter
+        except ImportError as exc:
+            raise FaceCloudError("--render needs facecloud.render.AnimationWriter, which is not available") from exc
+        with AnimationWriter(render, cfg.render) as writer:
+            for cloud in result:
+                writer.add(cloud)
+
+
 def main() -> None:
     """Entry point: run the app, turning facecloud's own errors into exit code 2."""
     try:

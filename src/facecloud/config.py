@@ -111,7 +111,12 @@ class MatchConfig:
     """mutual-check threshold eps1, in spacings"""
     eps2_spacings: float = 3.0
     """fallback threshold eps2, in spacings"""
-    search: Literal["grid", "kdtree"] = "grid"
+    search: Literal["grid", "kdtree"] = "kdtree"
+    """neighbour search: 'grid' is the paper's density-adaptive grid, 'kdtree' scipy's cKDTree (faster here, same result; see BENCHMARK.md)"""
+    method: Literal["paper", "deform"] = "paper"
+    """'paper' = correct corresponding points + eq. 2 after the rigid motion; 'deform' adds an embedded deformation graph first"""
+    partition: bool = False
+    """constrain correspondences to matching face partitions (eyes, mouth, rest) and pin the landmarks"""
     landmarks: str = ""
     """optional JSON file of landmarks instead of the curvature partition"""
 
@@ -127,6 +132,8 @@ class MorphConfig:
     """RBF width h of eq. 3 (0 = from the data)"""
     stabilize: bool = False
     """frames in the source's head frame (no rigid motion)"""
+    blank_spacings: float = 2.0
+    """target points with no source point within this many spacings at t=1 join the frames (no blanks)"""
 
 
 @dataclass

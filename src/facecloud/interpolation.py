@@ -1,0 +1,132 @@
+"""Stage 6: RBF interpolation of position, normal and colour (paper eq. 2 and eq. 3).
+
+:func:`interpolate` is eq. 2, :func:`rbf_weights` is eq. 3 with the Gaussian
+``phi``. :func:`land_on_surface` moves the corresponding sets so that the
+interpolated point at t=1 lies on the target's local tangent plane.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from facecloud.errors import InputError
+
+__all__ = ["interpolate", "interpolate_normals", "land_on_surface", "rbf_weights"]
+
+Weights = Literal["normalized", "printed"]
+
+
+def rbf_weights(
+    source_features: ArrayLike,
+    neighbour_features: ArrayLike,
+    h: float = 0.0,
+    weights: Weights = "normalized",
+) -> tuple[NDArray[np.float64], float]:
+    """The weights ``w_ij`` of eq. 2 from the Gaussian RBF of eq. 3.
+
+    Paper eq. 3::
+
+        phi(x) = exp(-2 x^2 / h^2),   x = sum_j || Q_ij(N, C) - P_i(N, C) ||
+
+    As printed, ``x`` sums over j, which gives all k neighbours of ``P_i`` the
+    same weight (the RBF then only scales the whole step). We use the
+    per-neighbour difference ``x_ij = || Q_ij(N, C) - P_i(N, C) ||`` instead,
+    so a neighbour whose normal (and colour) agrees with ``P_i`` counts more.
+
+    Parameters
+    ----------
+    source_features : (n, f) float
+        Per source point the features compared: the unit normal (3), followed
+        by the RGB colour in [0, 1] (3) when both scans have colour.
+    neighbour_features : (n, k, f) float
+        The same features of its k corresponding points ``Q_ij``.
+    h : float
+        RBF width; 0 = from the data: the median of the ``x_ij`` (so a typical
+        neighbour gets ``phi = exp(-2)``), floored to keep it positive.
+    weights : "normalized" | "printed"
+        ``"normalized"``: ``w_ij = phi_ij / sum_j phi_ij``, so eq. 2 at t=1
+        lands on the weighted mean of the ``Q_ij`` (on the target).
+        ``"printed"``: ``w_ij = phi_ij / k`` exactly as eq. 2 is printed; since
+        ``phi <= 1`` the points stop short of the target at t=1.
+
+    Returns
+    -------
+    w : (n, k) float64
+    h : float
+        The width used.
+    """
+    p = np.asarray(source_features, dtype=np.float64)
+    q = np.asarray(neighbour_features, dtype=np.float64)
+    if p.ndim != 2 or q.ndim != 3 or q.shape[0] != p.shape[0] or q.shape[2] != p.shape[1]:
+        raise InputError(f"features must be (n, f) and (n, k, f), got {p.shape} and {q.shape}")
+    x = np.linalg.norm(q - p[:, None, :], axis=2)  # (n, k): per-neighbour x_ij
+    if h <= 0:
+        h = float(np.median(x)) if x.size else 1.0
+        h = max(h, 1e-3)
+    phi = np.exp(-2.0 * x**2 / h**2)
+    if weights == "normalized":
+        total = phi.sum(axis=1, keepdims=True)
+        w = np.divide(
+            phi, total, out=np.full_like(phi, 1.0 / max(phi.shape[1], 1)), where=total > 1e-300
+        )
+    elif weights == "printed":
+        w = phi / phi.shape[1]
+    else:
+        raise InputError(f"weights must be 'normalized' or 'printed', got {weights!r}")
+    return w, h
+
+
+def interpolate(p: ArrayLike, q: ArrayLike, w: ArrayLike, t: float) -> NDArray[np.float64]:
+    """Paper eq. 2: the interpolated value of every point at time ``t``.
+
+    ::
+
+        R_i(t) = P_i + t * sum_j w_ij (Q_ij - P_i),   j = 1..k
+
+    (the paper writes ``w_ij = phi(x) / k``; see :func:`rbf_weights`).
+
+    p : (n, d) source values (position, normal or colour), q : (n, k, d) the
+    values of the corresponding points, w : (n, k) weights. Returns (n, d).
+    """
+    p = np.asarray(p, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float64)
+    w = np.asarray(w, dtype=np.float64)
+    return p + t * np.einsum("nk,nkd->nd", w, q - p[:, None, :])
+
+
+def interpolate_normals(p: ArrayLike, q: ArrayLike, w: ArrayLike, t: float) -> NDArray[np.float64]:
+    """Eq. 2 on unit normals, renormalised (n, 3); falls back to ``p`` where the blend vanishes."""
+    r = interpolate(p, q, w, t)
+    norm = np.linalg.norm(r, axis=1, keepdims=True)
+    return np.where(norm > 1e-9, r / np.maximum(norm, 1e-12), np.asarray(p, dtype=np.float64))
+
+
+def land_on_surface(
+    q_xyz: ArrayLike, w: ArrayLike, q_normals: ArrayLike, guess: ArrayLike | None = None
+) -> NDArray[np.float64]:
+    """Shift every corresponding set ``Q_ij`` within its tangent plane so eq. 2 at t=1 lands on the surface.
+
+    The landing point is ``guess`` (n, 3) (where the deformed source point
+    is, e.g. from the deformation graph) projected onto the plane through the
+    weighted mean ``m_i = sum_j w_ij Q_ij`` with the weighted mean normal.
+    Without ``guess`` the landing point is ``m_i`` itself. Every ``Q_ij`` is
+    moved by the same tangential offset, so with normalised weights
+    ``sum_j w_ij Q'_ij`` is exactly that landing point.
+
+    q_xyz : (n, k, 3), w : (n, k) (normalised or not), q_normals : (n, k, 3).
+    Returns ``Q'`` (n, k, 3).
+    """
+    q = np.asarray(q_xyz, dtype=np.float64)
+    w = np.asarray(w, dtype=np.float64)
+    wn = w / np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
+    m = np.einsum("nk,nkd->nd", wn, q)
+    if guess is None:
+        return q
+    nrm = np.einsum("nk,nkd->nd", wn, np.asarray(q_normals, dtype=np.float64))
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    d = np.asarray(guess, dtype=np.float64) - m
+    tangential = d - np.einsum("nd,nd->n", d, nrm)[:, None] * nrm
+    return q + tangential[:, None, :]

@@ -1,0 +1,496 @@
+"""The thin composition of the stages: :func:`match` (one pair) and :func:`morph` (an animation).
+
+Per keyframe pair (source ``P``, target ``Q``)::
+
+    prepare      preprocess (outliers, uniform density) + normals, each one call
+    align        global face motion T_target_source (ICP, eq. 1)
+    local map    correct corresponding points (+ deformation graph), partition constraints
+    interpolate  eq. 2 / eq. 3 -> per point a displacement in the source's head frame
+    no blanks    target surface no source point reaches joins, moving backward by (1 - t)
+
+A frame at local time ``u`` in [0, 1] is ``T(u) (P + u D)`` where ``T(u)`` is
+the rigid motion interpolated from identity to ``T_target_source`` and ``D``
+the local displacement of eq. 2; with ``MorphConfig.stabilize`` the frames stay
+in the source's head frame (``T(u)`` left out; later segments are brought into
+keyframe 0's frame).
+
+Several keyframes ``C_0 .. C_{K-1}``: time runs from 0 to K-1; frame time
+``t`` belongs to segment ``s = min(floor(t), K-2)`` at local time ``u = t - s``.
+Within one segment the point count and order are constant (source points
+first, then the target points no source point covers); they change between
+segments.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from facecloud.cloud import PointCloud, as_rng, median_spacing
+from facecloud.config import Config, MatchConfig, MorphConfig
+from facecloud.correspondence import correct_correspondences
+from facecloud.errors import InputError
+from facecloud.interpolation import interpolate, interpolate_normals, land_on_surface, rbf_weights
+
+__all__ = ["MatchResult", "Segment", "match", "morph", "prepare", "segment"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    """Where every kept source point lands on the target.
+
+    kept : (n_source,) bool
+        Source points (in the input's order) that survived preprocessing.
+    target_xyz : (n_kept, 3) float64
+        Where each kept source point lands, in the TARGET's frame.
+    weight : (n_kept,) float64 in [0, 1]
+        Confidence of the correspondence (1 = mutual match).
+    T_target_source : (4, 4) float64
+        The global face motion (rigid), source -> target frame.
+    """
+
+    kept: NDArray[np.bool_]
+    target_xyz: NDArray[np.float64]
+    weight: NDArray[np.float64]
+    T_target_source: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Everything needed to make the frames between two keyframes (in the source's head frame).
+
+    ``xyz0``/``normals0``/``colors0`` (m, .) are the frame at u=0 and
+    ``d_xyz``/``d_normals``/``d_colors`` the eq. 2 increments, so the frame at
+    ``u`` is ``T(u) (xyz0 + u d_xyz)``. The first ``n_source`` rows are the
+    source points, the rest the target points no source point covers.
+    """
+
+    xyz0: NDArray[np.float64]
+    d_xyz: NDArray[np.float64]
+    normals0: NDArray[np.float64]
+    d_normals: NDArray[np.float64]
+    colors0: NDArray[np.float64] | None
+    d_colors: NDArray[np.float64] | None
+    T_target_source: NDArray[np.float64]
+    n_source: int
+    weight: NDArray[np.float64]
+
+    def frame(self, u: float, stabilize: bool = False) -> PointCloud:
+        """The interpolated cloud at local time ``u`` in [0, 1]."""
+        xyz = self.xyz0 + u * self.d_xyz
+        nrm = self.normals0 + u * self.d_normals
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+        colors = (
+            None if self.colors0 is None else np.clip(self.colors0 + u * self.d_colors, 0.0, 1.0)
+        )
+        cloud = PointCloud(xyz=xyz, normals=nrm, colors=colors)
+        if stabilize:
+            return cloud
+        return cloud.transform(_interpolate_rigid(self.T_target_source, u))
+
+
+# -- stages -------------------------------------------------------------------------
+
+
+def prepare(
+    cloud: PointCloud, config: Config, rng: np.random.Generator | None = None
+) -> tuple[PointCloud, NDArray[np.bool_]]:
+    """Preprocess (when the stage is available) and estimate normals; returns the cloud and ``kept``."""
+    if len(cloud) < 10:
+        raise InputError(f"a keyframe needs at least 10 points, got {len(cloud)}")
+    kept = np.ones(len(cloud), dtype=bool)
+    try:
+        from facecloud.preprocess import preprocess
+    except ImportError:
+        preprocess = None
+    if preprocess is not None:
+        cloud, k = preprocess(cloud, config.preprocess, rng=rng)
+        k = np.asarray(k)
+        if k.dtype == bool:
+            kept = k
+        else:
+            kept = np.zeros(len(kept), dtype=bool)
+            kept[k] = True
+    if cloud.normals is None or "curvature" not in cloud.attributes:
+        from facecloud.normals import estimate_normals
+
+        cloud = estimate_normals(cloud, k=config.normals.k, orientation=config.normals.orientation)
+    return cloud, kept
+
+
+def align(
+    source: PointCloud, target: PointCloud, config: Config, rng: np.random.Generator | None = None
+) -> NDArray[np.float64]:
+    """Global face motion ``T_target_source`` (4, 4): the registration stage (eq. 1)."""
+    try:
+        from facecloud.registration import align as _align
+    except ImportError:
+        log.warning("facecloud.registration not available: using a plain point-to-point ICP")
+        return _fallback_icp(source.xyz, target.xyz)
+    result = _align(source, target, config.registration, rng=rng)
+    return np.asarray(result.T_target_source, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class LocalMap:
+    """Eq. 2 at t=1 for every point of one cloud toward another (same frame)."""
+
+    d_xyz: NDArray[np.float64]
+    d_normals: NDArray[np.float64]
+    d_colors: NDArray[np.float64] | None
+    weight: NDArray[np.float64]
+
+
+def local_map(
+    src: PointCloud,
+    tgt: PointCloud,
+    match_config: MatchConfig,
+    morph_config: MorphConfig,
+    guess: NDArray[np.float64] | None = None,
+) -> LocalMap:
+    """Correct corresponding points + RBF weights -> the eq. 2 increments of ``src`` toward ``tgt``.
+
+    Both clouds in the same frame with normals. ``guess`` (n, 3): where a
+    non-rigid deformation puts each source point (its tangential position is
+    kept, its normal offset snapped to the target's tangent plane).
+    """
+    spacing = median_spacing(src.xyz)
+    corr = correct_correspondences(
+        src.xyz,
+        tgt.xyz,
+        k=match_config.k,
+        eps1=match_config.eps1_spacings * spacing,
+        eps2=match_config.eps2_spacings * spacing,
+        search=match_config.search,
+    )
+    idx = corr.index
+    use_color = src.colors is not None and tgt.colors is not None
+    fp = src.normals if not use_color else np.hstack([src.normals, src.colors])
+    fq = (
+        tgt.normals[idx]
+        if not use_color
+        else np.concatenate([tgt.normals[idx], tgt.colors[idx]], axis=2)
+    )
+    w_norm, h = rbf_weights(fp, fq, morph_config.h, "normalized")
+    if guess is None:
+        # a mutual match: project P itself (removes the half-spacing discretisation);
+        # a step-4 match: the weighted mean of the Q_ij (the point moved away on purpose)
+        guess = np.where(
+            (corr.step == 3)[:, None], src.xyz, np.einsum("nk,nkd->nd", w_norm, tgt.xyz[idx])
+        )
+    q = land_on_surface(tgt.xyz[idx], w_norm, tgt.normals[idx], guess)
+    w = w_norm if morph_config.weights == "normalized" else rbf_weights(fp, fq, h, "printed")[0]
+    d_xyz = interpolate(src.xyz, q, w, 1.0) - src.xyz
+    d_nrm = interpolate_normals(src.normals, tgt.normals[idx], w, 1.0) - src.normals
+    d_col = None
+    if use_color:
+        d_col = interpolate(src.colors, tgt.colors[idx], w, 1.0) - src.colors
+    # normal compatibility lowers the confidence of matches that face another way
+    facing = np.clip(np.einsum("nd,nd->n", src.normals, tgt.normals[corr.chosen]), 0.0, 1.0)
+    return LocalMap(d_xyz=d_xyz, d_normals=d_nrm, d_colors=d_col, weight=corr.confidence * facing)
+
+
+def segment(
+    source: PointCloud,
+    target: PointCloud,
+    config: Config | None = None,
+    T_target_source: ArrayLike | None = None,
+    rng: np.random.Generator | int | None = None,
+) -> Segment:
+    """One keyframe pair, prepared clouds (normals present) -> a :class:`Segment`."""
+    config = config or Config()
+    T = (
+        align(source, target, config, as_rng(rng))
+        if T_target_source is None
+        else np.asarray(T_target_source, float)
+    )
+    T_source_target = np.linalg.inv(T)
+    tgt = target.transform(T_source_target)  # work in the source's head frame
+    if (source.colors is None) != (target.colors is None):
+        source, tgt = source.replace(colors=None), tgt.replace(colors=None)
+    fwd = local_map(source, tgt, config.match, config.morph)
+    # no blanks: target points no source point reaches at u=1 join the segment
+    spacing = median_spacing(tgt.xyz)
+    landed = source.xyz + (
+        fwd.d_xyz if config.morph.weights == "normalized" else _landing(source, tgt, config)
+    )
+    d, _ = cKDTree(landed).query(tgt.xyz, k=1, workers=-1)
+    uncovered = np.flatnonzero(d > config.morph.blank_spacings * spacing)
+    xyz0, d_xyz = source.xyz, fwd.d_xyz
+    nrm0, d_nrm = source.normals, fwd.d_normals
+    col0, d_col = source.colors, fwd.d_colors
+    weight = fwd.weight
+    if len(uncovered):
+        extra = tgt.select(uncovered)
+        # they start straight "above" themselves on the source surface: each keeps its
+        # tangential position and is snapped onto the source's local tangent plane
+        back = local_map(
+            extra,
+            source,
+            _backward_match(config.match),
+            MorphConfig(h=config.morph.h),
+            guess=extra.xyz,
+        )
+        # at u=0 on the source surface, at u=1 on their own place: moved backward by (1 - u)
+        start = extra.xyz + back.d_xyz
+        xyz0 = np.vstack([xyz0, start])
+        d_xyz = np.vstack([d_xyz, extra.xyz - start])
+        n_start = extra.normals + back.d_normals
+        n_start /= np.maximum(np.linalg.norm(n_start, axis=1, keepdims=True), 1e-12)
+        nrm0 = np.vstack([nrm0, n_start])
+        d_nrm = np.vstack([d_nrm, extra.normals - n_start])
+        if col0 is not None:
+            c_start = extra.colors + back.d_colors
+            col0 = np.vstack([col0, c_start])
+            d_col = np.vstack([d_col, extra.colors - c_start])
+        weight = np.concatenate([weight, back.weight])
+    return Segment(
+        xyz0=xyz0,
+        d_xyz=d_xyz,
+        normals0=nrm0,
+        d_normals=d_nrm,
+        colors0=col0,
+        d_colors=d_col,
+        T_target_source=T,
+        n_source=len(source),
+        weight=weight,
+    )
+
+
+def _landing(source: PointCloud, tgt: PointCloud, config: Config) -> NDArray[np.float64]:
+    """Forward displacement with normalised weights (where the points are at u=1)."""
+    return local_map(source, tgt, config.match, MorphConfig(h=config.morph.h)).d_xyz
+
+
+def _backward_match(cfg: MatchConfig) -> MatchConfig:
+    return MatchConfig(
+        k=cfg.k, eps1_spacings=cfg.eps1_spacings, eps2_spacings=cfg.eps2_spacings, search=cfg.search
+    )
+
+
+# -- public API ---------------------------------------------------------------------
+
+
+def match(
+    source: PointCloud,
+    target: PointCloud,
+    config: Config | None = None,
+    rng: np.random.Generator | int | None = None,
+) -> MatchResult:
+    """Where every (kept) source point lands on the target, in the target's frame.
+
+    ``rng`` drives the random parts of preprocessing and registration (seed for repeatable runs).
+    """
+    config = config or Config()
+    gen = as_rng(rng)
+    _check_pair(source, target)
+    src, kept = prepare(source, config, gen)
+    tgt, _ = prepare(target, config, gen)
+    _check_units(src, tgt)
+    T = align(src, tgt, config, gen)
+    tgt_s = tgt.transform(np.linalg.inv(T))
+    if (src.colors is None) != (tgt_s.colors is None):
+        src, tgt_s = src.replace(colors=None), tgt_s.replace(colors=None)
+    fwd = local_map(src, tgt_s, config.match, MorphConfig(h=config.morph.h))
+    landed = src.xyz + fwd.d_xyz
+    return MatchResult(
+        kept=kept,
+        target_xyz=landed @ T[:3, :3].T + T[:3, 3],
+        weight=np.clip(fwd.weight, 0.0, 1.0),
+        T_target_source=T,
+    )
+
+
+def morph(
+    clouds: list[PointCloud],
+    times: ArrayLike,
+    config: Config | None = None,
+    progress: Any = None,
+    rng: np.random.Generator | int | None = None,
+) -> list[PointCloud]:
+    """Intermediate clouds through the keyframes ``clouds`` at ``times`` in [0, K-1].
+
+    ``progress``: optional callable ``progress(done, total)`` called as work
+    advances (the CLI passes a rich progress bar). ``rng`` drives the random
+    parts of preprocessing and registration (seed for repeatable runs).
+    """
+    config = config or Config()
+    gen = as_rng(rng)
+    if len(clouds) < 2:
+        raise InputError(f"morph needs at least 2 keyframes, got {len(clouds)}")
+    times = np.atleast_1d(np.asarray(times, dtype=np.float64))
+    K = len(clouds)
+    if times.size == 0:
+        raise InputError("no frame times given")
+    if not np.all(np.isfinite(times)) or times.min() < 0 or times.max() > K - 1:
+        raise InputError(
+            f"frame times must lie in [0, {K - 1}] for {K} keyframes, got {times.min()}..{times.max()}"
+        )
+    for i in range(K - 1):
+        _check_pair(clouds[i], clouds[i + 1], f"keyframes {i} and {i + 1}")
+    prepared = [prepare(c, config, gen)[0] for c in clouds]
+    for i in range(K - 1):
+        _check_units(prepared[i], prepared[i + 1], f"keyframes {i} and {i + 1}")
+    seg_of = np.minimum(np.floor(times).astype(int), K - 2)
+    needed = sorted(set(seg_of.tolist()))
+    total = len(needed) + len(times)
+    done = 0
+    segments: dict[int, Segment] = {}
+    # head frame of keyframe s expressed in keyframe 0's frame (for stabilised output)
+    T0: list[NDArray[np.float64]] = [np.eye(4)]
+    for s in range(max(needed) + 1):
+        if s in needed or config.morph.stabilize:
+            segments[s] = segment(prepared[s], prepared[s + 1], config, rng=gen)
+            T0.append(T0[-1] @ np.linalg.inv(segments[s].T_target_source))
+        if s in needed:
+            done += 1
+            if progress:
+                progress(done, total)
+    frames = []
+    for t, s in zip(times, seg_of, strict=True):
+        cloud = segments[s].frame(float(t - s), stabilize=config.morph.stabilize)
+        if config.morph.stabilize and s > 0:
+            cloud = cloud.transform(T0[s])
+        frames.append(cloud)
+        done += 1
+        if progress:
+            progress(done, total)
+    return frames
+
+
+# -- checks and fallbacks -----------------------------------------------------------
+
+
+def _check_pair(a: PointCloud, b: PointCloud, what: str = "source and target") -> None:
+    for name, c in (("first", a), ("second", b)):
+        if not isinstance(c, PointCloud):
+            raise InputError(f"{what}: the {name} is not a PointCloud but {type(c).__name__}")
+        if len(c) == 0:
+            raise InputError(f"{what}: the {name} cloud is empty")
+        if not np.all(np.isfinite(c.xyz)):
+            raise InputError(f"{what}: the {name} cloud has non-finite coordinates")
+
+
+def _check_units(a: PointCloud, b: PointCloud, what: str = "source and target") -> None:
+    """Same unit: spacings and extents within a factor 3 (mm vs cm differ by 10)."""
+    sa, sb = median_spacing(a.xyz), median_spacing(b.xyz)
+    ea = np.linalg.norm(np.ptp(a.xyz, axis=0))
+    eb = np.linalg.norm(np.ptp(b.xyz, axis=0))
+    ratio = max(ea, eb) / max(min(ea, eb), 1e-300)
+    if ratio > 3.0 or max(sa, sb) / max(min(sa, sb), 1e-300) > 5.0:
+        raise InputError(
+            f"{what} look like different units: extents {ea:.4g} vs {eb:.4g}, "
+            f"spacings {sa:.4g} vs {sb:.4g} (expected the same unit, e.g. both mm)"
+        )
+
+
+def _interpolate_rigid(T: NDArray[np.float64], u: float) -> NDArray[np.float64]:
+    try:
+        from facecloud.registration import interpolate_rigid
+    except ImportError:
+        return _slerp(T, u)
+    return np.asarray(interpolate_rigid(T, u), dtype=np.float64)
+
+
+def _slerp(T: NDArray[np.float64], u: float) -> NDArray[np.float64]:
+    """Rotation by the fraction ``u`` of its angle, translation lerped (used until registration lands)."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(u * Rotation.from_matrix(T[:3, :3]).as_rotvec()).as_matrix()
+    out[:3, 3] = u * T[:3, 3]
+    return out
+
+
+def _fallback_icp(
+    src: NDArray[np.float64], tgt: NDArray[np.float64], iterations: int = 40
+) -> NDArray[np.float64]:
+    """Trimmed point-to-point ICP (Kabsch), centroid start: only until the registration stage lands."""
+    T = np.eye(4)
+    T[:3, 3] = tgt.mean(0) - src.mean(0)
+    tree = cKDTree(tgt)
+    for _ in range(iterations):
+        moved = src @ T[:3, :3].T + T[:3, 3]
+        d, j = tree.query(moved, k=1, workers=-1)
+        ok = d <= np.quantile(d, 0.8)
+        a, b = moved[ok], tgt[j[ok]]
+        ca, cb = a.mean(0), b.mean(0)
+        U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+        R = Vt.T @ D @ U.T
+        step = np.eye(4)
+        step[:3, :3] = R
+        step[:3, 3] = cb - R @ ca
+        T = step @ T
+        if np.linalg.norm(step[:3, 3]) < 1e-9 and np.allclose(R, np.eye(3), atol=1e-12):
+            break
+    return T
+
+
+# -- files ----------------------------------------------------------------------------
+
+
+def write_match(path: str | Any, result: MatchResult) -> None:
+    """Write a :class:`MatchResult` as ``.npz`` (kept, target_xyz, weight, T_target_source), atomically."""
+    from facecloud._atomic import atomic_open
+
+    with atomic_open(path, "wb") as f:
+        np.savez(
+            f,
+            kept=result.kept,
+            target_xyz=result.target_xyz,
+            weight=result.weight,
+            T_target_source=result.T_target_source,
+        )
+
+
+def write_frames(frames: list[PointCloud], times: ArrayLike, out_dir: str | Any) -> list[str]:
+    """Binary PLY frames ``frame_0000.ply`` ... and ``frames.json`` in ``out_dir``, all atomic.
+
+    ``frames.json`` is ``{"frames": [{"t": <float>, "path": "<file name>"}, ...]}``.
+    Returns the file names.
+    """
+    import json
+    from pathlib import Path
+
+    from facecloud._atomic import atomic_open
+    from facecloud.io import write
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    names = []
+    for i, cloud in enumerate(frames):
+        name = f"frame_{i:04d}.ply"
+        write(cloud, out / name)
+        names.append(name)
+    index = {
+        "frames": [
+            {"t": float(t), "path": n} for t, n in zip(np.atleast_1d(times), names, strict=True)
+        ]
+    }
+    with atomic_open(out / "frames.json", "w") as f:
+        json.dump(index, f, indent=1)
+    return names
+
+
+def frame_times(
+    n_keyframes: int, frames: int | None = None, at: str | None = None
+) -> NDArray[np.float64]:
+    """Frame times from ``--frames N`` (evenly over [0, K-1], both ends included) or ``--at T1,T2,...``."""
+    if (frames is None) == (at is None):
+        raise InputError("give exactly one of --frames N or --at T1,T2,...")
+    if at is not None:
+        try:
+            return np.array([float(x) for x in at.split(",") if x.strip()], dtype=np.float64)
+        except ValueError:
+            raise InputError(f"--at must be comma-separated numbers, got {at!r}") from None
+    if frames < 2:
+        raise InputError(f"--frames must be at least 2, got {frames}")
+    return np.linspace(0.0, n_keyframes - 1.0, frames)

@@ -1,0 +1,116 @@
+"""Neighbour search (grid vs exact) and the paper's correct corresponding points (Figures 2, 3)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from facecloud.cloud import median_spacing
+from facecloud.correspondence import GridIndex, KDTreeIndex, build_index, correct_correspondences
+from facecloud.errors import InputError
+
+
+def wavy_sheet(rng: np.random.Generator, n_side: int = 60, noise: float = 0.05) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(n_side, dtype=float), np.arange(n_side, dtype=float))
+    xyz = np.c_[u.ravel(), v.ravel(), 3.0 * np.sin(u.ravel() / 7.0) * np.cos(v.ravel() / 9.0)]
+    return xyz + rng.normal(0.0, noise, xyz.shape)
+
+
+def bump_sheet(
+    rng: np.random.Generator, height: float, half: float = 20.0, step: float = 0.5
+) -> np.ndarray:
+    """A jittered grid sheet; with ``height`` > 0 a tall narrow Gaussian bump (resampled evenly along the surface)."""
+    g = np.arange(
+        -half, half + 1e-9, step / 4
+    )  # dense, then thinned to about ``step`` along the surface
+    u, v = np.meshgrid(g, g)
+    xy = np.c_[u.ravel(), v.ravel()] + rng.normal(0, step / 20, (u.size, 2))
+    z = height * np.exp(-(xy**2).sum(1) / (2 * 3.0**2))
+    pts = np.c_[xy, z]
+    cell = np.floor(pts / step).astype(
+        np.int64
+    )  # one point per 3-D cell: even density on the surface
+    _, first = np.unique(cell, axis=0, return_index=True)
+    return pts[np.sort(first)]
+
+
+@pytest.mark.parametrize("k", [1, 4, 8])
+def test_grid_equals_kdtree_within_the_searched_cells(rng, k):
+    xyz = wavy_sheet(rng)
+    queries = xyz + rng.normal(0.0, 0.3, xyz.shape)
+    cell = 2.5 * median_spacing(xyz)
+    d_grid, i_grid = GridIndex(xyz, cell).query(queries, k)
+    d_tree, i_tree = cKDTree(xyz).query(queries, k)
+    d_tree, i_tree = d_tree.reshape(len(queries), k), i_tree.reshape(len(queries), k)
+    exact = d_tree[:, -1] <= cell  # the stated bound: all true neighbours lie in the 27 cells
+    assert exact.mean() > 0.99
+    np.testing.assert_allclose(d_grid[exact], d_tree[exact], atol=1e-12)
+    # indices may only differ where two neighbours are equally far
+    same = i_grid[exact] == i_tree[exact]
+    assert same.mean() > 0.999
+
+
+def test_grid_misses_far_points_and_says_so(rng):
+    xyz = wavy_sheet(rng, 20)
+    grid = GridIndex(xyz, 1.0)
+    far = xyz.mean(0) + np.array([[0.0, 0.0, 50.0]])
+    d, i = grid.query(far, 3)
+    assert np.all(np.isinf(d)) and np.all(i == len(xyz))
+    # the wrapper of the paper-faithful path falls back to exact search for step 1 (tested below)
+    assert isinstance(build_index(xyz, "grid"), GridIndex)
+    assert isinstance(build_index(xyz, "kdtree"), KDTreeIndex)
+    with pytest.raises(InputError):
+        build_index(xyz, "octree")  # type: ignore[arg-type]
+
+
+def test_identical_clouds_match_themselves_at_step_3(rng):
+    xyz = wavy_sheet(rng, 30)
+    for search in ("kdtree", "grid"):
+        c = correct_correspondences(xyz, xyz, k=4, search=search)
+        assert np.all(c.step == 3)
+        np.testing.assert_array_equal(c.chosen, np.arange(len(xyz)))
+        np.testing.assert_array_equal(c.index[:, 0], np.arange(len(xyz)))
+        assert np.all(c.confidence == 1.0)
+
+
+def test_steps_1_to_5_on_a_constructed_case():
+    # PC1: P0 at the origin, P1 far away. PC2: Q0 beside P0 but nearest to P1's region? Build Figure 3:
+    # P_i's nearest Q_i' maps back to another P (mutual check fails), while Q_i (whose nearest P is P_i) exists.
+    src = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]])
+    tgt = np.array([[1.0, 0, 0.3], [0.0, 0, 1.1], [2.0, 0, 0.3], [3.0, 0, 0.3]])
+    # P0's nearest target is Q0 (dist 1.04) ... whose nearest source is P1 (0.3 away) -> |P0 - P1| = 1 > eps1
+    # Q1's nearest source is P0 -> step 4 picks Q1 for P0
+    c = correct_correspondences(src, tgt, k=2, eps1=0.5, eps2=0.5)
+    assert c.step[0] == 4 and c.chosen[0] == 1
+    assert c.step[1] == 3 and c.chosen[1] == 0
+    assert set(c.index[0]) == {1, 0}  # step 5: the 2 nearest target points of Q1 (itself and Q0)
+    assert 0 < c.confidence[0] <= 1 and c.confidence[1] == 1
+
+
+def test_figure_2_bump_leaves_no_blank_with_the_corrected_procedure(rng):
+    # Figure 2: a flat sheet and a sheet with a tall narrow bump. Plain nearest neighbours
+    # send almost no source point onto the bump (a blank in every interpolated frame);
+    # the corrected procedure does.
+    flat = bump_sheet(rng, 0.0)
+    bumpy = bump_sheet(rng, 10.0)
+    spacing = median_spacing(bumpy)
+    on_bump = bumpy[:, 2] > 3.0
+    _, nn = cKDTree(bumpy).query(flat)
+    c = correct_correspondences(flat, bumpy, k=4)
+    assert np.any(c.step == 4)
+
+    def coverage(landed: np.ndarray) -> float:
+        d, _ = cKDTree(landed).query(bumpy[on_bump])
+        return float(np.mean(d < 2.0 * spacing))
+
+    cov_nn, cov_corr = coverage(bumpy[nn]), coverage(bumpy[c.chosen])
+    assert cov_nn < 0.2
+    assert cov_corr > 0.6
+
+
+def test_bad_input_raises(rng):
+    with pytest.raises(InputError):
+        correct_correspondences(np.zeros((0, 3)), np.zeros((5, 3)))
+    with pytest.raises(InputError):
+        correct_correspondences(np.zeros((5, 2)), np.zeros((5, 3)))
