@@ -35,20 +35,30 @@ __all__ = [
 
 @dataclass
 class PreprocessConfig:
-    """Stage 2: refinement and uniformity according to local density."""
+    """Stage 2: refinement and uniformity according to local density (facecloud.preprocess)."""
 
     outlier_k: int = 16
-    """neighbours for statistical outlier removal"""
+    """neighbours for statistical outlier removal (and cluster links)"""
     outlier_std: float = 3.0
-    """drop points whose mean neighbour distance exceeds mean + outlier_std * std"""
-    spacing: float = 0.0
-    """target spacing for density-uniform resampling, in the cloud's unit; 0 = the scan's own median spacing"""
+    """drop points whose local outlier score (mean neighbour distance over that of the neighbours) exceeds median + outlier_std robust std; 0 = off"""
+    cluster_link_spacings: float = 3.0
+    """points closer than this many spacings are linked; 0 = no small-cluster removal"""
+    cluster_min_fraction: float = 0.01
+    """drop linked pieces with fewer than this fraction of the points ..."""
+    cluster_min_points: int = 50
+    """... or fewer than this many points"""
     boundary_spacings: float = 2.0
-    """trim points within this many spacings of a border or depth discontinuity"""
+    """trim points within this many spacings of a border or depth discontinuity; 0 = off"""
     depth_jump_spacings: float = 4.0
     """a range-image neighbour farther than this many spacings in depth marks a discontinuity"""
+    boundary_min_hole: int = 9
+    """range-image holes smaller than this many pixels are not borders"""
     crop_radius: float = 0.0
-    """keep only points within this distance of the face centre (0 = no crop)"""
+    """keep only points within this distance (cloud unit) of the face centre (0 = no crop)"""
+    resample: bool = True
+    """thin oversampled regions by Poisson-disk selection of real points"""
+    spacing: float = 0.0
+    """target spacing for density-uniform resampling, in the cloud's unit; 0 = the scan's own median spacing"""
 
 
 @dataclass

@@ -1,0 +1,520 @@
+"""Stage 2: refinement and uniformity according to local density.
+
+The paper preprocesses each scan "for refinement and uniformities according
+to local density" before registration. Here that is a chain of small free
+functions, each of which returns the KEPT INDICES into its input (never
+averaged points), so normals, colours, pixels and any attribute stay in step:
+
+1. :func:`remove_statistical_outliers`: floating points, judged against the
+   local density (a point's mean neighbour distance relative to that of its
+   neighbours), so a sparser region (grazing angle, farther away) is not
+   mistaken for noise.
+2. :func:`remove_small_clusters`: isolated clumps of points that are dense
+   among themselves (speckle, hair, dust) and escape 1.
+3. :func:`trim_boundary`: points near the border of the scan and near depth
+   discontinuities, where range sensors are least reliable.
+4. :func:`crop`: the face region around a robust centre (optional).
+5. :func:`resample_uniform`: a maximal Poisson-disk subset of the real input
+   points, so oversampled regions are thinned to the target spacing and
+   sparse ones are left alone.
+
+:func:`preprocess` composes them with one :class:`~facecloud.config.PreprocessConfig`
+and returns the cleaned cloud and the indices of the kept points in the
+INPUT cloud. :func:`remove_radius_outliers` is the classic fixed-radius
+alternative to 1.
+
+Units: lengths are in the cloud's unit (mm for scanners); ``*_spacings`` in the
+config are multiples of the scan's median point spacing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from facecloud.cloud import PointCloud, as_points, as_rng, median_spacing
+from facecloud.config import PreprocessConfig
+from facecloud.errors import InputError
+
+__all__ = [
+    "crop",
+    "face_centre",
+    "find_boundary",
+    "preprocess",
+    "remove_radius_outliers",
+    "remove_small_clusters",
+    "remove_statistical_outliers",
+    "resample_uniform",
+    "trim_boundary",
+]
+
+Kept = NDArray[np.intp]
+
+
+# -- helpers ------------------------------------------------------------------------
+
+
+def _knn(
+    pts: NDArray[np.float64], k: int, tree: cKDTree | None
+) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+    """Distances and indices of the ``k`` nearest OTHER points, (n, k) each."""
+    tree = cKDTree(pts) if tree is None else tree
+    d, idx = tree.query(pts, k=k + 1, workers=-1)
+    return d[:, 1:], idx[:, 1:]
+
+
+def _check_tree(tree: cKDTree | None, n: int) -> None:
+    if tree is not None and tree.n != n:
+        raise InputError(f"tree was built on {tree.n} points but xyz has {n}")
+
+
+def _all(n: int) -> Kept:
+    return np.arange(n, dtype=np.intp)
+
+
+# -- 1. outliers ----------------------------------------------------------------------
+
+
+def outlier_scores(xyz: ArrayLike, k: int = 16, tree: cKDTree | None = None) -> NDArray[np.float64]:
+    """Local outlier score of every point, (n,) float64, about 1 on a clean surface.
+
+    The score is ``d_i / median_j(d_j)``: the point's mean distance to its
+    ``k`` nearest neighbours over the median of the same quantity among those
+    neighbours. It is scale-free, so a region sampled more sparsely (farther
+    from the sensor, grazing angle) scores like any other, while a point
+    floating off the surface scores high.
+    """
+    pts = as_points(xyz)
+    _check_tree(tree, len(pts))
+    if len(pts) <= k:
+        raise InputError(f"need more than k={k} points for outlier scores, got {len(pts)}")
+    d, idx = _knn(pts, k, tree)
+    return _scores(d, idx)
+
+
+def _scores(d: NDArray[np.float64], idx: NDArray[np.intp]) -> NDArray[np.float64]:
+    mean_d = d.mean(axis=1)
+    ref = np.median(mean_d[idx], axis=1)
+    return mean_d / np.maximum(ref, np.finfo(float).tiny)
+
+
+def _statistical_kept(scores: NDArray[np.float64], std_ratio: float) -> Kept:
+    # robust spread (MAD) so the outliers themselves do not widen the threshold;
+    # the floor keeps a perfectly regular grid (MAD ~ 0) from losing its border rows
+    med = np.median(scores)
+    sigma = max(1.4826 * np.median(np.abs(scores - med)), 0.1)
+    return np.flatnonzero(scores <= med + std_ratio * sigma).astype(np.intp)
+
+
+def remove_statistical_outliers(
+    xyz: ArrayLike, k: int = 16, std_ratio: float = 3.0, tree: cKDTree | None = None
+) -> Kept:
+    """Indices of the points that are not statistical outliers, (m,) intp ascending.
+
+    A point is an outlier when its :func:`outlier_scores` value exceeds
+    ``median + std_ratio * sigma`` over the cloud, ``sigma`` being the robust
+    standard deviation (1.4826 MAD, at least 0.1). Unlike the classic rule on
+    raw mean distances (PCL's StatisticalOutlierRemoval) the score is relative
+    to the local density, so density changes across the scan are not outliers.
+
+    Parameters
+    ----------
+    xyz : (n, 3) float
+    k : neighbours considered.
+    std_ratio : threshold in robust standard deviations.
+    tree : optional prebuilt ``cKDTree`` of ``xyz``.
+    """
+    pts = as_points(xyz)
+    if len(pts) <= k:
+        return _all(len(pts))
+    return _statistical_kept(outlier_scores(pts, k, tree), std_ratio)
+
+
+def remove_radius_outliers(
+    xyz: ArrayLike, radius: float, min_neighbors: int, tree: cKDTree | None = None
+) -> Kept:
+    """Indices of the points with at least ``min_neighbors`` others within ``radius``, (m,) intp.
+
+    ``radius`` in the cloud's unit. The classic fixed-radius filter: simple,
+    but a fixed radius treats sparser regions as noise.
+    """
+    pts = as_points(xyz)
+    _check_tree(tree, len(pts))
+    if not radius > 0:
+        raise InputError(f"radius must be > 0, got {radius}")
+    tree = cKDTree(pts) if tree is None else tree
+    counts = tree.query_ball_point(pts, r=radius, return_length=True, workers=-1) - 1
+    return np.flatnonzero(counts >= min_neighbors).astype(np.intp)
+
+
+def remove_small_clusters(
+    xyz: ArrayLike,
+    radius: float,
+    min_points: int = 0,
+    min_fraction: float = 0.01,
+    k: int = 16,
+    tree: cKDTree | None = None,
+) -> Kept:
+    """Indices of the points in large connected pieces, (m,) intp ascending.
+
+    Two points are linked when one is among the other's ``k`` nearest
+    neighbours and they are closer than ``radius`` (cloud unit). Pieces with
+    fewer than ``max(min_points, min_fraction * n)`` points are dropped: they
+    are clumps floating apart from the face.
+    """
+    pts = as_points(xyz)
+    _check_tree(tree, len(pts))
+    if len(pts) <= 1:
+        return _all(len(pts))
+    d, idx = _knn(pts, min(k, len(pts) - 1), tree)
+    return _cluster_kept(d, idx, radius, max(min_points, min_fraction * len(pts)))
+
+
+def _cluster_kept(
+    d: NDArray[np.float64], idx: NDArray[np.intp], radius: float, min_size: float
+) -> Kept:
+    n = len(d)
+    link = d < radius
+    rows = np.broadcast_to(np.arange(n)[:, None], idx.shape)[link]
+    graph = coo_matrix((np.ones(len(rows), np.int8), (rows, idx[link])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    sizes = np.bincount(labels)
+    return np.flatnonzero(sizes[labels] >= min_size).astype(np.intp)
+
+
+# -- 3. boundary ----------------------------------------------------------------------
+
+
+def _camera_depth(cloud: PointCloud) -> NDArray[np.float64]:
+    """Depth along the sensor's optical axis (z of the camera frame)."""
+    if cloud.camera is None:
+        return cloud.xyz[:, 2].copy()
+    T = cloud.camera.T_cloud_camera  # camera -> cloud; depth = z of the inverse image
+    return (cloud.xyz - T[:3, 3]) @ T[:3, 2]
+
+
+def _pixel_boundary(cloud: PointCloud, depth_jump: float, min_hole: int) -> NDArray[np.bool_]:
+    pix = np.asarray(cloud.attributes["pixel"])
+    n = len(cloud)
+    if pix.ndim != 2 or pix.shape[1] != 2 or not np.issubdtype(pix.dtype, np.integer):
+        raise InputError(
+            f"attribute 'pixel' must be (n, 2) integer (row, col), got {pix.shape} {pix.dtype}"
+        )
+    if n and pix.min() < 0:
+        raise InputError("attribute 'pixel' has negative (row, col) entries")
+    if cloud.camera is not None:
+        h, w = cloud.camera.height, cloud.camera.width
+    else:
+        h, w = (int(pix[:, 0].max()) + 1, int(pix[:, 1].max()) + 1) if n else (0, 0)
+    if n and (pix[:, 0].max() >= h or pix[:, 1].max() >= w):
+        raise InputError(f"attribute 'pixel' has entries outside the {h}x{w} image of the camera")
+    index = np.full((h, w), -1, dtype=np.intp)
+    index[pix[:, 0], pix[:, 1]] = np.arange(n)
+    if n and np.count_nonzero(index >= 0) != n:
+        raise InputError("attribute 'pixel' has two points on the same pixel")
+    depth = np.full((h, w), np.nan)
+    depth[pix[:, 0], pix[:, 1]] = _camera_depth(cloud)
+    missing = index < 0
+    if min_hole > 1:
+        # tiny holes inside the surface (a dropped pixel, a removed outlier) are not borders
+        labels, count = ndimage.label(missing)
+        sizes = np.bincount(labels.ravel(), minlength=count + 1)
+        touches = np.zeros(count + 1, dtype=bool)
+        for edge in (labels[0], labels[-1], labels[:, 0], labels[:, -1]):
+            touches[edge] = True
+        small = (sizes < min_hole) & ~touches
+        small[0] = False
+        missing = missing & ~small[labels]
+    # outside the image counts as missing; NaN depth (dropped pixel) counts as no jump
+    pad_missing = np.pad(missing, 1, constant_values=True)
+    pad_depth = np.pad(depth, 1, constant_values=np.nan)
+    border = np.zeros((h, w), dtype=bool)
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            if dr == 0 and dc == 0:
+                continue
+            sl = (slice(1 + dr, 1 + dr + h), slice(1 + dc, 1 + dc + w))
+            border |= pad_missing[sl]
+            with np.errstate(invalid="ignore"):
+                border |= np.abs(pad_depth[sl] - depth) > depth_jump
+    border &= ~(index < 0)
+    mask = np.zeros(n, dtype=bool)
+    mask[index[border]] = True
+    return mask
+
+
+def _geometric_boundary(
+    pts: NDArray[np.float64], k: int, max_angle_gap: float, tree: cKDTree | None
+) -> NDArray[np.bool_]:
+    from facecloud.normals import fit_planes
+
+    normals, _, nb = fit_planes(pts, k=k + 1, tree=tree)
+    vec = pts[nb[:, 1:]] - pts[:, None, :]  # (n, k, 3)
+    # tangent basis (u, v) of each point's plane
+    helper = np.where(np.abs(normals[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    u = np.cross(normals, helper)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(normals, u)
+    ang = np.sort(
+        np.arctan2(np.einsum("nkj,nj->nk", vec, v), np.einsum("nkj,nj->nk", vec, u)), axis=1
+    )
+    gaps = np.diff(ang, axis=1, append=ang[:, :1] + 2 * np.pi)
+    return gaps.max(axis=1) > max_angle_gap
+
+
+def find_boundary(
+    cloud: PointCloud,
+    depth_jump: float | None = None,
+    min_hole: int = 9,
+    k: int = 32,
+    max_angle_gap: float = 2 * np.pi / 3,
+    tree: cKDTree | None = None,
+) -> NDArray[np.bool_]:
+    """(n,) bool, True for points on the border of the scan.
+
+    With a ``pixel`` attribute (a range image): a point is on the border when
+    one of its 8 pixel neighbours is missing (a hole of at least ``min_hole``
+    pixels, or outside the image) or differs in depth by more than
+    ``depth_jump`` (cloud unit, default 4 median spacings; depth = z in the
+    camera frame). Otherwise geometrically: the ``k`` neighbours projected on
+    the point's tangent plane leave an angular gap wider than ``max_angle_gap``
+    radians (interior points are surrounded on all sides).
+    """
+    n = len(cloud)
+    if n < 4:
+        return np.ones(n, dtype=bool)
+    if "pixel" in cloud.attributes:
+        if depth_jump is None:
+            depth_jump = 4.0 * median_spacing(cloud.xyz, tree)
+        return _pixel_boundary(cloud, float(depth_jump), int(min_hole))
+    return _geometric_boundary(cloud.xyz, min(k, n - 1), float(max_angle_gap), tree)
+
+
+def trim_boundary(
+    cloud: PointCloud,
+    width: float,
+    depth_jump: float | None = None,
+    min_hole: int = 9,
+    k: int = 32,
+    max_angle_gap: float = 2 * np.pi / 3,
+    tree: cKDTree | None = None,
+) -> Kept:
+    """Indices of the points farther than ``width`` from the scan's border, (m,) intp ascending.
+
+    The border is :func:`find_boundary` (pixel grid for range images: holes,
+    image edge, depth discontinuities; geometric otherwise); every point
+    within ``width`` (cloud unit, 3D distance) of a border point is dropped,
+    the border points included. ``width <= 0`` keeps everything.
+    """
+    n = len(cloud)
+    if width <= 0 or n == 0:
+        return _all(n)
+    edge = find_boundary(cloud, depth_jump, min_hole, k, max_angle_gap, tree)
+    if not edge.any():
+        return _all(n)
+    d, _ = cKDTree(cloud.xyz[edge]).query(cloud.xyz, k=1, distance_upper_bound=width, workers=-1)
+    return np.flatnonzero(np.isinf(d)).astype(np.intp)
+
+
+# -- 4. crop ----------------------------------------------------------------------------
+
+
+def face_centre(cloud: PointCloud, k: int = 32, tree: cKDTree | None = None) -> NDArray[np.float64]:
+    """A robust face centre, (3,) float64 in the cloud frame.
+
+    With a camera: the point nearest the sensor (the nose tip of a face turned
+    toward it) after a median filter over each point's ``k`` neighbours: the
+    winner is the neighbourhood with the nearest median, and the centre the
+    point realising that median, so clumps of fewer than ``k / 2`` stray
+    points in front of the face cannot win. Without a camera: the
+    coordinate-wise median of the points.
+    """
+    pts = cloud.xyz
+    if len(pts) == 0:
+        raise InputError("cannot find the centre of an empty cloud")
+    if cloud.camera is None or len(pts) <= k:
+        return np.median(pts, axis=0)
+    dist = np.linalg.norm(pts - cloud.camera.position, axis=1)
+    tree = cKDTree(pts) if tree is None else tree
+    _, idx = tree.query(pts, k=k, workers=-1)
+    nb_dist = dist[idx]
+    order = np.argsort(nb_dist, axis=1)[:, k // 2]  # the neighbour at the median
+    med = nb_dist[np.arange(len(pts)), order]
+    best = int(np.argmin(med))
+    return pts[idx[best, order[best]]].copy()
+
+
+def crop(
+    cloud: PointCloud, radius: float, centre: ArrayLike | None = None, tree: cKDTree | None = None
+) -> Kept:
+    """Indices of the points within ``radius`` (cloud unit) of ``centre``, (m,) intp ascending.
+
+    ``centre`` (3,) defaults to :func:`face_centre`. ``radius <= 0`` keeps everything.
+    """
+    if radius <= 0:
+        return _all(len(cloud))
+    c = (
+        face_centre(cloud, tree=tree)
+        if centre is None
+        else np.asarray(centre, dtype=np.float64).reshape(3)
+    )
+    return np.flatnonzero(np.linalg.norm(cloud.xyz - c, axis=1) <= radius).astype(np.intp)
+
+
+# -- 5. uniform density -------------------------------------------------------------------
+
+# Poisson-disk radius in spacings. In the continuum a maximal random disk set of radius r
+# has ~0.70 / r^2 points per unit area, but thinning a finite candidate set jams earlier:
+# on a grid oversampled 4x, r = 0.7 s measured 1.00 / s^2 (r = 0.8 s: 0.78 / s^2), the
+# density of the sparse grid of spacing s, which (pairs >= s apart) is left whole.
+POISSON_RADIUS = 0.7
+
+
+def resample_uniform(
+    xyz: ArrayLike,
+    spacing: float | None = None,
+    rng: np.random.Generator | int | None = None,
+    tree: cKDTree | None = None,
+) -> Kept:
+    """Indices of a density-uniform subset of the input points, (m,) intp ascending.
+
+    A maximal Poisson-disk subset: no two kept points are closer than
+    ``r = 0.7 * spacing`` and every input point lies within ``r`` of a kept
+    one. Regions sampled more densely than ``spacing`` are thinned to about
+    one point per ``spacing**2``; sparser regions are kept whole. Kept points
+    are real input points, so every attribute stays valid.
+
+    ``spacing`` (cloud unit) defaults to the cloud's median nearest-neighbour
+    distance. The subset is the greedy one in a random priority order
+    (``rng``), computed in parallel rounds (Luby's maximal independent set on
+    the graph of pairs closer than ``r``), not one point at a time.
+    """
+    pts = as_points(xyz)
+    n = len(pts)
+    _check_tree(tree, n)
+    if n < 2:
+        return _all(n)
+    tree = cKDTree(pts) if tree is None else tree
+    if spacing is None or spacing <= 0:
+        spacing = median_spacing(pts, tree)
+    r = POISSON_RADIUS * float(spacing)
+    pairs = tree.query_pairs(r, output_type="ndarray")
+    if len(pairs) == 0:
+        return _all(n)
+    prio = as_rng(rng).permutation(n)
+    return np.flatnonzero(_greedy_mis(n, pairs, prio)).astype(np.intp)
+
+
+def _greedy_mis(n: int, pairs: NDArray[np.intp], prio: NDArray[np.intp]) -> NDArray[np.bool_]:
+    """The greedy maximal independent set in priority order (highest first), by rounds.
+
+    A vertex joins once it outranks every undecided neighbour; its neighbours
+    then leave. This gives exactly the sequential greedy set, in O(log n)
+    rounds for random priorities.
+    """
+    state = np.zeros(n, dtype=np.int8)  # 0 undecided, 1 kept, -1 dropped
+    a, b = pairs[:, 0], pairs[:, 1]
+    while len(a):
+        # the lower-priority end of each edge cannot join this round
+        lower = np.where(prio[a] < prio[b], a, b)
+        blocked = np.zeros(n, dtype=bool)
+        blocked[lower] = True
+        join = (state == 0) & ~blocked
+        state[join] = 1
+        hit = join[a] | join[b]
+        state[a[hit & ~join[a]]] = -1
+        state[b[hit & ~join[b]]] = -1
+        live = (state[a] == 0) & (state[b] == 0)
+        a, b = a[live], b[live]
+    state[state == 0] = 1  # no undecided neighbour left
+    return state == 1
+
+
+# -- composition ------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _steps(total: int, enabled: bool) -> Iterator[Any]:
+    if not enabled:
+        yield lambda description: None
+        return
+    from rich.progress import Progress
+
+    with Progress(transient=True) as bar:
+        task = bar.add_task("preprocess", total=total)
+
+        def advance(description: str) -> None:
+            bar.update(task, advance=1, description=description)
+
+        yield advance
+
+
+def preprocess(
+    cloud: PointCloud,
+    config: PreprocessConfig | None = None,
+    rng: np.random.Generator | int | None = None,
+    progress: bool = False,
+) -> tuple[PointCloud, Kept]:
+    """Clean a scan: outliers, small clusters, border, crop, uniform density.
+
+    Returns ``(cleaned, kept)`` where ``kept`` (m,) intp indexes the INPUT
+    cloud: ``cleaned`` equals ``cloud.select(kept)``. Points with non-finite
+    coordinates are dropped first. Lengths in ``config`` given in spacings are
+    multiples of the input's median spacing. ``rng`` drives the random order
+    of the Poisson-disk resampling. ``progress`` shows a rich progress bar
+    (worth it from about a million points).
+    """
+    cfg = config or PreprocessConfig()
+    kept = np.flatnonzero(np.isfinite(cloud.xyz).all(axis=1)).astype(np.intp)
+    with _steps(5, progress) as step:
+        cur = cloud.select(kept) if len(kept) < len(cloud) else cloud
+        if len(cur) < 2:
+            raise InputError(f"need at least 2 finite points to preprocess, got {len(cur)}")
+
+        def keep(sub: Kept) -> None:
+            nonlocal cur, kept
+            if len(sub) < len(cur):
+                cur, kept = cur.select(sub), kept[sub]
+
+        tree = cKDTree(cur.xyz)
+        spacing = median_spacing(cur.xyz, tree)
+        k = min(cfg.outlier_k, len(cur) - 1)
+        if k >= 2:
+            d, idx = _knn(cur.xyz, k, tree)
+            good = np.ones(len(cur), dtype=bool)
+            if cfg.outlier_std > 0:
+                good[:] = False
+                good[_statistical_kept(_scores(d, idx), cfg.outlier_std)] = True
+            if cfg.cluster_link_spacings > 0:
+                big = np.zeros(len(cur), dtype=bool)
+                min_size = max(cfg.cluster_min_points, cfg.cluster_min_fraction * len(cur))
+                big[_cluster_kept(d, idx, cfg.cluster_link_spacings * spacing, min_size)] = True
+                good &= big
+            keep(np.flatnonzero(good).astype(np.intp))
+        step("outliers")
+        if cfg.boundary_spacings > 0:
+            keep(
+                trim_boundary(
+                    cur,
+                    cfg.boundary_spacings * spacing,
+                    depth_jump=cfg.depth_jump_spacings * spacing,
+                    min_hole=cfg.boundary_min_hole,
+                )
+            )
+        step("boundary")
+        if cfg.crop_radius > 0:
+            keep(crop(cur, cfg.crop_radius))
+        step("crop")
+        if cfg.resample:
+            target = cfg.spacing if cfg.spacing > 0 else spacing
+            keep(resample_uniform(cur.xyz, target, rng=rng))
+        step("resample")
+    return cur, kept

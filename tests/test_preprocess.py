@@ -1,0 +1,372 @@
+"""Preprocessing: outliers, small clusters, border trimming, crop, uniform density, composition.
+
+Test scans are built here from an analytic surface sampled like a range image
+(200x200 pixels, spacing ~1.3 mm at 600 mm, noise 0.15 mm along the ray), with
+~0.5% injected outliers: single pixels pushed 3-30 mm along their ray and
+small patches floating 10-40 mm in front of the surface.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from facecloud.cloud import Camera, PointCloud
+from facecloud.config import PreprocessConfig
+from facecloud.errors import InputError
+from facecloud.preprocess import (
+    crop,
+    face_centre,
+    find_boundary,
+    outlier_scores,
+    preprocess,
+    remove_radius_outliers,
+    remove_small_clusters,
+    remove_statistical_outliers,
+    resample_uniform,
+    trim_boundary,
+)
+
+SPACING = 1.3
+Z0 = 600.0
+
+
+def dome(x, y):
+    """A face-sized bump toward the sensor, mm."""
+    return 40.0 * np.exp(-(x**2 + y**2) / (2 * 45.0**2))
+
+
+def range_scan(size=200, noise=0.15, rng=0, hole=None, height=dome) -> PointCloud:
+    """A pinhole range scan of ``z = Z0 - height(x, y)``: pixel attribute, camera at the origin.
+
+    ``hole`` = (row, col, radius) in pixels: those pixels have no depth.
+    """
+    rng = np.random.default_rng(rng)
+    f = Z0 / SPACING
+    c = (size - 1) / 2
+    rows, cols = np.mgrid[0:size, 0:size]
+    u, v = (cols - c) / f, (rows - c) / f
+    z = np.full(u.shape, Z0)
+    for _ in range(30):  # ray-surface intersection by fixed-point iteration
+        z = Z0 - height(z * u, z * v)
+    z = z + rng.normal(0.0, noise, z.shape)
+    xyz = np.stack([z * u, z * v, z], -1).reshape(-1, 3)
+    pix = np.stack([rows, cols], -1).reshape(-1, 2).astype(np.int32)
+    keep = np.ones(len(xyz), dtype=bool)
+    if hole is not None:
+        hr, hc, rad = hole
+        keep = (pix[:, 0] - hr) ** 2 + (pix[:, 1] - hc) ** 2 > rad**2
+    cam = Camera(f, f, c, c, size, size)
+    return PointCloud(xyz[keep], attributes={"pixel": pix[keep]}, camera=cam)
+
+
+def inject_outliers(cloud: PointCloud, frac=0.005, n_clusters=4, patch=3, rng=1) -> PointCloud:
+    """Replace ~``frac`` of the pixels by outliers; adds ``outlier`` (bool) and ``index``."""
+    rng = np.random.default_rng(rng)
+    xyz = cloud.xyz.copy()
+    n = len(xyz)
+    bad = np.zeros(n, dtype=bool)
+    ray = xyz / np.linalg.norm(xyz, axis=1, keepdims=True)
+    m = int(frac * n) - n_clusters * patch * patch
+    single = rng.choice(n, m, replace=False)
+    xyz[single] += ray[single] * (rng.uniform(3.0, 30.0, m) * rng.choice([-1.0, 1.0], m))[:, None]
+    bad[single] = True
+    pix = cloud.attributes["pixel"]
+    where = {(int(r), int(c)): i for i, (r, c) in enumerate(pix)}
+    for _ in range(n_clusters):
+        r0, c0 = rng.integers(20, 180 - patch, 2)
+        dz = -rng.uniform(10.0, 40.0)
+        for dr in range(patch):
+            for dc in range(patch):
+                i = where[(int(r0 + dr), int(c0 + dc))]
+                xyz[i] = cloud.xyz[i] + ray[i] * dz
+                bad[i] = True
+    return cloud.replace(xyz=xyz).with_attributes(outlier=bad, index=np.arange(n))
+
+
+def _mask(kept, n):
+    m = np.zeros(n, dtype=bool)
+    m[kept] = True
+    return m
+
+
+# -- outliers ---------------------------------------------------------------------------
+
+
+def test_outliers_removed_clean_points_kept():
+    scan = inject_outliers(range_scan())
+    bad = scan.attributes["outlier"]
+    assert 0.004 < bad.mean() < 0.006
+    stat = _mask(remove_statistical_outliers(scan.xyz, k=16, std_ratio=3.0), len(scan))
+    clus = _mask(remove_small_clusters(scan.xyz, radius=3 * SPACING, min_points=50), len(scan))
+    kept = stat & clus
+    assert (~kept[bad]).mean() >= 0.95
+    assert (~kept[~bad]).mean() <= 0.02
+    # each filter on its own: statistics catch the single floaters, links the patches
+    assert (~stat[bad]).mean() >= 0.8 and (~stat[~bad]).mean() <= 0.02
+    assert (~clus[~bad]).sum() == 0
+
+
+def test_unorganised_floaters_removed(rng):
+    scan = range_scan(noise=0.15)
+    n = len(scan)
+    # floating points added off the surface (not replacing pixels), 3-30 mm along the ray
+    pick = rng.choice(n, 200, replace=False)
+    ray = scan.xyz[pick] / np.linalg.norm(scan.xyz[pick], axis=1, keepdims=True)
+    extra = scan.xyz[pick] - ray * rng.uniform(3.0, 30.0, (200, 1))
+    xyz = np.vstack([scan.xyz, extra])
+    kept = _mask(remove_statistical_outliers(xyz), len(xyz))
+    assert (~kept[n:]).mean() >= 0.95
+    assert (~kept[:n]).mean() <= 0.02
+
+
+def test_outlier_scores_are_density_free(rng):
+    # the same surface sampled at two densities scores the same: no false outliers where sparse
+    a = np.mgrid[0:40:1.0, 0:40:1.0].reshape(2, -1).T
+    b = np.mgrid[40:80:2.0, 0:40:2.0].reshape(2, -1).T
+    xy = np.vstack([a, b]) + rng.normal(0, 0.05, (len(a) + len(b), 2))
+    xyz = np.column_stack([xy, rng.normal(0, 0.05, len(xy))])
+    s = outlier_scores(xyz)
+    inner = (xy[:, 0] > 3) & (xy[:, 0] < 77) & (np.abs(xy[:, 0] - 40) > 5)
+    inner &= (xy[:, 1] > 5) & (xy[:, 1] < 35)
+    assert np.abs(s[inner] - 1.0).max() < 0.15
+    assert len(remove_statistical_outliers(xyz)) >= 0.98 * len(xyz)
+
+
+def test_radius_outliers():
+    grid = np.mgrid[0:20, 0:20].reshape(2, -1).T.astype(float)
+    xyz = np.vstack([np.column_stack([grid, np.zeros(400)]), [[10.0, 10.0, 5.0]]])
+    kept = remove_radius_outliers(xyz, radius=1.5, min_neighbors=3)
+    assert kept.dtype == np.intp
+    assert 400 not in kept and len(kept) == 400
+    with pytest.raises(InputError, match="radius"):
+        remove_radius_outliers(xyz, radius=0.0, min_neighbors=3)
+
+
+def test_prebuilt_tree_must_match():
+    xyz = np.random.default_rng(0).normal(size=(100, 3))
+    with pytest.raises(InputError, match="tree"):
+        remove_statistical_outliers(xyz, tree=cKDTree(xyz[:50]))
+    np.testing.assert_array_equal(
+        remove_statistical_outliers(xyz, tree=cKDTree(xyz)), remove_statistical_outliers(xyz)
+    )
+
+
+# -- uniform density ------------------------------------------------------------------------
+
+
+def _density_cv(pts, length, width, R=4.0):
+    gx, gy = np.meshgrid(np.arange(R, length - R, 2.0), np.arange(R, width - R, 2.0))
+    probe = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)])
+    counts = cKDTree(pts).query_ball_point(probe, R, return_length=True)
+    return counts.std() / counts.mean()
+
+
+def test_resample_equalises_two_densities(rng):
+    # a scan where a 4x denser patch meets the base density (e.g. two overlapping views)
+    a = np.mgrid[0:60:1.0, 0:60:1.0].reshape(2, -1).T
+    b = np.mgrid[60:120:0.5, 0:60:0.5].reshape(2, -1).T
+    xy = np.vstack([a, b]) + rng.normal(0, 0.05, (len(a) + len(b), 2))
+    xyz = np.column_stack([xy, rng.normal(0, 0.02, len(xy))])
+    kept = resample_uniform(xyz, spacing=1.0, rng=1)
+    before, after = _density_cv(xyz, 120, 60), _density_cv(xyz[kept], 120, 60)
+    assert after < before / 5  # measured 0.61 -> 0.044
+    sparse = kept[xy[kept, 0] < 59.5]
+    assert len(sparse) == np.count_nonzero(xy[:, 0] < 59.5)  # the base density is kept whole
+    dense = np.count_nonzero(xy[kept, 0] > 60.5) / (59.5 * 60)
+    assert 0.85 < dense < 1.15  # ~1 point per spacing^2 (measured 0.98)
+
+
+def test_resample_density_ramp_and_coverage(rng):
+    # random points whose density ramps 1.3 -> 3.8 per mm^2 (a 4x gradient) along x
+    length, width = 120.0, 60.0
+    n = int(2.5 * length * width)
+    x = length * (np.sqrt(1 + 15 * rng.random(n)) - 1) / 3
+    xyz = np.column_stack([x, width * rng.random(n), rng.normal(0, 0.02, n)])
+    kept = resample_uniform(xyz, spacing=1.0, rng=2)
+    assert _density_cv(xyz[kept], length, width) < _density_cv(xyz, length, width) / 2
+    d, _ = cKDTree(xyz[kept]).query(xyz)
+    assert d.max() <= 1.5 * 1.0  # coverage (Poisson disk: <= 0.7 spacing)
+    dd, _ = cKDTree(xyz[kept]).query(xyz[kept], k=2)
+    assert dd[:, 1].min() >= 0.7 * 1.0 - 1e-12
+
+
+def test_resample_equals_sequential_greedy(rng):
+    # oracle: one point at a time in the same random priority order
+    xyz = rng.random((1500, 3)) * [30.0, 30.0, 0.1]
+    kept = resample_uniform(xyz, spacing=1.0, rng=7)
+    prio = np.random.default_rng(7).permutation(len(xyz))
+    tree = cKDTree(xyz)
+    chosen = np.zeros(len(xyz), dtype=bool)
+    blocked = np.zeros(len(xyz), dtype=bool)
+    for i in np.argsort(-prio):
+        if not blocked[i]:
+            chosen[i] = True
+            blocked[tree.query_ball_point(xyz[i], 0.7 - 1e-12)] = True
+    np.testing.assert_array_equal(kept, np.flatnonzero(chosen))
+
+
+def test_resample_leaves_a_range_scan_alone():
+    scan = range_scan()
+    kept = resample_uniform(scan.xyz, rng=0)  # default spacing: the scan's own
+    assert len(kept) >= 0.99 * len(scan)
+
+
+# -- boundary ---------------------------------------------------------------------------
+
+
+def test_trim_boundary_range_image_with_hole():
+    scan = range_scan(hole=(100, 100, 15))
+    pix = scan.attributes["pixel"]
+    width = 2.0 * SPACING
+    kept = _mask(trim_boundary(scan, width), len(scan))
+    # pixel distance to the image border and to the hole's rim
+    to_edge = np.minimum.reduce([pix[:, 0], pix[:, 1], 199 - pix[:, 0], 199 - pix[:, 1]])
+    to_hole = np.hypot(pix[:, 0] - 100, pix[:, 1] - 100) - 15
+    near = np.minimum(to_edge, to_hole)
+    assert not kept[near <= 1].any()  # border rows and the hole's rim are gone
+    assert kept[near >= 5].all()  # interior kept
+    assert not kept[to_hole < 2].any()
+
+
+def test_trim_boundary_depth_discontinuity():
+    # a 30 mm step across the image: both sides of the jump are unreliable
+    def step(x, y):
+        return np.where(x > 0, 30.0, 0.0)
+
+    scan = range_scan(height=step, noise=0.05)
+    pix = scan.attributes["pixel"]
+    edge = find_boundary(scan)
+    jump_cols = edge & (pix[:, 0] > 5) & (pix[:, 0] < 194) & (pix[:, 1] > 5) & (pix[:, 1] < 194)
+    assert jump_cols.any()
+    assert np.all(np.abs(pix[jump_cols, 1] - 99.5) < 3)
+    interior = (np.abs(pix[:, 1] - 99.5) > 6) & (np.minimum(pix, 199 - pix).min(axis=1) > 6)
+    assert not edge[interior].any()
+
+
+def test_small_holes_are_not_borders():
+    scan = range_scan()
+    drop = np.ones(len(scan), dtype=bool)
+    drop[[5050, 12345, 20100]] = False  # three dropped pixels
+    scan = scan.select(drop)
+    kept = trim_boundary(scan, 2.0 * SPACING)
+    pix = scan.attributes["pixel"]
+    interior = np.minimum(pix, 199 - pix).min(axis=1) >= 4
+    assert _mask(kept, len(scan))[interior].all()
+    with_holes = trim_boundary(scan, 2.0 * SPACING, min_hole=0)
+    assert len(with_holes) < len(kept)
+
+
+def test_geometric_boundary_of_unorganised_disk(rng):
+    # random points on an annulus: inner and outer rims are borders, the middle is not
+    n = 12000
+    r = np.sqrt(rng.uniform(10.0**2, 40.0**2, n))
+    t = rng.uniform(0, 2 * np.pi, n)
+    xyz = np.column_stack([r * np.cos(t), r * np.sin(t), rng.normal(0, 0.02, n)])
+    cloud = PointCloud(xyz)
+    edge = find_boundary(cloud)
+    spacing = 40.0 * np.sqrt(np.pi / n)
+    rim = (r < 10.0 + 0.3 * spacing) | (r > 40.0 - 0.3 * spacing)
+    middle = (r > 10.0 + 4 * spacing) & (r < 40.0 - 4 * spacing)
+    assert edge[rim].mean() > 0.8
+    assert edge[middle].mean() < 0.01
+    kept = _mask(trim_boundary(cloud, 2.0 * spacing), n)
+    assert not kept[rim].any()
+    assert kept[middle].mean() > 0.98
+
+
+def test_pixel_attribute_validated():
+    scan = range_scan(size=20)
+    pix = scan.attributes["pixel"].copy()
+    pix[1] = pix[0]
+    with pytest.raises(InputError, match="same pixel"):
+        find_boundary(scan.with_attributes(pixel=pix))
+    pix[1] = (25, 3)
+    with pytest.raises(InputError, match="outside"):
+        find_boundary(scan.with_attributes(pixel=pix))
+
+
+# -- crop -----------------------------------------------------------------------------------
+
+
+def test_face_centre_is_the_nose_despite_floaters(rng):
+    scan = range_scan()
+    # a few points floating right in front of the sensor must not win
+    floaters = np.array([[0.0, 0.0, 100.0], [5.0, 5.0, 200.0]])
+    cloud = PointCloud(np.vstack([scan.xyz, floaters]), camera=scan.camera)
+    centre = face_centre(cloud)
+    assert np.hypot(centre[0], centre[1]) < 3 * SPACING
+    assert abs(centre[2] - (Z0 - 40.0)) < 1.0
+    kept = crop(cloud, 30.0)
+    assert np.all(np.linalg.norm(cloud.xyz[kept] - centre, axis=1) <= 30.0)
+    assert len(kept) > 1000 and len(crop(cloud, 0.0)) == len(cloud)
+
+
+# -- composition ------------------------------------------------------------------------
+
+
+def test_preprocess_composes_indices():
+    scan = inject_outliers(range_scan(hole=(60, 140, 10)))
+    nan_xyz = scan.xyz.copy()
+    nan_xyz[7] = np.nan
+    scan = scan.replace(xyz=nan_xyz)
+    # a denser patch: every point of the top-left quarter doubled with a small offset
+    quarter = np.flatnonzero((scan.attributes["pixel"] < 100).all(axis=1))
+    extra = scan.select(quarter)
+    extra = extra.replace(xyz=extra.xyz + np.array([0.45, 0.45, 0.0]))
+    cloud = PointCloud(
+        np.vstack([scan.xyz, extra.xyz]),
+        attributes={"index": np.arange(len(scan) + len(extra))},
+        camera=scan.camera,
+    )
+    cfg = PreprocessConfig(crop_radius=90.0)
+    out, kept = preprocess(cloud, cfg, rng=0)
+    assert kept.dtype == np.intp and np.all(np.diff(kept) > 0)
+    np.testing.assert_array_equal(out.attributes["index"], kept)
+    np.testing.assert_array_equal(out.xyz, cloud.xyz[kept])
+    assert 7 not in kept
+    # the doubled quarter is thinned back to about one point per pixel
+    dup = kept[kept >= len(scan)] - len(scan)
+    orig = np.flatnonzero(np.isin(quarter, kept))
+    pixels = np.union1d(dup, orig)
+    assert len(pixels) > 3000
+    assert len(dup) + len(orig) < 1.1 * len(pixels)
+
+
+def test_preprocess_on_scan_with_outliers():
+    scan = inject_outliers(range_scan())
+    bad = scan.attributes["outlier"]
+    out, kept = preprocess(scan, rng=0)
+    np.testing.assert_array_equal(out.attributes["index"], kept)
+    assert out.attributes["outlier"].sum() <= 0.05 * bad.sum()
+    # clean points lost: border trim (2 spacings, ~3 rows) and nothing much else
+    lost = np.count_nonzero(~_mask(kept, len(scan))[~bad]) / np.count_nonzero(~bad)
+    assert lost < 0.08
+
+
+def test_preprocess_switches_off():
+    scan = range_scan(size=50)
+    cfg = PreprocessConfig(
+        outlier_std=0.0, cluster_link_spacings=0.0, boundary_spacings=0.0, resample=False
+    )
+    out, kept = preprocess(scan, cfg)
+    np.testing.assert_array_equal(kept, np.arange(len(scan)))
+    assert len(out) == len(scan)
+
+
+def test_preprocess_rejects_empty():
+    with pytest.raises(InputError, match="finite"):
+        preprocess(PointCloud(np.full((3, 3), np.nan)))
+
+
+@pytest.mark.slow
+def test_synthetic_face_scan():
+    synthetic = pytest.importorskip("facecloud.synthetic")
+    scan = synthetic.scan(synthetic.face_mesh(), rng=3)
+    bad = np.asarray(scan.attributes["outlier"], dtype=bool)
+    assert bad.any()
+    kept = _mask(remove_statistical_outliers(scan.xyz), len(scan))
+    kept &= _mask(remove_small_clusters(scan.xyz, 3 * SPACING), len(scan))
+    assert (~kept[bad]).mean() >= 0.95
+    assert (~kept[~bad]).mean() <= 0.02
