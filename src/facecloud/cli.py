@@ -157,6 +157,56 @@ def morph_cmd(
                 writer.add(cloud)
 
 
+@app.command("render")
+def render_cmd(
+    inputs: Annotated[list[Path], typer.Argument(help="Cloud file(s) or a morph output folder (frames.json).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help=".png (one cloud) or .gif/.mp4 (a sequence).")],
+    overlay: Annotated[
+        bool, typer.Option("--overlay", help="Paper Fig. 7: source red, target blue, frame(s) black.")
+    ] = False,
+    width: Annotated[int | None, typer.Option(help="Image width, pixels.")] = None,
+    height: Annotated[int | None, typer.Option(help="Image height, pixels.")] = None,
+    azimuth: Annotated[float | None, typer.Option(help="Degrees; positive turns to the face's left.")] = None,
+    elevation: Annotated[float | None, typer.Option(help="Degrees; positive looks from above.")] = None,
+    fps: Annotated[int | None, typer.Option(help="Frames per second of a .gif/.mp4.")] = None,
+    config: ConfigOption = None,
+) -> None:
+    """Surfel-render clouds to an image or an animation (one fixed camera for a sequence).
+
+    Examples:
+
+      facecloud render scan.ply --out scan.png --azimuth 30
+
+      facecloud render frames/ --out anim.mp4
+
+      facecloud render neutral.ply smile.ply frame.ply --overlay --out fig7.png
+    """
+    from facecloud.config import load_config
+    from facecloud.render import render_files
+
+    opts = {"width": width, "height": height, "azimuth": azimuth, "elevation": elevation, "fps": fps}
+    render_files(inputs, out, load_config(config).render, overlay=overlay, progress=True, **opts)
+
+
+@app.command("view")
+def view_cmd(
+    inputs: Annotated[list[Path], typer.Argument(help="A morph output folder (frames.json) or cloud files.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="The .html file to write.")],
+    fps: Annotated[int | None, typer.Option(help="Playback speed, frames per second.")] = None,
+    config: ConfigOption = None,
+) -> None:
+    """Write ONE standalone HTML file (offline, no server) that plays the frames in WebGL.
+
+    Time slider and play button, drag to orbit, wheel to zoom, point size.
+
+    Example: facecloud view frames/ --out viewer.html
+    """
+    from facecloud.config import load_config
+    from facecloud.render import view_files
+
+    view_files(inputs, out, fps=fps or load_config(config).render.fps, progress=True)
+
+
 def main() -> None:
     """Entry point: run the app, turning facecloud's own errors into exit code 2."""
     try:

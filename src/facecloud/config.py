@@ -157,6 +157,10 @@ class RenderConfig:
     elevation: float = 0.0
     """degrees, positive looks from above"""
     fps: int = 15
+    radius_scale: float = 1.0
+    """multiplies each surfel's radius (its mean distance to 6 neighbours)"""
+    shading: bool = True
+    """Lambert + weak highlight; false gives the flat point colours"""
 
 
 @dataclass

@@ -1,0 +1,41 @@
+"""Stage 7: rendering. Surfel splatting to images, animations (gif/mp4), a standalone HTML viewer.
+
+* :func:`render` — one cloud to an ``(H, W, 3)`` uint8 image (CPU, headless, deterministic).
+* :func:`render_overlay` — source red, target blue, a frame black (paper Figure 7).
+* :func:`fit_camera` — the fixed view used for a cloud or a whole sequence.
+* :class:`AnimationWriter`, :func:`write_animation`, :func:`write_image` — files.
+* :func:`write_viewer` — one offline HTML file that plays the frames in WebGL.
+"""
+
+from __future__ import annotations
+
+from facecloud.render.animation import (
+    AnimationWriter,
+    read_sequence,
+    render_files,
+    write_animation,
+    write_image,
+)
+from facecloud.render.camera import bounding_sphere, fit_camera, look_at
+from facecloud.render.splat import SKIN, coverage, render, render_overlay, splat, surfel_radii
+from facecloud.render.viewer import view_files, viewer_html, write_viewer
+
+__all__ = [
+    "SKIN",
+    "AnimationWriter",
+    "bounding_sphere",
+    "coverage",
+    "fit_camera",
+    "look_at",
+    "read_sequence",
+    "render",
+    "render_files",
+    "render_overlay",
+    "splat",
+    "surfel_radii",
+    "view_files",
+    "viewer_html",
+    "write_animation",
+    "write_image",
+    "write_viewer",
+]

@@ -1,0 +1,420 @@
+"""Images and animations on disk: PNG, GIF and MP4, always written atomically.
+
+A sequence is rendered with ONE camera (fitted to all frames, or to the first
+frame when frames arrive one by one) so the animation does not jitter.
+MP4 goes through the static ffmpeg that the PyPI package ``imageio-ffmpeg``
+ships (``pip install 'facecloud[render]'``); GIF through Pillow.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from facecloud._atomic import atomic_path
+from facecloud.cloud import Camera, PointCloud, _optional_import
+from facecloud.errors import InputError
+
+if TYPE_CHECKING:
+    from facecloud.config import RenderConfig
+
+__all__ = [
+    "ANIMATION_SUFFIXES",
+    "AnimationWriter",
+    "read_sequence",
+    "render_files",
+    "render_settings",
+    "write_animation",
+    "write_image",
+]
+
+ANIMATION_SUFFIXES = (".gif", ".mp4")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+
+
+def render_settings(config: RenderConfig | None = None, **overrides: Any) -> dict[str, Any]:
+    """Width, height, azimuth, elevation, fps, radius_scale, shading: ``overrides`` (when not
+    None) over ``config`` over the defaults of :class:`~facecloud.config.RenderConfig`."""
+    import dataclasses
+
+    from facecloud.config import RenderConfig
+
+    out = dataclasses.asdict(config if config is not None else RenderConfig())
+    out.update({k: v for k, v in overrides.items() if v is not None})
+    return out
+
+
+def write_image(image: NDArray[np.uint8], path: str | os.PathLike[str]) -> Path:
+    """Write an ``(H, W, 3|4)`` uint8 image (PNG, JPEG, ... by suffix) atomically; returns the path."""
+    import imageio.v3 as iio
+
+    path = Path(path)
+    if path.suffix.lower() not in IMAGE_SUFFIXES:
+        raise InputError(
+            f"image suffix must be one of {', '.join(IMAGE_SUFFIXES)}, got {path.suffix!r}", path
+        )
+    with atomic_path(path) as tmp:
+        iio.imwrite(tmp, np.ascontiguousarray(image), extension=path.suffix.lower())
+    return path
+
+
+def read_sequence(
+    inputs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+) -> list[tuple[float, Path]]:
+    """Expand inputs into ``(t, path)`` frames, in order.
+
+    An input is a cloud file, or a morph output folder holding ``frames.json``
+    = ``{"frames": [{"t": float, "path": "file.ply"}, ...]}`` (paths relative to
+    the folder). Plain files get ``t`` evenly spaced in [0, 1] over the whole list.
+    """
+    items = [inputs] if isinstance(inputs, str | os.PathLike) else list(inputs)
+    if not items:
+        raise InputError("no input clouds given")
+    out: list[tuple[float | None, Path]] = []
+    for item in items:
+        p = Path(item)
+        if p.is_dir():
+            index = p / "frames.json"
+            if not index.is_file():
+                raise InputError("folder has no frames.json (expected a morph output folder)", p)
+            try:
+                data = json.loads(index.read_text(encoding="utf-8"))
+                frames = data["frames"]
+                entries = [(float(f["t"]), p / str(f["path"])) for f in frames]
+            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                raise InputError(f"not valid JSON: {exc}", index) from None
+            except (KeyError, TypeError, ValueError):
+                raise InputError(
+                    'expected {"frames": [{"t": float, "path": "file.ply"}, ...]}', index
+                ) from None
+            if not entries:
+                raise InputError("frames list is empty", index)
+            out.extend(entries)
+        elif p.is_file():
+            out.append((None, p))
+        else:
+            raise InputError("no such file or folder", p)
+    n = len(out)
+    return [
+        (t if t is not None else (i / (n - 1) if n > 1 else 0.0), path)
+        for i, (t, path) in enumerate(out)
+    ]
+
+
+def _even(image: NDArray[np.uint8], background: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """Pad to even width and height (yuv420p needs them) with the background colour."""
+    h, w = image.shape[:2]
+    if h % 2 == 0 and w % 2 == 0:
+        return image
+    out = np.empty((h + h % 2, w + w % 2, 3), np.uint8)
+    out[:] = background
+    out[:h, :w] = image[..., :3]
+    return out
+
+
+class AnimationWriter:
+    """Render clouds one by one into a GIF or MP4, written atomically when closed.
+
+    Use as a context manager::
+
+        with AnimationWriter("anim.mp4", fps=15) as anim:
+            for cloud in frames:
+                anim.append(cloud)
+
+    The camera is fixed for the whole animation: ``camera`` when given, else
+    :func:`~facecloud.render.fit_camera` on the first cloud appended (with a
+    wider ``margin`` so later frames that move stay in view). ``render_options``
+    go to :func:`~facecloud.render.render` (``radius_scale``, ``shading``,
+    ``background``). If the block raises, no file is left behind.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        config: RenderConfig | None = None,
+        *,
+        fps: float | None = None,
+        camera: Camera | None = None,
+        width: int | None = None,
+        height: int | None = None,
+        azimuth: float | None = None,
+        elevation: float | None = None,
+        margin: float = 0.15,
+        **render_options: Any,
+    ) -> None:
+        settings = render_settings(
+            config, fps=fps, width=width, height=height, azimuth=azimuth, elevation=elevation
+        )
+        fps = settings.pop("fps")
+        for key in ("radius_scale", "shading"):
+            render_options.setdefault(key, settings.pop(key))
+        width, height = settings["width"], settings["height"]
+        azimuth, elevation = settings["azimuth"], settings["elevation"]
+        self.path = Path(path)
+        self.suffix = self.path.suffix.lower()
+        if self.suffix not in ANIMATION_SUFFIXES:
+            raise InputError(
+                f"animation suffix must be .gif or .mp4, got {self.path.suffix!r}", self.path
+            )
+        if not fps > 0:
+            raise InputError(f"fps must be > 0, got {fps}")
+        self.fps = float(fps)
+        self.camera = camera
+        self._fit = {
+            "width": width,
+            "height": height,
+            "azimuth": azimuth,
+            "elevation": elevation,
+            "margin": margin,
+        }
+        self._options = render_options
+        self._stack: contextlib.ExitStack | None = None
+        self._tmp: Path | None = None
+        self._frames: list[NDArray[np.uint8]] = []
+        self._ffmpeg: Any = None
+        self.count = 0
+        bg = render_options.get("background", (1.0, 1.0, 1.0))
+        self._bg = np.rint(np.clip(np.asarray(bg, dtype=np.float64), 0, 1) * 255).astype(np.uint8)
+
+    def __enter__(self) -> AnimationWriter:
+        self.open()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self._abort(exc_type, exc, tb)
+
+    def open(self) -> None:
+        """Start writing (done by ``with``); the file appears only on :meth:`close`."""
+        if self._stack is not None:
+            return
+        if self.suffix == ".mp4":
+            _optional_import("imageio_ffmpeg", "facecloud[render]")
+        self._stack = contextlib.ExitStack()
+        self._tmp = self._stack.enter_context(atomic_path(self.path))
+
+    def append(self, cloud: PointCloud) -> NDArray[np.uint8]:
+        """Render ``cloud`` as the next frame; returns the ``(H, W, 3)`` image."""
+        from facecloud.render.camera import fit_camera
+        from facecloud.render.splat import render
+
+        if self.camera is None:
+            if not len(cloud):
+                raise InputError("render: the first frame is empty (0 points); nothing to draw")
+            self.camera = fit_camera(cloud, **self._fit)
+        image = render(cloud, self.camera, **self._options)
+        self.append_image(image)
+        return image
+
+    add = append  # the name the morph command uses
+
+    def append_image(self, image: NDArray[np.uint8]) -> None:
+        """Add an already rendered ``(H, W, 3)`` uint8 frame."""
+        self.open()
+        image = np.ascontiguousarray(np.asarray(image, dtype=np.uint8)[..., :3])
+        if self.suffix == ".gif":
+            self._frames.append(image)
+        else:
+            image = _even(image, self._bg)
+            if self._ffmpeg is None:
+                import imageio_ffmpeg
+
+                h, w = image.shape[:2]
+                self._ffmpeg = imageio_ffmpeg.write_frames(
+                    str(self._tmp),
+                    (w, h),
+                    fps=self.fps,
+                    codec="libx264",
+                    pix_fmt_in="rgb24",
+                    pix_fmt_out="yuv420p",
+                    quality=8,
+                    macro_block_size=1,
+                    ffmpeg_log_level="error",
+                )
+                self._ffmpeg.send(None)
+            self._ffmpeg.send(image)
+        self.count += 1
+
+    def close(self) -> Path:
+        """Finish the file and move it into place; returns its path."""
+        if self._stack is None:
+            self.open()
+        if self.count == 0:
+            self._abort(None, None, None)
+            raise InputError("animation has no frames", self.path)
+        try:
+            if self.suffix == ".gif":
+                import imageio.v3 as iio
+
+                iio.imwrite(
+                    self._tmp,
+                    np.stack(self._frames),
+                    extension=".gif",
+                    duration=1000.0 / self.fps,
+                    loop=0,
+                )
+                self._frames = []
+            elif self._ffmpeg is not None:
+                self._ffmpeg.close()
+                self._ffmpeg = None
+        except BaseException as exc:
+            self._abort(type(exc), exc, exc.__traceback__)
+            raise
+        assert self._stack is not None
+        stack, self._stack = self._stack, None
+        stack.close()
+        return self.path
+
+    def _abort(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if self._ffmpeg is not None:
+            with contextlib.suppress(Exception):
+                self._ffmpeg.close()
+            self._ffmpeg = None
+        self._frames = []
+        if self._stack is not None:
+            stack, self._stack = self._stack, None
+            # hand the failure to atomic_path so it removes the temporary file
+            with contextlib.suppress(BaseException):
+                stack.__exit__(exc_type or RuntimeError, exc or RuntimeError("aborted"), tb)
+
+
+def write_animation(
+    clouds: Iterable[PointCloud],
+    path: str | os.PathLike[str],
+    config: RenderConfig | None = None,
+    *,
+    fps: float | None = None,
+    camera: Camera | None = None,
+    width: int | None = None,
+    height: int | None = None,
+    azimuth: float | None = None,
+    elevation: float | None = None,
+    progress: bool = False,
+    **render_options: Any,
+) -> Path:
+    """Render a sequence of clouds into a GIF or MP4 with one camera fitted to all frames.
+
+    Settings: keyword arguments over ``config`` over the defaults. ``progress``
+    shows a rich progress bar over the frames. Returns the path.
+    """
+    from facecloud.render.camera import fit_camera
+
+    frames = list(clouds)
+    if not frames:
+        raise InputError("animation has no frames", path)
+    s = render_settings(
+        config, fps=fps, width=width, height=height, azimuth=azimuth, elevation=elevation
+    )
+    if camera is None:
+        camera = fit_camera(
+            frames,
+            width=s["width"],
+            height=s["height"],
+            azimuth=s["azimuth"],
+            elevation=s["elevation"],
+        )
+    for key in ("radius_scale", "shading"):
+        render_options.setdefault(key, s[key])
+    with AnimationWriter(path, fps=s["fps"], camera=camera, **render_options) as anim:
+        for cloud in _progress(frames, "rendering", progress):
+            anim.append(cloud)
+    return Path(path)
+
+
+def _progress(items: Sequence[Any], label: str, show: bool) -> Iterable[Any]:
+    if not show:
+        yield from items
+        return
+    from rich.console import Console
+    from rich.progress import track
+
+    console = Console(stderr=True)
+    if not console.is_terminal:  # no bar (and no stray blank lines) in logs and pipes
+        yield from items
+        return
+    yield from track(items, description=label, total=len(items), transient=True, console=console)
+
+
+def render_files(
+    inputs: Sequence[str | os.PathLike[str]],
+    out: str | os.PathLike[str],
+    config: RenderConfig | None = None,
+    *,
+    overlay: bool = False,
+    progress: bool = False,
+    **overrides: Any,
+) -> Path:
+    """What ``facecloud render`` does: read the inputs, render, write ``out`` by its suffix.
+
+    inputs : cloud files and/or morph output folders (``frames.json``), see
+        :func:`read_sequence`.
+    out : ``.png`` (one cloud; with ``overlay`` SOURCE TARGET [FRAME], or a
+        folder's first, last and middle frame) or ``.gif`` / ``.mp4`` (the whole
+        sequence; with ``overlay`` every frame in black over the first (red) and
+        the last (blue)).
+    overrides : width, height, azimuth, elevation, fps (None = from ``config``).
+    """
+    from facecloud.io import read
+    from facecloud.render.camera import fit_camera
+    from facecloud.render.splat import render, render_overlay
+
+    out = Path(out)
+    suffix = out.suffix.lower()
+    if suffix not in IMAGE_SUFFIXES + ANIMATION_SUFFIXES:
+        raise InputError(
+            f"output suffix must be .png (one cloud) or .gif/.mp4 (a sequence), got {out.suffix!r}",
+            out,
+        )
+    s = render_settings(config, **overrides)
+    frames = read_sequence(inputs)
+    clouds = [read(p) for _, p in _progress(frames, "reading", progress)]
+    fit = {k: s[k] for k in ("width", "height", "azimuth", "elevation")}
+    look = {"radius_scale": s["radius_scale"], "shading": s["shading"]}
+    if suffix in IMAGE_SUFFIXES:
+        if overlay:
+            if len(clouds) < 2:
+                raise InputError("--overlay needs SOURCE TARGET [FRAME] (or a morph folder)")
+            frame = (
+                clouds[2]
+                if len(clouds) == 3
+                else (clouds[len(clouds) // 2] if len(clouds) > 3 else None)
+            )
+            image = render_overlay(
+                clouds[0], clouds[-1] if len(clouds) != 3 else clouds[1], frame, **fit
+            )
+        else:
+            if len(clouds) != 1:
+                raise InputError(
+                    f"a {suffix} image holds one cloud, got {len(clouds)}; write .gif or .mp4 for a sequence",
+                    out,
+                )
+            image = render(clouds[0], **fit, **look)
+        return write_image(image, out)
+    if overlay:
+        source, target = clouds[0], clouds[-1]
+        camera = fit_camera(clouds, **fit)
+        with AnimationWriter(out, fps=s["fps"], camera=camera) as anim:
+            for cloud in _progress(clouds, "rendering", progress):
+                anim.append_image(render_overlay(source, target, cloud, camera))
+        return out
+    return write_animation(clouds, out, config, progress=progress, **overrides)

@@ -1,0 +1,188 @@
+"""A standalone HTML viewer: one offline file (no server, no CDN) that plays the frames in WebGL.
+
+The page (template ``viewer.html``, shipped with the package) is a small
+WebGL 1 point viewer written for facecloud: time slider and play button,
+orbit (drag) and zoom (wheel), point size, shading on/off. Frame data is
+embedded as base64:
+
+* positions as uint16 per axis, relative to the bounding box of all frames
+  (error <= extent / 65535: ~3 micrometres on a 200 mm face);
+* colours as uint8, normals as int8;
+* identical arrays (a colour or normal field that does not change) are stored once.
+
+When every frame has the same number of points (a morph sequence: point i is
+the same skin point in every frame), the viewer interpolates between frames
+for smooth playback.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import json
+import os
+from collections.abc import Sequence
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from facecloud._atomic import atomic_open
+from facecloud.cloud import PointCloud, median_spacing
+from facecloud.errors import InputError
+
+__all__ = ["view_files", "viewer_html", "write_viewer"]
+
+
+class _Blobs:
+    """Base64 blobs, deduplicated by content."""
+
+    def __init__(self) -> None:
+        self.items: list[str] = []
+        self._index: dict[bytes, int] = {}
+
+    def add(self, arr: NDArray) -> int:
+        raw = np.ascontiguousarray(arr).tobytes()
+        key = hashlib.sha1(raw).digest()
+        if key not in self._index:
+            self._index[key] = len(self.items)
+            self.items.append(base64.b64encode(raw).decode("ascii"))
+        return self._index[key]
+
+
+def _normals(cloud: PointCloud) -> NDArray[np.float64]:
+    if cloud.normals is not None:
+        return cloud.normals
+    if len(cloud) < 3:
+        return np.tile([0.0, 0.0, -1.0], (len(cloud), 1))
+    from facecloud.normals import fit_planes
+
+    return fit_planes(cloud.xyz, k=10)[0]  # the viewer shades two-sided: sign does not matter
+
+
+def viewer_html(
+    frames: Sequence[PointCloud],
+    times: Sequence[float] | None = None,
+    *,
+    title: str = "facecloud viewer",
+    fps: float = 15.0,
+    background: Sequence[float] = (0.125, 0.133, 0.145),
+) -> str:
+    """The viewer page as a string (see :func:`write_viewer`)."""
+    from facecloud.render.camera import fit_camera
+    from facecloud.render.splat import SKIN
+
+    frames = list(frames)
+    if not frames:
+        raise InputError("viewer: no frames given")
+    for i, c in enumerate(frames):
+        if not isinstance(c, PointCloud) or len(c) == 0:
+            raise InputError(f"viewer: frame {i} is empty or not a PointCloud")
+    if times is None:
+        times = [i / (len(frames) - 1) if len(frames) > 1 else 0.0 for i in range(len(frames))]
+    if len(times) != len(frames):
+        raise InputError(f"viewer: {len(times)} times for {len(frames)} frames")
+
+    lo = np.min([c.xyz.min(axis=0) for c in frames], axis=0)
+    hi = np.max([c.xyz.max(axis=0) for c in frames], axis=0)
+    size = np.maximum(hi - lo, 1e-12)
+    blobs = _Blobs()
+    skin = None
+    entries = []
+    for t, cloud in zip(times, frames, strict=True):
+        q = np.rint((cloud.xyz - lo) / size * 65535.0).astype("<u2")
+        if cloud.colors is not None:
+            col = np.rint(cloud.colors * 255.0).astype(np.uint8)
+        else:
+            skin = (
+                skin
+                if skin is not None and len(skin) == len(cloud)
+                else np.tile(np.rint(np.asarray(SKIN) * 255).astype(np.uint8), (len(cloud), 1))
+            )
+            col = skin
+        nrm = np.clip(np.rint(_normals(cloud) * 127.0), -127, 127).astype(np.int8)
+        entries.append(
+            {
+                "t": float(t),
+                "n": len(cloud),
+                "pos": blobs.add(q),
+                "col": blobs.add(col),
+                "nrm": blobs.add(nrm),
+            }
+        )
+
+    # initial view: in front of the face, the same choice as the renderer's fitted camera
+    cam = fit_camera(frames)
+    centre = 0.5 * (lo + hi)
+    radius = float(np.linalg.norm(hi - lo) / 2)
+    back = -cam.T_cloud_camera[:3, 2]
+    up = -cam.T_cloud_camera[:3, 1]
+    distance = radius / np.tan(np.radians(15.0)) * 1.05  # the page's 30 degree field of view
+    data = {
+        "frames": entries,
+        "blobs": blobs.items,
+        "bbox_min": lo.tolist(),
+        "bbox_size": size.tolist(),
+        "interpolate": len({len(c) for c in frames}) == 1 and len(frames) > 1,
+        "point_radius": 0.9 * median_spacing(frames[0].xyz)
+        if len(frames[0]) > 1
+        else radius * 0.01,
+        "fps": float(fps),
+        "background": [float(v) for v in background],
+        "view": {
+            "centre": centre.tolist(),
+            "back": back.tolist(),
+            "up": up.tolist(),
+            "distance": float(distance),
+            "radius": radius,
+        },
+    }
+    text = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
+    template = (
+        resources.files("facecloud.render").joinpath("viewer.html").read_text(encoding="utf-8")
+    )
+    safe_title = title.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+    return template.replace("__FACECLOUD_TITLE__", safe_title).replace("__FACECLOUD_DATA__", text)
+
+
+def write_viewer(
+    frames: Sequence[PointCloud],
+    path: str | os.PathLike[str],
+    times: Sequence[float] | None = None,
+    *,
+    title: str = "facecloud viewer",
+    fps: float = 15.0,
+) -> Path:
+    """Write ONE standalone HTML file that plays ``frames`` (opens from disk, works offline).
+
+    frames : clouds in playback order; ``times`` their t values (default evenly
+        spaced in [0, 1]), shown next to the slider.
+    Size: about 12 bytes per point per frame (base64 of 9 bytes), less when
+    colours or normals repeat. Returns the path.
+    """
+    html = viewer_html(frames, times, title=title, fps=fps)
+    path = Path(path)
+    with atomic_open(path, "w") as f:
+        f.write(html)
+    return path
+
+
+def view_files(
+    inputs: Sequence[str | os.PathLike[str]],
+    out: str | os.PathLike[str],
+    *,
+    fps: float = 15.0,
+    progress: bool = False,
+) -> Path:
+    """What ``facecloud view`` does: read a morph folder (``frames.json``) or cloud files, write the page."""
+    from facecloud.io import read
+    from facecloud.render.animation import _progress, read_sequence
+
+    out = Path(out)
+    if out.suffix.lower() not in (".html", ".htm"):
+        raise InputError(f"viewer output must be .html, got {out.suffix!r}", out)
+    frames = read_sequence(inputs)
+    clouds = [read(p) for _, p in _progress(frames, "reading", progress)]
+    title = f"facecloud: {Path(inputs[0]).name}" if len(inputs) == 1 else "facecloud viewer"
+    return write_viewer(clouds, out, [t for t, _ in frames], title=title, fps=fps)
