@@ -91,6 +91,8 @@ def fit_camera(
         raise InputError("cannot fit a view to an empty cloud")
     xyz = np.concatenate([c.xyz for c in seq if len(c)])
     centre, radius = bounding_sphere(xyz)
+    if radius <= 1e-9 * max(1.0, float(np.abs(centre).max())):  # one point: a unit-radius view
+        radius = 1.0
     if sensor is None:
         sensor = seq[0].camera
     default_down = np.array([0.0, 1.0, 0.0])

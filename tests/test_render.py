@@ -1,0 +1,460 @@
+"""Surfel rendering: closed surfaces, visibility, determinism, cameras, overlay, animations, CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+from scipy.ndimage import binary_erosion
+
+from facecloud.cloud import Camera, PointCloud
+from facecloud.errors import InputError
+from facecloud.render import (
+    AnimationWriter,
+    coverage,
+    fit_camera,
+    look_at,
+    read_sequence,
+    render,
+    render_overlay,
+    splat,
+    surfel_radii,
+    write_animation,
+    write_image,
+)
+from facecloud.render.splat import _CUT, _LOWPASS
+
+# -- an analytic surface scanned like a range image -------------------------------------
+
+
+def _ray_ellipsoid(origin, dirs, axes, centre):
+    """Distance along unit-free rays ``origin + s * dirs`` to the first hit, nan where none."""
+    a, c = np.asarray(axes, float), np.asarray(centre, float)
+    o = (origin - c) / a
+    d = dirs / a
+    A = (d * d).sum(1)
+    B = 2 * (d * o).sum(1)
+    C = (o * o).sum() - 1.0
+    disc = B * B - 4 * A * C
+    s = np.full(len(d), np.nan)
+    ok = disc > 0
+    s[ok] = (-B[ok] - np.sqrt(disc[ok])) / (2 * A[ok])
+    return s
+
+
+def _pixel_rays(camera: Camera):
+    v, u = np.mgrid[0 : camera.height, 0 : camera.width]
+    d = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones(u.shape)], -1)
+    return d.reshape(-1, 3)
+
+
+AXES, CENTRE = (80.0, 100.0, 60.0), (5.0, -8.0, 600.0)
+
+
+def ellipsoid_scan(n: int = 200, noise: float = 0.0, rng=None) -> PointCloud:
+    """An n x n range scan (sensor at the origin, OpenCV frame) of an ellipsoid's front: ~0.6 of the pixels hit."""
+    f = (n / 2) / (1.15 * max(AXES[:2]) / (CENTRE[2] - AXES[2]))
+    cam = Camera(f, f, (n - 1) / 2, (n - 1) / 2, n, n)
+    d = _pixel_rays(cam)
+    s = _ray_ellipsoid(np.zeros(3), d, AXES, CENTRE)
+    hit = np.isfinite(s)
+    xyz = s[hit, None] * d[hit]
+    if noise:
+        xyz += np.random.default_rng(rng).normal(0, noise, xyz.shape)
+    nrm = (xyz - CENTRE) / np.square(AXES)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    return PointCloud(xyz, normals=nrm, camera=cam)
+
+
+def true_mask(camera: Camera) -> np.ndarray:
+    """(H, W) pixels of ``camera`` whose ray hits the ellipsoid."""
+    d = _pixel_rays(camera) @ camera.T_cloud_camera[:3, :3].T
+    s = _ray_ellipsoid(camera.position, d, AXES, CENTRE)
+    return np.isfinite(s).reshape(camera.height, camera.width)
+
+
+def _hole_fraction(rgba: np.ndarray, mask: np.ndarray, border: int = 2) -> float:
+    inner = binary_erosion(mask, iterations=border)  # the silhouette band is antialiased
+    return float((rgba[..., 3][inner] < 128).mean())
+
+
+# -- closed surfaces ----------------------------------------------------------------------
+
+
+def test_ellipsoid_scan_renders_closed_at_512():
+    cloud = ellipsoid_scan(200)
+    assert len(cloud) > 15000
+    cam = fit_camera(cloud)
+    rgba = render(cloud, cam, return_alpha=True)
+    assert rgba.shape == (512, 512, 4) and rgba.dtype == np.uint8
+    mask = true_mask(cam)
+    assert mask.mean() > 0.3  # the surface fills a good part of the view
+    assert _hole_fraction(rgba, mask) <= 0.01
+    # and nothing drawn far outside the true silhouette
+    far_out = binary_erosion(~mask, iterations=3)
+    assert (rgba[..., 3][far_out] > 0).mean() < 0.002
+
+
+def test_noisy_unoriented_scan_without_normals_still_closed():
+    cloud = ellipsoid_scan(200, noise=0.15, rng=3).replace(normals=None)
+    cam = fit_camera(cloud)
+    rgba = render(cloud, cam, return_alpha=True)
+    assert _hole_fraction(rgba, true_mask(cam)) <= 0.01
+
+
+def test_synthetic_face_scan_closed_at_512():
+    S = pytest.importorskip("facecloud.synthetic")
+    mesh = S.face_mesh()
+    cloud = S.scan(mesh, rng=7, outlier_fraction=0.0, holes=0)
+    cam = fit_camera(cloud)
+    rgba = render(cloud, cam, return_alpha=True)
+    T_render_mesh = np.linalg.inv(cam.T_cloud_camera) @ S.default_face_pose()
+    ri = S.render_range_image(mesh.vertices, mesh.triangles, cam, T_camera_mesh=T_render_mesh)
+    mask = ri.valid
+    assert mask.mean() > 0.2
+    assert _hole_fraction(rgba, mask) <= 0.01
+
+
+def test_front_surface_hides_the_back():
+    """Visibility splatting: a red plane 20 mm in front of a blue one hides it completely."""
+    g = np.linspace(-50, 50, 101)
+    x, y = np.meshgrid(g, g)
+    front = np.column_stack([x.ravel(), y.ravel(), np.full(x.size, 500.0)])
+    back = front + np.array([0, 0, 20.0])
+    xyz = np.concatenate([front, back])
+    normals = np.tile([0.0, 0.0, -1.0], (len(xyz), 1))
+    colors = np.concatenate(
+        [np.tile([1.0, 0, 0], (len(front), 1)), np.tile([0, 0, 1.0], (len(back), 1))]
+    )
+    cam = Camera(600, 600, 63.5, 63.5, 128, 128)
+    rgb, weight = splat(xyz, normals, colors, surfel_radii(xyz), cam, shading=False)
+    inside = weight > 0.5 * np.median(weight[weight > 0])
+    assert inside.mean() > 0.5
+    assert rgb[inside, 2].max() < 1e-3  # no blue at all
+    assert rgb[inside, 0].min() > 0.999
+
+
+# -- the fast path against a brute-force oracle ---------------------------------------------
+
+
+def _oracle(xyz, normals, colors, radii, cam):
+    """Per pixel, per splat, the same EWA weight and depth test, in plain loops over splats."""
+    H, W = cam.height, cam.width
+    T = np.linalg.inv(cam.T_cloud_camera)
+    vv, uu = np.mgrid[0:H, 0:W].astype(float)
+    frags = []
+    for p, n, c, r in zip(
+        xyz @ T[:3, :3].T + T[:3, 3], normals @ T[:3, :3].T, colors, radii, strict=True
+    ):
+        n = -n if n @ p > 0 else n
+        t1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+        t1 /= np.linalg.norm(t1)
+        t2 = np.cross(n, t1)
+        x, y, z = p
+        Jp = np.array([[cam.fx / z, 0, -cam.fx * x / z**2], [0, cam.fy / z, -cam.fy * y / z**2]])
+        J = Jp @ np.column_stack([t1, t2])
+        V = (0.5 * r) ** 2 * J @ J.T + _LOWPASS * np.eye(2)
+        Q = np.linalg.inv(V)
+        du, dv = uu - (cam.fx * x / z + cam.cx), vv - (cam.fy * y / z + cam.cy)
+        q = Q[0, 0] * du * du + 2 * Q[0, 1] * du * dv + Q[1, 1] * dv * dv
+        norm = (0.5 * r) ** 2 * abs(np.linalg.det(J)) / np.sqrt(np.linalg.det(V))
+        w = norm * np.maximum(np.exp(-0.5 * q) - np.exp(-0.5 * _CUT**2), 0)
+        cos = max(-(n @ p) / np.linalg.norm(p), 0.1)
+        ndd = -cos * np.linalg.norm(p) / z
+        g = -z * np.array([n[0] / cam.fx, n[1] / cam.fy]) / ndd
+        depth = z + np.clip(g[0] * du + g[1] * dv, -r, r)
+        frags.append((w, depth, depth + r, c))
+    zbuf = np.min([np.where(w > 0, d_eps, np.inf) for w, _, d_eps, _ in frags], axis=0)
+    wsum = np.zeros((H, W))
+    csum = np.zeros((H, W, 3))
+    for w, depth, _, c in frags:
+        vis = (w > 0) & (depth <= zbuf)
+        wsum += np.where(vis, w, 0)
+        csum += np.where(vis, w, 0)[..., None] * c
+    return csum / np.maximum(wsum, 1e-30)[..., None], wsum
+
+
+def test_vectorised_splatting_matches_brute_force(rng):
+    n = 60
+    xyz = np.column_stack(
+        [rng.uniform(-20, 20, n), rng.uniform(-20, 20, n), rng.uniform(300, 330, n)]
+    )
+    normals = rng.normal(size=(n, 3)) + np.array([0, 0, -2.0])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    colors = rng.uniform(0, 1, (n, 3))
+    radii = rng.uniform(1.0, 6.0, n)
+    cam = Camera(400, 380, 31.0, 29.5, 64, 60, look_at([1.0, -2.0, 0.0], [0, 0, 315.0]))
+    rgb, weight = splat(xyz, normals, colors, radii, cam, shading=False)
+    ref_rgb, ref_w = _oracle(xyz, normals, colors, radii, cam)
+    assert weight.sum() > 10
+    np.testing.assert_allclose(weight, ref_w, rtol=2e-3, atol=2e-4)
+    on = ref_w > 1e-3
+    np.testing.assert_allclose(rgb[on], ref_rgb[on], atol=2e-3)
+
+
+# -- properties ---------------------------------------------------------------------------
+
+
+def test_render_is_deterministic(tmp_path):
+    cloud = ellipsoid_scan(120, noise=0.2, rng=1)
+    cloud = cloud.replace(colors=np.random.default_rng(2).uniform(0, 1, (len(cloud), 3)))
+    a = render(cloud, azimuth=25, elevation=-10)
+    b = render(cloud, azimuth=25, elevation=-10)
+    assert np.array_equal(a, b)
+    p1, p2 = write_image(a, tmp_path / "a.png"), write_image(b, tmp_path / "b.png")
+    assert p1.read_bytes() == p2.read_bytes()
+    assert np.array_equal(iio.imread(p1), a)
+
+
+def test_shading_and_colour():
+    cloud = ellipsoid_scan(100)
+    flat = render(cloud, width=128, height=128, shading=False, background=(0, 0, 0))
+    lit = render(cloud, width=128, height=128, background=(0, 0, 0))
+    covered = flat.max(axis=2) > 0
+    # flat shading reproduces the skin tone exactly in the interior
+    inner = binary_erosion(covered, iterations=3)
+    np.testing.assert_allclose(
+        flat[inner].mean(axis=0), np.array([0.86, 0.69, 0.58]) * 255, atol=1.0
+    )
+    # Lambert: the rim (normals turned away from the light) is darker than the middle
+    assert lit[64, 64].astype(int).sum() > lit[inner].astype(int).sum(axis=1).min() + 60
+    red = render(cloud.replace(colors=np.tile([1.0, 0, 0], (len(cloud), 1))), width=64, height=64)
+    assert red[32, 32, 0] > 150 and red[32, 32, 1] < 60 and red[32, 32, 2] < 60
+
+
+def test_fit_camera_frames_the_cloud_and_orbits():
+    cloud = ellipsoid_scan(100)
+    centre = 0.5 * (cloud.xyz.min(0) + cloud.xyz.max(0))
+    front = fit_camera(cloud)
+    # from the sensor's side: the camera sits between the sensor (origin) and the face
+    assert front.position[2] < cloud.xyz[:, 2].min()
+    T = np.linalg.inv(front.T_cloud_camera)
+    p = cloud.xyz @ T[:3, :3].T + T[:3, 3]
+    u = front.fx * p[:, 0] / p[:, 2] + front.cx
+    v = front.fy * p[:, 1] / p[:, 2] + front.cy
+    assert u.min() > 0 and u.max() < 511 and v.min() > 0 and v.max() < 511
+    assert (u.max() - u.min()) > 300  # and it fills the view
+    left = fit_camera(cloud, azimuth=60)
+    assert left.position[0] - centre[0] > 0.5 * np.linalg.norm(front.position - centre)  # toward +x
+    above = fit_camera(cloud, elevation=45)
+    assert above.position[1] < centre[1] - 0.3 * np.linalg.norm(
+        front.position - centre
+    )  # y down: above
+    # without a sensor, the normals say where the face looks (toward -z here)
+    bare = fit_camera(cloud.replace(camera=None))
+    assert bare.T_cloud_camera[2, 2] > 0.95
+
+
+def test_given_camera_is_used_exactly():
+    cloud = ellipsoid_scan(60)
+    img = render(cloud, cloud.camera)  # the sensor itself: 60 x 60
+    assert img.shape == (60, 60, 3)
+
+
+def test_empty_and_bad_input():
+    empty = PointCloud(np.zeros((0, 3)))
+    with pytest.raises(InputError, match="empty"):
+        render(empty)
+    one = ellipsoid_scan(40)
+    with pytest.raises(InputError, match="target"):
+        render_overlay(one, empty)
+    with pytest.raises(InputError):
+        render(one.xyz)  # type: ignore[arg-type]
+
+
+def test_single_point_renders_a_dot():
+    img = render(PointCloud([[0.0, 0.0, 100.0]]), width=32, height=32)
+    assert (img.min(axis=2) < 200).sum() >= 1
+
+
+# -- overlay (paper Figure 7) -----------------------------------------------------------------
+
+
+def _patch(x0: float, z: float = 500.0) -> PointCloud:
+    g = np.linspace(-15, 15, 31)
+    x, y = np.meshgrid(g + x0, g)
+    return PointCloud(
+        np.column_stack([x.ravel(), y.ravel(), np.full(x.size, z)]),
+        normals=np.tile([0, 0, -1.0], (x.size, 1)),
+    )
+
+
+def _hue(px: np.ndarray) -> str:
+    r, g, b = (int(v) for v in px)
+    if max(r, g, b) < 60:
+        return "black"
+    if r > 150 and g < 90 and b < 90:
+        return "red"
+    if b > 150 and r < 90 and g < 120:
+        return "blue"
+    return f"other{(r, g, b)}"
+
+
+def test_overlay_colours():
+    source, frame, target = _patch(-40), _patch(0), _patch(40)
+    cam = fit_camera([source, frame, target], width=192, height=192)
+    img = render_overlay(source, target, frame, cam)
+    T = np.linalg.inv(cam.T_cloud_camera)
+
+    def at(x):
+        p = T[:3, :3] @ np.array([x, 0.0, 500.0]) + T[:3, 3]
+        return img[round(cam.fy * p[1] / p[2] + cam.cy), round(cam.fx * p[0] / p[2] + cam.cx)]
+
+    assert _hue(at(-40)) == "red"
+    assert _hue(at(0)) == "black"
+    assert _hue(at(40)) == "blue"
+    assert _hue(img[3, 3]) != "black" and img[3, 3].min() > 250  # white background
+
+
+def test_overlay_coincident_surfaces_show_the_frame():
+    """t=0: the frame equals the source; the frame wins ties, the target shows only where apart."""
+    source = _patch(0)
+    target = _patch(0, z=540.0)  # behind
+    img = render_overlay(source, target, source, width=96, height=96)
+    centre = img[40:56, 40:56].reshape(-1, 3)
+    assert all(_hue(px) == "black" for px in centre)
+    img2 = render_overlay(source, target, None, width=96, height=96)
+    assert all(_hue(px) == "red" for px in img2[40:56, 40:56].reshape(-1, 3))
+
+
+# -- files ------------------------------------------------------------------------------------
+
+
+def _frames(k: int = 4) -> list[PointCloud]:
+    base = ellipsoid_scan(50)
+    return [
+        base.transform(np.array([[1, 0, 0, 4.0 * i], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]))
+        for i in range(k)
+    ]
+
+
+def test_gif_and_mp4_have_the_right_frame_count(tmp_path):
+    frames = _frames(4)
+    gif = write_animation(frames, tmp_path / "a.gif", width=64, height=48, fps=10)
+    assert iio.imread(gif, index=None).shape[:3] == (4, 48, 64)
+    pytest.importorskip("imageio_ffmpeg")
+    import imageio_ffmpeg
+
+    mp4 = write_animation(frames, tmp_path / "a.mp4", width=64, height=48, fps=10)
+    reader = imageio_ffmpeg.read_frames(str(mp4))
+    meta = next(reader)
+    assert tuple(meta["size"]) == (64, 48)
+    assert sum(1 for _ in reader) == 4
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.gif", "a.mp4"]  # no temporary files
+
+
+def test_animation_writer_fixed_camera_and_abort(tmp_path):
+    frames = _frames(3)
+    with AnimationWriter(tmp_path / "w.gif", width=48, height=48, fps=5) as anim:
+        images = [anim.append(c) for c in frames]
+    cam = anim.camera
+    assert cam is not None and np.allclose(
+        cam.T_cloud_camera, fit_camera(frames[0], width=48, height=48, margin=0.15).T_cloud_camera
+    )
+    assert not np.array_equal(images[0], images[2])  # the cloud moves in a fixed view
+    assert iio.imread(tmp_path / "w.gif", index=None).shape[0] == 3
+    with (
+        pytest.raises(RuntimeError),
+        AnimationWriter(tmp_path / "x.gif", width=32, height=32) as anim,
+    ):
+        anim.append(frames[0])
+        raise RuntimeError("boom")
+    with pytest.raises(InputError):
+        AnimationWriter(tmp_path / "y.avi")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["w.gif"]
+
+
+def test_animation_writer_accepts_render_config(tmp_path):
+    from facecloud.config import RenderConfig
+
+    with AnimationWriter(tmp_path / "c.gif", RenderConfig(width=40, height=30, fps=4)) as anim:
+        anim.add(_frames(1)[0])  # the name the morph command uses
+    assert iio.imread(tmp_path / "c.gif", index=None).shape[:3] == (1, 30, 40)
+
+
+def test_read_sequence(tmp_path):
+    (tmp_path / "m").mkdir()
+    for name in ("a.ply", "b.ply"):
+        (tmp_path / "m" / name).write_text("x")
+    (tmp_path / "m" / "frames.json").write_text(
+        json.dumps({"frames": [{"t": 0.0, "path": "a.ply"}, {"t": 1.0, "path": "b.ply"}]})
+    )
+    assert read_sequence(tmp_path / "m") == [
+        (0.0, tmp_path / "m" / "a.ply"),
+        (1.0, tmp_path / "m" / "b.ply"),
+    ]
+    (tmp_path / "e").mkdir()
+    with pytest.raises(InputError, match=r"frames\.json"):
+        read_sequence(tmp_path / "e")
+    (tmp_path / "e" / "frames.json").write_text('{"frames": [{"time": 0}]}')
+    with pytest.raises(InputError, match="expected"):
+        read_sequence(tmp_path / "e")
+    with pytest.raises(InputError, match="no such"):
+        read_sequence([tmp_path / "nothing.ply"])
+
+
+def test_cli_render_png_gif_and_errors(tmp_path):
+    from facecloud.io import write
+
+    frames = _frames(3)
+    folder = tmp_path / "morph"
+    folder.mkdir()
+    entries = []
+    for i, c in enumerate(frames):
+        write(c, folder / f"f{i}.ply")
+        entries.append({"t": i / 2, "path": f"f{i}.ply"})
+    (folder / "frames.json").write_text(json.dumps({"frames": entries}))
+    cli = [sys.executable, "-m", "facecloud"]
+    ok = subprocess.run(
+        [
+            *cli,
+            "render",
+            str(folder / "f0.ply"),
+            "--out",
+            str(tmp_path / "f0.png"),
+            "--width",
+            "80",
+            "--height",
+            "60",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert ok.returncode == 0, ok.stderr
+    assert iio.imread(tmp_path / "f0.png").shape == (60, 80, 3)
+    ok = subprocess.run(
+        [
+            *cli,
+            "render",
+            str(folder),
+            "--overlay",
+            "--out",
+            str(tmp_path / "o.gif"),
+            "--width",
+            "40",
+            "--height",
+            "40",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert ok.returncode == 0, ok.stderr
+    assert iio.imread(tmp_path / "o.gif", index=None).shape[0] == 3
+    bad = subprocess.run(
+        [*cli, "render", str(folder), "--out", str(tmp_path / "many.png")],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2
+    assert "one cloud" in bad.stderr and "Traceback" not in bad.stderr
+    assert not (tmp_path / "many.png").exists()
+
+
+def test_coverage_is_relative_to_the_median():
+    w = np.array([[0.0, 0.3, 1.2], [1.2, 1.2, 0.6]], np.float32)
+    a = coverage(w)
+    assert a[0, 0] == 0 and a[0, 2] == 1 and a[1, 2] == 1 and 0 < a[0, 1] < 1
