@@ -380,3 +380,53 @@ def test_interpolate_rigid_center_moves_straight(rng):
     for t in (0.25, 0.5, 0.75):
         F = interpolate_rigid(T, t, center=c)
         np.testing.assert_allclose(F[:3, :3] @ c + F[:3, 3], c + t * (end - c), atol=1e-9)
+
+
+# -- command line --------------------------------------------------------------------------
+
+
+def test_cli_align_prints_and_writes_json(tmp_path, rng):
+    import subprocess
+    import sys
+
+    from facecloud.io import write
+
+    src = face_surface(spacing=2.0)
+    T_true = random_motion(rng, 20, 30)
+    write(PointCloud(src), tmp_path / "a.ply")
+    write(PointCloud(moved(src, T_true)), tmp_path / "b.ply")
+    (tmp_path / "cfg.toml").write_text("[registration]\nsample_points = 2000\n")
+    out = tmp_path / "sub" / "T.json"
+    cmd = [
+        sys.executable,
+        "-m",
+        "facecloud",
+        "align",
+        str(tmp_path / "a.ply"),
+        str(tmp_path / "b.ply"),
+    ]
+    proc = subprocess.run(
+        [*cmd, "--out", str(out), "--config", str(tmp_path / "cfg.toml")],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    printed = json.loads(proc.stdout)
+    assert printed == json.loads(out.read_text())
+    assert (
+        motion_error(np.array(printed["T_target_source"]), T_true, moved(src, T_true).mean(axis=0))[
+            0
+        ]
+        < 0.01
+    )
+    assert isinstance(printed["correspondences"], int) and printed["correspondences"] > 0.9 * len(
+        src
+    )
+    assert not list(out.parent.glob(".*part*"))  # written through a temporary file
+
+    proc = subprocess.run(
+        [*cmd[:-1], str(tmp_path / "missing.ply")], capture_output=True, text=True, check=False
+    )
+    assert proc.returncode == 2
+    assert "missing.ply" in proc.stderr and "Traceback" not in proc.stderr

@@ -97,6 +97,35 @@ def dump_config_cmd(
             f.write(text)
 
 
+@app.command("align")
+def align_cmd(
+    source: Annotated[Path, typer.Argument(help="Moving scan.")],
+    target: Annotated[Path, typer.Argument(help="Fixed scan.")],
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Also write the JSON here.")] = None,
+    config: ConfigOption = None,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the source sampling.")] = 0,
+) -> None:
+    """Global face motion: the rigid T_target_source taking SOURCE onto TARGET (robust point-to-plane ICP).
+
+    Prints JSON: T_target_source (4x4, maps source points into the target
+    frame), converged, iterations, fitness, inlier_rmse, the number of
+    correspondences, rotation_deg, translation, spacing, restarts.
+
+    Example: facecloud align neutral.ply smile.ply --out T.json
+    """
+    from facecloud._atomic import atomic_open
+    from facecloud.config import load_config
+    from facecloud.io import read
+    from facecloud.registration import align
+
+    cfg = load_config(config).registration
+    result = align(read(source), read(target), cfg, rng=seed).to_dict()
+    _print_json(result)
+    if out is not None:
+        with atomic_open(out, "w") as f:
+            f.write(json.dumps(result, indent=2) + "\n")
+
+
 @app.command("match")
 def match_cmd(
     source: Annotated[Path, typer.Argument(help="Source scan (t=0).")],

@@ -75,7 +75,7 @@ class RegistrationConfig:
 
     max_iterations: int = 40
     """fine-stage ICP iterations at most"""
-    tolerance: float = 1e-6
+    tolerance: float = 1e-5
     """stop when the update's rotation (rad) and translation (in spacings) fall below this"""
     max_correspondence_spacings: float = 8.0
     """fine-stage initial correspondence distance, in target spacings; shrinks coarse to fine"""
@@ -95,6 +95,8 @@ class RegistrationConfig:
     """sample neighbours averaged for the rigid weighting"""
     rigid_quantile: float = 0.25
     """the rigid weighting's scale comes from this quantile of the averaged residuals (0.5 = MAD): lower tolerates more moving skin"""
+    rigid_width: float = 4.685
+    """the rigid weighting is a Tukey kernel cut off at this many robust standard deviations of the averaged residuals"""
     max_normal_angle_deg: float = 60.0
     """reject pairs whose normals differ by more than this (sign ignored)"""
     degenerate_ratio: float = 1e-3

@@ -75,7 +75,6 @@ from scipy.special import ndtri
 from facecloud.cloud import PointCloud, as_rng
 from facecloud.config import RegistrationConfig
 from facecloud.errors import DegenerateError, InputError
-from facecloud.normals import fit_planes
 
 __all__ = [
     "PreparedTarget",
@@ -114,8 +113,10 @@ class RegistrationResult:
         motion, lies within the final correspondence distance
         ``config.min_correspondence_spacings * spacing``.
     inlier_rmse : float
-        Root mean square point-to-plane distance ``(x_s' - q) . n_q`` over
-        those inlier pairs, in the cloud unit (0 when there are none).
+        Root mean square point-to-plane distance ``(x_s' - q) . n_q`` (``q``
+        the nearest target point, ``n_q`` its normal) over the inlier pairs of
+        the ICP's source sample (``config.sample_points`` points, same
+        threshold as ``fitness``), in the cloud unit; 0 when there are none.
     correspondences : (m, 2) intp
         ``(source index, target index)`` of those inlier pairs.
     spacing : float
@@ -169,42 +170,56 @@ class RegistrationResult:
 
 @dataclass(frozen=True, eq=False)
 class PreparedTarget:
-    """A target cloud with what every ICP iteration needs: kd-tree, normals, spacing.
+    """A target cloud with what every ICP iteration needs: kd-tree, spacing, lazy normals.
 
     Build it with :func:`prepare_target` and pass it to :func:`align` instead
     of a :class:`PointCloud` when aligning several sources to one target.
-    ``boundary`` is filled lazily (-1 unknown, 0 interior, 1 rim) for the
-    target points that get matched.
+    Normals (when the cloud has none) and the rim flags are computed on first
+    use, only for the target points that get matched: ICP touches a few
+    thousand of them, not the whole scan.
     """
 
     xyz: NDArray[np.float64]
-    normals: NDArray[np.float64]
     tree: cKDTree
     spacing: float
-    boundary: NDArray[np.int8]
-    k: int = 16
+    k: int
+    _normals: NDArray[np.float64]  # (n, 3), nan = not computed yet
+    _boundary: NDArray[np.int8]  # (n,), -1 unknown, 0 interior, 1 rim
 
     def __len__(self) -> int:
         return len(self.xyz)
 
+    def normals_at(self, idx: NDArray[np.intp]) -> NDArray[np.float64]:
+        """(m, 3) unit normals (Hoppe plane fits, arbitrary sign) of target points ``idx``."""
+        self._fill(idx)
+        return self._normals[idx]
+
     def is_boundary(self, idx: NDArray[np.intp]) -> NDArray[np.bool_]:
-        """Whether target points ``idx`` lie on the scan's rim (computed once per point)."""
-        todo = np.unique(idx[self.boundary[idx] < 0])
-        if len(todo):
-            k = min(self.k, len(self.xyz))
-            dist, nb = self.tree.query(self.xyz[todo], k=k, workers=-1)
-            off = self.xyz[nb].mean(axis=1) - self.xyz[todo]
-            n = self.normals[todo]
-            off -= np.einsum("ij,ij->i", off, n)[:, None] * n
-            # an interior point sits at the centre of its neighbours; a rim
-            # point has them all on one side
-            rim = np.linalg.norm(off, axis=1) > 0.35 * dist.mean(axis=1)
-            self.boundary[todo] = rim.astype(np.int8)
-        return self.boundary[idx] == 1
+        """Whether target points ``idx`` lie on the scan's rim (or a hole's)."""
+        self._fill(idx)
+        return self._boundary[idx] == 1
+
+    def _fill(self, idx: NDArray[np.intp]) -> None:
+        todo = np.unique(idx[self._boundary[idx] < 0])
+        if not len(todo):
+            return
+        k = min(self.k, len(self.xyz))
+        dist, nb = self.tree.query(self.xyz[todo], k=k, workers=-1)
+        P = self.xyz[nb.reshape(len(todo), k)]
+        mean = P.mean(axis=1)
+        if np.isnan(self._normals[todo[0], 0]):
+            Q = P - mean[:, None]
+            self._normals[todo] = np.linalg.eigh(np.einsum("mki,mkj->mij", Q, Q))[1][:, :, 0]
+        n = self._normals[todo]
+        off = mean - self.xyz[todo]
+        off -= np.einsum("ij,ij->i", off, n)[:, None] * n
+        # an interior point sits amid its neighbours; a rim point has them all on one side
+        rim = np.linalg.norm(off, axis=1) > 0.35 * dist.reshape(len(todo), k).mean(axis=1)
+        self._boundary[todo] = rim.astype(np.int8)
 
 
 def prepare_target(target: PointCloud, k: int = 16) -> PreparedTarget:
-    """Tree, unit normals (Hoppe plane fits over ``k`` neighbours when the cloud has none) and spacing.
+    """kd-tree and median spacing of ``target``; its normals when present, else fitted lazily over ``k`` neighbours.
 
     Normal signs do not matter for the point-to-plane metric.
     """
@@ -213,12 +228,13 @@ def prepare_target(target: PointCloud, k: int = 16) -> PreparedTarget:
     if target.normals is not None:
         normals = _unit(np.asarray(target.normals, dtype=np.float64), "target normals")
     else:
-        normals, _, _ = fit_planes(xyz, k=k, tree=tree)
-    d, _ = tree.query(xyz[:: max(1, len(xyz) // 20000)], k=2, workers=-1)
-    spacing = float(np.median(d[:, 1]))
+        normals = np.full((len(xyz), 3), np.nan)
+    probe = xyz[:: max(1, len(xyz) // 5000)]
+    d, _ = tree.query(probe, k=min(2, len(xyz)), workers=-1)
+    spacing = float(np.median(d[:, -1])) if len(xyz) > 1 else 0.0
     if not spacing > 0:
         raise DegenerateError("target points coincide (median spacing 0): nothing to align to")
-    return PreparedTarget(xyz, normals, tree, spacing, np.full(len(xyz), -1, np.int8), k)
+    return PreparedTarget(xyz, tree, spacing, k, normals, np.full(len(xyz), -1, np.int8))
 
 
 # -- eq. (1) ---------------------------------------------------------------------------
@@ -475,7 +491,7 @@ def align(
     probe = np.unique(
         np.linspace(0, len(tgt) - 1, min(len(tgt), cfg.sample_points)).astype(np.intp)
     )
-    _check_shape(tgt.xyz[probe], tgt.normals[probe], cfg.degenerate_ratio, "target")
+    _check_shape(tgt.xyz[probe], tgt.normals_at(probe), cfg.degenerate_ratio, "target")
     coarse_m = min(len(fine.xyz), max(300, cfg.sample_points // 4))
     coarse_sel = (
         np.sort(gen.choice(len(fine.xyz), coarse_m, replace=False))
@@ -493,7 +509,7 @@ def align(
 
     def refine(T0: NDArray[np.float64], restarts: int) -> RegistrationResult:
         run = _icp(fine, tgt, T0, cfg, d_fine, d_end, cfg.max_iterations, rigid=cfg.rigid_weighting)
-        return _finish(run, src_xyz, tgt, cfg, restarts)
+        return _finish(run, src_xyz, fine, tgt, cfg, restarts)
 
     if T_init is not None:
         first = T_init
@@ -558,7 +574,8 @@ def _icp(
         dist, j = tgt.tree.query(X, distance_upper_bound=d_max, workers=-1)
         ok = np.isfinite(dist)
         jj = np.where(ok, j, 0)
-        nq = tgt.normals[jj]
+        nq = np.zeros_like(X)
+        nq[ok] = tgt.normals_at(jj[ok])
         ok &= np.abs(np.einsum("ij,ij->i", src.normals @ R.T, nq)) >= cos_max
         ok[ok] &= ~tgt.is_boundary(jj[ok])
         if ok.sum() < MIN_POINTS:
@@ -576,7 +593,8 @@ def _icp(
             nb = src.smooth_nb
             cnt = ok[nb].sum(axis=1)
             rs = rv[nb].sum(axis=1) / np.maximum(cnt, 1)
-            w[ok] *= robust_weights(rs[ok], cfg.kernel, _scale(rs[ok], s, cfg.rigid_quantile))
+            sigma = _scale(rs[ok], s, cfg.rigid_quantile)
+            w[ok] *= robust_weights(rs[ok], "tukey", sigma * cfg.rigid_width / _KERNEL_C["tukey"])
         score = float(np.sum(np.minimum(np.where(ok, r * r, np.inf), d_max * d_max))) / len(X)
         c = (X[ok] * w[ok, None]).sum(axis=0) / max(w[ok].sum(), 1e-300)
         C, b = point_to_plane_system(X[ok] - c, q[ok] - c, nq[ok], w[ok])
@@ -612,24 +630,28 @@ def _scale(r: NDArray[np.float64], spacing: float, quantile: float = 0.5) -> flo
 def _finish(
     run: _Run,
     src_xyz: NDArray[np.float64],
+    sample: _Source,
     tgt: PreparedTarget,
     cfg: RegistrationConfig,
     restarts: int,
 ) -> RegistrationResult:
     d_end = cfg.min_correspondence_spacings * tgt.spacing
-    X = src_xyz @ run.T[:3, :3].T + run.T[:3, 3]
-    dist, j = tgt.tree.query(X, distance_upper_bound=d_end, workers=-1)
+    R, t = run.T[:3, :3], run.T[:3, 3]
+    dist, j = tgt.tree.query(src_xyz @ R.T + t, distance_upper_bound=d_end, workers=-1)
     ok = np.isfinite(dist)
     idx = np.flatnonzero(ok)
-    jj = j[ok]
-    r = np.einsum("ij,ij->i", X[idx] - tgt.xyz[jj], tgt.normals[jj])
+    # point-to-plane RMSE on the sample's inliers (their target normals are already known)
+    Xs = sample.xyz @ R.T + t
+    ds, js = tgt.tree.query(Xs, distance_upper_bound=d_end, workers=-1)
+    oks = np.isfinite(ds)
+    r = np.einsum("ij,ij->i", Xs[oks] - tgt.xyz[js[oks]], tgt.normals_at(js[oks]))
     return RegistrationResult(
         T_target_source=run.T,
         converged=run.converged,
         iterations=run.iterations,
         fitness=len(idx) / len(src_xyz),
         inlier_rmse=float(np.sqrt(np.mean(r * r))) if len(r) else 0.0,
-        correspondences=np.column_stack([idx, jj]).astype(np.intp),
+        correspondences=np.column_stack([idx, j[ok]]).astype(np.intp),
         spacing=tgt.spacing,
         restarts=restarts,
     )
@@ -684,11 +706,11 @@ def _make_source(
         raise DegenerateError(f"source has {n} points; a rigid motion needs at least {MIN_POINTS}")
     tree = cKDTree(xyz)
     # candidate pool: normals only where we might sample
-    pool = np.arange(n) if n <= 3 * m else np.sort(gen.choice(n, 3 * m, replace=False))
+    pool = np.arange(n) if n <= 2 * m else np.sort(gen.choice(n, 2 * m, replace=False))
     if source.normals is not None:
         nrm = _unit(np.asarray(source.normals, dtype=np.float64)[pool], "source normals")
     else:
-        nrm = _local_normals(xyz, tree, pool, k=16)
+        nrm = _local_normals(xyz, tree, pool, k=12)
     if cfg.sampling == "normal_space":
         sel = normal_space_sample(nrm, m, gen)
     else:
