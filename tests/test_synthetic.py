@@ -114,6 +114,30 @@ def test_brow_raise_and_eye_close_move_their_regions(faces):
     assert np.abs(e.vertices[low] - n.vertices[low]).max() < 1e-9
 
 
+def test_pucker_and_frown_move_their_regions(faces):
+    n, p, f = faces["neutral"], faces["pucker"], faces["frown"]
+    assert _lm(p, "upper_lip")[2] - _lm(n, "upper_lip")[2] > 3.0  # lips forward
+    assert _lm(p, "mouth_left")[0] < _lm(n, "mouth_left")[0] - 2.0  # corners inward
+    assert _lm(p, "mouth_right")[0] > _lm(n, "mouth_right")[0] + 2.0
+    skin = n.part == 0
+    inner_brow = (
+        skin & (np.abs(np.abs(n.vertices[:, 0]) - 18) < 4) & (np.abs(n.vertices[:, 1] - 28) < 3)
+    )
+    assert (f.vertices[inner_brow, 1] - n.vertices[inner_brow, 1]).mean() < -1.5
+    assert _lm(f, "mouth_left")[1] < _lm(n, "mouth_left")[1] - 2.0
+    # sideways motion is mirror-symmetric: nothing crosses the midline
+    mid = skin & (np.abs(n.vertices[:, 0]) < 1e-9)
+    for mesh in faces.values():
+        assert np.abs(mesh.vertices[mid, 0]).max() < 1e-9
+
+
+def test_mesh_arrays_are_read_only(faces):
+    m = faces["neutral"]
+    for arr in (m.vertices, m.triangles, m.colors, m.part):
+        with pytest.raises(ValueError):
+            arr[0] = 0
+
+
 def test_expression_validation():
     with pytest.raises(InputError, match="smile"):
         syn.Expression(smile=1.5)
@@ -295,6 +319,23 @@ def test_scan_pair_truth(rng):
     assert np.nanmax(err) == 0.0
 
 
+def test_scan_pair_visibility_marks_the_blank_inner_mouth():
+    src, tgt, truth = syn.scan_pair(
+        "neutral", "jaw_open", head_motion=(3.0, 5.0), rng=5, resolution=RES
+    )
+    part = syn.face_mesh(resolution=RES).part[truth.triangles[:, 0]]
+    fi = tgt.attributes["face_index"]
+    ok = fi >= 0
+    inner = ok & (part[np.maximum(fi, 0)] == 2)
+    assert inner.sum() > 200
+    # the open mouth's inside has no counterpart in the closed-mouth source ...
+    assert not truth.target_visible_in_source[inner].any()
+    # ... while the rest of the face (above the mouth) does
+    upper = ok & ~inner & (tgt.xyz[:, 1] < np.percentile(tgt.xyz[:, 1], 50))
+    assert truth.target_visible_in_source[upper].mean() > 0.99
+    assert truth.source_visible_in_target.shape == (len(src),)
+
+
 def test_scan_pair_exact_motion_and_no_motion():
     T = np.eye(4)
     src, tgt, truth = syn.scan_pair(
@@ -320,9 +361,13 @@ def test_spacetime_meshes_scan_into_plausible_clouds(rng):
     Vn, F = syn.load_mesh_ply(neutral)
     Vs, F2 = syn.load_mesh_ply(smile)
     assert Vn.shape == (7118, 3) and np.array_equal(F, F2)
-    src, tgt, truth = syn.scan_pair(Vn, Vs, F, head_motion=(5.0, 5.0), rng=rng)
+    T = syn.pose_in_front(Vn, frame="camera", roll=90.0)  # the capture lies on its side
+    src, tgt, truth = syn.scan_pair(Vn, Vs, F, T_camera_mesh=T, head_motion=(5.0, 5.0), rng=rng)
     for c in (src, tgt):
         assert 8_000 < len(c) < 40_000
+        # upright: taller (image rows) than wide (image columns)
+        rows, cols = c.attributes["pixel"].T
+        assert np.ptp(rows) > np.ptp(cols)
         z = c.xyz[~c.attributes["outlier"], 2]
         assert 1400 < np.median(z) < 1600
     from scipy.spatial import cKDTree

@@ -247,12 +247,12 @@ def _smooth_max(a: NDArray[np.float64], b: NDArray[np.float64], k: float) -> NDA
 
 def _nose(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
     rise = _smoothstep(24.0, Y_NOSE_TIP, y)  # 0 at the bridge top, 1 at the tip
-    end = _smoothstep(Y_NOSE_TIP + 2.0, Y_NOSE_TIP - 11.0, y)  # the nose ends under the tip
+    end = _smoothstep(Y_NOSE_TIP - 2.0, Y_NOSE_TIP - 18.0, y)  # the nose ends under the tip
     top = _smoothstep(30.0, 16.0, y)  # the bridge starts between the brows
-    height = (4.0 * top + 18.0 * rise**1.4) * (1.0 - end)
+    height = (4.0 * top + 15.0 * rise**1.4) * (1.0 - end)
     width = 5.5 + 4.0 * rise
     ridge = height * np.exp(-0.5 * (x / width) ** 2)
-    tip = 6.0 * _g(x, y, 0.0, Y_NOSE_TIP - 1.0, 7.5, 5.5)
+    tip = 10.0 * _g(x, y, 0.0, Y_NOSE_TIP - 1.0, 7.5, 7.5)
     alae = 6.0 * _g2(x, y, 12.5, -29.0, 5.5, 5.0)
     return ridge + tip + alae
 
@@ -283,7 +283,7 @@ def _nasolabial(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.fl
     dx, dy = bx - ax_, by - ay_
     t = np.clip((px * dx + py * dy) / (dx * dx + dy * dy), 0.0, 1.0)
     d2 = (px - t * dx) ** 2 + (py - t * dy) ** 2
-    fade = np.sin(np.pi * t) ** 0.5
+    fade = np.sin(np.pi * t) ** 2
     return np.exp(-0.5 * d2 / 2.5**2) * fade
 
 
@@ -304,6 +304,11 @@ class _Topology:
     part: NDArray[np.int8]
     landmarks: Mapping[str, int]
     row_step: float
+
+
+def _readonly(a: NDArray[Any]) -> NDArray[Any]:
+    a.flags.writeable = False
+    return a
 
 
 def _grid_triangles(rows: int, cols: int, offset: int = 0) -> NDArray[np.int64]:
@@ -448,16 +453,16 @@ def _topology(resolution: int) -> _Topology:
     p = np.stack([xx, yy, zz], axis=-1)
     add_patch(p, np.broadcast_to(np.array([0.10, 0.025, 0.025]), p.shape), 0.0, 2, 2 * nm, nw)
 
-    rows_tri = np.concatenate(tri_list).astype(np.int64)
+    # cached and shared by every mesh of this resolution: read-only
     return _Topology(
-        x0=x0,
-        y0=y0,
-        side=side,
-        extra_rest=np.concatenate(rest_list),
-        extra_jaw=np.concatenate(jaw_list),
-        triangles=rows_tri,
-        colors=np.clip(np.concatenate(color_list), 0.0, 1.0),
-        part=np.concatenate(parts),
+        x0=_readonly(x0),
+        y0=_readonly(y0),
+        side=_readonly(side),
+        extra_rest=_readonly(np.concatenate(rest_list)),
+        extra_jaw=_readonly(np.concatenate(jaw_list)),
+        triangles=_readonly(np.concatenate(tri_list).astype(np.int64)),
+        colors=_readonly(np.clip(np.concatenate(color_list), 0.0, 1.0)),
+        part=_readonly(np.concatenate(parts)),
         landmarks=MappingProxyType(lm),
         row_step=h,
     )
@@ -485,7 +490,7 @@ def _skin_colors(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.f
     ax_ = np.abs(x)
     arch = 28.0 + 3.5 * np.exp(-0.5 * ((ax_ - 33.0) / 10.0) ** 2) - 0.04 * (ax_ - 33.0)
     thick = 3.2 - 1.8 * _smoothstep(30.0, 50.0, ax_)
-    brow = _smoothstep(thick + 0.8, thick - 0.8, np.abs(y - arch)) * _smoothstep(13.0, 16.0, ax_)
+    brow = _smoothstep(thick + 0.8, thick - 0.8, np.abs(y - arch)) * _smoothstep(11.0, 19.0, ax_)
     brow = brow * _smoothstep(52.0, 47.0, ax_)
     col = col * (1 - 0.85 * brow[:, None]) + 0.85 * brow[:, None] * np.array([0.25, 0.18, 0.13])
     # lash lines along the eye slits, nostrils
@@ -528,11 +533,13 @@ def _expression_field(x0, y0, e: Expression):
     dx = np.zeros_like(x0)
     dy = np.zeros_like(x0)
     dz = np.zeros_like(x0)
-    sgn = np.sign(x0)
-    corners = _g2(x0, y0, X_MOUTH, Y_MOUTH, 11.0, 10.0)
+    # left-minus-right pairs give smooth odd (mirror-symmetric) sideways motion, 0 on the midline
+    c_left = _g(x0, y0, X_MOUTH, Y_MOUTH, 11.0, 10.0)
+    c_right = _g(x0, y0, -X_MOUTH, Y_MOUTH, 11.0, 10.0)
+    corners = c_left + c_right
     if e.smile:
         s = e.smile
-        dx += sgn * 5.5 * s * corners
+        dx += 5.5 * s * (c_left - c_right)
         dy += 5.0 * s * corners + 3.0 * s * _g2(x0, y0, 38.0, -25.0, 16.0, 14.0)
         dz += 3.5 * s * _g2(x0, y0, 36.0, -30.0, 13.0, 11.0) - 2.0 * s * _nasolabial(x0, y0)
         dz += 1.0 * s * _g2(x0, y0, 30.0, 2.0, 10.0, 5.0)  # cheeks push the lower lids
@@ -546,13 +553,14 @@ def _expression_field(x0, y0, e: Expression):
             * _smoothstep(80.0, 68.0, y0)
             * _smoothstep(50.0, 30.0, np.abs(x0))
         )
-        dz += 0.5 * b * band * np.sin((y0 - 40.0) * 2.0 * np.pi / 8.0)
+        dz += 0.35 * b * band * np.sin((y0 - 40.0) * 2.0 * np.pi / 8.0)
     if e.frown:
         f = e.frown
         above = _smoothstep(Y_EYE + 6.0, Y_EYE + 14.0, y0)
-        inner = _g2(x0, y0, 18.0, 28.0, 11.0, 9.0) * above
-        dx -= sgn * 3.0 * f * inner
-        dy -= 3.0 * f * inner
+        i_left = _g(x0, y0, 18.0, 28.0, 11.0, 9.0) * above
+        i_right = _g(x0, y0, -18.0, 28.0, 11.0, 9.0) * above
+        dx -= 3.0 * f * (i_left - i_right)
+        dy -= 3.0 * f * (i_left + i_right)
         dz -= 0.8 * f * _g2(x0, y0, 5.0, 28.0, 1.8, 6.0)
         dz += 1.2 * f * _g(x0, y0, 0.0, 26.0, 8.0, 5.0)
         dy -= 4.0 * f * corners
@@ -565,16 +573,17 @@ def _expression_field(x0, y0, e: Expression):
 
 
 def _jaw_weight(x0, y0, side):
-    """1 on the jaw (chin, lower lip), 0 above the mouth, smooth beyond the mouth corners."""
-    d = Y_MOUTH - y0
-    spread = np.clip(0.8 * (np.abs(x0) - X_MOUTH), 1e-6, None)
-    t = np.clip(0.5 + 0.5 * d / spread, 0.0, 1.0)
-    w = t * t * (3.0 - 2.0 * t)
-    inside = np.abs(x0) < X_MOUTH
-    w = np.where(inside, (d > 0).astype(np.float64), w)
-    on_slit = inside & (side != 0) & (d == 0)
-    w = np.where(on_slit, (side < 0).astype(np.float64), w)
-    return w
+    """How much of the jaw rotation each skin point takes: 1 on the chin and lower lip, 0 above
+    the mouth. Toward the corners the lower lip takes less (the opening tapers to the corners);
+    beyond them the weight passes 1 -> 0.5 -> 0 across the mouth line over a band that widens
+    toward the ears, so the cheeks stretch smoothly (C1)."""
+    d = Y_MOUTH - y0  # > 0 below the mouth line
+    q = _smoothstep(X_MOUTH - 16.0, X_MOUTH, np.abs(x0))
+    band = 9.0 + 0.9 * np.clip(np.abs(x0) - X_MOUTH + 3.0, 0.0, None)
+    t = np.clip(np.abs(d) / band, 0.0, 1.0)
+    e = (1.0 - t) ** 3
+    below = (d > 0) | ((d == 0) & (side < 0))
+    return np.where(below, 1.0 - 0.5 * q * e, 0.5 * q * e)
 
 
 def _rotate_jaw(
@@ -622,7 +631,7 @@ def face_mesh(
     extra = _rotate_jaw(topo.extra_rest, topo.extra_jaw, theta)
     vertices = np.concatenate([skin, extra])
     return FaceMesh(
-        vertices=vertices,
+        vertices=_readonly(vertices),
         triangles=topo.triangles,
         colors=topo.colors,
         landmarks=topo.landmarks,
@@ -672,13 +681,18 @@ def pose_in_front(
     distance: float = 1500.0,
     *,
     frame: Literal["y_up", "camera"] = "y_up",
+    roll: float = 0.0,
 ) -> NDArray[np.float64]:
     """A ``T_camera_mesh`` that puts the mesh's vertex centroid at (0, 0, ``distance``).
 
-    frame : how the mesh is oriented. ``"y_up"`` (ICT-FaceKit, the procedural face):
-        y up, the face looking toward +z; it is turned 180 degrees about x.
-        ``"camera"`` (Spacetime Faces): already a camera frame with the face
-        looking toward -z; only translated.
+    frame : how the mesh is oriented. ``"y_up"`` (ICT-FaceKit, the procedural
+        face): y up, the face looking toward +z; it is turned 180 degrees about
+        x. ``"camera"``: already a camera frame with the face looking toward -z;
+        only translated (and rolled).
+    roll : degrees about the optical axis, applied last; positive turns the
+        image x axis toward y (clockwise on screen). The Spacetime Faces meshes
+        lie on their side (chin toward +x): ``frame="camera", roll=90`` stands
+        them upright.
     """
     v = as_points(vertices, "vertices")
     if frame == "y_up":
@@ -687,6 +701,11 @@ def pose_in_front(
         R = np.eye(3)
     else:
         raise InputError(f"frame must be 'y_up' or 'camera', got {frame!r}")
+    a = math.radians(roll)
+    Rz = np.array(
+        [[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]]
+    )
+    R = Rz @ R
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = np.array([0.0, 0.0, distance]) - R @ v.mean(axis=0)
@@ -908,9 +927,10 @@ def surface_points(
 
 def _vertex_normals(V: NDArray[np.float64], tri: NDArray[np.int64]) -> NDArray[np.float64]:
     fn = np.cross(V[tri[:, 1]] - V[tri[:, 0]], V[tri[:, 2]] - V[tri[:, 0]])  # area-weighted
-    vn = np.zeros_like(V)
-    for k in range(3):
-        np.add.at(vn, tri[:, k], fn)
+    idx = tri.T.ravel()
+    vn = np.column_stack(
+        [np.bincount(idx, np.tile(fn[:, c], 3), minlength=len(V)) for c in range(3)]
+    )
     n = np.linalg.norm(vn, axis=1, keepdims=True)
     return np.divide(vn, n, out=np.zeros_like(vn), where=n > 0)
 
@@ -1032,9 +1052,15 @@ def scan(
         raise InputError(f"holes must be >= 0, got {holes}")
     gen = as_rng(rng)
     V, tri, col, T = _unpack_mesh(mesh_or_vertices, triangles, colors, T_camera_mesh)
+    return _scan(V, tri, col, T, camera, noise, outlier_fraction, int(holes), gen)[0]
+
+
+def _scan(
+    V, tri, col, T, camera, noise, outlier_fraction, holes, gen
+) -> tuple[PointCloud, RangeImage]:
     ri = render_range_image(V, tri, camera, colors=col, T_camera_mesh=T)
     cam = ri.camera
-    keep = _cut_holes(ri.valid, int(holes), gen)
+    keep = _cut_holes(ri.valid, holes, gen)
     rows, cols = np.nonzero(keep)
     z = ri.depth[rows, cols]
     ray = np.column_stack([(cols - cam.cx) / cam.fx, (rows - cam.cy) / cam.fy, np.ones(len(z))])
@@ -1054,7 +1080,7 @@ def scan(
         outlier[idx] = True
         face[idx] = -1
         bary[idx] = 0.0
-    return PointCloud(
+    cloud = PointCloud(
         xyz=xyz,
         colors=None if ri.color is None else ri.color[rows, cols],
         attributes={
@@ -1065,6 +1091,7 @@ def scan(
         },
         camera=cam,
     )
+    return cloud, ri
 
 
 def head_motion_transform(
@@ -1102,6 +1129,12 @@ class PairTruth:
         the source scan (nan for outliers).
     source_vertices, target_vertices : (V, 3) the two meshes in their scan frames.
     triangles : (F, 3) shared topology.
+    source_visible_in_target : (n_source,) bool, True where the source point's skin
+        point is seen by the target scan's sensor (inside the image, not occluded;
+        the random holes do not count). False marks the paper's "blank" case from
+        the other side: e.g. lips that an open mouth hides.
+    target_visible_in_source : (n_target,) bool, the same for target points: False
+        for the inner mouth of an open-mouth target when the source mouth is shut.
     source_landmarks, target_landmarks : name -> (3,) landmark positions in each
         scan's frame (empty for meshes without landmarks).
     """
@@ -1113,6 +1146,8 @@ class PairTruth:
     source_vertices: NDArray[np.float64]
     target_vertices: NDArray[np.float64]
     triangles: NDArray[np.int64]
+    source_visible_in_target: NDArray[np.bool_]
+    target_visible_in_source: NDArray[np.bool_]
     source_landmarks: Mapping[str, NDArray[np.float64]] = field(default_factory=dict)
     target_landmarks: Mapping[str, NDArray[np.float64]] = field(default_factory=dict)
 
@@ -1128,6 +1163,27 @@ class PairTruth:
 
 def _apply(T: NDArray[np.float64], p: NDArray[np.float64]) -> NDArray[np.float64]:
     return p @ T[:3, :3].T + T[:3, 3]
+
+
+def _visible(ri: RangeImage, points: NDArray[np.float64], tol: float = 1.5) -> NDArray[np.bool_]:
+    """(n,) True where camera-frame ``points`` are what the range image saw: the depth of a pixel
+    in the 3 x 3 block around the projection is within ``tol`` mm of the point's depth."""
+    cam = ri.camera
+    out = np.zeros(len(points), bool)
+    ok = np.all(np.isfinite(points), axis=1) & (points[:, 2] > 0)
+    p = points[ok]
+    col = np.rint(cam.fx * p[:, 0] / p[:, 2] + cam.cx).astype(np.int64)
+    row = np.rint(cam.fy * p[:, 1] / p[:, 2] + cam.cy).astype(np.int64)
+    best = np.full(len(p), np.inf)
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            r, c = row + dr, col + dc
+            inside = (r >= 0) & (r < cam.height) & (c >= 0) & (c < cam.width)
+            d = np.full(len(p), np.nan)
+            d[inside] = ri.depth[r[inside], c[inside]]
+            best = np.fmin(best, np.abs(d - p[:, 2]))
+    out[np.flatnonzero(ok)] = best < tol
+    return out
 
 
 def scan_pair(
@@ -1225,24 +1281,29 @@ def scan_pair(
             f"head_motion must be (degrees, mm) or a 4x4 transform, got shape {hm.shape}"
         )
     Pt = M @ P
-    kw = dict(
-        camera=camera, noise=noise, outlier_fraction=outlier_fraction, holes=holes, colors=col
-    )
-    src = scan(Vs, tri, T_camera_mesh=P, rng=gen, **kw)
-    tgt = scan(Vt, tri, T_camera_mesh=Pt, rng=gen, **kw)
+    if not (noise >= 0 and math.isfinite(noise)):
+        raise InputError(f"noise must be a finite std >= 0 (mm), got {noise}")
+    if not (0.0 <= outlier_fraction <= 0.5):
+        raise InputError(f"outlier_fraction must lie in [0, 0.5], got {outlier_fraction}")
+    src, ri_s = _scan(Vs, tri, col, P, camera, noise, outlier_fraction, int(holes), gen)
+    tgt, ri_t = _scan(Vt, tri, col, Pt, camera, noise, outlier_fraction, int(holes), gen)
     Vs_cam, Vt_cam = _apply(P, Vs), _apply(Pt, Vt)
+    s_in_t = surface_points(
+        Vt_cam, tri, src.attributes["face_index"], src.attributes["barycentric"]
+    )
+    t_in_s = surface_points(
+        Vs_cam, tri, tgt.attributes["face_index"], tgt.attributes["barycentric"]
+    )
     truth = PairTruth(
         T_target_source=M,
         T_source_target=np.linalg.inv(M),
-        source_in_target=surface_points(
-            Vt_cam, tri, src.attributes["face_index"], src.attributes["barycentric"]
-        ),
-        target_in_source=surface_points(
-            Vs_cam, tri, tgt.attributes["face_index"], tgt.attributes["barycentric"]
-        ),
+        source_in_target=s_in_t,
+        target_in_source=t_in_s,
         source_vertices=Vs_cam,
         target_vertices=Vt_cam,
         triangles=tri,
+        source_visible_in_target=_visible(ri_t, s_in_t),
+        target_visible_in_source=_visible(ri_s, t_in_s),
         source_landmarks={k: Vs_cam[i].copy() for k, i in lm.items()},
         target_landmarks={k: Vt_cam[i].copy() for k, i in lm.items()},
     )
