@@ -208,3 +208,27 @@ def test_bad_orientation_requests():
         fit_planes(np.zeros((2, 3)))
     with pytest.raises(InputError, match="rows"):
         orient_normals(np.zeros((5, 3)), np.zeros((4, 3)), viewpoint=[0, 0, 1])
+
+
+def test_normals_on_synthetic_face_scan():
+    from facecloud import synthetic
+    from facecloud.preprocess import preprocess
+
+    mesh = synthetic.face_mesh()
+    scan, _ = preprocess(synthetic.scan(mesh, rng=3), rng=0)
+    T = synthetic.default_face_pose()
+    V = mesh.vertices @ T[:3, :3].T + T[:3, 3]  # the scan's camera frame
+    a = scan.attributes
+    true = synthetic.true_normals(
+        V, mesh.triangles, a["face_index"], a["barycentric"], viewpoint=[0, 0, 0]
+    )
+    ok = ~np.isnan(true[:, 0])
+    assert ok.mean() > 0.99  # outliers (face_index -1) were removed by preprocess
+    for orientation in ("viewpoint", "propagate"):
+        cloud = scan if orientation == "viewpoint" else scan.replace(camera=None)
+        est = estimate_normals(cloud, orientation=orientation).normals[ok]
+        cos = np.einsum("ij,ij->i", est, true[ok])
+        ang = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        # measured: every normal on the right side; median 1.5, 90th percentile 3.5 degrees
+        assert np.all(cos > 0), orientation
+        assert np.median(ang) < 2.5 and np.percentile(ang, 90) < 5.0

@@ -194,7 +194,7 @@ def _propagated_signs(
     instead of a Python loop over the tree.
     """
     n = len(nrm)
-    dots = np.abs(np.einsum("ij,ij->i", nrm[np.repeat(np.arange(n), nb.shape[1])], nrm[nb.ravel()]))
+    dots = np.abs(np.einsum("ij,ikj->ik", nrm, nrm[nb])).ravel()
     # small positive floor: zero weights would be dropped from the sparse graph
     graph = _graph(nb, 1.0 - dots + 1e-6, n)
     graph = graph.maximum(graph.T)

@@ -102,7 +102,8 @@ def outlier_scores(xyz: ArrayLike, k: int = 16, tree: cKDTree | None = None) -> 
 
 def _scores(d: NDArray[np.float64], idx: NDArray[np.intp]) -> NDArray[np.float64]:
     mean_d = d.mean(axis=1)
-    ref = np.median(mean_d[idx], axis=1)
+    k = idx.shape[1]
+    ref = np.partition(mean_d[idx], k // 2, axis=1)[:, k // 2]  # the (upper) median, fast
     return mean_d / np.maximum(ref, np.finfo(float).tiny)
 
 
@@ -160,7 +161,7 @@ def remove_small_clusters(
     radius: float,
     min_points: int = 0,
     min_fraction: float = 0.01,
-    k: int = 16,
+    k: int = 8,
     tree: cKDTree | None = None,
 ) -> Kept:
     """Indices of the points in large connected pieces, (m,) intp ascending.
@@ -474,20 +475,24 @@ def preprocess(
     """
     cfg = config or PreprocessConfig()
     kept = np.flatnonzero(np.isfinite(cloud.xyz).all(axis=1)).astype(np.intp)
-    with _steps(5, progress) as step:
-        cur = cloud.select(kept) if len(kept) < len(cloud) else cloud
-        if len(cur) < 2:
-            raise InputError(f"need at least 2 finite points to preprocess, got {len(cur)}")
+    if len(kept) < 2:
+        raise InputError(f"need at least 2 finite points to preprocess, got {len(kept)}")
+    # the steps see a light cloud (xyz, pixel, camera); the full one is selected once at the end
+    light = {"pixel": cloud.attributes["pixel"]} if "pixel" in cloud.attributes else {}
+    cur = PointCloud(cloud.xyz, attributes=light, camera=cloud.camera)
+    if len(kept) < len(cloud):
+        cur = cur.select(kept)
 
-        def keep(sub: Kept) -> None:
-            nonlocal cur, kept
-            if len(sub) < len(cur):
-                cur, kept = cur.select(sub), kept[sub]
+    def keep(sub: Kept) -> None:
+        nonlocal cur, kept
+        if len(sub) < len(cur):
+            cur, kept = cur.select(sub), kept[sub]
 
+    with _steps(4, progress) as step:
         tree = cKDTree(cur.xyz)
         spacing = median_spacing(cur.xyz, tree)
         k = min(cfg.outlier_k, len(cur) - 1)
-        if k >= 2:
+        if k >= 2 and (cfg.outlier_std > 0 or cfg.cluster_link_spacings > 0):
             d, idx = _knn(cur.xyz, k, tree)
             good = np.ones(len(cur), dtype=bool)
             if cfg.outlier_std > 0:
@@ -496,8 +501,11 @@ def preprocess(
             if cfg.cluster_link_spacings > 0:
                 big = np.zeros(len(cur), dtype=bool)
                 min_size = max(cfg.cluster_min_points, cfg.cluster_min_fraction * len(cur))
-                big[_cluster_kept(d, idx, cfg.cluster_link_spacings * spacing, min_size)] = True
+                # 8 links per point connect a surface; more only cost time
+                links = cfg.cluster_link_spacings * spacing
+                big[_cluster_kept(d[:, :8], idx[:, :8], links, min_size)] = True
                 good &= big
+            del d, idx
             keep(np.flatnonzero(good).astype(np.intp))
         step("outliers")
         if cfg.boundary_spacings > 0:
@@ -512,9 +520,8 @@ def preprocess(
         step("boundary")
         if cfg.crop_radius > 0:
             keep(crop(cur, cfg.crop_radius))
-        step("crop")
         if cfg.resample:
             target = cfg.spacing if cfg.spacing > 0 else spacing
             keep(resample_uniform(cur.xyz, target, rng=rng))
         step("resample")
-    return cur, kept
+    return (cloud if len(kept) == len(cloud) else cloud.select(kept)), kept
