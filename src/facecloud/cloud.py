@@ -202,11 +202,12 @@ class PointCloud:
     def to_open3d(self) -> Any:
         """An ``open3d.geometry.PointCloud`` (needs the optional ``open3d`` package)."""
         o3d = _optional_import("open3d", "facecloud[bench]")
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.xyz))
+        # Open3D's pybind11 converter refuses read-only arrays: hand it copies
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.xyz.copy()))
         if self.normals is not None:
-            pc.normals = o3d.utility.Vector3dVector(self.normals)
+            pc.normals = o3d.utility.Vector3dVector(self.normals.copy())
         if self.colors is not None:
-            pc.colors = o3d.utility.Vector3dVector(self.colors)
+            pc.colors = o3d.utility.Vector3dVector(self.colors.copy())
         return pc
 
     @classmethod
