@@ -194,6 +194,10 @@ def test_rasteriser_matches_brute_force_ray_casting():
     # exact barycentrics: they rebuild the ray's hit point
     pts = syn.surface_points(P, tri, ri.face_index[hit], ri.barycentric[hit])
     assert np.allclose(pts, ri.points()[hit], atol=1e-9)
+    # the chunked path (few candidates per chunk) gives the same image
+    small = syn.render_range_image(P, tri, cam, max_candidates=7)
+    assert np.array_equal(small.face_index, ri.face_index)
+    assert np.array_equal(small.depth, ri.depth, equal_nan=True)
 
 
 def test_render_respects_T_camera_mesh(faces):
@@ -334,6 +338,24 @@ def test_scan_pair_visibility_marks_the_blank_inner_mouth():
     upper = ok & ~inner & (tgt.xyz[:, 1] < np.percentile(tgt.xyz[:, 1], 50))
     assert truth.target_visible_in_source[upper].mean() > 0.99
     assert truth.source_visible_in_target.shape == (len(src),)
+
+
+def test_scan_sequence_chains_pairs():
+    clouds, truths = syn.scan_sequence(
+        ["neutral", "smile", "jaw_open"], head_motion=(6.0, 8.0), rng=11, resolution=RES
+    )
+    assert len(clouds) == 3 and len(truths) == 2
+    for k, t in enumerate(truths):
+        assert t.source_in_target.shape == (len(clouds[k]), 3)
+        assert t.target_in_source.shape == (len(clouds[k + 1]), 3)
+    # motions compose: T_2_0 = T_2_1 @ T_1_0 maps a still (forehead) landmark from scan 0 to scan 2
+    T20 = truths[1].T_target_source @ truths[0].T_target_source
+    p0 = truths[0].source_landmarks["forehead"]
+    assert np.allclose(
+        T20[:3, :3] @ p0 + T20[:3, 3], truths[1].target_landmarks["forehead"], atol=1e-4
+    )
+    with pytest.raises(InputError, match="head_motion"):
+        syn.scan_sequence(["neutral", "smile", "frown"], head_motion=np.eye(4), resolution=RES)
 
 
 def test_scan_pair_exact_motion_and_no_motion():

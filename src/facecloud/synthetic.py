@@ -46,7 +46,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from os import PathLike
 from types import MappingProxyType
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -70,6 +70,7 @@ __all__ = [
     "render_range_image",
     "scan",
     "scan_pair",
+    "scan_sequence",
     "surface_points",
     "true_normals",
 ]
@@ -1186,9 +1187,153 @@ def _visible(ri: RangeImage, points: NDArray[np.float64], tol: float = 1.5) -> N
     return out
 
 
+FaceInput = Expression | Mapping[str, float] | str | FaceMesh | ArrayLike | None
+
+
+def scan_sequence(
+    faces: list[FaceInput] | tuple[FaceInput, ...],
+    triangles: ArrayLike | None = None,
+    *,
+    head_motion: tuple[float, float] | ArrayLike = (5.0, 10.0),
+    rng: np.random.Generator | int | None = None,
+    camera: Camera | None = None,
+    T_camera_mesh: ArrayLike | None = None,
+    head_centre: ArrayLike | None = None,
+    colors: ArrayLike | None = None,
+    landmarks: Mapping[str, int] | None = None,
+    resolution: int = 240,
+    noise: float = 0.15,
+    outlier_fraction: float = 0.003,
+    holes: int = 2,
+) -> tuple[list[PointCloud], list[PairTruth]]:
+    """Scan several expressions of one face, the head moving rigidly between scans.
+
+    faces : expressions of the procedural face (:class:`Expression`, mapping,
+        preset name, None) or :class:`FaceMesh` objects; or (V, 3) vertex arrays
+        of a real mesh, all sharing ``triangles`` (Spacetime Faces, ICT-FaceKit in mm).
+    head_motion : (degrees, mm): every scan after the first gets its own random
+        motion away from the first scan's head pose (rotation up to ``degrees``
+        about a random axis through the head centre, translation up to ``mm``);
+        or a list of 4x4 camera-frame motions, one per later scan; or one 4x4
+        when there are two faces. (0, 0) keeps the head still.
+    T_camera_mesh : the first scan's head pose (default :func:`default_face_pose`
+        for the procedural face, :func:`pose_in_front` with ``frame="camera"``
+        for arrays).
+    head_centre : (3,) mesh-frame rotation centre (default: the face frame's
+        origin for the procedural face; the first mesh's centroid pushed 80 mm
+        away from the camera for arrays).
+    landmarks : name -> vertex index for arrays (the procedural face has its own).
+
+    All clouds are in the same fixed camera's frame. Returns ``(clouds, truths)``
+    where ``truths[k]`` relates ``clouds[k]`` (source) to ``clouds[k + 1]`` (target).
+    """
+    gen = as_rng(rng)
+    if not (noise >= 0 and math.isfinite(noise)):
+        raise InputError(f"noise must be a finite std >= 0 (mm), got {noise}")
+    if not (0.0 <= outlier_fraction <= 0.5):
+        raise InputError(f"outlier_fraction must lie in [0, 0.5], got {outlier_fraction}")
+    if len(faces) < 2:
+        raise InputError(f"need at least two faces to scan, got {len(faces)}")
+
+    def as_mesh(x: FaceInput) -> FaceMesh | None:
+        if isinstance(x, FaceMesh):
+            return x
+        if x is None or isinstance(x, Expression | Mapping | str):
+            return face_mesh(x, resolution=resolution)
+        return None
+
+    meshes = [as_mesh(f) for f in faces]
+    procedural = [m is not None for m in meshes]
+    if any(procedural) and not all(procedural):
+        raise InputError("faces must all be procedural faces or all be vertex arrays")
+    if all(procedural):
+        tri = meshes[0].triangles
+        for m in meshes[1:]:
+            if m.triangles.shape != tri.shape or not np.array_equal(m.triangles, tri):
+                raise InputError("the FaceMesh objects have different topology (resolution)")
+        Vs = [m.vertices for m in meshes]
+        col = meshes[0].colors if colors is None else colors
+        lm = dict(meshes[0].landmarks) if landmarks is None else dict(landmarks)
+        P = (
+            default_face_pose()
+            if T_camera_mesh is None
+            else _as_transform(T_camera_mesh, "T_camera_mesh")
+        )
+        centre_mesh = np.zeros(3) if head_centre is None else np.asarray(head_centre, float)
+        centre = _apply(P, centre_mesh[None])[0]
+    else:
+        if triangles is None:
+            raise InputError("scanning vertex arrays needs their shared triangles")
+        Vs = [as_points(f, f"vertices of face {k}") for k, f in enumerate(faces)]
+        for k, V in enumerate(Vs[1:], 1):
+            if V.shape != Vs[0].shape:
+                raise InputError(f"face {k} has vertices {V.shape}, face 0 has {Vs[0].shape}")
+        tri = _as_triangles(triangles, len(Vs[0]))
+        col = colors
+        lm = {} if landmarks is None else dict(landmarks)
+        P = (
+            pose_in_front(Vs[0], frame="camera")
+            if T_camera_mesh is None
+            else _as_transform(T_camera_mesh, "T_camera_mesh")
+        )
+        if head_centre is None:
+            centre = _apply(P, Vs[0].mean(axis=0)[None])[0]
+            centre = centre + 80.0 * centre / np.linalg.norm(centre)
+        else:
+            centre = _apply(P, np.asarray(head_centre, float)[None])[0]
+    n_later = len(faces) - 1
+    hm = np.asarray(head_motion, dtype=np.float64)
+    if hm.shape == (2,):
+        motions = [
+            head_motion_transform(float(hm[0]), float(hm[1]), centre, gen) for _ in range(n_later)
+        ]
+    elif hm.shape == (4, 4) and n_later == 1:
+        motions = [hm]
+    elif hm.shape == (n_later, 4, 4):
+        motions = list(hm)
+    else:
+        raise InputError(
+            f"head_motion must be (degrees, mm), or {n_later} 4x4 transform(s), got shape {hm.shape}"
+        )
+    Ms = [np.eye(4), *(_as_transform(M, "head_motion") for M in motions)]
+    clouds, images, cams = [], [], []
+    for V, M in zip(Vs, Ms, strict=True):
+        cloud, ri = _scan(V, tri, col, M @ P, camera, noise, outlier_fraction, int(holes), gen)
+        clouds.append(cloud)
+        images.append(ri)
+        cams.append(_apply(M @ P, V))
+    truths = []
+    for k in range(n_later):
+        src, tgt = clouds[k], clouds[k + 1]
+        Vs_cam, Vt_cam = cams[k], cams[k + 1]
+        M = Ms[k + 1] @ np.linalg.inv(Ms[k])
+        s_in_t = surface_points(
+            Vt_cam, tri, src.attributes["face_index"], src.attributes["barycentric"]
+        )
+        t_in_s = surface_points(
+            Vs_cam, tri, tgt.attributes["face_index"], tgt.attributes["barycentric"]
+        )
+        truths.append(
+            PairTruth(
+                T_target_source=M,
+                T_source_target=np.linalg.inv(M),
+                source_in_target=s_in_t,
+                target_in_source=t_in_s,
+                source_vertices=Vs_cam,
+                target_vertices=Vt_cam,
+                triangles=tri,
+                source_visible_in_target=_visible(images[k + 1], s_in_t),
+                target_visible_in_source=_visible(images[k], t_in_s),
+                source_landmarks={n: Vs_cam[i].copy() for n, i in lm.items()},
+                target_landmarks={n: Vt_cam[i].copy() for n, i in lm.items()},
+            )
+        )
+    return clouds, truths
+
+
 def scan_pair(
-    source: Expression | Mapping[str, float] | str | FaceMesh | ArrayLike | None,
-    target: Expression | Mapping[str, float] | str | FaceMesh | ArrayLike | None,
+    source: FaceInput,
+    target: FaceInput,
     triangles: ArrayLike | None = None,
     *,
     head_motion: tuple[float, float] | ArrayLike = (5.0, 10.0),
@@ -1205,109 +1350,34 @@ def scan_pair(
 ) -> tuple[PointCloud, PointCloud, PairTruth]:
     """Scan two expressions of one face, the head moved rigidly between them.
 
-    source, target : expressions of the procedural face (:class:`Expression`,
-        mapping, preset name, None) or :class:`FaceMesh` objects, or (V, 3)
-        vertex arrays of a real mesh sharing ``triangles`` (Spacetime Faces,
-        ICT-FaceKit in mm).
+    source, target : as the faces of :func:`scan_sequence` (procedural
+        expressions or FaceMesh objects, or two vertex arrays with ``triangles``).
     head_motion : (degrees, mm) for a random motion (rotation up to ``degrees``
         about a random axis through the head centre, translation up to ``mm``),
         or a 4x4 ``T_target_source`` in the camera frame.
-    T_camera_mesh : pose of the source mesh (default :func:`default_face_pose`
-        for the procedural face, :func:`pose_in_front` with ``frame="camera"``
-        for arrays). The target mesh is placed at ``head_motion @ T_camera_mesh``.
-    head_centre : (3,) mesh-frame rotation centre (default: the face frame's
-        origin for the procedural face; the source centroid pushed 80 mm away
-        from the camera for arrays).
-    landmarks : name -> vertex index for arrays (the procedural face has its own).
+    T_camera_mesh : the source's pose; the target is at ``T_target_source @ T_camera_mesh``.
+    The other options are those of :func:`scan_sequence` and :func:`scan`.
 
-    Both clouds are in the (same, fixed) camera's frame. Returns
-    ``(source_cloud, target_cloud, truth)``.
+    Both clouds are in the same fixed camera's frame. Returns
+    ``(source_cloud, target_cloud, truth)``; swap the roles with
+    ``truth.target_in_source`` and ``truth.T_source_target``.
     """
-    gen = as_rng(rng)
-
-    def as_mesh(x):
-        if isinstance(x, FaceMesh):
-            return x
-        if x is None or isinstance(x, Expression | Mapping | str):
-            return face_mesh(x, resolution=resolution)
-        return None
-
-    ms, mt = as_mesh(source), as_mesh(target)
-    if (ms is None) != (mt is None):
-        raise InputError("source and target must both be procedural faces or both be vertex arrays")
-    if ms is not None:
-        Vs, Vt, tri = ms.vertices, mt.vertices, ms.triangles
-        if ms.triangles.shape != mt.triangles.shape or not np.array_equal(
-            ms.triangles, mt.triangles
-        ):
-            raise InputError("source and target FaceMesh have different topology (resolution)")
-        col = ms.colors if colors is None else colors
-        lm = dict(ms.landmarks) if landmarks is None else dict(landmarks)
-        P = (
-            default_face_pose()
-            if T_camera_mesh is None
-            else _as_transform(T_camera_mesh, "T_camera_mesh")
-        )
-        centre_mesh = np.zeros(3) if head_centre is None else np.asarray(head_centre, float)
-        centre = _apply(P, centre_mesh[None])[0]
-    else:
-        if triangles is None:
-            raise InputError("scan_pair of vertex arrays needs the shared triangles")
-        Vs, Vt = as_points(source, "source vertices"), as_points(target, "target vertices")
-        if Vs.shape != Vt.shape:
-            raise InputError(
-                f"source and target vertices differ in shape: {Vs.shape} vs {Vt.shape}"
-            )
-        tri = _as_triangles(triangles, len(Vs))
-        col = colors
-        lm = {} if landmarks is None else dict(landmarks)
-        P = (
-            pose_in_front(Vs, frame="camera")
-            if T_camera_mesh is None
-            else _as_transform(T_camera_mesh, "T_camera_mesh")
-        )
-        if head_centre is None:
-            centre = _apply(P, Vs.mean(axis=0)[None])[0]
-            centre = centre + 80.0 * centre / np.linalg.norm(centre)
-        else:
-            centre = _apply(P, np.asarray(head_centre, float)[None])[0]
-    hm = np.asarray(head_motion, dtype=np.float64)
-    if hm.shape == (4, 4):
-        M = hm
-    elif hm.shape == (2,):
-        M = head_motion_transform(float(hm[0]), float(hm[1]), centre, gen)
-    else:
-        raise InputError(
-            f"head_motion must be (degrees, mm) or a 4x4 transform, got shape {hm.shape}"
-        )
-    Pt = M @ P
-    if not (noise >= 0 and math.isfinite(noise)):
-        raise InputError(f"noise must be a finite std >= 0 (mm), got {noise}")
-    if not (0.0 <= outlier_fraction <= 0.5):
-        raise InputError(f"outlier_fraction must lie in [0, 0.5], got {outlier_fraction}")
-    src, ri_s = _scan(Vs, tri, col, P, camera, noise, outlier_fraction, int(holes), gen)
-    tgt, ri_t = _scan(Vt, tri, col, Pt, camera, noise, outlier_fraction, int(holes), gen)
-    Vs_cam, Vt_cam = _apply(P, Vs), _apply(Pt, Vt)
-    s_in_t = surface_points(
-        Vt_cam, tri, src.attributes["face_index"], src.attributes["barycentric"]
+    clouds, truths = scan_sequence(
+        [source, target],
+        triangles,
+        head_motion=head_motion,
+        rng=rng,
+        camera=camera,
+        T_camera_mesh=T_camera_mesh,
+        head_centre=head_centre,
+        colors=colors,
+        landmarks=landmarks,
+        resolution=resolution,
+        noise=noise,
+        outlier_fraction=outlier_fraction,
+        holes=holes,
     )
-    t_in_s = surface_points(
-        Vs_cam, tri, tgt.attributes["face_index"], tgt.attributes["barycentric"]
-    )
-    truth = PairTruth(
-        T_target_source=M,
-        T_source_target=np.linalg.inv(M),
-        source_in_target=s_in_t,
-        target_in_source=t_in_s,
-        source_vertices=Vs_cam,
-        target_vertices=Vt_cam,
-        triangles=tri,
-        source_visible_in_target=_visible(ri_t, s_in_t),
-        target_visible_in_source=_visible(ri_s, t_in_s),
-        source_landmarks={k: Vs_cam[i].copy() for k, i in lm.items()},
-        target_landmarks={k: Vt_cam[i].copy() for k, i in lm.items()},
-    )
-    return src, tgt, truth
+    return clouds[0], clouds[1], truths[0]
 
 
 # ---------------------------------------------------------------------------------
