@@ -325,7 +325,7 @@ def write(cloud: PointCloud, path: str | Path, binary: bool = True) -> None:
     """Write ``cloud`` to ``path``; the format follows the extension.
 
     ``.ply`` (binary little-endian, or ascii with ``binary=False``), ``.pcd``
-    (binary or ascii), ``.npz`` (exact: float64, every attribute and the
+    (binary or ascii), ``.npz`` (uncompressed, exact: float64, every attribute and the
     camera), ``.xyz``/``.txt`` (x y z [nx ny nz] [r g b], text, attributes
     dropped). Every write goes through a temporary file and a rename, so a
     failed write leaves no partial file.
@@ -352,7 +352,9 @@ def write(cloud: PointCloud, path: str | Path, binary: bool = True) -> None:
             )
             arrays[_CAMERA_KEYS[1]] = cam.T_cloud_camera
         with atomic_open(path, "wb") as f:
-            np.savez_compressed(f, **arrays)
+            np.savez(
+                f, **arrays
+            )  # uncompressed: float scans barely compress, and it reads 3x faster
     elif ext in (".xyz", ".txt"):
         table = [cloud.xyz]
         if cloud.normals is not None:

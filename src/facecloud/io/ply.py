@@ -211,11 +211,13 @@ def _read_ascii_vertices(
     return out
 
 
-def _read_with_plyfile(data: bytes, el: _Element, path: Path) -> dict[str, NDArray[Any]]:
+def _read_with_plyfile(path: Path, el: _Element) -> dict[str, NDArray[Any]]:
     import plyfile
 
     try:
-        ply = plyfile.PlyData.read(io.BytesIO(data))
+        # from the path, so plyfile can memory-map binary data (from a BytesIO it
+        # parses row by row: 13 s instead of 0.1 s for 1M points)
+        ply = plyfile.PlyData.read(str(path))
         arr = ply["vertex"].data
     except (plyfile.PlyParseError, ValueError, KeyError, IndexError, TypeError, EOFError) as exc:
         raise FormatError(f"corrupt PLY data: {exc}", path) from None
@@ -251,7 +253,7 @@ def read_ply(path: str | Path) -> PointCloud:
     if header.fmt == "ascii" and not el.lists:
         fields = _read_ascii_vertices(header, data, el, path)
     else:
-        fields = _read_with_plyfile(data, el, path)
+        fields = _read_with_plyfile(path, el)
     specs, camera = c.parse_comments(header.comments, path)
     fields = c.group_components(fields)
     xyz, normals, colors, rest = c.take_fields(fields, path)
@@ -343,4 +345,17 @@ def write_ply(
     element = plyfile.PlyElement.describe(table, "vertex")
     ply = plyfile.PlyData([element], text=not binary, byte_order="<", comments=comments)
     with atomic_open(path, "wb") as f:
-        ply.write(f)
+        if binary:
+            ply.write(f)
+        else:
+            # plyfile's text writer prints float32 with 18 digits (36 s for 1M
+            # points); the shortest exact forms, formatted in chunks, are ~6x faster
+            f.write((ply.header + "\n").encode("ascii"))
+            kinds = [
+                ("%.9g" if col.dtype.itemsize == 4 else "%.17g") if col.dtype.kind == "f" else "%d"
+                for _, col in columns
+            ]
+            line = " ".join(kinds) + "\n"
+            for lo in range(0, len(table), 100_000):
+                chunk = [col[lo : lo + 100_000].tolist() for _, col in columns]
+                f.write("".join([line % row for row in zip(*chunk, strict=True)]).encode("ascii"))
