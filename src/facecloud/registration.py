@@ -75,6 +75,7 @@ from scipy.special import ndtri
 from facecloud.cloud import PointCloud, as_rng
 from facecloud.config import RegistrationConfig
 from facecloud.errors import DegenerateError, InputError
+from facecloud.normals import smallest_eigenvector
 
 __all__ = [
     "PreparedTarget",
@@ -90,6 +91,11 @@ __all__ = [
 
 MIN_POINTS = 6
 """fewer points than unknowns cannot determine a rigid motion"""
+
+
+def _workers(m: int) -> int:
+    # cKDTree starts threads per call: worth it only for large queries
+    return -1 if m > 20_000 else 1
 
 
 # -- result ------------------------------------------------------------------------
@@ -204,12 +210,12 @@ class PreparedTarget:
         if not len(todo):
             return
         k = min(self.k, len(self.xyz))
-        dist, nb = self.tree.query(self.xyz[todo], k=k, workers=-1)
+        dist, nb = self.tree.query(self.xyz[todo], k=k, workers=_workers(len(todo)))
         P = self.xyz[nb.reshape(len(todo), k)]
         mean = P.mean(axis=1)
         if np.isnan(self._normals[todo[0], 0]):
             Q = P - mean[:, None]
-            self._normals[todo] = np.linalg.eigh(np.einsum("mki,mkj->mij", Q, Q))[1][:, :, 0]
+            self._normals[todo] = smallest_eigenvector(np.einsum("mki,mkj->mij", Q, Q))[1]
         n = self._normals[todo]
         off = mean - self.xyz[todo]
         off -= np.einsum("ij,ij->i", off, n)[:, None] * n
@@ -230,7 +236,7 @@ def prepare_target(target: PointCloud, k: int = 16) -> PreparedTarget:
     else:
         normals = np.full((len(xyz), 3), np.nan)
     probe = xyz[:: max(1, len(xyz) // 5000)]
-    d, _ = tree.query(probe, k=min(2, len(xyz)), workers=-1)
+    d, _ = tree.query(probe, k=min(2, len(xyz)), workers=_workers(len(probe)))
     spacing = float(np.median(d[:, -1])) if len(xyz) > 1 else 0.0
     if not spacing > 0:
         raise DegenerateError("target points coincide (median spacing 0): nothing to align to")
@@ -571,7 +577,7 @@ def _icp(
     for it in range(1, max_iter + 1):
         R, t = T[:3, :3], T[:3, 3]
         X = src.xyz @ R.T + t
-        dist, j = tgt.tree.query(X, distance_upper_bound=d_max, workers=-1)
+        dist, j = tgt.tree.query(X, distance_upper_bound=d_max, workers=_workers(len(X)))
         ok = np.isfinite(dist)
         jj = np.where(ok, j, 0)
         nq = np.zeros_like(X)
@@ -637,12 +643,14 @@ def _finish(
 ) -> RegistrationResult:
     d_end = cfg.min_correspondence_spacings * tgt.spacing
     R, t = run.T[:3, :3], run.T[:3, 3]
-    dist, j = tgt.tree.query(src_xyz @ R.T + t, distance_upper_bound=d_end, workers=-1)
+    dist, j = tgt.tree.query(
+        src_xyz @ R.T + t, distance_upper_bound=d_end, workers=_workers(len(src_xyz))
+    )
     ok = np.isfinite(dist)
     idx = np.flatnonzero(ok)
     # point-to-plane RMSE on the sample's inliers (their target normals are already known)
     Xs = sample.xyz @ R.T + t
-    ds, js = tgt.tree.query(Xs, distance_upper_bound=d_end, workers=-1)
+    ds, js = tgt.tree.query(Xs, distance_upper_bound=d_end, workers=_workers(len(Xs)))
     oks = np.isfinite(ds)
     r = np.einsum("ij,ij->i", Xs[oks] - tgt.xyz[js[oks]], tgt.normals_at(js[oks]))
     return RegistrationResult(
@@ -725,7 +733,7 @@ def _make_source(
     if not radius > 0:
         raise DegenerateError("source points coincide: nothing to align")
     ks = min(cfg.smoothing_k, len(pts))
-    _, nb = cKDTree(pts).query(pts, k=ks, workers=-1)
+    _, nb = cKDTree(pts).query(pts, k=ks, workers=_workers(len(pts)))
     return _Source(pts, nrm[sel], nb.reshape(len(pts), ks), radius)
 
 
@@ -733,10 +741,10 @@ def _local_normals(
     xyz: NDArray[np.float64], tree: cKDTree, idx: NDArray[np.intp], k: int
 ) -> NDArray[np.float64]:
     k = min(k, len(xyz))
-    _, nb = tree.query(xyz[idx], k=k, workers=-1)
+    _, nb = tree.query(xyz[idx], k=k, workers=_workers(len(idx)))
     P = xyz[nb.reshape(len(idx), k)]
     P -= P.mean(axis=1, keepdims=True)
-    return np.linalg.eigh(np.einsum("mki,mkj->mij", P, P))[1][:, :, 0]
+    return smallest_eigenvector(np.einsum("mki,mkj->mij", P, P))[1]
 
 
 # -- helpers -----------------------------------------------------------------------------

@@ -1,0 +1,311 @@
+"""Global face motion: facecloud's robust point-to-plane ICP against Open3D and small_gicp.
+
+Every method sees the same pairs in the same process, starts from the same
+centroid alignment and is timed from plain arrays to a 4x4 (normal
+estimation included):
+
+* ``facecloud``        :func:`facecloud.registration.align` with the defaults
+* ``facecloud-plain``  the same without the robust kernel and the rigid weighting (ablation)
+* ``open3d``           ``registration_icp`` point-to-plane, target normals from 16
+                       neighbours, 10 mm then 2 mm correspondence distance (RESEARCH.md)
+* ``sgicp-plane``      small_gicp ``PLANE_ICP``, same two distances
+* ``sgicp-gicp``       small_gicp ``GICP``, same two distances
+
+Pairs with a known head motion:
+
+* ``synthetic``  :func:`facecloud.synthetic.scan_pair`: 200 x 200 scans (~19k points, or
+  ``--points 40k``: 283 x 283) of the procedural face, neutral against an expression,
+  noise 0.15 mm; the skull is exactly rigid, so the applied motion is the truth.
+* ``ict``        ICT-FaceKit face region (cm -> mm) scanned the same way; the blendshapes
+  keep the skull fixed, so the applied motion is the truth.
+* ``spacetime``  Spacetime Faces meshes scanned the same way. The expressions were
+  captured at different moments and the head moved between them (a rigid fit on the
+  known vertex correspondences leaves >= 1 mm everywhere), so there is no ground
+  truth: reported are the self-consistency |T_ab T_ba - I| and fitness.
+* ``rap3df``     real Kinect v2 range images (depth in 8 mm steps), cropped to 110 mm
+  around the nose: self-consistency and fitness only.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_registration.py --suite accuracy   # errors + times
+    .venv/bin/python benchmarks/bench_registration.py --suite convergence --trials 50
+    .venv/bin/python benchmarks/bench_registration.py --suite timing --points 40k
+    .venv/bin/python benchmarks/bench_registration.py --suite real
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from facecloud import synthetic as syn
+from facecloud.cloud import PointCloud
+from facecloud.config import RegistrationConfig
+from facecloud.registration import align, rotation_angle_deg
+
+DATA = Path(
+    os.environ.get("FACECLOUD_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
+)
+
+Method = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+# -- methods ---------------------------------------------------------------------------
+
+
+def centroid_start(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = b.mean(axis=0) - a.mean(axis=0)
+    return T
+
+
+def m_facecloud(cfg: RegistrationConfig | None = None) -> Method:
+    def run(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return align(PointCloud(a), PointCloud(b), cfg, rng=0).T_target_source
+
+    return run
+
+
+def m_open3d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    A = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(a))
+    B = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(b))
+    B.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
+    T = centroid_start(a, b)
+    crit = reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=30)
+    for d in (10.0, 2.0):
+        T = reg.registration_icp(
+            A, B, d, T, reg.TransformationEstimationPointToPlane(), crit
+        ).transformation
+    return np.asarray(T)
+
+
+def m_small_gicp(kind: str) -> Method:
+    def run(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        import small_gicp
+
+        tgt, tree = small_gicp.preprocess_points(
+            b, downsampling_resolution=0.5, num_neighbors=16, num_threads=2
+        )
+        src, _ = small_gicp.preprocess_points(
+            a, downsampling_resolution=0.5, num_neighbors=16, num_threads=2
+        )
+        T = centroid_start(a, b)
+        for d in (10.0, 2.0):
+            res = small_gicp.align(
+                tgt,
+                src,
+                tree,
+                init_T_target_source=T,
+                registration_type=kind,
+                max_correspondence_distance=d,
+                num_threads=2,
+                max_iterations=50,
+                rotation_epsilon=1e-5,
+                translation_epsilon=1e-4,
+            )
+            T = res.T_target_source
+        return np.asarray(T)
+
+    return run
+
+
+def methods(names: list[str]) -> dict[str, Method]:
+    table: dict[str, Callable[[], Method]] = {
+        "facecloud": lambda: m_facecloud(),
+        "facecloud-plain": lambda: m_facecloud(
+            RegistrationConfig(kernel="none", rigid_weighting=False)
+        ),
+        "open3d": lambda: m_open3d,
+        "sgicp-plane": lambda: m_small_gicp("PLANE_ICP"),
+        "sgicp-gicp": lambda: m_small_gicp("GICP"),
+    }
+    return {n: table[n]() for n in names}
+
+
+# -- pairs -----------------------------------------------------------------------------
+
+
+def camera_for(points: str):
+    if points == "40k":
+        return syn.default_camera(283, 283, 1400.0 * 283 / 200)
+    return syn.default_camera()
+
+
+def ict_meshes() -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
+    d = np.load(DATA / "ict_facekit" / "ict_face_region_expressions.npz")
+    names = [str(n) for n in d["expression_names"]]
+    expr = {n: d["expressions"][i] * 10.0 for i, n in enumerate(names)}
+    return d["neutral"] * 10.0, expr, d["triangles"]
+
+
+def spacetime_mesh(name: str) -> tuple[np.ndarray, np.ndarray]:
+    return syn.load_mesh_ply(DATA / "spacetime_faces" / f"{name}.ply")
+
+
+def synthetic_pairs(exprs, motion, seeds, points="20k"):
+    cam = camera_for(points)
+    for e in exprs:
+        for seed in seeds:
+            s, t, truth = syn.scan_pair("neutral", e, head_motion=motion, rng=seed, camera=cam)
+            yield f"synthetic {e}", s.xyz.copy(), t.xyz.copy(), truth.T_target_source
+
+
+def ict_pairs(exprs, motion, seeds, points="20k"):
+    neutral, expr, tri = ict_meshes()
+    cam = camera_for(points)
+    for e in exprs:
+        for seed in seeds:
+            target = neutral if e == "neutral" else expr[e]
+            s, t, truth = syn.scan_pair(
+                neutral, target, tri, head_motion=motion, rng=seed, camera=cam
+            )
+            yield f"ict {e}", s.xyz.copy(), t.xyz.copy(), truth.T_target_source
+
+
+# -- measurement -----------------------------------------------------------------------
+
+
+def errors(T: np.ndarray, T_true: np.ndarray, centre: np.ndarray) -> tuple[float, float]:
+    """Rotation error (deg) and translation error (mm) at ``centre`` (the target face's centroid)."""
+    E = T @ np.linalg.inv(T_true)
+    return rotation_angle_deg(E), float(np.linalg.norm(E[:3, :3] @ centre + E[:3, 3] - centre))
+
+
+def timed(fn: Method, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
+    t0 = time.perf_counter()
+    T = fn(a, b)
+    return T, time.perf_counter() - t0
+
+
+def run_truth(
+    pairs, meths: dict[str, Method], success_deg: float = 1.0, success_mm: float = 2.0
+) -> None:
+    rows: dict[tuple[str, str], list[tuple[float, float, float]]] = {}
+    npts = []
+    for label, a, b, T_true in pairs:
+        npts.append((len(a) + len(b)) / 2)
+        for name, fn in meths.items():
+            T, dt = timed(fn, a, b)
+            rows.setdefault((label, name), []).append((*errors(T, T_true, b.mean(axis=0)), dt))
+    print(f"mean points per cloud: {np.mean(npts):.0f}")
+    print(
+        f"| pair | method | n | rot err mean / max (deg) | trans err mean / max (mm) "
+        f"| converged (<{success_deg} deg, <{success_mm} mm) | median time (ms) |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for (label, name), r in rows.items():
+        x = np.array(r)
+        ok = (x[:, 0] < success_deg) & (x[:, 1] < success_mm)
+        good = x[ok] if ok.any() else x
+        print(
+            f"| {label} | {name} | {len(x)} | {good[:, 0].mean():.4f} / {good[:, 0].max():.4f} "
+            f"| {good[:, 1].mean():.3f} / {good[:, 1].max():.3f} | {ok.sum()}/{len(x)} "
+            f"| {np.median(x[:, 2]) * 1e3:.0f} |"
+        )
+    print("(errors over the converged runs only)")
+
+
+def run_consistency(pairs, meths: dict[str, Method]) -> None:
+    print(
+        "| pair | method | rot |T_ab T_ba - I| (deg) | trans (mm) | fitness ab (facecloud) | median time (ms) |"
+    )
+    print("|---|---|---|---|---|---|")
+    for label, a, b in pairs:
+        for name, fn in meths.items():
+            Tab, t1 = timed(fn, a, b)
+            Tba, t2 = timed(fn, b, a)
+            rot, tr = errors(Tab @ Tba, np.eye(4), b.mean(axis=0))
+            fit = ""
+            if name == "facecloud":
+                fit = f"{align(PointCloud(a), PointCloud(b), rng=0).fitness:.2f}"
+            print(
+                f"| {label} | {name} | {rot:.3f} | {tr:.3f} | {fit} | {np.median([t1, t2]) * 1e3:.0f} |"
+            )
+
+
+def real_pairs():
+    from facecloud.io import read
+    from facecloud.preprocess import crop
+
+    def load(path: Path) -> np.ndarray:
+        c = read(path)
+        return c.xyz[crop(c, 110.0)].copy()
+
+    st = {n: spacetime_mesh(n) for n in ("neutral", "smile", "disgust", "surprise")}
+    for e in ("smile", "disgust", "surprise"):
+        s, t, _ = syn.scan_pair(
+            st["neutral"][0], st[e][0], st["neutral"][1], head_motion=np.eye(4), rng=0
+        )
+        yield f"spacetime neutral-{e}", s.xyz.copy(), t.xyz.copy()
+    sub = DATA / "rap3df" / "subject_07RI3W42UF"
+    for pose in ("left", "right", "up", "down"):
+        yield f"rap3df front-{pose}", load(sub / "front_depth.png"), load(sub / f"{pose}_depth.png")
+    sub = DATA / "rap3df" / "subject_1NDPQ4Y"
+    for cap in ("0Z4ARAV", "5I0DNMN", "KL9LA8B", "PKHOTG9"):
+        yield f"rap3df front-{cap}", load(sub / "front_depth.png"), load(sub / f"{cap}_depth.png")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--suite", choices=["accuracy", "convergence", "timing", "real"], default="accuracy"
+    )
+    p.add_argument("--trials", type=int, default=5, help="random motions per expression")
+    p.add_argument("--points", choices=["20k", "40k"], default="20k")
+    p.add_argument("--methods", default="facecloud,facecloud-plain,open3d,sgicp-plane,sgicp-gicp")
+    p.add_argument("--data", choices=["synthetic", "ict", "both"], default="both")
+    args = p.parse_args(argv)
+    meths = methods(args.methods.split(","))
+    print(f"# {' '.join(sys.argv)}")
+    print(f"# load average at start: {os.getloadavg()[0]:.2f}")
+    seeds = range(1000, 1000 + args.trials)
+    if args.suite == "accuracy":
+        # a subject's head between two takes: up to 10 degrees and 20 mm
+        motion = (10.0, 20.0)
+        if args.data in ("synthetic", "both"):
+            run_truth(
+                synthetic_pairs(
+                    ["neutral", "smile", "jaw_open", "surprise", "laugh"],
+                    motion,
+                    seeds,
+                    args.points,
+                ),
+                meths,
+            )
+        if args.data in ("ict", "both"):
+            run_truth(
+                ict_pairs(
+                    ["neutral", "mouthSmile_L", "jawOpen", "browInnerUp_L", "cheekPuff_L"],
+                    motion,
+                    seeds,
+                    args.points,
+                ),
+                meths,
+            )
+    elif args.suite == "convergence":
+        motion = (30.0, 50.0)
+        if args.data in ("synthetic", "both"):
+            run_truth(synthetic_pairs(["smile"], motion, seeds, args.points), meths)
+        if args.data in ("ict", "both"):
+            run_truth(ict_pairs(["mouthSmile_L"], motion, seeds, args.points), meths)
+    elif args.suite == "timing":
+        run_truth(synthetic_pairs(["neutral", "smile"], (10.0, 20.0), seeds, args.points), meths)
+    else:
+        run_consistency(real_pairs(), meths)
+    print(f"# load average at end: {os.getloadavg()[0]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
