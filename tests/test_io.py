@@ -371,3 +371,24 @@ def test_failed_write_leaves_nothing(tmp_path: Path, rng) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert not list(tmp_path.iterdir())
+
+
+def test_other_readers_open_our_files(tmp_path: Path, rng) -> None:
+    """trimesh (and Open3D, when installed) read what write() makes: same points and colours."""
+    trimesh = pytest.importorskip("trimesh")
+    cloud = _cloud(rng)
+    for binary in (True, False):
+        write(cloud, tmp_path / "c.ply", binary=binary)
+        t = trimesh.load(tmp_path / "c.ply", process=False)
+        np.testing.assert_allclose(t.vertices, cloud.xyz, rtol=F32)
+        np.testing.assert_allclose(t.colors[:, :3] / 255.0, cloud.colors)
+    try:
+        import open3d as o3d
+    except ImportError:
+        return
+    for name, binary in [("c.ply", True), ("c.pcd", True), ("a.pcd", False)]:
+        write(cloud, tmp_path / name, binary=binary)
+        pc = o3d.io.read_point_cloud(str(tmp_path / name))
+        np.testing.assert_allclose(np.asarray(pc.points), cloud.xyz, rtol=F32)
+        np.testing.assert_allclose(np.asarray(pc.colors), cloud.colors, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(pc.normals), cloud.normals, atol=1e-6)
