@@ -415,3 +415,28 @@ def test_ict_mesh_scans_into_plausible_cloud(rng):
     ok = src.attributes["face_index"] >= 0
     moved = np.linalg.norm(truth.source_in_target[ok] - src.xyz[ok], axis=1)
     assert np.percentile(moved, 99) > 5.0  # the jaw really moves
+
+
+# -- the command line --------------------------------------------------------------
+
+
+def test_synth_command_writes_scans_and_truth(tmp_path):
+    from typer.testing import CliRunner
+
+    from facecloud.cli import app
+    from facecloud.io import read
+
+    out = tmp_path / "scans"
+    result = CliRunner().invoke(
+        app, ["synth", "neutral", "smile=0.7,jaw_open=0.4", "--out", str(out), "--seed", "3"]
+    )
+    assert result.exit_code == 0, result.output
+    first, second = out / "00_neutral.ply", out / "01_smile_0.7_jaw_open_0.4.ply"
+    a, b = read(first), read(second)
+    assert len(a) > 10_000 and len(b) > 10_000
+    truth = np.load(out / "truth.npz")
+    assert truth["pair0_source_in_target"].shape == (len(a), 3)
+    assert truth["pair0_T_target_source"].shape == (4, 4)
+    assert truth["scan0_vertices"].shape == truth["scan1_vertices"].shape
+    bad = CliRunner().invoke(app, ["synth", "grin", "--out", str(tmp_path / "x")])
+    assert bad.exit_code != 0

@@ -236,6 +236,79 @@ def view_cmd(
     view_files(inputs, out, fps=fps or load_config(config).render.fps, progress=True)
 
 
+@app.command("synth")
+def synth_cmd(
+    expressions: Annotated[
+        list[str],
+        typer.Argument(
+            help="Presets (neutral smile jaw_open brow_raise eye_close pucker frown surprise laugh) "
+            "or controls like 'smile=0.5,jaw_open=0.3'."
+        ),
+    ],
+    out: Annotated[
+        Path,
+        typer.Option("--out", "-o", help="Output folder: one scan per expression + truth.npz."),
+    ],
+    seed: Annotated[
+        int, typer.Option("--seed", help="Seed of noise, outliers, holes and head motion.")
+    ] = 0,
+    noise: Annotated[float, typer.Option("--noise", help="Noise std along the ray, mm.")] = 0.15,
+    head_deg: Annotated[
+        float, typer.Option("--head-deg", help="Max head rotation of each later scan, degrees.")
+    ] = 5.0,
+    head_mm: Annotated[
+        float, typer.Option("--head-mm", help="Max head translation of each later scan, mm.")
+    ] = 10.0,
+    fmt: Annotated[
+        str, typer.Option("--format", help="Scan file extension: ply, pcd or npz.")
+    ] = "ply",
+) -> None:
+    """Synthetic 200x200 range scans of the procedural face, with ground truth.
+
+    Writes OUT/00_<name>.<fmt>, 01_..., one per EXPRESSION (mm, camera frame,
+    attributes pixel, face_index, barycentric, outlier), and OUT/truth.npz:
+    'triangles', 'scan<k>_vertices' (each scan's mesh in its camera frame) and,
+    for each consecutive pair k -> k+1, the arrays of synthetic.PairTruth
+    prefixed 'pair<k>_' (T_target_source, source_in_target, target_in_source,
+    visibility, landmarks). Prints the files as JSON.
+
+    Example: facecloud synth neutral smile jaw_open --out scans/
+    """
+    import re
+
+    import numpy as np
+
+    from facecloud._atomic import atomic_open
+    from facecloud.errors import InputError
+    from facecloud.io import write
+    from facecloud.synthetic import Expression, scan_sequence
+
+    if fmt not in ("ply", "pcd", "npz"):
+        raise InputError(f"--format must be ply, pcd or npz, got {fmt!r}")
+    faces = [Expression.of(e) for e in expressions]
+    if len(faces) == 1:
+        faces.append(faces[0])  # scan_sequence needs two; only the first is written
+    clouds, truths = scan_sequence(faces, head_motion=(head_deg, head_mm), rng=seed, noise=noise)
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    for k, (text, cloud) in enumerate(zip(expressions, clouds, strict=False)):
+        slug = re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "face"
+        path = out / f"{k:02d}_{slug}.{fmt}"
+        write(cloud, path)
+        files.append({"file": str(path), "points": len(cloud)})
+    arrays = {}
+    for k, t in enumerate(truths[: len(expressions) - 1]):
+        pair = t.to_dict()
+        arrays["triangles"] = pair.pop("triangles")
+        arrays[f"scan{k}_vertices"] = pair.pop("source_vertices")
+        arrays[f"scan{k + 1}_vertices"] = pair.pop("target_vertices")
+        arrays.update({f"pair{k}_{name}": v for name, v in pair.items()})
+    if arrays:
+        with atomic_open(out / "truth.npz", "wb") as f:
+            np.savez(f, **arrays)
+    _print_json({"scans": files, "truth": str(out / "truth.npz") if arrays else None})
+
+
 def main() -> None:
     """Entry point: run the app, turning facecloud's own errors into exit code 2."""
     try:

@@ -124,11 +124,25 @@ class Expression:
 
     @classmethod
     def of(cls, value: Expression | Mapping[str, float] | str | None) -> Expression:
-        """An Expression from itself, a mapping of controls, a preset name, or None (neutral)."""
+        """An Expression from itself, a mapping of controls, a preset name, a text like
+        ``"smile=0.5,jaw_open=0.3"``, or None (neutral)."""
         if value is None:
             return cls()
         if isinstance(value, Expression):
             return value
+        if isinstance(value, str) and "=" in value:
+            controls: dict[str, float] = {}
+            for item in value.split(","):
+                key, sep, number = item.partition("=")
+                try:
+                    controls[key.strip()] = float(number)
+                except ValueError:
+                    raise InputError(
+                        f"expression text must look like 'smile=0.5,jaw_open=0.3', got {value!r}"
+                    ) from None
+                if not sep:
+                    raise InputError(f"expression item {item!r} needs 'name=value'")
+            return cls.of(controls)
         if isinstance(value, str):
             if value not in EXPRESSIONS:
                 raise InputError(
@@ -1151,6 +1165,18 @@ class PairTruth:
     target_visible_in_source: NDArray[np.bool_]
     source_landmarks: Mapping[str, NDArray[np.float64]] = field(default_factory=dict)
     target_landmarks: Mapping[str, NDArray[np.float64]] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, NDArray[Any]]:
+        """Plain arrays (landmarks as ``source_landmark_<name>`` / ``target_landmark_<name>``)."""
+        out: dict[str, NDArray[Any]] = {
+            f.name: np.asarray(getattr(self, f.name))
+            for f in dataclasses.fields(self)
+            if not f.name.endswith("_landmarks")
+        }
+        for side in ("source", "target"):
+            for name, p in getattr(self, f"{side}_landmarks").items():
+                out[f"{side}_landmark_{name}"] = np.asarray(p)
+        return out
 
     def correspondence_error(self, predicted_source_in_target: ArrayLike) -> NDArray[np.float64]:
         """(n_source,) distance (mm) from predicted to true target positions (nan for outliers)."""
