@@ -26,7 +26,7 @@ from facecloud.render import (
     write_animation,
     write_image,
 )
-from facecloud.render.splat import _CUT, _LOWPASS
+from facecloud.render.splatting import _CUT, _LOWPASS
 
 # -- an analytic surface scanned like a range image -------------------------------------
 

@@ -17,7 +17,7 @@ from facecloud.render.animation import (
     write_image,
 )
 from facecloud.render.camera import bounding_sphere, fit_camera, look_at
-from facecloud.render.splat import SKIN, coverage, render, render_overlay, splat, surfel_radii
+from facecloud.render.splatting import SKIN, coverage, render, render_overlay, splat, surfel_radii
 from facecloud.render.viewer import view_files, viewer_html, write_viewer
 
 __all__ = [

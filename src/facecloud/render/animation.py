@@ -211,7 +211,7 @@ class AnimationWriter:
     def append(self, cloud: PointCloud) -> NDArray[np.uint8]:
         """Render ``cloud`` as the next frame; returns the ``(H, W, 3)`` image."""
         from facecloud.render.camera import fit_camera
-        from facecloud.render.splat import render
+        from facecloud.render.splatting import render
 
         if self.camera is None:
             if not len(cloud):
@@ -376,7 +376,7 @@ def render_files(
     """
     from facecloud.io import read
     from facecloud.render.camera import fit_camera
-    from facecloud.render.splat import render, render_overlay
+    from facecloud.render.splatting import render, render_overlay
 
     out = Path(out)
     suffix = out.suffix.lower()

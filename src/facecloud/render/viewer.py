@@ -71,7 +71,7 @@ def viewer_html(
 ) -> str:
     """The viewer page as a string (see :func:`write_viewer`)."""
     from facecloud.render.camera import fit_camera
-    from facecloud.render.splat import SKIN
+    from facecloud.render.splatting import SKIN
 
     frames = list(frames)
     if not frames:

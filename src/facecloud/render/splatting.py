@@ -44,6 +44,7 @@ SKIN = (0.86, 0.69, 0.58)
 _CUT = 2.0  # kernel support, in object-space sigmas
 _LOWPASS = 0.25  # screen-space low-pass variance, pixels^2 (sigma = 0.5 px)
 _MAX_HALF = 48  # largest splat window half-size, pixels
+_FAR = np.float32(1e30)  # depth of fragments outside every footprint
 _LIGHT = np.array([-0.35, -0.45, -1.0]) / np.linalg.norm(
     [-0.35, -0.45, -1.0]
 )  # toward the light, camera frame
@@ -85,7 +86,11 @@ def _shade(
     ndl = np.clip(n @ light, 0.0, 1.0)
     half = light + view
     half /= np.linalg.norm(half, axis=1, keepdims=True)
-    spec = np.clip(np.einsum("ij,ij->i", n, half), 0.0, 1.0) ** 24
+    c = np.clip(np.einsum("ij,ij->i", n, half), 0.0, 1.0)
+    c8 = c * c
+    c8 *= c8
+    c8 *= c8
+    spec = c8 * c8 * c8  # c ** 24 by squaring (pow is slow)
     out = rgb * (0.3 + 0.7 * ndl)[:, None] + (0.12 * spec)[:, None]
     return np.clip(out, 0.0, 1.0).astype(np.float32)
 
@@ -190,10 +195,10 @@ def splat(
     # pixel window of each splat: the pixel centres within the ellipse's bounding box
     eu = np.minimum(_CUT * np.sqrt(va), _MAX_HALF)
     ev = np.minimum(_CUT * np.sqrt(vc), _MAX_HALF)
-    c0 = np.ceil(u0 - eu).astype(np.int32)
-    r0 = np.ceil(v0 - ev).astype(np.int32)
-    nu = np.maximum(np.floor(u0 + eu).astype(np.int32) - c0 + 1, 1)
-    nv = np.maximum(np.floor(v0 + ev).astype(np.int32) - r0 + 1, 1)
+    c0 = np.ceil(u0 - eu).astype(np.intp)
+    r0 = np.ceil(v0 - ev).astype(np.intp)
+    nu = np.maximum(np.floor(u0 + eu).astype(np.intp) - c0 + 1, 1)
+    nv = np.maximum(np.floor(v0 + ev).astype(np.intp) - r0 + 1, 1)
     fu = (c0 - u0).astype(np.float32)  # offset of the window's first pixel centre
     fv = (r0 - v0).astype(np.float32)
     inside = (c0 >= 0) & (c0 + nu <= W) & (r0 >= 0) & (r0 + nv <= H)
@@ -208,8 +213,8 @@ def splat(
     fragments = []
     for members in np.split(order, bounds):
         a, b = int(nu[members[0]]), int(nv[members[0]])
-        ou = np.arange(a, dtype=np.int32)
-        ov = np.arange(b, dtype=np.int32)
+        ou = np.arange(a, dtype=np.intp)
+        ov = np.arange(b, dtype=np.intp)
         step = max(1, 2_000_000 // (a * b))  # bounded memory
         for lo in range(0, len(members), step):
             m = members[lo : lo + step]
@@ -223,9 +228,13 @@ def splat(
             np.maximum(w, zero, out=w)  # the cut: 0 beyond _CUT sigmas
             w *= norm[m, None, None]
             rr = r[m, None, None]
-            depth = np.clip(gu[m, None, None] * du + gv[m, None, None] * dv, -rr, rr)
+            depth = gu[m, None, None] * du + gv[m, None, None] * dv
+            np.minimum(depth, rr, out=depth)
+            np.maximum(depth, -rr, out=depth)
             depth += z[m, None, None]
-            front = np.where(w > 0, depth + eps[m, None, None], np.inf)
+            # depth pass value; fragments outside the footprint pushed out of reach
+            front = depth + eps[m, None, None]
+            front += (w <= 0) * _FAR
             pix = (r0[m, None, None] + ov[None, :, None]) * W + (
                 c0[m, None, None] + ou[None, None, :]
             )
@@ -236,18 +245,20 @@ def splat(
                 pix = np.where(off, outside, pix)
             pix = pix.ravel()
             np.minimum.at(zbuf, pix, front.ravel())
-            fragments.append((pix, depth.ravel(), w, m))
+            fragments.append((pix, depth, w, m))
     rgb_sum = np.zeros((3, H * W + 1), np.float32)
     wsum = np.zeros(H * W + 1, np.float32)
     for pix, depth, w, m in fragments:
-        w = np.where((depth <= zbuf[pix]).reshape(w.shape), w, zero)
+        w *= depth <= zbuf[pix].reshape(depth.shape)  # visibility: within eps of the front
         np.add.at(wsum, pix, w.ravel())
         for c in range(3):
             np.add.at(rgb_sum[c], pix, (w * shaded[m, c, None, None]).ravel())
+    zbuf[zbuf >= 0.5 * _FAR] = np.inf
     rgb_sum, wsum = rgb_sum[:, :-1], wsum[:-1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rgb = np.where(wsum > 0, rgb_sum / wsum, 0.0).astype(np.float32)
-    image = np.ascontiguousarray(rgb.T.reshape(H, W, 3))
+    image = np.zeros((H * W, 3), np.float32)
+    hit = np.flatnonzero(wsum > 0)
+    image[hit] = (rgb_sum[:, hit] / wsum[hit]).T
+    image = image.reshape(H, W, 3)
     if return_depth:
         return image, wsum.reshape(H, W), zbuf[:-1].reshape(H, W)
     return image, wsum.reshape(H, W)
