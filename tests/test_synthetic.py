@@ -384,6 +384,7 @@ def test_spacetime_meshes_scan_into_plausible_clouds(rng):
     Vs, F2 = syn.load_mesh_ply(smile)
     assert Vn.shape == (7118, 3) and np.array_equal(F, F2)
     T = syn.pose_in_front(Vn, frame="camera", roll=90.0)  # the capture lies on its side
+    assert np.array_equal(syn.pose_in_front(Vn, roll=90.0), T)  # "auto" sees a capture frame
     src, tgt, truth = syn.scan_pair(Vn, Vs, F, T_camera_mesh=T, head_motion=(5.0, 5.0), rng=rng)
     for c in (src, tgt):
         assert 8_000 < len(c) < 40_000
@@ -405,6 +406,7 @@ def test_ict_mesh_scans_into_plausible_cloud(rng):
     Vj, _ = syn.load_ict(path, "jawOpen")
     assert np.ptp(V[:, 0]) > 150  # cm scaled to mm
     T = syn.pose_in_front(V, frame="y_up")
+    assert np.array_equal(syn.pose_in_front(V), T)  # "auto" sees a model centred at its origin
     c = syn.scan(V, F, T_camera_mesh=T, rng=rng)
     assert 8_000 < len(c) < 40_000
     ri = syn.render_range_image(V, F, T_camera_mesh=T)

@@ -695,27 +695,31 @@ def pose_in_front(
     vertices: ArrayLike,
     distance: float = 1500.0,
     *,
-    frame: Literal["y_up", "camera"] = "y_up",
+    frame: Literal["auto", "y_up", "camera"] = "auto",
     roll: float = 0.0,
 ) -> NDArray[np.float64]:
     """A ``T_camera_mesh`` that puts the mesh's vertex centroid at (0, 0, ``distance``).
 
     frame : how the mesh is oriented. ``"y_up"`` (ICT-FaceKit, the procedural
         face): y up, the face looking toward +z; it is turned 180 degrees about
-        x. ``"camera"``: already a camera frame with the face looking toward -z;
-        only translated (and rolled).
+        x. ``"camera"`` (Spacetime Faces): already a camera frame with the face
+        looking toward -z; only translated (and rolled). ``"auto"``: "camera"
+        when the centroid is more than 300 units in front of the origin (a
+        capture frame), else "y_up" (a model centred near its origin).
     roll : degrees about the optical axis, applied last; positive turns the
         image x axis toward y (clockwise on screen). The Spacetime Faces meshes
         lie on their side (chin toward +x): ``frame="camera", roll=90`` stands
         them upright.
     """
     v = as_points(vertices, "vertices")
+    if frame == "auto":
+        frame = "camera" if v.mean(axis=0)[2] > 300.0 else "y_up"
     if frame == "y_up":
         R = np.diag([1.0, -1.0, -1.0])
     elif frame == "camera":
         R = np.eye(3)
     else:
-        raise InputError(f"frame must be 'y_up' or 'camera', got {frame!r}")
+        raise InputError(f"frame must be 'auto', 'y_up' or 'camera', got {frame!r}")
     a = math.radians(roll)
     Rz = np.array(
         [[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]]
@@ -1243,8 +1247,9 @@ def scan_sequence(
         or a list of 4x4 camera-frame motions, one per later scan; or one 4x4
         when there are two faces. (0, 0) keeps the head still.
     T_camera_mesh : the first scan's head pose (default :func:`default_face_pose`
-        for the procedural face, :func:`pose_in_front` with ``frame="camera"``
-        for arrays).
+        for the procedural face, ``pose_in_front(vertices)`` for arrays, which
+        faces ICT-FaceKit (y up) and Spacetime Faces (a capture frame) toward
+        the camera; pass ``pose_in_front(v, roll=90)`` to stand Spacetime upright).
     head_centre : (3,) mesh-frame rotation centre (default: the face frame's
         origin for the procedural face; the first mesh's centroid pushed 80 mm
         away from the camera for arrays).
@@ -1298,7 +1303,7 @@ def scan_sequence(
         col = colors
         lm = {} if landmarks is None else dict(landmarks)
         P = (
-            pose_in_front(Vs[0], frame="camera")
+            pose_in_front(Vs[0])
             if T_camera_mesh is None
             else _as_transform(T_camera_mesh, "T_camera_mesh")
         )
