@@ -56,7 +56,7 @@ def surfel_radii(
     """Support radius of each point's disc: ``scale`` times its mean distance to ``k`` neighbours.
 
     xyz : (n, 3) float
-    Returns (n,) float64 in the cloud's unit, capped at 4x the median (an
+    Returns (n,) float64 in the cloud's unit, capped at 2.5x the median (an
     isolated outlier does not become a blob). On a regular grid of spacing h,
     k=6 gives about 1.14 h: discs overlap enough to close the surface.
     """
@@ -72,7 +72,7 @@ def surfel_radii(
     if med <= 0:  # duplicated points
         med = float(r.max()) or 1.0
         r = np.where(r > 0, r, med)
-    return scale * np.minimum(r, 4.0 * med)
+    return scale * np.minimum(r, 2.5 * med)
 
 
 def _shade(
