@@ -309,6 +309,31 @@ def synth_cmd(
     _print_json({"scans": files, "truth": str(out / "truth.npz") if arrays else None})
 
 
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("demo_out"),
+    frames: Annotated[int, typer.Option("--frames", help="Frames through the three keyframes.")] = 30,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the synthetic scans.")] = 0,
+    config: ConfigOption = None,
+) -> None:
+    """The whole pipeline on built-in synthetic scans (needs no data).
+
+    Scans the procedural face with three expressions (neutral, smile, surprise)
+    as 200x200 range images, reads them back, preprocesses, estimates normals,
+    aligns, matches, morphs through the three keyframes and renders: frames,
+    an animation and viewer.html in OUT.
+
+    Example: facecloud demo --out demo_out
+    """
+    from facecloud.config import load_config
+    from facecloud.demo import run_demo
+
+    result = run_demo(out, frames=frames, rng=seed, config=load_config(config), log=lambda m: typer.echo(m, err=True))
+    for name, seconds in result.seconds.items():
+        typer.echo(f"  {name:<22} {seconds:6.2f} s", err=True)
+    typer.echo(f"wrote {len(result.files)} files to {out}/ ; open {out / 'viewer.html'} in a browser", err=True)
+
+
 def main() -> None:
     """Entry point: run the app, turning facecloud's own errors into exit code 2."""
     try:

@@ -12,13 +12,15 @@ import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
 from facecloud.errors import InputError
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 __all__ = ["Camera", "PointCloud", "as_points", "as_rng", "median_spacing"]
 
@@ -248,6 +250,8 @@ def median_spacing(xyz: ArrayLike, tree: cKDTree | None = None, sample: int = 20
 
     Estimated on at most ``sample`` points (evenly strided, deterministic).
     """
+    from scipy.spatial import cKDTree  # here, not at the top: keeps `import facecloud` light
+
     pts = as_points(xyz)
     if len(pts) < 2:
         raise InputError(f"need at least 2 points to measure spacing, got {len(pts)}")

@@ -1,0 +1,159 @@
+"""The demo: the whole pipeline on synthetic range scans that facecloud makes itself.
+
+It needs no data: :mod:`facecloud.synthetic` scans the procedural face with
+three expressions (neutral, smile, surprise) like the paper's 200 x 200 range
+camera, with noise, outliers, holes and a small head motion between scans.
+The scans are written as range images (float depth TIFF in mm, colour PNG,
+intrinsics JSON) and read back through the acquisition stage, so the demo
+runs exactly what a user's scans would go through::
+
+    out/scans/<name>_depth.tiff, <name>_color.png, <name>_intrinsics.json
+    out/clouds/<name>.ply           preprocessed, with normals (stages 1-3)
+    out/frames/frame_*.ply          the morph through the three keyframes (4-6)
+    out/frames/frames.json
+    out/frame.png                   the middle frame, surfel-rendered (7)
+    out/overlay.png                 source red, target blue, middle frame black
+    out/morph.gif (and .mp4 with imageio-ffmpeg)
+    out/viewer.html                 standalone interactive viewer
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from facecloud._atomic import atomic_open, atomic_path
+from facecloud.cloud import PointCloud
+from facecloud.config import Config
+
+__all__ = ["DEMO_EXPRESSIONS", "DemoResult", "run_demo", "write_range_image"]
+
+DEMO_EXPRESSIONS = ("neutral", "smile", "surprise")
+
+
+@dataclass
+class DemoResult:
+    """What the demo wrote (paths) and how long each step took (seconds)."""
+
+    out: Path
+    files: list[Path] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def write_range_image(cloud: PointCloud, out_dir: Path, name: str) -> Path:
+    """Write a scanned cloud (with ``pixel`` attribute and ``camera``) as a range image.
+
+    Depth is float32 mm in a TIFF (sub-millimetre noise would be lost in an
+    integer PNG), 0 where there is no data; colour an 8-bit PNG; intrinsics
+    JSON in the layout of the shipped Kinect data. Returns the depth path.
+    """
+    import imageio.v3 as iio
+    import tifffile
+
+    cam = cloud.camera
+    if cam is None or "pixel" not in cloud.attributes:
+        raise ValueError("write_range_image needs a scan with a camera and a pixel attribute")
+    rows, cols = cloud.attributes["pixel"].T
+    depth = np.zeros((cam.height, cam.width), np.float32)
+    depth[rows, cols] = cloud.xyz[:, 2]
+    depth_path = out_dir / f"{name}_depth.tiff"
+    with atomic_path(depth_path) as tmp:
+        tifffile.imwrite(tmp, depth)
+    if cloud.colors is not None:
+        color = np.zeros((cam.height, cam.width, 3), np.uint8)
+        color[rows, cols] = np.round(cloud.colors * 255).astype(np.uint8)
+        with atomic_path(out_dir / f"{name}_color.png") as tmp:
+            iio.imwrite(tmp, color)
+    intrinsics = {
+        "width": cam.width,
+        "height": cam.height,
+        "fx": cam.fx,
+        "fy": cam.fy,
+        "cx": cam.cx,
+        "cy": cam.cy,
+        "depth_unit_m": 0.001,
+    }
+    with atomic_open(out_dir / f"{name}_intrinsics.json", "w") as f:
+        json.dump(intrinsics, f, indent=1)
+    return depth_path
+
+
+def run_demo(
+    out: str | Path,
+    frames: int = 30,
+    rng: int = 0,
+    config: Config | None = None,
+    log: Callable[[str], None] = lambda _msg: None,
+) -> DemoResult:
+    """Run the whole pipeline on synthetic scans and write everything to ``out``."""
+    from facecloud import io, pipeline, render, synthetic
+
+    config = config or Config()
+    out = Path(out)
+    result = DemoResult(out=out)
+    clock = time.perf_counter()
+
+    def step(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        result.seconds[name] = now - clock
+        clock = now
+
+    # 1. acquisition: scan the procedural face, write range images, read them back
+    scans, _ = synthetic.scan_sequence(list(DEMO_EXPRESSIONS), head_motion=(4.0, 8.0), rng=rng)
+    scan_dir = out / "scans"
+    scan_dir.mkdir(parents=True, exist_ok=True)
+    depth_paths = [
+        write_range_image(s, scan_dir, n) for s, n in zip(scans, DEMO_EXPRESSIONS, strict=True)
+    ]
+    keyframes = [io.read(p) for p in depth_paths]
+    result.files += depth_paths
+    log(
+        f"scanned {len(keyframes)} expressions: " + ", ".join(f"{len(c)} points" for c in keyframes)
+    )
+    step("scan + read")
+
+    # 2-3. preprocessing and normals, written for inspection
+    cloud_dir = out / "clouds"
+    prepared = [pipeline.prepare(cloud, config)[0] for cloud in keyframes]
+    for name, cloud in zip(DEMO_EXPRESSIONS, prepared, strict=True):
+        path = cloud_dir / f"{name}.ply"
+        io.write(cloud, path)
+        result.files.append(path)
+    step("preprocess + normals")
+
+    # 4-6. global + local motion and interpolation through the keyframes
+    times = pipeline.frame_times(len(keyframes), frames=frames)
+    morphed = pipeline.morph(keyframes, times, config, rng=rng)
+    frame_dir = out / "frames"
+    names = pipeline.write_frames(morphed, times, frame_dir)
+    result.files += [frame_dir / n for n in names] + [frame_dir / "frames.json"]
+    log(f"morphed {len(morphed)} frames through {len(keyframes)} keyframes -> {frame_dir}")
+    step("morph")
+
+    # 7. rendering: a still, the paper's Figure 7 overlay, an animation, the viewer
+    mid = morphed[len(morphed) // 4]
+    still = render.render(mid)
+    result.files.append(render.write_image(still, out / "frame.png"))
+    overlay = render.render_overlay(prepared[0], prepared[1], mid)
+    result.files.append(render.write_image(overlay, out / "overlay.png"))
+    animations = [out / "morph.gif"]
+    try:
+        import imageio_ffmpeg  # noqa: F401
+
+        animations.append(out / "morph.mp4")
+    except ImportError:
+        log("imageio-ffmpeg not installed: writing the GIF only (pip install 'facecloud[render]')")
+    for path in animations:
+        render.write_animation(morphed, path, config.render)
+        result.files.append(path)
+    viewer = out / "viewer.html"
+    render.write_viewer(morphed, viewer, times=times)
+    result.files.append(viewer)
+    step("render")
+    return result
