@@ -370,3 +370,17 @@ def test_synthetic_face_scan():
     kept &= _mask(remove_small_clusters(scan.xyz, 3 * SPACING), len(scan))
     assert (~kept[bad]).mean() >= 0.95
     assert (~kept[~bad]).mean() <= 0.02
+
+
+def test_preprocess_unorganised_trims_border():
+    scan = range_scan(hole=(100, 100, 15))
+    pix = scan.attributes["pixel"]
+    cloud = PointCloud(scan.xyz, attributes={"index": np.arange(len(scan))})  # no pixels, no camera
+    out, kept = preprocess(cloud, rng=0)
+    np.testing.assert_array_equal(out.attributes["index"], kept)
+    to_edge = np.minimum.reduce([pix[:, 0], pix[:, 1], 199 - pix[:, 0], 199 - pix[:, 1]])
+    to_hole = np.hypot(pix[:, 0] - 100, pix[:, 1] - 100) - 15
+    near = np.minimum(to_edge, to_hole)
+    m = _mask(kept, len(scan))
+    assert not m[near <= 1].any()
+    assert m[near >= 6].mean() > 0.99

@@ -139,7 +139,7 @@ def orient_normals(
     normals: ArrayLike,
     viewpoint: ArrayLike | None = None,
     neighbours: NDArray[np.intp] | None = None,
-    k: int = 10,
+    k: int = 6,
 ) -> NDArray[np.float64]:
     """Flip normals to a consistent side, (n, 3) float64.
 
@@ -151,6 +151,11 @@ def orient_normals(
     the sign that agrees with its parent. Each connected piece is then turned
     so that its normals point away from its centroid (outward for a closed
     surface and for a face, which bulges toward the viewer).
+
+    ``k = 6`` links suffice: with 4, 6, 8 or 10 of them, random initial signs
+    came out all correct on noisy sphere caps, a closed sphere, a paraboloid,
+    a cylinder, a sine sheet and the synthetic face scan; fewer links make the
+    spanning tree about twice as fast as 10.
     """
     pts = as_points(xyz)
     nrm = as_points(normals, "normals").copy()

@@ -252,23 +252,56 @@ def _pixel_boundary(cloud: PointCloud, depth_jump: float, min_hole: int) -> NDAr
     return mask
 
 
-def _geometric_boundary(
-    pts: NDArray[np.float64], k: int, max_angle_gap: float, tree: cKDTree | None
-) -> NDArray[np.bool_]:
-    from facecloud.normals import fit_planes
+_BOUNDARY_K = 32  # neighbours of the geometric border test
+_SECTORS = 32  # its angular resolution (11.25 degrees)
 
-    normals, _, nb = fit_planes(pts, k=k + 1, tree=tree)
-    vec = pts[nb[:, 1:]] - pts[:, None, :]  # (n, k, 3)
-    # tangent basis (u, v) of each point's plane
-    helper = np.where(np.abs(normals[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    u = np.cross(normals, helper)
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    v = np.cross(normals, u)
-    ang = np.sort(
-        np.arctan2(np.einsum("nkj,nj->nk", vec, v), np.einsum("nkj,nj->nk", vec, u)), axis=1
-    )
-    gaps = np.diff(ang, axis=1, append=ang[:, :1] + 2 * np.pi)
-    return gaps.max(axis=1) > max_angle_gap
+
+def _geometric_boundary(
+    pts: NDArray[np.float64],
+    nb: NDArray[np.intp],
+    max_angle_gap: float,
+    valid: NDArray[np.bool_] | None = None,
+    chunk: int = 65_536,
+) -> NDArray[np.bool_]:
+    """(n,) bool: the neighbours ``nb`` (n, k) (self excluded) leave an angular gap.
+
+    Each point's tangent plane is fitted to its first 16 neighbours; the
+    directions to all ``k`` neighbours, projected on it, mark 32 sectors of
+    the circle; a run of empty sectors covering at least ``max_angle_gap``
+    makes a border point. Neighbours with ``valid`` False are ignored.
+    """
+    from facecloud.normals import smallest_eigenvector
+
+    n = len(nb)
+    run = max(1, round(max_angle_gap / (2 * np.pi / _SECTORS)))
+    full = np.uint64((1 << _SECTORS) - 1)
+    out = np.empty(n, dtype=bool)
+    for lo in range(0, n, chunk):
+        hi = min(n, lo + chunk)
+        idx = nb[lo:hi]
+        w = np.ones(idx.shape) if valid is None else valid[idx].astype(np.float64)
+        vec = pts[idx] - pts[lo:hi, None, :]  # (m, k, 3)
+        # tangent plane of the (valid) first 16 neighbours
+        near, wn = vec[:, :16], w[:, :16, None]
+        s1 = (near * wn).sum(axis=1)  # offsets are local: no cancellation in the moments
+        cov = np.matmul((near * wn).transpose(0, 2, 1), near)
+        cov -= s1[:, :, None] * s1[:, None, :] / np.maximum(wn.sum(axis=1), 1.0)[:, :, None]
+        _, normal = smallest_eigenvector(cov)
+        helper = np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        u = np.cross(normal, helper)
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        v = np.cross(normal, u)
+        uv = np.matmul(vec, np.stack([u, v], axis=2))  # (m, k, 2) tangent coordinates
+        ang = np.arctan2(uv[..., 1], uv[..., 0])
+        sector = ((ang + np.pi) * (_SECTORS / (2 * np.pi))).astype(np.uint64) % _SECTORS
+        bits = np.left_shift(np.uint64(1), sector) * (w > 0)  # unsigned: shifts stay logical
+        empty = ~np.bitwise_or.reduce(bits, axis=1) & full
+        empty |= empty << np.uint64(_SECTORS)  # circular: a run may wrap around
+        runs = empty.copy()
+        for shift in range(1, run):
+            runs &= empty >> np.uint64(shift)
+        out[lo:hi] = runs != 0
+    return out
 
 
 def find_boundary(
@@ -285,9 +318,16 @@ def find_boundary(
     one of its 8 pixel neighbours is missing (a hole of at least ``min_hole``
     pixels, or outside the image) or differs in depth by more than
     ``depth_jump`` (cloud unit, default 4 median spacings; depth = z in the
-    camera frame). Otherwise geometrically: the ``k`` neighbours projected on
-    the point's tangent plane leave an angular gap wider than ``max_angle_gap``
-    radians (interior points are surrounded on all sides).
+    camera frame).
+
+    Otherwise geometrically: the directions to the ``k`` nearest neighbours,
+    projected on the point's tangent plane, leave an empty angle of at least
+    ``max_angle_gap`` radians (measured on 32 sectors; interior points are
+    surrounded on all sides). With the defaults (32 neighbours, 120 degrees)
+    on random samples of an annulus, no interior point is flagged and the
+    flagged band is about one spacing wide; 16 neighbours with 90 degrees
+    would flag ~20% of the interior, since 16 random directions leave a
+    90-degree gap that often.
     """
     n = len(cloud)
     if n < 4:
@@ -296,7 +336,17 @@ def find_boundary(
         if depth_jump is None:
             depth_jump = 4.0 * median_spacing(cloud.xyz, tree)
         return _pixel_boundary(cloud, float(depth_jump), int(min_hole))
-    return _geometric_boundary(cloud.xyz, min(k, n - 1), float(max_angle_gap), tree)
+    _check_tree(tree, n)
+    _, nb = _knn(cloud.xyz, min(k, n - 1), tree)
+    return _geometric_boundary(cloud.xyz, nb, float(max_angle_gap))
+
+
+def _trim_band(xyz: NDArray[np.float64], edge: NDArray[np.bool_], width: float) -> Kept:
+    """Indices of the points farther than ``width`` from every ``edge`` point."""
+    if not edge.any():
+        return _all(len(xyz))
+    d, _ = cKDTree(xyz[edge]).query(xyz, k=1, distance_upper_bound=width, workers=-1)
+    return np.flatnonzero(np.isinf(d)).astype(np.intp)
 
 
 def trim_boundary(
@@ -318,11 +368,9 @@ def trim_boundary(
     n = len(cloud)
     if width <= 0 or n == 0:
         return _all(n)
-    edge = find_boundary(cloud, depth_jump, min_hole, k, max_angle_gap, tree)
-    if not edge.any():
-        return _all(n)
-    d, _ = cKDTree(cloud.xyz[edge]).query(cloud.xyz, k=1, distance_upper_bound=width, workers=-1)
-    return np.flatnonzero(np.isinf(d)).astype(np.intp)
+    return _trim_band(
+        cloud.xyz, find_boundary(cloud, depth_jump, min_hole, k, max_angle_gap, tree), width
+    )
 
 
 # -- 4. crop ----------------------------------------------------------------------------
@@ -346,11 +394,10 @@ def face_centre(cloud: PointCloud, k: int = 32, tree: cKDTree | None = None) -> 
     dist = np.linalg.norm(pts - cloud.camera.position, axis=1)
     tree = cKDTree(pts) if tree is None else tree
     _, idx = tree.query(pts, k=k, workers=-1)
-    nb_dist = dist[idx]
-    order = np.argsort(nb_dist, axis=1)[:, k // 2]  # the neighbour at the median
-    med = nb_dist[np.arange(len(pts)), order]
+    med = np.partition(dist[idx], k // 2, axis=1)[:, k // 2]
     best = int(np.argmin(med))
-    return pts[idx[best, order[best]]].copy()
+    at_median = idx[best, np.argsort(dist[idx[best]])[k // 2]]  # the neighbour realising it
+    return pts[at_median].copy()
 
 
 def crop(
@@ -491,24 +538,33 @@ def preprocess(
     with _steps(4, progress) as step:
         tree = cKDTree(cur.xyz)
         spacing = median_spacing(cur.xyz, tree)
-        k = min(cfg.outlier_k, len(cur) - 1)
-        if k >= 2 and (cfg.outlier_std > 0 or cfg.cluster_link_spacings > 0):
-            d, idx = _knn(cur.xyz, k, tree)
-            good = np.ones(len(cur), dtype=bool)
-            if cfg.outlier_std > 0:
+        n = len(cur)
+        k = min(cfg.outlier_k, n - 1)
+        clean = k >= 2 and (cfg.outlier_std > 0 or cfg.cluster_link_spacings > 0)
+        # an unorganised cloud finds its border from the same neighbour query
+        geometric = cfg.boundary_spacings > 0 and "pixel" not in cur.attributes and n > 4
+        edge = None
+        if clean or geometric:
+            d, idx = _knn(cur.xyz, min(max(k, _BOUNDARY_K if geometric else 0), n - 1), tree)
+            good = np.ones(n, dtype=bool)
+            if clean and cfg.outlier_std > 0:
                 good[:] = False
-                good[_statistical_kept(_scores(d, idx), cfg.outlier_std)] = True
-            if cfg.cluster_link_spacings > 0:
-                big = np.zeros(len(cur), dtype=bool)
-                min_size = max(cfg.cluster_min_points, cfg.cluster_min_fraction * len(cur))
+                good[_statistical_kept(_scores(d[:, :k], idx[:, :k]), cfg.outlier_std)] = True
+            if clean and cfg.cluster_link_spacings > 0:
+                big = np.zeros(n, dtype=bool)
+                min_size = max(cfg.cluster_min_points, cfg.cluster_min_fraction * n)
                 # 8 links per point connect a surface; more only cost time
                 links = cfg.cluster_link_spacings * spacing
                 big[_cluster_kept(d[:, :8], idx[:, :8], links, min_size)] = True
                 good &= big
+            if geometric:
+                edge = _geometric_boundary(cur.xyz, idx, 2 * np.pi / 3, valid=good)[good]
             del d, idx
             keep(np.flatnonzero(good).astype(np.intp))
         step("outliers")
-        if cfg.boundary_spacings > 0:
+        if edge is not None:
+            keep(_trim_band(cur.xyz, edge, cfg.boundary_spacings * spacing))
+        elif cfg.boundary_spacings > 0:
             keep(
                 trim_boundary(
                     cur,
