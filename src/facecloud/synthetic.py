@@ -779,7 +779,7 @@ def _as_triangles(triangles: ArrayLike, n_vertices: int) -> NDArray[np.int64]:
     tri = np.asarray(triangles)
     if tri.ndim != 2 or tri.shape[1] != 3 or not np.issubdtype(tri.dtype, np.integer):
         raise InputError(f"triangles must be an (F, 3) integer array, got {tri.shape} {tri.dtype}")
-    tri = tri.astype(np.int64)
+    tri = tri.astype(np.int64, copy=False)
     if tri.size and (tri.min() < 0 or tri.max() >= n_vertices):
         raise InputError(
             f"triangles index vertices outside [0, {n_vertices}), got [{tri.min()}, {tri.max()}]"
@@ -821,13 +821,19 @@ def render_range_image(
         u = cam.fx * P[:, 0] / P[:, 2] + cam.cx
         v = cam.fy * P[:, 1] / P[:, 2] + cam.cy
     z = P[:, 2]
+    # vertices at or behind the sensor plane poison their triangles (nan fails every test below)
+    bad = ~((z > 1e-9) & np.isfinite(u) & np.isfinite(v))
+    u[bad] = np.nan
+    v[bad] = np.nan
     tz = z[tri]
     tu, tv = u[tri], v[tri]
-    c_lo = np.ceil(tu.min(1)).clip(0, None)
-    c_hi = np.floor(tu.max(1)).clip(None, W - 1)
-    r_lo = np.ceil(tv.min(1)).clip(0, None)
-    r_hi = np.floor(tv.max(1)).clip(None, H - 1)
-    ok = (tz.min(1) > 1e-9) & np.all(np.isfinite(tu), axis=1) & (c_hi >= c_lo) & (r_hi >= r_lo)
+    # column-wise min/max: much faster than .min(axis=1) on (F, 3)
+    c_lo = np.ceil(np.minimum(np.minimum(tu[:, 0], tu[:, 1]), tu[:, 2])).clip(0, None)
+    c_hi = np.floor(np.maximum(np.maximum(tu[:, 0], tu[:, 1]), tu[:, 2])).clip(None, W - 1)
+    r_lo = np.ceil(np.minimum(np.minimum(tv[:, 0], tv[:, 1]), tv[:, 2])).clip(0, None)
+    r_hi = np.floor(np.maximum(np.maximum(tv[:, 0], tv[:, 1]), tv[:, 2])).clip(None, H - 1)
+    with np.errstate(invalid="ignore"):
+        ok = (c_hi >= c_lo) & (r_hi >= r_lo)
     area = (tu[:, 1] - tu[:, 0]) * (tv[:, 2] - tv[:, 0]) - (tu[:, 2] - tu[:, 0]) * (
         tv[:, 1] - tv[:, 0]
     )
@@ -871,7 +877,7 @@ def render_range_image(
         depth = 1.0 / s
         bary = wz * depth[:, None]
         pix = row * W + col
-        sel = _nearest_per_pixel(pix, depth)
+        sel = _nearest_per_pixel(pix, depth, H * W)
         best_pix.append(pix[sel])
         best_depth.append(depth[sel])
         best_face.append(f[sel])
@@ -879,7 +885,7 @@ def render_range_image(
         start = stop
     pix = np.concatenate(best_pix)
     depth = np.concatenate(best_depth)
-    sel = _nearest_per_pixel(pix, depth)
+    sel = _nearest_per_pixel(pix, depth, H * W)
     out_depth = np.full(H * W, np.nan)
     out_face = np.full(H * W, -1, np.int64)
     out_bary = np.zeros((H * W, 3))
@@ -904,16 +910,18 @@ def render_range_image(
     )
 
 
-def _nearest_per_pixel(pix: NDArray[np.int64], depth: NDArray[np.float64]) -> NDArray[np.int64]:
-    """Indices of the smallest depth for each distinct pixel."""
+def _nearest_per_pixel(
+    pix: NDArray[np.int64], depth: NDArray[np.float64], n_pixels: int
+) -> NDArray[np.int64]:
+    """Indices of the smallest depth for each distinct pixel (ties: the lowest index)."""
     if len(pix) == 0:
         return np.empty(0, np.int64)
-    order = np.lexsort((depth, pix))
-    ps = pix[order]
-    first = np.empty(len(ps), bool)
-    first[0] = True
-    first[1:] = ps[1:] != ps[:-1]
-    return order[first]
+    zbuf = np.full(n_pixels, np.inf)
+    np.minimum.at(zbuf, pix, depth)
+    cand = np.flatnonzero(depth == zbuf[pix])
+    first = np.full(n_pixels, len(depth), np.int64)
+    np.minimum.at(first, pix[cand], cand)
+    return first[first < len(depth)]
 
 
 # ---------------------------------------------------------------------------------
