@@ -76,6 +76,15 @@ def test_default_resolution_size_and_outward_normals():
     assert np.mean(n[skin, 2] > 0) > 0.97
 
 
+def test_no_expression_folds_the_skin(faces):
+    extreme = syn.face_mesh(syn.Expression(1, 1, 1, 1, 1, 1), resolution=RES)
+    for mesh in [*faces.values(), extreme]:
+        v, t = mesh.vertices, mesh.triangles
+        skin = mesh.part[t[:, 0]] == 0
+        n = np.cross(v[t[skin, 1]] - v[t[skin, 0]], v[t[skin, 2]] - v[t[skin, 0]])
+        assert np.all(n[:, 2] > 0), mesh.expression  # every skin triangle still faces the viewer
+
+
 def test_jaw_open_moves_chin_down_and_leaves_forehead(faces):
     n, j = faces["neutral"], faces["jaw_open"]
     assert _lm(n, "chin")[1] - _lm(j, "chin")[1] > 10.0

@@ -347,6 +347,8 @@ def _topology(resolution: int) -> _Topology:
     k_lo = math.floor((Y_BOT - Y_MOUTH) / h + 1e-9)
     k_hi = math.ceil((Y_TOP - Y_MOUTH) / h - 1e-9)
     ys = Y_MOUTH + h * np.arange(k_lo, k_hi + 1)
+    ys[-k_lo] = Y_MOUTH  # exactly: the lids and the jaw test y0 == Y_EYE / Y_MOUTH
+    ys[n_between - k_lo] = Y_EYE
     rows = len(ys)
     cols = 2 * round(0.5 * (2 * 68.0 / h)) + 1  # odd: a centre column at x = 0
     u = np.linspace(-1.0, 1.0, cols)
