@@ -26,7 +26,7 @@ from facecloud.render import (
     write_animation,
     write_image,
 )
-from facecloud.render.splatting import _CUT, _LOWPASS
+from facecloud.render.splatting import _CUT, _LOWPASS, _MIN_COS
 
 # -- an analytic surface scanned like a range image -------------------------------------
 
@@ -151,6 +151,11 @@ def _oracle(xyz, normals, colors, radii, cam):
         xyz @ T[:3, :3].T + T[:3, 3], normals @ T[:3, :3].T, colors, radii, strict=True
     ):
         n = -n if n @ p > 0 else n
+        view = -p / np.linalg.norm(p)
+        cos = n @ view
+        if cos < _MIN_COS:  # footprint tilted back toward the viewer
+            side = (n - cos * view) / np.linalg.norm(n - cos * view)
+            n, cos = side * np.sqrt(1 - _MIN_COS**2) + view * _MIN_COS, _MIN_COS
         t1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
         t1 /= np.linalg.norm(t1)
         t2 = np.cross(n, t1)
@@ -163,19 +168,19 @@ def _oracle(xyz, normals, colors, radii, cam):
         q = Q[0, 0] * du * du + 2 * Q[0, 1] * du * dv + Q[1, 1] * dv * dv
         norm = (0.5 * r) ** 2 * abs(np.linalg.det(J)) / np.sqrt(np.linalg.det(V))
         w = norm * np.maximum(np.exp(-0.5 * q) - np.exp(-0.5 * _CUT**2), 0)
-        cos = max(-(n @ p) / np.linalg.norm(p), 0.1)
         ndd = -cos * np.linalg.norm(p) / z
         g = -z * np.array([n[0] / cam.fx, n[1] / cam.fy]) / ndd
         depth = z + np.clip(g[0] * du + g[1] * dv, -r, r)
         frags.append((w, depth, depth + r, c))
     zbuf = np.min([np.where(w > 0, d_eps, np.inf) for w, _, d_eps, _ in frags], axis=0)
-    wsum = np.zeros((H, W))
+    wvis = np.zeros((H, W))
     csum = np.zeros((H, W, 3))
     for w, depth, _, c in frags:
         vis = (w > 0) & (depth <= zbuf)
-        wsum += np.where(vis, w, 0)
+        wvis += np.where(vis, w, 0)
         csum += np.where(vis, w, 0)[..., None] * c
-    return csum / np.maximum(wsum, 1e-30)[..., None], wsum
+    coverage = np.sum([w for w, _, _, _ in frags], axis=0)
+    return csum / np.maximum(wvis, 1e-30)[..., None], coverage
 
 
 def test_vectorised_splatting_matches_brute_force(rng):

@@ -17,9 +17,13 @@ the two-pass visibility) in plain vectorised numpy:
    an offset of one splat radius; the colour pass accumulates only the
    fragments behind no more than that, so overlapping splats of the front
    surface blend while hidden surfaces are rejected.
-5. Colour is the normalised sum ``sum(w c) / sum(w)``; the summed weight,
-   relative to its typical value, gives the coverage (alpha) used to blend
-   the silhouette into the background.
+5. Colour is the normalised sum ``sum(w c) / sum(w)`` over the visible
+   fragments; the summed weight of all fragments, relative to its typical
+   value, gives the coverage (alpha) used to blend the silhouette into the
+   background.
+6. Footprints of nearly edge-on discs are tilted back to at most ~73 degrees
+   from the view (shading keeps the true normal), so noisy normals cannot
+   shrink a splat to a line.
 
 Shading is per splat (Lambert plus a weak Blinn highlight, light fixed to the
 camera), so the normalised blend interpolates it smoothly across splats.
@@ -44,6 +48,7 @@ SKIN = (0.86, 0.69, 0.58)
 _CUT = 2.0  # kernel support, in object-space sigmas
 _LOWPASS = 0.25  # screen-space low-pass variance, pixels^2 (sigma = 0.5 px)
 _MAX_HALF = 48  # largest splat window half-size, pixels
+_MIN_COS = np.float32(0.3)  # footprints never tilt further than ~73 degrees from the view
 _FAR = np.float32(1e30)  # depth of fragments outside every footprint
 _LIGHT = np.array([-0.35, -0.45, -1.0]) / np.linalg.norm(
     [-0.35, -0.45, -1.0]
@@ -118,9 +123,11 @@ def splat(
     rgb : (H, W, 3) float32 in [0, 1]
         Normalised colour where any splat landed, 0 elsewhere.
     weight : (H, W) float32
-        Summed filter weight of the visible fragments: about ``1.2`` inside a
-        closed surface whatever its sampling density, falling to 0 at the
-        silhouette (see :func:`coverage`).
+        Coverage: the summed filter weight of all fragments, hidden ones
+        included (so a front splat that only grazes a pixel with its tail
+        does not open a hole there): about ``1.2`` inside one closed surface
+        whatever its sampling density, falling to 0 at the silhouette (see
+        :func:`coverage`).
     depth : (H, W) float32, only with ``return_depth``
         Front depth (camera z) plus the visibility offset; inf where empty.
     """
@@ -160,8 +167,18 @@ def splat(
     # two-sided: turn every normal toward the camera
     ndp = np.einsum("ij,ij->i", n, p)
     n[ndp > 0] *= -1
-    ndp = -np.abs(ndp)
     shaded = _shade(p, n, col.astype(np.float32), shading)
+    # footprint normal: tilted toward the viewer where the disc is nearly edge-on, so
+    # noisy or grazing normals cannot shrink a splat to a line and open holes
+    dist = np.linalg.norm(p, axis=1)
+    view = -p / dist[:, None]
+    cos = np.einsum("ij,ij->i", n, view)
+    steep = cos < _MIN_COS
+    if steep.any():
+        side = n[steep] - cos[steep, None] * view[steep]
+        side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-12)
+        n[steep] = side * np.sqrt(1 - _MIN_COS**2) + view[steep] * _MIN_COS
+        cos[steep] = _MIN_COS
 
     # tangent basis (t1, t2) of each disc
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
@@ -186,8 +203,7 @@ def splat(
     # EWA normalisation: screen integral of a splat = its projected object-space kernel
     norm = (s2 * np.abs(j11 * j22 - j12 * j21) / np.sqrt(vdet)).astype(np.float32)
     # plane depth as a linear function of the pixel offset (grazing angles clamped)
-    dist = np.linalg.norm(p, axis=1)
-    ndd = -np.maximum(-ndp / dist, 0.1) * dist * iz  # n . (p / z), negative
+    ndd = -cos * dist * iz  # n . (p / z), negative
     gu = -z * n[:, 0] / (fx * ndd)
     gv = -z * n[:, 1] / (fy * ndd)
     eps = np.float32(depth_offset) * r
@@ -210,6 +226,7 @@ def splat(
     order = np.argsort(key, kind="stable")
     bounds = np.flatnonzero(np.diff(key[order])) + 1
     zbuf = np.full(H * W + 1, np.inf, np.float32)
+    wall = np.zeros(H * W + 1, np.float32)  # coverage: every fragment, hidden or not
     fragments = []
     for members in np.split(order, bounds):
         a, b = int(nu[members[0]]), int(nv[members[0]])
@@ -245,6 +262,7 @@ def splat(
                 pix = np.where(off, outside, pix)
             pix = pix.ravel()
             np.minimum.at(zbuf, pix, front.ravel())
+            np.add.at(wall, pix, w.ravel())
             fragments.append((pix, depth, w, m))
     rgb_sum = np.zeros((3, H * W + 1), np.float32)
     wsum = np.zeros(H * W + 1, np.float32)
@@ -259,9 +277,10 @@ def splat(
     hit = np.flatnonzero(wsum > 0)
     image[hit] = (rgb_sum[:, hit] / wsum[hit]).T
     image = image.reshape(H, W, 3)
+    weight = wall[:-1].reshape(H, W)
     if return_depth:
-        return image, wsum.reshape(H, W), zbuf[:-1].reshape(H, W)
-    return image, wsum.reshape(H, W)
+        return image, weight, zbuf[:-1].reshape(H, W)
+    return image, weight
 
 
 def coverage(weight: NDArray[np.float32]) -> NDArray[np.float32]:
