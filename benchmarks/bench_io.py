@@ -43,7 +43,9 @@ def _peers(path: Path) -> dict[str, Callable[[], object]]:
     if ext == ".ply":
         import plyfile
 
-        out["plyfile"] = lambda: np.asarray(plyfile.PlyData.read(str(path))["vertex"].data)
+        out["plyfile"] = lambda: np.array(
+            plyfile.PlyData.read(str(path))["vertex"].data
+        )  # copy: force the read
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -71,7 +73,9 @@ def main() -> None:
     n = args.points
     normals = rng.normal(size=(n, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    cloud = PointCloud(xyz=rng.normal(size=(n, 3)) * 100 + [0, 0, 1200], normals=normals, colors=rng.random((n, 3)))
+    cloud = PointCloud(
+        xyz=rng.normal(size=(n, 3)) * 100 + [0, 0, 1200], normals=normals, colors=rng.random((n, 3))
+    )
     print(f"load: {os.getloadavg()[0]:.2f} (1-min average, 2 cores)")
     print("| file | size | facecloud.io.read | peers |")
     print("|---|---|---|---|")
@@ -88,7 +92,7 @@ def main() -> None:
             ("big_asc.ply", False, f"{n:,} pts xyz+n+rgb, ascii PLY"),
             ("big_bin.pcd", True, f"{n:,} pts xyz+n+rgb, binary PCD"),
             ("big.xyz", True, f"{n:,} pts xyz+n+rgb, XYZ text"),
-            ("big.npz", True, f"{n:,} pts xyz+n+rgb, NPZ (compressed)"),
+            ("big.npz", True, f"{n:,} pts xyz+n+rgb, NPZ"),
         ]:
             p = Path(d) / name
             t = time.perf_counter()
@@ -97,7 +101,9 @@ def main() -> None:
             files.append((p, label))
         for path, label in files:
             ours = _median_ms(lambda path=path: read(path), args.repeat)
-            peers = ", ".join(f"{k} {_median_ms(f, args.repeat):.0f} ms" for k, f in _peers(path).items())
+            peers = ", ".join(
+                f"{k} {_median_ms(f, args.repeat):.0f} ms" for k, f in _peers(path).items()
+            )
             size = path.stat().st_size
             print(f"| {label} | {size / 1e6:.2f} MB | {ours:.1f} ms | {peers or '-'} |")
 

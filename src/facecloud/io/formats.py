@@ -9,8 +9,8 @@ image, its colour image and intrinsics). For writing: ``.ply`` ``.pcd``
 Text columns (``.xyz``, ``.txt``) and plain ``.npy`` arrays: 3 columns are
 x y z; 6 columns are x y z plus either normals or colours; 9 columns x y z
 plus both, in either order. A triple of extra columns is taken as normals when
-every row has unit length (within 1e-2, enough for 3-decimal text), otherwise
-as colours (0-255 when any value exceeds 1, else 0-1). ``columns="xyzrgb"``
+every row has unit length (within 1e-2, enough for 3-decimal text) or any
+value is negative, otherwise as colours (0-255 when any value exceeds 1, else 0-1). ``columns="xyzrgb"``
 (or ``xyzn``, ``xyznrgb``, ``xyzrgbn``) overrides the guess.
 """
 
@@ -146,7 +146,7 @@ def _columns_cloud(path: Path, table: NDArray[np.float64], columns: str | None) 
             )
     else:
         blocks = [table[:, 3 * i : 3 * i + 3] for i in range(1, k)]
-        kinds = ["n" if _is_unit(b) else "rgb" for b in blocks]
+        kinds = ["n" if _is_unit(b) or (b < 0).any() else "rgb" for b in blocks]
         if k == 3 and kinds[0] == kinds[1]:
             kinds = (
                 ["n", "rgb"] if kinds[0] == "n" else ["rgb", "n"]
@@ -163,17 +163,17 @@ def _columns_cloud(path: Path, table: NDArray[np.float64], columns: str | None) 
 
 
 def _loadtxt(text: str, path: Path) -> NDArray[np.float64]:
+    if "," in text or ";" in text:
+        text = text.replace(",", " ").replace(";", " ")
+    if "//" in text:  # CloudCompare-style comment lines
+        text = "\n".join(ln for ln in text.split("\n") if not ln.lstrip().startswith("//"))
     try:
-        table = np.loadtxt(
-            io.StringIO(text.replace(",", " ").replace(";", " ")),
-            dtype=np.float64,
-            ndmin=2,
-            comments=("#", "//"),
-        )
+        # one comment marker only: with several, loadtxt drops to a 4x slower path
+        table = np.loadtxt(io.StringIO(text), dtype=np.float64, ndmin=2, comments="#")
     except ValueError as exc:
+        reason = str(exc).split("; use")[0]
         raise FormatError(
-            f"not a table of numbers with the same count on every line: {str(exc).split('; use')[0]}",
-            path,
+            f"not a table of numbers with the same count on every line: {reason}", path
         ) from None
     return table
 
