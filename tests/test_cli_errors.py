@@ -274,3 +274,19 @@ def test_nothing_half_written_on_failed_write(tmp_path: Path, rng) -> None:
             write(bad, tmp_path / name)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.ply"]
     assert (tmp_path / "keep.ply").read_bytes() == before
+
+
+def test_cli_convert_range_image_to_ply(tmp_path: Path) -> None:
+    from conftest import DATA, need
+
+    depth = need(DATA / "rap3df" / "subject_1NDPQ4Y" / "front_depth.png")
+    res = _cli("convert", depth, tmp_path / "front.ply")
+    assert res.returncode == 0, res.stderr
+    back = read(tmp_path / "front.ply")
+    ref = read(depth)
+    np.testing.assert_allclose(back.xyz, ref.xyz, rtol=1e-6)
+    np.testing.assert_array_equal(back.attributes["pixel"], ref.attributes["pixel"])
+    assert (back.camera.fx, back.camera.width, back.camera.height) == (ref.camera.fx, 119, 149)
+    # a bad input writes nothing
+    res = _cli("convert", tmp_path / "missing.ply", tmp_path / "out.pcd")
+    assert res.returncode == 2 and not (tmp_path / "out.pcd").exists()

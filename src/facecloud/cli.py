@@ -79,6 +79,21 @@ def info(
     _print_json(out[0] if len(out) == 1 else out)
 
 
+@app.command("convert")
+def convert_cmd(
+    src: Annotated[Path, typer.Argument(help="Cloud file, range image or scan descriptor.")],
+    dst: Annotated[Path, typer.Argument(help="Output: .ply, .pcd, .npz, .xyz or .txt.")],
+    ascii_: Annotated[bool, typer.Option("--ascii", help="Text PLY/PCD instead of binary.")] = False,
+) -> None:
+    """Convert SRC to DST (format from the extension), keeping every attribute.
+
+    Example: facecloud convert subject/front_depth.png front.ply
+    """
+    from facecloud.io import read, write
+
+    write(read(src), dst, binary=not ascii_)
+
+
 @app.command("dump-config")
 def dump_config_cmd(
     out: Annotated[
@@ -197,6 +212,7 @@ def render_cmd(
     height: Annotated[int | None, typer.Option(help="Image height, pixels.")] = None,
     azimuth: Annotated[float | None, typer.Option(help="Degrees; positive turns to the face's left.")] = None,
     elevation: Annotated[float | None, typer.Option(help="Degrees; positive looks from above.")] = None,
+    roll: Annotated[float | None, typer.Option(help="Degrees; turns the picture counter-clockwise.")] = None,
     fps: Annotated[int | None, typer.Option(help="Frames per second of a .gif/.mp4.")] = None,
     config: ConfigOption = None,
 ) -> None:
@@ -213,7 +229,7 @@ def render_cmd(
     from facecloud.config import load_config
     from facecloud.render import render_files
 
-    opts = {"width": width, "height": height, "azimuth": azimuth, "elevation": elevation, "fps": fps}
+    opts = {"width": width, "height": height, "azimuth": azimuth, "elevation": elevation, "roll": roll, "fps": fps}
     render_files(inputs, out, load_config(config).render, overlay=overlay, progress=True, **opts)
 
 
