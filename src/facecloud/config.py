@@ -85,6 +85,8 @@ class RegistrationConfig:
     """factor applied to the correspondence distance per iteration until it reaches the minimum"""
     sample_points: int = 4000
     """source points used per iteration"""
+    denoise_k: int = 16
+    """ICP compares means of this many neighbours on both clouds (noise averages out, curvature shrinkage cancels); 1 = raw points"""
     sampling: Literal["normal_space", "uniform"] = "normal_space"
     """how the source points are chosen (normal-space: Rusinkiewicz & Levoy 2001)"""
     kernel: Literal["tukey", "huber", "cauchy", "geman_mcclure", "none"] = "tukey"
@@ -95,7 +97,7 @@ class RegistrationConfig:
     """sample neighbours averaged for the rigid weighting"""
     rigid_quantile: float = 0.25
     """the rigid weighting's scale comes from this quantile of the averaged residuals (0.5 = MAD): lower tolerates more moving skin"""
-    rigid_width: float = 4.685
+    rigid_width: float = 3.0
     """the rigid weighting is a Tukey kernel cut off at this many robust standard deviations of the averaged residuals"""
     max_normal_angle_deg: float = 60.0
     """reject pairs whose normals differ by more than this (sign ignored)"""

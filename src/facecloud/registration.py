@@ -189,7 +189,9 @@ class PreparedTarget:
     tree: cKDTree
     spacing: float
     k: int
+    denoise_k: int
     _normals: NDArray[np.float64]  # (n, 3), nan = not computed yet
+    _centres: NDArray[np.float64]  # (n, 3) neighbourhood means, valid where _boundary >= 0
     _boundary: NDArray[np.int8]  # (n,), -1 unknown, 0 interior, 1 rim
 
     def __len__(self) -> int:
@@ -200,6 +202,11 @@ class PreparedTarget:
         self._fill(idx)
         return self._normals[idx]
 
+    def centres_at(self, idx: NDArray[np.intp]) -> NDArray[np.float64]:
+        """(m, 3) target points ``idx`` after the denoising filter (mean of ``denoise_k`` neighbours)."""
+        self._fill(idx)
+        return self._centres[idx]
+
     def is_boundary(self, idx: NDArray[np.intp]) -> NDArray[np.bool_]:
         """Whether target points ``idx`` lie on the scan's rim (or a hole's)."""
         self._fill(idx)
@@ -209,25 +216,30 @@ class PreparedTarget:
         todo = np.unique(idx[self._boundary[idx] < 0])
         if not len(todo):
             return
-        k = min(self.k, len(self.xyz))
+        k = min(max(self.k, self.denoise_k), len(self.xyz))
         dist, nb = self.tree.query(self.xyz[todo], k=k, workers=_workers(len(todo)))
-        P = self.xyz[nb.reshape(len(todo), k)]
+        dist, nb = dist.reshape(len(todo), k), nb.reshape(len(todo), k)
+        P = self.xyz[nb[:, : self.k]]
         mean = P.mean(axis=1)
         if np.isnan(self._normals[todo[0], 0]):
             Q = P - mean[:, None]
             self._normals[todo] = smallest_eigenvector(np.einsum("mki,mkj->mij", Q, Q))[1]
+        self._centres[todo] = self.xyz[nb[:, : max(self.denoise_k, 1)]].mean(axis=1)
         n = self._normals[todo]
         off = mean - self.xyz[todo]
         off -= np.einsum("ij,ij->i", off, n)[:, None] * n
         # an interior point sits amid its neighbours; a rim point has them all on one side
-        rim = np.linalg.norm(off, axis=1) > 0.35 * dist.reshape(len(todo), k).mean(axis=1)
+        rim = np.linalg.norm(off, axis=1) > 0.35 * dist[:, : self.k].mean(axis=1)
         self._boundary[todo] = rim.astype(np.int8)
 
 
-def prepare_target(target: PointCloud, k: int = 16) -> PreparedTarget:
+def prepare_target(target: PointCloud, k: int = 16, denoise_k: int = 16) -> PreparedTarget:
     """kd-tree and median spacing of ``target``; its normals when present, else fitted lazily over ``k`` neighbours.
 
-    Normal signs do not matter for the point-to-plane metric.
+    ``denoise_k``: ICP matches against the mean of each target point's
+    ``denoise_k`` nearest neighbours (the source gets the same filter, so the
+    filter's shrinkage on curved skin cancels); 1 = the raw points. Normal
+    signs do not matter for the point-to-plane metric.
     """
     xyz = _checked_xyz(target, "target")
     tree = cKDTree(xyz)
@@ -240,7 +252,16 @@ def prepare_target(target: PointCloud, k: int = 16) -> PreparedTarget:
     spacing = float(np.median(d[:, -1])) if len(xyz) > 1 else 0.0
     if not spacing > 0:
         raise DegenerateError("target points coincide (median spacing 0): nothing to align to")
-    return PreparedTarget(xyz, tree, spacing, k, normals, np.full(len(xyz), -1, np.int8))
+    return PreparedTarget(
+        xyz,
+        tree,
+        spacing,
+        k,
+        int(denoise_k),
+        normals,
+        np.empty_like(xyz),
+        np.full(len(xyz), -1, np.int8),
+    )
 
 
 # -- eq. (1) ---------------------------------------------------------------------------
@@ -428,10 +449,11 @@ def _check_shape(
 
 @dataclass
 class _Source:
-    xyz: NDArray[np.float64]  # (m, 3) the sample, source frame
+    xyz: NDArray[np.float64]  # (m, 3) the sample after the denoising filter, source frame
     normals: NDArray[np.float64]  # (m, 3)
     smooth_nb: NDArray[np.intp]  # (m, ks) sample neighbours for residual averaging
     radius: float
+    raw: NDArray[np.float64]  # (m, 3) the sample as measured
 
 
 @dataclass
@@ -478,7 +500,11 @@ def align(
     _check_config(cfg)
     gen = as_rng(rng)
     src_xyz = _checked_xyz(source, "source")
-    tgt = target if isinstance(target, PreparedTarget) else prepare_target(target)
+    tgt = (
+        target
+        if isinstance(target, PreparedTarget)
+        else prepare_target(target, denoise_k=cfg.denoise_k)
+    )
     if len(tgt) < MIN_POINTS:
         raise DegenerateError(
             f"target has {len(tgt)} points; a rigid motion needs at least {MIN_POINTS}"
@@ -505,7 +531,11 @@ def align(
         else np.arange(len(fine.xyz))
     )
     coarse = _Source(
-        fine.xyz[coarse_sel], fine.normals[coarse_sel], fine.smooth_nb[coarse_sel], fine.radius
+        fine.xyz[coarse_sel],
+        fine.normals[coarse_sel],
+        fine.smooth_nb[coarse_sel],
+        fine.radius,
+        fine.raw[coarse_sel],
     )
     d_coarse = max(cfg.max_correspondence_spacings * s, 0.5 * fine.radius)
     d_fine, d_end = cfg.max_correspondence_spacings * s, cfg.min_correspondence_spacings * s
@@ -577,7 +607,11 @@ def _icp(
     for it in range(1, max_iter + 1):
         R, t = T[:3, :3], T[:3, 3]
         X = src.xyz @ R.T + t
-        dist, j = tgt.tree.query(X, distance_upper_bound=d_max, workers=_workers(len(X)))
+        # pair raw point with raw point (a cloud matched to itself pairs each point with
+        # itself), then compare the denoised versions of the pair
+        dist, j = tgt.tree.query(
+            src.raw @ R.T + t, distance_upper_bound=d_max, workers=_workers(len(X))
+        )
         ok = np.isfinite(dist)
         jj = np.where(ok, j, 0)
         nq = np.zeros_like(X)
@@ -589,7 +623,8 @@ def _icp(
                 f"only {int(ok.sum())} source points found a target point within {d_max:.3g} "
                 "(do the clouds overlap? give init=)"
             )
-        q = tgt.xyz[jj]
+        q = np.zeros_like(X)
+        q[ok] = tgt.centres_at(jj[ok])
         r = np.einsum("ij,ij->i", X - q, nq)
         w = np.zeros(len(X))
         w[ok] = robust_weights(r[ok], cfg.kernel, _scale(r[ok], s))
@@ -649,7 +684,7 @@ def _finish(
     ok = np.isfinite(dist)
     idx = np.flatnonzero(ok)
     # point-to-plane RMSE on the sample's inliers (their target normals are already known)
-    Xs = sample.xyz @ R.T + t
+    Xs = sample.raw @ R.T + t
     ds, js = tgt.tree.query(Xs, distance_upper_bound=d_end, workers=_workers(len(Xs)))
     oks = np.isfinite(ds)
     r = np.einsum("ij,ij->i", Xs[oks] - tgt.xyz[js[oks]], tgt.normals_at(js[oks]))
@@ -715,10 +750,9 @@ def _make_source(
     tree = cKDTree(xyz)
     # candidate pool: normals only where we might sample
     pool = np.arange(n) if n <= 2 * m else np.sort(gen.choice(n, 2 * m, replace=False))
+    nrm, centres = _local_surface(xyz, tree, pool, 16, cfg.denoise_k)
     if source.normals is not None:
         nrm = _unit(np.asarray(source.normals, dtype=np.float64)[pool], "source normals")
-    else:
-        nrm = _local_normals(xyz, tree, pool, k=12)
     if cfg.sampling == "normal_space":
         sel = normal_space_sample(nrm, m, gen)
     else:
@@ -727,24 +761,27 @@ def _make_source(
             if m >= len(pool)
             else np.sort(gen.choice(len(pool), m, replace=False))
         )
-    pts = xyz[pool[sel]]
+    pts = centres[sel]
     centre = pts.mean(axis=0)
     radius = float(np.sqrt(np.mean(np.sum((pts - centre) ** 2, axis=1))))
     if not radius > 0:
         raise DegenerateError("source points coincide: nothing to align")
     ks = min(cfg.smoothing_k, len(pts))
     _, nb = cKDTree(pts).query(pts, k=ks, workers=_workers(len(pts)))
-    return _Source(pts, nrm[sel], nb.reshape(len(pts), ks), radius)
+    return _Source(pts, nrm[sel], nb.reshape(len(pts), ks), radius, xyz[pool[sel]])
 
 
-def _local_normals(
-    xyz: NDArray[np.float64], tree: cKDTree, idx: NDArray[np.intp], k: int
-) -> NDArray[np.float64]:
-    k = min(k, len(xyz))
-    _, nb = tree.query(xyz[idx], k=k, workers=_workers(len(idx)))
-    P = xyz[nb.reshape(len(idx), k)]
+def _local_surface(
+    xyz: NDArray[np.float64], tree: cKDTree, idx: NDArray[np.intp], k: int, denoise_k: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Plane-fit normals over ``k`` neighbours and means of ``denoise_k`` neighbours, at points ``idx``."""
+    kk = min(max(k, denoise_k), len(xyz))
+    _, nb = tree.query(xyz[idx], k=kk, workers=_workers(len(idx)))
+    nb = nb.reshape(len(idx), kk)
+    P = xyz[nb[:, :k]]
     P -= P.mean(axis=1, keepdims=True)
-    return smallest_eigenvector(np.einsum("mki,mkj->mij", P, P))[1]
+    normals = smallest_eigenvector(np.einsum("mki,mkj->mij", P, P))[1]
+    return normals, xyz[nb[:, : max(denoise_k, 1)]].mean(axis=1)
 
 
 # -- helpers -----------------------------------------------------------------------------
