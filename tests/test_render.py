@@ -463,3 +463,26 @@ def test_coverage_is_relative_to_the_median():
     w = np.array([[0.0, 0.3, 1.2], [1.2, 1.2, 0.6]], np.float32)
     a = coverage(w)
     assert a[0, 0] == 0 and a[0, 2] == 1 and a[1, 2] == 1 and 0 < a[0, 1] < 1
+
+
+def test_roll_turns_the_picture_counter_clockwise():
+    cloud = ellipsoid_scan(60)
+    cam0, cam90 = fit_camera(cloud), fit_camera(cloud, roll=90)
+    # the camera's right axis turns to where its up axis was: content turns counter-clockwise
+    np.testing.assert_allclose(cam90.T_cloud_camera[:3, 0], cam0.T_cloud_camera[:3, 1], atol=1e-12)
+    np.testing.assert_allclose(cam90.position, cam0.position)
+
+
+def test_real_structured_light_face_renders_closed(data_dir):
+    """Spacetime Faces smile (7118 irregular vertices, no normals): no holes where the mesh has none."""
+    from conftest import need
+
+    S = pytest.importorskip("facecloud.synthetic")
+    path = need(data_dir / "spacetime_faces" / "smile.ply")
+    V, F = S.load_mesh_ply(path)
+    cloud = PointCloud(V)
+    cam = fit_camera(cloud, roll=-90)
+    rgba = render(cloud, cam, return_alpha=True)
+    mesh = S.render_range_image(V, F, cam, T_camera_mesh=np.linalg.inv(cam.T_cloud_camera)).valid
+    assert mesh.mean() > 0.25
+    assert _hole_fraction(rgba, mesh) <= 0.005

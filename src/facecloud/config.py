@@ -160,6 +160,8 @@ class RenderConfig:
     """degrees, positive turns the camera to the face's left"""
     elevation: float = 0.0
     """degrees, positive looks from above"""
+    roll: float = 0.0
+    """degrees, turns the picture counter-clockwise (for data whose up is not -y)"""
     fps: int = 15
     radius_scale: float = 1.0
     """multiplies each surfel's radius (its mean distance to 6 neighbours)"""

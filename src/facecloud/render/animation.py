@@ -41,7 +41,7 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 
 
 def render_settings(config: RenderConfig | None = None, **overrides: Any) -> dict[str, Any]:
-    """Width, height, azimuth, elevation, fps, radius_scale, shading: ``overrides`` (when not
+    """Width, height, azimuth, elevation, roll, fps, radius_scale, shading: ``overrides`` (when not
     None) over ``config`` over the defaults of :class:`~facecloud.config.RenderConfig`."""
     import dataclasses
 
@@ -147,11 +147,18 @@ class AnimationWriter:
         height: int | None = None,
         azimuth: float | None = None,
         elevation: float | None = None,
+        roll: float | None = None,
         margin: float = 0.15,
         **render_options: Any,
     ) -> None:
         settings = render_settings(
-            config, fps=fps, width=width, height=height, azimuth=azimuth, elevation=elevation
+            config,
+            fps=fps,
+            width=width,
+            height=height,
+            azimuth=azimuth,
+            elevation=elevation,
+            roll=roll,
         )
         fps = settings.pop("fps")
         for key in ("radius_scale", "shading"):
@@ -173,6 +180,7 @@ class AnimationWriter:
             "height": height,
             "azimuth": azimuth,
             "elevation": elevation,
+            "roll": settings["roll"],
             "margin": margin,
         }
         self._options = render_options
@@ -309,6 +317,7 @@ def write_animation(
     height: int | None = None,
     azimuth: float | None = None,
     elevation: float | None = None,
+    roll: float | None = None,
     progress: bool = False,
     **render_options: Any,
 ) -> Path:
@@ -323,7 +332,7 @@ def write_animation(
     if not frames:
         raise InputError("animation has no frames", path)
     s = render_settings(
-        config, fps=fps, width=width, height=height, azimuth=azimuth, elevation=elevation
+        config, fps=fps, width=width, height=height, azimuth=azimuth, elevation=elevation, roll=roll
     )
     if camera is None:
         camera = fit_camera(
@@ -332,6 +341,7 @@ def write_animation(
             height=s["height"],
             azimuth=s["azimuth"],
             elevation=s["elevation"],
+            roll=s["roll"],
         )
     for key in ("radius_scale", "shading"):
         render_options.setdefault(key, s[key])
@@ -372,7 +382,7 @@ def render_files(
         folder's first, last and middle frame) or ``.gif`` / ``.mp4`` (the whole
         sequence; with ``overlay`` every frame in black over the first (red) and
         the last (blue)).
-    overrides : width, height, azimuth, elevation, fps (None = from ``config``).
+    overrides : width, height, azimuth, elevation, roll, fps (None = from ``config``).
     """
     from facecloud.io import read
     from facecloud.render.camera import fit_camera
@@ -388,7 +398,7 @@ def render_files(
     s = render_settings(config, **overrides)
     frames = read_sequence(inputs)
     clouds = [read(p) for _, p in _progress(frames, "reading", progress)]
-    fit = {k: s[k] for k in ("width", "height", "azimuth", "elevation")}
+    fit = {k: s[k] for k in ("width", "height", "azimuth", "elevation", "roll")}
     look = {"radius_scale": s["radius_scale"], "shading": s["shading"]}
     if suffix in IMAGE_SUFFIXES:
         if overlay:

@@ -66,6 +66,7 @@ def fit_camera(
     sensor: Camera | None = None,
     down: ArrayLike | None = None,
     margin: float = 0.05,
+    roll: float = 0.0,
 ) -> Camera:
     """A camera whose view holds the bounding sphere of ``clouds``, orbited by azimuth/elevation.
 
@@ -79,6 +80,8 @@ def fit_camera(
        front of the face at 5 sphere radii;
     3. the scan convention: the face looks toward -z, so the camera looks along +z.
 
+    ``roll`` (degrees) turns the picture counter-clockwise about the view axis
+    (for data whose "up" is not the frame's -y).
     ``down`` (3,) overrides the image-down direction (default: the sensor's +y,
     else the cloud frame's +y, which is down in a scan's OpenCV frame).
     ``azimuth`` (degrees) moves the camera toward its right, i.e. toward the
@@ -118,6 +121,10 @@ def fit_camera(
     b = np.cos(az) * back + np.sin(az) * right
     b = np.cos(el) * b + np.sin(el) * up
     T = look_at(centre + dist * b, centre, _orbit_down(b, base))
+    if roll:
+        c, s = np.cos(np.radians(roll)), np.sin(np.radians(roll))
+        x, y = T[:3, 0].copy(), T[:3, 1].copy()
+        T[:3, 0], T[:3, 1] = c * x + s * y, -s * x + c * y
     half_angle = np.arcsin(min(radius * (1.0 + margin) / dist, 0.999))
     f = 0.5 * min(width, height) / np.tan(half_angle)
     return Camera(

@@ -349,6 +349,7 @@ def render(
     height: int = 512,
     azimuth: float = 0.0,
     elevation: float = 0.0,
+    roll: float = 0.0,
     background: Sequence[float] = (1.0, 1.0, 1.0),
     radius_scale: float = 1.0,
     shading: bool = True,
@@ -359,7 +360,8 @@ def render(
     camera : the exact camera to use (its own width and height; ``azimuth``
         and ``elevation`` are then ignored). Default: :func:`fit_camera` on the
         cloud, i.e. the view of the scan's own sensor (``cloud.camera``) or a
-        front view of the face, orbited by ``azimuth``/``elevation`` degrees,
+        front view of the face, orbited by ``azimuth``/``elevation`` degrees
+        and turned counter-clockwise by ``roll`` degrees,
         ``width`` x ``height`` pixels.
     background : RGB in [0, 1] behind the surface; the silhouette is blended
         into it by coverage (antialiasing); alpha gives that coverage.
@@ -376,7 +378,9 @@ def render(
 
     _check_cloud(cloud)
     if camera is None:
-        camera = fit_camera(cloud, width=width, height=height, azimuth=azimuth, elevation=elevation)
+        camera = fit_camera(
+            cloud, width=width, height=height, azimuth=azimuth, elevation=elevation, roll=roll
+        )
     normals, colors, radii = _surfels(cloud, camera, radius_scale)
     rgb, weight = splat(cloud.xyz, normals, colors, radii, camera, shading=shading)
     return _compose(rgb, weight, background, return_alpha)
@@ -396,6 +400,7 @@ def render_overlay(
     height: int = 512,
     azimuth: float = 0.0,
     elevation: float = 0.0,
+    roll: float = 0.0,
     colors: Sequence[Sequence[float]] = OVERLAY_COLORS,
     background: Sequence[float] = (1.0, 1.0, 1.0),
     radius_scale: float = 1.0,
@@ -417,7 +422,7 @@ def render_overlay(
         _check_cloud(c, what)
     if camera is None:
         camera = fit_camera(
-            clouds, width=width, height=height, azimuth=azimuth, elevation=elevation
+            clouds, width=width, height=height, azimuth=azimuth, elevation=elevation, roll=roll
         )
     layers = []
     for cloud, color in zip(clouds, colors, strict=False):
