@@ -185,7 +185,11 @@ class FaceMesh:
     vertices : (V, 3) float64, mm, face frame (y up, z toward the viewer).
     triangles : (F, 3) int64, counter-clockwise seen from outside (normals point out).
     colors : (V, 3) float64 in [0, 1] (skin, red lips, dark brows, eyes, dark mouth).
-    landmarks : name -> vertex index (eye corners, mouth corners, nose tip, chin, ...).
+    landmarks : name -> vertex index: ``eye_{left,right}_{inner,outer}`` (the
+        ends of the eye slits), ``mouth_{left,right}`` (the ends of the mouth
+        slit), ``nose_tip``, ``chin`` (its most forward point, not the lowest),
+        and ``forehead``, ``nose_bridge``, ``upper_lip``, ``lower_lip`` on the
+        midline. Left/right are the subject's (left = +x).
     part : (V,) int8, 0 skin, 1 eyeball, 2 inner mouth (teeth, tongue, cavity).
     expression : the controls that made it.
 
@@ -1018,7 +1022,7 @@ def _cut_holes(valid: NDArray[np.bool_], holes: int, rng: np.random.Generator) -
         phase, k = rng.uniform(0, 2 * np.pi), rng.integers(2, 5)
         dr, dc = rows - r0, cols - c0
         ang = np.arctan2(dr, dc)
-        reach = radius * (1.0 + 0.25 * np.sin(k * ang + phase))
+        reach = radius * (1.0 + 0.15 * np.sin(k * ang + phase))
         keep &= (dr * dr + dc * dc) > reach * reach
     return keep
 
