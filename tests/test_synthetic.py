@@ -209,6 +209,22 @@ def test_rasteriser_matches_brute_force_ray_casting():
     assert np.array_equal(small.depth, ri.depth, equal_nan=True)
 
 
+def test_bad_scanner_input_is_named():
+    m = syn.face_mesh(resolution=RES)
+    with pytest.raises(InputError, match="triangles"):
+        syn.render_range_image(m.vertices, m.triangles + len(m.vertices))
+    with pytest.raises(InputError, match="T_camera_mesh"):
+        syn.render_range_image(m.vertices, m.triangles, T_camera_mesh=np.eye(3))
+    with pytest.raises(InputError, match="camera"):
+        syn.render_range_image(m.vertices, m.triangles, camera="vivid")
+    with pytest.raises(InputError, match="noise"):
+        syn.scan(m, noise=-1.0)
+    with pytest.raises(InputError, match="triangles"):
+        syn.scan(m.vertices)
+    with pytest.raises(InputError, match="resolution"):
+        syn.face_mesh(resolution=3)
+
+
 def test_render_respects_T_camera_mesh(faces):
     m = faces["neutral"]
     T = syn.default_face_pose()

@@ -818,6 +818,8 @@ def render_range_image(
     ones with a vertex at or behind the sensor plane are skipped (no clipping).
     """
     cam = default_camera() if camera is None else camera
+    if not isinstance(cam, Camera):
+        raise InputError(f"camera must be a facecloud.cloud.Camera, got {type(cam).__name__}")
     V = as_points(vertices, "vertices")
     tri = _as_triangles(triangles, len(V))
     T = _as_transform(T_camera_mesh, "T_camera_mesh")
