@@ -32,6 +32,9 @@ CHROMIUM_ARGS = [
     "--disable-component-update",
     "--disable-sync",
     "--no-first-run",
+    # WebGL without a GPU: SwiftShader. Chromium 156 here falls back to it on its own; newer
+    # releases want it allowed explicitly.
+    "--enable-unsafe-swiftshader",
 ]
 
 
