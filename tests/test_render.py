@@ -486,3 +486,14 @@ def test_real_structured_light_face_renders_closed(data_dir):
     mesh = S.render_range_image(V, F, cam, T_camera_mesh=np.linalg.inv(cam.T_cloud_camera)).valid
     assert mesh.mean() > 0.25
     assert _hole_fraction(rgba, mesh) <= 0.005
+
+
+def test_facecloud_render_is_callable_after_the_package_is_imported():
+    import facecloud
+    import facecloud.render as package
+
+    cloud = ellipsoid_scan(40)
+    assert np.array_equal(
+        facecloud.render(cloud, width=32, height=32), render(cloud, width=32, height=32)
+    )
+    assert package.fit_camera is fit_camera
