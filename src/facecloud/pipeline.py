@@ -33,11 +33,22 @@ from scipy.spatial import cKDTree
 
 from facecloud.cloud import PointCloud, as_rng, median_spacing
 from facecloud.config import Config, MatchConfig, MorphConfig
-from facecloud.correspondence import correct_correspondences
+from facecloud.correspondence import Correspondences, correct_correspondences
 from facecloud.errors import InputError
 from facecloud.interpolation import interpolate, interpolate_normals, land_on_surface, rbf_weights
 
-__all__ = ["MatchResult", "Segment", "match", "morph", "prepare", "segment"]
+__all__ = ["MatchResult", "Segment", "local_motion", "match", "morph", "prepare", "segment"]
+
+Landmarks = dict[str, NDArray[np.float64]]
+LANDMARKS = (
+    "nose_tip",
+    "eye_right_outer",
+    "eye_right_inner",
+    "eye_left_inner",
+    "eye_left_outer",
+    "mouth_right",
+    "mouth_left",
+)
 
 log = logging.getLogger(__name__)
 
@@ -154,25 +165,28 @@ def local_map(
     match_config: MatchConfig,
     morph_config: MorphConfig,
     guess: NDArray[np.float64] | None = None,
+    deformed: PointCloud | None = None,
+    labels: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None,
+    spacing: float | None = None,
 ) -> LocalMap:
     """Correct corresponding points + RBF weights -> the eq. 2 increments of ``src`` toward ``tgt``.
 
-    Both clouds in the same frame with normals. ``guess`` (n, 3): where a
-    non-rigid deformation puts each source point (its tangential position is
-    kept, its normal offset snapped to the target's tangent plane).
+    Both clouds in the same frame with normals. ``guess`` (n, 3): where each
+    source point should land tangentially (its normal offset is snapped to the
+    target's tangent plane). ``deformed``: the source after a non-rigid
+    deformation (same points): correspondences are searched from it and it is
+    the guess. ``labels`` (source, target): correspondences only within equal
+    labels (face partition).
     """
-    spacing = median_spacing(src.xyz)
-    corr = correct_correspondences(
-        src.xyz,
-        tgt.xyz,
-        k=match_config.k,
-        eps1=match_config.eps1_spacings * spacing,
-        eps2=match_config.eps2_spacings * spacing,
-        search=match_config.search,
-    )
+    if spacing is None:
+        spacing = median_spacing(src.xyz if len(src) >= 2 else tgt.xyz)
+    probe = src if deformed is None else deformed
+    corr = _correspondences(probe.xyz, tgt.xyz, match_config, spacing, labels)
+    if deformed is not None:
+        guess = deformed.xyz
     idx = corr.index
     use_color = src.colors is not None and tgt.colors is not None
-    fp = src.normals if not use_color else np.hstack([src.normals, src.colors])
+    fp = probe.normals if not use_color else np.hstack([probe.normals, src.colors])
     fq = (
         tgt.normals[idx]
         if not use_color
@@ -193,8 +207,44 @@ def local_map(
     if use_color:
         d_col = interpolate(src.colors, tgt.colors[idx], w, 1.0) - src.colors
     # normal compatibility lowers the confidence of matches that face another way
-    facing = np.clip(np.einsum("nd,nd->n", src.normals, tgt.normals[corr.chosen]), 0.0, 1.0)
+    facing = np.clip(np.einsum("nd,nd->n", probe.normals, tgt.normals[corr.chosen]), 0.0, 1.0)
     return LocalMap(d_xyz=d_xyz, d_normals=d_nrm, d_colors=d_col, weight=corr.confidence * facing)
+
+
+def _correspondences(
+    src_xyz: NDArray[np.float64],
+    tgt_xyz: NDArray[np.float64],
+    cfg: MatchConfig,
+    spacing: float,
+    labels: tuple[NDArray[np.int64], NDArray[np.int64]] | None,
+) -> Correspondences:
+    """:func:`correct_correspondences`, run per partition label when ``labels`` are given."""
+    kw = dict(
+        k=cfg.k,
+        eps1=cfg.eps1_spacings * spacing,
+        eps2=cfg.eps2_spacings * spacing,
+        search=cfg.search,
+    )
+    if labels is None:
+        return correct_correspondences(src_xyz, tgt_xyz, **kw)
+    n, k = len(src_xyz), int(min(cfg.k, len(tgt_xyz)))
+    index = np.zeros((n, k), dtype=np.intp)
+    chosen = np.zeros(n, dtype=np.intp)
+    step = np.zeros(n, dtype=np.int8)
+    conf = np.zeros(n)
+    s_lab, t_lab = labels
+    for lab in np.unique(s_lab):
+        si, ti = np.flatnonzero(s_lab == lab), np.flatnonzero(t_lab == lab)
+        if len(ti) < k + 1:
+            ti = np.arange(len(tgt_xyz))  # no such part on the target: search everywhere
+        c = correct_correspondences(src_xyz[si], tgt_xyz[ti], **kw)
+        index[si], chosen[si], step[si], conf[si] = (
+            ti[c.index[:, :k]],
+            ti[c.chosen],
+            c.step,
+            c.confidence,
+        )
+    return Correspondences(index=index, chosen=chosen, step=step, valid=step > 0, confidence=conf)
 
 
 def segment(
@@ -203,8 +253,12 @@ def segment(
     config: Config | None = None,
     T_target_source: ArrayLike | None = None,
     rng: np.random.Generator | int | None = None,
+    landmarks: tuple[Landmarks, Landmarks] | None = None,
 ) -> Segment:
-    """One keyframe pair, prepared clouds (normals present) -> a :class:`Segment`."""
+    """One keyframe pair, prepared clouds (normals present) -> a :class:`Segment`.
+
+    ``landmarks``: (source's, target's), each in its own cloud's frame.
+    """
     config = config or Config()
     T = (
         align(source, target, config, as_rng(rng))
@@ -215,12 +269,9 @@ def segment(
     tgt = target.transform(T_source_target)  # work in the source's head frame
     if (source.colors is None) != (target.colors is None):
         source, tgt = source.replace(colors=None), tgt.replace(colors=None)
-    fwd = local_map(source, tgt, config.match, config.morph)
+    fwd, landed = local_motion(source, tgt, config, rng, _landmarks_in(landmarks, T_source_target))
     # no blanks: target points no source point reaches at u=1 join the segment
     spacing = median_spacing(tgt.xyz)
-    landed = source.xyz + (
-        fwd.d_xyz if config.morph.weights == "normalized" else _landing(source, tgt, config)
-    )
     d, _ = cKDTree(landed).query(tgt.xyz, k=1, workers=-1)
     uncovered = np.flatnonzero(d > config.morph.blank_spacings * spacing)
     xyz0, d_xyz = source.xyz, fwd.d_xyz
@@ -237,6 +288,7 @@ def segment(
             _backward_match(config.match),
             MorphConfig(h=config.morph.h),
             guess=extra.xyz,
+            spacing=spacing,
         )
         # at u=0 on the source surface, at u=1 on their own place: moved backward by (1 - u)
         start = extra.xyz + back.d_xyz
@@ -264,9 +316,75 @@ def segment(
     )
 
 
-def _landing(source: PointCloud, tgt: PointCloud, config: Config) -> NDArray[np.float64]:
-    """Forward displacement with normalised weights (where the points are at u=1)."""
-    return local_map(source, tgt, config.match, MorphConfig(h=config.morph.h)).d_xyz
+def _landmarks_in(
+    landmarks: tuple[Landmarks, Landmarks] | None, T_source_target: NDArray[np.float64]
+) -> tuple[Landmarks, Landmarks] | None:
+    """The target's landmarks moved into the source's head frame."""
+    if landmarks is None:
+        return None
+    R, t = T_source_target[:3, :3], T_source_target[:3, 3]
+    return landmarks[0], {k: R @ np.asarray(v) + t for k, v in landmarks[1].items()}
+
+
+def _load_landmarks(config: Config, n: int) -> list[Landmarks] | None:
+    if not config.match.landmarks:
+        return None
+    from facecloud.partition import load_landmarks
+
+    return load_landmarks(config.match.landmarks, n)
+
+
+def local_motion(
+    src: PointCloud,
+    tgt: PointCloud,
+    config: Config,
+    rng: np.random.Generator | int | None = None,
+    landmarks: tuple[Landmarks, Landmarks] | None = None,
+) -> tuple[LocalMap, NDArray[np.float64]]:
+    """The forward local motion of ``src`` onto ``tgt`` (same frame, the rigid motion removed).
+
+    ``MatchConfig.method == "deform"`` first fits an embedded deformation
+    graph and searches the correspondences from the deformed source. With
+    ``MatchConfig.partition`` (or ``landmarks`` given: name -> (3,) in this
+    same frame, missing names detected) correspondences stay within matching
+    face partitions and the deformation pins the landmarks. Returns the eq. 2
+    increments (with the configured weights) and where every point is at u=1
+    with normalised weights (n, 3).
+    """
+    deformed = None
+    labels = None
+    pins = None
+    if config.match.partition or landmarks is not None:
+        from facecloud.partition import detect_landmarks, partition
+
+        given = landmarks or ({}, {})
+        lm = []
+        for cloud, marks in zip((src, tgt), given, strict=True):
+            missing = [k for k in LANDMARKS if k not in marks]
+            found = detect_landmarks(cloud) if missing else {}
+            lm.append(
+                {k: np.asarray(marks.get(k, found.get(k)), dtype=np.float64) for k in LANDMARKS}
+            )
+        labels = (partition(src, lm[0]).astype(np.int64), partition(tgt, lm[1]).astype(np.int64))
+        _, near = cKDTree(src.xyz).query(np.array([lm[0][k] for k in LANDMARKS]))
+        pins = (np.asarray(near, dtype=np.intp), np.array([lm[1][k] for k in LANDMARKS]))
+    if config.match.method == "deform":
+        from facecloud.correspondence import fit_deformation
+
+        graph = fit_deformation(
+            src.xyz, src.normals, tgt.xyz, tgt.normals, rng=rng, landmarks=pins, labels=labels
+        )
+        xyz, nrm = graph.apply(src.xyz, src.normals)
+        deformed = src.replace(xyz=xyz, normals=nrm)
+    sp = median_spacing(src.xyz)
+    fwd = local_map(
+        src, tgt, config.match, config.morph, deformed=deformed, labels=labels, spacing=sp
+    )
+    if config.morph.weights == "normalized":
+        return fwd, src.xyz + fwd.d_xyz
+    plain = MorphConfig(h=config.morph.h)
+    landing = local_map(src, tgt, config.match, plain, deformed=deformed, labels=labels, spacing=sp)
+    return fwd, src.xyz + landing.d_xyz
 
 
 def _backward_match(cfg: MatchConfig) -> MatchConfig:
@@ -298,8 +416,9 @@ def match(
     tgt_s = tgt.transform(np.linalg.inv(T))
     if (src.colors is None) != (tgt_s.colors is None):
         src, tgt_s = src.replace(colors=None), tgt_s.replace(colors=None)
-    fwd = local_map(src, tgt_s, config.match, MorphConfig(h=config.morph.h))
-    landed = src.xyz + fwd.d_xyz
+    lms = _load_landmarks(config, 2)
+    pair = None if lms is None else (lms[0], lms[1])
+    fwd, landed = local_motion(src, tgt_s, config, gen, _landmarks_in(pair, np.linalg.inv(T)))
     return MatchResult(
         kept=kept,
         target_xyz=landed @ T[:3, :3].T + T[:3, 3],
@@ -335,6 +454,7 @@ def morph(
         )
     for i in range(K - 1):
         _check_pair(clouds[i], clouds[i + 1], f"keyframes {i} and {i + 1}")
+    lms = _load_landmarks(config, K)
     prepared = [prepare(c, config, gen)[0] for c in clouds]
     for i in range(K - 1):
         _check_units(prepared[i], prepared[i + 1], f"keyframes {i} and {i + 1}")
@@ -347,7 +467,8 @@ def morph(
     T0: list[NDArray[np.float64]] = [np.eye(4)]
     for s in range(max(needed) + 1):
         if s in needed or config.morph.stabilize:
-            segments[s] = segment(prepared[s], prepared[s + 1], config, rng=gen)
+            pair = None if lms is None else (lms[s], lms[s + 1])
+            segments[s] = segment(prepared[s], prepared[s + 1], config, rng=gen, landmarks=pair)
             T0.append(T0[-1] @ np.linalg.inv(segments[s].T_target_source))
         if s in needed:
             done += 1

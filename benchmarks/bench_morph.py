@@ -1,0 +1,348 @@
+"""Local face motion and interpolation: quality against ground truth, and speed.
+
+Quality: pairs of virtual range scans (``facecloud.synthetic.scan_pair``: noise
+0.15 mm, 0.3 % outliers, 2 holes, random head motion up to 10 deg / 20 mm on the
+target) of the procedural face, ICT-FaceKit expressions (cm -> mm) and the
+Spacetime Faces meshes. The method never sees the vertex order; the truth is
+each scanned point's face_index + barycentric on the other expression.
+
+Metrics (mm, lower is better except where noted):
+
+* corr    mean distance between where a source point is sent and its true place
+* frame   mean distance of the output points at t = 0.25, 0.5, 0.75 to the true
+          surface at t (mesh vertices lerped between the expressions, head motion
+          interpolated), after a rigid snap of the frame onto it
+* blank%  true surface points at t (those either scan saw) with no output point
+          within 2.5 x the point spacing (mean over the three t)
+
+Methods: ``nn`` (nearest neighbour after ICP, straight-line motion), ``paper``
+(ICP + correct corresponding points + eq. 2), ``deform`` (+ embedded
+deformation graph), ``oracle`` (true correspondences and true head motion),
+``cpd`` (pycpd deformable CPD on 2500-point subsamples; corr only, on those).
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_morph.py quality [--cpd] [--methods nn,paper,deform,oracle]
+    .venv/bin/python benchmarks/bench_morph.py speed
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from facecloud.cloud import median_spacing
+from facecloud.config import Config
+from facecloud.pipeline import align, prepare, segment
+from facecloud.registration import interpolate_rigid
+from facecloud.synthetic import scan_pair
+
+DATA = Path(
+    os.environ.get("FACECLOUD_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data")
+)
+TS = (0.25, 0.5, 0.75)
+# a fixed set of barycentric samples per triangle: a dense true surface
+_B = np.array(
+    [
+        [a, b, 1 - a - b]
+        for a in np.linspace(0, 1, 5)
+        for b in np.linspace(0, 1, 5)
+        if a + b <= 1 + 1e-9
+    ]
+)
+
+
+def apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+def pairs() -> list[tuple[str, object, object, object]]:
+    out: list[tuple[str, object, object, object]] = [
+        ("synthetic neutral->smile", "neutral", "smile", None),
+        ("synthetic neutral->jaw_open", "neutral", "jaw_open", None),
+        ("synthetic neutral->surprise", "neutral", "surprise", None),
+    ]
+    ict = DATA / "ict_facekit" / "ict_face_region_expressions.npz"
+    if ict.exists():
+        d = np.load(ict)
+        names = [str(n) for n in d["expression_names"]]
+        for e in ("jawOpen", "mouthSmile_L", "mouthFunnel"):
+            out.append(
+                (
+                    f"ict neutral->{e}",
+                    d["neutral"] * 10.0,
+                    d["expressions"][names.index(e)] * 10.0,
+                    d["triangles"],
+                )
+            )
+    st = DATA / "spacetime_faces"
+    if (st / "neutral.ply").exists():
+        import plyfile
+
+        def mesh(name: str) -> tuple[np.ndarray, np.ndarray]:
+            ply = plyfile.PlyData.read(str(st / f"{name}.ply"))
+            v = ply["vertex"]
+            V = np.c_[v["x"], v["y"], v["z"]].astype(np.float64)
+            F = np.vstack(ply["face"]["vertex_index"]).astype(np.int64)
+            return V, F
+
+        Vn, F = mesh("neutral")
+        for e in ("smile", "surprise"):
+            out.append((f"spacetime neutral->{e}", Vn, mesh(e)[0], F))
+    return out
+
+
+def make_pair(name: str, src_expr, tgt_expr, tri, seed: int):
+    from facecloud.synthetic import pose_in_front
+
+    kw = {} if tri is None else {"triangles": tri}
+    if name.startswith("ict"):
+        kw["T_camera_mesh"] = pose_in_front(src_expr, frame="y_up")  # ICT: y up, looking toward +z
+        kw["landmarks"] = ict_landmarks()
+    return scan_pair(src_expr, tgt_expr, head_motion=(10.0, 20.0), rng=seed, **kw)
+
+
+def ict_landmarks() -> dict[str, int]:
+    """ICT-FaceKit's 68-point layout -> our landmark names (36/39, 42/45 eyes, 48/54 mouth, 30 nose)."""
+    lm = json.loads((DATA / "ict_facekit" / "vertex_indices.json").read_text())[
+        "idx_to_landmark_verts"
+    ]
+    pick = {"nose_tip": 30, "eye_right_outer": 36, "eye_right_inner": 39, "eye_left_inner": 42}
+    pick |= {"eye_left_outer": 45, "mouth_right": 48, "mouth_left": 54}
+    return {k: int(lm[i]) for k, i in pick.items()}
+
+
+def true_mesh_at(truth, t: float) -> np.ndarray:
+    """Vertices of the true surface at t, in the source scan's frame moved by the interpolated head motion."""
+    T = truth.T_target_source
+    tgt_in_src_head = apply(np.linalg.inv(T), truth.target_vertices)
+    V = (1 - t) * truth.source_vertices + t * tgt_in_src_head
+    return apply(interpolate_rigid(T, t), V)
+
+
+def evaluate(name, src_raw, tgt_raw, truth, methods, config, use_cpd) -> dict:
+    gen = np.random.default_rng(7)
+    src, kept = prepare(src_raw, config, gen)
+    tgt, _ = prepare(tgt_raw, config, gen)
+    T = align(src, tgt, config, gen)
+    good = ~np.asarray(src_raw.attributes["outlier"])[kept]
+    true_land = truth.source_in_target[kept]
+    spacing = median_spacing(src.xyz)
+    tri = truth.triangles
+    f_all = np.concatenate([src_raw.attributes["face_index"], tgt_raw.attributes["face_index"]])
+    b_all = np.concatenate([src_raw.attributes["barycentric"], tgt_raw.attributes["barycentric"]])
+    ok = f_all >= 0
+    f_all, b_all = f_all[ok], b_all[ok]
+    touched = np.unique(f_all)
+    refs = {}
+    for t in TS:
+        V = true_mesh_at(truth, t)
+        dense = np.einsum("bk,fkd->fbd", _B, V[tri[touched]]).reshape(-1, 3)
+        seen = np.einsum("nk,nkd->nd", b_all, V[tri[f_all]])
+        refs[t] = (cKDTree(dense), seen)
+    row = {
+        "pair": name,
+        "n_source": len(src),
+        "n_target": len(tgt),
+        "spacing": spacing,
+        "rot_err_deg": float(
+            np.degrees(
+                np.arccos(
+                    np.clip((np.trace(T[:3, :3].T @ truth.T_target_source[:3, :3]) - 1) / 2, -1, 1)
+                )
+            )
+        ),
+        "motion": float(
+            np.nanmean(
+                np.linalg.norm(
+                    true_land[good] - apply(truth.T_target_source, src.xyz[good]), axis=1
+                )
+            )
+        ),
+    }
+    for method in methods:
+        t0 = time.perf_counter()
+        if method == "oracle":
+            Tm = truth.T_target_source
+            land = true_land.copy()
+            land[~good] = apply(Tm, src.xyz[~good])
+        elif method == "nn":
+            Tm = T
+            _, j = cKDTree(tgt.xyz).query(apply(T, src.xyz), workers=-1)
+            land = tgt.xyz[j]
+        else:
+            cfg = Config(
+                **{
+                    k: getattr(config, k)
+                    for k in ("preprocess", "normals", "registration", "morph")
+                }
+            )
+            base, _, extra = method.partition("+")
+            cfg.match.method = base  # "paper" or "deform"
+            marks = None
+            if extra == "lm":  # true landmarks, through the landmark-file path
+                if not truth.source_landmarks:
+                    continue
+                marks = (dict(truth.source_landmarks), dict(truth.target_landmarks))
+            elif extra == "det":  # detected landmarks + partition
+                cfg.match.partition = True
+            seg = segment(src, tgt, cfg, T_target_source=T, rng=0, landmarks=marks)
+            Tm = T
+            land = apply(T, seg.xyz0[: len(src)] + seg.d_xyz[: len(src)])
+        elapsed = time.perf_counter() - t0
+        err = np.linalg.norm(land - true_land, axis=1)[good]
+        res = {"corr": float(np.mean(err)), "corr_median": float(np.median(err)), "time_s": elapsed}
+        if method in ("oracle", "nn"):
+            d_src = apply(np.linalg.inv(Tm), land) - src.xyz
+
+            def frame(t, Tm=Tm, d_src=d_src):
+                return apply(interpolate_rigid(Tm, t), src.xyz + t * d_src)
+        else:
+
+            def frame(t, seg=seg):
+                return seg.frame(t).xyz
+
+        accs, blanks = [], []
+        for t in TS:
+            pts = frame(t)
+            tree, seen = refs[t]
+            pts = apply(snap(pts, tree), pts)
+            accs.append(float(np.mean(tree.query(pts, workers=-1)[0])))
+            d, _ = cKDTree(pts).query(seen, workers=-1)
+            blanks.append(float(np.mean(d > 2.5 * spacing) * 100))
+        res["frame"] = float(np.mean(accs))
+        res["blank%"] = float(np.mean(blanks))
+        row[method] = res
+    if use_cpd:
+        row["cpd"] = run_cpd(src, tgt, T, true_land, good)
+    return row
+
+
+def snap(pts: np.ndarray, tree: cKDTree, iterations: int = 10) -> np.ndarray:
+    """Rigid snap of a frame onto the true surface: trimmed point-to-point ICP from identity."""
+    T = np.eye(4)
+    for _ in range(iterations):
+        moved = apply(T, pts)
+        d, j = tree.query(moved, workers=-1)
+        ok = d <= np.quantile(d, 0.9)
+        a, b = moved[ok], tree.data[j[ok]]
+        ca, cb = a.mean(0), b.mean(0)
+        U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+        R = Vt.T @ D @ U.T
+        step = np.eye(4)
+        step[:3, :3], step[:3, 3] = R, cb - R @ ca
+        T = step @ T
+    return T
+
+
+def run_cpd(src, tgt, T, true_land, good, n: int = 2500) -> dict:
+    from pycpd import DeformableRegistration
+
+    rng = np.random.default_rng(3)
+    i = rng.choice(np.flatnonzero(good), size=min(n, good.sum()), replace=False)
+    j = rng.choice(len(tgt), size=min(n, len(tgt)), replace=False)
+    t0 = time.perf_counter()
+    reg = DeformableRegistration(
+        X=tgt.xyz[j], Y=apply(T, src.xyz[i]), alpha=2.0, beta=2.0, max_iterations=60
+    )
+    moved, _ = reg.register()
+    elapsed = time.perf_counter() - t0
+    err = np.linalg.norm(moved - true_land[i], axis=1)
+    return {
+        "corr": float(np.mean(err)),
+        "corr_median": float(np.median(err)),
+        "time_s": elapsed,
+        "points": len(i),
+    }
+
+
+def quality(args) -> None:
+    methods = args.methods.split(",")
+    config = Config()
+    rows = []
+    for k, (name, a, b, tri) in enumerate(pairs()):
+        if args.only and args.only not in name:
+            continue
+        src_raw, tgt_raw, truth = make_pair(name, a, b, tri, seed=100 + k)
+        row = evaluate(name, src_raw, tgt_raw, truth, methods, config, args.cpd)
+        rows.append(row)
+        cells = [
+            f"{m}: corr {row[m]['corr']:.2f} frame {row[m].get('frame', float('nan')):.3f} blank {row[m].get('blank%', float('nan')):.2f}% ({row[m]['time_s']:.1f}s)"
+            for m in [*methods, *(["cpd"] if args.cpd else [])]
+            if m in row
+        ]
+        print(
+            f"{name} [{row['n_source']} pts, motion {row['motion']:.2f} mm, ICP rot err {row['rot_err_deg']:.2f} deg]",
+            flush=True,
+        )
+        for c in cells:
+            print("   ", c, flush=True)
+    print("\nmean over pairs:")
+    for m in [*methods, *(["cpd"] if args.cpd else [])]:
+        have = [r for r in rows if m in r]
+        vals = {
+            key: np.mean([r[m][key] for r in have if key in r[m]])
+            for key in ("corr", "frame", "blank%")
+            if any(key in r[m] for r in have)
+        }
+        vals["pairs"] = len(have)
+        print(f"  {m:7s} " + "  ".join(f"{k} {v:.3f}" for k, v in vals.items()))
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def speed(args) -> None:
+    from facecloud.pipeline import morph
+    from facecloud.synthetic import default_camera
+
+    size = args.size
+    cam = default_camera(size, size, focal=args.focal * size / 200.0)
+    src, tgt, _ = scan_pair("neutral", "smile", head_motion=(10.0, 20.0), rng=1, camera=cam)
+    print(
+        f"{size}x{size} scans: {len(src)} and {len(tgt)} points; load {os.getloadavg()[0]:.2f}",
+        flush=True,
+    )
+    times = np.linspace(0, 1, 30)
+    t0 = time.perf_counter()
+    frames = morph([src, tgt], times, rng=1)
+    elapsed = time.perf_counter() - t0
+    print(
+        f"morph into 30 frames: {elapsed:.2f} s, {len(frames[0])} points a frame, peak RSS {peak_rss_mb():.0f} MB",
+        flush=True,
+    )
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = p.add_subparsers(dest="cmd", required=True)
+    q = sub.add_parser("quality")
+    q.add_argument("--methods", default="nn,paper,oracle")
+    q.add_argument("--cpd", action="store_true")
+    q.add_argument("--only", default="")
+    q.add_argument("--json", default="")
+    s = sub.add_parser("speed")
+    s.add_argument("--size", type=int, default=200)
+    s.add_argument(
+        "--focal", type=float, default=1400.0, help="focal length at 200 px (scaled with --size)"
+    )
+    args = p.parse_args()
+    {"quality": quality, "speed": speed}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

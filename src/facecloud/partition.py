@@ -1,0 +1,269 @@
+"""Stage 5b: face partition from local curvature discontinuities (paper section 3).
+
+The paper decides "the optimized eye corners and mouth corners" from local
+curvature discontinuities and uses the matching partitions of two faces as
+constraints at t0 and t1. Here:
+
+* :func:`face_frame` builds a face frame from the sensor: ``forward`` toward
+  the sensor, ``up`` = the camera's -y, ``left`` = the camera's +x (the
+  subject's left, image right).
+* :func:`detect_landmarks` finds the nose tip (the most protruding point) and
+  then, inside anatomical windows relative to it (mm), the eye corners and the
+  mouth corners as the lateral ends of the creases and holes there: the lid
+  opening and the lip crease are concave (a point lies below the mean of its
+  neighbours along its normal) or border a hole (eyes are often missing in real
+  scans).
+* :func:`partition` labels points ``REST``, ``EYE_RIGHT``, ``EYE_LEFT``,
+  ``MOUTH`` from the landmarks; matching then only pairs equal labels and the
+  landmarks are pinned (see ``MatchConfig.partition``).
+
+Landmark names (the subject's anatomy, same as ``facecloud.synthetic``):
+``nose_tip``, ``eye_right_outer``, ``eye_right_inner``, ``eye_left_inner``,
+``eye_left_outer``, ``mouth_right``, ``mouth_left``. A landmark JSON file
+(``MatchConfig.landmarks``) holds one such mapping per keyframe, in that
+keyframe's input coordinates::
+
+    {"keyframes": [{"nose_tip": [x, y, z], "mouth_left": [x, y, z], ...}, {...}]}
+
+(``{"source": {...}, "target": {...}}`` is accepted for a pair); missing names
+are detected instead.
+
+The windows assume millimetres and an upright face seen from the front (head
+rotation up to ~20 degrees).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from facecloud.cloud import PointCloud, median_spacing
+from facecloud.errors import InputError
+
+__all__ = [
+    "EYE_LEFT",
+    "EYE_RIGHT",
+    "LANDMARKS",
+    "MOUTH",
+    "REST",
+    "detect_landmarks",
+    "face_frame",
+    "load_landmarks",
+    "partition",
+]
+
+LANDMARKS = (
+    "nose_tip",
+    "eye_right_outer",
+    "eye_right_inner",
+    "eye_left_inner",
+    "eye_left_outer",
+    "mouth_right",
+    "mouth_left",
+)
+REST, EYE_RIGHT, EYE_LEFT, MOUTH = 0, 1, 2, 3
+
+# windows relative to the nose tip, mm: (up min, up max, |lateral| min, |lateral| max)
+_EYE_WINDOW = (18.0, 48.0, 8.0, 60.0)
+_MOUTH_WINDOW = (-50.0, -18.0, 8.0, 40.0)
+
+
+def face_frame(cloud: PointCloud) -> NDArray[np.float64]:
+    """(3, 3) rows ``left``, ``up``, ``forward`` of the face in the cloud's frame.
+
+    From the camera when the cloud has one (``T_cloud_camera``), otherwise the
+    cloud is taken to be in a camera frame (OpenCV: x right, y down, z forward).
+    ``forward`` points from the face toward the sensor.
+    """
+    R = np.eye(3) if cloud.camera is None else cloud.camera.T_cloud_camera[:3, :3]
+    left, up = R @ np.array([1.0, 0.0, 0.0]), R @ np.array([0.0, -1.0, 0.0])
+    forward = np.cross(left, up)
+    return np.stack([left, up, forward])
+
+
+def _concavity(xyz: NDArray[np.float64], normals: NDArray[np.float64], radius: float):
+    """Per point: depth below the mean of its neighbours along the normal, and a border score."""
+    tree = cKDTree(xyz)
+    k = 24
+    d, idx = tree.query(xyz, k=k, workers=-1)
+    w = (d <= radius).astype(float)
+    w[:, 0] = 1.0
+    mean = np.einsum("nk,nkd->nd", w, xyz[idx]) / w.sum(1, keepdims=True)
+    off = mean - xyz
+    depth = np.einsum("nd,nd->n", off, normals)  # > 0: the point sits in a crease
+    tangential = off - depth[:, None] * normals
+    border = np.linalg.norm(tangential, axis=1) / radius  # large at a hole's or the scan's edge
+    return depth, border
+
+
+def detect_landmarks(cloud: PointCloud) -> dict[str, NDArray[np.float64]]:
+    """The 7 landmarks (name -> (3,) position in the cloud's frame, mm) of a face scan with normals.
+
+    Heuristic and geometric (see the module docstring); measured accuracy is
+    in BENCHMARK.md. Raises :class:`InputError` when the cloud has no normals
+    or no points in a window.
+    """
+    if cloud.normals is None:
+        raise InputError("landmark detection needs normals (run estimate_normals first)")
+    xyz, nrm = cloud.xyz, cloud.normals
+    F = face_frame(cloud)
+    spacing = median_spacing(xyz)
+    # nose tip: the most protruding point (smoothed over ~3 mm), near the middle of the face
+    centre = np.median(xyz, axis=0)
+    local = (xyz - centre) @ F.T
+    central = np.linalg.norm(local[:, :2], axis=1) < 70.0
+    if not central.any():
+        central[:] = True
+    tree = cKDTree(xyz)
+    height = local[:, 2]
+    _, nb = tree.query(xyz, k=12, workers=-1)
+    smooth = height[nb].mean(axis=1)
+    smooth[~central] = -np.inf
+    tip = xyz[nb[int(np.argmax(smooth))]].mean(axis=0)
+    out = {"nose_tip": tip}
+    rel = (xyz - tip) @ F.T  # lateral (subject's left +), up, toward sensor
+    depth, border = _concavity(xyz, nrm, max(3.0, 3.0 * spacing))
+    score = depth / max(spacing, 1e-9) + 2.0 * np.clip(border - 0.35, 0.0, None)
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        lat = sign * rel[:, 0]
+        for part, win in (("eye", _EYE_WINDOW), ("mouth", _MOUTH_WINDOW)):
+            inside = (rel[:, 1] > win[0]) & (rel[:, 1] < win[1]) & (lat > win[2]) & (lat < win[3])
+            if inside.sum() < 5:
+                raise InputError(
+                    f"no points in the {part} window of the {side} side: is this a frontal face in mm?"
+                )
+            cand = np.flatnonzero(inside)
+            inner, outer = _crease_ends(cand, lat, rel[:, 1], score, part, win)
+            if part == "eye":
+                out[f"eye_{side}_inner"], out[f"eye_{side}_outer"] = xyz[inner], xyz[outer]
+            else:
+                out[f"mouth_{side}"] = xyz[outer]
+    return {k: out[k] for k in LANDMARKS}
+
+
+def _crease_ends(
+    cand: NDArray[np.intp],
+    lat: NDArray[np.float64],
+    up: NDArray[np.float64],
+    score: NDArray[np.float64],
+    part: str,
+    win: tuple[float, float, float, float],
+    bin_mm: float = 2.0,
+    keep: float = 0.35,
+    max_step: float = 4.0,
+) -> tuple[int, int]:
+    """Follow the crease (lid opening, lip line) column by column; its two lateral ends.
+
+    Each ``bin_mm`` column of the window contributes its most creased point.
+    The walk starts at the strongest column (eye: near the eye's centre; mouth:
+    the middle) and goes outward while the crease stays at least ``keep`` of
+    its start strength and moves less than ``max_step`` mm up or down per column.
+    """
+    bins = np.floor((lat[cand] - win[2]) / bin_mm).astype(int)
+    n_bins = int(bins.max()) + 1
+    best = np.full(n_bins, -1, dtype=np.intp)
+    order = np.lexsort((score[cand], bins))  # per bin ascending score: the last one wins
+    best[bins[order]] = cand[order]
+    have = best >= 0
+    col_score = np.where(have, score[np.maximum(best, 0)], -np.inf)
+    centres = (np.arange(n_bins) + 0.5) * bin_mm + win[2]
+    if part == "eye":
+        near_centre = (centres > 22.0) & (centres < 42.0)
+        start = int(np.flatnonzero(near_centre)[np.argmax(col_score[near_centre])])
+    else:
+        start = int(np.argmax(np.where(centres < 16.0, col_score, -np.inf)))
+    floor = keep * max(col_score[start], 1e-9)
+
+    def walk(step: int) -> int:
+        cur = start
+        j = start + step
+        misses = 0
+        while 0 <= j < n_bins:
+            ok = have[j] and col_score[j] >= floor and abs(up[best[j]] - up[best[cur]]) <= max_step
+            if ok:
+                cur, misses = j, 0
+            else:
+                misses += 1
+                if misses > 1:
+                    break
+            j += step
+        return int(best[cur])
+
+    outer = walk(+1)
+    inner = walk(-1) if part == "eye" else int(best[start])
+    return inner, outer
+
+
+def partition(cloud: PointCloud, landmarks: dict[str, NDArray[np.float64]]) -> NDArray[np.int8]:
+    """(n,) labels REST / EYE_RIGHT / EYE_LEFT / MOUTH from the landmarks.
+
+    An eye region is the ellipsoid around its two corners (half axes 0.8 x and
+    0.6 x the corner distance); the mouth region the one around the mouth
+    corners (0.75 x and 0.55 x their distance), extended downward so an open
+    jaw stays inside.
+    """
+    xyz = cloud.xyz
+    F = face_frame(cloud)
+    labels = np.full(len(xyz), REST, dtype=np.int8)
+    for label, a, b, sa, su, down in (
+        (EYE_RIGHT, "eye_right_outer", "eye_right_inner", 0.8, 0.6, 0.0),
+        (EYE_LEFT, "eye_left_inner", "eye_left_outer", 0.8, 0.6, 0.0),
+        (MOUTH, "mouth_right", "mouth_left", 0.75, 0.55, 0.5),
+    ):
+        pa, pb = np.asarray(landmarks[a]), np.asarray(landmarks[b])
+        width = float(np.linalg.norm(pa - pb))
+        mid = (pa + pb) / 2.0 - down * 0.5 * width * F[1]
+        rel = (xyz - mid) @ F.T
+        r_up = su * width * (1.0 + down)
+        inside = (rel[:, 0] / (sa * width)) ** 2 + (rel[:, 1] / r_up) ** 2 + (
+            rel[:, 2] / (0.6 * width)
+        ) ** 2 <= 1.0
+        labels[inside] = label
+    return labels
+
+
+def load_landmarks(path: str | Path, n_keyframes: int) -> list[dict[str, NDArray[np.float64]]]:
+    """Per-keyframe landmark mappings from a JSON file (see the module docstring)."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError("landmark file not found", path) from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"not valid JSON: {exc}", path) from None
+    if isinstance(data, dict) and "keyframes" in data:
+        frames = data["keyframes"]
+    elif isinstance(data, dict) and "source" in data and "target" in data:
+        frames = [data["source"], data["target"]]
+    else:
+        raise InputError(
+            'expected {"keyframes": [{...}, ...]} or {"source": {...}, "target": {...}}', path
+        )
+    if not isinstance(frames, list) or len(frames) != n_keyframes:
+        raise InputError(
+            f"expected landmarks for {n_keyframes} keyframes, got {len(frames) if isinstance(frames, list) else frames!r}",
+            path,
+        )
+    out = []
+    for i, frame in enumerate(frames):
+        if not isinstance(frame, dict):
+            raise InputError(f"keyframes[{i}] must be an object of name -> [x, y, z]", path)
+        marks = {}
+        for name, value in frame.items():
+            if name not in LANDMARKS:
+                raise InputError(
+                    f"keyframes[{i}]: unknown landmark {name!r} (expected one of {', '.join(LANDMARKS)})",
+                    path,
+                )
+            arr = np.asarray(value, dtype=np.float64) if isinstance(value, list) else None
+            if arr is None or arr.shape != (3,) or not np.all(np.isfinite(arr)):
+                raise InputError(
+                    f"keyframes[{i}].{name} must be [x, y, z] numbers, got {value!r}", path
+                )
+            marks[name] = arr
+        out.append(marks)
+    return out
