@@ -105,7 +105,7 @@ def main() -> None:
                 f"{k} {_median_ms(f, args.repeat):.0f} ms" for k, f in _peers(path).items()
             )
             size = path.stat().st_size
-            print(f"| {label} | {size / 1e6:.2f} MB | {ours:.1f} ms | {peers or '-'} |")
+            print(f"| {label} | {size / 1e6:.3g} MB | {ours:.1f} ms | {peers or '-'} |")
 
 
 if __name__ == "__main__":

@@ -139,13 +139,15 @@ def _parse_header(data: bytes, path: Path) -> _Header:
     return _Header(fmt, elements, comments, end)
 
 
-def _check_sizes(header: _Header, data: bytes, path: Path) -> None:
-    """Refuse headers that declare more than the file can hold, before allocating anything."""
-    body = len(data) - header.end
+def _check_sizes(header: _Header, data: bytes, file_size: int, path: Path) -> None:
+    """Refuse headers that declare more than the file can hold, before allocating anything.
+
+    ``data`` is the whole file for ascii, at least the header for binary.
+    """
+    body = file_size - header.end
     if header.fmt == "ascii":
         # one element instance per line
-        mv = np.frombuffer(data, np.uint8, offset=header.end)
-        lines = int(np.count_nonzero(mv == 10)) + (1 if body and data[-1:] != b"\n" else 0)
+        lines = data.count(b"\n", header.end) + (1 if body and data[-1:] != b"\n" else 0)
         need = sum(e.count for e in header.elements)
         if need > lines:
             raise FormatError(
@@ -246,10 +248,20 @@ def read_ply(path: str | Path) -> PointCloud:
     columns are merged into one (n, k) attribute).
     """
     path = Path(path)
-    data = c.file_bytes(path)
-    header = _parse_header(data, path)
+    c.check_exists(path)
+    size = path.stat().st_size
+    try:
+        with open(path, "rb") as f:
+            data = f.read(c.MAX_HEADER_BYTES)
+            header = _parse_header(data, path)
+            if (
+                header.fmt == "ascii"
+            ):  # the text is parsed here; binary data is memory-mapped by plyfile
+                data += f.read()
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
     el = _vertex(header, path)
-    _check_sizes(header, data, path)
+    _check_sizes(header, data, size, path)
     if header.fmt == "ascii" and not el.lists:
         fields = _read_ascii_vertices(header, data, el, path)
     else:
