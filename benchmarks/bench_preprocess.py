@@ -1,6 +1,9 @@
 """Benchmark: load + preprocess + normals, on a 200x200 face scan and on a 1M-point cloud.
 
-Each case runs in a fresh subprocess, so its peak resident memory
+Times are wall clock (``perf_counter``), best of ``--repeat``; "CPU s" is
+``process_time`` (user + system of all threads: with 2 KD-tree workers it can
+exceed wall time on an idle machine, and it is the fairer number when the
+machine is shared). Each case runs in a fresh subprocess, so its peak resident memory
 (``resource.getrusage(RUSAGE_SELF).ru_maxrss``: the whole process, Python and
 imports included) belongs to that case alone. The input is written to a
 temporary directory first (never into the repository) and read back with
@@ -78,6 +81,15 @@ def make_input(case: str, folder: Path, fmt: str) -> Path:
     return path
 
 
+def _timed(times: dict[str, float], name: str, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)``, its wall and CPU time stored in ``times``."""
+    t, c = time.perf_counter(), time.process_time()
+    result = fn(*args, **kwargs)
+    times[name] = time.perf_counter() - t
+    times[f"{name}_cpu"] = time.process_time() - c
+    return result
+
+
 def child(path: Path, repeat: int) -> dict:
     """Run in a fresh process: time the stages, report the best of ``repeat`` and peak RSS."""
     t0 = time.perf_counter()
@@ -89,17 +101,12 @@ def child(path: Path, repeat: int) -> dict:
     rss_import = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     best: dict[str, float] = {}
     for _ in range(repeat):
-        times = {}
-        t = time.perf_counter()
-        cloud = io.read(path)
-        times["load"] = time.perf_counter() - t
-        t = time.perf_counter()
-        clean, _kept = preprocess(cloud, rng=0)
-        times["preprocess"] = time.perf_counter() - t
-        t = time.perf_counter()
-        with_normals = estimate_normals(clean)
-        times["normals"] = time.perf_counter() - t
+        times: dict[str, float] = {}
+        cloud = _timed(times, "load", io.read, path)
+        clean, _kept = _timed(times, "preprocess", preprocess, cloud, rng=0)
+        with_normals = _timed(times, "normals", estimate_normals, clean)
         times["total"] = times["load"] + times["preprocess"] + times["normals"]
+        times["total_cpu"] = times["load_cpu"] + times["preprocess_cpu"] + times["normals_cpu"]
         for key, value in times.items():
             best[key] = min(best.get(key, np.inf), value)
     return {
@@ -143,13 +150,15 @@ def main() -> None:
         f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, {os.cpu_count()} cpus, format {args.format}, best of {args.repeat}"
     )
     print(
-        "| case | points in -> out | orientation | load s | preprocess s | normals s | total s | peak RSS MB |"
+        "| case | points in -> out | orientation | load s | preprocess s | normals s "
+        "| total s | total CPU s | peak RSS MB |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for case, r in rows.items():
         print(
-            f"| {case} | {r['points_in']} -> {r['points_out']} | {r['orientation']} | {r['load_s']:.3f} | "
-            f"{r['preprocess_s']:.3f} | {r['normals_s']:.3f} | {r['total_s']:.3f} | {r['peak_rss_mb']:.0f} |"
+            f"| {case} | {r['points_in']} -> {r['points_out']} | {r['orientation']} "
+            f"| {r['load_s']:.3f} | {r['preprocess_s']:.3f} | {r['normals_s']:.3f} "
+            f"| {r['total_s']:.3f} | {r['total_cpu_s']:.3f} | {r['peak_rss_mb']:.0f} |"
         )
 
 

@@ -205,7 +205,8 @@ def _propagated_signs(
     graph = graph.maximum(graph.T)
     mst = minimum_spanning_tree(graph)
     n_parts, labels = connected_components(mst, directed=False)
-    roots = np.unique(labels, return_index=True)[1]
+    roots = np.empty(n_parts, dtype=np.intp)
+    roots[labels] = np.arange(n)  # any member of each piece will do (no sort needed)
     # virtual node n joins one root per piece, so one traversal reaches everything
     link = coo_matrix((np.ones(n_parts), (np.full(n_parts, n), roots)), shape=(n + 1, n + 1))
     mst = mst.tocoo()
