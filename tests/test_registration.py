@@ -430,3 +430,36 @@ def test_cli_align_prints_and_writes_json(tmp_path, rng):
     )
     assert proc.returncode == 2
     assert "missing.ply" in proc.stderr and "Traceback" not in proc.stderr
+
+
+# -- synthetic scans with expressions (facecloud.synthetic) --------------------------------
+
+
+def test_expression_does_not_drag_the_rigid_estimate():
+    """200 x 200 scans, noise 0.15 mm: smile against neutral under a random head motion."""
+    from facecloud.synthetic import scan_pair
+
+    plain = RegistrationConfig(kernel="none", rigid_weighting=False)
+    for seed in (1, 2):
+        src, tgt, truth = scan_pair("neutral", "smile", head_motion=(10.0, 20.0), rng=seed)
+        centre = tgt.xyz.mean(axis=0)
+        rot, tr = motion_error(
+            align(src, tgt, rng=seed).T_target_source, truth.T_target_source, centre
+        )
+        rot_plain, tr_plain = motion_error(
+            align(src, tgt, plain, rng=seed).T_target_source, truth.T_target_source, centre
+        )
+        assert rot < 0.05 and tr < 0.06, (rot, tr)
+        # the robust, rigid-weighted estimate is several times closer than plain point-to-plane
+        assert rot < rot_plain / 2.5 and tr < tr_plain / 2.5, (rot, rot_plain, tr, tr_plain)
+
+
+def test_large_head_motion_converges_on_scans():
+    from facecloud.synthetic import scan_pair
+
+    for seed in (7, 8):
+        src, tgt, truth = scan_pair("neutral", "jaw_open", head_motion=(30.0, 50.0), rng=seed)
+        res = align(src, tgt, rng=seed)
+        rot, tr = motion_error(res.T_target_source, truth.T_target_source, tgt.xyz.mean(axis=0))
+        assert rot < 0.05 and tr < 0.06, (rot, tr, rotation_angle_deg(truth.T_target_source))
+        assert res.converged and 0.7 < res.fitness < 1.0
