@@ -87,15 +87,16 @@ def read(path: str | Path, **options: Any) -> PointCloud:
             f"unknown extension {path.suffix or '(none)'!r}; supported: {', '.join(READ_EXTENSIONS)}",
             path,
         )
-    if range_image or ext in (".png", ".tif", ".tiff"):
-        return rangeimage.read_range_image(path, **options)
-    if ext in (".json", ".toml"):
-        return rangeimage.read_scan(path, **options)
-    if options:
+    image = range_image or ext in (".png", ".tif", ".tiff", ".json", ".toml")
+    if options and not image:
         raise InputError(f"option(s) {sorted(options)} only apply to range images", path)
     if columns is not None and columns not in _COLUMN_LAYOUTS:
         raise InputError(f"columns={columns!r}: expected one of {', '.join(_COLUMN_LAYOUTS)}", path)
     try:
+        if ext in (".json", ".toml") and not range_image:
+            return rangeimage.read_scan(path, **options)
+        if image:
+            return rangeimage.read_range_image(path, **options)
         if ext == ".ply":
             from facecloud.io.ply import read_ply
 
