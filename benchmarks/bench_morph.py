@@ -325,6 +325,39 @@ def speed(args) -> None:
     )
 
 
+def search(args) -> None:
+    """GridIndex (the paper's grid) vs cKDTree: same neighbours? how fast?"""
+    from facecloud.correspondence import GridIndex
+    from facecloud.synthetic import default_camera, scan
+
+    for size in args.sizes:
+        cam = default_camera(size, size, focal=1400.0 * size / 200.0)
+        from facecloud.synthetic import face_mesh
+
+        m = face_mesh("neutral")
+        a = scan(m, camera=cam, rng=1).xyz
+        b = scan(face_mesh("smile"), camera=cam, rng=2).xyz
+        sp = median_spacing(a)
+        for k in (1, 8):
+            t0 = time.perf_counter()
+            tree = cKDTree(a)
+            dt, it = tree.query(b, k=k, workers=-1)
+            t_tree = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            grid = GridIndex(a, 2.5 * sp)
+            dg, ig = grid.query(b, k)
+            t_grid = time.perf_counter() - t0
+            dt, it = dt.reshape(len(b), k), it.reshape(len(b), k)
+            exact = dt[:, -1] <= grid.cell
+            same = np.mean(np.all(np.isclose(dg[exact], dt[exact]), axis=1)) * 100
+            print(
+                f"{len(a)} pts, k={k}: kdtree {t_tree * 1000:.0f} ms, grid {t_grid * 1000:.0f} ms "
+                f"(build+query); within-bound queries {exact.mean() * 100:.2f}%, identical distances there {same:.2f}%; "
+                f"load {os.getloadavg()[0]:.2f}",
+                flush=True,
+            )
+
+
 def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -340,8 +373,10 @@ def main() -> None:
     s.add_argument(
         "--focal", type=float, default=1400.0, help="focal length at 200 px (scaled with --size)"
     )
+    g = sub.add_parser("search")
+    g.add_argument("--sizes", type=int, nargs="+", default=[280, 1000])
     args = p.parse_args()
-    {"quality": quality, "speed": speed}[args.cmd](args)
+    {"quality": quality, "speed": speed, "search": search}[args.cmd](args)
 
 
 if __name__ == "__main__":

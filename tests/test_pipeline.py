@@ -200,9 +200,12 @@ def test_cli_morph_and_match_write_frames(tmp_path, rng):
             "0,0.5,1",
             "--out",
             str(tmp_path / "out"),
+            "--render",
+            str(tmp_path / "anim.gif"),
         ],
     )
     assert res.exit_code == 0, res.output
+    assert (tmp_path / "anim.gif").stat().st_size > 0
     index = json.loads((tmp_path / "out" / "frames.json").read_text())
     assert [f["t"] for f in index["frames"]] == [0.0, 0.5, 1.0]
     last = io.read(tmp_path / "out" / index["frames"][-1]["path"])

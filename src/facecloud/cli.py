@@ -198,7 +198,7 @@ def morph_cmd(
             raise FaceCloudError("--render needs facecloud.render.AnimationWriter, which is not available") from exc
         with AnimationWriter(render, cfg.render) as writer:
             for cloud in result:
-                writer.add(cloud)
+                writer.append(cloud)
 
 
 @app.command("render")
