@@ -3,18 +3,22 @@
 Reading parses the header first, on its own, and checks every declared element
 count against the bytes (binary) or lines (ascii) the file really holds
 *before* anything is allocated: a header that claims 10^12 vertices is refused
-at once. ASCII vertex data is parsed with ``numpy.loadtxt`` (about 25x faster
-than plyfile's per-line ascii reader on the spacetime faces); binary data and
-ascii files whose vertices carry list properties go through ``plyfile``.
+at once. ASCII vertex data is parsed with ``numpy.loadtxt`` (2.4 ms against
+plyfile's 103 ms on a spacetime face, see BENCHMARK.md); binary data and ascii
+files whose vertices carry list properties go through ``plyfile`` (binary
+memory-mapped from the file).
 
 Writing: binary little-endian by default. x, y, z are stored as ``float``
-(float32) unless that would lose precision, i.e. when the cloud sits farther
-from the origin than 100 times its own size (then ``double``); every viewer
-and importer we know of (MeshLab, CloudCompare, Open3D, Blender) reads float
-x/y/z, while Blender's older importer did not accept double. Normals are
-float32, colours uchar red/green/blue; attributes keep their own dtype (PLY has
-no 64-bit integers or bool: those are stored in the nearest PLY type and
-restored from a header comment).
+(float32) unless that would lose precision: float32 is the PLY type every
+reader handles (scanner exports, MeshLab, CloudCompare, Open3D, Blender; our
+tests check trimesh and Open3D), it halves the file, and at face scale its
+step is below 1.2e-4 mm at 1.34 m from the sensor. When the cloud sits
+farther from the origin than 100 times its own size (georeferenced data),
+float32 would blur it, so x, y, z become ``double``. Normals are float32,
+colours uchar red/green/blue; attributes keep their own dtype (PLY has no
+64-bit integers or bool: those are stored in the nearest PLY type and
+restored from a ``comment facecloud attribute`` header line; the camera
+travels in ``comment facecloud camera``).
 """
 
 from __future__ import annotations
@@ -287,6 +291,10 @@ def _ply_dtype(value: NDArray[Any], name: str) -> np.dtype[Any]:
         info = np.iinfo(small)
         if value.size == 0 or (value.min() >= info.min and value.max() <= info.max):
             return small
+        if np.abs(value).max() > 2**53:
+            raise InputError(
+                f"attribute {name!r}: 64-bit integers beyond 2^53 have no exact PLY type; write .npz or .pcd"
+            )
         return np.dtype("f8")
     if dt.kind in "iuf" and dt.itemsize <= 8:
         return dt.newbyteorder("=")
@@ -340,7 +348,10 @@ def write_ply(
             raise InputError(
                 f"attribute name {name!r} contains whitespace; PLY cannot store it", path
             )
-        stored = _ply_dtype(value, name)
+        try:
+            stored = _ply_dtype(value, name)
+        except InputError as exc:
+            raise InputError(exc.reason, path) from None
         note = c.attribute_comment(name, value, stored)
         if note:
             comments.append(note)
