@@ -2,7 +2,7 @@
 
 Cases (all 200 x 200 range images, default camera, face at ~1.5 m):
 
-* ``face_mesh``  building the procedural face (48k vertices, 94k triangles at the
+* ``face_mesh``  building the procedural face (51k vertices, 99k triangles at the
   default resolution 240): ``cold`` includes the cached topology, ``warm`` is
   one more expression of the same resolution.
 * ``render``     :func:`render_range_image` of the procedural face, the Spacetime

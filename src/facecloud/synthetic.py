@@ -430,7 +430,7 @@ def _topology(resolution: int) -> _Topology:
         offset += r * c
 
     # eyeballs: ellipsoid caps, parametrised by angles so the grid stays even
-    ne = max(12, resolution // 8)
+    ne = max(12, resolution // 5)
     ang = np.radians(np.linspace(-78.0, 78.0, ne))
     A, B = np.meshgrid(ang, ang, indexing="ij")  # A: vertical, B: horizontal
     d = np.stack([np.tan(B), np.tan(A), np.ones_like(A)], axis=-1)
@@ -631,7 +631,7 @@ def face_mesh(
     expression : :class:`Expression`, a mapping of its controls, a preset name
         from :data:`EXPRESSIONS`, or None (neutral).
     resolution : rows of the skin grid over the face's 188 mm height (240 gives
-        a ~0.8 mm grid, ~48k vertices, ~95k triangles).
+        a ~0.8 mm grid, ~51k vertices, ~99k triangles).
 
     The face is ~188 mm tall (hairline to below the chin) and ~136 mm wide.
     Topology, colours and landmarks depend only on ``resolution``: vertex i is
