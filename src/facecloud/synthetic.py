@@ -13,8 +13,10 @@ truth:
   with noise, outliers and holes, keeping per-point ``face_index`` and
   ``barycentric`` so :func:`surface_points` can say where each scanned skin
   point is in ANY other expression of the same mesh.
-* :func:`scan_pair` scans two expressions with a random head motion between
-  them and returns the true correspondences both ways.
+* :func:`scan_pair` / :func:`scan_sequence` scan two (or more) expressions
+  with random head motions between them and return the true correspondences
+  both ways, the true rigid motion and which points the other scan can see.
+* ``facecloud synth`` writes such scans and their truth to files.
 
 Frames and units
 ----------------
@@ -29,9 +31,11 @@ in its camera's frame (``camera.T_cloud_camera`` is the identity).
 
 ``T_camera_mesh`` is the rigid 4x4 transform that maps mesh-frame vertices
 into the camera frame (``p_camera = R @ p_mesh + t``). For the procedural face
-the default is :func:`default_face_pose`; for plain vertex arrays it is the
-identity (the Spacetime Faces meshes are already in a capture camera's frame;
-use :func:`pose_in_front` to centre any mesh in front of the camera).
+the default is :func:`default_face_pose`. For plain vertex arrays
+:func:`render_range_image` and :func:`scan` default to the identity (the
+vertices are camera coordinates), while :func:`scan_sequence` / :func:`scan_pair`
+default to :func:`pose_in_front`, which centres the mesh 1.5 m in front of the
+camera and turns origin-centred y-up models (ICT-FaceKit) to face it.
 
 Landmark names use the subject's anatomy: ``eye_left_*`` is the subject's
 left eye, which is at +x in the face frame (the image's right side).
