@@ -286,6 +286,21 @@ def test_scan_noise_outliers_holes_and_determinism(faces):
     assert len(other) != len(c) or not np.array_equal(other.xyz, c.xyz)
 
 
+def test_grazing_angle_dropouts(faces):
+    m = faces["neutral"]
+    full = syn.scan(m, noise=0, outlier_fraction=0, holes=0)
+    cut = syn.scan(m, noise=0, outlier_fraction=0, holes=0, max_incidence=60.0)
+    assert 0.5 * len(full) < len(cut) < 0.97 * len(full)
+    T = syn.default_face_pose()
+    V = m.vertices @ T[:3, :3].T + T[:3, 3]
+    a = cut.attributes
+    n = syn.true_normals(V, m.triangles, a["face_index"], a["barycentric"], smooth=False)
+    cos = np.abs(np.einsum("nc,nc->n", n, cut.xyz)) / np.linalg.norm(cut.xyz, axis=1)
+    assert cos.min() >= np.cos(np.radians(60.0)) - 1e-9
+    with pytest.raises(InputError, match="max_incidence"):
+        syn.scan(m, max_incidence=120.0)
+
+
 def test_open_mouth_shows_surfaces_hidden_when_closed(faces):
     closed = syn.scan(faces["neutral"], noise=0, outlier_fraction=0, holes=0)
     opened = syn.scan(faces["jaw_open"], noise=0, outlier_fraction=0, holes=0)

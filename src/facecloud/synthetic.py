@@ -1062,6 +1062,7 @@ def scan(
     noise: float = 0.15,
     outlier_fraction: float = 0.003,
     holes: int = 2,
+    max_incidence: float | None = None,
     rng: np.random.Generator | int | None = None,
     colors: ArrayLike | None = None,
 ) -> PointCloud:
@@ -1075,6 +1076,9 @@ def scan(
         outliers floating 4-40 mm in front of or behind the surface along the
         same ray (``outlier`` attribute True, ``face_index`` -1).
     holes : number of small random blobs of pixels removed.
+    max_incidence : if given (degrees), pixels whose surface is seen at a larger
+        angle from its normal are dropped, like a real scanner's grazing-angle
+        dropouts (ragged silhouettes, missing nose sides). Default: keep all.
     rng : the randomness (Generator, seed or None).
 
     The cloud carries ``camera`` (identity pose), ``colors`` when the mesh has
@@ -1092,15 +1096,29 @@ def scan(
         raise InputError(f"holes must be >= 0, got {holes}")
     gen = as_rng(rng)
     V, tri, col, T = _unpack_mesh(mesh_or_vertices, triangles, colors, T_camera_mesh)
-    return _scan(V, tri, col, T, camera, noise, outlier_fraction, int(holes), gen)[0]
+    return _scan(V, tri, col, T, camera, noise, outlier_fraction, int(holes), gen, max_incidence)[0]
 
 
 def _scan(
-    V, tri, col, T, camera, noise, outlier_fraction, holes, gen
+    V, tri, col, T, camera, noise, outlier_fraction, holes, gen, max_incidence=None
 ) -> tuple[PointCloud, RangeImage]:
     ri = render_range_image(V, tri, camera, colors=col, T_camera_mesh=T)
     cam = ri.camera
-    keep = _cut_holes(ri.valid, holes, gen)
+    valid = ri.valid
+    if max_incidence is not None:
+        if not (0.0 < max_incidence <= 90.0):
+            raise InputError(f"max_incidence must be in (0, 90] degrees, got {max_incidence}")
+        Vc = _apply(T, V)
+        fi = ri.face_index[valid]
+        t = tri[fi]
+        n = np.cross(Vc[t[:, 1]] - Vc[t[:, 0]], Vc[t[:, 2]] - Vc[t[:, 0]])
+        p = ri.points()[valid]
+        cos = np.abs(np.einsum("nc,nc->n", n, p)) / (
+            np.linalg.norm(n, axis=1) * np.linalg.norm(p, axis=1)
+        ).clip(1e-300, None)
+        valid = valid.copy()
+        valid[valid] = cos >= math.cos(math.radians(max_incidence))
+    keep = _cut_holes(valid, holes, gen)
     rows, cols = np.nonzero(keep)
     z = ri.depth[rows, cols]
     ray = np.column_stack([(cols - cam.cx) / cam.fx, (rows - cam.cy) / cam.fy, np.ones(len(z))])
@@ -1256,6 +1274,7 @@ def scan_sequence(
     noise: float = 0.15,
     outlier_fraction: float = 0.003,
     holes: int = 2,
+    max_incidence: float | None = None,
 ) -> tuple[list[PointCloud], list[PairTruth]]:
     """Scan several expressions of one face, the head moving rigidly between scans.
 
@@ -1275,6 +1294,7 @@ def scan_sequence(
         origin for the procedural face; the first mesh's centroid pushed 80 mm
         away from the camera for arrays).
     landmarks : name -> vertex index for arrays (the procedural face has its own).
+    noise, outlier_fraction, holes, max_incidence : as in :func:`scan`.
 
     All clouds are in the same fixed camera's frame. Returns ``(clouds, truths)``
     where ``truths[k]`` relates ``clouds[k]`` (source) to ``clouds[k + 1]`` (target).
@@ -1350,7 +1370,9 @@ def scan_sequence(
     Ms = [np.eye(4), *(_as_transform(M, "head_motion") for M in motions)]
     clouds, images, cams = [], [], []
     for V, M in zip(Vs, Ms, strict=True):
-        cloud, ri = _scan(V, tri, col, M @ P, camera, noise, outlier_fraction, int(holes), gen)
+        cloud, ri = _scan(
+            V, tri, col, M @ P, camera, noise, outlier_fraction, int(holes), gen, max_incidence
+        )
         clouds.append(cloud)
         images.append(ri)
         cams.append(_apply(M @ P, V))
@@ -1399,6 +1421,7 @@ def scan_pair(
     noise: float = 0.15,
     outlier_fraction: float = 0.003,
     holes: int = 2,
+    max_incidence: float | None = None,
 ) -> tuple[PointCloud, PointCloud, PairTruth]:
     """Scan two expressions of one face, the head moved rigidly between them.
 
@@ -1428,6 +1451,7 @@ def scan_pair(
         noise=noise,
         outlier_fraction=outlier_fraction,
         holes=holes,
+        max_incidence=max_incidence,
     )
     return clouds[0], clouds[1], truths[0]
 
