@@ -95,8 +95,9 @@ def test_ellipsoid_scan_renders_closed_at_512():
     assert mask.mean() > 0.3  # the surface fills a good part of the view
     assert _hole_fraction(rgba, mask) <= 0.01
     # and nothing drawn far outside the true silhouette
-    far_out = binary_erosion(~mask, iterations=3)
-    assert (rgba[..., 3][far_out] > 0).mean() < 0.002
+    # and the silhouette stays put: beyond 3 px only a faint fringe, beyond 6 px nothing
+    assert (rgba[..., 3][binary_erosion(~mask, iterations=3)] >= 128).mean() < 0.0005
+    assert (rgba[..., 3][binary_erosion(~mask, iterations=6)] == 0).all()
 
 
 def test_noisy_unoriented_scan_without_normals_still_closed():
@@ -497,3 +498,24 @@ def test_facecloud_render_is_callable_after_the_package_is_imported():
         facecloud.render(cloud, width=32, height=32), render(cloud, width=32, height=32)
     )
     assert package.fit_camera is fit_camera
+
+
+def test_dense_and_sparse_halves_both_close():
+    """Radii follow the local spacing: a plane sampled at 1 mm on the left, 3 mm on the right."""
+    dense = np.stack(np.meshgrid(np.arange(-60, 0, 1.0), np.arange(-30, 30, 1.0)), -1).reshape(
+        -1, 2
+    )
+    sparse = np.stack(np.meshgrid(np.arange(0, 60, 3.0), np.arange(-30, 30, 3.0)), -1).reshape(
+        -1, 2
+    )
+    xy = np.concatenate([dense, sparse])
+    cloud = PointCloud(
+        np.column_stack([xy, np.full(len(xy), 400.0)]), normals=np.tile([0, 0, -1.0], (len(xy), 1))
+    )
+    radii = surfel_radii(cloud.xyz)
+    assert np.median(radii[len(dense) :]) > 2.5 * np.median(radii[: len(dense)])
+    cam = Camera(800, 800, 127.5, 63.5, 256, 128)
+    alpha = render(cloud, cam, return_alpha=True)[..., 3]
+    inner = np.zeros_like(alpha, bool)
+    inner[20:108, 20:236] = True  # well inside the 120 x 60 mm rectangle
+    assert (alpha[inner] < 128).mean() <= 0.01

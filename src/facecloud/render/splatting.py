@@ -61,23 +61,29 @@ def surfel_radii(
     """Support radius of each point's disc: ``scale`` times its mean distance to ``k`` neighbours.
 
     xyz : (n, 3) float
-    Returns (n,) float64 in the cloud's unit, capped at 2.5x the median (an
-    isolated outlier does not become a blob). On a regular grid of spacing h,
-    k=6 gives about 1.14 h: discs overlap enough to close the surface.
+    Returns (n,) float64 in the cloud's unit. On a regular grid of spacing h,
+    k=6 gives about 1.14 h: discs overlap enough to close the surface, and a
+    sparse region gets larger discs than a dense one. Two caps: at most 3x the
+    distance to the second neighbour (a small isolated clump, whose nearest
+    points are close but the rest far, stays small) and at most 4x the median
+    radius (a lone outlier does not become a blob).
     """
     pts = as_points(xyz)
     n = len(pts)
     if n < 2:
         return np.ones(n)
-    k = int(min(max(k, 1), n - 1))
+    k = int(min(max(k, 2), n - 1))
     tree = cKDTree(pts) if tree is None else tree
     d, _ = tree.query(pts, k=k + 1, workers=-1)
     r = d[:, 1:].mean(axis=1)
+    if k >= 2:
+        second = d[:, 2]
+        r = np.where(second > 0, np.minimum(r, 3.0 * second), r)
     med = float(np.median(r))
     if med <= 0:  # duplicated points
         med = float(r.max()) or 1.0
         r = np.where(r > 0, r, med)
-    return scale * np.minimum(r, 2.5 * med)
+    return scale * np.minimum(r, 4.0 * med)
 
 
 def _shade(
