@@ -270,6 +270,10 @@ def test_empty_and_bad_input():
         render_overlay(one, empty)
     with pytest.raises(InputError):
         render(one.xyz)  # type: ignore[arg-type]
+    xyz = one.xyz.copy()
+    xyz[5, 1] = np.nan
+    with pytest.raises(InputError, match="nan/inf"):
+        render(one.replace(xyz=xyz))
 
 
 def test_single_point_renders_a_dot():

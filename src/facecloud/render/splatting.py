@@ -345,6 +345,12 @@ def _check_cloud(cloud: PointCloud, what: str = "cloud") -> None:
         raise InputError(f"render: {what} must be a PointCloud, got {type(cloud).__name__}")
     if len(cloud) == 0:
         raise InputError(f"render: {what} is empty (0 points); nothing to draw")
+    bad = ~np.isfinite(cloud.xyz).all(axis=1)
+    if bad.any():
+        raise InputError(
+            f"render: {what} xyz has {int(bad.sum())} point(s) with nan/inf coordinates "
+            f"(first at index {int(np.argmax(bad))}); expected finite positions"
+        )
 
 
 def render(

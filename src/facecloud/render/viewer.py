@@ -79,6 +79,10 @@ def viewer_html(
     for i, c in enumerate(frames):
         if not isinstance(c, PointCloud) or len(c) == 0:
             raise InputError(f"viewer: frame {i} is empty or not a PointCloud")
+        if not np.isfinite(c.xyz).all():
+            raise InputError(
+                f"viewer: frame {i} has nan/inf coordinates; expected finite positions"
+            )
     if times is None:
         times = [i / (len(frames) - 1) if len(frames) > 1 else 0.0 for i in range(len(frames))]
     if len(times) != len(frames):
