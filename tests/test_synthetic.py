@@ -76,13 +76,31 @@ def test_default_resolution_size_and_outward_normals():
     assert np.mean(n[skin, 2] > 0) > 0.97
 
 
+def _edge_neighbours(tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs of triangles sharing an edge."""
+    e = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+    f = np.tile(np.arange(len(tri)), 3)
+    o = np.lexsort((e[:, 1], e[:, 0]))
+    e, f = e[o], f[o]
+    same = np.all(e[1:] == e[:-1], axis=1)
+    return f[:-1][same], f[1:][same]
+
+
 def test_no_expression_folds_the_skin(faces):
     extreme = syn.face_mesh(syn.Expression(1, 1, 1, 1, 1, 1), resolution=RES)
+    t = extreme.triangles
+    skin = extreme.part[t[:, 0]] == 0
+    a, b = _edge_neighbours(t)
+    ab = skin[a] & skin[b]
+    a, b = a[ab], b[ab]
     for mesh in [*faces.values(), extreme]:
-        v, t = mesh.vertices, mesh.triangles
-        skin = mesh.part[t[:, 0]] == 0
-        n = np.cross(v[t[skin, 1]] - v[t[skin, 0]], v[t[skin, 2]] - v[t[skin, 0]])
-        assert np.all(n[:, 2] > 0), mesh.expression  # every skin triangle still faces the viewer
+        v = mesh.vertices
+        n = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        # no fold: neighbouring skin triangles never turn more than 90 degrees to each other
+        assert np.einsum("ij,ij->i", n[a], n[b]).min() > 0.0, mesh.expression
+        # and nearly all still face the viewer (the open jaw turns the chin's underside down)
+        assert np.mean(n[skin, 2] > 0) > 0.995, mesh.expression
 
 
 def test_jaw_open_moves_chin_down_and_leaves_forehead(faces):

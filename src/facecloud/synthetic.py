@@ -247,7 +247,7 @@ def _skull(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64
     yt = np.clip((y - 30.0) / 58.0, 0.0, None)
     yb = np.clip((30.0 - y) / 130.0, 0.0, None)
     c = 92.0 - 26.0 * yt**2 - 12.0 * yb**2
-    a = 1.2 * _half_width(np.clip(y, Y_BOT, Y_TOP)) + 6.0
+    a = 1.08 * _half_width(np.clip(y, Y_BOT, Y_TOP)) + 4.0
     z = c * np.sqrt(np.clip(1.0 - (x / a) ** 2, 1e-4, None))
     z = z - 12.0 * _g2(x, y, X_EYE, Y_EYE, 15.0, 11.0)  # eye sockets
     z = z + 6.0 * _g2(x, y, 30.0, 27.0, 20.0, 6.5) + 3.0 * _g(x, y, 0.0, 22.0, 10.0, 7.0)  # brows
