@@ -78,8 +78,11 @@ def test_page_is_self_contained_and_compact(tmp_path):
     )
     xyz = np.asarray(data["bbox_min"]) + pos / 65535.0 * np.asarray(data["bbox_size"])
     assert np.abs(xyz - frames[2].xyz).max() <= np.max(data["bbox_size"]) / 65535.0
-    # about 12 bytes per point per frame, plus one colour field
-    assert path.stat().st_size < 3 * 3600 * 12 + 3600 * 4 + 30_000
+    # about 13.3 bytes per point per frame (base64 of 10), plus one colour field and the page
+    assert path.stat().st_size < 3 * 3600 * 13.5 + 3600 * 4 + 20_000
+    # sprite radii follow the surfel radii
+    rad = np.frombuffer(base64.b64decode(data["blobs"][data["frames"][0]["rad"]]), np.uint8)
+    assert len(rad) == 3600 and rad.min() >= 1 and data["radius_max"] > 0
 
 
 def test_viewer_rejects_empty_and_mismatched():

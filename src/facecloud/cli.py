@@ -238,6 +238,7 @@ def view_cmd(
     inputs: Annotated[list[Path], typer.Argument(help="A morph output folder (frames.json) or cloud files.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="The .html file to write.")],
     fps: Annotated[int | None, typer.Option(help="Playback speed, frames per second.")] = None,
+    roll: Annotated[float | None, typer.Option(help="Initial view: degrees, turns the picture counter-clockwise.")] = None,
     config: ConfigOption = None,
 ) -> None:
     """Write ONE standalone HTML file (offline, no server) that plays the frames in WebGL.
@@ -249,7 +250,8 @@ def view_cmd(
     from facecloud.config import load_config
     from facecloud.render import view_files
 
-    view_files(inputs, out, fps=fps or load_config(config).render.fps, progress=True)
+    cfg = load_config(config).render
+    view_files(inputs, out, fps=fps or cfg.fps, progress=True, azimuth=cfg.azimuth, elevation=cfg.elevation, roll=cfg.roll if roll is None else roll)
 
 
 @app.command("synth")

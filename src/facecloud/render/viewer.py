@@ -7,7 +7,8 @@ embedded as base64:
 
 * positions as uint16 per axis, relative to the bounding box of all frames
   (error <= extent / 65535: ~3 micrometres on a 200 mm face);
-* colours as uint8, normals as int8;
+* colours as uint8, normals as int8, sprite radii (the surfel radii of the
+  renderer) as uint8 relative to the largest;
 * identical arrays (a colour or normal field that does not change) are stored once.
 
 When every frame has the same number of points (a morph sequence: point i is
@@ -29,7 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from facecloud._atomic import atomic_open
-from facecloud.cloud import PointCloud, median_spacing
+from facecloud.cloud import PointCloud
 from facecloud.errors import InputError
 
 __all__ = ["view_files", "viewer_html", "write_viewer"]
@@ -68,10 +69,13 @@ def viewer_html(
     title: str = "facecloud viewer",
     fps: float = 15.0,
     background: Sequence[float] = (0.125, 0.133, 0.145),
+    azimuth: float = 0.0,
+    elevation: float = 0.0,
+    roll: float = 0.0,
 ) -> str:
     """The viewer page as a string (see :func:`write_viewer`)."""
     from facecloud.render.camera import fit_camera
-    from facecloud.render.splatting import SKIN
+    from facecloud.render.splatting import SKIN, surfel_radii
 
     frames = list(frames)
     if not frames:
@@ -93,7 +97,8 @@ def viewer_html(
     size = np.maximum(hi - lo, 1e-12)
     blobs = _Blobs()
     skin = None
-    entries = []
+    entries: list[dict] = []
+    radii: list[NDArray[np.float64]] = []
     for t, cloud in zip(times, frames, strict=True):
         q = np.rint((cloud.xyz - lo) / size * 65535.0).astype("<u2")
         if cloud.colors is not None:
@@ -106,6 +111,9 @@ def viewer_html(
             )
             col = skin
         nrm = np.clip(np.rint(_normals(cloud) * 127.0), -127, 127).astype(np.int8)
+        radii.append(
+            surfel_radii(cloud.xyz) if len(cloud) > 1 else np.full(1, 0.01 * float(size.max()))
+        )
         entries.append(
             {
                 "t": float(t),
@@ -115,9 +123,14 @@ def viewer_html(
                 "nrm": blobs.add(nrm),
             }
         )
+    # sprite radius per point (the surfel radius, so sparse regions get bigger sprites), uint8
+    # relative to the largest
+    r_max = max(float(r.max()) for r in radii) or 1.0
+    for entry, r in zip(entries, radii, strict=True):
+        entry["rad"] = blobs.add(np.clip(np.rint(r / r_max * 255.0), 1, 255).astype(np.uint8))
 
     # initial view: in front of the face, the same choice as the renderer's fitted camera
-    cam = fit_camera(frames)
+    cam = fit_camera(frames, azimuth=azimuth, elevation=elevation, roll=roll)
     centre = 0.5 * (lo + hi)
     radius = float(np.linalg.norm(hi - lo) / 2)
     back = -cam.T_cloud_camera[:3, 2]
@@ -129,9 +142,7 @@ def viewer_html(
         "bbox_min": lo.tolist(),
         "bbox_size": size.tolist(),
         "interpolate": len({len(c) for c in frames}) == 1 and len(frames) > 1,
-        "point_radius": 0.9 * median_spacing(frames[0].xyz)
-        if len(frames[0]) > 1
-        else radius * 0.01,
+        "radius_max": r_max,
         "fps": float(fps),
         "background": [float(v) for v in background],
         "view": {
@@ -157,15 +168,21 @@ def write_viewer(
     *,
     title: str = "facecloud viewer",
     fps: float = 15.0,
+    azimuth: float = 0.0,
+    elevation: float = 0.0,
+    roll: float = 0.0,
 ) -> Path:
     """Write ONE standalone HTML file that plays ``frames`` (opens from disk, works offline).
 
     frames : clouds in playback order; ``times`` their t values (default evenly
         spaced in [0, 1]), shown next to the slider.
-    Size: about 12 bytes per point per frame (base64 of 9 bytes), less when
-    colours or normals repeat. Returns the path.
+    Size: about 13 bytes per point per frame (base64 of 10 bytes), less when
+    colours or normals repeat. ``azimuth``, ``elevation``, ``roll`` (degrees)
+    set the initial view as in :func:`~facecloud.render.fit_camera`. Returns the path.
     """
-    html = viewer_html(frames, times, title=title, fps=fps)
+    html = viewer_html(
+        frames, times, title=title, fps=fps, azimuth=azimuth, elevation=elevation, roll=roll
+    )
     path = Path(path)
     with atomic_open(path, "w") as f:
         f.write(html)
@@ -178,8 +195,12 @@ def view_files(
     *,
     fps: float = 15.0,
     progress: bool = False,
+    **view: float,
 ) -> Path:
-    """What ``facecloud view`` does: read a morph folder (``frames.json``) or cloud files, write the page."""
+    """What ``facecloud view`` does: read a morph folder (``frames.json``) or cloud files, write the page.
+
+    ``view``: the initial ``azimuth``, ``elevation``, ``roll`` (degrees), as for :func:`fit_camera`.
+    """
     from facecloud.io import read
     from facecloud.render.animation import _progress, read_sequence
 
@@ -189,4 +210,4 @@ def view_files(
     frames = read_sequence(inputs)
     clouds = [read(p) for _, p in _progress(frames, "reading", progress)]
     title = f"facecloud: {Path(inputs[0]).name}" if len(inputs) == 1 else "facecloud viewer"
-    return write_viewer(clouds, out, [t for t, _ in frames], title=title, fps=fps)
+    return write_viewer(clouds, out, [t for t, _ in frames], title=title, fps=fps, **view)
