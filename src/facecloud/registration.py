@@ -604,6 +604,7 @@ def _icp(
     converged = False
     score = np.inf
     it = 0
+    history: list[NDArray[np.float64]] = []
     for it in range(1, max_iter + 1):
         R, t = T[:3, :3], T[:3, 3]
         X = src.xyz @ R.T + t
@@ -649,12 +650,46 @@ def _icp(
         step[:3, 3] = c - dR @ c + x[3:]
         T = step @ T
         small = np.linalg.norm(x[:3]) < cfg.tolerance and np.linalg.norm(x[3:]) < cfg.tolerance * s
-        if d_max <= d_end * (1 + 1e-9) and small:
+        finest = d_max <= d_end * (1 + 1e-9)
+        if finest and small:
             converged = True
             break
+        if finest:
+            # correspondences flipping back and forth: ICP can cycle between a few poses
+            # around the optimum; stop there, at their mean
+            history.append(T.copy())
+            lag = _cycle_length(
+                history, c, src.radius, np.linalg.norm(x[:3]) * src.radius + np.linalg.norm(x[3:])
+            )
+            if lag:
+                T = _mean_pose(history[-lag:])
+                converged = True
+                break
         # coarse to fine: shrink every iteration after the first two; settled early = go to the finest
         d_max = d_end if small else max(d_end, d_max * cfg.shrink) if it > 2 else d_max
     return _Run(_orthonormalize(T), it, converged, score)
+
+
+def _cycle_length(
+    history: list[NDArray[np.float64]], c: NDArray[np.float64], radius: float, step: float
+) -> int:
+    """A lag 2..4 at which the pose came back to within a fifth of the last step, else 0."""
+    T = history[-1]
+    for lag in (2, 3, 4):
+        if len(history) > lag:
+            E = T @ np.linalg.inv(history[-1 - lag])
+            moved = np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec()) * radius
+            moved += np.linalg.norm(E[:3, :3] @ c + E[:3, 3] - c)
+            if moved < 0.2 * step:
+                return lag
+    return 0
+
+
+def _mean_pose(Ts: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_matrix(np.array([T[:3, :3] for T in Ts])).mean().as_matrix()
+    out[:3, 3] = np.mean([T[:3, 3] for T in Ts], axis=0)
+    return out
 
 
 def _scale(r: NDArray[np.float64], spacing: float, quantile: float = 0.5) -> float:
