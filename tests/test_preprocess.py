@@ -98,7 +98,7 @@ def test_outliers_removed_clean_points_kept():
     scan = inject_outliers(range_scan())
     bad = scan.attributes["outlier"]
     assert 0.004 < bad.mean() < 0.006
-    stat = _mask(remove_statistical_outliers(scan.xyz, k=16, std_ratio=3.0), len(scan))
+    stat = _mask(remove_statistical_outliers(scan.xyz, k=8, std_ratio=3.0), len(scan))
     clus = _mask(remove_small_clusters(scan.xyz, radius=3 * SPACING, min_points=50), len(scan))
     kept = stat & clus
     assert (~kept[bad]).mean() >= 0.95

@@ -37,8 +37,8 @@ __all__ = [
 class PreprocessConfig:
     """Stage 2: refinement and uniformity according to local density (facecloud.preprocess)."""
 
-    outlier_k: int = 16
-    """neighbours for statistical outlier removal (and cluster links)"""
+    outlier_k: int = 8
+    """neighbours for statistical outlier removal and cluster links (8 removed as many injected outliers as 16 on our scans, at half the query time)"""
     outlier_std: float = 3.0
     """drop points whose local outlier score (mean neighbour distance over that of the neighbours) exceeds median + outlier_std robust std; 0 = off"""
     cluster_link_spacings: float = 3.0
@@ -131,6 +131,8 @@ class MatchConfig:
     """'paper' = correct corresponding points + eq. 2 after the rigid motion; 'deform' adds an embedded deformation graph first"""
     partition: bool = False
     """constrain correspondences to matching face partitions (eyes, mouth, rest) and pin the landmarks"""
+    smooth: int = 0
+    """neighbour-averaging sweeps over the matched displacement field before the final search (0 = off)"""
     landmarks: str = ""
     """optional JSON file of landmarks instead of the curvature partition"""
 

@@ -83,14 +83,16 @@ def _all(n: int) -> Kept:
 # -- 1. outliers ----------------------------------------------------------------------
 
 
-def outlier_scores(xyz: ArrayLike, k: int = 16, tree: cKDTree | None = None) -> NDArray[np.float64]:
+def outlier_scores(xyz: ArrayLike, k: int = 8, tree: cKDTree | None = None) -> NDArray[np.float64]:
     """Local outlier score of every point, (n,) float64, about 1 on a clean surface.
 
-    The score is ``d_i / median_j(d_j)``: the point's mean distance to its
-    ``k`` nearest neighbours over the median of the same quantity among those
-    neighbours. It is scale-free, so a region sampled more sparsely (farther
-    from the sensor, grazing angle) scores like any other, while a point
-    floating off the surface scores high.
+    The score is ``d_i / min(median_j(d_j), 3 median(d))``: the point's mean
+    distance to its ``k`` nearest neighbours over the median of the same
+    quantity among those neighbours, the reference capped at three times the
+    cloud's median. It is scale-free, so a region sampled up to 3x more
+    sparsely (farther from the sensor, grazing angle) scores like any other,
+    while a point floating off the surface scores high, also when its
+    neighbours are other floaters (the cap).
     """
     pts = as_points(xyz)
     _check_tree(tree, len(pts))
@@ -100,10 +102,17 @@ def outlier_scores(xyz: ArrayLike, k: int = 16, tree: cKDTree | None = None) -> 
     return _scores(d, idx)
 
 
+# a neighbourhood up to this many times sparser than the cloud's median counts as
+# "just sparser" (grazing angle, farther away); beyond, it is judged by this cap, so a
+# thin haze of floaters, each other's neighbours, cannot vouch for one another
+_MAX_SPARSITY = 3.0
+
+
 def _scores(d: NDArray[np.float64], idx: NDArray[np.intp]) -> NDArray[np.float64]:
     mean_d = d.mean(axis=1)
     k = idx.shape[1]
     ref = np.partition(mean_d[idx], k // 2, axis=1)[:, k // 2]  # the (upper) median, fast
+    ref = np.minimum(ref, _MAX_SPARSITY * np.median(mean_d))
     return mean_d / np.maximum(ref, np.finfo(float).tiny)
 
 
@@ -116,7 +125,7 @@ def _statistical_kept(scores: NDArray[np.float64], std_ratio: float) -> Kept:
 
 
 def remove_statistical_outliers(
-    xyz: ArrayLike, k: int = 16, std_ratio: float = 3.0, tree: cKDTree | None = None
+    xyz: ArrayLike, k: int = 8, std_ratio: float = 3.0, tree: cKDTree | None = None
 ) -> Kept:
     """Indices of the points that are not statistical outliers, (m,) intp ascending.
 
