@@ -169,7 +169,6 @@ def _loadtxt(text: str, path: Path) -> NDArray[np.float64]:
     if "//" in text:  # CloudCompare-style comment lines
         text = "\n".join(ln for ln in text.split("\n") if not ln.lstrip().startswith("//"))
     try:
-        # one comment marker only: with several, loadtxt drops to a 4x slower path
         table = np.loadtxt(io.StringIO(text), dtype=np.float64, ndmin=2, comments="#")
     except ValueError as exc:
         reason = str(exc).split("; use")[0]
