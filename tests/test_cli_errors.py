@@ -71,6 +71,20 @@ def _intrinsics_of_other_size(tmp: Path) -> Path:
     return tmp / "t_depth.png"
 
 
+def _png_lying_size(tmp: Path) -> Path:
+    """A 16-bit depth PNG whose IHDR claims 12000 x 12000 (288 MB), CRC fixed up."""
+    import zlib
+
+    iio.imwrite(tmp / "liar_depth.png", np.full((4, 5), 800, np.uint16))
+    (tmp / "liar_intrinsics.json").write_text(json.dumps({"fx": 5, "fy": 5, "cx": 2, "cy": 1.5}))
+    data = bytearray((tmp / "liar_depth.png").read_bytes())
+    assert data[12:16] == b"IHDR"
+    data[16:24] = struct.pack(">II", 12000, 12000)
+    data[29:33] = struct.pack(">I", zlib.crc32(bytes(data[12:29])))
+    (tmp / "liar_depth.png").write_bytes(bytes(data))
+    return tmp / "liar_depth.png"
+
+
 def _npz_wrong_length(tmp: Path) -> Path:
     np.savez(tmp / "w.npz", xyz=np.zeros((10, 3)), curvature=np.zeros(9))
     return tmp / "w.npz"
@@ -180,6 +194,7 @@ CASES: dict[str, tuple[Callable[[Path], Path], str]] = {
     "depth without intrinsics": (_depth_without_intrinsics, "intrinsics"),
     "colour of another size": (_colour_of_other_size, "7x6.*5x4"),
     "intrinsics of another size": (_intrinsics_of_other_size, "5x4.*50x40"),
+    "png lying size": (_png_lying_size, "declares shape"),
     "corrupt png": (_write("broken_depth.png", b"\x89PNG\r\n\x1a\n garbage"), "depth image"),
     "obj without vertices": (_write("novert.obj", b"# nothing\nf 1 2 3\n"), "vertex"),
     "xyz wrong columns": (_write("cols.xyz", b"1 2 3 4 5\n"), "columns"),
@@ -229,6 +244,7 @@ CLI_CASES = [
     "depth without intrinsics",
     "colour of another size",
     "corrupt png",
+    "png lying size",
 ]
 
 

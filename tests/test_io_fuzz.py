@@ -59,7 +59,7 @@ def _seeds() -> dict[str, bytes]:
 
 
 SEEDS = _seeds()
-EXTS = [".ply", ".pcd", ".xyz", ".txt", ".obj", ".npy", ".npz", ".png", ".tif"]
+EXTS = [".ply", ".pcd", ".xyz", ".txt", ".obj", ".npy", ".npz", ".png", ".tif", ".json", ".toml"]
 _COUNT = re.compile(rb"(element vertex |POINTS |WIDTH )(\d+)")
 
 

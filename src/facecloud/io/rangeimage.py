@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 import tomllib
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
@@ -203,6 +204,18 @@ def load_intrinsics(
     return camera, flat
 
 
+def _check_image_size(path: Path, what: str, shape: tuple[int, ...], dtype: Any) -> None:
+    """Refuse an image whose header declares more pixels than its file could hold compressed."""
+    need = int(np.prod(shape, dtype=object)) * np.dtype(dtype).itemsize
+    limit = 1100 * path.stat().st_size + (64 << 20)  # deflate packs at most ~1032:1
+    if need > limit:
+        raise FormatError(
+            f"{what} image header declares shape {tuple(shape)} ({need} bytes) from a "
+            f"{path.stat().st_size}-byte file: corrupt or not an image",
+            path,
+        )
+
+
 def _read_image(path: Path, what: str) -> NDArray[Any]:
     c.check_exists(path)
     ext = path.suffix.lower()
@@ -210,11 +223,18 @@ def _read_image(path: Path, what: str) -> NDArray[Any]:
         if ext in (".tif", ".tiff"):
             import tifffile
 
-            return np.asarray(tifffile.imread(path))
+            with tifffile.TiffFile(path) as tif:
+                page = tif.pages.first
+                _check_image_size(path, what, page.shape, page.dtype)
+                return np.asarray(page.asarray())
         if ext == ".npy":
             return np.array(np.load(path, mmap_mode="r", allow_pickle=False))
         import imageio.v3 as iio
 
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # Pillow's bomb warning: the size check below decides
+            props = iio.improps(path)  # reads the header only
+        _check_image_size(path, what, props.shape, props.dtype)
         return np.asarray(iio.imread(path))
     except FaceCloudError:
         raise
