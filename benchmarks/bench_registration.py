@@ -7,9 +7,12 @@ estimation included):
 * ``facecloud``        :func:`facecloud.registration.align` with the defaults
 * ``facecloud-plain``  the same without the robust kernel and the rigid weighting (ablation)
 * ``open3d``           ``registration_icp`` point-to-plane, target normals from 16
-                       neighbours, 10 mm then 2 mm correspondence distance (RESEARCH.md)
-* ``sgicp-plane``      small_gicp ``PLANE_ICP``, same two distances
-* ``sgicp-gicp``       small_gicp ``GICP``, same two distances
+                       neighbours, 10 mm then 2 mm correspondence distance (RESEARCH.md),
+                       default convergence criteria (30 iterations per stage at most)
+* ``sgicp-plane``      small_gicp ``PLANE_ICP``, same two distances, 0.5 mm voxel
+                       downsampling (below the scans' ~1.3 mm spacing), 2 threads,
+                       50 iterations, convergence at 1e-5 rad / 1e-4 mm
+* ``sgicp-gicp``       small_gicp ``GICP``, same settings
 
 Pairs with a known head motion:
 
@@ -80,7 +83,7 @@ def m_open3d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     B = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(b))
     B.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
     T = centroid_start(a, b)
-    crit = reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=30)
+    crit = reg.ICPConvergenceCriteria()  # Open3D's defaults: 1e-6 relative change, 30 iterations
     for d in (10.0, 2.0):
         T = reg.registration_icp(
             A, B, d, T, reg.TransformationEstimationPointToPlane(), crit

@@ -27,36 +27,64 @@ as the paper says. The one place this equation lives is
 What makes it robust to faces
 -----------------------------
 An expression moves part of the skin; an unweighted ICP spreads that motion
-into the rigid estimate (0.2-0.5 degrees, 0.6-1.5 mm on smile or jaw-open
-pairs). Three mechanisms, in the order they act:
+into the rigid estimate (Open3D: 0.2-0.7 degrees, 0.3-0.7 mm on our smile and
+jaw-open pairs, see BENCHMARK.md). In the order they act:
 
 1. **Correspondence rejection**: a distance threshold in multiples of the
-   target's median spacing, shrinking coarse to fine; normal compatibility
-   (angle between the moved source normal and the target normal); and target
-   boundary points (the scan's rim, where the nearest point is not the true
-   match) are dropped.
-2. **Robust kernel** (Tukey by default) on the point-to-plane residuals, with
-   the scale from their median absolute value (MAD), re-estimated every
+   target's median spacing, shrinking coarse to fine (``0.7x`` per iteration
+   down to ``min_correspondence_spacings``); normal compatibility (angle
+   between the moved source normal and the target normal, sign ignored); and
+   target rim points (the scan's border and holes, where the nearest point is
+   not the true match) are dropped.
+2. **The same low-pass filter on both clouds** (``denoise_k``): pairs are
+   found raw point to raw point, but compared as the means of each point's
+   ``denoise_k`` nearest neighbours. Noise drops by ~sqrt(k); the mean's
+   shrinkage toward the inside of curved skin is the same on both scans, so
+   it cancels. Measured: the expression bias halves (smile 0.054 -> 0.026 deg).
+3. **Robust kernel** (Tukey by default) on the point-to-plane residuals, the
+   scale from their median absolute value (MAD), re-estimated every
    iteration (iteratively reweighted least squares).
-3. **Rigid-region weighting**: in the fine stage the kernel is evaluated on
-   the residual *averaged over each sample point's neighbours* in the source.
-   Scanner noise averages away, an expression's displacement field (smooth
-   over the skin) does not, so the kernel can tell a 0.2 mm skin motion from
-   0.15 mm noise and the estimate locks onto the parts of the face that did
-   not move (forehead, nose bridge, temples).
+4. **Rigid-region weighting** (fine stage): a second Tukey kernel on the
+   residual *averaged over each sample point's* ``smoothing_k`` *sample
+   neighbours*, cut off at ``rigid_width`` robust standard deviations whose
+   scale comes from the ``rigid_quantile`` (0.25) quantile, so it holds while
+   up to ~75% of the face moves. Scanner noise averages away, an expression's
+   displacement field (smooth over the skin) does not: the estimate locks onto
+   the parts of the face that did not move (forehead, nose bridge, temples).
+   Measured on synthetic smile pairs: 0.17 deg without 2-4, 0.03 with.
+
+ICP that ping-pongs between a few poses (correspondences flipping at the
+threshold) is stopped at the mean of the cycle.
+
+The source is sampled (``sample_points``, normal-space sampling by
+Rusinkiewicz & Levoy 2001 so the rare orientations that pin the rotation are
+kept); the target's kd-tree is built once, and its normals, rim flags and
+filtered points are computed lazily for the points ICP actually touches.
+A :class:`PreparedTarget` can be reused across calls.
+
+Degenerate geometry
+-------------------
+Before any iteration the source sample and a target sample are checked: the
+6x6 point-to-plane matrix of a surface against itself, rotation scaled by the
+RMS radius so both halves are lengths, must have its smallest eigenvalue above
+``degenerate_ratio`` (1e-3) times its largest. Faces measure >= 0.01; a plane,
+a cylinder or a sphere cap <= 2e-4. :class:`DegenerateError` names the free
+motion (e.g. "translation along (+0.00, +1.00, +0.00)").
 
 Start and restarts
 ------------------
-Without ``init``, the first candidate start maps the source centroid onto the
-target centroid. A result is *satisfactory* when its ``fitness`` is at least
-``config.min_fitness`` and its ``inlier_rmse`` at most
-``config.max_rmse_spacings`` target spacings. When it is not (the paper: "if
-the result is not satisfactory, another iteration of Global face motion
-should be made"), further candidates are tried, ranked by a quick coarse ICP:
-the principal-axes alignments (four sign choices) and the centroid start
-turned by +-``restart_angle_deg`` about the two in-plane axes, up to
-``config.max_restarts``. The best result by the robust score is returned; its
-``restarts`` field says how many extra candidates were refined.
+Without ``init``, the first start maps the source centroid onto the target
+centroid (``initial="identity"``: no move); a coarse ICP (1/4 of the sample,
+no rigid weighting, threshold from half the face radius down) brings it into
+the fine stage's range. A result is *satisfactory* when its ``fitness`` is at
+least ``config.min_fitness`` (0.5) and its ``inlier_rmse`` at most
+``config.max_rmse_spacings`` (0.8) target spacings. When it is not (the
+paper: "if the result is not satisfactory, another iteration of Global face
+motion should be made"), further starts are tried: the four principal-axes
+alignments and the first start turned by +-``restart_angle_deg`` about two
+axes, ranked by the truncated residual of a quick coarse ICP; the best
+``max_restarts`` are refined, stopping at the first satisfactory one. The
+result's ``restarts`` says how many were refined.
 """
 
 from __future__ import annotations
