@@ -232,3 +232,29 @@ def test_normals_on_synthetic_face_scan():
         # measured: every normal on the right side; median 1.5, 90th percentile 3.5 degrees
         assert np.all(cos > 0), orientation
         assert np.median(ang) < 2.5 and np.percentile(ang, 90) < 5.0
+
+
+def test_real_scans_normals_outward():
+    from conftest import DATA, need
+    from facecloud import io
+    from facecloud.preprocess import preprocess
+
+    # spacetime faces: a mesh's vertices, no camera: propagation must find the outside
+    # that the mesh's own (area-weighted, outward-wound) vertex normals show
+    trimesh = pytest.importorskip("trimesh")
+    mesh = trimesh.load(need(DATA / "spacetime_faces" / "neutral.ply"), process=False)
+    cloud = PointCloud(np.asarray(mesh.vertices), attributes={"true": mesh.vertex_normals})
+    clean, _ = preprocess(cloud, rng=0)
+    assert 0.7 * len(cloud) < len(clean) < len(cloud)
+    out = estimate_normals(clean)
+    cos = np.einsum("ij,ij->i", out.normals, clean.attributes["true"])
+    ang = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    # measured: all on the mesh's side; median 1.5, 90th percentile 5.5 degrees
+    assert np.all(cos > 0)
+    assert np.median(ang) < 2.5 and np.percentile(ang, 90) < 8.0
+    # a Kinect range image: oriented by its camera
+    scan = io.read(need(DATA / "rap3df" / "subject_1NDPQ4Y" / "front_depth.png"))
+    clean, _ = preprocess(scan, rng=0)
+    assert len(clean) > 0.7 * len(scan)
+    out = estimate_normals(clean)
+    assert np.all(np.einsum("ij,ij->i", out.normals, -clean.xyz) > 0)

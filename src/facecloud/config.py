@@ -49,8 +49,8 @@ class PreprocessConfig:
     """... or fewer than this many points"""
     boundary_spacings: float = 2.0
     """trim points within this many spacings of a border or depth discontinuity; 0 = off"""
-    depth_jump_spacings: float = 4.0
-    """a range-image neighbour farther than this many spacings in depth marks a discontinuity"""
+    depth_jump_spacings: float = 10.0
+    """a range-image neighbour farther than this many spacings in depth marks a discontinuity (10 ~ an 84 degree slope; 4 flagged a third of a quantised Kinect face as border)"""
     boundary_min_hole: int = 9
     """range-image holes smaller than this many pixels are not borders"""
     crop_radius: float = 0.0
@@ -131,7 +131,7 @@ class MatchConfig:
     """'paper' = correct corresponding points + eq. 2 after the rigid motion; 'deform' adds an embedded deformation graph first"""
     partition: bool = False
     """constrain correspondences to matching face partitions (eyes, mouth, rest) and pin the landmarks"""
-    smooth: int = 0
+    smooth: int = 20
     """neighbour-averaging sweeps over the matched displacement field before the final search (0 = off)"""
     landmarks: str = ""
     """optional JSON file of landmarks instead of the curvature partition"""

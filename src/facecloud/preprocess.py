@@ -326,7 +326,7 @@ def find_boundary(
     With a ``pixel`` attribute (a range image): a point is on the border when
     one of its 8 pixel neighbours is missing (a hole of at least ``min_hole``
     pixels, or outside the image) or differs in depth by more than
-    ``depth_jump`` (cloud unit, default 4 median spacings; depth = z in the
+    ``depth_jump`` (cloud unit, default 10 median spacings; depth = z in the
     camera frame).
 
     Otherwise geometrically: the directions to the ``k`` nearest neighbours,
@@ -343,7 +343,7 @@ def find_boundary(
         return np.ones(n, dtype=bool)
     if "pixel" in cloud.attributes:
         if depth_jump is None:
-            depth_jump = 4.0 * median_spacing(cloud.xyz, tree)
+            depth_jump = 10.0 * median_spacing(cloud.xyz, tree)
         return _pixel_boundary(cloud, float(depth_jump), int(min_hole))
     _check_tree(tree, n)
     _, nb = _knn(cloud.xyz, min(k, n - 1), tree)
