@@ -463,3 +463,30 @@ def test_large_head_motion_converges_on_scans():
         rot, tr = motion_error(res.T_target_source, truth.T_target_source, tgt.xyz.mean(axis=0))
         assert rot < 0.05 and tr < 0.06, (rot, tr, rotation_angle_deg(truth.T_target_source))
         assert res.converged and 0.7 < res.fitness < 1.0
+
+
+def test_given_normals_and_identity_start(rng):
+    from facecloud.normals import estimate_normals
+
+    src = estimate_normals(PointCloud(face_surface(spacing=2.0)), orientation="none")
+    T_true = random_motion(rng, 8, 10)
+    tgt = src.transform(T_true)
+    res = align(src, tgt, RegistrationConfig(initial="identity"), rng=0)
+    assert motion_error(res.T_target_source, T_true, tgt.xyz.mean(axis=0))[0] < 1e-3
+    bad = src.replace(normals=np.zeros_like(src.xyz))
+    with pytest.raises(InputError, match="normals"):
+        align(bad, tgt)
+
+
+def test_real_kinect_scan_against_itself_moved(rng):
+    """A rap3df range image (depth in 8 mm steps) cropped to the face, moved by a known motion."""
+    from facecloud.io import read
+    from facecloud.preprocess import crop
+
+    scan = read(need(DATA / "rap3df" / "subject_07RI3W42UF" / "front_depth.png"))
+    face = scan.select(crop(scan, 110.0))
+    T_true = random_motion(rng, 15, 30)
+    res = align(face, face.transform(T_true), rng=0)
+    rot, tr = motion_error(res.T_target_source, T_true, face.transform(T_true).xyz.mean(axis=0))
+    assert rot < 0.01 and tr < 0.02, (rot, tr)
+    assert res.fitness > 0.99
