@@ -57,6 +57,8 @@ DATA = Path(
 )
 
 Method = Callable[[np.ndarray, np.ndarray], np.ndarray]
+NOISE = 0.15
+"""scanner noise (mm) of the synthetic and ICT scans; --noise"""
 
 
 # -- methods ---------------------------------------------------------------------------
@@ -158,7 +160,9 @@ def synthetic_pairs(exprs, motion, seeds, points="20k"):
     cam = camera_for(points)
     for e in exprs:
         for seed in seeds:
-            s, t, truth = syn.scan_pair("neutral", e, head_motion=motion, rng=seed, camera=cam)
+            s, t, truth = syn.scan_pair(
+                "neutral", e, head_motion=motion, rng=seed, camera=cam, noise=NOISE
+            )
             yield f"synthetic {e}", s.xyz.copy(), t.xyz.copy(), truth.T_target_source
 
 
@@ -169,7 +173,7 @@ def ict_pairs(exprs, motion, seeds, points="20k"):
         for seed in seeds:
             target = neutral if e == "neutral" else expr[e]
             s, t, truth = syn.scan_pair(
-                neutral, target, tri, head_motion=motion, rng=seed, camera=cam
+                neutral, target, tri, head_motion=motion, rng=seed, camera=cam, noise=NOISE
             )
             yield f"ict {e}", s.xyz.copy(), t.xyz.copy(), truth.T_target_source
 
@@ -268,7 +272,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--points", choices=["20k", "40k"], default="20k")
     p.add_argument("--methods", default="facecloud,facecloud-plain,open3d,sgicp-plane,sgicp-gicp")
     p.add_argument("--data", choices=["synthetic", "ict", "both"], default="both")
+    p.add_argument("--noise", type=float, default=0.15, help="scanner noise of the scans, mm")
     args = p.parse_args(argv)
+    global NOISE
+    NOISE = args.noise
     meths = methods(args.methods.split(","))
     print(f"# {' '.join(sys.argv)}")
     print(f"# load average at start: {os.getloadavg()[0]:.2f}")
