@@ -358,6 +358,12 @@ def test_describe_reports_what_is_there(rng) -> None:
     assert bare["median_spacing"] is None and bare["camera"] is None and not bare["normals"]
 
 
+def test_xyz_write_warns_about_what_it_drops(tmp_path: Path, rng) -> None:
+    with pytest.warns(UserWarning, match=r"c\.xyz.*pixel.*camera"):
+        write(_cloud(rng), tmp_path / "c.xyz")
+    assert len(read(tmp_path / "c.xyz")) == 257
+
+
 def test_write_unknown_extension(tmp_path: Path, rng) -> None:
     with pytest.raises(InputError, match=r"c\.obj.*supported"):
         write(_cloud(rng), tmp_path / "c.obj")

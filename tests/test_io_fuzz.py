@@ -42,7 +42,8 @@ def _seeds() -> dict[str, bytes]:
     with tempfile.TemporaryDirectory() as d:
         for name, binary in [("b.ply", True), ("a.ply", False), ("b.pcd", True), ("a.pcd", False),
                              ("c.npz", True), ("c.xyz", True)]:  # fmt: skip
-            write(cloud, Path(d) / name, binary=binary)
+            plain = cloud.replace(attributes={}) if name.endswith(".xyz") else cloud
+            write(plain, Path(d) / name, binary=binary)
             out[name] = (Path(d) / name).read_bytes()
     from pypcd4 import pypcd4
 

@@ -17,6 +17,7 @@ value is negative, otherwise as colours (0-255 when any value exceeds 1, else 0-
 from __future__ import annotations
 
 import io
+import warnings
 import zipfile
 from pathlib import Path
 from tokenize import TokenError
@@ -356,6 +357,11 @@ def write(cloud: PointCloud, path: str | Path, binary: bool = True) -> None:
                 f, **arrays
             )  # uncompressed: float scans barely compress, and it reads 3x faster
     elif ext in (".xyz", ".txt"):
+        if cloud.attributes or cloud.camera is not None:
+            dropped = [*cloud.attributes, *(["camera"] if cloud.camera is not None else [])]
+            warnings.warn(
+                f"{path}: text columns cannot hold {', '.join(dropped)}; not written", stacklevel=2
+            )
         table = [cloud.xyz]
         if cloud.normals is not None:
             table.append(cloud.normals)
