@@ -94,3 +94,13 @@ def test_trimesh_round_trip(rng):
     back = PointCloud.from_trimesh(cloud.to_trimesh())
     assert np.allclose(back.xyz, cloud.xyz)
     assert np.abs(back.colors - cloud.colors).max() <= 0.5 / 255 + 1e-9
+
+
+def test_camera_equality_compares_values():
+    a = Camera(500, 500, 100, 100, 200, 200)
+    b = Camera(500, 500, 100, 100, 200, 200, T_cloud_camera=np.eye(4))
+    assert a == b
+    T = np.eye(4)
+    T[0, 3] = 1.0
+    assert a != a.transformed(T)
+    assert a != Camera(501, 500, 100, 100, 200, 200)

@@ -45,7 +45,7 @@ def _frozen(arr: NDArray[Any]) -> NDArray[Any]:
     return arr
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Camera:
     """Pinhole intrinsics of a range sensor plus its pose in the cloud frame.
 
@@ -72,6 +72,20 @@ class Camera:
                 f"width={self.width} height={self.height}"
             )
         object.__setattr__(self, "T_cloud_camera", _frozen(T.copy()))
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Camera):
+            return NotImplemented
+        return (self.fx, self.fy, self.cx, self.cy, self.width, self.height) == (
+            other.fx,
+            other.fy,
+            other.cx,
+            other.cy,
+            other.width,
+            other.height,
+        ) and np.array_equal(self.T_cloud_camera, other.T_cloud_camera)
+
+    __hash__ = None  # type: ignore[assignment]  # mutable-looking array field: not hashable
 
     @property
     def position(self) -> NDArray[np.float64]:
