@@ -384,3 +384,11 @@ def test_preprocess_unorganised_trims_border():
     m = _mask(kept, len(scan))
     assert not m[near <= 1].any()
     assert m[near >= 6].mean() > 0.99
+
+
+def test_progress_bar_gives_same_result():
+    scan = inject_outliers(range_scan(size=60))
+    quiet, kept_quiet = preprocess(scan, rng=5)
+    shown, kept_shown = preprocess(scan, rng=5, progress=True)
+    np.testing.assert_array_equal(kept_quiet, kept_shown)
+    assert len(shown) == len(quiet) < len(scan)

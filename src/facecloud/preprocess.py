@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
-from scipy.sparse import coo_matrix
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
@@ -191,10 +191,10 @@ def remove_small_clusters(
 def _cluster_kept(
     d: NDArray[np.float64], idx: NDArray[np.intp], radius: float, min_size: float
 ) -> Kept:
-    n = len(d)
-    link = d < radius
-    rows = np.broadcast_to(np.arange(n)[:, None], idx.shape)[link]
-    graph = coo_matrix((np.ones(len(rows), np.int8), (rows, idx[link])), shape=(n, n))
+    n, k = d.shape
+    # the kNN table is already a CSR graph; a non-link becomes a harmless self-loop
+    cols = np.where(d < radius, idx, np.arange(n)[:, None]).ravel()
+    graph = csr_matrix((np.ones(n * k, np.int8), cols, np.arange(0, n * k + 1, k)), shape=(n, n))
     _, labels = connected_components(graph, directed=False)
     sizes = np.bincount(labels)
     return np.flatnonzero(sizes[labels] >= min_size).astype(np.intp)
