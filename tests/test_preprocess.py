@@ -75,7 +75,7 @@ def inject_outliers(cloud: PointCloud, frac=0.005, n_clusters=4, patch=3, rng=1)
     pix = cloud.attributes["pixel"]
     where = {(int(r), int(c)): i for i, (r, c) in enumerate(pix)}
     for _ in range(n_clusters):
-        r0, c0 = rng.integers(20, 180 - patch, 2)
+        r0, c0 = rng.integers(20, int(pix.max()) + 1 - 20 - patch, 2)
         dz = -rng.uniform(10.0, 40.0)
         for dr in range(patch):
             for dc in range(patch):
@@ -387,7 +387,7 @@ def test_preprocess_unorganised_trims_border():
 
 
 def test_progress_bar_gives_same_result():
-    scan = inject_outliers(range_scan(size=60))
+    scan = inject_outliers(range_scan(size=100), n_clusters=1)
     quiet, kept_quiet = preprocess(scan, rng=5)
     shown, kept_shown = preprocess(scan, rng=5, progress=True)
     np.testing.assert_array_equal(kept_quiet, kept_shown)
