@@ -523,3 +523,20 @@ def test_dense_and_sparse_halves_both_close():
     inner = np.zeros_like(alpha, bool)
     inner[20:108, 20:236] = True  # well inside the 120 x 60 mm rectangle
     assert (alpha[inner] < 128).mean() <= 0.01
+
+
+def test_one_render_pass_to_several_files(tmp_path):
+    pytest.importorskip("imageio_ffmpeg")
+    import imageio_ffmpeg
+
+    frames = _frames(3)
+    out = write_animation(frames, [tmp_path / "a.gif", tmp_path / "a.mp4"], width=48, height=32)
+    assert out == [tmp_path / "a.gif", tmp_path / "a.mp4"]
+    gif = iio.imread(tmp_path / "a.gif", index=None)
+    assert gif.shape[:3] == (3, 32, 48)
+    reader = imageio_ffmpeg.read_frames(str(tmp_path / "a.mp4"))
+    next(reader)
+    assert sum(1 for _ in reader) == 3
+    # the same images as rendering to one file
+    single = write_animation(frames, tmp_path / "b.gif", width=48, height=32)
+    assert np.array_equal(iio.imread(single, index=None), gif)

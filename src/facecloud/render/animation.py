@@ -308,7 +308,7 @@ class AnimationWriter:
 
 def write_animation(
     clouds: Iterable[PointCloud],
-    path: str | os.PathLike[str],
+    path: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
     config: RenderConfig | None = None,
     *,
     fps: float | None = None,
@@ -320,17 +320,21 @@ def write_animation(
     roll: float | None = None,
     progress: bool = False,
     **render_options: Any,
-) -> Path:
+) -> Path | list[Path]:
     """Render a sequence of clouds into a GIF or MP4 with one camera fitted to all frames.
 
-    Settings: keyword arguments over ``config`` over the defaults. ``progress``
-    shows a rich progress bar over the frames. Returns the path.
+    ``path`` may be a list (e.g. ``["anim.gif", "anim.mp4"]``): every frame is
+    rendered once and written to each file. Settings: keyword arguments over
+    ``config`` over the defaults. ``progress`` shows a rich progress bar over
+    the frames. Returns the path (the list of paths for a list).
     """
     from facecloud.render.camera import fit_camera
+    from facecloud.render.splatting import render
 
+    paths = [Path(path)] if isinstance(path, str | os.PathLike) else [Path(p) for p in path]
     frames = list(clouds)
     if not frames:
-        raise InputError("animation has no frames", path)
+        raise InputError("animation has no frames", paths[0] if paths else None)
     s = render_settings(
         config, fps=fps, width=width, height=height, azimuth=azimuth, elevation=elevation, roll=roll
     )
@@ -345,10 +349,17 @@ def write_animation(
         )
     for key in ("radius_scale", "shading"):
         render_options.setdefault(key, s[key])
-    with AnimationWriter(path, fps=s["fps"], camera=camera, **render_options) as anim:
+    bg = render_options.get("background", (1.0, 1.0, 1.0))
+    with contextlib.ExitStack() as stack:
+        writers = [
+            stack.enter_context(AnimationWriter(p, fps=s["fps"], camera=camera, background=bg))
+            for p in paths
+        ]
         for cloud in _progress(frames, "rendering", progress):
-            anim.append(cloud)
-    return Path(path)
+            image = render(cloud, camera, **render_options)
+            for w in writers:
+                w.append_image(image)
+    return paths[0] if isinstance(path, str | os.PathLike) else paths
 
 
 def _progress(items: Sequence[Any], label: str, show: bool) -> Iterable[Any]:
