@@ -87,8 +87,8 @@ class RegistrationConfig:
     """source points used per iteration"""
     denoise_k: int = 16
     """ICP compares means of this many neighbours on both clouds (noise averages out, curvature shrinkage cancels); 1 = raw points"""
-    sampling: Literal["normal_space", "uniform"] = "normal_space"
-    """how the source points are chosen (normal-space: Rusinkiewicz & Levoy 2001)"""
+    sampling: Literal["uniform", "normal_space"] = "uniform"
+    """how the source points are chosen; normal-space sampling (Rusinkiewicz & Levoy 2001) measured no better on faces and costs normals on twice the sample"""
     kernel: Literal["tukey", "huber", "cauchy", "geman_mcclure", "none"] = "tukey"
     """robust kernel on point-to-plane residuals, scale from their MAD"""
     rigid_weighting: bool = True

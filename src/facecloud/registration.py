@@ -811,19 +811,17 @@ def _make_source(
     if n < MIN_POINTS:
         raise DegenerateError(f"source has {n} points; a rigid motion needs at least {MIN_POINTS}")
     tree = cKDTree(xyz)
-    # candidate pool: normals only where we might sample
-    pool = np.arange(n) if n <= 2 * m else np.sort(gen.choice(n, 2 * m, replace=False))
+    if cfg.sampling == "uniform":
+        pool = np.arange(n) if n <= m else np.sort(gen.choice(n, m, replace=False))
+        sel = np.arange(len(pool))
+    else:
+        # normal-space sampling needs normals on a candidate pool twice the sample
+        pool = np.arange(n) if n <= 2 * m else np.sort(gen.choice(n, 2 * m, replace=False))
     nrm, centres = _local_surface(xyz, tree, pool, 16, cfg.denoise_k)
     if source.normals is not None:
         nrm = _unit(np.asarray(source.normals, dtype=np.float64)[pool], "source normals")
-    if cfg.sampling == "normal_space":
+    if cfg.sampling != "uniform":
         sel = normal_space_sample(nrm, m, gen)
-    else:
-        sel = (
-            np.arange(len(pool))
-            if m >= len(pool)
-            else np.sort(gen.choice(len(pool), m, replace=False))
-        )
     pts = centres[sel]
     centre = pts.mean(axis=0)
     radius = float(np.sqrt(np.mean(np.sum((pts - centre) ** 2, axis=1))))
