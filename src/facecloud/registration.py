@@ -51,15 +51,16 @@ jaw-open pairs, see BENCHMARK.md). In the order they act:
    up to ~75% of the face moves. Scanner noise averages away, an expression's
    displacement field (smooth over the skin) does not: the estimate locks onto
    the parts of the face that did not move (forehead, nose bridge, temples).
-   Measured on synthetic smile pairs: 0.17 deg without 2-4, 0.03 with.
+   Measured on synthetic smile pairs (BENCHMARK.md): 0.18 deg without 3 and
+   4, 0.03 with.
 
 ICP that ping-pongs between a few poses (correspondences flipping at the
 threshold) is stopped at the mean of the cycle.
 
-The source is sampled (``sample_points``, normal-space sampling by
-Rusinkiewicz & Levoy 2001 so the rare orientations that pin the rotation are
-kept); the target's kd-tree is built once, and its normals, rim flags and
-filtered points are computed lazily for the points ICP actually touches.
+The source is sampled (``sample_points``, uniformly; normal-space sampling,
+Rusinkiewicz & Levoy 2001, is an option but measured no better on faces);
+the target's kd-tree is built once, and its normals, rim flags and filtered
+points are computed lazily for the points ICP actually touches.
 A :class:`PreparedTarget` can be reused across calls.
 
 Degenerate geometry
