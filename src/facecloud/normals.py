@@ -202,7 +202,7 @@ def _propagated_signs(
     dots = np.abs(np.einsum("ij,ikj->ik", nrm, nrm[nb])).ravel()
     # small positive floor: zero weights would be dropped from the sparse graph
     graph = _graph(nb, 1.0 - dots + 1e-6, n)
-    graph = graph.maximum(graph.T)
+    # no symmetrising: minimum_spanning_tree reads the graph as undirected
     mst = minimum_spanning_tree(graph)
     n_parts, labels = connected_components(mst, directed=False)
     roots = np.empty(n_parts, dtype=np.intp)
