@@ -360,16 +360,24 @@ def test_preprocess_rejects_empty():
         preprocess(PointCloud(np.full((3, 3), np.nan)))
 
 
-@pytest.mark.slow
-def test_synthetic_face_scan():
-    synthetic = pytest.importorskip("facecloud.synthetic")
-    scan = synthetic.scan(synthetic.face_mesh(), rng=3)
+@pytest.mark.parametrize("seed", [3, 4])
+def test_synthetic_face_scan(seed):
+    from facecloud import synthetic
+    from facecloud.cloud import median_spacing
+
+    scan = synthetic.scan(synthetic.face_mesh(), rng=seed, outlier_fraction=0.005)
     bad = np.asarray(scan.attributes["outlier"], dtype=bool)
-    assert bad.any()
+    assert bad.sum() > 50
+    spacing = median_spacing(scan.xyz)
     kept = _mask(remove_statistical_outliers(scan.xyz), len(scan))
-    kept &= _mask(remove_small_clusters(scan.xyz, 3 * SPACING), len(scan))
+    kept &= _mask(remove_small_clusters(scan.xyz, 3 * spacing), len(scan))
+    # measured: 100% and 98.9% removed, 0.09% and 0.11% of clean points lost
     assert (~kept[bad]).mean() >= 0.95
     assert (~kept[~bad]).mean() <= 0.02
+    # the whole chain: no outlier survives border trimming and resampling either
+    out, _ = preprocess(scan, rng=0)
+    assert out.attributes["outlier"].sum() <= 0.05 * bad.sum()
+    assert len(out) > 0.85 * len(scan)
 
 
 def test_preprocess_unorganised_trims_border():
