@@ -76,7 +76,7 @@ class RegistrationConfig:
     max_iterations: int = 40
     """fine-stage ICP iterations at most"""
     tolerance: float = 1e-5
-    """stop when the update's rotation (rad) and translation (in spacings) fall below this"""
+    """stop when the update's rotation (rad) and translation (in units of the face's RMS radius) fall below this"""
     max_correspondence_spacings: float = 8.0
     """fine-stage initial correspondence distance, in target spacings; shrinks coarse to fine"""
     min_correspondence_spacings: float = 1.5

@@ -140,7 +140,9 @@ class RegistrationResult:
         Maps source points into the target frame: ``x_t = R x_s + t``.
     converged : bool
         The last update fell below ``config.tolerance`` (rotation in radians,
-        translation in target spacings) before ``config.max_iterations``.
+        translation in units of the source sample's RMS radius) before
+        ``config.max_iterations``, or ICP settled into a cycle of poses
+        (stopped at their mean).
     iterations : int
         ICP iterations of the returned result's fine stage.
     fitness : float
@@ -570,7 +572,8 @@ def align(
     d_fine, d_end = cfg.max_correspondence_spacings * s, cfg.min_correspondence_spacings * s
 
     def quick(T0: NDArray[np.float64]) -> _Run:
-        return _icp(coarse, tgt, T0, cfg, d_coarse, d_fine, 12, rigid=False)
+        # only needs to land within the fine stage's reach: a loose tolerance
+        return _icp(coarse, tgt, T0, cfg, d_coarse, d_fine, 12, rigid=False, tolerance=1e-3)
 
     def refine(T0: NDArray[np.float64], restarts: int) -> RegistrationResult:
         run = _icp(fine, tgt, T0, cfg, d_fine, d_end, cfg.max_iterations, rigid=cfg.rigid_weighting)
@@ -624,8 +627,14 @@ def _icp(
     max_iter: int,
     *,
     rigid: bool,
+    tolerance: float | None = None,
 ) -> _Run:
-    """Iterate correspondences -> robust weights -> Cholesky step from ``T``, distance ``d_start`` shrinking to ``d_end``."""
+    """Iterate correspondences -> robust weights -> Cholesky step from ``T``, distance ``d_start`` shrinking to ``d_end``.
+
+    Stops when a step is below ``tolerance`` (rad; the translation in units
+    of the sample's RMS radius; default ``cfg.tolerance``) at the final distance.
+    """
+    tol = cfg.tolerance if tolerance is None else tolerance
     T = T.copy()
     s = tgt.spacing
     cos_max = np.cos(np.radians(cfg.max_normal_angle_deg))
@@ -678,7 +687,8 @@ def _icp(
         step[:3, :3] = dR
         step[:3, 3] = c - dR @ c + x[3:]
         T = step @ T
-        small = np.linalg.norm(x[:3]) < cfg.tolerance and np.linalg.norm(x[3:]) < cfg.tolerance * s
+        # translation measured like the rotation: as arc length at the sample's RMS radius
+        small = np.linalg.norm(x[:3]) < tol and np.linalg.norm(x[3:]) < tol * src.radius
         finest = d_max <= d_end * (1 + 1e-9)
         if finest and small:
             converged = True
