@@ -400,3 +400,26 @@ def test_progress_bar_gives_same_result():
     shown, kept_shown = preprocess(scan, rng=5, progress=True)
     np.testing.assert_array_equal(kept_quiet, kept_shown)
     assert len(shown) == len(quiet) < len(scan)
+
+
+def test_cli_preprocess(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from facecloud import io
+    from facecloud.cli import app
+
+    scan = inject_outliers(range_scan(size=100), n_clusters=1)
+    src, dst = tmp_path / "scan.npz", tmp_path / "clean.ply"
+    io.write(scan, src)
+    result = CliRunner().invoke(app, ["preprocess", str(src), str(dst), "--seed", "1"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output)
+    assert report["points_in"] == len(scan) > report["points_out"]
+    clean = io.read(dst)
+    assert len(clean) == report["points_out"]
+    assert clean.normals is not None and "curvature" in clean.attributes
+    assert not clean.attributes["outlier"].any()
+    missing = CliRunner().invoke(app, ["preprocess", str(tmp_path / "nope.ply"), str(dst)])
+    assert isinstance(missing.exception, InputError)

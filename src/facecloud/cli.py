@@ -112,6 +112,46 @@ def dump_config_cmd(
             f.write(text)
 
 
+@app.command("preprocess")
+def preprocess_cmd(
+    src: Annotated[Path, typer.Argument(help="Cloud file, range image or scan descriptor.")],
+    dst: Annotated[Path, typer.Argument(help="Output: .ply, .pcd, .npz, .xyz or .txt.")],
+    config: ConfigOption = None,
+    normals: Annotated[
+        bool, typer.Option("--normals/--no-normals", help="Also estimate oriented normals.")
+    ] = True,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the Poisson-disk order.")] = 0,
+    progress: Annotated[bool, typer.Option("--progress", help="Show a progress bar.")] = False,
+) -> None:
+    """Clean SRC (outliers, small clusters, border, crop, uniform density) into DST.
+
+    Normals (Hoppe plane fit, toward the sensor or propagated) and the
+    ``curvature`` attribute are added unless --no-normals. Prints JSON: points
+    in, points out, spacing. Every attribute of SRC is kept for the kept points.
+
+    Example: facecloud preprocess subject/front_depth.png front_clean.ply
+    """
+    from facecloud.cloud import median_spacing
+    from facecloud.config import load_config
+    from facecloud.io import read, write
+    from facecloud.normals import estimate_normals
+    from facecloud.preprocess import preprocess
+
+    cfg = load_config(config)
+    cloud = read(src)
+    clean, _ = preprocess(cloud, cfg.preprocess, rng=seed, progress=progress)
+    if normals:
+        clean = estimate_normals(clean, k=cfg.normals.k, orientation=cfg.normals.orientation)
+    write(clean, dst)
+    _print_json(
+        {
+            "points_in": len(cloud),
+            "points_out": len(clean),
+            "spacing": median_spacing(clean.xyz) if len(clean) > 1 else None,
+        }
+    )
+
+
 @app.command("align")
 def align_cmd(
     source: Annotated[Path, typer.Argument(help="Moving scan.")],
