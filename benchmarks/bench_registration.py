@@ -221,21 +221,36 @@ def run_truth(
     print("(errors over the converged runs only)")
 
 
+def fitness_of(
+    T: np.ndarray, a: np.ndarray, b: np.ndarray, spacings: float = 1.5
+) -> tuple[float, float]:
+    """facecloud's fitness and point-to-point inlier RMSE (mm) of any method's ``T``: the
+    fraction of ``a`` whose nearest ``b`` point lies within ``spacings`` median spacings of ``b``."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(b)
+    spacing = float(np.median(tree.query(b[::10], k=2)[0][:, 1]))
+    d, _ = tree.query(a @ T[:3, :3].T + T[:3, 3], distance_upper_bound=spacings * spacing)
+    ok = np.isfinite(d)
+    return float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("nan")
+
+
 def run_consistency(pairs, meths: dict[str, Method]) -> None:
     print(
-        "| pair | method | rot |T_ab T_ba - I| (deg) | trans (mm) | fitness ab (facecloud) | median time (ms) |"
+        "| pair | method | rot \\|T_ab T_ba - I\\| (deg) | trans (mm) | fitness ab / ba "
+        "| inlier RMSE ab (mm) | median time (ms) |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for label, a, b in pairs:
         for name, fn in meths.items():
             Tab, t1 = timed(fn, a, b)
             Tba, t2 = timed(fn, b, a)
             rot, tr = errors(Tab @ Tba, np.eye(4), b.mean(axis=0))
-            fit = ""
-            if name == "facecloud":
-                fit = f"{align(PointCloud(a), PointCloud(b), rng=0).fitness:.2f}"
+            fab, rmse = fitness_of(Tab, a, b)
+            fba, _ = fitness_of(Tba, b, a)
             print(
-                f"| {label} | {name} | {rot:.3f} | {tr:.3f} | {fit} | {np.median([t1, t2]) * 1e3:.0f} |"
+                f"| {label} | {name} | {rot:.3f} | {tr:.3f} | {fab:.2f} / {fba:.2f} | {rmse:.2f} "
+                f"| {np.median([t1, t2]) * 1e3:.0f} |"
             )
 
 
