@@ -16,8 +16,10 @@ Metrics (mm, lower is better except where noted):
           within 2.5 x the point spacing (mean over the three t)
 
 Methods: ``nn`` (nearest neighbour after ICP, straight-line motion), ``paper``
-(ICP + correct corresponding points + eq. 2), ``deform`` (+ embedded
-deformation graph), ``oracle`` (true correspondences and true head motion),
+(ICP + correct corresponding points + eq. 2), ``smooth`` (+ 20 sweeps of
+confidence-weighted smoothing of the matched field, the default), ``deform``
+(+ embedded deformation graph instead); ``+lm`` with the true landmarks as a
+landmark file would give them, ``+det`` with detected landmarks and the partition; ``oracle`` (true correspondences and true head motion),
 ``cpd`` (pycpd deformable CPD on 2500-point subsamples; corr only, on those).
 
 Usage::
@@ -186,7 +188,10 @@ def evaluate(name, src_raw, tgt_raw, truth, methods, config, use_cpd) -> dict:
                 }
             )
             base, _, extra = method.partition("+")
-            cfg.match.method = base  # "paper" or "deform"
+            # "paper": exactly the paper's local motion; "smooth": + the smoothed field (default);
+            # "deform": + the embedded deformation graph
+            cfg.match.method = "deform" if base == "deform" else "paper"
+            cfg.match.smooth = 20 if base == "smooth" else 0
             marks = None
             if extra == "lm":  # true landmarks, through the landmark-file path
                 if not truth.source_landmarks:
@@ -222,7 +227,7 @@ def evaluate(name, src_raw, tgt_raw, truth, methods, config, use_cpd) -> dict:
         res["blank%"] = float(np.mean(blanks))
         row[method] = res
     if use_cpd:
-        row["cpd"] = run_cpd(src, tgt, T, true_land, good)
+        row["cpd"] = run_cpd(src, tgt, T, true_land, good, n=use_cpd)
     return row
 
 
@@ -316,11 +321,38 @@ def speed(args) -> None:
         flush=True,
     )
     times = np.linspace(0, 1, 30)
+    rss0 = peak_rss_mb()
+    cpu0 = time.process_time()
     t0 = time.perf_counter()
     frames = morph([src, tgt], times, rng=1)
     elapsed = time.perf_counter() - t0
+    cpu = time.process_time() - cpu0
     print(
-        f"morph into 30 frames: {elapsed:.2f} s, {len(frames[0])} points a frame, peak RSS {peak_rss_mb():.0f} MB",
+        f"morph into 30 frames: {elapsed:.2f} s wall, {cpu:.2f} s CPU, {len(frames[0])} points a frame, "
+        f"peak RSS {peak_rss_mb():.0f} MB (before morph {rss0:.0f} MB); load {os.getloadavg()[0]:.2f}",
+        flush=True,
+    )
+    del frames
+    # where the time goes (same work, stage by stage)
+    cfg = Config()
+    gen = np.random.default_rng(1)
+    t = time.perf_counter()
+    a, _ = prepare(src, cfg, gen)
+    b, _ = prepare(tgt, cfg, gen)
+    t_prep = time.perf_counter() - t
+    t = time.perf_counter()
+    T = align(a, b, cfg, gen)
+    t_align = time.perf_counter() - t
+    t = time.perf_counter()
+    seg = segment(a, b, cfg, T_target_source=T, rng=gen)
+    t_local = time.perf_counter() - t
+    t = time.perf_counter()
+    for u in times:
+        seg.frame(float(u))
+    t_frames = time.perf_counter() - t
+    print(
+        f"  stages: preprocess+normals {t_prep:.2f} s, align {t_align:.2f} s, "
+        f"local motion + interpolation setup {t_local:.2f} s, 30 frames {t_frames:.2f} s",
         flush=True,
     )
 
@@ -345,7 +377,7 @@ def search(args) -> None:
             t_tree = time.perf_counter() - t0
             t0 = time.perf_counter()
             grid = GridIndex(a, 2.5 * sp)
-            dg, ig = grid.query(b, k)
+            dg, _ = grid.query(b, k)
             t_grid = time.perf_counter() - t0
             dt, it = dt.reshape(len(b), k), it.reshape(len(b), k)
             exact = dt[:, -1] <= grid.cell
@@ -358,6 +390,50 @@ def search(args) -> None:
             )
 
 
+def landmarks(args) -> None:
+    """Landmark detection error (mm) against the truth: ICT-FaceKit's 68-point layout and the procedural face."""
+    from facecloud.partition import LANDMARKS, detect_landmarks
+    from facecloud.synthetic import pose_in_front
+
+    d = np.load(DATA / "ict_facekit" / "ict_face_region_expressions.npz")
+    names = [str(n) for n in d["expression_names"]]
+    cases = []
+    for e in ("neutral", "jawOpen", "mouthSmile_L", "eyeBlink_L", "mouthFunnel", "browInnerUp_L"):
+        V = d["neutral"] * 10.0 if e == "neutral" else d["expressions"][names.index(e)] * 10.0
+        pose = pose_in_front(d["neutral"] * 10.0, frame="y_up")
+        s, _, tr = scan_pair(
+            V,
+            V,
+            d["triangles"],
+            head_motion=(10.0, 20.0),
+            rng=5,
+            T_camera_mesh=pose,
+            landmarks=ict_landmarks(),
+        )
+        cases.append((f"ict {e}", s, tr.source_landmarks))
+    for e in ("neutral", "smile", "jaw_open", "surprise"):
+        s, _, tr = scan_pair(e, e, head_motion=(10.0, 20.0), rng=5)
+        cases.append((f"synthetic {e}", s, tr.source_landmarks))
+    errs = {k: [] for k in LANDMARKS}
+    print("case | " + " | ".join(LANDMARKS) + " | mean")
+    for name, cloud, truth in cases:
+        c, _ = prepare(cloud, Config(), np.random.default_rng(0))
+        found = detect_landmarks(c)
+        e = {k: float(np.linalg.norm(found[k] - truth[k])) for k in LANDMARKS}
+        for k in LANDMARKS:
+            errs[k].append(e[k])
+        print(
+            f"{name} | "
+            + " | ".join(f"{e[k]:.1f}" for k in LANDMARKS)
+            + f" | {np.mean(list(e.values())):.1f}"
+        )
+    print(
+        "mean | "
+        + " | ".join(f"{np.mean(errs[k]):.1f}" for k in LANDMARKS)
+        + f" | {np.mean([np.mean(v) for v in errs.values()]):.1f}"
+    )
+
+
 def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -365,7 +441,9 @@ def main() -> None:
     sub = p.add_subparsers(dest="cmd", required=True)
     q = sub.add_parser("quality")
     q.add_argument("--methods", default="nn,paper,oracle")
-    q.add_argument("--cpd", action="store_true")
+    q.add_argument(
+        "--cpd", type=int, default=0, help="also run pycpd on this many subsampled points (0 = no)"
+    )
     q.add_argument("--only", default="")
     q.add_argument("--json", default="")
     s = sub.add_parser("speed")
@@ -375,8 +453,9 @@ def main() -> None:
     )
     g = sub.add_parser("search")
     g.add_argument("--sizes", type=int, nargs="+", default=[280, 1000])
+    sub.add_parser("landmarks")
     args = p.parse_args()
-    {"quality": quality, "speed": speed, "search": search}[args.cmd](args)
+    {"quality": quality, "speed": speed, "search": search, "landmarks": landmarks}[args.cmd](args)
 
 
 if __name__ == "__main__":

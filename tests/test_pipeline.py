@@ -223,3 +223,14 @@ def test_cli_morph_and_match_write_frames(tmp_path, rng):
     assert res.exit_code == 0, res.output
     m = np.load(tmp_path / "m.npz")
     assert set(m.files) == {"kept", "target_xyz", "weight", "T_target_source"}
+
+
+def test_smoothing_keeps_a_constant_field_and_damps_noise(rng):
+    from facecloud.pipeline import _smooth_field
+
+    xyz = cap(rng, half=15.0)
+    const = np.tile([1.0, -2.0, 0.5], (len(xyz), 1))
+    np.testing.assert_allclose(_smooth_field(xyz, const, rng.uniform(0, 1, len(xyz)), 10), const)
+    noisy = const + rng.normal(0, 1.0, const.shape)
+    smooth = _smooth_field(xyz, noisy, np.ones(len(xyz)), 10)
+    assert np.std(smooth - const) < 0.3 * np.std(noisy - const)

@@ -131,7 +131,7 @@ class MatchConfig:
     """'paper' = correct corresponding points + eq. 2 after the rigid motion; 'deform' adds an embedded deformation graph first"""
     partition: bool = False
     """constrain correspondences to matching face partitions (eyes, mouth, rest) and pin the landmarks"""
-    smooth: int = 0
+    smooth: int = 20
     """neighbour-averaging sweeps over the matched displacement field before the final search (0 = off)"""
     landmarks: str = ""
     """optional JSON file of landmarks instead of the curvature partition"""

@@ -4,9 +4,19 @@ Per keyframe pair (source ``P``, target ``Q``)::
 
     prepare      preprocess (outliers, uniform density) + normals, each one call
     align        global face motion T_target_source (ICP, eq. 1)
-    local map    correct corresponding points (+ deformation graph), partition constraints
-    interpolate  eq. 2 / eq. 3 -> per point a displacement in the source's head frame
+    local map    correct corresponding points (paper steps 1-5), then (defaults) the
+                 matched field smoothed (MatchConfig.smooth) and searched again from
+                 there; optional: an embedded deformation graph first
+                 (MatchConfig.method = "deform"), face partitions + pinned landmarks
+                 (MatchConfig.partition / .landmarks)
+    interpolate  eq. 2 / eq. 3 -> per point a displacement in the source's head frame;
+                 the landing point is snapped onto the target's local tangent plane
     no blanks    target surface no source point reaches joins, moving backward by (1 - t)
+
+Why these defaults (numbers in BENCHMARK.md): the smoothed paper method is the
+fastest that beats plain nearest neighbours; the deformation graph is ~10 %
+better on average but takes seconds per pair; detected landmarks are not yet
+accurate enough to help, so the partition is off unless landmarks are given.
 
 A frame at local time ``u`` in [0, 1] is ``T(u) (P + u D)`` where ``T(u)`` is
 the rigid motion interpolated from identity to ``T_target_source`` and ``D``
@@ -97,14 +107,15 @@ class Segment:
         """The interpolated cloud at local time ``u`` in [0, 1]."""
         xyz = self.xyz0 + u * self.d_xyz
         nrm = self.normals0 + u * self.d_normals
-        nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
-        colors = (
-            None if self.colors0 is None else np.clip(self.colors0 + u * self.d_colors, 0.0, 1.0)
-        )
-        cloud = PointCloud(xyz=xyz, normals=nrm, colors=colors)
-        if stabilize:
-            return cloud
-        return cloud.transform(_interpolate_rigid(self.T_target_source, u))
+        nrm /= np.maximum(np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None], 1e-12)
+        colors = None
+        if self.colors0 is not None:
+            colors = np.clip(self.colors0 + u * self.d_colors, 0.0, 1.0)
+        if not stabilize:  # move the arrays, then build the cloud once
+            T = _interpolate_rigid(self.T_target_source, u)
+            xyz = xyz @ T[:3, :3].T + T[:3, 3]
+            nrm = nrm @ T[:3, :3].T
+        return PointCloud(xyz=xyz, normals=nrm, colors=colors)
 
 
 # -- stages -------------------------------------------------------------------------
@@ -185,27 +196,23 @@ def local_map(
     if deformed is not None:
         guess = deformed.xyz
     idx = corr.index
+    qx, qn = tgt.xyz[idx], tgt.normals[idx]  # (n, k, 3) the corresponding sets, gathered once
     use_color = src.colors is not None and tgt.colors is not None
+    qc = tgt.colors[idx] if use_color else None
     fp = probe.normals if not use_color else np.hstack([probe.normals, src.colors])
-    fq = (
-        tgt.normals[idx]
-        if not use_color
-        else np.concatenate([tgt.normals[idx], tgt.colors[idx]], axis=2)
-    )
+    fq = qn if not use_color else np.concatenate([qn, qc], axis=2)
     w_norm, h = rbf_weights(fp, fq, morph_config.h, "normalized")
     if guess is None:
         # a mutual match: project P itself (removes the half-spacing discretisation);
         # a step-4 match: the weighted mean of the Q_ij (the point moved away on purpose)
-        guess = np.where(
-            (corr.step == 3)[:, None], src.xyz, np.einsum("nk,nkd->nd", w_norm, tgt.xyz[idx])
-        )
-    q = land_on_surface(tgt.xyz[idx], w_norm, tgt.normals[idx], guess)
+        guess = np.where((corr.step == 3)[:, None], src.xyz, np.einsum("nk,nkd->nd", w_norm, qx))
+    q = land_on_surface(qx, w_norm, qn, guess)
     w = w_norm if morph_config.weights == "normalized" else rbf_weights(fp, fq, h, "printed")[0]
     d_xyz = interpolate(src.xyz, q, w, 1.0) - src.xyz
-    d_nrm = interpolate_normals(src.normals, tgt.normals[idx], w, 1.0) - src.normals
+    d_nrm = interpolate_normals(src.normals, qn, w, 1.0) - src.normals
     d_col = None
     if use_color:
-        d_col = interpolate(src.colors, tgt.colors[idx], w, 1.0) - src.colors
+        d_col = interpolate(src.colors, qc, w, 1.0) - src.colors
     # normal compatibility lowers the confidence of matches that face another way
     facing = np.clip(np.einsum("nd,nd->n", probe.normals, tgt.normals[corr.chosen]), 0.0, 1.0)
     return LocalMap(d_xyz=d_xyz, d_normals=d_nrm, d_colors=d_col, weight=corr.confidence * facing)
@@ -377,6 +384,22 @@ def local_motion(
         xyz, nrm = graph.apply(src.xyz, src.normals)
         deformed = src.replace(xyz=xyz, normals=nrm)
     sp = median_spacing(src.xyz)
+    if config.match.smooth > 0:
+        # smooth the field of landing points over the source's neighbour graph
+        # (confidence-weighted), then search again from the smoothed positions
+        first = local_map(
+            src,
+            tgt,
+            config.match,
+            MorphConfig(h=config.morph.h),
+            deformed=deformed,
+            labels=labels,
+            spacing=sp,
+        )
+        d = _smooth_field(src.xyz, first.d_xyz, first.weight, config.match.smooth)
+        deformed = src.replace(
+            xyz=src.xyz + d, normals=src.normals if deformed is None else deformed.normals
+        )
     fwd = local_map(
         src, tgt, config.match, config.morph, deformed=deformed, labels=labels, spacing=sp
     )
@@ -487,6 +510,28 @@ def morph(
 
 
 # -- checks and fallbacks -----------------------------------------------------------
+
+
+def _smooth_field(
+    xyz: NDArray[np.float64],
+    d: NDArray[np.float64],
+    weight: NDArray[np.float64],
+    iterations: int,
+    k: int = 16,
+) -> NDArray[np.float64]:
+    """Confidence-weighted neighbour averaging of a displacement field (Jacobi sweeps, sparse)."""
+    from scipy.sparse import csr_matrix
+
+    n = len(xyz)
+    k = min(k, n)
+    _, nb = cKDTree(xyz).query(xyz, k=k, workers=-1)
+    w = np.maximum(weight, 0.05)[nb]
+    w /= w.sum(axis=1, keepdims=True)
+    W = csr_matrix((w.ravel(), nb.ravel(), np.arange(0, n * k + 1, k)), shape=(n, n))
+    out = np.asarray(d, dtype=np.float64)
+    for _ in range(iterations):
+        out = W @ out
+    return out
 
 
 def _check_pair(a: PointCloud, b: PointCloud, what: str = "source and target") -> None:
