@@ -270,14 +270,16 @@ def _geometric_boundary(
     nb: NDArray[np.intp],
     max_angle_gap: float,
     valid: NDArray[np.bool_] | None = None,
+    rows: NDArray[np.intp] | None = None,
     chunk: int = 65_536,
 ) -> NDArray[np.bool_]:
-    """(n,) bool: the neighbours ``nb`` (n, k) (self excluded) leave an angular gap.
+    """(m,) bool: the neighbours ``nb`` (m, k) (self excluded) of ``pts[rows]`` leave a gap.
 
     Each point's tangent plane is fitted to its first 16 neighbours; the
     directions to all ``k`` neighbours, projected on it, mark 32 sectors of
     the circle; a run of empty sectors covering at least ``max_angle_gap``
     makes a border point. Neighbours with ``valid`` False are ignored.
+    ``rows`` (m,) are the points tested (default: all).
     """
     from facecloud.normals import smallest_eigenvector
 
@@ -289,7 +291,8 @@ def _geometric_boundary(
         hi = min(n, lo + chunk)
         idx = nb[lo:hi]
         w = np.ones(idx.shape) if valid is None else valid[idx].astype(np.float64)
-        vec = pts[idx] - pts[lo:hi, None, :]  # (m, k, 3)
+        centre = pts[lo:hi] if rows is None else pts[rows[lo:hi]]
+        vec = pts[idx] - centre[:, None, :]  # (m, k, 3)
         # tangent plane of the (valid) first 16 neighbours
         near, wn = vec[:, :16], w[:, :16, None]
         s1 = (near * wn).sum(axis=1)  # offsets are local: no cancellation in the moments
@@ -311,6 +314,31 @@ def _geometric_boundary(
             runs &= empty >> np.uint64(shift)
         out[lo:hi] = runs != 0
     return out
+
+
+def _two_stage_boundary(
+    pts: NDArray[np.float64],
+    near: NDArray[np.intp],
+    tree: cKDTree,
+    k: int,
+    max_angle_gap: float,
+    valid: NDArray[np.bool_] | None = None,
+) -> NDArray[np.bool_]:
+    """The geometric border test on ``k`` neighbours, run only where the few ``near``
+    neighbours (n, k0) already leave a gap.
+
+    Fewer directions can only leave wider gaps, so the small test (with a
+    two-sector margin for its slightly different tangent plane) passes every
+    point the full one would flag; on a scan-like cloud it leaves only the
+    border for the expensive ``k``-neighbour query.
+    """
+    margin = 2 * (2 * np.pi / _SECTORS)
+    cand = np.flatnonzero(_geometric_boundary(pts, near, max_angle_gap - margin, valid))
+    edge = np.zeros(len(pts), dtype=bool)
+    if len(cand):
+        _, nb = tree.query(pts[cand], k=min(k, len(pts) - 1) + 1, workers=-1)
+        edge[cand] = _geometric_boundary(pts, nb[:, 1:], max_angle_gap, valid, rows=cand)
+    return edge
 
 
 def find_boundary(
@@ -346,8 +374,9 @@ def find_boundary(
             depth_jump = 10.0 * median_spacing(cloud.xyz, tree)
         return _pixel_boundary(cloud, float(depth_jump), int(min_hole))
     _check_tree(tree, n)
-    _, nb = _knn(cloud.xyz, min(k, n - 1), tree)
-    return _geometric_boundary(cloud.xyz, nb, float(max_angle_gap))
+    tree = cKDTree(cloud.xyz) if tree is None else tree
+    _, near = _knn(cloud.xyz, min(8, n - 1), tree)
+    return _two_stage_boundary(cloud.xyz, near, tree, k, float(max_angle_gap))
 
 
 def _trim_band(xyz: NDArray[np.float64], edge: NDArray[np.bool_], width: float) -> Kept:
@@ -554,7 +583,7 @@ def preprocess(
         geometric = cfg.boundary_spacings > 0 and "pixel" not in cur.attributes and n > 4
         edge = None
         if clean or geometric:
-            d, idx = _knn(cur.xyz, min(max(k, _BOUNDARY_K if geometric else 0), n - 1), tree)
+            d, idx = _knn(cur.xyz, min(max(k, 8), n - 1), tree)
             good = np.ones(n, dtype=bool)
             if clean and cfg.outlier_std > 0:
                 good[:] = False
@@ -567,7 +596,9 @@ def preprocess(
                 big[_cluster_kept(d[:, :8], idx[:, :8], links, min_size)] = True
                 good &= big
             if geometric:
-                edge = _geometric_boundary(cur.xyz, idx, 2 * np.pi / 3, valid=good)[good]
+                edge = _two_stage_boundary(
+                    cur.xyz, idx[:, :8], tree, _BOUNDARY_K, 2 * np.pi / 3, valid=good
+                )[good]
             del d, idx
             keep(np.flatnonzero(good).astype(np.intp))
         step("outliers")
