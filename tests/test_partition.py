@@ -60,7 +60,6 @@ def test_partition_labels_follow_the_true_landmarks(face_pair):
         ("eye_right_outer", EYE_RIGHT),
         ("mouth_left", MOUTH),
     ):
-        _, i = tree.query(lm[name] + 0.0)
         # the corner itself may sit on the region's rim: look a few mm toward its partner
         partner = {
             "eye_left_inner": "eye_left_outer",
