@@ -75,15 +75,20 @@ def surfel_radii(
     k = int(min(max(k, 2), n - 1))
     tree = cKDTree(pts) if tree is None else tree
     d, _ = tree.query(pts, k=k + 1, workers=-1)
+    return scale * _radii_from_distances(d)
+
+
+def _radii_from_distances(d: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`surfel_radii` from sorted neighbour distances ``d`` (n, k+1), column 0 the point itself."""
     r = d[:, 1:].mean(axis=1)
-    if k >= 2:
+    if d.shape[1] > 2:
         second = d[:, 2]
         r = np.where(second > 0, np.minimum(r, 3.0 * second), r)
     med = float(np.median(r))
     if med <= 0:  # duplicated points
         med = float(r.max()) or 1.0
         r = np.where(r > 0, r, med)
-    return scale * np.minimum(r, 4.0 * med)
+    return np.minimum(r, 4.0 * med)
 
 
 def _shade(
@@ -307,19 +312,23 @@ def _surfels(
     cloud: PointCloud, camera: Camera, radius_scale: float
 ) -> tuple[NDArray, NDArray, NDArray]:
     """Normals, colours and radii of a cloud, filling in what it lacks."""
-    tree = cKDTree(cloud.xyz) if len(cloud) > 1 else None
+    n = len(cloud)
+    tree = cKDTree(cloud.xyz) if n > 1 else None
+    normals, radii = cloud.normals, None
     if "radius" in cloud.attributes:
         radii = np.asarray(cloud.attributes["radius"], dtype=np.float64) * radius_scale
-    else:
-        radii = surfel_radii(cloud.xyz, scale=radius_scale, tree=tree)
-    normals = cloud.normals
-    if normals is None:
-        if len(cloud) >= 3:
-            from facecloud.normals import fit_planes
+    if normals is None and n >= 3:
+        from facecloud.normals import fit_planes
 
-            normals, _, _ = fit_planes(cloud.xyz, k=10, tree=tree)
-        else:  # discs facing the camera
-            normals = np.tile(camera.T_cloud_camera[:3, 2], (len(cloud), 1))
+        normals, _, nb = fit_planes(cloud.xyz, k=10, tree=tree)
+        if radii is None and nb.shape[1] >= 3:  # the same neighbours give the radii: one query
+            nb = nb[:, :7]
+            d = np.linalg.norm(cloud.xyz[nb] - cloud.xyz[:, None, :], axis=2)
+            radii = radius_scale * _radii_from_distances(np.sort(d, axis=1))
+    elif normals is None:  # one or two points: discs facing the camera
+        normals = np.tile(camera.T_cloud_camera[:3, 2], (n, 1))
+    if radii is None:
+        radii = surfel_radii(cloud.xyz, scale=radius_scale, tree=tree)
     colors = cloud.colors if cloud.colors is not None else np.tile(SKIN, (len(cloud), 1))
     return normals, colors, radii
 
