@@ -133,7 +133,11 @@ class AnimationWriter:
     :func:`~facecloud.render.fit_camera` on the first cloud appended (with a
     wider ``margin`` so later frames that move stay in view). ``render_options``
     go to :func:`~facecloud.render.render` (``radius_scale``, ``shading``,
-    ``background``). If the block raises, no file is left behind.
+    ``background``). Settings: keyword arguments over ``config`` (a
+    :class:`~facecloud.config.RenderConfig`: width, height, azimuth, elevation,
+    roll, fps, radius_scale, shading) over the defaults, so the morph command's
+    ``AnimationWriter(path, cfg.render)`` works as is; ``add`` is ``append``.
+    If the block raises, no file is left behind.
     """
 
     def __init__(
