@@ -197,3 +197,25 @@ def test_viewer_plays_in_headless_chromium(tmp_path):
         finally:
             browser.close()
     assert errors == []
+
+
+def test_view_command_refuses_a_non_html_output(tmp_path):
+    from facecloud.io import write
+
+    write(_dome(10), tmp_path / "a.ply")
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "facecloud",
+            "view",
+            str(tmp_path / "a.ply"),
+            "--out",
+            str(tmp_path / "v.png"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert run.returncode == 2
+    assert ".html" in run.stderr and "Traceback" not in run.stderr
+    assert not (tmp_path / "v.png").exists()
