@@ -540,3 +540,18 @@ def test_one_render_pass_to_several_files(tmp_path):
     # the same images as rendering to one file
     single = write_animation(frames, tmp_path / "b.gif", width=48, height=32)
     assert np.array_equal(iio.imread(single, index=None), gif)
+
+
+def test_image_does_not_depend_on_point_order_or_frame(rng):
+    """Properties: a permutation of the points, or moving cloud and camera together, gives the same picture."""
+    cloud = ellipsoid_scan(90, noise=0.1, rng=4)
+    cloud = cloud.replace(colors=rng.uniform(0, 1, (len(cloud), 3)))
+    cam = fit_camera(cloud, width=128, height=128, azimuth=15)
+    base = render(cloud, cam).astype(int)
+    shuffled = render(cloud.select(rng.permutation(len(cloud))), cam).astype(int)
+    assert np.abs(shuffled - base).max() <= 1  # float summation order only
+    c, s = np.cos(0.7), np.sin(0.7)
+    T = np.array([[c, 0, s, 30.0], [0, 1, 0, -12.0], [-s, 0, c, 250.0], [0, 0, 0, 1]])
+    moved = render(cloud.transform(T), cam.transformed(T)).astype(int)
+    assert np.abs(moved - base).max() <= 2
+    assert (np.abs(moved - base) > 1).mean() < 0.001
