@@ -199,7 +199,10 @@ def _propagated_signs(
     instead of a Python loop over the tree.
     """
     n = len(nrm)
-    dots = np.abs(np.einsum("ij,ikj->ik", nrm, nrm[nb])).ravel()
+    dots = np.empty(nb.shape)
+    for j in range(nb.shape[1]):  # column by column: (n, 3) gathers, ~2x faster than one (n, k, 3)
+        dots[:, j] = np.einsum("ij,ij->i", nrm, nrm[nb[:, j]])
+    dots = np.abs(dots).ravel()
     # small positive floor: zero weights would be dropped from the sparse graph
     graph = _graph(nb, 1.0 - dots + 1e-6, n)
     # no symmetrising: minimum_spanning_tree reads the graph as undirected
@@ -222,13 +225,15 @@ def _propagated_signs(
     parent[roots] = roots  # roots are their own parents; relative sign +1
     sign = np.where(np.einsum("ij,ij->i", nrm, nrm[parent]) < 0, -1.0, 1.0)
     sign[roots] = 1.0
-    # pointer jumping: afterwards sign[v] is the product of relative signs from v to its root
-    while True:
-        grand = parent[parent]
-        if np.array_equal(grand, parent):
-            break
-        sign *= sign[parent]
-        parent = grand
+    # pointer jumping: afterwards sign[v] is the product of relative signs from v to its root.
+    # Invariant: sign[v] = product over the path v -> parent[v]; only nodes not yet
+    # hanging from their root keep jumping
+    active = np.flatnonzero(parent[parent] != parent)
+    while len(active):
+        up = parent[active]
+        sign[active] *= sign[up]
+        parent[active] = parent[up]
+        active = active[parent[parent[active]] != parent[active]]
     return sign, labels
 
 
