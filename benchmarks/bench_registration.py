@@ -10,7 +10,7 @@ estimation included):
                        neighbours, 10 mm then 2 mm correspondence distance (RESEARCH.md),
                        default convergence criteria (30 iterations per stage at most)
 * ``sgicp-plane``      small_gicp ``PLANE_ICP``, same two distances, 0.5 mm voxel
-                       downsampling (below the scans' ~1.3 mm spacing), 2 threads,
+                       downsampling (below the scans' ~1.3 mm spacing), 1 thread (faster than 2 here),
                        50 iterations, convergence at 1e-5 rad / 1e-4 mm
 * ``sgicp-gicp``       small_gicp ``GICP``, same settings
 
@@ -98,10 +98,10 @@ def m_small_gicp(kind: str) -> Method:
         import small_gicp
 
         tgt, tree = small_gicp.preprocess_points(
-            b, downsampling_resolution=0.5, num_neighbors=16, num_threads=2
+            b, downsampling_resolution=0.5, num_neighbors=16, num_threads=1
         )
         src, _ = small_gicp.preprocess_points(
-            a, downsampling_resolution=0.5, num_neighbors=16, num_threads=2
+            a, downsampling_resolution=0.5, num_neighbors=16, num_threads=1
         )
         T = centroid_start(a, b)
         for d in (10.0, 2.0):
@@ -112,7 +112,7 @@ def m_small_gicp(kind: str) -> Method:
                 init_T_target_source=T,
                 registration_type=kind,
                 max_correspondence_distance=d,
-                num_threads=2,
+                num_threads=1,
                 max_iterations=50,
                 rotation_epsilon=1e-5,
                 translation_epsilon=1e-4,
