@@ -418,7 +418,7 @@ def landmarks(args) -> None:
     print("case | " + " | ".join(LANDMARKS) + " | mean")
     for name, cloud, truth in cases:
         c, _ = prepare(cloud, Config(), np.random.default_rng(0))
-        found = detect_landmarks(c)
+        found = detect_landmarks(c, method=args.method)
         e = {k: float(np.linalg.norm(found[k] - truth[k])) for k in LANDMARKS}
         for k in LANDMARKS:
             errs[k].append(e[k])
@@ -453,7 +453,8 @@ def main() -> None:
     )
     g = sub.add_parser("search")
     g.add_argument("--sizes", type=int, nargs="+", default=[280, 1000])
-    sub.add_parser("landmarks")
+    lm = sub.add_parser("landmarks")
+    lm.add_argument("--method", default="refine", choices=["prior", "refine", "crease"])
     args = p.parse_args()
     {"quality": quality, "speed": speed, "search": search, "landmarks": landmarks}[args.cmd](args)
 

@@ -40,6 +40,8 @@ def test_nose_tip_is_found_and_the_other_landmarks_sit_on_the_right_sides(face_p
     lm = detect_landmarks(src)
     assert set(lm) == set(LANDMARKS)
     assert np.linalg.norm(lm["nose_tip"] - truth.source_landmarks["nose_tip"]) < 3.0
+    errors = [np.linalg.norm(lm[k] - truth.source_landmarks[k]) for k in LANDMARKS]
+    assert np.mean(errors) < 6.0  # BENCHMARK.md: 4.8 mm on this expression
     F = face_frame(src)
     rel = {k: F @ (v - lm["nose_tip"]) for k, v in lm.items()}  # left, up, toward the sensor
     for side, sign in (("left", 1), ("right", -1)):

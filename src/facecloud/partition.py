@@ -7,12 +7,13 @@ constraints at t0 and t1. Here:
 * :func:`face_frame` builds a face frame from the sensor: ``forward`` toward
   the sensor, ``up`` = the camera's -y, ``left`` = the camera's +x (the
   subject's left, image right).
-* :func:`detect_landmarks` finds the nose tip (the most protruding point) and
-  then, inside anatomical windows relative to it (mm), the eye corners and the
-  mouth corners as the lateral ends of the creases and holes there: the lid
-  opening and the lip crease are concave (a point lies below the mean of its
-  neighbours along its normal) or border a hole (eyes are often missing in real
-  scans).
+* :func:`detect_landmarks` finds the nose tip (the most protruding point),
+  places the eye and mouth corners at adult anthropometric offsets from it in
+  the face frame, and moves each to the most creased point within 6 mm: the
+  lid opening and the lip crease are concave (a point lies below the mean of
+  its neighbours along its normal) or border a hole (eyes are often missing
+  in real scans). (``method="crease"``, following the creases to their
+  lateral ends in wide windows, is kept for comparison; it is worse.)
 * :func:`partition` labels points ``REST``, ``EYE_RIGHT``, ``EYE_LEFT``,
   ``MOUTH`` from the landmarks; matching then only pairs equal labels and the
   landmarks are pinned (see ``MatchConfig.partition``).
@@ -36,6 +37,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -69,6 +71,16 @@ REST, EYE_RIGHT, EYE_LEFT, MOUTH = 0, 1, 2, 3
 
 # windows relative to the nose tip, mm: (up min, up max, |lateral| min, |lateral| max)
 _EYE_WINDOW = (18.0, 48.0, 8.0, 60.0)
+_REFINE_MM = {"eye": 6.0, "mouth": 6.0}  # search radius around the prior
+# anthropometric priors (lateral toward the subject's left, up), mm from the nose tip
+_PRIOR = {
+    "eye_right_outer": (-45.0, 34.0),
+    "eye_right_inner": (-16.0, 33.0),
+    "eye_left_inner": (16.0, 33.0),
+    "eye_left_outer": (45.0, 34.0),
+    "mouth_right": (-26.0, -32.0),
+    "mouth_left": (26.0, -32.0),
+}
 _MOUTH_WINDOW = (-50.0, -18.0, 8.0, 40.0)
 
 
@@ -100,12 +112,23 @@ def _concavity(xyz: NDArray[np.float64], normals: NDArray[np.float64], radius: f
     return depth, border
 
 
-def detect_landmarks(cloud: PointCloud) -> dict[str, NDArray[np.float64]]:
+def detect_landmarks(
+    cloud: PointCloud, method: Literal["prior", "refine", "crease"] = "refine"
+) -> dict[str, NDArray[np.float64]]:
     """The 7 landmarks (name -> (3,) position in the cloud's frame, mm) of a face scan with normals.
 
-    Heuristic and geometric (see the module docstring); measured accuracy is
-    in BENCHMARK.md. Raises :class:`InputError` when the cloud has no normals
-    or no points in a window.
+    The nose tip is the most protruding point. The corners, by ``method``:
+
+    * ``"prior"``: adult anthropometric averages relative to the nose tip in
+      the face frame (Farkas-style: intercanthal width ~32 mm, biocular ~90 mm,
+      mouth width ~52 mm; eye corners ~33 mm above the nose tip, mouth
+      corners ~32 mm below), snapped to the nearest scan point;
+    * ``"refine"`` (default): the prior, then the most creased point (lid
+      opening, lip crease, hole border) within 6 mm of it;
+    * ``"crease"``: the lateral ends of the creases in wide windows.
+
+    Measured accuracy is in BENCHMARK.md. Raises :class:`InputError` when the
+    cloud has no normals or no points in a window.
     """
     if cloud.normals is None:
         raise InputError("landmark detection needs normals (run estimate_normals first)")
@@ -128,6 +151,15 @@ def detect_landmarks(cloud: PointCloud) -> dict[str, NDArray[np.float64]]:
     rel = (xyz - tip) @ F.T  # lateral (subject's left +), up, toward sensor
     depth, border = _concavity(xyz, nrm, max(3.0, 3.0 * spacing))
     score = depth / max(spacing, 1e-9) + 2.0 * np.clip(border - 0.35, 0.0, None)
+    if method in ("prior", "refine"):
+        plane = cKDTree(rel[:, :2])
+        for name, (lat_mm, up_mm) in _PRIOR.items():
+            _, i = plane.query([lat_mm, up_mm])
+            if method == "refine":
+                near = plane.query_ball_point(rel[i, :2], _REFINE_MM[name.split("_")[0]])
+                i = near[int(np.argmax(score[near]))]
+            out[name] = xyz[i]
+        return {k: out[k] for k in LANDMARKS}
     for side, sign in (("left", 1.0), ("right", -1.0)):
         lat = sign * rel[:, 0]
         for part, win in (("eye", _EYE_WINDOW), ("mouth", _MOUTH_WINDOW)):
