@@ -423,3 +423,23 @@ def test_cli_preprocess(tmp_path):
     assert not clean.attributes["outlier"].any()
     missing = CliRunner().invoke(app, ["preprocess", str(tmp_path / "nope.ply"), str(dst)])
     assert isinstance(missing.exception, InputError)
+
+
+def test_duplicates_dropped_and_small_clouds_kept():
+    from facecloud.errors import DegenerateError
+
+    grid = np.column_stack([np.mgrid[0:30, 0:30].reshape(2, -1).T * 1.0, np.zeros(900)])
+    single, _ = preprocess(PointCloud(grid), rng=0)
+    # each point three times: the duplicates must not cut the neighbour graph apart
+    tripled, kept = preprocess(PointCloud(np.repeat(grid, 3, axis=0)), rng=0)
+    assert len(tripled) == len(single) == len(np.unique(tripled.xyz, axis=0))
+    assert np.all(kept % 3 == 0)  # the first copy of each
+    # a cloud smaller than cluster_min_points keeps its (largest) piece
+    off = PreprocessConfig(outlier_std=0.0, boundary_spacings=0.0, resample=False)
+    small, _ = preprocess(PointCloud(grid[:40]), off)
+    assert len(small) == 40
+    with pytest.raises(DegenerateError, match="distinct"):
+        preprocess(PointCloud(np.zeros((50, 3))))
+    line = np.column_stack([np.arange(100.0), np.zeros(100), np.zeros(100)])
+    with pytest.raises(DegenerateError, match="border"):
+        preprocess(PointCloud(line))

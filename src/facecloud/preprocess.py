@@ -42,7 +42,7 @@ from scipy.spatial import cKDTree
 
 from facecloud.cloud import PointCloud, as_points, as_rng, median_spacing
 from facecloud.config import PreprocessConfig
-from facecloud.errors import InputError
+from facecloud.errors import DegenerateError, InputError
 
 __all__ = [
     "crop",
@@ -74,6 +74,18 @@ def _knn(
 def _check_tree(tree: cKDTree | None, n: int) -> None:
     if tree is not None and tree.n != n:
         raise InputError(f"tree was built on {tree.n} points but xyz has {n}")
+
+
+def _spacing(pts: NDArray[np.float64], tree: cKDTree) -> float:
+    """Median nearest-neighbour distance, ignoring exact duplicates; raises on a single spot."""
+    spacing = median_spacing(pts, tree)
+    if spacing > 0:
+        return spacing
+    d, _ = tree.query(pts[:: max(1, len(pts) // 20000)], k=min(len(pts), 16), workers=-1)
+    d = d[np.isfinite(d) & (d > 0)]
+    if not len(d):
+        raise DegenerateError(f"all {len(pts)} points coincide: no spacing to preprocess with")
+    return float(np.median(d))
 
 
 def _all(n: int) -> Kept:
@@ -178,7 +190,7 @@ def remove_small_clusters(
     Two points are linked when one is among the other's ``k`` nearest
     neighbours and they are closer than ``radius`` (cloud unit). Pieces with
     fewer than ``max(min_points, min_fraction * n)`` points are dropped: they
-    are clumps floating apart from the face.
+    are clumps floating apart from the face. The largest piece is always kept.
     """
     pts = as_points(xyz)
     _check_tree(tree, len(pts))
@@ -197,7 +209,8 @@ def _cluster_kept(
     graph = csr_matrix((np.ones(n * k, np.int8), cols, np.arange(0, n * k + 1, k)), shape=(n, n))
     _, labels = connected_components(graph, directed=False)
     sizes = np.bincount(labels)
-    return np.flatnonzero(sizes[labels] >= min_size).astype(np.intp)
+    big = sizes >= min(min_size, sizes.max())  # the largest piece always stays
+    return np.flatnonzero(big[labels]).astype(np.intp)
 
 
 # -- 3. boundary ----------------------------------------------------------------------
@@ -553,7 +566,9 @@ def preprocess(
 
     Returns ``(cleaned, kept)`` where ``kept`` (m,) intp indexes the INPUT
     cloud: ``cleaned`` equals ``cloud.select(kept)``. Points with non-finite
-    coordinates are dropped first. Lengths in ``config`` given in spacings are
+    coordinates are dropped first, exact duplicates next (the first of each
+    set is kept). Raises :class:`DegenerateError` when a step would leave no
+    point. Lengths in ``config`` given in spacings are
     multiples of the input's median spacing. ``rng`` drives the random order
     of the Poisson-disk resampling. ``progress`` shows a rich progress bar
     (worth it from about a million points).
@@ -568,14 +583,18 @@ def preprocess(
     if len(kept) < len(cloud):
         cur = cur.select(kept)
 
-    def keep(sub: Kept) -> None:
+    def keep(sub: Kept, stage: str) -> None:
         nonlocal cur, kept
+        if len(sub) == 0:
+            raise DegenerateError(
+                f"preprocess: the {stage} step removed all {len(cur)} points "
+                "(not a surface scan? see PreprocessConfig to switch steps off)"
+            )
         if len(sub) < len(cur):
             cur, kept = cur.select(sub), kept[sub]
 
     with _steps(4, progress) as step:
         tree = cKDTree(cur.xyz)
-        spacing = median_spacing(cur.xyz, tree)
         n = len(cur)
         k = min(cfg.outlier_k, n - 1)
         clean = k >= 2 and (cfg.outlier_std > 0 or cfg.cluster_link_spacings > 0)
@@ -584,6 +603,17 @@ def preprocess(
         edge = None
         if clean or geometric:
             d, idx = _knn(cur.xyz, min(max(k, 8), n - 1), tree)
+            if d[:, 0].min() == 0:
+                # exact duplicates fill neighbour lists and cut the cluster graph: first of each
+                _, first = np.unique(cur.xyz, axis=0, return_index=True)
+                keep(np.sort(first).astype(np.intp), "duplicate")
+                if len(cur) < 4:
+                    raise DegenerateError(f"only {len(cur)} distinct points: nothing to preprocess")
+                n, tree = len(cur), cKDTree(cur.xyz)
+                k = min(k, n - 1)
+                d, idx = _knn(cur.xyz, min(max(k, 8), n - 1), tree)
+        spacing = _spacing(cur.xyz, tree)
+        if clean or geometric:
             good = np.ones(n, dtype=bool)
             if clean and cfg.outlier_std > 0:
                 good[:] = False
@@ -600,10 +630,10 @@ def preprocess(
                     cur.xyz, idx[:, :8], tree, _BOUNDARY_K, 2 * np.pi / 3, valid=good
                 )[good]
             del d, idx
-            keep(np.flatnonzero(good).astype(np.intp))
+            keep(np.flatnonzero(good).astype(np.intp), "outlier")
         step("outliers")
         if edge is not None:
-            keep(_trim_band(cur.xyz, edge, cfg.boundary_spacings * spacing))
+            keep(_trim_band(cur.xyz, edge, cfg.boundary_spacings * spacing), "border")
         elif cfg.boundary_spacings > 0:
             keep(
                 trim_boundary(
@@ -611,13 +641,14 @@ def preprocess(
                     cfg.boundary_spacings * spacing,
                     depth_jump=cfg.depth_jump_spacings * spacing,
                     min_hole=cfg.boundary_min_hole,
-                )
+                ),
+                "border",
             )
         step("boundary")
         if cfg.crop_radius > 0:
-            keep(crop(cur, cfg.crop_radius))
+            keep(crop(cur, cfg.crop_radius), "crop")
         if cfg.resample:
             target = cfg.spacing if cfg.spacing > 0 else spacing
-            keep(resample_uniform(cur.xyz, target, rng=rng))
+            keep(resample_uniform(cur.xyz, target, rng=rng), "resample")
         step("resample")
     return (cloud if len(kept) == len(cloud) else cloud.select(kept)), kept
