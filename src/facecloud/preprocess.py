@@ -5,10 +5,11 @@ to local density" before registration. Here that is a chain of small free
 functions, each of which returns the KEPT INDICES into its input (never
 averaged points), so normals, colours, pixels and any attribute stay in step:
 
+0. non-finite points and exact duplicates (the first copy is kept).
 1. :func:`remove_statistical_outliers`: floating points, judged against the
    local density (a point's mean neighbour distance relative to that of its
-   neighbours), so a sparser region (grazing angle, farther away) is not
-   mistaken for noise.
+   neighbours, see :func:`outlier_scores`), so a sparser region (grazing
+   angle, farther away) is not mistaken for noise.
 2. :func:`remove_small_clusters`: isolated clumps of points that are dense
    among themselves (speckle, hair, dust) and escape 1.
 3. :func:`trim_boundary`: points near the border of the scan and near depth
@@ -48,6 +49,7 @@ __all__ = [
     "crop",
     "face_centre",
     "find_boundary",
+    "outlier_scores",
     "preprocess",
     "remove_radius_outliers",
     "remove_small_clusters",
