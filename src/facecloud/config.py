@@ -150,6 +150,8 @@ class MorphConfig:
     """frames in the source's head frame (no rigid motion)"""
     blank_spacings: float = 2.0
     """target points with no source point within this many spacings at t=1 join the frames (no blanks)"""
+    extras: Literal["field", "project"] = "field"
+    """where those target points start: 'field' = moved back by the motion of the surface around them, 'project' = snapped onto the source surface"""
 
 
 @dataclass

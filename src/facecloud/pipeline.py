@@ -287,29 +287,42 @@ def segment(
     weight = fwd.weight
     if len(uncovered):
         extra = tgt.select(uncovered)
-        # they start straight "above" themselves on the source surface: each keeps its
-        # tangential position and is snapped onto the source's local tangent plane
-        back = local_map(
-            extra,
-            source,
-            _backward_match(config.match),
-            MorphConfig(h=config.morph.h),
-            guess=extra.xyz,
-            spacing=spacing,
-        )
-        # at u=0 on the source surface, at u=1 on their own place: moved backward by (1 - u)
-        start = extra.xyz + back.d_xyz
+        if config.morph.extras == "field":
+            # they ride backward with the motion of the surface around them: the
+            # displacement of the nearest landed source points (inverse-distance mean)
+            dist, nb = cKDTree(landed).query(extra.xyz, k=min(8, len(landed)), workers=-1)
+            dist, nb = dist.reshape(len(extra), -1), nb.reshape(len(extra), -1)
+            w_nb = 1.0 / np.maximum(dist, 1e-3 * spacing)
+            w_nb /= w_nb.sum(axis=1, keepdims=True)
+            start = extra.xyz - np.einsum("nk,nkd->nd", w_nb, (landed - source.xyz)[nb])
+            n_start = extra.normals
+            c_start = extra.colors
+            w_extra = 0.5 * np.einsum("nk,nk->n", w_nb, fwd.weight[nb])
+        else:
+            # they start straight "above" themselves on the source surface: each keeps its
+            # tangential position and is snapped onto the source's local tangent plane
+            back = local_map(
+                extra,
+                source,
+                _backward_match(config.match),
+                MorphConfig(h=config.morph.h),
+                guess=extra.xyz,
+                spacing=spacing,
+            )
+            start = extra.xyz + back.d_xyz
+            n_start = extra.normals + back.d_normals
+            n_start /= np.maximum(np.linalg.norm(n_start, axis=1, keepdims=True), 1e-12)
+            c_start = None if col0 is None else extra.colors + back.d_colors
+            w_extra = back.weight
+        # at u=0 at their start, at u=1 on their own place: moved backward by (1 - u)
         xyz0 = np.vstack([xyz0, start])
         d_xyz = np.vstack([d_xyz, extra.xyz - start])
-        n_start = extra.normals + back.d_normals
-        n_start /= np.maximum(np.linalg.norm(n_start, axis=1, keepdims=True), 1e-12)
         nrm0 = np.vstack([nrm0, n_start])
         d_nrm = np.vstack([d_nrm, extra.normals - n_start])
         if col0 is not None:
-            c_start = extra.colors + back.d_colors
             col0 = np.vstack([col0, c_start])
             d_col = np.vstack([d_col, extra.colors - c_start])
-        weight = np.concatenate([weight, back.weight])
+        weight = np.concatenate([weight, w_extra])
     return Segment(
         xyz0=xyz0,
         d_xyz=d_xyz,
