@@ -1,0 +1,157 @@
+"""Local face motion beyond the paper: coarse-to-fine local rigid patches (point-to-plane only).
+
+Why: nearest neighbours cannot see a point sliding along a surface that keeps
+its shape (RESEARCH.md), and a point-to-point pull toward them actively
+resists that slide. A curved *patch* of skin, though, fixes its own rigid
+motion, tangential part included, the way a whole head fixes the ICP of
+eq. (1). So the source is covered by overlapping patches around nodes (voxel
+subsample of the current positions, node spacing R / 2, Gaussian weights of
+width R); each node solves the paper's point-to-plane system (eq. 1, the same
+6x6 normal equations as :func:`facecloud.registration.point_to_plane_system`,
+with a Tukey kernel) for a small twist about its centre; node twists are
+smoothed over neighbouring nodes and blended onto the points. The patch radius
+shrinks from the whole lower face (60 mm) to features (15 mm): big patches
+first catch the motion that only their curvature reveals, small ones then fit
+the detail.
+
+The field is estimated on a subsample of the source and carried to every
+point by Gaussian-weighted averaging of the subsample's displacements (the
+field is smooth at the finest patch size). Lengths are in the clouds' unit;
+``levels`` default to millimetre-sized faces and are scaled by ``scale``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy import sparse
+from scipy.spatial import cKDTree
+
+from facecloud.cloud import as_points, as_rng
+
+__all__ = ["carry_field", "patch_field"]
+
+LEVELS_MM = (60.0, 40.0, 25.0, 15.0)
+
+
+def _voxel_nodes(x: NDArray[np.float64], size: float) -> NDArray[np.float64]:
+    """One point per occupied voxel of edge ``size`` (the first in input order)."""
+    key = np.floor(x / size).astype(np.int64)
+    _, first = np.unique(key, axis=0, return_index=True)
+    return x[np.sort(first)]
+
+
+def _tukey(r: NDArray[np.float64], scale: float) -> NDArray[np.float64]:
+    u = r / (4.685 * scale)
+    return np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+
+
+def patch_field(
+    source_xyz: ArrayLike,
+    source_normals: ArrayLike,
+    target_xyz: ArrayLike,
+    target_normals: ArrayLike,
+    spacing: float,
+    *,
+    levels: tuple[float, ...] = LEVELS_MM,
+    iterations: int = 8,
+    damping: float = 3e-3,
+    neighbours: int = 6,
+    sample: int = 5000,
+    normal_agreement: float = 0.6,
+    target_tree: cKDTree | None = None,
+    rng: np.random.Generator | int | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+    """Displacements that carry source points onto the target, estimated on a subsample.
+
+    source_xyz, source_normals : (n, 3) the source, already rigidly aligned
+        into the target's frame (after the global motion).
+    target_xyz, target_normals : (m, 3).
+    spacing : median point spacing (sets the correspondence gates).
+    levels : patch radii R, coarse to fine, in the clouds' unit.
+    iterations : point-to-plane iterations per level (correspondences re-found each time).
+    damping : Levenberg damping of each node's 6x6 system, relative to its trace;
+        keeps directions a patch cannot see (a flat patch's slide) at zero so
+        that the neighbours' smoothing fills them in.
+    sample : source points used to estimate the field.
+
+    Returns ``(displacement (s, 3), sample_index (s,))``: the displacement of
+    each sampled source point; :func:`carry_field` spreads it to all points.
+    """
+    src = as_points(source_xyz, "source_xyz")
+    nrm = as_points(source_normals, "source_normals")
+    tgt = as_points(target_xyz, "target_xyz")
+    tnrm = as_points(target_normals, "target_normals")
+    gen = as_rng(rng)
+    idx = np.arange(len(src))
+    if len(src) > sample:
+        idx = np.sort(gen.choice(len(src), size=sample, replace=False))
+    X = src[idx].copy()
+    N = nrm[idx].copy()
+    tree = cKDTree(tgt) if target_tree is None else target_tree
+    for R in levels:
+        nodes = _voxel_nodes(X, 0.5 * R)
+        M = len(nodes)
+        k = min(neighbours, M)
+        node_tree = cKDTree(nodes)
+        _, node_nb = node_tree.query(nodes, k=min(7, M))
+        node_nb = node_nb.reshape(M, -1)
+        for _ in range(iterations):
+            dn, kn = node_tree.query(X, k=k)
+            dn, kn = dn.reshape(len(X), k), kn.reshape(len(X), k)
+            w = np.exp(-((dn / R) ** 2)) * (dn < 1.5 * R)
+            d, j = tree.query(X, k=1, workers=-1)
+            q, nq = tgt[j], tnrm[j]
+            r = np.einsum("ij,ij->i", X - q, nq)
+            gate = max(3.0 * spacing, 0.25 * R)
+            ok = (d < gate) & (np.einsum("ij,ij->i", N, nq) > normal_agreement)
+            if ok.sum() < 6:
+                break
+            # the kernel's scale never drops below the gate's: the points that moved are the
+            # ones with large residuals, and a scale from the (mostly still) majority would
+            # reject exactly them
+            s = max(1.4826 * np.median(np.abs(r[ok])), gate / 4.685)
+            rw = _tukey(r, s) * ok
+            # rows: one per (point, node) pair; the paper's a = [p x n; n], here about the node
+            pk = kn.ravel()
+            pw = (w * rw[:, None]).ravel()
+            rel = (X[:, None, :] - nodes[kn]).reshape(-1, 3)
+            nqr = np.repeat(nq, k, axis=0)
+            a = np.concatenate([np.cross(rel, nqr), nqr], axis=1)
+            rr = np.repeat(r, k)
+            S = sparse.csr_matrix((pw, (pk, np.arange(len(pk)))), shape=(M, len(pk)))
+            C = (S @ (a[:, :, None] * a[:, None, :]).reshape(-1, 36)).reshape(M, 6, 6)
+            b = -(S @ (a * rr[:, None]))
+            diag = np.array([R * R] * 3 + [1.0] * 3)
+            lam = damping * np.trace(C, axis1=1, axis2=2) / 6.0 + 1e-12
+            C[:, np.arange(6), np.arange(6)] += lam[:, None] * diag
+            x = np.linalg.solve(C, b[..., None])[..., 0]
+            for _ in range(2):  # couple neighbouring patches (as-rigid-as-possible, cheaply)
+                x = 0.5 * x + 0.5 * x[node_nb].mean(axis=1)
+            wn = w / np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
+            om, tt = x[kn, :3], x[kn, 3:]
+            X = X + np.einsum("ik,ikj->ij", wn, np.cross(om, X[:, None, :] - nodes[kn]) + tt)
+            N = N + np.einsum("ik,ikj->ij", wn, np.cross(om, N[:, None, :]))
+            N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+    return X - src[idx], idx
+
+
+def carry_field(
+    xyz: ArrayLike,
+    sample_xyz: ArrayLike,
+    sample_displacement: ArrayLike,
+    width: float,
+    k: int = 8,
+) -> NDArray[np.float64]:
+    """Spread displacements known at ``sample_xyz`` (s, 3) to every point of ``xyz`` (n, 3).
+
+    Gaussian weights of ``width`` over the ``k`` nearest samples; (n, 3).
+    """
+    pts = as_points(xyz)
+    smp = as_points(sample_xyz, "sample_xyz")
+    disp = as_points(sample_displacement, "sample_displacement")
+    k = min(k, len(smp))
+    d, j = cKDTree(smp).query(pts, k=k, workers=-1)
+    d, j = d.reshape(len(pts), k), j.reshape(len(pts), k)
+    w = np.exp(-((d / width) ** 2)) + 1e-12
+    return np.einsum("ik,ikj->ij", w, disp[j]) / w.sum(axis=1, keepdims=True)

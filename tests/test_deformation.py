@@ -1,0 +1,69 @@
+"""Local rigid patches: the field sees tangential motion that nearest neighbours cannot."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from facecloud.cloud import PointCloud
+from facecloud.deformation import carry_field, patch_field
+from facecloud.normals import estimate_normals
+
+
+def _bumpy_sheet(shift_x: float, rng, spacing: float = 1.0, noise: float = 0.05):
+    """A 120 x 120 mm sheet with three smooth bumps, sampled on a jittered grid, the bumps shifted."""
+    g = np.arange(-60, 60, spacing)
+    x, y = (a.ravel() for a in np.meshgrid(g, g))
+    x = x + rng.uniform(-0.3, 0.3, x.size)
+    y = y + rng.uniform(-0.3, 0.3, y.size)
+    centres = [(-25.0, 0.0), (20.0, 20.0), (15.0, -25.0)]
+
+    def height(u, v):
+        return sum(
+            8.0 * np.exp(-((u - cx) ** 2 + (v - cy) ** 2) / (2 * 9.0**2)) for cx, cy in centres
+        )
+
+    # the material point (x, y) is carried to (x + shift, y): skin sliding with its bumps
+    xyz = np.column_stack([x + shift_x, y, height(x, y) + rng.normal(0, noise, x.size)])
+    return xyz, np.column_stack([x, y, height(x, y)])
+
+
+def test_patches_recover_a_tangential_slide_that_nearest_neighbours_miss(rng):
+    src_xyz, _ = _bumpy_sheet(0.0, rng)
+    tgt_xyz, _ = _bumpy_sheet(0.0, rng)
+    tgt_xyz[:, 0] += 4.0  # the whole skin slides 4 mm along x; the sheet keeps its shape
+    src = estimate_normals(PointCloud(src_xyz), orientation="viewpoint", viewpoint=[0, 0, 500])
+    tgt = estimate_normals(PointCloud(tgt_xyz), orientation="viewpoint", viewpoint=[0, 0, 500])
+    truth = src.xyz + [4.0, 0.0, 0.0]
+    centres = np.array([(-25.0, 0.0), (20.0, 20.0), (15.0, -25.0)])
+    d_bump = np.linalg.norm(src.xyz[:, None, :2] - centres[None], axis=2).min(axis=1)
+    near = d_bump < 15  # where the skin's shape reveals the slide
+    inner = np.all(np.abs(src.xyz[:, :2]) < 45, axis=1)  # away from the sheet's border
+
+    _, j = cKDTree(tgt.xyz).query(src.xyz)
+    err_nn = np.linalg.norm(tgt.xyz[j] - truth, axis=1)
+    disp, idx = patch_field(src.xyz, src.normals, tgt.xyz, tgt.normals, 1.0, sample=4000, rng=0)
+    moved = src.xyz + carry_field(src.xyz, src.xyz[idx], disp, width=5.0)
+    err = np.linalg.norm(moved - truth, axis=1)
+    assert err_nn[inner].mean() > 2.5  # nearest neighbours barely see the slide
+    assert err[near].mean() < 0.3 * err_nn[near].mean()
+    assert err[inner].mean() < 0.5 * err_nn[inner].mean()  # flat skin learns it from the bumps
+
+
+def test_identical_clouds_give_no_motion(rng):
+    xyz, _ = _bumpy_sheet(0.0, rng)
+    cloud = estimate_normals(PointCloud(xyz), orientation="viewpoint", viewpoint=[0, 0, 500])
+    disp, idx = patch_field(
+        cloud.xyz, cloud.normals, cloud.xyz, cloud.normals, 1.0, sample=3000, rng=1
+    )
+    assert len(idx) == 3000 and len(np.unique(idx)) == 3000
+    assert np.abs(disp).max() < 0.05
+
+
+def test_carry_field_reproduces_a_smooth_field(rng):
+    pts = np.column_stack([rng.uniform(-50, 50, (5000, 2)), np.zeros(5000)])  # a surface sample
+    field = np.column_stack([np.sin(pts[:, 0] / 30), np.cos(pts[:, 1] / 30), pts[:, 0] / 100])
+    sample = rng.choice(len(pts), 1500, replace=False)
+    carried = carry_field(pts, pts[sample], field[sample], width=3.0)
+    assert np.abs(carried - field).mean() < 0.02
+    assert np.abs(carried - field).max() < 0.1
