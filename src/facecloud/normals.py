@@ -4,9 +4,9 @@ The normal of a point is the eigenvector of the smallest eigenvalue of the
 covariance of its k nearest neighbours. Its sign is chosen toward the sensor
 when the cloud knows its camera (or a viewpoint is given), otherwise it is
 propagated along a minimum spanning tree of the neighbour graph weighted by
-``1 - |n_i . n_j|`` (Hoppe's propagation) and the whole field is turned to
-point away from the cloud's centroid (outward for a face, which bulges toward
-the viewer).
+``1 - |n_i . n_j|`` (Hoppe's propagation, vectorised by pointer jumping) and
+each connected piece is turned to point away from its centroid (outward for
+a face, which bulges toward the viewer, and for a closed surface).
 
 The surface variation ``lambda_0 / (lambda_0 + lambda_1 + lambda_2)`` (Pauly
 et al. 2002) comes for free and is kept as the ``curvature`` attribute: the
@@ -243,12 +243,19 @@ def estimate_normals(
     orientation: Orientation = "auto",
     viewpoint: ArrayLike | None = None,
 ) -> PointCloud:
-    """The cloud with unit ``normals`` and a ``curvature`` attribute (surface variation).
+    """The cloud with unit ``normals`` (n, 3) and a ``curvature`` attribute (n,).
 
-    ``orientation``: ``"viewpoint"`` toward ``viewpoint`` (or the cloud's
-    camera), ``"propagate"`` by Hoppe's spanning tree, ``"none"`` leaves the
-    PCA sign, ``"auto"`` picks viewpoint when one is known, else propagate.
+    ``k`` neighbours per plane fit, the point itself included. ``orientation``:
+    ``"viewpoint"`` toward ``viewpoint`` ((3,), cloud frame; default the
+    cloud's camera position), ``"propagate"`` by Hoppe's spanning tree (see
+    :func:`orient_normals`), ``"none"`` leaves the PCA sign, ``"auto"`` picks
+    viewpoint when one is known, else propagate. ``curvature`` is the surface
+    variation ``l0 / (l0 + l1 + l2)`` in [0, 1/3].
     """
+    if orientation not in ("auto", "viewpoint", "propagate", "none"):
+        raise InputError(
+            f"orientation must be auto, viewpoint, propagate or none, got {orientation!r}"
+        )
     normals, curvature, neighbours = fit_planes(cloud.xyz, k=k)
     if viewpoint is None and cloud.camera is not None:
         viewpoint = cloud.camera.position
@@ -260,8 +267,4 @@ def estimate_normals(
         normals = orient_normals(cloud.xyz, normals, viewpoint=viewpoint)
     elif orientation == "propagate":
         normals = orient_normals(cloud.xyz, normals, neighbours=neighbours)
-    elif orientation != "none":
-        raise InputError(
-            f"orientation must be auto, viewpoint, propagate or none, got {orientation!r}"
-        )
     return cloud.replace(normals=normals).with_attributes(curvature=curvature)
