@@ -70,8 +70,11 @@ def test_median_spacing_of_a_grid():
     g = np.stack(np.meshgrid(np.arange(30), np.arange(30)), -1).reshape(-1, 2) * 1.5
     xyz = np.column_stack([g, np.zeros(len(g))])
     assert median_spacing(xyz) == pytest.approx(1.5)
+    assert median_spacing(np.vstack([xyz, xyz])) == pytest.approx(1.5)  # duplicates ignored
     with pytest.raises(InputError):
         median_spacing(xyz[:1])
+    with pytest.raises(InputError, match="coincide"):
+        median_spacing(np.zeros((5, 3)))
 
 
 def test_rng_is_explicit():

@@ -271,8 +271,14 @@ def median_spacing(xyz: ArrayLike, tree: cKDTree | None = None, sample: int = 20
         raise InputError(f"need at least 2 points to measure spacing, got {len(pts)}")
     tree = cKDTree(pts) if tree is None else tree
     step = max(1, len(pts) // sample)
-    d, _ = tree.query(pts[::step], k=2)
-    return float(np.median(d[:, 1]))
+    k = min(4, len(pts))
+    d, _ = tree.query(pts[::step], k=k)
+    # exact duplicates are not neighbours: the first positive distance of each point
+    d = np.where(d[:, 1:] > 0, d[:, 1:], np.inf).min(axis=1)
+    d = d[np.isfinite(d)]
+    if len(d) == 0:
+        raise InputError("all points coincide: no spacing to measure")
+    return float(np.median(d))
 
 
 def _optional_import(module: str, extra: str) -> Any:
