@@ -160,3 +160,18 @@ def test_morph_uses_a_landmark_file(tmp_path, face_pair):
     with pytest.raises(InputError):
         morph([src, tgt, src], [0.0], cfg)  # the file has 2 keyframes, not 3
     assert isinstance(frames[0], PointCloud)
+
+
+def test_match_with_detected_partition_lands_on_the_target():
+    from facecloud.pipeline import match
+    from facecloud.synthetic import scan_pair
+
+    src, tgt, truth = scan_pair("neutral", "smile", head_motion=(4.0, 5.0), rng=4)
+    cfg = Config()
+    cfg.match.partition = True
+    r = match(src, tgt, cfg, rng=0)
+    # every landing point is on the target surface (the partition only restricts where)
+    d, _ = cKDTree(tgt.xyz).query(r.target_xyz)
+    assert np.median(d) < 1.0
+    err = np.linalg.norm(r.target_xyz - truth.source_in_target[r.kept], axis=1)
+    assert np.nanmedian(err) < 2.0
