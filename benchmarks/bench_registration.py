@@ -34,6 +34,7 @@ Usage::
     .venv/bin/python benchmarks/bench_registration.py --suite convergence --trials 50
     .venv/bin/python benchmarks/bench_registration.py --suite timing --points 40k
     .venv/bin/python benchmarks/bench_registration.py --suite real
+    .venv/bin/python benchmarks/bench_registration.py --suite restart --trials 4
 """
 
 from __future__ import annotations
@@ -254,6 +255,38 @@ def run_consistency(pairs, meths: dict[str, Method]) -> None:
             )
 
 
+def run_restarts(pairs, angles=(0.0, 45.0, 70.0, 100.0)) -> None:
+    """Starts turned ``angles`` degrees off the truth about the source centroid: the result
+    without restarts (fitness, RMSE in spacings, error) and with the default restarts."""
+    from scipy.spatial.transform import Rotation
+
+    print(
+        "| pair | start off (deg) | no restarts: rot err (deg) | fitness | inlier RMSE (spacings) "
+        "| default: rot err (deg) | fitness | restarts |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for i, (label, a, b, T_true) in enumerate(pairs):
+        c = a.mean(axis=0)
+        for ang in angles:
+            axis = np.random.default_rng(i).normal(size=3)
+            D = np.eye(4)
+            D[:3, :3] = Rotation.from_rotvec(
+                np.radians(ang) * axis / np.linalg.norm(axis)
+            ).as_matrix()
+            D[:3, 3] = c - D[:3, :3] @ c
+            init = T_true @ D
+            once = align(
+                PointCloud(a), PointCloud(b), RegistrationConfig(max_restarts=0), init=init, rng=0
+            )
+            full = align(PointCloud(a), PointCloud(b), init=init, rng=0)
+            e0 = errors(once.T_target_source, T_true, b.mean(axis=0))[0]
+            e1 = errors(full.T_target_source, T_true, b.mean(axis=0))[0]
+            print(
+                f"| {label} | {ang:.0f} | {e0:.3f} | {once.fitness:.3f} | {once.inlier_rmse / once.spacing:.2f} "
+                f"| {e1:.3f} | {full.fitness:.3f} | {full.restarts} |"
+            )
+
+
 def real_pairs():
     from facecloud.io import read
     from facecloud.preprocess import crop
@@ -281,7 +314,9 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument(
-        "--suite", choices=["accuracy", "convergence", "timing", "real"], default="accuracy"
+        "--suite",
+        choices=["accuracy", "convergence", "timing", "real", "restart"],
+        default="accuracy",
     )
     p.add_argument("--trials", type=int, default=5, help="random motions per expression")
     p.add_argument("--points", choices=["20k", "40k"], default="20k")
@@ -326,6 +361,8 @@ def main(argv: list[str] | None = None) -> int:
             run_truth(ict_pairs(["mouthSmile_L"], motion, seeds, args.points), meths)
     elif args.suite == "timing":
         run_truth(synthetic_pairs(["neutral", "smile"], (10.0, 20.0), seeds, args.points), meths)
+    elif args.suite == "restart":
+        run_restarts(synthetic_pairs(["smile", "laugh"], (30.0, 50.0), seeds, args.points))
     else:
         run_consistency(real_pairs(), meths)
     print(f"# load average at end: {os.getloadavg()[0]:.2f}")
