@@ -237,3 +237,38 @@ def test_smoothing_keeps_a_constant_field_and_damps_noise(rng):
     noisy = const + rng.normal(0, 1.0, const.shape)
     smooth = _smooth_field(xyz, noisy, np.ones(len(xyz)), 10)
     assert np.std(smooth - const) < 0.3 * np.std(noisy - const)
+
+
+def test_synthetic_jaw_open_has_no_blank_the_keyframes_lack():
+    from facecloud.registration import interpolate_rigid
+    from facecloud.synthetic import scan_pair, surface_points
+
+    src, tgt, truth = scan_pair("neutral", "jaw_open", head_motion=(5.0, 10.0), rng=11)
+    times = [0.0, 0.5, 1.0]
+    frames = morph([src, tgt], times, rng=0)
+    assert len({len(f) for f in frames}) == 1
+    spacing = 1.1  # mm, the scans' point spacing
+
+    def blank(t: float, pts: np.ndarray) -> float:
+        """% of the surface either scan saw, at time t, with no output point within 2.5 spacings."""
+        T = truth.T_target_source
+        V = (1 - t) * truth.source_vertices + t * moved(truth.target_vertices, np.linalg.inv(T))
+        V = moved(V, interpolate_rigid(T, t))
+        seen = []
+        for c in (src, tgt):
+            ok = ~np.asarray(c.attributes["outlier"])
+            seen.append(
+                surface_points(
+                    V,
+                    truth.triangles,
+                    c.attributes["face_index"][ok],
+                    c.attributes["barycentric"][ok],
+                )
+            )
+        return 100.0 * float(np.mean(near(np.vstack(seen), pts) > 2.5 * spacing))
+
+    # the open mouth's inside exists only in the target, yet no frame leaves it (or anything) blank
+    # beyond what preprocessing trims from the keyframes themselves (a few % at borders and holes)
+    b0, b_half, b1 = (blank(t, f.xyz) for t, f in zip(times, frames, strict=True))
+    assert max(b0, b1) < 8.0
+    assert b_half < max(b0, b1) + 1.0
