@@ -155,7 +155,8 @@ class RegistrationResult:
         the ICP's source sample (``config.sample_points`` points, same
         threshold as ``fitness``), in the cloud unit; 0 when there are none.
     correspondences : (m, 2) intp
-        ``(source index, target index)`` of those inlier pairs.
+        ``(source index, target index)`` of the ``fitness`` inlier pairs (over
+        all source points; ``m / n_source == fitness``).
     spacing : float
         The target's median point spacing, the unit of the thresholds.
     restarts : int
@@ -210,7 +211,8 @@ class PreparedTarget:
     """A target cloud with what every ICP iteration needs: kd-tree, spacing, lazy normals.
 
     Build it with :func:`prepare_target` and pass it to :func:`align` instead
-    of a :class:`PointCloud` when aligning several sources to one target.
+    of a :class:`PointCloud` when aligning several sources to one target
+    (its ``denoise_k`` then overrides the config's, for both clouds).
     Normals (when the cloud has none) and the rim flags are computed on first
     use, only for the target points that get matched: ICP touches a few
     thousand of them, not the whole scan.
@@ -548,12 +550,13 @@ def align(
         T_init = _orthonormalize(T_init)
 
     s = tgt.spacing
-    fine = _make_source(source, src_xyz, min(cfg.sample_points, len(src_xyz)), cfg, gen)
+    # the source gets the target's filter (a PreparedTarget keeps the one it was built with)
+    fine = _make_source(
+        source, src_xyz, min(cfg.sample_points, len(src_xyz)), cfg, gen, tgt.denoise_k
+    )
     # the shapes themselves must pin all six motions, whatever the start
     _check_shape(fine.xyz, fine.normals, cfg.degenerate_ratio, "source")
-    probe = np.unique(
-        np.linspace(0, len(tgt) - 1, min(len(tgt), cfg.sample_points)).astype(np.intp)
-    )
+    probe = np.unique(np.linspace(0, len(tgt) - 1, min(len(tgt), 1000)).astype(np.intp))
     _check_shape(tgt.xyz[probe], tgt.normals_at(probe), cfg.degenerate_ratio, "target")
     coarse_m = min(len(fine.xyz), max(300, cfg.sample_points // 4))
     coarse_sel = (
@@ -817,6 +820,7 @@ def _make_source(
     m: int,
     cfg: RegistrationConfig,
     gen: np.random.Generator,
+    denoise_k: int,
 ) -> _Source:
     n = len(xyz)
     if n < MIN_POINTS:
@@ -828,7 +832,7 @@ def _make_source(
     else:
         # normal-space sampling needs normals on a candidate pool twice the sample
         pool = np.arange(n) if n <= 2 * m else np.sort(gen.choice(n, 2 * m, replace=False))
-    nrm, centres = _local_surface(xyz, tree, pool, 16, cfg.denoise_k)
+    nrm, centres = _local_surface(xyz, tree, pool, 16, denoise_k)
     if source.normals is not None:
         nrm = _unit(np.asarray(source.normals, dtype=np.float64)[pool], "source normals")
     if cfg.sampling != "uniform":
