@@ -116,6 +116,7 @@ __all__ = [
     "prepare_target",
     "robust_weights",
     "rotation_angle_deg",
+    "solve_system",
 ]
 
 MIN_POINTS = 6
