@@ -17,8 +17,9 @@ Metrics (mm, lower is better except where noted):
 
 Methods: ``nn`` (nearest neighbour after ICP, straight-line motion), ``paper``
 (ICP + correct corresponding points + eq. 2), ``smooth`` (+ 20 sweeps of
-confidence-weighted smoothing of the matched field, the default), ``deform``
-(+ embedded deformation graph instead); ``+lm`` with the true landmarks as a
+confidence-weighted smoothing of the matched field), ``patch`` (coarse-to-fine
+rigid patches of facecloud.deformation first, + smoothing: the default),
+``deform`` (+ embedded deformation graph instead); ``+lm`` with the true landmarks as a
 landmark file would give them, ``+det`` with detected landmarks and the partition; ``oracle`` (true correspondences and true head motion),
 ``cpd`` (pycpd deformable CPD on 2500-point subsamples; corr only, on those).
 
@@ -190,8 +191,8 @@ def evaluate(name, src_raw, tgt_raw, truth, methods, config, use_cpd) -> dict:
             base, _, extra = method.partition("+")
             # "paper": exactly the paper's local motion; "smooth": + the smoothed field (default);
             # "deform": + the embedded deformation graph
-            cfg.match.method = "deform" if base == "deform" else "paper"
-            cfg.match.smooth = 20 if base == "smooth" else 0
+            cfg.match.method = base if base in ("deform", "patch") else "paper"
+            cfg.match.smooth = 20 if base in ("smooth", "patch") else 0
             marks = None
             if extra == "lm":  # true landmarks, through the landmark-file path
                 if not truth.source_landmarks:

@@ -127,8 +127,12 @@ class MatchConfig:
     """fallback threshold eps2, in spacings"""
     search: Literal["grid", "kdtree"] = "kdtree"
     """neighbour search: 'grid' is the paper's density-adaptive grid, 'kdtree' scipy's cKDTree (faster here, same result; see BENCHMARK.md)"""
-    method: Literal["paper", "deform"] = "paper"
-    """'paper' = correct corresponding points + eq. 2 after the rigid motion; 'deform' adds an embedded deformation graph first"""
+    method: Literal["paper", "deform", "patch"] = "patch"
+    """'paper' = correct corresponding points + eq. 2 after the rigid motion; 'deform' adds an embedded deformation graph first; 'patch' the coarse-to-fine rigid patches of facecloud.deformation"""
+    patch_sample: int = 2000
+    """method 'patch': source points the field is estimated on"""
+    patch_iterations: int = 5
+    """method 'patch': point-to-plane iterations per patch size"""
     partition: bool = False
     """constrain correspondences to matching face partitions (eyes, mouth, rest) and pin the landmarks"""
     smooth: int = 20

@@ -4,19 +4,23 @@ Per keyframe pair (source ``P``, target ``Q``)::
 
     prepare      preprocess (outliers, uniform density) + normals, each one call
     align        global face motion T_target_source (ICP, eq. 1)
-    local map    correct corresponding points (paper steps 1-5), then (defaults) the
-                 matched field smoothed (MatchConfig.smooth) and searched again from
-                 there; optional: an embedded deformation graph first
-                 (MatchConfig.method = "deform"), face partitions + pinned landmarks
+    local map    (default) coarse-to-fine rigid patches (facecloud.deformation,
+                 MatchConfig.method = "patch") move the source first; then the
+                 correct corresponding points (paper steps 1-5) from there, the
+                 matched field smoothed (MatchConfig.smooth) and searched again;
+                 alternatives: "paper" (no deformation), "deform" (an embedded
+                 deformation graph); face partitions + pinned landmarks
                  (MatchConfig.partition / .landmarks)
     interpolate  eq. 2 / eq. 3 -> per point a displacement in the source's head frame;
                  the landing point is snapped onto the target's local tangent plane
     no blanks    target surface no source point reaches joins, moving backward by (1 - t)
 
-Why these defaults (numbers in BENCHMARK.md): the smoothed paper method is the
-fastest that beats plain nearest neighbours; the deformation graph is ~10 %
-better on average but takes seconds per pair; detected landmarks are not yet
-accurate enough to help, so the partition is off unless landmarks are given.
+Why these defaults (numbers in BENCHMARK.md): the rigid patches give the lowest
+correspondence error of the variants measured at ~0.6 s extra for a 40k pair;
+"paper" (+ smoothing) is the fastest that still beats plain nearest
+neighbours; the deformation graph sits between them in quality and takes
+seconds; detected landmarks are not accurate enough to help, so the
+partition is off unless landmarks are given.
 
 A frame at local time ``u`` in [0, 1] is ``T(u) (P + u D)`` where ``T(u)`` is
 the rigid motion interpolated from identity to ``T_target_source`` and ``D``
@@ -397,6 +401,21 @@ def local_motion(
         xyz, nrm = graph.apply(src.xyz, src.normals)
         deformed = src.replace(xyz=xyz, normals=nrm)
     sp = median_spacing(src.xyz)
+    if config.match.method == "patch":
+        from facecloud.deformation import carry_field, patch_field
+
+        disp, sample = patch_field(
+            src.xyz,
+            src.normals,
+            tgt.xyz,
+            tgt.normals,
+            sp,
+            sample=config.match.patch_sample,
+            iterations=config.match.patch_iterations,
+            rng=rng,
+        )
+        d = carry_field(src.xyz, src.xyz[sample], disp, width=max(4.0 * sp, 5.0))
+        deformed = src.replace(xyz=src.xyz + d)
     if config.match.smooth > 0:
         # smooth the field of landing points over the source's neighbour graph
         # (confidence-weighted), then search again from the smoothed positions
