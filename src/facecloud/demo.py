@@ -149,9 +149,8 @@ def run_demo(
         animations.append(out / "morph.mp4")
     except ImportError:
         log("imageio-ffmpeg not installed: writing the GIF only (pip install 'facecloud[render]')")
-    for path in animations:
-        render.write_animation(morphed, path, config.render)
-        result.files.append(path)
+    render.write_animation(morphed, animations, config.render)  # one rendering pass, both files
+    result.files += animations
     viewer = out / "viewer.html"
     render.write_viewer(morphed, viewer, times=times)
     result.files.append(viewer)
