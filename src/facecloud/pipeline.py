@@ -37,7 +37,6 @@ segments.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 from typing import Any
 
@@ -45,11 +44,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
+from facecloud import registration
 from facecloud.cloud import PointCloud, as_rng, median_spacing
 from facecloud.config import Config, MatchConfig, MorphConfig
 from facecloud.correspondence import Correspondences, correct_correspondences
 from facecloud.errors import InputError
 from facecloud.interpolation import interpolate, interpolate_normals, land_on_surface, rbf_weights
+from facecloud.normals import estimate_normals
+from facecloud.preprocess import preprocess
 
 __all__ = ["MatchResult", "Segment", "local_motion", "match", "morph", "prepare", "segment"]
 
@@ -63,8 +65,6 @@ LANDMARKS = (
     "mouth_right",
     "mouth_left",
 )
-
-log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -116,7 +116,7 @@ class Segment:
         if self.colors0 is not None:
             colors = np.clip(self.colors0 + u * self.d_colors, 0.0, 1.0)
         if not stabilize:  # move the arrays, then build the cloud once
-            T = _interpolate_rigid(self.T_target_source, u)
+            T = registration.interpolate_rigid(self.T_target_source, u)
             xyz = xyz @ T[:3, :3].T + T[:3, 3]
             nrm = nrm @ T[:3, :3].T
         return PointCloud(xyz=xyz, normals=nrm, colors=colors)
@@ -128,25 +128,13 @@ class Segment:
 def prepare(
     cloud: PointCloud, config: Config, rng: np.random.Generator | None = None
 ) -> tuple[PointCloud, NDArray[np.bool_]]:
-    """Preprocess (when the stage is available) and estimate normals; returns the cloud and ``kept``."""
+    """Preprocess and estimate normals (stages 2-3); returns the cloud and ``kept`` (input order)."""
     if len(cloud) < 10:
         raise InputError(f"a keyframe needs at least 10 points, got {len(cloud)}")
-    kept = np.ones(len(cloud), dtype=bool)
-    try:
-        from facecloud.preprocess import preprocess
-    except ImportError:
-        preprocess = None
-    if preprocess is not None:
-        cloud, k = preprocess(cloud, config.preprocess, rng=rng)
-        k = np.asarray(k)
-        if k.dtype == bool:
-            kept = k
-        else:
-            kept = np.zeros(len(kept), dtype=bool)
-            kept[k] = True
+    kept = np.zeros(len(cloud), dtype=bool)
+    cloud, index = preprocess(cloud, config.preprocess, rng=rng)
+    kept[index] = True
     if cloud.normals is None or "curvature" not in cloud.attributes:
-        from facecloud.normals import estimate_normals
-
         cloud = estimate_normals(cloud, k=config.normals.k, orientation=config.normals.orientation)
     return cloud, kept
 
@@ -155,12 +143,7 @@ def align(
     source: PointCloud, target: PointCloud, config: Config, rng: np.random.Generator | None = None
 ) -> NDArray[np.float64]:
     """Global face motion ``T_target_source`` (4, 4): the registration stage (eq. 1)."""
-    try:
-        from facecloud.registration import align as _align
-    except ImportError:
-        log.warning("facecloud.registration not available: using a plain point-to-point ICP")
-        return _fallback_icp(source.xyz, target.xyz)
-    result = _align(source, target, config.registration, rng=rng)
+    result = registration.align(source, target, config.registration, rng=rng)
     return np.asarray(result.T_target_source, dtype=np.float64)
 
 
@@ -587,49 +570,6 @@ def _check_units(a: PointCloud, b: PointCloud, what: str = "source and target") 
             f"{what} look like different units: extents {ea:.4g} vs {eb:.4g}, "
             f"spacings {sa:.4g} vs {sb:.4g} (expected the same unit, e.g. both mm)"
         )
-
-
-def _interpolate_rigid(T: NDArray[np.float64], u: float) -> NDArray[np.float64]:
-    try:
-        from facecloud.registration import interpolate_rigid
-    except ImportError:
-        return _slerp(T, u)
-    return np.asarray(interpolate_rigid(T, u), dtype=np.float64)
-
-
-def _slerp(T: NDArray[np.float64], u: float) -> NDArray[np.float64]:
-    """Rotation by the fraction ``u`` of its angle, translation lerped (used until registration lands)."""
-    from scipy.spatial.transform import Rotation
-
-    out = np.eye(4)
-    out[:3, :3] = Rotation.from_rotvec(u * Rotation.from_matrix(T[:3, :3]).as_rotvec()).as_matrix()
-    out[:3, 3] = u * T[:3, 3]
-    return out
-
-
-def _fallback_icp(
-    src: NDArray[np.float64], tgt: NDArray[np.float64], iterations: int = 40
-) -> NDArray[np.float64]:
-    """Trimmed point-to-point ICP (Kabsch), centroid start: only until the registration stage lands."""
-    T = np.eye(4)
-    T[:3, 3] = tgt.mean(0) - src.mean(0)
-    tree = cKDTree(tgt)
-    for _ in range(iterations):
-        moved = src @ T[:3, :3].T + T[:3, 3]
-        d, j = tree.query(moved, k=1, workers=-1)
-        ok = d <= np.quantile(d, 0.8)
-        a, b = moved[ok], tgt[j[ok]]
-        ca, cb = a.mean(0), b.mean(0)
-        U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
-        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-        R = Vt.T @ D @ U.T
-        step = np.eye(4)
-        step[:3, :3] = R
-        step[:3, 3] = cb - R @ ca
-        T = step @ T
-        if np.linalg.norm(step[:3, 3]) < 1e-9 and np.allclose(R, np.eye(3), atol=1e-12):
-            break
-    return T
 
 
 # -- files ----------------------------------------------------------------------------
