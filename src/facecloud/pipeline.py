@@ -51,20 +51,12 @@ from facecloud.correspondence import Correspondences, correct_correspondences
 from facecloud.errors import InputError
 from facecloud.interpolation import interpolate, interpolate_normals, land_on_surface, rbf_weights
 from facecloud.normals import estimate_normals
+from facecloud.partition import LANDMARKS
 from facecloud.preprocess import preprocess
 
 __all__ = ["MatchResult", "Segment", "local_motion", "match", "morph", "prepare", "segment"]
 
 Landmarks = dict[str, NDArray[np.float64]]
-LANDMARKS = (
-    "nose_tip",
-    "eye_right_outer",
-    "eye_right_inner",
-    "eye_left_inner",
-    "eye_left_outer",
-    "mouth_right",
-    "mouth_left",
-)
 
 
 @dataclass(frozen=True)
