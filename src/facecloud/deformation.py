@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 
 from facecloud.cloud import as_points, as_rng
 
-__all__ = ["carry_field", "patch_field"]
+__all__ = ["carry_field", "intensity_gradient", "patch_field"]
 
 LEVELS_MM = (60.0, 40.0, 25.0, 15.0)
 
@@ -44,6 +44,42 @@ def _voxel_nodes(x: NDArray[np.float64], size: float) -> NDArray[np.float64]:
 def _tukey(r: NDArray[np.float64], scale: float) -> NDArray[np.float64]:
     u = r / (4.685 * scale)
     return np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+
+
+def intensity_gradient(
+    xyz: ArrayLike,
+    normals: ArrayLike,
+    intensity: ArrayLike,
+    width: float,
+    k: int = 16,
+    tree: cKDTree | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Smoothed intensity and its gradient in each point's tangent plane (Park et al. 2017).
+
+    xyz, normals : (m, 3); intensity : (m,) (e.g. the mean of RGB in [0, 1]).
+    width : Gaussian width of the smoothing over the ``k`` nearest neighbours (cloud unit).
+    Returns ``(intensity (m,), gradient (m, 3))``: the gradient (intensity per
+    cloud unit) is the weighted least-squares fit of ``c_j - c_i = g . (p_j - p_i)``
+    over the neighbours' offsets projected on the tangent plane, and lies in it.
+    """
+    pts = as_points(xyz, "xyz")
+    nrm = as_points(normals, "normals")
+    c = np.asarray(intensity, dtype=np.float64).reshape(len(pts))
+    tree = cKDTree(pts) if tree is None else tree
+    k = min(k, len(pts))
+    d, nb = tree.query(pts, k=k, workers=-1)
+    d, nb = d.reshape(len(pts), k), nb.reshape(len(pts), k)
+    w = np.exp(-((d / width) ** 2))
+    cs = (w * c[nb]).sum(axis=1) / w.sum(axis=1)
+    off = pts[nb] - pts[:, None, :]
+    off -= np.einsum("nkj,nj->nk", off, nrm)[..., None] * nrm[:, None, :]
+    A = np.einsum("nk,nki,nkj->nij", w, off, off)
+    # the normal direction has no data: a small ridge keeps the 3x3 systems regular
+    A += (np.trace(A, axis1=1, axis2=2) * 1e-3 + 1e-12)[:, None, None] * np.eye(3)
+    rhs = np.einsum("nk,nki,nk->ni", w, off, cs[nb] - cs[:, None])
+    g = np.linalg.solve(A, rhs[..., None])[..., 0]
+    g -= np.einsum("ij,ij->i", g, nrm)[:, None] * nrm
+    return cs, g
 
 
 def patch_field(
@@ -61,6 +97,9 @@ def patch_field(
     normal_agreement: float = 0.6,
     target_tree: cKDTree | None = None,
     rng: np.random.Generator | int | None = None,
+    source_colors: ArrayLike | None = None,
+    target_colors: ArrayLike | None = None,
+    color_weight: float = 8e4,
 ) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
     """Displacements that carry source points onto the target, estimated on a subsample.
 
@@ -74,6 +113,14 @@ def patch_field(
         keeps directions a patch cannot see (a flat patch's slide) at zero so
         that the neighbours' smoothing fills them in.
     sample : source points used to estimate the field.
+    source_colors, target_colors : (n, 3), (m, 3) in [0, 1], or None. With both
+        (and ``color_weight > 0``) each sampled point also contributes a
+        photometric row (Park et al. 2017): its own intensity against the
+        target's, read on the nearest target point's tangent plane through the
+        intensity gradient there (:func:`intensity_gradient`).
+    color_weight : weight of a photometric row (intensity difference) against a
+        point-to-plane row (distance), times ``spacing**2`` so that it does not
+        depend on the unit.
 
     Returns ``(displacement (s, 3), sample_index (s,))``: the displacement of
     each sampled source point; :func:`carry_field` spreads it to all points.
@@ -89,6 +136,17 @@ def patch_field(
     X = src[idx].copy()
     N = nrm[idx].copy()
     tree = cKDTree(tgt) if target_tree is None else target_tree
+    use_color = color_weight > 0 and source_colors is not None and target_colors is not None
+    if use_color:
+        ct, gt = intensity_gradient(
+            tgt, tnrm, np.asarray(target_colors, float).mean(axis=1), 2.0 * spacing, tree=tree
+        )
+        # the source's intensity at the samples, smoothed the same way (over all source points)
+        ci = np.asarray(source_colors, float).mean(axis=1)
+        ds, ns = cKDTree(src).query(src[idx], k=min(16, len(src)), workers=-1)
+        ws = np.exp(-((ds.reshape(len(idx), -1) / (2.0 * spacing)) ** 2))
+        cs = (ws * ci[ns.reshape(len(idx), -1)]).sum(axis=1) / ws.sum(axis=1)
+        lam_c = color_weight * spacing**2
     for R in levels:
         nodes = _voxel_nodes(X, 0.5 * R)
         M = len(nodes)
@@ -122,6 +180,17 @@ def patch_field(
             S = sparse.csr_matrix((pw, (pk, np.arange(len(pk)))), shape=(M, len(pk)))
             C = (S @ (a[:, :, None] * a[:, None, :]).reshape(-1, 36)).reshape(M, 6, 6)
             b = -(S @ (a * rr[:, None]))
+            if use_color:
+                # photometric rows: d(rc)/d(motion) = g (tangential), so a = [rel x g; g]
+                g = gt[j]
+                rc = ct[j] + np.einsum("ij,ij->i", g, X - q) - cs
+                sc = max(1.4826 * np.median(np.abs(rc[ok])), 0.02)
+                wc = (w * (lam_c * _tukey(rc, sc) * ok)[:, None]).ravel()
+                gk = np.repeat(g, k, axis=0)
+                ac = np.concatenate([np.cross(rel, gk), gk], axis=1)
+                Sc = sparse.csr_matrix((wc, (pk, np.arange(len(pk)))), shape=(M, len(pk)))
+                C += (Sc @ (ac[:, :, None] * ac[:, None, :]).reshape(-1, 36)).reshape(M, 6, 6)
+                b -= Sc @ (ac * np.repeat(rc, k)[:, None])
             diag = np.array([R * R] * 3 + [1.0] * 3)
             lam = damping * np.trace(C, axis1=1, axis2=2) / 6.0 + 1e-12
             C[:, np.arange(6), np.arange(6)] += lam[:, None] * diag

@@ -388,6 +388,9 @@ def local_motion(
             sample=config.match.patch_sample,
             iterations=config.match.patch_iterations,
             rng=rng,
+            source_colors=src.colors,
+            target_colors=tgt.colors,
+            color_weight=config.match.patch_color,
         )
         d = carry_field(src.xyz, src.xyz[sample], disp, width=max(4.0 * sp, 5.0))
         deformed = src.replace(xyz=src.xyz + d)
