@@ -455,7 +455,9 @@ def main() -> None:
     g = sub.add_parser("search")
     g.add_argument("--sizes", type=int, nargs="+", default=[280, 1000])
     lm = sub.add_parser("landmarks")
-    lm.add_argument("--method", default="refine", choices=["prior", "refine", "crease"])
+    lm.add_argument(
+        "--method", default="fissure", choices=["fissure", "prior", "refine", "crease"]
+    )
     args = p.parse_args()
     {"quality": quality, "speed": speed, "search": search, "landmarks": landmarks}[args.cmd](args)
 

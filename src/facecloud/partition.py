@@ -12,8 +12,12 @@ constraints at t0 and t1. Here:
   the face frame, and moves each to the most creased point within 6 mm: the
   lid opening and the lip crease are concave (a point lies below the mean of
   its neighbours along its normal) or border a hole (eyes are often missing
-  in real scans). (``method="crease"``, following the creases to their
-  lateral ends in wide windows, is kept for comparison; it is worse.)
+  in real scans). With ``method="fissure"`` (the default) the mouth corners
+  and the outer eye corners come from the fissure itself where the scan has
+  one: the lateral ends of the hole inside the lips (open mouth, or the slit
+  of a closed one) or of the eye opening, followed outward along the concave
+  crease. (``method="crease"``, following the creases to their lateral ends
+  in wide windows, is kept for comparison; it is worse.)
 * :func:`partition` labels points ``REST``, ``EYE_RIGHT``, ``EYE_LEFT``,
   ``MOUTH`` from the landmarks; matching then only pairs equal labels and the
   landmarks are pinned (see ``MatchConfig.partition``).
@@ -41,6 +45,8 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from facecloud.cloud import PointCloud, median_spacing
@@ -82,6 +88,13 @@ _PRIOR = {
     "mouth_left": (26.0, -32.0),
 }
 _MOUTH_WINDOW = (-50.0, -18.0, 8.0, 40.0)
+# fissure method: where the hole of the lips / of an eye is searched, relative to the nose tip, mm
+_MOUTH_HOLE = (-70.0, -15.0, 45.0)  # up min, up max, |lateral| max (must straddle the mid-plane)
+_EYE_HOLE = (15.0, 50.0, 5.0, 62.0)  # up min, up max, lateral min, lateral max (per side)
+_MIN_HOLE_SPAN_MM = 12.0  # a fissure spans at least this laterally (drop-outs are smaller)
+_ASYMMETRY_MM = 8.0  # a mouth corner may reach at most this much farther out than the other
+_CREASE_STEP_MM, _CREASE_BAND_MM, _CREASE_MAX_MM = 1.0, 2.0, 8.0  # following a crease outward
+_CREASE_MIN = 0.45  # crease depth (spacings below the neighbours' mean) to keep following
 
 
 def face_frame(cloud: PointCloud) -> NDArray[np.float64]:
@@ -113,21 +126,42 @@ def _concavity(xyz: NDArray[np.float64], normals: NDArray[np.float64], radius: f
 
 
 def detect_landmarks(
-    cloud: PointCloud, method: Literal["prior", "refine", "crease"] = "refine"
+    cloud: PointCloud,
+    method: Literal["fissure", "prior", "refine", "crease"] = "fissure",
+    border: NDArray[np.bool_] | None = None,
 ) -> dict[str, NDArray[np.float64]]:
     """The 7 landmarks (name -> (3,) position in the cloud's frame, mm) of a face scan with normals.
 
-    The nose tip is the most protruding point. The corners, by ``method``:
+    The nose tip is the most protruding point (smoothed over 12 neighbours).
+    The corners, by ``method``:
 
     * ``"prior"``: adult anthropometric averages relative to the nose tip in
       the face frame (Farkas-style: intercanthal width ~32 mm, biocular ~90 mm,
       mouth width ~52 mm; eye corners ~33 mm above the nose tip, mouth
       corners ~32 mm below), snapped to the nearest scan point;
-    * ``"refine"`` (default): the prior, then the most creased point (lid
-      opening, lip crease, hole border) within 6 mm of it;
-    * ``"crease"``: the lateral ends of the creases in wide windows.
+    * ``"refine"``: the prior, then the most creased point (lid opening, lip
+      crease, hole border) within 6 mm of it;
+    * ``"fissure"`` (default): ``"refine"``, then, where the scan has a hole
+      in the fissure, the curvature discontinuity itself. Cue: the scan's
+      border points (``border``, default
+      :func:`facecloud.preprocess.find_boundary`: holes and depth steps)
+      below the nose, straddling the mid-plane, form the rim of the mouth
+      opening (an open mouth, or the slit between closed lips); its lateral
+      extremes are followed outward along the concave lip crease (a point at
+      least 0.45 spacings below its neighbours' mean, within +-2 mm of
+      height, at most 8 mm) to the mouth corners. Likewise the lateral
+      extreme of an eye's hole, followed outward, is the outer eye corner.
+      Prior/check: the mouth rim may reach at most 8 mm farther out on one
+      side than on the other (a drop-out merged with the rim otherwise wins);
+      without a hole (a closed mouth scanned without a slit, eyes behind
+      lids) the ``"refine"`` corner is kept, and the inner eye corners are
+      always the ``"refine"`` ones (the medial end of the eye hole lies
+      ~6 mm off the canthus on ICT-FaceKit);
+    * ``"crease"``: the lateral ends of the creases in wide windows (worse).
 
-    Measured accuracy is in BENCHMARK.md. Raises :class:`InputError` when the
+    Measured (BENCHMARK.md, 6 ICT-FaceKit expressions + 4 procedural faces,
+    ~20k points each): mean error 3.4 mm with ``"fissure"`` (4.5 ``"refine"``,
+    5.0 ``"prior"``); ~0.1 s per scan. Raises :class:`InputError` when the
     cloud has no normals or no points in a window.
     """
     if cloud.normals is None:
@@ -149,17 +183,28 @@ def detect_landmarks(
     tip = xyz[nb[int(np.argmax(smooth))]].mean(axis=0)
     out = {"nose_tip": tip}
     rel = (xyz - tip) @ F.T  # lateral (subject's left +), up, toward sensor
-    depth, border = _concavity(xyz, nrm, max(3.0, 3.0 * spacing))
-    score = depth / max(spacing, 1e-9) + 2.0 * np.clip(border - 0.35, 0.0, None)
-    if method in ("prior", "refine"):
+    depth, edge = _concavity(xyz, nrm, max(3.0, 3.0 * spacing))
+    score = depth / max(spacing, 1e-9) + 2.0 * np.clip(edge - 0.35, 0.0, None)
+    if method in ("prior", "refine", "fissure"):
         plane = cKDTree(rel[:, :2])
         for name, (lat_mm, up_mm) in _PRIOR.items():
             _, i = plane.query([lat_mm, up_mm])
-            if method == "refine":
+            if method != "prior":
                 near = plane.query_ball_point(rel[i, :2], _REFINE_MM[name.split("_")[0]])
                 i = near[int(np.argmax(score[near]))]
             out[name] = xyz[i]
+        if method == "fissure":
+            if border is None:
+                from facecloud.preprocess import find_boundary
+
+                border = find_boundary(cloud, tree=tree)
+            elif border.shape != (len(xyz),):
+                raise InputError(f"border must be ({len(xyz)},) bool, got shape {border.shape}")
+            crease = depth / max(spacing, 1e-9)
+            out |= _fissure_corners(xyz, rel, crease, np.asarray(border, bool), plane, spacing)
         return {k: out[k] for k in LANDMARKS}
+    if method != "crease":
+        raise InputError(f"unknown landmark method {method!r} (fissure, refine, prior or crease)")
     for side, sign in (("left", 1.0), ("right", -1.0)):
         lat = sign * rel[:, 0]
         for part, win in (("eye", _EYE_WINDOW), ("mouth", _MOUTH_WINDOW)):
@@ -175,6 +220,97 @@ def detect_landmarks(
             else:
                 out[f"mouth_{side}"] = xyz[outer]
     return {k: out[k] for k in LANDMARKS}
+
+
+def _widest_component(
+    cand: NDArray[np.intp],
+    xyz: NDArray[np.float64],
+    lat: NDArray[np.float64],
+    link: float,
+    straddle: bool,
+) -> NDArray[np.intp] | None:
+    """The connected piece (points closer than ``link`` chained) of ``cand`` spanning widest laterally.
+
+    ``straddle``: only pieces reaching 5 mm across the mid-plane on both sides.
+    None when no piece spans ``_MIN_HOLE_SPAN_MM``.
+    """
+    if len(cand) < 8:
+        return None
+    pairs = cKDTree(xyz[cand]).query_pairs(link, output_type="ndarray")
+    n = len(cand)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, lab = connected_components(graph, directed=False)
+    x = lat[cand]
+    lo = np.full(lab.max() + 1, np.inf)
+    hi = np.full(lab.max() + 1, -np.inf)
+    np.minimum.at(lo, lab, x)
+    np.maximum.at(hi, lab, x)
+    span = hi - lo
+    if straddle:
+        span[(lo > -5.0) | (hi < 5.0)] = -np.inf
+    best = int(np.argmax(span))
+    if span[best] < _MIN_HOLE_SPAN_MM:
+        return None
+    return cand[lab == best]
+
+
+def _follow_crease(
+    i: int,
+    direction: float,
+    rel: NDArray[np.float64],
+    crease: NDArray[np.float64],
+    plane: cKDTree,
+) -> int:
+    """From point ``i``, step laterally (``direction`` +1 = subject's left) along the concave crease.
+
+    Each 1 mm step takes the most creased point within 2 mm of the next
+    position (lateral, up) that is farther out; stops when it is shallower
+    than ``_CREASE_MIN`` spacings or after ``_CREASE_MAX_MM``.
+    """
+    cur = i
+    for _ in range(int(_CREASE_MAX_MM / _CREASE_STEP_MM)):
+        q = rel[cur, :2] + np.array([direction * _CREASE_STEP_MM, 0.0])
+        near = np.asarray(plane.query_ball_point(q, _CREASE_BAND_MM), dtype=np.intp)
+        near = near[direction * (rel[near, 0] - rel[cur, 0]) > 0.3 * _CREASE_STEP_MM]
+        if len(near) == 0:
+            break
+        j = int(near[np.argmax(crease[near])])
+        if crease[j] < _CREASE_MIN:
+            break
+        cur = j
+    return cur
+
+
+def _fissure_corners(
+    xyz: NDArray[np.float64],
+    rel: NDArray[np.float64],
+    crease: NDArray[np.float64],
+    border: NDArray[np.bool_],
+    plane: cKDTree,
+    spacing: float,
+) -> dict[str, NDArray[np.float64]]:
+    """Mouth corners and outer eye corners from the holes' rims (see :func:`detect_landmarks`)."""
+    out: dict[str, NDArray[np.float64]] = {}
+    lat, up = rel[:, 0], rel[:, 1]
+    link = 2.5 * spacing
+    u0, u1, w = _MOUTH_HOLE
+    cand = np.flatnonzero(border & (up > u0) & (up < u1) & (np.abs(lat) < w))
+    rim = _widest_component(cand, xyz, lat, link, straddle=True)
+    if rim is not None:
+        cap = min(-lat[rim].min(), lat[rim].max()) + _ASYMMETRY_MM
+        rim = rim[np.abs(lat[rim]) <= cap]
+        right, left = int(rim[np.argmin(lat[rim])]), int(rim[np.argmax(lat[rim])])
+        out["mouth_right"] = xyz[_follow_crease(right, -1.0, rel, crease, plane)]
+        out["mouth_left"] = xyz[_follow_crease(left, 1.0, rel, crease, plane)]
+    u0, u1, w0, w1 = _EYE_HOLE
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        sl = sign * lat
+        cand = np.flatnonzero(border & (up > u0) & (up < u1) & (sl > w0) & (sl < w1))
+        rim = _widest_component(cand, xyz, sl, link, straddle=False)
+        if rim is not None:
+            outer = int(rim[np.argmax(sl[rim])])
+            out[f"eye_{side}_outer"] = xyz[_follow_crease(outer, sign, rel, crease, plane)]
+    return out
 
 
 def _crease_ends(
