@@ -51,35 +51,44 @@ def intensity_gradient(
     normals: ArrayLike,
     intensity: ArrayLike,
     width: float,
+    at: ArrayLike | None = None,
     k: int = 16,
     tree: cKDTree | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Smoothed intensity and its gradient in each point's tangent plane (Park et al. 2017).
+    """Local intensity and its gradient in the tangent plane (Park et al. 2017).
 
     xyz, normals : (m, 3); intensity : (m,) (e.g. the mean of RGB in [0, 1]).
-    width : Gaussian width of the smoothing over the ``k`` nearest neighbours (cloud unit).
-    Returns ``(intensity (m,), gradient (m, 3))``: the gradient (intensity per
-    cloud unit) is the weighted least-squares fit of ``c_j - c_i = g . (p_j - p_i)``
-    over the neighbours' offsets projected on the tangent plane, and lies in it.
+    width : Gaussian width of the weights over the ``k`` nearest neighbours (cloud unit).
+    at : indices of the points to evaluate (default all).
+    Returns ``(intensity (a,), gradient (a, 3))`` at those points: the weighted
+    least-squares plane ``c_j = c + g . (p_j - p_i)`` over the neighbours'
+    offsets projected on the point's tangent plane; ``g`` (intensity per cloud
+    unit) lies in that plane, ``c`` is the smoothed intensity.
     """
     pts = as_points(xyz, "xyz")
     nrm = as_points(normals, "normals")
     c = np.asarray(intensity, dtype=np.float64).reshape(len(pts))
+    at = np.arange(len(pts)) if at is None else np.asarray(at, dtype=np.intp)
     tree = cKDTree(pts) if tree is None else tree
     k = min(k, len(pts))
-    d, nb = tree.query(pts, k=k, workers=-1)
-    d, nb = d.reshape(len(pts), k), nb.reshape(len(pts), k)
+    d, nb = tree.query(pts[at], k=k, workers=-1)
+    d, nb = d.reshape(len(at), k), nb.reshape(len(at), k)
     w = np.exp(-((d / width) ** 2))
-    cs = (w * c[nb]).sum(axis=1) / w.sum(axis=1)
-    off = pts[nb] - pts[:, None, :]
-    off -= np.einsum("nkj,nj->nk", off, nrm)[..., None] * nrm[:, None, :]
-    A = np.einsum("nk,nki,nkj->nij", w, off, off)
-    # the normal direction has no data: a small ridge keeps the 3x3 systems regular
-    A += (np.trace(A, axis1=1, axis2=2) * 1e-3 + 1e-12)[:, None, None] * np.eye(3)
-    rhs = np.einsum("nk,nki,nk->ni", w, off, cs[nb] - cs[:, None])
-    g = np.linalg.solve(A, rhs[..., None])[..., 0]
-    g -= np.einsum("ij,ij->i", g, nrm)[:, None] * nrm
-    return cs, g
+    n = nrm[at]
+    # a tangent basis (u, v) per point
+    helper = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    u = np.cross(n, helper)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(n, u)
+    off = pts[nb] - pts[at][:, None, :]
+    basis = np.stack(
+        [np.ones((len(at), k)), np.einsum("nkj,nj->nk", off, u), np.einsum("nkj,nj->nk", off, v)],
+        axis=2,
+    )
+    A = np.einsum("nk,nki,nkj->nij", w, basis, basis)
+    A += (1e-9 + 1e-6 * np.trace(A, axis1=1, axis2=2))[:, None, None] * np.eye(3)
+    sol = np.linalg.solve(A, np.einsum("nk,nki,nk->ni", w, basis, c[nb])[..., None])[..., 0]
+    return sol[:, 0], sol[:, 1:2] * u + sol[:, 2:3] * v
 
 
 def patch_field(
@@ -138,14 +147,14 @@ def patch_field(
     tree = cKDTree(tgt) if target_tree is None else target_tree
     use_color = color_weight > 0 and source_colors is not None and target_colors is not None
     if use_color:
-        ct, gt = intensity_gradient(
-            tgt, tnrm, np.asarray(target_colors, float).mean(axis=1), 2.0 * spacing, tree=tree
+        # the target's intensity planes, computed where a sample lands (cached); the
+        # samples' own intensity smoothed the same way over all source points
+        ti = np.asarray(target_colors, float).mean(axis=1)
+        ct, gt = np.zeros(len(tgt)), np.zeros((len(tgt), 3))
+        done = np.zeros(len(tgt), dtype=bool)
+        cs, _ = intensity_gradient(
+            src, nrm, np.asarray(source_colors, float).mean(axis=1), 2.0 * spacing, at=idx
         )
-        # the source's intensity at the samples, smoothed the same way (over all source points)
-        ci = np.asarray(source_colors, float).mean(axis=1)
-        ds, ns = cKDTree(src).query(src[idx], k=min(16, len(src)), workers=-1)
-        ws = np.exp(-((ds.reshape(len(idx), -1) / (2.0 * spacing)) ** 2))
-        cs = (ws * ci[ns.reshape(len(idx), -1)]).sum(axis=1) / ws.sum(axis=1)
         lam_c = color_weight * spacing**2
     for R in levels:
         nodes = _voxel_nodes(X, 0.5 * R)
@@ -170,27 +179,35 @@ def patch_field(
             # reject exactly them
             s = max(1.4826 * np.median(np.abs(r[ok])), gate / 4.685)
             rw = _tukey(r, s) * ok
-            # rows: one per (point, node) pair; the paper's a = [p x n; n], here about the node
-            pk = kn.ravel()
-            pw = (w * rw[:, None]).ravel()
-            rel = (X[:, None, :] - nodes[kn]).reshape(-1, 3)
-            nqr = np.repeat(nq, k, axis=0)
-            a = np.concatenate([np.cross(rel, nqr), nqr], axis=1)
-            rr = np.repeat(r, k)
-            S = sparse.csr_matrix((pw, (pk, np.arange(len(pk)))), shape=(M, len(pk)))
-            C = (S @ (a[:, :, None] * a[:, None, :]).reshape(-1, 36)).reshape(M, 6, 6)
-            b = -(S @ (a * rr[:, None]))
+            rows = [nq]  # the direction each row measures motion along
+            res = [r]
+            rws = [rw]
             if use_color:
-                # photometric rows: d(rc)/d(motion) = g (tangential), so a = [rel x g; g]
+                # photometric rows (Park et al. 2017): the target's intensity at X's
+                # projection on q's tangent plane minus X's own; d(rc)/d(motion) = g
+                new = np.unique(j[~done[j]])
+                if len(new):
+                    ct[new], gt[new] = intensity_gradient(
+                        tgt, tnrm, ti, 2.0 * spacing, at=new, tree=tree
+                    )
+                    done[new] = True
                 g = gt[j]
                 rc = ct[j] + np.einsum("ij,ij->i", g, X - q) - cs
                 sc = max(1.4826 * np.median(np.abs(rc[ok])), 0.02)
-                wc = (w * (lam_c * _tukey(rc, sc) * ok)[:, None]).ravel()
-                gk = np.repeat(g, k, axis=0)
-                ac = np.concatenate([np.cross(rel, gk), gk], axis=1)
-                Sc = sparse.csr_matrix((wc, (pk, np.arange(len(pk)))), shape=(M, len(pk)))
-                C += (Sc @ (ac[:, :, None] * ac[:, None, :]).reshape(-1, 36)).reshape(M, 6, 6)
-                b -= Sc @ (ac * np.repeat(rc, k)[:, None])
+                rows.append(g)
+                res.append(rc)
+                rws.append(lam_c * _tukey(rc, sc) * ok)
+            nr = len(rows)
+            pk = np.tile(kn.ravel(), nr)
+            pw = np.concatenate([(w * v[:, None]).ravel() for v in rws])
+            dirs = np.concatenate([np.repeat(v, k, axis=0) for v in rows])
+            rel = np.tile((X[:, None, :] - nodes[kn]).reshape(-1, 3), (nr, 1))
+            # one row per (point, node, term); the paper's a = [p x n; n], here about the node
+            a = np.concatenate([np.cross(rel, dirs), dirs], axis=1)
+            rr = np.concatenate([np.repeat(v, k) for v in res])
+            S = sparse.csr_matrix((pw, (pk, np.arange(len(pk)))), shape=(M, len(pk)))
+            C = (S @ (a[:, :, None] * a[:, None, :]).reshape(-1, 36)).reshape(M, 6, 6)
+            b = -(S @ (a * rr[:, None]))
             diag = np.array([R * R] * 3 + [1.0] * 3)
             lam = damping * np.trace(C, axis1=1, axis2=2) / 6.0 + 1e-12
             C[:, np.arange(6), np.arange(6)] += lam[:, None] * diag
