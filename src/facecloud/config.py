@@ -133,7 +133,7 @@ class MatchConfig:
     """method 'patch': source points the field is estimated on"""
     patch_iterations: int = 5
     """method 'patch': point-to-plane iterations per patch size"""
-    patch_color: float = 8e4
+    patch_color: float = 2e5
     """method 'patch': weight of the photometric rows (Park et al. 2017) when both clouds have colours, relative to point-to-plane rows, times spacing**2 (0 = geometry only)"""
     partition: bool = False
     """constrain correspondences to matching face partitions (eyes, mouth, rest) and pin the landmarks"""

@@ -99,7 +99,7 @@ def patch_field(
     spacing: float,
     *,
     levels: tuple[float, ...] = LEVELS_MM,
-    iterations: int = 8,
+    iterations: int | tuple[int, ...] = 8,
     damping: float = 3e-3,
     neighbours: int = 6,
     sample: int = 5000,
@@ -108,7 +108,8 @@ def patch_field(
     rng: np.random.Generator | int | None = None,
     source_colors: ArrayLike | None = None,
     target_colors: ArrayLike | None = None,
-    color_weight: float = 8e4,
+    color_weight: float = 2e5,
+    momentum: float = 0.8,
 ) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
     """Displacements that carry source points onto the target, estimated on a subsample.
 
@@ -117,7 +118,8 @@ def patch_field(
     target_xyz, target_normals : (m, 3).
     spacing : median point spacing (sets the correspondence gates).
     levels : patch radii R, coarse to fine, in the clouds' unit.
-    iterations : point-to-plane iterations per level (correspondences re-found each time).
+    iterations : point-to-plane iterations per level (correspondences re-found each time);
+        one number for every level or one per level.
     damping : Levenberg damping of each node's 6x6 system, relative to its trace;
         keeps directions a patch cannot see (a flat patch's slide) at zero so
         that the neighbours' smoothing fills them in.
@@ -130,6 +132,8 @@ def patch_field(
     color_weight : weight of a photometric row (intensity difference) against a
         point-to-plane row (distance), times ``spacing**2`` so that it does not
         depend on the unit.
+    momentum : fraction of a node's previous step added to its next one (within a
+        level); 0 = plain Gauss-Newton steps.
 
     Returns ``(displacement (s, 3), sample_index (s,))``: the displacement of
     each sampled source point; :func:`carry_field` spreads it to all points.
@@ -156,14 +160,16 @@ def patch_field(
             src, nrm, np.asarray(source_colors, float).mean(axis=1), 2.0 * spacing, at=idx
         )
         lam_c = color_weight * spacing**2
-    for R in levels:
+    per_level = np.broadcast_to(np.asarray(iterations, dtype=int), (len(levels),))
+    for R, n_it in zip(levels, per_level, strict=True):
         nodes = _voxel_nodes(X, 0.5 * R)
         M = len(nodes)
         k = min(neighbours, M)
         node_tree = cKDTree(nodes)
         _, node_nb = node_tree.query(nodes, k=min(7, M))
         node_nb = node_nb.reshape(M, -1)
-        for _ in range(iterations):
+        prev = np.zeros((M, 6))
+        for _ in range(int(n_it)):
             dn, kn = node_tree.query(X, k=k)
             dn, kn = dn.reshape(len(X), k), kn.reshape(len(X), k)
             w = np.exp(-((dn / R) ** 2)) * (dn < 1.5 * R)
@@ -211,9 +217,12 @@ def patch_field(
             diag = np.array([R * R] * 3 + [1.0] * 3)
             lam = damping * np.trace(C, axis1=1, axis2=2) / 6.0 + 1e-12
             C[:, np.arange(6), np.arange(6)] += lam[:, None] * diag
-            x = np.linalg.solve(C, b[..., None])[..., 0]
+            # heavy-ball momentum: point-to-plane sees a slide along a curved surface
+            # only through the curvature, so it takes many small steps the same way
+            x = np.linalg.solve(C, b[..., None])[..., 0] + momentum * prev
             for _ in range(2):  # couple neighbouring patches (as-rigid-as-possible, cheaply)
                 x = 0.5 * x + 0.5 * x[node_nb].mean(axis=1)
+            prev = x
             wn = w / np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
             om, tt = x[kn, :3], x[kn, 3:]
             X = X + np.einsum("ik,ikj->ij", wn, np.cross(om, X[:, None, :] - nodes[kn]) + tt)
