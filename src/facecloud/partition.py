@@ -88,13 +88,16 @@ _PRIOR = {
     "mouth_left": (26.0, -32.0),
 }
 _MOUTH_WINDOW = (-50.0, -18.0, 8.0, 40.0)
+_BEHIND_MM = 3.0  # refine: candidates at most this far behind the neighbourhood's skin
 # fissure method: where the hole of the lips / of an eye is searched, relative to the nose tip, mm
 _MOUTH_HOLE = (-70.0, -15.0, 45.0)  # up min, up max, |lateral| max (must straddle the mid-plane)
 _EYE_HOLE = (15.0, 50.0, 5.0, 62.0)  # up min, up max, lateral min, lateral max (per side)
 _MIN_HOLE_SPAN_MM = 12.0  # a fissure spans at least this laterally (drop-outs are smaller)
+_LEVEL_WEIGHT = 0.5  # mm of lateral reach traded per mm of height difference to the other corner
 _ASYMMETRY_MM = 8.0  # a mouth corner may reach at most this much farther out than the other
 _CREASE_STEP_MM, _CREASE_BAND_MM, _CREASE_MAX_MM = 1.0, 2.0, 8.0  # following a crease outward
-_CREASE_MIN = 0.45  # crease depth (spacings below the neighbours' mean) to keep following
+_CREASE_MIN = 0.45
+FOLLOW_CLOSED = True  # crease depth (spacings below the neighbours' mean) to keep following
 
 
 def face_frame(cloud: PointCloud) -> NDArray[np.float64]:
@@ -187,12 +190,18 @@ def detect_landmarks(
     score = depth / max(spacing, 1e-9) + 2.0 * np.clip(edge - 0.35, 0.0, None)
     if method in ("prior", "refine", "fissure"):
         plane = cKDTree(rel[:, :2])
+        chosen: dict[str, int] = {}
         for name, (lat_mm, up_mm) in _PRIOR.items():
             _, i = plane.query([lat_mm, up_mm])
             if method != "prior":
-                near = plane.query_ball_point(rel[i, :2], _REFINE_MM[name.split("_")[0]])
+                near = np.asarray(
+                    plane.query_ball_point(rel[i, :2], _REFINE_MM[name.split("_")[0]]), np.intp
+                )
+                # skin only: not the eyeball or mouth interior seen through the opening
+                near = near[_on_skin(rel[near])]
                 i = near[int(np.argmax(score[near]))]
             out[name] = xyz[i]
+            chosen[name] = int(i)
         if method == "fissure":
             if border is None:
                 from facecloud.preprocess import find_boundary
@@ -201,7 +210,9 @@ def detect_landmarks(
             elif border.shape != (len(xyz),):
                 raise InputError(f"border must be ({len(xyz)},) bool, got shape {border.shape}")
             crease = depth / max(spacing, 1e-9)
-            out |= _fissure_corners(xyz, rel, crease, np.asarray(border, bool), plane, spacing)
+            out |= _fissure_corners(
+                xyz, rel, crease, np.asarray(border, bool), plane, spacing, chosen
+            )
         return {k: out[k] for k in LANDMARKS}
     if method != "crease":
         raise InputError(f"unknown landmark method {method!r} (fissure, refine, prior or crease)")
@@ -220,6 +231,23 @@ def detect_landmarks(
             else:
                 out[f"mouth_{side}"] = xyz[outer]
     return {k: out[k] for k in LANDMARKS}
+
+
+def _on_skin(rel: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """(m,) bool: points (lateral, up, forward in mm) not deeper than ``_BEHIND_MM`` behind their plane.
+
+    A plane ``forward = a + b lateral + c up`` is fitted (twice, the second time
+    without the points far behind the first) so that an eyeball or a mouth
+    interior seen through the opening is not taken for the crease.
+    """
+    keep = np.ones(len(rel), dtype=bool)
+    A = np.c_[np.ones(len(rel)), rel[:, :2]]
+    for _ in range(2):
+        if keep.sum() < 3:
+            return np.ones(len(rel), dtype=bool)
+        coef, *_ = np.linalg.lstsq(A[keep], rel[keep, 2], rcond=None)
+        keep = rel[:, 2] - A @ coef >= -_BEHIND_MM
+    return keep
 
 
 def _widest_component(
@@ -288,6 +316,8 @@ def _fissure_corners(
     border: NDArray[np.bool_],
     plane: cKDTree,
     spacing: float,
+    start: dict[str, int],
+    follow_closed: bool = FOLLOW_CLOSED,
 ) -> dict[str, NDArray[np.float64]]:
     """Mouth corners and outer eye corners from the holes' rims (see :func:`detect_landmarks`)."""
     out: dict[str, NDArray[np.float64]] = {}
@@ -300,6 +330,15 @@ def _fissure_corners(
         cap = min(-lat[rim].min(), lat[rim].max()) + _ASYMMETRY_MM
         rim = rim[np.abs(lat[rim]) <= cap]
         right, left = int(rim[np.argmin(lat[rim])]), int(rim[np.argmax(lat[rim])])
+        # symmetry prior: each corner as lateral as possible at about the other one's height
+        for _ in range(2):
+            right, left = (
+                int(rim[np.argmax(-lat[rim] - _LEVEL_WEIGHT * np.abs(up[rim] - up[left]))]),
+                int(rim[np.argmax(lat[rim] - _LEVEL_WEIGHT * np.abs(up[rim] - up[right]))]),
+            )
+    elif follow_closed:
+        right, left = int(start["mouth_right"]), int(start["mouth_left"])
+    if rim is not None or follow_closed:
         out["mouth_right"] = xyz[_follow_crease(right, -1.0, rel, crease, plane)]
         out["mouth_left"] = xyz[_follow_crease(left, 1.0, rel, crease, plane)]
     u0, u1, w0, w1 = _EYE_HOLE
