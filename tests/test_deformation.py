@@ -6,7 +6,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from facecloud.cloud import PointCloud
-from facecloud.deformation import carry_field, patch_field
+from facecloud.deformation import carry_field, intensity_gradient, patch_field
 from facecloud.normals import estimate_normals
 
 
@@ -68,3 +68,58 @@ def test_carry_field_reproduces_a_smooth_field(rng):
     assert np.abs(carried - field).mean() < 0.02
     inner = np.all(np.abs(pts[:, :2]) < 45, axis=1)  # one-sided averages at the border
     assert np.abs(carried - field)[inner].max() < 0.1
+
+
+def _painted_plane(rng, shift_x: float = 0.0):
+    """A flat 100 x 100 mm sheet on a jittered 1 mm grid, painted with smooth dark blobs
+    that move with the skin: the material point (x, y) sits at (x + shift_x, y)."""
+    g = np.arange(-50, 50, 1.0)
+    x, y = (a.ravel() for a in np.meshgrid(g, g))
+    x = x + rng.uniform(-0.3, 0.3, x.size)
+    y = y + rng.uniform(-0.3, 0.3, y.size)
+    blobs = [(-20.0, 10.0), (15.0, 20.0), (10.0, -20.0), (-15.0, -25.0)]
+    ink = sum(np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * 5.0**2)) for cx, cy in blobs)
+    intensity = 0.8 - 0.6 * np.clip(ink, 0, 1)
+    xyz = np.column_stack([x + shift_x, y, rng.normal(0, 0.05, x.size)])
+    return xyz, np.repeat(intensity[:, None], 3, axis=1)
+
+
+def test_colour_rows_recover_a_slide_that_geometry_cannot_see(rng):
+    src_xyz, src_col = _painted_plane(rng)
+    tgt_xyz, tgt_col = _painted_plane(rng, shift_x=3.0)  # flat: only the paint shows the slide
+    normals = np.tile([0.0, 0.0, 1.0], (len(src_xyz), 1))
+    tnormals = np.tile([0.0, 0.0, 1.0], (len(tgt_xyz), 1))
+    truth = np.array([3.0, 0.0, 0.0])
+    inner = np.all(np.abs(src_xyz[:, :2]) < 35, axis=1)
+    kw = dict(sample=3000, rng=0, levels=(40.0, 25.0, 15.0))
+    d0, i0 = patch_field(src_xyz, normals, tgt_xyz, tnormals, 1.0, **kw)
+    d1, i1 = patch_field(
+        src_xyz,
+        normals,
+        tgt_xyz,
+        tnormals,
+        1.0,
+        source_colors=src_col,
+        target_colors=tgt_col,
+        **kw,
+    )
+    e0 = np.linalg.norm(d0 - truth, axis=1)[inner[i0]].mean()
+    e1 = np.linalg.norm(d1 - truth, axis=1)[inner[i1]].mean()
+    assert e0 > 2.5  # geometry alone: a flat sheet shows no slide
+    assert e1 < 0.25 * e0
+    # without the target's colours the term is off: the same field as geometry alone
+    d2, _ = patch_field(src_xyz, normals, tgt_xyz, tnormals, 1.0, source_colors=src_col, **kw)
+    assert np.allclose(d2, d0)
+
+
+def test_intensity_gradient_of_a_ramp_on_a_tilted_plane(rng):
+    uv = rng.uniform(-20, 20, (3000, 2))
+    n = np.array([0.0, 0.6, 0.8])  # the plane z = -0.75 y, unit normal n
+    u, v = np.array([1.0, 0.0, 0.0]), np.cross(n, [1.0, 0.0, 0.0])
+    xyz = uv[:, :1] * u + uv[:, 1:] * v
+    c = 0.5 + 0.01 * uv[:, 0] - 0.02 * uv[:, 1]  # intensity per mm along u and v
+    at = np.flatnonzero(np.all(np.abs(uv) < 15, axis=1))
+    cs, g = intensity_gradient(xyz, np.tile(n, (len(xyz), 1)), c, 2.0, at=at)
+    assert np.allclose(g, 0.01 * u - 0.02 * v, atol=2e-3)
+    assert np.abs(g @ n).max() < 1e-9  # in the tangent plane
+    assert np.allclose(cs, c[at], atol=2e-3)  # a linear ramp survives the smoothing
