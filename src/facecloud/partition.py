@@ -97,6 +97,7 @@ _LEVEL_WEIGHT = 0.5  # mm of lateral reach traded per mm of height difference to
 _ASYMMETRY_MM = 8.0  # a mouth corner may reach at most this much farther out than the other
 _CREASE_STEP_MM, _CREASE_BAND_MM, _CREASE_MAX_MM = 1.0, 2.0, 8.0  # following a crease outward
 _CREASE_MIN = 0.45
+_CREASE_SEAT_MM = 5.0  # the crease is looked for this far around the rim's extreme
 FOLLOW_CLOSED = True  # crease depth (spacings below the neighbours' mean) to keep following
 
 
@@ -296,6 +297,11 @@ def _follow_crease(
     than ``_CREASE_MIN`` spacings or after ``_CREASE_MAX_MM``.
     """
     cur = i
+    # the rim's extreme may sit on a lip's edge beside the crease: start on the crease when near
+    near = np.asarray(plane.query_ball_point(rel[i, :2], _CREASE_SEAT_MM), dtype=np.intp)
+    near = near[direction * (rel[near, 0] - rel[i, 0]) >= 0.0]
+    if len(near) and crease[near].max() >= _CREASE_MIN:
+        cur = int(near[np.argmax(crease[near])])
     for _ in range(int(_CREASE_MAX_MM / _CREASE_STEP_MM)):
         q = rel[cur, :2] + np.array([direction * _CREASE_STEP_MM, 0.0])
         near = np.asarray(plane.query_ball_point(q, _CREASE_BAND_MM), dtype=np.intp)
