@@ -154,8 +154,9 @@ class MorphConfig:
     """RBF width h of eq. 3 (0 = from the data)"""
     stabilize: bool = False
     """frames in the source's head frame (no rigid motion)"""
-    blank_spacings: float = 2.0
-    """target points with no source point within this many spacings at t=1 join the frames (no blanks)"""
+    blank_spacings: float = 1.3
+    """target points with no source point within this many spacings at t=1 join the frames (no blanks);
+    at 2.0 a rendered crack showed around holes of one scan that the other covers"""
     extras: Literal["field", "project"] = "field"
     """where those target points start: 'field' = moved back by the motion of the surface around them, 'project' = snapped onto the source surface"""
 
