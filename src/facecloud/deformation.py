@@ -14,10 +14,33 @@ shrinks from the whole lower face (60 mm) to features (15 mm): big patches
 first catch the motion that only their curvature reveals, small ones then fit
 the detail.
 
+Two additions (second round, measured with ``benchmarks/bench_morph.py
+quality``; ratios are mean correspondence error / nearest neighbours after ICP):
+
+* Colour: geometry cannot see skin sliding along a surface that keeps its
+  shape (the synthetic jaw's rotation about its hinge moves the chin 37 mm
+  almost entirely tangentially; with geometry alone the chin's error was 38 mm
+  and only ~0 % of its motion was found). When both clouds carry colours, each
+  sample adds the photometric row of Park et al. 2017 ("Colored point cloud
+  registration"): its intensity against the target's, read on the nearest
+  target point's tangent plane through the intensity gradient there
+  (:func:`intensity_gradient`), same twist parametrisation and Tukey kernel.
+  Synthetic pairs: smile 0.56 -> 0.27, jaw_open 1.00 -> 0.76, surprise 1.03
+  -> 0.54 (weight flat between 8e4 and 6e5 x spacing**2).
+* Momentum: a slide revealed only by curvature is found in many small steps
+  the same way (20 iterations instead of 5 took the four large-motion pairs
+  from 0.72 to 0.61); heavy-ball momentum on the node twists (0.8 of the
+  previous step, within a level) gets there at the cost of 5: mean over the 8
+  pairs 0.61 -> 0.54 (one pair worse: Spacetime smile 0.61 -> 0.68).
+
+Tried and not kept: larger gates at the coarse levels or an extra 80/100 mm
+level (the gates pass 90-100 % of the synthetic jaw's points already; mixed
+results per pair), no smoothing of the node twists (worse, 0.744 vs 0.732).
+
 The field is estimated on a subsample of the source and carried to every
 point by Gaussian-weighted averaging of the subsample's displacements (the
 field is smooth at the finest patch size). Lengths are in the clouds' unit;
-``levels`` default to millimetre-sized faces and are scaled by ``scale``.
+``levels`` default to millimetre-sized faces.
 """
 
 from __future__ import annotations
