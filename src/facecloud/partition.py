@@ -96,9 +96,8 @@ _MIN_HOLE_SPAN_MM = 12.0  # a fissure spans at least this laterally (drop-outs a
 _LEVEL_WEIGHT = 0.5  # mm of lateral reach traded per mm of height difference to the other corner
 _ASYMMETRY_MM = 8.0  # a mouth corner may reach at most this much farther out than the other
 _CREASE_STEP_MM, _CREASE_BAND_MM, _CREASE_MAX_MM = 1.0, 2.0, 8.0  # following a crease outward
-_CREASE_MIN = 0.45
+_CREASE_MIN = 0.45  # crease depth (spacings below the neighbours' mean) to keep following
 _CREASE_SEAT_MM = 5.0  # the crease is looked for this far around the rim's extreme
-FOLLOW_CLOSED = True  # crease depth (spacings below the neighbours' mean) to keep following
 
 
 def face_frame(cloud: PointCloud) -> NDArray[np.float64]:
@@ -207,7 +206,7 @@ def detect_landmarks(
             if border is None:
                 from facecloud.preprocess import find_boundary
 
-                border = find_boundary(cloud, tree=tree)
+                border = find_boundary(cloud, depth_jump=10.0 * spacing, tree=tree)
             elif border.shape != (len(xyz),):
                 raise InputError(f"border must be ({len(xyz)},) bool, got shape {border.shape}")
             crease = depth / max(spacing, 1e-9)
@@ -323,7 +322,6 @@ def _fissure_corners(
     plane: cKDTree,
     spacing: float,
     start: dict[str, int],
-    follow_closed: bool = FOLLOW_CLOSED,
 ) -> dict[str, NDArray[np.float64]]:
     """Mouth corners and outer eye corners from the holes' rims (see :func:`detect_landmarks`)."""
     out: dict[str, NDArray[np.float64]] = {}
@@ -342,11 +340,10 @@ def _fissure_corners(
                 int(rim[np.argmax(-lat[rim] - _LEVEL_WEIGHT * np.abs(up[rim] - up[left]))]),
                 int(rim[np.argmax(lat[rim] - _LEVEL_WEIGHT * np.abs(up[rim] - up[right]))]),
             )
-    elif follow_closed:
+    else:  # closed lips without a slit: follow the lip crease from the refined corners
         right, left = int(start["mouth_right"]), int(start["mouth_left"])
-    if rim is not None or follow_closed:
-        out["mouth_right"] = xyz[_follow_crease(right, -1.0, rel, crease, plane)]
-        out["mouth_left"] = xyz[_follow_crease(left, 1.0, rel, crease, plane)]
+    out["mouth_right"] = xyz[_follow_crease(right, -1.0, rel, crease, plane)]
+    out["mouth_left"] = xyz[_follow_crease(left, 1.0, rel, crease, plane)]
     u0, u1, w0, w1 = _EYE_HOLE
     for side, sign in (("left", 1.0), ("right", -1.0)):
         sl = sign * lat
