@@ -416,10 +416,15 @@ def landmarks(args) -> None:
         s, _, tr = scan_pair(e, e, head_motion=(10.0, 20.0), rng=5)
         cases.append((f"synthetic {e}", s, tr.source_landmarks))
     errs = {k: [] for k in LANDMARKS}
+    seconds = []
     print("case | " + " | ".join(LANDMARKS) + " | mean")
     for name, cloud, truth in cases:
         c, _ = prepare(cloud, Config(), np.random.default_rng(0))
+        if args.geometric:  # no range-image grid: borders from the geometric test
+            c = c.replace(attributes={k: v for k, v in c.attributes.items() if k != "pixel"})
+        t0 = time.perf_counter()
         found = detect_landmarks(c, method=args.method)
+        seconds.append((time.perf_counter() - t0, len(c)))
         e = {k: float(np.linalg.norm(found[k] - truth[k])) for k in LANDMARKS}
         for k in LANDMARKS:
             errs[k].append(e[k])
@@ -432,6 +437,11 @@ def landmarks(args) -> None:
         "mean | "
         + " | ".join(f"{np.mean(errs[k]):.1f}" for k in LANDMARKS)
         + f" | {np.mean([np.mean(v) for v in errs.values()]):.1f}"
+    )
+    t, n = np.array(seconds).T
+    print(
+        f"detect_landmarks: median {np.median(t):.3f} s, max {t.max():.3f} s per scan "
+        f"({n.min():.0f}-{n.max():.0f} points), load {os.getloadavg()[0]:.1f}"
     )
 
 
@@ -455,9 +465,8 @@ def main() -> None:
     g = sub.add_parser("search")
     g.add_argument("--sizes", type=int, nargs="+", default=[280, 1000])
     lm = sub.add_parser("landmarks")
-    lm.add_argument(
-        "--method", default="fissure", choices=["fissure", "prior", "refine", "crease"]
-    )
+    lm.add_argument("--method", default="fissure", choices=["fissure", "prior", "refine", "crease"])
+    lm.add_argument("--geometric", action="store_true", help="drop the pixel grid before detecting")
     args = p.parse_args()
     {"quality": quality, "speed": speed, "search": search, "landmarks": landmarks}[args.cmd](args)
 

@@ -113,11 +113,17 @@ def face_frame(cloud: PointCloud) -> NDArray[np.float64]:
     return np.stack([left, up, forward])
 
 
-def _concavity(xyz: NDArray[np.float64], normals: NDArray[np.float64], radius: float):
-    """Per point: depth below the mean of its neighbours along the normal, and a border score."""
-    tree = cKDTree(xyz)
-    k = 24
-    d, idx = tree.query(xyz, k=k, workers=-1)
+def _concavity(
+    xyz: NDArray[np.float64],
+    normals: NDArray[np.float64],
+    radius: float,
+    d: NDArray[np.float64],
+    idx: NDArray[np.intp],
+):
+    """Per point: depth below the mean of its neighbours along the normal, and a border score.
+
+    ``d``, ``idx``: (n, k) distances and indices of each point's k nearest neighbours (itself first).
+    """
     w = (d <= radius).astype(float)
     w[:, 0] = 1.0
     mean = np.einsum("nk,nkd->nd", w, xyz[idx]) / w.sum(1, keepdims=True)
@@ -171,22 +177,23 @@ def detect_landmarks(
         raise InputError("landmark detection needs normals (run estimate_normals first)")
     xyz, nrm = cloud.xyz, cloud.normals
     F = face_frame(cloud)
-    spacing = median_spacing(xyz)
+    tree = cKDTree(xyz)
+    spacing = median_spacing(xyz, tree)
+    d24, nb24 = tree.query(xyz, k=min(24, len(xyz)), workers=-1)
     # nose tip: the most protruding point (smoothed over ~3 mm), near the middle of the face
     centre = np.median(xyz, axis=0)
     local = (xyz - centre) @ F.T
     central = np.linalg.norm(local[:, :2], axis=1) < 70.0
     if not central.any():
         central[:] = True
-    tree = cKDTree(xyz)
     height = local[:, 2]
-    _, nb = tree.query(xyz, k=12, workers=-1)
+    nb = nb24[:, :12]
     smooth = height[nb].mean(axis=1)
     smooth[~central] = -np.inf
     tip = xyz[nb[int(np.argmax(smooth))]].mean(axis=0)
     out = {"nose_tip": tip}
     rel = (xyz - tip) @ F.T  # lateral (subject's left +), up, toward sensor
-    depth, edge = _concavity(xyz, nrm, max(3.0, 3.0 * spacing))
+    depth, edge = _concavity(xyz, nrm, max(3.0, 3.0 * spacing), d24, nb24)
     score = depth / max(spacing, 1e-9) + 2.0 * np.clip(edge - 0.35, 0.0, None)
     if method in ("prior", "refine", "fissure"):
         plane = cKDTree(rel[:, :2])
