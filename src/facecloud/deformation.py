@@ -30,8 +30,10 @@ quality``; ratios are mean correspondence error / nearest neighbours after ICP):
 * Momentum: a slide revealed only by curvature is found in many small steps
   the same way (20 iterations instead of 5 took the four large-motion pairs
   from 0.72 to 0.61); heavy-ball momentum on the node twists (0.8 of the
-  previous step, within a level) gets there at the cost of 5: mean over the 8
-  pairs 0.61 -> 0.54 (one pair worse: Spacetime smile 0.61 -> 0.68).
+  previous step, within a level) gets there at the cost of 5. With colour:
+  mean over the 8 pairs 0.61 -> 0.54 (synthetic jaw_open 0.76 -> 0.58,
+  surprise 0.54 -> 0.23, ICT jawOpen 0.70 -> 0.63; Spacetime smile worse,
+  0.61 -> 0.68). On geometry alone it is neutral (0.732 -> 0.741 over the 8).
 
 Tried and not kept: larger gates at the coarse levels or an extra 80/100 mm
 level (the gates pass 90-100 % of the synthetic jaw's points already; mixed
