@@ -16,7 +16,9 @@ constraints at t0 and t1. Here:
   and the outer eye corners come from the fissure itself where the scan has
   one: the lateral ends of the hole inside the lips (open mouth, or the slit
   of a closed one) or of the eye opening, followed outward along the concave
-  crease. (``method="crease"``, following the creases to their lateral ends
+  crease; closed lips without a hole: the refined corners followed along the
+  lip crease. Mean error 2.8 mm on the BENCHMARK.md cases (ICT-FaceKit's
+  68-point landmarks and the procedural face). (``method="crease"``, following the creases to their lateral ends
   in wide windows, is kept for comparison; it is worse.)
 * :func:`partition` labels points ``REST``, ``EYE_RIGHT``, ``EYE_LEFT``,
   ``MOUTH`` from the landmarks; matching then only pairs equal labels and the
@@ -149,29 +151,36 @@ def detect_landmarks(
       mouth width ~52 mm; eye corners ~33 mm above the nose tip, mouth
       corners ~32 mm below), snapped to the nearest scan point;
     * ``"refine"``: the prior, then the most creased point (lid opening, lip
-      crease, hole border) within 6 mm of it;
-    * ``"fissure"`` (default): ``"refine"``, then, where the scan has a hole
-      in the fissure, the curvature discontinuity itself. Cue: the scan's
-      border points (``border``, default
+      crease, hole border) within 6 mm of it, among the points at most 3 mm
+      behind a plane fitted to that neighbourhood (not the eyeball or the
+      mouth interior seen through the opening);
+    * ``"fissure"`` (default): ``"refine"``, then the curvature discontinuity
+      itself. Cue: the scan's border points (``border``, default
       :func:`facecloud.preprocess.find_boundary`: holes and depth steps)
-      below the nose, straddling the mid-plane, form the rim of the mouth
-      opening (an open mouth, or the slit between closed lips); its lateral
-      extremes are followed outward along the concave lip crease (a point at
-      least 0.45 spacings below its neighbours' mean, within +-2 mm of
-      height, at most 8 mm) to the mouth corners. Likewise the lateral
-      extreme of an eye's hole, followed outward, is the outer eye corner.
-      Prior/check: the mouth rim may reach at most 8 mm farther out on one
-      side than on the other (a drop-out merged with the rim otherwise wins);
-      without a hole (a closed mouth scanned without a slit, eyes behind
-      lids) the ``"refine"`` corner is kept, and the inner eye corners are
-      always the ``"refine"`` ones (the medial end of the eye hole lies
-      ~6 mm off the canthus on ICT-FaceKit);
+      below the nose form pieces; the widest one straddling the mid-plane is
+      the rim of the mouth opening (an open mouth, or the slit between closed
+      lips). Its lateral extremes, with a symmetry prior (each corner as far
+      out as possible at about the other's height, 0.5 mm of reach per mm of
+      height difference; at most 8 mm farther out than the other side, else
+      a drop-out merged with the rim would win), are followed outward along
+      the concave lip crease (the most creased point within 2 mm of each 1 mm
+      step, while at least 0.45 spacings below its neighbours' mean, at most
+      8 mm; the start moves onto the crease within 5 mm). Without a rim
+      (closed lips scanned without a slit) the ``"refine"`` corners are
+      followed the same way. The lateral extreme of an eye's hole, followed
+      outward, is the outer eye corner; without a hole (eyes behind lids)
+      the ``"refine"`` corner stays. The inner eye corners are always the
+      ``"refine"`` ones (the medial end of the eye hole lies ~6 mm off the
+      canthus on ICT-FaceKit);
     * ``"crease"``: the lateral ends of the creases in wide windows (worse).
 
-    Measured (BENCHMARK.md, 6 ICT-FaceKit expressions + 4 procedural faces,
-    ~20k points each): mean error 3.4 mm with ``"fissure"`` (4.5 ``"refine"``,
-    5.0 ``"prior"``); ~0.1 s per scan. Raises :class:`InputError` when the
-    cloud has no normals or no points in a window.
+    Measured (BENCHMARK.md "Landmarks", 6 ICT-FaceKit expressions incl.
+    jawOpen + 4 procedural faces, 18-22k points each): mean error 2.8 mm
+    with ``"fissure"`` on range images (mouth corners 3.8 / 3.4 mm), 3.4 mm
+    when the borders come from the geometric test (no ``pixel`` attribute;
+    open mouths are then worse), 4.2 mm ``"refine"``; ~0.1 s per scan.
+    Raises :class:`InputError` when the cloud has no normals, ``border`` has
+    the wrong shape, ``method`` is unknown, or (``"crease"``) a window is empty.
     """
     if cloud.normals is None:
         raise InputError("landmark detection needs normals (run estimate_normals first)")
