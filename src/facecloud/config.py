@@ -99,6 +99,12 @@ class RegistrationConfig:
     """the rigid weighting's scale comes from this quantile of the averaged residuals (0.5 = MAD): lower tolerates more moving skin"""
     rigid_width: float = 3.0
     """the rigid weighting is a Tukey kernel cut off at this many robust standard deviations of the averaged residuals"""
+    rigid_wide_k: int = 128
+    """the rigid weighting also averages the residuals over this many sample neighbours (a second kernel; <= smoothing_k = off)"""
+    rigid_wide_width: float = 2.0
+    """cut-off of the wide kernel, in robust standard deviations of the wide averages"""
+    rigid_wide_floor: float = 0.1
+    """the wide kernel's weights are floored at this (0 = may zero a point; 1 = off)"""
     max_normal_angle_deg: float = 60.0
     """reject pairs whose normals differ by more than this (sign ignored)"""
     degenerate_ratio: float = 1e-3

@@ -486,6 +486,7 @@ class _Source:
     xyz: NDArray[np.float64]  # (m, 3) the sample after the denoising filter, source frame
     normals: NDArray[np.float64]  # (m, 3)
     smooth_nb: NDArray[np.intp]  # (m, ks) sample neighbours for residual averaging
+    wide_nb: NDArray[np.intp] | None  # (m, kw) wider neighbourhoods for the second rigid kernel
     radius: float
     raw: NDArray[np.float64]  # (m, 3) the sample as measured
 
@@ -569,6 +570,7 @@ def align(
         fine.xyz[coarse_sel],
         fine.normals[coarse_sel],
         fine.smooth_nb[coarse_sel],
+        None,  # the coarse stage has no rigid weighting
         fine.radius,
         fine.raw[coarse_sel],
     )
@@ -679,6 +681,14 @@ def _icp(
             rs = rv[nb].sum(axis=1) / np.maximum(cnt, 1)
             sigma = _scale(rs[ok], s, cfg.rigid_quantile)
             w[ok] *= robust_weights(rs[ok], "tukey", sigma * cfg.rigid_width / _KERNEL_C["tukey"])
+            if src.wide_nb is not None:
+                # the same over ~8x wider patches: their averages see motions below the noise of
+                # the small ones (the eyes and cheeks near a jaw that opens); floored, so that
+                # they cannot take all the weight off a region and leave a motion unconstrained
+                rw = rv[src.wide_nb].sum(axis=1) / np.maximum(ok[src.wide_nb].sum(axis=1), 1)
+                sw = _scale(rw[ok], s, cfg.rigid_quantile) * cfg.rigid_wide_width
+                fl = cfg.rigid_wide_floor
+                w[ok] *= fl + (1.0 - fl) * robust_weights(rw[ok], "tukey", sw / _KERNEL_C["tukey"])
         score = float(np.sum(np.minimum(np.where(ok, r * r, np.inf), d_max * d_max))) / len(X)
         c = (X[ok] * w[ok, None]).sum(axis=0) / max(w[ok].sum(), 1e-300)
         C, b = point_to_plane_system(X[ok] - c, q[ok] - c, nq[ok], w[ok])
@@ -844,8 +854,11 @@ def _make_source(
     if not radius > 0:
         raise DegenerateError("source points coincide: nothing to align")
     ks = min(cfg.smoothing_k, len(pts))
-    _, nb = cKDTree(pts).query(pts, k=ks, workers=_workers(len(pts)))
-    return _Source(pts, nrm[sel], nb.reshape(len(pts), ks), radius, xyz[pool[sel]])
+    kw = min(cfg.rigid_wide_k, len(pts))
+    _, nb = cKDTree(pts).query(pts, k=max(ks, kw), workers=_workers(len(pts)))
+    nb = nb.reshape(len(pts), max(ks, kw))
+    wide = nb if cfg.rigid_wide_k > cfg.smoothing_k else None
+    return _Source(pts, nrm[sel], nb[:, :ks], wide, radius, xyz[pool[sel]])
 
 
 def _local_surface(
@@ -896,6 +909,10 @@ def _check_config(cfg: RegistrationConfig) -> None:
         )
     if not 0 < cfg.shrink <= 1:
         raise InputError("registration.shrink must be in (0, 1]")
+    if not 0 <= cfg.rigid_wide_floor <= 1:
+        raise InputError(
+            f"registration.rigid_wide_floor must be in [0, 1], got {cfg.rigid_wide_floor}"
+        )
 
 
 def _translation(t: NDArray[np.float64]) -> NDArray[np.float64]:
