@@ -77,6 +77,8 @@ def test_open_mouth_corners_come_from_the_rim_of_the_lips():
         detect_landmarks(cloud, border=np.zeros(3, dtype=bool))
     with pytest.raises(InputError, match="unknown landmark method"):
         detect_landmarks(cloud, method="nope")  # type: ignore[arg-type]
+    with pytest.raises(InputError, match="10 points"):
+        detect_landmarks(cloud.select(np.arange(10)))
 
 
 @pytest.mark.parametrize("expression", ["neutral", "jawOpen"])

@@ -179,16 +179,19 @@ def detect_landmarks(
     with ``"fissure"`` on range images (mouth corners 3.8 / 3.4 mm), 3.4 mm
     when the borders come from the geometric test (no ``pixel`` attribute;
     open mouths are then worse), 4.2 mm ``"refine"``; ~0.1 s per scan.
-    Raises :class:`InputError` when the cloud has no normals, ``border`` has
-    the wrong shape, ``method`` is unknown, or (``"crease"``) a window is empty.
+    Raises :class:`InputError` when the cloud has no normals or fewer than
+    24 points, ``border`` has the wrong shape, ``method`` is unknown, or
+    (``"crease"``) a window is empty.
     """
     if cloud.normals is None:
         raise InputError("landmark detection needs normals (run estimate_normals first)")
     xyz, nrm = cloud.xyz, cloud.normals
     F = face_frame(cloud)
+    if len(xyz) < 24:
+        raise InputError(f"landmark detection needs a face scan, got {len(xyz)} points")
     tree = cKDTree(xyz)
     spacing = median_spacing(xyz, tree)
-    d24, nb24 = tree.query(xyz, k=min(24, len(xyz)), workers=-1)
+    d24, nb24 = tree.query(xyz, k=24, workers=-1)
     # nose tip: the most protruding point (smoothed over ~3 mm), near the middle of the face
     centre = np.median(xyz, axis=0)
     local = (xyz - centre) @ F.T
