@@ -278,6 +278,8 @@ def test_bad_inputs_raise_input_error():
         align(good.xyz, good)  # type: ignore[arg-type]
     with pytest.raises(InputError, match="min_correspondence"):
         align(good, good, RegistrationConfig(min_correspondence_spacings=0))
+    with pytest.raises(InputError, match="rigid_wide_floor"):
+        align(good, good, RegistrationConfig(rigid_wide_floor=1.5))
 
 
 # -- real faces ----------------------------------------------------------------------------
@@ -452,6 +454,30 @@ def test_expression_does_not_drag_the_rigid_estimate():
         assert rot < 0.05 and tr < 0.06, (rot, tr)
         # the robust, rigid-weighted estimate is several times closer than plain point-to-plane
         assert rot < rot_plain / 2.5 and tr < tr_plain / 2.5, (rot, rot_plain, tr, tr_plain)
+
+
+def test_wide_rigid_kernel_holds_when_most_of_the_face_moves():
+    """ICT jawOpen (~75% of the face region moves, the eyes and cheeks by 0.02-0.2 mm):
+    the wide rigid kernel halves the rotation error of the 16-neighbour kernel alone."""
+    from facecloud.synthetic import scan_pair
+
+    data = np.load(need(DATA / "ict_facekit" / "ict_face_region_expressions.npz"))
+    names = list(data["expression_names"])
+    neutral, jaw = data["neutral"] * 10.0, data["expressions"][names.index("jawOpen")] * 10.0
+    narrow = RegistrationConfig(rigid_wide_k=0)
+    for seed in (1000, 1003):
+        src, tgt, truth = scan_pair(
+            neutral, jaw, data["triangles"], head_motion=(10.0, 20.0), rng=seed, noise=0.15
+        )
+        centre = tgt.xyz.mean(axis=0)
+        rot, tr = motion_error(
+            align(src, tgt, rng=0).T_target_source, truth.T_target_source, centre
+        )
+        rot_n, _ = motion_error(
+            align(src, tgt, narrow, rng=0).T_target_source, truth.T_target_source, centre
+        )
+        assert rot < 0.05 and tr < 0.05, (seed, rot, tr)
+        assert rot < rot_n / 2, (seed, rot, rot_n)
 
 
 def test_large_head_motion_converges_on_scans():
