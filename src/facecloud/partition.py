@@ -178,7 +178,7 @@ def detect_landmarks(
     jawOpen + 4 procedural faces, 18-22k points each): mean error 2.8 mm
     with ``"fissure"`` on range images (mouth corners 3.8 / 3.4 mm), 3.4 mm
     when the borders come from the geometric test (no ``pixel`` attribute;
-    open mouths are then worse), 4.2 mm ``"refine"``; ~0.1 s per scan.
+    open mouths are then worse), 4.2 mm ``"refine"``; ~0.11 s CPU per scan.
     Raises :class:`InputError` when the cloud has no normals or fewer than
     24 points, ``border`` has the wrong shape, ``method`` is unknown, or
     (``"crease"``) a window is empty.
