@@ -53,6 +53,20 @@ jaw-open pairs, see BENCHMARK.md). In the order they act:
    the parts of the face that did not move (forehead, nose bridge, temples).
    Measured on synthetic smile pairs (BENCHMARK.md): 0.18 deg without 3 and
    4, 0.03 with.
+5. **A second, wide rigid kernel** (``rigid_wide_k`` = 128 sample
+   neighbours, about 8x the area of ``smoothing_k``'s patches): the same
+   averaged residual over the wider patch, cut off at ``rigid_wide_width`` (2)
+   of its own robust standard deviations, its weight floored at
+   ``rigid_wide_floor`` (0.1) and multiplied in. When most of the face
+   moves (ICT jawOpen), the skin next to the moving part (eyes, cheeks,
+   nose) moves by 0.02-0.2 mm, below the noise of a 16-neighbour average;
+   those points carried only ~10% of the weight but most of the remaining
+   bias (a roll of ~0.1 deg: the still forehead constrains roll weakly, so a
+   little bias goes a long way). The wide average sees them. The floor keeps
+   a region's points from losing all their weight, which without it left
+   roll free enough to cost accuracy on other pairs (synthetic laugh).
+   Measured over 15 head motions: ICT jawOpen 0.145 -> 0.069 deg mean,
+   synthetic laugh 0.049 -> 0.040 deg.
 
 ICP that ping-pongs between a few poses (correspondences flipping at the
 threshold) is stopped at the mean of the cycle.
@@ -97,6 +111,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import cho_factor, cho_solve
+from scipy.sparse import csr_matrix
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from scipy.special import ndtri
@@ -486,7 +501,7 @@ class _Source:
     xyz: NDArray[np.float64]  # (m, 3) the sample after the denoising filter, source frame
     normals: NDArray[np.float64]  # (m, 3)
     smooth_nb: NDArray[np.intp]  # (m, ks) sample neighbours for residual averaging
-    wide_nb: NDArray[np.intp] | None  # (m, kw) wider neighbourhoods for the second rigid kernel
+    wide: csr_matrix | None  # (m, m) 0/1: row i marks the rigid_wide_k neighbours of sample point i
     radius: float
     raw: NDArray[np.float64]  # (m, 3) the sample as measured
 
@@ -681,11 +696,11 @@ def _icp(
             rs = rv[nb].sum(axis=1) / np.maximum(cnt, 1)
             sigma = _scale(rs[ok], s, cfg.rigid_quantile)
             w[ok] *= robust_weights(rs[ok], "tukey", sigma * cfg.rigid_width / _KERNEL_C["tukey"])
-            if src.wide_nb is not None:
+            if src.wide is not None:
                 # the same over ~8x wider patches: their averages see motions below the noise of
                 # the small ones (the eyes and cheeks near a jaw that opens); floored, so that
                 # they cannot take all the weight off a region and leave a motion unconstrained
-                rw = rv[src.wide_nb].sum(axis=1) / np.maximum(ok[src.wide_nb].sum(axis=1), 1)
+                rw = (src.wide @ rv) / np.maximum(src.wide @ ok.astype(np.float64), 1.0)
                 sw = _scale(rw[ok], s, cfg.rigid_quantile) * cfg.rigid_wide_width
                 fl = cfg.rigid_wide_floor
                 w[ok] *= fl + (1.0 - fl) * robust_weights(rw[ok], "tukey", sw / _KERNEL_C["tukey"])
@@ -855,9 +870,13 @@ def _make_source(
         raise DegenerateError("source points coincide: nothing to align")
     ks = min(cfg.smoothing_k, len(pts))
     kw = min(cfg.rigid_wide_k, len(pts))
-    _, nb = cKDTree(pts).query(pts, k=max(ks, kw), workers=_workers(len(pts)))
+    # 4000 x 128 neighbours: worth the threads
+    _, nb = cKDTree(pts).query(pts, k=max(ks, kw), workers=-1 if kw > ks else _workers(len(pts)))
     nb = nb.reshape(len(pts), max(ks, kw))
-    wide = nb if cfg.rigid_wide_k > cfg.smoothing_k else None
+    wide = None
+    if cfg.rigid_wide_k > cfg.smoothing_k:
+        rows = np.repeat(np.arange(len(pts)), kw)
+        wide = csr_matrix((np.ones(rows.size), (rows, nb[:, :kw].ravel())), (len(pts),) * 2)
     return _Source(pts, nrm[sel], nb[:, :ks], wide, radius, xyz[pool[sel]])
 
 
