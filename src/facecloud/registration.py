@@ -870,13 +870,18 @@ def _make_source(
         raise DegenerateError("source points coincide: nothing to align")
     ks = min(cfg.smoothing_k, len(pts))
     kw = min(cfg.rigid_wide_k, len(pts))
-    # 4000 x 128 neighbours: worth the threads
-    _, nb = cKDTree(pts).query(pts, k=max(ks, kw), workers=-1 if kw > ks else _workers(len(pts)))
-    nb = nb.reshape(len(pts), max(ks, kw))
+    _, nb = cKDTree(pts).query(pts, k=ks, workers=_workers(len(pts)))
+    nb = nb.reshape(len(pts), ks)
     wide = None
     if cfg.rigid_wide_k > cfg.smoothing_k:
-        rows = np.repeat(np.arange(len(pts)), kw)
-        wide = csr_matrix((np.ones(rows.size), (rows, nb[:, :kw].ravel())), (len(pts),) * 2)
+        # the wide patch of point i: its rigid_wide_k // 2 nearest among every second sample
+        # point (the same area as rigid_wide_k of all; half the cost of the neighbour search)
+        half = np.arange(0, len(pts), 2)
+        kh = min(max(kw // 2, 1), len(half))
+        _, nbw = cKDTree(pts[half]).query(pts, k=kh, workers=-1)
+        rows = np.repeat(np.arange(len(pts)), kh)
+        cols = half[nbw.reshape(len(pts), kh)].ravel()
+        wide = csr_matrix((np.ones(rows.size), (rows, cols)), (len(pts),) * 2)
     return _Source(pts, nrm[sel], nb[:, :ks], wide, radius, xyz[pool[sel]])
 
 
