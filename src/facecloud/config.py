@@ -100,7 +100,7 @@ class RegistrationConfig:
     rigid_width: float = 3.0
     """the rigid weighting is a Tukey kernel cut off at this many robust standard deviations of the averaged residuals"""
     rigid_wide_k: int = 128
-    """the rigid weighting also averages the residuals over this many sample neighbours (a second kernel; <= smoothing_k = off)"""
+    """the rigid weighting also averages the residuals over patches of about this many sample points (a second kernel; <= smoothing_k = off)"""
     rigid_wide_width: float = 2.0
     """cut-off of the wide kernel, in robust standard deviations of the wide averages"""
     rigid_wide_floor: float = 0.1

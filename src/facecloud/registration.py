@@ -53,11 +53,12 @@ jaw-open pairs, see BENCHMARK.md). In the order they act:
    the parts of the face that did not move (forehead, nose bridge, temples).
    Measured on synthetic smile pairs (BENCHMARK.md): 0.18 deg without 3 and
    4, 0.03 with.
-5. **A second, wide rigid kernel** (``rigid_wide_k`` = 128 sample
-   neighbours, about 8x the area of ``smoothing_k``'s patches): the same
-   averaged residual over the wider patch, cut off at ``rigid_wide_width`` (2)
-   of its own robust standard deviations, its weight floored at
-   ``rigid_wide_floor`` (0.1) and multiplied in. When most of the face
+5. **A second, wide rigid kernel** (patches of ``rigid_wide_k`` = 128
+   sample points, 8x the area of ``smoothing_k``'s; to halve the neighbour
+   search, each patch is the 64 nearest of every second sample point): the
+   same averaged residual over the wider patch, cut off at
+   ``rigid_wide_width`` (2) of its own robust standard deviations, its
+   weight floored at ``rigid_wide_floor`` (0.1) and multiplied in. When most of the face
    moves (ICT jawOpen), the skin next to the moving part (eyes, cheeks,
    nose) moves by 0.02-0.2 mm, below the noise of a 16-neighbour average;
    those points carried only ~10% of the weight but most of the remaining
@@ -65,8 +66,15 @@ jaw-open pairs, see BENCHMARK.md). In the order they act:
    little bias goes a long way). The wide average sees them. The floor keeps
    a region's points from losing all their weight, which without it left
    roll free enough to cost accuracy on other pairs (synthetic laugh).
-   Measured over 15 head motions: ICT jawOpen 0.145 -> 0.069 deg mean,
-   synthetic laugh 0.049 -> 0.040 deg.
+   Measured over 15 head motions (noise 0.15 mm): ICT jawOpen 0.145 ->
+   0.076 deg mean (max 0.237 -> 0.187), synthetic laugh 0.049 -> 0.039 (max
+   0.065 -> 0.071);
+   the other pairs unchanged within the seed spread. Cost: ~35 ms per call.
+   Tried and dropped (no gain): a lower ``rigid_quantile`` (0.1, 0.15), a
+   narrower ``rigid_width`` (helps laugh, hurts jawOpen), more sample points
+   (the bias is not noise), rejecting the source's rim points, a wider
+   ``smoothing_k`` alone, wide patches from graph hops or a voxel grid
+   (worse on smile).
 
 ICP that ping-pongs between a few poses (correspondences flipping at the
 threshold) is stopped at the mean of the cycle.
