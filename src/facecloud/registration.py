@@ -58,18 +58,19 @@ jaw-open pairs, see BENCHMARK.md). In the order they act:
    search, each patch is the 64 nearest of every second sample point): the
    same averaged residual over the wider patch, cut off at
    ``rigid_wide_width`` (2) of its own robust standard deviations, its
-   weight floored at ``rigid_wide_floor`` (0.1) and multiplied in. When most of the face
-   moves (ICT jawOpen), the skin next to the moving part (eyes, cheeks,
-   nose) moves by 0.02-0.2 mm, below the noise of a 16-neighbour average;
-   those points carried only ~10% of the weight but most of the remaining
-   bias (a roll of ~0.1 deg: the still forehead constrains roll weakly, so a
-   little bias goes a long way). The wide average sees them. The floor keeps
-   a region's points from losing all their weight, which without it left
-   roll free enough to cost accuracy on other pairs (synthetic laugh).
-   Measured over 15 head motions (noise 0.15 mm): ICT jawOpen 0.145 ->
-   0.076 deg mean (max 0.237 -> 0.187), synthetic laugh 0.049 -> 0.039 (max
-   0.065 -> 0.071);
-   the other pairs unchanged within the seed spread. Cost: ~35 ms per call.
+   weight floored at ``rigid_wide_floor`` (0.1) and multiplied in. When
+   most of the face moves (ICT jawOpen), the skin next to the moving part
+   (eyes, cheeks, nose) moves by 0.02-0.2 mm, below the noise of a
+   16-neighbour average; those points carried only ~10% of the weight but
+   most of the remaining bias (a roll of ~0.1 deg: the still forehead
+   constrains roll weakly, so a little bias goes a long way). The wide
+   average sees them. The floor keeps a region's points from losing all
+   their weight, which without it left roll free enough to cost accuracy on
+   other pairs (synthetic laugh). Measured over 15 head motions (noise
+   0.15 mm), rotation error mean / max in degrees, before -> after: ICT
+   jawOpen 0.145 / 0.237 -> 0.076 / 0.187, synthetic laugh 0.049 / 0.065 ->
+   0.039 / 0.071, smile 0.021 / 0.028 -> 0.016 / 0.033, ICT mouthSmile_L
+   0.023 / 0.042 -> 0.022 / 0.054 (BENCHMARK.md). Cost: ~35 ms per call.
    Tried and dropped (no gain): a lower ``rigid_quantile`` (0.1, 0.15), a
    narrower ``rigid_width`` (helps laugh, hurts jawOpen), more sample points
    (the bias is not noise), rejecting the source's rim points, a wider
