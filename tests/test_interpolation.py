@@ -80,3 +80,17 @@ def test_bad_shapes_and_names_raise():
         rbf_weights(np.zeros((3, 3)), np.zeros((4, 2, 3)))
     with pytest.raises(InputError):
         rbf_weights(np.zeros((3, 3)), np.zeros((3, 2, 3)), weights="mean")  # type: ignore[arg-type]
+
+
+def test_land_on_surface_clamps_only_over_an_opening():
+    # one corresponding set on the plane z=0 around the origin, radius ~1; the guess 10 to the side
+    ring = np.array(
+        [[np.cos(a), np.sin(a), 0.0] for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
+    )
+    q = ring[None].repeat(2, axis=0)
+    w = np.full((2, 8), 1 / 8)
+    nq = np.tile([0.0, 0.0, 1.0], (2, 8, 1))
+    guess = np.array([[10.0, 0.0, 3.0], [10.0, 0.0, 3.0]])
+    hang, rim = np.einsum("nk,nkd->nd", w, land_on_surface(q, w, nq, guess, opening=[False, True]))
+    np.testing.assert_allclose(hang, [10.0, 0.0, 0.0], atol=1e-12)  # missing data: fill the hole
+    np.testing.assert_allclose(rim, [1.0, 0.0, 0.0], atol=1e-12)  # an opening: stop at the rim

@@ -105,7 +105,11 @@ def interpolate_normals(p: ArrayLike, q: ArrayLike, w: ArrayLike, t: float) -> N
 
 
 def land_on_surface(
-    q_xyz: ArrayLike, w: ArrayLike, q_normals: ArrayLike, guess: ArrayLike | None = None
+    q_xyz: ArrayLike,
+    w: ArrayLike,
+    q_normals: ArrayLike,
+    guess: ArrayLike | None = None,
+    opening: ArrayLike | None = None,
 ) -> NDArray[np.float64]:
     """Shift every corresponding set ``Q_ij`` within its tangent plane so eq. 2 at t=1 lands on the surface.
 
@@ -114,7 +118,12 @@ def land_on_surface(
     weighted mean ``m_i = sum_j w_ij Q_ij`` with the weighted mean normal.
     Without ``guess`` the landing point is ``m_i`` itself. Every ``Q_ij`` is
     moved by the same tangential offset, so with normalised weights
-    ``sum_j w_ij Q'_ij`` is exactly that landing point.
+    ``sum_j w_ij Q'_ij`` is exactly that landing point. Where ``opening`` (n,)
+    bool is True (the guess lies over an opening of the target, such as a mouth
+    whose inside shows through), the offset is at most the set's weighted RMS
+    radius: the point lands on the rim the ``Q_ij`` sample instead of hanging
+    over the gap and hiding what is behind it. Elsewhere (a hole of missing
+    data) the point may hang over the hole and so fill it.
 
     q_xyz : (n, k, 3), w : (n, k) (normalised or not), q_normals : (n, k, 3).
     Returns ``Q'`` (n, k, 3).
@@ -129,4 +138,9 @@ def land_on_surface(
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     d = np.asarray(guess, dtype=np.float64) - m
     tangential = d - np.einsum("nd,nd->n", d, nrm)[:, None] * nrm
+    if opening is not None:
+        radius = np.sqrt(np.einsum("nk,nk->n", wn, np.sum((q - m[:, None, :]) ** 2, axis=2)))
+        length = np.linalg.norm(tangential, axis=1)
+        scale = np.minimum(1.0, radius / np.maximum(length, 1e-300))
+        tangential *= np.where(np.asarray(opening, dtype=bool), scale, 1.0)[:, None]
     return q + tangential[:, None, :]

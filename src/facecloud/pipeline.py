@@ -186,6 +186,17 @@ def local_map(
         # a step-4 match: the weighted mean of the Q_ij (the point moved away on purpose)
         guess = np.where((corr.step == 3)[:, None], src.xyz, np.einsum("nk,nkd->nd", w_norm, qx))
     q = land_on_surface(qx, w_norm, qn, guess)
+    # points left hanging over a gap of the target: an opening (surface behind it,
+    # e.g. the inside of an opening mouth) must not be hidden, so those land on its rim
+    tree = cKDTree(tgt.xyz)
+    landed = np.einsum("nk,nkd->nd", w_norm, q)
+    hang = np.flatnonzero(tree.query(landed, k=1, workers=-1)[0] > 3.0 * spacing)
+    if len(hang):
+        opening = np.zeros(len(q), dtype=bool)
+        view = None if src.camera is None else src.camera.position
+        opening[hang] = _surface_behind(landed[hang], probe.normals[hang], tree, spacing, view)
+        if opening.any():
+            q = land_on_surface(qx, w_norm, qn, guess, opening=opening)
     w = w_norm if morph_config.weights == "normalized" else rbf_weights(fp, fq, h, "printed")[0]
     d_xyz = interpolate(src.xyz, q, w, 1.0) - src.xyz
     d_nrm = interpolate_normals(src.normals, qn, w, 1.0) - src.normals
@@ -195,6 +206,33 @@ def local_map(
     # normal compatibility lowers the confidence of matches that face another way
     facing = np.clip(np.einsum("nd,nd->n", probe.normals, tgt.normals[corr.chosen]), 0.0, 1.0)
     return LocalMap(d_xyz=d_xyz, d_normals=d_nrm, d_colors=d_col, weight=corr.confidence * facing)
+
+
+def _surface_behind(
+    xyz: NDArray[np.float64],
+    normals: NDArray[np.float64],
+    tree: cKDTree,
+    spacing: float,
+    viewpoint: NDArray[np.float64] | None = None,
+    depth_spacings: float = 80.0,
+) -> NDArray[np.bool_]:
+    """(n,) True where the cloud in ``tree`` has surface behind ``xyz``, up to ``depth_spacings``.
+
+    Behind = away from ``viewpoint`` along the viewing ray when the sensor is
+    known, else along ``-normals``; probed every 2 spacings. Over an opening (a
+    mouth whose inside the scan sees) there is surface behind; over a hole of
+    missing data there is not.
+    """
+    if viewpoint is None:
+        away = -normals
+    else:
+        away = xyz - viewpoint
+        away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-300)
+    found = np.zeros(len(xyz), dtype=bool)
+    for depth in np.arange(2.0, depth_spacings, 2.0):
+        d, _ = tree.query(xyz + depth * spacing * away, k=1, workers=-1)
+        found |= d < 1.5 * spacing
+    return found
 
 
 def _correspondences(
