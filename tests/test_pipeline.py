@@ -187,9 +187,9 @@ def test_cli_morph_and_match_write_frames(tmp_path, rng):
     from facecloud.cli import app
 
     src, tgt = (
-        cap(rng, bulge=2.0, half=20.0),
-        cap(rng, bulge=3.0, half=20.0),
-    )  # a bare cap would not fix rotation
+        cap(rng, bulge=2.0),
+        cap(rng, bulge=3.0),
+    )  # a bare cap would not fix rotation; at half=20 mm the nose alone barely does (ratio ~1e-3)
     io.write(PointCloud(src), tmp_path / "a.ply")
     io.write(PointCloud(tgt), tmp_path / "b.ply")
     runner = CliRunner()
