@@ -6,6 +6,7 @@ estimation included):
 
 * ``facecloud``        :func:`facecloud.registration.align` with the defaults
 * ``facecloud-plain``  the same without the robust kernel and the rigid weighting (ablation)
+* ``facecloud-narrow`` the defaults without the wide rigid kernel (``rigid_wide_k=0``, ablation)
 * ``open3d``           ``registration_icp`` point-to-plane, target normals from 16
                        neighbours, 10 mm then 2 mm correspondence distance (RESEARCH.md),
                        default convergence criteria (30 iterations per stage at most)
@@ -35,6 +36,7 @@ Usage::
     .venv/bin/python benchmarks/bench_registration.py --suite timing --points 40k
     .venv/bin/python benchmarks/bench_registration.py --suite real
     .venv/bin/python benchmarks/bench_registration.py --suite restart --trials 4
+    .venv/bin/python benchmarks/bench_registration.py --suite accuracy --trials 10 --first-seed 2000 --methods facecloud,facecloud-narrow
 """
 
 from __future__ import annotations
@@ -130,6 +132,7 @@ def methods(names: list[str]) -> dict[str, Method]:
         "facecloud-plain": lambda: m_facecloud(
             RegistrationConfig(kernel="none", rigid_weighting=False)
         ),
+        "facecloud-narrow": lambda: m_facecloud(RegistrationConfig(rigid_wide_k=0)),
         "open3d": lambda: m_open3d,
         "sgicp-plane": lambda: m_small_gicp("PLANE_ICP"),
         "sgicp-gicp": lambda: m_small_gicp("GICP"),
@@ -323,13 +326,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--methods", default="facecloud,facecloud-plain,open3d,sgicp-plane,sgicp-gicp")
     p.add_argument("--data", choices=["synthetic", "ict", "both"], default="both")
     p.add_argument("--noise", type=float, default=0.15, help="scanner noise of the scans, mm")
+    p.add_argument(
+        "--first-seed", type=int, default=1000, help="seeds first-seed .. first-seed + trials - 1"
+    )
     args = p.parse_args(argv)
     global NOISE
     NOISE = args.noise
     meths = methods(args.methods.split(","))
     print(f"# {' '.join(sys.argv)}")
     print(f"# load average at start: {os.getloadavg()[0]:.2f}")
-    seeds = range(1000, 1000 + args.trials)
+    seeds = range(args.first_seed, args.first_seed + args.trials)
     if args.suite == "accuracy":
         # a subject's head between two takes: up to 10 degrees and 20 mm
         motion = (10.0, 20.0)
