@@ -34,6 +34,7 @@ Usage::
     .venv/bin/python benchmarks/bench_registration.py --suite accuracy   # errors + times
     .venv/bin/python benchmarks/bench_registration.py --suite convergence --trials 50
     .venv/bin/python benchmarks/bench_registration.py --suite timing --points 40k
+    .venv/bin/python benchmarks/bench_registration.py --suite interleaved --points 40k --trials 3 --methods facecloud,facecloud-narrow,open3d
     .venv/bin/python benchmarks/bench_registration.py --suite real
     .venv/bin/python benchmarks/bench_registration.py --suite restart --trials 4
     .venv/bin/python benchmarks/bench_registration.py --suite accuracy --trials 10 --first-seed 2000 --methods facecloud,facecloud-narrow
@@ -225,6 +226,20 @@ def run_truth(
     print("(errors over the converged runs only)")
 
 
+def run_interleaved(pairs, meths: dict[str, Method], reps: int = 3) -> None:
+    """Wall time with the methods alternating pair by pair (``reps`` rounds): the load hits all alike."""
+    pairs = list(pairs)
+    times: dict[str, list[float]] = {n: [] for n in meths}
+    for _ in range(reps):
+        for _label, a, b, _T in pairs:
+            for name, fn in meths.items():
+                times[name].append(timed(fn, a, b)[1])
+    print("| method | calls | median ms | mean ms |")
+    print("|---|---|---|---|")
+    for name, t in times.items():
+        print(f"| {name} | {len(t)} | {np.median(t) * 1e3:.0f} | {np.mean(t) * 1e3:.0f} |")
+
+
 def fitness_of(
     T: np.ndarray, a: np.ndarray, b: np.ndarray, spacings: float = 1.5
 ) -> tuple[float, float]:
@@ -318,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--suite",
-        choices=["accuracy", "convergence", "timing", "real", "restart"],
+        choices=["accuracy", "convergence", "timing", "interleaved", "real", "restart"],
         default="accuracy",
     )
     p.add_argument("--trials", type=int, default=5, help="random motions per expression")
@@ -367,6 +382,10 @@ def main(argv: list[str] | None = None) -> int:
             run_truth(ict_pairs(["mouthSmile_L"], motion, seeds, args.points), meths)
     elif args.suite == "timing":
         run_truth(synthetic_pairs(["neutral", "smile"], (10.0, 20.0), seeds, args.points), meths)
+    elif args.suite == "interleaved":
+        run_interleaved(
+            synthetic_pairs(["neutral", "smile"], (10.0, 20.0), seeds, args.points), meths
+        )
     elif args.suite == "restart":
         run_restarts(synthetic_pairs(["smile", "laugh"], (30.0, 50.0), seeds, args.points))
     else:

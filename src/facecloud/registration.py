@@ -888,9 +888,9 @@ def _make_source(
         half = np.arange(0, len(pts), 2)
         kh = min(max(kw // 2, 1), len(half))
         _, nbw = cKDTree(pts[half]).query(pts, k=kh, workers=-1)
-        rows = np.repeat(np.arange(len(pts)), kh)
         cols = half[nbw.reshape(len(pts), kh)].ravel()
-        wide = csr_matrix((np.ones(rows.size), (rows, cols)), (len(pts),) * 2)
+        indptr = np.arange(0, cols.size + 1, kh)  # kh entries per row: no sorting needed
+        wide = csr_matrix((np.ones(cols.size), cols, indptr), (len(pts),) * 2)
     return _Source(pts, nrm[sel], nb[:, :ks], wide, radius, xyz[pool[sel]])
 
 
