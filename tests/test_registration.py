@@ -458,23 +458,23 @@ def test_expression_does_not_drag_the_rigid_estimate():
 
 def test_wide_rigid_kernel_holds_when_most_of_the_face_moves():
     """ICT jawOpen (~75% of the face region moves, the eyes and cheeks by 0.02-0.2 mm):
-    the wide rigid kernel halves the rotation error of the 16-neighbour kernel alone."""
+    the optional wide rigid kernel halves the rotation error of the default (16-neighbour) kernel."""
     from facecloud.synthetic import scan_pair
 
     data = np.load(need(DATA / "ict_facekit" / "ict_face_region_expressions.npz"))
     names = list(data["expression_names"])
     neutral, jaw = data["neutral"] * 10.0, data["expressions"][names.index("jawOpen")] * 10.0
-    narrow = RegistrationConfig(rigid_wide_k=0)
+    wide = RegistrationConfig(rigid_wide_k=128)
     for seed in (1000, 1003):
         src, tgt, truth = scan_pair(
             neutral, jaw, data["triangles"], head_motion=(10.0, 20.0), rng=seed, noise=0.15
         )
         centre = tgt.xyz.mean(axis=0)
         rot, tr = motion_error(
-            align(src, tgt, rng=0).T_target_source, truth.T_target_source, centre
+            align(src, tgt, wide, rng=0).T_target_source, truth.T_target_source, centre
         )
         rot_n, _ = motion_error(
-            align(src, tgt, narrow, rng=0).T_target_source, truth.T_target_source, centre
+            align(src, tgt, rng=0).T_target_source, truth.T_target_source, centre
         )
         assert rot < 0.05 and tr < 0.05, (seed, rot, tr)
         assert rot < rot_n / 2, (seed, rot, rot_n)

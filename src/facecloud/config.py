@@ -99,8 +99,8 @@ class RegistrationConfig:
     """the rigid weighting's scale comes from this quantile of the averaged residuals (0.5 = MAD): lower tolerates more moving skin"""
     rigid_width: float = 3.0
     """the rigid weighting is a Tukey kernel cut off at this many robust standard deviations of the averaged residuals"""
-    rigid_wide_k: int = 128
-    """the rigid weighting also averages the residuals over patches of about this many sample points (a second kernel; <= smoothing_k = off)"""
+    rigid_wide_k: int = 0
+    """> smoothing_k (e.g. 128): the rigid weighting also averages the residuals over patches of about this many sample points (a second kernel; better when most of the face moves, e.g. jaw open, but less consistent on real scans; see facecloud.registration); 0 = off"""
     rigid_wide_width: float = 2.0
     """cut-off of the wide kernel, in robust standard deviations of the wide averages"""
     rigid_wide_floor: float = 0.1

@@ -53,8 +53,8 @@ jaw-open pairs, see BENCHMARK.md). In the order they act:
    the parts of the face that did not move (forehead, nose bridge, temples).
    Measured on synthetic smile pairs (BENCHMARK.md): 0.18 deg without 3 and
    4, 0.03 with.
-5. **A second, wide rigid kernel** (patches of ``rigid_wide_k`` = 128
-   sample points, 8x the area of ``smoothing_k``'s; to halve the neighbour
+5. **Optional, off by default: a second, wide rigid kernel**
+   (``rigid_wide_k=128``: patches of 128 sample points, 8x the area of ``smoothing_k``'s; to halve the neighbour
    search, each patch is the 64 nearest of every second sample point): the
    same averaged residual over the wider patch, cut off at
    ``rigid_wide_width`` (2) of its own robust standard deviations, its
@@ -70,7 +70,12 @@ jaw-open pairs, see BENCHMARK.md). In the order they act:
    0.15 mm), rotation error mean / max in degrees, before -> after: ICT
    jawOpen 0.145 / 0.237 -> 0.076 / 0.187, synthetic laugh 0.049 / 0.065 ->
    0.039 / 0.071, smile 0.021 / 0.028 -> 0.016 / 0.033, ICT mouthSmile_L
-   0.023 / 0.042 -> 0.022 / 0.054 (BENCHMARK.md). Cost: ~35 ms per call.
+   0.023 / 0.042 -> 0.022 / 0.054 (BENCHMARK.md). Cost: ~25-40 ms per call.
+   It is off by default because on real scans it made the two directions
+   of a pair agree less (Spacetime Faces and rap3df smiles: T_ab T_ba off
+   identity by 0.20-1.07 deg against 0.13-0.62 without it) and it lowered
+   the fitness slightly; when it leaves too few points to pin every
+   motion, that step is solved without it.
    Tried and dropped (no gain): a lower ``rigid_quantile`` (0.1, 0.15), a
    narrower ``rigid_width`` (helps laugh, hurts jawOpen), more sample points
    (the bias is not noise), rejecting the source's rim points, a wider
@@ -705,6 +710,7 @@ def _icp(
             rs = rv[nb].sum(axis=1) / np.maximum(cnt, 1)
             sigma = _scale(rs[ok], s, cfg.rigid_quantile)
             w[ok] *= robust_weights(rs[ok], "tukey", sigma * cfg.rigid_width / _KERNEL_C["tukey"])
+            w_narrow = w.copy()
             if src.wide is not None:
                 # the same over ~8x wider patches: their averages see motions below the noise of
                 # the small ones (the eyes and cheeks near a jaw that opens); floored, so that
@@ -717,7 +723,16 @@ def _icp(
         c = (X[ok] * w[ok, None]).sum(axis=0) / max(w[ok].sum(), 1e-300)
         C, b = point_to_plane_system(X[ok] - c, q[ok] - c, nq[ok], w[ok])
         try:
-            x = solve_system(C, b, src.radius, cfg.degenerate_ratio)
+            try:
+                x = solve_system(C, b, src.radius, cfg.degenerate_ratio)
+            except DegenerateError:
+                if not (rigid and src.wide is not None):
+                    raise
+                # the wide kernel left too few points to pin every motion: this step without it
+                w = w_narrow
+                c = (X[ok] * w[ok, None]).sum(axis=0) / max(w[ok].sum(), 1e-300)
+                C, b = point_to_plane_system(X[ok] - c, q[ok] - c, nq[ok], w[ok])
+                x = solve_system(C, b, src.radius, cfg.degenerate_ratio)
         except DegenerateError as exc:  # the overlap, not the shape, is degenerate from this start
             raise _RunFailed(str(exc)) from None
         dR = Rotation.from_rotvec(x[:3]).as_matrix()
