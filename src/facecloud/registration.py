@@ -54,8 +54,9 @@ jaw-open pairs, see BENCHMARK.md). In the order they act:
    Measured on synthetic smile pairs (BENCHMARK.md): 0.18 deg without 3 and
    4, 0.03 with.
 5. **Optional, off by default: a second, wide rigid kernel**
-   (``rigid_wide_k=128``: patches of 128 sample points, 8x the area of ``smoothing_k``'s; to halve the neighbour
-   search, each patch is the 64 nearest of every second sample point): the
+   (``rigid_wide_k=128``: patches of 128 sample points, 8x the area of
+   ``smoothing_k``'s; to halve the neighbour search, each patch is the 64
+   nearest of every second sample point): the
    same averaged residual over the wider patch, cut off at
    ``rigid_wide_width`` (2) of its own robust standard deviations, its
    weight floored at ``rigid_wide_floor`` (0.1) and multiplied in. When
