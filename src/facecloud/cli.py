@@ -83,7 +83,9 @@ def info(
 def convert_cmd(
     src: Annotated[Path, typer.Argument(help="Cloud file, range image or scan descriptor.")],
     dst: Annotated[Path, typer.Argument(help="Output: .ply, .pcd, .npz, .xyz or .txt.")],
-    ascii_: Annotated[bool, typer.Option("--ascii", help="Text PLY/PCD instead of binary.")] = False,
+    ascii_: Annotated[
+        bool, typer.Option("--ascii", help="Text PLY/PCD instead of binary.")
+    ] = False,
 ) -> None:
     """Convert SRC to DST (format from the extension), keeping every attribute.
 
@@ -156,7 +158,9 @@ def preprocess_cmd(
 def align_cmd(
     source: Annotated[Path, typer.Argument(help="Moving scan.")],
     target: Annotated[Path, typer.Argument(help="Fixed scan.")],
-    out: Annotated[Path | None, typer.Option("--out", "-o", help="Also write the JSON here.")] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Also write the JSON here.")
+    ] = None,
     config: ConfigOption = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the source sampling.")] = 0,
 ) -> None:
@@ -185,7 +189,10 @@ def align_cmd(
 def match_cmd(
     source: Annotated[Path, typer.Argument(help="Source scan (t=0).")],
     target: Annotated[Path, typer.Argument(help="Target scan (t=1).")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Output .npz: kept, target_xyz, weight, T_target_source.")],
+    out: Annotated[
+        Path,
+        typer.Option("--out", "-o", help="Output .npz: kept, target_xyz, weight, T_target_source."),
+    ],
     config: ConfigOption = None,
 ) -> None:
     """Where every source point lands on the target (correct corresponding points, paper section 3).
@@ -202,12 +209,24 @@ def match_cmd(
 
 @app.command("morph")
 def morph_cmd(
-    keyframes: Annotated[list[Path], typer.Argument(help="SOURCE TARGET [MORE...]: two or more scans of one face.")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder: PLY frames + frames.json.")],
-    frames: Annotated[int | None, typer.Option("--frames", "-n", help="Number of frames, evenly over t in [0, K-1].")] = None,
-    at: Annotated[str | None, typer.Option("--at", help="Comma-separated frame times in [0, K-1], e.g. 0,0.5,1.")] = None,
+    keyframes: Annotated[
+        list[Path], typer.Argument(help="SOURCE TARGET [MORE...]: two or more scans of one face.")
+    ],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Output folder: PLY frames + frames.json.")
+    ],
+    frames: Annotated[
+        int | None,
+        typer.Option("--frames", "-n", help="Number of frames, evenly over t in [0, K-1]."),
+    ] = None,
+    at: Annotated[
+        str | None,
+        typer.Option("--at", help="Comma-separated frame times in [0, K-1], e.g. 0,0.5,1."),
+    ] = None,
     config: ConfigOption = None,
-    render: Annotated[Path | None, typer.Option("--render", help="Also render the frames into this video.")] = None,
+    render: Annotated[
+        Path | None, typer.Option("--render", help="Also render the frames into this video.")
+    ] = None,
 ) -> None:
     """Intermediate point clouds through the keyframes (global + local motion, paper eq. 2, 3).
 
@@ -229,13 +248,20 @@ def morph_cmd(
     clouds = [read(p) for p in keyframes]
     with Progress(transient=True) as bar:
         task = bar.add_task("morph", total=None)
-        result = morph(clouds, times, cfg, progress=lambda done, total: bar.update(task, completed=done, total=total))
+        result = morph(
+            clouds,
+            times,
+            cfg,
+            progress=lambda done, total: bar.update(task, completed=done, total=total),
+        )
     write_frames(result, times, out)
     if render is not None:
         try:
             from facecloud.render import AnimationWriter
         except ImportError as exc:
-            raise FaceCloudError("--render needs facecloud.render.AnimationWriter, which is not available") from exc
+            raise FaceCloudError(
+                "--render needs facecloud.render.AnimationWriter, which is not available"
+            ) from exc
         with AnimationWriter(render, cfg.render) as writer:
             for cloud in result:
                 writer.append(cloud)
@@ -243,16 +269,27 @@ def morph_cmd(
 
 @app.command("render")
 def render_cmd(
-    inputs: Annotated[list[Path], typer.Argument(help="Cloud file(s) or a morph output folder (frames.json).")],
-    out: Annotated[Path, typer.Option("--out", "-o", help=".png (one cloud) or .gif/.mp4 (a sequence).")],
+    inputs: Annotated[
+        list[Path], typer.Argument(help="Cloud file(s) or a morph output folder (frames.json).")
+    ],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help=".png (one cloud) or .gif/.mp4 (a sequence).")
+    ],
     overlay: Annotated[
-        bool, typer.Option("--overlay", help="Paper Fig. 7: source red, target blue, frame(s) black.")
+        bool,
+        typer.Option("--overlay", help="Paper Fig. 7: source red, target blue, frame(s) black."),
     ] = False,
     width: Annotated[int | None, typer.Option(help="Image width, pixels.")] = None,
     height: Annotated[int | None, typer.Option(help="Image height, pixels.")] = None,
-    azimuth: Annotated[float | None, typer.Option(help="Degrees; positive turns to the face's left.")] = None,
-    elevation: Annotated[float | None, typer.Option(help="Degrees; positive looks from above.")] = None,
-    roll: Annotated[float | None, typer.Option(help="Degrees; turns the picture counter-clockwise.")] = None,
+    azimuth: Annotated[
+        float | None, typer.Option(help="Degrees; positive turns to the face's left.")
+    ] = None,
+    elevation: Annotated[
+        float | None, typer.Option(help="Degrees; positive looks from above.")
+    ] = None,
+    roll: Annotated[
+        float | None, typer.Option(help="Degrees; turns the picture counter-clockwise.")
+    ] = None,
     fps: Annotated[int | None, typer.Option(help="Frames per second of a .gif/.mp4.")] = None,
     config: ConfigOption = None,
 ) -> None:
@@ -269,16 +306,28 @@ def render_cmd(
     from facecloud.config import load_config
     from facecloud.render import render_files
 
-    opts = {"width": width, "height": height, "azimuth": azimuth, "elevation": elevation, "roll": roll, "fps": fps}
+    opts = {
+        "width": width,
+        "height": height,
+        "azimuth": azimuth,
+        "elevation": elevation,
+        "roll": roll,
+        "fps": fps,
+    }
     render_files(inputs, out, load_config(config).render, overlay=overlay, progress=True, **opts)
 
 
 @app.command("view")
 def view_cmd(
-    inputs: Annotated[list[Path], typer.Argument(help="A morph output folder (frames.json) or cloud files.")],
+    inputs: Annotated[
+        list[Path], typer.Argument(help="A morph output folder (frames.json) or cloud files.")
+    ],
     out: Annotated[Path, typer.Option("--out", "-o", help="The .html file to write.")],
     fps: Annotated[int | None, typer.Option(help="Playback speed, frames per second.")] = None,
-    roll: Annotated[float | None, typer.Option(help="Initial view: degrees, turns the picture counter-clockwise.")] = None,
+    roll: Annotated[
+        float | None,
+        typer.Option(help="Initial view: degrees, turns the picture counter-clockwise."),
+    ] = None,
     config: ConfigOption = None,
 ) -> None:
     """Write ONE standalone HTML file (offline, no server) that plays the frames in WebGL.
@@ -291,7 +340,15 @@ def view_cmd(
     from facecloud.render import view_files
 
     cfg = load_config(config).render
-    view_files(inputs, out, fps=fps or cfg.fps, progress=True, azimuth=cfg.azimuth, elevation=cfg.elevation, roll=cfg.roll if roll is None else roll)
+    view_files(
+        inputs,
+        out,
+        fps=fps or cfg.fps,
+        progress=True,
+        azimuth=cfg.azimuth,
+        elevation=cfg.elevation,
+        roll=cfg.roll if roll is None else roll,
+    )
 
 
 @app.command("synth")
@@ -370,7 +427,9 @@ def synth_cmd(
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("demo_out"),
-    frames: Annotated[int, typer.Option("--frames", help="Frames through the three keyframes.")] = 30,
+    frames: Annotated[
+        int, typer.Option("--frames", help="Frames through the three keyframes.")
+    ] = 30,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the synthetic scans.")] = 0,
     config: ConfigOption = None,
 ) -> None:
@@ -386,10 +445,19 @@ def demo(
     from facecloud.config import load_config
     from facecloud.demo import run_demo
 
-    result = run_demo(out, frames=frames, rng=seed, config=load_config(config), log=lambda m: typer.echo(m, err=True))
+    result = run_demo(
+        out,
+        frames=frames,
+        rng=seed,
+        config=load_config(config),
+        log=lambda m: typer.echo(m, err=True),
+    )
     for name, seconds in result.seconds.items():
         typer.echo(f"  {name:<22} {seconds:6.2f} s", err=True)
-    typer.echo(f"wrote {len(result.files)} files to {out}/ ; open {out / 'viewer.html'} in a browser", err=True)
+    typer.echo(
+        f"wrote {len(result.files)} files to {out}/ ; open {out / 'viewer.html'} in a browser",
+        err=True,
+    )
 
 
 def main() -> None:
