@@ -557,7 +557,7 @@ def morph(
     return frames
 
 
-# -- checks and fallbacks -----------------------------------------------------------
+# -- checks and helpers ---------------------------------------------------------------
 
 
 def _smooth_field(
