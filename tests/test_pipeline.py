@@ -242,10 +242,10 @@ def test_smoothing_keeps_a_constant_field_and_damps_noise(rng):
 @pytest.mark.xfail(
     strict=True,
     reason=(
-        "known defect since the colour rows of the patch field (b045b07): the photometric term "
-        "draws source points along the dark lip line into the target's mouth cavity, so the "
-        "cavity is 'covered' at t=1 and not added as target-only points; mid-way it is blank "
-        "(5.0-6.1 % vs 3.8 % at the keyframes). Geometry only (MatchConfig.patch_color = 0) passes."
+        "known defect since the colour rows of the patch field (b045b07): the lips' motion is now "
+        "tracked, and the target-only inner mouth rides backward with that field (extras='field'), "
+        "far from where the inside of the mouth truly is mid-way: 5.0-6.1 % blank at t=0.5 vs "
+        "3.8 % at the keyframes. Geometry only (MatchConfig.patch_color = 0) passes."
     ),
 )
 def test_synthetic_jaw_open_has_no_blank_the_keyframes_lack():
