@@ -259,7 +259,7 @@ class PointCloud:
         return cls(xyz=xyz, normals=normals, colors=colors)
 
 
-def median_spacing(xyz: ArrayLike, tree: cKDTree | None = None, sample: int = 20000) -> float:
+def median_spacing(xyz: ArrayLike, tree: cKDTree | None = None, sample: int = 5000) -> float:
     """Median distance from a point to its nearest neighbour, in the cloud's unit.
 
     Estimated on at most ``sample`` points (evenly strided, deterministic).

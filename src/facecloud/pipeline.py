@@ -228,11 +228,10 @@ def _surface_behind(
     else:
         away = xyz - viewpoint
         away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-300)
-    found = np.zeros(len(xyz), dtype=bool)
-    for depth in np.arange(2.0, depth_spacings, 2.0):
-        d, _ = tree.query(xyz + depth * spacing * away, k=1, workers=-1)
-        found |= d < 1.5 * spacing
-    return found
+    depths = np.arange(2.0, depth_spacings, 2.0) * spacing
+    probes = xyz[None, :, :] + depths[:, None, None] * away[None, :, :]  # (depths, n, 3)
+    d, _ = tree.query(probes.reshape(-1, 3), k=1, workers=-1, distance_upper_bound=1.5 * spacing)
+    return np.isfinite(d).reshape(len(depths), len(xyz)).any(axis=0)
 
 
 def _correspondences(
