@@ -239,15 +239,6 @@ def test_smoothing_keeps_a_constant_field_and_damps_noise(rng):
     assert np.std(smooth - const) < 0.3 * np.std(noisy - const)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "known defect since the colour rows of the patch field (b045b07): the lips' motion is now "
-        "tracked, and the target-only inner mouth rides backward with that field (extras='field'), "
-        "far from where the inside of the mouth truly is mid-way: 5.0-6.1 % blank at t=0.5 vs "
-        "3.8 % at the keyframes. Geometry only (MatchConfig.patch_color = 0) passes."
-    ),
-)
 def test_synthetic_jaw_open_has_no_blank_the_keyframes_lack():
     from facecloud.registration import interpolate_rigid
     from facecloud.synthetic import scan_pair, surface_points

@@ -215,6 +215,7 @@ def _surface_behind(
     spacing: float,
     viewpoint: NDArray[np.float64] | None = None,
     depth_spacings: float = 80.0,
+    toward: bool = False,
 ) -> NDArray[np.bool_]:
     """(n,) True where the cloud in ``tree`` has surface behind ``xyz``, up to ``depth_spacings``.
 
@@ -228,6 +229,8 @@ def _surface_behind(
     else:
         away = xyz - viewpoint
         away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-300)
+    if toward:  # in front instead: between the points and the sensor
+        away = -away
     depths = np.arange(2.0, depth_spacings, 2.0) * spacing
     probes = xyz[None, :, :] + depths[:, None, None] * away[None, :, :]  # (depths, n, 3)
     d, _ = tree.query(probes.reshape(-1, 3), k=1, workers=-1, distance_upper_bound=1.5 * spacing)
@@ -311,6 +314,17 @@ def segment(
             w_nb = 1.0 / np.maximum(dist, 1e-3 * spacing)
             w_nb /= w_nb.sum(axis=1, keepdims=True)
             start = extra.xyz - np.einsum("nk,nkd->nd", w_nb, (landed - source.xyz)[nb])
+            # ...except those the source's own surface hides from its sensor (the inside
+            # of a mouth that opens): they wait where they are and are uncovered
+            hidden = _surface_behind(
+                extra.xyz,
+                -extra.normals,
+                cKDTree(source.xyz),
+                spacing,
+                None if source.camera is None else source.camera.position,
+                toward=True,
+            )
+            start[hidden] = extra.xyz[hidden]
             n_start = extra.normals
             c_start = extra.colors
             w_extra = 0.5 * np.einsum("nk,nk->n", w_nb, fwd.weight[nb])
