@@ -164,7 +164,8 @@ class MorphConfig:
     """target points with no source point within this many spacings at t=1 join the frames (no blanks);
     at 2.0 a rendered crack showed around holes of one scan that the other covers"""
     extras: Literal["field", "project"] = "field"
-    """where those target points start: 'field' = moved back by the motion of the surface around them, 'project' = snapped onto the source surface"""
+    """where those target points start: 'field' = moved back by the motion of the surface around them
+    (those hidden behind the source's surface from its sensor stay in place), 'project' = snapped onto the source surface"""
 
 
 @dataclass
