@@ -272,3 +272,29 @@ def test_synthetic_jaw_open_has_no_blank_the_keyframes_lack():
     b0, b_half, b1 = (blank(t, f.xyz) for t, f in zip(times, frames, strict=True))
     assert max(b0, b1) < 8.0
     assert b_half < max(b0, b1) + 1.0
+
+
+def test_points_over_a_hole_of_missing_data_keep_their_colour(rng):
+    from facecloud.config import MatchConfig, MorphConfig
+    from facecloud.normals import estimate_normals
+    from facecloud.pipeline import local_map
+
+    g = np.arange(-30, 30, 1.0)
+    x, y = (a.ravel() for a in np.meshgrid(g, g))
+    xyz = np.column_stack([x, y, 0.02 * (x**2 + y**2) / 30 + rng.normal(0, 0.02, x.size)])
+    hole = np.hypot(x, y) < 8.0  # the target scan has no data there, and nothing behind it
+    red, blue = np.tile([0.9, 0.1, 0.1], (len(x), 1)), np.tile([0.1, 0.1, 0.9], (len(x), 1))
+    src = estimate_normals(
+        PointCloud(xyz, colors=red), orientation="viewpoint", viewpoint=[0, 0, 500]
+    )
+    tgt = estimate_normals(
+        PointCloud(xyz[~hole], colors=blue[~hole]), orientation="viewpoint", viewpoint=[0, 0, 500]
+    )
+    m = local_map(src, tgt, MatchConfig(), MorphConfig(), guess=src.xyz, spacing=1.0)
+    at_one = src.colors + m.d_colors
+    inside = np.hypot(x, y) < 4.0  # farther than 3 spacings from any target point
+    outside = np.hypot(x, y) > 12.0
+    np.testing.assert_allclose(at_one[inside], red[inside], atol=1e-9)  # no rim colour smeared in
+    np.testing.assert_allclose(
+        at_one[outside], blue[outside], atol=1e-6
+    )  # eq. 2 reaches the target

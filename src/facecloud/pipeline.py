@@ -191,8 +191,8 @@ def local_map(
     tree = cKDTree(tgt.xyz)
     landed = np.einsum("nk,nkd->nd", w_norm, q)
     hang = np.flatnonzero(tree.query(landed, k=1, workers=-1)[0] > 3.0 * spacing)
+    opening = np.zeros(len(q), dtype=bool)
     if len(hang):
-        opening = np.zeros(len(q), dtype=bool)
         view = None if src.camera is None else src.camera.position
         opening[hang] = _surface_behind(landed[hang], probe.normals[hang], tree, spacing, view)
         if opening.any():
@@ -203,6 +203,10 @@ def local_map(
     d_col = None
     if use_color:
         d_col = interpolate(src.colors, qc, w, 1.0) - src.colors
+        # over a hole of missing data the target has no colour to give: the rim's
+        # (a brow, a lip) would smear across it, so those points keep their own
+        fill = hang[~opening[hang]]
+        d_col[fill] = 0.0
     # normal compatibility lowers the confidence of matches that face another way
     facing = np.clip(np.einsum("nd,nd->n", probe.normals, tgt.normals[corr.chosen]), 0.0, 1.0)
     return LocalMap(d_xyz=d_xyz, d_normals=d_nrm, d_colors=d_col, weight=corr.confidence * facing)
