@@ -79,15 +79,13 @@ def _check_tree(tree: cKDTree | None, n: int) -> None:
 
 
 def _spacing(pts: NDArray[np.float64], tree: cKDTree) -> float:
-    """Median nearest-neighbour distance, ignoring exact duplicates; raises on a single spot."""
-    spacing = median_spacing(pts, tree)
-    if spacing > 0:
-        return spacing
-    d, _ = tree.query(pts[:: max(1, len(pts) // 20000)], k=min(len(pts), 16), workers=-1)
-    d = d[np.isfinite(d) & (d > 0)]
-    if not len(d):
-        raise DegenerateError(f"all {len(pts)} points coincide: no spacing to preprocess with")
-    return float(np.median(d))
+    """Median nearest-neighbour distance (duplicates ignored); DegenerateError on a single spot."""
+    try:
+        return median_spacing(pts, tree)
+    except InputError:
+        raise DegenerateError(
+            f"all {len(pts)} points coincide: no spacing to preprocess with"
+        ) from None
 
 
 def _all(n: int) -> Kept:
