@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, NoReturn
 
 import typer
 
@@ -227,16 +227,17 @@ def morph_cmd(
     render: Annotated[
         Path | None, typer.Option("--render", help="Also render the frames into this video.")
     ] = None,
+    seed: Annotated[
+        int, typer.Option("--seed", help="Seed of the preprocessing and registration sampling.")
+    ] = 0,
 ) -> None:
     """Intermediate point clouds through the keyframes (global + local motion, paper eq. 2, 3).
 
     With K keyframes time runs from 0 to K-1; frame t lies between keyframes
-    floor(t) and floor(t)+1.
+    floor(t) and floor(t)+1. A progress bar shows when stderr is a terminal.
 
     Example: facecloud morph neutral.ply smile.ply --frames 30 --out frames/
     """
-    from rich.progress import Progress
-
     from facecloud.config import load_config
     from facecloud.io import read
     from facecloud.pipeline import frame_times, morph, write_frames
@@ -246,14 +247,20 @@ def morph_cmd(
         frames = cfg.morph.frames
     times = frame_times(len(keyframes), frames, at)
     clouds = [read(p) for p in keyframes]
-    with Progress(transient=True) as bar:
-        task = bar.add_task("morph", total=None)
-        result = morph(
-            clouds,
-            times,
-            cfg,
-            progress=lambda done, total: bar.update(task, completed=done, total=total),
-        )
+    if sys.stderr.isatty():  # rich costs ~50 ms to import: only when someone can see the bar
+        from rich.progress import Progress
+
+        with Progress(transient=True) as bar:
+            task = bar.add_task("morph", total=None)
+            result = morph(
+                clouds,
+                times,
+                cfg,
+                progress=lambda done, total: bar.update(task, completed=done, total=total),
+                rng=seed,
+            )
+    else:
+        result = morph(clouds, times, cfg, rng=seed)
     write_frames(result, times, out)
     if render is not None:
         try:
@@ -466,10 +473,40 @@ def main() -> None:
         app()
     except FaceCloudError as exc:
         typer.echo(f"facecloud: error: {exc}", err=True)
-        sys.exit(2)
+        _exit(2)
     except KeyboardInterrupt:
         typer.echo("facecloud: interrupted", err=True)
-        sys.exit(130)
+        _exit(130)
+    except SystemExit as exc:
+        _exit(exc.code)
+
+
+def _exit(code: int | str | None) -> NoReturn:
+    """Exit without the interpreter's teardown when nothing is left to do.
+
+    Every output file is closed and renamed by now; tearing down the
+    interpreter with numpy and scipy loaded takes another ~0.1-0.2 s after a
+    40k-point morph (BENCHMARK.md). The exit handlers (``atexit``) still run
+    and the standard streams are flushed. With other threads still alive the
+    normal exit runs.
+    """
+    import atexit
+    import contextlib
+    import os
+    import threading
+
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):  # sys.exit("message"): print it, exit 1
+        typer.echo(str(code), err=True)
+        code = 1
+    if threading.active_count() > 1:
+        sys.exit(code)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # closed stream or broken pipe
+            stream.flush()
+    os._exit(code)
 
 
 if __name__ == "__main__":

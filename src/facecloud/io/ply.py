@@ -1,4 +1,4 @@
-"""PLY reading and writing (``plyfile`` for binary data and for writing).
+"""PLY reading and writing (``plyfile`` memory-maps binary data for reading).
 
 Reading parses the header first, on its own, and checks every declared element
 count against the bytes (binary) or lines (ascii) the file really holds
@@ -48,6 +48,10 @@ _TYPES = {
 }  # fmt: skip
 _FORMATS = {"ascii": "", "binary_little_endian": "<", "binary_big_endian": ">"}
 _NAME = re.compile(r"^[^\s]+$")
+_TYPE_NAMES = {
+    "i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort",
+    "i4": "int", "u4": "uint", "f4": "float", "f8": "double",
+}  # fmt: skip
 
 
 @dataclass
@@ -303,13 +307,26 @@ def _ply_dtype(value: NDArray[Any], name: str) -> np.dtype[Any]:
     )
 
 
+def _header(
+    fmt: str, comments: list[str], count: int, columns: list[tuple[str, NDArray[Any]]]
+) -> bytes:
+    """The PLY header of one ``vertex`` element with scalar ``columns`` (plyfile's layout)."""
+    lines = ["ply", f"format {fmt} 1.0", *(f"comment {text}" for text in comments)]
+    lines.append(f"element vertex {count}")
+    lines += [f"property {_TYPE_NAMES[col.dtype.str[1:]]} {name}" for name, col in columns]
+    lines.append("end_header\n")
+    return "\n".join(lines).encode("ascii")
+
+
 def coordinate_dtype(xyz: NDArray[np.float64]) -> np.dtype[Any]:
     """float32 unless the cloud's offset from the origin exceeds 100x its size (then float64)."""
     if len(xyz) == 0:
         return np.dtype("f4")
-    lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+    # column by column: ~9x faster than min(axis=0) on an (n, 3) array, same values
+    lo = np.array([xyz[:, i].min() for i in range(xyz.shape[1])])
+    hi = np.array([xyz[:, i].max() for i in range(xyz.shape[1])])
     size = float(np.linalg.norm(hi - lo))
-    far = float(np.abs(xyz).max())
+    far = float(np.abs(np.concatenate([lo, hi])).max())  # = max |xyz|
     return np.dtype("f8") if far > 100.0 * max(size, 1e-30) or far > 1e30 else np.dtype("f4")
 
 
@@ -327,8 +344,6 @@ def write_ply(
     gives back the same cloud (x/y/z/normals within float32 precision, colours
     within 1/255).
     """
-    import plyfile
-
     path = Path(path)
     xyz_t = {"float": np.dtype("f4"), "double": np.dtype("f8")}.get(precision) or coordinate_dtype(
         cloud.xyz
@@ -348,6 +363,8 @@ def write_ply(
             raise InputError(
                 f"attribute name {name!r} contains whitespace; PLY cannot store it", path
             )
+        if not name.isascii():
+            raise InputError(f"attribute name {name!r} is not ASCII; PLY cannot store it", path)
         try:
             stored = _ply_dtype(value, name)
         except InputError as exc:
@@ -362,23 +379,25 @@ def write_ply(
             columns.append((col_name, col.astype(stored)))
     if cloud.camera is not None:
         comments.append(c.camera_comment(cloud.camera))
-    table = np.empty(len(cloud), dtype=[(n, col.dtype.str) for n, col in columns])
-    for n, col in columns:
-        table[n] = col
-    element = plyfile.PlyElement.describe(table, "vertex")
-    ply = plyfile.PlyData([element], text=not binary, byte_order="<", comments=comments)
+    header = _header("binary_little_endian" if binary else "ascii", comments, len(cloud), columns)
     with atomic_open(path, "wb") as f:
+        f.write(header)
         if binary:
-            ply.write(f)
+            # one packed little-endian record array, one write (the bytes plyfile wrote)
+            table = np.empty(
+                len(cloud), dtype=[(n, col.dtype.newbyteorder("<")) for n, col in columns]
+            )
+            for n, col in columns:
+                table[n] = col
+            f.write(table.view(np.uint8))
         else:
             # plyfile's text writer prints float32 with 18 digits (36 s for 1M
             # points); the shortest exact forms, formatted in chunks, are ~6x faster
-            f.write((ply.header + "\n").encode("ascii"))
             kinds = [
                 ("%.9g" if col.dtype.itemsize == 4 else "%.17g") if col.dtype.kind == "f" else "%d"
                 for _, col in columns
             ]
             line = " ".join(kinds) + "\n"
-            for lo in range(0, len(table), 100_000):
+            for lo in range(0, len(cloud), 100_000):
                 chunk = [col[lo : lo + 100_000].tolist() for _, col in columns]
                 f.write("".join([line % row for row in zip(*chunk, strict=True)]).encode("ascii"))
