@@ -8,8 +8,10 @@ code 2, never a traceback.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, NoReturn
 
@@ -35,6 +37,8 @@ app = typer.Typer(
     rich_markup_mode=None,
 )
 
+_STANDALONE = False  # True when main() runs: this process is the facecloud command
+
 ConfigOption = Annotated[
     Path | None,
     typer.Option(
@@ -59,6 +63,29 @@ def _root(
     ] = False,
 ) -> None:
     """3D facial-expression animation straight from point clouds."""
+
+
+@contextlib.contextmanager
+def _heavy_imports() -> Iterator[None]:
+    """Import with the cyclic garbage collector paused, then freeze what was imported.
+
+    scipy and the pipeline leave ~50k long-lived objects that the collector
+    would otherwise traverse again and again while they load (25-140 ms of a
+    40k-point ``morph``, BENCHMARK.md); in the ``facecloud`` process itself
+    (not when the app runs inside another program, e.g. a test)
+    ``gc.freeze`` keeps them out of its way for the rest of the run.
+    """
+    import gc
+
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if _STANDALONE:
+            gc.freeze()
+        if enabled:
+            gc.enable()
 
 
 def _print_json(data: object) -> None:
@@ -133,11 +160,12 @@ def preprocess_cmd(
 
     Example: facecloud preprocess subject/front_depth.png front_clean.ply
     """
-    from facecloud.cloud import median_spacing
-    from facecloud.config import load_config
-    from facecloud.io import read, write
-    from facecloud.normals import estimate_normals
-    from facecloud.preprocess import preprocess
+    with _heavy_imports():
+        from facecloud.cloud import median_spacing
+        from facecloud.config import load_config
+        from facecloud.io import read, write
+        from facecloud.normals import estimate_normals
+        from facecloud.preprocess import preprocess
 
     cfg = load_config(config)
     cloud = read(src)
@@ -172,10 +200,11 @@ def align_cmd(
 
     Example: facecloud align neutral.ply smile.ply --out T.json
     """
-    from facecloud._atomic import atomic_open
-    from facecloud.config import load_config
-    from facecloud.io import read
-    from facecloud.registration import align
+    with _heavy_imports():
+        from facecloud._atomic import atomic_open
+        from facecloud.config import load_config
+        from facecloud.io import read
+        from facecloud.registration import align
 
     cfg = load_config(config).registration
     result = align(read(source), read(target), cfg, rng=seed).to_dict()
@@ -199,9 +228,10 @@ def match_cmd(
 
     Example: facecloud match neutral.ply smile.ply --out match.npz
     """
-    from facecloud.config import load_config
-    from facecloud.io import read
-    from facecloud.pipeline import match, write_match
+    with _heavy_imports():
+        from facecloud.config import load_config
+        from facecloud.io import read
+        from facecloud.pipeline import match, write_match
 
     result = match(read(source), read(target), load_config(config))
     write_match(out, result)
@@ -238,9 +268,10 @@ def morph_cmd(
 
     Example: facecloud morph neutral.ply smile.ply --frames 30 --out frames/
     """
-    from facecloud.config import load_config
-    from facecloud.io import read
-    from facecloud.pipeline import frame_times, morph, write_frames
+    with _heavy_imports():
+        from facecloud.config import load_config
+        from facecloud.io import read
+        from facecloud.pipeline import frame_times, morph, write_frames
 
     cfg = load_config(config)
     if frames is None and at is None:
@@ -469,6 +500,8 @@ def demo(
 
 def main() -> None:
     """Entry point: run the app, turning facecloud's own errors into exit code 2."""
+    global _STANDALONE
+    _STANDALONE = True
     try:
         app()
     except FaceCloudError as exc:
@@ -487,11 +520,11 @@ def _exit(code: int | str | None) -> NoReturn:
     Every output file is closed and renamed by now; tearing down the
     interpreter with numpy and scipy loaded takes another ~0.1-0.2 s after a
     40k-point morph (BENCHMARK.md). The exit handlers (``atexit``) still run
-    and the standard streams are flushed. With other threads still alive the
+    and the standard streams are flushed. With other threads still alive, or
+    under a profiler or tracer (they write their report at teardown), the
     normal exit runs.
     """
     import atexit
-    import contextlib
     import os
     import threading
 
@@ -500,7 +533,7 @@ def _exit(code: int | str | None) -> NoReturn:
     elif not isinstance(code, int):  # sys.exit("message"): print it, exit 1
         typer.echo(str(code), err=True)
         code = 1
-    if threading.active_count() > 1:
+    if threading.active_count() > 1 or sys.getprofile() or sys.gettrace():
         sys.exit(code)
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):
