@@ -17,7 +17,6 @@ The pipeline, one module per stage, in the order data flows::
 from __future__ import annotations
 
 import importlib
-from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
 from facecloud.cloud import Camera, PointCloud
@@ -28,11 +27,6 @@ from facecloud.errors import (
     FormatError,
     InputError,
 )
-
-try:
-    __version__ = version("facecloud")
-except PackageNotFoundError:  # running from a source tree without install
-    __version__ = "0.0.0+unknown"
 
 # public functions, imported on first use so that `import facecloud` stays light
 _LAZY = {
@@ -48,7 +42,20 @@ _LAZY = {
 }
 
 
+def _package_version() -> str:
+    # importlib.metadata takes ~40 ms to import: only when the version is asked for
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("facecloud")
+    except PackageNotFoundError:  # running from a source tree without install
+        return "0.0.0+unknown"
+
+
 def __getattr__(name: str) -> Any:
+    if name == "__version__":
+        globals()["__version__"] = value = _package_version()
+        return value
     if name in _LAZY:
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'facecloud' has no attribute {name!r}")

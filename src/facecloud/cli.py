@@ -17,7 +17,6 @@ from typing import Annotated, NoReturn
 
 import typer
 
-from facecloud import __version__
 from facecloud.errors import FaceCloudError
 
 app = typer.Typer(
@@ -49,7 +48,9 @@ ConfigOption = Annotated[
 
 def _version(value: bool) -> None:
     if value:
-        typer.echo(f"facecloud {__version__}")
+        import facecloud
+
+        typer.echo(f"facecloud {facecloud.__version__}")
         raise typer.Exit()
 
 
