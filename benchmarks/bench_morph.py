@@ -120,6 +120,7 @@ def ict_landmarks() -> dict[str, int]:
     ]
     pick = {"nose_tip": 30, "eye_right_outer": 36, "eye_right_inner": 39, "eye_left_inner": 42}
     pick |= {"eye_left_outer": 45, "mouth_right": 48, "mouth_left": 54}
+    pick |= {"lip_upper_inner": 62, "lip_lower_inner": 66}
     return {k: int(lm[i]) for k, i in pick.items()}
 
 

@@ -90,6 +90,7 @@ def test_ict_landmarks_within_4_mm(expression):
     layout = json.loads((folder / "vertex_indices.json").read_text())["idx_to_landmark_verts"]
     pick = {"nose_tip": 30, "eye_right_outer": 36, "eye_right_inner": 39, "eye_left_inner": 42}
     pick |= {"eye_left_outer": 45, "mouth_right": 48, "mouth_left": 54}
+    pick |= {"lip_upper_inner": 62, "lip_lower_inner": 66}
     names = [str(n) for n in d["expression_names"]]
     V = d["neutral"] if expression == "neutral" else d["expressions"][names.index(expression)]
     s, _, truth = scan_pair(

@@ -141,6 +141,8 @@ class MatchConfig:
     """method 'patch': point-to-plane iterations per patch size"""
     patch_color: float = 2e5
     """method 'patch': weight of the photometric rows (Park et al. 2017) when both clouds have colours, relative to point-to-plane rows, times spacing**2 (0 = geometry only)"""
+    anchor: float = 20.0
+    """method 'patch': weight of the landmark anchors (detected mouth landmarks that the scans show, landmarks from a file) at the coarse patch sizes, relative to what an average sample's rows weigh (0 = off)"""
     partition: bool = False
     """constrain correspondences to matching face partitions (eyes, mouth, rest) and pin the landmarks"""
     smooth: int = 20

@@ -35,6 +35,17 @@ quality``; ratios are mean correspondence error / nearest neighbours after ICP):
   surprise 0.54 -> 0.23, ICT jawOpen 0.70 -> 0.63; Spacetime smile worse,
   0.61 -> 0.68). On geometry alone it is neutral (0.732 -> 0.741 over the 8).
 
+* Anchors (third round): a jaw that opens rotates the chin about its hinge,
+  which slides the skin along a surface of nearly the same shape: neither
+  curvature nor, without colour, intensity sees it, and the chin stayed ~20 mm
+  short (ICT jawOpen: 37 % of the >20 mm movers' motion found). A few pairs of
+  landmarks fix it: 5 true correspondences on the jaw took that pair's mean
+  error from 4.5 to 2.1 mm. The pipeline detects the lips' inner edges on the
+  mid-line (and the mouth corners) with :func:`facecloud.partition.detect_landmarks`
+  and anchors them at the two coarse patch sizes, where the fine sizes can
+  still correct their few millimetres of detection error. Mean of the 8 pairs
+  2.57 -> 1.96 mm (synthetic jaw_open 3.65 -> 1.05, ICT jawOpen 4.59 -> 2.62).
+
 Tried and not kept: larger gates at the coarse levels or an extra 80/100 mm
 level (the gates pass 90-100 % of the synthetic jaw's points already; mixed
 results per pair), no smoothing of the node twists (worse, 0.744 vs 0.732).
@@ -135,6 +146,9 @@ def patch_field(
     target_colors: ArrayLike | None = None,
     color_weight: float = 2e5,
     momentum: float = 0.8,
+    anchors: tuple[ArrayLike, ArrayLike] | None = None,
+    anchor_weight: float = 1.0,
+    anchor_min_radius: float = 40.0,
 ) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
     """Displacements that carry source points onto the target, estimated on a subsample.
 
@@ -159,6 +173,13 @@ def patch_field(
         depend on the unit.
     momentum : fraction of a node's previous step added to its next one (within a
         level); 0 = plain Gauss-Newton steps.
+    anchors : ``(source indices (a,), target positions (a, 3))``: landmark pairs that
+        pull the sampled source points (the indices join the sample) toward the
+        target positions with point-to-point rows, at the patch radii
+        ``>= anchor_min_radius`` only.
+    anchor_weight : an anchor's rows weigh this many times the mean of what one
+        sample's rows weigh (their squared directions), so that the balance does
+        not depend on whether colour rows are present.
 
     Returns ``(displacement (s, 3), sample_index (s,))``: the displacement of
     each sampled source point; :func:`carry_field` spreads it to all points.
@@ -171,6 +192,11 @@ def patch_field(
     idx = np.arange(len(src))
     if len(src) > sample:
         idx = np.sort(gen.choice(len(src), size=sample, replace=False))
+    if anchors is not None:
+        a_idx = np.asarray(anchors[0], dtype=np.intp)
+        a_pos = as_points(anchors[1], "anchor positions")
+        idx = np.union1d(idx, a_idx)
+        a_at = np.searchsorted(idx, a_idx)
     X = src[idx].copy()
     N = nrm[idx].copy()
     tree = cKDTree(tgt) if target_tree is None else target_tree
@@ -228,14 +254,30 @@ def patch_field(
                 rows.append(g)
                 res.append(rc)
                 rws.append(lam_c * _tukey(rc, sc) * ok)
-            nr = len(rows)
-            pk = np.tile(kn.ravel(), nr)
-            pw = np.concatenate([(w * v[:, None]).ravel() for v in rws])
-            dirs = np.concatenate([np.repeat(v, k, axis=0) for v in rows])
-            rel = np.tile((X[:, None, :] - nodes[kn]).reshape(-1, 3), (nr, 1))
+            every = np.arange(len(X))
+            blocks = [(every, d_, r_, w_) for d_, r_, w_ in zip(rows, res, rws, strict=True)]
+            if anchors is not None and anchor_min_radius <= R:
+                # landmark anchors at the coarse sizes (they are a few mm off; the fine
+                # sizes fit the detail from the surface alone): three point-to-point rows
+                # each, weighing ``anchor_weight`` times what an average sample's rows
+                # tell about its translation (so that colour rows do not drown them)
+                info = sum(
+                    v * np.einsum("ij,ij->i", d_, d_) for v, d_ in zip(rws, rows, strict=True)
+                )
+                aw = anchor_weight * max(float(np.mean(info[ok])) if ok.any() else 1.0, 1e-12)
+                for axis in range(3):
+                    e = np.zeros((len(a_at), 3))
+                    e[:, axis] = 1.0
+                    blocks.append((a_at, e, X[a_at, axis] - a_pos[:, axis], np.full(len(a_at), aw)))
+            pk = np.concatenate([kn[at].ravel() for at, *_ in blocks])
+            pw = np.concatenate([(w[at] * v[:, None]).ravel() for at, _, _, v in blocks])
+            dirs = np.concatenate([np.repeat(d_, k, axis=0) for _, d_, _, _ in blocks])
+            rel = np.concatenate(
+                [(X[at][:, None, :] - nodes[kn[at]]).reshape(-1, 3) for at, *_ in blocks]
+            )
             # one row per (point, node, term); the paper's a = [p x n; n], here about the node
             a = np.concatenate([np.cross(rel, dirs), dirs], axis=1)
-            rr = np.concatenate([np.repeat(v, k) for v in res])
+            rr = np.concatenate([np.repeat(r_, k) for _, _, r_, _ in blocks])
             S = sparse.csr_matrix((pw, (pk, np.arange(len(pk)))), shape=(M, len(pk)))
             C = (S @ (a[:, :, None] * a[:, None, :]).reshape(-1, 36)).reshape(M, 6, 6)
             b = -(S @ (a * rr[:, None]))

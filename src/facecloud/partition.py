@@ -60,8 +60,10 @@ __all__ = [
     "LANDMARKS",
     "MOUTH",
     "REST",
+    "Landmarks",
     "detect_landmarks",
     "face_frame",
+    "landmark_points",
     "load_landmarks",
     "partition",
 ]
@@ -74,6 +76,8 @@ LANDMARKS = (
     "eye_left_outer",
     "mouth_right",
     "mouth_left",
+    "lip_upper_inner",
+    "lip_lower_inner",
 )
 REST, EYE_RIGHT, EYE_LEFT, MOUTH = 0, 1, 2, 3
 
@@ -99,7 +103,23 @@ _LEVEL_WEIGHT = 0.5  # mm of lateral reach traded per mm of height difference to
 _ASYMMETRY_MM = 8.0  # a mouth corner may reach at most this much farther out than the other
 _CREASE_STEP_MM, _CREASE_BAND_MM, _CREASE_MAX_MM = 1.0, 2.0, 8.0  # following a crease outward
 _CREASE_MIN = 0.45  # crease depth (spacings below the neighbours' mean) to keep following
-_CREASE_SEAT_MM = 5.0  # the crease is looked for this far around the rim's extreme
+_CREASE_SEAT_MM = 5.0
+_LIP_BAND_MM = 3.0
+_LIP_REACH_MM = 30.0  # the lower lip of an open mouth may sit this far below the corners' window  # lip landmarks: rim points this close to the corners' mid-line  # the crease is looked for this far around the rim's extreme
+
+
+class Landmarks(dict):
+    """name -> (3,) position, as :func:`detect_landmarks` found them.
+
+    ``observed``: the names read off a fissure the scan shows (the rim of an
+    open mouth or of the slit between the lips, an eye's opening); the others
+    come from creases and anthropometric priors and are less reliable (the
+    pipeline anchors the local motion only on observed mouth landmarks).
+    """
+
+    def __init__(self, marks=(), observed=()):
+        super().__init__(marks)
+        self.observed = frozenset(observed)
 
 
 def face_frame(cloud: PointCloud) -> NDArray[np.float64]:
@@ -140,8 +160,8 @@ def detect_landmarks(
     cloud: PointCloud,
     method: Literal["fissure", "prior", "refine", "crease"] = "fissure",
     border: NDArray[np.bool_] | None = None,
-) -> dict[str, NDArray[np.float64]]:
-    """The 7 landmarks (name -> (3,) position in the cloud's frame, mm) of a face scan with normals.
+) -> Landmarks:
+    """The 9 landmarks (name -> (3,) position in the cloud's frame, mm) of a face scan with normals.
 
     The nose tip is the most protruding point (smoothed over 12 neighbours).
     The corners, by ``method``:
@@ -229,12 +249,17 @@ def detect_landmarks(
             elif border.shape != (len(xyz),):
                 raise InputError(f"border must be ({len(xyz)},) bool, got shape {border.shape}")
             crease = depth / max(spacing, 1e-9)
-            out |= _fissure_corners(
+            found, seen = _fissure_corners(
                 xyz, rel, crease, np.asarray(border, bool), plane, spacing, chosen
             )
-        return {k: out[k] for k in LANDMARKS}
+            out |= found
+            return Landmarks({k: out[k] for k in LANDMARKS}, observed=seen)
+        crease = depth / max(spacing, 1e-9)
+        out |= _lips(rel, crease, plane, xyz, chosen["mouth_right"], chosen["mouth_left"])[0]
+        return Landmarks({k: out[k] for k in LANDMARKS})
     if method != "crease":
         raise InputError(f"unknown landmark method {method!r} (fissure, refine, prior or crease)")
+    corner: dict[str, int] = {}
     for side, sign in (("left", 1.0), ("right", -1.0)):
         lat = sign * rel[:, 0]
         for part, win in (("eye", _EYE_WINDOW), ("mouth", _MOUTH_WINDOW)):
@@ -249,7 +274,10 @@ def detect_landmarks(
                 out[f"eye_{side}_inner"], out[f"eye_{side}_outer"] = xyz[inner], xyz[outer]
             else:
                 out[f"mouth_{side}"] = xyz[outer]
-    return {k: out[k] for k in LANDMARKS}
+                corner[side] = int(outer)
+    plane = cKDTree(rel[:, :2])
+    out |= _lips(rel, depth / max(spacing, 1e-9), plane, xyz, corner["right"], corner["left"])[0]
+    return Landmarks({k: out[k] for k in LANDMARKS})
 
 
 def _on_skin(rel: NDArray[np.float64]) -> NDArray[np.bool_]:
@@ -301,6 +329,18 @@ def _widest_component(
     return cand[lab == best]
 
 
+def _piece_containing(
+    cand: NDArray[np.intp], seed: NDArray[np.intp], xyz: NDArray[np.float64], link: float
+) -> NDArray[np.intp]:
+    """The points of ``cand`` chained (closer than ``link``) to the piece ``seed`` (a subset of it)."""
+    pairs = cKDTree(xyz[cand]).query_pairs(link, output_type="ndarray")
+    n = len(cand)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, lab = connected_components(graph, directed=False)
+    mine = np.unique(lab[np.isin(cand, seed)])
+    return cand[np.isin(lab, mine)]
+
+
 def _follow_crease(
     i: int,
     direction: float,
@@ -341,15 +381,20 @@ def _fissure_corners(
     plane: cKDTree,
     spacing: float,
     start: dict[str, int],
-) -> dict[str, NDArray[np.float64]]:
-    """Mouth corners and outer eye corners from the holes' rims (see :func:`detect_landmarks`)."""
+) -> tuple[dict[str, NDArray[np.float64]], set[str]]:
+    """Mouth corners, lips and outer eye corners from the holes' rims (see :func:`detect_landmarks`).
+
+    Also returns the names taken from a rim the scan shows (the others come from creases).
+    """
     out: dict[str, NDArray[np.float64]] = {}
+    seen: set[str] = set()
     lat, up = rel[:, 0], rel[:, 1]
     link = 2.5 * spacing
     u0, u1, w = _MOUTH_HOLE
     cand = np.flatnonzero(border & (up > u0) & (up < u1) & (np.abs(lat) < w))
     rim = _widest_component(cand, xyz, lat, link, straddle=True)
     if rim is not None:
+        seen |= {"mouth_right", "mouth_left"}
         cap = min(-lat[rim].min(), lat[rim].max()) + _ASYMMETRY_MM
         rim = rim[np.abs(lat[rim]) <= cap]
         right, left = int(rim[np.argmin(lat[rim])]), int(rim[np.argmax(lat[rim])])
@@ -363,6 +408,14 @@ def _fissure_corners(
         right, left = int(start["mouth_right"]), int(start["mouth_left"])
     out["mouth_right"] = xyz[_follow_crease(right, -1.0, rel, crease, plane)]
     out["mouth_left"] = xyz[_follow_crease(left, 1.0, rel, crease, plane)]
+    if rim is not None:
+        # the rim of a wide-open mouth reaches below the corners' window: follow the piece down
+        cand = np.flatnonzero(border & (up > u0 - _LIP_REACH_MM) & (up < u1) & (np.abs(lat) < w))
+        rim = _piece_containing(cand, rim, xyz, link)
+    lips, on_rim = _lips(rel, crease, plane, xyz, right, left, rim)
+    out |= lips
+    if on_rim:
+        seen |= set(lips)
     u0, u1, w0, w1 = _EYE_HOLE
     for side, sign in (("left", 1.0), ("right", -1.0)):
         sl = sign * lat
@@ -371,7 +424,38 @@ def _fissure_corners(
         if rim is not None:
             outer = int(rim[np.argmax(sl[rim])])
             out[f"eye_{side}_outer"] = xyz[_follow_crease(outer, sign, rel, crease, plane)]
-    return out
+            seen.add(f"eye_{side}_outer")
+    return out, seen
+
+
+def _lips(
+    rel: NDArray[np.float64],
+    crease: NDArray[np.float64],
+    plane: cKDTree,
+    xyz: NDArray[np.float64],
+    right: int,
+    left: int,
+    rim: NDArray[np.intp] | None = None,
+) -> tuple[dict[str, NDArray[np.float64]], bool]:
+    """``lip_upper_inner``, ``lip_lower_inner``: the lips' inner edges on the mid-line between the corners.
+
+    The top and bottom of the rim there (an open mouth, or the two edges of a
+    slit); without a rim, the most creased point of the lip line there (both).
+    Also returns whether a rim was seen there.
+    """
+    lat, up = rel[:, 0], rel[:, 1]
+    mid = 0.5 * (lat[right] + lat[left])
+    near = None if rim is None else rim[np.abs(lat[rim] - mid) < _LIP_BAND_MM]
+    if near is not None and len(near):
+        return {
+            "lip_upper_inner": xyz[near[np.argmax(up[near])]],
+            "lip_lower_inner": xyz[near[np.argmin(up[near])]],
+        }, True
+    _, i = plane.query([mid, 0.5 * (up[right] + up[left])])
+    cand = np.asarray(plane.query_ball_point(rel[i, :2], _REFINE_MM["mouth"]), np.intp)
+    cand = cand[np.abs(lat[cand] - mid) < _LIP_BAND_MM]
+    j = int(cand[np.argmax(crease[cand])]) if len(cand) else int(i)
+    return {"lip_upper_inner": xyz[j], "lip_lower_inner": xyz[j]}, False
 
 
 def _crease_ends(
@@ -425,6 +509,34 @@ def _crease_ends(
     outer = walk(+1)
     inner = walk(-1) if part == "eye" else int(best[start])
     return inner, outer
+
+
+def landmark_points(
+    cloud: PointCloud, landmarks: dict[str, NDArray[np.float64]], names=LANDMARKS
+) -> NDArray[np.intp]:
+    """(len(names),) index of the cloud's point that carries each landmark.
+
+    The nearest point, except for the lips' inner edges: on a closed mouth the
+    two lie together on the slit, so ``lip_upper_inner`` takes the nearest
+    point at least half a spacing above it (in the face frame) and
+    ``lip_lower_inner`` the nearest half a spacing below it, within 3
+    spacings; a point of the other lip would travel with the other lip.
+    """
+    tree = cKDTree(cloud.xyz)
+    up_axis = face_frame(cloud)[1]
+    reach = 3.0 * median_spacing(cloud.xyz, tree)
+    out = []
+    for name in names:
+        p = np.asarray(landmarks[name], dtype=np.float64)
+        _, i = tree.query(p)
+        side = {"lip_upper_inner": 1.0, "lip_lower_inner": -1.0}.get(name)
+        if side is not None:
+            near = np.asarray(tree.query_ball_point(p, reach), dtype=np.intp)
+            near = near[side * ((cloud.xyz[near] - p) @ up_axis) >= 0.5 * reach / 3.0]
+            if len(near):
+                i = near[np.argmin(np.linalg.norm(cloud.xyz[near] - p, axis=1))]
+        out.append(int(i))
+    return np.asarray(out, dtype=np.intp)
 
 
 def partition(cloud: PointCloud, landmarks: dict[str, NDArray[np.float64]]) -> NDArray[np.int8]:

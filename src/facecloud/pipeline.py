@@ -388,6 +388,28 @@ def _load_landmarks(config: Config, n: int) -> list[Landmarks] | None:
     return load_landmarks(config.match.landmarks, n)
 
 
+def _anchored(name: str, given: tuple[set[str], set[str]], seen: tuple[set[str], set[str]]) -> bool:
+    """Whether a landmark pair is trusted to anchor the local motion.
+
+    ``given``: the names a landmark file gave for (source, target); ``seen``:
+    the detected names each scan shows (:attr:`facecloud.partition.Landmarks.observed`).
+    Landmarks from a file always anchor. Of the detected ones only the
+    mouth's: the lips' inner edges when either scan shows the mouth's rim (an
+    open mouth or a slit; a closed mouth's mid-line crease then matches it),
+    the corners when both do (a corner followed along a fading crease is
+    3-10 mm off). Detected eye corners and nose tip never anchor: the eyes
+    barely move and the geometry finds them, and an eye corner read off an
+    opening lid was 13 mm off on the procedural surprise (BENCHMARK.md).
+    """
+    if name in given[0] and name in given[1]:
+        return True
+    if name.startswith("lip_"):
+        return name in seen[0] or name in seen[1]
+    if name.startswith("mouth_"):
+        return name in seen[0] and name in seen[1]
+    return False
+
+
 def local_motion(
     src: PointCloud,
     tgt: PointCloud,
@@ -408,20 +430,32 @@ def local_motion(
     deformed = None
     labels = None
     pins = None
-    if config.match.partition or landmarks is not None:
-        from facecloud.partition import detect_landmarks, partition
+    anchors = None
+    use_anchors = config.match.method == "patch" and config.match.anchor > 0
+    if config.match.partition or landmarks is not None or use_anchors:
+        from facecloud.partition import Landmarks as Found
+        from facecloud.partition import detect_landmarks, landmark_points, partition
 
         given = landmarks or ({}, {})
-        lm = []
+        lm, seen = [], []
         for cloud, marks in zip((src, tgt), given, strict=True):
             missing = [k for k in LANDMARKS if k not in marks]
-            found = detect_landmarks(cloud) if missing else {}
+            found = detect_landmarks(cloud) if missing else Found()
             lm.append(
                 {k: np.asarray(marks.get(k, found.get(k)), dtype=np.float64) for k in LANDMARKS}
             )
-        labels = (partition(src, lm[0]).astype(np.int64), partition(tgt, lm[1]).astype(np.int64))
-        _, near = cKDTree(src.xyz).query(np.array([lm[0][k] for k in LANDMARKS]))
-        pins = (np.asarray(near, dtype=np.intp), np.array([lm[1][k] for k in LANDMARKS]))
+            seen.append(set(found.observed))
+        if config.match.partition or landmarks is not None:
+            labels = (
+                partition(src, lm[0]).astype(np.int64),
+                partition(tgt, lm[1]).astype(np.int64),
+            )
+        idx = landmark_points(src, lm[0])
+        pins = (idx, np.array([lm[1][k] for k in LANDMARKS]))
+        names = (set(given[0]), set(given[1]))
+        keep = [i for i, k in enumerate(LANDMARKS) if _anchored(k, names, (seen[0], seen[1]))]
+        if use_anchors and keep:
+            anchors = (idx[keep], pins[1][keep])
     if config.match.method == "deform":
         from facecloud.correspondence import fit_deformation
 
@@ -446,6 +480,8 @@ def local_motion(
             source_colors=src.colors,
             target_colors=tgt.colors,
             color_weight=config.match.patch_color,
+            anchors=anchors,
+            anchor_weight=config.match.anchor,
         )
         d = carry_field(src.xyz, src.xyz[sample], disp, width=max(4.0 * sp, 5.0))
         deformed = src.replace(xyz=src.xyz + d)

@@ -194,7 +194,8 @@ class FaceMesh:
         ends of the eye slits), ``mouth_{left,right}`` (the ends of the mouth
         slit), ``nose_tip``, ``chin`` (its most forward point, not the lowest),
         and ``forehead``, ``nose_bridge``, ``upper_lip``, ``lower_lip`` on the
-        midline. Left/right are the subject's (left = +x).
+        midline, ``lip_upper_inner`` / ``lip_lower_inner`` the two edges of the
+        mouth slit there. Left/right are the subject's (left = +x).
     part : (V,) int8, 0 skin, 1 eyeball, 2 inner mouth (teeth, tongue, cavity).
     expression : the controls that made it.
 
@@ -386,7 +387,10 @@ def _topology(resolution: int) -> _Topology:
     r_mouth = int(np.argmin(np.abs(ys - Y_MOUTH)))
     r_eye = int(np.argmin(np.abs(ys - Y_EYE)))
     xm = X[r_mouth]
-    slit(r_mouth, np.abs(xm) < X_MOUTH)
+    # the slit's two copies of the mid-line vertex: the upper lip's inner edge and the lower's
+    in_mouth = np.abs(xm) < X_MOUTH
+    lip_lower_inner = len(x0) + int(np.searchsorted(np.flatnonzero(in_mouth), cols // 2))
+    slit(r_mouth, in_mouth)
     xe = X[r_eye]
     slit(r_eye, np.abs(np.abs(xe) - X_EYE) < HW_EYE)
 
@@ -413,6 +417,8 @@ def _topology(resolution: int) -> _Topology:
     lm["nose_bridge"] = at_centre(Y_EYE + 4.0)
     lm["upper_lip"] = at_centre(Y_MOUTH + 5.0)
     lm["lower_lip"] = at_centre(Y_MOUTH - 5.0)
+    lm["lip_upper_inner"] = r_mouth * cols + centre
+    lm["lip_lower_inner"] = lip_lower_inner
     lm = {k: int(v) for k, v in lm.items()}
 
     n_skin = len(x0)
