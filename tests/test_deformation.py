@@ -123,3 +123,33 @@ def test_intensity_gradient_of_a_ramp_on_a_tilted_plane(rng):
     assert np.allclose(g, 0.01 * u - 0.02 * v, atol=2e-3)
     assert np.abs(g @ n).max() < 1e-9  # in the tangent plane
     assert np.allclose(cs, c[at], atol=2e-3)  # a linear ramp survives the smoothing
+
+
+def test_an_anchor_carries_a_slide_the_surface_cannot_show(rng):
+    """A flat sheet sliding 6 mm along itself: no geometry sees it; one anchored pair does."""
+    g = np.arange(-60, 60, 1.0)
+    x, y = (a.ravel() for a in np.meshgrid(g, g))
+    src_xyz = np.column_stack([x, y, rng.normal(0, 0.05, x.size)])
+    tgt_xyz = np.column_stack([x, y, rng.normal(0, 0.05, x.size)])  # same plane; skin moved +6 x
+    src = estimate_normals(PointCloud(src_xyz), orientation="viewpoint", viewpoint=[0, 0, 500])
+    tgt = estimate_normals(PointCloud(tgt_xyz), orientation="viewpoint", viewpoint=[0, 0, 500])
+    a = int(np.argmin(np.linalg.norm(src.xyz[:, :2], axis=1)))  # the centre point
+    anchor = (np.array([a]), src.xyz[[a]] + [6.0, 0.0, 0.0])
+    near = np.linalg.norm(src.xyz[:, :2], axis=1) < 15.0
+
+    args = (src.xyz, src.normals, tgt.xyz, tgt.normals, 1.0)
+    kw = {"sample": 3000, "rng": 0, "iterations": 5}  # as the pipeline runs it
+    free, idx0 = patch_field(*args, **kw)
+    pulled, idx = patch_field(*args, **kw, anchors=anchor)
+    assert a in idx  # the anchored point joins the sample
+    assert np.abs(free[near[idx0], 0]).mean() < 0.1  # the surface alone sees no slide
+    slide = pulled[near[idx], 0]
+    # its neighbourhood follows the anchor part of the way (one anchor against ~2000
+    # samples that see nothing; on a face the geometry does the rest), never past it
+    assert slide.mean() > 1.0 and pulled[:, 0].max() < 6.5
+    far = np.linalg.norm(src.xyz[idx, :2], axis=1) > 40.0
+    assert pulled[far, 0].mean() < 0.5 * slide.mean()  # and the pull fades with distance
+    assert np.abs(pulled[near[idx], 2]).max() < 0.3  # and stays on the plane
+    # only the coarse sizes are anchored: with every size below anchor_min_radius, no pull
+    off, idx1 = patch_field(*args, **kw, anchors=anchor, anchor_min_radius=100.0)
+    assert np.abs(off[near[idx1], 0]).mean() < 0.1

@@ -298,3 +298,27 @@ def test_points_over_a_hole_of_missing_data_keep_their_colour(rng):
     np.testing.assert_allclose(
         at_one[outside], blue[outside], atol=1e-6
     )  # eq. 2 reaches the target
+
+
+def test_mouth_anchors_carry_the_jaw_that_geometry_cannot_see():
+    """Geometry only (no colour): the opening jaw slides the chin along itself."""
+    from facecloud.synthetic import scan_pair
+
+    src, tgt, truth = scan_pair("neutral", "jaw_open", head_motion=(5.0, 10.0), rng=3)
+    src, tgt = src.replace(colors=None), tgt.replace(colors=None)
+    errors = {}
+    for anchor in (0.0, 20.0):
+        config = Config()
+        config.match.anchor = anchor
+        m = match(src, tgt, config, rng=0)
+        true_xyz = truth.source_in_target[m.kept]
+        ok = ~np.asarray(src.attributes["outlier"])[m.kept] & np.all(np.isfinite(true_xyz), axis=1)
+        moving = ok & (
+            np.linalg.norm(true_xyz - moved(src.xyz[m.kept], truth.T_target_source), axis=1) > 10
+        )
+        err = np.linalg.norm(m.target_xyz - true_xyz, axis=1)
+        errors[anchor] = (err[ok].mean(), err[moving].mean())
+    (all_free, jaw_free), (all_anchored, jaw_anchored) = errors[0.0], errors[20.0]
+    assert jaw_free > 20.0  # without anchors most of the jaw's slide is missed (34.6 mm)
+    assert jaw_anchored < 0.7 * jaw_free  # 21.5 mm with the lips anchored
+    assert all_anchored < 0.8 * all_free  # 6.2 -> 4.2 mm over the face
