@@ -682,6 +682,7 @@ def write_frames(frames: list[PointCloud], times: ArrayLike, out_dir: str | Any)
     Returns the file names.
     """
     import json
+    from concurrent.futures import ThreadPoolExecutor
     from pathlib import Path
 
     from facecloud._atomic import atomic_open
@@ -689,11 +690,21 @@ def write_frames(frames: list[PointCloud], times: ArrayLike, out_dir: str | Any)
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    names = []
-    for i, cloud in enumerate(frames):
-        name = f"frame_{i:04d}.ply"
-        write(cloud, out / name)
-        names.append(name)
+    names = [f"frame_{i:04d}.ply" for i in range(len(frames))]
+    # a few files at once: each write ends in an fsync that waits for the disk, and
+    # numpy's copies and the system calls release the GIL (30 frames of 37k points:
+    # 0.11-0.13 s instead of 0.27-0.29 s one after the other, loaded machine)
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        jobs = [
+            pool.submit(write, cloud, out / name) for cloud, name in zip(frames, names, strict=True)
+        ]
+        try:
+            for job in jobs:
+                job.result()
+        except BaseException:
+            for job in jobs:
+                job.cancel()
+            raise
     index = {
         "frames": [
             {"t": float(t), "path": n} for t, n in zip(np.atleast_1d(times), names, strict=True)
