@@ -357,6 +357,42 @@ def speed(args) -> None:
         f"local motion + interpolation setup {t_local:.2f} s, 30 frames {t_frames:.2f} s",
         flush=True,
     )
+    # the command line end to end: a fresh process reads the two scans as PLY and
+    # writes 30 binary PLY frames + frames.json (wall from the parent, CPU and peak
+    # RSS of the child from wait4; 5 runs, 1 above 200k points)
+    import shutil
+    import statistics
+    import subprocess
+    import tempfile
+
+    from facecloud.io import write
+
+    exe = Path(sys.executable).with_name("facecloud")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "facecloud"]
+    cmd += ["morph", "a.ply", "b.ply", "--frames", "30", "--out", "out"]
+    runs, loads = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        write(src, Path(tmp) / "a.ply")
+        write(tgt, Path(tmp) / "b.ply")
+        for _ in range(5 if len(src) <= 200_000 else 1):
+            shutil.rmtree(Path(tmp) / "out", ignore_errors=True)
+            loads.append(os.getloadavg()[0])
+            t = time.perf_counter()
+            proc = subprocess.Popen(cmd, cwd=tmp)
+            _, status, usage = os.wait4(proc.pid, 0)
+            wall = time.perf_counter() - t
+            proc.returncode = os.waitstatus_to_exitcode(status)
+            if proc.returncode != 0:
+                raise SystemExit(f"facecloud morph failed with exit code {proc.returncode}")
+            runs.append((wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024.0))
+    walls, cpus, rss = zip(*runs, strict=True)
+    print(
+        f"facecloud morph a.ply b.ply --frames 30 (CLI, end to end, {len(runs)} runs): "
+        f"median {statistics.median(walls):.2f} s wall (min {min(walls):.2f}, max {max(walls):.2f}), "
+        f"median {statistics.median(cpus):.2f} s CPU, peak RSS {max(rss):.0f} MB; "
+        f"load {min(loads):.2f}-{max(loads):.2f}",
+        flush=True,
+    )
 
 
 def search(args) -> None:
