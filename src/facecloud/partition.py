@@ -141,19 +141,61 @@ def _concavity(
     radius: float,
     d: NDArray[np.float64],
     idx: NDArray[np.intp],
+    at: NDArray[np.intp],
 ):
-    """Per point: depth below the mean of its neighbours along the normal, and a border score.
+    """Per point of ``at``: depth below the mean of its neighbours along the normal, and a border score.
 
-    ``d``, ``idx``: (n, k) distances and indices of each point's k nearest neighbours (itself first).
+    ``d``, ``idx``: (m, k) distances and indices of those points' k nearest neighbours (itself first).
     """
     w = (d <= radius).astype(float)
     w[:, 0] = 1.0
     mean = np.einsum("nk,nkd->nd", w, xyz[idx]) / w.sum(1, keepdims=True)
-    off = mean - xyz
-    depth = np.einsum("nd,nd->n", off, normals)  # > 0: the point sits in a crease
-    tangential = off - depth[:, None] * normals
+    off = mean - xyz[at]
+    depth = np.einsum("nd,nd->n", off, normals[at])  # > 0: the point sits in a crease
+    tangential = off - depth[:, None] * normals[at]
     border = np.linalg.norm(tangential, axis=1) / radius  # large at a hole's or the scan's edge
     return depth, border
+
+
+class _Creases:
+    """:func:`_concavity` per point, computed on first use (a landmark search reads ~1 % of them).
+
+    ``crease[i]``: depth in spacings; ``score[i]``: that plus a reward for a hole's border.
+    """
+
+    def __init__(self, xyz, normals, tree: cKDTree, radius: float, spacing: float):
+        self.xyz, self.normals, self.tree = xyz, normals, tree
+        self.radius, self.spacing = radius, max(spacing, 1e-9)
+        self.depth = np.zeros(len(xyz))
+        self.edge = np.zeros(len(xyz))
+        self.have = np.zeros(len(xyz), dtype=bool)
+        self.crease = _View(self, lambda d, e: d / self.spacing)
+        self.score = _View(self, lambda d, e: d / self.spacing + 2.0 * np.clip(e - 0.35, 0.0, None))
+
+    def ensure(self, idx) -> None:
+        idx = np.atleast_1d(np.asarray(idx, dtype=np.intp))
+        new = np.unique(idx[~self.have[idx]])
+        if len(new):
+            k = min(24, len(self.xyz))
+            d, nb = self.tree.query(self.xyz[new], k=k)
+            self.depth[new], self.edge[new] = _concavity(
+                self.xyz,
+                self.normals,
+                self.radius,
+                d.reshape(len(new), k),
+                nb.reshape(len(new), k),
+                new,
+            )
+            self.have[new] = True
+
+
+class _View:
+    def __init__(self, creases: _Creases, f):
+        self.creases, self.f = creases, f
+
+    def __getitem__(self, idx):
+        self.creases.ensure(idx)
+        return self.f(self.creases.depth[idx], self.creases.edge[idx])
 
 
 def detect_landmarks(
@@ -211,22 +253,23 @@ def detect_landmarks(
         raise InputError(f"landmark detection needs a face scan, got {len(xyz)} points")
     tree = cKDTree(xyz)
     spacing = median_spacing(xyz, tree)
-    d24, nb24 = tree.query(xyz, k=24, workers=-1)
-    # nose tip: the most protruding point (smoothed over ~3 mm), near the middle of the face
+    # nose tip: the most protruding point (smoothed over ~3 mm), near the middle of the face;
+    # only the most protruding 2 % can hold it
     centre = np.median(xyz, axis=0)
     local = (xyz - centre) @ F.T
-    central = np.linalg.norm(local[:, :2], axis=1) < 70.0
-    if not central.any():
-        central[:] = True
-    height = local[:, 2]
-    nb = nb24[:, :12]
-    smooth = height[nb].mean(axis=1)
-    smooth[~central] = -np.inf
-    tip = xyz[nb[int(np.argmax(smooth))]].mean(axis=0)
+    central = np.flatnonzero(np.linalg.norm(local[:, :2], axis=1) < 70.0)
+    if len(central) == 0:
+        central = np.arange(len(xyz))
+    top = central[np.argsort(local[central, 2])[-max(50, len(central) // 50) :]]
+    _, nb = tree.query(xyz[top], k=min(12, len(xyz)))
+    nb = nb.reshape(len(top), -1)
+    tip = xyz[nb[int(np.argmax(local[nb, 2].mean(axis=1)))]].mean(axis=0)
     out = {"nose_tip": tip}
     rel = (xyz - tip) @ F.T  # lateral (subject's left +), up, toward sensor
-    depth, edge = _concavity(xyz, nrm, max(3.0, 3.0 * spacing), d24, nb24)
-    score = depth / max(spacing, 1e-9) + 2.0 * np.clip(edge - 0.35, 0.0, None)
+    # crease depth (spacings below the neighbours' mean) and the score that also rewards a
+    # hole's border, computed only at the points a landmark search looks at
+    creases = _Creases(xyz, nrm, tree, max(3.0, 3.0 * spacing), spacing)
+    score, crease = creases.score, creases.crease
     if method in ("prior", "refine", "fissure"):
         plane = cKDTree(rel[:, :2])
         chosen: dict[str, int] = {}
@@ -248,13 +291,11 @@ def detect_landmarks(
                 border = find_boundary(cloud, depth_jump=10.0 * spacing, tree=tree)
             elif border.shape != (len(xyz),):
                 raise InputError(f"border must be ({len(xyz)},) bool, got shape {border.shape}")
-            crease = depth / max(spacing, 1e-9)
             found, seen = _fissure_corners(
                 xyz, rel, crease, np.asarray(border, bool), plane, spacing, chosen
             )
             out |= found
             return Landmarks({k: out[k] for k in LANDMARKS}, observed=seen)
-        crease = depth / max(spacing, 1e-9)
         out |= _lips(rel, crease, plane, xyz, chosen["mouth_right"], chosen["mouth_left"])[0]
         return Landmarks({k: out[k] for k in LANDMARKS})
     if method != "crease":
@@ -276,7 +317,7 @@ def detect_landmarks(
                 out[f"mouth_{side}"] = xyz[outer]
                 corner[side] = int(outer)
     plane = cKDTree(rel[:, :2])
-    out |= _lips(rel, depth / max(spacing, 1e-9), plane, xyz, corner["right"], corner["left"])[0]
+    out |= _lips(rel, crease, plane, xyz, corner["right"], corner["left"])[0]
     return Landmarks({k: out[k] for k in LANDMARKS})
 
 
