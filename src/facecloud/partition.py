@@ -26,7 +26,11 @@ constraints at t0 and t1. Here:
 
 Landmark names (the subject's anatomy, same as ``facecloud.synthetic``):
 ``nose_tip``, ``eye_right_outer``, ``eye_right_inner``, ``eye_left_inner``,
-``eye_left_outer``, ``mouth_right``, ``mouth_left``. A landmark JSON file
+``eye_left_outer``, ``mouth_right``, ``mouth_left``, ``lip_upper_inner``,
+``lip_lower_inner`` (the lips' inner edges on the mid-line: the top and bottom
+of an open mouth, together on a closed one). The pipeline anchors its local
+motion on the mouth's landmarks (see ``facecloud.pipeline``): the lips' inner
+edges are what reveals how far a jaw opened. A landmark JSON file
 (``MatchConfig.landmarks``) holds one such mapping per keyframe, in that
 keyframe's input coordinates::
 
@@ -236,11 +240,19 @@ def detect_landmarks(
       canthus on ICT-FaceKit);
     * ``"crease"``: the lateral ends of the creases in wide windows (worse).
 
+    The lips' inner edges (all methods): the highest and lowest rim points
+    within 3 mm of the corners' mid-line, the rim followed down to 30 mm
+    below the corners' window (a wide-open jaw); without a rim, the most
+    creased point of the lip line there, for both. The returned
+    :class:`Landmarks` name in ``observed`` the landmarks read off a rim or
+    hole the scan shows.
+
     Measured (BENCHMARK.md "Landmarks", 6 ICT-FaceKit expressions incl.
-    jawOpen + 4 procedural faces, 18-22k points each): mean error 2.8 mm
-    with ``"fissure"`` on range images (mouth corners 3.8 / 3.4 mm), 3.4 mm
-    when the borders come from the geometric test (no ``pixel`` attribute;
-    open mouths are then worse), 4.2 mm ``"refine"``; ~0.11 s CPU per scan.
+    jawOpen + 4 procedural faces, 18-22k points each): mean error 2.8 mm over
+    the first 7 with ``"fissure"`` on range images (mouth corners 3.8 / 3.4
+    mm), 3.4 mm when the borders come from the geometric test (no ``pixel``
+    attribute; open mouths are then worse), 4.2 mm ``"refine"``; lips' inner
+    edges 3.7 / 3.1 mm; ~0.04-0.07 s per scan.
     Raises :class:`InputError` when the cloud has no normals or fewer than
     24 points, ``border`` has the wrong shape, ``method`` is unknown, or
     (``"crease"``) a window is empty.
