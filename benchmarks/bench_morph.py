@@ -217,15 +217,21 @@ def evaluate(name, src_raw, tgt_raw, truth, methods, config, use_cpd) -> dict:
             def frame(t, seg=seg):
                 return seg.frame(t).xyz
 
-        accs, blanks = [], []
+        accs, blanks, extras = [], [], []
+        n_src = len(src)  # the rest of a frame: target points no source point covers
         for t in TS:
             pts = frame(t)
             tree, seen = refs[t]
             pts = apply(snap(pts, tree), pts)
-            accs.append(float(np.mean(tree.query(pts, workers=-1)[0])))
+            dist = tree.query(pts, workers=-1)[0]
+            accs.append(float(np.mean(dist)))
+            if len(pts) > n_src:
+                extras.append((float(np.mean(dist[:n_src])), float(np.mean(dist[n_src:]))))
             d, _ = cKDTree(pts).query(seen, workers=-1)
             blanks.append(float(np.mean(d > 2.5 * spacing) * 100))
         res["frame"] = float(np.mean(accs))
+        if extras:  # frame accuracy of the source points and of the target-only ones
+            res["frame_src"], res["frame_extra"] = (float(v) for v in np.mean(extras, axis=0))
         res["blank%"] = float(np.mean(blanks))
         row[method] = res
     if use_cpd:
@@ -283,7 +289,13 @@ def quality(args) -> None:
         row = evaluate(name, src_raw, tgt_raw, truth, methods, config, args.cpd)
         rows.append(row)
         cells = [
-            f"{m}: corr {row[m]['corr']:.2f} frame {row[m].get('frame', float('nan')):.3f} blank {row[m].get('blank%', float('nan')):.2f}% ({row[m]['time_s']:.1f}s)"
+            f"{m}: corr {row[m]['corr']:.2f} frame {row[m].get('frame', float('nan')):.3f}"
+            + (
+                f" (source pts {row[m]['frame_src']:.3f}, target-only {row[m]['frame_extra']:.3f})"
+                if "frame_extra" in row[m]
+                else ""
+            )
+            + f" blank {row[m].get('blank%', float('nan')):.2f}% ({row[m]['time_s']:.1f}s)"
             for m in [*methods, *(["cpd"] if args.cpd else [])]
             if m in row
         ]
@@ -298,7 +310,7 @@ def quality(args) -> None:
         have = [r for r in rows if m in r]
         vals = {
             key: np.mean([r[m][key] for r in have if key in r[m]])
-            for key in ("corr", "frame", "blank%")
+            for key in ("corr", "frame", "frame_src", "frame_extra", "blank%")
             if any(key in r[m] for r in have)
         }
         vals["pairs"] = len(have)
