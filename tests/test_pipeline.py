@@ -322,3 +322,25 @@ def test_mouth_anchors_carry_the_jaw_that_geometry_cannot_see():
     assert jaw_free > 20.0  # without anchors most of the jaw's slide is missed (34.6 mm)
     assert jaw_anchored < 0.7 * jaw_free  # 21.5 mm with the lips anchored
     assert all_anchored < 0.8 * all_free  # 6.2 -> 4.2 mm over the face
+
+
+def test_landmarks_that_disagree_anchor_nothing():
+    """Real Kinect scans where detection fails (nose tips 60-160 mm apart): no anchors at all."""
+    from conftest import DATA, need
+    from facecloud.io import read
+    from facecloud.partition import detect_landmarks
+    from facecloud.pipeline import align, local_motion
+
+    folder = need(DATA / "rap3df" / "subject_07RI3W42UF")
+    config = Config()
+    gen = np.random.default_rng(0)
+    src, _ = prepare(read(folder / "front_depth.png"), config, gen)
+    tgt, _ = prepare(read(folder / "down_depth.png"), config, gen)
+    tgt = tgt.transform(np.linalg.inv(align(src, tgt, config, gen)))
+    noses = detect_landmarks(src)["nose_tip"], detect_landmarks(tgt)["nose_tip"]
+    assert np.linalg.norm(noses[0] - noses[1]) > 10.0  # the case this guards against
+    landed = []
+    for anchor in (0.0, 20.0):
+        config.match.anchor = anchor
+        landed.append(local_motion(src, tgt, config, 0)[1])
+    np.testing.assert_array_equal(landed[0], landed[1])

@@ -388,6 +388,14 @@ def _load_landmarks(config: Config, n: int) -> list[Landmarks] | None:
     return load_landmarks(config.match.landmarks, n)
 
 
+# detected anchors are trusted only when the two scans' nose tips agree (after the rigid
+# motion; they do within 0.5-4 mm on the benchmark pairs, while on real Kinect scans whose
+# detection failed they were 60-160 mm apart) and a pair moves at most this far (a jaw opened
+# wide moves the lower lip ~40 mm)
+_NOSE_AGREE_MM = 10.0
+_ANCHOR_REACH_MM = 50.0
+
+
 def _anchored(name: str, given: tuple[set[str], set[str]], seen: tuple[set[str], set[str]]) -> bool:
     """Whether a landmark pair is trusted to anchor the local motion.
 
@@ -453,7 +461,17 @@ def local_motion(
         idx = landmark_points(src, lm[0])
         pins = (idx, np.array([lm[1][k] for k in LANDMARKS]))
         names = (set(given[0]), set(given[1]))
-        keep = [i for i, k in enumerate(LANDMARKS) if _anchored(k, names, (seen[0], seen[1]))]
+        if np.linalg.norm(lm[0]["nose_tip"] - lm[1]["nose_tip"]) > _NOSE_AGREE_MM:
+            seen = [set(), set()]  # the detections disagree on the face itself: trust none
+        keep = [
+            i
+            for i, k in enumerate(LANDMARKS)
+            if _anchored(k, names, (seen[0], seen[1]))
+            and (
+                (k in names[0] and k in names[1])
+                or np.linalg.norm(lm[1][k] - lm[0][k]) <= _ANCHOR_REACH_MM
+            )
+        ]
         if use_anchors and keep:
             anchors = (idx[keep], pins[1][keep])
     if config.match.method == "deform":
