@@ -6,7 +6,10 @@ estimation included):
 
 * ``facecloud``        :func:`facecloud.registration.align` with the defaults
 * ``facecloud-plain``  the same without the robust kernel and the rigid weighting (ablation)
-* ``facecloud-wide``   the defaults plus the optional wide rigid kernel (``rigid_wide_k=128``)
+* ``facecloud-narrow`` the defaults without the wide rigid kernel (``rigid_wide_k=0``: the
+                       algorithm before the wide kernel became the default)
+* ``facecloud-ungated`` the defaults, the wide kernel's result kept however far it turned
+                       (``rigid_wide_max_change_deg=inf``)
 * ``open3d``           ``registration_icp`` point-to-plane, target normals from 16
                        neighbours, 10 mm then 2 mm correspondence distance (RESEARCH.md),
                        default convergence criteria (30 iterations per stage at most)
@@ -34,10 +37,10 @@ Usage::
     .venv/bin/python benchmarks/bench_registration.py --suite accuracy   # errors + times
     .venv/bin/python benchmarks/bench_registration.py --suite convergence --trials 50
     .venv/bin/python benchmarks/bench_registration.py --suite timing --points 40k
-    .venv/bin/python benchmarks/bench_registration.py --suite interleaved --points 40k --trials 3 --methods facecloud,facecloud-wide,open3d
+    .venv/bin/python benchmarks/bench_registration.py --suite interleaved --points 40k --trials 3 --methods facecloud,facecloud-narrow,open3d
     .venv/bin/python benchmarks/bench_registration.py --suite real
     .venv/bin/python benchmarks/bench_registration.py --suite restart --trials 4
-    .venv/bin/python benchmarks/bench_registration.py --suite accuracy --trials 10 --first-seed 2000 --methods facecloud,facecloud-wide
+    .venv/bin/python benchmarks/bench_registration.py --suite accuracy --trials 10 --first-seed 3000 --methods facecloud,facecloud-narrow
 """
 
 from __future__ import annotations
@@ -133,7 +136,10 @@ def methods(names: list[str]) -> dict[str, Method]:
         "facecloud-plain": lambda: m_facecloud(
             RegistrationConfig(kernel="none", rigid_weighting=False)
         ),
-        "facecloud-wide": lambda: m_facecloud(RegistrationConfig(rigid_wide_k=128)),
+        "facecloud-narrow": lambda: m_facecloud(RegistrationConfig(rigid_wide_k=0)),
+        "facecloud-ungated": lambda: m_facecloud(
+            RegistrationConfig(rigid_wide_max_change_deg=float("inf"))
+        ),
         "open3d": lambda: m_open3d,
         "sgicp-plane": lambda: m_small_gicp("PLANE_ICP"),
         "sgicp-gicp": lambda: m_small_gicp("GICP"),

@@ -456,28 +456,49 @@ def test_expression_does_not_drag_the_rigid_estimate():
         assert rot < rot_plain / 2.5 and tr < tr_plain / 2.5, (rot, rot_plain, tr, tr_plain)
 
 
-def test_wide_rigid_kernel_holds_when_most_of_the_face_moves():
-    """ICT jawOpen (~75% of the face region moves, the eyes and cheeks by 0.02-0.2 mm):
-    the optional wide rigid kernel halves the rotation error of the default (16-neighbour) kernel."""
+def _ict_jaw_open_pair(seed):
     from facecloud.synthetic import scan_pair
 
     data = np.load(need(DATA / "ict_facekit" / "ict_face_region_expressions.npz"))
     names = list(data["expression_names"])
     neutral, jaw = data["neutral"] * 10.0, data["expressions"][names.index("jawOpen")] * 10.0
-    wide = RegistrationConfig(rigid_wide_k=128)
-    for seed in (1000, 1003):
-        src, tgt, truth = scan_pair(
-            neutral, jaw, data["triangles"], head_motion=(10.0, 20.0), rng=seed, noise=0.15
-        )
+    return scan_pair(
+        neutral, jaw, data["triangles"], head_motion=(10.0, 20.0), rng=seed, noise=0.15
+    )
+
+
+def test_wide_rigid_kernel_holds_when_most_of_the_face_moves():
+    """ICT jawOpen (~75% of the face region moves, the eyes and cheeks by 0.02-0.2 mm):
+    the default wide rigid kernel cuts the rotation error of the narrow (16-neighbour)
+    kernel alone (``rigid_wide_k=0``) to a third or less."""
+    narrow = RegistrationConfig(rigid_wide_k=0)
+    for seed in (1000, 1006):
+        src, tgt, truth = _ict_jaw_open_pair(seed)
         centre = tgt.xyz.mean(axis=0)
         rot, tr = motion_error(
-            align(src, tgt, wide, rng=0).T_target_source, truth.T_target_source, centre
-        )
-        rot_n, _ = motion_error(
             align(src, tgt, rng=0).T_target_source, truth.T_target_source, centre
         )
+        rot_n, _ = motion_error(
+            align(src, tgt, narrow, rng=0).T_target_source, truth.T_target_source, centre
+        )
         assert rot < 0.05 and tr < 0.05, (seed, rot, tr)
-        assert rot < rot_n / 2, (seed, rot, rot_n)
+        assert rot < rot_n / 3, (seed, rot, rot_n)
+
+
+def test_wide_kernel_result_dropped_when_it_turns_too_far():
+    """The wide kernel only refines the narrow kernel's result: with
+    ``rigid_wide_max_change_deg=0`` every refinement is dropped, and the result is the
+    narrow kernel's (``rigid_wide_k=0``), not the default's."""
+    src, tgt, _ = _ict_jaw_open_pair(1000)
+    gated = align(src, tgt, RegistrationConfig(rigid_wide_max_change_deg=0.0), rng=0)
+    narrow = align(src, tgt, RegistrationConfig(rigid_wide_k=0), rng=0)
+    default = align(src, tgt, rng=0)
+    to_narrow = rotation_angle_deg(gated.T_target_source @ np.linalg.inv(narrow.T_target_source))
+    to_default = rotation_angle_deg(gated.T_target_source @ np.linalg.inv(default.T_target_source))
+    assert to_narrow < 0.01 and to_default > 0.05, (to_narrow, to_default)
+    assert gated.converged
+    with pytest.raises(InputError, match="rigid_wide_max_change_deg"):
+        align(src, tgt, RegistrationConfig(rigid_wide_max_change_deg=-1.0))
 
 
 def test_large_head_motion_converges_on_scans():

@@ -99,12 +99,14 @@ class RegistrationConfig:
     """the rigid weighting's scale comes from this quantile of the averaged residuals (0.5 = MAD): lower tolerates more moving skin"""
     rigid_width: float = 3.0
     """the rigid weighting is a Tukey kernel cut off at this many robust standard deviations of the averaged residuals"""
-    rigid_wide_k: int = 0
-    """> smoothing_k (e.g. 128): the rigid weighting also averages the residuals over patches of about this many sample points (a second kernel; better when most of the face moves, e.g. jaw open, but less consistent on real scans; see facecloud.registration); 0 = off"""
-    rigid_wide_width: float = 2.0
+    rigid_wide_k: int = 256
+    """> smoothing_k: the rigid weighting also averages the residuals over patches of about this many sample points (a second kernel: sees the skin that moves by less than the noise of a smoothing_k average, e.g. next to a jaw that opens; see facecloud.registration); 0 = off (the narrow kernel alone)"""
+    rigid_wide_width: float = 4.0
     """cut-off of the wide kernel, in robust standard deviations of the wide averages"""
     rigid_wide_floor: float = 0.1
     """the wide kernel's weights are floored at this (0 = may zero a point; 1 = off)"""
+    rigid_wide_max_change_deg: float = 0.3
+    """the wide kernel refines the narrow kernel's result; a refinement that turns it by more than this (degrees) is dropped and the narrow result kept (it took another region for the rigid one: seen on real scans, not on pairs with a known motion)"""
     max_normal_angle_deg: float = 60.0
     """reject pairs whose normals differ by more than this (sign ignored)"""
     degenerate_ratio: float = 1e-3

@@ -53,35 +53,46 @@ jaw-open pairs, see BENCHMARK.md). In the order they act:
    the parts of the face that did not move (forehead, nose bridge, temples).
    Measured on synthetic smile pairs (BENCHMARK.md): 0.18 deg without 3 and
    4, 0.03 with.
-5. **Optional, off by default: a second, wide rigid kernel**
-   (``rigid_wide_k=128``: patches of 128 sample points, 8x the area of
-   ``smoothing_k``'s; to halve the neighbour search, each patch is the 64
-   nearest of every second sample point): the
-   same averaged residual over the wider patch, cut off at
-   ``rigid_wide_width`` (2) of its own robust standard deviations, its
+5. **A second, wide rigid kernel** (``rigid_wide_k=256``): the same
+   averaged residual over patches of ~256 sample points (16x the area of
+   ``smoothing_k``'s, ~20 mm across on a face), cut off at
+   ``rigid_wide_width`` (4) of its own robust standard deviations, its
    weight floored at ``rigid_wide_floor`` (0.1) and multiplied in. When
    most of the face moves (ICT jawOpen), the skin next to the moving part
-   (eyes, cheeks, nose) moves by 0.02-0.2 mm, below the noise of a
-   16-neighbour average; those points carried only ~10% of the weight but
-   most of the remaining bias (a roll of ~0.1 deg: the still forehead
-   constrains roll weakly, so a little bias goes a long way). The wide
-   average sees them. The floor keeps a region's points from losing all
-   their weight, which without it left roll free enough to cost accuracy on
-   other pairs (synthetic laugh). Measured over 15 head motions (noise
-   0.15 mm), rotation error mean / max in degrees, before -> after: ICT
-   jawOpen 0.145 / 0.237 -> 0.076 / 0.187, synthetic laugh 0.049 / 0.065 ->
-   0.039 / 0.071, smile 0.021 / 0.028 -> 0.016 / 0.033, ICT mouthSmile_L
-   0.023 / 0.042 -> 0.022 / 0.054 (BENCHMARK.md). Cost: ~25-40 ms per call.
-   It is off by default because on real scans it made the two directions
-   of a pair agree less (Spacetime Faces and rap3df smiles: T_ab T_ba off
-   identity by 0.20-1.07 deg against 0.13-0.62 without it) and it lowered
-   the fitness slightly; when it leaves too few points to pin every
-   motion, that step is solved without it.
+   (eyes, cheeks, nose) moves by 0.02-0.3 mm, below the noise of a
+   16-neighbour average: at the true pose those points still carry 5-15%
+   of the weight and most of the pull (a roll of ~0.1 deg: the still
+   forehead constrains roll weakly, and iterating the weights compounds the
+   pull 3-4x). The wide average sees them. The floor keeps a region's
+   points from losing all their weight (without it roll ran free on
+   synthetic laugh). To keep the search cheap, patches are centred on every
+   8th sample point (each the 128 nearest of every second sample point)
+   and a point's wide average is the mean of its 8 nearest patches' means.
+   **Gated**: the fine stage first converges (loosely) with the narrow
+   kernel alone, then continues with both; the wide result is kept only
+   if it turned the narrow one by at most ``rigid_wide_max_change_deg``
+   (0.3 deg), else the narrow result is finished and returned. On pairs
+   with a known motion the wide kernel's correction never exceeded 0.28
+   deg (150 pairs at noise 0.15 and 0.2 mm); on the real scans it turned
+   by up to 1.3 deg (and 6.7 on a pair no method can align) in about half
+   of the directions, which without the gate made the two directions of a
+   real pair agree less (BENCHMARK.md, "Real scans"). When the wide kernel
+   leaves too few points to pin every motion, that step is solved without
+   it. Measured over 15 head motions (noise 0.15 mm, seeds 1000-1014),
+   rotation error mean / max in degrees, narrow only -> with the gated wide
+   kernel: ICT jawOpen 0.126 / 0.215 -> 0.041 / 0.105, synthetic laugh
+   0.048 / 0.065 -> 0.033 / 0.054; fresh seeds in BENCHMARK.md.
    Tried and dropped (no gain): a lower ``rigid_quantile`` (0.1, 0.15), a
-   narrower ``rigid_width`` (helps laugh, hurts jawOpen), more sample points
-   (the bias is not noise), rejecting the source's rim points, a wider
-   ``smoothing_k`` alone, wide patches from graph hops or a voxel grid
-   (worse on smile).
+   narrower ``rigid_width`` (helps laugh, hurts jawOpen), a noise scale
+   from split-half neighbourhood differences, more sample points (the bias
+   is not noise), rejecting the source's rim points, a wider
+   ``smoothing_k`` alone, a fixed prior on the upper face (height above
+   the nose tip: halves jawOpen but doubles the error on smile pairs,
+   whose nose and cheeks pin the roll), wide averages by 4-64 diffusion
+   steps over the 16-neighbour graph (weaker on jawOpen), 128-sample
+   patches (half of jawOpen's gain), gating on the first step or on the
+   weight the wide kernel removes (they do not separate real scans from
+   the known-motion pairs).
 
 ICP that ping-pongs between a few poses (correspondences flipping at the
 threshold) is stopped at the mean of the cycle.
@@ -151,6 +162,9 @@ __all__ = [
 
 MIN_POINTS = 6
 """fewer points than unknowns cannot determine a rigid motion"""
+
+_NARROW_TOL = 30.0
+"""with the wide kernel, the narrow pass stops at this many times ``config.tolerance``"""
 
 
 def _workers(m: int) -> int:
@@ -511,12 +525,27 @@ def _check_shape(
         raise DegenerateError(f"{name} shape cannot be aligned uniquely: {exc}") from None
 
 
+@dataclass(frozen=True)
+class _WidePatches:
+    """Wide residual averages as two sparse 0/1 matrices: patch means at centres, then a blend."""
+
+    members: csr_matrix  # (c, m): row j marks the sample points of patch j
+    blend: csr_matrix  # (m, c): row i marks the patches whose means sample point i averages
+
+    def average(self, rv: NDArray[np.float64], ok: NDArray[np.bool_]) -> NDArray[np.float64]:
+        """(m,) each sample point's blend of the mean of ``rv`` over the ``ok`` members of nearby patches."""
+        cnt = self.members @ ok.astype(np.float64)
+        has = (cnt > 0).astype(np.float64)
+        mean = (self.members @ rv) / np.maximum(cnt, 1.0)
+        return (self.blend @ mean) / np.maximum(self.blend @ has, 1.0)
+
+
 @dataclass
 class _Source:
     xyz: NDArray[np.float64]  # (m, 3) the sample after the denoising filter, source frame
     normals: NDArray[np.float64]  # (m, 3)
     smooth_nb: NDArray[np.intp]  # (m, ks) sample neighbours for residual averaging
-    wide: csr_matrix | None  # (m, m) 0/1: row i marks the rigid_wide_k neighbours of sample point i
+    wide: _WidePatches | None  # the wide rigid kernel's patches (None: narrow kernel only)
     radius: float
     raw: NDArray[np.float64]  # (m, 3) the sample as measured
 
@@ -612,7 +641,31 @@ def align(
         return _icp(coarse, tgt, T0, cfg, d_coarse, d_fine, 12, rigid=False, tolerance=1e-3)
 
     def refine(T0: NDArray[np.float64], restarts: int) -> RegistrationResult:
-        run = _icp(fine, tgt, T0, cfg, d_fine, d_end, cfg.max_iterations, rigid=cfg.rigid_weighting)
+        if fine.wide is None or not cfg.rigid_weighting:
+            run = _icp(
+                fine, tgt, T0, cfg, d_fine, d_end, cfg.max_iterations, rigid=cfg.rigid_weighting
+            )
+            return _finish(run, src_xyz, fine, tgt, cfg, restarts)
+        # the narrow kernel first (loosely converged: a reference and a start), then the wide
+        # one from there; the wide result is kept only if it stayed close (a correction, not
+        # another region taken for the rigid one)
+        narrow = dataclasses.replace(fine, wide=None)
+        n_it = cfg.max_iterations
+        run0 = _icp(
+            narrow,
+            tgt,
+            T0,
+            cfg,
+            d_fine,
+            d_end,
+            n_it,
+            rigid=True,
+            tolerance=_NARROW_TOL * cfg.tolerance,
+        )
+        run = _icp(fine, tgt, run0.T, cfg, d_end, d_end, n_it, rigid=True)
+        if rotation_angle_deg(run.T @ np.linalg.inv(run0.T)) > cfg.rigid_wide_max_change_deg:
+            run = _icp(narrow, tgt, run0.T, cfg, d_end, d_end, n_it, rigid=True)
+        run = dataclasses.replace(run, iterations=run0.iterations + run.iterations)
         return _finish(run, src_xyz, fine, tgt, cfg, restarts)
 
     if T_init is not None:
@@ -716,7 +769,7 @@ def _icp(
                 # the same over ~8x wider patches: their averages see motions below the noise of
                 # the small ones (the eyes and cheeks near a jaw that opens); floored, so that
                 # they cannot take all the weight off a region and leave a motion unconstrained
-                rw = (src.wide @ rv) / np.maximum(src.wide @ ok.astype(np.float64), 1.0)
+                rw = src.wide.average(rv, ok)
                 sw = _scale(rw[ok], s, cfg.rigid_quantile) * cfg.rigid_wide_width
                 fl = cfg.rigid_wide_floor
                 w[ok] *= fl + (1.0 - fl) * robust_weights(rw[ok], "tukey", sw / _KERNEL_C["tukey"])
@@ -894,20 +947,41 @@ def _make_source(
     if not radius > 0:
         raise DegenerateError("source points coincide: nothing to align")
     ks = min(cfg.smoothing_k, len(pts))
-    kw = min(cfg.rigid_wide_k, len(pts))
     _, nb = cKDTree(pts).query(pts, k=ks, workers=_workers(len(pts)))
     nb = nb.reshape(len(pts), ks)
-    wide = None
-    if cfg.rigid_wide_k > cfg.smoothing_k:
-        # the wide patch of point i: its rigid_wide_k // 2 nearest among every second sample
-        # point (the same area as rigid_wide_k of all; half the cost of the neighbour search)
-        half = np.arange(0, len(pts), 2)
-        kh = min(max(kw // 2, 1), len(half))
-        _, nbw = cKDTree(pts[half]).query(pts, k=kh, workers=-1)
-        cols = half[nbw.reshape(len(pts), kh)].ravel()
-        indptr = np.arange(0, cols.size + 1, kh)  # kh entries per row: no sorting needed
-        wide = csr_matrix((np.ones(cols.size), cols, indptr), (len(pts),) * 2)
+    wide = _wide_patches(pts, cfg.rigid_wide_k) if cfg.rigid_wide_k > cfg.smoothing_k else None
     return _Source(pts, nrm[sel], nb[:, :ks], wide, radius, xyz[pool[sel]])
+
+
+_WIDE_CENTRE_STRIDE = 8
+"""every 8th sample point is a wide patch's centre"""
+_WIDE_BLEND = 8
+"""each sample point averages the means of its 8 nearest patches"""
+
+
+def _wide_patches(pts: NDArray[np.float64], k: int) -> _WidePatches:
+    """Patches of about ``k`` sample points around every 8th sample point, blended 8 at a time.
+
+    A patch is the ``k // 2`` nearest of every second sample point (the area of ``k``
+    points at half the search); a point's wide average is the mean of its 8 nearest
+    patches' means, so it varies smoothly over the face. Measured against a patch around
+    every sample point: the same accuracy on the benchmark pairs at ~1/6 of the search
+    (25 ms -> ~8 ms on a 4000-point sample).
+    """
+    m = len(pts)
+    centres = pts[::_WIDE_CENTRE_STRIDE]
+    half = np.arange(0, m, 2)
+    kh = min(max(k // 2, 1), len(half))
+    _, nbw = cKDTree(pts[half]).query(centres, k=kh, workers=_workers(len(centres) * kh))
+    cols = half[nbw.reshape(len(centres), kh)].ravel()
+    members = csr_matrix(
+        (np.ones(cols.size), cols, np.arange(0, cols.size + 1, kh)), (len(centres), m)
+    )
+    kb = min(_WIDE_BLEND, len(centres))
+    _, nbb = cKDTree(centres).query(pts, k=kb, workers=_workers(m))
+    nbb = nbb.reshape(m, kb).ravel()
+    blend = csr_matrix((np.ones(nbb.size), nbb, np.arange(0, nbb.size + 1, kb)), (m, len(centres)))
+    return _WidePatches(members, blend)
 
 
 def _local_surface(
@@ -961,6 +1035,11 @@ def _check_config(cfg: RegistrationConfig) -> None:
     if not 0 <= cfg.rigid_wide_floor <= 1:
         raise InputError(
             f"registration.rigid_wide_floor must be in [0, 1], got {cfg.rigid_wide_floor}"
+        )
+    if not cfg.rigid_wide_max_change_deg >= 0:
+        raise InputError(
+            "registration.rigid_wide_max_change_deg must be >= 0, got "
+            f"{cfg.rigid_wide_max_change_deg}"
         )
 
 
