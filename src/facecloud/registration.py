@@ -965,8 +965,9 @@ def _wide_patches(pts: NDArray[np.float64], k: int) -> _WidePatches:
     A patch is the ``k // 2`` nearest of every second sample point (the area of ``k``
     points at half the search); a point's wide average is the mean of its 8 nearest
     patches' means, so it varies smoothly over the face. Measured against a patch around
-    every sample point: the same accuracy on the benchmark pairs at ~1/6 of the search
-    (25 ms -> ~8 ms on a 4000-point sample).
+    every sample point (4000-point sample, loaded machine): 15 ms of CPU instead of 65;
+    ICT jawOpen 0.028 instead of 0.020 deg mean rotation error (8-10 head motions), the
+    same on synthetic laugh and smile and ICT mouthSmile_L.
     """
     m = len(pts)
     centres = pts[::_WIDE_CENTRE_STRIDE]
