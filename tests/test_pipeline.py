@@ -344,3 +344,28 @@ def test_landmarks_that_disagree_anchor_nothing():
         config.match.anchor = anchor
         landed.append(local_motion(src, tgt, config, 0)[1])
     np.testing.assert_array_equal(landed[0], landed[1])
+
+
+def test_a_wide_gap_is_looked_through_with_a_wider_beam():
+    """Over a mouth whose depth-step rim was trimmed (a ring of no data), the cavity is seen."""
+    from facecloud.pipeline import _surface_behind
+
+    g = np.arange(-40.0, 40.0, 1.0)
+    x, y = (a.ravel() for a in np.meshgrid(g, g))
+    r = np.hypot(x, y)
+    skin = np.column_stack([x, y, np.zeros_like(x)])
+    cavity = np.column_stack([x, y, np.full_like(x, -20.0)])[r < 6.0]  # inside, 20 mm deep
+    mouth = np.vstack([skin[r > 16.0], cavity])  # skin trimmed back to 16 mm around it
+    hole = skin[r > 8.0]  # a plain hole of missing data: nothing behind it
+    view = np.array([0.0, 0.0, 500.0])
+    up = np.array([[0.0, 0.0, 1.0]])
+
+    def behind(cloud, p, wide):
+        tree = cKDTree(cloud)
+        gap = np.array([tree.query(p)[0]]) if wide else None
+        return bool(_surface_behind(np.array([p]), up, tree, 1.0, view, gap=gap)[0])
+
+    p = [8.0, 0.0, 0.0]  # over the ring, 9 mm from the skin, 3 mm beside the cavity's edge
+    assert not behind(mouth, p, wide=False)  # a thin beam straight back misses the cavity
+    assert behind(mouth, p, wide=True)
+    assert not behind(hole, [0.0, 0.0, 0.0], wide=True)  # the hole's own rim is not "behind"

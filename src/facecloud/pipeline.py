@@ -190,11 +190,14 @@ def local_map(
     # e.g. the inside of an opening mouth) must not be hidden, so those land on its rim
     tree = cKDTree(tgt.xyz)
     landed = np.einsum("nk,nkd->nd", w_norm, q)
-    hang = np.flatnonzero(tree.query(landed, k=1, workers=-1)[0] > 3.0 * spacing)
+    gap = tree.query(landed, k=1, workers=-1)[0]
+    hang = np.flatnonzero(gap > 3.0 * spacing)
     opening = np.zeros(len(q), dtype=bool)
     if len(hang):
         view = None if src.camera is None else src.camera.position
-        opening[hang] = _surface_behind(landed[hang], probe.normals[hang], tree, spacing, view)
+        opening[hang] = _surface_behind(
+            landed[hang], probe.normals[hang], tree, spacing, view, gap=gap[hang]
+        )
         if opening.any():
             q = land_on_surface(qx, w_norm, qn, guess, opening=opening)
     w = w_norm if morph_config.weights == "normalized" else rbf_weights(fp, fq, h, "printed")[0]
@@ -220,13 +223,19 @@ def _surface_behind(
     viewpoint: NDArray[np.float64] | None = None,
     depth_spacings: float = 80.0,
     toward: bool = False,
+    gap: NDArray[np.float64] | None = None,
 ) -> NDArray[np.bool_]:
     """(n,) True where the cloud in ``tree`` has surface behind ``xyz``, up to ``depth_spacings``.
 
     Behind = away from ``viewpoint`` along the viewing ray when the sensor is
-    known, else along ``-normals``; probed every 2 spacings. Over an opening (a
-    mouth whose inside the scan sees) there is surface behind; over a hole of
-    missing data there is not.
+    known, else along ``-normals``; probed every 2 spacings, a hit within 1.5
+    spacings of a probe. Over an opening (a mouth whose inside the scan sees)
+    there is surface behind; over a hole of missing data there is not.
+    ``gap`` (n,): how far each point is from the cloud. A point over the middle
+    of a wide gap looks through it with a wider beam (half the gap), starting
+    twice the gap behind, so that the rim of a plain hole is not taken for
+    surface behind: a mouth's inside trimmed at its depth steps (a ring of no
+    data between the lips and the cavity) is still seen through the gap.
     """
     if viewpoint is None:
         away = -normals
@@ -237,8 +246,16 @@ def _surface_behind(
         away = -away
     depths = np.arange(2.0, depth_spacings, 2.0) * spacing
     probes = xyz[None, :, :] + depths[:, None, None] * away[None, :, :]  # (depths, n, 3)
-    d, _ = tree.query(probes.reshape(-1, 3), k=1, workers=-1, distance_upper_bound=1.5 * spacing)
-    return np.isfinite(d).reshape(len(depths), len(xyz)).any(axis=0)
+    if gap is None:
+        d, _ = tree.query(
+            probes.reshape(-1, 3), k=1, workers=-1, distance_upper_bound=1.5 * spacing
+        )
+        return np.isfinite(d).reshape(len(depths), len(xyz)).any(axis=0)
+    beam = np.maximum(1.5 * spacing, 0.5 * np.asarray(gap, dtype=np.float64))
+    d, _ = tree.query(probes.reshape(-1, 3), k=1, workers=-1, distance_upper_bound=beam.max())
+    hit = d.reshape(len(depths), len(xyz)) <= beam[None, :]
+    hit &= depths[:, None] >= 2.0 * np.asarray(gap)[None, :]
+    return hit.any(axis=0)
 
 
 def _correspondences(
