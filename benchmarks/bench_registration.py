@@ -236,14 +236,20 @@ def run_interleaved(pairs, meths: dict[str, Method], reps: int = 3) -> None:
     """Wall time with the methods alternating pair by pair (``reps`` rounds): the load hits all alike."""
     pairs = list(pairs)
     times: dict[str, list[float]] = {n: [] for n in meths}
+    cpu: dict[str, list[float]] = {n: [] for n in meths}
     for _ in range(reps):
         for _label, a, b, _T in pairs:
             for name, fn in meths.items():
+                c0 = time.process_time()
                 times[name].append(timed(fn, a, b)[1])
-    print("| method | calls | median ms | mean ms |")
-    print("|---|---|---|---|")
+                cpu[name].append(time.process_time() - c0)
+    print("| method | calls | median ms | mean ms | CPU median ms (all threads) |")
+    print("|---|---|---|---|---|")
     for name, t in times.items():
-        print(f"| {name} | {len(t)} | {np.median(t) * 1e3:.0f} | {np.mean(t) * 1e3:.0f} |")
+        print(
+            f"| {name} | {len(t)} | {np.median(t) * 1e3:.0f} | {np.mean(t) * 1e3:.0f} "
+            f"| {np.median(cpu[name]) * 1e3:.0f} |"
+        )
 
 
 def fitness_of(

@@ -55,15 +55,16 @@ jaw-open pairs, see BENCHMARK.md). In the order they act:
    4, 0.03 with.
 5. **A second, wide rigid kernel** (``rigid_wide_k=256``): the same
    averaged residual over patches of ~256 sample points (16x the area of
-   ``smoothing_k``'s, ~20 mm across on a face), cut off at
+   ``smoothing_k``'s, ~30 mm in radius on a face), cut off at
    ``rigid_wide_width`` (4) of its own robust standard deviations, its
    weight floored at ``rigid_wide_floor`` (0.1) and multiplied in. When
    most of the face moves (ICT jawOpen), the skin next to the moving part
    (eyes, cheeks, nose) moves by 0.02-0.3 mm, below the noise of a
-   16-neighbour average: at the true pose those points still carry 5-15%
-   of the weight and most of the pull (a roll of ~0.1 deg: the still
-   forehead constrains roll weakly, and iterating the weights compounds the
-   pull 3-4x). The wide average sees them. The floor keeps a region's
+   16-neighbour average: those that move 0.3-1 mm still carry 4-8% of the
+   weight at the true pose (10-14% at the converged one) and most of the
+   pull (a roll of ~0.1 deg: the still forehead constrains roll weakly,
+   and iterating the weights compounds the pull up to ~3.5x). The wide
+   average sees them. The floor keeps a region's
    points from losing all their weight (without it roll ran free on
    synthetic laugh). To keep the search cheap, patches are centred on every
    8th sample point (each the 128 nearest of every second sample point)
