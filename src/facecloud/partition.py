@@ -109,6 +109,7 @@ _CREASE_STEP_MM, _CREASE_BAND_MM, _CREASE_MAX_MM = 1.0, 2.0, 8.0  # following a 
 _CREASE_MIN = 0.45  # crease depth (spacings below the neighbours' mean) to keep following
 _CREASE_SEAT_MM = 5.0
 _LIP_BAND_MM = 3.0
+_LIP_GAP_MM = 2.0  # a step in height along the mid-line rim at least this wide is the opening
 _LIP_REACH_MM = 30.0  # the lower lip of an open mouth may sit this far below the corners' window  # lip landmarks: rim points this close to the corners' mid-line  # the crease is looked for this far around the rim's extreme
 
 
@@ -492,18 +493,24 @@ def _lips(
 ) -> tuple[dict[str, NDArray[np.float64]], bool]:
     """``lip_upper_inner``, ``lip_lower_inner``: the lips' inner edges on the mid-line between the corners.
 
-    The top and bottom of the rim there (an open mouth, or the two edges of a
-    slit); without a rim, the most creased point of the lip line there (both).
+    The two rim points facing the widest step in height there (the opening
+    between the lips; the top and bottom of a thin slit when there is no
+    wider step); without a rim, the most creased point of the lip line there
+    (both).
     Also returns whether a rim was seen there.
     """
     lat, up = rel[:, 0], rel[:, 1]
     mid = 0.5 * (lat[right] + lat[left])
     near = None if rim is None else rim[np.abs(lat[rim] - mid) < _LIP_BAND_MM]
     if near is not None and len(near):
-        return {
-            "lip_upper_inner": xyz[near[np.argmax(up[near])]],
-            "lip_lower_inner": xyz[near[np.argmin(up[near])]],
-        }, True
+        near = near[np.argsort(up[near])]
+        # the opening between the lips is the widest step in height along the mid-line:
+        # each lip's inner edge faces it (a rim may run on down a depth step below the lip)
+        steps = np.diff(up[near])
+        cut = int(np.argmax(steps)) + 1 if len(steps) and steps.max() > _LIP_GAP_MM else None
+        if cut is None:
+            return {"lip_upper_inner": xyz[near[-1]], "lip_lower_inner": xyz[near[0]]}, True
+        return {"lip_upper_inner": xyz[near[cut]], "lip_lower_inner": xyz[near[cut - 1]]}, True
     _, i = plane.query([mid, 0.5 * (up[right] + up[left])])
     cand = np.asarray(plane.query_ball_point(rel[i, :2], _REFINE_MM["mouth"]), np.intp)
     cand = cand[np.abs(lat[cand] - mid) < _LIP_BAND_MM]
