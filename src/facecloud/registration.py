@@ -190,7 +190,8 @@ class RegistrationResult:
         ``config.max_iterations``, or ICP settled into a cycle of poses
         (stopped at their mean).
     iterations : int
-        ICP iterations of the returned result's fine stage.
+        ICP iterations of the returned result's fine stage (with the wide
+        rigid kernel: the narrow pass's and the continuation's together).
     fitness : float
         Fraction of ALL source points whose nearest target point, after the
         motion, lies within the final correspondence distance
