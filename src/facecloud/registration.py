@@ -74,10 +74,11 @@ jaw-open pairs, see BENCHMARK.md). In the order they act:
    if it turned the narrow one by at most ``rigid_wide_max_change_deg``
    (0.3 deg), else the narrow result is finished and returned. On pairs
    with a known motion the wide kernel's correction never exceeded 0.28
-   deg (150 pairs at noise 0.15 and 0.2 mm); on the real scans it turned
-   by up to 1.3 deg (and 6.7 on a pair no method can align) in about half
-   of the directions, which without the gate made the two directions of a
-   real pair agree less (BENCHMARK.md, "Real scans"). When the wide kernel
+   deg (300 pairs: ten pair types, 15 head motions, noise 0.15 and 0.2
+   mm); on the real scans it turned by more than 0.3 deg in 8 of 20
+   refinements (up to 1.3 deg, 6.7 on a pair no method can align), which
+   without the gate made the two directions of a real pair agree less
+   (BENCHMARK.md, "Third round"). When the wide kernel
    leaves too few points to pin every motion, that step is solved without
    it. Measured over 15 head motions (noise 0.15 mm, seeds 1000-1014),
    rotation error mean / max in degrees, narrow only -> with the gated wide
