@@ -107,7 +107,7 @@ def intensity_gradient(
     at = np.arange(len(pts)) if at is None else np.asarray(at, dtype=np.intp)
     tree = cKDTree(pts) if tree is None else tree
     k = min(k, len(pts))
-    d, nb = tree.query(pts[at], k=k, workers=-1)
+    d, nb = tree.query(pts[at], k=k, workers=-1 if len(at) > 10_000 else 1)
     d, nb = d.reshape(len(at), k), nb.reshape(len(at), k)
     w = np.exp(-((d / width) ** 2))
     n = nrm[at]
@@ -224,7 +224,9 @@ def patch_field(
             dn, kn = node_tree.query(X, k=k)
             dn, kn = dn.reshape(len(X), k), kn.reshape(len(X), k)
             w = np.exp(-((dn / R) ** 2)) * (dn < 1.5 * R)
-            d, j = tree.query(X, k=1, workers=-1)
+            # one thread: scipy starts threads per call, which costs more than a
+            # few thousand queries
+            d, j = tree.query(X, k=1)
             q, nq = tgt[j], tnrm[j]
             r = np.einsum("ij,ij->i", X - q, nq)
             gate = max(3.0 * spacing, 0.25 * R)
