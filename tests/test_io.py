@@ -398,3 +398,41 @@ def test_other_readers_open_our_files(tmp_path: Path, rng) -> None:
         np.testing.assert_allclose(np.asarray(pc.points), cloud.xyz, rtol=F32)
         np.testing.assert_allclose(np.asarray(pc.colors), cloud.colors, atol=1e-12)
         np.testing.assert_allclose(np.asarray(pc.normals), cloud.normals, atol=1e-6)
+
+
+def test_binary_ply_writer_matches_plyfile_byte_for_byte(tmp_path: Path, rng) -> None:
+    """Our one-write binary PLY writer gives the bytes plyfile writes for the same table and header.
+
+    (ascii frames print floats more briefly than plyfile; the round-trip tests cover them.)
+    """
+    binary = True
+    import io
+
+    import plyfile
+
+    n = 257
+    cloud = PointCloud(
+        xyz=rng.normal(0, 50, (n, 3)),
+        normals=rng.normal(0, 1, (n, 3)),
+        colors=rng.uniform(0, 1, (n, 3)),
+        attributes={"label": rng.integers(0, 9, n).astype(np.int32), "q": rng.uniform(0, 1, n)},
+    )
+    ours = tmp_path / "ours.ply"
+    write(cloud, ours, binary=binary)
+    data = ours.read_bytes()
+    back = plyfile.PlyData.read(str(ours))  # plyfile parses it: same table, header comments
+    buf = io.BytesIO()
+    plyfile.PlyData(
+        [plyfile.PlyElement.describe(back["vertex"].data, "vertex")],
+        text=not binary,
+        byte_order="<",
+        comments=list(back.comments),
+    ).write(buf)
+    assert data == buf.getvalue()
+
+
+def test_ply_writer_refuses_a_non_ascii_attribute_name(tmp_path: Path, rng) -> None:
+    cloud = PointCloud(xyz=rng.normal(0, 1, (5, 3)), attributes={"größe": np.arange(5.0)})
+    with pytest.raises(InputError, match="not ASCII"):
+        write(cloud, tmp_path / "bad.ply")
+    assert not (tmp_path / "bad.ply").exists()
