@@ -224,6 +224,9 @@ def match_cmd(
         typer.Option("--out", "-o", help="Output .npz: kept, target_xyz, weight, T_target_source."),
     ],
     config: ConfigOption = None,
+    seed: Annotated[
+        int, typer.Option("--seed", help="Seed of the preprocessing and registration sampling.")
+    ] = 0,
 ) -> None:
     """Where every source point lands on the target (correct corresponding points, paper section 3).
 
@@ -234,7 +237,7 @@ def match_cmd(
         from facecloud.io import read
         from facecloud.pipeline import match, write_match
 
-    result = match(read(source), read(target), load_config(config))
+    result = match(read(source), read(target), load_config(config), rng=seed)
     write_match(out, result)
 
 
