@@ -285,7 +285,7 @@ def quality(args) -> None:
     for k, (name, a, b, tri) in enumerate(pairs()):
         if args.only and args.only not in name:
             continue
-        src_raw, tgt_raw, truth = make_pair(name, a, b, tri, seed=100 + k)
+        src_raw, tgt_raw, truth = make_pair(name, a, b, tri, seed=args.first_seed + k)
         row = evaluate(name, src_raw, tgt_raw, truth, methods, config, args.cpd)
         rows.append(row)
         cells = [
@@ -505,6 +505,7 @@ def main() -> None:
         "--cpd", type=int, default=0, help="also run pycpd on this many subsampled points (0 = no)"
     )
     q.add_argument("--only", default="")
+    q.add_argument("--first-seed", type=int, default=100, help="pair k uses seed first_seed + k")
     q.add_argument("--json", default="")
     s = sub.add_parser("speed")
     s.add_argument("--size", type=int, default=200)

@@ -418,20 +418,18 @@ def _anchored(name: str, given: tuple[set[str], set[str]], seen: tuple[set[str],
 
     ``given``: the names a landmark file gave for (source, target); ``seen``:
     the detected names each scan shows (:attr:`facecloud.partition.Landmarks.observed`).
-    Landmarks from a file always anchor. Of the detected ones only the
-    mouth's: the lips' inner edges when either scan shows the mouth's rim (an
-    open mouth or a slit; a closed mouth's mid-line crease then matches it),
-    the corners when both do (a corner followed along a fading crease is
-    3-10 mm off). Detected eye corners and nose tip never anchor: the eyes
-    barely move and the geometry finds them, and an eye corner read off an
-    opening lid was 13 mm off on the procedural surprise (BENCHMARK.md).
+    Landmarks from a file always anchor. Of the detected ones only the lips'
+    inner edges, when either scan shows the mouth's rim (an open mouth or a
+    slit; a closed mouth's mid-line crease then matches it): they show how
+    far a jaw opened. Detected mouth corners do not (one read 30 mm off a
+    smiling ICT mouth; over 24 pairs the lips alone gave 1.99 mm against 2.09
+    with the corners), nor eye corners (an eye corner read off opening lids
+    was 13 mm off) or the nose tip (BENCHMARK.md).
     """
     if name in given[0] and name in given[1]:
         return True
     if name.startswith("lip_"):
         return name in seen[0] or name in seen[1]
-    if name.startswith("mouth_"):
-        return name in seen[0] and name in seen[1]
     return False
 
 
