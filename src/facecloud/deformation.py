@@ -41,10 +41,10 @@ quality``; ratios are mean correspondence error / nearest neighbours after ICP):
   short (ICT jawOpen: 37 % of the >20 mm movers' motion found). A few pairs of
   landmarks fix it: 5 true correspondences on the jaw took that pair's mean
   error from 4.5 to 2.1 mm. The pipeline detects the lips' inner edges on the
-  mid-line (and the mouth corners) with :func:`facecloud.partition.detect_landmarks`
-  and anchors them at the two coarse patch sizes, where the fine sizes can
-  still correct their few millimetres of detection error. Mean of the 8 pairs
-  2.57 -> 1.96 mm (synthetic jaw_open 3.65 -> 1.05, ICT jawOpen 4.59 -> 2.62).
+  mid-line with :func:`facecloud.partition.detect_landmarks` and anchors them
+  at the two coarse patch sizes, where the fine sizes can still correct their
+  few millimetres of detection error. Mean of the 8 pairs 2.57 -> 1.94 mm
+  (synthetic jaw_open 3.65 -> ~1.0, ICT jawOpen 4.59 -> ~2.6).
 
 Tried and not kept: larger gates at the coarse levels or an extra 80/100 mm
 level (the gates pass 90-100 % of the synthetic jaw's points already; mixed
