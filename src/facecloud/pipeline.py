@@ -522,8 +522,8 @@ def local_motion(
         # smooth the field of landing points over the source's neighbour graph
         # (confidence-weighted), then search again from the smoothed positions
         first = local_map(
-            src,
-            tgt,
+            src.replace(colors=None),
+            tgt.replace(colors=None),
             config.match,
             MorphConfig(h=config.morph.h),
             deformed=deformed,
