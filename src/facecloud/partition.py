@@ -351,6 +351,14 @@ def _on_skin(rel: NDArray[np.float64]) -> NDArray[np.bool_]:
     return keep
 
 
+def _pieces(pts: NDArray[np.float64], link: float) -> NDArray[np.intp]:
+    """(m,) label of the connected piece of each point (points closer than ``link`` chained)."""
+    pairs = cKDTree(pts).query_pairs(link, output_type="ndarray")
+    n = len(pts)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    return connected_components(graph, directed=False)[1]
+
+
 def _widest_component(
     cand: NDArray[np.intp],
     xyz: NDArray[np.float64],
@@ -365,10 +373,7 @@ def _widest_component(
     """
     if len(cand) < 8:
         return None
-    pairs = cKDTree(xyz[cand]).query_pairs(link, output_type="ndarray")
-    n = len(cand)
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, lab = connected_components(graph, directed=False)
+    lab = _pieces(xyz[cand], link)
     x = lat[cand]
     lo = np.full(lab.max() + 1, np.inf)
     hi = np.full(lab.max() + 1, -np.inf)
@@ -387,10 +392,7 @@ def _piece_containing(
     cand: NDArray[np.intp], seed: NDArray[np.intp], xyz: NDArray[np.float64], link: float
 ) -> NDArray[np.intp]:
     """The points of ``cand`` chained (closer than ``link``) to the piece ``seed`` (a subset of it)."""
-    pairs = cKDTree(xyz[cand]).query_pairs(link, output_type="ndarray")
-    n = len(cand)
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, lab = connected_components(graph, directed=False)
+    lab = _pieces(xyz[cand], link)
     mine = np.unique(lab[np.isin(cand, seed)])
     return cand[np.isin(lab, mine)]
 
