@@ -413,24 +413,36 @@ _NOSE_AGREE_MM = 10.0
 _ANCHOR_REACH_MM = 50.0
 
 
-def _anchored(name: str, given: tuple[set[str], set[str]], seen: tuple[set[str], set[str]]) -> bool:
+def _anchored(
+    name: str,
+    given: tuple[set[str], set[str]],
+    seen: tuple[set[str], set[str]],
+    noses_agree: bool,
+    moved: float,
+) -> bool:
     """Whether a landmark pair is trusted to anchor the local motion.
 
     ``given``: the names a landmark file gave for (source, target); ``seen``:
-    the detected names each scan shows (:attr:`facecloud.partition.Landmarks.observed`).
-    Landmarks from a file always anchor. Of the detected ones only the lips'
-    inner edges, when either scan shows the mouth's rim (an open mouth or a
-    slit; a closed mouth's mid-line crease then matches it): they show how
-    far a jaw opened. Detected mouth corners do not (one read 30 mm off a
-    smiling ICT mouth; over 24 pairs the lips alone gave 1.99 mm against 2.09
-    with the corners), nor eye corners (an eye corner read off opening lids
-    was 13 mm off) or the nose tip (BENCHMARK.md).
+    the detected names each scan shows (:attr:`facecloud.partition.Landmarks.observed`);
+    ``noses_agree``: the two nose tips within ``_NOSE_AGREE_MM``; ``moved``:
+    how far the pair moves. Landmarks from a file always anchor. Of the
+    detected ones only the lips' inner edges, when either scan shows the
+    mouth's rim (an open mouth or a slit; a closed mouth's mid-line crease
+    then matches it), the nose tips agree and the pair moves at most
+    ``_ANCHOR_REACH_MM``: they show how far a jaw opened. Detected mouth
+    corners do not (one read 30 mm off a smiling ICT mouth; over 24 pairs the
+    lips alone gave 1.99 mm against 2.09 with the corners), nor eye corners
+    (an eye corner read off opening lids was 13 mm off) or the nose tip
+    (BENCHMARK.md).
     """
     if name in given[0] and name in given[1]:
         return True
-    if name.startswith("lip_"):
-        return name in seen[0] or name in seen[1]
-    return False
+    return (
+        name.startswith("lip_")
+        and (name in seen[0] or name in seen[1])
+        and noses_agree
+        and moved <= _ANCHOR_REACH_MM
+    )
 
 
 def local_motion(
@@ -443,7 +455,10 @@ def local_motion(
     """The forward local motion of ``src`` onto ``tgt`` (same frame, the rigid motion removed).
 
     ``MatchConfig.method == "deform"`` first fits an embedded deformation
-    graph and searches the correspondences from the deformed source. With
+    graph and searches the correspondences from the deformed source;
+    ``"patch"`` (the default) the local rigid patches of
+    :mod:`facecloud.deformation`, anchored on the landmark pairs
+    :func:`_anchored` trusts (``MatchConfig.anchor``). With
     ``MatchConfig.partition`` (or ``landmarks`` given: name -> (3,) in this
     same frame, missing names detected) correspondences stay within matching
     face partitions and the deformation pins the landmarks. Returns the eq. 2
@@ -476,15 +491,12 @@ def local_motion(
         idx = landmark_points(src, lm[0])
         pins = (idx, np.array([lm[1][k] for k in LANDMARKS]))
         names = (set(given[0]), set(given[1]))
-        if np.linalg.norm(lm[0]["nose_tip"] - lm[1]["nose_tip"]) > _NOSE_AGREE_MM:
-            seen = [set(), set()]  # the detections disagree on the face itself: trust none
+        noses = float(np.linalg.norm(lm[0]["nose_tip"] - lm[1]["nose_tip"])) <= _NOSE_AGREE_MM
         keep = [
             i
             for i, k in enumerate(LANDMARKS)
-            if _anchored(k, names, (seen[0], seen[1]))
-            and (
-                (k in names[0] and k in names[1])
-                or np.linalg.norm(lm[1][k] - lm[0][k]) <= _ANCHOR_REACH_MM
+            if _anchored(
+                k, names, (seen[0], seen[1]), noses, float(np.linalg.norm(lm[1][k] - lm[0][k]))
             )
         ]
         if use_anchors and keep:
