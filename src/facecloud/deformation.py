@@ -256,7 +256,7 @@ def patch_field(
                 rows.append(g)
                 res.append(rc)
                 rws.append(lam_c * _tukey(rc, sc) * ok)
-            every = np.arange(len(X))
+            every = slice(None)  # the rows every sample has
             blocks = [(every, d_, r_, w_) for d_, r_, w_ in zip(rows, res, rws, strict=True)]
             if anchors is not None and anchor_min_radius <= R:
                 # landmark anchors at the coarse sizes (they are a few mm off; the fine
