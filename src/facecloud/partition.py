@@ -241,10 +241,11 @@ def detect_landmarks(
       canthus on ICT-FaceKit);
     * ``"crease"``: the lateral ends of the creases in wide windows (worse).
 
-    The lips' inner edges (all methods): the highest and lowest rim points
-    within 3 mm of the corners' mid-line, the rim followed down to 30 mm
-    below the corners' window (a wide-open jaw); without a rim, the most
-    creased point of the lip line there, for both. The returned
+    The lips' inner edges (all methods): of the rim points within 3 mm of the
+    corners' mid-line (the rim followed down to 30 mm below the corners'
+    window, for a wide-open jaw), the two facing the widest step in height
+    (the opening); without a rim, the most creased point of the lip line
+    there, for both. The returned
     :class:`Landmarks` name in ``observed`` the landmarks read off a rim or
     hole the scan shows.
 
@@ -253,7 +254,7 @@ def detect_landmarks(
     the first 7 with ``"fissure"`` on range images (mouth corners 3.8 / 3.4
     mm), 3.4 mm when the borders come from the geometric test (no ``pixel``
     attribute; open mouths are then worse), 4.2 mm ``"refine"``; lips' inner
-    edges 3.7 / 3.1 mm; ~0.04-0.07 s per scan.
+    edges 3.9 / 3.2 mm; ~0.03-0.07 s per scan.
     Raises :class:`InputError` when the cloud has no normals or fewer than
     24 points, ``border`` has the wrong shape, ``method`` is unknown, or
     (``"crease"``) a window is empty.
