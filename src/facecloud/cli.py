@@ -38,6 +38,9 @@ app = typer.Typer(
 
 _STANDALONE = False  # True when main() runs: this process is the facecloud command
 
+PipelineSeed = Annotated[
+    int, typer.Option("--seed", help="Seed of the preprocessing and registration sampling.")
+]
 ConfigOption = Annotated[
     Path | None,
     typer.Option(
@@ -224,9 +227,7 @@ def match_cmd(
         typer.Option("--out", "-o", help="Output .npz: kept, target_xyz, weight, T_target_source."),
     ],
     config: ConfigOption = None,
-    seed: Annotated[
-        int, typer.Option("--seed", help="Seed of the preprocessing and registration sampling.")
-    ] = 0,
+    seed: PipelineSeed = 0,
 ) -> None:
     """Where every source point lands on the target (correct corresponding points, paper section 3).
 
@@ -261,9 +262,7 @@ def morph_cmd(
     render: Annotated[
         Path | None, typer.Option("--render", help="Also render the frames into this video.")
     ] = None,
-    seed: Annotated[
-        int, typer.Option("--seed", help="Seed of the preprocessing and registration sampling.")
-    ] = 0,
+    seed: PipelineSeed = 0,
 ) -> None:
     """Intermediate point clouds through the keyframes (global + local motion, paper eq. 2, 3).
 

@@ -246,15 +246,11 @@ def _surface_behind(
         away = -away
     depths = np.arange(2.0, depth_spacings, 2.0) * spacing
     probes = xyz[None, :, :] + depths[:, None, None] * away[None, :, :]  # (depths, n, 3)
-    if gap is None:
-        d, _ = tree.query(
-            probes.reshape(-1, 3), k=1, workers=-1, distance_upper_bound=1.5 * spacing
-        )
-        return np.isfinite(d).reshape(len(depths), len(xyz)).any(axis=0)
-    beam = np.maximum(1.5 * spacing, 0.5 * np.asarray(gap, dtype=np.float64))
+    gap = np.zeros(len(xyz)) if gap is None else np.asarray(gap, dtype=np.float64)
+    beam = np.maximum(1.5 * spacing, 0.5 * gap)
     d, _ = tree.query(probes.reshape(-1, 3), k=1, workers=-1, distance_upper_bound=beam.max())
     hit = d.reshape(len(depths), len(xyz)) <= beam[None, :]
-    hit &= depths[:, None] >= 2.0 * np.asarray(gap)[None, :]
+    hit &= depths[:, None] >= 2.0 * gap[None, :]
     return hit.any(axis=0)
 
 
