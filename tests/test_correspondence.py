@@ -114,3 +114,15 @@ def test_bad_input_raises(rng):
         correct_correspondences(np.zeros((0, 3)), np.zeros((5, 3)))
     with pytest.raises(InputError):
         correct_correspondences(np.zeros((5, 2)), np.zeros((5, 3)))
+
+
+def test_given_target_neighbours_give_the_searched_step_5(rng):
+    src = wavy_sheet(rng, 30) + [0.4, 0.2, 0.3]
+    tgt = wavy_sheet(rng, 32)
+    _, graph = cKDTree(tgt).query(tgt, k=16)  # what the normals stage hands over
+    searched = correct_correspondences(src, tgt, k=8)
+    looked_up = correct_correspondences(src, tgt, k=8, target_neighbours=graph)
+    np.testing.assert_array_equal(looked_up.index, searched.index)
+    np.testing.assert_array_equal(looked_up.chosen, searched.chosen)
+    with pytest.raises(InputError, match="target_neighbours has 1023 rows"):
+        correct_correspondences(src, tgt, k=8, target_neighbours=graph[:-1])

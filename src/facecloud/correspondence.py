@@ -207,6 +207,7 @@ def correct_correspondences(
     source_index: NeighbourIndex | None = None,
     target_index: NeighbourIndex | None = None,
     fallback_candidates: int = 16,
+    target_neighbours: ArrayLike | None = None,
 ) -> Correspondences:
     """The paper's correct corresponding points (section 3, Figure 3), vectorised.
 
@@ -234,6 +235,10 @@ def correct_correspondences(
         Thresholds in the cloud's unit; default 1.5 and 3 x the source's median spacing.
     search : "kdtree" | "grid"
         The neighbour search used when indices are not passed in.
+    target_neighbours : (m, >= k) int, optional
+        Each target point's nearest target points, itself first, ascending
+        (the normals stage's plane-fit neighbourhoods): step 5 then looks them
+        up instead of searching.
     """
     src = as_points(source_xyz, "source xyz")
     tgt = as_points(target_xyz, "target xyz")
@@ -286,8 +291,15 @@ def correct_correspondences(
         confidence[hit] = np.clip(1.0 - dpj[rows, first[rows]] / eps2, 0.05, 1.0)
 
     # step 5
-    _, index = t_index.query(tgt[chosen], k)
-    index = _clip_missing_rows(index, len(tgt), chosen)
+    if target_neighbours is not None and np.shape(target_neighbours)[1] >= k:
+        if len(target_neighbours) != len(tgt):
+            raise InputError(
+                f"target_neighbours has {len(target_neighbours)} rows for {len(tgt)} target points"
+            )
+        index = np.asarray(target_neighbours)[chosen, :k]
+    else:
+        _, index = t_index.query(tgt[chosen], k)
+        index = _clip_missing_rows(index, len(tgt), chosen)
     return Correspondences(
         index=index, chosen=chosen, step=step, valid=step > 0, confidence=confidence
     )

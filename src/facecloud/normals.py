@@ -26,7 +26,13 @@ from scipy.spatial import cKDTree
 from facecloud.cloud import PointCloud, as_points
 from facecloud.errors import InputError
 
-__all__ = ["estimate_normals", "fit_planes", "orient_normals", "smallest_eigenvector"]
+__all__ = [
+    "estimate_normals",
+    "fit_planes",
+    "normals_and_neighbours",
+    "orient_normals",
+    "smallest_eigenvector",
+]
 
 Orientation = Literal["auto", "viewpoint", "propagate", "none"]
 
@@ -252,6 +258,21 @@ def estimate_normals(
     viewpoint when one is known, else propagate. ``curvature`` is the surface
     variation ``l0 / (l0 + l1 + l2)`` in [0, 1/3].
     """
+    return normals_and_neighbours(cloud, k, orientation, viewpoint)[0]
+
+
+def normals_and_neighbours(
+    cloud: PointCloud,
+    k: int = 16,
+    orientation: Orientation = "auto",
+    viewpoint: ArrayLike | None = None,
+) -> tuple[PointCloud, NDArray[np.intp]]:
+    """:func:`estimate_normals` and the (n, k) neighbours of its plane fits.
+
+    The neighbours (the point itself first, then ascending distance) are the
+    cloud's k-nearest-neighbour graph; the matching reuses it instead of
+    searching again.
+    """
     if orientation not in ("auto", "viewpoint", "propagate", "none"):
         raise InputError(
             f"orientation must be auto, viewpoint, propagate or none, got {orientation!r}"
@@ -267,4 +288,4 @@ def estimate_normals(
         normals = orient_normals(cloud.xyz, normals, viewpoint=viewpoint)
     elif orientation == "propagate":
         normals = orient_normals(cloud.xyz, normals, neighbours=neighbours)
-    return cloud.replace(normals=normals).with_attributes(curvature=curvature)
+    return cloud.replace(normals=normals).with_attributes(curvature=curvature), neighbours

@@ -47,10 +47,10 @@ from scipy.spatial import cKDTree
 from facecloud import registration
 from facecloud.cloud import PointCloud, as_rng, median_spacing
 from facecloud.config import Config, MatchConfig, MorphConfig
-from facecloud.correspondence import Correspondences, correct_correspondences
+from facecloud.correspondence import Correspondences, KDTreeIndex, correct_correspondences
 from facecloud.errors import InputError
 from facecloud.interpolation import interpolate, interpolate_normals, land_on_surface, rbf_weights
-from facecloud.normals import estimate_normals
+from facecloud.normals import normals_and_neighbours
 from facecloud.partition import LANDMARKS
 from facecloud.preprocess import preprocess
 
@@ -121,14 +121,25 @@ def prepare(
     cloud: PointCloud, config: Config, rng: np.random.Generator | None = None
 ) -> tuple[PointCloud, NDArray[np.bool_]]:
     """Preprocess and estimate normals (stages 2-3); returns the cloud and ``kept`` (input order)."""
+    cloud, kept, _ = _prepare(cloud, config, rng)
+    return cloud, kept
+
+
+def _prepare(
+    cloud: PointCloud, config: Config, rng: np.random.Generator | None = None
+) -> tuple[PointCloud, NDArray[np.bool_], NDArray[np.intp] | None]:
+    """:func:`prepare` and the plane fits' k-NN graph (None when the cloud brought normals)."""
     if len(cloud) < 10:
         raise InputError(f"a keyframe needs at least 10 points, got {len(cloud)}")
     kept = np.zeros(len(cloud), dtype=bool)
     cloud, index = preprocess(cloud, config.preprocess, rng=rng)
     kept[index] = True
+    neighbours = None
     if cloud.normals is None or "curvature" not in cloud.attributes:
-        cloud = estimate_normals(cloud, k=config.normals.k, orientation=config.normals.orientation)
-    return cloud, kept
+        cloud, neighbours = normals_and_neighbours(
+            cloud, k=config.normals.k, orientation=config.normals.orientation
+        )
+    return cloud, kept, neighbours
 
 
 def align(
@@ -158,6 +169,8 @@ def local_map(
     deformed: PointCloud | None = None,
     labels: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None,
     spacing: float | None = None,
+    target_index: KDTreeIndex | None = None,
+    target_neighbours: NDArray[np.intp] | None = None,
 ) -> LocalMap:
     """Correct corresponding points + RBF weights -> the eq. 2 increments of ``src`` toward ``tgt``.
 
@@ -166,12 +179,18 @@ def local_map(
     target's tangent plane). ``deformed``: the source after a non-rigid
     deformation (same points): correspondences are searched from it and it is
     the guess. ``labels`` (source, target): correspondences only within equal
-    labels (face partition).
+    labels (face partition). ``target_index`` (a k-d tree of ``tgt.xyz``) and
+    ``target_neighbours`` (its k-NN graph, the point itself first) are built
+    or searched here when not given.
     """
     if spacing is None:
         spacing = median_spacing(src.xyz if len(src) >= 2 else tgt.xyz)
     probe = src if deformed is None else deformed
-    corr = _correspondences(probe.xyz, tgt.xyz, match_config, spacing, labels)
+    if target_index is None:
+        target_index = KDTreeIndex(tgt.xyz)
+    corr = _correspondences(
+        probe.xyz, tgt.xyz, match_config, spacing, labels, target_index, target_neighbours
+    )
     if deformed is not None:
         guess = deformed.xyz
     idx = corr.index
@@ -188,7 +207,7 @@ def local_map(
     q = land_on_surface(qx, w_norm, qn, guess)
     # points left hanging over a gap of the target: an opening (surface behind it,
     # e.g. the inside of an opening mouth) must not be hidden, so those land on its rim
-    tree = cKDTree(tgt.xyz)
+    tree = target_index.tree
     landed = np.einsum("nk,nkd->nd", w_norm, q)
     gap = tree.query(landed, k=1, workers=-1)[0]
     hang = np.flatnonzero(gap > 3.0 * spacing)
@@ -260,8 +279,14 @@ def _correspondences(
     cfg: MatchConfig,
     spacing: float,
     labels: tuple[NDArray[np.int64], NDArray[np.int64]] | None,
+    target_index: KDTreeIndex | None = None,
+    target_neighbours: NDArray[np.intp] | None = None,
 ) -> Correspondences:
-    """:func:`correct_correspondences`, run per partition label when ``labels`` are given."""
+    """:func:`correct_correspondences`, run per partition label when ``labels`` are given.
+
+    ``target_index`` and ``target_neighbours`` (over all of ``tgt_xyz``) serve
+    the search without labels, when it uses a k-d tree.
+    """
     kw = dict(
         k=cfg.k,
         eps1=cfg.eps1_spacings * spacing,
@@ -269,6 +294,8 @@ def _correspondences(
         search=cfg.search,
     )
     if labels is None:
+        if cfg.search == "kdtree":
+            kw.update(target_index=target_index, target_neighbours=target_neighbours)
         return correct_correspondences(src_xyz, tgt_xyz, **kw)
     n, k = len(src_xyz), int(min(cfg.k, len(tgt_xyz)))
     index = np.zeros((n, k), dtype=np.intp)
@@ -297,10 +324,13 @@ def segment(
     T_target_source: ArrayLike | None = None,
     rng: np.random.Generator | int | None = None,
     landmarks: tuple[Landmarks, Landmarks] | None = None,
+    neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] | None = None,
 ) -> Segment:
     """One keyframe pair, prepared clouds (normals present) -> a :class:`Segment`.
 
     ``landmarks``: (source's, target's), each in its own cloud's frame.
+    ``neighbours``: (source's, target's) k-NN graphs from the normals stage
+    (the point itself first), reused instead of searched again.
     """
     config = config or Config()
     T = (
@@ -312,7 +342,9 @@ def segment(
     tgt = target.transform(T_source_target)  # work in the source's head frame
     if (source.colors is None) != (target.colors is None):
         source, tgt = source.replace(colors=None), tgt.replace(colors=None)
-    fwd, landed = local_motion(source, tgt, config, rng, _landmarks_in(landmarks, T_source_target))
+    fwd, landed = local_motion(
+        source, tgt, config, rng, _landmarks_in(landmarks, T_source_target), neighbours
+    )
     # no blanks: target points no source point reaches at u=1 join the segment
     spacing = median_spacing(tgt.xyz)
     d, _ = cKDTree(landed).query(tgt.xyz, k=1, workers=-1)
@@ -447,6 +479,7 @@ def local_motion(
     config: Config,
     rng: np.random.Generator | int | None = None,
     landmarks: tuple[Landmarks, Landmarks] | None = None,
+    neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] | None = None,
 ) -> tuple[LocalMap, NDArray[np.float64]]:
     """The forward local motion of ``src`` onto ``tgt`` (same frame, the rigid motion removed).
 
@@ -459,7 +492,7 @@ def local_motion(
     same frame, missing names detected) correspondences stay within matching
     face partitions and the deformation pins the landmarks. Returns the eq. 2
     increments (with the configured weights) and where every point is at u=1
-    with normalised weights (n, 3).
+    with normalised weights (n, 3). ``neighbours``: as :func:`segment`'s.
     """
     deformed = None
     labels = None
@@ -506,6 +539,9 @@ def local_motion(
         xyz, nrm = graph.apply(src.xyz, src.normals)
         deformed = src.replace(xyz=xyz, normals=nrm)
     sp = median_spacing(src.xyz)
+    nb_src, nb_tgt = neighbours or (None, None)
+    index = KDTreeIndex(tgt.xyz)  # the target's tree, searched by every pass below
+    shared = dict(labels=labels, spacing=sp, target_index=index, target_neighbours=nb_tgt)
     if config.match.method == "patch":
         from facecloud.deformation import carry_field, patch_field
 
@@ -523,6 +559,7 @@ def local_motion(
             color_weight=config.match.patch_color,
             anchors=anchors,
             anchor_weight=config.match.anchor,
+            target_tree=index.tree,
         )
         d = carry_field(src.xyz, src.xyz[sample], disp, width=max(4.0 * sp, 5.0))
         deformed = src.replace(xyz=src.xyz + d)
@@ -535,20 +572,17 @@ def local_motion(
             config.match,
             MorphConfig(h=config.morph.h),
             deformed=deformed,
-            labels=labels,
-            spacing=sp,
+            **shared,
         )
-        d = _smooth_field(src.xyz, first.d_xyz, first.weight, config.match.smooth)
+        d = _smooth_field(src.xyz, first.d_xyz, first.weight, config.match.smooth, nb_src)
         deformed = src.replace(
             xyz=src.xyz + d, normals=src.normals if deformed is None else deformed.normals
         )
-    fwd = local_map(
-        src, tgt, config.match, config.morph, deformed=deformed, labels=labels, spacing=sp
-    )
+    fwd = local_map(src, tgt, config.match, config.morph, deformed=deformed, **shared)
     if config.morph.weights == "normalized":
         return fwd, src.xyz + fwd.d_xyz
     plain = MorphConfig(h=config.morph.h)
-    landing = local_map(src, tgt, config.match, plain, deformed=deformed, labels=labels, spacing=sp)
+    landing = local_map(src, tgt, config.match, plain, deformed=deformed, **shared)
     return fwd, src.xyz + landing.d_xyz
 
 
@@ -574,8 +608,8 @@ def match(
     config = config or Config()
     gen = as_rng(rng)
     _check_pair(source, target)
-    src, kept = prepare(source, config, gen)
-    tgt, _ = prepare(target, config, gen)
+    src, kept, nb_src = _prepare(source, config, gen)
+    tgt, _, nb_tgt = _prepare(target, config, gen)
     _check_units(src, tgt)
     T = align(src, tgt, config, gen)
     tgt_s = tgt.transform(np.linalg.inv(T))
@@ -583,7 +617,9 @@ def match(
         src, tgt_s = src.replace(colors=None), tgt_s.replace(colors=None)
     lms = _load_landmarks(config, 2)
     pair = None if lms is None else (lms[0], lms[1])
-    fwd, landed = local_motion(src, tgt_s, config, gen, _landmarks_in(pair, np.linalg.inv(T)))
+    fwd, landed = local_motion(
+        src, tgt_s, config, gen, _landmarks_in(pair, np.linalg.inv(T)), (nb_src, nb_tgt)
+    )
     return MatchResult(
         kept=kept,
         target_xyz=landed @ T[:3, :3].T + T[:3, 3],
@@ -620,7 +656,7 @@ def morph(
     for i in range(K - 1):
         _check_pair(clouds[i], clouds[i + 1], f"keyframes {i} and {i + 1}")
     lms = _load_landmarks(config, K)
-    prepared = [prepare(c, config, gen)[0] for c in clouds]
+    prepared, graphs = zip(*[_prepare(c, config, gen)[::2] for c in clouds], strict=True)
     for i in range(K - 1):
         _check_units(prepared[i], prepared[i + 1], f"keyframes {i} and {i + 1}")
     seg_of = np.minimum(np.floor(times).astype(int), K - 2)
@@ -633,7 +669,14 @@ def morph(
     for s in range(max(needed) + 1):
         if s in needed or config.morph.stabilize:
             pair = None if lms is None else (lms[s], lms[s + 1])
-            segments[s] = segment(prepared[s], prepared[s + 1], config, rng=gen, landmarks=pair)
+            segments[s] = segment(
+                prepared[s],
+                prepared[s + 1],
+                config,
+                rng=gen,
+                landmarks=pair,
+                neighbours=(graphs[s], graphs[s + 1]),
+            )
             T0.append(T0[-1] @ np.linalg.inv(segments[s].T_target_source))
         if s in needed:
             done += 1
@@ -659,14 +702,22 @@ def _smooth_field(
     d: NDArray[np.float64],
     weight: NDArray[np.float64],
     iterations: int,
+    neighbours: NDArray[np.intp] | None = None,
     k: int = 16,
 ) -> NDArray[np.float64]:
-    """Confidence-weighted neighbour averaging of a displacement field (Jacobi sweeps, sparse)."""
+    """Confidence-weighted neighbour averaging of a displacement field (Jacobi sweeps, sparse).
+
+    Over the ``k`` nearest neighbours of every point (itself included), taken
+    from ``neighbours`` (the normals stage's graph) when it has as many.
+    """
     from scipy.sparse import csr_matrix
 
     n = len(xyz)
     k = min(k, n)
-    _, nb = cKDTree(xyz).query(xyz, k=k, workers=-1)
+    if neighbours is not None and neighbours.shape == (n, k):
+        nb = neighbours
+    else:
+        _, nb = cKDTree(xyz).query(xyz, k=k, workers=-1)
     w = np.maximum(weight, 0.05)[nb]
     w /= w.sum(axis=1, keepdims=True)
     W = csr_matrix((w.ravel(), nb.ravel(), np.arange(0, n * k + 1, k)), shape=(n, n))
