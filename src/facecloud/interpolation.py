@@ -62,11 +62,12 @@ def rbf_weights(
     q = np.asarray(neighbour_features, dtype=np.float64)
     if p.ndim != 2 or q.ndim != 3 or q.shape[0] != p.shape[0] or q.shape[2] != p.shape[1]:
         raise InputError(f"features must be (n, f) and (n, k, f), got {p.shape} and {q.shape}")
-    x = np.linalg.norm(q - p[:, None, :], axis=2)  # (n, k): per-neighbour x_ij
+    diff = q - p[:, None, :]
+    x2 = np.einsum("nkf,nkf->nk", diff, diff)  # (n, k): per-neighbour x_ij squared
     if h <= 0:
-        h = float(np.median(x)) if x.size else 1.0
+        h = float(np.median(np.sqrt(x2))) if x2.size else 1.0
         h = max(h, 1e-3)
-    phi = np.exp(-2.0 * x**2 / h**2)
+    phi = np.exp(-2.0 * x2 / h**2)
     if weights == "normalized":
         total = phi.sum(axis=1, keepdims=True)
         w = np.divide(

@@ -37,6 +37,7 @@ segments.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -140,6 +141,20 @@ def _prepare(
             cloud, k=config.normals.k, orientation=config.normals.orientation
         )
     return cloud, kept, neighbours
+
+
+def _prepare_all(
+    clouds: list[PointCloud], config: Config, rng: np.random.Generator
+) -> list[tuple[PointCloud, NDArray[np.bool_], NDArray[np.intp] | None]]:
+    """:func:`_prepare` for every keyframe, two at a time.
+
+    The k-d tree queries and most array work release the GIL, so two threads
+    overlap on two cores. Each keyframe draws from its own generator spawned
+    from ``rng``: the result does not depend on the order the threads run.
+    """
+    rngs = rng.spawn(len(clouds))
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return list(pool.map(lambda c, g: _prepare(c, config, g), clouds, rngs))
 
 
 def align(
@@ -608,8 +623,7 @@ def match(
     config = config or Config()
     gen = as_rng(rng)
     _check_pair(source, target)
-    src, kept, nb_src = _prepare(source, config, gen)
-    tgt, _, nb_tgt = _prepare(target, config, gen)
+    (src, kept, nb_src), (tgt, _, nb_tgt) = _prepare_all([source, target], config, gen)
     _check_units(src, tgt)
     T = align(src, tgt, config, gen)
     tgt_s = tgt.transform(np.linalg.inv(T))
@@ -656,7 +670,7 @@ def morph(
     for i in range(K - 1):
         _check_pair(clouds[i], clouds[i + 1], f"keyframes {i} and {i + 1}")
     lms = _load_landmarks(config, K)
-    prepared, graphs = zip(*[_prepare(c, config, gen)[::2] for c in clouds], strict=True)
+    prepared, _, graphs = zip(*_prepare_all(clouds, config, gen), strict=True)
     for i in range(K - 1):
         _check_units(prepared[i], prepared[i + 1], f"keyframes {i} and {i + 1}")
     seg_of = np.minimum(np.floor(times).astype(int), K - 2)
