@@ -77,6 +77,14 @@ def test_median_spacing_of_a_grid():
         median_spacing(np.zeros((5, 3)))
 
 
+def test_median_spacing_from_a_neighbour_graph_equals_the_search(rng):
+    from scipy.spatial import cKDTree
+
+    xyz = rng.normal(size=(3000, 3))
+    _, graph = cKDTree(xyz).query(xyz, k=16)
+    assert median_spacing(xyz, neighbours=graph) == median_spacing(xyz)
+
+
 def test_rng_is_explicit():
     assert as_rng(3).integers(1 << 30) == as_rng(3).integers(1 << 30)
     gen = np.random.default_rng(1)

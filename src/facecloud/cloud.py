@@ -259,20 +259,31 @@ class PointCloud:
         return cls(xyz=xyz, normals=normals, colors=colors)
 
 
-def median_spacing(xyz: ArrayLike, tree: cKDTree | None = None, sample: int = 5000) -> float:
+def median_spacing(
+    xyz: ArrayLike,
+    tree: cKDTree | None = None,
+    sample: int = 5000,
+    neighbours: NDArray[np.intp] | None = None,
+) -> float:
     """Median distance from a point to its nearest neighbour, in the cloud's unit.
 
     Estimated on at most ``sample`` points (evenly strided, deterministic).
+    ``neighbours`` (n, >= 4): the cloud's k-NN graph (the point itself
+    first, ascending), looked up instead of searched; same result.
     """
     from scipy.spatial import cKDTree  # here, not at the top: keeps `import facecloud` light
 
     pts = as_points(xyz)
     if len(pts) < 2:
         raise InputError(f"need at least 2 points to measure spacing, got {len(pts)}")
-    tree = cKDTree(pts) if tree is None else tree
     step = max(1, len(pts) // sample)
     k = min(4, len(pts))
-    d, _ = tree.query(pts[::step], k=k)
+    if neighbours is not None and neighbours.shape[0] == len(pts) and neighbours.shape[1] >= k:
+        nb = neighbours[::step, :k]
+        d = np.linalg.norm(pts[nb] - pts[::step, None, :], axis=2)
+    else:
+        tree = cKDTree(pts) if tree is None else tree
+        d, _ = tree.query(pts[::step], k=k)
     # exact duplicates are not neighbours: the first positive distance of each point
     d = np.where(d[:, 1:] > 0, d[:, 1:], np.inf).min(axis=1)
     d = d[np.isfinite(d)]

@@ -361,7 +361,7 @@ def segment(
         source, tgt, config, rng, _landmarks_in(landmarks, T_source_target), neighbours
     )
     # no blanks: target points no source point reaches at u=1 join the segment
-    spacing = median_spacing(tgt.xyz)
+    spacing = median_spacing(tgt.xyz, neighbours=None if neighbours is None else neighbours[1])
     d, _ = cKDTree(landed).query(tgt.xyz, k=1, workers=-1)
     uncovered = np.flatnonzero(d > config.morph.blank_spacings * spacing)
     xyz0, d_xyz = source.xyz, fwd.d_xyz
@@ -519,10 +519,14 @@ def local_motion(
         from facecloud.partition import detect_landmarks, landmark_points, partition
 
         given = landmarks or ({}, {})
+
+        def detect(cloud: PointCloud, marks: Landmarks) -> Found:
+            return detect_landmarks(cloud) if any(k not in marks for k in LANDMARKS) else Found()
+
+        with ThreadPoolExecutor(max_workers=2) as pool:  # the two scans at once
+            founds = list(pool.map(detect, (src, tgt), given))
         lm, seen = [], []
-        for cloud, marks in zip((src, tgt), given, strict=True):
-            missing = [k for k in LANDMARKS if k not in marks]
-            found = detect_landmarks(cloud) if missing else Found()
+        for marks, found in zip(given, founds, strict=True):
             lm.append(
                 {k: np.asarray(marks.get(k, found.get(k)), dtype=np.float64) for k in LANDMARKS}
             )
@@ -553,8 +557,8 @@ def local_motion(
         )
         xyz, nrm = graph.apply(src.xyz, src.normals)
         deformed = src.replace(xyz=xyz, normals=nrm)
-    sp = median_spacing(src.xyz)
     nb_src, nb_tgt = neighbours or (None, None)
+    sp = median_spacing(src.xyz, neighbours=nb_src)
     index = KDTreeIndex(tgt.xyz)  # the target's tree, searched by every pass below
     shared = dict(labels=labels, spacing=sp, target_index=index, target_neighbours=nb_tgt)
     if config.match.method == "patch":
@@ -624,7 +628,7 @@ def match(
     gen = as_rng(rng)
     _check_pair(source, target)
     (src, kept, nb_src), (tgt, _, nb_tgt) = _prepare_all([source, target], config, gen)
-    _check_units(src, tgt)
+    _check_units(src, tgt, neighbours=(nb_src, nb_tgt))
     T = align(src, tgt, config, gen)
     tgt_s = tgt.transform(np.linalg.inv(T))
     if (src.colors is None) != (tgt_s.colors is None):
@@ -672,7 +676,7 @@ def morph(
     lms = _load_landmarks(config, K)
     prepared, _, graphs = zip(*_prepare_all(clouds, config, gen), strict=True)
     for i in range(K - 1):
-        _check_units(prepared[i], prepared[i + 1], f"keyframes {i} and {i + 1}")
+        _check_units(prepared[i], prepared[i + 1], f"keyframes {i} and {i + 1}", graphs[i : i + 2])
     seg_of = np.minimum(np.floor(times).astype(int), K - 2)
     needed = sorted(set(seg_of.tolist()))
     total = len(needed) + len(times)
@@ -751,9 +755,15 @@ def _check_pair(a: PointCloud, b: PointCloud, what: str = "source and target") -
             raise InputError(f"{what}: the {name} cloud has non-finite coordinates")
 
 
-def _check_units(a: PointCloud, b: PointCloud, what: str = "source and target") -> None:
+def _check_units(
+    a: PointCloud,
+    b: PointCloud,
+    what: str = "source and target",
+    neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] = (None, None),
+) -> None:
     """Same unit: spacings and extents within a factor 3 (mm vs cm differ by 10)."""
-    sa, sb = median_spacing(a.xyz), median_spacing(b.xyz)
+    sa = median_spacing(a.xyz, neighbours=neighbours[0])
+    sb = median_spacing(b.xyz, neighbours=neighbours[1])
     ea = np.linalg.norm(np.ptp(a.xyz, axis=0))
     eb = np.linalg.norm(np.ptp(b.xyz, axis=0))
     ratio = max(ea, eb) / max(min(ea, eb), 1e-300)
