@@ -182,7 +182,7 @@ def test_cli_morph_and_match_write_frames(tmp_path, rng):
     io = pytest.importorskip("facecloud.io", reason="the io stage has not landed yet")
     if not hasattr(io, "write"):
         pytest.skip("facecloud.io.write has not landed yet")
-    from typer.testing import CliRunner
+    from click.testing import CliRunner
 
     from facecloud.cli import app
 

@@ -405,7 +405,7 @@ def test_progress_bar_gives_same_result():
 def test_cli_preprocess(tmp_path):
     import json
 
-    from typer.testing import CliRunner
+    from click.testing import CliRunner
 
     from facecloud import io
     from facecloud.cli import app

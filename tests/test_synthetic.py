@@ -481,7 +481,7 @@ def test_ict_mesh_scans_into_plausible_cloud(rng):
 
 
 def test_synth_command_writes_scans_and_truth(tmp_path):
-    from typer.testing import CliRunner
+    from click.testing import CliRunner
 
     from facecloud.cli import app
     from facecloud.io import read

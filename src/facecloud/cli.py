@@ -13,17 +13,48 @@ import json
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, NoReturn
+from typing import NoReturn
 
-import typer
+import click
 
 from facecloud.errors import FaceCloudError
 
-app = typer.Typer(
+_STANDALONE = False  # True when main() runs: this process is the facecloud command
+
+PATH = click.Path(path_type=Path)
+pipeline_seed = click.option(
+    "--seed",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Seed of the preprocessing and registration sampling.",
+)
+config_option = click.option(
+    "--config", "-c", type=PATH, default=None, help="TOML settings (see `facecloud dump-config`)."
+)
+
+
+def _version(ctx: click.Context, _param: click.Parameter, value: bool) -> None:
+    if value and not ctx.resilient_parsing:
+        import facecloud
+
+        click.echo(f"facecloud {facecloud.__version__}")
+        ctx.exit()
+
+
+class _InOrder(click.Group):
+    """Commands listed in the order they are defined (the pipeline's), not alphabetically."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return list(self.commands)
+
+
+@click.group(
+    cls=_InOrder,
     name="facecloud",
     help=(
         "3D facial-expression animation straight from point clouds.\n\n"
-        "Examples:\n\n"
+        "\b\nExamples:\n\n"
         "  facecloud demo --out demo_out\n\n"
         "  facecloud info scan.ply\n\n"
         "  facecloud align neutral.ply smile.ply --out T.json\n\n"
@@ -31,41 +62,16 @@ app = typer.Typer(
         "  facecloud render frames/ --out anim.mp4"
     ),
     no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-    rich_markup_mode=None,
 )
-
-_STANDALONE = False  # True when main() runs: this process is the facecloud command
-
-PipelineSeed = Annotated[
-    int, typer.Option("--seed", help="Seed of the preprocessing and registration sampling.")
-]
-ConfigOption = Annotated[
-    Path | None,
-    typer.Option(
-        "--config", "-c", help="TOML settings (see `facecloud dump-config`).", exists=False
-    ),
-]
-
-
-def _version(value: bool) -> None:
-    if value:
-        import facecloud
-
-        typer.echo(f"facecloud {facecloud.__version__}")
-        raise typer.Exit()
-
-
-@app.callback()
-def _root(
-    version: Annotated[
-        bool,
-        typer.Option(
-            "--version", callback=_version, is_eager=True, help="Print the version and exit."
-        ),
-    ] = False,
-) -> None:
+@click.option(
+    "--version",
+    is_flag=True,
+    expose_value=False,
+    is_eager=True,
+    callback=_version,
+    help="Print the version and exit.",
+)
+def app() -> None:
     """3D facial-expression animation straight from point clouds."""
 
 
@@ -93,13 +99,12 @@ def _heavy_imports() -> Iterator[None]:
 
 
 def _print_json(data: object) -> None:
-    typer.echo(json.dumps(data, indent=2))
+    click.echo(json.dumps(data, indent=2))
 
 
 @app.command()
-def info(
-    files: Annotated[list[Path], typer.Argument(help="Cloud files or range images (depth PNG).")],
-) -> None:
+@click.argument("files", nargs=-1, required=True, type=PATH)
+def info(files: tuple[Path, ...]) -> None:
     """Point count, bounds, median spacing and attributes of each FILE.
 
     Example: facecloud info scan.ply subject/front_depth.png
@@ -111,13 +116,10 @@ def info(
 
 
 @app.command("convert")
-def convert_cmd(
-    src: Annotated[Path, typer.Argument(help="Cloud file, range image or scan descriptor.")],
-    dst: Annotated[Path, typer.Argument(help="Output: .ply, .pcd, .npz, .xyz or .txt.")],
-    ascii_: Annotated[
-        bool, typer.Option("--ascii", help="Text PLY/PCD instead of binary.")
-    ] = False,
-) -> None:
+@click.argument("src", type=PATH)
+@click.argument("dst", type=PATH)
+@click.option("--ascii", "ascii_", is_flag=True, help="Text PLY/PCD instead of binary.")
+def convert_cmd(src: Path, dst: Path, ascii_: bool) -> None:
     """Convert SRC to DST (format from the extension), keeping every attribute.
 
     Example: facecloud convert subject/front_depth.png front.ply
@@ -128,33 +130,36 @@ def convert_cmd(
 
 
 @app.command("dump-config")
-def dump_config_cmd(
-    out: Annotated[
-        Path | None, typer.Option("--out", "-o", help="Write here instead of stdout.")
-    ] = None,
-) -> None:
+@click.option("--out", "-o", type=PATH, default=None, help="Write here instead of stdout.")
+def dump_config_cmd(out: Path | None) -> None:
     """Print (or write) the default settings as TOML, ready to edit and pass with --config."""
     from facecloud._atomic import atomic_open
     from facecloud.config import dump_config
 
     text = dump_config()
     if out is None:
-        typer.echo(text, nl=False)
+        click.echo(text, nl=False)
     else:
         with atomic_open(out, "w") as f:
             f.write(text)
 
 
 @app.command("preprocess")
+@click.argument("src", type=PATH)
+@click.argument("dst", type=PATH)
+@config_option
+@click.option(
+    "--normals/--no-normals",
+    default=True,
+    show_default=True,
+    help="Also estimate oriented normals.",
+)
+@click.option(
+    "--seed", type=int, default=0, show_default=True, help="Seed of the Poisson-disk order."
+)
+@click.option("--progress", is_flag=True, help="Show a progress bar.")
 def preprocess_cmd(
-    src: Annotated[Path, typer.Argument(help="Cloud file, range image or scan descriptor.")],
-    dst: Annotated[Path, typer.Argument(help="Output: .ply, .pcd, .npz, .xyz or .txt.")],
-    config: ConfigOption = None,
-    normals: Annotated[
-        bool, typer.Option("--normals/--no-normals", help="Also estimate oriented normals.")
-    ] = True,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of the Poisson-disk order.")] = 0,
-    progress: Annotated[bool, typer.Option("--progress", help="Show a progress bar.")] = False,
+    src: Path, dst: Path, config: Path | None, normals: bool, seed: int, progress: bool
 ) -> None:
     """Clean SRC (outliers, small clusters, border, crop, uniform density) into DST.
 
@@ -187,15 +192,12 @@ def preprocess_cmd(
 
 
 @app.command("align")
-def align_cmd(
-    source: Annotated[Path, typer.Argument(help="Moving scan.")],
-    target: Annotated[Path, typer.Argument(help="Fixed scan.")],
-    out: Annotated[
-        Path | None, typer.Option("--out", "-o", help="Also write the JSON here.")
-    ] = None,
-    config: ConfigOption = None,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of the source sampling.")] = 0,
-) -> None:
+@click.argument("source", type=PATH)
+@click.argument("target", type=PATH)
+@click.option("--out", "-o", type=PATH, default=None, help="Also write the JSON here.")
+@config_option
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the source sampling.")
+def align_cmd(source: Path, target: Path, out: Path | None, config: Path | None, seed: int) -> None:
     """Global face motion: the rigid T_target_source taking SOURCE onto TARGET (robust point-to-plane ICP).
 
     Prints JSON: T_target_source (4x4, maps source points into the target
@@ -219,17 +221,21 @@ def align_cmd(
 
 
 @app.command("match")
-def match_cmd(
-    source: Annotated[Path, typer.Argument(help="Source scan (t=0).")],
-    target: Annotated[Path, typer.Argument(help="Target scan (t=1).")],
-    out: Annotated[
-        Path,
-        typer.Option("--out", "-o", help="Output .npz: kept, target_xyz, weight, T_target_source."),
-    ],
-    config: ConfigOption = None,
-    seed: PipelineSeed = 0,
-) -> None:
+@click.argument("source", type=PATH)
+@click.argument("target", type=PATH)
+@click.option(
+    "--out",
+    "-o",
+    type=PATH,
+    required=True,
+    help="Output .npz: kept, target_xyz, weight, T_target_source.",
+)
+@config_option
+@pipeline_seed
+def match_cmd(source: Path, target: Path, out: Path, config: Path | None, seed: int) -> None:
     """Where every source point lands on the target (correct corresponding points, paper section 3).
+
+    SOURCE is the scan at t=0, TARGET the scan at t=1.
 
     Example: facecloud match neutral.ply smile.ply --out match.npz
     """
@@ -243,28 +249,29 @@ def match_cmd(
 
 
 @app.command("morph")
+@click.argument("keyframes", nargs=-1, required=True, type=PATH)
+@click.option(
+    "--out", "-o", type=PATH, required=True, help="Output folder: PLY frames + frames.json."
+)
+@click.option(
+    "--frames", "-n", type=int, default=None, help="Number of frames, evenly over t in [0, K-1]."
+)
+@click.option("--at", default=None, help="Comma-separated frame times in [0, K-1], e.g. 0,0.5,1.")
+@config_option
+@click.option("--render", type=PATH, default=None, help="Also render the frames into this video.")
+@pipeline_seed
 def morph_cmd(
-    keyframes: Annotated[
-        list[Path], typer.Argument(help="SOURCE TARGET [MORE...]: two or more scans of one face.")
-    ],
-    out: Annotated[
-        Path, typer.Option("--out", "-o", help="Output folder: PLY frames + frames.json.")
-    ],
-    frames: Annotated[
-        int | None,
-        typer.Option("--frames", "-n", help="Number of frames, evenly over t in [0, K-1]."),
-    ] = None,
-    at: Annotated[
-        str | None,
-        typer.Option("--at", help="Comma-separated frame times in [0, K-1], e.g. 0,0.5,1."),
-    ] = None,
-    config: ConfigOption = None,
-    render: Annotated[
-        Path | None, typer.Option("--render", help="Also render the frames into this video.")
-    ] = None,
-    seed: PipelineSeed = 0,
+    keyframes: tuple[Path, ...],
+    out: Path,
+    frames: int | None,
+    at: str | None,
+    config: Path | None,
+    render: Path | None,
+    seed: int,
 ) -> None:
     """Intermediate point clouds through the keyframes (global + local motion, paper eq. 2, 3).
+
+    KEYFRAMES: SOURCE TARGET [MORE...], two or more scans of one face.
 
     With K keyframes time runs from 0 to K-1; frame t lies between keyframes
     floor(t) and floor(t)+1. A progress bar shows when stderr is a terminal.
@@ -309,32 +316,39 @@ def morph_cmd(
 
 
 @app.command("render")
+@click.argument("inputs", nargs=-1, required=True, type=PATH)
+@click.option(
+    "--out", "-o", type=PATH, required=True, help=".png (one cloud) or .gif/.mp4 (a sequence)."
+)
+@click.option(
+    "--overlay", is_flag=True, help="Paper Fig. 7: source red, target blue, frame(s) black."
+)
+@click.option("--width", type=int, default=None, help="Image width, pixels.")
+@click.option("--height", type=int, default=None, help="Image height, pixels.")
+@click.option(
+    "--azimuth", type=float, default=None, help="Degrees; positive turns to the face's left."
+)
+@click.option("--elevation", type=float, default=None, help="Degrees; positive looks from above.")
+@click.option(
+    "--roll", type=float, default=None, help="Degrees; turns the picture counter-clockwise."
+)
+@click.option("--fps", type=int, default=None, help="Frames per second of a .gif/.mp4.")
+@config_option
 def render_cmd(
-    inputs: Annotated[
-        list[Path], typer.Argument(help="Cloud file(s) or a morph output folder (frames.json).")
-    ],
-    out: Annotated[
-        Path, typer.Option("--out", "-o", help=".png (one cloud) or .gif/.mp4 (a sequence).")
-    ],
-    overlay: Annotated[
-        bool,
-        typer.Option("--overlay", help="Paper Fig. 7: source red, target blue, frame(s) black."),
-    ] = False,
-    width: Annotated[int | None, typer.Option(help="Image width, pixels.")] = None,
-    height: Annotated[int | None, typer.Option(help="Image height, pixels.")] = None,
-    azimuth: Annotated[
-        float | None, typer.Option(help="Degrees; positive turns to the face's left.")
-    ] = None,
-    elevation: Annotated[
-        float | None, typer.Option(help="Degrees; positive looks from above.")
-    ] = None,
-    roll: Annotated[
-        float | None, typer.Option(help="Degrees; turns the picture counter-clockwise.")
-    ] = None,
-    fps: Annotated[int | None, typer.Option(help="Frames per second of a .gif/.mp4.")] = None,
-    config: ConfigOption = None,
+    inputs: tuple[Path, ...],
+    out: Path,
+    overlay: bool,
+    width: int | None,
+    height: int | None,
+    azimuth: float | None,
+    elevation: float | None,
+    roll: float | None,
+    fps: int | None,
+    config: Path | None,
 ) -> None:
     """Surfel-render clouds to an image or an animation (one fixed camera for a sequence).
+
+    INPUTS: cloud file(s) or a morph output folder (frames.json).
 
     Examples:
 
@@ -359,19 +373,22 @@ def render_cmd(
 
 
 @app.command("view")
+@click.argument("inputs", nargs=-1, required=True, type=PATH)
+@click.option("--out", "-o", type=PATH, required=True, help="The .html file to write.")
+@click.option("--fps", type=int, default=None, help="Playback speed, frames per second.")
+@click.option(
+    "--roll",
+    type=float,
+    default=None,
+    help="Initial view: degrees, turns the picture counter-clockwise.",
+)
+@config_option
 def view_cmd(
-    inputs: Annotated[
-        list[Path], typer.Argument(help="A morph output folder (frames.json) or cloud files.")
-    ],
-    out: Annotated[Path, typer.Option("--out", "-o", help="The .html file to write.")],
-    fps: Annotated[int | None, typer.Option(help="Playback speed, frames per second.")] = None,
-    roll: Annotated[
-        float | None,
-        typer.Option(help="Initial view: degrees, turns the picture counter-clockwise."),
-    ] = None,
-    config: ConfigOption = None,
+    inputs: tuple[Path, ...], out: Path, fps: int | None, roll: float | None, config: Path | None
 ) -> None:
     """Write ONE standalone HTML file (offline, no server) that plays the frames in WebGL.
+
+    INPUTS: a morph output folder (frames.json) or cloud files.
 
     Time slider and play button, drag to orbit, wheel to zoom, point size.
 
@@ -393,33 +410,58 @@ def view_cmd(
 
 
 @app.command("synth")
+@click.argument("expressions", nargs=-1, required=True)
+@click.option(
+    "--out",
+    "-o",
+    type=PATH,
+    required=True,
+    help="Output folder: one scan per expression + truth.npz.",
+)
+@click.option(
+    "--seed",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Seed of noise, outliers, holes and head motion.",
+)
+@click.option(
+    "--noise", type=float, default=0.15, show_default=True, help="Noise std along the ray, mm."
+)
+@click.option(
+    "--head-deg",
+    type=float,
+    default=5.0,
+    show_default=True,
+    help="Max head rotation of each later scan, degrees.",
+)
+@click.option(
+    "--head-mm",
+    type=float,
+    default=10.0,
+    show_default=True,
+    help="Max head translation of each later scan, mm.",
+)
+@click.option(
+    "--format",
+    "fmt",
+    default="ply",
+    show_default=True,
+    help="Scan file extension: ply, pcd or npz.",
+)
 def synth_cmd(
-    expressions: Annotated[
-        list[str],
-        typer.Argument(
-            help="Presets (neutral smile jaw_open brow_raise eye_close pucker frown surprise laugh) "
-            "or controls like 'smile=0.5,jaw_open=0.3'."
-        ),
-    ],
-    out: Annotated[
-        Path,
-        typer.Option("--out", "-o", help="Output folder: one scan per expression + truth.npz."),
-    ],
-    seed: Annotated[
-        int, typer.Option("--seed", help="Seed of noise, outliers, holes and head motion.")
-    ] = 0,
-    noise: Annotated[float, typer.Option("--noise", help="Noise std along the ray, mm.")] = 0.15,
-    head_deg: Annotated[
-        float, typer.Option("--head-deg", help="Max head rotation of each later scan, degrees.")
-    ] = 5.0,
-    head_mm: Annotated[
-        float, typer.Option("--head-mm", help="Max head translation of each later scan, mm.")
-    ] = 10.0,
-    fmt: Annotated[
-        str, typer.Option("--format", help="Scan file extension: ply, pcd or npz.")
-    ] = "ply",
+    expressions: tuple[str, ...],
+    out: Path,
+    seed: int,
+    noise: float,
+    head_deg: float,
+    head_mm: float,
+    fmt: str,
 ) -> None:
     """Synthetic 200x200 range scans of the procedural face, with ground truth.
+
+    EXPRESSIONS: presets (neutral smile jaw_open brow_raise eye_close pucker
+    frown surprise laugh) or controls like 'smile=0.5,jaw_open=0.3'.
 
     Writes OUT/00_<name>.<fmt>, 01_..., one per EXPRESSION (mm, camera frame,
     attributes pixel, face_index, barycentric, outlier), and OUT/truth.npz:
@@ -466,14 +508,19 @@ def synth_cmd(
 
 
 @app.command()
-def demo(
-    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("demo_out"),
-    frames: Annotated[
-        int, typer.Option("--frames", help="Frames through the three keyframes.")
-    ] = 30,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of the synthetic scans.")] = 0,
-    config: ConfigOption = None,
-) -> None:
+@click.option(
+    "--out", "-o", type=PATH, default=Path("demo_out"), show_default=True, help="Output folder."
+)
+@click.option(
+    "--frames",
+    type=int,
+    default=30,
+    show_default=True,
+    help="Frames through the three keyframes.",
+)
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the synthetic scans.")
+@config_option
+def demo(out: Path, frames: int, seed: int, config: Path | None) -> None:
     """The whole pipeline on built-in synthetic scans (needs no data).
 
     Scans the procedural face with three expressions (neutral, smile, surprise)
@@ -491,11 +538,11 @@ def demo(
         frames=frames,
         rng=seed,
         config=load_config(config),
-        log=lambda m: typer.echo(m, err=True),
+        log=lambda m: click.echo(m, err=True),
     )
     for name, seconds in result.seconds.items():
-        typer.echo(f"  {name:<22} {seconds:6.2f} s", err=True)
-    typer.echo(
+        click.echo(f"  {name:<22} {seconds:6.2f} s", err=True)
+    click.echo(
         f"wrote {len(result.files)} files to {out}/ ; open {out / 'viewer.html'} in a browser",
         err=True,
     )
@@ -506,12 +553,12 @@ def main() -> None:
     global _STANDALONE
     _STANDALONE = True
     try:
-        app()
+        app.main(prog_name="facecloud")
     except FaceCloudError as exc:
-        typer.echo(f"facecloud: error: {exc}", err=True)
+        click.echo(f"facecloud: error: {exc}", err=True)
         _exit(2)
     except KeyboardInterrupt:
-        typer.echo("facecloud: interrupted", err=True)
+        click.echo("facecloud: interrupted", err=True)
         _exit(130)
     except SystemExit as exc:
         _exit(exc.code)
@@ -534,7 +581,7 @@ def _exit(code: int | str | None) -> NoReturn:
     if code is None:
         code = 0
     elif not isinstance(code, int):  # sys.exit("message"): print it, exit 1
-        typer.echo(str(code), err=True)
+        click.echo(str(code), err=True)
         code = 1
     if threading.active_count() > 1 or sys.getprofile() or sys.gettrace():
         sys.exit(code)
