@@ -8,6 +8,8 @@ estimation included):
 * ``facecloud-plain``  the same without the robust kernel and the rigid weighting (ablation)
 * ``facecloud-narrow`` the defaults without the wide rigid kernel (``rigid_wide_k=0``: the
                        algorithm before the wide kernel became the default)
+* ``facecloud-third``  the third round's default (651eced): no border weighting, wide
+                       floor 0.1 (``rigid_wide_border_floor=1, rigid_wide_floor=0.1``)
 * ``facecloud-ungated`` the defaults, the wide kernel's result kept however far it turned
                        (``rigid_wide_max_change_deg=inf``)
 * ``open3d``           ``registration_icp`` point-to-plane, target normals from 16
@@ -137,6 +139,9 @@ def methods(names: list[str]) -> dict[str, Method]:
             RegistrationConfig(kernel="none", rigid_weighting=False)
         ),
         "facecloud-narrow": lambda: m_facecloud(RegistrationConfig(rigid_wide_k=0)),
+        "facecloud-third": lambda: m_facecloud(
+            RegistrationConfig(rigid_wide_border_floor=1.0, rigid_wide_floor=0.1)
+        ),
         "facecloud-ungated": lambda: m_facecloud(
             RegistrationConfig(rigid_wide_max_change_deg=float("inf"))
         ),

@@ -501,6 +501,32 @@ def test_wide_kernel_result_dropped_when_it_turns_too_far():
         align(src, tgt, RegistrationConfig(rigid_wide_max_change_deg=-1.0))
 
 
+def test_border_weighting_lowers_the_error_when_much_of_the_face_moves():
+    """Synthetic laugh (~60% of the face moves): weighting each point by the share of the
+    narrow kernel's weight left in its wide patches (the default
+    ``rigid_wide_border_floor=0.3``) trusts the skin next to what moved less; over four
+    head motions (noise 0.15 mm) the mean rotation error is lower than without it."""
+    from facecloud.synthetic import scan_pair
+
+    off = RegistrationConfig(rigid_wide_border_floor=1.0)
+    errs, errs_off = [], []
+    for seed in (1000, 1001, 1002, 1003):
+        src, tgt, truth = scan_pair("neutral", "laugh", head_motion=(10.0, 20.0), rng=seed)
+        centre = tgt.xyz.mean(axis=0)
+        rot, tr = motion_error(
+            align(src, tgt, rng=0).T_target_source, truth.T_target_source, centre
+        )
+        rot_off, _ = motion_error(
+            align(src, tgt, off, rng=0).T_target_source, truth.T_target_source, centre
+        )
+        assert rot < 0.05 and tr < 0.05, (seed, rot, tr)
+        errs.append(rot)
+        errs_off.append(rot_off)
+    assert np.mean(errs) < 0.95 * np.mean(errs_off), (errs, errs_off)
+    with pytest.raises(InputError, match="rigid_wide_border_floor"):
+        align(src, tgt, RegistrationConfig(rigid_wide_border_floor=1.5))
+
+
 def test_large_head_motion_converges_on_scans():
     from facecloud.synthetic import scan_pair
 

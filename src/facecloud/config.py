@@ -103,8 +103,10 @@ class RegistrationConfig:
     """> smoothing_k: the rigid weighting also averages the residuals over patches of about this many sample points (a second kernel: sees the skin that moves by less than the noise of a smoothing_k average, e.g. next to a jaw that opens; see facecloud.registration); 0 = off (the narrow kernel alone)"""
     rigid_wide_width: float = 4.0
     """cut-off of the wide kernel, in robust standard deviations of the wide averages"""
-    rigid_wide_floor: float = 0.1
+    rigid_wide_floor: float = 0.2
     """the wide kernel's weights are floored at this (0 = may zero a point; 1 = off)"""
+    rigid_wide_border_floor: float = 0.3
+    """the wide kernel also weights each point by the share of the narrow kernel's weight left in its wide patches, relative to the 90th percentile (low next to skin that moved), floored at this; 1 = off"""
     rigid_wide_max_change_deg: float = 0.3
     """the wide kernel refines the narrow kernel's result; a refinement that turns it by more than this (degrees) is dropped and the narrow result kept (it took another region for the rigid one: seen on real scans, not on pairs with a known motion)"""
     max_normal_angle_deg: float = 60.0

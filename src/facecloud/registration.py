@@ -57,7 +57,8 @@ jaw-open pairs, see BENCHMARK.md). In the order they act:
    averaged residual over patches of ~256 sample points (16x the area of
    ``smoothing_k``'s, ~30 mm in radius on a face), cut off at
    ``rigid_wide_width`` (4) of its own robust standard deviations, its
-   weight floored at ``rigid_wide_floor`` (0.1) and multiplied in. When
+   weight floored at ``rigid_wide_floor`` (0.2; 0.1 before item 6) and
+   multiplied in. When
    most of the face moves (ICT jawOpen), the skin next to the moving part
    (eyes, cheeks, nose) moves by 0.02-0.3 mm, below the noise of a
    16-neighbour average: those that move 0.3-1 mm still carry 4-8% of the
@@ -95,6 +96,34 @@ jaw-open pairs, see BENCHMARK.md). In the order they act:
    patches (half of jawOpen's gain), gating on the first step or on the
    weight the wide kernel removes (they do not separate real scans from
    the known-motion pairs).
+6. **Border weighting** (with the wide kernel; ``rigid_wide_border_floor``
+   0.3): each point's weight is also multiplied by the share of the
+   narrow kernel's weight left in its wide patches (the same patch means),
+   relative to its 90th percentile over the sample, floored at 0.3. Amid
+   still skin the share is ~1; next to skin that moved (the narrow kernel
+   zeroed the jaw) it is low, so the skin bordering a moving region, which
+   moves by less than any kernel can see, is trusted less. It takes over
+   part of the wide kernel's job, so the wide floor rose from 0.1 to 0.2
+   (less variance). Measured on seeds 1000-1009 (tuning), rotation mean /
+   max deg, before -> after: ICT jawOpen at noise 0.2 0.045 / 0.125 ->
+   0.027 / 0.055, synthetic laugh at 0.15 0.031 / 0.054 -> 0.028 / 0.045;
+   fresh seeds in BENCHMARK.md.
+   **What limits the accuracy then** (BENCHMARK.md, "Fourth round"): not
+   convergence (started at the true motion, ICP settles on the same pose
+   to within 0.002 deg) and not the sample (oracle weights, 4000 -> 16000
+   points: no change), but
+   the noise over the skin that did not move. The Cramer-Rao-type bound of
+   point-to-plane over only the skin that moves < 0.02 mm (28% of the ICT
+   face region under jawOpen) is 0.025 / 0.037 / 0.049 deg RMS at noise
+   0.1 / 0.15 / 0.2 mm (synthetic laugh 0.018 / 0.027 / 0.037); an oracle
+   that weights only that skin lands there. Tried and dropped: binarising
+   the final weights, a wide kernel of 384 / 512 points or width 2.5-5
+   with the border weighting, ``denoise_k=24``, weights ``1 / cos^2`` of
+   the angle between the normal and the sensor's ray (the noise is along
+   the rays; it lowers the bound, but measured mixed: smile better,
+   jawOpen and ICT neutral worse), averaging with the
+   reverse alignment (jawOpen 0.061 -> 0.052 deg at 0.2 mm, twice the
+   time).
 
 ICP that ping-pongs between a few poses (correspondences flipping at the
 threshold) is stopped at the mean of the cycle.
@@ -776,6 +805,13 @@ def _icp(
                 sw = _scale(rw[ok], s, cfg.rigid_quantile) * cfg.rigid_wide_width
                 fl = cfg.rigid_wide_floor
                 w[ok] *= fl + (1.0 - fl) * robust_weights(rw[ok], "tukey", sw / _KERNEL_C["tukey"])
+                bf = cfg.rigid_wide_border_floor
+                if bf < 1.0:
+                    # skin bordering what moved: the share of the narrow kernel's weight left
+                    # in a point's wide patches (1 amid still skin, low next to a moving jaw)
+                    share = src.wide.average(np.where(ok, w_narrow, 0.0), ok)[ok]
+                    ref = max(float(np.quantile(share, 0.9)), 1e-12)
+                    w[ok] *= np.clip(share / ref, bf, 1.0)
         score = float(np.sum(np.minimum(np.where(ok, r * r, np.inf), d_max * d_max))) / len(X)
         c = (X[ok] * w[ok, None]).sum(axis=0) / max(w[ok].sum(), 1e-300)
         C, b = point_to_plane_system(X[ok] - c, q[ok] - c, nq[ok], w[ok])
@@ -1039,6 +1075,11 @@ def _check_config(cfg: RegistrationConfig) -> None:
     if not 0 <= cfg.rigid_wide_floor <= 1:
         raise InputError(
             f"registration.rigid_wide_floor must be in [0, 1], got {cfg.rigid_wide_floor}"
+        )
+    if not 0 <= cfg.rigid_wide_border_floor <= 1:
+        raise InputError(
+            "registration.rigid_wide_border_floor must be in [0, 1], got "
+            f"{cfg.rigid_wide_border_floor}"
         )
     if not cfg.rigid_wide_max_change_deg >= 0:
         raise InputError(
