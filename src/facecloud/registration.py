@@ -113,8 +113,8 @@ jaw-open pairs, see BENCHMARK.md). In the order they act:
    to within 0.002 deg) and not the sample (oracle weights, 4000 -> 16000
    points: no change), but
    the noise over the skin that did not move. The Cramer-Rao-type bound of
-   point-to-plane over only the skin that moves < 0.02 mm (28% of the ICT
-   face region under jawOpen) is 0.025 / 0.037 / 0.049 deg RMS at noise
+   point-to-plane over only the skin that moves < 0.02 mm (28% of the
+   scanned ICT face under jawOpen) is 0.025 / 0.037 / 0.049 deg RMS at noise
    0.1 / 0.15 / 0.2 mm (synthetic laugh 0.018 / 0.027 / 0.037); an oracle
    that weights only that skin lands there. Tried and dropped: binarising
    the final weights, a wide kernel of 384 / 512 points or width 2.5-5
