@@ -42,6 +42,7 @@ Usage::
     .venv/bin/python benchmarks/bench_registration.py --suite interleaved --points 40k --trials 3 --methods facecloud,facecloud-narrow,open3d
     .venv/bin/python benchmarks/bench_registration.py --suite real
     .venv/bin/python benchmarks/bench_registration.py --suite restart --trials 4
+    .venv/bin/python benchmarks/bench_registration.py --suite bound   # noise floor of the still skin
     .venv/bin/python benchmarks/bench_registration.py --suite accuracy --trials 10 --first-seed 3000 --methods facecloud,facecloud-narrow
 """
 
@@ -322,6 +323,57 @@ def run_restarts(pairs, angles=(0.0, 45.0, 70.0, 100.0)) -> None:
             )
 
 
+def still_skin_bound(exprs_synthetic, exprs_ict, seed: int, thresholds=(0.02, 0.1)) -> None:
+    """The noise floor of point-to-plane over the skin that did not move.
+
+    For each pair (one head motion, ``seed``), the source points whose skin moves by
+    less than a threshold between the two meshes (from the scans' barycentric
+    coordinates) are the only trustworthy ones. With the scanner's noise (std ``s``
+    along each viewing ray, on both scans) the point-to-plane residual of such a point
+    has variance ``2 s^2 (n . ray)^2``; unweighted least squares over them has
+    covariance ``(A^T A)^-1 A^T D A (A^T A)^-1``. Printed: the RMS of the rotation error
+    vector (deg) and of the translation (mm, at the still points' centroid).
+    """
+    from scipy.spatial import cKDTree
+
+    from facecloud.normals import smallest_eigenvector
+
+    neutral, expr, tri = ict_meshes()
+    jobs = [("synthetic", e, "neutral", e, None) for e in exprs_synthetic]
+    jobs += [("ict", e, neutral, neutral if e == "neutral" else expr[e], tri) for e in exprs_ict]
+    print("| pair | skin used | kept | noise 0.1 | noise 0.15 | noise 0.2 |")
+    print("|---|---|---|---|---|---|")
+    for kind, name, src_face, tgt_face, triangles in jobs:
+        s, _, truth = syn.scan_pair(
+            src_face, tgt_face, triangles, head_motion=(10.0, 20.0), rng=seed, noise=NOISE
+        )
+        f, bary = s.attributes["face_index"], s.attributes["barycentric"]
+        good = f >= 0
+        corners = truth.triangles[f[good]]
+        ps = np.einsum("nk,nkc->nc", bary[good], truth.source_vertices[corners])
+        pt = np.einsum("nk,nkc->nc", bary[good], truth.target_vertices[corners])
+        T = truth.T_target_source
+        moved = np.full(len(f), np.inf)
+        moved[good] = np.linalg.norm(pt - (ps @ T[:3, :3].T + T[:3, 3]), axis=1)
+        xyz = s.xyz
+        _, nb = cKDTree(xyz).query(xyz, k=32)
+        P = xyz[nb] - xyz[nb].mean(axis=1, keepdims=True)
+        n = smallest_eigenvector(np.einsum("mki,mkj->mij", P, P))[1]
+        cos2 = np.einsum("ij,ij->i", n, xyz / np.linalg.norm(xyz, axis=1, keepdims=True)) ** 2
+        for thr in (np.inf,) if name == "neutral" else thresholds:
+            keep = moved < thr
+            p = xyz[keep] - xyz[keep].mean(axis=0)
+            A = np.hstack([np.cross(p, n[keep]), n[keep]])
+            inv = np.linalg.inv(A.T @ A)
+            cells = []
+            for noise in (0.1, 0.15, 0.2):
+                cov = inv @ (A.T * (2 * noise**2 * cos2[keep])) @ A @ inv
+                rot = np.degrees(np.sqrt(np.trace(cov[:3, :3])))
+                cells.append(f"{rot:.4f} deg, {np.sqrt(np.trace(cov[3:, 3:])):.3f} mm")
+            used = "all" if name == "neutral" else f"moves < {thr} mm"
+            print(f"| {kind} {name} | {used} | {keep.mean():.2f} | " + " | ".join(cells) + " |")
+
+
 def real_pairs():
     from facecloud.io import read
     from facecloud.preprocess import crop
@@ -350,7 +402,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--suite",
-        choices=["accuracy", "convergence", "timing", "interleaved", "real", "restart"],
+        choices=["accuracy", "convergence", "timing", "interleaved", "real", "restart", "bound"],
         default="accuracy",
     )
     p.add_argument("--trials", type=int, default=5, help="random motions per expression")
@@ -402,6 +454,10 @@ def main(argv: list[str] | None = None) -> int:
     elif args.suite == "interleaved":
         run_interleaved(
             synthetic_pairs(["neutral", "smile"], (10.0, 20.0), seeds, args.points), meths
+        )
+    elif args.suite == "bound":
+        still_skin_bound(
+            ["neutral", "smile", "laugh"], ["neutral", "mouthSmile_L", "jawOpen"], seeds[0]
         )
     elif args.suite == "restart":
         run_restarts(synthetic_pairs(["smile", "laugh"], (30.0, 50.0), seeds, args.points))
