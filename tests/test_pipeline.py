@@ -369,3 +369,63 @@ def test_a_wide_gap_is_looked_through_with_a_wider_beam():
     assert not behind(mouth, p, wide=False)  # a thin beam straight back misses the cavity
     assert behind(mouth, p, wide=True)
     assert not behind(hole, [0.0, 0.0, 0.0], wide=True)  # the hole's own rim is not "behind"
+
+
+def dome(rng: np.random.Generator, radius: float = 50.0, half: float = 30.0) -> np.ndarray:
+    """A sphere cap (mm, 30 mm around its top) on a 1 mm grid, seen from +z, 0.02 mm noise."""
+    g = np.arange(-half, half + 1e-9, 1.0)
+    x, y = (a.ravel() for a in np.meshgrid(g, g))
+    keep = np.hypot(x, y) <= half
+    x, y = x[keep], y[keep]
+    z = np.sqrt(radius**2 - x**2 - y**2) + rng.normal(0, 0.02, x.size)
+    return np.column_stack([x, y, z])
+
+
+def on_dome(xyz: np.ndarray, radius: float = 50.0) -> np.ndarray:
+    """Distance of points to the noise-free sphere of ``dome``."""
+    return np.abs(np.linalg.norm(xyz, axis=1) - radius)
+
+
+def test_points_far_over_a_hole_keep_their_guess_instead_of_the_rims_plane(rng):
+    """A rim's tangent plane, extrapolated far across a hole of missing data, leaves a curved surface."""
+    from facecloud.config import MatchConfig, MorphConfig
+    from facecloud.normals import estimate_normals
+    from facecloud.pipeline import local_map
+
+    xyz = dome(rng)
+    hole = np.hypot(xyz[:, 0], xyz[:, 1]) < 18.0  # no data there in the target, nothing behind
+    view = [0, 0, 500]
+    src = estimate_normals(PointCloud(xyz), orientation="viewpoint", viewpoint=view)
+    tgt = estimate_normals(PointCloud(xyz[~hole]), orientation="viewpoint", viewpoint=view)
+    m = local_map(src, tgt, MatchConfig(), MorphConfig(), guess=src.xyz, spacing=1.0)
+    landed = src.xyz + m.d_xyz
+    middle = np.hypot(xyz[:, 0], xyz[:, 1]) < 6.0  # > 10 spacings from any target point
+    # the rim's plane would put them ~2 mm off the dome (12+ mm out over a 50 mm sphere)
+    assert on_dome(landed[middle]).max() < 0.1
+    ring = np.hypot(xyz[:, 0], xyz[:, 1]) > 22.0
+    assert on_dome(landed[ring]).max() < 0.1  # the rest still lands on the target
+
+
+def test_target_only_points_start_on_the_source_surface_unless_hidden_far_behind_it(rng):
+    """The field's start off the source's surface is lifted onto it; a cavity far behind waits."""
+    from facecloud.normals import estimate_normals
+    from facecloud.pipeline import _extras_start
+
+    view = [0, 0, 500]
+    src = estimate_normals(PointCloud(dome(rng)), orientation="viewpoint", viewpoint=view)
+    g = np.arange(-4.0, 4.0 + 1e-9, 1.0)
+    u, v = (a.ravel() for a in np.meshgrid(g, g))
+    skin = np.column_stack([u + 10.0, v, np.sqrt(50.0**2 - (u + 10.0) ** 2 - v**2)])
+    pressed = skin - [0.0, 0.0, 2.0]  # target-only skin 2 mm behind the source's (lips pressed)
+    cavity = np.column_stack([u - 10.0, v, np.full(u.size, 30.0)])  # ~19 mm behind the skin
+    extra = PointCloud(
+        np.vstack([pressed, cavity]),
+        normals=np.tile([0.0, 0.0, 1.0], (2 * u.size, 1)),
+    )
+    # the field's guess: the pressed skin 3 mm off the source's surface, the cavity in place
+    guess = extra.xyz + np.vstack([np.tile([0.0, 0.0, -1.0], (u.size, 1)), np.zeros_like(cavity)])
+    start = _extras_start(extra, src, guess, Config(), 1.0)
+    assert on_dome(start[: u.size]).max() < 0.1  # lifted onto the source's surface...
+    # ...straight "above" themselves (tangential position kept)
+    assert np.abs(start[: u.size, :2] - pressed[:, :2]).max() < 1.0
+    np.testing.assert_allclose(start[u.size :], cavity)  # hidden by the skin: waits in place

@@ -200,6 +200,13 @@ def local_map(
         )
         if opening.any():
             q = land_on_surface(qx, w_norm, qn, guess, opening=opening)
+        # far over a hole of missing data the rim's tangent plane, extrapolated, leaves
+        # the surface (ICT jawOpen: 3 % of the points, ~10 mm off): those keep the guess,
+        # the (smoothed) field's own extrapolation of the motion around them
+        far = hang[~opening[hang] & (gap[hang] > _HOLE_FAR_SPACINGS * spacing)]
+        if len(far):
+            short = np.asarray(guess)[far] - np.einsum("nk,nkd->nd", w_norm[far], q[far])
+            q[far] += short[:, None, :]
     w = w_norm if morph_config.weights == "normalized" else rbf_weights(fp, fq, h, "printed")[0]
     d_xyz = interpolate(src.xyz, q, w, 1.0) - src.xyz
     d_nrm = interpolate_normals(src.normals, qn, w, 1.0) - src.normals
@@ -213,6 +220,14 @@ def local_map(
     # normal compatibility lowers the confidence of matches that face another way
     facing = np.clip(np.einsum("nd,nd->n", probe.normals, tgt.normals[corr.chosen]), 0.0, 1.0)
     return LocalMap(d_xyz=d_xyz, d_normals=d_nrm, d_colors=d_col, weight=corr.confidence * facing)
+
+
+# a point landing this many spacings over a hole of the target keeps its guess (local_map);
+# target-only points: hidden behind the source's surface only when it is this far, and
+# lifted onto the source surface when their start is this far off it (_extras_start)
+_HOLE_FAR_SPACINGS = 10.0
+_HIDDEN_SPACINGS = 10.0
+_OFF_SOURCE_SPACINGS = 1.0
 
 
 def _surface_behind(
@@ -331,17 +346,7 @@ def segment(
             w_nb = 1.0 / np.maximum(dist, 1e-3 * spacing)
             w_nb /= w_nb.sum(axis=1, keepdims=True)
             start = extra.xyz - np.einsum("nk,nkd->nd", w_nb, (landed - source.xyz)[nb])
-            # ...except those the source's own surface hides from its sensor (the inside
-            # of a mouth that opens): they wait where they are and are uncovered
-            hidden = _surface_behind(
-                extra.xyz,
-                -extra.normals,
-                cKDTree(source.xyz),
-                spacing,
-                None if source.camera is None else source.camera.position,
-                toward=True,
-            )
-            start[hidden] = extra.xyz[hidden]
+            start = _extras_start(extra, source, start, config, spacing)
             n_start = extra.normals
             c_start = extra.colors
             w_extra = 0.5 * np.einsum("nk,nk->n", w_nb, fwd.weight[nb])
@@ -381,6 +386,56 @@ def segment(
         n_source=len(source),
         weight=weight,
     )
+
+
+def _extras_start(
+    extra: PointCloud,
+    source: PointCloud,
+    start: NDArray[np.float64],
+    config: Config,
+    spacing: float,
+) -> NDArray[np.float64]:
+    """Where target-only points start (u=0), given where the field around them puts them.
+
+    Those the source's own surface hides from its sensor (the inside of a mouth that
+    opens) wait where they are and are uncovered, but only when that surface is more
+    than ``_HIDDEN_SPACINGS`` away: skin that moved a little behind the source's surface
+    (lips pressed back) rides like the rest. A start more than ``_OFF_SOURCE_SPACINGS``
+    off the source's surface is wrong (the field around the point did not follow it,
+    e.g. skin sliding sideways): such a point starts straight "above" itself on the
+    source surface instead, as with ``MorphConfig.extras = "project"``, when that
+    move is at most twice the field's own plus 3 spacings.
+    """
+    tree = cKDTree(source.xyz)
+    # toward the sensor: its position when known, else along the normals (which face it)
+    hidden = _surface_behind(
+        extra.xyz,
+        extra.normals,
+        tree,
+        spacing,
+        None if source.camera is None else source.camera.position,
+        toward=True,
+    )
+    hidden &= tree.query(extra.xyz, k=1, workers=-1)[0] > _HIDDEN_SPACINGS * spacing
+    start = np.where(hidden[:, None], extra.xyz, start)
+    j = tree.query(start, k=1, workers=-1)[1]
+    off = np.abs(np.einsum("nd,nd->n", start - source.xyz[j], source.normals[j]))
+    lift = np.flatnonzero(~hidden & (off > _OFF_SOURCE_SPACINGS * spacing))
+    if len(lift):
+        back = local_map(
+            extra.select(lift),
+            source,
+            _backward_match(config.match),
+            MorphConfig(h=config.morph.h),
+            guess=extra.xyz[lift],
+            spacing=spacing,
+        )
+        # ...unless that move is much longer than the field's own (a far, wrong part of
+        # the source: 5 points of the synthetic surprise were lifted ~90 mm)
+        reach = np.linalg.norm(extra.xyz[lift] - start[lift], axis=1)
+        ok = np.linalg.norm(back.d_xyz, axis=1) <= 2.0 * reach + 3.0 * spacing
+        start[lift[ok]] = extra.xyz[lift[ok]] + back.d_xyz[ok]
+    return start
 
 
 def _landmarks_in(
