@@ -123,7 +123,9 @@ jaw-open pairs, see BENCHMARK.md). In the order they act:
    the rays; it lowers the bound, but measured mixed: smile better,
    jawOpen and ICT neutral worse), averaging with the
    reverse alignment (jawOpen 0.061 -> 0.052 deg at 0.2 mm, twice the
-   time).
+   time), smoothing the narrow kernel's weights over the sample
+   neighbours (helps neutral pairs, hurts jawOpen and smile), the border
+   share from the previous iteration's full weights (worse).
 
 ICP that ping-pongs between a few poses (correspondences flipping at the
 threshold) is stopped at the mean of the cycle.
