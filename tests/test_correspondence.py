@@ -117,7 +117,7 @@ def test_bad_input_raises(rng):
 
 
 def test_given_target_neighbours_give_the_searched_step_5(rng):
-    src = wavy_sheet(rng, 30) + [0.4, 0.2, 0.3]
+    src = wavy_sheet(rng, 30) + np.array([0.4, 0.2, 0.3])
     tgt = wavy_sheet(rng, 32)
     _, graph = cKDTree(tgt).query(tgt, k=16)  # what the normals stage hands over
     searched = correct_correspondences(src, tgt, k=8)
