@@ -19,7 +19,6 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from facecloud.cloud import Camera, PointCloud
 from facecloud.errors import (
     ConvergenceError,
     DegenerateError,
@@ -28,8 +27,11 @@ from facecloud.errors import (
     InputError,
 )
 
-# public functions, imported on first use so that `import facecloud` stays light
+# the public names that need numpy, imported on first use: `import facecloud` stays
+# light, and the command can set up numpy's environment before numpy loads (cli.main)
 _LAZY = {
+    "Camera": "facecloud.cloud",
+    "PointCloud": "facecloud.cloud",
     "read": "facecloud.io",
     "write": "facecloud.io",
     "read_range_image": "facecloud.io",
@@ -62,13 +64,11 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = [
-    "Camera",
     "ConvergenceError",
     "DegenerateError",
     "FaceCloudError",
     "FormatError",
     "InputError",
-    "PointCloud",
     "__version__",
     *_LAZY,
 ]

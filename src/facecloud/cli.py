@@ -552,6 +552,7 @@ def main() -> None:
     """Entry point: run the app, turning facecloud's own errors into exit code 2."""
     global _STANDALONE
     _STANDALONE = True
+    _one_blas_thread()
     try:
         app.main(prog_name="facecloud")
     except FaceCloudError as exc:
@@ -562,6 +563,23 @@ def main() -> None:
         _exit(130)
     except SystemExit as exc:
         _exit(exc.code)
+
+
+def _one_blas_thread() -> None:
+    """Run numpy's BLAS on one thread in this process, unless the user chose otherwise.
+
+    OpenBLAS starts a thread per core when numpy loads and spins them between
+    calls; facecloud's matrix products are small ((n, 3) @ (3, 3), 6x6 solves)
+    and its parallel work is its own (k-d tree workers, thread pools), which
+    the spinning threads compete with: a 40k-point ``morph`` used 0.2-0.3 s
+    more CPU with two BLAS threads, for the same wall time on an idle machine
+    (BENCHMARK.md). Must run before numpy is imported (``import facecloud``
+    does not import it).
+    """
+    import os
+
+    for var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
 
 
 def _exit(code: int | str | None) -> NoReturn:
