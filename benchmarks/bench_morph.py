@@ -151,7 +151,7 @@ def evaluate(name, src_raw, tgt_raw, truth, methods, config, use_cpd) -> dict:
         V = true_mesh_at(truth, t)
         dense = np.einsum("bk,fkd->fbd", _B, V[tri[touched]]).reshape(-1, 3)
         seen = np.einsum("nk,nkd->nd", b_all, V[tri[f_all]])
-        refs[t] = (cKDTree(dense), seen)
+        refs[t] = (cKDTree(dense), seen, V[tri[touched]])
     row = {
         "pair": name,
         "n_source": len(src),
@@ -221,9 +221,9 @@ def evaluate(name, src_raw, tgt_raw, truth, methods, config, use_cpd) -> dict:
         n_src = len(src)  # the rest of a frame: target points no source point covers
         for t in TS:
             pts = frame(t)
-            tree, seen = refs[t]
+            tree, seen, faces = refs[t]
             pts = apply(snap(pts, tree), pts)
-            dist = tree.query(pts, workers=-1)[0]
+            dist = surface_distance(pts, tree, faces)
             accs.append(float(np.mean(dist)))
             if len(pts) > n_src:
                 extras.append((float(np.mean(dist[:n_src])), float(np.mean(dist[n_src:]))))
@@ -237,6 +237,49 @@ def evaluate(name, src_raw, tgt_raw, truth, methods, config, use_cpd) -> dict:
     if use_cpd:
         row["cpd"] = run_cpd(src, tgt, T, true_land, good, n=use_cpd)
     return row
+
+
+def surface_distance(pts: np.ndarray, tree: cKDTree, faces: np.ndarray, k: int = 16) -> np.ndarray:
+    """Exact distance of every point to the true surface (the triangles ``faces``, (m, 3, 3)).
+
+    ``tree`` holds the ``len(_B)`` dense samples of each triangle in order; the
+    triangles of the ``k`` nearest samples are the candidates. (Until session 3
+    the metric was the distance to the nearest sample, which on the coarser
+    meshes, ICT-FaceKit and Spacetime Faces with 2.7-2.9 mm edges, added
+    ~0.2 mm of sampling error to every method.)
+    """
+    _, j = tree.query(pts, k=k, workers=-1)
+    tri = faces[j // len(_B)]  # (n, k, 3, 3)
+    p = np.broadcast_to(pts[:, None, :], (*tri.shape[:2], 3))
+    return np.min(
+        _point_triangle_distance(p, tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]), axis=1
+    )
+
+
+def _point_triangle_distance(p, a, b, c):
+    """Distance from points ``p`` to triangles ``(a, b, c)`` (arrays of shape (..., 3))."""
+
+    def seg(p, u, v):
+        e = v - u
+        s = np.clip(
+            np.einsum("...d,...d->...", p - u, e)
+            / np.maximum(np.einsum("...d,...d->...", e, e), 1e-300),
+            0,
+            1,
+        )
+        return np.linalg.norm(p - (u + s[..., None] * e), axis=-1)
+
+    n = np.cross(b - a, c - a)
+    area2 = np.linalg.norm(n, axis=-1)
+    nh = n / np.maximum(area2, 1e-300)[..., None]
+    off = np.einsum("...d,...d->...", p - a, nh)
+    q = p - off[..., None] * nh  # the projection on the triangle's plane
+    # inside when q is on the inner side of all three edges
+    inside = area2 > 1e-12
+    for u, v in ((a, b), (b, c), (c, a)):
+        inside &= np.einsum("...d,...d->...", np.cross(v - u, q - u), nh) >= 0
+    edges = np.minimum(np.minimum(seg(p, a, b), seg(p, b, c)), seg(p, c, a))
+    return np.where(inside, np.abs(off), edges)
 
 
 def snap(pts: np.ndarray, tree: cKDTree, iterations: int = 10) -> np.ndarray:
