@@ -429,3 +429,27 @@ def test_target_only_points_start_on_the_source_surface_unless_hidden_far_behind
     # ...straight "above" themselves (tangential position kept)
     assert np.abs(start[: u.size, :2] - pressed[:, :2]).max() < 1.0
     np.testing.assert_allclose(start[u.size :], cavity)  # hidden by the skin: waits in place
+
+
+def test_keyframes_prepared_in_threads_repeat_exactly_and_match_one_at_a_time(rng):
+    from facecloud.pipeline import _prepare, _prepare_all
+
+    clouds = [PointCloud(xyz=cap(rng, b)) for b in (0.0, 3.0, 6.0)]
+    config = Config()
+    first = _prepare_all(clouds, config, np.random.default_rng(5))
+    again = _prepare_all(clouds, config, np.random.default_rng(5))
+    alone = [
+        _prepare(c, config, g)
+        for c, g in zip(clouds, np.random.default_rng(5).spawn(3), strict=True)
+    ]
+    for a, b, c in zip(first, again, alone, strict=True):
+        np.testing.assert_array_equal(a[0].xyz, b[0].xyz)
+        np.testing.assert_array_equal(a[0].xyz, c[0].xyz)
+        np.testing.assert_array_equal(a[0].normals, c[0].normals)
+        np.testing.assert_array_equal(a[1], c[1])
+        np.testing.assert_array_equal(a[2], c[2])
+    times = [0.0, 0.7, 1.5, 2.0]
+    f1 = morph(clouds, times, config, rng=9)
+    f2 = morph(clouds, times, config, rng=9)
+    for a, b in zip(f1, f2, strict=True):
+        np.testing.assert_array_equal(a.xyz, b.xyz)
