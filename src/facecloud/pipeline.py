@@ -377,7 +377,8 @@ def segment(
     )
     # no blanks: target points no source point reaches at u=1 join the segment
     spacing = median_spacing(tgt.xyz, neighbours=None if neighbours is None else neighbours[1])
-    d, _ = cKDTree(landed).query(tgt.xyz, k=1, workers=-1)
+    landed_tree = cKDTree(landed)
+    d, _ = landed_tree.query(tgt.xyz, k=1, workers=-1)
     uncovered = np.flatnonzero(d > config.morph.blank_spacings * spacing)
     xyz0, d_xyz = source.xyz, fwd.d_xyz
     nrm0, d_nrm = source.normals, fwd.d_normals
@@ -388,7 +389,7 @@ def segment(
         if config.morph.extras == "field":
             # they ride backward with the motion of the surface around them: the
             # displacement of the nearest landed source points (inverse-distance mean)
-            dist, nb = cKDTree(landed).query(extra.xyz, k=min(8, len(landed)), workers=-1)
+            dist, nb = landed_tree.query(extra.xyz, k=min(8, len(landed)), workers=-1)
             dist, nb = dist.reshape(len(extra), -1), nb.reshape(len(extra), -1)
             w_nb = 1.0 / np.maximum(dist, 1e-3 * spacing)
             w_nb /= w_nb.sum(axis=1, keepdims=True)
