@@ -467,20 +467,24 @@ def _ict_jaw_open_pair(seed):
     )
 
 
+def _default_and(variant: RegistrationConfig, src, tgt, truth) -> tuple[float, float, float]:
+    """Rotation (deg) and translation (mm) errors of the default alignment, and the
+    rotation error of ``variant``'s, both measured at the target's centroid."""
+    centre = tgt.xyz.mean(axis=0)
+    rot, tr = motion_error(align(src, tgt, rng=0).T_target_source, truth.T_target_source, centre)
+    rot_v, _ = motion_error(
+        align(src, tgt, variant, rng=0).T_target_source, truth.T_target_source, centre
+    )
+    return rot, tr, rot_v
+
+
 def test_wide_rigid_kernel_holds_when_most_of_the_face_moves():
     """ICT jawOpen (~75% of the face region moves, the eyes and cheeks by 0.02-0.2 mm):
     the default wide rigid kernel cuts the rotation error of the narrow (16-neighbour)
     kernel alone (``rigid_wide_k=0``) to a third or less."""
     narrow = RegistrationConfig(rigid_wide_k=0)
     for seed in (1000, 1006):
-        src, tgt, truth = _ict_jaw_open_pair(seed)
-        centre = tgt.xyz.mean(axis=0)
-        rot, tr = motion_error(
-            align(src, tgt, rng=0).T_target_source, truth.T_target_source, centre
-        )
-        rot_n, _ = motion_error(
-            align(src, tgt, narrow, rng=0).T_target_source, truth.T_target_source, centre
-        )
+        rot, tr, rot_n = _default_and(narrow, *_ict_jaw_open_pair(seed))
         assert rot < 0.05 and tr < 0.05, (seed, rot, tr)
         assert rot < rot_n / 3, (seed, rot, rot_n)
 
@@ -512,13 +516,7 @@ def test_border_weighting_lowers_the_error_when_much_of_the_face_moves():
     errs, errs_off = [], []
     for seed in (1000, 1001, 1002, 1003):
         src, tgt, truth = scan_pair("neutral", "laugh", head_motion=(10.0, 20.0), rng=seed)
-        centre = tgt.xyz.mean(axis=0)
-        rot, tr = motion_error(
-            align(src, tgt, rng=0).T_target_source, truth.T_target_source, centre
-        )
-        rot_off, _ = motion_error(
-            align(src, tgt, off, rng=0).T_target_source, truth.T_target_source, centre
-        )
+        rot, tr, rot_off = _default_and(off, src, tgt, truth)
         assert rot < 0.05 and tr < 0.05, (seed, rot, tr)
         errs.append(rot)
         errs_off.append(rot_off)
