@@ -452,7 +452,7 @@ def speed(args) -> None:
 
 def search(args) -> None:
     """GridIndex (the paper's grid) vs cKDTree: same neighbours? how fast?"""
-    from facecloud.correspondence import GridIndex
+    from facecloud.local.search import GridIndex
     from facecloud.synthetic import default_camera, scan
 
     for size in args.sizes:
@@ -485,7 +485,8 @@ def search(args) -> None:
 
 def landmarks(args) -> None:
     """Landmark detection error (mm) against the truth: ICT-FaceKit's 68-point layout and the procedural face."""
-    from facecloud.partition import LANDMARKS, detect_landmarks
+    from facecloud.config import LandmarkConfig
+    from facecloud.local.landmarks import LANDMARKS, detect_landmarks
     from facecloud.synthetic import pose_in_front
 
     d = np.load(DATA / "ict_facekit" / "ict_face_region_expressions.npz")
@@ -515,7 +516,7 @@ def landmarks(args) -> None:
         if args.geometric:  # no range-image grid: borders from the geometric test
             c = c.replace(attributes={k: v for k, v in c.attributes.items() if k != "pixel"})
         t0 = time.perf_counter()
-        found = detect_landmarks(c, method=args.method)
+        found = detect_landmarks(c, LandmarkConfig(method=args.method))
         seconds.append((time.perf_counter() - t0, len(c)))
         e = {k: float(np.linalg.norm(found[k] - truth[k])) for k in LANDMARKS}
         for k in LANDMARKS:

@@ -34,3 +34,62 @@ def data_dir() -> Path:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+# -- shared test surfaces ------------------------------------------------------------
+
+
+def cap(
+    rng: np.random.Generator,
+    bulge: float = 0.0,
+    half: float = 30.0,
+    step: float = 1.0,
+    noise: float = 0.05,
+) -> np.ndarray:
+    """A face-sized paraboloid cap (mm) on a jittered grid; ``bulge`` adds a local smooth bump (an 'expression')."""
+    g = np.arange(-half, half + 1e-9, step)
+    u, v = np.meshgrid(g, g)
+    xy = np.c_[u.ravel(), v.ravel()] + rng.uniform(-0.2, 0.2, (u.size, 2)) * step
+    x, y = xy.T
+    nose = 6.0 * np.exp(
+        -(x**2 + (y - 14.0) ** 2) / (2 * 4.0**2)
+    )  # breaks the symmetry: ICP well posed
+    z = 40.0 - x**2 / 60.0 - y**2 / 90.0 + nose
+    z += bulge * np.exp(-((xy - [8.0, -10.0]) ** 2).sum(1) / (2 * 6.0**2))
+    return np.c_[xy, z] + rng.normal(0, noise, (len(xy), 3))
+
+
+def moved(xyz: np.ndarray, T: np.ndarray) -> np.ndarray:
+    return xyz @ T[:3, :3].T + T[:3, 3]
+
+
+def dome(rng: np.random.Generator, radius: float = 50.0, half: float = 30.0) -> np.ndarray:
+    """A sphere cap (mm, 30 mm around its top) on a 1 mm grid, seen from +z, 0.02 mm noise."""
+    g = np.arange(-half, half + 1e-9, 1.0)
+    x, y = (a.ravel() for a in np.meshgrid(g, g))
+    keep = np.hypot(x, y) <= half
+    x, y = x[keep], y[keep]
+    z = np.sqrt(radius**2 - x**2 - y**2) + rng.normal(0, 0.02, x.size)
+    return np.column_stack([x, y, z])
+
+
+def on_dome(xyz: np.ndarray, radius: float = 50.0) -> np.ndarray:
+    """Distance of points to the noise-free sphere of ``dome``."""
+    return np.abs(np.linalg.norm(xyz, axis=1) - radius)
+
+
+def wavy_sheet(rng: np.random.Generator, n_side: int = 60, noise: float = 0.05) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(n_side, dtype=float), np.arange(n_side, dtype=float))
+    xyz = np.c_[u.ravel(), v.ravel(), 3.0 * np.sin(u.ravel() / 7.0) * np.cos(v.ravel() / 9.0)]
+    return xyz + rng.normal(0.0, noise, xyz.shape)
+
+
+@pytest.fixture(scope="session")
+def face_pair():
+    from facecloud.config import Config
+    from facecloud.pipeline import prepare
+    from facecloud.synthetic import scan_pair
+
+    src, tgt, truth = scan_pair("neutral", "smile", head_motion=(4.0, 5.0), rng=3)
+    gen = np.random.default_rng(0)
+    return prepare(src, Config(), gen)[0], prepare(tgt, Config(), gen)[0], truth

@@ -306,3 +306,21 @@ def test_cli_convert_range_image_to_ply(tmp_path: Path) -> None:
     # a bad input writes nothing
     res = _cli("convert", tmp_path / "missing.ply", tmp_path / "out.pcd")
     assert res.returncode == 2 and not (tmp_path / "out.pcd").exists()
+
+
+@pytest.mark.parametrize(
+    ("options", "fragment"),
+    [
+        (["--at", "0,x"], r"--at must be comma-separated numbers"),
+        (["--frames", "1"], r"--frames must be at least 2"),
+        (["--frames", "3", "--at", "0.5"], r"exactly one of --frames N or --at"),
+    ],
+)
+def test_cli_morph_frame_options_exit_2(tmp_path: Path, options: list[str], fragment: str) -> None:
+    a = tmp_path / "a.xyz"
+    a.write_text("".join(f"{x} {y} 0\n" for x in range(5) for y in range(5)))
+    res = _cli("morph", a, a, "--out", tmp_path / "out", *options)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and re.search(fragment, lines[0]), res.stderr
+    assert not (tmp_path / "out").exists()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from facecloud.errors import InputError
-from facecloud.interpolation import interpolate, interpolate_normals, land_on_surface, rbf_weights
+from facecloud.interpolation import interpolate, interpolate_normals, rbf_weights
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -65,32 +65,8 @@ def test_normals_are_renormalised(rng):
         np.testing.assert_allclose(np.linalg.norm(interpolate_normals(p, q, w, t), axis=1), 1.0)
 
 
-def test_land_on_surface_keeps_tangential_and_snaps_normal_offset():
-    q = np.array([[[0.0, 0, 0], [1.0, 0, 0], [0.0, 1, 0], [1.0, 1, 0]]])  # plane z = 0
-    nq = np.tile([0.0, 0.0, 1.0], (1, 4, 1))
-    w = np.full((1, 4), 0.25)
-    guess = np.array([[0.8, 0.1, 2.0]])
-    moved = land_on_surface(q, w, nq, guess)
-    np.testing.assert_allclose(np.einsum("nk,nkd->nd", w, moved), [[0.8, 0.1, 0.0]])
-    np.testing.assert_allclose(land_on_surface(q, w, nq, None), q)
-
-
 def test_bad_shapes_and_names_raise():
     with pytest.raises(InputError):
         rbf_weights(np.zeros((3, 3)), np.zeros((4, 2, 3)))
     with pytest.raises(InputError):
         rbf_weights(np.zeros((3, 3)), np.zeros((3, 2, 3)), weights="mean")  # type: ignore[arg-type]
-
-
-def test_land_on_surface_clamps_only_over_an_opening():
-    # one corresponding set on the plane z=0 around the origin, radius ~1; the guess 10 to the side
-    ring = np.array(
-        [[np.cos(a), np.sin(a), 0.0] for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
-    )
-    q = ring[None].repeat(2, axis=0)
-    w = np.full((2, 8), 1 / 8)
-    nq = np.tile([0.0, 0.0, 1.0], (2, 8, 1))
-    guess = np.array([[10.0, 0.0, 3.0], [10.0, 0.0, 3.0]])
-    hang, rim = np.einsum("nk,nkd->nd", w, land_on_surface(q, w, nq, guess, opening=[False, True]))
-    np.testing.assert_allclose(hang, [10.0, 0.0, 0.0], atol=1e-12)  # missing data: fill the hole
-    np.testing.assert_allclose(rim, [1.0, 0.0, 0.0], atol=1e-12)  # an opening: stop at the rim

@@ -241,8 +241,8 @@ def match_cmd(source: Path, target: Path, out: Path, config: Path | None, seed: 
     """
     with _heavy_imports():
         from facecloud.config import load_config
-        from facecloud.io import read
-        from facecloud.pipeline import match, write_match
+        from facecloud.io import read, write_match
+        from facecloud.pipeline import match
 
     result = match(read(source), read(target), load_config(config), rng=seed)
     write_match(out, result)
@@ -280,13 +280,13 @@ def morph_cmd(
     """
     with _heavy_imports():
         from facecloud.config import load_config
-        from facecloud.io import read
-        from facecloud.pipeline import frame_times, morph, write_frames
+        from facecloud.io import read, write_frames
+        from facecloud.pipeline import morph
 
     cfg = load_config(config)
     if frames is None and at is None:
         frames = cfg.morph.frames
-    times = frame_times(len(keyframes), frames, at)
+    times = _frame_times(len(keyframes), frames, at)
     clouds = [read(p) for p in keyframes]
     if sys.stderr.isatty():  # rich costs ~50 ms to import: only when someone can see the bar
         from rich.progress import Progress
@@ -546,6 +546,26 @@ def demo(out: Path, frames: int, seed: int, config: Path | None) -> None:
         f"wrote {len(result.files)} files to {out}/ ; open {out / 'viewer.html'} in a browser",
         err=True,
     )
+
+
+def _frame_times(n_keyframes: int, frames: int | None = None, at: str | None = None):
+    """Frame times from ``--frames N`` (evenly over [0, K-1], both ends included) or ``--at T1,T2,...``."""
+    import numpy as np
+
+    from facecloud.errors import InputError
+
+    if (frames is None) == (at is None):
+        raise InputError("give exactly one of --frames N or --at T1,T2,...")
+    if at is not None:
+        try:
+            return np.array([float(x) for x in at.split(",") if x.strip()], dtype=np.float64)
+        except ValueError:
+            raise InputError(f"--at must be comma-separated numbers, got {at!r}") from None
+    if frames < 2:
+        raise InputError(f"--frames must be at least 2, got {frames}")
+    from facecloud.pipeline import frame_times
+
+    return frame_times(n_keyframes, frames)
 
 
 def main() -> None:

@@ -22,6 +22,7 @@ from facecloud.errors import InputError
 
 __all__ = [
     "Config",
+    "LandmarkConfig",
     "MatchConfig",
     "MorphConfig",
     "NormalsConfig",
@@ -153,6 +154,84 @@ class MatchConfig:
     """neighbour-averaging sweeps over the matched displacement field before the final search (0 = off)"""
     landmarks: str = ""
     """optional JSON file of landmarks instead of the curvature partition"""
+    gap_spacings: float = 3.0
+    """a landing point farther than this many spacings from the target hangs over a gap (an opening or a hole)"""
+    hole_far_spacings: float = 10.0
+    """a point landing farther than this many spacings over a hole of missing data keeps the field's guess"""
+    smooth_k: int = 16
+    """neighbours of each point in the smoothing sweeps"""
+    patch_levels_mm: tuple[float, ...] = (60.0, 40.0, 25.0, 15.0)
+    """method 'patch': patch radii, coarse to fine, mm"""
+    patch_damping: float = 3e-3
+    """method 'patch': Levenberg damping of each patch's 6x6 system, relative to its trace"""
+    patch_momentum: float = 0.8
+    """method 'patch': fraction of a patch's previous step added to the next (within a level)"""
+    patch_neighbours: int = 6
+    """method 'patch': patches blended at each point"""
+    patch_normal_agreement: float = 0.6
+    """method 'patch': a sample's pair counts only when the normals' cosine exceeds this"""
+    patch_carry_spacings: float = 4.0
+    """method 'patch': width of the Gaussian that carries the sampled field to every point, in spacings ..."""
+    patch_carry_min_mm: float = 5.0
+    """... and at least this, mm"""
+    anchor_min_radius_mm: float = 40.0
+    """method 'patch': anchors pull at the patch radii at least this large, mm"""
+    anchor_nose_agree_mm: float = 10.0
+    """detected anchors are used only when the two scans' nose tips are within this, mm"""
+    anchor_reach_mm: float = 50.0
+    """a detected anchor pair moving farther than this is not used, mm"""
+
+
+@dataclass
+class LandmarkConfig:
+    """Stage 5: landmarks from curvature discontinuities (eye and mouth corners, lips; facecloud.local.landmarks).
+
+    Windows are relative to the nose tip in the face frame, mm: (up min, up max,
+    |lateral| min, |lateral| max) unless said otherwise; an adult face in mm is assumed.
+    """
+
+    method: Literal["fissure", "prior", "refine", "crease"] = "fissure"
+    """'fissure' = corners from the mouth's and eyes' openings where the scan shows them; 'refine' = the most creased point near an anthropometric prior; 'prior' = the prior alone; 'crease' = the creases' lateral ends"""
+    central_mm: float = 70.0
+    """the nose tip is searched within this lateral distance of the scan's median point, mm"""
+    crease_radius_mm: float = 3.0
+    """neighbourhood of the crease depth test (at least 3 spacings), mm"""
+    refine_mm: float = 6.0
+    """'refine': search radius around the prior, mm"""
+    behind_mm: float = 3.0
+    """'refine': candidates at most this far behind the neighbourhood's skin plane, mm"""
+    eye_window_mm: tuple[float, float, float, float] = (18.0, 48.0, 8.0, 60.0)
+    """'crease': the eyes' window"""
+    mouth_window_mm: tuple[float, float, float, float] = (-50.0, -18.0, 8.0, 40.0)
+    """'crease': the mouth's window"""
+    mouth_hole_mm: tuple[float, float, float] = (-70.0, -15.0, 45.0)
+    """'fissure': where the mouth's opening is searched: up min, up max, |lateral| max"""
+    eye_hole_mm: tuple[float, float, float, float] = (15.0, 50.0, 5.0, 62.0)
+    """'fissure': where an eye's opening is searched (per side)"""
+    min_hole_span_mm: float = 12.0
+    """'fissure': an opening spans at least this laterally, mm (drop-outs are smaller)"""
+    straddle_mm: float = 5.0
+    """'fissure': the mouth's opening reaches at least this far across the mid-plane on both sides, mm"""
+    level_weight: float = 0.5
+    """'fissure': mm of lateral reach traded per mm of height difference to the other mouth corner"""
+    asymmetry_mm: float = 8.0
+    """'fissure': a mouth corner may reach at most this much farther out than the other, mm"""
+    crease_step_mm: float = 1.0
+    """following a crease outward: step, mm"""
+    crease_band_mm: float = 2.0
+    """following a crease outward: search radius of each step, mm"""
+    crease_max_mm: float = 8.0
+    """following a crease outward: at most this far, mm"""
+    crease_min_spacings: float = 0.45
+    """following a crease outward: while at least this many spacings below its neighbours' mean"""
+    crease_seat_mm: float = 5.0
+    """following a crease outward: the start moves onto the crease within this, mm"""
+    lip_band_mm: float = 3.0
+    """the lips' inner edges: rim points within this of the corners' mid-line, mm"""
+    lip_gap_mm: float = 2.0
+    """the lips' inner edges: a step in height along the mid-line at least this wide is the opening, mm"""
+    lip_reach_mm: float = 30.0
+    """the lips' inner edges: the rim is followed this far below the corners' window, mm"""
 
 
 @dataclass
@@ -172,6 +251,10 @@ class MorphConfig:
     extras: Literal["field", "project"] = "field"
     """where those target points start: 'field' = moved back by the motion of the surface around them
     (those hidden behind the source's surface from its sensor stay in place), 'project' = snapped onto the source surface"""
+    hidden_spacings: float = 10.0
+    """'field': a target-only point hidden from the source's sensor by source surface farther than this many spacings waits in place"""
+    lift_spacings: float = 1.0
+    """'field': a start farther than this many spacings off the source surface is lifted onto it"""
 
 
 @dataclass
@@ -201,6 +284,7 @@ class Config:
     normals: NormalsConfig = field(default_factory=NormalsConfig)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
+    landmarks: LandmarkConfig = field(default_factory=LandmarkConfig)
     morph: MorphConfig = field(default_factory=MorphConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
 
@@ -211,6 +295,15 @@ def _check(value: Any, hint: Any, where: str) -> Any:
         if value not in typing.get_args(hint):
             raise InputError(f"{where} must be one of {list(typing.get_args(hint))}, got {value!r}")
         return value
+    if origin is tuple:
+        args = typing.get_args(hint)
+        fixed = not (len(args) == 2 and args[1] is Ellipsis)
+        if not isinstance(value, list | tuple) or (fixed and len(value) != len(args)) or not value:
+            size = f"{len(args)} numbers" if fixed else "a non-empty array of numbers"
+            raise InputError(f"{where} must be {size}, got {value!r}")
+        return tuple(
+            _check(v, args[i if fixed else 0], f"{where}[{i}]") for i, v in enumerate(value)
+        )
     if hint is float and isinstance(value, int | float) and not isinstance(value, bool):
         return float(value)
     if hint in (int, str, bool) and type(value) is hint:

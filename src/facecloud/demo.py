@@ -128,10 +128,10 @@ def run_demo(
     step("preprocess + normals")
 
     # 4-6. global + local motion and interpolation through the keyframes
-    times = pipeline.frame_times(len(keyframes), frames=frames)
+    times = pipeline.frame_times(len(keyframes), frames)
     morphed = pipeline.morph(keyframes, times, config, rng=rng)
     frame_dir = out / "frames"
-    names = pipeline.write_frames(morphed, times, frame_dir)
+    names = io.write_frames(morphed, times, frame_dir)
     result.files += [frame_dir / n for n in names] + [frame_dir / "frames.json"]
     log(f"morphed {len(morphed)} frames through {len(keyframes)} keyframes -> {frame_dir}")
     step("morph")

@@ -1,20 +1,30 @@
 """Stage 6: RBF interpolation of position, normal and colour (paper eq. 2 and eq. 3).
 
-:func:`interpolate` is eq. 2, :func:`rbf_weights` is eq. 3 with the Gaussian
-``phi``. :func:`land_on_surface` moves the corresponding sets so that the
-interpolated point at t=1 lies on the target's local tangent plane.
+:func:`rbf_weights` is eq. 3 with the Gaussian ``phi``, :func:`interpolate`
+is eq. 2. A :class:`Segment` holds one keyframe pair's increments (the local
+motion's, at t=1, plus the target points no source point covers) and the rigid
+motion, and makes the frame at any local time ``u``:
+``T(u) (xyz0 + u d_xyz)``, ``T(u)`` the global motion interpolated from the
+identity to ``T_target_source`` (:func:`facecloud.registration.interpolate_rigid`).
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from facecloud.cloud import PointCloud
 from facecloud.errors import InputError
+from facecloud.registration import interpolate_rigid
 
-__all__ = ["interpolate", "interpolate_normals", "land_on_surface", "rbf_weights"]
+if TYPE_CHECKING:
+    from facecloud.local.blanks import TargetOnly
+    from facecloud.local.landing import LocalMap
+
+__all__ = ["Segment", "interpolate", "interpolate_normals", "rbf_weights"]
 
 Weights = Literal["normalized", "printed"]
 
@@ -105,43 +115,71 @@ def interpolate_normals(p: ArrayLike, q: ArrayLike, w: ArrayLike, t: float) -> N
     return np.where(norm > 1e-9, r / np.maximum(norm, 1e-12), np.asarray(p, dtype=np.float64))
 
 
-def land_on_surface(
-    q_xyz: ArrayLike,
-    w: ArrayLike,
-    q_normals: ArrayLike,
-    guess: ArrayLike | None = None,
-    opening: ArrayLike | None = None,
-) -> NDArray[np.float64]:
-    """Shift every corresponding set ``Q_ij`` within its tangent plane so eq. 2 at t=1 lands on the surface.
+@dataclass(frozen=True)
+class Segment:
+    """Everything needed to make the frames between two keyframes (in the source's head frame).
 
-    The landing point is ``guess`` (n, 3) (where the deformed source point
-    is, e.g. from the deformation graph) projected onto the plane through the
-    weighted mean ``m_i = sum_j w_ij Q_ij`` with the weighted mean normal.
-    Without ``guess`` the landing point is ``m_i`` itself. Every ``Q_ij`` is
-    moved by the same tangential offset, so with normalised weights
-    ``sum_j w_ij Q'_ij`` is exactly that landing point. Where ``opening`` (n,)
-    bool is True (the guess lies over an opening of the target, such as a mouth
-    whose inside shows through), the offset is at most the set's weighted RMS
-    radius: the point lands on the rim the ``Q_ij`` sample instead of hanging
-    over the gap and hiding what is behind it. Elsewhere (a hole of missing
-    data) the point may hang over the hole and so fill it.
-
-    q_xyz : (n, k, 3), w : (n, k) (normalised or not), q_normals : (n, k, 3).
-    Returns ``Q'`` (n, k, 3).
+    ``xyz0``/``normals0``/``colors0`` (m, .) are the frame at u=0 and
+    ``d_xyz``/``d_normals``/``d_colors`` the eq. 2 increments, so the frame at
+    ``u`` is ``T(u) (xyz0 + u d_xyz)``. The first ``n_source`` rows are the
+    source points, the rest the target points no source point covers.
+    ``weight`` (m,): each point's confidence in [0, 1].
     """
-    q = np.asarray(q_xyz, dtype=np.float64)
-    w = np.asarray(w, dtype=np.float64)
-    wn = w / np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
-    m = np.einsum("nk,nkd->nd", wn, q)
-    if guess is None:
-        return q
-    nrm = np.einsum("nk,nkd->nd", wn, np.asarray(q_normals, dtype=np.float64))
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
-    d = np.asarray(guess, dtype=np.float64) - m
-    tangential = d - np.einsum("nd,nd->n", d, nrm)[:, None] * nrm
-    if opening is not None:
-        radius = np.sqrt(np.einsum("nk,nk->n", wn, np.sum((q - m[:, None, :]) ** 2, axis=2)))
-        length = np.linalg.norm(tangential, axis=1)
-        scale = np.minimum(1.0, radius / np.maximum(length, 1e-300))
-        tangential *= np.where(np.asarray(opening, dtype=bool), scale, 1.0)[:, None]
-    return q + tangential[:, None, :]
+
+    xyz0: NDArray[np.float64]
+    d_xyz: NDArray[np.float64]
+    normals0: NDArray[np.float64]
+    d_normals: NDArray[np.float64]
+    colors0: NDArray[np.float64] | None
+    d_colors: NDArray[np.float64] | None
+    T_target_source: NDArray[np.float64]
+    n_source: int
+    weight: NDArray[np.float64]
+
+    @classmethod
+    def join(
+        cls,
+        source: PointCloud,
+        forward: LocalMap,
+        extra: TargetOnly | None,
+        T_target_source: NDArray[np.float64],
+    ) -> Segment:
+        """The source's points moved by ``forward``, followed by the target-only points ``extra``."""
+        xyz0, d_xyz = source.xyz, forward.d_xyz
+        nrm0, d_nrm = source.normals, forward.d_normals
+        col0, d_col = source.colors, forward.d_colors
+        weight = forward.weight
+        if extra is not None:
+            xyz0 = np.vstack([xyz0, extra.xyz0])
+            d_xyz = np.vstack([d_xyz, extra.d_xyz])
+            nrm0 = np.vstack([nrm0, extra.normals0])
+            d_nrm = np.vstack([d_nrm, extra.d_normals])
+            if col0 is not None:
+                col0 = np.vstack([col0, extra.colors0])
+                d_col = np.vstack([d_col, extra.d_colors])
+            weight = np.concatenate([weight, extra.weight])
+        return cls(
+            xyz0=xyz0,
+            d_xyz=d_xyz,
+            normals0=nrm0,
+            d_normals=d_nrm,
+            colors0=col0,
+            d_colors=d_col,
+            T_target_source=T_target_source,
+            n_source=len(source),
+            weight=weight,
+        )
+
+    def frame(self, u: float, stabilize: bool = False) -> PointCloud:
+        """The interpolated cloud at local time ``u`` in [0, 1] (``stabilize``: without ``T(u)``)."""
+        xyz = self.xyz0 + u * self.d_xyz
+        nrm = self.normals0 + u * self.d_normals
+        nrm /= np.maximum(np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None], 1e-12)
+        colors = None
+        if self.colors0 is not None:
+            colors = np.clip(self.colors0 + u * self.d_colors, 0.0, 1.0)
+        if not stabilize:  # move the arrays, then build the cloud once
+            T = interpolate_rigid(self.T_target_source, u)
+            xyz = xyz @ T[:3, :3].T + T[:3, 3]
+            nrm = nrm @ T[:3, :3].T
+        return PointCloud(xyz=xyz, normals=nrm, colors=colors)

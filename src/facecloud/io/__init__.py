@@ -3,12 +3,14 @@
 ``read(path)`` dispatches on the extension (PLY, PCD, OBJ, XYZ/TXT, NPY/NPZ,
 depth images, scan descriptors); ``write(cloud, path)`` writes PLY, PCD, NPZ
 or XYZ; ``read_range_image`` / ``from_depth`` backproject depth images;
-``describe`` summarises a cloud for ``facecloud info``. Every problem with an
+``describe`` summarises a cloud for ``facecloud info``; ``write_match`` and
+``write_frames`` write the pipeline's results. Every problem with an
 input raises :class:`~facecloud.errors.InputError` (``FormatError`` for
 corrupt or lying files) with a message that names the file.
 """
 
 from facecloud.io.formats import READ_EXTENSIONS, WRITE_EXTENSIONS, read, write
+from facecloud.io.outputs import write_frames, write_match
 from facecloud.io.rangeimage import (
     find_siblings,
     from_depth,
@@ -29,4 +31,6 @@ __all__ = [
     "read_range_image",
     "read_scan",
     "write",
+    "write_frames",
+    "write_match",
 ]

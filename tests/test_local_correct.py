@@ -1,4 +1,4 @@
-"""Neighbour search (grid vs exact) and the paper's correct corresponding points (Figures 2, 3)."""
+"""The paper's correct corresponding points (Figures 2, 3)."""
 
 from __future__ import annotations
 
@@ -6,15 +6,10 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from conftest import wavy_sheet
 from facecloud.cloud import median_spacing
-from facecloud.correspondence import GridIndex, KDTreeIndex, build_index, correct_correspondences
 from facecloud.errors import InputError
-
-
-def wavy_sheet(rng: np.random.Generator, n_side: int = 60, noise: float = 0.05) -> np.ndarray:
-    u, v = np.meshgrid(np.arange(n_side, dtype=float), np.arange(n_side, dtype=float))
-    xyz = np.c_[u.ravel(), v.ravel(), 3.0 * np.sin(u.ravel() / 7.0) * np.cos(v.ravel() / 9.0)]
-    return xyz + rng.normal(0.0, noise, xyz.shape)
+from facecloud.local.correct import correct_correspondences
 
 
 def bump_sheet(
@@ -33,35 +28,6 @@ def bump_sheet(
     )  # one point per 3-D cell: even density on the surface
     _, first = np.unique(cell, axis=0, return_index=True)
     return pts[np.sort(first)]
-
-
-@pytest.mark.parametrize("k", [1, 4, 8])
-def test_grid_equals_kdtree_within_the_searched_cells(rng, k):
-    xyz = wavy_sheet(rng)
-    queries = xyz + rng.normal(0.0, 0.3, xyz.shape)
-    cell = 2.5 * median_spacing(xyz)
-    d_grid, i_grid = GridIndex(xyz, cell).query(queries, k)
-    d_tree, i_tree = cKDTree(xyz).query(queries, k)
-    d_tree, i_tree = d_tree.reshape(len(queries), k), i_tree.reshape(len(queries), k)
-    exact = d_tree[:, -1] <= cell  # the stated bound: all true neighbours lie in the 27 cells
-    assert exact.mean() > 0.99
-    np.testing.assert_allclose(d_grid[exact], d_tree[exact], atol=1e-12)
-    # indices may only differ where two neighbours are equally far
-    same = i_grid[exact] == i_tree[exact]
-    assert same.mean() > 0.999
-
-
-def test_grid_misses_far_points_and_says_so(rng):
-    xyz = wavy_sheet(rng, 20)
-    grid = GridIndex(xyz, 1.0)
-    far = xyz.mean(0) + np.array([[0.0, 0.0, 50.0]])
-    d, i = grid.query(far, 3)
-    assert np.all(np.isinf(d)) and np.all(i == len(xyz))
-    # the wrapper of the paper-faithful path falls back to exact search for step 1 (tested below)
-    assert isinstance(build_index(xyz, "grid"), GridIndex)
-    assert isinstance(build_index(xyz, "kdtree"), KDTreeIndex)
-    with pytest.raises(InputError):
-        build_index(xyz, "octree")  # type: ignore[arg-type]
 
 
 def test_identical_clouds_match_themselves_at_step_3(rng):

@@ -1,0 +1,230 @@
+"""Where a source point lands on the target: the eq. 2 increments at t=1, on the target's surface.
+
+:func:`local_map` runs the correct corresponding points (paper steps 1-5) from
+the source (or from a deformed copy of it, the local-motion method's guess),
+weights each corresponding set with eq. 3 and moves it within its tangent plane
+(:func:`land_on_surface`) so that eq. 2 at t=1 lands on the target's surface
+rather than inside its curvature. Two rules for points that land over a gap
+of the target (a landing point farther than ``MatchConfig.gap_spacings`` from
+it): over an opening (:func:`surface_behind`: the target has surface behind,
+e.g. the inside of an opening mouth) the point lands on the opening's rim;
+farther than ``MatchConfig.hole_far_spacings`` over a hole of missing data it
+keeps the guess, and over any hole it keeps its own colour.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from facecloud.cloud import PointCloud, median_spacing
+from facecloud.config import MatchConfig
+from facecloud.interpolation import Weights, interpolate, interpolate_normals, rbf_weights
+from facecloud.local.correct import correspondences_within
+from facecloud.local.search import KDTreeIndex
+
+__all__ = ["LocalMap", "land_on_surface", "local_map", "surface_behind"]
+
+
+@dataclass(frozen=True)
+class LocalMap:
+    """Eq. 2 at t=1 for every point of one cloud toward another (same frame).
+
+    d_xyz, d_normals : (n, 3) increments of position and normal (the frame at
+        ``u`` adds ``u`` times them); d_colors : (n, 3) or None (RGB in [0, 1]).
+    weight : (n,) confidence in [0, 1] (the correspondence's, times how well the
+        matched target normal faces the same way).
+    """
+
+    d_xyz: NDArray[np.float64]
+    d_normals: NDArray[np.float64]
+    d_colors: NDArray[np.float64] | None
+    weight: NDArray[np.float64]
+
+
+def local_map(
+    src: PointCloud,
+    tgt: PointCloud,
+    config: MatchConfig,
+    h: float = 0.0,
+    weights: Weights = "normalized",
+    guess: NDArray[np.float64] | None = None,
+    deformed: PointCloud | None = None,
+    labels: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None,
+    spacing: float | None = None,
+    target_index: KDTreeIndex | None = None,
+    target_neighbours: NDArray[np.intp] | None = None,
+) -> LocalMap:
+    """Correct corresponding points + RBF weights -> the eq. 2 increments of ``src`` toward ``tgt``.
+
+    Both clouds in the same frame with normals. ``h`` and ``weights``: eq. 3's
+    width (0 = from the data) and eq. 2's weighting (:func:`facecloud.interpolation.rbf_weights`).
+    ``guess`` (n, 3): where each source point should land tangentially (its
+    normal offset is snapped to the target's tangent plane). ``deformed``: the
+    source after a non-rigid deformation (same points): correspondences are
+    searched from it and it is the guess. ``labels`` (source, target):
+    correspondences only within equal labels (face partition). ``spacing``:
+    the unit of the thresholds (default the source's median spacing).
+    ``target_index`` (a k-d tree of ``tgt.xyz``) and ``target_neighbours``
+    (its k-NN graph, the point itself first) are built or searched here when
+    not given.
+    """
+    if spacing is None:
+        spacing = median_spacing(src.xyz if len(src) >= 2 else tgt.xyz)
+    probe = src if deformed is None else deformed
+    if target_index is None:
+        target_index = KDTreeIndex(tgt.xyz)
+    corr = correspondences_within(
+        probe.xyz, tgt.xyz, config, spacing, labels, target_index, target_neighbours
+    )
+    if deformed is not None:
+        guess = deformed.xyz
+    idx = corr.index
+    qx, qn = tgt.xyz[idx], tgt.normals[idx]  # (n, k, 3) the corresponding sets, gathered once
+    use_color = src.colors is not None and tgt.colors is not None
+    qc = tgt.colors[idx] if use_color else None
+    fp = probe.normals if not use_color else np.hstack([probe.normals, src.colors])
+    fq = qn if not use_color else np.concatenate([qn, qc], axis=2)
+    w_norm, h = rbf_weights(fp, fq, h, "normalized")
+    if guess is None:
+        # a mutual match: project P itself (removes the half-spacing discretisation);
+        # a step-4 match: the weighted mean of the Q_ij (the point moved away on purpose)
+        guess = np.where((corr.step == 3)[:, None], src.xyz, np.einsum("nk,nkd->nd", w_norm, qx))
+    q, hole = _land(qx, qn, w_norm, guess, probe, src, target_index.tree, spacing, config)
+    w = w_norm if weights == "normalized" else rbf_weights(fp, fq, h, "printed")[0]
+    d_xyz = interpolate(src.xyz, q, w, 1.0) - src.xyz
+    d_nrm = interpolate_normals(src.normals, qn, w, 1.0) - src.normals
+    d_col = None
+    if use_color:
+        d_col = interpolate(src.colors, qc, w, 1.0) - src.colors
+        # over a hole of missing data the target has no colour to give: the rim's
+        # (a brow, a lip) would smear across it, so those points keep their own
+        d_col[hole] = 0.0
+    # normal compatibility lowers the confidence of matches that face another way
+    facing = np.clip(np.einsum("nd,nd->n", probe.normals, tgt.normals[corr.chosen]), 0.0, 1.0)
+    return LocalMap(d_xyz=d_xyz, d_normals=d_nrm, d_colors=d_col, weight=corr.confidence * facing)
+
+
+def _land(
+    qx: NDArray[np.float64],
+    qn: NDArray[np.float64],
+    w: NDArray[np.float64],
+    guess: NDArray[np.float64],
+    probe: PointCloud,
+    src: PointCloud,
+    tree: cKDTree,
+    spacing: float,
+    config: MatchConfig,
+) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+    """The corresponding sets moved so that eq. 2 lands on the surface, and the points over holes.
+
+    qx, qn : (n, k, 3) corresponding points and normals; w : (n, k) normalised
+    weights; guess : (n, 3). Returns ``Q'`` (n, k, 3) and the indices of the
+    points that hang over a hole of missing data (not an opening).
+    """
+    q = land_on_surface(qx, w, qn, guess)
+    # points left hanging over a gap of the target: an opening (surface behind it,
+    # e.g. the inside of an opening mouth) must not be hidden, so those land on its rim
+    landed = np.einsum("nk,nkd->nd", w, q)
+    gap = tree.query(landed, k=1, workers=-1)[0]
+    hang = np.flatnonzero(gap > config.gap_spacings * spacing)
+    opening = np.zeros(len(q), dtype=bool)
+    if len(hang):
+        view = None if src.camera is None else src.camera.position
+        opening[hang] = surface_behind(
+            landed[hang], probe.normals[hang], tree, spacing, view, gap=gap[hang]
+        )
+        if opening.any():
+            q = land_on_surface(qx, w, qn, guess, opening=opening)
+        # far over a hole of missing data the rim's tangent plane, extrapolated, leaves
+        # the surface: those keep the guess, the (smoothed) field's own extrapolation
+        # of the motion around them
+        far = hang[~opening[hang] & (gap[hang] > config.hole_far_spacings * spacing)]
+        if len(far):
+            short = np.asarray(guess)[far] - np.einsum("nk,nkd->nd", w[far], q[far])
+            q[far] += short[:, None, :]
+    return q, hang[~opening[hang]]
+
+
+def surface_behind(
+    xyz: NDArray[np.float64],
+    normals: NDArray[np.float64],
+    tree: cKDTree,
+    spacing: float,
+    viewpoint: NDArray[np.float64] | None = None,
+    depth_spacings: float = 80.0,
+    toward: bool = False,
+    gap: NDArray[np.float64] | None = None,
+) -> NDArray[np.bool_]:
+    """(n,) True where the cloud in ``tree`` has surface behind ``xyz``, up to ``depth_spacings``.
+
+    Behind = away from ``viewpoint`` along the viewing ray when the sensor is
+    known, else along ``-normals``; probed every 2 spacings, a hit within 1.5
+    spacings of a probe. Over an opening (a mouth whose inside the scan sees)
+    there is surface behind; over a hole of missing data there is not.
+    ``gap`` (n,): how far each point is from the cloud. A point over the middle
+    of a wide gap looks through it with a wider beam (half the gap), starting
+    twice the gap behind, so that the rim of a plain hole is not taken for
+    surface behind: a mouth's inside trimmed at its depth steps (a ring of no
+    data between the lips and the cavity) is still seen through the gap.
+    """
+    if viewpoint is None:
+        away = -normals
+    else:
+        away = xyz - viewpoint
+        away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-300)
+    if toward:  # in front instead: between the points and the sensor
+        away = -away
+    depths = np.arange(2.0, depth_spacings, 2.0) * spacing
+    probes = xyz[None, :, :] + depths[:, None, None] * away[None, :, :]  # (depths, n, 3)
+    gap = np.zeros(len(xyz)) if gap is None else np.asarray(gap, dtype=np.float64)
+    beam = np.maximum(1.5 * spacing, 0.5 * gap)
+    d, _ = tree.query(probes.reshape(-1, 3), k=1, workers=-1, distance_upper_bound=beam.max())
+    hit = d.reshape(len(depths), len(xyz)) <= beam[None, :]
+    hit &= depths[:, None] >= 2.0 * gap[None, :]
+    return hit.any(axis=0)
+
+
+def land_on_surface(
+    q_xyz: ArrayLike,
+    w: ArrayLike,
+    q_normals: ArrayLike,
+    guess: ArrayLike | None = None,
+    opening: ArrayLike | None = None,
+) -> NDArray[np.float64]:
+    """Shift every corresponding set ``Q_ij`` within its tangent plane so eq. 2 at t=1 lands on the surface.
+
+    The landing point is ``guess`` (n, 3) (where the deformed source point
+    is, e.g. from the deformation graph) projected onto the plane through the
+    weighted mean ``m_i = sum_j w_ij Q_ij`` with the weighted mean normal.
+    Without ``guess`` the landing point is ``m_i`` itself. Every ``Q_ij`` is
+    moved by the same tangential offset, so with normalised weights
+    ``sum_j w_ij Q'_ij`` is exactly that landing point. Where ``opening`` (n,)
+    bool is True (the guess lies over an opening of the target, such as a mouth
+    whose inside shows through), the offset is at most the set's weighted RMS
+    radius: the point lands on the rim the ``Q_ij`` sample instead of hanging
+    over the gap and hiding what is behind it. Elsewhere (a hole of missing
+    data) the point may hang over the hole and so fill it.
+
+    q_xyz : (n, k, 3), w : (n, k) (normalised or not), q_normals : (n, k, 3).
+    Returns ``Q'`` (n, k, 3).
+    """
+    q = np.asarray(q_xyz, dtype=np.float64)
+    w = np.asarray(w, dtype=np.float64)
+    wn = w / np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
+    m = np.einsum("nk,nkd->nd", wn, q)
+    if guess is None:
+        return q
+    nrm = np.einsum("nk,nkd->nd", wn, np.asarray(q_normals, dtype=np.float64))
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    d = np.asarray(guess, dtype=np.float64) - m
+    tangential = d - np.einsum("nd,nd->n", d, nrm)[:, None] * nrm
+    if opening is not None:
+        radius = np.sqrt(np.einsum("nk,nk->n", wn, np.sum((q - m[:, None, :]) ** 2, axis=2)))
+        length = np.linalg.norm(tangential, axis=1)
+        scale = np.minimum(1.0, radius / np.maximum(length, 1e-300))
+        tangential *= np.where(np.asarray(opening, dtype=bool), scale, 1.0)[:, None]
+    return q + tangential[:, None, :]

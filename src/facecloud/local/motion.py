@@ -1,0 +1,159 @@
+"""Local face motion of one keyframe pair (paper section 3): where every source point lands.
+
+:func:`local_motion` is the stage's entry point. Both clouds are prepared
+(normals) and in the source's head frame (the global motion of eq. 1 removed).
+In order:
+
+1. constraints: the pair's landmarks, detected or from a file
+   (:func:`facecloud.local.partition.constraints`);
+2. a first guess of the motion by the configured method (:data:`METHODS`,
+   ``MatchConfig.method``): ``"paper"`` none (the correct corresponding points
+   alone), ``"patch"`` coarse-to-fine local rigid patches
+   (:mod:`facecloud.local.patch`), ``"deform"`` an embedded deformation graph
+   (:mod:`facecloud.local.deform`);
+3. the correct corresponding points from there (:func:`facecloud.local.landing.local_map`),
+   their field smoothed (``MatchConfig.smooth`` sweeps) and searched again;
+4. eq. 2's increments at t=1 with eq. 3's weights.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from facecloud.cloud import PointCloud, median_spacing
+from facecloud.config import LandmarkConfig, MatchConfig, MorphConfig
+from facecloud.local.field import smooth_field
+from facecloud.local.landing import LocalMap, local_map
+from facecloud.local.partition import Constraints, constraints
+from facecloud.local.search import KDTreeIndex
+
+__all__ = ["METHODS", "local_motion"]
+
+Guess = Callable[
+    [
+        PointCloud,
+        PointCloud,
+        MatchConfig,
+        Constraints | None,
+        float,
+        KDTreeIndex,
+        np.random.Generator | int | None,
+    ],
+    PointCloud | None,
+]
+
+
+def _paper(src, tgt, match, cons, spacing, index, rng) -> PointCloud | None:
+    """The paper: no guess, the correct corresponding points from the rigidly aligned source."""
+    return None
+
+
+def _deform(src, tgt, match, cons, spacing, index, rng) -> PointCloud | None:
+    """An embedded deformation graph, pinned on the landmarks and within the partition labels."""
+    from facecloud.local.deform import fit_deformation
+
+    graph = fit_deformation(
+        src.xyz,
+        src.normals,
+        tgt.xyz,
+        tgt.normals,
+        rng=rng,
+        landmarks=None if cons is None else cons.pins,
+        labels=None if cons is None else cons.labels,
+    )
+    xyz, nrm = graph.apply(src.xyz, src.normals)
+    return src.replace(xyz=xyz, normals=nrm)
+
+
+def _patch(src, tgt, match, cons, spacing, index, rng) -> PointCloud | None:
+    """Coarse-to-fine local rigid patches, anchored on the trusted landmark pairs."""
+    from facecloud.deformation import carry_field, patch_field
+
+    disp, sample = patch_field(
+        src.xyz,
+        src.normals,
+        tgt.xyz,
+        tgt.normals,
+        spacing,
+        levels=tuple(match.patch_levels_mm),
+        iterations=match.patch_iterations,
+        damping=match.patch_damping,
+        neighbours=match.patch_neighbours,
+        sample=match.patch_sample,
+        normal_agreement=match.patch_normal_agreement,
+        target_tree=index.tree,
+        rng=rng,
+        source_colors=src.colors,
+        target_colors=tgt.colors,
+        color_weight=match.patch_color,
+        momentum=match.patch_momentum,
+        anchors=None if cons is None else cons.anchors,
+        anchor_weight=match.anchor,
+        anchor_min_radius=match.anchor_min_radius_mm,
+    )
+    width = max(match.patch_carry_spacings * spacing, match.patch_carry_min_mm)
+    d = carry_field(src.xyz, src.xyz[sample], disp, width=width)
+    return src.replace(xyz=src.xyz + d)
+
+
+METHODS: dict[str, Guess] = {"paper": _paper, "patch": _patch, "deform": _deform}
+"""``MatchConfig.method`` -> the function that guesses the motion before the correct corresponding points."""
+
+
+def local_motion(
+    src: PointCloud,
+    tgt: PointCloud,
+    match: MatchConfig,
+    detection: LandmarkConfig,
+    interpolation: MorphConfig,
+    rng: np.random.Generator | int | None = None,
+    landmarks: tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]] | None = None,
+    neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] | None = None,
+) -> tuple[LocalMap, NDArray[np.float64]]:
+    """The local motion of ``src`` onto ``tgt`` (same frame, the rigid motion removed).
+
+    ``match``: the method and its settings; ``detection``: landmark detection;
+    ``interpolation``: eq. 3's width ``h`` and eq. 2's ``weights``.
+    ``landmarks``: from a file (source's, target's: name -> (3,) in this
+    frame), missing names detected. ``neighbours``: the normals stage's k-NN
+    graphs (source's, target's; the point itself first), reused.
+
+    Returns the eq. 2 increments (with the configured weights) and where every
+    source point is at t=1 with normalised weights (n, 3).
+    Raises :class:`~facecloud.errors.InputError` for an unknown method.
+    """
+    if match.method not in METHODS:
+        from facecloud.errors import InputError
+
+        raise InputError(f"match.method must be one of {sorted(METHODS)}, got {match.method!r}")
+    cons = constraints(src, tgt, match, detection, landmarks)
+    nb_src, nb_tgt = neighbours or (None, None)
+    sp = median_spacing(src.xyz, neighbours=nb_src)
+    index = KDTreeIndex(tgt.xyz)  # the target's tree, searched by every pass below
+    deformed = METHODS[match.method](src, tgt, match, cons, sp, index, rng)
+    labels = None if cons is None else cons.labels
+    shared = dict(labels=labels, spacing=sp, target_index=index, target_neighbours=nb_tgt)
+    h = interpolation.h
+    if match.smooth > 0:
+        # smooth the field of landing points over the source's neighbour graph
+        # (confidence-weighted), then search again from the smoothed positions
+        first = local_map(
+            src.replace(colors=None),
+            tgt.replace(colors=None),
+            match,
+            h,
+            deformed=deformed,
+            **shared,
+        )
+        d = smooth_field(src.xyz, first.d_xyz, first.weight, match.smooth, nb_src, k=match.smooth_k)
+        deformed = src.replace(
+            xyz=src.xyz + d, normals=src.normals if deformed is None else deformed.normals
+        )
+    fwd = local_map(src, tgt, match, h, interpolation.weights, deformed=deformed, **shared)
+    if interpolation.weights == "normalized":
+        return fwd, src.xyz + fwd.d_xyz
+    landing = local_map(src, tgt, match, h, deformed=deformed, **shared)
+    return fwd, src.xyz + landing.d_xyz

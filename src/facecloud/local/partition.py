@@ -1,0 +1,167 @@
+"""Face partition (paper section 3): regions from the landmarks, the constraints of local motion.
+
+:func:`partition` labels points ``REST``, ``EYE_RIGHT``, ``EYE_LEFT``,
+``MOUTH`` from a scan's landmarks; with ``MatchConfig.partition`` (or a
+landmark file) correspondences then pair only equal labels and the
+deformation pins the landmarks. :func:`constraints` gathers what a pair's
+landmarks impose on its local motion: the labels, the pins, and the anchors
+of the "patch" method.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from facecloud.cloud import PointCloud
+from facecloud.config import LandmarkConfig, MatchConfig
+from facecloud.local.landmarks import (
+    LANDMARKS,
+    Landmarks,
+    detect_landmarks,
+    face_frame,
+    landmark_points,
+)
+
+__all__ = [
+    "EYE_LEFT",
+    "EYE_RIGHT",
+    "MOUTH",
+    "REST",
+    "Constraints",
+    "constraints",
+    "partition",
+    "trusted",
+]
+
+REST, EYE_RIGHT, EYE_LEFT, MOUTH = 0, 1, 2, 3
+
+
+def partition(cloud: PointCloud, landmarks: dict[str, NDArray[np.float64]]) -> NDArray[np.int8]:
+    """(n,) labels REST / EYE_RIGHT / EYE_LEFT / MOUTH from the landmarks.
+
+    An eye region is the ellipsoid around its two corners (half axes 0.8 x and
+    0.6 x the corner distance); the mouth region the one around the mouth
+    corners (0.75 x and 0.55 x their distance), extended downward so an open
+    jaw stays inside.
+    """
+    xyz = cloud.xyz
+    F = face_frame(cloud)
+    labels = np.full(len(xyz), REST, dtype=np.int8)
+    for label, a, b, sa, su, down in (
+        (EYE_RIGHT, "eye_right_outer", "eye_right_inner", 0.8, 0.6, 0.0),
+        (EYE_LEFT, "eye_left_inner", "eye_left_outer", 0.8, 0.6, 0.0),
+        (MOUTH, "mouth_right", "mouth_left", 0.75, 0.55, 0.5),
+    ):
+        pa, pb = np.asarray(landmarks[a]), np.asarray(landmarks[b])
+        width = float(np.linalg.norm(pa - pb))
+        mid = (pa + pb) / 2.0 - down * 0.5 * width * F[1]
+        rel = (xyz - mid) @ F.T
+        r_up = su * width * (1.0 + down)
+        inside = (rel[:, 0] / (sa * width)) ** 2 + (rel[:, 1] / r_up) ** 2 + (
+            rel[:, 2] / (0.6 * width)
+        ) ** 2 <= 1.0
+        labels[inside] = label
+    return labels
+
+
+@dataclass(frozen=True)
+class Constraints:
+    """What the landmarks of a source/target pair impose on its local motion (same frame).
+
+    labels : (source (n,), target (m,)) partition labels, or None: correspondences
+        only within equal labels.
+    pins : (source indices (9,), target positions (9, 3)): every landmark pair
+        (pinned by the "deform" method).
+    anchors : (source indices (a,), target positions (a, 3)) or None: the pairs
+        trusted to anchor the "patch" method (see :func:`trusted`).
+    """
+
+    labels: tuple[NDArray[np.int64], NDArray[np.int64]] | None
+    pins: tuple[NDArray[np.intp], NDArray[np.float64]]
+    anchors: tuple[NDArray[np.intp], NDArray[np.float64]] | None
+
+
+def constraints(
+    src: PointCloud,
+    tgt: PointCloud,
+    match: MatchConfig,
+    detection: LandmarkConfig,
+    given: tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]] | None = None,
+) -> Constraints | None:
+    """The landmark constraints of one pair, or None when the match uses none.
+
+    ``src``, ``tgt``: prepared clouds (normals) in the same frame. ``given``:
+    landmarks from a file (source's, target's, in that frame); names they lack
+    are detected (:func:`facecloud.local.landmarks.detect_landmarks`, the two
+    scans in two threads). Landmarks are used when ``match.partition`` is set,
+    landmarks are given, or the "patch" method anchors (``match.anchor > 0``).
+    """
+    use_anchors = match.method == "patch" and match.anchor > 0
+    if not (match.partition or given is not None or use_anchors):
+        return None
+    marks = given or ({}, {})
+
+    def detect(cloud: PointCloud, known: dict[str, NDArray[np.float64]]) -> Landmarks:
+        if all(k in known for k in LANDMARKS):
+            return Landmarks()
+        return detect_landmarks(cloud, detection)
+
+    with ThreadPoolExecutor(max_workers=2) as pool:  # the two scans at once
+        founds = list(pool.map(detect, (src, tgt), marks))
+    lm, seen = [], []
+    for known, found in zip(marks, founds, strict=True):
+        lm.append({k: np.asarray(known.get(k, found.get(k)), dtype=np.float64) for k in LANDMARKS})
+        seen.append(set(found.observed))
+    labels = None
+    if match.partition or given is not None:
+        labels = (partition(src, lm[0]).astype(np.int64), partition(tgt, lm[1]).astype(np.int64))
+    idx = landmark_points(src, lm[0])
+    pins = (idx, np.array([lm[1][k] for k in LANDMARKS]))
+    names = (set(marks[0]), set(marks[1]))
+    noses = float(np.linalg.norm(lm[0]["nose_tip"] - lm[1]["nose_tip"]))
+    keep = [
+        i
+        for i, k in enumerate(LANDMARKS)
+        if trusted(
+            k,
+            names,
+            (seen[0], seen[1]),
+            noses <= match.anchor_nose_agree_mm,
+            float(np.linalg.norm(lm[1][k] - lm[0][k])) <= match.anchor_reach_mm,
+        )
+    ]
+    anchors = (idx[keep], pins[1][keep]) if use_anchors and keep else None
+    return Constraints(labels=labels, pins=pins, anchors=anchors)
+
+
+def trusted(
+    name: str,
+    given: tuple[set[str], set[str]],
+    seen: tuple[set[str], set[str]],
+    noses_agree: bool,
+    within_reach: bool,
+) -> bool:
+    """Whether a landmark pair is trusted to anchor the local motion.
+
+    ``given``: the names a landmark file gave for (source, target); ``seen``:
+    the detected names each scan shows (:attr:`Landmarks.observed`);
+    ``noses_agree``: the two nose tips within ``MatchConfig.anchor_nose_agree_mm``;
+    ``within_reach``: the pair moves at most ``MatchConfig.anchor_reach_mm``.
+    Landmarks from a file always anchor. Of the detected ones only the lips'
+    inner edges, when either scan shows the mouth's rim (an open mouth or a
+    slit; a closed mouth's mid-line crease then matches it), the nose tips
+    agree and the pair is within reach: they show how far a jaw opened.
+    Detected corners and the nose tip never anchor (BENCHMARK.md, "Local motion").
+    """
+    if name in given[0] and name in given[1]:
+        return True
+    return (
+        name.startswith("lip_")
+        and (name in seen[0] or name in seen[1])
+        and noses_agree
+        and within_reach
+    )

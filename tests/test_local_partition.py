@@ -1,0 +1,85 @@
+"""Face partition: labels, correspondences within them, landmark files driving the match."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from facecloud.cloud import PointCloud
+from facecloud.config import Config, MatchConfig
+from facecloud.errors import InputError
+from facecloud.local.correct import correspondences_within
+from facecloud.local.landmarks import LANDMARKS
+from facecloud.local.partition import EYE_LEFT, EYE_RIGHT, MOUTH, REST, partition
+from facecloud.pipeline import match, morph
+from facecloud.synthetic import scan_pair
+
+
+def test_partition_labels_follow_the_true_landmarks(face_pair):
+    src, _, truth = face_pair
+    lm = {k: np.asarray(truth.source_landmarks[k]) for k in LANDMARKS}
+    labels = partition(src, lm)
+    tree = cKDTree(src.xyz)
+    for name, label in (
+        ("eye_left_inner", EYE_LEFT),
+        ("eye_right_outer", EYE_RIGHT),
+        ("mouth_left", MOUTH),
+    ):
+        # the corner itself may sit on the region's rim: look a few mm toward its partner
+        partner = {
+            "eye_left_inner": "eye_left_outer",
+            "eye_right_outer": "eye_right_inner",
+            "mouth_left": "mouth_right",
+        }[name]
+        _, j = tree.query(0.8 * lm[name] + 0.2 * lm[partner])
+        assert labels[j] == label, name
+    _, forehead = tree.query(truth.source_landmarks["forehead"])
+    assert labels[forehead] == REST
+    assert set(np.unique(labels)) == {REST, EYE_RIGHT, EYE_LEFT, MOUTH}
+
+
+def test_correspondences_never_cross_partitions(face_pair):
+    src, tgt, truth = face_pair
+    tgt_s = tgt.transform(truth.T_source_target)
+    lm_s = {k: np.asarray(truth.source_landmarks[k]) for k in LANDMARKS}
+    R, t = truth.T_source_target[:3, :3], truth.T_source_target[:3, 3]
+    lm_t = {k: R @ np.asarray(truth.target_landmarks[k]) + t for k in LANDMARKS}
+    ls, lt = partition(src, lm_s).astype(np.int64), partition(tgt_s, lm_t).astype(np.int64)
+    c = correspondences_within(src.xyz, tgt_s.xyz, MatchConfig(), 1.0, (ls, lt))
+    np.testing.assert_array_equal(lt[c.chosen], ls)
+    np.testing.assert_array_equal(lt[c.index], np.repeat(ls[:, None], c.index.shape[1], axis=1))
+
+
+def test_morph_uses_a_landmark_file(tmp_path, face_pair):
+    src, tgt, truth = scan_pair("neutral", "smile", head_motion=(4.0, 5.0), rng=3)
+    p = tmp_path / "lm.json"
+    marks = [
+        {k: list(map(float, lm[k])) for k in LANDMARKS}
+        for lm in (truth.source_landmarks, truth.target_landmarks)
+    ]
+    p.write_text(json.dumps({"keyframes": marks}))
+    cfg = Config()
+    cfg.match.landmarks = str(p)
+    cfg.match.method = "deform"
+    frames = morph([src, tgt], [0.0, 1.0], cfg, rng=0)
+    lm_t = np.array([truth.target_landmarks[k] for k in LANDMARKS])
+    # every pinned landmark has an output point near it at t=1
+    assert cKDTree(frames[1].xyz).query(lm_t)[0].max() < 2.0
+    with pytest.raises(InputError):
+        morph([src, tgt, src], [0.0], cfg)  # the file has 2 keyframes, not 3
+    assert isinstance(frames[0], PointCloud)
+
+
+def test_match_with_detected_partition_lands_on_the_target():
+    src, tgt, truth = scan_pair("neutral", "smile", head_motion=(4.0, 5.0), rng=4)
+    cfg = Config()
+    cfg.match.partition = True
+    r = match(src, tgt, cfg, rng=0)
+    # every landing point is on the target surface (the partition only restricts where)
+    d, _ = cKDTree(tgt.xyz).query(r.target_xyz)
+    assert np.median(d) < 1.0
+    err = np.linalg.norm(r.target_xyz - truth.source_in_target[r.kept], axis=1)
+    assert np.nanmedian(err) < 2.0
