@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from facecloud.cloud import as_points, median_spacing
+from facecloud.cloud import as_points, as_rng, median_spacing
 from facecloud.local.correct import correct_correspondences
 from facecloud.local.search import KDTreeIndex
 
@@ -141,11 +141,6 @@ def fit_deformation(
     labels : (source labels (n,), target labels (m,)): correspondences only
         within the same label (face partition).
     """
-    from scipy.sparse import coo_matrix, identity
-    from scipy.sparse.linalg import spsolve
-
-    from facecloud.cloud import as_rng
-
     src = as_points(source_xyz, "source xyz")
     src_n = as_points(source_normals, "source normals")
     tgt = as_points(target_xyz, "target xyz")
@@ -165,14 +160,14 @@ def fit_deformation(
     kn = int(min(7, m))
     _, nb = cKDTree(nodes).query(nodes, k=kn)
     nb = np.asarray(nb).reshape(m, kn)
-    ea = np.repeat(np.arange(m), kn - 1)
-    eb = nb[:, 1:].ravel()
+    edges = (np.repeat(np.arange(m), kn - 1), nb[:, 1:].ravel())
     t_index = KDTreeIndex(tgt)
-    lm_idx = None
+    pins = None
     if landmarks is not None and len(landmarks[0]):
-        lm_idx, lm_q = np.asarray(landmarks[0], dtype=np.intp), as_points(landmarks[1], "landmarks")
+        lm_idx = np.asarray(landmarks[0], dtype=np.intp)
+        lm_q = as_points(landmarks[1], "landmarks")
         lm_w, lm_nodes = graph.weights(src[lm_idx])[1], graph.weights(src[lm_idx])[0]
-    n_par = 6 * m
+        pins = (src[lm_idx], lm_q, lm_nodes, lm_w)
     for stage, lam in enumerate(stiffness):
         for _ in range(iterations_per_stage):
             r_local = np.einsum(
@@ -182,80 +177,106 @@ def fit_deformation(
             moved_n = np.einsum("nb,nbij,nj->ni", w, R[idx], vn)
             moved_n /= np.maximum(np.linalg.norm(moved_n, axis=1, keepdims=True), 1e-12)
             q, qn, c = _targets(moved, moved_n, tgt, tgt_n, t_index, spacing, labels, sample, stage)
-            # per (point, node) Jacobian blocks A = w [-[r]x, I]  (n, b, 3, 6)
-            A = np.concatenate(
-                [-_skew(r_local), np.broadcast_to(np.eye(3), (*r_local.shape, 3))], -1
-            )
-            A = A * w[:, :, None, None]
-            res = moved - q
-            cols = (6 * idx[:, :, None] + np.arange(6)).reshape(len(v), -1)  # (n, b*6)
-            rows_list, cols_list, vals_list, rhs_list, wt_list = [], [], [], [], []
-            n_rows = 0
-            # point-to-plane rows
-            J_pl = np.einsum("nd,nbdk->nbk", qn, A).reshape(len(v), -1)
-            rows_list.append(np.repeat(np.arange(len(v)), cols.shape[1]))
-            cols_list.append(cols.ravel())
-            vals_list.append(J_pl.ravel())
-            rhs_list.append(np.einsum("nd,nd->n", qn, res))
-            wt_list.append(c)
-            n_rows += len(v)
-            # point-to-point rows
-            for d in range(3):
-                rows_list.append(n_rows + np.repeat(np.arange(len(v)), cols.shape[1]))
-                cols_list.append(cols.ravel())
-                vals_list.append(A[:, :, d, :].reshape(len(v), -1).ravel())
-                rhs_list.append(res[:, d])
-                wt_list.append(point_weight * c)
-                n_rows += len(v)
+            rows = _Rows()
+            rows.data(r_local, w, idx, moved - q, qn, c, point_weight)
             # rigidity rows, weighted relative to the data term's size
-            lam_eff = lam * max(c.sum(), 1.0) / max(len(ea), 1)
-            d_ab = nodes[eb] - nodes[ea]
-            Rd = np.einsum("eij,ej->ei", R[ea], d_ab)
-            e = Rd + nodes[ea] + t[ea] - nodes[eb] - t[eb]
-            dRd = -_skew(Rd)  # (E, 3, 3)
-            for d in range(3):
-                r_ids = n_rows + np.arange(len(ea))
-                rows_list += [np.repeat(r_ids, 3), r_ids, r_ids]
-                cols_list += [
-                    (6 * ea[:, None] + np.arange(3)).ravel(),
-                    6 * ea + 3 + d,
-                    6 * eb + 3 + d,
-                ]
-                vals_list += [dRd[:, d, :].ravel(), np.ones(len(ea)), -np.ones(len(ea))]
-                rhs_list.append(e[:, d])
-                wt_list.append(np.full(len(ea), lam_eff))
-                n_rows += len(ea)
-            if lm_idx is not None:
-                r_lm = np.einsum(
-                    "nbij,nbj->nbi", R[lm_nodes], src[lm_idx][:, None, :] - nodes[lm_nodes]
+            rows.rigidity(R, nodes, t, edges, lam * max(c.sum(), 1.0) / max(len(edges[0]), 1))
+            if pins is not None:
+                rows.landmarks(
+                    R, nodes, t, pins, landmark_weight * max(c.sum(), 1.0) / len(pins[0])
                 )
-                p_lm = np.einsum("nb,nbi->ni", lm_w, r_lm + nodes[lm_nodes] + t[lm_nodes])
-                A_lm = np.concatenate(
-                    [-_skew(r_lm), np.broadcast_to(np.eye(3), (*r_lm.shape, 3))], -1
-                )
-                A_lm = A_lm * lm_w[:, :, None, None]
-                c_lm = (6 * lm_nodes[:, :, None] + np.arange(6)).reshape(len(lm_idx), -1)
-                lam_lm = landmark_weight * max(c.sum(), 1.0) / len(lm_idx)
-                for d in range(3):
-                    rows_list.append(n_rows + np.repeat(np.arange(len(lm_idx)), c_lm.shape[1]))
-                    cols_list.append(c_lm.ravel())
-                    vals_list.append(A_lm[:, :, d, :].reshape(len(lm_idx), -1).ravel())
-                    rhs_list.append(p_lm[:, d] - lm_q[:, d])
-                    wt_list.append(np.full(len(lm_idx), lam_lm))
-                    n_rows += len(lm_idx)
-            rows = np.concatenate(rows_list)
-            J = coo_matrix(
-                (np.concatenate(vals_list), (rows, np.concatenate(cols_list))),
-                shape=(n_rows, n_par),
-            ).tocsr()
-            rhs = np.concatenate(rhs_list)
-            wt = np.concatenate(wt_list)
-            JtW = J.T.multiply(wt[None, :]).tocsr()
-            H = (JtW @ J + 1e-6 * max(wt.max(), 1.0) * identity(n_par)).tocsc()
-            x = spsolve(H, -(JtW @ rhs)).reshape(m, 6)
+            x = rows.solve(6 * m).reshape(m, 6)
             R = _rodrigues(x[:, :3]) @ R
             t = t + x[:, 3:]
     return DeformationGraph(nodes, R, t, radius)
+
+
+class _Rows:
+    """The weighted rows of one Gauss-Newton step, as a sparse system over (m, 6) node parameters.
+
+    Each node's parameters are a rotation increment (3) and a translation (3);
+    a row is ``J[row] . x + rhs[row]`` with weight ``wt[row]``.
+    """
+
+    def __init__(self) -> None:
+        self.rows: list[NDArray[np.intp]] = []
+        self.cols: list[NDArray[np.intp]] = []
+        self.vals: list[NDArray[np.float64]] = []
+        self.rhs: list[NDArray[np.float64]] = []
+        self.wt: list[NDArray[np.float64]] = []
+        self.n = 0
+
+    def _add(self, rows, cols, vals, rhs, wt, count: int) -> None:
+        self.rows.append(self.n + rows)
+        self.cols.append(cols)
+        self.vals.append(vals)
+        self.rhs.append(rhs)
+        self.wt.append(wt)
+        self.n += count
+
+    def data(self, r_local, w, idx, res, qn, c, point_weight: float) -> None:
+        """Point-to-plane rows (weight ``c``) and point-to-point rows (weight ``point_weight * c``).
+
+        r_local (n, b, 3): ``R_k (v - g_k)`` of each sample point's ``b`` blend
+        nodes; w (n, b) blend weights; idx (n, b) node indices; res (n, 3) the
+        deformed point minus its target point; qn (n, 3) target normals.
+        """
+        n = len(res)
+        # per (point, node) Jacobian blocks A = w [-[r]x, I]  (n, b, 3, 6)
+        A = np.concatenate([-_skew(r_local), np.broadcast_to(np.eye(3), (*r_local.shape, 3))], -1)
+        A = A * w[:, :, None, None]
+        cols = (6 * idx[:, :, None] + np.arange(6)).reshape(n, -1)  # (n, b*6)
+        per_point = np.repeat(np.arange(n), cols.shape[1])
+        J_pl = np.einsum("nd,nbdk->nbk", qn, A).reshape(n, -1)
+        self._add(per_point, cols.ravel(), J_pl.ravel(), np.einsum("nd,nd->n", qn, res), c, n)
+        for d in range(3):
+            vals = A[:, :, d, :].reshape(n, -1).ravel()
+            self._add(per_point, cols.ravel(), vals, res[:, d], point_weight * c, n)
+
+    def rigidity(self, R, nodes, t, edges, lam: float) -> None:
+        """As-rigid-as-possible rows ``R_a (g_b - g_a) + g_a + t_a - (g_b + t_b)`` per node edge (a, b)."""
+        ea, eb = edges
+        d_ab = nodes[eb] - nodes[ea]
+        Rd = np.einsum("eij,ej->ei", R[ea], d_ab)
+        e = Rd + nodes[ea] + t[ea] - nodes[eb] - t[eb]
+        dRd = -_skew(Rd)  # (E, 3, 3)
+        ids = np.arange(len(ea))
+        for d in range(3):
+            self.rows += [self.n + np.repeat(ids, 3), self.n + ids, self.n + ids]
+            self.cols += [(6 * ea[:, None] + np.arange(3)).ravel(), 6 * ea + 3 + d, 6 * eb + 3 + d]
+            self.vals += [dRd[:, d, :].ravel(), np.ones(len(ea)), -np.ones(len(ea))]
+            self.rhs.append(e[:, d])
+            self.wt.append(np.full(len(ea), lam))
+            self.n += len(ea)
+
+    def landmarks(self, R, nodes, t, pins, lam: float) -> None:
+        """Point-to-point rows pulling each pinned source point onto its target position."""
+        p_src, p_tgt, lm_nodes, lm_w = pins
+        n = len(p_src)
+        r_lm = np.einsum("nbij,nbj->nbi", R[lm_nodes], p_src[:, None, :] - nodes[lm_nodes])
+        p_lm = np.einsum("nb,nbi->ni", lm_w, r_lm + nodes[lm_nodes] + t[lm_nodes])
+        A_lm = np.concatenate([-_skew(r_lm), np.broadcast_to(np.eye(3), (*r_lm.shape, 3))], -1)
+        A_lm = A_lm * lm_w[:, :, None, None]
+        c_lm = (6 * lm_nodes[:, :, None] + np.arange(6)).reshape(n, -1)
+        per_point = np.repeat(np.arange(n), c_lm.shape[1])
+        for d in range(3):
+            vals = A_lm[:, :, d, :].reshape(n, -1).ravel()
+            self._add(per_point, c_lm.ravel(), vals, p_lm[:, d] - p_tgt[:, d], np.full(n, lam), n)
+
+    def solve(self, n_par: int) -> NDArray[np.float64]:
+        """The damped Gauss-Newton step: ``(J^T W J + eps I) x = -J^T W rhs`` (sparse LU)."""
+        from scipy.sparse import coo_matrix, identity
+        from scipy.sparse.linalg import spsolve
+
+        rows = np.concatenate(self.rows)
+        J = coo_matrix(
+            (np.concatenate(self.vals), (rows, np.concatenate(self.cols))), shape=(self.n, n_par)
+        ).tocsr()
+        rhs = np.concatenate(self.rhs)
+        wt = np.concatenate(self.wt)
+        JtW = J.T.multiply(wt[None, :]).tocsr()
+        H = (JtW @ J + 1e-6 * max(wt.max(), 1.0) * identity(n_par)).tocsc()
+        return spsolve(H, -(JtW @ rhs))
 
 
 def _targets(moved, moved_n, tgt, tgt_n, t_index, spacing, labels, sample, stage):
