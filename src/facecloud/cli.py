@@ -8,18 +8,13 @@ code 2, never a traceback.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import sys
-from collections.abc import Iterator
 from pathlib import Path
-from typing import NoReturn
 
 import click
 
 from facecloud.errors import FaceCloudError
-
-_STANDALONE = False  # True when main() runs: this process is the facecloud command
 
 PATH = click.Path(path_type=Path)
 pipeline_seed = click.option(
@@ -73,29 +68,6 @@ class _InOrder(click.Group):
 )
 def app() -> None:
     """3D facial-expression animation straight from point clouds."""
-
-
-@contextlib.contextmanager
-def _heavy_imports() -> Iterator[None]:
-    """Import with the cyclic garbage collector paused, then freeze what was imported.
-
-    scipy and the pipeline leave ~50k long-lived objects that the collector
-    would otherwise traverse again and again while they load (25-140 ms of a
-    40k-point ``morph``, BENCHMARK.md); in the ``facecloud`` process itself
-    (not when the app runs inside another program, e.g. a test)
-    ``gc.freeze`` keeps them out of its way for the rest of the run.
-    """
-    import gc
-
-    enabled = gc.isenabled()
-    gc.disable()
-    try:
-        yield
-    finally:
-        if _STANDALONE:
-            gc.freeze()
-        if enabled:
-            gc.enable()
 
 
 def _print_json(data: object) -> None:
@@ -169,12 +141,11 @@ def preprocess_cmd(
 
     Example: facecloud preprocess subject/front_depth.png front_clean.ply
     """
-    with _heavy_imports():
-        from facecloud.cloud import median_spacing
-        from facecloud.config import load_config
-        from facecloud.io import read, write
-        from facecloud.normals import estimate_normals
-        from facecloud.preprocess import preprocess
+    from facecloud.cloud import median_spacing
+    from facecloud.config import load_config
+    from facecloud.io import read, write
+    from facecloud.normals import estimate_normals
+    from facecloud.preprocess import preprocess
 
     cfg = load_config(config)
     cloud = read(src)
@@ -206,11 +177,10 @@ def align_cmd(source: Path, target: Path, out: Path | None, config: Path | None,
 
     Example: facecloud align neutral.ply smile.ply --out T.json
     """
-    with _heavy_imports():
-        from facecloud._atomic import atomic_open
-        from facecloud.config import load_config
-        from facecloud.io import read
-        from facecloud.registration import align
+    from facecloud._atomic import atomic_open
+    from facecloud.config import load_config
+    from facecloud.io import read
+    from facecloud.registration import align
 
     cfg = load_config(config).registration
     result = align(read(source), read(target), cfg, rng=seed).to_dict()
@@ -239,10 +209,9 @@ def match_cmd(source: Path, target: Path, out: Path, config: Path | None, seed: 
 
     Example: facecloud match neutral.ply smile.ply --out match.npz
     """
-    with _heavy_imports():
-        from facecloud.config import load_config
-        from facecloud.io import read, write_match
-        from facecloud.pipeline import match
+    from facecloud.config import load_config
+    from facecloud.io import read, write_match
+    from facecloud.pipeline import match
 
     result = match(read(source), read(target), load_config(config), rng=seed)
     write_match(out, result)
@@ -278,10 +247,9 @@ def morph_cmd(
 
     Example: facecloud morph neutral.ply smile.ply --frames 30 --out frames/
     """
-    with _heavy_imports():
-        from facecloud.config import load_config
-        from facecloud.io import read, write_frames
-        from facecloud.pipeline import morph
+    from facecloud.config import load_config
+    from facecloud.io import read, write_frames
+    from facecloud.pipeline import morph
 
     cfg = load_config(config)
     if frames is None and at is None:
@@ -569,20 +537,16 @@ def _frame_times(n_keyframes: int, frames: int | None = None, at: str | None = N
 
 
 def main() -> None:
-    """Entry point: run the app, turning facecloud's own errors into exit code 2."""
-    global _STANDALONE
-    _STANDALONE = True
+    """Entry point: run the app, turning facecloud's own errors into one line and exit code 2."""
     _one_blas_thread()
     try:
         app.main(prog_name="facecloud")
     except FaceCloudError as exc:
         click.echo(f"facecloud: error: {exc}", err=True)
-        _exit(2)
+        sys.exit(2)
     except KeyboardInterrupt:
         click.echo("facecloud: interrupted", err=True)
-        _exit(130)
-    except SystemExit as exc:
-        _exit(exc.code)
+        sys.exit(130)
 
 
 def _one_blas_thread() -> None:
@@ -600,34 +564,6 @@ def _one_blas_thread() -> None:
 
     for var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
-
-
-def _exit(code: int | str | None) -> NoReturn:
-    """Exit without the interpreter's teardown when nothing is left to do.
-
-    Every output file is closed and renamed by now; tearing down the
-    interpreter with numpy and scipy loaded takes another ~0.1-0.2 s after a
-    40k-point morph (BENCHMARK.md). The exit handlers (``atexit``) still run
-    and the standard streams are flushed. With other threads still alive, or
-    under a profiler or tracer (they write their report at teardown), the
-    normal exit runs.
-    """
-    import atexit
-    import os
-    import threading
-
-    if code is None:
-        code = 0
-    elif not isinstance(code, int):  # sys.exit("message"): print it, exit 1
-        click.echo(str(code), err=True)
-        code = 1
-    if threading.active_count() > 1 or sys.getprofile() or sys.gettrace():
-        sys.exit(code)
-    atexit._run_exitfuncs()
-    for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(OSError, ValueError):  # closed stream or broken pipe
-            stream.flush()
-    os._exit(code)
 
 
 if __name__ == "__main__":
