@@ -60,6 +60,7 @@ import numpy as np
 from facecloud import synthetic as syn
 from facecloud.cloud import PointCloud
 from facecloud.config import RegistrationConfig
+from facecloud.io import load_mesh_ply
 from facecloud.registration import align, rotation_angle_deg
 
 DATA = Path(
@@ -170,7 +171,7 @@ def ict_meshes() -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
 
 
 def spacetime_mesh(name: str) -> tuple[np.ndarray, np.ndarray]:
-    return syn.load_mesh_ply(DATA / "spacetime_faces" / f"{name}.ply")
+    return load_mesh_ply(DATA / "spacetime_faces" / f"{name}.ply")
 
 
 def synthetic_pairs(exprs, motion, seeds, points="20k"):

@@ -27,6 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from facecloud import synthetic as syn
+from facecloud.io import load_ict, load_mesh_ply
+from facecloud.synthetic.topology import face_topology
 
 DATA = Path(
     os.environ.get("FACECLOUD_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data")
@@ -52,7 +54,7 @@ def main() -> None:
     rows = []
 
     def cold():
-        syn._topology.cache_clear()
+        face_topology.cache_clear()
         syn.face_mesh("smile")
 
     rows.append(("face_mesh cold (topology + smile)", timed(cold, r), ""))
@@ -75,7 +77,7 @@ def main() -> None:
     )
     st = DATA / "spacetime_faces" / "neutral.ply"
     if st.exists():
-        V, F = syn.load_mesh_ply(st)
+        V, F = load_mesh_ply(st)
         T = syn.pose_in_front(V, roll=90.0)
         ri = syn.render_range_image(V, F, T_camera_mesh=T)
         rows.append(
@@ -87,7 +89,7 @@ def main() -> None:
         )
     ict = DATA / "ict_facekit" / "ict_face_region_expressions.npz"
     if ict.exists():
-        Vi, Fi = syn.load_ict(ict)
+        Vi, Fi = load_ict(ict)
         Ti = syn.pose_in_front(Vi)
         ri = syn.render_range_image(Vi, Fi, T_camera_mesh=Ti)
         rows.append(

@@ -13,7 +13,17 @@ import pytest
 from conftest import DATA, need
 from facecloud.cloud import Camera, PointCloud
 from facecloud.errors import FormatError, InputError
-from facecloud.io import describe, find_siblings, from_depth, read, write
+from facecloud.io import (
+    describe,
+    find_siblings,
+    from_depth,
+    load_ict,
+    load_mesh_ply,
+    read,
+    read_range_image,
+    write,
+    write_range_image,
+)
 
 SPACETIME = ["neutral", "smile", "disgust", "surprise"]
 RAP = DATA / "rap3df"
@@ -436,3 +446,104 @@ def test_ply_writer_refuses_a_non_ascii_attribute_name(tmp_path: Path, rng) -> N
     with pytest.raises(InputError, match="not ASCII"):
         write(cloud, tmp_path / "bad.ply")
     assert not (tmp_path / "bad.ply").exists()
+
+
+# -- the range-image writer ----------------------------------------------------------
+
+
+def _depth_scan(rng: np.random.Generator, T: np.ndarray | None = None) -> PointCloud:
+    """A 7 x 9 range scan with holes, sub-millimetre depths and colours, camera pose ``T``."""
+    depth = rng.uniform(900.0, 1100.0, (7, 9))
+    depth[rng.random((7, 9)) < 0.3] = 0.0
+    color = rng.integers(0, 256, (7, 9, 3)).astype(np.uint8)
+    cam = Camera(50.0, 52.0, 4.0, 3.0, 9, 7, np.eye(4) if T is None else T)
+    return from_depth(depth, cam, color)
+
+
+def test_range_image_writer_round_trip(tmp_path: Path, rng) -> None:
+    scan = _depth_scan(rng)
+    depth_path = write_range_image(scan, tmp_path / "front_depth.tiff")
+    assert depth_path == tmp_path / "front_depth.tiff"
+    assert find_siblings(depth_path) == (
+        tmp_path / "front_color.png",
+        tmp_path / "front_intrinsics.json",
+    )
+    back = read_range_image(depth_path)
+    np.testing.assert_array_equal(back.attributes["pixel"], scan.attributes["pixel"])
+    np.testing.assert_allclose(back.xyz, scan.xyz, rtol=F32, atol=0)  # float32 depth
+    np.testing.assert_array_equal(back.colors, scan.colors)  # 8-bit colours survive exactly
+    assert back.camera == scan.camera
+    # a cloud whose camera has moved: the depth written is z in the camera frame
+    T = np.eye(4)
+    T[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = [10.0, -20.0, 300.0]
+    moved = _depth_scan(np.random.default_rng(7), T)
+    write_range_image(moved, tmp_path / "moved_depth.tif")
+    again = read_range_image(tmp_path / "moved_depth.tif")
+    still = _depth_scan(np.random.default_rng(7))
+    np.testing.assert_allclose(again.xyz, still.xyz, rtol=F32, atol=1e-9)
+
+
+def test_range_image_writer_refuses_what_it_cannot_write(tmp_path: Path, rng) -> None:
+    scan = _depth_scan(rng)
+    out = tmp_path / "scan_depth.tiff"
+    with pytest.raises(InputError, match=r"scan_depth\.tiff: .*camera and a pixel"):
+        write_range_image(scan.replace(camera=None), out)
+    with pytest.raises(InputError, match="pixel"):
+        write_range_image(PointCloud(xyz=scan.xyz, camera=scan.camera), out)
+    far = dict(scan.attributes, pixel=scan.attributes["pixel"] + np.int32(5))
+    with pytest.raises(InputError, match="outside the camera's 9x7 image"):
+        write_range_image(PointCloud(xyz=scan.xyz, attributes=far, camera=scan.camera), out)
+    with pytest.raises(InputError, match=r"scan_depth\.png: .*TIFF"):
+        write_range_image(scan, tmp_path / "scan_depth.png")
+    assert list(tmp_path.iterdir()) == []
+
+
+# -- triangle meshes -----------------------------------------------------------------
+
+
+def test_mesh_ply_reader_keeps_triangles_and_names_bad_files(tmp_path: Path) -> None:
+    import plyfile
+
+    v = np.zeros(4, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+    v["x"] = [0.0, 1.0, 0.0, 1.0]
+    v["y"] = [0.0, 0.0, 1.0, 1.0]
+    tri = np.array([([0, 1, 2],), ([1, 3, 2],)], dtype=[("vertex_indices", "i4", (3,))])
+    plyfile.PlyData(
+        [plyfile.PlyElement.describe(v, "vertex"), plyfile.PlyElement.describe(tri, "face")]
+    ).write(str(tmp_path / "mesh.ply"))
+    V, F = load_mesh_ply(tmp_path / "mesh.ply")
+    assert V.dtype == np.float64 and F.dtype == np.int64
+    np.testing.assert_array_equal(V[:, 0], [0.0, 1.0, 0.0, 1.0])
+    np.testing.assert_array_equal(F, [[0, 1, 2], [1, 3, 2]])
+    quad = np.array([([0, 1, 3, 2],)], dtype=[("vertex_indices", "i4", (4,))])
+    plyfile.PlyData(
+        [plyfile.PlyElement.describe(v, "vertex"), plyfile.PlyElement.describe(quad, "face")]
+    ).write(str(tmp_path / "quad.ply"))
+    with pytest.raises(FormatError, match=r"quad\.ply: faces must be triangles"):
+        load_mesh_ply(tmp_path / "quad.ply")
+    write(PointCloud(xyz=np.zeros((3, 3))), tmp_path / "cloud.ply")  # vertices, no faces
+    with pytest.raises(FormatError, match=r"cloud\.ply: not a readable triangle-mesh PLY"):
+        load_mesh_ply(tmp_path / "cloud.ply")
+
+
+def test_ict_reader_scales_cm_to_mm_and_picks_expressions(tmp_path: Path) -> None:
+    path = tmp_path / "ict.npz"
+    neutral = np.arange(9.0).reshape(3, 3)
+    np.savez(
+        path,
+        triangles=np.array([[0, 1, 2]], np.int32),
+        neutral=neutral,
+        expressions=np.stack([neutral + 1.0, neutral + 2.0]),
+        expression_names=np.array(["jawOpen", "mouthSmile_L"]),
+    )
+    V, F = load_ict(path)
+    np.testing.assert_array_equal(V, 10.0 * neutral)
+    assert F.dtype == np.int64 and F.tolist() == [[0, 1, 2]]
+    np.testing.assert_array_equal(load_ict(path, "mouthSmile_L")[0], 10.0 * (neutral + 2.0))
+    np.testing.assert_array_equal(load_ict(path, 0)[0], 10.0 * (neutral + 1.0))
+    with pytest.raises(InputError, match="grin"):
+        load_ict(path, "grin")
+    np.savez(tmp_path / "other.npz", points=neutral)
+    with pytest.raises(FormatError, match=r"other\.npz: not an ICT face-region npz"):
+        load_ict(tmp_path / "other.npz")

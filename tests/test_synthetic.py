@@ -8,6 +8,8 @@ import pytest
 from conftest import DATA, need
 from facecloud import synthetic as syn
 from facecloud.errors import InputError
+from facecloud.io import load_ict, load_mesh_ply
+from facecloud.synthetic.shape import X_EYE, Y_EYE
 
 RES = 120  # a coarser face keeps the suite fast; the code paths are the same
 
@@ -133,8 +135,8 @@ def test_brow_raise_and_eye_close_move_their_regions(faces):
     # closing the eyes moves the lids (near the eye centres) and nothing below the nose
     lid = (
         skin
-        & (np.abs(np.abs(n.vertices[:, 0]) - syn.X_EYE) < 4)
-        & (np.abs(n.vertices[:, 1] - syn.Y_EYE) < 6)
+        & (np.abs(np.abs(n.vertices[:, 0]) - X_EYE) < 4)
+        & (np.abs(n.vertices[:, 1] - Y_EYE) < 6)
     )
     assert np.abs(e.vertices[lid, 1] - n.vertices[lid, 1]).max() > 3.0
     low = skin & (n.vertices[:, 1] < -40)
@@ -432,14 +434,39 @@ def test_scan_pair_exact_motion_and_no_motion():
     assert np.allclose(truth.source_in_target, src.xyz, atol=1e-6)
 
 
+def test_write_truth_stores_every_pair(tmp_path):
+    clouds, truths = syn.scan_sequence(
+        ["neutral", "smile", "frown"], head_motion=(4.0, 6.0), rng=2, resolution=RES
+    )
+    path = syn.write_truth(tmp_path / "truth.npz", truths)
+    assert path == tmp_path / "truth.npz"
+    with np.load(path) as d:
+        assert np.array_equal(d["triangles"], truths[0].triangles)
+        for k in range(len(clouds)):
+            assert d[f"scan{k}_vertices"].shape == truths[0].source_vertices.shape
+        assert np.array_equal(d["scan2_vertices"], truths[1].target_vertices)
+        for k, t in enumerate(truths):
+            assert np.array_equal(d[f"pair{k}_T_target_source"], t.T_target_source)
+            assert np.array_equal(
+                d[f"pair{k}_source_in_target"], t.source_in_target, equal_nan=True
+            )
+            assert d[f"pair{k}_source_in_target"].shape == (len(clouds[k]), 3)
+            assert np.array_equal(
+                d[f"pair{k}_target_landmark_forehead"], t.target_landmarks["forehead"]
+            )
+    with pytest.raises(InputError, match="at least two scans"):
+        syn.write_truth(tmp_path / "none.npz", [])
+    assert not (tmp_path / "none.npz").exists()
+
+
 # -- real meshes -------------------------------------------------------------------
 
 
 def test_spacetime_meshes_scan_into_plausible_clouds(rng):
     neutral = need(DATA / "spacetime_faces" / "neutral.ply")
     smile = need(DATA / "spacetime_faces" / "smile.ply")
-    Vn, F = syn.load_mesh_ply(neutral)
-    Vs, F2 = syn.load_mesh_ply(smile)
+    Vn, F = load_mesh_ply(neutral)
+    Vs, F2 = load_mesh_ply(smile)
     assert Vn.shape == (7118, 3) and np.array_equal(F, F2)
     T = syn.pose_in_front(Vn, frame="camera", roll=90.0)  # the capture lies on its side
     assert np.array_equal(syn.pose_in_front(Vn, roll=90.0), T)  # "auto" sees a capture frame
@@ -460,8 +487,8 @@ def test_spacetime_meshes_scan_into_plausible_clouds(rng):
 
 def test_ict_mesh_scans_into_plausible_cloud(rng):
     path = need(DATA / "ict_facekit" / "ict_face_region_expressions.npz")
-    V, F = syn.load_ict(path)
-    Vj, _ = syn.load_ict(path, "jawOpen")
+    V, F = load_ict(path)
+    Vj, _ = load_ict(path, "jawOpen")
     assert np.ptp(V[:, 0]) > 150  # cm scaled to mm
     T = syn.pose_in_front(V, frame="y_up")
     assert np.array_equal(syn.pose_in_front(V), T)  # "auto" sees a model centred at its origin

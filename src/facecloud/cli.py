@@ -474,12 +474,9 @@ def synth_cmd(
     """
     import re
 
-    import numpy as np
-
-    from facecloud._atomic import atomic_open
     from facecloud.errors import InputError
     from facecloud.io import write
-    from facecloud.synthetic import Expression, scan_sequence
+    from facecloud.synthetic import Expression, scan_sequence, write_truth
 
     if fmt not in ("ply", "pcd", "npz"):
         raise InputError(f"--format must be ply, pcd or npz, got {fmt!r}")
@@ -494,17 +491,9 @@ def synth_cmd(
         path = out / f"{k:02d}_{slug}.{fmt}"
         write(cloud, path)
         files.append({"file": str(path), "points": len(cloud)})
-    arrays = {}
-    for k, t in enumerate(truths[: len(expressions) - 1]):
-        pair = t.to_dict()
-        arrays["triangles"] = pair.pop("triangles")
-        arrays[f"scan{k}_vertices"] = pair.pop("source_vertices")
-        arrays[f"scan{k + 1}_vertices"] = pair.pop("target_vertices")
-        arrays.update({f"pair{k}_{name}": v for name, v in pair.items()})
-    if arrays:
-        with atomic_open(out / "truth.npz", "wb") as f:
-            np.savez(f, **arrays)
-    _print_json({"scans": files, "truth": str(out / "truth.npz") if arrays else None})
+    truths = truths[: len(expressions) - 1]
+    truth = write_truth(out / "truth.npz", truths) if truths else None
+    _print_json({"scans": files, "truth": None if truth is None else str(truth)})
 
 
 @app.command()

@@ -3,9 +3,10 @@
 It needs no data: :mod:`facecloud.synthetic` scans the procedural face with
 three expressions (neutral, smile, surprise) like the paper's 200 x 200 range
 camera, with noise, outliers, holes and a small head motion between scans.
-The scans are written as range images (float depth TIFF in mm, colour PNG,
-intrinsics JSON) and read back through the acquisition stage, so the demo
-runs exactly what a user's scans would go through::
+The scans are written as range images (:func:`facecloud.io.write_range_image`:
+float depth TIFF in mm, colour PNG, intrinsics JSON) and read back through the
+acquisition stage, so the demo runs exactly what a user's scans would go
+through::
 
     out/scans/<name>_depth.tiff, <name>_color.png, <name>_intrinsics.json
     out/clouds/<name>.ply           preprocessed, with normals (stages 1-3)
@@ -19,19 +20,14 @@ runs exactly what a user's scans would go through::
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
-from facecloud._atomic import atomic_open, atomic_path
-from facecloud.cloud import PointCloud
 from facecloud.config import Config
 
-__all__ = ["DEMO_EXPRESSIONS", "DemoResult", "run_demo", "write_range_image"]
+__all__ = ["DEMO_EXPRESSIONS", "DemoResult", "run_demo"]
 
 DEMO_EXPRESSIONS = ("neutral", "smile", "surprise")
 
@@ -45,44 +41,6 @@ class DemoResult:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
-def write_range_image(cloud: PointCloud, out_dir: Path, name: str) -> Path:
-    """Write a scanned cloud (with ``pixel`` attribute and ``camera``) as a range image.
-
-    Depth is float32 mm in a TIFF (sub-millimetre noise would be lost in an
-    integer PNG), 0 where there is no data; colour an 8-bit PNG; intrinsics
-    JSON in the layout of the shipped Kinect data. Returns the depth path.
-    """
-    import imageio.v3 as iio
-    import tifffile
-
-    cam = cloud.camera
-    if cam is None or "pixel" not in cloud.attributes:
-        raise ValueError("write_range_image needs a scan with a camera and a pixel attribute")
-    rows, cols = cloud.attributes["pixel"].T
-    depth = np.zeros((cam.height, cam.width), np.float32)
-    depth[rows, cols] = cloud.xyz[:, 2]
-    depth_path = out_dir / f"{name}_depth.tiff"
-    with atomic_path(depth_path) as tmp:
-        tifffile.imwrite(tmp, depth)
-    if cloud.colors is not None:
-        color = np.zeros((cam.height, cam.width, 3), np.uint8)
-        color[rows, cols] = np.round(cloud.colors * 255).astype(np.uint8)
-        with atomic_path(out_dir / f"{name}_color.png") as tmp:
-            iio.imwrite(tmp, color)
-    intrinsics = {
-        "width": cam.width,
-        "height": cam.height,
-        "fx": cam.fx,
-        "fy": cam.fy,
-        "cx": cam.cx,
-        "cy": cam.cy,
-        "depth_unit_m": 0.001,
-    }
-    with atomic_open(out_dir / f"{name}_intrinsics.json", "w") as f:
-        json.dump(intrinsics, f, indent=1)
-    return depth_path
-
-
 def run_demo(
     out: str | Path,
     frames: int = 30,
@@ -90,7 +48,13 @@ def run_demo(
     config: Config | None = None,
     log: Callable[[str], None] = lambda _msg: None,
 ) -> DemoResult:
-    """Run the whole pipeline on synthetic scans and write everything to ``out``."""
+    """Run the whole pipeline on synthetic scans and write everything to ``out`` (see above).
+
+    frames : frames of the morph through the three keyframes.
+    rng : seed of the scans (noise, outliers, holes, head motion) and of the morph.
+    config : the pipeline's settings (default :class:`~facecloud.config.Config`).
+    log : called with one line of progress per stage.
+    """
     from facecloud import io, pipeline, render, synthetic
 
     config = config or Config()
@@ -109,7 +73,8 @@ def run_demo(
     scan_dir = out / "scans"
     scan_dir.mkdir(parents=True, exist_ok=True)
     depth_paths = [
-        write_range_image(s, scan_dir, n) for s, n in zip(scans, DEMO_EXPRESSIONS, strict=True)
+        io.write_range_image(s, scan_dir / f"{n}_depth.tiff")
+        for s, n in zip(scans, DEMO_EXPRESSIONS, strict=True)
     ]
     keyframes = [io.read(p) for p in depth_paths]
     result.files += depth_paths

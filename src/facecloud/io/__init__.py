@@ -2,19 +2,23 @@
 
 ``read(path)`` dispatches on the extension (PLY, PCD, OBJ, XYZ/TXT, NPY/NPZ,
 depth images, scan descriptors); ``write(cloud, path)`` writes PLY, PCD, NPZ
-or XYZ; ``read_range_image`` / ``from_depth`` backproject depth images;
+or XYZ; ``read_range_image`` / ``from_depth`` backproject depth images and
+``write_range_image`` writes a scan as one; ``load_mesh_ply`` / ``load_ict``
+read triangle meshes (vertices and triangles, not clouds);
 ``describe`` summarises a cloud for ``facecloud info``. Every problem with an
 input raises :class:`~facecloud.errors.InputError` (``FormatError`` for
 corrupt or lying files) with a message that names the file.
 """
 
 from facecloud.io.formats import READ_EXTENSIONS, WRITE_EXTENSIONS, read, write
+from facecloud.io.mesh import load_ict, load_mesh_ply
 from facecloud.io.rangeimage import (
     find_siblings,
     from_depth,
     load_intrinsics,
     read_range_image,
     read_scan,
+    write_range_image,
 )
 from facecloud.io.summary import describe
 
@@ -24,9 +28,12 @@ __all__ = [
     "describe",
     "find_siblings",
     "from_depth",
+    "load_ict",
     "load_intrinsics",
+    "load_mesh_ply",
     "read",
     "read_range_image",
     "read_scan",
     "write",
+    "write_range_image",
 ]

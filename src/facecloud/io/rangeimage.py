@@ -18,6 +18,10 @@ from a JSON file (``fx fy cx cy width height`` as in ``rap3df``; or Open3D's
 with those keys, or a :class:`~facecloud.cloud.Camera`. Next to
 ``<name>_depth.png`` the colour image ``<name>_color.png`` and
 ``<name>_intrinsics.json`` are found by name.
+
+:func:`write_range_image` writes a scan back in that layout: float32 depth
+TIFF, 8-bit colour PNG and intrinsics JSON, which :func:`read_range_image`
+reads back to the same pixels.
 """
 
 from __future__ import annotations
@@ -33,11 +37,19 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from facecloud._atomic import atomic_open, atomic_path
 from facecloud.cloud import Camera, PointCloud
 from facecloud.errors import FaceCloudError, FormatError, InputError
 from facecloud.io import _common as c
 
-__all__ = ["find_siblings", "from_depth", "load_intrinsics", "read_range_image", "read_scan"]
+__all__ = [
+    "find_siblings",
+    "from_depth",
+    "load_intrinsics",
+    "read_range_image",
+    "read_scan",
+    "write_range_image",
+]
 
 _COLOR_WORDS = ("color", "colour", "rgb")
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
@@ -368,3 +380,76 @@ def read_scan(path: str | Path, **options: Any) -> PointCloud:
             kwargs[key] = float(spec[key])
     kwargs.update(options)
     return read_range_image(rel(spec["depth"], "depth"), **kwargs)
+
+
+def write_range_image(cloud: PointCloud, depth_path: str | Path) -> Path:
+    """Write a scanned cloud as a range image that :func:`read_range_image` reads back.
+
+    cloud : a scan with ``camera`` and the ``pixel`` attribute ((n, 2) row, col
+        inside the camera's image, one point per pixel), e.g. from
+        :func:`facecloud.synthetic.scan` or :func:`read_range_image`. Each
+        point's depth is its z in the camera frame (``camera.T_cloud_camera``
+        undone), in the cloud's unit.
+    depth_path : the depth image, ``.tif`` or ``.tiff`` (float32, so
+        sub-millimetre noise survives; 0 where no point); its siblings are
+        named as :func:`find_siblings` looks for them:
+        ``<name>_depth.tiff`` -> ``<name>_color.png`` (8-bit, written when the
+        cloud has colours) and ``<name>_intrinsics.json`` (the layout of the
+        shipped Kinect data, ``depth_unit_m`` 0.001: the depth is in mm).
+
+    Each file is written atomically. Returns ``depth_path``. A cloud without
+    camera or pixels, pixels outside the image, or another extension:
+    :class:`InputError` naming ``depth_path``.
+    """
+    import imageio.v3 as iio
+    import tifffile
+
+    depth_path = Path(depth_path)
+    if depth_path.suffix.lower() not in (".tif", ".tiff"):
+        raise InputError(
+            f"a range image is written as a float32 TIFF (.tif, .tiff), not {depth_path.suffix!r}",
+            depth_path,
+        )
+    cam = cloud.camera
+    if cam is None or "pixel" not in cloud.attributes:
+        raise InputError(
+            "writing a range image needs a scan with a camera and a pixel attribute", depth_path
+        )
+    pixel = np.asarray(cloud.attributes["pixel"])
+    if pixel.shape != (len(cloud), 2) or pixel.dtype.kind not in "iu":
+        raise InputError(f"pixel attribute must be (n, 2) integers, got {pixel.shape}", depth_path)
+    rows, cols = pixel.T
+    if len(pixel) and not (
+        rows.min() >= 0 and cols.min() >= 0 and rows.max() < cam.height and cols.max() < cam.width
+    ):
+        raise InputError(
+            f"pixels outside the camera's {cam.width}x{cam.height} image (width x height)",
+            depth_path,
+        )
+    xyz = cloud.xyz
+    T = cam.T_cloud_camera
+    if not np.array_equal(T, np.eye(4)):
+        xyz = (xyz - T[:3, 3]) @ T[:3, :3]  # cloud frame -> camera frame
+    depth = np.zeros((cam.height, cam.width), np.float32)
+    depth[rows, cols] = xyz[:, 2]
+    with atomic_path(depth_path) as tmp:
+        tifffile.imwrite(tmp, depth)
+    stem = depth_path.stem
+    base = stem[: -len("depth")] if stem.lower().endswith("depth") else stem + "_"
+    if cloud.colors is not None:
+        color = np.zeros((cam.height, cam.width, 3), np.uint8)
+        color[rows, cols] = np.round(cloud.colors * 255).astype(np.uint8)
+        with atomic_path(depth_path.with_name(base + "color.png")) as tmp:
+            iio.imwrite(tmp, color)
+    intrinsics = {
+        "width": cam.width,
+        "height": cam.height,
+        "fx": cam.fx,
+        "fy": cam.fy,
+        "cx": cam.cx,
+        "cy": cam.cy,
+        "depth_unit_m": 0.001,
+    }
+    with atomic_open(depth_path.with_name(base + "intrinsics.json"), "w") as f:
+        json.dump(intrinsics, f, indent=1)
+    return depth_path
