@@ -193,22 +193,13 @@ def scan_sequence(
     n_later = len(faces) - 1
     Ms = [np.eye(4), *_head_motions(head_motion, n_later, seq.centre, gen)]
     clouds, images, cams = [], [], []
+    options = (camera, noise, outlier_fraction, int(holes), gen, max_incidence)
     for V, M in zip(seq.vertices, Ms, strict=True):
-        cloud, ri = scan_with_render(
-            V,
-            seq.triangles,
-            seq.colors,
-            M @ seq.pose,
-            camera,
-            noise,
-            outlier_fraction,
-            int(holes),
-            gen,
-            max_incidence,
-        )
+        T = M @ seq.pose
+        cloud, ri = scan_with_render(V, seq.triangles, seq.colors, T, *options)
         clouds.append(cloud)
         images.append(ri)
-        cams.append(apply_transform(M @ seq.pose, V))
+        cams.append(apply_transform(T, V))
     truths = [
         _pair_truth(
             (clouds[k], clouds[k + 1]),
