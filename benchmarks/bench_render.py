@@ -24,9 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from facecloud import synthetic as S
+from facecloud.config import RenderConfig
 from facecloud.normals import estimate_normals
 from facecloud.render import AnimationWriter, fit_camera, render, splat, surfel_radii
-from facecloud.render.splatting import SKIN
+from facecloud.render.image import SKIN
 
 
 def timed(fn, repeat: int) -> tuple[float, float, float]:
@@ -78,7 +79,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         frames = [cloud.transform(np.eye(4))] * 10
         t = time.perf_counter()
-        with AnimationWriter(Path(tmp) / "a.mp4", width=args.size, height=args.size) as anim:
+        size = RenderConfig(width=args.size, height=args.size)
+        with AnimationWriter(Path(tmp) / "a.mp4", size) as anim:
             for c in frames:
                 anim.append(c)
         per = 1000 * (time.perf_counter() - t) / len(frames)

@@ -12,6 +12,7 @@ import pytest
 from scipy.ndimage import binary_erosion
 
 from facecloud.cloud import Camera, PointCloud
+from facecloud.config import RenderConfig
 from facecloud.errors import InputError
 from facecloud.render import (
     AnimationWriter,
@@ -344,12 +345,12 @@ def _frames(k: int = 4) -> list[PointCloud]:
 
 def test_gif_and_mp4_have_the_right_frame_count(tmp_path):
     frames = _frames(4)
-    gif = write_animation(frames, tmp_path / "a.gif", width=64, height=48, fps=10)
+    gif = write_animation(frames, tmp_path / "a.gif", RenderConfig(width=64, height=48, fps=10))
     assert iio.imread(gif, index=None).shape[:3] == (4, 48, 64)
     pytest.importorskip("imageio_ffmpeg")
     import imageio_ffmpeg
 
-    mp4 = write_animation(frames, tmp_path / "a.mp4", width=64, height=48, fps=10)
+    mp4 = write_animation(frames, tmp_path / "a.mp4", RenderConfig(width=64, height=48, fps=10))
     reader = imageio_ffmpeg.read_frames(str(mp4))
     meta = next(reader)
     assert tuple(meta["size"]) == (64, 48)
@@ -359,7 +360,7 @@ def test_gif_and_mp4_have_the_right_frame_count(tmp_path):
 
 def test_animation_writer_fixed_camera_and_abort(tmp_path):
     frames = _frames(3)
-    with AnimationWriter(tmp_path / "w.gif", width=48, height=48, fps=5) as anim:
+    with AnimationWriter(tmp_path / "w.gif", RenderConfig(width=48, height=48, fps=5)) as anim:
         images = [anim.append(c) for c in frames]
     cam = anim.camera
     assert cam is not None and np.allclose(
@@ -369,7 +370,7 @@ def test_animation_writer_fixed_camera_and_abort(tmp_path):
     assert iio.imread(tmp_path / "w.gif", index=None).shape[0] == 3
     with (
         pytest.raises(RuntimeError),
-        AnimationWriter(tmp_path / "x.gif", width=32, height=32) as anim,
+        AnimationWriter(tmp_path / "x.gif", RenderConfig(width=32, height=32)) as anim,
     ):
         anim.append(frames[0])
         raise RuntimeError("boom")
@@ -379,8 +380,6 @@ def test_animation_writer_fixed_camera_and_abort(tmp_path):
 
 
 def test_animation_writer_accepts_render_config(tmp_path):
-    from facecloud.config import RenderConfig
-
     with AnimationWriter(tmp_path / "c.gif", RenderConfig(width=40, height=30, fps=4)) as anim:
         anim.add(_frames(1)[0])  # the name the morph command uses
     assert iio.imread(tmp_path / "c.gif", index=None).shape[:3] == (1, 30, 40)
@@ -530,7 +529,9 @@ def test_one_render_pass_to_several_files(tmp_path):
     import imageio_ffmpeg
 
     frames = _frames(3)
-    out = write_animation(frames, [tmp_path / "a.gif", tmp_path / "a.mp4"], width=48, height=32)
+    out = write_animation(
+        frames, [tmp_path / "a.gif", tmp_path / "a.mp4"], RenderConfig(width=48, height=32)
+    )
     assert out == [tmp_path / "a.gif", tmp_path / "a.mp4"]
     gif = iio.imread(tmp_path / "a.gif", index=None)
     assert gif.shape[:3] == (3, 32, 48)
@@ -538,7 +539,7 @@ def test_one_render_pass_to_several_files(tmp_path):
     next(reader)
     assert sum(1 for _ in reader) == 3
     # the same images as rendering to one file
-    single = write_animation(frames, tmp_path / "b.gif", width=48, height=32)
+    single = write_animation(frames, tmp_path / "b.gif", RenderConfig(width=48, height=32))
     assert np.array_equal(iio.imread(single, index=None), gif)
 
 

@@ -358,10 +358,12 @@ def render_cmd(
 
       facecloud render neutral.ply smile.ply frame.ply --overlay --out fig7.png
     """
+    import dataclasses
+
     from facecloud.config import load_config
     from facecloud.render import render_files
 
-    opts = {
+    given = {
         "width": width,
         "height": height,
         "azimuth": azimuth,
@@ -369,7 +371,10 @@ def render_cmd(
         "roll": roll,
         "fps": fps,
     }
-    render_files(inputs, out, load_config(config).render, overlay=overlay, progress=True, **opts)
+    settings = dataclasses.replace(
+        load_config(config).render, **{k: v for k, v in given.items() if v is not None}
+    )
+    render_files(inputs, out, settings, overlay=overlay, progress=True)
 
 
 @app.command("view")
@@ -394,19 +399,16 @@ def view_cmd(
 
     Example: facecloud view frames/ --out viewer.html
     """
+    import dataclasses
+
     from facecloud.config import load_config
     from facecloud.render import view_files
 
-    cfg = load_config(config).render
-    view_files(
-        inputs,
-        out,
-        fps=fps or cfg.fps,
-        progress=True,
-        azimuth=cfg.azimuth,
-        elevation=cfg.elevation,
-        roll=cfg.roll if roll is None else roll,
+    given = {"fps": fps or None, "roll": roll}  # --fps 0 keeps the config's rate
+    settings = dataclasses.replace(
+        load_config(config).render, **{k: v for k, v in given.items() if v is not None}
     )
+    view_files(inputs, out, settings, progress=True)
 
 
 @app.command("synth")

@@ -35,22 +35,25 @@ __all__ = [
 
 @dataclass
 class PreprocessConfig:
-    """Stage 2: refinement and uniformity according to local density (facecloud.preprocess)."""
+    """Stage 2: refinement and uniformity according to local density (facecloud.preprocess).
+
+    How the defaults were chosen: docs/experiments/preprocess.md.
+    """
 
     outlier_k: int = 8
-    """neighbours for statistical outlier removal and cluster links (8 removed as many injected outliers as 16 on our scans, at half the query time)"""
+    """neighbours per point of the local outlier score, count (the cluster links always use 8)"""
     outlier_std: float = 3.0
     """drop points whose local outlier score (mean neighbour distance over that of the neighbours) exceeds median + outlier_std robust std; 0 = off"""
     cluster_link_spacings: float = 3.0
     """points closer than this many spacings are linked; 0 = no small-cluster removal"""
     cluster_min_fraction: float = 0.01
-    """drop linked pieces with fewer than this fraction of the points ..."""
+    """drop linked pieces with fewer than this fraction of the points (or than cluster_min_points)"""
     cluster_min_points: int = 50
-    """... or fewer than this many points"""
+    """drop linked pieces with fewer than this many points (or than cluster_min_fraction)"""
     boundary_spacings: float = 2.0
     """trim points within this many spacings of a border or depth discontinuity; 0 = off"""
     depth_jump_spacings: float = 10.0
-    """a range-image neighbour farther than this many spacings in depth marks a discontinuity (10 ~ an 84 degree slope; 4 flagged a third of a quantised Kinect face as border)"""
+    """a range-image neighbour farther than this many spacings in depth marks a discontinuity (10 ~ an 84 degree slope)"""
     boundary_min_hole: int = 9
     """range-image holes smaller than this many pixels are not borders"""
     crop_radius: float = 0.0
@@ -176,10 +179,12 @@ class MorphConfig:
 
 @dataclass
 class RenderConfig:
-    """Stage 7: surfel (splat) rendering."""
+    """Stage 7: surfel (splat) rendering (facecloud.render): image size, view, frame rate, look."""
 
     width: int = 512
+    """image width, pixels"""
     height: int = 512
+    """image height, pixels"""
     azimuth: float = 0.0
     """degrees, positive turns the camera to the face's left"""
     elevation: float = 0.0
@@ -187,8 +192,9 @@ class RenderConfig:
     roll: float = 0.0
     """degrees, turns the picture counter-clockwise (for data whose up is not -y)"""
     fps: int = 15
+    """frames per second of animations and of the HTML viewer's playback"""
     radius_scale: float = 1.0
-    """multiplies each surfel's radius (its mean distance to 6 neighbours)"""
+    """factor on each surfel's radius (its mean distance to 6 neighbours), unitless"""
     shading: bool = True
     """Lambert + weak highlight; false gives the flat point colours"""
 

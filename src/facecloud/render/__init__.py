@@ -1,10 +1,13 @@
 """Stage 7: rendering. Surfel splatting to images, animations (gif/mp4), a standalone HTML viewer.
 
+* :func:`splat` — the EWA surfel splatting core on plain arrays (``splatting``).
 * :func:`render` — one cloud to an ``(H, W, 3)`` uint8 image (CPU, headless, deterministic).
 * :func:`render_overlay` — source red, target blue, a frame black (paper Figure 7).
 * :func:`fit_camera` — the fixed view used for a cloud or a whole sequence.
 * :class:`AnimationWriter`, :func:`write_animation`, :func:`write_image` — files.
 * :func:`write_viewer` — one offline HTML file that plays the frames in WebGL.
+* :func:`render_files`, :func:`view_files` — the ``render`` and ``view`` commands, settings
+  from one :class:`~facecloud.config.RenderConfig`.
 """
 
 from __future__ import annotations
@@ -21,7 +24,8 @@ from facecloud.render.animation import (
     write_image,
 )
 from facecloud.render.camera import bounding_sphere, fit_camera, look_at
-from facecloud.render.splatting import SKIN, coverage, render, render_overlay, splat, surfel_radii
+from facecloud.render.image import SKIN, render, render_overlay, surfel_radii
+from facecloud.render.splatting import coverage, splat
 from facecloud.render.viewer import view_files, viewer_html, write_viewer
 
 __all__ = [

@@ -31,25 +31,12 @@ __all__ = [
     "AnimationWriter",
     "read_sequence",
     "render_files",
-    "render_settings",
     "write_animation",
     "write_image",
 ]
 
 ANIMATION_SUFFIXES = (".gif", ".mp4")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
-
-
-def render_settings(config: RenderConfig | None = None, **overrides: Any) -> dict[str, Any]:
-    """Width, height, azimuth, elevation, roll, fps, radius_scale, shading: ``overrides`` (when not
-    None) over ``config`` over the defaults of :class:`~facecloud.config.RenderConfig`."""
-    import dataclasses
-
-    from facecloud.config import RenderConfig
-
-    out = dataclasses.asdict(config if config is not None else RenderConfig())
-    out.update({k: v for k, v in overrides.items() if v is not None})
-    return out
 
 
 def write_image(image: NDArray[np.uint8], path: str | os.PathLike[str]) -> Path:
@@ -125,19 +112,22 @@ class AnimationWriter:
 
     Use as a context manager::
 
-        with AnimationWriter("anim.mp4", fps=15) as anim:
+        with AnimationWriter("anim.mp4", config) as anim:
             for cloud in frames:
                 anim.append(cloud)
 
-    The camera is fixed for the whole animation: ``camera`` when given, else
-    :func:`~facecloud.render.fit_camera` on the first cloud appended (with a
-    wider ``margin`` so later frames that move stay in view). ``render_options``
-    go to :func:`~facecloud.render.render` (``radius_scale``, ``shading``,
-    ``background``). Settings: keyword arguments over ``config`` (a
-    :class:`~facecloud.config.RenderConfig`: width, height, azimuth, elevation,
-    roll, fps, radius_scale, shading) over the defaults, so the morph command's
-    ``AnimationWriter(path, cfg.render)`` works as is; ``add`` is ``append``.
-    If the block raises, no file is left behind.
+    config : a :class:`~facecloud.config.RenderConfig` (default: its
+        defaults): frame rate, image size, view and the look of the surfels.
+    camera : fixed for the whole animation; default :func:`~facecloud.render.fit_camera`
+        on the first cloud appended with the config's view, with a wider
+        ``margin`` (fraction of the bounding sphere) so later frames that move
+        stay in view.
+    background : RGB in [0, 1] behind the surface (:func:`~facecloud.render.render`),
+        also the padding of odd-sized MP4 frames.
+
+    ``add`` is ``append``. If the block raises, no file is left behind.
+    Raises :class:`~facecloud.errors.InputError` for a suffix other than
+    .gif/.mp4 or a frame rate that is not positive.
     """
 
     def __init__(
@@ -145,56 +135,31 @@ class AnimationWriter:
         path: str | os.PathLike[str],
         config: RenderConfig | None = None,
         *,
-        fps: float | None = None,
         camera: Camera | None = None,
-        width: int | None = None,
-        height: int | None = None,
-        azimuth: float | None = None,
-        elevation: float | None = None,
-        roll: float | None = None,
         margin: float = 0.15,
-        **render_options: Any,
+        background: Sequence[float] = (1.0, 1.0, 1.0),
     ) -> None:
-        settings = render_settings(
-            config,
-            fps=fps,
-            width=width,
-            height=height,
-            azimuth=azimuth,
-            elevation=elevation,
-            roll=roll,
-        )
-        fps = settings.pop("fps")
-        for key in ("radius_scale", "shading"):
-            render_options.setdefault(key, settings.pop(key))
-        width, height = settings["width"], settings["height"]
-        azimuth, elevation = settings["azimuth"], settings["elevation"]
+        self.config = _settings(config)
         self.path = Path(path)
         self.suffix = self.path.suffix.lower()
         if self.suffix not in ANIMATION_SUFFIXES:
             raise InputError(
                 f"animation suffix must be .gif or .mp4, got {self.path.suffix!r}", self.path
             )
+        fps = self.config.fps
         if not fps > 0:
             raise InputError(f"fps must be > 0, got {fps}")
         self.fps = float(fps)
         self.camera = camera
-        self._fit = {
-            "width": width,
-            "height": height,
-            "azimuth": azimuth,
-            "elevation": elevation,
-            "roll": settings["roll"],
-            "margin": margin,
-        }
-        self._options = render_options
+        self.margin = margin
+        self.background = background
         self._stack: contextlib.ExitStack | None = None
         self._tmp: Path | None = None
         self._frames: list[NDArray[np.uint8]] = []
         self._ffmpeg: Any = None
         self.count = 0
-        bg = render_options.get("background", (1.0, 1.0, 1.0))
-        self._bg = np.rint(np.clip(np.asarray(bg, dtype=np.float64), 0, 1) * 255).astype(np.uint8)
+        bg = np.asarray(background, dtype=np.float64)
+        self._bg = np.rint(np.clip(bg, 0, 1) * 255).astype(np.uint8)
 
     def __enter__(self) -> AnimationWriter:
         self.open()
@@ -222,14 +187,11 @@ class AnimationWriter:
 
     def append(self, cloud: PointCloud) -> NDArray[np.uint8]:
         """Render ``cloud`` as the next frame; returns the ``(H, W, 3)`` image."""
-        from facecloud.render.camera import fit_camera
-        from facecloud.render.splatting import render
-
         if self.camera is None:
             if not len(cloud):
                 raise InputError("render: the first frame is empty (0 points); nothing to draw")
-            self.camera = fit_camera(cloud, **self._fit)
-        image = render(cloud, self.camera, **self._options)
+            self.camera = _fit_camera(cloud, self.config, margin=self.margin)
+        image = _render(cloud, self.camera, self.config, self.background)
         self.append_image(image)
         return image
 
@@ -315,55 +277,78 @@ def write_animation(
     path: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
     config: RenderConfig | None = None,
     *,
-    fps: float | None = None,
     camera: Camera | None = None,
-    width: int | None = None,
-    height: int | None = None,
-    azimuth: float | None = None,
-    elevation: float | None = None,
-    roll: float | None = None,
+    background: Sequence[float] = (1.0, 1.0, 1.0),
     progress: bool = False,
-    **render_options: Any,
 ) -> Path | list[Path]:
     """Render a sequence of clouds into a GIF or MP4 with one camera fitted to all frames.
 
     ``path`` may be a list (e.g. ``["anim.gif", "anim.mp4"]``): every frame is
-    rendered once and written to each file. Settings: keyword arguments over
-    ``config`` over the defaults. ``progress`` shows a rich progress bar over
-    the frames. Returns the path (the list of paths for a list).
+    rendered once and written to each file. ``config``: a
+    :class:`~facecloud.config.RenderConfig` (default: its defaults);
+    ``camera`` replaces the fitted one; ``background`` as for
+    :class:`AnimationWriter`. ``progress`` shows a rich progress bar over the
+    frames. Returns the path (the list of paths for a list).
     """
-    from facecloud.render.camera import fit_camera
-    from facecloud.render.splatting import render
-
     paths = [Path(path)] if isinstance(path, str | os.PathLike) else [Path(p) for p in path]
     frames = list(clouds)
     if not frames:
         raise InputError("animation has no frames", paths[0] if paths else None)
-    s = render_settings(
-        config, fps=fps, width=width, height=height, azimuth=azimuth, elevation=elevation, roll=roll
-    )
+    settings = _settings(config)
     if camera is None:
-        camera = fit_camera(
-            frames,
-            width=s["width"],
-            height=s["height"],
-            azimuth=s["azimuth"],
-            elevation=s["elevation"],
-            roll=s["roll"],
-        )
-    for key in ("radius_scale", "shading"):
-        render_options.setdefault(key, s[key])
-    bg = render_options.get("background", (1.0, 1.0, 1.0))
+        camera = _fit_camera(frames, settings)
     with contextlib.ExitStack() as stack:
         writers = [
-            stack.enter_context(AnimationWriter(p, fps=s["fps"], camera=camera, background=bg))
+            stack.enter_context(AnimationWriter(p, settings, camera=camera, background=background))
             for p in paths
         ]
         for cloud in _progress(frames, "rendering", progress):
-            image = render(cloud, camera, **render_options)
+            image = _render(cloud, camera, settings, background)
             for w in writers:
                 w.append_image(image)
     return paths[0] if isinstance(path, str | os.PathLike) else paths
+
+
+def _settings(config: RenderConfig | None) -> RenderConfig:
+    """``config``, or the defaults of :class:`~facecloud.config.RenderConfig`."""
+    from facecloud.config import RenderConfig
+
+    return config if config is not None else RenderConfig()
+
+
+def _view(config: RenderConfig) -> dict[str, Any]:
+    """The image size and view of ``config``, as keywords of :func:`~facecloud.render.fit_camera`."""
+    return {
+        "width": config.width,
+        "height": config.height,
+        "azimuth": config.azimuth,
+        "elevation": config.elevation,
+        "roll": config.roll,
+    }
+
+
+def _fit_camera(
+    clouds: PointCloud | Sequence[PointCloud], config: RenderConfig, margin: float = 0.05
+) -> Camera:
+    """:func:`~facecloud.render.fit_camera` with the size and view of ``config``."""
+    from facecloud.render.camera import fit_camera
+
+    return fit_camera(clouds, **_view(config), margin=margin)
+
+
+def _render(
+    cloud: PointCloud, camera: Camera, config: RenderConfig, background: Sequence[float]
+) -> NDArray[np.uint8]:
+    """:func:`~facecloud.render.render` with the surfel look of ``config``."""
+    from facecloud.render.image import render
+
+    return render(
+        cloud,
+        camera,
+        background=background,
+        radius_scale=config.radius_scale,
+        shading=config.shading,
+    )
 
 
 def _progress(items: Sequence[Any], label: str, show: bool) -> Iterable[Any]:
@@ -387,7 +372,6 @@ def render_files(
     *,
     overlay: bool = False,
     progress: bool = False,
-    **overrides: Any,
 ) -> Path:
     """What ``facecloud render`` does: read the inputs, render, write ``out`` by its suffix.
 
@@ -397,11 +381,13 @@ def render_files(
         folder's first, last and middle frame) or ``.gif`` / ``.mp4`` (the whole
         sequence; with ``overlay`` every frame in black over the first (red) and
         the last (blue)).
-    overrides : width, height, azimuth, elevation, roll, fps (None = from ``config``).
+    config : a :class:`~facecloud.config.RenderConfig` (default: its defaults).
+        The overlay uses its size, view and frame rate; the surfel look
+        (``radius_scale``, ``shading``) applies to plain renderings only.
+    Returns ``out``.
     """
     from facecloud.io import read
-    from facecloud.render.camera import fit_camera
-    from facecloud.render.splatting import render, render_overlay
+    from facecloud.render.image import render_overlay
 
     out = Path(out)
     suffix = out.suffix.lower()
@@ -410,36 +396,43 @@ def render_files(
             f"output suffix must be .png (one cloud) or .gif/.mp4 (a sequence), got {out.suffix!r}",
             out,
         )
-    s = render_settings(config, **overrides)
+    settings = _settings(config)
     frames = read_sequence(inputs)
     clouds = [read(p) for _, p in _progress(frames, "reading", progress)]
-    fit = {k: s[k] for k in ("width", "height", "azimuth", "elevation", "roll")}
-    look = {"radius_scale": s["radius_scale"], "shading": s["shading"]}
     if suffix in IMAGE_SUFFIXES:
-        if overlay:
-            if len(clouds) < 2:
-                raise InputError("--overlay needs SOURCE TARGET [FRAME] (or a morph folder)")
-            frame = (
-                clouds[2]
-                if len(clouds) == 3
-                else (clouds[len(clouds) // 2] if len(clouds) > 3 else None)
-            )
-            image = render_overlay(
-                clouds[0], clouds[-1] if len(clouds) != 3 else clouds[1], frame, **fit
-            )
-        else:
-            if len(clouds) != 1:
-                raise InputError(
-                    f"a {suffix} image holds one cloud, got {len(clouds)}; write .gif or .mp4 for a sequence",
-                    out,
-                )
-            image = render(clouds[0], **fit, **look)
-        return write_image(image, out)
+        return write_image(_image(clouds, out, settings, overlay), out)
     if overlay:
         source, target = clouds[0], clouds[-1]
-        camera = fit_camera(clouds, **fit)
-        with AnimationWriter(out, fps=s["fps"], camera=camera) as anim:
+        camera = _fit_camera(clouds, settings)
+        with AnimationWriter(out, settings, camera=camera) as anim:
             for cloud in _progress(clouds, "rendering", progress):
                 anim.append_image(render_overlay(source, target, cloud, camera))
         return out
-    return write_animation(clouds, out, config, progress=progress, **overrides)
+    return write_animation(clouds, out, settings, progress=progress)
+
+
+def _image(
+    clouds: list[PointCloud], out: Path, config: RenderConfig, overlay: bool
+) -> NDArray[np.uint8]:
+    """The one image of :func:`render_files`: ``clouds[0]``, or with ``overlay``
+    SOURCE TARGET [FRAME] (a longer sequence: first, last and middle)."""
+    from facecloud.render.image import render, render_overlay
+
+    if overlay:
+        if len(clouds) < 2:
+            raise InputError("--overlay needs SOURCE TARGET [FRAME] (or a morph folder)")
+        if len(clouds) == 3:
+            source, target, frame = clouds
+        else:
+            source, target = clouds[0], clouds[-1]
+            frame = clouds[len(clouds) // 2] if len(clouds) > 3 else None
+        return render_overlay(source, target, frame, **_view(config))
+    if len(clouds) != 1:
+        raise InputError(
+            f"a {out.suffix.lower()} image holds one cloud, got {len(clouds)}; "
+            "write .gif or .mp4 for a sequence",
+            out,
+        )
+    return render(
+        clouds[0], **_view(config), radius_scale=config.radius_scale, shading=config.shading
+    )

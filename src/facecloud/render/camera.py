@@ -98,6 +98,32 @@ def fit_camera(
         radius = 1.0
     if sensor is None:
         sensor = seq[0].camera
+    back, dist, default_down = _view_direction(seq, centre, radius, sensor)
+    d = default_down if down is None else np.asarray(down, dtype=np.float64).reshape(3)
+    T = _orbit(centre, dist, back, d, azimuth, elevation, roll)
+    half_angle = np.arcsin(min(radius * (1.0 + margin) / dist, 0.999))
+    f = 0.5 * min(width, height) / np.tan(half_angle)
+    return Camera(
+        fx=f,
+        fy=f,
+        cx=(width - 1) / 2.0,
+        cy=(height - 1) / 2.0,
+        width=int(width),
+        height=int(height),
+        T_cloud_camera=T,
+    )
+
+
+def _view_direction(
+    seq: list[PointCloud], centre: NDArray[np.float64], radius: float, sensor: Camera | None
+) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
+    """Where the un-orbited camera sits: ``(back, dist, down)``.
+
+    ``back`` (3,) unit, from the sphere ``centre`` toward the camera; ``dist``
+    its distance (cloud unit, at least 5 sphere radii); ``down`` (3,) the
+    default image-down direction. In order of preference: toward ``sensor``,
+    along the mean normal of ``seq``, toward -z (see :func:`fit_camera`).
+    """
     default_down = np.array([0.0, 1.0, 0.0])
     if sensor is not None:
         to_cam = sensor.position - centre
@@ -113,9 +139,23 @@ def fit_camera(
         count = sum(len(c) for c in seq if c.normals is not None)
         mean_n = nsum / max(count, 1)
         back = _unit(mean_n) if np.linalg.norm(mean_n) > 0.2 else np.array([0.0, 0.0, -1.0])
-    d = default_down if down is None else np.asarray(down, dtype=np.float64).reshape(3)
+    return back, dist, default_down
+
+
+def _orbit(
+    centre: NDArray[np.float64],
+    dist: float,
+    back: NDArray[np.float64],
+    down: NDArray[np.float64],
+    azimuth: float,
+    elevation: float,
+    roll: float,
+) -> NDArray[np.float64]:
+    """(4, 4) ``T_cloud_camera`` of the camera at ``centre + dist * back`` looking at
+    ``centre`` with image-down ``down``, orbited by ``azimuth`` and ``elevation`` and
+    rolled by ``roll`` (degrees, see :func:`fit_camera`)."""
     # orbit in the un-orbited camera's own axes: right = x, up = -y
-    base = look_at(centre + dist * back, centre, d)
+    base = look_at(centre + dist * back, centre, down)
     right, up = base[:3, 0], -base[:3, 1]
     az, el = np.radians(azimuth), np.radians(np.clip(elevation, -89.0, 89.0))
     b = np.cos(az) * back + np.sin(az) * right
@@ -125,17 +165,7 @@ def fit_camera(
         c, s = np.cos(np.radians(roll)), np.sin(np.radians(roll))
         x, y = T[:3, 0].copy(), T[:3, 1].copy()
         T[:3, 0], T[:3, 1] = c * x + s * y, -s * x + c * y
-    half_angle = np.arcsin(min(radius * (1.0 + margin) / dist, 0.999))
-    f = 0.5 * min(width, height) / np.tan(half_angle)
-    return Camera(
-        fx=f,
-        fy=f,
-        cx=(width - 1) / 2.0,
-        cy=(height - 1) / 2.0,
-        width=int(width),
-        height=int(height),
-        T_cloud_camera=T,
-    )
+    return T
 
 
 def _orbit_down(back: NDArray[np.float64], base: NDArray[np.float64]) -> NDArray[np.float64]:

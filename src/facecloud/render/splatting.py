@@ -4,91 +4,58 @@ The method (Zwicker et al. 2001, "Surface splatting"; Botsch et al. 2005 for
 the two-pass visibility) in plain vectorised numpy:
 
 1. Each point is a disc in its tangent plane (normal from the cloud) with a
-   support radius ``r`` from its own neighbourhood (:func:`surfel_radii`) and
-   an object-space Gaussian of sigma ``r / 2``.
+   support radius ``r`` from its own neighbourhood
+   (:func:`~facecloud.render.surfel_radii`) and an object-space Gaussian of
+   sigma ``r / 2``; discs that cannot reach the image are culled
+   (:func:`_project`).
 2. The disc's Gaussian is mapped to the screen through the local Jacobian of
    the perspective projection and convolved with a screen-space low-pass of
    half a pixel (EWA resampling filter): a 2x2 conic per splat. Tiny or
    edge-on splats therefore still cover about one pixel (antialiasing) with a
-   weight in proportion to their true footprint.
+   weight in proportion to their true footprint (:func:`_footprints`).
 3. Splats are grouped by footprint size and rasterised as whole blocks of
-   pixel windows at once.
+   pixel windows at once (:func:`_windows`, :func:`_blocks`, :func:`_rasterise`).
 4. Visibility splatting: a depth pass stores, per pixel, the front depth plus
    an offset of one splat radius; the colour pass accumulates only the
    fragments behind no more than that, so overlapping splats of the front
-   surface blend while hidden surfaces are rejected.
+   surface blend while hidden surfaces are rejected (:func:`_visibility_pass`,
+   :func:`_accumulate`).
 5. Colour is the normalised sum ``sum(w c) / sum(w)`` over the visible
    fragments; the summed weight of all fragments, relative to its typical
    value, gives the coverage (alpha) used to blend the silhouette into the
-   background.
+   background (:func:`_normalise`, :func:`coverage`).
 6. Footprints of nearly edge-on discs are tilted back to at most ~73 degrees
    from the view (shading keeps the true normal), so noisy normals cannot
-   shrink a splat to a line.
+   shrink a splat to a line (:func:`_orient`).
 
 Shading is per splat (Lambert plus a weak Blinn highlight, light fixed to the
-camera), so the normalised blend interpolates it smoothly across splats.
+camera, :func:`_shade`), so the normalised blend interpolates it smoothly
+across splats. Clouds become surfels and images in :mod:`facecloud.render.image`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
-from facecloud.cloud import Camera, PointCloud, as_points
+from facecloud.cloud import Camera, as_points
 from facecloud.errors import InputError
 
-__all__ = ["SKIN", "render", "render_overlay", "splat", "surfel_radii"]
-
-SKIN = (0.86, 0.69, 0.58)
-"""RGB in [0, 1] of points without colour: a neutral skin tone."""
+__all__ = ["coverage", "splat"]
 
 _CUT = 2.0  # kernel support, in object-space sigmas
 _LOWPASS = 0.25  # screen-space low-pass variance, pixels^2 (sigma = 0.5 px)
 _MAX_HALF = 48  # largest splat window half-size, pixels
 _MIN_COS = np.float32(0.3)  # footprints never tilt further than ~73 degrees from the view
 _FAR = np.float32(1e30)  # depth of fragments outside every footprint
+_FLOOR_W = np.float32(np.exp(-0.5 * _CUT**2))  # the kernel's value at the cut, subtracted
+_ZERO = np.float32(0.0)
 _LIGHT = np.array([-0.35, -0.45, -1.0]) / np.linalg.norm(
     [-0.35, -0.45, -1.0]
 )  # toward the light, camera frame
-
-
-def surfel_radii(
-    xyz: ArrayLike, k: int = 6, scale: float = 1.0, tree: cKDTree | None = None
-) -> NDArray[np.float64]:
-    """Support radius of each point's disc: ``scale`` times its mean distance to ``k`` neighbours.
-
-    xyz : (n, 3) float
-    Returns (n,) float64 in the cloud's unit. On a regular grid of spacing h,
-    k=6 gives about 1.14 h: discs overlap enough to close the surface, and a
-    sparse region gets larger discs than a dense one. Two caps: at most 3x the
-    distance to the second neighbour (a small isolated clump, whose nearest
-    points are close but the rest far, stays small) and at most 4x the median
-    radius (a lone outlier does not become a blob).
-    """
-    pts = as_points(xyz)
-    n = len(pts)
-    if n < 2:
-        return np.ones(n)
-    k = int(min(max(k, 2), n - 1))
-    tree = cKDTree(pts) if tree is None else tree
-    d, _ = tree.query(pts, k=k + 1, workers=-1)
-    return scale * _radii_from_distances(d)
-
-
-def _radii_from_distances(d: NDArray[np.float64]) -> NDArray[np.float64]:
-    """:func:`surfel_radii` from sorted neighbour distances ``d`` (n, k+1), column 0 the point itself."""
-    r = d[:, 1:].mean(axis=1)
-    if d.shape[1] > 2:
-        second = d[:, 2]
-        r = np.where(second > 0, np.minimum(r, 3.0 * second), r)
-    med = float(np.median(r))
-    if med <= 0:  # duplicated points
-        med = float(r.max()) or 1.0
-        r = np.where(r > 0, r, med)
-    return np.minimum(r, 4.0 * med)
 
 
 def _shade(
@@ -126,7 +93,7 @@ def splat(
 
     xyz, normals : (n, 3) float, cloud frame (normals unit length, either sign)
     colors : (n, 3) float in [0, 1]
-    radii : (n,) float, disc support radius in the cloud's unit (:func:`surfel_radii`)
+    radii : (n,) float, disc support radius in the cloud's unit (:func:`~facecloud.render.surfel_radii`)
     depth_offset : visibility-splatting epsilon, in splat radii
 
     Returns
@@ -141,6 +108,12 @@ def splat(
         :func:`coverage`).
     depth : (H, W) float32, only with ``return_depth``
         Front depth (camera z) plus the visibility offset; inf where empty.
+
+    The steps, in order (module docstring): :func:`_project` (camera frame,
+    culling), :func:`_orient` (two-sided normals, shading, footprint tilt),
+    :func:`_footprints` (EWA conics), :func:`_windows` (pixel boxes),
+    :func:`_visibility_pass` (depth and coverage), :func:`_accumulate` (colour
+    of the visible fragments), :func:`_normalise` (images).
     """
     pts = as_points(xyz)
     nrm = as_points(normals, "normals")
@@ -151,13 +124,54 @@ def splat(
             f"splat: xyz, normals, colors, radii lengths differ: {len(pts)}, {len(nrm)}, {len(col)}, {len(rad)}"
         )
     W, H = int(camera.width), int(camera.height)
+    s = _project(pts, nrm, col, rad, camera)
+    if not len(s.p):
+        empty = (np.zeros((H, W, 3), np.float32), np.zeros((H, W), np.float32))
+        return (*empty, np.full((H, W), np.inf, np.float32)) if return_depth else empty
+    footprint_n, cos, dist, shaded = _orient(s.p, s.n, s.colors, shading)
+    fp = _footprints(s.p, footprint_n, s.r, cos, dist, s.fx, s.fy, depth_offset)
+    win = _windows(s.u0, s.v0, fp.va, fp.vc, W, H)
+    zbuf, wall, fragments = _visibility_pass(fp, win, W, H)
+    rgb_sum, wsum = _accumulate(fragments, zbuf, shaded, H * W)
+    image, weight, depth = _normalise(rgb_sum, wsum, wall, zbuf, H, W)
+    if return_depth:
+        return image, weight, depth
+    return image, weight
+
+
+class _Splats(NamedTuple):
+    """The splats left after culling (m of them), in the camera frame, float32 except ``colors``."""
+
+    p: NDArray[np.float32]  # (m, 3) disc centres, camera frame, cloud unit
+    n: NDArray[np.float32]  # (m, 3) unit normals, camera frame, either sign
+    r: NDArray[np.float32]  # (m,) support radii, cloud unit
+    u0: NDArray[np.float32]  # (m,) projected centre, pixel column
+    v0: NDArray[np.float32]  # (m,) projected centre, pixel row
+    colors: NDArray[np.float64]  # (m, 3) RGB in [0, 1]
+    fx: np.float32  # focal lengths, pixels
+    fy: np.float32
+
+
+def _project(
+    pts: NDArray[np.float64],
+    nrm: NDArray[np.float64],
+    col: NDArray[np.float64],
+    rad: NDArray[np.float64],
+    camera: Camera,
+) -> _Splats:
+    """Step 1: the discs in the camera frame, projected; those that cannot reach the image culled.
+
+    pts, nrm, col : (n, 3) float64, cloud frame; rad : (n,) float64, cloud unit.
+    A disc is culled when it lies behind the camera (z at most 1e-6 of the
+    farthest |z|) or its projected centre lies farther outside the image than
+    its reach (``_CUT`` projected radii plus one pixel).
+    """
+    W, H = int(camera.width), int(camera.height)
     fx, fy, cx, cy = (np.float32(v) for v in (camera.fx, camera.fy, camera.cx, camera.cy))
     T = np.linalg.inv(camera.T_cloud_camera)
     p = (pts @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
     n = (nrm @ T[:3, :3].T).astype(np.float32)
     r = rad.astype(np.float32)
-
-    # cull: behind the camera, or projected centre far outside the image
     z = p[:, 2]
     near = np.float32(1e-6) * max(float(np.abs(z).max(initial=0.0)), 1e-30)
     keep = z > near
@@ -169,18 +183,26 @@ def splat(
     if not keep.all():
         p, n, r, u0, v0 = p[keep], n[keep], r[keep], u0[keep], v0[keep]
         col = col[keep]
-    rgb_sum = np.zeros((3, H * W), np.float32)
-    wsum = np.zeros(H * W, np.float32)
-    if not len(p):
-        empty = (rgb_sum.T.reshape(H, W, 3), wsum.reshape(H, W))
-        return (*empty, np.full((H, W), np.inf, np.float32)) if return_depth else empty
+    return _Splats(p, n, r, u0, v0, col, fx, fy)
 
+
+def _orient(
+    p: NDArray[np.float32], n: NDArray[np.float32], colors: NDArray[np.float64], shading: bool
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+    """Step 2: normals turned toward the camera, the shaded colours, the footprint normals.
+
+    p, n : (m, 3) float32, camera frame (``n`` is modified in place); colors : (m, 3).
+    Returns ``(footprint_n, cos, dist, shaded)``: footprint normals (m, 3),
+    the cosine between them and the direction to the camera (m,), at least
+    ``_MIN_COS`` (discs nearly edge-on are tilted back toward the viewer, so
+    noisy or grazing normals cannot shrink a splat to a line and open holes;
+    shading keeps the true normal), the distance to the camera (m,) in the
+    cloud's unit, and the shaded RGB (m, 3) in [0, 1] (:func:`_shade`).
+    """
     # two-sided: turn every normal toward the camera
     ndp = np.einsum("ij,ij->i", n, p)
     n[ndp > 0] *= -1
-    shaded = _shade(p, n, col.astype(np.float32), shading)
-    # footprint normal: tilted toward the viewer where the disc is nearly edge-on, so
-    # noisy or grazing normals cannot shrink a splat to a line and open holes
+    shaded = _shade(p, n, colors.astype(np.float32), shading)
     dist = np.linalg.norm(p, axis=1)
     view = -p / dist[:, None]
     cos = np.einsum("ij,ij->i", n, view)
@@ -190,7 +212,44 @@ def splat(
         side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-12)
         n[steep] = side * np.sqrt(1 - _MIN_COS**2) + view[steep] * _MIN_COS
         cos[steep] = _MIN_COS
+    return n, cos, dist, shaded
 
+
+class _Footprints(NamedTuple):
+    """Each splat's screen-space footprint (m splats, float32)."""
+
+    z: NDArray[np.float32]  # (m,) centre depth (camera z), cloud unit
+    r: NDArray[np.float32]  # (m,) support radius, cloud unit
+    qa: NDArray[np.float32]  # (m,) conic: the weight is exp(-q / 2),
+    qb: NDArray[np.float32]  # q = qa du^2 + 2 qb du dv + qc dv^2, (du, dv) in pixels
+    qc: NDArray[np.float32]
+    va: NDArray[np.float32]  # (m,) screen variance along u, pixels^2
+    vc: NDArray[np.float32]  # (m,) screen variance along v, pixels^2
+    norm: NDArray[np.float32]  # (m,) EWA normalisation of the weight
+    gu: NDArray[np.float32]  # (m,) depth change per pixel along u, cloud unit
+    gv: NDArray[np.float32]  # (m,) depth change per pixel along v, cloud unit
+    eps: NDArray[np.float32]  # (m,) visibility offset, cloud unit
+
+
+def _footprints(
+    p: NDArray[np.float32],
+    n: NDArray[np.float32],
+    r: NDArray[np.float32],
+    cos: NDArray[np.float32],
+    dist: NDArray[np.float32],
+    fx: np.float32,
+    fy: np.float32,
+    depth_offset: float,
+) -> _Footprints:
+    """Step 3: the EWA resampling filter of every disc (Zwicker et al. 2001).
+
+    p, n : (m, 3) float32 centres and footprint normals, camera frame;
+    r : (m,) radii; cos, dist : (m,) from :func:`_orient`; fx, fy in pixels;
+    depth_offset in radii. The disc's object-space Gaussian (sigma ``r / 2``)
+    is mapped through the projection's Jacobian ``J = d(pixel) / d(disc
+    coords)`` and convolved with the ``_LOWPASS`` screen filter; the disc's
+    plane gives the depth as a linear function of the pixel offset.
+    """
     # tangent basis (t1, t2) of each disc
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     iz = 1.0 / z
@@ -218,8 +277,31 @@ def splat(
     gu = -z * n[:, 0] / (fx * ndd)
     gv = -z * n[:, 1] / (fy * ndd)
     eps = np.float32(depth_offset) * r
+    return _Footprints(z, r, qa, qb, qc, va, vc, norm, gu, gv, eps)
 
-    # pixel window of each splat: the pixel centres within the ellipse's bounding box
+
+class _Windows(NamedTuple):
+    """Each splat's pixel window: the pixel centres within its ellipse's bounding box (m splats)."""
+
+    c0: NDArray[np.intp]  # (m,) first column
+    r0: NDArray[np.intp]  # (m,) first row
+    nu: NDArray[np.intp]  # (m,) columns, at least 1
+    nv: NDArray[np.intp]  # (m,) rows, at least 1
+    fu: NDArray[np.float32]  # (m,) column offset of the first pixel centre from the splat's, pixels
+    fv: NDArray[np.float32]  # (m,) row offset, pixels
+    inside: NDArray[np.bool_]  # (m,) the whole window lies in the image
+
+
+def _windows(
+    u0: NDArray[np.float32],
+    v0: NDArray[np.float32],
+    va: NDArray[np.float32],
+    vc: NDArray[np.float32],
+    W: int,
+    H: int,
+) -> _Windows:
+    """Step 4: pixel windows of ``_CUT`` screen sigmas (``va``, ``vc`` in pixels^2), at most
+    ``_MAX_HALF`` pixels each side of the centre ``(u0, v0)``, in a ``W`` x ``H`` image."""
     eu = np.minimum(_CUT * np.sqrt(va), _MAX_HALF)
     ev = np.minimum(_CUT * np.sqrt(vc), _MAX_HALF)
     c0 = np.ceil(u0 - eu).astype(np.intp)
@@ -229,59 +311,135 @@ def splat(
     fu = (c0 - u0).astype(np.float32)  # offset of the window's first pixel centre
     fv = (r0 - v0).astype(np.float32)
     inside = (c0 >= 0) & (c0 + nu <= W) & (r0 >= 0) & (r0 + nv <= H)
-    floor_w = np.float32(np.exp(-0.5 * _CUT**2))
-    zero = np.float32(0.0)
-    outside = H * W  # fragments off the image land in one spare pixel
+    return _Windows(c0, r0, nu, nv, fu, fv, inside)
 
-    key = nu.astype(np.int64) * (2 * _MAX_HALF + 2) + nv
-    order = np.argsort(key, kind="stable")
-    bounds = np.flatnonzero(np.diff(key[order])) + 1
+
+# one fragment of a splat: (pixel indices (f,), depth, weight, splat indices (b,)), with
+# depth and weight (b, rows, cols) float32
+_Fragments = tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32], NDArray[np.intp]]
+
+
+def _visibility_pass(
+    fp: _Footprints, win: _Windows, W: int, H: int
+) -> tuple[NDArray[np.float32], NDArray[np.float32], list[_Fragments]]:
+    """Step 5: rasterise every splat; per pixel, the front depth and the coverage.
+
+    Returns ``(zbuf, wall, fragments)``: ``zbuf`` (H*W + 1,) float32 the
+    smallest ``depth + eps`` of the fragments inside a footprint (inf where
+    none, ``_FAR`` or more where only outside ones), ``wall`` (H*W + 1,)
+    float32 the summed weight of every fragment, hidden or not, and the
+    fragments, block by block, for :func:`_accumulate`. Index ``H*W`` is a
+    spare pixel collecting the fragments that fall off the image.
+    """
     zbuf = np.full(H * W + 1, np.inf, np.float32)
     wall = np.zeros(H * W + 1, np.float32)  # coverage: every fragment, hidden or not
     fragments = []
+    for m, ou, ov in _blocks(win.nu, win.nv):
+        pix, depth, w, front = _rasterise(fp, win, m, ou, ov, W, H)
+        np.minimum.at(zbuf, pix, front.ravel())
+        np.add.at(wall, pix, w.ravel())
+        fragments.append((pix, depth, w, m))
+    return zbuf, wall, fragments
+
+
+def _blocks(
+    nu: NDArray[np.intp], nv: NDArray[np.intp]
+) -> Iterator[tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]]:
+    """Splats grouped by window size ``nu`` x ``nv`` (m,), in blocks of at most ~2e6 fragments.
+
+    Yields ``(members, ou, ov)``: the splat indices of a block (b,) and the
+    column (nu,) and row (nv,) offsets of its windows' pixels.
+    """
+    key = nu.astype(np.int64) * (2 * _MAX_HALF + 2) + nv
+    order = np.argsort(key, kind="stable")
+    bounds = np.flatnonzero(np.diff(key[order])) + 1
     for members in np.split(order, bounds):
         a, b = int(nu[members[0]]), int(nv[members[0]])
         ou = np.arange(a, dtype=np.intp)
         ov = np.arange(b, dtype=np.intp)
         step = max(1, 2_000_000 // (a * b))  # bounded memory
         for lo in range(0, len(members), step):
-            m = members[lo : lo + step]
-            du = fu[m, None, None] + ou.astype(np.float32)[None, None, :]  # (m, 1, a)
-            dv = fv[m, None, None] + ov.astype(np.float32)[None, :, None]  # (m, b, 1)
-            q = (qa[m, None, None] * du * du + qc[m, None, None] * dv * dv) + (
-                2 * qb[m, None, None] * du
-            ) * dv
-            w = np.exp(-0.5 * q)
-            w -= floor_w
-            np.maximum(w, zero, out=w)  # the cut: 0 beyond _CUT sigmas
-            w *= norm[m, None, None]
-            rr = r[m, None, None]
-            depth = gu[m, None, None] * du + gv[m, None, None] * dv
-            np.minimum(depth, rr, out=depth)
-            np.maximum(depth, -rr, out=depth)
-            depth += z[m, None, None]
-            # depth pass value; fragments outside the footprint pushed out of reach
-            front = depth + eps[m, None, None]
-            front += (w <= 0) * _FAR
-            pix = (r0[m, None, None] + ov[None, :, None]) * W + (
-                c0[m, None, None] + ou[None, None, :]
-            )
-            if not inside[m].all():
-                cols = c0[m, None, None] + ou[None, None, :]
-                rows = r0[m, None, None] + ov[None, :, None]
-                off = (cols < 0) | (cols >= W) | (rows < 0) | (rows >= H)
-                pix = np.where(off, outside, pix)
-            pix = pix.ravel()
-            np.minimum.at(zbuf, pix, front.ravel())
-            np.add.at(wall, pix, w.ravel())
-            fragments.append((pix, depth, w, m))
-    rgb_sum = np.zeros((3, H * W + 1), np.float32)
-    wsum = np.zeros(H * W + 1, np.float32)
+            yield members[lo : lo + step], ou, ov
+
+
+def _rasterise(
+    fp: _Footprints,
+    win: _Windows,
+    m: NDArray[np.intp],
+    ou: NDArray[np.intp],
+    ov: NDArray[np.intp],
+    W: int,
+    H: int,
+) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+    """The fragments of the splats ``m`` (b,), whose windows are ``len(ov)`` x ``len(ou)`` pixels.
+
+    Returns ``(pix, depth, w, front)``: pixel index (b * rows * cols,) into
+    the flat image (``H*W`` off the image); depth (camera z, clamped to one
+    radius off the centre's), filter weight (0 beyond ``_CUT`` sigmas) and
+    depth-pass value ``depth + eps`` (``_FAR`` added outside the footprint),
+    each (b, rows, cols) float32.
+    """
+    du = win.fu[m, None, None] + ou.astype(np.float32)[None, None, :]  # (m, 1, a)
+    dv = win.fv[m, None, None] + ov.astype(np.float32)[None, :, None]  # (m, b, 1)
+    q = (fp.qa[m, None, None] * du * du + fp.qc[m, None, None] * dv * dv) + (
+        2 * fp.qb[m, None, None] * du
+    ) * dv
+    w = np.exp(-0.5 * q)
+    w -= _FLOOR_W
+    np.maximum(w, _ZERO, out=w)  # the cut: 0 beyond _CUT sigmas
+    w *= fp.norm[m, None, None]
+    rr = fp.r[m, None, None]
+    depth = fp.gu[m, None, None] * du + fp.gv[m, None, None] * dv
+    np.minimum(depth, rr, out=depth)
+    np.maximum(depth, -rr, out=depth)
+    depth += fp.z[m, None, None]
+    # depth pass value; fragments outside the footprint pushed out of reach
+    front = depth + fp.eps[m, None, None]
+    front += (w <= 0) * _FAR
+    pix = (win.r0[m, None, None] + ov[None, :, None]) * W + (
+        win.c0[m, None, None] + ou[None, None, :]
+    )
+    if not win.inside[m].all():
+        cols = win.c0[m, None, None] + ou[None, None, :]
+        rows = win.r0[m, None, None] + ov[None, :, None]
+        off = (cols < 0) | (cols >= W) | (rows < 0) | (rows >= H)
+        pix = np.where(off, H * W, pix)  # fragments off the image land in one spare pixel
+    return pix.ravel(), depth, w, front
+
+
+def _accumulate(
+    fragments: list[_Fragments], zbuf: NDArray[np.float32], shaded: NDArray[np.float32], size: int
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Step 6: the weighted colour sums of the visible fragments (within eps of the front).
+
+    Returns ``(rgb_sum, wsum)``, (3, size + 1) and (size + 1,) float32, with
+    ``size`` = H*W pixels plus the spare one. Zeroes the hidden fragments'
+    weights in place.
+    """
+    rgb_sum = np.zeros((3, size + 1), np.float32)
+    wsum = np.zeros(size + 1, np.float32)
     for pix, depth, w, m in fragments:
         w *= depth <= zbuf[pix].reshape(depth.shape)  # visibility: within eps of the front
         np.add.at(wsum, pix, w.ravel())
         for c in range(3):
             np.add.at(rgb_sum[c], pix, (w * shaded[m, c, None, None]).ravel())
+    return rgb_sum, wsum
+
+
+def _normalise(
+    rgb_sum: NDArray[np.float32],
+    wsum: NDArray[np.float32],
+    wall: NDArray[np.float32],
+    zbuf: NDArray[np.float32],
+    H: int,
+    W: int,
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+    """Step 7: the images of :func:`splat` from the sums (the spare pixel dropped).
+
+    Returns ``(rgb, weight, depth)``: ``rgb_sum / wsum`` (H, W, 3) where
+    ``wsum > 0``, else 0; the coverage ``wall`` (H, W); the front depth
+    ``zbuf`` (H, W), inf where no footprint landed (modifies ``zbuf``).
+    """
     zbuf[zbuf >= 0.5 * _FAR] = np.inf
     rgb_sum, wsum = rgb_sum[:, :-1], wsum[:-1]
     image = np.zeros((H * W, 3), np.float32)
@@ -289,9 +447,7 @@ def splat(
     image[hit] = (rgb_sum[:, hit] / wsum[hit]).T
     image = image.reshape(H, W, 3)
     weight = wall[:-1].reshape(H, W)
-    if return_depth:
-        return image, weight, zbuf[:-1].reshape(H, W)
-    return image, weight
+    return image, weight, zbuf[:-1].reshape(H, W)
 
 
 def coverage(weight: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -306,160 +462,3 @@ def coverage(weight: NDArray[np.float32]) -> NDArray[np.float32]:
         return np.zeros_like(weight)
     ref = 0.5 * float(np.median(covered))
     return np.clip(weight / ref, 0.0, 1.0).astype(np.float32)
-
-
-def _surfels(
-    cloud: PointCloud, camera: Camera, radius_scale: float
-) -> tuple[NDArray, NDArray, NDArray]:
-    """Normals, colours and radii of a cloud, filling in what it lacks."""
-    n = len(cloud)
-    tree = cKDTree(cloud.xyz) if n > 1 else None
-    normals, radii = cloud.normals, None
-    if "radius" in cloud.attributes:
-        radii = np.asarray(cloud.attributes["radius"], dtype=np.float64) * radius_scale
-    if normals is None and n >= 3:
-        from facecloud.normals import fit_planes
-
-        normals, _, nb = fit_planes(cloud.xyz, k=10, tree=tree)
-        if radii is None and nb.shape[1] >= 3:  # the same neighbours give the radii: one query
-            nb = nb[:, :7]
-            d = np.linalg.norm(cloud.xyz[nb] - cloud.xyz[:, None, :], axis=2)
-            radii = radius_scale * _radii_from_distances(np.sort(d, axis=1))
-    elif normals is None:  # one or two points: discs facing the camera
-        normals = np.tile(camera.T_cloud_camera[:3, 2], (n, 1))
-    if radii is None:
-        radii = surfel_radii(cloud.xyz, scale=radius_scale, tree=tree)
-    colors = cloud.colors if cloud.colors is not None else np.tile(SKIN, (len(cloud), 1))
-    return normals, colors, radii
-
-
-def _compose(
-    rgb: NDArray[np.float32],
-    weight: NDArray[np.float32],
-    background: Sequence[float],
-    return_alpha: bool,
-) -> NDArray[np.uint8]:
-    alpha = coverage(weight)
-    bg = np.asarray(background, dtype=np.float32).reshape(3)
-    out = rgb * alpha[..., None] + bg * (1.0 - alpha[..., None])
-    img = np.rint(np.clip(out, 0.0, 1.0) * 255.0).astype(np.uint8)
-    if return_alpha:
-        a = np.rint(alpha * 255.0).astype(np.uint8)
-        img = np.concatenate([img, a[..., None]], axis=2)
-    return img
-
-
-def _check_cloud(cloud: PointCloud, what: str = "cloud") -> None:
-    if not isinstance(cloud, PointCloud):
-        raise InputError(f"render: {what} must be a PointCloud, got {type(cloud).__name__}")
-    if len(cloud) == 0:
-        raise InputError(f"render: {what} is empty (0 points); nothing to draw")
-    bad = ~np.isfinite(cloud.xyz).all(axis=1)
-    if bad.any():
-        raise InputError(
-            f"render: {what} xyz has {int(bad.sum())} point(s) with nan/inf coordinates "
-            f"(first at index {int(np.argmax(bad))}); expected finite positions"
-        )
-
-
-def render(
-    cloud: PointCloud,
-    camera: Camera | None = None,
-    *,
-    width: int = 512,
-    height: int = 512,
-    azimuth: float = 0.0,
-    elevation: float = 0.0,
-    roll: float = 0.0,
-    background: Sequence[float] = (1.0, 1.0, 1.0),
-    radius_scale: float = 1.0,
-    shading: bool = True,
-    return_alpha: bool = False,
-) -> NDArray[np.uint8]:
-    """Render a cloud as shaded surfels: an ``(H, W, 3)`` uint8 RGB image (``(H, W, 4)`` RGBA with ``return_alpha``).
-
-    camera : the exact camera to use (its own width and height; ``azimuth``
-        and ``elevation`` are then ignored). Default: :func:`fit_camera` on the
-        cloud, i.e. the view of the scan's own sensor (``cloud.camera``) or a
-        front view of the face, orbited by ``azimuth``/``elevation`` degrees
-        and turned counter-clockwise by ``roll`` degrees,
-        ``width`` x ``height`` pixels.
-    background : RGB in [0, 1] behind the surface; the silhouette is blended
-        into it by coverage (antialiasing); alpha gives that coverage.
-    radius_scale : multiplies the discs' radii (from the neighbour spacing,
-        or the cloud's ``radius`` attribute when it has one).
-    shading : Lambert + weak highlight with a light beside the camera; off
-        gives the flat point colours.
-
-    Points without colour are drawn in :data:`SKIN`; without normals, normals
-    are fitted (k=10 plane fits). Deterministic: the same input gives the same
-    bytes.
-    """
-    from facecloud.render.camera import fit_camera
-
-    _check_cloud(cloud)
-    if camera is None:
-        camera = fit_camera(
-            cloud, width=width, height=height, azimuth=azimuth, elevation=elevation, roll=roll
-        )
-    normals, colors, radii = _surfels(cloud, camera, radius_scale)
-    rgb, weight = splat(cloud.xyz, normals, colors, radii, camera, shading=shading)
-    return _compose(rgb, weight, background, return_alpha)
-
-
-OVERLAY_COLORS = ((0.9, 0.08, 0.08), (0.1, 0.25, 0.95), (0.06, 0.06, 0.06))
-"""Source red, target blue, interpolated frame black (the paper's Figure 7)."""
-
-
-def render_overlay(
-    source: PointCloud,
-    target: PointCloud,
-    frame: PointCloud | None = None,
-    camera: Camera | None = None,
-    *,
-    width: int = 512,
-    height: int = 512,
-    azimuth: float = 0.0,
-    elevation: float = 0.0,
-    roll: float = 0.0,
-    colors: Sequence[Sequence[float]] = OVERLAY_COLORS,
-    background: Sequence[float] = (1.0, 1.0, 1.0),
-    radius_scale: float = 1.0,
-    shading: bool = True,
-) -> NDArray[np.uint8]:
-    """The paper's Figure 7: source in red, target in blue, an interpolated frame in black.
-
-    Each cloud is splatted on its own; every pixel then shows the nearest of
-    the three surfaces, in its colour (shaded by default so the shape shows).
-    Where two surfaces coincide (within half a splat radius) the frame wins
-    over the target and the target over the source, so red shows only where
-    the source lies in front of the others and blue where the target does.
-    The camera is fitted to all clouds. Returns ``(H, W, 3)`` uint8.
-    """
-    from facecloud.render.camera import fit_camera
-
-    clouds = [source, target] + ([] if frame is None else [frame])
-    for c, what in zip(clouds, ("source", "target", "frame"), strict=False):
-        _check_cloud(c, what)
-    if camera is None:
-        camera = fit_camera(
-            clouds, width=width, height=height, azimuth=azimuth, elevation=elevation, roll=roll
-        )
-    layers = []
-    for cloud, color in zip(clouds, colors, strict=False):
-        normals, _, radii = _surfels(cloud, camera, radius_scale)
-        flat = np.tile(np.asarray(color, dtype=np.float64).reshape(3), (len(cloud), 1))
-        layers.append(
-            (
-                splat(cloud.xyz, normals, flat, radii, camera, shading=shading, return_depth=True),
-                radii,
-            )
-        )
-    bias = 0.5 * float(np.median(np.concatenate([r for _, r in layers])))
-    front = np.stack(
-        [np.where(w > 0, d, np.inf) - k * bias for k, ((_, w, d), _) in enumerate(layers)]
-    )
-    pick = np.argmin(front, axis=0)
-    rgb = np.choose(pick[..., None], [rgb for (rgb, _, _), _ in layers])
-    weight = np.choose(pick, [w for (_, w, _), _ in layers])
-    return _compose(rgb.astype(np.float32), weight.astype(np.float32), background, False)

@@ -25,6 +25,7 @@ import os
 from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,6 +33,9 @@ from numpy.typing import NDArray
 from facecloud._atomic import atomic_open
 from facecloud.cloud import PointCloud
 from facecloud.errors import InputError
+
+if TYPE_CHECKING:
+    from facecloud.config import RenderConfig
 
 __all__ = ["view_files", "viewer_html", "write_viewer"]
 
@@ -73,11 +77,40 @@ def viewer_html(
     elevation: float = 0.0,
     roll: float = 0.0,
 ) -> str:
-    """The viewer page as a string (see :func:`write_viewer`)."""
-    from facecloud.render.camera import fit_camera
-    from facecloud.render.splatting import SKIN, surfel_radii
+    """The viewer page as a string (see :func:`write_viewer`).
 
+    Raises :class:`~facecloud.errors.InputError` when there are no frames, a
+    frame is empty, not a PointCloud or not finite, or ``times`` does not
+    match the frames.
+    """
     frames = list(frames)
+    times = _check_frames(frames, times)
+    lo = np.min([c.xyz.min(axis=0) for c in frames], axis=0)
+    hi = np.max([c.xyz.max(axis=0) for c in frames], axis=0)
+    size = np.maximum(hi - lo, 1e-12)
+    blobs = _Blobs()
+    entries, r_max = _encode_frames(frames, times, lo, size, blobs)
+    data = {
+        "frames": entries,
+        "blobs": blobs.items,
+        "bbox_min": lo.tolist(),
+        "bbox_size": size.tolist(),
+        "interpolate": len({len(c) for c in frames}) == 1 and len(frames) > 1,
+        "radius_max": r_max,
+        "fps": float(fps),
+        "background": [float(v) for v in background],
+        "view": _initial_view(frames, lo, hi, azimuth, elevation, roll),
+    }
+    text = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
+    template = (
+        resources.files("facecloud.render").joinpath("viewer.html").read_text(encoding="utf-8")
+    )
+    safe_title = title.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+    return template.replace("__FACECLOUD_TITLE__", safe_title).replace("__FACECLOUD_DATA__", text)
+
+
+def _check_frames(frames: list[PointCloud], times: Sequence[float] | None) -> Sequence[float]:
+    """The frames' times (default evenly spaced in [0, 1]) after checking the frames."""
     if not frames:
         raise InputError("viewer: no frames given")
     for i, c in enumerate(frames):
@@ -91,11 +124,23 @@ def viewer_html(
         times = [i / (len(frames) - 1) if len(frames) > 1 else 0.0 for i in range(len(frames))]
     if len(times) != len(frames):
         raise InputError(f"viewer: {len(times)} times for {len(frames)} frames")
+    return times
 
-    lo = np.min([c.xyz.min(axis=0) for c in frames], axis=0)
-    hi = np.max([c.xyz.max(axis=0) for c in frames], axis=0)
-    size = np.maximum(hi - lo, 1e-12)
-    blobs = _Blobs()
+
+def _encode_frames(
+    frames: list[PointCloud],
+    times: Sequence[float],
+    lo: NDArray[np.float64],
+    size: NDArray[np.float64],
+    blobs: _Blobs,
+) -> tuple[list[dict], float]:
+    """The page's frame entries (t, n and the blob indices of pos, col, nrm, rad) and the
+    largest sprite radius (cloud unit).
+
+    lo, size : (3,) bounding box of all frames (corner, extent), cloud unit.
+    """
+    from facecloud.render.image import SKIN, surfel_radii
+
     skin = None
     entries: list[dict] = []
     radii: list[NDArray[np.float64]] = []
@@ -128,37 +173,35 @@ def viewer_html(
     r_max = max(float(r.max()) for r in radii) or 1.0
     for entry, r in zip(entries, radii, strict=True):
         entry["rad"] = blobs.add(np.clip(np.rint(r / r_max * 255.0), 1, 255).astype(np.uint8))
+    return entries, r_max
 
-    # initial view: in front of the face, the same choice as the renderer's fitted camera
+
+def _initial_view(
+    frames: list[PointCloud],
+    lo: NDArray[np.float64],
+    hi: NDArray[np.float64],
+    azimuth: float,
+    elevation: float,
+    roll: float,
+) -> dict[str, Any]:
+    """The page's first view: in front of the face, the same choice as the renderer's fitted
+    camera (:func:`~facecloud.render.fit_camera`), at the distance where the bounding box
+    ``lo``..``hi`` fills the page's 30 degree field of view."""
+    from facecloud.render.camera import fit_camera
+
     cam = fit_camera(frames, azimuth=azimuth, elevation=elevation, roll=roll)
     centre = 0.5 * (lo + hi)
     radius = float(np.linalg.norm(hi - lo) / 2)
     back = -cam.T_cloud_camera[:3, 2]
     up = -cam.T_cloud_camera[:3, 1]
     distance = radius / np.tan(np.radians(15.0)) * 1.05  # the page's 30 degree field of view
-    data = {
-        "frames": entries,
-        "blobs": blobs.items,
-        "bbox_min": lo.tolist(),
-        "bbox_size": size.tolist(),
-        "interpolate": len({len(c) for c in frames}) == 1 and len(frames) > 1,
-        "radius_max": r_max,
-        "fps": float(fps),
-        "background": [float(v) for v in background],
-        "view": {
-            "centre": centre.tolist(),
-            "back": back.tolist(),
-            "up": up.tolist(),
-            "distance": float(distance),
-            "radius": radius,
-        },
+    return {
+        "centre": centre.tolist(),
+        "back": back.tolist(),
+        "up": up.tolist(),
+        "distance": float(distance),
+        "radius": radius,
     }
-    text = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
-    template = (
-        resources.files("facecloud.render").joinpath("viewer.html").read_text(encoding="utf-8")
-    )
-    safe_title = title.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
-    return template.replace("__FACECLOUD_TITLE__", safe_title).replace("__FACECLOUD_DATA__", text)
 
 
 def write_viewer(
@@ -192,22 +235,35 @@ def write_viewer(
 def view_files(
     inputs: Sequence[str | os.PathLike[str]],
     out: str | os.PathLike[str],
+    config: RenderConfig | None = None,
     *,
-    fps: float = 15.0,
     progress: bool = False,
-    **view: float,
 ) -> Path:
     """What ``facecloud view`` does: read a morph folder (``frames.json``) or cloud files, write the page.
 
-    ``view``: the initial ``azimuth``, ``elevation``, ``roll`` (degrees), as for :func:`fit_camera`.
+    config : a :class:`~facecloud.config.RenderConfig` (default: its defaults);
+        the page plays at its ``fps`` and opens with its ``azimuth``,
+        ``elevation`` and ``roll`` (degrees, as for :func:`~facecloud.render.fit_camera`).
+    Returns ``out``; raises :class:`~facecloud.errors.InputError` unless it ends in .html/.htm.
     """
+    from facecloud.config import RenderConfig
     from facecloud.io import read
     from facecloud.render.animation import _progress, read_sequence
 
+    settings = config if config is not None else RenderConfig()
     out = Path(out)
     if out.suffix.lower() not in (".html", ".htm"):
         raise InputError(f"viewer output must be .html, got {out.suffix!r}", out)
     frames = read_sequence(inputs)
     clouds = [read(p) for _, p in _progress(frames, "reading", progress)]
     title = f"facecloud: {Path(inputs[0]).name}" if len(inputs) == 1 else "facecloud viewer"
-    return write_viewer(clouds, out, [t for t, _ in frames], title=title, fps=fps, **view)
+    return write_viewer(
+        clouds,
+        out,
+        [t for t, _ in frames],
+        title=title,
+        fps=settings.fps,
+        azimuth=settings.azimuth,
+        elevation=settings.elevation,
+        roll=settings.roll,
+    )

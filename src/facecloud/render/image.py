@@ -1,0 +1,218 @@
+"""Images of point clouds: surfels from a :class:`~facecloud.cloud.PointCloud`, splatted and composed.
+
+:func:`render` draws one cloud, :func:`render_overlay` the paper's Figure 7.
+Each fills in what the cloud lacks (normals by plane fits, radii from the
+neighbour spacing, colour :data:`SKIN`), splats the discs with
+:func:`~facecloud.render.splatting.splat` and blends the result over the
+background by coverage.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from facecloud.cloud import Camera, PointCloud, as_points
+from facecloud.errors import InputError
+from facecloud.render.splatting import coverage, splat
+
+__all__ = ["OVERLAY_COLORS", "SKIN", "render", "render_overlay", "surfel_radii"]
+
+SKIN = (0.86, 0.69, 0.58)
+"""RGB in [0, 1] of points without colour: a neutral skin tone."""
+
+
+def surfel_radii(
+    xyz: ArrayLike, k: int = 6, scale: float = 1.0, tree: cKDTree | None = None
+) -> NDArray[np.float64]:
+    """Support radius of each point's disc: ``scale`` times its mean distance to ``k`` neighbours.
+
+    xyz : (n, 3) float
+    Returns (n,) float64 in the cloud's unit. On a regular grid of spacing h,
+    k=6 gives about 1.14 h: discs overlap enough to close the surface, and a
+    sparse region gets larger discs than a dense one. Two caps: at most 3x the
+    distance to the second neighbour (a small isolated clump, whose nearest
+    points are close but the rest far, stays small) and at most 4x the median
+    radius (a lone outlier does not become a blob).
+    """
+    pts = as_points(xyz)
+    n = len(pts)
+    if n < 2:
+        return np.ones(n)
+    k = int(min(max(k, 2), n - 1))
+    tree = cKDTree(pts) if tree is None else tree
+    d, _ = tree.query(pts, k=k + 1, workers=-1)
+    return scale * _radii_from_distances(d)
+
+
+def _radii_from_distances(d: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`surfel_radii` from sorted neighbour distances ``d`` (n, k+1), column 0 the point itself."""
+    r = d[:, 1:].mean(axis=1)
+    if d.shape[1] > 2:
+        second = d[:, 2]
+        r = np.where(second > 0, np.minimum(r, 3.0 * second), r)
+    med = float(np.median(r))
+    if med <= 0:  # duplicated points
+        med = float(r.max()) or 1.0
+        r = np.where(r > 0, r, med)
+    return np.minimum(r, 4.0 * med)
+
+
+def _surfels(
+    cloud: PointCloud, camera: Camera, radius_scale: float
+) -> tuple[NDArray, NDArray, NDArray]:
+    """Normals, colours and radii of a cloud, filling in what it lacks."""
+    n = len(cloud)
+    tree = cKDTree(cloud.xyz) if n > 1 else None
+    normals, radii = cloud.normals, None
+    if "radius" in cloud.attributes:
+        radii = np.asarray(cloud.attributes["radius"], dtype=np.float64) * radius_scale
+    if normals is None and n >= 3:
+        from facecloud.normals import fit_planes
+
+        normals, _, nb = fit_planes(cloud.xyz, k=10, tree=tree)
+        if radii is None and nb.shape[1] >= 3:  # the same neighbours give the radii: one query
+            nb = nb[:, :7]
+            d = np.linalg.norm(cloud.xyz[nb] - cloud.xyz[:, None, :], axis=2)
+            radii = radius_scale * _radii_from_distances(np.sort(d, axis=1))
+    elif normals is None:  # one or two points: discs facing the camera
+        normals = np.tile(camera.T_cloud_camera[:3, 2], (n, 1))
+    if radii is None:
+        radii = surfel_radii(cloud.xyz, scale=radius_scale, tree=tree)
+    colors = cloud.colors if cloud.colors is not None else np.tile(SKIN, (len(cloud), 1))
+    return normals, colors, radii
+
+
+def _compose(
+    rgb: NDArray[np.float32],
+    weight: NDArray[np.float32],
+    background: Sequence[float],
+    return_alpha: bool,
+) -> NDArray[np.uint8]:
+    alpha = coverage(weight)
+    bg = np.asarray(background, dtype=np.float32).reshape(3)
+    out = rgb * alpha[..., None] + bg * (1.0 - alpha[..., None])
+    img = np.rint(np.clip(out, 0.0, 1.0) * 255.0).astype(np.uint8)
+    if return_alpha:
+        a = np.rint(alpha * 255.0).astype(np.uint8)
+        img = np.concatenate([img, a[..., None]], axis=2)
+    return img
+
+
+def _check_cloud(cloud: PointCloud, what: str = "cloud") -> None:
+    if not isinstance(cloud, PointCloud):
+        raise InputError(f"render: {what} must be a PointCloud, got {type(cloud).__name__}")
+    if len(cloud) == 0:
+        raise InputError(f"render: {what} is empty (0 points); nothing to draw")
+    bad = ~np.isfinite(cloud.xyz).all(axis=1)
+    if bad.any():
+        raise InputError(
+            f"render: {what} xyz has {int(bad.sum())} point(s) with nan/inf coordinates "
+            f"(first at index {int(np.argmax(bad))}); expected finite positions"
+        )
+
+
+def render(
+    cloud: PointCloud,
+    camera: Camera | None = None,
+    *,
+    width: int = 512,
+    height: int = 512,
+    azimuth: float = 0.0,
+    elevation: float = 0.0,
+    roll: float = 0.0,
+    background: Sequence[float] = (1.0, 1.0, 1.0),
+    radius_scale: float = 1.0,
+    shading: bool = True,
+    return_alpha: bool = False,
+) -> NDArray[np.uint8]:
+    """Render a cloud as shaded surfels: an ``(H, W, 3)`` uint8 RGB image (``(H, W, 4)`` RGBA with ``return_alpha``).
+
+    camera : the exact camera to use (its own width and height; ``azimuth``
+        and ``elevation`` are then ignored). Default: :func:`fit_camera` on the
+        cloud, i.e. the view of the scan's own sensor (``cloud.camera``) or a
+        front view of the face, orbited by ``azimuth``/``elevation`` degrees
+        and turned counter-clockwise by ``roll`` degrees,
+        ``width`` x ``height`` pixels.
+    background : RGB in [0, 1] behind the surface; the silhouette is blended
+        into it by coverage (antialiasing); alpha gives that coverage.
+    radius_scale : multiplies the discs' radii (from the neighbour spacing,
+        or the cloud's ``radius`` attribute when it has one).
+    shading : Lambert + weak highlight with a light beside the camera; off
+        gives the flat point colours.
+
+    Points without colour are drawn in :data:`SKIN`; without normals, normals
+    are fitted (k=10 plane fits). Deterministic: the same input gives the same
+    bytes.
+    """
+    from facecloud.render.camera import fit_camera
+
+    _check_cloud(cloud)
+    if camera is None:
+        camera = fit_camera(
+            cloud, width=width, height=height, azimuth=azimuth, elevation=elevation, roll=roll
+        )
+    normals, colors, radii = _surfels(cloud, camera, radius_scale)
+    rgb, weight = splat(cloud.xyz, normals, colors, radii, camera, shading=shading)
+    return _compose(rgb, weight, background, return_alpha)
+
+
+OVERLAY_COLORS = ((0.9, 0.08, 0.08), (0.1, 0.25, 0.95), (0.06, 0.06, 0.06))
+"""Source red, target blue, interpolated frame black (the paper's Figure 7)."""
+
+
+def render_overlay(
+    source: PointCloud,
+    target: PointCloud,
+    frame: PointCloud | None = None,
+    camera: Camera | None = None,
+    *,
+    width: int = 512,
+    height: int = 512,
+    azimuth: float = 0.0,
+    elevation: float = 0.0,
+    roll: float = 0.0,
+    colors: Sequence[Sequence[float]] = OVERLAY_COLORS,
+    background: Sequence[float] = (1.0, 1.0, 1.0),
+    radius_scale: float = 1.0,
+    shading: bool = True,
+) -> NDArray[np.uint8]:
+    """The paper's Figure 7: source in red, target in blue, an interpolated frame in black.
+
+    Each cloud is splatted on its own; every pixel then shows the nearest of
+    the three surfaces, in its colour (shaded by default so the shape shows).
+    Where two surfaces coincide (within half a splat radius) the frame wins
+    over the target and the target over the source, so red shows only where
+    the source lies in front of the others and blue where the target does.
+    The camera is fitted to all clouds. Returns ``(H, W, 3)`` uint8.
+    """
+    from facecloud.render.camera import fit_camera
+
+    clouds = [source, target] + ([] if frame is None else [frame])
+    for c, what in zip(clouds, ("source", "target", "frame"), strict=False):
+        _check_cloud(c, what)
+    if camera is None:
+        camera = fit_camera(
+            clouds, width=width, height=height, azimuth=azimuth, elevation=elevation, roll=roll
+        )
+    layers = []
+    for cloud, color in zip(clouds, colors, strict=False):
+        normals, _, radii = _surfels(cloud, camera, radius_scale)
+        flat = np.tile(np.asarray(color, dtype=np.float64).reshape(3), (len(cloud), 1))
+        layers.append(
+            (
+                splat(cloud.xyz, normals, flat, radii, camera, shading=shading, return_depth=True),
+                radii,
+            )
+        )
+    bias = 0.5 * float(np.median(np.concatenate([r for _, r in layers])))
+    front = np.stack(
+        [np.where(w > 0, d, np.inf) - k * bias for k, ((_, w, d), _) in enumerate(layers)]
+    )
+    pick = np.argmin(front, axis=0)
+    rgb = np.choose(pick[..., None], [rgb for (rgb, _, _), _ in layers])
+    weight = np.choose(pick, [w for (_, w, _), _ in layers])
+    return _compose(rgb.astype(np.float32), weight.astype(np.float32), background, False)
