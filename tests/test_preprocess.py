@@ -19,8 +19,11 @@ from facecloud.preprocess import (
     crop,
     face_centre,
     find_boundary,
+    nearest_neighbours,
     outlier_scores,
     preprocess,
+    remove_duplicates,
+    remove_nonfinite,
     remove_radius_outliers,
     remove_small_clusters,
     remove_statistical_outliers,
@@ -304,6 +307,94 @@ def test_face_centre_is_the_nose_despite_floaters(rng):
 
 
 # -- composition ------------------------------------------------------------------------
+
+
+def test_nonfinite_and_duplicates():
+    xyz = np.array([[0, 0, 0], [1, 0, 0], [np.nan, 0, 0], [0, 0, 0], [1, 0, np.inf], [1, 0, 0.0]])
+    np.testing.assert_array_equal(remove_nonfinite(xyz), [0, 1, 3, 5])
+    np.testing.assert_array_equal(remove_duplicates(xyz[[0, 1, 3, 5]]), [0, 1])
+    assert remove_nonfinite(xyz).dtype == remove_duplicates(xyz).dtype == np.intp
+
+
+def test_filters_share_one_neighbour_table():
+    """Given a wider table of the same points, each filter uses its first columns: same result."""
+    scan = inject_outliers(range_scan(size=80), n_clusters=1)
+    xyz = scan.xyz
+    tree = cKDTree(xyz)
+    wide = nearest_neighbours(xyz, 16, tree)
+    assert wide.distances.shape == wide.indices.shape == (len(xyz), 16)
+    assert np.all(np.diff(wide.distances, axis=1) >= 0) and np.all(wide.distances[:, 0] > 0)
+    np.testing.assert_array_equal(
+        remove_statistical_outliers(xyz, 8, 3.0, tree, neighbours=wide),
+        remove_statistical_outliers(xyz, 8, 3.0),
+    )
+    np.testing.assert_array_equal(
+        remove_small_clusters(xyz, 3 * SPACING, 20, neighbours=wide),
+        remove_small_clusters(xyz, 3 * SPACING, 20),
+    )
+    flat = PointCloud(xyz)  # no pixels: the geometric border test
+    np.testing.assert_array_equal(
+        find_boundary(flat, tree=tree, neighbours=wide), find_boundary(flat)
+    )
+    with pytest.raises(InputError, match="neighbours"):
+        remove_statistical_outliers(xyz, 20, 3.0, neighbours=wide)  # too few columns
+    with pytest.raises(InputError, match="valid"):
+        find_boundary(scan, valid=np.ones(len(scan), dtype=bool))  # a range image
+
+
+def test_boundary_ignores_invalid_neighbours_and_trims_a_given_border():
+    scan = range_scan(size=60)
+    flat = PointCloud(scan.xyz)
+    pix = scan.attributes["pixel"]
+    # points of the right half that may not serve as neighbours: the left half gets a border there
+    valid = pix[:, 1] < 30
+    edge = find_boundary(flat, valid=valid)
+    assert edge[valid & (pix[:, 1] == 29)].all()
+    assert not edge[
+        valid & (pix[:, 1] >= 5) & (pix[:, 1] <= 24) & (pix[:, 0] >= 5) & (pix[:, 0] <= 54)
+    ].any()
+    kept = trim_boundary(flat, 2 * SPACING, boundary=edge)
+    np.testing.assert_array_equal(kept, _trim_oracle(flat.xyz, edge, 2 * SPACING))
+    np.testing.assert_array_equal(
+        trim_boundary(flat, 2 * SPACING),
+        trim_boundary(flat, 2 * SPACING, boundary=find_boundary(flat)),
+    )
+
+
+def _trim_oracle(xyz, edge, width):
+    d = np.linalg.norm(xyz[:, None, :] - xyz[edge][None, :, :], axis=2).min(axis=1)
+    return np.flatnonzero(d > width)
+
+
+@pytest.mark.parametrize("organised", [True, False])
+def test_preprocess_is_the_composition_of_the_public_filters(organised):
+    """The default chain, spelled out with the public filters on one tree and one neighbour table."""
+    from facecloud.cloud import median_spacing
+
+    scan = inject_outliers(range_scan(size=120, hole=(60, 60, 8)), n_clusters=2)
+    cloud = scan if organised else PointCloud(scan.xyz)
+    cfg = PreprocessConfig()
+    xyz, n = cloud.xyz, len(cloud)
+    tree = cKDTree(xyz)
+    nb = nearest_neighbours(xyz, 8, tree)
+    spacing = median_spacing(xyz, tree)
+    good = _mask(remove_statistical_outliers(xyz, 8, cfg.outlier_std, tree, nb), n)
+    links = cfg.cluster_link_spacings * spacing
+    good &= _mask(remove_small_clusters(xyz, links, 50, 0.01, tree=tree, neighbours=nb), n)
+    kept = np.flatnonzero(good)
+    cur = cloud.select(kept)
+    width = cfg.boundary_spacings * spacing
+    if organised:
+        jump = cfg.depth_jump_spacings * spacing
+        inner = trim_boundary(cur, width, depth_jump=jump, min_hole=cfg.boundary_min_hole)
+    else:
+        edge = find_boundary(cloud, tree=tree, neighbours=nb, valid=good)[good]
+        inner = trim_boundary(cur, width, boundary=edge)
+    kept, cur = kept[inner], cur.select(inner)
+    kept = kept[resample_uniform(cur.xyz, spacing, rng=3)]
+    out, got = preprocess(cloud, cfg, rng=3)
+    np.testing.assert_array_equal(got, kept)
+    np.testing.assert_array_equal(out.xyz, cloud.xyz[kept])
 
 
 def test_preprocess_composes_indices():

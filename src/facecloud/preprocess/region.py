@@ -1,0 +1,54 @@
+"""Step 4 of preprocessing: crop to the face region around a robust centre."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from facecloud.cloud import PointCloud
+from facecloud.errors import InputError
+from facecloud.preprocess.outliers import Kept, _all
+
+__all__ = ["crop", "face_centre"]
+
+
+def face_centre(cloud: PointCloud, k: int = 32, tree: cKDTree | None = None) -> NDArray[np.float64]:
+    """A robust face centre, (3,) float64 in the cloud frame.
+
+    With a camera: the point nearest the sensor (the nose tip of a face turned
+    toward it) after a median filter over each point's ``k`` neighbours: the
+    winner is the neighbourhood with the nearest median, and the centre the
+    point realising that median, so clumps of fewer than ``k / 2`` stray
+    points in front of the face cannot win. Without a camera: the
+    coordinate-wise median of the points.
+    """
+    pts = cloud.xyz
+    if len(pts) == 0:
+        raise InputError("cannot find the centre of an empty cloud")
+    if cloud.camera is None or len(pts) <= k:
+        return np.median(pts, axis=0)
+    dist = np.linalg.norm(pts - cloud.camera.position, axis=1)
+    tree = cKDTree(pts) if tree is None else tree
+    _, idx = tree.query(pts, k=k, workers=-1)
+    med = np.partition(dist[idx], k // 2, axis=1)[:, k // 2]
+    best = int(np.argmin(med))
+    at_median = idx[best, np.argsort(dist[idx[best]])[k // 2]]  # the neighbour realising it
+    return pts[at_median].copy()
+
+
+def crop(
+    cloud: PointCloud, radius: float, centre: ArrayLike | None = None, tree: cKDTree | None = None
+) -> Kept:
+    """Indices of the points within ``radius`` (cloud unit) of ``centre``, (m,) intp ascending.
+
+    ``centre`` (3,) defaults to :func:`face_centre`. ``radius <= 0`` keeps everything.
+    """
+    if radius <= 0:
+        return _all(len(cloud))
+    c = (
+        face_centre(cloud, tree=tree)
+        if centre is None
+        else np.asarray(centre, dtype=np.float64).reshape(3)
+    )
+    return np.flatnonzero(np.linalg.norm(cloud.xyz - c, axis=1) <= radius).astype(np.intp)
