@@ -385,6 +385,29 @@ def test_animation_writer_accepts_render_config(tmp_path):
     assert iio.imread(tmp_path / "c.gif", index=None).shape[:3] == (1, 30, 40)
 
 
+def test_render_files_takes_its_settings_from_one_render_config(tmp_path):
+    from facecloud import io as cloud_io
+    from facecloud.render import render_files
+
+    cloud = ellipsoid_scan(50)
+    cloud_io.write(cloud, tmp_path / "a.ply")
+    settings = RenderConfig(width=40, height=30, azimuth=20.0, roll=10.0, radius_scale=1.5)
+    png = render_files([tmp_path / "a.ply"], tmp_path / "a.png", settings)
+    expected = render(
+        cloud_io.read(tmp_path / "a.ply"),
+        width=40,
+        height=30,
+        azimuth=20.0,
+        roll=10.0,
+        radius_scale=1.5,
+    )
+    assert np.array_equal(iio.imread(png), expected)
+    cloud_io.write(_frames(2)[1], tmp_path / "b.ply")
+    inputs = [tmp_path / "a.ply", tmp_path / "b.ply"]
+    gif = render_files(inputs, tmp_path / "a.gif", RenderConfig(width=24, height=16, fps=5))
+    assert iio.imread(gif, index=None).shape[:3] == (2, 16, 24)
+
+
 def test_read_sequence(tmp_path):
     (tmp_path / "m").mkdir()
     for name in ("a.ply", "b.ply"):

@@ -21,8 +21,9 @@ import numpy as np
 import pytest
 
 from facecloud.cloud import PointCloud
+from facecloud.config import RenderConfig
 from facecloud.errors import InputError
-from facecloud.render import viewer_html, write_viewer
+from facecloud.render import view_files, viewer_html, write_viewer
 
 CHROMIUM_ARGS = [
     "--headless",
@@ -97,6 +98,24 @@ def test_viewer_rejects_empty_and_mismatched():
 def test_different_point_counts_are_not_interpolated():
     data = _data(viewer_html([_dome(20), _dome(25)]))
     assert data["interpolate"] is False
+
+
+def test_view_files_takes_its_settings_from_one_render_config(tmp_path):
+    from facecloud import io as cloud_io
+
+    for i, bulge in enumerate((10.0, 30.0)):
+        cloud_io.write(_dome(20, bulge), tmp_path / f"f{i}.ply")
+    inputs = [tmp_path / "f0.ply", tmp_path / "f1.ply"]
+    settings = RenderConfig(fps=7, azimuth=20.0, elevation=10.0, roll=30.0)
+    page = view_files(inputs, tmp_path / "v.html", settings).read_text(encoding="utf-8")
+    frames = [cloud_io.read(p) for p in inputs]
+    same = viewer_html(frames, [0.0, 1.0], fps=7, azimuth=20.0, elevation=10.0, roll=30.0)
+    assert _data(page) == _data(same)
+    assert _data(page)["fps"] == 7.0
+    default = _data(view_files(inputs, tmp_path / "d.html").read_text(encoding="utf-8"))
+    assert default["fps"] == RenderConfig().fps and default["view"] != _data(page)["view"]
+    with pytest.raises(InputError, match="html"):
+        view_files(inputs, tmp_path / "v.png", settings)
 
 
 def _browser():
