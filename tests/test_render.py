@@ -503,10 +503,10 @@ def test_roll_turns_the_picture_counter_clockwise():
 def test_real_structured_light_face_renders_closed(data_dir):
     """Spacetime Faces smile (7118 irregular vertices, no normals): no holes where the mesh has none."""
     from conftest import need
+    from facecloud.io import load_mesh_ply
 
-    S = pytest.importorskip("facecloud.synthetic")
     path = need(data_dir / "spacetime_faces" / "smile.ply")
-    V, F = S.load_mesh_ply(path)
+    V, F = load_mesh_ply(path)
     cloud = PointCloud(V)
     cam = fit_camera(cloud, roll=-90)
     rgba = render(cloud, cam, return_alpha=True)

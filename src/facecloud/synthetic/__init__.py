@@ -48,9 +48,6 @@ Landmark names use the subject's anatomy: ``eye_left_*`` is the subject's
 left eye, which is at +x in the face frame (the image's right side).
 """
 
-# the mesh readers live in facecloud.io; re-exported here for callers that import them from here
-from facecloud.io.mesh import load_ict as load_ict
-from facecloud.io.mesh import load_mesh_ply as load_mesh_ply
 from facecloud.synthetic.face import EXPRESSIONS, Expression, FaceMesh, face_mesh
 from facecloud.synthetic.raster import RenderBuffer, default_camera, render_range_image
 from facecloud.synthetic.scanner import (
