@@ -504,13 +504,14 @@ def test_real_structured_light_face_renders_closed(data_dir):
     """Spacetime Faces smile (7118 irregular vertices, no normals): no holes where the mesh has none."""
     from conftest import need
     from facecloud.io import load_mesh_ply
+    from facecloud.synthetic import render_range_image
 
     path = need(data_dir / "spacetime_faces" / "smile.ply")
     V, F = load_mesh_ply(path)
     cloud = PointCloud(V)
     cam = fit_camera(cloud, roll=-90)
     rgba = render(cloud, cam, return_alpha=True)
-    mesh = S.render_range_image(V, F, cam, T_camera_mesh=np.linalg.inv(cam.T_cloud_camera)).valid
+    mesh = render_range_image(V, F, cam, T_camera_mesh=np.linalg.inv(cam.T_cloud_camera)).valid
     assert mesh.mean() > 0.25
     assert _hole_fraction(rgba, mesh) <= 0.005
 
