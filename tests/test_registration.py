@@ -1,4 +1,8 @@
-"""Global face motion: robust point-to-plane ICP and rigid interpolation."""
+"""Global face motion (facecloud.registration): align (robust point-to-plane ICP) and interpolate_rigid.
+
+The system, kernels and sampling have their own files: test_registration_system.py,
+test_registration_sampling.py.
+"""
 
 from __future__ import annotations
 
@@ -16,10 +20,7 @@ from facecloud.errors import DegenerateError, InputError
 from facecloud.registration import (
     align,
     interpolate_rigid,
-    normal_space_sample,
-    point_to_plane_system,
     prepare_target,
-    robust_weights,
     rotation_angle_deg,
 )
 
@@ -66,98 +67,6 @@ def motion_error(T: np.ndarray, T_true: np.ndarray, centre: np.ndarray) -> tuple
 
 def moved(xyz: np.ndarray, T: np.ndarray) -> np.ndarray:
     return xyz @ T[:3, :3].T + T[:3, 3]
-
-
-# -- eq. (1): the normal equations ----------------------------------------------------------
-
-
-def _energy(x: np.ndarray, p, q, n, w) -> float:
-    """The exact (non-linearised) point-to-plane energy after the motion x = (omega, t)."""
-    R = Rotation.from_rotvec(x[:3]).as_matrix()
-    r = np.einsum("ij,ij->i", p @ R.T + x[3:] - q, n)
-    return float(np.sum(w * r * r))
-
-
-def test_normal_equations_match_explicit_loops(rng):
-    m = 25
-    p, q = rng.normal(size=(m, 3)), rng.normal(size=(m, 3))
-    n = rng.normal(size=(m, 3))
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    w = rng.uniform(0.1, 2.0, m)
-    C, b = point_to_plane_system(p, q, n, w)
-    C_ref, b_ref = np.zeros((6, 6)), np.zeros(6)
-    for i in range(m):
-        a = [
-            p[i][1] * n[i][2] - p[i][2] * n[i][1],
-            p[i][2] * n[i][0] - p[i][0] * n[i][2],
-            p[i][0] * n[i][1] - p[i][1] * n[i][0],
-            *n[i],
-        ]
-        r = sum((p[i][k] - q[i][k]) * n[i][k] for k in range(3))
-        for u in range(6):
-            b_ref[u] -= w[i] * a[u] * r
-            for v in range(6):
-                C_ref[u, v] += w[i] * a[u] * a[v]
-    np.testing.assert_allclose(C, C_ref, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(b, b_ref, rtol=1e-12, atol=1e-12)
-    assert np.allclose(C, C.T)
-
-
-def test_normal_equations_are_the_energy_derivatives(rng):
-    """b = -grad E / 2 at x = 0 (any residuals); C = Hessian / 2 where residuals vanish."""
-    m = 30
-    p = rng.normal(size=(m, 3))
-    n = rng.normal(size=(m, 3))
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    w = rng.uniform(0.5, 1.5, m)
-    q = p + rng.normal(size=(m, 3))
-    _, b = point_to_plane_system(p, q, n, w)
-    h = 1e-6
-    grad = np.array(
-        [(_energy(h * e, p, q, n, w) - _energy(-h * e, p, q, n, w)) / (2 * h) for e in np.eye(6)]
-    )
-    np.testing.assert_allclose(b, -grad / 2, rtol=1e-6, atol=1e-6)
-
-    # zero residual: q offset from p only tangentially
-    tang = np.cross(n, rng.normal(size=(m, 3)))
-    q0 = p + tang
-    C0, b0 = point_to_plane_system(p, q0, n, w)
-    np.testing.assert_allclose(b0, 0.0, atol=1e-12)
-    h = 1e-4
-    H = np.zeros((6, 6))
-    for i, ei in enumerate(np.eye(6)):
-        for j, ej in enumerate(np.eye(6)):
-            H[i, j] = (
-                _energy(h * (ei + ej), p, q0, n, w)
-                - _energy(h * (ei - ej), p, q0, n, w)
-                - _energy(h * (ej - ei), p, q0, n, w)
-                + _energy(-h * (ei + ej), p, q0, n, w)
-            ) / (4 * h * h)
-    np.testing.assert_allclose(C0, H / 2, rtol=1e-4, atol=1e-5)
-
-
-def test_robust_weights_downweight_outliers():
-    r = np.r_[np.random.default_rng(3).normal(scale=0.1, size=200), 5.0, -8.0]
-    for kernel in ("tukey", "huber", "cauchy", "geman_mcclure"):
-        w = robust_weights(r, kernel)
-        assert np.all((w >= 0) & (w <= 1))
-        assert w[-2:].max() < 0.1 * np.median(w[:200]), kernel
-    assert np.all(robust_weights(r, "none") == 1)
-    assert np.all(robust_weights(r, "tukey")[-2:] == 0)
-    with pytest.raises(InputError):
-        robust_weights(r, "bogus")
-
-
-def test_normal_space_sample_favours_rare_orientations(rng):
-    # 95% of normals face +z, 5% face +x: an even draw over orientations takes far more +x
-    n = np.zeros((4000, 3))
-    n[:3800, 2] = 1
-    n[3800:, 0] = 1
-    n += rng.normal(scale=0.01, size=n.shape)
-    pick = normal_space_sample(n, 400, rng)
-    assert len(pick) == len(np.unique(pick)) == 400
-    assert np.mean(pick >= 3800) > 0.3
-    assert np.array_equal(normal_space_sample(n, 10_000, rng), np.arange(4000))
 
 
 # -- properties of align -------------------------------------------------------------------

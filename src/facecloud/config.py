@@ -71,58 +71,61 @@ class NormalsConfig:
 
 @dataclass
 class RegistrationConfig:
-    """Stage 4: global face motion, robust point-to-plane ICP (paper eq. 1, facecloud.registration)."""
+    """Stage 4: global face motion, robust point-to-plane ICP (paper eq. 1, facecloud.registration).
+
+    How the defaults were chosen: docs/experiments/registration.md.
+    """
 
     max_iterations: int = 40
-    """fine-stage ICP iterations at most"""
+    """fine-stage ICP iterations at most (count)"""
     tolerance: float = 1e-5
-    """stop when the update's rotation (rad) and translation (in units of the face's RMS radius) fall below this"""
+    """stop when a step turns by less than this (rad) and moves by less than this times the sample's RMS radius"""
     max_correspondence_spacings: float = 8.0
-    """fine-stage initial correspondence distance, in target spacings; shrinks coarse to fine"""
+    """fine stage's first correspondence distance (target spacings); shrinks to the minimum"""
     min_correspondence_spacings: float = 1.5
-    """final correspondence distance, in target spacings (also defines fitness)"""
+    """final correspondence distance (target spacings); also the fitness threshold"""
     shrink: float = 0.7
-    """factor applied to the correspondence distance per iteration until it reaches the minimum"""
+    """factor on the correspondence distance per iteration, down to the minimum (in (0, 1])"""
     sample_points: int = 4000
-    """source points used per iteration"""
+    """source points ICP iterates on (count)"""
     denoise_k: int = 16
-    """ICP compares means of this many neighbours on both clouds (noise averages out, curvature shrinkage cancels); 1 = raw points"""
+    """pairs are compared as means of this many neighbours on both clouds (count); 1 = raw points"""
     sampling: Literal["uniform", "normal_space"] = "uniform"
-    """how the source points are chosen; normal-space sampling (Rusinkiewicz & Levoy 2001) measured no better on faces and costs normals on twice the sample"""
+    """how the source points are chosen: uniformly, or spread over normal directions (Rusinkiewicz & Levoy 2001)"""
     kernel: Literal["tukey", "huber", "cauchy", "geman_mcclure", "none"] = "tukey"
-    """robust kernel on point-to-plane residuals, scale from their MAD"""
+    """robust kernel on the point-to-plane residuals, scale from their MAD"""
     rigid_weighting: bool = True
-    """also weight by the kernel of neighbour-averaged residuals: favours the parts of the face that did not move"""
+    """fine stage: also weight by kernels of neighbour-averaged residuals (favours the skin that did not move)"""
     smoothing_k: int = 16
-    """sample neighbours averaged for the rigid weighting"""
+    """sample neighbours the narrow rigid kernel averages residuals over (count)"""
     rigid_quantile: float = 0.25
-    """the rigid weighting's scale comes from this quantile of the averaged residuals (0.5 = MAD): lower tolerates more moving skin"""
+    """quantile of the averaged residuals the rigid kernels' scale comes from (0.5 = MAD; lower tolerates more moving skin)"""
     rigid_width: float = 3.0
-    """the rigid weighting is a Tukey kernel cut off at this many robust standard deviations of the averaged residuals"""
+    """the narrow rigid kernel (Tukey) cuts off at this many robust standard deviations"""
     rigid_wide_k: int = 256
-    """> smoothing_k: the rigid weighting also averages the residuals over patches of about this many sample points (a second kernel: sees the skin that moves by less than the noise of a smoothing_k average, e.g. next to a jaw that opens; see facecloud.registration); 0 = off (the narrow kernel alone)"""
+    """> smoothing_k: a wide rigid kernel also averages over patches of about this many sample points (count); 0 = off"""
     rigid_wide_width: float = 4.0
-    """cut-off of the wide kernel, in robust standard deviations of the wide averages"""
+    """the wide rigid kernel cuts off at this many robust standard deviations of the wide averages"""
     rigid_wide_floor: float = 0.2
-    """the wide kernel's weights are floored at this (0 = may zero a point; 1 = off)"""
+    """floor of the wide kernel's weights (0 = may zero a point; 1 = off)"""
     rigid_wide_border_floor: float = 0.3
-    """the wide kernel also weights each point by the share of the narrow kernel's weight left in its wide patches, relative to the 90th percentile (low next to skin that moved), floored at this; 1 = off"""
+    """floor of the border weighting (share of the narrow weight left in a point's wide patches, over its 90th percentile); 1 = off"""
     rigid_wide_max_change_deg: float = 0.3
-    """the wide kernel refines the narrow kernel's result; a refinement that turns it by more than this (degrees) is dropped and the narrow result kept (it took another region for the rigid one: seen on real scans, not on pairs with a known motion)"""
+    """the wide kernel's result is dropped for the narrow one when it turned it by more than this (degrees)"""
     max_normal_angle_deg: float = 60.0
-    """reject pairs whose normals differ by more than this (sign ignored)"""
+    """reject pairs whose normals differ by more than this (degrees, sign ignored)"""
     degenerate_ratio: float = 1e-3
-    """smallest/largest eigenvalue of the radius-normalised 6x6 system below this = degenerate geometry (faces: >= 0.01; plane, cylinder, sphere: <= 2e-4)"""
+    """smallest / largest eigenvalue of the radius-normalised 6x6 system below this = degenerate geometry (ratio)"""
     initial: Literal["centroid", "identity"] = "centroid"
     """first start: source centroid onto target centroid, or the identity"""
     min_fitness: float = 0.5
-    """a result with a lower fitness is not satisfactory: try another start"""
+    """a result with a lower fitness (fraction of source points) is not satisfactory: try another start"""
     max_rmse_spacings: float = 0.8
-    """a result with a larger inlier RMSE (in spacings) is not satisfactory: try another start"""
+    """a result with a larger inlier RMSE (target spacings) is not satisfactory: try another start"""
     max_restarts: int = 4
-    """extra starts (principal axes, turned centroid starts) refined at most"""
+    """extra starts (principal axes, turned centroid starts) refined at most (count)"""
     restart_angle_deg: float = 25.0
-    """turn of the turned centroid starts"""
+    """turn of the turned centroid starts (degrees)"""
 
 
 @dataclass

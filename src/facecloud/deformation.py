@@ -60,10 +60,10 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import sparse
 from scipy.spatial import cKDTree
 
 from facecloud.cloud import as_points, as_rng
+from facecloud.registration.system import TUKEY_C, mad_scale, normal_equations, robust_weights
 
 __all__ = ["carry_field", "intensity_gradient", "patch_field"]
 
@@ -75,11 +75,6 @@ def _voxel_nodes(x: NDArray[np.float64], size: float) -> NDArray[np.float64]:
     key = np.floor(x / size).astype(np.int64)
     _, first = np.unique(key, axis=0, return_index=True)
     return x[np.sort(first)]
-
-
-def _tukey(r: NDArray[np.float64], scale: float) -> NDArray[np.float64]:
-    u = r / (4.685 * scale)
-    return np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
 
 
 def intensity_gradient(
@@ -236,8 +231,8 @@ def patch_field(
             # the kernel's scale never drops below the gate's: the points that moved are the
             # ones with large residuals, and a scale from the (mostly still) majority would
             # reject exactly them
-            s = max(1.4826 * np.median(np.abs(r[ok])), gate / 4.685)
-            rw = _tukey(r, s) * ok
+            s = max(mad_scale(r[ok]), gate / TUKEY_C)
+            rw = robust_weights(r, "tukey", s) * ok
             rows = [nq]  # the direction each row measures motion along
             res = [r]
             rws = [rw]
@@ -252,10 +247,10 @@ def patch_field(
                     done[new] = True
                 g = gt[j]
                 rc = ct[j] + np.einsum("ij,ij->i", g, X - q) - cs
-                sc = max(1.4826 * np.median(np.abs(rc[ok])), 0.02)
+                sc = max(mad_scale(rc[ok]), 0.02)
                 rows.append(g)
                 res.append(rc)
-                rws.append(lam_c * _tukey(rc, sc) * ok)
+                rws.append(lam_c * robust_weights(rc, "tukey", sc) * ok)
             every = slice(None)  # the rows every sample has
             blocks = [(every, d_, r_, w_) for d_, r_, w_ in zip(rows, res, rws, strict=True)]
             if anchors is not None and anchor_min_radius <= R:
@@ -277,12 +272,9 @@ def patch_field(
             rel = np.concatenate(
                 [(X[at][:, None, :] - nodes[kn[at]]).reshape(-1, 3) for at, *_ in blocks]
             )
-            # one row per (point, node, term); the paper's a = [p x n; n], here about the node
-            a = np.concatenate([np.cross(rel, dirs), dirs], axis=1)
             rr = np.concatenate([np.repeat(r_, k) for _, _, r_, _ in blocks])
-            S = sparse.csr_matrix((pw, (pk, np.arange(len(pk)))), shape=(M, len(pk)))
-            C = (S @ (a[:, :, None] * a[:, None, :]).reshape(-1, 36)).reshape(M, 6, 6)
-            b = -(S @ (a * rr[:, None]))
+            # one row per (point, node, term), eq. 1 about the node: one 6x6 system per node
+            C, b = normal_equations(rel, dirs, rr, pw, groups=pk, n_groups=M)
             diag = np.array([R * R] * 3 + [1.0] * 3)
             lam = damping * np.trace(C, axis1=1, axis2=2) / 6.0 + 1e-12
             C[:, np.arange(6), np.arange(6)] += lam[:, None] * diag

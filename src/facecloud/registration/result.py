@@ -1,0 +1,125 @@
+"""What :func:`align` returns: the rigid motion and how well it fits (fitness, inlier RMSE)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from facecloud.config import RegistrationConfig
+from facecloud.registration.icp import Run
+from facecloud.registration.motion import rotation_angle_deg
+from facecloud.registration.sampling import Source
+from facecloud.registration.target import PreparedTarget, workers
+
+__all__ = ["RegistrationResult", "finish"]
+
+
+@dataclass(frozen=True, eq=False)
+class RegistrationResult:
+    """The rigid motion found by :func:`align` and how well it fits.
+
+    Attributes
+    ----------
+    T_target_source : (4, 4) float64
+        Maps source points into the target frame: ``x_t = R x_s + t``.
+    converged : bool
+        The last update fell below ``config.tolerance`` (rotation in radians,
+        translation in units of the source sample's RMS radius) before
+        ``config.max_iterations``, or ICP settled into a cycle of poses
+        (stopped at their mean).
+    iterations : int
+        ICP iterations of the returned result's fine stage (with the wide
+        rigid kernel: the narrow pass's and the continuation's together).
+    fitness : float
+        Fraction of ALL source points whose nearest target point, after the
+        motion, lies within the final correspondence distance
+        ``config.min_correspondence_spacings * spacing``.
+    inlier_rmse : float
+        Root mean square point-to-plane distance ``(x_s' - q) . n_q`` (``q``
+        the nearest target point, ``n_q`` its normal) over the inlier pairs of
+        the ICP's source sample (``config.sample_points`` points, same
+        threshold as ``fitness``), in the cloud unit; 0 when there are none.
+    correspondences : (m, 2) intp
+        ``(source index, target index)`` of the ``fitness`` inlier pairs (over
+        all source points; ``m / n_source == fitness``).
+    spacing : float
+        The target's median point spacing, the unit of the thresholds.
+    restarts : int
+        Extra candidate starts refined because a result was not satisfactory.
+    """
+
+    T_target_source: NDArray[np.float64]
+    converged: bool
+    iterations: int
+    fitness: float
+    inlier_rmse: float
+    correspondences: NDArray[np.intp]
+    spacing: float = 0.0
+    restarts: int = 0
+
+    @property
+    def rotation(self) -> NDArray[np.float64]:
+        """(3, 3) the rotation part of ``T_target_source``."""
+        return self.T_target_source[:3, :3].copy()
+
+    @property
+    def translation(self) -> NDArray[np.float64]:
+        """(3,) the translation part of ``T_target_source``, cloud unit."""
+        return self.T_target_source[:3, 3].copy()
+
+    @property
+    def rotation_deg(self) -> float:
+        """Angle of the rotation part, degrees."""
+        return rotation_angle_deg(self.T_target_source)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (the correspondences as a count only)."""
+        return {
+            "T_target_source": self.T_target_source.tolist(),
+            "converged": bool(self.converged),
+            "iterations": int(self.iterations),
+            "fitness": float(self.fitness),
+            "inlier_rmse": float(self.inlier_rmse),
+            "correspondences": len(self.correspondences),
+            "rotation_deg": self.rotation_deg,
+            "translation": self.translation.tolist(),
+            "spacing": float(self.spacing),
+            "restarts": int(self.restarts),
+        }
+
+
+def finish(
+    run: Run,
+    src_xyz: NDArray[np.float64],
+    sample: Source,
+    tgt: PreparedTarget,
+    cfg: RegistrationConfig,
+    restarts: int,
+) -> RegistrationResult:
+    """The result of ``run``: fitness and correspondences over all source points ``src_xyz`` (n, 3),
+    the inlier RMSE over the ICP's ``sample``."""
+    d_end = cfg.min_correspondence_spacings * tgt.spacing
+    R, t = run.T[:3, :3], run.T[:3, 3]
+    dist, j = tgt.tree.query(
+        src_xyz @ R.T + t, distance_upper_bound=d_end, workers=workers(len(src_xyz))
+    )
+    ok = np.isfinite(dist)
+    idx = np.flatnonzero(ok)
+    # point-to-plane RMSE on the sample's inliers (their target normals are already known)
+    Xs = sample.raw @ R.T + t
+    ds, js = tgt.tree.query(Xs, distance_upper_bound=d_end, workers=workers(len(Xs)))
+    oks = np.isfinite(ds)
+    r = np.einsum("ij,ij->i", Xs[oks] - tgt.xyz[js[oks]], tgt.normals_at(js[oks]))
+    return RegistrationResult(
+        T_target_source=run.T,
+        converged=run.converged,
+        iterations=run.iterations,
+        fitness=len(idx) / len(src_xyz),
+        inlier_rmse=float(np.sqrt(np.mean(r * r))) if len(r) else 0.0,
+        correspondences=np.column_stack([idx, j[ok]]).astype(np.intp),
+        spacing=tgt.spacing,
+        restarts=restarts,
+    )

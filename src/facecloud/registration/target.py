@@ -1,0 +1,139 @@
+"""The target cloud, prepared once: kd-tree, median spacing, lazy normals, filtered points, rim flags.
+
+Also the input checks both clouds share (:func:`checked_xyz`, :func:`unit`)
+and the kd-tree thread rule (:func:`workers`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from facecloud.cloud import PointCloud
+from facecloud.errors import DegenerateError, InputError
+from facecloud.normals import smallest_eigenvector
+
+__all__ = ["PreparedTarget", "checked_xyz", "prepare_target", "unit", "workers"]
+
+
+def workers(m: int) -> int:
+    """``workers=`` for a kd-tree query of ``m`` points."""
+    # cKDTree starts threads per call: worth it only for large queries
+    return -1 if m > 20_000 else 1
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedTarget:
+    """A target cloud with what every ICP iteration needs: kd-tree, spacing, lazy normals.
+
+    Build it with :func:`prepare_target` and pass it to :func:`align` instead
+    of a :class:`PointCloud` when aligning several sources to one target
+    (its ``denoise_k`` then overrides the config's, for both clouds).
+    Normals (when the cloud has none) and the rim flags are computed on first
+    use, only for the target points that get matched: ICP touches a few
+    thousand of them, not the whole scan.
+    """
+
+    xyz: NDArray[np.float64]
+    tree: cKDTree
+    spacing: float
+    k: int
+    denoise_k: int
+    _normals: NDArray[np.float64]  # (n, 3), nan = not computed yet
+    _centres: NDArray[np.float64]  # (n, 3) neighbourhood means, valid where _boundary >= 0
+    _boundary: NDArray[np.int8]  # (n,), -1 unknown, 0 interior, 1 rim
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    def normals_at(self, idx: NDArray[np.intp]) -> NDArray[np.float64]:
+        """(m, 3) unit normals (Hoppe plane fits, arbitrary sign) of target points ``idx``."""
+        self._fill(idx)
+        return self._normals[idx]
+
+    def centres_at(self, idx: NDArray[np.intp]) -> NDArray[np.float64]:
+        """(m, 3) target points ``idx`` after the denoising filter (mean of ``denoise_k`` neighbours)."""
+        self._fill(idx)
+        return self._centres[idx]
+
+    def is_boundary(self, idx: NDArray[np.intp]) -> NDArray[np.bool_]:
+        """Whether target points ``idx`` lie on the scan's rim (or a hole's)."""
+        self._fill(idx)
+        return self._boundary[idx] == 1
+
+    def _fill(self, idx: NDArray[np.intp]) -> None:
+        todo = np.unique(idx[self._boundary[idx] < 0])
+        if not len(todo):
+            return
+        k = min(max(self.k, self.denoise_k), len(self.xyz))
+        dist, nb = self.tree.query(self.xyz[todo], k=k, workers=workers(len(todo)))
+        dist, nb = dist.reshape(len(todo), k), nb.reshape(len(todo), k)
+        P = self.xyz[nb[:, : self.k]]
+        mean = P.mean(axis=1)
+        if np.isnan(self._normals[todo[0], 0]):
+            Q = P - mean[:, None]
+            self._normals[todo] = smallest_eigenvector(np.einsum("mki,mkj->mij", Q, Q))[1]
+        self._centres[todo] = self.xyz[nb[:, : max(self.denoise_k, 1)]].mean(axis=1)
+        n = self._normals[todo]
+        off = mean - self.xyz[todo]
+        off -= np.einsum("ij,ij->i", off, n)[:, None] * n
+        # an interior point sits amid its neighbours; a rim point has them all on one side
+        rim = np.linalg.norm(off, axis=1) > 0.35 * dist[:, : self.k].mean(axis=1)
+        self._boundary[todo] = rim.astype(np.int8)
+
+
+def prepare_target(target: PointCloud, k: int = 16, denoise_k: int = 16) -> PreparedTarget:
+    """kd-tree and median spacing of ``target``; its normals when present, else fitted lazily over ``k`` neighbours.
+
+    ``denoise_k``: ICP matches against the mean of each target point's
+    ``denoise_k`` nearest neighbours (the source gets the same filter, so the
+    filter's shrinkage on curved skin cancels); 1 = the raw points. Normal
+    signs do not matter for the point-to-plane metric.
+    """
+    xyz = checked_xyz(target, "target")
+    tree = cKDTree(xyz)
+    if target.normals is not None:
+        normals = unit(np.asarray(target.normals, dtype=np.float64), "target normals")
+    else:
+        normals = np.full((len(xyz), 3), np.nan)
+    probe = xyz[:: max(1, len(xyz) // 5000)]
+    d, _ = tree.query(probe, k=min(2, len(xyz)), workers=workers(len(probe)))
+    spacing = float(np.median(d[:, -1])) if len(xyz) > 1 else 0.0
+    if not spacing > 0:
+        raise DegenerateError("target points coincide (median spacing 0): nothing to align to")
+    return PreparedTarget(
+        xyz,
+        tree,
+        spacing,
+        k,
+        int(denoise_k),
+        normals,
+        np.empty_like(xyz),
+        np.full(len(xyz), -1, np.int8),
+    )
+
+
+def checked_xyz(cloud: PointCloud, name: str) -> NDArray[np.float64]:
+    """``cloud.xyz`` (n, 3), or InputError naming ``name`` if not a non-empty, finite PointCloud."""
+    if not isinstance(cloud, PointCloud):
+        raise InputError(f"{name} must be a PointCloud, got {type(cloud).__name__}")
+    xyz = cloud.xyz
+    if len(xyz) == 0:
+        raise InputError(f"{name} cloud is empty: xyz has 0 points")
+    bad = ~np.all(np.isfinite(xyz), axis=1)
+    if bad.any():
+        raise InputError(
+            f"{name} xyz has {int(bad.sum())} non-finite rows (first at index {int(np.argmax(bad))}); expected finite coordinates"
+        )
+    return xyz
+
+
+def unit(n: NDArray[np.float64], name: str) -> NDArray[np.float64]:
+    """Rows of ``n`` (m, 3) scaled to unit length; InputError naming ``name`` if one is zero or not finite."""
+    norm = np.linalg.norm(n, axis=1)
+    if not np.all(np.isfinite(norm)) or np.any(norm == 0):
+        raise InputError(f"{name} must be finite and non-zero")
+    return n / norm[:, None]
