@@ -18,7 +18,7 @@ Metrics (mm, lower is better except where noted):
 Methods: ``nn`` (nearest neighbour after ICP, straight-line motion), ``paper``
 (ICP + correct corresponding points + eq. 2), ``smooth`` (+ 20 sweeps of
 confidence-weighted smoothing of the matched field), ``patch`` (coarse-to-fine
-rigid patches of facecloud.deformation first, + smoothing: the default),
+rigid patches of facecloud.local.patch first, + smoothing: the default),
 ``deform`` (+ embedded deformation graph instead); ``+lm`` with the true landmarks as a
 landmark file would give them, ``+det`` with detected landmarks and the partition; ``oracle`` (true correspondences and true head motion),
 ``cpd`` (pycpd deformable CPD on 2500-point subsamples; corr only, on those).

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import re
 import subprocess
 import sys
 
@@ -58,3 +60,35 @@ def test_cli_dump_config_and_version(tmp_path):
         [sys.executable, "-m", "facecloud", "--version"], capture_output=True, text=True
     )
     assert run.returncode == 0 and run.stdout.startswith("facecloud ")
+
+
+def test_dump_puts_a_comment_above_every_key():
+    lines = dump_config().splitlines()
+    keys = [i for i, line in enumerate(lines) if " = " in line and not line.startswith("#")]
+    n_fields = sum(
+        len(dataclasses.fields(getattr(Config(), f.name))) for f in dataclasses.fields(Config)
+    )
+    assert len(keys) == n_fields
+    for i in keys:
+        assert lines[i - 1].startswith("# ") and len(lines[i - 1]) > 8, lines[i]
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("[match]\npatch_levels_mm = []\n", "match.patch_levels_mm must be a non-empty array"),
+        ("[landmarks]\neye_window_mm = [1, 2]\n", "landmarks.eye_window_mm must be 4 numbers"),
+        ("[landmarks]\neye_window_mm = [1, 2, 'x', 4]\n", "landmarks.eye_window_mm[2]"),
+    ],
+)
+def test_bad_arrays_name_the_key(tmp_path, text, needle):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(InputError, match=re.escape(needle)):
+        load_config(path)
+
+
+def test_arrays_load_as_tuples(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text("[match]\npatch_levels_mm = [50, 20]\n")
+    assert load_config(path).match.patch_levels_mm == (50.0, 20.0)

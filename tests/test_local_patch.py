@@ -6,7 +6,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from facecloud.cloud import PointCloud
-from facecloud.deformation import carry_field, intensity_gradient, patch_field
+from facecloud.config import MatchConfig
+from facecloud.local.patch import carry_field, intensity_gradient, patch_field
 from facecloud.normals import estimate_normals
 
 
@@ -42,7 +43,8 @@ def test_patches_recover_a_tangential_slide_that_nearest_neighbours_miss(rng):
 
     _, j = cKDTree(tgt.xyz).query(src.xyz)
     err_nn = np.linalg.norm(tgt.xyz[j] - truth, axis=1)
-    disp, idx = patch_field(src.xyz, src.normals, tgt.xyz, tgt.normals, 1.0, sample=4000, rng=0)
+    cfg = MatchConfig(patch_sample=4000, patch_iterations=8)
+    disp, idx = patch_field(src.xyz, src.normals, tgt.xyz, tgt.normals, 1.0, cfg, rng=0)
     moved = src.xyz + carry_field(src.xyz, src.xyz[idx], disp, width=5.0)
     err = np.linalg.norm(moved - truth, axis=1)
     assert err_nn[inner].mean() > 2.5  # nearest neighbours barely see the slide
@@ -53,9 +55,8 @@ def test_patches_recover_a_tangential_slide_that_nearest_neighbours_miss(rng):
 def test_identical_clouds_give_no_motion(rng):
     xyz, _ = _bumpy_sheet(0.0, rng)
     cloud = estimate_normals(PointCloud(xyz), orientation="viewpoint", viewpoint=[0, 0, 500])
-    disp, idx = patch_field(
-        cloud.xyz, cloud.normals, cloud.xyz, cloud.normals, 1.0, sample=3000, rng=1
-    )
+    cfg = MatchConfig(patch_sample=3000, patch_iterations=8)
+    disp, idx = patch_field(cloud.xyz, cloud.normals, cloud.xyz, cloud.normals, 1.0, cfg, rng=1)
     assert len(idx) == 3000 and len(np.unique(idx)) == 3000
     assert np.abs(disp).max() < 0.05
 
@@ -91,7 +92,8 @@ def test_colour_rows_recover_a_slide_that_geometry_cannot_see(rng):
     tnormals = np.tile([0.0, 0.0, 1.0], (len(tgt_xyz), 1))
     truth = np.array([3.0, 0.0, 0.0])
     inner = np.all(np.abs(src_xyz[:, :2]) < 35, axis=1)
-    kw = dict(sample=3000, rng=0, levels=(40.0, 25.0, 15.0))
+    cfg = MatchConfig(patch_sample=3000, patch_iterations=8, patch_levels_mm=(40.0, 25.0, 15.0))
+    kw = dict(config=cfg, rng=0)
     d0, i0 = patch_field(src_xyz, normals, tgt_xyz, tnormals, 1.0, **kw)
     d1, i1 = patch_field(
         src_xyz,
@@ -138,7 +140,7 @@ def test_an_anchor_carries_a_slide_the_surface_cannot_show(rng):
     near = np.linalg.norm(src.xyz[:, :2], axis=1) < 15.0
 
     args = (src.xyz, src.normals, tgt.xyz, tgt.normals, 1.0)
-    kw = {"sample": 3000, "rng": 0, "iterations": 5}  # as the pipeline runs it
+    kw = {"config": MatchConfig(patch_sample=3000, anchor=1.0), "rng": 0}  # 5 iterations, as run
     free, idx0 = patch_field(*args, **kw)
     pulled, idx = patch_field(*args, **kw, anchors=anchor)
     assert a in idx  # the anchored point joins the sample
@@ -151,5 +153,6 @@ def test_an_anchor_carries_a_slide_the_surface_cannot_show(rng):
     assert pulled[far, 0].mean() < 0.5 * slide.mean()  # and the pull fades with distance
     assert np.abs(pulled[near[idx], 2]).max() < 0.3  # and stays on the plane
     # only the coarse sizes are anchored: with every size below anchor_min_radius, no pull
-    off, idx1 = patch_field(*args, **kw, anchors=anchor, anchor_min_radius=100.0)
+    high = MatchConfig(patch_sample=3000, anchor=1.0, anchor_min_radius_mm=100.0)
+    off, idx1 = patch_field(*args, config=high, rng=0, anchors=anchor)
     assert np.abs(off[near[idx1], 0]).mean() < 0.1

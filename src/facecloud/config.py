@@ -34,6 +34,11 @@ __all__ = [
 ]
 
 
+def setting(default: Any, doc: str) -> Any:
+    """A config field with its one-line description, the comment ``facecloud dump-config`` prints."""
+    return field(default=default, metadata={"doc": doc})
+
+
 @dataclass
 class PreprocessConfig:
     """Stage 2: refinement and uniformity according to local density (facecloud.preprocess).
@@ -41,36 +46,54 @@ class PreprocessConfig:
     How the defaults were chosen: docs/experiments/preprocess.md.
     """
 
-    outlier_k: int = 8
-    """neighbours per point of the local outlier score, count (the cluster links always use 8)"""
-    outlier_std: float = 3.0
-    """drop points whose local outlier score (mean neighbour distance over that of the neighbours) exceeds median + outlier_std robust std; 0 = off"""
-    cluster_link_spacings: float = 3.0
-    """points closer than this many spacings are linked; 0 = no small-cluster removal"""
-    cluster_min_fraction: float = 0.01
-    """drop linked pieces with fewer than this fraction of the points (or than cluster_min_points)"""
-    cluster_min_points: int = 50
-    """drop linked pieces with fewer than this many points (or than cluster_min_fraction)"""
-    boundary_spacings: float = 2.0
-    """trim points within this many spacings of a border or depth discontinuity; 0 = off"""
-    depth_jump_spacings: float = 10.0
-    """a range-image neighbour farther than this many spacings in depth marks a discontinuity (10 ~ an 84 degree slope)"""
-    boundary_min_hole: int = 9
-    """range-image holes smaller than this many pixels are not borders"""
-    crop_radius: float = 0.0
-    """keep only points within this distance (cloud unit) of the face centre (0 = no crop)"""
-    resample: bool = True
-    """thin oversampled regions by Poisson-disk selection of real points"""
-    spacing: float = 0.0
-    """target spacing for density-uniform resampling, in the cloud's unit; 0 = the scan's own median spacing"""
+    outlier_k: int = setting(
+        8, "neighbours per point of the local outlier score, count (the cluster links always use 8)"
+    )
+    outlier_std: float = setting(
+        3.0,
+        "drop points whose local outlier score (mean neighbour distance over that of the neighbours) exceeds median + outlier_std robust std; 0 = off",
+    )
+    cluster_link_spacings: float = setting(
+        3.0, "points closer than this many spacings are linked; 0 = no small-cluster removal"
+    )
+    cluster_min_fraction: float = setting(
+        0.01,
+        "drop linked pieces with fewer than this fraction of the points (or than cluster_min_points)",
+    )
+    cluster_min_points: int = setting(
+        50, "drop linked pieces with fewer than this many points (or than cluster_min_fraction)"
+    )
+    boundary_spacings: float = setting(
+        2.0, "trim points within this many spacings of a border or depth discontinuity; 0 = off"
+    )
+    depth_jump_spacings: float = setting(
+        10.0,
+        "a range-image neighbour farther than this many spacings in depth marks a discontinuity (10 ~ an 84 degree slope)",
+    )
+    boundary_min_hole: int = setting(
+        9, "range-image holes smaller than this many pixels are not borders"
+    )
+    crop_radius: float = setting(
+        0.0, "keep only points within this distance (cloud unit) of the face centre (0 = no crop)"
+    )
+    resample: bool = setting(
+        True, "thin oversampled regions by Poisson-disk selection of real points"
+    )
+    spacing: float = setting(
+        0.0,
+        "target spacing for density-uniform resampling, in the cloud's unit; 0 = the scan's own median spacing",
+    )
 
 
 @dataclass
 class NormalsConfig:
     """Stage 3: normals by local plane fitting (Hoppe 1992)."""
 
-    k: int = 16
-    orientation: Literal["auto", "viewpoint", "propagate", "none"] = "auto"
+    k: int = setting(16, "neighbours of each local plane fit (count)")
+    orientation: Literal["auto", "viewpoint", "propagate", "none"] = setting(
+        "auto",
+        "normal signs: 'viewpoint' toward the sensor (needs a camera), 'propagate' Hoppe's spanning tree, 'auto' the first that applies, 'none' as fitted",
+    )
 
 
 @dataclass
@@ -80,112 +103,165 @@ class RegistrationConfig:
     How the defaults were chosen: docs/experiments/registration.md.
     """
 
-    max_iterations: int = 40
-    """fine-stage ICP iterations at most (count)"""
-    tolerance: float = 1e-5
-    """stop when a step turns by less than this (rad) and moves by less than this times the sample's RMS radius"""
-    max_correspondence_spacings: float = 8.0
-    """fine stage's first correspondence distance (target spacings); shrinks to the minimum"""
-    min_correspondence_spacings: float = 1.5
-    """final correspondence distance (target spacings); also the fitness threshold"""
-    shrink: float = 0.7
-    """factor on the correspondence distance per iteration, down to the minimum (in (0, 1])"""
-    sample_points: int = 4000
-    """source points ICP iterates on (count)"""
-    denoise_k: int = 16
-    """pairs are compared as means of this many neighbours on both clouds (count); 1 = raw points"""
-    sampling: Literal["uniform", "normal_space"] = "uniform"
-    """how the source points are chosen: uniformly, or spread over normal directions (Rusinkiewicz & Levoy 2001)"""
-    kernel: Literal["tukey", "huber", "cauchy", "geman_mcclure", "none"] = "tukey"
-    """robust kernel on the point-to-plane residuals, scale from their MAD"""
-    rigid_weighting: bool = True
-    """fine stage: also weight by kernels of neighbour-averaged residuals (favours the skin that did not move)"""
-    smoothing_k: int = 16
-    """sample neighbours the narrow rigid kernel averages residuals over (count)"""
-    rigid_quantile: float = 0.25
-    """quantile of the averaged residuals the rigid kernels' scale comes from (0.5 = MAD; lower tolerates more moving skin)"""
-    rigid_width: float = 3.0
-    """the narrow rigid kernel (Tukey) cuts off at this many robust standard deviations"""
-    rigid_wide_k: int = 256
-    """> smoothing_k: a wide rigid kernel also averages over patches of about this many sample points (count); 0 = off"""
-    rigid_wide_width: float = 4.0
-    """the wide rigid kernel cuts off at this many robust standard deviations of the wide averages"""
-    rigid_wide_floor: float = 0.2
-    """floor of the wide kernel's weights (0 = may zero a point; 1 = off)"""
-    rigid_wide_border_floor: float = 0.3
-    """floor of the border weighting (share of the narrow weight left in a point's wide patches, over its 90th percentile); 1 = off"""
-    rigid_wide_max_change_deg: float = 0.3
-    """the wide kernel's result is dropped for the narrow one when it turned it by more than this (degrees)"""
-    max_normal_angle_deg: float = 60.0
-    """reject pairs whose normals differ by more than this (degrees, sign ignored)"""
-    degenerate_ratio: float = 1e-3
-    """smallest / largest eigenvalue of the radius-normalised 6x6 system below this = degenerate geometry (ratio)"""
-    initial: Literal["centroid", "identity"] = "centroid"
-    """first start: source centroid onto target centroid, or the identity"""
-    min_fitness: float = 0.5
-    """a result with a lower fitness (fraction of source points) is not satisfactory: try another start"""
-    max_rmse_spacings: float = 0.8
-    """a result with a larger inlier RMSE (target spacings) is not satisfactory: try another start"""
-    max_restarts: int = 4
-    """extra starts (principal axes, turned centroid starts) refined at most (count)"""
-    restart_angle_deg: float = 25.0
-    """turn of the turned centroid starts (degrees)"""
+    max_iterations: int = setting(40, "fine-stage ICP iterations at most (count)")
+    tolerance: float = setting(
+        1e-5,
+        "stop when a step turns by less than this (rad) and moves by less than this times the sample's RMS radius",
+    )
+    max_correspondence_spacings: float = setting(
+        8.0, "fine stage's first correspondence distance (target spacings); shrinks to the minimum"
+    )
+    min_correspondence_spacings: float = setting(
+        1.5, "final correspondence distance (target spacings); also the fitness threshold"
+    )
+    shrink: float = setting(
+        0.7, "factor on the correspondence distance per iteration, down to the minimum (in (0, 1])"
+    )
+    sample_points: int = setting(4000, "source points ICP iterates on (count)")
+    denoise_k: int = setting(
+        16,
+        "pairs are compared as means of this many neighbours on both clouds (count); 1 = raw points",
+    )
+    sampling: Literal["uniform", "normal_space"] = setting(
+        "uniform",
+        "how the source points are chosen: uniformly, or spread over normal directions (Rusinkiewicz & Levoy 2001)",
+    )
+    kernel: Literal["tukey", "huber", "cauchy", "geman_mcclure", "none"] = setting(
+        "tukey", "robust kernel on the point-to-plane residuals, scale from their MAD"
+    )
+    rigid_weighting: bool = setting(
+        True,
+        "fine stage: also weight by kernels of neighbour-averaged residuals (favours the skin that did not move)",
+    )
+    smoothing_k: int = setting(
+        16, "sample neighbours the narrow rigid kernel averages residuals over (count)"
+    )
+    rigid_quantile: float = setting(
+        0.25,
+        "quantile of the averaged residuals the rigid kernels' scale comes from (0.5 = MAD; lower tolerates more moving skin)",
+    )
+    rigid_width: float = setting(
+        3.0, "the narrow rigid kernel (Tukey) cuts off at this many robust standard deviations"
+    )
+    rigid_wide_k: int = setting(
+        256,
+        "> smoothing_k: a wide rigid kernel also averages over patches of about this many sample points (count); 0 = off",
+    )
+    rigid_wide_width: float = setting(
+        4.0,
+        "the wide rigid kernel cuts off at this many robust standard deviations of the wide averages",
+    )
+    rigid_wide_floor: float = setting(
+        0.2, "floor of the wide kernel's weights (0 = may zero a point; 1 = off)"
+    )
+    rigid_wide_border_floor: float = setting(
+        0.3,
+        "floor of the border weighting (share of the narrow weight left in a point's wide patches, over its 90th percentile); 1 = off",
+    )
+    rigid_wide_max_change_deg: float = setting(
+        0.3,
+        "the wide kernel's result is dropped for the narrow one when it turned it by more than this (degrees)",
+    )
+    max_normal_angle_deg: float = setting(
+        60.0, "reject pairs whose normals differ by more than this (degrees, sign ignored)"
+    )
+    degenerate_ratio: float = setting(
+        1e-3,
+        "smallest / largest eigenvalue of the radius-normalised 6x6 system below this = degenerate geometry (ratio)",
+    )
+    initial: Literal["centroid", "identity"] = setting(
+        "centroid", "first start: source centroid onto target centroid, or the identity"
+    )
+    min_fitness: float = setting(
+        0.5,
+        "a result with a lower fitness (fraction of source points) is not satisfactory: try another start",
+    )
+    max_rmse_spacings: float = setting(
+        0.8,
+        "a result with a larger inlier RMSE (target spacings) is not satisfactory: try another start",
+    )
+    max_restarts: int = setting(
+        4, "extra starts (principal axes, turned centroid starts) refined at most (count)"
+    )
+    restart_angle_deg: float = setting(25.0, "turn of the turned centroid starts (degrees)")
 
 
 @dataclass
 class MatchConfig:
     """Stage 5: local face motion, correct corresponding points (paper section 3)."""
 
-    k: int = 8
-    """corresponding points per source point (paper: Kd-nearest neighbours of Qj)"""
-    eps1_spacings: float = 2.0
-    """mutual-check threshold eps1, in spacings"""
-    eps2_spacings: float = 3.0
-    """fallback threshold eps2, in spacings"""
-    search: Literal["grid", "kdtree"] = "kdtree"
-    """neighbour search: 'grid' is the paper's density-adaptive grid, 'kdtree' scipy's cKDTree (faster here, same result; see BENCHMARK.md)"""
-    method: Literal["paper", "deform", "patch"] = "patch"
-    """'paper' = correct corresponding points + eq. 2 after the rigid motion; 'deform' adds an embedded deformation graph first; 'patch' the coarse-to-fine rigid patches of facecloud.deformation"""
-    patch_sample: int = 2000
-    """method 'patch': source points the field is estimated on"""
-    patch_iterations: int = 5
-    """method 'patch': point-to-plane iterations per patch size"""
-    patch_color: float = 2e5
-    """method 'patch': weight of the photometric rows (Park et al. 2017) when both clouds have colours, relative to point-to-plane rows, times spacing**2 (0 = geometry only)"""
-    anchor: float = 20.0
-    """method 'patch': weight of the landmark anchors (detected mouth landmarks that the scans show, landmarks from a file) at the coarse patch sizes, relative to what an average sample's rows weigh (0 = off)"""
-    partition: bool = False
-    """constrain correspondences to matching face partitions (eyes, mouth, rest) and pin the landmarks"""
-    smooth: int = 20
-    """neighbour-averaging sweeps over the matched displacement field before the final search (0 = off)"""
-    landmarks: str = ""
-    """optional JSON file of landmarks instead of the curvature partition"""
-    gap_spacings: float = 3.0
-    """a landing point farther than this many spacings from the target hangs over a gap (an opening or a hole)"""
-    hole_far_spacings: float = 10.0
-    """a point landing farther than this many spacings over a hole of missing data keeps the field's guess"""
-    smooth_k: int = 16
-    """neighbours of each point in the smoothing sweeps"""
-    patch_levels_mm: tuple[float, ...] = (60.0, 40.0, 25.0, 15.0)
-    """method 'patch': patch radii, coarse to fine, mm"""
-    patch_damping: float = 3e-3
-    """method 'patch': Levenberg damping of each patch's 6x6 system, relative to its trace"""
-    patch_momentum: float = 0.8
-    """method 'patch': fraction of a patch's previous step added to the next (within a level)"""
-    patch_neighbours: int = 6
-    """method 'patch': patches blended at each point"""
-    patch_normal_agreement: float = 0.6
-    """method 'patch': a sample's pair counts only when the normals' cosine exceeds this"""
-    patch_carry_spacings: float = 4.0
-    """method 'patch': width of the Gaussian that carries the sampled field to every point, in spacings ..."""
-    patch_carry_min_mm: float = 5.0
-    """... and at least this, mm"""
-    anchor_min_radius_mm: float = 40.0
-    """method 'patch': anchors pull at the patch radii at least this large, mm"""
-    anchor_nose_agree_mm: float = 10.0
-    """detected anchors are used only when the two scans' nose tips are within this, mm"""
-    anchor_reach_mm: float = 50.0
-    """a detected anchor pair moving farther than this is not used, mm"""
+    k: int = setting(
+        8, "corresponding points per source point (paper: Kd-nearest neighbours of Qj)"
+    )
+    eps1_spacings: float = setting(2.0, "mutual-check threshold eps1, in spacings")
+    eps2_spacings: float = setting(3.0, "fallback threshold eps2, in spacings")
+    search: Literal["grid", "kdtree"] = setting(
+        "kdtree",
+        "neighbour search: 'grid' the paper's density-adaptive grid, 'kdtree' scipy's cKDTree (the same neighbours where the grid's bound holds, faster)",
+    )
+    method: Literal["paper", "deform", "patch"] = setting(
+        "patch",
+        "first guess of the motion before the correct corresponding points: 'paper' none, 'patch' coarse-to-fine local rigid patches, 'deform' an embedded deformation graph",
+    )
+    patch_sample: int = setting(2000, "method 'patch': source points the field is estimated on")
+    patch_iterations: int = setting(5, "method 'patch': point-to-plane iterations per patch size")
+    patch_color: float = setting(
+        2e5,
+        "method 'patch': weight of the photometric rows (Park et al. 2017) when both clouds have colours, relative to point-to-plane rows, times spacing**2 (0 = geometry only)",
+    )
+    anchor: float = setting(
+        20.0,
+        "method 'patch': weight of the landmark anchors (detected mouth landmarks that the scans show, landmarks from a file) at the coarse patch sizes, relative to what an average sample's rows weigh (0 = off)",
+    )
+    partition: bool = setting(
+        False,
+        "constrain correspondences to matching face partitions (eyes, mouth, rest) and pin the landmarks",
+    )
+    smooth: int = setting(
+        20,
+        "neighbour-averaging sweeps over the matched displacement field before the final search (0 = off)",
+    )
+    landmarks: str = setting(
+        "",
+        "JSON file of landmarks per keyframe (see README); names it lacks are detected; '' = detect all",
+    )
+    gap_spacings: float = setting(
+        3.0,
+        "a landing point farther than this many spacings from the target hangs over a gap (an opening or a hole)",
+    )
+    hole_far_spacings: float = setting(
+        10.0,
+        "a point landing farther than this many spacings over a hole of missing data keeps the field's guess",
+    )
+    smooth_k: int = setting(16, "neighbours of each point in the smoothing sweeps")
+    patch_levels_mm: tuple[float, ...] = setting(
+        (60.0, 40.0, 25.0, 15.0), "method 'patch': patch radii, coarse to fine, mm"
+    )
+    patch_damping: float = setting(
+        3e-3, "method 'patch': Levenberg damping of each patch's 6x6 system, relative to its trace"
+    )
+    patch_momentum: float = setting(
+        0.8,
+        "method 'patch': fraction of a patch's previous step added to the next (within a level)",
+    )
+    patch_neighbours: int = setting(6, "method 'patch': patches blended at each point")
+    patch_normal_agreement: float = setting(
+        0.6, "method 'patch': a sample's pair counts only when the normals' cosine exceeds this"
+    )
+    patch_carry_spacings: float = setting(
+        4.0,
+        "method 'patch': width of the Gaussian that carries the sampled field to every point, in spacings ...",
+    )
+    patch_carry_min_mm: float = setting(5.0, "... and at least this, mm")
+    anchor_min_radius_mm: float = setting(
+        40.0, "method 'patch': anchors pull at the patch radii at least this large, mm"
+    )
+    anchor_nose_agree_mm: float = setting(
+        10.0, "detected anchors are used only when the two scans' nose tips are within this, mm"
+    )
+    anchor_reach_mm: float = setting(
+        50.0, "a detected anchor pair moving farther than this is not used, mm"
+    )
 
 
 @dataclass
@@ -196,93 +272,121 @@ class LandmarkConfig:
     |lateral| min, |lateral| max) unless said otherwise; an adult face in mm is assumed.
     """
 
-    method: Literal["fissure", "prior", "refine", "crease"] = "fissure"
-    """'fissure' = corners from the mouth's and eyes' openings where the scan shows them; 'refine' = the most creased point near an anthropometric prior; 'prior' = the prior alone; 'crease' = the creases' lateral ends"""
-    central_mm: float = 70.0
-    """the nose tip is searched within this lateral distance of the scan's median point, mm"""
-    crease_radius_mm: float = 3.0
-    """neighbourhood of the crease depth test (at least 3 spacings), mm"""
-    refine_mm: float = 6.0
-    """'refine': search radius around the prior, mm"""
-    behind_mm: float = 3.0
-    """'refine': candidates at most this far behind the neighbourhood's skin plane, mm"""
-    eye_window_mm: tuple[float, float, float, float] = (18.0, 48.0, 8.0, 60.0)
-    """'crease': the eyes' window"""
-    mouth_window_mm: tuple[float, float, float, float] = (-50.0, -18.0, 8.0, 40.0)
-    """'crease': the mouth's window"""
-    mouth_hole_mm: tuple[float, float, float] = (-70.0, -15.0, 45.0)
-    """'fissure': where the mouth's opening is searched: up min, up max, |lateral| max"""
-    eye_hole_mm: tuple[float, float, float, float] = (15.0, 50.0, 5.0, 62.0)
-    """'fissure': where an eye's opening is searched (per side)"""
-    min_hole_span_mm: float = 12.0
-    """'fissure': an opening spans at least this laterally, mm (drop-outs are smaller)"""
-    straddle_mm: float = 5.0
-    """'fissure': the mouth's opening reaches at least this far across the mid-plane on both sides, mm"""
-    level_weight: float = 0.5
-    """'fissure': mm of lateral reach traded per mm of height difference to the other mouth corner"""
-    asymmetry_mm: float = 8.0
-    """'fissure': a mouth corner may reach at most this much farther out than the other, mm"""
-    crease_step_mm: float = 1.0
-    """following a crease outward: step, mm"""
-    crease_band_mm: float = 2.0
-    """following a crease outward: search radius of each step, mm"""
-    crease_max_mm: float = 8.0
-    """following a crease outward: at most this far, mm"""
-    crease_min_spacings: float = 0.45
-    """following a crease outward: while at least this many spacings below its neighbours' mean"""
-    crease_seat_mm: float = 5.0
-    """following a crease outward: the start moves onto the crease within this, mm"""
-    lip_band_mm: float = 3.0
-    """the lips' inner edges: rim points within this of the corners' mid-line, mm"""
-    lip_gap_mm: float = 2.0
-    """the lips' inner edges: a step in height along the mid-line at least this wide is the opening, mm"""
-    lip_reach_mm: float = 30.0
-    """the lips' inner edges: the rim is followed this far below the corners' window, mm"""
+    method: Literal["fissure", "prior", "refine", "crease"] = setting(
+        "fissure",
+        "'fissure' = corners from the mouth's and eyes' openings where the scan shows them; 'refine' = the most creased point near an anthropometric prior; 'prior' = the prior alone; 'crease' = the creases' lateral ends",
+    )
+    central_mm: float = setting(
+        70.0, "the nose tip is searched within this lateral distance of the scan's median point, mm"
+    )
+    crease_radius_mm: float = setting(
+        3.0, "neighbourhood of the crease depth test (at least 3 spacings), mm"
+    )
+    refine_mm: float = setting(6.0, "'refine': search radius around the prior, mm")
+    behind_mm: float = setting(
+        3.0, "'refine': candidates at most this far behind the neighbourhood's skin plane, mm"
+    )
+    eye_window_mm: tuple[float, float, float, float] = setting(
+        (18.0, 48.0, 8.0, 60.0), "'crease': the eyes' window"
+    )
+    mouth_window_mm: tuple[float, float, float, float] = setting(
+        (-50.0, -18.0, 8.0, 40.0), "'crease': the mouth's window"
+    )
+    mouth_hole_mm: tuple[float, float, float] = setting(
+        (-70.0, -15.0, 45.0),
+        "'fissure': where the mouth's opening is searched: up min, up max, |lateral| max",
+    )
+    eye_hole_mm: tuple[float, float, float, float] = setting(
+        (15.0, 50.0, 5.0, 62.0), "'fissure': where an eye's opening is searched (per side)"
+    )
+    min_hole_span_mm: float = setting(
+        12.0, "'fissure': an opening spans at least this laterally, mm (drop-outs are smaller)"
+    )
+    straddle_mm: float = setting(
+        5.0,
+        "'fissure': the mouth's opening reaches at least this far across the mid-plane on both sides, mm",
+    )
+    level_weight: float = setting(
+        0.5,
+        "'fissure': mm of lateral reach traded per mm of height difference to the other mouth corner",
+    )
+    asymmetry_mm: float = setting(
+        8.0, "'fissure': a mouth corner may reach at most this much farther out than the other, mm"
+    )
+    crease_step_mm: float = setting(1.0, "following a crease outward: step, mm")
+    crease_band_mm: float = setting(
+        2.0, "following a crease outward: search radius of each step, mm"
+    )
+    crease_max_mm: float = setting(8.0, "following a crease outward: at most this far, mm")
+    crease_min_spacings: float = setting(
+        0.45,
+        "following a crease outward: while at least this many spacings below its neighbours' mean",
+    )
+    crease_seat_mm: float = setting(
+        5.0, "following a crease outward: the start moves onto the crease within this, mm"
+    )
+    lip_band_mm: float = setting(
+        3.0, "the lips' inner edges: rim points within this of the corners' mid-line, mm"
+    )
+    lip_gap_mm: float = setting(
+        2.0,
+        "the lips' inner edges: a step in height along the mid-line at least this wide is the opening, mm",
+    )
+    lip_reach_mm: float = setting(
+        30.0, "the lips' inner edges: the rim is followed this far below the corners' window, mm"
+    )
 
 
 @dataclass
 class MorphConfig:
     """Stage 6: RBF interpolation (paper eq. 2, 3) into intermediate clouds."""
 
-    frames: int = 30
-    weights: Literal["normalized", "printed"] = "normalized"
-    """'printed' is eq. 2 exactly as in the paper (1/k sum), which does not reach the target at t=1"""
-    h: float = 0.0
-    """RBF width h of eq. 3 (0 = from the data)"""
-    stabilize: bool = False
-    """frames in the source's head frame (no rigid motion)"""
-    blank_spacings: float = 1.3
-    """target points with no source point within this many spacings at t=1 join the frames (no blanks);
-    at 2.0 a rendered crack showed around holes of one scan that the other covers"""
-    extras: Literal["field", "project"] = "field"
-    """where those target points start: 'field' = moved back by the motion of the surface around them
-    (those hidden behind the source's surface from its sensor stay in place), 'project' = snapped onto the source surface"""
-    hidden_spacings: float = 10.0
-    """'field': a target-only point hidden from the source's sensor by source surface farther than this many spacings waits in place"""
-    lift_spacings: float = 1.0
-    """'field': a start farther than this many spacings off the source surface is lifted onto it"""
+    frames: int = setting(
+        30, "frames written by morph when neither --frames nor --at is given (count)"
+    )
+    weights: Literal["normalized", "printed"] = setting(
+        "normalized",
+        "'printed' is eq. 2 exactly as in the paper (1/k sum), which does not reach the target at t=1",
+    )
+    h: float = setting(
+        0.0,
+        "RBF width h of eq. 3, in units of the feature difference (0 = from the data: the median)",
+    )
+    stabilize: bool = setting(False, "frames in the source's head frame (no rigid motion)")
+    blank_spacings: float = setting(
+        1.3,
+        "target points with no source point within this many spacings at t=1 join the frames (no blanks)",
+    )
+    extras: Literal["field", "project"] = setting(
+        "field",
+        "where those target points start: 'field' = moved back by the motion of the surface around them (those hidden behind the source's surface from its sensor stay in place), 'project' = snapped onto the source surface",
+    )
+    hidden_spacings: float = setting(
+        10.0,
+        "'field': a target-only point hidden from the source's sensor by source surface farther than this many spacings waits in place",
+    )
+    lift_spacings: float = setting(
+        1.0,
+        "'field': a start farther than this many spacings off the source surface is lifted onto it",
+    )
 
 
 @dataclass
 class RenderConfig:
     """Stage 7: surfel (splat) rendering (facecloud.render): image size, view, frame rate, look."""
 
-    width: int = 512
-    """image width, pixels"""
-    height: int = 512
-    """image height, pixels"""
-    azimuth: float = 0.0
-    """degrees, positive turns the camera to the face's left"""
-    elevation: float = 0.0
-    """degrees, positive looks from above"""
-    roll: float = 0.0
-    """degrees, turns the picture counter-clockwise (for data whose up is not -y)"""
-    fps: int = 15
-    """frames per second of animations and of the HTML viewer's playback"""
-    radius_scale: float = 1.0
-    """factor on each surfel's radius (its mean distance to 6 neighbours), unitless"""
-    shading: bool = True
-    """Lambert + weak highlight; false gives the flat point colours"""
+    width: int = setting(512, "image width, pixels")
+    height: int = setting(512, "image height, pixels")
+    azimuth: float = setting(0.0, "degrees, positive turns the camera to the face's left")
+    elevation: float = setting(0.0, "degrees, positive looks from above")
+    roll: float = setting(
+        0.0, "degrees, turns the picture counter-clockwise (for data whose up is not -y)"
+    )
+    fps: int = setting(15, "frames per second of animations and of the HTML viewer's playback")
+    radius_scale: float = setting(
+        1.0, "factor on each surfel's radius (its mean distance to 6 neighbours), unitless"
+    )
+    shading: bool = setting(True, "Lambert + weak highlight; false gives the flat point colours")
 
 
 @dataclass
@@ -358,5 +462,24 @@ def load_config(path: str | Path | None = None) -> Config:
 
 
 def dump_config(config: Config | None = None) -> str:
-    """The configuration as TOML text (the defaults when ``config`` is None)."""
-    return tomli_w.dumps(dataclasses.asdict(config or Config()))
+    """The configuration as TOML text (the defaults when ``config`` is None), each key under its comment."""
+    config = config or Config()
+    out = [
+        "# facecloud settings: every table and key may be left out (the default is used).",
+        "# Pass a file with --config FILE. Lengths named *_spacings are multiples of the",
+        "# scan's median point spacing; *_mm are millimetres, *_deg degrees.",
+    ]
+    for section in dataclasses.fields(config):
+        table = getattr(config, section.name)
+        out += ["", f"[{section.name}]"]
+        for f in dataclasses.fields(table):
+            out.append(f"# {f.metadata['doc']}")
+            out.append(f"{f.name} = {_toml(getattr(table, f.name))}")
+    return "\n".join(out) + "\n"
+
+
+def _toml(value: Any) -> str:
+    """One TOML value on one line (tuples as arrays)."""
+    if isinstance(value, tuple):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return tomli_w.dumps({"v": value})[len("v = ") :].rstrip("\n")

@@ -119,25 +119,11 @@ def correct_correspondences(
     # step 4 on the rejected points
     todo = np.flatnonzero(step == 0)
     if len(todo):
-        order = np.argsort(
-            back, kind="stable"
-        )  # target points grouped by their nearest source point
-        group_start = np.searchsorted(back[order], np.arange(len(src)))
-        group_count = np.bincount(back, minlength=len(src))
-        n_cand = int(min(fallback_candidates, len(src)))
-        dpj, pj = s_index.query(src[todo], n_cand)
-        pj = np.minimum(pj, len(src) - 1)
-        usable = (dpj < eps2) & (group_count[pj] > 0)
-        has = usable.any(axis=1)
-        first = np.argmax(usable, axis=1)  # the nearest usable P_j (query results are ascending)
-        rows = np.flatnonzero(has)
-        best_p = pj[rows, first[rows]]
-        # among the Q_j mapped to that P_j, the one nearest to it
-        best_q = _nearest_in_group(best_p, order, group_start, group_count, tgt, src)
+        rows, best_q, dist = _step4(src, tgt, todo, back, s_index, eps2, fallback_candidates)
         hit = todo[rows]
         chosen[hit] = best_q
         step[hit] = 4
-        confidence[hit] = np.clip(1.0 - dpj[rows, first[rows]] / eps2, 0.05, 1.0)
+        confidence[hit] = np.clip(1.0 - dist / eps2, 0.05, 1.0)
 
     # step 5
     if target_neighbours is not None and np.shape(target_neighbours)[1] >= k:
@@ -152,6 +138,37 @@ def correct_correspondences(
     return Correspondences(
         index=index, chosen=chosen, step=step, valid=step > 0, confidence=confidence
     )
+
+
+def _step4(
+    src: NDArray[np.float64],
+    tgt: NDArray[np.float64],
+    todo: NDArray[np.intp],
+    back: NDArray[np.intp],
+    s_index: NeighbourIndex,
+    eps2: float,
+    fallback_candidates: int,
+) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
+    """Step 4 for the source points ``todo``: among the ``Q_j`` whose nearest source point ``P_j``
+    lies within ``eps2`` of ``P_i``, the one of the nearest such ``P_j`` (ties: nearest to it).
+
+    ``back`` (m,): each target point's nearest source point. Returns the rows of
+    ``todo`` that found one, their ``Q_j`` and the distances ``|P_i - P_j|``.
+    """
+    order = np.argsort(back, kind="stable")  # target points grouped by their nearest source point
+    group_start = np.searchsorted(back[order], np.arange(len(src)))
+    group_count = np.bincount(back, minlength=len(src))
+    n_cand = int(min(fallback_candidates, len(src)))
+    dpj, pj = s_index.query(src[todo], n_cand)
+    pj = np.minimum(pj, len(src) - 1)
+    usable = (dpj < eps2) & (group_count[pj] > 0)
+    has = usable.any(axis=1)
+    first = np.argmax(usable, axis=1)  # the nearest usable P_j (query results are ascending)
+    rows = np.flatnonzero(has)
+    best_p = pj[rows, first[rows]]
+    # among the Q_j mapped to that P_j, the one nearest to it
+    best_q = _nearest_in_group(best_p, order, group_start, group_count, tgt, src)
+    return rows, best_q, dpj[rows, first[rows]]
 
 
 def _nearest_in_group(

@@ -160,16 +160,8 @@ def detect_landmarks(
     method = cfg.method
     if method in ("prior", "refine", "fissure"):
         plane = cKDTree(rel[:, :2])
-        chosen: dict[str, int] = {}
-        for name, (lat_mm, up_mm) in PRIOR_MM.items():
-            _, i = plane.query([lat_mm, up_mm])
-            if method != "prior":
-                near = np.asarray(plane.query_ball_point(rel[i, :2], cfg.refine_mm), np.intp)
-                # skin only: not the eyeball or mouth interior seen through the opening
-                near = near[_on_skin(rel[near], cfg.behind_mm)]
-                i = near[int(np.argmax(score[near]))]
-            out[name] = xyz[i]
-            chosen[name] = int(i)
+        chosen = _prior_corners(rel, plane, score, refine=method != "prior", cfg=cfg)
+        out |= {name: xyz[i] for name, i in chosen.items()}
         if method == "fissure":
             if border is None:
                 from facecloud.preprocess import find_boundary
@@ -189,6 +181,23 @@ def detect_landmarks(
         raise InputError(f"unknown landmark method {method!r} (fissure, refine, prior or crease)")
     out |= _crease_corners(xyz, rel, score, crease, cfg)
     return Landmarks({k: out[k] for k in LANDMARKS})
+
+
+def _prior_corners(
+    rel: NDArray[np.float64], plane: cKDTree, score, refine: bool, cfg: LandmarkConfig
+) -> dict[str, int]:
+    """Point index of each corner: the scan point nearest its :data:`PRIOR_MM` offset, then
+    (``refine``) the most creased skin point within ``cfg.refine_mm`` of it."""
+    chosen: dict[str, int] = {}
+    for name, (lat_mm, up_mm) in PRIOR_MM.items():
+        _, i = plane.query([lat_mm, up_mm])
+        if refine:
+            near = np.asarray(plane.query_ball_point(rel[i, :2], cfg.refine_mm), np.intp)
+            # skin only: not the eyeball or mouth interior seen through the opening
+            near = near[_on_skin(rel[near], cfg.behind_mm)]
+            i = near[int(np.argmax(score[near]))]
+        chosen[name] = int(i)
+    return chosen
 
 
 def _nose_tip(

@@ -70,7 +70,7 @@ def _deform(src, tgt, match, cons, spacing, index, rng) -> PointCloud | None:
 
 def _patch(src, tgt, match, cons, spacing, index, rng) -> PointCloud | None:
     """Coarse-to-fine local rigid patches, anchored on the trusted landmark pairs."""
-    from facecloud.deformation import carry_field, patch_field
+    from facecloud.local.patch import carry_field, patch_field
 
     disp, sample = patch_field(
         src.xyz,
@@ -78,21 +78,12 @@ def _patch(src, tgt, match, cons, spacing, index, rng) -> PointCloud | None:
         tgt.xyz,
         tgt.normals,
         spacing,
-        levels=tuple(match.patch_levels_mm),
-        iterations=match.patch_iterations,
-        damping=match.patch_damping,
-        neighbours=match.patch_neighbours,
-        sample=match.patch_sample,
-        normal_agreement=match.patch_normal_agreement,
+        match,
         target_tree=index.tree,
         rng=rng,
         source_colors=src.colors,
         target_colors=tgt.colors,
-        color_weight=match.patch_color,
-        momentum=match.patch_momentum,
         anchors=None if cons is None else cons.anchors,
-        anchor_weight=match.anchor,
-        anchor_min_radius=match.anchor_min_radius_mm,
     )
     width = max(match.patch_carry_spacings * spacing, match.patch_carry_min_mm)
     d = carry_field(src.xyz, src.xyz[sample], disp, width=width)

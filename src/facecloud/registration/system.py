@@ -2,7 +2,7 @@
 
 Every caller of eq. 1 assembles it with :func:`normal_equations` (the ICP
 through :func:`point_to_plane_system`; the local-motion patches of
-:func:`facecloud.deformation.patch_field` with per-node systems) and weighs
+:func:`facecloud.local.patch.patch_field` with per-node systems) and weighs
 its rows with :func:`robust_weights`. The equation as printed and as
 implemented is in the package docstring (:mod:`facecloud.registration`).
 """

@@ -1,0 +1,326 @@
+"""Local motion method "patch" (beyond the paper): coarse-to-fine local rigid patches.
+
+Nearest neighbours cannot see a point sliding along a surface that keeps its
+shape, and a point-to-point pull toward them resists that slide. A curved
+*patch* of skin, though, fixes its own rigid motion, tangential part included,
+the way a whole head fixes the ICP of eq. (1). So the source is covered by
+overlapping patches around nodes (voxel subsample of the current positions,
+node spacing R / 2, Gaussian weights of width R); each node solves eq. 1's
+point-to-plane normal equations (:func:`facecloud.registration.system.normal_equations`,
+Tukey kernel) for a small twist about its centre; node twists are smoothed over
+neighbouring nodes and blended onto the points. The radius R shrinks coarse to
+fine (``MatchConfig.patch_levels_mm``): big patches catch the motion only their
+curvature reveals, small ones fit the detail. Three more kinds of rows join
+the point-to-plane ones:
+
+* photometric rows (Park et al. 2017) when both clouds carry colours: a
+  sample's intensity against the target's, read on the nearest target point's
+  tangent plane through the intensity gradient there (:func:`intensity_gradient`);
+* heavy-ball momentum on the node twists within a level (a slide seen only
+  through curvature is found in many small steps the same way);
+* anchors: landmark pairs pulling with point-to-point rows at the coarse radii
+  (an opening jaw slides the chin along a surface of nearly the same shape,
+  which neither curvature nor intensity shows).
+
+The field is estimated on a subsample of the source and carried to every point
+by :func:`carry_field`. Lengths are in the clouds' unit (mm for the levels).
+How the defaults were chosen: docs/experiments/local-motion.md.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from facecloud.cloud import as_points, as_rng
+from facecloud.config import MatchConfig
+from facecloud.registration.system import TUKEY_C, mad_scale, normal_equations, robust_weights
+
+__all__ = ["carry_field", "intensity_gradient", "patch_field"]
+
+
+def _voxel_nodes(x: NDArray[np.float64], size: float) -> NDArray[np.float64]:
+    """One point per occupied voxel of edge ``size`` (the first in input order)."""
+    key = np.floor(x / size).astype(np.int64)
+    _, first = np.unique(key, axis=0, return_index=True)
+    return x[np.sort(first)]
+
+
+def intensity_gradient(
+    xyz: ArrayLike,
+    normals: ArrayLike,
+    intensity: ArrayLike,
+    width: float,
+    at: ArrayLike | None = None,
+    k: int = 16,
+    tree: cKDTree | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Local intensity and its gradient in the tangent plane (Park et al. 2017).
+
+    xyz, normals : (m, 3); intensity : (m,) (e.g. the mean of RGB in [0, 1]).
+    width : Gaussian width of the weights over the ``k`` nearest neighbours (cloud unit).
+    at : indices of the points to evaluate (default all).
+    Returns ``(intensity (a,), gradient (a, 3))`` at those points: the weighted
+    least-squares plane ``c_j = c + g . (p_j - p_i)`` over the neighbours'
+    offsets projected on the point's tangent plane; ``g`` (intensity per cloud
+    unit) lies in that plane, ``c`` is the smoothed intensity.
+    """
+    pts = as_points(xyz, "xyz")
+    nrm = as_points(normals, "normals")
+    c = np.asarray(intensity, dtype=np.float64).reshape(len(pts))
+    at = np.arange(len(pts)) if at is None else np.asarray(at, dtype=np.intp)
+    tree = cKDTree(pts) if tree is None else tree
+    k = min(k, len(pts))
+    d, nb = tree.query(pts[at], k=k, workers=-1 if len(at) > 10_000 else 1)
+    d, nb = d.reshape(len(at), k), nb.reshape(len(at), k)
+    w = np.exp(-((d / width) ** 2))
+    n = nrm[at]
+    # a tangent basis (u, v) per point
+    helper = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    u = np.cross(n, helper)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(n, u)
+    off = pts[nb] - pts[at][:, None, :]
+    basis = np.stack(
+        [np.ones((len(at), k)), np.einsum("nkj,nj->nk", off, u), np.einsum("nkj,nj->nk", off, v)],
+        axis=2,
+    )
+    A = np.einsum("nk,nki,nkj->nij", w, basis, basis)
+    A += (1e-9 + 1e-6 * np.trace(A, axis1=1, axis2=2))[:, None, None] * np.eye(3)
+    sol = np.linalg.solve(A, np.einsum("nk,nki,nk->ni", w, basis, c[nb])[..., None])[..., 0]
+    return sol[:, 0], sol[:, 1:2] * u + sol[:, 2:3] * v
+
+
+def patch_field(
+    source_xyz: ArrayLike,
+    source_normals: ArrayLike,
+    target_xyz: ArrayLike,
+    target_normals: ArrayLike,
+    spacing: float,
+    config: MatchConfig | None = None,
+    *,
+    target_tree: cKDTree | None = None,
+    rng: np.random.Generator | int | None = None,
+    source_colors: ArrayLike | None = None,
+    target_colors: ArrayLike | None = None,
+    anchors: tuple[ArrayLike, ArrayLike] | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+    """Displacements that carry source points onto the target, estimated on a subsample.
+
+    source_xyz, source_normals : (n, 3) the source, already rigidly aligned
+        into the target's frame (after the global motion).
+    target_xyz, target_normals : (m, 3).
+    spacing : median point spacing (sets the correspondence gates).
+    config : the ``patch_*`` and ``anchor*`` settings of a :class:`~facecloud.config.MatchConfig`:
+        ``patch_levels_mm`` the radii R coarse to fine; ``patch_iterations``
+        point-to-plane iterations per radius (correspondences re-found each time);
+        ``patch_damping`` Levenberg damping of each node's 6x6 system relative to
+        its trace (directions a patch cannot see stay at zero for the neighbours'
+        smoothing to fill in); ``patch_neighbours`` nodes blended at a point;
+        ``patch_sample`` source points the field is estimated on;
+        ``patch_normal_agreement`` the least cosine between a sample's normal and
+        its target point's; ``patch_color`` the weight of a photometric row
+        (intensity difference) against a point-to-plane row (distance), times
+        ``spacing**2`` so that it does not depend on the unit; ``patch_momentum``
+        the fraction of a node's previous step added to its next one within a
+        radius; ``anchor`` how many times the mean of what one sample's rows weigh
+        (their squared directions) an anchor's rows weigh; ``anchor_min_radius_mm``
+        the smallest radius at which anchors pull.
+    source_colors, target_colors : (n, 3), (m, 3) in [0, 1], or None. With both
+        (and ``patch_color > 0``) each sampled point also contributes a
+        photometric row (:func:`intensity_gradient`).
+    anchors : ``(source indices (a,), target positions (a, 3))``: landmark pairs that
+        pull the sampled source points (the indices join the sample) toward the
+        target positions with point-to-point rows.
+
+    Returns ``(displacement (s, 3), sample_index (s,))``: the displacement of
+    each sampled source point; :func:`carry_field` spreads it to all points.
+    """
+    cfg = config or MatchConfig()
+    src = as_points(source_xyz, "source_xyz")
+    nrm = as_points(source_normals, "source_normals")
+    tgt = as_points(target_xyz, "target_xyz")
+    tnrm = as_points(target_normals, "target_normals")
+    gen = as_rng(rng)
+    idx = np.arange(len(src))
+    if len(src) > cfg.patch_sample:
+        idx = np.sort(gen.choice(len(src), size=cfg.patch_sample, replace=False))
+    pull = None
+    if anchors is not None:
+        a_idx = np.asarray(anchors[0], dtype=np.intp)
+        a_pos = as_points(anchors[1], "anchor positions")
+        idx = np.union1d(idx, a_idx)
+        pull = (np.searchsorted(idx, a_idx), a_pos)
+    X = src[idx].copy()
+    N = nrm[idx].copy()
+    tree = cKDTree(tgt) if target_tree is None else target_tree
+    photo = None
+    if cfg.patch_color > 0 and source_colors is not None and target_colors is not None:
+        photo = _Photometric(src, nrm, source_colors, tgt, tnrm, target_colors, idx, spacing, tree)
+    levels = tuple(cfg.patch_levels_mm)
+    per_level = np.broadcast_to(np.asarray(cfg.patch_iterations, dtype=int), (len(levels),))
+    for R, n_it in zip(levels, per_level, strict=True):
+        X, N = _fit_level(X, N, tgt, tnrm, tree, spacing, float(R), int(n_it), cfg, photo, pull)
+    return X - src[idx], idx
+
+
+def _fit_level(X, N, tgt, tnrm, tree, spacing, R: float, n_it: int, cfg, photo, pull):
+    """``n_it`` iterations at patch radius ``R``: the moved sample points (s, 3) and normals (s, 3).
+
+    Nodes are a voxel subsample of the current positions (edge R / 2); each
+    iteration re-pairs, solves every node's twist, adds momentum, couples
+    neighbouring nodes and blends the twists onto the points.
+    """
+    nodes = _voxel_nodes(X, 0.5 * R)
+    M = len(nodes)
+    k = min(cfg.patch_neighbours, M)
+    node_tree = cKDTree(nodes)
+    _, node_nb = node_tree.query(nodes, k=min(7, M))
+    node_nb = node_nb.reshape(M, -1)
+    prev = np.zeros((M, 6))
+    for _ in range(n_it):
+        dn, kn = node_tree.query(X, k=k)
+        dn, kn = dn.reshape(len(X), k), kn.reshape(len(X), k)
+        w = np.exp(-((dn / R) ** 2)) * (dn < 1.5 * R)
+        paired = _rows(X, N, tgt, tnrm, tree, spacing, R, cfg, photo)
+        if paired is None:
+            break
+        blocks, ok = paired
+        if pull is not None and cfg.anchor_min_radius_mm <= R:
+            blocks += _anchor_rows(X, blocks, ok, pull, cfg.anchor)
+        x = _node_twists(X, nodes, kn, w, blocks, R, cfg.patch_damping)
+        x = x + cfg.patch_momentum * prev
+        for _ in range(2):  # couple neighbouring patches (as-rigid-as-possible, cheaply)
+            x = 0.5 * x + 0.5 * x[node_nb].mean(axis=1)
+        prev = x
+        wn = w / np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
+        om, tt = x[kn, :3], x[kn, 3:]
+        X = X + np.einsum("ik,ikj->ij", wn, np.cross(om, X[:, None, :] - nodes[kn]) + tt)
+        N = N + np.einsum("ik,ikj->ij", wn, np.cross(om, N[:, None, :]))
+        N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+    return X, N
+
+
+Block = tuple[
+    slice | NDArray[np.intp], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]
+]
+"""(which samples, directions (a, 3), residuals (a,), weights (a,)): one kind of eq. 1 row."""
+
+
+class _Photometric:
+    """The photometric rows' data: the samples' own smoothed intensity and the target's intensity planes.
+
+    The target's planes (:func:`intensity_gradient`) are computed where a sample
+    lands, on first use, and cached.
+    """
+
+    def __init__(self, src, nrm, source_colors, tgt, tnrm, target_colors, idx, spacing, tree):
+        self.tgt, self.tnrm, self.tree, self.spacing = tgt, tnrm, tree, spacing
+        self.ti = np.asarray(target_colors, float).mean(axis=1)
+        self.ct, self.gt = np.zeros(len(tgt)), np.zeros((len(tgt), 3))
+        self.done = np.zeros(len(tgt), dtype=bool)
+        self.cs, _ = intensity_gradient(
+            src, nrm, np.asarray(source_colors, float).mean(axis=1), 2.0 * spacing, at=idx
+        )
+
+    def at(self, j: NDArray[np.intp]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Intensity (a,) and its tangent-plane gradient (a, 3) at target points ``j``."""
+        new = np.unique(j[~self.done[j]])
+        if len(new):
+            self.ct[new], self.gt[new] = intensity_gradient(
+                self.tgt, self.tnrm, self.ti, 2.0 * self.spacing, at=new, tree=self.tree
+            )
+            self.done[new] = True
+        return self.ct[j], self.gt[j]
+
+
+def _rows(
+    X, N, tgt, tnrm, tree, spacing, R, cfg: MatchConfig, photo
+) -> tuple[list[Block], NDArray[np.bool_]] | None:
+    """The point-to-plane rows of every sample (and its photometric rows) and which samples paired.
+
+    None with fewer than 6 pairs.
+
+    Each sample pairs with its nearest target point within the gate
+    ``max(3 spacings, R / 4)`` whose normal agrees; Tukey weights whose scale
+    never drops below the gate's (the points that moved are the ones with large
+    residuals, and a scale from the mostly still majority would reject them).
+    """
+    # one thread: scipy starts threads per call, which costs more than a few thousand queries
+    d, j = tree.query(X, k=1)
+    q, nq = tgt[j], tnrm[j]
+    r = np.einsum("ij,ij->i", X - q, nq)
+    gate = max(3.0 * spacing, 0.25 * R)
+    ok = (d < gate) & (np.einsum("ij,ij->i", N, nq) > cfg.patch_normal_agreement)
+    if ok.sum() < 6:
+        return None
+    s = max(mad_scale(r[ok]), gate / TUKEY_C)
+    every = slice(None)  # the rows every sample has
+    blocks: list[Block] = [(every, nq, r, robust_weights(r, "tukey", s) * ok)]
+    if photo is not None:
+        # photometric rows (Park et al. 2017): the target's intensity at X's
+        # projection on q's tangent plane minus X's own; d(rc)/d(motion) = g
+        c, g = photo.at(j)
+        rc = c + np.einsum("ij,ij->i", g, X - q) - photo.cs
+        sc = max(mad_scale(rc[ok]), 0.02)
+        lam_c = cfg.patch_color * spacing**2
+        blocks.append((every, g, rc, lam_c * robust_weights(rc, "tukey", sc) * ok))
+    return blocks, ok
+
+
+def _anchor_rows(X, blocks: list[Block], ok, pull, anchor: float) -> list[Block]:
+    """Three point-to-point rows per anchor, each weighing ``anchor`` times an average sample's rows.
+
+    What a sample's rows tell about its translation is the weighted sum of
+    their squared directions, so colour rows do not drown the anchors.
+    """
+    at, pos = pull
+    info = sum(v * np.einsum("ij,ij->i", d_, d_) for _, d_, _, v in blocks)
+    aw = anchor * max(float(np.mean(info[ok])) if ok.any() else 1.0, 1e-12)
+    out: list[Block] = []
+    for axis in range(3):
+        e = np.zeros((len(at), 3))
+        e[:, axis] = 1.0
+        out.append((at, e, X[at, axis] - pos[:, axis], np.full(len(at), aw)))
+    return out
+
+
+def _node_twists(X, nodes, kn, w, blocks: list[Block], R: float, damping: float):
+    """(M, 6) each node's damped Gauss-Newton twist (rotation, translation) about its centre.
+
+    One row per (point, node, block), eq. 1 about the node: one 6x6 system per
+    node, Levenberg-damped by ``damping`` times its trace (rotation scaled by R).
+    """
+    k = kn.shape[1]
+    pk = np.concatenate([kn[at].ravel() for at, *_ in blocks])
+    pw = np.concatenate([(w[at] * v[:, None]).ravel() for at, _, _, v in blocks])
+    dirs = np.concatenate([np.repeat(d_, k, axis=0) for _, d_, _, _ in blocks])
+    rel = np.concatenate([(X[at][:, None, :] - nodes[kn[at]]).reshape(-1, 3) for at, *_ in blocks])
+    rr = np.concatenate([np.repeat(r_, k) for _, _, r_, _ in blocks])
+    C, b = normal_equations(rel, dirs, rr, pw, groups=pk, n_groups=len(nodes))
+    diag = np.array([R * R] * 3 + [1.0] * 3)
+    lam = damping * np.trace(C, axis1=1, axis2=2) / 6.0 + 1e-12
+    C[:, np.arange(6), np.arange(6)] += lam[:, None] * diag
+    return np.linalg.solve(C, b[..., None])[..., 0]
+
+
+def carry_field(
+    xyz: ArrayLike,
+    sample_xyz: ArrayLike,
+    sample_displacement: ArrayLike,
+    width: float,
+    k: int = 8,
+) -> NDArray[np.float64]:
+    """Spread displacements known at ``sample_xyz`` (s, 3) to every point of ``xyz`` (n, 3).
+
+    Gaussian weights of ``width`` over the ``k`` nearest samples; (n, 3).
+    """
+    pts = as_points(xyz)
+    smp = as_points(sample_xyz, "sample_xyz")
+    disp = as_points(sample_displacement, "sample_displacement")
+    k = min(k, len(smp))
+    d, j = cKDTree(smp).query(pts, k=k, workers=-1)
+    d, j = d.reshape(len(pts), k), j.reshape(len(pts), k)
+    w = np.exp(-((d / width) ** 2)) + 1e-12
+    return np.einsum("ik,ikj->ij", w, disp[j]) / w.sum(axis=1, keepdims=True)
