@@ -239,16 +239,23 @@ def test_synthetic_jaw_open_has_no_blank_the_keyframes_lack():
 
 
 def test_keyframes_prepared_in_threads_repeat_exactly_and_match_one_at_a_time(rng):
-    from facecloud.pipeline import prepare_keyframe, prepare_keyframes
+    from facecloud.pipeline import (
+        keyframe_rng,
+        keyframe_seed,
+        prepare_keyframe,
+        prepare_keyframes,
+    )
 
     clouds = [PointCloud(xyz=cap(rng, b)) for b in (0.0, 3.0, 6.0)]
     config = Config()
     first = prepare_keyframes(clouds, config, np.random.default_rng(5))
     again = prepare_keyframes(clouds, config, np.random.default_rng(5))
-    alone = [
-        prepare_keyframe(c, config, g)
-        for c, g in zip(clouds, np.random.default_rng(5).spawn(3), strict=True)
-    ]
+    seed = keyframe_seed(np.random.default_rng(5))
+    alone = [prepare_keyframe(c, config, keyframe_rng(seed, c)) for c in clouds]
+    # the same scan twice in a sequence is prepared the same way both times
+    twice = prepare_keyframes([clouds[1], clouds[0], clouds[1]], config, np.random.default_rng(5))
+    np.testing.assert_array_equal(twice[0].cloud.xyz, twice[2].cloud.xyz)
+    np.testing.assert_array_equal(twice[1].cloud.xyz, first[0].cloud.xyz)
     for a, b, c in zip(first, again, alone, strict=True):
         np.testing.assert_array_equal(a.cloud.xyz, b.cloud.xyz)
         np.testing.assert_array_equal(a.cloud.xyz, c.cloud.xyz)
@@ -260,3 +267,15 @@ def test_keyframes_prepared_in_threads_repeat_exactly_and_match_one_at_a_time(rn
     f2 = morph(clouds, times, config, rng=9)
     for a, b in zip(f1, f2, strict=True):
         np.testing.assert_array_equal(a.xyz, b.xyz)
+
+
+@pytest.mark.parametrize(("keyframes", "frames"), [(2, 30), (3, 30), (3, 6), (4, 4), (5, 17)])
+def test_frame_times_include_every_keyframe(keyframes, frames):
+    times = frame_times(keyframes, frames)
+    assert len(times) == frames and times[0] == 0.0 and times[-1] == keyframes - 1
+    assert np.all(np.diff(times) > 0)
+    assert set(range(keyframes)) <= set(times.tolist())
+    steps = np.diff(times)
+    assert steps.max() - steps.min() < 1.0 / (frames - 1) + 1e-12  # as even as it goes
+    with pytest.raises(InputError, match=f"at least {max(2, keyframes)} frames"):
+        frame_times(keyframes, max(2, keyframes) - 1)

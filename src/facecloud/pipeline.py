@@ -52,6 +52,8 @@ __all__ = [
     "prepare",
     "prepare_keyframe",
     "prepare_keyframes",
+    "keyframe_rng",
+    "keyframe_seed",
     "segment",
 ]
 
@@ -125,12 +127,29 @@ def prepare_keyframes(
     """:func:`prepare_keyframe` for every keyframe, two at a time.
 
     The k-d tree queries and most array work release the GIL, so two threads
-    overlap on two cores. Keyframe ``i`` draws from ``rng.spawn(len(clouds))[i]``:
-    the result does not depend on the order the threads run.
+    overlap on two cores. Each keyframe draws from its own generator,
+    :func:`keyframe_rng` of ``rng`` and the keyframe's points: the same scan is
+    prepared the same way wherever it stands in the sequence (``morph A A``
+    matches A to an identical copy), and the result does not depend on the
+    order the threads run.
     """
-    rngs = rng.spawn(len(clouds))
+    base = keyframe_seed(rng)
+    rngs = [keyframe_rng(base, c) for c in clouds]
     with ThreadPoolExecutor(max_workers=2) as pool:
         return list(pool.map(lambda c, g: prepare_keyframe(c, config, g), clouds, rngs))
+
+
+def keyframe_seed(rng: np.random.Generator) -> int:
+    """A seed drawn from a generator spawned off ``rng`` (``rng``'s own stream is not advanced)."""
+    return int(rng.spawn(1)[0].integers(2**63))
+
+
+def keyframe_rng(seed: int, cloud: PointCloud) -> np.random.Generator:
+    """The generator of one keyframe's preparation: from ``seed`` and a digest of its points."""
+    import hashlib
+
+    digest = hashlib.blake2b(np.ascontiguousarray(cloud.xyz).tobytes(), digest_size=16).digest()
+    return np.random.default_rng([seed, *np.frombuffer(digest, dtype=np.uint32).tolist()])
 
 
 def align(
@@ -316,10 +335,20 @@ def morph(
 
 
 def frame_times(n_keyframes: int, n_frames: int) -> NDArray[np.float64]:
-    """``n_frames`` times evenly over [0, K-1], both ends included (K = ``n_keyframes``)."""
-    if n_frames < 2:
-        raise InputError(f"need at least 2 frames, got {n_frames}")
-    return np.linspace(0.0, n_keyframes - 1.0, n_frames)
+    """``n_frames`` times over [0, K-1] (K = ``n_keyframes``) that include every keyframe time.
+
+    The ``n_frames - 1`` intervals are shared out over the ``K - 1`` segments as
+    evenly as they go (the earlier segments get one more when they do not divide
+    evenly); within a segment the times are evenly spaced. Raises
+    :class:`InputError` when ``n_frames < max(2, K)``.
+    """
+    K = int(n_keyframes)
+    if n_frames < max(2, K):
+        raise InputError(f"need at least {max(2, K)} frames for {K} keyframes, got {n_frames}")
+    per, extra = divmod(n_frames - 1, K - 1)
+    counts = [per + (s < extra) for s in range(K - 1)]
+    times = [np.linspace(s, s + 1.0, n + 1)[:-1] for s, n in enumerate(counts)]
+    return np.concatenate([*times, [K - 1.0]])
 
 
 # -- checks and helpers ---------------------------------------------------------------
