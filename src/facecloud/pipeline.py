@@ -47,13 +47,13 @@ __all__ = [
     "align",
     "animate",
     "frame_times",
+    "keyframe_rng",
+    "keyframe_seed",
     "match",
     "morph",
     "prepare",
     "prepare_keyframe",
     "prepare_keyframes",
-    "keyframe_rng",
-    "keyframe_seed",
     "segment",
 ]
 
