@@ -1,0 +1,732 @@
+"""Frames checked against the scans themselves, without ground truth (issues #11 and #12).
+
+Cases: the shared real Kinect v2 captures (``rap3df``): ``subject_1NDPQ4Y`` front -> each
+other capture, front/KL9LA8B/5I0DNMN as a 3-keyframe sequence, ``subject_07RI3W42UF``
+front -> each pose; and synthetic pairs and a sequence (``facecloud.synthetic``). Every
+pair is morphed both ways (A -> B and B -> A).
+
+Only facecloud's public API makes the frames (``facecloud.io.read``,
+``facecloud.pipeline.morph`` / ``prepare`` / ``frame_times``, ``facecloud.render.render`` /
+``fit_camera``, ``facecloud.config.Config``, ``facecloud.synthetic``). What the frames are
+measured against is computed here: each real keyframe's depth cloud is back-projected by
+this script from ``<capture>_depth.png`` + ``<capture>_intrinsics.json`` (pinhole,
+``depth_unit_m``); a synthetic keyframe's depth cloud is the virtual scanner's own output.
+
+Definitions (``s`` = the keyframe's raw pixel spacing; frames with a per-point
+``opacity`` (or ``alpha``) attribute in [0, 1] count each point by it, a point "shows" at
+opacity >= 0.5):
+
+* raw spacing ``s``: median distance from each point of the depth cloud (every valid
+  pixel, depth > 0, back-projected) to its nearest other point: an adjacent pixel's
+  (2.5 mm on subject_1NDPQ4Y at ~0.9 m, 3.7 mm on subject_07RI3W42UF at ~1.35 m,
+  ~1.3 mm on the synthetic scans).
+* stray %: share of the frame at t = k (a keyframe time) farther than 3 s from keyframe
+  k's depth cloud (nearest depth point); ``off`` = the largest such distance (mm).
+  Frames are compared in the keyframe's own frame (morph's frames at t = k are in
+  keyframe k's sensor frame).
+* coverage %: share of ``prepare(keyframe)``'s points with a shown frame point within
+  1 s. ``rawcov``: share of the depth cloud within 1 s of a shown frame point, and
+  the same for ``prepare(keyframe)`` (the frame covers the scan as the preprocessed
+  keyframe does when the two are equal).
+* jump (sequences), at an interior keyframe k: the mean of the two directed mean
+  nearest-neighbour distances between the frames at k - 0.02 and k + 0.02, in s.
+  Next to it ``motion``: the per-point distance the points travel in that 0.04 of
+  time, from inside each segment (mean |x(k-0.02) - x(k-0.04)| over segment k-1's
+  points + mean |x(k+0.04) - x(k+0.02)| over segment k's, in s: time is linear within a
+  segment); and ``nn0.04``: the same nearest-neighbour distance over 0.04 of time inside
+  one segment (k-0.06 vs k-0.02, k+0.02 vs k+0.06, mean), what a jump-free crossing
+  of a keyframe would show. Also the point counts at k -/+ 0.02 and the centroid's
+  jump (mm), and whether ``--frames 30`` contains every keyframe time.
+* identity: ``morph([A, A])`` at t = 0, 0.25, 0.5, 0.75, 1. ``disp``: mean per-point
+  distance of the frame at t from the frame at 0 (same points, same order within a
+  segment), in s, the largest over t; ``dmax`` the largest single one (mm); ``off``:
+  mean distance of the frame's points to A's depth cloud (s), largest over t; colour:
+  mean over points of the mean absolute RGB change from the frame at 0 (levels of 255),
+  largest over t, and its largest single value; ``extra``: frame points beyond
+  ``prepare(A)``'s.
+* speckle: each frame at t = 0, 0.5, 1 rendered (``render``, 512 x 512, the camera that
+  ``fit_camera`` gives the keyframe's own scan: A's for t <= 0.5, B's after), and each
+  scan rendered with that same camera. On the coverage alpha the face is the alpha >=
+  0.5 mask with its enclosed holes filled, eroded by 2 pixels (the antialiased
+  silhouette is not a hole); a speckle pixel is a face pixel whose alpha is below 0.75
+  (background shows through by more than a quarter). Speckle = speckle pixels per
+  thousand face pixels (per mille). The ratio divides a frame's by the scan's (at
+  t = 0.5 the mean of both scans'), the scan's floored at 0.1 per mille (a scan render
+  may have none: this keeps the ratio finite and says "2x" means at most 0.2 per mille
+  there).
+* symmetry (#12): the frame at t = 0.5 of A -> B and that of B -> A. Distance: the mean of
+  the two directed mean nearest-neighbour distances, in the pair's mean s; colour: the
+  same over |RGB difference to the nearest point| (mean of the three channels, levels of
+  255). ``rigid``: the distance left after a rigid snap of one onto the other (trimmed
+  point-to-point ICP) and that snap's angle (deg): the part of the disagreement that is
+  the two rigid estimates.
+
+Targets (the issues): stray <= 0.1 % on every pair, jump <= 0.6 s, identity <= 0.02 s
+(colour: unchanged, shown as <= 0.5 levels), speckle <= 2x the scans', symmetry <= 0.5 s
+and 5 levels (#12: with colour landmarks on). Times printed are wall times on whatever
+the machine is doing; the quality numbers do not depend on them.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_real.py                       # everything, ~3-5 min
+    .venv/bin/python benchmarks/bench_real.py --only 1NDPQ4Y --skip speckle,identity
+    .venv/bin/python benchmarks/bench_real.py --pairs "07RI3W42UF front->left" --renders out/
+    (--renders also writes *_speckle.png: the pixels counted as speckle in red)
+    .venv/bin/python benchmarks/bench_real.py --no-synthetic --json real.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from facecloud.cloud import PointCloud
+from facecloud.config import Config
+from facecloud.io import read
+from facecloud.pipeline import frame_times, morph, prepare
+from facecloud.render import fit_camera, render
+
+
+def _data_dir() -> Path:
+    if "FACECLOUD_DATA" in os.environ:
+        return Path(os.environ["FACECLOUD_DATA"])
+    here = Path(__file__).resolve()
+    # ../shared/data of the repository, or of the folder holding a worktree
+    for root in (here.parents[2], here.parents[3]):
+        if (root / "shared" / "data").is_dir():
+            return root / "shared" / "data"
+    return here.parents[2] / "shared" / "data"
+
+
+DATA = _data_dir()
+STRAY_SPACINGS = 3.0
+COVER_SPACINGS = 1.0
+JUMP_DT = 0.02
+IDENTITY_TS = (0.0, 0.25, 0.5, 0.75, 1.0)
+RENDER_SIZE = 512
+SPECKLE_ALPHA = 0.75
+SPECKLE_ERODE = 2
+SPECKLE_FLOOR = 0.1  # per mille
+TARGETS = {
+    "stray%": 0.1,
+    "jump": 0.6,
+    "identity": 0.02,
+    "identity_colour": 0.5,
+    "speckle_ratio": 2.0,
+    "sym": 0.5,
+    "sym_colour": 5.0,
+}
+REAL = {
+    "subject_1NDPQ4Y": {
+        "pairs": [("front", c) for c in ("0Z4ARAV", "5I0DNMN", "KL9LA8B", "PKHOTG9")],
+        "sequences": [("front", "KL9LA8B", "5I0DNMN")],
+    },
+    "subject_07RI3W42UF": {
+        "pairs": [("front", p) for p in ("up", "down", "left", "right", "burned")],
+        "sequences": [],
+    },
+}
+SYNTHETIC_PAIRS = [("neutral", "smile", 11), ("neutral", "jaw_open", 12)]
+SYNTHETIC_SEQUENCES = [(("neutral", "smile", "jaw_open"), 13)]
+
+
+# -- keyframes and what they are measured against ----------------------------------------
+
+
+@dataclass
+class Keyframe:
+    """A morph input and, computed here, the depth cloud it is measured against."""
+
+    name: str
+    cloud: PointCloud  # what morph gets
+    depth_xyz: np.ndarray  # (m, 3) the depth cloud, mm, the keyframe's sensor frame
+    depth_rgb: np.ndarray | None  # (m, 3) in [0, 1]
+    spacing: float  # raw pixel spacing s, mm
+    tree: cKDTree = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.tree = cKDTree(self.depth_xyz)
+
+
+def raw_spacing(xyz: np.ndarray) -> float:
+    """Median distance from each depth-cloud point to its nearest other point (mm).
+
+    On a range image that neighbour is an adjacent pixel's point. (The median over
+    all adjacent valid pixel pairs is not used: on the rap3df captures, whose depth
+    comes in 4 mm steps, about half of those pairs straddle a step, and that median
+    falls by chance at 2.5 or at 4.7 mm on captures of the same person.)
+    """
+    d, _ = cKDTree(xyz).query(xyz, k=2, workers=-1)
+    return float(np.median(d[:, 1]))
+
+
+def back_project(depth_png: Path) -> tuple[np.ndarray, np.ndarray | None, float]:
+    """(xyz mm, rgb in [0, 1] or None, raw spacing) of a range image, from its files alone."""
+    import imageio.v3 as iio
+
+    stem = depth_png.name.removesuffix("depth.png")
+    intr = json.loads((depth_png.parent / f"{stem}intrinsics.json").read_text())
+    depth = np.asarray(iio.imread(depth_png)).astype(np.float64)
+    z = depth * float(intr.get("depth_unit_m", 0.001)) * 1000.0
+    rows, cols = np.nonzero(z > 0)
+    zv = z[rows, cols]
+    xyz = np.column_stack(
+        [(cols - intr["cx"]) * zv / intr["fx"], (rows - intr["cy"]) * zv / intr["fy"], zv]
+    )
+    rgb = None
+    color = depth_png.parent / f"{stem}color.png"
+    if color.exists():
+        rgb = np.asarray(iio.imread(color))[rows, cols, :3].astype(np.float64) / 255.0
+    return xyz, rgb, raw_spacing(xyz)
+
+
+def real_keyframe(subject: str, capture: str) -> Keyframe:
+    path = DATA / "rap3df" / subject / f"{capture}_depth.png"
+    xyz, rgb, s = back_project(path)
+    return Keyframe(f"{subject.removeprefix('subject_')} {capture}", read(path), xyz, rgb, s)
+
+
+def synthetic_keyframes(expressions: tuple[str, ...], seed: int) -> list[Keyframe]:
+    from facecloud.synthetic import scan_sequence
+
+    clouds, _ = scan_sequence(list(expressions), head_motion=(10.0, 20.0), rng=seed)
+    out = []
+    for e, c in zip(expressions, clouds, strict=True):
+        s = raw_spacing(c.xyz)
+        out.append(Keyframe(f"synthetic-s{seed} {e}", c, c.xyz.copy(), c.colors, s))
+    return out
+
+
+# -- measurements -----------------------------------------------------------------------
+
+
+def shown(frame: PointCloud) -> np.ndarray:
+    """(n,) weight of each frame point: its opacity when the frame carries one, else 1."""
+    for key in ("opacity", "alpha"):
+        if key in frame.attributes:
+            return np.clip(np.asarray(frame.attributes[key], dtype=np.float64).reshape(-1), 0, 1)
+    return np.ones(len(frame))
+
+
+def wmean(x: np.ndarray, w: np.ndarray) -> float:
+    return float(np.sum(x * w) / max(np.sum(w), 1e-300))
+
+
+def stray(frame: PointCloud, key: Keyframe) -> dict:
+    d, _ = key.tree.query(frame.xyz, workers=-1)
+    w = shown(frame)
+    far = d > STRAY_SPACINGS * key.spacing
+    return {
+        "stray%": 100.0 * wmean(far, w),
+        "off_max_mm": float(d[w > 0].max()) if (w > 0).any() else 0.0,
+        "n": len(frame),
+    }
+
+
+def coverage(frame: PointCloud, key: Keyframe, prepared: PointCloud) -> dict:
+    pts = frame.xyz[shown(frame) >= 0.5]
+    r = COVER_SPACINGS * key.spacing
+    d_prep, _ = cKDTree(pts).query(prepared.xyz, workers=-1)
+    d_raw, _ = cKDTree(pts).query(key.depth_xyz, workers=-1)
+    d_raw_prep, _ = cKDTree(prepared.xyz).query(key.depth_xyz, workers=-1)
+    return {
+        "cov%": 100.0 * float(np.mean(d_prep <= r)),
+        "rawcov%": 100.0 * float(np.mean(d_raw <= r)),
+        "rawcov_prep%": 100.0 * float(np.mean(d_raw_prep <= r)),
+    }
+
+
+def nn_both(a: PointCloud, b: PointCloud) -> tuple[float, float]:
+    """Symmetric nearest-neighbour distance (mean of the two directed means, opacity-weighted)
+    and the same for the colours (mean absolute RGB difference to the nearest point, levels)."""
+    wa, wb = shown(a), shown(b)
+    da, ia = cKDTree(b.xyz).query(a.xyz, workers=-1)
+    db, ib = cKDTree(a.xyz).query(b.xyz, workers=-1)
+    dist = 0.5 * (wmean(da, wa) + wmean(db, wb))
+    col = float("nan")
+    if a.colors is not None and b.colors is not None:
+        ca = np.abs(a.colors - b.colors[ia]).mean(axis=1) * 255.0
+        cb = np.abs(b.colors - a.colors[ib]).mean(axis=1) * 255.0
+        col = 0.5 * (wmean(ca, wa) + wmean(cb, wb))
+    return dist, col
+
+
+def rigid_snap(a: np.ndarray, b: np.ndarray, iterations: int = 15) -> tuple[np.ndarray, float]:
+    """Trimmed point-to-point ICP of ``b`` onto ``a`` from identity: (moved b, angle deg)."""
+    tree = cKDTree(a)
+    R, t = np.eye(3), np.zeros(3)
+    for _ in range(iterations):
+        moved = b @ R.T + t
+        d, j = tree.query(moved, workers=-1)
+        ok = d <= np.quantile(d, 0.9)
+        p, q = moved[ok], a[j[ok]]
+        cp, cq = p.mean(0), q.mean(0)
+        U, _, Vt = np.linalg.svd((p - cp).T @ (q - cq))
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+        dR = Vt.T @ D @ U.T
+        R, t = dR @ R, dR @ t + cq - dR @ cp
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+    return b @ R.T + t, angle
+
+
+def speckle_mask(image_rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(face, speckle) boolean masks of an RGBA render (see the module's definitions)."""
+    alpha = image_rgba[..., 3].astype(np.float64) / 255.0
+    face = ndimage.binary_fill_holes(alpha >= 0.5)
+    face = ndimage.binary_erosion(face, iterations=SPECKLE_ERODE)
+    return face, face & (alpha < SPECKLE_ALPHA)
+
+
+def speckle(image_rgba: np.ndarray) -> tuple[float, int]:
+    """(speckle pixels per mille of the face, number of speckle blobs) of an RGBA render."""
+    face, holes = speckle_mask(image_rgba)
+    _, blobs = ndimage.label(holes)
+    return 1000.0 * float(holes.sum()) / max(int(face.sum()), 1), int(blobs)
+
+
+class Renders:
+    """Scan and frame renders with a keyframe's own camera; PNGs kept in ``out`` if given."""
+
+    def __init__(self, out: Path | None) -> None:
+        self.out = out
+        self.scan_cache: dict[str, float] = {}
+        if out:
+            out.mkdir(parents=True, exist_ok=True)
+
+    def camera(self, key: Keyframe):
+        return fit_camera(key.cloud, width=RENDER_SIZE, height=RENDER_SIZE)
+
+    def _render(self, cloud: PointCloud, key: Keyframe, label: str) -> float:
+        image = render(cloud, self.camera(key), return_alpha=True)
+        if self.out:
+            import imageio.v3 as iio
+
+            name = label.replace(" ", "_").replace("->", "-").replace("/", "-")
+            iio.imwrite(self.out / f"{name}.png", image[..., :3])
+            marked = image[..., :3].copy()
+            marked[speckle_mask(image)[1]] = (255, 0, 0)
+            iio.imwrite(self.out / f"{name}_speckle.png", marked)
+        return speckle(image)[0]
+
+    def scan(self, key: Keyframe) -> float:
+        if key.name not in self.scan_cache:
+            self.scan_cache[key.name] = self._render(key.cloud, key, f"scan {key.name}")
+        return self.scan_cache[key.name]
+
+    def frame(self, frame: PointCloud, key: Keyframe, label: str) -> float:
+        return self._render(frame, key, label)
+
+
+# -- cases ------------------------------------------------------------------------------
+
+
+class Prepared:
+    """``prepare(keyframe)`` once per keyframe (the preprocessed keyframe of ``coverage``)."""
+
+    def __init__(self, seed: int) -> None:
+        self.seed = seed
+        self.cache: dict[str, PointCloud] = {}
+
+    def __call__(self, key: Keyframe) -> PointCloud:
+        if key.name not in self.cache:
+            self.cache[key.name] = prepare(key.cloud, Config(), np.random.default_rng(self.seed))[0]
+        return self.cache[key.name]
+
+
+def at_keyframe(frame: PointCloud, key: Keyframe, prepared: Prepared) -> dict:
+    return stray(frame, key) | coverage(frame, key, prepared(key))
+
+
+def run_direction(a: Keyframe, b: Keyframe, args, prepared, renders) -> tuple[dict, PointCloud]:
+    """A -> B at t = 0, 0.5, 1: strays and coverage at both ends, speckle; the half-way frame."""
+    t0 = time.perf_counter()
+    f0, half, f1 = morph([a.cloud, b.cloud], [0.0, 0.5, 1.0], rng=args.seed)
+    row = {"time_s": time.perf_counter() - t0}
+    row["t0"] = at_keyframe(f0, a, prepared)
+    row["t1"] = at_keyframe(f1, b, prepared)
+    if renders is not None:
+        label = f"{a.name}->{b.name}"
+        scans = (renders.scan(a), renders.scan(b))
+        row["speckle"] = {
+            "scan_a": scans[0],
+            "scan_b": scans[1],
+            "t0": renders.frame(f0, a, f"{label} t0"),
+            "t0.5": renders.frame(half, a, f"{label} t0.5"),
+            "t1": renders.frame(f1, b, f"{label} t1"),
+        }
+        sp = row["speckle"]
+        ref = {"t0": scans[0], "t0.5": 0.5 * (scans[0] + scans[1]), "t1": scans[1]}
+        sp["ratio_max"] = max(sp[k] / max(v, SPECKLE_FLOOR) for k, v in ref.items())
+    return row, half
+
+
+def symmetry(fwd: PointCloud, bwd: PointCloud, spacing: float) -> dict:
+    dist, col = nn_both(fwd, bwd)
+    moved, angle = rigid_snap(fwd.xyz, bwd.xyz)
+    rigid, _ = nn_both(fwd.replace(colors=None), bwd.replace(xyz=moved, colors=None))
+    return {
+        "sym": dist / spacing,
+        "sym_colour": col,
+        "sym_rigid": rigid / spacing,
+        "snap_deg": angle,
+    }
+
+
+def run_pair(a: Keyframe, b: Keyframe, args, prepared, renders) -> dict:
+    row = {"pair": f"{a.name}->{b.name.split()[-1]}", "spacing_a": a.spacing}
+    row["spacing_b"] = b.spacing
+    row["n_a"], row["n_b"] = len(a.cloud), len(b.cloud)
+    row["fwd"], half_ab = run_direction(a, b, args, prepared, renders)
+    row["bwd"], half_ba = run_direction(b, a, args, prepared, renders)
+    if "symmetry" not in args.skip:
+        row |= symmetry(half_ab, half_ba, 0.5 * (a.spacing + b.spacing))
+    return row
+
+
+def run_sequence(keys: list[Keyframe], args, prepared) -> dict:
+    """Strays at every keyframe time, the jump at every interior one."""
+    K = len(keys)
+    steps = (-3, -2, -1, 0, 1, 2, 3)
+    times = sorted(
+        {float(k) for k in range(K)} | {k + i * JUMP_DT for k in range(1, K - 1) for i in steps}
+    )
+    t0 = time.perf_counter()
+    frames = dict(zip(times, morph([k.cloud for k in keys], times, rng=args.seed), strict=True))
+    row = {
+        "sequence": "/".join(k.name if i == 0 else k.name.split()[-1] for i, k in enumerate(keys))
+    }
+    row["time_s"] = time.perf_counter() - t0
+    for k in range(K):
+        row[f"t{k}"] = at_keyframe(frames[float(k)], keys[k], prepared)
+    for k in range(1, K - 1):
+        row[f"jump{k}"] = jump(lambda i, k=k: frames[k + i * JUMP_DT], keys[k].spacing)
+    grid = frame_times(K, 30)
+    row["frames30_has_keyframes"] = bool(all(np.isclose(grid, k).any() for k in range(K)))
+    return row
+
+
+def jump(at, spacing: float) -> dict:
+    """The keyframe crossing at ``at(0)``; ``at(i)`` is the frame i * JUMP_DT after it."""
+    before, after = at(-1), at(1)
+    dist, _ = nn_both(before, after)
+    prev = np.linalg.norm(at(-1).xyz - at(-2).xyz, axis=1)  # same segment, same points
+    nxt = np.linalg.norm(at(2).xyz - at(1).xyz, axis=1)
+    inside = 0.5 * (nn_both(at(-3), at(-1))[0] + nn_both(at(1), at(3))[0])
+    return {
+        "jump": dist / spacing,
+        "motion": (wmean(prev, shown(at(-1))) + wmean(nxt, shown(at(1)))) / spacing,
+        "nn0.04": inside / spacing,
+        "n_before": len(before),
+        "n_at": len(at(0)),
+        "n_after": len(after),
+        "centroid_jump_mm": float(np.linalg.norm(after.xyz.mean(0) - before.xyz.mean(0))),
+    }
+
+
+def run_identity(a: Keyframe, args, prepared) -> dict:
+    """``morph([A, A])``: how far points and colours move from the frame at t = 0 and from A."""
+    t0 = time.perf_counter()
+    frames = morph([a.cloud, a.cloud], list(IDENTITY_TS), rng=args.seed)
+    row = {"scan": a.name, "time_s": time.perf_counter() - t0}
+    first = frames[0]
+    disp, dmax, off, col, cmax = [], [], [], [], []
+    for f in frames:
+        d = np.linalg.norm(f.xyz - first.xyz, axis=1)
+        disp.append(float(d.mean()) / a.spacing)
+        dmax.append(float(d.max()))
+        off.append(float(a.tree.query(f.xyz, workers=-1)[0].mean()) / a.spacing)
+        if f.colors is not None:
+            c = np.abs(f.colors - first.colors).mean(axis=1) * 255.0
+            col.append(float(c.mean()))
+            cmax.append(float(c.max()))
+    row |= {"disp": max(disp), "dmax_mm": max(dmax), "off": max(off), "off_t0": off[0]}
+    row |= {"colour": max(col, default=float("nan")), "colour_max": max(cmax, default=float("nan"))}
+    if a.depth_rgb is not None and first.colors is not None:
+        _, j = a.tree.query(first.xyz, workers=-1)
+        row["colour_t0_vs_scan"] = float(np.abs(first.colors - a.depth_rgb[j]).mean() * 255.0)
+    row["extra"] = len(first) - len(prepared(a))
+    row["per_t"] = {
+        f"{t:g}": {"disp": d, "colour": c}
+        for t, d, c in zip(IDENTITY_TS, disp, col or [float("nan")] * len(disp), strict=True)
+    }
+    return row
+
+
+# -- the suite --------------------------------------------------------------------------
+
+
+def cases(args) -> tuple[list, list, list]:
+    """(pairs, sequences, identity scans) as Keyframe tuples, filtered by --only / --pairs."""
+    cache: dict[tuple, Keyframe] = {}
+
+    def real(subject: str, capture: str) -> Keyframe:
+        if (subject, capture) not in cache:
+            cache[subject, capture] = real_keyframe(subject, capture)
+        return cache[subject, capture]
+
+    def wanted(name: str) -> bool:
+        if args.pairs:
+            return name in args.pairs
+        return not args.only or any(o in name for o in args.only)
+
+    pairs, seqs = [], []
+    if not args.no_real:
+        for subject, spec in REAL.items():
+            if not (DATA / "rap3df" / subject).is_dir():
+                print(f"# {subject}: not found under {DATA / 'rap3df'}, skipped", flush=True)
+                continue
+            short = subject.removeprefix("subject_")
+            for a, b in spec["pairs"]:
+                if wanted(f"{short} {a}->{b}"):
+                    pairs.append((real(subject, a), real(subject, b)))
+            for s in spec["sequences"]:
+                if wanted(f"{short} {'/'.join(s)}"):
+                    seqs.append([real(subject, c) for c in s])
+    if not args.no_synthetic:
+        for a, b, seed in SYNTHETIC_PAIRS:
+            if wanted(f"synthetic-s{seed} {a}->{b}"):
+                pairs.append(tuple(synthetic_keyframes((a, b), seed)))
+        for exprs, seed in SYNTHETIC_SEQUENCES:
+            if wanted(f"synthetic-s{seed} {'/'.join(exprs)}"):
+                seqs.append(synthetic_keyframes(exprs, seed))
+    scans: dict[str, Keyframe] = {}
+    for group in [*pairs, *seqs]:
+        for k in group:
+            scans.setdefault(k.name, k)
+    return pairs, seqs, list(scans.values())
+
+
+def fmt(x: float, digits: int = 2) -> str:
+    return "-" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{x:.{digits}f}"
+
+
+def print_pairs(rows: list[dict]) -> None:
+    print("\n## Keyframe times, pairs (each way)\n")
+    print(
+        "| pair | way | pts a/b | stray% t=0 | stray% t=1 | off max mm t=0/t=1 | cov% t=0/t=1 "
+        "| rawcov% frame/prep t=0 | speckle per mille t=0/0.5/1 (scans a/b) | ratio |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        for way in ("fwd", "bwd"):
+            d = r[way]
+            sp = d.get("speckle")
+            cells = (
+                "-"
+                if sp is None
+                else (
+                    f"{sp['t0']:.1f} / {sp['t0.5']:.1f} / {sp['t1']:.1f} ({sp['scan_a']:.1f} / {sp['scan_b']:.1f})"
+                )
+            )
+            ratio = "-" if sp is None else f"{sp['ratio_max']:.1f}x"
+            print(
+                f"| {r['pair']} | {'A->B' if way == 'fwd' else 'B->A'} | {d['t0']['n']}/{d['t1']['n']} "
+                f"| {d['t0']['stray%']:.2f} | {d['t1']['stray%']:.2f} "
+                f"| {d['t0']['off_max_mm']:.1f} / {d['t1']['off_max_mm']:.1f} "
+                f"| {d['t0']['cov%']:.1f} / {d['t1']['cov%']:.1f} "
+                f"| {d['t0']['rawcov%']:.1f} / {d['t0']['rawcov_prep%']:.1f} | {cells} | {ratio} |"
+            )
+    if any("sym" in r for r in rows):
+        print("\n## Half-way frames of A->B and B->A (#12)\n")
+        print(
+            "| pair | s mm a/b | distance (s) | colour (levels) | after rigid snap (s) | snap (deg) |"
+        )
+        print("|---|---|---|---|---|---|")
+        for r in rows:
+            if "sym" in r:
+                print(
+                    f"| {r['pair']} | {r['spacing_a']:.2f}/{r['spacing_b']:.2f} | {r['sym']:.2f} "
+                    f"| {fmt(r['sym_colour'], 1)} | {r['sym_rigid']:.2f} | {r['snap_deg']:.2f} |"
+                )
+
+
+def print_sequences(rows: list[dict]) -> None:
+    print("\n## Sequences: keyframe times and interior keyframes\n")
+    print(
+        "| sequence | stray% per keyframe | cov% per keyframe | jump (s) | motion (s) "
+        "| nn0.04 (s) | points k-/k/k+ | centroid jump mm | --frames 30 has keyframes |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        K = sum(1 for k in r if k.startswith("t") and k[1:].isdigit())
+        for k in range(1, K - 1):
+            j = r[f"jump{k}"]
+            print(
+                f"| {r['sequence']} (k={k}) | "
+                + " / ".join(f"{r[f't{i}']['stray%']:.2f}" for i in range(K))
+                + " | "
+                + " / ".join(f"{r[f't{i}']['cov%']:.1f}" for i in range(K))
+                + f" | {j['jump']:.2f} | {j['motion']:.2f} | {j['nn0.04']:.2f} "
+                f"| {j['n_before']}/{j['n_at']}/{j['n_after']} | {j['centroid_jump_mm']:.2f} "
+                f"| {'yes' if r['frames30_has_keyframes'] else 'no'} |"
+            )
+
+
+def print_identity(rows: list[dict]) -> None:
+    print("\n## Identity: morph [A, A]\n")
+    print(
+        "| scan | disp (s) | max mm | off A (s) | colour (levels) | colour max | frame t=0 vs scan colour | extra points |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(
+            f"| {r['scan']} | {r['disp']:.3f} | {r['dmax_mm']:.2f} | {r['off']:.3f} "
+            f"| {fmt(r['colour'])} | {fmt(r['colour_max'], 1)} "
+            f"| {fmt(r.get('colour_t0_vs_scan', float('nan')))} | {r['extra']} |"
+        )
+
+
+def summary(pairs: list[dict], seqs: list[dict], ident: list[dict]) -> dict:
+    """Per group (real, synthetic): each metric's mean and worst, with its target."""
+
+    def group(name: str) -> str:
+        return "synthetic" if name.startswith("synthetic") else "real"
+
+    vals: dict[str, dict[str, list[float]]] = {"real": {}, "synthetic": {}}
+
+    def add(g: str, key: str, v: float) -> None:
+        if v is not None and not (isinstance(v, float) and np.isnan(v)):
+            vals[g].setdefault(key, []).append(float(v))
+
+    for r in pairs:
+        g = group(r["pair"])
+        for way in ("fwd", "bwd"):
+            add(g, "stray% t=0", r[way]["t0"]["stray%"])
+            add(g, "stray% t=1", r[way]["t1"]["stray%"])
+            add(g, "cov% (keyframe times)", r[way]["t0"]["cov%"])
+            add(g, "cov% (keyframe times)", r[way]["t1"]["cov%"])
+            if "speckle" in r[way]:
+                add(g, "speckle ratio", r[way]["speckle"]["ratio_max"])
+        if "sym" in r:
+            add(g, "symmetry (s)", r["sym"])
+            add(g, "symmetry colour (levels)", r["sym_colour"])
+            add(g, "symmetry after rigid snap (s)", r["sym_rigid"])
+    for r in seqs:
+        g = group(r["sequence"])
+        K = sum(1 for k in r if k.startswith("t") and k[1:].isdigit())
+        add(g, "stray% t=0", r["t0"]["stray%"])
+        for k in range(1, K):
+            add(g, "stray% t=1", r[f"t{k}"]["stray%"])  # any later keyframe
+        for k in range(K):
+            add(g, "cov% (keyframe times)", r[f"t{k}"]["cov%"])
+        for k in range(1, K - 1):
+            add(g, "jump (s)", r[f"jump{k}"]["jump"])
+            add(g, "jump: motion (s)", r[f"jump{k}"]["motion"])
+            add(g, "jump: nn0.04 (s)", r[f"jump{k}"]["nn0.04"])
+    for r in ident:
+        g = group(r["scan"])
+        add(g, "identity disp (s)", r["disp"])
+        add(g, "identity colour (levels)", r["colour"])
+    target = {
+        "stray% t=0": TARGETS["stray%"],
+        "stray% t=1": TARGETS["stray%"],
+        "jump (s)": TARGETS["jump"],
+        "identity disp (s)": TARGETS["identity"],
+        "identity colour (levels)": TARGETS["identity_colour"],
+        "speckle ratio": TARGETS["speckle_ratio"],
+        "symmetry (s)": TARGETS["sym"],
+        "symmetry colour (levels)": TARGETS["sym_colour"],
+    }
+    worst_is_min = {"cov% (keyframe times)"}
+    out = {}
+    for g, d in vals.items():
+        for key, v in d.items():
+            worst = min(v) if key in worst_is_min else max(v)
+            out.setdefault(key, {"target": target.get(key)})[g] = {
+                "mean": float(np.mean(v)),
+                "worst": float(worst),
+                "n": len(v),
+            }
+    return out
+
+
+def print_summary(summ: dict) -> None:
+    print("\n## Means against the targets\n")
+    print(
+        "| metric | real mean | real worst | synthetic mean | synthetic worst | target | real met |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for key, d in summ.items():
+        cells = []
+        for g in ("real", "synthetic"):
+            v = d.get(g)
+            cells += ["-", "-"] if v is None else [f"{v['mean']:.3f}", f"{v['worst']:.3f}"]
+        t = d["target"]
+        met = "-"
+        if t is not None and "real" in d:
+            # stray: on every pair (the worst); the others: the mean
+            v = d["real"]["worst"] if key.startswith("stray") else d["real"]["mean"]
+            met = "yes" if v <= t else "no"
+        print(
+            f"| {key} | " + " | ".join(cells) + f" | {'-' if t is None else f'<= {t:g}'} | {met} |"
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--only", default="", help="comma-separated substrings of case names to run")
+    p.add_argument(
+        "--pairs",
+        default="",
+        help="comma-separated exact case names, e.g. '1NDPQ4Y front->KL9LA8B'",
+    )
+    p.add_argument("--skip", default="", help="any of: pairs,sequences,identity,speckle,symmetry")
+    p.add_argument("--no-real", action="store_true")
+    p.add_argument("--no-synthetic", action="store_true")
+    p.add_argument("--seed", type=int, default=0, help="rng of morph and prepare")
+    p.add_argument("--renders", default="", help="write every render as PNG into this folder")
+    p.add_argument("--json", default="")
+    args = p.parse_args(argv)
+    args.only = [s for s in args.only.split(",") if s]
+    args.pairs = [s.strip() for s in args.pairs.split(",") if s.strip()]
+    args.skip = {s for s in args.skip.split(",") if s}
+    print(f"# {' '.join(sys.argv)}\n# data {DATA}; load average at start {os.getloadavg()[0]:.2f}")
+    t_start = time.perf_counter()
+    pair_keys, seq_keys, scans = cases(args)
+    prepared = Prepared(args.seed)
+    renders = (
+        None if "speckle" in args.skip else Renders(Path(args.renders) if args.renders else None)
+    )
+    pairs, seqs, ident = [], [], []
+    if "pairs" not in args.skip:
+        for a, b in pair_keys:
+            pairs.append(run_pair(a, b, args, prepared, renders))
+            print(
+                f"# {pairs[-1]['pair']}: {pairs[-1]['fwd']['time_s'] + pairs[-1]['bwd']['time_s']:.1f} s of morph",
+                flush=True,
+            )
+        print_pairs(pairs)
+    if "sequences" not in args.skip:
+        for keys in seq_keys:
+            seqs.append(run_sequence(keys, args, prepared))
+        print_sequences(seqs)
+    if "identity" not in args.skip:
+        for a in scans:
+            ident.append(run_identity(a, args, prepared))
+        print_identity(ident)
+    summ = summary(pairs, seqs, ident)
+    print_summary(summ)
+    print(
+        f"\n# {time.perf_counter() - t_start:.0f} s in all; load average at end {os.getloadavg()[0]:.2f} "
+        "(times depend on the machine's load, the quality numbers do not)"
+    )
+    if args.json:
+        out = {"pairs": pairs, "sequences": seqs, "identity": ident, "summary": summ}
+        out["settings"] = {"seed": args.seed, "data": str(DATA), "targets": TARGETS}
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
