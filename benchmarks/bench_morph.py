@@ -27,6 +27,15 @@ Usage::
 
     .venv/bin/python benchmarks/bench_morph.py quality [--cpd] [--methods nn,paper,deform,oracle]
     .venv/bin/python benchmarks/bench_morph.py speed
+    .venv/bin/python benchmarks/bench_morph.py generalise [--part tuning|validation] [--only ict]
+
+``generalise`` (issue #12): compound expressions (ICT-FaceKit channels and the procedural
+face's controls, several at once, each on its own easing curve, so the true in-between
+surface is not the straight line between the keyframes), the Spacetime pairs and head
+turns of 30-60 deg, in a TUNING part and a VALIDATION part that share no channel mix,
+seed, Spacetime pair or turn (see ``GENERALISE``); each part's means are printed apart.
+Per pair also the rigid error (rotation, translation at the target face's centroid)
+against the still-skin oracle (:func:`still_skin_oracle`) and each method's p90.
 """
 
 from __future__ import annotations
@@ -37,6 +46,7 @@ import os
 import resource
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -132,7 +142,16 @@ def true_mesh_at(truth, t: float) -> np.ndarray:
     return apply(interpolate_rigid(T, t), V)
 
 
-def evaluate(name, src_raw, tgt_raw, truth, methods, config, use_cpd) -> dict:
+def evaluate(
+    name, src_raw, tgt_raw, truth, methods, config, use_cpd, *, surface_at=None, details=False
+) -> dict:
+    """One pair: every method's correspondence and frame errors (see the module docstring).
+
+    ``surface_at(t)``: the true surface's vertices at t (camera frame, head moved by the
+    interpolated motion); default :func:`true_mesh_at` (vertices on straight lines).
+    ``details`` adds the rigid translation error at the target face's centroid and each
+    method's 90th percentile of the correspondence error (``generalise``).
+    """
     gen = np.random.default_rng(7)
     src, kept = prepare(src_raw, config, gen)
     tgt, _ = prepare(tgt_raw, config, gen)
@@ -148,7 +167,7 @@ def evaluate(name, src_raw, tgt_raw, truth, methods, config, use_cpd) -> dict:
     touched = np.unique(f_all)
     refs = {}
     for t in TS:
-        V = true_mesh_at(truth, t)
+        V = true_mesh_at(truth, t) if surface_at is None else surface_at(t)
         dense = np.einsum("bk,fkd->fbd", _B, V[tri[touched]]).reshape(-1, 3)
         seen = np.einsum("nk,nkd->nd", b_all, V[tri[f_all]])
         refs[t] = (cKDTree(dense), seen, V[tri[touched]])
@@ -172,6 +191,10 @@ def evaluate(name, src_raw, tgt_raw, truth, methods, config, use_cpd) -> dict:
             )
         ),
     }
+    if details:
+        E = T @ np.linalg.inv(truth.T_target_source)
+        centre = tgt_raw.xyz[~np.asarray(tgt_raw.attributes["outlier"])].mean(axis=0)
+        row["trans_err_mm"] = float(np.linalg.norm(E[:3, :3] @ centre + E[:3, 3] - centre))
     for method in methods:
         t0 = time.perf_counter()
         if method == "oracle":
@@ -207,6 +230,8 @@ def evaluate(name, src_raw, tgt_raw, truth, methods, config, use_cpd) -> dict:
         elapsed = time.perf_counter() - t0
         err = np.linalg.norm(land - true_land, axis=1)[good]
         res = {"corr": float(np.mean(err)), "corr_median": float(np.median(err)), "time_s": elapsed}
+        if details:
+            res["corr_p90"] = float(np.percentile(err, 90))
         if method in ("oracle", "nn"):
             d_src = apply(np.linalg.inv(Tm), land) - src.xyz
 
@@ -537,6 +562,384 @@ def landmarks(args) -> None:
     )
 
 
+# -- the generalising suite (#12) -------------------------------------------------------
+#
+# Compound expressions (several channels at once, each on its own easing curve), the
+# Spacetime pairs and head turns, in two parts: TUNING (try changes on it) and
+# VALIDATION (other channel mixes, another warped identity, other Spacetime pairs,
+# other seeds and turns; report it, never tune on it).
+
+EASE = {
+    "linear": lambda u: u,
+    "smooth": lambda u: u * u * (3.0 - 2.0 * u),
+    "in": lambda u: u * u,
+    "out": lambda u: 1.0 - (1.0 - u) ** 2,
+}
+
+
+@dataclass(frozen=True)
+class Channel:
+    """One expression channel's weight over the animation time tau in [0, 1]: from ``start``
+    to ``end`` between tau = ``t0`` and ``t1`` on the easing curve ``ease``, flat outside."""
+
+    name: str
+    start: float
+    end: float
+    t0: float = 0.0
+    t1: float = 1.0
+    ease: str = "smooth"
+
+    def at(self, tau: float) -> float:
+        u = float(np.clip((tau - self.t0) / (self.t1 - self.t0), 0.0, 1.0))
+        return self.start + (self.end - self.start) * EASE[self.ease](u)
+
+
+C = Channel
+MIXES: dict[str, tuple[Channel, ...]] = {
+    # tuning mixes
+    "smile-jaw": (
+        C("jawOpen", 0, 0.4, 0, 0.8),
+        C("mouthSmile_L", 0, 0.7, 0.1, 1, "out"),
+        C("mouthSmile_R", 0, 0.6, 0, 0.9, "in"),
+        C("cheekSquint_L", 0, 0.4, 0.3, 1),
+        C("cheekSquint_R", 0, 0.3, 0.4, 1),
+        C("browInnerUp_L", 0.3, 0, 0, 0.6, "linear"),
+        C("browInnerUp_R", 0.3, 0, 0, 0.6, "linear"),
+    ),
+    "pucker-blink-brow": (
+        C("mouthPucker", 0, 0.7),
+        C("eyeBlink_L", 0, 0.8, 0.4, 1, "in"),
+        C("eyeBlink_R", 0, 0.6, 0.5, 1, "in"),
+        C("browDown_L", 0, 0.5, 0, 0.7, "out"),
+        C("browDown_R", 0, 0.4, 0.1, 0.8, "out"),
+        C("noseSneer_L", 0, 0.3),
+    ),
+    "procedural laugh": (
+        C("smile", 0, 0.8, 0, 1, "out"),
+        C("jaw_open", 0, 0.5, 0.2, 1),
+        C("eye_close", 0, 0.3, 0.5, 1, "in"),
+        C("brow_raise", 0.4, 0, 0, 1, "linear"),
+    ),
+    # validation mixes (the first is the held-out case of issue #12)
+    "jaw-smiles-squints": (
+        C("jawOpen", 0, 0.55, 0, 0.9),
+        C("mouthSmile_L", 0, 0.6, 0, 0.8, "out"),
+        C("mouthSmile_R", 0, 0.7, 0.1, 1, "out"),
+        C("eyeSquint_L", 0, 0.5, 0.3, 1, "in"),
+        C("eyeSquint_R", 0, 0.4, 0.2, 1, "in"),
+        C("cheekSquint_L", 0, 0.5, 0.2, 1),
+        C("cheekSquint_R", 0, 0.45, 0.25, 1),
+        C("browInnerUp_L", 0.5, 0, 0, 0.7, "out"),
+        C("browOuterUp_R", 0.4, 0, 0, 1, "linear"),
+    ),
+    "stretch-funnel-wide": (
+        C("mouthStretch_L", 0, 0.6),
+        C("mouthStretch_R", 0, 0.5, 0, 1, "in"),
+        C("mouthFunnel", 0, 0.4, 0.3, 1, "out"),
+        C("jawLeft", 0, 0.3),
+        C("mouthLowerDown_L", 0, 0.4, 0.2, 0.9),
+        C("mouthLowerDown_R", 0, 0.4, 0.2, 0.9),
+        C("eyeWide_L", 0, 0.6, 0, 1, "out"),
+        C("eyeWide_R", 0, 0.5, 0, 1, "out"),
+        C("browOuterUp_L", 0, 0.5),
+    ),
+    "procedural frown-pucker": (
+        C("frown", 0, 0.7),
+        C("pucker", 0, 0.6, 0, 1, "out"),
+        C("brow_raise", 0.5, 0, 0, 1, "linear"),
+        C("eye_close", 0, 0.4, 0.3, 1, "in"),
+        C("jaw_open", 0, 0.25, 0.5, 1),
+    ),
+}
+del C
+
+
+@dataclass(frozen=True)
+class Case:
+    """One pair of the generalising suite: keyframes at tau0 and tau1 of an animation."""
+
+    part: str  # "tuning" | "validation"
+    kind: str  # "ict" | "ict-warped" | "procedural" | "spacetime"
+    what: str  # a MIXES key, or "neutral->smile" for Spacetime
+    seed: int
+    tau: tuple[float, float] = (0.0, 1.0)
+    turn_deg: float = 0.0  # 0: a random head motion (10 deg, 20 mm); else a yaw turn
+
+    @property
+    def group(self) -> str:
+        return "turn" if self.turn_deg else "expression"
+
+    @property
+    def name(self) -> str:
+        span = "" if self.tau == (0.0, 1.0) else f" tau {self.tau[0]:g}->{self.tau[1]:g}"
+        turn = f" turn {self.turn_deg:+g} deg" if self.turn_deg else ""
+        return f"{self.kind} {self.what}{span}{turn}"
+
+
+GENERALISE: tuple[Case, ...] = (
+    Case("tuning", "ict", "smile-jaw", 300),
+    Case("tuning", "ict", "pucker-blink-brow", 301),
+    Case("tuning", "ict", "smile-jaw", 302, tau=(0.4, 1.0)),
+    Case("tuning", "procedural", "procedural laugh", 303),
+    Case("tuning", "spacetime", "smile->surprise", 304),
+    Case("tuning", "ict", "pucker-blink-brow", 305, turn_deg=30.0),
+    Case("validation", "ict", "jaw-smiles-squints", 400),
+    Case("validation", "ict", "stretch-funnel-wide", 401),
+    Case("validation", "ict-warped", "jaw-smiles-squints", 402),
+    Case("validation", "ict", "stretch-funnel-wide", 403, tau=(0.3, 1.0)),
+    Case("validation", "procedural", "procedural frown-pucker", 404),
+    Case("validation", "spacetime", "neutral->disgust", 405),
+    Case("validation", "spacetime", "disgust->smile", 406),
+    Case("validation", "ict", "jaw-smiles-squints", 407, turn_deg=-45.0),
+    Case("validation", "procedural", "procedural frown-pucker", 408, turn_deg=60.0),
+)
+"""The suite. Tuning and validation share no channel mix, seed, Spacetime pair or turn."""
+
+
+def warp_identity(V: np.ndarray) -> np.ndarray:
+    """A smooth warp of the ICT face (mm, y up): another face shape for validation (a
+    proxy for an unseen identity: wider, shorter, deeper, a low bump across the cheeks)."""
+    x, y, z = V[:, 0], V[:, 1], V[:, 2]
+    c = V.mean(axis=0)
+    return np.column_stack(
+        [
+            c[0] + 1.08 * (x - c[0]),
+            c[1] + 0.94 * (y - c[1]) + 3.0 * np.sin((x - c[0]) / 25.0),
+            c[2] + 1.05 * (z - c[2]) + 2.0 * np.cos((y - c[1]) / 30.0),
+        ]
+    )
+
+
+def turn_motion(deg: float, centre: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A head turn: ``deg`` about the camera's vertical axis through ``centre`` (3,), after
+    a tilt of up to 5 deg about a random axis, then up to 10 mm of translation."""
+    from facecloud.synthetic import head_motion_transform
+
+    a = np.radians(deg)
+    Y = np.eye(4)
+    Y[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    Y[:3, 3] = centre - Y[:3, :3] @ centre
+    return head_motion_transform(5.0, 10.0, centre, rng) @ Y
+
+
+def _motion(case: Case, centre: np.ndarray, gen: np.random.Generator):
+    return turn_motion(case.turn_deg, centre, gen) if case.turn_deg else (10.0, 20.0)
+
+
+def make_case(case: Case):
+    """(source scan, target scan, truth, surface_at) of one case; ``surface_at(t)`` is the
+    true surface at frame time t: each channel on its own curve, the head on the
+    interpolated motion (Spacetime: the vertices on straight lines)."""
+    from facecloud.synthetic import default_face_pose, face_mesh, pose_in_front
+
+    gen = np.random.default_rng(case.seed)
+    tau0, tau1 = case.tau
+    if case.kind == "spacetime":
+        src_name, tgt_name = case.what.split("->")
+        V0, F = spacetime_mesh(src_name)
+        P = pose_in_front(V0)
+        centre = apply(P, V0.mean(axis=0)[None])[0]
+        centre = centre + 80.0 * centre / np.linalg.norm(centre)
+        src, tgt, truth = scan_pair(
+            V0, spacetime_mesh(tgt_name)[0], F, head_motion=_motion(case, centre, gen), rng=gen
+        )
+        return src, tgt, truth, None
+    mix = MIXES[case.what]
+    if case.kind == "procedural":
+        from facecloud.synthetic import Expression
+
+        def vertices(tau):
+            return face_mesh(Expression(**{c.name: c.at(tau) for c in mix}))
+
+        P = default_face_pose()
+        centre = P[:3, 3].copy()
+        src, tgt, truth = scan_pair(
+            vertices(tau0), vertices(tau1), head_motion=_motion(case, centre, gen), rng=gen
+        )
+
+        def surface(tau):
+            return apply(P, vertices(tau).vertices)
+    else:
+        d = np.load(DATA / "ict_facekit" / "ict_face_region_expressions.npz")
+        names = [str(n) for n in d["expression_names"]]
+        N = d["neutral"] * 10.0
+        deltas = {c.name: d["expressions"][names.index(c.name)] * 10.0 - N for c in mix}
+        warp = warp_identity if case.kind == "ict-warped" else (lambda V: V)
+
+        def blend(tau):
+            return warp(N + sum(c.at(tau) * deltas[c.name] for c in mix))
+
+        P = pose_in_front(warp(N), frame="y_up")
+        centre = apply(P, warp(N).mean(axis=0)[None])[0]
+        centre = centre + 80.0 * centre / np.linalg.norm(centre)
+        src, tgt, truth = scan_pair(
+            blend(tau0),
+            blend(tau1),
+            d["triangles"],
+            head_motion=_motion(case, centre, gen),
+            rng=gen,
+            T_camera_mesh=P,
+            landmarks=ict_landmarks(),
+        )
+
+        def surface(tau):
+            return apply(P, blend(tau))
+
+    def surface_at(t: float) -> np.ndarray:
+        return apply(interpolate_rigid(truth.T_target_source, t), surface(tau0 + t * (tau1 - tau0)))
+
+    # the curves end on the scanned keyframes
+    assert np.allclose(surface_at(0.0), truth.source_vertices, atol=1e-6)
+    assert np.allclose(surface_at(1.0), truth.target_vertices, atol=1e-6)
+    return src, tgt, truth, surface_at
+
+
+def spacetime_mesh(name: str) -> tuple[np.ndarray, np.ndarray]:
+    from facecloud.synthetic import load_mesh_ply
+
+    return load_mesh_ply(DATA / "spacetime_faces" / f"{name}.ply")
+
+
+def still_skin_oracle(src_raw, tgt_raw, truth, below_mm: float = 1.0, iterations: int = 30):
+    """Rigid motion from only the still skin, started at the truth: the floor of "weight
+    the skin that did not move" (#12).
+
+    Point-to-plane ICP (nearest target point, its plane from 16 neighbours, pairs within
+    3 target spacings, Gauss-Newton on the linearised rotation) from the true motion,
+    on the source points whose skin moved less than ``below_mm`` (their true motion from
+    the scans' barycentric coordinates, head motion taken out), outliers of either scan
+    left out. Returns (rotation error deg, translation error mm at the target face's
+    centroid, share of the source points used).
+    """
+    f, bary = src_raw.attributes["face_index"], src_raw.attributes["barycentric"]
+    good = f >= 0
+    corners = truth.triangles[f[good]]
+    ps = np.einsum("nk,nkc->nc", bary[good], truth.source_vertices[corners])
+    pt = np.einsum("nk,nkc->nc", bary[good], truth.target_vertices[corners])
+    T_true = truth.T_target_source
+    moved = np.full(len(f), np.inf)
+    moved[good] = np.linalg.norm(pt - apply(T_true, ps), axis=1)
+    a = src_raw.xyz[moved < below_mm]
+    b = tgt_raw.xyz[~np.asarray(tgt_raw.attributes["outlier"])]
+    tree = cKDTree(b)
+    dist, nb = tree.query(b, k=16, workers=-1)
+    P = b[nb] - b[nb].mean(axis=1, keepdims=True)
+    normals = np.linalg.eigh(np.einsum("mki,mkj->mij", P, P))[1][:, :, 0]
+    reach = 3.0 * float(np.median(dist[:, 1]))
+    T = T_true.copy()
+    for _ in range(iterations):
+        p = apply(T, a)
+        d, j = tree.query(p, workers=-1)
+        ok = d < reach
+        n, q, p = normals[j[ok]], b[j[ok]], p[ok]
+        J = np.hstack([np.cross(p, n), n])
+        r = np.einsum("ij,ij->i", p - q, n)
+        x = np.linalg.solve(J.T @ J, -J.T @ r)
+        w = x[:3]
+        angle = np.linalg.norm(w)
+        K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]) / max(angle, 1e-300)
+        step = np.eye(4)
+        step[:3, :3] = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+        step[:3, 3] = x[3:]
+        T = step @ T
+        if angle < 1e-9 and np.linalg.norm(x[3:]) < 1e-7:
+            break
+    E = T @ np.linalg.inv(T_true)
+    centre = b.mean(axis=0)
+    rot = float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
+    return (
+        rot,
+        float(np.linalg.norm(E[:3, :3] @ centre + E[:3, 3] - centre)),
+        float(np.mean(moved < below_mm)),
+    )
+
+
+def generalise(args) -> None:
+    """The generalising suite: every case's errors, then the means of each part."""
+    methods = args.methods.split(",")
+    config = Config()
+    rows = []
+    for case in GENERALISE:
+        if args.part != "both" and case.part != args.part:
+            continue
+        if args.only and args.only not in case.name:
+            continue
+        src_raw, tgt_raw, truth, surface_at = make_case(case)
+        row = evaluate(
+            case.name,
+            src_raw,
+            tgt_raw,
+            truth,
+            methods,
+            config,
+            0,
+            surface_at=surface_at,
+            details=True,
+        )
+        row |= {"part": case.part, "group": case.group, "seed": case.seed}
+        rot, trans, used = still_skin_oracle(src_raw, tgt_raw, truth)
+        row |= {"oracle_rot_deg": rot, "oracle_trans_mm": trans, "still_share": used}
+        rows.append(row)
+        print(
+            f"[{case.part}] {case.name} (seed {case.seed}) [{row['n_source']} pts, motion "
+            f"{row['motion']:.2f} mm; rigid {row['rot_err_deg']:.3f} deg {row['trans_err_mm']:.2f} mm, "
+            f"still-skin oracle {rot:.3f} deg {trans:.2f} mm on {100 * used:.0f}% of the points]",
+            flush=True,
+        )
+        for m in methods:
+            if m in row:
+                r = row[m]
+                print(
+                    f"    {m}: corr {r['corr']:.2f} (p90 {r['corr_p90']:.2f}) frame {r['frame']:.3f} "
+                    f"blank {r['blank%']:.2f}% ({r['time_s']:.1f}s)",
+                    flush=True,
+                )
+    for part in ("tuning", "validation"):
+        groups = {r["group"] for r in rows if r["part"] == part}
+        for group in ("expression", "turn", *([None] if len(groups) > 1 else [])):
+            have = [r for r in rows if r["part"] == part and (group is None or r["group"] == group)]
+            if have:
+                print_generalise_means(f"{part}, {group or 'all'}", have, methods)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+
+
+def print_generalise_means(label: str, rows: list[dict], methods: list[str]) -> None:
+    """Means of one part (or group) and the ratios the issues' targets are stated in."""
+    print(f"\n{label} ({len(rows)} pairs):")
+    mean = {}
+    for m in methods:
+        have = [r[m] for r in rows if m in r]
+        if not have:
+            continue
+        mean[m] = {
+            k: float(np.mean([h[k] for h in have])) for k in ("corr", "corr_p90", "frame", "blank%")
+        }
+        print(f"  {m:7s} " + "  ".join(f"{k} {v:.3f}" for k, v in mean[m].items()))
+    if "nn" in mean:
+        for m in mean:
+            if m not in ("nn", "oracle"):
+                per = [r[m]["corr"] / r["nn"]["corr"] for r in rows if m in r and "nn" in r]
+                print(
+                    f"  corr {m}/nn: {mean[m]['corr'] / mean['nn']['corr']:.3f} (ratio of means), "
+                    f"{np.mean(per):.3f} (mean of per-pair ratios); target <= 0.6"
+                )
+    if "oracle" in mean:
+        for m in mean:
+            if m != "oracle":
+                print(
+                    f"  frame {m}/oracle: {mean[m]['frame'] / mean['oracle']['frame']:.3f}; target <= 1.10"
+                )
+    rot = np.mean([r["rot_err_deg"] for r in rows])
+    trans = np.mean([r["trans_err_mm"] for r in rows])
+    orot = np.mean([r["oracle_rot_deg"] for r in rows])
+    otrans = np.mean([r["oracle_trans_mm"] for r in rows])
+    print(
+        f"  rigid: facecloud {rot:.3f} deg {trans:.2f} mm, still-skin oracle {orot:.3f} deg "
+        f"{otrans:.2f} mm: {rot / orot:.2f}x, {trans / otrans:.2f}x (target <= 1.25x)"
+    )
+
+
 def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -560,8 +963,15 @@ def main() -> None:
     lm = sub.add_parser("landmarks")
     lm.add_argument("--method", default="fissure", choices=["fissure", "prior", "refine", "crease"])
     lm.add_argument("--geometric", action="store_true", help="drop the pixel grid before detecting")
+    gs = sub.add_parser("generalise", help="compound expressions, Spacetime, head turns (#12)")
+    gs.add_argument("--methods", default="nn,patch,oracle")
+    gs.add_argument("--part", default="both", choices=["tuning", "validation", "both"])
+    gs.add_argument("--only", default="", help="a substring of the case names")
+    gs.add_argument("--json", default="")
     args = p.parse_args()
-    {"quality": quality, "speed": speed, "search": search, "landmarks": landmarks}[args.cmd](args)
+    commands = {"quality": quality, "speed": speed, "search": search, "landmarks": landmarks}
+    commands["generalise"] = generalise
+    commands[args.cmd](args)
 
 
 if __name__ == "__main__":

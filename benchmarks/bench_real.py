@@ -48,12 +48,16 @@ opacity >= 0.5):
   ``fit_camera`` gives the keyframe's own scan: A's for t <= 0.5, B's after), and each
   scan rendered with that same camera. On the coverage alpha the face is the alpha >=
   0.5 mask with its enclosed holes filled, eroded by 2 pixels (the antialiased
-  silhouette is not a hole); a speckle pixel is a face pixel whose alpha is below 0.75
-  (background shows through by more than a quarter). Speckle = speckle pixels per
-  thousand face pixels (per mille). The ratio divides a frame's by the scan's (at
-  t = 0.5 the mean of both scans'), the scan's floored at 0.1 per mille (a scan render
-  may have none: this keeps the ratio finite and says "2x" means at most 0.2 per mille
-  there).
+  silhouette is not a hole); its pixels with alpha below 0.75 (background showing
+  through by more than a quarter) form blobs. A blob no wider than 3 raw spacings (no
+  pixel of it more than 1.5 s, in pixels at the scan's median depth, from covered
+  skin) is speckle: cracks where splats part. Wider blobs are gaps: missing data in a
+  scan, tears in a frame. Both per thousand face pixels (per mille). The speckle
+  ratio divides a frame's by the scan's (at t = 0.5 the mean of both scans'), the
+  scan's floored at 0.5 per mille, and takes the largest of the three. (Scan renders
+  have 0-0.6 per mille, ~0-35 pixels; without a floor the ratio of a frame with a
+  dozen stray pixels over a scan with none is infinite. With it, "2x" means at most
+  1 per mille where the scans are clean.)
 * symmetry (#12): the frame at t = 0.5 of A -> B and that of B -> A. Distance: the mean of
   the two directed mean nearest-neighbour distances, in the pair's mean s; colour: the
   same over |RGB difference to the nearest point| (mean of the three channels, levels of
@@ -71,7 +75,7 @@ Usage::
     .venv/bin/python benchmarks/bench_real.py                       # everything, ~3-5 min
     .venv/bin/python benchmarks/bench_real.py --only 1NDPQ4Y --skip speckle,identity
     .venv/bin/python benchmarks/bench_real.py --pairs "07RI3W42UF front->left" --renders out/
-    (--renders also writes *_speckle.png: the pixels counted as speckle in red)
+    (--renders also writes *_speckle.png: speckle pixels in red, gaps in blue)
     .venv/bin/python benchmarks/bench_real.py --no-synthetic --json real.json
 """
 
@@ -115,7 +119,8 @@ IDENTITY_TS = (0.0, 0.25, 0.5, 0.75, 1.0)
 RENDER_SIZE = 512
 SPECKLE_ALPHA = 0.75
 SPECKLE_ERODE = 2
-SPECKLE_FLOOR = 0.1  # per mille
+SPECKLE_WIDTH = 1.5  # raw spacings: wider blobs are gaps, not speckle
+SPECKLE_FLOOR = 0.5  # per mille: about the worst scan render's own
 TARGETS = {
     "stray%": 0.1,
     "jump": 0.6,
@@ -278,19 +283,28 @@ def rigid_snap(a: np.ndarray, b: np.ndarray, iterations: int = 15) -> tuple[np.n
     return b @ R.T + t, angle
 
 
-def speckle_mask(image_rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(face, speckle) boolean masks of an RGBA render (see the module's definitions)."""
+def speckle_masks(image_rgba: np.ndarray, spacing_px: float) -> tuple[np.ndarray, ...]:
+    """(face, speckle, gaps) boolean masks of an RGBA render (see the module's definitions).
+
+    Under-covered face pixels (alpha < SPECKLE_ALPHA) that are narrow (no pixel of the
+    blob farther than SPECKLE_WIDTH raw spacings from covered skin) are speckle; wider
+    blobs are gaps (holes in the data, tears).
+    """
     alpha = image_rgba[..., 3].astype(np.float64) / 255.0
     face = ndimage.binary_fill_holes(alpha >= 0.5)
     face = ndimage.binary_erosion(face, iterations=SPECKLE_ERODE)
-    return face, face & (alpha < SPECKLE_ALPHA)
+    holes = face & (alpha < SPECKLE_ALPHA)
+    labels, n = ndimage.label(holes)
+    if n == 0:
+        return face, holes, holes
+    depth = ndimage.distance_transform_edt(holes)
+    widest = np.asarray(ndimage.maximum(depth, labels, np.arange(1, n + 1)))
+    wide = np.concatenate([[False], widest > SPECKLE_WIDTH * spacing_px])[labels]
+    return face, holes & ~wide, wide
 
 
-def speckle(image_rgba: np.ndarray) -> tuple[float, int]:
-    """(speckle pixels per mille of the face, number of speckle blobs) of an RGBA render."""
-    face, holes = speckle_mask(image_rgba)
-    _, blobs = ndimage.label(holes)
-    return 1000.0 * float(holes.sum()) / max(int(face.sum()), 1), int(blobs)
+def per_mille(mask: np.ndarray, face: np.ndarray) -> float:
+    return 1000.0 * float(mask.sum()) / max(int(face.sum()), 1)
 
 
 class Renders:
@@ -298,31 +312,35 @@ class Renders:
 
     def __init__(self, out: Path | None) -> None:
         self.out = out
-        self.scan_cache: dict[str, float] = {}
+        self.scan_cache: dict[str, tuple[float, float]] = {}
         if out:
             out.mkdir(parents=True, exist_ok=True)
 
-    def camera(self, key: Keyframe):
-        return fit_camera(key.cloud, width=RENDER_SIZE, height=RENDER_SIZE)
-
-    def _render(self, cloud: PointCloud, key: Keyframe, label: str) -> float:
-        image = render(cloud, self.camera(key), return_alpha=True)
+    def _render(self, cloud: PointCloud, key: Keyframe, label: str) -> tuple[float, float]:
+        """(speckle, gaps) per mille of a render of ``cloud`` with ``key``'s camera."""
+        cam = fit_camera(key.cloud, width=RENDER_SIZE, height=RENDER_SIZE)
+        T = np.linalg.inv(cam.T_cloud_camera)
+        z = float(np.median(key.cloud.xyz @ T[2, :3] + T[2, 3]))
+        spacing_px = key.spacing * cam.fx / z
+        image = render(cloud, cam, return_alpha=True)
+        face, speck, gaps = speckle_masks(image, spacing_px)
         if self.out:
             import imageio.v3 as iio
 
             name = label.replace(" ", "_").replace("->", "-").replace("/", "-")
             iio.imwrite(self.out / f"{name}.png", image[..., :3])
             marked = image[..., :3].copy()
-            marked[speckle_mask(image)[1]] = (255, 0, 0)
+            marked[speck] = (255, 0, 0)
+            marked[gaps] = (0, 0, 255)
             iio.imwrite(self.out / f"{name}_speckle.png", marked)
-        return speckle(image)[0]
+        return per_mille(speck, face), per_mille(gaps, face)
 
-    def scan(self, key: Keyframe) -> float:
+    def scan(self, key: Keyframe) -> tuple[float, float]:
         if key.name not in self.scan_cache:
             self.scan_cache[key.name] = self._render(key.cloud, key, f"scan {key.name}")
         return self.scan_cache[key.name]
 
-    def frame(self, frame: PointCloud, key: Keyframe, label: str) -> float:
+    def frame(self, frame: PointCloud, key: Keyframe, label: str) -> tuple[float, float]:
         return self._render(frame, key, label)
 
 
@@ -356,15 +374,16 @@ def run_direction(a: Keyframe, b: Keyframe, args, prepared, renders) -> tuple[di
     if renders is not None:
         label = f"{a.name}->{b.name}"
         scans = (renders.scan(a), renders.scan(b))
-        row["speckle"] = {
-            "scan_a": scans[0],
-            "scan_b": scans[1],
+        shots = {
             "t0": renders.frame(f0, a, f"{label} t0"),
             "t0.5": renders.frame(half, a, f"{label} t0.5"),
             "t1": renders.frame(f1, b, f"{label} t1"),
         }
+        for i, what in enumerate(("speckle", "gaps")):
+            row[what] = {"scan_a": scans[0][i], "scan_b": scans[1][i]}
+            row[what] |= {k: v[i] for k, v in shots.items()}
         sp = row["speckle"]
-        ref = {"t0": scans[0], "t0.5": 0.5 * (scans[0] + scans[1]), "t1": scans[1]}
+        ref = {"t0": sp["scan_a"], "t0.5": 0.5 * (sp["scan_a"] + sp["scan_b"]), "t1": sp["scan_b"]}
         sp["ratio_max"] = max(sp[k] / max(v, SPECKLE_FLOOR) for k, v in ref.items())
     return row, half
 
@@ -513,27 +532,28 @@ def print_pairs(rows: list[dict]) -> None:
     print("\n## Keyframe times, pairs (each way)\n")
     print(
         "| pair | way | pts a/b | stray% t=0 | stray% t=1 | off max mm t=0/t=1 | cov% t=0/t=1 "
-        "| rawcov% frame/prep t=0 | speckle per mille t=0/0.5/1 (scans a/b) | ratio |"
+        "| rawcov% frame/prep t=0 | speckle per mille t=0/0.5/1 (scans a/b) | ratio "
+        "| gaps per mille t=0/0.5/1 (scans a/b) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+
+    def shots(d: dict | None) -> str:
+        if d is None:
+            return "-"
+        return f"{d['t0']:.1f} / {d['t0.5']:.1f} / {d['t1']:.1f} ({d['scan_a']:.1f} / {d['scan_b']:.1f})"
+
     for r in rows:
         for way in ("fwd", "bwd"):
             d = r[way]
             sp = d.get("speckle")
-            cells = (
-                "-"
-                if sp is None
-                else (
-                    f"{sp['t0']:.1f} / {sp['t0.5']:.1f} / {sp['t1']:.1f} ({sp['scan_a']:.1f} / {sp['scan_b']:.1f})"
-                )
-            )
             ratio = "-" if sp is None else f"{sp['ratio_max']:.1f}x"
             print(
                 f"| {r['pair']} | {'A->B' if way == 'fwd' else 'B->A'} | {d['t0']['n']}/{d['t1']['n']} "
                 f"| {d['t0']['stray%']:.2f} | {d['t1']['stray%']:.2f} "
                 f"| {d['t0']['off_max_mm']:.1f} / {d['t1']['off_max_mm']:.1f} "
                 f"| {d['t0']['cov%']:.1f} / {d['t1']['cov%']:.1f} "
-                f"| {d['t0']['rawcov%']:.1f} / {d['t0']['rawcov_prep%']:.1f} | {cells} | {ratio} |"
+                f"| {d['t0']['rawcov%']:.1f} / {d['t0']['rawcov_prep%']:.1f} | {shots(sp)} | {ratio} "
+                f"| {shots(d.get('gaps'))} |"
             )
     if any("sym" in r for r in rows):
         print("\n## Half-way frames of A->B and B->A (#12)\n")
@@ -606,6 +626,12 @@ def summary(pairs: list[dict], seqs: list[dict], ident: list[dict]) -> dict:
             add(g, "cov% (keyframe times)", r[way]["t1"]["cov%"])
             if "speckle" in r[way]:
                 add(g, "speckle ratio", r[way]["speckle"]["ratio_max"])
+                for t in ("t0", "t0.5", "t1"):
+                    add(g, "speckle per mille (frames)", r[way]["speckle"][t])
+                    add(g, "gaps per mille (frames)", r[way]["gaps"][t])
+                for k in ("scan_a", "scan_b"):
+                    add(g, "speckle per mille (scans)", r[way]["speckle"][k])
+                    add(g, "gaps per mille (scans)", r[way]["gaps"][k])
         if "sym" in r:
             add(g, "symmetry (s)", r["sym"])
             add(g, "symmetry colour (levels)", r["sym_colour"])
