@@ -710,20 +710,45 @@ def warp_identity(V: np.ndarray) -> np.ndarray:
     )
 
 
-def turn_motion(deg: float, centre: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """A head turn: ``deg`` about the camera's vertical axis through ``centre`` (3,), after
-    a tilt of up to 5 deg about a random axis, then up to 10 mm of translation."""
+def turn_motion(
+    deg: float, centre: np.ndarray, face: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """A head turn (camera frame): ``deg`` about the vertical axis through ``centre`` (3,),
+    then a tilt of up to 5 deg about a random axis and up to 10 mm of translation; the
+    sideways shift of the face centroid ``face`` (3,) taken out, so the face stays in the
+    virtual camera's view (a subject turning in front of a sensor that frames the face)."""
     from facecloud.synthetic import head_motion_transform
 
     a = np.radians(deg)
     Y = np.eye(4)
     Y[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
     Y[:3, 3] = centre - Y[:3, :3] @ centre
-    return head_motion_transform(5.0, 10.0, centre, rng) @ Y
+    M = head_motion_transform(5.0, 10.0, centre, rng) @ Y
+    M[0, 3] -= (M[:3, :3] @ face + M[:3, 3] - face)[0]
+    return M
 
 
-def _motion(case: Case, centre: np.ndarray, gen: np.random.Generator):
-    return turn_motion(case.turn_deg, centre, gen) if case.turn_deg else (10.0, 20.0)
+def _motion(case: Case, centre: np.ndarray, face: np.ndarray, gen: np.random.Generator):
+    return turn_motion(case.turn_deg, centre, face, gen) if case.turn_deg else (10.0, 20.0)
+
+
+def ict_animation(mix: str, warped: bool = False):
+    """(blend, triangles) of an ICT-FaceKit animation (mm, y up): ``blend(tau)`` the
+    vertices at animation time tau, the blendshapes weighted by ``MIXES[mix]``'s curves
+    (``blend(None)``: the neutral face), ``warped`` through :func:`warp_identity`."""
+    d = np.load(DATA / "ict_facekit" / "ict_face_region_expressions.npz")
+    names = [str(n) for n in d["expression_names"]]
+    N = d["neutral"] * 10.0
+    channels = MIXES[mix]
+    deltas = {c.name: d["expressions"][names.index(c.name)] * 10.0 - N for c in channels}
+    warp = warp_identity if warped else (lambda V: V)
+
+    def blend(tau: float | None) -> np.ndarray:
+        if tau is None:
+            return warp(N)
+        return warp(N + sum(c.at(tau) * deltas[c.name] for c in channels))
+
+    return blend, d["triangles"]
 
 
 def make_case(case: Case):
@@ -741,7 +766,11 @@ def make_case(case: Case):
         centre = apply(P, V0.mean(axis=0)[None])[0]
         centre = centre + 80.0 * centre / np.linalg.norm(centre)
         src, tgt, truth = scan_pair(
-            V0, spacetime_mesh(tgt_name)[0], F, head_motion=_motion(case, centre, gen), rng=gen
+            V0,
+            spacetime_mesh(tgt_name)[0],
+            F,
+            head_motion=_motion(case, centre, apply(P, V0).mean(axis=0), gen),
+            rng=gen,
         )
         return src, tgt, truth, None
     mix = MIXES[case.what]
@@ -753,30 +782,23 @@ def make_case(case: Case):
 
         P = default_face_pose()
         centre = P[:3, 3].copy()
+        face = apply(P, vertices(tau0).vertices).mean(axis=0)
         src, tgt, truth = scan_pair(
-            vertices(tau0), vertices(tau1), head_motion=_motion(case, centre, gen), rng=gen
+            vertices(tau0), vertices(tau1), head_motion=_motion(case, centre, face, gen), rng=gen
         )
 
         def surface(tau):
             return apply(P, vertices(tau).vertices)
     else:
-        d = np.load(DATA / "ict_facekit" / "ict_face_region_expressions.npz")
-        names = [str(n) for n in d["expression_names"]]
-        N = d["neutral"] * 10.0
-        deltas = {c.name: d["expressions"][names.index(c.name)] * 10.0 - N for c in mix}
-        warp = warp_identity if case.kind == "ict-warped" else (lambda V: V)
-
-        def blend(tau):
-            return warp(N + sum(c.at(tau) * deltas[c.name] for c in mix))
-
-        P = pose_in_front(warp(N), frame="y_up")
-        centre = apply(P, warp(N).mean(axis=0)[None])[0]
+        blend, triangles = ict_animation(case.what, warped=case.kind == "ict-warped")
+        P = pose_in_front(blend(None), frame="y_up")
+        centre = apply(P, blend(None).mean(axis=0)[None])[0]
         centre = centre + 80.0 * centre / np.linalg.norm(centre)
         src, tgt, truth = scan_pair(
             blend(tau0),
             blend(tau1),
-            d["triangles"],
-            head_motion=_motion(case, centre, gen),
+            triangles,
+            head_motion=_motion(case, centre, apply(P, blend(tau0)).mean(axis=0), gen),
             rng=gen,
             T_camera_mesh=P,
             landmarks=ict_landmarks(),
@@ -877,13 +899,21 @@ def generalise(args) -> None:
             details=True,
         )
         row |= {"part": case.part, "group": case.group, "seed": case.seed}
-        rot, trans, used = still_skin_oracle(src_raw, tgt_raw, truth)
-        row |= {"oracle_rot_deg": rot, "oracle_trans_mm": trans, "still_share": used}
+        if case.kind == "spacetime":
+            # the captures' own head motion is unknown (bench_registration.py): no rigid truth
+            row |= {"rot_err_deg": None, "trans_err_mm": None}
+            rigid = "rigid: no truth (the captures' own head motion is unknown)"
+        else:
+            rot, trans, used = still_skin_oracle(src_raw, tgt_raw, truth)
+            row |= {"oracle_rot_deg": rot, "oracle_trans_mm": trans, "still_share": used}
+            rigid = (
+                f"rigid {row['rot_err_deg']:.3f} deg {row['trans_err_mm']:.2f} mm, still-skin "
+                f"oracle {rot:.3f} deg {trans:.2f} mm on {100 * used:.0f}% of the points"
+            )
         rows.append(row)
         print(
             f"[{case.part}] {case.name} (seed {case.seed}) [{row['n_source']} pts, motion "
-            f"{row['motion']:.2f} mm; rigid {row['rot_err_deg']:.3f} deg {row['trans_err_mm']:.2f} mm, "
-            f"still-skin oracle {rot:.3f} deg {trans:.2f} mm on {100 * used:.0f}% of the points]",
+            f"{row['motion']:.2f} mm; {rigid}]",
             flush=True,
         )
         for m in methods:
@@ -930,13 +960,17 @@ def print_generalise_means(label: str, rows: list[dict], methods: list[str]) -> 
                 print(
                     f"  frame {m}/oracle: {mean[m]['frame'] / mean['oracle']['frame']:.3f}; target <= 1.10"
                 )
-    rot = np.mean([r["rot_err_deg"] for r in rows])
-    trans = np.mean([r["trans_err_mm"] for r in rows])
-    orot = np.mean([r["oracle_rot_deg"] for r in rows])
-    otrans = np.mean([r["oracle_trans_mm"] for r in rows])
+    rigid = [r for r in rows if "oracle_rot_deg" in r]
+    if not rigid:
+        return
+    rot = np.mean([r["rot_err_deg"] for r in rigid])
+    trans = np.mean([r["trans_err_mm"] for r in rigid])
+    orot = np.mean([r["oracle_rot_deg"] for r in rigid])
+    otrans = np.mean([r["oracle_trans_mm"] for r in rigid])
     print(
-        f"  rigid: facecloud {rot:.3f} deg {trans:.2f} mm, still-skin oracle {orot:.3f} deg "
-        f"{otrans:.2f} mm: {rot / orot:.2f}x, {trans / otrans:.2f}x (target <= 1.25x)"
+        f"  rigid ({len(rigid)} pairs with a known head motion): facecloud {rot:.3f} deg "
+        f"{trans:.2f} mm, still-skin oracle {orot:.3f} deg {otrans:.2f} mm: "
+        f"{rot / orot:.2f}x, {trans / otrans:.2f}x (target <= 1.25x)"
     )
 
 

@@ -44,6 +44,17 @@ Usage::
     .venv/bin/python benchmarks/bench_registration.py --suite restart --trials 4
     .venv/bin/python benchmarks/bench_registration.py --suite bound   # noise floor of the still skin
     .venv/bin/python benchmarks/bench_registration.py --suite accuracy --trials 10 --first-seed 3000 --methods facecloud,facecloud-narrow
+    .venv/bin/python benchmarks/bench_registration.py --suite turns --trials 3 --methods facecloud,facecloud-plain
+    .venv/bin/python benchmarks/bench_registration.py --suite compound --methods facecloud,facecloud-plain
+
+``turns`` (#12): head turns of 15, 30, 45 and 60 deg (yaw, plus up to 5 deg of tilt and
+10 mm) from the neutral face to an expression, the procedural face and the ICT face with
+a compound expression; a tuning part (smile, ICT mix "smile-jaw", turns to one side)
+and a validation part (laugh, "jaw-smiles-squints", the other side, other seeds),
+reported apart; converged = < 1 deg and < 2 mm. ``compound`` (#12): the rigid error on
+bench_morph.py's generalising suite (both parts) against the still-skin oracle (ICP
+from the truth on only the skin that moved < 1 mm). Methods whose package is missing
+are left out of these two.
 """
 
 from __future__ import annotations
@@ -396,13 +407,136 @@ def real_pairs():
         yield f"rap3df front-{cap}", load(sub / "front_depth.png"), load(sub / f"{cap}_depth.png")
 
 
+# -- head turns and compound expressions (issue #12) -----------------------------------
+
+
+def _bench_morph():
+    """The generalising suite's cases live in bench_morph.py (this folder)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import bench_morph
+
+    return bench_morph
+
+
+def available(meths: dict[str, Method]) -> dict[str, Method]:
+    """``meths`` without those whose package is not installed (said once, on stdout)."""
+    import importlib.util
+
+    need = {"open3d": "open3d", "sgicp-plane": "small_gicp", "sgicp-gicp": "small_gicp"}
+    out = {}
+    for name, fn in meths.items():
+        if name in need and importlib.util.find_spec(need[name]) is None:
+            print(f"# {name}: {need[name]} is not installed, left out")
+            continue
+        out[name] = fn
+    return out
+
+
+TURN_ANGLES = (15.0, 30.0, 45.0, 60.0)
+TURN_PARTS = {
+    # part: (procedural expression, ICT channel mix of bench_morph.MIXES, turn sign, seed offset)
+    "tuning": ("smile", "smile-jaw", 1.0, 0),
+    "validation": ("laugh", "jaw-smiles-squints", -1.0, 500),
+}
+
+
+def turn_pairs(part: str, angles, seeds, points: str = "20k"):
+    """Head turns of ``angles`` deg (yaw, plus up to 5 deg of tilt and 10 mm, the face kept
+    in view; bench_morph.turn_motion) from the neutral face to an expression: the
+    procedural face and the ICT face with a compound expression at its end (tau = 1)."""
+    bm = _bench_morph()
+    expression, mix, sign, offset = TURN_PARTS[part]
+    cam = camera_for(points)
+    blend, tri = bm.ict_animation(mix)
+    P_ict = syn.pose_in_front(blend(None), frame="y_up")
+    P_syn = syn.default_face_pose()
+    faces = {
+        "synthetic": (P_syn, P_syn[:3, 3].copy(), syn.face_mesh("neutral").vertices),
+        "ict": (P_ict, None, blend(None)),
+    }
+    for angle in angles:
+        for seed in seeds:
+            gen = np.random.default_rng(seed + offset)
+            for kind, (P, centre, V) in faces.items():
+                face = bm.apply(P, V).mean(axis=0)
+                if centre is None:  # arrays: 80 mm behind the face's centroid (facecloud.synthetic)
+                    centre = face + 80.0 * face / np.linalg.norm(face)
+                M = bm.turn_motion(sign * angle, centre, face, gen)
+                if kind == "synthetic":
+                    s, t, _ = syn.scan_pair(
+                        "neutral", expression, head_motion=M, rng=gen, camera=cam, noise=NOISE
+                    )
+                    label = f"{part}: synthetic {expression}, turn {sign * angle:+.0f} deg"
+                else:
+                    s, t, _ = syn.scan_pair(
+                        blend(0.0),
+                        blend(1.0),
+                        tri,
+                        head_motion=M,
+                        rng=gen,
+                        camera=cam,
+                        noise=NOISE,
+                        T_camera_mesh=P,
+                    )
+                    label = f"{part}: ict {mix}, turn {sign * angle:+.0f} deg"
+                yield label, s.xyz.copy(), t.xyz.copy(), M
+
+
+def run_compound(meths: dict[str, Method], parts: list[str]) -> None:
+    """Rigid error on bench_morph's generalising suite (compound expressions, turns) against
+    the still-skin oracle (bench_morph.still_skin_oracle): ICP on only the skin that moved
+    < 1 mm, started from the truth. Spacetime pairs have no rigid truth and are left out."""
+    bm = _bench_morph()
+    print(
+        "| part | pair | method | rot err (deg) | trans err (mm) | oracle rot (deg) "
+        "| oracle trans (mm) | rot / oracle | trans / oracle | time (ms) |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    sums: dict[tuple[str, str], list[tuple[float, float, float, float]]] = {}
+    for case in bm.GENERALISE:
+        if case.kind == "spacetime" or case.part not in parts:
+            continue
+        src, tgt, truth, _ = bm.make_case(case)
+        orot, otrans, _ = bm.still_skin_oracle(src, tgt, truth)
+        centre = tgt.xyz[~np.asarray(tgt.attributes["outlier"])].mean(axis=0)
+        for name, fn in meths.items():
+            T, dt = timed(fn, src.xyz.copy(), tgt.xyz.copy())
+            rot, trans = errors(T, truth.T_target_source, centre)
+            sums.setdefault((case.part, name), []).append((rot, trans, orot, otrans))
+            print(
+                f"| {case.part} | {case.name} | {name} | {rot:.3f} | {trans:.2f} | {orot:.3f} "
+                f"| {otrans:.2f} | {rot / orot:.2f} | {trans / otrans:.2f} | {dt * 1e3:.0f} |",
+                flush=True,
+            )
+    print(
+        "\n| part | method | pairs | mean rot / oracle (deg) | mean trans / oracle (mm) | ratios (target <= 1.25) |"
+    )
+    print("|---|---|---|---|---|---|")
+    for (part, name), v in sums.items():
+        r, t, o_r, o_t = np.mean(v, axis=0)
+        print(
+            f"| {part} | {name} | {len(v)} | {r:.3f} / {o_r:.3f} | {t:.2f} / {o_t:.2f} "
+            f"| {r / o_r:.2f}, {t / o_t:.2f} |"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument(
         "--suite",
-        choices=["accuracy", "convergence", "timing", "interleaved", "real", "restart", "bound"],
+        choices=[
+            "accuracy",
+            "convergence",
+            "timing",
+            "interleaved",
+            "real",
+            "restart",
+            "bound",
+            "turns",
+            "compound",
+        ],
         default="accuracy",
     )
     p.add_argument("--trials", type=int, default=5, help="random motions per expression")
@@ -410,6 +544,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--methods", default="facecloud,facecloud-plain,open3d,sgicp-plane,sgicp-gicp")
     p.add_argument("--data", choices=["synthetic", "ict", "both"], default="both")
     p.add_argument("--noise", type=float, default=0.15, help="scanner noise of the scans, mm")
+    p.add_argument(
+        "--part",
+        choices=["tuning", "validation", "both"],
+        default="both",
+        help="turns, compound: which part of the generalising suite",
+    )
     p.add_argument(
         "--first-seed", type=int, default=1000, help="seeds first-seed .. first-seed + trials - 1"
     )
@@ -459,6 +599,14 @@ def main(argv: list[str] | None = None) -> int:
         still_skin_bound(
             ["neutral", "smile", "laugh"], ["neutral", "mouthSmile_L", "jawOpen"], seeds[0]
         )
+    elif args.suite in ("turns", "compound"):
+        parts = ["tuning", "validation"] if args.part == "both" else [args.part]
+        meths = available(meths)
+        if args.suite == "compound":
+            run_compound(meths, parts)
+        for part in parts if args.suite == "turns" else []:
+            print(f"\n## {part}\n")
+            run_truth(turn_pairs(part, TURN_ANGLES, seeds, args.points), meths)
     elif args.suite == "restart":
         run_restarts(synthetic_pairs(["smile", "laugh"], (30.0, 50.0), seeds, args.points))
     else:
