@@ -37,13 +37,13 @@ opacity >= 0.5):
   one segment (k-0.06 vs k-0.02, k+0.02 vs k+0.06, mean), what a jump-free crossing
   of a keyframe would show. Also the point counts at k -/+ 0.02 and the centroid's
   jump (mm), and whether ``--frames 30`` contains every keyframe time.
-* identity: ``morph([A, A])`` at t = 0, 0.25, 0.5, 0.75, 1. ``disp``: mean per-point
-  distance of the frame at t from the frame at 0 (same points, same order within a
-  segment), in s, the largest over t; ``dmax`` the largest single one (mm); ``off``:
-  mean distance of the frame's points to A's depth cloud (s), largest over t; colour:
-  mean over points of the mean absolute RGB change from the frame at 0 (levels of 255),
-  largest over t, and its largest single value; ``extra``: frame points beyond
-  ``prepare(A)``'s.
+* identity: ``morph([A, A])`` at t = 0, 0.25, 0.5, 0.75, 1, on the first keyframe of
+  every case (``--identity all``: on every keyframe). ``disp``: mean per-point distance
+  of the frame at t from the frame at 0 (same points, same order within a segment), in
+  s, the largest over t; ``dmax`` the largest single one (mm); ``off``: mean distance of
+  the frame's points to A's depth cloud (s), largest over t; colour: mean over points
+  of the mean absolute RGB change from the frame at 0 (levels of 255), largest over t,
+  and its largest single value; ``extra``: frame points beyond ``prepare(A)``'s.
 * speckle: each frame at t = 0, 0.5, 1 rendered (``render``, 512 x 512, the camera that
   ``fit_camera`` gives the keyframe's own scan: A's for t <= 0.5, B's after), and each
   scan rendered with that same camera. On the coverage alpha the face is the alpha >=
@@ -72,7 +72,7 @@ the machine is doing; the quality numbers do not depend on them.
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_real.py                       # everything, ~3-5 min
+    .venv/bin/python benchmarks/bench_real.py      # everything: ~100 s of CPU (more wall on a busy machine)
     .venv/bin/python benchmarks/bench_real.py --only 1NDPQ4Y --skip speckle,identity
     .venv/bin/python benchmarks/bench_real.py --pairs "07RI3W42UF front->left" --renders out/
     (--renders also writes *_speckle.png: speckle pixels in red, gaps in blue)
@@ -519,7 +519,7 @@ def cases(args) -> tuple[list, list, list]:
                 seqs.append(synthetic_keyframes(exprs, seed))
     scans: dict[str, Keyframe] = {}
     for group in [*pairs, *seqs]:
-        for k in group:
+        for k in group if args.identity == "all" else group[:1]:
             scans.setdefault(k.name, k)
     return pairs, seqs, list(scans.values())
 
@@ -711,6 +711,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-real", action="store_true")
     p.add_argument("--no-synthetic", action="store_true")
     p.add_argument("--seed", type=int, default=0, help="rng of morph and prepare")
+    p.add_argument(
+        "--identity",
+        choices=["first", "all"],
+        default="first",
+        help="morph [A, A] on the first keyframe of every case (default) or on every keyframe",
+    )
     p.add_argument("--renders", default="", help="write every render as PNG into this folder")
     p.add_argument("--json", default="")
     args = p.parse_args(argv)
