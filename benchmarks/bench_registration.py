@@ -492,7 +492,7 @@ def run_compound(meths: dict[str, Method], parts: list[str]) -> None:
         "| oracle trans (mm) | rot / oracle | trans / oracle | time (ms) |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
-    sums: dict[tuple[str, str], list[tuple[float, float, float, float]]] = {}
+    sums: dict[tuple[str, str, str], list[tuple[float, float, float, float]]] = {}
     for case in bm.GENERALISE:
         if case.kind == "spacetime" or case.part not in parts:
             continue
@@ -502,20 +502,25 @@ def run_compound(meths: dict[str, Method], parts: list[str]) -> None:
         for name, fn in meths.items():
             T, dt = timed(fn, src.xyz.copy(), tgt.xyz.copy())
             rot, trans = errors(T, truth.T_target_source, centre)
-            sums.setdefault((case.part, name), []).append((rot, trans, orot, otrans))
+            for group in (case.group, "all"):
+                sums.setdefault((case.part, group, name), []).append((rot, trans, orot, otrans))
             print(
                 f"| {case.part} | {case.name} | {name} | {rot:.3f} | {trans:.2f} | {orot:.3f} "
                 f"| {otrans:.2f} | {rot / orot:.2f} | {trans / otrans:.2f} | {dt * 1e3:.0f} |",
                 flush=True,
             )
     print(
-        "\n| part | method | pairs | mean rot / oracle (deg) | mean trans / oracle (mm) | ratios (target <= 1.25) |"
+        "\n| part | pairs | method | n | mean rot / oracle (deg) | mean trans / oracle (mm) "
+        "| ratios (target <= 1.25) |"
     )
-    print("|---|---|---|---|---|---|")
-    for (part, name), v in sums.items():
+    print("|---|---|---|---|---|---|---|")
+    order = {"tuning": 0, "validation": 1, "expression": 0, "turn": 1, "all": 2}
+    for (part, group, name), v in sorted(
+        sums.items(), key=lambda kv: (order[kv[0][0]], order[kv[0][1]])
+    ):
         r, t, o_r, o_t = np.mean(v, axis=0)
         print(
-            f"| {part} | {name} | {len(v)} | {r:.3f} / {o_r:.3f} | {t:.2f} / {o_t:.2f} "
+            f"| {part} | {group} | {name} | {len(v)} | {r:.3f} / {o_r:.3f} | {t:.2f} / {o_t:.2f} "
             f"| {r / o_r:.2f}, {t / o_t:.2f} |"
         )
 
