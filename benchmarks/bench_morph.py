@@ -930,8 +930,42 @@ def generalise(args) -> None:
             have = [r for r in rows if r["part"] == part and (group is None or r["group"] == group)]
             if have:
                 print_generalise_means(f"{part}, {group or 'all'}", have, methods)
+    print_generalise_targets(rows)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
+
+
+def print_generalise_targets(rows: list[dict], method: str = "patch") -> None:
+    """The #12 targets on the subsets they are stated for, per part (ratios of means)."""
+
+    def mean(sel, m, key):
+        return float(np.mean([r[m][key] for r in sel]))
+
+    print(f"\n#12 targets ({method}; ratios of the means over the pairs named):")
+    print("| part | check | pairs | value | target |")
+    print("|---|---|---|---|---|")
+    for part in ("tuning", "validation"):
+        mine = [r for r in rows if r["part"] == part and method in r and "nn" in r]
+        expr = [r for r in mine if r["group"] == "expression"]
+        corr = [r for r in expr if r["pair"].split()[0] in ("ict", "ict-warped", "spacetime")]
+        ict = [r for r in expr if r["pair"].split()[0] in ("ict", "ict-warped")]
+        rigid = [r for r in expr if "oracle_rot_deg" in r]
+        checks = []
+        if corr:
+            v = mean(corr, method, "corr") / mean(corr, "nn", "corr")
+            checks.append(("corr / ICP+NN, ICT and Spacetime", len(corr), v, 0.6))
+        if ict and "oracle" in ict[0]:
+            v = mean(ict, method, "frame") / mean(ict, "oracle", "frame")
+            checks.append(("frame / oracle, compound ICT", len(ict), v, 1.10))
+        if rigid:
+            for key, okey, what in (
+                ("rot_err_deg", "oracle_rot_deg", "rotation"),
+                ("trans_err_mm", "oracle_trans_mm", "translation"),
+            ):
+                v = np.mean([r[key] for r in rigid]) / np.mean([r[okey] for r in rigid])
+                checks.append((f"rigid {what} / still-skin oracle, compound", len(rigid), v, 1.25))
+        for what, n, v, target in checks:
+            print(f"| {part} | {what} | {n} | {v:.2f} | <= {target:g} |")
 
 
 def print_generalise_means(label: str, rows: list[dict], methods: list[str]) -> None:
