@@ -614,7 +614,7 @@ MIXES: dict[str, tuple[Channel, ...]] = {
         C("browDown_R", 0, 0.4, 0.1, 0.8, "out"),
         C("noseSneer_L", 0, 0.3),
     ),
-    "procedural laugh": (
+    "laugh": (
         C("smile", 0, 0.8, 0, 1, "out"),
         C("jaw_open", 0, 0.5, 0.2, 1),
         C("eye_close", 0, 0.3, 0.5, 1, "in"),
@@ -643,7 +643,7 @@ MIXES: dict[str, tuple[Channel, ...]] = {
         C("eyeWide_R", 0, 0.5, 0, 1, "out"),
         C("browOuterUp_L", 0, 0.5),
     ),
-    "procedural frown-pucker": (
+    "frown-pucker": (
         C("frown", 0, 0.7),
         C("pucker", 0, 0.6, 0, 1, "out"),
         C("brow_raise", 0.5, 0, 0, 1, "linear"),
@@ -680,18 +680,18 @@ GENERALISE: tuple[Case, ...] = (
     Case("tuning", "ict", "smile-jaw", 300),
     Case("tuning", "ict", "pucker-blink-brow", 301),
     Case("tuning", "ict", "smile-jaw", 302, tau=(0.4, 1.0)),
-    Case("tuning", "procedural", "procedural laugh", 303),
+    Case("tuning", "procedural", "laugh", 303),
     Case("tuning", "spacetime", "smile->surprise", 304),
     Case("tuning", "ict", "pucker-blink-brow", 305, turn_deg=30.0),
     Case("validation", "ict", "jaw-smiles-squints", 400),
     Case("validation", "ict", "stretch-funnel-wide", 401),
     Case("validation", "ict-warped", "jaw-smiles-squints", 402),
     Case("validation", "ict", "stretch-funnel-wide", 403, tau=(0.3, 1.0)),
-    Case("validation", "procedural", "procedural frown-pucker", 404),
+    Case("validation", "procedural", "frown-pucker", 404),
     Case("validation", "spacetime", "neutral->disgust", 405),
     Case("validation", "spacetime", "disgust->smile", 406),
     Case("validation", "ict", "jaw-smiles-squints", 407, turn_deg=-45.0),
-    Case("validation", "procedural", "procedural frown-pucker", 408, turn_deg=60.0),
+    Case("validation", "procedural", "frown-pucker", 408, turn_deg=60.0),
 )
 """The suite. Tuning and validation share no channel mix, seed, Spacetime pair or turn."""
 
