@@ -239,6 +239,8 @@ def stray(frame: PointCloud, key: Keyframe) -> dict:
 
 def coverage(frame: PointCloud, key: Keyframe, prepared: PointCloud) -> dict:
     pts = frame.xyz[shown(frame) >= 0.5]
+    if len(pts) == 0:
+        return {"cov%": 0.0, "rawcov%": 0.0, "rawcov_prep%": float("nan")}
     r = COVER_SPACINGS * key.spacing
     d_prep, _ = cKDTree(pts).query(prepared.xyz, workers=-1)
     d_raw, _ = cKDTree(pts).query(key.depth_xyz, workers=-1)
