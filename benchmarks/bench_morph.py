@@ -9,10 +9,10 @@ each scanned point's face_index + barycentric on the other expression.
 Metrics (mm, lower is better except where noted):
 
 * corr    mean distance between where a source point is sent and its true place
-* frame   mean distance of the output points at t = 0.25, 0.5, 0.75 to the true
+* frame   mean distance of the shown output points at t = 0.25, 0.5, 0.75 to the true
           surface at t (mesh vertices lerped between the expressions, head motion
           interpolated), after a rigid snap of the frame onto it
-* blank%  true surface points at t (those either scan saw) with no output point
+* blank%  true surface points at t (those either scan saw) with no shown output point
           within 2.5 x the point spacing (mean over the three t)
 
 Methods: ``nn`` (nearest neighbour after ICP, straight-line motion), ``paper``
@@ -236,23 +236,34 @@ def evaluate(
             d_src = apply(np.linalg.inv(Tm), land) - src.xyz
 
             def frame(t, Tm=Tm, d_src=d_src):
-                return apply(interpolate_rigid(Tm, t), src.xyz + t * d_src)
+                pts = apply(interpolate_rigid(Tm, t), src.xyz + t * d_src)
+                return pts, np.ones(len(pts), dtype=bool)
         else:
 
             def frame(t, seg=seg):
-                return seg.frame(t).xyz
+                cloud = seg.frame(t)
+                opacity = cloud.attributes.get("opacity")
+                return cloud.xyz, np.ones(len(cloud), bool) if opacity is None else opacity >= 0.5
 
         accs, blanks, extras = [], [], []
         n_src = len(src)  # the rest of a frame: target points no source point covers
         for t in TS:
-            pts = frame(t)
+            pts, shown = frame(t)  # points fading in or out count where at least half shown
             tree, seen, faces = refs[t]
-            pts = apply(snap(pts, tree), pts)
-            dist = surface_distance(pts, tree, faces)
+            pts = apply(snap(pts[shown], tree), pts)
+            dist = surface_distance(pts[shown], tree, faces)
             accs.append(float(np.mean(dist)))
             if len(pts) > n_src:
-                extras.append((float(np.mean(dist[:n_src])), float(np.mean(dist[n_src:]))))
-            d, _ = cKDTree(pts).query(seen, workers=-1)
+                src_shown = shown[:n_src]
+                dist_all = np.full(len(pts), np.nan)
+                dist_all[shown] = dist
+                extras.append(
+                    (
+                        float(np.nanmean(dist_all[:n_src][src_shown])),
+                        float(np.nanmean(dist_all[n_src:])),
+                    )
+                )
+            d, _ = cKDTree(pts[shown]).query(seen, workers=-1)
             blanks.append(float(np.mean(d > 2.5 * spacing) * 100))
         res["frame"] = float(np.mean(accs))
         if extras:  # frame accuracy of the source points and of the target-only ones

@@ -234,6 +234,10 @@ class MatchConfig:
         "a point landing farther than this many spacings over a hole of missing data keeps the field's guess",
     )
     smooth_k: int = setting(16, "neighbours of each point in the smoothing sweeps")
+    landing_eps_spacings: float = setting(
+        0.05,
+        "eq. 3's weights are multiplied by 1 / (d^2 + eps^2), d a corresponding point's distance to where the point lands, in spacings: a point landing on a target point takes its normal and colour (a scan matched to itself is itself); 0 = eq. 3 alone",
+    )
     patch_levels_mm: tuple[float, ...] = setting(
         (60.0, 40.0, 25.0, 15.0), "method 'patch': patch radii, coarse to fine, mm"
     )
@@ -368,6 +372,14 @@ class MorphConfig:
     lift_spacings: float = setting(
         1.0,
         "'field': a start farther than this many spacings off the source surface is lifted onto it",
+    )
+    fade_spacings: float = setting(
+        2.0,
+        "a source point landing farther than this many spacings from the target at t=1 fades out, target-only points fade in (frames carry an 'opacity' attribute); 0 = no fades",
+    )
+    fade_time: float = setting(
+        0.25,
+        "a fade takes this fraction of the segment: target-only points are fully shown from u = fade_time on, vanishing source points fade over the last fade_time (1 = across the whole segment)",
     )
 
 

@@ -123,7 +123,10 @@ class Segment:
     ``d_xyz``/``d_normals``/``d_colors`` the eq. 2 increments, so the frame at
     ``u`` is ``T(u) (xyz0 + u d_xyz)``. The first ``n_source`` rows are the
     source points, the rest the target points no source point covers.
-    ``weight`` (m,): each point's confidence in [0, 1].
+    ``weight`` (m,): each point's confidence in [0, 1]. ``opacity0``,
+    ``d_opacity`` (m,) or None: the opacity at u=0 and its increment (a point
+    fading in goes 0 -> 1, one fading out 1 -> 0); frames then carry an
+    ``opacity`` attribute.
     """
 
     xyz0: NDArray[np.float64]
@@ -135,6 +138,8 @@ class Segment:
     T_target_source: NDArray[np.float64]
     n_source: int
     weight: NDArray[np.float64]
+    opacity0: NDArray[np.float64] | None = None
+    d_opacity: NDArray[np.float64] | None = None
 
     @classmethod
     def join(
@@ -143,8 +148,16 @@ class Segment:
         forward: LocalMap,
         extra: TargetOnly | None,
         T_target_source: NDArray[np.float64],
+        vanish: NDArray[np.bool_] | None = None,
+        fade_time: float = 1.0,
     ) -> Segment:
-        """The source's points moved by ``forward``, followed by the target-only points ``extra``."""
+        """The source's points moved by ``forward``, followed by the target-only points ``extra``.
+
+        ``vanish`` (n,) bool: the source points that fade out; with it the
+        target-only points fade in. None: no fades (every point opaque). A
+        fade takes ``fade_time`` of the segment (in (0, 1]): fading in, the
+        opacity is ``clip(u / fade_time)``; fading out, ``clip((1 - u) / fade_time)``.
+        """
         xyz0, d_xyz = source.xyz, forward.d_xyz
         nrm0, d_nrm = source.normals, forward.d_normals
         col0, d_col = source.colors, forward.d_colors
@@ -158,6 +171,14 @@ class Segment:
                 col0 = np.vstack([col0, extra.colors0])
                 d_col = np.vstack([d_col, extra.d_colors])
             weight = np.concatenate([weight, extra.weight])
+        opacity0 = d_opacity = None
+        if vanish is not None:
+            e = 0 if extra is None else len(extra.xyz0)
+            if not 0.0 < fade_time <= 1.0:
+                raise InputError(f"morph.fade_time must lie in (0, 1], got {fade_time}")
+            out = np.asarray(vanish, dtype=np.float64) / fade_time
+            opacity0 = np.concatenate([np.ones(len(source)) + out - out * fade_time, np.zeros(e)])
+            d_opacity = np.concatenate([-out, np.full(e, 1.0 / fade_time)])
         return cls(
             xyz0=xyz0,
             d_xyz=d_xyz,
@@ -168,6 +189,8 @@ class Segment:
             T_target_source=T_target_source,
             n_source=len(source),
             weight=weight,
+            opacity0=opacity0,
+            d_opacity=d_opacity,
         )
 
     def frame(self, u: float, stabilize: bool = False) -> PointCloud:
@@ -182,4 +205,8 @@ class Segment:
             T = interpolate_rigid(self.T_target_source, u)
             xyz = xyz @ T[:3, :3].T + T[:3, 3]
             nrm = nrm @ T[:3, :3].T
-        return PointCloud(xyz=xyz, normals=nrm, colors=colors)
+        attributes = {}
+        if self.opacity0 is not None:
+            opacity = np.clip(self.opacity0 + u * self.d_opacity, 0.0, 1.0)
+            attributes["opacity"] = opacity.astype(np.float32)
+        return PointCloud(xyz=xyz, normals=nrm, colors=colors, attributes=attributes)

@@ -36,7 +36,7 @@ from facecloud.config import Config
 from facecloud.errors import InputError
 from facecloud.interpolation import Segment
 from facecloud.local import local_motion
-from facecloud.local.blanks import target_only
+from facecloud.local.blanks import target_only, vanishing
 from facecloud.normals import normals_and_neighbours
 from facecloud.preprocess import preprocess
 
@@ -191,7 +191,8 @@ def segment(
     )
     spacing = median_spacing(tgt.xyz, neighbours=None if neighbours is None else neighbours[1])
     extra = target_only(source, tgt, fwd, landed, config.match, config.morph, spacing)
-    return Segment.join(source, fwd, extra, T)
+    vanish = vanishing(landed, tgt, spacing, config.morph)
+    return Segment.join(source, fwd, extra, T, vanish, config.morph.fade_time)
 
 
 def match(

@@ -5,7 +5,10 @@ the source never covers at t=1 (skin only the target saw, a mouth that opens)
 would still be a blank. :func:`target_only` finds those target points (no
 landed source point within ``MorphConfig.blank_spacings``) and where each
 starts at t=0, so that they move backward along the local motion and arrive at
-their own place at t=1.
+their own place at t=1. They fade in, and :func:`vanishing` says which source
+points fade out: those whose landing at t=1 has no target surface nearby
+(the target has a hole there), so that the frame at every keyframe time shows
+only that keyframe's surface.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from facecloud.cloud import PointCloud
 from facecloud.config import MatchConfig, MorphConfig
 from facecloud.local.landing import LocalMap, local_map, surface_behind
 
-__all__ = ["TargetOnly", "field_start", "target_only"]
+__all__ = ["TargetOnly", "field_start", "target_only", "vanishing"]
 
 
 @dataclass(frozen=True)
@@ -29,7 +32,8 @@ class TargetOnly:
 
     xyz0, normals0 : (e, 3) where they are at u=0; d_xyz, d_normals : (e, 3)
     so that ``xyz0 + d_xyz`` is their own place (u=1). colors0, d_colors :
-    (e, 3) or None. weight : (e,) confidence in [0, 1].
+    (e, 3) or None. weight : (e,) confidence in [0, 1]. index : (e,) the
+    points' indices in the target.
     """
 
     xyz0: NDArray[np.float64]
@@ -39,6 +43,7 @@ class TargetOnly:
     colors0: NDArray[np.float64] | None
     d_colors: NDArray[np.float64] | None
     weight: NDArray[np.float64]
+    index: NDArray[np.intp]
 
 
 def target_only(
@@ -97,6 +102,7 @@ def target_only(
         colors0=c_start if with_colors else None,
         d_colors=extra.colors - c_start if with_colors else None,
         weight=w_extra,
+        index=uncovered,
     )
 
 
@@ -143,3 +149,14 @@ def field_start(
         ok = np.linalg.norm(back.d_xyz, axis=1) <= 2.0 * reach + 3.0 * spacing
         start[lift[ok]] = extra.xyz[lift[ok]] + back.d_xyz[ok]
     return start
+
+
+def vanishing(
+    landed: NDArray[np.float64], target: PointCloud, spacing: float, morph: MorphConfig
+) -> NDArray[np.bool_] | None:
+    """(n,) True for the source points whose landing (n, 3) at u=1 lies farther than
+    ``morph.fade_spacings * spacing`` from every target point; None when fades are off."""
+    if morph.fade_spacings <= 0:
+        return None
+    d, _ = cKDTree(target.xyz).query(landed, k=1, workers=-1)
+    return d > morph.fade_spacings * spacing

@@ -93,6 +93,8 @@ def local_map(
         # a mutual match: project P itself (removes the half-spacing discretisation);
         # a step-4 match: the weighted mean of the Q_ij (the point moved away on purpose)
         guess = np.where((corr.step == 3)[:, None], src.xyz, np.einsum("nk,nkd->nd", w_norm, qx))
+    if config.landing_eps_spacings > 0:
+        w_norm = _near_guess(w_norm, qx, guess, spacing, config.landing_eps_spacings)
     q, hole = _land(qx, qn, w_norm, guess, probe, src, target_index.tree, spacing, config)
     w = w_norm if weights == "normalized" else rbf_weights(fp, fq, h, "printed")[0]
     d_xyz = interpolate(src.xyz, q, w, 1.0) - src.xyz
@@ -106,6 +108,18 @@ def local_map(
     # normal compatibility lowers the confidence of matches that face another way
     facing = np.clip(np.einsum("nd,nd->n", probe.normals, tgt.normals[corr.chosen]), 0.0, 1.0)
     return LocalMap(d_xyz=d_xyz, d_normals=d_nrm, d_colors=d_col, weight=corr.confidence * facing)
+
+
+def _near_guess(w, qx, guess, spacing: float, eps: float):
+    """Eq. 3's weights times an inverse-distance factor ``1 / (d^2 + eps^2)``, renormalised.
+
+    ``d``: each corresponding point's distance to the guess, in spacings. A guess
+    on a target point lands there with that point's normal and colour (within
+    ``eps^2``): a scan matched to itself is its own landing.
+    """
+    d2 = np.einsum("nkd,nkd->nk", qx - guess[:, None, :], qx - guess[:, None, :]) / spacing**2
+    w = w / (d2 + eps * eps)
+    return w / w.sum(axis=1, keepdims=True)
 
 
 def _land(

@@ -24,7 +24,7 @@ from facecloud.render.animation import (
     write_image,
 )
 from facecloud.render.camera import bounding_sphere, fit_camera, look_at
-from facecloud.render.image import SKIN, render, render_overlay, surfel_radii
+from facecloud.render.image import SKIN, fill_cracks, render, render_overlay, surfel_radii
 from facecloud.render.splatting import coverage, splat
 from facecloud.render.viewer import view_files, viewer_html, write_viewer
 
@@ -33,6 +33,7 @@ __all__ = [
     "AnimationWriter",
     "bounding_sphere",
     "coverage",
+    "fill_cracks",
     "fit_camera",
     "look_at",
     "read_sequence",

@@ -19,7 +19,15 @@ from facecloud.cloud import Camera, PointCloud, as_points
 from facecloud.errors import InputError
 from facecloud.render.splatting import coverage, splat
 
-__all__ = ["OVERLAY_COLORS", "SKIN", "render", "render_overlay", "surfel_radii"]
+__all__ = [
+    "CRACK_PX",
+    "OVERLAY_COLORS",
+    "SKIN",
+    "fill_cracks",
+    "render",
+    "render_overlay",
+    "surfel_radii",
+]
 
 SKIN = (0.86, 0.69, 0.58)
 """RGB in [0, 1] of points without colour: a neutral skin tone."""
@@ -91,8 +99,15 @@ def _compose(
     weight: NDArray[np.float32],
     background: Sequence[float],
     return_alpha: bool,
+    opacity: NDArray[np.float32] | None = None,
 ) -> NDArray[np.uint8]:
+    """The 8-bit image: colour over ``background`` by coverage (times ``opacity`` (H, W) if given)."""
     alpha = coverage(weight)
+    if opacity is None:
+        rgb, alpha = fill_cracks(rgb, alpha)
+    else:  # the opacity fills the cracks as the colour does
+        both, alpha = fill_cracks(np.concatenate([rgb, opacity[..., None]], axis=2), alpha)
+        rgb, alpha = both[..., :3], alpha * both[..., 3]
     bg = np.asarray(background, dtype=np.float32).reshape(3)
     out = rgb * alpha[..., None] + bg * (1.0 - alpha[..., None])
     img = np.rint(np.clip(out, 0.0, 1.0) * 255.0).astype(np.uint8)
@@ -100,6 +115,49 @@ def _compose(
         a = np.rint(alpha * 255.0).astype(np.uint8)
         img = np.concatenate([img, a[..., None]], axis=2)
     return img
+
+
+CRACK_PX = 2
+"""Cracks narrower than about twice this many pixels are filled (:func:`fill_cracks`)."""
+
+
+def fill_cracks(
+    rgb: NDArray[np.float32], alpha: NDArray[np.float32], radius: int = CRACK_PX
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Close the narrow cracks where splats parted: screen-space hole filling.
+
+    rgb (H, W, c) channels (colour, and opacity when frames fade) and alpha (H, W)
+    in [0, 1] from :func:`~facecloud.render.splat`.
+    The covered mask (alpha >= 0.5) is closed morphologically with a disc of
+    ``radius`` pixels; under-covered pixels (alpha < 0.75) inside the closed
+    mask but not on the closed silhouette's outside take the alpha-weighted
+    mean colour of their 5 x 5 neighbourhood and full coverage. Holes wider
+    than about ``2 * radius`` pixels (missing data) and the outline stay as
+    they are. Returns the new ``(rgb, alpha)``.
+    """
+    from scipy import ndimage
+
+    covered = alpha >= 0.5
+    if radius <= 0 or not covered.any():
+        return rgb, alpha
+    yy, xx = np.mgrid[-radius : radius + 1, -radius : radius + 1]
+    disc = xx * xx + yy * yy <= radius * radius
+    closed = ndimage.binary_closing(covered, structure=disc, border_value=0)
+    crack = closed & (alpha < 0.75)
+    if not crack.any():
+        return rgb, alpha
+    box = (5, 5)
+    w = ndimage.uniform_filter(alpha, box)
+    mean = (
+        np.stack(
+            [ndimage.uniform_filter(rgb[..., c] * alpha, box) for c in range(rgb.shape[2])],
+            axis=-1,
+        )
+        / np.maximum(w, 1e-6)[..., None]
+    )
+    rgb = np.where(crack[..., None], mean, rgb).astype(np.float32)
+    alpha = np.where(crack, np.float32(1.0), alpha)
+    return rgb, alpha
 
 
 def _check_cloud(cloud: PointCloud, what: str = "cloud") -> None:
@@ -145,8 +203,9 @@ def render(
         gives the flat point colours.
 
     Points without colour are drawn in :data:`SKIN`; without normals, normals
-    are fitted (k=10 plane fits). Deterministic: the same input gives the same
-    bytes.
+    are fitted (k=10 plane fits). A per-point ``opacity`` attribute in [0, 1]
+    (morph frames: points fading in or out) scales each surfel's weight; points
+    at 0 are left out. Deterministic: the same input gives the same bytes.
     """
     from facecloud.render.camera import fit_camera
 
@@ -155,8 +214,21 @@ def render(
         camera = fit_camera(
             cloud, width=width, height=height, azimuth=azimuth, elevation=elevation, roll=roll
         )
+    opacity = cloud.attributes.get("opacity")
+    if opacity is not None:  # the invisible points neither draw nor size their neighbours' discs
+        cloud = cloud.select(np.asarray(opacity) > 0.0)
+        opacity = cloud.attributes["opacity"]
+        if len(cloud) == 0:
+            return _compose(
+                np.zeros((camera.height, camera.width, 3), np.float32),
+                np.zeros((camera.height, camera.width), np.float32),
+                background,
+                return_alpha,
+            )
     normals, colors, radii = _surfels(cloud, camera, radius_scale)
-    rgb, weight = splat(cloud.xyz, normals, colors, radii, camera, shading=shading)
+    rgb, weight = splat(cloud.xyz, normals, colors, radii, camera, shading=shading, opacity=opacity)
+    if opacity is not None:
+        return _compose(rgb[..., :3], weight, background, return_alpha, rgb[..., 3])
     return _compose(rgb, weight, background, return_alpha)
 
 

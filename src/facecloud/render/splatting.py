@@ -88,6 +88,7 @@ def splat(
     shading: bool = True,
     depth_offset: float = 1.0,
     return_depth: bool = False,
+    opacity: ArrayLike | None = None,
 ) -> tuple[NDArray[np.float32], ...]:
     """Splat oriented discs into the image of ``camera``: the renderer's core, on plain arrays.
 
@@ -95,10 +96,15 @@ def splat(
     colors : (n, 3) float in [0, 1]
     radii : (n,) float, disc support radius in the cloud's unit (:func:`~facecloud.render.surfel_radii`)
     depth_offset : visibility-splatting epsilon, in splat radii
+    opacity : (n,) float in [0, 1] or None: the visible fragments' opacity is
+        averaged like a colour channel and returned as a fourth channel of
+        ``rgb``; splats below 0.5 do not hide what lies behind them (a point
+        fading in or out over a surface)
 
     Returns
     -------
-    rgb : (H, W, 3) float32 in [0, 1]
+    rgb : (H, W, 3) float32 in [0, 1] ((H, W, 4) with ``opacity``: the mean
+        opacity of the visible fragments last)
         Normalised colour where any splat landed, 0 elsewhere.
     weight : (H, W) float32
         Coverage: the summed filter weight of all fragments, hidden ones
@@ -124,12 +130,19 @@ def splat(
             f"splat: xyz, normals, colors, radii lengths differ: {len(pts)}, {len(nrm)}, {len(col)}, {len(rad)}"
         )
     W, H = int(camera.width), int(camera.height)
-    s = _project(pts, nrm, col, rad, camera)
+    if opacity is not None:
+        opacity = np.clip(np.asarray(opacity, dtype=np.float64).reshape(-1), 0.0, 1.0)
+        if len(opacity) != len(pts):
+            raise InputError(f"splat: opacity has {len(opacity)} values for {len(pts)} points")
+    s = _project(pts, nrm, col, rad, camera, opacity)
     if not len(s.p):
         empty = (np.zeros((H, W, 3), np.float32), np.zeros((H, W), np.float32))
         return (*empty, np.full((H, W), np.inf, np.float32)) if return_depth else empty
     footprint_n, cos, dist, shaded = _orient(s.p, s.n, s.colors, shading)
     fp = _footprints(s.p, footprint_n, s.r, cos, dist, s.fx, s.fy, depth_offset)
+    if s.o is not None:  # faint splats do not hide; their opacity is averaged like a colour
+        fp = fp._replace(eps=np.where(s.o < 0.5, _FAR, fp.eps).astype(np.float32))
+        shaded = np.concatenate([shaded, s.o[:, None]], axis=1).astype(np.float32)
     win = _windows(s.u0, s.v0, fp.va, fp.vc, W, H)
     zbuf, wall, fragments = _visibility_pass(fp, win, W, H)
     rgb_sum, wsum = _accumulate(fragments, zbuf, shaded, H * W)
@@ -150,6 +163,7 @@ class _Splats(NamedTuple):
     colors: NDArray[np.float64]  # (m, 3) RGB in [0, 1]
     fx: np.float32  # focal lengths, pixels
     fy: np.float32
+    o: NDArray[np.float32] | None = None  # (m,) opacity in [0, 1], or None (all opaque)
 
 
 def _project(
@@ -158,6 +172,7 @@ def _project(
     col: NDArray[np.float64],
     rad: NDArray[np.float64],
     camera: Camera,
+    opacity: NDArray[np.float64] | None = None,
 ) -> _Splats:
     """Step 1: the discs in the camera frame, projected; those that cannot reach the image culled.
 
@@ -180,10 +195,13 @@ def _project(
         v0 = fy * p[:, 1] / z + cy
         reach = (max(fx, fy) * r / z) * _CUT + 1.0
     keep &= (u0 > -reach) & (u0 < W - 1 + reach) & (v0 > -reach) & (v0 < H - 1 + reach)
+    if opacity is not None:
+        keep &= opacity > 0.0
     if not keep.all():
         p, n, r, u0, v0 = p[keep], n[keep], r[keep], u0[keep], v0[keep]
         col = col[keep]
-    return _Splats(p, n, r, u0, v0, col, fx, fy)
+    o = None if opacity is None else opacity[keep].astype(np.float32)
+    return _Splats(p, n, r, u0, v0, col, fx, fy, o)
 
 
 def _orient(
@@ -412,16 +430,16 @@ def _accumulate(
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Step 6: the weighted colour sums of the visible fragments (within eps of the front).
 
-    Returns ``(rgb_sum, wsum)``, (3, size + 1) and (size + 1,) float32, with
-    ``size`` = H*W pixels plus the spare one. Zeroes the hidden fragments'
-    weights in place.
+    Returns ``(rgb_sum, wsum)``, (c, size + 1) and (size + 1,) float32, with
+    ``c`` the channels of ``shaded`` (m, c) and ``size`` = H*W pixels plus the
+    spare one. Zeroes the hidden fragments' weights in place.
     """
-    rgb_sum = np.zeros((3, size + 1), np.float32)
+    rgb_sum = np.zeros((shaded.shape[1], size + 1), np.float32)
     wsum = np.zeros(size + 1, np.float32)
     for pix, depth, w, m in fragments:
         w *= depth <= zbuf[pix].reshape(depth.shape)  # visibility: within eps of the front
         np.add.at(wsum, pix, w.ravel())
-        for c in range(3):
+        for c in range(shaded.shape[1]):
             np.add.at(rgb_sum[c], pix, (w * shaded[m, c, None, None]).ravel())
     return rgb_sum, wsum
 
@@ -436,16 +454,17 @@ def _normalise(
 ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
     """Step 7: the images of :func:`splat` from the sums (the spare pixel dropped).
 
-    Returns ``(rgb, weight, depth)``: ``rgb_sum / wsum`` (H, W, 3) where
+    Returns ``(rgb, weight, depth)``: ``rgb_sum / wsum`` (H, W, c) where
     ``wsum > 0``, else 0; the coverage ``wall`` (H, W); the front depth
     ``zbuf`` (H, W), inf where no footprint landed (modifies ``zbuf``).
     """
     zbuf[zbuf >= 0.5 * _FAR] = np.inf
     rgb_sum, wsum = rgb_sum[:, :-1], wsum[:-1]
-    image = np.zeros((H * W, 3), np.float32)
+    c = rgb_sum.shape[0]
+    image = np.zeros((H * W, c), np.float32)
     hit = np.flatnonzero(wsum > 0)
     image[hit] = (rgb_sum[:, hit] / wsum[hit]).T
-    image = image.reshape(H, W, 3)
+    image = image.reshape(H, W, c)
     weight = wall[:-1].reshape(H, W)
     return image, weight, zbuf[:-1].reshape(H, W)
 
