@@ -1,20 +1,46 @@
 """The ``facecloud`` command line.
 
 Every command is a thin shell around a library function. Heavy imports happen
-inside the commands so that ``facecloud --help`` is instant. A
-:class:`~facecloud.errors.FaceCloudError` becomes one line on stderr and exit
-code 2, never a traceback.
+inside the commands so that ``facecloud --help`` is instant.
+
+Promises, for every command:
+
+* A :class:`~facecloud.errors.FaceCloudError` (and any error of the operating
+  system: a full disk, a permission) becomes one line on stderr,
+  ``facecloud: error: ...``, and exit code 2, never a traceback. A warning is
+  one line, ``facecloud: warning: ...``.
+* Outputs are checked before any work starts (:func:`_out_file`,
+  :func:`_out_folder`): a path that is a folder (or, for a folder, a file),
+  a folder that cannot be written, an image size beyond
+  :data:`facecloud.render.camera.MAX_PIXELS` or a frame rate <= 0 stop the
+  command at once. Missing parent folders are created, for every command,
+  when the output is written; so a command that fails creates nothing.
+* Files are written atomically; a morph folder is written into a temporary
+  folder beside ``--out`` and swapped in at the end
+  (:class:`~facecloud.io.outputs.FrameWriter`), so it never mixes two runs.
+
+Exit codes: 0 done; 2 bad input, options or outputs (also click's usage
+errors), or an unreliable alignment in ``match``/``morph`` (``--force`` goes
+on); 3 ``align`` printed a result that did not converge or is not
+satisfactory (``--force``: 0); 130 interrupted.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import re
 import sys
+import time
 from pathlib import Path
+from typing import Any
 
 import click
 
-from facecloud.errors import FaceCloudError
+from facecloud.errors import FaceCloudError, InputError, OutputError
+
+EXIT_ERROR = 2
+EXIT_UNRELIABLE = 3
 
 PATH = click.Path(path_type=Path)
 pipeline_seed = click.option(
@@ -26,6 +52,11 @@ pipeline_seed = click.option(
 )
 config_option = click.option(
     "--config", "-c", type=PATH, default=None, help="TOML settings (see `facecloud dump-config`)."
+)
+force_option = click.option(
+    "--force",
+    is_flag=True,
+    help="Go on when the global face motion is unreliable (fitness or RMSE beyond [registration]).",
 )
 
 
@@ -54,7 +85,9 @@ class _InOrder(click.Group):
         "  facecloud info scan.ply\n\n"
         "  facecloud align neutral.ply smile.ply --out T.json\n\n"
         "  facecloud morph neutral.ply smile.ply --frames 30 --out frames/\n\n"
-        "  facecloud render frames/ --out anim.mp4"
+        "  facecloud render frames/ --out anim.mp4\n\n"
+        "Exit codes: 0 done, 2 bad input/options/outputs or an unreliable alignment "
+        "(--force goes on), 3 align: not converged or not satisfactory."
     ),
     no_args_is_help=True,
 )
@@ -70,8 +103,82 @@ def app() -> None:
     """3D facial-expression animation straight from point clouds."""
 
 
+# -- checks before any work -------------------------------------------------------------
+
+
+def _out_file(path: Path, option: str, suffixes: tuple[str, ...] | None = None) -> Path:
+    """An output file this command can write: not a folder, the right suffix, and its nearest
+    existing folder writable (missing folders are created when the file is written)."""
+    from facecloud.io.outputs import _check_writable_ancestor
+
+    if path.is_dir():
+        raise OutputError(f"{option} is a folder; expected a file name", path)
+    if suffixes is not None and path.suffix.lower() not in suffixes:
+        raise OutputError(f"{option} must end in {', '.join(suffixes)}, got {path.suffix!r}", path)
+    _check_writable_ancestor(path)
+    if path.suffix.lower() == ".mp4":
+        from facecloud.cloud import _optional_import
+
+        _optional_import("imageio_ffmpeg", "facecloud[render]")
+    return path
+
+
+def _out_folder(path: Path, option: str) -> Path:
+    """An output folder: not a file, itself or its nearest existing parent writable."""
+    from facecloud.io.outputs import _check_writable_ancestor
+
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{option} is a file; expected a folder", path)
+    if path.is_dir():
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise OutputError("folder is not writable", path)
+    else:
+        _check_writable_ancestor(path)
+    return path
+
+
+def _config(path: Path | None):
+    """The settings of ``-c FILE`` (the defaults without it); a folder or missing file: one line."""
+    from facecloud.config import load_config
+
+    if path is not None and path.is_dir():
+        raise InputError("-c/--config is a folder; expected a TOML file", path)
+    return load_config(path)
+
+
+def _render_settings(config: Path | None, given: dict[str, Any]):
+    """The ``[render]`` settings of ``config`` with the options ``given`` (None = not given),
+    checked: image size (:func:`~facecloud.render.camera.check_image_size`) and fps > 0,
+    each named as the user gave it (``--width`` or ``[render] width``)."""
+    import dataclasses
+
+    from facecloud.render.camera import check_image_size
+
+    settings = dataclasses.replace(
+        _config(config).render, **{k: v for k, v in given.items() if v is not None}
+    )
+
+    def name(key: str) -> str:
+        return f"--{key}" if given.get(key) is not None else f"[render] {key}"
+
+    check_image_size(settings.width, settings.height, (name("width"), name("height")))
+    if not settings.fps > 0:
+        raise InputError(
+            f"{name('fps')} must be a positive number of frames a second, got {settings.fps}"
+        )
+    return settings
+
+
 def _print_json(data: object) -> None:
     click.echo(json.dumps(data, indent=2))
+
+
+def _done(message: str, started: float) -> None:
+    """The one line a command prints on success: what it wrote and how long it took."""
+    click.echo(f"{message} in {time.perf_counter() - started:.1f} s", err=True)
+
+
+# -- commands ---------------------------------------------------------------------------
 
 
 @app.command()
@@ -96,8 +203,9 @@ def convert_cmd(src: Path, dst: Path, ascii_: bool) -> None:
 
     Example: facecloud convert subject/front_depth.png front.ply
     """
-    from facecloud.io import read, write
+    from facecloud.io import WRITE_EXTENSIONS, read, write
 
+    _out_file(dst, "DST", WRITE_EXTENSIONS)
     write(read(src), dst, binary=not ascii_)
 
 
@@ -108,6 +216,8 @@ def dump_config_cmd(out: Path | None) -> None:
     from facecloud._atomic import atomic_open
     from facecloud.config import dump_config
 
+    if out is not None:
+        _out_file(out, "--out")
     text = dump_config()
     if out is None:
         click.echo(text, nl=False)
@@ -142,12 +252,12 @@ def preprocess_cmd(
     Example: facecloud preprocess subject/front_depth.png front_clean.ply
     """
     from facecloud.cloud import median_spacing
-    from facecloud.config import load_config
-    from facecloud.io import read, write
+    from facecloud.io import WRITE_EXTENSIONS, read, write
     from facecloud.normals import estimate_normals
     from facecloud.preprocess import preprocess
 
-    cfg = load_config(config)
+    _out_file(dst, "DST", WRITE_EXTENSIONS)
+    cfg = _config(config)
     cloud = read(src)
     clean, _ = preprocess(cloud, cfg.preprocess, rng=seed, progress=progress)
     if normals:
@@ -168,26 +278,64 @@ def preprocess_cmd(
 @click.option("--out", "-o", type=PATH, default=None, help="Also write the JSON here.")
 @config_option
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the source sampling.")
-def align_cmd(source: Path, target: Path, out: Path | None, config: Path | None, seed: int) -> None:
+@click.option("--force", is_flag=True, help="Exit 0 even when the result is not reliable.")
+@click.pass_context
+def align_cmd(
+    ctx: click.Context,
+    source: Path,
+    target: Path,
+    out: Path | None,
+    config: Path | None,
+    seed: int,
+    force: bool,
+) -> None:
     """Global face motion: the rigid T_target_source taking SOURCE onto TARGET (robust point-to-plane ICP).
 
     Prints JSON: T_target_source (4x4, maps source points into the target
     frame), converged, iterations, fitness, inlier_rmse, the number of
     correspondences, rotation_deg, translation, spacing, restarts.
 
+    Exit code 3 (after printing and writing the JSON) when ICP did not converge
+    or the fit is not satisfactory (fitness below [registration] min_fitness,
+    inlier RMSE above max_rmse_spacings); --force exits 0.
+
     Example: facecloud align neutral.ply smile.ply --out T.json
     """
     from facecloud._atomic import atomic_open
-    from facecloud.config import load_config
     from facecloud.io import read
+    from facecloud.pipeline import alignment_problem
     from facecloud.registration import align
 
-    cfg = load_config(config).registration
-    result = align(read(source), read(target), cfg, rng=seed).to_dict()
-    _print_json(result)
+    if out is not None:
+        _out_file(out, "--out")
+    cfg = _config(config).registration
+    result = align(read(source), read(target), cfg, rng=seed)
+    summary = result.to_dict()
+    _print_json(summary)
     if out is not None:
         with atomic_open(out, "w") as f:
-            f.write(json.dumps(result, indent=2) + "\n")
+            f.write(json.dumps(summary, indent=2) + "\n")
+    problem = alignment_problem(result, cfg)
+    if problem is None and not result.converged:
+        problem = f"ICP did not converge in {result.iterations} iterations"
+    if problem is not None:
+        level = "warning" if force else "error"
+        click.echo(f"facecloud: {level}: {source} onto {target}: unreliable: {problem}", err=True)
+        if not force:
+            ctx.exit(EXIT_UNRELIABLE)
+
+
+def _name_keyframes(exc: FaceCloudError, names: list[Path]) -> FaceCloudError:
+    """An alignment error of "keyframes i and j" (or "source and target") naming the files."""
+    from facecloud.errors import AlignmentError
+
+    text = str(exc)
+    m = re.match(r"keyframes (\d+) and (\d+): ", text)
+    if m:
+        text = f"{names[int(m[1])]} and {names[int(m[2])]}: " + text[m.end() :]
+    elif text.startswith("source and target: "):
+        text = f"{names[0]} and {names[1]}: " + text[len("source and target: ") :]
+    return AlignmentError(text, getattr(exc, "result", None))
 
 
 @app.command("match")
@@ -202,33 +350,65 @@ def align_cmd(source: Path, target: Path, out: Path | None, config: Path | None,
 )
 @config_option
 @pipeline_seed
-def match_cmd(source: Path, target: Path, out: Path, config: Path | None, seed: int) -> None:
+@force_option
+def match_cmd(
+    source: Path, target: Path, out: Path, config: Path | None, seed: int, force: bool
+) -> None:
     """Where every source point lands on the target (correct corresponding points, paper section 3).
 
-    SOURCE is the scan at t=0, TARGET the scan at t=1.
+    SOURCE is the scan at t=0, TARGET the scan at t=1. Prints what was written
+    on stderr. An unreliable global face motion stops with exit code 2 unless
+    --force.
 
     Example: facecloud match neutral.ply smile.ply --out match.npz
     """
-    from facecloud.config import load_config
+    from facecloud.errors import AlignmentError
     from facecloud.io import read, write_match
     from facecloud.pipeline import match
 
-    result = match(read(source), read(target), load_config(config), rng=seed)
+    started = time.perf_counter()
+    _out_file(out, "--out", (".npz",))
+    cfg = _config(config)
+    try:
+        result = match(read(source), read(target), cfg, rng=seed, force=force)
+    except AlignmentError as exc:
+        raise _name_keyframes(exc, [source, target]) from None
     write_match(out, result)
+    n_kept = int(result.kept.sum())
+    _done(
+        f"wrote {out}: {n_kept} of {len(result.kept)} source points matched "
+        f"(mean weight {float(result.weight.mean()) if n_kept else 0.0:.2f})",
+        started,
+    )
 
 
 @app.command("morph")
 @click.argument("keyframes", nargs=-1, required=True, type=PATH)
 @click.option(
-    "--out", "-o", type=PATH, required=True, help="Output folder: PLY frames + frames.json."
+    "--out",
+    "-o",
+    type=PATH,
+    required=True,
+    help="Output folder: PLY frames, frames.json, motion.json.",
 )
 @click.option(
-    "--frames", "-n", type=int, default=None, help="Number of frames, evenly over t in [0, K-1]."
+    "--frames",
+    "-n",
+    type=int,
+    default=None,
+    show_default="[morph] frames, 30",
+    help="Number of frames, evenly over t in [0, K-1].",
 )
 @click.option("--at", default=None, help="Comma-separated frame times in [0, K-1], e.g. 0,0.5,1.")
 @config_option
-@click.option("--render", type=PATH, default=None, help="Also render the frames into this video.")
+@click.option(
+    "--render", type=PATH, default=None, help="Also render the frames into this .gif/.mp4."
+)
+@click.option(
+    "--overwrite", is_flag=True, help="Replace --out when it holds an earlier morph's files."
+)
 @pipeline_seed
+@force_option
 def morph_cmd(
     keyframes: tuple[Path, ...],
     out: Path,
@@ -236,51 +416,129 @@ def morph_cmd(
     at: str | None,
     config: Path | None,
     render: Path | None,
+    overwrite: bool,
     seed: int,
+    force: bool,
 ) -> None:
     """Intermediate point clouds through the keyframes (global + local motion, paper eq. 2, 3).
 
     KEYFRAMES: SOURCE TARGET [MORE...], two or more scans of one face.
 
     With K keyframes time runs from 0 to K-1; frame t lies between keyframes
-    floor(t) and floor(t)+1. A progress bar shows when stderr is a terminal.
+    floor(t) and floor(t)+1. Frames are written as they are made (memory does
+    not grow with --frames) into a temporary folder that replaces OUT at the
+    end; an OUT that is not empty needs --overwrite (and must hold only an
+    earlier morph's files). A progress bar (frames done / total, time left)
+    shows when stderr is a terminal. An unreliable global face motion stops
+    with exit code 2 unless --force.
 
     Example: facecloud morph neutral.ply smile.ply --frames 30 --out frames/
     """
-    from facecloud.config import load_config
-    from facecloud.io import read, write_frames
-    from facecloud.pipeline import morph
+    from facecloud.errors import AlignmentError
+    from facecloud.io import read
+    from facecloud.io.outputs import check_frame_folder
+    from facecloud.pipeline import animate, segments_for
 
-    cfg = load_config(config)
+    started = time.perf_counter()
+    check_frame_folder(out, overwrite)
+    settings = None
+    if render is not None:
+        from facecloud.render.animation import ANIMATION_SUFFIXES
+
+        _out_file(render, "--render", ANIMATION_SUFFIXES)
+        settings = _render_settings(config, {})
+    cfg = _config(config)
     if frames is None and at is None:
         frames = cfg.morph.frames
     times = _frame_times(len(keyframes), frames, at)
+    needed = segments_for(times, len(keyframes))
     clouds = [read(p) for p in keyframes]
-    if sys.stderr.isatty():  # rich costs ~50 ms to import: only when someone can see the bar
-        from rich.progress import Progress
-
-        with Progress(transient=True) as bar:
-            task = bar.add_task("morph", total=None)
-            result = morph(
-                clouds,
-                times,
-                cfg,
-                progress=lambda done, total: bar.update(task, completed=done, total=total),
-                rng=seed,
-            )
-    else:
-        result = morph(clouds, times, cfg, rng=seed)
-    write_frames(result, times, out)
-    if render is not None:
+    with _Bar(sys.stderr.isatty()) as bar:
         try:
+            animation = animate(
+                clouds, cfg, seed, needed, bar.task("aligning + matching"), force=force
+            )
+        except AlignmentError as exc:
+            raise _name_keyframes(exc, list(keyframes)) from None
+        sizes = _write_morph(animation, times, out, overwrite, render, settings, bar)
+    lo, hi = min(sizes), max(sizes)
+    points = f"{lo} points" if lo == hi else f"{lo}-{hi} points"
+    also = f", rendered {render}" if render is not None else ""
+    _done(f"wrote {len(times)} frames ({points} each) to {out}/{also}", started)
+
+
+def _write_morph(animation, times, out, overwrite, render, settings, bar) -> list[int]:
+    """Make each frame, write it (and render it) at once; returns the point counts."""
+    import contextlib
+
+    from facecloud.io.outputs import FrameWriter
+
+    sizes = []
+    report = bar.task("frames")
+    with contextlib.ExitStack() as stack:
+        writer = stack.enter_context(FrameWriter(out, overwrite=overwrite, motion=animation))
+        anim = None
+        if render is not None:
             from facecloud.render import AnimationWriter
-        except ImportError as exc:
-            raise FaceCloudError(
-                "--render needs facecloud.render.AnimationWriter, which is not available"
-            ) from exc
-        with AnimationWriter(render, cfg.render) as writer:
-            for cloud in result:
-                writer.append(cloud)
+
+            anim = stack.enter_context(AnimationWriter(render, settings))
+        for i, t in enumerate(times):
+            cloud = animation.frame(float(t))
+            writer.write(cloud, float(t))
+            if anim is not None:
+                anim.append(cloud)
+            sizes.append(len(cloud))
+            if report:
+                report(i + 1, len(times))
+    return sizes
+
+
+class _Bar:
+    """A rich progress bar on stderr (done / total, elapsed, time left) when ``show``;
+    :meth:`task` gives the ``progress(done, total)`` callback of one stage (None when hidden)."""
+
+    def __init__(self, show: bool) -> None:
+        self.show = show
+        self.progress: Any = None
+
+    def __enter__(self) -> _Bar:
+        if self.show:  # rich costs ~50 ms to import: only when someone can see the bar
+            from rich.console import Console
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+
+            self.progress = Progress(
+                TextColumn("{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                TextColumn("left"),
+                TimeRemainingColumn(),
+                console=Console(stderr=True),
+                transient=True,
+            )
+            self.progress.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.progress is not None:
+            self.progress.__exit__(*exc)
+
+    def task(self, label: str):
+        if self.progress is None:
+            return None
+        task = self.progress.add_task(label, total=None)
+
+        def update(done: int, total: int) -> None:
+            self.progress.update(task, completed=done, total=total)
+
+        return update
 
 
 @app.command("render")
@@ -291,16 +549,48 @@ def morph_cmd(
 @click.option(
     "--overlay", is_flag=True, help="Paper Fig. 7: source red, target blue, frame(s) black."
 )
-@click.option("--width", type=int, default=None, help="Image width, pixels.")
-@click.option("--height", type=int, default=None, help="Image height, pixels.")
 @click.option(
-    "--azimuth", type=float, default=None, help="Degrees; positive turns to the face's left."
+    "--width",
+    type=int,
+    default=None,
+    show_default="[render] width, 512",
+    help="Image width, pixels.",
 )
-@click.option("--elevation", type=float, default=None, help="Degrees; positive looks from above.")
 @click.option(
-    "--roll", type=float, default=None, help="Degrees; turns the picture counter-clockwise."
+    "--height",
+    type=int,
+    default=None,
+    show_default="[render] height, 512",
+    help="Image height, pixels.",
 )
-@click.option("--fps", type=int, default=None, help="Frames per second of a .gif/.mp4.")
+@click.option(
+    "--azimuth",
+    type=float,
+    default=None,
+    show_default="[render] azimuth, 0",
+    help="Degrees; positive turns to the face's left.",
+)
+@click.option(
+    "--elevation",
+    type=float,
+    default=None,
+    show_default="[render] elevation, 0",
+    help="Degrees; positive looks from above.",
+)
+@click.option(
+    "--roll",
+    type=float,
+    default=None,
+    show_default="[render] roll, 0",
+    help="Degrees; turns the picture counter-clockwise.",
+)
+@click.option(
+    "--fps",
+    type=int,
+    default=None,
+    show_default="[render] fps, 15",
+    help="Frames per second of a .gif/.mp4.",
+)
 @config_option
 def render_cmd(
     inputs: tuple[Path, ...],
@@ -316,7 +606,9 @@ def render_cmd(
 ) -> None:
     """Surfel-render clouds to an image or an animation (one fixed camera for a sequence).
 
-    INPUTS: cloud file(s) or a morph output folder (frames.json).
+    INPUTS: cloud file(s) or a morph output folder (frames.json). A face
+    without a sensor camera is shown upright (its long axis, signed by the
+    nose); --roll turns it further. A sequence shows a progress bar.
 
     Examples:
 
@@ -326,11 +618,10 @@ def render_cmd(
 
       facecloud render neutral.ply smile.ply frame.ply --overlay --out fig7.png
     """
-    import dataclasses
-
-    from facecloud.config import load_config
     from facecloud.render import render_files
+    from facecloud.render.animation import ANIMATION_SUFFIXES, IMAGE_SUFFIXES
 
+    _out_file(out, "--out", IMAGE_SUFFIXES + ANIMATION_SUFFIXES)
     given = {
         "width": width,
         "height": height,
@@ -339,20 +630,25 @@ def render_cmd(
         "roll": roll,
         "fps": fps,
     }
-    settings = dataclasses.replace(
-        load_config(config).render, **{k: v for k, v in given.items() if v is not None}
-    )
+    settings = _render_settings(config, given)
     render_files(inputs, out, settings, overlay=overlay, progress=True)
 
 
 @app.command("view")
 @click.argument("inputs", nargs=-1, required=True, type=PATH)
 @click.option("--out", "-o", type=PATH, required=True, help="The .html file to write.")
-@click.option("--fps", type=int, default=None, help="Playback speed, frames per second.")
+@click.option(
+    "--fps",
+    type=int,
+    default=None,
+    show_default="[render] fps, 15",
+    help="Playback speed, frames per second.",
+)
 @click.option(
     "--roll",
     type=float,
     default=None,
+    show_default="[render] roll, 0",
     help="Initial view: degrees, turns the picture counter-clockwise.",
 )
 @config_option
@@ -361,21 +657,18 @@ def view_cmd(
 ) -> None:
     """Write ONE standalone HTML file (offline, no server) that plays the frames in WebGL.
 
-    INPUTS: a morph output folder (frames.json) or cloud files.
+    INPUTS: a morph output folder (frames.json) or cloud files. A morph
+    folder with motion.json is stored once per segment (the page's size does
+    not grow with the frames).
 
     Time slider and play button, drag to orbit, wheel to zoom, point size.
 
     Example: facecloud view frames/ --out viewer.html
     """
-    import dataclasses
-
-    from facecloud.config import load_config
     from facecloud.render import view_files
 
-    given = {"fps": fps or None, "roll": roll}  # --fps 0 keeps the config's rate
-    settings = dataclasses.replace(
-        load_config(config).render, **{k: v for k, v in given.items() if v is not None}
-    )
+    _out_file(out, "--out", (".html", ".htm"))
+    settings = _render_settings(config, {"fps": fps, "roll": roll})
     view_files(inputs, out, settings, progress=True)
 
 
@@ -442,14 +735,12 @@ def synth_cmd(
 
     Example: facecloud synth neutral smile jaw_open --out scans/
     """
-    import re
-
-    from facecloud.errors import InputError
     from facecloud.io import write
     from facecloud.synthetic import Expression, scan_sequence, write_truth
 
     if fmt not in ("ply", "pcd", "npz"):
         raise InputError(f"--format must be ply, pcd or npz, got {fmt!r}")
+    _out_folder(out, "--out")
     faces = [Expression.of(e) for e in expressions]
     if len(faces) == 1:
         faces.append(faces[0])  # scan_sequence needs two; only the first is written
@@ -485,18 +776,24 @@ def demo(out: Path, frames: int, seed: int, config: Path | None) -> None:
     Scans the procedural face with three expressions (neutral, smile, surprise)
     as 200x200 range images, reads them back, preprocesses, estimates normals,
     aligns, matches, morphs through the three keyframes and renders: frames,
-    an animation and viewer.html in OUT.
+    an animation and viewer.html in OUT (OUT/frames is replaced).
 
     Example: facecloud demo --out demo_out
     """
-    from facecloud.config import load_config
     from facecloud.demo import run_demo
+    from facecloud.io.outputs import check_frame_folder
 
+    _out_folder(out, "--out")
+    check_frame_folder(out / "frames", overwrite=True)
+    if frames < 2:
+        raise InputError(f"--frames must be at least 2, got {frames}")
+    cfg = _config(config)
+    _render_settings(config, {})
     result = run_demo(
         out,
         frames=frames,
         rng=seed,
-        config=load_config(config),
+        config=cfg,
         log=lambda m: click.echo(m, err=True),
     )
     for name, seconds in result.seconds.items():
@@ -510,8 +807,6 @@ def demo(out: Path, frames: int, seed: int, config: Path | None) -> None:
 def _frame_times(n_keyframes: int, frames: int | None = None, at: str | None = None):
     """Frame times from ``--frames N`` (evenly over [0, K-1], both ends included) or ``--at T1,T2,...``."""
     import numpy as np
-
-    from facecloud.errors import InputError
 
     if (frames is None) == (at is None):
         raise InputError("give exactly one of --frames N or --at T1,T2,...")
@@ -527,17 +822,35 @@ def _frame_times(n_keyframes: int, frames: int | None = None, at: str | None = N
     return frame_times(n_keyframes, frames)
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """``warnings.showwarning`` of the command line: ``facecloud: warning: <message>``, one line."""
+    text = " ".join(str(message).split())
+    click.echo(f"facecloud: warning: {text}", err=True)
+
+
 def main() -> None:
     """Entry point: run the app, turning facecloud's own errors into one line and exit code 2."""
+    import warnings
+
     _one_blas_thread()
+    warnings.showwarning = _one_line_warning
     try:
         app.main(prog_name="facecloud")
     except FaceCloudError as exc:
-        click.echo(f"facecloud: error: {exc}", err=True)
-        sys.exit(2)
+        _fail(str(exc))
+    except OSError as exc:  # a full disk, a permission, a path that vanished: still one line
+        where = f"{exc.filename}: " if exc.filename else ""
+        _fail(f"{where}{exc.strerror or exc}")
+    except MemoryError:
+        _fail("out of memory (a smaller --width/--height, fewer points or frames may fit)")
     except KeyboardInterrupt:
         click.echo("facecloud: interrupted", err=True)
         sys.exit(130)
+
+
+def _fail(message: str) -> None:
+    click.echo(f"facecloud: error: {' '.join(message.split())}", err=True)
+    sys.exit(EXIT_ERROR)
 
 
 def _one_blas_thread() -> None:
@@ -551,8 +864,6 @@ def _one_blas_thread() -> None:
     (BENCHMARK.md). Must run before numpy is imported (``import facecloud``
     does not import it).
     """
-    import os
-
     for var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
 

@@ -11,7 +11,7 @@ through::
     out/scans/<name>_depth.tiff, <name>_color.png, <name>_intrinsics.json
     out/clouds/<name>.ply           preprocessed, with normals (stages 1-3)
     out/frames/frame_*.ply          the morph through the three keyframes (4-6)
-    out/frames/frames.json
+    out/frames/frames.json, motion.json
     out/frame.png                   the middle frame, surfel-rendered (7)
     out/overlay.png                 source red, target blue, middle frame black
     out/morph.gif (and .mp4 with imageio-ffmpeg)
@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from facecloud.config import Config
+from facecloud.io.outputs import FrameWriter
 
 __all__ = ["DEMO_EXPRESSIONS", "DemoResult", "run_demo"]
 
@@ -94,10 +95,17 @@ def run_demo(
 
     # 4-6. global + local motion and interpolation through the keyframes
     times = pipeline.frame_times(len(keyframes), frames)
-    morphed = pipeline.morph(keyframes, times, config, rng=rng)
+    needed = pipeline.segments_for(times, len(keyframes))
+    animation = pipeline.animate(keyframes, config, rng, needed)
     frame_dir = out / "frames"
-    names = io.write_frames(morphed, times, frame_dir)
-    result.files += [frame_dir / n for n in names] + [frame_dir / "frames.json"]
+    morphed = []
+    with FrameWriter(frame_dir, overwrite=True, motion=animation) as writer:
+        for t in times:
+            morphed.append(animation.frame(float(t)))  # kept: the renders below use them
+            writer.write(morphed[-1], float(t))
+    names = writer.names
+    result.files += [frame_dir / n for n in names]
+    result.files += [frame_dir / "frames.json", frame_dir / "motion.json"]
     log(f"morphed {len(morphed)} frames through {len(keyframes)} keyframes -> {frame_dir}")
     step("morph")
 
@@ -117,7 +125,7 @@ def run_demo(
     render.write_animation(morphed, animations, config.render)  # one rendering pass, both files
     result.files += animations
     viewer = out / "viewer.html"
-    render.write_viewer(morphed, viewer, times=times)
+    render.write_viewer(animation, viewer, times=times)  # each segment once
     result.files.append(viewer)
     step("render")
     return result

@@ -36,3 +36,30 @@ class DegenerateError(FaceCloudError):
 
 class ConvergenceError(FaceCloudError):
     """An iterative method that did not reach a usable result."""
+
+
+class OutputError(FaceCloudError):
+    """An output that cannot be written: an unwritable or missing folder, a path that is a
+    directory, a folder holding an earlier run, an image too large to allocate.
+
+    Raised before any work starts where the command line can tell (``path``
+    prefixed to the message as for :class:`InputError`).
+    """
+
+    def __init__(self, message: str, path: str | PathLike[str] | None = None):
+        self.path = None if path is None else str(path)
+        self.reason = message
+        super().__init__(message if path is None else f"{path}: {message}")
+
+
+class AlignmentError(FaceCloudError):
+    """A global face motion (registration, paper eq. 1) too poor to build on.
+
+    ``result`` is the :class:`~facecloud.registration.RegistrationResult`
+    (its ``fitness``, ``inlier_rmse`` and ``spacing`` say how poor); the
+    message names the keyframes and the thresholds that were missed.
+    """
+
+    def __init__(self, message: str, result: object = None):
+        self.result = result
+        super().__init__(message)

@@ -23,6 +23,7 @@ segments.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -32,8 +33,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from facecloud import registration
 from facecloud.cloud import PointCloud, as_rng, median_spacing
-from facecloud.config import Config
-from facecloud.errors import InputError
+from facecloud.config import Config, RegistrationConfig
+from facecloud.errors import AlignmentError, InputError
 from facecloud.interpolation import Segment
 from facecloud.local import local_motion
 from facecloud.local.blanks import target_only
@@ -45,6 +46,7 @@ __all__ = [
     "MatchResult",
     "Prepared",
     "align",
+    "alignment_problem",
     "animate",
     "frame_times",
     "match",
@@ -53,6 +55,7 @@ __all__ = [
     "prepare_keyframe",
     "prepare_keyframes",
     "segment",
+    "segments_for",
 ]
 
 Landmarks = dict[str, NDArray[np.float64]]
@@ -134,11 +137,63 @@ def prepare_keyframes(
 
 
 def align(
-    source: PointCloud, target: PointCloud, config: Config, rng: np.random.Generator | None = None
+    source: PointCloud,
+    target: PointCloud,
+    config: Config,
+    rng: np.random.Generator | None = None,
+    *,
+    force: bool = False,
+    what: str = "source and target",
 ) -> NDArray[np.float64]:
-    """Global face motion ``T_target_source`` (4, 4): the registration stage (eq. 1)."""
+    """Global face motion ``T_target_source`` (4, 4): the registration stage (eq. 1).
+
+    Raises :class:`~facecloud.errors.AlignmentError` when the result is not
+    satisfactory (:func:`alignment_problem`: too low a fitness or too large an
+    inlier RMSE for ``config.registration``), unless ``force``; then, and when
+    ICP stopped at ``max_iterations`` with a satisfactory fit, it warns
+    (``UserWarning``, one line naming ``what``) and returns the motion.
+    """
     result = registration.align(source, target, config.registration, rng=rng)
+    problem = alignment_problem(result, config.registration)
+    if problem is not None and not force:
+        raise AlignmentError(
+            f"{what}: the global face motion is unreliable ({problem}); the scans may not "
+            "show the same face or overlap too little (--force, or force=True, goes on anyway)",
+            result,
+        )
+    if problem is not None:
+        warnings.warn(f"{what}: unreliable global face motion ({problem}), forced", stacklevel=2)
+    elif not result.converged:
+        warnings.warn(
+            f"{what}: ICP did not converge in {result.iterations} iterations; using its last "
+            f"motion (fitness {result.fitness:.2f}, inlier RMSE "
+            f"{result.inlier_rmse / max(result.spacing, 1e-300):.2f} spacings)",
+            stacklevel=2,
+        )
     return np.asarray(result.T_target_source, dtype=np.float64)
+
+
+def alignment_problem(
+    result: registration.RegistrationResult, config: RegistrationConfig
+) -> str | None:
+    """Why a registration result is too poor to build on, or None when it is satisfactory.
+
+    Satisfactory (as for the restarts of :func:`facecloud.registration.align`):
+    ``fitness >= config.min_fitness`` and ``inlier_rmse <= config.max_rmse_spacings``
+    target spacings. The text names the values and the ``[registration]`` settings.
+    """
+    rmse = result.inlier_rmse / max(result.spacing, 1e-300)
+    problems = []
+    if result.fitness < config.min_fitness:
+        problems.append(
+            f"fitness {result.fitness:.2f} < [registration] min_fitness {config.min_fitness:g}"
+        )
+    if rmse > config.max_rmse_spacings:
+        problems.append(
+            f"inlier RMSE {rmse:.2f} spacings > [registration] max_rmse_spacings "
+            f"{config.max_rmse_spacings:g}"
+        )
+    return "; ".join(problems) or None
 
 
 def segment(
@@ -149,6 +204,9 @@ def segment(
     rng: np.random.Generator | int | None = None,
     landmarks: tuple[Landmarks, Landmarks] | None = None,
     neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] | None = None,
+    *,
+    force: bool = False,
+    what: str = "source and target",
 ) -> Segment:
     """One keyframe pair, prepared clouds (normals present) -> a :class:`~facecloud.interpolation.Segment`.
 
@@ -156,10 +214,11 @@ def segment(
     ``landmarks``: (source's, target's), each in its own cloud's frame.
     ``neighbours``: (source's, target's) k-NN graphs from the normals stage
     (the point itself first), reused instead of searched again.
+    ``force``, ``what``: as for :func:`align` (when it aligns).
     """
     config = config or Config()
     T = (
-        align(source, target, config, as_rng(rng))
+        align(source, target, config, as_rng(rng), force=force, what=what)
         if T_target_source is None
         else np.asarray(T_target_source, float)
     )
@@ -180,10 +239,14 @@ def match(
     target: PointCloud,
     config: Config | None = None,
     rng: np.random.Generator | int | None = None,
+    *,
+    force: bool = False,
 ) -> MatchResult:
     """Where every (kept) source point lands on the target, in the target's frame.
 
     ``rng`` drives the random parts of preprocessing and registration (seed for repeatable runs).
+    An unreliable global motion raises :class:`~facecloud.errors.AlignmentError`
+    unless ``force`` (see :func:`align`).
     """
     config = config or Config()
     gen = as_rng(rng)
@@ -192,7 +255,7 @@ def match(
     src, kept, nb_src = p_src.cloud, p_src.kept, p_src.neighbours
     tgt, nb_tgt = p_tgt.cloud, p_tgt.neighbours
     _check_units(src, tgt, neighbours=(nb_src, nb_tgt))
-    T = align(src, tgt, config, gen)
+    T = align(src, tgt, config, gen, force=force)
     tgt_s = tgt.transform(np.linalg.inv(T))
     if (src.colors is None) != (tgt_s.colors is None):
         src, tgt_s = src.replace(colors=None), tgt_s.replace(colors=None)
@@ -246,6 +309,8 @@ def animate(
     rng: np.random.Generator | int | None = None,
     segments: Iterable[int] | None = None,
     progress: Progress | None = None,
+    *,
+    force: bool = False,
 ) -> Animation:
     """Prepare, align and match every consecutive pair of the keyframes ``clouds``.
 
@@ -253,6 +318,9 @@ def animate(
     all; with ``MorphConfig.stabilize`` every pair up to the last one needed is
     computed). ``progress(done, total)`` is called after each pair.
     ``rng`` drives the random parts of preprocessing and registration.
+    An unreliable global motion of a pair raises
+    :class:`~facecloud.errors.AlignmentError` naming its keyframes, unless
+    ``force`` (see :func:`align`).
     """
     config = config or Config()
     gen = as_rng(rng)
@@ -281,6 +349,8 @@ def animate(
                 rng=gen,
                 landmarks=pair,
                 neighbours=(graphs[s], graphs[s + 1]),
+                force=force,
+                what=f"keyframes {s} and {s + 1}",
             )
             T0.append(T0[-1] @ np.linalg.inv(out[s].T_target_source))
         if s in needed and progress:
@@ -294,25 +364,38 @@ def morph(
     config: Config | None = None,
     progress: Progress | None = None,
     rng: np.random.Generator | int | None = None,
+    *,
+    force: bool = False,
 ) -> list[PointCloud]:
     """Intermediate clouds through the keyframes ``clouds`` at ``times`` in [0, K-1].
 
     ``progress``: optional callable ``progress(done, total)`` called as work
     advances (the CLI passes a progress bar). ``rng`` drives the random
     parts of preprocessing and registration (seed for repeatable runs).
+    ``force``: as for :func:`animate`. Holds every frame: to write frames as
+    they are made, use :func:`animate` + :meth:`Animation.frame` (the CLI does).
     """
     times = _check_times(times, len(clouds))
-    K = len(clouds)
-    needed = sorted(set(np.minimum(np.floor(times).astype(int), K - 2).tolist()))
+    needed = segments_for(times, len(clouds))
     total = len(needed) + len(times)
     report = None if progress is None else (lambda done, _: progress(done, total))
-    animation = animate(clouds, config, rng, needed, report)
+    animation = animate(clouds, config, rng, needed, report, force=force)
     frames = []
     for i, t in enumerate(times):
         frames.append(animation.frame(float(t)))
         if progress:
             progress(len(needed) + i + 1, total)
     return frames
+
+
+def segments_for(times: ArrayLike, n_keyframes: int) -> list[int]:
+    """The segments (keyframe pairs ``s``, ``s + 1``) that frames at ``times`` need, sorted.
+
+    Raises :class:`~facecloud.errors.InputError` when there are fewer than 2
+    keyframes, no times, or a time outside [0, K-1] (K = ``n_keyframes``).
+    """
+    t = _check_times(times, n_keyframes)
+    return sorted(set(np.minimum(np.floor(t).astype(int), n_keyframes - 2).tolist()))
 
 
 def frame_times(n_keyframes: int, n_frames: int) -> NDArray[np.float64]:

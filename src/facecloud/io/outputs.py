@@ -1,11 +1,30 @@
-"""The pipeline's outputs: a match (``.npz``) and morph frames (PLY + ``frames.json``), written atomically."""
+"""The pipeline's outputs: a match (``.npz``) and morph frames (PLY + ``frames.json``), written atomically.
+
+A morph folder holds ``frame_0000.ply`` ... (binary PLY), ``frames.json`` =
+``{"frames": [{"t": <float>, "path": "<file name>"}, ...]}`` and, when the
+writer was given the animation, ``motion.json`` (each segment's rigid motion,
+what :func:`facecloud.render.write_viewer` needs to interpolate any ``t``).
+
+:class:`FrameWriter` streams: each frame is written as it is made (memory
+independent of the frame count) into a fresh temporary folder beside the
+output folder, which replaces the output folder only when every file is
+written. An interrupted or failed run leaves the previous folder (or none),
+never a mixture of two runs.
+"""
 
 from __future__ import annotations
 
 import json
-from concurrent.futures import ThreadPoolExecutor
+import os
+import re
+import shutil
+import tempfile
+from collections import deque
+from collections.abc import Iterable
+from concurrent.futures import Future, ThreadPoolExecutor
 from os import PathLike
 from pathlib import Path
+from types import TracebackType
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -13,12 +32,17 @@ from numpy.typing import ArrayLike
 
 from facecloud._atomic import atomic_open
 from facecloud.cloud import PointCloud
+from facecloud.errors import OutputError
 from facecloud.io.formats import write
 
 if TYPE_CHECKING:
-    from facecloud.pipeline import MatchResult
+    from facecloud.pipeline import Animation, MatchResult
 
-__all__ = ["write_frames", "write_match"]
+__all__ = ["FrameWriter", "check_frame_folder", "write_frames", "write_match"]
+
+INDEX = "frames.json"
+MOTION = "motion.json"
+_MORPH_FILE = re.compile(r"frame_\d{4,}\.ply|frames\.json|motion\.json")
 
 
 def write_match(path: str | PathLike[str], result: MatchResult) -> None:
@@ -33,36 +57,226 @@ def write_match(path: str | PathLike[str], result: MatchResult) -> None:
         )
 
 
-def write_frames(
-    frames: list[PointCloud], times: ArrayLike, out_dir: str | PathLike[str]
-) -> list[str]:
-    """Binary PLY frames ``frame_0000.ply`` ... and ``frames.json`` in ``out_dir``, all atomic.
+def check_frame_folder(out_dir: str | PathLike[str], overwrite: bool = False) -> Path:
+    """Refuse an output folder a morph cannot be written to, before any work.
 
-    ``frames.json`` is ``{"frames": [{"t": <float>, "path": "<file name>"}, ...]}``.
-    Returns the file names.
+    ``out_dir`` must not be a file; its nearest existing ancestor must be a
+    writable folder (missing folders are created when the frames are written).
+    An existing folder must be empty, or, with ``overwrite``, hold only a
+    morph's own files (``frame_NNNN.ply``, ``frames.json``, ``motion.json``):
+    a folder with anything else in it is never replaced. Raises
+    :class:`~facecloud.errors.OutputError` naming the folder; returns it.
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    names = [f"frame_{i:04d}.ply" for i in range(len(frames))]
-    # a few files at once: each write ends in an fsync that waits for the disk, and
-    # numpy's copies and the system calls release the GIL (30 frames of 37k points:
-    # 0.11-0.13 s instead of 0.27-0.29 s one after the other, loaded machine)
-    with ThreadPoolExecutor(max_workers=4) as pool:
-        jobs = [
-            pool.submit(write, cloud, out / name) for cloud, name in zip(frames, names, strict=True)
-        ]
+    if out.exists() and not out.is_dir():
+        raise OutputError("is a file, not a folder (the morph writes a folder of frames)", out)
+    _check_writable_ancestor(out)
+    if out.is_dir():
+        entries = sorted(p.name for p in out.iterdir())
+        if entries and not overwrite:
+            raise OutputError(
+                f"folder is not empty ({len(entries)} entries, e.g. {entries[0]}); "
+                "--overwrite (overwrite=True) replaces an earlier morph's folder",
+                out,
+            )
+        foreign = [n for n in entries if not _MORPH_FILE.fullmatch(n)]
+        if foreign:
+            raise OutputError(
+                f"folder holds files that are not a morph's output (e.g. {foreign[0]}); "
+                "not replacing it: choose another --out",
+                out,
+            )
+        if entries and not os.access(out, os.W_OK | os.X_OK):
+            raise OutputError("folder is not writable: its old frames cannot be replaced", out)
+    return out
+
+
+def _check_writable_ancestor(path: Path) -> None:
+    """The nearest existing ancestor of ``path`` is a folder this process may create files in."""
+    parent = path.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise OutputError(f"{parent} is a file, not a folder", path)
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"cannot write in {parent} (permission denied)", path)
+
+
+class FrameWriter:
+    """Write morph frames one by one into ``out_dir``; the folder appears complete or not at all.
+
+    Use as a context manager::
+
+        with FrameWriter("frames/", motion=animation) as frames:
+            for t in times:
+                frames.write(animation.frame(t), t)
+
+    Frames go to ``frame_0000.ply``, ``frame_0001.ply``, ... (binary PLY, the
+    bytes :func:`facecloud.io.write` gives) in a temporary folder
+    ``.<name>.XXXX.part`` beside ``out_dir``, a few at a time on worker
+    threads (at most ``2 * workers`` frames in memory). When the block ends
+    cleanly ``frames.json`` (and ``motion.json`` for ``motion``, a
+    :class:`~facecloud.pipeline.Animation`) are written and the temporary
+    folder replaces ``out_dir``; when it raises, the temporary folder is
+    removed and ``out_dir`` is left as it was.
+
+    ``overwrite``: as for :func:`check_frame_folder` (checked on entry; an
+    existing non-empty folder is refused without it). ``names`` after the
+    block: the frame file names written.
+    """
+
+    def __init__(
+        self,
+        out_dir: str | PathLike[str],
+        *,
+        overwrite: bool = False,
+        motion: Animation | None = None,
+        workers: int = 4,
+    ) -> None:
+        self.out = Path(out_dir)
+        self.overwrite = overwrite
+        self.motion = motion
+        self.workers = max(1, int(workers))
+        self.names: list[str] = []
+        self.times: list[float] = []
+        self._tmp: Path | None = None
+        self._pool: ThreadPoolExecutor | None = None
+        self._jobs: deque[Future[None]] = deque()
+
+    def __enter__(self) -> FrameWriter:
+        check_frame_folder(self.out, self.overwrite)
+        self.out.absolute().parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = Path(
+            tempfile.mkdtemp(prefix=f".{self.out.name}.", suffix=".part", dir=self.out.parent)
+        )
+        os.chmod(self._tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; give the usual folder mode
+        # a few files at once: each write ends in an fsync that waits for the disk, and
+        # numpy's copies and the system calls release the GIL (30 frames of 37k points:
+        # 0.11-0.13 s instead of 0.27-0.29 s one after the other, loaded machine)
+        self._pool = ThreadPoolExecutor(max_workers=self.workers)
+        return self
+
+    def write(self, cloud: PointCloud, t: float) -> str:
+        """Queue ``cloud`` as the next frame, at time ``t``; returns its file name."""
+        if self._tmp is None or self._pool is None:
+            raise RuntimeError("FrameWriter.write outside its with-block")
+        name = f"frame_{len(self.names):04d}.ply"
+        while len(self._jobs) >= 2 * self.workers:  # bounded: wait for the oldest write
+            self._jobs.popleft().result()
+        self._jobs.append(self._pool.submit(write, cloud, self._tmp / name))
+        self.names.append(name)
+        self.times.append(float(t))
+        return name
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         try:
-            for job in jobs:
-                job.result()
+            if exc_type is None:
+                self._finish()
         except BaseException:
-            for job in jobs:
-                job.cancel()
+            self._abort()
             raise
-    index = {
-        "frames": [
-            {"t": float(t), "path": n} for t, n in zip(np.atleast_1d(times), names, strict=True)
-        ]
+        if exc_type is not None:
+            self._abort()
+
+    def _finish(self) -> None:
+        assert self._tmp is not None and self._pool is not None
+        while self._jobs:
+            self._jobs.popleft().result()
+        self._pool.shutdown()
+        index = {
+            "frames": [{"t": t, "path": n} for t, n in zip(self.times, self.names, strict=True)]
+        }
+        with atomic_open(self._tmp / INDEX, "w") as f:
+            json.dump(index, f, indent=1)
+        if self.motion is not None:
+            with atomic_open(self._tmp / MOTION, "w") as f:
+                json.dump(motion_record(self.motion), f, indent=1)
+        _swap_in(self._tmp, self.out)
+        self._tmp = None
+
+    def _abort(self) -> None:
+        for job in self._jobs:
+            job.cancel()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+        self._jobs.clear()
+        if self._tmp is not None:
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            self._tmp = None
+
+
+def motion_record(animation: Animation) -> dict:
+    """What ``motion.json`` holds: per computed segment ``s`` (keyframes ``s``, ``s + 1``) the
+    rigid motion of its frames.
+
+    ``{"keyframes": K, "stabilize": bool, "segments": [{"segment": s,
+    "T_target_source": 4x4, "T_keyframe0": 4x4}, ...]}``: a frame at time
+    ``t`` of segment ``s`` (``u = t - s``) is ``T_keyframe0 @ (xyz0 + u d_xyz)``
+    with ``stabilize``, else ``T(u) (xyz0 + u d_xyz)``, ``T(u)`` the screw
+    motion from the identity to ``T_target_source``
+    (:func:`facecloud.registration.interpolate_rigid`).
+    """
+    segments = []
+    for s, seg in enumerate(animation.segments):
+        if seg is None:
+            continue
+        segments.append(
+            {
+                "segment": s,
+                "T_target_source": np.asarray(seg.T_target_source, float).tolist(),
+                "T_keyframe0": np.asarray(animation.T_keyframe0[s], float).tolist(),
+            }
+        )
+    return {
+        "keyframes": animation.n_keyframes,
+        "stabilize": bool(animation.stabilize),
+        "segments": segments,
     }
-    with atomic_open(out / "frames.json", "w") as f:
-        json.dump(index, f, indent=1)
-    return names
+
+
+def _swap_in(tmp: Path, out: Path) -> None:
+    """Move the finished folder ``tmp`` onto ``out`` (replacing an old morph folder there)."""
+    if not out.exists():
+        os.replace(tmp, out)
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
+    os.rmdir(old)
+    os.replace(out, old)
+    try:
+        os.replace(tmp, out)
+    except BaseException:
+        os.replace(old, out)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def write_frames(
+    frames: Iterable[PointCloud],
+    times: ArrayLike,
+    out_dir: str | PathLike[str],
+    *,
+    overwrite: bool = True,
+    motion: Animation | None = None,
+) -> list[str]:
+    """Binary PLY frames ``frame_0000.ply`` ... and ``frames.json`` in ``out_dir`` (a :class:`FrameWriter`).
+
+    ``frames`` may be any iterable (a generator streams); ``times`` one per
+    frame. ``overwrite`` (default True here, for library use): replace an
+    earlier morph's folder (see :func:`check_frame_folder`). Returns the file names.
+    """
+    ts = np.atleast_1d(np.asarray(times, dtype=np.float64))
+    with FrameWriter(out_dir, overwrite=overwrite, motion=motion) as writer:
+        for cloud, t in zip(frames, ts, strict=True):
+            writer.write(cloud, float(t))
+    return writer.names

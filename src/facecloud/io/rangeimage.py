@@ -12,7 +12,8 @@ Each point keeps its pixel as the ``pixel`` attribute ((n, 2) int32, row and
 col), so later stages can use the image grid.
 
 Files: a depth image is a 16-bit PNG (integer units, mm for the shipped
-Kinect data), a float or integer TIFF, or a 2-d ``.npy``. Intrinsics come
+Kinect data), a float or integer TIFF, or a 2-d ``.npy``; an 8-bit image is
+refused (a preview or a colour image, not depth). Intrinsics come
 from a JSON file (``fx fy cx cy width height`` as in ``rap3df``; or Open3D's
 ``intrinsic_matrix`` (column-major 3x3); or ``K`` (row-major 3x3)), a mapping
 with those keys, or a :class:`~facecloud.cloud.Camera`. Next to
@@ -22,6 +23,12 @@ with those keys, or a :class:`~facecloud.cloud.Camera`. Next to
 :func:`write_range_image` writes a scan back in that layout: float32 depth
 TIFF, 8-bit colour PNG and intrinsics JSON, which :func:`read_range_image`
 reads back to the same pixels.
+
+Units: ``depth_unit_m`` in the intrinsics (metres per stored unit, e.g.
+0.001) gives a cloud in mm; without it the stored unit is taken to be mm.
+When the unit comes from there (no explicit ``depth_scale``), the median
+valid depth must put the face :data:`FACE_DEPTH_MM` (100-5000 mm) from the
+camera, or the file is refused with a message that says how to set the unit.
 """
 
 from __future__ import annotations
@@ -50,6 +57,9 @@ __all__ = [
     "read_scan",
     "write_range_image",
 ]
+
+FACE_DEPTH_MM = (100.0, 5000.0)
+"""A face scan's median depth lies in this range, mm (close-range scanners to room-size depth cameras)."""
 
 _COLOR_WORDS = ("color", "colour", "rgb")
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
@@ -254,8 +264,33 @@ def _read_image(path: Path, what: str) -> NDArray[Any]:
         raise
     except Exception as exc:  # imageio/Pillow/tifffile raise many types on corrupt files
         raise FormatError(
-            f"cannot read the {what} image: {type(exc).__name__}: {exc}", path
+            f"cannot read the {what} image: {_image_problem(path, exc)}", path
         ) from None
+
+
+_MAGIC = {
+    ".png": (b"\x89PNG\r\n\x1a\n",),
+    ".jpg": (b"\xff\xd8\xff",),
+    ".jpeg": (b"\xff\xd8\xff",),
+    ".tif": (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"),
+    ".tiff": (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"),
+}
+
+
+def _image_problem(path: Path, exc: Exception) -> str:
+    """What is wrong with an image file that did not decode, in words (no library hints)."""
+    ext = path.suffix.lower()
+    kind = ext[1:].upper().replace("JPEG", "JPG").replace("TIFF", "TIF")
+    magic = _MAGIC.get(ext)
+    if magic is not None:
+        with open(path, "rb") as f:
+            head = f.read(8)
+        if not head.startswith(magic):
+            return f"not a {kind} file (it does not start with the {kind} signature)"
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    if not text or "pip install" in text or "backend" in text.lower() or "plugin" in text.lower():
+        return f"corrupt or truncated {kind} file"
+    return f"corrupt {kind} file ({text})"
 
 
 def read_range_image(
@@ -294,6 +329,12 @@ def read_range_image(
         raise FormatError(
             f"depth image has dtype {depth.dtype}; expected integer or float depth", depth_path
         )
+    if depth.dtype.kind in "iu" and depth.dtype.itemsize == 1:
+        raise FormatError(
+            "depth image is 8-bit (values 0-255); depth needs 16-bit integers or floats "
+            "(an 8-bit image is a preview or a colour image, not a depth map)",
+            depth_path,
+        )
     h, w = depth.shape
     if intrinsics is None:
         if auto_intr is None:
@@ -310,9 +351,9 @@ def read_range_image(
             f"depth image is {w}x{h} but the intrinsics ({where}) are for {camera.width}x{camera.height}",
             depth_path,
         )
+    check_units = depth_scale is None
     if depth_scale is None:
-        unit = raw.get("depth_unit_m")
-        depth_scale = float(unit) * 1000.0 if isinstance(unit, int | float) and unit > 0 else 1.0
+        depth_scale = _depth_unit(raw, where) * 1000.0
     color_img = None
     color_file = auto_color if color == "auto" else (None if color is None else Path(color))
     if color_file is not None:
@@ -331,7 +372,49 @@ def read_range_image(
         raise InputError(exc.reason, depth_path) from None
     if len(cloud) == 0:
         raise FormatError("depth image has no valid pixels (all 0, negative or NaN)", depth_path)
+    if check_units:
+        _check_face_depth(depth, depth_scale, "depth_unit_m" in raw, where, depth_path)
     return cloud
+
+
+def _depth_unit(raw: Mapping[str, Any], where: str) -> float:
+    """Metres per stored depth unit: ``depth_unit_m`` of the intrinsics, or 0.001 (mm)."""
+    if "depth_unit_m" not in raw:
+        return 0.001
+    unit = raw["depth_unit_m"]
+    if isinstance(unit, bool) or not isinstance(unit, int | float) or not unit > 0:
+        raise InputError(
+            f"depth_unit_m = {unit!r}: expected a positive number, metres per depth unit "
+            "(0.001 for mm)",
+            where,
+        )
+    if not math.isfinite(unit):
+        raise InputError(f"depth_unit_m = {unit!r}: expected a finite number", where)
+    return float(unit)
+
+
+def _check_face_depth(
+    depth: NDArray[Any], scale: float, stated: bool, where: str, path: Path
+) -> None:
+    """Refuse depths whose median (times ``scale``, mm) cannot be a face's distance."""
+    z = depth.astype(np.float64).ravel() * scale
+    with np.errstate(invalid="ignore"):
+        z = z[np.isfinite(z) & (z > 0)]
+    median = float(np.median(z))
+    lo, hi = FACE_DEPTH_MM
+    if lo <= median <= hi:
+        return
+    unit = (
+        f"depth_unit_m {scale / 1000.0:g} in {where}"
+        if stated
+        else f"mm (no depth_unit_m in {where})"
+    )
+    raise FormatError(
+        f"depth values put the face {median:.4g} mm from the camera (median of {len(z)} "
+        f"pixels, read as {unit}); a face scan lies {lo:g}-{hi:g} mm away: set depth_unit_m "
+        "(metres per depth unit, e.g. 0.001 for mm, 1 for metres) in the intrinsics",
+        path,
+    )
 
 
 def read_scan(path: str | Path, **options: Any) -> PointCloud:

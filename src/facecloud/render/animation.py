@@ -25,6 +25,7 @@ from facecloud.errors import InputError
 
 if TYPE_CHECKING:
     from facecloud.config import RenderConfig
+    from facecloud.render.camera import SceneBounds
 
 __all__ = [
     "ANIMATION_SUFFIXES",
@@ -60,7 +61,8 @@ def read_sequence(
 
     An input is a cloud file, or a morph output folder holding ``frames.json``
     = ``{"frames": [{"t": float, "path": "file.ply"}, ...]}`` (paths relative to
-    the folder). Plain files get ``t`` evenly spaced in [0, 1] over the whole list.
+    the folder, inside it: an absolute path or one through ``..`` is refused).
+    Plain files get ``t`` evenly spaced in [0, 1] over the whole list.
     """
     items = [inputs] if isinstance(inputs, str | os.PathLike) else list(inputs)
     if not items:
@@ -75,7 +77,7 @@ def read_sequence(
             try:
                 data = json.loads(index.read_text(encoding="utf-8"))
                 frames = data["frames"]
-                entries = [(float(f["t"]), p / str(f["path"])) for f in frames]
+                entries = [(float(f["t"]), _inside(p, str(f["path"]), index)) for f in frames]
             except (json.JSONDecodeError, UnicodeDecodeError) as exc:
                 raise InputError(f"not valid JSON: {exc}", index) from None
             except (KeyError, TypeError, ValueError):
@@ -94,6 +96,18 @@ def read_sequence(
         (t if t is not None else (i / (n - 1) if n > 1 else 0.0), path)
         for i, (t, path) in enumerate(out)
     ]
+
+
+def _inside(folder: Path, rel: str, index: Path) -> Path:
+    """``folder / rel`` for a frames.json entry, refusing paths that leave the folder."""
+    from pathlib import PurePosixPath, PureWindowsPath
+
+    parts = PurePosixPath(rel.replace("\\", "/")).parts
+    if not rel or PurePosixPath(rel).is_absolute() or PureWindowsPath(rel).drive or ".." in parts:
+        raise InputError(
+            f"frame path {rel!r} leaves the folder (expected a file name inside it)", index
+        )
+    return folder / rel
 
 
 def _even(image: NDArray[np.uint8], background: NDArray[np.uint8]) -> NDArray[np.uint8]:
@@ -155,7 +169,8 @@ class AnimationWriter:
         self.background = background
         self._stack: contextlib.ExitStack | None = None
         self._tmp: Path | None = None
-        self._frames: list[NDArray[np.uint8]] = []
+        self._spool: Any = None  # GIF: rendered frames wait on disk, not in memory
+        self._shape: tuple[int, ...] | None = None
         self._ffmpeg: Any = None
         self.count = 0
         bg = np.asarray(background, dtype=np.float64)
@@ -202,7 +217,19 @@ class AnimationWriter:
         self.open()
         image = np.ascontiguousarray(np.asarray(image, dtype=np.uint8)[..., :3])
         if self.suffix == ".gif":
-            self._frames.append(image)
+            if self._spool is None:
+                import tempfile
+
+                # lives across append calls; closed by close() or _abort()
+                self._spool = tempfile.TemporaryFile(  # noqa: SIM115
+                    dir=self.path.parent, prefix=".gif-frames."
+                )
+                self._shape = image.shape
+            if image.shape != self._shape:
+                raise InputError(
+                    f"animation frames differ in size: {image.shape} after {self._shape}", self.path
+                )
+            self._spool.write(image.tobytes())
         else:
             image = _even(image, self._bg)
             if self._ffmpeg is None:
@@ -233,16 +260,7 @@ class AnimationWriter:
             raise InputError("animation has no frames", self.path)
         try:
             if self.suffix == ".gif":
-                import imageio.v3 as iio
-
-                iio.imwrite(
-                    self._tmp,
-                    np.stack(self._frames),
-                    extension=".gif",
-                    duration=1000.0 / self.fps,
-                    loop=0,
-                )
-                self._frames = []
+                self._write_gif()
             elif self._ffmpeg is not None:
                 self._ffmpeg.close()
                 self._ffmpeg = None
@@ -254,6 +272,35 @@ class AnimationWriter:
         stack.close()
         return self.path
 
+    def _write_gif(self) -> None:
+        """Encode the spooled frames with Pillow, the bytes ``imageio.v3.imwrite`` gives for a
+        stack of them (Pillow keeps each frame as an 8-bit palette image until the end)."""
+        from PIL import Image
+
+        assert self._shape is not None and self._tmp is not None
+        nbytes = int(np.prod(self._shape))
+        spool, shape, count = self._spool, self._shape, self.count
+
+        def images():
+            spool.seek(0)
+            for _ in range(count):
+                yield Image.fromarray(np.frombuffer(spool.read(nbytes), np.uint8).reshape(shape))
+
+        frames = images()
+        first = next(frames)
+        options: dict[str, Any] = {"format": "GIF", "duration": 1000.0 / self.fps, "loop": 0}
+        if count > 1:
+            options.update(save_all=True, append_images=frames)
+        with open(self._tmp, "wb") as f:
+            first.save(f, **options)
+        self._close_spool()
+
+    def _close_spool(self) -> None:
+        if self._spool is not None:
+            with contextlib.suppress(OSError):
+                self._spool.close()
+            self._spool = None
+
     def _abort(
         self,
         exc_type: type[BaseException] | None,
@@ -264,7 +311,7 @@ class AnimationWriter:
             with contextlib.suppress(Exception):
                 self._ffmpeg.close()
             self._ffmpeg = None
-        self._frames = []
+        self._close_spool()
         if self._stack is not None:
             stack, self._stack = self._stack, None
             # hand the failure to atomic_path so it removes the temporary file
@@ -328,7 +375,9 @@ def _view(config: RenderConfig) -> dict[str, Any]:
 
 
 def _fit_camera(
-    clouds: PointCloud | Sequence[PointCloud], config: RenderConfig, margin: float = 0.05
+    clouds: PointCloud | Sequence[PointCloud] | SceneBounds,
+    config: RenderConfig,
+    margin: float = 0.05,
 ) -> Camera:
     """:func:`~facecloud.render.fit_camera` with the size and view of ``config``."""
     from facecloud.render.camera import fit_camera
@@ -352,17 +401,36 @@ def _render(
 
 
 def _progress(items: Sequence[Any], label: str, show: bool) -> Iterable[Any]:
+    """``items``, with a rich bar on stderr (done / total, elapsed, time left) when ``show``
+    and stderr is a terminal."""
     if not show:
         yield from items
         return
     from rich.console import Console
-    from rich.progress import track
 
     console = Console(stderr=True)
     if not console.is_terminal:  # no bar (and no stray blank lines) in logs and pipes
         yield from items
         return
-    yield from track(items, description=label, total=len(items), transient=True, console=console)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("left"),
+        TimeRemainingColumn(),
+    )
+    with Progress(*columns, console=console, transient=True) as bar:
+        yield from bar.track(items, total=len(items), description=label)
 
 
 def render_files(
@@ -384,9 +452,13 @@ def render_files(
     config : a :class:`~facecloud.config.RenderConfig` (default: its defaults).
         The overlay uses its size, view and frame rate; the surfel look
         (``radius_scale``, ``shading``) applies to plain renderings only.
-    Returns ``out``.
+    A sequence streams: its frames are read once for the camera (one view
+    fitted to all of them, :class:`~facecloud.render.camera.SceneBounds`) and
+    once more to render, one at a time (memory independent of the frame count).
+    ``progress`` shows a bar. Returns ``out``.
     """
     from facecloud.io import read
+    from facecloud.render.camera import SceneBounds
     from facecloud.render.image import render_overlay
 
     out = Path(out)
@@ -397,42 +469,50 @@ def render_files(
             out,
         )
     settings = _settings(config)
-    frames = read_sequence(inputs)
-    clouds = [read(p) for _, p in _progress(frames, "reading", progress)]
+    paths = [p for _, p in read_sequence(inputs)]
     if suffix in IMAGE_SUFFIXES:
-        return write_image(_image(clouds, out, settings, overlay), out)
+        return write_image(_image(paths, out, settings, overlay), out)
+    if not settings.fps > 0:
+        raise InputError(f"fps must be > 0, got {settings.fps}")
+    bounds = SceneBounds()
+    for p in _progress(paths, "reading", progress and len(paths) > 1):
+        bounds.add(read(p))
+    camera = _fit_camera(bounds, settings)
+    source = target = None
     if overlay:
-        source, target = clouds[0], clouds[-1]
-        camera = _fit_camera(clouds, settings)
-        with AnimationWriter(out, settings, camera=camera) as anim:
-            for cloud in _progress(clouds, "rendering", progress):
+        source, target = read(paths[0]), read(paths[-1])
+    with AnimationWriter(out, settings, camera=camera) as anim:
+        for p in _progress(paths, "rendering", progress):
+            cloud = read(p)
+            if overlay:
                 anim.append_image(render_overlay(source, target, cloud, camera))
-        return out
-    return write_animation(clouds, out, settings, progress=progress)
+            else:
+                anim.append_image(_render(cloud, camera, settings, (1.0, 1.0, 1.0)))
+    return out
 
 
-def _image(
-    clouds: list[PointCloud], out: Path, config: RenderConfig, overlay: bool
-) -> NDArray[np.uint8]:
-    """The one image of :func:`render_files`: ``clouds[0]``, or with ``overlay``
-    SOURCE TARGET [FRAME] (a longer sequence: first, last and middle)."""
+def _image(paths: list[Path], out: Path, config: RenderConfig, overlay: bool) -> NDArray[np.uint8]:
+    """The one image of :func:`render_files`: ``paths[0]``, or with ``overlay``
+    SOURCE TARGET [FRAME] (a longer sequence: first, last and middle); reads only those."""
+    from facecloud.io import read
     from facecloud.render.image import render, render_overlay
 
     if overlay:
-        if len(clouds) < 2:
+        if len(paths) < 2:
             raise InputError("--overlay needs SOURCE TARGET [FRAME] (or a morph folder)")
-        if len(clouds) == 3:
-            source, target, frame = clouds
+        if len(paths) == 3:
+            picked = paths
         else:
-            source, target = clouds[0], clouds[-1]
-            frame = clouds[len(clouds) // 2] if len(clouds) > 3 else None
-        return render_overlay(source, target, frame, **_view(config))
-    if len(clouds) != 1:
+            picked = [paths[0], paths[-1]] + ([paths[len(paths) // 2]] if len(paths) > 3 else [])
+        clouds = [read(p) for p in picked]
+        frame = clouds[2] if len(clouds) == 3 else None
+        return render_overlay(clouds[0], clouds[1], frame, **_view(config))
+    if len(paths) != 1:
         raise InputError(
-            f"a {out.suffix.lower()} image holds one cloud, got {len(clouds)}; "
+            f"a {out.suffix.lower()} image holds one cloud, got {len(paths)}; "
             "write .gif or .mp4 for a sequence",
             out,
         )
     return render(
-        clouds[0], **_view(config), radius_scale=config.radius_scale, shading=config.shading
+        read(paths[0]), **_view(config), radius_scale=config.radius_scale, shading=config.shading
     )

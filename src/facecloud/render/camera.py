@@ -15,7 +15,33 @@ from numpy.typing import ArrayLike, NDArray
 from facecloud.cloud import Camera, PointCloud, as_points
 from facecloud.errors import InputError
 
-__all__ = ["bounding_sphere", "fit_camera", "look_at"]
+__all__ = [
+    "MAX_PIXELS",
+    "SceneBounds",
+    "bounding_sphere",
+    "check_image_size",
+    "face_down",
+    "fit_camera",
+    "look_at",
+]
+
+MAX_PIXELS = 4096 * 4096
+"""Largest image rendered (width x height): the renderer needs about 100 bytes a pixel."""
+
+
+def check_image_size(
+    width: object, height: object, names: tuple[str, str] = ("width", "height")
+) -> None:
+    """Refuse an image size before anything is allocated: whole pixels, at least 1, at most
+    :data:`MAX_PIXELS` in all. ``names`` say where the two values came from (in messages)."""
+    for value, name in ((width, names[0]), (height, names[1])):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+            raise InputError(f"{name} must be a positive whole number of pixels, got {value!r}")
+    if int(width) * int(height) > MAX_PIXELS:  # type: ignore[call-overload]
+        raise InputError(
+            f"{names[0]} x {names[1]} = {width} x {height} is {int(width) * int(height)} pixels "  # type: ignore[call-overload]
+            f"(at most {MAX_PIXELS}, e.g. 4096 x 4096: rendering takes about 100 bytes a pixel)"
+        )
 
 
 def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -56,8 +82,71 @@ def bounding_sphere(xyz: ArrayLike) -> tuple[NDArray[np.float64], float]:
     return centre, max(radius, 1e-9)
 
 
+class SceneBounds:
+    """What :func:`fit_camera` needs of a sequence, gathered one cloud at a time.
+
+    For a sequence too long to hold (``render DIR``): :meth:`add` each cloud,
+    then pass the bounds to :func:`fit_camera` instead of the clouds; memory
+    is independent of the frame count (per cloud, the few points of its
+    convex hull that can be farthest from any centre). The camera is the one
+    :func:`fit_camera` fits to the whole list.
+    """
+
+    def __init__(self) -> None:
+        self.lo: NDArray[np.float64] | None = None
+        self.hi: NDArray[np.float64] | None = None
+        self.far: list[NDArray[np.float64]] = []
+        self.normal_sum = np.zeros(3)
+        self.normal_count = 0
+        self.sensor: Camera | None = None
+        self.first: PointCloud | None = None
+        self.n_clouds = 0
+
+    def add(self, cloud: PointCloud) -> None:
+        """Take ``cloud``'s extent, normals and (for the first cloud) camera and shape into account."""
+        if self.n_clouds == 0:
+            self.sensor = cloud.camera
+        self.n_clouds += 1
+        if cloud.normals is not None and len(cloud):
+            self.normal_sum = self.normal_sum + cloud.normals.sum(axis=0)
+        if cloud.normals is not None:
+            self.normal_count += len(cloud)
+        if not len(cloud):
+            return
+        if self.first is None:
+            self.first = cloud
+        lo, hi = cloud.xyz.min(axis=0), cloud.xyz.max(axis=0)
+        self.lo = lo if self.lo is None else np.minimum(self.lo, lo)
+        self.hi = hi if self.hi is None else np.maximum(self.hi, hi)
+        self.far.append(_hull_points(cloud.xyz))
+
+    def sphere(self) -> tuple[NDArray[np.float64], float]:
+        """Centre and radius of :func:`bounding_sphere` of every point added."""
+        if self.lo is None or self.hi is None:
+            raise InputError("cannot fit a view to an empty cloud")
+        centre = 0.5 * (self.lo + self.hi)
+        pts = np.concatenate(self.far)
+        radius = float(np.sqrt(((pts - centre) ** 2).sum(axis=1).max()))
+        return centre, max(radius, 1e-9)
+
+
+def _hull_points(xyz: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The points that can be the farthest from some centre: the convex hull's vertices
+    (and the points Qhull found on its facets); all points when there is no hull (flat)."""
+    if len(xyz) < 16:
+        return xyz
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        hull = ConvexHull(xyz, qhull_options="Qc")
+    except (QhullError, ValueError):
+        return xyz
+    keep = np.union1d(hull.vertices, hull.coplanar[:, 0] if len(hull.coplanar) else [])
+    return xyz[keep.astype(np.intp)]
+
+
 def fit_camera(
-    clouds: PointCloud | Sequence[PointCloud],
+    clouds: PointCloud | Sequence[PointCloud] | SceneBounds,
     *,
     width: int = 512,
     height: int = 512,
@@ -70,6 +159,7 @@ def fit_camera(
 ) -> Camera:
     """A camera whose view holds the bounding sphere of ``clouds``, orbited by azimuth/elevation.
 
+    ``clouds``: one cloud, a sequence, or the :class:`SceneBounds` of a sequence.
     Viewing direction, in order of preference:
 
     1. ``sensor`` (default: the first cloud's ``camera``): the camera sits on the
@@ -80,26 +170,49 @@ def fit_camera(
        front of the face at 5 sphere radii;
     3. the scan convention: the face looks toward -z, so the camera looks along +z.
 
-    ``roll`` (degrees) turns the picture counter-clockwise about the view axis
-    (for data whose "up" is not the frame's -y).
-    ``down`` (3,) overrides the image-down direction (default: the sensor's +y,
-    else the cloud frame's +y, which is down in a scan's OpenCV frame).
+    Image "down" (without ``sensor``): the cloud frame's +y (down in a scan's
+    OpenCV frame), unless the face's own long axis (its principal axis across
+    the view, a face being taller than wide) lies along another axis of the
+    cloud frame: then that axis, signed by the nose (:func:`face_down`), so a
+    face captured sideways is upright.
+    ``roll`` (degrees) turns the picture counter-clockwise about the view axis.
+    ``down`` (3,) overrides the image-down direction.
     ``azimuth`` (degrees) moves the camera toward its right, i.e. toward the
     face's left side; ``elevation`` (degrees) raises it to look from above. The
     orbit is about the sphere centre. ``margin`` is the free border, as a
     fraction of the sphere.
     """
-    seq = [clouds] if isinstance(clouds, PointCloud) else list(clouds)
-    if not seq or not any(len(c) for c in seq):
-        raise InputError("cannot fit a view to an empty cloud")
-    xyz = np.concatenate([c.xyz for c in seq if len(c)])
-    centre, radius = bounding_sphere(xyz)
+    check_image_size(width, height)
+    if isinstance(clouds, SceneBounds):
+        bounds = clouds
+        if bounds.first is None:
+            raise InputError("cannot fit a view to an empty cloud")
+        centre, radius = bounds.sphere()
+        nsum, count, first = bounds.normal_sum, bounds.normal_count, bounds.first
+        if sensor is None:
+            sensor = bounds.sensor
+    else:
+        seq = [clouds] if isinstance(clouds, PointCloud) else list(clouds)
+        if not seq or not any(len(c) for c in seq):
+            raise InputError("cannot fit a view to an empty cloud")
+        xyz = np.concatenate([c.xyz for c in seq if len(c)])
+        centre, radius = bounding_sphere(xyz)
+        nsum = sum(
+            (c.normals.sum(axis=0) for c in seq if c.normals is not None and len(c)), np.zeros(3)
+        )
+        count = sum(len(c) for c in seq if c.normals is not None)
+        first = next(c for c in seq if len(c))
+        if sensor is None:
+            sensor = seq[0].camera
     if radius <= 1e-9 * max(1.0, float(np.abs(centre).max())):  # one point: a unit-radius view
         radius = 1.0
-    if sensor is None:
-        sensor = seq[0].camera
-    back, dist, default_down = _view_direction(seq, centre, radius, sensor)
-    d = default_down if down is None else np.asarray(down, dtype=np.float64).reshape(3)
+    back, dist, default_down = _view_direction(nsum, count, centre, radius, sensor)
+    if down is not None:
+        d = np.asarray(down, dtype=np.float64).reshape(3)
+    elif sensor is None:
+        d = face_down(first.xyz, back, default_down)
+    else:
+        d = default_down
     T = _orbit(centre, dist, back, d, azimuth, elevation, roll)
     half_angle = np.arcsin(min(radius * (1.0 + margin) / dist, 0.999))
     f = 0.5 * min(width, height) / np.tan(half_angle)
@@ -115,14 +228,19 @@ def fit_camera(
 
 
 def _view_direction(
-    seq: list[PointCloud], centre: NDArray[np.float64], radius: float, sensor: Camera | None
+    normal_sum: NDArray[np.float64],
+    normal_count: int,
+    centre: NDArray[np.float64],
+    radius: float,
+    sensor: Camera | None,
 ) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
     """Where the un-orbited camera sits: ``(back, dist, down)``.
 
     ``back`` (3,) unit, from the sphere ``centre`` toward the camera; ``dist``
     its distance (cloud unit, at least 5 sphere radii); ``down`` (3,) the
     default image-down direction. In order of preference: toward ``sensor``,
-    along the mean normal of ``seq``, toward -z (see :func:`fit_camera`).
+    along the mean normal (``normal_sum / normal_count``), toward -z (see
+    :func:`fit_camera`).
     """
     default_down = np.array([0.0, 1.0, 0.0])
     if sensor is not None:
@@ -133,13 +251,87 @@ def _view_direction(
         default_down = sensor.T_cloud_camera[:3, 1].copy()
     else:
         dist = 5.0 * radius
-        nsum = sum(
-            (c.normals.sum(axis=0) for c in seq if c.normals is not None and len(c)), np.zeros(3)
-        )
-        count = sum(len(c) for c in seq if c.normals is not None)
-        mean_n = nsum / max(count, 1)
+        mean_n = normal_sum / max(normal_count, 1)
         back = _unit(mean_n) if np.linalg.norm(mean_n) > 0.2 else np.array([0.0, 0.0, -1.0])
     return back, dist, default_down
+
+
+ANISOTROPY = 1.2
+"""A face's long axis counts when its variance across the view exceeds the short axis's by this factor."""
+
+
+def face_down(
+    xyz: ArrayLike, back: ArrayLike, default: ArrayLike = (0.0, 1.0, 0.0)
+) -> NDArray[np.float64]:
+    """The image-down direction for a face without a sensor: ``default`` or a cloud-frame axis.
+
+    xyz : (n, 3) the face, mm (a subsample is used); back : (3,) unit, from the
+    face toward the viewer; default : (3,) the down used so far (+y).
+
+    The face's long axis is its first principal axis across the view (faces
+    are taller than wide; the variance ratio must exceed :data:`ANISOTROPY`),
+    snapped to the nearest cloud-frame axis. When that is ``default``'s axis,
+    or the cue below is ambiguous, ``default`` is returned unchanged (the scans
+    of a camera frame keep exactly their view). Otherwise the axis is signed
+    by the nose: the nasal ridge runs up from the tip (the midline stands out
+    of the cheeks above the tip, not below it), measured 10 and 15 mm from the
+    tip; both must agree.
+    """
+    pts = as_points(xyz)
+    back = _unit(np.asarray(back, dtype=np.float64).reshape(3))
+    default = np.asarray(default, dtype=np.float64).reshape(3)
+    if len(pts) < 50:
+        return default
+    pts = pts[:: max(1, len(pts) // 20000)]
+    q = pts - pts.mean(axis=0)
+    flat = q - np.outer(q @ back, back)
+    w, V = np.linalg.eigh(np.cov(flat.T))
+    if w[1] <= 0 or w[2] < ANISOTROPY * w[1]:
+        return default
+    long_axis = V[:, 2]
+    axes = np.eye(3)
+    across = axes - np.outer(axes @ back, back)
+    score = np.abs(across @ long_axis) / np.maximum(np.linalg.norm(across, axis=1), 1e-12)
+    k = int(np.argmax(score))
+    if abs(default[k]) == np.linalg.norm(default) or score[k] < 0.9:
+        return default
+    up = _nose_up(q, back, axes[k])
+    if up == 0:
+        return default
+    return -up * axes[k]
+
+
+def _nose_up(q: NDArray[np.float64], back: NDArray[np.float64], axis: NDArray[np.float64]) -> int:
+    """+1 when ``axis`` points up the face (from the nose tip toward the forehead), -1 down, 0 unsure.
+
+    ``q`` (n, 3): points minus their mean, mm; ``back`` toward the viewer.
+    """
+    from scipy.spatial import cKDTree
+
+    v_dir = _unit(axis - (axis @ back) * back)
+    lateral = np.cross(back, v_dir)
+    depth, v, lat = q @ back, q @ v_dir, q @ lateral
+    central = np.flatnonzero(
+        (np.abs(lat - np.median(lat)) < 60.0) & (np.abs(v - np.median(v)) < 60.0)
+    )
+    if len(central) < 12:
+        return 0
+    _, nb = cKDTree(q).query(q[central], k=12)
+    tip = central[int(np.argmax(depth[nb].mean(axis=1)))]
+
+    def ridge(offset: float) -> float:
+        band = np.abs(v - (v[tip] + offset)) < 3.0
+        d_lat = np.abs(lat - lat[tip])
+        mid, side = band & (d_lat < 3.0), band & (np.abs(d_lat - 15.0) < 3.0)
+        if mid.sum() < 1 or side.sum() < 2:
+            return np.nan
+        return float(np.median(depth[mid]) - np.median(depth[side]))
+
+    votes = [ridge(+d) - ridge(-d) for d in (10.0, 15.0)]
+    if not all(np.isfinite(votes)) or min(abs(x) for x in votes) < 2.0:
+        return 0
+    signs = {int(np.sign(x)) for x in votes}
+    return signs.pop() if len(signs) == 1 else 0
 
 
 def _orbit(

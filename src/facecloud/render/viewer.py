@@ -2,18 +2,30 @@
 
 The page (template ``viewer.html``, shipped with the package) is a small
 WebGL 1 point viewer written for facecloud: time slider and play button,
-orbit (drag) and zoom (wheel), point size, shading on/off. Frame data is
-embedded as base64:
+orbit (drag) and zoom (wheel), point size, shading on/off.
 
-* positions as uint16 per axis, relative to the bounding box of all frames
-  (error <= extent / 65535: ~3 micrometres on a 200 mm face);
-* colours as uint8, normals as int8, sprite radii (the surfel radii of the
-  renderer) as uint8 relative to the largest;
-* identical arrays (a colour or normal field that does not change) are stored once.
+The data is stored per *piece*: a time span over which every frame has the
+same points in the same order, given by its two end states ``a`` (at
+``t_a``) and ``b`` (at ``t_b``) in a base frame, and a rigid motion ``M(t)``.
+The frame at ``t`` is ``M(t) (a + m (b - a))`` with ``m = (t - t_a) / (t_b - t_a)``
+(normals, colours, sprite radii and opacity blended the same way). Pieces:
 
-When every frame has the same number of points (a morph sequence: point i is
-the same skin point in every frame), the viewer interpolates between frames
-for smooth playback.
+* of a morph (an :class:`~facecloud.pipeline.Animation`, or a morph folder
+  with ``motion.json``): one per segment, the morph's own formula
+  (:class:`~facecloud.interpolation.Segment`): base ``xyz0 + u d_xyz``, ``M`` the
+  screw motion ``T(u)`` (``u = t - s``), or the fixed ``T_keyframe0`` of a
+  stabilised morph. The page's size does not depend on the number of frames;
+  positions are exact at every ``t`` (up to the quantisation below);
+* otherwise (plain clouds, a folder without ``motion.json``): one piece per
+  pair of consecutive frames with the same point count, ``M`` the identity
+  (linear blending between frames; the page grows with the frames).
+
+Encoding (base64 blobs, identical arrays stored once): positions as uint16
+per axis relative to the piece's bounding box (error <= extent / 65535:
+~3 micrometres on a 200 mm face), colours and opacity as uint8, normals as
+int8, sprite radii (the surfel radii of the renderer) as uint8 relative to
+the largest. A per-point ``opacity`` attribute in [0, 1] (PLY property
+``opacity``) becomes the points' alpha; without it points are opaque.
 """
 
 from __future__ import annotations
@@ -23,6 +35,7 @@ import hashlib
 import json
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -33,9 +46,11 @@ from numpy.typing import NDArray
 from facecloud._atomic import atomic_open
 from facecloud.cloud import PointCloud
 from facecloud.errors import InputError
+from facecloud.registration import interpolate_rigid
 
 if TYPE_CHECKING:
     from facecloud.config import RenderConfig
+    from facecloud.pipeline import Animation
 
 __all__ = ["view_files", "viewer_html", "write_viewer"]
 
@@ -56,6 +71,71 @@ class _Blobs:
         return self._index[key]
 
 
+@dataclass
+class Motion:
+    """A piece's rigid motion ``M(t) = A T(t - s)``: ``T(u)`` the screw motion from the
+    identity to ``T`` (:func:`facecloud.registration.interpolate_rigid`; None = identity)."""
+
+    s: int
+    T: NDArray[np.float64] | None
+    A: NDArray[np.float64]
+
+    def at(self, t: float) -> NDArray[np.float64]:
+        """(4, 4) ``M(t)``."""
+        if self.T is None:
+            return self.A
+        return self.A @ interpolate_rigid(self.T, t - self.s)
+
+    def record(self) -> dict[str, Any]:
+        """The page's form: ``s``, the twist ``[omega (3), v (3)]`` of ``T`` (``T = exp``
+        of it: rotation vector ``omega``, translation ``V(omega) v``) and ``A`` column-major."""
+        twist = [0.0] * 6 if self.T is None else _twist(self.T)
+        return {"s": self.s, "twist": twist, "A": self.A.T.ravel().tolist()}
+
+
+@dataclass
+class Piece:
+    """Frames ``t_lo <= t <= t_hi`` as ``M(t) (a + m (b - a))``, ``m = (t - t_a) / (t_b - t_a)``
+    (0 when ``t_b == t_a``); ``a``, ``b`` in the base frame, same points in the same order.
+    ``k``: the index of the first frame (of the page's list) the piece shows; it shows
+    every frame up to the next piece's ``k``, its time clamped to ``t_lo``..``t_hi``."""
+
+    k: int
+    t_lo: float
+    t_hi: float
+    t_a: float
+    t_b: float
+    a: PointCloud
+    b: PointCloud
+    motion: Motion | None = None
+
+    def frame(self, t: float) -> PointCloud:
+        """The frame at ``t`` (positions and normals; clamped to the piece's span)."""
+        t = min(max(t, min(self.t_lo, self.t_hi)), max(self.t_lo, self.t_hi))
+        m = (t - self.t_a) / (self.t_b - self.t_a) if self.t_b > self.t_a else 0.0
+        xyz = self.a.xyz + m * (self.b.xyz - self.a.xyz)
+        nrm = _normals(self.a) + m * (_normals(self.b) - _normals(self.a))
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+        cloud = PointCloud(xyz, normals=nrm)
+        return cloud if self.motion is None else cloud.transform(self.motion.at(t))
+
+
+def _twist(T: NDArray[np.float64]) -> list[float]:
+    from scipy.spatial.transform import Rotation
+
+    omega = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    th = float(np.linalg.norm(omega))
+    W = np.array(
+        [[0.0, -omega[2], omega[1]], [omega[2], 0.0, -omega[0]], [-omega[1], omega[0], 0.0]]
+    )
+    if th < 1e-6:
+        V = np.eye(3) + 0.5 * W + W @ W / 6.0
+    else:
+        V = np.eye(3) + (1 - np.cos(th)) / th**2 * W + (th - np.sin(th)) / th**3 * (W @ W)
+    v = np.linalg.solve(V, T[:3, 3])
+    return [*map(float, omega), *map(float, v)]
+
+
 def _normals(cloud: PointCloud) -> NDArray[np.float64]:
     if cloud.normals is not None:
         return cloud.normals
@@ -66,8 +146,108 @@ def _normals(cloud: PointCloud) -> NDArray[np.float64]:
     return fit_planes(cloud.xyz, k=10)[0]  # the viewer shades two-sided: sign does not matter
 
 
+# -- pieces from the three kinds of input ----------------------------------------------
+
+
+def pieces_of_animation(animation: Animation, times: Sequence[float]) -> list[Piece]:
+    """One piece per segment the ``times`` (non-decreasing) fall in, from the segment itself
+    (exact at every t)."""
+    from facecloud.pipeline import segments_for
+
+    K = animation.n_keyframes
+    ts = np.asarray(times, dtype=np.float64)
+    if np.any(np.diff(ts) < 0):
+        raise InputError("viewer: the frame times of an Animation must not decrease")
+    of = np.minimum(np.floor(ts).astype(int), K - 2)
+    out = []
+    for s in segments_for(ts, K):
+        seg = animation.segments[s]
+        if seg is None:
+            raise InputError(f"viewer: segment {s} (keyframes {s} and {s + 1}) was not computed")
+        a, b = seg.frame(0.0, stabilize=True), seg.frame(1.0, stabilize=True)
+        if animation.stabilize:
+            motion = Motion(s, None, np.asarray(animation.T_keyframe0[s], float))
+        else:
+            motion = Motion(s, np.asarray(seg.T_target_source, float), np.eye(4))
+        k = int(np.flatnonzero(of == s)[0])
+        out.append(Piece(k, float(s), float(s + 1), float(s), float(s + 1), a, b, motion))
+    return out
+
+
+def pieces_of_frames(frames: Sequence[PointCloud], times: Sequence[float]) -> list[Piece]:
+    """Consecutive frames with the same point count blend linearly; a frame unlike both its
+    neighbours shows as a still."""
+    out: list[Piece] = []
+    n = len(frames)
+    for i in range(n):
+        t = float(times[i])
+        if i + 1 < n and len(frames[i + 1]) == len(frames[i]):
+            t1 = float(times[i + 1])
+            out.append(Piece(i, t, t1, t, t1, frames[i], frames[i + 1]))
+        elif i == 0 or len(frames[i - 1]) != len(frames[i]):
+            out.append(Piece(i, t, t, t, t, frames[i], frames[i]))
+    return out
+
+
+def _read_motion(folder: Path) -> dict[str, Any] | None:
+    """``motion.json`` of a morph folder (see :func:`facecloud.io.outputs.motion_record`), or None."""
+    path = folder / "motion.json"
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        K = int(data["keyframes"])
+        stabilize = bool(data["stabilize"])
+        segs = {
+            int(e["segment"]): (
+                np.asarray(e["T_target_source"], float).reshape(4, 4),
+                np.asarray(e["T_keyframe0"], float).reshape(4, 4),
+            )
+            for e in data["segments"]
+        }
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError):
+        raise InputError(
+            'expected {"keyframes": K, "stabilize": bool, "segments": [{"segment": s, '
+            '"T_target_source": 4x4, "T_keyframe0": 4x4}, ...]}',
+            path,
+        ) from None
+    if K < 2 or any(not np.isfinite(T).all() or not np.isfinite(A).all() for T, A in segs.values()):
+        raise InputError("keyframes must be >= 2 and the transforms finite", path)
+    return {"keyframes": K, "stabilize": stabilize, "segments": segs}
+
+
+def pieces_of_morph_folder(
+    entries: list[tuple[float, Path]], motion: dict[str, Any], read: Any
+) -> list[Piece] | None:
+    """One piece per segment from its first and last frame, the motion undone (None when the
+    folder does not fit ``motion``: a segment missing, point counts differing)."""
+    K = motion["keyframes"]
+    ts = np.asarray([t for t, _ in entries], dtype=np.float64)
+    if np.any(np.diff(ts) < 0) or ts.min() < 0 or ts.max() > K - 1:
+        return None
+    of = np.minimum(np.floor(ts).astype(int), K - 2)
+    out = []
+    for s in sorted(set(of.tolist())):
+        if s not in motion["segments"]:
+            return None
+        T, A = motion["segments"][s]
+        mo = Motion(s, None, A) if motion["stabilize"] else Motion(s, T, np.eye(4))
+        idx = np.flatnonzero(of == s)
+        ends = []
+        for i in (idx[0], idx[-1]):
+            ends.append(read(entries[i][1]).transform(np.linalg.inv(mo.at(float(ts[i])))))
+        if len(ends[0]) != len(ends[1]):
+            return None
+        t_a, t_b = float(ts[idx[0]]), float(ts[idx[-1]])
+        out.append(Piece(int(idx[0]), t_a, float(s + 1), t_a, t_b, ends[0], ends[1], mo))
+    return out
+
+
+# -- the page ---------------------------------------------------------------------------
+
+
 def viewer_html(
-    frames: Sequence[PointCloud],
+    frames: Sequence[PointCloud] | Animation,
     times: Sequence[float] | None = None,
     *,
     title: str = "facecloud viewer",
@@ -80,26 +260,61 @@ def viewer_html(
     """The viewer page as a string (see :func:`write_viewer`).
 
     Raises :class:`~facecloud.errors.InputError` when there are no frames, a
-    frame is empty, not a PointCloud or not finite, or ``times`` does not
-    match the frames.
+    frame is empty, not a PointCloud or not finite, ``times`` does not
+    match the frames, or the frame rate is not positive.
     """
-    frames = list(frames)
-    times = _check_frames(frames, times)
-    lo = np.min([c.xyz.min(axis=0) for c in frames], axis=0)
-    hi = np.max([c.xyz.max(axis=0) for c in frames], axis=0)
-    size = np.maximum(hi - lo, 1e-12)
+    if not (np.isfinite(fps) and fps > 0):
+        raise InputError(f"viewer: fps must be > 0, got {fps}")
+    if _is_animation(frames):
+        if times is None:
+            raise InputError("viewer: an Animation needs the frame times")
+        times = [float(t) for t in times]
+        pieces = pieces_of_animation(frames, times)  # type: ignore[arg-type]
+    else:
+        frames = list(frames)  # type: ignore[arg-type]
+        times = _check_frames(frames, times)
+        pieces = pieces_of_frames(frames, times)
+    return _page(pieces, times, title, fps, background, azimuth, elevation, roll)
+
+
+def _is_animation(obj: object) -> bool:
+    return hasattr(obj, "segments") and hasattr(obj, "T_keyframe0")
+
+
+def _page(
+    pieces: list[Piece],
+    times: Sequence[float],
+    title: str,
+    fps: float,
+    background: Sequence[float],
+    azimuth: float,
+    elevation: float,
+    roll: float,
+) -> str:
+    """The HTML of ``pieces`` played over the frame ``times``."""
+    for p in pieces:
+        for end in (p.a, p.b):
+            if not np.isfinite(end.xyz).all():
+                raise InputError(
+                    "viewer: a frame has nan/inf coordinates; expected finite positions"
+                )
     blobs = _Blobs()
-    entries, r_max = _encode_frames(frames, times, lo, size, blobs)
+    radii = [[surfel(p.a), surfel(p.b)] for p in pieces]
+    r_max = max(float(max(ra.max(), rb.max())) for ra, rb in radii) or 1.0
+    entries = [_encode(p, r, r_max, blobs) for p, r in zip(pieces, radii, strict=True)]
+    ends = [p.frame(t) for p in pieces for t in {p.t_lo, p.t_hi}]
+    lo = np.min([c.xyz.min(axis=0) for c in ends], axis=0)
+    hi = np.max([c.xyz.max(axis=0) for c in ends], axis=0)
     data = {
-        "frames": entries,
+        "times": [float(t) for t in times],
+        "pieces": entries,
         "blobs": blobs.items,
-        "bbox_min": lo.tolist(),
-        "bbox_size": size.tolist(),
-        "interpolate": len({len(c) for c in frames}) == 1 and len(frames) > 1,
+        "interpolate": any(p.t_b > p.t_a for p in pieces),
+        "alpha": any(e["alpha"] is not None for e in entries),
         "radius_max": r_max,
         "fps": float(fps),
         "background": [float(v) for v in background],
-        "view": _initial_view(frames, lo, hi, azimuth, elevation, roll),
+        "view": _initial_view(ends, lo, hi, azimuth, elevation, roll),
     }
     text = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
     template = (
@@ -107,6 +322,71 @@ def viewer_html(
     )
     safe_title = title.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
     return template.replace("__FACECLOUD_TITLE__", safe_title).replace("__FACECLOUD_DATA__", text)
+
+
+def surfel(cloud: PointCloud) -> NDArray[np.float64]:
+    """Sprite radius per point: the renderer's surfel radius (cloud unit)."""
+    from facecloud.render.image import surfel_radii
+
+    if len(cloud) > 1:
+        return surfel_radii(cloud.xyz)
+    return np.full(1, 0.01 * max(float(np.ptp(cloud.xyz, axis=0).max()), 1.0))
+
+
+def _encode(
+    p: Piece, radii: list[NDArray[np.float64]], r_max: float, blobs: _Blobs
+) -> dict[str, Any]:
+    """The page's entry of one piece: its span, box, motion and the blob indices of both ends."""
+    from facecloud.render.image import SKIN
+
+    lo = np.minimum(p.a.xyz.min(axis=0), p.b.xyz.min(axis=0))
+    size = np.maximum(np.maximum(p.a.xyz.max(axis=0), p.b.xyz.max(axis=0)) - lo, 1e-12)
+    skin = np.tile(np.rint(np.asarray(SKIN) * 255).astype(np.uint8), (len(p.a), 1))
+    ends = []
+    for cloud in (p.a, p.b):
+        col = skin if cloud.colors is None else np.rint(cloud.colors * 255.0).astype(np.uint8)
+        ends.append(
+            {
+                "pos": blobs.add(np.rint((cloud.xyz - lo) / size * 65535.0).astype("<u2")),
+                "col": blobs.add(col),
+                "nrm": blobs.add(
+                    np.clip(np.rint(_normals(cloud) * 127.0), -127, 127).astype(np.int8)
+                ),
+                "alpha": _opacity(cloud, blobs),
+            }
+        )
+    has_alpha = ends[0]["alpha"] is not None or ends[1]["alpha"] is not None
+    if has_alpha:  # one end without opacity: opaque there
+        ones = blobs.add(np.full(len(p.a), 255, np.uint8))
+        for e in ends:
+            e["alpha"] = ones if e["alpha"] is None else e["alpha"]
+    return {
+        "k": p.k,
+        "t_lo": p.t_lo,
+        "t_hi": p.t_hi,
+        "t_a": p.t_a,
+        "t_b": p.t_b,
+        "n": len(p.a),
+        "lo": lo.tolist(),
+        "size": size.tolist(),
+        "pos": [e["pos"] for e in ends],
+        "col": [e["col"] for e in ends],
+        "nrm": [e["nrm"] for e in ends],
+        "rad": [
+            blobs.add(np.clip(np.rint(r / r_max * 255.0), 1, 255).astype(np.uint8)) for r in radii
+        ],
+        "alpha": [e["alpha"] for e in ends] if has_alpha else None,
+        "motion": None if p.motion is None else p.motion.record(),
+    }
+
+
+def _opacity(cloud: PointCloud, blobs: _Blobs) -> int | None:
+    """Blob of the ``opacity`` attribute as uint8 (0 = invisible), or None when there is none."""
+    if "opacity" not in cloud.attributes:
+        return None
+    a = np.asarray(cloud.attributes["opacity"], dtype=np.float64).reshape(len(cloud), -1)[:, 0]
+    a = np.where(np.isfinite(a), a, 1.0)
+    return blobs.add(np.rint(np.clip(a, 0.0, 1.0) * 255.0).astype(np.uint8))
 
 
 def _check_frames(frames: list[PointCloud], times: Sequence[float] | None) -> Sequence[float]:
@@ -124,56 +404,7 @@ def _check_frames(frames: list[PointCloud], times: Sequence[float] | None) -> Se
         times = [i / (len(frames) - 1) if len(frames) > 1 else 0.0 for i in range(len(frames))]
     if len(times) != len(frames):
         raise InputError(f"viewer: {len(times)} times for {len(frames)} frames")
-    return times
-
-
-def _encode_frames(
-    frames: list[PointCloud],
-    times: Sequence[float],
-    lo: NDArray[np.float64],
-    size: NDArray[np.float64],
-    blobs: _Blobs,
-) -> tuple[list[dict], float]:
-    """The page's frame entries (t, n and the blob indices of pos, col, nrm, rad) and the
-    largest sprite radius (cloud unit).
-
-    lo, size : (3,) bounding box of all frames (corner, extent), cloud unit.
-    """
-    from facecloud.render.image import SKIN, surfel_radii
-
-    skin = None
-    entries: list[dict] = []
-    radii: list[NDArray[np.float64]] = []
-    for t, cloud in zip(times, frames, strict=True):
-        q = np.rint((cloud.xyz - lo) / size * 65535.0).astype("<u2")
-        if cloud.colors is not None:
-            col = np.rint(cloud.colors * 255.0).astype(np.uint8)
-        else:
-            skin = (
-                skin
-                if skin is not None and len(skin) == len(cloud)
-                else np.tile(np.rint(np.asarray(SKIN) * 255).astype(np.uint8), (len(cloud), 1))
-            )
-            col = skin
-        nrm = np.clip(np.rint(_normals(cloud) * 127.0), -127, 127).astype(np.int8)
-        radii.append(
-            surfel_radii(cloud.xyz) if len(cloud) > 1 else np.full(1, 0.01 * float(size.max()))
-        )
-        entries.append(
-            {
-                "t": float(t),
-                "n": len(cloud),
-                "pos": blobs.add(q),
-                "col": blobs.add(col),
-                "nrm": blobs.add(nrm),
-            }
-        )
-    # sprite radius per point (the surfel radius, so sparse regions get bigger sprites), uint8
-    # relative to the largest
-    r_max = max(float(r.max()) for r in radii) or 1.0
-    for entry, r in zip(entries, radii, strict=True):
-        entry["rad"] = blobs.add(np.clip(np.rint(r / r_max * 255.0), 1, 255).astype(np.uint8))
-    return entries, r_max
+    return [float(t) for t in times]
 
 
 def _initial_view(
@@ -205,7 +436,7 @@ def _initial_view(
 
 
 def write_viewer(
-    frames: Sequence[PointCloud],
+    frames: Sequence[PointCloud] | Animation,
     path: str | os.PathLike[str],
     times: Sequence[float] | None = None,
     *,
@@ -217,11 +448,15 @@ def write_viewer(
 ) -> Path:
     """Write ONE standalone HTML file that plays ``frames`` (opens from disk, works offline).
 
-    frames : clouds in playback order; ``times`` their t values (default evenly
-        spaced in [0, 1]), shown next to the slider.
-    Size: about 13 bytes per point per frame (base64 of 10 bytes), less when
-    colours or normals repeat. ``azimuth``, ``elevation``, ``roll`` (degrees)
-    set the initial view as in :func:`~facecloud.render.fit_camera`. Returns the path.
+    frames : clouds in playback order, or the :class:`~facecloud.pipeline.Animation`
+        that makes them (then ``times`` is required and the page stores each
+        segment once: its size does not depend on the number of frames).
+        ``times``: the frames' t values (default evenly spaced in [0, 1]),
+        shown next to the slider.
+    Size: about 20 bytes per point per piece (base64 of both ends), less when
+    colours or normals repeat; clouds without an Animation make one piece per
+    frame. ``azimuth``, ``elevation``, ``roll`` (degrees) set the initial view
+    as in :func:`~facecloud.render.fit_camera`. Returns the path.
     """
     html = viewer_html(
         frames, times, title=title, fps=fps, azimuth=azimuth, elevation=elevation, roll=roll
@@ -241,10 +476,13 @@ def view_files(
 ) -> Path:
     """What ``facecloud view`` does: read a morph folder (``frames.json``) or cloud files, write the page.
 
-    config : a :class:`~facecloud.config.RenderConfig` (default: its defaults);
-        the page plays at its ``fps`` and opens with its ``azimuth``,
-        ``elevation`` and ``roll`` (degrees, as for :func:`~facecloud.render.fit_camera`).
-    Returns ``out``; raises :class:`~facecloud.errors.InputError` unless it ends in .html/.htm.
+    A morph folder with ``motion.json`` is read at two frames per segment (its
+    first and last) and played with the morph's own motion; otherwise every
+    frame is read. config : a :class:`~facecloud.config.RenderConfig`
+    (default: its defaults); the page plays at its ``fps`` and opens with its
+    ``azimuth``, ``elevation`` and ``roll`` (degrees, as for
+    :func:`~facecloud.render.fit_camera`). Returns ``out``; raises
+    :class:`~facecloud.errors.InputError` unless it ends in .html/.htm.
     """
     from facecloud.config import RenderConfig
     from facecloud.io import read
@@ -254,16 +492,30 @@ def view_files(
     out = Path(out)
     if out.suffix.lower() not in (".html", ".htm"):
         raise InputError(f"viewer output must be .html, got {out.suffix!r}", out)
-    frames = read_sequence(inputs)
-    clouds = [read(p) for _, p in _progress(frames, "reading", progress)]
+    if not settings.fps > 0:
+        raise InputError(f"fps must be > 0, got {settings.fps}")
+    entries = read_sequence(inputs)
+    times = [t for t, _ in entries]
+    pieces = None
+    if len(inputs) == 1 and Path(inputs[0]).is_dir():
+        motion = _read_motion(Path(inputs[0]))
+        if motion is not None:
+            pieces = pieces_of_morph_folder(entries, motion, read)
+    if pieces is None:
+        clouds = [read(p) for _, p in _progress(entries, "reading", progress)]
+        times = _check_frames(clouds, times)
+        pieces = pieces_of_frames(clouds, times)
     title = f"facecloud: {Path(inputs[0]).name}" if len(inputs) == 1 else "facecloud viewer"
-    return write_viewer(
-        clouds,
-        out,
-        [t for t, _ in frames],
-        title=title,
-        fps=settings.fps,
-        azimuth=settings.azimuth,
-        elevation=settings.elevation,
-        roll=settings.roll,
+    html = _page(
+        pieces,
+        times,
+        title,
+        settings.fps,
+        (0.125, 0.133, 0.145),
+        settings.azimuth,
+        settings.elevation,
+        settings.roll,
     )
+    with atomic_open(out, "w") as f:
+        f.write(html)
+    return out
