@@ -109,13 +109,13 @@ def app() -> None:
 def _out_file(path: Path, option: str, suffixes: tuple[str, ...] | None = None) -> Path:
     """An output file this command can write: not a folder, the right suffix, and its nearest
     existing folder writable (missing folders are created when the file is written)."""
-    from facecloud.io.outputs import _check_writable_ancestor
+    from facecloud.io.outputs import check_writable_parent
 
     if path.is_dir():
         raise OutputError(f"{option} is a folder; expected a file name", path)
     if suffixes is not None and path.suffix.lower() not in suffixes:
         raise OutputError(f"{option} must end in {', '.join(suffixes)}, got {path.suffix!r}", path)
-    _check_writable_ancestor(path)
+    check_writable_parent(path)
     if path.suffix.lower() == ".mp4":
         from facecloud.cloud import _optional_import
 
@@ -125,15 +125,11 @@ def _out_file(path: Path, option: str, suffixes: tuple[str, ...] | None = None) 
 
 def _out_folder(path: Path, option: str) -> Path:
     """An output folder: not a file, itself or its nearest existing parent writable."""
-    from facecloud.io.outputs import _check_writable_ancestor
+    from facecloud.io.outputs import check_writable_parent
 
     if path.exists() and not path.is_dir():
         raise OutputError(f"{option} is a file; expected a folder", path)
-    if path.is_dir():
-        if not os.access(path, os.W_OK | os.X_OK):
-            raise OutputError("folder is not writable", path)
-    else:
-        _check_writable_ancestor(path)
+    check_writable_parent(path / "probe" if path.is_dir() else path)
     return path
 
 

@@ -38,7 +38,14 @@ from facecloud.io.formats import write
 if TYPE_CHECKING:
     from facecloud.pipeline import Animation, MatchResult
 
-__all__ = ["FrameWriter", "check_frame_folder", "write_frames", "write_match"]
+__all__ = [
+    "FrameWriter",
+    "check_frame_folder",
+    "check_writable_parent",
+    "motion_record",
+    "write_frames",
+    "write_match",
+]
 
 INDEX = "frames.json"
 MOTION = "motion.json"
@@ -70,7 +77,7 @@ def check_frame_folder(out_dir: str | PathLike[str], overwrite: bool = False) ->
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise OutputError("is a file, not a folder (the morph writes a folder of frames)", out)
-    _check_writable_ancestor(out)
+    check_writable_parent(out)
     if out.is_dir():
         entries = sorted(p.name for p in out.iterdir())
         if entries and not overwrite:
@@ -86,20 +93,22 @@ def check_frame_folder(out_dir: str | PathLike[str], overwrite: bool = False) ->
                 "not replacing it: choose another --out",
                 out,
             )
-        if entries and not os.access(out, os.W_OK | os.X_OK):
-            raise OutputError("folder is not writable: its old frames cannot be replaced", out)
     return out
 
 
-def _check_writable_ancestor(path: Path) -> None:
+def check_writable_parent(path: Path) -> None:
     """The nearest existing ancestor of ``path`` is a folder this process may create files in."""
     parent = path.absolute().parent
     while not parent.exists():
         parent = parent.parent
     if not parent.is_dir():
         raise OutputError(f"{parent} is a file, not a folder", path)
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise OutputError(f"cannot write in {parent} (permission denied)", path)
+    try:  # a real probe: permissions, read-only mounts, immutable folders, root alike
+        fd, probe = tempfile.mkstemp(prefix=".facecloud-probe.", dir=parent)
+    except OSError as exc:
+        raise OutputError(f"cannot write in {parent} ({exc.strerror or exc})", path) from None
+    os.close(fd)
+    os.unlink(probe)
 
 
 class FrameWriter:

@@ -26,7 +26,8 @@ reads back to the same pixels.
 
 Units: ``depth_unit_m`` in the intrinsics (metres per stored unit, e.g.
 0.001) gives a cloud in mm; without it the stored unit is taken to be mm.
-When the unit comes from there (no explicit ``depth_scale``), the median
+When the unit comes from there (no explicit ``depth_scale``, intrinsics
+from a file or mapping rather than a :class:`~facecloud.cloud.Camera`), the median
 valid depth must put the face :data:`FACE_DEPTH_MM` (100-5000 mm) from the
 camera, or the file is refused with a message that says how to set the unit.
 """
@@ -351,7 +352,7 @@ def read_range_image(
             f"depth image is {w}x{h} but the intrinsics ({where}) are for {camera.width}x{camera.height}",
             depth_path,
         )
-    check_units = depth_scale is None
+    check_units = depth_scale is None and not isinstance(intrinsics, Camera)
     if depth_scale is None:
         depth_scale = _depth_unit(raw, where) * 1000.0
     color_img = None
