@@ -77,13 +77,14 @@ def read_sequence(
             try:
                 data = json.loads(index.read_text(encoding="utf-8"))
                 frames = data["frames"]
-                entries = [(float(f["t"]), _inside(p, str(f["path"]), index)) for f in frames]
+                raw = [(float(f["t"]), str(f["path"])) for f in frames]
             except (json.JSONDecodeError, UnicodeDecodeError) as exc:
                 raise InputError(f"not valid JSON: {exc}", index) from None
             except (KeyError, TypeError, ValueError):
                 raise InputError(
                     'expected {"frames": [{"t": float, "path": "file.ply"}, ...]}', index
                 ) from None
+            entries = [(t, _inside(p, rel, index)) for t, rel in raw]
             if not entries:
                 raise InputError("frames list is empty", index)
             out.extend(entries)

@@ -1,0 +1,127 @@
+"""Feedback on the command line (issue #13, case 4): what match and morph wrote, how many
+points and frames and how long it took; progress bars with done / total and time left on a
+terminal; defaults in --help."""
+
+from __future__ import annotations
+
+import os
+import re
+import select
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from facecloud.io import write
+
+
+def _cli(*args: str | Path, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "facecloud", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def _on_a_terminal(*args: str | Path, timeout: float = 300) -> tuple[int, str]:
+    """Run with stderr on a pseudo-terminal (as a user sees it); returns (exit code, the
+    text the terminal received, without escape sequences)."""
+    import pty
+
+    master, slave = pty.openpty()
+    env = {**os.environ, "COLUMNS": "120", "TERM": "xterm"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "facecloud", *map(str, args)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=slave,
+        env=env,
+    )
+    os.close(slave)
+    chunks = []
+    while True:
+        ready, _, _ = select.select([master], [], [], timeout)
+        if not ready:
+            proc.kill()
+            break
+        try:
+            data = os.read(master, 65536)
+        except OSError:  # the child closed the terminal
+            break
+        if not data:
+            break
+        chunks.append(data)
+    os.close(master)
+    text = b"".join(chunks).decode("utf-8", "replace")
+    return proc.wait(timeout=timeout), re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", text)  # no colours
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory) -> tuple[Path, Path]:
+    from facecloud.synthetic import default_camera, scan_pair
+
+    folder = tmp_path_factory.mktemp("pair")
+    cam = default_camera(64, 64, focal=1400.0 * 64 / 200.0)
+    src, tgt, _ = scan_pair("neutral", "smile", head_motion=(3.0, 4.0), rng=1, camera=cam)
+    write(src, folder / "a.ply")
+    write(tgt, folder / "b.ply")
+    return folder / "a.ply", folder / "b.ply"
+
+
+def test_match_says_what_it_wrote(tmp_path, pair):
+    res = _cli("match", *pair, "--out", tmp_path / "m.npz")
+    assert res.returncode == 0, res.stderr
+    line = res.stderr.strip().splitlines()[-1]
+    assert re.fullmatch(
+        rf"wrote {re.escape(str(tmp_path / 'm.npz'))}: \d+ of \d+ source points matched "
+        r"\(mean weight [01]\.\d\d\) in \d+\.\d s",
+        line,
+    ), line
+
+
+def test_morph_says_what_it_wrote(tmp_path, pair):
+    res = _cli("morph", *pair, "--frames", "4", "--out", tmp_path / "f")
+    assert res.returncode == 0, res.stderr
+    line = res.stderr.strip().splitlines()[-1]
+    assert re.fullmatch(
+        rf"wrote 4 frames \(\d+(-\d+)? points each\) to {re.escape(str(tmp_path / 'f'))}/ in \d+\.\d s",
+        line,
+    ), line
+
+
+def test_morph_bar_counts_frames_with_time_left(tmp_path, pair):
+    code, seen = _on_a_terminal("morph", *pair, "--frames", "40", "--out", tmp_path / "f")
+    assert code == 0, seen
+    assert re.search(r"frames .*\b\d+/40\b", seen), seen  # frames done / total
+    assert "left" in seen and re.search(r"\d:\d\d:\d\d", seen)  # elapsed and time left
+    assert "wrote 40 frames" in seen
+
+
+def test_render_of_a_folder_has_a_bar(tmp_path, pair):
+    assert _cli("morph", *pair, "--frames", "5", "--out", tmp_path / "f").returncode == 0
+    code, seen = _on_a_terminal(
+        "render", tmp_path / "f", "--out", tmp_path / "a.gif", "--width", "48", "--height", "48"
+    )
+    assert code == 0, seen
+    assert re.search(r"rendering .*\b\d/5\b", seen), seen
+    assert (tmp_path / "a.gif").is_file()
+
+
+@pytest.mark.parametrize(
+    ("command", "shown"),
+    [
+        ("morph", ["--frames", "[morph] frames, 30", "--seed", "default: 0"]),
+        ("render", ["[render] width, 512", "[render] height, 512", "[render] fps, 15"]),
+        ("view", ["[render] fps, 15"]),
+        ("synth", ["default: 0.15", "default: ply"]),
+        ("demo", ["default: demo_out", "default: 30"]),
+    ],
+)
+def test_help_shows_defaults(command, shown):
+    res = _cli(command, "--help")
+    assert res.returncode == 0
+    text = " ".join(res.stdout.split())
+    for item in shown:
+        assert item in text, (item, res.stdout)

@@ -1,0 +1,233 @@
+"""Inputs that used to give silent wrong results (issue #13, case 3): depth units, failed
+alignments, frame paths leaving their folder, NaN coordinates; each is one line on stderr."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from facecloud.errors import FaceCloudError, FormatError, InputError
+from facecloud.io import read, write
+
+
+def _cli(*args: str | Path, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PYTHONWARNINGS": "default"}
+    return subprocess.run(
+        [sys.executable, "-m", "facecloud", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
+
+
+def _one_line(res: subprocess.CompletedProcess[str], *fragments: str, code: int = 2) -> str:
+    assert res.returncode == code, res.stderr
+    assert "Traceback" not in res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1, res.stderr
+    assert lines[0].startswith("facecloud: error: ")
+    for f in fragments:
+        assert f in lines[0], lines[0]
+    return lines[0]
+
+
+def _scan(tmp: Path, name: str, depth: np.ndarray, **intrinsics) -> Path:
+    """``<name>_depth.<ext>`` + ``<name>_intrinsics.json`` (a 5 x 4 pinhole unless given)."""
+    ext = ".png" if depth.dtype.kind in "iu" else ".tif"
+    path = tmp / f"{name}_depth{ext}"
+    iio.imwrite(path, depth)
+    spec = {"fx": 5, "fy": 5, "cx": 2, "cy": 1.5, **intrinsics}
+    (tmp / f"{name}_intrinsics.json").write_text(json.dumps(spec))
+    return path
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory) -> tuple[Path, Path]:
+    from facecloud.synthetic import default_camera, scan_pair
+
+    folder = tmp_path_factory.mktemp("pair")
+    cam = default_camera(64, 64, focal=1400.0 * 64 / 200.0)
+    src, tgt, _ = scan_pair("neutral", "smile", head_motion=(3.0, 4.0), rng=1, camera=cam)
+    write(src, folder / "a.ply")
+    write(tgt, folder / "b.ply")
+    return folder / "a.ply", folder / "b.ply"
+
+
+# -- depth images -----------------------------------------------------------------------
+
+
+def test_8_bit_depth_png_is_refused(tmp_path):
+    path = _scan(tmp_path, "e", np.full((4, 5), 120, np.uint8))
+    with pytest.raises(FormatError, match="8-bit"):
+        read(path)
+    _one_line(_cli("info", path), "e_depth.png", "8-bit")
+
+
+@pytest.mark.parametrize("unit", [-1, 0, "abc", True, None])
+def test_bad_depth_unit_is_refused_naming_the_intrinsics(tmp_path, unit):
+    path = _scan(tmp_path, "u", np.full((4, 5), 800, np.uint16), depth_unit_m=unit)
+    with pytest.raises(InputError, match=r"u_intrinsics\.json.*depth_unit_m"):
+        read(path)
+    _one_line(_cli("info", path), "u_intrinsics.json", "depth_unit_m", "positive number")
+
+
+def test_depth_unit_scales_to_mm(tmp_path):
+    """depth_unit_m = 0.0001 (0.1 mm units): a face 800 mm away, not 8 m."""
+    path = _scan(tmp_path, "d", np.full((4, 5), 8000, np.uint16), depth_unit_m=0.0001)
+    np.testing.assert_allclose(read(path).xyz[:, 2], 800.0)
+
+
+@pytest.mark.parametrize(
+    ("depth", "unit", "fragment"),
+    [
+        (np.full((4, 5), 1.2, np.float32), None, "1.2 mm from the camera"),  # metres, no unit
+        (np.full((4, 5), 30000, np.uint16), None, "3e+04 mm"),  # 0.1 mm units read as mm
+        (np.full((4, 5), 800, np.uint16), 1.0, "8e+05 mm"),  # mm data labelled as metres
+    ],
+)
+def test_depths_that_cannot_be_a_face_are_refused(tmp_path, depth, unit, fragment):
+    extra = {} if unit is None else {"depth_unit_m": unit}
+    path = _scan(tmp_path, "far", depth, **extra)
+    with pytest.raises(FormatError, match="set depth_unit_m"):
+        read(path)
+    _one_line(_cli("info", path), path.name, fragment, "set depth_unit_m")
+
+
+def test_explicit_depth_scale_is_trusted(tmp_path):
+    """A scan descriptor's depth_scale states the unit: no plausibility check."""
+    iio.imwrite(tmp_path / "m.tif", np.full((4, 5), 1.2, np.float32))
+    (tmp_path / "scan.json").write_text(
+        json.dumps({"depth": "m.tif", "depth_scale": 1.0, "intrinsics": {"fx": 5, "fy": 5, "cx": 2, "cy": 1.5}})
+    )
+    assert np.allclose(read(tmp_path / "scan.json").xyz[:, 2], 1.2)
+
+
+@pytest.mark.parametrize(
+    ("data", "fragment"),
+    [
+        (b"\x89PNG\r\n\x1a\n garbage", "corrupt"),
+        (b"hello, not an image", "not a PNG file"),
+    ],
+)
+def test_junk_depth_png_names_the_problem_not_a_plugin(tmp_path, data, fragment):
+    (tmp_path / "j_depth.png").write_bytes(data)
+    (tmp_path / "j_intrinsics.json").write_text('{"fx": 5, "fy": 5, "cx": 2, "cy": 1.5}')
+    line = _one_line(_cli("info", tmp_path / "j_depth.png"), "j_depth.png", fragment)
+    assert "pip" not in line and "imageio" not in line and "Error" not in line.split(": ", 2)[2]
+
+
+# -- failed alignment -------------------------------------------------------------------
+
+
+@pytest.fixture
+def strict(tmp_path) -> Path:
+    """Settings under which no real alignment is satisfactory (fitness 0.99 required)."""
+    path = tmp_path / "strict.toml"
+    path.write_text("[registration]\nmin_fitness = 0.99\n")
+    return path
+
+
+def test_unreliable_alignment_stops_match_and_morph_unless_forced(tmp_path, pair, strict):
+    a, b = pair
+    res = _cli("match", a, b, "--out", tmp_path / "m.npz", "-c", strict)
+    _one_line(res, f"{a} and {b}", "unreliable", "min_fitness 0.99", "--force")
+    assert not (tmp_path / "m.npz").exists()
+    res = _cli("morph", a, b, "--frames", "3", "--out", tmp_path / "f", "-c", strict)
+    _one_line(res, f"{a} and {b}", "unreliable", "--force")
+    assert not (tmp_path / "f").exists() and sorted(p.name for p in tmp_path.iterdir()) == [
+        "strict.toml"
+    ]
+    forced = _cli("morph", a, b, "--frames", "3", "--out", tmp_path / "f", "-c", strict, "--force")
+    assert forced.returncode == 0, forced.stderr
+    assert "facecloud: warning:" in forced.stderr and "forced" in forced.stderr
+    assert len(list((tmp_path / "f").glob("frame_*.ply"))) == 3
+    forced = _cli("match", a, b, "--out", tmp_path / "m.npz", "-c", strict, "--force")
+    assert forced.returncode == 0 and (tmp_path / "m.npz").is_file()
+
+
+def test_library_raises_alignment_error_with_the_result(pair, strict):
+    from facecloud.config import load_config
+    from facecloud.errors import AlignmentError
+    from facecloud.pipeline import match
+
+    with pytest.raises(AlignmentError, match="min_fitness") as info:
+        match(read(pair[0]), read(pair[1]), load_config(strict), rng=0)
+    assert 0 < info.value.result.fitness < 0.99
+
+
+def test_align_exits_3_when_not_reliable_and_still_prints(tmp_path, pair):
+    a, b = pair
+    cfg = tmp_path / "short.toml"
+    cfg.write_text("[registration]\nmax_iterations = 1\n")
+    res = _cli("align", a, b, "-c", cfg, "--out", tmp_path / "T.json")
+    _one_line(res, "did not converge", code=3)
+    assert json.loads(res.stdout)["converged"] is False
+    assert json.loads((tmp_path / "T.json").read_text())["converged"] is False
+    forced = _cli("align", a, b, "-c", cfg, "--force")
+    assert forced.returncode == 0 and "facecloud: warning:" in forced.stderr
+    assert _cli("align", a, b).returncode == 0
+
+
+def test_spacetime_face_against_a_kinect_head_is_refused(tmp_path, data_dir):
+    """The issue's case: converged false / fitness 0.42 printed with exit 0, torn frames written."""
+    from conftest import need
+
+    st = need(data_dir / "spacetime_faces" / "neutral.ply")
+    kinect = need(data_dir / "rap3df" / "subject_1NDPQ4Y" / "front_depth.png")
+    res = _cli("align", st, kinect)
+    _one_line(res, "unreliable", "min_fitness", code=3)
+    assert json.loads(res.stdout)["fitness"] < 0.5
+    res = _cli("morph", st, kinect, "--frames", "3", "--out", tmp_path / "f")
+    _one_line(res, "neutral.ply and", "front_depth.png", "unreliable")
+    assert not (tmp_path / "f").exists()
+
+
+# -- frames.json paths, NaN ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("bad", ["../outside.ply", "/etc/passwd", "sub/../../outside.ply"])
+@pytest.mark.parametrize("command", ["view", "render"])
+def test_frame_paths_outside_the_folder_are_refused(tmp_path, pair, bad, command):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    write(read(pair[0]), folder / "f0.ply")
+    write(read(pair[1]), tmp_path / "outside.ply")
+    entries = [{"t": 0.0, "path": "f0.ply"}, {"t": 1.0, "path": bad}]
+    (folder / "frames.json").write_text(json.dumps({"frames": entries}))
+    out = tmp_path / ("v.html" if command == "view" else "a.gif")
+    _one_line(_cli(command, folder, "--out", out), "frames.json", repr(bad), "leaves the folder")
+    assert not out.exists()
+
+
+def test_nan_points_dropped_with_a_plain_one_line_warning(tmp_path):
+    p = tmp_path / "somenan.xyz"
+    p.write_text("1 2 3\nnan 0 0\n4 5 inf\n6 7 8\n")
+    res = _cli("info", p)
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["points"] == 2
+    lines = res.stderr.strip().splitlines()
+    assert lines == [f"facecloud: warning: {p}: dropped 2 of 4 points with NaN or Inf coordinates"]
+
+
+def test_messages_name_no_python_classes(tmp_path):
+    """The errors above are in the user's words: no exception or config class names."""
+    cases = [
+        _cli("info", _scan(tmp_path, "e", np.full((4, 5), 9, np.uint8))),
+        _cli("render", tmp_path / "none.ply", "--out", tmp_path / "x.png", "--width", "0"),
+    ]
+    (tmp_path / "j_depth.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    (tmp_path / "j_intrinsics.json").write_text('{"fx": 5, "fy": 5, "cx": 2, "cy": 1.5}')
+    cases.append(_cli("info", tmp_path / "j_depth.png"))
+    for res in cases:
+        line = _one_line(res)
+        for word in ("Config", "Error:", "Exception", "UserWarning", "numpy", "imageio"):
+            assert word not in line, line
+    assert issubclass(FormatError, FaceCloudError)
