@@ -131,3 +131,117 @@ def test_seeds_are_valid(workdir: Path) -> None:
     for name, data in SEEDS.items():
         (workdir / name).write_bytes(data)
         assert len(read(workdir / name)) == 40, name
+
+
+# -- range images: depth + intrinsics ------------------------------------------------------
+
+
+def _depth_seed() -> tuple[bytes, dict]:
+    """A 9 x 12 16-bit depth PNG of a face-distance surface (mm, holes) and its intrinsics."""
+    import imageio.v3 as iio
+
+    rng = np.random.default_rng(3)
+    depth = rng.integers(800, 1200, (9, 12)).astype(np.uint16)
+    depth[rng.random((9, 12)) < 0.2] = 0
+    buf = io.BytesIO()
+    iio.imwrite(buf, depth, extension=".png")
+    spec = {"fx": 20.0, "fy": 21.0, "cx": 5.5, "cy": 4.0, "width": 12, "height": 9,
+            "depth_unit_m": 0.001}  # fmt: skip
+    return buf.getvalue(), spec
+
+
+DEPTH_PNG, INTRINSICS = _depth_seed()
+
+
+def _check_scan(workdir: Path, depth: bytes, intrinsics: bytes, ext: str = ".png") -> None:
+    """Reading the pair gives a clean cloud or an error naming one of its two files."""
+    import json
+
+    d = workdir / f"scan_depth{ext}"
+    j = workdir / "scan_intrinsics.json"
+    d.write_bytes(depth)
+    j.write_bytes(intrinsics)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            cloud = read(d)
+    except FaceCloudError as exc:
+        assert d.name in str(exc) or j.name in str(exc), str(exc)
+        return
+    assert isinstance(cloud, PointCloud) and len(cloud) > 0
+    assert np.isfinite(cloud.xyz).all()
+    assert cloud.camera is not None and "pixel" in cloud.attributes
+    spec = json.loads(intrinsics)
+    assert (cloud.camera.width, cloud.camera.height) == (int(spec.get("width", 12)), int(spec.get("height", 9)))
+
+
+def test_depth_seed_is_valid(workdir: Path) -> None:
+    import json
+
+    _check_scan(workdir, DEPTH_PNG, json.dumps(INTRINSICS).encode())
+    assert len(read(workdir / "scan_depth.png")) > 50
+
+
+@FUZZ
+@given(
+    cut=st.floats(0.0, 1.0),
+    flips=st.lists(
+        st.tuples(st.floats(0.0, 1.0, exclude_max=True), st.integers(0, 255)), max_size=6
+    ),
+)
+def test_depth_image_truncated_and_flipped(
+    workdir: Path, cut: float, flips: list[tuple[float, int]]
+) -> None:
+    import json
+
+    data = bytearray(DEPTH_PNG)
+    for where, value in flips:
+        data[int(where * len(data))] = value
+    data = data[: max(1, int(cut * len(data)))] if cut < 1.0 else data
+    _check_scan(workdir, bytes(data), json.dumps(INTRINSICS).encode())
+
+
+_JSON_VALUES = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(10**12), 10**12),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=8),
+    st.lists(st.integers(-5, 5), max_size=4),
+)
+
+
+@FUZZ
+@given(
+    changes=st.dictionaries(
+        st.sampled_from(["fx", "fy", "cx", "cy", "width", "height", "depth_unit_m", "K"]),
+        _JSON_VALUES,
+        max_size=4,
+    ),
+    drop=st.lists(st.sampled_from(["fx", "fy", "cx", "cy", "width", "height"]), max_size=2),
+)
+def test_intrinsics_with_any_values(workdir: Path, changes: dict, drop: list[str]) -> None:
+    import json
+
+    spec = {**INTRINSICS, **changes}
+    for key in drop:
+        spec.pop(key, None)
+    _check_scan(workdir, DEPTH_PNG, json.dumps(spec).encode())
+
+
+@FUZZ
+@given(data=st.binary(max_size=512))
+def test_intrinsics_random_bytes(workdir: Path, data: bytes) -> None:
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        text = None
+    if text is not None and text.strip().startswith("{"):
+        return  # a JSON object: covered by test_intrinsics_with_any_values
+    d = workdir / "scan_depth.png"
+    j = workdir / "scan_intrinsics.json"
+    d.write_bytes(DEPTH_PNG)
+    j.write_bytes(data)
+    with pytest.raises(FaceCloudError) as info:
+        read(d)
+    assert j.name in str(info.value) or d.name in str(info.value)

@@ -509,7 +509,7 @@ def test_real_structured_light_face_renders_closed(data_dir):
     path = need(data_dir / "spacetime_faces" / "smile.ply")
     V, F = load_mesh_ply(path)
     cloud = PointCloud(V)
-    cam = fit_camera(cloud, roll=-90)
+    cam = fit_camera(cloud)  # upright by default (no --roll -90 any more)
     rgba = render(cloud, cam, return_alpha=True)
     mesh = render_range_image(V, F, cam, T_camera_mesh=np.linalg.inv(cam.T_cloud_camera)).valid
     assert mesh.mean() > 0.25
@@ -580,3 +580,96 @@ def test_image_does_not_depend_on_point_order_or_frame(rng):
     moved = render(cloud.transform(T), cam.transformed(T)).astype(int)
     assert np.abs(moved - base).max() <= 2
     assert (np.abs(moved - base) > 1).mean() < 0.001
+
+
+# -- orientation: a face is upright by default ---------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["neutral", "smile", "disgust", "surprise"])
+def test_spacetime_faces_open_upright(data_dir, name):
+    """The Spacetime scans lie sideways in their frame (the face's long axis is x): the view's
+    down is +x, what ``--roll -90`` gave before, so the forehead is at the top."""
+    from conftest import need
+    from facecloud.io import read
+
+    cloud = read(need(data_dir / "spacetime_faces" / f"{name}.ply"))
+    cam = fit_camera(cloud)
+    np.testing.assert_allclose(cam.T_cloud_camera[:3, 1], [1.0, 0.0, 0.0], atol=1e-12)
+    old = fit_camera(cloud, down=[0.0, 1.0, 0.0], roll=-90)
+    np.testing.assert_allclose(cam.T_cloud_camera, old.T_cloud_camera, atol=1e-9)
+    # the nose tip (the point nearest the camera) lies below the image centre and the widest
+    # rows (forehead, cheeks) above the chin's: rows in the upper half are wider
+    uv = (cloud.xyz - cam.position) @ cam.T_cloud_camera[:3, :3]
+    rows = uv[:, 1] / uv[:, 2]
+    tip = int(np.argmin(uv[:, 2]))
+    assert rows[tip] > np.median(rows) - 0.01
+    cols = uv[:, 0] / uv[:, 2]
+    top, bottom = rows < np.quantile(rows, 0.3), rows > np.quantile(rows, 0.7)
+    assert np.ptp(cols[top]) > np.ptp(cols[bottom])
+
+
+def test_faces_in_a_camera_frame_keep_their_view(face_pair):
+    """Synthetic and Kinect scans (y down) and frames without a camera keep exactly +y down."""
+    src, tgt, _ = face_pair
+    for cloud in (src, tgt, src.replace(camera=None), PointCloud(src.xyz)):
+        cam = fit_camera(cloud)
+        assert np.array_equal(cam.T_cloud_camera[:3, 1], fit_camera(cloud, down=[0, 1.0, 0]).T_cloud_camera[:3, 1])
+    assert np.array_equal(
+        fit_camera(src.replace(camera=None)).T_cloud_camera,
+        fit_camera(src.replace(camera=None), down=[0.0, 1.0, 0.0]).T_cloud_camera,
+    )
+
+
+def test_face_down_needs_a_clear_long_axis_and_nose():
+    from facecloud.render.camera import face_down
+
+    # a round cap has no long axis: the default stays
+    cloud = ellipsoid_scan(60)
+    assert np.array_equal(face_down(cloud.xyz, [0, 0, -1.0]), [0.0, 1.0, 0.0])
+    # a long shape along x without a nose: no sign, the default stays
+    flat = np.column_stack([np.linspace(-100, 100, 400), np.tile([-30.0, 30.0], 200), np.zeros(400)])
+    assert np.array_equal(face_down(flat, [0, 0, -1.0]), [0.0, 1.0, 0.0])
+
+
+def test_sequence_bounds_fit_the_camera_of_the_list(rng):
+    """``render DIR`` fits its camera from SceneBounds, one cloud at a time: the same camera."""
+    from facecloud.render.camera import SceneBounds
+
+    frames = _frames(4)
+    bounds = SceneBounds()
+    for f in frames:
+        bounds.add(f)
+    for kw in ({}, {"azimuth": 20.0, "elevation": -10.0, "roll": 15.0}):
+        a, b = fit_camera(frames, **kw), fit_camera(bounds, **kw)
+        np.testing.assert_array_equal(a.T_cloud_camera, b.T_cloud_camera)
+        assert a.fx == b.fx
+
+
+def test_render_of_a_folder_is_the_render_of_its_frames(tmp_path):
+    """The streamed ``render DIR`` writes the file write_animation writes for the list."""
+    from facecloud.io import read, write
+    from facecloud.render import render_files
+
+    folder = tmp_path / "f"
+    folder.mkdir()
+    frames = _frames(3)
+    for i, c in enumerate(frames):
+        write(c, folder / f"f{i}.ply")
+    (folder / "frames.json").write_text(
+        json.dumps({"frames": [{"t": i / 2, "path": f"f{i}.ply"} for i in range(3)]})
+    )
+    settings = RenderConfig(width=48, height=40)
+    render_files([folder], tmp_path / "a.gif", settings)
+    write_animation([read(folder / f"f{i}.ply") for i in range(3)], tmp_path / "b.gif", settings)
+    assert (tmp_path / "a.gif").read_bytes() == (tmp_path / "b.gif").read_bytes()
+
+
+def test_gif_frames_wait_on_disk_and_encode_as_imageio_would(tmp_path, rng):
+    images = [rng.integers(0, 255, (30, 40, 3), dtype=np.uint8) for _ in range(3)]
+    images.insert(1, images[0].copy())  # a repeated frame (Pillow merges its duration)
+    with AnimationWriter(tmp_path / "a.gif", RenderConfig(fps=12)) as anim:
+        for im in images:
+            anim.append_image(im)
+    iio.imwrite(tmp_path / "b.gif", np.stack(images), extension=".gif", duration=1000 / 12, loop=0)
+    assert (tmp_path / "a.gif").read_bytes() == (tmp_path / "b.gif").read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.gif", "b.gif"]

@@ -23,6 +23,7 @@ import pytest
 from facecloud.cloud import PointCloud
 from facecloud.config import RenderConfig
 from facecloud.errors import InputError
+from facecloud.io.ply import read_ply
 from facecloud.render import view_files, viewer_html, write_viewer
 
 CHROMIUM_ARGS = [
@@ -63,27 +64,138 @@ def _data(html: str) -> dict:
     return json.loads(m.group(1))
 
 
+def _blob(data: dict, index: int, dtype: str, cols: int) -> np.ndarray:
+    return np.frombuffer(base64.b64decode(data["blobs"][index]), dtype).reshape(-1, cols)
+
+
+def _evaluate(data: dict, t: float) -> np.ndarray:
+    """Positions the page draws at time ``t``, computed from its data as the page does (the
+    piece whose span holds t; ``M(t) (a + m (b - a))``, ``M`` from the stored twist by the
+    matrix exponential)."""
+    from scipy.linalg import expm
+
+    piece = [p for p in data["pieces"] if p["t_lo"] <= t + 1e-12][-1]
+    tc = min(max(t, piece["t_lo"]), piece["t_hi"])
+    m = (tc - piece["t_a"]) / (piece["t_b"] - piece["t_a"]) if piece["t_b"] != piece["t_a"] else 0
+    lo, size = np.asarray(piece["lo"]), np.asarray(piece["size"])
+    a, b = (lo + _blob(data, i, "<u2", 3) / 65535.0 * size for i in piece["pos"])
+    base = a + m * (b - a)
+    mo = piece["motion"]
+    if mo is None:
+        return base
+    w, v = np.asarray(mo["twist"][:3]), np.asarray(mo["twist"][3:])
+    xi = np.zeros((4, 4))
+    xi[:3, :3] = [[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]
+    xi[:3, 3] = v
+    M = np.asarray(mo["A"]).reshape(4, 4).T @ expm((tc - mo["s"]) * xi)
+    return base @ M[:3, :3].T + M[:3, 3]
+
+
 def test_page_is_self_contained_and_compact(tmp_path):
     frames = [_dome(bulge=b) for b in (10.0, 20.0, 30.0)]
     path = write_viewer(frames, tmp_path / "v.html", times=[0.0, 0.5, 1.0])
     html = path.read_text(encoding="utf-8")
     assert "http://" not in html and "https://" not in html  # offline: nothing fetched
     data = _data(html)
-    assert [f["t"] for f in data["frames"]] == [0.0, 0.5, 1.0]
+    assert data["times"] == [0.0, 0.5, 1.0]
     assert data["interpolate"] is True
+    # plain clouds: one piece per pair of frames, blending linearly (no motion)
+    assert [(p["t_a"], p["t_b"]) for p in data["pieces"]] == [(0.0, 0.5), (0.5, 1.0)]
+    assert all(p["motion"] is None and p["alpha"] is None for p in data["pieces"])
     # colours do not change between frames: stored once
-    assert len({f["col"] for f in data["frames"]}) == 1
-    # positions decode back to within the uint16 quantisation step
-    pos = np.frombuffer(base64.b64decode(data["blobs"][data["frames"][2]["pos"]]), "<u2").reshape(
-        -1, 3
-    )
-    xyz = np.asarray(data["bbox_min"]) + pos / 65535.0 * np.asarray(data["bbox_size"])
-    assert np.abs(xyz - frames[2].xyz).max() <= np.max(data["bbox_size"]) / 65535.0
-    # about 13.3 bytes per point per frame (base64 of 10), plus one colour field and the page
+    assert len({i for p in data["pieces"] for i in p["col"]}) == 1
+    # consecutive pieces share their common frame
+    assert data["pieces"][0]["pos"][1] == data["pieces"][1]["pos"][0]
+    # positions decode back to within the uint16 quantisation step, at each frame time
+    for t, frame in zip(data["times"], frames, strict=True):
+        err = np.abs(_evaluate(data, t) - frame.xyz).max()
+        assert err <= max(p["size"][k] for p in data["pieces"] for k in range(3)) / 65535.0
+    # about 2 x 13.3 bytes per point per piece (base64 of both ends), less where shared
     assert path.stat().st_size < 3 * 3600 * 13.5 + 3600 * 4 + 20_000
     # sprite radii follow the surfel radii
-    rad = np.frombuffer(base64.b64decode(data["blobs"][data["frames"][0]["rad"]]), np.uint8)
+    rad = _blob(data, data["pieces"][0]["rad"][0], np.uint8, 1)
     assert len(rad) == 3600 and rad.min() >= 1 and data["radius_max"] > 0
+
+
+@pytest.fixture(scope="module")
+def animation():
+    """A small three-keyframe morph (64 x 64 synthetic scans)."""
+    from facecloud.config import Config
+    from facecloud.pipeline import animate
+    from facecloud.synthetic import default_camera, scan_sequence
+
+    cam = default_camera(64, 64, focal=1400.0 * 64 / 200.0)
+    scans, _ = scan_sequence(["neutral", "smile", "surprise"], head_motion=(4.0, 8.0), rng=1, camera=cam)
+    return animate(scans, Config(), rng=0)
+
+
+def test_page_of_a_morph_is_exact_at_every_t_and_stores_each_segment_once(animation):
+    from facecloud.pipeline import frame_times
+
+    data = _data(viewer_html(animation, frame_times(3, 9)))
+    assert len(data["pieces"]) == 2 and all(p["motion"] for p in data["pieces"])
+    for t in [0.0, 0.1, 0.25, 0.5, 0.93, 1.0, 1.3, 1.75, 2.0]:
+        want = animation.frame(t).xyz
+        step = max(max(p["size"]) for p in data["pieces"]) / 65535.0
+        assert np.abs(_evaluate(data, t) - want).max() <= 2 * step, t
+
+
+def test_page_of_a_stabilised_morph(animation):
+    import dataclasses
+
+    from facecloud.pipeline import frame_times
+
+    still = dataclasses.replace(animation, stabilize=True)
+    data = _data(viewer_html(still, frame_times(3, 5)))
+    for t in [0.0, 0.4, 1.0, 1.6, 2.0]:
+        step = max(max(p["size"]) for p in data["pieces"]) / 65535.0
+        assert np.abs(_evaluate(data, t) - still.frame(t).xyz).max() <= 2 * step, t
+
+
+def test_page_size_does_not_depend_on_the_frame_count(animation, tmp_path):
+    from facecloud.io import write_frames
+    from facecloud.pipeline import frame_times
+
+    sizes = {}
+    for n in (30, 300):
+        times = frame_times(3, n)
+        sizes[n] = len(viewer_html(animation, times))
+        folder = tmp_path / f"f{n}"
+        write_frames((animation.frame(float(t)) for t in times), times, folder, motion=animation)
+        page = view_files([folder], tmp_path / f"v{n}.html")
+        sizes[f"dir{n}"] = page.stat().st_size
+    # only the frame times grow (~20 bytes a frame), not frames x points
+    assert sizes[300] - sizes[30] < 300 * 25, sizes
+    assert sizes["dir300"] - sizes["dir30"] < 300 * 25, sizes
+    assert abs(sizes["dir30"] - sizes[30]) < 0.02 * sizes[30], sizes
+
+
+def test_morph_folder_page_matches_the_frames(animation, tmp_path):
+    from facecloud.io import read, write_frames
+    from facecloud.pipeline import frame_times
+
+    times = frame_times(3, 7)
+    write_frames([animation.frame(float(t)) for t in times], times, tmp_path / "f", motion=animation)
+    data = _data(view_files([tmp_path / "f"], tmp_path / "v.html").read_text(encoding="utf-8"))
+    assert len(data["pieces"]) == 2
+    for i, t in enumerate(times):
+        frame = read(tmp_path / "f" / f"frame_{i:04d}.ply")
+        step = max(max(p["size"]) for p in data["pieces"]) / 65535.0
+        assert np.abs(_evaluate(data, float(t)) - frame.xyz).max() <= 2 * step + 1e-3
+
+
+def test_opacity_attribute_becomes_alpha(tmp_path):
+    from facecloud.io import read, write
+
+    a = _dome(20)
+    alpha = np.linspace(0.0, 1.0, len(a))
+    write(a.with_attributes(opacity=alpha), tmp_path / "o.ply")
+    cloud = read(tmp_path / "o.ply")
+    data = _data(viewer_html([cloud, cloud]))
+    assert data["alpha"] is True
+    stored = _blob(data, data["pieces"][0]["alpha"][0], np.uint8, 1)[:, 0]
+    np.testing.assert_allclose(stored / 255.0, alpha, atol=0.5 / 255 + 1e-9)
+    assert _data(viewer_html([a, a]))["alpha"] is False  # without it: opaque
 
 
 def test_viewer_rejects_empty_and_mismatched():
@@ -238,3 +350,72 @@ def test_view_command_refuses_a_non_html_output(tmp_path):
     assert run.returncode == 2
     assert ".html" in run.stderr and "Traceback" not in run.stderr
     assert not (tmp_path / "v.png").exists()
+
+
+def _open(page, path: Path) -> None:
+    page.goto(path.as_uri())
+    page.wait_for_function(
+        "window.facecloudViewer && (window.facecloudViewer.ready || window.facecloudViewer.error)",
+        timeout=30_000,
+    )
+    assert page.evaluate("window.facecloudViewer.error") is None
+
+
+@pytest.mark.browser
+def test_morph_page_and_opacity_in_headless_chromium(tmp_path, animation):
+    """A morph folder (motion.json: one piece per segment) plays; opacity 0 hides points."""
+    exe, sync_playwright = _browser()
+    from facecloud.io import write, write_frames
+    from facecloud.pipeline import frame_times
+
+    times = frame_times(3, 25)
+    folder = tmp_path / "morph"
+    write_frames((animation.frame(float(t)) for t in times), times, folder, motion=animation)
+    page_path = tmp_path / "viewer.html"
+    run = subprocess.run(
+        [sys.executable, "-m", "facecloud", "view", str(folder), "--out", str(page_path)],
+        capture_output=True,
+        text=True,
+    )
+    assert run.returncode == 0, run.stderr
+    bg = np.array(_data(page_path.read_text(encoding="utf-8"))["background"]) * 255
+    dome = _dome(40, colored=False)
+    half = np.where(dome.xyz[:, 0] < 0, 0.0, 1.0)
+    for name, alpha in (("opaque", np.ones(len(dome))), ("half", half), ("none", 0 * half)):
+        write(dome.with_attributes(opacity=alpha), tmp_path / f"{name}.ply")
+        write_viewer([read_ply(tmp_path / f"{name}.ply")], tmp_path / f"{name}.html")
+
+    errors: list[str] = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 480, "height": 400})
+            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            _open(page, page_path)
+            assert page.evaluate("window.facecloudViewer.frameCount") == 25
+            assert page.evaluate("window.facecloudViewer.pieceCount") == 2
+            canvas = page.locator("#view")
+            shots = {}
+            for s in (0, 6, 12, 18, 24):
+                page.evaluate(f"window.facecloudViewer.setTime({s})")
+                shots[s] = _png(canvas.screenshot())
+                assert (np.abs(shots[s] - bg).sum(axis=2) > 30).mean() > 0.05, s
+            # the morph moves: each quarter of the way differs from the next
+            for a, b in ((0, 6), (6, 12), (12, 18), (18, 24)):
+                assert np.abs(shots[a] - shots[b]).sum(axis=2).astype(bool).mean() > 0.005
+            assert "t = 2.00" in page.inner_text("#tlabel")
+            page.evaluate("window.facecloudViewer.setTime(3.5)")  # between frames: in the piece
+            assert "t = 0.29" in page.inner_text("#tlabel")
+            shot = {}
+            for name in ("opaque", "half", "none"):
+                _open(page, tmp_path / f"{name}.html")
+                shot[name] = _png(canvas.screenshot())
+            # (the page's controls overlap the canvas in every screenshot: compare with "none")
+            empty = (np.abs(shot["none"] - bg).sum(axis=2) > 30).mean()
+            drawn = {k: (np.abs(v - shot["none"]).sum(axis=2) > 30).mean() for k, v in shot.items()}
+            assert drawn["opaque"] > 0.2 and empty < 0.2
+            assert 0.3 * drawn["opaque"] < drawn["half"] < 0.7 * drawn["opaque"]
+        finally:
+            browser.close()
+    assert errors == []

@@ -115,6 +115,11 @@ def from_depth(
     T = camera.T_cloud_camera
     if not np.array_equal(T, np.eye(4)):
         xyz = xyz @ T[:3, :3].T + T[:3, 3]
+    if not np.isfinite(xyz).all():
+        raise InputError(
+            f"intrinsics fx={camera.fx:g} fy={camera.fy:g} cx={camera.cx:g} cy={camera.cy:g} "
+            "give non-finite coordinates: expected focal lengths and principal point in pixels"
+        )
     colors = None
     if color is not None:
         col = np.asarray(color)

@@ -301,7 +301,18 @@ def _page(
     blobs = _Blobs()
     radii = [[surfel(p.a), surfel(p.b)] for p in pieces]
     r_max = max(float(max(ra.max(), rb.max())) for ra, rb in radii) or 1.0
-    entries = [_encode(p, r, r_max, blobs) for p, r in zip(pieces, radii, strict=True)]
+    # pieces without motion (plain frames) share one box, so a frame common to two pieces
+    # is stored once; a morph's pieces each get their own (base frames differ)
+    plain = [c.xyz for p in pieces if p.motion is None for c in (p.a, p.b)]
+    box = None
+    if plain:
+        lo_all = np.min([x.min(axis=0) for x in plain], axis=0)
+        hi_all = np.max([x.max(axis=0) for x in plain], axis=0)
+        box = (lo_all, np.maximum(hi_all - lo_all, 1e-12))
+    entries = [
+        _encode(p, r, r_max, blobs, None if p.motion is not None else box)
+        for p, r in zip(pieces, radii, strict=True)
+    ]
     ends = [p.frame(t) for p in pieces for t in {p.t_lo, p.t_hi}]
     lo = np.min([c.xyz.min(axis=0) for c in ends], axis=0)
     hi = np.max([c.xyz.max(axis=0) for c in ends], axis=0)
@@ -334,13 +345,21 @@ def surfel(cloud: PointCloud) -> NDArray[np.float64]:
 
 
 def _encode(
-    p: Piece, radii: list[NDArray[np.float64]], r_max: float, blobs: _Blobs
+    p: Piece,
+    radii: list[NDArray[np.float64]],
+    r_max: float,
+    blobs: _Blobs,
+    box: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
 ) -> dict[str, Any]:
-    """The page's entry of one piece: its span, box, motion and the blob indices of both ends."""
+    """The page's entry of one piece: its span, box (``(lo, size)``, default the piece's own
+    bounding box), motion and the blob indices of both ends."""
     from facecloud.render.image import SKIN
 
-    lo = np.minimum(p.a.xyz.min(axis=0), p.b.xyz.min(axis=0))
-    size = np.maximum(np.maximum(p.a.xyz.max(axis=0), p.b.xyz.max(axis=0)) - lo, 1e-12)
+    if box is None:
+        lo = np.minimum(p.a.xyz.min(axis=0), p.b.xyz.min(axis=0))
+        size = np.maximum(np.maximum(p.a.xyz.max(axis=0), p.b.xyz.max(axis=0)) - lo, 1e-12)
+    else:
+        lo, size = box
     skin = np.tile(np.rint(np.asarray(SKIN) * 255).astype(np.uint8), (len(p.a), 1))
     ends = []
     for cloud in (p.a, p.b):
