@@ -105,7 +105,13 @@ def test_explicit_depth_scale_is_trusted(tmp_path):
     """A scan descriptor's depth_scale states the unit: no plausibility check."""
     iio.imwrite(tmp_path / "m.tif", np.full((4, 5), 1.2, np.float32))
     (tmp_path / "scan.json").write_text(
-        json.dumps({"depth": "m.tif", "depth_scale": 1.0, "intrinsics": {"fx": 5, "fy": 5, "cx": 2, "cy": 1.5}})
+        json.dumps(
+            {
+                "depth": "m.tif",
+                "depth_scale": 1.0,
+                "intrinsics": {"fx": 5, "fy": 5, "cx": 2, "cy": 1.5},
+            }
+        )
     )
     assert np.allclose(read(tmp_path / "scan.json").xyz[:, 2], 1.2)
 

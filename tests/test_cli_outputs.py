@@ -150,7 +150,9 @@ def test_config_render_size_is_named_as_written(tmp_path, pair):
 def test_view_and_render_refuse_fps_0_alike(tmp_path, pair):
     view = _cli("view", pair[0], "--out", tmp_path / "v.html", "--fps", "0", timeout=60)
     render = _cli("render", pair[0], pair[1], "--out", tmp_path / "a.gif", "--fps", "0")
-    assert _one_line(view, "--fps").split("--fps")[1] == _one_line(render, "--fps").split("--fps")[1]
+    assert (
+        _one_line(view, "--fps").split("--fps")[1] == _one_line(render, "--fps").split("--fps")[1]
+    )
     assert list(tmp_path.iterdir()) == []
 
 
@@ -238,7 +240,9 @@ def test_failed_morph_leaves_the_old_folder(tmp_path, pair):
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     bad = _cli("morph", *pair, "--at", "0,0.5,7", "--out", out, "--overwrite", timeout=60)
     _one_line(bad, "frame times must lie in [0, 1]")
-    bad = _cli("morph", *pair, "--frames", "3", "--out", out, "--overwrite", "--render", tmp_path / "a.avi")
+    bad = _cli(
+        "morph", *pair, "--frames", "3", "--out", out, "--overwrite", "--render", tmp_path / "a.avi"
+    )
     _one_line(bad, "--render must end in .gif, .mp4")
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]
@@ -264,7 +268,9 @@ def test_frame_writer_removes_its_temporary_folder_on_failure(tmp_path, rng):
 def test_morph_render_streams_into_an_animation(tmp_path, pair):
     import imageio.v3 as iio
 
-    res = _cli("morph", *pair, "--frames", "4", "--out", tmp_path / "f", "--render", tmp_path / "a.gif")
+    res = _cli(
+        "morph", *pair, "--frames", "4", "--out", tmp_path / "f", "--render", tmp_path / "a.gif"
+    )
     assert res.returncode == 0, res.stderr
     assert iio.imread(tmp_path / "a.gif", index=None).shape[0] == 4
     assert "rendered" in res.stderr and str(tmp_path / "a.gif") in res.stderr

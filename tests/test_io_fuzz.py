@@ -172,7 +172,10 @@ def _check_scan(workdir: Path, depth: bytes, intrinsics: bytes, ext: str = ".png
     assert np.isfinite(cloud.xyz).all()
     assert cloud.camera is not None and "pixel" in cloud.attributes
     spec = json.loads(intrinsics)
-    assert (cloud.camera.width, cloud.camera.height) == (int(spec.get("width", 12)), int(spec.get("height", 9)))
+    assert (cloud.camera.width, cloud.camera.height) == (
+        int(spec.get("width", 12)),
+        int(spec.get("height", 9)),
+    )
 
 
 def test_depth_seed_is_valid(workdir: Path) -> None:

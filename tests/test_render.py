@@ -613,7 +613,9 @@ def test_faces_in_a_camera_frame_keep_their_view(face_pair):
     src, tgt, _ = face_pair
     for cloud in (src, tgt, src.replace(camera=None), PointCloud(src.xyz)):
         cam = fit_camera(cloud)
-        assert np.array_equal(cam.T_cloud_camera[:3, 1], fit_camera(cloud, down=[0, 1.0, 0]).T_cloud_camera[:3, 1])
+        assert np.array_equal(
+            cam.T_cloud_camera[:3, 1], fit_camera(cloud, down=[0, 1.0, 0]).T_cloud_camera[:3, 1]
+        )
     assert np.array_equal(
         fit_camera(src.replace(camera=None)).T_cloud_camera,
         fit_camera(src.replace(camera=None), down=[0.0, 1.0, 0.0]).T_cloud_camera,
@@ -627,7 +629,9 @@ def test_face_down_needs_a_clear_long_axis_and_nose():
     cloud = ellipsoid_scan(60)
     assert np.array_equal(face_down(cloud.xyz, [0, 0, -1.0]), [0.0, 1.0, 0.0])
     # a long shape along x without a nose: no sign, the default stays
-    flat = np.column_stack([np.linspace(-100, 100, 400), np.tile([-30.0, 30.0], 200), np.zeros(400)])
+    flat = np.column_stack(
+        [np.linspace(-100, 100, 400), np.tile([-30.0, 30.0], 200), np.zeros(400)]
+    )
     assert np.array_equal(face_down(flat, [0, 0, -1.0]), [0.0, 1.0, 0.0])
 
 

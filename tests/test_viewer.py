@@ -125,7 +125,9 @@ def animation():
     from facecloud.synthetic import default_camera, scan_sequence
 
     cam = default_camera(64, 64, focal=1400.0 * 64 / 200.0)
-    scans, _ = scan_sequence(["neutral", "smile", "surprise"], head_motion=(4.0, 8.0), rng=1, camera=cam)
+    scans, _ = scan_sequence(
+        ["neutral", "smile", "surprise"], head_motion=(4.0, 8.0), rng=1, camera=cam
+    )
     return animate(scans, Config(), rng=0)
 
 
@@ -175,7 +177,9 @@ def test_morph_folder_page_matches_the_frames(animation, tmp_path):
     from facecloud.pipeline import frame_times
 
     times = frame_times(3, 7)
-    write_frames([animation.frame(float(t)) for t in times], times, tmp_path / "f", motion=animation)
+    write_frames(
+        [animation.frame(float(t)) for t in times], times, tmp_path / "f", motion=animation
+    )
     data = _data(view_files([tmp_path / "f"], tmp_path / "v.html").read_text(encoding="utf-8"))
     assert len(data["pieces"]) == 2
     for i, t in enumerate(times):
