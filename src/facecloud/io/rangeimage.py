@@ -324,23 +324,7 @@ def read_range_image(
     if color_path is not None:
         color = color_path
     auto_color, auto_intr = find_siblings(depth_path)
-    depth = _read_image(depth_path, "depth")
-    if depth.ndim == 3 and depth.shape[2] == 1:
-        depth = depth[:, :, 0]
-    if depth.ndim != 2:
-        raise FormatError(
-            f"depth image has shape {depth.shape}; expected one channel (h, w)", depth_path
-        )
-    if depth.dtype.kind not in "iuf":
-        raise FormatError(
-            f"depth image has dtype {depth.dtype}; expected integer or float depth", depth_path
-        )
-    if depth.dtype.kind in "iu" and depth.dtype.itemsize == 1:
-        raise FormatError(
-            "depth image is 8-bit (values 0-255); depth needs 16-bit integers or floats "
-            "(an 8-bit image is a preview or a colour image, not a depth map)",
-            depth_path,
-        )
+    depth = _read_depth(depth_path)
     h, w = depth.shape
     if intrinsics is None:
         if auto_intr is None:
@@ -381,6 +365,26 @@ def read_range_image(
     if check_units:
         _check_face_depth(depth, depth_scale, "depth_unit_m" in raw, where, depth_path)
     return cloud
+
+
+def _read_depth(path: Path) -> NDArray[Any]:
+    """The (h, w) depth array of a depth image file: one channel, 16-bit integers or floats."""
+    depth = _read_image(path, "depth")
+    if depth.ndim == 3 and depth.shape[2] == 1:
+        depth = depth[:, :, 0]
+    if depth.ndim != 2:
+        raise FormatError(f"depth image has shape {depth.shape}; expected one channel (h, w)", path)
+    if depth.dtype.kind not in "iuf":
+        raise FormatError(
+            f"depth image has dtype {depth.dtype}; expected integer or float depth", path
+        )
+    if depth.dtype.kind in "iu" and depth.dtype.itemsize == 1:
+        raise FormatError(
+            "depth image is 8-bit (values 0-255); depth needs 16-bit integers or floats "
+            "(an 8-bit image is a preview or a colour image, not a depth map)",
+            path,
+        )
+    return depth
 
 
 def _depth_unit(raw: Mapping[str, Any], where: str) -> float:
