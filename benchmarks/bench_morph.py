@@ -9,6 +9,8 @@ each scanned point's face_index + barycentric on the other expression.
 Metrics (mm, lower is better except where noted):
 
 * corr    mean distance between where a source point is sent and its true place
+* corr_inner  the same over the kept points farther than 2 spacings from the scan's
+          border (the points any border setting keeps: settings compare fairly)
 * frame   mean distance of the shown output points at t = 0.25, 0.5, 0.75 to the true
           surface at t (mesh vertices lerped between the expressions, head motion
           interpolated), after a rigid snap of the frame onto it
@@ -55,6 +57,7 @@ from scipy.spatial import cKDTree
 from facecloud.cloud import median_spacing
 from facecloud.config import Config
 from facecloud.pipeline import align, prepare, segment
+from facecloud.preprocess import trim_boundary
 from facecloud.registration import interpolate_rigid
 from facecloud.synthetic import scan_pair
 
@@ -159,6 +162,10 @@ def evaluate(
     good = ~np.asarray(src_raw.attributes["outlier"])[kept]
     true_land = truth.source_in_target[kept]
     spacing = median_spacing(src.xyz)
+    # the interior: kept points farther than 2 spacings from the scan's border (holes, image
+    # edge, depth jumps), the points every border setting keeps, to compare settings fairly
+    inner = np.zeros(len(src), dtype=bool)
+    inner[trim_boundary(src, 2.0 * spacing, depth_jump=10.0 * spacing)] = True
     tri = truth.triangles
     f_all = np.concatenate([src_raw.attributes["face_index"], tgt_raw.attributes["face_index"]])
     b_all = np.concatenate([src_raw.attributes["barycentric"], tgt_raw.attributes["barycentric"]])
@@ -230,6 +237,7 @@ def evaluate(
         elapsed = time.perf_counter() - t0
         err = np.linalg.norm(land - true_land, axis=1)[good]
         res = {"corr": float(np.mean(err)), "corr_median": float(np.median(err)), "time_s": elapsed}
+        res["corr_inner"] = float(np.mean(np.linalg.norm(land - true_land, axis=1)[good & inner]))
         if details:
             res["corr_p90"] = float(np.percentile(err, 90))
         if method in ("oracle", "nn"):
@@ -389,7 +397,7 @@ def quality(args) -> None:
         have = [r for r in rows if m in r]
         vals = {
             key: np.mean([r[m][key] for r in have if key in r[m]])
-            for key in ("corr", "frame", "frame_src", "frame_extra", "blank%")
+            for key in ("corr", "corr_inner", "frame", "frame_src", "frame_extra", "blank%")
             if any(key in r[m] for r in have)
         }
         vals["pairs"] = len(have)

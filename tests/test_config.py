@@ -31,8 +31,8 @@ def test_partial_file_overrides_only_its_keys(tmp_path):
 @pytest.mark.parametrize(
     ("text", "needle"),
     [
-        ("[morph]\nframes = 'many'\n", "morph.frames"),
-        ("[morph]\nweights = 'mean'\n", "morph.weights"),
+        ("[morph]\nframes = 'many'\n", "[morph] frames"),
+        ("[morph]\nweights = 'mean'\n", "[morph] weights"),
         ("[morph]\nfram = 3\n", "fram"),
         ("[nope]\n", "nope"),
         ("morph = 3\n", "[morph]"),
@@ -76,9 +76,9 @@ def test_dump_puts_a_comment_above_every_key():
 @pytest.mark.parametrize(
     ("text", "needle"),
     [
-        ("[match]\npatch_levels_mm = []\n", "match.patch_levels_mm must be a non-empty array"),
-        ("[landmarks]\neye_window_mm = [1, 2]\n", "landmarks.eye_window_mm must be 4 numbers"),
-        ("[landmarks]\neye_window_mm = [1, 2, 'x', 4]\n", "landmarks.eye_window_mm[2]"),
+        ("[match]\npatch_levels_mm = []\n", "[match] patch_levels_mm must be a non-empty array"),
+        ("[landmarks]\neye_window_mm = [1, 2]\n", "[landmarks] eye_window_mm must be 4 numbers"),
+        ("[landmarks]\neye_window_mm = [1, 2, 'x', 4]\n", "[landmarks] eye_window_mm[2]"),
     ],
 )
 def test_bad_arrays_name_the_key(tmp_path, text, needle):

@@ -19,6 +19,7 @@ from facecloud.preprocess import (
     crop,
     face_centre,
     find_boundary,
+    flying_pixels,
     nearest_neighbours,
     outlier_scores,
     preprocess,
@@ -384,9 +385,8 @@ def test_preprocess_is_the_composition_of_the_public_filters(organised):
     kept = np.flatnonzero(good)
     cur = cloud.select(kept)
     width = cfg.boundary_spacings * spacing
-    if organised:
-        jump = cfg.depth_jump_spacings * spacing
-        inner = trim_boundary(cur, width, depth_jump=jump, min_hole=cfg.boundary_min_hole)
+    if organised:  # range images: the flying pixels go, the rest of the border stays
+        inner = np.flatnonzero(~flying_pixels(cur, cfg.depth_jump_spacings * spacing))
     else:
         edge = find_boundary(cloud, tree=tree, neighbours=nb, valid=good)[good]
         inner = trim_boundary(cur, width, boundary=edge)
@@ -431,9 +431,9 @@ def test_preprocess_on_scan_with_outliers():
     out, kept = preprocess(scan, rng=0)
     np.testing.assert_array_equal(out.attributes["index"], kept)
     assert out.attributes["outlier"].sum() <= 0.05 * bad.sum()
-    # clean points lost: border trim (2 spacings, ~3 rows) and nothing much else
+    # clean points lost: hardly any (range images keep their border, only mixed pixels go)
     lost = np.count_nonzero(~_mask(kept, len(scan))[~bad]) / np.count_nonzero(~bad)
-    assert lost < 0.08
+    assert lost < 0.02
 
 
 def test_preprocess_switches_off():
@@ -508,6 +508,8 @@ def test_cli_preprocess(tmp_path):
     assert result.exit_code == 0, result.output
     report = json.loads(result.output)
     assert report["points_in"] == len(scan) > report["points_out"]
+    assert sum(report["removed"].values()) == report["points_in"] - report["points_out"]
+    assert report["removed"]["outlier"] > 0
     clean = io.read(dst)
     assert len(clean) == report["points_out"]
     assert clean.normals is not None and "curvature" in clean.attributes
@@ -534,3 +536,27 @@ def test_duplicates_dropped_and_small_clouds_kept():
     line = np.column_stack([np.arange(100.0), np.zeros(100), np.zeros(100)])
     with pytest.raises(DegenerateError, match="border"):
         preprocess(PointCloud(line))
+
+
+def test_flying_pixels_at_a_depth_jump_go_and_both_surfaces_stay():
+    scan = range_scan(size=60, hole=(30, 30, 6), noise=0.0)
+    pix = scan.attributes["pixel"]
+    step = pix[:, 1] >= 40  # the right third 80 mm farther: a silhouette in front of a wall
+    z = scan.xyz[:, 2:3]
+    xyz = scan.xyz.copy()
+    xyz[step] *= (z[step] + 80.0) / z[step]
+    mixed = (pix[:, 1] == 40) & (pix[:, 0] % 5 == 0)  # every fifth pixel of the edge: half way
+    xyz[mixed] *= (z[mixed] + 40.0) / z[mixed]
+    scan = scan.replace(xyz=xyz)
+    flying = flying_pixels(scan)
+    np.testing.assert_array_equal(flying, mixed)  # the rims of both surfaces are not flying
+    removed: dict[str, int] = {}
+    out, kept = preprocess(scan, PreprocessConfig(resample=False), rng=0, removed=removed)
+    assert not np.isin(np.flatnonzero(mixed), kept).any()
+    assert removed.get("flying pixels", 0) + removed["outlier"] >= mixed.sum()
+    # the image edge, the hole's rim and both sides of the jump are kept
+    for rim in (pix[:, 0] == 0, pix[:, 1] == 39, (pix[:, 1] == 41)):
+        assert np.isin(np.flatnonzero(rim), kept).mean() > 0.9
+    assert sum(removed.values()) == len(scan) - len(out)
+    with pytest.raises(InputError, match="range image"):
+        flying_pixels(PointCloud(scan.xyz))

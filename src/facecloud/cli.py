@@ -243,7 +243,8 @@ def preprocess_cmd(
 
     Normals (Hoppe plane fit, toward the sensor or propagated) and the
     ``curvature`` attribute are added unless --no-normals. Prints JSON: points
-    in, points out, spacing. Every attribute of SRC is kept for the kept points.
+    in, points out, how many points each step removed, spacing. Every attribute
+    of SRC is kept for the kept points.
 
     Example: facecloud preprocess subject/front_depth.png front_clean.ply
     """
@@ -255,7 +256,8 @@ def preprocess_cmd(
     _out_file(dst, "DST", WRITE_EXTENSIONS)
     cfg = _config(config)
     cloud = read(src)
-    clean, _ = preprocess(cloud, cfg.preprocess, rng=seed, progress=progress)
+    removed: dict[str, int] = {}
+    clean, _ = preprocess(cloud, cfg.preprocess, rng=seed, progress=progress, removed=removed)
     if normals:
         clean = estimate_normals(clean, k=cfg.normals.k, orientation=cfg.normals.orientation)
     write(clean, dst)
@@ -263,6 +265,7 @@ def preprocess_cmd(
         {
             "points_in": len(cloud),
             "points_out": len(clean),
+            "removed": {step: n for step, n in removed.items() if n},
             "spacing": median_spacing(clean.xyz) if len(clean) > 1 else None,
         }
     )

@@ -64,7 +64,16 @@ class PreprocessConfig:
         50, "drop linked pieces with fewer than this many points (or than cluster_min_fraction)"
     )
     boundary_spacings: float = setting(
-        2.0, "trim points within this many spacings of a border or depth discontinuity; 0 = off"
+        2.0,
+        "unorganised clouds: trim points within this many spacings of the geometric border; 0 = off",
+    )
+    flying_pixels: bool = setting(
+        True,
+        "range images: drop the flying pixels, mixed measurements on neither side of a depth discontinuity",
+    )
+    range_boundary_spacings: float = setting(
+        0.0,
+        "range images: also trim points within this many spacings of a hole, the image edge or a depth discontinuity; 0 = keep them",
     )
     depth_jump_spacings: float = setting(
         10.0,
@@ -452,7 +461,7 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
                 raise InputError(f"[{name}] must be a table")
             kwargs[name] = _build(hint, value, name)
         else:
-            kwargs[name] = _check(value, hint, f"{where}.{name}" if where else name)
+            kwargs[name] = _check(value, hint, f"[{where}] {name}" if where else name)
     return cls(**kwargs)
 
 

@@ -13,7 +13,7 @@ corrupt or lying files) with a message that names the file.
 
 from facecloud.io.formats import READ_EXTENSIONS, WRITE_EXTENSIONS, read, write
 from facecloud.io.mesh import load_ict, load_mesh_ply
-from facecloud.io.outputs import write_frames, write_match
+from facecloud.io.outputs import FrameWriter, check_frame_folder, write_frames, write_match
 from facecloud.io.rangeimage import (
     find_siblings,
     from_depth,
@@ -27,6 +27,8 @@ from facecloud.io.summary import describe
 __all__ = [
     "READ_EXTENSIONS",
     "WRITE_EXTENSIONS",
+    "FrameWriter",
+    "check_frame_folder",
     "describe",
     "find_siblings",
     "from_depth",

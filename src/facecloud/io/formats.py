@@ -118,9 +118,7 @@ def read(path: str | Path, **options: Any) -> PointCloud:
     except MemoryError:
         raise
     except Exception as exc:  # a parser we did not anticipate failing: still name the file
-        raise FormatError(
-            f"cannot parse as {ext[1:].upper()}: {type(exc).__name__}: {exc}", path
-        ) from exc
+        raise FormatError(f"cannot parse as {ext[1:].upper()}: {exc}", path) from exc
 
 
 # -- text columns --------------------------------------------------------------------

@@ -13,8 +13,10 @@ averaged points), so normals, colours, pixels and any attribute stay in step:
    angle, farther away) is not mistaken for noise.
 2. :func:`remove_small_clusters`: isolated clumps of points that are dense
    among themselves (speckle, hair, dust) and escape 1.
-3. :func:`trim_boundary`: points near the border of the scan and near depth
-   discontinuities, where range sensors are least reliable.
+3. range images: :func:`flying_pixels`, mixed measurements on neither side
+   of a depth jump, and optionally a band along holes, the image edge and
+   depth jumps (:func:`trim_boundary`); unorganised clouds: a band along the
+   geometric border (:func:`trim_boundary`).
 4. :func:`crop`: the face region around a robust centre (optional).
 5. :func:`resample_uniform`: a maximal Poisson-disk subset of the real input
    points, so oversampled regions are thinned to the target spacing and
@@ -45,7 +47,7 @@ from scipy.spatial import cKDTree
 from facecloud.cloud import PointCloud, median_spacing
 from facecloud.config import PreprocessConfig
 from facecloud.errors import DegenerateError, InputError
-from facecloud.preprocess.boundary import find_boundary, trim_boundary
+from facecloud.preprocess.boundary import find_boundary, flying_pixels, trim_boundary
 from facecloud.preprocess.outliers import (
     Kept,
     Neighbours,
@@ -67,6 +69,7 @@ __all__ = [
     "crop",
     "face_centre",
     "find_boundary",
+    "flying_pixels",
     "nearest_neighbours",
     "outlier_scores",
     "preprocess",
@@ -85,6 +88,7 @@ def preprocess(
     config: PreprocessConfig | None = None,
     rng: np.random.Generator | int | None = None,
     progress: bool = False,
+    removed: dict[str, int] | None = None,
 ) -> tuple[PointCloud, Kept]:
     """Clean a scan: outliers, small clusters, border, crop, uniform density.
 
@@ -95,7 +99,9 @@ def preprocess(
     point. Lengths in ``config`` given in spacings are
     multiples of the input's median spacing. ``rng`` drives the random order
     of the Poisson-disk resampling. ``progress`` shows a rich progress bar
-    (worth it from about a million points).
+    (worth it from about a million points). ``removed``, when given, is filled
+    with how many points each step removed (``"non-finite"``, ``"duplicate"``,
+    ``"outlier"``, ``"small cluster"``, ``"flying pixels"``, ``"border"``, ``"crop"``, ``"resample"``).
 
     The statistical and the cluster filter both judge the same cloud (a
     point goes when either rejects it), and the geometric border of an
@@ -104,7 +110,7 @@ def preprocess(
     one after the other.
     """
     cfg = config or PreprocessConfig()
-    sel = _Selection(cloud)
+    sel = _Selection(cloud, removed)
     with _steps(4, progress) as step:
         spacing, edge = _remove_outliers(sel, cfg)
         step("outliers")
@@ -112,13 +118,17 @@ def preprocess(
             sel.keep(
                 trim_boundary(sel.cloud, cfg.boundary_spacings * spacing, boundary=edge), "border"
             )
-        elif cfg.boundary_spacings > 0:
-            width = cfg.boundary_spacings * spacing
+        elif "pixel" in sel.cloud.attributes:
             jump = cfg.depth_jump_spacings * spacing
-            sel.keep(
-                trim_boundary(sel.cloud, width, depth_jump=jump, min_hole=cfg.boundary_min_hole),
-                "border",
-            )
+            if cfg.flying_pixels:
+                flying = flying_pixels(sel.cloud, jump)
+                sel.keep(np.flatnonzero(~flying).astype(np.intp), "flying pixels")
+            if cfg.range_boundary_spacings > 0:
+                width = cfg.range_boundary_spacings * spacing
+                kept = trim_boundary(
+                    sel.cloud, width, depth_jump=jump, min_hole=cfg.boundary_min_hole
+                )
+                sel.keep(kept, "border")
         step("boundary")
         if cfg.crop_radius > 0:
             sel.keep(crop(sel.cloud, cfg.crop_radius), "crop")
@@ -137,8 +147,10 @@ class _Selection:
     the full one is selected once at the end. Starts from the finite points.
     """
 
-    def __init__(self, cloud: PointCloud) -> None:
+    def __init__(self, cloud: PointCloud, removed: dict[str, int] | None = None) -> None:
+        self.removed = {} if removed is None else removed
         kept = remove_nonfinite(cloud.xyz)
+        self.removed["non-finite"] = len(cloud) - len(kept)
         if len(kept) < 2:
             raise InputError(f"need at least 2 finite points to preprocess, got {len(kept)}")
         light = {"pixel": cloud.attributes["pixel"]} if "pixel" in cloud.attributes else {}
@@ -147,13 +159,18 @@ class _Selection:
             self.cloud = self.cloud.select(kept)
         self.kept = kept
 
-    def keep(self, sub: Kept, stage: str) -> None:
-        """Keep the points ``sub`` (m,) of the current cloud; DegenerateError when none."""
+    def keep(self, sub: Kept, stage: str, record: bool = True) -> None:
+        """Keep the points ``sub`` (m,) of the current cloud; DegenerateError when none.
+
+        ``record``: add the points dropped to ``removed[stage]``.
+        """
         if len(sub) == 0:
             raise DegenerateError(
                 f"preprocess: the {stage} step removed all {len(self.cloud)} points "
-                "(not a surface scan? see PreprocessConfig to switch steps off)"
+                "(not a surface scan? the [preprocess] settings of `facecloud dump-config` switch steps off)"
             )
+        if record:
+            self.removed[stage] = self.removed.get(stage, 0) + len(self.cloud) - len(sub)
         if len(sub) < len(self.cloud):
             self.cloud, self.kept = self.cloud.select(sub), self.kept[sub]
 
@@ -192,6 +209,7 @@ def _remove_outliers(
     good = np.ones(n, dtype=bool)
     if clean and cfg.outlier_std > 0:
         good = _mask(remove_statistical_outliers(cur.xyz, k, cfg.outlier_std, tree, nb), n)
+    removed = {"outlier": int(n - good.sum())}
     if clean and cfg.cluster_link_spacings > 0:
         # 8 links per point connect a surface; more only cost time
         big = remove_small_clusters(
@@ -203,9 +221,11 @@ def _remove_outliers(
             tree=tree,
             neighbours=nb,
         )
+        removed["small cluster"] = int(good.sum()) - int((good & _mask(big, n)).sum())
         good &= _mask(big, n)
     edge = find_boundary(cur, tree=tree, neighbours=nb, valid=good)[good] if geometric else None
-    sel.keep(np.flatnonzero(good).astype(np.intp), "outlier")
+    sel.keep(np.flatnonzero(good).astype(np.intp), "outlier", record=False)
+    sel.removed.update(removed)
     return spacing, edge
 
 

@@ -4,7 +4,9 @@ Range sensors are least reliable at the border of what they see: the edge of
 the image, holes, depth discontinuities. :func:`find_boundary` flags the
 border points (on the pixel grid for a range image, geometrically
 otherwise); :func:`trim_boundary` returns the indices of the points farther
-than a width from every one of them.
+than a width from every one of them. :func:`flying_pixels` flags the
+pixels of a range image that lie on neither side of a depth jump (mixed
+measurements): what preprocessing removes from range images by default.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from facecloud.cloud import PointCloud, median_spacing
 from facecloud.errors import InputError
 from facecloud.preprocess.outliers import Kept, Neighbours, _all, _check_tree, _columns
 
-__all__ = ["find_boundary", "trim_boundary"]
+__all__ = ["find_boundary", "flying_pixels", "trim_boundary"]
 
 
 def _camera_depth(cloud: PointCloud) -> NDArray[np.float64]:
@@ -29,7 +31,12 @@ def _camera_depth(cloud: PointCloud) -> NDArray[np.float64]:
     return (cloud.xyz - T[:3, 3]) @ T[:3, 2]
 
 
-def _pixel_boundary(cloud: PointCloud, depth_jump: float, min_hole: int) -> NDArray[np.bool_]:
+def _pixel_edges(
+    cloud: PointCloud, depth_jump: float, min_hole: int
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """(n,) bool twice: points next to a missing pixel (a hole of at least ``min_hole``
+    pixels, or outside the image), and points next to a depth discontinuity (an 8-neighbour
+    farther than ``depth_jump`` in depth, on either side of it)."""
     pix = np.asarray(cloud.attributes["pixel"])
     n = len(cloud)
     if pix.ndim != 2 or pix.shape[1] != 2 or not np.issubdtype(pix.dtype, np.integer):
@@ -64,19 +71,21 @@ def _pixel_boundary(cloud: PointCloud, depth_jump: float, min_hole: int) -> NDAr
     # outside the image counts as missing; NaN depth (dropped pixel) counts as no jump
     pad_missing = np.pad(missing, 1, constant_values=True)
     pad_depth = np.pad(depth, 1, constant_values=np.nan)
-    border = np.zeros((h, w), dtype=bool)
+    hole = np.zeros((h, w), dtype=bool)
+    jump = np.zeros((h, w), dtype=bool)
     for dr in (-1, 0, 1):
         for dc in (-1, 0, 1):
             if dr == 0 and dc == 0:
                 continue
             sl = (slice(1 + dr, 1 + dr + h), slice(1 + dc, 1 + dc + w))
-            border |= pad_missing[sl]
+            hole |= pad_missing[sl]
             with np.errstate(invalid="ignore"):
-                border |= np.abs(pad_depth[sl] - depth) > depth_jump
-    border &= ~(index < 0)
-    mask = np.zeros(n, dtype=bool)
-    mask[index[border]] = True
-    return mask
+                jump |= np.abs(pad_depth[sl] - depth) > depth_jump
+    there = index >= 0
+    masks = np.zeros((2, n), dtype=bool)
+    masks[0, index[hole & there]] = True
+    masks[1, index[jump & there]] = True
+    return masks[0], masks[1]
 
 
 _SECTORS = 32  # angular resolution of the geometric border test (11.25 degrees)
@@ -194,13 +203,52 @@ def find_boundary(
             raise InputError("valid applies to the geometric border test, not to a range image")
         if depth_jump is None:
             depth_jump = 10.0 * median_spacing(cloud.xyz, tree)
-        return _pixel_boundary(cloud, float(depth_jump), int(min_hole))
+        hole, jump = _pixel_edges(cloud, float(depth_jump), int(min_hole))
+        return hole | jump
     _check_tree(tree, n)
     if valid is not None and np.shape(valid) != (n,):
         raise InputError(f"valid must be ({n},) bool, got shape {np.shape(valid)}")
     tree = cKDTree(cloud.xyz) if tree is None else tree
     _, near = _columns(cloud.xyz, min(8, n - 1), tree, neighbours)
     return _two_stage_boundary(cloud.xyz, near, tree, k, float(max_angle_gap), valid)
+
+
+def flying_pixels(
+    cloud: PointCloud, depth_jump: float | None = None, tree: cKDTree | None = None
+) -> NDArray[np.bool_]:
+    """(n,) bool, True for the flying pixels of a range image.
+
+    A pixel flies when none of its 8 neighbours present lies within half of
+    ``depth_jump`` of it in depth (z in the camera frame; ``depth_jump`` in the
+    cloud unit, default 10 median spacings) while one of them is farther than
+    ``depth_jump``: a mixed measurement between a silhouette and what lies
+    behind it, on neither surface. Pixels on either side of a depth jump that
+    continue their own surface are kept (the rims of the mouth's and the eyes'
+    openings, a face's outline). Needs the ``pixel`` attribute.
+    """
+    if "pixel" not in cloud.attributes:
+        raise InputError("flying pixels need a range image (a 'pixel' attribute)")
+    n = len(cloud)
+    if n < 4:
+        return np.zeros(n, dtype=bool)
+    if depth_jump is None:
+        depth_jump = 10.0 * median_spacing(cloud.xyz, tree)
+    pix = np.asarray(cloud.attributes["pixel"])
+    h, w = int(pix[:, 0].max()) + 1, int(pix[:, 1].max()) + 1
+    depth = np.full((h + 2, w + 2), np.nan)
+    depth[pix[:, 0] + 1, pix[:, 1] + 1] = _camera_depth(cloud)
+    z = depth[pix[:, 0] + 1, pix[:, 1] + 1]
+    nearest = np.full(n, np.inf)
+    farthest = np.zeros(n)
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            if dr == 0 and dc == 0:
+                continue
+            dz = np.abs(depth[pix[:, 0] + 1 + dr, pix[:, 1] + 1 + dc] - z)
+            has = np.isfinite(dz)
+            nearest[has] = np.minimum(nearest[has], dz[has])
+            farthest[has] = np.maximum(farthest[has], dz[has])
+    return (nearest > 0.5 * depth_jump) & (farthest > depth_jump) & np.isfinite(nearest)
 
 
 def _trim_band(xyz: NDArray[np.float64], edge: NDArray[np.bool_], width: float) -> Kept:
