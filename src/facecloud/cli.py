@@ -548,6 +548,65 @@ def demo(out: Path, frames: int, seed: int, config: Path | None) -> None:
     )
 
 
+@app.command("batch")
+@click.argument("manifest", type=PATH)
+@click.option(
+    "--out", "-o", type=PATH, required=True, help="Output folder: DIR/<job>/ + report.json."
+)
+@click.option(
+    "--scheduler",
+    default=None,
+    help="Address of a running Dask scheduler, e.g. tcp://10.0.0.5:8786 "
+    "(default: a local cluster on this machine).",
+)
+@click.option(
+    "--workers",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Worker processes of the local cluster (default: one per core).",
+)
+@click.option(
+    "--threads-per-worker",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Jobs at once in each local worker (default 1).",
+)
+@config_option
+def batch_cmd(
+    manifest: Path,
+    out: Path,
+    scheduler: str | None,
+    workers: int | None,
+    threads_per_worker: int | None,
+    config: Path | None,
+) -> None:
+    """Morph every job of MANIFEST (TOML/JSON) on Dask into OUT/<name>/; resumable.
+
+    Jobs whose OUT/<name>/job.json records success with the same inputs and
+    settings are skipped. Writes OUT/report.json. Exit code 0: every job ok;
+    1: some failed; 2: a bad manifest (every problem listed, nothing run).
+    Needs facecloud[batch]; the manifest format is in docs/batch.md.
+
+    Examples:
+
+      facecloud batch scans.toml --out frames/
+
+      facecloud batch scans.toml --out frames/ --scheduler tcp://10.0.0.5:8786
+    """
+    from facecloud.batch import run
+
+    report = run(
+        manifest,
+        out,
+        config=config,
+        scheduler=scheduler,
+        workers=workers,
+        threads_per_worker=threads_per_worker,
+        log=lambda line: click.echo(line, err=True),
+    )
+    sys.exit(report.exit_code)
+
+
 def main() -> None:
     """Entry point: run the app, turning facecloud's own errors into exit code 2."""
     global _STANDALONE
