@@ -21,6 +21,7 @@ import tomli_w
 from click.testing import CliRunner
 
 from facecloud.batch import ManifestError, load_manifest, run, schema
+from facecloud.batch.driver import LOCK
 from facecloud.batch.manifest import JOB_KEYS, SHARED_KEYS, TOP_KEYS
 from facecloud.config import Config
 from facecloud.errors import FaceCloudError
@@ -215,6 +216,17 @@ def test_without_dask_the_error_names_the_extra(scans, tmp_path, monkeypatch):
     assert not (tmp_path / "out").exists()
 
 
+def test_a_second_run_into_the_same_folder_is_refused(scans, tmp_path):
+    fcntl = pytest.importorskip("fcntl")
+    out = tmp_path / "out"
+    out.mkdir()
+    with open(out / LOCK, "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        with pytest.raises(FaceCloudError, match="another facecloud batch"):
+            run(manifest(scans, [pair(0)], {"frames": 2}), out)
+    assert sorted(p.name for p in out.iterdir()) == [LOCK]
+
+
 # -- runs ---------------------------------------------------------------------------------
 
 
@@ -225,7 +237,8 @@ def test_a_bad_job_fails_alone_and_the_report_names_it(scans, tmp_path, client):
         pair(1, "good1"),
         pair(2, "good2", render=["m.gif"]),
     ]
-    path = manifest(scans, jobs, {"frames": 3}, name="mixed.toml")
+    small = {"render": {"width": 160, "height": 120}}
+    path = manifest(scans, jobs, {"frames": 3, "config": small}, name="mixed.toml")
     out = tmp_path / "out"
     from facecloud.cli import app
 
@@ -248,7 +261,9 @@ def test_a_bad_job_fails_alone_and_the_report_names_it(scans, tmp_path, client):
     for name in ("good0", "good1", "good2"):
         record = json.loads((out / name / "job.json").read_text())
         assert record["status"] == "ok"
-        assert record["config"] == json.loads(json.dumps(dataclasses.asdict(Config())))
+        settings = dataclasses.asdict(Config())
+        settings["render"].update(small["render"])
+        assert record["config"] == settings
         assert [i["path"] for i in record["inputs"]] == record["keyframes"]
         assert all(len(i["sha256"]) == 64 for i in record["inputs"])
         assert {"read", "morph", "write", "total"} <= set(record["seconds"])
@@ -256,7 +271,7 @@ def test_a_bad_job_fails_alone_and_the_report_names_it(scans, tmp_path, client):
             [*record["files"], "job.json"]
         )
     assert "viewer.html" in os.listdir(out / "good0") and "m.gif" in os.listdir(out / "good2")
-    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+    assert not [p for p in out.iterdir() if p.name.startswith(".") and p.name != LOCK]
 
 
 def test_a_rerun_does_no_work_and_redoes_only_what_changed(scans, tmp_path, client):
@@ -315,7 +330,7 @@ def test_a_killed_worker_costs_only_its_job_and_the_run_completes(scans, tmp_pat
         record = json.loads((out / name / "job.json").read_text())
         assert record["status"] == "ok"
         assert all((out / name / f).is_file() for f in record["files"])
-    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+    assert not [p for p in out.iterdir() if p.name.startswith(".") and p.name != LOCK]
     client.wait_for_workers(2, timeout=120)  # the nanny restarted it
 
 
@@ -331,7 +346,7 @@ def test_batch_frames_are_byte_identical_to_facecloud_morph(scans, tmp_path, cli
 
     keyframes = [str(scans / f"s0_{i}.ply") for i in range(3)]
     cfg = tmp_path / "cfg.toml"
-    cfg.write_text("[morph]\nstabilize = true\n")
+    cfg.write_text("[morph]\nstabilize = true\n[render]\nwidth = 160\nheight = 120\n")
     res = CliRunner().invoke(
         app,
         ["morph", *keyframes, "--frames", "5", "--seed", "3", "-c", str(cfg),

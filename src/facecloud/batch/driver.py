@@ -43,6 +43,7 @@ from facecloud.errors import FaceCloudError
 __all__ = ["BatchReport", "run"]
 
 STATUSES = ("ok", "skipped", "failed", "not run")
+LOCK = ".facecloud-batch.lock"
 
 
 @dataclass
@@ -112,11 +113,30 @@ def _connect(
     workers = workers or max(1, _cores() // threads)
     with (
         distributed.LocalCluster(
-            n_workers=workers, threads_per_worker=threads, processes=True, dashboard_address=None
+            n_workers=workers, threads_per_worker=threads, processes=True, dashboard_address=":0"
         ) as cluster,
         distributed.Client(cluster) as c,
     ):
         yield c, f"local cluster of {workers} worker process(es) x {threads} thread(s)"
+
+
+@contextlib.contextmanager
+def _lock(out: Path) -> Iterator[None]:
+    """Hold ``out/.facecloud-batch.lock`` for the run: two runs into one folder would
+    remove each other's temporary folders."""
+    try:
+        import fcntl
+    except ImportError:  # not on a POSIX system: no lock
+        yield
+        return
+    with open(out / LOCK, "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise FaceCloudError(
+                f"another facecloud batch is writing into {out} (it holds {out / LOCK})"
+            ) from None
+        yield
 
 
 def _clean(out: Path) -> None:
@@ -169,6 +189,23 @@ def run(
 
         progress = sys.stderr.isatty()
     out.mkdir(parents=True, exist_ok=True)
+    with _lock(out):
+        return _run(
+            manifest, out, client, scheduler, workers, threads_per_worker, retries, progress, log
+        )
+
+
+def _run(
+    manifest: Manifest,
+    out: Path,
+    client: Any,
+    scheduler: str | None,
+    workers: int | None,
+    threads_per_worker: int | None,
+    retries: int,
+    progress: bool,
+    log: Callable[[str], None] | None,
+) -> BatchReport:
     _clean(out)
     start, started = time.perf_counter(), time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     results: dict[str, dict[str, Any]] = {}
