@@ -21,7 +21,7 @@ import tomli_w
 from click.testing import CliRunner
 
 from facecloud.batch import ManifestError, load_manifest, run, schema
-from facecloud.batch.driver import LOCK
+from facecloud.batch.driver import LOCK, local_cluster
 from facecloud.batch.manifest import JOB_KEYS, SHARED_KEYS, TOP_KEYS
 from facecloud.config import Config
 from facecloud.errors import FaceCloudError
@@ -49,12 +49,7 @@ def scans(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def client():
-    with (
-        distributed.LocalCluster(
-            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
-        ) as cluster,
-        distributed.Client(cluster) as c,
-    ):
+    with local_cluster(2) as cluster, distributed.Client(cluster) as c:  # as facecloud batch's
         yield c
 
 
@@ -370,13 +365,19 @@ def test_workers_run_numpy_on_one_thread(client):
     threadpoolctl = pytest.importorskip("threadpoolctl")
     from facecloud.batch.job import single_threaded
 
-    def blas_threads() -> list[int]:
+    def blas_threads() -> tuple[list[int], str | None, str | None]:
         import numpy  # noqa: F401  (loads its BLAS)
         import threadpoolctl
 
-        return [p["num_threads"] for p in threadpoolctl.threadpool_info()]
+        threads = [p["num_threads"] for p in threadpoolctl.threadpool_info()]
+        return (
+            threads,
+            os.environ.get("OPENBLAS_NUM_THREADS"),
+            os.environ.get("MALLOC_TRIM_THRESHOLD_"),
+        )
 
-    for threads in client.run(blas_threads).values():
-        assert threads and set(threads) == {1}
+    for threads, blas, trim in client.run(blas_threads).values():
+        assert threads and set(threads) == {1} and blas == "1"
+        assert trim == os.environ.get("MALLOC_TRIM_THRESHOLD_")  # not dask's 65536 (unless ours)
     with single_threaded():
         assert {p["num_threads"] for p in threadpoolctl.threadpool_info()} == {1}

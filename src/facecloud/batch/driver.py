@@ -40,7 +40,7 @@ from facecloud.batch.job import OLD_PREFIX, TMP_PREFIX, one_line, run_job
 from facecloud.batch.manifest import REPORT, Manifest, load_manifest
 from facecloud.errors import FaceCloudError
 
-__all__ = ["BatchReport", "run"]
+__all__ = ["BatchReport", "local_cluster", "run"]
 
 STATUSES = ("ok", "skipped", "failed", "not run")
 LOCK = ".facecloud-batch.lock"
@@ -111,13 +111,30 @@ def _connect(
     if threads < 1 or (workers is not None and workers < 1):
         raise FaceCloudError("--workers and --threads-per-worker must be at least 1")
     workers = workers or max(1, _cores() // threads)
-    with (
-        distributed.LocalCluster(
-            n_workers=workers, threads_per_worker=threads, processes=True, dashboard_address=":0"
-        ) as cluster,
-        distributed.Client(cluster) as c,
-    ):
+    with local_cluster(workers, threads) as cluster, distributed.Client(cluster) as c:
         yield c, f"local cluster of {workers} worker process(es) x {threads} thread(s)"
+
+
+def local_cluster(workers: int, threads_per_worker: int = 1) -> Any:
+    """The ``LocalCluster`` facecloud starts: ``workers`` processes (each with a nanny that
+    restarts it when it dies) of ``threads_per_worker`` threads, dashboard on a free port.
+
+    Dask's nanny starts workers with ``OMP_NUM_THREADS``, ``MKL_NUM_THREADS``,
+    ``OPENBLAS_NUM_THREADS`` = 1 (kept) and ``MALLOC_TRIM_THRESHOLD_=65536``
+    (dropped here, unless set in the environment): with it glibc maps and unmaps
+    every large array afresh, which cost a 19k-point 30-frame job ~0.45 s of
+    system time (0.05 s without), ~20 % of its CPU.
+    """
+    import dask
+
+    distributed = _distributed()
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        return distributed.LocalCluster(
+            n_workers=workers,
+            threads_per_worker=threads_per_worker,
+            processes=True,
+            dashboard_address=":0",
+        )
 
 
 @contextlib.contextmanager
