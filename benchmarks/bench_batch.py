@@ -78,10 +78,23 @@ def sequential(manifest: Path, out: Path) -> None:
         write_frames(frames, times, out / job.name)
 
 
-def _env() -> dict[str, str]:
+DASK_YAML = """\
+# as docs/batch.md recommends for workers that run facecloud jobs
+distributed:
+  nanny:
+    pre-spawn-environ:
+      MALLOC_TRIM_THRESHOLD_: null
+"""
+
+
+def _env(**extra: str) -> dict[str, str]:
     src = str(ROOT / "src")
     path = os.environ.get("PYTHONPATH")
-    return {**os.environ, "PYTHONPATH": src if not path else f"{src}{os.pathsep}{path}"}
+    return {**os.environ, "PYTHONPATH": src if not path else f"{src}{os.pathsep}{path}", **extra}
+
+
+def _worker_env() -> dict[str, str | None]:
+    return {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "MALLOC_TRIM_THRESHOLD_")}
 
 
 def _timed(cmd: list[str]) -> float:
@@ -147,11 +160,14 @@ def bench_cluster(args: argparse.Namespace, work: Path) -> dict:
     dask = [str(Path(sys.executable).with_name("dask"))]
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
+    (work / "dask").mkdir(exist_ok=True)
+    (work / "dask" / "facecloud.yaml").write_text(DASK_YAML)
+    env = _env(DASK_CONFIG=str(work / "dask"))
     log = open(work / "cluster.log", "w")  # noqa: SIM115 - closed in finally
     procs = [
         subprocess.Popen(
             [*dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
-            env=_env(), stdout=log, stderr=subprocess.STDOUT,
+            env=env, stdout=log, stderr=subprocess.STDOUT,
         )
     ]  # fmt: skip
     try:
@@ -159,11 +175,12 @@ def bench_cluster(args: argparse.Namespace, work: Path) -> dict:
             procs.append(
                 subprocess.Popen(
                     [*dask, "worker", address, "--nthreads", "1", "--no-dashboard"],
-                    env=_env(), stdout=log, stderr=subprocess.STDOUT,
+                    env=env, stdout=log, stderr=subprocess.STDOUT,
                 )
             )  # fmt: skip
         with Client(address, timeout=60) as c:
             c.wait_for_workers(2, timeout=120)
+            print(f"worker environment: {c.run(_worker_env)}")
         print(f"cluster: scheduler {address} + 2 workers (pids {[p.pid for p in procs]})")
         print(_load(), flush=True)
         shutil.rmtree(work / "cluster", ignore_errors=True)
