@@ -230,7 +230,7 @@ def _run(
     try:
         with _connect(client, scheduler, workers, threads_per_worker) as (c, where):
             info["scheduler"] = c.scheduler.address
-            info["workers"] = len(c.scheduler_info(n_workers=-1).get("workers", {}))
+            info["workers"] = len(c.nthreads())
             with _follower(progress, log, len(manifest.jobs)) as follow:
                 follow.log(
                     f"batch: {len(manifest.jobs)} jobs on a {where} ({info['workers']} workers now)"
