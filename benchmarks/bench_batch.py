@@ -31,6 +31,7 @@ import argparse
 import hashlib
 import json
 import os
+import resource
 import shutil
 import socket
 import subprocess
@@ -97,13 +98,21 @@ def _worker_env() -> dict[str, str | None]:
     return {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "MALLOC_TRIM_THRESHOLD_")}
 
 
-def _timed(cmd: list[str]) -> float:
-    start = time.perf_counter()
+def _cpu() -> float:
+    """CPU seconds (user + system) of this process's finished descendants: the command, and
+    the worker processes a LocalCluster in it started and waited for."""
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _timed(cmd: list[str]) -> tuple[float, float]:
+    """(wall seconds, CPU seconds) of running ``cmd``."""
+    cpu, start = _cpu(), time.perf_counter()
     res = subprocess.run(cmd, env=_env(), capture_output=True, text=True)
     seconds = time.perf_counter() - start
     if res.returncode != 0:
         sys.exit(f"failed ({res.returncode}): {' '.join(cmd)}\n{res.stderr[-3000:]}")
-    return seconds
+    return seconds, _cpu() - cpu
 
 
 def _frames_digest(out: Path) -> dict[str, str]:
@@ -129,15 +138,21 @@ def bench_local(args: argparse.Namespace, work: Path) -> dict:
     for r in range(args.repeat):
         for d in ("seq", "batch"):
             shutil.rmtree(work / d, ignore_errors=True)
-        seq = _timed([sys.executable, __file__, "sequential", str(manifest), str(work / "seq")])
-        batch = _timed(
+        seq, seq_cpu = _timed(
+            [sys.executable, __file__, "sequential", str(manifest), str(work / "seq")]
+        )
+        batch, batch_cpu = _timed(
             [*_facecloud(), "batch", str(manifest), "--out", str(work / "batch"),
              "--workers", str(args.workers)]
         )  # fmt: skip
         same = _frames_digest(work / "seq") == _frames_digest(work / "batch")
-        rows.append({"sequential_s": seq, "batch_s": batch, "ratio": seq / batch, "same": same})
+        rows.append(
+            {"sequential_s": seq, "sequential_cpu_s": seq_cpu, "batch_s": batch,
+             "batch_cpu_s": batch_cpu, "ratio": seq / batch, "same": same}
+        )  # fmt: skip
         print(
-            f"round {r + 1}: sequential {seq:6.1f} s, batch ({args.workers} workers) {batch:6.1f} s, "
+            f"round {r + 1}: sequential {seq:6.1f} s (CPU {seq_cpu:6.1f} s), "
+            f"batch ({args.workers} workers) {batch:6.1f} s (CPU {batch_cpu:6.1f} s), "
             f"ratio {seq / batch:.2f}x, frames identical: {same}; {_load()}",
             flush=True,
         )
@@ -184,7 +199,7 @@ def bench_cluster(args: argparse.Namespace, work: Path) -> dict:
         print(f"cluster: scheduler {address} + 2 workers (pids {[p.pid for p in procs]})")
         print(_load(), flush=True)
         shutil.rmtree(work / "cluster", ignore_errors=True)
-        seconds = _timed(
+        seconds, _ = _timed(
             [*_facecloud(), "batch", str(manifest), "--out", str(work / "cluster"),
              "--scheduler", address]
         )  # fmt: skip
