@@ -115,20 +115,37 @@ def _connect(
         yield c, f"local cluster of {workers} worker process(es) x {threads} thread(s)"
 
 
+# what facecloud's LocalCluster changes in Dask's settings (see local_cluster)
+LOCAL_SETTINGS = {
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+}
+
+
 def local_cluster(workers: int, threads_per_worker: int = 1) -> Any:
     """The ``LocalCluster`` facecloud starts: ``workers`` processes (each with a nanny that
     restarts it when it dies) of ``threads_per_worker`` threads, dashboard on a free port.
 
-    Dask's nanny starts workers with ``OMP_NUM_THREADS``, ``MKL_NUM_THREADS``,
-    ``OPENBLAS_NUM_THREADS`` = 1 (kept) and ``MALLOC_TRIM_THRESHOLD_=65536``
-    (dropped here, unless set in the environment): with it glibc maps and unmaps
-    every large array afresh, which cost a 19k-point 30-frame job ~0.45 s of
-    system time (0.05 s without), ~20 % of its CPU.
+    Settings (:data:`LOCAL_SETTINGS`) differ from Dask's defaults for throughput:
+
+    * Dask's nanny starts workers with ``OMP_NUM_THREADS``, ``MKL_NUM_THREADS``,
+      ``OPENBLAS_NUM_THREADS`` = 1 (kept) and ``MALLOC_TRIM_THRESHOLD_=65536``
+      (dropped, unless set in the environment): with it glibc maps and unmaps
+      every large array afresh, which cost a 19k-point 30-frame job ~0.45 s of
+      system time (0.05 s without), ~20 % of its CPU.
+    * No statistical profiler (sampling every 10 ms), the event loop's tick
+      every 1 s (not 20 ms), the system monitor every 5 s (not 0.5 s), the
+      memory monitor every 1 s (not 0.1 s): an idle 2-worker cluster used ~19 %
+      of a core for them, ~2.5 % with these. The dashboard's profile page
+      stays empty; to profile, start a cluster and pass ``scheduler``.
     """
     import dask
 
     distributed = _distributed()
-    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+    with dask.config.set(LOCAL_SETTINGS):
         return distributed.LocalCluster(
             n_workers=workers,
             threads_per_worker=threads_per_worker,
