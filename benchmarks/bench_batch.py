@@ -11,6 +11,10 @@ written as PLY with a manifest (not timed).
   the same jobs one after another, as ``facecloud morph`` does, BLAS on one
   thread as the CLI sets it), ``--repeat`` times, interleaved; then checks that
   both wrote byte-identical frames. Throughput ratio = sequential / batch.
+  Also the CPU seconds of each side (the command and the worker processes it
+  started): the baseline already uses ~1.2 cores (the pipeline prepares the
+  two scans of a pair at once and queries k-d trees on every core), so on 2
+  cores the ratio cannot pass about 2 x sequential wall / its CPU.
 * ``cluster``: starts a scheduler and two workers by hand (``dask scheduler``,
   ``dask worker`` x 2, one thread each, on 127.0.0.1), waits for them, and
   times ``facecloud batch MANIFEST --out DIR --scheduler tcp://127.0.0.1:PORT``
