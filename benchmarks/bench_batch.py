@@ -161,8 +161,12 @@ def bench_local(args: argparse.Namespace, work: Path) -> dict:
             flush=True,
         )
     report = json.loads((work / "batch" / "report.json").read_text())
-    per_job = sorted(j["seconds"]["total"] for j in report["jobs"])
-    print(f"batch per job (last round): median {per_job[len(per_job) // 2]:.2f} s")
+    wall = sorted(j["seconds"]["total"] for j in report["jobs"])
+    cpu = sorted(j["seconds"]["cpu"] for j in report["jobs"])
+    print(
+        f"batch per job (last round): median {wall[len(wall) // 2]:.2f} s, CPU median "
+        f"{cpu[len(cpu) // 2]:.2f} s, sum {sum(cpu):.1f} s of the run's {rows[-1]['batch_cpu_s']:.1f} s"
+    )
     return {"rows": rows, "jobs": args.jobs, "frames": args.frames, "workers": args.workers}
 
 

@@ -281,7 +281,7 @@ def test_a_rerun_does_no_work_and_redoes_only_what_changed(scans, tmp_path, clie
     for name in ("a", "b"):
         assert snapshot(out / name) == files[name]  # not one file touched
         job = by_name(again)[name]
-        assert set(job["seconds"]) == {"check", "total"}  # nothing read, morphed, written
+        assert set(job["seconds"]) == {"check", "total", "cpu"}  # nothing read, morphed, written
         assert job["seconds"]["total"] < by_name(first)[name]["seconds"]["morph"]
     assert not (out / ".tmp-a-0123456789ab").exists()
     # another seed for b, a frame of a deleted: both redone, nothing else

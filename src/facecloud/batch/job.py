@@ -7,7 +7,8 @@ A job's folder ``DIR/<name>/`` holds what ``facecloud morph --out`` writes
     {"name", "status": "ok" | "failed", "error": one line or null,
      "inputs": [{"path", "sha256"}, ...],   # the keyframes and the files they name
      "spec": {"frames", "at", "seed", "render", "view"}, "config": {every setting},
-     "files": [...], "seconds": {"check", "read", "morph", "write", "render", "view", "total"},
+     "files": [...],
+     "seconds": {"check", "read", "morph", "write", "render", "view", "total", "cpu"},
      "worker", "host", "pid", "started" (UTC, ISO 8601), "facecloud": version}
 
 Everything is written into ``DIR/.tmp-<name>-<token>/`` first, which is renamed
@@ -215,7 +216,7 @@ def run_job(spec: dict[str, Any], out: str, topic: str | None = None) -> dict[st
     seconds, worker, host, pid, started. Raises only ``OSError`` and
     ``MemoryError`` (see the module docstring).
     """
-    clock = time.perf_counter()
+    clock = (time.perf_counter(), time.process_time())
     name = spec["name"]
     out_dir = Path(out)
     final = out_dir / name
@@ -231,13 +232,20 @@ def run_job(spec: dict[str, Any], out: str, topic: str | None = None) -> dict[st
         try:
             inputs = [{"path": p, "sha256": sha256(p)} for p in input_files(spec)]
         except OSError as exc:  # a keyframe gone or unreadable since the manifest was checked
-            return _fail(spec, out_dir, None, exc, {"total": time.perf_counter() - clock}, who)
+            return _fail(spec, out_dir, None, exc, _stop({}, clock), who)
         fp = fingerprint(spec, inputs)
-        seconds = {"check": time.perf_counter() - clock}
+        seconds = {"check": time.perf_counter() - clock[0]}
         if _up_to_date(final, _previous(final), fp):
-            seconds["total"] = time.perf_counter() - clock
-            return {**summary, "status": "skipped", "seconds": seconds}
+            return {**summary, "status": "skipped", "seconds": _stop(seconds, clock)}
         return _attempt(spec, out_dir, inputs, seconds, who, clock)
+
+
+def _stop(seconds: dict[str, float], clock: tuple[float, float]) -> dict[str, float]:
+    """``seconds`` with the job's ``total`` wall time and ``cpu`` time (the worker process's
+    CPU seconds meanwhile: with several threads per worker, other jobs' too)."""
+    seconds["total"] = time.perf_counter() - clock[0]
+    seconds["cpu"] = time.process_time() - clock[1]
+    return seconds
 
 
 def _record(
@@ -272,7 +280,7 @@ def _attempt(
     inputs: list[dict[str, str]],
     seconds: dict[str, float],
     who: dict[str, Any],
-    clock: float,
+    clock: tuple[float, float],
 ) -> dict[str, Any]:
     """Compute the job into a temporary folder and rename it into place."""
     tmp = _new_tmp(out, spec["name"])
@@ -283,10 +291,8 @@ def _attempt(
             raise
         except Exception as exc:  # the job's own failure: recorded, not retried
             shutil.rmtree(tmp, ignore_errors=True)
-            seconds["total"] = time.perf_counter() - clock
-            return _fail(spec, out, inputs, exc, seconds, who)
-        seconds["total"] = time.perf_counter() - clock
-        record = _record(spec, inputs, seconds, who, "ok", None, files)
+            return _fail(spec, out, inputs, exc, _stop(seconds, clock), who)
+        record = _record(spec, inputs, _stop(seconds, clock), who, "ok", None, files)
         _write_json(tmp / JOB_FILE, record)
         _install(tmp, out / spec["name"])
     except BaseException:
