@@ -306,11 +306,14 @@ def test_a_killed_worker_costs_only_its_job_and_the_run_completes(scans, tmp_pat
     runner = threading.Thread(target=lambda: done.update(report=run(path, out, client)))
     runner.start()
     deadline = time.monotonic() + 120
-    while not _finished(out) and time.monotonic() < deadline:
+    while time.monotonic() < deadline:  # a job done and another one running
+        done_folders = _finished(out)
+        busy = [w for w, keys in client.processing().items() if keys]
+        if done_folders and busy:
+            break
         time.sleep(0.05)
-    finished = {folder.name: snapshot(folder) for folder in _finished(out)}
-    busy = [w for w, keys in client.processing().items() if keys]
-    assert finished and busy, "no job finished, or none running, within 2 minutes"
+    assert done_folders and busy, "no job finished, or none running, within 2 minutes"
+    finished = {folder.name: snapshot(folder) for folder in done_folders}
     pids = client.run(os.getpid)
     os.kill(pids[busy[0]], signal.SIGKILL)
     runner.join(timeout=300)
