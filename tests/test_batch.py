@@ -129,7 +129,7 @@ def test_every_manifest_problem_is_reported_at_once_before_any_work(scans, tmp_p
     assert has("job 'esc'", "'../../evil.mp4'", "outside"), text
     assert has("job 'esc'", "'/tmp/evil.gif'", "outside"), text
     assert has("job 'cfg'", "not both"), text
-    assert has("job 'cfg'", "match.method"), text
+    assert has("job 'cfg'", "[match] method"), text
     assert has("job 'cfg'", "nope"), text
     assert has("job 'cfg'", "[colour]"), text
     assert has("job 'taken'", "not a batch job's folder"), text
@@ -256,7 +256,7 @@ def test_a_bad_job_fails_alone_and_the_report_names_it(scans, tmp_path, client):
     for name in ("good0", "good1", "good2"):
         record = json.loads((out / name / "job.json").read_text())
         assert record["status"] == "ok"
-        settings = dataclasses.asdict(Config())
+        settings = json.loads(json.dumps(dataclasses.asdict(Config())))  # tuples as JSON arrays
         settings["render"].update(small["render"])
         assert record["config"] == settings
         assert [i["path"] for i in record["inputs"]] == record["keyframes"]
@@ -356,7 +356,7 @@ def test_batch_frames_are_byte_identical_to_facecloud_morph(scans, tmp_path, cli
     assert report.exit_code == 0, report.jobs
     ref = sorted(p.name for p in (tmp_path / "ref").iterdir())
     assert ref == ["frame_0000.ply", "frame_0001.ply", "frame_0002.ply", "frame_0003.ply",
-                   "frame_0004.ply", "frames.json"]  # fmt: skip
+                   "frame_0004.ply", "frames.json", "motion.json"]  # fmt: skip
     for name in ref:
         assert (tmp_path / "out" / "same" / name).read_bytes() == (
             tmp_path / "ref" / name

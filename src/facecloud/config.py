@@ -29,6 +29,7 @@ __all__ = [
     "PreprocessConfig",
     "RegistrationConfig",
     "RenderConfig",
+    "config_from_dict",
     "dump_config",
     "load_config",
 ]
@@ -463,6 +464,14 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
         else:
             kwargs[name] = _check(value, hint, f"[{where}] {name}" if where else name)
     return cls(**kwargs)
+
+
+def config_from_dict(data: dict[str, Any]) -> Config:
+    """A :class:`Config` from nested tables (any subset of ``dump-config``'s), checked strictly.
+
+    Raises :class:`~facecloud.errors.InputError` for an unknown table or key or a wrong type.
+    """
+    return _build(Config, data, "")
 
 
 def load_config(path: str | Path | None = None) -> Config:

@@ -1,7 +1,7 @@
 """One batch job, run on a Dask worker: read the keyframes, morph, write the job's folder.
 
 A job's folder ``DIR/<name>/`` holds what ``facecloud morph --out`` writes
-(``frame_0000.ply`` ... and ``frames.json``), the animations of ``render``,
+(``frame_0000.ply`` ..., ``frames.json`` and ``motion.json``), the animations of ``render``,
 ``viewer.html`` when ``view``, and ``job.json``::
 
     {"name", "status": "ok" | "failed", "error": one line or null,
@@ -64,31 +64,34 @@ def morph_to_folder(
 ) -> tuple[list[float], list[str], dict[str, float]]:
     """Every call of a job into facecloud's pipeline: read the keyframes, morph, write the frames.
 
-    Writes ``folder/frame_0000.ply ...`` and ``folder/frames.json`` exactly as
-    ``facecloud morph KEYFRAMES --frames N | --at T,... --seed SEED -c ...`` does
-    (``config`` a :class:`~facecloud.config.Config`), then calls
+    Writes ``folder/frame_0000.ply ...``, ``folder/frames.json`` and
+    ``folder/motion.json`` exactly as ``facecloud morph KEYFRAMES --frames N | --at
+    T,... --seed SEED -c ...`` does (``config`` a :class:`~facecloud.config.Config`),
+    one frame at a time (memory does not grow with the frame count), calling
     ``each_frame(cloud)`` with each frame in time order. Returns the frame times,
-    the frame files' names and the seconds spent reading, morphing and writing. Today's
-    :func:`~facecloud.pipeline.morph` returns every frame at once, so the frames
-    are all in memory while they are written.
+    the frame files' names and the seconds spent reading, matching (the segments)
+    and making and writing the frames.
     """
     import numpy as np
 
-    from facecloud.io import read
-    from facecloud.pipeline import frame_times, morph, write_frames
+    from facecloud.io import FrameWriter, read
+    from facecloud.pipeline import animate, frame_times, segments_for
 
     clock = time.perf_counter()
     clouds = [read(p) for p in keyframes]
     read_s = time.perf_counter() - clock
     times = frame_times(len(keyframes), frames) if at is None else np.asarray(at, np.float64)
-    result = morph(clouds, times, config, rng=seed)
+    animation = animate(clouds, config, seed, segments_for(times, len(keyframes)))
     del clouds
     morph_s = time.perf_counter() - clock - read_s
-    names = write_frames(result, times, folder)
+    with FrameWriter(folder, motion=animation, in_place=True) as writer:
+        for t in times:
+            cloud = animation.frame(float(t))
+            writer.write(cloud, float(t))
+            if each_frame is not None:
+                each_frame(cloud)
     write_s = time.perf_counter() - clock - read_s - morph_s
-    for cloud in result if each_frame is not None else ():
-        each_frame(cloud)
-    return times.tolist(), names, {"read": read_s, "morph": morph_s, "write": write_s}
+    return times.tolist(), writer.names, {"read": read_s, "morph": morph_s, "write": write_s}
 
 
 @contextlib.contextmanager
@@ -329,7 +332,7 @@ def _outputs(spec: dict[str, Any], tmp: Path, seconds: dict[str, float]) -> list
         start = time.perf_counter()
     if writers:
         seconds["render"] = render_s + time.perf_counter() - start  # + closing (encoding) them
-    files = [*names, "frames.json", *spec["render"]]
+    files = [*names, "frames.json", "motion.json", *spec["render"]]
     if spec["view"]:
         start = time.perf_counter()
         _viewer(spec["name"], tmp, cfg)

@@ -45,7 +45,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from facecloud.config import Config, _build, load_config
+from facecloud.config import Config, config_from_dict, load_config
 from facecloud.errors import InputError
 
 __all__ = [
@@ -139,14 +139,6 @@ def schema() -> dict[str, Any]:
     """The manifest's JSON Schema (``manifest.schema.json``, shipped with the package)."""
     text = resources.files("facecloud.batch").joinpath("manifest.schema.json").read_text("utf-8")
     return json.loads(text)
-
-
-def config_from_dict(data: dict[str, Any]) -> Config:
-    """A :class:`~facecloud.config.Config` from nested tables (any subset), checked strictly.
-
-    Raises :class:`~facecloud.errors.InputError` for an unknown table or key or a wrong type.
-    """
-    return _build(Config, data, "")
 
 
 def _base_config(config: Config | str | Path | dict[str, Any] | None) -> dict[str, Any]:
@@ -446,7 +438,8 @@ def _job(
         check.output(who, name, keyframes, marks)
     if len(check.problems) > before:
         return None
-    merged = dataclasses.asdict(config_from_dict(merged))  # types normalised (int -> float, ...)
+    # types normalised (int -> float, ...), arrays as lists: the form job.json records
+    merged = json.loads(json.dumps(dataclasses.asdict(config_from_dict(merged))))
     if frames is None and at is None:  # as facecloud morph without --frames / --at
         frames = merged["morph"]["frames"]
     return Job(

@@ -130,8 +130,11 @@ class FrameWriter:
     removed and ``out_dir`` is left as it was.
 
     ``overwrite``: as for :func:`check_frame_folder` (checked on entry; an
-    existing non-empty folder is refused without it). ``names`` after the
-    block: the frame file names written.
+    existing non-empty folder is refused without it). ``in_place``: write
+    straight into ``out_dir``, an existing folder the caller owns and will
+    publish itself (e.g. a batch job's temporary folder, which also receives
+    the job's renders); nothing is swapped. ``names`` after the block: the
+    frame file names written.
     """
 
     def __init__(
@@ -141,8 +144,10 @@ class FrameWriter:
         overwrite: bool = False,
         motion: Animation | None = None,
         workers: int = 4,
+        in_place: bool = False,
     ) -> None:
         self.out = Path(out_dir)
+        self.in_place = in_place
         self.overwrite = overwrite
         self.motion = motion
         self.workers = max(1, int(workers))
@@ -153,6 +158,12 @@ class FrameWriter:
         self._jobs: deque[Future[None]] = deque()
 
     def __enter__(self) -> FrameWriter:
+        if self.in_place:
+            if not self.out.is_dir():
+                raise OutputError("is not a folder to write frames into", self.out)
+            self._tmp = self.out
+            self._pool = ThreadPoolExecutor(max_workers=self.workers)
+            return self
         check_frame_folder(self.out, self.overwrite)
         self.out.absolute().parent.mkdir(parents=True, exist_ok=True)
         self._tmp = Path(
@@ -205,7 +216,8 @@ class FrameWriter:
         if self.motion is not None:
             with atomic_open(self._tmp / MOTION, "w") as f:
                 json.dump(motion_record(self.motion), f, indent=1)
-        _swap_in(self._tmp, self.out)
+        if not self.in_place:
+            _swap_in(self._tmp, self.out)
         self._tmp = None
 
     def _abort(self) -> None:
@@ -214,9 +226,9 @@ class FrameWriter:
         if self._pool is not None:
             self._pool.shutdown(wait=True)
         self._jobs.clear()
-        if self._tmp is not None:
+        if self._tmp is not None and not self.in_place:
             shutil.rmtree(self._tmp, ignore_errors=True)
-            self._tmp = None
+        self._tmp = None
 
 
 def motion_record(animation: Animation) -> dict:
