@@ -184,6 +184,10 @@ class RegistrationConfig:
         4, "extra starts (principal axes, turned centroid starts) refined at most (count)"
     )
     restart_angle_deg: float = setting(25.0, "turn of the turned centroid starts (degrees)")
+    restart_turns: int = setting(
+        3,
+        "turned starts per side about the vertical axis, at 1, 2, ... times restart_angle_deg (count; large head turns)",
+    )
 
 
 @dataclass

@@ -5,10 +5,20 @@ centroid (``initial = "identity"``: no move). A result is satisfactory when
 its ``fitness >= min_fitness`` and ``inlier_rmse <= max_rmse_spacings``
 target spacings. When it is not (the paper: "if the result is not
 satisfactory, another iteration of Global face motion should be made"), the
-candidate starts (the four principal-axes alignments; the first start turned
-by +-``restart_angle_deg`` about two axes) are ranked by the truncated
-residual of their coarse stage, and the best ``max_restarts`` refined, up to
-the first satisfactory one.
+candidate starts (:func:`candidates`: the four principal-axes alignments; the
+first start turned about the cloud frame's vertical axis, a head turning, by
++-``k * restart_angle_deg`` for ``k = 1 .. restart_turns``, and about its
+horizontal axis by +-``restart_angle_deg``) each run the coarse stage, are
+ranked by how much of the coarse sample then lies on the target
+(:func:`overlap_score`, point to point), poses the first start or a better
+candidate already reached are dropped, and the best ``max_restarts`` refined,
+up to the first satisfactory one.
+
+:func:`landmark_start` gives ``init`` from landmark pairs (a robust Kabsch
+fit), the start :func:`facecloud.pipeline.align` uses when both keyframes
+carry landmarks from colour (:mod:`facecloud.local.colour`).
+
+Measurements: docs/experiments/motion-generalisation.md.
 """
 
 from __future__ import annotations
@@ -23,13 +33,13 @@ from facecloud.cloud import PointCloud, as_rng
 from facecloud.config import RegistrationConfig
 from facecloud.errors import DegenerateError, InputError
 from facecloud.registration.icp import RunFailed
-from facecloud.registration.motion import orthonormalize, translation
+from facecloud.registration.motion import orthonormalize, rotation_angle_deg, translation
 from facecloud.registration.result import RegistrationResult
 from facecloud.registration.stages import Stages, build_stages
 from facecloud.registration.system import MIN_POINTS
 from facecloud.registration.target import PreparedTarget, checked_xyz, prepare_target
 
-__all__ = ["align", "candidates", "check_config"]
+__all__ = ["align", "candidates", "check_config", "landmark_start", "overlap_score"]
 
 
 def align(
@@ -101,15 +111,20 @@ def _from_starts(stages: Stages, first: NDArray[np.float64]) -> RegistrationResu
     if (result is None or not _satisfactory(result, cfg)) and cfg.max_restarts > 0:
         # "if the result is not satisfactory, another iteration of Global face motion should be made"
         runs = []
-        for T0 in candidates(stages.src_xyz, stages.tgt.xyz, first, cfg.restart_angle_deg):
+        for T0 in candidates(
+            stages.src_xyz, stages.tgt.xyz, first, cfg.restart_angle_deg, cfg.restart_turns
+        ):
             try:
-                runs.append(stages.quick(T0))
+                run = stages.quick(T0)
             except RunFailed as exc:
                 failure = exc
-        for run in sorted(runs, key=lambda r: r.score)[: cfg.max_restarts]:
+                continue
+            runs.append((overlap_score(stages, run.T), run.T))
+        seen = [] if result is None else [result.T_target_source]
+        for T0 in _distinct(sorted(runs, key=lambda r: r[0]), seen, stages)[: cfg.max_restarts]:
             restarts += 1
             try:
-                res = stages.refine(run.T, restarts)
+                res = stages.refine(T0, restarts)
             except RunFailed as exc:
                 failure = exc
                 continue
@@ -121,6 +136,42 @@ def _from_starts(stages: Stages, first: NDArray[np.float64]) -> RegistrationResu
         assert failure is not None
         raise DegenerateError(f"no start led to an alignment: {failure}")
     return dataclasses.replace(result, restarts=restarts)
+
+
+def overlap_score(stages: Stages, T: NDArray[np.float64]) -> float:
+    """Mean squared distance (target spacings^2) from the moved coarse sample to its nearest
+    target point, truncated at 3 spacings: low when much of the face lies on the target.
+
+    Point to point on purpose: a pose that slides the face along the target's
+    surface has small point-to-plane residuals but not small distances.
+    """
+    s = stages.tgt.spacing
+    X = stages.coarse.raw @ T[:3, :3].T + T[:3, 3]
+    d, _ = stages.tgt.tree.query(X, distance_upper_bound=3.0 * s)
+    return float(np.mean(np.minimum(d / s, 3.0) ** 2))
+
+
+def _distinct(
+    runs: list[tuple[float, NDArray[np.float64]]],
+    seen: list[NDArray[np.float64]],
+    stages: Stages,
+) -> list[NDArray[np.float64]]:
+    """The poses of ``runs`` (best first) that none of ``seen`` or a better run already reached.
+
+    Two poses are the same when they differ by less than 2 degrees and move the
+    source centroid by less than 2 target spacings.
+    """
+    c = stages.src_xyz.mean(axis=0)
+    tol = 2.0 * stages.tgt.spacing
+    out: list[NDArray[np.float64]] = []
+    for _, T in runs:
+        if all(
+            rotation_angle_deg(T @ np.linalg.inv(S)) >= 2.0
+            or np.linalg.norm((T[:3, :3] - S[:3, :3]) @ c + T[:3, 3] - S[:3, 3]) >= tol
+            for S in [*seen, *out]
+        ):
+            out.append(T)
+    return out
 
 
 def _satisfactory(res: RegistrationResult, cfg: RegistrationConfig) -> bool:
@@ -135,9 +186,18 @@ def _better(a: RegistrationResult, b: RegistrationResult, cfg: RegistrationConfi
 
 
 def candidates(
-    src: NDArray[np.float64], tgt: NDArray[np.float64], first: NDArray[np.float64], angle_deg: float
+    src: NDArray[np.float64],
+    tgt: NDArray[np.float64],
+    first: NDArray[np.float64],
+    angle_deg: float,
+    turns: int = 1,
 ) -> list[NDArray[np.float64]]:
-    """Alternative starts: principal axes (4 sign choices) and ``first`` turned about its centroid."""
+    """Alternative starts: principal axes (4 sign choices), then ``first`` turned about its centroid.
+
+    The turns: about the cloud frame's y axis (the vertical of a range image, a
+    head turning) by ``+-k * angle_deg`` for ``k = 1 .. turns``, then about its x
+    axis (a nod) by ``+-angle_deg``.
+    """
     cs, ct = src.mean(axis=0), tgt.mean(axis=0)
     Vs = np.linalg.eigh(np.cov((src - cs).T))[1]
     Vt = np.linalg.eigh(np.cov((tgt - ct).T))[1]
@@ -150,14 +210,57 @@ def candidates(
         T[:3, 3] = ct - R @ cs
         out.append(T)
     c = first[:3, :3] @ cs + first[:3, 3]
-    for axis in np.eye(3)[:2]:
+    x_axis, y_axis = np.eye(3)[:2]
+    turned = [(y_axis, k * angle_deg) for k in range(1, max(turns, 1) + 1)] + [(x_axis, angle_deg)]
+    for axis, angle in turned:
         for sign in (1, -1):
-            dR = Rotation.from_rotvec(sign * np.radians(angle_deg) * axis).as_matrix()
+            dR = Rotation.from_rotvec(sign * np.radians(angle) * axis).as_matrix()
             step = np.eye(4)
             step[:3, :3] = dR
             step[:3, 3] = c - dR @ c
             out.append(step @ first)
     return out
+
+
+def landmark_start(
+    source_points: ArrayLike, target_points: ArrayLike, keep: float = 0.75
+) -> NDArray[np.float64] | None:
+    """``T_target_source`` (4, 4) from landmark pairs, robust to a few wrong ones; None if ill-posed.
+
+    ``source_points``, ``target_points``: (a, 3) the same landmarks on both
+    clouds, in their own frames. A rigid Kabsch fit (no scale), refitted twice
+    on the ``keep`` share of pairs with the smallest residuals. None for fewer
+    than 4 pairs or pairs (nearly) on a line.
+    """
+    P = np.asarray(source_points, dtype=np.float64).reshape(-1, 3)
+    Q = np.asarray(target_points, dtype=np.float64).reshape(-1, 3)
+    ok = np.all(np.isfinite(P), axis=1) & np.all(np.isfinite(Q), axis=1)
+    P, Q = P[ok], Q[ok]
+    if len(P) < 4:
+        return None
+    spread = np.linalg.svd(P - P.mean(axis=0), compute_uv=False)
+    if spread[1] < 1e-3 * spread[0]:
+        return None
+    use = np.ones(len(P), dtype=bool)
+    T = np.eye(4)
+    for _ in range(3):
+        T = _kabsch(P[use], Q[use])
+        r = np.linalg.norm(P @ T[:3, :3].T + T[:3, 3] - Q, axis=1)
+        use = r <= np.quantile(r, keep)
+        if use.sum() < 4:
+            break
+    return T
+
+
+def _kabsch(P: NDArray[np.float64], Q: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The rigid motion (4, 4) taking ``P`` onto ``Q`` (a, 3) in least squares."""
+    cp, cq = P.mean(axis=0), Q.mean(axis=0)
+    U, _, Vt = np.linalg.svd((P - cp).T @ (Q - cq))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    T = np.eye(4)
+    T[:3, :3] = Vt.T @ D @ U.T
+    T[:3, 3] = cq - T[:3, :3] @ cp
+    return T
 
 
 def _checked_init(init: ArrayLike | None) -> NDArray[np.float64] | None:
@@ -190,6 +293,8 @@ def check_config(cfg: RegistrationConfig) -> None:
             "registration.rigid_wide_border_floor must be in [0, 1], got "
             f"{cfg.rigid_wide_border_floor}"
         )
+    if cfg.restart_turns < 1:
+        raise InputError(f"registration.restart_turns must be >= 1, got {cfg.restart_turns}")
     if not cfg.rigid_wide_max_change_deg >= 0:
         raise InputError(
             "registration.rigid_wide_max_change_deg must be >= 0, got "
