@@ -280,6 +280,14 @@ class LandmarkConfig:
     |lateral| min, |lateral| max) unless said otherwise; an adult face in mm is assumed.
     """
 
+    colour: Literal["auto", "on", "off"] = setting(
+        "auto",
+        "landmarks from the colour of range-image scans (MediaPipe's face mesh, the extra facecloud[landmarks]): 'auto' when the scans have colour and the extra is installed, 'on' = required (an error otherwise), 'off' = geometry only",
+    )
+    colour_dense: bool = setting(
+        True,
+        "colour landmarks: the lips', eyes', brows' and nose's face-mesh points also anchor the local motion (not only the 9 named landmarks)",
+    )
     method: Literal["fissure", "prior", "refine", "crease"] = setting(
         "fissure",
         "'fissure' = corners from the mouth's and eyes' openings where the scan shows them; 'refine' = the most creased point near an anthropometric prior; 'prior' = the prior alone; 'crease' = the creases' lateral ends",
