@@ -94,7 +94,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from facecloud.cloud import PointCloud
-from facecloud.config import Config
+from facecloud.config import Config, load_config
 from facecloud.io import read
 from facecloud.pipeline import frame_times, morph, prepare
 from facecloud.render import fit_camera, render
@@ -112,6 +112,8 @@ def _data_dir() -> Path:
 
 
 DATA = _data_dir()
+CONFIG = Config()
+"""the configuration every morph and prepare runs with (``--config``)"""
 STRAY_SPACINGS = 3.0
 COVER_SPACINGS = 1.0
 JUMP_DT = 0.02
@@ -358,7 +360,7 @@ class Prepared:
 
     def __call__(self, key: Keyframe) -> PointCloud:
         if key.name not in self.cache:
-            self.cache[key.name] = prepare(key.cloud, Config(), np.random.default_rng(self.seed))[0]
+            self.cache[key.name] = prepare(key.cloud, CONFIG, np.random.default_rng(self.seed))[0]
         return self.cache[key.name]
 
 
@@ -369,7 +371,7 @@ def at_keyframe(frame: PointCloud, key: Keyframe, prepared: Prepared) -> dict:
 def run_direction(a: Keyframe, b: Keyframe, args, prepared, renders) -> tuple[dict, PointCloud]:
     """A -> B at t = 0, 0.5, 1: strays and coverage at both ends, speckle; the half-way frame."""
     t0 = time.perf_counter()
-    f0, half, f1 = morph([a.cloud, b.cloud], [0.0, 0.5, 1.0], rng=args.seed)
+    f0, half, f1 = morph([a.cloud, b.cloud], [0.0, 0.5, 1.0], CONFIG, rng=args.seed)
     row = {"time_s": time.perf_counter() - t0}
     row["t0"] = at_keyframe(f0, a, prepared)
     row["t1"] = at_keyframe(f1, b, prepared)
@@ -421,7 +423,8 @@ def run_sequence(keys: list[Keyframe], args, prepared) -> dict:
         {float(k) for k in range(K)} | {k + i * JUMP_DT for k in range(1, K - 1) for i in steps}
     )
     t0 = time.perf_counter()
-    frames = dict(zip(times, morph([k.cloud for k in keys], times, rng=args.seed), strict=True))
+    frames = morph([k.cloud for k in keys], times, CONFIG, rng=args.seed)
+    frames = dict(zip(times, frames, strict=True))
     row = {
         "sequence": "/".join(k.name if i == 0 else k.name.split()[-1] for i, k in enumerate(keys))
     }
@@ -456,7 +459,7 @@ def jump(at, spacing: float) -> dict:
 def run_identity(a: Keyframe, args, prepared) -> dict:
     """``morph([A, A])``: how far points and colours move from the frame at t = 0 and from A."""
     t0 = time.perf_counter()
-    frames = morph([a.cloud, a.cloud], list(IDENTITY_TS), rng=args.seed)
+    frames = morph([a.cloud, a.cloud], list(IDENTITY_TS), CONFIG, rng=args.seed)
     row = {"scan": a.name, "time_s": time.perf_counter() - t0}
     first = frames[0]
     disp, dmax, off, col, cmax = [], [], [], [], []
@@ -721,7 +724,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--renders", default="", help="write every render as PNG into this folder")
     p.add_argument("--json", default="")
+    p.add_argument(
+        "--config",
+        default="",
+        help="a facecloud TOML config for every morph (default: the defaults)",
+    )
     args = p.parse_args(argv)
+    global CONFIG
+    CONFIG = load_config(args.config or None)
     args.only = [s for s in args.only.split(",") if s]
     args.pairs = [s.strip() for s in args.pairs.split(",") if s.strip()]
     args.skip = {s for s in args.skip.split(",") if s}

@@ -37,8 +37,10 @@ from facecloud.errors import InputError
 from facecloud.interpolation import Segment
 from facecloud.local import local_motion
 from facecloud.local.blanks import target_only, vanishing
+from facecloud.local.colour import ColourLandmarks
 from facecloud.normals import normals_and_neighbours
 from facecloud.preprocess import preprocess
+from facecloud.registration.starts import landmark_start
 
 __all__ = [
     "Animation",
@@ -46,6 +48,7 @@ __all__ = [
     "Prepared",
     "align",
     "animate",
+    "colour_landmarks",
     "frame_times",
     "keyframe_rng",
     "keyframe_seed",
@@ -89,11 +92,15 @@ class Prepared:
     kept : (n_input,) bool, the input points that survived preprocessing.
     neighbours : (n, k) intp, the plane fits' k-NN graph (each point itself
         first), or None when the cloud brought its own normals.
+    landmarks : the landmarks found in the input's colour
+        (:class:`~facecloud.local.colour.ColourLandmarks`, the input's frame),
+        or None (no colour, ``[landmarks] colour = "off"``, no extra, no face).
     """
 
     cloud: PointCloud
     kept: NDArray[np.bool_]
     neighbours: NDArray[np.intp] | None
+    landmarks: ColourLandmarks | None = None
 
 
 def prepare(
@@ -107,9 +114,14 @@ def prepare(
 def prepare_keyframe(
     cloud: PointCloud, config: Config, rng: np.random.Generator | None = None
 ) -> Prepared:
-    """Stages 2-3 on one keyframe, keeping the plane fits' k-NN graph for the later stages."""
+    """Stages 2-3 on one keyframe, keeping the plane fits' k-NN graph for the later stages.
+
+    Landmarks from colour are detected on the input, where every pixel is
+    present (:func:`facecloud.local.colour.detect_colour_landmarks`).
+    """
     if len(cloud) < 10:
         raise InputError(f"a keyframe needs at least 10 points, got {len(cloud)}")
+    marks = colour_landmarks(cloud, config)
     kept = np.zeros(len(cloud), dtype=bool)
     cloud, index = preprocess(cloud, config.preprocess, rng=rng)
     kept[index] = True
@@ -118,7 +130,20 @@ def prepare_keyframe(
         cloud, neighbours = normals_and_neighbours(
             cloud, k=config.normals.k, orientation=config.normals.orientation
         )
-    return Prepared(cloud, kept, neighbours)
+    return Prepared(cloud, kept, neighbours, marks)
+
+
+def colour_landmarks(cloud: PointCloud, config: Config) -> ColourLandmarks | None:
+    """The landmarks in a keyframe's colour, or None; mediapipe is not imported for a scan
+    without colour and pixels (unless ``[landmarks] colour = "on"``, which then raises)."""
+    lc = config.landmarks
+    if lc.colour == "off" or (
+        lc.colour == "auto" and (cloud.colors is None or "pixel" not in cloud.attributes)
+    ):
+        return None
+    from facecloud.local.colour import detect_colour_landmarks
+
+    return detect_colour_landmarks(cloud, lc)
 
 
 def prepare_keyframes(
@@ -153,11 +178,32 @@ def keyframe_rng(seed: int, cloud: PointCloud) -> np.random.Generator:
 
 
 def align(
-    source: PointCloud, target: PointCloud, config: Config, rng: np.random.Generator | None = None
+    source: PointCloud,
+    target: PointCloud,
+    config: Config,
+    rng: np.random.Generator | None = None,
+    landmarks: tuple[Landmarks, Landmarks] | None = None,
 ) -> NDArray[np.float64]:
-    """Global face motion ``T_target_source`` (4, 4): the registration stage (eq. 1)."""
-    result = registration.align(source, target, config.registration, rng=rng)
+    """Global face motion ``T_target_source`` (4, 4): the registration stage (eq. 1).
+
+    With colour landmarks on both (``landmarks``, each in its own cloud's
+    frame) ICP starts from their robust Kabsch fit
+    (:func:`facecloud.registration.starts.landmark_start`).
+    """
+    init = _landmark_start(landmarks)
+    result = registration.align(source, target, config.registration, init=init, rng=rng)
     return np.asarray(result.T_target_source, dtype=np.float64)
+
+
+def _landmark_start(landmarks) -> NDArray[np.float64] | None:
+    """The Kabsch start from the face-mesh points both colour landmark sets have, or None."""
+    from facecloud.local.colour import ColourLandmarks
+
+    if landmarks is None or not all(isinstance(m, ColourLandmarks) for m in landmarks):
+        return None
+    a, b = landmarks
+    _, i, j = np.intersect1d(a.dense_index, b.dense_index, return_indices=True)
+    return landmark_start(a.dense[i], b.dense[j])
 
 
 def segment(
@@ -172,13 +218,15 @@ def segment(
     """One keyframe pair, prepared clouds (normals present) -> a :class:`~facecloud.interpolation.Segment`.
 
     ``T_target_source``: the global motion, aligned here when not given.
-    ``landmarks``: (source's, target's), each in its own cloud's frame.
+    ``landmarks``: (source's, target's), each in its own cloud's frame: from a
+    file, or from colour (:class:`~facecloud.local.colour.ColourLandmarks`,
+    which also start the rigid stage).
     ``neighbours``: (source's, target's) k-NN graphs from the normals stage
     (the point itself first), reused instead of searched again.
     """
     config = config or Config()
     T = (
-        align(source, target, config, as_rng(rng))
+        align(source, target, config, as_rng(rng), landmarks)
         if T_target_source is None
         else np.asarray(T_target_source, float)
     )
@@ -212,12 +260,12 @@ def match(
     src, kept, nb_src = p_src.cloud, p_src.kept, p_src.neighbours
     tgt, nb_tgt = p_tgt.cloud, p_tgt.neighbours
     _check_units(src, tgt, neighbours=(nb_src, nb_tgt))
-    T = align(src, tgt, config, gen)
+    lms = _load_landmarks(config, 2)
+    pair = _pair_landmarks(None if lms is None else lms[:2], (p_src.landmarks, p_tgt.landmarks))
+    T = align(src, tgt, config, gen, pair)
     tgt_s = tgt.transform(np.linalg.inv(T))
     if (src.colors is None) != (tgt_s.colors is None):
         src, tgt_s = src.replace(colors=None), tgt_s.replace(colors=None)
-    lms = _load_landmarks(config, 2)
-    pair = None if lms is None else (lms[0], lms[1])
     marks = _landmarks_in(pair, np.linalg.inv(T))
     fwd, landed = _local(src, tgt_s, config, gen, marks, (nb_src, nb_tgt))
     return MatchResult(
@@ -293,7 +341,10 @@ def animate(
     T0: list[NDArray[np.float64]] = [np.eye(4)]
     for s in range(max(needed) + 1):
         if s in needed or config.morph.stabilize:
-            pair = None if lms is None else (lms[s], lms[s + 1])
+            pair = _pair_landmarks(
+                None if lms is None else lms[s : s + 2],
+                (keyframes[s].landmarks, keyframes[s + 1].landmarks),
+            )
             out[s] = segment(
                 prepared[s],
                 prepared[s + 1],
@@ -381,8 +432,22 @@ def _landmarks_in(
     """The target's landmarks moved into the source's head frame."""
     if landmarks is None:
         return None
+    if isinstance(landmarks[1], ColourLandmarks):
+        return landmarks[0], landmarks[1].transformed(T_source_target)
     R, t = T_source_target[:3, :3], T_source_target[:3, 3]
     return landmarks[0], {k: R @ np.asarray(v) + t for k, v in landmarks[1].items()}
+
+
+def _pair_landmarks(
+    file: list[Landmarks] | None, colour: tuple[ColourLandmarks | None, ColourLandmarks | None]
+) -> tuple[Landmarks, Landmarks] | None:
+    """A pair's landmarks: from colour when both keyframes have them (a file's names merged
+    in), else the file's (or None)."""
+    if colour[0] is None or colour[1] is None:
+        return None if file is None else (file[0], file[1])
+    if file is None:
+        return colour[0], colour[1]
+    return colour[0].with_file(file[0]), colour[1].with_file(file[1])
 
 
 def _load_landmarks(config: Config, n: int) -> list[Landmarks] | None:

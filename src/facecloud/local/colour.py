@@ -56,6 +56,7 @@ __all__ = [
     "dense_indices",
     "detect_colour_landmarks",
     "lift",
+    "pair_gate",
     "register_relief",
 ]
 
@@ -84,6 +85,8 @@ _JUMP_PIXELS = 3.0
 _HIDDEN_MM = 10.0
 """a mesh point whose depth lies this far off the mesh's own relief (MediaPipe's z, fitted to the
 scan's depth) is hidden behind the surface the sensor sees (a turned head) or misplaced: rejected"""
+_AGREE_MM = 10.0
+"""a landmark pair whose displacement is this far from its mesh neighbours' median is not used"""
 _MAX_SHIFT_PX = 20
 """colour and depth are searched for a misregistration of up to this many pixels each way"""
 _MIN_RELIEF_CORR = 0.5
@@ -223,7 +226,6 @@ def lift(
     if cam is None or "pixel" not in cloud.attributes:
         raise InputError("lift needs a range-image cloud (a camera and the 'pixel' attribute)")
     depth = _depth_image(cloud)
-    H, W = depth.shape
     rc = np.asarray(rc, dtype=np.float64).reshape(-1, 2)
     off = np.arange(-_WINDOW, _WINDOW + 1)
     dr, dc = (a.ravel() for a in np.meshgrid(off, off, indexing="ij"))
@@ -318,7 +320,9 @@ def _depth_image(cloud: PointCloud) -> NDArray[np.float64]:
     T = np.asarray(cam.T_cloud_camera)
     local = (cloud.xyz - T[:3, 3]) @ T[:3, :3]  # camera frame
     depth = np.full((cam.height, cam.width), np.nan)
-    inside = (pix[:, 0] >= 0) & (pix[:, 0] < cam.height) & (pix[:, 1] >= 0) & (pix[:, 1] < cam.width)
+    inside = (
+        (pix[:, 0] >= 0) & (pix[:, 0] < cam.height) & (pix[:, 1] >= 0) & (pix[:, 1] < cam.width)
+    )
     depth[pix[inside, 0], pix[inside, 1]] = local[inside, 2]
     return depth
 
@@ -345,6 +349,32 @@ def _on_relief(
         keep = np.abs(z - coef[0] - coef[1] * relief) <= _HIDDEN_MM
         use = ok & keep
     return keep
+
+
+def pair_gate(
+    source: ColourLandmarks, target: ColourLandmarks, reach_mm: float
+) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
+    """The mesh points both scans lifted (MediaPipe indices) and which of them pass the gates.
+
+    ``source``, ``target``: in the same frame (the rigid motion removed). A
+    pair passes when it moves by at most ``reach_mm`` and its displacement is
+    within :data:`_AGREE_MM` of the median displacement of its neighbours on
+    the face mesh (MediaPipe's triangulation, the pairs both scans lifted):
+    a point MediaPipe misplaced on one scan moves unlike the skin around it.
+    """
+    common, i_s, i_t = np.intersect1d(source.dense_index, target.dense_index, return_indices=True)
+    d = target.dense[i_t] - source.dense[i_s]
+    ok = np.linalg.norm(d, axis=1) <= reach_mm
+    where = {int(m): j for j, m in enumerate(common)}
+    nbs: list[list[int]] = [[] for _ in common]
+    for a, b in _face_mesh_module().FACEMESH_TESSELATION:
+        if a in where and b in where:
+            nbs[where[a]].append(where[b])
+            nbs[where[b]].append(where[a])
+    for j, nb in enumerate(nbs):
+        if len(nb) >= 2:
+            ok[j] &= bool(np.linalg.norm(d[j] - np.median(d[nb], axis=0)) <= _AGREE_MM)
+    return common, ok
 
 
 # -- MediaPipe, imported on first use ----------------------------------------------------
@@ -431,7 +461,7 @@ class _LazyPackage(types.ModuleType):
         # submodules imported before the packages above them were re-created: link them
         for full, mod in list(sys.modules.items()):
             parent, _, leaf = full.rpartition(".")
-            if parent.startswith("mediapipe") and parent in sys.modules:
-                if not hasattr(sys.modules[parent], leaf):
-                    setattr(sys.modules[parent], leaf, mod)
+            owner = sys.modules.get(parent) if parent.startswith("mediapipe") else None
+            if owner is not None and not hasattr(owner, leaf):
+                setattr(owner, leaf, mod)
         return getattr(self, name)

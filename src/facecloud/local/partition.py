@@ -15,8 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
-from facecloud.cloud import PointCloud
+from facecloud.cloud import PointCloud, median_spacing
 from facecloud.config import LandmarkConfig, MatchConfig
 from facecloud.local.landmarks import (
     LANDMARKS,
@@ -95,10 +96,16 @@ def constraints(
     """The landmark constraints of one pair, or None when the match uses none.
 
     ``src``, ``tgt``: prepared clouds (normals) in the same frame. ``given``:
-    landmarks from a file (source's, target's, in that frame); names they lack
-    are detected (:func:`facecloud.local.landmarks.detect_landmarks`, the two
-    scans in two threads). Landmarks are used when ``match.partition`` is set,
-    landmarks are given, or the "patch" method anchors (``match.anchor > 0``).
+    landmarks (source's, target's, in that frame) from a file, or from colour
+    (:class:`~facecloud.local.colour.ColourLandmarks`, a file's names merged
+    in); names they lack are detected
+    (:func:`facecloud.local.landmarks.detect_landmarks`, the two scans in two
+    threads). Landmarks are used when ``match.partition`` is set, landmarks
+    are given, or the "patch" method anchors (``match.anchor > 0``). With
+    colour landmarks on both scans the anchors are the named pairs that pass
+    :func:`facecloud.local.colour.pair_gate` (and lie on both prepared
+    clouds), and with ``detection.colour_dense`` also the gated pairs of the
+    lips', eyes', brows' and nose's face-mesh points.
     """
     use_anchors = match.method == "patch" and match.anchor > 0
     if not (match.partition or given is not None or use_anchors):
@@ -115,27 +122,69 @@ def constraints(
     lm, seen = [], []
     for known, found in zip(marks, founds, strict=True):
         lm.append({k: np.asarray(known.get(k, found.get(k)), dtype=np.float64) for k in LANDMARKS})
-        seen.append(set(found.observed))
+        seen.append(set(found.observed) - set(known))  # a given name was not detected
     labels = None
     if match.partition or given is not None:
         labels = (partition(src, lm[0]).astype(np.int64), partition(tgt, lm[1]).astype(np.int64))
     idx = landmark_points(src, lm[0])
     pins = (idx, np.array([lm[1][k] for k in LANDMARKS]))
-    names = (set(marks[0]), set(marks[1]))
+    names = tuple(_file_names(m) for m in marks)
+    colour = _colour_anchors(src, tgt, marks, match, detection)
     noses = float(np.linalg.norm(lm[0]["nose_tip"] - lm[1]["nose_tip"]))
     keep = [
         i
         for i, k in enumerate(LANDMARKS)
         if trusted(
             k,
-            names,
+            (names[0], names[1]),
             (seen[0], seen[1]),
             noses <= match.anchor_nose_agree_mm,
             float(np.linalg.norm(lm[1][k] - lm[0][k])) <= match.anchor_reach_mm,
         )
+        or k in colour[0]
     ]
-    anchors = (idx[keep], pins[1][keep]) if use_anchors and keep else None
+    a_idx, a_pos = idx[keep], pins[1][keep]
+    if len(colour[1]):
+        a_idx, a_pos = np.concatenate([a_idx, colour[1]]), np.concatenate([a_pos, colour[2]])
+    anchors = (a_idx, a_pos) if use_anchors and len(a_idx) else None
     return Constraints(labels=labels, pins=pins, anchors=anchors)
+
+
+def _file_names(marks: dict[str, NDArray[np.float64]]) -> set[str]:
+    """The names of a scan's given landmarks that came from a file (trusted as they are)."""
+    from facecloud.local.colour import ColourLandmarks
+
+    return set(marks.given) if isinstance(marks, ColourLandmarks) else set(marks)
+
+
+def _colour_anchors(src, tgt, marks, match: MatchConfig, detection: LandmarkConfig):
+    """(named landmarks to anchor, further source indices (d,), their target positions (d, 3))
+    from colour landmarks on both scans; nothing without them."""
+    from facecloud.local.colour import MEDIAPIPE, ColourLandmarks, dense_indices, pair_gate
+
+    none = (set(), np.zeros(0, dtype=np.intp), np.zeros((0, 3)))
+    if not all(isinstance(m, ColourLandmarks) for m in marks):
+        return none
+    common, ok = pair_gate(marks[0], marks[1], match.anchor_reach_mm)
+    if not ok.any():
+        return none
+    s_pos = marks[0].dense[np.searchsorted(marks[0].dense_index, common)]
+    t_pos = marks[1].dense[np.searchsorted(marks[1].dense_index, common)]
+    # on both prepared clouds (not trimmed away with a border)
+    reach = 3.0 * median_spacing(src.xyz)
+    ds, i_src = cKDTree(src.xyz).query(s_pos)
+    dt, _ = cKDTree(tgt.xyz).query(t_pos)
+    ok &= (ds <= reach) & (dt <= 3.0 * median_spacing(tgt.xyz))
+    passed = {int(m) for m in common[ok]}
+    named = {
+        k
+        for k, i in MEDIAPIPE.items()
+        if i in passed and k not in marks[0].given and k not in marks[1].given
+    }
+    if not detection.colour_dense:
+        return named, none[1], none[2]
+    dense = np.isin(common, dense_indices()) & ~np.isin(common, list(MEDIAPIPE.values())) & ok
+    return named, i_src[dense].astype(np.intp), t_pos[dense]
 
 
 def trusted(
@@ -151,9 +200,10 @@ def trusted(
     the detected names each scan shows (:attr:`Landmarks.observed`);
     ``noses_agree``: the two nose tips within ``MatchConfig.anchor_nose_agree_mm``;
     ``within_reach``: the pair moves at most ``MatchConfig.anchor_reach_mm``.
-    Landmarks from a file always anchor. Of the detected ones only the lips'
-    inner edges, when either scan shows the mouth's rim (an open mouth or a
-    slit; a closed mouth's mid-line crease then matches it), the nose tips
+    Landmarks from a file always anchor (colour landmarks are gated apart, in
+    :func:`constraints`). Of the detected ones only the lips' inner edges,
+    when either scan shows the mouth's rim (an open mouth or a slit; a closed
+    mouth's mid-line crease then matches it), the nose tips
     agree and the pair is within reach: they show how far a jaw opened.
     Detected corners and the nose tip never anchor (BENCHMARK.md, "Local motion").
     """
