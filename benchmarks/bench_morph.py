@@ -20,7 +20,9 @@ Methods: ``nn`` (nearest neighbour after ICP, straight-line motion), ``paper``
 confidence-weighted smoothing of the matched field), ``patch`` (coarse-to-fine
 rigid patches of facecloud.local.patch first, + smoothing: the default),
 ``deform`` (+ embedded deformation graph instead); ``+lm`` with the true landmarks as a
-landmark file would give them, ``+det`` with detected landmarks and the partition; ``oracle`` (true correspondences and true head motion),
+landmark file would give them, ``+det`` with detected landmarks and the partition, ``+colour``
+with the landmarks MediaPipe finds in the scans' colour as ``morph`` uses them (pairs without
+colour left out; ``+colour-nodense`` without the face-mesh anchors); ``oracle`` (true correspondences and true head motion),
 ``cpd`` (pycpd deformable CPD on 2500-point subsamples; corr only, on those).
 
 Usage::
@@ -54,7 +56,7 @@ from scipy.spatial import cKDTree
 
 from facecloud.cloud import median_spacing
 from facecloud.config import Config
-from facecloud.pipeline import align, prepare, segment
+from facecloud.pipeline import align, colour_landmarks, prepare, segment
 from facecloud.registration import interpolate_rigid
 from facecloud.synthetic import scan_pair
 
@@ -224,9 +226,16 @@ def evaluate(
                 marks = (dict(truth.source_landmarks), dict(truth.target_landmarks))
             elif extra == "det":  # detected landmarks + partition
                 cfg.match.partition = True
-            seg = segment(src, tgt, cfg, T_target_source=T, rng=0, landmarks=marks)
             Tm = T
-            land = apply(T, seg.xyz0[: len(src)] + seg.d_xyz[: len(src)])
+            if extra in ("colour", "colour-nodense"):  # landmarks from colour, as morph finds them
+                cfg.match.partition = config.match.partition
+                cfg.landmarks.colour_dense = extra == "colour"
+                marks = (colour_landmarks(src_raw, cfg), colour_landmarks(tgt_raw, cfg))
+                if marks[0] is None or marks[1] is None:
+                    continue
+                Tm = align(src, tgt, cfg, np.random.default_rng(7), marks)
+            seg = segment(src, tgt, cfg, T_target_source=Tm, rng=0, landmarks=marks)
+            land = apply(Tm, seg.xyz0[: len(src)] + seg.d_xyz[: len(src)])
         elapsed = time.perf_counter() - t0
         err = np.linalg.norm(land - true_land, axis=1)[good]
         res = {"corr": float(np.mean(err)), "corr_median": float(np.median(err)), "time_s": elapsed}

@@ -445,6 +445,61 @@ def test_large_head_motion_converges_on_scans():
         assert res.converged and 0.7 < res.fitness < 1.0
 
 
+def test_a_sixty_degree_head_turn_converges():
+    """A yaw of 60 deg about a point behind the face: the centroid start falls into a wrong
+    minimum; the turned starts about the vertical axis (restart_turns), ranked by overlap, find
+    the head; with restart_turns=1 (the starts before) they do not."""
+    from facecloud.synthetic import default_face_pose, face_mesh, head_motion_transform, scan_pair
+
+    P = default_face_pose()
+    centre = P[:3, 3]
+    face = (face_mesh("neutral").vertices @ P[:3, :3].T + P[:3, 3]).mean(axis=0)
+    a = np.radians(60.0)
+    Y = np.eye(4)
+    Y[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    Y[:3, 3] = centre - Y[:3, :3] @ centre
+    M = head_motion_transform(3.0, 5.0, centre, np.random.default_rng(3)) @ Y
+    M[0, 3] -= (M[:3, :3] @ face + M[:3, 3] - face)[0]  # the face stays in the sensor's view
+    src, tgt, truth = scan_pair("neutral", "smile", head_motion=M, rng=3)
+    res = align(src, tgt, rng=0)
+    rot, tr = motion_error(res.T_target_source, truth.T_target_source, tgt.xyz.mean(axis=0))
+    assert rot < 0.5 and tr < 1.0, (rot, tr)
+    assert res.restarts >= 1
+    old = align(src, tgt, RegistrationConfig(restart_turns=1), rng=0)
+    assert motion_error(old.T_target_source, truth.T_target_source, tgt.xyz.mean(axis=0))[0] > 10
+    with pytest.raises(InputError, match="restart_turns"):
+        align(src, tgt, RegistrationConfig(restart_turns=0))
+
+
+def test_candidates_turn_about_the_vertical_axis():
+    from facecloud.registration.starts import candidates
+
+    pts = np.random.default_rng(0).normal(size=(200, 3)) * [40.0, 50.0, 20.0] + [0, 0, 600.0]
+    first = np.eye(4)
+    out = candidates(pts, pts, first, 25.0, turns=3)
+    assert len(out) == 4 + 6 + 2
+    angles = [rotation_angle_deg(T) for T in out[4:10]]
+    np.testing.assert_allclose(angles, [25, 25, 50, 50, 75, 75], atol=1e-9)
+    for T in out[4:10]:  # about the y axis, through the centroid
+        np.testing.assert_allclose(T[:3, 1], [0, 1, 0], atol=1e-12)
+        np.testing.assert_allclose(T[:3, :3] @ pts.mean(0) + T[:3, 3], pts.mean(0), atol=1e-9)
+
+
+def test_landmark_start_is_robust_to_wrong_pairs(rng):
+    from facecloud.registration.starts import landmark_start
+
+    P = rng.normal(size=(60, 3)) * 40.0
+    T_true = random_motion(rng, 50, 30)
+    Q = P @ T_true[:3, :3].T + T_true[:3, 3] + rng.normal(scale=0.5, size=P.shape)
+    Q[:8] += rng.normal(scale=30.0, size=(8, 3))  # 8 of 60 pairs wrong
+    T = landmark_start(P, Q)
+    rot, tr = motion_error(T, T_true, Q.mean(axis=0))
+    assert rot < 0.5 and tr < 1.0, (rot, tr)
+    assert landmark_start(P[:3], Q[:3]) is None  # too few
+    line = np.outer(np.arange(10.0), [1.0, 2.0, 3.0])
+    assert landmark_start(line, line) is None  # on a line
+
+
 def test_given_normals_and_identity_start(rng):
     from facecloud.normals import estimate_normals
 
