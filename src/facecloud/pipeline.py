@@ -187,11 +187,13 @@ def align(
     """Global face motion ``T_target_source`` (4, 4): the registration stage (eq. 1).
 
     With colour landmarks on both (``landmarks``, each in its own cloud's
-    frame) ICP starts from their robust Kabsch fit
-    (:func:`facecloud.registration.starts.landmark_start`).
+    frame) their robust Kabsch fit
+    (:func:`facecloud.registration.starts.landmark_start`) is the first
+    restart when the centroid start's result is not satisfactory.
     """
-    init = _landmark_start(landmarks)
-    result = registration.align(source, target, config.registration, init=init, rng=rng)
+    start = _landmark_start(landmarks)
+    guesses = () if start is None else (start,)
+    result = registration.align(source, target, config.registration, rng=rng, guesses=guesses)
     return np.asarray(result.T_target_source, dtype=np.float64)
 
 

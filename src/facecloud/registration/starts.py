@@ -14,9 +14,10 @@ ranked by how much of the coarse sample then lies on the target
 candidate already reached are dropped, and the best ``max_restarts`` refined,
 up to the first satisfactory one.
 
-:func:`landmark_start` gives ``init`` from landmark pairs (a robust Kabsch
-fit), the start :func:`facecloud.pipeline.align` uses when both keyframes
-carry landmarks from colour (:mod:`facecloud.local.colour`).
+:func:`landmark_start` gives a start from landmark pairs (a robust Kabsch
+fit): :func:`facecloud.pipeline.align` passes it as ``guesses`` when both
+keyframes carry landmarks from colour (:mod:`facecloud.local.colour`), the
+first start tried when the centroid start's result is not satisfactory.
 
 Measurements: docs/experiments/motion-generalisation.md.
 """
@@ -24,6 +25,7 @@ Measurements: docs/experiments/motion-generalisation.md.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -49,6 +51,7 @@ def align(
     *,
     init: ArrayLike | None = None,
     rng: np.random.Generator | int | None = None,
+    guesses: Sequence[ArrayLike] = (),
 ) -> RegistrationResult:
     """Rigid motion ``T_target_source`` taking ``source`` onto ``target`` (robust point-to-plane ICP).
 
@@ -65,6 +68,9 @@ def align(
         Initial guess of ``T_target_source``; replaces the centroid start.
     rng : Generator, seed or None
         Drives the source sampling.
+    guesses : (4, 4) arrays
+        Starts tried before the candidates when the first result is not
+        satisfactory (e.g. :func:`landmark_start` of colour landmarks).
 
     Raises
     ------
@@ -95,10 +101,13 @@ def align(
         first = np.eye(4)
     else:
         first = translation(tgt.xyz.mean(axis=0) - src_xyz.mean(axis=0))
-    return _from_starts(stages, first)
+    extra = [_checked_init(g) for g in guesses]
+    return _from_starts(stages, first, [g for g in extra if g is not None])
 
 
-def _from_starts(stages: Stages, first: NDArray[np.float64]) -> RegistrationResult:
+def _from_starts(
+    stages: Stages, first: NDArray[np.float64], guesses: Sequence[NDArray[np.float64]] = ()
+) -> RegistrationResult:
     """The result from ``first``, or the best of the candidate starts when it is not satisfactory."""
     cfg = stages.cfg
     result: RegistrationResult | None = None
@@ -111,6 +120,11 @@ def _from_starts(stages: Stages, first: NDArray[np.float64]) -> RegistrationResu
     if (result is None or not _satisfactory(result, cfg)) and cfg.max_restarts > 0:
         # "if the result is not satisfactory, another iteration of Global face motion should be made"
         runs = []
+        for T0 in guesses:  # ahead of every candidate
+            try:
+                runs.append((-np.inf, stages.quick(T0).T))
+            except RunFailed as exc:
+                failure = exc
         for T0 in candidates(
             stages.src_xyz, stages.tgt.xyz, first, cfg.restart_angle_deg, cfg.restart_turns
         ):
