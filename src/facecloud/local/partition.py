@@ -143,7 +143,11 @@ def constraints(
         )
         or k in colour[0]
     ]
-    a_idx, a_pos = idx[keep], pins[1][keep]
+    a_idx, a_pos = idx[keep], pins[1][keep].copy()
+    for j, i in enumerate(keep):  # a colour pair moves its point by the pair's displacement
+        if LANDMARKS[i] in colour[0]:
+            k = LANDMARKS[i]
+            a_pos[j] = src.xyz[idx[i]] + lm[1][k] - lm[0][k]
     if len(colour[1]):
         a_idx, a_pos = np.concatenate([a_idx, colour[1]]), np.concatenate([a_pos, colour[2]])
     anchors = (a_idx, a_pos) if use_anchors and len(a_idx) else None
@@ -159,7 +163,8 @@ def _file_names(marks: dict[str, NDArray[np.float64]]) -> set[str]:
 
 def _colour_anchors(src, tgt, marks, match: MatchConfig, detection: LandmarkConfig):
     """(named landmarks to anchor, further source indices (d,), their target positions (d, 3))
-    from colour landmarks on both scans; nothing without them."""
+    from colour landmarks on both scans; nothing without them. A face-mesh point anchors the
+    source point nearest it, moved by the pair's displacement (a scan matched to itself stays)."""
     from facecloud.local.colour import MEDIAPIPE, ColourLandmarks, dense_indices, pair_gate
 
     none = (set(), np.zeros(0, dtype=np.intp), np.zeros((0, 3)))
@@ -184,7 +189,8 @@ def _colour_anchors(src, tgt, marks, match: MatchConfig, detection: LandmarkConf
     if not detection.colour_dense:
         return named, none[1], none[2]
     dense = np.isin(common, dense_indices()) & ~np.isin(common, list(MEDIAPIPE.values())) & ok
-    return named, i_src[dense].astype(np.intp), t_pos[dense]
+    i_d = i_src[dense].astype(np.intp)
+    return named, i_d, src.xyz[i_d] + (t_pos - s_pos)[dense]
 
 
 def trusted(
