@@ -98,8 +98,10 @@ def test_no_colour_path_imports_nothing(monkeypatch):
 
     monkeypatch.setattr(colour, "detect_colour_landmarks", boom)
     cloud = _dome().replace(colors=None)
-    assert colour_landmarks(cloud, Config()) is None
-    p = prepare_keyframe(cloud, Config(), np.random.default_rng(0))
+    cfg = Config()
+    cfg.landmarks.colour = "auto"
+    assert colour_landmarks(cloud, cfg) is None
+    p = prepare_keyframe(cloud, cfg, np.random.default_rng(0))
     assert p.landmarks is None
 
 
@@ -108,15 +110,15 @@ def test_mediapipe_finds_the_synthetic_face():
     from facecloud.synthetic import scan_pair
 
     src, _, truth = scan_pair("neutral", "smile", head_motion=(10.0, 20.0), rng=5)
-    found = colour.detect_colour_landmarks(src)
+    found = colour.detect_colour_landmarks(src, LandmarkConfig(colour="auto"))
     assert found is not None and len(found.dense) > 300
     errors = [np.linalg.norm(found[k] - truth.source_landmarks[k]) for k in LANDMARKS if k in found]
     assert len(errors) >= 7 and np.mean(errors) < 5.0
-    p = prepare_keyframe(src, Config(), np.random.default_rng(0))
-    assert isinstance(p.landmarks, ColourLandmarks) and len(p.landmarks) == len(found)
     cfg = Config()
-    cfg.landmarks.colour = "off"
-    assert prepare_keyframe(src, cfg, np.random.default_rng(0)).landmarks is None
+    assert prepare_keyframe(src, cfg, np.random.default_rng(0)).landmarks is None  # default off
+    cfg.landmarks.colour = "auto"
+    p = prepare_keyframe(src, cfg, np.random.default_rng(0))
+    assert isinstance(p.landmarks, ColourLandmarks) and len(p.landmarks) == len(found)
 
 
 def test_pair_gate_drops_a_misplaced_point():

@@ -281,7 +281,7 @@ class LandmarkConfig:
     """
 
     colour: Literal["auto", "on", "off"] = setting(
-        "auto",
+        "off",
         "landmarks from the colour of range-image scans (MediaPipe's face mesh, the extra facecloud[landmarks]): 'auto' when the scans have colour and the extra is installed, 'on' = required (an error otherwise), 'off' = geometry only",
     )
     colour_dense: bool = setting(
