@@ -194,6 +194,10 @@ class RegistrationConfig:
         4, "extra starts (principal axes, turned centroid starts) refined at most (count)"
     )
     restart_angle_deg: float = setting(25.0, "turn of the turned centroid starts (degrees)")
+    restart_turns: int = setting(
+        3,
+        "turned starts per side about the vertical axis, at 1, 2, ... times restart_angle_deg (count; large head turns)",
+    )
 
 
 @dataclass
@@ -286,6 +290,14 @@ class LandmarkConfig:
     |lateral| min, |lateral| max) unless said otherwise; an adult face in mm is assumed.
     """
 
+    colour: Literal["auto", "on", "off"] = setting(
+        "off",
+        "landmarks from the colour of range-image scans (MediaPipe's face mesh, the extra facecloud[landmarks]): 'auto' when the scans have colour and the extra is installed, 'on' = required (an error otherwise), 'off' = geometry only",
+    )
+    colour_dense: bool = setting(
+        True,
+        "colour landmarks: the lips', eyes', brows' and nose's face-mesh points also anchor the local motion (not only the 9 named landmarks)",
+    )
     method: Literal["fissure", "prior", "refine", "crease"] = setting(
         "fissure",
         "'fissure' = corners from the mouth's and eyes' openings where the scan shows them; 'refine' = the most creased point near an anthropometric prior; 'prior' = the prior alone; 'crease' = the creases' lateral ends",
