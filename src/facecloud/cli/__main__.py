@@ -1,0 +1,3 @@
+from facecloud.cli import main
+
+main()

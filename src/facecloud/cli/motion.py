@@ -1,0 +1,249 @@
+"""Commands of stages 4-6: the global motion, the local motion, the morph."""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+import click
+
+from facecloud.cli._common import (
+    EXIT_UNRELIABLE,
+    PATH,
+    _Bar,
+    _config,
+    _done,
+    _frame_times,
+    _out_file,
+    _print_json,
+    _render_settings,
+    app,
+    config_option,
+    force_option,
+    pipeline_seed,
+)
+from facecloud.errors import FaceCloudError
+
+
+@app.command("align")
+@click.argument("source", type=PATH)
+@click.argument("target", type=PATH)
+@click.option("--out", "-o", type=PATH, default=None, help="Also write the JSON here.")
+@config_option
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the source sampling.")
+@click.option("--force", is_flag=True, help="Exit 0 even when the result is not reliable.")
+@click.pass_context
+def align_cmd(
+    ctx: click.Context,
+    source: Path,
+    target: Path,
+    out: Path | None,
+    config: Path | None,
+    seed: int,
+    force: bool,
+) -> None:
+    """Global face motion: the rigid T_target_source taking SOURCE onto TARGET (robust point-to-plane ICP).
+
+    Prints JSON: T_target_source (4x4, maps source points into the target
+    frame), converged, iterations, fitness, inlier_rmse, the number of
+    correspondences, rotation_deg, translation, spacing, restarts.
+
+    Exit code 3 (after printing and writing the JSON) when ICP did not converge
+    or the fit is not satisfactory (fitness below [registration] min_fitness,
+    inlier RMSE above max_rmse_spacings); --force exits 0.
+
+    Example: facecloud align neutral.ply smile.ply --out T.json
+    """
+    from facecloud._atomic import atomic_open
+    from facecloud.io import read
+    from facecloud.pipeline import alignment_problem
+    from facecloud.registration import align
+
+    if out is not None:
+        _out_file(out, "--out")
+    cfg = _config(config).registration
+    result = align(read(source), read(target), cfg, rng=seed)
+    summary = result.to_dict()
+    _print_json(summary)
+    if out is not None:
+        with atomic_open(out, "w") as f:
+            f.write(json.dumps(summary, indent=2) + "\n")
+    problem = alignment_problem(result, cfg)
+    if problem is None and not result.converged:
+        problem = f"ICP did not converge in {result.iterations} iterations"
+    if problem is not None:
+        level = "warning" if force else "error"
+        click.echo(f"facecloud: {level}: {source} onto {target}: unreliable: {problem}", err=True)
+        if not force:
+            ctx.exit(EXIT_UNRELIABLE)
+
+
+def _name_keyframes(exc: FaceCloudError, names: list[Path]) -> FaceCloudError:
+    """An alignment error of "keyframes i and j" (or "source and target") naming the files."""
+    from facecloud.errors import AlignmentError
+
+    text = str(exc)
+    m = re.match(r"keyframes (\d+) and (\d+): ", text)
+    if m:
+        text = f"{names[int(m[1])]} and {names[int(m[2])]}: " + text[m.end() :]
+    elif text.startswith("source and target: "):
+        text = f"{names[0]} and {names[1]}: " + text[len("source and target: ") :]
+    return AlignmentError(text, getattr(exc, "result", None))
+
+
+@app.command("match")
+@click.argument("source", type=PATH)
+@click.argument("target", type=PATH)
+@click.option(
+    "--out",
+    "-o",
+    type=PATH,
+    required=True,
+    help="Output .npz: kept, target_xyz, weight, T_target_source.",
+)
+@config_option
+@pipeline_seed
+@force_option
+def match_cmd(
+    source: Path, target: Path, out: Path, config: Path | None, seed: int, force: bool
+) -> None:
+    """Where every source point lands on the target (correct corresponding points, paper section 3).
+
+    SOURCE is the scan at t=0, TARGET the scan at t=1. Prints what was written
+    on stderr. An unreliable global face motion stops with exit code 2 unless
+    --force.
+
+    Example: facecloud match neutral.ply smile.ply --out match.npz
+    """
+    from facecloud.errors import AlignmentError
+    from facecloud.io import read, write_match
+    from facecloud.pipeline import match
+
+    started = time.perf_counter()
+    _out_file(out, "--out", (".npz",))
+    cfg = _config(config)
+    try:
+        result = match(read(source), read(target), cfg, rng=seed, force=force)
+    except AlignmentError as exc:
+        raise _name_keyframes(exc, [source, target]) from None
+    write_match(out, result)
+    n_kept = int(result.kept.sum())
+    _done(
+        f"wrote {out}: {n_kept} of {len(result.kept)} source points matched "
+        f"(mean weight {float(result.weight.mean()) if n_kept else 0.0:.2f})",
+        started,
+    )
+
+
+@app.command("morph")
+@click.argument("keyframes", nargs=-1, required=True, type=PATH)
+@click.option(
+    "--out",
+    "-o",
+    type=PATH,
+    required=True,
+    help="Output folder: PLY frames, frames.json, motion.json.",
+)
+@click.option(
+    "--frames",
+    "-n",
+    type=int,
+    default=None,
+    show_default="[morph] frames, 30",
+    help="Number of frames, evenly over t in [0, K-1].",
+)
+@click.option("--at", default=None, help="Comma-separated frame times in [0, K-1], e.g. 0,0.5,1.")
+@config_option
+@click.option(
+    "--render", type=PATH, default=None, help="Also render the frames into this .gif/.mp4."
+)
+@click.option(
+    "--overwrite", is_flag=True, help="Replace --out when it holds an earlier morph's files."
+)
+@pipeline_seed
+@force_option
+def morph_cmd(
+    keyframes: tuple[Path, ...],
+    out: Path,
+    frames: int | None,
+    at: str | None,
+    config: Path | None,
+    render: Path | None,
+    overwrite: bool,
+    seed: int,
+    force: bool,
+) -> None:
+    """Intermediate point clouds through the keyframes (global + local motion, paper eq. 2, 3).
+
+    KEYFRAMES: SOURCE TARGET [MORE...], two or more scans of one face.
+
+    With K keyframes time runs from 0 to K-1; frame t lies between keyframes
+    floor(t) and floor(t)+1. Frames are written as they are made (memory does
+    not grow with --frames) into a temporary folder that replaces OUT at the
+    end; an OUT that is not empty needs --overwrite (and must hold only an
+    earlier morph's files). A progress bar (frames done / total, time left)
+    shows when stderr is a terminal. An unreliable global face motion stops
+    with exit code 2 unless --force.
+
+    Example: facecloud morph neutral.ply smile.ply --frames 30 --out frames/
+    """
+    from facecloud.errors import AlignmentError
+    from facecloud.io import read
+    from facecloud.io.outputs import check_frame_folder
+    from facecloud.pipeline import animate, segments_for
+
+    started = time.perf_counter()
+    check_frame_folder(out, overwrite)
+    settings = None
+    if render is not None:
+        from facecloud.render.animation import ANIMATION_SUFFIXES
+
+        _out_file(render, "--render", ANIMATION_SUFFIXES)
+        settings = _render_settings(config, {})
+    cfg = _config(config)
+    if frames is None and at is None:
+        frames = cfg.morph.frames
+    times = _frame_times(len(keyframes), frames, at)
+    needed = segments_for(times, len(keyframes))
+    clouds = [read(p) for p in keyframes]
+    with _Bar(sys.stderr.isatty()) as bar:
+        try:
+            animation = animate(
+                clouds, cfg, seed, needed, bar.task("aligning + matching"), force=force
+            )
+        except AlignmentError as exc:
+            raise _name_keyframes(exc, list(keyframes)) from None
+        sizes = _write_morph(animation, times, out, overwrite, render, settings, bar)
+    lo, hi = min(sizes), max(sizes)
+    points = f"{lo} points" if lo == hi else f"{lo}-{hi} points"
+    also = f", rendered {render}" if render is not None else ""
+    _done(f"wrote {len(times)} frames ({points} each) to {out}/{also}", started)
+
+
+def _write_morph(animation, times, out, overwrite, render, settings, bar) -> list[int]:
+    """Make each frame, write it (and render it) at once; returns the point counts."""
+    import contextlib
+
+    from facecloud.io.outputs import FrameWriter
+
+    sizes = []
+    report = bar.task("frames")
+    with contextlib.ExitStack() as stack:
+        writer = stack.enter_context(FrameWriter(out, overwrite=overwrite, motion=animation))
+        anim = None
+        if render is not None:
+            from facecloud.render import AnimationWriter
+
+            anim = stack.enter_context(AnimationWriter(render, settings))
+        for i, t in enumerate(times):
+            cloud = animation.frame(float(t))
+            writer.write(cloud, float(t))
+            if anim is not None:
+                anim.append(cloud)
+            sizes.append(len(cloud))
+            if report:
+                report(i + 1, len(times))
+    return sizes

@@ -1,0 +1,110 @@
+"""Commands of stages 1-3: read and convert scans, the settings, preprocessing."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from facecloud.cli._common import (
+    PATH,
+    _config,
+    _out_file,
+    _print_json,
+    app,
+    config_option,
+)
+
+
+@app.command()
+@click.argument("files", nargs=-1, required=True, type=PATH)
+def info(files: tuple[Path, ...]) -> None:
+    """Point count, bounds, median spacing and attributes of each FILE.
+
+    Example: facecloud info scan.ply subject/front_depth.png
+    """
+    from facecloud.io import describe, read
+
+    out = [describe(read(f), f) for f in files]
+    _print_json(out[0] if len(out) == 1 else out)
+
+
+@app.command("convert")
+@click.argument("src", type=PATH)
+@click.argument("dst", type=PATH)
+@click.option("--ascii", "ascii_", is_flag=True, help="Text PLY/PCD instead of binary.")
+def convert_cmd(src: Path, dst: Path, ascii_: bool) -> None:
+    """Convert SRC to DST (format from the extension), keeping every attribute.
+
+    Example: facecloud convert subject/front_depth.png front.ply
+    """
+    from facecloud.io import WRITE_EXTENSIONS, read, write
+
+    _out_file(dst, "DST", WRITE_EXTENSIONS)
+    write(read(src), dst, binary=not ascii_)
+
+
+@app.command("dump-config")
+@click.option("--out", "-o", type=PATH, default=None, help="Write here instead of stdout.")
+def dump_config_cmd(out: Path | None) -> None:
+    """Print (or write) the default settings as TOML, ready to edit and pass with --config."""
+    from facecloud._atomic import atomic_open
+    from facecloud.config import dump_config
+
+    if out is not None:
+        _out_file(out, "--out")
+    text = dump_config()
+    if out is None:
+        click.echo(text, nl=False)
+    else:
+        with atomic_open(out, "w") as f:
+            f.write(text)
+
+
+@app.command("preprocess")
+@click.argument("src", type=PATH)
+@click.argument("dst", type=PATH)
+@config_option
+@click.option(
+    "--normals/--no-normals",
+    default=True,
+    show_default=True,
+    help="Also estimate oriented normals.",
+)
+@click.option(
+    "--seed", type=int, default=0, show_default=True, help="Seed of the Poisson-disk order."
+)
+@click.option("--progress", is_flag=True, help="Show a progress bar.")
+def preprocess_cmd(
+    src: Path, dst: Path, config: Path | None, normals: bool, seed: int, progress: bool
+) -> None:
+    """Clean SRC (outliers, small clusters, border, crop, uniform density) into DST.
+
+    Normals (Hoppe plane fit, toward the sensor or propagated) and the
+    ``curvature`` attribute are added unless --no-normals. Prints JSON: points
+    in, points out, how many points each step removed, spacing. Every attribute
+    of SRC is kept for the kept points.
+
+    Example: facecloud preprocess subject/front_depth.png front_clean.ply
+    """
+    from facecloud.cloud import median_spacing
+    from facecloud.io import WRITE_EXTENSIONS, read, write
+    from facecloud.normals import estimate_normals
+    from facecloud.preprocess import preprocess
+
+    _out_file(dst, "DST", WRITE_EXTENSIONS)
+    cfg = _config(config)
+    cloud = read(src)
+    removed: dict[str, int] = {}
+    clean, _ = preprocess(cloud, cfg.preprocess, rng=seed, progress=progress, removed=removed)
+    if normals:
+        clean = estimate_normals(clean, k=cfg.normals.k, orientation=cfg.normals.orientation)
+    write(clean, dst)
+    _print_json(
+        {
+            "points_in": len(cloud),
+            "points_out": len(clean),
+            "removed": {step: n for step, n in removed.items() if n},
+            "spacing": median_spacing(clean.xyz) if len(clean) > 1 else None,
+        }
+    )
