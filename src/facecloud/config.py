@@ -248,10 +248,6 @@ class MatchConfig:
         "a point landing farther than this many spacings over a hole of missing data keeps the field's guess",
     )
     smooth_k: int = setting(16, "neighbours of each point in the smoothing sweeps")
-    border_spacings: float = setting(
-        2.0,
-        "points within this many spacings of the scan's border (holes, image edge, depth jumps) take no part in estimating the global and local motion: they are carried by the motion of the rest; 0 = every point takes part",
-    )
     landing_eps_spacings: float = setting(
         0.05,
         "eq. 3's weights are multiplied by 1 / (d^2 + eps^2), d a corresponding point's distance to where the point lands, in spacings: a point landing on a target point takes its normal and colour (a scan matched to itself is itself); 0 = eq. 3 alone",

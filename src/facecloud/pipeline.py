@@ -38,7 +38,6 @@ from facecloud.errors import AlignmentError, InputError
 from facecloud.interpolation import Segment
 from facecloud.local import local_motion
 from facecloud.local.blanks import target_only, vanishing
-from facecloud.local.border import carry_border, interior
 from facecloud.local.colour import ColourLandmarks
 from facecloud.normals import normals_and_neighbours
 from facecloud.preprocess import preprocess
@@ -282,16 +281,8 @@ def segment(
     ``force``, ``what``: as for :func:`align` (when it aligns).
     """
     config = config or Config()
-    inner = _interiors(source, target, config, neighbours)
     T = (
-        align(
-            *_selected((source, target), inner),
-            config,
-            as_rng(rng),
-            landmarks,
-            force=force,
-            what=what,
-        )
+        align(source, target, config, as_rng(rng), landmarks, force=force, what=what)
         if T_target_source is None
         else np.asarray(T_target_source, float)
     )
@@ -300,7 +291,7 @@ def segment(
     if (source.colors is None) != (target.colors is None):
         source, tgt = source.replace(colors=None), tgt.replace(colors=None)
     marks = _landmarks_in(landmarks, T_source_target)
-    fwd, landed = _motion(source, tgt, inner, config, rng, marks, neighbours)
+    fwd, landed = _local(source, tgt, config, rng, marks, neighbours)
     spacing = median_spacing(tgt.xyz, neighbours=None if neighbours is None else neighbours[1])
     extra = target_only(source, tgt, fwd, landed, config.match, config.morph, spacing)
     vanish = vanishing(landed, tgt, spacing, config.morph)
@@ -330,13 +321,12 @@ def match(
     _check_units(src, tgt, neighbours=(nb_src, nb_tgt))
     lms = _load_landmarks(config, 2)
     pair = _pair_landmarks(None if lms is None else lms[:2], (p_src.landmarks, p_tgt.landmarks))
-    inner = _interiors(src, tgt, config, (nb_src, nb_tgt))
-    T = align(*_selected((src, tgt), inner), config, gen, pair, force=force)
+    T = align(src, tgt, config, gen, pair, force=force)
     tgt_s = tgt.transform(np.linalg.inv(T))
     if (src.colors is None) != (tgt_s.colors is None):
         src, tgt_s = src.replace(colors=None), tgt_s.replace(colors=None)
     marks = _landmarks_in(pair, np.linalg.inv(T))
-    fwd, landed = _motion(src, tgt_s, inner, config, gen, marks, (nb_src, nb_tgt))
+    fwd, landed = _local(src, tgt_s, config, gen, marks, (nb_src, nb_tgt))
     return MatchResult(
         kept=kept,
         target_xyz=landed @ T[:3, :3].T + T[:3, 3],
@@ -500,38 +490,6 @@ def _local(src, tgt, config: Config, rng, landmarks, neighbours):
     return local_motion(
         src, tgt, config.match, config.landmarks, config.morph, rng, landmarks, neighbours
     )
-
-
-def _interiors(source, target, config: Config, neighbours) -> tuple[NDArray, NDArray]:
-    """Each cloud's points that take part in estimating the motion (:func:`facecloud.local.border.interior`)."""
-    nb = neighbours or (None, None)
-    return tuple(
-        interior(c, median_spacing(c.xyz, neighbours=g), config.match)
-        for c, g in zip((source, target), nb, strict=True)
-    )
-
-
-def _selected(clouds, masks):
-    """The clouds restricted to the masks (the clouds themselves where a mask keeps all)."""
-    return tuple(c if m.all() else c.select(m) for c, m in zip(clouds, masks, strict=True))
-
-
-def _motion(source, tgt, inner, config: Config, rng, landmarks, neighbours):
-    """The local motion of every source point: estimated on the interiors, the border carried.
-
-    ``tgt``: the target in the source's frame; ``inner``: (source's, target's)
-    interior masks. Returns :func:`facecloud.local.local_motion`'s pair for all
-    source points.
-    """
-    if inner[0].all() and inner[1].all():
-        return _local(source, tgt, config, rng, landmarks, neighbours)
-    src_in, tgt_in = _selected((source, tgt), inner)
-    graphs = tuple(
-        g if m.all() else None for g, m in zip(neighbours or (None, None), inner, strict=True)
-    )
-    fwd, landed = _local(src_in, tgt_in, config, rng, landmarks, graphs)
-    spacing = median_spacing(src_in.xyz)
-    return carry_border(source, tgt, inner[0], fwd, landed, config.match, config.morph, spacing)
 
 
 def _check_times(times: ArrayLike, K: int) -> NDArray[np.float64]:
