@@ -117,7 +117,7 @@ def _compose(
     return img
 
 
-CRACK_PX = 2
+CRACK_PX = 3
 """Cracks narrower than about twice this many pixels are filled (:func:`fill_cracks`)."""
 
 
