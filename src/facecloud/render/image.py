@@ -127,36 +127,41 @@ def fill_cracks(
     """Close the narrow cracks where splats parted: screen-space hole filling.
 
     rgb (H, W, c) channels (colour, and opacity when frames fade) and alpha (H, W)
-    in [0, 1] from :func:`~facecloud.render.splat`.
-    The covered mask (alpha >= 0.5) is closed morphologically with a disc of
-    ``radius`` pixels; under-covered pixels (alpha < 0.75) inside the closed
-    mask but not on the closed silhouette's outside take the alpha-weighted
-    mean colour of their 5 x 5 neighbourhood and full coverage. Holes wider
-    than about ``2 * radius`` pixels (missing data) and the outline stay as
-    they are. Returns the new ``(rgb, alpha)``.
+    in [0, 1] from :func:`~facecloud.render.splat`. The covered mask (alpha >=
+    0.5) is closed morphologically with a square of ``2 * radius + 1`` pixels;
+    under-covered pixels (alpha < 0.75) inside the closed mask take the
+    alpha-weighted mean of their 5 x 5 neighbourhood and full coverage. Holes
+    wider than about ``2 * radius`` pixels (missing data) and the outline stay
+    as they are. Returns the new ``(rgb, alpha)``.
     """
     from scipy import ndimage
 
     covered = alpha >= 0.5
     if radius <= 0 or not covered.any():
         return rgb, alpha
-    yy, xx = np.mgrid[-radius : radius + 1, -radius : radius + 1]
-    disc = xx * xx + yy * yy <= radius * radius
-    closed = ndimage.binary_closing(covered, structure=disc, border_value=0)
-    crack = closed & (alpha < 0.75)
-    if not crack.any():
+    # only the covered region's bounding box can hold a crack
+    rs, cs = np.nonzero(covered.any(axis=1))[0], np.nonzero(covered.any(axis=0))[0]
+    r0, r1, c0, c1 = rs[0], rs[-1] + 1, cs[0], cs[-1] + 1
+    box = covered[r0:r1, c0:c1].view(np.uint8)
+    size = 2 * radius + 1
+    grown = ndimage.maximum_filter(box, size=size, mode="constant", cval=0)
+    closed = ndimage.minimum_filter(grown, size=size, mode="constant", cval=0).astype(bool)
+    rows, cols = np.nonzero(closed & (alpha[r0:r1, c0:c1] < 0.75))
+    if not len(rows):
         return rgb, alpha
-    box = (5, 5)
-    w = ndimage.uniform_filter(alpha, box)
-    mean = (
-        np.stack(
-            [ndimage.uniform_filter(rgb[..., c] * alpha, box) for c in range(rgb.shape[2])],
-            axis=-1,
-        )
-        / np.maximum(w, 1e-6)[..., None]
-    )
-    rgb = np.where(crack[..., None], mean, rgb).astype(np.float32)
-    alpha = np.where(crack, np.float32(1.0), alpha)
+    rows, cols = rows + r0, cols + c0
+    # the alpha-weighted 5 x 5 mean at the crack pixels only
+    H, W = alpha.shape
+    dr, dc = (o.ravel() - 2 for o in np.mgrid[0:5, 0:5])
+    rr, cc = rows[:, None] + dr, cols[:, None] + dc
+    inside = (rr >= 0) & (rr < H) & (cc >= 0) & (cc < W)
+    rr, cc = np.clip(rr, 0, H - 1), np.clip(cc, 0, W - 1)
+    a = alpha[rr, cc] * inside
+    weight = a.sum(axis=1)
+    mean = np.einsum("nk,nkc->nc", a, rgb[rr, cc]) / np.maximum(weight, 1e-6)[:, None]
+    rgb, alpha = rgb.copy(), alpha.copy()
+    rgb[rows, cols] = mean
+    alpha[rows, cols] = 1.0
     return rgb, alpha
 
 
