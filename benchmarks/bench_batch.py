@@ -72,15 +72,15 @@ def make_data(folder: Path, jobs: int, frames: int) -> Path:
 def sequential(manifest: Path, out: Path) -> None:
     """The jobs one after another in this process: read, morph, write (as ``facecloud morph``)."""
     from facecloud.batch import load_manifest
-    from facecloud.batch.manifest import config_from_dict
-    from facecloud.io import read
-    from facecloud.pipeline import frame_times, morph, write_frames
+    from facecloud.batch.job import morph_to_folder
+    from facecloud.config import config_from_dict
 
     for job in load_manifest(manifest).jobs:
-        times = frame_times(len(job.keyframes), job.frames)
-        clouds = [read(p) for p in job.keyframes]
-        frames = morph(clouds, times, config_from_dict(job.config), rng=job.seed)
-        write_frames(frames, times, out / job.name)
+        folder = out / job.name
+        folder.mkdir(parents=True)
+        morph_to_folder(
+            job.keyframes, job.frames, None, config_from_dict(job.config), job.seed, folder
+        )
 
 
 DASK_YAML = """\
