@@ -846,7 +846,7 @@ def make_case(case: Case):
 
 
 def spacetime_mesh(name: str) -> tuple[np.ndarray, np.ndarray]:
-    from facecloud.synthetic import load_mesh_ply
+    from facecloud.io import load_mesh_ply
 
     return load_mesh_ply(DATA / "spacetime_faces" / f"{name}.ply")
 
