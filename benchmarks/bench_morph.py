@@ -160,7 +160,7 @@ def evaluate(
     gen = np.random.default_rng(7)
     src, kept = prepare(src_raw, config, gen)
     tgt, _ = prepare(tgt_raw, config, gen)
-    T = align(src, tgt, config, gen)
+    T = align(src, tgt, config, gen, force=True)  # measured whatever its fitness
     good = ~np.asarray(src_raw.attributes["outlier"])[kept]
     true_land = truth.source_in_target[kept]
     spacing = median_spacing(src.xyz)
