@@ -565,9 +565,11 @@ def landmarks(args) -> None:
     seconds = []
     print("case | " + " | ".join(LANDMARKS) + " | mean")
     for name, cloud, truth in cases:
+        if args.geometric:  # an unorganised cloud: no pixel grid, borders from the geometric test
+            cloud = cloud.replace(
+                attributes={k: v for k, v in cloud.attributes.items() if k != "pixel"}
+            )
         c, _ = prepare(cloud, Config(), np.random.default_rng(0))
-        if args.geometric:  # no range-image grid: borders from the geometric test
-            c = c.replace(attributes={k: v for k, v in c.attributes.items() if k != "pixel"})
         t0 = time.perf_counter()
         found = detect_landmarks(c, LandmarkConfig(method=args.method))
         seconds.append((time.perf_counter() - t0, len(c)))
@@ -1059,7 +1061,7 @@ def main() -> None:
     g.add_argument("--sizes", type=int, nargs="+", default=[280, 1000])
     lm = sub.add_parser("landmarks")
     lm.add_argument("--method", default="fissure", choices=["fissure", "prior", "refine", "crease"])
-    lm.add_argument("--geometric", action="store_true", help="drop the pixel grid before detecting")
+    lm.add_argument("--geometric", action="store_true", help="drop the pixel grid before preprocessing (an unorganised cloud)")
     gs = sub.add_parser("generalise", help="compound expressions, Spacetime, head turns (#12)")
     gs.add_argument("--methods", default="nn,patch,oracle")
     gs.add_argument("--part", default="both", choices=["tuning", "validation", "both"])
