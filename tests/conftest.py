@@ -93,3 +93,47 @@ def face_pair():
     src, tgt, truth = scan_pair("neutral", "smile", head_motion=(4.0, 5.0), rng=3)
     gen = np.random.default_rng(0)
     return prepare(src, Config(), gen)[0], prepare(tgt, Config(), gen)[0], truth
+
+
+# -- the command line, run as a user runs it ------------------------------------------
+
+
+def run_cli(*args, timeout: float = 300):
+    """``python -m facecloud ARGS`` in a fresh process (Python warnings shown)."""
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONWARNINGS": "default"}
+    return subprocess.run(
+        [sys.executable, "-m", "facecloud", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
+
+
+def one_error_line(res, *fragments: str, code: int = 2) -> str:
+    """The run failed with ``code`` and one stderr line, ``facecloud: error: ...``, holding every fragment."""
+    assert res.returncode == code, res.stderr
+    assert "Traceback" not in res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1, res.stderr
+    assert lines[0].startswith("facecloud: error: ")
+    for f in fragments:
+        assert f in lines[0], lines[0]
+    return lines[0]
+
+
+@pytest.fixture(scope="session")
+def small_pair(tmp_path_factory):
+    """A small synthetic pair (64 x 64 range scans, ~1.9k points each) as PLY files."""
+    from facecloud.io import write
+    from facecloud.synthetic import default_camera, scan_pair
+
+    folder = tmp_path_factory.mktemp("pair")
+    cam = default_camera(64, 64, focal=1400.0 * 64 / 200.0)
+    src, tgt, _ = scan_pair("neutral", "smile", head_motion=(3.0, 4.0), rng=1, camera=cam)
+    write(src, folder / "a.ply")
+    write(tgt, folder / "b.ply")
+    return folder / "a.ply", folder / "b.ply"

@@ -4,11 +4,8 @@ one stderr line, exit code 2 and no traceback (CLI)."""
 from __future__ import annotations
 
 import json
-import os
 import re
 import struct
-import subprocess
-import sys
 import tracemalloc
 from collections.abc import Callable
 from pathlib import Path
@@ -17,6 +14,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
+from conftest import one_error_line, run_cli
 from facecloud.cloud import PointCloud
 from facecloud.errors import FaceCloudError
 from facecloud.io import read, write
@@ -218,17 +216,6 @@ def test_library_raises_project_error_naming_the_file(tmp_path: Path, case: str)
     )  # bounded memory
 
 
-def _cli(*args: str | Path) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "PYTHONWARNINGS": "default"}
-    return subprocess.run(
-        [sys.executable, "-m", "facecloud", *map(str, args)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env=env,
-    )
-
-
 # The CLI runs a fresh interpreter per file; a representative subset keeps this quick.
 CLI_CASES = [
     "empty ply",
@@ -252,21 +239,16 @@ CLI_CASES = [
 def test_cli_one_line_exit_2(tmp_path: Path, case: str) -> None:
     make, fragment = CASES[case]
     path = make(tmp_path)
-    res = _cli("info", path)
-    assert res.returncode == 2, res.stderr
-    assert "Traceback" not in res.stderr
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1, res.stderr
-    assert lines[0].startswith("facecloud: error: ")
-    assert path.name in lines[0]
-    assert re.search(fragment, lines[0]), lines[0]
+    res = run_cli("info", path, timeout=120)
+    line = one_error_line(res, path.name)
+    assert re.search(fragment, line), line
     assert res.stdout == ""
 
 
 def test_cli_nan_points_warn_but_succeed(tmp_path: Path) -> None:
     p = tmp_path / "somenan.xyz"
     p.write_text("1 2 3\nnan 0 0\n4 5 6\n")
-    res = _cli("info", p)
+    res = run_cli("info", p)
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["points"] == 2
     assert "dropped 1 of 3" in res.stderr
@@ -274,7 +256,7 @@ def test_cli_nan_points_warn_but_succeed(tmp_path: Path) -> None:
 
 def test_cli_info_good_file(tmp_path: Path, rng) -> None:
     write(PointCloud(xyz=rng.random((30, 3))), tmp_path / "ok.ply")
-    res = _cli("info", tmp_path / "ok.ply")
+    res = run_cli("info", tmp_path / "ok.ply")
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["points"] == 30
 
@@ -296,7 +278,7 @@ def test_cli_convert_range_image_to_ply(tmp_path: Path) -> None:
     from conftest import DATA, need
 
     depth = need(DATA / "rap3df" / "subject_1NDPQ4Y" / "front_depth.png")
-    res = _cli("convert", depth, tmp_path / "front.ply")
+    res = run_cli("convert", depth, tmp_path / "front.ply")
     assert res.returncode == 0, res.stderr
     back = read(tmp_path / "front.ply")
     ref = read(depth)
@@ -304,7 +286,7 @@ def test_cli_convert_range_image_to_ply(tmp_path: Path) -> None:
     np.testing.assert_array_equal(back.attributes["pixel"], ref.attributes["pixel"])
     assert (back.camera.fx, back.camera.width, back.camera.height) == (ref.camera.fx, 119, 149)
     # a bad input writes nothing
-    res = _cli("convert", tmp_path / "missing.ply", tmp_path / "out.pcd")
+    res = run_cli("convert", tmp_path / "missing.ply", tmp_path / "out.pcd")
     assert res.returncode == 2 and not (tmp_path / "out.pcd").exists()
 
 
@@ -319,7 +301,7 @@ def test_cli_convert_range_image_to_ply(tmp_path: Path) -> None:
 def test_cli_morph_frame_options_exit_2(tmp_path: Path, options: list[str], fragment: str) -> None:
     a = tmp_path / "a.xyz"
     a.write_text("".join(f"{x} {y} 0\n" for x in range(5) for y in range(5)))
-    res = _cli("morph", a, a, "--out", tmp_path / "out", *options)
+    res = run_cli("morph", a, a, "--out", tmp_path / "out", *options)
     assert res.returncode == 2, res.stderr
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and re.search(fragment, lines[0]), res.stderr

@@ -13,16 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from facecloud.io import write
-
-
-def _cli(*args: str | Path, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "facecloud", *map(str, args)],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+from conftest import run_cli
 
 
 def _on_a_terminal(*args: str | Path, timeout: float = 300) -> tuple[int, str]:
@@ -58,20 +49,8 @@ def _on_a_terminal(*args: str | Path, timeout: float = 300) -> tuple[int, str]:
     return proc.wait(timeout=timeout), re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", text)  # no colours
 
 
-@pytest.fixture(scope="module")
-def pair(tmp_path_factory) -> tuple[Path, Path]:
-    from facecloud.synthetic import default_camera, scan_pair
-
-    folder = tmp_path_factory.mktemp("pair")
-    cam = default_camera(64, 64, focal=1400.0 * 64 / 200.0)
-    src, tgt, _ = scan_pair("neutral", "smile", head_motion=(3.0, 4.0), rng=1, camera=cam)
-    write(src, folder / "a.ply")
-    write(tgt, folder / "b.ply")
-    return folder / "a.ply", folder / "b.ply"
-
-
-def test_match_says_what_it_wrote(tmp_path, pair):
-    res = _cli("match", *pair, "--out", tmp_path / "m.npz")
+def test_match_says_what_it_wrote(tmp_path, small_pair):
+    res = run_cli("match", *small_pair, "--out", tmp_path / "m.npz")
     assert res.returncode == 0, res.stderr
     line = res.stderr.strip().splitlines()[-1]
     assert re.fullmatch(
@@ -81,8 +60,8 @@ def test_match_says_what_it_wrote(tmp_path, pair):
     ), line
 
 
-def test_morph_says_what_it_wrote(tmp_path, pair):
-    res = _cli("morph", *pair, "--frames", "4", "--out", tmp_path / "f")
+def test_morph_says_what_it_wrote(tmp_path, small_pair):
+    res = run_cli("morph", *small_pair, "--frames", "4", "--out", tmp_path / "f")
     assert res.returncode == 0, res.stderr
     line = res.stderr.strip().splitlines()[-1]
     assert re.fullmatch(
@@ -91,16 +70,16 @@ def test_morph_says_what_it_wrote(tmp_path, pair):
     ), line
 
 
-def test_morph_bar_counts_frames_with_time_left(tmp_path, pair):
-    code, seen = _on_a_terminal("morph", *pair, "--frames", "40", "--out", tmp_path / "f")
+def test_morph_bar_counts_frames_with_time_left(tmp_path, small_pair):
+    code, seen = _on_a_terminal("morph", *small_pair, "--frames", "40", "--out", tmp_path / "f")
     assert code == 0, seen
     assert re.search(r"frames .*\b\d+/40\b", seen), seen  # frames done / total
     assert "left" in seen and re.search(r"\d:\d\d:\d\d", seen)  # elapsed and time left
     assert "wrote 40 frames" in seen
 
 
-def test_render_of_a_folder_has_a_bar(tmp_path, pair):
-    assert _cli("morph", *pair, "--frames", "5", "--out", tmp_path / "f").returncode == 0
+def test_render_of_a_folder_has_a_bar(tmp_path, small_pair):
+    assert run_cli("morph", *small_pair, "--frames", "5", "--out", tmp_path / "f").returncode == 0
     code, seen = _on_a_terminal(
         "render", tmp_path / "f", "--out", tmp_path / "a.gif", "--width", "48", "--height", "48"
     )
@@ -120,7 +99,7 @@ def test_render_of_a_folder_has_a_bar(tmp_path, pair):
     ],
 )
 def test_help_shows_defaults(command, shown):
-    res = _cli(command, "--help")
+    res = run_cli(command, "--help")
     assert res.returncode == 0
     text = " ".join(res.stdout.split())
     for item in shown:

@@ -4,39 +4,15 @@ alignments, frame paths leaving their folder, NaN coordinates; each is one line 
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
 import pytest
 
+from conftest import one_error_line, run_cli
 from facecloud.errors import FaceCloudError, FormatError, InputError
 from facecloud.io import read, write
-
-
-def _cli(*args: str | Path, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "PYTHONWARNINGS": "default"}
-    return subprocess.run(
-        [sys.executable, "-m", "facecloud", *map(str, args)],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=env,
-    )
-
-
-def _one_line(res: subprocess.CompletedProcess[str], *fragments: str, code: int = 2) -> str:
-    assert res.returncode == code, res.stderr
-    assert "Traceback" not in res.stderr
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1, res.stderr
-    assert lines[0].startswith("facecloud: error: ")
-    for f in fragments:
-        assert f in lines[0], lines[0]
-    return lines[0]
 
 
 def _scan(tmp: Path, name: str, depth: np.ndarray, **intrinsics) -> Path:
@@ -49,18 +25,6 @@ def _scan(tmp: Path, name: str, depth: np.ndarray, **intrinsics) -> Path:
     return path
 
 
-@pytest.fixture(scope="module")
-def pair(tmp_path_factory) -> tuple[Path, Path]:
-    from facecloud.synthetic import default_camera, scan_pair
-
-    folder = tmp_path_factory.mktemp("pair")
-    cam = default_camera(64, 64, focal=1400.0 * 64 / 200.0)
-    src, tgt, _ = scan_pair("neutral", "smile", head_motion=(3.0, 4.0), rng=1, camera=cam)
-    write(src, folder / "a.ply")
-    write(tgt, folder / "b.ply")
-    return folder / "a.ply", folder / "b.ply"
-
-
 # -- depth images -----------------------------------------------------------------------
 
 
@@ -68,7 +32,7 @@ def test_8_bit_depth_png_is_refused(tmp_path):
     path = _scan(tmp_path, "e", np.full((4, 5), 120, np.uint8))
     with pytest.raises(FormatError, match="8-bit"):
         read(path)
-    _one_line(_cli("info", path), "e_depth.png", "8-bit")
+    one_error_line(run_cli("info", path), "e_depth.png", "8-bit")
 
 
 @pytest.mark.parametrize("unit", [-1, 0, "abc", True, None])
@@ -76,7 +40,7 @@ def test_bad_depth_unit_is_refused_naming_the_intrinsics(tmp_path, unit):
     path = _scan(tmp_path, "u", np.full((4, 5), 800, np.uint16), depth_unit_m=unit)
     with pytest.raises(InputError, match=r"u_intrinsics\.json.*depth_unit_m"):
         read(path)
-    _one_line(_cli("info", path), "u_intrinsics.json", "depth_unit_m", "positive number")
+    one_error_line(run_cli("info", path), "u_intrinsics.json", "depth_unit_m", "positive number")
 
 
 def test_depth_unit_scales_to_mm(tmp_path):
@@ -98,7 +62,7 @@ def test_depths_that_cannot_be_a_face_are_refused(tmp_path, depth, unit, fragmen
     path = _scan(tmp_path, "far", depth, **extra)
     with pytest.raises(FormatError, match="set depth_unit_m"):
         read(path)
-    _one_line(_cli("info", path), path.name, fragment, "set depth_unit_m")
+    one_error_line(run_cli("info", path), path.name, fragment, "set depth_unit_m")
 
 
 def test_explicit_depth_scale_is_trusted(tmp_path):
@@ -126,7 +90,7 @@ def test_explicit_depth_scale_is_trusted(tmp_path):
 def test_junk_depth_png_names_the_problem_not_a_plugin(tmp_path, data, fragment):
     (tmp_path / "j_depth.png").write_bytes(data)
     (tmp_path / "j_intrinsics.json").write_text('{"fx": 5, "fy": 5, "cx": 2, "cy": 1.5}')
-    line = _one_line(_cli("info", tmp_path / "j_depth.png"), "j_depth.png", fragment)
+    line = one_error_line(run_cli("info", tmp_path / "j_depth.png"), "j_depth.png", fragment)
     assert "pip" not in line and "imageio" not in line and "Error" not in line.split(": ", 2)[2]
 
 
@@ -141,45 +105,47 @@ def strict(tmp_path) -> Path:
     return path
 
 
-def test_unreliable_alignment_stops_match_and_morph_unless_forced(tmp_path, pair, strict):
-    a, b = pair
-    res = _cli("match", a, b, "--out", tmp_path / "m.npz", "-c", strict)
-    _one_line(res, f"{a} and {b}", "unreliable", "min_fitness 0.99", "--force")
+def test_unreliable_alignment_stops_match_and_morph_unless_forced(tmp_path, small_pair, strict):
+    a, b = small_pair
+    res = run_cli("match", a, b, "--out", tmp_path / "m.npz", "-c", strict)
+    one_error_line(res, f"{a} and {b}", "unreliable", "min_fitness 0.99", "--force")
     assert not (tmp_path / "m.npz").exists()
-    res = _cli("morph", a, b, "--frames", "3", "--out", tmp_path / "f", "-c", strict)
-    _one_line(res, f"{a} and {b}", "unreliable", "--force")
+    res = run_cli("morph", a, b, "--frames", "3", "--out", tmp_path / "f", "-c", strict)
+    one_error_line(res, f"{a} and {b}", "unreliable", "--force")
     assert not (tmp_path / "f").exists() and sorted(p.name for p in tmp_path.iterdir()) == [
         "strict.toml"
     ]
-    forced = _cli("morph", a, b, "--frames", "3", "--out", tmp_path / "f", "-c", strict, "--force")
+    forced = run_cli(
+        "morph", a, b, "--frames", "3", "--out", tmp_path / "f", "-c", strict, "--force"
+    )
     assert forced.returncode == 0, forced.stderr
     assert "facecloud: warning:" in forced.stderr and "forced" in forced.stderr
     assert len(list((tmp_path / "f").glob("frame_*.ply"))) == 3
-    forced = _cli("match", a, b, "--out", tmp_path / "m.npz", "-c", strict, "--force")
+    forced = run_cli("match", a, b, "--out", tmp_path / "m.npz", "-c", strict, "--force")
     assert forced.returncode == 0 and (tmp_path / "m.npz").is_file()
 
 
-def test_library_raises_alignment_error_with_the_result(pair, strict):
+def test_library_raises_alignment_error_with_the_result(small_pair, strict):
     from facecloud.config import load_config
     from facecloud.errors import AlignmentError
     from facecloud.pipeline import match
 
     with pytest.raises(AlignmentError, match="min_fitness") as info:
-        match(read(pair[0]), read(pair[1]), load_config(strict), rng=0)
+        match(read(small_pair[0]), read(small_pair[1]), load_config(strict), rng=0)
     assert 0 < info.value.result.fitness < 0.99
 
 
-def test_align_exits_3_when_not_reliable_and_still_prints(tmp_path, pair):
-    a, b = pair
+def test_align_exits_3_when_not_reliable_and_still_prints(tmp_path, small_pair):
+    a, b = small_pair
     cfg = tmp_path / "short.toml"
     cfg.write_text("[registration]\nmax_iterations = 1\n")
-    res = _cli("align", a, b, "-c", cfg, "--out", tmp_path / "T.json")
-    _one_line(res, "did not converge", code=3)
+    res = run_cli("align", a, b, "-c", cfg, "--out", tmp_path / "T.json")
+    one_error_line(res, "did not converge", code=3)
     assert json.loads(res.stdout)["converged"] is False
     assert json.loads((tmp_path / "T.json").read_text())["converged"] is False
-    forced = _cli("align", a, b, "-c", cfg, "--force")
+    forced = run_cli("align", a, b, "-c", cfg, "--force")
     assert forced.returncode == 0 and "facecloud: warning:" in forced.stderr
-    assert _cli("align", a, b).returncode == 0
+    assert run_cli("align", a, b).returncode == 0
 
 
 def test_spacetime_face_against_a_kinect_head_is_refused(tmp_path, data_dir):
@@ -188,11 +154,11 @@ def test_spacetime_face_against_a_kinect_head_is_refused(tmp_path, data_dir):
 
     st = need(data_dir / "spacetime_faces" / "neutral.ply")
     kinect = need(data_dir / "rap3df" / "subject_1NDPQ4Y" / "front_depth.png")
-    res = _cli("align", st, kinect)
-    _one_line(res, "unreliable", "min_fitness", code=3)
+    res = run_cli("align", st, kinect)
+    one_error_line(res, "unreliable", "min_fitness", code=3)
     assert json.loads(res.stdout)["fitness"] < 0.5
-    res = _cli("morph", st, kinect, "--frames", "3", "--out", tmp_path / "f")
-    _one_line(res, "neutral.ply and", "front_depth.png", "unreliable")
+    res = run_cli("morph", st, kinect, "--frames", "3", "--out", tmp_path / "f")
+    one_error_line(res, "neutral.ply and", "front_depth.png", "unreliable")
     assert not (tmp_path / "f").exists()
 
 
@@ -201,22 +167,24 @@ def test_spacetime_face_against_a_kinect_head_is_refused(tmp_path, data_dir):
 
 @pytest.mark.parametrize("bad", ["../outside.ply", "/etc/passwd", "sub/../../outside.ply"])
 @pytest.mark.parametrize("command", ["view", "render"])
-def test_frame_paths_outside_the_folder_are_refused(tmp_path, pair, bad, command):
+def test_frame_paths_outside_the_folder_are_refused(tmp_path, small_pair, bad, command):
     folder = tmp_path / "frames"
     folder.mkdir()
-    write(read(pair[0]), folder / "f0.ply")
-    write(read(pair[1]), tmp_path / "outside.ply")
+    write(read(small_pair[0]), folder / "f0.ply")
+    write(read(small_pair[1]), tmp_path / "outside.ply")
     entries = [{"t": 0.0, "path": "f0.ply"}, {"t": 1.0, "path": bad}]
     (folder / "frames.json").write_text(json.dumps({"frames": entries}))
     out = tmp_path / ("v.html" if command == "view" else "a.gif")
-    _one_line(_cli(command, folder, "--out", out), "frames.json", repr(bad), "leaves the folder")
+    one_error_line(
+        run_cli(command, folder, "--out", out), "frames.json", repr(bad), "leaves the folder"
+    )
     assert not out.exists()
 
 
 def test_nan_points_dropped_with_a_plain_one_line_warning(tmp_path):
     p = tmp_path / "somenan.xyz"
     p.write_text("1 2 3\nnan 0 0\n4 5 inf\n6 7 8\n")
-    res = _cli("info", p)
+    res = run_cli("info", p)
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["points"] == 2
     lines = res.stderr.strip().splitlines()
@@ -226,14 +194,14 @@ def test_nan_points_dropped_with_a_plain_one_line_warning(tmp_path):
 def test_messages_name_no_python_classes(tmp_path):
     """The errors above are in the user's words: no exception or config class names."""
     cases = [
-        _cli("info", _scan(tmp_path, "e", np.full((4, 5), 9, np.uint8))),
-        _cli("render", tmp_path / "none.ply", "--out", tmp_path / "x.png", "--width", "0"),
+        run_cli("info", _scan(tmp_path, "e", np.full((4, 5), 9, np.uint8))),
+        run_cli("render", tmp_path / "none.ply", "--out", tmp_path / "x.png", "--width", "0"),
     ]
     (tmp_path / "j_depth.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
     (tmp_path / "j_intrinsics.json").write_text('{"fx": 5, "fy": 5, "cx": 2, "cy": 1.5}')
-    cases.append(_cli("info", tmp_path / "j_depth.png"))
+    cases.append(run_cli("info", tmp_path / "j_depth.png"))
     for res in cases:
-        line = _one_line(res)
+        line = one_error_line(res)
         for word in ("Config", "Error:", "Exception", "UserWarning", "numpy", "imageio"):
             assert word not in line, line
     assert issubclass(FormatError, FaceCloudError)

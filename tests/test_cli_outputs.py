@@ -8,50 +8,14 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from facecloud.io import read, write
+from conftest import one_error_line, run_cli
+from facecloud.io import read
 
 ROOT_USER = hasattr(os, "geteuid") and os.geteuid() == 0
-
-
-def _cli(*args: str | Path, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "PYTHONWARNINGS": "default"}
-    return subprocess.run(
-        [sys.executable, "-m", "facecloud", *map(str, args)],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=env,
-    )
-
-
-def _one_line(res: subprocess.CompletedProcess[str], *fragments: str) -> str:
-    """The run failed with exit 2 and one stderr line holding every fragment."""
-    assert res.returncode == 2, res.stderr
-    assert "Traceback" not in res.stderr
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1, res.stderr
-    assert lines[0].startswith("facecloud: error: ")
-    for f in fragments:
-        assert f in lines[0], lines[0]
-    return lines[0]
-
-
-@pytest.fixture(scope="module")
-def pair(tmp_path_factory) -> tuple[Path, Path]:
-    """A small synthetic pair (64 x 64 range scans, ~1.9k points each) as PLY files."""
-    from facecloud.synthetic import default_camera, scan_pair
-
-    folder = tmp_path_factory.mktemp("pair")
-    cam = default_camera(64, 64, focal=1400.0 * 64 / 200.0)
-    src, tgt, _ = scan_pair("neutral", "smile", head_motion=(3.0, 4.0), rng=1, camera=cam)
-    write(src, folder / "a.ply")
-    write(tgt, folder / "b.ply")
-    return folder / "a.ply", folder / "b.ply"
 
 
 @pytest.fixture
@@ -86,11 +50,11 @@ def readonly(tmp_path):
     ],
     ids=lambda c: " ".join(c[:1] + [w for w in c if w.startswith("--")][:2]),
 )
-def test_unwritable_output_folder_fails_before_work(tmp_path, pair, readonly, command):
-    a, b = pair
+def test_unwritable_output_folder_fails_before_work(tmp_path, small_pair, readonly, command):
+    a, b = small_pair
     args = [w.format(a=a, b=b, ro=readonly, tmp=tmp_path) for w in command]
-    res = _cli(*args, timeout=60)
-    _one_line(res, str(readonly), "cannot write")
+    res = run_cli(*args, timeout=60)
+    one_error_line(res, str(readonly), "cannot write")
     assert res.stdout == ""
     assert list(readonly.iterdir()) == []
     assert not (tmp_path / "f").exists()  # the morph did not run: nothing written beside either
@@ -110,16 +74,16 @@ def test_unwritable_output_folder_fails_before_work(tmp_path, pair, readonly, co
         (["convert", "{a}", "{a}/x.ply"], ["is a file, not a folder"]),
     ],
 )
-def test_output_path_of_the_wrong_kind_is_one_line(tmp_path, pair, command, fragments):
-    a, b = pair
+def test_output_path_of_the_wrong_kind_is_one_line(tmp_path, small_pair, command, fragments):
+    a, b = small_pair
     folder = tmp_path / "somedir"
     folder.mkdir()
     args = [w.format(a=a, b=b, dir=folder, tmp=tmp_path) for w in command]
-    res = _cli(*args, timeout=60)
+    res = run_cli(*args, timeout=60)
     if not fragments:
         assert res.returncode == 2 and "Traceback" not in res.stderr
         return
-    _one_line(res, *fragments)
+    one_error_line(res, *fragments)
     assert list(folder.iterdir()) == []
     assert not (tmp_path / "x.png").exists()
 
@@ -133,32 +97,37 @@ def test_output_path_of_the_wrong_kind_is_one_line(tmp_path, pair, command, frag
         (["--fps", "0"], ["--fps must be a positive number"]),
     ],
 )
-def test_render_sizes_and_rates_are_checked_before_allocating(tmp_path, pair, options, fragments):
+def test_render_sizes_and_rates_are_checked_before_allocating(
+    tmp_path, small_pair, options, fragments
+):
     out = tmp_path / "x.gif"
-    res = _cli("render", pair[0], "--out", out, *options, timeout=60)
-    _one_line(res, *fragments)
+    res = run_cli("render", small_pair[0], "--out", out, *options, timeout=60)
+    one_error_line(res, *fragments)
     assert not out.exists() and list(tmp_path.iterdir()) == []
 
 
-def test_config_render_size_is_named_as_written(tmp_path, pair):
+def test_config_render_size_is_named_as_written(tmp_path, small_pair):
     cfg = tmp_path / "c.toml"
     cfg.write_text("[render]\nwidth = 0\n")
-    res = _cli("render", pair[0], "--out", tmp_path / "x.png", "-c", cfg, timeout=60)
-    _one_line(res, "[render] width must be a positive whole number of pixels")
+    res = run_cli("render", small_pair[0], "--out", tmp_path / "x.png", "-c", cfg, timeout=60)
+    one_error_line(res, "[render] width must be a positive whole number of pixels")
 
 
-def test_view_and_render_refuse_fps_0_alike(tmp_path, pair):
-    view = _cli("view", pair[0], "--out", tmp_path / "v.html", "--fps", "0", timeout=60)
-    render = _cli("render", pair[0], pair[1], "--out", tmp_path / "a.gif", "--fps", "0")
+def test_view_and_render_refuse_fps_0_alike(tmp_path, small_pair):
+    view = run_cli("view", small_pair[0], "--out", tmp_path / "v.html", "--fps", "0", timeout=60)
+    render = run_cli(
+        "render", small_pair[0], small_pair[1], "--out", tmp_path / "a.gif", "--fps", "0"
+    )
     assert (
-        _one_line(view, "--fps").split("--fps")[1] == _one_line(render, "--fps").split("--fps")[1]
+        one_error_line(view, "--fps").split("--fps")[1]
+        == one_error_line(render, "--fps").split("--fps")[1]
     )
     assert list(tmp_path.iterdir()) == []
 
 
-def test_missing_parent_folders_are_created_by_every_command(tmp_path, pair):
+def test_missing_parent_folders_are_created_by_every_command(tmp_path, small_pair):
     """One rule: a missing parent folder is created when the output is written."""
-    a, b = pair
+    a, b = small_pair
     runs = [
         (["convert", a, "{out}"], "n1/deep/x.pcd"),
         (["preprocess", a, "{out}"], "n2/x.ply"),
@@ -169,19 +138,19 @@ def test_missing_parent_folders_are_created_by_every_command(tmp_path, pair):
         (["morph", a, b, "--frames", "2", "--out", "{out}"], "n7/deep/frames"),
     ]
     for args, out in runs:
-        res = _cli(*[str(w).format(out=tmp_path / out) for w in args], timeout=120)
+        res = run_cli(*[str(w).format(out=tmp_path / out) for w in args], timeout=120)
         assert res.returncode == 0, res.stderr
         assert (tmp_path / out).exists()
 
 
-def test_morph_streams_frames_memory_does_not_grow_with_frames(tmp_path, pair):
+def test_morph_streams_frames_memory_does_not_grow_with_frames(tmp_path, small_pair):
     """``morph --frames 2000`` of a small pair: the peak RSS of the process stays within a
     bound of the 20-frame run (holding 2000 frames of 1.6k points would take ~240 MB more)."""
     peaks = {}
     for n in (20, 2000):
         out = tmp_path / f"f{n}"
         proc = subprocess.Popen(
-            [sys.executable, "-m", "facecloud", "morph", *map(str, pair), "--frames", str(n),
+            [sys.executable, "-m", "facecloud", "morph", *map(str, small_pair), "--frames", str(n),
              "--out", str(out)],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
@@ -197,29 +166,29 @@ def test_morph_streams_frames_memory_does_not_grow_with_frames(tmp_path, pair):
     assert peaks[2000] < 400.0, peaks
 
 
-def test_streamed_frames_are_the_library_frames(tmp_path, pair):
+def test_streamed_frames_are_the_library_frames(tmp_path, small_pair):
     """The CLI's frames are the bytes of pipeline.morph + write_frames, frames.json included."""
     from facecloud.config import Config
     from facecloud.io import write_frames
     from facecloud.pipeline import frame_times, morph
 
-    res = _cli("morph", *pair, "--frames", "4", "--out", tmp_path / "cli", "--seed", "3")
+    res = run_cli("morph", *small_pair, "--frames", "4", "--out", tmp_path / "cli", "--seed", "3")
     assert res.returncode == 0, res.stderr
     times = frame_times(2, 4)
-    frames = morph([read(p) for p in pair], times, Config(), rng=3)
+    frames = morph([read(p) for p in small_pair], times, Config(), rng=3)
     write_frames(frames, times, tmp_path / "lib")
     for name in ["frames.json"] + [f"frame_{i:04d}.ply" for i in range(4)]:
         assert (tmp_path / "cli" / name).read_bytes() == (tmp_path / "lib" / name).read_bytes()
 
 
-def test_rerun_into_a_used_folder_needs_overwrite_and_leaves_no_stale_frames(tmp_path, pair):
+def test_rerun_into_a_used_folder_needs_overwrite_and_leaves_no_stale_frames(tmp_path, small_pair):
     out = tmp_path / "f"
-    assert _cli("morph", *pair, "--frames", "6", "--out", out).returncode == 0
+    assert run_cli("morph", *small_pair, "--frames", "6", "--out", out).returncode == 0
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    refused = _cli("morph", *pair, "--frames", "3", "--out", out, timeout=60)
-    _one_line(refused, str(out), "not empty", "--overwrite")
+    refused = run_cli("morph", *small_pair, "--frames", "3", "--out", out, timeout=60)
+    one_error_line(refused, str(out), "not empty", "--overwrite")
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
-    again = _cli("morph", *pair, "--frames", "3", "--out", out, "--overwrite")
+    again = run_cli("morph", *small_pair, "--frames", "3", "--out", out, "--overwrite")
     assert again.returncode == 0, again.stderr
     assert sorted(p.name for p in out.iterdir()) == [
         "frame_0000.ply", "frame_0001.ply", "frame_0002.ply", "frames.json", "motion.json",
@@ -227,23 +196,33 @@ def test_rerun_into_a_used_folder_needs_overwrite_and_leaves_no_stale_frames(tmp
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]  # no temporary folder left
     # a folder with other files is never replaced, even with --overwrite
     (out / "notes.txt").write_text("mine")
-    foreign = _cli("morph", *pair, "--frames", "3", "--out", out, "--overwrite", timeout=60)
-    _one_line(foreign, "not a morph's output", "notes.txt")
+    foreign = run_cli(
+        "morph", *small_pair, "--frames", "3", "--out", out, "--overwrite", timeout=60
+    )
+    one_error_line(foreign, "not a morph's output", "notes.txt")
     assert (out / "notes.txt").read_text() == "mine"
 
 
-def test_failed_morph_leaves_the_old_folder(tmp_path, pair):
+def test_failed_morph_leaves_the_old_folder(tmp_path, small_pair):
     """A run that fails after the frames started (here: a frame time out of range is caught
     first; a bad --render suffix too) changes nothing."""
     out = tmp_path / "f"
-    assert _cli("morph", *pair, "--frames", "3", "--out", out).returncode == 0
+    assert run_cli("morph", *small_pair, "--frames", "3", "--out", out).returncode == 0
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    bad = _cli("morph", *pair, "--at", "0,0.5,7", "--out", out, "--overwrite", timeout=60)
-    _one_line(bad, "frame times must lie in [0, 1]")
-    bad = _cli(
-        "morph", *pair, "--frames", "3", "--out", out, "--overwrite", "--render", tmp_path / "a.avi"
+    bad = run_cli("morph", *small_pair, "--at", "0,0.5,7", "--out", out, "--overwrite", timeout=60)
+    one_error_line(bad, "frame times must lie in [0, 1]")
+    bad = run_cli(
+        "morph",
+        *small_pair,
+        "--frames",
+        "3",
+        "--out",
+        out,
+        "--overwrite",
+        "--render",
+        tmp_path / "a.avi",
     )
-    _one_line(bad, "--render must end in .gif, .mp4")
+    one_error_line(bad, "--render must end in .gif, .mp4")
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]
 
@@ -265,11 +244,18 @@ def test_frame_writer_removes_its_temporary_folder_on_failure(tmp_path, rng):
     np.testing.assert_allclose(read(tmp_path / "f" / "frame_0002.ply").xyz, good.xyz, rtol=1e-6)
 
 
-def test_morph_render_streams_into_an_animation(tmp_path, pair):
+def test_morph_render_streams_into_an_animation(tmp_path, small_pair):
     import imageio.v3 as iio
 
-    res = _cli(
-        "morph", *pair, "--frames", "4", "--out", tmp_path / "f", "--render", tmp_path / "a.gif"
+    res = run_cli(
+        "morph",
+        *small_pair,
+        "--frames",
+        "4",
+        "--out",
+        tmp_path / "f",
+        "--render",
+        tmp_path / "a.gif",
     )
     assert res.returncode == 0, res.stderr
     assert iio.imread(tmp_path / "a.gif", index=None).shape[0] == 4
