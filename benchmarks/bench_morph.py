@@ -1061,7 +1061,11 @@ def main() -> None:
     g.add_argument("--sizes", type=int, nargs="+", default=[280, 1000])
     lm = sub.add_parser("landmarks")
     lm.add_argument("--method", default="fissure", choices=["fissure", "prior", "refine", "crease"])
-    lm.add_argument("--geometric", action="store_true", help="drop the pixel grid before preprocessing (an unorganised cloud)")
+    lm.add_argument(
+        "--geometric",
+        action="store_true",
+        help="drop the pixel grid before preprocessing (an unorganised cloud)",
+    )
     gs = sub.add_parser("generalise", help="compound expressions, Spacetime, head turns (#12)")
     gs.add_argument("--methods", default="nn,patch,oracle")
     gs.add_argument("--part", default="both", choices=["tuning", "validation", "both"])

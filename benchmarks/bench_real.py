@@ -63,7 +63,10 @@ opacity >= 0.5):
   same over |RGB difference to the nearest point| (mean of the three channels, levels of
   255). ``rigid``: the distance left after a rigid snap of one onto the other (trimmed
   point-to-point ICP) and that snap's angle (deg): the part of the disagreement that is
-  the two rigid estimates.
+  the two rigid estimates. ``floor``: the same distance between the frame at t = 0 of
+  A -> B and the frame at t = 1 of B -> A, which both show keyframe A (A's own points;
+  B's points landed on A plus A's target-only points): what the metric gives for two
+  faithful frames of one surface made of different points.
 
 Targets (the issues): stray <= 0.1 % on every pair, jump <= 0.6 s, identity <= 0.02 s
 (colour: unchanged, shown as <= 0.5 levels), speckle <= 2x the scans', symmetry <= 0.5 s
@@ -368,8 +371,10 @@ def at_keyframe(frame: PointCloud, key: Keyframe, prepared: Prepared) -> dict:
     return stray(frame, key) | coverage(frame, key, prepared(key))
 
 
-def run_direction(a: Keyframe, b: Keyframe, args, prepared, renders) -> tuple[dict, PointCloud]:
-    """A -> B at t = 0, 0.5, 1: strays and coverage at both ends, speckle; the half-way frame."""
+def run_direction(
+    a: Keyframe, b: Keyframe, args, prepared, renders
+) -> tuple[dict, tuple[PointCloud, PointCloud, PointCloud]]:
+    """A -> B at t = 0, 0.5, 1: strays and coverage at both ends, speckle; the three frames."""
     t0 = time.perf_counter()
     f0, half, f1 = morph([a.cloud, b.cloud], [0.0, 0.5, 1.0], CONFIG, rng=args.seed)
     row = {"time_s": time.perf_counter() - t0}
@@ -389,7 +394,7 @@ def run_direction(a: Keyframe, b: Keyframe, args, prepared, renders) -> tuple[di
         sp = row["speckle"]
         ref = {"t0": sp["scan_a"], "t0.5": 0.5 * (sp["scan_a"] + sp["scan_b"]), "t1": sp["scan_b"]}
         sp["ratio_max"] = max(sp[k] / max(v, SPECKLE_FLOOR) for k, v in ref.items())
-    return row, half
+    return row, (f0, half, f1)
 
 
 def symmetry(fwd: PointCloud, bwd: PointCloud, spacing: float) -> dict:
@@ -408,10 +413,13 @@ def run_pair(a: Keyframe, b: Keyframe, args, prepared, renders) -> dict:
     row = {"pair": f"{a.name}->{b.name.split()[-1]}", "spacing_a": a.spacing}
     row["spacing_b"] = b.spacing
     row["n_a"], row["n_b"] = len(a.cloud), len(b.cloud)
-    row["fwd"], half_ab = run_direction(a, b, args, prepared, renders)
-    row["bwd"], half_ba = run_direction(b, a, args, prepared, renders)
+    row["fwd"], ab = run_direction(a, b, args, prepared, renders)
+    row["bwd"], ba = run_direction(b, a, args, prepared, renders)
     if "symmetry" not in args.skip:
-        row |= symmetry(half_ab, half_ba, 0.5 * (a.spacing + b.spacing))
+        row |= symmetry(ab[1], ba[1], 0.5 * (a.spacing + b.spacing))
+        # the metric's floor: A -> B at t=0 and B -> A at t=1 both show keyframe A
+        floor, floor_colour = nn_both(ab[0], ba[2])
+        row |= {"sym_floor": floor / a.spacing, "sym_floor_colour": floor_colour}
     return row
 
 
@@ -563,14 +571,16 @@ def print_pairs(rows: list[dict]) -> None:
     if any("sym" in r for r in rows):
         print("\n## Half-way frames of A->B and B->A (#12)\n")
         print(
-            "| pair | s mm a/b | distance (s) | colour (levels) | after rigid snap (s) | snap (deg) |"
+            "| pair | s mm a/b | distance (s) | colour (levels) | after rigid snap (s) | snap (deg) "
+            "| floor: keyframe A both ways (s) | floor colour (levels) |"
         )
-        print("|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|")
         for r in rows:
             if "sym" in r:
                 print(
                     f"| {r['pair']} | {r['spacing_a']:.2f}/{r['spacing_b']:.2f} | {r['sym']:.2f} "
-                    f"| {fmt(r['sym_colour'], 1)} | {r['sym_rigid']:.2f} | {r['snap_deg']:.2f} |"
+                    f"| {fmt(r['sym_colour'], 1)} | {r['sym_rigid']:.2f} | {r['snap_deg']:.2f} "
+                    f"| {r['sym_floor']:.2f} | {fmt(r['sym_floor_colour'], 1)} |"
                 )
 
 
@@ -641,6 +651,8 @@ def summary(pairs: list[dict], seqs: list[dict], ident: list[dict]) -> dict:
             add(g, "symmetry (s)", r["sym"])
             add(g, "symmetry colour (levels)", r["sym_colour"])
             add(g, "symmetry after rigid snap (s)", r["sym_rigid"])
+            add(g, "symmetry floor: keyframe A both ways (s)", r["sym_floor"])
+            add(g, "symmetry floor colour (levels)", r["sym_floor_colour"])
     for r in seqs:
         g = group(r["sequence"])
         K = sum(1 for k in r if k.startswith("t") and k[1:].isdigit())

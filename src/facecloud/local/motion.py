@@ -71,6 +71,7 @@ def _deform(src, tgt, match, cons, spacing, index, rng) -> PointCloud | None:
 def _patch(src, tgt, match, cons, spacing, index, rng) -> PointCloud | None:
     """Coarse-to-fine local rigid patches, anchored on the trusted landmark pairs."""
     from facecloud.local.patch import carry_field, patch_field
+    from facecloud.preprocess import find_boundary
 
     disp, sample = patch_field(
         src.xyz,
@@ -84,6 +85,7 @@ def _patch(src, tgt, match, cons, spacing, index, rng) -> PointCloud | None:
         source_colors=src.colors,
         target_colors=tgt.colors,
         anchors=None if cons is None else cons.anchors,
+        target_border=find_boundary(tgt, depth_jump=10.0 * spacing, tree=index.tree),
     )
     width = max(match.patch_carry_spacings * spacing, match.patch_carry_min_mm)
     d = carry_field(src.xyz, src.xyz[sample], disp, width=width)

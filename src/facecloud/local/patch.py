@@ -35,6 +35,7 @@ from scipy.spatial import cKDTree
 
 from facecloud.cloud import as_points, as_rng
 from facecloud.config import MatchConfig
+from facecloud.errors import InputError
 from facecloud.registration.system import TUKEY_C, mad_scale, normal_equations, robust_weights
 
 __all__ = ["carry_field", "intensity_gradient", "patch_field"]
@@ -105,6 +106,7 @@ def patch_field(
     source_colors: ArrayLike | None = None,
     target_colors: ArrayLike | None = None,
     anchors: tuple[ArrayLike, ArrayLike] | None = None,
+    target_border: ArrayLike | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
     """Displacements that carry source points onto the target, estimated on a subsample.
 
@@ -133,6 +135,9 @@ def patch_field(
     anchors : ``(source indices (a,), target positions (a, 3))``: landmark pairs that
         pull the sampled source points (the indices join the sample) toward the
         target positions with point-to-point rows.
+    target_border : (m,) bool, the target's border points (holes, image edge,
+        depth jumps: :func:`facecloud.preprocess.find_boundary`), which no sample
+        pairs with: their positions and normals are the scan's least reliable.
 
     Returns ``(displacement (s, 3), sample_index (s,))``: the displacement of
     each sampled source point; :func:`carry_field` spreads it to all points.
@@ -155,17 +160,22 @@ def patch_field(
     X = src[idx].copy()
     N = nrm[idx].copy()
     tree = cKDTree(tgt) if target_tree is None else target_tree
+    border = None if target_border is None else np.asarray(target_border, dtype=bool)
+    if border is not None and border.shape != (len(tgt),):
+        raise InputError(f"target_border must be ({len(tgt)},) bool, got {border.shape}")
     photo = None
     if cfg.patch_color > 0 and source_colors is not None and target_colors is not None:
         photo = _Photometric(src, nrm, source_colors, tgt, tnrm, target_colors, idx, spacing, tree)
     levels = tuple(cfg.patch_levels_mm)
     per_level = np.broadcast_to(np.asarray(cfg.patch_iterations, dtype=int), (len(levels),))
     for R, n_it in zip(levels, per_level, strict=True):
-        X, N = _fit_level(X, N, tgt, tnrm, tree, spacing, float(R), int(n_it), cfg, photo, pull)
+        X, N = _fit_level(
+            X, N, tgt, tnrm, tree, spacing, float(R), int(n_it), cfg, photo, pull, border
+        )
     return X - src[idx], idx
 
 
-def _fit_level(X, N, tgt, tnrm, tree, spacing, R: float, n_it: int, cfg, photo, pull):
+def _fit_level(X, N, tgt, tnrm, tree, spacing, R: float, n_it: int, cfg, photo, pull, border):
     """``n_it`` iterations at patch radius ``R``: the moved sample points (s, 3) and normals (s, 3).
 
     Nodes are a voxel subsample of the current positions (edge R / 2); each
@@ -183,7 +193,7 @@ def _fit_level(X, N, tgt, tnrm, tree, spacing, R: float, n_it: int, cfg, photo, 
         dn, kn = node_tree.query(X, k=k)
         dn, kn = dn.reshape(len(X), k), kn.reshape(len(X), k)
         w = np.exp(-((dn / R) ** 2)) * (dn < 1.5 * R)
-        paired = _rows(X, N, tgt, tnrm, tree, spacing, R, cfg, photo)
+        paired = _rows(X, N, tgt, tnrm, tree, spacing, R, cfg, photo, border)
         if paired is None:
             break
         blocks, ok = paired
@@ -236,14 +246,15 @@ class _Photometric:
 
 
 def _rows(
-    X, N, tgt, tnrm, tree, spacing, R, cfg: MatchConfig, photo
+    X, N, tgt, tnrm, tree, spacing, R, cfg: MatchConfig, photo, border=None
 ) -> tuple[list[Block], NDArray[np.bool_]] | None:
     """The point-to-plane rows of every sample (and its photometric rows) and which samples paired.
 
     None with fewer than 6 pairs.
 
     Each sample pairs with its nearest target point within the gate
-    ``max(3 spacings, R / 4)`` whose normal agrees; Tukey weights whose scale
+    ``max(3 spacings, R / 4)`` whose normal agrees and which is not on the
+    target's ``border``; Tukey weights whose scale
     never drops below the gate's (the points that moved are the ones with large
     residuals, and a scale from the mostly still majority would reject them).
     """
@@ -253,6 +264,8 @@ def _rows(
     r = np.einsum("ij,ij->i", X - q, nq)
     gate = max(3.0 * spacing, 0.25 * R)
     ok = (d < gate) & (np.einsum("ij,ij->i", N, nq) > cfg.patch_normal_agreement)
+    if border is not None:
+        ok &= ~border[j]
     if ok.sum() < 6:
         return None
     s = max(mad_scale(r[ok]), gate / TUKEY_C)
