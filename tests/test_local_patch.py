@@ -156,3 +156,23 @@ def test_an_anchor_carries_a_slide_the_surface_cannot_show(rng):
     high = MatchConfig(patch_sample=3000, anchor=1.0, anchor_min_radius_mm=100.0)
     off, idx1 = patch_field(*args, config=high, rng=0, anchors=anchor)
     assert np.abs(off[near[idx1], 0]).mean() < 0.1
+
+
+def test_no_sample_pairs_with_a_target_border_point(rng):
+    # the same sheet, but the target's border band measured 1.2 mm off (as a scan's edge often is)
+    xyz, _ = _bumpy_sheet(0.0, rng)
+    cloud = estimate_normals(PointCloud(xyz), orientation="viewpoint", viewpoint=[0, 0, 500])
+    border = np.any(np.abs(cloud.xyz[:, :2]) > 52, axis=1)
+    tgt = cloud.xyz + 1.2 * border[:, None] * cloud.normals
+    cfg = MatchConfig(patch_sample=3000, patch_iterations=8)
+    edge = np.any(np.abs(cloud.xyz[:, :2]) > 55, axis=1)
+
+    def edge_motion(target_border):
+        disp, idx = patch_field(
+            cloud.xyz, cloud.normals, tgt, cloud.normals, 1.0, cfg, rng=1,
+            target_border=target_border,
+        )  # fmt: skip
+        return np.linalg.norm(disp[edge[idx]], axis=1).mean()
+
+    assert edge_motion(None) > 0.5  # pulled onto the bad band
+    assert edge_motion(border) < 0.3  # carried by the sheet inside, which does not move
