@@ -24,7 +24,14 @@ if TYPE_CHECKING:
     from facecloud.local.blanks import TargetOnly
     from facecloud.local.landing import LocalMap
 
-__all__ = ["Segment", "interpolate", "interpolate_normals", "rbf_weights"]
+__all__ = [
+    "Segment",
+    "interpolate",
+    "interpolate_normals",
+    "rbf_weights",
+    "swap_field",
+    "swap_times",
+]
 
 Weights = Literal["normalized", "printed"]
 
@@ -115,6 +122,44 @@ def interpolate_normals(p: ArrayLike, q: ArrayLike, w: ArrayLike, t: float) -> N
     return np.where(norm > 1e-9, r / np.maximum(norm, 1e-12), np.asarray(p, dtype=np.float64))
 
 
+def swap_times(xyz: ArrayLike) -> NDArray[np.float64]:
+    """(n,) in [0, 1): a uniform pseudo-random number per point, a hash of its coordinates (n, 3).
+
+    The same point gets the same number in every segment it joins, source or
+    target (the cross-fade's swap times, :meth:`Segment.join`).
+    """
+    bits = np.ascontiguousarray(np.asarray(xyz, dtype=np.float64)).view(np.uint64).reshape(-1, 3)
+    h = bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)
+    h ^= bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F) + (h >> np.uint64(29))
+    h ^= bits[:, 2] * np.uint64(0x165667B19E3779F9) + (h >> np.uint64(32))
+    # splitmix64's finaliser
+    h ^= h >> np.uint64(30)
+    h *= np.uint64(0xBF58476D1CE4E5B9)
+    h ^= h >> np.uint64(27)
+    h *= np.uint64(0x94D049BB133111EB)
+    h ^= h >> np.uint64(31)
+    return (h >> np.uint64(11)).astype(np.float64) / float(1 << 53)
+
+
+def swap_field(xyz: ArrayLike, cell: float) -> NDArray[np.float64]:
+    """(n,) in [0, 1]: smooth value noise at ``xyz`` (n, 3), lattice ``cell`` (cloud unit).
+
+    :func:`swap_times` of the lattice corners, blended trilinearly with a smoothstep,
+    then spread to about uniform: nearby points get nearby values.
+    """
+    g = np.asarray(xyz, dtype=np.float64) / cell
+    base = np.floor(g)
+    f = g - base
+    f = f * f * (3.0 - 2.0 * f)
+    out = np.zeros(len(g))
+    for corner in np.ndindex(2, 2, 2):
+        c = np.asarray(corner, dtype=np.float64)
+        w = np.prod(np.where(c == 1.0, f, 1.0 - f), axis=1)
+        out += w * swap_times(base + c)
+    # the blend of 8 uniforms crowds around 0.5; a rank-free stretch back toward uniform
+    return np.clip(0.5 + 2.2 * (out - 0.5), 0.0, 1.0)
+
+
 @dataclass(frozen=True)
 class Segment:
     """Everything needed to make the frames between two keyframes (in the source's head frame).
@@ -150,6 +195,9 @@ class Segment:
         T_target_source: NDArray[np.float64],
         vanish: NDArray[np.bool_] | None = None,
         fade_time: float = 1.0,
+        swap: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
+        dissolve_time: float = 0.05,
+        overlap: float = 0.15,
     ) -> Segment:
         """The source's points moved by ``forward``, followed by the target-only points ``extra``.
 
@@ -157,6 +205,14 @@ class Segment:
         target-only points fade in. None: no fades (every point opaque). A
         fade takes ``fade_time`` of the segment (in (0, 1]): fading in, the
         opacity is ``clip(u / fade_time)``; fading out, ``clip((1 - u) / fade_time)``.
+
+        ``swap`` (the cross-fade): swap times in [0, 1) of the source points (n,)
+        and of ``extra``'s (e,) (:func:`swap_times`). A source point that does
+        not vanish then fades out and a covered extra point fades in over
+        ``dissolve_time`` (in (0, 1)) from its own time ``tau (1 - dissolve_time)``:
+        out ``clip((1 - tau' - u) / dissolve_time)``, in ``clip((u - tau') / dissolve_time)``,
+        so that a point's opacity at ``u`` as a target equals its opacity at
+        ``1 - u`` as a source.
         """
         xyz0, d_xyz = source.xyz, forward.d_xyz
         nrm0, d_nrm = source.normals, forward.d_normals
@@ -172,13 +228,35 @@ class Segment:
                 d_col = np.vstack([d_col, extra.d_colors])
             weight = np.concatenate([weight, extra.weight])
         opacity0 = d_opacity = None
-        if vanish is not None:
-            e = 0 if extra is None else len(extra.xyz0)
+        if vanish is not None or swap is not None:
+            n, e = len(source), 0 if extra is None else len(extra.xyz0)
             if not 0.0 < fade_time <= 1.0:
                 raise InputError(f"morph.fade_time must lie in (0, 1], got {fade_time}")
-            out = np.asarray(vanish, dtype=np.float64) / fade_time
-            opacity0 = np.concatenate([np.ones(len(source)) + out - out * fade_time, np.zeros(e)])
-            d_opacity = np.concatenate([-out, np.full(e, 1.0 / fade_time)])
+            gone = np.zeros(n, bool) if vanish is None else np.asarray(vanish, dtype=bool)
+            # fades: out over the last fade_time, in over the first
+            opacity0 = np.concatenate([np.where(gone, 1.0 / fade_time, 1.0), np.zeros(e)])
+            d_opacity = np.concatenate(
+                [np.where(gone, -1.0 / fade_time, 0.0), np.full(e, 1.0 / fade_time)]
+            )
+            if swap is not None:
+                if not (
+                    dissolve_time > 0.0 and overlap >= 0.0 and 2 * overlap + dissolve_time < 1.0
+                ):
+                    raise InputError(
+                        "morph.dissolve_time must be > 0, morph.swap_overlap >= 0 and "
+                        f"2 swap_overlap + dissolve_time < 1, got {dissolve_time} and {overlap}"
+                    )
+                # a place shows both scans' points for 2 * overlap around its swap time
+                m, dt = overlap, dissolve_time
+                sig = m + 0.5 * dt + np.concatenate([swap[0], swap[1]]) * (1.0 - 2.0 * m - dt)
+                out = np.concatenate([~gone, np.zeros(e, bool)])
+                into = np.zeros(n + e, bool)
+                if extra is not None:
+                    into[n:] = ~extra.uncovered
+                opacity0[out] = 0.5 + (sig[out] + m) / dt
+                d_opacity[out] = -1.0 / dt
+                opacity0[into] = 0.5 - (sig[into] - m) / dt
+                d_opacity[into] = 1.0 / dt
         return cls(
             xyz0=xyz0,
             d_xyz=d_xyz,

@@ -23,6 +23,7 @@ segments.
 
 from __future__ import annotations
 
+import hashlib
 import warnings
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
@@ -258,6 +259,29 @@ def _landmark_start(landmarks) -> NDArray[np.float64] | None:
     return landmark_start(a.dense[i], b.dense[j])
 
 
+def _swap(source, target, T, landed, extra, spacing):
+    """The cross-fade's swap times of the source points and of ``extra``'s (see
+    :meth:`Segment.join`): one smooth field in the frame of the keyframe whose
+    points come first by digest, so that B -> A swaps each place at ``1 -`` the
+    time A -> B does."""
+    from facecloud.interpolation import swap_field
+
+    cell = 8.0 * spacing
+    if extra is None:
+        return swap_field(source.xyz, cell), np.zeros(0)
+    if _digest(source) <= _digest(target):  # the source's frame; time runs forward
+        return swap_field(source.xyz, cell), swap_field(extra.xyz0, cell)
+    at_src = landed @ T[:3, :3].T + T[:3, 3]  # where the source points land, target's frame
+    return (
+        1.0 - swap_field(at_src, cell),
+        1.0 - swap_field(target.xyz[extra.index], cell),
+    )
+
+
+def _digest(cloud: PointCloud) -> bytes:
+    return hashlib.blake2b(np.ascontiguousarray(cloud.xyz).tobytes(), digest_size=16).digest()
+
+
 def segment(
     source: PointCloud,
     target: PointCloud,
@@ -293,9 +317,15 @@ def segment(
     marks = _landmarks_in(landmarks, T_source_target)
     fwd, landed = _local(source, tgt, config, rng, marks, neighbours)
     spacing = median_spacing(tgt.xyz, neighbours=None if neighbours is None else neighbours[1])
-    extra = target_only(source, tgt, fwd, landed, config.match, config.morph, spacing)
-    vanish = vanishing(landed, tgt, spacing, config.morph)
-    return Segment.join(source, fwd, extra, T, vanish, config.morph.fade_time)
+    mc = config.morph
+    extra = target_only(source, tgt, fwd, landed, config.match, mc, spacing, every=mc.crossfade)
+    vanish = vanishing(landed, tgt, spacing, mc)
+    swap = None
+    if mc.crossfade:
+        swap = _swap(source, target, T, landed, extra, spacing)
+    return Segment.join(
+        source, fwd, extra, T, vanish, mc.fade_time, swap, mc.dissolve_time, mc.swap_overlap
+    )
 
 
 def match(

@@ -44,6 +44,7 @@ class TargetOnly:
     d_colors: NDArray[np.float64] | None
     weight: NDArray[np.float64]
     index: NDArray[np.intp]
+    uncovered: NDArray[np.bool_]
 
 
 def target_only(
@@ -54,6 +55,7 @@ def target_only(
     match: MatchConfig,
     morph: MorphConfig,
     spacing: float,
+    every: bool = False,
 ) -> TargetOnly | None:
     """The target points no landed source point covers, and their start; None when there are none.
 
@@ -63,11 +65,16 @@ def target_only(
     ``spacing``: the target's median spacing. ``morph.extras`` says where they
     start: ``"field"`` moved back by the motion of the landed source points
     around them (see :func:`field_start`), ``"project"`` straight "above"
-    themselves on the source surface.
+    themselves on the source surface. ``every``: take every target point but
+    those within 0.05 spacings of a landed source point (the same point: a scan
+    morphed with itself adds none); the covered ones start with the colour and
+    normal of the source surface at their start (inverse-distance mean of the 4
+    nearest source points), the uncovered ones with their own.
     """
     landed_tree = cKDTree(landed)
     d, _ = landed_tree.query(target.xyz, k=1, workers=-1)
-    uncovered = np.flatnonzero(d > morph.blank_spacings * spacing)
+    blank = d > morph.blank_spacings * spacing
+    uncovered = np.flatnonzero(d > 0.05 * spacing if every else blank)
     if not len(uncovered):
         return None
     extra = target.select(uncovered)
@@ -92,8 +99,23 @@ def target_only(
         n_start /= np.maximum(np.linalg.norm(n_start, axis=1, keepdims=True), 1e-12)
         c_start = None if source.colors is None else extra.colors + back.d_colors
         w_extra = back.weight
-    # at u=0 at their start, at u=1 on their own place: moved backward by (1 - u)
     with_colors = source.colors is not None
+    covered = ~blank[uncovered]
+    if every and morph.extras == "field" and covered.any():
+        # skin both scans see starts as the source's surface there, and turns into its own
+        k, at = min(4, len(source)), start[covered]
+        dist, nb = cKDTree(source.xyz).query(at, k=k, workers=-1)
+        dist, nb = dist.reshape(len(at), k), nb.reshape(len(at), k)
+        w_s = 1.0 / np.maximum(dist, 1e-3 * spacing)
+        w_s /= w_s.sum(axis=1, keepdims=True)
+        n_start = n_start.copy()
+        n_cov = np.einsum("nk,nkd->nd", w_s, source.normals[nb])
+        n_cov /= np.maximum(np.linalg.norm(n_cov, axis=1, keepdims=True), 1e-12)
+        n_start[covered] = n_cov
+        if with_colors:
+            c_start = c_start.copy()
+            c_start[covered] = np.einsum("nk,nkd->nd", w_s, source.colors[nb])
+    # at u=0 at their start, at u=1 on their own place: moved backward by (1 - u)
     return TargetOnly(
         xyz0=start,
         d_xyz=extra.xyz - start,
@@ -103,6 +125,7 @@ def target_only(
         d_colors=extra.colors - c_start if with_colors else None,
         weight=w_extra,
         index=uncovered,
+        uncovered=~covered,
     )
 
 

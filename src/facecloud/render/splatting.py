@@ -96,15 +96,15 @@ def splat(
     colors : (n, 3) float in [0, 1]
     radii : (n,) float, disc support radius in the cloud's unit (:func:`~facecloud.render.surfel_radii`)
     depth_offset : visibility-splatting epsilon, in splat radii
-    opacity : (n,) float in [0, 1] or None: the visible fragments' opacity is
-        averaged like a colour channel and returned as a fourth channel of
-        ``rgb``; splats below 0.5 do not hide what lies behind them (a point
-        fading in or out over a surface)
+    opacity : (n,) float in [0, 1] or None: a pixel's opacity is the largest of
+        its visible fragments' (those carrying a quarter of its weight or more),
+        returned as a fourth channel of ``rgb``; splats below 0.5 do not hide
+        what lies behind them (a point fading in or out over a surface)
 
     Returns
     -------
-    rgb : (H, W, 3) float32 in [0, 1] ((H, W, 4) with ``opacity``: the mean
-        opacity of the visible fragments last)
+    rgb : (H, W, 3) float32 in [0, 1] ((H, W, 4) with ``opacity``: the
+        pixel's opacity last)
         Normalised colour where any splat landed, 0 elsewhere.
     weight : (H, W) float32
         Coverage: the summed filter weight of all fragments, hidden ones
@@ -146,6 +146,8 @@ def splat(
     win = _windows(s.u0, s.v0, fp.va, fp.vc, W, H)
     zbuf, wall, fragments = _visibility_pass(fp, win, W, H)
     rgb_sum, wsum = _accumulate(fragments, zbuf, shaded, H * W)
+    if s.o is not None:
+        rgb_sum[-1] = _most_opaque(fragments, wsum, s.o) * wsum
     image, weight, depth = _normalise(rgb_sum, wsum, wall, zbuf, H, W)
     if return_depth:
         return image, weight, depth
@@ -442,6 +444,19 @@ def _accumulate(
         for c in range(shaded.shape[1]):
             np.add.at(rgb_sum[c], pix, (w * shaded[m, c, None, None]).ravel())
     return rgb_sum, wsum
+
+
+def _most_opaque(
+    fragments: list[_Fragments], wsum: NDArray[np.float32], o: NDArray[np.float32]
+) -> NDArray[np.float32]:
+    """(size + 1,) per pixel the largest opacity among the visible fragments that carry at
+    least a quarter of its weight ``wsum``: a pixel an opaque splat covers is opaque, whatever
+    fainter splats of another layer (a point swapping out) lie on it too. After :func:`_accumulate`."""
+    top = np.zeros(len(wsum), np.float32)
+    for pix, _, w, m in fragments:
+        counts = (w > 0) & (w >= 0.25 * wsum[pix].reshape(w.shape))
+        np.maximum.at(top, pix, np.where(counts, o[m, None, None], 0.0).ravel())
+    return top
 
 
 def _normalise(
