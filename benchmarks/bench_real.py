@@ -65,8 +65,9 @@ opacity >= 0.5):
   point-to-point ICP) and that snap's angle (deg): the part of the disagreement that is
   the two rigid estimates. ``floor``: the same distance between the frame at t = 0 of
   A -> B and the frame at t = 1 of B -> A, which both show keyframe A (A's own points;
-  B's points landed on A plus A's target-only points): what the metric gives for two
-  faithful frames of one surface made of different points.
+  with ``[morph] crossfade = false``, B's points landed on A plus A's target-only
+  points): what the metric gives for two faithful frames of one surface (0 when both
+  hold the same points).
 
 Targets (the issues): stray <= 0.1 % on every pair, jump <= 0.6 s, identity <= 0.02 s
 (colour: unchanged, shown as <= 0.5 levels), speckle <= 2x the scans', symmetry <= 0.5 s

@@ -192,6 +192,7 @@ def test_rerun_into_a_used_folder_needs_overwrite_and_leaves_no_stale_frames(tmp
     assert again.returncode == 0, again.stderr
     assert sorted(p.name for p in out.iterdir()) == [
         "frame_0000.ply", "frame_0001.ply", "frame_0002.ply", "frames.json", "motion.json",
+        "opacity.npz",
     ]  # fmt: skip
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]  # no temporary folder left
     # a folder with other files is never replaced, even with --overwrite

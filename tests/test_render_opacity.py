@@ -52,3 +52,23 @@ def test_cracks_in_a_fading_cloud_close_too():
     plain = render(cloud.select(keep), cam, return_alpha=True)
     faded = render(cracked, cam, return_alpha=True)
     np.testing.assert_array_equal(faded, plain)  # opacity 1 everywhere = no opacity at all
+
+
+def test_an_opaque_layer_stays_opaque_under_a_fading_one():
+    # two samplings of one surface, as a cross-fade's swap shows them: one fully shown,
+    # the other fading (opacity 0.3, in front by a fraction of a spacing)
+    opaque = sheet()
+    fading = sheet()
+    fading = PointCloud(
+        fading.xyz + np.array([0.5, 0.5, -0.2]), normals=fading.normals
+    ).with_attributes(opacity=np.full(len(fading), 0.3))
+    both = PointCloud(
+        np.vstack([opaque.xyz, fading.xyz]),
+        normals=np.vstack([opaque.normals, fading.normals]),
+    ).with_attributes(opacity=np.concatenate([np.ones(len(opaque)), fading.attributes["opacity"]]))
+    cam = fit_camera(opaque, width=96, height=96)
+    alone = render(opaque, cam, return_alpha=True)[..., 3]
+    inside = alone == 255
+    assert inside.mean() > 0.3
+    assert np.all(render(both, cam, return_alpha=True)[..., 3][inside] == 255)
+    assert np.all(render(fading, cam, return_alpha=True)[..., 3][inside] < 200)  # alone: faint

@@ -423,3 +423,31 @@ def test_morph_page_and_opacity_in_headless_chromium(tmp_path, animation):
         finally:
             browser.close()
     assert errors == []
+
+
+def test_fading_morph_stores_each_segments_opacity_ramps(tmp_path, animation):
+    """Frames that fade (the cross-fade's swaps) play their ramps exactly: from the
+    Animation and from a morph folder (opacity.npz), not a blend of two clipped frames."""
+    from facecloud.io import write_frames
+    from facecloud.pipeline import frame_times
+
+    times = frame_times(3, 21)
+    folder = tmp_path / "morph"
+    write_frames((animation.frame(float(t)) for t in times), times, folder, motion=animation)
+    assert (folder / "opacity.npz").is_file()
+    page = view_files([folder], tmp_path / "v.html").read_text(encoding="utf-8")
+    for data in (_data(viewer_html(animation, times)), _data(page)):
+        assert len(data["pieces"]) == 2
+        for piece in data["pieces"]:
+            s = min(int(np.floor(piece["t_lo"] + 1e-9)), 1)
+            seg = animation.segments[s]
+            lo, size = piece["alpha_box"]
+            a0, a1 = (lo + size * _blob(data, e, "<u2", 1)[:, 0] / 65535.0 for e in piece["alpha"])
+            for stored, t in ((a0, piece["t_a"]), (a1, piece["t_b"])):
+                ramp = seg.opacity0 + (t - s) * seg.d_opacity  # unclipped
+                np.testing.assert_allclose(stored, ramp, atol=size / 65535.0 + 1e-5)
+            # between two frames the page's clipped blend is the frame's own opacity
+            t = 0.5 * (piece["t_a"] + piece["t_b"])
+            m = (t - piece["t_a"]) / (piece["t_b"] - piece["t_a"])
+            want = animation.frame(t).attributes["opacity"]
+            np.testing.assert_allclose(np.clip(a0 + m * (a1 - a0), 0, 1), want, atol=1e-3)

@@ -404,7 +404,7 @@ class MorphConfig:
         "a fade takes this fraction of the segment: target-only points are fully shown from u = fade_time on, vanishing source points fade over the last fade_time (1 = across the whole segment)",
     )
     crossfade: bool = setting(
-        False,
+        True,
         "every target point joins the segment (moving backward with the local motion) and each point swaps with the other scan's at a time of its own: A -> B at t and B -> A at 1 - t show the same points, and the frame at a keyframe is that keyframe's own points (false: only the target points no source point covers join)",
     )
     dissolve_time: float = setting(
@@ -412,7 +412,7 @@ class MorphConfig:
         "crossfade: each point's fade takes this fraction of the segment",
     )
     swap_overlap: float = setting(
-        0.15,
+        0.3,
         "crossfade: each place shows both scans' points for twice this fraction of the segment around its swap time (a smooth random field over the face), so that the two never leave a gap",
     )
 

@@ -185,6 +185,7 @@ class Segment:
     weight: NDArray[np.float64]
     opacity0: NDArray[np.float64] | None = None
     d_opacity: NDArray[np.float64] | None = None
+    radius: NDArray[np.float64] | None = None
 
     @classmethod
     def join(
@@ -197,7 +198,7 @@ class Segment:
         fade_time: float = 1.0,
         swap: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
         dissolve_time: float = 0.05,
-        overlap: float = 0.15,
+        overlap: float = 0.3,
     ) -> Segment:
         """The source's points moved by ``forward``, followed by the target-only points ``extra``.
 
@@ -206,13 +207,17 @@ class Segment:
         fade takes ``fade_time`` of the segment (in (0, 1]): fading in, the
         opacity is ``clip(u / fade_time)``; fading out, ``clip((1 - u) / fade_time)``.
 
-        ``swap`` (the cross-fade): swap times in [0, 1) of the source points (n,)
-        and of ``extra``'s (e,) (:func:`swap_times`). A source point that does
-        not vanish then fades out and a covered extra point fades in over
-        ``dissolve_time`` (in (0, 1)) from its own time ``tau (1 - dissolve_time)``:
-        out ``clip((1 - tau' - u) / dissolve_time)``, in ``clip((u - tau') / dissolve_time)``,
-        so that a point's opacity at ``u`` as a target equals its opacity at
-        ``1 - u`` as a source.
+        ``swap`` (the cross-fade, beyond the paper): swap times in [0, 1] of the
+        source points (n,, NaN: the point has no one to swap with and stays) and of
+        ``extra``'s (e,) (:func:`swap_field`). Each is mapped to
+        ``sigma = overlap + dissolve_time / 2 + tau (1 - 2 overlap - dissolve_time)``;
+        a source point that does not vanish fades out over ``dissolve_time``
+        centred on ``sigma + overlap``, a covered extra point fades in centred on
+        ``sigma - overlap``: each place shows both scans' points for ``2 overlap``
+        of the segment (no gap where their swap times differ a little) and the
+        frames at u = 0 and u = 1 are exactly the source's and the target's
+        points. Requires ``dissolve_time > 0``, ``overlap >= 0`` and
+        ``2 overlap + dissolve_time < 1``.
         """
         xyz0, d_xyz = source.xyz, forward.d_xyz
         nrm0, d_nrm = source.normals, forward.d_normals
@@ -248,8 +253,9 @@ class Segment:
                     )
                 # a place shows both scans' points for 2 * overlap around its swap time
                 m, dt = overlap, dissolve_time
-                sig = m + 0.5 * dt + np.concatenate([swap[0], swap[1]]) * (1.0 - 2.0 * m - dt)
-                out = np.concatenate([~gone, np.zeros(e, bool)])
+                raw = np.nan_to_num(np.concatenate([swap[0], swap[1]]), nan=0.5)
+                sig = m + 0.5 * dt + raw * (1.0 - 2.0 * m - dt)
+                out = np.concatenate([~gone & np.isfinite(swap[0]), np.zeros(e, bool)])
                 into = np.zeros(n + e, bool)
                 if extra is not None:
                     into[n:] = ~extra.uncovered
@@ -286,5 +292,8 @@ class Segment:
         attributes = {}
         if self.opacity0 is not None:
             opacity = np.clip(self.opacity0 + u * self.d_opacity, 0.0, 1.0)
+            opacity[opacity < 1.0 / 512] = 0.0  # float dust of a ramp's end: not shown at all
             attributes["opacity"] = opacity.astype(np.float32)
+        if self.radius is not None:
+            attributes["radius"] = self.radius.astype(np.float32)
         return PointCloud(xyz=xyz, normals=nrm, colors=colors, attributes=attributes)

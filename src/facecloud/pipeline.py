@@ -259,23 +259,32 @@ def _landmark_start(landmarks) -> NDArray[np.float64] | None:
     return landmark_start(a.dense[i], b.dense[j])
 
 
-def _swap(source, target, T, landed, extra, spacing):
+def _swap(source, target, T, landed, extra, spacing, blank_spacings):
     """The cross-fade's swap times of the source points and of ``extra``'s (see
     :meth:`Segment.join`): one smooth field in the frame of the keyframe whose
     points come first by digest, so that B -> A swaps each place at ``1 -`` the
-    time A -> B does."""
+    time A -> B does. A source point with no joined target point within
+    ``blank_spacings`` of its landing has no one to swap with: NaN, it stays."""
+    from scipy.spatial import cKDTree
+
     from facecloud.interpolation import swap_field
 
     cell = 8.0 * spacing
     if extra is None:
-        return swap_field(source.xyz, cell), np.zeros(0)
+        return np.full(len(source), np.nan), np.zeros(0)
     if _digest(source) <= _digest(target):  # the source's frame; time runs forward
-        return swap_field(source.xyz, cell), swap_field(extra.xyz0, cell)
-    at_src = landed @ T[:3, :3].T + T[:3, 3]  # where the source points land, target's frame
-    return (
-        1.0 - swap_field(at_src, cell),
-        1.0 - swap_field(target.xyz[extra.index], cell),
-    )
+        t_src, t_extra = swap_field(source.xyz, cell), swap_field(extra.xyz0, cell)
+    else:
+        at_src = landed @ T[:3, :3].T + T[:3, 3]  # where the source points land, target's frame
+        t_src = 1.0 - swap_field(at_src, cell)
+        t_extra = 1.0 - swap_field(target.xyz[extra.index], cell)
+    covered = ~extra.uncovered
+    if covered.any():
+        d, _ = cKDTree((extra.xyz0 + extra.d_xyz)[covered]).query(landed, k=1, workers=-1)
+        t_src = np.where(d <= blank_spacings * spacing, t_src, np.nan)
+    else:
+        t_src = np.full(len(source), np.nan)
+    return t_src, t_extra
 
 
 def _digest(cloud: PointCloud) -> bytes:
@@ -322,7 +331,7 @@ def segment(
     vanish = vanishing(landed, tgt, spacing, mc)
     swap = None
     if mc.crossfade:
-        swap = _swap(source, target, T, landed, extra, spacing)
+        swap = _swap(source, target, T, landed, extra, spacing, mc.blank_spacings)
     return Segment.join(
         source, fwd, extra, T, vanish, mc.fade_time, swap, mc.dissolve_time, mc.swap_overlap
     )

@@ -1,7 +1,7 @@
 """One batch job, run on a Dask worker: read the keyframes, morph, write the job's folder.
 
 A job's folder ``DIR/<name>/`` holds what ``facecloud morph --out`` writes
-(``frame_0000.ply`` ..., ``frames.json`` and ``motion.json``), the animations of ``render``,
+(``frame_0000.ply`` ..., ``frames.json``, ``motion.json``, ``opacity.npz``), the animations of ``render``,
 ``viewer.html`` when ``view``, and ``job.json``::
 
     {"name", "status": "ok" | "failed", "error": one line or null,
@@ -333,6 +333,8 @@ def _outputs(spec: dict[str, Any], tmp: Path, seconds: dict[str, float]) -> list
     if writers:
         seconds["render"] = render_s + time.perf_counter() - start  # + closing (encoding) them
     files = [*names, "frames.json", "motion.json", *spec["render"]]
+    if (tmp / "opacity.npz").is_file():  # the frames fade (morph.crossfade, morph.fade_spacings)
+        files.insert(len(names) + 2, "opacity.npz")
     if spec["view"]:
         start = time.perf_counter()
         _viewer(spec["name"], tmp, cfg)

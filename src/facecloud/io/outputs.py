@@ -28,7 +28,7 @@ from types import TracebackType
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from facecloud._atomic import atomic_open
 from facecloud.cloud import PointCloud
@@ -49,7 +49,8 @@ __all__ = [
 
 INDEX = "frames.json"
 MOTION = "motion.json"
-_MORPH_FILE = re.compile(r"frame_\d{4,}\.ply|frames\.json|motion\.json")
+OPACITY = "opacity.npz"
+_MORPH_FILE = re.compile(r"frame_\d{4,}\.ply|frames\.json|motion\.json|opacity\.npz")
 
 
 def write_match(path: str | PathLike[str], result: MatchResult) -> None:
@@ -216,6 +217,10 @@ class FrameWriter:
         if self.motion is not None:
             with atomic_open(self._tmp / MOTION, "w") as f:
                 json.dump(motion_record(self.motion), f, indent=1)
+            ramps = opacity_record(self.motion)
+            if ramps:
+                with atomic_open(self._tmp / OPACITY, "wb") as f:
+                    np.savez(f, **ramps)
         if not self.in_place:
             _swap_in(self._tmp, self.out)
         self._tmp = None
@@ -258,6 +263,18 @@ def motion_record(animation: Animation) -> dict:
         "stabilize": bool(animation.stabilize),
         "segments": segments,
     }
+
+
+def opacity_record(animation: Animation) -> dict[str, NDArray[np.float32]]:
+    """What ``opacity.npz`` holds: per segment ``s`` whose frames carry an opacity, ``s{s}_o0``
+    and ``s{s}_d`` (m,) float32, the opacity at ``u = t - s`` being ``clip(o0 + u d, 0, 1)``
+    (frame points in the frames' order); empty when no frame fades."""
+    out = {}
+    for s, seg in enumerate(animation.segments):
+        if seg is not None and seg.opacity0 is not None:
+            out[f"s{s}_o0"] = np.asarray(seg.opacity0, np.float32)
+            out[f"s{s}_d"] = np.asarray(seg.d_opacity, np.float32)
+    return out
 
 
 def _swap_in(tmp: Path, out: Path) -> None:

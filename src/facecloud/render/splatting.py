@@ -97,7 +97,7 @@ def splat(
     radii : (n,) float, disc support radius in the cloud's unit (:func:`~facecloud.render.surfel_radii`)
     depth_offset : visibility-splatting epsilon, in splat radii
     opacity : (n,) float in [0, 1] or None: a pixel's opacity is the largest of
-        its visible fragments' (those carrying a quarter of its weight or more),
+        its visible fragments' (those weighing a quarter of its heaviest or more),
         returned as a fourth channel of ``rgb``; splats below 0.5 do not hide
         what lies behind them (a point fading in or out over a surface)
 
@@ -449,12 +449,15 @@ def _accumulate(
 def _most_opaque(
     fragments: list[_Fragments], wsum: NDArray[np.float32], o: NDArray[np.float32]
 ) -> NDArray[np.float32]:
-    """(size + 1,) per pixel the largest opacity among the visible fragments that carry at
-    least a quarter of its weight ``wsum``: a pixel an opaque splat covers is opaque, whatever
-    fainter splats of another layer (a point swapping out) lie on it too. After :func:`_accumulate`."""
+    """(size + 1,) per pixel the largest opacity among its visible fragments that weigh at least
+    a quarter of its heaviest one: a pixel an opaque splat covers is opaque, whatever fainter
+    splats of another layer (a point swapping out) lie on it too. After :func:`_accumulate`."""
+    heaviest = np.zeros(len(wsum), np.float32)
+    for pix, _, w, _ in fragments:
+        np.maximum.at(heaviest, pix, w.ravel())
     top = np.zeros(len(wsum), np.float32)
     for pix, _, w, m in fragments:
-        counts = (w > 0) & (w >= 0.25 * wsum[pix].reshape(w.shape))
+        counts = (w > 0) & (w >= 0.25 * heaviest[pix].reshape(w.shape))
         np.maximum.at(top, pix, np.where(counts, o[m, None, None], 0.0).ravel())
     return top
 

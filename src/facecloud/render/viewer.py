@@ -108,6 +108,10 @@ class Piece:
     a: PointCloud
     b: PointCloud
     motion: Motion | None = None
+    alpha: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+    """The opacity at ``t_a`` and ``t_b`` before clipping to [0, 1] (a morph segment's own
+    ramps, :class:`~facecloud.interpolation.Segment`), blended and then clipped; None: the
+    ends' ``opacity`` attributes."""
 
     def frame(self, t: float) -> PointCloud:
         """The frame at ``t`` (positions and normals; clamped to the piece's span)."""
@@ -170,7 +174,10 @@ def pieces_of_animation(animation: Animation, times: Sequence[float]) -> list[Pi
         else:
             motion = Motion(s, np.asarray(seg.T_target_source, float), np.eye(4))
         k = int(np.flatnonzero(of == s)[0])
-        out.append(Piece(k, float(s), float(s + 1), float(s), float(s + 1), a, b, motion))
+        alpha = None
+        if seg.opacity0 is not None:
+            alpha = (seg.opacity0, seg.opacity0 + seg.d_opacity)
+        out.append(Piece(k, float(s), float(s + 1), float(s), float(s + 1), a, b, motion, alpha))
     return out
 
 
@@ -213,7 +220,29 @@ def _read_motion(folder: Path) -> dict[str, Any] | None:
         ) from None
     if K < 2 or any(not np.isfinite(T).all() or not np.isfinite(A).all() for T, A in segs.values()):
         raise InputError("keyframes must be >= 2 and the transforms finite", path)
-    return {"keyframes": K, "stabilize": stabilize, "segments": segs}
+    return {
+        "keyframes": K,
+        "stabilize": stabilize,
+        "segments": segs,
+        "opacity": _read_ramps(folder),
+    }
+
+
+def _read_ramps(folder: Path) -> dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]]:
+    """``opacity.npz`` of a morph folder (see :func:`facecloud.io.outputs.opacity_record`):
+    segment -> (o0, d); empty when there is none."""
+    path = folder / "opacity.npz"
+    if not path.is_file():
+        return {}
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            keys = [k[1:-3] for k in z.files if k.startswith("s") and k.endswith("_o0")]
+            return {
+                int(k): (z[f"s{k}_o0"].astype(np.float64), z[f"s{k}_d"].astype(np.float64))
+                for k in keys
+            }
+    except (OSError, ValueError, KeyError) as exc:
+        raise InputError(f"not a morph's opacity ramps ({exc})", path) from None
 
 
 def pieces_of_morph_folder(
@@ -239,7 +268,11 @@ def pieces_of_morph_folder(
         if len(ends[0]) != len(ends[1]):
             return None
         t_a, t_b = float(ts[idx[0]]), float(ts[idx[-1]])
-        out.append(Piece(int(idx[0]), t_a, float(s + 1), t_a, t_b, ends[0], ends[1], mo))
+        alpha = None
+        ramp = motion.get("opacity", {}).get(s)
+        if ramp is not None and len(ramp[0]) == len(ends[0]):  # the segment's own ramps
+            alpha = (ramp[0] + (t_a - s) * ramp[1], ramp[0] + (t_b - s) * ramp[1])
+        out.append(Piece(int(idx[0]), t_a, float(s + 1), t_a, t_b, ends[0], ends[1], mo, alpha))
     return out
 
 
@@ -375,7 +408,14 @@ def _encode(
             }
         )
     has_alpha = ends[0]["alpha"] is not None or ends[1]["alpha"] is not None
-    if has_alpha:  # one end without opacity: opaque there
+    alpha_box = None
+    if p.alpha is not None:  # the ramps themselves, as uint16 over their range
+        a_lo = float(min(p.alpha[0].min(), p.alpha[1].min()))
+        a_size = max(float(max(p.alpha[0].max(), p.alpha[1].max())) - a_lo, 1e-12)
+        for e, v in zip(ends, p.alpha, strict=True):
+            e["alpha"] = blobs.add(np.rint((v - a_lo) / a_size * 65535.0).astype("<u2"))
+        has_alpha, alpha_box = True, [a_lo, a_size]
+    elif has_alpha:  # one end without opacity: opaque there
         ones = blobs.add(np.full(len(p.a), 255, np.uint8))
         for e in ends:
             e["alpha"] = ones if e["alpha"] is None else e["alpha"]
@@ -395,6 +435,7 @@ def _encode(
             blobs.add(np.clip(np.rint(r / r_max * 255.0), 1, 255).astype(np.uint8)) for r in radii
         ],
         "alpha": [e["alpha"] for e in ends] if has_alpha else None,
+        "alpha_box": alpha_box,
         "motion": None if p.motion is None else p.motion.record(),
     }
 
