@@ -3,7 +3,8 @@
 A morph folder holds ``frame_0000.ply`` ... (binary PLY), ``frames.json`` =
 ``{"frames": [{"t": <float>, "path": "<file name>"}, ...]}`` and, when the
 writer was given the animation, ``motion.json`` (each segment's rigid motion,
-what :func:`facecloud.render.write_viewer` needs to interpolate any ``t``).
+what :func:`facecloud.render.write_viewer` needs to interpolate any ``t``) and,
+when the frames fade, ``opacity.npz`` (each segment's opacity ramps).
 
 :class:`FrameWriter` streams: each frame is written as it is made (memory
 independent of the frame count) into a fresh temporary folder beside the
@@ -71,7 +72,7 @@ def check_frame_folder(out_dir: str | PathLike[str], overwrite: bool = False) ->
     ``out_dir`` must not be a file; its nearest existing ancestor must be a
     writable folder (missing folders are created when the frames are written).
     An existing folder must be empty, or, with ``overwrite``, hold only a
-    morph's own files (``frame_NNNN.ply``, ``frames.json``, ``motion.json``):
+    morph's own files (``frame_NNNN.ply``, ``frames.json``, ``motion.json``, ``opacity.npz``):
     a folder with anything else in it is never replaced. Raises
     :class:`~facecloud.errors.OutputError` naming the folder; returns it.
     """
@@ -125,7 +126,7 @@ class FrameWriter:
     bytes :func:`facecloud.io.write` gives) in a temporary folder
     ``.<name>.XXXX.part`` beside ``out_dir``, a few at a time on worker
     threads (at most ``2 * workers`` frames in memory). When the block ends
-    cleanly ``frames.json`` (and ``motion.json`` for ``motion``, a
+    cleanly ``frames.json`` (and ``motion.json`` and ``opacity.npz`` for ``motion``, a
     :class:`~facecloud.pipeline.Animation`) are written and the temporary
     folder replaces ``out_dir``; when it raises, the temporary folder is
     removed and ``out_dir`` is left as it was.
