@@ -150,16 +150,21 @@ def field_start(
     reached a far, wrong part of the source).
     """
     tree = cKDTree(source.xyz)
+    # only points farther than hidden_spacings from the source surface can wait hidden;
     # toward the sensor: its position when known, else along the normals (which face it)
-    hidden = surface_behind(
-        extra.xyz,
-        extra.normals,
-        tree,
-        spacing,
-        None if source.camera is None else source.camera.position,
-        toward=True,
+    far = np.flatnonzero(
+        tree.query(extra.xyz, k=1, workers=-1)[0] > morph.hidden_spacings * spacing
     )
-    hidden &= tree.query(extra.xyz, k=1, workers=-1)[0] > morph.hidden_spacings * spacing
+    hidden = np.zeros(len(extra), dtype=bool)
+    if len(far):
+        hidden[far] = surface_behind(
+            extra.xyz[far],
+            extra.normals[far],
+            tree,
+            spacing,
+            None if source.camera is None else source.camera.position,
+            toward=True,
+        )
     start = np.where(hidden[:, None], extra.xyz, start)
     j = tree.query(start, k=1, workers=-1)[1]
     off = np.abs(np.einsum("nd,nd->n", start - source.xyz[j], source.normals[j]))
