@@ -2,7 +2,7 @@
 
 :func:`rbf_weights` is eq. 3 with the Gaussian ``phi``, :func:`interpolate`
 is eq. 2. A :class:`Segment` holds one keyframe pair's increments (the local
-motion's, at t=1, plus the target points no source point covers) and the rigid
+motion's, at t=1, plus the target points that join the segment) and the rigid
 motion, and makes the frame at any local time ``u``:
 ``T(u) (xyz0 + u d_xyz)``, ``T(u)`` the global motion interpolated from the
 identity to ``T_target_source`` (:func:`facecloud.registration.interpolate_rigid`).
@@ -167,7 +167,8 @@ class Segment:
     ``xyz0``/``normals0``/``colors0`` (m, .) are the frame at u=0 and
     ``d_xyz``/``d_normals``/``d_colors`` the eq. 2 increments, so the frame at
     ``u`` is ``T(u) (xyz0 + u d_xyz)``. The first ``n_source`` rows are the
-    source points, the rest the target points no source point covers.
+    source points, the rest the target points that join the segment (those no source
+    point covers, or with the cross-fade all of them but the duplicates).
     ``weight`` (m,): each point's confidence in [0, 1]. ``opacity0``,
     ``d_opacity`` (m,) or None: the opacity at u=0 and its increment (a point
     fading in goes 0 -> 1, one fading out 1 -> 0); frames then carry an

@@ -8,7 +8,9 @@ starts at t=0, so that they move backward along the local motion and arrive at
 their own place at t=1. They fade in, and :func:`vanishing` says which source
 points fade out: those whose landing at t=1 has no target surface nearby
 (the target has a hole there), so that the frame at every keyframe time shows
-only that keyframe's surface.
+only that keyframe's surface. With the cross-fade (``every=True``) every target
+point joins, moving backward the same way (:meth:`facecloud.interpolation.Segment.join`
+swaps the two scans place by place).
 """
 
 from __future__ import annotations
