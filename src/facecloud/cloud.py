@@ -22,7 +22,7 @@ from facecloud.errors import InputError
 if TYPE_CHECKING:
     from scipy.spatial import cKDTree
 
-__all__ = ["Camera", "PointCloud", "as_points", "as_rng", "median_spacing"]
+__all__ = ["Camera", "PointCloud", "as_points", "as_rng", "median_spacing", "surfel_radii"]
 
 
 def as_points(values: ArrayLike, name: str = "xyz", dim: int = 3) -> NDArray[np.float64]:
@@ -257,6 +257,44 @@ class PointCloud:
         if hasattr(geom, "faces") and len(getattr(geom, "faces", [])):
             normals = np.asarray(geom.vertex_normals, dtype=np.float64)
         return cls(xyz=xyz, normals=normals, colors=colors)
+
+
+def surfel_radii(
+    xyz: ArrayLike, k: int = 6, scale: float = 1.0, tree: cKDTree | None = None
+) -> NDArray[np.float64]:
+    """Support radius of each point's disc: ``scale`` times its mean distance to ``k`` neighbours.
+
+    xyz : (n, 3) float
+    Returns (n,) float64 in the cloud's unit. On a regular grid of spacing h,
+    k=6 gives about 1.14 h: discs overlap enough to close the surface, and a
+    sparse region gets larger discs than a dense one. Two caps: at most 3x the
+    distance to the second neighbour (a small isolated clump, whose nearest
+    points are close but the rest far, stays small) and at most 4x the median
+    radius (a lone outlier does not become a blob).
+    """
+    from scipy.spatial import cKDTree  # here, not at the top: keeps `import facecloud` light
+
+    pts = as_points(xyz)
+    n = len(pts)
+    if n < 2:
+        return np.ones(n)
+    k = int(min(max(k, 2), n - 1))
+    tree = cKDTree(pts) if tree is None else tree
+    d, _ = tree.query(pts, k=k + 1, workers=-1)
+    return scale * _radii_from_distances(d)
+
+
+def _radii_from_distances(d: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`surfel_radii` from sorted neighbour distances ``d`` (n, k+1), column 0 the point itself."""
+    r = d[:, 1:].mean(axis=1)
+    if d.shape[1] > 2:
+        second = d[:, 2]
+        r = np.where(second > 0, np.minimum(r, 3.0 * second), r)
+    med = float(np.median(r))
+    if med <= 0:  # duplicated points
+        med = float(r.max()) or 1.0
+        r = np.where(r > 0, r, med)
+    return np.minimum(r, 4.0 * med)
 
 
 def median_spacing(

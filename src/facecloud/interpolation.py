@@ -172,7 +172,11 @@ class Segment:
     ``weight`` (m,): each point's confidence in [0, 1]. ``opacity0``,
     ``d_opacity`` (m,) or None: the opacity at u=0 and its increment (a point
     fading in goes 0 -> 1, one fading out 1 -> 0); frames then carry an
-    ``opacity`` attribute.
+    ``opacity`` attribute. ``radius`` (m,) or None: each point's splat radius
+    (:func:`facecloud.cloud.surfel_radii` in its own keyframe), carried by the
+    frames as a ``radius`` attribute, which the renderer uses instead of sizing
+    splats from the frame's own neighbours (two scans' points shown together are
+    twice as dense as either).
     """
 
     xyz0: NDArray[np.float64]

@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from facecloud import registration
-from facecloud.cloud import PointCloud, as_rng, median_spacing
+from facecloud.cloud import PointCloud, as_rng, median_spacing, surfel_radii
 from facecloud.config import Config, RegistrationConfig
 from facecloud.errors import AlignmentError, InputError
 from facecloud.interpolation import Segment
@@ -332,9 +332,17 @@ def segment(
     swap = None
     if mc.crossfade:
         swap = _swap(source, target, T, landed, extra, spacing, mc.blank_spacings)
-    return Segment.join(
+    seg = Segment.join(
         source, fwd, extra, T, vanish, mc.fade_time, swap, mc.dissolve_time, mc.swap_overlap
     )
+    if not mc.crossfade:
+        return seg
+    from dataclasses import replace
+
+    r = [surfel_radii(source.xyz)]  # each point's splat sized in its own scan
+    if extra is not None:
+        r.append(surfel_radii(target.xyz)[extra.index])
+    return replace(seg, radius=np.concatenate(r))
 
 
 def match(
