@@ -9,8 +9,11 @@ each scanned point's face_index + barycentric on the other expression.
 Metrics (mm, lower is better except where noted):
 
 * corr    mean distance between where a source point is sent and its true place
-* corr_inner  the same over the kept points farther than 2 spacings from the scan's
-          border (the points any border setting keeps: settings compare fairly)
+* corr_inner  the same over the kept points farther than 2 spacings from the
+          preprocessed scan's border
+* corr_common the same over the kept points farther than 4 spacings from the RAW
+          scan's border: one set of points whether preprocessing trims a band or not
+          (``[preprocess] range_boundary_spacings`` 0 or 2), so settings compare fairly
 * frame   mean distance of the shown output points at t = 0.25, 0.5, 0.75 to the true
           surface at t (mesh vertices lerped between the expressions, head motion
           interpolated), after a rigid snap of the frame onto it
@@ -148,7 +151,17 @@ def true_mesh_at(truth, t: float) -> np.ndarray:
 
 
 def evaluate(
-    name, src_raw, tgt_raw, truth, methods, config, use_cpd, *, surface_at=None, details=False
+    name,
+    src_raw,
+    tgt_raw,
+    truth,
+    methods,
+    config,
+    use_cpd,
+    *,
+    surface_at=None,
+    details=False,
+    match_seed=0,
 ) -> dict:
     """One pair: every method's correspondence and frame errors (see the module docstring).
 
@@ -164,10 +177,14 @@ def evaluate(
     good = ~np.asarray(src_raw.attributes["outlier"])[kept]
     true_land = truth.source_in_target[kept]
     spacing = median_spacing(src.xyz)
-    # the interior: kept points farther than 2 spacings from the scan's border (holes, image
-    # edge, depth jumps), the points every border setting keeps, to compare settings fairly
+    # the interior: kept points farther than 2 spacings from the preprocessed scan's border
+    # (holes, image edge, depth jumps); common: farther than 4 from the raw scan's, the same
+    # points whatever border band preprocessing trims
     inner = np.zeros(len(src), dtype=bool)
     inner[trim_boundary(src, 2.0 * spacing, depth_jump=10.0 * spacing)] = True
+    far_raw = np.zeros(len(src_raw), dtype=bool)
+    far_raw[trim_boundary(src_raw, 4.0 * spacing, depth_jump=10.0 * spacing)] = True
+    common = far_raw[kept]
     tri = truth.triangles
     f_all = np.concatenate([src_raw.attributes["face_index"], tgt_raw.attributes["face_index"]])
     b_all = np.concatenate([src_raw.attributes["barycentric"], tgt_raw.attributes["barycentric"]])
@@ -241,12 +258,13 @@ def evaluate(
                 if marks[0] is None or marks[1] is None:
                     continue
                 Tm = align(src, tgt, cfg, np.random.default_rng(7), marks)
-            seg = segment(src, tgt, cfg, T_target_source=Tm, rng=0, landmarks=marks)
+            seg = segment(src, tgt, cfg, T_target_source=Tm, rng=match_seed, landmarks=marks)
             land = apply(Tm, seg.xyz0[: len(src)] + seg.d_xyz[: len(src)])
         elapsed = time.perf_counter() - t0
         err = np.linalg.norm(land - true_land, axis=1)[good]
         res = {"corr": float(np.mean(err)), "corr_median": float(np.median(err)), "time_s": elapsed}
         res["corr_inner"] = float(np.mean(np.linalg.norm(land - true_land, axis=1)[good & inner]))
+        res["corr_common"] = float(np.mean(np.linalg.norm(land - true_land, axis=1)[good & common]))
         if details:
             res["corr_p90"] = float(np.percentile(err, 90))
         if method in ("oracle", "nn"):
@@ -382,7 +400,9 @@ def quality(args) -> None:
         if args.only and args.only not in name:
             continue
         src_raw, tgt_raw, truth = make_pair(name, a, b, tri, seed=args.first_seed + k)
-        row = evaluate(name, src_raw, tgt_raw, truth, methods, config, args.cpd)
+        row = evaluate(
+            name, src_raw, tgt_raw, truth, methods, config, args.cpd, match_seed=args.match_seed
+        )
         rows.append(row)
         cells = [
             f"{m}: corr {row[m]['corr']:.2f} frame {row[m].get('frame', float('nan')):.3f}"
@@ -406,7 +426,15 @@ def quality(args) -> None:
         have = [r for r in rows if m in r]
         vals = {
             key: np.mean([r[m][key] for r in have if key in r[m]])
-            for key in ("corr", "corr_inner", "frame", "frame_src", "frame_extra", "blank%")
+            for key in (
+                "corr",
+                "corr_inner",
+                "corr_common",
+                "frame",
+                "frame_src",
+                "frame_extra",
+                "blank%",
+            )
             if any(key in r[m] for r in have)
         }
         vals["pairs"] = len(have)
@@ -1051,6 +1079,12 @@ def main() -> None:
     )
     q.add_argument("--only", default="")
     q.add_argument("--first-seed", type=int, default=100, help="pair k uses seed first_seed + k")
+    q.add_argument(
+        "--match-seed",
+        type=int,
+        default=0,
+        help="random seed of the local motion (its samples): the suite's noise at fixed data",
+    )
     q.add_argument("--json", default="")
     s = sub.add_parser("speed")
     s.add_argument("--size", type=int, default=200)
