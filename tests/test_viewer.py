@@ -451,3 +451,17 @@ def test_fading_morph_stores_each_segments_opacity_ramps(tmp_path, animation):
             m = (t - piece["t_a"]) / (piece["t_b"] - piece["t_a"])
             want = animation.frame(t).attributes["opacity"]
             np.testing.assert_allclose(np.clip(a0 + m * (a1 - a0), 0, 1), want, atol=1e-3)
+
+
+def test_sprites_take_the_frames_own_radius():
+    """Frames that carry a ``radius`` (the cross-fade's points, sized in their own scan) keep
+    it in the page instead of sizes from the frame's own neighbours."""
+    dome = _dome(30, colored=False)
+    radius = np.linspace(0.5, 2.0, len(dome))
+    data = _data(viewer_html([dome.with_attributes(radius=radius)] * 2))
+    stored = _blob(data, data["pieces"][0]["rad"][0], np.uint8, 1)[:, 0]
+    np.testing.assert_allclose(
+        stored / 255.0 * data["radius_max"], radius, atol=data["radius_max"] / 255
+    )
+    plain = _data(viewer_html([dome] * 2))  # without it: sized from the neighbours
+    assert abs(plain["radius_max"] - radius.max()) > 0.5

@@ -369,9 +369,12 @@ def _page(
 
 
 def surfel(cloud: PointCloud) -> NDArray[np.float64]:
-    """Sprite radius per point: the renderer's surfel radius (cloud unit)."""
-    from facecloud.render.image import surfel_radii
+    """Sprite radius per point: the renderer's surfel radius (cloud unit): the cloud's own
+    ``radius`` attribute when it has one (a cross-fade's points, sized in their own scan)."""
+    from facecloud.cloud import surfel_radii
 
+    if "radius" in cloud.attributes:
+        return np.asarray(cloud.attributes["radius"], dtype=np.float64).reshape(len(cloud))
     if len(cloud) > 1:
         return surfel_radii(cloud.xyz)
     return np.full(1, 0.01 * max(float(np.ptp(cloud.xyz, axis=0).max()), 1.0))
