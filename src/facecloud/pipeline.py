@@ -175,9 +175,7 @@ def keyframe_seed(rng: np.random.Generator) -> int:
 
 def keyframe_rng(seed: int, cloud: PointCloud) -> np.random.Generator:
     """The generator of one keyframe's preparation: from ``seed`` and a digest of its points."""
-    import hashlib
-
-    digest = hashlib.blake2b(np.ascontiguousarray(cloud.xyz).tobytes(), digest_size=16).digest()
+    digest = _digest(cloud)
     return np.random.default_rng([seed, *np.frombuffer(digest, dtype=np.uint32).tolist()])
 
 
@@ -288,6 +286,7 @@ def _swap(source, target, T, landed, extra, spacing, blank_spacings):
 
 
 def _digest(cloud: PointCloud) -> bytes:
+    """16 bytes that identify a cloud's points (blake2b of its coordinates)."""
     return hashlib.blake2b(np.ascontiguousarray(cloud.xyz).tobytes(), digest_size=16).digest()
 
 

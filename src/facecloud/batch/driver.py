@@ -396,25 +396,8 @@ def _follower(progress: bool, log: Callable[[str], None] | None, total: int) -> 
     if not progress:
         yield _Follower(None, log, total)
         return
-    from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+    from facecloud._progress import progress_bar
 
-    columns = (
-        TextColumn("batch"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[status]}"),
-        TimeElapsedColumn(),
-        TextColumn("ETA"),
-        TimeRemainingColumn(),
-    )
-    with Progress(*columns, console=Console(stderr=True)) as bar:
+    with progress_bar("batch", status=True, eta_label="ETA", transient=False) as bar:
         follow = _Follower(bar, log, total)
         yield follow

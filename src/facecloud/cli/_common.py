@@ -169,26 +169,9 @@ class _Bar:
 
     def __enter__(self) -> _Bar:
         if self.show:  # rich costs ~50 ms to import: only when someone can see the bar
-            from rich.console import Console
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
+            from facecloud._progress import progress_bar
 
-            self.progress = Progress(
-                TextColumn("{task.description}"),
-                BarColumn(),
-                MofNCompleteColumn(),
-                TimeElapsedColumn(),
-                TextColumn("left"),
-                TimeRemainingColumn(),
-                console=Console(stderr=True),
-                transient=True,
-            )
+            self.progress = progress_bar()
             self.progress.__enter__()
         return self
 

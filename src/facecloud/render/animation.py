@@ -413,24 +413,9 @@ def _progress(items: Sequence[Any], label: str, show: bool) -> Iterable[Any]:
     if not console.is_terminal:  # no bar (and no stray blank lines) in logs and pipes
         yield from items
         return
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+    from facecloud._progress import progress_bar
 
-    columns = (
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TextColumn("left"),
-        TimeRemainingColumn(),
-    )
-    with Progress(*columns, console=console, transient=True) as bar:
+    with progress_bar(console=console) as bar:
         yield from bar.track(items, total=len(items), description=label)
 
 
