@@ -92,9 +92,11 @@ def test_crossfade_swaps_every_place_once_and_both_ways_alike(sequence):
     ab = animate([a, b], config, rng=0).segments[0]
     ba = animate([b, a], config, rng=0).segments[0]
     n_a, n_b = ab.n_source, ba.n_source
+    # each direction holds both scans' points, its source's first
+    assert len(ab.xyz0) == len(ba.xyz0) == n_a + n_b
     for seg, n in ((ab, n_a), (ba, n_b)):
         opacity = lambda u, seg=seg: np.clip(seg.opacity0 + u * seg.d_opacity, 0, 1)  # noqa: E731
-        # the source's points are shown until they swap, the joined target points from then on
+        # the source's points are shown until they swap, the other scan's from then on
         assert np.all(opacity(0.0)[:n] == 1) and np.all(opacity(0.0)[n:] == 0)
         assert np.all(opacity(1.0)[n:] == 1)
         assert np.mean(opacity(1.0)[:n] == 0) > 0.95
@@ -103,10 +105,9 @@ def test_crossfade_swaps_every_place_once_and_both_ways_alike(sequence):
         assert 0.1 < np.mean(opacity(0.2)[n:] == 1) < 0.9
         assert 0.1 < np.mean(opacity(0.8)[:n] == 0) < 0.9
         assert np.mean(opacity(0.5) == 1) > 0.95
-    # each direction joins the other scan's points, but those a source point lands on
-    assert len(ab.xyz0) - n_a > 0.9 * n_b and len(ba.xyz0) - n_b > 0.9 * n_a
-    # the half-way frames from either side are one face: both hold both scans' points
+    # the half-way frames from either side are one face: both hold both scans' points,
+    # each moving along one motion estimated both ways
     h_ab, h_ba = morph([a, b], [0.5], config, rng=0)[0], morph([b, a], [0.5], config, rng=0)[0]
     spacing = median_spacing(shown(h_ab))
     d = cKDTree(shown(h_ba)).query(shown(h_ab))[0].mean()
-    assert d < 0.4 * spacing
+    assert d < 0.16 * spacing

@@ -31,3 +31,33 @@ def test_target_only_points_start_on_the_source_surface_unless_hidden_far_behind
     # ...straight "above" themselves (tangential position kept)
     assert np.abs(start[: u.size, :2] - pressed[:, :2]).max() < 1.0
     np.testing.assert_allclose(start[u.size :], cavity)  # hidden by the skin: waits in place
+
+
+def test_backward_points_run_from_their_landing_and_hidden_ones_wait(rng):
+    """Every target point joins from where it lands on the source; a cavity far behind the
+    source's surface that no source point reaches holds still and fades in."""
+    from facecloud.local.blanks import backward, hold_hidden
+    from facecloud.local.landing import LocalMap
+
+    view = [0, 0, 500]
+    src = estimate_normals(PointCloud(dome(rng)), orientation="viewpoint", viewpoint=view)
+    g = np.arange(-4.0, 4.0 + 1e-9, 1.0)
+    u, v = (a.ravel() for a in np.meshgrid(g, g))
+    skin = np.column_stack([u + 10.0, v, np.sqrt(50.0**2 - (u + 10.0) ** 2 - v**2)])
+    cavity = np.column_stack([u - 10.0, v, np.full(u.size, 30.0)])  # ~19 mm behind the skin
+    tgt = PointCloud(np.vstack([skin, cavity]), normals=np.tile([0.0, 0.0, 1.0], (2 * u.size, 1)))
+    shift = np.tile([1.5, 0.0, 0.0], (len(tgt), 1))  # where the motion says they come from
+    motion = LocalMap(
+        d_xyz=-shift, d_normals=np.zeros_like(shift), d_colors=None, weight=np.ones(len(tgt))
+    )
+    back = tgt.xyz - shift
+    landed = src.xyz  # the source's points land where they are: on the skin, not the cavity
+    morph = MorphConfig()
+    motion, back = hold_hidden(tgt, motion, back, src, landed, 1.0, morph)
+    extra = backward(tgt, motion, back, landed, src, 1.0, morph)
+    n = u.size
+    np.testing.assert_allclose(extra.xyz0 + extra.d_xyz, tgt.xyz)  # at u=1 each is itself
+    np.testing.assert_allclose(extra.xyz0[:n], skin - shift[:n])  # the skin runs from its landing
+    np.testing.assert_allclose(extra.xyz0[n:], cavity)  # the cavity waits in place...
+    assert not extra.uncovered[:n].any() and extra.uncovered[n:].all()  # ...and fades in
+    np.testing.assert_array_equal(extra.index, np.arange(len(tgt)))

@@ -51,3 +51,64 @@ def test_landmarks_that_disagree_anchor_nothing():
         config.match.anchor = anchor
         landed.append(local_motion(src, tgt, config.match, config.landmarks, config.morph, 0)[1])
     np.testing.assert_array_equal(landed[0], landed[1])
+
+
+def _grid(x0: float, x1: float, step: float = 1.0, offset: float = 0.0) -> np.ndarray:
+    g = np.arange(x0, x1 + 1e-9, step) + offset
+    u, v = (a.ravel() for a in np.meshgrid(g, np.arange(0.0, 30.0 + 1e-9, step) + offset))
+    return np.column_stack([u, v, np.zeros(u.size)])
+
+
+def test_fuse_averages_the_two_estimates_and_keeps_the_forward_beyond_the_other_scan():
+    """Both estimates of one motion, noisy each: their mean is closer; skin only the source
+    shows keeps its forward landing."""
+    from facecloud.local.motion import fuse
+
+    gen = np.random.default_rng(0)
+
+    def motion(p):
+        return p + np.column_stack([2.0 + 0.5 * np.sin(p[:, 1] / 5.0), np.zeros((len(p), 2))])
+
+    src = _grid(0.0, 40.0)
+    tgt = motion(_grid(0.0, 28.0, offset=0.5))  # the target shows only x < ~30 of the source
+    noise = np.column_stack([gen.normal(0.0, 0.3, (len(src), 2)), np.zeros(len(src))])
+    landed = motion(src) + noise
+    # where the target's points land on the source: the motion's inverse, noisy too
+    inverse = tgt - (motion(tgt) - tgt)  # the motion is a shift in x that depends on y only
+    back = inverse + np.column_stack([gen.normal(0.0, 0.3, (len(tgt), 2)), np.zeros(len(tgt))])
+    fused = fuse(src, landed, np.ones(len(src)), tgt, back, np.ones(len(tgt)), 1.0)
+    both = src[:, 0] < 25.0
+    alone = src[:, 0] > 31.0
+    err = lambda p: np.linalg.norm(p - motion(src), axis=1)  # noqa: E731
+    assert err(fused)[both].mean() < 0.75 * err(landed)[both].mean()
+    np.testing.assert_array_equal(fused[alone], landed[alone])
+    # a confident forward landing outweighs an unsure backward one
+    sure = fuse(src, landed, np.ones(len(src)), tgt, back, np.full(len(tgt), 1e-3), 1.0)
+    assert np.abs(sure - landed).max() < 0.01
+
+
+def test_symmetric_motion_agrees_from_either_end(face_pair):
+    """With ``symmetric`` the forward landing and the inverse of the backward motion agree
+    better than the two one-way estimates do."""
+    from scipy.spatial import cKDTree
+
+    from facecloud.local.motion import both_ways
+
+    src, tgt, _ = face_pair
+    config = Config()
+    T = align(src, tgt, config, np.random.default_rng(0))
+    tgt = tgt.transform(np.linalg.inv(T))
+    gaps = {}
+    for symmetric in (False, True):
+        config.match.symmetric = symmetric
+        (_, landed), (_, back) = both_ways(
+            src, tgt, config.match, config.landmarks, config.morph, rng=0
+        )
+        # the inverse of the backward motion at the source points the target covers
+        d, j = cKDTree(back).query(src.xyz, k=8)
+        w = 1.0 / np.maximum(d, 1e-3)
+        w /= w.sum(axis=1, keepdims=True)
+        inverse = src.xyz + np.einsum("nk,nkd->nd", w, (tgt.xyz - back)[j])
+        near = d[:, 0] < 1.0
+        gaps[symmetric] = np.linalg.norm(landed - inverse, axis=1)[near].mean()
+    assert gaps[True] < 0.5 * gaps[False]

@@ -235,6 +235,10 @@ class MatchConfig:
         20,
         "neighbour-averaging sweeps over the matched displacement field before the final search (0 = off)",
     )
+    symmetric: bool = setting(
+        True,
+        "estimate the motion both ways and land each source point at the confidence-weighted mean of the forward field and the inverse of the backward one, then search again (beyond the paper; false = the forward field alone, half the time)",
+    )
     landmarks: str = setting(
         "",
         "JSON file of landmarks per keyframe (see README); names it lacks are detected; '' = detect all",

@@ -6,6 +6,8 @@ Per keyframe pair (source ``P``, target ``Q``)::
     align         stage 4: global face motion (eq. 1)       facecloud.registration.align
     local motion  stage 5: where each source point lands    facecloud.local.local_motion
     no blanks     target points no source point reaches     facecloud.local.blanks.target_only
+                  (the cross-fade: every target point, moving  facecloud.local.blanks.backward
+                  backward along its own motion)
     segment       stage 6: eq. 2 increments + rigid motion  facecloud.interpolation.Segment
 
 A frame at local time ``u`` in [0, 1] is ``T(u) (P + u D)`` where ``T(u)`` is
@@ -17,8 +19,7 @@ keyframe 0's frame).
 Several keyframes ``C_0 .. C_{K-1}``: time runs from 0 to K-1; frame time
 ``t`` belongs to segment ``s = min(floor(t), K-2)`` at local time ``u = t - s``.
 Within one segment the point count and order are constant (source points
-first, then the target points no source point covers); they change between
-segments.
+first, then the target points that join); they change between segments.
 """
 
 from __future__ import annotations
@@ -38,8 +39,9 @@ from facecloud.config import Config, RegistrationConfig
 from facecloud.errors import AlignmentError, InputError
 from facecloud.interpolation import Segment
 from facecloud.local import local_motion
-from facecloud.local.blanks import target_only, vanishing
+from facecloud.local.blanks import backward, hold_hidden, target_only, vanishing
 from facecloud.local.colour import ColourLandmarks
+from facecloud.local.motion import both_ways
 from facecloud.normals import normals_and_neighbours
 from facecloud.preprocess import preprocess
 from facecloud.registration.starts import landmark_start
@@ -311,8 +313,17 @@ def segment(
     ``neighbours``: (source's, target's) k-NN graphs from the normals stage
     (the point itself first), reused instead of searched again.
     ``force``, ``what``: as for :func:`align` (when it aligns).
+
+    With the cross-fade (``[morph] crossfade``) the motion is estimated both
+    ways (:func:`facecloud.local.motion.both_ways`): the source's points move
+    along the forward motion, every target point backward along its own
+    (:func:`facecloud.local.blanks.backward`; those the source's surface hides,
+    held still), and the two scans swap place by place. A scan morphed with
+    itself (the same points) joins only blanks, as without the cross-fade.
     """
     config = config or Config()
+    mc = config.morph
+    same = _digest(source) == _digest(target)  # a scan morphed with itself
     T = (
         align(source, target, config, as_rng(rng), landmarks, force=force, what=what)
         if T_target_source is None
@@ -323,10 +334,16 @@ def segment(
     if (source.colors is None) != (target.colors is None):
         source, tgt = source.replace(colors=None), tgt.replace(colors=None)
     marks = _landmarks_in(landmarks, T_source_target)
-    fwd, landed = _local(source, tgt, config, rng, marks, neighbours)
     spacing = median_spacing(tgt.xyz, neighbours=None if neighbours is None else neighbours[1])
-    mc = config.morph
-    extra = target_only(source, tgt, fwd, landed, config.match, mc, spacing, every=mc.crossfade)
+    if mc.crossfade and not same:  # both scans' points, each moving along its own motion
+        (fwd, landed), (bwd, back) = both_ways(
+            source, tgt, config.match, config.landmarks, mc, rng, marks, neighbours
+        )
+        bwd, back = hold_hidden(tgt, bwd, back, source, landed, spacing, mc)
+        extra = backward(tgt, bwd, back, landed, source, spacing, mc)
+    else:
+        fwd, landed = _local(source, tgt, config, rng, marks, neighbours)
+        extra = target_only(source, tgt, fwd, landed, config.match, mc, spacing)
     vanish = vanishing(landed, tgt, spacing, mc)
     swap = None
     if mc.crossfade:

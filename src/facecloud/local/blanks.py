@@ -8,9 +8,10 @@ starts at t=0, so that they move backward along the local motion and arrive at
 their own place at t=1. They fade in, and :func:`vanishing` says which source
 points fade out: those whose landing at t=1 has no target surface nearby
 (the target has a hole there), so that the frame at every keyframe time shows
-only that keyframe's surface. With the cross-fade (``every=True``) every target
-point joins, moving backward the same way (:meth:`facecloud.interpolation.Segment.join`
-swaps the two scans place by place).
+only that keyframe's surface. With the cross-fade every target point joins
+(:func:`backward`), moving backward along its own motion onto the source, the
+points the source's surface hides held still (:func:`hold_hidden`), and
+:meth:`facecloud.interpolation.Segment.join` swaps the two scans place by place.
 """
 
 from __future__ import annotations
@@ -25,7 +26,15 @@ from facecloud.cloud import PointCloud
 from facecloud.config import MatchConfig, MorphConfig
 from facecloud.local.landing import LocalMap, local_map, surface_behind
 
-__all__ = ["TargetOnly", "field_start", "target_only", "vanishing"]
+__all__ = [
+    "TargetOnly",
+    "backward",
+    "field_start",
+    "hidden_by",
+    "hold_hidden",
+    "target_only",
+    "vanishing",
+]
 
 
 @dataclass(frozen=True)
@@ -35,7 +44,9 @@ class TargetOnly:
     xyz0, normals0 : (e, 3) where they are at u=0; d_xyz, d_normals : (e, 3)
     so that ``xyz0 + d_xyz`` is their own place (u=1). colors0, d_colors :
     (e, 3) or None. weight : (e,) confidence in [0, 1]. index : (e,) the
-    points' indices in the target.
+    points' indices in the target. uncovered : (e,) True for the points of skin
+    the source does not show: they fade in (with the cross-fade the others swap
+    with the source's points).
     """
 
     xyz0: NDArray[np.float64]
@@ -57,7 +68,6 @@ def target_only(
     match: MatchConfig,
     morph: MorphConfig,
     spacing: float,
-    every: bool = False,
 ) -> TargetOnly | None:
     """The target points no landed source point covers, and their start; None when there are none.
 
@@ -67,16 +77,12 @@ def target_only(
     ``spacing``: the target's median spacing. ``morph.extras`` says where they
     start: ``"field"`` moved back by the motion of the landed source points
     around them (see :func:`field_start`), ``"project"`` straight "above"
-    themselves on the source surface. ``every``: take every target point but
-    those within 0.05 spacings of a landed source point (the same point: a scan
-    morphed with itself adds none); the covered ones start with the colour and
-    normal of the source surface at their start (inverse-distance mean of the 4
-    nearest source points), the uncovered ones with their own.
+    themselves on the source surface.
     """
     landed_tree = cKDTree(landed)
     d, _ = landed_tree.query(target.xyz, k=1, workers=-1)
     blank = d > morph.blank_spacings * spacing
-    uncovered = np.flatnonzero(d > 0.05 * spacing if every else blank)
+    uncovered = np.flatnonzero(blank)
     if not len(uncovered):
         return None
     extra = target.select(uncovered)
@@ -102,21 +108,6 @@ def target_only(
         c_start = None if source.colors is None else extra.colors + back.d_colors
         w_extra = back.weight
     with_colors = source.colors is not None
-    covered = ~blank[uncovered]
-    if every and morph.extras == "field" and covered.any():
-        # skin both scans see starts as the source's surface there, and turns into its own
-        k, at = min(4, len(source)), start[covered]
-        dist, nb = cKDTree(source.xyz).query(at, k=k, workers=-1)
-        dist, nb = dist.reshape(len(at), k), nb.reshape(len(at), k)
-        w_s = 1.0 / np.maximum(dist, 1e-3 * spacing)
-        w_s /= w_s.sum(axis=1, keepdims=True)
-        n_start = n_start.copy()
-        n_cov = np.einsum("nk,nkd->nd", w_s, source.normals[nb])
-        n_cov /= np.maximum(np.linalg.norm(n_cov, axis=1, keepdims=True), 1e-12)
-        n_start[covered] = n_cov
-        if with_colors:
-            c_start = c_start.copy()
-            c_start[covered] = np.einsum("nk,nkd->nd", w_s, source.colors[nb])
     # at u=0 at their start, at u=1 on their own place: moved backward by (1 - u)
     return TargetOnly(
         xyz0=start,
@@ -127,8 +118,122 @@ def target_only(
         d_colors=extra.colors - c_start if with_colors else None,
         weight=w_extra,
         index=uncovered,
-        uncovered=~covered,
+        uncovered=np.ones(len(uncovered), dtype=bool),
     )
+
+
+def backward(
+    target: PointCloud,
+    motion: LocalMap,
+    back: NDArray[np.float64],
+    landed: NDArray[np.float64],
+    source: PointCloud,
+    spacing: float,
+    morph: MorphConfig,
+) -> TargetOnly:
+    """Every target point, moving backward along its own motion onto the source (the cross-fade).
+
+    ``target`` and ``source`` in the source's head frame, with normals (colours
+    on both or neither); ``motion`` the target's local motion onto the source
+    (its eq. 2 increments) and ``back`` (m, 3) where each target point lands on
+    the source; ``landed`` (n, 3) where the source's points land on the target.
+    At u=0 each point is at its landing on the source, with the normal and
+    colour the motion gives it there; at u=1 it is itself. ``uncovered``: the
+    points of skin the source does not show, which fade in rather than swap:
+    no landed source point within ``morph.blank_spacings * spacing`` of them, or
+    their landing farther than ``morph.fade_spacings * spacing`` from every
+    source point (``spacing``: the target's median spacing).
+    """
+    d, _ = cKDTree(landed).query(target.xyz, k=1, workers=-1)
+    uncovered = d > morph.blank_spacings * spacing
+    gone = vanishing(back, source, spacing, morph)
+    if gone is not None:
+        uncovered |= gone
+    colors0 = d_colors = None
+    if target.colors is not None and motion.d_colors is not None:
+        colors0, d_colors = target.colors + motion.d_colors, -motion.d_colors
+    return TargetOnly(
+        xyz0=target.xyz + motion.d_xyz,
+        d_xyz=-motion.d_xyz,
+        normals0=target.normals + motion.d_normals,
+        d_normals=-motion.d_normals,
+        colors0=colors0,
+        d_colors=d_colors,
+        weight=motion.weight,
+        index=np.arange(len(target)),
+        uncovered=uncovered,
+    )
+
+
+def hidden_by(
+    cloud: PointCloud,
+    other: PointCloud,
+    spacing: float,
+    morph: MorphConfig,
+    tree: cKDTree | None = None,
+) -> NDArray[np.bool_]:
+    """(n,) True for the points of ``cloud`` that ``other``'s surface hides from its sensor.
+
+    Both in one frame with normals. Only points farther than
+    ``morph.hidden_spacings * spacing`` from ``other``'s points count (skin that
+    moved a little behind the other's surface is not hidden); toward the
+    sensor: ``other.camera``'s position when known, else along the normals
+    (which face it). ``tree``: a k-d tree of ``other.xyz``, built when not given.
+    """
+    tree = cKDTree(other.xyz) if tree is None else tree
+    far = np.flatnonzero(
+        tree.query(cloud.xyz, k=1, workers=-1)[0] > morph.hidden_spacings * spacing
+    )
+    hidden = np.zeros(len(cloud), dtype=bool)
+    if len(far):
+        hidden[far] = surface_behind(
+            cloud.xyz[far],
+            cloud.normals[far],
+            tree,
+            spacing,
+            None if other.camera is None else other.camera.position,
+            toward=True,
+        )
+    return hidden
+
+
+def hold_hidden(
+    cloud: PointCloud,
+    motion: LocalMap,
+    landing: NDArray[np.float64],
+    other: PointCloud,
+    other_landing: NDArray[np.float64],
+    spacing: float,
+    morph: MorphConfig,
+) -> tuple[LocalMap, NDArray[np.float64]]:
+    """The motion of ``cloud`` onto ``other`` with the skin the other scan does not show held still.
+
+    Those points of ``cloud`` that no point of ``other`` lands near (none of
+    ``other_landing`` within ``morph.blank_spacings * spacing``) and that
+    ``other``'s surface hides from its sensor (:func:`hidden_by`: the inside of
+    a mouth that is shut there) have no place on it to go: each waits where it
+    is (increments 0, landing its own position) and the segment fades it (it
+    lands far from the other's surface). Returns the motion and the landing (n, 3).
+    """
+    d, _ = cKDTree(other_landing).query(cloud.xyz, k=1, workers=-1)
+    alone = np.flatnonzero(d > morph.blank_spacings * spacing)
+    hidden = np.zeros(len(cloud), dtype=bool)
+    if len(alone):
+        hidden[alone] = hidden_by(cloud.select(alone), other, spacing, morph)
+    if not hidden.any():
+        return motion, landing
+    from dataclasses import replace
+
+    def held(d):
+        return None if d is None else np.where(hidden[:, None], 0.0, d)
+
+    motion = replace(
+        motion,
+        d_xyz=held(motion.d_xyz),
+        d_normals=held(motion.d_normals),
+        d_colors=held(motion.d_colors),
+    )
+    return motion, np.where(hidden[:, None], cloud.xyz, landing)
 
 
 def field_start(
@@ -152,21 +257,7 @@ def field_start(
     reached a far, wrong part of the source).
     """
     tree = cKDTree(source.xyz)
-    # only points farther than hidden_spacings from the source surface can wait hidden;
-    # toward the sensor: its position when known, else along the normals (which face it)
-    far = np.flatnonzero(
-        tree.query(extra.xyz, k=1, workers=-1)[0] > morph.hidden_spacings * spacing
-    )
-    hidden = np.zeros(len(extra), dtype=bool)
-    if len(far):
-        hidden[far] = surface_behind(
-            extra.xyz[far],
-            extra.normals[far],
-            tree,
-            spacing,
-            None if source.camera is None else source.camera.position,
-            toward=True,
-        )
+    hidden = hidden_by(extra, source, spacing, morph, tree)
     start = np.where(hidden[:, None], extra.xyz, start)
     j = tree.query(start, k=1, workers=-1)[1]
     off = np.abs(np.einsum("nd,nd->n", start - source.xyz[j], source.normals[j]))

@@ -13,7 +13,9 @@ In order:
    (:mod:`facecloud.local.deform`);
 3. the correct corresponding points from there (:func:`facecloud.local.landing.local_map`),
    their field smoothed (``MatchConfig.smooth`` sweeps) and searched again;
-4. eq. 2's increments at t=1 with eq. 3's weights.
+4. with ``MatchConfig.symmetric`` (beyond the paper), 2-3 the other way too,
+   the two fused (:func:`fuse`) and searched once more;
+5. eq. 2's increments at t=1 with eq. 3's weights.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from facecloud.cloud import PointCloud, median_spacing
 from facecloud.config import LandmarkConfig, MatchConfig, MorphConfig
@@ -30,7 +33,7 @@ from facecloud.local.landing import LocalMap, local_map
 from facecloud.local.partition import Constraints, constraints
 from facecloud.local.search import KDTreeIndex
 
-__all__ = ["METHODS", "local_motion"]
+__all__ = ["METHODS", "both_ways", "fuse", "local_motion"]
 
 Guess = Callable[
     [
@@ -114,6 +117,11 @@ def local_motion(
     frame), missing names detected. ``neighbours``: the normals stage's k-NN
     graphs (source's, target's; the point itself first), reused.
 
+    With ``match.symmetric`` (beyond the paper) the motion is estimated both
+    ways and each source point's guess is :func:`fuse`'s mean of the forward
+    landing and the inverse of the backward motion, from which the correct
+    corresponding points are searched once more.
+
     Returns the eq. 2 increments (with the configured weights) and where every
     source point is at t=1 with normalised weights (n, 3).
     Raises :class:`~facecloud.errors.InputError` for an unknown method.
@@ -122,6 +130,95 @@ def local_motion(
         from facecloud.errors import InputError
 
         raise InputError(f"match.method must be one of {sorted(METHODS)}, got {match.method!r}")
+    if not match.symmetric:
+        return _one_way(src, tgt, match, detection, interpolation, rng, landmarks, neighbours)[:2]
+    return both_ways(src, tgt, match, detection, interpolation, rng, landmarks, neighbours)[0]
+
+
+def both_ways(
+    src: PointCloud,
+    tgt: PointCloud,
+    match: MatchConfig,
+    detection: LandmarkConfig,
+    interpolation: MorphConfig,
+    rng: np.random.Generator | int | None = None,
+    landmarks: tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]] | None = None,
+    neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] | None = None,
+) -> tuple[tuple[LocalMap, NDArray[np.float64]], tuple[LocalMap, NDArray[np.float64]]]:
+    """The local motion of ``src`` onto ``tgt`` and that of ``tgt`` onto ``src``.
+
+    Arguments as for :func:`local_motion`. Returns ``((forward, landed),
+    (backward, back))``: the increments and landings (n, 3) of the source's
+    points and those (m, 3) of the target's. With ``match.symmetric`` (beyond
+    the paper) each is :func:`fuse`'s mean of its own estimate and the inverse
+    of the other, from which the correct corresponding points are searched
+    once more: one motion, seen from either end.
+    """
+    fwd, landed, again_f = _one_way(
+        src, tgt, match, detection, interpolation, rng, landmarks, neighbours
+    )
+    bwd, back, again_b = _one_way(
+        tgt, src, match, detection, interpolation, rng, _swapped(landmarks), _swapped(neighbours)
+    )
+    if not match.symmetric:
+        return (fwd, landed), (bwd, back)
+    guess_f = fuse(src.xyz, landed, fwd.weight, tgt.xyz, back, bwd.weight, again_f["spacing"])
+    guess_b = fuse(tgt.xyz, back, bwd.weight, src.xyz, landed, fwd.weight, again_b["spacing"])
+    return again_f(src.replace(xyz=guess_f)), again_b(tgt.replace(xyz=guess_b))
+
+
+def fuse(
+    source_xyz: NDArray[np.float64],
+    landed: NDArray[np.float64],
+    weight: NDArray[np.float64],
+    target_xyz: NDArray[np.float64],
+    back: NDArray[np.float64],
+    back_weight: NDArray[np.float64],
+    spacing: float,
+    reach_spacings: float = 2.0,
+) -> NDArray[np.float64]:
+    """The forward landing averaged with the inverse of the backward motion (n, 3).
+
+    ``source_xyz`` (n, 3) lands at ``landed`` (n, 3) with confidence ``weight``
+    (n,); the target's points ``target_xyz`` (m, 3) land on the source's
+    surface at ``back`` (m, 3) with ``back_weight`` (m,). At a source point the
+    inverse of the backward motion is the inverse-distance mean of
+    ``target_xyz - back`` over the 8 backward landings nearest to it (their
+    confidence too); the two estimates are averaged, weighted by confidence.
+    Where no backward landing lies within ``reach_spacings * spacing`` (skin
+    only the source shows) the forward landing stays.
+    """
+    k = min(8, len(back))
+    dist, j = cKDTree(back).query(source_xyz, k=k, workers=-1)
+    dist, j = dist.reshape(len(source_xyz), k), j.reshape(len(source_xyz), k)
+    w = 1.0 / np.maximum(dist, 1e-3 * spacing)
+    w /= w.sum(axis=1, keepdims=True)
+    inverse = source_xyz + np.einsum("nk,nkd->nd", w, (target_xyz - back)[j])
+    wf = np.clip(weight, 1e-3, 1.0)
+    wb = np.clip(np.einsum("nk,nk->n", w, back_weight[j]), 1e-3, 1.0)
+    a = np.where(dist[:, 0] <= reach_spacings * spacing, wf / (wf + wb), 1.0)[:, None]
+    return a * landed + (1.0 - a) * inverse
+
+
+def _swapped(pair):
+    return None if pair is None else (pair[1], pair[0])
+
+
+class _Again(dict):
+    """The last search of :func:`_one_way`, callable again from another guess (a deformed source)."""
+
+    def __call__(self, deformed: PointCloud | None) -> tuple[LocalMap, NDArray[np.float64]]:
+        src, tgt, match, h, weights = (self[k] for k in ("src", "tgt", "match", "h", "weights"))
+        shared = {k: self[k] for k in ("labels", "spacing", "target_index", "target_neighbours")}
+        fwd = local_map(src, tgt, match, h, weights, deformed=deformed, **shared)
+        if weights == "normalized":
+            return fwd, src.xyz + fwd.d_xyz
+        landing = local_map(src, tgt, match, h, deformed=deformed, **shared)
+        return fwd, src.xyz + landing.d_xyz
+
+
+def _one_way(src, tgt, match, detection, interpolation, rng, landmarks, neighbours):
+    """The motion of ``src`` onto ``tgt`` alone: (increments, landing, :class:`_Again`)."""
     cons = constraints(src, tgt, match, detection, landmarks)
     nb_src, nb_tgt = neighbours or (None, None)
     sp = median_spacing(src.xyz, neighbours=nb_src)
@@ -145,8 +242,6 @@ def local_motion(
         deformed = src.replace(
             xyz=src.xyz + d, normals=src.normals if deformed is None else deformed.normals
         )
-    fwd = local_map(src, tgt, match, h, interpolation.weights, deformed=deformed, **shared)
-    if interpolation.weights == "normalized":
-        return fwd, src.xyz + fwd.d_xyz
-    landing = local_map(src, tgt, match, h, deformed=deformed, **shared)
-    return fwd, src.xyz + landing.d_xyz
+    again = _Again(src=src, tgt=tgt, match=match, h=h, weights=interpolation.weights, **shared)
+    fwd, landed = again(deformed)
+    return fwd, landed, again
