@@ -154,12 +154,27 @@ def both_ways(
     of the other, from which the correct corresponding points are searched
     once more: one motion, seen from either end.
     """
-    fwd, landed, again_f = _one_way(
-        src, tgt, match, detection, interpolation, rng, landmarks, neighbours
-    )
-    bwd, back, again_b = _one_way(
-        tgt, src, match, detection, interpolation, rng, _swapped(landmarks), _swapped(neighbours)
-    )
+    from concurrent.futures import ThreadPoolExecutor
+
+    from facecloud.cloud import as_rng
+
+    gen_f, gen_b = as_rng(rng).spawn(2)  # one generator per direction: the threads interleave
+    final = not match.symmetric  # fused: the last search comes after fuse
+    ways = [
+        (src, tgt, match, detection, interpolation, gen_f, landmarks, neighbours, final),
+        (
+            tgt,
+            src,
+            match,
+            detection,
+            interpolation,
+            gen_b,
+            *map(_swapped, (landmarks, neighbours)),
+            final,
+        ),
+    ]
+    with ThreadPoolExecutor(max_workers=2) as pool:  # k-d tree queries release the GIL
+        (fwd, landed, again_f), (bwd, back, again_b) = pool.map(lambda a: _one_way(*a), ways)
     if not match.symmetric:
         return (fwd, landed), (bwd, back)
     guess_f = fuse(src.xyz, landed, fwd.weight, tgt.xyz, back, bwd.weight, again_f["spacing"])
@@ -217,8 +232,13 @@ class _Again(dict):
         return fwd, src.xyz + landing.d_xyz
 
 
-def _one_way(src, tgt, match, detection, interpolation, rng, landmarks, neighbours):
-    """The motion of ``src`` onto ``tgt`` alone: (increments, landing, :class:`_Again`)."""
+def _one_way(src, tgt, match, detection, interpolation, rng, landmarks, neighbours, final=True):
+    """The motion of ``src`` onto ``tgt`` alone: (increments, landing (n, 3), :class:`_Again`).
+
+    With ``final`` the last search's. Without it, when the field is smoothed, the
+    smoothed field's landing and the map it was smoothed from (whose ``weight``
+    are the confidences): the estimate :func:`fuse` averages before the last search.
+    """
     cons = constraints(src, tgt, match, detection, landmarks)
     nb_src, nb_tgt = neighbours or (None, None)
     sp = median_spacing(src.xyz, neighbours=nb_src)
@@ -243,5 +263,7 @@ def _one_way(src, tgt, match, detection, interpolation, rng, landmarks, neighbou
             xyz=src.xyz + d, normals=src.normals if deformed is None else deformed.normals
         )
     again = _Again(src=src, tgt=tgt, match=match, h=h, weights=interpolation.weights, **shared)
+    if not final and match.smooth > 0:
+        return first, deformed.xyz, again
     fwd, landed = again(deformed)
     return fwd, landed, again
