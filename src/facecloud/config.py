@@ -409,7 +409,7 @@ class MorphConfig:
     )
     crossfade: bool = setting(
         True,
-        "every target point joins the segment (moving backward with the local motion) and each point swaps with the other scan's at a time of its own: A -> B at t and B -> A at 1 - t show the same points, and the frame at a keyframe is that keyframe's own points (false: only the target points no source point covers join)",
+        "every target point joins the segment (moving backward along its own local motion onto the source) and each point swaps with the other scan's at a time of its own: A -> B at t and B -> A at 1 - t show the same points, and the frame at a keyframe is that keyframe's own points (false: only the target points no source point covers join)",
     )
     dissolve_time: float = setting(
         0.05,

@@ -168,7 +168,7 @@ class Segment:
     ``d_xyz``/``d_normals``/``d_colors`` the eq. 2 increments, so the frame at
     ``u`` is ``T(u) (xyz0 + u d_xyz)``. The first ``n_source`` rows are the
     source points, the rest the target points that join the segment (those no source
-    point covers, or with the cross-fade all of them but the duplicates).
+    point covers, or with the cross-fade all of them).
     ``weight`` (m,): each point's confidence in [0, 1]. ``opacity0``,
     ``d_opacity`` (m,) or None: the opacity at u=0 and its increment (a point
     fading in goes 0 -> 1, one fading out 1 -> 0); frames then carry an
