@@ -83,3 +83,26 @@ def test_match_with_detected_partition_lands_on_the_target():
     assert np.median(d) < 1.0
     err = np.linalg.norm(r.target_xyz - truth.source_in_target[r.kept], axis=1)
     assert np.nanmedian(err) < 2.0
+
+
+def test_a_landmark_file_partitions_and_colour_landmarks_do_not(face_pair):
+    """Landmarks from a file bring the paper's partition; the same landmarks found in colour
+    leave it to ``[match] partition``."""
+    from facecloud.config import LandmarkConfig
+    from facecloud.local.colour import ColourLandmarks
+    from facecloud.local.partition import constraints
+
+    src, tgt, truth = face_pair
+    tgt_s = tgt.transform(truth.T_source_target)
+    R, t = truth.T_source_target[:3, :3], truth.T_source_target[:3, 3]
+    lm_s = {k: np.asarray(truth.source_landmarks[k]) for k in LANDMARKS}
+    lm_t = {k: R @ np.asarray(truth.target_landmarks[k]) + t for k in LANDMARKS}
+    match_cfg, detection = MatchConfig(), LandmarkConfig()
+    assert not match_cfg.partition  # the default
+    from_file = constraints(src, tgt_s, match_cfg, detection, (lm_s, lm_t))
+    assert from_file.labels is not None
+    coloured = (ColourLandmarks(lm_s), ColourLandmarks(lm_t))
+    from_colour = constraints(src, tgt_s, match_cfg, detection, coloured)
+    assert from_colour.labels is None
+    match_cfg.partition = True
+    assert constraints(src, tgt_s, match_cfg, detection, coloured).labels is not None

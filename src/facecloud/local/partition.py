@@ -101,7 +101,9 @@ def constraints(
     in); names they lack are detected
     (:func:`facecloud.local.landmarks.detect_landmarks`, the two scans in two
     threads). Landmarks are used when ``match.partition`` is set, landmarks
-    are given, or the "patch" method anchors (``match.anchor > 0``). With
+    are given, or the "patch" method anchors (``match.anchor > 0``); the
+    partition labels when ``match.partition`` is set or landmarks come from a
+    file (colour landmarks alone anchor but do not partition). With
     colour landmarks on both scans the anchors are the named pairs that pass
     :func:`facecloud.local.colour.pair_gate` (and lie on both prepared
     clouds), and with ``detection.colour_dense`` also the gated pairs of the
@@ -124,11 +126,11 @@ def constraints(
         lm.append({k: np.asarray(known.get(k, found.get(k)), dtype=np.float64) for k in LANDMARKS})
         seen.append(set(found.observed) - set(known))  # a given name was not detected
     labels = None
-    if match.partition or given is not None:
+    names = tuple(_file_names(m) for m in marks)
+    if match.partition or any(names):  # a landmark file asks for the paper's partition
         labels = (partition(src, lm[0]).astype(np.int64), partition(tgt, lm[1]).astype(np.int64))
     idx = landmark_points(src, lm[0])
     pins = (idx, np.array([lm[1][k] for k in LANDMARKS]))
-    names = tuple(_file_names(m) for m in marks)
     colour = _colour_anchors(src, tgt, marks, match, detection)
     noses = float(np.linalg.norm(lm[0]["nose_tip"] - lm[1]["nose_tip"]))
     keep = [
