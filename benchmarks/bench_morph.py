@@ -34,6 +34,7 @@ Usage::
 
     .venv/bin/python benchmarks/bench_morph.py quality [--cpd] [--methods nn,paper,deform,oracle]
     .venv/bin/python benchmarks/bench_morph.py speed
+    .venv/bin/python benchmarks/bench_morph.py glue [--size 200]   # needs open3d (extra "bench")
     .venv/bin/python benchmarks/bench_morph.py generalise [--part tuning|validation] [--only ict]
 
 ``generalise`` (issue #12): compound expressions (ICT-FaceKit channels and the procedural
@@ -530,6 +531,87 @@ def speed(args) -> None:
         f"load {min(loads):.2f}-{max(loads):.2f}",
         flush=True,
     )
+
+
+GLUE = """the Open3D glue process a user would write: ICP + nearest neighbour + straight lines
+import sys
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+a, b = (o3d.io.read_point_cloud(x) for x in sys.argv[1:3])
+out = sys.argv[3]
+for c in (a, b):
+    c.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
+s = float(np.median(a.compute_nearest_neighbor_distance()))
+init = np.eye(4)
+init[:3, 3] = b.get_center() - a.get_center()
+est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
+crit = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=50)
+T = o3d.pipelines.registration.registration_icp(a, b, 3.0 * s, init, est, crit).transformation
+P = np.asarray(a.points)
+moved = P @ T[:3, :3].T + T[:3, 3]
+Q = np.asarray(b.points)
+j = cKDTree(Q).query(moved, workers=-1)[1]
+cols = np.asarray(a.colors) if a.has_colors() else None
+for k, t in enumerate(np.linspace(0.0, 1.0, 30)):
+    f = o3d.geometry.PointCloud(o3d.utility.Vector3dVector((1 - t) * P + t * Q[j]))
+    if cols is not None:
+        f.colors = o3d.utility.Vector3dVector(cols)
+    o3d.io.write_point_cloud(f"{out}/frame_{k:04d}.ply", f)
+"""
+
+
+def glue(args) -> None:
+    """``facecloud morph`` of a small pair against the Open3D glue (#12 item 6), end to end.
+
+    Both in fresh processes, alternating, ``--runs`` each: read two PLY scans, 30 frames
+    out as binary PLY. The glue (:data:`GLUE`): Open3D normals, point-to-plane ICP from
+    the centroid offset, each source point's nearest target point (scipy), straight lines.
+    """
+    import statistics
+    import subprocess
+    import tempfile
+
+    from facecloud.io import write
+    from facecloud.synthetic import default_camera
+
+    size = args.size
+    cam = default_camera(size, size, focal=1400.0 * size / 200.0)
+    src, tgt, _ = scan_pair("neutral", "smile", head_motion=(10.0, 20.0), rng=1, camera=cam)
+    exe = Path(sys.executable).with_name("facecloud")
+    fc = [str(exe)] if exe.exists() else [sys.executable, "-m", "facecloud"]
+    times: dict[str, list[float]] = {"facecloud": [], "glue": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        write(src, tmp / "a.ply")
+        write(tgt, tmp / "b.ply")
+        (tmp / "glue.py").write_text(GLUE.split("\n", 1)[1])
+        cmds = {
+            "facecloud": [*fc, "morph", "a.ply", "b.ply", "--frames", "30", "--out", "out"],
+            "glue": [sys.executable, "glue.py", "a.ply", "b.ply", "glue_out"],
+        }
+        load = os.getloadavg()[0]
+        for _ in range(args.runs):
+            for name, cmd in cmds.items():
+                out = tmp / ("out" if name == "facecloud" else "glue_out")
+                if out.exists():
+                    import shutil
+
+                    shutil.rmtree(out)
+                if name == "glue":
+                    out.mkdir()
+                t = time.perf_counter()
+                subprocess.run(cmd, cwd=tmp, check=True, capture_output=True)
+                times[name].append(time.perf_counter() - t)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    print(
+        f"{size}x{size} scans, {len(src)} and {len(tgt)} points; {args.runs} runs each, "
+        f"alternating; load {load:.2f}-{os.getloadavg()[0]:.2f}"
+    )
+    for k, v in times.items():
+        print(f"  {k}: median {med[k]:.2f} s (min {min(v):.2f}, max {max(v):.2f})")
+    print(f"  facecloud / glue: {med['facecloud'] / med['glue']:.2f}x (target <= 1)")
 
 
 def search(args) -> None:
@@ -1092,6 +1174,9 @@ def main() -> None:
     s.add_argument(
         "--focal", type=float, default=1400.0, help="focal length at 200 px (scaled with --size)"
     )
+    gl = sub.add_parser("glue", help="facecloud morph against the Open3D glue (#12)")
+    gl.add_argument("--size", type=int, default=200, help="scan size in pixels (200: ~19k points)")
+    gl.add_argument("--runs", type=int, default=5)
     g = sub.add_parser("search")
     g.add_argument("--sizes", type=int, nargs="+", default=[280, 1000])
     lm = sub.add_parser("landmarks")
@@ -1109,6 +1194,7 @@ def main() -> None:
     args = p.parse_args()
     commands = {"quality": quality, "speed": speed, "search": search, "landmarks": landmarks}
     commands["generalise"] = generalise
+    commands["glue"] = glue
     commands[args.cmd](args)
 
 
