@@ -126,13 +126,13 @@ def local_motion(
     source point is at t=1 with normalised weights (n, 3).
     Raises :class:`~facecloud.errors.InputError` for an unknown method.
     """
-    if match.method not in METHODS:
-        from facecloud.errors import InputError
-
-        raise InputError(f"match.method must be one of {sorted(METHODS)}, got {match.method!r}")
+    _check_method(match)
     if not match.symmetric:
         return _one_way(src, tgt, match, detection, interpolation, rng, landmarks, neighbours)[:2]
-    return both_ways(src, tgt, match, detection, interpolation, rng, landmarks, neighbours)[0]
+    args = (src, tgt, match, detection, interpolation, rng, landmarks, neighbours)
+    (fwd, landed, again), (bwd, back, _) = _estimates(*args)
+    guess = fuse(src.xyz, landed, fwd.weight, tgt.xyz, back, bwd.weight, again["spacing"])
+    return again(src.replace(xyz=guess))  # the target's last search is not needed here
 
 
 def both_ways(
@@ -153,13 +153,37 @@ def both_ways(
     the paper) each is :func:`fuse`'s mean of its own estimate and the inverse
     of the other, from which the correct corresponding points are searched
     once more: one motion, seen from either end.
+    Raises :class:`~facecloud.errors.InputError` for an unknown method.
+    """
+    _check_method(match)
+    args = (src, tgt, match, detection, interpolation, rng, landmarks, neighbours)
+    (fwd, landed, again_f), (bwd, back, again_b) = _estimates(*args)
+    if not match.symmetric:
+        return (fwd, landed), (bwd, back)
+    guess_f = fuse(src.xyz, landed, fwd.weight, tgt.xyz, back, bwd.weight, again_f["spacing"])
+    guess_b = fuse(tgt.xyz, back, bwd.weight, src.xyz, landed, fwd.weight, again_b["spacing"])
+    return again_f(src.replace(xyz=guess_f)), again_b(tgt.replace(xyz=guess_b))
+
+
+def _check_method(match: MatchConfig) -> None:
+    if match.method not in METHODS:
+        from facecloud.errors import InputError
+
+        raise InputError(f"match.method must be one of {sorted(METHODS)}, got {match.method!r}")
+
+
+def _estimates(src, tgt, match, detection, interpolation, rng, landmarks, neighbours):
+    """:func:`_one_way` of ``src`` onto ``tgt`` and of ``tgt`` onto ``src``, in two threads.
+
+    With ``match.symmetric`` each stops before its last search (``final=False``),
+    which comes after :func:`fuse`.
     """
     from concurrent.futures import ThreadPoolExecutor
 
     from facecloud.cloud import as_rng
 
     gen_f, gen_b = as_rng(rng).spawn(2)  # one generator per direction: the threads interleave
-    final = not match.symmetric  # fused: the last search comes after fuse
+    final = not match.symmetric
     ways = [
         (src, tgt, match, detection, interpolation, gen_f, landmarks, neighbours, final),
         (
@@ -174,12 +198,7 @@ def both_ways(
         ),
     ]
     with ThreadPoolExecutor(max_workers=2) as pool:  # k-d tree queries release the GIL
-        (fwd, landed, again_f), (bwd, back, again_b) = pool.map(lambda a: _one_way(*a), ways)
-    if not match.symmetric:
-        return (fwd, landed), (bwd, back)
-    guess_f = fuse(src.xyz, landed, fwd.weight, tgt.xyz, back, bwd.weight, again_f["spacing"])
-    guess_b = fuse(tgt.xyz, back, bwd.weight, src.xyz, landed, fwd.weight, again_b["spacing"])
-    return again_f(src.replace(xyz=guess_f)), again_b(tgt.replace(xyz=guess_b))
+        return list(pool.map(lambda a: _one_way(*a), ways))
 
 
 def fuse(
