@@ -28,6 +28,8 @@ rigid patches of facecloud.local.patch first, + smoothing: the default),
 landmark file would give them, ``+det`` with detected landmarks and the partition, ``+colour``
 with the landmarks MediaPipe finds in the scans' colour as ``morph`` uses them (pairs without
 colour left out; ``+colour-nodense`` without the face-mesh anchors); ``oracle`` (true correspondences and true head motion),
+``oracle-scan`` (the same, each true landing moved onto the target scan's surface: the best a method that
+sees only the noisy scans can land),
 ``cpd`` (pycpd deformable CPD on 2500-point subsamples; corr only, on those).
 
 Usage::
@@ -224,10 +226,17 @@ def evaluate(
         row["trans_err_mm"] = float(np.linalg.norm(E[:3, :3] @ centre + E[:3, 3] - centre))
     for method in methods:
         t0 = time.perf_counter()
-        if method == "oracle":
+        if method in ("oracle", "oracle-scan"):
             Tm = truth.T_target_source
             land = true_land.copy()
             land[~good] = apply(Tm, src.xyz[~good])
+            if method == "oracle-scan":
+                # the true landing moved onto the target scan's surface (the tangent plane of
+                # its nearest scanned point): what perfect correspondences give a method that
+                # sees only the scans, whose target surface carries the scanner's noise
+                j = cKDTree(tgt.xyz).query(land, workers=-1)[1]
+                off = np.einsum("nd,nd->n", land - tgt.xyz[j], tgt.normals[j])
+                land = land - off[:, None] * tgt.normals[j]
         elif method == "nn":
             Tm = T
             _, j = cKDTree(tgt.xyz).query(apply(T, src.xyz), workers=-1)
@@ -269,7 +278,7 @@ def evaluate(
         res["corr_common"] = float(np.mean(np.linalg.norm(land - true_land, axis=1)[good & common]))
         if details:
             res["corr_p90"] = float(np.percentile(err, 90))
-        if method in ("oracle", "nn"):
+        if method in ("oracle", "oracle-scan", "nn"):
             d_src = apply(np.linalg.inv(Tm), land) - src.xyz
 
             def frame(t, Tm=Tm, d_src=d_src):
@@ -1099,6 +1108,11 @@ def print_generalise_targets(rows: list[dict], method: str = "patch") -> None:
         if ict and "oracle" in ict[0]:
             v = mean(ict, method, "frame") / mean(ict, "oracle", "frame")
             checks.append(("frame / oracle, compound ICT", len(ict), v, 1.10))
+            if "oracle-scan" in ict[0]:  # the target's floor for a method that sees the scans
+                v = mean(ict, "oracle-scan", "frame") / mean(ict, "oracle", "frame")
+                checks.append(
+                    ("floor: frame oracle-scan / oracle, compound ICT", len(ict), v, 1.10)
+                )
         if rigid:
             for key, okey, what in (
                 ("rot_err_deg", "oracle_rot_deg", "rotation"),
@@ -1187,7 +1201,7 @@ def main() -> None:
         help="drop the pixel grid before preprocessing (an unorganised cloud)",
     )
     gs = sub.add_parser("generalise", help="compound expressions, Spacetime, head turns (#12)")
-    gs.add_argument("--methods", default="nn,patch,oracle")
+    gs.add_argument("--methods", default="nn,patch,oracle,oracle-scan")
     gs.add_argument("--part", default="both", choices=["tuning", "validation", "both"])
     gs.add_argument("--only", default="", help="a substring of the case names")
     gs.add_argument("--json", default="")

@@ -85,7 +85,7 @@ def test_match_with_detected_partition_lands_on_the_target():
     assert np.nanmedian(err) < 2.0
 
 
-def test_a_landmark_file_partitions_and_colour_landmarks_do_not(face_pair):
+def test_a_landmark_file_partitions_and_colour_landmarks_do_not(face_pair, monkeypatch):
     """Landmarks from a file bring the paper's partition; the same landmarks found in colour
     leave it to ``[match] partition``."""
     from facecloud.config import LandmarkConfig
@@ -97,6 +97,12 @@ def test_a_landmark_file_partitions_and_colour_landmarks_do_not(face_pair):
     R, t = truth.T_source_target[:3, :3], truth.T_source_target[:3, 3]
     lm_s = {k: np.asarray(truth.source_landmarks[k]) for k in LANDMARKS}
     lm_t = {k: R @ np.asarray(truth.target_landmarks[k]) + t for k in LANDMARKS}
+    from facecloud.local import partition as module
+
+    # the colour anchors' gate needs the optional MediaPipe (as colour landmarks do); the
+    # partition does not: no colour anchors here
+    none = (set(), np.zeros(0, dtype=np.intp), np.zeros((0, 3)))
+    monkeypatch.setattr(module, "_colour_anchors", lambda *args: none)
     match_cfg, detection = MatchConfig(), LandmarkConfig()
     assert not match_cfg.partition  # the default
     from_file = constraints(src, tgt_s, match_cfg, detection, (lm_s, lm_t))
