@@ -234,9 +234,10 @@ def evaluate(
                 # the true landing moved onto the target scan's surface (the tangent plane of
                 # its nearest scanned point): what perfect correspondences give a method that
                 # sees only the scans, whose target surface carries the scanner's noise
-                j = cKDTree(tgt.xyz).query(land, workers=-1)[1]
+                # (only where the scan has surface within 2 spacings: not over its holes)
+                d, j = cKDTree(tgt.xyz).query(land, workers=-1)
                 off = np.einsum("nd,nd->n", land - tgt.xyz[j], tgt.normals[j])
-                land = land - off[:, None] * tgt.normals[j]
+                land = land - np.where(d <= 2.0 * spacing, off, 0.0)[:, None] * tgt.normals[j]
         elif method == "nn":
             Tm = T
             _, j = cKDTree(tgt.xyz).query(apply(T, src.xyz), workers=-1)
