@@ -389,11 +389,11 @@ class MorphConfig:
     )
     extras: Literal["field", "project"] = setting(
         "field",
-        "where those target points start: 'field' = moved back by the motion of the surface around them (those hidden behind the source's surface from its sensor stay in place), 'project' = snapped onto the source surface",
+        "without the cross-fade, where those target points start (with it every target point starts where its own backward motion lands it): 'field' = moved back by the motion of the surface around them (those hidden behind the source's surface from its sensor stay in place), 'project' = snapped onto the source surface",
     )
     hidden_spacings: float = setting(
         10.0,
-        "'field': a target-only point hidden from the source's sensor by source surface farther than this many spacings waits in place",
+        "a target point that no source point reaches, hidden from the source's sensor by source surface farther than this many spacings, waits in place (with or without the cross-fade)",
     )
     lift_spacings: float = setting(
         1.0,
