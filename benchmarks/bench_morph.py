@@ -543,7 +543,7 @@ def speed(args) -> None:
     )
 
 
-GLUE = """the Open3D glue process a user would write: ICP + nearest neighbour + straight lines
+GLUE = """# the Open3D glue process a user would write: ICP + nearest neighbour + straight lines
 import sys
 import numpy as np
 import open3d as o3d
@@ -596,7 +596,7 @@ def glue(args) -> None:
         tmp = Path(tmp)
         write(src, tmp / "a.ply")
         write(tgt, tmp / "b.ply")
-        (tmp / "glue.py").write_text(GLUE.split("\n", 1)[1])
+        (tmp / "glue.py").write_text(GLUE)
         cmds = {
             "facecloud": [*fc, "morph", "a.ply", "b.ply", "--frames", "30", "--out", "out"],
             "glue": [sys.executable, "glue.py", "a.ply", "b.ply", "glue_out"],

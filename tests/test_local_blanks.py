@@ -36,7 +36,7 @@ def test_target_only_points_start_on_the_source_surface_unless_hidden_far_behind
 def test_backward_points_run_from_their_landing_and_hidden_ones_wait(rng):
     """Every target point joins from where it lands on the source; a cavity far behind the
     source's surface that no source point reaches holds still and fades in."""
-    from facecloud.local.blanks import backward, hold_hidden
+    from facecloud.local.blanks import backward
     from facecloud.local.landing import LocalMap
 
     view = [0, 0, 500]
@@ -53,7 +53,6 @@ def test_backward_points_run_from_their_landing_and_hidden_ones_wait(rng):
     back = tgt.xyz - shift
     landed = src.xyz  # the source's points land where they are: on the skin, not the cavity
     morph = MorphConfig()
-    motion, back = hold_hidden(tgt, motion, back, src, landed, 1.0, morph)
     extra = backward(tgt, motion, back, landed, src, 1.0, morph)
     n = u.size
     np.testing.assert_allclose(extra.xyz0 + extra.d_xyz, tgt.xyz)  # at u=1 each is itself

@@ -39,7 +39,7 @@ from facecloud.config import Config, RegistrationConfig
 from facecloud.errors import AlignmentError, InputError
 from facecloud.interpolation import Segment
 from facecloud.local import local_motion
-from facecloud.local.blanks import backward, hold_hidden, target_only, vanishing
+from facecloud.local.blanks import backward, target_only, vanishing
 from facecloud.local.colour import ColourLandmarks
 from facecloud.local.motion import both_ways
 from facecloud.normals import normals_and_neighbours
@@ -259,12 +259,13 @@ def _landmark_start(landmarks) -> NDArray[np.float64] | None:
     return landmark_start(a.dense[i], b.dense[j])
 
 
-def _swap(source, target, T, landed, extra, spacing, blank_spacings):
+def _swap(source, target, T, landed, extra, spacing, blank_spacings, forward):
     """The cross-fade's swap times of the source points and of ``extra``'s (see
     :meth:`Segment.join`): one smooth field in the frame of the keyframe whose
-    points come first by digest, so that B -> A swaps each place at ``1 -`` the
-    time A -> B does. A source point with no joined target point within
-    ``blank_spacings`` of its landing has no one to swap with: NaN, it stays."""
+    points come first by digest (``forward``: the source's), so that B -> A
+    swaps each place at ``1 -`` the time A -> B does. A source point with no
+    joined target point within ``blank_spacings`` of its landing has no one to
+    swap with: NaN, it stays."""
     from scipy.spatial import cKDTree
 
     from facecloud.interpolation import swap_field
@@ -272,7 +273,7 @@ def _swap(source, target, T, landed, extra, spacing, blank_spacings):
     cell = 8.0 * spacing
     if extra is None:
         return np.full(len(source), np.nan), np.zeros(0)
-    if _digest(source) <= _digest(target):  # the source's frame; time runs forward
+    if forward:  # the source's frame; time runs forward
         t_src, t_extra = swap_field(source.xyz, cell), swap_field(extra.xyz0, cell)
     else:
         at_src = landed @ T[:3, :3].T + T[:3, 3]  # where the source points land, target's frame
@@ -323,7 +324,8 @@ def segment(
     """
     config = config or Config()
     mc = config.morph
-    same = _digest(source) == _digest(target)  # a scan morphed with itself
+    digests = _digest(source), _digest(target)
+    same = digests[0] == digests[1]  # a scan morphed with itself
     T = (
         align(source, target, config, as_rng(rng), landmarks, force=force, what=what)
         if T_target_source is None
@@ -339,7 +341,6 @@ def segment(
         (fwd, landed), (bwd, back) = both_ways(
             source, tgt, config.match, config.landmarks, mc, rng, marks, neighbours
         )
-        bwd, back = hold_hidden(tgt, bwd, back, source, landed, spacing, mc)
         extra = backward(tgt, bwd, back, landed, source, spacing, mc)
     else:
         fwd, landed = _local(source, tgt, config, rng, marks, neighbours)
@@ -347,7 +348,8 @@ def segment(
     vanish = vanishing(landed, tgt, spacing, mc)
     swap = None
     if mc.crossfade:
-        swap = _swap(source, target, T, landed, extra, spacing, mc.blank_spacings)
+        forward = digests[0] <= digests[1]
+        swap = _swap(source, target, T, landed, extra, spacing, mc.blank_spacings, forward)
     seg = Segment.join(
         source, fwd, extra, T, vanish, mc.fade_time, swap, mc.dissolve_time, mc.swap_overlap
     )

@@ -9,8 +9,8 @@ their own place at t=1. They fade in, and :func:`vanishing` says which source
 points fade out: those whose landing at t=1 has no target surface nearby
 (the target has a hole there), so that the frame at every keyframe time shows
 only that keyframe's surface. With the cross-fade every target point joins
-(:func:`backward`), moving backward along its own motion onto the source, the
-points the source's surface hides held still (:func:`hold_hidden`), and
+(:func:`backward`), moving backward along its own motion onto the source (the
+points the source's surface hides wait in place), and
 :meth:`facecloud.interpolation.Segment.join` swaps the two scans place by place.
 """
 
@@ -31,7 +31,6 @@ __all__ = [
     "backward",
     "field_start",
     "hidden_by",
-    "hold_hidden",
     "target_only",
     "vanishing",
 ]
@@ -142,21 +141,35 @@ def backward(
     points of skin the source does not show, which fade in rather than swap:
     no landed source point within ``morph.blank_spacings * spacing`` of them, or
     their landing farther than ``morph.fade_spacings * spacing`` from every
-    source point (``spacing``: the target's median spacing).
+    source point (``spacing``: the target's median spacing). Of the first kind,
+    those the source's surface hides from its sensor (:func:`hidden_by`: the
+    inside of a mouth that opens) have no place on it to come from: they wait
+    where they are.
     """
     d, _ = cKDTree(landed).query(target.xyz, k=1, workers=-1)
     uncovered = d > morph.blank_spacings * spacing
-    gone = vanishing(back, source, spacing, morph)
+    tree = cKDTree(source.xyz)
+    alone = np.flatnonzero(uncovered)
+    held = np.zeros(len(target), dtype=bool)
+    if len(alone):
+        held[alone] = hidden_by(target.select(alone), source, spacing, morph, tree)
+    gone = vanishing(back, source, spacing, morph, tree)
     if gone is not None:
         uncovered |= gone
+
+    def still(v):  # the held points' increments: none
+        return None if v is None else np.where(held[:, None], 0.0, v)
+
+    d_xyz, d_normals = still(motion.d_xyz), still(motion.d_normals)
     colors0 = d_colors = None
     if target.colors is not None and motion.d_colors is not None:
-        colors0, d_colors = target.colors + motion.d_colors, -motion.d_colors
+        d_colors = still(motion.d_colors)
+        colors0, d_colors = target.colors + d_colors, -d_colors
     return TargetOnly(
-        xyz0=target.xyz + motion.d_xyz,
-        d_xyz=-motion.d_xyz,
-        normals0=target.normals + motion.d_normals,
-        d_normals=-motion.d_normals,
+        xyz0=target.xyz + d_xyz,
+        d_xyz=-d_xyz,
+        normals0=target.normals + d_normals,
+        d_normals=-d_normals,
         colors0=colors0,
         d_colors=d_colors,
         weight=motion.weight,
@@ -197,45 +210,6 @@ def hidden_by(
     return hidden
 
 
-def hold_hidden(
-    cloud: PointCloud,
-    motion: LocalMap,
-    landing: NDArray[np.float64],
-    other: PointCloud,
-    other_landing: NDArray[np.float64],
-    spacing: float,
-    morph: MorphConfig,
-) -> tuple[LocalMap, NDArray[np.float64]]:
-    """The motion of ``cloud`` onto ``other`` with the skin the other scan does not show held still.
-
-    Those points of ``cloud`` that no point of ``other`` lands near (none of
-    ``other_landing`` within ``morph.blank_spacings * spacing``) and that
-    ``other``'s surface hides from its sensor (:func:`hidden_by`: the inside of
-    a mouth that is shut there) have no place on it to go: each waits where it
-    is (increments 0, landing its own position) and the segment fades it (it
-    lands far from the other's surface). Returns the motion and the landing (n, 3).
-    """
-    d, _ = cKDTree(other_landing).query(cloud.xyz, k=1, workers=-1)
-    alone = np.flatnonzero(d > morph.blank_spacings * spacing)
-    hidden = np.zeros(len(cloud), dtype=bool)
-    if len(alone):
-        hidden[alone] = hidden_by(cloud.select(alone), other, spacing, morph)
-    if not hidden.any():
-        return motion, landing
-    from dataclasses import replace
-
-    def held(d):
-        return None if d is None else np.where(hidden[:, None], 0.0, d)
-
-    motion = replace(
-        motion,
-        d_xyz=held(motion.d_xyz),
-        d_normals=held(motion.d_normals),
-        d_colors=held(motion.d_colors),
-    )
-    return motion, np.where(hidden[:, None], cloud.xyz, landing)
-
-
 def field_start(
     extra: PointCloud,
     source: PointCloud,
@@ -273,11 +247,17 @@ def field_start(
 
 
 def vanishing(
-    landed: NDArray[np.float64], target: PointCloud, spacing: float, morph: MorphConfig
+    landed: NDArray[np.float64],
+    target: PointCloud,
+    spacing: float,
+    morph: MorphConfig,
+    tree: cKDTree | None = None,
 ) -> NDArray[np.bool_] | None:
     """(n,) True for the source points whose landing (n, 3) at u=1 lies farther than
-    ``morph.fade_spacings * spacing`` from every target point; None when fades are off."""
+    ``morph.fade_spacings * spacing`` from every target point; None when fades are off.
+    ``tree``: a k-d tree of ``target.xyz``, built when not given."""
     if morph.fade_spacings <= 0:
         return None
-    d, _ = cKDTree(target.xyz).query(landed, k=1, workers=-1)
+    tree = cKDTree(target.xyz) if tree is None else tree
+    d, _ = tree.query(landed, k=1, workers=-1)
     return d > morph.fade_spacings * spacing

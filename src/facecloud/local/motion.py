@@ -21,6 +21,7 @@ In order:
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -131,7 +132,7 @@ def local_motion(
         return _one_way(src, tgt, match, detection, interpolation, rng, landmarks, neighbours)[:2]
     args = (src, tgt, match, detection, interpolation, rng, landmarks, neighbours)
     (fwd, landed, again), (bwd, back, _) = _estimates(*args)
-    guess = fuse(src.xyz, landed, fwd.weight, tgt.xyz, back, bwd.weight, again["spacing"])
+    guess = fuse(src.xyz, landed, fwd.weight, tgt.xyz, back, bwd.weight, again.spacing)
     return again(src.replace(xyz=guess))  # the target's last search is not needed here
 
 
@@ -160,8 +161,8 @@ def both_ways(
     (fwd, landed, again_f), (bwd, back, again_b) = _estimates(*args)
     if not match.symmetric:
         return (fwd, landed), (bwd, back)
-    guess_f = fuse(src.xyz, landed, fwd.weight, tgt.xyz, back, bwd.weight, again_f["spacing"])
-    guess_b = fuse(tgt.xyz, back, bwd.weight, src.xyz, landed, fwd.weight, again_b["spacing"])
+    guess_f = fuse(src.xyz, landed, fwd.weight, tgt.xyz, back, bwd.weight, again_f.spacing)
+    guess_b = fuse(tgt.xyz, back, bwd.weight, src.xyz, landed, fwd.weight, again_b.spacing)
     return again_f(src.replace(xyz=guess_f)), again_b(tgt.replace(xyz=guess_b))
 
 
@@ -238,21 +239,33 @@ def _swapped(pair):
     return None if pair is None else (pair[1], pair[0])
 
 
-class _Again(dict):
-    """The last search of :func:`_one_way`, callable again from another guess (a deformed source)."""
+@dataclass(frozen=True)
+class _Search:
+    """The last search of :func:`_one_way`: its clouds and settings, run from a guess (a
+    deformed source, or None for the source itself)."""
+
+    src: PointCloud
+    tgt: PointCloud
+    match: MatchConfig
+    h: float
+    weights: str
+    shared: dict  # local_map's labels, spacing, target_index, target_neighbours
+
+    @property
+    def spacing(self) -> float:
+        return self.shared["spacing"]
 
     def __call__(self, deformed: PointCloud | None) -> tuple[LocalMap, NDArray[np.float64]]:
-        src, tgt, match, h, weights = (self[k] for k in ("src", "tgt", "match", "h", "weights"))
-        shared = {k: self[k] for k in ("labels", "spacing", "target_index", "target_neighbours")}
-        fwd = local_map(src, tgt, match, h, weights, deformed=deformed, **shared)
-        if weights == "normalized":
+        src, tgt, match, h = self.src, self.tgt, self.match, self.h
+        fwd = local_map(src, tgt, match, h, self.weights, deformed=deformed, **self.shared)
+        if self.weights == "normalized":
             return fwd, src.xyz + fwd.d_xyz
-        landing = local_map(src, tgt, match, h, deformed=deformed, **shared)
+        landing = local_map(src, tgt, match, h, deformed=deformed, **self.shared)
         return fwd, src.xyz + landing.d_xyz
 
 
 def _one_way(src, tgt, match, detection, interpolation, rng, landmarks, neighbours, final=True):
-    """The motion of ``src`` onto ``tgt`` alone: (increments, landing (n, 3), :class:`_Again`).
+    """The motion of ``src`` onto ``tgt`` alone: (increments, landing (n, 3), :class:`_Search`).
 
     With ``final`` the last search's. Without it, when the field is smoothed, the
     smoothed field's landing and the map it was smoothed from (whose ``weight``
@@ -281,7 +294,7 @@ def _one_way(src, tgt, match, detection, interpolation, rng, landmarks, neighbou
         deformed = src.replace(
             xyz=src.xyz + d, normals=src.normals if deformed is None else deformed.normals
         )
-    again = _Again(src=src, tgt=tgt, match=match, h=h, weights=interpolation.weights, **shared)
+    again = _Search(src, tgt, match, h, interpolation.weights, shared)
     if not final and match.smooth > 0:
         return first, deformed.xyz, again
     fwd, landed = again(deformed)
