@@ -85,6 +85,19 @@ def test_median_spacing_from_a_neighbour_graph_equals_the_search(rng):
     assert median_spacing(xyz, neighbours=graph) == median_spacing(xyz)
 
 
+def test_surfel_radii_from_a_neighbour_graph_equal_the_search(rng):
+    from scipy.spatial import cKDTree
+
+    from facecloud.cloud import surfel_radii
+
+    xyz = rng.normal(size=(3000, 3))
+    _, graph = cKDTree(xyz).query(xyz, k=16)
+    r = surfel_radii(xyz)
+    np.testing.assert_allclose(surfel_radii(xyz, neighbours=graph), r, rtol=1e-12)
+    np.testing.assert_allclose(surfel_radii(xyz, neighbours=graph[:, :7]), r, rtol=1e-12)
+    assert not np.allclose(surfel_radii(xyz, k=3, neighbours=graph), r)  # k is honoured
+
+
 def test_rng_is_explicit():
     assert as_rng(3).integers(1 << 30) == as_rng(3).integers(1 << 30)
     gen = np.random.default_rng(1)

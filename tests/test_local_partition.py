@@ -112,3 +112,35 @@ def test_a_landmark_file_partitions_and_colour_landmarks_do_not(face_pair, monke
     assert from_colour.labels is None
     match_cfg.partition = True
     assert constraints(src, tgt_s, match_cfg, detection, coloured).labels is not None
+
+
+def test_constraints_reuse_the_detected_landmarks_either_way_round(face_pair, monkeypatch):
+    """The motion estimated both ways detects each scan's landmarks once: :func:`detected`
+    of the pair, swapped for the other direction, gives the constraints a fresh detection gives."""
+    from facecloud.config import LandmarkConfig
+    from facecloud.local import partition as module
+    from facecloud.local.partition import constraints, detected
+
+    src, tgt, truth = face_pair
+    tgt_s = tgt.transform(truth.T_source_target)
+    match_cfg, detection = MatchConfig(), LandmarkConfig()
+    found = detected(src, tgt_s, match_cfg, detection)
+    assert found is not None and all(set(f) == set(LANDMARKS) for f in found)
+    fresh = (
+        constraints(src, tgt_s, match_cfg, detection),
+        constraints(tgt_s, src, match_cfg, detection),
+    )
+    calls = []
+    monkeypatch.setattr(module, "detect_landmarks", lambda *a: calls.append(a))
+    reused = (
+        constraints(src, tgt_s, match_cfg, detection, found=found),
+        constraints(tgt_s, src, match_cfg, detection, found=found[::-1]),
+    )
+    assert not calls
+    for a, b in zip(fresh, reused, strict=True):
+        np.testing.assert_array_equal(a.pins[0], b.pins[0])
+        assert (a.anchors is None) == (b.anchors is None)
+        if a.anchors is not None:
+            np.testing.assert_array_equal(a.anchors[1], b.anchors[1])
+    assert not np.array_equal(fresh[0].pins[0], fresh[1].pins[0])  # the two directions differ
+    assert detected(src, tgt_s, MatchConfig(anchor=0.0), detection) is None  # nothing to detect

@@ -260,11 +260,17 @@ class PointCloud:
 
 
 def surfel_radii(
-    xyz: ArrayLike, k: int = 6, scale: float = 1.0, tree: cKDTree | None = None
+    xyz: ArrayLike,
+    k: int = 6,
+    scale: float = 1.0,
+    tree: cKDTree | None = None,
+    neighbours: NDArray[np.intp] | None = None,
 ) -> NDArray[np.float64]:
     """Support radius of each point's disc: ``scale`` times its mean distance to ``k`` neighbours.
 
     xyz : (n, 3) float
+    neighbours : (n, >= k + 1) the cloud's k-NN graph (the point itself first,
+        ascending), looked up instead of searched; same result.
     Returns (n,) float64 in the cloud's unit. On a regular grid of spacing h,
     k=6 gives about 1.14 h: discs overlap enough to close the surface, and a
     sparse region gets larger discs than a dense one. Two caps: at most 3x the
@@ -279,8 +285,11 @@ def surfel_radii(
     if n < 2:
         return np.ones(n)
     k = int(min(max(k, 2), n - 1))
-    tree = cKDTree(pts) if tree is None else tree
-    d, _ = tree.query(pts, k=k + 1, workers=-1)
+    if neighbours is not None and neighbours.shape[0] == n and neighbours.shape[1] > k:
+        d = np.linalg.norm(pts[neighbours[:, : k + 1]] - pts[:, None, :], axis=2)
+    else:
+        tree = cKDTree(pts) if tree is None else tree
+        d, _ = tree.query(pts, k=k + 1, workers=-1)
     return scale * _radii_from_distances(d)
 
 

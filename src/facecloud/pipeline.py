@@ -357,9 +357,10 @@ def segment(
         return seg
     from dataclasses import replace
 
-    r = [surfel_radii(source.xyz)]  # each point's splat sized in its own scan
+    nb_src, nb_tgt = neighbours or (None, None)
+    r = [surfel_radii(source.xyz, neighbours=nb_src)]  # each point's splat sized in its own scan
     if extra is not None:
-        r.append(surfel_radii(target.xyz)[extra.index])
+        r.append(surfel_radii(target.xyz, neighbours=nb_tgt)[extra.index])
     return replace(seg, radius=np.concatenate(r))
 
 

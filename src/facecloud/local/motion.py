@@ -21,6 +21,7 @@ In order:
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +32,7 @@ from facecloud.cloud import PointCloud, median_spacing
 from facecloud.config import LandmarkConfig, MatchConfig, MorphConfig
 from facecloud.local.field import smooth_field
 from facecloud.local.landing import LocalMap, local_map
-from facecloud.local.partition import Constraints, constraints
+from facecloud.local.partition import Constraints, constraints, detected
 from facecloud.local.search import KDTreeIndex
 
 __all__ = ["METHODS", "both_ways", "fuse", "local_motion"]
@@ -131,7 +132,8 @@ def local_motion(
     if not match.symmetric:
         return _one_way(src, tgt, match, detection, interpolation, rng, landmarks, neighbours)[:2]
     args = (src, tgt, match, detection, interpolation, rng, landmarks, neighbours)
-    (fwd, landed, again), (bwd, back, _) = _estimates(*args)
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        (fwd, landed, again), (bwd, back, _) = _estimates(pool, *args)
     guess = fuse(src.xyz, landed, fwd.weight, tgt.xyz, back, bwd.weight, again.spacing)
     return again(src.replace(xyz=guess))  # the target's last search is not needed here
 
@@ -158,12 +160,18 @@ def both_ways(
     """
     _check_method(match)
     args = (src, tgt, match, detection, interpolation, rng, landmarks, neighbours)
-    (fwd, landed, again_f), (bwd, back, again_b) = _estimates(*args)
-    if not match.symmetric:
-        return (fwd, landed), (bwd, back)
-    guess_f = fuse(src.xyz, landed, fwd.weight, tgt.xyz, back, bwd.weight, again_f.spacing)
-    guess_b = fuse(tgt.xyz, back, bwd.weight, src.xyz, landed, fwd.weight, again_b.spacing)
-    return again_f(src.replace(xyz=guess_f)), again_b(tgt.replace(xyz=guess_b))
+    with ThreadPoolExecutor(max_workers=2) as pool:  # k-d tree queries release the GIL
+        (fwd, landed, again_f), (bwd, back, again_b) = _estimates(pool, *args)
+        if not match.symmetric:
+            return (fwd, landed), (bwd, back)
+
+        def fused(again, cloud, own, own_w, other, there, there_w):
+            guess = fuse(cloud.xyz, own, own_w, other.xyz, there, there_w, again.spacing)
+            return again(cloud.replace(xyz=guess))
+
+        f = pool.submit(fused, again_f, src, landed, fwd.weight, tgt, back, bwd.weight)
+        b = pool.submit(fused, again_b, tgt, back, bwd.weight, src, landed, fwd.weight)
+        return f.result(), b.result()
 
 
 def _check_method(match: MatchConfig) -> None:
@@ -173,20 +181,20 @@ def _check_method(match: MatchConfig) -> None:
         raise InputError(f"match.method must be one of {sorted(METHODS)}, got {match.method!r}")
 
 
-def _estimates(src, tgt, match, detection, interpolation, rng, landmarks, neighbours):
-    """:func:`_one_way` of ``src`` onto ``tgt`` and of ``tgt`` onto ``src``, in two threads.
+def _estimates(pool, src, tgt, match, detection, interpolation, rng, landmarks, neighbours):
+    """:func:`_one_way` of ``src`` onto ``tgt`` and of ``tgt`` onto ``src``, in ``pool``'s
+    two threads.
 
     With ``match.symmetric`` each stops before its last search (``final=False``),
     which comes after :func:`fuse`.
     """
-    from concurrent.futures import ThreadPoolExecutor
-
     from facecloud.cloud import as_rng
 
     gen_f, gen_b = as_rng(rng).spawn(2)  # one generator per direction: the threads interleave
     final = not match.symmetric
+    found = detected(src, tgt, match, detection, landmarks)  # once, for both directions
     ways = [
-        (src, tgt, match, detection, interpolation, gen_f, landmarks, neighbours, final),
+        (src, tgt, match, detection, interpolation, gen_f, landmarks, neighbours, final, found),
         (
             tgt,
             src,
@@ -196,10 +204,10 @@ def _estimates(src, tgt, match, detection, interpolation, rng, landmarks, neighb
             gen_b,
             *map(_swapped, (landmarks, neighbours)),
             final,
+            _swapped(found),
         ),
     ]
-    with ThreadPoolExecutor(max_workers=2) as pool:  # k-d tree queries release the GIL
-        return list(pool.map(lambda a: _one_way(*a), ways))
+    return list(pool.map(lambda a: _one_way(*a), ways))
 
 
 def fuse(
@@ -264,14 +272,17 @@ class _Search:
         return fwd, src.xyz + landing.d_xyz
 
 
-def _one_way(src, tgt, match, detection, interpolation, rng, landmarks, neighbours, final=True):
+def _one_way(
+    src, tgt, match, detection, interpolation, rng, landmarks, neighbours, final=True, found=None
+):
     """The motion of ``src`` onto ``tgt`` alone: (increments, landing (n, 3), :class:`_Search`).
 
     With ``final`` the last search's. Without it, when the field is smoothed, the
     smoothed field's landing and the map it was smoothed from (whose ``weight``
     are the confidences): the estimate :func:`fuse` averages before the last search.
+    ``found``: the pair's detected landmarks (:func:`~facecloud.local.partition.detected`).
     """
-    cons = constraints(src, tgt, match, detection, landmarks)
+    cons = constraints(src, tgt, match, detection, landmarks, found)
     nb_src, nb_tgt = neighbours or (None, None)
     sp = median_spacing(src.xyz, neighbours=nb_src)
     index = KDTreeIndex(tgt.xyz)  # the target's tree, searched by every pass below

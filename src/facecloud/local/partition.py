@@ -34,6 +34,7 @@ __all__ = [
     "REST",
     "Constraints",
     "constraints",
+    "detected",
     "partition",
     "trusted",
 ]
@@ -86,21 +87,50 @@ class Constraints:
     anchors: tuple[NDArray[np.intp], NDArray[np.float64]] | None
 
 
+def detected(
+    src: PointCloud,
+    tgt: PointCloud,
+    match: MatchConfig,
+    detection: LandmarkConfig,
+    given: tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]] | None = None,
+) -> tuple[Landmarks, Landmarks] | None:
+    """The landmarks :func:`constraints` detects on (``src``, ``tgt``), or None when it uses none.
+
+    Arguments as for :func:`constraints`. Each scan's are empty when ``given``
+    names them all; else :func:`facecloud.local.landmarks.detect_landmarks`,
+    the two scans in two threads. The result does not depend on the order of
+    the pair: swapped, it serves the pair swapped.
+    """
+    use_anchors = match.method == "patch" and match.anchor > 0
+    if not (match.partition or given is not None or use_anchors):
+        return None
+
+    def detect(cloud: PointCloud, known: dict[str, NDArray[np.float64]]) -> Landmarks:
+        if all(k in known for k in LANDMARKS):
+            return Landmarks()
+        return detect_landmarks(cloud, detection)
+
+    with ThreadPoolExecutor(max_workers=2) as pool:  # the two scans at once
+        a, b = pool.map(detect, (src, tgt), given or ({}, {}))
+    return a, b
+
+
 def constraints(
     src: PointCloud,
     tgt: PointCloud,
     match: MatchConfig,
     detection: LandmarkConfig,
     given: tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]] | None = None,
+    found: tuple[Landmarks, Landmarks] | None = None,
 ) -> Constraints | None:
     """The landmark constraints of one pair, or None when the match uses none.
 
     ``src``, ``tgt``: prepared clouds (normals) in the same frame. ``given``:
     landmarks (source's, target's, in that frame) from a file, or from colour
     (:class:`~facecloud.local.colour.ColourLandmarks`, a file's names merged
-    in); names they lack are detected
-    (:func:`facecloud.local.landmarks.detect_landmarks`, the two scans in two
-    threads). Landmarks are used when ``match.partition`` is set, landmarks
+    in); names they lack are detected (:func:`detected`), unless ``found``
+    holds what :func:`detected` returned for this pair already.
+    Landmarks are used when ``match.partition`` is set, landmarks
     are given, or the "patch" method anchors (``match.anchor > 0``); the
     partition labels when ``match.partition`` is set or landmarks come from a
     file (colour landmarks alone anchor but do not partition). With
@@ -109,18 +139,11 @@ def constraints(
     clouds), and with ``detection.colour_dense`` also the gated pairs of the
     lips', eyes', brows' and nose's face-mesh points.
     """
-    use_anchors = match.method == "patch" and match.anchor > 0
-    if not (match.partition or given is not None or use_anchors):
+    founds = found or detected(src, tgt, match, detection, given)
+    if founds is None:
         return None
+    use_anchors = match.method == "patch" and match.anchor > 0
     marks = given or ({}, {})
-
-    def detect(cloud: PointCloud, known: dict[str, NDArray[np.float64]]) -> Landmarks:
-        if all(k in known for k in LANDMARKS):
-            return Landmarks()
-        return detect_landmarks(cloud, detection)
-
-    with ThreadPoolExecutor(max_workers=2) as pool:  # the two scans at once
-        founds = list(pool.map(detect, (src, tgt), marks))
     lm, seen = [], []
     for known, found in zip(marks, founds, strict=True):
         lm.append({k: np.asarray(known.get(k, found.get(k)), dtype=np.float64) for k in LANDMARKS})

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from facecloud.cloud import PointCloud, median_spacing
@@ -59,6 +58,8 @@ def _pixel_edges(
     depth[pix[:, 0], pix[:, 1]] = _camera_depth(cloud)
     missing = index < 0
     if min_hole > 1:
+        from scipy import ndimage  # here: only range images need it, and it takes 0.07 s to import
+
         # tiny holes inside the surface (a dropped pixel, a removed outlier) are not borders
         labels, count = ndimage.label(missing)
         sizes = np.bincount(labels.ravel(), minlength=count + 1)

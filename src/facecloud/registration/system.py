@@ -84,8 +84,15 @@ def normal_equations(
         return aw.T @ a, -(aw.T @ r)
     g = np.asarray(groups, dtype=np.intp)
     S = csr_matrix((w, (g, np.arange(len(g)))), shape=(n_groups, len(g)))
-    C = (S @ (a[:, :, None] * a[:, None, :]).reshape(-1, 36)).reshape(n_groups, 6, 6)
+    i, j = _UPPER
+    upper = S @ (a[:, i] * a[:, j])  # the 21 distinct entries of each symmetric C
+    C = np.empty((n_groups, 6, 6))
+    C[:, i, j] = upper
+    C[:, j, i] = upper
     return C, -(S @ (a * r[:, None]))
+
+
+_UPPER = np.triu_indices(6)
 
 
 def point_to_plane_system(
