@@ -576,7 +576,7 @@ def glue(args) -> None:
     """``facecloud morph`` of a small pair against the Open3D glue (#12 item 6), end to end.
 
     Both in fresh processes, alternating, ``--runs`` each: read two PLY scans, 30 frames
-    out as binary PLY. The glue (:data:`GLUE`): Open3D normals, point-to-plane ICP from
+    out as binary PLY (``--config``: a TOML config the morph command reads). The glue (:data:`GLUE`): Open3D normals, point-to-plane ICP from
     the centroid offset, each source point's nearest target point (scipy), straight lines.
     """
     import statistics
@@ -598,7 +598,8 @@ def glue(args) -> None:
         write(tgt, tmp / "b.ply")
         (tmp / "glue.py").write_text(GLUE)
         cmds = {
-            "facecloud": [*fc, "morph", "a.ply", "b.ply", "--frames", "30", "--out", "out"],
+            "facecloud": [*fc, "morph", "a.ply", "b.ply", "--frames", "30", "--out", "out"]
+            + (["--config", str(Path(args.config).resolve())] if args.config else []),
             "glue": [sys.executable, "glue.py", "a.ply", "b.ply", "glue_out"],
         }
         load = os.getloadavg()[0]
@@ -1192,6 +1193,7 @@ def main() -> None:
     gl = sub.add_parser("glue", help="facecloud morph against the Open3D glue (#12)")
     gl.add_argument("--size", type=int, default=200, help="scan size in pixels (200: ~19k points)")
     gl.add_argument("--runs", type=int, default=5)
+    gl.add_argument("--config", default="", help="a facecloud TOML config for the morph command")
     g = sub.add_parser("search")
     g.add_argument("--sizes", type=int, nargs="+", default=[280, 1000])
     lm = sub.add_parser("landmarks")

@@ -3,7 +3,8 @@
 Cases: the shared real Kinect v2 captures (``rap3df``): ``subject_1NDPQ4Y`` front -> each
 other capture, front/KL9LA8B/5I0DNMN as a 3-keyframe sequence, ``subject_07RI3W42UF``
 front -> each pose; and synthetic pairs and a sequence (``facecloud.synthetic``). Every
-pair is morphed both ways (A -> B and B -> A).
+pair is morphed both ways (A -> B and B -> A). ``--held-out``: instead of the real pairs
+from front, 7 pairs between the other captures (``HELD_OUT``), which nothing was chosen on.
 
 Only facecloud's public API makes the frames (``facecloud.io.read``,
 ``facecloud.pipeline.morph`` / ``prepare`` / ``frame_times``, ``facecloud.render.render`` /
@@ -99,6 +100,7 @@ from scipy.spatial import cKDTree
 
 from facecloud.cloud import PointCloud
 from facecloud.config import Config, load_config
+from facecloud.errors import AlignmentError
 from facecloud.io import read
 from facecloud.pipeline import frame_times, morph, prepare
 from facecloud.render import fit_camera, render
@@ -145,6 +147,16 @@ REAL = {
         "pairs": [("front", p) for p in ("up", "down", "left", "right", "burned")],
         "sequences": [],
     },
+}
+HELD_OUT = {
+    # pairs between the captures other than front (``--held-out``): nothing was chosen on them
+    "subject_1NDPQ4Y": [
+        ("0Z4ARAV", "5I0DNMN"),
+        ("KL9LA8B", "PKHOTG9"),
+        ("0Z4ARAV", "KL9LA8B"),
+        ("5I0DNMN", "PKHOTG9"),
+    ],
+    "subject_07RI3W42UF": [("up", "down"), ("down", "left"), ("up", "right")],
 }
 SYNTHETIC_PAIRS = [("neutral", "smile", 11), ("neutral", "jaw_open", 12)]
 SYNTHETIC_SEQUENCES = [(("neutral", "smile", "jaw_open"), 13)]
@@ -518,10 +530,10 @@ def cases(args) -> tuple[list, list, list]:
                 print(f"# {subject}: not found under {DATA / 'rap3df'}, skipped", flush=True)
                 continue
             short = subject.removeprefix("subject_")
-            for a, b in spec["pairs"]:
+            for a, b in HELD_OUT[subject] if args.held_out else spec["pairs"]:
                 if wanted(f"{short} {a}->{b}"):
                     pairs.append((real(subject, a), real(subject, b)))
-            for s in spec["sequences"]:
+            for s in [] if args.held_out else spec["sequences"]:
                 if wanted(f"{short} {'/'.join(s)}"):
                     seqs.append([real(subject, c) for c in s])
     if not args.no_synthetic:
@@ -726,6 +738,11 @@ def main(argv: list[str] | None = None) -> int:
         help="comma-separated exact case names, e.g. '1NDPQ4Y front->KL9LA8B'",
     )
     p.add_argument("--skip", default="", help="any of: pairs,sequences,identity,speckle,symmetry")
+    p.add_argument(
+        "--held-out",
+        action="store_true",
+        help="the real pairs between captures other than front instead (HELD_OUT; no sequences)",
+    )
     p.add_argument("--no-real", action="store_true")
     p.add_argument("--no-synthetic", action="store_true")
     p.add_argument("--seed", type=int, default=0, help="rng of morph and prepare")
@@ -755,10 +772,15 @@ def main(argv: list[str] | None = None) -> int:
     renders = (
         None if "speckle" in args.skip else Renders(Path(args.renders) if args.renders else None)
     )
-    pairs, seqs, ident = [], [], []
+    pairs, seqs, ident, refused = [], [], [], []
     if "pairs" not in args.skip:
         for a, b in pair_keys:
-            pairs.append(run_pair(a, b, args, prepared, renders))
+            try:
+                pairs.append(run_pair(a, b, args, prepared, renders))
+            except AlignmentError as exc:  # what `facecloud morph` stops on with exit code 2
+                refused.append(f"{a.name}->{b.name.split()[-1]}: {exc}")
+                print(f"# refused: {refused[-1]}", flush=True)
+                continue
             print(
                 f"# {pairs[-1]['pair']}: {pairs[-1]['fwd']['time_s'] + pairs[-1]['bwd']['time_s']:.1f} s of morph",
                 flush=True,
@@ -774,12 +796,17 @@ def main(argv: list[str] | None = None) -> int:
         print_identity(ident)
     summ = summary(pairs, seqs, ident)
     print_summary(summ)
+    if refused:
+        print(f"\n{len(refused)} pair(s) refused by the rigid stage (not in the tables):")
+        for line in refused:
+            print(f"- {line}")
     print(
         f"\n# {time.perf_counter() - t_start:.0f} s in all; load average at end {os.getloadavg()[0]:.2f} "
         "(times depend on the machine's load, the quality numbers do not)"
     )
     if args.json:
         out = {"pairs": pairs, "sequences": seqs, "identity": ident, "summary": summ}
+        out["refused"] = refused
         out["settings"] = {"seed": args.seed, "data": str(DATA), "targets": TARGETS}
         Path(args.json).write_text(json.dumps(out, indent=1))
     return 0

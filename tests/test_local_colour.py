@@ -132,3 +132,14 @@ def test_pair_gate_drops_a_misplaced_point():
     common, ok = colour.pair_gate(a, ColourLandmarks({}, moved, idx), reach_mm=50.0)
     np.testing.assert_array_equal(common, idx)
     assert not ok[14] and ok.sum() >= 460
+
+
+def test_native_stderr_is_muted_for_the_block_and_restored(capfd):
+    """MediaPipe's graph writes its start-up lines straight to file descriptor 2."""
+    import os
+
+    os.write(2, b"before\n")
+    with colour._native_stderr_muted():
+        os.write(2, b"from C++\n")
+    os.write(2, b"after\n")
+    assert capfd.readouterr().err == "before\nafter\n"

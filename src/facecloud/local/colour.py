@@ -33,8 +33,10 @@ docs/experiments/motion-generalisation.md.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import importlib.util
+import os
 import sys
 import threading
 import types
@@ -174,7 +176,7 @@ def detect_colour_landmarks(
     landmarks (no colour, pixels or camera).
     """
     cfg = config or LandmarkConfig()
-    if cfg.colour == "off":
+    if cfg.colour == "off" or (cfg.colour == "auto" and not available()):
         return None
     rebuilt = colour_image(cloud)
     if rebuilt is None:
@@ -185,11 +187,9 @@ def detect_colour_landmarks(
             )
         return None
     if not available():
-        if cfg.colour == "on":
-            raise InputError(
-                "[landmarks] colour = 'on' needs mediapipe: pip install 'facecloud[landmarks]'"
-            )
-        return None
+        raise InputError(
+            "[landmarks] colour = 'on' needs mediapipe: pip install 'facecloud[landmarks]'"
+        )
     image, has = rebuilt
     found = _face_mesh(image)
     if found is None:
@@ -393,15 +393,42 @@ def _face_mesh(image: NDArray[np.uint8]) -> NDArray[np.float64] | None:
     with _LOCK:  # one graph, one image at a time
         mesh = _STATE.get("mesh")
         if mesh is None:
-            mesh = _face_mesh_module().FaceMesh(
-                static_image_mode=True, max_num_faces=1, min_detection_confidence=0.3
-            )
+            with _native_stderr_muted():  # the graph's start-up log lines (TFLite, absl)
+                mesh = _face_mesh_module().FaceMesh(
+                    static_image_mode=True, max_num_faces=1, min_detection_confidence=0.3
+                )
+                found = mesh.process(np.ascontiguousarray(big))
             _STATE["mesh"] = mesh
-        found = mesh.process(np.ascontiguousarray(big))
+        else:
+            found = mesh.process(np.ascontiguousarray(big))
     if not found.multi_face_landmarks:
         return None
     lm = found.multi_face_landmarks[0].landmark
     return np.array([(p.x, p.y, p.z) for p in lm], dtype=np.float64)
+
+
+@contextlib.contextmanager
+def _native_stderr_muted():
+    """File descriptor 2 to the null device for the block (what C++ code writes there).
+
+    MediaPipe's graph prints 5 lines (TFLite's delegate, absl warnings) on its first
+    image, and no setting silences them. Python's own ``sys.stderr`` is flushed first;
+    what any thread writes to stderr within the block is lost, so the block is kept to
+    the graph's creation and first image, once per process.
+    """
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no file descriptor 2 (an embedding host): nothing to mute
+        yield
+        return
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 def _face_mesh_module() -> types.ModuleType:
