@@ -766,6 +766,18 @@ MIXES: dict[str, tuple[Channel, ...]] = {
         C("browDown_R", 0, 0.4, 0.1, 0.8, "out"),
         C("noseSneer_L", 0, 0.3),
     ),
+    "grin-jaw-sneer": (
+        C("jawOpen", 0, 0.7, 0, 0.9),
+        C("mouthSmile_L", 0, 0.8, 0, 1, "out"),
+        C("mouthSmile_R", 0, 0.8, 0.1, 1, "out"),
+        C("mouthUpperUp_L", 0, 0.4, 0.2, 1),
+        C("mouthUpperUp_R", 0, 0.4, 0.2, 1),
+        C("cheekSquint_L", 0, 0.6, 0.3, 1, "in"),
+        C("cheekSquint_R", 0, 0.5, 0.3, 1, "in"),
+        C("noseSneer_L", 0, 0.4, 0.4, 1),
+        C("browOuterUp_L", 0, 0.5, 0, 0.7, "linear"),
+        C("browOuterUp_R", 0, 0.5, 0, 0.7, "linear"),
+    ),
     "laugh": (
         C("smile", 0, 0.8, 0, 1, "out"),
         C("jaw_open", 0, 0.5, 0.2, 1),

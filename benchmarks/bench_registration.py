@@ -49,9 +49,9 @@ Usage::
 
 ``turns`` (#12): head turns of 15, 30, 45 and 60 deg (yaw, plus up to 5 deg of tilt and
 10 mm) from the neutral face to an expression, the procedural face and the ICT face with
-a compound expression; a tuning part (smile, ICT mix "smile-jaw", turns to one side)
-and a validation part (laugh, "jaw-smiles-squints", the other side, other seeds),
-reported apart; converged = < 1 deg and < 2 mm. ``compound`` (#12): the rigid error on
+a compound expression; a tuning part (smile, ICT mixes "smile-jaw" and "grin-jaw-sneer",
+turns to one side) and a validation part (laugh, "jaw-smiles-squints", the other side,
+other seeds), reported apart; converged = < 1 deg and < 2 mm. ``compound`` (#12): the rigid error on
 bench_morph.py's generalising suite (both parts) against the still-skin oracle (ICP
 from the truth on only the skin that moved < 1 mm). Methods whose package is missing
 are left out of these two.
@@ -435,40 +435,41 @@ def available(meths: dict[str, Method]) -> dict[str, Method]:
 
 TURN_ANGLES = (15.0, 30.0, 45.0, 60.0)
 TURN_PARTS = {
-    # part: (procedural expression, ICT channel mix of bench_morph.MIXES, turn sign, seed offset)
-    "tuning": ("smile", "smile-jaw", 1.0, 0),
-    "validation": ("laugh", "jaw-smiles-squints", -1.0, 500),
+    # part: (procedural expression, ICT channel mixes of bench_morph.MIXES, turn sign, seed offset)
+    "tuning": ("smile", ("smile-jaw", "grin-jaw-sneer"), 1.0, 0),
+    "validation": ("laugh", ("jaw-smiles-squints",), -1.0, 500),
 }
 
 
 def turn_pairs(part: str, angles, seeds, points: str = "20k"):
     """Head turns of ``angles`` deg (yaw, plus up to 5 deg of tilt and 10 mm, the face kept
     in view; bench_morph.turn_motion) from the neutral face to an expression: the
-    procedural face and the ICT face with a compound expression at its end (tau = 1)."""
+    procedural face and the ICT face with each of the part's compound expressions at its
+    end (tau = 1). Per seed the motions are drawn in that order from one generator."""
     bm = _bench_morph()
-    expression, mix, sign, offset = TURN_PARTS[part]
+    expression, mixes, sign, offset = TURN_PARTS[part]
     cam = camera_for(points)
-    blend, tri = bm.ict_animation(mix)
-    P_ict = syn.pose_in_front(blend(None), frame="y_up")
     P_syn = syn.default_face_pose()
-    faces = {
-        "synthetic": (P_syn, P_syn[:3, 3].copy(), syn.face_mesh("neutral").vertices),
-        "ict": (P_ict, None, blend(None)),
-    }
+    faces = {"synthetic": (P_syn, P_syn[:3, 3].copy(), syn.face_mesh("neutral").vertices, None)}
+    for mix in mixes:
+        blend, tri = bm.ict_animation(mix)
+        P_ict = syn.pose_in_front(blend(None), frame="y_up")
+        faces[mix] = (P_ict, None, blend(None), (blend, tri))
     for angle in angles:
         for seed in seeds:
             gen = np.random.default_rng(seed + offset)
-            for kind, (P, centre, V) in faces.items():
+            for kind, (P, centre, V, anim) in faces.items():
                 face = bm.apply(P, V).mean(axis=0)
                 if centre is None:  # arrays: 80 mm behind the face's centroid (facecloud.synthetic)
                     centre = face + 80.0 * face / np.linalg.norm(face)
                 M = bm.turn_motion(sign * angle, centre, face, gen)
-                if kind == "synthetic":
+                if anim is None:
                     s, t, _ = syn.scan_pair(
                         "neutral", expression, head_motion=M, rng=gen, camera=cam, noise=NOISE
                     )
                     label = f"{part}: synthetic {expression}, turn {sign * angle:+.0f} deg"
                 else:
+                    blend, tri = anim
                     s, t, _ = syn.scan_pair(
                         blend(0.0),
                         blend(1.0),
@@ -479,7 +480,7 @@ def turn_pairs(part: str, angles, seeds, points: str = "20k"):
                         noise=NOISE,
                         T_camera_mesh=P,
                     )
-                    label = f"{part}: ict {mix}, turn {sign * angle:+.0f} deg"
+                    label = f"{part}: ict {kind}, turn {sign * angle:+.0f} deg"
                 yield label, s.xyz.copy(), t.xyz.copy(), M
 
 
