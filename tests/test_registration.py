@@ -445,22 +445,28 @@ def test_large_head_motion_converges_on_scans():
         assert res.converged and 0.7 < res.fitness < 1.0
 
 
-def test_a_sixty_degree_head_turn_converges():
-    """A yaw of 60 deg about a point behind the face: the centroid start falls into a wrong
-    minimum; the turned starts about the vertical axis (restart_turns), ranked by overlap, find
-    the head; with restart_turns=1 (the starts before) they do not."""
+def _head_turn(deg: float, expression: str, seed: int):
+    """A procedural scan pair: the neutral face, then ``expression`` with the head turned by
+    ``deg`` (yaw) about a point behind the face, 3 deg / 5 mm more, the face kept in view."""
     from facecloud.synthetic import default_face_pose, face_mesh, head_motion_transform, scan_pair
 
     P = default_face_pose()
     centre = P[:3, 3]
     face = (face_mesh("neutral").vertices @ P[:3, :3].T + P[:3, 3]).mean(axis=0)
-    a = np.radians(60.0)
+    a = np.radians(deg)
     Y = np.eye(4)
     Y[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
     Y[:3, 3] = centre - Y[:3, :3] @ centre
-    M = head_motion_transform(3.0, 5.0, centre, np.random.default_rng(3)) @ Y
+    M = head_motion_transform(3.0, 5.0, centre, np.random.default_rng(seed)) @ Y
     M[0, 3] -= (M[:3, :3] @ face + M[:3, 3] - face)[0]  # the face stays in the sensor's view
-    src, tgt, truth = scan_pair("neutral", "smile", head_motion=M, rng=3)
+    return scan_pair("neutral", expression, head_motion=M, rng=seed)
+
+
+def test_a_sixty_degree_head_turn_converges():
+    """A yaw of 60 deg about a point behind the face: the centroid start falls into a wrong
+    minimum; the turned starts about the vertical axis (restart_turns), ranked by overlap, find
+    the head; with restart_turns=1 (the starts before) they do not."""
+    src, tgt, truth = _head_turn(60.0, "smile", 3)
     res = align(src, tgt, rng=0)
     rot, tr = motion_error(res.T_target_source, truth.T_target_source, tgt.xyz.mean(axis=0))
     assert rot < 0.5 and tr < 1.0, (rot, tr)
@@ -471,18 +477,44 @@ def test_a_sixty_degree_head_turn_converges():
         align(src, tgt, RegistrationConfig(restart_turns=0))
 
 
-def test_candidates_turn_about_the_vertical_axis():
-    from facecloud.registration.starts import candidates
+def test_a_seventy_degree_head_turn_with_the_jaw_open_converges():
+    """At 70 deg the sensor sees another part of the face: the centroids of the two scans are
+    far from corresponding, and starts turned about the source centroid put onto the target's
+    land in wrong minima; turned about the head's axis (turn_axis) one reaches the head."""
+    src, tgt, truth = _head_turn(70.0, "jaw_open", 4)
+    res = align(src, tgt, rng=0)
+    rot, tr = motion_error(res.T_target_source, truth.T_target_source, tgt.xyz.mean(axis=0))
+    assert rot < 0.5 and tr < 1.0, (rot, tr)
+    assert res.restarts >= 1
 
-    pts = np.random.default_rng(0).normal(size=(200, 3)) * [40.0, 50.0, 20.0] + [0, 0, 600.0]
+
+def test_candidates_turn_about_the_head_axis():
+    """The turned starts put the source's turn axis on the target's and turn about it (y)."""
+    from facecloud.registration.starts import candidates, turn_axis
+
+    gen = np.random.default_rng(0)
+    # a face-like arc: 100 deg of a vertical cylinder of radius 80 about x = 10, z = 680
+    phi = np.radians(gen.uniform(-50, 50, 400))
+    y = gen.uniform(-60, 60, 400)
+    pts = np.column_stack([10 - 80 * np.sin(phi), y, 680 - 80 * np.cos(phi)])
+    pts += gen.normal(scale=0.2, size=pts.shape)
+    axis = turn_axis(pts)
+    np.testing.assert_allclose(axis[[0, 2]], [10, 680], atol=0.5)
+    assert axis[1] == pytest.approx(pts[:, 1].mean())
     first = np.eye(4)
     out = candidates(pts, pts, first, 25.0, turns=3)
     assert len(out) == 4 + 6 + 2
     angles = [rotation_angle_deg(T) for T in out[4:10]]
     np.testing.assert_allclose(angles, [25, 25, 50, 50, 75, 75], atol=1e-9)
-    for T in out[4:10]:  # about the y axis, through the centroid
+    for T in out[4:10]:  # about the y axis, through the turn axis
         np.testing.assert_allclose(T[:3, 1], [0, 1, 0], atol=1e-12)
+        np.testing.assert_allclose(T[:3, :3] @ axis + T[:3, 3], axis, atol=1e-9)
+    for T in out[10:]:  # the nods: about x through the centroid
+        np.testing.assert_allclose(T[:3, 0], [1, 0, 0], atol=1e-12)
         np.testing.assert_allclose(T[:3, :3] @ pts.mean(0) + T[:3, 3], pts.mean(0), atol=1e-9)
+    # a plane does not curve about an axis: the centroid
+    flat = np.column_stack([gen.uniform(-50, 50, 300), gen.uniform(-50, 50, 300), np.full(300, 600.0)])
+    np.testing.assert_allclose(turn_axis(flat), flat.mean(axis=0))
 
 
 def test_landmark_start_is_robust_to_wrong_pairs(rng):

@@ -191,12 +191,14 @@ class RegistrationConfig:
         "a result with a larger inlier RMSE (target spacings) is not satisfactory: try another start",
     )
     max_restarts: int = setting(
-        4, "extra starts (principal axes, turned centroid starts) refined at most (count)"
+        4, "extra starts (principal axes, head turns, nods) refined at most (count)"
     )
-    restart_angle_deg: float = setting(25.0, "turn of the turned centroid starts (degrees)")
+    restart_angle_deg: float = setting(
+        25.0, "step of the head-turn starts and angle of the nod starts (degrees)"
+    )
     restart_turns: int = setting(
         3,
-        "turned starts per side about the vertical axis, at 1, 2, ... times restart_angle_deg (count; large head turns)",
+        "head-turn starts per side, about the vertical axis the face curves around, at 1, 2, ... times restart_angle_deg (count; large head turns)",
     )
 
 

@@ -5,9 +5,10 @@ centroid (``initial = "identity"``: no move). A result is satisfactory when
 its ``fitness >= min_fitness`` and ``inlier_rmse <= max_rmse_spacings``
 target spacings. When it is not (the paper: "if the result is not
 satisfactory, another iteration of Global face motion should be made"), the
-candidate starts (:func:`candidates`: the four principal-axes alignments; the
-first start turned about the cloud frame's vertical axis, a head turning, by
-+-``k * restart_angle_deg`` for ``k = 1 .. restart_turns``, and about its
+candidate starts (:func:`candidates`: the four principal-axes alignments; head
+turns, the source's turn axis (:func:`turn_axis`, vertical in the cloud frame)
+put on the target's and turned about it by +-``k * restart_angle_deg`` for
+``k = 1 .. restart_turns``; the first start turned about the cloud frame's
 horizontal axis by +-``restart_angle_deg``) each run the coarse stage, are
 ranked by how much of the coarse sample then lies on the target
 (:func:`overlap_score`, point to point), poses the first start or a better
@@ -41,7 +42,7 @@ from facecloud.registration.stages import Stages, build_stages
 from facecloud.registration.system import MIN_POINTS
 from facecloud.registration.target import PreparedTarget, checked_xyz, prepare_target
 
-__all__ = ["align", "candidates", "check_config", "landmark_start", "overlap_score"]
+__all__ = ["align", "candidates", "check_config", "landmark_start", "overlap_score", "turn_axis"]
 
 
 def align(
@@ -206,11 +207,15 @@ def candidates(
     angle_deg: float,
     turns: int = 1,
 ) -> list[NDArray[np.float64]]:
-    """Alternative starts: principal axes (4 sign choices), then ``first`` turned about its centroid.
+    """Alternative starts (4, 4): principal axes (4 sign choices), head turns, then ``first`` nodded.
 
-    The turns: about the cloud frame's y axis (the vertical of a range image, a
-    head turning) by ``+-k * angle_deg`` for ``k = 1 .. turns``, then about its x
-    axis (a nod) by ``+-angle_deg``.
+    ``src``, ``tgt``: (n, 3), (m, 3) the clouds (cloud frame, y vertical).
+    The head turns: the source's turn axis (:func:`turn_axis`) onto the
+    target's, turned about it by ``+-k * angle_deg`` for ``k = 1 .. turns``
+    (a head turns about a vertical axis behind the face, not about the
+    centroid of what the sensor sees of it). The nods: ``first`` turned about
+    the cloud frame's x axis through the moved source centroid by
+    ``+-angle_deg``.
     """
     cs, ct = src.mean(axis=0), tgt.mean(axis=0)
     Vs = np.linalg.eigh(np.cov((src - cs).T))[1]
@@ -223,17 +228,43 @@ def candidates(
         T[:3, :3] = R
         T[:3, 3] = ct - R @ cs
         out.append(T)
-    c = first[:3, :3] @ cs + first[:3, 3]
     x_axis, y_axis = np.eye(3)[:2]
-    turned = [(y_axis, k * angle_deg) for k in range(1, max(turns, 1) + 1)] + [(x_axis, angle_deg)]
-    for axis, angle in turned:
+    ps, pt = turn_axis(src), turn_axis(tgt)
+    for k in range(1, max(turns, 1) + 1):
         for sign in (1, -1):
-            dR = Rotation.from_rotvec(sign * np.radians(angle) * axis).as_matrix()
-            step = np.eye(4)
-            step[:3, :3] = dR
-            step[:3, 3] = c - dR @ c
-            out.append(step @ first)
+            T = np.eye(4)
+            T[:3, :3] = Rotation.from_rotvec(sign * np.radians(k * angle_deg) * y_axis).as_matrix()
+            T[:3, 3] = pt - T[:3, :3] @ ps
+            out.append(T)
+    c = first[:3, :3] @ cs + first[:3, 3]
+    for sign in (1, -1):
+        dR = Rotation.from_rotvec(sign * np.radians(angle_deg) * x_axis).as_matrix()
+        step = np.eye(4)
+        step[:3, :3] = dR
+        step[:3, 3] = c - dR @ c
+        out.append(step @ first)
     return out
+
+
+def turn_axis(points: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A point (3,) on the vertical (y) axis the cloud's surface curves around: a head's turn axis.
+
+    ``points``: (n, 3), y vertical. The axis is the centre of the circle
+    fitted (least squares, algebraic) to the points' x-z projection: a face's
+    horizontal sections are arcs about the head. Its y is the points' mean
+    y. When the points do not curve about a vertical axis (the circle's
+    radius beyond 10 times their RMS spread in x-z, or no circle: a line in
+    x-z), the centroid.
+    """
+    c = points.mean(axis=0)
+    x, z = points[:, 0] - c[0], points[:, 2] - c[2]
+    A = np.column_stack([x, z, np.ones_like(x)])
+    (a, b, f), _, rank, _ = np.linalg.lstsq(A, -(x * x + z * z), rcond=None)
+    r2 = (a * a + b * b) / 4.0 - f
+    spread2 = float(np.mean(x * x + z * z))
+    if rank < 3 or not np.isfinite(r2) or r2 <= 0 or r2 > 100.0 * spread2:
+        return c
+    return np.array([c[0] - a / 2.0, c[1], c[2] - b / 2.0])
 
 
 def landmark_start(
