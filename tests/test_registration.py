@@ -513,7 +513,9 @@ def test_candidates_turn_about_the_head_axis():
         np.testing.assert_allclose(T[:3, 0], [1, 0, 0], atol=1e-12)
         np.testing.assert_allclose(T[:3, :3] @ pts.mean(0) + T[:3, 3], pts.mean(0), atol=1e-9)
     # a plane does not curve about an axis: the centroid
-    flat = np.column_stack([gen.uniform(-50, 50, 300), gen.uniform(-50, 50, 300), np.full(300, 600.0)])
+    flat = np.column_stack(
+        [gen.uniform(-50, 50, 300), gen.uniform(-50, 50, 300), np.full(300, 600.0)]
+    )
     np.testing.assert_allclose(turn_axis(flat), flat.mean(axis=0))
 
 
