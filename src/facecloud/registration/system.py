@@ -85,7 +85,10 @@ def normal_equations(
     g = np.asarray(groups, dtype=np.intp)
     S = csr_matrix((w, (g, np.arange(len(g)))), shape=(n_groups, len(g)))
     i, j = _UPPER
-    upper = S @ (a[:, i] * a[:, j])  # the 21 distinct entries of each symmetric C
+    rows = np.empty((len(a), len(i)))  # the 21 distinct entries of each row's a a^T
+    for c in range(len(i)):  # column by column: 3x faster than a[:, i] * a[:, j]
+        np.multiply(a[:, i[c]], a[:, j[c]], out=rows[:, c])
+    upper = S @ rows
     C = np.empty((n_groups, 6, 6))
     C[:, i, j] = upper
     C[:, j, i] = upper
