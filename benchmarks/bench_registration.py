@@ -235,19 +235,21 @@ def run_truth(
     print(f"mean points per cloud: {np.mean(npts):.0f}")
     print(
         f"| pair | method | n | rot err mean / max (deg) | trans err mean / max (mm) "
-        f"| converged (<{success_deg} deg, <{success_mm} mm) | median time (ms) |"
+        f"| converged (<{success_deg} deg, <{success_mm} mm) | the others: deg / mm "
+        "| median time (ms) |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for (label, name), r in rows.items():
         x = np.array(r)
         ok = (x[:, 0] < success_deg) & (x[:, 1] < success_mm)
         good = x[ok] if ok.any() else x
+        missed = ", ".join(f"{e[0]:.2f} / {e[1]:.2f}" for e in x[~ok]) or "-"
         print(
             f"| {label} | {name} | {len(x)} | {good[:, 0].mean():.4f} / {good[:, 0].max():.4f} "
             f"| {good[:, 1].mean():.3f} / {good[:, 1].max():.3f} | {ok.sum()}/{len(x)} "
-            f"| {np.median(x[:, 2]) * 1e3:.0f} |"
+            f"| {missed} | {np.median(x[:, 2]) * 1e3:.0f} |"
         )
-    print("(errors over the converged runs only)")
+    print("(errors over the converged runs only; each run that did not converge on its own)")
 
 
 def run_interleaved(pairs, meths: dict[str, Method], reps: int = 3) -> None:
