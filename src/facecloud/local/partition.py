@@ -101,8 +101,7 @@ def detected(
     the two scans in two threads. The result does not depend on the order of
     the pair: swapped, it serves the pair swapped.
     """
-    use_anchors = match.method == "patch" and match.anchor > 0
-    if not (match.partition or given is not None or use_anchors):
+    if not _uses_landmarks(match, given):
         return None
 
     def detect(cloud: PointCloud, known: dict[str, NDArray[np.float64]]) -> Landmarks:
@@ -139,9 +138,9 @@ def constraints(
     clouds), and with ``detection.colour_dense`` also the gated pairs of the
     lips', eyes', brows' and nose's face-mesh points.
     """
-    founds = found or detected(src, tgt, match, detection, given)
-    if founds is None:
+    if not _uses_landmarks(match, given):
         return None
+    founds = found or detected(src, tgt, match, detection, given)
     use_anchors = match.method == "patch" and match.anchor > 0
     marks = given or ({}, {})
     lm, seen = [], []
@@ -177,6 +176,11 @@ def constraints(
         a_idx, a_pos = np.concatenate([a_idx, colour[1]]), np.concatenate([a_pos, colour[2]])
     anchors = (a_idx, a_pos) if use_anchors and len(a_idx) else None
     return Constraints(labels=labels, pins=pins, anchors=anchors)
+
+
+def _uses_landmarks(match: MatchConfig, given) -> bool:
+    """Whether the match uses landmarks: the partition, given landmarks, or the patches' anchors."""
+    return match.partition or given is not None or (match.method == "patch" and match.anchor > 0)
 
 
 def _file_names(marks: dict[str, NDArray[np.float64]]) -> set[str]:
