@@ -27,6 +27,19 @@ def test_arrays_are_read_only_copies(rng):
         cloud.attributes["x"] = np.zeros(10)  # type: ignore[index]
 
 
+def test_read_only_arrays_of_another_cloud_are_shared_and_the_rest_copied(rng):
+    base = PointCloud(rng.normal(size=(10, 3)), attributes={"w": np.arange(10.0)})
+    again = base.replace(normals=np.tile([0.0, 0.0, 1.0], (10, 1)))
+    assert again.xyz is base.xyz and again.attributes["w"] is base.attributes["w"]
+    for read_only_view in (False, True):
+        writable = rng.normal(size=(10, 3))
+        given = writable[:]  # a view: read-only, but its base can still be written
+        given.flags.writeable = not read_only_view
+        cloud = PointCloud(given, attributes={"w": given[:, 0]})
+        writable[0, 0] = 99.0
+        assert cloud.xyz[0, 0] != 99.0 and cloud.attributes["w"][0] != 99.0
+
+
 def test_select_keeps_every_attribute_in_step(rng):
     cloud = _cloud(rng)
     kept = np.array([3, 7, 7, 1])

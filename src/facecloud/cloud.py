@@ -45,6 +45,19 @@ def _frozen(arr: NDArray[Any]) -> NDArray[Any]:
     return arr
 
 
+def _owned(arr: NDArray[Any], given: Any) -> NDArray[Any]:
+    """``arr`` (converted from ``given``) as a cloud's read-only array.
+
+    An array that owns its data is kept when the conversion made it, or when it is
+    ``given`` itself and read-only (another cloud's array: nobody writes to it);
+    anything else (``given`` writable, or a view of data someone may still write)
+    is copied.
+    """
+    if arr.base is not None or (arr is given and arr.flags.writeable):
+        arr = arr.copy()
+    return _frozen(arr)
+
+
 @dataclass(frozen=True, eq=False)
 class Camera:
     """Pinhole intrinsics of a range sensor plus its pose in the cloud frame.
@@ -114,7 +127,9 @@ class PointCloud:
     camera : Camera or None
         The sensor that took the scan, when known.
 
-    Arrays are stored read-only; every operation returns a new cloud.
+    Arrays are stored read-only; every operation returns a new cloud. An array
+    given that is writable (or a view) is copied; a read-only one that owns its
+    data (another cloud's) is shared.
     """
 
     xyz: NDArray[np.float64]
@@ -126,7 +141,7 @@ class PointCloud:
     def __post_init__(self) -> None:
         xyz = as_points(self.xyz, "xyz")
         n = len(xyz)
-        object.__setattr__(self, "xyz", _frozen(xyz.copy() if xyz is self.xyz else xyz))
+        object.__setattr__(self, "xyz", _owned(xyz, self.xyz))
         for name in ("normals", "colors"):
             value = getattr(self, name)
             if value is None:
@@ -136,15 +151,15 @@ class PointCloud:
                 raise InputError(f"{name} has {len(arr)} rows but xyz has {n} points")
             if name == "colors" and arr.size and (arr.min() < 0.0 or arr.max() > 1.0):
                 raise InputError("colors must lie in [0, 1] (divide 8-bit colours by 255)")
-            object.__setattr__(self, name, _frozen(arr.copy() if arr is value else arr))
+            object.__setattr__(self, name, _owned(arr, value))
         attrs: dict[str, NDArray[Any]] = {}
         for key, value in dict(self.attributes).items():
-            arr = np.array(value)  # copy: the cloud owns its arrays
+            arr = np.asarray(value)
             if arr.ndim == 0 or len(arr) != n:
                 raise InputError(
                     f"attribute {key!r} has {arr.shape[:1] or 'no'} rows but xyz has {n} points"
                 )
-            attrs[str(key)] = _frozen(arr)
+            attrs[str(key)] = _owned(arr, value)
         object.__setattr__(self, "attributes", MappingProxyType(attrs))
 
     def __len__(self) -> int:

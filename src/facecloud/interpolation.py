@@ -284,15 +284,21 @@ class Segment:
 
     def frame(self, u: float, stabilize: bool = False) -> PointCloud:
         """The interpolated cloud at local time ``u`` in [0, 1] (``stabilize``: without ``T(u)``)."""
-        xyz = self.xyz0 + u * self.d_xyz
-        nrm = self.normals0 + u * self.d_normals
+        # the arrays are made in place and handed to the cloud read-only (no copies)
+        xyz = np.multiply(self.d_xyz, u)
+        xyz += self.xyz0
+        nrm = np.multiply(self.d_normals, u)
+        nrm += self.normals0
         nrm /= np.maximum(np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None], 1e-12)
         colors = None
         if self.colors0 is not None:
-            colors = np.clip(self.colors0 + u * self.d_colors, 0.0, 1.0)
+            colors = np.multiply(self.d_colors, u)
+            colors += self.colors0
+            np.clip(colors, 0.0, 1.0, out=colors)
         if not stabilize:  # move the arrays, then build the cloud once
             T = interpolate_rigid(self.T_target_source, u)
-            xyz = xyz @ T[:3, :3].T + T[:3, 3]
+            xyz = xyz @ T[:3, :3].T
+            xyz += T[:3, 3]
             nrm = nrm @ T[:3, :3].T
         attributes = {}
         if self.opacity0 is not None:
@@ -301,4 +307,7 @@ class Segment:
             attributes["opacity"] = opacity.astype(np.float32)
         if self.radius is not None:
             attributes["radius"] = self.radius.astype(np.float32)
+        for a in (xyz, nrm, colors, *attributes.values()):
+            if a is not None:
+                a.flags.writeable = False
         return PointCloud(xyz=xyz, normals=nrm, colors=colors, attributes=attributes)
