@@ -186,11 +186,14 @@ class PointCloud:
         idx = np.asarray(kept)
         if idx.dtype == bool and idx.shape != (len(self),):
             raise InputError(f"mask has shape {idx.shape}, cloud has {len(self)} points")
+        def take(a: NDArray[Any] | None) -> NDArray[Any] | None:
+            return None if a is None else _frozen(a[idx])  # new (or a view, which is copied)
+
         return PointCloud(
-            xyz=self.xyz[idx],
-            normals=None if self.normals is None else self.normals[idx],
-            colors=None if self.colors is None else self.colors[idx],
-            attributes={k: v[idx] for k, v in self.attributes.items()},
+            xyz=take(self.xyz),
+            normals=take(self.normals),
+            colors=take(self.colors),
+            attributes={k: take(v) for k, v in self.attributes.items()},
             camera=self.camera,
         )
 
@@ -202,8 +205,8 @@ class PointCloud:
         R, t = T[:3, :3], T[:3, 3]
         return dataclasses.replace(
             self,
-            xyz=self.xyz @ R.T + t,
-            normals=None if self.normals is None else self.normals @ R.T,
+            xyz=_frozen(self.xyz @ R.T + t),
+            normals=None if self.normals is None else _frozen(self.normals @ R.T),
             camera=None if self.camera is None else self.camera.transformed(T),
         )
 
