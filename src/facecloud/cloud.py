@@ -186,6 +186,7 @@ class PointCloud:
         idx = np.asarray(kept)
         if idx.dtype == bool and idx.shape != (len(self),):
             raise InputError(f"mask has shape {idx.shape}, cloud has {len(self)} points")
+
         def take(a: NDArray[Any] | None) -> NDArray[Any] | None:
             return None if a is None else _frozen(a[idx])  # new (or a view, which is copied)
 

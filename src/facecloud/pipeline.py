@@ -337,15 +337,21 @@ def segment(
         source, tgt = source.replace(colors=None), tgt.replace(colors=None)
     marks = _landmarks_in(landmarks, T_source_target)
     spacing = median_spacing(tgt.xyz, neighbours=None if neighbours is None else neighbours[1])
+    tgt_tree = None
     if mc.crossfade and not same:  # both scans' points, each moving along its own motion
+        from facecloud.local.search import KDTreeIndex
+
+        with ThreadPoolExecutor(max_workers=2) as pool:  # one index each, for every stage
+            indexes = tuple(pool.map(KDTreeIndex, (source.xyz, tgt.xyz)))
         (fwd, landed), (bwd, back) = both_ways(
-            source, tgt, config.match, config.landmarks, mc, rng, marks, neighbours
+            source, tgt, config.match, config.landmarks, mc, rng, marks, neighbours, indexes
         )
-        extra = backward(tgt, bwd, back, landed, source, spacing, mc)
+        extra = backward(tgt, bwd, back, landed, source, spacing, mc, indexes[0].tree)
+        tgt_tree = indexes[1].tree
     else:
         fwd, landed = _local(source, tgt, config, rng, marks, neighbours)
         extra = target_only(source, tgt, fwd, landed, config.match, mc, spacing)
-    vanish = vanishing(landed, tgt, spacing, mc)
+    vanish = vanishing(landed, tgt, spacing, mc, tgt_tree)
     swap = None
     if mc.crossfade:
         forward = digests[0] <= digests[1]

@@ -129,6 +129,7 @@ def backward(
     source: PointCloud,
     spacing: float,
     morph: MorphConfig,
+    source_tree: cKDTree | None = None,
 ) -> TargetOnly:
     """Every target point, moving backward along its own motion onto the source (the cross-fade).
 
@@ -144,11 +145,11 @@ def backward(
     source point (``spacing``: the target's median spacing). Of the first kind,
     those the source's surface hides from its sensor (:func:`hidden_by`: the
     inside of a mouth that opens) have no place on it to come from: they wait
-    where they are.
+    where they are. ``source_tree``: a k-d tree of ``source.xyz``, built when not given.
     """
     d, _ = cKDTree(landed).query(target.xyz, k=1, workers=-1)
     uncovered = d > morph.blank_spacings * spacing
-    tree = cKDTree(source.xyz)
+    tree = cKDTree(source.xyz) if source_tree is None else source_tree
     alone = np.flatnonzero(uncovered)
     held = np.zeros(len(target), dtype=bool)
     if len(alone):

@@ -109,6 +109,7 @@ def detect_landmarks(
     cloud: PointCloud,
     config: LandmarkConfig | None = None,
     border: NDArray[np.bool_] | None = None,
+    tree: cKDTree | None = None,
 ) -> Landmarks:
     """The 9 landmarks (name -> (3,) position in the cloud's frame, mm) of a face scan with normals.
 
@@ -137,6 +138,8 @@ def detect_landmarks(
     The returned :class:`Landmarks` name in ``observed`` the landmarks read
     off a rim or hole the scan shows.
 
+    ``tree``: a k-d tree of ``cloud.xyz``, built when not given.
+
     Raises :class:`InputError` when the cloud has no normals or fewer than
     24 points, ``border`` has the wrong shape, the method is unknown, or
     (``"crease"``) a window is empty.
@@ -148,7 +151,7 @@ def detect_landmarks(
     F = face_frame(cloud)
     if len(xyz) < 24:
         raise InputError(f"landmark detection needs a face scan, got {len(xyz)} points")
-    tree = cKDTree(xyz)
+    tree = cKDTree(xyz) if tree is None else tree
     spacing = median_spacing(xyz, tree)
     tip = _nose_tip(xyz, F, tree, cfg.central_mm)
     out = {"nose_tip": tip}
@@ -320,7 +323,10 @@ def _crease_ends(
 
 
 def landmark_points(
-    cloud: PointCloud, landmarks: dict[str, NDArray[np.float64]], names=LANDMARKS
+    cloud: PointCloud,
+    landmarks: dict[str, NDArray[np.float64]],
+    names=LANDMARKS,
+    tree: cKDTree | None = None,
 ) -> NDArray[np.intp]:
     """(len(names),) index of the cloud's point that carries each landmark.
 
@@ -329,8 +335,9 @@ def landmark_points(
     point at least half a spacing above it (in the face frame) and
     ``lip_lower_inner`` the nearest half a spacing below it, within 3
     spacings; a point of the other lip would travel with the other lip.
+    ``tree``: a k-d tree of ``cloud.xyz``, built when not given.
     """
-    tree = cKDTree(cloud.xyz)
+    tree = cKDTree(cloud.xyz) if tree is None else tree
     up_axis = face_frame(cloud)[1]
     reach = 3.0 * median_spacing(cloud.xyz, tree)
     out = []

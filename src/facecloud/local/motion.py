@@ -147,10 +147,12 @@ def both_ways(
     rng: np.random.Generator | int | None = None,
     landmarks: tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]] | None = None,
     neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] | None = None,
+    indexes: tuple[KDTreeIndex, KDTreeIndex] | None = None,
 ) -> tuple[tuple[LocalMap, NDArray[np.float64]], tuple[LocalMap, NDArray[np.float64]]]:
     """The local motion of ``src`` onto ``tgt`` and that of ``tgt`` onto ``src``.
 
-    Arguments as for :func:`local_motion`. Returns ``((forward, landed),
+    Arguments as for :func:`local_motion`; ``indexes``: k-d tree indexes of
+    ``src.xyz`` and ``tgt.xyz``, built when not given. Returns ``((forward, landed),
     (backward, back))``: the increments and landings (n, 3) of the source's
     points and those (m, 3) of the target's. With ``match.symmetric`` (beyond
     the paper) each is :func:`fuse`'s mean of its own estimate and the inverse
@@ -159,7 +161,7 @@ def both_ways(
     Raises :class:`~facecloud.errors.InputError` for an unknown method.
     """
     _check_method(match)
-    args = (src, tgt, match, detection, interpolation, rng, landmarks, neighbours)
+    args = (src, tgt, match, detection, interpolation, rng, landmarks, neighbours, indexes)
     with ThreadPoolExecutor(max_workers=2) as pool:  # k-d tree queries release the GIL
         (fwd, landed, again_f), (bwd, back, again_b) = _estimates(pool, *args)
         if not match.symmetric:
@@ -181,7 +183,9 @@ def _check_method(match: MatchConfig) -> None:
         raise InputError(f"match.method must be one of {sorted(METHODS)}, got {match.method!r}")
 
 
-def _estimates(pool, src, tgt, match, detection, interpolation, rng, landmarks, neighbours):
+def _estimates(
+    pool, src, tgt, match, detection, interpolation, rng, landmarks, neighbours, indexes=None
+):
     """:func:`_one_way` of ``src`` onto ``tgt`` and of ``tgt`` onto ``src``, in ``pool``'s
     two threads.
 
@@ -192,7 +196,10 @@ def _estimates(pool, src, tgt, match, detection, interpolation, rng, landmarks, 
 
     gen_f, gen_b = as_rng(rng).spawn(2)  # one generator per direction: the threads interleave
     final = not match.symmetric
-    found = detected(src, tgt, match, detection, landmarks)  # once, for both directions
+    if indexes is None:
+        indexes = tuple(pool.map(KDTreeIndex, (src.xyz, tgt.xyz)))
+    trees = indexes[0].tree, indexes[1].tree
+    found = detected(src, tgt, match, detection, landmarks, trees)  # once, for both directions
     ways = [
         (src, tgt, match, detection, interpolation, gen_f, landmarks, neighbours, final, found),
         (
@@ -207,7 +214,8 @@ def _estimates(pool, src, tgt, match, detection, interpolation, rng, landmarks, 
             _swapped(found),
         ),
     ]
-    return list(pool.map(lambda a: _one_way(*a), ways))
+    each = (indexes, indexes[::-1])  # (the way's source, its target)
+    return list(pool.map(lambda a, ix: _one_way(*a, indexes=ix), ways, each))
 
 
 def fuse(
@@ -273,19 +281,31 @@ class _Search:
 
 
 def _one_way(
-    src, tgt, match, detection, interpolation, rng, landmarks, neighbours, final=True, found=None
+    src,
+    tgt,
+    match,
+    detection,
+    interpolation,
+    rng,
+    landmarks,
+    neighbours,
+    final=True,
+    found=None,
+    indexes=None,
 ):
     """The motion of ``src`` onto ``tgt`` alone: (increments, landing (n, 3), :class:`_Search`).
 
     With ``final`` the last search's. Without it, when the field is smoothed, the
     smoothed field's landing and the map it was smoothed from (whose ``weight``
     are the confidences): the estimate :func:`fuse` averages before the last search.
-    ``found``: the pair's detected landmarks (:func:`~facecloud.local.partition.detected`).
+    ``found``: the pair's detected landmarks (:func:`~facecloud.local.partition.detected`);
+    ``indexes``: k-d tree indexes of ``src.xyz`` and ``tgt.xyz`` (built when not given).
     """
-    cons = constraints(src, tgt, match, detection, landmarks, found)
+    source_tree = None if indexes is None else indexes[0].tree
+    cons = constraints(src, tgt, match, detection, landmarks, found, source_tree)
     nb_src, nb_tgt = neighbours or (None, None)
     sp = median_spacing(src.xyz, neighbours=nb_src)
-    index = KDTreeIndex(tgt.xyz)  # the target's tree, searched by every pass below
+    index = KDTreeIndex(tgt.xyz) if indexes is None else indexes[1]  # searched by every pass
     deformed = METHODS[match.method](src, tgt, match, cons, sp, index, rng)
     labels = None if cons is None else cons.labels
     shared = dict(labels=labels, spacing=sp, target_index=index, target_neighbours=nb_tgt)

@@ -93,24 +93,26 @@ def detected(
     match: MatchConfig,
     detection: LandmarkConfig,
     given: tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]] | None = None,
+    trees: tuple[cKDTree, cKDTree] | None = None,
 ) -> tuple[Landmarks, Landmarks] | None:
     """The landmarks :func:`constraints` detects on (``src``, ``tgt``), or None when it uses none.
 
     Arguments as for :func:`constraints`. Each scan's are empty when ``given``
     names them all; else :func:`facecloud.local.landmarks.detect_landmarks`,
-    the two scans in two threads. The result does not depend on the order of
-    the pair: swapped, it serves the pair swapped.
+    the two scans in two threads (``trees``: k-d trees of their points, built
+    when not given). The result does not depend on the order of the pair:
+    swapped, it serves the pair swapped.
     """
     if not _uses_landmarks(match, given):
         return None
 
-    def detect(cloud: PointCloud, known: dict[str, NDArray[np.float64]]) -> Landmarks:
+    def detect(cloud: PointCloud, known: dict[str, NDArray[np.float64]], tree) -> Landmarks:
         if all(k in known for k in LANDMARKS):
             return Landmarks()
-        return detect_landmarks(cloud, detection)
+        return detect_landmarks(cloud, detection, tree=tree)
 
     with ThreadPoolExecutor(max_workers=2) as pool:  # the two scans at once
-        a, b = pool.map(detect, (src, tgt), given or ({}, {}))
+        a, b = pool.map(detect, (src, tgt), given or ({}, {}), trees or (None, None))
     return a, b
 
 
@@ -121,6 +123,7 @@ def constraints(
     detection: LandmarkConfig,
     given: tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]] | None = None,
     found: tuple[Landmarks, Landmarks] | None = None,
+    source_tree: cKDTree | None = None,
 ) -> Constraints | None:
     """The landmark constraints of one pair, or None when the match uses none.
 
@@ -128,7 +131,8 @@ def constraints(
     landmarks (source's, target's, in that frame) from a file, or from colour
     (:class:`~facecloud.local.colour.ColourLandmarks`, a file's names merged
     in); names they lack are detected (:func:`detected`), unless ``found``
-    holds what :func:`detected` returned for this pair already.
+    holds what :func:`detected` returned for this pair already (``source_tree``: a
+    k-d tree of ``src.xyz``, built when not given).
     Landmarks are used when ``match.partition`` is set, landmarks
     are given, or the "patch" method anchors (``match.anchor > 0``); the
     partition labels when ``match.partition`` is set or landmarks come from a
@@ -151,7 +155,7 @@ def constraints(
     names = tuple(_file_names(m) for m in marks)
     if match.partition or any(names):  # a landmark file asks for the paper's partition
         labels = (partition(src, lm[0]).astype(np.int64), partition(tgt, lm[1]).astype(np.int64))
-    idx = landmark_points(src, lm[0])
+    idx = landmark_points(src, lm[0], tree=source_tree)
     pins = (idx, np.array([lm[1][k] for k in LANDMARKS]))
     colour = _colour_anchors(src, tgt, marks, match, detection)
     noses = float(np.linalg.norm(lm[0]["nose_tip"] - lm[1]["nose_tip"]))
