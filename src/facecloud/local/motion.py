@@ -44,19 +44,21 @@ Guess = Callable[
         MatchConfig,
         Constraints | None,
         float,
-        KDTreeIndex,
+        tuple[KDTreeIndex | None, KDTreeIndex],
         np.random.Generator | int | None,
     ],
     PointCloud | None,
 ]
+"""(source, target, match settings, constraints, spacing, (the source's k-d tree index or
+None, the target's), rng) -> the deformed source, or None."""
 
 
-def _paper(src, tgt, match, cons, spacing, index, rng) -> PointCloud | None:
+def _paper(src, tgt, match, cons, spacing, indexes, rng) -> PointCloud | None:
     """The paper: no guess, the correct corresponding points from the rigidly aligned source."""
     return None
 
 
-def _deform(src, tgt, match, cons, spacing, index, rng) -> PointCloud | None:
+def _deform(src, tgt, match, cons, spacing, indexes, rng) -> PointCloud | None:
     """An embedded deformation graph, pinned on the landmarks and within the partition labels."""
     from facecloud.local.deform import fit_deformation
 
@@ -73,7 +75,7 @@ def _deform(src, tgt, match, cons, spacing, index, rng) -> PointCloud | None:
     return src.replace(xyz=xyz, normals=nrm)
 
 
-def _patch(src, tgt, match, cons, spacing, index, rng) -> PointCloud | None:
+def _patch(src, tgt, match, cons, spacing, indexes, rng) -> PointCloud | None:
     """Coarse-to-fine local rigid patches, anchored on the trusted landmark pairs."""
     from facecloud.local.patch import carry_field, patch_field
     from facecloud.preprocess import find_boundary
@@ -85,12 +87,13 @@ def _patch(src, tgt, match, cons, spacing, index, rng) -> PointCloud | None:
         tgt.normals,
         spacing,
         match,
-        target_tree=index.tree,
+        target_tree=indexes[1].tree,
+        source_tree=None if indexes[0] is None else indexes[0].tree,
         rng=rng,
         source_colors=src.colors,
         target_colors=tgt.colors,
         anchors=None if cons is None else cons.anchors,
-        target_border=find_boundary(tgt, depth_jump=10.0 * spacing, tree=index.tree),
+        target_border=find_boundary(tgt, depth_jump=10.0 * spacing, tree=indexes[1].tree),
     )
     width = max(match.patch_carry_spacings * spacing, match.patch_carry_min_mm)
     d = carry_field(src.xyz, src.xyz[sample], disp, width=width)
@@ -306,7 +309,8 @@ def _one_way(
     nb_src, nb_tgt = neighbours or (None, None)
     sp = median_spacing(src.xyz, neighbours=nb_src)
     index = KDTreeIndex(tgt.xyz) if indexes is None else indexes[1]  # searched by every pass
-    deformed = METHODS[match.method](src, tgt, match, cons, sp, index, rng)
+    source_index = None if indexes is None else indexes[0]
+    deformed = METHODS[match.method](src, tgt, match, cons, sp, (source_index, index), rng)
     labels = None if cons is None else cons.labels
     shared = dict(labels=labels, spacing=sp, target_index=index, target_neighbours=nb_tgt)
     h = interpolation.h

@@ -102,6 +102,7 @@ def patch_field(
     config: MatchConfig | None = None,
     *,
     target_tree: cKDTree | None = None,
+    source_tree: cKDTree | None = None,
     rng: np.random.Generator | int | None = None,
     source_colors: ArrayLike | None = None,
     target_colors: ArrayLike | None = None,
@@ -138,6 +139,8 @@ def patch_field(
     target_border : (m,) bool, the target's border points (holes, image edge,
         depth jumps: :func:`facecloud.preprocess.find_boundary`), which no sample
         pairs with: their positions and normals are the scan's least reliable.
+    target_tree, source_tree : k-d trees of ``target_xyz`` and ``source_xyz``, built
+        when not given (the source's only for the photometric rows).
 
     Returns ``(displacement (s, 3), sample_index (s,))``: the displacement of
     each sampled source point; :func:`carry_field` spreads it to all points.
@@ -165,7 +168,9 @@ def patch_field(
         raise InputError(f"target_border must be ({len(tgt)},) bool, got {border.shape}")
     photo = None
     if cfg.patch_color > 0 and source_colors is not None and target_colors is not None:
-        photo = _Photometric(src, nrm, source_colors, tgt, tnrm, target_colors, idx, spacing, tree)
+        photo = _Photometric(
+            src, nrm, source_colors, tgt, tnrm, target_colors, idx, spacing, tree, source_tree
+        )
     levels = tuple(cfg.patch_levels_mm)
     per_level = np.broadcast_to(np.asarray(cfg.patch_iterations, dtype=int), (len(levels),))
     for R, n_it in zip(levels, per_level, strict=True):
@@ -225,13 +230,20 @@ class _Photometric:
     lands, on first use, and cached.
     """
 
-    def __init__(self, src, nrm, source_colors, tgt, tnrm, target_colors, idx, spacing, tree):
+    def __init__(
+        self, src, nrm, source_colors, tgt, tnrm, target_colors, idx, spacing, tree, source_tree
+    ):
         self.tgt, self.tnrm, self.tree, self.spacing = tgt, tnrm, tree, spacing
         self.ti = np.asarray(target_colors, float).mean(axis=1)
         self.ct, self.gt = np.zeros(len(tgt)), np.zeros((len(tgt), 3))
         self.done = np.zeros(len(tgt), dtype=bool)
         self.cs, _ = intensity_gradient(
-            src, nrm, np.asarray(source_colors, float).mean(axis=1), 2.0 * spacing, at=idx
+            src,
+            nrm,
+            np.asarray(source_colors, float).mean(axis=1),
+            2.0 * spacing,
+            at=idx,
+            tree=source_tree,
         )
 
     def at(self, j: NDArray[np.intp]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
