@@ -304,12 +304,11 @@ def _one_way(
     ``found``: the pair's detected landmarks (:func:`~facecloud.local.partition.detected`);
     ``indexes``: k-d tree indexes of ``src.xyz`` and ``tgt.xyz`` (built when not given).
     """
-    source_tree = None if indexes is None else indexes[0].tree
+    source_index, index = indexes or (None, KDTreeIndex(tgt.xyz))  # index: every pass's
+    source_tree = None if source_index is None else source_index.tree
     cons = constraints(src, tgt, match, detection, landmarks, found, source_tree)
     nb_src, nb_tgt = neighbours or (None, None)
     sp = median_spacing(src.xyz, neighbours=nb_src)
-    index = KDTreeIndex(tgt.xyz) if indexes is None else indexes[1]  # searched by every pass
-    source_index = None if indexes is None else indexes[0]
     deformed = METHODS[match.method](src, tgt, match, cons, sp, (source_index, index), rng)
     labels = None if cons is None else cons.labels
     shared = dict(labels=labels, spacing=sp, target_index=index, target_neighbours=nb_tgt)
