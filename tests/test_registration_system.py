@@ -79,8 +79,8 @@ def test_normal_equations_are_the_energy_derivatives(rng):
 
 
 def test_grouped_systems_are_the_single_systems_of_each_group(rng):
-    """Per-node systems (rows with any directions, a row in several groups) sum the same
-    rows as one system over each group's rows."""
+    """Per-node systems (rows with any directions, a row in several groups, each group's
+    twist about its own centre) sum the same rows as one system over each group's rows."""
     m, g = 60, 4
     p, d = rng.normal(size=(m, 3)), rng.normal(size=(m, 3))
     r, w = rng.normal(size=m), rng.uniform(0.0, 2.0, m)
@@ -91,6 +91,16 @@ def test_grouped_systems_are_the_single_systems_of_each_group(rng):
         Ck, bk = normal_equations(p[groups == k], d[groups == k], r[groups == k], w[groups == k])
         np.testing.assert_allclose(C[k], Ck, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(b[k], bk, rtol=1e-12, atol=1e-12)
+    # a row serving k groups with its own weight in each, each group's twist about its centre
+    gk = np.stack([groups, (groups + 1) % g], axis=1)
+    wk = rng.uniform(0.0, 2.0, (m, 2))
+    centres = rng.normal(size=(g, 3)) * 5.0
+    C, b = normal_equations(p, d, r, wk, groups=gk, n_groups=g, centres=centres)
+    for k in range(g):
+        row, col = np.nonzero(gk == k)
+        Ck, bk = normal_equations(p[row] - centres[k], d[row], r[row], wk[row, col])
+        np.testing.assert_allclose(C[k], Ck, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(b[k], bk, rtol=1e-10, atol=1e-10)
     # point to plane is the case d = n, r = (p - q) . n
     q = rng.normal(size=(m, 3))
     n = d / np.linalg.norm(d, axis=1, keepdims=True)

@@ -314,16 +314,19 @@ def _anchor_rows(X, blocks: list[Block], ok, pull, anchor: float) -> list[Block]
 def _node_twists(X, nodes, kn, w, blocks: list[Block], R: float, damping: float):
     """(M, 6) each node's damped Gauss-Newton twist (rotation, translation) about its centre.
 
-    One row per (point, node, block), eq. 1 about the node: one 6x6 system per
-    node, Levenberg-damped by ``damping`` times its trace (rotation scaled by R).
+    Every row of every block serves the ``k`` nodes blended at its sample (weights
+    ``w`` times the row's): eq. 1 about each node, one 6x6 system per node,
+    Levenberg-damped by ``damping`` times its trace (rotation scaled by R).
     """
-    k = kn.shape[1]
-    pk = np.concatenate([kn[at].ravel() for at, *_ in blocks])
-    pw = np.concatenate([(w[at] * v[:, None]).ravel() for at, _, _, v in blocks])
-    dirs = np.concatenate([np.repeat(d_, k, axis=0) for _, d_, _, _ in blocks])
-    rel = np.concatenate([(X[at][:, None, :] - nodes[kn[at]]).reshape(-1, 3) for at, *_ in blocks])
-    rr = np.concatenate([np.repeat(r_, k) for _, _, r_, _ in blocks])
-    C, b = normal_equations(rel, dirs, rr, pw, groups=pk, n_groups=len(nodes))
+    C, b = normal_equations(
+        np.concatenate([X[at] for at, *_ in blocks]),
+        np.concatenate([d_ for _, d_, _, _ in blocks]),
+        np.concatenate([r_ for _, _, r_, _ in blocks]),
+        np.concatenate([w[at] * v[:, None] for at, _, _, v in blocks]),
+        groups=np.concatenate([kn[at] for at, *_ in blocks]),
+        n_groups=len(nodes),
+        centres=nodes,
+    )
     diag = np.array([R * R] * 3 + [1.0] * 3)
     lam = damping * np.trace(C, axis1=1, axis2=2) / 6.0 + 1e-12
     C[:, np.arange(6), np.arange(6)] += lam[:, None] * diag

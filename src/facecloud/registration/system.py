@@ -44,6 +44,7 @@ def normal_equations(
     weights: ArrayLike,
     groups: ArrayLike | None = None,
     n_groups: int = 0,
+    centres: ArrayLike | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     r"""Normal equations ``C x = b`` of weighted rows linear in a small twist (paper eq. 1).
 
@@ -62,12 +63,19 @@ def normal_equations(
     Parameters
     ----------
     offsets, directions : (m, 3) float
-    residuals, weights : (m,) float
-    groups : (m,) int in ``[0, n_groups)`` or None
+    residuals : (m,) float
+    weights : (m,) float, or (m, k) with (m, k) ``groups``
+    groups : (m,) or (m, k) int in ``[0, n_groups)``, or None
         None: one system over all rows. Else one system per group, each
-        summing its own rows (a row may appear once per group it serves).
+        summing its own rows; with (m, k) row ``i`` serves the ``k`` groups
+        ``groups[i]``, with weight ``weights[i, j]`` in group ``groups[i, j]``.
     n_groups : int
         Number of groups (systems) when ``groups`` is given.
+    centres : (n_groups, 3) float or None
+        With ``groups``: each group's twist is about its own centre ``c_g``
+        (``p_i = offsets_i - c_g``), ``offsets`` sharing one origin. The rows'
+        products are formed once and moved to each centre,
+        ``a = [[I, -[c_g]_\times], [0, I]] a_0``.
 
     Returns
     -------
@@ -78,21 +86,36 @@ def normal_equations(
     d = np.asarray(directions, dtype=np.float64)
     r = np.asarray(residuals, dtype=np.float64)
     w = np.asarray(weights, dtype=np.float64)
+    c = None
+    if centres is not None:
+        c = np.asarray(centres, dtype=np.float64)
+        origin = c.mean(axis=0)  # small offsets keep the products well conditioned
+        p, c = p - origin, c - origin
     a = np.concatenate([np.cross(p, d), d], axis=1)  # (m, 6)
     if groups is None:
         aw = a * w[:, None]
         return aw.T @ a, -(aw.T @ r)
-    g = np.asarray(groups, dtype=np.intp)
-    S = csr_matrix((w, (g, np.arange(len(g)))), shape=(n_groups, len(g)))
+    g = np.asarray(groups, dtype=np.intp).reshape(len(a), -1)
+    k = g.shape[1]
+    rows_of = np.repeat(np.arange(len(a)), k)
+    S = csr_matrix((w.reshape(-1), (g.reshape(-1), rows_of)), shape=(n_groups, len(a)))
     i, j = _UPPER
     rows = np.empty((len(a), len(i)))  # the 21 distinct entries of each row's a a^T
-    for c in range(len(i)):  # column by column: 3x faster than a[:, i] * a[:, j]
-        np.multiply(a[:, i[c]], a[:, j[c]], out=rows[:, c])
+    for col in range(len(i)):  # column by column: 3x faster than a[:, i] * a[:, j]
+        np.multiply(a[:, i[col]], a[:, j[col]], out=rows[:, col])
     upper = S @ rows
     C = np.empty((n_groups, 6, 6))
     C[:, i, j] = upper
     C[:, j, i] = upper
-    return C, -(S @ (a * r[:, None]))
+    b = -(S @ (a * r[:, None]))
+    if c is None:
+        return C, b
+    L = np.zeros((n_groups, 6, 6))  # a = L a_0: the cross term -[c]_x d
+    L[:, [0, 1, 2, 3, 4, 5], [0, 1, 2, 3, 4, 5]] = 1.0
+    L[:, 0, 4], L[:, 0, 5] = c[:, 2], -c[:, 1]
+    L[:, 1, 3], L[:, 1, 5] = -c[:, 2], c[:, 0]
+    L[:, 2, 3], L[:, 2, 4] = c[:, 1], -c[:, 0]
+    return L @ C @ L.transpose(0, 2, 1), np.einsum("gij,gj->gi", L, b)
 
 
 _UPPER = np.triu_indices(6)
