@@ -559,3 +559,20 @@ def test_real_kinect_scan_against_itself_moved(rng):
     rot, tr = motion_error(res.T_target_source, T_true, face.transform(T_true).xyz.mean(axis=0))
     assert rot < 0.01 and tr < 0.02, (rot, tr)
     assert res.fitness > 0.99
+
+
+def test_icp_settled_at_a_real_sensors_noise_counts_as_converged(monkeypatch):
+    """Two real Kinect captures of one face, another expression: ICP's last steps jitter at
+    the depth noise (0.001-0.004 deg, a few um) above the tolerance; the run has settled
+    and the result says converged. The pose is the same either way."""
+    from facecloud.io import read
+    from facecloud.registration import icp
+
+    folder = DATA / "rap3df" / "subject_1NDPQ4Y"
+    src, tgt = (read(need(folder / f"{name}_depth.png")) for name in ("front", "0Z4ARAV"))
+    settled = align(src, tgt, rng=0)
+    assert settled.converged and settled.fitness > 0.6
+    monkeypatch.setattr(icp, "SETTLE_SPACINGS", 0.0)  # the tolerance alone
+    strict = align(src, tgt, rng=0)
+    assert not strict.converged
+    assert np.array_equal(strict.T_target_source, settled.T_target_source)

@@ -3,7 +3,9 @@
 One run iterates from a start pose with a correspondence distance shrinking
 from ``d_start`` to ``d_end`` (``shrink`` per iteration after the first two)
 and stops when a step falls below the tolerance at the final distance, or
-when the poses cycle (stopped at the cycle's mean).
+when the poses cycle (stopped at the cycle's mean). A run that reaches its
+iteration limit counts as converged when its last poses have settled at the
+sensor's noise (:data:`SETTLE_ITERATIONS`, :data:`SETTLE_SPACINGS`).
 """
 
 from __future__ import annotations
@@ -28,7 +30,14 @@ from facecloud.registration.system import (
 from facecloud.registration.target import PreparedTarget, workers
 from facecloud.registration.weighting import rigid_weights
 
-__all__ = ["Run", "RunFailed", "run_icp"]
+__all__ = ["SETTLE_ITERATIONS", "SETTLE_SPACINGS", "Run", "RunFailed", "run_icp"]
+
+SETTLE_ITERATIONS = 8
+"""a run at its iteration limit whose last this many poses at the final distance ..."""
+SETTLE_SPACINGS = 0.05
+"""... all lie within this many target spacings of its last pose (a point at the sample's
+RMS radius and the sample's centroid moved by no more) has settled: its steps are the
+noise of the pairs changing, not a motion still under way"""
 
 
 class RunFailed(DegenerateError):
@@ -61,6 +70,8 @@ def run_icp(
 
     Stops when a step is below ``tolerance`` (rad; the translation in units
     of the sample's RMS radius; default ``cfg.tolerance``) at the final distance.
+    ``converged``: that, a cycle of poses, or poses settled at the iteration limit
+    (:data:`SETTLE_SPACINGS`).
     ``rigid``: apply the rigid weighting (:func:`rigid_weights`). ``score``:
     the mean squared residual, truncated at the distance, of the last iteration.
     Raises RunFailed when too few pairs are left or their geometry is degenerate.
@@ -106,6 +117,9 @@ def run_icp(
                 break
         # coarse to fine: shrink every iteration after the first two; settled early = go to the finest
         d_max = d_end if small else max(d_end, d_max * cfg.shrink) if it > 2 else d_max
+    if not converged and len(history) >= SETTLE_ITERATIONS:
+        window = history[-SETTLE_ITERATIONS:]
+        converged = _spread(window, c, src.radius) < SETTLE_SPACINGS * s
     return Run(orthonormalize(T), it, converged, score)
 
 
@@ -186,12 +200,21 @@ def _cycle_length(
     T = history[-1]
     for lag in (2, 3, 4):
         if len(history) > lag:
-            E = T @ np.linalg.inv(history[-1 - lag])
-            moved = np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec()) * radius
-            moved += np.linalg.norm(E[:3, :3] @ c + E[:3, 3] - c)
-            if moved < 0.2 * step:
+            if _moved(T @ np.linalg.inv(history[-1 - lag]), c, radius) < 0.2 * step:
                 return lag
     return 0
+
+
+def _spread(history: list[NDArray[np.float64]], c: NDArray[np.float64], radius: float) -> float:
+    """How far the poses ``history`` lie from the last one, at most (:func:`_moved`)."""
+    return max(_moved(history[-1] @ np.linalg.inv(P), c, radius) for P in history[:-1])
+
+
+def _moved(E: NDArray[np.float64], c: NDArray[np.float64], radius: float) -> float:
+    """How far the motion ``E`` (4, 4) moves things: its arc length at ``radius`` plus the
+    shift of the point ``c``."""
+    turn = np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec()) * radius
+    return float(turn + np.linalg.norm(E[:3, :3] @ c + E[:3, 3] - c))
 
 
 def _mean_pose(Ts: list[NDArray[np.float64]]) -> NDArray[np.float64]:

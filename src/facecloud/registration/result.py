@@ -29,7 +29,9 @@ class RegistrationResult:
         The last update fell below ``config.tolerance`` (rotation in radians,
         translation in units of the source sample's RMS radius) before
         ``config.max_iterations``, or ICP settled into a cycle of poses
-        (stopped at their mean).
+        (stopped at their mean), or its last poses at the iteration limit lie
+        within :data:`~facecloud.registration.icp.SETTLE_SPACINGS` target
+        spacings of each other (steps at the sensor's noise).
     iterations : int
         ICP iterations of the returned result's fine stage (with the wide
         rigid kernel: the narrow pass's and the continuation's together).
