@@ -199,9 +199,11 @@ def _cycle_length(
     """A lag 2..4 at which the pose came back to within a fifth of the last step, else 0."""
     T = history[-1]
     for lag in (2, 3, 4):
-        if len(history) > lag:
-            if _moved(T @ np.linalg.inv(history[-1 - lag]), c, radius) < 0.2 * step:
-                return lag
+        if (
+            len(history) > lag
+            and _moved(T @ np.linalg.inv(history[-1 - lag]), c, radius) < 0.2 * step
+        ):
+            return lag
     return 0
 
 
