@@ -44,7 +44,10 @@ __all__ = ["carry_field", "intensity_gradient", "patch_field"]
 def _voxel_nodes(x: NDArray[np.float64], size: float) -> NDArray[np.float64]:
     """One point per occupied voxel of edge ``size`` (the first in input order)."""
     key = np.floor(x / size).astype(np.int64)
-    _, first = np.unique(key, axis=0, return_index=True)
+    key -= key.min(axis=0)
+    span = key.max(axis=0) + 1
+    flat = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]  # one integer per voxel
+    _, first = np.unique(flat, return_index=True)
     return x[np.sort(first)]
 
 
@@ -209,10 +212,13 @@ def _fit_level(X, N, tgt, tnrm, tree, spacing, R: float, n_it: int, cfg, photo, 
         for _ in range(2):  # couple neighbouring patches (as-rigid-as-possible, cheaply)
             x = 0.5 * x + 0.5 * x[node_nb].mean(axis=1)
         prev = x
+        # blend: X + sum_k wn_k (om_k x (X - c_k) + t_k) = X + om x X + v, with the
+        # blended (om, v) of the nodes' (om, t - om x c)
         wn = w / np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
-        om, tt = x[kn, :3], x[kn, 3:]
-        X = X + np.einsum("ik,ikj->ij", wn, np.cross(om, X[:, None, :] - nodes[kn]) + tt)
-        N = N + np.einsum("ik,ikj->ij", wn, np.cross(om, N[:, None, :]))
+        about_origin = np.hstack([x[:, :3], x[:, 3:] - np.cross(x[:, :3], nodes)])
+        om_v = np.einsum("ik,ikj->ij", wn, about_origin[kn])
+        X = X + np.cross(om_v[:, :3], X) + om_v[:, 3:]
+        N = N + np.cross(om_v[:, :3], N)
         N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
     return X, N
 
