@@ -210,7 +210,9 @@ def align(
     if problem is not None and not force:
         raise AlignmentError(
             f"{what}: the global face motion is unreliable ({problem}); the scans may not "
-            "show the same face or overlap too little (--force, or force=True, goes on anyway)",
+            "show the same face, overlap too little, or show shoulders the head turned on "
+            "(crop to the head: [preprocess] crop_radius, e.g. 110 for mm) (--force, or "
+            "force=True, goes on anyway)",
             result,
         )
     if problem is not None:
