@@ -243,17 +243,15 @@ def evaluate(
             _, j = cKDTree(tgt.xyz).query(apply(T, src.xyz), workers=-1)
             land = tgt.xyz[j]
         else:
-            cfg = Config(
-                **{
-                    k: getattr(config, k)
-                    for k in ("preprocess", "normals", "registration", "morph")
-                }
-            )
+            import copy
+
+            cfg = copy.deepcopy(config)
             base, _, extra = method.partition("+")
-            # "paper": exactly the paper's local motion; "smooth": + the smoothed field (default);
-            # "deform": + the embedded deformation graph
+            # "paper": exactly the paper's local motion; "smooth": + the smoothed field;
+            # "deform": + the embedded deformation graph; "patch": the settings' own (default)
             cfg.match.method = base if base in ("deform", "patch") else "paper"
-            cfg.match.smooth = 20 if base in ("smooth", "patch") else 0
+            if base != "patch":
+                cfg.match.smooth = 20 if base == "smooth" else 0
             marks = None
             if extra == "lm":  # true landmarks, through the landmark-file path
                 if not truth.source_landmarks:
@@ -404,9 +402,16 @@ def run_cpd(src, tgt, T, true_land, good, n: int = 2500) -> dict:
     }
 
 
+def _config(args) -> Config:
+    """The settings the methods run with: ``--config`` (a facecloud TOML), else the defaults."""
+    from facecloud.config import load_config
+
+    return load_config(args.config) if args.config else Config()
+
+
 def quality(args) -> None:
     methods = args.methods.split(",")
-    config = Config()
+    config = _config(args)
     rows = []
     for k, (name, a, b, tri) in enumerate(pairs()):
         if args.only and args.only not in name:
@@ -1044,7 +1049,7 @@ def still_skin_oracle(src_raw, tgt_raw, truth, below_mm: float = 1.0, iterations
 def generalise(args) -> None:
     """The generalising suite: every case's errors, then the means of each part."""
     methods = args.methods.split(",")
-    config = Config()
+    config = _config(args)
     rows = []
     for case in GENERALISE:
         if args.part != "both" and case.part != args.part:
@@ -1189,6 +1194,7 @@ def main() -> None:
         "--cpd", type=int, default=0, help="also run pycpd on this many subsampled points (0 = no)"
     )
     q.add_argument("--only", default="")
+    q.add_argument("--config", default="", help="a facecloud TOML config the methods run with")
     q.add_argument("--first-seed", type=int, default=100, help="pair k uses seed first_seed + k")
     q.add_argument(
         "--match-seed",
@@ -1219,6 +1225,7 @@ def main() -> None:
     gs.add_argument("--methods", default="nn,patch,oracle,oracle-scan")
     gs.add_argument("--part", default="both", choices=["tuning", "validation", "both"])
     gs.add_argument("--only", default="", help="a substring of the case names")
+    gs.add_argument("--config", default="", help="a facecloud TOML config the methods run with")
     gs.add_argument("--json", default="")
     args = p.parse_args()
     commands = {"quality": quality, "speed": speed, "search": search, "landmarks": landmarks}
