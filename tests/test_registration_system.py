@@ -101,6 +101,8 @@ def test_grouped_systems_are_the_single_systems_of_each_group(rng):
         Ck, bk = normal_equations(p[row] - centres[k], d[row], r[row], wk[row, col])
         np.testing.assert_allclose(C[k], Ck, rtol=1e-10, atol=1e-10)
         np.testing.assert_allclose(b[k], bk, rtol=1e-10, atol=1e-10)
+    with pytest.raises(InputError, match="centres need groups"):
+        normal_equations(p, d, r, w, centres=centres)
     # point to plane is the case d = n, r = (p - q) . n
     q = rng.normal(size=(m, 3))
     n = d / np.linalg.norm(d, axis=1, keepdims=True)

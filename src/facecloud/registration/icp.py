@@ -33,11 +33,12 @@ from facecloud.registration.weighting import rigid_weights
 __all__ = ["SETTLE_ITERATIONS", "SETTLE_SPACINGS", "Run", "RunFailed", "run_icp"]
 
 SETTLE_ITERATIONS = 8
-"""a run at its iteration limit whose last this many poses at the final distance ..."""
+"""the poses at the final distance over which a run at its iteration limit is judged settled"""
 SETTLE_SPACINGS = 0.05
-"""... all lie within this many target spacings of its last pose (a point at the sample's
-RMS radius and the sample's centroid moved by no more) has settled: its steps are the
-noise of the pairs changing, not a motion still under way"""
+"""a run at its iteration limit whose last :data:`SETTLE_ITERATIONS` poses all lie within
+this many target spacings of its last pose (arc length at the sample's RMS radius plus the
+shift of the sample's centroid) has settled and counts as converged: its steps are the noise
+of the pairs changing, not a motion still under way"""
 
 
 class RunFailed(DegenerateError):

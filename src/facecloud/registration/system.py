@@ -72,7 +72,7 @@ def normal_equations(
     n_groups : int
         Number of groups (systems) when ``groups`` is given.
     centres : (n_groups, 3) float or None
-        With ``groups``: each group's twist is about its own centre ``c_g``
+        Only with ``groups``: each group's twist is about its own centre ``c_g``
         (``p_i = offsets_i - c_g``), ``offsets`` sharing one origin. The rows'
         products are formed once and moved to each centre,
         ``a = [[I, -[c_g]_\times], [0, I]] a_0``.
@@ -88,6 +88,8 @@ def normal_equations(
     w = np.asarray(weights, dtype=np.float64)
     c = None
     if centres is not None:
+        if groups is None:
+            raise InputError("normal_equations: centres need groups (one centre per group)")
         c = np.asarray(centres, dtype=np.float64)
         origin = c.mean(axis=0)  # small offsets keep the products well conditioned
         p, c = p - origin, c - origin
@@ -110,8 +112,7 @@ def normal_equations(
     b = -(S @ (a * r[:, None]))
     if c is None:
         return C, b
-    L = np.zeros((n_groups, 6, 6))  # a = L a_0: the cross term -[c]_x d
-    L[:, [0, 1, 2, 3, 4, 5], [0, 1, 2, 3, 4, 5]] = 1.0
+    L = np.tile(np.eye(6), (n_groups, 1, 1))  # a = L a_0: the cross term -[c]_x d
     L[:, 0, 4], L[:, 0, 5] = c[:, 2], -c[:, 1]
     L[:, 1, 3], L[:, 1, 5] = -c[:, 2], c[:, 0]
     L[:, 2, 3], L[:, 2, 4] = c[:, 1], -c[:, 0]
