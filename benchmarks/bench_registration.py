@@ -46,6 +46,7 @@ Usage::
     .venv/bin/python benchmarks/bench_registration.py --suite accuracy --trials 10 --first-seed 3000 --methods facecloud,facecloud-narrow
     .venv/bin/python benchmarks/bench_registration.py --suite turns --trials 3 --methods facecloud,facecloud-plain
     .venv/bin/python benchmarks/bench_registration.py --suite compound --methods facecloud,facecloud-plain
+    .venv/bin/python benchmarks/bench_registration.py --suite settle --trials 6 --first-seed 0
 
 ``turns`` (#12): head turns of 15, 30, 45 and 60 deg (yaw, plus up to 5 deg of tilt and
 10 mm) from the neutral face to an expression, the procedural face and the ICT face with
@@ -529,6 +530,42 @@ def run_compound(meths: dict[str, Method], parts: list[str]) -> None:
         )
 
 
+def run_settle(seeds) -> None:
+    """How often ICP reports ``converged`` on real captures, with and without the settle rule.
+
+    ``registration.align`` on the raw range images of subject_1NDPQ4Y, front -> each other
+    capture, one run per seed; "tolerance alone" sets ``icp.SETTLE_SPACINGS`` to 0 (the poses
+    are the same either way: only the flag differs, and with it ``facecloud align``'s exit
+    code and ``morph``'s warning).
+    """
+    from facecloud.io import read
+    from facecloud.registration import icp
+
+    sub = DATA / "rap3df" / "subject_1NDPQ4Y"
+    src = read(sub / "front_depth.png")
+    settle = icp.SETTLE_SPACINGS
+    print("| pair | seeds | converged (settle rule) | converged (tolerance alone) | iterations |")
+    print("|---|---|---|---|---|")
+    totals = [0, 0, 0]
+    for cap in ("0Z4ARAV", "5I0DNMN", "KL9LA8B", "PKHOTG9"):
+        tgt = read(sub / f"{cap}_depth.png")
+        flags, iters = {}, []
+        for bound in (settle, 0.0):
+            icp.SETTLE_SPACINGS = bound
+            try:
+                runs = [align(src, tgt, rng=s) for s in seeds]
+            finally:
+                icp.SETTLE_SPACINGS = settle
+            flags[bound] = sum(r.converged for r in runs)
+            iters = [r.iterations for r in runs]
+        totals = [totals[0] + len(seeds), totals[1] + flags[settle], totals[2] + flags[0.0]]
+        print(
+            f"| front-{cap} | {len(seeds)} | {flags[settle]} | {flags[0.0]} | "
+            f"{min(iters)}-{max(iters)} |"
+        )
+    print(f"| all | {totals[0]} | {totals[1]} | {totals[2]} | |")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -545,6 +582,7 @@ def main(argv: list[str] | None = None) -> int:
             "bound",
             "turns",
             "compound",
+            "settle",
         ],
         default="accuracy",
     )
@@ -616,6 +654,8 @@ def main(argv: list[str] | None = None) -> int:
         for part in parts if args.suite == "turns" else []:
             print(f"\n## {part}\n")
             run_truth(turn_pairs(part, TURN_ANGLES, seeds, args.points), meths)
+    elif args.suite == "settle":
+        run_settle(seeds)
     elif args.suite == "restart":
         run_restarts(synthetic_pairs(["smile", "laugh"], (30.0, 50.0), seeds, args.points))
     else:
