@@ -353,23 +353,39 @@ def segment(
     else:
         fwd, landed = _local(source, tgt, config, rng, marks, neighbours)
         extra = target_only(source, tgt, fwd, landed, config.match, mc, spacing)
-    vanish = vanishing(landed, tgt, spacing, mc, tgt_tree)
-    swap = None
-    if mc.crossfade:
-        forward = digests[0] <= digests[1]
-        swap = _swap(source, target, T, landed, extra, spacing, mc.blank_spacings, forward)
-    seg = Segment.join(
-        source, fwd, extra, T, vanish, mc.fade_time, swap, mc.dissolve_time, mc.swap_overlap
-    )
-    if not mc.crossfade:
-        return seg
-    from dataclasses import replace
+    swap = radius = None
+    with ThreadPoolExecutor(max_workers=1) as pool:  # beside this thread
+        vanish = pool.submit(vanishing, landed, tgt, spacing, mc, tgt_tree)
+        if mc.crossfade:
+            radius = pool.submit(_radii, source, target, extra, neighbours)
+            forward = digests[0] <= digests[1]
+            swap = _swap(source, target, T, landed, extra, spacing, mc.blank_spacings, forward)
+        seg = Segment.join(
+            source,
+            fwd,
+            extra,
+            T,
+            vanish.result(),
+            mc.fade_time,
+            swap,
+            mc.dissolve_time,
+            mc.swap_overlap,
+        )
+        if not mc.crossfade:
+            return seg
+        from dataclasses import replace
 
+        return replace(seg, radius=radius.result())
+
+
+def _radii(source, target, extra, neighbours) -> NDArray[np.float64]:
+    """Each point's splat radius in its own scan: the source's, then ``extra``'s (the
+    target points that join)."""
     nb_src, nb_tgt = neighbours or (None, None)
-    r = [surfel_radii(source.xyz, neighbours=nb_src)]  # each point's splat sized in its own scan
+    r = [surfel_radii(source.xyz, neighbours=nb_src)]
     if extra is not None:
         r.append(surfel_radii(target.xyz, neighbours=nb_tgt)[extra.index])
-    return replace(seg, radius=np.concatenate(r))
+    return np.concatenate(r)
 
 
 def match(
