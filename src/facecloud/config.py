@@ -93,6 +93,17 @@ class PreprocessConfig:
         0.0,
         "target spacing for density-uniform resampling, in the cloud's unit; 0 = the scan's own median spacing",
     )
+    denoise: Literal["auto", "on", "off"] = setting(
+        "auto",
+        "move each point along its sensor ray onto its neighbours' bilateral plane (depth noise, quantisation steps; facecloud.preprocess.denoise); auto = when the surface noise exceeds denoise_auto_spacings",
+    )
+    denoise_auto_spacings: float = setting(
+        0.2,
+        "'auto' denoises when neighbours lie off their fitted plane by more than this many spacings (median; Kinect v2 captures 0.39, structured light and the synthetic scans 0.09)",
+    )
+    denoise_iterations: int = setting(
+        1, "denoising passes (0 = off; 2 part the splats of a turned Kinect head at the rim)"
+    )
 
 
 @dataclass

@@ -44,6 +44,7 @@ from facecloud.local.colour import ColourLandmarks
 from facecloud.local.motion import both_ways
 from facecloud.normals import normals_and_neighbours
 from facecloud.preprocess import preprocess
+from facecloud.preprocess.denoise import denoise, noisy
 from facecloud.registration.starts import landmark_start
 
 __all__ = [
@@ -122,6 +123,9 @@ def prepare_keyframe(
 ) -> Prepared:
     """Stages 2-3 on one keyframe, keeping the plane fits' k-NN graph for the later stages.
 
+    A noisy scan (``[preprocess] denoise``, :func:`facecloud.preprocess.denoise.noisy`) is
+    denoised along its rays between two plane fits.
+
     Landmarks from colour are detected on the input, where every pixel is
     present (:func:`facecloud.local.colour.detect_colour_landmarks`).
     """
@@ -133,9 +137,11 @@ def prepare_keyframe(
     kept[index] = True
     neighbours = None
     if cloud.normals is None or "curvature" not in cloud.attributes:
-        cloud, neighbours = normals_and_neighbours(
-            cloud, k=config.normals.k, orientation=config.normals.orientation
-        )
+        nc = config.normals
+        cloud, neighbours = normals_and_neighbours(cloud, k=nc.k, orientation=nc.orientation)
+        if noisy(cloud, neighbours, config.preprocess):  # depth noise: off the rays, fit again
+            moved = denoise(cloud, neighbours, iterations=config.preprocess.denoise_iterations)
+            cloud, neighbours = normals_and_neighbours(moved, k=nc.k, orientation=nc.orientation)
     return Prepared(cloud, kept, neighbours, marks)
 
 

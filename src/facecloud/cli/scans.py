@@ -78,33 +78,44 @@ def dump_config_cmd(out: Path | None) -> None:
 def preprocess_cmd(
     src: Path, dst: Path, config: Path | None, normals: bool, seed: int, progress: bool
 ) -> None:
-    """Clean SRC (outliers, small clusters, border, crop, uniform density) into DST.
+    """Clean SRC (outliers, small clusters, border, crop, uniform density, depth noise) into DST.
 
     Normals (Hoppe plane fit, toward the sensor or propagated) and the
-    ``curvature`` attribute are added unless --no-normals. Prints JSON: points
-    in, points out, how many points each step removed, spacing. Every attribute
+    ``curvature`` attribute are added unless --no-normals. A noisy scan (a depth
+    camera's, [preprocess] denoise) has its points moved along the sensor's rays
+    onto their neighbours' planes. Prints JSON: points in, points out, how many
+    points each step removed, whether it was denoised, spacing. Every attribute
     of SRC is kept for the kept points.
 
     Example: facecloud preprocess subject/front_depth.png front_clean.ply
     """
     from facecloud.cloud import median_spacing
     from facecloud.io import WRITE_EXTENSIONS, read, write
-    from facecloud.normals import estimate_normals
+    from facecloud.normals import normals_and_neighbours
     from facecloud.preprocess import preprocess
+    from facecloud.preprocess.denoise import denoise, noisy
 
     _out_file(dst, "DST", WRITE_EXTENSIONS)
     cfg = _config(config)
     cloud = read(src)
     removed: dict[str, int] = {}
     clean, _ = preprocess(cloud, cfg.preprocess, rng=seed, progress=progress, removed=removed)
-    if normals:
-        clean = estimate_normals(clean, k=cfg.normals.k, orientation=cfg.normals.orientation)
+    denoised = False
+    if normals or cfg.preprocess.denoise != "off":
+        k, orientation = cfg.normals.k, cfg.normals.orientation
+        fitted, graph = normals_and_neighbours(clean, k=k, orientation=orientation)
+        if noisy(fitted, graph, cfg.preprocess):
+            moved = denoise(fitted, graph, iterations=cfg.preprocess.denoise_iterations)
+            fitted, _ = normals_and_neighbours(moved, k=k, orientation=orientation)
+            denoised = True
+        clean = fitted if normals else clean.replace(xyz=fitted.xyz)
     write(clean, dst)
     _print_json(
         {
             "points_in": len(cloud),
             "points_out": len(clean),
             "removed": {step: n for step, n in removed.items() if n},
+            "denoised": denoised,
             "spacing": median_spacing(clean.xyz) if len(clean) > 1 else None,
         }
     )

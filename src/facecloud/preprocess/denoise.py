@@ -1,0 +1,121 @@
+"""Surface noise along the sensor's rays (beyond the paper): depth noise and quantisation steps.
+
+A depth camera's points scatter along its rays (Kinect v2: 4-8 mm depth steps on a face
+at 1-1.4 m), which a surfel render shows as lumps and terraces. :func:`denoise` moves
+each point along its ray onto the plane its neighbours fit, the neighbours weighted
+bilaterally (Fleishman et al. 2003, for points): a Gaussian in their distance (width
+``spatial`` spacings) times one in their offset from the point's tangent plane (width
+``range_`` times the cloud's noise scale), so that a step of the surface (a lip, a nose
+side) is not smoothed across. Moving along the ray keeps every point in its pixel: the
+sampling does not part, and the frame of a keyframe still shows the scan's own points
+(at most ``max_move`` noise scales from where the sensor saw them). Without a camera
+the points move along their normals.
+
+:func:`noise_scale` measures the noise: the median offset of a point's neighbours from
+its fitted plane, in units of the median spacing (Kinect v2 captures 0.39; structured
+light and the synthetic scans 0.09), which ``[preprocess] denoise = "auto"`` compares
+with ``denoise_auto_spacings``.
+
+Unlike the other preprocessing steps this one moves points and needs the planes the
+normals stage fits, so :func:`preprocess` (which only selects) leaves it to its callers:
+:func:`facecloud.pipeline.prepare_keyframe` and ``facecloud preprocess`` fit the normals,
+denoise when :func:`noisy`, and fit the normals again on the moved points.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from facecloud.cloud import PointCloud
+from facecloud.config import PreprocessConfig
+from facecloud.errors import InputError
+
+__all__ = ["denoise", "noise_scale", "noisy"]
+
+
+def noise_scale(
+    xyz: NDArray[np.float64],
+    normals: NDArray[np.float64],
+    neighbours: NDArray[np.intp],
+    sample: int = 2000,
+) -> tuple[float, float]:
+    """``(spacing, noise)`` of a cloud, both in its unit, from its plane fits.
+
+    ``xyz``, ``normals`` (n, 3) and ``neighbours`` (n, k), the normals stage's k-NN graph
+    (the point itself first). On at most ``sample`` points (evenly strided): ``spacing``
+    the median distance to the nearest other point, ``noise`` the median absolute offset
+    of the others from the point's tangent plane.
+    """
+    at = np.arange(0, len(xyz), max(1, len(xyz) // sample))
+    off = xyz[neighbours[at, 1:]] - xyz[at, None, :]
+    spacing = float(np.median(np.linalg.norm(off[:, 0], axis=1)))
+    noise = float(np.median(np.abs(np.einsum("nkd,nd->nk", off, normals[at]))))
+    return spacing, noise
+
+
+def denoise(
+    cloud: PointCloud,
+    neighbours: NDArray[np.intp],
+    iterations: int = 1,
+    spatial: float = 2.0,
+    range_: float = 2.0,
+    max_move: float = 4.0,
+) -> PointCloud:
+    """``cloud`` with each point moved along its sensor ray onto its neighbours' bilateral plane.
+
+    ``cloud`` has normals; ``neighbours`` (n, k) is its k-NN graph (the point itself
+    first), e.g. :func:`facecloud.normals.normals_and_neighbours`'. ``iterations`` passes
+    over that graph and those tangent planes; the noise scale is re-measured each pass.
+    The ray is the camera's (``cloud.camera``), else the point's normal; the move along a
+    ray seen at a grazing angle is that of a ray at 72 deg (cosine floored at 0.3), and no
+    point moves more than ``max_move`` times the first pass's noise scale in all. Returns
+    the same points in the same order, every attribute kept, normals dropped (fit them
+    again on the moved points).
+    """
+    if cloud.normals is None:
+        raise InputError("denoise needs normals (run the normals stage first)")
+    x = np.array(cloud.xyz, dtype=np.float64)
+    normals = np.asarray(cloud.normals, dtype=np.float64)
+    nb = np.asarray(neighbours, dtype=np.intp)
+    if nb.shape[0] != len(x) or nb.ndim != 2 or nb.shape[1] < 4:
+        raise InputError(f"neighbours must be ({len(x)}, >= 4), got {nb.shape}")
+    if iterations <= 0:
+        return cloud
+    x0, budget = x.copy(), None
+    eye = None if cloud.camera is None else np.asarray(cloud.camera.position, dtype=np.float64)
+    for _ in range(iterations):
+        off = x[nb] - x[:, None, :]  # (n, k, 3), the point itself first
+        h = np.einsum("nkd,nd->nk", off, normals)  # offsets from its tangent plane
+        spacing = float(np.median(np.linalg.norm(off[:, 1], axis=1)))
+        noise = float(np.median(np.abs(h[:, 1:])))
+        if not (noise > 0 and spacing > 0):
+            break
+        budget = max_move * noise if budget is None else budget
+        d2 = np.einsum("nkd,nkd->nk", off, off)
+        w = np.exp(-d2 / (2.0 * (spatial * spacing) ** 2) - h**2 / (2.0 * (range_ * noise) ** 2))
+        along = np.einsum("nk,nk->n", w, h) / w.sum(axis=1)  # to the plane, along the normal
+        if eye is None:
+            ray, move = normals, along
+        else:
+            ray = x - eye
+            ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-300)
+            cos = np.einsum("nd,nd->n", normals, ray)
+            move = along / np.where(cos < 0, np.minimum(cos, -0.3), np.maximum(cos, 0.3))
+        x = x + ray * move[:, None]
+        shift = x - x0
+        length = np.linalg.norm(shift, axis=1)
+        over = length > budget
+        x[over] = x0[over] + shift[over] * (budget / length[over])[:, None]
+    return cloud.replace(xyz=x, normals=None)
+
+
+def noisy(cloud: PointCloud, neighbours: NDArray[np.intp], config: PreprocessConfig) -> bool:
+    """Whether ``config.denoise`` asks to denoise this cloud (with normals and its k-NN
+    graph): "on", or "auto" and a :func:`noise_scale` above ``denoise_auto_spacings``."""
+    if config.denoise == "off" or config.denoise_iterations <= 0 or cloud.normals is None:
+        return False
+    if config.denoise == "on":
+        return True
+    spacing, noise = noise_scale(cloud.xyz, cloud.normals, neighbours)
+    return noise > config.denoise_auto_spacings * spacing

@@ -1,0 +1,57 @@
+"""Depth noise taken off the sensor's rays (facecloud.preprocess.denoise)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from conftest import DATA, need
+from facecloud.config import Config, PreprocessConfig
+from facecloud.normals import normals_and_neighbours
+from facecloud.preprocess.denoise import denoise, noise_scale, noisy
+from facecloud.synthetic import face_mesh, scan
+
+
+def _face(noise: float):
+    return scan(face_mesh("smile"), noise=noise, outlier_fraction=0.0, holes=0, rng=3)
+
+
+def test_denoise_moves_noisy_depth_toward_the_surface_along_the_rays():
+    """A depth camera's noise (0.6 mm along each ray, half a spacing): the points end up
+    nearer the true surface, each on its own ray; a scan as clean as the synthetic ones
+    (0.15 mm) is left alone by "auto"."""
+    truth, raw = _face(0.0), _face(0.6)
+    assert np.array_equal(truth.attributes["pixel"], raw.attributes["pixel"])
+    fitted, graph = normals_and_neighbours(raw)
+    spacing, scale = noise_scale(fitted.xyz, fitted.normals, graph)
+    assert scale > 0.2 * spacing
+    assert noisy(fitted, graph, PreprocessConfig())
+    moved = denoise(fitted, graph)
+    before = np.linalg.norm(raw.xyz - truth.xyz, axis=1).mean()
+    after = np.linalg.norm(moved.xyz - truth.xyz, axis=1).mean()
+    assert after < 0.6 * before, (before, after)
+    # the camera sits at the origin: every point stays on the ray through its pixel
+    off_ray = np.linalg.norm(np.cross(moved.xyz, raw.xyz), axis=1) / np.linalg.norm(raw.xyz, axis=1)
+    assert off_ray.max() < 1e-6 * np.linalg.norm(raw.xyz, axis=1).max()
+    assert moved.normals is None and len(moved) == len(raw)
+    clean, graph = normals_and_neighbours(_face(0.15))
+    assert not noisy(clean, graph, PreprocessConfig())
+    assert noisy(clean, graph, PreprocessConfig(denoise="on"))
+    assert not noisy(fitted, graph, PreprocessConfig(denoise="off"))
+
+
+def test_a_kinect_capture_is_denoised_when_prepared():
+    """subject_1NDPQ4Y's front capture (Kinect v2): its noise, 0.39 spacings, is about
+    halved by preparing it, and no kept point moves more than 4 noise scales."""
+    from facecloud.io import read
+    from facecloud.pipeline import prepare_keyframe
+
+    raw = read(need(DATA / "rap3df" / "subject_1NDPQ4Y" / "front_depth.png"))
+    off = Config()
+    off.preprocess.denoise = "off"
+    plain = prepare_keyframe(raw, off, np.random.default_rng(0))
+    done = prepare_keyframe(raw, Config(), np.random.default_rng(0))
+    assert np.array_equal(plain.kept, done.kept)
+    s0, n0 = noise_scale(plain.cloud.xyz, plain.cloud.normals, plain.neighbours)
+    s1, n1 = noise_scale(done.cloud.xyz, done.cloud.normals, done.neighbours)
+    assert n0 > 0.3 * s0 and n1 / s1 < 0.6 * n0 / s0, (n0 / s0, n1 / s1)
+    assert np.linalg.norm(done.cloud.xyz - plain.cloud.xyz, axis=1).max() <= 4.4 * n0
