@@ -42,9 +42,8 @@ from facecloud.local import local_motion
 from facecloud.local.blanks import backward, target_only, vanishing
 from facecloud.local.colour import ColourLandmarks
 from facecloud.local.motion import both_ways
-from facecloud.normals import normals_and_neighbours
 from facecloud.preprocess import preprocess
-from facecloud.preprocess.denoise import denoise, noisy
+from facecloud.preprocess.denoise import planes
 from facecloud.registration.starts import landmark_start
 
 __all__ = [
@@ -123,8 +122,8 @@ def prepare_keyframe(
 ) -> Prepared:
     """Stages 2-3 on one keyframe, keeping the plane fits' k-NN graph for the later stages.
 
-    A noisy scan (``[preprocess] denoise``, :func:`facecloud.preprocess.denoise.noisy`) is
-    denoised along its rays between two plane fits.
+    A noisy scan (``[preprocess] denoise``) is denoised along its rays between two plane
+    fits (:func:`facecloud.preprocess.denoise.planes`).
 
     Landmarks from colour are detected on the input, where every pixel is
     present (:func:`facecloud.local.colour.detect_colour_landmarks`).
@@ -138,10 +137,7 @@ def prepare_keyframe(
     neighbours = None
     if cloud.normals is None or "curvature" not in cloud.attributes:
         nc = config.normals
-        cloud, neighbours = normals_and_neighbours(cloud, k=nc.k, orientation=nc.orientation)
-        if noisy(cloud, neighbours, config.preprocess):  # depth noise: off the rays, fit again
-            moved = denoise(cloud, neighbours, iterations=config.preprocess.denoise_iterations)
-            cloud, neighbours = normals_and_neighbours(moved, k=nc.k, orientation=nc.orientation)
+        cloud, neighbours, _ = planes(cloud, config.preprocess, nc.k, nc.orientation)
     return Prepared(cloud, kept, neighbours, marks)
 
 

@@ -91,9 +91,8 @@ def preprocess_cmd(
     """
     from facecloud.cloud import median_spacing
     from facecloud.io import WRITE_EXTENSIONS, read, write
-    from facecloud.normals import normals_and_neighbours
     from facecloud.preprocess import preprocess
-    from facecloud.preprocess.denoise import denoise, noisy
+    from facecloud.preprocess.denoise import planes
 
     _out_file(dst, "DST", WRITE_EXTENSIONS)
     cfg = _config(config)
@@ -102,12 +101,7 @@ def preprocess_cmd(
     clean, _ = preprocess(cloud, cfg.preprocess, rng=seed, progress=progress, removed=removed)
     denoised = False
     if normals or cfg.preprocess.denoise != "off":
-        k, orientation = cfg.normals.k, cfg.normals.orientation
-        fitted, graph = normals_and_neighbours(clean, k=k, orientation=orientation)
-        if noisy(fitted, graph, cfg.preprocess):
-            moved = denoise(fitted, graph, iterations=cfg.preprocess.denoise_iterations)
-            fitted, _ = normals_and_neighbours(moved, k=k, orientation=orientation)
-            denoised = True
+        fitted, _, denoised = planes(clean, cfg.preprocess, cfg.normals.k, cfg.normals.orientation)
         clean = fitted if normals else clean.replace(xyz=fitted.xyz)
     write(clean, dst)
     _print_json(

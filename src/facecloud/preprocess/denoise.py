@@ -18,8 +18,9 @@ with ``denoise_auto_spacings``.
 
 Unlike the other preprocessing steps this one moves points and needs the planes the
 normals stage fits, so :func:`preprocess` (which only selects) leaves it to its callers:
-:func:`facecloud.pipeline.prepare_keyframe` and ``facecloud preprocess`` fit the normals,
-denoise when :func:`noisy`, and fit the normals again on the moved points.
+:func:`planes` (for :func:`facecloud.pipeline.prepare_keyframe` and ``facecloud
+preprocess``) fits the normals, denoises when :func:`noisy`, and fits them again on the
+moved points.
 """
 
 from __future__ import annotations
@@ -30,8 +31,9 @@ from numpy.typing import NDArray
 from facecloud.cloud import PointCloud
 from facecloud.config import PreprocessConfig
 from facecloud.errors import InputError
+from facecloud.normals import Orientation, normals_and_neighbours
 
-__all__ = ["denoise", "noise_scale", "noisy"]
+__all__ = ["denoise", "noise_scale", "noisy", "planes"]
 
 
 def noise_scale(
@@ -49,9 +51,13 @@ def noise_scale(
     """
     at = np.arange(0, len(xyz), max(1, len(xyz) // sample))
     off = xyz[neighbours[at, 1:]] - xyz[at, None, :]
-    spacing = float(np.median(np.linalg.norm(off[:, 0], axis=1)))
-    noise = float(np.median(np.abs(np.einsum("nkd,nd->nk", off, normals[at]))))
-    return spacing, noise
+    return _scales(off, np.einsum("nkd,nd->nk", off, normals[at]))
+
+
+def _scales(off: NDArray[np.float64], h: NDArray[np.float64]) -> tuple[float, float]:
+    """``(spacing, noise)`` from each point's offsets (m, k, 3) to its other neighbours,
+    nearest first, and their components ``h`` (m, k) along its normal."""
+    return float(np.median(np.linalg.norm(off[:, 0], axis=1))), float(np.median(np.abs(h)))
 
 
 def denoise(
@@ -87,8 +93,7 @@ def denoise(
     for _ in range(iterations):
         off = x[nb] - x[:, None, :]  # (n, k, 3), the point itself first
         h = np.einsum("nkd,nd->nk", off, normals)  # offsets from its tangent plane
-        spacing = float(np.median(np.linalg.norm(off[:, 1], axis=1)))
-        noise = float(np.median(np.abs(h[:, 1:])))
+        spacing, noise = _scales(off[:, 1:], h[:, 1:])
         if not (noise > 0 and spacing > 0):
             break
         budget = max_move * noise if budget is None else budget
@@ -119,3 +124,19 @@ def noisy(cloud: PointCloud, neighbours: NDArray[np.intp], config: PreprocessCon
         return True
     spacing, noise = noise_scale(cloud.xyz, cloud.normals, neighbours)
     return noise > config.denoise_auto_spacings * spacing
+
+
+def planes(
+    cloud: PointCloud, config: PreprocessConfig, k: int = 16, orientation: Orientation = "auto"
+) -> tuple[PointCloud, NDArray[np.intp], bool]:
+    """The normals stage on a preprocessed cloud, denoised between two plane fits when
+    :func:`noisy`: ``(cloud with normals and curvature, its k-NN graph (n, k), denoised)``.
+
+    ``k``, ``orientation``: as for :func:`facecloud.normals.normals_and_neighbours`.
+    """
+    fitted, graph = normals_and_neighbours(cloud, k=k, orientation=orientation)
+    if not noisy(fitted, graph, config):
+        return fitted, graph, False
+    moved = denoise(fitted, graph, iterations=config.denoise_iterations)
+    fitted, graph = normals_and_neighbours(moved, k=k, orientation=orientation)
+    return fitted, graph, True
