@@ -158,6 +158,22 @@ HELD_OUT = {
     ],
     "subject_07RI3W42UF": [("up", "down"), ("down", "left"), ("up", "right")],
 }
+# The ten shared RAP3DF people in two parts. Nothing is chosen or tuned on VALIDATION: it is
+# run to report, and its frames are rendered and looked at before a change is called better.
+TUNING_SUBJECTS = (
+    "subject_1NDPQ4Y",
+    "subject_07RI3W42UF",
+    "subject_0SZZJUV",
+    "subject_1F6XI0Y",
+    "subject_2S1OM9A",
+    "subject_2XUNTVA",
+)
+VALIDATION_SUBJECTS = (
+    "subject_3GXDQET",
+    "subject_3OF2MLZ",
+    "subject_5HNLC4F",
+    "subject_6BPKZTY",
+)
 SYNTHETIC_PAIRS = [("neutral", "smile", 11), ("neutral", "jaw_open", 12)]
 SYNTHETIC_SEQUENCES = [(("neutral", "smile", "jaw_open"), 13)]
 
