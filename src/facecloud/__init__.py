@@ -10,6 +10,7 @@ The pipeline, one module per stage, in the order data flows::
                   local face motion: correct corresponding points, face partition
     interpolation RBF-weighted morph of position, normal, colour (paper eq. 2, 3)
     render        surfel splatting, animations, HTML viewer
+    rig           new expressions as linear mixes of captured ones (beyond the paper)
 
 ``pipeline`` composes them; ``cli`` is the ``facecloud`` command.
 """
@@ -41,6 +42,7 @@ _LAZY = {
     "match": "facecloud.pipeline",
     "morph": "facecloud.pipeline",
     "render": "facecloud.render",
+    "Rig": "facecloud.rig",
 }
 
 

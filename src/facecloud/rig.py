@@ -1,0 +1,532 @@
+"""An expression rig: new expressions as linear mixes of captured ones (beyond the paper).
+
+Every expression scan ``Q_k`` is matched once to one neutral scan ``P`` (stages 2-5
+of :mod:`facecloud.pipeline`, the rigid head motion of each capture taken out), and
+the rig stores, in the neutral's head frame and point order, each expression's
+per-point increments ``D_k`` (the eq. 2 increments at t = 1 of the neutral's points
+toward ``Q_k``). A blend of weights ``w`` is then::
+
+    X(w) = P + sum_k w_k D_k        (positions; normals and colours the same way,
+                                     normals renormalised, colours clipped to [0, 1])
+
+Each expression also brings the surface only its scan shows (teeth, inner lips:
+the target-only points of :func:`facecloud.local.blanks.target_only`), which
+appears with its expression's weight and follows the other expressions' motion
+of the neutral surface around it. Opacity follows the morph's fades with
+``u = w_k`` (``[morph] fade_time`` ``f``): expression k's own points are at
+``clip(w_k / f, 0, 1)``; a neutral point whose landing in expression k has no
+surface there (``[morph] fade_spacings``) is at ``clip((1 - w_k) / f, 0, 1)``
+(the smallest over such k). So a one-hot weight ``w_k = u`` in [0, 1] gives
+exactly the stabilised morph frame of the pair (neutral, ``Q_k``) at ``u`` made
+with ``[morph] crossfade = false`` (:meth:`facecloud.interpolation.Segment.frame`).
+
+Weights may lie outside [0, 1] (exaggerate, invert) up to ``|w| <= MAX_WEIGHT``;
+mixes that sum past 1 are allowed.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from facecloud._atomic import atomic_open
+from facecloud.cloud import PointCloud, as_rng, median_spacing, surfel_radii
+from facecloud.config import Config
+from facecloud.errors import InputError
+
+__all__ = ["FORMAT", "MAX_WEIGHT", "Rig", "is_rig_file", "parse_weights", "read_track"]
+
+MAX_WEIGHT = 2.0
+"""The largest ``|w_k|`` a blend accepts: beyond it the displacement is extrapolated
+too far from anything captured to mean anything (an error, exit code 2 on the command line)."""
+
+FORMAT = "facecloud-rig/1"
+"""The ``format`` entry of a saved rig (``.rig.npz``)."""
+
+Progress = Callable[[int, int], object]
+
+
+@dataclass(frozen=True, eq=False)
+class Rig:
+    """A neutral scan and K expressions matched to it, in the neutral's head frame (its unit).
+
+    Points: ``m = n_neutral + sum_k e_k`` rows, the neutral's preprocessed points
+    first, then each expression's target-only points in the expressions' order.
+
+    names : (K,) the expressions' names.
+    xyz0, normals0 : (m, 3) the points at w = 0 (target-only points where they
+        start in the morph, on or behind the neutral's surface).
+    d_xyz, d_normals : (K, m, 3) each expression's increments.
+    colors0 : (m, 3) in [0, 1] or None; d_colors : (K, m, 3) or None.
+    owner : (m,) int, -1 for the neutral's points, k for expression k's own points.
+    vanish : (K, m) bool, the neutral points that fade out with expression k.
+    radius : (m,) each point's splat radius in its own scan.
+    T_expression_neutral : (K, 4, 4) each capture's rigid head motion (neutral's
+        frame -> expression scan's frame), taken out of ``d_xyz``.
+    fade_time : the morph's ``fade_time`` the opacities ramp with.
+    """
+
+    names: tuple[str, ...]
+    xyz0: NDArray[np.float64]
+    d_xyz: NDArray[np.float64]
+    normals0: NDArray[np.float64]
+    d_normals: NDArray[np.float64]
+    colors0: NDArray[np.float64] | None
+    d_colors: NDArray[np.float64] | None
+    owner: NDArray[np.int64]
+    vanish: NDArray[np.bool_]
+    radius: NDArray[np.float64]
+    T_expression_neutral: NDArray[np.float64]
+    fade_time: float
+    n_neutral: int
+
+    @property
+    def n_expressions(self) -> int:
+        return len(self.names)
+
+    def __len__(self) -> int:
+        return len(self.xyz0)
+
+    # -- building ---------------------------------------------------------------------
+
+    @classmethod
+    def build(
+        cls,
+        neutral: PointCloud,
+        expressions: Sequence[PointCloud],
+        config: Config | None = None,
+        *,
+        names: Sequence[str] | None = None,
+        rng: np.random.Generator | int | None = None,
+        force: bool = False,
+        progress: Progress | None = None,
+    ) -> Rig:
+        """Match every expression scan to the neutral once and keep the increments.
+
+        neutral, expressions : raw scans (any cloud :func:`facecloud.read` gives), one
+            face, the same unit. names : one per expression (default ``expr0``, ...):
+            non-empty, distinct, without ``,`` ``=`` or spaces, not ``time``.
+        config : the pipeline's settings (``[match]``, ``[morph] fade_time``,
+            ``blank_spacings``, ``fade_spacings``, ``extras`` apply;
+            ``crossfade`` does not: the rig keeps the neutral's points and each
+            expression's target-only ones). ``rng``: as for :func:`facecloud.pipeline.animate`
+            (the same seed gives the same rig). ``force``: as for
+            :func:`facecloud.pipeline.align` (an unreliable head motion of one capture
+            raises :class:`~facecloud.errors.AlignmentError` naming it, unless ``force``).
+            ``progress(done, total)`` after each expression.
+        """
+        from facecloud.pipeline import (
+            _check_pair,
+            _check_units,
+            _load_landmarks,
+            _pair_landmarks,
+            prepare_keyframes,
+        )
+
+        config = config or Config()
+        expressions = list(expressions)
+        if not expressions:
+            raise InputError("a rig needs at least one expression besides the neutral")
+        names = tuple(f"expr{k}" for k in range(len(expressions))) if names is None else names
+        names = check_names(names, len(expressions))
+        for name, expr in zip(names, expressions, strict=True):
+            _check_pair(neutral, expr, f"neutral and {name}")
+        gen = as_rng(rng)
+        lms = _load_landmarks(config, len(expressions) + 1)
+        prepared = prepare_keyframes([neutral, *expressions], config, gen)
+        base = prepared[0]
+        for name, p in zip(names, prepared[1:], strict=True):
+            _check_units(
+                base.cloud, p.cloud, f"neutral and {name}", (base.neighbours, p.neighbours)
+            )
+        parts = []
+        for k, (name, p) in enumerate(zip(names, prepared[1:], strict=True)):
+            pair = _pair_landmarks(
+                None if lms is None else [lms[0], lms[k + 1]], (base.landmarks, p.landmarks)
+            )
+            parts.append(_expression(base, p, config, gen, pair, force, f"neutral and {name}"))
+            if progress:
+                progress(k + 1, len(expressions))
+        return _assemble(base, prepared[1:], parts, names, config.morph.fade_time)
+
+    # -- blending ---------------------------------------------------------------------
+
+    def weights(self, weights: ArrayLike | Mapping[str, float]) -> NDArray[np.float64]:
+        """(K,) checked weights: a sequence in the expressions' order, or name -> weight
+        (names not given are 0). Raises :class:`InputError` for a wrong count, an unknown
+        name, a non-finite weight or ``|w| > MAX_WEIGHT``, naming it."""
+        if isinstance(weights, Mapping):
+            unknown = [n for n in weights if n not in self.names]
+            if unknown:
+                raise InputError(
+                    f"unknown expression {unknown[0]!r}; the rig has {', '.join(self.names)}"
+                )
+            w = np.array([float(weights.get(n, 0.0)) for n in self.names])
+        else:
+            w = np.atleast_1d(np.asarray(weights, dtype=np.float64))
+            if w.shape != (self.n_expressions,):
+                raise InputError(
+                    f"expected {self.n_expressions} weights ({', '.join(self.names)}), got {w.size}"
+                )
+        for name, v in zip(self.names, w, strict=True):
+            if not np.isfinite(v) or abs(v) > MAX_WEIGHT:
+                raise InputError(
+                    f"weight of {name!r} is {v:g}; weights must be finite with "
+                    f"|w| <= {MAX_WEIGHT:g}"
+                )
+        return w
+
+    def blend(self, weights: ArrayLike | Mapping[str, float]) -> PointCloud:
+        """The cloud of ``X(w) = P + sum_k w_k D_k`` (see the module docstring), (m,) points.
+
+        weights : as for :meth:`weights`. Returns a cloud in the neutral's head frame
+        with unit normals, colours (when the scans have them), and the attributes
+        ``opacity`` (m,) float32 in [0, 1] (0: not shown by ``render`` and ``view``) and
+        ``radius`` (m,) float32, each point's splat size, as a morph frame has.
+        """
+        w = self.weights(weights)
+        on = np.flatnonzero(w != 0.0)
+        xyz = self.xyz0.copy()
+        nrm = self.normals0.copy()
+        col = None if self.colors0 is None else self.colors0.copy()
+        for k in on:  # a few (m, 3) multiply-adds: faster than one (K, m, 3) contraction
+            xyz += w[k] * self.d_xyz[k]
+            nrm += w[k] * self.d_normals[k]
+            if col is not None:
+                col += w[k] * self.d_colors[k]
+        nrm /= np.maximum(np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None], 1e-12)
+        if col is not None:
+            np.clip(col, 0.0, 1.0, out=col)
+        attributes = {
+            "opacity": self.opacity(w).astype(np.float32),
+            "radius": self.radius.astype(np.float32),
+        }
+        return PointCloud(xyz=xyz, normals=nrm, colors=col, attributes=attributes)
+
+    def opacity(self, weights: ArrayLike) -> NDArray[np.float64]:
+        """(m,) each point's opacity at the (checked) weights (K,): see the module docstring."""
+        w = np.asarray(weights, dtype=np.float64)
+        f = self.fade_time
+        out = np.ones(len(self))
+        mine = self.owner >= 0
+        out[mine] = np.clip(w[self.owner[mine]] / f, 0.0, 1.0)
+        for k in np.flatnonzero(w > 1.0 - f):  # only then does a vanishing point fade
+            gone = self.vanish[k]
+            out[gone] = np.minimum(out[gone], np.clip((1.0 - w[k]) / f, 0.0, 1.0))
+        out[out < 1.0 / 512] = 0.0  # float dust of a ramp's end, as a morph frame's
+        return out
+
+    # -- files ------------------------------------------------------------------------
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the rig to one uncompressed ``.npz`` (exact: float64), atomically; returns the path."""
+        arrays = {
+            "format": np.array(FORMAT),
+            "names": np.array(self.names, dtype=str),
+            "xyz0": self.xyz0,
+            "d_xyz": self.d_xyz,
+            "normals0": self.normals0,
+            "d_normals": self.d_normals,
+            "owner": self.owner,
+            "vanish": self.vanish,
+            "radius": self.radius,
+            "T_expression_neutral": self.T_expression_neutral,
+            "fade_time": np.array(self.fade_time),
+            "n_neutral": np.array(self.n_neutral),
+        }
+        if self.colors0 is not None:
+            arrays["colors0"], arrays["d_colors"] = self.colors0, self.d_colors
+        path = Path(path)
+        with atomic_open(path, "wb") as f:
+            np.savez(f, **arrays)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> Rig:
+        """Read a rig :meth:`save` wrote. Raises :class:`InputError` naming the file when it
+        is not one (missing arrays, shapes that disagree, non-finite values)."""
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if "format" not in z.files or str(z["format"]) != FORMAT:
+                    raise InputError(f"not a facecloud rig (expected format {FORMAT!r})", path)
+                a = {k: z[k] for k in z.files}
+        except InputError:
+            raise
+        except FileNotFoundError:
+            raise InputError("no such file", path) from None
+        except (OSError, ValueError, KeyError) as exc:
+            raise InputError(f"not a facecloud rig ({exc})", path) from None
+        try:
+            rig = cls(
+                names=tuple(str(n) for n in a["names"]),
+                xyz0=a["xyz0"].astype(np.float64),
+                d_xyz=a["d_xyz"].astype(np.float64),
+                normals0=a["normals0"].astype(np.float64),
+                d_normals=a["d_normals"].astype(np.float64),
+                colors0=a["colors0"].astype(np.float64) if "colors0" in a else None,
+                d_colors=a["d_colors"].astype(np.float64) if "d_colors" in a else None,
+                owner=a["owner"].astype(np.int64),
+                vanish=a["vanish"].astype(bool),
+                radius=a["radius"].astype(np.float64),
+                T_expression_neutral=a["T_expression_neutral"].astype(np.float64),
+                fade_time=float(a["fade_time"]),
+                n_neutral=int(a["n_neutral"]),
+            )
+        except KeyError as exc:
+            raise InputError(f"a facecloud rig without {exc.args[0]!r}", path) from None
+        problem = rig._problem()
+        if problem:
+            raise InputError(f"not a valid facecloud rig: {problem}", path)
+        return rig
+
+    def _problem(self) -> str | None:
+        """What is inconsistent in the arrays, or None."""
+        m, K = len(self.xyz0), len(self.names)
+        shapes = {
+            "xyz0": (self.xyz0, (m, 3)),
+            "normals0": (self.normals0, (m, 3)),
+            "d_xyz": (self.d_xyz, (K, m, 3)),
+            "d_normals": (self.d_normals, (K, m, 3)),
+            "owner": (self.owner, (m,)),
+            "vanish": (self.vanish, (K, m)),
+            "radius": (self.radius, (m,)),
+            "T_expression_neutral": (self.T_expression_neutral, (K, 4, 4)),
+        }
+        if self.colors0 is not None or self.d_colors is not None:
+            if self.colors0 is None or self.d_colors is None:
+                return "colors0 and d_colors must come together"
+            shapes["colors0"] = (self.colors0, (m, 3))
+            shapes["d_colors"] = (self.d_colors, (K, m, 3))
+        for name, (arr, shape) in shapes.items():
+            if arr.shape != shape:
+                return f"{name} has shape {arr.shape}, expected {shape}"
+            if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+                return f"{name} has nan/inf values"
+        if K == 0 or not 0 < self.n_neutral <= m:
+            return f"{K} expressions and {self.n_neutral} neutral points of {m}"
+        if self.owner.min(initial=-1) < -1 or self.owner.max(initial=-1) >= K:
+            return "owner out of range"
+        if not 0.0 < self.fade_time <= 1.0:
+            return f"fade_time {self.fade_time} not in (0, 1]"
+        try:
+            check_names(self.names, K)
+        except InputError as exc:
+            return exc.reason
+        return None
+
+
+def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: str):
+    """One expression against the neutral (prepared keyframes): the non-cross-fade branch
+    of :func:`facecloud.pipeline.segment` (the same calls in the same order, so the same
+    generator gives the same result), returning its parts: ``(T, forward, extra, vanish,
+    extra radii)``."""
+    from facecloud.local.blanks import target_only, vanishing
+    from facecloud.pipeline import _landmarks_in, _local, align
+
+    source, target = base.cloud, expr.cloud
+    T = align(source, target, config, gen, landmarks, force=force, what=what)
+    T_source_target = np.linalg.inv(T)
+    tgt = target.transform(T_source_target)
+    if (source.colors is None) != (tgt.colors is None):
+        source, tgt = source.replace(colors=None), tgt.replace(colors=None)
+    marks = _landmarks_in(landmarks, T_source_target)
+    neighbours = (base.neighbours, expr.neighbours)
+    spacing = median_spacing(tgt.xyz, neighbours=expr.neighbours)
+    fwd, landed = _local(source, tgt, config, gen, marks, neighbours)
+    extra = target_only(source, tgt, fwd, landed, config.match, config.morph, spacing)
+    vanish = vanishing(landed, tgt, spacing, config.morph)
+    radii = None
+    if extra is not None:
+        radii = surfel_radii(target.xyz, neighbours=expr.neighbours)[extra.index]
+    return T, fwd, extra, vanish, radii, source.colors is not None
+
+
+def _assemble(base, exprs, parts, names, fade_time: float) -> Rig:
+    """The rig's arrays from each expression's parts (see :func:`_expression`).
+
+    An expression's own points follow the other expressions' motion of the neutral
+    surface around their start: the inverse-distance mean of the increments of the 8
+    nearest neutral points (positions and normals; their colour stays their own)."""
+    from scipy.spatial import cKDTree
+
+    neutral = base.cloud
+    n, K = len(neutral), len(parts)
+    colours = neutral.colors is not None and all(p[5] for p in parts)
+    sizes = [0 if p[2] is None else len(p[2].xyz0) for p in parts]
+    m = n + sum(sizes)
+    xyz0 = np.empty((m, 3))
+    nrm0 = np.empty((m, 3))
+    col0 = np.empty((m, 3)) if colours else None
+    d_xyz = np.zeros((K, m, 3))
+    d_nrm = np.zeros((K, m, 3))
+    d_col = np.zeros((K, m, 3)) if colours else None
+    owner = np.full(m, -1, dtype=np.int64)
+    vanish = np.zeros((K, m), dtype=bool)
+    radius = np.empty(m)
+    xyz0[:n], nrm0[:n] = neutral.xyz, neutral.normals
+    if colours:
+        col0[:n] = neutral.colors
+    radius[:n] = surfel_radii(neutral.xyz, neighbours=base.neighbours)
+    for k, (_, fwd, _, gone, _, _) in enumerate(parts):
+        d_xyz[k, :n], d_nrm[k, :n] = fwd.d_xyz, fwd.d_normals
+        if colours:
+            d_col[k, :n] = fwd.d_colors
+        if gone is not None:
+            vanish[k, :n] = gone
+    tree = cKDTree(neutral.xyz)
+    spacing = median_spacing(neutral.xyz, neighbours=base.neighbours)
+    at = n
+    for k, (_, _, extra, _, radii, _) in enumerate(parts):
+        if extra is None:
+            continue
+        rows = slice(at, at + len(extra.xyz0))
+        at += len(extra.xyz0)
+        xyz0[rows], nrm0[rows] = extra.xyz0, extra.normals0
+        d_xyz[k, rows], d_nrm[k, rows] = extra.d_xyz, extra.d_normals
+        if colours:
+            col0[rows], d_col[k, rows] = extra.colors0, extra.d_colors
+        owner[rows] = k
+        radius[rows] = radii
+        dist, nb = tree.query(extra.xyz0, k=min(8, n), workers=-1)
+        dist, nb = dist.reshape(len(extra.xyz0), -1), nb.reshape(len(extra.xyz0), -1)
+        w_nb = 1.0 / np.maximum(dist, 1e-3 * spacing)
+        w_nb /= w_nb.sum(axis=1, keepdims=True)
+        for j in range(K):
+            if j != k:
+                d_xyz[j, rows] = np.einsum("nk,nkd->nd", w_nb, d_xyz[j, :n][nb])
+                d_nrm[j, rows] = np.einsum("nk,nkd->nd", w_nb, d_nrm[j, :n][nb])
+    T = np.stack([np.asarray(p[0], dtype=np.float64) for p in parts])
+    return Rig(
+        names=tuple(names),
+        xyz0=xyz0,
+        d_xyz=d_xyz,
+        normals0=nrm0,
+        d_normals=d_nrm,
+        colors0=col0,
+        d_colors=d_col,
+        owner=owner,
+        vanish=vanish,
+        radius=radius,
+        T_expression_neutral=T,
+        fade_time=float(fade_time),
+        n_neutral=n,
+    )
+
+
+def check_names(names: Sequence[str], count: int) -> tuple[str, ...]:
+    """``names`` as a tuple, checked: ``count`` of them, non-empty, distinct, no ``,``
+    ``=`` or white space, not ``time`` (a track's time column). Raises :class:`InputError`."""
+    names = tuple(str(n) for n in names)
+    if len(names) != count:
+        raise InputError(f"expected {count} expression names, got {len(names)}: {', '.join(names)}")
+    for name in names:
+        if not name or name == "time" or any(c in name for c in ",= \t\n"):
+            raise InputError(
+                f"expression name {name!r} must be non-empty, not 'time', without ',', '=' or spaces"
+            )
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise InputError(f"expression name {dup!r} is given twice")
+    return names
+
+
+def parse_weights(text: str, names: Sequence[str]) -> dict[str, float] | list[float]:
+    """``--weights``: ``0.6,0.4,0`` (the expressions' order) or ``smile=0.6,jaw_open=0.4``
+    (by name, the others 0). The values are checked by :meth:`Rig.weights`."""
+    items = [s.strip() for s in text.split(",") if s.strip()]
+    if not items:
+        raise InputError("--weights is empty; expected e.g. 0.6,0.4 or smile=0.6")
+    named = ["=" in s for s in items]
+    if any(named) and not all(named):
+        raise InputError(f"--weights {text!r}: give all weights by name or none")
+    try:
+        if all(named):
+            out: dict[str, float] = {}
+            for s in items:
+                key, value = (p.strip() for p in s.split("=", 1))
+                if key in out:
+                    raise InputError(f"--weights: {key!r} is given twice")
+                out[key] = float(value)
+            return out
+        return [float(s) for s in items]
+    except ValueError:
+        raise InputError(
+            f"--weights {text!r}: expected numbers, e.g. 0.6,0.4 or "
+            f"{names[0] if names else 'smile'}=0.6"
+        ) from None
+
+
+def read_track(
+    path: str | os.PathLike[str], rig: Rig
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A weight track: a CSV with a header, a ``time`` column and one column per expression
+    name (any order; expressions without a column stay 0).
+
+    Returns ``(times (f,), weights (f, K))`` in the file's row order. Raises
+    :class:`InputError` naming the file for a missing ``time`` column, an unknown column
+    (naming it and the rig's expressions), a cell that is not a number, times that are
+    not finite or decrease, or a weight beyond :data:`MAX_WEIGHT` (naming its row and column).
+    """
+    path = Path(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+    except FileNotFoundError:
+        raise InputError("no such file", path) from None
+    except UnicodeDecodeError:
+        raise InputError("not a text CSV file", path) from None
+    rows = [r for r in rows if any(c.strip() for c in r)]
+    if not rows:
+        raise InputError("empty track; expected a header: time,<expression>,...", path)
+    header = [c.strip() for c in rows[0]]
+    if "time" not in header:
+        raise InputError(f"no 'time' column (header: {','.join(header)})", path)
+    for name in header:
+        if name != "time" and name not in rig.names:
+            raise InputError(
+                f"unknown column {name!r}: the rig's expressions are {', '.join(rig.names)}", path
+            )
+    if len(set(header)) != len(header):
+        raise InputError("a column is given twice", path)
+    if len(rows) < 2:
+        raise InputError("no rows after the header", path)
+    col = {name: i for i, name in enumerate(header)}
+    times = np.empty(len(rows) - 1)
+    weights = np.zeros((len(rows) - 1, rig.n_expressions))
+    for r, row in enumerate(rows[1:]):
+        line = r + 2
+        if len(row) != len(header):
+            raise InputError(f"line {line} has {len(row)} cells, the header {len(header)}", path)
+        try:
+            times[r] = float(row[col["time"]])
+            for k, name in enumerate(rig.names):
+                if name in col:
+                    weights[r, k] = float(row[col[name]])
+        except ValueError:
+            raise InputError(f"line {line}: a cell is not a number", path) from None
+        try:
+            rig.weights(weights[r])
+        except InputError as exc:
+            raise InputError(f"line {line}: {exc.reason}", path) from None
+    if not np.isfinite(times).all() or np.any(np.diff(times) < 0):
+        raise InputError("the time column must be finite and not decrease", path)
+    return times, weights
+
+
+def is_rig_file(path: str | os.PathLike[str]) -> bool:
+    """True for a file that :meth:`Rig.save` wrote (an ``.npz`` with its ``format`` entry)."""
+    path = Path(path)
+    if not path.is_file() or path.suffix.lower() != ".npz":
+        return False
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return "format" in z.files and str(z["format"]) == FORMAT
+    except (OSError, ValueError):
+        return False
