@@ -32,7 +32,7 @@ import sys
 
 import click
 
-from facecloud.cli import images, motion, scans, tools  # noqa: F401  (they register the commands)
+from facecloud.cli import images, motion, rig, scans, tools  # noqa: F401  (they register the commands)
 from facecloud.cli._common import EXIT_ERROR, EXIT_UNRELIABLE, app
 from facecloud.errors import FaceCloudError
 

@@ -43,6 +43,7 @@ def _version(ctx: click.Context, _param: click.Parameter, value: bool) -> None:
 ORDER = (
     "info", "convert", "dump-config", "preprocess",  # stages 1-3
     "align", "match", "morph",  # stages 4-6
+    "rig", "blend", "animate",  # the expression rig (beyond the paper)
     "render", "view",  # stage 7
     "synth", "demo", "batch",
 )  # fmt: skip

@@ -16,6 +16,9 @@ The frame at ``t`` is ``M(t) (a + m (b - a))`` with ``m = (t - t_a) / (t_b - t_a
   screw motion ``T(u)`` (``u = t - s``), or the fixed ``T_keyframe0`` of a
   stabilised morph. The page's size does not depend on the number of frames;
   positions are exact at every ``t`` (up to the quantisation below);
+* of an expression rig (:class:`~facecloud.rig.Rig`, :func:`rig_viewer_html`): no
+  piece; the page holds the rig's points at w = 0 and each expression's increments,
+  and blends them for its sliders (one per expression) as :meth:`Rig.blend` does;
 * otherwise (plain clouds, a folder without ``motion.json``): one piece per
   pair of consecutive frames with the same point count, ``M`` the identity
   (linear blending between frames; the page grows with the frames).
@@ -51,8 +54,9 @@ from facecloud.registration import interpolate_rigid
 if TYPE_CHECKING:
     from facecloud.config import RenderConfig
     from facecloud.pipeline import Animation
+    from facecloud.rig import Rig
 
-__all__ = ["view_files", "viewer_html", "write_viewer"]
+__all__ = ["rig_viewer_html", "view_files", "viewer_html", "write_viewer"]
 
 
 class _Blobs:
@@ -360,6 +364,11 @@ def _page(
         "background": [float(v) for v in background],
         "view": _initial_view(ends, lo, hi, azimuth, elevation, roll),
     }
+    return _fill(data, title)
+
+
+def _fill(data: dict[str, Any], title: str) -> str:
+    """The template ``viewer.html`` with the page's data and title."""
     text = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
     template = (
         resources.files("facecloud.render").joinpath("viewer.html").read_text(encoding="utf-8")
@@ -557,6 +566,19 @@ def view_files(
         raise InputError(f"viewer output must be .html, got {out.suffix!r}", out)
     if not settings.fps > 0:
         raise InputError(f"fps must be > 0, got {settings.fps}")
+    from facecloud.rig import Rig, is_rig_file
+
+    if len(inputs) == 1 and is_rig_file(inputs[0]):  # one slider per expression
+        html = rig_viewer_html(
+            Rig.load(inputs[0]),
+            title=f"facecloud: {Path(inputs[0]).name}",
+            azimuth=settings.azimuth,
+            elevation=settings.elevation,
+            roll=settings.roll,
+        )
+        with atomic_open(out, "w") as f:
+            f.write(html)
+        return out
     entries = read_sequence(inputs)
     times = [t for t, _ in entries]
     pieces = None
@@ -582,3 +604,82 @@ def view_files(
     with atomic_open(out, "w") as f:
         f.write(html)
     return out
+
+
+# -- the expression rig's page ------------------------------------------------------------
+
+
+def rig_viewer_html(
+    rig: Rig,
+    *,
+    title: str = "facecloud rig",
+    background: Sequence[float] = (0.125, 0.133, 0.145),
+    azimuth: float = 0.0,
+    elevation: float = 0.0,
+    roll: float = 0.0,
+) -> str:
+    """The viewer page of an expression rig: one slider per expression (-MAX_WEIGHT to
+    MAX_WEIGHT), the blend computed in the browser as :meth:`~facecloud.rig.Rig.blend`
+    does (positions, renormalised normals, clipped colours, opacity).
+
+    Stored once, whatever the number of frames anyone plays: positions at w = 0 as
+    float32, each expression's position increments as int16 over their largest magnitude
+    (error <= max |d| / 65534), normals and their increments as int8 (increments over
+    2), colours as uint8 and their increments as int8 (over 1), the opacity's inputs
+    (owner int16, vanish uint8), sprite radii as uint8 relative to the largest.
+    """
+    from facecloud.rig import MAX_WEIGHT
+
+    blobs = _Blobs()
+    m, K = len(rig), rig.n_expressions
+
+    def scaled(d: NDArray[np.float64]) -> tuple[int, float]:
+        s = float(np.abs(d).max()) or 1.0
+        return blobs.add(np.rint(d / s * 32767.0).astype("<i2")), s
+
+    d_pos = [scaled(rig.d_xyz[k]) for k in range(K)]
+    from facecloud.render.image import SKIN
+
+    col0 = np.tile(np.asarray(SKIN, float), (m, 1)) if rig.colors0 is None else rig.colors0
+    r_max = float(rig.radius.max()) or 1.0
+    entry = {
+        "names": list(rig.names),
+        "limit": MAX_WEIGHT,
+        "n": m,
+        "fade_time": rig.fade_time,
+        "xyz0": blobs.add(rig.xyz0.astype("<f4")),
+        "d_xyz": [b for b, _ in d_pos],
+        "d_xyz_scale": [s for _, s in d_pos],
+        "nrm0": blobs.add(np.clip(np.rint(rig.normals0 * 127.0), -127, 127).astype(np.int8)),
+        "d_nrm": [
+            blobs.add(np.clip(np.rint(rig.d_normals[k] / 2.0 * 127.0), -127, 127).astype(np.int8))
+            for k in range(K)
+        ],
+        "col0": blobs.add(np.rint(np.clip(col0, 0.0, 1.0) * 255.0).astype(np.uint8)),
+        "d_col": None
+        if rig.d_colors is None
+        else [
+            blobs.add(np.clip(np.rint(rig.d_colors[k] * 127.0), -127, 127).astype(np.int8))
+            for k in range(K)
+        ],
+        "owner": blobs.add(rig.owner.astype("<i2")),
+        "vanish": [blobs.add(rig.vanish[k].astype(np.uint8)) for k in range(K)],
+        "rad": blobs.add(np.clip(np.rint(rig.radius / r_max * 255.0), 1, 255).astype(np.uint8)),
+    }
+    ends = [rig.blend(np.zeros(K))] + [rig.blend(np.eye(K)[k]) for k in range(K)]
+    shown = [c.select(np.asarray(c.attributes["opacity"]) > 0) for c in ends]
+    lo = np.min([c.xyz.min(axis=0) for c in shown], axis=0)
+    hi = np.max([c.xyz.max(axis=0) for c in shown], axis=0)
+    data = {
+        "times": [0.0],
+        "pieces": [],
+        "rig": entry,
+        "blobs": blobs.items,
+        "interpolate": False,
+        "alpha": True,
+        "radius_max": r_max,
+        "fps": 15.0,
+        "background": [float(v) for v in background],
+        "view": _initial_view(shown, lo, hi, azimuth, elevation, roll),
+    }
+    return _fill(data, title)
