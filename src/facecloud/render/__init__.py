@@ -5,7 +5,8 @@
 * :func:`render_overlay` — source red, target blue, a frame black (paper Figure 7).
 * :func:`fit_camera` — the fixed view used for a cloud or a whole sequence.
 * :class:`AnimationWriter`, :func:`write_animation`, :func:`write_image` — files.
-* :func:`write_viewer` — one offline HTML file that plays the frames in WebGL.
+* :func:`write_viewer` — one offline HTML file that plays the frames in WebGL;
+  :func:`rig_viewer_html` — the page of an expression rig, one slider per expression.
 * :func:`render_files`, :func:`view_files` — the ``render`` and ``view`` commands, settings
   from one :class:`~facecloud.config.RenderConfig`.
 """
@@ -26,7 +27,7 @@ from facecloud.render.animation import (
 from facecloud.render.camera import bounding_sphere, fit_camera, look_at
 from facecloud.render.image import SKIN, fill_cracks, render, render_overlay, surfel_radii
 from facecloud.render.splatting import coverage, splat
-from facecloud.render.viewer import view_files, viewer_html, write_viewer
+from facecloud.render.viewer import rig_viewer_html, view_files, viewer_html, write_viewer
 
 __all__ = [
     "SKIN",
@@ -40,6 +41,7 @@ __all__ = [
     "render",
     "render_files",
     "render_overlay",
+    "rig_viewer_html",
     "splat",
     "surfel_radii",
     "view_files",
