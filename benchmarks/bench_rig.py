@@ -13,7 +13,9 @@ face: the one the project's suite uses) and ``held-out`` (the face through
 blendshapes are the warped expressions, mixed linearly).
 
 Mixes: two halves (smile + jaw, jaw + brows), three at once, an exaggeration
-(smile 1.3x), each one-hot. Methods:
+(smile 1.3x), each one-hot; and apart (group ``half``, not in ``all``) each expression
+alone at 0.5, the morph's half-way frame, which tells the local motion's share of a
+mix's error from the mixing's. Methods:
 
 * ``rig``     facecloud.Rig.build + blend (default settings, seed 0)
 * ``oracle``  the neutral's preprocessed points at their true places in the mix: each
@@ -32,7 +34,7 @@ Metrics (mm, lower is better):
           mix) with no shown point within 2.5 spacings
 
 Speed: a rig of ~40k points (the same ICT scans at 240 x 240 pixels, focal 1638 px): the median
-time of ``Rig.blend``; ``facecloud animate`` of 300 and of 100 frames (wall time,
+time of ``Rig.blend``; ``facecloud animate`` of 100, 300 and 1000 frames (wall time,
 peak RSS of the command).
 
 Usage::
@@ -76,6 +78,11 @@ MIXES = {
     "one-hot smile": ("one-hot", (1.0, 0.0, 0.0)),
     "one-hot jaw_open": ("one-hot", (0.0, 1.0, 0.0)),
     "one-hot brows_up": ("one-hot", (0.0, 0.0, 1.0)),
+    # not mixes: one expression at half weight, the morph's frame at u = 0.5 (the same
+    # increments), to tell the local motion's share from the mixing's
+    "half smile": ("half", (0.5, 0.0, 0.0)),
+    "half jaw_open": ("half", (0.0, 0.5, 0.0)),
+    "half brows_up": ("half", (0.0, 0.0, 0.5)),
 }
 IDENTITIES = {"shared": (False, 500), "held-out": (True, 501)}
 
@@ -183,8 +190,8 @@ def quality(identity: str) -> dict:
             flush=True,
         )
     summary = {}
-    for group in ("all", "one-hot"):
-        sel = [r for r in rows if group == "all" or r["group"] == group]
+    for group in ("all", "one-hot", "half"):  # "all": the mixes (not "half")
+        sel = [r for r in rows if r["group"] == group or (group == "all" and r["group"] != "half")]
         s = {}
         for method in ("rig", "oracle", "nn"):
             s[method] = {
@@ -247,7 +254,7 @@ def speed() -> dict:
     with tempfile.TemporaryDirectory(dir=os.environ.get("TMPDIR")) as tmp:
         tmp = Path(tmp)
         rig.save(tmp / "face.rig.npz")
-        for frames in (100, 300):
+        for frames in (100, 300, 1000):
             tau = np.linspace(0.0, 1.0, frames)
             track = tmp / f"track{frames}.csv"
             lines = ["time,smile,jaw_open,brows_up"] + [
