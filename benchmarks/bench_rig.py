@@ -28,7 +28,8 @@ Metrics (mm, lower is better):
 
 * acc     mean distance of the shown points (opacity >= 0.5) to the true surface after
           a rigid snap onto it (as ``bench_morph``'s frames; printed in brackets and
-          stored as ``acc_unsnapped``: without it, the capture's rigid error included)
+          stored as ``acc_unsnapped``: without it, the capture's rigid error included);
+          for ``rig`` also over its neutral points and its expression-only points apart
 * blank%  points of the true surface that the scans saw (the neutral's and those
           of the expressions with a non-zero weight, at their true places in the
           mix) with no shown point within 2.5 spacings
@@ -164,7 +165,9 @@ def quality(identity: str) -> dict:
         good = np.isfinite(motion).all(axis=1)
         outs = {}
         blend = rig.blend(w)
-        outs["rig"] = blend.xyz[np.asarray(blend.attributes["opacity"]) >= 0.5]
+        shown = np.asarray(blend.attributes["opacity"]) >= 0.5
+        outs["rig"] = blend.xyz[shown]
+        own = (rig.owner >= 0)[shown]  # the expressions' own points among those shown
         outs |= {
             "oracle": base.xyz[good] + motion[good],
             "nn": (base.xyz + np.tensordot(w, nn, axes=1)),
@@ -180,6 +183,11 @@ def quality(identity: str) -> dict:
                 "acc_unsnapped": raw,
                 "blank%": float(np.mean(d > 2.5 * spacing) * 100),
             }
+            if method == "rig":  # the neutral's points and the expressions' own, apart
+                dist = surface_distance(pts, tree, faces)
+                row[method]["acc_neutral_points"] = float(np.mean(dist[~own]))
+                row[method]["acc_own_points"] = float(np.mean(dist[own])) if own.any() else None
+                row[method]["own_shown"] = int(own.sum())
         rows.append(row)
         print(
             f"{identity:8s} {mix:18s} "
@@ -189,6 +197,13 @@ def quality(identity: str) -> dict:
             ),
             flush=True,
         )
+        r = row["rig"]
+        own_acc = "-" if r["acc_own_points"] is None else f"{r['acc_own_points']:.3f}"
+        print(
+            f"{'':8s} {'':18s} rig's neutral points {r['acc_neutral_points']:.3f} mm, "
+            f"its {r['own_shown']} expression-only points {own_acc} mm",
+            flush=True,
+        )
     summary = {}
     for group in ("all", "one-hot", "half"):  # "all": the issue's mixes (not "half")
         sel = [r for r in rows if r["group"] == group or (group == "all" and r["group"] != "half")]
@@ -196,6 +211,15 @@ def quality(identity: str) -> dict:
         for method in ("rig", "oracle", "nn"):
             s[method] = {
                 "acc": float(np.mean([r[method]["acc"] for r in sel])),
+                **(
+                    {
+                        "acc_neutral_points": float(
+                            np.mean([r["rig"]["acc_neutral_points"] for r in sel])
+                        )
+                    }
+                    if method == "rig"
+                    else {}
+                ),
                 "acc_unsnapped": float(np.mean([r[method]["acc_unsnapped"] for r in sel])),
                 "blank%": float(np.mean([r[method]["blank%"] for r in sel])),
             }
@@ -219,7 +243,8 @@ def quality(identity: str) -> dict:
     for group, s in summary.items():
         print(
             f"{identity:8s} {group:8s} rig/oracle acc {s['rig/oracle']['acc']:.3f}x "
-            f"(unsnapped {s['rig/oracle']['acc_unsnapped']:.3f}x) "
+            f"(unsnapped {s['rig/oracle']['acc_unsnapped']:.3f}x; its neutral points "
+            f"{s['rig']['acc_neutral_points'] / s['oracle']['acc']:.3f}x) "
             f"(worst {s['rig/oracle']['worst acc']:.3f}x) blanks {s['rig/oracle']['blank%']:.2f}x; "
             f"nn/oracle acc {s['nn/oracle']['acc']:.3f}x blanks {s['nn/oracle']['blank%']:.2f}x",
             flush=True,

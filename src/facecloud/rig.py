@@ -31,6 +31,7 @@ import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -39,6 +40,10 @@ from facecloud._atomic import atomic_open
 from facecloud.cloud import PointCloud, as_rng, median_spacing, surfel_radii
 from facecloud.config import Config
 from facecloud.errors import InputError
+
+if TYPE_CHECKING:
+    from facecloud.local.blanks import TargetOnly
+    from facecloud.local.landing import LocalMap
 
 __all__ = ["FORMAT", "MAX_WEIGHT", "Rig", "is_rig_file", "parse_weights", "read_track"]
 
@@ -153,7 +158,7 @@ class Rig:
             parts.append(_expression(base, p, config, gen, pair, force, f"neutral and {name}"))
             if progress:
                 progress(k + 1, len(expressions))
-        return _assemble(base, prepared[1:], parts, names, config.morph.fade_time)
+        return _assemble(base, parts, names, config.morph.fade_time)
 
     # -- blending ---------------------------------------------------------------------
 
@@ -322,11 +327,21 @@ class Rig:
         return None
 
 
-def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: str):
+class _Part(NamedTuple):
+    """One expression matched to the neutral (see :func:`_expression`)."""
+
+    T: NDArray[np.float64]  # (4, 4) the capture's head motion, neutral -> expression scan
+    forward: LocalMap  # the neutral's increments toward it (its head frame)
+    extra: TargetOnly | None  # its target-only points
+    vanish: NDArray[np.bool_] | None  # (n,) the neutral points that fade out
+    radii: NDArray[np.float64] | None  # (e,) the target-only points' splat radii
+    colours: bool  # both scans have colour
+
+
+def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: str) -> _Part:
     """One expression against the neutral (prepared keyframes): the non-cross-fade branch
     of :func:`facecloud.pipeline.segment` (the same calls in the same order, so the same
-    generator gives the same result), returning its parts: ``(T, forward, extra, vanish,
-    extra radii)``."""
+    generator gives the same result)."""
     from facecloud.local.blanks import target_only, vanishing
     from facecloud.pipeline import _landmarks_in, _local, align
 
@@ -345,10 +360,10 @@ def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: s
     radii = None
     if extra is not None:
         radii = surfel_radii(target.xyz, neighbours=expr.neighbours)[extra.index]
-    return T, fwd, extra, vanish, radii, source.colors is not None
+    return _Part(T, fwd, extra, vanish, radii, source.colors is not None)
 
 
-def _assemble(base, exprs, parts, names, fade_time: float) -> Rig:
+def _assemble(base, parts: list[_Part], names, fade_time: float) -> Rig:
     """The rig's arrays from each expression's parts (see :func:`_expression`).
 
     An expression's own points follow the other expressions' motion of the neutral
@@ -358,8 +373,8 @@ def _assemble(base, exprs, parts, names, fade_time: float) -> Rig:
 
     neutral = base.cloud
     n, K = len(neutral), len(parts)
-    colours = neutral.colors is not None and all(p[5] for p in parts)
-    sizes = [0 if p[2] is None else len(p[2].xyz0) for p in parts]
+    colours = neutral.colors is not None and all(p.colours for p in parts)
+    sizes = [0 if p.extra is None else len(p.extra.xyz0) for p in parts]
     m = n + sum(sizes)
     xyz0 = np.empty((m, 3))
     nrm0 = np.empty((m, 3))
@@ -374,16 +389,17 @@ def _assemble(base, exprs, parts, names, fade_time: float) -> Rig:
     if colours:
         col0[:n] = neutral.colors
     radius[:n] = surfel_radii(neutral.xyz, neighbours=base.neighbours)
-    for k, (_, fwd, _, gone, _, _) in enumerate(parts):
-        d_xyz[k, :n], d_nrm[k, :n] = fwd.d_xyz, fwd.d_normals
+    for k, p in enumerate(parts):
+        d_xyz[k, :n], d_nrm[k, :n] = p.forward.d_xyz, p.forward.d_normals
         if colours:
-            d_col[k, :n] = fwd.d_colors
-        if gone is not None:
-            vanish[k, :n] = gone
+            d_col[k, :n] = p.forward.d_colors
+        if p.vanish is not None:
+            vanish[k, :n] = p.vanish
     tree = cKDTree(neutral.xyz)
     spacing = median_spacing(neutral.xyz, neighbours=base.neighbours)
     at = n
-    for k, (_, _, extra, _, radii, _) in enumerate(parts):
+    for k, p in enumerate(parts):
+        extra = p.extra
         if extra is None:
             continue
         rows = slice(at, at + len(extra.xyz0))
@@ -393,7 +409,7 @@ def _assemble(base, exprs, parts, names, fade_time: float) -> Rig:
         if colours:
             col0[rows], d_col[k, rows] = extra.colors0, extra.d_colors
         owner[rows] = k
-        radius[rows] = radii
+        radius[rows] = p.radii
         dist, nb = tree.query(extra.xyz0, k=min(8, n), workers=-1)
         dist, nb = dist.reshape(len(extra.xyz0), -1), nb.reshape(len(extra.xyz0), -1)
         w_nb = 1.0 / np.maximum(dist, 1e-3 * spacing)
@@ -402,7 +418,7 @@ def _assemble(base, exprs, parts, names, fade_time: float) -> Rig:
             if j != k:
                 d_xyz[j, rows] = np.einsum("nk,nkd->nd", w_nb, d_xyz[j, :n][nb])
                 d_nrm[j, rows] = np.einsum("nk,nkd->nd", w_nb, d_nrm[j, :n][nb])
-    T = np.stack([np.asarray(p[0], dtype=np.float64) for p in parts])
+    T = np.stack([np.asarray(p.T, dtype=np.float64) for p in parts])
     return Rig(
         names=tuple(names),
         xyz0=xyz0,

@@ -133,11 +133,16 @@ def view_cmd(
 
     INPUTS: a morph output folder (frames.json) or cloud files. A morph
     folder with motion.json is stored once per segment (the page's size does
-    not grow with the frames).
+    not grow with the frames). Or one expression rig (`facecloud rig`): one
+    slider per expression, the blend computed in the page.
 
     Time slider and play button, drag to orbit, wheel to zoom, point size.
 
-    Example: facecloud view frames/ --out viewer.html
+    Examples:
+
+      facecloud view frames/ --out viewer.html
+
+      facecloud view face.rig.npz --out rig.html
     """
     from facecloud.render import view_files
 

@@ -181,6 +181,8 @@ def blend_cmd(
         raise InputError(
             "expected a rig (.rig.npz from `facecloud rig`) or NEUTRAL EXPR... scans", inputs[0]
         )
+    if one_rig and names is not None:
+        raise InputError("--names names the EXPR scans; a rig has its names already")
     _early_weights(weights, None if one_rig else len(inputs) - 1)
     cfg = _config(config)
     with _Bar(sys.stderr.isatty()) as bar:
