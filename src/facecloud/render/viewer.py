@@ -368,13 +368,17 @@ def _page(
 
 
 def _fill(data: dict[str, Any], title: str) -> str:
-    """The template ``viewer.html`` with the page's data and title."""
+    """The template ``viewer.html`` with the page's data and title; a rig's page (``data``
+    has ``rig``) also with the code of its sliders (``viewer_rig.js``)."""
     text = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
-    template = (
-        resources.files("facecloud.render").joinpath("viewer.html").read_text(encoding="utf-8")
-    )
+    files = resources.files("facecloud.render")
+    template = files.joinpath("viewer.html").read_text(encoding="utf-8")
+    rig_code = "  const rig = null;\n  function rigControls() {}"
+    if data.get("rig") is not None:
+        rig_code = files.joinpath("viewer_rig.js").read_text(encoding="utf-8").rstrip("\n")
     safe_title = title.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
-    return template.replace("__FACECLOUD_TITLE__", safe_title).replace("__FACECLOUD_DATA__", text)
+    page = template.replace("__FACECLOUD_RIG_CODE__", rig_code)
+    return page.replace("__FACECLOUD_TITLE__", safe_title).replace("__FACECLOUD_DATA__", text)
 
 
 def surfel(cloud: PointCloud) -> NDArray[np.float64]:
