@@ -288,8 +288,18 @@ def test_rig_and_blend_commands(scans, tmp_path):
     assert "wrote" in res.stderr and "1 expressions (smile)" in res.stderr
     made = Rig.load(out)
     assert made.names == ("smile",)
-    res = run_cli("blend", out, "--weights", "smile=0.7", "--out", tmp_path / "b.ply")
+    res = run_cli(
+        "blend",
+        out,
+        "--weights",
+        "smile=0.7",
+        "--out",
+        tmp_path / "b.ply",
+        "--render",
+        tmp_path / "b.png",
+    )
     assert res.returncode == 0, res.stderr
+    assert (tmp_path / "b.png").stat().st_size > 1000
     cloud = read(tmp_path / "b.ply")
     np.testing.assert_allclose(cloud.xyz, made.blend([0.7]).xyz, atol=1e-3)  # float32 PLY
     # weights over the limit: one line, exit 2, nothing written (before any matching)
