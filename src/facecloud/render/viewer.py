@@ -552,6 +552,9 @@ def view_files(
 ) -> Path:
     """What ``facecloud view`` does: read a morph folder (``frames.json``) or cloud files, write the page.
 
+    One expression rig (a ``.npz`` :meth:`facecloud.rig.Rig.save` wrote) makes the rig's
+    page instead (:func:`rig_viewer_html`: one slider per expression).
+
     A morph folder with ``motion.json`` is read at two frames per segment (its
     first and last) and played with the morph's own motion; otherwise every
     frame is read. config : a :class:`~facecloud.config.RenderConfig`
