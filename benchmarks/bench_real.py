@@ -540,7 +540,19 @@ def cases(args) -> tuple[list, list, list]:
         return not args.only or any(o in name for o in args.only)
 
     pairs, seqs = [], []
-    if not args.no_real:
+    if not args.no_real and args.suite == "ten":
+        for subject in (*TUNING_SUBJECTS, *VALIDATION_SUBJECTS):
+            if not (DATA / "rap3df" / subject).is_dir():
+                print(f"# {subject}: not found under {DATA / 'rap3df'}, skipped", flush=True)
+                continue
+            short = subject.removeprefix("subject_")
+            others = ten_captures(subject)
+            for c in others:
+                if wanted(f"{short} front->{c}"):
+                    pairs.append((real(subject, "front"), real(subject, c)))
+            if len(others) >= 2 and wanted(f"{short} front/{others[0]}/{others[1]}"):
+                seqs.append([real(subject, c) for c in ("front", others[0], others[1])])
+    elif not args.no_real:
         for subject, spec in REAL.items():
             if not (DATA / "rap3df" / subject).is_dir():
                 print(f"# {subject}: not found under {DATA / 'rap3df'}, skipped", flush=True)
@@ -566,8 +578,71 @@ def cases(args) -> tuple[list, list, list]:
     return pairs, seqs, list(scans.values())
 
 
+def ten_captures(subject: str) -> list[str]:
+    """A subject's captures other than ``front``, sorted by name (``--suite ten``)."""
+    names = (
+        p.name.removesuffix("_depth.png") for p in (DATA / "rap3df" / subject).glob("*_depth.png")
+    )
+    return sorted(n for n in names if n != "front")
+
+
+def different_people(args) -> list[tuple[str, str]]:
+    """Every ordered pair of two people's fronts (``--suite ten``), filtered by --only."""
+    subjects = [
+        s for s in (*TUNING_SUBJECTS, *VALIDATION_SUBJECTS) if (DATA / "rap3df" / s).is_dir()
+    ]
+    subjects = [s for s in subjects if not args.only or any(o in s for o in args.only)]
+    return [(a, b) for a in subjects for b in subjects if a != b]
+
+
+def part_of(name: str) -> str:
+    """'synthetic', 'tuning', 'validation' (the ten-subject suite's parts) or 'real'."""
+    if name.startswith("synthetic"):
+        return "synthetic"
+    subject = "subject_" + name.split()[0]
+    if subject in VALIDATION_SUBJECTS:
+        return "validation"
+    if subject in TUNING_SUBJECTS:
+        return "tuning"
+    return "real"
+
+
 def fmt(x: float, digits: int = 2) -> str:
     return "-" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{x:.{digits}f}"
+
+
+def run_different(args) -> list[dict]:
+    """``morph`` of every ordered pair of two people's fronts: refused (AlignmentError) or not."""
+    rows = []
+    for a, b in different_people(args):
+        t0 = time.perf_counter()
+        ka, kb = real_keyframe(a, "front"), real_keyframe(b, "front")
+        row = {"pair": f"{a.removeprefix('subject_')}->{b.removeprefix('subject_')}"}
+        pa, pb = part_of(ka.name), part_of(kb.name)
+        row["part"] = pa if pa == pb else "mixed"
+        try:
+            morph([ka.cloud, kb.cloud], [0.5], CONFIG, rng=args.seed)
+            row["refused"], row["why"] = False, ""
+        except AlignmentError as exc:
+            row["refused"], row["why"] = True, str(exc)
+        row["time_s"] = time.perf_counter() - t0
+        print(
+            f"# different people {row['pair']}: {'refused' if row['refused'] else 'ACCEPTED'}",
+            flush=True,
+        )
+        rows.append(row)
+    return rows
+
+
+def print_different(rows: list[dict]) -> None:
+    print("\n## Different people's fronts (should be refused)\n")
+    print("| part | pairs | refused | accepted (the pairs) |")
+    print("|---|---|---|---|")
+    for part in ("tuning", "validation", "mixed"):
+        g = [r for r in rows if r["part"] == part]
+        if g:
+            acc = [r["pair"] for r in g if not r["refused"]]
+            print(f"| {part} | {len(g)} | {len(g) - len(acc)} | {', '.join(acc) or '-'} |")
 
 
 def print_pairs(rows: list[dict]) -> None:
@@ -652,14 +727,12 @@ def print_identity(rows: list[dict]) -> None:
 def summary(pairs: list[dict], seqs: list[dict], ident: list[dict]) -> dict:
     """Per group (real, synthetic): each metric's mean and worst, with its target."""
 
-    def group(name: str) -> str:
-        return "synthetic" if name.startswith("synthetic") else "real"
-
-    vals: dict[str, dict[str, list[float]]] = {"real": {}, "synthetic": {}}
+    group = part_of
+    vals: dict[str, dict[str, list[float]]] = {}
 
     def add(g: str, key: str, v: float) -> None:
         if v is not None and not (isinstance(v, float) and np.isnan(v)):
-            vals[g].setdefault(key, []).append(float(v))
+            vals.setdefault(g, {}).setdefault(key, []).append(float(v))
 
     for r in pairs:
         g = group(r["pair"])
@@ -722,24 +795,41 @@ def summary(pairs: list[dict], seqs: list[dict], ident: list[dict]) -> dict:
 
 
 def print_summary(summ: dict) -> None:
+    groups = [
+        g
+        for g in ("real", "tuning", "validation", "synthetic")
+        if any(g in d for d in summ.values())
+    ]
+    real = [g for g in groups if g != "synthetic"]
     print("\n## Means against the targets\n")
     print(
-        "| metric | real mean | real worst | synthetic mean | synthetic worst | target | real met |"
+        "| metric | "
+        + " | ".join(f"{g} mean | {g} worst" for g in groups)
+        + " | target | "
+        + " | ".join(f"{g} met" for g in real)
+        + " |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|" + "---|---|" * len(groups) + "---|" + "---|" * len(real))
     for key, d in summ.items():
         cells = []
-        for g in ("real", "synthetic"):
+        for g in groups:
             v = d.get(g)
             cells += ["-", "-"] if v is None else [f"{v['mean']:.3f}", f"{v['worst']:.3f}"]
         t = d["target"]
-        met = "-"
-        if t is not None and "real" in d:
+        met = []
+        for g in real:
+            if t is None or g not in d:
+                met.append("-")
+                continue
             # stray: on every pair (the worst); the others: the mean
-            v = d["real"]["worst"] if key.startswith("stray") else d["real"]["mean"]
-            met = "yes" if v <= t else "no"
+            v = d[g]["worst"] if key.startswith("stray") else d[g]["mean"]
+            met.append("yes" if v <= t else "no")
         print(
-            f"| {key} | " + " | ".join(cells) + f" | {'-' if t is None else f'<= {t:g}'} | {met} |"
+            f"| {key} | "
+            + " | ".join(cells)
+            + f" | {'-' if t is None else f'<= {t:g}'} | "
+            + " | ".join(met)
+            + " |"
         )
 
 
@@ -753,11 +843,22 @@ def main(argv: list[str] | None = None) -> int:
         default="",
         help="comma-separated exact case names, e.g. '1NDPQ4Y front->KL9LA8B'",
     )
-    p.add_argument("--skip", default="", help="any of: pairs,sequences,identity,speckle,symmetry")
+    p.add_argument(
+        "--skip", default="", help="any of: pairs,sequences,identity,speckle,symmetry,different"
+    )
     p.add_argument(
         "--held-out",
         action="store_true",
         help="the real pairs between captures other than front instead (HELD_OUT; no sequences)",
+    )
+    p.add_argument(
+        "--suite",
+        choices=["shared", "ten"],
+        default="shared",
+        help="real cases: the two shared subjects' pairs (REAL, default) or the ten people's "
+        "suite (every front <-> capture pair both ways, one front/c1/c2 sequence each, every "
+        "ordered pair of two people's fronts, which should be refused; tuning and validation "
+        "parts reported apart)",
     )
     p.add_argument("--no-real", action="store_true")
     p.add_argument("--no-synthetic", action="store_true")
@@ -802,6 +903,9 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
         print_pairs(pairs)
+    different = []
+    if args.suite == "ten" and not args.no_real and "different" not in args.skip:
+        different = run_different(args)
     if "sequences" not in args.skip:
         for keys in seq_keys:
             seqs.append(run_sequence(keys, args, prepared))
@@ -820,8 +924,11 @@ def main(argv: list[str] | None = None) -> int:
         f"\n# {time.perf_counter() - t_start:.0f} s in all; load average at end {os.getloadavg()[0]:.2f} "
         "(times depend on the machine's load, the quality numbers do not)"
     )
+    if different:
+        print_different(different)
     if args.json:
         out = {"pairs": pairs, "sequences": seqs, "identity": ident, "summary": summ}
+        out["different"] = different
         out["refused"] = refused
         out["settings"] = {"seed": args.seed, "data": str(DATA), "targets": TARGETS}
         Path(args.json).write_text(json.dumps(out, indent=1))

@@ -1,0 +1,171 @@
+"""Same face accepted, different people refused: the rigid stage's statistics (issue #22).
+
+Cases, over the ten shared RAP3DF people (``bench_real.TUNING_SUBJECTS`` and
+``VALIDATION_SUBJECTS``): every front <-> capture direction of one person ("same"), and
+every ordered pair of two people's fronts ("different"). Each keyframe is prepared once
+(``facecloud.pipeline.prepare``, the defaults, seed 0), then for each direction:
+
+* ``full``: ``facecloud.registration.align`` of the whole prepared source onto the whole
+  prepared target: its ``fitness`` and inlier RMSE (target spacings), ``converged``;
+* ``head``: the same with the source cut to the head (:func:`head_of`), onto the whole target;
+  ``fit`` = its fitness, ``med`` / ``p90`` = the median and 90th percentile of the moved
+  head's nearest-target distances (target spacings), ``col`` = the median |RGB difference|
+  (mean of the channels, levels of 255) to the nearest target point over head points
+  within 2 spacings;
+* ``verdict``: :func:`facecloud.pipeline.acceptance` (what ``morph``, ``match``, ``align``
+  and ``batch`` decide on).
+
+Each group is printed as min / 10 % / median / 90 % / max per statistic, by part (tuning
+people only; validation people only; "mixed": a different-person pair with one of each).
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_acceptance.py                   # ~10 min on 2 busy cores
+    .venv/bin/python benchmarks/bench_acceptance.py --only 3GXDQET --json acc.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench_real import DATA, TUNING_SUBJECTS, VALIDATION_SUBJECTS
+from facecloud import registration
+from facecloud.config import Config
+from facecloud.io import read
+from facecloud.pipeline import prepare
+from facecloud.registration.acceptance import acceptance
+
+STATS = (
+    "full_fit",
+    "full_rmse",
+    "head_fit",
+    "head_med",
+    "head_p90",
+    "head_col",
+    "ov",
+    "ov_res",
+    "head_rmse",
+    "vis",
+    "vis_fit",
+    "vis_med",
+)
+
+
+def captures(subject: str) -> list[str]:
+    names = sorted(
+        p.name.removesuffix("_depth.png") for p in (DATA / "rap3df" / subject).glob("*_depth.png")
+    )
+    return ["front"] + [n for n in names if n != "front"]
+
+
+def part(subject: str) -> str:
+    return "tuning" if subject in TUNING_SUBJECTS else "validation"
+
+
+def direction(src, tgt, cfg: Config) -> dict:
+    full = registration.align(src, tgt, cfg.registration, rng=0)
+    row = {
+        "full_fit": full.fitness,
+        "full_rmse": full.inlier_rmse / full.spacing,
+        "full_converged": bool(full.converged),
+    }
+    verdict = acceptance(src, tgt, cfg.registration, rng=0)
+    h = verdict.head
+    row |= {
+        "head_fit": h.fitness,
+        "head_med": verdict.residual_median,
+        "head_p90": verdict.residual_p90,
+        "head_col": verdict.colour_median,
+        "head_points": int(verdict.head_points),
+        "ov": verdict.overlap,
+        "ov_res": verdict.overlap_residual,
+        "head_rmse": h.inlier_rmse / h.spacing,
+        "head_deg": h.rotation_deg,
+        "vis": verdict.visible,
+        "vis_fit": verdict.visible_fitness,
+        "vis_med": verdict.visible_median,
+        "accepted": verdict.problem is None,
+        "problem": verdict.problem,
+    }
+    return row
+
+
+def quantiles(v: list[float]) -> str:
+    if not v:
+        return "-"
+    q = np.quantile(np.asarray(v, dtype=float), [0, 0.1, 0.5, 0.9, 1])
+    return " / ".join(f"{x:.2f}" for x in q)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--only", default="", help="comma-separated substrings of subject names")
+    p.add_argument("--skip-different", action="store_true")
+    p.add_argument("--json", default="")
+    args = p.parse_args(argv)
+    only = [s for s in args.only.split(",") if s]
+    subjects = [
+        s
+        for s in (*TUNING_SUBJECTS, *VALIDATION_SUBJECTS)
+        if (DATA / "rap3df" / s).is_dir() and (not only or any(o in s for o in only))
+    ]
+    cfg = Config()
+    print(f"# {' '.join(sys.argv)}\n# data {DATA}", flush=True)
+    t_start = time.perf_counter()
+    prepared: dict[tuple[str, str], object] = {}
+
+    def key(subject: str, capture: str):
+        if (subject, capture) not in prepared:
+            cloud = read(DATA / "rap3df" / subject / f"{capture}_depth.png")
+            prepared[subject, capture] = prepare(cloud, cfg, np.random.default_rng(0))[0]
+        return prepared[subject, capture]
+
+    rows = []
+    for s in subjects:
+        for c in captures(s)[1:]:
+            for a, b in (("front", c), (c, "front")):
+                r = direction(key(s, a), key(s, b), cfg)
+                r |= {"kind": "same", "part": part(s), "case": f"{s[8:]} {a}->{b}"}
+                rows.append(r)
+                print(json.dumps(r), flush=True)
+    if not args.skip_different:
+        for s in subjects:
+            for o in subjects:
+                if s == o:
+                    continue
+                r = direction(key(s, "front"), key(o, "front"), cfg)
+                pa, pb = part(s), part(o)
+                r |= {"kind": "different", "part": pa if pa == pb else "mixed"}
+                r["case"] = f"{s[8:]} front->{o[8:]} front"
+                rows.append(r)
+                print(json.dumps(r), flush=True)
+    print("\n| kind | part | n | accepted | " + " | ".join(STATS) + " |")
+    print("|---|---|---|---|" + "---|" * len(STATS))
+    for kind in ("same", "different"):
+        for pt in ("tuning", "validation", "mixed"):
+            g = [r for r in rows if r["kind"] == kind and r["part"] == pt]
+            if not g:
+                continue
+            acc = sum(r["accepted"] for r in g)
+            cells = [quantiles([r[k] for r in g]) for k in STATS]
+            print(f"| {kind} | {pt} | {len(g)} | {acc} | " + " | ".join(cells) + " |")
+    print("\n(each statistic: min / 10 % / median / 90 % / max)")
+    wrong = [r for r in rows if r["accepted"] != (r["kind"] == "same")]
+    for r in wrong:
+        print(f"- wrong: {r['case']} ({r['kind']}, {r['part']}): {r['problem'] or 'accepted'}")
+    print(f"\n# {time.perf_counter() - t_start:.0f} s in all")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

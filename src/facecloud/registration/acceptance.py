@@ -1,0 +1,231 @@
+"""Is the global face motion built on the same face? The head, and the test judged on it.
+
+:func:`head_of` finds the head of a head-and-shoulders scan from its geometry: in the
+sensor's frame (image rows run down the body) the cloud's width, row band by row band
+below the nose tip (:func:`~facecloud.preprocess.region.face_centre`), narrows at the
+neck and widens at the shoulders; the head is every point above the narrowest band
+before the shoulders. A scan without a camera, or without shoulders in view, is all
+head.
+
+:func:`acceptance` aligns the source's head onto the target (robust point-to-plane ICP,
+:func:`~facecloud.registration.align`) and measures how the moved head lies on the
+target: the share of its points within the final correspondence distance, the median
+and 90th percentile of their distances to the nearest target point (target spacings),
+and, on colour scans, the median colour difference to the nearest target point.
+:func:`verdict` turns those into a reason to refuse, or None: the one decision that
+``morph``, ``match``, ``align`` and ``batch`` take (thresholds in ``[registration]``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from facecloud.cloud import PointCloud
+from facecloud.config import RegistrationConfig
+from facecloud.registration.result import RegistrationResult
+from facecloud.registration.starts import align
+from facecloud.registration.target import PreparedTarget, prepare_target
+
+__all__ = ["Acceptance", "acceptance", "head_of", "verdict"]
+
+SHOULDER_RATIO = 1.5
+"""a band this much wider than the narrowest band above it is the shoulders"""
+BAND_SPACINGS = 3.0
+"""height of the row bands the width is measured over, in the cloud's median spacings"""
+
+
+def head_of(cloud: PointCloud, spacing: float | None = None) -> NDArray[np.intp]:
+    """Indices (m,) intp ascending of the head's points: those above the neck.
+
+    The width of a band is the spread (5th to 95th percentile) of the sensor-frame x
+    over its points; bands of ``BAND_SPACINGS`` spacings run from the nose tip's row
+    down. The shoulders begin at the first band wider than ``SHOULDER_RATIO`` times the
+    narrowest band above it; the neck is that narrowest band, and the head every point
+    above the neck band's middle. Without a camera, or with no band that wide, every
+    point is head.
+    """
+    from facecloud.preprocess.region import face_centre
+
+    n = len(cloud)
+    if cloud.camera is None or n < 100:
+        return np.arange(n, dtype=np.intp)
+    if spacing is None:
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(cloud.xyz).query(cloud.xyz, k=2, workers=-1)
+        spacing = float(np.median(d[:, 1]))
+    T = np.linalg.inv(cloud.camera.T_cloud_camera)
+    cam = cloud.xyz @ T[:3, :3].T + T[:3, 3]
+    nose = face_centre(cloud) @ T[:3, :3].T + T[:3, 3]
+    band = BAND_SPACINGS * spacing
+    y0 = nose[1]
+    idx = np.floor((cam[:, 1] - y0) / band).astype(np.int64)
+    narrowest, neck = np.inf, None
+    for b in range(0, int(idx.max()) + 1):
+        x = cam[idx == b, 0]
+        if len(x) < 10:
+            continue
+        lo, hi = np.percentile(x, [5, 95])
+        width = hi - lo
+        if width > SHOULDER_RATIO * narrowest:
+            break
+        if width < narrowest:
+            narrowest, neck = width, b
+    else:
+        return np.arange(n, dtype=np.intp)
+    cut = y0 + (neck + 0.5) * band
+    return np.flatnonzero(cam[:, 1] <= cut).astype(np.intp)
+
+
+@dataclass(frozen=True, eq=False)
+class Acceptance:
+    """The head's rigid motion onto the target and how it lies there.
+
+    Attributes
+    ----------
+    head : RegistrationResult
+        :func:`~facecloud.registration.align` of the source's head onto the whole
+        target; ``head.fitness`` is over the head's points.
+    head_points : int
+        Points of the source's head (:func:`head_of`).
+    residual_median, residual_p90 : float
+        Median and 90th percentile of the moved head points' distances to their
+        nearest target point, in target spacings.
+    colour_median : float
+        Median over the moved head points within 2 target spacings of the target of the
+        mean absolute RGB difference to the nearest target point, levels of 255; NaN
+        without colour on both.
+    problem : str or None
+        :func:`verdict` of the above.
+    """
+
+    head: RegistrationResult
+    head_points: int
+    residual_median: float
+    residual_p90: float
+    colour_median: float
+    problem: str | None
+    overlap: float = float("nan")
+    overlap_residual: float = float("nan")
+    visible: float = float("nan")
+    visible_fitness: float = float("nan")
+    visible_median: float = float("nan")
+
+
+def acceptance(
+    source: PointCloud,
+    target: PointCloud | PreparedTarget,
+    config: RegistrationConfig | None = None,
+    *,
+    rng: np.random.Generator | int | None = None,
+    guesses=(),
+) -> Acceptance:
+    """Align the source's head (:func:`head_of`) onto ``target`` and judge it (:func:`verdict`).
+
+    ``source`` and ``target`` are prepared clouds (normals present), in any unit; the
+    result's ``head.T_target_source`` is the head's motion, source frame to target
+    frame. Raises what :func:`~facecloud.registration.align` raises.
+    """
+    cfg = config or RegistrationConfig()
+    tgt = (
+        target
+        if isinstance(target, PreparedTarget)
+        else prepare_target(target, denoise_k=cfg.denoise_k)
+    )
+    head_idx = head_of(source)
+    head = source.select(head_idx)
+    # the first start puts the source's head centroid on the target's head centroid
+    to = target.xyz[head_of(target)] if isinstance(target, PointCloud) else tgt.xyz
+    init = np.eye(4)
+    init[:3, 3] = to.mean(axis=0) - head.xyz.mean(axis=0)
+    res = align(head, tgt, cfg, init=init, rng=rng, guesses=guesses)
+    T = res.T_target_source
+    moved = head.xyz @ T[:3, :3].T + T[:3, 3]
+    d, j = tgt.tree.query(moved, workers=-1)
+    d = d / tgt.spacing
+    med, p90 = (float(v) for v in np.quantile(d, [0.5, 0.9]))
+    colour = float("nan")
+    tcol = target.colors if isinstance(target, PointCloud) else None
+    if head.colors is not None and tcol is not None:
+        near = d <= 2.0
+        if near.any():
+            diff = np.abs(head.colors[near] - tcol[j[near]]).mean(axis=1) * 255.0
+            colour = float(np.median(diff))
+    problem = verdict(res, med, p90, colour, cfg)
+    ov = d <= 3.0
+    ov_res = float(np.median(d[ov])) if ov.any() else float("nan")
+    vis = np.ones(len(moved), dtype=bool)
+    if isinstance(target, PointCloud):
+        vis = seen_by(
+            target, moved, head.normals @ T[:3, :3].T if head.normals is not None else None
+        )
+    dv = d[vis]
+    d_end = cfg.min_correspondence_spacings
+    vfit = float(np.mean(dv <= d_end)) if len(dv) else 0.0
+    vmed = float(np.median(dv)) if len(dv) else float("nan")
+    return Acceptance(
+        res,
+        len(head_idx),
+        med,
+        p90,
+        colour,
+        problem,
+        float(ov.mean()),
+        ov_res,
+        float(vis.mean()),
+        vfit,
+        vmed,
+    )
+
+
+def seen_by(
+    target: PointCloud, xyz: NDArray[np.float64], normals: NDArray[np.float64] | None
+) -> NDArray[np.bool_]:
+    """(m,) bool: which points (target frame) the target's sensor would see on its scan:
+    facing the sensor (normal within 75 deg of the ray back to it) and projecting within
+    1.5 pixels of a target point's pixel. All True without a camera."""
+    from scipy.spatial import cKDTree
+
+    if target.camera is None:
+        return np.ones(len(xyz), dtype=bool)
+    cam = target.camera
+    T = np.linalg.inv(cam.T_cloud_camera)
+
+    def uv(p):
+        c = p @ T[:3, :3].T + T[:3, 3]
+        z = np.maximum(c[:, 2], 1e-9)
+        return np.column_stack([cam.fx * c[:, 0] / z + cam.cx, cam.fy * c[:, 1] / z + cam.cy])
+
+    d, _ = cKDTree(uv(target.xyz)).query(uv(xyz), distance_upper_bound=1.5, workers=-1)
+    ok = np.isfinite(d)
+    if normals is not None:
+        ray = cam.position - xyz
+        ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-300)
+        ok &= np.einsum("ij,ij->i", normals, ray) >= np.cos(np.radians(75.0))
+    return ok
+
+
+def verdict(
+    head: RegistrationResult,
+    residual_median: float,
+    residual_p90: float,
+    colour_median: float,
+    config: RegistrationConfig,
+) -> str | None:
+    """Why the head's motion is not to be built on (different faces, too little overlap),
+    or None. The text names the values and the ``[registration]`` settings."""
+    problems = []
+    if head.fitness < config.min_fitness:
+        problems.append(
+            f"head fitness {head.fitness:.2f} < [registration] min_fitness {config.min_fitness:g}"
+        )
+    rmse = head.inlier_rmse / max(head.spacing, 1e-300)
+    if rmse > config.max_rmse_spacings:
+        problems.append(
+            f"head inlier RMSE {rmse:.2f} spacings > [registration] max_rmse_spacings "
+            f"{config.max_rmse_spacings:g}"
+        )
+    return "; ".join(problems) or None
