@@ -908,7 +908,11 @@ def main(argv: list[str] | None = None) -> int:
         different = run_different(args)
     if "sequences" not in args.skip:
         for keys in seq_keys:
-            seqs.append(run_sequence(keys, args, prepared))
+            try:
+                seqs.append(run_sequence(keys, args, prepared))
+            except AlignmentError as exc:
+                refused.append(f"{keys[0].name} sequence: {exc}")
+                print(f"# refused: {refused[-1]}", flush=True)
         print_sequences(seqs)
     if "identity" not in args.skip:
         for a in scans:

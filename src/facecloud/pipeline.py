@@ -44,6 +44,7 @@ from facecloud.local.colour import ColourLandmarks
 from facecloud.local.motion import both_ways
 from facecloud.preprocess import preprocess
 from facecloud.preprocess.denoise import planes
+from facecloud.registration.result import unreliable
 from facecloud.registration.starts import landmark_start
 
 __all__ = [
@@ -232,24 +233,9 @@ def align(
 def alignment_problem(
     result: registration.RegistrationResult, config: RegistrationConfig
 ) -> str | None:
-    """Why a registration result is too poor to build on, or None when it is satisfactory.
-
-    Satisfactory (as for the restarts of :func:`facecloud.registration.align`):
-    ``fitness >= config.min_fitness`` and ``inlier_rmse <= config.max_rmse_spacings``
-    target spacings. The text names the values and the ``[registration]`` settings.
-    """
-    rmse = result.inlier_rmse / max(result.spacing, 1e-300)
-    problems = []
-    if result.fitness < config.min_fitness:
-        problems.append(
-            f"fitness {result.fitness:.2f} < [registration] min_fitness {config.min_fitness:g}"
-        )
-    if rmse > config.max_rmse_spacings:
-        problems.append(
-            f"inlier RMSE {rmse:.2f} spacings > [registration] max_rmse_spacings "
-            f"{config.max_rmse_spacings:g}"
-        )
-    return "; ".join(problems) or None
+    """Why a registration result is too poor to build on, or None: the one decision,
+    :func:`facecloud.registration.result.unreliable` (also the restarts' criterion)."""
+    return unreliable(result, config)
 
 
 def _landmark_start(landmarks) -> NDArray[np.float64] | None:

@@ -14,7 +14,7 @@ from facecloud.registration.motion import rotation_angle_deg
 from facecloud.registration.sampling import Source
 from facecloud.registration.target import PreparedTarget, workers
 
-__all__ = ["RegistrationResult", "finish"]
+__all__ = ["RegistrationResult", "finish", "unreliable"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -125,3 +125,28 @@ def finish(
         spacing=tgt.spacing,
         restarts=restarts,
     )
+
+
+def unreliable(result: RegistrationResult, config: RegistrationConfig) -> str | None:
+    """Why a registration result is too poor to build on, or None when it is satisfactory.
+
+    The one decision on a global face motion: the restarts of
+    :func:`~facecloud.registration.align` run while it is not None, and ``morph``,
+    ``match``, ``align`` and ``batch`` refuse on it (exit 2, unless ``--force``).
+    Satisfactory: ``fitness >= config.min_fitness`` and ``inlier_rmse <=
+    config.max_rmse_spacings`` target spacings. The text names the values and the
+    ``[registration]`` settings. Measured over same-face and different-person pairs of
+    the ten RAP3DF people: ``benchmarks/bench_acceptance.py`` (BENCHMARK.md).
+    """
+    rmse = result.inlier_rmse / max(result.spacing, 1e-300)
+    problems = []
+    if result.fitness < config.min_fitness:
+        problems.append(
+            f"fitness {result.fitness:.2f} < [registration] min_fitness {config.min_fitness:g}"
+        )
+    if rmse > config.max_rmse_spacings:
+        problems.append(
+            f"inlier RMSE {rmse:.2f} spacings > [registration] max_rmse_spacings "
+            f"{config.max_rmse_spacings:g}"
+        )
+    return "; ".join(problems) or None

@@ -37,7 +37,7 @@ from facecloud.config import RegistrationConfig
 from facecloud.errors import DegenerateError, InputError
 from facecloud.registration.icp import RunFailed
 from facecloud.registration.motion import orthonormalize, rotation_angle_deg, translation
-from facecloud.registration.result import RegistrationResult
+from facecloud.registration.result import RegistrationResult, unreliable
 from facecloud.registration.stages import Stages, build_stages
 from facecloud.registration.system import MIN_POINTS
 from facecloud.registration.target import PreparedTarget, checked_xyz, prepare_target
@@ -190,7 +190,7 @@ def _distinct(
 
 
 def _satisfactory(res: RegistrationResult, cfg: RegistrationConfig) -> bool:
-    return res.fitness >= cfg.min_fitness and res.inlier_rmse <= cfg.max_rmse_spacings * res.spacing
+    return unreliable(res, cfg) is None
 
 
 def _better(a: RegistrationResult, b: RegistrationResult, cfg: RegistrationConfig) -> bool:
