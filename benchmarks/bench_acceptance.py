@@ -15,6 +15,12 @@ every ordered pair of two people's fronts ("different"). Each keyframe is prepar
 * ``verdict``: :func:`facecloud.pipeline.acceptance` (what ``morph``, ``match``, ``align``
   and ``batch`` decide on).
 
+``--appearance``: instead, statistics that need no alignment, on the raw scans: ``hist``, the
+total-variation distance between the two scans' colour histograms (8 x 8 x 8 RGB bins, every
+point), and ``landmarks``, the median distance (mm) between the two scans' colour face-mesh
+points (MediaPipe, ``facecloud.local.colour``) after their robust Kabsch fit
+(``registration.starts.landmark_start``).
+
 Each group is printed as min / 10 % / median / 90 % / max per statistic, by part (tuning
 people only; validation people only; "mixed": a different-person pair with one of each).
 
@@ -22,6 +28,7 @@ Usage::
 
     .venv/bin/python benchmarks/bench_acceptance.py                   # ~10 min on 2 busy cores
     .venv/bin/python benchmarks/bench_acceptance.py --only 3GXDQET --json acc.json
+    .venv/bin/python benchmarks/bench_acceptance.py --appearance      # ~20 s, needs mediapipe
 """
 
 from __future__ import annotations
@@ -96,6 +103,58 @@ def direction(src, tgt, cfg: Config) -> dict:
     return row
 
 
+def histogram(cloud) -> np.ndarray:
+    h, _ = np.histogramdd(cloud.colors, bins=8, range=[(0.0, 1.0)] * 3)
+    return h.ravel() / h.sum()
+
+
+def appearance(subjects: list[str]) -> list[dict]:
+    """``hist`` and ``landmarks`` (see the module's docstring) for every direction's pair."""
+    import dataclasses
+
+    from facecloud.local.colour import detect_colour_landmarks
+    from facecloud.registration.starts import landmark_start
+
+    lc = dataclasses.replace(Config().landmarks, colour="on")
+    cache: dict = {}
+
+    def scan(subject: str, capture: str):
+        if (subject, capture) not in cache:
+            cloud = read(DATA / "rap3df" / subject / f"{capture}_depth.png")
+            cache[subject, capture] = (histogram(cloud), detect_colour_landmarks(cloud, lc))
+        return cache[subject, capture]
+
+    pairs = [("same", part(s), (s, "front"), (s, c)) for s in subjects for c in captures(s)[1:]]
+    for i, s in enumerate(subjects):
+        for o in subjects[i + 1 :]:
+            pt = part(s) if part(s) == part(o) else "mixed"
+            pairs.append(("different", pt, (s, "front"), (o, "front")))
+    rows = []
+    for kind, pt, a, b in pairs:
+        (ha, la), (hb, lb) = scan(*a), scan(*b)
+        row = {"kind": kind, "part": pt, "case": f"{a[0][8:]} {a[1]}->{b[0][8:]} {b[1]}"}
+        row["hist"] = 0.5 * float(np.abs(ha - hb).sum())
+        row["landmarks"] = float("nan")
+        if la is not None and lb is not None:
+            _, i, j = np.intersect1d(la.dense_index, lb.dense_index, return_indices=True)
+            T = landmark_start(la.dense[i], lb.dense[j])
+            moved = la.dense[i] @ T[:3, :3].T + T[:3, 3]
+            row["landmarks"] = float(np.median(np.linalg.norm(moved - lb.dense[j], axis=1)))
+        rows.append(row)
+    print("\n| kind | part | pairs | hist | landmarks (mm) |\n|---|---|---|---|---|")
+    for kind in ("same", "different"):
+        for pt in ("tuning", "validation", "mixed"):
+            g = [r for r in rows if r["kind"] == kind and r["part"] == pt]
+            if g:
+                lm = [r["landmarks"] for r in g if np.isfinite(r["landmarks"])]
+                print(
+                    f"| {kind} | {pt} | {len(g)} | {quantiles([r['hist'] for r in g])} "
+                    f"| {quantiles(lm)} ({len(lm)} with a face on both) |"
+                )
+    print("\n(each statistic: min / 10 % / median / 90 % / max)")
+    return rows
+
+
 def quantiles(v: list[float]) -> str:
     if not v:
         return "-"
@@ -109,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--only", default="", help="comma-separated substrings of subject names")
     p.add_argument("--skip-different", action="store_true")
+    p.add_argument("--appearance", action="store_true", help="colour histograms and landmarks only")
     p.add_argument("--json", default="")
     args = p.parse_args(argv)
     only = [s for s in args.only.split(",") if s]
@@ -119,6 +179,11 @@ def main(argv: list[str] | None = None) -> int:
     ]
     cfg = Config()
     print(f"# {' '.join(sys.argv)}\n# data {DATA}", flush=True)
+    if args.appearance:
+        rows = appearance(subjects)
+        if args.json:
+            Path(args.json).write_text(json.dumps(rows, indent=1))
+        return 0
     t_start = time.perf_counter()
     prepared: dict[tuple[str, str], object] = {}
 
