@@ -7,6 +7,9 @@ every ordered pair of two people's fronts ("different"). Each keyframe is prepar
 
 * ``full``: ``facecloud.registration.align`` of the whole prepared source onto the whole
   prepared target: its ``fitness`` and inlier RMSE (target spacings), ``converged``;
+* ``full_head_fit``, ``full_head_med``: that motion judged on the head (:func:`head_of`): the
+  share of the moved head's points within the final correspondence distance of the target
+  and their median distance to it (target spacings);
 * ``head``: the same with the source cut to the head (:func:`head_of`), onto the whole target;
   ``fit`` = its fitness, ``med`` / ``p90`` = the median and 90th percentile of the moved
   head's nearest-target distances (target spacings), ``col`` = the median |RGB difference|
@@ -20,6 +23,11 @@ total-variation distance between the two scans' colour histograms (8 x 8 x 8 RGB
 point), and ``landmarks``, the median distance (mm) between the two scans' colour face-mesh
 points (MediaPipe, ``facecloud.local.colour``) after their robust Kabsch fit
 (``registration.starts.landmark_start``).
+
+``--combinations acc.json``: from a saved run, a logistic fit on the tuning rows (same vs
+different) of every combination of 1-3 statistics, its errors on the tuning rows at the
+threshold half-way between the classes (or 0), the gap between them, and its errors on the
+other rows.
 
 Each group is printed as min / 10 % / median / 90 % / max per statistic, by part (tuning
 people only; validation people only; "mixed": a different-person pair with one of each).
@@ -40,16 +48,19 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from bench_real import DATA, TUNING_SUBJECTS, VALIDATION_SUBJECTS
 from facecloud import registration
 from facecloud.config import Config
 from facecloud.io import read
 from facecloud.pipeline import prepare
-from facecloud.registration.acceptance import acceptance
+from facecloud.registration.acceptance import acceptance, head_of
 
 STATS = (
     "full_fit",
+    "full_head_fit",
+    "full_head_med",
     "full_rmse",
     "head_fit",
     "head_med",
@@ -82,6 +93,13 @@ def direction(src, tgt, cfg: Config) -> dict:
         "full_rmse": full.inlier_rmse / full.spacing,
         "full_converged": bool(full.converged),
     }
+    # the whole cloud's motion judged on the head, as the head's own motion is below
+    head = src.xyz[head_of(src)]
+    T = full.T_target_source
+    d, _ = cKDTree(tgt.xyz).query(head @ T[:3, :3].T + T[:3, 3], workers=-1)
+    d /= full.spacing
+    row["full_head_fit"] = float(np.mean(d <= cfg.registration.min_correspondence_spacings))
+    row["full_head_med"] = float(np.median(d))
     verdict = acceptance(src, tgt, cfg.registration, rng=0)
     h = verdict.head
     row |= {
@@ -155,6 +173,63 @@ def appearance(subjects: list[str]) -> list[dict]:
     return rows
 
 
+def combinations(rows: list[dict]) -> None:
+    """Linear (logistic) decisions on 1-3 statistics, fitted on the tuning part."""
+    import itertools
+
+    feats = [
+        "full_fit",
+        "full_rmse",
+        "head_fit",
+        "head_med",
+        "head_rmse",
+        "head_col",
+        "ov",
+        "ov_res",
+    ]
+    tune = [r for r in rows if r["part"] == "tuning"]
+    rest = [r for r in rows if r["part"] != "tuning"]
+
+    def xy(rs, fs):
+        x = np.array([[r[f] for f in fs] for r in rs], dtype=float)
+        return x, np.array([r["kind"] == "same" for r in rs], dtype=float)
+
+    out = []
+    for k in (1, 2, 3):
+        for fs in itertools.combinations(feats, k):
+            A, Y = xy(tune, fs)
+            mu, sd = A.mean(0), A.std(0) + 1e-12
+            A = (A - mu) / sd
+            w, b = np.zeros(k), 0.0
+            for _ in range(3000):
+                g = 1.0 / (1.0 + np.exp(-(A @ w + b))) - Y
+                w -= 0.1 * (A.T @ g / len(Y) + 1e-3 * w)
+                b -= 0.1 * g.mean()
+            z = A @ w + b
+            gap = z[Y == 1].min() - z[Y == 0].max()
+            thr = 0.5 * (z[Y == 1].min() + z[Y == 0].max()) if gap > 0 else 0.0
+            err = int(((z < thr) & (Y == 1)).sum() + ((z >= thr) & (Y == 0)).sum())
+            B, V = xy(rest, fs)
+            zv = ((B - mu) / sd) @ w + b
+            out.append(
+                (
+                    err,
+                    -gap,
+                    fs,
+                    int(((zv < thr) & (V == 1)).sum()),
+                    int(((zv >= thr) & (V == 0)).sum()),
+                )
+            )
+    out.sort(key=lambda r: (r[0], r[1]))
+    n_same = sum(r["kind"] == "same" for r in rest)
+    print("\n| statistics | tuning errors | gap | other rows: same refused | different accepted |")
+    print("|---|---|---|---|---|")
+    for err, gap, fs, es, ed in out[:8]:
+        print(
+            f"| {', '.join(fs)} | {err} | {-gap:.2f} | {es}/{n_same} | {ed}/{len(rest) - n_same} |"
+        )
+
+
 def quantiles(v: list[float]) -> str:
     if not v:
         return "-"
@@ -168,6 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--only", default="", help="comma-separated substrings of subject names")
     p.add_argument("--skip-different", action="store_true")
+    p.add_argument("--combinations", default="", help="a saved --json run: search decisions")
     p.add_argument("--appearance", action="store_true", help="colour histograms and landmarks only")
     p.add_argument("--json", default="")
     args = p.parse_args(argv)
@@ -179,6 +255,9 @@ def main(argv: list[str] | None = None) -> int:
     ]
     cfg = Config()
     print(f"# {' '.join(sys.argv)}\n# data {DATA}", flush=True)
+    if args.combinations:
+        combinations(json.loads(Path(args.combinations).read_text()))
+        return 0
     if args.appearance:
         rows = appearance(subjects)
         if args.json:
