@@ -801,6 +801,8 @@ def print_summary(summ: dict) -> None:
         if any(g in d for d in summ.values())
     ]
     real = [g for g in groups if g != "synthetic"]
+    if not groups:
+        return
     print("\n## Means against the targets\n")
     print(
         "| metric | "
