@@ -82,6 +82,13 @@ Usage::
     .venv/bin/python benchmarks/bench_real.py --pairs "07RI3W42UF front->left" --renders out/
     (--renders also writes *_speckle.png: speckle pixels in red, gaps in blue)
     .venv/bin/python benchmarks/bench_real.py --no-synthetic --json real.json
+    .venv/bin/python benchmarks/bench_real.py --suite ten --no-synthetic --skip identity \
+        --only 3GXDQET,3OF2MLZ,5HNLC4F,6BPKZTY --renders out/   # the validation part, ~4 min
+
+``--suite ten``: the ten RAP3DF people (``TUNING_SUBJECTS``, ``VALIDATION_SUBJECTS``): every
+front <-> capture pair both ways, the sequence front / first / second capture (by name) of
+each, and every ordered pair of two people's fronts (``morph`` should refuse them: the table
+says which it did not); the summary reports the two parts apart.
 """
 
 from __future__ import annotations
