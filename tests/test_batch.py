@@ -356,7 +356,8 @@ def test_batch_frames_are_byte_identical_to_facecloud_morph(scans, tmp_path, cli
     assert report.exit_code == 0, report.jobs
     ref = sorted(p.name for p in (tmp_path / "ref").iterdir())
     assert ref == ["frame_0000.ply", "frame_0001.ply", "frame_0002.ply", "frame_0003.ply",
-                   "frame_0004.ply", "frames.json", "motion.json", "opacity.npz"]  # fmt: skip
+                   "frame_0004.ply", "frames.json", "motion.json", "opacity.npz",
+                   "segments.npz"]  # fmt: skip
     for name in ref:
         assert (tmp_path / "out" / "same" / name).read_bytes() == (
             tmp_path / "ref" / name

@@ -167,18 +167,30 @@ def test_morph_streams_frames_memory_does_not_grow_with_frames(tmp_path, small_p
 
 
 def test_streamed_frames_are_the_library_frames(tmp_path, small_pair):
-    """The CLI's frames are the bytes of pipeline.morph + write_frames, frames.json included."""
+    """The CLI's frames are the bytes of pipeline.animate + write_frames (the frame files of
+    the animation), frames.json included; with --all-points, of pipeline.morph's frames."""
     from facecloud.config import Config
     from facecloud.io import write_frames
-    from facecloud.pipeline import frame_times, morph
+    from facecloud.pipeline import animate, frame_times, morph
 
     res = run_cli("morph", *small_pair, "--frames", "4", "--out", tmp_path / "cli", "--seed", "3")
     assert res.returncode == 0, res.stderr
+    res = run_cli(
+        "morph", *small_pair, "--frames", "4", "--out", tmp_path / "all", "--seed", "3",
+        "--all-points",
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
     times = frame_times(2, 4)
-    frames = morph([read(p) for p in small_pair], times, Config(), rng=3)
-    write_frames(frames, times, tmp_path / "lib")
+    clouds = [read(p) for p in small_pair]
+    animation = animate(clouds, Config(), 3)
+    frames = [animation.frame(float(t)) for t in times]
+    write_frames(frames, times, tmp_path / "lib", motion=animation)
+    write_frames(morph(clouds, times, Config(), rng=3), times, tmp_path / "lib_all")
     for name in ["frames.json"] + [f"frame_{i:04d}.ply" for i in range(4)]:
         assert (tmp_path / "cli" / name).read_bytes() == (tmp_path / "lib" / name).read_bytes()
+        assert (tmp_path / "all" / name).read_bytes() == (tmp_path / "lib_all" / name).read_bytes()
+    assert (tmp_path / "cli" / "segments.npz").is_file()
+    assert not (tmp_path / "all" / "segments.npz").exists()
 
 
 def test_rerun_into_a_used_folder_needs_overwrite_and_leaves_no_stale_frames(tmp_path, small_pair):
@@ -192,7 +204,7 @@ def test_rerun_into_a_used_folder_needs_overwrite_and_leaves_no_stale_frames(tmp
     assert again.returncode == 0, again.stderr
     assert sorted(p.name for p in out.iterdir()) == [
         "frame_0000.ply", "frame_0001.ply", "frame_0002.ply", "frames.json", "motion.json",
-        "opacity.npz",
+        "opacity.npz", "segments.npz",
     ]  # fmt: skip
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]  # no temporary folder left
     # a folder with other files is never replaced, even with --overwrite

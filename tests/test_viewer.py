@@ -172,20 +172,30 @@ def test_page_size_does_not_depend_on_the_frame_count(animation, tmp_path):
     assert abs(sizes["dir30"] - sizes[30]) < 0.02 * sizes[30], sizes
 
 
-def test_morph_folder_page_matches_the_frames(animation, tmp_path):
+@pytest.mark.parametrize("all_points", [False, True])
+def test_morph_folder_page_matches_the_frames(animation, tmp_path, all_points):
+    """The page of a morph folder plays every point of the morph: from segments.npz when
+    the frame files hold only what each frame shows, from the files with all_points."""
     from facecloud.io import read, write_frames
     from facecloud.pipeline import frame_times
 
     times = frame_times(3, 7)
     write_frames(
-        [animation.frame(float(t)) for t in times], times, tmp_path / "f", motion=animation
+        [animation.frame(float(t)) for t in times],
+        times,
+        tmp_path / "f",
+        motion=animation,
+        all_points=all_points,
     )
+    assert (tmp_path / "f" / "segments.npz").is_file() is not all_points
     data = _data(view_files([tmp_path / "f"], tmp_path / "v.html").read_text(encoding="utf-8"))
     assert len(data["pieces"]) == 2
     for i, t in enumerate(times):
-        frame = read(tmp_path / "f" / f"frame_{i:04d}.ply")
+        full = animation.frame(float(t))
+        if all_points:
+            assert len(read(tmp_path / "f" / f"frame_{i:04d}.ply")) == len(full)
         step = max(max(p["size"]) for p in data["pieces"]) / 65535.0
-        assert np.abs(_evaluate(data, float(t)) - frame.xyz).max() <= 2 * step + 1e-3
+        assert np.abs(_evaluate(data, float(t)) - full.xyz).max() <= 2 * step + 1e-3
 
 
 def test_opacity_attribute_becomes_alpha(tmp_path):

@@ -428,6 +428,10 @@ class MorphConfig:
         0.05,
         "crossfade: each point's fade takes this fraction of the segment",
     )
+    all_points: bool = setting(
+        False,
+        "frame files hold every point of their segment with its opacity (the same points in the same order through a segment, as the viewer and render replay them) instead of only the points each frame shows (morph --all-points)",
+    )
     swap_overlap: float = setting(
         0.3,
         "crossfade: each place shows both scans' points for twice this fraction of the segment around its swap time (a smooth random field over the face), so that the two never leave a gap",

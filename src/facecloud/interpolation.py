@@ -177,6 +177,13 @@ class Segment:
     frames as a ``radius`` attribute, which the renderer uses instead of sizing
     splats from the frame's own neighbours (two scans' points shown together are
     twice as dense as either).
+    ``shown0``, ``d_shown`` (m,) or None: the same kind of ramps for a frame *file*
+    (:meth:`shown`), where each place holds one scan at a time: with the
+    cross-fade a swapping point dissolves over ``dissolve_time`` centred on its
+    swap time ``sigma`` (not on ``sigma +- overlap``), and a source point with no
+    one to swap with dissolves over the last ``dissolve_time`` when the target's
+    points swap in (so that the file at u = 1 holds the target's points alone);
+    otherwise the opacity ramps themselves.
     """
 
     xyz0: NDArray[np.float64]
@@ -191,6 +198,8 @@ class Segment:
     opacity0: NDArray[np.float64] | None = None
     d_opacity: NDArray[np.float64] | None = None
     radius: NDArray[np.float64] | None = None
+    shown0: NDArray[np.float64] | None = None
+    d_shown: NDArray[np.float64] | None = None
 
     @classmethod
     def join(
@@ -222,7 +231,13 @@ class Segment:
         of the segment (no gap where their swap times differ a little) and the
         frames at u = 0 and u = 1 are exactly the source's and the target's
         points. Requires ``dissolve_time > 0``, ``overlap >= 0`` and
-        ``2 overlap + dissolve_time < 1``.
+        ``2 overlap + dissolve_time < 1``. The frame files' ramps (``shown0``,
+        ``d_shown``): a source point that swaps fades out, an extra point fades in,
+        over ``dissolve_time`` centred on ``sigma``, so that where both scans are
+        shown at once the file holds the one the swap has reached; when some
+        source points swap, those with no one to swap with (that do not vanish)
+        fade out over the last ``dissolve_time``: the file at u = 0 holds exactly
+        the source's points, at u = 1 exactly the target's.
         """
         xyz0, d_xyz = source.xyz, forward.d_xyz
         nrm0, d_nrm = source.normals, forward.d_normals
@@ -237,7 +252,7 @@ class Segment:
                 col0 = np.vstack([col0, extra.colors0])
                 d_col = np.vstack([d_col, extra.d_colors])
             weight = np.concatenate([weight, extra.weight])
-        opacity0 = d_opacity = None
+        opacity0 = d_opacity = shown0 = d_shown = None
         if vanish is not None or swap is not None:
             n, e = len(source), 0 if extra is None else len(extra.xyz0)
             if not 0.0 < fade_time <= 1.0:
@@ -248,6 +263,7 @@ class Segment:
             d_opacity = np.concatenate(
                 [np.where(gone, -1.0 / fade_time, 0.0), np.full(e, 1.0 / fade_time)]
             )
+            shown0, d_shown = opacity0.copy(), d_opacity.copy()
             if swap is not None:
                 if not (
                     dissolve_time > 0.0 and overlap >= 0.0 and 2 * overlap + dissolve_time < 1.0
@@ -268,6 +284,12 @@ class Segment:
                 d_opacity[out] = -1.0 / dt
                 opacity0[into] = 0.5 - (sig[into] - m) / dt
                 d_opacity[into] = 1.0 / dt
+                # the files: one scan per place, swapping at sigma
+                shown0[out], d_shown[out] = 0.5 + sig[out] / dt, -1.0 / dt
+                shown0[into], d_shown[into] = 0.5 - sig[into] / dt, 1.0 / dt
+                alone = np.concatenate([~gone & ~np.isfinite(swap[0]), np.zeros(e, bool)])
+                if out.any():
+                    shown0[alone], d_shown[alone] = 1.0 / dt, -1.0 / dt
         return cls(
             xyz0=xyz0,
             d_xyz=d_xyz,
@@ -280,7 +302,46 @@ class Segment:
             weight=weight,
             opacity0=opacity0,
             d_opacity=d_opacity,
+            shown0=shown0,
+            d_shown=d_shown,
         )
+
+    def shown(self, u: float, xyz: ArrayLike | None = None) -> NDArray[np.float32] | None:
+        """(m,) float32 in [0, 1]: each point's opacity in the frame *file* at local time
+        ``u``, or None when the frames do not fade.
+
+        ``shown0 + u d_shown``, clipped; then a swapping point the frames still show
+        fully (opacity 1, not yet faded) that the file's ramp has taken away stays
+        (opacity 1) where no point of the other scan that the file shows (>= 0.5) lies
+        within its ``radius``: the file holds one scan per place and leaves no gap
+        where the two scans' swaps do not meet. The scan whose place it is decides
+        first (the source's for ``u < 0.5``), the other fills what is left.
+        ``xyz`` (m, 3): the frame's positions at ``u`` (in any rigid frame), made
+        here when not given.
+        """
+        if self.shown0 is None:
+            return None
+        f = np.clip(self.shown0 + u * self.d_shown, 0.0, 1.0)
+        if self.radius is not None and self.opacity0 is not None:
+            o = np.clip(self.opacity0 + u * self.d_opacity, 0.0, 1.0)
+            waiting = np.flatnonzero((o >= 1.0) & (f < 1.0) & (self.d_opacity != 0.0))
+            if len(waiting):
+                pts = self.xyz0 + u * self.d_xyz if xyz is None else np.asarray(xyz)
+                src = np.arange(len(f)) < self.n_source
+                first = src if u < 0.5 else ~src
+                for layer in (first, ~first):
+                    todo = waiting[layer[waiting]]
+                    other = np.flatnonzero(~layer & (f >= 0.5))
+                    if not len(todo):
+                        continue
+                    if not len(other):
+                        f[todo] = 1.0
+                        continue
+                    from scipy.spatial import cKDTree
+
+                    d, _ = cKDTree(pts[other]).query(pts[todo], k=1, workers=-1)
+                    f[todo[d > self.radius[todo]]] = 1.0
+        return f.astype(np.float32)
 
     def frame(self, u: float, stabilize: bool = False) -> PointCloud:
         """The interpolated cloud at local time ``u`` in [0, 1] (``stabilize``: without ``T(u)``)."""

@@ -47,6 +47,7 @@ from facecloud.preprocess.denoise import planes
 from facecloud.registration.starts import landmark_start
 
 __all__ = [
+    "SHOWN",
     "Animation",
     "MatchResult",
     "Prepared",
@@ -68,6 +69,10 @@ __all__ = [
 
 Landmarks = dict[str, NDArray[np.float64]]
 Progress = Callable[[int, int], object]
+
+SHOWN = 0.02
+"""A frame file (:meth:`Animation.frame_file`) holds the points shown at least this much
+(opacity): below it a point adds under 5 of 255 levels wherever it is drawn."""
 
 
 @dataclass(frozen=True)
@@ -445,7 +450,51 @@ class Animation:
         return len(self.segments) + 1
 
     def frame(self, t: float) -> PointCloud:
-        """The cloud at time ``t`` in [0, K-1]: segment ``min(floor(t), K-2)`` at ``u = t - s``."""
+        """The cloud at time ``t`` in [0, K-1]: segment ``min(floor(t), K-2)`` at ``u = t - s``.
+
+        Every point of the segment, in the segment's order, with its ``opacity`` when
+        the frames fade: what the renderer and the viewer show (see :meth:`frame_file`
+        for what a frame file holds)."""
+        s, seg = self._segment_at(t)
+        cloud = seg.frame(float(t - s), stabilize=self.stabilize)
+        if self.stabilize and s > 0:
+            cloud = cloud.transform(self.T_keyframe0[s])
+        return cloud
+
+    def frame_file(self, t: float, frame: PointCloud | None = None) -> PointCloud:
+        """The frame at ``t`` as it stands alone in a file: only the points it shows.
+
+        ``frame``: :meth:`frame` at ``t`` when already made. The points whose file
+        opacity (:meth:`~facecloud.interpolation.Segment.shown`: one scan per place,
+        each keyframe time exactly that prepared keyframe's points) is at least
+        :data:`SHOWN`, with it as ``opacity`` (float32) and, when the frame has
+        colours, as ``alpha`` (uint8, 0-255; the first attribute, so that a PLY
+        holds it next to red, green, blue), then the frame's other attributes
+        (``radius``). A frame that does not fade is returned as it is.
+        """
+        s, seg = self._segment_at(t)
+        cloud = self.frame(t) if frame is None else frame
+        shown = seg.shown(float(t - s), cloud.xyz)
+        if shown is None:
+            return cloud
+        if len(shown) != len(cloud):
+            raise InputError(
+                f"frame_file: the frame at t = {t} has {len(cloud)} points, its segment {len(shown)}"
+            )
+        keep = np.flatnonzero(shown >= SHOWN)
+        kept = cloud.select(keep)
+        opacity = shown[keep]
+        opacity.flags.writeable = False
+        head = {"opacity": opacity}
+        if kept.colors is not None:
+            alpha = np.rint(opacity * 255.0).astype(np.uint8)
+            alpha.flags.writeable = False
+            head = {"alpha": alpha, **head}
+        rest = {k: v for k, v in kept.attributes.items() if k not in ("alpha", "opacity")}
+        return kept.replace(attributes={**head, **rest})
+
+    def _segment_at(self, t: float) -> tuple[int, Segment]:
+        """The segment ``s = min(floor(t), K-2)`` of time ``t``, checked."""
         K = self.n_keyframes
         if not (np.isfinite(t) and 0.0 <= t <= K - 1):
             raise InputError(f"frame time must lie in [0, {K - 1}] for {K} keyframes, got {t}")
@@ -453,10 +502,7 @@ class Animation:
         seg = self.segments[s]
         if seg is None:
             raise InputError(f"segment {s} (keyframes {s} and {s + 1}) was not computed")
-        cloud = seg.frame(float(t - s), stabilize=self.stabilize)
-        if self.stabilize and s > 0:
-            cloud = cloud.transform(self.T_keyframe0[s])
-        return cloud
+        return s, seg
 
 
 def animate(

@@ -1,7 +1,7 @@
 """One batch job, run on a Dask worker: read the keyframes, morph, write the job's folder.
 
 A job's folder ``DIR/<name>/`` holds what ``facecloud morph --out`` writes
-(``frame_0000.ply`` ..., ``frames.json``, ``motion.json``, ``opacity.npz``), the animations of ``render``,
+(``frame_0000.ply`` ..., ``frames.json``, ``motion.json``, ``opacity.npz``, ``segments.npz``), the animations of ``render``,
 ``viewer.html`` when ``view``, and ``job.json``::
 
     {"name", "status": "ok" | "failed", "error": one line or null,
@@ -64,11 +64,11 @@ def morph_to_folder(
 ) -> tuple[list[float], list[str], dict[str, float]]:
     """Every call of a job into facecloud's pipeline: read the keyframes, morph, write the frames.
 
-    Writes ``folder/frame_0000.ply ...``, ``folder/frames.json`` and
-    ``folder/motion.json`` exactly as ``facecloud morph KEYFRAMES --frames N | --at
+    Writes ``folder/frame_0000.ply ...``, ``folder/frames.json``,
+    ``folder/motion.json`` (and ``opacity.npz``, ``segments.npz``) exactly as ``facecloud morph KEYFRAMES --frames N | --at
     T,... --seed SEED -c ...`` does (``config`` a :class:`~facecloud.config.Config`),
     one frame at a time (memory does not grow with the frame count), calling
-    ``each_frame(cloud)`` with each frame in time order. Returns the frame times,
+    ``each_frame(cloud)`` with each frame in time order (every point, as rendered). Returns the frame times,
     the frame files' names and the seconds spent reading, matching (the segments)
     and making and writing the frames.
     """
@@ -84,7 +84,9 @@ def morph_to_folder(
     animation = animate(clouds, config, seed, segments_for(times, len(keyframes)))
     del clouds
     morph_s = time.perf_counter() - clock - read_s
-    with FrameWriter(folder, motion=animation, in_place=True) as writer:
+    with FrameWriter(
+        folder, motion=animation, in_place=True, all_points=config.morph.all_points
+    ) as writer:
         for t in times:
             cloud = animation.frame(float(t))
             writer.write(cloud, float(t))
@@ -332,9 +334,10 @@ def _outputs(spec: dict[str, Any], tmp: Path, seconds: dict[str, float]) -> list
         start = time.perf_counter()
     if writers:
         seconds["render"] = render_s + time.perf_counter() - start  # + closing (encoding) them
-    files = [*names, "frames.json", "motion.json", *spec["render"]]
-    if (tmp / "opacity.npz").is_file():  # the frames fade (morph.crossfade, morph.fade_spacings)
-        files.insert(len(names) + 2, "opacity.npz")
+    # opacity.npz when the frames fade (morph.crossfade, morph.fade_spacings), segments.npz
+    # unless morph.all_points
+    ramps = [f for f in ("opacity.npz", "segments.npz") if (tmp / f).is_file()]
+    files = [*names, "frames.json", "motion.json", *ramps, *spec["render"]]
     if spec["view"]:
         start = time.perf_counter()
         _viewer(spec["name"], tmp, cfg)
@@ -356,13 +359,16 @@ def _animation_writers(spec: dict[str, Any], tmp: Path, cfg: Any) -> list[Any]:
 
 
 def _viewer(name: str, folder: Path, cfg: Any) -> None:
-    """``viewer.html`` of the frames in ``folder``, as ``facecloud view DIR/<name>/`` writes it."""
+    """``viewer.html`` of the frames in ``folder``, as ``facecloud view DIR/<name>/`` writes it:
+    every point of the morph (``segments.npz``), or with ``[morph] all_points`` the frame files."""
     from facecloud.io import read
     from facecloud.render import read_sequence, write_viewer
+    from facecloud.render.viewer import read_animation
 
     frames = read_sequence([folder])
+    animation = read_animation(folder)
     write_viewer(
-        [read(p) for _, p in frames],
+        [read(p) for _, p in frames] if animation is None else animation,
         folder / VIEWER,
         [t for t, _ in frames],
         title=f"facecloud: {name}",

@@ -163,6 +163,11 @@ def match_cmd(
 @click.option(
     "--overwrite", is_flag=True, help="Replace --out when it holds an earlier morph's files."
 )
+@click.option(
+    "--all-points",
+    is_flag=True,
+    help="Frame files with every point of their segment and its opacity ([morph] all_points).",
+)
 @pipeline_seed
 @force_option
 def morph_cmd(
@@ -173,6 +178,7 @@ def morph_cmd(
     config: Path | None,
     render: Path | None,
     overwrite: bool,
+    all_points: bool,
     seed: int,
     force: bool,
 ) -> None:
@@ -187,6 +193,12 @@ def morph_cmd(
     earlier morph's files). A progress bar (frames done / total, time left)
     shows when stderr is a terminal. An unreliable global face motion stops
     with exit code 2 unless --force.
+
+    Each frame file holds the points that frame shows (partly shown ones with
+    alpha and opacity; at a keyframe time exactly that prepared keyframe), so
+    that it looks right in MeshLab, CloudCompare, Open3D or Blender;
+    segments.npz holds every point for the viewer and render. --all-points
+    writes every point of the segment into each frame, with its opacity.
 
     Example: facecloud morph neutral.ply smile.ply --frames 30 --out frames/
     """
@@ -204,6 +216,8 @@ def morph_cmd(
         _out_file(render, "--render", ANIMATION_SUFFIXES)
         settings = _render_settings(config, {})
     cfg = _config(config)
+    if all_points:
+        cfg.morph.all_points = True
     if frames is None and at is None:
         frames = cfg.morph.frames
     times = _frame_times(len(keyframes), frames, at)
@@ -216,15 +230,20 @@ def morph_cmd(
             )
         except AlignmentError as exc:
             raise _name_keyframes(exc, list(keyframes)) from None
-        sizes = _write_morph(animation, times, out, overwrite, render, settings, bar)
+        sizes = _write_morph(
+            animation, times, out, overwrite, render, settings, bar, cfg.morph.all_points
+        )
     lo, hi = min(sizes), max(sizes)
     points = f"{lo} points" if lo == hi else f"{lo}-{hi} points"
     also = f", rendered {render}" if render is not None else ""
     _done(f"wrote {len(times)} frames ({points} each) to {out}/{also}", started)
 
 
-def _write_morph(animation, times, out, overwrite, render, settings, bar) -> list[int]:
-    """Make each frame, write it (and render it) at once; returns the point counts."""
+def _write_morph(
+    animation, times, out, overwrite, render, settings, bar, all_points=False
+) -> list[int]:
+    """Make each frame, write it (and render it, every point) at once; returns the point
+    counts of the files."""
     import contextlib
 
     from facecloud.io.outputs import FrameWriter
@@ -232,7 +251,9 @@ def _write_morph(animation, times, out, overwrite, render, settings, bar) -> lis
     sizes = []
     report = bar.task("frames")
     with contextlib.ExitStack() as stack:
-        writer = stack.enter_context(FrameWriter(out, overwrite=overwrite, motion=animation))
+        writer = stack.enter_context(
+            FrameWriter(out, overwrite=overwrite, motion=animation, all_points=all_points)
+        )
         anim = None
         if render is not None:
             from facecloud.render import AnimationWriter
@@ -243,7 +264,7 @@ def _write_morph(animation, times, out, overwrite, render, settings, bar) -> lis
             writer.write(cloud, float(t))
             if anim is not None:
                 anim.append(cloud)
-            sizes.append(len(cloud))
+            sizes.append(writer.points[-1])
             if report:
                 report(i + 1, len(times))
     return sizes

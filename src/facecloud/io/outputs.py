@@ -6,6 +6,13 @@ writer was given the animation, ``motion.json`` (each segment's rigid motion,
 what :func:`facecloud.render.write_viewer` needs to interpolate any ``t``) and,
 when the frames fade, ``opacity.npz`` (each segment's opacity ramps).
 
+Frame files of an animation stand alone (:meth:`~facecloud.pipeline.Animation.frame_file`:
+the points each frame shows, partly shown ones with ``alpha`` and ``opacity``); the
+full point set the viewer and ``render`` replay is then ``segments.npz``
+(:func:`segment_record`). With ``all_points`` the frame files hold every point
+with its opacity (the same points in the same order through a segment) and there
+is no ``segments.npz``.
+
 :class:`FrameWriter` streams: each frame is written as it is made (memory
 independent of the frame count) into a fresh temporary folder beside the
 output folder, which replaces the output folder only when every file is
@@ -44,6 +51,7 @@ __all__ = [
     "check_frame_folder",
     "check_writable_parent",
     "motion_record",
+    "segment_record",
     "write_frames",
     "write_match",
 ]
@@ -51,7 +59,8 @@ __all__ = [
 INDEX = "frames.json"
 MOTION = "motion.json"
 OPACITY = "opacity.npz"
-_MORPH_FILE = re.compile(r"frame_\d{4,}\.ply|frames\.json|motion\.json|opacity\.npz")
+SEGMENTS = "segments.npz"
+_MORPH_FILE = re.compile(r"frame_\d{4,}\.ply|frames\.json|motion\.json|opacity\.npz|segments\.npz")
 
 
 def write_match(path: str | PathLike[str], result: MatchResult) -> None:
@@ -72,7 +81,8 @@ def check_frame_folder(out_dir: str | PathLike[str], overwrite: bool = False) ->
     ``out_dir`` must not be a file; its nearest existing ancestor must be a
     writable folder (missing folders are created when the frames are written).
     An existing folder must be empty, or, with ``overwrite``, hold only a
-    morph's own files (``frame_NNNN.ply``, ``frames.json``, ``motion.json``, ``opacity.npz``):
+    morph's own files (``frame_NNNN.ply``, ``frames.json``, ``motion.json``, ``opacity.npz``,
+    ``segments.npz``):
     a folder with anything else in it is never replaced. Raises
     :class:`~facecloud.errors.OutputError` naming the folder; returns it.
     """
@@ -135,8 +145,13 @@ class FrameWriter:
     existing non-empty folder is refused without it). ``in_place``: write
     straight into ``out_dir``, an existing folder the caller owns and will
     publish itself (e.g. a batch job's temporary folder, which also receives
-    the job's renders); nothing is swapped. ``names`` after the block: the
-    frame file names written.
+    the job's renders); nothing is swapped. ``names``: the frame file names
+    written, ``points``: their point counts.
+
+    With ``motion``, each frame written (``motion.frame(t)``) goes to its file as
+    :meth:`~facecloud.pipeline.Animation.frame_file` makes it (the points it
+    shows) and ``segments.npz`` holds the full point set; ``all_points``: the
+    frames as given, and no ``segments.npz``.
     """
 
     def __init__(
@@ -147,13 +162,16 @@ class FrameWriter:
         motion: Animation | None = None,
         workers: int = 4,
         in_place: bool = False,
+        all_points: bool = False,
     ) -> None:
         self.out = Path(out_dir)
+        self.all_points = all_points
         self.in_place = in_place
         self.overwrite = overwrite
         self.motion = motion
         self.workers = max(1, int(workers))
         self.names: list[str] = []
+        self.points: list[int] = []
         self.times: list[float] = []
         self._tmp: Path | None = None
         self._pool: ThreadPoolExecutor | None = None
@@ -185,8 +203,11 @@ class FrameWriter:
         name = f"frame_{len(self.names):04d}.ply"
         while len(self._jobs) >= 2 * self.workers:  # bounded: wait for the oldest write
             self._jobs.popleft().result()
+        if self.motion is not None and not self.all_points:
+            cloud = self.motion.frame_file(float(t), cloud)
         self._jobs.append(self._pool.submit(write, cloud, self._tmp / name))
         self.names.append(name)
+        self.points.append(len(cloud))
         self.times.append(float(t))
         return name
 
@@ -222,6 +243,9 @@ class FrameWriter:
             if ramps:
                 with atomic_open(self._tmp / OPACITY, "wb") as f:
                     np.savez(f, **ramps)
+            if not self.all_points:
+                with atomic_open(self._tmp / SEGMENTS, "wb") as f:
+                    np.savez(f, **segment_record(self.motion))
         if not self.in_place:
             _swap_in(self._tmp, self.out)
         self._tmp = None
@@ -278,6 +302,28 @@ def opacity_record(animation: Animation) -> dict[str, NDArray[np.float32]]:
     return out
 
 
+def segment_record(animation: Animation) -> dict[str, NDArray]:
+    """What ``segments.npz`` holds: per computed segment ``s`` its full point set, the
+    :class:`~facecloud.interpolation.Segment`'s arrays as ``s{s}_<field>``: ``xyz0``,
+    ``d_xyz`` (m, 3) float64; ``normals0``, ``d_normals``, and when present ``colors0``,
+    ``d_colors`` (m, 3), ``weight``, and when present ``radius``, ``shown0``, ``d_shown``
+    (m,) float32; ``n_source`` (). With ``motion.json`` and ``opacity.npz`` it gives
+    back every frame (:func:`facecloud.render.viewer.read_animation`)."""
+    out: dict[str, NDArray] = {}
+    exact = ("xyz0", "d_xyz")
+    rest = ("normals0", "d_normals", "colors0", "d_colors", "weight", "radius")
+    for s, seg in enumerate(animation.segments):
+        if seg is None:
+            continue
+        for name in (*exact, *rest, "shown0", "d_shown"):
+            value = getattr(seg, name)
+            if value is not None:
+                dtype = np.float64 if name in exact else np.float32
+                out[f"s{s}_{name}"] = np.asarray(value, dtype)
+        out[f"s{s}_n_source"] = np.asarray(seg.n_source, np.int64)
+    return out
+
+
 def _swap_in(tmp: Path, out: Path) -> None:
     """Move the finished folder ``tmp`` onto ``out`` (replacing an old morph folder there)."""
     if not out.exists():
@@ -307,15 +353,17 @@ def write_frames(
     *,
     overwrite: bool = True,
     motion: Animation | None = None,
+    all_points: bool = False,
 ) -> list[str]:
     """Binary PLY frames ``frame_0000.ply`` ... and ``frames.json`` in ``out_dir`` (a :class:`FrameWriter`).
 
     ``frames`` may be any iterable (a generator streams); ``times`` one per
     frame. ``overwrite`` (default True here, for library use): replace an
-    earlier morph's folder (see :func:`check_frame_folder`). Returns the file names.
+    earlier morph's folder (see :func:`check_frame_folder`). ``motion``, ``all_points``:
+    as for :class:`FrameWriter`. Returns the file names.
     """
     ts = np.atleast_1d(np.asarray(times, dtype=np.float64))
-    with FrameWriter(out_dir, overwrite=overwrite, motion=motion) as writer:
+    with FrameWriter(out_dir, overwrite=overwrite, motion=motion, all_points=all_points) as writer:
         for cloud, t in zip(frames, ts, strict=True):
             writer.write(cloud, float(t))
     return writer.names

@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, Any
@@ -30,6 +30,7 @@ if TYPE_CHECKING:
 __all__ = [
     "ANIMATION_SUFFIXES",
     "AnimationWriter",
+    "frame_sources",
     "read_sequence",
     "render_files",
     "write_animation",
@@ -430,7 +431,7 @@ def render_files(
     """What ``facecloud render`` does: read the inputs, render, write ``out`` by its suffix.
 
     inputs : cloud files and/or morph output folders (``frames.json``), see
-        :func:`read_sequence`.
+        :func:`read_sequence`; a folder's frames with every point (:func:`frame_sources`).
     out : ``.png`` (one cloud; with ``overlay`` SOURCE TARGET [FRAME], or a
         folder's first, last and middle frame) or ``.gif`` / ``.mp4`` (the whole
         sequence; with ``overlay`` every frame in black over the first (red) and
@@ -443,7 +444,6 @@ def render_files(
     once more to render, one at a time (memory independent of the frame count).
     ``progress`` shows a bar. Returns ``out``.
     """
-    from facecloud.io import read
     from facecloud.render.camera import SceneBounds
     from facecloud.render.image import render_overlay
 
@@ -455,21 +455,21 @@ def render_files(
             out,
         )
     settings = _settings(config)
-    paths = [p for _, p in read_sequence(inputs)]
+    paths = frame_sources(inputs)
     if suffix in IMAGE_SUFFIXES:
         return write_image(_image(paths, out, settings, overlay), out)
     if not settings.fps > 0:
         raise InputError(f"fps must be > 0, got {settings.fps}")
     bounds = SceneBounds()
     for p in _progress(paths, "reading", progress and len(paths) > 1):
-        bounds.add(read(p))
+        bounds.add(p())
     camera = _fit_camera(bounds, settings)
     source = target = None
     if overlay:
-        source, target = read(paths[0]), read(paths[-1])
+        source, target = paths[0](), paths[-1]()
     with AnimationWriter(out, settings, camera=camera) as anim:
         for p in _progress(paths, "rendering", progress):
-            cloud = read(p)
+            cloud = p()
             if overlay:
                 anim.append_image(render_overlay(source, target, cloud, camera))
             else:
@@ -477,10 +477,40 @@ def render_files(
     return out
 
 
-def _image(paths: list[Path], out: Path, config: RenderConfig, overlay: bool) -> NDArray[np.uint8]:
+def frame_sources(
+    inputs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+) -> list[Callable[[], PointCloud]]:
+    """One loader per frame of :func:`read_sequence`, in order: a morph folder's frames with
+    every point (from its ``segments.npz``, :func:`~facecloud.render.viewer.read_animation`,
+    when it has one: what its frame files were made from; colours in the files' 8 bits),
+    any other frame read from its file."""
+    from facecloud.io import read
+    from facecloud.render.viewer import read_animation
+
+    items = [inputs] if isinstance(inputs, str | os.PathLike) else list(inputs)
+    animations = {Path(i): read_animation(i) for i in items if Path(i).is_dir()}
+    out: list[Callable[[], PointCloud]] = []
+    for t, path in read_sequence(items):
+        animation = animations.get(path.parent)
+        if animation is None:
+            out.append(lambda path=path: read(path))
+        else:
+            out.append(lambda t=t, animation=animation: _eight_bit(animation.frame(t)))
+    return out
+
+
+def _eight_bit(cloud: PointCloud) -> PointCloud:
+    """``cloud`` with its colours rounded to 1/255, as a PLY holds them."""
+    if cloud.colors is None:
+        return cloud
+    return cloud.replace(colors=np.round(cloud.colors * 255.0) / 255.0)
+
+
+def _image(
+    paths: list[Callable[[], PointCloud]], out: Path, config: RenderConfig, overlay: bool
+) -> NDArray[np.uint8]:
     """The one image of :func:`render_files`: ``paths[0]``, or with ``overlay``
     SOURCE TARGET [FRAME] (a longer sequence: first, last and middle); reads only those."""
-    from facecloud.io import read
     from facecloud.render.image import render, render_overlay
 
     if overlay:
@@ -490,7 +520,7 @@ def _image(paths: list[Path], out: Path, config: RenderConfig, overlay: bool) ->
             picked = paths
         else:
             picked = [paths[0], paths[-1]] + ([paths[len(paths) // 2]] if len(paths) > 3 else [])
-        clouds = [read(p) for p in picked]
+        clouds = [p() for p in picked]
         frame = clouds[2] if len(clouds) == 3 else None
         return render_overlay(clouds[0], clouds[1], frame, **_view(config))
     if len(paths) != 1:
@@ -500,5 +530,5 @@ def _image(paths: list[Path], out: Path, config: RenderConfig, overlay: bool) ->
             out,
         )
     return render(
-        read(paths[0]), **_view(config), radius_scale=config.radius_scale, shading=config.shading
+        paths[0](), **_view(config), radius_scale=config.radius_scale, shading=config.shading
     )

@@ -11,7 +11,8 @@ The frame at ``t`` is ``M(t) (a + m (b - a))`` with ``m = (t - t_a) / (t_b - t_a
 (normals, colours, sprite radii and opacity blended the same way). Pieces:
 
 * of a morph (an :class:`~facecloud.pipeline.Animation`, or a morph folder
-  with ``motion.json``): one per segment, the morph's own formula
+  with ``motion.json``, its segments from ``segments.npz`` (:func:`read_animation`)
+  or, with ``--all-points`` frames, from each segment's first and last frame): one per segment, the morph's own formula
   (:class:`~facecloud.interpolation.Segment`): base ``xyz0 + u d_xyz``, ``M`` the
   screw motion ``T(u)`` (``u = t - s``), or the fixed ``T_keyframe0`` of a
   stabilised morph. The page's size does not depend on the number of frames;
@@ -52,7 +53,7 @@ if TYPE_CHECKING:
     from facecloud.config import RenderConfig
     from facecloud.pipeline import Animation
 
-__all__ = ["view_files", "viewer_html", "write_viewer"]
+__all__ = ["read_animation", "view_files", "viewer_html", "write_viewer"]
 
 
 class _Blobs:
@@ -243,6 +244,78 @@ def _read_ramps(folder: Path) -> dict[int, tuple[NDArray[np.float64], NDArray[np
             }
     except (OSError, ValueError, KeyError) as exc:
         raise InputError(f"not a morph's opacity ramps ({exc})", path) from None
+
+
+def read_animation(folder: str | os.PathLike[str]) -> Animation | None:
+    """The :class:`~facecloud.pipeline.Animation` a morph folder was written from, every point
+    of every segment it holds (``segments.npz`` with ``motion.json`` and ``opacity.npz``, see
+    :func:`facecloud.io.outputs.segment_record`), or None when the folder has no
+    ``segments.npz`` (frames written with ``all_points``, or not a morph's folder).
+
+    Positions as computed (float64), the other arrays within float32. Raises
+    :class:`~facecloud.errors.InputError` naming the file when ``segments.npz`` or
+    ``motion.json`` is not a morph's.
+    """
+    from facecloud.interpolation import Segment
+    from facecloud.pipeline import Animation
+
+    folder = Path(folder)
+    path = folder / "segments.npz"
+    if not path.is_file():
+        return None
+    motion = _read_motion(folder)
+    if motion is None:
+        raise InputError("a morph folder's segments.npz needs its motion.json", path)
+    K = motion["keyframes"]
+    segments: list[Segment | None] = [None] * (K - 1)
+    T0 = [np.eye(4)] * (K - 1)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            for s in sorted({int(k[1:].split("_", 1)[0]) for k in z.files}):
+                if not 0 <= s < K - 1 or s not in motion["segments"]:
+                    raise ValueError(f"segment {s} is not one of motion.json's")
+                T, T0[s] = motion["segments"][s]
+
+                def get(name, s=s, z=z):
+                    key = f"s{s}_{name}"
+                    return z[key].astype(np.float64) if key in z.files else None
+
+                ramp = motion["opacity"].get(s)
+                segments[s] = Segment(
+                    xyz0=get("xyz0"),
+                    d_xyz=get("d_xyz"),
+                    normals0=get("normals0"),
+                    d_normals=get("d_normals"),
+                    colors0=get("colors0"),
+                    d_colors=get("d_colors"),
+                    T_target_source=T,
+                    n_source=int(z[f"s{s}_n_source"]),
+                    weight=get("weight"),
+                    opacity0=None if ramp is None else ramp[0],
+                    d_opacity=None if ramp is None else ramp[1],
+                    radius=get("radius"),
+                    shown0=get("shown0"),
+                    d_shown=get("d_shown"),
+                )
+                _check_segment(segments[s])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise InputError(f"not a morph's segments ({exc})", path) from None
+    return Animation(tuple(segments), tuple(T0), stabilize=motion["stabilize"])
+
+
+def _check_segment(seg: Any) -> None:
+    """Every array of a segment read back has one row per point (ValueError otherwise)."""
+    m = len(seg.xyz0)
+    for name in ("d_xyz", "normals0", "d_normals", "colors0", "d_colors"):
+        v = getattr(seg, name)
+        if v is not None and v.shape != (m, 3):
+            raise ValueError(f"{name} has shape {v.shape}, expected ({m}, 3)")
+    for name in ("weight", "opacity0", "d_opacity", "radius", "shown0", "d_shown"):
+        v = getattr(seg, name)
+        if v is not None and v.shape != (m,):
+            raise ValueError(f"{name} has shape {v.shape}, expected ({m},)")
+    if seg.xyz0.shape != (m, 3) or not np.isfinite(seg.xyz0).all():
+        raise ValueError("xyz0 is not (m, 3) finite")
 
 
 def pieces_of_morph_folder(
@@ -539,9 +612,10 @@ def view_files(
 ) -> Path:
     """What ``facecloud view`` does: read a morph folder (``frames.json``) or cloud files, write the page.
 
-    A morph folder with ``motion.json`` is read at two frames per segment (its
-    first and last) and played with the morph's own motion; otherwise every
-    frame is read. config : a :class:`~facecloud.config.RenderConfig`
+    A morph folder is played with the morph's own motion and every point: from
+    ``segments.npz`` (:func:`read_animation`), else (frames written with
+    ``all_points``) from two frames per segment (its first and last) and
+    ``motion.json``; otherwise every frame is read. config : a :class:`~facecloud.config.RenderConfig`
     (default: its defaults); the page plays at its ``fps`` and opens with its
     ``azimuth``, ``elevation`` and ``roll`` (degrees, as for
     :func:`~facecloud.render.fit_camera`). Returns ``out``; raises
@@ -561,8 +635,10 @@ def view_files(
     times = [t for t, _ in entries]
     pieces = None
     if len(inputs) == 1 and Path(inputs[0]).is_dir():
-        motion = _read_motion(Path(inputs[0]))
-        if motion is not None:
+        animation = read_animation(inputs[0])
+        if animation is not None:
+            pieces = pieces_of_animation(animation, times)
+        elif (motion := _read_motion(Path(inputs[0]))) is not None:
             pieces = pieces_of_morph_folder(entries, motion, read)
     if pieces is None:
         clouds = [read(p) for _, p in _progress(entries, "reading", progress)]
