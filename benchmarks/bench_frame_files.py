@@ -29,10 +29,16 @@ Over every frame of ``frame_times(K, 30)``:
 * ``gap%`` (the same frames): share of the full frame's shown points (opacity >= 0.5) with no
   point of the file within 1.5 s.
 
+``--speed SIZE``: instead, the cost of the files on a synthetic SIZE x SIZE pair (neutral ->
+smile, as ``bench_morph.py speed``): 30 frames made (``Animation.frame``) and written with
+``write_frames`` as ``--all-points`` files and as default files (``frame_file`` + segments.npz),
+alternating, 3 runs each, medians.
+
 Usage::
 
-    .venv/bin/python benchmarks/bench_frame_files.py              # ~2-4 minutes
+    .venv/bin/python benchmarks/bench_frame_files.py              # ~4 minutes
     .venv/bin/python benchmarks/bench_frame_files.py --only 3GXDQET --json out.json
+    .venv/bin/python benchmarks/bench_frame_files.py --speed 283
 """
 
 from __future__ import annotations
@@ -86,7 +92,7 @@ def layers(animation, t: float, spacing: float) -> tuple[float, float, float]:
     seg = animation.segments[s]
     full = animation.frame(t)
     o = full.attributes["opacity"]
-    f = seg.shown(t - s, full.xyz)
+    f = seg.shown(t - s)
     src = np.arange(len(full)) < seg.n_source
 
     def doubled(keep: np.ndarray) -> float:
@@ -154,6 +160,39 @@ def run_case(subject: str, names: list[str], seed: int) -> dict:
     return row
 
 
+def speed(size: int) -> None:
+    import os
+    import tempfile
+
+    from facecloud.io import write_frames
+    from facecloud.synthetic import default_camera, scan_pair
+
+    cam = default_camera(size, size, focal=1400.0 * size / 200.0)
+    src, tgt, _ = scan_pair("neutral", "smile", head_motion=(10.0, 20.0), rng=1, camera=cam)
+    animation = animate([src, tgt], Config(), 1)
+    times = np.linspace(0.0, 1.0, 30)
+    walls: dict[bool, list[float]] = {True: [], False: []}
+    sizes: dict[bool, int] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for run in range(6):
+            all_points = run % 2 == 0
+            out = Path(tmp) / f"r{run}"
+            t0 = time.perf_counter()
+            frames = (animation.frame(float(t)) for t in times)
+            write_frames(frames, times, out, motion=animation, all_points=all_points)
+            walls[all_points].append(time.perf_counter() - t0)
+            sizes[all_points] = sum(f.stat().st_size for f in out.iterdir())
+    n_all = len(animation.frame(0.5))
+    n_own = len(animation.frame_file(0.5))
+    for all_points, label in ((True, "--all-points"), (False, "default")):
+        print(
+            f"{size}x{size}: 30 frames written, {label:12s}: median "
+            f"{np.median(walls[all_points]):.2f} s (runs {', '.join(f'{w:.2f}' for w in walls[all_points])}), "
+            f"{sizes[all_points] / 1e6:.1f} MB on disk"
+        )
+    print(f"points at t = 0.5: {n_all} (all points), {n_own} (file); load {os.getloadavg()[0]:.2f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -161,7 +200,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", default="", help="comma-separated substrings of subject names")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default="")
+    p.add_argument("--speed", type=int, default=0, help="the files' cost on SIZE x SIZE scans")
     args = p.parse_args(argv)
+    if args.speed:
+        speed(args.speed)
+        return 0
     only = [s for s in args.only.split(",") if s]
     print(f"# {' '.join(sys.argv)}\n# data {DATA}")
     rows = []

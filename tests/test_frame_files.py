@@ -58,7 +58,7 @@ def test_one_scan_per_place_and_no_gap(animation):
     for t in (0.35, 0.5, 0.65):
         full = animation.frame(t)
         o = full.attributes["opacity"]
-        shown = seg.shown(t, full.xyz)
+        shown = seg.shown(t)
         src = np.arange(len(full)) < seg.n_source
 
         def doubled(keep, src=src, full=full):

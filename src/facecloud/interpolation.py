@@ -11,6 +11,7 @@ identity to ``T_target_source`` (:func:`facecloud.registration.interpolate_rigid
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -34,6 +35,10 @@ __all__ = [
 ]
 
 Weights = Literal["normalized", "printed"]
+
+PARTNERS = 8
+"""The points of the other scan a frame file's point looks at for one holding its place
+(:meth:`Segment.shown`)."""
 
 
 def rbf_weights(
@@ -306,42 +311,61 @@ class Segment:
             d_shown=d_shown,
         )
 
-    def shown(self, u: float, xyz: ArrayLike | None = None) -> NDArray[np.float32] | None:
+    def shown(self, u: float) -> NDArray[np.float32] | None:
         """(m,) float32 in [0, 1]: each point's opacity in the frame *file* at local time
         ``u``, or None when the frames do not fade.
 
         ``shown0 + u d_shown``, clipped; then a swapping point the frames still show
         fully (opacity 1, not yet faded) that the file's ramp has taken away stays
-        (opacity 1) where no point of the other scan that the file shows (>= 0.5) lies
-        within its ``radius``: the file holds one scan per place and leaves no gap
-        where the two scans' swaps do not meet. The scan whose place it is decides
-        first (the source's for ``u < 0.5``), the other fills what is left.
-        ``xyz`` (m, 3): the frame's positions at ``u`` (in any rigid frame), made
-        here when not given.
+        (opacity 1) where none of the other scan's points that the file shows (>= 0.5)
+        lies within its ``radius`` (of the :data:`PARTNERS` nearest to it half-way
+        through the segment, found once per segment): the file holds one scan per
+        place and leaves no gap where the two scans' swaps do not meet. The scan
+        whose place it is decides first (the source's for ``u < 0.5``), the other
+        fills what is left.
         """
         if self.shown0 is None:
             return None
         f = np.clip(self.shown0 + u * self.d_shown, 0.0, 1.0)
         if self.radius is not None and self.opacity0 is not None:
-            o = np.clip(self.opacity0 + u * self.d_opacity, 0.0, 1.0)
+            o = self.opacity0 + u * self.d_opacity  # >= 1: still fully shown
             waiting = np.flatnonzero((o >= 1.0) & (f < 1.0) & (self.d_opacity != 0.0))
             if len(waiting):
-                pts = self.xyz0 + u * self.d_xyz if xyz is None else np.asarray(xyz)
-                src = np.arange(len(f)) < self.n_source
-                first = src if u < 0.5 else ~src
-                for layer in (first, ~first):
-                    todo = waiting[layer[waiting]]
-                    other = np.flatnonzero(~layer & (f >= 0.5))
+                near, a2, ab, b2 = self._partners
+                n = self.n_source
+                parts = (waiting[waiting < n], waiting[waiting >= n])  # the source's, the target's
+                for side in (0, 1) if u < 0.5 else (1, 0):
+                    todo = parts[side]
                     if not len(todo):
                         continue
-                    if not len(other):
-                        f[todo] = 1.0
-                        continue
-                    from scipy.spatial import cKDTree
-
-                    d, _ = cKDTree(pts[other]).query(pts[todo], k=1, workers=-1)
-                    f[todo[d > self.radius[todo]]] = 1.0
+                    # squared distance to each partner at u: |a + u b|^2, a, b their offsets
+                    d2 = a2[todo] + u * (2.0 * ab[todo] + u * b2[todo])
+                    r2 = (self.radius[todo] ** 2)[:, None]
+                    held = (f[near[todo]] >= 0.5) & (d2 <= r2)
+                    f[todo[~held.any(axis=1)]] = 1.0
         return f.astype(np.float32)
+
+    @cached_property
+    def _partners(self) -> tuple[NDArray[np.int32], ...]:
+        """Each point's :data:`PARTNERS` nearest points of the other scan half-way through the
+        segment, (m, PARTNERS) int32, and the terms of the squared distance to each at ``u``,
+        ``a2 + 2 u ab + u^2 b2`` (m, PARTNERS) float32 (``a``, ``b``: the partner's offset at
+        u = 0 and its change over the segment; the rigid motion does not change distances)."""
+        from scipy.spatial import cKDTree
+
+        mid = self.xyz0 + 0.5 * self.d_xyz
+        n, m = self.n_source, len(mid)
+        near = np.zeros((m, PARTNERS), dtype=np.int32)
+        for rows, other in ((np.arange(n), np.arange(n, m)), (np.arange(n, m), np.arange(n))):
+            if len(other) and len(rows):
+                k = min(PARTNERS, len(other))
+                _, j = cKDTree(mid[other]).query(mid[rows], k=k, workers=-1)
+                j = np.asarray(j).reshape(len(rows), k)
+                near[rows] = other[j[:, np.arange(PARTNERS) % k]]
+        a = self.xyz0[near] - self.xyz0[:, None, :]
+        b = self.d_xyz[near] - self.d_xyz[:, None, :]
+        terms = (np.einsum("mkd,mkd->mk", x, y) for x, y in ((a, a), (a, b), (b, b)))
+        return (near, *(t.astype(np.float32) for t in terms))
 
     def frame(self, u: float, stabilize: bool = False) -> PointCloud:
         """The interpolated cloud at local time ``u`` in [0, 1] (``stabilize``: without ``T(u)``)."""

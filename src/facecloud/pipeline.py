@@ -474,7 +474,7 @@ class Animation:
         """
         s, seg = self._segment_at(t)
         cloud = self.frame(t) if frame is None else frame
-        shown = seg.shown(float(t - s), cloud.xyz)
+        shown = seg.shown(float(t - s))
         if shown is None:
             return cloud
         if len(shown) != len(cloud):
