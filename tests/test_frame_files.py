@@ -136,3 +136,25 @@ def test_frames_open_in_open3d_and_trimesh(animation, tmp_path):
         np.testing.assert_array_equal(mesh.colors[:, 3], own.attributes["alpha"])
         rgb = np.rint(own.colors * 255.0).astype(np.uint8)
         np.testing.assert_array_equal(mesh.colors[:, :3], rgb)
+
+
+def test_a_batch_job_writes_all_points_from_its_settings(keyframes, tmp_path):
+    """The batch manifest's equivalent of --all-points: ``[morph] all_points`` in its config."""
+    from facecloud.batch.job import morph_to_folder
+    from facecloud.io import write
+
+    paths = []
+    for i, cloud in enumerate(keyframes[:2]):
+        paths.append(str(tmp_path / f"k{i}.ply"))
+        write(cloud, paths[-1])
+    sizes = {}
+    for all_points in (False, True):
+        config = Config()
+        config.morph.all_points = all_points
+        folder = tmp_path / f"job{all_points}"
+        folder.mkdir()
+        _, names, _ = morph_to_folder(paths, None, [0.0, 0.5, 1.0], config, 0, folder)
+        sizes[all_points] = [len(read(folder / n)) for n in names]
+        assert (folder / "segments.npz").is_file() is not all_points
+    assert len(set(sizes[True])) == 1  # every point, the same count through the segment
+    assert all(a < b for a, b in zip(sizes[False], sizes[True], strict=True))
