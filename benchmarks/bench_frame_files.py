@@ -24,10 +24,13 @@ Over every frame of ``frame_times(K, 30)``:
 
 * ``~0``: points of the files at opacity below 1/255 (in the ``--all-points`` files: what the
   default files must not hold); ``min op``: the smallest opacity in a default file.
-* ``double%`` (frames at t = 0.5 (+ s) of each segment): share of the fully shown points of one
-  scan with a fully shown point of the other scan within 1 s, in the file and in the full frame.
+* ``double%`` (frames at t = s + 0.35, s + 0.5, s + 0.65 of each segment s, the largest): share
+  of the fully shown points (both scans) with a fully shown point of the other scan within
+  0.5 s (two scans interleaved on one surface), in the file and in the full frame.
 * ``gap%`` (the same frames): share of the full frame's shown points (opacity >= 0.5) with no
   point of the file within 1.5 s.
+* ``speckle`` (the same frames): ``bench_real.py``'s speckle (per mille of the face) of the
+  file rendered alone (``render``, 512 x 512, keyframe s's camera), next to the full frame's.
 
 ``--speed SIZE``: instead, the cost of the files on a synthetic SIZE x SIZE pair (neutral ->
 smile, as ``bench_morph.py speed``): 30 frames made (``Animation.frame``) and written with
@@ -55,10 +58,18 @@ from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_real import DATA, VALIDATION_SUBJECTS, real_keyframe
+from bench_real import (
+    DATA,
+    RENDER_SIZE,
+    VALIDATION_SUBJECTS,
+    per_mille,
+    real_keyframe,
+    speckle_masks,
+)
 from facecloud.config import Config
 from facecloud.errors import AlignmentError
 from facecloud.pipeline import animate, frame_times, prepare_keyframes
+from facecloud.render import fit_camera, render
 
 OFF_SPACINGS = 1.5
 DUST = 1.0 / 255.0
@@ -86,8 +97,9 @@ def off_share(xyz: np.ndarray, key) -> float:
     return 100.0 * float(np.mean(d > OFF_SPACINGS * key.spacing)) if len(xyz) else 0.0
 
 
-def layers(animation, t: float, spacing: float) -> tuple[float, float, float]:
-    """(double% file, double% frame, gap%) of the frame at ``t``."""
+def layers(animation, t: float, key) -> tuple[float, ...]:
+    """(double% file, double% frame, gap%, speckle file, speckle frame) of the frame at ``t``;
+    ``key``: the keyframe starting its segment."""
     s = min(int(np.floor(t)), animation.n_keyframes - 2)
     seg = animation.segments[s]
     full = animation.frame(t)
@@ -99,12 +111,24 @@ def layers(animation, t: float, spacing: float) -> tuple[float, float, float]:
         a, b = np.flatnonzero(keep & src), np.flatnonzero(keep & ~src)
         if not len(a) or not len(b):
             return 0.0
-        d, _ = cKDTree(full.xyz[b]).query(full.xyz[a], workers=-1)
-        return 100.0 * float(np.mean(d < spacing))
+        da, _ = cKDTree(full.xyz[b]).query(full.xyz[a], workers=-1)
+        db, _ = cKDTree(full.xyz[a]).query(full.xyz[b], workers=-1)
+        close = np.sum(da < 0.5 * key.spacing) + np.sum(db < 0.5 * key.spacing)
+        return 100.0 * float(close) / (len(a) + len(b))
 
     file = animation.frame_file(t, full)
     d, _ = cKDTree(file.xyz).query(full.xyz[o >= 0.5], workers=-1)
-    return doubled(f >= 1.0), doubled(o >= 1.0), 100.0 * float(np.mean(d > 1.5 * spacing))
+    gap = 100.0 * float(np.mean(d > 1.5 * key.spacing))
+    cam = fit_camera(key.cloud, width=RENDER_SIZE, height=RENDER_SIZE)
+    T = np.linalg.inv(cam.T_cloud_camera)
+    z = float(np.median(key.cloud.xyz @ T[2, :3] + T[2, 3]))
+    speckle = []
+    for cloud in (file, full):
+        face, speck, _ = speckle_masks(
+            render(cloud, cam, return_alpha=True), key.spacing * cam.fx / z
+        )
+        speckle.append(per_mille(speck, face))
+    return doubled(f >= 1.0), doubled(o >= 1.0), gap, *speckle
 
 
 def run_case(subject: str, names: list[str], seed: int) -> dict:
@@ -151,11 +175,13 @@ def run_case(subject: str, names: list[str], seed: int) -> dict:
         dust_file += int(np.sum(file.attributes["opacity"] < DUST))
         min_op = min(min_op, float(file.attributes["opacity"].min()))
     row |= {"dust_all_points": dust_all, "dust_file": dust_file, "min_opacity_file": min_op}
-    mids = [s + 0.5 for s in range(len(keys) - 1)]
-    measured = [layers(animation, t, keys[int(t)].spacing) for t in mids]
+    mids = [s + u for s in range(len(keys) - 1) for u in (0.35, 0.5, 0.65)]
+    measured = [layers(animation, t, keys[int(t)]) for t in mids]
     row["double%_file"] = max(m[0] for m in measured)
     row["double%_all_points"] = min(m[1] for m in measured)
     row["gap%"] = max(m[2] for m in measured)
+    row["speckle_file"] = max(m[3] for m in measured)
+    row["speckle_all_points"] = max(m[4] for m in measured)
     row["time_s"] = time.perf_counter() - t0
     return row
 
@@ -222,7 +248,8 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{'':44s} ~0 points: files {r['dust_file']}, all points {r['dust_all_points']}; "
             f"min opacity {r['min_opacity_file']:.3f}; double% file {r['double%_file']:.2f} "
-            f"(all points {r['double%_all_points']:.1f}); gap% {r['gap%']:.3f}; "
+            f"(all points {r['double%_all_points']:.1f}); gap% {r['gap%']:.3f}; speckle "
+            f"{r['speckle_file']:.2f} per mille (all points {r['speckle_all_points']:.2f}); "
             f"{r['time_s']:.0f} s",
             flush=True,
         )
@@ -241,6 +268,8 @@ def main(argv: list[str] | None = None) -> int:
         "double%_file_max": max(r["double%_file"] for r in rows),
         "double%_all_points_min": min(r["double%_all_points"] for r in rows),
         "gap%_max": max(r["gap%"] for r in rows),
+        "speckle_file_max": max(r["speckle_file"] for r in rows),
+        "speckle_all_points_max": max(r["speckle_all_points"] for r in rows),
     }
     print("\nsummary: " + json.dumps({k: round(v, 4) for k, v in summary.items()}))
     ok = summary["x_max"] <= 1.05 and summary["off_excess_max"] <= 0.1

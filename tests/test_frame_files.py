@@ -62,14 +62,17 @@ def test_one_scan_per_place_and_no_gap(animation):
         src = np.arange(len(full)) < seg.n_source
 
         def doubled(keep, src=src, full=full):
-            a, b = np.flatnonzero(keep & src), np.flatnonzero(keep & ~src)
-            d, _ = cKDTree(full.xyz[b]).query(full.xyz[a], k=1)
-            return float(np.mean(d < spacing))
+            """Share of the points (both scans) with the other scan's within 0.5 spacings."""
+            a, b = full.xyz[keep & src], full.xyz[keep & ~src]
+            close = [
+                np.sum(cKDTree(y).query(x, k=1)[0] < 0.5 * spacing) for x, y in ((a, b), (b, a))
+            ]
+            return float(sum(close)) / (len(a) + len(b))
 
         both = doubled(o >= 1.0)
         one = doubled(shown >= 1.0)
-        assert both > 0.5, both  # the frame: both scans interleaved
-        assert one < 0.02, (one, both)
+        assert both > 0.2, both  # the frame: both scans interleaved
+        assert one < 0.1 * both, (one, both)
         f = animation.frame_file(t, full)
         d, _ = cKDTree(f.xyz).query(full.xyz[o >= 0.5], k=1)
         assert np.mean(d > 1.5 * spacing) < 0.002

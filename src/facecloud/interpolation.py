@@ -39,6 +39,10 @@ Weights = Literal["normalized", "printed"]
 PARTNERS = 8
 """The points of the other scan a frame file's point looks at for one holding its place
 (:meth:`Segment.shown`)."""
+FILE_SWAP = 1e-6
+"""The time (fraction of the segment) a swap takes in the frame files: at once, so that no
+frame file holds a place's two scans half shown (rendered alone they let the background
+through: 2-6 per mille speckle on real captures, against 0-0.05 swapping at once)."""
 
 
 def rbf_weights(
@@ -184,11 +188,11 @@ class Segment:
     twice as dense as either).
     ``shown0``, ``d_shown`` (m,) or None: the same kind of ramps for a frame *file*
     (:meth:`shown`), where each place holds one scan at a time: with the
-    cross-fade a swapping point dissolves over ``dissolve_time`` centred on its
-    swap time ``sigma`` (not on ``sigma +- overlap``), and a source point with no
-    one to swap with dissolves over the last ``dissolve_time`` when the target's
-    points swap in (so that the file at u = 1 holds the target's points alone);
-    otherwise the opacity ramps themselves.
+    cross-fade a swapping point swaps at once (over :data:`FILE_SWAP`) at its
+    swap time ``sigma`` (not over ``dissolve_time`` at ``sigma +- overlap``), and a
+    source point with no one to swap with fades out over the last
+    ``dissolve_time`` when the target's points swap in (so that the file at u = 1
+    holds the target's points alone); otherwise the opacity ramps themselves.
     """
 
     xyz0: NDArray[np.float64]
@@ -237,9 +241,9 @@ class Segment:
         frames at u = 0 and u = 1 are exactly the source's and the target's
         points. Requires ``dissolve_time > 0``, ``overlap >= 0`` and
         ``2 overlap + dissolve_time < 1``. The frame files' ramps (``shown0``,
-        ``d_shown``): a source point that swaps fades out, an extra point fades in,
-        over ``dissolve_time`` centred on ``sigma``, so that where both scans are
-        shown at once the file holds the one the swap has reached; when some
+        ``d_shown``): a source point that swaps goes, an extra point comes, at once at
+        ``sigma`` (over :data:`FILE_SWAP`), so that where both scans are shown at once
+        the file holds the one the swap has reached; when some
         source points swap, those with no one to swap with (that do not vanish)
         fade out over the last ``dissolve_time``: the file at u = 0 holds exactly
         the source's points, at u = 1 exactly the target's.
@@ -290,8 +294,8 @@ class Segment:
                 opacity0[into] = 0.5 - (sig[into] - m) / dt
                 d_opacity[into] = 1.0 / dt
                 # the files: one scan per place, swapping at sigma
-                shown0[out], d_shown[out] = 0.5 + sig[out] / dt, -1.0 / dt
-                shown0[into], d_shown[into] = 0.5 - sig[into] / dt, 1.0 / dt
+                shown0[out], d_shown[out] = 0.5 + sig[out] / FILE_SWAP, -1.0 / FILE_SWAP
+                shown0[into], d_shown[into] = 0.5 - sig[into] / FILE_SWAP, 1.0 / FILE_SWAP
                 alone = np.concatenate([~gone & ~np.isfinite(swap[0]), np.zeros(e, bool)])
                 if out.any():
                     shown0[alone], d_shown[alone] = 1.0 / dt, -1.0 / dt

@@ -20,6 +20,9 @@ Several keyframes ``C_0 .. C_{K-1}``: time runs from 0 to K-1; frame time
 ``t`` belongs to segment ``s = min(floor(t), K-2)`` at local time ``u = t - s``.
 Within one segment the point count and order are constant (source points
 first, then the target points that join); they change between segments.
+:meth:`Animation.frame` gives all of them (what the renderer and the viewer
+show), :meth:`Animation.frame_file` the points a frame shows (what a frame file
+holds: one scan per place, at a keyframe time that prepared keyframe).
 """
 
 from __future__ import annotations

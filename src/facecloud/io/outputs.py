@@ -305,17 +305,18 @@ def opacity_record(animation: Animation) -> dict[str, NDArray[np.float32]]:
 def segment_record(animation: Animation) -> dict[str, NDArray]:
     """What ``segments.npz`` holds: per computed segment ``s`` its full point set, the
     :class:`~facecloud.interpolation.Segment`'s arrays as ``s{s}_<field>``: ``xyz0``,
-    ``d_xyz`` (m, 3) float64; ``normals0``, ``d_normals``, and when present ``colors0``,
-    ``d_colors`` (m, 3), ``weight``, and when present ``radius``, ``shown0``, ``d_shown``
-    (m,) float32; ``n_source`` (). With ``motion.json`` and ``opacity.npz`` it gives
-    back every frame (:func:`facecloud.render.viewer.read_animation`)."""
+    ``d_xyz`` (m, 3) and, when present, the file ramps ``shown0``, ``d_shown`` (m,)
+    float64; ``normals0``, ``d_normals``, and when present ``colors0``, ``d_colors``
+    (m, 3), ``weight``, and when present ``radius`` (m,) float32; ``n_source`` ().
+    With ``motion.json`` and ``opacity.npz`` it gives back every frame
+    (:func:`facecloud.render.viewer.read_animation`)."""
     out: dict[str, NDArray] = {}
-    exact = ("xyz0", "d_xyz")
+    exact = ("xyz0", "d_xyz", "shown0", "d_shown")
     rest = ("normals0", "d_normals", "colors0", "d_colors", "weight", "radius")
     for s, seg in enumerate(animation.segments):
         if seg is None:
             continue
-        for name in (*exact, *rest, "shown0", "d_shown"):
+        for name in (*exact, *rest):
             value = getattr(seg, name)
             if value is not None:
                 dtype = np.float64 if name in exact else np.float32

@@ -252,7 +252,7 @@ def read_animation(folder: str | os.PathLike[str]) -> Animation | None:
     :func:`facecloud.io.outputs.segment_record`), or None when the folder has no
     ``segments.npz`` (frames written with ``all_points``, or not a morph's folder).
 
-    Positions as computed (float64), the other arrays within float32. Raises
+    Positions and file ramps as computed (float64), the other arrays within float32. Raises
     :class:`~facecloud.errors.InputError` naming the file when ``segments.npz`` or
     ``motion.json`` is not a morph's.
     """
