@@ -11,6 +11,7 @@ identity to ``T_target_source`` (:func:`facecloud.registration.interpolate_rigid
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -34,6 +35,14 @@ __all__ = [
 ]
 
 Weights = Literal["normalized", "printed"]
+
+PARTNERS = 8
+"""The points of the other scan a frame file's point looks at for one holding its place
+(:meth:`Segment.shown`)."""
+FILE_SWAP = 1e-6
+"""The time (fraction of the segment) a swap takes in the frame files: at once, so that no
+frame file holds a place's two scans half shown (rendered alone they let the background
+through: 2-6 per mille speckle on real captures, against 0-0.05 swapping at once)."""
 
 
 def rbf_weights(
@@ -177,6 +186,13 @@ class Segment:
     frames as a ``radius`` attribute, which the renderer uses instead of sizing
     splats from the frame's own neighbours (two scans' points shown together are
     twice as dense as either).
+    ``shown0``, ``d_shown`` (m,) or None: the same kind of ramps for a frame *file*
+    (:meth:`shown`), where each place holds one scan at a time: with the
+    cross-fade a swapping point swaps at once (over :data:`FILE_SWAP`) at its
+    swap time ``sigma`` (not over ``dissolve_time`` at ``sigma +- overlap``), and a
+    source point with no one to swap with fades out over the last
+    ``dissolve_time`` when the target's points swap in (so that the file at u = 1
+    holds the target's points alone); otherwise the opacity ramps themselves.
     """
 
     xyz0: NDArray[np.float64]
@@ -191,6 +207,8 @@ class Segment:
     opacity0: NDArray[np.float64] | None = None
     d_opacity: NDArray[np.float64] | None = None
     radius: NDArray[np.float64] | None = None
+    shown0: NDArray[np.float64] | None = None
+    d_shown: NDArray[np.float64] | None = None
 
     @classmethod
     def join(
@@ -222,7 +240,13 @@ class Segment:
         of the segment (no gap where their swap times differ a little) and the
         frames at u = 0 and u = 1 are exactly the source's and the target's
         points. Requires ``dissolve_time > 0``, ``overlap >= 0`` and
-        ``2 overlap + dissolve_time < 1``.
+        ``2 overlap + dissolve_time < 1``. The frame files' ramps (``shown0``,
+        ``d_shown``): a source point that swaps goes, an extra point comes, at once at
+        ``sigma`` (over :data:`FILE_SWAP`), so that where both scans are shown at once
+        the file holds the one the swap has reached; when some
+        source points swap, those with no one to swap with (that do not vanish)
+        fade out over the last ``dissolve_time``: the file at u = 0 holds exactly
+        the source's points, at u = 1 exactly the target's.
         """
         xyz0, d_xyz = source.xyz, forward.d_xyz
         nrm0, d_nrm = source.normals, forward.d_normals
@@ -237,7 +261,7 @@ class Segment:
                 col0 = np.vstack([col0, extra.colors0])
                 d_col = np.vstack([d_col, extra.d_colors])
             weight = np.concatenate([weight, extra.weight])
-        opacity0 = d_opacity = None
+        opacity0 = d_opacity = shown0 = d_shown = None
         if vanish is not None or swap is not None:
             n, e = len(source), 0 if extra is None else len(extra.xyz0)
             if not 0.0 < fade_time <= 1.0:
@@ -248,6 +272,7 @@ class Segment:
             d_opacity = np.concatenate(
                 [np.where(gone, -1.0 / fade_time, 0.0), np.full(e, 1.0 / fade_time)]
             )
+            shown0, d_shown = opacity0.copy(), d_opacity.copy()
             if swap is not None:
                 if not (
                     dissolve_time > 0.0 and overlap >= 0.0 and 2 * overlap + dissolve_time < 1.0
@@ -268,6 +293,12 @@ class Segment:
                 d_opacity[out] = -1.0 / dt
                 opacity0[into] = 0.5 - (sig[into] - m) / dt
                 d_opacity[into] = 1.0 / dt
+                # the files: one scan per place, swapping at sigma
+                shown0[out], d_shown[out] = 0.5 + sig[out] / FILE_SWAP, -1.0 / FILE_SWAP
+                shown0[into], d_shown[into] = 0.5 - sig[into] / FILE_SWAP, 1.0 / FILE_SWAP
+                alone = np.concatenate([~gone & ~np.isfinite(swap[0]), np.zeros(e, bool)])
+                if out.any():
+                    shown0[alone], d_shown[alone] = 1.0 / dt, -1.0 / dt
         return cls(
             xyz0=xyz0,
             d_xyz=d_xyz,
@@ -280,7 +311,65 @@ class Segment:
             weight=weight,
             opacity0=opacity0,
             d_opacity=d_opacity,
+            shown0=shown0,
+            d_shown=d_shown,
         )
+
+    def shown(self, u: float) -> NDArray[np.float32] | None:
+        """(m,) float32 in [0, 1]: each point's opacity in the frame *file* at local time
+        ``u``, or None when the frames do not fade.
+
+        ``shown0 + u d_shown``, clipped; then a swapping point the frames still show
+        fully (opacity 1, not yet faded) that the file's ramp has taken away stays
+        (opacity 1) where none of the other scan's points that the file shows (>= 0.5)
+        lies within its ``radius`` (of the :data:`PARTNERS` nearest to it half-way
+        through the segment, found once per segment): the file holds one scan per
+        place and leaves no gap where the two scans' swaps do not meet. The scan
+        whose place it is decides first (the source's for ``u < 0.5``), the other
+        fills what is left.
+        """
+        if self.shown0 is None:
+            return None
+        f = np.clip(self.shown0 + u * self.d_shown, 0.0, 1.0)
+        if self.radius is not None and self.opacity0 is not None:
+            o = self.opacity0 + u * self.d_opacity  # >= 1: still fully shown
+            waiting = np.flatnonzero((o >= 1.0) & (f < 1.0) & (self.d_opacity != 0.0))
+            if len(waiting):
+                near, a2, ab, b2 = self._partners
+                n = self.n_source
+                parts = (waiting[waiting < n], waiting[waiting >= n])  # the source's, the target's
+                for side in (0, 1) if u < 0.5 else (1, 0):
+                    todo = parts[side]
+                    if not len(todo):
+                        continue
+                    # squared distance to each partner at u: |a + u b|^2, a, b their offsets
+                    d2 = a2[todo] + u * (2.0 * ab[todo] + u * b2[todo])
+                    r2 = (self.radius[todo] ** 2)[:, None]
+                    held = (f[near[todo]] >= 0.5) & (d2 <= r2)
+                    f[todo[~held.any(axis=1)]] = 1.0
+        return f.astype(np.float32)
+
+    @cached_property
+    def _partners(self) -> tuple[NDArray[np.int32], ...]:
+        """Each point's :data:`PARTNERS` nearest points of the other scan half-way through the
+        segment, (m, PARTNERS) int32, and the terms of the squared distance to each at ``u``,
+        ``a2 + 2 u ab + u^2 b2`` (m, PARTNERS) float32 (``a``, ``b``: the partner's offset at
+        u = 0 and its change over the segment; the rigid motion does not change distances)."""
+        from scipy.spatial import cKDTree
+
+        mid = self.xyz0 + 0.5 * self.d_xyz
+        n, m = self.n_source, len(mid)
+        near = np.zeros((m, PARTNERS), dtype=np.int32)
+        for rows, other in ((np.arange(n), np.arange(n, m)), (np.arange(n, m), np.arange(n))):
+            if len(other) and len(rows):
+                k = min(PARTNERS, len(other))
+                _, j = cKDTree(mid[other]).query(mid[rows], k=k, workers=-1)
+                j = np.asarray(j).reshape(len(rows), k)
+                near[rows] = other[j[:, np.arange(PARTNERS) % k]]
+        a = self.xyz0[near] - self.xyz0[:, None, :]
+        b = self.d_xyz[near] - self.d_xyz[:, None, :]
+        terms = (np.einsum("mkd,mkd->mk", x, y) for x, y in ((a, a), (a, b), (b, b)))
+        return (near, *(t.astype(np.float32) for t in terms))
 
     def frame(self, u: float, stabilize: bool = False) -> PointCloud:
         """The interpolated cloud at local time ``u`` in [0, 1] (``stabilize``: without ``T(u)``)."""
