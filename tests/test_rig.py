@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 from conftest import DATA, need, one_error_line, run_cli
 from facecloud.config import Config
 from facecloud.errors import InputError
+from facecloud.pipeline import SHOWN
 from facecloud.rig import MAX_WEIGHT, Rig, is_rig_file, read_track
 
 
@@ -292,7 +293,7 @@ def test_rig_and_blend_commands(scans, tmp_path):
         "blend",
         out,
         "--weights",
-        "smile=0.7",
+        "smile=1",
         "--out",
         tmp_path / "b.ply",
         "--render",
@@ -300,8 +301,21 @@ def test_rig_and_blend_commands(scans, tmp_path):
     )
     assert res.returncode == 0, res.stderr
     assert (tmp_path / "b.png").stat().st_size > 1000
+    # the file stands alone: the points the blend shows, with alpha; --all-points: every one
+    full = made.blend([1.0])
+    opacity = full.attributes["opacity"]
+    shown = opacity >= SHOWN
+    assert 0 < shown.sum() < len(full)  # the neutral's points that vanish with smile: out
     cloud = read(tmp_path / "b.ply")
-    np.testing.assert_allclose(cloud.xyz, made.blend([0.7]).xyz, atol=1e-3)  # float32 PLY
+    np.testing.assert_allclose(cloud.xyz, full.xyz[shown], atol=1e-3)  # float32 PLY
+    np.testing.assert_array_equal(cloud.attributes["alpha"], np.rint(opacity[shown] * 255))
+    res = run_cli(
+        "blend", out, "--weights", "smile=1", "--out", tmp_path / "all.ply", "--all-points"
+    )
+    assert res.returncode == 0, res.stderr
+    every = read(tmp_path / "all.ply")
+    np.testing.assert_allclose(every.xyz, full.xyz, atol=1e-3)
+    np.testing.assert_allclose(every.attributes["opacity"], opacity, atol=1e-6)
     # weights over the limit: one line, exit 2, nothing written (before any matching)
     for args in (
         (out, "--weights", "2.5"),
@@ -326,11 +340,18 @@ def test_animate_command_streams_the_track(rig, rig_file, tmp_path):
     assert res.returncode == 0, res.stderr
     index = json.loads((out / "frames.json").read_text())["frames"]
     assert [e["t"] for e in index] == [0.0, 0.5, 1.0]
-    last = read(out / index[2]["path"])
-    np.testing.assert_allclose(last.xyz, rig.blend([1.3, 0.0]).xyz, atol=1e-3)
-    np.testing.assert_allclose(
-        last.attributes["opacity"], rig.blend([1.3, 0.0]).attributes["opacity"], atol=1e-6
-    )
+    full = rig.blend([1.3, 0.0])
+    opacity = full.attributes["opacity"]
+    shown = opacity >= SHOWN
+    assert not shown.all()  # jaw_open's own points are hidden at weight 0
+    last = read(out / index[2]["path"])  # only the points the frame shows
+    np.testing.assert_allclose(last.xyz, full.xyz[shown], atol=1e-3)
+    np.testing.assert_allclose(last.attributes["opacity"], opacity[shown], atol=1e-6)
+    res = run_cli("animate", rig_file, "--track", track, "--out", tmp_path / "all", "--all-points")
+    assert res.returncode == 0, res.stderr
+    every = read(tmp_path / "all" / index[2]["path"])
+    np.testing.assert_allclose(every.xyz, full.xyz, atol=1e-3)
+    np.testing.assert_allclose(every.attributes["opacity"], opacity, atol=1e-6)
     # an unknown column: exit 2, named, no folder
     track.write_text("time,smile,frown\n0,0,0\n")
     res = run_cli("animate", rig_file, "--track", track, "--out", tmp_path / "none")

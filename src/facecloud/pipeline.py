@@ -69,6 +69,7 @@ __all__ = [
     "prepare_keyframes",
     "segment",
     "segments_for",
+    "shown_points",
 ]
 
 Landmarks = dict[str, NDArray[np.float64]]
@@ -470,17 +471,7 @@ class Animation:
             raise InputError(
                 f"frame_file: the frame at t = {t} has {len(cloud)} points, its segment {len(shown)}"
             )
-        keep = np.flatnonzero(shown >= SHOWN)
-        kept = cloud.select(keep)
-        opacity = shown[keep]
-        opacity.flags.writeable = False
-        head = {"opacity": opacity}
-        if kept.colors is not None:
-            alpha = np.rint(opacity * 255.0).astype(np.uint8)
-            alpha.flags.writeable = False
-            head = {"alpha": alpha, **head}
-        rest = {k: v for k, v in kept.attributes.items() if k not in ("alpha", "opacity")}
-        return kept.replace(attributes={**head, **rest})
+        return shown_points(cloud, shown)
 
     def _segment_at(self, t: float) -> tuple[int, Segment]:
         """The segment ``s = min(floor(t), K-2)`` of time ``t``, checked."""
@@ -492,6 +483,28 @@ class Animation:
         if seg is None:
             raise InputError(f"segment {s} (keyframes {s} and {s + 1}) was not computed")
         return s, seg
+
+
+def shown_points(cloud: PointCloud, opacity: ArrayLike) -> PointCloud:
+    """``cloud`` as it stands alone in a file: the points whose ``opacity`` (n,) is at least
+    :data:`SHOWN`, with it as ``opacity`` (float32) and, when the cloud has colours, as
+    ``alpha`` (uint8, 0-255; the first attribute, so that a PLY holds it next to red, green,
+    blue), then the cloud's other attributes (``radius``). Raises
+    :class:`~facecloud.errors.InputError` when ``opacity`` is not one value per point."""
+    opacity = np.asarray(opacity)  # compared in its own dtype (float32 for a segment)
+    if opacity.shape != (len(cloud),):
+        raise InputError(f"shown_points: {len(cloud)} points, {opacity.shape} opacities")
+    keep = np.flatnonzero(opacity >= SHOWN)
+    kept = cloud.select(keep)
+    shown = opacity[keep].astype(np.float32)
+    shown.flags.writeable = False
+    head = {"opacity": shown}
+    if kept.colors is not None:
+        alpha = np.rint(shown * 255.0).astype(np.uint8)
+        alpha.flags.writeable = False
+        head = {"alpha": alpha, **head}
+    rest = {k: v for k, v in kept.attributes.items() if k not in ("alpha", "opacity")}
+    return kept.replace(attributes={**head, **rest})
 
 
 def animate(

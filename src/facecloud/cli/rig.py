@@ -127,6 +127,13 @@ def _early_weights(text: str, count: int | None) -> None:
         raise InputError(f"--weights: expected {count} weights (one per EXPR), got {len(w)}")
 
 
+_ALL_POINTS = click.option(
+    "--all-points",
+    is_flag=True,
+    help="Files with every rig point and its opacity (0: not shown), as the renderer uses them.",
+)
+
+
 @app.command("blend")
 @click.argument("inputs", nargs=-1, required=True, type=PATH)
 @click.option(
@@ -137,6 +144,7 @@ def _early_weights(text: str, count: int | None) -> None:
 )
 @click.option("--out", "-o", type=PATH, required=True, help="The blended cloud (.ply/.pcd/.npz).")
 @click.option("--render", type=PATH, default=None, help="Also render it into this .png.")
+@_ALL_POINTS
 @names_option
 @config_option
 @pipeline_seed
@@ -146,6 +154,7 @@ def blend_cmd(
     weights: str,
     out: Path,
     render: Path | None,
+    all_points: bool,
     names: str | None,
     config: Path | None,
     seed: int,
@@ -155,9 +164,9 @@ def blend_cmd(
 
     INPUTS: a rig (`facecloud rig`), or NEUTRAL EXPR [EXPR...] (the rig is
     built on the fly). Weights outside [0, 1] exaggerate or invert, up to
-    |w| <= 2; mixes may sum past 1. The cloud has every rig point (the
-    neutral's first) with an `opacity` property (0: not shown) and `radius`,
-    like a morph frame.
+    |w| <= 2; mixes may sum past 1. Like a morph frame, the file holds the
+    points the blend shows, with `alpha` and `opacity` (partly shown points)
+    and `radius`; --all-points writes every rig point (the neutral's first).
 
     Examples:
 
@@ -166,6 +175,7 @@ def blend_cmd(
       facecloud blend neutral.ply smile.ply --weights 1.3 --out big_smile.ply --render big.png
     """
     from facecloud.io import write
+    from facecloud.pipeline import SHOWN, shown_points
     from facecloud.rig import Rig, is_rig_file, parse_weights
 
     started = time.perf_counter()
@@ -192,15 +202,16 @@ def blend_cmd(
     except InputError as exc:
         raise InputError(f"--weights: {exc.reason}") from None
     cloud = rig.blend(w)
-    write(cloud, out)
+    written = cloud if all_points else shown_points(cloud, cloud.attributes["opacity"])
+    write(written, out)
     also = ""
     if render is not None:
         from facecloud.render import render_files
 
         render_files([out], render, settings)
         also = f", rendered {render}"
-    shown = int((cloud.attributes["opacity"] > 0).sum())
-    _done(f"wrote {out}: {len(cloud)} points ({shown} shown){also}", started)
+    shown = int((cloud.attributes["opacity"] >= SHOWN).sum())
+    _done(f"wrote {out}: {len(written)} points ({shown} shown){also}", started)
 
 
 @app.command("animate")
@@ -221,6 +232,7 @@ def blend_cmd(
 @click.option(
     "--overwrite", is_flag=True, help="Replace --out when it holds an earlier run's frames."
 )
+@_ALL_POINTS
 @config_option
 def animate_cmd(
     rig_path: Path,
@@ -228,6 +240,7 @@ def animate_cmd(
     out: Path,
     render: Path | None,
     overwrite: bool,
+    all_points: bool,
     config: Path | None,
 ) -> None:
     """Frames of a rig driven by a track of weights over time (one frame per CSV row).
@@ -237,13 +250,15 @@ def animate_cmd(
     0), so a face tracker's blendshape track fits when the names match; an
     unknown column stops with exit code 2 and names it. Frames stream to a
     temporary folder that replaces OUT at the end (memory does not grow with
-    the frame count); frames.json holds each frame's time.
+    the frame count); frames.json holds each frame's time. Each file holds
+    the points its frame shows (--all-points: every rig point, as for blend).
 
     Example: facecloud animate face.rig.npz --track weights.csv --out frames/ --render anim.mp4
     """
     import contextlib
 
     from facecloud.io.outputs import FrameWriter, check_frame_folder
+    from facecloud.pipeline import shown_points
     from facecloud.rig import Rig, read_track
 
     started = time.perf_counter()
@@ -266,10 +281,13 @@ def animate_cmd(
             anim = stack.enter_context(AnimationWriter(render, settings))
         for i, (t, w) in enumerate(zip(times, weights, strict=True)):
             cloud = rig.blend(w)
-            writer.write(cloud, float(t))
+            opacity = cloud.attributes["opacity"]
+            writer.write(cloud if all_points else shown_points(cloud, opacity), float(t))
             if anim is not None:
                 anim.append(cloud)
             if report:
                 report(i + 1, len(times))
     also = f", rendered {render}" if render is not None else ""
-    _done(f"wrote {len(times)} frames ({len(rig)} points each) to {out}/{also}", started)
+    lo, hi = min(writer.points), max(writer.points)
+    points = f"{lo} points" if lo == hi else f"{lo}-{hi} points"
+    _done(f"wrote {len(times)} frames ({points} each) to {out}/{also}", started)
