@@ -23,8 +23,8 @@ Metrics (mm, lower is better except where noted):
 Methods: ``nn`` (nearest neighbour after ICP, straight-line motion), ``paper``
 (ICP + correct corresponding points + eq. 2), ``smooth`` (+ 20 sweeps of
 confidence-weighted smoothing of the matched field), ``patch`` (coarse-to-fine
-rigid patches of facecloud.local.patch first, + smoothing: the default),
-``deform`` (+ embedded deformation graph instead); ``+lm`` with the true landmarks as a
+rigid patches of facecloud.local.patch first, + smoothing: the default);
+``+lm`` with the true landmarks as a
 landmark file would give them, ``+det`` with detected landmarks and the partition, ``+colour``
 with the landmarks MediaPipe finds in the scans' colour as ``morph`` uses them (pairs without
 colour left out; ``+colour-nodense`` without the face-mesh anchors); ``oracle`` (true correspondences and true head motion),
@@ -34,7 +34,7 @@ sees only the noisy scans can land),
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_morph.py quality [--cpd] [--methods nn,paper,deform,oracle]
+    .venv/bin/python benchmarks/bench_morph.py quality [--cpd] [--methods nn,paper,patch,oracle]
     .venv/bin/python benchmarks/bench_morph.py speed
     .venv/bin/python benchmarks/bench_morph.py glue [--size 200]   # needs open3d (extra "bench")
     .venv/bin/python benchmarks/bench_morph.py generalise [--part tuning|validation] [--only ict]
@@ -248,8 +248,8 @@ def evaluate(
             cfg = copy.deepcopy(config)
             base, _, extra = method.partition("+")
             # "paper": exactly the paper's local motion; "smooth": + the smoothed field;
-            # "deform": + the embedded deformation graph; "patch": the settings' own (default)
-            cfg.match.method = base if base in ("deform", "patch") else "paper"
+            # "patch": the settings' own (default)
+            cfg.match.method = "patch" if base == "patch" else "paper"
             if base != "patch":
                 cfg.match.smooth = 20 if base == "smooth" else 0
             marks = None
@@ -698,7 +698,7 @@ def landmarks(args) -> None:
             )
         c, _ = prepare(cloud, Config(), np.random.default_rng(0))
         t0 = time.perf_counter()
-        found = detect_landmarks(c, LandmarkConfig(method=args.method))
+        found = detect_landmarks(c, LandmarkConfig())
         seconds.append((time.perf_counter() - t0, len(c)))
         e = {k: float(np.linalg.norm(found[k] - truth[k])) for k in LANDMARKS}
         for k in LANDMARKS:
@@ -1215,7 +1215,6 @@ def main() -> None:
     g = sub.add_parser("search")
     g.add_argument("--sizes", type=int, nargs="+", default=[280, 1000])
     lm = sub.add_parser("landmarks")
-    lm.add_argument("--method", default="fissure", choices=["fissure", "prior", "refine", "crease"])
     lm.add_argument(
         "--geometric",
         action="store_true",

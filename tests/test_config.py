@@ -77,8 +77,8 @@ def test_dump_puts_a_comment_above_every_key():
     ("text", "needle"),
     [
         ("[match]\npatch_levels_mm = []\n", "[match] patch_levels_mm must be a non-empty array"),
-        ("[landmarks]\neye_window_mm = [1, 2]\n", "[landmarks] eye_window_mm must be 4 numbers"),
-        ("[landmarks]\neye_window_mm = [1, 2, 'x', 4]\n", "[landmarks] eye_window_mm[2]"),
+        ("[landmarks]\neye_hole_mm = [1, 2]\n", "[landmarks] eye_hole_mm must be 4 numbers"),
+        ("[landmarks]\neye_hole_mm = [1, 2, 'x', 4]\n", "[landmarks] eye_hole_mm[2]"),
     ],
 )
 def test_bad_arrays_name_the_key(tmp_path, text, needle):
@@ -86,6 +86,42 @@ def test_bad_arrays_name_the_key(tmp_path, text, needle):
     path.write_text(text)
     with pytest.raises(InputError, match=re.escape(needle)):
         load_config(path)
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ('[match]\nmethod = "deform"\n', "[match] method must be one of ['paper', 'patch']"),
+        ('[registration]\nkernel = "huber"\n', "[registration] kernel must be one of"),
+        ('[landmarks]\nmethod = "crease"\n', "[landmarks] method = 'crease' was removed"),
+        ('[morph]\nextras = "project"\n', "[morph] extras = 'project' was removed"),
+        ("[landmarks]\neye_window_mm = [1, 2, 3, 4]\n", "eye_window_mm = [1, 2, 3, 4] was removed"),
+        ("[landmarks]\nmethod = 3\n", "[landmarks] method = 3 was removed"),
+        ("[landmarks]\nnot_a_key = 3\n", "unknown setting(s) in [landmarks]: not_a_key"),
+    ],
+)
+def test_removed_options_are_refused_by_name(tmp_path, text, needle):
+    path = tmp_path / "old.toml"
+    path.write_text(text)
+    with pytest.raises(InputError, match=re.escape(needle)) as err:
+        load_config(path)
+    assert str(err.value).startswith(f"{path}: ") and "\n" not in str(err.value)
+
+
+def test_a_dump_from_before_the_removals_still_loads(tmp_path):
+    """A file ``dump-config`` wrote before options were removed (their keys at the old
+    defaults, the behaviour that is left) loads as the defaults."""
+    old = {
+        "[landmarks]": 'method = "fissure"\neye_window_mm = [18.0, 48.0, 8.0, 60.0]\n'
+        "mouth_window_mm = [-50, -18, 8, 40]",
+        "[morph]": 'extras = "field"',
+    }
+    text = dump_config()
+    for table, keys in old.items():
+        text = text.replace(f"{table}\n", f"{table}\n{keys}\n", 1)
+    path = tmp_path / "old.toml"
+    path.write_text(text)
+    assert "extras" in text and load_config(path) == Config()
 
 
 def test_arrays_load_as_tuples(tmp_path):

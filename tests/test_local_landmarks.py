@@ -31,8 +31,8 @@ def test_nose_tip_is_found_and_the_other_landmarks_sit_on_the_right_sides(face_p
         assert sign * rel[f"mouth_{side}"][0] > 0 and rel[f"mouth_{side}"][1] < 0  # mouth below
 
 
-def _errors(cloud, truth, method="fissure"):
-    lm = detect_landmarks(cloud, LandmarkConfig(method=method))
+def _errors(cloud, truth):
+    lm = detect_landmarks(cloud, LandmarkConfig())
     return {k: float(np.linalg.norm(lm[k] - truth[k])) for k in LANDMARKS}
 
 
@@ -41,20 +41,14 @@ def test_open_mouth_corners_come_from_the_rim_of_the_lips():
 
     s, _, truth = scan_pair("jaw_open", "jaw_open", head_motion=(4.0, 5.0), rng=3)
     cloud = prepare(s, Config(), np.random.default_rng(0))[0]
-    fissure, refine = (
-        _errors(cloud, truth.source_landmarks),
-        _errors(cloud, truth.source_landmarks, "refine"),
-    )
-    # measured: mean 2.6 mm, mouth corners 1.9 / 7.8 mm (refine: 13.7 / 11.4 mm)
+    fissure = _errors(cloud, truth.source_landmarks)
+    # measured: mean 2.6 mm, mouth corners 1.9 / 7.8 mm (the creased points near the
+    # anthropometric prior they start from: 13.7 / 11.4 mm)
     assert np.mean(list(fissure.values())) < 3.5
     assert max(fissure["mouth_right"], fissure["mouth_left"]) < 10.0
-    assert fissure["mouth_right"] + fissure["mouth_left"] < 0.5 * (
-        refine["mouth_right"] + refine["mouth_left"]
-    )
+    assert fissure["mouth_right"] + fissure["mouth_left"] < 0.5 * (13.7 + 11.4)
     with pytest.raises(InputError, match="border"):
         detect_landmarks(cloud, border=np.zeros(3, dtype=bool))
-    with pytest.raises(InputError, match="unknown landmark method"):
-        detect_landmarks(cloud, LandmarkConfig(method="nope"))  # type: ignore[arg-type]
     with pytest.raises(InputError, match="10 points"):
         detect_landmarks(cloud.select(np.arange(10)))
 

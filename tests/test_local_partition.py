@@ -63,7 +63,6 @@ def test_morph_uses_a_landmark_file(tmp_path, face_pair):
     p.write_text(json.dumps({"keyframes": marks}))
     cfg = Config()
     cfg.match.landmarks = str(p)
-    cfg.match.method = "deform"
     frames = morph([src, tgt], [0.0, 1.0], cfg, rng=0)
     lm_t = np.array([truth.target_landmarks[k] for k in LANDMARKS])
     # every pinned landmark has an output point near it at t=1
@@ -123,7 +122,7 @@ def test_constraints_reuse_the_detected_landmarks_either_way_round(face_pair, mo
 
     src, tgt, truth = face_pair
     tgt_s = tgt.transform(truth.T_source_target)
-    match_cfg, detection = MatchConfig(), LandmarkConfig()
+    match_cfg, detection = MatchConfig(partition=True), LandmarkConfig()
     found = detected(src, tgt_s, match_cfg, detection)
     assert found is not None and all(set(f) == set(LANDMARKS) for f in found)
     fresh = (
@@ -138,9 +137,12 @@ def test_constraints_reuse_the_detected_landmarks_either_way_round(face_pair, mo
     )
     assert not calls
     for a, b in zip(fresh, reused, strict=True):
-        np.testing.assert_array_equal(a.pins[0], b.pins[0])
+        for la, lb in zip(a.labels, b.labels, strict=True):
+            np.testing.assert_array_equal(la, lb)
         assert (a.anchors is None) == (b.anchors is None)
         if a.anchors is not None:
             np.testing.assert_array_equal(a.anchors[1], b.anchors[1])
-    assert not np.array_equal(fresh[0].pins[0], fresh[1].pins[0])  # the two directions differ
+    # each scan's partition (from its own landmarks) is the same in either direction
+    np.testing.assert_array_equal(fresh[0].labels[0], fresh[1].labels[1])
+    assert len(np.unique(fresh[0].labels[0])) == 4  # eyes, mouth and the rest
     assert detected(src, tgt_s, MatchConfig(anchor=0.0), detection) is None  # nothing to detect

@@ -117,13 +117,10 @@ def opening_mouth(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.
     return sheet, target, interior
 
 
-@pytest.mark.parametrize("extras", ["field", "project"])
-def test_opening_mouth_leaves_no_blank_in_any_frame(rng, extras):
+def test_opening_mouth_leaves_no_blank_in_any_frame(rng):
     src, tgt, interior = opening_mouth(rng)
     times = [0.0, 0.25, 0.5, 0.75, 1.0]
-    cfg = Config()
-    cfg.morph.extras = extras
-    frames = [f.xyz for f in morph([PointCloud(src), PointCloud(tgt)], times, cfg, rng=1)]
+    frames = [f.xyz for f in morph([PointCloud(src), PointCloud(tgt)], times, Config(), rng=1)]
     assert len({len(f) for f in frames}) == 1
     # the cavity exists only in the target, yet appears at t=1 (and the closed sheet at t=0)
     # as far as the preprocessed target has it (preprocessing trims a rim at depth discontinuities)

@@ -122,10 +122,9 @@ def test_tukey_weights_are_even_in_the_residual(rng):
 
 def test_robust_weights_downweight_outliers():
     r = np.r_[np.random.default_rng(3).normal(scale=0.1, size=200), 5.0, -8.0]
-    for kernel in ("tukey", "huber", "cauchy", "geman_mcclure"):
-        w = robust_weights(r, kernel)
-        assert np.all((w >= 0) & (w <= 1))
-        assert w[-2:].max() < 0.1 * np.median(w[:200]), kernel
+    w = robust_weights(r, "tukey")
+    assert np.all((w >= 0) & (w <= 1))
+    assert w[-2:].max() < 0.1 * np.median(w[:200])
     assert np.all(robust_weights(r, "none") == 1)
     assert np.all(robust_weights(r, "tukey")[-2:] == 0)
     with pytest.raises(InputError):

@@ -147,7 +147,7 @@ class RegistrationConfig:
         "uniform",
         "how the source points are chosen: uniformly, or spread over normal directions (Rusinkiewicz & Levoy 2001)",
     )
-    kernel: Literal["tukey", "huber", "cauchy", "geman_mcclure", "none"] = setting(
+    kernel: Literal["tukey", "none"] = setting(
         "tukey", "robust kernel on the point-to-plane residuals, scale from their MAD"
     )
     rigid_weighting: bool = setting(
@@ -226,9 +226,9 @@ class MatchConfig:
         "kdtree",
         "neighbour search: 'grid' the paper's density-adaptive grid, 'kdtree' scipy's cKDTree (the same neighbours where the grid's bound holds, faster)",
     )
-    method: Literal["paper", "deform", "patch"] = setting(
+    method: Literal["paper", "patch"] = setting(
         "patch",
-        "first guess of the motion before the correct corresponding points: 'paper' none, 'patch' coarse-to-fine local rigid patches, 'deform' an embedded deformation graph",
+        "first guess of the motion before the correct corresponding points: 'paper' none, 'patch' coarse-to-fine local rigid patches",
     )
     patch_sample: int = setting(2000, "method 'patch': source points the field is estimated on")
     patch_iterations: int = setting(5, "method 'patch': point-to-plane iterations per patch size")
@@ -315,10 +315,6 @@ class LandmarkConfig:
         True,
         "colour landmarks: the lips', eyes', brows' and nose's face-mesh points also anchor the local motion (not only the 9 named landmarks)",
     )
-    method: Literal["fissure", "prior", "refine", "crease"] = setting(
-        "fissure",
-        "'fissure' = corners from the mouth's and eyes' openings where the scan shows them; 'refine' = the most creased point near an anthropometric prior; 'prior' = the prior alone; 'crease' = the creases' lateral ends",
-    )
     central_mm: float = setting(
         70.0, "the nose tip is searched within this lateral distance of the scan's median point, mm"
     )
@@ -328,12 +324,6 @@ class LandmarkConfig:
     refine_mm: float = setting(6.0, "'refine': search radius around the prior, mm")
     behind_mm: float = setting(
         3.0, "'refine': candidates at most this far behind the neighbourhood's skin plane, mm"
-    )
-    eye_window_mm: tuple[float, float, float, float] = setting(
-        (18.0, 48.0, 8.0, 60.0), "'crease': the eyes' window"
-    )
-    mouth_window_mm: tuple[float, float, float, float] = setting(
-        (-50.0, -18.0, 8.0, 40.0), "'crease': the mouth's window"
     )
     mouth_hole_mm: tuple[float, float, float] = setting(
         (-70.0, -15.0, 45.0),
@@ -399,10 +389,6 @@ class MorphConfig:
     blank_spacings: float = setting(
         1.3,
         "target points with no source point within this many spacings at t=1 join the frames (no blanks)",
-    )
-    extras: Literal["field", "project"] = setting(
-        "field",
-        "without the cross-fade, where those target points start (with it every target point starts where its own backward motion lands it): 'field' = moved back by the motion of the surface around them (those hidden behind the source's surface from its sensor stay in place), 'project' = snapped onto the source surface",
     )
     hidden_spacings: float = setting(
         10.0,
@@ -489,7 +475,42 @@ def _check(value: Any, hint: Any, where: str) -> Any:
     raise InputError(f"{where} must be {getattr(hint, '__name__', hint)}, got {value!r}")
 
 
+_REMOVED = {
+    ("landmarks", "method"): (
+        "fissure",
+        "landmarks always come from the openings the scan shows ('fissure'); "
+        "'prior', 'refine' and 'crease' measured worse (docs/experiments/benchmark-local-motion.md)",
+    ),
+    ("landmarks", "eye_window_mm"): ([18.0, 48.0, 8.0, 60.0], "only method 'crease' used it"),
+    ("landmarks", "mouth_window_mm"): ([-50.0, -18.0, 8.0, 40.0], "only method 'crease' used it"),
+    ("morph", "extras"): (
+        "field",
+        "target-only points always start where the motion around them puts them ('field'); "
+        "'project' measured worse (docs/experiments/benchmark-local-motion.md)",
+    ),
+}
+"""(table, key) -> (the value that still loads, why): removed settings. A file with the
+behaviour left (the old default, as ``dump-config`` wrote it) still loads; any other value
+is refused with the reason."""
+
+
+def _without_removed(data: dict[str, Any], where: str) -> dict[str, Any]:
+    """``data`` without the :data:`_REMOVED` keys of table ``where``; raises InputError
+    for a removed value."""
+    out = dict(data)
+    for (table, name), (kept, why) in _REMOVED.items():
+        if table == where and name in out and _plain(out.pop(name)) != kept:
+            raise InputError(f"[{where}] {name} = {data[name]!r} was removed: {why}")
+    return out
+
+
+def _plain(value: Any) -> Any:
+    """A TOML value as :data:`_REMOVED` compares it (arrays as lists)."""
+    return list(value) if isinstance(value, list | tuple) else value
+
+
 def _build(cls: type, data: dict[str, Any], where: str) -> Any:
+    data = _without_removed(data, where)
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names

@@ -118,7 +118,7 @@ class Rig:
             face, the same unit. names : one per expression (default ``expr0``, ...):
             non-empty, distinct, without ``,`` ``=`` or spaces, not ``time``.
         config : the pipeline's settings (``[match]``, ``[morph] fade_time``,
-            ``blank_spacings``, ``fade_spacings``, ``extras`` apply;
+            ``blank_spacings``, ``fade_spacings``, ``hidden_spacings``, ``lift_spacings`` apply;
             ``crossfade`` does not: the rig keeps the neutral's points and each
             expression's target-only ones). ``rng``: as for :func:`facecloud.pipeline.animate`
             (the same seed gives the same rig). ``force``: as for

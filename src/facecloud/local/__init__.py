@@ -5,7 +5,6 @@ landmarks   eye and mouth corners and the lips from curvature discontinuities
 fissure     ... read off the openings a scan shows (mouth, eyes)
 partition   face regions from the landmarks; the constraints they put on the motion
 patch       method "patch": coarse-to-fine local rigid patches (beyond the paper)
-deform      method "deform": an embedded deformation graph (beyond the paper)
 correct     the paper's correct corresponding points, steps 1-5
 field       smoothing of the matched displacement field
 landing     eq. 2 at t=1 landed on the target's surface, openings and holes

@@ -73,10 +73,8 @@ def target_only(
     ``source`` and ``target`` in the source's head frame, with normals (colours
     on both or neither); ``forward`` the source's local motion and ``landed``
     (n, 3) where each source point is at u=1 (normalised weights).
-    ``spacing``: the target's median spacing. ``morph.extras`` says where they
-    start: ``"field"`` moved back by the motion of the landed source points
-    around them (see :func:`field_start`), ``"project"`` straight "above"
-    themselves on the source surface.
+    ``spacing``: the target's median spacing. They start moved back by the
+    motion of the landed source points around them (see :func:`field_start`).
     """
     landed_tree = cKDTree(landed)
     d, _ = landed_tree.query(target.xyz, k=1, workers=-1)
@@ -85,27 +83,17 @@ def target_only(
     if not len(uncovered):
         return None
     extra = target.select(uncovered)
-    if morph.extras == "field":
-        # they ride backward with the motion of the surface around them: the
-        # displacement of the nearest landed source points (inverse-distance mean)
-        dist, nb = landed_tree.query(extra.xyz, k=min(8, len(landed)), workers=-1)
-        dist, nb = dist.reshape(len(extra), -1), nb.reshape(len(extra), -1)
-        w_nb = 1.0 / np.maximum(dist, 1e-3 * spacing)
-        w_nb /= w_nb.sum(axis=1, keepdims=True)
-        start = extra.xyz - np.einsum("nk,nkd->nd", w_nb, (landed - source.xyz)[nb])
-        start = field_start(extra, source, start, match, morph, spacing)
-        n_start = extra.normals
-        c_start = extra.colors
-        w_extra = 0.5 * np.einsum("nk,nk->n", w_nb, forward.weight[nb])
-    else:
-        # they start straight "above" themselves on the source surface: each keeps its
-        # tangential position and is snapped onto the source's local tangent plane
-        back = local_map(extra, source, match, morph.h, guess=extra.xyz, spacing=spacing)
-        start = extra.xyz + back.d_xyz
-        n_start = extra.normals + back.d_normals
-        n_start /= np.maximum(np.linalg.norm(n_start, axis=1, keepdims=True), 1e-12)
-        c_start = None if source.colors is None else extra.colors + back.d_colors
-        w_extra = back.weight
+    # they ride backward with the motion of the surface around them: the
+    # displacement of the nearest landed source points (inverse-distance mean)
+    dist, nb = landed_tree.query(extra.xyz, k=min(8, len(landed)), workers=-1)
+    dist, nb = dist.reshape(len(extra), -1), nb.reshape(len(extra), -1)
+    w_nb = 1.0 / np.maximum(dist, 1e-3 * spacing)
+    w_nb /= w_nb.sum(axis=1, keepdims=True)
+    start = extra.xyz - np.einsum("nk,nkd->nd", w_nb, (landed - source.xyz)[nb])
+    start = field_start(extra, source, start, match, morph, spacing)
+    n_start = extra.normals
+    c_start = extra.colors
+    w_extra = 0.5 * np.einsum("nk,nk->n", w_nb, forward.weight[nb])
     with_colors = source.colors is not None
     # at u=0 at their start, at u=1 on their own place: moved backward by (1 - u)
     return TargetOnly(
@@ -227,7 +215,7 @@ def field_start(
     surface (lips pressed back) rides like the rest. A start more than
     ``morph.lift_spacings`` off the source's surface is wrong (the field around the
     point did not follow it, e.g. skin sliding sideways): such a point starts straight
-    "above" itself on the source surface instead, as with ``morph.extras = "project"``,
+    "above" itself on the source surface instead (snapped onto its local tangent plane),
     when that move is at most twice the field's own plus 3 spacings (a longer one
     reached a far, wrong part of the source).
     """

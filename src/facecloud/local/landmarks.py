@@ -9,9 +9,8 @@ constraints at t0 and t1 (:mod:`facecloud.local.partition`). Here:
 * :func:`detect_landmarks`: the nose tip is the most protruding point; the
   eye and mouth corners start at adult anthropometric offsets from it
   (:data:`PRIOR_MM`) and move to the most creased point nearby (the lid
-  opening and the lip crease are concave, or border a hole); with
-  ``LandmarkConfig.method = "fissure"`` (the default) the mouth corners and
-  outer eye corners come from the openings the scan shows
+  opening and the lip crease are concave, or border a hole); the mouth
+  corners and outer eye corners then come from the openings the scan shows
   (:mod:`facecloud.local.fissure`). Accuracy: BENCHMARK.md, "Landmarks".
 * :func:`load_landmarks` reads a landmark file (``MatchConfig.landmarks``),
   one mapping per keyframe, in that keyframe's input coordinates::
@@ -43,7 +42,7 @@ from scipy.spatial import cKDTree
 from facecloud.cloud import PointCloud, median_spacing
 from facecloud.config import LandmarkConfig
 from facecloud.errors import InputError
-from facecloud.local.fissure import Creases, fissure_corners, lips_inner
+from facecloud.local.fissure import Creases, fissure_corners
 
 __all__ = [
     "LANDMARKS",
@@ -114,35 +113,30 @@ def detect_landmarks(
     """The 9 landmarks (name -> (3,) position in the cloud's frame, mm) of a face scan with normals.
 
     The nose tip is the most protruding point (smoothed over 12 neighbours)
-    within ``config.central_mm`` of the scan's median point. The corners, by
-    ``config.method``:
+    within ``config.central_mm`` of the scan's median point. The corners:
 
-    * ``"prior"``: :data:`PRIOR_MM` relative to the nose tip in the face frame
-      (intercanthal width ~32 mm, biocular ~90 mm, mouth width ~52 mm),
-      snapped to the nearest scan point;
-    * ``"refine"``: the prior, then the most creased point (lid opening, lip
-      crease, hole border) within ``config.refine_mm`` of it, among the points
-      at most ``config.behind_mm`` behind a plane fitted to that neighbourhood
-      (not the eyeball or the mouth interior seen through the opening);
-    * ``"fissure"`` (default): ``"refine"``, then the openings the scan shows
-      (:func:`facecloud.local.fissure.fissure_corners`): the mouth corners and
-      outer eye corners from the rims of the mouth's and eyes' openings
-      (``border``, default :func:`facecloud.preprocess.find_boundary`: holes
-      and depth steps), followed outward along the concave crease; without a
-      rim the ``"refine"`` corners are followed along the lip crease. The
-      inner eye corners are always the ``"refine"`` ones;
-    * ``"crease"``: the lateral ends of the creases in the wide windows
-      ``config.eye_window_mm`` and ``config.mouth_window_mm``.
+    1. start at :data:`PRIOR_MM` relative to the nose tip in the face frame
+       (intercanthal width ~32 mm, biocular ~90 mm, mouth width ~52 mm) and
+       move to the most creased point (lid opening, lip crease, hole border)
+       within ``config.refine_mm`` of it, among the points at most
+       ``config.behind_mm`` behind a plane fitted to that neighbourhood (not
+       the eyeball or the mouth interior seen through the opening);
+    2. then the openings the scan shows
+       (:func:`facecloud.local.fissure.fissure_corners`): the mouth corners and
+       outer eye corners from the rims of the mouth's and eyes' openings
+       (``border``, default :func:`facecloud.preprocess.find_boundary`: holes
+       and depth steps), followed outward along the concave crease; without a
+       rim the corners of step 1 are followed along the lip crease. The
+       inner eye corners are always those of step 1.
 
-    The lips' inner edges (all methods): :func:`facecloud.local.fissure.lips_inner`.
+    The lips' inner edges: :func:`facecloud.local.fissure.lips_inner`.
     The returned :class:`Landmarks` name in ``observed`` the landmarks read
     off a rim or hole the scan shows.
 
     ``tree``: a k-d tree of ``cloud.xyz``, built when not given.
 
     Raises :class:`InputError` when the cloud has no normals or fewer than
-    24 points, ``border`` has the wrong shape, the method is unknown, or
-    (``"crease"``) a window is empty.
+    24 points, or ``border`` has the wrong shape.
     """
     cfg = config or LandmarkConfig()
     if cloud.normals is None:
@@ -160,45 +154,34 @@ def detect_landmarks(
     # hole's border, computed only at the points a landmark search looks at
     creases = Creases(xyz, nrm, tree, max(cfg.crease_radius_mm, 3.0 * spacing), spacing)
     score, crease = creases.score, creases.crease
-    method = cfg.method
-    if method in ("prior", "refine", "fissure"):
-        plane = cKDTree(rel[:, :2])
-        chosen = _prior_corners(rel, plane, score, refine=method != "prior", cfg=cfg)
-        out |= {name: xyz[i] for name, i in chosen.items()}
-        if method == "fissure":
-            if border is None:
-                from facecloud.preprocess import find_boundary
+    plane = cKDTree(rel[:, :2])
+    chosen = _prior_corners(rel, plane, score, cfg)
+    out |= {name: xyz[i] for name, i in chosen.items()}
+    if border is None:
+        from facecloud.preprocess import find_boundary
 
-                border = find_boundary(cloud, depth_jump=10.0 * spacing, tree=tree)
-            elif border.shape != (len(xyz),):
-                raise InputError(f"border must be ({len(xyz)},) bool, got shape {border.shape}")
-            found, seen = fissure_corners(
-                xyz, rel, crease, np.asarray(border, bool), plane, spacing, chosen, cfg
-            )
-            out |= found
-            return Landmarks({k: out[k] for k in LANDMARKS}, observed=seen)
-        right, left = chosen["mouth_right"], chosen["mouth_left"]
-        out |= lips_inner(rel, crease, plane, xyz, right, left, cfg)[0]
-        return Landmarks({k: out[k] for k in LANDMARKS})
-    if method != "crease":
-        raise InputError(f"unknown landmark method {method!r} (fissure, refine, prior or crease)")
-    out |= _crease_corners(xyz, rel, score, crease, cfg)
-    return Landmarks({k: out[k] for k in LANDMARKS})
+        border = find_boundary(cloud, depth_jump=10.0 * spacing, tree=tree)
+    elif border.shape != (len(xyz),):
+        raise InputError(f"border must be ({len(xyz)},) bool, got shape {border.shape}")
+    found, seen = fissure_corners(
+        xyz, rel, crease, np.asarray(border, bool), plane, spacing, chosen, cfg
+    )
+    out |= found
+    return Landmarks({k: out[k] for k in LANDMARKS}, observed=seen)
 
 
 def _prior_corners(
-    rel: NDArray[np.float64], plane: cKDTree, score, refine: bool, cfg: LandmarkConfig
+    rel: NDArray[np.float64], plane: cKDTree, score, cfg: LandmarkConfig
 ) -> dict[str, int]:
     """Point index of each corner: the scan point nearest its :data:`PRIOR_MM` offset, then
-    (``refine``) the most creased skin point within ``cfg.refine_mm`` of it."""
+    the most creased skin point within ``cfg.refine_mm`` of it."""
     chosen: dict[str, int] = {}
     for name, (lat_mm, up_mm) in PRIOR_MM.items():
         _, i = plane.query([lat_mm, up_mm])
-        if refine:
-            near = np.asarray(plane.query_ball_point(rel[i, :2], cfg.refine_mm), np.intp)
-            # skin only: not the eyeball or mouth interior seen through the opening
-            near = near[_on_skin(rel[near], cfg.behind_mm)]
-            i = near[int(np.argmax(score[near]))]
+        near = np.asarray(plane.query_ball_point(rel[i, :2], cfg.refine_mm), np.intp)
+        # skin only: not the eyeball or mouth interior seen through the opening
+        near = near[_on_skin(rel[near], cfg.behind_mm)]
+        i = near[int(np.argmax(score[near]))]
         chosen[name] = int(i)
     return chosen
 
@@ -222,36 +205,6 @@ def _nose_tip(
     return xyz[nb[int(np.argmax(local[nb, 2].mean(axis=1)))]].mean(axis=0)
 
 
-def _crease_corners(
-    xyz: NDArray[np.float64],
-    rel: NDArray[np.float64],
-    score,
-    crease,
-    cfg: LandmarkConfig,
-) -> dict[str, NDArray[np.float64]]:
-    """Method ``"crease"``: eye and mouth corners at the lateral ends of the creases, and the lips."""
-    out: dict[str, NDArray[np.float64]] = {}
-    corner: dict[str, int] = {}
-    for side, sign in (("left", 1.0), ("right", -1.0)):
-        lat = sign * rel[:, 0]
-        for part, win in (("eye", cfg.eye_window_mm), ("mouth", cfg.mouth_window_mm)):
-            inside = (rel[:, 1] > win[0]) & (rel[:, 1] < win[1]) & (lat > win[2]) & (lat < win[3])
-            if inside.sum() < 5:
-                raise InputError(
-                    f"no points in the {part} window of the {side} side: is this a frontal face in mm?"
-                )
-            cand = np.flatnonzero(inside)
-            inner, outer = _crease_ends(cand, lat, rel[:, 1], score, part, win)
-            if part == "eye":
-                out[f"eye_{side}_inner"], out[f"eye_{side}_outer"] = xyz[inner], xyz[outer]
-            else:
-                out[f"mouth_{side}"] = xyz[outer]
-                corner[side] = int(outer)
-    plane = cKDTree(rel[:, :2])
-    out |= lips_inner(rel, crease, plane, xyz, corner["right"], corner["left"], cfg)[0]
-    return out
-
-
 def _on_skin(rel: NDArray[np.float64], behind_mm: float) -> NDArray[np.bool_]:
     """(m,) bool: points (lateral, up, forward in mm) not deeper than ``behind_mm`` behind their plane.
 
@@ -267,59 +220,6 @@ def _on_skin(rel: NDArray[np.float64], behind_mm: float) -> NDArray[np.bool_]:
         coef, *_ = np.linalg.lstsq(A[keep], rel[keep, 2], rcond=None)
         keep = rel[:, 2] - A @ coef >= -behind_mm
     return keep
-
-
-def _crease_ends(
-    cand: NDArray[np.intp],
-    lat: NDArray[np.float64],
-    up: NDArray[np.float64],
-    score: NDArray[np.float64],
-    part: str,
-    win: tuple[float, float, float, float],
-    bin_mm: float = 2.0,
-    keep: float = 0.35,
-    max_step: float = 4.0,
-) -> tuple[int, int]:
-    """Follow the crease (lid opening, lip line) column by column; its two lateral ends.
-
-    Each ``bin_mm`` column of the window contributes its most creased point.
-    The walk starts at the strongest column (eye: near the eye's centre; mouth:
-    the middle) and goes outward while the crease stays at least ``keep`` of
-    its start strength and moves less than ``max_step`` mm up or down per column.
-    """
-    bins = np.floor((lat[cand] - win[2]) / bin_mm).astype(int)
-    n_bins = int(bins.max()) + 1
-    best = np.full(n_bins, -1, dtype=np.intp)
-    order = np.lexsort((score[cand], bins))  # per bin ascending score: the last one wins
-    best[bins[order]] = cand[order]
-    have = best >= 0
-    col_score = np.where(have, score[np.maximum(best, 0)], -np.inf)
-    centres = (np.arange(n_bins) + 0.5) * bin_mm + win[2]
-    if part == "eye":
-        near_centre = (centres > 22.0) & (centres < 42.0)
-        start = int(np.flatnonzero(near_centre)[np.argmax(col_score[near_centre])])
-    else:
-        start = int(np.argmax(np.where(centres < 16.0, col_score, -np.inf)))
-    floor = keep * max(col_score[start], 1e-9)
-
-    def walk(step: int) -> int:
-        cur = start
-        j = start + step
-        misses = 0
-        while 0 <= j < n_bins:
-            ok = have[j] and col_score[j] >= floor and abs(up[best[j]] - up[best[cur]]) <= max_step
-            if ok:
-                cur, misses = j, 0
-            else:
-                misses += 1
-                if misses > 1:
-                    break
-            j += step
-        return int(best[cur])
-
-    outer = walk(+1)
-    inner = walk(-1) if part == "eye" else int(best[start])
-    return inner, outer
 
 
 def landmark_points(

@@ -9,8 +9,7 @@ In order:
 2. a first guess of the motion by the configured method (:data:`METHODS`,
    ``MatchConfig.method``): ``"paper"`` none (the correct corresponding points
    alone), ``"patch"`` coarse-to-fine local rigid patches
-   (:mod:`facecloud.local.patch`), ``"deform"`` an embedded deformation graph
-   (:mod:`facecloud.local.deform`);
+   (:mod:`facecloud.local.patch`);
 3. the correct corresponding points from there (:func:`facecloud.local.landing.local_map`),
    their field smoothed (``MatchConfig.smooth`` sweeps) and searched again;
 4. with ``MatchConfig.symmetric`` (beyond the paper), 2-3 the other way too,
@@ -58,23 +57,6 @@ def _paper(src, tgt, match, cons, spacing, indexes, rng) -> PointCloud | None:
     return None
 
 
-def _deform(src, tgt, match, cons, spacing, indexes, rng) -> PointCloud | None:
-    """An embedded deformation graph, pinned on the landmarks and within the partition labels."""
-    from facecloud.local.deform import fit_deformation
-
-    graph = fit_deformation(
-        src.xyz,
-        src.normals,
-        tgt.xyz,
-        tgt.normals,
-        rng=rng,
-        landmarks=None if cons is None else cons.pins,
-        labels=None if cons is None else cons.labels,
-    )
-    xyz, nrm = graph.apply(src.xyz, src.normals)
-    return src.replace(xyz=xyz, normals=nrm)
-
-
 def _patch(src, tgt, match, cons, spacing, indexes, rng) -> PointCloud | None:
     """Coarse-to-fine local rigid patches, anchored on the trusted landmark pairs."""
     from facecloud.local.patch import carry_field, patch_field
@@ -100,7 +82,7 @@ def _patch(src, tgt, match, cons, spacing, indexes, rng) -> PointCloud | None:
     return src.replace(xyz=src.xyz + d)
 
 
-METHODS: dict[str, Guess] = {"paper": _paper, "patch": _patch, "deform": _deform}
+METHODS: dict[str, Guess] = {"paper": _paper, "patch": _patch}
 """``MatchConfig.method`` -> the function that guesses the motion before the correct corresponding points."""
 
 

@@ -2,10 +2,9 @@
 
 :func:`partition` labels points ``REST``, ``EYE_RIGHT``, ``EYE_LEFT``,
 ``MOUTH`` from a scan's landmarks; with ``MatchConfig.partition`` (or a
-landmark file) correspondences then pair only equal labels and the
-deformation pins the landmarks. :func:`constraints` gathers what a pair's
-landmarks impose on its local motion: the labels, the pins, and the anchors
-of the "patch" method.
+landmark file) correspondences then pair only equal labels.
+:func:`constraints` gathers what a pair's landmarks impose on its local
+motion: the labels and the anchors of the "patch" method.
 """
 
 from __future__ import annotations
@@ -76,14 +75,11 @@ class Constraints:
 
     labels : (source (n,), target (m,)) partition labels, or None: correspondences
         only within equal labels.
-    pins : (source indices (9,), target positions (9, 3)): every landmark pair
-        (pinned by the "deform" method).
     anchors : (source indices (a,), target positions (a, 3)) or None: the pairs
         trusted to anchor the "patch" method (see :func:`trusted`).
     """
 
     labels: tuple[NDArray[np.int64], NDArray[np.int64]] | None
-    pins: tuple[NDArray[np.intp], NDArray[np.float64]]
     anchors: tuple[NDArray[np.intp], NDArray[np.float64]] | None
 
 
@@ -156,7 +152,7 @@ def constraints(
     if match.partition or any(names):  # a landmark file asks for the paper's partition
         labels = (partition(src, lm[0]).astype(np.int64), partition(tgt, lm[1]).astype(np.int64))
     idx = landmark_points(src, lm[0], tree=source_tree)
-    pins = (idx, np.array([lm[1][k] for k in LANDMARKS]))
+    target_marks = np.array([lm[1][k] for k in LANDMARKS])
     colour = _colour_anchors(src, tgt, marks, match, detection)
     noses = float(np.linalg.norm(lm[0]["nose_tip"] - lm[1]["nose_tip"]))
     keep = [
@@ -171,7 +167,7 @@ def constraints(
         )
         or k in colour[0]
     ]
-    a_idx, a_pos = idx[keep], pins[1][keep].copy()
+    a_idx, a_pos = idx[keep], target_marks[keep].copy()
     for j, i in enumerate(keep):  # a colour pair moves its point by the pair's displacement
         if LANDMARKS[i] in colour[0]:
             k = LANDMARKS[i]
@@ -179,7 +175,7 @@ def constraints(
     if len(colour[1]):
         a_idx, a_pos = np.concatenate([a_idx, colour[1]]), np.concatenate([a_pos, colour[2]])
     anchors = (a_idx, a_pos) if use_anchors and len(a_idx) else None
-    return Constraints(labels=labels, pins=pins, anchors=anchors)
+    return Constraints(labels=labels, anchors=anchors)
 
 
 def _uses_landmarks(match: MatchConfig, given) -> bool:

@@ -226,8 +226,8 @@ def check_shape(
 
 # -- robust kernels ---------------------------------------------------------------------
 
-KERNEL_C = {"tukey": 4.685, "huber": 1.345, "cauchy": 2.385, "geman_mcclure": 2.0}
-"""tuning constants (95% efficiency), in standard deviations of the residuals"""
+KERNEL_C = {"tukey": 4.685}
+"""tuning constant (95% efficiency), in standard deviations of the residuals"""
 TUKEY_C = KERNEL_C["tukey"]
 """Tukey's biweight cuts off at this many standard deviations"""
 
@@ -239,9 +239,8 @@ def robust_weights(
 
     ``scale`` is the residuals' standard deviation; by default
     :func:`mad_scale` (MAD about zero: residuals of a good fit centre on
-    zero). The kernel cuts off (Tukey) or bends at ``KERNEL_C[kernel] * scale``:
-    Tukey 4.685, Huber 1.345, Cauchy 2.385, Geman-McClure 2.0. ``"none"``:
-    all 1.
+    zero). ``"tukey"``: Tukey's biweight, cut off at ``KERNEL_C["tukey"] * scale``
+    (4.685); ``"none"``: all 1.
     """
     r = np.abs(np.asarray(residuals, dtype=np.float64))
     if kernel == "none" or len(r) == 0:
@@ -256,13 +255,7 @@ def robust_weights(
     if not c > 0:
         return np.ones(len(r))
     u = r / c
-    if kernel == "tukey":
-        return np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
-    if kernel == "huber":
-        return np.minimum(1.0, 1.0 / np.maximum(u, 1e-300))
-    if kernel == "cauchy":
-        return 1.0 / (1.0 + u * u)
-    return 1.0 / (1.0 + u * u) ** 2
+    return np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
 
 
 def mad_scale(residuals: NDArray[np.float64]) -> float:
