@@ -516,15 +516,18 @@ def test_real_structured_light_face_renders_closed(data_dir):
     assert _hole_fraction(rgba, mesh) <= 0.005
 
 
-def test_facecloud_render_is_callable_after_the_package_is_imported():
-    import facecloud
-    import facecloud.render as package
-
-    cloud = ellipsoid_scan(40)
-    assert np.array_equal(
-        facecloud.render(cloud, width=32, height=32), render(cloud, width=32, height=32)
+def test_facecloud_render_is_the_package_before_and_after_it_is_imported():
+    """``facecloud.render.render(cloud)`` (README) works on a fresh interpreter, without
+    importing the package first, and ``facecloud.render`` is the package either way."""
+    code = (
+        "import sys, types, facecloud; "
+        "assert 'facecloud.render' not in sys.modules; "
+        "m = facecloud.render; assert isinstance(m, types.ModuleType); "
+        "import facecloud.render as p; assert p is m and facecloud.render is m; "
+        "assert callable(m.render) and not callable(m)"
     )
-    assert package.fit_camera is fit_camera
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
 
 
 def test_dense_and_sparse_halves_both_close():

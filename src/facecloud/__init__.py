@@ -6,8 +6,7 @@ The pipeline, one module per stage, in the order data flows::
     preprocess    outliers, uniform density, unreliable boundaries
     normals       local plane fitting (Hoppe 1992), consistent orientation
     registration  global face motion: point-to-plane ICP, Cholesky (paper eq. 1)
-    correspondence, partition
-                  local face motion: correct corresponding points, face partition
+    local         local face motion: landmarks, face partition, correct corresponding points
     interpolation RBF-weighted morph of position, normal, colour (paper eq. 2, 3)
     render        surfel splatting, animations, HTML viewer
     rig           new expressions as linear mixes of captured ones (beyond the paper)
@@ -21,7 +20,6 @@ import importlib
 from typing import Any
 
 from facecloud.errors import (
-    ConvergenceError,
     DegenerateError,
     FaceCloudError,
     FormatError,
@@ -41,9 +39,12 @@ _LAZY = {
     "align": "facecloud.registration",
     "match": "facecloud.pipeline",
     "morph": "facecloud.pipeline",
-    "render": "facecloud.render",
     "Rig": "facecloud.rig",
 }
+
+
+_PACKAGES = ("render",)
+"""stage packages ``facecloud.<name>`` gives without an import (``facecloud.render.render(cloud)``)"""
 
 
 def _package_version() -> str:
@@ -62,11 +63,12 @@ def __getattr__(name: str) -> Any:
         return value
     if name in _LAZY:
         return getattr(importlib.import_module(_LAZY[name]), name)
+    if name in _PACKAGES:  # a stage package by attribute, without importing it first
+        return importlib.import_module(f"facecloud.{name}")
     raise AttributeError(f"module 'facecloud' has no attribute {name!r}")
 
 
 __all__ = [
-    "ConvergenceError",
     "DegenerateError",
     "FaceCloudError",
     "FormatError",

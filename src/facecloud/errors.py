@@ -34,10 +34,6 @@ class DegenerateError(FaceCloudError):
     """Geometry that does not determine the answer (too few points, a plane for ICP, ...)."""
 
 
-class ConvergenceError(FaceCloudError):
-    """An iterative method that did not reach a usable result."""
-
-
 class OutputError(FaceCloudError):
     """An output that cannot be written: an unwritable or missing folder, a path that is a
     directory, a folder holding an earlier run, an image too large to allocate.

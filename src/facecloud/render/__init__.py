@@ -13,10 +13,6 @@
 
 from __future__ import annotations
 
-import sys
-import types
-from typing import Any
-
 from facecloud.render.animation import (
     AnimationWriter,
     read_sequence,
@@ -50,15 +46,3 @@ __all__ = [
     "write_image",
     "write_viewer",
 ]
-
-
-class _CallableModule(types.ModuleType):
-    """``facecloud.render`` is both this package and the function :func:`render`: once the
-    package is imported, ``import facecloud; facecloud.render(cloud)`` meets the module, so
-    the module itself renders when called."""
-
-    def __call__(self, *args: Any, **kwargs: Any) -> Any:
-        return render(*args, **kwargs)
-
-
-sys.modules[__name__].__class__ = _CallableModule
