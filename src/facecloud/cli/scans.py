@@ -47,7 +47,13 @@ def convert_cmd(src: Path, dst: Path, ascii_: bool) -> None:
 @app.command("dump-config")
 @click.option("--out", "-o", type=PATH, default=None, help="Write here instead of stdout.")
 def dump_config_cmd(out: Path | None) -> None:
-    """Print (or write) the default settings as TOML, ready to edit and pass with --config."""
+    """Print (or write) the default settings as TOML, ready to edit and pass with --config.
+
+    Every key is listed under a comment saying what it does and the values it
+    may take; a file passed with --config may leave out any table or key.
+
+    Example: facecloud dump-config --out settings.toml
+    """
     from facecloud._atomic import atomic_open
     from facecloud.config import dump_config
 
