@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import sys
 import time
@@ -158,7 +159,11 @@ def match_cmd(
 @click.option("--at", default=None, help="Comma-separated frame times in [0, K-1], e.g. 0,0.5,1.")
 @config_option
 @click.option(
-    "--render", type=PATH, default=None, help="Also render the frames into this .gif/.mp4."
+    "--render",
+    type=PATH,
+    multiple=True,
+    help="Also render the frames into this .gif/.mp4 (repeat for several); one inside OUT "
+    "is written with the frames.",
 )
 @click.option(
     "--overwrite", is_flag=True, help="Replace --out when it holds an earlier morph's files."
@@ -171,7 +176,7 @@ def morph_cmd(
     frames: int | None,
     at: str | None,
     config: Path | None,
-    render: Path | None,
+    render: tuple[Path, ...],
     overwrite: bool,
     seed: int,
     force: bool,
@@ -184,7 +189,10 @@ def morph_cmd(
     floor(t) and floor(t)+1. Frames are written as they are made (memory does
     not grow with --frames) into a temporary folder that replaces OUT at the
     end; an OUT that is not empty needs --overwrite (and must hold only an
-    earlier morph's files). A progress bar (frames done / total, time left)
+    earlier morph's files). Each --render is rendered as the frames are
+    made; one directly inside OUT (--out o/ --render o/anim.gif) is written
+    into the temporary folder and so arrives with the frames (and may be
+    replaced by --overwrite). A progress bar (frames done / total, time left)
     shows when stderr is a terminal. An unreliable global face motion stops
     with exit code 2 unless --force.
 
@@ -196,12 +204,14 @@ def morph_cmd(
     from facecloud.pipeline import animate, segments_for
 
     started = time.perf_counter()
-    check_frame_folder(out, overwrite)
+    renders = _render_paths(render, out)
+    check_frame_folder(out, overwrite, [inside for _, inside in renders if inside])
     settings = None
-    if render is not None:
+    if renders:
         from facecloud.render.animation import ANIMATION_SUFFIXES
 
-        _out_file(render, "--render", ANIMATION_SUFFIXES)
+        for path, _ in renders:
+            _out_file(path, "--render", ANIMATION_SUFFIXES)
         settings = _render_settings(config, {})
     cfg = _config(config)
     if frames is None and at is None:
@@ -216,14 +226,41 @@ def morph_cmd(
             )
         except AlignmentError as exc:
             raise _name_keyframes(exc, list(keyframes)) from None
-        sizes = _write_morph(animation, times, out, overwrite, render, settings, bar)
+        sizes = _write_morph(animation, times, out, overwrite, renders, settings, bar)
     lo, hi = min(sizes), max(sizes)
     points = f"{lo} points" if lo == hi else f"{lo}-{hi} points"
-    also = f", rendered {render}" if render is not None else ""
+    also = f", rendered {', '.join(str(p) for p in render)}" if render else ""
     _done(f"wrote {len(times)} frames ({points} each) to {out}/{also}", started)
 
 
-def _write_morph(animation, times, out, overwrite, render, settings, bar) -> list[int]:
+def _render_paths(render: tuple[Path, ...], out: Path) -> list[tuple[Path, str | None]]:
+    """Each ``--render`` with its file name when it lies directly in ``out`` (written into the
+    frames' temporary folder, so the swap keeps it), else None; a path given twice, or inside
+    ``out`` but deeper, is refused before any work."""
+    from facecloud.errors import OutputError
+
+    root = Path(os.path.realpath(out))
+    seen: dict[Path, Path] = {}
+    paths = []
+    for path in render:
+        where = Path(os.path.realpath(path))
+        if where in seen:
+            raise OutputError(f"--render given twice ({seen[where]} and {path})", path)
+        seen[where] = path
+        if where == root:
+            raise OutputError("--render is the --out folder; expected a .gif/.mp4 file", path)
+        inside = None
+        if where.is_relative_to(root):
+            if where.parent != root:
+                raise OutputError(
+                    f"--render inside --out {out} must lie directly in it (or outside it)", path
+                )
+            inside = where.name
+        paths.append((path, inside))
+    return paths
+
+
+def _write_morph(animation, times, out, overwrite, renders, settings, bar) -> list[int]:
     """Make each frame, write it (and render it) at once; returns the point counts."""
     import contextlib
 
@@ -231,17 +268,22 @@ def _write_morph(animation, times, out, overwrite, render, settings, bar) -> lis
 
     sizes = []
     report = bar.task("frames")
+    also = [inside for _, inside in renders if inside]
     with contextlib.ExitStack() as stack:
-        writer = stack.enter_context(FrameWriter(out, overwrite=overwrite, motion=animation))
-        anim = None
-        if render is not None:
+        writer = stack.enter_context(
+            FrameWriter(out, overwrite=overwrite, motion=animation, also=also)
+        )
+        anims = []
+        if renders:
             from facecloud.render import AnimationWriter
 
-            anim = stack.enter_context(AnimationWriter(render, settings))
+            for path, inside in renders:
+                target = writer.folder / inside if inside else path
+                anims.append(stack.enter_context(AnimationWriter(target, settings)))
         for i, t in enumerate(times):
             cloud = animation.frame(float(t))
             writer.write(cloud, float(t))
-            if anim is not None:
+            for anim in anims:
                 anim.append(cloud)
             sizes.append(len(cloud))
             if report:

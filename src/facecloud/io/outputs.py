@@ -66,16 +66,20 @@ def write_match(path: str | PathLike[str], result: MatchResult) -> None:
         )
 
 
-def check_frame_folder(out_dir: str | PathLike[str], overwrite: bool = False) -> Path:
+def check_frame_folder(
+    out_dir: str | PathLike[str], overwrite: bool = False, also: Iterable[str] = ()
+) -> Path:
     """Refuse an output folder a morph cannot be written to, before any work.
 
     ``out_dir`` must not be a file; its nearest existing ancestor must be a
     writable folder (missing folders are created when the frames are written).
     An existing folder must be empty, or, with ``overwrite``, hold only a
-    morph's own files (``frame_NNNN.ply``, ``frames.json``, ``motion.json``, ``opacity.npz``):
+    morph's own files (``frame_NNNN.ply``, ``frames.json``, ``motion.json``, ``opacity.npz``,
+    and the file names ``also``: renders the run writes into the folder itself):
     a folder with anything else in it is never replaced. Raises
     :class:`~facecloud.errors.OutputError` naming the folder; returns it.
     """
+    also = set(also)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise OutputError("is a file, not a folder (the morph writes a folder of frames)", out)
@@ -88,7 +92,7 @@ def check_frame_folder(out_dir: str | PathLike[str], overwrite: bool = False) ->
                 "--overwrite (overwrite=True) replaces an earlier morph's folder",
                 out,
             )
-        foreign = [n for n in entries if not _MORPH_FILE.fullmatch(n)]
+        foreign = [n for n in entries if not _MORPH_FILE.fullmatch(n) and n not in also]
         if foreign:
             raise OutputError(
                 f"folder holds files that are not a morph's output (e.g. {foreign[0]}); "
@@ -135,8 +139,10 @@ class FrameWriter:
     existing non-empty folder is refused without it). ``in_place``: write
     straight into ``out_dir``, an existing folder the caller owns and will
     publish itself (e.g. a batch job's temporary folder, which also receives
-    the job's renders); nothing is swapped. ``names`` after the block: the
-    frame file names written.
+    the job's renders); nothing is swapped. ``also``: names of other files
+    the caller writes into :attr:`folder` (renders), allowed in an existing
+    ``out_dir`` with ``overwrite``. ``names`` after the block: the frame file
+    names written.
     """
 
     def __init__(
@@ -147,8 +153,10 @@ class FrameWriter:
         motion: Animation | None = None,
         workers: int = 4,
         in_place: bool = False,
+        also: Iterable[str] = (),
     ) -> None:
         self.out = Path(out_dir)
+        self.also = tuple(also)
         self.in_place = in_place
         self.overwrite = overwrite
         self.motion = motion
@@ -166,7 +174,7 @@ class FrameWriter:
             self._tmp = self.out
             self._pool = ThreadPoolExecutor(max_workers=self.workers)
             return self
-        check_frame_folder(self.out, self.overwrite)
+        check_frame_folder(self.out, self.overwrite, self.also)
         self.out.absolute().parent.mkdir(parents=True, exist_ok=True)
         self._tmp = Path(
             tempfile.mkdtemp(prefix=f".{self.out.name}.", suffix=".part", dir=self.out.parent)
@@ -177,6 +185,14 @@ class FrameWriter:
         # 0.11-0.13 s instead of 0.27-0.29 s one after the other, loaded machine)
         self._pool = ThreadPoolExecutor(max_workers=self.workers)
         return self
+
+    @property
+    def folder(self) -> Path:
+        """Where the files are being written inside the block (the temporary folder, which
+        becomes ``out_dir``): a file written here is published with the frames."""
+        if self._tmp is None:
+            raise RuntimeError("FrameWriter.folder outside its with-block")
+        return self._tmp
 
     def write(self, cloud: PointCloud, t: float) -> str:
         """Queue ``cloud`` as the next frame, at time ``t``; returns its file name."""
