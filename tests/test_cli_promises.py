@@ -81,3 +81,78 @@ def test_morph_refuses_the_same_render_twice(tmp_path, small_pair):
     )  # fmt: skip
     one_error_line(res, "--render given twice")
     assert not (tmp_path / "f").exists()
+
+
+# -- 2: SIGTERM cleans up; a killed run's temporary folder goes on the next run ---------------
+
+
+def _parts(folder):
+    return sorted(p.name for p in folder.iterdir() if p.name.endswith(".part"))
+
+
+@pytest.mark.parametrize(
+    ("signame", "said"), [("SIGTERM", "terminated"), ("SIGINT", "interrupted")]
+)
+def test_morph_stopped_by_a_signal_removes_its_temporary_folder(
+    tmp_path, small_pair, signame, said
+):
+    """SIGTERM (timeout, kill) and Ctrl-C alike: exit 128 + signal, one line, nothing left."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "o"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "facecloud", "morph", *map(str, small_pair), "--frames", "2000",
+         "--out", str(out)],
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    while not any(tmp_path.glob(".o.*.part/frame_0000.ply")) and proc.poll() is None:
+        assert time.monotonic() < deadline, "no frame written in 120 s"
+        time.sleep(0.005)
+    signum = getattr(signal, signame)
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signum, err
+    assert err.strip().splitlines() == [f"facecloud: {said}"], err
+    assert list(tmp_path.iterdir()) == []  # neither the frames nor their temporary folder
+
+
+def _dead_pid() -> int:
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_stale_temporary_folders_of_dead_runs_are_removed(tmp_path, small_pair):
+    import json
+    import os
+    import socket
+
+    from facecloud.io.outputs import OWNER
+
+    def part(name, owner):
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / "frame_0000.ply").write_bytes(b"x")
+        if owner is not None:
+            (folder / OWNER).write_text(json.dumps(owner))
+        return folder
+
+    host = socket.gethostname()
+    part(".o.dead1234.part", {"pid": _dead_pid(), "host": host})  # killed: goes
+    part(".o.live1234.part", {"pid": os.getpid(), "host": host})  # a run still going: kept
+    part(".o.away1234.part", {"pid": _dead_pid(), "host": host + "-other"})  # other host: kept
+    part(".o.bare1234.part", None)  # no owner record, not certainly ours: kept
+    part(".other.dead5678.part", {"pid": _dead_pid(), "host": host})  # another output's: kept
+    res = run_cli("morph", *small_pair, "--frames", "3", "--out", tmp_path / "o")
+    assert res.returncode == 0, res.stderr
+    assert _parts(tmp_path) == [
+        ".o.away1234.part", ".o.bare1234.part", ".o.live1234.part", ".other.dead5678.part"
+    ]  # fmt: skip
+    assert OWNER not in os.listdir(tmp_path / "o")  # the record is not published

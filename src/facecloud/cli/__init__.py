@@ -22,18 +22,20 @@ Promises, for every command:
 Exit codes: 0 done; 2 bad input, options or outputs (also click's usage
 errors), or an unreliable alignment in ``match``/``morph`` (``--force`` goes
 on); 3 ``align`` printed a result that did not converge or is not
-satisfactory (``--force``: 0); 130 interrupted.
+satisfactory (``--force``: 0); 130 interrupted (Ctrl-C), 143 terminated
+(SIGTERM): one line, and the temporary files and folders of the run removed.
 """
 
 from __future__ import annotations
 
 import os
+import signal
 import sys
 
 import click
 
 from facecloud.cli import images, motion, scans, tools  # noqa: F401  (they register the commands)
-from facecloud.cli._common import EXIT_ERROR, EXIT_UNRELIABLE, app
+from facecloud.cli._common import EXIT_ERROR, EXIT_UNRELIABLE, Stopped, app
 from facecloud.errors import FaceCloudError
 
 __all__ = ["EXIT_ERROR", "EXIT_UNRELIABLE", "app", "main"]
@@ -51,6 +53,7 @@ def main() -> None:
 
     _one_blas_thread()
     warnings.showwarning = _one_line_warning
+    signal.signal(signal.SIGTERM, _terminated)
     try:
         app.main(prog_name="facecloud")
     except FaceCloudError as exc:
@@ -60,9 +63,18 @@ def main() -> None:
         _fail(f"{where}{exc.strerror or exc}")
     except MemoryError:
         _fail("out of memory (a smaller --width/--height, fewer points or frames may fit)")
-    except KeyboardInterrupt:
-        click.echo("facecloud: interrupted", err=True)
-        sys.exit(130)
+    except (KeyboardInterrupt, Stopped) as exc:
+        signum = exc.signum if isinstance(exc, Stopped) else signal.SIGINT
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        what = "terminated" if signum == signal.SIGTERM else "interrupted"
+        click.echo(f"facecloud: {what}", err=True)
+        sys.exit(128 + signum)
+
+
+def _terminated(signum: int, _frame: object) -> None:
+    """SIGTERM handler: unwind the run like Ctrl-C does (its temporary files are removed)."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not cut the cleanup
+    raise Stopped(signum)
 
 
 def _fail(message: str) -> None:

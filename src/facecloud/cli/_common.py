@@ -49,12 +49,34 @@ ORDER = (
 """How ``facecloud --help`` lists the commands: in the pipeline's order."""
 
 
+class Stopped(BaseException):
+    """The run was stopped by signal ``signum`` (SIGINT: Ctrl-C, SIGTERM); exit ``128 + signum``.
+
+    A BaseException, so that it unwinds every ``with`` block (temporary files and folders are
+    removed) and no ``except Exception`` swallows it; not a KeyboardInterrupt, which click
+    would turn into "Aborted!" and exit code 1.
+    """
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
 class _InOrder(click.Group):
-    """Commands listed in :data:`ORDER` (the pipeline's), not alphabetically."""
+    """Commands listed in :data:`ORDER` (the pipeline's), not alphabetically; a Ctrl-C inside
+    a command becomes :class:`Stopped`."""
 
     def list_commands(self, ctx: click.Context) -> list[str]:
         rank = {name: i for i, name in enumerate(ORDER)}
         return sorted(self.commands, key=lambda name: (rank.get(name, len(ORDER)), name))
+
+    def invoke(self, ctx: click.Context) -> Any:
+        import signal
+
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt:
+            raise Stopped(signal.SIGINT) from None
 
 
 @click.group(

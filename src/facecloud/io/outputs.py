@@ -19,6 +19,7 @@ import json
 import os
 import re
 import shutil
+import socket
 import tempfile
 from collections import deque
 from collections.abc import Iterable
@@ -44,6 +45,7 @@ __all__ = [
     "check_frame_folder",
     "check_writable_parent",
     "motion_record",
+    "remove_stale_parts",
     "write_frames",
     "write_match",
 ]
@@ -51,6 +53,9 @@ __all__ = [
 INDEX = "frames.json"
 MOTION = "motion.json"
 OPACITY = "opacity.npz"
+OWNER = ".facecloud-owner"
+"""Inside a :class:`FrameWriter`'s temporary folder: ``{"pid", "host"}`` of the writing process
+(removed before the folder is published), how :func:`remove_stale_parts` knows a leftover."""
 _MORPH_FILE = re.compile(r"frame_\d{4,}\.ply|frames\.json|motion\.json|opacity\.npz")
 
 
@@ -132,8 +137,11 @@ class FrameWriter:
     threads (at most ``2 * workers`` frames in memory). When the block ends
     cleanly ``frames.json`` (and ``motion.json`` and ``opacity.npz`` for ``motion``, a
     :class:`~facecloud.pipeline.Animation`) are written and the temporary
-    folder replaces ``out_dir``; when it raises, the temporary folder is
-    removed and ``out_dir`` is left as it was.
+    folder replaces ``out_dir``; when it raises (the command line turns
+    SIGINT and SIGTERM into an exception too), the temporary folder is
+    removed and ``out_dir`` is left as it was. A process killed outright
+    leaves its temporary folder: the next writer of ``out_dir`` removes it
+    on entry (:func:`remove_stale_parts`).
 
     ``overwrite``: as for :func:`check_frame_folder` (checked on entry; an
     existing non-empty folder is refused without it). ``in_place``: write
@@ -176,10 +184,14 @@ class FrameWriter:
             return self
         check_frame_folder(self.out, self.overwrite, self.also)
         self.out.absolute().parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_parts(self.out)
         self._tmp = Path(
             tempfile.mkdtemp(prefix=f".{self.out.name}.", suffix=".part", dir=self.out.parent)
         )
         os.chmod(self._tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; give the usual folder mode
+        (self._tmp / OWNER).write_text(
+            json.dumps({"pid": os.getpid(), "host": socket.gethostname()}), encoding="utf-8"
+        )
         # a few files at once: each write ends in an fsync that waits for the disk, and
         # numpy's copies and the system calls release the GIL (30 frames of 37k points:
         # 0.11-0.13 s instead of 0.27-0.29 s one after the other, loaded machine)
@@ -239,6 +251,7 @@ class FrameWriter:
                 with atomic_open(self._tmp / OPACITY, "wb") as f:
                     np.savez(f, **ramps)
         if not self.in_place:
+            (self._tmp / OWNER).unlink()
             _swap_in(self._tmp, self.out)
         self._tmp = None
 
@@ -292,6 +305,51 @@ def opacity_record(animation: Animation) -> dict[str, NDArray[np.float32]]:
             out[f"s{s}_o0"] = np.asarray(seg.opacity0, np.float32)
             out[f"s{s}_d"] = np.asarray(seg.d_opacity, np.float32)
     return out
+
+
+def remove_stale_parts(out_dir: str | PathLike[str]) -> list[Path]:
+    """Remove the temporary folders ``.<name>.XXXX.part`` beside ``out_dir`` that an earlier
+    :class:`FrameWriter` of ``out_dir`` left when its process was killed (SIGKILL, a power cut).
+
+    Only folders that are certainly such leftovers go: the name is the writer's, the folder
+    belongs to this user and holds the writer's owner record (``.facecloud-owner``: pid and
+    host) naming this host and a process that no longer runs. A folder of a run still going
+    (this process's too), of another host or of anything else is kept. Returns the removed
+    folders.
+    """
+    out = Path(out_dir)
+    parent = out.absolute().parent
+    pattern = re.compile(re.escape(f".{out.name}.") + r"[A-Za-z0-9_]+\.part")
+    removed = []
+    try:
+        entries = list(parent.iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        if pattern.fullmatch(entry.name) and _is_stale(entry):
+            shutil.rmtree(entry, ignore_errors=True)
+            removed.append(entry)
+    return removed
+
+
+def _is_stale(folder: Path) -> bool:
+    """``folder`` is a :class:`FrameWriter` temporary folder of this user whose process is gone."""
+    try:
+        if folder.is_symlink() or not folder.is_dir() or folder.stat().st_uid != os.getuid():
+            return False
+        owner = json.loads((folder / OWNER).read_text(encoding="utf-8"))
+        pid, host = int(owner["pid"]), str(owner["host"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    if host != socket.gethostname() or pid <= 0 or pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except OSError:  # alive, another user's
+        return False
+    return False
 
 
 def _swap_in(tmp: Path, out: Path) -> None:
