@@ -156,3 +156,83 @@ def test_stale_temporary_folders_of_dead_runs_are_removed(tmp_path, small_pair):
         ".o.away1234.part", ".o.bare1234.part", ".o.live1234.part", ".other.dead5678.part"
     ]  # fmt: skip
     assert OWNER not in os.listdir(tmp_path / "o")  # the record is not published
+
+
+# -- 3: every setting's range checked when the config loads ---------------------------------
+
+IMPOSSIBLE = [  # the issue's list, each ran and exited 0 before
+    ("render", "radius_scale", "-1", "> 0"),
+    ("preprocess", "crop_radius", "-50", ">= 0"),
+    ("preprocess", "spacing", "-1", ">= 0"),
+    ("preprocess", "cluster_link_spacings", "-3", ">= 0"),
+    ("preprocess", "outlier_std", "-1", ">= 0"),
+    ("normals", "k", "0", ">= 3"),
+    ("morph", "h", "-1", ">= 0"),
+    ("morph", "blank_spacings", "-1", ">= 0"),
+    ("morph", "fade_spacings", "-2", ">= 0"),
+    ("match", "anchor_min_radius_mm", "-40", ">= 0"),
+    ("registration", "min_fitness", "2.0", "in [0, 1]"),
+    ("morph", "fade_time", "0", "in (0, 1]"),
+    ("morph", "dissolve_time", "1.5", "in (0, 1)"),
+    ("preprocess", "outlier_std", "nan", ">= 0"),
+]
+
+
+@pytest.mark.parametrize(("table", "key", "value", "allowed"), IMPOSSIBLE)
+def test_impossible_settings_are_refused_when_the_config_loads(
+    tmp_path, small_pair, table, key, value, allowed
+):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f"[{table}]\n{key} = {value}\n")
+    out = tmp_path / "f"
+    res = run_cli("morph", *small_pair, "--frames", "3", "--out", out, "-c", cfg)
+    line = one_error_line(res, str(cfg), f"[{table}] {key} must be {allowed}, got")
+    assert not out.exists(), line
+
+
+def test_a_condition_between_two_settings_is_checked_at_load(tmp_path):
+    from facecloud.config import load_config
+    from facecloud.errors import InputError
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[morph]\nswap_overlap = 0.45\ndissolve_time = 0.2\n")
+    with pytest.raises(InputError, match=r"\[morph\] needs 2 swap_overlap \+ dissolve_time < 1"):
+        load_config(cfg)
+
+
+def test_every_default_lies_in_its_declared_range_and_the_bounds_load():
+    """The declarations are consistent: each default is allowed, a closed bound loads, and an
+    open bound or the value just beyond a closed one is refused."""
+    import dataclasses
+    import math
+
+    from facecloud.config import Config, _interval, config_from_dict
+    from facecloud.errors import InputError
+
+    checked = 0
+    for section in dataclasses.fields(Config):
+        table = getattr(Config(), section.name)
+        for f in dataclasses.fields(table):
+            spec = f.metadata.get("allowed")
+            if spec is None:
+                continue
+            default = getattr(table, f.name)
+            config_from_dict({section.name: {f.name: default}})
+            number = type(default[0] if isinstance(default, tuple) else default)
+            step = 1 if number is int else 1e-9
+            tup = isinstance(default, tuple)
+
+            def load(v, name=f.name, tup=tup, n=number, s=section.name):
+                return config_from_dict({s: {name: (n(v),) if tup else n(v)}})
+
+            lo, hi, lo_in, hi_in = _interval(spec)
+            for bound, included, away in ((lo, lo_in, -step), (hi, hi_in, step)):
+                if math.isinf(bound):
+                    continue
+                if included:
+                    load(bound)
+                refused = bound + away if included else bound
+                with pytest.raises(InputError, match=rf"\[{section.name}\] {f.name}"):
+                    load(refused)
+                checked += 1
+    assert checked > 80, checked
