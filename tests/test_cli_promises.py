@@ -236,3 +236,46 @@ def test_every_default_lies_in_its_declared_range_and_the_bounds_load():
                     load(refused)
                 checked += 1
     assert checked > 80, checked
+
+
+# -- 4: a disk estimate before the frames ----------------------------------------------------
+
+
+def test_morph_refuses_frames_that_do_not_fit_on_the_disk(tmp_path, small_pair):
+    """10^7 frames of ~3.7k points need ~1 TB: refused before the first frame file."""
+    import shutil
+
+    out = tmp_path / "o"
+    free = shutil.disk_usage(tmp_path).free
+    assert free < 5e11, "this disk holds the frames: the test cannot show the refusal"
+    res = run_cli("morph", *small_pair, "--frames", str(10**7), "--out", out)
+    line = one_error_line(res, str(out), f"the {10**7} frames need about", "GB free")
+    assert list(tmp_path.iterdir()) == [], line
+
+
+def test_the_disk_estimate_is_the_size_of_the_frames(tmp_path, small_pair, monkeypatch):
+    """The estimate is exact for a 3-keyframe morph (two segments of different sizes): the
+    bytes the command's frame files take fit, one byte less does not."""
+    import shutil
+
+    from facecloud.cli.motion import _check_disk_space
+    from facecloud.errors import OutputError
+    from facecloud.io import read
+    from facecloud.pipeline import animate, frame_times
+
+    a, b = read(small_pair[0]), read(small_pair[1])
+    animation = animate([a, b, a], rng=0)
+    times = frame_times(3, 7)
+    res = run_cli("morph", small_pair[0], small_pair[1], small_pair[0], "--frames", "7",
+                  "--out", tmp_path / "o")  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    written = sum(p.stat().st_size for p in (tmp_path / "o").glob("frame_*.ply"))
+    scratch = tmp_path / "s"
+    scratch.mkdir()
+    usage = shutil.disk_usage
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(p)._replace(free=written))
+    _check_disk_space(animation, times, scratch, tmp_path / "o2")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(p)._replace(free=written - 1))
+    with pytest.raises(OutputError, match="frames need about"):
+        _check_disk_space(animation, times, scratch, tmp_path / "o2")
+    assert list(scratch.iterdir()) == []  # the probe is gone

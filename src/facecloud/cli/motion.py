@@ -192,7 +192,9 @@ def morph_cmd(
     earlier morph's files). Each --render is rendered as the frames are
     made; one directly inside OUT (--out o/ --render o/anim.gif) is written
     into the temporary folder and so arrives with the frames (and may be
-    replaced by --overwrite). A progress bar (frames done / total, time left)
+    replaced by --overwrite). Frames that would not fit in the free disk
+    space (one frame file per segment measured) stop the command before the
+    first frame, exit code 2. A progress bar (frames done / total, time left)
     shows when stderr is a terminal. An unreliable global face motion stops
     with exit code 2 unless --force.
 
@@ -260,6 +262,35 @@ def _render_paths(render: tuple[Path, ...], out: Path) -> list[tuple[Path, str |
     return paths
 
 
+def _check_disk_space(animation, times, folder: Path, out: Path) -> None:
+    """Refuse (OutputError naming ``out``) frames whose files would not fit in ``folder``'s
+    free space. Within one segment every frame file has the same size (the same points and
+    properties): one frame per segment is written to ``folder`` and measured, times the
+    segment's number of ``times``."""
+    import shutil
+
+    import numpy as np
+
+    from facecloud.errors import OutputError
+    from facecloud.io import write
+
+    K = animation.n_keyframes
+    segment = np.minimum(np.floor(times), K - 2).astype(np.int64)
+    need = 0
+    probe = folder / ".size-probe.ply"
+    for s, count in zip(*np.unique(segment, return_counts=True), strict=True):
+        write(animation.frame(float(times[np.argmax(segment == s)])), probe)
+        need += probe.stat().st_size * int(count)
+        probe.unlink()
+    free = shutil.disk_usage(folder).free
+    if need > free:
+        raise OutputError(
+            f"the {len(times)} frames need about {need / 1e9:.3g} GB and {folder.parent} has "
+            f"{free / 1e9:.3g} GB free: fewer --frames, or an --out on a larger disk",
+            out,
+        )
+
+
 def _write_morph(animation, times, out, overwrite, renders, settings, bar) -> list[int]:
     """Make each frame, write it (and render it) at once; returns the point counts."""
     import contextlib
@@ -280,6 +311,7 @@ def _write_morph(animation, times, out, overwrite, renders, settings, bar) -> li
             for path, inside in renders:
                 target = writer.folder / inside if inside else path
                 anims.append(stack.enter_context(AnimationWriter(target, settings)))
+        _check_disk_space(animation, times, writer.folder, out)
         for i, t in enumerate(times):
             cloud = animation.frame(float(t))
             writer.write(cloud, float(t))
