@@ -205,3 +205,33 @@ def test_messages_name_no_python_classes(tmp_path):
         for word in ("Config", "Error:", "Exception", "UserWarning", "numpy", "imageio"):
             assert word not in line, line
     assert issubclass(FormatError, FaceCloudError)
+
+
+# -- intrinsics (issue #25 item 7) -------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "fragment"),
+    [
+        ("cx", 5000, "'cx' = 5000 lies outside the image: expected 0 <= cx <= width (5)"),
+        ("cy", -1, "'cy' = -1 lies outside the image: expected 0 <= cy <= height (4)"),
+        ("fx", "365.5", "'fx' = '365.5': expected a number"),
+        ("fy", True, "'fy' = True: expected a number"),
+        ("cx", None, "'cx' = None: expected a number"),
+        ("fx", 0, "fx, fy, width, height > 0"),
+        ("fy", -5, "fx, fy, width, height > 0"),
+        ("width", "5", "'width' = '5': expected a whole number of pixels > 0"),
+        ("height", 4.5, "'height' = 4.5: expected a whole number of pixels > 0"),
+    ],
+)
+def test_bad_intrinsics_are_refused_naming_the_file(tmp_path, field, value, fragment):
+    path = _scan(tmp_path, "k", np.full((4, 5), 800, np.uint16), **{field: value})
+    with pytest.raises(InputError, match=r"k_intrinsics\.json"):
+        read(path)
+    one_error_line(run_cli("info", path), "k_intrinsics.json", fragment)
+
+
+def test_intrinsics_at_the_image_edges_and_as_whole_floats_are_read(tmp_path):
+    path = _scan(tmp_path, "k", np.full((4, 5), 800, np.uint16), cx=5, cy=0.0, width=5.0)
+    cam = read(path).camera
+    assert (cam.cx, cam.cy, cam.width, cam.height) == (5.0, 0.0, 5, 4)

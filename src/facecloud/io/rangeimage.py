@@ -166,17 +166,31 @@ def find_siblings(depth_path: str | Path) -> tuple[Path | None, Path | None]:
 
 
 def _number(spec: Mapping[str, Any], key: str, where: str) -> float:
+    """``spec[key]`` as a finite float; a string, a boolean or null is refused (not converted)."""
     try:
-        v = float(spec[key])
+        value = spec[key]
     except KeyError:
         raise InputError(f"intrinsics have no {key!r} (need fx, fy, cx, cy)", where) from None
-    except (TypeError, ValueError):
-        raise InputError(
-            f"intrinsics field {key!r} = {spec[key]!r}: expected a number", where
-        ) from None
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise InputError(f"intrinsics field {key!r} = {value!r}: expected a number", where)
+    v = float(value)
     if not math.isfinite(v):
         raise InputError(f"intrinsics field {key!r} is not finite", where)
     return v
+
+
+def _pixels(spec: Mapping[str, Any], key: str, where: str) -> int:
+    """``spec[key]`` as a whole number of pixels > 0 (``640`` or ``640.0``, not ``"640"``)."""
+    try:
+        value = spec[key]
+    except KeyError:
+        raise InputError(f"intrinsics have no {key!r}", where) from None
+    ok = not isinstance(value, bool) and isinstance(value, int | float | np.integer | np.floating)
+    if not (ok and math.isfinite(value) and float(value).is_integer() and value > 0):
+        raise InputError(
+            f"intrinsics field {key!r} = {value!r}: expected a whole number of pixels > 0", where
+        )
+    return int(value)
 
 
 def load_intrinsics(
@@ -185,6 +199,9 @@ def load_intrinsics(
     """A :class:`Camera` from a JSON file, a mapping or a Camera; also the raw mapping.
 
     ``size`` = (width, height) of the depth image fills in a missing width/height.
+    Checked: fx, fy, cx, cy finite numbers (JSON numbers: a string is refused), width and
+    height whole numbers > 0, fx, fy > 0 and the principal point on the image
+    (0 <= cx <= width, 0 <= cy <= height); raises :class:`InputError` naming the file.
     """
     if isinstance(spec, Camera):
         return spec, {}
@@ -219,12 +236,15 @@ def load_intrinsics(
     if size is not None:
         flat.setdefault("width", size[0])
         flat.setdefault("height", size[1])
-    try:
-        width, height = int(flat["width"]), int(flat["height"])
-    except KeyError as exc:
-        raise InputError(f"intrinsics have no {exc.args[0]!r}", where) from None
-    except (TypeError, ValueError):
-        raise InputError("intrinsics width/height must be integers", where) from None
+    width, height = _pixels(flat, "width", where), _pixels(flat, "height", where)
+    for key, centre, size in (("cx", cx, width), ("cy", cy, height)):
+        if not 0 <= centre <= size:  # the principal point lies on the image
+            side = "width" if key == "cx" else "height"
+            raise InputError(
+                f"intrinsics field {key!r} = {centre:g} lies outside the image: expected 0 <= "
+                f"{key} <= {side} ({size})",
+                where,
+            )
     try:
         camera = Camera(fx, fy, cx, cy, width, height)
     except InputError as exc:
