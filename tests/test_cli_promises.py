@@ -279,3 +279,104 @@ def test_the_disk_estimate_is_the_size_of_the_frames(tmp_path, small_pair, monke
     with pytest.raises(OutputError, match="frames need about"):
         _check_disk_space(animation, times, scratch, tmp_path / "o2")
     assert list(scratch.iterdir()) == []  # the probe is gone
+
+
+# -- 11: messages that name the file and the problem ----------------------------------------
+
+
+def test_a_keyframe_with_too_few_points_is_named(tmp_path, small_pair):
+    from facecloud.cloud import PointCloud
+    from facecloud.io import read, write
+
+    nine = tmp_path / "nine.ply"
+    write(PointCloud(read(small_pair[0]).xyz[:9]), nine)
+    res = run_cli("morph", small_pair[0], nine, "--frames", "3", "--out", tmp_path / "o")
+    one_error_line(res, f"{nine}: a keyframe needs at least 10 points, got 9")
+    res = run_cli("match", nine, small_pair[1], "--out", tmp_path / "m.npz")
+    one_error_line(res, f"{nine}: a keyframe needs at least 10 points, got 9")
+
+
+def test_a_shape_that_cannot_be_aligned_names_both_files(tmp_path):
+    import numpy as np
+
+    from facecloud.cloud import PointCloud
+    from facecloud.io import write
+
+    grid = np.stack(np.meshgrid(np.arange(60.0), np.arange(60.0)), -1).reshape(-1, 2)
+    a, b = tmp_path / "p1.ply", tmp_path / "p2.ply"
+    write(PointCloud(np.c_[grid, np.zeros(len(grid))]), a)
+    write(PointCloud(np.c_[grid + 0.3, np.zeros(len(grid))]), b)
+    for args in (["align"], ["match", "--out", tmp_path / "m.npz"],
+                 ["morph", "--frames", "3", "--out", tmp_path / "o"]):  # fmt: skip
+        res = run_cli(args[0], a, b, *args[1:])
+        one_error_line(res, f"{a} and {b}: source shape cannot be aligned uniquely")
+
+
+def test_a_full_disk_names_the_file(tmp_path, monkeypatch, small_pair):
+    import errno
+
+    import facecloud._atomic
+    from facecloud.io import read, write
+
+    def full(_fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    cloud = read(small_pair[0])
+    monkeypatch.setattr(facecloud._atomic.os, "fsync", full)
+    with pytest.raises(OSError) as info:
+        write(cloud, tmp_path / "x.ply")
+    assert info.value.filename == str(tmp_path / "x.ply")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_symbolic_link_loops_are_named_as_loops_before_any_work(tmp_path, small_pair):
+    (tmp_path / "l1.ply").symlink_to(tmp_path / "l2.ply")
+    (tmp_path / "l2.ply").symlink_to(tmp_path / "l1.ply")
+    (tmp_path / "d1").symlink_to(tmp_path / "d2")
+    (tmp_path / "d2").symlink_to(tmp_path / "d1")
+    (tmp_path / "gone.ply").symlink_to(tmp_path / "missing.ply")
+    one_error_line(run_cli("info", tmp_path / "l1.ply"), "l1.ply: is a symbolic link loop")
+    one_error_line(run_cli("info", tmp_path / "gone.ply"), "symbolic link to a missing")
+    for args, fragment in [
+        (["morph", *small_pair, "--frames", "3", "--out", tmp_path / "d1" / "o"], "d1 is a symbolic link loop"),
+        (["morph", *small_pair, "--frames", "3", "--out", tmp_path / "d1"], "d1: is a symbolic link loop"),
+        (["convert", small_pair[0], tmp_path / "l1.ply"], "l1.ply: is a symbolic link loop"),
+        (["render", small_pair[0], "--out", tmp_path / "d1" / "x.png"], "d1 is a symbolic link loop"),
+    ]:  # fmt: skip
+        res = run_cli(*args)
+        one_error_line(res, fragment)
+        assert "wrote" not in res.stderr
+
+
+def test_a_ply_without_vertices_is_one_line(tmp_path):
+    path = tmp_path / "zero.ply"
+    path.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n"
+    )
+    comments = tmp_path / "c.xyz"
+    comments.write_text("# x y z\n\n")
+    one_error_line(run_cli("info", path), "zero.ply: contains no points")
+    one_error_line(run_cli("info", comments), "c.xyz: contains no points")
+
+
+def test_an_unknown_table_is_named_as_a_table(tmp_path, small_pair):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[mroph]\nh = 1\n")
+    res = run_cli("morph", *small_pair, "--frames", "3", "--out", tmp_path / "o", "-c", cfg)
+    one_error_line(res, "unknown table(s) [mroph] (did you mean [morph]?)", "[render]")
+
+
+def test_manifest_problems_come_one_a_line(tmp_path, small_pair):
+    manifest = tmp_path / "m.toml"
+    manifest.write_text(
+        f'[[job]]\nname = "../x"\nkeyframes = ["{small_pair[0]}", "{small_pair[1]}"]\n'
+        f'[[job]]\nname = "y"\nkeyframes = ["{small_pair[0]}", "nope.ply"]\n'
+    )
+    res = run_cli("batch", manifest, "--out", tmp_path / "out")
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 3, res.stderr
+    assert all(line.startswith("facecloud: error: ") for line in lines)
+    assert "2 problems in the manifest" in lines[0]
+    assert "job '../x'" in lines[1] and "job 'y'" in lines[2] and "nope.ply" in lines[2]

@@ -24,6 +24,8 @@ def _umask() -> int:
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; rename it onto ``path`` on success.
 
+    An ``OSError`` that names no file (a full disk) is given ``path`` as its ``filename``.
+
     For writers that insist on a file name (imageio, plyfile, ...). The
     temporary name keeps the suffix so that format sniffing by extension works.
     """
@@ -38,9 +40,11 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         yield tmp_path
         os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual file mode
         os.replace(tmp_path, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+        if isinstance(exc, OSError) and exc.filename is None:
+            exc.filename = str(path)  # a full disk's write() names no file: say which
         raise
 
 

@@ -9,6 +9,7 @@ the cloud's median point spacing, so the defaults fit any unit and scanner.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import re
 import tomllib
@@ -634,9 +635,16 @@ def _check(value: Any, hint: Any, where: str) -> Any:
 def _build(cls: type, data: dict[str, Any], where: str) -> Any:
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - names
+    unknown = sorted(set(data) - names)
     if unknown:
-        raise InputError(f"unknown setting(s) in [{where}]: {', '.join(sorted(unknown))}")
+        close = difflib.get_close_matches(unknown[0], names, n=1)
+        hint = f" (did you mean {close[0] if where else f'[{close[0]}]'}?)" if close else ""
+        if not where:  # the top level holds the tables
+            raise InputError(
+                f"unknown table(s) {', '.join(f'[{u}]' for u in unknown)}{hint}; the tables "
+                f"are {', '.join(f'[{f.name}]' for f in dataclasses.fields(cls))}"
+            )
+        raise InputError(f"unknown setting(s) in [{where}]: {', '.join(unknown)}{hint}")
     allowed = {f.name: f.metadata.get("allowed") for f in dataclasses.fields(cls)}
     kwargs = {}
     for name, value in data.items():

@@ -7,6 +7,7 @@ expected, so the line is enough to fix the input.
 
 from __future__ import annotations
 
+import copy
 from os import PathLike
 
 
@@ -63,3 +64,11 @@ class AlignmentError(FaceCloudError):
     def __init__(self, message: str, result: object = None):
         self.result = result
         super().__init__(message)
+
+
+def about(exc: FaceCloudError, what: str) -> FaceCloudError:
+    """A copy of ``exc`` (same class and attributes) whose message starts ``"<what>: "``: for
+    an error of one input raised where only the caller knows which input it was."""
+    new = copy.copy(exc)
+    new.args = (f"{what}: {exc}",)
+    return new

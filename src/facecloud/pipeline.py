@@ -36,7 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 from facecloud import registration
 from facecloud.cloud import PointCloud, as_rng, median_spacing, surfel_radii
 from facecloud.config import Config, RegistrationConfig
-from facecloud.errors import AlignmentError, InputError
+from facecloud.errors import AlignmentError, DegenerateError, FaceCloudError, InputError, about
 from facecloud.interpolation import Segment
 from facecloud.local import local_motion
 from facecloud.local.blanks import backward, target_only, vanishing
@@ -168,8 +168,15 @@ def prepare_keyframes(
     """
     base = keyframe_seed(rng)
     rngs = [keyframe_rng(base, c) for c in clouds]
+
+    def one(i: int, cloud: PointCloud, gen: np.random.Generator) -> Prepared:
+        try:
+            return prepare_keyframe(cloud, config, gen)
+        except FaceCloudError as exc:  # say which keyframe (the command line names its file)
+            raise about(exc, f"keyframe {i}") from None
+
     with ThreadPoolExecutor(max_workers=2) as pool:
-        return list(pool.map(lambda c, g: prepare_keyframe(c, config, g), clouds, rngs))
+        return list(pool.map(one, range(len(clouds)), clouds, rngs))
 
 
 def keyframe_seed(rng: np.random.Generator) -> int:
@@ -207,7 +214,10 @@ def align(
     """
     start = _landmark_start(landmarks)
     guesses = () if start is None else (start,)
-    result = registration.align(source, target, config.registration, rng=rng, guesses=guesses)
+    try:
+        result = registration.align(source, target, config.registration, rng=rng, guesses=guesses)
+    except DegenerateError as exc:  # "source shape cannot be aligned uniquely": of which pair
+        raise about(exc, what) from None
     problem = alignment_problem(result, config.registration)
     if problem is not None and not force:
         raise AlignmentError(

@@ -57,6 +57,11 @@ def main() -> None:
     try:
         app.main(prog_name="facecloud")
     except FaceCloudError as exc:
+        if getattr(exc, "problems", None):  # a manifest's problems: one line each
+            lines = str(exc).splitlines()
+            for line in lines[:-1]:
+                click.echo(f"facecloud: error: {' '.join(line.split())}", err=True)
+            _fail(lines[-1])
         _fail(str(exc))
     except OSError as exc:  # a full disk, a permission, a path that vanished: still one line
         where = f"{exc.filename}: " if exc.filename else ""

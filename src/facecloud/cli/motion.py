@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import re
@@ -26,7 +27,7 @@ from facecloud.cli._common import (
     force_option,
     pipeline_seed,
 )
-from facecloud.errors import FaceCloudError
+from facecloud.errors import FaceCloudError, about
 
 
 @app.command("align")
@@ -66,7 +67,11 @@ def align_cmd(
     if out is not None:
         _out_file(out, "--out")
     cfg = _config(config).registration
-    result = align(read(source), read(target), cfg, rng=seed)
+    clouds = read(source), read(target)
+    try:
+        result = align(*clouds, cfg, rng=seed)
+    except FaceCloudError as exc:
+        raise _name_keyframes(about(exc, "source and target"), [source, target]) from None
     summary = result.to_dict()
     _print_json(summary)
     if out is not None:
@@ -83,16 +88,22 @@ def align_cmd(
 
 
 def _name_keyframes(exc: FaceCloudError, names: list[Path]) -> FaceCloudError:
-    """An alignment error of "keyframes i and j" (or "source and target") naming the files."""
-    from facecloud.errors import AlignmentError
-
+    """An error of "keyframe i", "keyframes i and j" (or "source and target") naming the
+    files instead (same class); any other error as it is."""
     text = str(exc)
     m = re.match(r"keyframes (\d+) and (\d+): ", text)
+    one = re.match(r"keyframe (\d+): ", text)
     if m:
         text = f"{names[int(m[1])]} and {names[int(m[2])]}: " + text[m.end() :]
+    elif one:
+        text = f"{names[int(one[1])]}: " + text[one.end() :]
     elif text.startswith("source and target: "):
         text = f"{names[0]} and {names[1]}: " + text[len("source and target: ") :]
-    return AlignmentError(text, getattr(exc, "result", None))
+    else:
+        return exc
+    named = copy.copy(exc)
+    named.args = (text,)
+    return named
 
 
 @app.command("match")
@@ -119,7 +130,6 @@ def match_cmd(
 
     Example: facecloud match neutral.ply smile.ply --out match.npz
     """
-    from facecloud.errors import AlignmentError
     from facecloud.io import read, write_match
     from facecloud.pipeline import match
 
@@ -128,7 +138,7 @@ def match_cmd(
     cfg = _config(config)
     try:
         result = match(read(source), read(target), cfg, rng=seed, force=force)
-    except AlignmentError as exc:
+    except FaceCloudError as exc:
         raise _name_keyframes(exc, [source, target]) from None
     write_match(out, result)
     n_kept = int(result.kept.sum())
@@ -200,7 +210,6 @@ def morph_cmd(
 
     Example: facecloud morph neutral.ply smile.ply --frames 30 --out frames/
     """
-    from facecloud.errors import AlignmentError
     from facecloud.io import read
     from facecloud.io.outputs import check_frame_folder
     from facecloud.pipeline import animate, segments_for
@@ -226,7 +235,7 @@ def morph_cmd(
             animation = animate(
                 clouds, cfg, seed, needed, bar.task("aligning + matching"), force=force
             )
-        except AlignmentError as exc:
+        except FaceCloudError as exc:
             raise _name_keyframes(exc, list(keyframes)) from None
         sizes = _write_morph(animation, times, out, overwrite, renders, settings, bar)
     lo, hi = min(sizes), max(sizes)

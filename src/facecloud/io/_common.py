@@ -8,6 +8,8 @@ naming the file.
 
 from __future__ import annotations
 
+import errno
+import os
 import re
 import warnings
 from collections.abc import Iterable, Mapping
@@ -40,15 +42,33 @@ META_PREFIX = "facecloud"
 MAX_HEADER_BYTES = 1 << 20
 
 
+def dangling(path: Path) -> str:
+    """What a symbolic link ``path`` that leads to nothing is: a loop, or a link to a missing
+    target (for messages: "is a symbolic link loop")."""
+    try:
+        os.stat(path)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            return "a symbolic link loop"
+    return f"a symbolic link to a missing {os.readlink(path)}"
+
+
+def _no_file(path: Path) -> str:
+    return f"is {dangling(path)}" if path.is_symlink() else "no such file"
+
+
 def file_bytes(path: Path) -> bytes:
-    """The whole file, or :class:`InputError` (missing, a directory, unreadable, empty)."""
+    """The whole file, or :class:`InputError` (missing, a directory, unreadable, empty, a
+    symbolic link that leads nowhere)."""
     try:
         data = path.read_bytes()
     except FileNotFoundError:
-        raise InputError("no such file", path) from None
+        raise InputError(_no_file(path), path) from None
     except IsADirectoryError:
         raise InputError("is a directory, expected a point cloud file", path) from None
     except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise InputError(_no_file(path), path) from None
         raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
     if not data:
         raise FormatError("file is empty", path)
@@ -58,7 +78,7 @@ def file_bytes(path: Path) -> bytes:
 def check_exists(path: Path) -> None:
     """Raise :class:`InputError` unless ``path`` is a readable, non-empty regular file."""
     if not path.exists():
-        raise InputError("no such file", path)
+        raise InputError(_no_file(path), path)
     if path.is_dir():
         raise InputError("is a directory, expected a file", path)
     if path.stat().st_size == 0:

@@ -17,6 +17,7 @@ value is negative, otherwise as colours (0-255 when any value exceeds 1, else 0-
 from __future__ import annotations
 
 import io
+import re
 import warnings
 import zipfile
 from pathlib import Path
@@ -167,6 +168,8 @@ def _loadtxt(text: str, path: Path) -> NDArray[np.float64]:
         text = text.replace(",", " ").replace(";", " ")
     if "//" in text:  # CloudCompare-style comment lines
         text = "\n".join(ln for ln in text.split("\n") if not ln.lstrip().startswith("//"))
+    if not re.search(r"^[ \t]*[^#\s]", text, re.MULTILINE):  # blank and comment lines only
+        return np.empty((0, 3))  # (numpy would warn "input contained no data")
     try:
         table = np.loadtxt(io.StringIO(text), dtype=np.float64, ndmin=2, comments="#")
     except ValueError as exc:

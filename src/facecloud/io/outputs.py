@@ -35,6 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 from facecloud._atomic import atomic_open
 from facecloud.cloud import PointCloud
 from facecloud.errors import OutputError
+from facecloud.io._common import dangling
 from facecloud.io.formats import write
 
 if TYPE_CHECKING:
@@ -108,9 +109,16 @@ def check_frame_folder(
 
 
 def check_writable_parent(path: Path) -> None:
-    """The nearest existing ancestor of ``path`` is a folder this process may create files in."""
+    """The nearest existing ancestor of ``path`` is a folder this process may create files in;
+    neither ``path`` nor a missing folder on the way is a symbolic link that leads nowhere
+    (a loop, or a missing target: the folders could not be created)."""
+    path = Path(path)
+    if path.is_symlink() and not path.exists():
+        raise OutputError(f"is {dangling(path)}; remove it or choose another path", path)
     parent = path.absolute().parent
     while not parent.exists():
+        if parent.is_symlink():
+            raise OutputError(f"{parent} is {dangling(parent)}: cannot create folders in it", path)
         parent = parent.parent
     if not parent.is_dir():
         raise OutputError(f"{parent} is a file, not a folder", path)

@@ -212,12 +212,16 @@ def _read_ascii(
             path,
         )
     try:
-        rows = np.loadtxt(
-            io.StringIO(body.decode("ascii", errors="replace")),
-            dtype=np.float64,
-            max_rows=points,
-            ndmin=2,
-            comments="#",
+        rows = (
+            np.loadtxt(
+                io.StringIO(body.decode("ascii", errors="replace")),
+                dtype=np.float64,
+                max_rows=points,
+                ndmin=2,
+                comments="#",
+            )
+            if points  # no points: nothing to parse (and no numpy warning about it)
+            else np.empty((0, ncols))
         )
     except ValueError as exc:
         raise FormatError(

@@ -193,8 +193,12 @@ def _read_ascii_vertices(
         skip += e.count
     text = io.StringIO(data[header.end :].decode("ascii", errors="replace"))
     try:
-        rows = np.loadtxt(
-            text, dtype=np.float64, skiprows=skip, max_rows=el.count, ndmin=2, comments=None
+        rows = (
+            np.loadtxt(
+                text, dtype=np.float64, skiprows=skip, max_rows=el.count, ndmin=2, comments=None
+            )
+            if el.count  # no vertices: nothing to parse (and no numpy warning about it)
+            else np.empty((0, len(el.props)))
         )
     except ValueError as exc:
         raise FormatError(
