@@ -380,3 +380,61 @@ def test_manifest_problems_come_one_a_line(tmp_path, small_pair):
     assert all(line.startswith("facecloud: error: ") for line in lines)
     assert "2 problems in the manifest" in lines[0]
     assert "job '../x'" in lines[1] and "job 'y'" in lines[2] and "nope.ply" in lines[2]
+
+
+# -- 8: batch's Ctrl-C, and no Dask noise -----------------------------------------------------
+
+
+def _batch(tmp_path, small_pair, jobs: int):
+    manifest = tmp_path / "m.toml"
+    manifest.write_text(
+        "[defaults]\nframes = 20\n"
+        + "".join(
+            f'[[job]]\nname = "j{i}"\nkeyframes = ["{small_pair[0]}", "{small_pair[1]}"]\n'
+            for i in range(jobs)
+        )
+    )
+    return manifest
+
+
+def _no_noise(err: str) -> None:
+    for word in ("Traceback", "distributed", "Error", "Aborted", "Exception"):
+        assert word not in err, err
+
+
+def test_batch_ctrl_c_exits_130_with_one_line_and_cleans_up(tmp_path, small_pair):
+    """A Ctrl-C on the terminal (SIGINT to the whole process group, workers included)."""
+    pytest.importorskip("distributed")
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "facecloud", "batch", str(_batch(tmp_path, small_pair, 8)),
+         "--out", str(out), "--workers", "2"],
+        stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    while not list(out.glob(".tmp-*")) and proc.poll() is None:
+        assert time.monotonic() < deadline, "no job started in 120 s"
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines()[-1] == "facecloud: interrupted", err
+    _no_noise(err)
+    assert not list(out.glob(".tmp-*")) and not list(out.glob(".old-*"))
+    report = (out / "report.json").read_text()
+    assert '"not run"' in report
+
+
+def test_a_successful_batch_prints_no_dask_noise(tmp_path, small_pair):
+    pytest.importorskip("distributed")
+    res = run_cli("batch", _batch(tmp_path, small_pair, 2), "--out", tmp_path / "out",
+                  "--workers", "2")  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    _no_noise(res.stderr)
+    assert res.stderr.strip().splitlines()[-1].startswith("batch: 2 ok")

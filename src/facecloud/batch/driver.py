@@ -26,6 +26,7 @@ the one-line ``error``) or "not run" (interrupted).
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import shutil
 import threading
@@ -145,13 +146,38 @@ def local_cluster(workers: int, threads_per_worker: int = 1) -> Any:
     import dask
 
     distributed = _distributed()
-    with dask.config.set(LOCAL_SETTINGS):
+    with dask.config.set(LOCAL_SETTINGS), _workers_ignore_ctrl_c():
         return distributed.LocalCluster(
             n_workers=workers,
             threads_per_worker=threads_per_worker,
             processes=True,
             dashboard_address=":0",
+            # Dask's own log lines (a closing comm, the tasks Ctrl-C cancels, the nannies
+            # killing busy workers) are not facecloud's output: a job's failure, a dead
+            # worker's included, is its line and its entry in report.json
+            silence_logs=logging.CRITICAL,
+            preload=["facecloud.batch._worker"],  # Ctrl-C: the driver's, not the workers'
         )
+
+
+@contextlib.contextmanager
+def _workers_ignore_ctrl_c() -> Iterator[None]:
+    """SIGINT ignored while the local cluster starts its worker processes, which inherit
+    that (Python keeps an ignored SIGINT ignored): a Ctrl-C on the terminal reaches the
+    whole process group, and is only the driver's, which cancels the jobs and closes the
+    cluster. The price: a Ctrl-C during the start (a second or two) is ignored (blocking
+    it instead does not keep it: Dask's threads take and drop it). Workers restarted later
+    ignore it by their preload (:mod:`facecloud.batch._worker`)."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 @contextlib.contextmanager
@@ -259,8 +285,8 @@ def _run(
         raise
     finally:
         report = _report(manifest, out, results, info, started, time.perf_counter() - start)
-        if complete:
-            _clean(out)
+        if complete or (client is None and scheduler is None):
+            _clean(out)  # an interrupted local cluster is closed: no worker writes any more
     if log is not None and not progress:
         n = report.counts
         log(
