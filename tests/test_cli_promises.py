@@ -438,3 +438,67 @@ def test_a_successful_batch_prints_no_dask_noise(tmp_path, small_pair):
     assert res.returncode == 0, res.stderr
     _no_noise(res.stderr)
     assert res.stderr.strip().splitlines()[-1].startswith("batch: 2 ok")
+
+
+# -- 9: a progress bar with a true estimate, on every long command ----------------------------
+
+
+def _bar_text(total, completed) -> str:
+    import io
+
+    from rich.console import Console
+
+    from facecloud._progress import progress_bar
+
+    file = io.StringIO()
+    bar = progress_bar(console=Console(file=file, width=120))
+    task = bar.add_task("aligning + matching", total=total)
+    bar.update(task, completed=completed)
+    Console(file=file, width=120).print(bar.make_tasks_table(bar.tasks))
+    return file.getvalue()
+
+
+def test_the_bar_shows_time_left_only_with_an_estimate():
+    assert "left" not in _bar_text(None, 0)  # no total: "0/?" and the elapsed time, no "left"
+    assert "left" not in _bar_text(3, 0)  # nothing done yet: no estimate
+    assert "left" not in _bar_text(3, 3)  # done
+    text = _bar_text(3, 1)
+    assert "1/3" in text and "left" in text
+
+
+def test_preprocess_shows_a_bar_on_a_terminal_like_the_other_commands(tmp_path, small_pair):
+    """stderr a terminal: the bar is drawn there (stdout, the JSON, stays clean); not with
+    --no-progress; never when stderr is a file."""
+    import json
+    import os
+    import pty
+    import subprocess
+    import sys
+
+    def run(*extra):
+        main, child = pty.openpty()
+        proc = subprocess.run(
+            [sys.executable, "-m", "facecloud", "preprocess", str(small_pair[0]),
+             str(tmp_path / "c.ply"), *extra],
+            stdout=subprocess.PIPE, stderr=child, timeout=120,
+        )  # fmt: skip
+        os.close(child)
+        chunks = []
+        while True:
+            try:
+                chunk = os.read(main, 65536)
+            except OSError:  # the terminal's other end is closed: all read
+                break
+            if not chunk:
+                break
+            chunks.append(chunk)
+        os.close(main)
+        assert proc.returncode == 0
+        json.loads(proc.stdout)  # stdout holds only the JSON
+        return b"".join(chunks).decode(errors="replace")
+
+    drawn = run()
+    assert "preprocess" in drawn and "/4" in drawn, drawn  # its 4 steps, done / total
+    assert run("--no-progress") == ""
+    res = run_cli("preprocess", small_pair[0], tmp_path / "d.ply")
+    assert res.returncode == 0 and res.stderr == "", res.stderr

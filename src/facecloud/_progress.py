@@ -14,22 +14,35 @@ def progress_bar(
     console: Any = None,
 ) -> Any:
     """A ``rich.progress.Progress`` (not started): ``first`` column, bar, done / total, the
-    task's ``status`` field when ``status``, elapsed, ``eta_label``, time left. ``console``:
-    a rich Console (default a new one on stderr)."""
+    task's ``status`` field when ``status``, elapsed, then ``eta_label`` and the time left
+    only once there is an estimate (a known total and at least one step done; never the
+    elapsed time in its place). ``console``: a rich Console (default a new one on stderr)."""
     from rich.console import Console
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
         Progress,
+        ProgressColumn,
         TextColumn,
         TimeElapsedColumn,
         TimeRemainingColumn,
     )
+    from rich.text import Text
+
+    class TimeLeft(ProgressColumn):
+        """``<eta_label> H:MM:SS`` from rich's estimate, or nothing while there is none."""
+
+        remaining = TimeRemainingColumn()
+
+        def render(self, task: Any) -> Text:
+            if task.total is None or not task.completed or task.finished:
+                return Text("")
+            return Text(f"{eta_label} ") + self.remaining.render(task)
 
     columns = [TextColumn(first), BarColumn(), MofNCompleteColumn()]
     if status:
         columns.append(TextColumn("{task.fields[status]}"))
-    columns += [TimeElapsedColumn(), TextColumn(eta_label), TimeRemainingColumn()]
+    columns += [TimeElapsedColumn(), TimeLeft()]
     return Progress(
         *columns, console=Console(stderr=True) if console is None else console, transient=transient
     )

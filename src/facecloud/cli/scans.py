@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import click
@@ -80,9 +81,13 @@ def dump_config_cmd(out: Path | None) -> None:
 @click.option(
     "--seed", type=int, default=0, show_default=True, help="Seed of the Poisson-disk order."
 )
-@click.option("--progress", is_flag=True, help="Show a progress bar.")
+@click.option(
+    "--progress/--no-progress",
+    default=None,
+    help="Show a progress bar on stderr [default: when stderr is a terminal].",
+)
 def preprocess_cmd(
-    src: Path, dst: Path, config: Path | None, normals: bool, seed: int, progress: bool
+    src: Path, dst: Path, config: Path | None, normals: bool, seed: int, progress: bool | None
 ) -> None:
     """Clean SRC (outliers, small clusters, border, crop, uniform density, depth noise) into DST.
 
@@ -103,6 +108,8 @@ def preprocess_cmd(
     _out_file(dst, "DST", WRITE_EXTENSIONS)
     cfg = _config(config)
     cloud = read(src)
+    if progress is None:
+        progress = sys.stderr.isatty()
     removed: dict[str, int] = {}
     clean, _ = preprocess(cloud, cfg.preprocess, rng=seed, progress=progress, removed=removed)
     denoised = False

@@ -100,7 +100,7 @@ def preprocess(
     set is kept). Raises :class:`DegenerateError` when a step would leave no
     point. Lengths in ``config`` given in spacings are
     multiples of the input's median spacing. ``rng`` drives the random order
-    of the Poisson-disk resampling. ``progress`` shows a rich progress bar
+    of the Poisson-disk resampling. ``progress`` shows a progress bar on stderr
     (worth it from about a million points). ``removed``, when given, is filled
     with how many points each step removed (``"non-finite"``, ``"duplicate"``,
     ``"outlier"``, ``"small cluster"``, ``"flying pixels"``, ``"border"``, ``"crop"``, ``"resample"``).
@@ -249,13 +249,14 @@ def _spacing(pts: NDArray[np.float64], tree: cKDTree) -> float:
 
 @contextlib.contextmanager
 def _steps(total: int, enabled: bool) -> Iterator[Any]:
-    """A rich progress bar of ``total`` steps (a no-op unless ``enabled``); yields ``advance(label)``."""
+    """A progress bar of ``total`` steps on stderr (:func:`facecloud._progress.progress_bar`,
+    a no-op unless ``enabled``); yields ``advance(label)``."""
     if not enabled:
         yield lambda description: None
         return
-    from rich.progress import Progress
+    from facecloud._progress import progress_bar
 
-    with Progress(transient=True) as bar:
+    with progress_bar() as bar:
         task = bar.add_task("preprocess", total=total)
 
         def advance(description: str) -> None:
