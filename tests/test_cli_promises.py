@@ -502,3 +502,45 @@ def test_preprocess_shows_a_bar_on_a_terminal_like_the_other_commands(tmp_path, 
     assert run("--no-progress") == ""
     res = run_cli("preprocess", small_pair[0], tmp_path / "d.ply")
     assert res.returncode == 0 and res.stderr == "", res.stderr
+
+
+# -- 6: a scan in metres is refused, with the fix ---------------------------------------------
+
+
+def test_a_scan_in_metres_is_refused_and_convert_scale_fixes_it(tmp_path, small_pair):
+    """The issue's case: a mm scan divided by 1000 was morphed with the mm settings (frames
+    off by a median 0.9 mm). Now: one line naming the file, exit 2, nothing written; the
+    fix it names (convert --scale 1000) gives back the mm run's frames."""
+    import numpy as np
+
+    from facecloud.io import read, write
+
+    metres = []
+    for p in small_pair:
+        m = tmp_path / f"{p.stem}_m.ply"
+        write(read(p).scaled(0.001), m)
+        metres.append(m)
+    for args in (["morph", *metres, "--frames", "3", "--out", tmp_path / "o"],
+                 ["match", *metres, "--out", tmp_path / "m.npz"]):  # fmt: skip
+        res = run_cli(*args)
+        one_error_line(res, f"{metres[0]}: looks like metres", "convert --scale 1000")
+    assert not (tmp_path / "o").exists() and not (tmp_path / "m.npz").exists()
+
+    back = []
+    for m in metres:
+        mm = tmp_path / f"{m.stem}m.ply"
+        assert run_cli("convert", m, mm, "--scale", "1000").returncode == 0
+        back.append(mm)
+    assert run_cli("morph", *back, "--frames", "3", "--out", tmp_path / "b").returncode == 0
+    assert run_cli("morph", *small_pair, "--frames", "3", "--out", tmp_path / "a").returncode == 0
+    for i in range(3):
+        a = read(tmp_path / "a" / f"frame_{i:04d}.ply").xyz
+        b = read(tmp_path / "b" / f"frame_{i:04d}.ply").xyz
+        assert a.shape == b.shape
+        assert np.median(np.linalg.norm(a - b, axis=1)) < 1e-3  # mm: the same frames
+
+
+def test_convert_scale_must_be_positive(tmp_path, small_pair):
+    res = run_cli("convert", small_pair[0], tmp_path / "x.ply", "--scale", "-2")
+    one_error_line(res, "--scale must be a positive number")
+    assert not (tmp_path / "x.ply").exists()

@@ -198,6 +198,19 @@ class PointCloud:
             camera=self.camera,
         )
 
+    def scaled(self, factor: float) -> PointCloud:
+        """The cloud in another unit: points times ``factor`` (> 0), a camera's position too
+        (its intrinsics are in pixels and do not change); normals, colours and attributes
+        as they are."""
+        if not (np.isfinite(factor) and factor > 0):
+            raise InputError(f"scale factor must be a positive number, got {factor}")
+        camera = None
+        if self.camera is not None:
+            T = np.array(self.camera.T_cloud_camera)
+            T[:3, 3] *= factor
+            camera = dataclasses.replace(self.camera, T_cloud_camera=T)
+        return dataclasses.replace(self, xyz=_frozen(self.xyz * factor), camera=camera)
+
     def transform(self, T: ArrayLike) -> PointCloud:
         """The cloud moved by the rigid 4x4 transform ``T`` (points, normals and camera)."""
         T = np.asarray(T, dtype=np.float64)

@@ -130,6 +130,7 @@ def prepare_keyframe(
     """
     if len(cloud) < 10:
         raise InputError(f"a keyframe needs at least 10 points, got {len(cloud)}")
+    check_millimetres(cloud)
     marks = colour_landmarks(cloud, config)
     kept = np.zeros(len(cloud), dtype=bool)
     cloud, index = preprocess(cloud, config.preprocess, rng=rng)
@@ -647,6 +648,34 @@ def _check_pair(a: PointCloud, b: PointCloud, what: str = "source and target") -
             raise InputError(f"{what}: the {name} cloud is empty")
         if not np.all(np.isfinite(c.xyz)):
             raise InputError(f"{what}: the {name} cloud has non-finite coordinates")
+
+
+MIN_FACE_MM = 3.0
+"""A keyframe whose bulk (the 2-98 percentile box of its points) spans less than this
+diagonally cannot be a face in millimetres: :func:`check_millimetres` refuses it."""
+
+
+def check_millimetres(cloud: PointCloud) -> None:
+    """Refuse a keyframe in metres (or any unit that makes a face a few units across).
+
+    The ``*_mm`` settings (patch radii, landmark windows) assume a face scanned in mm;
+    a face in metres spans ~0.2 units, where they would be read as 200 m. Raises
+    :class:`InputError` with the spans and the fix (scale by 1000: ``facecloud convert
+    --scale 1000``) when the 2-98 percentile box of the points is under
+    :data:`MIN_FACE_MM` across (a real face in mm: 100-300; outliers do not count).
+    """
+    finite = cloud.xyz[np.all(np.isfinite(cloud.xyz), axis=1)]
+    if len(finite) < 2:
+        return
+    lo, hi = np.percentile(finite, [2.0, 98.0], axis=0)
+    span = float(np.linalg.norm(hi - lo))
+    if span < MIN_FACE_MM:
+        raise InputError(
+            f"looks like metres, not millimetres: the points span {span:.3g} units (a face "
+            f"in mm spans 100-300) and lie {median_spacing(finite[:20000]):.3g} apart; "
+            "the *_mm settings assume mm: scale it by 1000 (facecloud convert --scale 1000 "
+            "IN OUT)"
+        )
 
 
 def _check_units(

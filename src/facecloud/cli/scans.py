@@ -34,15 +34,36 @@ def info(files: tuple[Path, ...]) -> None:
 @click.argument("src", type=PATH)
 @click.argument("dst", type=PATH)
 @click.option("--ascii", "ascii_", is_flag=True, help="Text PLY/PCD instead of binary.")
-def convert_cmd(src: Path, dst: Path, ascii_: bool) -> None:
+@click.option(
+    "--scale",
+    type=float,
+    default=None,
+    help="Multiply the coordinates by this (1000: metres to mm); attributes keep their values.",
+)
+def convert_cmd(src: Path, dst: Path, ascii_: bool, scale: float | None) -> None:
     """Convert SRC to DST (format from the extension), keeping every attribute.
 
-    Example: facecloud convert subject/front_depth.png front.ply
+    --scale multiplies the points (and a sensor camera's position) by a factor: a scan in
+    metres becomes one in millimetres, the unit match and morph expect.
+
+    Examples:
+
+      facecloud convert subject/front_depth.png front.ply
+
+      facecloud convert scan_in_metres.ply scan_mm.ply --scale 1000
     """
+    import math
+
+    from facecloud.errors import InputError
     from facecloud.io import WRITE_EXTENSIONS, read, write
 
+    if scale is not None and not (math.isfinite(scale) and scale > 0):
+        raise InputError(f"--scale must be a positive number, got {scale}")
     _out_file(dst, "DST", WRITE_EXTENSIONS)
-    write(read(src), dst, binary=not ascii_)
+    cloud = read(src)
+    if scale is not None:
+        cloud = cloud.scaled(scale)
+    write(cloud, dst, binary=not ascii_)
 
 
 @app.command("dump-config")
