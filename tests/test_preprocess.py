@@ -381,7 +381,12 @@ def test_preprocess_is_the_composition_of_the_public_filters(organised):
     spacing = median_spacing(xyz, tree)
     good = _mask(remove_statistical_outliers(xyz, 8, cfg.outlier_std, tree, nb), n)
     links = cfg.cluster_link_spacings * spacing
-    good &= _mask(remove_small_clusters(xyz, links, 50, 0.01, tree=tree, neighbours=nb), n)
+    good &= _mask(
+        remove_small_clusters(
+            xyz, links, 50, 0.01, tree=tree, neighbours=nb, min_radius=cfg.cluster_link_min_mm
+        ),
+        n,
+    )
     kept = np.flatnonzero(good)
     cur = cloud.select(kept)
     width = cfg.boundary_spacings * spacing
@@ -560,3 +565,42 @@ def test_flying_pixels_at_a_depth_jump_go_and_both_surfaces_stay():
     assert sum(removed.values()) == len(scan) - len(out)
     with pytest.raises(InputError, match="range image"):
         flying_pixels(PointCloud(scan.xyz))
+
+
+def _plane_with_an_island(gap: float, spacing: float = 0.1):
+    """A 30 x 30 mm plane sampled every ``spacing`` mm with a hole of radius 1.5 + ``gap``
+    and, inside it, a disc of radius 1.5 (an eye in its socket: ~0.8 % of the points), and
+    a clump of 20 points 10 mm above the plane (a floater)."""
+    g = np.arange(-15.0, 15.0, spacing)
+    x, y = (a.ravel() for a in np.meshgrid(g, g))
+    r = np.hypot(x, y)
+    keep = (r < 1.5) | (r > 1.5 + gap)
+    island = r[keep] < 1.5
+    xyz = np.c_[x[keep], y[keep], np.zeros(keep.sum())]
+    rng = np.random.default_rng(0)
+    clump = rng.normal([8.0, 8.0, 10.0], 0.05, (20, 3))
+    return np.vstack([xyz, clump]), np.r_[island, np.zeros(20, bool)], len(xyz)
+
+
+def test_small_clusters_keep_an_island_a_dense_scan_resolves():
+    """At 0.1 mm spacing, links of 3 spacings cut a disc 0.9 mm from its surround (the
+    synthetic face's eyes at 2M points); with ``min_radius`` 2 mm it stays and the floater
+    10 mm away still goes."""
+    xyz, island, n_surface = _plane_with_an_island(0.9)
+    spacing_links = remove_small_clusters(xyz, 0.3)
+    assert not np.isin(np.flatnonzero(island), spacing_links).any()  # the old behaviour
+    kept = remove_small_clusters(xyz, 0.3, min_radius=2.0)
+    assert np.isin(np.flatnonzero(island), kept).all()
+    assert not np.isin(np.arange(n_surface, len(xyz)), kept).any()  # the floater goes
+    assert np.isin(np.arange(n_surface), kept).all()
+
+
+def test_preprocess_keeps_features_at_any_density():
+    """The default settings on the island plane at 0.1 mm and at 1 mm spacing: the island
+    stays, the floater goes (before: the island went at 0.1 mm)."""
+    for spacing in (0.1, 1.0):
+        xyz, island, n_surface = _plane_with_an_island(0.9, spacing)
+        cfg = PreprocessConfig(boundary_spacings=0.0, resample=False, outlier_std=0.0)
+        _, kept = preprocess(PointCloud(xyz), cfg, rng=0)
+        assert np.isin(np.flatnonzero(island), kept).all(), spacing
+        assert not np.isin(np.arange(n_surface, len(xyz)), kept).any(), spacing

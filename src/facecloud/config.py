@@ -93,6 +93,11 @@ class PreprocessConfig:
         "points closer than this many spacings are linked; 0 = no small-cluster removal",
         allowed="[0, inf)",
     )
+    cluster_link_min_mm: float = setting(
+        2.0,
+        "... and at least this, mm: a dense scan's pieces closer than this stay one (a 0.1 mm scan's eyes are 0.9 mm from the lids of the synthetic face); 0 = spacings only",
+        allowed="[0, inf)",
+    )
     cluster_min_fraction: float = setting(
         0.01,
         "drop linked pieces with fewer than this fraction of the points (or than cluster_min_points)",

@@ -222,6 +222,7 @@ def _remove_outliers(
             k=8,
             tree=tree,
             neighbours=nb,
+            min_radius=cfg.cluster_link_min_mm,
         )
         removed["small cluster"] = int(good.sum()) - int((good & _mask(big, n)).sum())
         good &= _mask(big, n)

@@ -206,6 +206,7 @@ def remove_small_clusters(
     k: int = 8,
     tree: cKDTree | None = None,
     neighbours: Neighbours | None = None,
+    min_radius: float = 0.0,
 ) -> Kept:
     """Indices of the points in large connected pieces, (m,) intp ascending.
 
@@ -215,19 +216,52 @@ def remove_small_clusters(
     are clumps floating apart from the face. The largest piece is always kept.
     ``neighbours``: optional :func:`nearest_neighbours` table of ``xyz`` with
     at least ``min(k, n - 1)`` columns.
+
+    ``min_radius`` > ``radius`` (a dense cloud, whose spacing-sized links would cut a
+    face along gaps a coarser scan bridges, e.g. around the eyes): the points are pooled
+    in cubic cells of ``min_radius / 3`` and two cells are linked when their points'
+    means are closer than ``min_radius`` (every pair, not only the nearest); a point
+    belongs to its cell's piece.
     """
     pts = as_points(xyz)
     _check_tree(tree, len(pts))
     n = len(pts)
     if n <= 1:
         return _all(n)
-    d, idx = _columns(pts, min(k, n - 1), tree, neighbours)
     min_size = max(min_points, min_fraction * n)
-    k = d.shape[1]
-    # the kNN table is already a CSR graph; a non-link becomes a harmless self-loop
-    cols = np.where(d < radius, idx, np.arange(n)[:, None]).ravel()
-    graph = csr_matrix((np.ones(n * k, np.int8), cols, np.arange(0, n * k + 1, k)), shape=(n, n))
-    _, labels = connected_components(graph, directed=False)
+    if min_radius > radius:
+        labels = _cell_pieces(pts, min_radius)
+    else:
+        d, idx = _columns(pts, min(k, n - 1), tree, neighbours)
+        k = d.shape[1]
+        # the kNN table is already a CSR graph; a non-link becomes a harmless self-loop
+        cols = np.where(d < radius, idx, np.arange(n)[:, None]).ravel()
+        graph = csr_matrix(
+            (np.ones(n * k, np.int8), cols, np.arange(0, n * k + 1, k)), shape=(n, n)
+        )
+        _, labels = connected_components(graph, directed=False)
     sizes = np.bincount(labels)
     big = sizes >= min(min_size, sizes.max())  # the largest piece always stays
     return np.flatnonzero(big[labels]).astype(np.intp)
+
+
+def _cell_pieces(pts: NDArray[np.float64], radius: float) -> NDArray[np.intp]:
+    """The connected piece of each point (n,) when cells of ``radius / 3`` closer than
+    ``radius`` (their points' means) are linked."""
+    cell = radius / 3.0
+    ijk = np.floor((pts - pts.min(axis=0)) / cell).astype(np.int64)
+    nx, ny, nz = (int(v) + 1 for v in ijk.max(axis=0))
+    if nx * ny * nz < 2**62:  # one integer per cell: a fast 1-D unique
+        keys = ijk[:, 0] + nx * (ijk[:, 1] + ny * ijk[:, 2])
+        _, of_point, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    else:
+        _, of_point, counts = np.unique(ijk, axis=0, return_inverse=True, return_counts=True)
+    of_point = of_point.ravel()
+    m = len(counts)
+    means = np.zeros((m, 3))
+    np.add.at(means, of_point, pts)
+    means /= counts[:, None]
+    pairs = cKDTree(means).query_pairs(radius, output_type="ndarray")
+    graph = csr_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(m, m))
+    _, labels = connected_components(graph, directed=False)
+    return labels[of_point]
