@@ -112,3 +112,17 @@ def test_symmetric_motion_agrees_from_either_end(face_pair):
         near = d[:, 0] < 1.0
         gaps[symmetric] = np.linalg.norm(landed - inverse, axis=1)[near].mean()
     assert gaps[True] < 0.5 * gaps[False]
+
+
+def test_large_pairs_run_one_way_at_a_time_with_the_same_result(small_pair, monkeypatch):
+    """Above ONE_WAY_AT_A_TIME points the two directions run one after the other (memory);
+    the match is the same array for array."""
+    import facecloud.local.motion as motion
+    from facecloud.io import read
+
+    a, b = read(small_pair[0]), read(small_pair[1])
+    both = match(a, b, rng=0)
+    monkeypatch.setattr(motion, "ONE_WAY_AT_A_TIME", 0)
+    one = match(a, b, rng=0)
+    for name in ("kept", "target_xyz", "weight", "T_target_source"):
+        np.testing.assert_array_equal(getattr(both, name), getattr(one, name))

@@ -141,6 +141,12 @@ def local_motion(
     return again(src.replace(xyz=guess))  # the target's last search is not needed here
 
 
+ONE_WAY_AT_A_TIME = 2_500_000
+"""Above this many points in a pair (source + target), :func:`both_ways` runs the two
+directions one after the other: a 2M + 2M pair peaked at 8.7 GB with both at once
+(BENCHMARK.md, "Large pairs")."""
+
+
 def both_ways(
     src: PointCloud,
     tgt: PointCloud,
@@ -165,7 +171,10 @@ def both_ways(
     """
     _check_method(match)
     args = (src, tgt, match, detection, interpolation, rng, landmarks, neighbours, indexes)
-    with ThreadPoolExecutor(max_workers=2) as pool:  # k-d tree queries release the GIL
+    # k-d tree queries release the GIL: two directions at once, unless that would hold two
+    # directions' working arrays at once for a large pair (the same results either way)
+    workers = 1 if len(src) + len(tgt) > ONE_WAY_AT_A_TIME else 2
+    with ThreadPoolExecutor(max_workers=workers) as pool:
         (fwd, landed, again_f), (bwd, back, again_b) = _estimates(pool, *args)
         if not match.symmetric:
             return (fwd, landed), (bwd, back)
