@@ -247,7 +247,8 @@ def test_morph_refuses_frames_that_do_not_fit_on_the_disk(tmp_path, small_pair):
 
     out = tmp_path / "o"
     free = shutil.disk_usage(tmp_path).free
-    assert free < 5e11, "this disk holds the frames: the test cannot show the refusal"
+    if free > 5e11:
+        pytest.skip("this disk holds ~1 TB of frames: the refusal cannot be shown here")
     res = run_cli("morph", *small_pair, "--frames", str(10**7), "--out", out)
     line = one_error_line(res, str(out), f"the {10**7} frames need about", "GB free")
     assert list(tmp_path.iterdir()) == [], line
