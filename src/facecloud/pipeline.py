@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 from facecloud import registration
 from facecloud.cloud import PointCloud, as_rng, median_spacing, surfel_radii
 from facecloud.config import Config, RegistrationConfig
-from facecloud.errors import AlignmentError, InputError
+from facecloud.errors import AlignmentError, DegenerateError, FaceCloudError, InputError, about
 from facecloud.interpolation import Segment
 from facecloud.local import local_motion
 from facecloud.local.blanks import backward, target_only, vanishing
@@ -140,6 +140,7 @@ def prepare_keyframe(
     """
     if len(cloud) < 10:
         raise InputError(f"a keyframe needs at least 10 points, got {len(cloud)}")
+    check_millimetres(cloud)
     marks = colour_landmarks(cloud, config)
     kept = np.zeros(len(cloud), dtype=bool)
     cloud, index = preprocess(cloud, config.preprocess, rng=rng)
@@ -178,8 +179,15 @@ def prepare_keyframes(
     """
     base = keyframe_seed(rng)
     rngs = [keyframe_rng(base, c) for c in clouds]
+
+    def one(i: int, cloud: PointCloud, gen: np.random.Generator) -> Prepared:
+        try:
+            return prepare_keyframe(cloud, config, gen)
+        except FaceCloudError as exc:  # say which keyframe (the command line names its file)
+            raise about(exc, f"keyframe {i}") from None
+
     with ThreadPoolExecutor(max_workers=2) as pool:
-        return list(pool.map(lambda c, g: prepare_keyframe(c, config, g), clouds, rngs))
+        return list(pool.map(one, range(len(clouds)), clouds, rngs))
 
 
 def keyframe_seed(rng: np.random.Generator) -> int:
@@ -217,7 +225,10 @@ def align(
     """
     start = _landmark_start(landmarks)
     guesses = () if start is None else (start,)
-    result = registration.align(source, target, config.registration, rng=rng, guesses=guesses)
+    try:
+        result = registration.align(source, target, config.registration, rng=rng, guesses=guesses)
+    except DegenerateError as exc:  # "source shape cannot be aligned uniquely": of which pair
+        raise about(exc, what) from None
     problem = alignment_problem(result, config.registration)
     if problem is not None and not force:
         raise AlignmentError(
@@ -685,6 +696,34 @@ def _check_pair(a: PointCloud, b: PointCloud, what: str = "source and target") -
             raise InputError(f"{what}: the {name} cloud is empty")
         if not np.all(np.isfinite(c.xyz)):
             raise InputError(f"{what}: the {name} cloud has non-finite coordinates")
+
+
+MIN_FACE_MM = 3.0
+"""A keyframe whose bulk (the 2-98 percentile box of its points) spans less than this
+diagonally cannot be a face in millimetres: :func:`check_millimetres` refuses it."""
+
+
+def check_millimetres(cloud: PointCloud) -> None:
+    """Refuse a keyframe in metres (or any unit that makes a face a few units across).
+
+    The ``*_mm`` settings (patch radii, landmark windows) assume a face scanned in mm;
+    a face in metres spans ~0.2 units, where they would be read as 200 m. Raises
+    :class:`InputError` with the spans and the fix (scale by 1000: ``facecloud convert
+    --scale 1000``) when the 2-98 percentile box of the points is under
+    :data:`MIN_FACE_MM` across (a real face in mm: 100-300; outliers do not count).
+    """
+    finite = cloud.xyz[np.all(np.isfinite(cloud.xyz), axis=1)]
+    if len(finite) < 2:
+        return
+    lo, hi = np.percentile(finite, [2.0, 98.0], axis=0)
+    span = float(np.linalg.norm(hi - lo))
+    if span < MIN_FACE_MM:
+        raise InputError(
+            f"looks like metres, not millimetres: the points span {span:.3g} units (a face "
+            f"in mm spans 100-300) and lie {median_spacing(finite[:20000]):.3g} apart; "
+            "the *_mm settings assume mm: scale it by 1000 (facecloud convert --scale 1000 "
+            "IN OUT)"
+        )
 
 
 def _check_units(

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import json
+import os
 import re
 import sys
 import time
@@ -25,7 +27,7 @@ from facecloud.cli._common import (
     force_option,
     pipeline_seed,
 )
-from facecloud.errors import FaceCloudError
+from facecloud.errors import FaceCloudError, about
 
 
 @app.command("align")
@@ -65,7 +67,11 @@ def align_cmd(
     if out is not None:
         _out_file(out, "--out")
     cfg = _config(config).registration
-    result = align(read(source), read(target), cfg, rng=seed)
+    clouds = read(source), read(target)
+    try:
+        result = align(*clouds, cfg, rng=seed)
+    except FaceCloudError as exc:
+        raise _name_keyframes(about(exc, "source and target"), [source, target]) from None
     summary = result.to_dict()
     _print_json(summary)
     if out is not None:
@@ -82,16 +88,22 @@ def align_cmd(
 
 
 def _name_keyframes(exc: FaceCloudError, names: list[Path]) -> FaceCloudError:
-    """An alignment error of "keyframes i and j" (or "source and target") naming the files."""
-    from facecloud.errors import AlignmentError
-
+    """An error of "keyframe i", "keyframes i and j" (or "source and target") naming the
+    files instead (same class); any other error as it is."""
     text = str(exc)
     m = re.match(r"keyframes (\d+) and (\d+): ", text)
+    one = re.match(r"keyframe (\d+): ", text)
     if m:
         text = f"{names[int(m[1])]} and {names[int(m[2])]}: " + text[m.end() :]
+    elif one:
+        text = f"{names[int(one[1])]}: " + text[one.end() :]
     elif text.startswith("source and target: "):
         text = f"{names[0]} and {names[1]}: " + text[len("source and target: ") :]
-    return AlignmentError(text, getattr(exc, "result", None))
+    else:
+        return exc
+    named = copy.copy(exc)
+    named.args = (text,)
+    return named
 
 
 @app.command("match")
@@ -118,7 +130,6 @@ def match_cmd(
 
     Example: facecloud match neutral.ply smile.ply --out match.npz
     """
-    from facecloud.errors import AlignmentError
     from facecloud.io import read, write_match
     from facecloud.pipeline import match
 
@@ -127,7 +138,7 @@ def match_cmd(
     cfg = _config(config)
     try:
         result = match(read(source), read(target), cfg, rng=seed, force=force)
-    except AlignmentError as exc:
+    except FaceCloudError as exc:
         raise _name_keyframes(exc, [source, target]) from None
     write_match(out, result)
     n_kept = int(result.kept.sum())
@@ -158,7 +169,11 @@ def match_cmd(
 @click.option("--at", default=None, help="Comma-separated frame times in [0, K-1], e.g. 0,0.5,1.")
 @config_option
 @click.option(
-    "--render", type=PATH, default=None, help="Also render the frames into this .gif/.mp4."
+    "--render",
+    type=PATH,
+    multiple=True,
+    help="Also render the frames into this .gif/.mp4 (repeat for several); one inside OUT "
+    "is written with the frames.",
 )
 @click.option(
     "--overwrite", is_flag=True, help="Replace --out when it holds an earlier morph's files."
@@ -176,7 +191,7 @@ def morph_cmd(
     frames: int | None,
     at: str | None,
     config: Path | None,
-    render: Path | None,
+    render: tuple[Path, ...],
     overwrite: bool,
     all_points: bool,
     seed: int,
@@ -190,7 +205,12 @@ def morph_cmd(
     floor(t) and floor(t)+1. Frames are written as they are made (memory does
     not grow with --frames) into a temporary folder that replaces OUT at the
     end; an OUT that is not empty needs --overwrite (and must hold only an
-    earlier morph's files). A progress bar (frames done / total, time left)
+    earlier morph's files). Each --render is rendered as the frames are
+    made; one directly inside OUT (--out o/ --render o/anim.gif) is written
+    into the temporary folder and so arrives with the frames (and may be
+    replaced by --overwrite). Frames that would not fit in the free disk
+    space (one frame file per segment measured) stop the command before the
+    first frame, exit code 2. A progress bar (frames done / total, time left)
     shows when stderr is a terminal. An unreliable global face motion stops
     with exit code 2 unless --force.
 
@@ -202,18 +222,19 @@ def morph_cmd(
 
     Example: facecloud morph neutral.ply smile.ply --frames 30 --out frames/
     """
-    from facecloud.errors import AlignmentError
     from facecloud.io import read
     from facecloud.io.outputs import check_frame_folder
     from facecloud.pipeline import animate, segments_for
 
     started = time.perf_counter()
-    check_frame_folder(out, overwrite)
+    renders = _render_paths(render, out)
+    check_frame_folder(out, overwrite, [inside for _, inside in renders if inside])
     settings = None
-    if render is not None:
+    if renders:
         from facecloud.render.animation import ANIMATION_SUFFIXES
 
-        _out_file(render, "--render", ANIMATION_SUFFIXES)
+        for path, _ in renders:
+            _out_file(path, "--render", ANIMATION_SUFFIXES)
         settings = _render_settings(config, {})
     cfg = _config(config)
     if all_points:
@@ -228,19 +249,81 @@ def morph_cmd(
             animation = animate(
                 clouds, cfg, seed, needed, bar.task("aligning + matching"), force=force
             )
-        except AlignmentError as exc:
+        except FaceCloudError as exc:
             raise _name_keyframes(exc, list(keyframes)) from None
         sizes = _write_morph(
-            animation, times, out, overwrite, render, settings, bar, cfg.morph.all_points
+            animation, times, out, overwrite, renders, settings, bar, cfg.morph.all_points
         )
     lo, hi = min(sizes), max(sizes)
     points = f"{lo} points" if lo == hi else f"{lo}-{hi} points"
-    also = f", rendered {render}" if render is not None else ""
+    also = f", rendered {', '.join(str(p) for p in render)}" if render else ""
     _done(f"wrote {len(times)} frames ({points} each) to {out}/{also}", started)
 
 
+def _render_paths(render: tuple[Path, ...], out: Path) -> list[tuple[Path, str | None]]:
+    """Each ``--render`` with its file name when it lies directly in ``out`` (written into the
+    frames' temporary folder, so the swap keeps it), else None; a path given twice, or inside
+    ``out`` but deeper, is refused before any work."""
+    from facecloud.errors import OutputError
+
+    root = Path(os.path.realpath(out))
+    seen: dict[Path, Path] = {}
+    paths = []
+    for path in render:
+        where = Path(os.path.realpath(path))
+        if where in seen:
+            raise OutputError(f"--render given twice ({seen[where]} and {path})", path)
+        seen[where] = path
+        if where == root:
+            raise OutputError("--render is the --out folder; expected a .gif/.mp4 file", path)
+        inside = None
+        if where.is_relative_to(root):
+            if where.parent != root:
+                raise OutputError(
+                    f"--render inside --out {out} must lie directly in it (or outside it)", path
+                )
+            inside = where.name
+        paths.append((path, inside))
+    return paths
+
+
+def _check_disk_space(animation, times, folder: Path, out: Path, all_points: bool = False) -> None:
+    """Refuse (OutputError naming ``out``) frames whose files would not fit in ``folder``'s
+    free space. One file per segment is written to ``folder`` and measured, times the
+    segment's number of ``times``: with ``all_points`` a frame as it is (every frame file
+    of a segment has its size: the same points and properties, so the estimate is exact);
+    else the largest file a frame of the segment can be (every point, with ``alpha`` and
+    ``opacity``: an upper bound, since a file holds the points its frame shows)."""
+    import shutil
+
+    import numpy as np
+
+    from facecloud.errors import OutputError
+    from facecloud.io import write
+    from facecloud.pipeline import shown_points
+
+    K = animation.n_keyframes
+    segment = np.minimum(np.floor(times), K - 2).astype(np.int64)
+    need = 0
+    probe = folder / ".size-probe.ply"
+    for s, count in zip(*np.unique(segment, return_counts=True), strict=True):
+        frame = animation.frame(float(times[np.argmax(segment == s)]))
+        if not all_points and "opacity" in frame.attributes:
+            frame = shown_points(frame, np.ones(len(frame), np.float32))
+        write(frame, probe)
+        need += probe.stat().st_size * int(count)
+        probe.unlink()
+    free = shutil.disk_usage(folder).free
+    if need > free:
+        raise OutputError(
+            f"the {len(times)} frames need about {need / 1e9:.3g} GB and {folder.parent} has "
+            f"{free / 1e9:.3g} GB free: fewer --frames, or an --out on a larger disk",
+            out,
+        )
+
+
 def _write_morph(
-    animation, times, out, overwrite, render, settings, bar, all_points=False
+    animation, times, out, overwrite, renders, settings, bar, all_points=False
 ) -> list[int]:
     """Make each frame, write it (and render it, every point) at once; returns the point
     counts of the files."""
@@ -250,19 +333,25 @@ def _write_morph(
 
     sizes = []
     report = bar.task("frames")
+    also = [inside for _, inside in renders if inside]
     with contextlib.ExitStack() as stack:
         writer = stack.enter_context(
-            FrameWriter(out, overwrite=overwrite, motion=animation, all_points=all_points)
+            FrameWriter(
+                out, overwrite=overwrite, motion=animation, all_points=all_points, also=also
+            )
         )
-        anim = None
-        if render is not None:
+        anims = []
+        if renders:
             from facecloud.render import AnimationWriter
 
-            anim = stack.enter_context(AnimationWriter(render, settings))
+            for path, inside in renders:
+                target = writer.folder / inside if inside else path
+                anims.append(stack.enter_context(AnimationWriter(target, settings)))
+        _check_disk_space(animation, times, writer.folder, out, all_points)
         for i, t in enumerate(times):
             cloud = animation.frame(float(t))
             writer.write(cloud, float(t))
-            if anim is not None:
+            for anim in anims:
                 anim.append(cloud)
             sizes.append(writer.points[-1])
             if report:

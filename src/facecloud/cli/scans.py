@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import click
@@ -33,21 +34,48 @@ def info(files: tuple[Path, ...]) -> None:
 @click.argument("src", type=PATH)
 @click.argument("dst", type=PATH)
 @click.option("--ascii", "ascii_", is_flag=True, help="Text PLY/PCD instead of binary.")
-def convert_cmd(src: Path, dst: Path, ascii_: bool) -> None:
+@click.option(
+    "--scale",
+    type=float,
+    default=None,
+    help="Multiply the coordinates by this (1000: metres to mm); attributes keep their values.",
+)
+def convert_cmd(src: Path, dst: Path, ascii_: bool, scale: float | None) -> None:
     """Convert SRC to DST (format from the extension), keeping every attribute.
 
-    Example: facecloud convert subject/front_depth.png front.ply
+    --scale multiplies the points (and a sensor camera's position) by a factor: a scan in
+    metres becomes one in millimetres, the unit match and morph expect.
+
+    Examples:
+
+      facecloud convert subject/front_depth.png front.ply
+
+      facecloud convert scan_in_metres.ply scan_mm.ply --scale 1000
     """
+    import math
+
+    from facecloud.errors import InputError
     from facecloud.io import WRITE_EXTENSIONS, read, write
 
+    if scale is not None and not (math.isfinite(scale) and scale > 0):
+        raise InputError(f"--scale must be a positive number, got {scale}")
     _out_file(dst, "DST", WRITE_EXTENSIONS)
-    write(read(src), dst, binary=not ascii_)
+    cloud = read(src)
+    if scale is not None:
+        cloud = cloud.scaled(scale)
+    write(cloud, dst, binary=not ascii_)
 
 
 @app.command("dump-config")
 @click.option("--out", "-o", type=PATH, default=None, help="Write here instead of stdout.")
 def dump_config_cmd(out: Path | None) -> None:
-    """Print (or write) the default settings as TOML, ready to edit and pass with --config."""
+    """Print (or write) the default settings as TOML, ready to edit and pass with --config.
+
+    Every key is listed under a comment saying what it does and the values it
+    may take; a file passed with --config may leave out any table or key.
+
+    Example: facecloud dump-config --out settings.toml
+    """
     from facecloud._atomic import atomic_open
     from facecloud.config import dump_config
 
@@ -74,9 +102,13 @@ def dump_config_cmd(out: Path | None) -> None:
 @click.option(
     "--seed", type=int, default=0, show_default=True, help="Seed of the Poisson-disk order."
 )
-@click.option("--progress", is_flag=True, help="Show a progress bar.")
+@click.option(
+    "--progress/--no-progress",
+    default=None,
+    help="Show a progress bar on stderr [default: when stderr is a terminal].",
+)
 def preprocess_cmd(
-    src: Path, dst: Path, config: Path | None, normals: bool, seed: int, progress: bool
+    src: Path, dst: Path, config: Path | None, normals: bool, seed: int, progress: bool | None
 ) -> None:
     """Clean SRC (outliers, small clusters, border, crop, uniform density, depth noise) into DST.
 
@@ -97,6 +129,8 @@ def preprocess_cmd(
     _out_file(dst, "DST", WRITE_EXTENSIONS)
     cfg = _config(config)
     cloud = read(src)
+    if progress is None:
+        progress = sys.stderr.isatty()
     removed: dict[str, int] = {}
     clean, _ = preprocess(cloud, cfg.preprocess, rng=seed, progress=progress, removed=removed)
     denoised = False

@@ -26,6 +26,7 @@ import json
 import os
 import re
 import shutil
+import socket
 import tempfile
 from collections import deque
 from collections.abc import Iterable
@@ -41,6 +42,7 @@ from numpy.typing import ArrayLike, NDArray
 from facecloud._atomic import atomic_open
 from facecloud.cloud import PointCloud
 from facecloud.errors import OutputError
+from facecloud.io._common import dangling
 from facecloud.io.formats import write
 
 if TYPE_CHECKING:
@@ -51,6 +53,7 @@ __all__ = [
     "check_frame_folder",
     "check_writable_parent",
     "motion_record",
+    "remove_stale_parts",
     "segment_record",
     "write_frames",
     "write_match",
@@ -60,6 +63,9 @@ INDEX = "frames.json"
 MOTION = "motion.json"
 OPACITY = "opacity.npz"
 SEGMENTS = "segments.npz"
+OWNER = ".facecloud-owner"
+"""Inside a :class:`FrameWriter`'s temporary folder: ``{"pid", "host"}`` of the writing process
+(removed before the folder is published), how :func:`remove_stale_parts` knows a leftover."""
 _MORPH_FILE = re.compile(r"frame_\d{4,}\.ply|frames\.json|motion\.json|opacity\.npz|segments\.npz")
 
 
@@ -75,17 +81,20 @@ def write_match(path: str | PathLike[str], result: MatchResult) -> None:
         )
 
 
-def check_frame_folder(out_dir: str | PathLike[str], overwrite: bool = False) -> Path:
+def check_frame_folder(
+    out_dir: str | PathLike[str], overwrite: bool = False, also: Iterable[str] = ()
+) -> Path:
     """Refuse an output folder a morph cannot be written to, before any work.
 
     ``out_dir`` must not be a file; its nearest existing ancestor must be a
     writable folder (missing folders are created when the frames are written).
     An existing folder must be empty, or, with ``overwrite``, hold only a
     morph's own files (``frame_NNNN.ply``, ``frames.json``, ``motion.json``, ``opacity.npz``,
-    ``segments.npz``):
+    ``segments.npz``, and the file names ``also``: renders the run writes into the folder itself):
     a folder with anything else in it is never replaced. Raises
     :class:`~facecloud.errors.OutputError` naming the folder; returns it.
     """
+    also = set(also)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise OutputError("is a file, not a folder (the morph writes a folder of frames)", out)
@@ -98,7 +107,7 @@ def check_frame_folder(out_dir: str | PathLike[str], overwrite: bool = False) ->
                 "--overwrite (overwrite=True) replaces an earlier morph's folder",
                 out,
             )
-        foreign = [n for n in entries if not _MORPH_FILE.fullmatch(n)]
+        foreign = [n for n in entries if not _MORPH_FILE.fullmatch(n) and n not in also]
         if foreign:
             raise OutputError(
                 f"folder holds files that are not a morph's output (e.g. {foreign[0]}); "
@@ -109,9 +118,16 @@ def check_frame_folder(out_dir: str | PathLike[str], overwrite: bool = False) ->
 
 
 def check_writable_parent(path: Path) -> None:
-    """The nearest existing ancestor of ``path`` is a folder this process may create files in."""
+    """The nearest existing ancestor of ``path`` is a folder this process may create files in;
+    neither ``path`` nor a missing folder on the way is a symbolic link that leads nowhere
+    (a loop, or a missing target: the folders could not be created)."""
+    path = Path(path)
+    if path.is_symlink() and not path.exists():
+        raise OutputError(f"is {dangling(path)}; remove it or choose another path", path)
     parent = path.absolute().parent
     while not parent.exists():
+        if parent.is_symlink():
+            raise OutputError(f"{parent} is {dangling(parent)}: cannot create folders in it", path)
         parent = parent.parent
     if not parent.is_dir():
         raise OutputError(f"{parent} is a file, not a folder", path)
@@ -138,15 +154,20 @@ class FrameWriter:
     threads (at most ``2 * workers`` frames in memory). When the block ends
     cleanly ``frames.json`` (and ``motion.json`` and ``opacity.npz`` for ``motion``, a
     :class:`~facecloud.pipeline.Animation`) are written and the temporary
-    folder replaces ``out_dir``; when it raises, the temporary folder is
-    removed and ``out_dir`` is left as it was.
+    folder replaces ``out_dir``; when it raises (the command line turns
+    SIGINT and SIGTERM into an exception too), the temporary folder is
+    removed and ``out_dir`` is left as it was. A process killed outright
+    leaves its temporary folder: the next writer of ``out_dir`` removes it
+    on entry (:func:`remove_stale_parts`).
 
     ``overwrite``: as for :func:`check_frame_folder` (checked on entry; an
     existing non-empty folder is refused without it). ``in_place``: write
     straight into ``out_dir``, an existing folder the caller owns and will
     publish itself (e.g. a batch job's temporary folder, which also receives
-    the job's renders); nothing is swapped. ``names``: the frame file names
-    written, ``points``: their point counts.
+    the job's renders); nothing is swapped. ``also``: names of other files
+    the caller writes into :attr:`folder` (renders), allowed in an existing
+    ``out_dir`` with ``overwrite``. ``names``: the frame file names written,
+    ``points``: their point counts.
 
     With ``motion``, each frame written (``motion.frame(t)``) goes to its file as
     :meth:`~facecloud.pipeline.Animation.frame_file` makes it (the points it
@@ -163,9 +184,11 @@ class FrameWriter:
         workers: int = 4,
         in_place: bool = False,
         all_points: bool = False,
+        also: Iterable[str] = (),
     ) -> None:
         self.out = Path(out_dir)
         self.all_points = all_points
+        self.also = tuple(also)
         self.in_place = in_place
         self.overwrite = overwrite
         self.motion = motion
@@ -184,17 +207,29 @@ class FrameWriter:
             self._tmp = self.out
             self._pool = ThreadPoolExecutor(max_workers=self.workers)
             return self
-        check_frame_folder(self.out, self.overwrite)
+        check_frame_folder(self.out, self.overwrite, self.also)
         self.out.absolute().parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_parts(self.out)
         self._tmp = Path(
             tempfile.mkdtemp(prefix=f".{self.out.name}.", suffix=".part", dir=self.out.parent)
         )
         os.chmod(self._tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; give the usual folder mode
+        (self._tmp / OWNER).write_text(
+            json.dumps({"pid": os.getpid(), "host": socket.gethostname()}), encoding="utf-8"
+        )
         # a few files at once: each write ends in an fsync that waits for the disk, and
         # numpy's copies and the system calls release the GIL (30 frames of 37k points:
         # 0.11-0.13 s instead of 0.27-0.29 s one after the other, loaded machine)
         self._pool = ThreadPoolExecutor(max_workers=self.workers)
         return self
+
+    @property
+    def folder(self) -> Path:
+        """Where the files are being written inside the block (the temporary folder, which
+        becomes ``out_dir``): a file written here is published with the frames."""
+        if self._tmp is None:
+            raise RuntimeError("FrameWriter.folder outside its with-block")
+        return self._tmp
 
     def write(self, cloud: PointCloud, t: float) -> str:
         """Queue ``cloud`` as the next frame, at time ``t``; returns its file name."""
@@ -247,6 +282,7 @@ class FrameWriter:
                 with atomic_open(self._tmp / SEGMENTS, "wb") as f:
                     np.savez(f, **segment_record(self.motion))
         if not self.in_place:
+            (self._tmp / OWNER).unlink()
             _swap_in(self._tmp, self.out)
         self._tmp = None
 
@@ -323,6 +359,51 @@ def segment_record(animation: Animation) -> dict[str, NDArray]:
                 out[f"s{s}_{name}"] = np.asarray(value, dtype)
         out[f"s{s}_n_source"] = np.asarray(seg.n_source, np.int64)
     return out
+
+
+def remove_stale_parts(out_dir: str | PathLike[str]) -> list[Path]:
+    """Remove the temporary folders ``.<name>.XXXX.part`` beside ``out_dir`` that an earlier
+    :class:`FrameWriter` of ``out_dir`` left when its process was killed (SIGKILL, a power cut).
+
+    Only folders that are certainly such leftovers go: the name is the writer's, the folder
+    belongs to this user and holds the writer's owner record (``.facecloud-owner``: pid and
+    host) naming this host and a process that no longer runs. A folder of a run still going
+    (this process's too), of another host or of anything else is kept. Returns the removed
+    folders.
+    """
+    out = Path(out_dir)
+    parent = out.absolute().parent
+    pattern = re.compile(re.escape(f".{out.name}.") + r"[A-Za-z0-9_]+\.part")
+    removed = []
+    try:
+        entries = list(parent.iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        if pattern.fullmatch(entry.name) and _is_stale(entry):
+            shutil.rmtree(entry, ignore_errors=True)
+            removed.append(entry)
+    return removed
+
+
+def _is_stale(folder: Path) -> bool:
+    """``folder`` is a :class:`FrameWriter` temporary folder of this user whose process is gone."""
+    try:
+        if folder.is_symlink() or not folder.is_dir() or folder.stat().st_uid != os.getuid():
+            return False
+        owner = json.loads((folder / OWNER).read_text(encoding="utf-8"))
+        pid, host = int(owner["pid"]), str(owner["host"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    if host != socket.gethostname() or pid <= 0 or pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except OSError:  # alive, another user's
+        return False
+    return False
 
 
 def _swap_in(tmp: Path, out: Path) -> None:
