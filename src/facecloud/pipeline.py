@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from facecloud import registration
-from facecloud.cloud import PointCloud, as_rng, median_spacing, surfel_radii
+from facecloud.cloud import Camera, PointCloud, as_rng, median_spacing, surfel_radii
 from facecloud.config import Config, RegistrationConfig
 from facecloud.errors import AlignmentError, InputError
 from facecloud.interpolation import Segment
@@ -419,12 +419,15 @@ class Animation:
 
     ``segments[s]`` joins keyframes ``s`` and ``s + 1`` (None where it was not
     computed); ``T_keyframe0[s]`` (4, 4) maps keyframe ``s``'s head frame into
-    keyframe 0's (used with ``stabilize``).
+    keyframe 0's (used with ``stabilize``). ``camera``: keyframe 0's sensor, in
+    the frames' frame (keyframe 0's; every frame carries it, so a frame is seen
+    from where its scans were), or None.
     """
 
     segments: tuple[Segment | None, ...]
     T_keyframe0: tuple[NDArray[np.float64], ...]
     stabilize: bool = False
+    camera: Camera | None = None
 
     @property
     def n_keyframes(self) -> int:
@@ -442,7 +445,7 @@ class Animation:
         cloud = seg.frame(float(t - s), stabilize=self.stabilize)
         if self.stabilize and s > 0:
             cloud = cloud.transform(self.T_keyframe0[s])
-        return cloud
+        return cloud if self.camera is None else cloud.replace(camera=self.camera)
 
 
 def animate(
@@ -500,7 +503,9 @@ def animate(
             T0.append(T0[-1] @ np.linalg.inv(out[s].T_target_source))
         if s in needed and progress:
             progress(needed.index(s) + 1, len(needed))
-    return Animation(tuple(out), tuple(T0), stabilize=config.morph.stabilize)
+    return Animation(
+        tuple(out), tuple(T0), stabilize=config.morph.stabilize, camera=prepared[0].camera
+    )
 
 
 def morph(

@@ -1,7 +1,10 @@
 """The pipeline's outputs: a match (``.npz``) and morph frames (PLY + ``frames.json``), written atomically.
 
 A morph folder holds ``frame_0000.ply`` ... (binary PLY), ``frames.json`` =
-``{"frames": [{"t": <float>, "path": "<file name>"}, ...]}`` and, when the
+``{"frames": [{"t": <float>, "path": "<file name>"}, ...]}`` (plus ``"camera"``,
+:func:`camera_record`, when the first frame carries the sensor camera, as a
+morph's frames do: keyframe 0's, in the frames' frame, also in each PLY's
+``comment facecloud camera``) and, when the
 writer was given the animation, ``motion.json`` (each segment's rigid motion,
 what :func:`facecloud.render.write_viewer` needs to interpolate any ``t``) and,
 when the frames fade, ``opacity.npz`` (each segment's opacity ramps).
@@ -32,7 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from facecloud._atomic import atomic_open
-from facecloud.cloud import PointCloud
+from facecloud.cloud import Camera, PointCloud
 from facecloud.errors import OutputError
 from facecloud.io.formats import write
 
@@ -41,6 +44,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "FrameWriter",
+    "camera_record",
     "check_frame_folder",
     "check_writable_parent",
     "motion_record",
@@ -136,7 +140,7 @@ class FrameWriter:
     straight into ``out_dir``, an existing folder the caller owns and will
     publish itself (e.g. a batch job's temporary folder, which also receives
     the job's renders); nothing is swapped. ``names`` after the block: the
-    frame file names written.
+    frame file names written; ``camera``: the first frame's (what frames.json records).
     """
 
     def __init__(
@@ -155,6 +159,7 @@ class FrameWriter:
         self.workers = max(1, int(workers))
         self.names: list[str] = []
         self.times: list[float] = []
+        self.camera: Camera | None = None
         self._tmp: Path | None = None
         self._pool: ThreadPoolExecutor | None = None
         self._jobs: deque[Future[None]] = deque()
@@ -186,6 +191,8 @@ class FrameWriter:
         while len(self._jobs) >= 2 * self.workers:  # bounded: wait for the oldest write
             self._jobs.popleft().result()
         self._jobs.append(self._pool.submit(write, cloud, self._tmp / name))
+        if not self.names:
+            self.camera = cloud.camera
         self.names.append(name)
         self.times.append(float(t))
         return name
@@ -210,9 +217,11 @@ class FrameWriter:
         while self._jobs:
             self._jobs.popleft().result()
         self._pool.shutdown()
-        index = {
+        index: dict[str, object] = {
             "frames": [{"t": t, "path": n} for t, n in zip(self.times, self.names, strict=True)]
         }
+        if self.camera is not None:
+            index["camera"] = camera_record(self.camera)
         with atomic_open(self._tmp / INDEX, "w") as f:
             json.dump(index, f, indent=1)
         if self.motion is not None:
@@ -235,6 +244,20 @@ class FrameWriter:
         if self._tmp is not None and not self.in_place:
             shutil.rmtree(self._tmp, ignore_errors=True)
         self._tmp = None
+
+
+def camera_record(camera: Camera) -> dict:
+    """``frames.json``'s ``"camera"``: ``{"fx", "fy", "cx", "cy"`` (pixels), ``"width",
+    "height"``, ``"T_cloud_camera"``: 4x4 (camera -> frames' frame, OpenCV axes, mm)``}``."""
+    return {
+        "fx": float(camera.fx),
+        "fy": float(camera.fy),
+        "cx": float(camera.cx),
+        "cy": float(camera.cy),
+        "width": int(camera.width),
+        "height": int(camera.height),
+        "T_cloud_camera": np.asarray(camera.T_cloud_camera, float).tolist(),
+    }
 
 
 def motion_record(animation: Animation) -> dict:

@@ -23,6 +23,7 @@ __all__ = [
     "face_down",
     "fit_camera",
     "look_at",
+    "shown",
 ]
 
 MAX_PIXELS = 4096 * 4096
@@ -115,10 +116,11 @@ class SceneBounds:
             return
         if self.first is None:
             self.first = cloud
-        lo, hi = cloud.xyz.min(axis=0), cloud.xyz.max(axis=0)
+        xyz = shown(cloud)
+        lo, hi = xyz.min(axis=0), xyz.max(axis=0)
         self.lo = lo if self.lo is None else np.minimum(self.lo, lo)
         self.hi = hi if self.hi is None else np.maximum(self.hi, hi)
-        self.far.append(_hull_points(cloud.xyz))
+        self.far.append(_hull_points(xyz))
 
     def sphere(self) -> tuple[NDArray[np.float64], float]:
         """Centre and radius of :func:`bounding_sphere` of every point added."""
@@ -128,6 +130,16 @@ class SceneBounds:
         pts = np.concatenate(self.far)
         radius = float(np.sqrt(((pts - centre) ** 2).sum(axis=1).max()))
         return centre, max(radius, 1e-9)
+
+
+def shown(cloud: PointCloud) -> NDArray[np.float64]:
+    """(m, 3) the points a render shows: those with ``opacity`` > 0 (every point when the
+    cloud has no ``opacity`` attribute or none is shown), what a view is fitted to."""
+    if "opacity" not in cloud.attributes or not len(cloud):
+        return cloud.xyz
+    a = np.asarray(cloud.attributes["opacity"]).reshape(len(cloud), -1)[:, 0]
+    keep = a > 0.0  # as the renderer selects (facecloud.render.image.render)
+    return cloud.xyz[keep] if keep.any() else cloud.xyz
 
 
 def _hull_points(xyz: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -157,15 +169,21 @@ def fit_camera(
     margin: float = 0.05,
     roll: float = 0.0,
 ) -> Camera:
-    """A camera whose view holds the bounding sphere of ``clouds``, orbited by azimuth/elevation.
+    """A camera whose view holds the shown points of ``clouds``, orbited by azimuth/elevation.
 
-    ``clouds``: one cloud, a sequence, or the :class:`SceneBounds` of a sequence.
+    ``clouds``: one cloud, a sequence, or the :class:`SceneBounds` of a sequence;
+    points at ``opacity`` 0 are left out (:func:`shown`).
     Viewing direction, in order of preference:
 
-    1. ``sensor`` (default: the first cloud's ``camera``): the camera sits on the
-       line from the cloud centre to the sensor, at the sensor's distance, with
-       the sensor's image "down"; only the zoom is refitted (a sensor image is
-       mostly background).
+    1. ``sensor`` (default: the first cloud's ``camera``): the camera IS the
+       sensor (its position and orientation; orbited about the sphere centre
+       when asked); only the focal length and principal point are refitted, so
+       the points' extent in its image fills the picture (:func:`_sensor_view`).
+       A scan, its prepared cloud and a morph frame carrying the same sensor are
+       seen from the same place, and points stray in depth (along the rays) do
+       not move the view. When a point lies behind the sensor: the camera sits
+       on the line from the centre to the sensor, at least 5 sphere radii away,
+       with the sensor's image "down", and the zoom holds the bounding sphere.
     2. the mean of the normals (outward, toward the viewer): the camera sits in
        front of the face at 5 sphere radii;
     3. the scan convention: the face looks toward -z, so the camera looks along +z.
@@ -191,11 +209,12 @@ def fit_camera(
         nsum, count, first = bounds.normal_sum, bounds.normal_count, bounds.first
         if sensor is None:
             sensor = bounds.sensor
+        extreme = np.concatenate(bounds.far)
     else:
         seq = [clouds] if isinstance(clouds, PointCloud) else list(clouds)
         if not seq or not any(len(c) for c in seq):
             raise InputError("cannot fit a view to an empty cloud")
-        xyz = np.concatenate([c.xyz for c in seq if len(c)])
+        xyz = np.concatenate([shown(c) for c in seq if len(c)])
         centre, radius = bounding_sphere(xyz)
         nsum = sum(
             (c.normals.sum(axis=0) for c in seq if c.normals is not None and len(c)), np.zeros(3)
@@ -204,6 +223,12 @@ def fit_camera(
         first = next(c for c in seq if len(c))
         if sensor is None:
             sensor = seq[0].camera
+        extreme = xyz
+    if sensor is not None:
+        pose = _orbit_pose(_turned(sensor.T_cloud_camera, down), centre, azimuth, elevation, roll)
+        exact = _sensor_view(pose, extreme, width, height, margin)
+        if exact is not None:
+            return exact
     if radius <= 1e-9 * max(1.0, float(np.abs(centre).max())):  # one point: a unit-radius view
         radius = 1.0
     back, dist, default_down = _view_direction(nsum, count, centre, radius, sensor)
@@ -224,6 +249,90 @@ def fit_camera(
         width=int(width),
         height=int(height),
         T_cloud_camera=T,
+    )
+
+
+def _turned(T_cloud_camera: NDArray[np.float64], down: ArrayLike | None) -> NDArray[np.float64]:
+    """(4, 4) the pose turned about its view axis so that image-down is ``down`` (3,) made
+    perpendicular to the view (unchanged without ``down`` or when it is along the view)."""
+    T = np.asarray(T_cloud_camera, dtype=np.float64).copy()
+    if down is None:
+        return T
+    z = T[:3, 2]
+    d = np.asarray(down, dtype=np.float64).reshape(3)
+    y = d - (d @ z) * z
+    if np.linalg.norm(y) < 1e-9 * max(np.linalg.norm(d), 1.0):
+        return T
+    y = _unit(y)
+    T[:3, 0], T[:3, 1] = np.cross(y, z), y
+    return T
+
+
+def _orbit_pose(
+    T_cloud_camera: NDArray[np.float64],
+    centre: NDArray[np.float64],
+    azimuth: float,
+    elevation: float,
+    roll: float,
+) -> NDArray[np.float64]:
+    """(4, 4) the camera pose ``T_cloud_camera`` orbited about ``centre`` (3,), degrees as in
+    :func:`fit_camera`: ``azimuth`` about the camera's up axis (toward its right),
+    then ``elevation`` (clipped to +-89) about its right axis (toward its up), then
+    ``roll`` about its view axis (the picture turns counter-clockwise)."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.asarray(T_cloud_camera, dtype=np.float64).copy()
+    up = -T[:3, 1]
+    R = Rotation.from_rotvec(np.radians(azimuth) * _unit(up)).as_matrix()
+    right = R @ T[:3, 0]
+    el = np.radians(np.clip(elevation, -89.0, 89.0))
+    R = Rotation.from_rotvec(-el * _unit(right)).as_matrix() @ R
+    T[:3, :3] = R @ T[:3, :3]
+    T[:3, 3] = centre + R @ (T[:3, 3] - centre)
+    if roll:
+        c, s = np.cos(np.radians(roll)), np.sin(np.radians(roll))
+        x, y = T[:3, 0].copy(), T[:3, 1].copy()
+        T[:3, 0], T[:3, 1] = c * x + s * y, -s * x + c * y
+    return T
+
+
+def _sensor_view(
+    T_cloud_camera: NDArray[np.float64],
+    xyz: NDArray[np.float64],
+    width: int,
+    height: int,
+    margin: float,
+) -> Camera | None:
+    """A camera at the pose ``T_cloud_camera`` with intrinsics fitted to ``xyz`` (n, 3,
+    cloud frame), or None.
+
+    The points are projected from the pose (normalised image coordinates
+    ``x / z``, ``y / z``); their bounding box, grown by ``margin`` of its size
+    on each side, is scaled (one focal length for both axes) and centred into
+    the ``width`` x ``height`` picture. ``xyz`` needs only the points that can
+    be extreme in an image (a convex hull's vertices, :class:`SceneBounds`).
+    None when a point lies behind or nearly at the sensor (z below 1 % of the
+    points' farthest depth), or the box is degenerate.
+    """
+    T = np.linalg.inv(T_cloud_camera)
+    p = xyz @ T[:3, :3].T + T[:3, 3]
+    z = p[:, 2]
+    if not len(z) or z.min() <= 0.01 * z.max():
+        return None
+    u, v = p[:, 0] / z, p[:, 1] / z
+    lo, hi = np.array([u.min(), v.min()]), np.array([u.max(), v.max()])
+    size = np.maximum(hi - lo, 1e-9 * max(1.0, float(np.abs(hi).max())))
+    size = size * (1.0 + 2.0 * margin)
+    f = float(min(width / size[0], height / size[1]))
+    mid = 0.5 * (lo + hi)
+    return Camera(
+        fx=f,
+        fy=f,
+        cx=(width - 1) / 2.0 - f * float(mid[0]),
+        cy=(height - 1) / 2.0 - f * float(mid[1]),
+        width=int(width),
+        height=int(height),
+        T_cloud_camera=T_cloud_camera,
     )
 
 

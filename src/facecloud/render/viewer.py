@@ -44,7 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from facecloud._atomic import atomic_open
-from facecloud.cloud import PointCloud
+from facecloud.cloud import Camera, PointCloud
 from facecloud.errors import InputError
 from facecloud.registration import interpolate_rigid
 
@@ -173,6 +173,8 @@ def pieces_of_animation(animation: Animation, times: Sequence[float]) -> list[Pi
             motion = Motion(s, None, np.asarray(animation.T_keyframe0[s], float))
         else:
             motion = Motion(s, np.asarray(seg.T_target_source, float), np.eye(4))
+        if animation.camera is not None:  # the frames' sensor, into the base frame
+            a = a.replace(camera=animation.camera.transformed(np.linalg.inv(motion.at(float(s)))))
         k = int(np.flatnonzero(of == s)[0])
         alpha = None
         if seg.opacity0 is not None:
@@ -358,7 +360,7 @@ def _page(
         "radius_max": r_max,
         "fps": float(fps),
         "background": [float(v) for v in background],
-        "view": _initial_view(ends, lo, hi, azimuth, elevation, roll),
+        "view": _initial_view(ends, lo, hi, azimuth, elevation, roll, _sensor(pieces[0])),
     }
     text = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
     template = (
@@ -470,6 +472,14 @@ def _check_frames(frames: list[PointCloud], times: Sequence[float] | None) -> Se
     return [float(t) for t in times]
 
 
+def _sensor(piece: Piece) -> Camera | None:
+    """The sensor of the piece's first frame (its ``a``'s camera), in the frames' frame, or None."""
+    camera = piece.a.camera
+    if camera is None or piece.motion is None:
+        return camera
+    return camera.transformed(piece.motion.at(piece.t_a))
+
+
 def _initial_view(
     frames: list[PointCloud],
     lo: NDArray[np.float64],
@@ -477,17 +487,22 @@ def _initial_view(
     azimuth: float,
     elevation: float,
     roll: float,
+    sensor: Camera | None = None,
 ) -> dict[str, Any]:
-    """The page's first view: in front of the face, the same choice as the renderer's fitted
-    camera (:func:`~facecloud.render.fit_camera`), at the distance where the bounding box
-    ``lo``..``hi`` fills the page's 30 degree field of view."""
+    """The page's first view: the renderer's fitted camera
+    (:func:`~facecloud.render.fit_camera`, with ``sensor``: the frames' sensor), the page's
+    eye on the line from the box centre to that camera with its image "up", at the distance
+    where the bounding box ``lo``..``hi`` fills the page's 30 degree field of view."""
     from facecloud.render.camera import fit_camera
 
-    cam = fit_camera(frames, azimuth=azimuth, elevation=elevation, roll=roll)
+    cam = fit_camera(frames, azimuth=azimuth, elevation=elevation, roll=roll, sensor=sensor)
     centre = 0.5 * (lo + hi)
     radius = float(np.linalg.norm(hi - lo) / 2)
-    back = -cam.T_cloud_camera[:3, 2]
+    back = cam.position - centre
+    back = back / np.linalg.norm(back) if np.linalg.norm(back) > 0 else -cam.T_cloud_camera[:3, 2]
     up = -cam.T_cloud_camera[:3, 1]
+    up = up - (up @ back) * back
+    up = up / max(float(np.linalg.norm(up)), 1e-12)
     distance = radius / np.tan(np.radians(15.0)) * 1.05  # the page's 30 degree field of view
     return {
         "centre": centre.tolist(),
