@@ -307,10 +307,11 @@ def _sensor_view(
     cloud frame), or None.
 
     The points are projected from the pose (normalised image coordinates
-    ``x / z``, ``y / z``); their bounding box, grown by ``margin`` of its size
-    on each side, is scaled (one focal length for both axes) and centred into
-    the ``width`` x ``height`` picture. ``xyz`` needs only the points that can
-    be extreme in an image (a convex hull's vertices, :class:`SceneBounds`).
+    ``x / z``, ``y / z``); the circle round their bounding box, grown by
+    ``margin`` of its radius, is scaled into the picture's shorter side and
+    centred (one focal length for both axes: about the scale of a view fitted
+    to the bounding sphere, without the depth). ``xyz`` needs only the points
+    that can be extreme in an image (a convex hull's vertices, :class:`SceneBounds`).
     None when a point lies behind or nearly at the sensor (z below 1 % of the
     points' farthest depth), or the box is degenerate.
     """
@@ -322,8 +323,7 @@ def _sensor_view(
     u, v = p[:, 0] / z, p[:, 1] / z
     lo, hi = np.array([u.min(), v.min()]), np.array([u.max(), v.max()])
     size = np.maximum(hi - lo, 1e-9 * max(1.0, float(np.abs(hi).max())))
-    size = size * (1.0 + 2.0 * margin)
-    f = float(min(width / size[0], height / size[1]))
+    f = float(min(width, height) / (np.hypot(*size) * (1.0 + margin)))
     mid = 0.5 * (lo + hi)
     return Camera(
         fx=f,
