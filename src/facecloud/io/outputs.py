@@ -53,6 +53,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "FrameWriter",
+    "camera_from_record",
     "camera_record",
     "check_frame_folder",
     "check_writable_parent",
@@ -318,6 +319,21 @@ def camera_record(camera: Camera) -> dict:
         "height": int(camera.height),
         "T_cloud_camera": np.asarray(camera.T_cloud_camera, float).tolist(),
     }
+
+
+def camera_from_record(record: dict) -> Camera:
+    """The :class:`~facecloud.cloud.Camera` of a :func:`camera_record` (raises ``KeyError``,
+    ``TypeError`` or ``ValueError``, or :class:`~facecloud.errors.InputError` for a camera
+    that cannot be, on a record that is not one)."""
+    return Camera(
+        fx=float(record["fx"]),
+        fy=float(record["fy"]),
+        cx=float(record["cx"]),
+        cy=float(record["cy"]),
+        width=int(record["width"]),
+        height=int(record["height"]),
+        T_cloud_camera=np.asarray(record["T_cloud_camera"], dtype=np.float64),
+    )
 
 
 def motion_record(animation: Animation) -> dict:

@@ -306,7 +306,21 @@ def read_animation(folder: str | os.PathLike[str]) -> Animation | None:
                 _check_segment(segments[s])
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise InputError(f"not a morph's segments ({exc})", path) from None
-    return Animation(tuple(segments), tuple(T0), stabilize=motion["stabilize"])
+    return Animation(
+        tuple(segments), tuple(T0), stabilize=motion["stabilize"], camera=_read_camera(folder)
+    )
+
+
+def _read_camera(folder: Path) -> Camera | None:
+    """The frames' sensor camera ``frames.json`` records (``"camera"``), or None."""
+    from facecloud.io.outputs import INDEX, camera_from_record
+
+    path = folder / INDEX
+    try:
+        record = json.loads(path.read_text(encoding="utf-8")).get("camera")
+        return None if record is None else camera_from_record(record)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, InputError) as exc:
+        raise InputError(f"not a morph's frame index: its camera ({exc})", path) from None
 
 
 def _check_segment(seg: Any) -> None:
