@@ -143,25 +143,38 @@ def test_missing_parent_folders_are_created_by_every_command(tmp_path, small_pai
         assert (tmp_path / out).exists()
 
 
+_PEAK = """
+import atexit, sys
+def _peak():
+    with open("/proc/self/status") as f:
+        sys.stderr.write(next(line for line in f if line.startswith("VmHWM")))
+atexit.register(_peak)
+from facecloud.cli import main
+sys.argv = ["facecloud", *sys.argv[1:]]
+main()
+"""
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="needs Linux /proc")
 def test_morph_streams_frames_memory_does_not_grow_with_frames(tmp_path, small_pair):
-    """``morph --frames 2000`` of a small pair: the peak RSS of the process stays within a
-    bound of the 20-frame run (holding 2000 frames of 1.6k points would take ~240 MB more)."""
+    """``morph --frames 2000`` of a small pair: the peak RSS of the morph process stays within
+    a bound of the 20-frame run (holding 2000 frames of 1.6k points would take ~240 MB more).
+    The peak is the process's own (``VmHWM`` of its memory after exec, printed as it exits):
+    ``ru_maxrss`` of a child would include the RSS it had as a fork of this test process."""
     peaks = {}
     for n in (20, 2000):
         out = tmp_path / f"f{n}"
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "facecloud", "morph", *map(str, small_pair), "--frames", str(n),
+        res = subprocess.run(
+            [sys.executable, "-c", _PEAK, "morph", *map(str, small_pair), "--frames", str(n),
              "--out", str(out)],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
+            capture_output=True, text=True, timeout=300,
         )  # fmt: skip
-        _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak, not other tests'
-        err = proc.stderr.read().decode() if proc.stderr else ""
-        assert os.waitstatus_to_exitcode(status) == 0, err
-        peaks[n] = usage.ru_maxrss / 1024.0  # MB (Linux: kB)
+        assert res.returncode == 0, res.stderr
+        line = [ln for ln in res.stderr.splitlines() if ln.startswith("VmHWM")][-1]
+        peaks[n] = int(line.split()[1]) / 1024.0  # MB (kB in /proc)
         index = json.loads((out / "frames.json").read_text())["frames"]
         assert len(index) == n and len(list(out.glob("frame_*.ply"))) == n
-        assert f"wrote {n} frames" in err
+        assert f"wrote {n} frames" in res.stderr
     assert peaks[2000] - peaks[20] < 25.0, peaks
     assert peaks[2000] < 400.0, peaks
 
