@@ -30,6 +30,8 @@ with the landmarks MediaPipe finds in the scans' colour as ``morph`` uses them (
 colour left out; ``+colour-nodense`` without the face-mesh anchors); ``oracle`` (true correspondences and true head motion),
 ``oracle-scan`` (the same, each true landing moved onto the target scan's surface: the best a method that
 sees only the noisy scans can land),
+``copy`` (the preprocessed first scan, moved by the ICP motion only), ``nn-raw`` (ICP + nearest
+neighbour on the raw scans, no preprocessing: blanks only),
 ``cpd`` (pycpd deformable CPD on 2500-point subsamples; corr only, on those).
 
 Usage::
@@ -38,6 +40,7 @@ Usage::
     .venv/bin/python benchmarks/bench_morph.py speed
     .venv/bin/python benchmarks/bench_morph.py glue [--size 200]   # needs open3d (extra "bench")
     .venv/bin/python benchmarks/bench_morph.py generalise [--part tuning|validation] [--only ict]
+    .venv/bin/python benchmarks/bench_morph.py unorganised   # the pairs as plain PLY (#22)
 
 ``generalise`` (issue #12): compound expressions (ICT-FaceKit channels and the procedural
 face's controls, several at once, each on its own easing curve, so the true in-between
@@ -226,7 +229,14 @@ def evaluate(
         row["trans_err_mm"] = float(np.linalg.norm(E[:3, :3] @ centre + E[:3, 3] - centre))
     for method in methods:
         t0 = time.perf_counter()
-        if method in ("oracle", "oracle-scan"):
+        if method == "copy":  # the first scan, moved rigidly, at every t
+            Tm = T
+            land = apply(T, src.xyz)
+        elif method == "nn-raw":  # ICP + nearest neighbour on the raw scans (no preprocessing)
+            Tm = T
+            _, j = cKDTree(tgt_raw.xyz).query(apply(T, src_raw.xyz), workers=-1)
+            land = tgt_raw.xyz[j]
+        elif method in ("oracle", "oracle-scan"):
             Tm = truth.T_target_source
             land = true_land.copy()
             land[~good] = apply(Tm, src.xyz[~good])
@@ -271,13 +281,24 @@ def evaluate(
             seg = segment(src, tgt, cfg, T_target_source=Tm, rng=match_seed, landmarks=marks)
             land = apply(Tm, seg.xyz0[: len(src)] + seg.d_xyz[: len(src)])
         elapsed = time.perf_counter() - t0
+        if method == "nn-raw":
+            d_raw = apply(np.linalg.inv(Tm), land) - src_raw.xyz
+            blanks = []
+            for t in TS:
+                pts = apply(interpolate_rigid(Tm, t), src_raw.xyz + t * d_raw)
+                tree, seen, _ = refs[t]
+                pts = apply(snap(pts, tree), pts)
+                d, _ = cKDTree(pts).query(seen, workers=-1)
+                blanks.append(float(np.mean(d > 2.5 * spacing) * 100))
+            row[method] = {"blank%": float(np.mean(blanks)), "time_s": time.perf_counter() - t0}
+            continue
         err = np.linalg.norm(land - true_land, axis=1)[good]
         res = {"corr": float(np.mean(err)), "corr_median": float(np.median(err)), "time_s": elapsed}
         res["corr_inner"] = float(np.mean(np.linalg.norm(land - true_land, axis=1)[good & inner]))
         res["corr_common"] = float(np.mean(np.linalg.norm(land - true_land, axis=1)[good & common]))
         if details:
             res["corr_p90"] = float(np.percentile(err, 90))
-        if method in ("oracle", "oracle-scan", "nn"):
+        if method in ("oracle", "oracle-scan", "nn", "copy"):
             d_src = apply(np.linalg.inv(Tm), land) - src.xyz
 
             def frame(t, Tm=Tm, d_src=d_src):
@@ -1183,6 +1204,56 @@ def print_generalise_means(label: str, rows: list[dict], methods: list[str]) -> 
     )
 
 
+def unorganised(args) -> None:
+    """Issue #22: the virtual scans saved as plain PLY (no pixel grid, no camera).
+
+    Per pair: the share of each scan that ``preprocess`` removes as border and by
+    resampling, and the blanks of ``nn`` (ICP + nearest neighbour), ``copy`` (the
+    first scan shown unmoved at every t, after the rigid motion) and the default
+    method. Tuning: the procedural face and ICT-FaceKit; validation: the Spacetime
+    Faces identity (nothing was tuned on it).
+    """
+    from facecloud.preprocess import preprocess
+
+    config = _config(args)
+    parts: dict[str, list[dict]] = {"tuning": [], "validation": []}
+    for k, (name, a, b, tri) in enumerate(pairs()):
+        if args.only and args.only not in name:
+            continue
+        src_raw, tgt_raw, truth = make_pair(name, a, b, tri, seed=args.first_seed + k)
+        plain = [
+            c.replace(
+                camera=None, attributes={n: v for n, v in c.attributes.items() if n != "pixel"}
+            )
+            for c in (src_raw, tgt_raw)
+        ]
+        removed: dict[str, int] = {}
+        preprocess(plain[0], config.preprocess, rng=0, removed=removed)
+        row = evaluate(name, *plain, truth, ["nn", "nn-raw", "copy", "patch"], config, False)
+        row["border%"] = 100.0 * removed.get("border", 0) / len(plain[0])
+        row["resample%"] = 100.0 * removed.get("resample", 0) / len(plain[0])
+        parts["validation" if name.startswith("spacetime") else "tuning"].append(row)
+        print(
+            f"{name} [{len(plain[0])} pts]: border {row['border%']:.2f}% resample "
+            f"{row['resample%']:.2f}%; blank nn {row['nn']['blank%']:.2f}% copy "
+            f"{row['copy']['blank%']:.2f}% nn-raw {row['nn-raw']['blank%']:.2f}% patch {row['patch']['blank%']:.2f}%",
+            flush=True,
+        )
+    for part, rows in parts.items():
+        if rows:
+            mean = {k: np.mean([r[k] for r in rows]) for k in ("border%", "resample%")}
+            blank = {
+                m: np.mean([r[m]["blank%"] for r in rows])
+                for m in ("nn", "nn-raw", "copy", "patch")
+            }
+            worst = max(r["patch"]["blank%"] - r["nn-raw"]["blank%"] for r in rows)
+            print(
+                f"{part} ({len(rows)} pairs): border {mean['border%']:.2f}% resample "
+                f"{mean['resample%']:.2f}%; blank nn {blank['nn']:.2f}% copy {blank['copy']:.2f}% "
+                f"nn-raw {blank['nn-raw']:.2f}% patch {blank['patch']:.2f}% (worst patch - nn-raw {worst:+.2f} points)"
+            )
+
+
 def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -1226,10 +1297,15 @@ def main() -> None:
     gs.add_argument("--only", default="", help="a substring of the case names")
     gs.add_argument("--config", default="", help="a facecloud TOML config the methods run with")
     gs.add_argument("--json", default="")
+    un = sub.add_parser("unorganised", help="virtual scans as plain PLY: border, blanks (#22)")
+    un.add_argument("--only", default="")
+    un.add_argument("--config", default="", help="a facecloud TOML config the methods run with")
+    un.add_argument("--first-seed", type=int, default=100, help="pair k uses seed first_seed + k")
     args = p.parse_args()
     commands = {"quality": quality, "speed": speed, "search": search, "landmarks": landmarks}
     commands["generalise"] = generalise
     commands["glue"] = glue
+    commands["unorganised"] = unorganised
     commands[args.cmd](args)
 
 

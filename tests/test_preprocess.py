@@ -476,11 +476,11 @@ def test_synthetic_face_scan(seed):
     assert len(out) > 0.85 * len(scan)
 
 
-def test_preprocess_unorganised_trims_border():
+def test_preprocess_unorganised_trims_border_when_asked():
     scan = range_scan(hole=(100, 100, 15))
     pix = scan.attributes["pixel"]
     cloud = PointCloud(scan.xyz, attributes={"index": np.arange(len(scan))})  # no pixels, no camera
-    out, kept = preprocess(cloud, rng=0)
+    out, kept = preprocess(cloud, PreprocessConfig(boundary_spacings=2.0), rng=0)
     np.testing.assert_array_equal(out.attributes["index"], kept)
     to_edge = np.minimum.reduce([pix[:, 0], pix[:, 1], 199 - pix[:, 0], 199 - pix[:, 1]])
     to_hole = np.hypot(pix[:, 0] - 100, pix[:, 1] - 100) - 15
@@ -539,8 +539,8 @@ def test_duplicates_dropped_and_small_clouds_kept():
     with pytest.raises(DegenerateError, match="distinct"):
         preprocess(PointCloud(np.zeros((50, 3))))
     line = np.column_stack([np.arange(100.0), np.zeros(100), np.zeros(100)])
-    with pytest.raises(DegenerateError, match="border"):
-        preprocess(PointCloud(line))
+    with pytest.raises(DegenerateError, match="border"):  # a line is border everywhere
+        preprocess(PointCloud(line), PreprocessConfig(boundary_spacings=2.0))
 
 
 def test_flying_pixels_at_a_depth_jump_go_and_both_surfaces_stay():
@@ -604,3 +604,29 @@ def test_preprocess_keeps_features_at_any_density():
         _, kept = preprocess(PointCloud(xyz), cfg, rng=0)
         assert np.isin(np.flatnonzero(island), kept).all(), spacing
         assert not np.isin(np.arange(n_surface, len(xyz)), kept).any(), spacing
+
+
+@pytest.mark.parametrize("expression", ["neutral", "jaw_open"])
+def test_unorganised_scan_keeps_its_reliable_rim(expression):
+    """A virtual face scan saved without pixels or camera (a plain PLY) keeps its reliable
+    surface: <= 1 % of the points within 0.5 mm of the true surface go, the rim included
+    (a 2-spacing band along the geometric border took 3.9 and 6.8 % of them, points as close to
+    the truth as the interior's, issue #22), and the injected outliers still go."""
+    from facecloud import synthetic
+
+    mesh = synthetic.face_mesh(synthetic.Expression.of(expression))
+    pose = synthetic.default_face_pose()
+    scan = synthetic.scan(mesh, T_camera_mesh=pose, rng=4, outlier_fraction=0.005)
+    bad = np.asarray(scan.attributes["outlier"], bool)
+    vertices = mesh.vertices @ pose[:3, :3].T + pose[:3, 3]
+    true = synthetic.surface_points(
+        vertices, mesh.triangles, scan.attributes["face_index"], scan.attributes["barycentric"]
+    )
+    err = np.where(bad | np.isnan(true[:, 0]), np.inf, np.linalg.norm(scan.xyz - true, axis=1))
+    reliable = err < 0.5
+    plain = PointCloud(scan.xyz)
+    _, kept = preprocess(plain, PreprocessConfig(), rng=0)
+    lost = reliable.copy()
+    lost[kept] = False
+    assert lost.sum() <= 0.01 * reliable.sum()
+    assert np.isin(np.flatnonzero(bad), kept).mean() <= 0.05

@@ -109,8 +109,8 @@ class PreprocessConfig:
         allowed="[0, inf)",
     )
     boundary_spacings: float = setting(
-        2.0,
-        "unorganised clouds: trim points within this many spacings of the geometric border; 0 = off",
+        0.0,
+        "unorganised clouds: also trim points within this many spacings of the geometric border; 0 = keep them (on virtual scans saved without pixels the border is as reliable as the interior, 0.12 mm to the truth)",
         allowed="[0, inf)",
     )
     flying_pixels: bool = setting(

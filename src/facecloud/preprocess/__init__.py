@@ -15,8 +15,8 @@ averaged points), so normals, colours, pixels and any attribute stay in step:
    among themselves (speckle, hair, dust) and escape 1.
 3. range images: :func:`flying_pixels`, mixed measurements on neither side
    of a depth jump, and optionally a band along holes, the image edge and
-   depth jumps (:func:`trim_boundary`); unorganised clouds: a band along the
-   geometric border (:func:`trim_boundary`).
+   depth jumps (:func:`trim_boundary`); unorganised clouds: optionally a band
+   along the geometric border (:func:`trim_boundary`, off by default).
 4. :func:`crop`: the face region around a robust centre (optional).
 5. :func:`resample_uniform`: a maximal Poisson-disk subset of the real input
    points, so oversampled regions are thinned to the target spacing and
