@@ -1204,6 +1204,33 @@ def print_generalise_means(label: str, rows: list[dict], methods: list[str]) -> 
     )
 
 
+def at_random(src_raw, tgt_raw, truth, seed: int, noise: float = 0.15):
+    """The pair with each scanned point moved to a uniformly random place on its own triangle
+    (+ isotropic noise, mm): mesh-sampled clouds, no grid; the truth follows the points."""
+    import dataclasses
+
+    from facecloud.synthetic import surface_points
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for c, own, other in (
+        (src_raw, truth.source_vertices, truth.target_vertices),
+        (tgt_raw, truth.target_vertices, truth.source_vertices),
+    ):
+        f = np.asarray(c.attributes["face_index"])
+        b = np.asarray(c.attributes["barycentric"], dtype=np.float64).copy()
+        on = f >= 0
+        b[on] = rng.dirichlet([1.0, 1.0, 1.0], size=int(on.sum()))
+        xyz = c.xyz.copy()
+        xyz[on] = surface_points(own, truth.triangles, f[on], b[on])
+        xyz[on] += rng.normal(0.0, noise, (int(on.sum()), 3))
+        there = np.full_like(xyz, np.nan)
+        there[on] = surface_points(other, truth.triangles, f[on], b[on])
+        out.append((c.replace(xyz=xyz).with_attributes(barycentric=b), there))
+    truth = dataclasses.replace(truth, source_in_target=out[0][1], target_in_source=out[1][1])
+    return out[0][0], out[1][0], truth
+
+
 def unorganised(args) -> None:
     """Issue #22: the virtual scans saved as plain PLY (no pixel grid, no camera).
 
@@ -1221,6 +1248,8 @@ def unorganised(args) -> None:
         if args.only and args.only not in name:
             continue
         src_raw, tgt_raw, truth = make_pair(name, a, b, tri, seed=args.first_seed + k)
+        if args.random:
+            src_raw, tgt_raw, truth = at_random(src_raw, tgt_raw, truth, seed=args.first_seed + k)
         plain = [
             c.replace(
                 camera=None, attributes={n: v for n, v in c.attributes.items() if n != "pixel"}
@@ -1299,6 +1328,9 @@ def main() -> None:
     gs.add_argument("--json", default="")
     un = sub.add_parser("unorganised", help="virtual scans as plain PLY: border, blanks (#22)")
     un.add_argument("--only", default="")
+    un.add_argument(
+        "--random", action="store_true", help="points at random on the triangles (mesh-sampled)"
+    )
     un.add_argument("--config", default="", help="a facecloud TOML config the methods run with")
     un.add_argument("--first-seed", type=int, default=100, help="pair k uses seed first_seed + k")
     args = p.parse_args()
