@@ -247,10 +247,20 @@ def test_real_scans_normals_outward():
     clean, _ = preprocess(cloud, rng=0)
     assert 0.7 * len(cloud) < len(clean) < len(cloud)
     out = estimate_normals(clean)
-    cos = np.einsum("ij,ij->i", out.normals, clean.attributes["true"])
+    true = clean.attributes["true"]
+    cos = np.einsum("ij,ij->i", out.normals, true)
     ang = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-    # measured: all on the mesh's side; median 1.5, 90th percentile 5.5 degrees
-    assert np.all(cos > 0)
+    # a mesh's own vertex normal can be wrong where its triangles fold: the one such vertex
+    # kept (with the border, 6286 points) is at ~90 deg to all 8 neighbours' vertex normals,
+    # while the estimate agrees with theirs (0.97-1.00). Judged on the normals that agree
+    # with their neighbours' (median cosine > 0.5); measured: all of those on the mesh's
+    # side; median 1.5, 90th percentile 5.4 degrees over all points
+    from scipy.spatial import cKDTree
+
+    nb = cKDTree(clean.xyz).query(clean.xyz, k=9)[1][:, 1:]
+    agree = np.median(np.einsum("ij,ikj->ik", true, true[nb]), axis=1) > 0.5
+    assert agree.mean() > 0.995
+    assert np.all(cos[agree] > 0)
     assert np.median(ang) < 2.5 and np.percentile(ang, 90) < 8.0
     # a Kinect range image: oriented by its camera
     scan = io.read(need(DATA / "rap3df" / "subject_1NDPQ4Y" / "front_depth.png"))
