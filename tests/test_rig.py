@@ -121,10 +121,13 @@ def test_a_rig_saves_and_loads_exactly(rig, rig_file, tmp_path):
     assert is_rig_file(rig_file)
     again = Rig.load(rig_file)
     assert again.names == rig.names and again.n_neutral == rig.n_neutral
+    # the neutral range scan's sensor travels with the rig and its blends (render's view)
+    assert rig.camera is not None and again.camera == rig.camera
     for w in ([0.6, 0.4], [1.3, -0.5]):
         a, b = rig.blend(w), again.blend(w)
         np.testing.assert_array_equal(a.xyz, b.xyz)
         np.testing.assert_array_equal(a.attributes["opacity"], b.attributes["opacity"])
+        assert a.camera == rig.camera and b.camera == rig.camera
     bad = tmp_path / "bad.npz"
     np.savez(bad, xyz=np.zeros((3, 3)))
     assert not is_rig_file(bad)

@@ -27,6 +27,7 @@ mixes that sum past 1 are allowed.
 from __future__ import annotations
 
 import csv
+import json
 import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -37,7 +38,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from facecloud._atomic import atomic_open
-from facecloud.cloud import PointCloud, as_rng, median_spacing, surfel_radii
+from facecloud.cloud import Camera, PointCloud, as_rng, median_spacing, surfel_radii
 from facecloud.config import Config
 from facecloud.errors import InputError
 
@@ -75,6 +76,8 @@ class Rig:
     T_expression_neutral : (K, 4, 4) each capture's rigid head motion (neutral's
         frame -> expression scan's frame), taken out of ``d_xyz``.
     fade_time : the morph's ``fade_time`` the opacities ramp with.
+    camera : the neutral scan's sensor (a range image's), in the rig's frame, or None:
+        every blend carries it, so ``render`` and ``view`` look from it as for a morph frame.
     """
 
     names: tuple[str, ...]
@@ -90,6 +93,7 @@ class Rig:
     T_expression_neutral: NDArray[np.float64]
     fade_time: float
     n_neutral: int
+    camera: Camera | None = None
 
     @property
     def n_expressions(self) -> int:
@@ -212,7 +216,9 @@ class Rig:
             "opacity": self.opacity(w).astype(np.float32),
             "radius": self.radius.astype(np.float32),
         }
-        return PointCloud(xyz=xyz, normals=nrm, colors=col, attributes=attributes)
+        return PointCloud(
+            xyz=xyz, normals=nrm, colors=col, attributes=attributes, camera=self.camera
+        )
 
     def opacity(self, weights: ArrayLike) -> NDArray[np.float64]:
         """(m,) each point's opacity at the (checked) weights (K,): see the module docstring."""
@@ -247,6 +253,10 @@ class Rig:
         }
         if self.colors0 is not None:
             arrays["colors0"], arrays["d_colors"] = self.colors0, self.d_colors
+        if self.camera is not None:
+            from facecloud.io.outputs import camera_record
+
+            arrays["camera"] = np.array(json.dumps(camera_record(self.camera)))
         path = Path(path)
         with atomic_open(path, "wb") as f:
             np.savez(f, **arrays)
@@ -269,6 +279,11 @@ class Rig:
         except (OSError, ValueError, KeyError) as exc:
             raise InputError(f"not a facecloud rig ({exc})", path) from None
         try:
+            camera = None
+            if "camera" in a:
+                from facecloud.io.outputs import camera_from_record
+
+                camera = camera_from_record(json.loads(str(a["camera"])))
             rig = cls(
                 names=tuple(str(n) for n in a["names"]),
                 xyz0=a["xyz0"].astype(np.float64),
@@ -283,9 +298,12 @@ class Rig:
                 T_expression_neutral=a["T_expression_neutral"].astype(np.float64),
                 fade_time=float(a["fade_time"]),
                 n_neutral=int(a["n_neutral"]),
+                camera=camera,
             )
         except KeyError as exc:
             raise InputError(f"a facecloud rig without {exc.args[0]!r}", path) from None
+        except (InputError, ValueError, TypeError) as exc:
+            raise InputError(f"not a facecloud rig: its camera ({exc})", path) from None
         problem = rig._problem()
         if problem:
             raise InputError(f"not a valid facecloud rig: {problem}", path)
@@ -433,6 +451,7 @@ def _assemble(base, parts: list[_Part], names, fade_time: float) -> Rig:
         T_expression_neutral=T,
         fade_time=float(fade_time),
         n_neutral=n,
+        camera=base.cloud.camera,
     )
 
 

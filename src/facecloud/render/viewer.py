@@ -792,6 +792,6 @@ def rig_viewer_html(
         "radius_max": r_max,
         "fps": 15.0,
         "background": [float(v) for v in background],
-        "view": _initial_view(shown, lo, hi, azimuth, elevation, roll),
+        "view": _initial_view(shown, lo, hi, azimuth, elevation, roll, rig.camera),
     }
     return _fill(data, title)
