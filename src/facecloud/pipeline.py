@@ -47,6 +47,7 @@ from facecloud.local.colour import ColourLandmarks
 from facecloud.local.motion import both_ways
 from facecloud.preprocess import preprocess
 from facecloud.preprocess.denoise import planes
+from facecloud.registration.head import HeadAndTorso, head_and_torso
 from facecloud.registration.result import unreliable
 from facecloud.registration.starts import landmark_start
 
@@ -201,7 +202,7 @@ def keyframe_rng(seed: int, cloud: PointCloud) -> np.random.Generator:
     return np.random.default_rng([seed, *np.frombuffer(digest, dtype=np.uint32).tolist()])
 
 
-def align(
+def global_motion(
     source: PointCloud,
     target: PointCloud,
     config: Config,
@@ -210,32 +211,34 @@ def align(
     *,
     force: bool = False,
     what: str = "source and target",
-) -> NDArray[np.float64]:
-    """Global face motion ``T_target_source`` (4, 4): the registration stage (eq. 1).
+) -> HeadAndTorso:
+    """The global face motion of a prepared pair: the registration stage (eq. 1).
 
-    With colour landmarks on both (``landmarks``, each in its own cloud's
-    frame) their robust Kabsch fit
-    (:func:`facecloud.registration.starts.landmark_start`) is the first
-    restart when the centroid start's result is not satisfactory.
-    Raises :class:`~facecloud.errors.AlignmentError` when the result is not
-    satisfactory (:func:`alignment_problem`: too low a fitness or too large an
-    inlier RMSE for ``config.registration``), unless ``force``; then, and when
-    ICP stopped at ``max_iterations`` with a satisfactory fit, it warns
-    (``UserWarning``, one line naming ``what``) and returns the motion.
+    The head's rigid motion ``T_target_source`` and, on head-and-shoulders scans, the
+    torso's, blended across the neck
+    (:func:`facecloud.registration.head.head_and_torso`; beyond the paper). With colour
+    landmarks on both (``landmarks``, each in its own cloud's frame) their robust Kabsch
+    fit (:func:`facecloud.registration.starts.landmark_start`) is the head's first
+    restart when its first start's result is not satisfactory.
+    Raises :class:`~facecloud.errors.AlignmentError` when the head's motion is not
+    satisfactory (:func:`alignment_problem`: too low a fitness or too large an inlier
+    RMSE for ``config.registration``), unless ``force``; then, and when ICP stopped at
+    ``max_iterations`` with a satisfactory fit, it warns (``UserWarning``, one line
+    naming ``what``) and returns the motion.
     """
     start = _landmark_start(landmarks)
     guesses = () if start is None else (start,)
     try:
-        result = registration.align(source, target, config.registration, rng=rng, guesses=guesses)
+        motion = head_and_torso(source, target, config.registration, rng=rng, guesses=guesses)
     except DegenerateError as exc:  # "source shape cannot be aligned uniquely": of which pair
         raise about(exc, what) from None
+    result = motion.head
     problem = alignment_problem(result, config.registration)
     if problem is not None and not force:
         raise AlignmentError(
             f"{what}: the global face motion is unreliable ({problem}); the scans may not "
-            "show the same face, overlap too little, or show shoulders the head turned on "
-            "(crop to the head: [preprocess] crop_radius, e.g. 110 for mm) (--force, or "
-            "force=True, goes on anyway)",
+            "show the same face or overlap too little (--force, or force=True, goes on "
+            "anyway)",
             result,
         )
     if problem is not None:
@@ -247,7 +250,23 @@ def align(
             f"{result.inlier_rmse / max(result.spacing, 1e-300):.2f} spacings)",
             stacklevel=2,
         )
-    return np.asarray(result.T_target_source, dtype=np.float64)
+    return motion
+
+
+def align(
+    source: PointCloud,
+    target: PointCloud,
+    config: Config,
+    rng: np.random.Generator | None = None,
+    landmarks: tuple[Landmarks, Landmarks] | None = None,
+    *,
+    force: bool = False,
+    what: str = "source and target",
+) -> NDArray[np.float64]:
+    """The head's motion ``T_target_source`` (4, 4) of :func:`global_motion` (same arguments,
+    same errors and warnings)."""
+    motion = global_motion(source, target, config, rng, landmarks, force=force, what=what)
+    return np.asarray(motion.T_target_source, dtype=np.float64)
 
 
 def alignment_problem(
@@ -336,15 +355,17 @@ def segment(
     mc = config.morph
     digests = _digest(source), _digest(target)
     same = digests[0] == digests[1]  # a scan morphed with itself
-    T = (
-        align(source, target, config, as_rng(rng), landmarks, force=force, what=what)
+    motion = (
+        global_motion(source, target, config, as_rng(rng), landmarks, force=force, what=what)
         if T_target_source is None
-        else np.asarray(T_target_source, float)
+        else None
     )
+    T = motion.T_target_source if motion is not None else np.asarray(T_target_source, float)
     T_source_target = np.linalg.inv(T)
     tgt = target.transform(T_source_target)  # work in the source's head frame
     if (source.colors is None) != (target.colors is None):
         source, tgt = source.replace(colors=None), tgt.replace(colors=None)
+    starts = (None, None) if motion is None else motion.starts(source, tgt)
     marks = _landmarks_in(landmarks, T_source_target)
     spacing = median_spacing(tgt.xyz, neighbours=None if neighbours is None else neighbours[1])
     tgt_tree = None
@@ -354,12 +375,12 @@ def segment(
         with ThreadPoolExecutor(max_workers=2) as pool:  # one index each, for every stage
             indexes = tuple(pool.map(KDTreeIndex, (source.xyz, tgt.xyz)))
         (fwd, landed), (bwd, back) = both_ways(
-            source, tgt, config.match, config.landmarks, mc, rng, marks, neighbours, indexes
+            source, tgt, config.match, config.landmarks, mc, rng, marks, neighbours, indexes, starts
         )
         extra = backward(tgt, bwd, back, landed, source, spacing, mc, indexes[0].tree)
         tgt_tree = indexes[1].tree
     else:
-        fwd, landed = _local(source, tgt, config, rng, marks, neighbours)
+        fwd, landed = _local(source, tgt, config, rng, marks, neighbours, starts)
         extra = target_only(source, tgt, fwd, landed, config.match, mc, spacing)
     swap = radius = None
     with ThreadPoolExecutor(max_workers=1) as pool:  # beside this thread
@@ -419,12 +440,14 @@ def match(
     _check_units(src, tgt, neighbours=(nb_src, nb_tgt))
     lms = _load_landmarks(config, 2)
     pair = _pair_landmarks(None if lms is None else lms[:2], (p_src.landmarks, p_tgt.landmarks))
-    T = align(src, tgt, config, gen, pair, force=force)
+    motion = global_motion(src, tgt, config, gen, pair, force=force)
+    T = motion.T_target_source
     tgt_s = tgt.transform(np.linalg.inv(T))
     if (src.colors is None) != (tgt_s.colors is None):
         src, tgt_s = src.replace(colors=None), tgt_s.replace(colors=None)
     marks = _landmarks_in(pair, np.linalg.inv(T))
-    fwd, landed = _local(src, tgt_s, config, gen, marks, (nb_src, nb_tgt))
+    starts = motion.starts(src, tgt_s)
+    fwd, landed = _local(src, tgt_s, config, gen, marks, (nb_src, nb_tgt), starts)
     return MatchResult(
         kept=kept,
         target_xyz=landed @ T[:3, :3].T + T[:3, 3],
@@ -641,10 +664,10 @@ def frame_times(n_keyframes: int, n_frames: int) -> NDArray[np.float64]:
 # -- checks and helpers ---------------------------------------------------------------
 
 
-def _local(src, tgt, config: Config, rng, landmarks, neighbours):
+def _local(src, tgt, config: Config, rng, landmarks, neighbours, starts=(None, None)):
     """:func:`facecloud.local.local_motion` with this config's sections."""
     return local_motion(
-        src, tgt, config.match, config.landmarks, config.morph, rng, landmarks, neighbours
+        src, tgt, config.match, config.landmarks, config.morph, rng, landmarks, neighbours, starts
     )
 
 

@@ -361,18 +361,20 @@ def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: s
     of :func:`facecloud.pipeline.segment` (the same calls in the same order, so the same
     generator gives the same result)."""
     from facecloud.local.blanks import target_only, vanishing
-    from facecloud.pipeline import _landmarks_in, _local, align
+    from facecloud.pipeline import _landmarks_in, _local, global_motion
 
     source, target = base.cloud, expr.cloud
-    T = align(source, target, config, gen, landmarks, force=force, what=what)
+    motion = global_motion(source, target, config, gen, landmarks, force=force, what=what)
+    T = motion.T_target_source
     T_source_target = np.linalg.inv(T)
     tgt = target.transform(T_source_target)
     if (source.colors is None) != (tgt.colors is None):
         source, tgt = source.replace(colors=None), tgt.replace(colors=None)
+    starts = motion.starts(source, tgt)
     marks = _landmarks_in(landmarks, T_source_target)
     neighbours = (base.neighbours, expr.neighbours)
     spacing = median_spacing(tgt.xyz, neighbours=expr.neighbours)
-    fwd, landed = _local(source, tgt, config, gen, marks, neighbours)
+    fwd, landed = _local(source, tgt, config, gen, marks, neighbours, starts)
     extra = target_only(source, tgt, fwd, landed, config.match, config.morph, spacing)
     vanish = vanishing(landed, tgt, spacing, config.morph)
     radii = None

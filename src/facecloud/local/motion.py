@@ -95,6 +95,7 @@ def local_motion(
     rng: np.random.Generator | int | None = None,
     landmarks: tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]] | None = None,
     neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] | None = None,
+    starts: tuple[PointCloud | None, PointCloud | None] = (None, None),
 ) -> tuple[LocalMap, NDArray[np.float64]]:
     """The local motion of ``src`` onto ``tgt`` (same frame, the rigid motion removed).
 
@@ -102,7 +103,11 @@ def local_motion(
     ``interpolation``: eq. 3's width ``h`` and eq. 2's ``weights``.
     ``landmarks``: from a file (source's, target's: name -> (3,) in this
     frame), missing names detected. ``neighbours``: the normals stage's k-NN
-    graphs (source's, target's; the point itself first), reused.
+    graphs (source's, target's; the point itself first), reused. ``starts``: the
+    source's and the target's points (same orders, this frame) where the global motion
+    puts them when it is not one rigid motion, or None
+    (:meth:`facecloud.registration.head.HeadAndTorso.starts`); the searches start there,
+    the increments stay relative to ``src`` (and ``tgt``).
 
     With ``match.symmetric`` (beyond the paper) the motion is estimated both
     ways and each source point's guess is :func:`fuse`'s mean of the forward
@@ -115,12 +120,15 @@ def local_motion(
     """
     _check_method(match)
     if not match.symmetric:
-        return _one_way(src, tgt, match, detection, interpolation, rng, landmarks, neighbours)[:2]
+        return _one_way(
+            src, tgt, match, detection, interpolation, rng, landmarks, neighbours, start=starts[0]
+        )[:2]
     args = (src, tgt, match, detection, interpolation, rng, landmarks, neighbours)
     with ThreadPoolExecutor(max_workers=2) as pool:
-        (fwd, landed, again), (bwd, back, _) = _estimates(pool, *args)
+        (fwd, landed, again), (bwd, back, _) = _estimates(pool, *args, starts=starts)
     guess = fuse(src.xyz, landed, fwd.weight, tgt.xyz, back, bwd.weight, again.spacing)
-    return again(src.replace(xyz=guess))  # the target's last search is not needed here
+    # the target's last search is not needed here
+    return again((src if starts[0] is None else starts[0]).replace(xyz=guess))
 
 
 ONE_WAY_AT_A_TIME = 2_500_000
@@ -139,11 +147,13 @@ def both_ways(
     landmarks: tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]] | None = None,
     neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] | None = None,
     indexes: tuple[KDTreeIndex, KDTreeIndex] | None = None,
+    starts: tuple[PointCloud | None, PointCloud | None] = (None, None),
 ) -> tuple[tuple[LocalMap, NDArray[np.float64]], tuple[LocalMap, NDArray[np.float64]]]:
     """The local motion of ``src`` onto ``tgt`` and that of ``tgt`` onto ``src``.
 
     Arguments as for :func:`local_motion`; ``indexes``: k-d tree indexes of
-    ``src.xyz`` and ``tgt.xyz``, built when not given. Returns ``((forward, landed),
+    ``src.xyz`` and ``tgt.xyz``, built when not given; ``starts`` as for
+    :func:`local_motion`. Returns ``((forward, landed),
     (backward, back))``: the increments and landings (n, 3) of the source's
     points and those (m, 3) of the target's. With ``match.symmetric`` (beyond
     the paper) each is :func:`fuse`'s mean of its own estimate and the inverse
@@ -157,16 +167,17 @@ def both_ways(
     # directions' working arrays at once for a large pair (the same results either way)
     workers = 1 if len(src) + len(tgt) > ONE_WAY_AT_A_TIME else 2
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        (fwd, landed, again_f), (bwd, back, again_b) = _estimates(pool, *args)
+        (fwd, landed, again_f), (bwd, back, again_b) = _estimates(pool, *args, starts=starts)
         if not match.symmetric:
             return (fwd, landed), (bwd, back)
 
-        def fused(again, cloud, own, own_w, other, there, there_w):
+        def fused(again, cloud, start, own, own_w, other, there, there_w):
             guess = fuse(cloud.xyz, own, own_w, other.xyz, there, there_w, again.spacing)
-            return again(cloud.replace(xyz=guess))
+            return again((cloud if start is None else start).replace(xyz=guess))
 
-        f = pool.submit(fused, again_f, src, landed, fwd.weight, tgt, back, bwd.weight)
-        b = pool.submit(fused, again_b, tgt, back, bwd.weight, src, landed, fwd.weight)
+        s0, s1 = starts
+        f = pool.submit(fused, again_f, src, s0, landed, fwd.weight, tgt, back, bwd.weight)
+        b = pool.submit(fused, again_b, tgt, s1, back, bwd.weight, src, landed, fwd.weight)
         return f.result(), b.result()
 
 
@@ -178,10 +189,20 @@ def _check_method(match: MatchConfig) -> None:
 
 
 def _estimates(
-    pool, src, tgt, match, detection, interpolation, rng, landmarks, neighbours, indexes=None
+    pool,
+    src,
+    tgt,
+    match,
+    detection,
+    interpolation,
+    rng,
+    landmarks,
+    neighbours,
+    indexes=None,
+    starts=(None, None),
 ):
     """:func:`_one_way` of ``src`` onto ``tgt`` and of ``tgt`` onto ``src``, in ``pool``'s
-    two threads.
+    two threads; ``starts``: each direction's ``start``.
 
     With ``match.symmetric`` each stops before its last search (``final=False``),
     which comes after :func:`fuse`.
@@ -209,7 +230,7 @@ def _estimates(
         ),
     ]
     each = (indexes, indexes[::-1])  # (the way's source, its target)
-    return list(pool.map(lambda a, ix: _one_way(*a, indexes=ix), ways, each))
+    return list(pool.map(lambda a, ix, st: _one_way(*a, indexes=ix, start=st), ways, each, starts))
 
 
 def fuse(
@@ -286,6 +307,7 @@ def _one_way(
     final=True,
     found=None,
     indexes=None,
+    start=None,
 ):
     """The motion of ``src`` onto ``tgt`` alone: (increments, landing (n, 3), :class:`_Search`).
 
@@ -294,13 +316,18 @@ def _one_way(
     are the confidences): the estimate :func:`fuse` averages before the last search.
     ``found``: the pair's detected landmarks (:func:`~facecloud.local.partition.detected`);
     ``indexes``: k-d tree indexes of ``src.xyz`` and ``tgt.xyz`` (built when not given).
+    ``start``: ``src`` moved by the global motion (see :func:`local_motion`), or None.
     """
     source_index, index = indexes or (None, KDTreeIndex(tgt.xyz))  # index: every pass's
     source_tree = None if source_index is None else source_index.tree
     cons = constraints(src, tgt, match, detection, landmarks, found, source_tree)
     nb_src, nb_tgt = neighbours or (None, None)
     sp = median_spacing(src.xyz, neighbours=nb_src)
-    deformed = METHODS[match.method](src, tgt, match, cons, sp, (source_index, index), rng)
+    if start is None:
+        deformed = METHODS[match.method](src, tgt, match, cons, sp, (source_index, index), rng)
+    else:  # the method's guess from the start (its own source index: the points moved)
+        deformed = METHODS[match.method](start, tgt, match, cons, sp, (None, index), rng)
+        deformed = start if deformed is None else deformed
     labels = None if cons is None else cons.labels
     shared = dict(labels=labels, spacing=sp, target_index=index, target_neighbours=nb_tgt)
     h = interpolation.h

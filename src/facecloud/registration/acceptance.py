@@ -1,11 +1,6 @@
 """Is the global face motion built on the same face? The head, and the test judged on it.
 
-:func:`head_of` finds the head of a head-and-shoulders scan from its geometry: in the
-sensor's frame (image rows run down the body) the cloud's width, row band by row band
-below the nose tip (:func:`~facecloud.preprocess.region.face_centre`), narrows at the
-neck and widens at the shoulders; the head is every point above the narrowest band
-before the shoulders. A scan without a camera, or without shoulders in view, is all
-head.
+:func:`~facecloud.registration.head.head_of` finds the head of a head-and-shoulders scan.
 
 :func:`acceptance` aligns the source's head onto the target (robust point-to-plane ICP,
 :func:`~facecloud.registration.align`) and measures how the moved head lies on the
@@ -25,59 +20,12 @@ from numpy.typing import NDArray
 
 from facecloud.cloud import PointCloud
 from facecloud.config import RegistrationConfig
+from facecloud.registration.head import head_of
 from facecloud.registration.result import RegistrationResult
 from facecloud.registration.starts import align
 from facecloud.registration.target import PreparedTarget, prepare_target
 
 __all__ = ["Acceptance", "acceptance", "head_of", "verdict"]
-
-SHOULDER_RATIO = 1.5
-"""a band this much wider than the narrowest band above it is the shoulders"""
-BAND_SPACINGS = 3.0
-"""height of the row bands the width is measured over, in the cloud's median spacings"""
-
-
-def head_of(cloud: PointCloud, spacing: float | None = None) -> NDArray[np.intp]:
-    """Indices (m,) intp ascending of the head's points: those above the neck.
-
-    The width of a band is the spread (5th to 95th percentile) of the sensor-frame x
-    over its points; bands of ``BAND_SPACINGS`` spacings run from the nose tip's row
-    down. The shoulders begin at the first band wider than ``SHOULDER_RATIO`` times the
-    narrowest band above it; the neck is that narrowest band, and the head every point
-    above the neck band's middle. Without a camera, or with no band that wide, every
-    point is head.
-    """
-    from facecloud.preprocess.region import face_centre
-
-    n = len(cloud)
-    if cloud.camera is None or n < 100:
-        return np.arange(n, dtype=np.intp)
-    if spacing is None:
-        from scipy.spatial import cKDTree
-
-        d, _ = cKDTree(cloud.xyz).query(cloud.xyz, k=2, workers=-1)
-        spacing = float(np.median(d[:, 1]))
-    T = np.linalg.inv(cloud.camera.T_cloud_camera)
-    cam = cloud.xyz @ T[:3, :3].T + T[:3, 3]
-    nose = face_centre(cloud) @ T[:3, :3].T + T[:3, 3]
-    band = BAND_SPACINGS * spacing
-    y0 = nose[1]
-    idx = np.floor((cam[:, 1] - y0) / band).astype(np.int64)
-    narrowest, neck = np.inf, None
-    for b in range(0, int(idx.max()) + 1):
-        x = cam[idx == b, 0]
-        if len(x) < 10:
-            continue
-        lo, hi = np.percentile(x, [5, 95])
-        width = hi - lo
-        if width > SHOULDER_RATIO * narrowest:
-            break
-        if width < narrowest:
-            narrowest, neck = width, b
-    else:
-        return np.arange(n, dtype=np.intp)
-    cut = y0 + (neck + 0.5) * band
-    return np.flatnonzero(cam[:, 1] <= cut).astype(np.intp)
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,0 +1,238 @@
+"""The head apart from the shoulders: two rigid motions, blended across the neck.
+
+On a head-and-shoulders scan a head that turns or tilts leaves the shoulders where they
+were, and one rigid motion cannot fit both. :func:`head_and_torso` fits each its own
+(eq. 1, :func:`~facecloud.registration.align`):
+
+* the **head** (:func:`head_weight` >= 0.5: the points above the narrowest width band
+  between the nose tip and the shoulders, in the sensor frame) onto the whole target,
+  first start its centroid on the target head's centroid. This is the face's global
+  motion ``T_target_source``: the one the frames interpolate rigidly (eq. 1) and the one
+  its reliability is judged on;
+* the **torso** (the other points) onto the target's torso, first start the head's motion,
+  then the identity (a torso the sensor saw in one place).
+
+:class:`HeadAndTorso` blends them with each point's head weight, 1 on the head and 0 on the
+torso through a smoothstep ``BLEND_BANDS`` bands wide about the neck's cut, as linear blend
+skinning does: :meth:`HeadAndTorso.starts` moves each scan's points, in the source's head
+frame, to where the torso's motion relative to the head's puts them, the start the local
+motion searches from (beyond the paper: its global motion is one rigid motion).
+
+A scan without a camera, or without shoulders in view (no band ``SHOULDER_RATIO`` times
+wider than the narrowest above it), is all head: the motion is the whole cloud's, as
+:func:`~facecloud.registration.align` returns it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from facecloud.cloud import PointCloud
+from facecloud.config import RegistrationConfig
+from facecloud.registration.result import RegistrationResult, unreliable
+from facecloud.registration.starts import align
+from facecloud.registration.target import prepare_target
+
+__all__ = ["HeadAndTorso", "head_and_torso", "head_of", "head_weight"]
+
+SHOULDER_RATIO = 1.5
+"""a band this much wider than the narrowest band above it is the shoulders"""
+BAND_SPACINGS = 3.0
+"""height of the row bands the width is measured over, in the cloud's median spacings"""
+BLEND_BANDS = 4.0
+"""width of the head weight's ramp from 1 to 0 about the neck's cut, in bands"""
+MIN_PART = 200
+"""a head or torso of fewer points is not fitted on its own"""
+
+
+def head_weight(cloud: PointCloud, spacing: float | None = None) -> NDArray[np.float64] | None:
+    """Each point's share of the head's motion, (n,) float64 in [0, 1]; None: all head.
+
+    The width of a band is the spread (5th to 95th percentile) of the sensor-frame x
+    over its points; bands of ``BAND_SPACINGS`` spacings run from the nose tip's row
+    (:func:`~facecloud.preprocess.region.face_centre`) down. The shoulders begin at the
+    first band wider than ``SHOULDER_RATIO`` times the narrowest band above it; the neck
+    is that narrowest band and its middle row the cut. The weight is a smoothstep of the
+    sensor-frame row, 1 above ``cut - BLEND_BANDS / 2`` bands and 0 below ``cut +
+    BLEND_BANDS / 2`` (image rows run down the body); 0.5 at the cut. None without a
+    camera, with fewer than 100 points, or with no band that wide.
+    """
+    from facecloud.preprocess.region import face_centre
+
+    n = len(cloud)
+    if cloud.camera is None or n < 100:
+        return None
+    if spacing is None:
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(cloud.xyz).query(cloud.xyz, k=2, workers=-1)
+        spacing = float(np.median(d[:, 1]))
+    T = np.linalg.inv(cloud.camera.T_cloud_camera)
+    rows = cloud.xyz @ T[1, :3] + T[1, 3]  # sensor-frame y: down the image
+    y0 = float(face_centre(cloud) @ T[1, :3] + T[1, 3])
+    band = BAND_SPACINGS * spacing
+    x = cloud.xyz @ T[0, :3]
+    idx = np.floor((rows - y0) / band).astype(np.int64)
+    narrowest, neck = np.inf, None
+    for b in range(0, int(idx.max()) + 1):
+        xb = x[idx == b]
+        if len(xb) < 10:
+            continue
+        lo, hi = np.percentile(xb, [5, 95])
+        width = hi - lo
+        if width > SHOULDER_RATIO * narrowest:
+            break
+        if width < narrowest:
+            narrowest, neck = width, b
+    else:
+        return None
+    cut = y0 + (neck + 0.5) * band
+    half = 0.5 * BLEND_BANDS * band
+    s = np.clip((cut + half - rows) / (2.0 * half), 0.0, 1.0)
+    return s * s * (3.0 - 2.0 * s)
+
+
+def head_of(cloud: PointCloud, spacing: float | None = None) -> NDArray[np.intp]:
+    """Indices (m,) intp ascending of the head's points: :func:`head_weight` >= 0.5 (every
+    point when the cloud is all head)."""
+    w = head_weight(cloud, spacing)
+    if w is None:
+        return np.arange(len(cloud), dtype=np.intp)
+    return np.flatnonzero(w >= 0.5).astype(np.intp)
+
+
+@dataclass(frozen=True, eq=False)
+class HeadAndTorso:
+    """The global motion of a head-and-shoulders pair.
+
+    Attributes
+    ----------
+    head : RegistrationResult
+        The head's motion ``T_target_source`` (source frame -> target frame); the whole
+        cloud's when either scan is all head.
+    torso : RegistrationResult or None
+        The torso's motion, fitted on the torsos alone; None when either scan is all head
+        or the torso's fit is unreliable (the torso then moves with the head).
+    source_weight, target_weight : (n,), (m,) float64 or None
+        :func:`head_weight` of each scan (None: all head).
+    """
+
+    head: RegistrationResult
+    torso: RegistrationResult | None = None
+    source_weight: NDArray[np.float64] | None = None
+    target_weight: NDArray[np.float64] | None = None
+
+    @property
+    def T_target_source(self) -> NDArray[np.float64]:
+        """(4, 4) the head's motion: the face's global motion."""
+        return self.head.T_target_source
+
+    @property
+    def articulated(self) -> bool:
+        """True when the torso has a motion of its own."""
+        return self.torso is not None
+
+    def starts(
+        self, source: PointCloud, target: PointCloud
+    ) -> tuple[PointCloud | None, PointCloud | None]:
+        """Where the local motion starts each scan from, both in the source's head frame.
+
+        ``source``: the source scan (its own frame, which is the source's head frame);
+        ``target``: the target scan moved into the source's head frame
+        (``T_target_source``'s inverse applied). Each point moves by the torso's motion
+        relative to the head's, ``D = T_head^-1 T_torso`` (the target's by ``D^-1``),
+        in proportion to its torso weight ``1 - w``: ``x + (1 - w) (D x - x)``; normals
+        the same way, renormalised. Returns (None, None) when not :attr:`articulated`.
+        """
+        if self.torso is None:
+            return None, None
+        D = np.linalg.inv(self.head.T_target_source) @ self.torso.T_target_source
+        return (
+            _blend(source, self.source_weight, D),
+            _blend(target, self.target_weight, np.linalg.inv(D)),
+        )
+
+
+def _blend(cloud: PointCloud, weight: NDArray[np.float64], D: NDArray[np.float64]) -> PointCloud:
+    a = (1.0 - weight)[:, None]
+    xyz = cloud.xyz + a * (cloud.xyz @ (D[:3, :3] - np.eye(3)).T + D[:3, 3])
+    if cloud.normals is None:
+        return cloud.replace(xyz=xyz)
+    n = cloud.normals + a * (cloud.normals @ (D[:3, :3] - np.eye(3)).T)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    return cloud.replace(xyz=xyz, normals=n)
+
+
+def head_and_torso(
+    source: PointCloud,
+    target: PointCloud,
+    config: RegistrationConfig | None = None,
+    *,
+    rng: np.random.Generator | int | None = None,
+    guesses=(),
+    spacings: tuple[float | None, float | None] = (None, None),
+) -> HeadAndTorso:
+    """The head's and the torso's rigid motions of ``source`` onto ``target``.
+
+    Parameters
+    ----------
+    source, target : PointCloud
+        Prepared scans (normals present), each in its own frame.
+    config : RegistrationConfig
+        The ICP's settings, for both parts.
+    rng : Generator, seed or None
+        Drives the sampling; the torso's fit draws after the head's.
+    guesses : (4, 4) arrays
+        Starts of the head's fit tried when its first is not satisfactory (e.g. the colour
+        landmarks' Kabsch start).
+    spacings : (float or None, float or None)
+        The scans' median spacings when known.
+
+    Returns
+    -------
+    HeadAndTorso
+        When either scan is all head (:func:`head_weight` None), or either part has
+        fewer than ``MIN_PART`` points, exactly ``align(source, target, config, rng=rng,
+        guesses=guesses)`` as its head and no torso.
+
+    Raises
+    ------
+    InputError, DegenerateError
+        What :func:`~facecloud.registration.align` raises for the head (the whole cloud).
+    """
+    from facecloud.cloud import as_rng
+    from facecloud.errors import DegenerateError
+
+    cfg = config or RegistrationConfig()
+    gen = as_rng(rng)
+    ws, wt = head_weight(source, spacings[0]), head_weight(target, spacings[1])
+    parts = None
+    if ws is not None and wt is not None:
+        hs, ht = ws >= 0.5, wt >= 0.5
+        if min(hs.sum(), (~hs).sum(), ht.sum(), (~ht).sum()) >= MIN_PART:
+            parts = hs, ht
+    if parts is None:
+        return HeadAndTorso(align(source, target, cfg, rng=gen, guesses=guesses))
+    hs, ht = parts
+    whole = prepare_target(target, denoise_k=cfg.denoise_k)
+    head_src = source.select(np.flatnonzero(hs))
+    init = np.eye(4)
+    init[:3, 3] = target.xyz[ht].mean(axis=0) - head_src.xyz.mean(axis=0)
+    head = align(head_src, whole, cfg, init=init, rng=gen, guesses=guesses)
+    try:
+        torso = align(
+            source.select(np.flatnonzero(~hs)),
+            target.select(np.flatnonzero(~ht)),
+            cfg,
+            init=head.T_target_source,
+            rng=gen,
+            guesses=(np.eye(4),),
+        )
+    except DegenerateError:  # a torso that leaves a motion free (a flat shirt): with the head
+        torso = None
+    if torso is not None and unreliable(torso, cfg) is not None:
+        torso = None
+    return HeadAndTorso(head, torso, ws, wt)
