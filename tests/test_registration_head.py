@@ -1,0 +1,90 @@
+"""The head apart from the shoulders: the head weight and the two rigid motions."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from conftest import DATA, need
+from facecloud.config import Config
+from facecloud.io import read
+from facecloud.pipeline import prepare
+from facecloud.registration import align
+from facecloud.registration.head import HeadAndTorso, head_and_torso, head_weight
+from facecloud.registration.motion import rotation_angle_deg
+from facecloud.registration.result import RegistrationResult
+from test_registration_acceptance import bust
+
+
+def test_head_weight_is_one_on_the_face_zero_on_the_shoulders(rng):
+    cloud, neck = bust(rng)
+    w = head_weight(cloud)
+    y = cloud.xyz[:, 1]
+    assert w is not None and w.shape == (len(cloud),)
+    assert np.all((w >= 0.0) & (w <= 1.0))
+    assert np.all(w[y < 60.0] == 1.0)  # the face
+    assert np.all(w[y > 250.0] == 0.0)  # the chest
+    order = np.argsort(y)
+    assert np.all(np.diff(w[order]) <= 1e-12)  # falls monotonically down the body
+    ramp = (w > 0.0) & (w < 1.0)
+    assert abs(np.median(y[ramp]) - neck) < 40.0  # the ramp sits on the neck
+
+
+def test_head_weight_none_without_camera_or_shoulders(rng):
+    cloud, _ = bust(rng)
+    assert head_weight(cloud.replace(camera=None)) is None
+    assert head_weight(cloud.select(np.flatnonzero(cloud.xyz[:, 1] < 150.0))) is None
+
+
+def _result(T) -> RegistrationResult:
+    return RegistrationResult(
+        T_target_source=np.asarray(T, float),
+        converged=True,
+        iterations=1,
+        fitness=1.0,
+        inlier_rmse=0.0,
+        correspondences=np.zeros((0, 2), np.intp),
+        spacing=1.0,
+    )
+
+
+def test_starts_move_each_point_by_its_torso_share(rng):
+    cloud, _ = bust(rng)
+    w = head_weight(cloud)
+    c, s = np.cos(0.3), np.sin(0.3)
+    T_head = np.eye(4)
+    T_head[:3, :3] = [[1, 0, 0], [0, c, -s], [0, s, c]]
+    T_head[:3, 3] = [5.0, -3.0, 2.0]
+    T_torso = np.eye(4)
+    T_torso[:3, 3] = [1.0, 2.0, 3.0]
+    motion = HeadAndTorso(_result(T_head), _result(T_torso), w, w)
+    src, tgt = motion.starts(cloud, cloud)
+    D = np.linalg.inv(T_head) @ T_torso
+    moved = cloud.xyz @ D[:3, :3].T + D[:3, 3]
+    head, torso = w == 1.0, w == 0.0
+    np.testing.assert_allclose(src.xyz[head], cloud.xyz[head])
+    np.testing.assert_allclose(src.xyz[torso], moved[torso], atol=1e-9)
+    Di = np.linalg.inv(D)
+    np.testing.assert_allclose(tgt.xyz[torso], cloud.xyz[torso] @ Di[:3, :3].T + Di[:3, 3])
+    mid = ~head & ~torso
+    expect = cloud.xyz + (1.0 - w)[:, None] * (moved - cloud.xyz)
+    np.testing.assert_allclose(src.xyz[mid], expect[mid], atol=1e-9)
+    assert HeadAndTorso(_result(T_head)).starts(cloud, cloud) == (None, None)
+
+
+def test_a_nod_with_the_shoulders_still():
+    """07RI3W42UF nods up (~27 deg) with the shoulders in view: the whole cloud's one motion
+    follows the shoulders; the head's finds the nod and the torso's stays near still."""
+    d = need(DATA / "rap3df" / "subject_07RI3W42UF")
+    cfg = Config()
+    a, b = (
+        prepare(read(d / f"{c}_depth.png"), cfg, np.random.default_rng(0))[0]
+        for c in ("front", "up")
+    )
+    whole = align(a, b, cfg.registration, rng=0)
+    motion = head_and_torso(a, b, cfg.registration, rng=0)
+    assert motion.articulated
+    head = rotation_angle_deg(motion.head.T_target_source)
+    torso = rotation_angle_deg(motion.torso.T_target_source)
+    assert 20.0 < head < 35.0 and torso < 5.0
+    assert rotation_angle_deg(whole.T_target_source) < 20.0
+    assert motion.head.fitness > whole.fitness + 0.1
