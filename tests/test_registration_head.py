@@ -88,3 +88,47 @@ def test_a_nod_with_the_shoulders_still():
     assert 20.0 < head < 35.0 and torso < 5.0
     assert rotation_angle_deg(whole.T_target_source) < 20.0
     assert motion.head.fitness > whole.fitness + 0.1
+
+
+def test_colour_distance_judges_the_session(rng):
+    from facecloud.cloud import PointCloud
+    from facecloud.config import RegistrationConfig
+    from facecloud.pipeline import colour_problem
+    from facecloud.registration.result import colour_distance
+
+    xyz = rng.normal(size=(2000, 3))
+    skin = np.clip(rng.normal([0.8, 0.6, 0.5], 0.05, (2000, 3)), 0, 1)
+    a = PointCloud(xyz, colors=skin)
+    same = PointCloud(xyz[::-1], colors=np.clip(skin[::-1] + rng.normal(0, 0.01, skin.shape), 0, 1))
+    other = PointCloud(xyz, colors=np.clip(skin * [0.5, 0.6, 1.2], 0, 1))  # other light, shirt
+    cfg = RegistrationConfig()
+    assert colour_distance(a.colors, a.colors) == 0.0
+    assert colour_distance(a.colors, same.colors) < 0.1
+    assert colour_distance(a.colors, other.colors) > 0.9
+    assert np.isnan(colour_distance(a.colors, None))
+    assert colour_problem(a, same, cfg) is None
+    assert "max_colour_distance 0.24" in colour_problem(a, other, cfg)
+    assert colour_problem(a, other.replace(colors=None), cfg) is None  # not judged
+    assert colour_problem(a, other, RegistrationConfig(max_colour_distance=1.0)) is None
+
+
+def test_two_people_refused_before_the_icp():
+    """Two people's fronts whose rigid fit passes (bench_acceptance: 1NDPQ4Y -> 0SZZJUV, head
+    fitness over 0.5) are refused on their colours; --force goes on with a warning."""
+    import pytest
+
+    from facecloud.errors import AlignmentError
+    from facecloud.pipeline import global_motion
+
+    root = DATA / "rap3df"
+    cfg = Config()
+    a, b = (
+        prepare(
+            read(need(root / f"subject_{s}" / "front_depth.png")), cfg, np.random.default_rng(0)
+        )[0]
+        for s in ("1NDPQ4Y", "0SZZJUV")
+    )
+    with pytest.raises(AlignmentError, match=r"different people or sessions.*max_colour_distance"):
+        global_motion(a, b, cfg, np.random.default_rng(0))
+    with pytest.warns(UserWarning, match="max_colour_distance"):
+        global_motion(a, b, cfg, np.random.default_rng(0), force=True)

@@ -278,6 +278,11 @@ class RegistrationConfig:
         "a result with a larger inlier RMSE (target spacings) is not satisfactory: try another start",
         allowed="(0, inf)",
     )
+    max_colour_distance: float = setting(
+        0.24,
+        "scans whose colour histograms differ by more are refused as different people or sessions (total variation of 8^3 RGB bins, 0-1; 1 = off; scans without colour: not judged)",
+        allowed="[0, 1]",
+    )
     max_restarts: int = setting(
         4,
         "extra starts (principal axes, head turns, nods) refined at most (count)",

@@ -48,7 +48,7 @@ from facecloud.local.motion import both_ways
 from facecloud.preprocess import preprocess
 from facecloud.preprocess.denoise import planes
 from facecloud.registration.head import HeadAndTorso, head_and_torso
-from facecloud.registration.result import unreliable
+from facecloud.registration.result import colour_distance, unreliable
 from facecloud.registration.starts import landmark_start
 
 __all__ = [
@@ -60,7 +60,9 @@ __all__ = [
     "alignment_problem",
     "animate",
     "colour_landmarks",
+    "colour_problem",
     "frame_times",
+    "global_motion",
     "keyframe_rng",
     "keyframe_seed",
     "match",
@@ -220,12 +222,21 @@ def global_motion(
     landmarks on both (``landmarks``, each in its own cloud's frame) their robust Kabsch
     fit (:func:`facecloud.registration.starts.landmark_start`) is the head's first
     restart when its first start's result is not satisfactory.
-    Raises :class:`~facecloud.errors.AlignmentError` when the head's motion is not
-    satisfactory (:func:`alignment_problem`: too low a fitness or too large an inlier
-    RMSE for ``config.registration``), unless ``force``; then, and when ICP stopped at
+    Raises :class:`~facecloud.errors.AlignmentError` when the scans' colours differ
+    (:func:`colour_problem`, checked first) or the head's motion is not satisfactory
+    (:func:`alignment_problem`: too low a fitness or too large an inlier RMSE for
+    ``config.registration``), unless ``force``; then, and when ICP stopped at
     ``max_iterations`` with a satisfactory fit, it warns (``UserWarning``, one line
     naming ``what``) and returns the motion.
     """
+    refused = colour_problem(source, target, config.registration)
+    if refused is not None and not force:  # before any ICP: the session's colours differ
+        raise AlignmentError(
+            f"{what}: the scans look like different people or sessions ({refused}); "
+            "--force (or force=True) goes on anyway"
+        )
+    if refused is not None:
+        warnings.warn(f"{what}: {refused}, forced", stacklevel=2)
     start = _landmark_start(landmarks)
     guesses = () if start is None else (start,)
     try:
@@ -270,11 +281,33 @@ def align(
 
 
 def alignment_problem(
-    result: registration.RegistrationResult, config: RegistrationConfig
+    result: registration.RegistrationResult,
+    config: RegistrationConfig,
+    source: PointCloud | None = None,
+    target: PointCloud | None = None,
 ) -> str | None:
     """Why a registration result is too poor to build on, or None: the one decision,
-    :func:`facecloud.registration.result.unreliable` (also the restarts' criterion)."""
-    return unreliable(result, config)
+    :func:`facecloud.registration.result.unreliable` (also the restarts' criterion), and,
+    given the two scans, :func:`colour_problem`."""
+    problems = [unreliable(result, config)]
+    if source is not None and target is not None:
+        problems.insert(0, colour_problem(source, target, config))
+    return "; ".join(p for p in problems if p) or None
+
+
+def colour_problem(
+    source: PointCloud, target: PointCloud, config: RegistrationConfig
+) -> str | None:
+    """Why two scans do not look like one person in one session, or None: their
+    :func:`~facecloud.registration.result.colour_distance` above ``config.max_colour_distance``.
+    Scans without colour are not judged (None)."""
+    d = colour_distance(source.colors, target.colors)
+    if not d > config.max_colour_distance:  # NaN: no colour on one
+        return None
+    return (
+        f"colour histograms {d:.2f} apart > [registration] max_colour_distance "
+        f"{config.max_colour_distance:g}"
+    )
 
 
 def _landmark_start(landmarks) -> NDArray[np.float64] | None:

@@ -77,7 +77,7 @@ def align_cmd(
     if out is not None:
         with atomic_open(out, "w") as f:
             f.write(json.dumps(summary, indent=2) + "\n")
-    problem = alignment_problem(result, cfg)
+    problem = alignment_problem(result, cfg, *clouds)
     if problem is None and not result.converged:
         problem = f"ICP did not converge in {result.iterations} iterations"
     if problem is not None:

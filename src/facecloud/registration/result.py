@@ -14,7 +14,7 @@ from facecloud.registration.motion import rotation_angle_deg
 from facecloud.registration.sampling import Source
 from facecloud.registration.target import PreparedTarget, workers
 
-__all__ = ["RegistrationResult", "finish", "unreliable"]
+__all__ = ["RegistrationResult", "colour_distance", "finish", "unreliable"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -150,3 +150,26 @@ def unreliable(result: RegistrationResult, config: RegistrationConfig) -> str | 
             f"{config.max_rmse_spacings:g}"
         )
     return "; ".join(problems) or None
+
+
+COLOUR_BINS = 8
+"""bins per RGB channel of :func:`colour_distance`'s histograms"""
+
+
+def colour_distance(a: NDArray[np.float64] | None, b: NDArray[np.float64] | None) -> float:
+    """Total-variation distance between two scans' colour histograms, in [0, 1]; NaN when
+    either has no colour.
+
+    ``a`` (n, 3), ``b`` (m, 3): RGB in [0, 1]. Each histogram has ``COLOUR_BINS`` bins per
+    channel over every point, normalised to sum 1; the distance is half the sum of the
+    absolute differences (0 = the same distribution, 1 = disjoint). It measures the capture
+    session (skin, hair, clothes, light) rather than the face's shape: over the ten RAP3DF
+    people's prepared scans, same-face pairs 0.06-0.22, two people's fronts 0.22-0.74
+    (``benchmarks/bench_acceptance.py --appearance``).
+    """
+    if a is None or b is None or not len(a) or not len(b):
+        return float("nan")
+    edges = [(0.0, 1.0)] * 3
+    ha, _ = np.histogramdd(np.clip(a, 0.0, 1.0), bins=COLOUR_BINS, range=edges)
+    hb, _ = np.histogramdd(np.clip(b, 0.0, 1.0), bins=COLOUR_BINS, range=edges)
+    return float(0.5 * np.abs(ha / ha.sum() - hb / hb.sum()).sum())
