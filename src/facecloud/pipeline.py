@@ -48,7 +48,7 @@ from facecloud.local.motion import both_ways
 from facecloud.preprocess import preprocess
 from facecloud.preprocess.denoise import planes
 from facecloud.registration.head import HeadAndTorso, head_and_torso
-from facecloud.registration.result import colour_distance, unreliable
+from facecloud.registration.result import colour_distance, seen_fitness, unreliable
 from facecloud.registration.starts import landmark_start
 
 __all__ = [
@@ -213,6 +213,7 @@ def global_motion(
     *,
     force: bool = False,
     what: str = "source and target",
+    neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] | None = None,
 ) -> HeadAndTorso:
     """The global face motion of a prepared pair: the registration stage (eq. 1).
 
@@ -221,7 +222,8 @@ def global_motion(
     (:func:`facecloud.registration.head.head_and_torso`; beyond the paper). With colour
     landmarks on both (``landmarks``, each in its own cloud's frame) their robust Kabsch
     fit (:func:`facecloud.registration.starts.landmark_start`) is the head's first
-    restart when its first start's result is not satisfactory.
+    restart when its first start's result is not satisfactory. ``neighbours``: the
+    normals stage's k-NN graphs (source's, target's), for the spacings.
     Raises :class:`~facecloud.errors.AlignmentError` when the scans' colours differ
     (:func:`colour_problem`, checked first) or the head's motion is not satisfactory
     (:func:`alignment_problem`: too low a fitness or too large an inlier RMSE for
@@ -240,11 +242,18 @@ def global_motion(
     start = _landmark_start(landmarks)
     guesses = () if start is None else (start,)
     try:
-        motion = head_and_torso(source, target, config.registration, rng=rng, guesses=guesses)
+        nb = neighbours or (None, None)
+        spacings = tuple(
+            None if g is None else median_spacing(c.xyz, neighbours=g)
+            for c, g in zip((source, target), nb, strict=True)
+        )
+        motion = head_and_torso(
+            source, target, config.registration, rng=rng, guesses=guesses, spacings=spacings
+        )
     except DegenerateError as exc:  # "source shape cannot be aligned uniquely": of which pair
         raise about(exc, what) from None
     result = motion.head
-    problem = alignment_problem(result, config.registration)
+    problem = unreliable(result, config.registration, seen=motion.seen)
     if problem is not None and not force:
         raise AlignmentError(
             f"{what}: the global face motion is unreliable ({problem}); the scans may not "
@@ -288,10 +297,16 @@ def alignment_problem(
 ) -> str | None:
     """Why a registration result is too poor to build on, or None: the one decision,
     :func:`facecloud.registration.result.unreliable` (also the restarts' criterion), and,
-    given the two scans, :func:`colour_problem`."""
-    problems = [unreliable(result, config)]
-    if source is not None and target is not None:
-        problems.insert(0, colour_problem(source, target, config))
+    given the two scans ``result`` moved and was moved onto, :func:`colour_problem` and,
+    when the fitness is below ``min_fitness``, the fitness over the source points the
+    target's sensor sees (:func:`~facecloud.registration.result.seen_fitness`) in its
+    place, as :func:`global_motion` judges."""
+    if source is None or target is None:
+        return unreliable(result, config)
+    seen = None
+    if result.fitness < config.min_fitness:
+        seen = seen_fitness(result, source, target, config)
+    problems = [colour_problem(source, target, config), unreliable(result, config, seen)]
     return "; ".join(p for p in problems if p) or None
 
 
@@ -389,7 +404,16 @@ def segment(
     digests = _digest(source), _digest(target)
     same = digests[0] == digests[1]  # a scan morphed with itself
     motion = (
-        global_motion(source, target, config, as_rng(rng), landmarks, force=force, what=what)
+        global_motion(
+            source,
+            target,
+            config,
+            as_rng(rng),
+            landmarks,
+            force=force,
+            what=what,
+            neighbours=neighbours,
+        )
         if T_target_source is None
         else None
     )
@@ -473,7 +497,7 @@ def match(
     _check_units(src, tgt, neighbours=(nb_src, nb_tgt))
     lms = _load_landmarks(config, 2)
     pair = _pair_landmarks(None if lms is None else lms[:2], (p_src.landmarks, p_tgt.landmarks))
-    motion = global_motion(src, tgt, config, gen, pair, force=force)
+    motion = global_motion(src, tgt, config, gen, pair, force=force, neighbours=(nb_src, nb_tgt))
     T = motion.T_target_source
     tgt_s = tgt.transform(np.linalg.inv(T))
     if (src.colors is None) != (tgt_s.colors is None):

@@ -364,7 +364,10 @@ def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: s
     from facecloud.pipeline import _landmarks_in, _local, global_motion
 
     source, target = base.cloud, expr.cloud
-    motion = global_motion(source, target, config, gen, landmarks, force=force, what=what)
+    neighbours = (base.neighbours, expr.neighbours)
+    motion = global_motion(
+        source, target, config, gen, landmarks, force=force, what=what, neighbours=neighbours
+    )
     T = motion.T_target_source
     T_source_target = np.linalg.inv(T)
     tgt = target.transform(T_source_target)
@@ -372,7 +375,6 @@ def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: s
         source, tgt = source.replace(colors=None), tgt.replace(colors=None)
     starts = motion.starts(source, tgt)
     marks = _landmarks_in(landmarks, T_source_target)
-    neighbours = (base.neighbours, expr.neighbours)
     spacing = median_spacing(tgt.xyz, neighbours=expr.neighbours)
     fwd, landed = _local(source, tgt, config, gen, marks, neighbours, starts)
     extra = target_only(source, tgt, fwd, landed, config.match, config.morph, spacing)

@@ -16,12 +16,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from facecloud.cloud import PointCloud
 from facecloud.config import RegistrationConfig
 from facecloud.registration.head import head_of
-from facecloud.registration.result import RegistrationResult
+from facecloud.registration.result import RegistrationResult, seen_by
 from facecloud.registration.starts import align
 from facecloud.registration.target import PreparedTarget, prepare_target
 
@@ -127,33 +126,6 @@ def acceptance(
         vfit,
         vmed,
     )
-
-
-def seen_by(
-    target: PointCloud, xyz: NDArray[np.float64], normals: NDArray[np.float64] | None
-) -> NDArray[np.bool_]:
-    """(m,) bool: which points (target frame) the target's sensor would see on its scan:
-    facing the sensor (normal within 75 deg of the ray back to it) and projecting within
-    1.5 pixels of a target point's pixel. All True without a camera."""
-    from scipy.spatial import cKDTree
-
-    if target.camera is None:
-        return np.ones(len(xyz), dtype=bool)
-    cam = target.camera
-    T = np.linalg.inv(cam.T_cloud_camera)
-
-    def uv(p):
-        c = p @ T[:3, :3].T + T[:3, 3]
-        z = np.maximum(c[:, 2], 1e-9)
-        return np.column_stack([cam.fx * c[:, 0] / z + cam.cx, cam.fy * c[:, 1] / z + cam.cy])
-
-    d, _ = cKDTree(uv(target.xyz)).query(uv(xyz), distance_upper_bound=1.5, workers=-1)
-    ok = np.isfinite(d)
-    if normals is not None:
-        ray = cam.position - xyz
-        ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-300)
-        ok &= np.einsum("ij,ij->i", normals, ray) >= np.cos(np.radians(75.0))
-    return ok
 
 
 def verdict(

@@ -30,9 +30,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from facecloud.cloud import PointCloud
+from facecloud.cloud import PointCloud, median_spacing
 from facecloud.config import RegistrationConfig
-from facecloud.registration.result import RegistrationResult, unreliable
+from facecloud.registration.result import RegistrationResult, seen_fitness, unreliable
 from facecloud.registration.starts import align
 from facecloud.registration.target import prepare_target
 
@@ -46,6 +46,8 @@ BLEND_BANDS = 4.0
 """width of the head weight's ramp from 1 to 0 about the neck's cut, in bands"""
 MIN_PART = 200
 """a head or torso of fewer points is not fitted on its own"""
+SAMPLE = 4000
+"""about this many points (an even subsample) find the nose tip's row"""
 
 
 def head_weight(cloud: PointCloud, spacing: float | None = None) -> NDArray[np.float64] | None:
@@ -58,21 +60,23 @@ def head_weight(cloud: PointCloud, spacing: float | None = None) -> NDArray[np.f
     is that narrowest band and its middle row the cut. The weight is a smoothstep of the
     sensor-frame row, 1 above ``cut - BLEND_BANDS / 2`` bands and 0 below ``cut +
     BLEND_BANDS / 2`` (image rows run down the body); 0.5 at the cut. None without a
-    camera, with fewer than 100 points, or with no band that wide.
+    camera, with fewer than 100 points, or with no band that wide. The nose tip comes
+    from an even subsample of about ``SAMPLE`` points; ``spacing`` (the median spacing)
+    is estimated when not given (:func:`~facecloud.cloud.median_spacing`).
     """
     from facecloud.preprocess.region import face_centre
 
     n = len(cloud)
     if cloud.camera is None or n < 100:
         return None
+    # the nose tip from an even subsample: its precision (a few mm) is well within a
+    # band, at a fraction of the cost of every point's neighbours
+    few = cloud.select(np.arange(0, n, max(1, n // SAMPLE)))
     if spacing is None:
-        from scipy.spatial import cKDTree
-
-        d, _ = cKDTree(cloud.xyz).query(cloud.xyz, k=2, workers=-1)
-        spacing = float(np.median(d[:, 1]))
+        spacing = median_spacing(cloud.xyz)
     T = np.linalg.inv(cloud.camera.T_cloud_camera)
     rows = cloud.xyz @ T[1, :3] + T[1, 3]  # sensor-frame y: down the image
-    y0 = float(face_centre(cloud) @ T[1, :3] + T[1, 3])
+    y0 = float(face_centre(few) @ T[1, :3] + T[1, 3])
     band = BAND_SPACINGS * spacing
     x = cloud.xyz @ T[0, :3]
     idx = np.floor((rows - y0) / band).astype(np.int64)
@@ -118,12 +122,17 @@ class HeadAndTorso:
         or the torso's fit is unreliable (the torso then moves with the head).
     source_weight, target_weight : (n,), (m,) float64 or None
         :func:`head_weight` of each scan (None: all head).
+    seen : float or None
+        When ``head.fitness`` is below ``min_fitness``: the head's fitness over its points
+        the target's sensor sees (:func:`~facecloud.registration.result.seen_fitness`),
+        what the motion is judged on then; else None.
     """
 
     head: RegistrationResult
     torso: RegistrationResult | None = None
     source_weight: NDArray[np.float64] | None = None
     target_weight: NDArray[np.float64] | None = None
+    seen: float | None = None
 
     @property
     def T_target_source(self) -> NDArray[np.float64]:
@@ -196,7 +205,8 @@ def head_and_torso(
     HeadAndTorso
         When either scan is all head (:func:`head_weight` None), or either part has
         fewer than ``MIN_PART`` points, exactly ``align(source, target, config, rng=rng,
-        guesses=guesses)`` as its head and no torso.
+        guesses=guesses)`` as its head and no torso. ``seen`` is computed when the head's
+        fitness is below ``config.min_fitness``.
 
     Raises
     ------
@@ -214,10 +224,17 @@ def head_and_torso(
         hs, ht = ws >= 0.5, wt >= 0.5
         if min(hs.sum(), (~hs).sum(), ht.sum(), (~ht).sum()) >= MIN_PART:
             parts = hs, ht
-    if parts is None:
-        return HeadAndTorso(align(source, target, cfg, rng=gen, guesses=guesses))
-    hs, ht = parts
     whole = prepare_target(target, denoise_k=cfg.denoise_k)
+
+    def seen(result: RegistrationResult, moving: PointCloud) -> float | None:
+        if result.fitness >= cfg.min_fitness:
+            return None
+        return seen_fitness(result, moving, target, cfg, whole.tree)
+
+    if parts is None:
+        res = align(source, whole, cfg, rng=gen, guesses=guesses)
+        return HeadAndTorso(res, seen=seen(res, source))
+    hs, ht = parts
     head_src = source.select(np.flatnonzero(hs))
     init = np.eye(4)
     init[:3, 3] = target.xyz[ht].mean(axis=0) - head_src.xyz.mean(axis=0)
@@ -235,4 +252,4 @@ def head_and_torso(
         torso = None
     if torso is not None and unreliable(torso, cfg) is not None:
         torso = None
-    return HeadAndTorso(head, torso, ws, wt)
+    return HeadAndTorso(head, torso, ws, wt, seen(head, head_src))

@@ -8,13 +8,21 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from facecloud.cloud import PointCloud
 from facecloud.config import RegistrationConfig
 from facecloud.registration.icp import Run
 from facecloud.registration.motion import rotation_angle_deg
 from facecloud.registration.sampling import Source
 from facecloud.registration.target import PreparedTarget, workers
 
-__all__ = ["RegistrationResult", "colour_distance", "finish", "unreliable"]
+__all__ = [
+    "RegistrationResult",
+    "colour_distance",
+    "finish",
+    "seen_by",
+    "seen_fitness",
+    "unreliable",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,12 +135,16 @@ def finish(
     )
 
 
-def unreliable(result: RegistrationResult, config: RegistrationConfig) -> str | None:
+def unreliable(
+    result: RegistrationResult, config: RegistrationConfig, seen: float | None = None
+) -> str | None:
     """Why a registration result is too poor to build on, or None when it is satisfactory.
 
     The one decision on a global face motion: the restarts of
     :func:`~facecloud.registration.align` run while it is not None, and ``morph``,
-    ``match``, ``align`` and ``batch`` refuse on it (exit 2, unless ``--force``).
+    ``match``, ``align`` and ``batch`` refuse on it (exit 2, unless ``--force``), there
+    with ``seen``, the fitness over the source points the target's sensor sees
+    (:func:`seen_fitness`), in place of ``result.fitness``.
     Satisfactory: ``fitness >= config.min_fitness`` and ``inlier_rmse <=
     config.max_rmse_spacings`` target spacings. The text names the values and the
     ``[registration]`` settings. Measured over same-face and different-person pairs of
@@ -140,10 +152,9 @@ def unreliable(result: RegistrationResult, config: RegistrationConfig) -> str | 
     """
     rmse = result.inlier_rmse / max(result.spacing, 1e-300)
     problems = []
-    if result.fitness < config.min_fitness:
-        problems.append(
-            f"fitness {result.fitness:.2f} < [registration] min_fitness {config.min_fitness:g}"
-        )
+    fitness, name = (result.fitness, "fitness") if seen is None else (seen, "seen fitness")
+    if fitness < config.min_fitness:
+        problems.append(f"{name} {fitness:.2f} < [registration] min_fitness {config.min_fitness:g}")
     if rmse > config.max_rmse_spacings:
         problems.append(
             f"inlier RMSE {rmse:.2f} spacings > [registration] max_rmse_spacings "
@@ -173,3 +184,62 @@ def colour_distance(a: NDArray[np.float64] | None, b: NDArray[np.float64] | None
     ha, _ = np.histogramdd(np.clip(a, 0.0, 1.0), bins=COLOUR_BINS, range=edges)
     hb, _ = np.histogramdd(np.clip(b, 0.0, 1.0), bins=COLOUR_BINS, range=edges)
     return float(0.5 * np.abs(ha / ha.sum() - hb / hb.sum()).sum())
+
+
+def seen_by(
+    target: PointCloud, xyz: NDArray[np.float64], normals: NDArray[np.float64] | None
+) -> NDArray[np.bool_]:
+    """(m,) bool: which points (target frame) the target's sensor would see on its scan:
+    facing the sensor (normal within 75 deg of the ray back to it) and projecting within
+    1.5 pixels of a target point's pixel. All True without a camera."""
+    from scipy.spatial import cKDTree
+
+    if target.camera is None:
+        return np.ones(len(xyz), dtype=bool)
+    cam = target.camera
+    T = np.linalg.inv(cam.T_cloud_camera)
+
+    def uv(p):
+        c = p @ T[:3, :3].T + T[:3, 3]
+        z = np.maximum(c[:, 2], 1e-9)
+        return np.column_stack([cam.fx * c[:, 0] / z + cam.cx, cam.fy * c[:, 1] / z + cam.cy])
+
+    d, _ = cKDTree(uv(target.xyz)).query(uv(xyz), distance_upper_bound=1.5, workers=-1)
+    ok = np.isfinite(d)
+    if normals is not None:
+        ray = cam.position - xyz
+        ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-300)
+        ok &= np.einsum("ij,ij->i", normals, ray) >= np.cos(np.radians(75.0))
+    return ok
+
+
+def seen_fitness(
+    result: RegistrationResult,
+    source: PointCloud,
+    target: PointCloud,
+    config: RegistrationConfig,
+    tree=None,
+) -> float:
+    """The share of the moved source points the target's sensor sees (:func:`seen_by`) that
+    lie within ``config.min_correspondence_spacings`` target spacings of a target point.
+
+    A head turned 40 deg shows the target's sensor a cheek the source's never saw: over
+    every source point the fitness of a right motion falls with the turn, over the points
+    the target could show it does not. ``result.fitness`` when the target has no camera or
+    sees none of them. ``source`` is the cloud ``result`` moved, ``target`` the cloud it
+    was moved onto (normals used when present); ``tree``: a ``cKDTree`` of ``target.xyz``.
+    """
+    from scipy.spatial import cKDTree
+
+    if target.camera is None:
+        return result.fitness
+    T = result.T_target_source
+    moved = source.xyz @ T[:3, :3].T + T[:3, 3]
+    normals = None if source.normals is None else source.normals @ T[:3, :3].T
+    seen = seen_by(target, moved, normals)
+    if not seen.any():
+        return result.fitness
+    tree = cKDTree(target.xyz) if tree is None else tree
+    d_end = config.min_correspondence_spacings * result.spacing
+    d, _ = tree.query(moved[seen], distance_upper_bound=d_end, workers=-1)
+    return float(np.isfinite(d).mean())
