@@ -18,10 +18,12 @@ every ordered pair of two people's fronts ("different"). Each keyframe is prepar
 * ``verdict``: :func:`facecloud.pipeline.acceptance` (what ``morph``, ``match``, ``align``
   and ``batch`` decide on).
 
-``--appearance``: instead, statistics that need no alignment, on the raw scans: ``hist``, the
-total-variation distance between the two scans' colour histograms (8 x 8 x 8 RGB bins, every
-point), and ``landmarks``, the median distance (mm) between the two scans' colour face-mesh
-points (MediaPipe, ``facecloud.local.colour``) after their robust Kabsch fit
+``--appearance``: instead, statistics that need no alignment: ``hist``, the total-variation
+distance between the two prepared scans' colour histograms
+(``facecloud.registration.result.colour_distance``: 8 x 8 x 8 RGB bins, every point; what
+``morph`` refuses on above ``[registration] max_colour_distance``), and, with mediapipe
+installed, ``landmarks``, the median distance (mm) between the two raw scans' colour
+face-mesh points (``facecloud.local.colour``) after their robust Kabsch fit
 (``registration.starts.landmark_start``).
 
 ``--combinations acc.json``: from a saved run, a logistic fit on the tuning rows (same vs
@@ -121,25 +123,26 @@ def direction(src, tgt, cfg: Config) -> dict:
     return row
 
 
-def histogram(cloud) -> np.ndarray:
-    h, _ = np.histogramdd(cloud.colors, bins=8, range=[(0.0, 1.0)] * 3)
-    return h.ravel() / h.sum()
-
-
 def appearance(subjects: list[str]) -> list[dict]:
     """``hist`` and ``landmarks`` (see the module's docstring) for every direction's pair."""
     import dataclasses
+    import importlib.util
 
     from facecloud.local.colour import detect_colour_landmarks
+    from facecloud.registration.result import colour_distance
     from facecloud.registration.starts import landmark_start
 
-    lc = dataclasses.replace(Config().landmarks, colour="on")
+    cfg = Config()
+    lc = dataclasses.replace(cfg.landmarks, colour="on")
+    faces = importlib.util.find_spec("mediapipe") is not None
     cache: dict = {}
 
     def scan(subject: str, capture: str):
         if (subject, capture) not in cache:
             cloud = read(DATA / "rap3df" / subject / f"{capture}_depth.png")
-            cache[subject, capture] = (histogram(cloud), detect_colour_landmarks(cloud, lc))
+            prepared = prepare(cloud, cfg, np.random.default_rng(0))[0]
+            marks = detect_colour_landmarks(cloud, lc) if faces else None
+            cache[subject, capture] = (prepared.colors, marks)
         return cache[subject, capture]
 
     pairs = [("same", part(s), (s, "front"), (s, c)) for s in subjects for c in captures(s)[1:]]
@@ -149,9 +152,9 @@ def appearance(subjects: list[str]) -> list[dict]:
             pairs.append(("different", pt, (s, "front"), (o, "front")))
     rows = []
     for kind, pt, a, b in pairs:
-        (ha, la), (hb, lb) = scan(*a), scan(*b)
+        (ca, la), (cb, lb) = scan(*a), scan(*b)
         row = {"kind": kind, "part": pt, "case": f"{a[0][8:]} {a[1]}->{b[0][8:]} {b[1]}"}
-        row["hist"] = 0.5 * float(np.abs(ha - hb).sum())
+        row["hist"] = colour_distance(ca, cb)
         row["landmarks"] = float("nan")
         if la is not None and lb is not None:
             _, i, j = np.intersect1d(la.dense_index, lb.dense_index, return_indices=True)
@@ -159,15 +162,20 @@ def appearance(subjects: list[str]) -> list[dict]:
             moved = la.dense[i] @ T[:3, :3].T + T[:3, 3]
             row["landmarks"] = float(np.median(np.linalg.norm(moved - lb.dense[j], axis=1)))
         rows.append(row)
-    print("\n| kind | part | pairs | hist | landmarks (mm) |\n|---|---|---|---|---|")
+    limit = cfg.registration.max_colour_distance
+    print(
+        f"\n| kind | part | pairs | hist | refused at max_colour_distance {limit:g} "
+        "| landmarks (mm) |\n|---|---|---|---|---|---|"
+    )
     for kind in ("same", "different"):
         for pt in ("tuning", "validation", "mixed"):
             g = [r for r in rows if r["kind"] == kind and r["part"] == pt]
             if g:
                 lm = [r["landmarks"] for r in g if np.isfinite(r["landmarks"])]
+                refused = sum(r["hist"] > limit for r in g)
                 print(
                     f"| {kind} | {pt} | {len(g)} | {quantiles([r['hist'] for r in g])} "
-                    f"| {quantiles(lm)} ({len(lm)} with a face on both) |"
+                    f"| {refused} | {quantiles(lm)} ({len(lm)} with a face on both) |"
                 )
     print("\n(each statistic: min / 10 % / median / 90 % / max)")
     return rows

@@ -5,12 +5,12 @@ were, and one rigid motion cannot fit both. :func:`head_and_torso` fits each its
 (eq. 1, :func:`~facecloud.registration.align`):
 
 * the **head** (:func:`head_weight` >= 0.5: the points above the narrowest width band
-  between the nose tip and the shoulders, in the sensor frame) onto the whole target,
-  first start its centroid on the target head's centroid. This is the face's global
+  between the nose tip and the shoulders, in the sensor frame) onto the target's head and
+  neck (weight above 0), first start its centroid on the target head's centroid. This is the face's global
   motion ``T_target_source``: the one the frames interpolate rigidly (eq. 1) and the one
   its reliability is judged on;
-* the **torso** (the other points) onto the target's torso, first start the head's motion,
-  then the identity (a torso the sensor saw in one place).
+* the **torso** (the other points) onto the target's torso, first start the identity (a
+  torso the sensor saw in one place), then the head's motion (a sensor that moved).
 
 :class:`HeadAndTorso` blends them with each point's head weight, 1 on the head and 0 on the
 torso through a smoothstep ``BLEND_BANDS`` bands wide about the neck's cut, as linear blend
@@ -224,29 +224,32 @@ def head_and_torso(
         hs, ht = ws >= 0.5, wt >= 0.5
         if min(hs.sum(), (~hs).sum(), ht.sum(), (~ht).sum()) >= MIN_PART:
             parts = hs, ht
-    whole = prepare_target(target, denoise_k=cfg.denoise_k)
 
-    def seen(result: RegistrationResult, moving: PointCloud) -> float | None:
+    def seen(result: RegistrationResult, moving: PointCloud, tree=None) -> float | None:
         if result.fitness >= cfg.min_fitness:
             return None
-        return seen_fitness(result, moving, target, cfg, whole.tree)
+        return seen_fitness(result, moving, target, cfg, tree)
 
     if parts is None:
+        whole = prepare_target(target, denoise_k=cfg.denoise_k)
         res = align(source, whole, cfg, rng=gen, guesses=guesses)
-        return HeadAndTorso(res, seen=seen(res, source))
+        return HeadAndTorso(res, seen=seen(res, source, whole.tree))
     hs, ht = parts
+    # a head onto a head: the target's head and neck (its weight above 0), so that the
+    # restarts' turns and principal axes are the head's, not the shoulders'
+    top = prepare_target(target.select(np.flatnonzero(wt > 0.0)), denoise_k=cfg.denoise_k)
     head_src = source.select(np.flatnonzero(hs))
     init = np.eye(4)
     init[:3, 3] = target.xyz[ht].mean(axis=0) - head_src.xyz.mean(axis=0)
-    head = align(head_src, whole, cfg, init=init, rng=gen, guesses=guesses)
+    head = align(head_src, top, cfg, init=init, rng=gen, guesses=guesses)
     try:
         torso = align(
             source.select(np.flatnonzero(~hs)),
             target.select(np.flatnonzero(~ht)),
             cfg,
-            init=head.T_target_source,
+            init=np.eye(4),
             rng=gen,
-            guesses=(np.eye(4),),
+            guesses=(head.T_target_source,),
         )
     except DegenerateError:  # a torso that leaves a motion free (a flat shirt): with the head
         torso = None
