@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from facecloud.config import Config
-from facecloud.io.outputs import FrameWriter
+from facecloud.io.outputs import write_morph
 
 __all__ = ["DEMO_EXPRESSIONS", "DemoResult", "run_demo"]
 
@@ -98,12 +98,10 @@ def run_demo(
     needed = pipeline.segments_for(times, len(keyframes))
     animation = pipeline.animate(keyframes, config, rng, needed)
     frame_dir = out / "frames"
-    morphed = []
-    with FrameWriter(frame_dir, overwrite=True, motion=animation) as writer:
-        for t in times:
-            morphed.append(animation.frame(float(t)))  # kept: the renders below use them
-            writer.write(morphed[-1], float(t))
-    names = writer.names
+    morphed: list = []  # every frame, kept: the renders below use them
+    names = write_morph(
+        animation, times, frame_dir, overwrite=True, sinks=lambda _: [morphed]
+    ).names
     result.files += [frame_dir / n for n in names]
     result.files += [frame_dir / "frames.json", frame_dir / "motion.json"]
     log(f"morphed {len(morphed)} frames through {len(keyframes)} keyframes -> {frame_dir}")

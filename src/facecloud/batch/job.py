@@ -38,7 +38,7 @@ import shutil
 import socket
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -60,21 +60,22 @@ def morph_to_folder(
     config: Any,
     seed: int,
     folder: Path,
-    each_frame: Callable[[Any], None] | None = None,
+    sinks: Sequence[Any] = (),
 ) -> tuple[list[float], list[str], dict[str, float]]:
     """Every call of a job into facecloud's pipeline: read the keyframes, morph, write the frames.
 
     Writes ``folder/frame_0000.ply ...``, ``folder/frames.json``,
     ``folder/motion.json`` (and ``opacity.npz``, ``segments.npz``) exactly as ``facecloud morph KEYFRAMES --frames N | --at
-    T,... --seed SEED -c ...`` does (``config`` a :class:`~facecloud.config.Config`),
-    one frame at a time (memory does not grow with the frame count), calling
-    ``each_frame(cloud)`` with each frame in time order (every point, as rendered). Returns the frame times,
+    T,... --seed SEED -c ...`` does (``config`` a :class:`~facecloud.config.Config`;
+    :func:`facecloud.io.write_morph` into the existing ``folder``),
+    one frame at a time (memory does not grow with the frame count), giving each frame
+    in time order to every sink's ``append(cloud)`` (every point, as rendered). Returns the frame times,
     the frame files' names and the seconds spent reading, matching (the segments)
-    and making and writing the frames.
+    and making and writing the frames (the sinks' time included).
     """
     import numpy as np
 
-    from facecloud.io import FrameWriter, read
+    from facecloud.io import read, write_morph
     from facecloud.pipeline import animate, frame_times, segments_for
 
     clock = time.perf_counter()
@@ -84,14 +85,14 @@ def morph_to_folder(
     animation = animate(clouds, config, seed, segments_for(times, len(keyframes)))
     del clouds
     morph_s = time.perf_counter() - clock - read_s
-    with FrameWriter(
-        folder, motion=animation, in_place=True, all_points=config.morph.all_points
-    ) as writer:
-        for t in times:
-            cloud = animation.frame(float(t))
-            writer.write(cloud, float(t))
-            if each_frame is not None:
-                each_frame(cloud)
+    writer = write_morph(
+        animation,
+        times,
+        folder,
+        in_place=True,
+        all_points=config.morph.all_points,
+        sinks=lambda _folder: sinks,
+    )
     write_s = time.perf_counter() - clock - read_s - morph_s
     return times.tolist(), writer.names, {"read": read_s, "morph": morph_s, "write": write_s}
 
@@ -309,18 +310,9 @@ def _attempt(
 def _outputs(spec: dict[str, Any], tmp: Path, seconds: dict[str, float]) -> list[str]:
     """Frames, animations and viewer into ``tmp``; returns the file names written."""
     cfg = config_from_dict(spec["config"])
-    render_s = 0.0
     with contextlib.ExitStack() as stack:
         writers = [stack.enter_context(w) for w in _animation_writers(spec, tmp, cfg)]
-
-        def each_frame(cloud: Any) -> None:
-            nonlocal render_s
-            start = time.perf_counter()
-            image = writers[0].append(cloud)
-            for w in writers[1:]:
-                w.append_image(image)
-            render_s += time.perf_counter() - start
-
+        renders = _Renders(writers)
         _, names, steps = morph_to_folder(
             spec["keyframes"],
             spec["frames"],
@@ -328,12 +320,13 @@ def _outputs(spec: dict[str, Any], tmp: Path, seconds: dict[str, float]) -> list
             cfg,
             spec["seed"],
             tmp,
-            each_frame if writers else None,
+            [renders] if writers else [],
         )
         seconds.update(steps)
         start = time.perf_counter()
     if writers:
-        seconds["render"] = render_s + time.perf_counter() - start  # + closing (encoding) them
+        # + closing (encoding) them
+        seconds["render"] = renders.seconds + time.perf_counter() - start
     # opacity.npz when the frames fade (morph.crossfade, morph.fade_spacings), segments.npz
     # unless morph.all_points
     ramps = [f for f in ("opacity.npz", "segments.npz") if (tmp / f).is_file()]
@@ -344,6 +337,21 @@ def _outputs(spec: dict[str, Any], tmp: Path, seconds: dict[str, float]) -> list
         seconds["view"] = time.perf_counter() - start
         files.append(VIEWER)
     return files
+
+
+class _Renders:
+    """A frame sink rendering each frame once into every animation of a job (one settings)."""
+
+    def __init__(self, writers: list[Any]) -> None:
+        self.writers = writers
+        self.seconds = 0.0
+
+    def append(self, cloud: Any) -> None:
+        start = time.perf_counter()
+        image = self.writers[0].append(cloud)
+        for w in self.writers[1:]:
+            w.append_image(image)
+        self.seconds += time.perf_counter() - start
 
 
 def _animation_writers(spec: dict[str, Any], tmp: Path, cfg: Any) -> list[Any]:

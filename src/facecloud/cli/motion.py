@@ -325,35 +325,43 @@ def _check_disk_space(animation, times, folder: Path, out: Path, all_points: boo
 def _write_morph(
     animation, times, out, overwrite, renders, settings, bar, all_points=False
 ) -> list[int]:
-    """Make each frame, write it (and render it, every point) at once; returns the point
-    counts of the files."""
-    import contextlib
+    """Make each frame, write it (and render it, every point) at once
+    (:func:`facecloud.io.write_morph`); returns the point counts of the files."""
+    from facecloud.io import write_morph
 
-    from facecloud.io.outputs import FrameWriter
-
-    sizes = []
     report = bar.task("frames")
-    also = [inside for _, inside in renders if inside]
-    with contextlib.ExitStack() as stack:
-        writer = stack.enter_context(
-            FrameWriter(
-                out, overwrite=overwrite, motion=animation, all_points=all_points, also=also
-            )
-        )
+
+    def sinks(folder: Path) -> list:
+        _check_disk_space(animation, times, folder, out, all_points)
         anims = []
         if renders:
             from facecloud.render import AnimationWriter
 
-            for path, inside in renders:
-                target = writer.folder / inside if inside else path
-                anims.append(stack.enter_context(AnimationWriter(target, settings)))
-        _check_disk_space(animation, times, writer.folder, out, all_points)
-        for i, t in enumerate(times):
-            cloud = animation.frame(float(t))
-            writer.write(cloud, float(t))
-            for anim in anims:
-                anim.append(cloud)
-            sizes.append(writer.points[-1])
-            if report:
-                report(i + 1, len(times))
-    return sizes
+            anims = [
+                AnimationWriter(folder / inside if inside else path, settings)
+                for path, inside in renders
+            ]
+        return [*anims, _Progress(report, len(times))] if report else anims
+
+    also = [inside for _, inside in renders if inside]
+    writer = write_morph(
+        animation,
+        times,
+        out,
+        overwrite=overwrite,
+        all_points=all_points,
+        also=also,
+        sinks=sinks,
+    )
+    return writer.points
+
+
+class _Progress:
+    """A frame sink that reports ``report(frames done, total)``."""
+
+    def __init__(self, report, total: int) -> None:
+        self.report, self.total, self.done = report, total, 0
+
+    def append(self, cloud) -> None:
+        self.done += 1
+        self.report(self.done, self.total)

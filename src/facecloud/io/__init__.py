@@ -5,15 +5,22 @@ depth images, scan descriptors); ``write(cloud, path)`` writes PLY, PCD, NPZ
 or XYZ; ``read_range_image`` / ``from_depth`` backproject depth images and
 ``write_range_image`` writes a scan as one; ``load_mesh_ply`` / ``load_ict``
 read triangle meshes (vertices and triangles, not clouds);
-``describe`` summarises a cloud for ``facecloud info``; ``write_match`` and
-``write_frames`` write the pipeline's results. Every problem with an
+``describe`` summarises a cloud for ``facecloud info``; ``write_match``,
+``write_frames`` and ``write_morph`` (an animation's frames, as they are made) write
+the pipeline's results. Every problem with an
 input raises :class:`~facecloud.errors.InputError` (``FormatError`` for
 corrupt or lying files) with a message that names the file.
 """
 
 from facecloud.io.formats import READ_EXTENSIONS, WRITE_EXTENSIONS, read, write
 from facecloud.io.mesh import load_ict, load_mesh_ply
-from facecloud.io.outputs import FrameWriter, check_frame_folder, write_frames, write_match
+from facecloud.io.outputs import (
+    FrameWriter,
+    check_frame_folder,
+    write_frames,
+    write_match,
+    write_morph,
+)
 from facecloud.io.rangeimage import (
     find_siblings,
     from_depth,
@@ -41,5 +48,6 @@ __all__ = [
     "write",
     "write_frames",
     "write_match",
+    "write_morph",
     "write_range_image",
 ]

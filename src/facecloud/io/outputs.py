@@ -25,6 +25,7 @@ never a mixture of two runs.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -32,12 +33,12 @@ import shutil
 import socket
 import tempfile
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from os import PathLike
 from pathlib import Path
 from types import TracebackType
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -62,6 +63,7 @@ __all__ = [
     "segment_record",
     "write_frames",
     "write_match",
+    "write_morph",
 ]
 
 INDEX = "frames.json"
@@ -488,3 +490,71 @@ def write_frames(
         for cloud, t in zip(frames, ts, strict=True):
             writer.write(cloud, float(t))
     return writer.names
+
+
+def write_morph(
+    animation: Animation,
+    times: ArrayLike,
+    out_dir: str | PathLike[str],
+    *,
+    overwrite: bool = False,
+    in_place: bool = False,
+    all_points: bool = False,
+    also: Iterable[str] = (),
+    sinks: Callable[[Path], Iterable[Any]] | None = None,
+) -> FrameWriter:
+    """Make the frames of ``animation`` at ``times`` and write each as it is made: what
+    ``facecloud morph``, a batch job and the demo write (a :class:`FrameWriter` with ``motion``).
+
+    Parameters
+    ----------
+    animation : Animation
+        The morph (:func:`facecloud.pipeline.animate`); frame ``i`` is
+        ``animation.frame(times[i])``, its file :meth:`~facecloud.pipeline.Animation.frame_file`
+        (``all_points``: the frame as made).
+    times : (n,) float
+        Frame times in ``[0, K - 1]``, in the order the files are numbered.
+    out_dir : path
+        The morph folder (see the module docstring for its files).
+    overwrite, in_place, all_points, also
+        As for :class:`FrameWriter`.
+    sinks : callable, optional
+        Called once with :attr:`FrameWriter.folder` before the first frame; returns the
+        objects each frame is also given to, in time order, by ``sink.append(cloud)``
+        (every point, as :meth:`~facecloud.pipeline.Animation.frame` makes it). Sinks
+        that are context managers (:class:`facecloud.render.AnimationWriter`) are entered
+        there and exited before the folder is published, so a file one writes into the
+        folder arrives with the frames. An error raised by ``sinks`` or a sink leaves
+        ``out_dir`` as it was.
+
+    Returns
+    -------
+    FrameWriter
+        The closed writer: ``names``, ``points`` (point count of each file), ``times`` and
+        ``camera`` of the frames written.
+
+    Raises
+    ------
+    OutputError
+        ``out_dir`` cannot hold a morph (:func:`check_frame_folder`).
+    """
+    ts = np.atleast_1d(np.asarray(times, dtype=np.float64))
+    writer = FrameWriter(
+        out_dir,
+        overwrite=overwrite,
+        motion=animation,
+        in_place=in_place,
+        all_points=all_points,
+        also=also,
+    )
+    with writer, contextlib.ExitStack() as stack:
+        outs = [] if sinks is None else list(sinks(writer.folder))
+        for sink in outs:
+            if isinstance(sink, contextlib.AbstractContextManager):
+                stack.enter_context(sink)
+        for t in ts:
+            cloud = animation.frame(float(t))
+            writer.write(cloud, float(t))
+            for sink in outs:
+                sink.append(cloud)
+    return writer
