@@ -11,7 +11,9 @@ The pipeline, one module per stage, in the order data flows::
     render        surfel splatting, animations, HTML viewer
     rig           new expressions as linear mixes of captured ones (beyond the paper)
 
-``pipeline`` composes them; ``cli`` is the ``facecloud`` command.
+``pipeline`` composes them with the settings of ``config``; ``cli`` is the ``facecloud``
+command. Beside the pipeline: ``synthetic`` (a procedural face scanned by a simulated
+sensor, with exact truth: tests, benchmarks, ``demo``) and ``batch`` (many morphs on Dask).
 """
 
 from __future__ import annotations

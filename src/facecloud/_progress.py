@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 
@@ -46,3 +47,19 @@ def progress_bar(
     return Progress(
         *columns, console=Console(stderr=True) if console is None else console, transient=transient
     )
+
+
+def track(items: Sequence[Any], label: str, show: bool) -> Iterator[Any]:
+    """``items`` in order, with a :func:`progress_bar` labelled ``label`` (done / total, elapsed,
+    time left) while they are consumed, when ``show`` and stderr is a terminal."""
+    if not show:
+        yield from items
+        return
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    if not console.is_terminal:  # no bar (and no stray blank lines) in logs and pipes
+        yield from items
+        return
+    with progress_bar(console=console) as bar:
+        yield from bar.track(items, total=len(items), description=label)

@@ -17,12 +17,20 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from facecloud.errors import InputError
+from facecloud.errors import InputError, optional_import
 
 if TYPE_CHECKING:
     from scipy.spatial import cKDTree
 
-__all__ = ["Camera", "PointCloud", "as_points", "as_rng", "median_spacing", "surfel_radii"]
+__all__ = [
+    "Camera",
+    "PointCloud",
+    "as_points",
+    "as_rng",
+    "median_spacing",
+    "radii_from_distances",
+    "surfel_radii",
+]
 
 
 def as_points(values: ArrayLike, name: str = "xyz", dim: int = 3) -> NDArray[np.float64]:
@@ -249,7 +257,7 @@ class PointCloud:
 
     def to_open3d(self) -> Any:
         """An ``open3d.geometry.PointCloud`` (needs the optional ``open3d`` package)."""
-        o3d = _optional_import("open3d", "facecloud[bench]")
+        o3d = optional_import("open3d", "facecloud[bench]")
         # Open3D's pybind11 converter refuses read-only arrays: hand it copies
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.xyz.copy()))
         if self.normals is not None:
@@ -268,7 +276,7 @@ class PointCloud:
 
     def to_trimesh(self) -> Any:
         """A ``trimesh.PointCloud`` with 8-bit RGBA colours (needs the optional ``trimesh``)."""
-        trimesh = _optional_import("trimesh", "facecloud[interop]")
+        trimesh = optional_import("trimesh", "facecloud[interop]")
         colors = None
         if self.colors is not None:
             rgb = np.round(self.colors * 255).astype(np.uint8)
@@ -322,11 +330,26 @@ def surfel_radii(
     else:
         tree = cKDTree(pts) if tree is None else tree
         d, _ = tree.query(pts, k=k + 1, workers=-1)
-    return scale * _radii_from_distances(d)
+    return scale * radii_from_distances(d)
 
 
-def _radii_from_distances(d: NDArray[np.float64]) -> NDArray[np.float64]:
-    """:func:`surfel_radii` from sorted neighbour distances ``d`` (n, k+1), column 0 the point itself."""
+def radii_from_distances(d: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`surfel_radii` from neighbour distances already at hand.
+
+    Parameters
+    ----------
+    d : (n, k + 1) float64
+        Each point's distances to its ``k`` nearest points, ascending along a row, column 0
+        the point itself (0), cloud unit; ``k >= 1``.
+
+    Returns
+    -------
+    (n,) float64
+        The disc radii, cloud unit: the mean of a row's ``k`` distances, capped at 3x the
+        second neighbour's distance (when ``k >= 2`` and it is > 0), then at 4x the median
+        radius. When that median is 0 (mostly duplicated points) the largest radius (1 if
+        all are 0) takes its place and replaces the radii of 0.
+    """
     r = d[:, 1:].mean(axis=1)
     if d.shape[1] > 2:
         second = d[:, 2]
@@ -369,16 +392,3 @@ def median_spacing(
     if len(d) == 0:
         raise InputError("all points coincide: no spacing to measure")
     return float(np.median(d))
-
-
-def _optional_import(module: str, extra: str) -> Any:
-    import importlib
-
-    try:
-        return importlib.import_module(module)
-    except ImportError as exc:
-        from facecloud.errors import FaceCloudError
-
-        raise FaceCloudError(
-            f"this needs the optional package {module!r}: pip install '{extra}'"
-        ) from exc

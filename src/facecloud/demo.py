@@ -28,7 +28,7 @@ from pathlib import Path
 from facecloud.config import Config
 from facecloud.io.outputs import write_morph
 
-__all__ = ["DEMO_EXPRESSIONS", "DemoResult", "run_demo"]
+__all__ = ["DemoResult", "run_demo"]
 
 DEMO_EXPRESSIONS = ("neutral", "smile", "surprise")
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 from os import PathLike
+from typing import Any
 
 
 class FaceCloudError(Exception):
@@ -68,3 +69,34 @@ def about(exc: FaceCloudError, what: str) -> FaceCloudError:
     new = copy.copy(exc)
     new.args = (f"{what}: {exc}",)
     return new
+
+
+def optional_import(module: str, extra: str) -> Any:
+    """Import an optional dependency when a feature needs it.
+
+    Parameters
+    ----------
+    module : str
+        The module to import, e.g. ``"imageio_ffmpeg"``.
+    extra : str
+        What to install for it, named in the message, e.g. ``"facecloud[render]"``.
+
+    Returns
+    -------
+    module
+        The imported module.
+
+    Raises
+    ------
+    FaceCloudError
+        ``module`` is not installed: "this needs the optional package 'module': pip install
+        'extra'" (the CLI's one line, exit code 2).
+    """
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        raise FaceCloudError(
+            f"this needs the optional package {module!r}: pip install '{extra}'"
+        ) from exc

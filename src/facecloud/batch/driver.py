@@ -346,7 +346,7 @@ def _report(
     seconds: float,
 ) -> BatchReport:
     import facecloud
-    from facecloud.batch.job import _write_json
+    from facecloud.batch.job import write_json
 
     jobs = [
         results.get(j.name, {"name": j.name, "status": "not run", "error": None})
@@ -363,7 +363,7 @@ def _report(
         "counts": {s: sum(j["status"] == s for j in jobs) for s in STATUSES},
         "jobs": jobs,
     }
-    _write_json(out / REPORT, data)
+    write_json(out / REPORT, data)
     return BatchReport(out / REPORT, jobs, seconds, data)
 
 

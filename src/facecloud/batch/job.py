@@ -45,7 +45,12 @@ from typing import Any
 from facecloud.batch.manifest import JOB_FILE, VIEWER, config_from_dict
 from facecloud.errors import FaceCloudError
 
-__all__ = ["fingerprint", "input_files", "morph_to_folder", "run_job", "single_threaded"]
+__all__ = [
+    "morph_to_folder",
+    "run_job",
+    "single_threaded",
+    "write_json",
+]
 
 TMP_PREFIX = ".tmp-"
 OLD_PREFIX = ".old-"
@@ -125,7 +130,7 @@ def sha256(path: str | os.PathLike[str]) -> str:
     return h.hexdigest()
 
 
-def input_files(spec: dict[str, Any]) -> list[str]:
+def _input_files(spec: dict[str, Any]) -> list[str]:
     """Every file the job reads: the keyframes, the colour image and intrinsics found beside a
     depth image, the files a scan descriptor names, and the landmarks file of the settings."""
     from facecloud.io import find_siblings
@@ -163,7 +168,7 @@ def _descriptor_parts(path: Path) -> list[str]:
     return [str(p) for p in parts if p.is_file()]
 
 
-def fingerprint(spec: dict[str, Any], inputs: list[dict[str, str]]) -> dict[str, Any]:
+def _fingerprint(spec: dict[str, Any], inputs: list[dict[str, str]]) -> dict[str, Any]:
     """What decides a job's output: the inputs' checksums (not their paths), frames, settings."""
     return {
         "sha256": [i["sha256"] for i in inputs],
@@ -183,7 +188,7 @@ def _up_to_date(folder: Path, record: dict[str, Any] | None, fp: dict[str, Any])
     if not isinstance(record, dict) or record.get("status") != "ok":
         return False
     try:
-        same = fingerprint({**record["spec"], "config": record["config"]}, record["inputs"]) == fp
+        same = _fingerprint({**record["spec"], "config": record["config"]}, record["inputs"]) == fp
     except (KeyError, TypeError):
         return False
     return same and all((folder / f).is_file() for f in record.get("files", ()))
@@ -236,10 +241,10 @@ def run_job(spec: dict[str, Any], out: str, topic: str | None = None) -> dict[st
     summary: dict[str, Any] = {"name": name, "status": None, "error": None, **who}
     with single_threaded():
         try:
-            inputs = [{"path": p, "sha256": sha256(p)} for p in input_files(spec)]
+            inputs = [{"path": p, "sha256": sha256(p)} for p in _input_files(spec)]
         except OSError as exc:  # a keyframe gone or unreadable since the manifest was checked
             return _fail(spec, out_dir, None, exc, _stop({}, clock), who)
-        fp = fingerprint(spec, inputs)
+        fp = _fingerprint(spec, inputs)
         seconds = {"check": time.perf_counter() - clock[0]}
         if _up_to_date(final, _previous(final), fp):
             return {**summary, "status": "skipped", "seconds": _stop(seconds, clock)}
@@ -299,7 +304,7 @@ def _attempt(
             shutil.rmtree(tmp, ignore_errors=True)
             return _fail(spec, out, inputs, exc, _stop(seconds, clock), who)
         record = _record(spec, inputs, _stop(seconds, clock), who, "ok", None, files)
-        _write_json(tmp / JOB_FILE, record)
+        write_json(tmp / JOB_FILE, record)
         _install(tmp, out / spec["name"])
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -399,7 +404,7 @@ def _fail(
     error = one_line(exc)
     tmp = _new_tmp(out, spec["name"])
     try:
-        _write_json(tmp / JOB_FILE, _record(spec, inputs, seconds, who, "failed", error, []))
+        write_json(tmp / JOB_FILE, _record(spec, inputs, seconds, who, "failed", error, []))
         _install(tmp, out / spec["name"])
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -414,7 +419,9 @@ def _new_tmp(out: Path, name: str) -> Path:
     return tmp
 
 
-def _write_json(path: Path, data: dict[str, Any]) -> None:
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write ``data`` as indented JSON (one space, a final newline) to ``path``, atomically:
+    a job's ``job.json`` and the run's ``report.json``."""
     from facecloud._atomic import atomic_open
 
     with atomic_open(path, "w") as f:

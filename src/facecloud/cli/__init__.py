@@ -9,8 +9,8 @@ Promises, for every command:
   system: a full disk, a permission) becomes one line on stderr,
   ``facecloud: error: ...``, and exit code 2, never a traceback. A warning is
   one line, ``facecloud: warning: ...``.
-* Outputs are checked before any work starts (:func:`_out_file`,
-  :func:`_out_folder`): a path that is a folder (or, for a folder, a file),
+* Outputs are checked before any work starts (:func:`check_out_file`,
+  :func:`check_out_folder`): a path that is a folder (or, for a folder, a file),
   a folder that cannot be written, an image size beyond
   :data:`facecloud.render.camera.MAX_PIXELS` or a frame rate <= 0 stop the
   command at once. Missing parent folders are created, for every command,

@@ -111,7 +111,7 @@ def app() -> None:
 # -- checks before any work -------------------------------------------------------------
 
 
-def _out_file(path: Path, option: str, suffixes: tuple[str, ...] | None = None) -> Path:
+def check_out_file(path: Path, option: str, suffixes: tuple[str, ...] | None = None) -> Path:
     """An output file this command can write: not a folder, the right suffix, and its nearest
     existing folder writable (missing folders are created when the file is written)."""
     from facecloud.io.outputs import check_writable_parent
@@ -122,13 +122,13 @@ def _out_file(path: Path, option: str, suffixes: tuple[str, ...] | None = None) 
         raise OutputError(f"{option} must end in {', '.join(suffixes)}, got {path.suffix!r}", path)
     check_writable_parent(path)
     if path.suffix.lower() == ".mp4":
-        from facecloud.cloud import _optional_import
+        from facecloud.errors import optional_import
 
-        _optional_import("imageio_ffmpeg", "facecloud[render]")
+        optional_import("imageio_ffmpeg", "facecloud[render]")
     return path
 
 
-def _out_folder(path: Path, option: str) -> Path:
+def check_out_folder(path: Path, option: str) -> Path:
     """An output folder: not a file, itself or its nearest existing parent writable."""
     from facecloud.io.outputs import check_writable_parent
 
@@ -138,7 +138,7 @@ def _out_folder(path: Path, option: str) -> Path:
     return path
 
 
-def _config(path: Path | None):
+def read_settings(path: Path | None):
     """The settings of ``-c FILE`` (the defaults without it); a folder or missing file: one line."""
     from facecloud.config import load_config
 
@@ -147,7 +147,7 @@ def _config(path: Path | None):
     return load_config(path)
 
 
-def _render_settings(config: Path | None, given: dict[str, Any]):
+def render_settings(config: Path | None, given: dict[str, Any]):
     """The ``[render]`` settings of ``config`` with the options ``given`` (None = not given),
     checked: image size (:func:`~facecloud.render.camera.check_image_size`) and fps > 0,
     each named as the user gave it (``--width`` or ``[render] width``)."""
@@ -156,7 +156,7 @@ def _render_settings(config: Path | None, given: dict[str, Any]):
     from facecloud.render.camera import check_image_size
 
     settings = dataclasses.replace(
-        _config(config).render, **{k: v for k, v in given.items() if v is not None}
+        read_settings(config).render, **{k: v for k, v in given.items() if v is not None}
     )
 
     def name(key: str) -> str:
@@ -170,11 +170,11 @@ def _render_settings(config: Path | None, given: dict[str, Any]):
     return settings
 
 
-def _print_json(data: object) -> None:
+def print_json(data: object) -> None:
     click.echo(json.dumps(data, indent=2))
 
 
-def _done(message: str, started: float) -> None:
+def report_done(message: str, started: float) -> None:
     """The one line a command prints on success: what it wrote and how long it took."""
     click.echo(f"{message} in {time.perf_counter() - started:.1f} s", err=True)
 
@@ -182,7 +182,7 @@ def _done(message: str, started: float) -> None:
 # -- commands ---------------------------------------------------------------------------
 
 
-class _Bar:
+class ProgressBar:
     """A rich progress bar on stderr (done / total, elapsed, time left) when ``show``;
     :meth:`task` gives the ``progress(done, total)`` callback of one stage (None when hidden)."""
 
@@ -190,7 +190,7 @@ class _Bar:
         self.show = show
         self.progress: Any = None
 
-    def __enter__(self) -> _Bar:
+    def __enter__(self) -> ProgressBar:
         if self.show:  # rich costs ~50 ms to import: only when someone can see the bar
             from facecloud._progress import progress_bar
 
@@ -213,7 +213,7 @@ class _Bar:
         return update
 
 
-def _frame_times(n_keyframes: int, frames: int | None = None, at: str | None = None):
+def parse_frame_times(n_keyframes: int, frames: int | None = None, at: str | None = None):
     """Frame times from ``--frames N`` (evenly over [0, K-1], both ends included) or ``--at T1,T2,...``."""
     import numpy as np
 

@@ -8,10 +8,10 @@ import click
 
 from facecloud.cli._common import (
     PATH,
-    _out_file,
-    _render_settings,
     app,
+    check_out_file,
     config_option,
+    render_settings,
 )
 
 
@@ -95,7 +95,7 @@ def render_cmd(
     from facecloud.render import render_files
     from facecloud.render.animation import ANIMATION_SUFFIXES, IMAGE_SUFFIXES
 
-    _out_file(out, "--out", IMAGE_SUFFIXES + ANIMATION_SUFFIXES)
+    check_out_file(out, "--out", IMAGE_SUFFIXES + ANIMATION_SUFFIXES)
     given = {
         "width": width,
         "height": height,
@@ -104,7 +104,7 @@ def render_cmd(
         "roll": roll,
         "fps": fps,
     }
-    settings = _render_settings(config, given)
+    settings = render_settings(config, given)
     render_files(inputs, out, settings, overlay=overlay, progress=True)
 
 
@@ -146,6 +146,6 @@ def view_cmd(
     """
     from facecloud.render import view_files
 
-    _out_file(out, "--out", (".html", ".htm"))
-    settings = _render_settings(config, {"fps": fps, "roll": roll})
+    check_out_file(out, "--out", (".html", ".htm"))
+    settings = render_settings(config, {"fps": fps, "roll": roll})
     view_files(inputs, out, settings, progress=True)

@@ -15,17 +15,17 @@ import click
 from facecloud.cli._common import (
     EXIT_UNRELIABLE,
     PATH,
-    _Bar,
-    _config,
-    _done,
-    _frame_times,
-    _out_file,
-    _print_json,
-    _render_settings,
+    ProgressBar,
     app,
+    check_out_file,
     config_option,
     force_option,
+    parse_frame_times,
     pipeline_seed,
+    print_json,
+    read_settings,
+    render_settings,
+    report_done,
 )
 from facecloud.errors import FaceCloudError, about
 
@@ -65,15 +65,15 @@ def align_cmd(
     from facecloud.registration import align
 
     if out is not None:
-        _out_file(out, "--out")
-    cfg = _config(config).registration
+        check_out_file(out, "--out")
+    cfg = read_settings(config).registration
     clouds = read(source), read(target)
     try:
         result = align(*clouds, cfg, rng=seed)
     except FaceCloudError as exc:
         raise _name_keyframes(about(exc, "source and target"), [source, target]) from None
     summary = result.to_dict()
-    _print_json(summary)
+    print_json(summary)
     if out is not None:
         with atomic_open(out, "w") as f:
             f.write(json.dumps(summary, indent=2) + "\n")
@@ -134,15 +134,15 @@ def match_cmd(
     from facecloud.pipeline import match
 
     started = time.perf_counter()
-    _out_file(out, "--out", (".npz",))
-    cfg = _config(config)
+    check_out_file(out, "--out", (".npz",))
+    cfg = read_settings(config)
     try:
         result = match(read(source), read(target), cfg, rng=seed, force=force)
     except FaceCloudError as exc:
         raise _name_keyframes(exc, [source, target]) from None
     write_match(out, result)
     n_kept = int(result.kept.sum())
-    _done(
+    report_done(
         f"wrote {out}: {n_kept} of {len(result.kept)} source points matched "
         f"(mean weight {float(result.weight.mean()) if n_kept else 0.0:.2f})",
         started,
@@ -234,17 +234,17 @@ def morph_cmd(
         from facecloud.render.animation import ANIMATION_SUFFIXES
 
         for path, _ in renders:
-            _out_file(path, "--render", ANIMATION_SUFFIXES)
-        settings = _render_settings(config, {})
-    cfg = _config(config)
+            check_out_file(path, "--render", ANIMATION_SUFFIXES)
+        settings = render_settings(config, {})
+    cfg = read_settings(config)
     if all_points:
         cfg.morph.all_points = True
     if frames is None and at is None:
         frames = cfg.morph.frames
-    times = _frame_times(len(keyframes), frames, at)
+    times = parse_frame_times(len(keyframes), frames, at)
     needed = segments_for(times, len(keyframes))
     clouds = [read(p) for p in keyframes]
-    with _Bar(sys.stderr.isatty()) as bar:
+    with ProgressBar(sys.stderr.isatty()) as bar:
         try:
             animation = animate(
                 clouds, cfg, seed, needed, bar.task("aligning + matching"), force=force
@@ -257,7 +257,7 @@ def morph_cmd(
     lo, hi = min(sizes), max(sizes)
     points = f"{lo} points" if lo == hi else f"{lo}-{hi} points"
     also = f", rendered {', '.join(str(p) for p in render)}" if render else ""
-    _done(f"wrote {len(times)} frames ({points} each) to {out}/{also}", started)
+    report_done(f"wrote {len(times)} frames ({points} each) to {out}/{also}", started)
 
 
 def _render_paths(render: tuple[Path, ...], out: Path) -> list[tuple[Path, str | None]]:

@@ -13,15 +13,15 @@ import click
 
 from facecloud.cli._common import (
     PATH,
-    _Bar,
-    _config,
-    _done,
-    _out_file,
-    _render_settings,
+    ProgressBar,
     app,
+    check_out_file,
     config_option,
     force_option,
     pipeline_seed,
+    read_settings,
+    render_settings,
+    report_done,
 )
 from facecloud.errors import InputError
 
@@ -101,12 +101,12 @@ def rig_cmd(
     Example: facecloud rig neutral.ply smile.ply jaw_open.ply --out face.rig.npz
     """
     started = time.perf_counter()
-    _out_file(out, "--out", (".npz",))
-    cfg = _config(config)
-    with _Bar(sys.stderr.isatty()) as bar:
+    check_out_file(out, "--out", (".npz",))
+    cfg = read_settings(config)
+    with ProgressBar(sys.stderr.isatty()) as bar:
         rig = _build(scans, names, cfg, seed, force, bar)
     rig.save(out)
-    _done(
+    report_done(
         f"wrote {out}: {rig.n_expressions} expressions ({', '.join(rig.names)}), "
         f"{rig.n_neutral} neutral points + {len(rig) - rig.n_neutral} expression-only",
         started,
@@ -179,13 +179,13 @@ def blend_cmd(
     from facecloud.rig import Rig, is_rig_file, parse_weights
 
     started = time.perf_counter()
-    _out_file(out, "--out", CLOUD_SUFFIXES)
+    check_out_file(out, "--out", CLOUD_SUFFIXES)
     settings = None
     if render is not None:
         from facecloud.render.animation import IMAGE_SUFFIXES
 
-        _out_file(render, "--render", IMAGE_SUFFIXES)
-        settings = _render_settings(config, {})
+        check_out_file(render, "--render", IMAGE_SUFFIXES)
+        settings = render_settings(config, {})
     one_rig = len(inputs) == 1
     if one_rig and not is_rig_file(inputs[0]):
         raise InputError(
@@ -194,8 +194,8 @@ def blend_cmd(
     if one_rig and names is not None:
         raise InputError("--names names the EXPR scans; a rig has its names already")
     _early_weights(weights, None if one_rig else len(inputs) - 1)
-    cfg = _config(config)
-    with _Bar(sys.stderr.isatty()) as bar:
+    cfg = read_settings(config)
+    with ProgressBar(sys.stderr.isatty()) as bar:
         rig = Rig.load(inputs[0]) if one_rig else _build(inputs, names, cfg, seed, force, bar)
     try:
         w = rig.weights(parse_weights(weights, rig.names))
@@ -211,7 +211,7 @@ def blend_cmd(
         render_files([out], render, settings)
         also = f", rendered {render}"
     shown = int((cloud.attributes["opacity"] >= SHOWN).sum())
-    _done(f"wrote {out}: {len(written)} points ({shown} shown){also}", started)
+    report_done(f"wrote {out}: {len(written)} points ({shown} shown){also}", started)
 
 
 @app.command("animate")
@@ -267,11 +267,11 @@ def animate_cmd(
     if render is not None:
         from facecloud.render.animation import ANIMATION_SUFFIXES
 
-        _out_file(render, "--render", ANIMATION_SUFFIXES)
-        settings = _render_settings(config, {})
+        check_out_file(render, "--render", ANIMATION_SUFFIXES)
+        settings = render_settings(config, {})
     rig = Rig.load(rig_path)
     times, weights = read_track(track, rig)
-    with _Bar(sys.stderr.isatty()) as bar, contextlib.ExitStack() as stack:
+    with ProgressBar(sys.stderr.isatty()) as bar, contextlib.ExitStack() as stack:
         report = bar.task("frames")
         writer = stack.enter_context(FrameWriter(out, overwrite=overwrite))
         anim = None
@@ -290,4 +290,4 @@ def animate_cmd(
     also = f", rendered {render}" if render is not None else ""
     lo, hi = min(writer.points), max(writer.points)
     points = f"{lo} points" if lo == hi else f"{lo}-{hi} points"
-    _done(f"wrote {len(times)} frames ({points} each) to {out}/{also}", started)
+    report_done(f"wrote {len(times)} frames ({points} each) to {out}/{also}", started)

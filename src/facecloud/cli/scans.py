@@ -9,11 +9,11 @@ import click
 
 from facecloud.cli._common import (
     PATH,
-    _config,
-    _out_file,
-    _print_json,
     app,
+    check_out_file,
     config_option,
+    print_json,
+    read_settings,
 )
 
 
@@ -27,7 +27,7 @@ def info(files: tuple[Path, ...]) -> None:
     from facecloud.io import describe, read
 
     out = [describe(read(f), f) for f in files]
-    _print_json(out[0] if len(out) == 1 else out)
+    print_json(out[0] if len(out) == 1 else out)
 
 
 @app.command("convert")
@@ -59,7 +59,7 @@ def convert_cmd(src: Path, dst: Path, ascii_: bool, scale: float | None) -> None
 
     if scale is not None and not (math.isfinite(scale) and scale > 0):
         raise InputError(f"--scale must be a positive number, got {scale}")
-    _out_file(dst, "DST", WRITE_EXTENSIONS)
+    check_out_file(dst, "DST", WRITE_EXTENSIONS)
     cloud = read(src)
     if scale is not None:
         cloud = cloud.scaled(scale)
@@ -80,7 +80,7 @@ def dump_config_cmd(out: Path | None) -> None:
     from facecloud.config import dump_config
 
     if out is not None:
-        _out_file(out, "--out")
+        check_out_file(out, "--out")
     text = dump_config()
     if out is None:
         click.echo(text, nl=False)
@@ -126,8 +126,8 @@ def preprocess_cmd(
     from facecloud.preprocess import preprocess
     from facecloud.preprocess.denoise import planes
 
-    _out_file(dst, "DST", WRITE_EXTENSIONS)
-    cfg = _config(config)
+    check_out_file(dst, "DST", WRITE_EXTENSIONS)
+    cfg = read_settings(config)
     cloud = read(src)
     if progress is None:
         progress = sys.stderr.isatty()
@@ -138,7 +138,7 @@ def preprocess_cmd(
         fitted, _, denoised = planes(clean, cfg.preprocess, cfg.normals.k, cfg.normals.orientation)
         clean = fitted if normals else clean.replace(xyz=fitted.xyz)
     write(clean, dst)
-    _print_json(
+    print_json(
         {
             "points_in": len(cloud),
             "points_out": len(clean),

@@ -10,12 +10,12 @@ import click
 
 from facecloud.cli._common import (
     PATH,
-    _config,
-    _out_folder,
-    _print_json,
-    _render_settings,
     app,
+    check_out_folder,
     config_option,
+    print_json,
+    read_settings,
+    render_settings,
 )
 from facecloud.errors import InputError
 
@@ -88,7 +88,7 @@ def synth_cmd(
 
     if fmt not in ("ply", "pcd", "npz"):
         raise InputError(f"--format must be ply, pcd or npz, got {fmt!r}")
-    _out_folder(out, "--out")
+    check_out_folder(out, "--out")
     faces = [Expression.of(e) for e in expressions]
     if len(faces) == 1:
         faces.append(faces[0])  # scan_sequence needs two; only the first is written
@@ -102,7 +102,7 @@ def synth_cmd(
         files.append({"file": str(path), "points": len(cloud)})
     truths = truths[: len(expressions) - 1]
     truth = write_truth(out / "truth.npz", truths) if truths else None
-    _print_json({"scans": files, "truth": None if truth is None else str(truth)})
+    print_json({"scans": files, "truth": None if truth is None else str(truth)})
 
 
 @app.command()
@@ -131,12 +131,12 @@ def demo(out: Path, frames: int, seed: int, config: Path | None) -> None:
     from facecloud.demo import run_demo
     from facecloud.io.outputs import check_frame_folder
 
-    _out_folder(out, "--out")
+    check_out_folder(out, "--out")
     check_frame_folder(out / "frames", overwrite=True)
     if frames < 2:
         raise InputError(f"--frames must be at least 2, got {frames}")
-    cfg = _config(config)
-    _render_settings(config, {})
+    cfg = read_settings(config)
+    render_settings(config, {})
     result = run_demo(
         out,
         frames=frames,

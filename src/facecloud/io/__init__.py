@@ -24,7 +24,6 @@ from facecloud.io.outputs import (
 from facecloud.io.rangeimage import (
     find_siblings,
     from_depth,
-    load_intrinsics,
     read_range_image,
     read_scan,
     write_range_image,
@@ -40,7 +39,6 @@ __all__ = [
     "find_siblings",
     "from_depth",
     "load_ict",
-    "load_intrinsics",
     "load_mesh_ply",
     "read",
     "read_range_image",

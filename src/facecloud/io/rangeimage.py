@@ -53,7 +53,6 @@ from facecloud.io import _common as c
 __all__ = [
     "find_siblings",
     "from_depth",
-    "load_intrinsics",
     "read_range_image",
     "read_scan",
     "write_range_image",
@@ -193,7 +192,7 @@ def _pixels(spec: Mapping[str, Any], key: str, where: str) -> int:
     return int(value)
 
 
-def load_intrinsics(
+def _load_intrinsics(
     spec: str | Path | Mapping[str, Any] | Camera, size: tuple[int, int] | None = None
 ) -> tuple[Camera, dict[str, Any]]:
     """A :class:`Camera` from a JSON file, a mapping or a Camera; also the raw mapping.
@@ -354,7 +353,7 @@ def read_range_image(
                 depth_path,
             )
         intrinsics = auto_intr
-    camera, raw = load_intrinsics(intrinsics, size=(w, h))
+    camera, raw = _load_intrinsics(intrinsics, size=(w, h))
     where = str(intrinsics) if isinstance(intrinsics, str | Path) else "intrinsics"
     if (camera.width, camera.height) != (w, h):
         raise InputError(

@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from facecloud.cloud import PointCloud, median_spacing
 from facecloud.errors import InputError
-from facecloud.preprocess.outliers import Kept, Neighbours, _all, _check_tree, _columns
+from facecloud.preprocess.outliers import Kept, Neighbours, check_tree, keep_all, neighbour_columns
 
 __all__ = ["find_boundary", "flying_pixels", "trim_boundary"]
 
@@ -206,11 +206,11 @@ def find_boundary(
             depth_jump = 10.0 * median_spacing(cloud.xyz, tree)
         hole, jump = _pixel_edges(cloud, float(depth_jump), int(min_hole))
         return hole | jump
-    _check_tree(tree, n)
+    check_tree(tree, n)
     if valid is not None and np.shape(valid) != (n,):
         raise InputError(f"valid must be ({n},) bool, got shape {np.shape(valid)}")
     tree = cKDTree(cloud.xyz) if tree is None else tree
-    _, near = _columns(cloud.xyz, min(8, n - 1), tree, neighbours)
+    _, near = neighbour_columns(cloud.xyz, min(8, n - 1), tree, neighbours)
     return _two_stage_boundary(cloud.xyz, near, tree, k, float(max_angle_gap), valid)
 
 
@@ -255,7 +255,7 @@ def flying_pixels(
 def _trim_band(xyz: NDArray[np.float64], edge: NDArray[np.bool_], width: float) -> Kept:
     """Indices of the points farther than ``width`` from every ``edge`` point."""
     if not edge.any():
-        return _all(len(xyz))
+        return keep_all(len(xyz))
     d, _ = cKDTree(xyz[edge]).query(xyz, k=1, distance_upper_bound=width, workers=-1)
     return np.flatnonzero(np.isinf(d)).astype(np.intp)
 
@@ -280,7 +280,7 @@ def trim_boundary(
     """
     n = len(cloud)
     if width <= 0 or n == 0:
-        return _all(n)
+        return keep_all(n)
     if boundary is None:
         boundary = find_boundary(cloud, depth_jump, min_hole, k, max_angle_gap, tree)
     elif np.shape(boundary) != (n,):

@@ -22,7 +22,10 @@ from facecloud.errors import InputError
 __all__ = [
     "Kept",
     "Neighbours",
+    "check_tree",
+    "keep_all",
     "nearest_neighbours",
+    "neighbour_columns",
     "outlier_scores",
     "remove_duplicates",
     "remove_nonfinite",
@@ -51,7 +54,7 @@ def nearest_neighbours(xyz: ArrayLike, k: int, tree: cKDTree | None = None) -> N
     table uses its first columns, as many as it needs.
     """
     pts = as_points(xyz)
-    _check_tree(tree, len(pts))
+    check_tree(tree, len(pts))
     return _knn(pts, k, tree)
 
 
@@ -62,10 +65,33 @@ def _knn(pts: NDArray[np.float64], k: int, tree: cKDTree | None) -> Neighbours:
     return Neighbours(d[:, 1:], idx[:, 1:])
 
 
-def _columns(
+def neighbour_columns(
     pts: NDArray[np.float64], k: int, tree: cKDTree | None, neighbours: Neighbours | None
 ) -> Neighbours:
-    """The first ``k`` columns of ``neighbours`` (checked against ``pts``), else a fresh query."""
+    """The ``k`` nearest other points of each of ``pts``: from a given table, else one query.
+
+    Parameters
+    ----------
+    pts : (n, 3) float64
+        The points.
+    k : int
+        Neighbours wanted, ``>= 1``.
+    tree : cKDTree, optional
+        Built on ``pts``; queried when ``neighbours`` is None (built when both are None).
+    neighbours : Neighbours, optional
+        A table of ``pts`` (:func:`nearest_neighbours`) with at least ``k`` columns.
+
+    Returns
+    -------
+    Neighbours
+        ``(n, k)`` distances (cloud unit, ascending) and indices: the first ``k`` columns of
+        ``neighbours``, else a fresh query.
+
+    Raises
+    ------
+    InputError
+        ``neighbours`` is not two ``(n, >= k)`` tables for these points.
+    """
     if neighbours is None:
         return _knn(pts, k, tree)
     d, idx = neighbours
@@ -77,12 +103,20 @@ def _columns(
     return Neighbours(d[:, :k], idx[:, :k])
 
 
-def _check_tree(tree: cKDTree | None, n: int) -> None:
+def check_tree(tree: cKDTree | None, n: int) -> None:
+    """Refuse a prebuilt ``tree`` that was not built on the ``n`` points it is given with.
+
+    Raises
+    ------
+    InputError
+        ``tree`` is not None and holds a number of points other than ``n``.
+    """
     if tree is not None and tree.n != n:
         raise InputError(f"tree was built on {tree.n} points but xyz has {n}")
 
 
-def _all(n: int) -> Kept:
+def keep_all(n: int) -> Kept:
+    """What a filter returns when it keeps every one of ``n`` points: ``arange(n)``, (n,) intp."""
     return np.arange(n, dtype=np.intp)
 
 
@@ -122,10 +156,10 @@ def outlier_scores(
     Raises :class:`~facecloud.errors.InputError` with ``k`` or fewer points.
     """
     pts = as_points(xyz)
-    _check_tree(tree, len(pts))
+    check_tree(tree, len(pts))
     if len(pts) <= k:
         raise InputError(f"need more than k={k} points for outlier scores, got {len(pts)}")
-    d, idx = _columns(pts, k, tree, neighbours)
+    d, idx = neighbour_columns(pts, k, tree, neighbours)
     return _scores(d, idx)
 
 
@@ -169,7 +203,7 @@ def remove_statistical_outliers(
     """
     pts = as_points(xyz)
     if len(pts) <= k:
-        return _all(len(pts))
+        return keep_all(len(pts))
     scores = outlier_scores(pts, k, tree, neighbours)
     # robust spread (MAD) so the outliers themselves do not widen the threshold;
     # the floor keeps a perfectly regular grid (MAD ~ 0) from losing its border rows
@@ -187,7 +221,7 @@ def remove_radius_outliers(
     but a fixed radius treats sparser regions as noise.
     """
     pts = as_points(xyz)
-    _check_tree(tree, len(pts))
+    check_tree(tree, len(pts))
     if not radius > 0:
         raise InputError(f"radius must be > 0, got {radius}")
     tree = cKDTree(pts) if tree is None else tree
@@ -224,15 +258,15 @@ def remove_small_clusters(
     belongs to its cell's piece.
     """
     pts = as_points(xyz)
-    _check_tree(tree, len(pts))
+    check_tree(tree, len(pts))
     n = len(pts)
     if n <= 1:
-        return _all(n)
+        return keep_all(n)
     min_size = max(min_points, min_fraction * n)
     if min_radius > radius:
         labels = _cell_pieces(pts, min_radius)
     else:
-        d, idx = _columns(pts, min(k, n - 1), tree, neighbours)
+        d, idx = neighbour_columns(pts, min(k, n - 1), tree, neighbours)
         k = d.shape[1]
         # the kNN table is already a CSR graph; a non-link becomes a harmless self-loop
         cols = np.where(d < radius, idx, np.arange(n)[:, None]).ravel()

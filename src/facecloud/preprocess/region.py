@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 
 from facecloud.cloud import PointCloud
 from facecloud.errors import InputError
-from facecloud.preprocess.outliers import Kept, _all
+from facecloud.preprocess.outliers import Kept, keep_all
 
 __all__ = ["crop", "face_centre"]
 
@@ -45,7 +45,7 @@ def crop(
     ``centre`` (3,) defaults to :func:`face_centre`. ``radius <= 0`` keeps everything.
     """
     if radius <= 0:
-        return _all(len(cloud))
+        return keep_all(len(cloud))
     c = (
         face_centre(cloud, tree=tree)
         if centre is None

@@ -7,7 +7,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from facecloud.cloud import as_points, as_rng, median_spacing
-from facecloud.preprocess.outliers import Kept, _all, _check_tree
+from facecloud.preprocess.outliers import Kept, check_tree, keep_all
 
 __all__ = ["POISSON_RADIUS", "resample_uniform"]
 
@@ -37,16 +37,16 @@ def resample_uniform(
     """
     pts = as_points(xyz)
     n = len(pts)
-    _check_tree(tree, n)
+    check_tree(tree, n)
     if n < 2:
-        return _all(n)
+        return keep_all(n)
     tree = cKDTree(pts) if tree is None else tree
     if spacing is None or spacing <= 0:
         spacing = median_spacing(pts, tree)
     r = POISSON_RADIUS * float(spacing)
     pairs = tree.query_pairs(r, output_type="ndarray")
     if len(pairs) == 0:
-        return _all(n)
+        return keep_all(n)
     prio = as_rng(rng).permutation(n)
     return np.flatnonzero(_greedy_mis(n, pairs, prio)).astype(np.intp)
 

@@ -20,7 +20,7 @@ from facecloud.render.animation import (
     write_animation,
     write_image,
 )
-from facecloud.render.camera import bounding_sphere, fit_camera, look_at
+from facecloud.render.camera import fit_camera, look_at
 from facecloud.render.image import SKIN, fill_cracks, render, render_overlay, surfel_radii
 from facecloud.render.splatting import coverage, splat
 from facecloud.render.viewer import rig_viewer_html, view_files, viewer_html, write_viewer
@@ -28,7 +28,6 @@ from facecloud.render.viewer import rig_viewer_html, view_files, viewer_html, wr
 __all__ = [
     "SKIN",
     "AnimationWriter",
-    "bounding_sphere",
     "coverage",
     "fill_cracks",
     "fit_camera",

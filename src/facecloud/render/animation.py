@@ -20,8 +20,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from facecloud._atomic import atomic_path
-from facecloud.cloud import Camera, PointCloud, _optional_import
-from facecloud.errors import InputError
+from facecloud._progress import track
+from facecloud.cloud import Camera, PointCloud
+from facecloud.errors import InputError, optional_import
 
 if TYPE_CHECKING:
     from facecloud.config import RenderConfig
@@ -30,7 +31,6 @@ if TYPE_CHECKING:
 __all__ = [
     "ANIMATION_SUFFIXES",
     "AnimationWriter",
-    "frame_sources",
     "read_sequence",
     "render_files",
     "write_animation",
@@ -198,7 +198,7 @@ class AnimationWriter:
         if self._stack is not None:
             return
         if self.suffix == ".mp4":
-            _optional_import("imageio_ffmpeg", "facecloud[render]")
+            optional_import("imageio_ffmpeg", "facecloud[render]")
         self._stack = contextlib.ExitStack()
         self._tmp = self._stack.enter_context(atomic_path(self.path))
 
@@ -351,7 +351,7 @@ def write_animation(
             stack.enter_context(AnimationWriter(p, settings, camera=camera, background=background))
             for p in paths
         ]
-        for cloud in _progress(frames, "rendering", progress):
+        for cloud in track(frames, "rendering", progress):
             image = _render(cloud, camera, settings, background)
             for w in writers:
                 w.append_image(image)
@@ -402,24 +402,6 @@ def _render(
     )
 
 
-def _progress(items: Sequence[Any], label: str, show: bool) -> Iterable[Any]:
-    """``items``, with a rich bar on stderr (done / total, elapsed, time left) when ``show``
-    and stderr is a terminal."""
-    if not show:
-        yield from items
-        return
-    from rich.console import Console
-
-    console = Console(stderr=True)
-    if not console.is_terminal:  # no bar (and no stray blank lines) in logs and pipes
-        yield from items
-        return
-    from facecloud._progress import progress_bar
-
-    with progress_bar(console=console) as bar:
-        yield from bar.track(items, total=len(items), description=label)
-
-
 def render_files(
     inputs: Sequence[str | os.PathLike[str]],
     out: str | os.PathLike[str],
@@ -431,7 +413,7 @@ def render_files(
     """What ``facecloud render`` does: read the inputs, render, write ``out`` by its suffix.
 
     inputs : cloud files and/or morph output folders (``frames.json``), see
-        :func:`read_sequence`; a folder's frames with every point (:func:`frame_sources`).
+        :func:`read_sequence`; a folder's frames with every point (:func:`_frame_sources`).
     out : ``.png`` (one cloud; with ``overlay`` SOURCE TARGET [FRAME], or a
         folder's first, last and middle frame) or ``.gif`` / ``.mp4`` (the whole
         sequence; with ``overlay`` every frame in black over the first (red) and
@@ -455,20 +437,20 @@ def render_files(
             out,
         )
     settings = _settings(config)
-    paths = frame_sources(inputs)
+    paths = _frame_sources(inputs)
     if suffix in IMAGE_SUFFIXES:
         return write_image(_image(paths, out, settings, overlay), out)
     if not settings.fps > 0:
         raise InputError(f"fps must be > 0, got {settings.fps}")
     bounds = SceneBounds()
-    for p in _progress(paths, "reading", progress and len(paths) > 1):
+    for p in track(paths, "reading", progress and len(paths) > 1):
         bounds.add(p())
     camera = _fit_camera(bounds, settings)
     source = target = None
     if overlay:
         source, target = paths[0](), paths[-1]()
     with AnimationWriter(out, settings, camera=camera) as anim:
-        for p in _progress(paths, "rendering", progress):
+        for p in track(paths, "rendering", progress):
             cloud = p()
             if overlay:
                 anim.append_image(render_overlay(source, target, cloud, camera))
@@ -477,7 +459,7 @@ def render_files(
     return out
 
 
-def frame_sources(
+def _frame_sources(
     inputs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
 ) -> list[Callable[[], PointCloud]]:
     """One loader per frame of :func:`read_sequence`, in order: a morph folder's frames with

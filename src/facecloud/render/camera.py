@@ -18,7 +18,6 @@ from facecloud.errors import InputError
 __all__ = [
     "MAX_PIXELS",
     "SceneBounds",
-    "bounding_sphere",
     "check_image_size",
     "face_down",
     "fit_camera",
@@ -73,7 +72,7 @@ def look_at(
     return T
 
 
-def bounding_sphere(xyz: ArrayLike) -> tuple[NDArray[np.float64], float]:
+def _bounding_sphere(xyz: ArrayLike) -> tuple[NDArray[np.float64], float]:
     """Centre (3,) and radius of a sphere holding every point (centre of the bounding box)."""
     pts = as_points(xyz)
     if not len(pts):
@@ -123,7 +122,7 @@ class SceneBounds:
         self.far.append(_hull_points(xyz))
 
     def sphere(self) -> tuple[NDArray[np.float64], float]:
-        """Centre and radius of :func:`bounding_sphere` of every point added."""
+        """Centre and radius of :func:`_bounding_sphere` of every point added."""
         if self.lo is None or self.hi is None:
             raise InputError("cannot fit a view to an empty cloud")
         centre = 0.5 * (self.lo + self.hi)
@@ -215,7 +214,7 @@ def fit_camera(
         if not seq or not any(len(c) for c in seq):
             raise InputError("cannot fit a view to an empty cloud")
         xyz = np.concatenate([shown(c) for c in seq if len(c)])
-        centre, radius = bounding_sphere(xyz)
+        centre, radius = _bounding_sphere(xyz)
         nsum = sum(
             (c.normals.sum(axis=0) for c in seq if c.normals is not None and len(c)), np.zeros(3)
         )

@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from facecloud.cloud import Camera, PointCloud, _radii_from_distances, surfel_radii
+from facecloud.cloud import Camera, PointCloud, radii_from_distances, surfel_radii
 from facecloud.errors import InputError
 from facecloud.render.splatting import coverage, splat
 
@@ -49,7 +49,7 @@ def _surfels(
         if radii is None and nb.shape[1] >= 3:  # the same neighbours give the radii: one query
             nb = nb[:, :7]
             d = np.linalg.norm(cloud.xyz[nb] - cloud.xyz[:, None, :], axis=2)
-            radii = radius_scale * _radii_from_distances(np.sort(d, axis=1))
+            radii = radius_scale * radii_from_distances(np.sort(d, axis=1))
     elif normals is None:  # one or two points: discs facing the camera
         normals = np.tile(camera.T_cloud_camera[:3, 2], (n, 1))
     if radii is None:

@@ -666,9 +666,10 @@ def view_files(
     :func:`~facecloud.render.fit_camera`). Returns ``out``; raises
     :class:`~facecloud.errors.InputError` unless it ends in .html/.htm.
     """
+    from facecloud._progress import track
     from facecloud.config import RenderConfig
     from facecloud.io import read
-    from facecloud.render.animation import _progress, read_sequence
+    from facecloud.render.animation import read_sequence
 
     settings = config if config is not None else RenderConfig()
     out = Path(out)
@@ -699,7 +700,7 @@ def view_files(
         elif (motion := _read_motion(Path(inputs[0]))) is not None:
             pieces = pieces_of_morph_folder(entries, motion, read)
     if pieces is None:
-        clouds = [read(p) for _, p in _progress(entries, "reading", progress)]
+        clouds = [read(p) for _, p in track(entries, "reading", progress)]
         times = _check_frames(clouds, times)
         pieces = pieces_of_frames(clouds, times)
     title = f"facecloud: {Path(inputs[0]).name}" if len(inputs) == 1 else "facecloud viewer"
