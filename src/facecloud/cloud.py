@@ -34,7 +34,27 @@ __all__ = [
 
 
 def as_points(values: ArrayLike, name: str = "xyz", dim: int = 3) -> NDArray[np.float64]:
-    """Convert ``values`` to a C-contiguous ``(n, dim)`` float64 array or raise :class:`InputError`."""
+    """Convert ``values`` to points once, at the boundary.
+
+    Parameters
+    ----------
+    values : (n, dim) array_like
+        Coordinates; an empty 1-d input gives ``(0, dim)``.
+    name : str
+        What the message calls the input.
+    dim : int
+        Columns expected.
+
+    Returns
+    -------
+    (n, dim) float64
+        C-contiguous (a copy only when the input was not already one).
+
+    Raises
+    ------
+    InputError
+        ``values`` is not ``(n, dim)``.
+    """
     arr = np.ascontiguousarray(values, dtype=np.float64)
     if arr.ndim == 1 and arr.size == 0:
         arr = arr.reshape(0, dim)
@@ -44,7 +64,17 @@ def as_points(values: ArrayLike, name: str = "xyz", dim: int = 3) -> NDArray[np.
 
 
 def as_rng(rng: np.random.Generator | int | None) -> np.random.Generator:
-    """The one way randomness enters facecloud: a Generator, a seed, or None (fresh entropy)."""
+    """The one way randomness enters facecloud.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator, int or None
+        A generator (used as it is), a seed, or None (fresh entropy).
+
+    Returns
+    -------
+    numpy.random.Generator
+    """
     return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
 
 
@@ -70,9 +100,22 @@ def _owned(arr: NDArray[Any], given: Any) -> NDArray[Any]:
 class Camera:
     """Pinhole intrinsics of a range sensor plus its pose in the cloud frame.
 
-    ``T_cloud_camera`` maps camera coordinates (OpenCV: x right, y down, z
-    forward) into the cloud's frame; identity for a cloud fresh from its range
-    image.
+    Attributes
+    ----------
+    fx, fy : float
+        Focal lengths, pixels (> 0).
+    cx, cy : float
+        Principal point, pixels.
+    width, height : int
+        Image size, pixels (> 0).
+    T_cloud_camera : (4, 4) float64
+        Maps camera coordinates (OpenCV: x right, y down, z forward) into the cloud's frame;
+        identity (the default) for a cloud fresh from its range image. Stored read-only.
+
+    Raises
+    ------
+    InputError
+        ``T_cloud_camera`` is not 4x4, or fx, fy, width or height is not > 0.
     """
 
     fx: float
@@ -110,11 +153,22 @@ class Camera:
 
     @property
     def position(self) -> NDArray[np.float64]:
-        """(3,) the sensor's centre in the cloud frame."""
+        """(3,) float64: the sensor's centre in the cloud frame (a copy)."""
         return self.T_cloud_camera[:3, 3].copy()
 
     def transformed(self, T_new_cloud: ArrayLike) -> Camera:
-        """The same camera after the cloud is moved by ``T_new_cloud``."""
+        """The same camera after its cloud is moved.
+
+        Parameters
+        ----------
+        T_new_cloud : (4, 4) array_like
+            Rigid motion taking the cloud's frame to the new one.
+
+        Returns
+        -------
+        Camera
+            Same intrinsics, ``T_cloud_camera = T_new_cloud @ T_cloud_camera``.
+        """
         T = np.asarray(T_new_cloud, dtype=np.float64) @ self.T_cloud_camera
         return dataclasses.replace(self, T_cloud_camera=T)
 
@@ -123,18 +177,28 @@ class Camera:
 class PointCloud:
     """An immutable point cloud.
 
+    Attributes
+    ----------
     xyz : (n, 3) float64
-        Positions.
+        Positions, in the input's unit (mm for the shipped scanners and the synthetic face).
     normals : (n, 3) float64 or None
         Unit normals, oriented outward (toward the sensor for a scan).
     colors : (n, 3) float64 or None
         RGB in [0, 1].
-    attributes : mapping of name -> (n, ...) array
+    attributes : mapping of str -> (n, ...) array
         Named per-point values that travel with the points through every
         stage (``pixel`` for range images: (n, 2) int row, col; ``curvature``; ...).
     camera : Camera or None
         The sensor that took the scan, when known.
 
+    Raises
+    ------
+    InputError
+        ``xyz`` is not ``(n, 3)``; ``normals`` or ``colors`` is not ``(n, 3)``; ``colors``
+        outside [0, 1]; an attribute without ``n`` rows.
+
+    Notes
+    -----
     Arrays are stored read-only; every operation returns a new cloud. An array
     given that is writable (or a view) is copied; a read-only one that owns its
     data (another cloud's) is shared.
@@ -182,15 +246,39 @@ class PointCloud:
     # -- derived clouds -------------------------------------------------------------
 
     def replace(self, **changes: Any) -> PointCloud:
-        """A copy with some fields replaced (``normals=...``, ``colors=None``, ...)."""
+        """A copy with some fields replaced (``normals=...``, ``colors=None``, ...), checked as on
+        construction (:class:`InputError`).
+        """
         return dataclasses.replace(self, **changes)
 
     def with_attributes(self, **attributes: ArrayLike) -> PointCloud:
-        """A copy with named per-point attributes added or replaced."""
+        """A copy with the keyword arrays (each ``(n, ...)``) added to or replacing its attributes.
+
+        Raises
+        ------
+        InputError
+            An array without ``n`` rows.
+        """
         return dataclasses.replace(self, attributes={**self.attributes, **attributes})
 
     def select(self, kept: ArrayLike) -> PointCloud:
-        """The points chosen by ``kept`` (boolean mask or index array), every attribute in step."""
+        """The points chosen by ``kept``, every field and attribute in step.
+
+        Parameters
+        ----------
+        kept : (n,) bool or (m,) int array_like
+            A mask over the points, or indices into them (in the order wanted; repeats allowed).
+
+        Returns
+        -------
+        PointCloud
+            The chosen points, same camera.
+
+        Raises
+        ------
+        InputError
+            A mask whose shape is not ``(n,)``.
+        """
         idx = np.asarray(kept)
         if idx.dtype == bool and idx.shape != (len(self),):
             raise InputError(f"mask has shape {idx.shape}, cloud has {len(self)} points")
@@ -207,9 +295,23 @@ class PointCloud:
         )
 
     def scaled(self, factor: float) -> PointCloud:
-        """The cloud in another unit: points times ``factor`` (> 0), a camera's position too
-        (its intrinsics are in pixels and do not change); normals, colours and attributes
-        as they are."""
+        """The cloud in another unit.
+
+        Parameters
+        ----------
+        factor : float
+            Multiplies the points and the camera's position (> 0, finite); its intrinsics are in
+            pixels and do not change; normals, colours and attributes stay as they are.
+
+        Returns
+        -------
+        PointCloud
+
+        Raises
+        ------
+        InputError
+            ``factor`` is not a positive finite number.
+        """
         if not (np.isfinite(factor) and factor > 0):
             raise InputError(f"scale factor must be a positive number, got {factor}")
         camera = None
@@ -220,7 +322,23 @@ class PointCloud:
         return dataclasses.replace(self, xyz=_frozen(self.xyz * factor), camera=camera)
 
     def transform(self, T: ArrayLike) -> PointCloud:
-        """The cloud moved by the rigid 4x4 transform ``T`` (points, normals and camera)."""
+        """The cloud moved by a rigid transform.
+
+        Parameters
+        ----------
+        T : (4, 4) array_like
+            Rigid motion, current frame -> new frame (``x' = R x + t``).
+
+        Returns
+        -------
+        PointCloud
+            Points and normals rotated (and moved), the camera's pose moved with them.
+
+        Raises
+        ------
+        InputError
+            ``T`` is not 4x4.
+        """
         T = np.asarray(T, dtype=np.float64)
         if T.shape != (4, 4):
             raise InputError(f"transform must be 4x4, got {T.shape}")
@@ -242,11 +360,31 @@ class PointCloud:
         colors: ArrayLike | None = None,
         **attributes: ArrayLike,
     ) -> PointCloud:
-        """Build a cloud from plain arrays; extra keyword arrays become attributes."""
+        """Build a cloud from plain arrays.
+
+        Parameters
+        ----------
+        xyz : (n, 3) array_like
+        normals, colors : (n, 3) array_like, optional
+            As for :class:`PointCloud`.
+        **attributes : (n, ...) array_like
+            Named per-point attributes.
+
+        Returns
+        -------
+        PointCloud
+
+        Raises
+        ------
+        InputError
+            As for :class:`PointCloud`.
+        """
         return cls(xyz=xyz, normals=normals, colors=colors, attributes=attributes)  # type: ignore[arg-type]
 
     def to_dict(self) -> dict[str, NDArray[Any]]:
-        """Plain arrays: ``xyz``, ``normals``/``colors`` when present, then the attributes."""
+        """Plain arrays: ``xyz``, ``normals``/``colors`` when present, then the attributes (the
+        cloud's read-only arrays, not copies).
+        """
         out: dict[str, NDArray[Any]] = {"xyz": self.xyz}
         if self.normals is not None:
             out["normals"] = self.normals
@@ -256,7 +394,13 @@ class PointCloud:
         return out
 
     def to_open3d(self) -> Any:
-        """An ``open3d.geometry.PointCloud`` (needs the optional ``open3d`` package)."""
+        """An ``open3d.geometry.PointCloud`` of copies of the points, normals and colours.
+
+        Raises
+        ------
+        FaceCloudError
+            ``open3d`` is not installed.
+        """
         o3d = optional_import("open3d", "facecloud[bench]")
         # Open3D's pybind11 converter refuses read-only arrays: hand it copies
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.xyz.copy()))
@@ -268,14 +412,20 @@ class PointCloud:
 
     @classmethod
     def from_open3d(cls, pc: Any) -> PointCloud:
-        """From an ``open3d.geometry.PointCloud``."""
+        """From an ``open3d.geometry.PointCloud``: its points, and normals and colours when it has them."""
         xyz = np.asarray(pc.points)
         normals = np.asarray(pc.normals) if pc.has_normals() else None
         colors = np.asarray(pc.colors) if pc.has_colors() else None
         return cls(xyz=xyz, normals=normals, colors=colors)
 
     def to_trimesh(self) -> Any:
-        """A ``trimesh.PointCloud`` with 8-bit RGBA colours (needs the optional ``trimesh``)."""
+        """A ``trimesh.PointCloud`` of the points, colours as 8-bit RGBA (alpha 255).
+
+        Raises
+        ------
+        FaceCloudError
+            ``trimesh`` is not installed.
+        """
         trimesh = optional_import("trimesh", "facecloud[interop]")
         colors = None
         if self.colors is not None:
@@ -285,7 +435,9 @@ class PointCloud:
 
     @classmethod
     def from_trimesh(cls, geom: Any) -> PointCloud:
-        """From a ``trimesh.PointCloud`` or ``trimesh.Trimesh`` (its vertices)."""
+        """From a ``trimesh.PointCloud`` or ``trimesh.Trimesh``: its vertices, 8-bit vertex colours
+        (as [0, 1] RGB) when there is one per vertex, and a mesh's vertex normals.
+        """
         xyz = np.asarray(geom.vertices, dtype=np.float64)
         colors = None
         vc = getattr(getattr(geom, "visual", None), "vertex_colors", None)
@@ -308,15 +460,33 @@ def surfel_radii(
 ) -> NDArray[np.float64]:
     """Support radius of each point's disc: ``scale`` times its mean distance to ``k`` neighbours.
 
-    xyz : (n, 3) float
-    neighbours : (n, >= k + 1) the cloud's k-NN graph (the point itself first,
-        ascending), looked up instead of searched; same result.
-    Returns (n,) float64 in the cloud's unit. On a regular grid of spacing h,
-    k=6 gives about 1.14 h: discs overlap enough to close the surface, and a
-    sparse region gets larger discs than a dense one. Two caps: at most 3x the
-    distance to the second neighbour (a small isolated clump, whose nearest
-    points are close but the rest far, stays small) and at most 4x the median
-    radius (a lone outlier does not become a blob).
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+        Points.
+    k : int
+        Neighbours averaged, clipped to ``[2, n - 1]``.
+    scale : float
+        Multiplies the radii.
+    tree : cKDTree, optional
+        Built on ``xyz``.
+    neighbours : (n, >= k + 1) intp, optional
+        The cloud's k-NN graph (the point itself first, ascending), looked up instead of
+        searched; same result.
+
+    Returns
+    -------
+    (n,) float64
+        Radii in the cloud's unit (ones for fewer than 2 points), as
+        :func:`radii_from_distances` caps them.
+
+    Notes
+    -----
+    On a regular grid of spacing h, k=6 gives about 1.14 h: discs overlap enough to close the
+    surface, and a sparse region gets larger discs than a dense one. Two caps: at most 3x the
+    distance to the second neighbour (a small isolated clump, whose nearest points are close
+    but the rest far, stays small) and at most 4x the median radius (a lone outlier does not
+    become a blob).
     """
     from scipy.spatial import cKDTree  # here, not at the top: keeps `import facecloud` light
 
@@ -367,11 +537,30 @@ def median_spacing(
     sample: int = 5000,
     neighbours: NDArray[np.intp] | None = None,
 ) -> float:
-    """Median distance from a point to its nearest neighbour, in the cloud's unit.
+    """Median distance from a point to its nearest point at a positive distance.
 
-    Estimated on at most ``sample`` points (evenly strided, deterministic).
-    ``neighbours`` (n, >= 4): the cloud's k-NN graph (the point itself
-    first, ascending), looked up instead of searched; same result.
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+        Points.
+    tree : cKDTree, optional
+        Built on ``xyz``.
+    sample : int
+        At most this many points are measured (evenly strided, deterministic), each by its
+        first positive distance among its 3 nearest (exact duplicates are not neighbours).
+    neighbours : (n, >= 4) intp, optional
+        The cloud's k-NN graph (the point itself first, ascending), looked up instead of
+        searched; same result.
+
+    Returns
+    -------
+    float
+        In the cloud's unit.
+
+    Raises
+    ------
+    InputError
+        Fewer than 2 points, or no measured point has a neighbour at a positive distance.
     """
     from scipy.spatial import cKDTree  # here, not at the top: keeps `import facecloud` light
 

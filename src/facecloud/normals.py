@@ -44,10 +44,14 @@ def fit_planes(
 
     Parameters
     ----------
-    xyz : (n, 3) float
-    k : neighbourhood size, the point itself counted.
-    tree : optional prebuilt ``cKDTree`` of ``xyz``.
-    chunk : points per block (bounds the (chunk, k, 3) temporaries).
+    xyz : (n, 3) array_like
+        Points, any unit.
+    k : int
+        Neighbourhood size, the point itself counted; clipped to ``[3, n]``.
+    tree : cKDTree, optional
+        Built on ``xyz``.
+    chunk : int
+        Points per block (bounds the ``(chunk, k, 3)`` temporaries).
 
     Returns
     -------
@@ -56,7 +60,12 @@ def fit_planes(
     curvature : (n,) float64
         Surface variation ``l0 / (l0 + l1 + l2)`` in [0, 1/3]: 0 on a plane.
     neighbours : (n, k) intp
-        The neighbour indices used (the point itself first).
+        The neighbour indices used (the point itself first, then ascending distance).
+
+    Raises
+    ------
+    InputError
+        Fewer than 3 points, or ``tree`` built on another number of points.
     """
     pts = as_points(xyz)
     n = len(pts)
@@ -86,15 +95,29 @@ def fit_planes(
 def smallest_eigenvector(
     cov: NDArray[np.float64],
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Eigenvalues (m, 3) ascending and unit eigenvector (m, 3) of the smallest, for (m, 3, 3)
-    symmetric matrices, in closed form.
+    """Eigenvalues and the smallest one's eigenvector of many symmetric 3x3 matrices, in closed form.
 
+    Parameters
+    ----------
+    cov : (m, 3, 3) float
+        Symmetric matrices (covariances).
+
+    Returns
+    -------
+    eigenvalues : (m, 3) float64
+        Ascending.
+    eigenvector : (m, 3) float64
+        Unit eigenvector of the smallest eigenvalue (sign arbitrary).
+
+    Notes
+    -----
     Eigenvalues by the trigonometric solution of the characteristic cubic
     (Smith 1961); the eigenvector as the largest cross product of two rows of
     ``A - l0 I``. About 4x faster than ``numpy.linalg.eigh`` on millions of
     3x3 matrices and as accurate when ``l0`` is a simple eigenvalue (a
     surface); where it is not (isotropic blob, a line of points) the normal is
-    undefined anyway and any unit vector orthogonal to the rest is returned.
+    undefined anyway and any unit vector orthogonal to the rest is returned
+    (``(0, 0, 1)`` when every cross product vanishes).
     """
     a = np.asarray(cov, dtype=np.float64)
     # scaled to O(1) so the products below cannot overflow or underflow
@@ -147,20 +170,41 @@ def orient_normals(
     neighbours: NDArray[np.intp] | None = None,
     k: int = 6,
 ) -> NDArray[np.float64]:
-    """Flip normals to a consistent side, (n, 3) float64.
+    """Flip normals to a consistent side.
 
-    With ``viewpoint`` (3,), cloud frame: each normal points toward it (for a
-    scan, toward the sensor). Without: Hoppe's propagation. The graph links
-    each point to its first ``k`` neighbours (``neighbours`` (n, >=k) from
-    :func:`fit_planes`, the point itself first, or a fresh kNN query), weighted
-    ``1 - |n_i . n_j|``; over its minimum spanning forest every normal takes
-    the sign that agrees with its parent. Each connected piece is then turned
-    so that its normals point away from its centroid (outward for a closed
-    surface and for a face, which bulges toward the viewer).
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+        Points.
+    normals : (n, 3) array_like
+        Unit normals of any sign (not modified).
+    viewpoint : (3,) array_like, optional
+        Cloud frame. Given: each normal is turned toward it (for a scan, the sensor), and
+        ``neighbours`` and ``k`` are not used.
+    neighbours : (n, >= k + 1) intp, optional
+        The k-NN graph of :func:`fit_planes` (the point itself first); default a fresh query.
+    k : int
+        Links per point of the propagation graph.
 
-    ``k = 6`` links suffice: with 4, 6, 8 or 10 of them, random initial signs
-    came out all correct on noisy sphere caps, a closed sphere, a paraboloid,
-    a cylinder, a sine sheet and the synthetic face scan; fewer links make the
+    Returns
+    -------
+    (n, 3) float64
+        The normals, each multiplied by +1 or -1.
+
+    Raises
+    ------
+    InputError
+        ``normals`` is not ``(n, 3)`` for the ``n`` points.
+
+    Notes
+    -----
+    Without ``viewpoint``: Hoppe's propagation. The graph links each point to its first ``k``
+    neighbours, weighted ``1 - |n_i . n_j|``; over its minimum spanning forest every normal
+    takes the sign that agrees with its parent. Each connected piece is then turned so that
+    its normals point away from its centroid (outward for a closed surface and for a face,
+    which bulges toward the viewer). ``k = 6`` links suffice: with 4, 6, 8 or 10 of them,
+    random initial signs came out all correct on noisy sphere caps, a closed sphere, a
+    paraboloid, a cylinder, a sine sheet and the synthetic face scan; fewer links make the
     spanning tree about twice as fast as 10.
     """
     pts = as_points(xyz)
@@ -249,14 +293,32 @@ def estimate_normals(
     orientation: Orientation = "auto",
     viewpoint: ArrayLike | None = None,
 ) -> PointCloud:
-    """The cloud with unit ``normals`` (n, 3) and a ``curvature`` attribute (n,).
+    """The cloud with unit normals and the surface variation.
 
-    ``k`` neighbours per plane fit, the point itself included. ``orientation``:
-    ``"viewpoint"`` toward ``viewpoint`` ((3,), cloud frame; default the
-    cloud's camera position), ``"propagate"`` by Hoppe's spanning tree (see
-    :func:`orient_normals`), ``"none"`` leaves the PCA sign, ``"auto"`` picks
-    viewpoint when one is known, else propagate. ``curvature`` is the surface
-    variation ``l0 / (l0 + l1 + l2)`` in [0, 1/3].
+    Parameters
+    ----------
+    cloud : PointCloud
+        At least 3 points.
+    k : int
+        Neighbours per plane fit, the point itself included (:func:`fit_planes`).
+    orientation : {"auto", "viewpoint", "propagate", "none"}
+        ``"viewpoint"``: toward ``viewpoint``; ``"propagate"``: Hoppe's spanning tree
+        (:func:`orient_normals`); ``"none"``: the PCA sign; ``"auto"``: viewpoint when one is
+        known, else propagate.
+    viewpoint : (3,) array_like, optional
+        Cloud frame; default the cloud's camera position.
+
+    Returns
+    -------
+    PointCloud
+        ``normals`` (n, 3) float64 unit, and the ``curvature`` attribute (n,) float64: the
+        surface variation ``l0 / (l0 + l1 + l2)`` in [0, 1/3].
+
+    Raises
+    ------
+    InputError
+        An unknown ``orientation``; ``"viewpoint"`` with neither a viewpoint nor a camera;
+        fewer than 3 points.
     """
     return normals_and_neighbours(cloud, k, orientation, viewpoint)[0]
 
@@ -267,11 +329,25 @@ def normals_and_neighbours(
     orientation: Orientation = "auto",
     viewpoint: ArrayLike | None = None,
 ) -> tuple[PointCloud, NDArray[np.intp]]:
-    """:func:`estimate_normals` and the (n, k) neighbours of its plane fits.
+    """:func:`estimate_normals` and the neighbours of its plane fits.
 
-    The neighbours (the point itself first, then ascending distance) are the
-    cloud's k-nearest-neighbour graph; the matching reuses it instead of
-    searching again.
+    Parameters
+    ----------
+    cloud, k, orientation, viewpoint
+        As for :func:`estimate_normals`.
+
+    Returns
+    -------
+    cloud : PointCloud
+        As :func:`estimate_normals` returns it.
+    neighbours : (n, k) intp
+        The cloud's k-nearest-neighbour graph (the point itself first, then ascending
+        distance); the matching reuses it instead of searching again.
+
+    Raises
+    ------
+    InputError
+        As for :func:`estimate_normals`.
     """
     if orientation not in ("auto", "viewpoint", "propagate", "none"):
         raise InputError(

@@ -67,13 +67,28 @@ def _suffix(path: Path) -> str:
 def read(path: str | Path, **options: Any) -> PointCloud:
     """Read a point cloud (or range image, or scan descriptor) from ``path``.
 
-    Options: ``columns`` for text/npy column layouts (see module docstring);
-    ``range_image=True`` to read a ``.npy`` depth array; ``color``,
-    ``intrinsics``, ``depth_scale``, ``min_depth``, ``max_depth`` for range
-    images (see :func:`facecloud.io.read_range_image`).
+    Parameters
+    ----------
+    path : path
+        The format follows the extension (:data:`READ_EXTENSIONS`, module docstring).
+    **options
+        ``columns`` (``"xyz"``, ``"xyzn"``, ``"xyzrgb"``, ``"xyznrgb"``, ``"xyzrgbn"``): the
+        layout of text/``.npy`` columns instead of the guess; ``range_image=True``: read a
+        ``.npy`` depth array; ``color``, ``color_path``, ``intrinsics``, ``depth_scale``,
+        ``min_depth``, ``max_depth``: range images only (:func:`facecloud.io.read_range_image`).
 
-    Raises :class:`~facecloud.errors.InputError` (or its subclass
-    ``FormatError``) naming the file for anything that cannot be read.
+    Returns
+    -------
+    PointCloud
+        In the file's unit and frame (a range image: its camera's frame, mm); normals, colours
+        (in [0, 1]), attributes and camera when the file holds them.
+
+    Raises
+    ------
+    InputError
+        An unknown extension or option, an option that does not apply, a missing file, or
+        anything else that cannot be read, naming the file; :class:`FormatError` for a
+        corrupt or lying file (and any parser failure).
     """
     from facecloud.io import rangeimage
 
@@ -324,13 +339,25 @@ def _read_npz(path: Path) -> PointCloud:
 
 
 def write(cloud: PointCloud, path: str | Path, binary: bool = True) -> None:
-    """Write ``cloud`` to ``path``; the format follows the extension.
+    """Write ``cloud`` to ``path``, the format following the extension, atomically.
 
-    ``.ply`` (binary little-endian, or ascii with ``binary=False``), ``.pcd``
-    (binary or ascii), ``.npz`` (uncompressed, exact: float64, every attribute and the
-    camera), ``.xyz``/``.txt`` (x y z [nx ny nz] [r g b], text, attributes
-    dropped). Every write goes through a temporary file and a rename, so a
-    failed write leaves no partial file.
+    Parameters
+    ----------
+    cloud : PointCloud
+        Written as it is (its unit and frame).
+    path : path
+        ``.ply`` (binary little-endian, or ascii), ``.pcd`` (binary or ascii), ``.npz``
+        (uncompressed, exact: float64, every attribute and the camera), ``.xyz``/``.txt``
+        (x y z [nx ny nz] [r g b 0-255], text; attributes and camera dropped with a warning).
+    binary : bool
+        PLY and PCD: binary (default) or ascii.
+
+    Raises
+    ------
+    InputError
+        An extension that cannot be written, or (``.npz``) attribute names starting
+        ``_camera``. Every write goes through a temporary file and a rename: a failed
+        write leaves no partial file.
     """
     path = Path(path)
     ext = _suffix(path)

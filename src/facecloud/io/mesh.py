@@ -20,11 +20,24 @@ __all__ = ["load_ict", "load_mesh_ply"]
 
 
 def load_mesh_ply(path: str | PathLike[str]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """(vertices (V, 3) float64, triangles (F, 3) int64) of a triangle-mesh PLY (e.g. Spacetime Faces, mm).
+    """A triangle mesh from a PLY file (e.g. Spacetime Faces, mm).
 
-    Units and frame are the file's. A file that is unreadable, has no
-    ``vertex`` or ``face`` element, or faces that are not triangles:
-    :class:`FormatError`.
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    vertices : (V, 3) float64
+        In the file's unit and frame.
+    triangles : (F, 3) int64
+        Vertex indices.
+
+    Raises
+    ------
+    FormatError
+        The file is unreadable, has no ``vertex`` or ``face`` element, or faces that are not
+        triangles.
     """
     from plyfile import PlyData
 
@@ -45,12 +58,28 @@ def load_mesh_ply(path: str | PathLike[str]) -> tuple[NDArray[np.float64], NDArr
 def load_ict(
     path: str | PathLike[str], expression: str | int | None = None
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """(vertices in mm, triangles) of the ICT-FaceKit face region npz, neutral or one expression.
+    """The ICT-FaceKit face-region npz: the neutral face or one expression.
 
-    The file is in cm (scaled by 10 here), y up, the face looking toward +z:
-    place it with :func:`facecloud.synthetic.pose_in_front` (``frame="y_up"``).
-    ``expression`` is a name from the file's ``expression_names`` or an index.
-    A file that is not such an npz (or an unknown name): :class:`FormatError`.
+    Parameters
+    ----------
+    path : path
+        An npz with ``triangles``, ``neutral``, ``expressions`` and ``expression_names``; in
+        cm, y up, the face looking toward +z (place it with
+        :func:`facecloud.synthetic.pose_in_front`, ``frame="y_up"``).
+    expression : str or int, optional
+        A name from ``expression_names``, or an index into ``expressions``; default the
+        neutral face.
+
+    Returns
+    -------
+    vertices : (V, 3) float64
+        mm (the file's cm times 10), the file's frame.
+    triangles : (F, 3) int64
+
+    Raises
+    ------
+    FormatError
+        Not such an npz, or an unknown expression name.
     """
     try:
         with np.load(path) as d:

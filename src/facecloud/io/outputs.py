@@ -77,7 +77,15 @@ _MORPH_FILE = re.compile(r"frame_\d{4,}\.ply|frames\.json|motion\.json|opacity\.
 
 
 def write_match(path: str | PathLike[str], result: MatchResult) -> None:
-    """Write a :class:`MatchResult` as ``.npz`` (kept, target_xyz, weight, T_target_source), atomically."""
+    """Write a match as ``.npz``, atomically.
+
+    Parameters
+    ----------
+    path : path
+    result : MatchResult
+        Stored as ``kept`` (n_source,) bool, ``target_xyz`` (n_kept, 3) float64 (target
+        frame), ``weight`` (n_kept,) float64 and ``T_target_source`` (4, 4) float64.
+    """
     with atomic_open(path, "wb") as f:
         np.savez(
             f,
@@ -93,13 +101,28 @@ def check_frame_folder(
 ) -> Path:
     """Refuse an output folder a morph cannot be written to, before any work.
 
-    ``out_dir`` must not be a file; its nearest existing ancestor must be a
-    writable folder (missing folders are created when the frames are written).
-    An existing folder must be empty, or, with ``overwrite``, hold only a
-    morph's own files (``frame_NNNN.ply``, ``frames.json``, ``motion.json``, ``opacity.npz``,
-    ``segments.npz``, and the file names ``also``: renders the run writes into the folder itself):
-    a folder with anything else in it is never replaced. Raises
-    :class:`~facecloud.errors.OutputError` naming the folder; returns it.
+    Parameters
+    ----------
+    out_dir : path
+        Must not be a file; its nearest existing ancestor must be a writable folder (missing
+        folders are created when the frames are written).
+    overwrite : bool
+        An existing folder must be empty, or, with ``overwrite``, hold only a morph's own
+        files (``frame_NNNN.ply``, ``frames.json``, ``motion.json``, ``opacity.npz``,
+        ``segments.npz``) and the names ``also``; a folder with anything else in it is never
+        replaced.
+    also : iterable of str
+        File names the run itself writes into the folder (renders).
+
+    Returns
+    -------
+    Path
+        ``out_dir``.
+
+    Raises
+    ------
+    OutputError
+        Naming the folder.
     """
     also = set(also)
     out = Path(out_dir)
@@ -125,9 +148,20 @@ def check_frame_folder(
 
 
 def check_writable_parent(path: Path) -> None:
-    """The nearest existing ancestor of ``path`` is a folder this process may create files in;
-    neither ``path`` nor a missing folder on the way is a symbolic link that leads nowhere
-    (a loop, or a missing target: the folders could not be created)."""
+    """Refuse an output path whose folders cannot be created or written.
+
+    Parameters
+    ----------
+    path : path
+        The nearest existing ancestor must be a folder this process may create files in
+        (probed with a real file); neither ``path`` nor a missing folder on the way may be a
+        symbolic link that leads nowhere (a loop, or a missing target).
+
+    Raises
+    ------
+    OutputError
+        Naming ``path``.
+    """
     path = Path(path)
     if path.is_symlink() and not path.exists():
         raise OutputError(f"is {dangling(path)}; remove it or choose another path", path)
@@ -155,31 +189,55 @@ class FrameWriter:
             for t in times:
                 frames.write(animation.frame(t), t)
 
-    Frames go to ``frame_0000.ply``, ``frame_0001.ply``, ... (binary PLY, the
-    bytes :func:`facecloud.io.write` gives) in a temporary folder
-    ``.<name>.XXXX.part`` beside ``out_dir``, a few at a time on worker
-    threads (at most ``2 * workers`` frames in memory). When the block ends
-    cleanly ``frames.json`` (and ``motion.json`` and ``opacity.npz`` for ``motion``, a
-    :class:`~facecloud.pipeline.Animation`) are written and the temporary
-    folder replaces ``out_dir``; when it raises (the command line turns
-    SIGINT and SIGTERM into an exception too), the temporary folder is
-    removed and ``out_dir`` is left as it was. A process killed outright
-    leaves its temporary folder: the next writer of ``out_dir`` removes it
-    on entry (:func:`remove_stale_parts`).
+    Parameters
+    ----------
+    out_dir : path
+        The morph folder. Frames go to ``frame_0000.ply``, ``frame_0001.ply``, ... (binary
+        PLY, the bytes :func:`facecloud.io.write` gives) in a temporary folder
+        ``.<name>.XXXX.part`` beside it.
+    overwrite : bool
+        As for :func:`check_frame_folder` (checked on entry; an existing non-empty folder is
+        refused without it).
+    motion : Animation, optional
+        Each frame written (``motion.frame(t)``) goes to its file as
+        :meth:`~facecloud.pipeline.Animation.frame_file` makes it (the points it shows);
+        ``motion.json``, ``opacity.npz`` (when frames fade) and ``segments.npz`` (the full
+        point set) are written at the end.
+    workers : int
+        Frames written at once on threads (at most ``2 * workers`` frames in memory).
+    in_place : bool
+        Write straight into ``out_dir``, an existing folder the caller owns and will publish
+        itself (e.g. a batch job's temporary folder); nothing is swapped.
+    all_points : bool
+        With ``motion``: the frame files as given (every point, with its opacity) and no
+        ``segments.npz``.
+    also : iterable of str
+        Names of other files the caller writes into :attr:`folder` (renders), allowed in an
+        existing ``out_dir`` with ``overwrite``.
 
-    ``overwrite``: as for :func:`check_frame_folder` (checked on entry; an
-    existing non-empty folder is refused without it). ``in_place``: write
-    straight into ``out_dir``, an existing folder the caller owns and will
-    publish itself (e.g. a batch job's temporary folder, which also receives
-    the job's renders); nothing is swapped. ``also``: names of other files
-    the caller writes into :attr:`folder` (renders), allowed in an existing
-    ``out_dir`` with ``overwrite``. ``names``: the frame file names written,
-    ``points``: their point counts; ``camera``: the first frame's (what frames.json records).
+    Attributes
+    ----------
+    names : list of str
+        Frame file names written.
+    points : list of int
+        Their point counts.
+    times : list of float
+    camera : Camera or None
+        The first frame's (what ``frames.json`` records).
 
-    With ``motion``, each frame written (``motion.frame(t)``) goes to its file as
-    :meth:`~facecloud.pipeline.Animation.frame_file` makes it (the points it
-    shows) and ``segments.npz`` holds the full point set; ``all_points``: the
-    frames as given, and no ``segments.npz``.
+    Raises
+    ------
+    OutputError
+        On entry, for an ``out_dir`` that :func:`check_frame_folder` refuses (or, with
+        ``in_place``, that is not a folder).
+
+    Notes
+    -----
+    When the block ends cleanly ``frames.json`` (and the ``motion`` files) are written and
+    the temporary folder replaces ``out_dir``; when it raises (the command line turns SIGINT
+    and SIGTERM into an exception too), the temporary folder is removed and ``out_dir`` is
+    left as it was. A process killed outright leaves its temporary folder: the next writer of
+    ``out_dir`` removes it on entry (:func:`remove_stale_parts`).
     """
 
     def __init__(
@@ -233,14 +291,35 @@ class FrameWriter:
 
     @property
     def folder(self) -> Path:
-        """Where the files are being written inside the block (the temporary folder, which
-        becomes ``out_dir``): a file written here is published with the frames."""
+        """Path: where the files are being written inside the block (the temporary folder, which
+        becomes ``out_dir``): a file written here is published with the frames. RuntimeError
+        outside the block.
+        """
         if self._tmp is None:
             raise RuntimeError("FrameWriter.folder outside its with-block")
         return self._tmp
 
     def write(self, cloud: PointCloud, t: float) -> str:
-        """Queue ``cloud`` as the next frame, at time ``t``; returns its file name."""
+        """Queue ``cloud`` as the next frame, at time ``t``.
+
+        Parameters
+        ----------
+        cloud : PointCloud
+            The frame (with ``motion``, every point: its file holds what
+            :meth:`~facecloud.pipeline.Animation.frame_file` keeps, unless ``all_points``).
+        t : float
+            Its time, recorded in ``frames.json``.
+
+        Returns
+        -------
+        str
+            Its file name, ``frame_NNNN.ply``.
+
+        Raises
+        ------
+        RuntimeError
+            Outside the with-block.
+        """
         if self._tmp is None or self._pool is None:
             raise RuntimeError("FrameWriter.write outside its with-block")
         name = f"frame_{len(self.names):04d}.ply"
@@ -310,8 +389,18 @@ class FrameWriter:
 
 
 def camera_record(camera: Camera) -> dict:
-    """``frames.json``'s ``"camera"``: ``{"fx", "fy", "cx", "cy"`` (pixels), ``"width",
-    "height"``, ``"T_cloud_camera"``: 4x4 (camera -> frames' frame, OpenCV axes, mm)``}``."""
+    """``frames.json``'s ``"camera"``: a JSON-ready dict.
+
+    Parameters
+    ----------
+    camera : Camera
+
+    Returns
+    -------
+    dict
+        ``fx``, ``fy``, ``cx``, ``cy`` (pixels), ``width``, ``height``, ``T_cloud_camera``
+        (4x4 nested list: camera -> the frames' frame, OpenCV axes, mm).
+    """
     return {
         "fx": float(camera.fx),
         "fy": float(camera.fy),
@@ -324,9 +413,22 @@ def camera_record(camera: Camera) -> dict:
 
 
 def camera_from_record(record: dict) -> Camera:
-    """The :class:`~facecloud.cloud.Camera` of a :func:`camera_record` (raises ``KeyError``,
-    ``TypeError`` or ``ValueError``, or :class:`~facecloud.errors.InputError` for a camera
-    that cannot be, on a record that is not one)."""
+    """The camera of a :func:`camera_record`.
+
+    Parameters
+    ----------
+    record : dict
+
+    Returns
+    -------
+    Camera
+
+    Raises
+    ------
+    KeyError, TypeError, ValueError
+        A record that is not one; :class:`~facecloud.errors.InputError` for a camera that
+        cannot be (size or focal length not > 0, a pose that is not 4x4).
+    """
     return Camera(
         fx=float(record["fx"]),
         fy=float(record["fy"]),
@@ -339,15 +441,21 @@ def camera_from_record(record: dict) -> Camera:
 
 
 def motion_record(animation: Animation) -> dict:
-    """What ``motion.json`` holds: per computed segment ``s`` (keyframes ``s``, ``s + 1``) the
-    rigid motion of its frames.
+    """What ``motion.json`` holds: the rigid motion of each computed segment's frames.
 
-    ``{"keyframes": K, "stabilize": bool, "segments": [{"segment": s,
-    "T_target_source": 4x4, "T_keyframe0": 4x4}, ...]}``: a frame at time
-    ``t`` of segment ``s`` (``u = t - s``) is ``T_keyframe0 @ (xyz0 + u d_xyz)``
-    with ``stabilize``, else ``T(u) (xyz0 + u d_xyz)``, ``T(u)`` the screw
-    motion from the identity to ``T_target_source``
-    (:func:`facecloud.registration.interpolate_rigid`).
+    Parameters
+    ----------
+    animation : Animation
+
+    Returns
+    -------
+    dict
+        ``{"keyframes": K, "stabilize": bool, "segments": [{"segment": s,
+        "T_target_source": 4x4, "T_keyframe0": 4x4}, ...]}`` for every computed segment
+        ``s`` (keyframes ``s``, ``s + 1``). A frame at time ``t`` of segment ``s``
+        (``u = t - s``) is ``T_keyframe0 @ (xyz0 + u d_xyz)`` with ``stabilize``, else
+        ``T(u) (xyz0 + u d_xyz)``, ``T(u)`` the screw motion from the identity to
+        ``T_target_source`` (:func:`facecloud.registration.interpolate_rigid`).
     """
     segments = []
     for s, seg in enumerate(animation.segments):
@@ -368,9 +476,19 @@ def motion_record(animation: Animation) -> dict:
 
 
 def opacity_record(animation: Animation) -> dict[str, NDArray[np.float32]]:
-    """What ``opacity.npz`` holds: per segment ``s`` whose frames carry an opacity, ``s{s}_o0``
-    and ``s{s}_d`` (m,) float32, the opacity at ``u = t - s`` being ``clip(o0 + u d, 0, 1)``
-    (frame points in the frames' order); empty when no frame fades."""
+    """What ``opacity.npz`` holds: each fading segment's opacity ramps.
+
+    Parameters
+    ----------
+    animation : Animation
+
+    Returns
+    -------
+    dict of str -> (m,) float32
+        For each segment ``s`` whose frames carry an opacity, ``s{s}_o0`` and ``s{s}_d``: the
+        opacity at ``u = t - s`` is ``clip(o0 + u d, 0, 1)`` (the segment's points in the
+        frames' order); empty when no frame fades.
+    """
     out = {}
     for s, seg in enumerate(animation.segments):
         if seg is not None and seg.opacity0 is not None:
@@ -380,13 +498,23 @@ def opacity_record(animation: Animation) -> dict[str, NDArray[np.float32]]:
 
 
 def segment_record(animation: Animation) -> dict[str, NDArray]:
-    """What ``segments.npz`` holds: per computed segment ``s`` its full point set, the
-    :class:`~facecloud.interpolation.Segment`'s arrays as ``s{s}_<field>``: ``xyz0``,
-    ``d_xyz`` (m, 3) and, when present, the file ramps ``shown0``, ``d_shown`` (m,)
-    float64; ``normals0``, ``d_normals``, and when present ``colors0``, ``d_colors``
-    (m, 3), ``weight``, and when present ``radius`` (m,) float32; ``n_source`` ().
-    With ``motion.json`` and ``opacity.npz`` it gives back every frame
-    (:func:`facecloud.render.viewer.read_animation`)."""
+    """What ``segments.npz`` holds: each computed segment's full point set.
+
+    Parameters
+    ----------
+    animation : Animation
+
+    Returns
+    -------
+    dict of str -> array
+        Per segment ``s``, the :class:`~facecloud.interpolation.Segment`'s arrays as
+        ``s{s}_<field>``: ``xyz0``, ``d_xyz`` (m, 3) float64 and, when present, the file
+        ramps ``shown0``, ``d_shown`` (m,) float64; ``normals0``, ``d_normals`` and, when
+        present, ``colors0``, ``d_colors`` (m, 3) float32, ``weight`` and, when present,
+        ``radius`` (m,) float32; ``n_source`` () int64. With ``motion.json`` and
+        ``opacity.npz`` it gives back every frame
+        (:func:`facecloud.render.viewer.read_animation`).
+    """
     out: dict[str, NDArray] = {}
     exact = ("xyz0", "d_xyz", "shown0", "d_shown")
     rest = ("normals0", "d_normals", "colors0", "d_colors", "weight", "radius")
@@ -403,14 +531,20 @@ def segment_record(animation: Animation) -> dict[str, NDArray]:
 
 
 def remove_stale_parts(out_dir: str | PathLike[str]) -> list[Path]:
-    """Remove the temporary folders ``.<name>.XXXX.part`` beside ``out_dir`` that an earlier
-    :class:`FrameWriter` of ``out_dir`` left when its process was killed (SIGKILL, a power cut).
+    """Remove the temporary folders an earlier :class:`FrameWriter` of ``out_dir`` left when its
+    process was killed (SIGKILL, a power cut).
 
-    Only folders that are certainly such leftovers go: the name is the writer's, the folder
-    belongs to this user and holds the writer's owner record (``.facecloud-owner``: pid and
-    host) naming this host and a process that no longer runs. A folder of a run still going
-    (this process's too), of another host or of anything else is kept. Returns the removed
-    folders.
+    Parameters
+    ----------
+    out_dir : path
+
+    Returns
+    -------
+    list of Path
+        The folders removed: only ``.<name>.XXXX.part`` beside ``out_dir`` that belong to
+        this user and hold the writer's owner record (``.facecloud-owner``) naming this host
+        and a process that no longer runs. A folder of a run still going (this process's
+        too), of another host or of anything else is kept.
     """
     out = Path(out_dir)
     parent = out.absolute().parent
@@ -478,12 +612,32 @@ def write_frames(
     motion: Animation | None = None,
     all_points: bool = False,
 ) -> list[str]:
-    """Binary PLY frames ``frame_0000.ply`` ... and ``frames.json`` in ``out_dir`` (a :class:`FrameWriter`).
+    """Write given frames as binary PLY ``frame_0000.ply`` ... and ``frames.json`` (a
+    :class:`FrameWriter`).
 
-    ``frames`` may be any iterable (a generator streams); ``times`` one per
-    frame. ``overwrite`` (default True here, for library use): replace an
-    earlier morph's folder (see :func:`check_frame_folder`). ``motion``, ``all_points``:
-    as for :class:`FrameWriter`. Returns the file names.
+    Parameters
+    ----------
+    frames : iterable of PointCloud
+        Any iterable (a generator streams).
+    times : (n,) array_like of float
+        One per frame.
+    out_dir : path
+    overwrite : bool
+        Replace an earlier morph's folder (:func:`check_frame_folder`); default True here,
+        for library use.
+    motion, all_points
+        As for :class:`FrameWriter`.
+
+    Returns
+    -------
+    list of str
+        The file names.
+
+    Raises
+    ------
+    OutputError
+        ``out_dir`` cannot hold a morph; ValueError when ``frames`` and ``times`` differ in
+        length.
     """
     ts = np.atleast_1d(np.asarray(times, dtype=np.float64))
     with FrameWriter(out_dir, overwrite=overwrite, motion=motion, all_points=all_points) as writer:

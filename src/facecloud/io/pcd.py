@@ -260,7 +260,25 @@ def _read_ascii(
 
 
 def read_pcd(path: str | Path) -> PointCloud:
-    """Read a PCD file (ascii, binary or binary_compressed; PCD v0.5-0.7)."""
+    """Read a PCD file (ascii, binary or binary_compressed; PCD v0.5-0.7).
+
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    PointCloud
+        x/y/z as float64 (the file's unit and frame), normals, a packed ``rgb``/``rgba`` as
+        colours in [0, 1], every other field an attribute; an organised cloud (HEIGHT > 1)
+        gets a ``pixel`` attribute (n, 2) int32 row, col, unless it has one.
+
+    Raises
+    ------
+    InputError
+        A missing or unreadable file; :class:`FormatError` for a header or data that is not
+        valid PCD.
+    """
     path = Path(path)
     data = c.file_bytes(path)
     head, comments, start = _parse_header(data, path)
@@ -302,14 +320,28 @@ def read_pcd(path: str | Path) -> PointCloud:
 
 
 def write_pcd(cloud: PointCloud, path: str | Path, binary: bool = True) -> None:
-    """Write ``cloud`` as PCD v0.7 (``binary`` by default, else ``ascii``) through pypcd4.
+    """Write ``cloud`` as PCD v0.7 through pypcd4, atomically.
 
-    x/y/z and normals as float32 (PCL's PointNormal layout; double when
-    float32 would lose precision, as for PLY), colours as packed ``rgb``
-    (float32 bits in binary, uint32 in ascii, which PCL and Open3D both read),
-    attributes as fields of their own dtype (bool as U1, restored from a
-    ``# facecloud`` comment), (n, k) attributes as COUNT k. ASCII keeps 10
-    decimals; binary is exact.
+    Parameters
+    ----------
+    cloud : PointCloud
+    path : path
+    binary : bool
+        Binary (default, exact) or ascii (10 decimals).
+
+    Raises
+    ------
+    InputError
+        An attribute name that is not an identifier or clashes with a field, or of a dtype
+        PCD cannot store (not numbers or bool).
+
+    Notes
+    -----
+    x/y/z and normals as float32 (PCL's PointNormal layout; double when float32 would lose
+    precision, :func:`facecloud.io.ply.coordinate_dtype`), colours as packed ``rgb`` (float32
+    bits in binary, uint32 in ascii, which PCL and Open3D both read), attributes as fields of
+    their own dtype (bool as U1, restored from a ``# facecloud`` comment), (n, k) attributes
+    as COUNT k.
     """
     from pypcd4 import pypcd4
 

@@ -254,10 +254,25 @@ def _read_with_plyfile(path: Path, el: _Element) -> dict[str, NDArray[Any]]:
 def read_ply(path: str | Path) -> PointCloud:
     """Read the vertices of a PLY file (point cloud or mesh; faces are ignored).
 
-    x, y, z (any numeric type) become ``xyz``; nx/ny/nz (or normal_x...) the
-    normals; red/green/blue (uchar / 255, ushort / 65535, or float in [0, 1])
-    the colours; every other vertex property an attribute (``name__0..k``
-    columns are merged into one (n, k) attribute).
+    Parameters
+    ----------
+    path : path
+        ascii or binary PLY.
+
+    Returns
+    -------
+    PointCloud
+        x, y, z (any numeric type) as ``xyz`` float64, the file's unit and frame; nx/ny/nz (or
+        normal_x...) the normals; red/green/blue (uchar / 255, ushort / 65535, or float in
+        [0, 1]) the colours; every other vertex property an attribute (``name__0..k`` columns
+        merged into one (n, k) attribute; types and the camera restored from
+        ``comment facecloud`` lines).
+
+    Raises
+    ------
+    InputError
+        A missing or unreadable file; :class:`FormatError` for a header or body that is not
+        valid PLY or that disagrees with the file's size.
     """
     path = Path(path)
     c.check_exists(path)
@@ -323,7 +338,9 @@ def _header(
 
 
 def coordinate_dtype(xyz: NDArray[np.float64]) -> np.dtype[Any]:
-    """float32 unless the cloud's offset from the origin exceeds 100x its size (then float64)."""
+    """The x/y/z type a file stores ``xyz`` (n, 3) in: float32, unless the cloud's offset from
+    the origin exceeds 100x its size (or 1e30), where float32 would lose precision: float64.
+    """
     if len(xyz) == 0:
         return np.dtype("f4")
     # column by column: ~9x faster than min(axis=0) on an (n, 3) array, same values
@@ -340,13 +357,30 @@ def write_ply(
     binary: bool = True,
     precision: Literal["auto", "float", "double"] = "auto",
 ) -> None:
-    """Write ``cloud`` as a PLY point cloud (binary little-endian unless ``binary=False``).
+    """Write ``cloud`` as a PLY point cloud, atomically.
 
-    ``precision`` picks the x/y/z type: ``auto`` = float32 unless precision
-    would be lost (see module docstring). The camera and any dtype PLY lacks
-    are kept in ``comment facecloud ...`` header lines, so :func:`read_ply`
-    gives back the same cloud (x/y/z/normals within float32 precision, colours
-    within 1/255).
+    Parameters
+    ----------
+    cloud : PointCloud
+    path : path
+    binary : bool
+        Binary little-endian (default) or ascii.
+    precision : {"auto", "float", "double"}
+        The x/y/z type; ``"auto"``: :func:`coordinate_dtype`. Normals are float32, colours
+        uchar.
+
+    Raises
+    ------
+    InputError
+        An attribute name with whitespace or non-ASCII characters or that clashes with a
+        property written, or of a type PLY cannot store (not numbers or bool; 64-bit integers
+        beyond 2^53).
+
+    Notes
+    -----
+    The camera and any dtype PLY lacks are kept in ``comment facecloud ...`` header lines, so
+    :func:`read_ply` gives back the same cloud (x/y/z/normals within float32 precision,
+    colours within 1/255).
     """
     path = Path(path)
     xyz_t = {"float": np.dtype("f4"), "double": np.dtype("f8")}.get(precision) or coordinate_dtype(

@@ -76,20 +76,33 @@ def from_depth(
 ) -> PointCloud:
     """Backproject an in-memory depth image to a cloud.
 
-    depth : (h, w) numbers
-        Depth along the optical axis (z, not ray length); 0, negative or
-        non-finite = no data. Multiplied by ``depth_scale`` to give the
-        cloud's unit.
+    Parameters
+    ----------
+    depth : (h, w) array_like of numbers
+        Depth along the optical axis (z, not ray length); 0, negative or non-finite = no
+        data. Multiplied by ``depth_scale`` to give the cloud's unit.
     camera : Camera
-        Pinhole intrinsics, ``width == w`` and ``height == h``. Points are
-        returned in the cloud frame: ``camera.T_cloud_camera`` applied.
-    color : (h, w, 3|4) or (h, w), optional
-        Registered colour (uint8 / 255, uint16 / 65535, float in [0, 1]);
-        alpha is dropped, grey is repeated to RGB.
-    min_depth, max_depth :
+        Pinhole intrinsics (pixels), ``width == w`` and ``height == h``; the points are
+        returned in the cloud frame (``camera.T_cloud_camera`` applied).
+    color : (h, w, 3 | 4) or (h, w) array_like, optional
+        Registered colour (uint8 / 255, uint16 / 65535, float in [0, 1]); alpha is dropped,
+        grey is repeated to RGB.
+    depth_scale : float
+        Cloud units per stored depth unit (> 0).
+    min_depth, max_depth : float
         Keep only points with ``min_depth < z <= max_depth`` (scaled units).
 
-    Returns a cloud with ``camera`` set and the ``pixel`` attribute.
+    Returns
+    -------
+    PointCloud
+        One point per valid pixel in row-major order, ``camera`` set, the ``pixel``
+        attribute (n, 2) int32 row, col; colours when ``color`` is given.
+
+    Raises
+    ------
+    InputError
+        A depth that is not a numeric (h, w) image, a camera or colour image of another size,
+        a ``depth_scale`` that is not positive, intrinsics that give non-finite coordinates.
     """
     d = np.asarray(depth)
     if d.ndim != 2:
@@ -141,11 +154,21 @@ def from_depth(
 
 
 def find_siblings(depth_path: str | Path) -> tuple[Path | None, Path | None]:
-    """(colour image, intrinsics JSON) found next to a depth image by name, or None.
+    """The colour image and intrinsics JSON found next to a depth image by name.
 
-    ``front_depth.png`` -> ``front_color.png`` (or ``_colour``, ``_rgb``; png/jpg)
-    and ``front_intrinsics.json`` (or ``front_camera.json``, or ``intrinsics.json``
-    in the same folder).
+    Parameters
+    ----------
+    depth_path : path
+        E.g. ``front_depth.png``.
+
+    Returns
+    -------
+    color : Path or None
+        ``front_color.png`` (or ``_colour``, ``_rgb``; png, jpg, jpeg, tif, tiff), when it is
+        a file.
+    intrinsics : Path or None
+        ``front_intrinsics.json``, ``front_camera.json`` or ``intrinsics.json`` in the same
+        folder, the first that is a file.
     """
     p = Path(depth_path)
     stem = p.stem
@@ -328,16 +351,38 @@ def read_range_image(
     max_depth: float = math.inf,
     color_path: str | Path | None = None,
 ) -> PointCloud:
-    """Read a depth image (+ colour) and backproject it (see :func:`from_depth`).
+    """Read a depth image (+ colour) and backproject it (:func:`from_depth`).
 
-    depth_path : 16-bit PNG (0 = no data), float/int TIFF, or 2-d .npy.
-    color : colour image path, ``"auto"`` (``<name>_color.png`` beside the depth
-        image, when it exists) or None (no colours). ``color_path`` is an alias.
-    intrinsics : JSON path, mapping, Camera, or None for ``<name>_intrinsics.json``
-        beside the depth image. Missing -> InputError.
-    depth_scale : multiplies the stored depth; default: ``depth_unit_m * 1000``
-        when the intrinsics JSON gives ``depth_unit_m`` (so the cloud is in mm),
-        else 1 (the image's own unit).
+    Parameters
+    ----------
+    depth_path : path
+        16-bit PNG (0 = no data), float/int TIFF, or 2-d ``.npy``.
+    color : path, "auto" or None
+        Colour image; ``"auto"``: the one :func:`find_siblings` finds, when there is one;
+        None: no colours. ``color_path`` is an alias (it wins when given).
+    intrinsics : path, mapping, Camera or None
+        JSON file or mapping with fx, fy, cx, cy (pixels) [, width, height, depth_unit_m];
+        None: the JSON :func:`find_siblings` finds.
+    depth_scale : float, optional
+        Multiplies the stored depth; default ``depth_unit_m * 1000`` from the intrinsics
+        (0.001 when absent), so that the cloud is in mm.
+    min_depth, max_depth : float
+        As for :func:`from_depth` (scaled units).
+    color_path : path, optional
+        Alias of ``color``.
+
+    Returns
+    -------
+    PointCloud
+        In the camera's frame (the pose of a given :class:`Camera`, else identity), mm
+        unless ``depth_scale`` says otherwise; ``pixel`` attribute and ``camera`` set.
+
+    Raises
+    ------
+    InputError
+        No intrinsics found, sizes that disagree, bad intrinsics fields, naming the file;
+        :class:`FormatError` for an unreadable or 8-bit depth image, no valid pixel, or (when
+        the unit comes from the intrinsics) a median depth outside :data:`FACE_DEPTH_MM`.
     """
     depth_path = Path(depth_path)
     if color_path is not None:
@@ -447,12 +492,27 @@ def _check_face_depth(
 
 
 def read_scan(path: str | Path, **options: Any) -> PointCloud:
-    """Read a scan descriptor: JSON or TOML naming the parts of a range image.
+    """Read a scan descriptor: a JSON or TOML file naming the parts of a range image.
 
-    Keys: ``depth`` (required), ``color``, ``intrinsics`` (path, or an inline
-    table with fx, fy, cx, cy[, width, height]), ``depth_scale``,
-    ``min_depth``, ``max_depth``. Paths are relative to the descriptor.
-    Keyword ``options`` override the file.
+    Parameters
+    ----------
+    path : path
+        Keys: ``depth`` (required), ``color``, ``intrinsics`` (path, or an inline table with
+        fx, fy, cx, cy[, width, height]), ``depth_scale``, ``min_depth``, ``max_depth``;
+        paths relative to the descriptor.
+    **options
+        Keyword arguments of :func:`read_range_image`, overriding the file.
+
+    Returns
+    -------
+    PointCloud
+        As :func:`read_range_image` returns it.
+
+    Raises
+    ------
+    InputError
+        Not a descriptor (no ``depth``), unknown keys, a value of the wrong type, and
+        whatever :func:`read_range_image` raises; :class:`FormatError` for invalid JSON/TOML.
     """
     path = Path(path)
     raw = c.file_bytes(path)
@@ -497,21 +557,30 @@ def read_scan(path: str | Path, **options: Any) -> PointCloud:
 def write_range_image(cloud: PointCloud, depth_path: str | Path) -> Path:
     """Write a scanned cloud as a range image that :func:`read_range_image` reads back.
 
-    cloud : a scan with ``camera`` and the ``pixel`` attribute ((n, 2) row, col
-        inside the camera's image, one point per pixel), e.g. from
-        :func:`facecloud.synthetic.scan` or :func:`read_range_image`. Each
-        point's depth is its z in the camera frame (``camera.T_cloud_camera``
-        undone), in the cloud's unit.
-    depth_path : the depth image, ``.tif`` or ``.tiff`` (float32, so
-        sub-millimetre noise survives; 0 where no point); its siblings are
-        named as :func:`find_siblings` looks for them:
-        ``<name>_depth.tiff`` -> ``<name>_color.png`` (8-bit, written when the
-        cloud has colours) and ``<name>_intrinsics.json`` (the layout of the
-        shipped Kinect data, ``depth_unit_m`` 0.001: the depth is in mm).
+    Parameters
+    ----------
+    cloud : PointCloud
+        A scan with ``camera`` and the ``pixel`` attribute ((n, 2) integer row, col inside
+        the camera's image, one point per pixel), e.g. from :func:`facecloud.synthetic.scan`
+        or :func:`read_range_image`. Each point's depth is its z in the camera frame
+        (``camera.T_cloud_camera`` undone), in the cloud's unit.
+    depth_path : path
+        The depth image, ``.tif`` or ``.tiff`` (float32, so sub-millimetre noise survives; 0
+        where no point). Its siblings are named as :func:`find_siblings` looks for them:
+        ``<name>_depth.tiff`` -> ``<name>_color.png`` (8-bit, written when the cloud has
+        colours) and ``<name>_intrinsics.json`` (the layout of the shipped Kinect data,
+        ``depth_unit_m`` 0.001: the depth is in mm).
 
-    Each file is written atomically. Returns ``depth_path``. A cloud without
-    camera or pixels, pixels outside the image, or another extension:
-    :class:`InputError` naming ``depth_path``.
+    Returns
+    -------
+    Path
+        ``depth_path``; each file is written atomically.
+
+    Raises
+    ------
+    InputError
+        Naming ``depth_path``: another extension, a cloud without camera or pixels, pixels
+        that are not (n, 2) integers or lie outside the image.
     """
     import imageio.v3 as iio
     import tifffile

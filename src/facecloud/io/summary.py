@@ -13,13 +13,27 @@ __all__ = ["describe"]
 
 
 def describe(cloud: PointCloud, path: str | Path | None = None) -> dict[str, Any]:
-    """A JSON-ready summary of ``cloud``.
+    """A JSON-ready summary of ``cloud`` (what ``facecloud info`` prints).
 
-    Keys: ``file`` (when ``path`` is given), ``points``, ``bounds``
-    (``min``/``max`` per axis, in the cloud's unit), ``extent`` (max - min),
-    ``median_spacing`` (nearest-neighbour distance, None below 2 points),
-    ``normals`` and ``colors`` (bool), ``attributes`` (name -> dtype and
-    per-point shape), ``camera`` (intrinsics and sensor position, or None).
+    Parameters
+    ----------
+    cloud : PointCloud
+    path : path, optional
+        Recorded as ``file``.
+
+    Returns
+    -------
+    dict
+        ``file`` (when ``path`` is given), ``points``, ``bounds`` (``min``/``max`` per axis,
+        the cloud's unit; None when empty), ``extent`` (max - min), ``median_spacing``
+        (:func:`~facecloud.cloud.median_spacing`, None below 2 points), ``normals`` and
+        ``colors`` (bool), ``attributes`` (name -> dtype and per-point shape), ``camera``
+        (fx, fy, cx, cy, width, height and the sensor position in the cloud frame, or None).
+
+    Raises
+    ------
+    InputError
+        Two or more points that all coincide (no spacing).
     """
     out: dict[str, Any] = {}
     if path is not None:
