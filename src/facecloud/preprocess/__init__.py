@@ -94,22 +94,45 @@ def preprocess(
 ) -> tuple[PointCloud, Kept]:
     """Clean a scan: outliers, small clusters, border, crop, uniform density.
 
-    Returns ``(cleaned, kept)`` where ``kept`` (m,) intp indexes the INPUT
-    cloud: ``cleaned`` equals ``cloud.select(kept)``. Points with non-finite
-    coordinates are dropped first, exact duplicates next (the first of each
-    set is kept). Raises :class:`DegenerateError` when a step would leave no
-    point. Lengths in ``config`` given in spacings are
-    multiples of the input's median spacing. ``rng`` drives the random order
-    of the Poisson-disk resampling. ``progress`` shows a progress bar on stderr
-    (worth it from about a million points). ``removed``, when given, is filled
-    with how many points each step removed (``"non-finite"``, ``"duplicate"``,
-    ``"outlier"``, ``"small cluster"``, ``"flying pixels"``, ``"border"``, ``"crop"``, ``"resample"``).
+    Parameters
+    ----------
+    cloud : PointCloud
+        A scan (a range image's ``pixel`` attribute and camera select the pixel-grid border
+        tests); at least 2 finite points.
+    config : PreprocessConfig, optional
+        Default: its defaults. Lengths given in spacings are multiples of the median spacing
+        of the cloud the filters judge (finite points, duplicates removed); ``crop_radius``
+        and ``spacing`` are in the cloud's unit.
+    rng : numpy.random.Generator, int or None
+        The random order of the Poisson-disk resampling.
+    progress : bool
+        A progress bar on stderr (worth it from about a million points).
+    removed : dict, optional
+        Filled with how many points each step removed (``"non-finite"``, ``"duplicate"``,
+        ``"outlier"``, ``"small cluster"``, ``"flying pixels"``, ``"border"``, ``"crop"``,
+        ``"resample"``).
 
-    The statistical and the cluster filter both judge the same cloud (a
-    point goes when either rejects it), and the geometric border of an
-    unorganised cloud is found on that cloud too, the rejected points not
-    counting as neighbours; border trimming, crop and resampling then follow
-    one after the other.
+    Returns
+    -------
+    cleaned : PointCloud
+        ``cloud.select(kept)`` (``cloud`` itself when nothing was removed).
+    kept : (m,) intp
+        Ascending indices into the INPUT cloud.
+
+    Raises
+    ------
+    InputError
+        Fewer than 2 finite points.
+    DegenerateError
+        A step would leave no point, fewer than 4 distinct points, or all points coincide.
+
+    Notes
+    -----
+    Non-finite points go first, exact duplicates next (the first of each set is kept). The
+    statistical and the cluster filter both judge the same cloud (a point goes when either
+    rejects it), and the geometric border of an unorganised cloud is found on that cloud too,
+    the rejected points not counting as neighbours; border trimming, crop and resampling then
+    follow one after the other.
     """
     cfg = config or PreprocessConfig()
     sel = _Selection(cloud, removed)

@@ -178,23 +178,45 @@ def find_boundary(
     neighbours: Neighbours | None = None,
     valid: NDArray[np.bool_] | None = None,
 ) -> NDArray[np.bool_]:
-    """(n,) bool, True for points on the border of the scan.
+    """Flags of the points on the border of the scan.
 
-    With a ``pixel`` attribute (a range image): a point is on the border when
-    one of its 8 pixel neighbours is missing (a hole of at least ``min_hole``
-    pixels, or outside the image) or differs in depth by more than
-    ``depth_jump`` (cloud unit, default 10 median spacings; depth = z in the
-    camera frame).
+    Parameters
+    ----------
+    cloud : PointCloud
+        With a ``pixel`` attribute (a range image): the pixel-grid test; otherwise the
+        geometric one (normals not needed).
+    depth_jump : float, optional
+        Range image: a pixel neighbour farther in depth (z in the camera frame) than this is
+        a border (cloud unit; default 10 median spacings).
+    min_hole : int
+        Range image: a missing region of at least this many pixels (or outside the image)
+        makes its neighbours border points.
+    k : int
+        Geometric: neighbours whose directions are tested.
+    max_angle_gap : float
+        Geometric: radians; a point whose ``k`` neighbour directions, projected on its
+        tangent plane, leave an empty angle of at least this (measured on 32 sectors) is on
+        the border. With the defaults the flagged band is about one spacing wide
+        (docs/experiments/preprocess.md).
+    tree : cKDTree, optional
+        Built on the cloud's points.
+    neighbours : Neighbours, optional
+        Geometric: a :func:`~facecloud.preprocess.nearest_neighbours` table of the cloud
+        (its first 8 columns pick the candidates).
+    valid : (n,) bool, optional
+        Geometric: False for points that must not count as neighbours (e.g. outliers about
+        to be removed).
 
-    Otherwise geometrically: the directions to the ``k`` nearest neighbours,
-    projected on the point's tangent plane, leave an empty angle of at least
-    ``max_angle_gap`` radians (measured on 32 sectors; interior points are
-    surrounded on all sides). With the defaults the flagged band is about one
-    spacing wide (docs/experiments/preprocess.md). The geometric test takes
-    two optional inputs: ``neighbours``, a :func:`~facecloud.preprocess.nearest_neighbours`
-    table of the cloud (its first 8 columns pick the candidates), and
-    ``valid`` (n,) bool, False for points that must not count as neighbours
-    (e.g. outliers about to be removed). Fewer than 4 points are all border.
+    Returns
+    -------
+    (n,) bool
+        True on the border; fewer than 4 points are all border.
+
+    Raises
+    ------
+    InputError
+        A ``pixel`` attribute that is not (n, 2) integers inside the camera's image, one per
+        pixel; ``valid`` given for a range image or of the wrong shape.
     """
     n = len(cloud)
     if n < 4:
@@ -217,15 +239,32 @@ def find_boundary(
 def flying_pixels(
     cloud: PointCloud, depth_jump: float | None = None, tree: cKDTree | None = None
 ) -> NDArray[np.bool_]:
-    """(n,) bool, True for the flying pixels of a range image.
+    """Flags of the flying pixels of a range image.
 
-    A pixel flies when none of its 8 neighbours present lies within half of
-    ``depth_jump`` of it in depth (z in the camera frame; ``depth_jump`` in the
-    cloud unit, default 10 median spacings) while one of them is farther than
-    ``depth_jump``: a mixed measurement between a silhouette and what lies
-    behind it, on neither surface. Pixels on either side of a depth jump that
-    continue their own surface are kept (the rims of the mouth's and the eyes'
-    openings, a face's outline). Needs the ``pixel`` attribute.
+    A pixel flies when none of its 8 neighbours present lies within half of ``depth_jump``
+    of it in depth while one of them is farther than ``depth_jump``: a mixed measurement
+    between a silhouette and what lies behind it, on neither surface. Pixels on either side
+    of a depth jump that continue their own surface are kept (the rims of the mouth's and
+    the eyes' openings, a face's outline).
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        A range image (the ``pixel`` attribute; depth = z in the camera frame).
+    depth_jump : float, optional
+        Cloud unit; default 10 median spacings.
+    tree : cKDTree, optional
+        Built on the cloud's points (for the default ``depth_jump``).
+
+    Returns
+    -------
+    (n,) bool
+        True for a flying pixel (none below 4 points).
+
+    Raises
+    ------
+    InputError
+        No ``pixel`` attribute.
     """
     if "pixel" not in cloud.attributes:
         raise InputError("flying pixels need a range image (a 'pixel' attribute)")
@@ -270,13 +309,28 @@ def trim_boundary(
     tree: cKDTree | None = None,
     boundary: NDArray[np.bool_] | None = None,
 ) -> Kept:
-    """Indices of the points farther than ``width`` from the scan's border, (m,) intp ascending.
+    """Indices of the points farther than ``width`` from the scan's border.
 
-    The border is ``boundary`` (n,) bool when given, else :func:`find_boundary`
-    with the other arguments (pixel grid for range images: holes, image edge,
-    depth discontinuities; geometric otherwise); every point within ``width``
-    (cloud unit, 3D distance) of a border point is dropped, the border points
-    included. ``width <= 0`` keeps everything.
+    Parameters
+    ----------
+    cloud : PointCloud
+    width : float
+        Cloud unit, 3D distance: every point within it of a border point is dropped, the
+        border points included; ``<= 0`` keeps everything.
+    depth_jump, min_hole, k, max_angle_gap, tree
+        As for :func:`find_boundary`, which finds the border unless ``boundary`` is given.
+    boundary : (n,) bool, optional
+        The border flags.
+
+    Returns
+    -------
+    (m,) intp
+        Ascending.
+
+    Raises
+    ------
+    InputError
+        ``boundary`` of the wrong shape, and as for :func:`find_boundary`.
     """
     n = len(cloud)
     if width <= 0 or n == 0:

@@ -42,12 +42,24 @@ def noise_scale(
     neighbours: NDArray[np.intp],
     sample: int = 2000,
 ) -> tuple[float, float]:
-    """``(spacing, noise)`` of a cloud, both in its unit, from its plane fits.
+    """The spacing and surface noise of a cloud, from its plane fits.
 
-    ``xyz``, ``normals`` (n, 3) and ``neighbours`` (n, k), the normals stage's k-NN graph
-    (the point itself first). On at most ``sample`` points (evenly strided): ``spacing``
-    the median distance to the nearest other point, ``noise`` the median absolute offset
-    of the others from the point's tangent plane.
+    Parameters
+    ----------
+    xyz, normals : (n, 3) float64
+        Points and their unit normals.
+    neighbours : (n, k) intp
+        The normals stage's k-NN graph (the point itself first).
+    sample : int
+        At most this many points are measured (evenly strided).
+
+    Returns
+    -------
+    spacing : float
+        Median distance to the nearest other point, cloud unit.
+    noise : float
+        Median absolute offset of the other neighbours from the point's tangent plane, cloud
+        unit.
     """
     at = np.arange(0, len(xyz), max(1, len(xyz) // sample))
     off = xyz[neighbours[at, 1:]] - xyz[at, None, :]
@@ -70,14 +82,36 @@ def denoise(
 ) -> PointCloud:
     """``cloud`` with each point moved along its sensor ray onto its neighbours' bilateral plane.
 
-    ``cloud`` has normals; ``neighbours`` (n, k) is its k-NN graph (the point itself
-    first), e.g. :func:`facecloud.normals.normals_and_neighbours`'. ``iterations`` passes
-    over that graph and those tangent planes; the noise scale is re-measured each pass.
-    The ray is the camera's (``cloud.camera``), else the point's normal; the move along a
-    ray seen at a grazing angle is that of a ray at 72 deg (cosine floored at 0.3), and no
-    point moves more than ``max_move`` times the first pass's noise scale in all. Returns
-    the same points in the same order, every attribute kept, normals dropped (fit them
-    again on the moved points).
+    Parameters
+    ----------
+    cloud : PointCloud
+        With normals.
+    neighbours : (n, k >= 4) intp
+        Its k-NN graph (the point itself first), e.g.
+        :func:`facecloud.normals.normals_and_neighbours`'.
+    iterations : int
+        Passes over that graph and those tangent planes; the noise scale is re-measured
+        each pass. ``<= 0`` returns ``cloud`` as it is.
+    spatial : float
+        Width of the Gaussian in neighbour distance, in median spacings.
+    range_ : float
+        Width of the Gaussian in offset from the tangent plane, in noise scales
+        (:func:`noise_scale`).
+    max_move : float
+        No point moves more than this many times the first pass's noise scale in all.
+
+    Returns
+    -------
+    PointCloud
+        The same points in the same order, every attribute kept, normals dropped (fit them
+        again on the moved points). The ray is the camera's (from ``cloud.camera``'s
+        position), else the point's normal; the move along a ray seen at a grazing angle is
+        that of a ray at 72 deg (cosine floored at 0.3).
+
+    Raises
+    ------
+    InputError
+        No normals, or ``neighbours`` not ``(n, >= 4)``.
     """
     if cloud.normals is None:
         raise InputError("denoise needs normals (run the normals stage first)")
@@ -116,8 +150,22 @@ def denoise(
 
 
 def noisy(cloud: PointCloud, neighbours: NDArray[np.intp], config: PreprocessConfig) -> bool:
-    """Whether ``config.denoise`` asks to denoise this cloud (with normals and its k-NN
-    graph): "on", or "auto" and a :func:`noise_scale` above ``denoise_auto_spacings``."""
+    """Whether ``config.denoise`` asks to denoise this cloud.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        With normals (without: False).
+    neighbours : (n, k) intp
+        Its k-NN graph (the point itself first).
+    config : PreprocessConfig
+
+    Returns
+    -------
+    bool
+        ``denoise = "on"``, or ``"auto"`` and a :func:`noise_scale` noise above
+        ``denoise_auto_spacings`` spacings; False with ``"off"`` or no iterations.
+    """
     if config.denoise == "off" or config.denoise_iterations <= 0 or cloud.normals is None:
         return False
     if config.denoise == "on":
@@ -130,9 +178,28 @@ def planes(
     cloud: PointCloud, config: PreprocessConfig, k: int = 16, orientation: Orientation = "auto"
 ) -> tuple[PointCloud, NDArray[np.intp], bool]:
     """The normals stage on a preprocessed cloud, denoised between two plane fits when
-    :func:`noisy`: ``(cloud with normals and curvature, its k-NN graph (n, k), denoised)``.
+    :func:`noisy`.
 
-    ``k``, ``orientation``: as for :func:`facecloud.normals.normals_and_neighbours`.
+    Parameters
+    ----------
+    cloud : PointCloud
+    config : PreprocessConfig
+        ``denoise``, ``denoise_auto_spacings``, ``denoise_iterations``.
+    k, orientation
+        As for :func:`facecloud.normals.normals_and_neighbours`.
+
+    Returns
+    -------
+    cloud : PointCloud
+        With normals and the ``curvature`` attribute (of the moved points when denoised).
+    neighbours : (n, k) intp
+        Its k-NN graph.
+    denoised : bool
+
+    Raises
+    ------
+    InputError
+        As for :func:`facecloud.normals.estimate_normals`.
     """
     fitted, graph = normals_and_neighbours(cloud, k=k, orientation=orientation)
     if not noisy(fitted, graph, config):

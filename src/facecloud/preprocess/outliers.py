@@ -39,7 +39,15 @@ Kept = NDArray[np.intp]
 
 
 class Neighbours(NamedTuple):
-    """The ``k`` nearest OTHER points of every point, nearest first (self excluded)."""
+    """The ``k`` nearest OTHER points of every point, nearest first (self excluded).
+
+    Attributes
+    ----------
+    distances : (n, k) float64
+        Cloud unit, ascending along each row.
+    indices : (n, k) intp
+        Indices into the same points.
+    """
 
     distances: NDArray[np.float64]
     """(n, k) float64, cloud unit, ascending along each row"""
@@ -48,10 +56,25 @@ class Neighbours(NamedTuple):
 
 
 def nearest_neighbours(xyz: ArrayLike, k: int, tree: cKDTree | None = None) -> Neighbours:
-    """The ``k`` nearest other points of every point of ``xyz`` (n, 3), one ``cKDTree`` query.
+    """The ``k`` nearest other points of every point, one ``cKDTree`` query.
 
-    ``tree``: optional prebuilt ``cKDTree`` of ``xyz``. A filter given this
-    table uses its first columns, as many as it needs.
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+    k : int
+        Neighbours per point (``< n``).
+    tree : cKDTree, optional
+        Built on ``xyz``.
+
+    Returns
+    -------
+    Neighbours
+        ``(n, k)`` tables; a filter given them uses their first columns, as many as it needs.
+
+    Raises
+    ------
+    InputError
+        ``tree`` built on another number of points.
     """
     pts = as_points(xyz)
     check_tree(tree, len(pts))
@@ -124,12 +147,32 @@ def keep_all(n: int) -> Kept:
 
 
 def remove_nonfinite(xyz: ArrayLike) -> Kept:
-    """Indices of the points whose three coordinates are finite, (m,) intp ascending."""
+    """Indices of the points whose three coordinates are finite.
+
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+
+    Returns
+    -------
+    (m,) intp
+        Ascending.
+    """
     return np.flatnonzero(np.isfinite(as_points(xyz)).all(axis=1)).astype(np.intp)
 
 
 def remove_duplicates(xyz: ArrayLike) -> Kept:
-    """Indices of the first copy of every distinct point (exact equality), (m,) intp ascending."""
+    """Indices of the first copy of every distinct point (exact equality).
+
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+
+    Returns
+    -------
+    (m,) intp
+        Ascending.
+    """
     _, first = np.unique(as_points(xyz), axis=0, return_index=True)
     return np.sort(first).astype(np.intp)
 
@@ -143,17 +186,32 @@ def outlier_scores(
     tree: cKDTree | None = None,
     neighbours: Neighbours | None = None,
 ) -> NDArray[np.float64]:
-    """Local outlier score of every point, (n,) float64, about 1 on a clean surface.
+    """Local outlier score of every point, about 1 on a clean surface.
 
-    The score is ``d_i / min(median_j(d_j), 3 median(d))``: the point's mean
-    distance to its ``k`` nearest neighbours over the median of the same
-    quantity among those neighbours, the reference capped at three times the
-    cloud's median. It is scale-free, so a region sampled up to 3x more
-    sparsely (farther from the sensor, grazing angle) scores like any other,
-    while a point floating off the surface scores high, also when its
-    neighbours are other floaters (the cap). ``neighbours``: optional
-    :func:`nearest_neighbours` table of ``xyz`` with at least ``k`` columns.
-    Raises :class:`~facecloud.errors.InputError` with ``k`` or fewer points.
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+    k : int
+        Neighbours considered.
+    tree : cKDTree, optional
+        Built on ``xyz``.
+    neighbours : Neighbours, optional
+        A :func:`nearest_neighbours` table of ``xyz`` with at least ``k`` columns.
+
+    Returns
+    -------
+    (n,) float64
+        ``d_i / min(median_j(d_j), 3 median(d))``: the point's mean distance to its ``k``
+        nearest neighbours over the median of the same quantity among those neighbours, the
+        reference capped at three times the cloud's median. Scale-free: a region sampled up
+        to 3x more sparsely (farther from the sensor, grazing angle) scores like any other,
+        while a point floating off the surface scores high, also when its neighbours are
+        other floaters (the cap).
+
+    Raises
+    ------
+    InputError
+        ``k`` or fewer points; a ``tree`` or ``neighbours`` of other points.
     """
     pts = as_points(xyz)
     check_tree(tree, len(pts))
@@ -184,22 +242,35 @@ def remove_statistical_outliers(
     tree: cKDTree | None = None,
     neighbours: Neighbours | None = None,
 ) -> Kept:
-    """Indices of the points that are not statistical outliers, (m,) intp ascending.
+    """Indices of the points that are not statistical outliers.
 
     A point is an outlier when its :func:`outlier_scores` value exceeds
     ``median + std_ratio * sigma`` over the cloud, ``sigma`` being the robust
     standard deviation (1.4826 MAD, at least 0.1). Unlike the classic rule on
     raw mean distances (PCL's StatisticalOutlierRemoval) the score is relative
     to the local density, so density changes across the scan are not outliers.
-    A cloud of ``k`` points or fewer is kept whole.
 
     Parameters
     ----------
-    xyz : (n, 3) float
-    k : neighbours considered.
-    std_ratio : threshold in robust standard deviations.
-    tree : optional prebuilt ``cKDTree`` of ``xyz``.
-    neighbours : optional :func:`nearest_neighbours` table of ``xyz``, >= ``k`` columns.
+    xyz : (n, 3) array_like
+    k : int
+        Neighbours considered; a cloud of ``k`` points or fewer is kept whole.
+    std_ratio : float
+        Threshold in robust standard deviations.
+    tree : cKDTree, optional
+        Built on ``xyz``.
+    neighbours : Neighbours, optional
+        A :func:`nearest_neighbours` table of ``xyz``, >= ``k`` columns.
+
+    Returns
+    -------
+    (m,) intp
+        Ascending.
+
+    Raises
+    ------
+    InputError
+        A ``tree`` or ``neighbours`` of other points.
     """
     pts = as_points(xyz)
     if len(pts) <= k:
@@ -215,10 +286,29 @@ def remove_statistical_outliers(
 def remove_radius_outliers(
     xyz: ArrayLike, radius: float, min_neighbors: int, tree: cKDTree | None = None
 ) -> Kept:
-    """Indices of the points with at least ``min_neighbors`` others within ``radius``, (m,) intp.
+    """Indices of the points with at least ``min_neighbors`` others within ``radius``.
 
-    ``radius`` in the cloud's unit. The classic fixed-radius filter: simple,
-    but a fixed radius treats sparser regions as noise.
+    The classic fixed-radius filter: simple, but a fixed radius treats sparser regions as
+    noise.
+
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+    radius : float
+        Cloud unit, > 0.
+    min_neighbors : int
+    tree : cKDTree, optional
+        Built on ``xyz``.
+
+    Returns
+    -------
+    (m,) intp
+        Ascending.
+
+    Raises
+    ------
+    InputError
+        ``radius`` not > 0, or a ``tree`` of other points.
     """
     pts = as_points(xyz)
     check_tree(tree, len(pts))
@@ -242,20 +332,39 @@ def remove_small_clusters(
     neighbours: Neighbours | None = None,
     min_radius: float = 0.0,
 ) -> Kept:
-    """Indices of the points in large connected pieces, (m,) intp ascending.
+    """Indices of the points in large connected pieces.
 
-    Two points are linked when one is among the other's ``k`` nearest
-    neighbours and they are closer than ``radius`` (cloud unit). Pieces with
-    fewer than ``max(min_points, min_fraction * n)`` points are dropped: they
-    are clumps floating apart from the face. The largest piece is always kept.
-    ``neighbours``: optional :func:`nearest_neighbours` table of ``xyz`` with
-    at least ``min(k, n - 1)`` columns.
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+    radius : float
+        Cloud unit. Two points are linked when one is among the other's ``k`` nearest
+        neighbours and they are closer than ``radius``.
+    min_points, min_fraction : int, float
+        Pieces with fewer than ``max(min_points, min_fraction * n)`` points are dropped:
+        clumps floating apart from the face. The largest piece is always kept.
+    k : int
+        Links per point.
+    tree : cKDTree, optional
+        Built on ``xyz``.
+    neighbours : Neighbours, optional
+        A :func:`nearest_neighbours` table of ``xyz`` with at least ``min(k, n - 1)`` columns.
+    min_radius : float
+        Cloud unit. When > ``radius`` (a dense cloud, whose spacing-sized links would cut a
+        face along gaps a coarser scan bridges, e.g. around the eyes): the points are pooled
+        in cubic cells of ``min_radius / 3`` and two cells are linked when their points'
+        means are closer than ``min_radius`` (every pair, not only the nearest); a point
+        belongs to its cell's piece.
 
-    ``min_radius`` > ``radius`` (a dense cloud, whose spacing-sized links would cut a
-    face along gaps a coarser scan bridges, e.g. around the eyes): the points are pooled
-    in cubic cells of ``min_radius / 3`` and two cells are linked when their points'
-    means are closer than ``min_radius`` (every pair, not only the nearest); a point
-    belongs to its cell's piece.
+    Returns
+    -------
+    (m,) intp
+        Ascending.
+
+    Raises
+    ------
+    InputError
+        A ``tree`` or ``neighbours`` of other points.
     """
     pts = as_points(xyz)
     check_tree(tree, len(pts))

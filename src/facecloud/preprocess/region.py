@@ -14,14 +14,30 @@ __all__ = ["crop", "face_centre"]
 
 
 def face_centre(cloud: PointCloud, k: int = 32, tree: cKDTree | None = None) -> NDArray[np.float64]:
-    """A robust face centre, (3,) float64 in the cloud frame.
+    """A robust face centre.
 
-    With a camera: the point nearest the sensor (the nose tip of a face turned
-    toward it) after a median filter over each point's ``k`` neighbours: the
-    winner is the neighbourhood with the nearest median, and the centre the
-    point realising that median, so clumps of fewer than ``k / 2`` stray
-    points in front of the face cannot win. Without a camera: the
-    coordinate-wise median of the points.
+    Parameters
+    ----------
+    cloud : PointCloud
+    k : int
+        Neighbourhood of the median filter.
+    tree : cKDTree, optional
+        Built on the cloud's points.
+
+    Returns
+    -------
+    (3,) float64
+        Cloud frame and unit. With a camera: the point nearest the sensor (the nose tip of a
+        face turned toward it) after a median filter over each point's ``k`` neighbours: the
+        winner is the neighbourhood with the nearest median, and the centre the point
+        realising that median, so clumps of fewer than ``k / 2`` stray points in front of
+        the face cannot win. Without a camera (or ``k`` points or fewer): the
+        coordinate-wise median of the points.
+
+    Raises
+    ------
+    InputError
+        An empty cloud.
     """
     pts = cloud.xyz
     if len(pts) == 0:
@@ -40,9 +56,22 @@ def face_centre(cloud: PointCloud, k: int = 32, tree: cKDTree | None = None) -> 
 def crop(
     cloud: PointCloud, radius: float, centre: ArrayLike | None = None, tree: cKDTree | None = None
 ) -> Kept:
-    """Indices of the points within ``radius`` (cloud unit) of ``centre``, (m,) intp ascending.
+    """Indices of the points within ``radius`` of ``centre``.
 
-    ``centre`` (3,) defaults to :func:`face_centre`. ``radius <= 0`` keeps everything.
+    Parameters
+    ----------
+    cloud : PointCloud
+    radius : float
+        Cloud unit; ``<= 0`` keeps everything.
+    centre : (3,) array_like, optional
+        Cloud frame; default :func:`face_centre`.
+    tree : cKDTree, optional
+        Built on the cloud's points.
+
+    Returns
+    -------
+    (m,) intp
+        Ascending.
     """
     if radius <= 0:
         return keep_all(len(cloud))

@@ -22,18 +22,38 @@ def resample_uniform(
     rng: np.random.Generator | int | None = None,
     tree: cKDTree | None = None,
 ) -> Kept:
-    """Indices of a density-uniform subset of the input points, (m,) intp ascending.
+    """Indices of a density-uniform subset of the input points.
 
-    A maximal Poisson-disk subset: no two kept points are closer than
-    ``r = 0.7 * spacing`` and every input point lies within ``r`` of a kept
-    one. Regions sampled more densely than ``spacing`` are thinned to about
-    one point per ``spacing**2``; sparser regions are kept whole. Kept points
-    are real input points, so every attribute stays valid.
+    A maximal Poisson-disk subset: no two kept points are closer than ``r = POISSON_RADIUS * spacing`` (0.7)
+    and every input point lies within ``r`` of a kept one. Regions sampled more densely than
+    ``spacing`` are thinned to about one point per ``spacing**2``; sparser regions are kept
+    whole. Kept points are real input points, so every attribute stays valid.
 
-    ``spacing`` (cloud unit) defaults to the cloud's median nearest-neighbour
-    distance. The subset is the greedy one in a random priority order
-    (``rng``), computed in parallel rounds (Luby's maximal independent set on
-    the graph of pairs closer than ``r``), not one point at a time.
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+    spacing : float, optional
+        Cloud unit; None or ``<= 0``: the cloud's median nearest-neighbour distance.
+    rng : numpy.random.Generator, int or None
+        The random priority order.
+    tree : cKDTree, optional
+        Built on ``xyz``.
+
+    Returns
+    -------
+    (m,) intp
+        Ascending.
+
+    Raises
+    ------
+    InputError
+        A ``tree`` of other points; all points coinciding (no spacing to default to).
+
+    Notes
+    -----
+    The subset is the greedy one in a random priority order, computed in parallel rounds
+    (Luby's maximal independent set on the graph of pairs closer than ``r``), not one point
+    at a time.
     """
     pts = as_points(xyz)
     n = len(pts)
