@@ -42,7 +42,24 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 
 
 def write_image(image: NDArray[np.uint8], path: str | os.PathLike[str]) -> Path:
-    """Write an ``(H, W, 3|4)`` uint8 image (PNG, JPEG, ... by suffix) atomically; returns the path."""
+    """Write an image by its suffix (PNG, JPEG, TIFF, BMP), atomically.
+
+    Parameters
+    ----------
+    image : (H, W, 3 | 4) uint8
+    path : path
+        One of :data:`IMAGE_SUFFIXES`.
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    InputError
+        Another suffix.
+    """
     import imageio.v3 as iio
 
     path = Path(path)
@@ -60,10 +77,24 @@ def read_sequence(
 ) -> list[tuple[float, Path]]:
     """Expand inputs into ``(t, path)`` frames, in order.
 
-    An input is a cloud file, or a morph output folder holding ``frames.json``
-    = ``{"frames": [{"t": float, "path": "file.ply"}, ...]}`` (paths relative to
-    the folder, inside it: an absolute path or one through ``..`` is refused).
-    Plain files get ``t`` evenly spaced in [0, 1] over the whole list.
+    Parameters
+    ----------
+    inputs : path or sequence of paths
+        Cloud files, and/or morph output folders holding ``frames.json`` =
+        ``{"frames": [{"t": float, "path": "file.ply"}, ...]}`` (paths relative to the
+        folder, inside it: an absolute path or one through ``..`` is refused).
+
+    Returns
+    -------
+    list of (float, Path)
+        A folder's frames with their ``t``; plain files get ``t`` evenly spaced in [0, 1]
+        over the whole list.
+
+    Raises
+    ------
+    InputError
+        No inputs, a missing input, a folder without a valid ``frames.json``, an empty frames
+        list, a frame path that leaves its folder.
     """
     items = [inputs] if isinstance(inputs, str | os.PathLike) else list(inputs)
     if not items:
@@ -132,18 +163,35 @@ class AnimationWriter:
             for cloud in frames:
                 anim.append(cloud)
 
-    config : a :class:`~facecloud.config.RenderConfig` (default: its
-        defaults): frame rate, image size, view and the look of the surfels.
-    camera : fixed for the whole animation; default :func:`~facecloud.render.fit_camera`
-        on the first cloud appended with the config's view, with a wider
-        ``margin`` (fraction of the bounding sphere) so later frames that move
-        stay in view.
-    background : RGB in [0, 1] behind the surface (:func:`~facecloud.render.render`),
-        also the padding of odd-sized MP4 frames.
+    Parameters
+    ----------
+    path : path
+        ``.gif`` (Pillow) or ``.mp4`` (H.264 through imageio-ffmpeg, ``facecloud[render]``).
+    config : RenderConfig, optional
+        Frame rate, image size, view and the look of the surfels (default: its defaults).
+    camera : Camera, optional
+        Fixed for the whole animation; default :func:`~facecloud.render.fit_camera` on the
+        first cloud appended with the config's view, with a wider ``margin``.
+    margin : float
+        Fraction of the bounding sphere added around the first cloud, so later frames that
+        move stay in view.
+    background : (3,) float
+        RGB in [0, 1] behind the surface (:func:`~facecloud.render.render`), also the padding
+        of odd-sized MP4 frames.
 
+    Attributes
+    ----------
+    count : int
+        Frames added.
+
+    Raises
+    ------
+    InputError
+        A suffix other than .gif/.mp4, or a frame rate that is not positive.
+
+    Notes
+    -----
     ``add`` is ``append``. If the block raises, no file is left behind.
-    Raises :class:`~facecloud.errors.InputError` for a suffix other than
-    .gif/.mp4 or a frame rate that is not positive.
     """
 
     def __init__(
@@ -194,7 +242,13 @@ class AnimationWriter:
             self._abort(exc_type, exc, tb)
 
     def open(self) -> None:
-        """Start writing (done by ``with``); the file appears only on :meth:`close`."""
+        """Start writing (done by ``with``); the file appears only on :meth:`close`.
+
+        Raises
+        ------
+        FaceCloudError
+            MP4 without ``imageio-ffmpeg`` installed.
+        """
         if self._stack is not None:
             return
         if self.suffix == ".mp4":
@@ -203,7 +257,23 @@ class AnimationWriter:
         self._tmp = self._stack.enter_context(atomic_path(self.path))
 
     def append(self, cloud: PointCloud) -> NDArray[np.uint8]:
-        """Render ``cloud`` as the next frame; returns the ``(H, W, 3)`` image."""
+        """Render ``cloud`` as the next frame.
+
+        Parameters
+        ----------
+        cloud : PointCloud
+            In the frame the camera looks at (the first one fixes the camera when none was given).
+
+        Returns
+        -------
+        (H, W, 3) uint8
+            The image added.
+
+        Raises
+        ------
+        InputError
+            The first cloud is empty (no camera to fit); as for :meth:`append_image`.
+        """
         if self.camera is None:
             if not len(cloud):
                 raise InputError("render: the first frame is empty (0 points); nothing to draw")
@@ -215,7 +285,18 @@ class AnimationWriter:
     add = append  # the name the morph command uses
 
     def append_image(self, image: NDArray[np.uint8]) -> None:
-        """Add an already rendered ``(H, W, 3)`` uint8 frame."""
+        """Add an already rendered frame.
+
+        Parameters
+        ----------
+        image : (H, W, 3 | 4) uint8
+            Alpha is dropped; MP4 frames are padded to even sizes.
+
+        Raises
+        ------
+        InputError
+            A GIF frame of another size than the first.
+        """
         self.open()
         image = np.ascontiguousarray(np.asarray(image, dtype=np.uint8)[..., :3])
         if self.suffix == ".gif":
@@ -254,7 +335,18 @@ class AnimationWriter:
         self.count += 1
 
     def close(self) -> Path:
-        """Finish the file and move it into place; returns its path."""
+        """Finish the file and move it into place (done by ``with``).
+
+        Returns
+        -------
+        Path
+            The animation's path.
+
+        Raises
+        ------
+        InputError
+            No frame was added (nothing is written).
+        """
         if self._stack is None:
             self.open()
         if self.count == 0:
@@ -332,12 +424,31 @@ def write_animation(
 ) -> Path | list[Path]:
     """Render a sequence of clouds into a GIF or MP4 with one camera fitted to all frames.
 
-    ``path`` may be a list (e.g. ``["anim.gif", "anim.mp4"]``): every frame is
-    rendered once and written to each file. ``config``: a
-    :class:`~facecloud.config.RenderConfig` (default: its defaults);
-    ``camera`` replaces the fitted one; ``background`` as for
-    :class:`AnimationWriter`. ``progress`` shows a rich progress bar over the
-    frames. Returns the path (the list of paths for a list).
+    Parameters
+    ----------
+    clouds : iterable of PointCloud
+        At least one.
+    path : path or sequence of paths
+        ``.gif`` / ``.mp4``; a list (e.g. ``["anim.gif", "anim.mp4"]``) renders every frame
+        once and writes it to each file.
+    config : RenderConfig, optional
+        Default: its defaults.
+    camera : Camera, optional
+        Replaces the fitted one.
+    background : (3,) float
+        As for :class:`AnimationWriter`.
+    progress : bool
+        A rich progress bar over the frames.
+
+    Returns
+    -------
+    Path or list of Path
+        The path (the list of paths for a list).
+
+    Raises
+    ------
+    InputError
+        No frames, and as for :class:`AnimationWriter`.
     """
     paths = [Path(path)] if isinstance(path, str | os.PathLike) else [Path(p) for p in path]
     frames = list(clouds)
@@ -412,19 +523,37 @@ def render_files(
 ) -> Path:
     """What ``facecloud render`` does: read the inputs, render, write ``out`` by its suffix.
 
-    inputs : cloud files and/or morph output folders (``frames.json``), see
-        :func:`read_sequence`; a folder's frames with every point (:func:`_frame_sources`).
-    out : ``.png`` (one cloud; with ``overlay`` SOURCE TARGET [FRAME], or a
-        folder's first, last and middle frame) or ``.gif`` / ``.mp4`` (the whole
-        sequence; with ``overlay`` every frame in black over the first (red) and
-        the last (blue)).
-    config : a :class:`~facecloud.config.RenderConfig` (default: its defaults).
-        The overlay uses its size, view and frame rate; the surfel look
+    Parameters
+    ----------
+    inputs : sequence of paths
+        Cloud files and/or morph output folders (:func:`read_sequence`); a folder's frames
+        with every point (from its ``segments.npz`` when it has one).
+    out : path
+        ``.png`` (one cloud; with ``overlay`` SOURCE TARGET [FRAME], or a folder's first, last
+        and middle frame) or ``.gif`` / ``.mp4`` (the whole sequence; with ``overlay`` every
+        frame in black over the first (red) and the last (blue)).
+    config : RenderConfig, optional
+        Default: its defaults. The overlay uses its size, view and frame rate; the surfel look
         (``radius_scale``, ``shading``) applies to plain renderings only.
-    A sequence streams: its frames are read once for the camera (one view
-    fitted to all of them, :class:`~facecloud.render.camera.SceneBounds`) and
-    once more to render, one at a time (memory independent of the frame count).
-    ``progress`` shows a bar. Returns ``out``.
+    overlay : bool
+    progress : bool
+        A progress bar.
+
+    Returns
+    -------
+    Path
+        ``out``.
+
+    Raises
+    ------
+    InputError
+        Another suffix, a frame rate that is not positive, and what reading the inputs raises.
+
+    Notes
+    -----
+    A sequence streams: its frames are read once for the camera (one view fitted to all of
+    them, :class:`~facecloud.render.camera.SceneBounds`) and once more to render, one at a
+    time (memory independent of the frame count).
     """
     from facecloud.render.camera import SceneBounds
     from facecloud.render.image import render_overlay

@@ -32,8 +32,20 @@ MAX_PIXELS = 4096 * 4096
 def check_image_size(
     width: object, height: object, names: tuple[str, str] = ("width", "height")
 ) -> None:
-    """Refuse an image size before anything is allocated: whole pixels, at least 1, at most
-    :data:`MAX_PIXELS` in all. ``names`` say where the two values came from (in messages)."""
+    """Refuse an image size before anything is allocated.
+
+    Parameters
+    ----------
+    width, height : int
+        Whole pixels, at least 1, at most :data:`MAX_PIXELS` in all.
+    names : (str, str)
+        Where the two values came from (in messages, e.g. ``"--width"``).
+
+    Raises
+    ------
+    InputError
+        A size that is not a positive whole number, or too many pixels.
+    """
     for value, name in ((width, names[0]), (height, names[1])):
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
             raise InputError(f"{name} must be a positive whole number of pixels, got {value!r}")
@@ -52,10 +64,25 @@ def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
 def look_at(
     position: ArrayLike, target: ArrayLike, down: ArrayLike = (0.0, 1.0, 0.0)
 ) -> NDArray[np.float64]:
-    """(4, 4) ``T_cloud_camera`` of a camera at ``position`` looking at ``target``.
+    """The pose of a camera at ``position`` looking at ``target``.
 
-    ``down`` (3,) is the cloud-frame direction that should point down the image
-    (OpenCV's +y); it only needs to be roughly perpendicular to the view.
+    Parameters
+    ----------
+    position, target : (3,) array_like
+        Cloud frame.
+    down : (3,) array_like
+        The cloud-frame direction that should point down the image (OpenCV's +y); it only
+        needs to be roughly perpendicular to the view (parallel: another axis is taken).
+
+    Returns
+    -------
+    (4, 4) float64
+        ``T_cloud_camera``: camera (OpenCV axes, z along the view) -> cloud frame.
+
+    Raises
+    ------
+    InputError
+        ``position`` equals ``target``.
     """
     c = np.asarray(position, dtype=np.float64).reshape(3)
     z = _unit(np.asarray(target, dtype=np.float64).reshape(3) - c)
@@ -85,11 +112,25 @@ def _bounding_sphere(xyz: ArrayLike) -> tuple[NDArray[np.float64], float]:
 class SceneBounds:
     """What :func:`fit_camera` needs of a sequence, gathered one cloud at a time.
 
-    For a sequence too long to hold (``render DIR``): :meth:`add` each cloud,
-    then pass the bounds to :func:`fit_camera` instead of the clouds; memory
-    is independent of the frame count (per cloud, the few points of its
-    convex hull that can be farthest from any centre). The camera is the one
-    :func:`fit_camera` fits to the whole list.
+    For a sequence too long to hold (``render DIR``): :meth:`add` each cloud, then pass the
+    bounds to :func:`fit_camera` instead of the clouds; memory is independent of the frame
+    count (per cloud, the few points of its convex hull that can be farthest from any
+    centre). The camera is the one :func:`fit_camera` fits to the whole list.
+
+    Attributes
+    ----------
+    lo, hi : (3,) float64 or None
+        Bounding box of the shown points added (:func:`shown`), cloud frame.
+    far : list of (m, 3) float64
+        Per cloud, its hull points.
+    normal_sum : (3,) float64
+    normal_count : int
+        Sum and count of the normals added.
+    sensor : Camera or None
+        The first cloud's camera.
+    first : PointCloud or None
+        The first non-empty cloud.
+    n_clouds : int
     """
 
     def __init__(self) -> None:
@@ -103,7 +144,9 @@ class SceneBounds:
         self.n_clouds = 0
 
     def add(self, cloud: PointCloud) -> None:
-        """Take ``cloud``'s extent, normals and (for the first cloud) camera and shape into account."""
+        """Take ``cloud``'s shown extent, normals and (for the first cloud) camera and shape into
+        account.
+        """
         if self.n_clouds == 0:
             self.sensor = cloud.camera
         self.n_clouds += 1
@@ -122,7 +165,14 @@ class SceneBounds:
         self.far.append(_hull_points(xyz))
 
     def sphere(self) -> tuple[NDArray[np.float64], float]:
-        """Centre and radius of :func:`_bounding_sphere` of every point added."""
+        """Centre (3,) float64 and radius (float, >= 1e-9) of a sphere about the bounding box's
+        centre holding every shown point added.
+
+        Raises
+        ------
+        InputError
+            No point was added.
+        """
         if self.lo is None or self.hi is None:
             raise InputError("cannot fit a view to an empty cloud")
         centre = 0.5 * (self.lo + self.hi)
@@ -132,8 +182,18 @@ class SceneBounds:
 
 
 def shown(cloud: PointCloud) -> NDArray[np.float64]:
-    """(m, 3) the points a render shows: those with ``opacity`` > 0 (every point when the
-    cloud has no ``opacity`` attribute or none is shown), what a view is fitted to."""
+    """The points a render shows, what a view is fitted to.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+
+    Returns
+    -------
+    (m, 3) float64
+        Those with ``opacity`` > 0 (every point when the cloud has no ``opacity`` attribute or
+        none is shown).
+    """
     if "opacity" not in cloud.attributes or not len(cloud):
         return cloud.xyz
     a = np.asarray(cloud.attributes["opacity"]).reshape(len(cloud), -1)[:, 0]
@@ -170,34 +230,54 @@ def fit_camera(
 ) -> Camera:
     """A camera whose view holds the shown points of ``clouds``, orbited by azimuth/elevation.
 
-    ``clouds``: one cloud, a sequence, or the :class:`SceneBounds` of a sequence;
-    points at ``opacity`` 0 are left out (:func:`shown`).
+    Parameters
+    ----------
+    clouds : PointCloud, sequence of PointCloud, or SceneBounds
+        Points at ``opacity`` 0 are left out (:func:`shown`).
+    width, height : int
+        Image size, pixels (:func:`check_image_size`).
+    azimuth : float
+        Degrees; moves the camera toward its right, i.e. toward the face's left side.
+    elevation : float
+        Degrees; raises it to look from above. The orbit is about the sphere centre.
+    sensor : Camera, optional
+        Default: the first cloud's ``camera``.
+    down : (3,) array_like, optional
+        Overrides the image-down direction (cloud frame).
+    margin : float
+        Free border, as a fraction of the bounding sphere.
+    roll : float
+        Degrees; turns the picture counter-clockwise about the view axis.
+
+    Returns
+    -------
+    Camera
+        ``width`` x ``height``, ``T_cloud_camera`` in the clouds' frame.
+
+    Raises
+    ------
+    InputError
+        No points, or a bad image size.
+
+    Notes
+    -----
     Viewing direction, in order of preference:
 
-    1. ``sensor`` (default: the first cloud's ``camera``): the camera IS the
-       sensor (its position and orientation; orbited about the sphere centre
-       when asked); only the focal length and principal point are refitted, so
-       the points' extent in its image fills the picture (:func:`_sensor_view`).
-       A scan, its prepared cloud and a morph frame carrying the same sensor are
-       seen from the same place, and points stray in depth (along the rays) do
-       not move the view. When a point lies behind the sensor: the camera sits
-       on the line from the centre to the sensor, at least 5 sphere radii away,
-       with the sensor's image "down", and the zoom holds the bounding sphere.
-    2. the mean of the normals (outward, toward the viewer): the camera sits in
-       front of the face at 5 sphere radii;
+    1. ``sensor``: the camera IS the sensor (its position and orientation; orbited about the
+       sphere centre when asked); only the focal length and principal point are refitted,
+       so the points' extent in its image fills the picture. A scan, its prepared cloud and
+       a morph frame carrying the same sensor are seen from the same place, and points
+       stray in depth (along the rays) do not move the view. When a point lies behind the
+       sensor: the camera sits on the line from the centre to the sensor, at least 5 sphere
+       radii away, with the sensor's image "down", and the zoom holds the bounding sphere.
+    2. the mean of the normals (outward, toward the viewer): the camera sits in front of
+       the face at 5 sphere radii;
     3. the scan convention: the face looks toward -z, so the camera looks along +z.
 
-    Image "down" (without ``sensor``): the cloud frame's +y (down in a scan's
-    OpenCV frame), unless the face's own long axis (its principal axis across
-    the view, a face being taller than wide) lies along another axis of the
-    cloud frame: then that axis, signed by the nose (:func:`face_down`), so a
-    face captured sideways is upright.
-    ``roll`` (degrees) turns the picture counter-clockwise about the view axis.
-    ``down`` (3,) overrides the image-down direction.
-    ``azimuth`` (degrees) moves the camera toward its right, i.e. toward the
-    face's left side; ``elevation`` (degrees) raises it to look from above. The
-    orbit is about the sphere centre. ``margin`` is the free border, as a
-    fraction of the sphere.
+    Image "down" (without ``sensor``): the cloud frame's +y (down in a scan's OpenCV
+    frame), unless the face's own long axis (its principal axis across the view, a face
+    being taller than wide) lies along another axis of the cloud frame: then that axis,
+    signed by the nose (:func:`face_down`), so a face captured sideways is upright.
     """
     check_image_size(width, height)
     if isinstance(clouds, SceneBounds):
@@ -373,17 +453,29 @@ def face_down(
 ) -> NDArray[np.float64]:
     """The image-down direction for a face without a sensor: ``default`` or a cloud-frame axis.
 
-    xyz : (n, 3) the face, mm (a subsample is used); back : (3,) unit, from the
-    face toward the viewer; default : (3,) the down used so far (+y).
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+        The face, mm (a subsample is used).
+    back : (3,) array_like
+        Unit, from the face toward the viewer.
+    default : (3,) array_like
+        The down used so far (+y).
 
-    The face's long axis is its first principal axis across the view (faces
-    are taller than wide; the variance ratio must exceed :data:`ANISOTROPY`),
-    snapped to the nearest cloud-frame axis. When that is ``default``'s axis,
-    or the cue below is ambiguous, ``default`` is returned unchanged (the scans
-    of a camera frame keep exactly their view). Otherwise the axis is signed
-    by the nose: the nasal ridge runs up from the tip (the midline stands out
-    of the cheeks above the tip, not below it), measured 10 and 15 mm from the
-    tip; both must agree.
+    Returns
+    -------
+    (3,) float64
+        ``default``, or a signed cloud-frame axis.
+
+    Notes
+    -----
+    The face's long axis is its first principal axis across the view (faces are taller than
+    wide; the variance ratio must exceed :data:`ANISOTROPY`), snapped to the nearest
+    cloud-frame axis. When that is ``default``'s axis, or the cue below is ambiguous (or
+    fewer than 50 points), ``default`` is returned unchanged (the scans of a camera frame
+    keep exactly their view). Otherwise the axis is signed by the nose: the nasal ridge runs
+    up from the tip (the midline stands out of the cheeks above the tip, not below it),
+    measured 10 and 15 mm from the tip; both must agree.
     """
     pts = as_points(xyz)
     back = _unit(np.asarray(back, dtype=np.float64).reshape(3))

@@ -90,13 +90,24 @@ def fill_cracks(
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Close the narrow cracks where splats parted: screen-space hole filling.
 
-    rgb (H, W, c) channels (colour, and opacity when frames fade) and alpha (H, W)
-    in [0, 1] from :func:`~facecloud.render.splat`. The covered mask (alpha >=
-    0.5) is closed morphologically with a square of ``2 * radius + 1`` pixels;
-    under-covered pixels (alpha < 0.75) inside the closed mask take the
-    alpha-weighted mean of their 5 x 5 neighbourhood and full coverage. Holes
-    wider than about ``2 * radius`` pixels (missing data) and the outline stay
-    as they are. Returns the new ``(rgb, alpha)``.
+    Parameters
+    ----------
+    rgb : (H, W, c) float32
+        Channels (colour, and opacity when frames fade) from :func:`~facecloud.render.splat`.
+    alpha : (H, W) float32
+        Coverage in [0, 1].
+    radius : int
+        The covered mask (alpha >= 0.5) is closed morphologically with a square of
+        ``2 * radius + 1`` pixels; ``<= 0`` changes nothing.
+
+    Returns
+    -------
+    rgb : (H, W, c) float32
+    alpha : (H, W) float32
+        Under-covered pixels (alpha < 0.75) inside the closed mask take the alpha-weighted
+        mean of their 5 x 5 neighbourhood and full coverage; holes wider than about
+        ``2 * radius`` pixels (missing data) and the outline stay as they are. The inputs
+        are returned unchanged when there is nothing to fill.
     """
     from scipy import ndimage
 
@@ -156,25 +167,44 @@ def render(
     shading: bool = True,
     return_alpha: bool = False,
 ) -> NDArray[np.uint8]:
-    """Render a cloud as shaded surfels: an ``(H, W, 3)`` uint8 RGB image (``(H, W, 4)`` RGBA with ``return_alpha``).
+    """Render a cloud as shaded surfels.
 
-    camera : the exact camera to use (its own width and height; ``azimuth``
-        and ``elevation`` are then ignored). Default: :func:`fit_camera` on the
-        cloud, i.e. the view of the scan's own sensor (``cloud.camera``) or a
-        front view of the face, orbited by ``azimuth``/``elevation`` degrees
-        and turned counter-clockwise by ``roll`` degrees,
-        ``width`` x ``height`` pixels.
-    background : RGB in [0, 1] behind the surface; the silhouette is blended
-        into it by coverage (antialiasing); alpha gives that coverage.
-    radius_scale : multiplies the discs' radii (from the neighbour spacing,
-        or the cloud's ``radius`` attribute when it has one).
-    shading : Lambert + weak highlight with a light beside the camera; off
-        gives the flat point colours.
+    Parameters
+    ----------
+    cloud : PointCloud
+        Non-empty, finite. Points without colour are drawn in :data:`SKIN`; without normals,
+        normals are fitted (k=10 plane fits). A per-point ``opacity`` attribute in [0, 1]
+        (morph frames: points fading in or out) scales each surfel's weight; points at 0 are
+        left out.
+    camera : Camera, optional
+        The exact camera (its own width and height; the view arguments are then ignored).
+        Default: :func:`fit_camera` on the cloud, i.e. the view of the scan's own sensor
+        (``cloud.camera``) or a front view of the face.
+    width, height : int
+        Pixels, without ``camera``.
+    azimuth, elevation, roll : float
+        Degrees, without ``camera`` (:func:`fit_camera`).
+    background : (3,) float
+        RGB in [0, 1] behind the surface; the silhouette is blended into it by coverage
+        (antialiasing).
+    radius_scale : float
+        Multiplies the discs' radii (from the neighbour spacing, or the cloud's ``radius``
+        attribute when it has one).
+    shading : bool
+        Lambert + weak highlight with a light beside the camera; off gives the flat point
+        colours.
+    return_alpha : bool
+        Also the coverage, as a fourth channel.
 
-    Points without colour are drawn in :data:`SKIN`; without normals, normals
-    are fitted (k=10 plane fits). A per-point ``opacity`` attribute in [0, 1]
-    (morph frames: points fading in or out) scales each surfel's weight; points
-    at 0 are left out. Deterministic: the same input gives the same bytes.
+    Returns
+    -------
+    (H, W, 3) or (H, W, 4) uint8
+        RGB (RGBA with ``return_alpha``). Deterministic: the same input gives the same bytes.
+
+    Raises
+    ------
+    InputError
+        Not a PointCloud, an empty one, non-finite coordinates, a bad image size.
     """
     from facecloud.render.camera import fit_camera
 
@@ -223,12 +253,35 @@ def render_overlay(
 ) -> NDArray[np.uint8]:
     """The paper's Figure 7: source in red, target in blue, an interpolated frame in black.
 
-    Each cloud is splatted on its own; every pixel then shows the nearest of
-    the three surfaces, in its colour (shaded by default so the shape shows).
-    Where two surfaces coincide (within half a splat radius) the frame wins
-    over the target and the target over the source, so red shows only where
-    the source lies in front of the others and blue where the target does.
-    The camera is fitted to all clouds. Returns ``(H, W, 3)`` uint8.
+    Parameters
+    ----------
+    source, target : PointCloud
+    frame : PointCloud, optional
+        All in one frame; non-empty, finite.
+    camera : Camera, optional
+        Default: :func:`fit_camera` on all the clouds with the view arguments.
+    width, height, azimuth, elevation, roll
+        As for :func:`render`.
+    colors : sequence of (3,) float
+        RGB in [0, 1] of source, target, frame (:data:`OVERLAY_COLORS`).
+    background, radius_scale, shading
+        As for :func:`render`.
+
+    Returns
+    -------
+    (H, W, 3) uint8
+
+    Raises
+    ------
+    InputError
+        As for :func:`render`, naming the cloud.
+
+    Notes
+    -----
+    Each cloud is splatted on its own; every pixel then shows the nearest of the three
+    surfaces, in its colour. Where two surfaces coincide (within half a splat radius) the
+    frame wins over the target and the target over the source, so red shows only where the
+    source lies in front of the others and blue where the target does.
     """
     from facecloud.render.camera import fit_camera
 

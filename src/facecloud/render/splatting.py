@@ -488,11 +488,19 @@ def _normalise(
 
 
 def coverage(weight: NDArray[np.float32]) -> NDArray[np.float32]:
-    """(H, W) alpha in [0, 1] from the summed splat weight of :func:`splat`.
+    """Alpha from the summed splat weight of :func:`splat`.
 
-    Full where the weight reaches half its median over the covered pixels
-    (a closed surface sits near the median), proportionally less toward the
-    silhouette, 0 where nothing landed.
+    Parameters
+    ----------
+    weight : (H, W) float32
+        Summed weight per pixel (0 where nothing landed).
+
+    Returns
+    -------
+    (H, W) float32
+        In [0, 1]: full where the weight reaches half its median over the covered pixels (a
+        closed surface sits near the median), proportionally less toward the silhouette, 0
+        where nothing landed.
     """
     covered = weight[weight > 0]
     if not covered.size:

@@ -78,22 +78,33 @@ class _Blobs:
 
 @dataclass
 class Motion:
-    """A piece's rigid motion ``M(t) = A T(t - s)``: ``T(u)`` the screw motion from the
-    identity to ``T`` (:func:`facecloud.registration.interpolate_rigid`; None = identity)."""
+    """A piece's rigid motion ``M(t) = A T(t - s)``.
+
+    Attributes
+    ----------
+    s : int
+        The segment (its start time).
+    T : (4, 4) float64 or None
+        ``T(u)`` is the screw motion from the identity to ``T``
+        (:func:`facecloud.registration.interpolate_rigid`); None = identity.
+    A : (4, 4) float64
+        Base frame -> the frames' frame.
+    """
 
     s: int
     T: NDArray[np.float64] | None
     A: NDArray[np.float64]
 
     def at(self, t: float) -> NDArray[np.float64]:
-        """(4, 4) ``M(t)``."""
+        """(4, 4) float64: ``M(t)`` at time ``t``."""
         if self.T is None:
             return self.A
         return self.A @ interpolate_rigid(self.T, t - self.s)
 
     def record(self) -> dict[str, Any]:
-        """The page's form: ``s``, the twist ``[omega (3), v (3)]`` of ``T`` (``T = exp``
-        of it: rotation vector ``omega``, translation ``V(omega) v``) and ``A`` column-major."""
+        """The page's form: ``s``, the twist ``[omega (3), v (3)]`` of ``T`` (``T = exp`` of it:
+        rotation vector ``omega``, translation ``V(omega) v``) and ``A`` column-major (16 floats).
+        """
         twist = [0.0] * 6 if self.T is None else _twist(self.T)
         return {"s": self.s, "twist": twist, "A": self.A.T.ravel().tolist()}
 
@@ -101,9 +112,23 @@ class Motion:
 @dataclass
 class Piece:
     """Frames ``t_lo <= t <= t_hi`` as ``M(t) (a + m (b - a))``, ``m = (t - t_a) / (t_b - t_a)``
-    (0 when ``t_b == t_a``); ``a``, ``b`` in the base frame, same points in the same order.
-    ``k``: the index of the first frame (of the page's list) the piece shows; it shows
-    every frame up to the next piece's ``k``, its time clamped to ``t_lo``..``t_hi``."""
+    (0 when ``t_b == t_a``).
+
+    Attributes
+    ----------
+    k : int
+        The index of the first frame (of the page's list) the piece shows; it shows every
+        frame up to the next piece's ``k``, its time clamped to ``t_lo``..``t_hi``.
+    t_lo, t_hi, t_a, t_b : float
+    a, b : PointCloud
+        The ends, in the base frame, same points in the same order.
+    motion : Motion or None
+        None: the ends are in the frames' frame.
+    alpha : ((m,) float64, (m,) float64) or None
+        The opacity at ``t_a`` and ``t_b`` before clipping to [0, 1] (a morph segment's own
+        ramps, :class:`~facecloud.interpolation.Segment`), blended and then clipped; None:
+        the ends' ``opacity`` attributes.
+    """
 
     k: int
     t_lo: float
@@ -119,7 +144,9 @@ class Piece:
     ends' ``opacity`` attributes."""
 
     def frame(self, t: float) -> PointCloud:
-        """The frame at ``t`` (positions and normals; clamped to the piece's span)."""
+        """The frame at ``t`` (clamped to the piece's span): a PointCloud of the blended positions
+        and renormalised normals, moved by ``motion``.
+        """
         t = min(max(t, min(self.t_lo, self.t_hi)), max(self.t_lo, self.t_hi))
         m = (t - self.t_a) / (self.t_b - self.t_a) if self.t_b > self.t_a else 0.0
         xyz = self.a.xyz + m * (self.b.xyz - self.a.xyz)
@@ -159,8 +186,23 @@ def _normals(cloud: PointCloud) -> NDArray[np.float64]:
 
 
 def pieces_of_animation(animation: Animation, times: Sequence[float]) -> list[Piece]:
-    """One piece per segment the ``times`` (non-decreasing) fall in, from the segment itself
-    (exact at every t)."""
+    """One piece per segment the ``times`` fall in, from the segment itself (exact at every t).
+
+    Parameters
+    ----------
+    animation : Animation
+    times : sequence of float
+        Non-decreasing, in ``[0, K - 1]``.
+
+    Returns
+    -------
+    list of Piece
+
+    Raises
+    ------
+    InputError
+        Decreasing times, or a segment needed that was not computed.
+    """
     from facecloud.pipeline import segments_for
 
     K = animation.n_keyframes
@@ -189,8 +231,19 @@ def pieces_of_animation(animation: Animation, times: Sequence[float]) -> list[Pi
 
 
 def pieces_of_frames(frames: Sequence[PointCloud], times: Sequence[float]) -> list[Piece]:
-    """Consecutive frames with the same point count blend linearly; a frame unlike both its
-    neighbours shows as a still."""
+    """Pieces of plain frames: consecutive frames with the same point count blend linearly; a
+    frame unlike both its neighbours shows as a still.
+
+    Parameters
+    ----------
+    frames : sequence of PointCloud
+    times : sequence of float
+        One per frame.
+
+    Returns
+    -------
+    list of Piece
+    """
     out: list[Piece] = []
     n = len(frames)
     for i in range(n):
@@ -253,14 +306,25 @@ def _read_ramps(folder: Path) -> dict[int, tuple[NDArray[np.float64], NDArray[np
 
 
 def read_animation(folder: str | os.PathLike[str]) -> Animation | None:
-    """The :class:`~facecloud.pipeline.Animation` a morph folder was written from, every point
-    of every segment it holds (``segments.npz`` with ``motion.json`` and ``opacity.npz``, see
-    :func:`facecloud.io.outputs.segment_record`), or None when the folder has no
-    ``segments.npz`` (frames written with ``all_points``, or not a morph's folder).
+    """The :class:`~facecloud.pipeline.Animation` a morph folder was written from.
 
-    Positions and file ramps as computed (float64), the other arrays within float32. Raises
-    :class:`~facecloud.errors.InputError` naming the file when ``segments.npz`` or
-    ``motion.json`` is not a morph's.
+    Parameters
+    ----------
+    folder : path
+        A morph folder: ``segments.npz`` with ``motion.json`` and ``opacity.npz``
+        (:func:`facecloud.io.outputs.segment_record`).
+
+    Returns
+    -------
+    Animation or None
+        Every point of every segment the folder holds (positions and file ramps as computed,
+        float64; the other arrays within float32); None when the folder has no
+        ``segments.npz`` (frames written with ``all_points``, or not a morph's folder).
+
+    Raises
+    ------
+    InputError
+        Naming the file, when ``segments.npz`` or ``motion.json`` is not a morph's.
     """
     from facecloud.interpolation import Segment
     from facecloud.pipeline import Animation
@@ -341,8 +405,25 @@ def _check_segment(seg: Any) -> None:
 def pieces_of_morph_folder(
     entries: list[tuple[float, Path]], motion: dict[str, Any], read: Any
 ) -> list[Piece] | None:
-    """One piece per segment from its first and last frame, the motion undone (None when the
-    folder does not fit ``motion``: a segment missing, point counts differing)."""
+    """One piece per segment of a morph folder written with ``all_points``, from its first and
+    last frame, the motion undone.
+
+    Parameters
+    ----------
+    entries : list of (float, Path)
+        The folder's frames (:func:`~facecloud.render.read_sequence`).
+    motion : dict
+        The folder's ``motion.json`` as read here: ``keyframes``, ``stabilize``,
+        ``segments`` {s: (T_target_source, T_keyframe0)} and optional ``opacity`` ramps.
+    read : callable
+        Path -> PointCloud.
+
+    Returns
+    -------
+    list of Piece or None
+        None when the folder does not fit ``motion`` (times outside ``[0, K - 1]`` or
+        decreasing, a segment missing, point counts differing).
+    """
     K = motion["keyframes"]
     ts = np.asarray([t for t, _ in entries], dtype=np.float64)
     if np.any(np.diff(ts) < 0) or ts.min() < 0 or ts.max() > K - 1:
@@ -385,9 +466,23 @@ def viewer_html(
 ) -> str:
     """The viewer page as a string (see :func:`write_viewer`).
 
-    Raises :class:`~facecloud.errors.InputError` when there are no frames, a
-    frame is empty, not a PointCloud or not finite, ``times`` does not
-    match the frames, or the frame rate is not positive.
+    Parameters
+    ----------
+    frames, times, title, fps, azimuth, elevation, roll
+        As for :func:`write_viewer`.
+    background : (3,) float
+        RGB in [0, 1] of the page behind the face.
+
+    Returns
+    -------
+    str
+        A self-contained HTML document.
+
+    Raises
+    ------
+    InputError
+        No frames, a frame that is empty, not a PointCloud or not finite, ``times`` that do
+        not match the frames, or a frame rate that is not positive.
     """
     if not (np.isfinite(fps) and fps > 0):
         raise InputError(f"viewer: fps must be > 0, got {fps}")
@@ -471,8 +566,19 @@ def _fill(data: dict[str, Any], title: str) -> str:
 
 
 def surfel(cloud: PointCloud) -> NDArray[np.float64]:
-    """Sprite radius per point: the renderer's surfel radius (cloud unit): the cloud's own
-    ``radius`` attribute when it has one (a cross-fade's points, sized in their own scan)."""
+    """Sprite radius per point, the renderer's surfel radius.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+
+    Returns
+    -------
+    (n,) float64
+        Cloud unit: the cloud's own ``radius`` attribute when it has one (a cross-fade's
+        points, sized in their own scan), else :func:`~facecloud.cloud.surfel_radii` (one
+        point: 1% of its extent, at least 0.01).
+    """
     from facecloud.cloud import surfel_radii
 
     if "radius" in cloud.attributes:
@@ -626,15 +732,36 @@ def write_viewer(
 ) -> Path:
     """Write ONE standalone HTML file that plays ``frames`` (opens from disk, works offline).
 
-    frames : clouds in playback order, or the :class:`~facecloud.pipeline.Animation`
-        that makes them (then ``times`` is required and the page stores each
-        segment once: its size does not depend on the number of frames).
-        ``times``: the frames' t values (default evenly spaced in [0, 1]),
-        shown next to the slider.
-    Size: about 20 bytes per point per piece (base64 of both ends), less when
-    colours or normals repeat; clouds without an Animation make one piece per
-    frame. ``azimuth``, ``elevation``, ``roll`` (degrees) set the initial view
-    as in :func:`~facecloud.render.fit_camera`. Returns the path.
+    Parameters
+    ----------
+    frames : sequence of PointCloud or Animation
+        Clouds in playback order, or the :class:`~facecloud.pipeline.Animation` that makes
+        them (then ``times`` is required and the page stores each segment once: its size does
+        not depend on the number of frames).
+    path : path
+        Written atomically.
+    times : sequence of float, optional
+        The frames' t values (default evenly spaced in [0, 1]), shown next to the slider.
+    title : str
+    fps : float
+        Playback rate, > 0.
+    azimuth, elevation, roll : float
+        Degrees: the initial view, as in :func:`~facecloud.render.fit_camera`.
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    InputError
+        As for :func:`viewer_html`.
+
+    Notes
+    -----
+    Size: about 20 bytes per point per piece (base64 of both ends), less when colours or
+    normals repeat; clouds without an Animation make one piece per frame.
     """
     html = viewer_html(
         frames, times, title=title, fps=fps, azimuth=azimuth, elevation=elevation, roll=roll
@@ -652,19 +779,34 @@ def view_files(
     *,
     progress: bool = False,
 ) -> Path:
-    """What ``facecloud view`` does: read a morph folder (``frames.json``) or cloud files, write the page.
+    """What ``facecloud view`` does: read a morph folder (``frames.json``), cloud files or a rig,
+    write the page.
 
-    One expression rig (a ``.npz`` :meth:`facecloud.rig.Rig.save` wrote) makes the rig's
-    page instead (:func:`rig_viewer_html`: one slider per expression).
+    Parameters
+    ----------
+    inputs : sequence of paths
+        A morph folder is played with the morph's own motion and every point: from
+        ``segments.npz`` (:func:`read_animation`), else (frames written with ``all_points``)
+        from two frames per segment (its first and last) and ``motion.json``; otherwise every
+        frame is read. One expression rig (a ``.npz`` :meth:`facecloud.rig.Rig.save` wrote)
+        makes the rig's page instead (:func:`rig_viewer_html`: one slider per expression).
+    out : path
+        ``.html`` / ``.htm``, written atomically.
+    config : RenderConfig, optional
+        Default: its defaults; the page plays at its ``fps`` and opens with its ``azimuth``,
+        ``elevation`` and ``roll``.
+    progress : bool
+        A progress bar while frames are read.
 
-    A morph folder is played with the morph's own motion and every point: from
-    ``segments.npz`` (:func:`read_animation`), else (frames written with
-    ``all_points``) from two frames per segment (its first and last) and
-    ``motion.json``; otherwise every frame is read. config : a :class:`~facecloud.config.RenderConfig`
-    (default: its defaults); the page plays at its ``fps`` and opens with its
-    ``azimuth``, ``elevation`` and ``roll`` (degrees, as for
-    :func:`~facecloud.render.fit_camera`). Returns ``out``; raises
-    :class:`~facecloud.errors.InputError` unless it ends in .html/.htm.
+    Returns
+    -------
+    Path
+        ``out``.
+
+    Raises
+    ------
+    InputError
+        Another suffix, a frame rate that is not positive, and what reading the inputs raises.
     """
     from facecloud._progress import track
     from facecloud.config import RenderConfig
@@ -731,15 +873,32 @@ def rig_viewer_html(
     elevation: float = 0.0,
     roll: float = 0.0,
 ) -> str:
-    """The viewer page of an expression rig: one slider per expression (-MAX_WEIGHT to
-    MAX_WEIGHT), the blend computed in the browser as :meth:`~facecloud.rig.Rig.blend`
-    does (positions, renormalised normals, clipped colours, opacity).
+    """The viewer page of an expression rig: one slider per expression.
 
-    Stored once, whatever the number of frames anyone plays: positions at w = 0 as
-    float32, each expression's position increments as int16 over their largest magnitude
-    (error <= max |d| / 65534), normals and their increments as int8 (increments over
-    2), colours as uint8 and their increments as int8 (over 1), the opacity's inputs
-    (owner int16, vanish uint8), sprite radii as uint8 relative to the largest.
+    Parameters
+    ----------
+    rig : Rig
+    title : str
+    background : (3,) float
+        RGB in [0, 1] behind the face.
+    azimuth, elevation, roll : float
+        Degrees: the initial view, as in :func:`~facecloud.render.fit_camera`.
+
+    Returns
+    -------
+    str
+        A self-contained HTML document; each slider runs from -MAX_WEIGHT to MAX_WEIGHT
+        (:data:`facecloud.rig.MAX_WEIGHT`), the blend computed in the browser as
+        :meth:`~facecloud.rig.Rig.blend` does (positions, renormalised normals, clipped
+        colours, opacity).
+
+    Notes
+    -----
+    Stored once, whatever the number of frames anyone plays: positions at w = 0 as float32,
+    each expression's position increments as int16 over their largest magnitude (error <=
+    max |d| / 65534), normals and their increments as int8 (increments over 2), colours as
+    uint8 and their increments as int8 (over 1), the opacity's inputs (owner int16, vanish
+    uint8), sprite radii as uint8 relative to the largest.
     """
     from facecloud.rig import MAX_WEIGHT
 
