@@ -12,5 +12,7 @@ from typing import Any
 
 
 def dask_setup(worker: Any) -> None:
-    """Called by Dask in the worker process when the worker starts (its main thread)."""
+    """Called by Dask in the worker process when the worker starts (its main thread): SIGINT is
+    ignored from then on. ``worker``: the ``distributed.Worker`` (unused).
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -49,7 +49,20 @@ LOCK = ".facecloud-batch.lock"
 
 @dataclass
 class BatchReport:
-    """What a run did: ``jobs`` (one summary per job, manifest order), ``path`` of report.json."""
+    """What a run did.
+
+    Attributes
+    ----------
+    path : Path
+        ``OUT/report.json``.
+    jobs : list of dict
+        One summary per job, manifest order: name, status (``"ok"``, ``"skipped"``,
+        ``"failed"``, ``"not run"``), error, seconds, worker, host, pid, started.
+    seconds : float
+        Wall time of the run.
+    data : dict
+        What ``report.json`` holds.
+    """
 
     path: Path
     jobs: list[dict[str, Any]]
@@ -58,11 +71,12 @@ class BatchReport:
 
     @property
     def counts(self) -> dict[str, int]:
+        """dict of str -> int: the number of jobs of each status (:data:`STATUSES`)."""
         return {s: sum(j["status"] == s for j in self.jobs) for s in STATUSES}
 
     @property
     def exit_code(self) -> int:
-        """0 when every job succeeded (or was up to date), else 1."""
+        """int: 0 when every job succeeded (or was up to date), else 1."""
         c = self.counts
         return 0 if c["failed"] == 0 and c["not run"] == 0 else 1
 
@@ -127,9 +141,25 @@ LOCAL_SETTINGS = {
 
 
 def local_cluster(workers: int, threads_per_worker: int = 1) -> Any:
-    """The ``LocalCluster`` facecloud starts: ``workers`` processes (each with a nanny that
-    restarts it when it dies) of ``threads_per_worker`` threads, dashboard on a free port.
+    """The ``LocalCluster`` facecloud starts, dashboard on a free port.
 
+    Parameters
+    ----------
+    workers : int
+        Processes, each with a nanny that restarts it when it dies.
+    threads_per_worker : int
+
+    Returns
+    -------
+    distributed.LocalCluster
+
+    Raises
+    ------
+    FaceCloudError
+        Dask (``distributed``) is not installed.
+
+    Notes
+    -----
     Settings (:data:`LOCAL_SETTINGS`) differ from Dask's defaults for throughput:
 
     * Dask's nanny starts workers with ``OMP_NUM_THREADS``, ``MKL_NUM_THREADS``,
@@ -221,23 +251,43 @@ def run(
 ) -> BatchReport:
     """Run every job of ``manifest`` on Dask into ``out/<name>/``; write ``out/report.json``.
 
-    manifest : a manifest file (see :mod:`facecloud.batch.manifest`) or a
-        :class:`Manifest` from ``load_manifest(path, out, config)``.
-    client : a ``distributed.Client`` to run on; or ``scheduler``, the address
-        of a running scheduler; default a ``LocalCluster`` for the run, of
-        ``workers`` processes (default: one per core) with ``threads_per_worker``
-        threads (default 1).
-    config : the settings under the manifest's, as for ``load_manifest``.
-    retries : extra attempts of a job that raised ``OSError`` / ``MemoryError``.
-    progress : a progress bar on stderr (default: when stderr is a terminal);
-        otherwise a line per finished job goes to ``log`` (default: none).
+    Parameters
+    ----------
+    manifest : path or Manifest
+        A manifest file (see :mod:`facecloud.batch.manifest`) or a :class:`Manifest` from
+        ``load_manifest(path, out, config)``.
+    out : path
+        The output folder (created; one run at a time holds its lock file).
+    client : distributed.Client, optional
+        To run on; else ``scheduler``, the address of a running scheduler; default a
+        ``LocalCluster`` for the run (:func:`local_cluster`).
+    config : Config, path or dict, optional
+        The settings under the manifest's, as for ``load_manifest``.
+    scheduler : str, optional
+    workers : int, optional
+        Local cluster: processes (default one per core).
+    threads_per_worker : int, optional
+        Local cluster: threads each (default 1).
+    retries : int
+        Extra attempts of a job that raised ``OSError`` / ``MemoryError``.
+    progress : bool, optional
+        A progress bar on stderr (default: when stderr is a terminal); otherwise a line per
+        finished job goes to ``log``.
+    log : callable, optional
+        Takes each line (default: none).
 
-    Jobs whose folder is up to date are skipped (see :mod:`facecloud.batch.job`).
-    Returns the :class:`BatchReport` (``exit_code`` 0 = all ok, 1 = some
-    failed). Raises :class:`~facecloud.batch.manifest.ManifestError` (every
-    problem of the manifest) before anything runs, and
-    :class:`~facecloud.errors.FaceCloudError` when Dask is missing or the
-    scheduler cannot be reached.
+    Returns
+    -------
+    BatchReport
+        ``exit_code`` 0 = all ok, 1 = some failed. Jobs whose folder is up to date are
+        skipped (see :mod:`facecloud.batch.job`).
+
+    Raises
+    ------
+    ManifestError
+        Every problem of the manifest, before anything runs.
+    FaceCloudError
+        Dask is missing, the scheduler cannot be reached, or another run holds ``out``.
     """
     out = Path(out).absolute()
     if not isinstance(manifest, Manifest):

@@ -69,14 +69,40 @@ def morph_to_folder(
 ) -> tuple[list[float], list[str], dict[str, float]]:
     """Every call of a job into facecloud's pipeline: read the keyframes, morph, write the frames.
 
-    Writes ``folder/frame_0000.ply ...``, ``folder/frames.json``,
-    ``folder/motion.json`` (and ``opacity.npz``, ``segments.npz``) exactly as ``facecloud morph KEYFRAMES --frames N | --at
-    T,... --seed SEED -c ...`` does (``config`` a :class:`~facecloud.config.Config`;
-    :func:`facecloud.io.write_morph` into the existing ``folder``),
-    one frame at a time (memory does not grow with the frame count), giving each frame
-    in time order to every sink's ``append(cloud)`` (every point, as rendered). Returns the frame times,
-    the frame files' names and the seconds spent reading, matching (the segments)
-    and making and writing the frames (the sinks' time included).
+    Parameters
+    ----------
+    keyframes : list of str
+        Scan files, in time order (two or more).
+    frames : int or None
+        N frames evenly over ``[0, K - 1]`` (used when ``at`` is None).
+    at : list of float or None
+        The frame times.
+    config : Config
+    seed : int
+        As ``facecloud morph --seed``.
+    folder : Path
+        An existing folder (the job's temporary one): receives ``frame_0000.ply ...``,
+        ``frames.json``, ``motion.json`` (and ``opacity.npz``, ``segments.npz``), exactly as
+        ``facecloud morph KEYFRAMES --frames N | --at T,... --seed SEED -c ...`` writes them
+        (:func:`facecloud.io.write_morph`, one frame at a time: memory does not grow with the
+        frame count).
+    sinks : sequence
+        Objects given each frame in time order by ``append(cloud)`` (every point, as
+        rendered).
+
+    Returns
+    -------
+    times : list of float
+    names : list of str
+        The frame files' names.
+    seconds : dict of str -> float
+        ``read``, ``morph`` (matching the segments) and ``write`` (making and writing the
+        frames, the sinks' time included).
+
+    Raises
+    ------
+    FaceCloudError
+        What reading and the pipeline raise.
     """
     import numpy as np
 
@@ -104,13 +130,14 @@ def morph_to_folder(
 
 @contextlib.contextmanager
 def single_threaded() -> Iterator[None]:
-    """numpy's BLAS/OpenMP pools on one thread for the block (threadpoolctl, when installed).
+    """Context manager: numpy's BLAS/OpenMP pools on one thread for the block (threadpoolctl,
+    when installed; else nothing changes).
 
     Dask's nanny already starts every worker process with ``OMP_NUM_THREADS``,
     ``MKL_NUM_THREADS`` and ``OPENBLAS_NUM_THREADS`` = 1 (its
-    ``distributed.nanny.pre-spawn-environ``); this also covers workers started
-    without a nanny. The pipeline's own threads (k-d tree queries, the two
-    scans of a pair prepared at once) are unaffected.
+    ``distributed.nanny.pre-spawn-environ``); this also covers workers started without a
+    nanny. The pipeline's own threads (k-d tree queries, the two scans of a pair prepared at
+    once) are unaffected.
     """
     try:
         from threadpoolctl import threadpool_limits
@@ -122,7 +149,7 @@ def single_threaded() -> Iterator[None]:
 
 
 def sha256(path: str | os.PathLike[str]) -> str:
-    """The file's SHA-256, hex."""
+    """The file's SHA-256 as 64 hex digits (read in 1 MiB blocks; ``OSError`` when it cannot be read)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -214,18 +241,36 @@ def _announce(topic: str | None, name: str) -> None:
 
 
 def one_line(exc: BaseException) -> str:
-    """The error as one line: facecloud's own messages as they are, others with their type."""
+    """The error as one line: facecloud's own messages as they are, others prefixed with their
+    type; whitespace runs (newlines) become single spaces; never empty.
+    """
     text = str(exc) if isinstance(exc, FaceCloudError) else f"{type(exc).__name__}: {exc}"
     return " ".join(text.split()) or type(exc).__name__
 
 
 def run_job(spec: dict[str, Any], out: str, topic: str | None = None) -> dict[str, Any]:
-    """Run the job ``spec`` (:meth:`facecloud.batch.Job.spec`) into ``out/<name>/``; on a worker.
+    """Run one job into ``out/<name>/`` (on a worker).
 
-    ``topic``: the Dask event topic the start is announced on. Returns a small
-    summary for the report: name, status ("ok", "skipped", "failed"), error,
-    seconds, worker, host, pid, started. Raises only ``OSError`` and
-    ``MemoryError`` (see the module docstring).
+    Parameters
+    ----------
+    spec : dict
+        :meth:`facecloud.batch.Job.spec`.
+    out : str
+        The run's output folder.
+    topic : str, optional
+        The Dask event topic the start is announced on.
+
+    Returns
+    -------
+    dict
+        A small summary for the report: name, status (``"ok"``, ``"skipped"``,
+        ``"failed"``), error, seconds, worker, host, pid, started.
+
+    Raises
+    ------
+    OSError, MemoryError
+        Only these, so that Dask retries the job (see the module docstring); any other
+        failure is recorded in the job's folder and returned.
     """
     clock = (time.perf_counter(), time.process_time())
     name = spec["name"]
@@ -420,8 +465,9 @@ def _new_tmp(out: Path, name: str) -> Path:
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
-    """Write ``data`` as indented JSON (one space, a final newline) to ``path``, atomically:
-    a job's ``job.json`` and the run's ``report.json``."""
+    """Write ``data`` to ``path`` as JSON (indent 1, a final newline), atomically: a job's
+    ``job.json`` and the run's ``report.json``.
+    """
     from facecloud._atomic import atomic_open
 
     with atomic_open(path, "w") as f:

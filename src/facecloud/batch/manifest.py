@@ -72,7 +72,15 @@ _OWN_FILE = re.compile(r"(frame_\d+\.ply|frames\.json|job\.json|viewer\.html)", 
 
 @dataclass(frozen=True)
 class Problem:
-    """One thing wrong with the manifest. ``job``: the job's name (or ``job #i``), None for the file."""
+    """One thing wrong with the manifest.
+
+    Attributes
+    ----------
+    job : str or None
+        The job's name (or ``job #i``), None for the file as a whole.
+    message : str
+        ``str(problem)`` is ``"<job>: <message>"`` (the message alone without a job).
+    """
 
     job: str | None
     message: str
@@ -82,7 +90,20 @@ class Problem:
 
 
 class ManifestError(InputError):
-    """A manifest with problems; ``problems`` lists them all (the message has one per line)."""
+    """A manifest with problems (an :class:`~facecloud.errors.InputError`; the message has one
+    line per problem, after the file's name).
+
+    Parameters
+    ----------
+    path : path
+        The manifest.
+    problems : list of Problem
+
+    Attributes
+    ----------
+    problems : list of Problem
+        Every problem found.
+    """
 
     def __init__(self, path: str | Path, problems: list[Problem]):
         self.problems = list(problems)
@@ -96,12 +117,25 @@ class ManifestError(InputError):
 class Job:
     """One morph of a manifest, checked.
 
-    keyframes : absolute paths, in order.
-    frames / at : exactly one is not None (N evenly spaced frames, or the frame times).
-        A job's own frames / at replaces [defaults]'; neither anywhere: the
+    Attributes
+    ----------
+    name : str
+        Its folder's name in the output folder.
+    keyframes : tuple of str
+        Absolute paths, in order.
+    frames : int or None
+    at : tuple of float or None
+        Exactly one is not None (N evenly spaced frames, or the frame times in
+        ``[0, K - 1]``). A job's own frames / at replaces [defaults]'; neither anywhere: the
         settings' ``[morph] frames``, as for ``facecloud morph``.
-    render : animation file names in the job's folder; view : write ``viewer.html``.
-    config : the job's effective settings (every key, as ``dataclasses.asdict(Config)``).
+    seed : int
+        As ``facecloud morph --seed``.
+    render : tuple of str
+        Animation file names (.gif/.mp4) in the job's folder.
+    view : bool
+        Write ``viewer.html``.
+    config : dict
+        The job's effective settings (every key, as ``dataclasses.asdict(Config)``).
     """
 
     name: str
@@ -114,7 +148,9 @@ class Job:
     config: dict[str, Any]
 
     def spec(self) -> dict[str, Any]:
-        """The job as plain JSON-able data: what a worker receives and job.json records."""
+        """The job as plain JSON-able data (a dict of its fields, lists for tuples, a copy of the
+        settings): what a worker receives and job.json records.
+        """
         return {
             "name": self.name,
             "keyframes": list(self.keyframes),
@@ -129,14 +165,22 @@ class Job:
 
 @dataclass(frozen=True)
 class Manifest:
-    """A checked manifest: its file and its jobs in file order."""
+    """A checked manifest.
+
+    Attributes
+    ----------
+    path : Path
+        Its file.
+    jobs : tuple of Job
+        In file order.
+    """
 
     path: Path
     jobs: tuple[Job, ...]
 
 
 def schema() -> dict[str, Any]:
-    """The manifest's JSON Schema (``manifest.schema.json``, shipped with the package)."""
+    """The manifest's JSON Schema (``manifest.schema.json``, shipped with the package), as a dict."""
     text = resources.files("facecloud.batch").joinpath("manifest.schema.json").read_text("utf-8")
     return json.loads(text)
 
@@ -363,17 +407,29 @@ def load_manifest(
     out: str | Path | None = None,
     config: Config | str | Path | dict[str, Any] | None = None,
 ) -> Manifest:
-    """Read and check the manifest at ``path`` (``.toml`` or ``.json``, format in the module docstring).
+    """Read and check the manifest at ``path``.
 
-    out : the output folder the jobs will write to (``DIR/<name>/``); when given,
-        the jobs' folders are checked against it too.
-    config : the settings under the manifest's (a :class:`Config`, a TOML file
-        as for ``-c``, or nested tables); default facecloud's defaults.
+    Parameters
+    ----------
+    path : path
+        ``.toml`` or ``.json``, the format in the module docstring.
+    out : path, optional
+        The output folder the jobs will write to (``DIR/<name>/``); when given, the jobs'
+        folders are checked against it too.
+    config : Config, path or dict, optional
+        The settings under the manifest's (a :class:`Config`, a TOML file as for ``-c``, or
+        nested tables); default facecloud's defaults.
 
-    Returns the :class:`Manifest`. Raises :class:`ManifestError` listing every
-    problem found (each with its job's name), or
-    :class:`~facecloud.errors.InputError` for a file that cannot be read or
-    parsed, or a bad ``config``.
+    Returns
+    -------
+    Manifest
+
+    Raises
+    ------
+    ManifestError
+        Listing every problem found, each with its job's name.
+    InputError
+        A file that cannot be read or parsed, or a bad ``config``.
     """
     path = Path(path)
     data = _read(path)
