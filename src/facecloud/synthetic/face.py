@@ -42,13 +42,26 @@ from facecloud.synthetic.topology import face_topology, readonly
 class Expression:
     """Expression controls, each in [0, 1] (0 = neutral).
 
-    smile: mouth corners up and outward, cheeks raised, lower lids squint.
-    jaw_open: the jaw rotates about its hinge by up to 20 degrees; the lips
-        separate and the inner mouth (teeth, tongue, dark cavity) shows.
-    brow_raise: brows and forehead skin up, forehead wrinkles, eyes wider.
-    eye_close: eyelids close (1 = shut).
-    pucker: lips forward and toward the centre.
-    frown: inner brows down and together, mouth corners down.
+    Attributes
+    ----------
+    smile : float
+        Mouth corners up and outward, cheeks raised, lower lids squint.
+    jaw_open : float
+        The jaw rotates about its hinge by up to 20 degrees; the lips separate and the inner
+        mouth (teeth, tongue, dark cavity) shows.
+    brow_raise : float
+        Brows and forehead skin up, forehead wrinkles, eyes wider.
+    eye_close : float
+        Eyelids close (1 = shut).
+    pucker : float
+        Lips forward and toward the centre.
+    frown : float
+        Inner brows down and together, mouth corners down.
+
+    Raises
+    ------
+    InputError
+        A control that is not a number in [0, 1].
     """
 
     smile: float = 0.0
@@ -71,8 +84,23 @@ class Expression:
 
     @classmethod
     def of(cls, value: Expression | Mapping[str, float] | str | None) -> Expression:
-        """An Expression from itself, a mapping of controls, a preset name, a text like
-        ``"smile=0.5,jaw_open=0.3"``, or None (neutral)."""
+        """An Expression from any of the forms the API and CLI accept.
+
+        Parameters
+        ----------
+        value : Expression, mapping, str or None
+            An Expression (returned as it is), a mapping of controls, a preset name from
+            :data:`EXPRESSIONS`, a text like ``"smile=0.5,jaw_open=0.3"``, or None (neutral).
+
+        Returns
+        -------
+        Expression
+
+        Raises
+        ------
+        InputError
+            An unknown preset or control, malformed text, a value out of [0, 1], another type.
+        """
         if value is None:
             return cls()
         if isinstance(value, Expression):
@@ -127,22 +155,31 @@ EXPRESSIONS: Mapping[str, Expression] = MappingProxyType(
 
 @dataclass(frozen=True, eq=False)
 class FaceMesh:
-    """A triangle mesh of the procedural face, in the face frame (mm).
+    """A triangle mesh of the procedural face, in the face frame (mm, y up, z toward the viewer).
 
-    vertices : (V, 3) float64, mm, face frame (y up, z toward the viewer).
-    triangles : (F, 3) int64, counter-clockwise seen from outside (normals point out).
-    colors : (V, 3) float64 in [0, 1] (skin, red lips, dark brows, eyes, dark mouth).
-    landmarks : name -> vertex index: ``eye_{left,right}_{inner,outer}`` (the
-        ends of the eye slits), ``mouth_{left,right}`` (the ends of the mouth
-        slit), ``nose_tip``, ``chin`` (its most forward point, not the lowest),
-        and ``forehead``, ``nose_bridge``, ``upper_lip``, ``lower_lip`` on the
-        midline, ``lip_upper_inner`` / ``lip_lower_inner`` the two edges of the
-        mouth slit there. Left/right are the subject's (left = +x).
-    part : (V,) int8, 0 skin, 1 eyeball, 2 inner mouth (teeth, tongue, cavity).
-    expression : the controls that made it.
+    Attributes
+    ----------
+    vertices : (V, 3) float64
+        mm, face frame.
+    triangles : (F, 3) int64
+        Counter-clockwise seen from outside (normals point out).
+    colors : (V, 3) float64
+        In [0, 1] (skin, red lips, dark brows, eyes, dark mouth).
+    landmarks : mapping of str -> int
+        Vertex indices: ``eye_{left,right}_{inner,outer}`` (the ends of the eye slits),
+        ``mouth_{left,right}`` (the ends of the mouth slit), ``nose_tip``, ``chin`` (its most
+        forward point, not the lowest), and ``forehead``, ``nose_bridge``, ``upper_lip``,
+        ``lower_lip`` on the midline, ``lip_upper_inner`` / ``lip_lower_inner`` the two edges
+        of the mouth slit there. Left/right are the subject's (left = +x).
+    part : (V,) int8
+        0 skin, 1 eyeball, 2 inner mouth (teeth, tongue, cavity).
+    expression : Expression
+        The controls that made it.
 
-    ``triangles``, ``colors``, ``landmarks`` and ``part`` are the same for every
-    expression at a given resolution; only ``vertices`` change.
+    Notes
+    -----
+    ``triangles``, ``colors``, ``landmarks`` and ``part`` are the same for every expression at
+    a given resolution; only ``vertices`` change.
     """
 
     vertices: NDArray[np.float64]
@@ -153,7 +190,7 @@ class FaceMesh:
     expression: Expression = field(default_factory=Expression)
 
     def landmark_positions(self) -> dict[str, NDArray[np.float64]]:
-        """name -> (3,) landmark position in the face frame (mm)."""
+        """dict of str -> (3,) float64: each landmark's position in the face frame (mm), copies."""
         return {k: self.vertices[i].copy() for k, i in self.landmarks.items()}
 
 
@@ -257,17 +294,27 @@ def face_mesh(
 ) -> FaceMesh:
     """The procedural face in the face frame (mm), with the given expression.
 
-    expression : :class:`Expression`, a mapping of its controls, a preset name
-        from :data:`EXPRESSIONS`, or None (neutral).
-    resolution : rows of the skin grid over the face's 188 mm height (240 gives
-        a ~0.8 mm grid, ~51k vertices, ~99k triangles).
+    Parameters
+    ----------
+    expression : Expression, mapping, str or None
+        As for :meth:`Expression.of` (None: neutral).
+    resolution : int
+        Rows of the skin grid over the face's 188 mm height (240 gives a ~0.8 mm grid, ~51k
+        vertices, ~99k triangles).
 
-    The face is ~188 mm tall (hairline to below the chin) and ~136 mm wide.
-    Topology, colours and landmarks depend only on ``resolution``: vertex i is
-    the same skin point in every expression. The mouth and eyes are slits in
-    the skin grid (duplicated vertices), so ``jaw_open`` separates the lips and
-    shows an inner mouth that the closed lips hide, and ``eye_close`` slides
-    the lids over the eyeballs.
+    Returns
+    -------
+    FaceMesh
+        ~188 mm tall (hairline to below the chin) and ~136 mm wide. Topology, colours and
+        landmarks depend only on ``resolution``: vertex i is the same skin point in every
+        expression. The mouth and eyes are slits in the skin grid (duplicated vertices), so
+        ``jaw_open`` separates the lips and shows an inner mouth that the closed lips hide,
+        and ``eye_close`` slides the lids over the eyeballs.
+
+    Raises
+    ------
+    InputError
+        As for :meth:`Expression.of`.
     """
     e = Expression.of(expression)
     topo = face_topology(int(resolution))

@@ -20,12 +20,27 @@ from facecloud.errors import InputError
 
 
 def default_camera(width: int = 200, height: int = 200, focal: float = 1400.0) -> Camera:
-    """The virtual Minolta VIVID 700: a ``width`` x ``height`` pinhole (pixels).
+    """The virtual Minolta VIVID 700: a ``width`` x ``height`` pinhole.
 
-    With ``focal`` = 1400 px the procedural face at 1.5 m spans ~176 x 127
-    pixels (~1.07 mm per pixel). OpenCV convention; pixel (row, col) has its
-    centre at image coordinates (u, v) = (col, row), so the principal point is
-    the image centre ((width - 1) / 2, (height - 1) / 2).
+    Parameters
+    ----------
+    width, height : int
+        Pixels.
+    focal : float
+        fx = fy, pixels. With 1400 px the procedural face at 1.5 m spans ~176 x 127 pixels
+        (~1.07 mm per pixel).
+
+    Returns
+    -------
+    Camera
+        OpenCV convention; pixel (row, col) has its centre at image coordinates (u, v) =
+        (col, row), so the principal point is the image centre ((width - 1) / 2,
+        (height - 1) / 2); ``T_cloud_camera`` the identity.
+
+    Raises
+    ------
+    InputError
+        A size or focal length that is not > 0.
     """
     return Camera(
         fx=float(focal),
@@ -42,16 +57,23 @@ class RenderBuffer:
     """What :func:`render_range_image` saw at each pixel, all (H, W) in the camera's pixel grid.
 
     Not a range-image file: :func:`facecloud.io.read_range_image` and
-    :func:`facecloud.io.write_range_image` handle depth images of real (or
-    synthetic) scans as point clouds. This buffer also carries the ground truth
-    only a synthetic scan has: which triangle each pixel hit and where in it.
+    :func:`facecloud.io.write_range_image` handle depth images of real (or synthetic) scans
+    as point clouds. This buffer also carries the ground truth only a synthetic scan has:
+    which triangle each pixel hit and where in it.
 
-    depth : (H, W) float64, z in the camera frame (mm), nan where no triangle was hit.
-    color : (H, W, 3) float64 in [0, 1] interpolated vertex colours, or None.
-    face_index : (H, W) int64, the triangle seen at the pixel centre, -1 for none.
-    barycentric : (H, W, 3) float64, exact (perspective-correct) barycentric
-        coordinates of the hit point in that triangle; 0 where no hit.
-    camera : the camera that made it (``T_cloud_camera`` the identity).
+    Attributes
+    ----------
+    depth : (H, W) float64
+        z in the camera frame (mm), nan where no triangle was hit.
+    color : (H, W, 3) float64 or None
+        Interpolated vertex colours in [0, 1].
+    face_index : (H, W) int64
+        The triangle seen at the pixel centre, -1 for none.
+    barycentric : (H, W, 3) float64
+        Exact (perspective-correct) barycentric coordinates of the hit point in that
+        triangle; 0 where no hit.
+    camera : Camera
+        The camera that made it (``T_cloud_camera`` the identity).
     """
 
     depth: NDArray[np.float64]
@@ -62,11 +84,11 @@ class RenderBuffer:
 
     @property
     def valid(self) -> NDArray[np.bool_]:
-        """(H, W) True where a triangle was hit."""
+        """(H, W) bool: True where a triangle was hit."""
         return self.face_index >= 0
 
     def points(self) -> NDArray[np.float64]:
-        """(H, W, 3) camera-frame positions of the hits (nan where none)."""
+        """(H, W, 3) float64: camera-frame positions of the hits (mm; nan where none)."""
         rows, cols = np.indices(self.depth.shape)
         x = (cols - self.camera.cx) / self.camera.fx * self.depth
         y = (rows - self.camera.cy) / self.camera.fy * self.depth
@@ -74,8 +96,24 @@ class RenderBuffer:
 
 
 def as_transform(T: ArrayLike | None, name: str) -> NDArray[np.float64]:
-    """``T`` as a finite (4, 4) float64 transform (None: the identity); else :class:`InputError`
-    naming the argument ``name``."""
+    """A transform argument checked at the boundary.
+
+    Parameters
+    ----------
+    T : (4, 4) array_like or None
+        None: the identity.
+    name : str
+        The argument's name, for the message.
+
+    Returns
+    -------
+    (4, 4) float64
+
+    Raises
+    ------
+    InputError
+        Not a finite 4x4 array.
+    """
     if T is None:
         return np.eye(4)
     T = np.asarray(T, dtype=np.float64)
@@ -85,12 +123,38 @@ def as_transform(T: ArrayLike | None, name: str) -> NDArray[np.float64]:
 
 
 def apply_transform(T: NDArray[np.float64], p: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(n, 3) points ``p`` mapped by the 4x4 rigid transform ``T``: ``R @ p + t``."""
+    """Points mapped by a rigid transform: ``R @ p + t``.
+
+    Parameters
+    ----------
+    T : (4, 4) float64
+    p : (n, 3) float64
+
+    Returns
+    -------
+    (n, 3) float64
+    """
     return p @ T[:3, :3].T + T[:3, 3]
 
 
 def as_triangles(triangles: ArrayLike, n_vertices: int) -> NDArray[np.int64]:
-    """``triangles`` as (F, 3) int64 indices into ``n_vertices`` vertices; else :class:`InputError`."""
+    """Triangle indices checked at the boundary.
+
+    Parameters
+    ----------
+    triangles : (F, 3) array_like of int
+    n_vertices : int
+
+    Returns
+    -------
+    (F, 3) int64
+        Indices in ``[0, n_vertices)``.
+
+    Raises
+    ------
+    InputError
+        Not an (F, 3) integer array, or an index out of range.
+    """
     tri = np.asarray(triangles)
     if tri.ndim != 2 or tri.shape[1] != 3 or not np.issubdtype(tri.dtype, np.integer):
         raise InputError(f"triangles must be an (F, 3) integer array, got {tri.shape} {tri.dtype}")
@@ -113,19 +177,38 @@ def render_range_image(
 ) -> RenderBuffer:
     """Rasterise a triangle mesh into a range image (vectorised numpy z-buffer).
 
-    vertices : (V, 3) float, mesh frame (any unit; mm here).
-    triangles : (F, 3) int vertex indices.
-    camera : pinhole camera (default :func:`default_camera`); its own
-        ``T_cloud_camera`` is ignored here.
-    colors : (V, 3) in [0, 1] or None.
-    T_camera_mesh : 4x4 mapping mesh coordinates into the camera frame
-        (default identity: the vertices are already camera coordinates).
-    max_candidates : triangle/pixel pairs tested per chunk (memory bound).
+    Parameters
+    ----------
+    vertices : (V, 3) array_like
+        Mesh frame (any unit; mm here).
+    triangles : (F, 3) array_like of int
+        Vertex indices.
+    camera : Camera, optional
+        Pinhole camera (default :func:`default_camera`); its own ``T_cloud_camera`` is
+        ignored here.
+    colors : (V, 3) array_like, optional
+        In [0, 1].
+    T_camera_mesh : (4, 4) array_like, optional
+        Maps mesh coordinates into the camera frame (default identity: the vertices are
+        already camera coordinates).
+    max_candidates : int
+        Triangle/pixel pairs tested per chunk (memory bound).
 
-    Each pixel centre's ray is tested against every triangle whose projected
-    bounding box contains it; the nearest hit wins (ties: the lowest triangle
-    index). Triangles are two-sided and ones with a vertex at or behind the
-    sensor plane are skipped (no clipping). Bad input raises :class:`InputError`.
+    Returns
+    -------
+    RenderBuffer
+
+    Raises
+    ------
+    InputError
+        Not a Camera, bad vertices, triangles, colours or transform.
+
+    Notes
+    -----
+    Each pixel centre's ray is tested against every triangle whose projected bounding box
+    contains it; the nearest hit wins (ties: the lowest triangle index). Triangles are
+    two-sided and ones with a vertex at or behind the sensor plane are skipped (no
+    clipping).
     """
     cam = default_camera() if camera is None else camera
     if not isinstance(cam, Camera):

@@ -37,10 +37,18 @@ from facecloud.synthetic.shape import FACE_CENTRE
 
 def default_face_pose(distance: float = 1500.0) -> NDArray[np.float64]:
     """``T_camera_mesh`` of the procedural face: upright, looking at the camera, centred on the
-    optical axis with its vertex centroid ``distance`` mm away (the nose tip ~40 mm nearer).
+    optical axis.
 
-    Face frame (y up, z toward the viewer) -> camera frame (y down, z forward) is a
-    180-degree turn about x.
+    Parameters
+    ----------
+    distance : float
+        mm from the sensor to the face's vertex centroid (the nose tip ~40 mm nearer).
+
+    Returns
+    -------
+    (4, 4) float64
+        Face frame (y up, z toward the viewer) -> camera frame (y down, z forward): a
+        180-degree turn about x and a translation.
     """
     T = np.diag([1.0, -1.0, -1.0, 1.0])
     cx, cy, cz = FACE_CENTRE
@@ -57,16 +65,32 @@ def pose_in_front(
 ) -> NDArray[np.float64]:
     """A ``T_camera_mesh`` that puts the mesh's vertex centroid at (0, 0, ``distance``).
 
-    frame : how the mesh is oriented. ``"y_up"`` (ICT-FaceKit, the procedural
-        face): y up, the face looking toward +z; it is turned 180 degrees about
-        x. ``"camera"`` (Spacetime Faces): already a camera frame with the face
-        looking toward -z; only translated (and rolled). ``"auto"``: "camera"
-        when the centroid is more than 300 units in front of the origin (a
-        capture frame), else "y_up" (a model centred near its origin).
-    roll : degrees about the optical axis, applied last; positive turns the
-        image x axis toward y (clockwise on screen). The Spacetime Faces meshes
-        lie on their side (chin toward +x): ``frame="camera", roll=90`` stands
-        them upright.
+    Parameters
+    ----------
+    vertices : (V, 3) array_like
+        The mesh, its own frame and unit.
+    distance : float
+        In the mesh's unit.
+    frame : {"auto", "y_up", "camera"}
+        How the mesh is oriented. ``"y_up"`` (ICT-FaceKit, the procedural face): y up, the
+        face looking toward +z; it is turned 180 degrees about x. ``"camera"`` (Spacetime
+        Faces): already a camera frame with the face looking toward -z; only translated (and
+        rolled). ``"auto"``: "camera" when the centroid is more than 300 units in front of the
+        origin (a capture frame), else "y_up" (a model centred near its origin).
+    roll : float
+        Degrees about the optical axis, applied last; positive turns the image x axis toward
+        y (clockwise on screen). The Spacetime Faces meshes lie on their side (chin toward
+        +x): ``frame="camera", roll=90`` stands them upright.
+
+    Returns
+    -------
+    (4, 4) float64
+        Rigid, mesh frame -> camera frame.
+
+    Raises
+    ------
+    InputError
+        Bad vertices or an unknown ``frame``.
     """
     v = as_points(vertices, "vertices")
     if frame == "auto":
@@ -91,11 +115,27 @@ def pose_in_front(
 def surface_points(
     vertices: ArrayLike, triangles: ArrayLike, face_index: ArrayLike, barycentric: ArrayLike
 ) -> NDArray[np.float64]:
-    """(n, 3) the points given by (triangle, barycentric) on a mesh with these vertices.
+    """The points given by (triangle, barycentric) on a mesh with these vertices.
 
-    Pass another expression's vertices (same topology) to find where each
-    scanned skin point went, in that mesh's frame. Rows with ``face_index`` < 0
-    (outliers, no hit) are nan.
+    Parameters
+    ----------
+    vertices : (V, 3) array_like
+        Pass another expression's vertices (same topology) to find where each scanned skin
+        point went, in that mesh's frame.
+    triangles : (F, 3) array_like of int
+    face_index : (n,) array_like of int
+        Triangle per point; < 0 for none (outliers, no hit).
+    barycentric : (n, 3) array_like
+
+    Returns
+    -------
+    (n, 3) float64
+        In the vertices' frame and unit; rows with ``face_index`` < 0 are nan.
+
+    Raises
+    ------
+    InputError
+        Shapes that disagree, or a triangle index out of range.
     """
     V = as_points(vertices, "vertices")
     tri = as_triangles(triangles, len(V))
@@ -130,14 +170,28 @@ def true_normals(
     smooth: bool = True,
     viewpoint: ArrayLike | None = None,
 ) -> NDArray[np.float64]:
-    """(n, 3) unit surface normals at the given (triangle, barycentric) points.
+    """Unit surface normals at the given (triangle, barycentric) points.
 
-    smooth : interpolate area-weighted vertex normals (True) or use the flat
-        triangle normal (False).
-    viewpoint : (3,) if given, normals are flipped to face it (e.g. the sensor
-        at the origin of the camera frame, with camera-frame vertices).
-        Otherwise their sign follows the triangle winding (outward for the
-        procedural face). Rows with ``face_index`` < 0 are nan.
+    Parameters
+    ----------
+    vertices, triangles, face_index, barycentric
+        As for :func:`surface_points`.
+    smooth : bool
+        Interpolate area-weighted vertex normals (True) or use the flat triangle normal.
+    viewpoint : (3,) array_like, optional
+        Normals are flipped to face it (e.g. the sensor at the origin of the camera frame,
+        with camera-frame vertices). Otherwise their sign follows the triangle winding
+        (outward for the procedural face).
+
+    Returns
+    -------
+    (n, 3) float64
+        In the vertices' frame; rows with ``face_index`` < 0 are nan.
+
+    Raises
+    ------
+    InputError
+        Bad vertices or triangles.
     """
     V = as_points(vertices, "vertices")
     tri = as_triangles(triangles, len(V))
@@ -216,25 +270,47 @@ def scan(
 ) -> PointCloud:
     """A virtual range scan of a mesh: one point per hit pixel, in the camera frame (mm).
 
-    mesh_or_vertices : a :class:`FaceMesh` (placed by :func:`default_face_pose`
-        unless ``T_camera_mesh`` is given) or (V, 3) vertices with ``triangles``
-        (placed by ``T_camera_mesh``, default identity).
-    noise : std (mm) of Gaussian noise along each pixel's viewing ray.
-    outlier_fraction : about this fraction of the points is replaced by
-        outliers floating 4-40 mm in front of or behind the surface along the
-        same ray (``outlier`` attribute True, ``face_index`` -1).
-    holes : number of small random blobs of pixels removed.
-    max_incidence : if given (degrees), pixels whose surface is seen at a larger
-        angle from its normal are dropped, like a real scanner's grazing-angle
-        dropouts (ragged silhouettes, missing nose sides). Default: keep all.
-    rng : the randomness (Generator, seed or None).
+    Parameters
+    ----------
+    mesh_or_vertices : FaceMesh or (V, 3) array_like
+        A :class:`FaceMesh` (placed by :func:`default_face_pose` unless ``T_camera_mesh`` is
+        given) or vertices with ``triangles`` (placed by ``T_camera_mesh``, default identity).
+    triangles : (F, 3) array_like of int, optional
+        Needed with vertices.
+    camera : Camera, optional
+        Default :func:`default_camera`.
+    T_camera_mesh : (4, 4) array_like, optional
+        Mesh frame -> camera frame.
+    noise : float
+        Std (mm) of Gaussian noise along each pixel's viewing ray, >= 0.
+    outlier_fraction : float
+        In [0, 0.5]: about this fraction of the points is replaced by outliers floating
+        4-40 mm in front of or behind the surface along the same ray (``outlier`` attribute
+        True, ``face_index`` -1).
+    holes : int
+        Number of small random blobs of pixels removed, >= 0.
+    max_incidence : float, optional
+        Degrees in (0, 90]: pixels whose surface is seen at a larger angle from its normal
+        are dropped, like a real scanner's grazing-angle dropouts (ragged silhouettes,
+        missing nose sides). Default: keep all.
+    rng : numpy.random.Generator, int or None
+        The randomness.
+    colors : (V, 3) array_like, optional
+        With vertices: in [0, 1] (a FaceMesh brings its own).
 
-    The cloud carries ``camera`` (identity pose), ``colors`` when the mesh has
-    colours, and attributes ``pixel`` (n, 2) int32 (row, col), ``face_index``
-    (n,) int64, ``barycentric`` (n, 3) float64 and ``outlier`` (n,) bool.
-    Points are in row-major pixel order. With noise=0 and no outliers each
-    point equals :func:`surface_points` of the scanned mesh's camera-frame
-    vertices.
+    Returns
+    -------
+    PointCloud
+        ``camera`` (identity pose), ``colors`` when the mesh has colours, and attributes
+        ``pixel`` (n, 2) int32 (row, col), ``face_index`` (n,) int64, ``barycentric`` (n, 3)
+        float64 and ``outlier`` (n,) bool. Points are in row-major pixel order. With noise=0
+        and no outliers each point equals :func:`surface_points` of the scanned mesh's
+        camera-frame vertices.
+
+    Raises
+    ------
+    InputError
+        Any argument out of its range, vertices without triangles, bad arrays.
     """
     if not (noise >= 0 and math.isfinite(noise)):
         raise InputError(f"noise must be a finite std >= 0 (mm), got {noise}")
@@ -261,9 +337,35 @@ def scan_with_render(
     gen: np.random.Generator,
     max_incidence: float | None = None,
 ) -> tuple[PointCloud, RenderBuffer]:
-    """:func:`scan` of checked arrays (vertices ``V``, triangles ``tri``, colours ``col``,
-    ``T_camera_mesh`` ``T``), also returning the :class:`RenderBuffer` it scanned (before
-    holes, noise and outliers). Draws from ``gen`` in this order: holes, noise, outliers."""
+    """:func:`scan` of checked arrays, also returning the buffer it scanned.
+
+    Parameters
+    ----------
+    V : (V, 3) float64
+        Vertices.
+    tri : (F, 3) int64
+        Triangles.
+    col : (V, 3) array_like or None
+        Colours in [0, 1].
+    T : (4, 4) float64
+        ``T_camera_mesh``.
+    camera, noise, outlier_fraction, holes, max_incidence
+        As for :func:`scan`.
+    gen : numpy.random.Generator
+        Drawn from in this order: holes, noise, outliers.
+
+    Returns
+    -------
+    cloud : PointCloud
+        As :func:`scan` returns it.
+    buffer : RenderBuffer
+        What was scanned, before holes, noise and outliers.
+
+    Raises
+    ------
+    InputError
+        ``max_incidence`` outside (0, 90], and as for :func:`render_range_image`.
+    """
     ri = render_range_image(V, tri, camera, colors=col, T_camera_mesh=T)
     cam = ri.camera
     valid = ri.valid

@@ -40,7 +40,18 @@ FACE_CENTRE = (0.0, -6.0, 80.0)  # neutral vertex centroid, roughly; placed on t
 
 
 def smoothstep(e0: float, e1: float, x: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The cubic step 3t^2 - 2t^3 of t = (x - e0) / (e1 - e0) clipped to [0, 1] (e1 < e0 falls)."""
+    """The cubic step ``3t^2 - 2t^3`` of ``t = (x - e0) / (e1 - e0)`` clipped to [0, 1].
+
+    Parameters
+    ----------
+    e0, e1 : float
+        Where the step starts (0) and ends (1); ``e1 < e0`` gives a falling step.
+    x : array
+
+    Returns
+    -------
+    array of x's shape, float64 in [0, 1]
+    """
     t = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
 
@@ -48,17 +59,41 @@ def smoothstep(e0: float, e1: float, x: NDArray[np.float64]) -> NDArray[np.float
 def gauss(
     x: NDArray[np.float64], y: NDArray[np.float64], cx: float, cy: float, sx: float, sy: float
 ):
-    """Unit-height 2-d Gaussian at (cx, cy) with standard deviations (sx, sy)."""
+    """Unit-height 2-d Gaussian at (cx, cy) with standard deviations (sx, sy), mm.
+
+    Parameters
+    ----------
+    x, y : arrays of one shape
+        Material coordinates (mm, face frame).
+    cx, cy, sx, sy : float
+
+    Returns
+    -------
+    array of that shape, float64 in (0, 1]
+    """
     return np.exp(-0.5 * (((x - cx) / sx) ** 2 + ((y - cy) / sy) ** 2))
 
 
 def gauss_pair(x, y, cx, cy, sx, sy):
-    """Symmetric pair of Gaussians at (+-cx, cy)."""
+    """Symmetric pair of :func:`gauss` bumps at (+-cx, cy); same arguments, same shape out
+    (float64 in (0, 2]).
+    """
     return gauss(x, y, cx, cy, sx, sy) + gauss(x, y, -cx, cy, sx, sy)
 
 
 def half_width(y: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Half-width (mm) of the face outline at height y: forehead, temples, jaw to chin."""
+    """Half-width of the face outline at height ``y``: forehead, temples, jaw to chin.
+
+    Parameters
+    ----------
+    y : array_like
+        Material height (mm, face frame).
+
+    Returns
+    -------
+    array of y's shape, float64
+        mm.
+    """
     y = np.asarray(y, dtype=np.float64)
     top = 68.0 * np.sqrt(np.clip(1.0 - ((y - 40.0) / 75.0) ** 2, 0.0, None))
     bottom = 24.0 + 44.0 * np.sin(0.5 * np.pi * np.clip((y - Y_BOT) / 70.0, 0.0, 1.0))
@@ -66,8 +101,19 @@ def half_width(y: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def skull(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Depth z (mm) of the hard, non-moving face surface: head form, brow ridge, sockets, nose,
-    cheekbones, chin bone, and the closed eyelids lying on the eyeballs."""
+    """Depth of the hard, non-moving face surface: head form, brow ridge, sockets, nose,
+    cheekbones, chin bone, and the closed eyelids lying on the eyeballs.
+
+    Parameters
+    ----------
+    x, y : arrays of one shape
+        Material coordinates (mm, face frame).
+
+    Returns
+    -------
+    array of that shape, float64
+        z, mm, face frame.
+    """
     yt = np.clip((y - 30.0) / 58.0, 0.0, None)
     yb = np.clip((30.0 - y) / 130.0, 0.0, None)
     c = 92.0 - 26.0 * yt**2 - 12.0 * yb**2
@@ -110,13 +156,35 @@ def _nose(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]
 
 
 def lip_envelope(x: NDArray[np.float64]) -> NDArray[np.float64]:
-    """In [0, 1]: 1 on the midline, falling to 0 just beyond the mouth corners."""
+    """The lips' weight across the face.
+
+    Parameters
+    ----------
+    x : array
+        Material x (mm).
+
+    Returns
+    -------
+    array of x's shape, float64 in [0, 1]
+        1 on the midline, falling to 0 just beyond the mouth corners.
+    """
     t = np.clip(1.0 - (x / (X_MOUTH + 2.0)) ** 2, 0.0, None)
     return t**1.5
 
 
 def soft_tissue(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Soft tissue carried by the skin (mm added to the skull depth): lips, muzzle, cheeks, grooves."""
+    """Soft tissue carried by the skin: lips, muzzle, cheeks, grooves.
+
+    Parameters
+    ----------
+    x, y : arrays of one shape
+        Material coordinates (mm, face frame).
+
+    Returns
+    -------
+    array of that shape, float64
+        mm added to the :func:`skull` depth.
+    """
     ex = lip_envelope(x)
     upper = 5.5 * ex * np.exp(-0.5 * ((y - Y_MOUTH - 4.5) / 3.6) ** 2)
     lower = 6.0 * ex * np.exp(-0.5 * ((y - Y_MOUTH + 5.0) / 4.3) ** 2)
@@ -130,7 +198,17 @@ def soft_tissue(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.fl
 
 
 def nasolabial(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Unit-depth groove along the nasolabial folds (ala -> beside the mouth corner)."""
+    """Unit-depth groove along the nasolabial folds (ala -> beside the mouth corner).
+
+    Parameters
+    ----------
+    x, y : arrays of one shape
+        Material coordinates (mm, face frame).
+
+    Returns
+    -------
+    array of that shape, float64 in [0, 1]
+    """
     ax_, ay_, bx, by = 17.0, -30.0, 31.0, -62.0
     px, py = np.abs(x) - ax_, y - ay_
     dx, dy = bx - ax_, by - ay_

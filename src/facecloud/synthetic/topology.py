@@ -51,17 +51,27 @@ PART_SKIN, PART_EYEBALL, PART_INNER_MOUTH = 0, 1, 2
 class Topology:
     """What every mesh of one resolution shares (all arrays read-only).
 
-    x0, y0 : (S,) skin material coordinates (mm, face frame): the rest shape
-        with closed lids and a closed mouth.
-    side : (S,) int8, +1 for the upper copy of a vertex on a slit row, -1 for
-        the lower copy, 0 otherwise.
-    extra_rest : (E, 3) rest positions of the eyeballs and the inner mouth.
-    extra_jaw : (E,) jaw weight of the extra vertices (0 or 1).
-    triangles : (F, 3) int64 over the S + E vertices.
-    colors : (S + E, 3) float64 in [0, 1].
-    part : (S + E,) int8, :data:`PART_SKIN`, :data:`PART_EYEBALL` or :data:`PART_INNER_MOUTH`.
-    landmarks : name -> vertex index (see :class:`~facecloud.synthetic.FaceMesh`).
-    row_step : the skin grid's row spacing (mm).
+    Attributes
+    ----------
+    x0, y0 : (S,) float64
+        Skin material coordinates (mm, face frame): the rest shape with closed lids and a
+        closed mouth.
+    side : (S,) int8
+        +1 for the upper copy of a vertex on a slit row, -1 for the lower copy, 0 otherwise.
+    extra_rest : (E, 3) float64
+        Rest positions of the eyeballs and the inner mouth (mm, face frame).
+    extra_jaw : (E,) float64
+        Jaw weight of the extra vertices (0 or 1).
+    triangles : (F, 3) int64
+        Over the S + E vertices.
+    colors : (S + E, 3) float64
+        In [0, 1].
+    part : (S + E,) int8
+        :data:`PART_SKIN`, :data:`PART_EYEBALL` or :data:`PART_INNER_MOUTH`.
+    landmarks : mapping of str -> int
+        Vertex indices (see :class:`~facecloud.synthetic.FaceMesh`).
+    row_step : float
+        The skin grid's row spacing (mm).
     """
 
     x0: NDArray[np.float64]
@@ -77,15 +87,26 @@ class Topology:
 
 
 def readonly(a: NDArray[Any]) -> NDArray[Any]:
-    """``a`` itself, made read-only (it is cached or shared)."""
+    """``a`` itself (any ndarray), made read-only (it is cached or shared); returns it."""
     a.flags.writeable = False
     return a
 
 
 def grid_triangles(rows: int, cols: int, offset: int = 0) -> NDArray[np.int64]:
-    """(2 (rows - 1) (cols - 1), 3) triangles of a row-major ``rows`` x ``cols`` vertex grid
-    whose first vertex has index ``offset``: all upper-left halves of the quads, then all
-    lower-right halves."""
+    """Triangles of a row-major vertex grid.
+
+    Parameters
+    ----------
+    rows, cols : int
+        Grid size (>= 2 each for any triangle).
+    offset : int
+        Index of the grid's first vertex.
+
+    Returns
+    -------
+    (2 (rows - 1) (cols - 1), 3) int64
+        All upper-left halves of the quads, then all lower-right halves.
+    """
     i, j = np.meshgrid(np.arange(rows - 1), np.arange(cols - 1), indexing="ij")
     a = (i * cols + j).ravel() + offset
     b, c = a + 1, a + cols
@@ -95,9 +116,21 @@ def grid_triangles(rows: int, cols: int, offset: int = 0) -> NDArray[np.int64]:
 
 @functools.lru_cache(maxsize=8)
 def face_topology(resolution: int) -> Topology:
-    """The shared topology of the procedural face with ``resolution`` skin grid rows (cached).
+    """The shared topology of the procedural face (cached).
 
-    resolution : an integer in [40, 2000]; otherwise :class:`InputError`.
+    Parameters
+    ----------
+    resolution : int
+        Skin grid rows, in [40, 2000].
+
+    Returns
+    -------
+    Topology
+
+    Raises
+    ------
+    InputError
+        ``resolution`` not an integer in [40, 2000].
     """
     if not (isinstance(resolution, int | np.integer) and 40 <= resolution <= 2000):
         raise InputError(
@@ -317,9 +350,19 @@ def _inner_mouth(resolution: int) -> list[_Patch]:
 
 
 def skin_colors(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(S, 3) colours (unclipped, about [0, 1]) of the skin at material points ``x, y`` (S,):
-    skin tone with a slight low-frequency variation and blush, red lips, dark brows, lash
-    lines along the eye slits, dark nostrils."""
+    """Colours of the skin at material points.
+
+    Parameters
+    ----------
+    x, y : (S,) float64
+        Material coordinates (mm, face frame).
+
+    Returns
+    -------
+    (S, 3) float64
+        Unclipped, about [0, 1]: skin tone with a slight low-frequency variation and blush,
+        red lips, dark brows, lash lines along the eye slits, dark nostrils.
+    """
     base = np.array([0.86, 0.67, 0.56])
     # slight, deterministic low-frequency variation
     var = 0.025 * np.sin(0.11 * x + 0.07 * y + 1.3) + 0.02 * np.sin(0.05 * x - 0.13 * y + 0.4)

@@ -43,8 +43,23 @@ FaceInput = Expression | Mapping[str, float] | str | FaceMesh | ArrayLike | None
 def head_motion_transform(
     degrees: float, mm: float, centre: ArrayLike, rng: np.random.Generator | int | None = None
 ) -> NDArray[np.float64]:
-    """A random rigid motion: rotation by U(0, ``degrees``) about a random axis through
-    ``centre`` (3,), then a translation of U(0, ``mm``) in a random direction."""
+    """A random rigid motion.
+
+    Parameters
+    ----------
+    degrees : float
+        Rotation by U(0, ``degrees``) about a random axis through ``centre``.
+    mm : float
+        Then a translation of U(0, ``mm``) in a random direction.
+    centre : (3,) array_like
+        In the frame the motion acts in.
+    rng : numpy.random.Generator, int or None
+
+    Returns
+    -------
+    (4, 4) float64
+        Rigid, in that frame.
+    """
     gen = as_rng(rng)
     axis = gen.normal(size=3)
     axis /= np.linalg.norm(axis)
@@ -63,26 +78,33 @@ def head_motion_transform(
 
 @dataclass(frozen=True, eq=False)
 class PairTruth:
-    """Ground truth of a :func:`scan_pair`. Source arrays are in the source scan's (camera)
-    frame, target arrays in the target scan's frame; mm.
+    """Ground truth of a :func:`scan_pair`: source arrays in the source scan's (camera) frame,
+    target arrays in the target scan's frame; mm.
 
-    T_target_source : (4, 4) the true head motion: maps source-scan coordinates of
-        a rigid (skull) point to its target-scan coordinates.
-    T_source_target : (4, 4) its inverse.
-    source_in_target : (n_source, 3) where each source point's skin point is in
-        the target scan (nan for outliers).
-    target_in_source : (n_target, 3) where each target point's skin point is in
-        the source scan (nan for outliers).
-    source_vertices, target_vertices : (V, 3) the two meshes in their scan frames.
-    triangles : (F, 3) shared topology.
-    source_visible_in_target : (n_source,) bool, True where the source point's skin
-        point is seen by the target scan's sensor (inside the image, not occluded;
-        the random holes do not count). False marks the paper's "blank" case from
-        the other side: e.g. lips that an open mouth hides.
-    target_visible_in_source : (n_target,) bool, the same for target points: False
-        for the inner mouth of an open-mouth target when the source mouth is shut.
-    source_landmarks, target_landmarks : name -> (3,) landmark positions in each
-        scan's frame (empty for meshes without landmarks).
+    Attributes
+    ----------
+    T_target_source : (4, 4) float64
+        The true head motion: maps source-scan coordinates of a rigid (skull) point to its
+        target-scan coordinates.
+    T_source_target : (4, 4) float64
+        Its inverse.
+    source_in_target : (n_source, 3) float64
+        Where each source point's skin point is in the target scan (nan for outliers).
+    target_in_source : (n_target, 3) float64
+        Where each target point's skin point is in the source scan (nan for outliers).
+    source_vertices, target_vertices : (V, 3) float64
+        The two meshes in their scan frames.
+    triangles : (F, 3) int64
+        Shared topology.
+    source_visible_in_target : (n_source,) bool
+        True where the source point's skin point is seen by the target scan's sensor (inside
+        the image, not occluded; the random holes do not count). False marks the paper's
+        "blank" case from the other side: e.g. lips that an open mouth hides.
+    target_visible_in_source : (n_target,) bool
+        The same for target points: False for the inner mouth of an open-mouth target when
+        the source mouth is shut.
+    source_landmarks, target_landmarks : mapping of str -> (3,) float64
+        Landmark positions in each scan's frame (empty for meshes without landmarks).
     """
 
     T_target_source: NDArray[np.float64]
@@ -98,7 +120,9 @@ class PairTruth:
     target_landmarks: Mapping[str, NDArray[np.float64]] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, NDArray[Any]]:
-        """Plain arrays (landmarks as ``source_landmark_<name>`` / ``target_landmark_<name>``)."""
+        """Plain arrays: every field, landmarks as ``source_landmark_<name>`` /
+        ``target_landmark_<name>`` (3,).
+        """
         out: dict[str, NDArray[Any]] = {
             f.name: np.asarray(getattr(self, f.name))
             for f in dataclasses.fields(self)
@@ -110,7 +134,23 @@ class PairTruth:
         return out
 
     def correspondence_error(self, predicted_source_in_target: ArrayLike) -> NDArray[np.float64]:
-        """(n_source,) distance (mm) from predicted to true target positions (nan for outliers)."""
+        """Distance from predicted to true target positions.
+
+        Parameters
+        ----------
+        predicted_source_in_target : (n_source, 3) array_like
+            Target frame, mm.
+
+        Returns
+        -------
+        (n_source,) float64
+            mm; nan for outliers.
+
+        Raises
+        ------
+        InputError
+            Another number of rows.
+        """
         p = as_points(predicted_source_in_target, "predicted_source_in_target")
         if len(p) != len(self.source_in_target):
             raise InputError(
@@ -159,26 +199,50 @@ def scan_sequence(
 ) -> tuple[list[PointCloud], list[PairTruth]]:
     """Scan several expressions of one face, the head moving rigidly between scans.
 
-    faces : expressions of the procedural face (:class:`Expression`, mapping,
-        preset name, None) or :class:`FaceMesh` objects; or (V, 3) vertex arrays
-        of a real mesh, all sharing ``triangles`` (Spacetime Faces, ICT-FaceKit in mm).
-    head_motion : (degrees, mm): every scan after the first gets its own random
-        motion away from the first scan's head pose (rotation up to ``degrees``
-        about a random axis through the head centre, translation up to ``mm``);
-        or a list of 4x4 camera-frame motions, one per later scan; or one 4x4
-        when there are two faces. (0, 0) keeps the head still.
-    T_camera_mesh : the first scan's head pose (default :func:`default_face_pose`
-        for the procedural face, ``pose_in_front(vertices)`` for arrays, which
-        faces ICT-FaceKit (y up) and Spacetime Faces (a capture frame) toward
-        the camera; pass ``pose_in_front(v, roll=90)`` to stand Spacetime upright).
-    head_centre : (3,) mesh-frame rotation centre (default: the face frame's
-        origin for the procedural face; the first mesh's centroid pushed 80 mm
-        away from the camera for arrays).
-    landmarks : name -> vertex index for arrays (the procedural face has its own).
-    noise, outlier_fraction, holes, max_incidence : as in :func:`scan`.
+    Parameters
+    ----------
+    faces : sequence
+        Two or more: expressions of the procedural face (:class:`Expression`, mapping,
+        preset name, None) or :class:`FaceMesh` objects; or (V, 3) vertex arrays of a real
+        mesh, all sharing ``triangles`` (Spacetime Faces, ICT-FaceKit in mm).
+    triangles : (F, 3) array_like of int, optional
+        Needed with vertex arrays.
+    head_motion : (degrees, mm), (4, 4) array_like or list of them
+        (degrees, mm): every scan after the first gets its own random motion away from the
+        first scan's head pose (rotation up to ``degrees`` about a random axis through the
+        head centre, translation up to ``mm``); or a list of 4x4 camera-frame motions, one per
+        later scan; or one 4x4 when there are two faces. (0, 0) keeps the head still.
+    rng : numpy.random.Generator, int or None
+    camera : Camera, optional
+        Default :func:`default_camera`.
+    T_camera_mesh : (4, 4) array_like, optional
+        The first scan's head pose (default :func:`default_face_pose` for the procedural
+        face, ``pose_in_front(vertices)`` for arrays, which faces ICT-FaceKit (y up) and
+        Spacetime Faces (a capture frame) toward the camera; pass
+        ``pose_in_front(v, roll=90)`` to stand Spacetime upright).
+    head_centre : (3,) array_like, optional
+        Mesh-frame rotation centre (default: the face frame's origin for the procedural face;
+        the first mesh's centroid pushed 80 mm away from the camera for arrays).
+    colors : (V, 3) array_like, optional
+        For arrays, in [0, 1].
+    landmarks : mapping of str -> int, optional
+        Vertex indices, for arrays (the procedural face has its own).
+    resolution : int
+        Of the procedural face (:func:`face_mesh`).
+    noise, outlier_fraction, holes, max_incidence
+        As in :func:`scan`.
 
-    All clouds are in the same fixed camera's frame. Returns ``(clouds, truths)``
-    where ``truths[k]`` relates ``clouds[k]`` (source) to ``clouds[k + 1]`` (target).
+    Returns
+    -------
+    clouds : list of PointCloud
+        All in the same fixed camera's frame (mm).
+    truths : list of PairTruth
+        ``truths[k]`` relates ``clouds[k]`` (source) to ``clouds[k + 1]`` (target).
+
+    Raises
+    ------
+    InputError
+        Fewer than two faces, an argument out of its range, bad arrays or motions.
     """
     gen = as_rng(rng)
     if not (noise >= 0 and math.isfinite(noise)):
@@ -365,17 +429,32 @@ def scan_pair(
 ) -> tuple[PointCloud, PointCloud, PairTruth]:
     """Scan two expressions of one face, the head moved rigidly between them.
 
-    source, target : as the faces of :func:`scan_sequence` (procedural
-        expressions or FaceMesh objects, or two vertex arrays with ``triangles``).
-    head_motion : (degrees, mm) for a random motion (rotation up to ``degrees``
-        about a random axis through the head centre, translation up to ``mm``),
-        or a 4x4 ``T_target_source`` in the camera frame.
-    T_camera_mesh : the source's pose; the target is at ``T_target_source @ T_camera_mesh``.
-    The other options are those of :func:`scan_sequence` and :func:`scan`.
+    Parameters
+    ----------
+    source, target
+        As the faces of :func:`scan_sequence` (procedural expressions or FaceMesh objects, or
+        two vertex arrays with ``triangles``).
+    head_motion : (degrees, mm) or (4, 4) array_like
+        A random motion (rotation up to ``degrees`` about a random axis through the head
+        centre, translation up to ``mm``), or a 4x4 ``T_target_source`` in the camera frame.
+    T_camera_mesh : (4, 4) array_like, optional
+        The source's pose; the target is at ``T_target_source @ T_camera_mesh``.
+    triangles, rng, camera, head_centre, colors, landmarks, resolution
+        As for :func:`scan_sequence`.
+    noise, outlier_fraction, holes, max_incidence
+        As for :func:`scan`.
 
-    Both clouds are in the same fixed camera's frame. Returns
-    ``(source_cloud, target_cloud, truth)``; swap the roles with
-    ``truth.target_in_source`` and ``truth.T_source_target``.
+    Returns
+    -------
+    source_cloud, target_cloud : PointCloud
+        Both in the same fixed camera's frame (mm).
+    truth : PairTruth
+        Swap the roles with ``truth.target_in_source`` and ``truth.T_source_target``.
+
+    Raises
+    ------
+    InputError
+        As for :func:`scan_sequence`.
     """
     clouds, truths = scan_sequence(
         [source, target],
@@ -397,14 +476,26 @@ def scan_pair(
 
 
 def write_truth(path: str | PathLike[str], truths: Sequence[PairTruth]) -> Path:
-    """Write the truths of one :func:`scan_sequence` (``truths[k]`` relating scan k to k + 1)
-    to an uncompressed ``.npz`` at ``path``, atomically; returns the path.
+    """Write the truths of one :func:`scan_sequence` to an uncompressed ``.npz``, atomically.
 
-    Arrays: ``triangles``; ``scan<k>_vertices`` each scan's mesh in its camera
-    frame; and for each pair k the other arrays of :meth:`PairTruth.to_dict`
-    prefixed ``pair<k>_`` (``T_target_source``, ``source_in_target``,
-    ``target_in_source``, visibility, ``source_landmark_<name>``, ...).
-    No truths: :class:`InputError`.
+    Parameters
+    ----------
+    path : path
+    truths : sequence of PairTruth
+        ``truths[k]`` relating scan k to k + 1.
+
+    Returns
+    -------
+    Path
+        ``path``. Arrays: ``triangles``; ``scan<k>_vertices`` each scan's mesh in its camera
+        frame; and for each pair k the other arrays of :meth:`PairTruth.to_dict` prefixed
+        ``pair<k>_`` (``T_target_source``, ``source_in_target``, ``target_in_source``,
+        visibility, ``source_landmark_<name>``, ...).
+
+    Raises
+    ------
+    InputError
+        No truths.
     """
     if not truths:
         raise InputError("no scan pairs: the truth needs at least two scans", path)
