@@ -22,12 +22,21 @@ def _umask() -> int:
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; rename it onto ``path`` on success.
+    """Context manager: a temporary path next to ``path``, renamed onto ``path`` on success.
 
-    An ``OSError`` that names no file (a full disk) is given ``path`` as its ``filename``.
+    Parameters
+    ----------
+    path : path
+        The file to write (its folder is created). The temporary name
+        ``.<stem>.XXXX.part<suffix>`` keeps the suffix, so that format sniffing by extension
+        works (for writers that insist on a file name: imageio, plyfile, ...).
 
-    For writers that insist on a file name (imageio, plyfile, ...). The
-    temporary name keeps the suffix so that format sniffing by extension works.
+    Yields
+    ------
+    Path
+        The temporary file to write; on an exception it is removed and ``path`` is left as
+        it was. An ``OSError`` that names no file (a full disk) is given ``path`` as its
+        ``filename``.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -50,7 +59,19 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
 
 @contextlib.contextmanager
 def atomic_open(path: str | os.PathLike[str], mode: Literal["w", "wb"] = "wb") -> Iterator[IO]:
-    """Open a temporary file for writing; rename it onto ``path`` when the block ends cleanly."""
+    """Context manager: a temporary file open for writing, flushed, fsynced and renamed onto
+    ``path`` when the block ends cleanly (:func:`atomic_path`).
+
+    Parameters
+    ----------
+    path : path
+    mode : {"w", "wb"}
+        Text (UTF-8) or binary.
+
+    Yields
+    ------
+    file object
+    """
     with atomic_path(path) as tmp:
         encoding = None if "b" in mode else "utf-8"
         with open(tmp, mode, encoding=encoding) as f:

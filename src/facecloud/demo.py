@@ -35,7 +35,17 @@ DEMO_EXPRESSIONS = ("neutral", "smile", "surprise")
 
 @dataclass
 class DemoResult:
-    """What the demo wrote (paths) and how long each step took (seconds)."""
+    """What the demo wrote and how long each step took.
+
+    Attributes
+    ----------
+    out : Path
+        The output folder.
+    files : list of Path
+        Every file written.
+    seconds : dict of str -> float
+        Wall time per step ("scan + read", "preprocess + normals", "morph", "render").
+    """
 
     out: Path
     files: list[Path] = field(default_factory=list)
@@ -49,12 +59,30 @@ def run_demo(
     config: Config | None = None,
     log: Callable[[str], None] = lambda _msg: None,
 ) -> DemoResult:
-    """Run the whole pipeline on synthetic scans and write everything to ``out`` (see above).
+    """Run the whole pipeline on synthetic scans and write everything to ``out`` (module
+    docstring).
 
-    frames : frames of the morph through the three keyframes.
-    rng : seed of the scans (noise, outliers, holes, head motion) and of the morph.
-    config : the pipeline's settings (default :class:`~facecloud.config.Config`).
-    log : called with one line of progress per stage.
+    Parameters
+    ----------
+    out : path
+        The output folder (its ``frames/`` is replaced).
+    frames : int
+        Frames of the morph through the three keyframes.
+    rng : int
+        Seed of the scans (noise, outliers, holes, head motion) and of the morph.
+    config : Config, optional
+        The pipeline's settings (default :class:`~facecloud.config.Config`).
+    log : callable
+        Called with one line of progress per stage.
+
+    Returns
+    -------
+    DemoResult
+
+    Raises
+    ------
+    FaceCloudError
+        What the pipeline raises (not with the defaults).
     """
     from facecloud import io, pipeline, render, synthetic
 
