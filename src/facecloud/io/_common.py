@@ -43,8 +43,9 @@ MAX_HEADER_BYTES = 1 << 20
 
 
 def dangling(path: Path) -> str:
-    """What a symbolic link ``path`` that leads to nothing is: a loop, or a link to a missing
-    target (for messages: "is a symbolic link loop")."""
+    """What a symbolic link ``path`` that leads to nothing is, for messages: ``"a symbolic link
+    loop"`` or ``"a symbolic link to a missing <target>"``.
+    """
     try:
         os.stat(path)
     except OSError as exc:
@@ -58,8 +59,23 @@ def _no_file(path: Path) -> str:
 
 
 def file_bytes(path: Path) -> bytes:
-    """The whole file, or :class:`InputError` (missing, a directory, unreadable, empty, a
-    symbolic link that leads nowhere)."""
+    """The whole file.
+
+    Parameters
+    ----------
+    path : Path
+
+    Returns
+    -------
+    bytes
+        Not empty.
+
+    Raises
+    ------
+    InputError
+        Missing, a directory, unreadable, a symbolic link that leads nowhere;
+        :class:`FormatError` when empty.
+    """
     try:
         data = path.read_bytes()
     except FileNotFoundError:
@@ -76,7 +92,9 @@ def file_bytes(path: Path) -> bytes:
 
 
 def check_exists(path: Path) -> None:
-    """Raise :class:`InputError` unless ``path`` is a readable, non-empty regular file."""
+    """Refuse ``path`` (Path) unless it is an existing, non-empty file: :class:`InputError`
+    (missing, a directory) or :class:`FormatError` (empty).
+    """
     if not path.exists():
         raise InputError(_no_file(path), path)
     if path.is_dir():
@@ -86,7 +104,19 @@ def check_exists(path: Path) -> None:
 
 
 def group_components(fields: Mapping[str, NDArray[Any]]) -> dict[str, NDArray[Any]]:
-    """Merge scalar fields ``a__0, a__1, ...`` (complete, same dtype) into one (n, k) array ``a``."""
+    """Merge scalar fields ``a__0, a__1, ...`` into one array ``a``.
+
+    Parameters
+    ----------
+    fields : mapping of str -> (n,) array
+        A file's per-point columns, in file order.
+
+    Returns
+    -------
+    dict of str -> array
+        Each complete ``0..k-1`` run of one dtype (and no field ``a`` of its own) as an
+        (n, k) array at the place of its first column; every other field as it was.
+    """
     groups: dict[str, dict[int, str]] = {}
     for name in fields:
         m = _COMPONENT.match(name)
@@ -113,7 +143,18 @@ def group_components(fields: Mapping[str, NDArray[Any]]) -> dict[str, NDArray[An
 
 
 def split_components(name: str, value: NDArray[Any]) -> list[tuple[str, NDArray[Any]]]:
-    """Inverse of :func:`group_components`: an (n,) array stays, (n, k, ...) becomes k columns."""
+    """Inverse of :func:`group_components`.
+
+    Parameters
+    ----------
+    name : str
+    value : (n,) or (n, k, ...) array
+
+    Returns
+    -------
+    list of (str, (n,) array)
+        ``[(name, value)]`` for (n,); else one column ``name__i`` per flattened component.
+    """
     if value.ndim == 1:
         return [(name, value)]
     flat = value.reshape(len(value), -1)
@@ -128,7 +169,10 @@ def split_components(name: str, value: NDArray[Any]) -> list[tuple[str, NDArray[
 
 
 def attribute_comment(name: str, value: NDArray[Any], stored_dtype: np.dtype[Any]) -> str | None:
-    """A comment restoring ``value``'s dtype/shape on reading, or None when not needed."""
+    """The ``facecloud attribute NAME dtype=... shape=...`` comment that restores ``value``'s
+    dtype (when the file stores it as ``stored_dtype``) and per-point shape (beyond (n, k)) on
+    reading; None when neither is needed.
+    """
     parts = []
     if value.dtype != stored_dtype:
         parts.append(f"dtype={value.dtype.str}")
@@ -138,6 +182,9 @@ def attribute_comment(name: str, value: NDArray[Any], stored_dtype: np.dtype[Any
 
 
 def camera_comment(camera: Camera) -> str:
+    """The ``facecloud camera fx fy cx cy width height t00 ... t33`` comment of ``camera``
+    (``T_cloud_camera`` row-major, exact float reprs).
+    """
     T = " ".join(repr(float(v)) for v in camera.T_cloud_camera.ravel())
     return (
         f"{META_PREFIX} camera {camera.fx!r} {camera.fy!r} {camera.cx!r} {camera.cy!r} "
@@ -148,7 +195,26 @@ def camera_comment(camera: Camera) -> str:
 def parse_comments(
     comments: Iterable[str], path: Path
 ) -> tuple[dict[str, dict[str, Any]], Camera | None]:
-    """Read facecloud's metadata comments; anything else is ignored."""
+    """Read facecloud's metadata comments; any other comment is ignored.
+
+    Parameters
+    ----------
+    comments : iterable of str
+        The file's comment lines, without the comment marker.
+    path : Path
+        For messages.
+
+    Returns
+    -------
+    specs : dict of str -> dict
+        Per attribute name its ``dtype`` and/or ``shape`` to restore (:func:`restore_attribute`).
+    camera : Camera or None
+
+    Raises
+    ------
+    FormatError
+        A facecloud comment that cannot be parsed (or a camera that cannot be).
+    """
     attrs: dict[str, dict[str, Any]] = {}
     camera = None
     for line in comments:
@@ -176,6 +242,9 @@ def parse_comments(
 
 
 def restore_attribute(value: NDArray[Any], spec: Mapping[str, Any]) -> NDArray[Any]:
+    """``value`` (n, ...) cast to ``spec["dtype"]`` and reshaped to ``(n, *spec["shape"])``, each
+    when given (a spec of :func:`parse_comments`).
+    """
     if "dtype" in spec:
         value = value.astype(spec["dtype"])
     if "shape" in spec:
@@ -189,12 +258,29 @@ def restore_attribute(value: NDArray[Any], spec: Mapping[str, Any]) -> NDArray[A
 def colors_to_unit(
     values: NDArray[Any], path: Path, field: str, warn: bool = True
 ) -> NDArray[np.float64]:
-    """(n, 3) colours of any dtype to float64 in [0, 1].
+    """Colours of any dtype to [0, 1].
 
-    Integers are divided by their type's maximum (255 for uchar, 65535 for
-    ushort); floats already in [0, 1] stay; floats up to 255 are taken as 8-bit
-    values (with a warning unless ``warn=False``, for text formats where
-    0-255 is the documented convention).
+    Parameters
+    ----------
+    values : (n, 3) array
+        Integers are divided by their type's maximum (255 for uchar, 65535 for ushort); bool
+        as 0/1; floats already in [0, 1] stay; floats up to 255 are taken as 8-bit values.
+    path : Path
+    field : str
+        For messages.
+    warn : bool
+        Warn when floats are read as 8-bit (off for text formats, where 0-255 is the
+        documented convention).
+
+    Returns
+    -------
+    (n, 3) float64
+        In [0, 1].
+
+    Raises
+    ------
+    FormatError
+        Negative integers, NaN or Inf, or floats outside [0, 255].
     """
     if values.dtype.kind in "ui":
         top = 255.0 if values.dtype.itemsize == 1 else float(np.iinfo(values.dtype).max)
@@ -225,7 +311,30 @@ def colors_to_unit(
 def take_fields(
     fields: dict[str, NDArray[Any]], path: Path
 ) -> tuple[NDArray[Any], NDArray[Any] | None, NDArray[Any] | None, dict[str, NDArray[Any]]]:
-    """Split named per-point columns into xyz, normals, colors and the rest (attributes)."""
+    """Split named per-point columns into positions, normals, colours and the rest.
+
+    Parameters
+    ----------
+    fields : dict of str -> (n,) or (n, k) array
+    path : Path
+        For messages.
+
+    Returns
+    -------
+    xyz : (n, 3) array
+        From ``x``, ``y``, ``z``.
+    normals : (n, 3) array or None
+        ``nx/ny/nz`` or ``normal_x/y/z``.
+    colors : (n, 3) float64 or None
+        :func:`colors_to_unit` of the first colour triple present.
+    rest : dict of str -> array
+        The other fields (attributes).
+
+    Raises
+    ------
+    FormatError
+        No x, y or z; colour channels of different types.
+    """
     missing = [n for n in XYZ_NAMES if n not in fields]
     if missing:
         raise FormatError(
@@ -260,7 +369,28 @@ def build_cloud(
     attributes: Mapping[str, NDArray[Any]] | None = None,
     camera: Camera | None = None,
 ) -> PointCloud:
-    """The checked :class:`PointCloud`: non-finite points dropped (warned), errors name ``path``."""
+    """The checked :class:`PointCloud` of a file's arrays.
+
+    Parameters
+    ----------
+    path : Path
+        Named in every error.
+    xyz : (n, 3) array
+    normals, colors : (n, 3) array, optional
+    attributes : mapping of str -> (n, ...) array, optional
+    camera : Camera, optional
+
+    Returns
+    -------
+    PointCloud
+        Points with NaN or Inf coordinates dropped (with a warning), every array in step.
+
+    Raises
+    ------
+    FormatError
+        Coordinates that are not (n, 3), no points, no finite point, or fields that do not
+        fit together.
+    """
     attributes = dict(attributes or {})
     try:
         xyz = np.asarray(xyz, dtype=np.float64)
