@@ -26,16 +26,26 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from facecloud.config import Config
-from facecloud.io.outputs import FrameWriter
+from facecloud.io.outputs import write_morph
 
-__all__ = ["DEMO_EXPRESSIONS", "DemoResult", "run_demo"]
+__all__ = ["DemoResult", "run_demo"]
 
 DEMO_EXPRESSIONS = ("neutral", "smile", "surprise")
 
 
 @dataclass
 class DemoResult:
-    """What the demo wrote (paths) and how long each step took (seconds)."""
+    """What the demo wrote and how long each step took.
+
+    Attributes
+    ----------
+    out : Path
+        The output folder.
+    files : list of Path
+        Every file written.
+    seconds : dict of str -> float
+        Wall time per step ("scan + read", "preprocess + normals", "morph", "render").
+    """
 
     out: Path
     files: list[Path] = field(default_factory=list)
@@ -49,12 +59,30 @@ def run_demo(
     config: Config | None = None,
     log: Callable[[str], None] = lambda _msg: None,
 ) -> DemoResult:
-    """Run the whole pipeline on synthetic scans and write everything to ``out`` (see above).
+    """Run the whole pipeline on synthetic scans and write everything to ``out`` (module
+    docstring).
 
-    frames : frames of the morph through the three keyframes.
-    rng : seed of the scans (noise, outliers, holes, head motion) and of the morph.
-    config : the pipeline's settings (default :class:`~facecloud.config.Config`).
-    log : called with one line of progress per stage.
+    Parameters
+    ----------
+    out : path
+        The output folder (its ``frames/`` is replaced).
+    frames : int
+        Frames of the morph through the three keyframes.
+    rng : int
+        Seed of the scans (noise, outliers, holes, head motion) and of the morph.
+    config : Config, optional
+        The pipeline's settings (default :class:`~facecloud.config.Config`).
+    log : callable
+        Called with one line of progress per stage.
+
+    Returns
+    -------
+    DemoResult
+
+    Raises
+    ------
+    FaceCloudError
+        What the pipeline raises (not with the defaults).
     """
     from facecloud import io, pipeline, render, synthetic
 
@@ -98,12 +126,10 @@ def run_demo(
     needed = pipeline.segments_for(times, len(keyframes))
     animation = pipeline.animate(keyframes, config, rng, needed)
     frame_dir = out / "frames"
-    morphed = []
-    with FrameWriter(frame_dir, overwrite=True, motion=animation) as writer:
-        for t in times:
-            morphed.append(animation.frame(float(t)))  # kept: the renders below use them
-            writer.write(morphed[-1], float(t))
-    names = writer.names
+    morphed: list = []  # every frame, kept: the renders below use them
+    names = write_morph(
+        animation, times, frame_dir, overwrite=True, sinks=lambda _: [morphed]
+    ).names
     result.files += [frame_dir / n for n in names]
     result.files += [frame_dir / "frames.json", frame_dir / "motion.json"]
     log(f"morphed {len(morphed)} frames through {len(keyframes)} keyframes -> {frame_dir}")

@@ -38,14 +38,19 @@ import shutil
 import socket
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 from facecloud.batch.manifest import JOB_FILE, VIEWER, config_from_dict
 from facecloud.errors import FaceCloudError
 
-__all__ = ["fingerprint", "input_files", "morph_to_folder", "run_job", "single_threaded"]
+__all__ = [
+    "morph_to_folder",
+    "run_job",
+    "single_threaded",
+    "write_json",
+]
 
 TMP_PREFIX = ".tmp-"
 OLD_PREFIX = ".old-"
@@ -60,21 +65,48 @@ def morph_to_folder(
     config: Any,
     seed: int,
     folder: Path,
-    each_frame: Callable[[Any], None] | None = None,
+    sinks: Sequence[Any] = (),
 ) -> tuple[list[float], list[str], dict[str, float]]:
     """Every call of a job into facecloud's pipeline: read the keyframes, morph, write the frames.
 
-    Writes ``folder/frame_0000.ply ...``, ``folder/frames.json``,
-    ``folder/motion.json`` (and ``opacity.npz``, ``segments.npz``) exactly as ``facecloud morph KEYFRAMES --frames N | --at
-    T,... --seed SEED -c ...`` does (``config`` a :class:`~facecloud.config.Config`),
-    one frame at a time (memory does not grow with the frame count), calling
-    ``each_frame(cloud)`` with each frame in time order (every point, as rendered). Returns the frame times,
-    the frame files' names and the seconds spent reading, matching (the segments)
-    and making and writing the frames.
+    Parameters
+    ----------
+    keyframes : list of str
+        Scan files, in time order (two or more).
+    frames : int or None
+        N frames evenly over ``[0, K - 1]`` (used when ``at`` is None).
+    at : list of float or None
+        The frame times.
+    config : Config
+    seed : int
+        As ``facecloud morph --seed``.
+    folder : Path
+        An existing folder (the job's temporary one): receives ``frame_0000.ply ...``,
+        ``frames.json``, ``motion.json`` (and ``opacity.npz``, ``segments.npz``), exactly as
+        ``facecloud morph KEYFRAMES --frames N | --at T,... --seed SEED -c ...`` writes them
+        (:func:`facecloud.io.write_morph`, one frame at a time: memory does not grow with the
+        frame count).
+    sinks : sequence
+        Objects given each frame in time order by ``append(cloud)`` (every point, as
+        rendered).
+
+    Returns
+    -------
+    times : list of float
+    names : list of str
+        The frame files' names.
+    seconds : dict of str -> float
+        ``read``, ``morph`` (matching the segments) and ``write`` (making and writing the
+        frames, the sinks' time included).
+
+    Raises
+    ------
+    FaceCloudError
+        What reading and the pipeline raise.
     """
     import numpy as np
 
-    from facecloud.io import FrameWriter, read
+    from facecloud.io import read, write_morph
     from facecloud.pipeline import animate, frame_times, segments_for
 
     clock = time.perf_counter()
@@ -84,27 +116,28 @@ def morph_to_folder(
     animation = animate(clouds, config, seed, segments_for(times, len(keyframes)))
     del clouds
     morph_s = time.perf_counter() - clock - read_s
-    with FrameWriter(
-        folder, motion=animation, in_place=True, all_points=config.morph.all_points
-    ) as writer:
-        for t in times:
-            cloud = animation.frame(float(t))
-            writer.write(cloud, float(t))
-            if each_frame is not None:
-                each_frame(cloud)
+    writer = write_morph(
+        animation,
+        times,
+        folder,
+        in_place=True,
+        all_points=config.morph.all_points,
+        sinks=lambda _folder: sinks,
+    )
     write_s = time.perf_counter() - clock - read_s - morph_s
     return times.tolist(), writer.names, {"read": read_s, "morph": morph_s, "write": write_s}
 
 
 @contextlib.contextmanager
 def single_threaded() -> Iterator[None]:
-    """numpy's BLAS/OpenMP pools on one thread for the block (threadpoolctl, when installed).
+    """Context manager: numpy's BLAS/OpenMP pools on one thread for the block (threadpoolctl,
+    when installed; else nothing changes).
 
     Dask's nanny already starts every worker process with ``OMP_NUM_THREADS``,
     ``MKL_NUM_THREADS`` and ``OPENBLAS_NUM_THREADS`` = 1 (its
-    ``distributed.nanny.pre-spawn-environ``); this also covers workers started
-    without a nanny. The pipeline's own threads (k-d tree queries, the two
-    scans of a pair prepared at once) are unaffected.
+    ``distributed.nanny.pre-spawn-environ``); this also covers workers started without a
+    nanny. The pipeline's own threads (k-d tree queries, the two scans of a pair prepared at
+    once) are unaffected.
     """
     try:
         from threadpoolctl import threadpool_limits
@@ -116,7 +149,7 @@ def single_threaded() -> Iterator[None]:
 
 
 def sha256(path: str | os.PathLike[str]) -> str:
-    """The file's SHA-256, hex."""
+    """The file's SHA-256 as 64 hex digits (read in 1 MiB blocks; ``OSError`` when it cannot be read)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -124,7 +157,7 @@ def sha256(path: str | os.PathLike[str]) -> str:
     return h.hexdigest()
 
 
-def input_files(spec: dict[str, Any]) -> list[str]:
+def _input_files(spec: dict[str, Any]) -> list[str]:
     """Every file the job reads: the keyframes, the colour image and intrinsics found beside a
     depth image, the files a scan descriptor names, and the landmarks file of the settings."""
     from facecloud.io import find_siblings
@@ -162,7 +195,7 @@ def _descriptor_parts(path: Path) -> list[str]:
     return [str(p) for p in parts if p.is_file()]
 
 
-def fingerprint(spec: dict[str, Any], inputs: list[dict[str, str]]) -> dict[str, Any]:
+def _fingerprint(spec: dict[str, Any], inputs: list[dict[str, str]]) -> dict[str, Any]:
     """What decides a job's output: the inputs' checksums (not their paths), frames, settings."""
     return {
         "sha256": [i["sha256"] for i in inputs],
@@ -182,7 +215,7 @@ def _up_to_date(folder: Path, record: dict[str, Any] | None, fp: dict[str, Any])
     if not isinstance(record, dict) or record.get("status") != "ok":
         return False
     try:
-        same = fingerprint({**record["spec"], "config": record["config"]}, record["inputs"]) == fp
+        same = _fingerprint({**record["spec"], "config": record["config"]}, record["inputs"]) == fp
     except (KeyError, TypeError):
         return False
     return same and all((folder / f).is_file() for f in record.get("files", ()))
@@ -208,18 +241,36 @@ def _announce(topic: str | None, name: str) -> None:
 
 
 def one_line(exc: BaseException) -> str:
-    """The error as one line: facecloud's own messages as they are, others with their type."""
+    """The error as one line: facecloud's own messages as they are, others prefixed with their
+    type; whitespace runs (newlines) become single spaces; never empty.
+    """
     text = str(exc) if isinstance(exc, FaceCloudError) else f"{type(exc).__name__}: {exc}"
     return " ".join(text.split()) or type(exc).__name__
 
 
 def run_job(spec: dict[str, Any], out: str, topic: str | None = None) -> dict[str, Any]:
-    """Run the job ``spec`` (:meth:`facecloud.batch.Job.spec`) into ``out/<name>/``; on a worker.
+    """Run one job into ``out/<name>/`` (on a worker).
 
-    ``topic``: the Dask event topic the start is announced on. Returns a small
-    summary for the report: name, status ("ok", "skipped", "failed"), error,
-    seconds, worker, host, pid, started. Raises only ``OSError`` and
-    ``MemoryError`` (see the module docstring).
+    Parameters
+    ----------
+    spec : dict
+        :meth:`facecloud.batch.Job.spec`.
+    out : str
+        The run's output folder.
+    topic : str, optional
+        The Dask event topic the start is announced on.
+
+    Returns
+    -------
+    dict
+        A small summary for the report: name, status (``"ok"``, ``"skipped"``,
+        ``"failed"``), error, seconds, worker, host, pid, started.
+
+    Raises
+    ------
+    OSError, MemoryError
+        Only these, so that Dask retries the job (see the module docstring); any other
+        failure is recorded in the job's folder and returned.
     """
     clock = (time.perf_counter(), time.process_time())
     name = spec["name"]
@@ -235,10 +286,10 @@ def run_job(spec: dict[str, Any], out: str, topic: str | None = None) -> dict[st
     summary: dict[str, Any] = {"name": name, "status": None, "error": None, **who}
     with single_threaded():
         try:
-            inputs = [{"path": p, "sha256": sha256(p)} for p in input_files(spec)]
+            inputs = [{"path": p, "sha256": sha256(p)} for p in _input_files(spec)]
         except OSError as exc:  # a keyframe gone or unreadable since the manifest was checked
             return _fail(spec, out_dir, None, exc, _stop({}, clock), who)
-        fp = fingerprint(spec, inputs)
+        fp = _fingerprint(spec, inputs)
         seconds = {"check": time.perf_counter() - clock[0]}
         if _up_to_date(final, _previous(final), fp):
             return {**summary, "status": "skipped", "seconds": _stop(seconds, clock)}
@@ -298,7 +349,7 @@ def _attempt(
             shutil.rmtree(tmp, ignore_errors=True)
             return _fail(spec, out, inputs, exc, _stop(seconds, clock), who)
         record = _record(spec, inputs, _stop(seconds, clock), who, "ok", None, files)
-        _write_json(tmp / JOB_FILE, record)
+        write_json(tmp / JOB_FILE, record)
         _install(tmp, out / spec["name"])
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -309,18 +360,9 @@ def _attempt(
 def _outputs(spec: dict[str, Any], tmp: Path, seconds: dict[str, float]) -> list[str]:
     """Frames, animations and viewer into ``tmp``; returns the file names written."""
     cfg = config_from_dict(spec["config"])
-    render_s = 0.0
     with contextlib.ExitStack() as stack:
         writers = [stack.enter_context(w) for w in _animation_writers(spec, tmp, cfg)]
-
-        def each_frame(cloud: Any) -> None:
-            nonlocal render_s
-            start = time.perf_counter()
-            image = writers[0].append(cloud)
-            for w in writers[1:]:
-                w.append_image(image)
-            render_s += time.perf_counter() - start
-
+        renders = _Renders(writers)
         _, names, steps = morph_to_folder(
             spec["keyframes"],
             spec["frames"],
@@ -328,12 +370,13 @@ def _outputs(spec: dict[str, Any], tmp: Path, seconds: dict[str, float]) -> list
             cfg,
             spec["seed"],
             tmp,
-            each_frame if writers else None,
+            [renders] if writers else [],
         )
         seconds.update(steps)
         start = time.perf_counter()
     if writers:
-        seconds["render"] = render_s + time.perf_counter() - start  # + closing (encoding) them
+        # + closing (encoding) them
+        seconds["render"] = renders.seconds + time.perf_counter() - start
     # opacity.npz when the frames fade (morph.crossfade, morph.fade_spacings), segments.npz
     # unless morph.all_points
     ramps = [f for f in ("opacity.npz", "segments.npz") if (tmp / f).is_file()]
@@ -344,6 +387,21 @@ def _outputs(spec: dict[str, Any], tmp: Path, seconds: dict[str, float]) -> list
         seconds["view"] = time.perf_counter() - start
         files.append(VIEWER)
     return files
+
+
+class _Renders:
+    """A frame sink rendering each frame once into every animation of a job (one settings)."""
+
+    def __init__(self, writers: list[Any]) -> None:
+        self.writers = writers
+        self.seconds = 0.0
+
+    def append(self, cloud: Any) -> None:
+        start = time.perf_counter()
+        image = self.writers[0].append(cloud)
+        for w in self.writers[1:]:
+            w.append_image(image)
+        self.seconds += time.perf_counter() - start
 
 
 def _animation_writers(spec: dict[str, Any], tmp: Path, cfg: Any) -> list[Any]:
@@ -391,7 +449,7 @@ def _fail(
     error = one_line(exc)
     tmp = _new_tmp(out, spec["name"])
     try:
-        _write_json(tmp / JOB_FILE, _record(spec, inputs, seconds, who, "failed", error, []))
+        write_json(tmp / JOB_FILE, _record(spec, inputs, seconds, who, "failed", error, []))
         _install(tmp, out / spec["name"])
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -406,7 +464,10 @@ def _new_tmp(out: Path, name: str) -> Path:
     return tmp
 
 
-def _write_json(path: Path, data: dict[str, Any]) -> None:
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write ``data`` to ``path`` as JSON (indent 1, a final newline), atomically: a job's
+    ``job.json`` and the run's ``report.json``.
+    """
     from facecloud._atomic import atomic_open
 
     with atomic_open(path, "w") as f:

@@ -22,7 +22,10 @@ from facecloud.errors import InputError
 __all__ = [
     "Kept",
     "Neighbours",
+    "check_tree",
+    "keep_all",
     "nearest_neighbours",
+    "neighbour_columns",
     "outlier_scores",
     "remove_duplicates",
     "remove_nonfinite",
@@ -36,7 +39,15 @@ Kept = NDArray[np.intp]
 
 
 class Neighbours(NamedTuple):
-    """The ``k`` nearest OTHER points of every point, nearest first (self excluded)."""
+    """The ``k`` nearest OTHER points of every point, nearest first (self excluded).
+
+    Attributes
+    ----------
+    distances : (n, k) float64
+        Cloud unit, ascending along each row.
+    indices : (n, k) intp
+        Indices into the same points.
+    """
 
     distances: NDArray[np.float64]
     """(n, k) float64, cloud unit, ascending along each row"""
@@ -45,13 +56,28 @@ class Neighbours(NamedTuple):
 
 
 def nearest_neighbours(xyz: ArrayLike, k: int, tree: cKDTree | None = None) -> Neighbours:
-    """The ``k`` nearest other points of every point of ``xyz`` (n, 3), one ``cKDTree`` query.
+    """The ``k`` nearest other points of every point, one ``cKDTree`` query.
 
-    ``tree``: optional prebuilt ``cKDTree`` of ``xyz``. A filter given this
-    table uses its first columns, as many as it needs.
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+    k : int
+        Neighbours per point (``< n``).
+    tree : cKDTree, optional
+        Built on ``xyz``.
+
+    Returns
+    -------
+    Neighbours
+        ``(n, k)`` tables; a filter given them uses their first columns, as many as it needs.
+
+    Raises
+    ------
+    InputError
+        ``tree`` built on another number of points.
     """
     pts = as_points(xyz)
-    _check_tree(tree, len(pts))
+    check_tree(tree, len(pts))
     return _knn(pts, k, tree)
 
 
@@ -62,10 +88,33 @@ def _knn(pts: NDArray[np.float64], k: int, tree: cKDTree | None) -> Neighbours:
     return Neighbours(d[:, 1:], idx[:, 1:])
 
 
-def _columns(
+def neighbour_columns(
     pts: NDArray[np.float64], k: int, tree: cKDTree | None, neighbours: Neighbours | None
 ) -> Neighbours:
-    """The first ``k`` columns of ``neighbours`` (checked against ``pts``), else a fresh query."""
+    """The ``k`` nearest other points of each of ``pts``: from a given table, else one query.
+
+    Parameters
+    ----------
+    pts : (n, 3) float64
+        The points.
+    k : int
+        Neighbours wanted, ``>= 1``.
+    tree : cKDTree, optional
+        Built on ``pts``; queried when ``neighbours`` is None (built when both are None).
+    neighbours : Neighbours, optional
+        A table of ``pts`` (:func:`nearest_neighbours`) with at least ``k`` columns.
+
+    Returns
+    -------
+    Neighbours
+        ``(n, k)`` distances (cloud unit, ascending) and indices: the first ``k`` columns of
+        ``neighbours``, else a fresh query.
+
+    Raises
+    ------
+    InputError
+        ``neighbours`` is not two ``(n, >= k)`` tables for these points.
+    """
     if neighbours is None:
         return _knn(pts, k, tree)
     d, idx = neighbours
@@ -77,12 +126,20 @@ def _columns(
     return Neighbours(d[:, :k], idx[:, :k])
 
 
-def _check_tree(tree: cKDTree | None, n: int) -> None:
+def check_tree(tree: cKDTree | None, n: int) -> None:
+    """Refuse a prebuilt ``tree`` that was not built on the ``n`` points it is given with.
+
+    Raises
+    ------
+    InputError
+        ``tree`` is not None and holds a number of points other than ``n``.
+    """
     if tree is not None and tree.n != n:
         raise InputError(f"tree was built on {tree.n} points but xyz has {n}")
 
 
-def _all(n: int) -> Kept:
+def keep_all(n: int) -> Kept:
+    """What a filter returns when it keeps every one of ``n`` points: ``arange(n)``, (n,) intp."""
     return np.arange(n, dtype=np.intp)
 
 
@@ -90,12 +147,32 @@ def _all(n: int) -> Kept:
 
 
 def remove_nonfinite(xyz: ArrayLike) -> Kept:
-    """Indices of the points whose three coordinates are finite, (m,) intp ascending."""
+    """Indices of the points whose three coordinates are finite.
+
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+
+    Returns
+    -------
+    (m,) intp
+        Ascending.
+    """
     return np.flatnonzero(np.isfinite(as_points(xyz)).all(axis=1)).astype(np.intp)
 
 
 def remove_duplicates(xyz: ArrayLike) -> Kept:
-    """Indices of the first copy of every distinct point (exact equality), (m,) intp ascending."""
+    """Indices of the first copy of every distinct point (exact equality).
+
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+
+    Returns
+    -------
+    (m,) intp
+        Ascending.
+    """
     _, first = np.unique(as_points(xyz), axis=0, return_index=True)
     return np.sort(first).astype(np.intp)
 
@@ -109,23 +186,38 @@ def outlier_scores(
     tree: cKDTree | None = None,
     neighbours: Neighbours | None = None,
 ) -> NDArray[np.float64]:
-    """Local outlier score of every point, (n,) float64, about 1 on a clean surface.
+    """Local outlier score of every point, about 1 on a clean surface.
 
-    The score is ``d_i / min(median_j(d_j), 3 median(d))``: the point's mean
-    distance to its ``k`` nearest neighbours over the median of the same
-    quantity among those neighbours, the reference capped at three times the
-    cloud's median. It is scale-free, so a region sampled up to 3x more
-    sparsely (farther from the sensor, grazing angle) scores like any other,
-    while a point floating off the surface scores high, also when its
-    neighbours are other floaters (the cap). ``neighbours``: optional
-    :func:`nearest_neighbours` table of ``xyz`` with at least ``k`` columns.
-    Raises :class:`~facecloud.errors.InputError` with ``k`` or fewer points.
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+    k : int
+        Neighbours considered.
+    tree : cKDTree, optional
+        Built on ``xyz``.
+    neighbours : Neighbours, optional
+        A :func:`nearest_neighbours` table of ``xyz`` with at least ``k`` columns.
+
+    Returns
+    -------
+    (n,) float64
+        ``d_i / min(median_j(d_j), 3 median(d))``: the point's mean distance to its ``k``
+        nearest neighbours over the median of the same quantity among those neighbours, the
+        reference capped at three times the cloud's median. Scale-free: a region sampled up
+        to 3x more sparsely (farther from the sensor, grazing angle) scores like any other,
+        while a point floating off the surface scores high, also when its neighbours are
+        other floaters (the cap).
+
+    Raises
+    ------
+    InputError
+        ``k`` or fewer points; a ``tree`` or ``neighbours`` of other points.
     """
     pts = as_points(xyz)
-    _check_tree(tree, len(pts))
+    check_tree(tree, len(pts))
     if len(pts) <= k:
         raise InputError(f"need more than k={k} points for outlier scores, got {len(pts)}")
-    d, idx = _columns(pts, k, tree, neighbours)
+    d, idx = neighbour_columns(pts, k, tree, neighbours)
     return _scores(d, idx)
 
 
@@ -150,26 +242,39 @@ def remove_statistical_outliers(
     tree: cKDTree | None = None,
     neighbours: Neighbours | None = None,
 ) -> Kept:
-    """Indices of the points that are not statistical outliers, (m,) intp ascending.
+    """Indices of the points that are not statistical outliers.
 
     A point is an outlier when its :func:`outlier_scores` value exceeds
     ``median + std_ratio * sigma`` over the cloud, ``sigma`` being the robust
     standard deviation (1.4826 MAD, at least 0.1). Unlike the classic rule on
     raw mean distances (PCL's StatisticalOutlierRemoval) the score is relative
     to the local density, so density changes across the scan are not outliers.
-    A cloud of ``k`` points or fewer is kept whole.
 
     Parameters
     ----------
-    xyz : (n, 3) float
-    k : neighbours considered.
-    std_ratio : threshold in robust standard deviations.
-    tree : optional prebuilt ``cKDTree`` of ``xyz``.
-    neighbours : optional :func:`nearest_neighbours` table of ``xyz``, >= ``k`` columns.
+    xyz : (n, 3) array_like
+    k : int
+        Neighbours considered; a cloud of ``k`` points or fewer is kept whole.
+    std_ratio : float
+        Threshold in robust standard deviations.
+    tree : cKDTree, optional
+        Built on ``xyz``.
+    neighbours : Neighbours, optional
+        A :func:`nearest_neighbours` table of ``xyz``, >= ``k`` columns.
+
+    Returns
+    -------
+    (m,) intp
+        Ascending.
+
+    Raises
+    ------
+    InputError
+        A ``tree`` or ``neighbours`` of other points.
     """
     pts = as_points(xyz)
     if len(pts) <= k:
-        return _all(len(pts))
+        return keep_all(len(pts))
     scores = outlier_scores(pts, k, tree, neighbours)
     # robust spread (MAD) so the outliers themselves do not widen the threshold;
     # the floor keeps a perfectly regular grid (MAD ~ 0) from losing its border rows
@@ -181,13 +286,32 @@ def remove_statistical_outliers(
 def remove_radius_outliers(
     xyz: ArrayLike, radius: float, min_neighbors: int, tree: cKDTree | None = None
 ) -> Kept:
-    """Indices of the points with at least ``min_neighbors`` others within ``radius``, (m,) intp.
+    """Indices of the points with at least ``min_neighbors`` others within ``radius``.
 
-    ``radius`` in the cloud's unit. The classic fixed-radius filter: simple,
-    but a fixed radius treats sparser regions as noise.
+    The classic fixed-radius filter: simple, but a fixed radius treats sparser regions as
+    noise.
+
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+    radius : float
+        Cloud unit, > 0.
+    min_neighbors : int
+    tree : cKDTree, optional
+        Built on ``xyz``.
+
+    Returns
+    -------
+    (m,) intp
+        Ascending.
+
+    Raises
+    ------
+    InputError
+        ``radius`` not > 0, or a ``tree`` of other points.
     """
     pts = as_points(xyz)
-    _check_tree(tree, len(pts))
+    check_tree(tree, len(pts))
     if not radius > 0:
         raise InputError(f"radius must be > 0, got {radius}")
     tree = cKDTree(pts) if tree is None else tree
@@ -208,31 +332,50 @@ def remove_small_clusters(
     neighbours: Neighbours | None = None,
     min_radius: float = 0.0,
 ) -> Kept:
-    """Indices of the points in large connected pieces, (m,) intp ascending.
+    """Indices of the points in large connected pieces.
 
-    Two points are linked when one is among the other's ``k`` nearest
-    neighbours and they are closer than ``radius`` (cloud unit). Pieces with
-    fewer than ``max(min_points, min_fraction * n)`` points are dropped: they
-    are clumps floating apart from the face. The largest piece is always kept.
-    ``neighbours``: optional :func:`nearest_neighbours` table of ``xyz`` with
-    at least ``min(k, n - 1)`` columns.
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+    radius : float
+        Cloud unit. Two points are linked when one is among the other's ``k`` nearest
+        neighbours and they are closer than ``radius``.
+    min_points, min_fraction : int, float
+        Pieces with fewer than ``max(min_points, min_fraction * n)`` points are dropped:
+        clumps floating apart from the face. The largest piece is always kept.
+    k : int
+        Links per point.
+    tree : cKDTree, optional
+        Built on ``xyz``.
+    neighbours : Neighbours, optional
+        A :func:`nearest_neighbours` table of ``xyz`` with at least ``min(k, n - 1)`` columns.
+    min_radius : float
+        Cloud unit. When > ``radius`` (a dense cloud, whose spacing-sized links would cut a
+        face along gaps a coarser scan bridges, e.g. around the eyes): the points are pooled
+        in cubic cells of ``min_radius / 3`` and two cells are linked when their points'
+        means are closer than ``min_radius`` (every pair, not only the nearest); a point
+        belongs to its cell's piece.
 
-    ``min_radius`` > ``radius`` (a dense cloud, whose spacing-sized links would cut a
-    face along gaps a coarser scan bridges, e.g. around the eyes): the points are pooled
-    in cubic cells of ``min_radius / 3`` and two cells are linked when their points'
-    means are closer than ``min_radius`` (every pair, not only the nearest); a point
-    belongs to its cell's piece.
+    Returns
+    -------
+    (m,) intp
+        Ascending.
+
+    Raises
+    ------
+    InputError
+        A ``tree`` or ``neighbours`` of other points.
     """
     pts = as_points(xyz)
-    _check_tree(tree, len(pts))
+    check_tree(tree, len(pts))
     n = len(pts)
     if n <= 1:
-        return _all(n)
+        return keep_all(n)
     min_size = max(min_points, min_fraction * n)
     if min_radius > radius:
         labels = _cell_pieces(pts, min_radius)
     else:
-        d, idx = _columns(pts, min(k, n - 1), tree, neighbours)
+        d, idx = neighbour_columns(pts, min(k, n - 1), tree, neighbours)
         k = d.shape[1]
         # the kNN table is already a CSR graph; a non-link becomes a harmless self-loop
         cols = np.where(d < radius, idx, np.arange(n)[:, None]).ravel()

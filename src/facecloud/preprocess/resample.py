@@ -7,7 +7,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from facecloud.cloud import as_points, as_rng, median_spacing
-from facecloud.preprocess.outliers import Kept, _all, _check_tree
+from facecloud.preprocess.outliers import Kept, check_tree, keep_all
 
 __all__ = ["POISSON_RADIUS", "resample_uniform"]
 
@@ -22,31 +22,51 @@ def resample_uniform(
     rng: np.random.Generator | int | None = None,
     tree: cKDTree | None = None,
 ) -> Kept:
-    """Indices of a density-uniform subset of the input points, (m,) intp ascending.
+    """Indices of a density-uniform subset of the input points.
 
-    A maximal Poisson-disk subset: no two kept points are closer than
-    ``r = 0.7 * spacing`` and every input point lies within ``r`` of a kept
-    one. Regions sampled more densely than ``spacing`` are thinned to about
-    one point per ``spacing**2``; sparser regions are kept whole. Kept points
-    are real input points, so every attribute stays valid.
+    A maximal Poisson-disk subset: no two kept points are closer than ``r = POISSON_RADIUS * spacing`` (0.7)
+    and every input point lies within ``r`` of a kept one. Regions sampled more densely than
+    ``spacing`` are thinned to about one point per ``spacing**2``; sparser regions are kept
+    whole. Kept points are real input points, so every attribute stays valid.
 
-    ``spacing`` (cloud unit) defaults to the cloud's median nearest-neighbour
-    distance. The subset is the greedy one in a random priority order
-    (``rng``), computed in parallel rounds (Luby's maximal independent set on
-    the graph of pairs closer than ``r``), not one point at a time.
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+    spacing : float, optional
+        Cloud unit; None or ``<= 0``: the cloud's median nearest-neighbour distance.
+    rng : numpy.random.Generator, int or None
+        The random priority order.
+    tree : cKDTree, optional
+        Built on ``xyz``.
+
+    Returns
+    -------
+    (m,) intp
+        Ascending.
+
+    Raises
+    ------
+    InputError
+        A ``tree`` of other points; all points coinciding (no spacing to default to).
+
+    Notes
+    -----
+    The subset is the greedy one in a random priority order, computed in parallel rounds
+    (Luby's maximal independent set on the graph of pairs closer than ``r``), not one point
+    at a time.
     """
     pts = as_points(xyz)
     n = len(pts)
-    _check_tree(tree, n)
+    check_tree(tree, n)
     if n < 2:
-        return _all(n)
+        return keep_all(n)
     tree = cKDTree(pts) if tree is None else tree
     if spacing is None or spacing <= 0:
         spacing = median_spacing(pts, tree)
     r = POISSON_RADIUS * float(spacing)
     pairs = tree.query_pairs(r, output_type="ndarray")
     if len(pairs) == 0:
-        return _all(n)
+        return keep_all(n)
     prio = as_rng(rng).permutation(n)
     return np.flatnonzero(_greedy_mis(n, pairs, prio)).astype(np.intp)
 
