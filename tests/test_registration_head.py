@@ -132,3 +132,81 @@ def test_two_people_refused_before_the_icp():
         global_motion(a, b, cfg, np.random.default_rng(0))
     with pytest.warns(UserWarning, match="max_colour_distance"):
         global_motion(a, b, cfg, np.random.default_rng(0), force=True)
+
+
+def _rigid(rotvec, t) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def test_segment_follows_the_torsos_rigid_path(rng):
+    """Points whose increments are only the torso's relative motion D (torso share 1) travel
+    along D(u), not the straight chord; share 0 stays linear; the ends are unchanged."""
+    from facecloud.interpolation import Articulation, Segment
+    from facecloud.registration import interpolate_rigid
+
+    D = _rigid([0.0, 0.0, 0.6], [5.0, -2.0, 1.0])  # 34 deg
+    x = rng.normal(0.0, 100.0, (50, 3))  # source rows
+    y = rng.normal(0.0, 100.0, (40, 3))  # joined target rows (where they end)
+    Di = np.linalg.inv(D)
+
+    def move(M, p):
+        return p @ M[:3, :3].T + M[:3, 3]
+
+    xyz0 = np.vstack([x, move(Di, y)])
+    d_xyz = np.vstack([move(D, x) - x, y - move(Di, y)])
+    n0 = np.tile([0.0, 0.0, 1.0], (90, 1))
+    share = np.ones(90)
+    share[:10] = 0.0  # head points of the source: the chord
+    seg = Segment(
+        xyz0=xyz0,
+        d_xyz=d_xyz,
+        normals0=n0,
+        d_normals=np.zeros_like(n0),
+        colors0=None,
+        d_colors=None,
+        T_target_source=np.eye(4),
+        n_source=50,
+        weight=np.ones(90),
+        articulation=Articulation(D, share),
+    )
+    plain = Segment(**{**seg.__dict__, "articulation": None})
+    for u in (0.0, 1.0):
+        np.testing.assert_allclose(seg.frame(u).xyz, plain.frame(u).xyz)
+    u = 0.5
+    Du = interpolate_rigid(D, u)
+    got = seg.frame(u).xyz
+    np.testing.assert_allclose(got[10:50], move(Du, x[10:]), atol=1e-9)
+    np.testing.assert_allclose(got[50:], move(Du @ Di, y), atol=1e-9)
+    np.testing.assert_allclose(got[:10], plain.frame(u).xyz[:10])
+    chord = plain.frame(u).xyz[10:50]
+    assert np.median(np.linalg.norm(chord - got[10:50], axis=1)) > 1.0  # mm: the chord lags
+
+
+def test_an_articulated_morph_replays_from_its_folder(tmp_path):
+    """07RI3W42UF front -> up: the segment carries the torso's motion; the morph folder's
+    segments.npz gives the same frames back, and the viewer's pieces follow the path."""
+    from facecloud.io import write_morph
+    from facecloud.pipeline import animate
+    from facecloud.render.viewer import ARTICULATED_PIECES, pieces_of_animation, read_animation
+
+    d = need(DATA / "rap3df" / "subject_07RI3W42UF")
+    clouds = [read(d / f"{c}_depth.png") for c in ("front", "up")]
+    anim = animate(clouds, rng=0)
+    seg = anim.segments[0]
+    assert seg.articulation is not None and seg.articulation.torso.shape == (len(seg.xyz0),)
+    times = np.linspace(0.0, 1.0, 5)
+    write_morph(anim, times, tmp_path / "m")
+    back = read_animation(tmp_path / "m")
+    for t in (0.25, 0.5):
+        np.testing.assert_allclose(back.frame(t).xyz, anim.frame(t).xyz, atol=1e-6)
+    pieces = pieces_of_animation(anim, np.linspace(0.0, 1.0, 30))
+    assert len(pieces) == ARTICULATED_PIECES
+    for t in (0.3, 0.55):
+        p = next(p for p in pieces if p.t_lo <= t <= p.t_hi)
+        err = np.linalg.norm(p.frame(t).xyz - anim.frame(t).xyz, axis=1)
+        assert np.percentile(err, 99) < 0.2  # mm

@@ -26,6 +26,7 @@ if TYPE_CHECKING:
     from facecloud.local.landing import LocalMap
 
 __all__ = [
+    "Articulation",
     "Segment",
     "interpolate",
     "interpolate_normals",
@@ -170,6 +171,51 @@ def swap_field(xyz: ArrayLike, cell: float) -> NDArray[np.float64]:
 
 
 @dataclass(frozen=True)
+class Articulation:
+    """The torso's motion relative to the head's through a segment (beyond the paper).
+
+    Attributes
+    ----------
+    D : (4, 4) float64
+        The torso's rigid motion relative to the head's, in the source's head frame
+        (:class:`facecloud.registration.head.HeadAndTorso`: ``T_head^-1 T_torso``).
+    torso : (m,) float64
+        Each segment point's torso share ``a = 1 - w`` in [0, 1], ``w`` its own scan's head
+        weight (:func:`facecloud.registration.head.head_weight`).
+
+    A source point ``x`` starts at ``x`` and its torso share ends moved by ``D``; a joined
+    target point ``y`` (where it ends) starts with its share moved by ``D^-1``. The
+    increments of eq. 2 carry that part in a straight line; :meth:`offsets` is what turns
+    the line into the rigid path ``D(u)`` (:func:`facecloud.registration.interpolate_rigid`
+    from the identity to ``D``), so that a torso the sensor saw still stays still while the
+    head turns: ``a (P(u) b - (1 - u) P(0) b - u P(1) b)`` with ``P(u) = D(u)``, ``b = x``
+    for source points and ``P(u) = D(u) D^-1``, ``b = y`` for target points; zero at ``u =
+    0`` and ``u = 1``.
+    """
+
+    D: NDArray[np.float64]
+    torso: NDArray[np.float64]
+
+    def offsets(
+        self, base: NDArray[np.float64], n_source: int, u: float, rotate_only: bool = False
+    ) -> NDArray[np.float64]:
+        """(m, 3) the offsets at local time ``u`` of the points (or, ``rotate_only``, the
+        normals) ``base`` (m, 3): the source rows' starts, then the target rows' ends."""
+        D, Di = self.D, np.linalg.inv(self.D)
+        Du = interpolate_rigid(D, u)
+        out = np.empty_like(base)
+        for rows, path, first, last in (
+            (slice(0, n_source), Du, np.eye(4), D),
+            (slice(n_source, None), Du @ Di, Di, np.eye(4)),
+        ):
+            M = path - (1.0 - u) * first - u * last  # affine in the points: one product
+            b = base[rows]
+            out[rows] = b @ M[:3, :3].T + (0.0 if rotate_only else M[:3, 3])
+        out *= self.torso[:, None]
+        return out
+
+
+@dataclass(frozen=True)
 class Segment:
     """Everything needed to make the frames between two keyframes (in the source's head frame).
 
@@ -193,6 +239,8 @@ class Segment:
     source point with no one to swap with fades out over the last
     ``dissolve_time`` when the target's points swap in (so that the file at u = 1
     holds the target's points alone); otherwise the opacity ramps themselves.
+    ``articulation`` or None: a torso moving apart from the head; the frame at ``u`` is
+    then ``T(u) (xyz0 + u d_xyz + offsets(u))`` (:class:`Articulation`; normals alike).
     """
 
     xyz0: NDArray[np.float64]
@@ -209,6 +257,7 @@ class Segment:
     radius: NDArray[np.float64] | None = None
     shown0: NDArray[np.float64] | None = None
     d_shown: NDArray[np.float64] | None = None
+    articulation: Articulation | None = None
 
     @classmethod
     def join(
@@ -378,6 +427,12 @@ class Segment:
         xyz += self.xyz0
         nrm = np.multiply(self.d_normals, u)
         nrm += self.normals0
+        if self.articulation is not None and 0.0 < u < 1.0:
+            n = self.n_source
+            ends = [(self.xyz0, self.d_xyz, False), (self.normals0, self.d_normals, True)]
+            for out, (start, inc, rotate) in zip((xyz, nrm), ends, strict=True):
+                base = np.concatenate([start[:n], start[n:] + inc[n:]])
+                out += self.articulation.offsets(base, n, u, rotate_only=rotate)
         nrm /= np.maximum(np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None], 1e-12)
         colors = None
         if self.colors0 is not None:

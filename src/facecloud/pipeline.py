@@ -31,7 +31,7 @@ import hashlib
 import warnings
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -40,7 +40,7 @@ from facecloud import registration
 from facecloud.cloud import Camera, PointCloud, as_rng, median_spacing, surfel_radii
 from facecloud.config import Config, RegistrationConfig
 from facecloud.errors import AlignmentError, DegenerateError, FaceCloudError, InputError, about
-from facecloud.interpolation import Segment
+from facecloud.interpolation import Articulation, Segment
 from facecloud.local import local_motion
 from facecloud.local.blanks import backward, target_only, vanishing
 from facecloud.local.colour import ColourLandmarks
@@ -457,11 +457,22 @@ def segment(
             mc.dissolve_time,
             mc.swap_overlap,
         )
+        if motion is not None and motion.articulated:
+            seg = replace(seg, articulation=_articulation(motion, extra))
         if not mc.crossfade:
             return seg
-        from dataclasses import replace
-
         return replace(seg, radius=radius.result())
+
+
+def _articulation(motion: HeadAndTorso, extra) -> Articulation:
+    """The segment's :class:`~facecloud.interpolation.Articulation`: the torso's motion
+    relative to the head's and the torso share of the source's points, then of ``extra``'s
+    (the joined target points)."""
+    D = np.linalg.inv(motion.head.T_target_source) @ motion.torso.T_target_source
+    shares = [1.0 - motion.source_weight]
+    if extra is not None:
+        shares.append(1.0 - motion.target_weight[extra.index])
+    return Articulation(D, np.concatenate(shares))
 
 
 def _radii(source, target, extra, neighbours) -> NDArray[np.float64]:

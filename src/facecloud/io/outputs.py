@@ -511,7 +511,9 @@ def segment_record(animation: Animation) -> dict[str, NDArray]:
         ``s{s}_<field>``: ``xyz0``, ``d_xyz`` (m, 3) float64 and, when present, the file
         ramps ``shown0``, ``d_shown`` (m,) float64; ``normals0``, ``d_normals`` and, when
         present, ``colors0``, ``d_colors`` (m, 3) float32, ``weight`` and, when present,
-        ``radius`` (m,) float32; ``n_source`` () int64. With ``motion.json`` and
+        ``radius`` (m,) float32; ``n_source`` () int64; with an articulation
+        (:class:`~facecloud.interpolation.Articulation`) ``D`` (4, 4) and ``torso`` (m,)
+        float64. With ``motion.json`` and
         ``opacity.npz`` it gives back every frame
         (:func:`facecloud.render.viewer.read_animation`).
     """
@@ -527,6 +529,9 @@ def segment_record(animation: Animation) -> dict[str, NDArray]:
                 dtype = np.float64 if name in exact else np.float32
                 out[f"s{s}_{name}"] = np.asarray(value, dtype)
         out[f"s{s}_n_source"] = np.asarray(seg.n_source, np.int64)
+        if seg.articulation is not None:
+            out[f"s{s}_D"] = np.asarray(seg.articulation.D, np.float64)
+            out[f"s{s}_torso"] = np.asarray(seg.articulation.torso, np.float64)
     return out
 
 

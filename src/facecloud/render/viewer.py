@@ -185,8 +185,15 @@ def _normals(cloud: PointCloud) -> NDArray[np.float64]:
 # -- pieces from the three kinds of input ----------------------------------------------
 
 
+ARTICULATED_PIECES = 8
+"""Pieces a segment with a torso moving apart from the head is cut into: the page blends
+each linearly, which follows the torso's rigid path (``Segment.articulation``) within
+``1 - cos(angle / 16)`` of its radius (0.1 mm for a 30 deg turn at 200 mm)."""
+
+
 def pieces_of_animation(animation: Animation, times: Sequence[float]) -> list[Piece]:
-    """One piece per segment the ``times`` fall in, from the segment itself (exact at every t).
+    """One piece per segment the ``times`` fall in, from the segment itself (exact at every t;
+    a segment with an articulation: ``ARTICULATED_PIECES`` pieces, each exact at its ends).
 
     Parameters
     ----------
@@ -220,13 +227,23 @@ def pieces_of_animation(animation: Animation, times: Sequence[float]) -> list[Pi
             motion = Motion(s, None, np.asarray(animation.T_keyframe0[s], float))
         else:
             motion = Motion(s, np.asarray(seg.T_target_source, float), np.eye(4))
+        sensor = None
         if animation.camera is not None:  # the frames' sensor, into the base frame
-            a = a.replace(camera=animation.camera.transformed(np.linalg.inv(motion.at(float(s)))))
-        k = int(np.flatnonzero(of == s)[0])
-        alpha = None
-        if seg.opacity0 is not None:
-            alpha = (seg.opacity0, seg.opacity0 + seg.d_opacity)
-        out.append(Piece(k, float(s), float(s + 1), float(s), float(s + 1), a, b, motion, alpha))
+            sensor = animation.camera.transformed(np.linalg.inv(motion.at(float(s))))
+        n = 1 if seg.articulation is None else ARTICULATED_PIECES
+        u = ts - s
+        sub = np.minimum(np.floor(np.clip(u, 0.0, 1.0) * n).astype(int), n - 1)
+        for j in sorted(set(sub[of == s].tolist())):
+            k = int(np.flatnonzero((of == s) & (sub == j))[0])
+            lo, hi = j / n, (j + 1) / n
+            if n > 1:
+                a, b = seg.frame(lo, stabilize=True), seg.frame(hi, stabilize=True)
+            alpha = None
+            if seg.opacity0 is not None:
+                alpha = (seg.opacity0 + lo * seg.d_opacity, seg.opacity0 + hi * seg.d_opacity)
+            if animation.camera is not None:
+                a = a.replace(camera=sensor)
+            out.append(Piece(k, s + lo, s + hi, s + lo, s + hi, a, b, motion, alpha))
     return out
 
 
@@ -326,7 +343,7 @@ def read_animation(folder: str | os.PathLike[str]) -> Animation | None:
     InputError
         Naming the file, when ``segments.npz`` or ``motion.json`` is not a morph's.
     """
-    from facecloud.interpolation import Segment
+    from facecloud.interpolation import Articulation, Segment
     from facecloud.pipeline import Animation
 
     folder = Path(folder)
@@ -351,6 +368,7 @@ def read_animation(folder: str | os.PathLike[str]) -> Animation | None:
                     return z[key].astype(np.float64) if key in z.files else None
 
                 ramp = motion["opacity"].get(s)
+                D, torso = get("D"), get("torso")
                 segments[s] = Segment(
                     xyz0=get("xyz0"),
                     d_xyz=get("d_xyz"),
@@ -366,6 +384,7 @@ def read_animation(folder: str | os.PathLike[str]) -> Animation | None:
                     radius=get("radius"),
                     shown0=get("shown0"),
                     d_shown=get("d_shown"),
+                    articulation=None if D is None else Articulation(D.reshape(4, 4), torso),
                 )
                 _check_segment(segments[s])
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
@@ -400,6 +419,8 @@ def _check_segment(seg: Any) -> None:
             raise ValueError(f"{name} has shape {v.shape}, expected ({m},)")
     if seg.xyz0.shape != (m, 3) or not np.isfinite(seg.xyz0).all():
         raise ValueError("xyz0 is not (m, 3) finite")
+    if seg.articulation is not None and seg.articulation.torso.shape != (m,):
+        raise ValueError(f"torso has shape {seg.articulation.torso.shape}, expected ({m},)")
 
 
 def pieces_of_morph_folder(
