@@ -101,14 +101,15 @@ def test_junk_depth_png_names_the_problem_not_a_plugin(tmp_path, data, fragment)
 def strict(tmp_path) -> Path:
     """Settings under which no real alignment is satisfactory (fitness 0.99 required)."""
     path = tmp_path / "strict.toml"
-    path.write_text("[registration]\nmin_fitness = 0.99\n")
+    # (a fitness threshold would pass: every point the target's sensor sees lies on it)
+    path.write_text("[registration]\nmax_rmse_spacings = 0.01\n")
     return path
 
 
 def test_unreliable_alignment_stops_match_and_morph_unless_forced(tmp_path, small_pair, strict):
     a, b = small_pair
     res = run_cli("match", a, b, "--out", tmp_path / "m.npz", "-c", strict)
-    one_error_line(res, f"{a} and {b}", "unreliable", "min_fitness 0.99", "--force")
+    one_error_line(res, f"{a} and {b}", "unreliable", "max_rmse_spacings 0.01", "--force")
     assert not (tmp_path / "m.npz").exists()
     res = run_cli("morph", a, b, "--frames", "3", "--out", tmp_path / "f", "-c", strict)
     one_error_line(res, f"{a} and {b}", "unreliable", "--force")
@@ -130,9 +131,10 @@ def test_library_raises_alignment_error_with_the_result(small_pair, strict):
     from facecloud.errors import AlignmentError
     from facecloud.pipeline import match
 
-    with pytest.raises(AlignmentError, match="min_fitness") as info:
+    with pytest.raises(AlignmentError, match="max_rmse_spacings") as info:
         match(read(small_pair[0]), read(small_pair[1]), load_config(strict), rng=0)
-    assert 0 < info.value.result.fitness < 0.99
+    result = info.value.result
+    assert result.inlier_rmse / result.spacing > 0.01
 
 
 def test_align_exits_3_when_not_reliable_and_still_prints(tmp_path, small_pair):

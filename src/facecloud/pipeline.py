@@ -226,8 +226,9 @@ def global_motion(
     normals stage's k-NN graphs (source's, target's), for the spacings.
     Raises :class:`~facecloud.errors.AlignmentError` when the scans' colours differ
     (:func:`colour_problem`, checked first) or the head's motion is not satisfactory
-    (:func:`alignment_problem`: too low a fitness or too large an inlier RMSE for
-    ``config.registration``), unless ``force``; then, and when ICP stopped at
+    (:func:`alignment_problem`: too low a fitness, with colour on both over the head
+    points the target's sensor sees when the whole head's is too low, or too large an
+    inlier RMSE for ``config.registration``), unless ``force``; then, and when ICP stopped at
     ``max_iterations`` with a satisfactory fit, it warns (``UserWarning``, one line
     naming ``what``) and returns the motion.
     """
@@ -253,7 +254,10 @@ def global_motion(
     except DegenerateError as exc:  # "source shape cannot be aligned uniquely": of which pair
         raise about(exc, what) from None
     result = motion.head
-    problem = unreliable(result, config.registration, seen=motion.seen)
+    # with both scans' colours judged the same session, the head is judged on what the
+    # target's sensor could show of it; without colour its whole fit is the only evidence
+    seen = motion.seen if _both_coloured(source, target) else None
+    problem = unreliable(result, config.registration, seen=seen)
     if problem is not None and not force:
         raise AlignmentError(
             f"{what}: the global face motion is unreliable ({problem}); the scans may not "
@@ -298,16 +302,21 @@ def alignment_problem(
     """Why a registration result is too poor to build on, or None: the one decision,
     :func:`facecloud.registration.result.unreliable` (also the restarts' criterion), and,
     given the two scans ``result`` moved and was moved onto, :func:`colour_problem` and,
-    when the fitness is below ``min_fitness``, the fitness over the source points the
-    target's sensor sees (:func:`~facecloud.registration.result.seen_fitness`) in its
-    place, as :func:`global_motion` judges."""
+    when both have colour and the fitness is below ``min_fitness``, the fitness over the
+    source points the target's sensor sees
+    (:func:`~facecloud.registration.result.seen_fitness`) in its place, as
+    :func:`global_motion` judges."""
     if source is None or target is None:
         return unreliable(result, config)
     seen = None
-    if result.fitness < config.min_fitness:
+    if result.fitness < config.min_fitness and _both_coloured(source, target):
         seen = seen_fitness(result, source, target, config)
     problems = [colour_problem(source, target, config), unreliable(result, config, seen)]
     return "; ".join(p for p in problems if p) or None
+
+
+def _both_coloured(a: PointCloud, b: PointCloud) -> bool:
+    return a.colors is not None and b.colors is not None
 
 
 def colour_problem(

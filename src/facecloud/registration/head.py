@@ -125,7 +125,8 @@ class HeadAndTorso:
     seen : float or None
         When ``head.fitness`` is below ``min_fitness``: the head's fitness over its points
         the target's sensor sees (:func:`~facecloud.registration.result.seen_fitness`),
-        what the motion is judged on then; else None.
+        what :func:`facecloud.pipeline.global_motion` judges it on then when both scans
+        have colour; else None.
     """
 
     head: RegistrationResult
