@@ -6,7 +6,9 @@ were, and one rigid motion cannot fit both. :func:`head_and_torso` fits each its
 
 * the **head** (:func:`head_weight` >= 0.5: the points above the narrowest width band
   between the nose tip and the shoulders, in the sensor frame) onto the target's head and
-  neck (weight above 0), first start its centroid on the target head's centroid. This is the face's global
+  neck (weight above 0), first start its centroid on the target head's centroid; then
+  again from the inverse of the target's head fitted onto the source's, and the pose with
+  the higher :func:`~facecloud.registration.result.seen_fitness` is kept. This is the face's global
   motion ``T_target_source``: the one the frames interpolate rigidly (eq. 1) and the one
   its reliability is judged on;
 * the **torso** (the other points) onto the target's torso, first start the identity (a
@@ -243,6 +245,25 @@ def head_and_torso(
     init = np.eye(4)
     init[:3, 3] = target.xyz[ht].mean(axis=0) - head_src.xyz.mean(axis=0)
     head = align(head_src, top, cfg, init=init, rng=gen, guesses=guesses)
+    # the other way round too: a head that turned far finds its pose from one side and
+    # settles on its cheek from the other; the inverse of the reverse fit is a start, and
+    # the pose whose points lie on what the target's sensor shows wins
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(target.xyz)
+    try:
+        head_tgt = target.select(np.flatnonzero(ht))
+        top_src = prepare_target(source.select(np.flatnonzero(ws > 0.0)), denoise_k=cfg.denoise_k)
+        back_init = np.eye(4)
+        back_init[:3, 3] = source.xyz[hs].mean(axis=0) - head_tgt.xyz.mean(axis=0)
+        back = align(head_tgt, top_src, cfg, init=back_init, rng=gen)
+        other = align(head_src, top, cfg, init=np.linalg.inv(back.T_target_source), rng=gen)
+    except DegenerateError:
+        other = None
+    if other is not None and seen_fitness(other, head_src, target, cfg, tree) > seen_fitness(
+        head, head_src, target, cfg, tree
+    ):
+        head = other
     try:
         torso = align(
             source.select(np.flatnonzero(~hs)),
@@ -256,4 +277,4 @@ def head_and_torso(
         torso = None
     if torso is not None and unreliable(torso, cfg) is not None:
         torso = None
-    return HeadAndTorso(head, torso, ws, wt, seen(head, head_src))
+    return HeadAndTorso(head, torso, ws, wt, seen(head, head_src, tree))
