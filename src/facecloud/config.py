@@ -441,11 +441,13 @@ class LandmarkConfig:
         3.0, "neighbourhood of the crease depth test (at least 3 spacings), mm", allowed="(0, inf)"
     )
     refine_mm: float = setting(
-        6.0, "'refine': search radius around the prior, mm", allowed="(0, inf)"
+        6.0,
+        "each eye and mouth corner: the most creased point within this distance of its prior place, mm",
+        allowed="(0, inf)",
     )
     behind_mm: float = setting(
         3.0,
-        "'refine': candidates at most this far behind the neighbourhood's skin plane, mm",
+        "corner candidates at most this far behind their neighbourhood's skin plane (not the eyeball or the mouth seen through its opening), mm",
         allowed="[0, inf)",
     )
     mouth_hole_mm: tuple[float, float, float] = setting(
@@ -540,7 +542,7 @@ class MorphConfig:
     )
     lift_spacings: float = setting(
         1.0,
-        "'field': a start farther than this many spacings off the source surface is lifted onto it",
+        "a target-only point whose start lies farther than this many spacings off the source's surface starts on that surface instead",
         allowed="[0, inf)",
     )
     fade_spacings: float = setting(
