@@ -86,6 +86,15 @@ def test_morph_refuses_the_same_render_twice(tmp_path, small_pair):
 # -- 2: SIGTERM cleans up; a killed run's temporary folder goes on the next run ---------------
 
 
+def _terminal_ctrl_c() -> None:
+    """Popen's preexec_fn: SIGINT as a terminal's process has it. A run started in the
+    background by a non-interactive shell (``nohup ... &``) ignores SIGINT, and Python keeps
+    an ignored SIGINT ignored in its children."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _parts(folder):
     return sorted(p.name for p in folder.iterdir() if p.name.endswith(".part"))
 
@@ -106,7 +115,7 @@ def test_morph_stopped_by_a_signal_removes_its_temporary_folder(
     proc = subprocess.Popen(
         [sys.executable, "-m", "facecloud", "morph", *map(str, small_pair), "--frames", "2000",
          "--out", str(out)],
-        stderr=subprocess.PIPE, text=True,
+        stderr=subprocess.PIPE, text=True, preexec_fn=_terminal_ctrl_c,
     )  # fmt: skip
     deadline = time.monotonic() + 120
     while not any(tmp_path.glob(".o.*.part/frame_0000.ply")) and proc.poll() is None:
@@ -426,7 +435,7 @@ def test_batch_ctrl_c_exits_130_with_one_line_and_cleans_up(tmp_path, small_pair
     proc = subprocess.Popen(
         [sys.executable, "-m", "facecloud", "batch", str(_batch(tmp_path, small_pair, 8)),
          "--out", str(out), "--workers", "2"],
-        stderr=subprocess.PIPE, text=True, start_new_session=True,
+        stderr=subprocess.PIPE, text=True, start_new_session=True, preexec_fn=_terminal_ctrl_c,
     )  # fmt: skip
     deadline = time.monotonic() + 120
     while not list(out.glob(".tmp-*")) and proc.poll() is None:
