@@ -31,8 +31,6 @@ __all__ = [
     "interpolate",
     "interpolate_normals",
     "rbf_weights",
-    "swap_field",
-    "swap_times",
 ]
 
 Weights = Literal["normalized", "printed"]
@@ -130,44 +128,6 @@ def interpolate_normals(p: ArrayLike, q: ArrayLike, w: ArrayLike, t: float) -> N
     r = interpolate(p, q, w, t)
     norm = np.linalg.norm(r, axis=1, keepdims=True)
     return np.where(norm > 1e-9, r / np.maximum(norm, 1e-12), np.asarray(p, dtype=np.float64))
-
-
-def swap_times(xyz: ArrayLike) -> NDArray[np.float64]:
-    """(n,) in [0, 1): a uniform pseudo-random number per point, a hash of its coordinates (n, 3).
-
-    The same point gets the same number in every segment it joins, source or
-    target (the cross-fade's swap times, :meth:`Segment.join`).
-    """
-    bits = np.ascontiguousarray(np.asarray(xyz, dtype=np.float64)).view(np.uint64).reshape(-1, 3)
-    h = bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)
-    h ^= bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F) + (h >> np.uint64(29))
-    h ^= bits[:, 2] * np.uint64(0x165667B19E3779F9) + (h >> np.uint64(32))
-    # splitmix64's finaliser
-    h ^= h >> np.uint64(30)
-    h *= np.uint64(0xBF58476D1CE4E5B9)
-    h ^= h >> np.uint64(27)
-    h *= np.uint64(0x94D049BB133111EB)
-    h ^= h >> np.uint64(31)
-    return (h >> np.uint64(11)).astype(np.float64) / float(1 << 53)
-
-
-def swap_field(xyz: ArrayLike, cell: float) -> NDArray[np.float64]:
-    """(n,) in [0, 1]: smooth value noise at ``xyz`` (n, 3), lattice ``cell`` (cloud unit).
-
-    :func:`swap_times` of the lattice corners, blended trilinearly with a smoothstep,
-    then spread to about uniform: nearby points get nearby values.
-    """
-    g = np.asarray(xyz, dtype=np.float64) / cell
-    base = np.floor(g)
-    f = g - base
-    f = f * f * (3.0 - 2.0 * f)
-    out = np.zeros(len(g))
-    for corner in np.ndindex(2, 2, 2):
-        c = np.asarray(corner, dtype=np.float64)
-        w = np.prod(np.where(c == 1.0, f, 1.0 - f), axis=1)
-        out += w * swap_times(base + c)
-    # the blend of 8 uniforms crowds around 0.5; a rank-free stretch back toward uniform
-    return np.clip(0.5 + 2.2 * (out - 0.5), 0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -281,7 +241,7 @@ class Segment:
 
         ``swap`` (the cross-fade, beyond the paper): swap times in [0, 1] of the
         source points (n,, NaN: the point has no one to swap with and stays) and of
-        ``extra``'s (e,) (:func:`swap_field`). Each is mapped to
+        ``extra``'s (e,) (:func:`facecloud.local.crossfade.swap_field`). Each is mapped to
         ``sigma = overlap + dissolve_time / 2 + tau (1 - 2 overlap - dissolve_time)``;
         a source point that does not vanish fades out over ``dissolve_time``
         centred on ``sigma + overlap``, a covered extra point fades in centred on

@@ -27,7 +27,6 @@ holds: one scan per place, at a keyframe time that prepared keyframe).
 
 from __future__ import annotations
 
-import hashlib
 import warnings
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
@@ -37,6 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from facecloud import registration
+from facecloud.checks import check_millimetres, check_pair, check_times, check_units
 from facecloud.cloud import Camera, PointCloud, as_rng, median_spacing, surfel_radii
 from facecloud.config import Config, RegistrationConfig
 from facecloud.errors import AlignmentError, DegenerateError, FaceCloudError, InputError, about
@@ -44,12 +44,21 @@ from facecloud.interpolation import Articulation, Segment
 from facecloud.local import local_motion
 from facecloud.local.blanks import backward, target_only, vanishing
 from facecloud.local.colour import ColourLandmarks
+from facecloud.local.crossfade import digest
+from facecloud.local.crossfade import swap as crossfade_swap
 from facecloud.local.motion import both_ways
+from facecloud.local.pairing import (
+    Landmarks,
+    colour_landmarks,
+    landmarks_in,
+    load_file_landmarks,
+    pair_landmarks,
+    rigid_start,
+)
 from facecloud.preprocess import preprocess
 from facecloud.preprocess.denoise import planes
 from facecloud.registration.head import HeadAndTorso, head_and_torso
 from facecloud.registration.result import colour_distance, seen_fitness, unreliable
-from facecloud.registration.starts import landmark_start
 
 __all__ = [
     "SHOWN",
@@ -75,7 +84,6 @@ __all__ = [
     "shown_points",
 ]
 
-Landmarks = dict[str, NDArray[np.float64]]
 Progress = Callable[[int, int], object]
 
 SHOWN = 0.02
@@ -155,19 +163,6 @@ def prepare_keyframe(
     return Prepared(cloud, kept, neighbours, marks)
 
 
-def colour_landmarks(cloud: PointCloud, config: Config) -> ColourLandmarks | None:
-    """The landmarks in a keyframe's colour, or None; mediapipe is not imported for a scan
-    without colour and pixels (unless ``[landmarks] colour = "on"``, which then raises)."""
-    lc = config.landmarks
-    if lc.colour == "off" or (
-        lc.colour == "auto" and (cloud.colors is None or "pixel" not in cloud.attributes)
-    ):
-        return None
-    from facecloud.local.colour import detect_colour_landmarks
-
-    return detect_colour_landmarks(cloud, lc)
-
-
 def prepare_keyframes(
     clouds: list[PointCloud], config: Config, rng: np.random.Generator
 ) -> list[Prepared]:
@@ -200,8 +195,8 @@ def keyframe_seed(rng: np.random.Generator) -> int:
 
 def keyframe_rng(seed: int, cloud: PointCloud) -> np.random.Generator:
     """The generator of one keyframe's preparation: from ``seed`` and a digest of its points."""
-    digest = _digest(cloud)
-    return np.random.default_rng([seed, *np.frombuffer(digest, dtype=np.uint32).tolist()])
+    key = digest(cloud)
+    return np.random.default_rng([seed, *np.frombuffer(key, dtype=np.uint32).tolist()])
 
 
 def global_motion(
@@ -240,7 +235,7 @@ def global_motion(
         )
     if refused is not None:
         warnings.warn(f"{what}: {refused}, forced", stacklevel=2)
-    start = _landmark_start(landmarks)
+    start = rigid_start(landmarks)
     guesses = () if start is None else (start,)
     try:
         nb = neighbours or (None, None)
@@ -334,51 +329,6 @@ def colour_problem(
     )
 
 
-def _landmark_start(landmarks) -> NDArray[np.float64] | None:
-    """The Kabsch start from the face-mesh points both colour landmark sets have, or None."""
-    from facecloud.local.colour import ColourLandmarks
-
-    if landmarks is None or not all(isinstance(m, ColourLandmarks) for m in landmarks):
-        return None
-    a, b = landmarks
-    _, i, j = np.intersect1d(a.dense_index, b.dense_index, return_indices=True)
-    return landmark_start(a.dense[i], b.dense[j])
-
-
-def _swap(source, target, T, landed, extra, spacing, blank_spacings, forward):
-    """The cross-fade's swap times of the source points and of ``extra``'s (see
-    :meth:`Segment.join`): one smooth field in the frame of the keyframe whose
-    points come first by digest (``forward``: the source's), so that B -> A
-    swaps each place at ``1 -`` the time A -> B does. A source point with no
-    joined target point within ``blank_spacings`` of its landing has no one to
-    swap with: NaN, it stays."""
-    from scipy.spatial import cKDTree
-
-    from facecloud.interpolation import swap_field
-
-    cell = 8.0 * spacing
-    if extra is None:
-        return np.full(len(source), np.nan), np.zeros(0)
-    if forward:  # the source's frame; time runs forward
-        t_src, t_extra = swap_field(source.xyz, cell), swap_field(extra.xyz0, cell)
-    else:
-        at_src = landed @ T[:3, :3].T + T[:3, 3]  # where the source points land, target's frame
-        t_src = 1.0 - swap_field(at_src, cell)
-        t_extra = 1.0 - swap_field(target.xyz[extra.index], cell)
-    covered = ~extra.uncovered
-    if covered.any():
-        d, _ = cKDTree((extra.xyz0 + extra.d_xyz)[covered]).query(landed, k=1, workers=-1)
-        t_src = np.where(d <= blank_spacings * spacing, t_src, np.nan)
-    else:
-        t_src = np.full(len(source), np.nan)
-    return t_src, t_extra
-
-
-def _digest(cloud: PointCloud) -> bytes:
-    """16 bytes that identify a cloud's points (blake2b of its coordinates)."""
-    return hashlib.blake2b(np.ascontiguousarray(cloud.xyz).tobytes(), digest_size=16).digest()
-
-
 def segment(
     source: PointCloud,
     target: PointCloud,
@@ -410,7 +360,7 @@ def segment(
     """
     config = config or Config()
     mc = config.morph
-    digests = _digest(source), _digest(target)
+    digests = digest(source), digest(target)
     same = digests[0] == digests[1]  # a scan morphed with itself
     motion = (
         global_motion(
@@ -432,7 +382,7 @@ def segment(
     if (source.colors is None) != (target.colors is None):
         source, tgt = source.replace(colors=None), tgt.replace(colors=None)
     starts = (None, None) if motion is None else motion.starts(source, tgt)
-    marks = _landmarks_in(landmarks, T_source_target)
+    marks = landmarks_in(landmarks, T_source_target)
     spacing = median_spacing(tgt.xyz, neighbours=None if neighbours is None else neighbours[1])
     tgt_tree = None
     if mc.crossfade and not same:  # both scans' points, each moving along its own motion
@@ -454,7 +404,9 @@ def segment(
         if mc.crossfade:
             radius = pool.submit(_radii, source, target, extra, neighbours)
             forward = digests[0] <= digests[1]
-            swap = _swap(source, target, T, landed, extra, spacing, mc.blank_spacings, forward)
+            swap = crossfade_swap(
+                source, target, T, landed, extra, spacing, mc.blank_spacings, forward
+            )
         seg = Segment.join(
             source,
             fwd,
@@ -510,19 +462,19 @@ def match(
     """
     config = config or Config()
     gen = as_rng(rng)
-    _check_pair(source, target)
+    check_pair(source, target)
     p_src, p_tgt = prepare_keyframes([source, target], config, gen)
     src, kept, nb_src = p_src.cloud, p_src.kept, p_src.neighbours
     tgt, nb_tgt = p_tgt.cloud, p_tgt.neighbours
-    _check_units(src, tgt, neighbours=(nb_src, nb_tgt))
-    lms = _load_landmarks(config, 2)
-    pair = _pair_landmarks(None if lms is None else lms[:2], (p_src.landmarks, p_tgt.landmarks))
+    check_units(src, tgt, neighbours=(nb_src, nb_tgt))
+    lms = load_file_landmarks(config, 2)
+    pair = pair_landmarks(None if lms is None else lms[:2], (p_src.landmarks, p_tgt.landmarks))
     motion = global_motion(src, tgt, config, gen, pair, force=force, neighbours=(nb_src, nb_tgt))
     T = motion.T_target_source
     tgt_s = tgt.transform(np.linalg.inv(T))
     if (src.colors is None) != (tgt_s.colors is None):
         src, tgt_s = src.replace(colors=None), tgt_s.replace(colors=None)
-    marks = _landmarks_in(pair, np.linalg.inv(T))
+    marks = landmarks_in(pair, np.linalg.inv(T))
     starts = motion.starts(src, tgt_s)
     fwd, landed = _local(src, tgt_s, config, gen, marks, (nb_src, nb_tgt), starts)
     return MatchResult(
@@ -647,19 +599,19 @@ def animate(
     K = len(clouds)
     needed = sorted(set(range(K - 1) if segments is None else segments))
     for i in range(K - 1):
-        _check_pair(clouds[i], clouds[i + 1], f"keyframes {i} and {i + 1}")
-    lms = _load_landmarks(config, K)
+        check_pair(clouds[i], clouds[i + 1], f"keyframes {i} and {i + 1}")
+    lms = load_file_landmarks(config, K)
     keyframes = prepare_keyframes(clouds, config, gen)
     prepared = [p.cloud for p in keyframes]
     graphs = [p.neighbours for p in keyframes]
     for i in range(K - 1):
-        _check_units(prepared[i], prepared[i + 1], f"keyframes {i} and {i + 1}", graphs[i : i + 2])
+        check_units(prepared[i], prepared[i + 1], f"keyframes {i} and {i + 1}", graphs[i : i + 2])
     out: list[Segment | None] = [None] * (K - 1)
     # head frame of keyframe s expressed in keyframe 0's frame (for stabilised output)
     T0: list[NDArray[np.float64]] = [np.eye(4)]
     for s in range(max(needed) + 1):
         if s in needed or config.morph.stabilize:
-            pair = _pair_landmarks(
+            pair = pair_landmarks(
                 None if lms is None else lms[s : s + 2],
                 (keyframes[s].landmarks, keyframes[s + 1].landmarks),
             )
@@ -698,7 +650,7 @@ def morph(
     ``force``: as for :func:`animate`. Holds every frame: to write frames as
     they are made, use :func:`animate` + :meth:`Animation.frame` (the CLI does).
     """
-    times = _check_times(times, len(clouds))
+    times = check_times(times, len(clouds))
     needed = segments_for(times, len(clouds))
     total = len(needed) + len(times)
     report = None if progress is None else (lambda done, _: progress(done, total))
@@ -717,7 +669,7 @@ def segments_for(times: ArrayLike, n_keyframes: int) -> list[int]:
     Raises :class:`~facecloud.errors.InputError` when there are fewer than 2
     keyframes, no times, or a time outside [0, K-1] (K = ``n_keyframes``).
     """
-    t = _check_times(times, n_keyframes)
+    t = check_times(times, n_keyframes)
     return sorted(set(np.minimum(np.floor(t).astype(int), n_keyframes - 2).tolist()))
 
 
@@ -746,105 +698,3 @@ def _local(src, tgt, config: Config, rng, landmarks, neighbours, starts=(None, N
     return local_motion(
         src, tgt, config.match, config.landmarks, config.morph, rng, landmarks, neighbours, starts
     )
-
-
-def _check_times(times: ArrayLike, K: int) -> NDArray[np.float64]:
-    if K < 2:
-        raise InputError(f"morph needs at least 2 keyframes, got {K}")
-    times = np.atleast_1d(np.asarray(times, dtype=np.float64))
-    if times.size == 0:
-        raise InputError("no frame times given")
-    if not np.all(np.isfinite(times)) or times.min() < 0 or times.max() > K - 1:
-        raise InputError(
-            f"frame times must lie in [0, {K - 1}] for {K} keyframes, got {times.min()}..{times.max()}"
-        )
-    return times
-
-
-def _landmarks_in(
-    landmarks: tuple[Landmarks, Landmarks] | None, T_source_target: NDArray[np.float64]
-) -> tuple[Landmarks, Landmarks] | None:
-    """The target's landmarks moved into the source's head frame."""
-    if landmarks is None:
-        return None
-    if isinstance(landmarks[1], ColourLandmarks):
-        return landmarks[0], landmarks[1].transformed(T_source_target)
-    R, t = T_source_target[:3, :3], T_source_target[:3, 3]
-    return landmarks[0], {k: R @ np.asarray(v) + t for k, v in landmarks[1].items()}
-
-
-def _pair_landmarks(
-    file: list[Landmarks] | None, colour: tuple[ColourLandmarks | None, ColourLandmarks | None]
-) -> tuple[Landmarks, Landmarks] | None:
-    """A pair's landmarks: from colour when both keyframes have them (a file's names merged
-    in), else the file's (or None)."""
-    if colour[0] is None or colour[1] is None:
-        return None if file is None else (file[0], file[1])
-    if file is None:
-        return colour[0], colour[1]
-    return colour[0].with_file(file[0]), colour[1].with_file(file[1])
-
-
-def _load_landmarks(config: Config, n: int) -> list[Landmarks] | None:
-    if not config.match.landmarks:
-        return None
-    from facecloud.local.landmarks import load_landmarks
-
-    return load_landmarks(config.match.landmarks, n)
-
-
-def _check_pair(a: PointCloud, b: PointCloud, what: str = "source and target") -> None:
-    for name, c in (("first", a), ("second", b)):
-        if not isinstance(c, PointCloud):
-            raise InputError(f"{what}: the {name} is not a PointCloud but {type(c).__name__}")
-        if len(c) == 0:
-            raise InputError(f"{what}: the {name} cloud is empty")
-        if not np.all(np.isfinite(c.xyz)):
-            raise InputError(f"{what}: the {name} cloud has non-finite coordinates")
-
-
-MIN_FACE_MM = 3.0
-"""A keyframe whose bulk (the 2-98 percentile box of its points) spans less than this
-diagonally cannot be a face in millimetres: :func:`check_millimetres` refuses it."""
-
-
-def check_millimetres(cloud: PointCloud) -> None:
-    """Refuse a keyframe in metres (or any unit that makes a face a few units across).
-
-    The ``*_mm`` settings (patch radii, landmark windows) assume a face scanned in mm;
-    a face in metres spans ~0.2 units, where they would be read as 200 m. Raises
-    :class:`InputError` with the spans and the fix (scale by 1000: ``facecloud convert
-    --scale 1000``) when the 2-98 percentile box of the points is under
-    :data:`MIN_FACE_MM` across (a real face in mm: 100-300; outliers do not count).
-    """
-    finite = cloud.xyz[np.all(np.isfinite(cloud.xyz), axis=1)]
-    if len(finite) < 2:
-        return
-    lo, hi = np.percentile(finite, [2.0, 98.0], axis=0)
-    span = float(np.linalg.norm(hi - lo))
-    if span < MIN_FACE_MM:
-        raise InputError(
-            f"looks like metres, not millimetres: the points span {span:.3g} units (a face "
-            f"in mm spans 100-300) and lie {median_spacing(finite[:20000]):.3g} apart; "
-            "the *_mm settings assume mm: scale it by 1000 (facecloud convert --scale 1000 "
-            "IN OUT)"
-        )
-
-
-def _check_units(
-    a: PointCloud,
-    b: PointCloud,
-    what: str = "source and target",
-    neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] = (None, None),
-) -> None:
-    """Same unit: spacings and extents within a factor 3 (mm vs cm differ by 10)."""
-    sa = median_spacing(a.xyz, neighbours=neighbours[0])
-    sb = median_spacing(b.xyz, neighbours=neighbours[1])
-    ea = np.linalg.norm(np.ptp(a.xyz, axis=0))
-    eb = np.linalg.norm(np.ptp(b.xyz, axis=0))
-    ratio = max(ea, eb) / max(min(ea, eb), 1e-300)
-    if ratio > 3.0 or max(sa, sb) / max(min(sa, sb), 1e-300) > 5.0:
-        raise InputError(
-            f"{what} look like different units: extents {ea:.4g} vs {eb:.4g}, "
-            f"spacings {sa:.4g} vs {sb:.4g} (expected the same unit, e.g. both mm)"
-        )

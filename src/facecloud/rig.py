@@ -130,13 +130,9 @@ class Rig:
             raises :class:`~facecloud.errors.AlignmentError` naming it, unless ``force``).
             ``progress(done, total)`` after each expression.
         """
-        from facecloud.pipeline import (
-            _check_pair,
-            _check_units,
-            _load_landmarks,
-            _pair_landmarks,
-            prepare_keyframes,
-        )
+        from facecloud.checks import check_pair, check_units
+        from facecloud.local.pairing import load_file_landmarks, pair_landmarks
+        from facecloud.pipeline import prepare_keyframes
 
         config = config or Config()
         expressions = list(expressions)
@@ -145,18 +141,16 @@ class Rig:
         names = tuple(f"expr{k}" for k in range(len(expressions))) if names is None else names
         names = check_names(names, len(expressions))
         for name, expr in zip(names, expressions, strict=True):
-            _check_pair(neutral, expr, f"neutral and {name}")
+            check_pair(neutral, expr, f"neutral and {name}")
         gen = as_rng(rng)
-        lms = _load_landmarks(config, len(expressions) + 1)
+        lms = load_file_landmarks(config, len(expressions) + 1)
         prepared = prepare_keyframes([neutral, *expressions], config, gen)
         base = prepared[0]
         for name, p in zip(names, prepared[1:], strict=True):
-            _check_units(
-                base.cloud, p.cloud, f"neutral and {name}", (base.neighbours, p.neighbours)
-            )
+            check_units(base.cloud, p.cloud, f"neutral and {name}", (base.neighbours, p.neighbours))
         parts = []
         for k, (name, p) in enumerate(zip(names, prepared[1:], strict=True)):
-            pair = _pair_landmarks(
+            pair = pair_landmarks(
                 None if lms is None else [lms[0], lms[k + 1]], (base.landmarks, p.landmarks)
             )
             parts.append(_expression(base, p, config, gen, pair, force, f"neutral and {name}"))
@@ -360,8 +354,10 @@ def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: s
     """One expression against the neutral (prepared keyframes): the non-cross-fade branch
     of :func:`facecloud.pipeline.segment` (the same calls in the same order, so the same
     generator gives the same result)."""
+    from facecloud.local import local_motion
     from facecloud.local.blanks import target_only, vanishing
-    from facecloud.pipeline import _landmarks_in, _local, global_motion
+    from facecloud.local.pairing import landmarks_in
+    from facecloud.pipeline import global_motion
 
     source, target = base.cloud, expr.cloud
     neighbours = (base.neighbours, expr.neighbours)
@@ -374,9 +370,11 @@ def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: s
     if (source.colors is None) != (tgt.colors is None):
         source, tgt = source.replace(colors=None), tgt.replace(colors=None)
     starts = motion.starts(source, tgt)
-    marks = _landmarks_in(landmarks, T_source_target)
+    marks = landmarks_in(landmarks, T_source_target)
     spacing = median_spacing(tgt.xyz, neighbours=expr.neighbours)
-    fwd, landed = _local(source, tgt, config, gen, marks, neighbours, starts)
+    fwd, landed = local_motion(
+        source, tgt, config.match, config.landmarks, config.morph, gen, marks, neighbours, starts
+    )
     extra = target_only(source, tgt, fwd, landed, config.match, config.morph, spacing)
     vanish = vanishing(landed, tgt, spacing, config.morph)
     radii = None

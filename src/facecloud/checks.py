@@ -1,0 +1,84 @@
+"""What the pipeline checks of its inputs before any work: a pair of clouds, millimetres,
+one unit, frame times. Each raises :class:`~facecloud.errors.InputError` naming the problem."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from facecloud.cloud import PointCloud, median_spacing
+from facecloud.errors import InputError
+
+__all__ = ["MIN_FACE_MM", "check_millimetres", "check_pair", "check_times", "check_units"]
+
+
+def check_pair(a: PointCloud, b: PointCloud, what: str = "source and target") -> None:
+    """Two non-empty PointClouds with finite coordinates; ``what`` names them in the message."""
+    for name, c in (("first", a), ("second", b)):
+        if not isinstance(c, PointCloud):
+            raise InputError(f"{what}: the {name} is not a PointCloud but {type(c).__name__}")
+        if len(c) == 0:
+            raise InputError(f"{what}: the {name} cloud is empty")
+        if not np.all(np.isfinite(c.xyz)):
+            raise InputError(f"{what}: the {name} cloud has non-finite coordinates")
+
+
+MIN_FACE_MM = 3.0
+"""A keyframe whose bulk (the 2-98 percentile box of its points) spans less than this
+diagonally cannot be a face in millimetres: :func:`check_millimetres` refuses it."""
+
+
+def check_millimetres(cloud: PointCloud) -> None:
+    """Refuse a keyframe in metres (or any unit that makes a face a few units across).
+
+    The ``*_mm`` settings (patch radii, landmark windows) assume a face scanned in mm;
+    a face in metres spans ~0.2 units, where they would be read as 200 m. Raises
+    :class:`InputError` with the spans and the fix (scale by 1000: ``facecloud convert
+    --scale 1000``) when the 2-98 percentile box of the points is under
+    :data:`MIN_FACE_MM` across (a real face in mm: 100-300; outliers do not count).
+    """
+    finite = cloud.xyz[np.all(np.isfinite(cloud.xyz), axis=1)]
+    if len(finite) < 2:
+        return
+    lo, hi = np.percentile(finite, [2.0, 98.0], axis=0)
+    span = float(np.linalg.norm(hi - lo))
+    if span < MIN_FACE_MM:
+        raise InputError(
+            f"looks like metres, not millimetres: the points span {span:.3g} units (a face "
+            f"in mm spans 100-300) and lie {median_spacing(finite[:20000]):.3g} apart; "
+            "the *_mm settings assume mm: scale it by 1000 (facecloud convert --scale 1000 "
+            "IN OUT)"
+        )
+
+
+def check_units(
+    a: PointCloud,
+    b: PointCloud,
+    what: str = "source and target",
+    neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] = (None, None),
+) -> None:
+    """Same unit: spacings and extents within a factor 3 (mm vs cm differ by 10)."""
+    sa = median_spacing(a.xyz, neighbours=neighbours[0])
+    sb = median_spacing(b.xyz, neighbours=neighbours[1])
+    ea = np.linalg.norm(np.ptp(a.xyz, axis=0))
+    eb = np.linalg.norm(np.ptp(b.xyz, axis=0))
+    ratio = max(ea, eb) / max(min(ea, eb), 1e-300)
+    if ratio > 3.0 or max(sa, sb) / max(min(sa, sb), 1e-300) > 5.0:
+        raise InputError(
+            f"{what} look like different units: extents {ea:.4g} vs {eb:.4g}, "
+            f"spacings {sa:.4g} vs {sb:.4g} (expected the same unit, e.g. both mm)"
+        )
+
+
+def check_times(times: ArrayLike, K: int) -> NDArray[np.float64]:
+    """The frame times (n,) float64 of a morph of ``K`` keyframes, each in ``[0, K - 1]``."""
+    if K < 2:
+        raise InputError(f"morph needs at least 2 keyframes, got {K}")
+    times = np.atleast_1d(np.asarray(times, dtype=np.float64))
+    if times.size == 0:
+        raise InputError("no frame times given")
+    if not np.all(np.isfinite(times)) or times.min() < 0 or times.max() > K - 1:
+        raise InputError(
+            f"frame times must lie in [0, {K - 1}] for {K} keyframes, got {times.min()}..{times.max()}"
+        )
+    return times
