@@ -98,8 +98,8 @@ def test_render_of_a_folder_replays_every_point(animation, tmp_path):
     import imageio.v3 as iio
 
     from facecloud.config import RenderConfig
+    from facecloud.io.morph_folder import read_animation
     from facecloud.render import render_files
-    from facecloud.render.viewer import read_animation
 
     times = frame_times(3, 5)
     frames = [animation.frame(float(t)) for t in times]

@@ -146,8 +146,8 @@ def _rigid(rotvec, t) -> np.ndarray:
 def test_segment_follows_the_torsos_rigid_path(rng):
     """Points whose increments are only the torso's relative motion D (torso share 1) travel
     along D(u), not the straight chord; share 0 stays linear; the ends are unchanged."""
-    from facecloud.interpolation import Articulation, Segment
     from facecloud.registration import interpolate_rigid
+    from facecloud.segment import Articulation, Segment
 
     D = _rigid([0.0, 0.0, 0.6], [5.0, -2.0, 1.0])  # 34 deg
     x = rng.normal(0.0, 100.0, (50, 3))  # source rows
@@ -191,8 +191,9 @@ def test_an_articulated_morph_replays_from_its_folder(tmp_path):
     """07RI3W42UF front -> up: the segment carries the torso's motion; the morph folder's
     segments.npz gives the same frames back, and the viewer's pieces follow the path."""
     from facecloud.io import write_morph
+    from facecloud.io.morph_folder import read_animation
     from facecloud.pipeline import animate
-    from facecloud.render.viewer import ARTICULATED_PIECES, pieces_of_animation, read_animation
+    from facecloud.render.viewer import ARTICULATED_PIECES, pieces_of_animation
 
     d = need(DATA / "rap3df" / "subject_07RI3W42UF")
     clouds = [read(d / f"{c}_depth.png") for c in ("front", "up")]

@@ -8,7 +8,7 @@ Per keyframe pair (source ``P``, target ``Q``)::
     no blanks     target points no source point reaches     facecloud.local.blanks.target_only
                   (the cross-fade: every target point, moving  facecloud.local.blanks.backward
                   backward along its own motion)
-    segment       stage 6: eq. 2 increments + rigid motion  facecloud.interpolation.Segment
+    segment       stage 6: eq. 2 increments + rigid motion  facecloud.segment.Segment
 
 A frame at local time ``u`` in [0, 1] is ``T(u) (P + u D)`` where ``T(u)`` is
 the rigid motion interpolated from identity to ``T_target_source`` and ``D``
@@ -37,10 +37,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from facecloud import registration
 from facecloud.checks import check_millimetres, check_pair, check_times, check_units
-from facecloud.cloud import Camera, PointCloud, as_rng, median_spacing, surfel_radii
+from facecloud.cloud import PointCloud, as_rng, median_spacing, surfel_radii
 from facecloud.config import Config, RegistrationConfig
 from facecloud.errors import AlignmentError, DegenerateError, FaceCloudError, InputError, about
-from facecloud.interpolation import Articulation, Segment
 from facecloud.local import local_motion
 from facecloud.local.blanks import backward, target_only, vanishing
 from facecloud.local.colour import ColourLandmarks
@@ -59,6 +58,15 @@ from facecloud.preprocess import preprocess
 from facecloud.preprocess.denoise import planes
 from facecloud.registration.head import HeadAndTorso, head_and_torso
 from facecloud.registration.result import colour_distance, seen_fitness, unreliable
+from facecloud.results import (
+    SHOWN,
+    Animation,
+    MatchResult,
+    frame_times,
+    segments_for,
+    shown_points,
+)
+from facecloud.segment import Articulation, Segment
 
 __all__ = [
     "SHOWN",
@@ -85,30 +93,6 @@ __all__ = [
 ]
 
 Progress = Callable[[int, int], object]
-
-SHOWN = 0.02
-"""A frame file (:meth:`Animation.frame_file`) holds the points shown at least this much
-(opacity): below it a point adds under 5 of 255 levels wherever it is drawn."""
-
-
-@dataclass(frozen=True)
-class MatchResult:
-    """Where every kept source point lands on the target.
-
-    kept : (n_source,) bool
-        Source points (in the input's order) that survived preprocessing.
-    target_xyz : (n_kept, 3) float64
-        Where each kept source point lands, in the TARGET's frame.
-    weight : (n_kept,) float64 in [0, 1]
-        Confidence of the correspondence (1 = mutual match).
-    T_target_source : (4, 4) float64
-        The global face motion (rigid), source -> target frame.
-    """
-
-    kept: NDArray[np.bool_]
-    target_xyz: NDArray[np.float64]
-    weight: NDArray[np.float64]
-    T_target_source: NDArray[np.float64]
 
 
 @dataclass(frozen=True)
@@ -341,7 +325,7 @@ def segment(
     force: bool = False,
     what: str = "source and target",
 ) -> Segment:
-    """One keyframe pair, prepared clouds (normals present) -> a :class:`~facecloud.interpolation.Segment`.
+    """One keyframe pair, prepared clouds (normals present) -> a :class:`~facecloud.segment.Segment`.
 
     ``T_target_source``: the global motion, aligned here when not given.
     ``landmarks``: (source's, target's), each in its own cloud's frame: from a
@@ -426,7 +410,7 @@ def segment(
 
 
 def _articulation(motion: HeadAndTorso, extra) -> Articulation:
-    """The segment's :class:`~facecloud.interpolation.Articulation`: the torso's motion
+    """The segment's :class:`~facecloud.segment.Articulation`: the torso's motion
     relative to the head's and the torso share of the source's points, then of ``extra``'s
     (the joined target points)."""
     D = np.linalg.inv(motion.head.T_target_source) @ motion.torso.T_target_source
@@ -483,94 +467,6 @@ def match(
         weight=np.clip(fwd.weight, 0.0, 1.0),
         T_target_source=T,
     )
-
-
-@dataclass(frozen=True)
-class Animation:
-    """The segments between consecutive keyframes; :meth:`frame` makes the cloud at any time.
-
-    ``segments[s]`` joins keyframes ``s`` and ``s + 1`` (None where it was not
-    computed); ``T_keyframe0[s]`` (4, 4) maps keyframe ``s``'s head frame into
-    keyframe 0's (used with ``stabilize``). ``camera``: keyframe 0's sensor, in
-    the frames' frame (keyframe 0's; every frame carries it, so a frame is seen
-    from where its scans were), or None.
-    """
-
-    segments: tuple[Segment | None, ...]
-    T_keyframe0: tuple[NDArray[np.float64], ...]
-    stabilize: bool = False
-    camera: Camera | None = None
-
-    @property
-    def n_keyframes(self) -> int:
-        return len(self.segments) + 1
-
-    def frame(self, t: float) -> PointCloud:
-        """The cloud at time ``t`` in [0, K-1]: segment ``min(floor(t), K-2)`` at ``u = t - s``.
-
-        Every point of the segment, in the segment's order, with its ``opacity`` when
-        the frames fade: what the renderer and the viewer show (see :meth:`frame_file`
-        for what a frame file holds)."""
-        s, seg = self._segment_at(t)
-        cloud = seg.frame(float(t - s), stabilize=self.stabilize)
-        if self.stabilize and s > 0:
-            cloud = cloud.transform(self.T_keyframe0[s])
-        return cloud if self.camera is None else cloud.replace(camera=self.camera)
-
-    def frame_file(self, t: float, frame: PointCloud | None = None) -> PointCloud:
-        """The frame at ``t`` as it stands alone in a file: only the points it shows.
-
-        ``frame``: :meth:`frame` at ``t`` when already made. The points whose file
-        opacity (:meth:`~facecloud.interpolation.Segment.shown`: one scan per place,
-        each keyframe time exactly that prepared keyframe's points) is at least
-        :data:`SHOWN`, with it as ``opacity`` (float32) and, when the frame has
-        colours, as ``alpha`` (uint8, 0-255; the first attribute, so that a PLY
-        holds it next to red, green, blue), then the frame's other attributes
-        (``radius``). A frame that does not fade is returned as it is.
-        """
-        s, seg = self._segment_at(t)
-        cloud = self.frame(t) if frame is None else frame
-        shown = seg.shown(float(t - s))
-        if shown is None:
-            return cloud
-        if len(shown) != len(cloud):
-            raise InputError(
-                f"frame_file: the frame at t = {t} has {len(cloud)} points, its segment {len(shown)}"
-            )
-        return shown_points(cloud, shown)
-
-    def _segment_at(self, t: float) -> tuple[int, Segment]:
-        """The segment ``s = min(floor(t), K-2)`` of time ``t``, checked."""
-        K = self.n_keyframes
-        if not (np.isfinite(t) and 0.0 <= t <= K - 1):
-            raise InputError(f"frame time must lie in [0, {K - 1}] for {K} keyframes, got {t}")
-        s = min(int(np.floor(t)), K - 2)
-        seg = self.segments[s]
-        if seg is None:
-            raise InputError(f"segment {s} (keyframes {s} and {s + 1}) was not computed")
-        return s, seg
-
-
-def shown_points(cloud: PointCloud, opacity: ArrayLike) -> PointCloud:
-    """``cloud`` as it stands alone in a file: the points whose ``opacity`` (n,) is at least
-    :data:`SHOWN`, with it as ``opacity`` (float32) and, when the cloud has colours, as
-    ``alpha`` (uint8, 0-255; the first attribute, so that a PLY holds it next to red, green,
-    blue), then the cloud's other attributes (``radius``). Raises
-    :class:`~facecloud.errors.InputError` when ``opacity`` is not one value per point."""
-    opacity = np.asarray(opacity)  # compared in its own dtype (float32 for a segment)
-    if opacity.shape != (len(cloud),):
-        raise InputError(f"shown_points: {len(cloud)} points, {opacity.shape} opacities")
-    keep = np.flatnonzero(opacity >= SHOWN)
-    kept = cloud.select(keep)
-    shown = opacity[keep].astype(np.float32)
-    shown.flags.writeable = False
-    head = {"opacity": shown}
-    if kept.colors is not None:
-        alpha = np.rint(shown * 255.0).astype(np.uint8)
-        alpha.flags.writeable = False
-        head = {"alpha": alpha, **head}
-    rest = {k: v for k, v in kept.attributes.items() if k not in ("alpha", "opacity")}
-    return kept.replace(attributes={**head, **rest})
 
 
 def animate(
@@ -661,33 +557,6 @@ def morph(
         if progress:
             progress(len(needed) + i + 1, total)
     return frames
-
-
-def segments_for(times: ArrayLike, n_keyframes: int) -> list[int]:
-    """The segments (keyframe pairs ``s``, ``s + 1``) that frames at ``times`` need, sorted.
-
-    Raises :class:`~facecloud.errors.InputError` when there are fewer than 2
-    keyframes, no times, or a time outside [0, K-1] (K = ``n_keyframes``).
-    """
-    t = check_times(times, n_keyframes)
-    return sorted(set(np.minimum(np.floor(t).astype(int), n_keyframes - 2).tolist()))
-
-
-def frame_times(n_keyframes: int, n_frames: int) -> NDArray[np.float64]:
-    """``n_frames`` times over [0, K-1] (K = ``n_keyframes``) that include every keyframe time.
-
-    The ``n_frames - 1`` intervals are shared out over the ``K - 1`` segments as
-    evenly as they go (the earlier segments get one more when they do not divide
-    evenly); within a segment the times are evenly spaced. Raises
-    :class:`InputError` when ``n_frames < max(2, K)``.
-    """
-    K = int(n_keyframes)
-    if n_frames < max(2, K):
-        raise InputError(f"need at least {max(2, K)} frames for {K} keyframes, got {n_frames}")
-    per, extra = divmod(n_frames - 1, K - 1)
-    counts = [per + (s < extra) for s in range(K - 1)]
-    times = [np.linspace(s, s + 1.0, n + 1)[:-1] for s, n in enumerate(counts)]
-    return np.concatenate([*times, [K - 1.0]])
 
 
 # -- checks and helpers ---------------------------------------------------------------

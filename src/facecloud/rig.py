@@ -18,7 +18,7 @@ of the neutral surface around it. Opacity follows the morph's fades with
 surface there (``[morph] fade_spacings``) is at ``clip((1 - w_k) / f, 0, 1)``
 (the smallest over such k). So a one-hot weight ``w_k = u`` in [0, 1] gives
 exactly the stabilised morph frame of the pair (neutral, ``Q_k``) at ``u`` made
-with ``[morph] crossfade = false`` (:meth:`facecloud.interpolation.Segment.frame`).
+with ``[morph] crossfade = false`` (:meth:`facecloud.segment.Segment.frame`).
 
 Weights may lie outside [0, 1] (exaggerate, invert) up to ``|w| <= MAX_WEIGHT``;
 mixes that sum past 1 are allowed.

@@ -107,7 +107,8 @@ def morph_to_folder(
     import numpy as np
 
     from facecloud.io import read, write_morph
-    from facecloud.pipeline import animate, frame_times, segments_for
+    from facecloud.pipeline import animate
+    from facecloud.results import frame_times, segments_for
 
     clock = time.perf_counter()
     clouds = [read(p) for p in keyframes]
@@ -420,8 +421,8 @@ def _viewer(name: str, folder: Path, cfg: Any) -> None:
     """``viewer.html`` of the frames in ``folder``, as ``facecloud view DIR/<name>/`` writes it:
     every point of the morph (``segments.npz``), or with ``[morph] all_points`` the frame files."""
     from facecloud.io import read
+    from facecloud.io.morph_folder import read_animation
     from facecloud.render import read_sequence, write_viewer
-    from facecloud.render.viewer import read_animation
 
     frames = read_sequence([folder])
     animation = read_animation(folder)

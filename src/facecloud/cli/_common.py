@@ -226,6 +226,6 @@ def parse_frame_times(n_keyframes: int, frames: int | None = None, at: str | Non
             raise InputError(f"--at must be comma-separated numbers, got {at!r}") from None
     if frames < 2:
         raise InputError(f"--frames must be at least 2, got {frames}")
-    from facecloud.pipeline import frame_times
+    from facecloud.results import frame_times
 
     return frame_times(n_keyframes, frames)

@@ -224,7 +224,8 @@ def morph_cmd(
     """
     from facecloud.io import read
     from facecloud.io.outputs import check_frame_folder
-    from facecloud.pipeline import animate, segments_for
+    from facecloud.pipeline import animate
+    from facecloud.results import segments_for
 
     started = time.perf_counter()
     renders = _render_paths(render, out)
@@ -300,7 +301,7 @@ def _check_disk_space(animation, times, folder: Path, out: Path, all_points: boo
 
     from facecloud.errors import OutputError
     from facecloud.io import write
-    from facecloud.pipeline import shown_points
+    from facecloud.results import shown_points
 
     K = animation.n_keyframes
     segment = np.minimum(np.floor(times), K - 2).astype(np.int64)

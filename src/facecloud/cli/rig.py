@@ -175,7 +175,7 @@ def blend_cmd(
       facecloud blend neutral.ply smile.ply --weights 1.3 --out big_smile.ply --render big.png
     """
     from facecloud.io import write
-    from facecloud.pipeline import SHOWN, shown_points
+    from facecloud.results import SHOWN, shown_points
     from facecloud.rig import Rig, is_rig_file, parse_weights
 
     started = time.perf_counter()
@@ -258,7 +258,7 @@ def animate_cmd(
     import contextlib
 
     from facecloud.io.outputs import FrameWriter, check_frame_folder
-    from facecloud.pipeline import shown_points
+    from facecloud.results import shown_points
     from facecloud.rig import Rig, read_track
 
     started = time.perf_counter()

@@ -7,7 +7,8 @@ or XYZ; ``read_range_image`` / ``from_depth`` backproject depth images and
 read triangle meshes (vertices and triangles, not clouds);
 ``describe`` summarises a cloud for ``facecloud info``; ``write_match``,
 ``write_frames`` and ``write_morph`` (an animation's frames, as they are made) write
-the pipeline's results. Every problem with an
+the pipeline's results, and :func:`facecloud.io.morph_folder.read_animation` reads a
+morph folder back (imported on use: it needs the motion stages). Every problem with an
 input raises :class:`~facecloud.errors.InputError` (``FormatError`` for
 corrupt or lying files) with a message that names the file.
 """

@@ -9,7 +9,7 @@ writer was given the animation, ``motion.json`` (each segment's rigid motion,
 what :func:`facecloud.render.write_viewer` needs to interpolate any ``t``) and,
 when the frames fade, ``opacity.npz`` (each segment's opacity ramps).
 
-Frame files of an animation stand alone (:meth:`~facecloud.pipeline.Animation.frame_file`:
+Frame files of an animation stand alone (:meth:`~facecloud.results.Animation.frame_file`:
 the points each frame shows, partly shown ones with ``alpha`` and ``opacity``); the
 full point set the viewer and ``render`` replay is then ``segments.npz``
 (:func:`segment_record`). With ``all_points`` the frame files hold every point
@@ -50,7 +50,7 @@ from facecloud.io._common import dangling
 from facecloud.io.formats import write
 
 if TYPE_CHECKING:
-    from facecloud.pipeline import Animation, MatchResult
+    from facecloud.results import Animation, MatchResult
 
 __all__ = [
     "FrameWriter",
@@ -200,7 +200,7 @@ class FrameWriter:
         refused without it).
     motion : Animation, optional
         Each frame written (``motion.frame(t)``) goes to its file as
-        :meth:`~facecloud.pipeline.Animation.frame_file` makes it (the points it shows);
+        :meth:`~facecloud.results.Animation.frame_file` makes it (the points it shows);
         ``motion.json``, ``opacity.npz`` (when frames fade) and ``segments.npz`` (the full
         point set) are written at the end.
     workers : int
@@ -306,7 +306,7 @@ class FrameWriter:
         ----------
         cloud : PointCloud
             The frame (with ``motion``, every point: its file holds what
-            :meth:`~facecloud.pipeline.Animation.frame_file` keeps, unless ``all_points``).
+            :meth:`~facecloud.results.Animation.frame_file` keeps, unless ``all_points``).
         t : float
             Its time, recorded in ``frames.json``.
 
@@ -507,15 +507,15 @@ def segment_record(animation: Animation) -> dict[str, NDArray]:
     Returns
     -------
     dict of str -> array
-        Per segment ``s``, the :class:`~facecloud.interpolation.Segment`'s arrays as
+        Per segment ``s``, the :class:`~facecloud.segment.Segment`'s arrays as
         ``s{s}_<field>``: ``xyz0``, ``d_xyz`` (m, 3) float64 and, when present, the file
         ramps ``shown0``, ``d_shown`` (m,) float64; ``normals0``, ``d_normals`` and, when
         present, ``colors0``, ``d_colors`` (m, 3) float32, ``weight`` and, when present,
         ``radius`` (m,) float32; ``n_source`` () int64; with an articulation
-        (:class:`~facecloud.interpolation.Articulation`) ``D`` (4, 4) and ``torso`` (m,)
+        (:class:`~facecloud.segment.Articulation`) ``D`` (4, 4) and ``torso`` (m,)
         float64. With ``motion.json`` and
         ``opacity.npz`` it gives back every frame
-        (:func:`facecloud.render.viewer.read_animation`).
+        (:func:`facecloud.io.morph_folder.read_animation`).
     """
     out: dict[str, NDArray] = {}
     exact = ("xyz0", "d_xyz", "shown0", "d_shown")
@@ -669,7 +669,7 @@ def write_morph(
     ----------
     animation : Animation
         The morph (:func:`facecloud.pipeline.animate`); frame ``i`` is
-        ``animation.frame(times[i])``, its file :meth:`~facecloud.pipeline.Animation.frame_file`
+        ``animation.frame(times[i])``, its file :meth:`~facecloud.results.Animation.frame_file`
         (``all_points``: the frame as made).
     times : (n,) float
         Frame times in ``[0, K - 1]``, in the order the files are numbered.
@@ -680,7 +680,7 @@ def write_morph(
     sinks : callable, optional
         Called once with :attr:`FrameWriter.folder` before the first frame; returns the
         objects each frame is also given to, in time order, by ``sink.append(cloud)``
-        (every point, as :meth:`~facecloud.pipeline.Animation.frame` makes it). Sinks
+        (every point, as :meth:`~facecloud.results.Animation.frame` makes it). Sinks
         that are context managers (:class:`facecloud.render.AnimationWriter`) are entered
         there and exited before the folder is published, so a file one writes into the
         folder arrives with the frames. An error raised by ``sinks`` or a sink leaves

@@ -11,7 +11,7 @@ points fade out: those whose landing at t=1 has no target surface nearby
 only that keyframe's surface. With the cross-fade every target point joins
 (:func:`backward`), moving backward along its own motion onto the source (the
 points the source's surface hides wait in place), and
-:meth:`facecloud.interpolation.Segment.join` swaps the two scans place by place.
+:meth:`facecloud.segment.Segment.join` swaps the two scans place by place.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ motion (:func:`facecloud.local.motion.both_ways`, :func:`facecloud.local.blanks.
 and they swap place by place: :func:`swap` gives every point its swap time from one
 smooth field (:func:`swap_field`, value noise of :func:`swap_times`), in the frame of the
 keyframe whose points come first by :func:`digest`, so that B -> A swaps each place at
-``1 -`` the time A -> B does; :meth:`facecloud.interpolation.Segment.join` turns the times
+``1 -`` the time A -> B does; :meth:`facecloud.segment.Segment.join` turns the times
 into opacity ramps.
 """
 
@@ -71,7 +71,7 @@ def digest(cloud: PointCloud) -> bytes:
 
 def swap(source, target, T, landed, extra, spacing, blank_spacings, forward):
     """The cross-fade's swap times of the source points and of ``extra``'s (see
-    :meth:`facecloud.interpolation.Segment.join`): one smooth field in the frame of the keyframe whose
+    :meth:`facecloud.segment.Segment.join`): one smooth field in the frame of the keyframe whose
     points come first by digest (``forward``: the source's), so that B -> A
     swaps each place at ``1 -`` the time A -> B does. A source point with no
     joined target point within ``blank_spacings`` of its landing has no one to

@@ -592,11 +592,11 @@ def _frame_sources(
     inputs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
 ) -> list[Callable[[], PointCloud]]:
     """One loader per frame of :func:`read_sequence`, in order: a morph folder's frames with
-    every point (from its ``segments.npz``, :func:`~facecloud.render.viewer.read_animation`,
+    every point (from its ``segments.npz``, :func:`~facecloud.io.morph_folder.read_animation`,
     when it has one: what its frame files were made from; colours in the files' 8 bits),
     any other frame read from its file."""
     from facecloud.io import read
-    from facecloud.render.viewer import read_animation
+    from facecloud.io.morph_folder import read_animation
 
     items = [inputs] if isinstance(inputs, str | os.PathLike) else list(inputs)
     animations = {Path(i): read_animation(i) for i in items if Path(i).is_dir()}
