@@ -8,11 +8,13 @@ The pipeline, one module per stage, in the order data flows::
     registration  global face motion: point-to-plane ICP, Cholesky (paper eq. 1)
     local         local face motion: landmarks, face partition, correct corresponding points
     interpolation RBF-weighted morph of position, normal, colour (paper eq. 2, 3)
+    segment       the frames between two keyframes: eq. 2 over time, the rigid motion
+    results       what the pipeline returns: a match, an animation (frame at any t)
     render        surfel splatting, animations, HTML viewer
     rig           new expressions as linear mixes of captured ones (beyond the paper)
 
-``pipeline`` composes them with the settings of ``config``; ``cli`` is the ``facecloud``
-command. Beside the pipeline: ``synthetic`` (a procedural face scanned by a simulated
+``pipeline`` composes them with the settings of ``config`` (``checks``: what it refuses
+of its inputs); ``cli`` is the ``facecloud`` command. Beside the pipeline: ``synthetic`` (a procedural face scanned by a simulated
 sensor, with exact truth: tests, benchmarks, ``demo``) and ``batch`` (many morphs on Dask).
 """
 

@@ -3,7 +3,7 @@
 Per keyframe pair (source ``P``, target ``Q``)::
 
     prepare       stage 2-3: preprocess + normals           facecloud.preprocess, facecloud.normals
-    align         stage 4: global face motion (eq. 1)       facecloud.registration.align
+    align         stage 4: global face motion (eq. 1)       facecloud.registration.head
     local motion  stage 5: where each source point lands    facecloud.local.local_motion
     no blanks     target points no source point reaches     facecloud.local.blanks.target_only
                   (the cross-fade: every target point, moving  facecloud.local.blanks.backward
