@@ -217,7 +217,6 @@ def head_and_torso(
         What :func:`~facecloud.registration.align` raises for the head (the whole cloud).
     """
     from facecloud.cloud import as_rng
-    from facecloud.errors import DegenerateError
 
     cfg = config or RegistrationConfig()
     gen = as_rng(rng)
@@ -238,19 +237,39 @@ def head_and_torso(
         res = align(source, whole, cfg, rng=gen, guesses=guesses)
         return HeadAndTorso(res, seen=seen(res, source, whole.tree))
     hs, ht = parts
-    # a head onto a head: the target's head and neck (its weight above 0), so that the
-    # restarts' turns and principal axes are the head's, not the shoulders'
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(target.xyz)
+    head_src = source.select(np.flatnonzero(hs))
+    head = _head(source, target, (ws, wt), cfg, gen, guesses, tree)
+    torso = _torso(source, target, (hs, ht), head, cfg, gen)
+    return HeadAndTorso(head, torso, ws, wt, seen(head, head_src, tree))
+
+
+def _head(
+    source: PointCloud,
+    target: PointCloud,
+    weights: tuple[NDArray[np.float64], NDArray[np.float64]],
+    cfg: RegistrationConfig,
+    gen: np.random.Generator,
+    guesses,
+    tree,
+) -> RegistrationResult:
+    """The source's head onto the target's head and neck (their weight above 0, so that the
+    restarts' turns and principal axes are the head's, not the shoulders'), from head
+    centroid on head centroid; then again from the inverse of the target's head fitted onto
+    the source's (a head that turned far finds its pose from one side and settles on its
+    cheek from the other). The pose with the higher seen fitness wins (``tree``: a
+    ``cKDTree`` of ``target.xyz``)."""
+    from facecloud.errors import DegenerateError
+
+    ws, wt = weights
+    hs, ht = ws >= 0.5, wt >= 0.5
     top = prepare_target(target.select(np.flatnonzero(wt > 0.0)), denoise_k=cfg.denoise_k)
     head_src = source.select(np.flatnonzero(hs))
     init = np.eye(4)
     init[:3, 3] = target.xyz[ht].mean(axis=0) - head_src.xyz.mean(axis=0)
     head = align(head_src, top, cfg, init=init, rng=gen, guesses=guesses)
-    # the other way round too: a head that turned far finds its pose from one side and
-    # settles on its cheek from the other; the inverse of the reverse fit is a start, and
-    # the pose whose points lie on what the target's sensor shows wins
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(target.xyz)
     try:
         head_tgt = target.select(np.flatnonzero(ht))
         top_src = prepare_target(source.select(np.flatnonzero(ws > 0.0)), denoise_k=cfg.denoise_k)
@@ -259,11 +278,28 @@ def head_and_torso(
         back = align(head_tgt, top_src, cfg, init=back_init, rng=gen)
         other = align(head_src, top, cfg, init=np.linalg.inv(back.T_target_source), rng=gen)
     except DegenerateError:
-        other = None
-    if other is not None and seen_fitness(other, head_src, target, cfg, tree) > seen_fitness(
+        return head
+    if seen_fitness(other, head_src, target, cfg, tree) > seen_fitness(
         head, head_src, target, cfg, tree
     ):
-        head = other
+        return other
+    return head
+
+
+def _torso(
+    source: PointCloud,
+    target: PointCloud,
+    heads: tuple[NDArray[np.bool_], NDArray[np.bool_]],
+    head: RegistrationResult,
+    cfg: RegistrationConfig,
+    gen: np.random.Generator,
+) -> RegistrationResult | None:
+    """The source's torso onto the target's (``heads``: each scan's head points), first from
+    the identity (a torso the sensor saw in one place), then from ``head``'s motion (a sensor
+    that moved); None when the torso leaves a motion free (a flat shirt) or fits unreliably."""
+    from facecloud.errors import DegenerateError
+
+    hs, ht = heads
     try:
         torso = align(
             source.select(np.flatnonzero(~hs)),
@@ -273,8 +309,6 @@ def head_and_torso(
             rng=gen,
             guesses=(head.T_target_source,),
         )
-    except DegenerateError:  # a torso that leaves a motion free (a flat shirt): with the head
-        torso = None
-    if torso is not None and unreliable(torso, cfg) is not None:
-        torso = None
-    return HeadAndTorso(head, torso, ws, wt, seen(head, head_src, tree))
+    except DegenerateError:
+        return None
+    return None if unreliable(torso, cfg) is not None else torso
