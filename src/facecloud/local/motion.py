@@ -99,24 +99,49 @@ def local_motion(
 ) -> tuple[LocalMap, NDArray[np.float64]]:
     """The local motion of ``src`` onto ``tgt`` (same frame, the rigid motion removed).
 
-    ``match``: the method and its settings; ``detection``: landmark detection;
-    ``interpolation``: eq. 3's width ``h`` and eq. 2's ``weights``.
-    ``landmarks``: from a file (source's, target's: name -> (3,) in this
-    frame), missing names detected. ``neighbours``: the normals stage's k-NN
-    graphs (source's, target's; the point itself first), reused. ``starts``: the
-    source's and the target's points (same orders, this frame) where the global motion
-    puts them when it is not one rigid motion, or None
-    (:meth:`facecloud.registration.head.HeadAndTorso.starts`); the searches start there,
-    the increments stay relative to ``src`` (and ``tgt``).
-
     With ``match.symmetric`` (beyond the paper) the motion is estimated both
     ways and each source point's guess is :func:`fuse`'s mean of the forward
     landing and the inverse of the backward motion, from which the correct
     corresponding points are searched once more.
 
-    Returns the eq. 2 increments (with the configured weights) and where every
-    source point is at t=1 with normalised weights (n, 3).
-    Raises :class:`~facecloud.errors.InputError` for an unknown method.
+    Parameters
+    ----------
+    src, tgt : PointCloud
+        The source (n points) and the target (m points), with normals, both in the
+        source's head frame, same unit (mm for the shipped scanners).
+    match : MatchConfig
+        The method (:data:`METHODS`) and its settings; ``match.smooth`` sweeps of
+        :func:`~facecloud.local.field.smooth_field` between the searches.
+    detection : LandmarkConfig
+        Landmark detection (for the face partition's constraints).
+    interpolation : MorphConfig
+        Eq. 3's width ``h`` (0 = from the data) and eq. 2's ``weights``.
+    rng : numpy.random.Generator, int or None
+        Randomness of the method's guess (:func:`facecloud.cloud.as_rng`).
+    landmarks : (dict, dict), optional
+        From a file: the source's and the target's ``name -> (3,) float64`` in this
+        frame; names missing from them are detected.
+    neighbours : ((n, k) intp or None, (m, k) intp or None), optional
+        The normals stage's k-NN graphs of the source and the target (the point
+        itself first, ascending), reused instead of searched.
+    starts : (PointCloud or None, PointCloud or None)
+        The source's and the target's points (same orders, this frame) where the
+        global motion puts them when it is not one rigid motion
+        (:meth:`facecloud.registration.head.HeadAndTorso.starts`), or None; the
+        searches start there, the increments stay relative to ``src`` (and ``tgt``).
+
+    Returns
+    -------
+    LocalMap
+        The eq. 2 increments of ``src`` at t=1 (with ``interpolation.weights``) and
+        their confidences.
+    (n, 3) float64
+        Where every source point is at t=1 with normalised weights (this frame).
+
+    Raises
+    ------
+    InputError
+        ``match.method`` is not in :data:`METHODS`.
     """
     _check_method(match)
     if not match.symmetric:
@@ -151,15 +176,31 @@ def both_ways(
 ) -> tuple[tuple[LocalMap, NDArray[np.float64]], tuple[LocalMap, NDArray[np.float64]]]:
     """The local motion of ``src`` onto ``tgt`` and that of ``tgt`` onto ``src``.
 
-    Arguments as for :func:`local_motion`; ``indexes``: k-d tree indexes of
-    ``src.xyz`` and ``tgt.xyz``, built when not given; ``starts`` as for
-    :func:`local_motion`. Returns ``((forward, landed),
-    (backward, back))``: the increments and landings (n, 3) of the source's
-    points and those (m, 3) of the target's. With ``match.symmetric`` (beyond
-    the paper) each is :func:`fuse`'s mean of its own estimate and the inverse
-    of the other, from which the correct corresponding points are searched
-    once more: one motion, seen from either end.
-    Raises :class:`~facecloud.errors.InputError` for an unknown method.
+    With ``match.symmetric`` (beyond the paper) each is :func:`fuse`'s mean of its
+    own estimate and the inverse of the other, from which the correct corresponding
+    points are searched once more: one motion, seen from either end. The two
+    directions run in two threads, one after the other above
+    :data:`ONE_WAY_AT_A_TIME` points (the same results either way).
+
+    Parameters
+    ----------
+    src, tgt, match, detection, interpolation, rng, landmarks, neighbours, starts
+        As for :func:`local_motion` (``landmarks``, ``neighbours`` and ``starts``
+        ordered source's, target's; the backward direction swaps them).
+    indexes : (KDTreeIndex, KDTreeIndex), optional
+        K-d tree indexes of ``src.xyz`` and ``tgt.xyz``; built when not given.
+
+    Returns
+    -------
+    ((LocalMap, (n, 3) float64), (LocalMap, (m, 3) float64))
+        ``((forward, landed), (backward, back))``: the increments of the source's
+        points toward the target and where they are at t=1, then those of the
+        target's points toward the source (all in this frame).
+
+    Raises
+    ------
+    InputError
+        ``match.method`` is not in :data:`METHODS`.
     """
     _check_method(match)
     args = (src, tgt, match, detection, interpolation, rng, landmarks, neighbours, indexes)
@@ -243,16 +284,38 @@ def fuse(
     spacing: float,
     reach_spacings: float = 2.0,
 ) -> NDArray[np.float64]:
-    """The forward landing averaged with the inverse of the backward motion (n, 3).
+    """The forward landing averaged with the inverse of the backward motion.
 
-    ``source_xyz`` (n, 3) lands at ``landed`` (n, 3) with confidence ``weight``
-    (n,); the target's points ``target_xyz`` (m, 3) land on the source's
-    surface at ``back`` (m, 3) with ``back_weight`` (m,). At a source point the
-    inverse of the backward motion is the inverse-distance mean of
-    ``target_xyz - back`` over the 8 backward landings nearest to it (their
-    confidence too); the two estimates are averaged, weighted by confidence.
-    Where no backward landing lies within ``reach_spacings * spacing`` (skin
-    only the source shows) the forward landing stays.
+    At a source point the inverse of the backward motion is the inverse-distance
+    mean of ``target_xyz - back`` over the 8 backward landings nearest to it (their
+    confidence too); the two estimates are averaged, weighted by confidence (each
+    clipped to ``[1e-3, 1]``). Where no backward landing lies within
+    ``reach_spacings * spacing`` (skin only the source shows) the forward landing
+    stays. All points in one frame, one unit.
+
+    Parameters
+    ----------
+    source_xyz : (n, 3) float64
+        The source's points.
+    landed : (n, 3) float64
+        Where they land on the target (the forward motion at t=1).
+    weight : (n,) float64
+        The forward confidences, in [0, 1].
+    target_xyz : (m, 3) float64
+        The target's points.
+    back : (m, 3) float64
+        Where they land on the source's surface (the backward motion at t=1).
+    back_weight : (m,) float64
+        The backward confidences, in [0, 1].
+    spacing : float
+        The unit of ``reach_spacings`` (the source's median spacing).
+    reach_spacings : float
+        How near a backward landing must be to count, in spacings.
+
+    Returns
+    -------
+    (n, 3) float64
+        The fused landing of every source point.
     """
     k = min(8, len(back))
     dist, j = cKDTree(back).query(source_xyz, k=k, workers=-1)
