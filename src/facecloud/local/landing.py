@@ -33,10 +33,19 @@ __all__ = ["LocalMap", "land_on_surface", "local_map", "surface_behind"]
 class LocalMap:
     """Eq. 2 at t=1 for every point of one cloud toward another (same frame).
 
-    d_xyz, d_normals : (n, 3) increments of position and normal (the frame at
-        ``u`` adds ``u`` times them); d_colors : (n, 3) or None (RGB in [0, 1]).
-    weight : (n,) confidence in [0, 1] (the correspondence's, times how well the
-        matched target normal faces the same way).
+    Attributes
+    ----------
+    d_xyz : (n, 3) float64
+        Increments of position (the cloud's unit; the frame at ``u`` adds ``u``
+        times them).
+    d_normals : (n, 3) float64
+        Increments of the unit normals (likewise).
+    d_colors : (n, 3) float64 or None
+        Increments of RGB in [0, 1]; None when either cloud has no colour.
+    weight : (n,) float64
+        Confidence in [0, 1]: the correspondence's
+        (:attr:`~facecloud.local.correct.Correspondences.confidence`), times how well
+        the matched target normal faces the same way (clipped dot product).
     """
 
     d_xyz: NDArray[np.float64]
@@ -60,17 +69,52 @@ def local_map(
 ) -> LocalMap:
     """Correct corresponding points + RBF weights -> the eq. 2 increments of ``src`` toward ``tgt``.
 
-    Both clouds in the same frame with normals. ``h`` and ``weights``: eq. 3's
-    width (0 = from the data) and eq. 2's weighting (:func:`facecloud.interpolation.rbf_weights`).
-    ``guess`` (n, 3): where each source point should land tangentially (its
-    normal offset is snapped to the target's tangent plane). ``deformed``: the
-    source after a non-rigid deformation (same points): correspondences are
-    searched from it and it is the guess. ``labels`` (source, target):
-    correspondences only within equal labels (face partition). ``spacing``:
-    the unit of the thresholds (default the source's median spacing).
-    ``target_index`` (a k-d tree of ``tgt.xyz``) and ``target_neighbours``
-    (its k-NN graph, the point itself first) are built or searched here when
-    not given.
+    Without ``guess`` and ``deformed`` a mutual match (step 3) lands where the source
+    point projects onto the target's tangent plane, a step-4 match on the weighted
+    mean of its ``Q_ij``. Colour enters eq. 3's features only when both clouds have it.
+
+    Parameters
+    ----------
+    src, tgt : PointCloud
+        The source (n points) and the target (m points), with normals, in the same
+        frame and unit.
+    config : MatchConfig
+        The correspondence settings (``k``, ``eps1_spacings``, ``eps2_spacings``,
+        ``search``) and the landing's (``landing_eps_spacings``, ``gap_spacings``,
+        ``hole_far_spacings``).
+    h : float
+        Eq. 3's width; 0 = from the data (:func:`facecloud.interpolation.rbf_weights`).
+    weights : "normalized" | "printed"
+        Eq. 2's weighting (:func:`facecloud.interpolation.rbf_weights`).
+    guess : (n, 3) float64, optional
+        Where each source point should land tangentially (its normal offset is
+        snapped to the target's tangent plane); ignored when ``deformed`` is given.
+    deformed : PointCloud, optional
+        The source after a non-rigid deformation (same points, same order):
+        correspondences are searched from it, its normals are eq. 3's features and
+        its points are the guess.
+    labels : ((n,) int64, (m,) int64), optional
+        Face-partition labels of the source and the target: correspondences only
+        within equal labels.
+    spacing : float, optional
+        The unit of the thresholds; default the source's median spacing (the
+        target's when the source has fewer than 2 points).
+    target_index : KDTreeIndex, optional
+        A k-d tree of ``tgt.xyz``; built when not given.
+    target_neighbours : (m, >= k) intp, optional
+        The target's k-NN graph (the point itself first, ascending); searched when
+        not given.
+
+    Returns
+    -------
+    LocalMap
+        The increments of every source point (n rows) and their confidences.
+
+    Raises
+    ------
+    InputError
+        No source point, fewer than 2 target points, or ``target_neighbours`` whose
+        rows are not the target's (:func:`~facecloud.local.correct.correct_correspondences`).
     """
     if spacing is None:
         spacing = median_spacing(src.xyz if len(src) >= 2 else tgt.xyz)
@@ -173,17 +217,39 @@ def surface_behind(
     toward: bool = False,
     gap: NDArray[np.float64] | None = None,
 ) -> NDArray[np.bool_]:
-    """(n,) True where the cloud in ``tree`` has surface behind ``xyz``, up to ``depth_spacings``.
+    """True where the cloud in ``tree`` has surface behind ``xyz``, up to ``depth_spacings``.
 
     Behind = away from ``viewpoint`` along the viewing ray when the sensor is
     known, else along ``-normals``; probed every 2 spacings, a hit within 1.5
     spacings of a probe. Over an opening (a mouth whose inside the scan sees)
     there is surface behind; over a hole of missing data there is not.
-    ``gap`` (n,): how far each point is from the cloud. A point over the middle
-    of a wide gap looks through it with a wider beam (half the gap), starting
-    twice the gap behind, so that the rim of a plain hole is not taken for
-    surface behind: a mouth's inside trimmed at its depth steps (a ring of no
-    data between the lips and the cavity) is still seen through the gap.
+    A point over the middle of a wide gap looks through it with a wider beam (half
+    the gap), starting twice the gap behind, so that the rim of a plain hole is not
+    taken for surface behind: a mouth's inside trimmed at its depth steps (a ring of
+    no data between the lips and the cavity) is still seen through the gap.
+
+    Parameters
+    ----------
+    xyz : (n, 3) float64
+        The points looking, in the frame of the cloud in ``tree``.
+    normals : (n, 3) float64
+        Their unit normals (used without ``viewpoint``).
+    tree : scipy.spatial.cKDTree
+        The cloud looked at.
+    spacing : float
+        The unit of the probes and beams (the cloud's median spacing).
+    viewpoint : (3,) float64, optional
+        The sensor's position in this frame.
+    depth_spacings : float
+        How far behind to look, in spacings.
+    toward : bool
+        Look in front instead (between the points and the sensor).
+    gap : (n,) float64, optional
+        How far each point is from the cloud (0 when not given).
+
+    Returns
+    -------
+    (n,) bool
     """
     if viewpoint is None:
         away = -normals
@@ -209,22 +275,37 @@ def land_on_surface(
     guess: ArrayLike | None = None,
     opening: ArrayLike | None = None,
 ) -> NDArray[np.float64]:
-    """Shift every corresponding set ``Q_ij`` within its tangent plane so eq. 2 at t=1 lands on the surface.
+    """Shift every corresponding set ``Q_ij`` in its tangent plane: eq. 2 at t=1 lands on the surface.
 
-    The landing point is ``guess`` (n, 3) (where the deformed source point
-    is, e.g. from the deformation graph) projected onto the plane through the
-    weighted mean ``m_i = sum_j w_ij Q_ij`` with the weighted mean normal.
-    Without ``guess`` the landing point is ``m_i`` itself. Every ``Q_ij`` is
-    moved by the same tangential offset, so with normalised weights
-    ``sum_j w_ij Q'_ij`` is exactly that landing point. Where ``opening`` (n,)
-    bool is True (the guess lies over an opening of the target, such as a mouth
-    whose inside shows through), the offset is at most the set's weighted RMS
-    radius: the point lands on the rim the ``Q_ij`` sample instead of hanging
-    over the gap and hiding what is behind it. Elsewhere (a hole of missing
-    data) the point may hang over the hole and so fill it.
+    The landing point is ``guess`` (where the deformed source point is, e.g. the
+    local-motion method's guess) projected onto the plane through the weighted mean
+    ``m_i = sum_j w_ij Q_ij`` with the weighted mean normal. Without ``guess`` the
+    landing point is ``m_i`` itself (the sets are returned unmoved). Every ``Q_ij``
+    is moved by the same tangential offset, so with normalised weights
+    ``sum_j w_ij Q'_ij`` is exactly that landing point. Where ``opening`` is True
+    (the guess lies over an opening of the target, such as a mouth whose inside
+    shows through), the offset is at most the set's weighted RMS radius: the point
+    lands on the rim the ``Q_ij`` sample instead of hanging over the gap and hiding
+    what is behind it. Elsewhere (a hole of missing data) the point may hang over
+    the hole and so fill it.
 
-    q_xyz : (n, k, 3), w : (n, k) (normalised or not), q_normals : (n, k, 3).
-    Returns ``Q'`` (n, k, 3).
+    Parameters
+    ----------
+    q_xyz : (n, k, 3) array_like
+        The corresponding points ``Q_ij`` (the target's frame).
+    w : (n, k) array_like
+        Their weights, normalised or not (normalised here).
+    q_normals : (n, k, 3) array_like
+        Their unit normals.
+    guess : (n, 3) array_like, optional
+        Where each source point should land tangentially.
+    opening : (n,) bool array_like, optional
+        The points over an opening of the target.
+
+    Returns
+    -------
+    (n, k, 3) float64
+        ``Q'``, the moved sets.
     """
     q = np.asarray(q_xyz, dtype=np.float64)
     w = np.asarray(w, dtype=np.float64)
