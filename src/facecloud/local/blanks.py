@@ -38,14 +38,28 @@ __all__ = [
 
 @dataclass(frozen=True)
 class TargetOnly:
-    """Target points that join a segment, as eq. 2 increments from their start (source's head frame).
+    """Target points that join a segment, as eq. 2 increments from their start.
 
-    xyz0, normals0 : (e, 3) where they are at u=0; d_xyz, d_normals : (e, 3)
-    so that ``xyz0 + d_xyz`` is their own place (u=1). colors0, d_colors :
-    (e, 3) or None. weight : (e,) confidence in [0, 1]. index : (e,) the
-    points' indices in the target. uncovered : (e,) True for the points of skin
-    the source does not show: they fade in (with the cross-fade the others swap
-    with the source's points).
+    All in the source's head frame, the clouds' unit; the frame at ``u`` has
+    ``xyz0 + u * d_xyz`` (and likewise normals and colours).
+
+    Attributes
+    ----------
+    xyz0 : (e, 3) float64
+        Where the points are at u=0.
+    d_xyz : (e, 3) float64
+        Their increments: ``xyz0 + d_xyz`` is their own place (u=1).
+    normals0, d_normals : (e, 3) float64
+        Their normals at u=0 and the increments to their own.
+    colors0, d_colors : (e, 3) float64 or None
+        RGB in [0, 1] at u=0 and the increments; None without colour.
+    weight : (e,) float64
+        Confidence in [0, 1].
+    index : (e,) intp
+        The points' indices in the target.
+    uncovered : (e,) bool
+        True for the points of skin the source does not show: they fade in (with the
+        cross-fade the others swap with the source's points).
     """
 
     xyz0: NDArray[np.float64]
@@ -70,11 +84,33 @@ def target_only(
 ) -> TargetOnly | None:
     """The target points no landed source point covers, and their start; None when there are none.
 
-    ``source`` and ``target`` in the source's head frame, with normals (colours
-    on both or neither); ``forward`` the source's local motion and ``landed``
-    (n, 3) where each source point is at u=1 (normalised weights).
-    ``spacing``: the target's median spacing. They start moved back by the
-    motion of the landed source points around them (see :func:`field_start`).
+    A target point is uncovered when no landed source point lies within
+    ``morph.blank_spacings * spacing``. Each starts moved back by the inverse-distance
+    mean motion of the 8 landed source points nearest to it, then placed by
+    :func:`field_start`; its weight is half their confidences' mean (same weights).
+
+    Parameters
+    ----------
+    source : PointCloud
+        The source (n points), in the source's head frame, with normals.
+    target : PointCloud
+        The target (m points), same frame, with normals (colours on both or neither).
+    forward : LocalMap
+        The source's local motion onto the target (its ``weight`` is used).
+    landed : (n, 3) float64
+        Where each source point is at u=1 (normalised weights).
+    match : MatchConfig
+        The correspondence settings of :func:`field_start`'s re-landing.
+    morph : MorphConfig
+        ``blank_spacings``, ``h`` and :func:`field_start`'s ``hidden_spacings``,
+        ``lift_spacings``.
+    spacing : float
+        The target's median spacing (the unit of the thresholds).
+
+    Returns
+    -------
+    TargetOnly or None
+        The ``e`` uncovered target points (all ``uncovered``), or None when ``e`` is 0.
     """
     landed_tree = cKDTree(landed)
     d, _ = landed_tree.query(target.xyz, k=1, workers=-1)
@@ -121,19 +157,40 @@ def backward(
 ) -> TargetOnly:
     """Every target point, moving backward along its own motion onto the source (the cross-fade).
 
-    ``target`` and ``source`` in the source's head frame, with normals (colours
-    on both or neither); ``motion`` the target's local motion onto the source
-    (its eq. 2 increments) and ``back`` (m, 3) where each target point lands on
-    the source; ``landed`` (n, 3) where the source's points land on the target.
-    At u=0 each point is at its landing on the source, with the normal and
-    colour the motion gives it there; at u=1 it is itself. ``uncovered``: the
-    points of skin the source does not show, which fade in rather than swap:
-    no landed source point within ``morph.blank_spacings * spacing`` of them, or
-    their landing farther than ``morph.fade_spacings * spacing`` from every
-    source point (``spacing``: the target's median spacing). Of the first kind,
-    those the source's surface hides from its sensor (:func:`hidden_by`: the
-    inside of a mouth that opens) have no place on it to come from: they wait
-    where they are. ``source_tree``: a k-d tree of ``source.xyz``, built when not given.
+    At u=0 each point is at its landing on the source, with the normal and colour
+    the motion gives it there; at u=1 it is itself. ``uncovered``: the points of
+    skin the source does not show, which fade in rather than swap: no landed source
+    point within ``morph.blank_spacings * spacing`` of them, or their landing
+    farther than ``morph.fade_spacings * spacing`` from every source point (when
+    ``fade_spacings > 0``). Of the first kind, those the source's surface hides from
+    its sensor (:func:`hidden_by`: the inside of a mouth that opens) have no place
+    on it to come from: they wait where they are (zero increments).
+
+    Parameters
+    ----------
+    target : PointCloud
+        The target (m points), in the source's head frame, with normals (colours
+        on both or neither).
+    motion : LocalMap
+        The target's local motion onto the source (its eq. 2 increments, m rows).
+    back : (m, 3) float64
+        Where each target point lands on the source.
+    landed : (n, 3) float64
+        Where each source point lands on the target.
+    source : PointCloud
+        The source (n points), same frame, with normals.
+    spacing : float
+        The target's median spacing (the unit of the thresholds).
+    morph : MorphConfig
+        ``blank_spacings``, ``fade_spacings`` and ``hidden_spacings``.
+    source_tree : scipy.spatial.cKDTree, optional
+        A k-d tree of ``source.xyz``; built when not given.
+
+    Returns
+    -------
+    TargetOnly
+        All ``m`` target points in order (``index`` is ``arange(m)``), ``weight`` the
+        motion's; colours only when the target and ``motion`` have them.
     """
     d, _ = cKDTree(landed).query(target.xyz, k=1, workers=-1)
     uncovered = d > morph.blank_spacings * spacing
@@ -174,13 +231,29 @@ def hidden_by(
     morph: MorphConfig,
     tree: cKDTree | None = None,
 ) -> NDArray[np.bool_]:
-    """(n,) True for the points of ``cloud`` that ``other``'s surface hides from its sensor.
+    """True for the points of ``cloud`` that ``other``'s surface hides from its sensor.
 
-    Both in one frame with normals. Only points farther than
-    ``morph.hidden_spacings * spacing`` from ``other``'s points count (skin that
-    moved a little behind the other's surface is not hidden); toward the
-    sensor: ``other.camera``'s position when known, else along the normals
-    (which face it). ``tree``: a k-d tree of ``other.xyz``, built when not given.
+    Only points farther than ``morph.hidden_spacings * spacing`` from ``other``'s
+    points count (skin that moved a little behind the other's surface is not
+    hidden); toward the sensor: ``other.camera``'s position when known, else along
+    the normals (which face it); see :func:`~facecloud.local.landing.surface_behind`.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        The points looked at (n), with normals.
+    other : PointCloud
+        The cloud whose surface may hide them, same frame.
+    spacing : float
+        The unit of the thresholds and probes.
+    morph : MorphConfig
+        ``hidden_spacings``.
+    tree : scipy.spatial.cKDTree, optional
+        A k-d tree of ``other.xyz``; built when not given.
+
+    Returns
+    -------
+    (n,) bool
     """
     tree = cKDTree(other.xyz) if tree is None else tree
     far = np.flatnonzero(
@@ -213,11 +286,32 @@ def field_start(
     opens) wait where they are and are uncovered, but only when that surface is more
     than ``morph.hidden_spacings`` away: skin that moved a little behind the source's
     surface (lips pressed back) rides like the rest. A start more than
-    ``morph.lift_spacings`` off the source's surface is wrong (the field around the
-    point did not follow it, e.g. skin sliding sideways): such a point starts straight
-    "above" itself on the source surface instead (snapped onto its local tangent plane),
-    when that move is at most twice the field's own plus 3 spacings (a longer one
-    reached a far, wrong part of the source).
+    ``morph.lift_spacings`` off the source's surface (along the nearest source
+    point's normal) is wrong (the field around the point did not follow it, e.g.
+    skin sliding sideways): such a point starts straight "above" itself on the
+    source surface instead (:func:`~facecloud.local.landing.local_map` with its own
+    place as the guess), when that move is at most twice the field's own plus 3
+    spacings (a longer one reached a far, wrong part of the source).
+
+    Parameters
+    ----------
+    extra : PointCloud
+        The target-only points (e), with normals, in the source's head frame.
+    source : PointCloud
+        The source, same frame, with normals.
+    start : (e, 3) float64
+        Where the field around them puts them at u=0 (not modified).
+    match : MatchConfig
+        The correspondence settings of the re-landing.
+    morph : MorphConfig
+        ``hidden_spacings``, ``lift_spacings`` and eq. 3's ``h``.
+    spacing : float
+        The unit of the thresholds (the target's median spacing).
+
+    Returns
+    -------
+    (e, 3) float64
+        The starts, a new array.
     """
     tree = cKDTree(source.xyz)
     hidden = hidden_by(extra, source, spacing, morph, tree)
@@ -242,9 +336,28 @@ def vanishing(
     morph: MorphConfig,
     tree: cKDTree | None = None,
 ) -> NDArray[np.bool_] | None:
-    """(n,) True for the source points whose landing (n, 3) at u=1 lies farther than
-    ``morph.fade_spacings * spacing`` from every target point; None when fades are off.
-    ``tree``: a k-d tree of ``target.xyz``, built when not given."""
+    """True for the points whose landing at u=1 lies farther than
+    ``morph.fade_spacings * spacing`` from every point of ``target``; None when fades
+    are off (``morph.fade_spacings <= 0``).
+
+    Parameters
+    ----------
+    landed : (n, 3) float64
+        Where the points land (the source's on the target, or the target's on the
+        source for :func:`backward`), in ``target``'s frame.
+    target : PointCloud
+        The cloud landed on.
+    spacing : float
+        The unit of ``fade_spacings``.
+    morph : MorphConfig
+        ``fade_spacings``.
+    tree : scipy.spatial.cKDTree, optional
+        A k-d tree of ``target.xyz``; built when not given.
+
+    Returns
+    -------
+    (n,) bool or None
+    """
     if morph.fade_spacings <= 0:
         return None
     tree = cKDTree(target.xyz) if tree is None else tree
