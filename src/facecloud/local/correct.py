@@ -78,16 +78,37 @@ def correct_correspondences(
 
     Parameters
     ----------
-    source_xyz : (n, 3) float, target_xyz : (m, 3) float
-        Same frame, same unit.
-    eps1, eps2 : float
-        Thresholds in the cloud's unit; default 1.5 and 3 x the source's median spacing.
+    source_xyz : (n, 3) array_like
+        The source's points ``P_i``, in the target's frame, same unit.
+    target_xyz : (m, 3) array_like
+        The target's points.
+    k : int
+        Size of each corresponding set, clipped to ``[1, m]``.
+    eps1, eps2 : float, optional
+        Thresholds in the clouds' unit; default 1.5 and 3 x the source's median
+        spacing (the target's when the source has a single point).
     search : "kdtree" | "grid"
         The neighbour search used when indices are not passed in.
+    source_index, target_index : NeighbourIndex, optional
+        Search structures over ``source_xyz`` and ``target_xyz``; built when not given.
+    fallback_candidates : int
+        How many source points nearest to ``P_i`` step 4 visits.
     target_neighbours : (m, >= k) int, optional
         Each target point's nearest target points, itself first, ascending
         (the normals stage's plane-fit neighbourhoods): step 5 then looks them
-        up instead of searching.
+        up instead of searching (ignored with fewer than ``k`` columns).
+
+    Returns
+    -------
+    Correspondences
+        One row per source point; ``index`` is ``(n, k)`` with the clipped ``k``.
+
+    Raises
+    ------
+    InputError
+        A cloud is not ``(n, 3)``, there is no source point or fewer than 2 target
+        points, ``target_neighbours`` does not have ``m`` rows, or ``search`` is
+        unknown.
     """
     src = as_points(source_xyz, "source xyz")
     tgt = as_points(target_xyz, "target xyz")
@@ -193,7 +214,7 @@ def _nearest_in_group(
 def _clip_missing(
     idx: NDArray[np.intp], n: int, index: NeighbourIndex, pts: NDArray[np.float64]
 ) -> NDArray[np.intp]:
-    """Grid queries with no candidate in their 27 cells return ``n``: fall back to an exact search."""
+    """Grid queries with no candidate in their 27 cells return ``n``: an exact search instead."""
     missing = idx >= n
     if missing.any():
         _, fix = cKDTree(index.xyz).query(pts[missing], k=1, workers=-1)
@@ -218,15 +239,37 @@ def correspondences_within(
     target_index: NeighbourIndex | None = None,
     target_neighbours: NDArray[np.intp] | None = None,
 ) -> Correspondences:
-    """:func:`correct_correspondences` with ``cfg``'s settings, run per partition label when ``labels`` are given.
+    """:func:`correct_correspondences` with ``cfg``'s settings, per partition label if given.
 
-    src_xyz (n, 3), tgt_xyz (m, 3): same frame. ``cfg``: ``k``, ``eps1_spacings``,
-    ``eps2_spacings`` and ``search`` of a :class:`~facecloud.config.MatchConfig`;
-    ``spacing`` their unit. ``labels`` (source (n,), target (m,)): each source
-    point matches only target points of its own label (a label the target
-    lacks searches the whole target). ``target_index`` and
-    ``target_neighbours`` (over all of ``tgt_xyz``) serve the search without
-    labels, when it uses a k-d tree.
+    Parameters
+    ----------
+    src_xyz : (n, 3) float64
+        The source's points, in the target's frame.
+    tgt_xyz : (m, 3) float64
+        The target's points.
+    cfg : MatchConfig
+        Its ``k``, ``eps1_spacings``, ``eps2_spacings`` and ``search``.
+    spacing : float
+        The unit of ``eps1_spacings`` and ``eps2_spacings`` (the clouds' unit per spacing).
+    labels : ((n,) int64, (m,) int64) or None
+        Face-partition labels of the source and the target: each source point
+        matches only target points of its own label (a label the target has at
+        most ``k`` points of searches the whole target).
+    target_index : NeighbourIndex, optional
+        A search structure over all of ``tgt_xyz``; used without ``labels`` when
+        ``cfg.search`` is ``"kdtree"``.
+    target_neighbours : (m, >= k) intp, optional
+        The target's k-NN graph (itself first, ascending); used likewise.
+
+    Returns
+    -------
+    Correspondences
+        One row per source point, indices into all of ``tgt_xyz``.
+
+    Raises
+    ------
+    InputError
+        As :func:`correct_correspondences` (for the whole clouds or one label's part).
     """
     kw = dict(
         k=cfg.k,

@@ -32,7 +32,16 @@ _OFFSETS = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij
 
 
 class NeighbourIndex(Protocol):
-    """What the matching code needs from a search structure."""
+    """What the matching code needs from a search structure.
+
+    ``query(points, k)`` returns ``(m, k)`` float64 distances and ``(m, k)`` intp
+    indices into ``xyz`` of the ``k`` nearest points of each query, ascending.
+
+    Attributes
+    ----------
+    xyz : (n, 3) float64
+        The points searched.
+    """
 
     xyz: NDArray[np.float64]
 
@@ -42,14 +51,52 @@ class NeighbourIndex(Protocol):
 
 
 class KDTreeIndex:
-    """``cKDTree`` (``workers=-1``) behind the :class:`NeighbourIndex` interface."""
+    """``cKDTree`` (``workers=-1``) behind the :class:`NeighbourIndex` interface.
+
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+        The points to search.
+
+    Attributes
+    ----------
+    xyz : (n, 3) float64
+        The points, C-contiguous.
+    tree : scipy.spatial.cKDTree
+        The tree over ``xyz`` (shared with code that queries it directly).
+
+    Raises
+    ------
+    InputError
+        ``xyz`` is not ``(n, 3)``.
+    """
 
     def __init__(self, xyz: ArrayLike):
         self.xyz = as_points(xyz)
         self.tree = cKDTree(self.xyz)
 
     def query(self, points: ArrayLike, k: int = 1) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
-        """(m, k) distances and indices of the ``k`` nearest points, ascending (always 2-D)."""
+        """The ``k`` nearest points of each query, ascending (always 2-D).
+
+        Parameters
+        ----------
+        points : (m, 3) array_like
+            The queries, in the frame of ``xyz``.
+        k : int
+            How many neighbours; clipped to ``n``.
+
+        Returns
+        -------
+        dist : (m, k) float64
+            Distances, in the points' unit.
+        idx : (m, k) intp
+            Indices into ``xyz``.
+
+        Raises
+        ------
+        InputError
+            ``points`` is not ``(m, 3)``.
+        """
         pts = as_points(points, "points")
         k = int(min(k, len(self.xyz)))
         d, i = self.tree.query(pts, k=k, workers=-1)
@@ -70,6 +117,18 @@ class GridIndex:
     farther candidate, or ``inf`` / index ``n`` when fewer than ``k``
     candidates exist, is returned). With ``cell = 2-3`` spacings and
     ``k <= 8`` on a surface at uniform density the search is exact.
+
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+        The points to search.
+    cell : float
+        The cell width, in the points' unit (> 0).
+
+    Raises
+    ------
+    InputError
+        ``xyz`` is not ``(n, 3)``, or ``cell`` is not a positive finite number.
     """
 
     def __init__(self, xyz: ArrayLike, cell: float):
@@ -100,7 +159,30 @@ class GridIndex:
     def query(
         self, points: ArrayLike, k: int = 1, chunk: int = 50_000
     ) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
-        """(m, k) distances and indices of the ``k`` nearest points among the 27 cells, ascending."""
+        """The ``k`` nearest points of each query among its 27 cells, ascending.
+
+        Parameters
+        ----------
+        points : (m, 3) array_like
+            The queries, in the frame of ``xyz``.
+        k : int
+            How many neighbours.
+        chunk : int
+            Queries per pass (bounds the memory on large clouds).
+
+        Returns
+        -------
+        dist : (m, k) float64
+            Distances, in the points' unit; ``inf`` where fewer than ``k``
+            candidates were found.
+        idx : (m, k) intp
+            Indices into ``xyz``; ``n`` where fewer than ``k`` candidates were found.
+
+        Raises
+        ------
+        InputError
+            ``points`` is not ``(m, 3)``.
+        """
         pts = as_points(points, "points")
         m, n = len(pts), len(self.xyz)
         dist = np.full((m, k), np.inf)
@@ -147,7 +229,29 @@ def build_index(
     spacing: float | None = None,
     cell_spacings: float = 2.5,
 ) -> NeighbourIndex:
-    """A neighbour search structure over ``xyz`` (n, 3): ``"kdtree"`` or ``"grid"`` (cell = ``cell_spacings`` x spacing)."""
+    """A neighbour search structure over ``xyz``.
+
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+        The points to search.
+    search : "kdtree" | "grid"
+        :class:`KDTreeIndex` or :class:`GridIndex`.
+    spacing : float, optional
+        The grid's unit; default the median spacing of ``xyz`` (unused by the k-d tree).
+    cell_spacings : float
+        The grid's cell width, in spacings.
+
+    Returns
+    -------
+    NeighbourIndex
+
+    Raises
+    ------
+    InputError
+        ``search`` is unknown, ``xyz`` is not ``(n, 3)``, or the grid's cell width
+        is not positive.
+    """
     if search == "kdtree":
         return KDTreeIndex(xyz)
     if search == "grid":
