@@ -275,7 +275,7 @@ def land_on_surface(
     guess: ArrayLike | None = None,
     opening: ArrayLike | None = None,
 ) -> NDArray[np.float64]:
-    """Shift each corresponding set ``Q_ij`` in its tangent plane: eq. 2 at t=1 lands on the surface.
+    """Move each corresponding set ``Q_ij`` in its tangent plane: eq. 2 at t=1 lands on the surface.
 
     The landing point is ``guess`` (where the deformed source point is, e.g. the
     local-motion method's guess) projected onto the plane through the weighted mean

@@ -62,13 +62,38 @@ def intensity_gradient(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Local intensity and its gradient in the tangent plane (Park et al. 2017).
 
-    xyz, normals : (m, 3); intensity : (m,) (e.g. the mean of RGB in [0, 1]).
-    width : Gaussian width of the weights over the ``k`` nearest neighbours (cloud unit).
-    at : indices of the points to evaluate (default all).
-    Returns ``(intensity (a,), gradient (a, 3))`` at those points: the weighted
-    least-squares plane ``c_j = c + g . (p_j - p_i)`` over the neighbours'
-    offsets projected on the point's tangent plane; ``g`` (intensity per cloud
-    unit) lies in that plane, ``c`` is the smoothed intensity.
+    At each evaluated point ``p_i``: the weighted least-squares plane
+    ``c_j = c + g . (p_j - p_i)`` over its neighbours' offsets projected on its
+    tangent plane (weights ``exp(-(d / width)^2)``, slightly Tikhonov-regularised).
+
+    Parameters
+    ----------
+    xyz : (m, 3) array_like
+        The cloud's points.
+    normals : (m, 3) array_like
+        Their unit normals.
+    intensity : (m,) array_like
+        Per point intensity (e.g. the mean of RGB in [0, 1]).
+    width : float
+        Gaussian width of the weights, in the cloud's unit.
+    at : (a,) int array_like, optional
+        Indices of the points to evaluate; default all (``a = m``).
+    k : int
+        Neighbours per point (clipped to ``m``), the point itself included.
+    tree : scipy.spatial.cKDTree, optional
+        A k-d tree of ``xyz``; built when not given.
+
+    Returns
+    -------
+    intensity : (a,) float64
+        ``c``, the smoothed intensity at those points.
+    gradient : (a, 3) float64
+        ``g``, in each point's tangent plane, in intensity per cloud unit.
+
+    Raises
+    ------
+    InputError
+        ``xyz`` or ``normals`` is not ``(m, 3)``.
     """
     pts = as_points(xyz, "xyz")
     nrm = as_points(normals, "normals")
@@ -114,11 +139,19 @@ def patch_field(
 ) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
     """Displacements that carry source points onto the target, estimated on a subsample.
 
-    source_xyz, source_normals : (n, 3) the source, already rigidly aligned
-        into the target's frame (after the global motion).
-    target_xyz, target_normals : (m, 3).
-    spacing : median point spacing (sets the correspondence gates).
-    config : the ``patch_*`` and ``anchor*`` settings of a :class:`~facecloud.config.MatchConfig`:
+    A level whose samples find fewer than 6 target pairs stops there.
+
+    Parameters
+    ----------
+    source_xyz, source_normals : (n, 3) array_like
+        The source and its unit normals, already rigidly aligned into the target's
+        frame (after the global motion).
+    target_xyz, target_normals : (m, 3) array_like
+        The target and its unit normals.
+    spacing : float
+        Median point spacing, in the clouds' unit (sets the correspondence gates).
+    config : MatchConfig, optional
+        Its ``patch_*`` and ``anchor*`` settings (default ``MatchConfig()``):
         ``patch_levels_mm`` the radii R coarse to fine; ``patch_iterations``
         point-to-plane iterations per radius (correspondences re-found each time);
         ``patch_damping`` Levenberg damping of each node's 6x6 system relative to
@@ -133,20 +166,35 @@ def patch_field(
         radius; ``anchor`` how many times the mean of what one sample's rows weigh
         (their squared directions) an anchor's rows weigh; ``anchor_min_radius_mm``
         the smallest radius at which anchors pull.
-    source_colors, target_colors : (n, 3), (m, 3) in [0, 1], or None. With both
-        (and ``patch_color > 0``) each sampled point also contributes a
-        photometric row (:func:`intensity_gradient`).
-    anchors : ``(source indices (a,), target positions (a, 3))``: landmark pairs that
-        pull the sampled source points (the indices join the sample) toward the
-        target positions with point-to-point rows.
-    target_border : (m,) bool, the target's border points (holes, image edge,
-        depth jumps: :func:`facecloud.preprocess.find_boundary`), which no sample
-        pairs with: their positions and normals are the scan's least reliable.
-    target_tree, source_tree : k-d trees of ``target_xyz`` and ``source_xyz``, built
-        when not given (the source's only for the photometric rows).
+    target_tree, source_tree : scipy.spatial.cKDTree, optional
+        K-d trees of ``target_xyz`` and ``source_xyz``, built when not given (the
+        source's only for the photometric rows).
+    rng : numpy.random.Generator, int or None
+        Draws the sample (when ``n > patch_sample``).
+    source_colors, target_colors : (n, 3), (m, 3) array_like, optional
+        RGB in [0, 1]. With both (and ``patch_color > 0``) each sampled point also
+        contributes a photometric row (:func:`intensity_gradient`).
+    anchors : ((a,) int, (a, 3) float), optional
+        Landmark pairs, source indices and target positions (the target's frame),
+        that pull the sampled source points (the indices join the sample) toward
+        the target positions with point-to-point rows.
+    target_border : (m,) bool array_like, optional
+        The target's border points (holes, image edge, depth jumps:
+        :func:`facecloud.preprocess.find_boundary`), which no sample pairs with:
+        their positions and normals are the scan's least reliable.
 
-    Returns ``(displacement (s, 3), sample_index (s,))``: the displacement of
-    each sampled source point; :func:`carry_field` spreads it to all points.
+    Returns
+    -------
+    displacement : (s, 3) float64
+        The displacement of each sampled source point (the clouds' unit);
+        :func:`carry_field` spreads it to all points.
+    sample_index : (s,) intp
+        The sampled source points' indices, ascending.
+
+    Raises
+    ------
+    InputError
+        A cloud or ``anchors[1]`` is not ``(., 3)``, or ``target_border`` is not ``(m,)``.
     """
     cfg = config or MatchConfig()
     src = as_points(source_xyz, "source_xyz")
@@ -230,7 +278,7 @@ Block = tuple[
 
 
 class _Photometric:
-    """The photometric rows' data: the samples' own smoothed intensity and the target's intensity planes.
+    """The photometric rows' data: the samples' smoothed intensity, the target's intensity planes.
 
     The target's planes (:func:`intensity_gradient`) are computed where a sample
     lands, on first use, and cached.
@@ -301,7 +349,7 @@ def _rows(
 
 
 def _anchor_rows(X, blocks: list[Block], ok, pull, anchor: float) -> list[Block]:
-    """Three point-to-point rows per anchor, each weighing ``anchor`` times an average sample's rows.
+    """Three point-to-point rows per anchor, weighing ``anchor`` times an average sample's.
 
     What a sample's rows tell about its translation is the weighted sum of
     their squared directions, so colour rows do not drown the anchors.
@@ -346,9 +394,32 @@ def carry_field(
     width: float,
     k: int = 8,
 ) -> NDArray[np.float64]:
-    """Spread displacements known at ``sample_xyz`` (s, 3) to every point of ``xyz`` (n, 3).
+    """Spread displacements known at ``sample_xyz`` to every point of ``xyz``.
 
-    Gaussian weights of ``width`` over the ``k`` nearest samples; (n, 3).
+    The Gaussian-weighted mean (``exp(-(d / width)^2)``) over the ``k`` nearest samples.
+
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+        The points to move.
+    sample_xyz : (s, 3) array_like
+        Where the displacements are known, in the same frame.
+    sample_displacement : (s, 3) array_like
+        The displacements there.
+    width : float
+        Gaussian width, in the points' unit.
+    k : int
+        Samples per point (clipped to ``s``).
+
+    Returns
+    -------
+    (n, 3) float64
+        The displacement of every point.
+
+    Raises
+    ------
+    InputError
+        An input is not ``(., 3)``.
     """
     pts = as_points(xyz)
     smp = as_points(sample_xyz, "sample_xyz")
