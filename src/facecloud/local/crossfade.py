@@ -27,10 +27,20 @@ swap together"""
 
 
 def swap_times(xyz: ArrayLike) -> NDArray[np.float64]:
-    """(n,) in [0, 1): a uniform pseudo-random number per point, a hash of its coordinates (n, 3).
+    """A uniform pseudo-random number per point, a hash of its coordinates' bits.
 
     The same point gets the same number in every segment it joins, source or
-    target (the cross-fade's swap times, :meth:`Segment.join`).
+    target (the cross-fade's swap times, :meth:`facecloud.segment.Segment.join`).
+
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+        The points (as float64).
+
+    Returns
+    -------
+    (n,) float64
+        In [0, 1).
     """
     bits = np.ascontiguousarray(np.asarray(xyz, dtype=np.float64)).view(np.uint64).reshape(-1, 3)
     h = bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)
@@ -46,10 +56,22 @@ def swap_times(xyz: ArrayLike) -> NDArray[np.float64]:
 
 
 def swap_field(xyz: ArrayLike, cell: float) -> NDArray[np.float64]:
-    """(n,) in [0, 1]: smooth value noise at ``xyz`` (n, 3), lattice ``cell`` (cloud unit).
+    """Smooth value noise at ``xyz``: nearby points get nearby values.
 
     :func:`swap_times` of the lattice corners, blended trilinearly with a smoothstep,
-    then spread to about uniform: nearby points get nearby values.
+    then spread to about uniform (and clipped).
+
+    Parameters
+    ----------
+    xyz : (n, 3) array_like
+        The points, in the frame whose lattice is used.
+    cell : float
+        The lattice's cell, in the points' unit.
+
+    Returns
+    -------
+    (n,) float64
+        In [0, 1].
     """
     g = np.asarray(xyz, dtype=np.float64) / cell
     base = np.floor(g)
@@ -65,17 +87,58 @@ def swap_field(xyz: ArrayLike, cell: float) -> NDArray[np.float64]:
 
 
 def digest(cloud: PointCloud) -> bytes:
-    """16 bytes that identify a cloud's points (blake2b of its coordinates)."""
+    """16 bytes that identify a cloud's points (blake2b of its coordinates).
+
+    Parameters
+    ----------
+    cloud : PointCloud
+
+    Returns
+    -------
+    bytes
+        16 bytes; the same for the same ``xyz`` values in the same order.
+    """
     return hashlib.blake2b(np.ascontiguousarray(cloud.xyz).tobytes(), digest_size=16).digest()
 
 
 def swap(source, target, T, landed, extra, spacing, blank_spacings, forward):
-    """The cross-fade's swap times of the source points and of ``extra``'s (see
-    :meth:`facecloud.segment.Segment.join`): one smooth field in the frame of the keyframe whose
-    points come first by digest (``forward``: the source's), so that B -> A
-    swaps each place at ``1 -`` the time A -> B does. A source point with no
-    joined target point within ``blank_spacings`` of its landing has no one to
-    swap with: NaN, it stays."""
+    """The cross-fade's swap times of the source points and of ``extra``'s.
+
+    One smooth field (:func:`swap_field`, lattice :data:`SWAP_CELL_SPACINGS` spacings)
+    in the frame of the keyframe whose points come first by :func:`digest`, so that
+    B -> A swaps each place at ``1 -`` the time A -> B does
+    (:meth:`facecloud.segment.Segment.join` turns the times into opacity ramps). A
+    source point with no joined, covered target point within ``blank_spacings`` of
+    its landing has no one to swap with: NaN, it stays.
+
+    Parameters
+    ----------
+    source : PointCloud
+        The source (n points), in the source's head frame.
+    target : PointCloud
+        The target (m points), in its own frame.
+    T : (4, 4) float64
+        ``T_target_source``: the source's head frame -> the target's frame.
+    landed : (n, 3) float64
+        Where the source's points land at t=1, in the source's head frame.
+    extra : TargetOnly or None
+        The target points that join the segment
+        (:func:`facecloud.local.blanks.backward`), source's head frame.
+    spacing : float
+        The target's median spacing.
+    blank_spacings : float
+        How near a joined point must be to a landing to swap with it, in spacings.
+    forward : bool
+        The source's points come first by :func:`digest` (the field in its frame).
+
+    Returns
+    -------
+    t_src : (n,) float64
+        Each source point's swap time in [0, 1], or NaN (all NaN when ``extra``
+        is None).
+    t_extra : (e,) float64
+        Each of ``extra``'s points' swap time in [0, 1] (empty when ``extra`` is None).
+    """
     cell = SWAP_CELL_SPACINGS * spacing
     if extra is None:
         return np.full(len(source), np.nan), np.zeros(0)

@@ -19,11 +19,29 @@ def smooth_field(
 ) -> NDArray[np.float64]:
     """Confidence-weighted neighbour averaging of a displacement field (Jacobi sweeps, sparse).
 
-    xyz (n, 3) the points, d (n, 3) their displacements, weight (n,) confidence
-    in [0, 1] (floored at 0.05). Each of ``iterations`` sweeps replaces every
-    displacement by the weighted mean over its ``k`` nearest neighbours (itself
-    included), taken from ``neighbours`` (the normals stage's (n, k) graph) when
-    it has as many. Returns (n, 3).
+    Each of ``iterations`` sweeps replaces every displacement by the weighted mean
+    over its ``k`` nearest neighbours (itself included).
+
+    Parameters
+    ----------
+    xyz : (n, 3) float64
+        The points.
+    d : (n, 3) float64
+        Their displacements (any frame, the points' unit).
+    weight : (n,) float64
+        Confidence in [0, 1], floored at 0.05.
+    iterations : int
+        Sweeps; 0 returns ``d`` as float64.
+    neighbours : (n, k) intp, optional
+        The normals stage's k-NN graph (itself first); used when it is exactly
+        ``(n, min(k, n))``, else searched.
+    k : int
+        Neighbours per point, clipped to ``n``.
+
+    Returns
+    -------
+    (n, 3) float64
+        The smoothed displacements.
     """
     from scipy.sparse import csr_matrix
 
