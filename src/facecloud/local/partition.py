@@ -42,12 +42,27 @@ REST, EYE_RIGHT, EYE_LEFT, MOUTH = 0, 1, 2, 3
 
 
 def partition(cloud: PointCloud, landmarks: dict[str, NDArray[np.float64]]) -> NDArray[np.int8]:
-    """(n,) labels REST / EYE_RIGHT / EYE_LEFT / MOUTH from the landmarks.
+    """Labels REST / EYE_RIGHT / EYE_LEFT / MOUTH from the landmarks.
 
     An eye region is the ellipsoid around its two corners (half axes 0.8 x and
-    0.6 x the corner distance); the mouth region the one around the mouth
-    corners (0.75 x and 0.55 x their distance), extended downward so an open
-    jaw stays inside.
+    0.6 x the corner distance, 0.6 x in depth) in the face's axes
+    (:func:`~facecloud.local.landmarks.face_frame`); the mouth region the one
+    around the mouth corners (0.75 x and 0.55 x their distance), extended downward
+    so an open jaw stays inside. Where regions overlap the later one (mouth last)
+    wins.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        The scan (n points).
+    landmarks : dict
+        ``name -> (3,)`` in the cloud's frame; needs the four eye corners and the
+        two mouth corners.
+
+    Returns
+    -------
+    (n,) int8
+        One of :data:`REST`, :data:`EYE_RIGHT`, :data:`EYE_LEFT`, :data:`MOUTH` per point.
     """
     xyz = cloud.xyz
     F = face_frame(cloud)
@@ -73,10 +88,14 @@ def partition(cloud: PointCloud, landmarks: dict[str, NDArray[np.float64]]) -> N
 class Constraints:
     """What the landmarks of a source/target pair impose on its local motion (same frame).
 
-    labels : (source (n,), target (m,)) partition labels, or None: correspondences
-        only within equal labels.
-    anchors : (source indices (a,), target positions (a, 3)) or None: the pairs
-        trusted to anchor the "patch" method (see :func:`trusted`).
+    Attributes
+    ----------
+    labels : ((n,) int64, (m,) int64) or None
+        The source's and the target's partition labels: correspondences only within
+        equal labels.
+    anchors : ((a,) intp, (a, 3) float64) or None
+        Source indices and target positions (the pair's frame): the pairs trusted
+        to anchor the "patch" method (see :func:`trusted`).
     """
 
     labels: tuple[NDArray[np.int64], NDArray[np.int64]] | None
@@ -93,11 +112,23 @@ def detected(
 ) -> tuple[Landmarks, Landmarks] | None:
     """The landmarks :func:`constraints` detects on (``src``, ``tgt``), or None when it uses none.
 
-    Arguments as for :func:`constraints`. Each scan's are empty when ``given``
-    names them all; else :func:`facecloud.local.landmarks.detect_landmarks`,
-    the two scans in two threads (``trees``: k-d trees of their points, built
-    when not given). The result does not depend on the order of the pair:
-    swapped, it serves the pair swapped.
+    Each scan's are empty when ``given`` names them all; else
+    :func:`facecloud.local.landmarks.detect_landmarks`, the two scans in two threads.
+    The result does not depend on the order of the pair: swapped, it serves the
+    pair swapped.
+
+    Parameters
+    ----------
+    src, tgt, match, detection, given
+        As for :func:`constraints`.
+    trees : (scipy.spatial.cKDTree, scipy.spatial.cKDTree), optional
+        K-d trees of ``src.xyz`` and ``tgt.xyz``; built when not given.
+
+    Returns
+    -------
+    (Landmarks, Landmarks) or None
+        The source's and the target's, each in its cloud's frame; None when the
+        match uses no landmarks (no partition, none given, no anchors).
     """
     if not _uses_landmarks(match, given):
         return None
@@ -123,20 +154,37 @@ def constraints(
 ) -> Constraints | None:
     """The landmark constraints of one pair, or None when the match uses none.
 
-    ``src``, ``tgt``: prepared clouds (normals) in the same frame. ``given``:
-    landmarks (source's, target's, in that frame) from a file, or from colour
-    (:class:`~facecloud.local.colour.ColourLandmarks`, a file's names merged
-    in); names they lack are detected (:func:`detected`), unless ``found``
-    holds what :func:`detected` returned for this pair already (``source_tree``: a
-    k-d tree of ``src.xyz``, built when not given).
-    Landmarks are used when ``match.partition`` is set, landmarks
-    are given, or the "patch" method anchors (``match.anchor > 0``); the
-    partition labels when ``match.partition`` is set or landmarks come from a
-    file (colour landmarks alone anchor but do not partition). With
-    colour landmarks on both scans the anchors are the named pairs that pass
-    :func:`facecloud.local.colour.pair_gate` (and lie on both prepared
-    clouds), and with ``detection.colour_dense`` also the gated pairs of the
-    lips', eyes', brows' and nose's face-mesh points.
+    Landmarks are used when ``match.partition`` is set, landmarks are given, or the
+    "patch" method anchors (``match.anchor > 0``); the partition labels when
+    ``match.partition`` is set or landmarks come from a file (colour landmarks alone
+    anchor but do not partition). With colour landmarks on both scans the anchors
+    are the named pairs that pass :func:`facecloud.local.colour.pair_gate` (and lie
+    on both prepared clouds), and with ``detection.colour_dense`` also the gated
+    pairs of the lips', eyes', brows' and nose's face-mesh points.
+
+    Parameters
+    ----------
+    src, tgt : PointCloud
+        Prepared clouds (normals), n and m points, in the same frame.
+    match : MatchConfig
+        ``partition``, ``method``, ``anchor``, ``anchor_nose_agree_mm``,
+        ``anchor_reach_mm``.
+    detection : LandmarkConfig
+        Landmark detection, and ``colour_dense``.
+    given : (dict, dict), optional
+        Landmarks (source's, target's: ``name -> (3,)`` in that frame) from a file,
+        or from colour (:class:`~facecloud.local.colour.ColourLandmarks`, a file's
+        names merged in); names they lack are detected (:func:`detected`).
+    found : (Landmarks, Landmarks), optional
+        What :func:`detected` returned for this pair already (not detected again).
+    source_tree : scipy.spatial.cKDTree, optional
+        A k-d tree of ``src.xyz``; built when not given.
+
+    Returns
+    -------
+    Constraints or None
+        ``labels`` as above, or None; ``anchors`` only for the "patch" method with
+        ``match.anchor > 0`` and at least one trusted pair, else None.
     """
     if not _uses_landmarks(match, given):
         return None
@@ -231,16 +279,30 @@ def trusted(
 ) -> bool:
     """Whether a landmark pair is trusted to anchor the local motion.
 
-    ``given``: the names a landmark file gave for (source, target); ``seen``:
-    the detected names each scan shows (:attr:`Landmarks.observed`);
-    ``noses_agree``: the two nose tips within ``MatchConfig.anchor_nose_agree_mm``;
-    ``within_reach``: the pair moves at most ``MatchConfig.anchor_reach_mm``.
-    Landmarks from a file always anchor (colour landmarks are gated apart, in
-    :func:`constraints`). Of the detected ones only the lips' inner edges,
+    Landmarks a file gave for both scans always anchor (colour landmarks are gated
+    apart, in :func:`constraints`). Of the detected ones only the lips' inner edges,
     when either scan shows the mouth's rim (an open mouth or a slit; a closed
-    mouth's mid-line crease then matches it), the nose tips
-    agree and the pair is within reach: they show how far a jaw opened.
-    Detected corners and the nose tip never anchor (BENCHMARK.md, "Local motion").
+    mouth's mid-line crease then matches it), the nose tips agree and the pair is
+    within reach: they show how far a jaw opened. Detected corners and the nose tip
+    never anchor (BENCHMARK.md, "Local motion").
+
+    Parameters
+    ----------
+    name : str
+        The landmark (one of :data:`facecloud.local.landmarks.LANDMARKS`).
+    given : (set of str, set of str)
+        The names a landmark file gave for the source and the target.
+    seen : (set of str, set of str)
+        The detected names each scan shows
+        (:attr:`~facecloud.local.landmarks.Landmarks.observed`).
+    noses_agree : bool
+        The two nose tips lie within ``MatchConfig.anchor_nose_agree_mm``.
+    within_reach : bool
+        The pair moves at most ``MatchConfig.anchor_reach_mm``.
+
+    Returns
+    -------
+    bool
     """
     if name in given[0] and name in given[1]:
         return True
