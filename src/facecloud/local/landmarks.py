@@ -80,10 +80,20 @@ PRIOR_MM = {
 class Landmarks(dict):
     """name -> (3,) position, as :func:`detect_landmarks` found them.
 
-    ``observed``: the names read off a fissure the scan shows (the rim of an
-    open mouth or of the slit between the lips, an eye's opening); the others
-    come from creases and anthropometric priors and are less reliable (the
-    pipeline anchors the local motion only on observed mouth landmarks).
+    Parameters
+    ----------
+    marks : mapping or iterable of pairs
+        ``name -> (3,) float64`` in the cloud's frame.
+    observed : iterable of str
+        See ``observed``.
+
+    Attributes
+    ----------
+    observed : frozenset of str
+        The names read off a fissure the scan shows (the rim of an open mouth or of
+        the slit between the lips, an eye's opening); the others come from creases
+        and anthropometric priors and are less reliable (the pipeline anchors the
+        local motion only on observed mouth landmarks).
     """
 
     def __init__(self, marks=(), observed=()):
@@ -92,11 +102,21 @@ class Landmarks(dict):
 
 
 def face_frame(cloud: PointCloud) -> NDArray[np.float64]:
-    """(3, 3) rows ``left``, ``up``, ``forward`` of the face in the cloud's frame.
+    """The face's axes ``left``, ``up``, ``forward`` in the cloud's frame.
 
     From the camera when the cloud has one (``T_cloud_camera``), otherwise the
     cloud is taken to be in a camera frame (OpenCV: x right, y down, z forward).
     ``forward`` points from the face toward the sensor.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+
+    Returns
+    -------
+    (3, 3) float64
+        Rows ``left`` (the camera's +x), ``up`` (its -y), ``forward`` (their cross
+        product), unit vectors.
     """
     R = np.eye(3) if cloud.camera is None else cloud.camera.T_cloud_camera[:3, :3]
     left, up = R @ np.array([1.0, 0.0, 0.0]), R @ np.array([0.0, -1.0, 0.0])
@@ -110,7 +130,7 @@ def detect_landmarks(
     border: NDArray[np.bool_] | None = None,
     tree: cKDTree | None = None,
 ) -> Landmarks:
-    """The 9 landmarks (name -> (3,) position in the cloud's frame, mm) of a face scan with normals.
+    """The 9 landmarks of a face scan with normals (:data:`LANDMARKS`).
 
     The nose tip is the most protruding point (smoothed over 12 neighbours)
     within ``config.central_mm`` of the scan's median point. The corners:
@@ -130,13 +150,30 @@ def detect_landmarks(
        inner eye corners are always those of step 1.
 
     The lips' inner edges: :func:`facecloud.local.fissure.lips_inner`.
-    The returned :class:`Landmarks` name in ``observed`` the landmarks read
-    off a rim or hole the scan shows.
 
-    ``tree``: a k-d tree of ``cloud.xyz``, built when not given.
+    Parameters
+    ----------
+    cloud : PointCloud
+        A face scan in mm, with normals (n >= 24 points).
+    config : LandmarkConfig, optional
+        ``central_mm``, ``refine_mm``, ``behind_mm``, ``crease_radius_mm`` and the
+        fissure settings; default ``LandmarkConfig()``.
+    border : (n,) bool, optional
+        The scan's border points; default :func:`facecloud.preprocess.find_boundary`
+        (depth jump 10 spacings).
+    tree : scipy.spatial.cKDTree, optional
+        A k-d tree of ``cloud.xyz``; built when not given.
 
-    Raises :class:`InputError` when the cloud has no normals or fewer than
-    24 points, or ``border`` has the wrong shape.
+    Returns
+    -------
+    Landmarks
+        ``name -> (3,) float64`` in the cloud's frame, all 9 names; ``observed``
+        names the landmarks read off a rim or hole the scan shows.
+
+    Raises
+    ------
+    InputError
+        The cloud has no normals or fewer than 24 points, or ``border`` is not ``(n,)``.
     """
     cfg = config or LandmarkConfig()
     if cloud.normals is None:
@@ -228,14 +265,29 @@ def landmark_points(
     names=LANDMARKS,
     tree: cKDTree | None = None,
 ) -> NDArray[np.intp]:
-    """(len(names),) index of the cloud's point that carries each landmark.
+    """The index of the cloud's point that carries each landmark.
 
     The nearest point, except for the lips' inner edges: on a closed mouth the
     two lie together on the slit, so ``lip_upper_inner`` takes the nearest
     point at least half a spacing above it (in the face frame) and
     ``lip_lower_inner`` the nearest half a spacing below it, within 3
-    spacings; a point of the other lip would travel with the other lip.
-    ``tree``: a k-d tree of ``cloud.xyz``, built when not given.
+    spacings (else the nearest point); a point of the other lip would travel
+    with the other lip.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        The scan.
+    landmarks : dict
+        ``name -> (3,)`` in the cloud's frame; must hold every name of ``names``.
+    names : sequence of str
+        The landmarks to place, in the order returned.
+    tree : scipy.spatial.cKDTree, optional
+        A k-d tree of ``cloud.xyz``; built when not given.
+
+    Returns
+    -------
+    (len(names),) intp
     """
     tree = cKDTree(cloud.xyz) if tree is None else tree
     up_axis = face_frame(cloud)[1]
@@ -255,7 +307,28 @@ def landmark_points(
 
 
 def load_landmarks(path: str | Path, n_keyframes: int) -> list[dict[str, NDArray[np.float64]]]:
-    """Per-keyframe landmark mappings from a JSON file (see the module docstring)."""
+    """Per-keyframe landmark mappings from a JSON file (see the module docstring).
+
+    Parameters
+    ----------
+    path : str or path
+        The JSON file: ``{"keyframes": [...]}`` or ``{"source": ..., "target": ...}``.
+    n_keyframes : int
+        How many keyframes it must hold.
+
+    Returns
+    -------
+    list of dict
+        Per keyframe ``name -> (3,) float64`` in that keyframe's input coordinates;
+        only the names the file gives.
+
+    Raises
+    ------
+    InputError
+        Naming the file: it is missing, not valid JSON, not one of the two layouts,
+        not ``n_keyframes`` keyframes, or holds an unknown name or a value that is
+        not a list of 3 finite numbers.
+    """
     path = Path(path)
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
