@@ -49,7 +49,25 @@ def _concavity(
 class Creases:
     """:func:`_concavity` per point, computed on first use (a landmark search reads ~1 % of them).
 
-    ``crease[i]``: depth in spacings; ``score[i]``: that plus a reward for a hole's border.
+    Parameters
+    ----------
+    xyz, normals : (n, 3) float64
+        The scan and its unit normals.
+    tree : scipy.spatial.cKDTree
+        A k-d tree of ``xyz`` (24 neighbours per point are read from it).
+    radius : float
+        The neighbourhood's radius, in the scan's unit.
+    spacing : float
+        The unit of ``crease`` (floored at 1e-9).
+
+    Attributes
+    ----------
+    crease : indexable
+        ``crease[i]``: the depth below the neighbours' mean along the normal, in
+        spacings (> 0 in a crease).
+    score : indexable
+        ``score[i]``: that plus ``2 * max(border - 0.35, 0)``, a reward for a hole's
+        or the scan's border (the tangential offset of the neighbours' mean, in radii).
     """
 
     def __init__(self, xyz, normals, tree: cKDTree, radius: float, spacing: float):
@@ -178,9 +196,40 @@ def fissure_corners(
     start: dict[str, int],
     cfg: LandmarkConfig,
 ) -> tuple[dict[str, NDArray[np.float64]], set[str]]:
-    """Mouth corners, lips and outer eye corners from the holes' rims (see :func:`detect_landmarks`).
+    """Mouth corners, lips and outer eye corners from the holes' rims.
 
-    Also returns the names taken from a rim the scan shows (the others come from creases).
+    See :func:`facecloud.local.landmarks.detect_landmarks`, step 2. The mouth
+    corners are always returned (from the rim, or followed along the lip crease from
+    ``start``); an outer eye corner only when its eye's rim is found.
+
+    Parameters
+    ----------
+    xyz : (n, 3) float64
+        The scan, in its frame (mm).
+    rel : (n, 3) float64
+        The points in the face frame relative to the nose tip: lateral (subject's
+        left +), up, toward the sensor, mm.
+    crease : (n,) indexable
+        Crease depth in spacings (:attr:`Creases.crease`).
+    border : (n,) bool
+        The scan's border points (holes and depth steps).
+    plane : scipy.spatial.cKDTree
+        A k-d tree of ``rel[:, :2]``.
+    spacing : float
+        The scan's median spacing (rim points closer than 2.5 spacings are chained).
+    start : dict
+        ``name -> point index`` of the crease-refined prior corners
+        (``mouth_right``, ``mouth_left`` are used).
+    cfg : LandmarkConfig
+        The windows (``mouth_hole_mm``, ``eye_hole_mm``) and the crease and lip settings.
+
+    Returns
+    -------
+    dict
+        ``name -> (3,) float64`` points of ``xyz``: the mouth corners, the lips'
+        inner edges and the outer eye corners found.
+    set of str
+        The names taken from a rim the scan shows (the others come from creases).
     """
     out: dict[str, NDArray[np.float64]] = {}
     seen: set[str] = set()
@@ -234,13 +283,38 @@ def lips_inner(
     cfg: LandmarkConfig,
     rim: NDArray[np.intp] | None = None,
 ) -> tuple[dict[str, NDArray[np.float64]], bool]:
-    """``lip_upper_inner``, ``lip_lower_inner``: the lips' inner edges on the mid-line between the corners.
+    """``lip_upper_inner``, ``lip_lower_inner``: the lips' inner edges on the mid-line.
 
-    The two rim points facing the widest step in height there (the opening
-    between the lips; the top and bottom of a thin slit when there is no
-    wider step); without a rim, the most creased point of the lip line there
+    The two rim points within ``cfg.lip_band_mm`` of the mid-line between the
+    corners facing the widest step in height there (wider than ``cfg.lip_gap_mm``:
+    the opening between the lips; else the top and bottom of a thin slit); without
+    a rim there, the most creased point of the lip line within ``cfg.refine_mm``
     (both).
-    Also returns whether a rim was seen there.
+
+    Parameters
+    ----------
+    rel : (n, 3) float64
+        The points in the face frame relative to the nose tip (lateral, up, toward
+        the sensor), mm.
+    crease : (n,) indexable
+        Crease depth in spacings (:attr:`Creases.crease`).
+    plane : scipy.spatial.cKDTree
+        A k-d tree of ``rel[:, :2]``.
+    xyz : (n, 3) float64
+        The scan, in its frame.
+    right, left : int
+        Point indices of the mouth corners.
+    cfg : LandmarkConfig
+        ``lip_band_mm``, ``lip_gap_mm``, ``refine_mm``.
+    rim : (r,) intp, optional
+        Point indices of the mouth's rim.
+
+    Returns
+    -------
+    dict
+        ``lip_upper_inner`` and ``lip_lower_inner`` -> (3,) float64 points of ``xyz``.
+    bool
+        Whether they were read off the rim.
     """
     lat, up = rel[:, 0], rel[:, 1]
     mid = 0.5 * (lat[right] + lat[left])

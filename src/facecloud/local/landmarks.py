@@ -243,7 +243,7 @@ def _nose_tip(
 
 
 def _on_skin(rel: NDArray[np.float64], behind_mm: float) -> NDArray[np.bool_]:
-    """(m,) bool: points (lateral, up, forward in mm) not deeper than ``behind_mm`` behind their plane.
+    """(m,) bool: points (lateral, up, forward, mm) at most ``behind_mm`` behind their plane.
 
     A plane ``forward = a + b lateral + c up`` is fitted (twice, the second time
     without the points far behind the first) so that an eyeball or a mouth
