@@ -1,4 +1,4 @@
-"""Landmarks from colour: MediaPipe's face mesh on a range image's colour, lifted to 3D through its pixels.
+"""Landmarks from colour: MediaPipe's face mesh on a range image's colour, lifted to 3D.
 
 A cloud read from a range image carries each point's pixel (the ``pixel``
 attribute, row and col), its colour and its camera. :func:`colour_image`
@@ -98,10 +98,26 @@ _MIN_RELIEF_CORR = 0.5
 class ColourLandmarks(dict):
     """name -> (3,) position of the landmarks found in colour, in the cloud's frame.
 
-    ``dense`` (m, 3) and ``dense_index`` (m,): every face-mesh point that
-    lifted (MediaPipe indices, ascending), the named ones included.
-    ``given``: names that came from a landmark file instead (merged in by
-    :meth:`with_file`; trusted without the outlier gates).
+    Parameters
+    ----------
+    marks : mapping or iterable of pairs
+        ``name -> (3,) float64``.
+    dense : (m, 3) array_like, optional
+        See ``dense``; default none.
+    dense_index : (m,) array_like, optional
+        See ``dense_index``; default none.
+    given : iterable of str
+        See ``given``.
+
+    Attributes
+    ----------
+    dense : (m, 3) float64
+        Every face-mesh point that lifted, the named ones included (same frame).
+    dense_index : (m,) intp
+        Their MediaPipe indices, ascending.
+    given : frozenset of str
+        Names that came from a landmark file instead (merged in by
+        :meth:`with_file`; trusted without the outlier gates).
     """
 
     def __init__(
@@ -119,13 +135,35 @@ class ColourLandmarks(dict):
         self.given = frozenset(given)
 
     def transformed(self, T: NDArray[np.float64]) -> ColourLandmarks:
-        """The same landmarks moved by the rigid motion ``T`` (4, 4)."""
+        """The same landmarks moved by the rigid motion ``T``.
+
+        Parameters
+        ----------
+        T : (4, 4) float64
+            This frame -> the new one.
+
+        Returns
+        -------
+        ColourLandmarks
+            The names, ``dense`` moved; ``dense_index`` and ``given`` as they are.
+        """
         R, t = T[:3, :3], T[:3, 3]
         marks = {k: R @ np.asarray(v) + t for k, v in self.items()}
         return ColourLandmarks(marks, self.dense @ R.T + t, self.dense_index, self.given)
 
     def with_file(self, marks: dict[str, NDArray[np.float64]]) -> ColourLandmarks:
-        """These landmarks with the names of ``marks`` (a landmark file's) replacing them."""
+        """These landmarks with the names of ``marks`` (a landmark file's) replacing them.
+
+        Parameters
+        ----------
+        marks : dict
+            ``name -> (3,)`` in this frame.
+
+        Returns
+        -------
+        ColourLandmarks
+            Merged; ``marks``' names join ``given``, ``dense`` is unchanged.
+        """
         merged = {**self, **{k: np.asarray(v, dtype=np.float64) for k, v in marks.items()}}
         return ColourLandmarks(merged, self.dense, self.dense_index, self.given | set(marks))
 
@@ -136,7 +174,15 @@ def available() -> bool:
 
 
 def dense_indices() -> NDArray[np.intp]:
-    """The MediaPipe indices of the lips', eyes', brows' and nose's mesh points (ascending)."""
+    """The MediaPipe indices of the lips', eyes', brows' and nose's mesh points.
+
+    Imports MediaPipe's face-mesh module (the optional extra).
+
+    Returns
+    -------
+    (d,) intp
+        Ascending; the face oval's points excluded.
+    """
     c = _face_mesh_module().FACEMESH_CONTOURS  # lips, eyes, brows, face oval
     nose = _face_mesh_module().FACEMESH_NOSE
     oval = {i for e in _face_mesh_module().FACEMESH_FACE_OVAL for i in e}
@@ -144,10 +190,24 @@ def dense_indices() -> NDArray[np.intp]:
 
 
 def colour_image(cloud: PointCloud) -> tuple[NDArray[np.uint8], NDArray[np.bool_]] | None:
-    """``(image (H, W, 3) uint8, has_depth (H, W) bool)`` rebuilt from a range-image cloud's pixels.
+    """The colour image rebuilt from a range-image cloud's pixels.
 
-    None when the cloud lacks colours, the ``pixel`` attribute or a camera.
-    Pixels without a point take the points' median colour.
+    Pixels without a point take the points' median colour; points whose pixel lies
+    outside the camera's image are left out.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        Colours (RGB in [0, 1]), the ``pixel`` attribute (row, col) and a camera.
+
+    Returns
+    -------
+    image : (H, W, 3) uint8
+        The camera's ``height`` x ``width``.
+    has_depth : (H, W) bool
+        The pixels that hold a point.
+
+    None when the cloud lacks colours, the ``pixel`` attribute or a camera, or is empty.
     """
     pix = cloud.attributes.get("pixel")
     if cloud.colors is None or pix is None or cloud.camera is None or len(cloud) == 0:
@@ -168,12 +228,30 @@ def detect_colour_landmarks(
 ) -> ColourLandmarks | None:
     """The face-mesh landmarks of a range-image cloud with colour, in the cloud's frame; or None.
 
-    None when ``config.colour`` is ``"off"``, the cloud has no colour, pixels
-    or camera, the extra is not installed (``"auto"``), or no face is found.
-    Names whose mesh point did not lift (a hole, a depth jump, hidden) are
-    left out. Raises :class:`InputError` when ``config.colour == "on"`` and
-    mediapipe is not installed, or ``"on"`` and the cloud cannot carry colour
-    landmarks (no colour, pixels or camera).
+    The mesh is laid on the depth image by :func:`register_relief` and lifted by
+    :func:`lift`. Names whose mesh point did not lift (a hole, a depth jump,
+    hidden) are left out.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        A range-image cloud: colours, the ``pixel`` attribute and a camera.
+    config : LandmarkConfig, optional
+        Its ``colour``: ``"off"``, ``"auto"`` or ``"on"``; default ``LandmarkConfig()``.
+
+    Returns
+    -------
+    ColourLandmarks or None
+        In the cloud's frame and unit. None when ``config.colour`` is ``"off"``, the
+        cloud has no colour, pixels or camera, the extra is not installed
+        (``"auto"``), no face is found, or the mesh's relief matches the depth
+        nowhere (colour and depth disagree).
+
+    Raises
+    ------
+    InputError
+        ``config.colour == "on"`` and mediapipe is not installed, or the cloud
+        cannot carry colour landmarks (no colour, pixels or camera).
     """
     cfg = config or LandmarkConfig()
     if cfg.colour == "off" or (cfg.colour == "auto" and not available()):
@@ -210,7 +288,7 @@ def detect_colour_landmarks(
 def lift(
     cloud: PointCloud, rc: NDArray[np.float64], relief: NDArray[np.float64] | None = None
 ) -> NDArray[np.float64]:
-    """(k, 3) the 3D points (cloud frame) at sub-pixel image positions ``rc`` (k, 2: row, col); nan where rejected.
+    """The 3D points at sub-pixel image positions ``rc``; nan where rejected.
 
     Each position's camera depth is a plane fitted to the depths of the
     pixels within :data:`_WINDOW`, trimmed twice of the pixels more than
@@ -221,6 +299,25 @@ def lift(
     own depth in the cloud unit, rejects the points more than
     :data:`_HIDDEN_MM` off ``a + b * relief`` (fitted over them all): hidden
     behind the surface the sensor sees, or misplaced.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        A range-image cloud: a camera and the ``pixel`` attribute.
+    rc : (k, 2) float64
+        Image positions (row, col), pixel centres at integers.
+    relief : (k,) float64, optional
+        The mesh's own depth at those positions, in the cloud's unit.
+
+    Returns
+    -------
+    (k, 3) float64
+        In the cloud's frame and unit; rows of nan where rejected.
+
+    Raises
+    ------
+    InputError
+        The cloud has no camera or no ``pixel`` attribute.
     """
     cam = cloud.camera
     if cam is None or "pixel" not in cloud.attributes:
@@ -267,7 +364,7 @@ def lift(
 def register_relief(
     depth: NDArray[np.float64], rc: NDArray[np.float64], relief: NDArray[np.float64]
 ) -> NDArray[np.float64] | None:
-    """(2,) the pixel shift (rows, cols) that best lays the mesh's relief on the depth image, or None.
+    """The pixel shift that best lays the mesh's relief on the depth image, or None.
 
     Colour and depth of some sensors are not registered (the RAP3DF
     ``subject_07RI3W42UF`` captures are ~10 pixels apart). Over the integer
@@ -275,8 +372,22 @@ def register_relief(
     neighbours) that leave at least :data:`_MIN_FILLED` of the mesh positions
     on depth, the one where the depth there correlates best with ``relief``
     (Pearson, each shift's depths clipped to their median +- 3 robust
-    deviations against flying pixels) wins. None when that correlation is
-    below :data:`_MIN_RELIEF_CORR`.
+    deviations against flying pixels) wins.
+
+    Parameters
+    ----------
+    depth : (H, W) float64
+        The camera depth of each pixel (nan: no point).
+    rc : (k, 2) float64
+        The mesh positions (row, col).
+    relief : (k,) float64
+        The mesh's own depth there.
+
+    Returns
+    -------
+    (2,) float64 or None
+        The shift (rows, cols), whole pixels; None when the best correlation is
+        below :data:`_MIN_RELIEF_CORR`.
     """
     rc = np.asarray(rc, dtype=np.float64).reshape(-1, 2)
     r0, c0 = np.round(rc[:, 0]).astype(np.intp), np.round(rc[:, 1]).astype(np.intp)
@@ -356,11 +467,25 @@ def pair_gate(
 ) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
     """The mesh points both scans lifted (MediaPipe indices) and which of them pass the gates.
 
-    ``source``, ``target``: in the same frame (the rigid motion removed). A
-    pair passes when it moves by at most ``reach_mm`` and its displacement is
-    within :data:`_AGREE_MM` of the median displacement of its neighbours on
-    the face mesh (MediaPipe's triangulation, the pairs both scans lifted):
-    a point MediaPipe misplaced on one scan moves unlike the skin around it.
+    A pair passes when it moves by at most ``reach_mm`` and its displacement is
+    within :data:`_AGREE_MM` of the median displacement of its neighbours on the
+    face mesh (MediaPipe's triangulation, the pairs both scans lifted; checked with
+    at least 2 neighbours): a point MediaPipe misplaced on one scan moves unlike the
+    skin around it. Imports MediaPipe's face-mesh module.
+
+    Parameters
+    ----------
+    source, target : ColourLandmarks
+        In the same frame (the rigid motion removed), mm.
+    reach_mm : float
+        The largest displacement that passes.
+
+    Returns
+    -------
+    common : (c,) intp
+        The MediaPipe indices both lifted, ascending.
+    ok : (c,) bool
+        Which pass.
     """
     common, i_s, i_t = np.intersect1d(source.dense_index, target.dense_index, return_indices=True)
     d = target.dense[i_t] - source.dense[i_s]
