@@ -190,10 +190,11 @@ def dense_indices() -> NDArray[np.intp]:
 
 
 def colour_image(cloud: PointCloud) -> tuple[NDArray[np.uint8], NDArray[np.bool_]] | None:
-    """The colour image rebuilt from a range-image cloud's pixels.
+    """The colour image rebuilt from a range-image cloud's pixels, or None.
 
     Pixels without a point take the points' median colour; points whose pixel lies
-    outside the camera's image are left out.
+    outside the camera's image are left out. None when the cloud lacks colours, the
+    ``pixel`` attribute or a camera, or is empty.
 
     Parameters
     ----------
@@ -206,8 +207,6 @@ def colour_image(cloud: PointCloud) -> tuple[NDArray[np.uint8], NDArray[np.bool_
         The camera's ``height`` x ``width``.
     has_depth : (H, W) bool
         The pixels that hold a point.
-
-    None when the cloud lacks colours, the ``pixel`` attribute or a camera, or is empty.
     """
     pix = cloud.attributes.get("pixel")
     if cloud.colors is None or pix is None or cloud.camera is None or len(cloud) == 0:
@@ -407,7 +406,7 @@ def register_relief(
 
 
 def _relief_corr(depth, r0, c0, relief, shifts) -> NDArray[np.float64]:
-    """(s,) the clipped Pearson correlation of the depth at the positions moved by each shift with ``relief``."""
+    """(s,) the clipped Pearson correlation with ``relief`` of the depth at each shift's places."""
     z = _sample(depth, r0 + shifts[:, :1], c0 + shifts[:, 1:])  # (s, k)
     v = np.isfinite(z)
     n = v.sum(axis=-1)
@@ -509,7 +508,7 @@ _STATE: dict[str, Any] = {}
 
 
 def _face_mesh(image: NDArray[np.uint8]) -> NDArray[np.float64] | None:
-    """(468, 3) MediaPipe's normalised (x, y, z) of the face mesh in ``image``, or None (no face)."""
+    """(468, 3) MediaPipe's normalised (x, y, z) of the face mesh in ``image``; None: no face."""
     from PIL import Image
 
     H, W = image.shape[:2]
@@ -601,7 +600,7 @@ def _light_import() -> types.ModuleType:
 
 
 class _LazyPackage(types.ModuleType):
-    """The ``mediapipe`` package before its ``__init__`` ran: the first missing attribute runs it."""
+    """The ``mediapipe`` package before its ``__init__`` ran; a first missing attribute runs it."""
 
     def __getattr__(self, name: str) -> Any:
         dunder = name.startswith("__") and name not in ("__version__", "__all__")

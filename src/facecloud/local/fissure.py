@@ -1,4 +1,4 @@
-"""Landmarks read off the openings a face scan shows: the mouth's and the eyes' rims, the lip crease.
+"""Landmarks read off the openings a face scan shows: the mouth's and eyes' rims, the lip crease.
 
 The paper decides eye and mouth corners "according to local curvature
 discontinuity". On a range scan the strongest discontinuity is an opening: the
@@ -32,9 +32,10 @@ def _concavity(
     idx: NDArray[np.intp],
     at: NDArray[np.intp],
 ):
-    """Per point of ``at``: depth below the mean of its neighbours along the normal, and a border score.
+    """Per point of ``at``: depth below its neighbours' mean along the normal, and a border score.
 
-    ``d``, ``idx``: (m, k) distances and indices of those points' k nearest neighbours (itself first).
+    ``d``, ``idx``: (m, k) distances and indices of those points' k nearest neighbours
+    (itself first).
     """
     w = (d <= radius).astype(float)
     w[:, 0] = 1.0
@@ -121,7 +122,7 @@ def _widest_component(
     straddle: bool,
     cfg: LandmarkConfig,
 ) -> NDArray[np.intp] | None:
-    """The connected piece (points closer than ``link`` chained) of ``cand`` spanning widest laterally.
+    """The connected piece (points closer than ``link`` chained) of ``cand`` widest laterally.
 
     ``straddle``: only pieces reaching ``cfg.straddle_mm`` across the mid-plane on both
     sides. None when no piece spans ``cfg.min_hole_span_mm``.
@@ -146,7 +147,7 @@ def _widest_component(
 def _piece_containing(
     cand: NDArray[np.intp], seed: NDArray[np.intp], xyz: NDArray[np.float64], link: float
 ) -> NDArray[np.intp]:
-    """The points of ``cand`` chained (closer than ``link``) to the piece ``seed`` (a subset of it)."""
+    """The points of ``cand`` chained (closer than ``link``) to the piece ``seed`` (a subset)."""
     lab = _pieces(xyz[cand], link)
     mine = np.unique(lab[np.isin(cand, seed)])
     return cand[np.isin(lab, mine)]
@@ -160,7 +161,7 @@ def _follow_crease(
     plane: cKDTree,
     cfg: LandmarkConfig,
 ) -> int:
-    """From point ``i``, step laterally (``direction`` +1 = subject's left) along the concave crease.
+    """From point ``i``, step laterally (``direction`` +1: subject's left) along the concave crease.
 
     Each ``cfg.crease_step_mm`` step takes the most creased point within
     ``cfg.crease_band_mm`` of the next position (lateral, up) that is farther
