@@ -169,7 +169,13 @@ class ColourLandmarks(dict):
 
 
 def available() -> bool:
-    """Whether the optional extra (``mediapipe``) is installed."""
+    """Whether the optional extra (``mediapipe``) is installed.
+
+    Returns
+    -------
+    bool
+        ``mediapipe`` is imported or importable (it is not imported here).
+    """
     return "mediapipe" in sys.modules or importlib.util.find_spec("mediapipe") is not None
 
 

@@ -81,6 +81,13 @@ class Creases:
         self.score = _View(self, lambda d, e: d / self.spacing + 2.0 * np.clip(e - 0.35, 0.0, None))
 
     def ensure(self, idx) -> None:
+        """Compute the depth and border score of those of the points ``idx`` not done yet.
+
+        Parameters
+        ----------
+        idx : int or array_like of int
+            Point indices into ``xyz``.
+        """
         idx = np.atleast_1d(np.asarray(idx, dtype=np.intp))
         new = np.unique(idx[~self.have[idx]])
         if len(new):
