@@ -119,8 +119,10 @@ def local_motion(
     rng : numpy.random.Generator, int or None
         Randomness of the method's guess (:func:`facecloud.cloud.as_rng`).
     landmarks : (dict, dict), optional
-        From a file: the source's and the target's ``name -> (3,) float64`` in this
-        frame; names missing from them are detected.
+        Given landmarks, from a file or from colour
+        (:class:`~facecloud.local.colour.ColourLandmarks`): the source's and the
+        target's ``name -> (3,) float64`` in this frame; names missing from them are
+        detected (:func:`facecloud.local.partition.constraints`).
     neighbours : ((n, k) intp or None, (m, k) intp or None), optional
         The normals stage's k-NN graphs of the source and the target (the point
         itself first, ascending), reused instead of searched.
