@@ -97,15 +97,22 @@ Progress = Callable[[int, int], object]
 
 @dataclass(frozen=True)
 class Prepared:
-    """A keyframe after stages 2-3.
+    """A keyframe after stages 2-3 (:func:`prepare_keyframe`).
 
-    cloud : the preprocessed cloud with normals (and ``curvature``).
-    kept : (n_input,) bool, the input points that survived preprocessing.
-    neighbours : (n, k) intp, the plane fits' k-NN graph (each point itself
-        first), or None when the cloud brought its own normals.
-    landmarks : the landmarks found in the input's colour
-        (:class:`~facecloud.local.colour.ColourLandmarks`, the input's frame),
-        or None (no colour, ``[landmarks] colour = "off"``, no extra, no face).
+    Attributes
+    ----------
+    cloud : PointCloud
+        The preprocessed cloud, ``n`` points, with normals (and ``curvature``), in the
+        input's frame (mm).
+    kept : (n_input,) bool
+        The input points that survived preprocessing (input order).
+    neighbours : (n, k) intp or None
+        The plane fits' k-NN graph (each point itself first), or None when the cloud
+        brought its own normals.
+    landmarks : ColourLandmarks or None
+        The landmarks found in the input's colour
+        (:class:`~facecloud.local.colour.ColourLandmarks`, the input's frame), or None
+        (no colour, ``[landmarks] colour = "off"``, no extra, no face).
     """
 
     cloud: PointCloud
@@ -117,7 +124,30 @@ class Prepared:
 def prepare(
     cloud: PointCloud, config: Config, rng: np.random.Generator | None = None
 ) -> tuple[PointCloud, NDArray[np.bool_]]:
-    """Preprocess and estimate normals (stages 2-3); returns the cloud and ``kept`` (input order)."""
+    """Preprocess and estimate normals (stages 2-3): :func:`prepare_keyframe` without the
+    graph and landmarks.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        One keyframe as read, in mm.
+    config : Config
+        Its ``preprocess``, ``normals`` and ``landmarks`` sections are used.
+    rng : numpy.random.Generator, optional
+        Drives the random parts of preprocessing.
+
+    Returns
+    -------
+    cloud : PointCloud
+        The preprocessed cloud with normals, in the input's frame.
+    kept : (n_input,) bool
+        The input points that survived (input order).
+
+    Raises
+    ------
+    InputError
+        As for :func:`prepare_keyframe`.
+    """
     p = prepare_keyframe(cloud, config, rng)
     return p.cloud, p.kept
 
@@ -128,10 +158,31 @@ def prepare_keyframe(
     """Stages 2-3 on one keyframe, keeping the plane fits' k-NN graph for the later stages.
 
     A noisy scan (``[preprocess] denoise``) is denoised along its rays between two plane
-    fits (:func:`facecloud.preprocess.denoise.planes`).
+    fits (:func:`facecloud.preprocess.denoise.planes`). Landmarks from colour are detected
+    on the input, where every pixel is present
+    (:func:`facecloud.local.colour.detect_colour_landmarks`). Normals are estimated only
+    when the preprocessed cloud lacks normals or ``curvature``.
 
-    Landmarks from colour are detected on the input, where every pixel is
-    present (:func:`facecloud.local.colour.detect_colour_landmarks`).
+    Parameters
+    ----------
+    cloud : PointCloud
+        One keyframe as read, in mm.
+    config : Config
+        Its ``preprocess``, ``normals`` and ``landmarks`` sections are used.
+    rng : numpy.random.Generator, optional
+        Drives the random parts of preprocessing.
+
+    Returns
+    -------
+    Prepared
+        The prepared cloud (input's frame), ``kept``, the k-NN graph (None when the cloud
+        brought its own normals) and the colour landmarks (or None).
+
+    Raises
+    ------
+    InputError
+        Fewer than 10 points; the cloud looks like metres (:func:`check_millimetres`); or
+        as raised by preprocessing.
     """
     if len(cloud) < 10:
         raise InputError(f"a keyframe needs at least 10 points, got {len(cloud)}")
@@ -158,6 +209,26 @@ def prepare_keyframes(
     prepared the same way wherever it stands in the sequence (``morph A A``
     matches A to an identical copy), and the result does not depend on the
     order the threads run.
+
+    Parameters
+    ----------
+    clouds : list of PointCloud
+        The keyframes as read, in mm.
+    config : Config
+        As for :func:`prepare_keyframe`.
+    rng : numpy.random.Generator
+        Only a spawned child is drawn from (:func:`keyframe_seed`).
+
+    Returns
+    -------
+    list of Prepared
+        One per keyframe, in the order of ``clouds``.
+
+    Raises
+    ------
+    FaceCloudError
+        What :func:`prepare_keyframe` raised, its message prefixed with
+        ``"keyframe <i>"``.
     """
     base = keyframe_seed(rng)
     rngs = [keyframe_rng(base, c) for c in clouds]
@@ -173,12 +244,36 @@ def prepare_keyframes(
 
 
 def keyframe_seed(rng: np.random.Generator) -> int:
-    """A seed drawn from a generator spawned off ``rng`` (``rng``'s own stream is not advanced)."""
+    """A seed drawn from a generator spawned off ``rng`` (``rng``'s own stream is not advanced).
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+        Spawns one child (which advances its spawn counter, not its stream).
+
+    Returns
+    -------
+    int
+        In ``[0, 2**63)``.
+    """
     return int(rng.spawn(1)[0].integers(2**63))
 
 
 def keyframe_rng(seed: int, cloud: PointCloud) -> np.random.Generator:
-    """The generator of one keyframe's preparation: from ``seed`` and a digest of its points."""
+    """The generator of one keyframe's preparation: from ``seed`` and a digest of its points.
+
+    Parameters
+    ----------
+    seed : int
+        From :func:`keyframe_seed`.
+    cloud : PointCloud
+        The keyframe; :func:`facecloud.local.crossfade.digest` of it keys the stream.
+
+    Returns
+    -------
+    numpy.random.Generator
+        The same for the same ``seed`` and the same points.
+    """
     key = digest(cloud)
     return np.random.default_rng([seed, *np.frombuffer(key, dtype=np.uint32).tolist()])
 
@@ -199,17 +294,49 @@ def global_motion(
     The head's rigid motion ``T_target_source`` and, on head-and-shoulders scans, the
     torso's, blended across the neck
     (:func:`facecloud.registration.head.head_and_torso`; beyond the paper). With colour
-    landmarks on both (``landmarks``, each in its own cloud's frame) their robust Kabsch
-    fit (:func:`facecloud.registration.starts.landmark_start`) is the head's first
-    restart when its first start's result is not satisfactory. ``neighbours``: the
-    normals stage's k-NN graphs (source's, target's), for the spacings.
-    Raises :class:`~facecloud.errors.AlignmentError` when the scans' colours differ
-    (:func:`colour_problem`, checked first) or the head's motion is not satisfactory
-    (:func:`alignment_problem`: too low a fitness, with colour on both over the head
-    points the target's sensor sees when the whole head's is too low, or too large an
-    inlier RMSE for ``config.registration``), unless ``force``; then, and when ICP stopped at
-    ``max_iterations`` with a satisfactory fit, it warns (``UserWarning``, one line
-    naming ``what``) and returns the motion.
+    landmarks on both their robust Kabsch fit
+    (:func:`facecloud.registration.starts.landmark_start`) is the head's first restart
+    when its first start's result is not satisfactory.
+
+    Parameters
+    ----------
+    source, target : PointCloud
+        The prepared pair (normals present), each in its own frame, mm.
+    config : Config
+        Its ``registration`` section is used.
+    rng : numpy.random.Generator, optional
+        Drives the registration's random parts.
+    landmarks : (Landmarks, Landmarks), optional
+        (source's, target's), each in its own cloud's frame.
+    force : bool
+        Warn instead of raising on a colour mismatch or an unreliable motion.
+    what : str
+        Names the pair in messages and warnings.
+    neighbours : (graph, graph), optional
+        The normals stage's k-NN graphs (source's, target's; each ``(n, k) intp`` or None),
+        for the spacings.
+
+    Returns
+    -------
+    HeadAndTorso
+        The head's motion (``T_target_source``: source frame -> target frame) and the
+        torso's, if any.
+
+    Raises
+    ------
+    AlignmentError
+        Unless ``force``: the scans' colours differ (:func:`colour_problem`, checked before
+        any ICP), or the head's motion is not satisfactory (too low a fitness, with colour
+        on both over the head points the target's sensor sees, or too large an inlier RMSE
+        for ``config.registration``; :func:`facecloud.registration.result.unreliable`).
+        With ``force`` it warns instead (``UserWarning``, one line naming ``what``).
+    DegenerateError
+        The source's shape cannot be aligned uniquely; the message names ``what``.
+
+    Warns
+    -----
+    UserWarning
+        ICP stopped at ``max_iterations`` with a satisfactory fit (its last motion is used).
     """
     refused = colour_problem(source, target, config.registration)
     if refused is not None and not force:  # before any ICP: the session's colours differ
@@ -266,8 +393,13 @@ def align(
     force: bool = False,
     what: str = "source and target",
 ) -> NDArray[np.float64]:
-    """The head's motion ``T_target_source`` (4, 4) of :func:`global_motion` (same arguments,
-    same errors and warnings)."""
+    """The head's motion of :func:`global_motion` (same arguments, same errors and warnings).
+
+    Returns
+    -------
+    (4, 4) float64
+        ``T_target_source``: rigid, source's frame -> target's frame.
+    """
     motion = global_motion(source, target, config, rng, landmarks, force=force, what=what)
     return np.asarray(motion.T_target_source, dtype=np.float64)
 
@@ -278,13 +410,29 @@ def alignment_problem(
     source: PointCloud | None = None,
     target: PointCloud | None = None,
 ) -> str | None:
-    """Why a registration result is too poor to build on, or None: the one decision,
-    :func:`facecloud.registration.result.unreliable` (also the restarts' criterion), and,
-    given the two scans ``result`` moved and was moved onto, :func:`colour_problem` and,
-    when both have colour and the fitness is below ``min_fitness``, the fitness over the
-    source points the target's sensor sees
+    """Why a registration result is too poor to build on, or None.
+
+    The one decision, :func:`facecloud.registration.result.unreliable` (also the restarts'
+    criterion), and, given the two scans ``result`` moved and was moved onto,
+    :func:`colour_problem` and, when both have colour and the fitness is below
+    ``min_fitness``, the fitness over the source points the target's sensor sees
     (:func:`~facecloud.registration.result.seen_fitness`) in its place, as
-    :func:`global_motion` judges."""
+    :func:`global_motion` judges.
+
+    Parameters
+    ----------
+    result : RegistrationResult
+        A rigid fit of ``source`` onto ``target``.
+    config : RegistrationConfig
+        The thresholds (``min_fitness``, ``max_colour_distance``, ...).
+    source, target : PointCloud, optional
+        The two scans; without both only ``unreliable`` is asked.
+
+    Returns
+    -------
+    str or None
+        The problems joined by ``"; "``, or None when the result is satisfactory.
+    """
     if source is None or target is None:
         return unreliable(result, config)
     seen = None
@@ -301,9 +449,22 @@ def _both_coloured(a: PointCloud, b: PointCloud) -> bool:
 def colour_problem(
     source: PointCloud, target: PointCloud, config: RegistrationConfig
 ) -> str | None:
-    """Why two scans do not look like one person in one session, or None: their
-    :func:`~facecloud.registration.result.colour_distance` above ``config.max_colour_distance``.
-    Scans without colour are not judged (None)."""
+    """Why two scans do not look like one person in one session, or None.
+
+    Parameters
+    ----------
+    source, target : PointCloud
+        The two scans; their ``colors`` are compared.
+    config : RegistrationConfig
+        ``max_colour_distance`` is the threshold.
+
+    Returns
+    -------
+    str or None
+        A one-line reason when their
+        :func:`~facecloud.registration.result.colour_distance` is above
+        ``config.max_colour_distance``; None otherwise, and when either has no colour.
+    """
     d = colour_distance(source.colors, target.colors)
     if not d > config.max_colour_distance:  # NaN: no colour on one
         return None
@@ -327,20 +488,50 @@ def segment(
 ) -> Segment:
     """One keyframe pair, prepared clouds (normals present) -> a :class:`~facecloud.segment.Segment`.
 
-    ``T_target_source``: the global motion, aligned here when not given.
-    ``landmarks``: (source's, target's), each in its own cloud's frame: from a
-    file, or from colour (:class:`~facecloud.local.colour.ColourLandmarks`,
-    which also start the rigid stage).
-    ``neighbours``: (source's, target's) k-NN graphs from the normals stage
-    (the point itself first), reused instead of searched again.
-    ``force``, ``what``: as for :func:`align` (when it aligns).
-
+    Local motion and blanks are computed in the source's head frame (the target moved
+    there by ``T_target_source``'s inverse).
     With the cross-fade (``[morph] crossfade``) the motion is estimated both
+
     ways (:func:`facecloud.local.motion.both_ways`): the source's points move
     along the forward motion, every target point backward along its own
     (:func:`facecloud.local.blanks.backward`; those the source's surface hides,
     held still), and the two scans swap place by place. A scan morphed with
     itself (the same points) joins only blanks, as without the cross-fade.
+
+    Parameters
+    ----------
+    source, target : PointCloud
+        The prepared pair (normals present), each in its own frame, mm.
+    config : Config, optional
+        Default ``Config()``; its ``registration``, ``match``, ``landmarks`` and ``morph``
+        sections are used.
+    T_target_source : (4, 4) array_like, optional
+        The global motion (source's frame -> target's), aligned here
+        (:func:`global_motion`) when not given.
+    rng : numpy.random.Generator or int, optional
+        Drives the random parts of registration and local motion.
+    landmarks : (Landmarks, Landmarks), optional
+        (source's, target's), each in its own cloud's frame: from a file, or from colour
+        (:class:`~facecloud.local.colour.ColourLandmarks`, which also start the rigid
+        stage).
+    neighbours : (graph, graph), optional
+        (source's, target's) k-NN graphs from the normals stage (``(n, k) intp``, the
+        point itself first), reused instead of searched again.
+    force, what
+        As for :func:`global_motion` (when it aligns).
+
+    Returns
+    -------
+    Segment
+        The source's points first, then the joined target points; in the source's head
+        frame, with ``T_target_source``, the fade and the swap (cross-fade), the torso's
+        :class:`~facecloud.segment.Articulation` when the motion is articulated, and each
+        point's splat radius (cross-fade only).
+
+    Raises
+    ------
+    AlignmentError, DegenerateError
+        As for :func:`global_motion` (only when ``T_target_source`` is not given).
     """
     config = config or Config()
     mc = config.morph
@@ -440,9 +631,36 @@ def match(
 ) -> MatchResult:
     """Where every (kept) source point lands on the target, in the target's frame.
 
-    ``rng`` drives the random parts of preprocessing and registration (seed for repeatable runs).
-    An unreliable global motion raises :class:`~facecloud.errors.AlignmentError`
-    unless ``force`` (see :func:`align`).
+    Both scans are prepared (:func:`prepare_keyframes`), aligned (:func:`global_motion`)
+    and matched (stage 5) in the source's head frame; the landing points are then moved
+    into the target's frame.
+
+    Parameters
+    ----------
+    source, target : PointCloud
+        Two scans as read, each in its own frame, mm.
+    config : Config, optional
+        Default ``Config()``.
+    rng : numpy.random.Generator or int, optional
+        Drives the random parts of preprocessing and registration (seed for repeatable
+        runs).
+    force : bool
+        Go on past an unreliable global motion (see :func:`global_motion`).
+
+    Returns
+    -------
+    MatchResult
+        ``kept`` (input order), ``target_xyz`` (target's frame, mm), ``weight`` clipped
+        to [0, 1] and ``T_target_source``.
+
+    Raises
+    ------
+    InputError
+        Not two non-empty finite clouds (:func:`~facecloud.checks.check_pair`), fewer
+        than 10 points, metres, or the two in different units
+        (:func:`~facecloud.checks.check_units`).
+    AlignmentError
+        An unreliable global motion, unless ``force``.
     """
     config = config or Config()
     gen = as_rng(rng)
@@ -480,13 +698,35 @@ def animate(
 ) -> Animation:
     """Prepare, align and match every consecutive pair of the keyframes ``clouds``.
 
-    ``segments``: the indices ``s`` of the pairs ``(s, s + 1)`` needed (default
-    all; with ``MorphConfig.stabilize`` every pair up to the last one needed is
-    computed). ``progress(done, total)`` is called after each pair.
-    ``rng`` drives the random parts of preprocessing and registration.
-    An unreliable global motion of a pair raises
-    :class:`~facecloud.errors.AlignmentError` naming its keyframes, unless
-    ``force`` (see :func:`align`).
+    Parameters
+    ----------
+    clouds : list of PointCloud
+        The ``K >= 2`` keyframes as read, each in its own frame, mm.
+    config : Config, optional
+        Default ``Config()``.
+    rng : numpy.random.Generator or int, optional
+        Drives the random parts of preprocessing and registration.
+    segments : iterable of int, optional
+        The indices ``s`` of the pairs ``(s, s + 1)`` needed (default all; with
+        ``MorphConfig.stabilize`` every pair up to the last one needed is computed).
+    progress : callable, optional
+        ``progress(done, total)``, called after each needed pair.
+    force : bool
+        Go on past an unreliable global motion (see :func:`global_motion`).
+
+    Returns
+    -------
+    Animation
+        ``K - 1`` segments (None where not computed), each keyframe's head frame in
+        keyframe 0's, ``stabilize`` and keyframe 0's prepared camera.
+
+    Raises
+    ------
+    InputError
+        Fewer than 2 keyframes, or a bad keyframe or pair (as for :func:`match`), naming
+        the keyframes.
+    AlignmentError
+        An unreliable global motion of a pair, naming its keyframes, unless ``force``.
     """
     config = config or Config()
     gen = as_rng(rng)
@@ -540,12 +780,41 @@ def morph(
 ) -> list[PointCloud]:
     """Intermediate clouds through the keyframes ``clouds`` at ``times`` in [0, K-1].
 
-    ``progress``: optional callable ``progress(done, total)`` called as work
-    advances (the CLI passes a progress bar). ``rng`` drives the random
-    parts of preprocessing and registration (seed for repeatable runs).
-    ``force``: as for :func:`animate`. Holds every frame: to write frames as
-    they are made, use :func:`animate` + :meth:`Animation.frame` (the CLI does).
+    Holds every frame: to write frames as they are made, use :func:`animate` +
+    :meth:`Animation.frame` (the CLI does).
+
+    Parameters
+    ----------
+    clouds : list of PointCloud
+        The ``K >= 2`` keyframes as read, mm.
+    times : (n,) array_like of float
+        Frame times in ``[0, K - 1]``.
+    config : Config, optional
+        Default ``Config()``.
+    progress : callable, optional
+        ``progress(done, total)``, called as work advances (after each needed pair, then
+        each frame; the CLI passes a progress bar).
+    rng : numpy.random.Generator or int, optional
+        Drives the random parts of preprocessing and registration (seed for repeatable
+        runs).
+    force : bool
+        As for :func:`animate`.
+
+    Returns
+    -------
+    list of PointCloud
+        Frame ``i`` is ``animation.frame(times[i])``: every point, in the frames' frame
+        (keyframe 0's with ``stabilize``).
+
+    Raises
+    ------
+    InputError
+        Bad times (:func:`~facecloud.checks.check_times`) or keyframes (as for
+        :func:`animate`).
+    AlignmentError
+        As for :func:`animate`.
     """
+
     times = check_times(times, len(clouds))
     needed = segments_for(times, len(clouds))
     total = len(needed) + len(times)
