@@ -64,8 +64,26 @@ class Articulation:
     def offsets(
         self, base: NDArray[np.float64], n_source: int, u: float, rotate_only: bool = False
     ) -> NDArray[np.float64]:
-        """(m, 3) the offsets at local time ``u`` of the points (or, ``rotate_only``, the
-        normals) ``base`` (m, 3): the source rows' starts, then the target rows' ends."""
+        """The torso's offsets from the straight line of eq. 2 at local time ``u``.
+
+        Parameters
+        ----------
+        base : (m, 3) float64
+            The source rows' starts, then the target rows' ends, in the source's head
+            frame (mm); or their normals with ``rotate_only``.
+        n_source : int
+            How many of the first rows are source points.
+        u : float
+            Local time in [0, 1].
+        rotate_only : bool
+            Apply only the rotation part (for normals).
+
+        Returns
+        -------
+        (m, 3) float64
+            Each row's offset, scaled by its ``torso`` share; zero at ``u = 0`` and
+            ``u = 1``.
+        """
         D, Di = self.D, np.linalg.inv(self.D)
         Du = interpolate_rigid(D, u)
         out = np.empty_like(base)
@@ -84,28 +102,43 @@ class Articulation:
 class Segment:
     """Everything needed to make the frames between two keyframes (in the source's head frame).
 
-    ``xyz0``/``normals0``/``colors0`` (m, .) are the frame at u=0 and
-    ``d_xyz``/``d_normals``/``d_colors`` the eq. 2 increments, so the frame at
-    ``u`` is ``T(u) (xyz0 + u d_xyz)``. The first ``n_source`` rows are the
-    source points, the rest the target points that join the segment (those no source
-    point covers, or with the cross-fade all of them).
-    ``weight`` (m,): each point's confidence in [0, 1]. ``opacity0``,
-    ``d_opacity`` (m,) or None: the opacity at u=0 and its increment (a point
-    fading in goes 0 -> 1, one fading out 1 -> 0); frames then carry an
-    ``opacity`` attribute. ``radius`` (m,) or None: each point's splat radius
-    (:func:`facecloud.cloud.surfel_radii` in its own keyframe), carried by the
-    frames as a ``radius`` attribute, which the renderer uses instead of sizing
-    splats from the frame's own neighbours (two scans' points shown together are
-    twice as dense as either).
-    ``shown0``, ``d_shown`` (m,) or None: the same kind of ramps for a frame *file*
-    (:meth:`shown`), where each place holds one scan at a time: with the
-    cross-fade a swapping point swaps at once (over :data:`FILE_SWAP`) at its
-    swap time ``sigma`` (not over ``dissolve_time`` at ``sigma +- overlap``), and a
-    source point with no one to swap with fades out over the last
-    ``dissolve_time`` when the target's points swap in (so that the file at u = 1
-    holds the target's points alone); otherwise the opacity ramps themselves.
-    ``articulation`` or None: a torso moving apart from the head; the frame at ``u`` is
-    then ``T(u) (xyz0 + u d_xyz + offsets(u))`` (:class:`Articulation`; normals alike).
+    The frame at local time ``u`` is ``T(u) (xyz0 + u d_xyz)``. The first ``n_source``
+    rows are the source points, the rest the target points that join the segment (those
+    no source point covers, or with the cross-fade all of them).
+
+    Attributes
+    ----------
+    xyz0, d_xyz : (m, 3) float64
+        The points at u=0 and their eq. 2 increments, in the source's head frame (mm).
+    normals0, d_normals : (m, 3) float64
+        The normals at u=0 and their increments (the frame renormalises them).
+    colors0, d_colors : (m, 3) float64 or None
+        The colours at u=0 (in [0, 1]) and their increments; None: no colour.
+    T_target_source : (4, 4) float64
+        The global motion (source's head frame -> target's frame); ``T(u)`` interpolates
+        it from the identity.
+    n_source : int
+        How many of the first rows are source points.
+    weight : (m,) float64
+        Each point's confidence in [0, 1].
+    opacity0, d_opacity : (m,) float64 or None
+        The opacity at u=0 and its increment (a point fading in goes 0 -> 1, one fading
+        out 1 -> 0); frames then carry an ``opacity`` attribute.
+    radius : (m,) float64 or None
+        Each point's splat radius (mm; :func:`facecloud.cloud.surfel_radii` in its own
+        keyframe), carried by the frames as a ``radius`` attribute, which the renderer
+        uses instead of sizing splats from the frame's own neighbours (two scans' points
+        shown together are twice as dense as either).
+    shown0, d_shown : (m,) float64 or None
+        The same kind of ramps for a frame *file* (:meth:`shown`), where each place holds
+        one scan at a time: with the cross-fade a swapping point swaps at once (over
+        :data:`FILE_SWAP`) at its swap time ``sigma`` (not over ``dissolve_time`` at
+        ``sigma +- overlap``), and a source point with no one to swap with fades out over
+        the last ``dissolve_time`` when the target's points swap in (so that the file at
+        u = 1 holds the target's points alone); otherwise the opacity ramps themselves.
+    articulation : Articulation or None
+        A torso moving apart from the head; the frame at ``u`` is then
+        ``T(u) (xyz0 + u d_xyz + offsets(u))`` (:class:`Articulation`; normals alike).
     """
 
     xyz0: NDArray[np.float64]
@@ -139,9 +172,7 @@ class Segment:
     ) -> Segment:
         """The source's points moved by ``forward``, followed by the target-only points ``extra``.
 
-        ``vanish`` (n,) bool: the source points that fade out; with it the
-        target-only points fade in. None: no fades (every point opaque). A
-        fade takes ``fade_time`` of the segment (in (0, 1]): fading in, the
+        A fade takes ``fade_time`` of the segment (in (0, 1]): fading in, the
         opacity is ``clip(u / fade_time)``; fading out, ``clip((1 - u) / fade_time)``.
 
         ``swap`` (the cross-fade, beyond the paper): swap times in [0, 1] of the
@@ -161,6 +192,38 @@ class Segment:
         source points swap, those with no one to swap with (that do not vanish)
         fade out over the last ``dissolve_time``: the file at u = 0 holds exactly
         the source's points, at u = 1 exactly the target's.
+
+        Parameters
+        ----------
+        source : PointCloud
+            The prepared source, ``n`` points with normals, in its head frame (mm).
+        forward : LocalMap
+            The source points' eq. 2 increments and weights (same frame).
+        extra : TargetOnly or None
+            The target points that join, ``e`` of them, in the source's head frame.
+        T_target_source : (4, 4) float64
+            The global motion.
+        vanish : (n,) bool, optional
+            The source points that fade out; with it the target-only points fade in.
+            None (and no ``swap``): no fades, every point opaque.
+        fade_time : float
+            In (0, 1].
+        swap : ((n,) float64, (e,) float64), optional
+            The swap times (see above); None: no cross-fade.
+        dissolve_time, overlap : float
+            Fractions of the segment (see above); used only with ``swap``.
+
+        Returns
+        -------
+        Segment
+            ``n + e`` rows; ``opacity0``/``d_opacity``/``shown0``/``d_shown`` None without
+            ``vanish`` and ``swap``; ``radius`` and ``articulation`` None.
+
+        Raises
+        ------
+        InputError
+            ``fade_time`` outside (0, 1], or (with ``swap``) ``dissolve_time <= 0``,
+            ``overlap < 0`` or ``2 overlap + dissolve_time >= 1``.
         """
         xyz0, d_xyz = source.xyz, forward.d_xyz
         nrm0, d_nrm = source.normals, forward.d_normals
@@ -230,8 +293,7 @@ class Segment:
         )
 
     def shown(self, u: float) -> NDArray[np.float32] | None:
-        """(m,) float32 in [0, 1]: each point's opacity in the frame *file* at local time
-        ``u``, or None when the frames do not fade.
+        """Each point's opacity in the frame *file* at local time ``u``.
 
         ``shown0 + u d_shown``, clipped; then a swapping point the frames still show
         fully (opacity 1, not yet faded) that the file's ramp has taken away stays
@@ -241,6 +303,16 @@ class Segment:
         place and leaves no gap where the two scans' swaps do not meet. The scan
         whose place it is decides first (the source's for ``u < 0.5``), the other
         fills what is left.
+
+        Parameters
+        ----------
+        u : float
+            Local time in [0, 1].
+
+        Returns
+        -------
+        (m,) float32 or None
+            In [0, 1]; None when the frames do not fade (``shown0`` is None).
         """
         if self.shown0 is None:
             return None
@@ -286,7 +358,26 @@ class Segment:
         return (near, *(t.astype(np.float32) for t in terms))
 
     def frame(self, u: float, stabilize: bool = False) -> PointCloud:
-        """The interpolated cloud at local time ``u`` in [0, 1] (``stabilize``: without ``T(u)``)."""
+        """The interpolated cloud at local time ``u``: ``T(u) (xyz0 + u d_xyz)``.
+
+        Parameters
+        ----------
+        u : float
+            Local time in [0, 1].
+        stabilize : bool
+            Leave ``T(u)`` out: the frame stays in the source's head frame.
+
+        Returns
+        -------
+        PointCloud
+            ``m`` points (mm), moved by ``T(u)`` out of the source's head frame (at
+            ``u = 1`` into the target's; kept there with ``stabilize``); unit normals,
+            colours clipped to [0, 1] (or
+
+            None), ``opacity`` (float32, below 1/512 set to 0) and ``radius`` (float32)
+            attributes when the segment has them; no camera. Arrays read-only.
+        """
+
         # the arrays are made in place and handed to the cloud read-only (no copies)
         xyz = np.multiply(self.d_xyz, u)
         xyz += self.xyz0
