@@ -26,12 +26,14 @@ SHOWN = 0.02
 
 @dataclass(frozen=True)
 class MatchResult:
-    """Where every kept source point lands on the target.
+    """Where every kept source point lands on the target (:func:`facecloud.pipeline.match`).
 
+    Attributes
+    ----------
     kept : (n_source,) bool
         Source points (in the input's order) that survived preprocessing.
     target_xyz : (n_kept, 3) float64
-        Where each kept source point lands, in the TARGET's frame.
+        Where each kept source point lands, in the TARGET's frame (mm).
     weight : (n_kept,) float64 in [0, 1]
         Confidence of the correspondence (1 = mutual match).
     T_target_source : (4, 4) float64
@@ -48,11 +50,19 @@ class MatchResult:
 class Animation:
     """The segments between consecutive keyframes; :meth:`frame` makes the cloud at any time.
 
-    ``segments[s]`` joins keyframes ``s`` and ``s + 1`` (None where it was not
-    computed); ``T_keyframe0[s]`` (4, 4) maps keyframe ``s``'s head frame into
-    keyframe 0's (used with ``stabilize``). ``camera``: keyframe 0's sensor, in
-    the frames' frame (keyframe 0's; every frame carries it, so a frame is seen
-    from where its scans were), or None.
+    Attributes
+    ----------
+    segments : tuple of Segment or None
+        ``K - 1`` of them: ``segments[s]`` joins keyframes ``s`` and ``s + 1`` (None where
+        it was not computed).
+    T_keyframe0 : tuple of (4, 4) float64
+        ``T_keyframe0[s]`` maps keyframe ``s``'s head frame into keyframe 0's (used with
+        ``stabilize``).
+    stabilize : bool
+        Frames stay in the source's head frame, later segments brought into keyframe 0's.
+    camera : Camera or None
+        Keyframe 0's sensor, in the frames' frame (keyframe 0's; every frame carries it,
+        so a frame is seen from where its scans were), or None.
     """
 
     segments: tuple[Segment | None, ...]
@@ -62,14 +72,32 @@ class Animation:
 
     @property
     def n_keyframes(self) -> int:
+        """``K``: one more than the segments."""
         return len(self.segments) + 1
 
     def frame(self, t: float) -> PointCloud:
         """The cloud at time ``t`` in [0, K-1]: segment ``min(floor(t), K-2)`` at ``u = t - s``.
 
-        Every point of the segment, in the segment's order, with its ``opacity`` when
-        the frames fade: what the renderer and the viewer show (see :meth:`frame_file`
-        for what a frame file holds)."""
+        Parameters
+        ----------
+        t : float
+            Frame time in ``[0, K - 1]``.
+
+        Returns
+        -------
+        PointCloud
+            Every point of the segment, in the segment's order
+            (:meth:`~facecloud.segment.Segment.frame`), with its ``opacity`` when the
+            frames fade: what the renderer and the viewer show (see :meth:`frame_file` for
+            what a frame file holds). In keyframe 0's frame with ``stabilize``, else segment
+            ``s``'s own path (``T(u)`` from keyframe ``s``'s head frame); carries
+            ``camera`` when known.
+
+        Raises
+        ------
+        InputError
+            ``t`` not finite or outside ``[0, K - 1]``, or its segment was not computed.
+        """
         s, seg = self._segment_at(t)
         cloud = seg.frame(float(t - s), stabilize=self.stabilize)
         if self.stabilize and s > 0:
@@ -79,13 +107,25 @@ class Animation:
     def frame_file(self, t: float, frame: PointCloud | None = None) -> PointCloud:
         """The frame at ``t`` as it stands alone in a file: only the points it shows.
 
-        ``frame``: :meth:`frame` at ``t`` when already made. The points whose file
-        opacity (:meth:`~facecloud.segment.Segment.shown`: one scan per place,
-        each keyframe time exactly that prepared keyframe's points) is at least
-        :data:`SHOWN`, with it as ``opacity`` (float32) and, when the frame has
-        colours, as ``alpha`` (uint8, 0-255; the first attribute, so that a PLY
-        holds it next to red, green, blue), then the frame's other attributes
-        (``radius``). A frame that does not fade is returned as it is.
+        Parameters
+        ----------
+        t : float
+            Frame time in ``[0, K - 1]``.
+        frame : PointCloud, optional
+            :meth:`frame` at ``t`` when already made.
+
+        Returns
+        -------
+        PointCloud
+            The points whose file opacity (:meth:`~facecloud.segment.Segment.shown`: one
+            scan per place, each keyframe time exactly that prepared keyframe's points) is
+            at least :data:`SHOWN`, as :func:`shown_points` gives them. A frame that does
+            not fade is returned as it is.
+
+        Raises
+        ------
+        InputError
+            As for :meth:`frame`, or ``frame`` has not the segment's point count.
         """
         s, seg = self._segment_at(t)
         cloud = self.frame(t) if frame is None else frame
@@ -111,11 +151,28 @@ class Animation:
 
 
 def shown_points(cloud: PointCloud, opacity: ArrayLike) -> PointCloud:
-    """``cloud`` as it stands alone in a file: the points whose ``opacity`` (n,) is at least
-    :data:`SHOWN`, with it as ``opacity`` (float32) and, when the cloud has colours, as
-    ``alpha`` (uint8, 0-255; the first attribute, so that a PLY holds it next to red, green,
-    blue), then the cloud's other attributes (``radius``). Raises
-    :class:`~facecloud.errors.InputError` when ``opacity`` is not one value per point."""
+    """``cloud`` as it stands alone in a file: the points shown at least :data:`SHOWN`.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        ``n`` points, any frame.
+    opacity : (n,) array_like
+        Each point's opacity, compared with :data:`SHOWN` in its own dtype.
+
+    Returns
+    -------
+    PointCloud
+        The points whose opacity is at least :data:`SHOWN` (same order), with it as
+        ``opacity`` (float32) and, when the cloud has colours, as ``alpha`` (uint8,
+        0-255; the first attribute, so that a PLY holds it next to red, green, blue),
+        then the cloud's other attributes (``radius``).
+
+    Raises
+    ------
+    InputError
+        ``opacity`` is not one value per point.
+    """
     opacity = np.asarray(opacity)  # compared in its own dtype (float32 for a segment)
     if opacity.shape != (len(cloud),):
         raise InputError(f"shown_points: {len(cloud)} points, {opacity.shape} opacities")
@@ -135,8 +192,22 @@ def shown_points(cloud: PointCloud, opacity: ArrayLike) -> PointCloud:
 def segments_for(times: ArrayLike, n_keyframes: int) -> list[int]:
     """The segments (keyframe pairs ``s``, ``s + 1``) that frames at ``times`` need, sorted.
 
-    Raises :class:`~facecloud.errors.InputError` when there are fewer than 2
-    keyframes, no times, or a time outside [0, K-1] (K = ``n_keyframes``).
+    Parameters
+    ----------
+    times : (n,) array_like of float
+        Frame times in ``[0, K - 1]``.
+    n_keyframes : int
+        ``K``.
+
+    Returns
+    -------
+    list of int
+        The distinct ``s = min(floor(t), K - 2)``, ascending.
+
+    Raises
+    ------
+    InputError
+        Fewer than 2 keyframes, no times, or a time outside [0, K-1].
     """
     t = check_times(times, n_keyframes)
     return sorted(set(np.minimum(np.floor(t).astype(int), n_keyframes - 2).tolist()))
@@ -147,9 +218,26 @@ def frame_times(n_keyframes: int, n_frames: int) -> NDArray[np.float64]:
 
     The ``n_frames - 1`` intervals are shared out over the ``K - 1`` segments as
     evenly as they go (the earlier segments get one more when they do not divide
-    evenly); within a segment the times are evenly spaced. Raises
-    :class:`InputError` when ``n_frames < max(2, K)``.
+    evenly); within a segment the times are evenly spaced.
+
+    Parameters
+    ----------
+    n_keyframes : int
+        ``K``.
+    n_frames : int
+        At least ``max(2, K)``.
+
+    Returns
+    -------
+    (n_frames,) float64
+        Ascending, from 0 to ``K - 1``.
+
+    Raises
+    ------
+    InputError
+        ``n_frames < max(2, K)``.
     """
+
     K = int(n_keyframes)
     if n_frames < max(2, K):
         raise InputError(f"need at least {max(2, K)} frames for {K} keyframes, got {n_frames}")
