@@ -16,7 +16,8 @@ candidate already reached are dropped, and the best ``max_restarts`` refined,
 up to the first satisfactory one.
 
 :func:`landmark_start` gives a start from landmark pairs (a robust Kabsch
-fit): :func:`facecloud.pipeline.align` passes it as ``guesses`` when both
+fit): :func:`facecloud.pipeline.global_motion` passes it (through
+:func:`facecloud.registration.head.head_and_torso`) as ``guesses`` when both
 keyframes carry landmarks from colour (:mod:`facecloud.local.colour`), the
 first start tried when the centroid start's result is not satisfactory.
 
@@ -73,13 +74,22 @@ def align(
         Starts tried before the candidates when the first result is not
         satisfactory (e.g. :func:`landmark_start` of colour landmarks).
 
+    Returns
+    -------
+    RegistrationResult
+        The first start's result when satisfactory, else the best of those refined
+        (a satisfactory one first, then the highest fitness); ``T_target_source`` maps
+        the source's frame into the target's, ``restarts`` counts the refined restarts.
+
     Raises
     ------
     InputError
-        Empty clouds, non-finite coordinates, malformed ``init``.
+        Empty clouds, non-finite coordinates, malformed ``init`` or ``guesses``, settings
+        :func:`check_config` refuses.
     DegenerateError
         Fewer than 6 points, or geometry that leaves a motion free (plane,
-        cylinder, sphere); the message names the free motion.
+        cylinder, sphere); the message names the free motion. Also when no start led to
+        an alignment.
     """
     cfg = config or RegistrationConfig()
     check_config(cfg)
@@ -159,6 +169,18 @@ def overlap_score(stages: Stages, T: NDArray[np.float64]) -> float:
 
     Point to point on purpose: a pose that slides the face along the target's
     surface has small point-to-plane residuals but not small distances.
+
+    Parameters
+    ----------
+    stages : Stages
+        The coarse sample (source's frame) and the prepared target.
+    T : (4, 4) float64
+        A candidate ``T_target_source``.
+
+    Returns
+    -------
+    float
+        In [0, 9] (target spacings squared).
     """
     s = stages.tgt.spacing
     X = stages.coarse.raw @ T[:3, :3].T + T[:3, 3]
@@ -209,13 +231,28 @@ def candidates(
 ) -> list[NDArray[np.float64]]:
     """Alternative starts (4, 4): principal axes (4 sign choices), head turns, then ``first`` nodded.
 
-    ``src``, ``tgt``: (n, 3), (m, 3) the clouds (cloud frame, y vertical).
     The head turns: the source's turn axis (:func:`turn_axis`) onto the
     target's, turned about it by ``+-k * angle_deg`` for ``k = 1 .. turns``
     (a head turns about a vertical axis behind the face, not about the
     centroid of what the sensor sees of it). The nods: ``first`` turned about
     the cloud frame's x axis through the moved source centroid by
     ``+-angle_deg``.
+
+    Parameters
+    ----------
+    src, tgt : (n, 3), (m, 3) float64
+        The clouds' points, each in its own frame (cloud frame, y vertical).
+    first : (4, 4) float64
+        The first start ``T_target_source``.
+    angle_deg : float
+        The turn and nod step, degrees.
+    turns : int
+        Turn steps each way (at least 1 is used).
+
+    Returns
+    -------
+    list of (4, 4) float64
+        ``4 + 2 max(turns, 1) + 2`` rigid starts ``T_target_source``, in that order.
     """
     cs, ct = src.mean(axis=0), tgt.mean(axis=0)
     Vs = np.linalg.eigh(np.cov((src - cs).T))[1]
@@ -249,12 +286,20 @@ def candidates(
 def turn_axis(points: NDArray[np.float64]) -> NDArray[np.float64]:
     """A point (3,) on the vertical (y) axis the cloud's surface curves around: a head's turn axis.
 
-    ``points``: (n, 3), y vertical. The axis is the centre of the circle
-    fitted (least squares, algebraic) to the points' x-z projection: a face's
-    horizontal sections are arcs about the head. Its y is the points' mean
-    y. When the points do not curve about a vertical axis (the circle's
-    radius beyond 10 times their RMS spread in x-z, or no circle: a line in
-    x-z), the centroid.
+    The axis is the centre of the circle fitted (least squares, algebraic) to the points'
+    x-z projection: a face's horizontal sections are arcs about the head.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+        The cloud's points, y vertical (cloud frame).
+
+    Returns
+    -------
+    (3,) float64
+        The circle's centre in x and z, the points' mean y; the centroid when the points
+        do not curve about a vertical axis (the circle's radius beyond 10 times their RMS
+        spread in x-z, or no circle: a line in x-z).
     """
     c = points.mean(axis=0)
     x, z = points[:, 0] - c[0], points[:, 2] - c[2]
@@ -272,10 +317,22 @@ def landmark_start(
 ) -> NDArray[np.float64] | None:
     """``T_target_source`` (4, 4) from landmark pairs, robust to a few wrong ones; None if ill-posed.
 
-    ``source_points``, ``target_points``: (a, 3) the same landmarks on both
-    clouds, in their own frames. A rigid Kabsch fit (no scale), refitted twice
-    on the ``keep`` share of pairs with the smallest residuals. None for fewer
-    than 4 pairs or pairs (nearly) on a line.
+    A rigid Kabsch fit (no scale), refitted twice on the ``keep`` share of pairs with the
+    smallest residuals.
+
+    Parameters
+    ----------
+    source_points, target_points : (a, 3) array_like
+        The same landmarks on both clouds, each in its own frame; pairs with a
+        non-finite coordinate are dropped.
+    keep : float
+        The share of pairs (smallest residuals) each refit uses.
+
+    Returns
+    -------
+    (4, 4) float64 or None
+        The rigid motion source's frame -> target's; None for fewer than 4 finite pairs
+        or source points (nearly) on a line.
     """
     P = np.asarray(source_points, dtype=np.float64).reshape(-1, 3)
     Q = np.asarray(target_points, dtype=np.float64).reshape(-1, 3)
@@ -318,7 +375,23 @@ def _checked_init(init: ArrayLike | None) -> NDArray[np.float64] | None:
 
 
 def check_config(cfg: RegistrationConfig) -> None:
-    """Raise InputError for settings :func:`align` cannot run with."""
+    """Refuse settings :func:`align` cannot run with.
+
+    Parameters
+    ----------
+    cfg : RegistrationConfig
+        The settings to check.
+
+    Raises
+    ------
+    InputError
+        Correspondence distances not ``0 < min <= max``, ``sample_points`` below
+        ``MIN_POINTS`` or ``max_iterations < 1``, ``shrink`` outside (0, 1],
+        ``rigid_wide_floor`` or ``rigid_wide_border_floor`` outside [0, 1],
+        ``restart_turns < 1``, or ``rigid_wide_max_change_deg`` negative (or NaN); the
+        message names the setting.
+    """
+
     if not (0 < cfg.min_correspondence_spacings <= cfg.max_correspondence_spacings):
         raise InputError(
             "registration: need 0 < min_correspondence_spacings <= max_correspondence_spacings"
