@@ -86,7 +86,15 @@ class RegistrationResult:
         return rotation_angle_deg(self.T_target_source)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready summary (the correspondences as a count only)."""
+        """JSON-ready summary (the correspondences as a count only).
+
+        Returns
+        -------
+        dict
+            ``T_target_source`` (nested lists), ``converged``, ``iterations``, ``fitness``,
+            ``inlier_rmse`` (cloud unit), ``correspondences`` (a count), ``rotation_deg``,
+            ``translation`` (cloud unit), ``spacing``, ``restarts``; plain Python types.
+        """
         return {
             "T_target_source": self.T_target_source.tolist(),
             "converged": bool(self.converged),
@@ -110,7 +118,28 @@ def finish(
     restarts: int,
 ) -> RegistrationResult:
     """The result of ``run``: fitness and correspondences over all source points ``src_xyz`` (n, 3),
-    the inlier RMSE over the ICP's ``sample``."""
+    the inlier RMSE over the ICP's ``sample``.
+
+    Parameters
+    ----------
+    run : Run
+        A finished ICP run; its ``T`` is ``T_target_source``.
+    src_xyz : (n, 3) float64
+        All source points, source's frame (cloud unit).
+    sample : Source
+        The ICP's source sample (its ``raw`` points, source's frame).
+    tgt : PreparedTarget
+        The target, its k-d tree, normals and median spacing.
+    cfg : RegistrationConfig
+        ``min_correspondence_spacings`` sets the inlier distance.
+    restarts : int
+        Stored in the result.
+
+    Returns
+    -------
+    RegistrationResult
+        With ``fitness``, ``correspondences`` and ``inlier_rmse`` as described there.
+    """
     d_end = cfg.min_correspondence_spacings * tgt.spacing
     R, t = run.T[:3, :3], run.T[:3, 3]
     dist, j = tgt.tree.query(
@@ -146,9 +175,24 @@ def unreliable(
     with ``seen``, the fitness over the source points the target's sensor sees
     (:func:`seen_fitness`), in place of ``result.fitness``.
     Satisfactory: ``fitness >= config.min_fitness`` and ``inlier_rmse <=
-    config.max_rmse_spacings`` target spacings. The text names the values and the
-    ``[registration]`` settings. Measured over same-face and different-person pairs of
-    the ten RAP3DF people: ``benchmarks/bench_acceptance.py`` (BENCHMARK.md).
+    config.max_rmse_spacings`` target spacings. Measured over same-face and
+    different-person pairs of the ten RAP3DF people: ``benchmarks/bench_acceptance.py``
+    (BENCHMARK.md).
+
+    Parameters
+    ----------
+    result : RegistrationResult
+        The fit judged.
+    config : RegistrationConfig
+        ``min_fitness`` and ``max_rmse_spacings``.
+    seen : float, optional
+        The seen fitness, judged in place of ``result.fitness``.
+
+    Returns
+    -------
+    str or None
+        The problems joined by ``"; "``, each naming its value and the ``[registration]``
+        setting; None when satisfactory.
     """
     rmse = result.inlier_rmse / max(result.spacing, 1e-300)
     problems = []
@@ -171,12 +215,22 @@ def colour_distance(a: NDArray[np.float64] | None, b: NDArray[np.float64] | None
     """Total-variation distance between two scans' colour histograms, in [0, 1]; NaN when
     either has no colour.
 
-    ``a`` (n, 3), ``b`` (m, 3): RGB in [0, 1]. Each histogram has ``COLOUR_BINS`` bins per
-    channel over every point, normalised to sum 1; the distance is half the sum of the
-    absolute differences (0 = the same distribution, 1 = disjoint). It measures the capture
-    session (skin, hair, clothes, light) rather than the face's shape: over the ten RAP3DF
-    people's prepared scans, same-face pairs 0.06-0.22, two people's fronts 0.22-0.74
+    Each histogram has ``COLOUR_BINS`` bins per channel over every point, normalised to
+    sum 1; the distance is half the sum of the absolute differences (0 = the same
+    distribution, 1 = disjoint). It measures the capture session (skin, hair, clothes,
+    light) rather than the face's shape: over the ten RAP3DF people's prepared scans,
+    same-face pairs 0.06-0.22, two people's fronts 0.22-0.74
     (``benchmarks/bench_acceptance.py --appearance``).
+
+    Parameters
+    ----------
+    a, b : (n, 3), (m, 3) float64 or None
+        RGB in [0, 1] (clipped) of each scan's points.
+
+    Returns
+    -------
+    float
+        In [0, 1]; NaN when either is None or empty.
     """
     if a is None or b is None or not len(a) or not len(b):
         return float("nan")
@@ -189,9 +243,23 @@ def colour_distance(a: NDArray[np.float64] | None, b: NDArray[np.float64] | None
 def seen_by(
     target: PointCloud, xyz: NDArray[np.float64], normals: NDArray[np.float64] | None
 ) -> NDArray[np.bool_]:
-    """(m,) bool: which points (target frame) the target's sensor would see on its scan:
-    facing the sensor (normal within 75 deg of the ray back to it) and projecting within
-    1.5 pixels of a target point's pixel. All True without a camera."""
+    """Which points the target's sensor would see on its scan.
+
+    Parameters
+    ----------
+    target : PointCloud
+        The scan; its ``camera`` (pinhole, ``T_cloud_camera``) is used.
+    xyz : (m, 3) float64
+        Points in the target's frame.
+    normals : (m, 3) float64 or None
+        Their unit normals (target's frame); None: the facing test is skipped.
+
+    Returns
+    -------
+    (m,) bool
+        Facing the sensor (normal within 75 deg of the ray back to it) and projecting
+        within 1.5 pixels of a target point's pixel; all True without a camera.
+    """
     from scipy.spatial import cKDTree
 
     if target.camera is None:
@@ -225,10 +293,28 @@ def seen_fitness(
 
     A head turned 40 deg shows the target's sensor a cheek the source's never saw: over
     every source point the fitness of a right motion falls with the turn, over the points
-    the target could show it does not. ``result.fitness`` when the target has no camera or
-    sees none of them. ``source`` is the cloud ``result`` moved, ``target`` the cloud it
-    was moved onto (normals used when present); ``tree``: a ``cKDTree`` of ``target.xyz``.
+    the target could show it does not.
+
+    Parameters
+    ----------
+    result : RegistrationResult
+        Its ``T_target_source`` and ``spacing`` are used.
+    source : PointCloud
+        The cloud ``result`` moved, source's frame (normals used when present).
+    target : PointCloud
+        The cloud it was moved onto, target's frame; its ``camera`` decides what is seen.
+    config : RegistrationConfig
+        ``min_correspondence_spacings`` sets the distance.
+    tree : scipy.spatial.cKDTree, optional
+        Of ``target.xyz``; built when not given.
+
+    Returns
+    -------
+    float
+        In [0, 1]; ``result.fitness`` when the target has no camera or sees none of the
+        moved points.
     """
+
     from scipy.spatial import cKDTree
 
     if target.camera is None:
