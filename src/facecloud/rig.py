@@ -65,19 +65,35 @@ class Rig:
     Points: ``m = n_neutral + sum_k e_k`` rows, the neutral's preprocessed points
     first, then each expression's target-only points in the expressions' order.
 
-    names : (K,) the expressions' names.
-    xyz0, normals0 : (m, 3) the points at w = 0 (target-only points where they
-        start in the morph, on or behind the neutral's surface).
-    d_xyz, d_normals : (K, m, 3) each expression's increments.
-    colors0 : (m, 3) in [0, 1] or None; d_colors : (K, m, 3) or None.
-    owner : (m,) int, -1 for the neutral's points, k for expression k's own points.
-    vanish : (K, m) bool, the neutral points that fade out with expression k.
-    radius : (m,) each point's splat radius in its own scan.
-    T_expression_neutral : (K, 4, 4) each capture's rigid head motion (neutral's
-        frame -> expression scan's frame), taken out of ``d_xyz``.
-    fade_time : the morph's ``fade_time`` the opacities ramp with.
-    camera : the neutral scan's sensor (a range image's), in the rig's frame, or None:
-        every blend carries it, so ``render`` and ``view`` look from it as for a morph frame.
+    Attributes
+    ----------
+    names : tuple of str
+        The K expressions' names.
+    xyz0, normals0 : (m, 3) float64
+        The points at w = 0 (target-only points where they start in the morph, on or
+        behind the neutral's surface) and their normals, neutral's head frame.
+    d_xyz, d_normals : (K, m, 3) float64
+        Each expression's increments.
+    colors0 : (m, 3) float64 in [0, 1] or None
+        The colours at w = 0; None when any scan has no colour.
+    d_colors : (K, m, 3) float64 or None
+        Each expression's colour increments.
+    owner : (m,) int64
+        -1 for the neutral's points, k for expression k's own points.
+    vanish : (K, m) bool
+        The neutral points that fade out with expression k.
+    radius : (m,) float64
+        Each point's splat radius in its own scan (the rig's unit).
+    T_expression_neutral : (K, 4, 4) float64
+        Each capture's rigid head motion (neutral's frame -> expression scan's frame),
+        taken out of ``d_xyz``.
+    fade_time : float
+        The morph's ``fade_time`` in (0, 1] the opacities ramp with.
+    n_neutral : int
+        How many of the first rows are the neutral's points.
+    camera : Camera or None
+        The neutral scan's sensor (a range image's), in the rig's frame, or None: every
+        blend carries it, so ``render`` and ``view`` look from it as for a morph frame.
     """
 
     names: tuple[str, ...]
@@ -97,9 +113,11 @@ class Rig:
 
     @property
     def n_expressions(self) -> int:
+        """``K``, the number of expressions."""
         return len(self.names)
 
     def __len__(self) -> int:
+        """``m``, the number of points of every blend."""
         return len(self.xyz0)
 
     # -- building ---------------------------------------------------------------------
@@ -118,17 +136,39 @@ class Rig:
     ) -> Rig:
         """Match every expression scan to the neutral once and keep the increments.
 
-        neutral, expressions : raw scans (any cloud :func:`facecloud.read` gives), one
-            face, the same unit. names : one per expression (default ``expr0``, ...):
-            non-empty, distinct, without ``,`` ``=`` or spaces, not ``time``.
-        config : the pipeline's settings (``[match]``, ``[morph] fade_time``,
-            ``blank_spacings``, ``fade_spacings``, ``hidden_spacings``, ``lift_spacings`` apply;
-            ``crossfade`` does not: the rig keeps the neutral's points and each
-            expression's target-only ones). ``rng``: as for :func:`facecloud.pipeline.animate`
-            (the same seed gives the same rig). ``force``: as for
-            :func:`facecloud.pipeline.align` (an unreliable head motion of one capture
-            raises :class:`~facecloud.errors.AlignmentError` naming it, unless ``force``).
+        Parameters
+        ----------
+        neutral : PointCloud
+            The neutral scan as read (any cloud :func:`facecloud.read` gives), mm.
+        expressions : sequence of PointCloud
+            At least one expression scan of the same face, the same unit.
+        config : Config, optional
+            The pipeline's settings (``[match]``, ``[morph] fade_time``,
+            ``blank_spacings``, ``fade_spacings``, ``hidden_spacings``, ``lift_spacings``
+            apply; ``crossfade`` does not: the rig keeps the neutral's points and each
+            expression's target-only ones). Default ``Config()``.
+        names : sequence of str, optional
+            One per expression (default ``expr0``, ...): non-empty, distinct, without
+            ``,`` ``=`` or spaces, not ``time``.
+        rng : numpy.random.Generator or int, optional
+            As for :func:`facecloud.pipeline.animate` (the same seed gives the same rig).
+        force : bool
+            As for :func:`facecloud.pipeline.global_motion`.
+        progress : callable, optional
             ``progress(done, total)`` after each expression.
+
+        Returns
+        -------
+        Rig
+            In the prepared neutral's head frame and point order, its camera carried.
+
+        Raises
+        ------
+        InputError
+            No expressions, bad names (:func:`check_names`), or a bad scan or pair (as for
+            :func:`facecloud.pipeline.match`), naming the expression.
+        AlignmentError
+            An unreliable head motion of one capture, naming it, unless ``force``.
         """
         from facecloud.checks import check_pair, check_units
         from facecloud.local.pairing import load_file_landmarks, pair_landmarks
@@ -161,9 +201,25 @@ class Rig:
     # -- blending ---------------------------------------------------------------------
 
     def weights(self, weights: ArrayLike | Mapping[str, float]) -> NDArray[np.float64]:
-        """(K,) checked weights: a sequence in the expressions' order, or name -> weight
-        (names not given are 0). Raises :class:`InputError` for a wrong count, an unknown
-        name, a non-finite weight or ``|w| > MAX_WEIGHT``, naming it."""
+        """Checked weights, in the expressions' order.
+
+        Parameters
+        ----------
+        weights : (K,) array_like or mapping of str to float
+            A sequence in the expressions' order, or name -> weight (names not given
+            are 0).
+
+        Returns
+        -------
+        (K,) float64
+            Each finite with ``|w| <= MAX_WEIGHT``.
+
+        Raises
+        ------
+        InputError
+            A wrong count, an unknown name, a non-finite weight or ``|w| > MAX_WEIGHT``,
+            naming it.
+        """
         if isinstance(weights, Mapping):
             unknown = [n for n in weights if n not in self.names]
             if unknown:
@@ -188,10 +244,23 @@ class Rig:
     def blend(self, weights: ArrayLike | Mapping[str, float]) -> PointCloud:
         """The cloud of ``X(w) = P + sum_k w_k D_k`` (see the module docstring), (m,) points.
 
-        weights : as for :meth:`weights`. Returns a cloud in the neutral's head frame
-        with unit normals, colours (when the scans have them), and the attributes
-        ``opacity`` (m,) float32 in [0, 1] (0: not shown by ``render`` and ``view``) and
-        ``radius`` (m,) float32, each point's splat size, as a morph frame has.
+        Parameters
+        ----------
+        weights : (K,) array_like or mapping of str to float
+            As for :meth:`weights`.
+
+        Returns
+        -------
+        PointCloud
+            ``m`` points in the neutral's head frame with unit normals, colours clipped to
+            [0, 1] (when the scans have them), the rig's camera, and the attributes
+            ``opacity`` (m,) float32 in [0, 1] (0: not shown by ``render`` and ``view``)
+            and ``radius`` (m,) float32, each point's splat size, as a morph frame has.
+
+        Raises
+        ------
+        InputError
+            As for :meth:`weights`.
         """
         w = self.weights(weights)
         on = np.flatnonzero(w != 0.0)
@@ -215,7 +284,18 @@ class Rig:
         )
 
     def opacity(self, weights: ArrayLike) -> NDArray[np.float64]:
-        """(m,) each point's opacity at the (checked) weights (K,): see the module docstring."""
+        """Each point's opacity at the weights (see the module docstring).
+
+        Parameters
+        ----------
+        weights : (K,) array_like of float
+            Already checked (:meth:`weights`); not checked here.
+
+        Returns
+        -------
+        (m,) float64
+            In [0, 1]; values below 1/512 set to 0.
+        """
         w = np.asarray(weights, dtype=np.float64)
         f = self.fade_time
         out = np.ones(len(self))
@@ -230,7 +310,18 @@ class Rig:
     # -- files ------------------------------------------------------------------------
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write the rig to one uncompressed ``.npz`` (exact: float64), atomically; returns the path."""
+        """Write the rig to one uncompressed ``.npz`` (exact: float64), atomically.
+
+        Parameters
+        ----------
+        path : path
+            The file written (temp file, then renamed; the name is used as given).
+
+        Returns
+        -------
+        Path
+            ``path``.
+        """
         arrays = {
             "format": np.array(FORMAT),
             "names": np.array(self.names, dtype=str),
@@ -258,8 +349,25 @@ class Rig:
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Rig:
-        """Read a rig :meth:`save` wrote. Raises :class:`InputError` naming the file when it
-        is not one (missing arrays, shapes that disagree, non-finite values)."""
+        """Read a rig :meth:`save` wrote.
+
+        Parameters
+        ----------
+        path : path
+            A ``.rig.npz`` file.
+
+        Returns
+        -------
+        Rig
+            Its arrays as float64 (``owner`` int64, ``vanish`` bool), checked consistent.
+
+        Raises
+        ------
+        InputError
+            Naming the file: missing, not an ``.npz`` with the rig's ``format``, missing
+            arrays, a bad camera record, shapes that disagree, non-finite values, bad
+            names or ``fade_time``.
+        """
         path = Path(path)
         try:
             with np.load(path, allow_pickle=False) as z:
@@ -458,8 +566,26 @@ def _assemble(base, parts: list[_Part], names, fade_time: float) -> Rig:
 
 
 def check_names(names: Sequence[str], count: int) -> tuple[str, ...]:
-    """``names`` as a tuple, checked: ``count`` of them, non-empty, distinct, no ``,``
-    ``=`` or white space, not ``time`` (a track's time column). Raises :class:`InputError`."""
+    """``names`` as a tuple, checked.
+
+    Parameters
+    ----------
+    names : sequence of str
+        The expressions' names (each turned into ``str``).
+    count : int
+        How many there must be.
+
+    Returns
+    -------
+    tuple of str
+        ``names``, unchanged.
+
+    Raises
+    ------
+    InputError
+        Not ``count`` of them, or a name that is empty, ``time`` (a track's time column),
+        has ``,`` ``=`` or white space, or is given twice.
+    """
     names = tuple(str(n) for n in names)
     if len(names) != count:
         raise InputError(f"expected {count} expression names, got {len(names)}: {', '.join(names)}")
@@ -475,8 +601,27 @@ def check_names(names: Sequence[str], count: int) -> tuple[str, ...]:
 
 
 def parse_weights(text: str, names: Sequence[str]) -> dict[str, float] | list[float]:
-    """``--weights``: ``0.6,0.4,0`` (the expressions' order) or ``smile=0.6,jaw_open=0.4``
-    (by name, the others 0). The values are checked by :meth:`Rig.weights`."""
+    """Parse ``--weights``: ``0.6,0.4,0`` (the expressions' order) or ``smile=0.6,jaw_open=0.4``
+    (by name, the others 0). The values are checked by :meth:`Rig.weights`, not here.
+
+    Parameters
+    ----------
+    text : str
+        The option's value; empty items are skipped.
+    names : sequence of str
+        The rig's expression names (only used in the error message).
+
+    Returns
+    -------
+    dict of str to float, or list of float
+        By name when every item is ``name=value``, else in order.
+
+    Raises
+    ------
+    InputError
+        Empty, names given for some items only, a name given twice, or a value that is
+        not a number.
+    """
     items = [s.strip() for s in text.split(",") if s.strip()]
     if not items:
         raise InputError("--weights is empty; expected e.g. 0.6,0.4 or smile=0.6")
@@ -506,10 +651,29 @@ def read_track(
     """A weight track: a CSV with a header, a ``time`` column and one column per expression
     name (any order; expressions without a column stay 0).
 
-    Returns ``(times (f,), weights (f, K))`` in the file's row order. Raises
-    :class:`InputError` naming the file for a missing ``time`` column, an unknown column
-    (naming it and the rig's expressions), a cell that is not a number, times that are
-    not finite or decrease, or a weight beyond :data:`MAX_WEIGHT` (naming its row and column).
+    Blank lines are skipped.
+
+    Parameters
+    ----------
+    path : path
+        A UTF-8 CSV file.
+    rig : Rig
+        Its expression names and weight checks apply.
+
+    Returns
+    -------
+    times : (f,) float64
+        In the file's row order, finite and not decreasing.
+    weights : (f, K) float64
+        In the rig's expressions' order.
+
+    Raises
+    ------
+    InputError
+        Naming the file: missing or not text, empty, no ``time`` column, an unknown column
+        (naming it and the rig's expressions), a column given twice, no rows, a row with
+        another cell count, a cell that is not a number, a weight :meth:`Rig.weights`
+        refuses (naming its line), or times that are not finite or decrease.
     """
     path = Path(path)
     try:
@@ -558,7 +722,20 @@ def read_track(
 
 
 def is_rig_file(path: str | os.PathLike[str]) -> bool:
-    """True for a file that :meth:`Rig.save` wrote (an ``.npz`` with its ``format`` entry)."""
+    """Whether ``path`` is a file :meth:`Rig.save` wrote.
+
+    Parameters
+    ----------
+    path : path
+        Any path.
+
+    Returns
+    -------
+    bool
+        True for an existing ``.npz`` file whose ``format`` entry is :data:`FORMAT`;
+        False otherwise (also when it cannot be read).
+    """
+
     path = Path(path)
     if not path.is_file() or path.suffix.lower() != ".npz":
         return False
