@@ -55,8 +55,16 @@ def rbf_weights(
     Returns
     -------
     w : (n, k) float64
+        The weights ``w_ij``; a row whose ``phi`` all vanish gets ``1 / k`` each
+        (``"normalized"``).
     h : float
         The width used.
+
+    Raises
+    ------
+    InputError
+        Features not ``(n, f)`` and ``(n, k, f)`` with matching ``n`` and ``f``, or an
+        unknown ``weights``.
     """
     p = np.asarray(source_features, dtype=np.float64)
     q = np.asarray(neighbour_features, dtype=np.float64)
@@ -89,8 +97,21 @@ def interpolate(p: ArrayLike, q: ArrayLike, w: ArrayLike, t: float) -> NDArray[n
 
     (the paper writes ``w_ij = phi(x) / k``; see :func:`rbf_weights`).
 
-    p : (n, d) source values (position, normal or colour), q : (n, k, d) the
-    values of the corresponding points, w : (n, k) weights. Returns (n, d).
+    Parameters
+    ----------
+    p : (n, d) array_like
+        The source values (position, normal or colour).
+    q : (n, k, d) array_like
+        The values of each point's k corresponding points ``Q_ij``.
+    w : (n, k) array_like
+        The weights (:func:`rbf_weights`).
+    t : float
+        Time; 0 gives ``p``.
+
+    Returns
+    -------
+    (n, d) float64
+        ``R_i(t)``; shapes are not checked (einsum raises on a mismatch).
     """
     p = np.asarray(p, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)
@@ -99,7 +120,25 @@ def interpolate(p: ArrayLike, q: ArrayLike, w: ArrayLike, t: float) -> NDArray[n
 
 
 def interpolate_normals(p: ArrayLike, q: ArrayLike, w: ArrayLike, t: float) -> NDArray[np.float64]:
-    """Eq. 2 on unit normals, renormalised (n, 3); falls back to ``p`` where the blend vanishes."""
+    """Eq. 2 on unit normals, renormalised; falls back to ``p`` where the blend vanishes.
+
+    Parameters
+    ----------
+    p : (n, 3) array_like
+        The source points' unit normals.
+    q : (n, k, 3) array_like
+        The corresponding points' unit normals.
+    w : (n, k) array_like
+        The weights (:func:`rbf_weights`).
+    t : float
+        Time.
+
+    Returns
+    -------
+    (n, 3) float64
+        Unit normals; ``p``'s row where the interpolated normal's length is <= 1e-9.
+    """
+
     r = interpolate(p, q, w, t)
     norm = np.linalg.norm(r, axis=1, keepdims=True)
     return np.where(norm > 1e-9, r / np.maximum(norm, 1e-12), np.asarray(p, dtype=np.float64))

@@ -29,6 +29,25 @@ def interpolate_rigid(
 
     ``t = 0`` gives the identity and ``t = 1`` gives ``T`` exactly; other
     ``t`` (also outside [0, 1]) extrapolate along the same motion.
+
+    Parameters
+    ----------
+    T : (4, 4) array_like
+        A finite rigid motion (its rotation part a proper rotation).
+    t : float
+        The fraction of the way.
+    center : (3,) array_like, optional
+        The point that moves on a straight line, in ``T``'s source frame (same unit).
+
+    Returns
+    -------
+    (4, 4) float64
+        A new array (also for ``t = 1``).
+
+    Raises
+    ------
+    InputError
+        ``T`` is not a finite 4x4.
     """
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
@@ -64,13 +83,35 @@ def _left_jacobian(omega: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def rotation_angle_deg(T: ArrayLike) -> float:
-    """Angle of the rotation part of a 4x4 (or 3x3) transform, degrees in [0, 180]."""
+    """Angle of the rotation part of a 4x4 (or 3x3) transform.
+
+    Parameters
+    ----------
+    T : (4, 4) or (3, 3) array_like
+        Its upper-left 3x3 is taken as a rotation.
+
+    Returns
+    -------
+    float
+        Degrees in [0, 180].
+    """
     R = np.asarray(T, dtype=np.float64)[:3, :3]
     return float(np.degrees(np.linalg.norm(Rotation.from_matrix(R).as_rotvec())))
 
 
 def orthonormalize(T: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Nearest proper rotation (SVD polar factor) with the translation kept, (4, 4)."""
+    """Nearest proper rotation (SVD polar factor) with the translation kept.
+
+    Parameters
+    ----------
+    T : (4, 4) float64
+        A near-rigid transform (the bottom row is ignored).
+
+    Returns
+    -------
+    (4, 4) float64
+        A new rigid transform, ``det(R) = +1``, bottom row ``(0, 0, 0, 1)``.
+    """
     U, _, Vt = np.linalg.svd(T[:3, :3])
     R = U @ Vt
     if np.linalg.det(R) < 0:
@@ -83,7 +124,19 @@ def orthonormalize(T: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def translation(t: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The (4, 4) transform that translates by ``t`` (3,)."""
+    """The transform that translates by ``t``.
+
+    Parameters
+    ----------
+    t : (3,) float64
+        The translation (any unit).
+
+    Returns
+    -------
+    (4, 4) float64
+        Identity rotation, translation ``t``.
+    """
+
     T = np.eye(4)
     T[:3, 3] = t
     return T
