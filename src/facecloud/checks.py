@@ -13,7 +13,20 @@ __all__ = ["MIN_FACE_MM", "check_millimetres", "check_pair", "check_times", "che
 
 
 def check_pair(a: PointCloud, b: PointCloud, what: str = "source and target") -> None:
-    """Two non-empty PointClouds with finite coordinates; ``what`` names them in the message."""
+    """Require two non-empty PointClouds with finite coordinates.
+
+    Parameters
+    ----------
+    a, b : PointCloud
+        The pair.
+    what : str
+        Names them in the message.
+
+    Raises
+    ------
+    InputError
+        Either is not a PointCloud, is empty, or has a non-finite coordinate.
+    """
     for name, c in (("first", a), ("second", b)):
         if not isinstance(c, PointCloud):
             raise InputError(f"{what}: the {name} is not a PointCloud but {type(c).__name__}")
@@ -32,10 +45,19 @@ def check_millimetres(cloud: PointCloud) -> None:
     """Refuse a keyframe in metres (or any unit that makes a face a few units across).
 
     The ``*_mm`` settings (patch radii, landmark windows) assume a face scanned in mm;
-    a face in metres spans ~0.2 units, where they would be read as 200 m. Raises
-    :class:`InputError` with the spans and the fix (scale by 1000: ``facecloud convert
-    --scale 1000``) when the 2-98 percentile box of the points is under
-    :data:`MIN_FACE_MM` across (a real face in mm: 100-300; outliers do not count).
+    a face in metres spans ~0.2 units, where they would be read as 200 m.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        One keyframe as read; only its finite points count (fewer than 2: not judged).
+
+    Raises
+    ------
+    InputError
+        With the spans and the fix (scale by 1000: ``facecloud convert --scale 1000``)
+        when the 2-98 percentile box of the points is under :data:`MIN_FACE_MM` across
+        (a real face in mm: 100-300; outliers do not count).
     """
     finite = cloud.xyz[np.all(np.isfinite(cloud.xyz), axis=1)]
     if len(finite) < 2:
@@ -57,7 +79,25 @@ def check_units(
     what: str = "source and target",
     neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] = (None, None),
 ) -> None:
-    """Same unit: spacings and extents within a factor 3 (mm vs cm differ by 10)."""
+    """Require one unit: extents within a factor 3 and median spacings within a factor 5
+    (mm vs cm differ by 10).
+
+    Parameters
+    ----------
+    a, b : PointCloud
+        The pair (usually prepared).
+    what : str
+        Names them in the message.
+    neighbours : (graph, graph)
+        Each cloud's k-NN graph (``(n, k) intp``, the point itself first) or None, for
+        the spacings.
+
+    Raises
+    ------
+    InputError
+        The bounding-box diagonals differ by more than 3 times or the spacings by more
+        than 5 times.
+    """
     sa = median_spacing(a.xyz, neighbours=neighbours[0])
     sb = median_spacing(b.xyz, neighbours=neighbours[1])
     ea = np.linalg.norm(np.ptp(a.xyz, axis=0))
@@ -71,7 +111,26 @@ def check_units(
 
 
 def check_times(times: ArrayLike, K: int) -> NDArray[np.float64]:
-    """The frame times (n,) float64 of a morph of ``K`` keyframes, each in ``[0, K - 1]``."""
+    """The frame times of a morph of ``K`` keyframes, checked.
+
+    Parameters
+    ----------
+    times : array_like of float
+        A scalar or ``(n,)``.
+    K : int
+        The number of keyframes.
+
+    Returns
+    -------
+    (n,) float64
+        Each in ``[0, K - 1]``.
+
+    Raises
+    ------
+    InputError
+        ``K < 2``, no times, or a time not finite or outside ``[0, K - 1]``.
+    """
+
     if K < 2:
         raise InputError(f"morph needs at least 2 keyframes, got {K}")
     times = np.atleast_1d(np.asarray(times, dtype=np.float64))
