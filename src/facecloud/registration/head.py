@@ -61,10 +61,22 @@ def head_weight(cloud: PointCloud, spacing: float | None = None) -> NDArray[np.f
     first band wider than ``SHOULDER_RATIO`` times the narrowest band above it; the neck
     is that narrowest band and its middle row the cut. The weight is a smoothstep of the
     sensor-frame row, 1 above ``cut - BLEND_BANDS / 2`` bands and 0 below ``cut +
-    BLEND_BANDS / 2`` (image rows run down the body); 0.5 at the cut. None without a
-    camera, with fewer than 100 points, or with no band that wide. The nose tip comes
-    from an even subsample of about ``SAMPLE`` points; ``spacing`` (the median spacing)
-    is estimated when not given (:func:`~facecloud.cloud.median_spacing`).
+    BLEND_BANDS / 2`` (image rows run down the body); 0.5 at the cut. The nose tip comes
+    from an even subsample of about ``SAMPLE`` points.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        A prepared scan in its own frame; its ``camera`` gives the sensor frame.
+    spacing : float, optional
+        The cloud's median spacing (cloud unit); estimated when not given
+        (:func:`~facecloud.cloud.median_spacing`).
+
+    Returns
+    -------
+    (n,) float64 or None
+        In [0, 1], 1 on the head; None without a camera, with fewer than 100 points, or
+        with no band that wide (all head).
     """
     from facecloud.preprocess.region import face_centre
 
@@ -102,8 +114,18 @@ def head_weight(cloud: PointCloud, spacing: float | None = None) -> NDArray[np.f
 
 
 def head_of(cloud: PointCloud, spacing: float | None = None) -> NDArray[np.intp]:
-    """Indices (m,) intp ascending of the head's points: :func:`head_weight` >= 0.5 (every
-    point when the cloud is all head)."""
+    """The head's points: :func:`head_weight` >= 0.5.
+
+    Parameters
+    ----------
+    cloud, spacing
+        As for :func:`head_weight`.
+
+    Returns
+    -------
+    (m,) intp
+        Ascending indices into ``cloud``; every point when the cloud is all head.
+    """
     w = head_weight(cloud, spacing)
     if w is None:
         return np.arange(len(cloud), dtype=np.intp)
@@ -157,8 +179,24 @@ class HeadAndTorso:
         (``T_target_source``'s inverse applied). Each point moves by the torso's motion
         relative to the head's, ``D = T_head^-1 T_torso`` (the target's by ``D^-1``),
         in proportion to its torso weight ``1 - w``: ``x + (1 - w) (D x - x)``; normals
-        the same way, renormalised. Returns (None, None) when not :attr:`articulated`.
+        the same way, renormalised.
+
+        Parameters
+        ----------
+        source : PointCloud
+            The source scan (its own frame, which is the source's head frame), the
+            points :attr:`source_weight` was computed on.
+        target : PointCloud
+            The target scan moved into the source's head frame (``T_target_source``'s
+            inverse applied), the points :attr:`target_weight` was computed on.
+
+        Returns
+        -------
+        (PointCloud, PointCloud) or (None, None)
+            The moved source and target (same points, order and fields otherwise);
+            (None, None) when not :attr:`articulated`.
         """
+
         if self.torso is None:
             return None, None
         D = np.linalg.inv(self.head.T_target_source) @ self.torso.T_target_source
