@@ -33,13 +33,36 @@ _WIDE_BLEND = 8
 
 @dataclass(frozen=True)
 class WidePatches:
-    """Wide residual averages as two sparse 0/1 matrices: patch means at centres, then a blend."""
+    """Wide residual averages as two sparse 0/1 matrices: patch means at centres, then a blend.
+
+    Attributes
+    ----------
+    members : (c, m) scipy.sparse.csr_matrix
+        Row j marks the sample points of patch j.
+    blend : (m, c) scipy.sparse.csr_matrix
+        Row i marks the patches whose means sample point i averages.
+    """
 
     members: csr_matrix  # (c, m): row j marks the sample points of patch j
     blend: csr_matrix  # (m, c): row i marks the patches whose means sample point i averages
 
     def average(self, rv: NDArray[np.float64], ok: NDArray[np.bool_]) -> NDArray[np.float64]:
-        """(m,) each sample point's blend of the mean of ``rv`` over the ``ok`` members of nearby patches."""
+        """(m,) each sample point's blend of the mean of ``rv`` over the ``ok`` members of nearby patches.
+
+        Parameters
+        ----------
+        rv : (m,) float64
+            A value per sample point, already zero where not ``ok`` (it is summed as given;
+            only the counts use ``ok``).
+        ok : (m,) bool
+            The sample points that count.
+
+        Returns
+        -------
+        (m,) float64
+            Patches without an ``ok`` member are left out of the blend; 0 where none of a
+            point's patches has one.
+        """
         cnt = self.members @ ok.astype(np.float64)
         has = (cnt > 0).astype(np.float64)
         mean = (self.members @ rv) / np.maximum(cnt, 1.0)
@@ -48,7 +71,23 @@ class WidePatches:
 
 @dataclass
 class Source:
-    """The source sample, source frame."""
+    """The source sample, source frame (cloud unit).
+
+    Attributes
+    ----------
+    xyz : (m, 3) float64
+        The sample after the denoising filter.
+    normals : (m, 3) float64
+        Unit normals (sign arbitrary).
+    smooth_nb : (m, ks) intp
+        Sample neighbours for residual averaging (the narrow kernel).
+    wide : WidePatches or None
+        The wide rigid kernel's patches (None: narrow kernel only).
+    radius : float
+        RMS distance of ``xyz`` from its centroid (> 0).
+    raw : (m, 3) float64
+        The sample as measured.
+    """
 
     xyz: NDArray[np.float64]  # (m, 3) the sample after the denoising filter, source frame
     normals: NDArray[np.float64]  # (m, 3)
@@ -75,8 +114,34 @@ def make_source(
     """A sample of ``m`` of the source points ``xyz`` (n, 3), filtered with ``denoise_k`` neighbours.
 
     Normals are ``source``'s when it has them, else plane fits over 16
-    neighbours. Raises DegenerateError for fewer than ``MIN_POINTS`` points
-    or a sample whose points all coincide.
+    neighbours.
+
+    Parameters
+    ----------
+    source : PointCloud
+        The source cloud (its normals, if any, are used).
+    xyz : (n, 3) float64
+        Its checked points, source frame.
+    m : int
+        The sample size (all points when ``n <= m``).
+    cfg : RegistrationConfig
+        ``sampling``, ``smoothing_k`` and ``rigid_wide_k``.
+    gen : numpy.random.Generator
+        Draws the sample.
+    denoise_k : int
+        Neighbours of the denoising filter.
+
+    Returns
+    -------
+    Source
+        Wide patches only when ``rigid_wide_k > smoothing_k``.
+
+    Raises
+    ------
+    DegenerateError
+        Fewer than ``MIN_POINTS`` points, or a sample whose points all coincide.
+    InputError
+        ``source``'s normals have a zero or non-finite row.
     """
     n = len(xyz)
     if n < MIN_POINTS:
@@ -112,6 +177,18 @@ def wide_patches(pts: NDArray[np.float64], k: int) -> WidePatches:
     points at half the search); a point's wide average is the mean of its 8 nearest
     patches' means, so it varies smoothly over the face (measurements:
     docs/experiments/registration.md).
+
+    Parameters
+    ----------
+    pts : (m, 3) float64
+        The sample points.
+    k : int
+        The patch size in sample points.
+
+    Returns
+    -------
+    WidePatches
+        ``ceil(m / 8)`` patches.
     """
     m = len(pts)
     centres = pts[::_WIDE_CENTRE_STRIDE]
@@ -151,7 +228,24 @@ def normal_space_sample(
     cells per cube face; points are drawn round-robin over the cells, so rare
     orientations (the nose's flanks, the brow) that constrain the rotation are
     not drowned by the many front-facing points.
+
+    Parameters
+    ----------
+    normals : (n, 3) array_like
+        Unit normals (sign ignored).
+    m : int
+        How many to draw.
+    rng : numpy.random.Generator, seed or None
+        Drives the draw.
+    bins : int
+        Cells per cube-face side.
+
+    Returns
+    -------
+    (min(m, n),) intp
+        Ascending, distinct indices into ``normals`` (all of them when ``m >= n``).
     """
+
     nrm = np.asarray(normals, dtype=np.float64)
     n = len(nrm)
     if m >= n:

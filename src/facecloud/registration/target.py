@@ -20,7 +20,18 @@ __all__ = ["PreparedTarget", "checked_xyz", "prepare_target", "unit", "workers"]
 
 
 def workers(m: int) -> int:
-    """``workers=`` for a kd-tree query of ``m`` points."""
+    """``workers=`` for a kd-tree query of ``m`` points.
+
+    Parameters
+    ----------
+    m : int
+        The number of query points.
+
+    Returns
+    -------
+    int
+        -1 (all cores) above 20 000 points, else 1.
+    """
     # cKDTree starts threads per call: worth it only for large queries
     return -1 if m > 20_000 else 1
 
@@ -35,6 +46,20 @@ class PreparedTarget:
     Normals (when the cloud has none) and the rim flags are computed on first
     use, only for the target points that get matched: ICP touches a few
     thousand of them, not the whole scan.
+
+    Attributes
+    ----------
+    xyz : (n, 3) float64
+        The target's points, its own frame (cloud unit).
+    tree : scipy.spatial.cKDTree
+        Of ``xyz``.
+    spacing : float
+        The median nearest-neighbour distance (over a probe of about 5000 points), > 0;
+        the unit of the ICP's thresholds.
+    k : int
+        Neighbours of the lazy plane fits.
+    denoise_k : int
+        Neighbours of the denoising filter (1: the raw points).
     """
 
     xyz: NDArray[np.float64]
@@ -47,6 +72,7 @@ class PreparedTarget:
     _boundary: NDArray[np.int8]  # (n,), -1 unknown, 0 interior, 1 rim
 
     def __len__(self) -> int:
+        """``n``, the target's point count."""
         return len(self.xyz)
 
     def normals_at(self, idx: NDArray[np.intp]) -> NDArray[np.float64]:
@@ -88,10 +114,30 @@ class PreparedTarget:
 def prepare_target(target: PointCloud, k: int = 16, denoise_k: int = 16) -> PreparedTarget:
     """kd-tree and median spacing of ``target``; its normals when present, else fitted lazily over ``k`` neighbours.
 
-    ``denoise_k``: ICP matches against the mean of each target point's
-    ``denoise_k`` nearest neighbours (the source gets the same filter, so the
-    filter's shrinkage on curved skin cancels); 1 = the raw points. Normal
-    signs do not matter for the point-to-plane metric.
+    Normal signs do not matter for the point-to-plane metric.
+
+    Parameters
+    ----------
+    target : PointCloud
+        The fixed cloud, its own frame.
+    k : int
+        Neighbours of the lazy plane fits.
+    denoise_k : int
+        ICP matches against the mean of each target point's ``denoise_k`` nearest
+        neighbours (the source gets the same filter, so the filter's shrinkage on curved
+        skin cancels); 1 = the raw points.
+
+    Returns
+    -------
+    PreparedTarget
+
+    Raises
+    ------
+    InputError
+        Not a non-empty, finite PointCloud (:func:`checked_xyz`), or normals that are
+        zero or not finite.
+    DegenerateError
+        The points coincide (median spacing 0), also for a single point.
     """
     xyz = checked_xyz(target, "target")
     tree = cKDTree(xyz)
@@ -117,7 +163,25 @@ def prepare_target(target: PointCloud, k: int = 16, denoise_k: int = 16) -> Prep
 
 
 def checked_xyz(cloud: PointCloud, name: str) -> NDArray[np.float64]:
-    """``cloud.xyz`` (n, 3), or InputError naming ``name`` if not a non-empty, finite PointCloud."""
+    """``cloud.xyz``, checked.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        The cloud.
+    name : str
+        Names it in the message (``"source"``, ``"target"``).
+
+    Returns
+    -------
+    (n, 3) float64
+        ``cloud.xyz`` itself (not a copy).
+
+    Raises
+    ------
+    InputError
+        Not a PointCloud, empty, or with non-finite rows (naming the first).
+    """
     if not isinstance(cloud, PointCloud):
         raise InputError(f"{name} must be a PointCloud, got {type(cloud).__name__}")
     xyz = cloud.xyz
@@ -132,7 +196,26 @@ def checked_xyz(cloud: PointCloud, name: str) -> NDArray[np.float64]:
 
 
 def unit(n: NDArray[np.float64], name: str) -> NDArray[np.float64]:
-    """Rows of ``n`` (m, 3) scaled to unit length; InputError naming ``name`` if one is zero or not finite."""
+    """Rows of ``n`` scaled to unit length.
+
+    Parameters
+    ----------
+    n : (m, 3) float64
+        Vectors (normals).
+    name : str
+        Names them in the message.
+
+    Returns
+    -------
+    (m, 3) float64
+        A new array of unit rows.
+
+    Raises
+    ------
+    InputError
+        A row whose length is zero or not finite.
+    """
+
     norm = np.linalg.norm(n, axis=1)
     if not np.all(np.isfinite(norm)) or np.any(norm == 0):
         raise InputError(f"{name} must be finite and non-zero")
