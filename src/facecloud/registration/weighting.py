@@ -29,15 +29,32 @@ def rigid_weights(
 ) -> NDArray[np.float64] | None:
     """Multiply the weights ``w`` (m,) of the ``ok`` pairs, in place, by the rigid weighting.
 
-    ``r`` (m,) are the point-to-plane residuals of the sample ``src``'s pairs,
-    ``spacing`` the target's. Applies the narrow kernel (``smoothing_k``
-    neighbours, ``rigid_width``), then, when ``src`` has wide patches, the
-    wide kernel (``rigid_wide_width``, floored at ``rigid_wide_floor``) and
-    the border weighting (``rigid_wide_border_floor``; 1 = off).
+    Applies the narrow kernel (``smoothing_k`` neighbours, ``rigid_width``), then, when
+    ``src`` has wide patches, the wide kernel (``rigid_wide_width``, floored at
+    ``rigid_wide_floor``) and the border weighting (``rigid_wide_border_floor``; 1 = off).
 
-    Returns the weights after the narrow kernel alone when the wide kernel
-    was applied (the fallback when the wide one leaves a motion free), else None.
+    Parameters
+    ----------
+    src : Source
+        The ICP's source sample, ``m`` points.
+    r : (m,) float64
+        The point-to-plane residuals of its pairs (cloud unit).
+    ok : (m,) bool
+        The pairs that count.
+    w : (m,) float64
+        The residual kernel's weights; the ``ok`` entries are multiplied in place.
+    spacing : float
+        The target's median spacing.
+    cfg : RegistrationConfig
+        The kernels' settings.
+
+    Returns
+    -------
+    (m,) float64 or None
+        A copy of the weights after the narrow kernel alone when the wide kernel was
+        applied (the fallback when the wide one leaves a motion free), else None.
     """
+
     # kernel on neighbour-averaged residuals: noise averages out, skin motion does not
     rv = np.where(ok, r, 0.0)
     w[ok] *= _narrow(rv, ok, src.smooth_nb, spacing, cfg)
