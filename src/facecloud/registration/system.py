@@ -81,6 +81,11 @@ def normal_equations(
     -------
     C : (6, 6) float64, or (n_groups, 6, 6) with ``groups``; symmetric positive semi-definite
     b : (6,) float64, or (n_groups, 6) with ``groups``
+
+    Raises
+    ------
+    InputError
+        ``centres`` without ``groups``.
     """
     p = np.asarray(offsets, dtype=np.float64)
     d = np.asarray(directions, dtype=np.float64)
@@ -179,6 +184,28 @@ def solve_system(
     ``min_ratio`` times the largest, the geometry leaves a motion free (a
     plane: in-plane slide and spin; a cylinder: slide along and turn about
     its axis) and :class:`DegenerateError` names it.
+
+    Parameters
+    ----------
+    C : (6, 6) float64
+        Symmetric positive semi-definite (:func:`normal_equations`).
+    b : (6,) float64
+        The right-hand side.
+    radius : float
+        The cloud's RMS radius (cloud unit), > 0.
+    min_ratio : float
+        The smallest eigenvalue ratio accepted.
+
+    Returns
+    -------
+    (6,) float64
+        The twist ``x = (omega, t)``: rotation vector (radians), translation (cloud unit).
+
+    Raises
+    ------
+    DegenerateError
+        A motion is free (or ``C`` is zero); the message names each free direction and
+        the eigenvalue ratio.
     """
     d = np.array([1.0 / radius] * 3 + [1.0] * 3)
     Cn = C * d[:, None] * d[None, :]
@@ -212,8 +239,24 @@ def check_shape(
 ) -> None:
     """Raise DegenerateError if the surface itself leaves a rigid motion free (plane, cylinder, ...).
 
-    The system of the surface ``xyz`` (m, 3) with unit ``normals`` against
-    itself, about its centroid, must pass :func:`solve_system`'s check.
+    The system of the surface against itself, about its centroid, must pass
+    :func:`solve_system`'s check.
+
+    Parameters
+    ----------
+    xyz : (m, 3) float64
+        The surface's points.
+    normals : (m, 3) float64
+        Their unit normals.
+    min_ratio : float
+        As for :func:`solve_system`.
+    name : str
+        Names the surface in the message (``"source"``).
+
+    Raises
+    ------
+    DegenerateError
+        ``"<name> shape cannot be aligned uniquely: ..."`` with the free motions.
     """
     c = xyz.mean(axis=0)
     radius = float(np.sqrt(np.mean(np.sum((xyz - c) ** 2, axis=1))))
@@ -237,10 +280,26 @@ def robust_weights(
 ) -> NDArray[np.float64]:
     """IRLS weights in [0, 1] of a robust kernel applied to ``residuals`` (m,).
 
-    ``scale`` is the residuals' standard deviation; by default
-    :func:`mad_scale` (MAD about zero: residuals of a good fit centre on
-    zero). ``"tukey"``: Tukey's biweight, cut off at ``KERNEL_C["tukey"] * scale``
-    (4.685); ``"none"``: all 1.
+    Parameters
+    ----------
+    residuals : (m,) array_like
+        Signed residuals (their absolute values count).
+    kernel : str
+        ``"tukey"``: Tukey's biweight, cut off at ``KERNEL_C["tukey"] * scale`` (4.685);
+        ``"none"``: all 1.
+    scale : float, optional
+        The residuals' standard deviation; by default :func:`mad_scale` (MAD about
+        zero: residuals of a good fit centre on zero).
+
+    Returns
+    -------
+    (m,) float64
+        In [0, 1]; all 1 for ``"none"``, no residuals, or a cut-off that is not > 0.
+
+    Raises
+    ------
+    InputError
+        An unknown ``kernel`` (with residuals to weigh).
     """
     r = np.abs(np.asarray(residuals, dtype=np.float64))
     if kernel == "none" or len(r) == 0:
@@ -259,7 +318,13 @@ def robust_weights(
 
 
 def mad_scale(residuals: NDArray[np.float64]) -> float:
-    """Robust standard deviation ``1.4826 * median(|r|)`` (MAD about zero) of ``residuals`` (m,)."""
+    """Robust standard deviation ``1.4826 * median(|r|)`` (MAD about zero) of ``residuals`` (m,).
+
+    Returns
+    -------
+    float
+        In the residuals' unit; NaN for no residuals.
+    """
     return 1.4826 * float(np.median(np.abs(residuals)))
 
 
@@ -269,6 +334,21 @@ def robust_scale(r: NDArray[np.float64], spacing: float, quantile: float = 0.5) 
     A lower quantile tolerates more moving points: with 0.25 the estimate
     stands while up to 75% of the face moves. Floored at ``1e-3 * spacing``
     so that a perfect fit does not weight by round-off.
+
+    Parameters
+    ----------
+    r : (m,) float64
+        Residuals (cloud unit), at least one.
+    spacing : float
+        The target's median spacing.
+    quantile : float
+        In (0, 1).
+
+    Returns
+    -------
+    float
+        The quantile of ``|r|`` over that of ``|N(0, 1)|``, at least ``1e-3 * spacing``.
     """
+
     z = float(ndtri(0.5 + 0.5 * quantile))  # quantile of |N(0, 1)|
     return max(float(np.quantile(np.abs(r), quantile)) / z, 1e-3 * spacing)
