@@ -47,7 +47,21 @@ class RunFailed(DegenerateError):
 
 @dataclass
 class Run:
-    """One ICP run's end: the pose ``T`` (target from source), and its last truncated residual ``score``."""
+    """One ICP run's end: the pose ``T`` (target from source), and its last truncated residual ``score``.
+
+    Attributes
+    ----------
+    T : (4, 4) float64
+        ``T_target_source``, orthonormalised.
+    iterations : int
+        Iterations run.
+    converged : bool
+        A small step at the final distance, a cycle of poses, or poses settled at the
+        iteration limit (:data:`SETTLE_SPACINGS`).
+    score : float
+        The last iteration's mean squared point-to-plane residual over the sample, each
+        truncated at the correspondence distance squared (cloud unit squared).
+    """
 
     T: NDArray[np.float64]
     iterations: int
@@ -69,14 +83,40 @@ def run_icp(
 ) -> Run:
     """Iterate correspondences -> robust weights -> Cholesky step from ``T``, distance ``d_start`` shrinking to ``d_end``.
 
-    Stops when a step is below ``tolerance`` (rad; the translation in units
-    of the sample's RMS radius; default ``cfg.tolerance``) at the final distance.
-    ``converged``: that, a cycle of poses, or poses settled at the iteration limit
-    (:data:`SETTLE_SPACINGS`).
-    ``rigid``: apply the rigid weighting (:func:`rigid_weights`). ``score``:
-    the mean squared residual, truncated at the distance, of the last iteration.
-    Raises RunFailed when too few pairs are left or their geometry is degenerate.
+    Stops when a step is below ``tolerance`` at the final distance, or when the poses
+    cycle (at the cycle's mean).
+
+    Parameters
+    ----------
+    src : Source
+        The source sample, source frame.
+    tgt : PreparedTarget
+        The target, its own frame.
+    T : (4, 4) float64
+        The start ``T_target_source`` (not modified).
+    cfg : RegistrationConfig
+        ``kernel``, ``shrink``, ``max_normal_angle_deg``, ``degenerate_ratio``, the rigid
+        weighting's settings and ``tolerance``.
+    d_start, d_end : float
+        The first and last correspondence distance (cloud unit).
+    max_iter : int
+        The iteration limit.
+    rigid : bool
+        Apply the rigid weighting (:func:`rigid_weights`).
+    tolerance : float, optional
+        Rotation step in radians, translation step in units of the sample's RMS radius;
+        default ``cfg.tolerance``.
+
+    Returns
+    -------
+    Run
+
+    Raises
+    ------
+    RunFailed
+        Fewer than ``MIN_POINTS`` pairs are left, or their geometry leaves a motion free.
     """
+
     tol = cfg.tolerance if tolerance is None else tolerance
     T = T.copy()
     s = tgt.spacing

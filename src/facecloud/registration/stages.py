@@ -33,7 +33,22 @@ _NARROW_TOL = 30.0
 
 @dataclass(frozen=True)
 class Stages:
-    """The source's fine and coarse samples against the target, with the stages' distances (cloud unit)."""
+    """The source's fine and coarse samples against the target, with the stages' distances (cloud unit).
+
+    Attributes
+    ----------
+    fine, coarse : Source
+        The fine stage's sample and the coarse stage's subset of it (no wide patches).
+    tgt : PreparedTarget
+        The target.
+    src_xyz : (n, 3) float64
+        All source points (source frame), for the result's fitness.
+    cfg : RegistrationConfig
+        The settings.
+    d_coarse, d_fine, d_end : float
+        The coarse stage's first correspondence distance, the fine stage's first (the
+        coarse stage's last) and the fine stage's last.
+    """
 
     fine: Source
     coarse: Source  # no wide patches: the coarse stage has no rigid weighting
@@ -45,7 +60,23 @@ class Stages:
     d_end: float  # the fine stage's last
 
     def quick(self, T0: NDArray[np.float64]) -> Run:
-        """The coarse stage from ``T0`` (4, 4), 12 iterations at most."""
+        """The coarse stage from ``T0`` (4, 4), 12 iterations at most.
+
+        Parameters
+        ----------
+        T0 : (4, 4) float64
+            The start ``T_target_source``.
+
+        Returns
+        -------
+        Run
+            No rigid weighting, tolerance 1e-3, from ``d_coarse`` to ``d_fine``.
+
+        Raises
+        ------
+        RunFailed
+            As for :func:`~facecloud.registration.icp.run_icp`.
+        """
         # only needs to land within the fine stage's reach: a loose tolerance
         return run_icp(
             self.coarse,
@@ -60,7 +91,29 @@ class Stages:
         )
 
     def refine(self, T0: NDArray[np.float64], restarts: int) -> RegistrationResult:
-        """The fine stage from ``T0``, measured over all source points; ``restarts`` goes into the result."""
+        """The fine stage from ``T0``, measured over all source points; ``restarts`` goes into the result.
+
+        With the wide kernel (``rigid_weighting`` and wide patches) the narrow pass runs
+        first and the wide result is kept only if it turned by at most
+        ``rigid_wide_max_change_deg`` from it.
+
+        Parameters
+        ----------
+        T0 : (4, 4) float64
+            The start ``T_target_source``.
+        restarts : int
+            Stored in the result.
+
+        Returns
+        -------
+        RegistrationResult
+            :func:`~facecloud.registration.result.finish` of the run.
+
+        Raises
+        ------
+        RunFailed
+            As for :func:`~facecloud.registration.icp.run_icp`.
+        """
         cfg = self.cfg
         if self.fine.wide is None or not cfg.rigid_weighting:
             run = run_icp(
@@ -111,8 +164,32 @@ def build_stages(
 ) -> Stages:
     """Sample ``source`` (points ``src_xyz``), check that both shapes pin all six motions, draw the coarse sample.
 
-    Raises DegenerateError (naming the free motion) for a shape that does not.
+    Parameters
+    ----------
+    source : PointCloud
+        The source cloud (its normals used when present).
+    src_xyz : (n, 3) float64
+        Its checked points, source frame.
+    tgt : PreparedTarget
+        The target; its ``denoise_k`` filters the source too.
+    cfg : RegistrationConfig
+        ``sample_points``, the correspondence distances, ``degenerate_ratio``, sampling.
+    gen : numpy.random.Generator
+        Draws both samples.
+
+    Returns
+    -------
+    Stages
+        The coarse sample ``min(m, max(300, sample_points // 4))`` points of the fine
+        one; ``d_coarse = max(max_correspondence_spacings * spacing, fine radius / 2)``.
+
+    Raises
+    ------
+    DegenerateError
+        Too few source points, or a shape (source's sample, or a probe of up to 1000
+        target points) that leaves a motion free, naming it.
     """
+
     s = tgt.spacing
     # the source gets the target's filter (a PreparedTarget keeps the one it was built with)
     fine = make_source(
