@@ -73,7 +73,9 @@ then the fine stage; while the result is not satisfactory (``min_fitness``,
 ``max_rmse_spacings``) up to ``max_restarts`` other starts
 (:mod:`~facecloud.registration.starts`). Modules: ``system`` (eq. 1, solve,
 kernels), ``target``, ``sampling``, ``weighting``, ``icp``, ``stages``,
-``starts``, ``result``, ``motion``.
+``starts``, ``result``, ``motion``, ``head`` (the head's and the torso's motions,
+:func:`~facecloud.registration.head.head_and_torso`), ``acceptance``.
+
 
 Measurements and rejected alternatives behind these steps: docs/experiments/registration.md.
 """

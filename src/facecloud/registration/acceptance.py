@@ -7,8 +7,10 @@
 target: the share of its points within the final correspondence distance, the median
 and 90th percentile of their distances to the nearest target point (target spacings),
 and, on colour scans, the median colour difference to the nearest target point.
-:func:`verdict` turns those into a reason to refuse, or None: the one decision that
-``morph``, ``match``, ``align`` and ``batch`` take (thresholds in ``[registration]``).
+:func:`verdict` gives the reason to refuse the head's fit, or None: the criteria of
+:func:`~facecloud.registration.result.unreliable` (the one decision ``morph``, ``match``,
+``align`` and ``batch`` take; thresholds in ``[registration]``) on the head's fitness and
+inlier RMSE. ``benchmarks/bench_acceptance.py`` measures with it.
 """
 
 from __future__ import annotations
@@ -44,9 +46,21 @@ class Acceptance:
     colour_median : float
         Median over the moved head points within 2 target spacings of the target of the
         mean absolute RGB difference to the nearest target point, levels of 255; NaN
-        without colour on both.
+        without colour on both (or with a :class:`PreparedTarget`).
     problem : str or None
         :func:`verdict` of the above.
+    overlap : float
+        Share of the moved head points within 3 target spacings of a target point.
+    overlap_residual : float
+        Median distance of those points, target spacings (NaN: none).
+    visible : float
+        Share of the moved head points the target's sensor sees
+        (:func:`~facecloud.registration.result.seen_by`; 1 without a camera or with a
+        :class:`PreparedTarget`).
+    visible_fitness : float
+        Share of the seen points within ``min_correspondence_spacings`` (0: none seen).
+    visible_median : float
+        Median distance of the seen points, target spacings (NaN: none seen).
     """
 
     head: RegistrationResult
@@ -72,9 +86,31 @@ def acceptance(
 ) -> Acceptance:
     """Align the source's head (:func:`head_of`) onto ``target`` and judge it (:func:`verdict`).
 
-    ``source`` and ``target`` are prepared clouds (normals present), in any unit; the
-    result's ``head.T_target_source`` is the head's motion, source frame to target
-    frame. Raises what :func:`~facecloud.registration.align` raises.
+    The first start puts the source head's centroid on the target head's (on the whole
+    target's with a :class:`PreparedTarget`).
+
+    Parameters
+    ----------
+    source : PointCloud
+        A prepared cloud (normals present), its own frame, any unit.
+    target : PointCloud or PreparedTarget
+        The prepared target, its own frame, the same unit.
+    config : RegistrationConfig, optional
+        The ICP's settings and thresholds.
+    rng : numpy.random.Generator, seed or None
+        Drives the sampling.
+    guesses : (4, 4) arrays
+        As for :func:`~facecloud.registration.align`.
+
+    Returns
+    -------
+    Acceptance
+        ``head.T_target_source`` is the head's motion, source frame to target frame.
+
+    Raises
+    ------
+    InputError, DegenerateError
+        What :func:`~facecloud.registration.align` raises.
     """
     cfg = config or RegistrationConfig()
     tgt = (
@@ -136,7 +172,24 @@ def verdict(
     config: RegistrationConfig,
 ) -> str | None:
     """Why the head's motion is not to be built on (different faces, too little overlap),
-    or None. The text names the values and the ``[registration]`` settings."""
+    or None.
+
+    Parameters
+    ----------
+    head : RegistrationResult
+        The head's fit; its ``fitness`` and ``inlier_rmse`` (in ``spacing``) are judged.
+    residual_median, residual_p90, colour_median : float
+        As in :class:`Acceptance`; accepted but not judged.
+    config : RegistrationConfig
+        ``min_fitness`` and ``max_rmse_spacings``.
+
+    Returns
+    -------
+    str or None
+        The problems joined by ``"; "``, naming the values and the ``[registration]``
+        settings; None when satisfactory.
+    """
+
     problems = []
     if head.fitness < config.min_fitness:
         problems.append(
