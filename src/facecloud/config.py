@@ -75,6 +75,9 @@ def _in_interval(value: float, spec: str) -> bool:
 class PreprocessConfig:
     """Stage 2: refinement and uniformity according to local density (facecloud.preprocess).
 
+    The ``[preprocess]`` table. Each field's meaning, unit and allowed values are its
+    :func:`setting` (the comments ``facecloud dump-config`` prints); values are checked
+    when a config loads (:func:`config_from_dict`), not on construction.
     How the defaults were chosen: docs/experiments/preprocess.md.
     """
 
@@ -161,7 +164,11 @@ class PreprocessConfig:
 
 @dataclass
 class NormalsConfig:
-    """Stage 3: normals by local plane fitting (Hoppe 1992)."""
+    """Stage 3: normals by local plane fitting (Hoppe 1992).
+
+    The ``[normals]`` table; fields as :class:`PreprocessConfig`'s (documented by their
+    :func:`setting`, checked on load).
+    """
 
     k: int = setting(16, "neighbours of each local plane fit (count)", allowed="[3, inf)")
     orientation: Literal["auto", "viewpoint", "propagate", "none"] = setting(
@@ -174,6 +181,10 @@ class NormalsConfig:
 class RegistrationConfig:
     """Stage 4: global face motion, robust point-to-plane ICP (paper eq. 1, facecloud.registration).
 
+    The ``[registration]`` table; fields as :class:`PreprocessConfig`'s (documented by
+    their :func:`setting`, checked on load). Distances ``*_spacings`` are multiples of the
+    target's median point spacing. Settings :func:`facecloud.registration.align` cannot
+    run with are also refused there (:func:`facecloud.registration.starts.check_config`).
     How the defaults were chosen: docs/experiments/registration.md.
     """
 
@@ -302,7 +313,11 @@ class RegistrationConfig:
 
 @dataclass
 class MatchConfig:
-    """Stage 5: local face motion, correct corresponding points (paper section 3)."""
+    """Stage 5: local face motion, correct corresponding points (paper section 3).
+
+    The ``[match]`` table; fields as :class:`PreprocessConfig`'s (documented by their
+    :func:`setting`, checked on load).
+    """
 
     k: int = setting(
         8,
@@ -420,8 +435,10 @@ class MatchConfig:
 class LandmarkConfig:
     """Stage 5: landmarks from curvature discontinuities (eye and mouth corners, lips; facecloud.local.landmarks).
 
-    Windows are relative to the nose tip in the face frame, mm: (up min, up max,
-    |lateral| min, |lateral| max) unless said otherwise; an adult face in mm is assumed.
+    The ``[landmarks]`` table; fields as :class:`PreprocessConfig`'s (documented by their
+    :func:`setting`, checked on load). Windows are relative to the nose tip in the face
+    frame, mm: (up min, up max, |lateral| min, |lateral| max) unless said otherwise; an
+    adult face in mm is assumed.
     """
 
     colour: Literal["auto", "on", "off"] = setting(
@@ -513,7 +530,11 @@ class LandmarkConfig:
 
 @dataclass
 class MorphConfig:
-    """Stage 6: RBF interpolation (paper eq. 2, 3) into intermediate clouds."""
+    """Stage 6: RBF interpolation (paper eq. 2, 3) into intermediate clouds.
+
+    The ``[morph]`` table; fields as :class:`PreprocessConfig`'s (documented by their
+    :func:`setting`, checked on load).
+    """
 
     frames: int = setting(
         30,
@@ -577,7 +598,11 @@ class MorphConfig:
 
 @dataclass
 class RenderConfig:
-    """Stage 7: surfel (splat) rendering (facecloud.render): image size, view, frame rate, look."""
+    """Stage 7: surfel (splat) rendering (facecloud.render): image size, view, frame rate, look.
+
+    The ``[render]`` table; fields as :class:`PreprocessConfig`'s (documented by their
+    :func:`setting`, checked on load).
+    """
 
     width: int = setting(512, "image width, pixels")
     height: int = setting(512, "image height, pixels")
@@ -599,7 +624,21 @@ class RenderConfig:
 
 @dataclass
 class Config:
-    """Every stage's settings."""
+    """Every stage's settings: one table per stage, in the order data flows.
+
+    Attributes
+    ----------
+    preprocess : PreprocessConfig
+    normals : NormalsConfig
+    registration : RegistrationConfig
+    match : MatchConfig
+    landmarks : LandmarkConfig
+    morph : MorphConfig
+    render : RenderConfig
+
+    ``Config()`` is the defaults; :func:`load_config` and :func:`config_from_dict` build
+    one from TOML tables, checked; :func:`dump_config` writes one back.
+    """
 
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     normals: NormalsConfig = field(default_factory=NormalsConfig)
