@@ -130,7 +130,6 @@ def check_times(times: ArrayLike, K: int) -> NDArray[np.float64]:
     InputError
         ``K < 2``, no times, or a time not finite or outside ``[0, K - 1]``.
     """
-
     if K < 2:
         raise InputError(f"morph needs at least 2 keyframes, got {K}")
     times = np.atleast_1d(np.asarray(times, dtype=np.float64))

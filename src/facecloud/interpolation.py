@@ -138,7 +138,6 @@ def interpolate_normals(p: ArrayLike, q: ArrayLike, w: ArrayLike, t: float) -> N
     (n, 3) float64
         Unit normals; ``p``'s row where the interpolated normal's length is <= 1e-9.
     """
-
     r = interpolate(p, q, w, t)
     norm = np.linalg.norm(r, axis=1, keepdims=True)
     return np.where(norm > 1e-9, r / np.maximum(norm, 1e-12), np.asarray(p, dtype=np.float64))

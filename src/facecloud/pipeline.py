@@ -814,7 +814,6 @@ def morph(
     AlignmentError
         As for :func:`animate`.
     """
-
     times = check_times(times, len(clouds))
     needed = segments_for(times, len(clouds))
     total = len(needed) + len(times)

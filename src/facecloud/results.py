@@ -237,7 +237,6 @@ def frame_times(n_keyframes: int, n_frames: int) -> NDArray[np.float64]:
     InputError
         ``n_frames < max(2, K)``.
     """
-
     K = int(n_keyframes)
     if n_frames < max(2, K):
         raise InputError(f"need at least {max(2, K)} frames for {K} keyframes, got {n_frames}")

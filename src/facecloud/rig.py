@@ -735,7 +735,6 @@ def is_rig_file(path: str | os.PathLike[str]) -> bool:
         True for an existing ``.npz`` file whose ``format`` entry is :data:`FORMAT`;
         False otherwise (also when it cannot be read).
     """
-
     path = Path(path)
     if not path.is_file() or path.suffix.lower() != ".npz":
         return False

@@ -377,7 +377,6 @@ class Segment:
             None), ``opacity`` (float32, below 1/512 set to 0) and ``radius`` (float32)
             attributes when the segment has them; no camera. Arrays read-only.
         """
-
         # the arrays are made in place and handed to the cloud read-only (no copies)
         xyz = np.multiply(self.d_xyz, u)
         xyz += self.xyz0

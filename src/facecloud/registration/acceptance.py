@@ -189,7 +189,6 @@ def verdict(
         The problems joined by ``"; "``, naming the values and the ``[registration]``
         settings; None when satisfactory.
     """
-
     problems = []
     if head.fitness < config.min_fitness:
         problems.append(

@@ -196,7 +196,6 @@ class HeadAndTorso:
             The moved source and target (same points, order and fields otherwise);
             (None, None) when not :attr:`articulated`.
         """
-
         if self.torso is None:
             return None, None
         D = np.linalg.inv(self.head.T_target_source) @ self.torso.T_target_source

@@ -116,7 +116,6 @@ def run_icp(
     RunFailed
         Fewer than ``MIN_POINTS`` pairs are left, or their geometry leaves a motion free.
     """
-
     tol = cfg.tolerance if tolerance is None else tolerance
     T = T.copy()
     s = tgt.spacing

@@ -136,7 +136,6 @@ def translation(t: NDArray[np.float64]) -> NDArray[np.float64]:
     (4, 4) float64
         Identity rotation, translation ``t``.
     """
-
     T = np.eye(4)
     T[:3, 3] = t
     return T

@@ -314,7 +314,6 @@ def seen_fitness(
         In [0, 1]; ``result.fitness`` when the target has no camera or sees none of the
         moved points.
     """
-
     from scipy.spatial import cKDTree
 
     if target.camera is None:

@@ -245,7 +245,6 @@ def normal_space_sample(
     (min(m, n),) intp
         Ascending, distinct indices into ``normals`` (all of them when ``m >= n``).
     """
-
     nrm = np.asarray(normals, dtype=np.float64)
     n = len(nrm)
     if m >= n:

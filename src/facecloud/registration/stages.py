@@ -189,7 +189,6 @@ def build_stages(
         Too few source points, or a shape (source's sample, or a probe of up to 1000
         target points) that leaves a motion free, naming it.
     """
-
     s = tgt.spacing
     # the source gets the target's filter (a PreparedTarget keeps the one it was built with)
     fine = make_source(

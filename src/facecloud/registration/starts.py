@@ -391,7 +391,6 @@ def check_config(cfg: RegistrationConfig) -> None:
         ``restart_turns < 1``, or ``rigid_wide_max_change_deg`` negative (or NaN); the
         message names the setting.
     """
-
     if not (0 < cfg.min_correspondence_spacings <= cfg.max_correspondence_spacings):
         raise InputError(
             "registration: need 0 < min_correspondence_spacings <= max_correspondence_spacings"

@@ -349,6 +349,5 @@ def robust_scale(r: NDArray[np.float64], spacing: float, quantile: float = 0.5) 
     float
         The quantile of ``|r|`` over that of ``|N(0, 1)|``, at least ``1e-3 * spacing``.
     """
-
     z = float(ndtri(0.5 + 0.5 * quantile))  # quantile of |N(0, 1)|
     return max(float(np.quantile(np.abs(r), quantile)) / z, 1e-3 * spacing)

@@ -215,7 +215,6 @@ def unit(n: NDArray[np.float64], name: str) -> NDArray[np.float64]:
     InputError
         A row whose length is zero or not finite.
     """
-
     norm = np.linalg.norm(n, axis=1)
     if not np.all(np.isfinite(norm)) or np.any(norm == 0):
         raise InputError(f"{name} must be finite and non-zero")

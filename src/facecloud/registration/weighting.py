@@ -54,7 +54,6 @@ def rigid_weights(
         A copy of the weights after the narrow kernel alone when the wide kernel was
         applied (the fallback when the wide one leaves a motion free), else None.
     """
-
     # kernel on neighbour-averaged residuals: noise averages out, skin motion does not
     rv = np.where(ok, r, 0.0)
     w[ok] *= _narrow(rv, ok, src.smooth_nb, spacing, cfg)
