@@ -395,10 +395,20 @@ def align(
 ) -> NDArray[np.float64]:
     """The head's motion of :func:`global_motion` (same arguments, same errors and warnings).
 
+    Parameters
+    ----------
+    source, target, config, rng, landmarks, force, what
+        As for :func:`global_motion`.
+
     Returns
     -------
     (4, 4) float64
         ``T_target_source``: rigid, source's frame -> target's frame.
+
+    Raises
+    ------
+    AlignmentError, DegenerateError
+        As for :func:`global_motion`.
     """
     motion = global_motion(source, target, config, rng, landmarks, force=force, what=what)
     return np.asarray(motion.T_target_source, dtype=np.float64)

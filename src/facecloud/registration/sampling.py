@@ -97,7 +97,18 @@ class Source:
     raw: NDArray[np.float64]  # (m, 3) the sample as measured
 
     def subset(self, sel: NDArray[np.intp]) -> Source:
-        """The points ``sel``, without wide patches (``smooth_nb`` keeps the full sample's indices)."""
+        """The points ``sel``, without wide patches (``smooth_nb`` keeps the full sample's indices).
+
+        Parameters
+        ----------
+        sel : (s,) intp
+            Indices into the sample.
+
+        Returns
+        -------
+        Source
+            ``s`` points, same ``radius``, ``wide`` None.
+        """
         return Source(
             self.xyz[sel], self.normals[sel], self.smooth_nb[sel], None, self.radius, self.raw[sel]
         )

@@ -320,6 +320,11 @@ def robust_weights(
 def mad_scale(residuals: NDArray[np.float64]) -> float:
     """Robust standard deviation ``1.4826 * median(|r|)`` (MAD about zero) of ``residuals`` (m,).
 
+    Parameters
+    ----------
+    residuals : (m,) float64
+        Signed residuals.
+
     Returns
     -------
     float

@@ -76,17 +76,52 @@ class PreparedTarget:
         return len(self.xyz)
 
     def normals_at(self, idx: NDArray[np.intp]) -> NDArray[np.float64]:
-        """(m, 3) unit normals (Hoppe plane fits, arbitrary sign) of target points ``idx``."""
+        """Unit normals of target points ``idx``: the cloud's own, else Hoppe plane fits over
+        ``k`` neighbours (arbitrary sign), computed on first use.
+
+        Parameters
+        ----------
+        idx : (m,) intp
+            Indices into :attr:`xyz`.
+
+        Returns
+        -------
+        (m, 3) float64
+        """
         self._fill(idx)
         return self._normals[idx]
 
     def centres_at(self, idx: NDArray[np.intp]) -> NDArray[np.float64]:
-        """(m, 3) target points ``idx`` after the denoising filter (mean of ``denoise_k`` neighbours)."""
+        """Target points ``idx`` after the denoising filter (mean of ``denoise_k`` neighbours).
+
+        Parameters
+        ----------
+        idx : (m,) intp
+            Indices into :attr:`xyz`.
+
+        Returns
+        -------
+        (m, 3) float64
+            Target frame (cloud unit).
+        """
         self._fill(idx)
         return self._centres[idx]
 
     def is_boundary(self, idx: NDArray[np.intp]) -> NDArray[np.bool_]:
-        """Whether target points ``idx`` lie on the scan's rim (or a hole's)."""
+        """Whether target points ``idx`` lie on the scan's rim (or a hole's).
+
+        A point is on the rim when its ``k`` neighbours' mean lies, in its tangent plane,
+        farther than 0.35 times their mean distance from it.
+
+        Parameters
+        ----------
+        idx : (m,) intp
+            Indices into :attr:`xyz`.
+
+        Returns
+        -------
+        (m,) bool
+        """
         self._fill(idx)
         return self._boundary[idx] == 1
 
