@@ -500,8 +500,8 @@ def segment(
 
     Local motion and blanks are computed in the source's head frame (the target moved
     there by ``T_target_source``'s inverse).
-    With the cross-fade (``[morph] crossfade``) the motion is estimated both
 
+    With the cross-fade (``[morph] crossfade``) the motion is estimated both
     ways (:func:`facecloud.local.motion.both_ways`): the source's points move
     along the forward motion, every target point backward along its own
     (:func:`facecloud.local.blanks.backward`; those the source's surface hides,

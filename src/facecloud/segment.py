@@ -372,10 +372,9 @@ class Segment:
         PointCloud
             ``m`` points (mm), moved by ``T(u)`` out of the source's head frame (at
             ``u = 1`` into the target's; kept there with ``stabilize``); unit normals,
-            colours clipped to [0, 1] (or
-
-            None), ``opacity`` (float32, below 1/512 set to 0) and ``radius`` (float32)
-            attributes when the segment has them; no camera. Arrays read-only.
+            colours clipped to [0, 1] (or None), ``opacity`` (float32, below 1/512 set
+            to 0) and ``radius`` (float32) attributes when the segment has them; no
+            camera. Arrays read-only.
         """
         # the arrays are made in place and handed to the cloud read-only (no copies)
         xyz = np.multiply(self.d_xyz, u)

@@ -76,7 +76,6 @@ kernels), ``target``, ``sampling``, ``weighting``, ``icp``, ``stages``,
 ``starts``, ``result``, ``motion``, ``head`` (the head's and the torso's motions,
 :func:`~facecloud.registration.head.head_and_torso`), ``acceptance``.
 
-
 Measurements and rejected alternatives behind these steps: docs/experiments/registration.md.
 """
 
