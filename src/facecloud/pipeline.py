@@ -183,6 +183,8 @@ def prepare_keyframe(
     InputError
         Fewer than 10 points; the cloud looks like metres (:func:`check_millimetres`); or
         as raised by preprocessing.
+    DegenerateError
+        Preprocessing left no points, or too few distinct ones.
     """
     if len(cloud) < 10:
         raise InputError(f"a keyframe needs at least 10 points, got {len(cloud)}")
@@ -331,7 +333,8 @@ def global_motion(
         for ``config.registration``; :func:`facecloud.registration.result.unreliable`).
         With ``force`` it warns instead (``UserWarning``, one line naming ``what``).
     DegenerateError
-        The source's shape cannot be aligned uniquely; the message names ``what``.
+        A shape leaves a rigid motion free, or no start led to an alignment
+        (:func:`facecloud.registration.align`); the message names ``what``.
 
     Warns
     -----
@@ -667,10 +670,12 @@ def match(
     ------
     InputError
         Not two non-empty finite clouds (:func:`~facecloud.checks.check_pair`), fewer
-        than 10 points, metres, or the two in different units
-        (:func:`~facecloud.checks.check_units`).
+        than 10 points, metres, the two in different units
+        (:func:`~facecloud.checks.check_units`), or a bad ``[match] landmarks`` file.
     AlignmentError
         An unreliable global motion, unless ``force``.
+    DegenerateError
+        As for :func:`prepare_keyframe` and :func:`global_motion`.
     """
     config = config or Config()
     gen = as_rng(rng)
@@ -737,6 +742,8 @@ def animate(
         the keyframes.
     AlignmentError
         An unreliable global motion of a pair, naming its keyframes, unless ``force``.
+    DegenerateError
+        As for :func:`match`, naming the keyframes.
     """
     config = config or Config()
     gen = as_rng(rng)
@@ -821,7 +828,7 @@ def morph(
     InputError
         Bad times (:func:`~facecloud.checks.check_times`) or keyframes (as for
         :func:`animate`).
-    AlignmentError
+    AlignmentError, DegenerateError
         As for :func:`animate`.
     """
     times = check_times(times, len(clouds))
