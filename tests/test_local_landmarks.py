@@ -93,6 +93,9 @@ def test_landmark_file_formats_and_errors(tmp_path):
     for bad, msg in (
         ({"keyframes": [{"nose": [0, 0, 1]}, {}]}, "unknown landmark"),
         ({"keyframes": [{"nose_tip": [0, 0]}, {}]}, r"\[x, y, z\]"),
+        ({"keyframes": [{"nose_tip": ["a", "b", "c"]}, {}]}, r"\[x, y, z\]"),
+        ({"keyframes": [{"nose_tip": [1, [2], 3]}, {}]}, r"\[x, y, z\]"),
+        ({"keyframes": [{"nose_tip": [True, 1, 2]}, {}]}, r"\[x, y, z\]"),
         ({"keyframes": [{}]}, "2 keyframes"),
         ([1, 2], "expected"),
     ):

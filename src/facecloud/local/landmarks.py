@@ -360,8 +360,13 @@ def load_landmarks(path: str | Path, n_keyframes: int) -> list[dict[str, NDArray
                     f"keyframes[{i}]: unknown landmark {name!r} (expected one of {', '.join(LANDMARKS)})",
                     path,
                 )
-            arr = np.asarray(value, dtype=np.float64) if isinstance(value, list) else None
-            if arr is None or arr.shape != (3,) or not np.all(np.isfinite(arr)):
+            numbers = (
+                isinstance(value, list)
+                and len(value) == 3
+                and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+            )
+            arr = np.asarray(value, dtype=np.float64) if numbers else None
+            if arr is None or not np.all(np.isfinite(arr)):
                 raise InputError(
                     f"keyframes[{i}].{name} must be [x, y, z] numbers, got {value!r}", path
                 )
