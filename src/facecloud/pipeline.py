@@ -57,7 +57,7 @@ from facecloud.local.pairing import (
 from facecloud.preprocess import preprocess
 from facecloud.preprocess.denoise import planes
 from facecloud.registration.head import HeadAndTorso, head_and_torso
-from facecloud.registration.result import colour_distance, seen_fitness, unreliable
+from facecloud.registration.result import colour_distance, judged_fitness, unreliable
 from facecloud.results import (
     SHOWN,
     Animation,
@@ -363,10 +363,7 @@ def global_motion(
     except DegenerateError as exc:  # "source shape cannot be aligned uniquely": of which pair
         raise about(exc, what) from None
     result = motion.head
-    # with both scans' colours judged the same session, the head is judged on what the
-    # target's sensor could show of it; without colour its whole fit is the only evidence
-    seen = motion.seen if _both_coloured(source, target) else None
-    problem = unreliable(result, config.registration, seen=seen)
+    problem = unreliable(result, config.registration, seen=motion.seen)
     if problem is not None and not force:
         raise AlignmentError(
             f"{what}: the global face motion is unreliable ({problem}); the scans may not "
@@ -427,10 +424,9 @@ def alignment_problem(
 
     The one decision, :func:`facecloud.registration.result.unreliable` (also the restarts'
     criterion), and, given the two scans ``result`` moved and was moved onto,
-    :func:`colour_problem` and, when both have colour and the fitness is below
-    ``min_fitness``, the fitness over the source points the target's sensor sees
-    (:func:`~facecloud.registration.result.seen_fitness`) in its place, as
-    :func:`global_motion` judges.
+    :func:`colour_problem` and the fitness
+    :func:`~facecloud.registration.result.judged_fitness` puts in place of
+    ``result.fitness``, as :func:`global_motion` judges.
 
     Parameters
     ----------
@@ -448,15 +444,9 @@ def alignment_problem(
     """
     if source is None or target is None:
         return unreliable(result, config)
-    seen = None
-    if result.fitness < config.min_fitness and _both_coloured(source, target):
-        seen = seen_fitness(result, source, target, config)
+    seen = judged_fitness(result, source, target, config)
     problems = [colour_problem(source, target, config), unreliable(result, config, seen)]
     return "; ".join(p for p in problems if p) or None
-
-
-def _both_coloured(a: PointCloud, b: PointCloud) -> bool:
-    return a.colors is not None and b.colors is not None
 
 
 def colour_problem(

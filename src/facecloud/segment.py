@@ -336,6 +336,16 @@ class Segment:
         return f.astype(np.float32)
 
     @cached_property
+    def _bases(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The points and normals :meth:`Articulation.offsets` moves, (m, 3) each: the source
+        rows' starts, then the joined target rows' ends (made once per segment)."""
+        n = self.n_source
+        return tuple(
+            np.concatenate([start[:n], start[n:] + inc[n:]])
+            for start, inc in ((self.xyz0, self.d_xyz), (self.normals0, self.d_normals))
+        )
+
+    @cached_property
     def _partners(self) -> tuple[NDArray[np.int32], ...]:
         """Each point's :data:`PARTNERS` nearest points of the other scan half-way through the
         segment, (m, PARTNERS) int32, and the terms of the squared distance to each at ``u``,
@@ -382,11 +392,8 @@ class Segment:
         nrm = np.multiply(self.d_normals, u)
         nrm += self.normals0
         if self.articulation is not None and 0.0 < u < 1.0:
-            n = self.n_source
-            ends = [(self.xyz0, self.d_xyz, False), (self.normals0, self.d_normals, True)]
-            for out, (start, inc, rotate) in zip((xyz, nrm), ends, strict=True):
-                base = np.concatenate([start[:n], start[n:] + inc[n:]])
-                out += self.articulation.offsets(base, n, u, rotate_only=rotate)
+            for out, base, rotate in zip((xyz, nrm), self._bases, (False, True), strict=True):
+                out += self.articulation.offsets(base, self.n_source, u, rotate_only=rotate)
         nrm /= np.maximum(np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None], 1e-12)
         colors = None
         if self.colors0 is not None:

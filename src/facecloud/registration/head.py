@@ -34,7 +34,12 @@ from numpy.typing import NDArray
 
 from facecloud.cloud import PointCloud, median_spacing
 from facecloud.config import RegistrationConfig
-from facecloud.registration.result import RegistrationResult, seen_fitness, unreliable
+from facecloud.registration.result import (
+    RegistrationResult,
+    judged_fitness,
+    seen_fitness,
+    unreliable,
+)
 from facecloud.registration.starts import align
 from facecloud.registration.target import prepare_target
 
@@ -147,10 +152,10 @@ class HeadAndTorso:
     source_weight, target_weight : (n,), (m,) float64 or None
         :func:`head_weight` of each scan (None: all head).
     seen : float or None
-        When ``head.fitness`` is below ``min_fitness``: the head's fitness over its points
-        the target's sensor sees (:func:`~facecloud.registration.result.seen_fitness`),
-        what :func:`facecloud.pipeline.global_motion` judges it on then when both scans
-        have colour; else None.
+        :func:`~facecloud.registration.result.judged_fitness` of the head's motion: with
+        colour on both scans and ``head.fitness`` below ``min_fitness``, its fitness over
+        the head points the target's sensor sees, what the motion is judged on then; else
+        None.
     """
 
     head: RegistrationResult
@@ -245,8 +250,8 @@ def head_and_torso(
     HeadAndTorso
         When either scan is all head (:func:`head_weight` None), or either part has
         fewer than ``MIN_PART`` points, exactly ``align(source, target, config, rng=rng,
-        guesses=guesses)`` as its head and no torso. ``seen`` is computed when the head's
-        fitness is below ``config.min_fitness``.
+        guesses=guesses)`` as its head and no torso. ``seen`` as
+        :func:`~facecloud.registration.result.judged_fitness` gives it.
 
     Raises
     ------
@@ -264,15 +269,10 @@ def head_and_torso(
         if min(hs.sum(), (~hs).sum(), ht.sum(), (~ht).sum()) >= MIN_PART:
             parts = hs, ht
 
-    def seen(result: RegistrationResult, moving: PointCloud, tree=None) -> float | None:
-        if result.fitness >= cfg.min_fitness:
-            return None
-        return seen_fitness(result, moving, target, cfg, tree)
-
     if parts is None:
         whole = prepare_target(target, denoise_k=cfg.denoise_k)
         res = align(source, whole, cfg, rng=gen, guesses=guesses)
-        return HeadAndTorso(res, seen=seen(res, source, whole.tree))
+        return HeadAndTorso(res, seen=judged_fitness(res, source, target, cfg, whole.tree))
     hs, ht = parts
     from scipy.spatial import cKDTree
 
@@ -280,7 +280,7 @@ def head_and_torso(
     head_src = source.select(np.flatnonzero(hs))
     head = _head(source, target, (ws, wt), cfg, gen, guesses, tree)
     torso = _torso(source, target, (hs, ht), head, cfg, gen)
-    return HeadAndTorso(head, torso, ws, wt, seen(head, head_src, tree))
+    return HeadAndTorso(head, torso, ws, wt, judged_fitness(head, head_src, target, cfg, tree))
 
 
 def _head(

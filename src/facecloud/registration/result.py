@@ -19,6 +19,7 @@ __all__ = [
     "RegistrationResult",
     "colour_distance",
     "finish",
+    "judged_fitness",
     "seen_by",
     "seen_fitness",
     "unreliable",
@@ -172,8 +173,8 @@ def unreliable(
     The one decision on a global face motion: the restarts of
     :func:`~facecloud.registration.align` run while it is not None, and ``morph``,
     ``match``, ``align`` and ``batch`` refuse on it (exit 2, unless ``--force``), there
-    with ``seen``, the fitness over the source points the target's sensor sees
-    (:func:`seen_fitness`), in place of ``result.fitness``.
+    with ``seen``, the fitness :func:`judged_fitness` gives (over the source points the
+    target's sensor sees), in place of ``result.fitness``.
     Satisfactory: ``fitness >= config.min_fitness`` and ``inlier_rmse <=
     config.max_rmse_spacings`` target spacings. Measured over same-face and
     different-person pairs of the ten RAP3DF people: ``benchmarks/bench_acceptance.py``
@@ -186,7 +187,7 @@ def unreliable(
     config : RegistrationConfig
         ``min_fitness`` and ``max_rmse_spacings``.
     seen : float, optional
-        The seen fitness, judged in place of ``result.fitness``.
+        :func:`judged_fitness`'s value, judged in place of ``result.fitness``.
 
     Returns
     -------
@@ -328,3 +329,24 @@ def seen_fitness(
     d_end = config.min_correspondence_spacings * result.spacing
     d, _ = tree.query(moved[seen], distance_upper_bound=d_end, workers=-1)
     return float(np.isfinite(d).mean())
+
+
+def judged_fitness(
+    result: RegistrationResult,
+    source: PointCloud,
+    target: PointCloud,
+    config: RegistrationConfig,
+    tree=None,
+) -> float | None:
+    """The fitness a motion is judged on in place of ``result.fitness``, or None (judge
+    ``result.fitness``): the one rule of :func:`unreliable`'s ``seen``.
+
+    With colour on both scans (whose session :func:`colour_distance` judges) and
+    ``result.fitness`` below ``config.min_fitness``, the :func:`seen_fitness`: the head is
+    judged on what the target's sensor could show of it. Without colour the whole fit is
+    the only evidence that the scans show one face, and stays. Arguments as for
+    :func:`seen_fitness`.
+    """
+    if result.fitness >= config.min_fitness or source.colors is None or target.colors is None:
+        return None
+    return seen_fitness(result, source, target, config, tree)
