@@ -460,6 +460,38 @@ def test_a_successful_batch_prints_no_dask_noise(tmp_path, small_pair):
     assert res.stderr.strip().splitlines()[-1].startswith("batch: 2 ok")
 
 
+def test_a_batch_whose_worker_died_prints_no_dask_noise(tmp_path, small_pair):
+    """A worker killed mid-run: its job runs again elsewhere and the run succeeds; Dask's
+    own log lines (the scheduler's lost tasks, the nanny's restart, a closed comm) are not
+    facecloud's output."""
+    pytest.importorskip("distributed")
+    psutil = pytest.importorskip("psutil")
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "facecloud", "batch", str(_batch(tmp_path, small_pair, 8)),
+         "--out", str(out), "--workers", "2"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    while not list(out.glob("j*/job.json")) and proc.poll() is None:
+        assert time.monotonic() < deadline, "no job finished in 120 s"
+        time.sleep(0.05)
+    workers = [c for c in psutil.Process(proc.pid).children(recursive=True)
+               if "spawn_main" in " ".join(c.cmdline())]  # fmt: skip
+    assert workers, "no worker process found"
+    workers[0].kill()
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    _no_noise(err)
+    last = err.strip().splitlines()[-1]  # the killed job: ok, or up to date if it had written
+    assert last.startswith("batch: ") and " 0 failed" in last, err
+    assert sum(line.startswith("[") for line in err.splitlines()) == 8, err
+
+
 # -- 9: a progress bar with a true estimate, on every long command ----------------------------
 
 
