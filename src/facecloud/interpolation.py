@@ -19,6 +19,9 @@ __all__ = ["Weights", "interpolate", "interpolate_normals", "rbf_weights"]
 Weights = Literal["normalized", "printed"]
 
 
+_ROWS = 1 << 16  # rows of the features' differences at a time
+
+
 def rbf_weights(
     source_features: ArrayLike,
     neighbour_features: ArrayLike,
@@ -70,8 +73,10 @@ def rbf_weights(
     q = np.asarray(neighbour_features, dtype=np.float64)
     if p.ndim != 2 or q.ndim != 3 or q.shape[0] != p.shape[0] or q.shape[2] != p.shape[1]:
         raise InputError(f"features must be (n, f) and (n, k, f), got {p.shape} and {q.shape}")
-    diff = q - p[:, None, :]
-    x2 = np.einsum("nkf,nkf->nk", diff, diff)  # (n, k): per-neighbour x_ij squared
+    x2 = np.empty(q.shape[:2])  # (n, k): per-neighbour x_ij squared
+    for lo in range(0, len(p), _ROWS):  # in blocks: no (n, k, f) temporary
+        diff = q[lo : lo + _ROWS] - p[lo : lo + _ROWS, None, :]
+        x2[lo : lo + _ROWS] = np.einsum("nkf,nkf->nk", diff, diff)
     if h <= 0:
         h = float(np.median(np.sqrt(x2))) if x2.size else 1.0
         h = max(h, 1e-3)

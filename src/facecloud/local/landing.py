@@ -133,6 +133,8 @@ def local_map(
     fp = probe.normals if not use_color else np.hstack([probe.normals, src.colors])
     fq = qn if not use_color else np.concatenate([qn, qc], axis=2)
     w_norm, h = rbf_weights(fp, fq, h, "normalized")
+    w_printed = None if weights == "normalized" else rbf_weights(fp, fq, h, "printed")[0]
+    del fp, fq  # (n, k, 6): not held through the landing (a 2M-point pair's peak)
     if guess is None:
         # a mutual match: project P itself (removes the half-spacing discretisation);
         # a step-4 match: the weighted mean of the Q_ij (the point moved away on purpose)
@@ -140,7 +142,7 @@ def local_map(
     if config.landing_eps_spacings > 0:
         w_norm = _near_guess(w_norm, qx, guess, spacing, config.landing_eps_spacings)
     q, hole = _land(qx, qn, w_norm, guess, probe, src, target_index.tree, spacing, config)
-    w = w_norm if weights == "normalized" else rbf_weights(fp, fq, h, "printed")[0]
+    w = w_norm if w_printed is None else w_printed
     d_xyz = interpolate(src.xyz, q, w, 1.0) - src.xyz
     d_nrm = interpolate_normals(src.normals, qn, w, 1.0) - src.normals
     d_col = None
@@ -161,7 +163,9 @@ def _near_guess(w, qx, guess, spacing: float, eps: float):
     on a target point lands there with that point's normal and colour (within
     ``eps^2``): a scan matched to itself is its own landing.
     """
-    d2 = np.einsum("nkd,nkd->nk", qx - guess[:, None, :], qx - guess[:, None, :]) / spacing**2
+    off = qx - guess[:, None, :]
+    d2 = np.einsum("nkd,nkd->nk", off, off) / spacing**2
+    del off
     w = w / (d2 + eps * eps)
     return w / w.sum(axis=1, keepdims=True)
 
@@ -196,6 +200,7 @@ def _land(
             landed[hang], probe.normals[hang], tree, spacing, view, gap=gap[hang]
         )
         if opening.any():
+            del q  # the sets are landed again from ``qx``
             q = land_on_surface(qx, w, qn, guess, opening=opening)
         # far over a hole of missing data the rim's tangent plane, extrapolated, leaves
         # the surface: those keep the guess, the (smoothed) field's own extrapolation
@@ -318,8 +323,9 @@ def land_on_surface(
     d = np.asarray(guess, dtype=np.float64) - m
     tangential = d - np.einsum("nd,nd->n", d, nrm)[:, None] * nrm
     if opening is not None:
-        radius = np.sqrt(np.einsum("nk,nk->n", wn, np.sum((q - m[:, None, :]) ** 2, axis=2)))
-        length = np.linalg.norm(tangential, axis=1)
-        scale = np.minimum(1.0, radius / np.maximum(length, 1e-300))
-        tangential *= np.where(np.asarray(opening, dtype=bool), scale, 1.0)[:, None]
+        rows = np.flatnonzero(np.asarray(opening, dtype=bool))  # only they are limited
+        spread = np.sum((q[rows] - m[rows, None, :]) ** 2, axis=2)
+        radius = np.sqrt(np.einsum("nk,nk->n", wn[rows], spread))
+        length = np.linalg.norm(tangential[rows], axis=1)
+        tangential[rows] *= np.minimum(1.0, radius / np.maximum(length, 1e-300))[:, None]
     return q + tangential[:, None, :]

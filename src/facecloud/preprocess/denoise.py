@@ -63,13 +63,16 @@ def noise_scale(
     """
     at = np.arange(0, len(xyz), max(1, len(xyz) // sample))
     off = xyz[neighbours[at, 1:]] - xyz[at, None, :]
-    return _scales(off, np.einsum("nkd,nd->nk", off, normals[at]))
+    return _scales(off[:, 0], np.einsum("nkd,nd->nk", off, normals[at]))
 
 
-def _scales(off: NDArray[np.float64], h: NDArray[np.float64]) -> tuple[float, float]:
-    """``(spacing, noise)`` from each point's offsets (m, k, 3) to its other neighbours,
-    nearest first, and their components ``h`` (m, k) along its normal."""
-    return float(np.median(np.linalg.norm(off[:, 0], axis=1))), float(np.median(np.abs(h)))
+def _scales(nearest: NDArray[np.float64], h: NDArray[np.float64]) -> tuple[float, float]:
+    """``(spacing, noise)`` from each point's offset (m, 3) to its nearest other neighbour
+    and the components ``h`` (m, k) of its offsets to its other neighbours along its normal."""
+    return float(np.median(np.linalg.norm(nearest, axis=1))), float(np.median(np.abs(h)))
+
+
+_ROWS = 1 << 16  # points at a time: no (n, k, 3) array of a 2M-point scan's offsets
 
 
 def denoise(
@@ -124,16 +127,25 @@ def denoise(
         return cloud
     x0, budget = x.copy(), None
     eye = None if cloud.camera is None else np.asarray(cloud.camera.position, dtype=np.float64)
+    blocks = [slice(lo, lo + _ROWS) for lo in range(0, len(x), _ROWS)]
     for _ in range(iterations):
-        off = x[nb] - x[:, None, :]  # (n, k, 3), the point itself first
-        h = np.einsum("nkd,nd->nk", off, normals)  # offsets from its tangent plane
-        spacing, noise = _scales(off[:, 1:], h[:, 1:])
+        h, d2, nearest = np.empty(nb.shape), np.empty(nb.shape), np.empty((len(x), 3))
+        for b in blocks:
+            off = x[nb[b]] - x[b, None, :]  # (rows, k, 3), the point itself first
+            h[b] = np.einsum("nkd,nd->nk", off, normals[b])  # offsets from its tangent plane
+            d2[b] = np.einsum("nkd,nkd->nk", off, off)
+            nearest[b] = off[:, 1]
+        spacing, noise = _scales(nearest, h[:, 1:])
         if not (noise > 0 and spacing > 0):
             break
         budget = max_move * noise if budget is None else budget
-        d2 = np.einsum("nkd,nkd->nk", off, off)
-        w = np.exp(-d2 / (2.0 * (spatial * spacing) ** 2) - h**2 / (2.0 * (range_ * noise) ** 2))
-        along = np.einsum("nk,nk->n", w, h) / w.sum(axis=1)  # to the plane, along the normal
+        along = np.empty(len(x))  # to the plane, along the normal
+        for b in blocks:
+            w = np.exp(
+                -d2[b] / (2.0 * (spatial * spacing) ** 2)
+                - h[b] ** 2 / (2.0 * (range_ * noise) ** 2)
+            )
+            along[b] = np.einsum("nk,nk->n", w, h[b]) / w.sum(axis=1)
         if eye is None:
             ray, move = normals, along
         else:
