@@ -57,20 +57,109 @@ def test_cli_dump_config_and_version(tmp_path):
     assert run.returncode == 0, run.stderr
     assert load_config(out) == Config()
     run = subprocess.run(
+        [sys.executable, "-m", "facecloud", "dump-config", "--all"], capture_output=True, text=True
+    )
+    assert run.returncode == 0 and run.stdout == dump_config(internals=True), run.stderr
+    run = subprocess.run(
         [sys.executable, "-m", "facecloud", "--version"], capture_output=True, text=True
     )
     assert run.returncode == 0 and run.stdout.startswith("facecloud ")
 
 
-def test_dump_puts_a_comment_above_every_key():
-    lines = dump_config().splitlines()
-    keys = [i for i, line in enumerate(lines) if " = " in line and not line.startswith("#")]
-    n_fields = sum(
-        len(dataclasses.fields(getattr(Config(), f.name))) for f in dataclasses.fields(Config)
-    )
-    assert len(keys) == n_fields
-    for i in keys:
+def _settings() -> dict[tuple[str, str], dataclasses.Field]:
+    """(table, key) -> field, for every setting."""
+    return {
+        (t.name, f.name): f
+        for t in dataclasses.fields(Config)
+        for f in dataclasses.fields(getattr(Config(), t.name))
+    }
+
+
+def _keys(text: str) -> dict[tuple[str, str], int]:
+    """(table, key) -> line index of each ``key = value`` line of a dump."""
+    table, out = None, {}
+    for i, line in enumerate(text.splitlines()):
+        if line.startswith("["):
+            table = line.strip("[]")
+        elif line and not line.startswith("#"):
+            out[(table, line.split(" = ")[0])] = i
+    return out
+
+
+def test_dump_shows_the_user_tier_each_key_under_one_comment_line():
+    settings, text = _settings(), dump_config()
+    keys, lines = _keys(text), text.splitlines()
+    user = {k for k, f in settings.items() if f.metadata["internal"] is None}
+    assert set(keys) == user and 25 <= len(keys) <= 35, len(keys)
+    for i in keys.values():
         assert lines[i - 1].startswith("# ") and len(lines[i - 1]) > 8, lines[i]
+        assert not lines[i - 2].startswith("#"), lines[i]  # exactly one comment line
+        assert len(lines[i - 1]) <= 120, lines[i - 1]
+    assert "# ---" not in text  # no internals at their defaults
+
+
+def test_dump_all_shows_every_setting_internals_under_their_method_heading():
+    settings, text = _settings(), dump_config(internals=True)
+    keys, lines = _keys(text), text.splitlines()
+    assert set(keys) == set(settings) and len(keys) == len(settings) > 100
+    for (table, key), i in keys.items():
+        comment, above = lines[i - 1], lines[i - 2]
+        assert comment.startswith("# ") and not comment.startswith("# ---"), key
+        assert len(comment) <= 120 and (not above.startswith("#") or above.startswith("# ---"))
+        group = settings[table, key].metadata["internal"]
+        heading = next(line for line in reversed(lines[:i]) if line.startswith(("[", "# ---")))
+        if group is None:  # user settings come first, right under the table
+            assert heading == f"[{table}]", key
+        else:
+            assert heading.startswith(f"# --- [{table}] internals: "), key
+
+
+def test_every_internal_group_has_a_heading_and_every_heading_a_group():
+    from facecloud.config import _INTERNALS
+
+    used = {(t, f.metadata["internal"]) for (t, _), f in _settings().items()}
+    assert used - {(t, None) for t, _ in used} == set(_INTERNALS)
+
+
+@pytest.mark.parametrize("internals", [False, True], ids=["default", "all"])
+def test_both_dumps_load_back_to_the_defaults_and_to_a_changed_config(tmp_path, internals):
+    path = tmp_path / "c.toml"
+    path.write_text(dump_config(internals=internals))
+    assert load_config(path) == Config()
+    changed = Config()
+    changed.match.patch_sample = 1234  # an internal: the short dump shows it too
+    changed.landmarks.eye_hole_mm = (16.0, 51.0, 6.0, 63.0)
+    changed.morph.frames = 7
+    text = dump_config(changed, internals=internals)
+    path.write_text(text)
+    assert load_config(path) == changed and "patch_sample = 1234" in text
+    assert ("lip_gap_mm" in text) is internals  # an internal at its default
+
+
+def test_old_flat_files_with_internal_keys_still_load(tmp_path):
+    """Internals are keys of their stage's table as before: a file written before the tiers,
+    with every key flat in its table, loads unchanged."""
+    import tomli_w
+
+    every = dataclasses.asdict(Config())  # every key, flat, as dump-config wrote them all
+    every["match"]["patch_sample"] = 1500
+    every["registration"]["rigid_wide_k"] = 128
+    path = tmp_path / "old.toml"
+    path.write_text(tomli_w.dumps(every))
+    config = load_config(path)
+    assert config.match.patch_sample == 1500 and config.registration.rigid_wide_k == 128
+    path.write_text("[match]\npatch_levels_mm = [50, 30]\nmethod = 'paper'\n")
+    config = load_config(path)
+    assert config.match.patch_levels_mm == (50.0, 30.0) and config.match.method == "paper"
+
+
+def test_help_lines_are_one_line():
+    from facecloud.config import setting
+
+    with pytest.raises(ValueError, match="one line"):
+        setting(1, "two\nlines")
+    for key, f in _settings().items():
+        assert f.metadata["doc"] and "\n" not in f.metadata["doc"], key
 
 
 @pytest.mark.parametrize(

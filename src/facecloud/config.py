@@ -38,14 +38,44 @@ __all__ = [
 ]
 
 
-def setting(default: Any, doc: str, allowed: str | None = None) -> Any:
-    """A config field with its one-line description, the comment ``facecloud dump-config`` prints,
-    and the interval of its allowed values (each element's, for a tuple), in interval notation:
-    ``"[0, inf)"``, ``"(0, 1]"``; None = any value of its type. Checked when a config loads
-    (:func:`config_from_dict`, :func:`load_config`)."""
+def setting(
+    default: Any, doc: str, allowed: str | None = None, *, internal: str | None = None
+) -> Any:
+    """A config field: its default, its help line, its allowed values and its tier.
+
+    Parameters
+    ----------
+    default : bool, int, float, str or tuple
+        The value used when a file leaves the key out.
+    doc : str
+        One line saying what the setting does and its unit: the comment ``facecloud
+        dump-config`` prints above the key (the allowed interval is appended to it).
+    allowed : str or None, optional
+        The interval of its allowed values (each element's, for a tuple) in interval
+        notation, ``"[0, inf)"``, ``"(0, 1]"``; None = any value of its type. Checked when
+        a config loads (:func:`config_from_dict`, :func:`load_config`).
+    internal : str or None, optional
+        None: a setting a user tunes, printed by ``facecloud dump-config``. A group name:
+        an internal of one method, printed by ``dump-config --all`` under the group's
+        heading (:data:`_INTERNALS`) in the same table. Either way the key is read from its
+        table, ``[match] patch_sample``; the tier changes only what the dump shows.
+
+    Returns
+    -------
+    dataclasses.Field
+        A dataclass field with ``metadata`` keys ``"doc"``, ``"allowed"``, ``"internal"``.
+
+    Raises
+    ------
+    ValueError
+        ``allowed`` is not an interval or ``doc`` is not one line (at import, where the
+        setting is declared).
+    """
     if allowed is not None:
         _interval(allowed)  # a typo in a declaration fails at import
-    return field(default=default, metadata={"doc": doc, "allowed": allowed})
+    if "\n" in doc:
+        raise ValueError(f"a setting's help is one line: {doc!r}")
+    return field(default=default, metadata={"doc": doc, "allowed": allowed, "internal": internal})
 
 
 def _interval(spec: str) -> tuple[float, float, bool, bool]:
@@ -57,7 +87,23 @@ def _interval(spec: str) -> tuple[float, float, bool, bool]:
 
 
 def allowed_text(spec: str) -> str:
-    """How a message says the interval ``spec``: ``">= 0"``, ``"> 0"``, ``"in (0, 1]"``."""
+    """How a message says an interval of allowed values.
+
+    Parameters
+    ----------
+    spec : str
+        An interval as :func:`setting` takes it, ``"[0, inf)"``, ``"(0, 1]"``.
+
+    Returns
+    -------
+    str
+        ``">= 0"``, ``"> 0"`` for an interval open above, else ``"in (0, 1]"``.
+
+    Raises
+    ------
+    ValueError
+        ``spec`` is not an interval.
+    """
     _, hi, lo_in, _ = _interval(spec)
     if math.isinf(hi):
         return f"{'>=' if lo_in else '>'} {spec[1:].split(',')[0].strip()}"
@@ -83,82 +129,95 @@ class PreprocessConfig:
 
     outlier_k: int = setting(
         8,
-        "neighbours per point of the local outlier score, count (the cluster links always use 8)",
+        "neighbours of the local outlier score, count (the small-piece links always use 8)",
         allowed="[1, inf)",
+        internal="outliers",
     )
     outlier_std: float = setting(
         3.0,
-        "drop points whose local outlier score (mean neighbour distance over that of the neighbours) exceeds median + outlier_std robust std; 0 = off",
+        "drop points whose outlier score exceeds the median by this many robust std; 0 = off",
         allowed="[0, inf)",
     )
     cluster_link_spacings: float = setting(
         3.0,
-        "points closer than this many spacings are linked; 0 = no small-cluster removal",
+        "points closer than this many spacings are one piece; 0 = no small-piece removal",
         allowed="[0, inf)",
+        internal="outliers",
     )
     cluster_link_min_mm: float = setting(
         2.0,
-        "... and at least this, mm: a dense scan's pieces closer than this stay one (a 0.1 mm scan's eyes are 0.9 mm from the lids of the synthetic face); 0 = spacings only",
+        "... and at least this, mm (so a dense scan's eyes stay one with the lids); 0 = spacings only",
         allowed="[0, inf)",
+        internal="outliers",
     )
     cluster_min_fraction: float = setting(
         0.01,
-        "drop linked pieces with fewer than this fraction of the points (or than cluster_min_points)",
+        "drop pieces with fewer than this fraction of the points (or than cluster_min_points)",
         allowed="[0, 1]",
+        internal="outliers",
     )
     cluster_min_points: int = setting(
         50,
-        "drop linked pieces with fewer than this many points (or than cluster_min_fraction)",
+        "drop pieces with fewer than this many points (or than cluster_min_fraction)",
         allowed="[0, inf)",
+        internal="outliers",
     )
     boundary_spacings: float = setting(
         0.0,
-        "unorganised clouds: also trim points within this many spacings of the geometric border; 0 = keep them (on virtual scans saved without pixels the border is as reliable as the interior, 0.12 mm to the truth)",
+        "clouds without pixels: trim points within this many spacings of the border; 0 = keep them",
         allowed="[0, inf)",
+        internal="border",
     )
     flying_pixels: bool = setting(
         True,
-        "range images: drop the flying pixels, mixed measurements on neither side of a depth discontinuity",
+        "range images: drop flying pixels (mixed depths at a discontinuity)",
+        internal="border",
     )
     range_boundary_spacings: float = setting(
         0.0,
-        "range images: also trim points within this many spacings of a hole, the image edge or a depth discontinuity; 0 = keep them",
+        "range images: trim points within this many spacings of a hole, edge or depth jump; 0 = keep",
         allowed="[0, inf)",
     )
     depth_jump_spacings: float = setting(
         10.0,
-        "a range-image neighbour farther than this many spacings in depth marks a discontinuity (10 ~ an 84 degree slope)",
+        "range images: a neighbour more than this many spacings away in depth is a jump (10 ~ 84 deg)",
         allowed="(0, inf)",
+        internal="border",
     )
     boundary_min_hole: int = setting(
-        9, "range-image holes smaller than this many pixels are not borders", allowed="[0, inf)"
+        9,
+        "range images: holes smaller than this many pixels are not borders",
+        allowed="[0, inf)",
+        internal="border",
     )
     crop_radius: float = setting(
         0.0,
-        "keep only points within this distance (cloud unit) of the face centre (0 = no crop)",
+        "keep only points within this distance of the face centre, in the cloud's unit; 0 = no crop",
         allowed="[0, inf)",
     )
     resample: bool = setting(
-        True, "thin oversampled regions by Poisson-disk selection of real points"
+        True, "thin oversampled regions to a uniform density (Poisson-disk choice of real points)"
     )
     spacing: float = setting(
         0.0,
-        "target spacing for density-uniform resampling, in the cloud's unit; 0 = the scan's own median spacing",
+        "point spacing to resample to, in the cloud's unit; 0 = the scan's own median spacing",
         allowed="[0, inf)",
     )
     denoise: Literal["auto", "on", "off"] = setting(
         "auto",
-        "move each point along its sensor ray onto its neighbours' bilateral plane (depth noise, quantisation steps; facecloud.preprocess.denoise); auto = when the surface noise exceeds denoise_auto_spacings",
+        "move points along their sensor rays onto a bilateral plane: 'on', 'off', 'auto' = when noisy",
     )
     denoise_auto_spacings: float = setting(
         0.2,
-        "'auto' denoises when neighbours lie off their fitted plane by more than this many spacings (median; Kinect v2 captures 0.39, structured light and the synthetic scans 0.09)",
+        "'auto' denoises when the median distance off the local planes exceeds this many spacings",
         allowed="[0, inf)",
+        internal="denoise",
     )
     denoise_iterations: int = setting(
         1,
-        "denoising passes (0 = off; 2 part the splats of a turned Kinect head at the rim)",
+        "denoising passes, count; 0 = off",
         allowed="[0, inf)",
+        internal="denoise",
     )
 
 
@@ -170,10 +229,10 @@ class NormalsConfig:
     :func:`setting`, checked on load).
     """
 
-    k: int = setting(16, "neighbours of each local plane fit (count)", allowed="[3, inf)")
+    k: int = setting(16, "neighbours of each local plane fit, count", allowed="[3, inf)")
     orientation: Literal["auto", "viewpoint", "propagate", "none"] = setting(
         "auto",
-        "normal signs: 'viewpoint' toward the sensor (needs a camera), 'propagate' Hoppe's spanning tree, 'auto' the first that applies, 'none' as fitted",
+        "normal signs: 'viewpoint' toward the sensor, 'propagate' spanning tree, 'auto' first that applies, 'none'",
     )
 
 
@@ -189,125 +248,153 @@ class RegistrationConfig:
     """
 
     max_iterations: int = setting(
-        40, "fine-stage ICP iterations at most (count)", allowed="[1, inf)"
+        40, "ICP iterations of the fine stage at most, count", allowed="[1, inf)"
     )
     tolerance: float = setting(
         1e-5,
-        "stop when a step turns by less than this (rad) and moves by less than this times the sample's RMS radius",
+        "stop when a step turns less than this, rad, and moves less than this times the sample's radius",
         allowed="[0, inf)",
+        internal="icp",
     )
     max_correspondence_spacings: float = setting(
         8.0,
-        "fine stage's first correspondence distance (target spacings); shrinks to the minimum",
+        "first pair distance of the fine stage, target spacings; shrinks to the minimum",
         allowed="(0, inf)",
+        internal="icp",
     )
     min_correspondence_spacings: float = setting(
         1.5,
-        "final correspondence distance (target spacings); also the fitness threshold",
+        "final pair distance, target spacings; also the fitness threshold",
         allowed="(0, inf)",
+        internal="icp",
     )
     shrink: float = setting(
         0.7,
-        "factor on the correspondence distance per iteration, down to the minimum (in (0, 1])",
+        "factor on the pair distance per iteration, down to the minimum",
         allowed="(0, 1]",
+        internal="icp",
     )
-    sample_points: int = setting(4000, "source points ICP iterates on (count)", allowed="[6, inf)")
+    sample_points: int = setting(
+        4000, "source points ICP iterates on, count", allowed="[6, inf)", internal="icp"
+    )
     denoise_k: int = setting(
         16,
-        "pairs are compared as means of this many neighbours on both clouds (count); 1 = raw points",
+        "pairs compare means of this many neighbours on both clouds, count; 1 = raw points",
         allowed="[1, inf)",
+        internal="icp",
     )
     sampling: Literal["uniform", "normal_space"] = setting(
         "uniform",
-        "how the source points are chosen: uniformly, or spread over normal directions (Rusinkiewicz & Levoy 2001)",
+        "source points chosen 'uniform'ly or spread over normal directions ('normal_space')",
+        internal="icp",
     )
     kernel: Literal["tukey", "none"] = setting(
-        "tukey", "robust kernel on the point-to-plane residuals, scale from their MAD"
+        "tukey",
+        "robust kernel on the point-to-plane residuals (scale from their MAD); 'none' = least squares",
+        internal="icp",
     )
     rigid_weighting: bool = setting(
         True,
-        "fine stage: also weight by kernels of neighbour-averaged residuals (favours the skin that did not move)",
+        "fine stage: also weight pairs toward the skin that did not move (neighbour-averaged residuals)",
+        internal="rigid",
     )
     smoothing_k: int = setting(
         16,
-        "sample neighbours the narrow rigid kernel averages residuals over (count)",
+        "sample neighbours the narrow rigid kernel averages residuals over, count",
         allowed="[1, inf)",
+        internal="rigid",
     )
     rigid_quantile: float = setting(
         0.25,
-        "quantile of the averaged residuals the rigid kernels' scale comes from (0.5 = MAD; lower tolerates more moving skin)",
+        "quantile of the averaged residuals that scales the rigid kernels (0.5 = MAD)",
         allowed="(0, 1]",
+        internal="rigid",
     )
     rigid_width: float = setting(
         3.0,
-        "the narrow rigid kernel (Tukey) cuts off at this many robust standard deviations",
+        "the narrow rigid kernel (Tukey) cuts off at this many robust std",
         allowed="(0, inf)",
+        internal="rigid",
     )
     rigid_wide_k: int = setting(
         256,
-        "> smoothing_k: a wide rigid kernel also averages over patches of about this many sample points (count); 0 = off",
+        "> smoothing_k: a wide rigid kernel averages over about this many sample points, count; 0 = off",
         allowed="[0, inf)",
+        internal="rigid",
     )
     rigid_wide_width: float = setting(
         4.0,
-        "the wide rigid kernel cuts off at this many robust standard deviations of the wide averages",
+        "the wide rigid kernel cuts off at this many robust std of the wide averages",
         allowed="(0, inf)",
+        internal="rigid",
     )
     rigid_wide_floor: float = setting(
-        0.2, "floor of the wide kernel's weights (0 = may zero a point; 1 = off)", allowed="[0, 1]"
+        0.2,
+        "least weight the wide kernel gives, fraction; 0 = may zero a point, 1 = off",
+        allowed="[0, 1]",
+        internal="rigid",
     )
     rigid_wide_border_floor: float = setting(
         0.3,
-        "floor of the border weighting (share of the narrow weight left in a point's wide patches, over its 90th percentile); 1 = off",
+        "least weight of the border weighting (narrow weight left in the wide patches), fraction; 1 = off",
         allowed="[0, 1]",
+        internal="rigid",
     )
     rigid_wide_max_change_deg: float = setting(
         0.3,
-        "the wide kernel's result is dropped for the narrow one when it turned it by more than this (degrees)",
+        "keep the narrow kernel's result when the wide one turns it by more than this, degrees",
         allowed="[0, inf]",
+        internal="rigid",
     )
     max_normal_angle_deg: float = setting(
         60.0,
-        "reject pairs whose normals differ by more than this (degrees, sign ignored)",
+        "reject pairs whose normals differ by more than this, degrees (sign ignored)",
         allowed="[0, 180]",
+        internal="icp",
     )
     degenerate_ratio: float = setting(
         1e-3,
-        "smallest / largest eigenvalue of the radius-normalised 6x6 system below this = degenerate geometry (ratio)",
+        "smallest / largest eigenvalue of the normalised 6x6 system below this = degenerate geometry",
         allowed="[0, 1]",
+        internal="icp",
     )
     initial: Literal["centroid", "identity"] = setting(
-        "centroid", "first start: source centroid onto target centroid, or the identity"
+        "centroid",
+        "first start: 'centroid' (source centroid onto target centroid) or 'identity'",
+        internal="starts",
     )
     min_fitness: float = setting(
         0.5,
-        "a result with a lower fitness (fraction of source points) is not satisfactory: try another start",
+        "try another start when the fitness (fraction of source points paired) is lower",
         allowed="[0, 1]",
     )
     max_rmse_spacings: float = setting(
         0.8,
-        "a result with a larger inlier RMSE (target spacings) is not satisfactory: try another start",
+        "try another start when the inlier RMSE is larger, target spacings",
         allowed="(0, inf)",
+        internal="starts",
     )
     max_colour_distance: float = setting(
         0.24,
-        "scans whose colour histograms differ by more are refused as different people or sessions (total variation of 8^3 RGB bins, 0-1; 1 = off; scans without colour: not judged)",
+        "colour histograms' total variation above this = another person or session, refused; 1 = off",
         allowed="[0, 1]",
     )
     max_restarts: int = setting(
         4,
-        "extra starts (principal axes, head turns, nods) refined at most (count)",
+        "extra starts (principal axes, head turns, nods) tried at most, count",
         allowed="[0, inf)",
     )
     restart_angle_deg: float = setting(
         25.0,
-        "step of the head-turn starts and angle of the nod starts (degrees)",
+        "step of the head-turn starts and angle of the nod starts, degrees",
         allowed="(0, 180]",
+        internal="starts",
     )
     restart_turns: int = setting(
         3,
-        "head-turn starts per side, about the vertical axis the face curves around, at 1, 2, ... times restart_angle_deg (count; large head turns)",
+        "head-turn starts per side, at 1, 2, ... times restart_angle_deg, count",
         allowed="[1, inf)",
+        internal="starts",
     )
 
 
@@ -321,49 +408,64 @@ class MatchConfig:
 
     k: int = setting(
         8,
-        "corresponding points per source point (paper: Kd-nearest neighbours of Qj)",
+        "corresponding points per source point, count: the paper's Kd nearest neighbours of Qj",
         allowed="[1, inf)",
     )
     eps1_spacings: float = setting(
-        2.0, "mutual-check threshold eps1, in spacings", allowed="(0, inf)"
+        2.0,
+        "mutual-check threshold eps1 of the correct corresponding points, spacings",
+        allowed="(0, inf)",
+        internal="correct",
     )
-    eps2_spacings: float = setting(3.0, "fallback threshold eps2, in spacings", allowed="(0, inf)")
+    eps2_spacings: float = setting(
+        3.0,
+        "fallback threshold eps2 of the correct corresponding points, spacings",
+        allowed="(0, inf)",
+        internal="correct",
+    )
     search: Literal["grid", "kdtree"] = setting(
         "kdtree",
-        "neighbour search: 'grid' the paper's density-adaptive grid, 'kdtree' scipy's cKDTree (the same neighbours where the grid's bound holds, faster)",
+        "neighbour search: 'grid' the paper's density-adaptive grid, 'kdtree' a k-d tree",
+        internal="correct",
     )
     method: Literal["paper", "patch"] = setting(
         "patch",
-        "first guess of the motion before the correct corresponding points: 'paper' none, 'patch' coarse-to-fine local rigid patches",
+        "first guess of the local motion: 'patch' coarse-to-fine rigid patches, 'paper' none",
     )
     patch_sample: int = setting(
-        2000, "method 'patch': source points the field is estimated on", allowed="[3, inf)"
+        2000,
+        "source points the patch field is estimated on, count",
+        allowed="[3, inf)",
+        internal="patch",
     )
     patch_iterations: int = setting(
-        5, "method 'patch': point-to-plane iterations per patch size", allowed="[1, inf)"
+        5, "point-to-plane iterations per patch size, count", allowed="[1, inf)", internal="patch"
     )
     patch_color: float = setting(
         2e5,
-        "method 'patch': weight of the photometric rows (Park et al. 2017) when both clouds have colours, relative to point-to-plane rows, times spacing**2 (0 = geometry only)",
+        "weight of the colour rows against the point-to-plane rows, times spacing**2; 0 = geometry only",
         allowed="[0, inf)",
+        internal="patch",
     )
     anchor: float = setting(
         20.0,
-        "method 'patch': weight of the landmark anchors (detected mouth landmarks that the scans show, landmarks from a file) at the coarse patch sizes, relative to what an average sample's rows weigh (0 = off)",
+        "weight of the landmark anchors at the coarse patch sizes, relative to a sample's rows; 0 = off",
         allowed="[0, inf)",
+        internal="patch",
     )
     partition: bool = setting(
         False,
-        "constrain correspondences to matching face partitions (eyes, mouth, rest) and pin the landmarks",
+        "pair points only within matching face parts (eyes, mouth, rest) and pin the landmarks",
     )
     smooth: int = setting(
         20,
-        "neighbour-averaging sweeps over the matched displacement field before the final search (0 = off)",
+        "neighbour-averaging sweeps over the matched displacements before the final search; 0 = off",
         allowed="[0, inf)",
+        internal="correct",
     )
     symmetric: bool = setting(
         True,
-        "estimate the motion both ways and land each source point at the confidence-weighted mean of the forward field and the inverse of the backward one, then search again (beyond the paper; false = the forward field alone, half the time)",
+        "estimate the motion both ways and average each with the other's inverse; false = forward only",
     )
     landmarks: str = setting(
         "",
@@ -371,63 +473,81 @@ class MatchConfig:
     )
     gap_spacings: float = setting(
         3.0,
-        "a landing point farther than this many spacings from the target hangs over a gap (an opening or a hole)",
+        "a point landing farther than this many spacings from the target hangs over a gap",
         allowed="[0, inf)",
+        internal="correct",
     )
     hole_far_spacings: float = setting(
         10.0,
-        "a point landing farther than this many spacings over a hole of missing data keeps the field's guess",
+        "a point landing farther than this many spacings over a hole keeps the field's guess",
         allowed="[0, inf)",
+        internal="correct",
     )
     smooth_k: int = setting(
-        16, "neighbours of each point in the smoothing sweeps", allowed="[1, inf)"
+        16,
+        "neighbours of each point in the smoothing sweeps, count",
+        allowed="[1, inf)",
+        internal="correct",
     )
     landing_eps_spacings: float = setting(
         0.05,
-        "eq. 3's weights are multiplied by 1 / (d^2 + eps^2), d a corresponding point's distance to where the point lands, in spacings: a point landing on a target point takes its normal and colour (a scan matched to itself is itself); 0 = eq. 3 alone",
+        "eps, spacings, of eq. 3's extra factor 1 / (d^2 + eps^2), d = distance to the landing; 0 = off",
         allowed="[0, inf)",
+        internal="correct",
     )
     patch_levels_mm: tuple[float, ...] = setting(
         (60.0, 40.0, 25.0, 15.0),
-        "method 'patch': patch radii, coarse to fine, mm",
+        "patch radii, coarse to fine, mm",
         allowed="(0, inf)",
+        internal="patch",
     )
     patch_damping: float = setting(
         3e-3,
-        "method 'patch': Levenberg damping of each patch's 6x6 system, relative to its trace",
+        "Levenberg damping of each patch's 6x6 system, relative to its trace",
         allowed="[0, inf)",
+        internal="patch",
     )
     patch_momentum: float = setting(
         0.8,
-        "method 'patch': fraction of a patch's previous step added to the next (within a level)",
+        "fraction of a patch's previous step added to the next (within a level)",
         allowed="[0, 1]",
+        internal="patch",
     )
     patch_neighbours: int = setting(
-        6, "method 'patch': patches blended at each point", allowed="[1, inf)"
+        6, "patches blended at each point, count", allowed="[1, inf)", internal="patch"
     )
     patch_normal_agreement: float = setting(
         0.6,
-        "method 'patch': a sample's pair counts only when the normals' cosine exceeds this",
+        "a sample's pair counts only when the normals' cosine exceeds this",
         allowed="[-1, 1]",
+        internal="patch",
     )
     patch_carry_spacings: float = setting(
         4.0,
-        "method 'patch': width of the Gaussian that carries the sampled field to every point, in spacings ...",
+        "width of the Gaussian that carries the sampled field to every point, spacings ...",
         allowed="(0, inf)",
+        internal="patch",
     )
-    patch_carry_min_mm: float = setting(5.0, "... and at least this, mm", allowed="[0, inf)")
+    patch_carry_min_mm: float = setting(
+        5.0, "... and at least this, mm", allowed="[0, inf)", internal="patch"
+    )
     anchor_min_radius_mm: float = setting(
         40.0,
-        "method 'patch': anchors pull at the patch radii at least this large, mm",
+        "anchors pull at the patch radii at least this large, mm",
         allowed="[0, inf)",
+        internal="patch",
     )
     anchor_nose_agree_mm: float = setting(
         10.0,
-        "detected anchors are used only when the two scans' nose tips are within this, mm",
+        "detected anchors are used only when the two nose tips are within this, mm",
         allowed="[0, inf)",
+        internal="patch",
     )
     anchor_reach_mm: float = setting(
-        50.0, "a detected anchor pair moving farther than this is not used, mm", allowed="[0, inf)"
+        50.0,
+        "a detected anchor pair moving farther than this is not used, mm",
+        allowed="[0, inf)",
+        internal="patch",
     )
 
 
@@ -443,88 +563,115 @@ class LandmarkConfig:
 
     colour: Literal["auto", "on", "off"] = setting(
         "off",
-        "landmarks from the colour of range-image scans (MediaPipe's face mesh, the extra facecloud[landmarks]): 'auto' when the scans have colour and the extra is installed, 'on' = required (an error otherwise), 'off' = geometry only",
+        "landmarks from a colour scan's face (MediaPipe, extra [landmarks]): 'auto', 'on' (required) or 'off'",
     )
     colour_dense: bool = setting(
         True,
-        "colour landmarks: the lips', eyes', brows' and nose's face-mesh points also anchor the local motion (not only the 9 named landmarks)",
+        "colour landmarks: the face mesh's lip, eye, brow and nose points also anchor the motion",
+        internal="colour",
     )
     central_mm: float = setting(
         70.0,
         "the nose tip is searched within this lateral distance of the scan's median point, mm",
         allowed="(0, inf)",
+        internal="corners",
     )
     crease_radius_mm: float = setting(
-        3.0, "neighbourhood of the crease depth test (at least 3 spacings), mm", allowed="(0, inf)"
+        3.0,
+        "neighbourhood of the crease depth test (at least 3 spacings), mm",
+        allowed="(0, inf)",
+        internal="corners",
     )
     refine_mm: float = setting(
         6.0,
-        "each eye and mouth corner: the most creased point within this distance of its prior place, mm",
+        "each eye and mouth corner: the most creased point within this of its first place, mm",
         allowed="(0, inf)",
+        internal="corners",
     )
     behind_mm: float = setting(
         3.0,
-        "corner candidates at most this far behind their neighbourhood's skin plane (not the eyeball or the mouth seen through its opening), mm",
+        "corner candidates lie at most this far behind their skin plane, mm",
         allowed="[0, inf)",
+        internal="corners",
     )
     mouth_hole_mm: tuple[float, float, float] = setting(
         (-70.0, -15.0, 45.0),
-        "'fissure': where the mouth's opening is searched: up min, up max, |lateral| max",
+        "where the mouth's opening is searched: up min, up max, |lateral| max, mm",
+        internal="fissure",
     )
     eye_hole_mm: tuple[float, float, float, float] = setting(
-        (15.0, 50.0, 5.0, 62.0), "'fissure': where an eye's opening is searched (per side)"
+        (15.0, 50.0, 5.0, 62.0),
+        "where an eye's opening is searched, per side: up min, up max, |lateral| min, |lateral| max, mm",
+        internal="fissure",
     )
     min_hole_span_mm: float = setting(
         12.0,
-        "'fissure': an opening spans at least this laterally, mm (drop-outs are smaller)",
+        "an opening spans at least this laterally, mm",
         allowed="[0, inf)",
+        internal="fissure",
     )
     straddle_mm: float = setting(
         5.0,
-        "'fissure': the mouth's opening reaches at least this far across the mid-plane on both sides, mm",
+        "the mouth's opening reaches at least this far across the mid-plane on both sides, mm",
         allowed="[0, inf)",
+        internal="fissure",
     )
     level_weight: float = setting(
         0.5,
-        "'fissure': mm of lateral reach traded per mm of height difference to the other mouth corner",
+        "mm of lateral reach traded per mm of height difference to the other mouth corner",
         allowed="[0, inf)",
+        internal="fissure",
     )
     asymmetry_mm: float = setting(
         8.0,
-        "'fissure': a mouth corner may reach at most this much farther out than the other, mm",
+        "a mouth corner may reach at most this much farther out than the other, mm",
         allowed="[0, inf)",
+        internal="fissure",
     )
-    crease_step_mm: float = setting(1.0, "following a crease outward: step, mm", allowed="(0, inf)")
+    crease_step_mm: float = setting(
+        1.0, "following a crease outward: step, mm", allowed="(0, inf)", internal="crease"
+    )
     crease_band_mm: float = setting(
-        2.0, "following a crease outward: search radius of each step, mm", allowed="(0, inf)"
+        2.0,
+        "following a crease outward: search radius of each step, mm",
+        allowed="(0, inf)",
+        internal="crease",
     )
     crease_max_mm: float = setting(
-        8.0, "following a crease outward: at most this far, mm", allowed="[0, inf)"
+        8.0,
+        "following a crease outward: at most this far, mm",
+        allowed="[0, inf)",
+        internal="crease",
     )
     crease_min_spacings: float = setting(
         0.45,
         "following a crease outward: while at least this many spacings below its neighbours' mean",
         allowed="[0, inf)",
+        internal="crease",
     )
     crease_seat_mm: float = setting(
         5.0,
         "following a crease outward: the start moves onto the crease within this, mm",
         allowed="[0, inf)",
+        internal="crease",
     )
     lip_band_mm: float = setting(
         3.0,
         "the lips' inner edges: rim points within this of the corners' mid-line, mm",
         allowed="(0, inf)",
+        internal="lips",
     )
     lip_gap_mm: float = setting(
         2.0,
-        "the lips' inner edges: a step in height along the mid-line at least this wide is the opening, mm",
+        "the lips' inner edges: a height step along the mid-line at least this wide is the opening, mm",
         allowed="[0, inf)",
+        internal="lips",
     )
     lip_reach_mm: float = setting(
         30.0,
         "the lips' inner edges: the rim is followed this far below the corners' window, mm",
         allowed="[0, inf)",
+        internal="lips",
     )
 
 
@@ -538,61 +685,67 @@ class MorphConfig:
 
     frames: int = setting(
         30,
-        "frames written by morph when neither --frames nor --at is given (count)",
+        "frames written by morph when neither --frames nor --at is given, count",
         allowed="[2, inf)",
     )
     weights: Literal["normalized", "printed"] = setting(
         "normalized",
-        "'printed' is eq. 2 exactly as in the paper (1/k sum), which does not reach the target at t=1",
+        "eq. 2's weights: 'normalized' (t=1 lands on the target) or 'printed' (1/k, as in the paper)",
     )
     h: float = setting(
         0.0,
-        "RBF width h of eq. 3, in units of the feature difference (0 = from the data: the median)",
+        "RBF width h of eq. 3, in units of the feature difference; 0 = the data's median",
         allowed="[0, inf)",
     )
-    stabilize: bool = setting(False, "frames in the source's head frame (no rigid motion)")
+    stabilize: bool = setting(False, "frames in the source's head frame (no rigid head motion)")
     blank_spacings: float = setting(
         1.3,
-        "target points with no source point within this many spacings at t=1 join the frames (no blanks)",
+        "target points farther than this many spacings from every landed source point join the frames",
         allowed="[0, inf)",
+        internal="blanks",
     )
     hidden_spacings: float = setting(
         10.0,
-        "a target point that no source point reaches, hidden from the source's sensor by source surface farther than this many spacings, waits in place (with or without the cross-fade)",
+        "an unreached target point behind source surface more than this many spacings away waits in place",
         allowed="[0, inf)",
+        internal="blanks",
     )
     lift_spacings: float = setting(
         1.0,
-        "a target-only point whose start lies farther than this many spacings off the source's surface starts on that surface instead",
+        "a target-only point starting farther than this many spacings off the source starts on it",
         allowed="[0, inf)",
+        internal="blanks",
     )
     fade_spacings: float = setting(
         2.0,
-        "a source point landing farther than this many spacings from the target at t=1 fades out, target-only points fade in (frames carry an 'opacity' attribute); 0 = no fades",
+        "source points landing over this many spacings from the target fade out, target-only ones in; 0 = off",
         allowed="[0, inf)",
+        internal="fades",
     )
     fade_time: float = setting(
         0.25,
-        "a fade takes this fraction of the segment: target-only points are fully shown from u = fade_time on, vanishing source points fade over the last fade_time (1 = across the whole segment)",
+        "fraction of a segment a point's fade in or out takes; 1 = the whole segment",
         allowed="(0, 1]",
     )
     crossfade: bool = setting(
         True,
-        "every target point joins the segment (moving backward along its own local motion onto the source) and each point swaps with the other scan's at a time of its own: A -> B at t and B -> A at 1 - t show the same points, and the frame at a keyframe is that keyframe's own points (false: only the target points no source point covers join)",
+        "all target points join, the scans swapping place by place; false = only those no source point covers",
     )
     dissolve_time: float = setting(
         0.05,
         "crossfade: each point's fade takes this fraction of the segment",
         allowed="(0, 1)",
+        internal="crossfade",
     )
     all_points: bool = setting(
         False,
-        "frame files hold every point of their segment with its opacity (the same points in the same order through a segment, as the viewer and render replay them) instead of only the points each frame shows (morph --all-points)",
+        "frame files hold every point of their segment with its opacity, not only the shown ones (morph --all-points)",
     )
     swap_overlap: float = setting(
         0.3,
-        "crossfade: each place shows both scans' points for twice this fraction of the segment around its swap time (a smooth random field over the face), so that the two never leave a gap",
+        "crossfade: each place shows both scans for twice this fraction of the segment around its swap",
         allowed="[0, 0.5)",
+        internal="crossfade",
     )
 
 
@@ -604,22 +757,24 @@ class RenderConfig:
     :func:`setting`, checked on load).
     """
 
-    width: int = setting(512, "image width, pixels")
-    height: int = setting(512, "image height, pixels")
-    azimuth: float = setting(0.0, "degrees, positive turns the camera to the face's left")
-    elevation: float = setting(0.0, "degrees, positive looks from above")
+    width: int = setting(512, "image width, pixels", allowed="[1, inf)")
+    height: int = setting(512, "image height, pixels", allowed="[1, inf)")
+    azimuth: float = setting(0.0, "camera turn toward the face's left, degrees")
+    elevation: float = setting(0.0, "camera height, degrees; positive looks from above")
     roll: float = setting(
-        0.0, "degrees, turns the picture counter-clockwise (for data whose up is not -y)"
+        0.0, "picture turn counter-clockwise, degrees (for data whose up is not -y)"
     )
     fps: int = setting(
-        15, "frames per second of animations and of the HTML viewer's playback", allowed="[1, inf)"
+        15, "frames per second of animations and of the viewer's playback", allowed="[1, inf)"
     )
     radius_scale: float = setting(
         1.0,
-        "factor on each surfel's radius (its mean distance to 6 neighbours), unitless",
+        "factor on each splat's radius (its mean distance to 6 neighbours)",
         allowed="(0, inf)",
     )
-    shading: bool = setting(True, "Lambert + weak highlight; false gives the flat point colours")
+    shading: bool = setting(
+        True, "Lambert shading with a weak highlight; false = the flat point colours"
+    )
 
 
 @dataclass
@@ -769,17 +924,53 @@ _RELATIONS: dict[type, list[tuple[tuple[str, ...], Any, str]]] = {
 
 
 def config_from_dict(data: dict[str, Any]) -> Config:
-    """A :class:`Config` from nested tables (any subset of ``dump-config``'s), checked strictly.
+    """A :class:`Config` from nested tables, checked strictly.
 
-    Raises :class:`~facecloud.errors.InputError` for an unknown table or key, a wrong type, a
-    value outside its declared range (:func:`setting`) or a broken condition between two
-    settings of one table, naming the key and what is allowed.
+    Parameters
+    ----------
+    data : dict
+        Table name -> {key: value}, any subset of the tables and keys ``facecloud
+        dump-config --all`` prints, as :func:`tomllib.loads` reads them (arrays may be
+        lists or tuples, ints stand for floats). A left-out table or key keeps its default.
+        A removed key (:data:`_REMOVED`) at the value that is left is ignored.
+
+    Returns
+    -------
+    Config
+        The defaults overridden by ``data``.
+
+    Raises
+    ------
+    facecloud.errors.InputError
+        An unknown table or key, a wrong type, a value outside its declared range
+        (:func:`setting`), a broken condition between two settings of one table, or a
+        removed option's other value; the one-line message names the key and what is
+        allowed.
     """
     return _build(Config, data, "")
 
 
 def load_config(path: str | Path | None = None) -> Config:
-    """The defaults, overridden by the TOML file at ``path`` when given."""
+    """The defaults, overridden by a TOML settings file.
+
+    Parameters
+    ----------
+    path : str, Path or None, optional
+        A TOML file with any subset of the tables and keys of ``facecloud dump-config
+        --all`` (the output of ``dump-config`` and of ``dump-config --all`` both load);
+        None = the defaults.
+
+    Returns
+    -------
+    Config
+        ``Config()`` overridden by the file's values.
+
+    Raises
+    ------
+    facecloud.errors.InputError
+        Naming ``path``: the file does not exist, is not valid UTF-8 TOML, or holds a
+        setting :func:`config_from_dict` refuses.
+    """
     if path is None:
         return Config()
     path = Path(path)
@@ -795,23 +986,92 @@ def load_config(path: str | Path | None = None) -> Config:
         raise InputError(exc.reason, path) from None
 
 
-def dump_config(config: Config | None = None) -> str:
-    """The configuration as TOML text (the defaults when ``config`` is None), each key under its comment."""
+_INTERNALS: dict[tuple[str, str], str] = {
+    ("preprocess", "outliers"): "outliers and small pieces",
+    ("preprocess", "border"): "flying pixels and borders",
+    ("preprocess", "denoise"): "denoising",
+    ("registration", "icp"): "the ICP iterations",
+    ("registration", "rigid"): "weighting toward the skin that did not move",
+    ("registration", "starts"): "the starts tried",
+    ("match", "correct"): "the correct corresponding points (paper section 3) and the landing",
+    ("match", "patch"): "method 'patch', the coarse-to-fine rigid patches",
+    ("landmarks", "colour"): "colour landmarks",
+    ("landmarks", "corners"): "the nose tip and the eye and mouth corners",
+    ("landmarks", "fissure"): "the eyes' and the mouth's openings",
+    ("landmarks", "crease"): "following a crease outward",
+    ("landmarks", "lips"): "the lips' inner edges",
+    ("morph", "blanks"): "target points that no source point covers",
+    ("morph", "fades"): "fades",
+    ("morph", "crossfade"): "the crossfade",
+}
+"""(table, group of :func:`setting`'s ``internal``) -> what the group's heading in
+``dump-config --all`` says."""
+
+_HEADER = [
+    "# Any table or key may be left out (its default is used); pass a file with --config FILE.",
+    "# Lengths named *_spacings are multiples of the scan's median point spacing;",
+    "# *_mm are millimetres, *_deg degrees; other units are said in each comment.",
+]
+
+
+def dump_config(config: Config | None = None, *, internals: bool = False) -> str:
+    """The settings as TOML text, each key under a one-line comment.
+
+    Parameters
+    ----------
+    config : Config or None, optional
+        The settings to write; None = the defaults.
+    internals : bool, optional
+        False (``facecloud dump-config``): the settings a user tunes, plus any internal
+        whose value differs from its default. True (``dump-config --all``): every
+        setting; each table's internals follow its user settings, grouped by method under
+        a ``# --- [table] internals: ... ---`` heading.
+
+    Returns
+    -------
+    str
+        TOML, one table per stage, in :class:`Config`'s order; each key's comment is its
+        :func:`setting` help with the allowed values. ``load_config`` of it gives
+        ``config`` back in both forms.
+    """
     config = config or Config()
-    out = [
-        "# facecloud settings: every table and key may be left out (the default is used).",
-        "# Pass a file with --config FILE. Lengths named *_spacings are multiples of the",
-        "# scan's median point spacing; *_mm are millimetres, *_deg degrees.",
-    ]
+    default = Config()
+    if internals:
+        out = [
+            "# facecloud settings, all of them: each table's internals follow its user settings."
+        ]
+    else:
+        out = ["# facecloud settings a user tunes; `facecloud dump-config --all` lists every one."]
+    out += _HEADER
     for section in dataclasses.fields(config):
-        table = getattr(config, section.name)
+        table, base = getattr(config, section.name), getattr(default, section.name)
+        fields = dataclasses.fields(table)
         out += ["", f"[{section.name}]"]
-        for f in dataclasses.fields(table):
-            allowed = f.metadata.get("allowed")
-            rule = f" (allowed: {allowed_text(allowed).removeprefix('in ')})" if allowed else ""
-            out.append(f"# {f.metadata['doc']}{rule}")
-            out.append(f"{f.name} = {_toml(getattr(table, f.name))}")
+        out += _entries(table, [f for f in fields if f.metadata["internal"] is None])
+        groups = dict.fromkeys(f.metadata["internal"] for f in fields if f.metadata["internal"])
+        for group in groups:
+            shown = [
+                f
+                for f in fields
+                if f.metadata["internal"] == group
+                and (internals or getattr(table, f.name) != getattr(base, f.name))
+            ]
+            if shown:
+                heading = _INTERNALS[section.name, group]
+                out += ["", f"# --- [{section.name}] internals: {heading} ---"]
+                out += _entries(table, shown)
     return "\n".join(out) + "\n"
+
+
+def _entries(table: Any, fields: list[dataclasses.Field]) -> list[str]:
+    """Each field of ``table`` as its comment line and its ``key = value`` line."""
+    out = []
+    for f in fields:
+        allowed = f.metadata["allowed"]
+        rule = f" (allowed: {allowed_text(allowed).removeprefix('in ')})" if allowed else ""
+        out.append(f"# {f.metadata['doc']}{rule}")
+        out.append(f"{f.name} = {_toml(getattr(table, f.name))}")
+    return out
 
 
 def _toml(value: Any) -> str:

@@ -68,20 +68,32 @@ def convert_cmd(src: Path, dst: Path, ascii_: bool, scale: float | None) -> None
 
 @app.command("dump-config")
 @click.option("--out", "-o", type=PATH, default=None, help="Write here instead of stdout.")
-def dump_config_cmd(out: Path | None) -> None:
+@click.option(
+    "--all",
+    "all_",
+    is_flag=True,
+    help="Every setting: also each method's internals, after each table's user settings.",
+)
+def dump_config_cmd(out: Path | None, all_: bool) -> None:
     """Print (or write) the default settings as TOML, ready to edit and pass with --config.
 
-    Every key is listed under a comment saying what it does and the values it
-    may take; a file passed with --config may leave out any table or key.
+    Without --all: the settings a user tunes (about 30). With --all: every setting,
+    each table's internals grouped by method under a heading. Every key is listed under
+    a one-line comment saying what it does, its unit and the values it may take; both
+    outputs load back, and a file passed with --config may leave out any table or key.
 
-    Example: facecloud dump-config --out settings.toml
+    Examples:
+
+      facecloud dump-config --out settings.toml
+
+      facecloud dump-config --all --out every-setting.toml
     """
     from facecloud._atomic import atomic_open
     from facecloud.config import dump_config
 
     if out is not None:
         check_out_file(out, "--out")
-    text = dump_config()
+    text = dump_config(internals=all_)
     if out is None:
         click.echo(text, nl=False)
     else:
