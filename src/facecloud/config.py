@@ -1,9 +1,14 @@
 """Typed, nested configuration with defaults, loadable from TOML and dumpable.
 
-One dataclass per pipeline stage, in the order data flows. ``facecloud
-dump-config`` writes the defaults; ``--config FILE`` reads a file where any
-table or key may be left out. Lengths given as ``*_spacings`` are multiples of
-the cloud's median point spacing, so the defaults fit any unit and scanner.
+One dataclass per pipeline stage, in the order data flows, one TOML table each.
+Settings come in two tiers (:func:`setting`'s ``internal``): the ~30 a user tunes,
+which ``facecloud dump-config`` writes, and each method's internals, which
+``dump-config --all`` adds after each table's user settings, grouped by method.
+Both tiers are keys of the same flat table (``[match] patch_sample``), so a file of
+either dump, or written before the tiers, loads. ``--config FILE`` reads a file where
+any table or key may be left out. Lengths given as ``*_spacings`` are multiples of
+the cloud's median point spacing, so the defaults fit any unit and scanner; ``*_mm``
+are millimetres (anatomical sizes of a face scanned in mm), ``*_deg`` degrees.
 """
 
 from __future__ import annotations
@@ -121,9 +126,9 @@ def _in_interval(value: float, spec: str) -> bool:
 class PreprocessConfig:
     """Stage 2: refinement and uniformity according to local density (facecloud.preprocess).
 
-    The ``[preprocess]`` table. Each field's meaning, unit and allowed values are its
-    :func:`setting` (the comments ``facecloud dump-config`` prints); values are checked
-    when a config loads (:func:`config_from_dict`), not on construction.
+    The ``[preprocess]`` table. Each field's meaning, unit, allowed values and tier are its
+    :func:`setting` (the comments ``facecloud dump-config [--all]`` prints); values are
+    checked when a config loads (:func:`config_from_dict`), not on construction.
     How the defaults were chosen: docs/experiments/preprocess.md.
     """
 
