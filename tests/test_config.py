@@ -6,6 +6,7 @@ import dataclasses
 import re
 import subprocess
 import sys
+import typing
 
 import pytest
 
@@ -151,6 +152,14 @@ def test_old_flat_files_with_internal_keys_still_load(tmp_path):
     path.write_text("[match]\npatch_levels_mm = [50, 30]\nmethod = 'paper'\n")
     config = load_config(path)
     assert config.match.patch_levels_mm == (50.0, 30.0) and config.match.method == "paper"
+
+
+def test_a_choice_setting_names_each_choice_in_its_help():
+    hints = {t: typing.get_type_hints(cls) for t, cls in typing.get_type_hints(Config).items()}
+    for (table, key), f in _settings().items():
+        if typing.get_origin(hints[table][key]) is typing.Literal:
+            for choice in typing.get_args(hints[table][key]):
+                assert f"'{choice}'" in f.metadata["doc"], (table, key, choice)
 
 
 def test_help_lines_are_one_line():

@@ -295,7 +295,7 @@ class RegistrationConfig:
     )
     kernel: Literal["tukey", "none"] = setting(
         "tukey",
-        "robust kernel on the point-to-plane residuals (scale from their MAD); 'none' = least squares",
+        "'tukey' robust kernel on the point-to-plane residuals, scale from their MAD; 'none' = least squares",
         internal="icp",
     )
     rigid_weighting: bool = setting(
