@@ -762,8 +762,8 @@ class RenderConfig:
     :func:`setting`, checked on load).
     """
 
-    width: int = setting(512, "image width, pixels", allowed="[1, inf)")
-    height: int = setting(512, "image height, pixels", allowed="[1, inf)")
+    width: int = setting(512, "image width, pixels (> 0, checked when rendering)")
+    height: int = setting(512, "image height, pixels (> 0, checked when rendering)")
     azimuth: float = setting(0.0, "camera turn toward the face's left, degrees")
     elevation: float = setting(0.0, "camera height, degrees; positive looks from above")
     roll: float = setting(
