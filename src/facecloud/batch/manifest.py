@@ -9,7 +9,7 @@ A manifest is TOML (or the same structure as JSON)::
     render = ["morph.mp4"]          # animations in the job's folder (.gif or .mp4 file names)
     view = true                     # also the job's viewer.html
     seed = 0                        # as `facecloud morph --seed`
-    [defaults.config.morph]         # overrides: the tables and keys of `facecloud dump-config`
+    [defaults.config.morph]         # overrides: the tables and keys of `facecloud dump-config --all`
     stabilize = true
 
     [[job]]

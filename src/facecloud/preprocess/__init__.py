@@ -192,7 +192,7 @@ class _Selection:
         if len(sub) == 0:
             raise DegenerateError(
                 f"preprocess: the {stage} step removed all {len(self.cloud)} points "
-                "(not a surface scan? the [preprocess] settings of `facecloud dump-config` switch steps off)"
+                "(not a surface scan? the [preprocess] settings of `facecloud dump-config --all` switch steps off)"
             )
         if record:
             self.removed[stage] = self.removed.get(stage, 0) + len(self.cloud) - len(sub)
