@@ -70,3 +70,28 @@ def test_bad_shapes_and_names_raise():
         rbf_weights(np.zeros((3, 3)), np.zeros((4, 2, 3)))
     with pytest.raises(InputError):
         rbf_weights(np.zeros((3, 3)), np.zeros((3, 2, 3)), weights="mean")  # type: ignore[arg-type]
+
+
+def test_indexed_features_give_the_gathered_weights_in_blocks(rng, monkeypatch):
+    """``index`` reads the corresponding points' features from the target's rows: the same
+    weights, bit for bit, as the gathered (n, k, f) array, also across row blocks."""
+    import facecloud.interpolation as interpolation
+
+    monkeypatch.setattr(interpolation, "_ROWS", 7)  # 100 rows: 15 blocks, the last partial
+    fp = rng.normal(size=(100, 6))
+    ft = rng.normal(size=(40, 6))
+    idx = rng.integers(0, 40, size=(100, 5))
+    for weights in ("normalized", "printed"):
+        w, h = rbf_weights(fp, ft, 0.0, weights, index=idx)
+        w_ref, h_ref = rbf_weights(fp, ft[idx], 0.0, weights)
+        assert h == h_ref and np.array_equal(w, w_ref)
+    x = np.linalg.norm(ft[idx] - fp[:, None, :], axis=2)  # eq. 3 written out
+    phi = np.exp(-2.0 * x**2 / np.median(x) ** 2)
+    w, _ = rbf_weights(fp, ft, index=idx)
+    np.testing.assert_allclose(w, phi / phi.sum(axis=1, keepdims=True), rtol=1e-12)
+    with pytest.raises(InputError, match="index must lie"):
+        rbf_weights(fp, ft, index=np.full((100, 5), 40))
+    with pytest.raises(InputError, match=r"\(n, k\) index"):
+        rbf_weights(fp, ft, index=idx[:50])
+    with pytest.raises(InputError, match="differ"):
+        rbf_weights(fp, ft[:, :3], index=idx)

@@ -27,6 +27,7 @@ def rbf_weights(
     neighbour_features: ArrayLike,
     h: float = 0.0,
     weights: Weights = "normalized",
+    index: ArrayLike | None = None,
 ) -> tuple[NDArray[np.float64], float]:
     """The weights ``w_ij`` of eq. 2 from the Gaussian RBF of eq. 3.
 
@@ -44,8 +45,9 @@ def rbf_weights(
     source_features : (n, f) float
         Per source point the features compared: the unit normal (3), followed
         by the RGB colour in [0, 1] (3) when both scans have colour.
-    neighbour_features : (n, k, f) float
-        The same features of its k corresponding points ``Q_ij``.
+    neighbour_features : (n, k, f) float, or (m, f) with ``index``
+        The same features of its k corresponding points ``Q_ij``; with ``index``,
+        those of every target point.
     h : float
         RBF width; 0 = from the data: the median of the ``x_ij`` (so a typical
         neighbour gets ``phi = exp(-2)``), floored to keep it positive.
@@ -54,6 +56,9 @@ def rbf_weights(
         lands on the weighted mean of the ``Q_ij`` (on the target).
         ``"printed"``: ``w_ij = phi_ij / k`` exactly as eq. 2 is printed; since
         ``phi <= 1`` the points stop short of the target at t=1.
+    index : (n, k) int, optional
+        The corresponding points' rows of ``neighbour_features`` (m, f): the same
+        weights as of ``neighbour_features[index]``, without that (n, k, f) array.
 
     Returns
     -------
@@ -71,11 +76,26 @@ def rbf_weights(
     """
     p = np.asarray(source_features, dtype=np.float64)
     q = np.asarray(neighbour_features, dtype=np.float64)
-    if p.ndim != 2 or q.ndim != 3 or q.shape[0] != p.shape[0] or q.shape[2] != p.shape[1]:
+    if index is not None:
+        index = np.asarray(index, dtype=np.intp)
+        if q.ndim != 2 or index.ndim != 2 or len(index) != len(p):
+            raise InputError(
+                f"features must be (n, f) and (m, f) with an (n, k) index, got {p.shape}, "
+                f"{q.shape} and {index.shape}"
+            )
+        if index.size and (index.min() < 0 or index.max() >= len(q)):
+            raise InputError(f"index must lie in [0, {len(q)}), the rows of the target's features")
+        shape = index.shape
+    elif q.ndim != 3 or q.shape[0] != p.shape[0]:
         raise InputError(f"features must be (n, f) and (n, k, f), got {p.shape} and {q.shape}")
-    x2 = np.empty(q.shape[:2])  # (n, k): per-neighbour x_ij squared
+    else:
+        shape = q.shape[:2]
+    if q.shape[-1] != p.shape[1]:
+        raise InputError(f"source and neighbour features differ: {p.shape} and {q.shape}")
+    x2 = np.empty(shape)  # (n, k): per-neighbour x_ij squared
     for lo in range(0, len(p), _ROWS):  # in blocks: no (n, k, f) temporary
-        diff = q[lo : lo + _ROWS] - p[lo : lo + _ROWS, None, :]
+        block = q[index[lo : lo + _ROWS]] if index is not None else q[lo : lo + _ROWS]
+        diff = block - p[lo : lo + _ROWS, None, :]
         x2[lo : lo + _ROWS] = np.einsum("nkf,nkf->nk", diff, diff)
     if h <= 0:
         h = float(np.median(np.sqrt(x2))) if x2.size else 1.0

@@ -131,10 +131,9 @@ def local_map(
     use_color = src.colors is not None and tgt.colors is not None
     qc = tgt.colors[idx] if use_color else None
     fp = probe.normals if not use_color else np.hstack([probe.normals, src.colors])
-    fq = qn if not use_color else np.concatenate([qn, qc], axis=2)
-    w_norm, h = rbf_weights(fp, fq, h, "normalized")
-    w_printed = None if weights == "normalized" else rbf_weights(fp, fq, h, "printed")[0]
-    del fp, fq  # (n, k, 6): not held through the landing (a 2M-point pair's peak)
+    ft = tgt.normals if not use_color else np.hstack([tgt.normals, tgt.colors])
+    w_norm, h = rbf_weights(fp, ft, h, "normalized", index=idx)
+    w_printed = None if weights == "normalized" else rbf_weights(fp, ft, h, "printed", idx)[0]
     if guess is None:
         # a mutual match: project P itself (removes the half-spacing discretisation);
         # a step-4 match: the weighted mean of the Q_ij (the point moved away on purpose)
