@@ -13,7 +13,7 @@ then, each in a fresh process as a user runs it:
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_cli.py [--size 290] [--frames 30 300 3000] [--viewer 30 300]
+    .venv/bin/python benchmarks/bench_cli.py [--size 290] [--frames 30 300 3000] [--viewer 30 300] [--head-motion 10 20]
 """
 
 from __future__ import annotations
@@ -56,6 +56,10 @@ def main() -> None:
     p.add_argument("--frames", type=int, nargs="*", default=[30, 300, 3000])
     p.add_argument("--viewer", type=int, nargs="*", default=[30, 300])
     p.add_argument("--keep", default="", help="work in this folder and keep it")
+    p.add_argument(
+        "--head-motion", type=float, nargs=2, default=[10.0, 20.0], metavar=("DEG", "MM"),
+        help="the target scan's head motion (scan_pair's head_motion)",
+    )  # fmt: skip
     args = p.parse_args()
 
     from facecloud.io import write
@@ -64,7 +68,9 @@ def main() -> None:
     work = Path(args.keep or tempfile.mkdtemp(prefix="bench_cli."))
     work.mkdir(parents=True, exist_ok=True)
     cam = default_camera(args.size, args.size, focal=1400.0 * args.size / 200.0)
-    src, tgt, _ = scan_pair("neutral", "smile", head_motion=(10.0, 20.0), rng=1, camera=cam)
+    src, tgt, _ = scan_pair(
+        "neutral", "smile", head_motion=tuple(args.head_motion), rng=1, camera=cam
+    )
     a, b = work / "a.ply", work / "b.ply"
     write(src, a)
     write(tgt, b)
