@@ -67,7 +67,9 @@ from scipy.spatial import cKDTree
 
 from facecloud.cloud import median_spacing
 from facecloud.config import Config
-from facecloud.pipeline import align, colour_landmarks, prepare, segment
+from facecloud.global_motion import head_transform
+from facecloud.local.pairing import colour_landmarks
+from facecloud.pipeline import prepare, segment
 from facecloud.preprocess import trim_boundary
 from facecloud.registration import interpolate_rigid
 from facecloud.synthetic import scan_pair
@@ -179,7 +181,7 @@ def evaluate(
     gen = np.random.default_rng(7)
     src, kept = prepare(src_raw, config, gen)
     tgt, _ = prepare(tgt_raw, config, gen)
-    T = align(src, tgt, config, gen, force=True)  # measured whatever its fitness
+    T = head_transform(src, tgt, config, gen, force=True)  # measured whatever its fitness
     good = ~np.asarray(src_raw.attributes["outlier"])[kept]
     true_land = truth.source_in_target[kept]
     spacing = median_spacing(src.xyz)
@@ -277,7 +279,7 @@ def evaluate(
                 marks = (colour_landmarks(src_raw, cfg), colour_landmarks(tgt_raw, cfg))
                 if marks[0] is None or marks[1] is None:
                     continue
-                Tm = align(src, tgt, cfg, np.random.default_rng(7), marks)
+                Tm = head_transform(src, tgt, cfg, np.random.default_rng(7), marks)
             seg = segment(src, tgt, cfg, T_target_source=Tm, rng=match_seed, landmarks=marks)
             land = apply(Tm, seg.xyz0[: len(src)] + seg.d_xyz[: len(src)])
         elapsed = time.perf_counter() - t0
@@ -517,7 +519,7 @@ def speed(args) -> None:
     b, _ = prepare(tgt, cfg, gen)
     t_prep = time.perf_counter() - t
     t = time.perf_counter()
-    T = align(a, b, cfg, gen)
+    T = head_transform(a, b, cfg, gen)
     t_align = time.perf_counter() - t
     t = time.perf_counter()
     seg = segment(a, b, cfg, T_target_source=T, rng=gen)

@@ -62,7 +62,8 @@ from scipy.spatial import cKDTree
 from bench_morph import _B, DATA, apply, ict_landmarks, snap, surface_distance, warp_identity
 from facecloud.cloud import as_rng, median_spacing
 from facecloud.config import Config
-from facecloud.pipeline import align, prepare_keyframes
+from facecloud.global_motion import head_transform
+from facecloud.pipeline import prepare_keyframes
 from facecloud.rig import Rig
 from facecloud.synthetic import default_camera, pose_in_front, scan_sequence, surface_points
 
@@ -124,7 +125,7 @@ def nn_increments(base, prepared, config, seed) -> np.ndarray:
     gen = as_rng(seed)
     out = []
     for p in prepared:
-        T = align(base.cloud, p.cloud, config, gen, force=True)
+        T = head_transform(base.cloud, p.cloud, config, gen, force=True)
         _, j = cKDTree(p.cloud.xyz).query(apply(T, base.cloud.xyz), workers=-1)
         out.append(apply(np.linalg.inv(T), p.cloud.xyz[j]) - base.cloud.xyz)
     return np.stack(out)

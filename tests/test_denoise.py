@@ -43,7 +43,7 @@ def test_a_kinect_capture_is_denoised_when_prepared():
     """subject_1NDPQ4Y's front capture (Kinect v2): its noise, 0.39 spacings, is about
     halved by preparing it, and no kept point moves more than 4 noise scales."""
     from facecloud.io import read
-    from facecloud.pipeline import prepare_keyframe
+    from facecloud.keyframe import prepare_keyframe
 
     raw = read(need(DATA / "rap3df" / "subject_1NDPQ4Y" / "front_depth.png"))
     off = Config()

@@ -9,10 +9,11 @@ from facecloud.cloud import Camera, PointCloud
 from facecloud.config import Config, LandmarkConfig
 from facecloud.errors import InputError
 from facecloud.io import from_depth
+from facecloud.keyframe import prepare_keyframe
 from facecloud.local import colour
 from facecloud.local.colour import ColourLandmarks, colour_image, lift, register_relief
 from facecloud.local.landmarks import LANDMARKS
-from facecloud.pipeline import colour_landmarks, prepare_keyframe
+from facecloud.local.pairing import colour_landmarks
 
 
 def _dome(h: int = 60, w: int = 50, hole: bool = False) -> PointCloud:

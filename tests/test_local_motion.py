@@ -6,9 +6,10 @@ import numpy as np
 
 from conftest import DATA, moved, need
 from facecloud.config import Config
+from facecloud.global_motion import head_transform
 from facecloud.local import local_motion
 from facecloud.local.landmarks import detect_landmarks
-from facecloud.pipeline import align, match, prepare
+from facecloud.pipeline import match, prepare
 from facecloud.synthetic import scan_pair
 
 
@@ -43,7 +44,7 @@ def test_landmarks_that_disagree_anchor_nothing():
     gen = np.random.default_rng(0)
     src, _ = prepare(read(folder / "front_depth.png"), config, gen)
     tgt, _ = prepare(read(folder / "down_depth.png"), config, gen)
-    tgt = tgt.transform(np.linalg.inv(align(src, tgt, config, gen)))
+    tgt = tgt.transform(np.linalg.inv(head_transform(src, tgt, config, gen)))
     noses = detect_landmarks(src)["nose_tip"], detect_landmarks(tgt)["nose_tip"]
     assert np.linalg.norm(noses[0] - noses[1]) > 10.0  # the case this guards against
     landed = []
@@ -96,7 +97,7 @@ def test_symmetric_motion_agrees_from_either_end(face_pair):
 
     src, tgt, _ = face_pair
     config = Config()
-    T = align(src, tgt, config, np.random.default_rng(0))
+    T = head_transform(src, tgt, config, np.random.default_rng(0))
     tgt = tgt.transform(np.linalg.inv(T))
     gaps = {}
     for symmetric in (False, True):

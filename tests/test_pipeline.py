@@ -236,7 +236,7 @@ def test_synthetic_jaw_open_has_no_blank_the_keyframes_lack():
 
 
 def test_keyframes_prepared_in_threads_repeat_exactly_and_match_one_at_a_time(rng):
-    from facecloud.pipeline import (
+    from facecloud.keyframe import (
         keyframe_rng,
         keyframe_seed,
         prepare_keyframe,

@@ -93,8 +93,7 @@ def test_a_nod_with_the_shoulders_still():
 def test_colour_distance_judges_the_session(rng):
     from facecloud.cloud import PointCloud
     from facecloud.config import RegistrationConfig
-    from facecloud.pipeline import colour_problem
-    from facecloud.registration.result import colour_distance
+    from facecloud.registration.result import colour_distance, colour_problem
 
     xyz = rng.normal(size=(2000, 3))
     skin = np.clip(rng.normal([0.8, 0.6, 0.5], 0.05, (2000, 3)), 0, 1)

@@ -13,7 +13,8 @@ The pipeline, one module per stage, in the order data flows::
     render        surfel splatting, animations, HTML viewer
     rig           new expressions as linear mixes of captured ones (beyond the paper)
 
-``pipeline`` composes them with the settings of ``config`` (``checks``: what it refuses
+``pipeline`` composes them (``keyframe``: a prepared keyframe; ``global_motion``: stage 4
+from a config; ``pair``: one keyframe pair's segment) with the settings of ``config`` (``checks``: what it refuses
 of its inputs); ``cli`` is the ``facecloud`` command. Beside the pipeline: ``synthetic`` (a procedural face scanned by a simulated
 sensor, with exact truth: tests, benchmarks, ``demo``) and ``batch`` (many morphs on Dask).
 """

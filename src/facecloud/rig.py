@@ -153,7 +153,7 @@ class Rig:
         rng : numpy.random.Generator or int, optional
             As for :func:`facecloud.pipeline.animate` (the same seed gives the same rig).
         force : bool
-            As for :func:`facecloud.pipeline.global_motion`.
+            As for :func:`facecloud.global_motion.global_motion`.
         progress : callable, optional
             ``progress(done, total)`` after each expression.
 
@@ -460,7 +460,7 @@ class _Part(NamedTuple):
 
 def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: str) -> _Part:
     """One expression against the neutral (prepared keyframes): the non-cross-fade branch
-    of :func:`facecloud.pipeline.segment` (the same calls in the same order, so the same
+    of :func:`facecloud.pair.segment` (the same calls in the same order, so the same
     generator gives the same result)."""
     from facecloud.local import local_motion
     from facecloud.local.blanks import target_only, vanishing

@@ -61,8 +61,8 @@ def align_cmd(
     """
     from facecloud._atomic import atomic_open
     from facecloud.io import read
-    from facecloud.pipeline import alignment_problem
     from facecloud.registration import align
+    from facecloud.registration.result import alignment_problem
 
     if out is not None:
         check_out_file(out, "--out")

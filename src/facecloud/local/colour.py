@@ -15,7 +15,7 @@ The mesh points of :data:`MEDIAPIPE` become facecloud's landmark names
 (:data:`facecloud.local.landmarks.LANDMARKS`); the lifted points of the lips,
 eyes, brows and nose (:func:`dense_indices`) can anchor the local motion too.
 The pipeline detects on the input cloud, before preprocessing, where every
-pixel is present (:func:`facecloud.pipeline.prepare_keyframe`), and uses the
+pixel is present (:func:`facecloud.keyframe.prepare_keyframe`), and uses the
 result as partition constraints, anchors and the rigid stage's start
 (:func:`facecloud.local.partition.constraints`,
 :func:`facecloud.registration.starts.landmark_start`).

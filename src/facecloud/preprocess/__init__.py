@@ -25,7 +25,7 @@ averaged points), so normals, colours, pixels and any attribute stay in step:
 Steps 0-2 live in ``outliers``, 3 in ``boundary``, 4 in ``region``, 5 in
 ``resample``. The one step that moves points, a depth camera's noise taken off its
 rays, needs the normals stage's planes and lives in ``denoise`` (run by
-:func:`facecloud.pipeline.prepare_keyframe` and ``facecloud preprocess``). :func:`preprocess` composes them with one
+:func:`facecloud.keyframe.prepare_keyframe` and ``facecloud preprocess``). :func:`preprocess` composes them with one
 :class:`~facecloud.config.PreprocessConfig` and returns the cleaned cloud and
 the indices of the kept points in the INPUT cloud; steps 0-3 share one k-d
 tree and one :func:`nearest_neighbours` table. :func:`remove_radius_outliers`

@@ -18,7 +18,7 @@ with ``denoise_auto_spacings``.
 
 Unlike the other preprocessing steps this one moves points and needs the planes the
 normals stage fits, so :func:`preprocess` (which only selects) leaves it to its callers:
-:func:`planes` (for :func:`facecloud.pipeline.prepare_keyframe` and ``facecloud
+:func:`planes` (for :func:`facecloud.keyframe.prepare_keyframe` and ``facecloud
 preprocess``) fits the normals, denoises when :func:`noisy`, and fits them again on the
 moved points.
 """

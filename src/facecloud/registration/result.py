@@ -1,4 +1,5 @@
-"""What :func:`align` returns: the rigid motion and how well it fits (fitness, inlier RMSE)."""
+"""What :func:`align` returns: the rigid motion and how well it fits (fitness, inlier RMSE);
+whether it is good enough to build on (:func:`unreliable`, :func:`alignment_problem`)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,9 @@ from facecloud.registration.target import PreparedTarget, workers
 
 __all__ = [
     "RegistrationResult",
+    "alignment_problem",
     "colour_distance",
+    "colour_problem",
     "finish",
     "judged_fitness",
     "seen_by",
@@ -350,3 +353,66 @@ def judged_fitness(
     if result.fitness >= config.min_fitness or source.colors is None or target.colors is None:
         return None
     return seen_fitness(result, source, target, config, tree)
+
+
+def alignment_problem(
+    result: RegistrationResult,
+    config: RegistrationConfig,
+    source: PointCloud | None = None,
+    target: PointCloud | None = None,
+) -> str | None:
+    """Why a registration result is too poor to build on, or None.
+
+    The one decision, :func:`facecloud.registration.result.unreliable` (also the restarts'
+    criterion), and, given the two scans ``result`` moved and was moved onto,
+    :func:`colour_problem` and the fitness
+    :func:`~facecloud.registration.result.judged_fitness` puts in place of
+    ``result.fitness``, as :func:`facecloud.global_motion.global_motion` judges.
+
+    Parameters
+    ----------
+    result : RegistrationResult
+        A rigid fit of ``source`` onto ``target``.
+    config : RegistrationConfig
+        The thresholds (``min_fitness``, ``max_colour_distance``, ...).
+    source, target : PointCloud, optional
+        The two scans; without both only ``unreliable`` is asked.
+
+    Returns
+    -------
+    str or None
+        The problems joined by ``"; "``, or None when the result is satisfactory.
+    """
+    if source is None or target is None:
+        return unreliable(result, config)
+    seen = judged_fitness(result, source, target, config)
+    problems = [colour_problem(source, target, config), unreliable(result, config, seen)]
+    return "; ".join(p for p in problems if p) or None
+
+
+def colour_problem(
+    source: PointCloud, target: PointCloud, config: RegistrationConfig
+) -> str | None:
+    """Why two scans do not look like one person in one session, or None.
+
+    Parameters
+    ----------
+    source, target : PointCloud
+        The two scans; their ``colors`` are compared.
+    config : RegistrationConfig
+        ``max_colour_distance`` is the threshold.
+
+    Returns
+    -------
+    str or None
+        A one-line reason when their
+        :func:`~facecloud.registration.result.colour_distance` is above
+        ``config.max_colour_distance``; None otherwise, and when either has no colour.
+    """
+    d = colour_distance(source.colors, target.colors)
+    if not d > config.max_colour_distance:  # NaN: no colour on one
+        return None
+    return (
+        f"colour histograms {d:.2f} apart > [registration] max_colour_distance "
+        f"{config.max_colour_distance:g}"
+    )

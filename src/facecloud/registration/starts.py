@@ -16,7 +16,7 @@ candidate already reached are dropped, and the best ``max_restarts`` refined,
 up to the first satisfactory one.
 
 :func:`landmark_start` gives a start from landmark pairs (a robust Kabsch
-fit): :func:`facecloud.pipeline.global_motion` passes it (through
+fit): :func:`facecloud.global_motion.global_motion` passes it (through
 :func:`facecloud.registration.head.head_and_torso`) as ``guesses`` when both
 keyframes carry landmarks from colour (:mod:`facecloud.local.colour`), the
 first start tried when the centroid start's result is not satisfactory.

@@ -1,0 +1,159 @@
+"""Stage 4 from a :class:`~facecloud.config.Config`: the global face motion of a prepared
+keyframe pair (eq. 1), refused when unreliable.
+
+:func:`global_motion` gives the head's and, on head-and-shoulders scans, the torso's
+motion (:func:`facecloud.registration.head.head_and_torso`), with the pair's colour
+landmarks as a restart and the one acceptance test of a registration
+(:func:`facecloud.registration.result.unreliable`, :func:`~facecloud.registration.result.colour_problem`);
+:func:`head_transform` the head's ``T_target_source`` alone.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+from numpy.typing import NDArray
+
+from facecloud.cloud import PointCloud, median_spacing
+from facecloud.config import Config
+from facecloud.errors import AlignmentError, DegenerateError, about
+from facecloud.local.pairing import Landmarks, rigid_start
+from facecloud.registration.head import HeadAndTorso, head_and_torso
+from facecloud.registration.result import colour_problem, unreliable
+
+__all__ = ["global_motion", "head_transform"]
+
+
+def global_motion(
+    source: PointCloud,
+    target: PointCloud,
+    config: Config,
+    rng: np.random.Generator | None = None,
+    landmarks: tuple[Landmarks, Landmarks] | None = None,
+    *,
+    force: bool = False,
+    what: str = "source and target",
+    neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] | None = None,
+) -> HeadAndTorso:
+    """The global face motion of a prepared pair: the registration stage (eq. 1).
+
+    The head's rigid motion ``T_target_source`` and, on head-and-shoulders scans, the
+    torso's, blended across the neck
+    (:func:`facecloud.registration.head.head_and_torso`; beyond the paper). With colour
+    landmarks on both their robust Kabsch fit
+    (:func:`facecloud.registration.starts.landmark_start`) is the head's first restart
+    when its first start's result is not satisfactory.
+
+    Parameters
+    ----------
+    source, target : PointCloud
+        The prepared pair (normals present), each in its own frame, mm.
+    config : Config
+        Its ``registration`` section is used.
+    rng : numpy.random.Generator, optional
+        Drives the registration's random parts.
+    landmarks : (Landmarks, Landmarks), optional
+        (source's, target's), each in its own cloud's frame.
+    force : bool
+        Warn instead of raising on a colour mismatch or an unreliable motion.
+    what : str
+        Names the pair in messages and warnings.
+    neighbours : (graph, graph), optional
+        The normals stage's k-NN graphs (source's, target's; each ``(n, k) intp`` or None),
+        for the spacings.
+
+    Returns
+    -------
+    HeadAndTorso
+        The head's motion (``T_target_source``: source frame -> target frame) and the
+        torso's, if any.
+
+    Raises
+    ------
+    AlignmentError
+        Unless ``force``: the scans' colours differ (:func:`~facecloud.registration.result.colour_problem`, checked before
+        any ICP), or the head's motion is not satisfactory (too low a fitness, with colour
+        on both over the head points the target's sensor sees, or too large an inlier RMSE
+        for ``config.registration``; :func:`facecloud.registration.result.unreliable`).
+        With ``force`` it warns instead (``UserWarning``, one line naming ``what``).
+    DegenerateError
+        A shape leaves a rigid motion free, or no start led to an alignment
+        (:func:`facecloud.registration.align`); the message names ``what``.
+
+    Warns
+    -----
+    UserWarning
+        ICP stopped at ``max_iterations`` with a satisfactory fit (its last motion is used).
+    """
+    refused = colour_problem(source, target, config.registration)
+    if refused is not None and not force:  # before any ICP: the session's colours differ
+        raise AlignmentError(
+            f"{what}: the scans look like different people or sessions ({refused}); "
+            "--force (or force=True) goes on anyway"
+        )
+    if refused is not None:
+        warnings.warn(f"{what}: {refused}, forced", stacklevel=2)
+    start = rigid_start(landmarks)
+    guesses = () if start is None else (start,)
+    try:
+        nb = neighbours or (None, None)
+        spacings = tuple(
+            None if g is None else median_spacing(c.xyz, neighbours=g)
+            for c, g in zip((source, target), nb, strict=True)
+        )
+        motion = head_and_torso(
+            source, target, config.registration, rng=rng, guesses=guesses, spacings=spacings
+        )
+    except DegenerateError as exc:  # "source shape cannot be aligned uniquely": of which pair
+        raise about(exc, what) from None
+    result = motion.head
+    problem = unreliable(result, config.registration, seen=motion.seen)
+    if problem is not None and not force:
+        raise AlignmentError(
+            f"{what}: the global face motion is unreliable ({problem}); the scans may not "
+            "show the same face or overlap too little (--force, or force=True, goes on "
+            "anyway)",
+            result,
+        )
+    if problem is not None:
+        warnings.warn(f"{what}: unreliable global face motion ({problem}), forced", stacklevel=2)
+    elif not result.converged:
+        warnings.warn(
+            f"{what}: ICP did not converge in {result.iterations} iterations; using its last "
+            f"motion (fitness {result.fitness:.2f}, inlier RMSE "
+            f"{result.inlier_rmse / max(result.spacing, 1e-300):.2f} spacings)",
+            stacklevel=2,
+        )
+    return motion
+
+
+def head_transform(
+    source: PointCloud,
+    target: PointCloud,
+    config: Config,
+    rng: np.random.Generator | None = None,
+    landmarks: tuple[Landmarks, Landmarks] | None = None,
+    *,
+    force: bool = False,
+    what: str = "source and target",
+) -> NDArray[np.float64]:
+    """The head's motion of :func:`global_motion` (same arguments, same errors and warnings).
+
+    Parameters
+    ----------
+    source, target, config, rng, landmarks, force, what
+        As for :func:`global_motion`.
+
+    Returns
+    -------
+    (4, 4) float64
+        ``T_target_source``: rigid, source's frame -> target's frame.
+
+    Raises
+    ------
+    AlignmentError, DegenerateError
+        As for :func:`global_motion`.
+    """
+    motion = global_motion(source, target, config, rng, landmarks, force=force, what=what)
+    return np.asarray(motion.T_target_source, dtype=np.float64)

@@ -1,0 +1,183 @@
+"""Stages 5-6 of one keyframe pair: prepared clouds -> a :class:`~facecloud.segment.Segment`.
+
+:func:`segment` works in the source's head frame (the target moved there by the global
+motion's inverse): the local motion (:func:`facecloud.local.local_motion`, or both ways
+with the cross-fade), the target points that join (:mod:`facecloud.local.blanks`), the
+cross-fade's swap (:mod:`facecloud.local.crossfade`) and the torso's articulation.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from facecloud.cloud import PointCloud, as_rng, median_spacing, surfel_radii
+from facecloud.config import Config
+from facecloud.global_motion import global_motion
+from facecloud.local import local_motion
+from facecloud.local.blanks import backward, target_only, vanishing
+from facecloud.local.crossfade import digest
+from facecloud.local.crossfade import swap as crossfade_swap
+from facecloud.local.motion import both_ways
+from facecloud.local.pairing import Landmarks, landmarks_in
+from facecloud.registration.head import HeadAndTorso
+from facecloud.segment import Articulation, Segment
+
+__all__ = ["segment"]
+
+
+def segment(
+    source: PointCloud,
+    target: PointCloud,
+    config: Config | None = None,
+    T_target_source: ArrayLike | None = None,
+    rng: np.random.Generator | int | None = None,
+    landmarks: tuple[Landmarks, Landmarks] | None = None,
+    neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] | None = None,
+    *,
+    force: bool = False,
+    what: str = "source and target",
+) -> Segment:
+    """One keyframe pair, prepared clouds (normals present) -> a :class:`~facecloud.segment.Segment`.
+
+    Local motion and blanks are computed in the source's head frame (the target moved
+    there by ``T_target_source``'s inverse).
+
+    With the cross-fade (``[morph] crossfade``) the motion is estimated both
+    ways (:func:`facecloud.local.motion.both_ways`): the source's points move
+    along the forward motion, every target point backward along its own
+    (:func:`facecloud.local.blanks.backward`; those the source's surface hides,
+    held still), and the two scans swap place by place. A scan morphed with
+    itself (the same points) joins only blanks, as without the cross-fade.
+
+    Parameters
+    ----------
+    source, target : PointCloud
+        The prepared pair (normals present), each in its own frame, mm.
+    config : Config, optional
+        Default ``Config()``; its ``registration``, ``match``, ``landmarks`` and ``morph``
+        sections are used.
+    T_target_source : (4, 4) array_like, optional
+        The global motion (source's frame -> target's), aligned here
+        (:func:`~facecloud.global_motion.global_motion`) when not given.
+    rng : numpy.random.Generator or int, optional
+        Drives the random parts of registration and local motion.
+    landmarks : (Landmarks, Landmarks), optional
+        (source's, target's), each in its own cloud's frame: from a file, or from colour
+        (:class:`~facecloud.local.colour.ColourLandmarks`, which also start the rigid
+        stage).
+    neighbours : (graph, graph), optional
+        (source's, target's) k-NN graphs from the normals stage (``(n, k) intp``, the
+        point itself first), reused instead of searched again.
+    force, what
+        As for :func:`~facecloud.global_motion.global_motion` (when it aligns).
+
+    Returns
+    -------
+    Segment
+        The source's points first, then the joined target points; in the source's head
+        frame, with ``T_target_source``, the fade and the swap (cross-fade), the torso's
+        :class:`~facecloud.segment.Articulation` when the motion is articulated, and each
+        point's splat radius (cross-fade only).
+
+    Raises
+    ------
+    AlignmentError, DegenerateError
+        As for :func:`~facecloud.global_motion.global_motion` (only when ``T_target_source`` is not given).
+    """
+    config = config or Config()
+    mc = config.morph
+    digests = digest(source), digest(target)
+    same = digests[0] == digests[1]  # a scan morphed with itself
+    motion = (
+        global_motion(
+            source,
+            target,
+            config,
+            as_rng(rng),
+            landmarks,
+            force=force,
+            what=what,
+            neighbours=neighbours,
+        )
+        if T_target_source is None
+        else None
+    )
+    T = motion.T_target_source if motion is not None else np.asarray(T_target_source, float)
+    T_source_target = np.linalg.inv(T)
+    tgt = target.transform(T_source_target)  # work in the source's head frame
+    if (source.colors is None) != (target.colors is None):
+        source, tgt = source.replace(colors=None), tgt.replace(colors=None)
+    starts = (None, None) if motion is None else motion.starts(source, tgt)
+    marks = landmarks_in(landmarks, T_source_target)
+    spacing = median_spacing(tgt.xyz, neighbours=None if neighbours is None else neighbours[1])
+    tgt_tree = None
+    if mc.crossfade and not same:  # both scans' points, each moving along its own motion
+        from facecloud.local.search import KDTreeIndex
+
+        with ThreadPoolExecutor(max_workers=2) as pool:  # one index each, for every stage
+            indexes = tuple(pool.map(KDTreeIndex, (source.xyz, tgt.xyz)))
+        (fwd, landed), (bwd, back) = both_ways(
+            source, tgt, config.match, config.landmarks, mc, rng, marks, neighbours, indexes, starts
+        )
+        extra = backward(tgt, bwd, back, landed, source, spacing, mc, indexes[0].tree)
+        tgt_tree = indexes[1].tree
+    else:
+        fwd, landed = _local(source, tgt, config, rng, marks, neighbours, starts)
+        extra = target_only(source, tgt, fwd, landed, config.match, mc, spacing)
+    swap = radius = None
+    with ThreadPoolExecutor(max_workers=1) as pool:  # beside this thread
+        vanish = pool.submit(vanishing, landed, tgt, spacing, mc, tgt_tree)
+        if mc.crossfade:
+            radius = pool.submit(_radii, source, target, extra, neighbours)
+            forward = digests[0] <= digests[1]
+            swap = crossfade_swap(
+                source, target, T, landed, extra, spacing, mc.blank_spacings, forward
+            )
+        seg = Segment.join(
+            source,
+            fwd,
+            extra,
+            T,
+            vanish.result(),
+            mc.fade_time,
+            swap,
+            mc.dissolve_time,
+            mc.swap_overlap,
+        )
+        if motion is not None and motion.articulated:
+            seg = replace(seg, articulation=_articulation(motion, extra))
+        if not mc.crossfade:
+            return seg
+        return replace(seg, radius=radius.result())
+
+
+def _articulation(motion: HeadAndTorso, extra) -> Articulation:
+    """The segment's :class:`~facecloud.segment.Articulation`: the torso's motion
+    relative to the head's and the torso share of the source's points, then of ``extra``'s
+    (the joined target points)."""
+    D = np.linalg.inv(motion.head.T_target_source) @ motion.torso.T_target_source
+    shares = [1.0 - motion.source_weight]
+    if extra is not None:
+        shares.append(1.0 - motion.target_weight[extra.index])
+    return Articulation(D, np.concatenate(shares))
+
+
+def _radii(source, target, extra, neighbours) -> NDArray[np.float64]:
+    """Each point's splat radius in its own scan: the source's, then ``extra``'s (the
+    target points that join)."""
+    nb_src, nb_tgt = neighbours or (None, None)
+    r = [surfel_radii(source.xyz, neighbours=nb_src)]
+    if extra is not None:
+        r.append(surfel_radii(target.xyz, neighbours=nb_tgt)[extra.index])
+    return np.concatenate(r)
+
+
+def _local(src, tgt, config: Config, rng, landmarks, neighbours, starts=(None, None)):
+    """:func:`facecloud.local.local_motion` with this config's sections."""
+    return local_motion(
+        src, tgt, config.match, config.landmarks, config.morph, rng, landmarks, neighbours, starts
+    )
