@@ -69,7 +69,7 @@ from facecloud.cloud import median_spacing
 from facecloud.config import Config
 from facecloud.global_motion import head_transform
 from facecloud.local.pairing import colour_landmarks
-from facecloud.pipeline import prepare, segment
+from facecloud.pipeline import Prepared, prepare, segment
 from facecloud.preprocess import trim_boundary
 from facecloud.registration import interpolate_rigid
 from facecloud.synthetic import scan_pair
@@ -180,7 +180,8 @@ def evaluate(
     """
     gen = np.random.default_rng(7)
     src, kept = prepare(src_raw, config, gen)
-    tgt, _ = prepare(tgt_raw, config, gen)
+    tgt, tgt_kept = prepare(tgt_raw, config, gen)
+    keyframes = Prepared(src, kept, None), Prepared(tgt, tgt_kept, None)  # no k-NN graphs
     T = head_transform(src, tgt, config, gen, force=True)  # measured whatever its fitness
     good = ~np.asarray(src_raw.attributes["outlier"])[kept]
     true_land = truth.source_in_target[kept]
@@ -280,7 +281,7 @@ def evaluate(
                 if marks[0] is None or marks[1] is None:
                     continue
                 Tm = head_transform(src, tgt, cfg, np.random.default_rng(7), marks)
-            seg = segment(src, tgt, cfg, T_target_source=Tm, rng=match_seed, landmarks=marks)
+            seg = segment(*keyframes, cfg, T_target_source=Tm, rng=match_seed, landmarks=marks)
             land = apply(Tm, seg.xyz0[: len(src)] + seg.d_xyz[: len(src)])
         elapsed = time.perf_counter() - t0
         if method == "nn-raw":
@@ -515,14 +516,16 @@ def speed(args) -> None:
     cfg = Config()
     gen = np.random.default_rng(1)
     t = time.perf_counter()
-    a, _ = prepare(src, cfg, gen)
-    b, _ = prepare(tgt, cfg, gen)
+    a, a_kept = prepare(src, cfg, gen)
+    b, b_kept = prepare(tgt, cfg, gen)
     t_prep = time.perf_counter() - t
     t = time.perf_counter()
     T = head_transform(a, b, cfg, gen)
     t_align = time.perf_counter() - t
     t = time.perf_counter()
-    seg = segment(a, b, cfg, T_target_source=T, rng=gen)
+    seg = segment(
+        Prepared(a, a_kept, None), Prepared(b, b_kept, None), cfg, T_target_source=T, rng=gen
+    )
     t_local = time.perf_counter() - t
     t = time.perf_counter()
     for u in times:

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from conftest import dome, on_dome
 from facecloud.cloud import PointCloud
-from facecloud.config import MatchConfig, MorphConfig
+from facecloud.config import Config, MatchConfig, MorphConfig
 from facecloud.local.blanks import field_start
+from facecloud.local.context import Pair
 from facecloud.normals import estimate_normals
 
 
@@ -53,7 +55,9 @@ def test_backward_points_run_from_their_landing_and_hidden_ones_wait(rng):
     back = tgt.xyz - shift
     landed = src.xyz  # the source's points land where they are: on the skin, not the cavity
     morph = MorphConfig()
-    extra = backward(tgt, motion, back, landed, src, 1.0, morph)
+    pair = Pair.of(src, tgt, Config(morph=morph))
+    assert pair.target.spacing == pytest.approx(1.0, rel=1e-3)  # the unit of the thresholds
+    extra = backward(pair, motion, back, landed)
     n = u.size
     np.testing.assert_allclose(extra.xyz0 + extra.d_xyz, tgt.xyz)  # at u=1 each is itself
     np.testing.assert_allclose(extra.xyz0[:n], skin - shift[:n])  # the skin runs from its landing

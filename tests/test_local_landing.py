@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 from conftest import dome, on_dome
 from facecloud.cloud import PointCloud
 from facecloud.config import MatchConfig
-from facecloud.local.landing import land_on_surface, local_map, surface_behind
+from facecloud.local.landing import TargetSearch, land_on_surface, local_map, surface_behind
 from facecloud.normals import estimate_normals
 
 
@@ -49,7 +49,7 @@ def test_points_over_a_hole_of_missing_data_keep_their_colour(rng):
     tgt = estimate_normals(
         PointCloud(xyz[~hole], colors=blue[~hole]), orientation="viewpoint", viewpoint=[0, 0, 500]
     )
-    m = local_map(src, tgt, MatchConfig(), guess=src.xyz, spacing=1.0)
+    m = local_map(src, tgt, MatchConfig(), guess=src.xyz, search=TargetSearch(1.0))
     at_one = src.colors + m.d_colors
     inside = np.hypot(x, y) < 4.0  # farther than 3 spacings from any target point
     outside = np.hypot(x, y) > 12.0
@@ -90,7 +90,7 @@ def test_points_far_over_a_hole_keep_their_guess_instead_of_the_rims_plane(rng):
     view = [0, 0, 500]
     src = estimate_normals(PointCloud(xyz), orientation="viewpoint", viewpoint=view)
     tgt = estimate_normals(PointCloud(xyz[~hole]), orientation="viewpoint", viewpoint=view)
-    m = local_map(src, tgt, MatchConfig(), guess=src.xyz, spacing=1.0)
+    m = local_map(src, tgt, MatchConfig(), guess=src.xyz, search=TargetSearch(1.0))
     landed = src.xyz + m.d_xyz
     middle = np.hypot(xyz[:, 0], xyz[:, 1]) < 6.0  # > 10 spacings from any target point
     # the rim's plane would put them ~2 mm off the dome (12+ mm out over a 50 mm sphere)

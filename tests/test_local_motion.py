@@ -8,6 +8,7 @@ from conftest import DATA, moved, need
 from facecloud.config import Config
 from facecloud.global_motion import head_transform
 from facecloud.local import local_motion
+from facecloud.local.context import Pair
 from facecloud.local.landmarks import detect_landmarks
 from facecloud.pipeline import match, prepare
 from facecloud.synthetic import scan_pair
@@ -50,7 +51,7 @@ def test_landmarks_that_disagree_anchor_nothing():
     landed = []
     for anchor in (0.0, 20.0):
         config.match.anchor = anchor
-        landed.append(local_motion(src, tgt, config.match, config.landmarks, config.morph, 0)[1])
+        landed.append(local_motion(Pair.of(src, tgt, config, 0))[1])
     np.testing.assert_array_equal(landed[0], landed[1])
 
 
@@ -102,9 +103,7 @@ def test_symmetric_motion_agrees_from_either_end(face_pair):
     gaps = {}
     for symmetric in (False, True):
         config.match.symmetric = symmetric
-        (_, landed), (_, back) = both_ways(
-            src, tgt, config.match, config.landmarks, config.morph, rng=0
-        )
+        (_, landed), (_, back) = both_ways(Pair.of(src, tgt, config, rng=0))
         # the inverse of the backward motion at the source points the target covers
         d, j = cKDTree(back).query(src.xyz, k=8)
         w = 1.0 / np.maximum(d, 1e-3)

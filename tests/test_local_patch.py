@@ -44,7 +44,7 @@ def test_patches_recover_a_tangential_slide_that_nearest_neighbours_miss(rng):
     _, j = cKDTree(tgt.xyz).query(src.xyz)
     err_nn = np.linalg.norm(tgt.xyz[j] - truth, axis=1)
     cfg = MatchConfig(patch_sample=4000, patch_iterations=8)
-    disp, idx = patch_field(src.xyz, src.normals, tgt.xyz, tgt.normals, 1.0, cfg, rng=0)
+    disp, idx = patch_field(src, tgt, 1.0, cfg, rng=0)
     moved = src.xyz + carry_field(src.xyz, src.xyz[idx], disp, width=5.0)
     err = np.linalg.norm(moved - truth, axis=1)
     assert err_nn[inner].mean() > 2.5  # nearest neighbours barely see the slide
@@ -56,7 +56,7 @@ def test_identical_clouds_give_no_motion(rng):
     xyz, _ = _bumpy_sheet(0.0, rng)
     cloud = estimate_normals(PointCloud(xyz), orientation="viewpoint", viewpoint=[0, 0, 500])
     cfg = MatchConfig(patch_sample=3000, patch_iterations=8)
-    disp, idx = patch_field(cloud.xyz, cloud.normals, cloud.xyz, cloud.normals, 1.0, cfg, rng=1)
+    disp, idx = patch_field(cloud, cloud, 1.0, cfg, rng=1)
     assert len(idx) == 3000 and len(np.unique(idx)) == 3000
     assert np.abs(disp).max() < 0.05
 
@@ -94,23 +94,15 @@ def test_colour_rows_recover_a_slide_that_geometry_cannot_see(rng):
     inner = np.all(np.abs(src_xyz[:, :2]) < 35, axis=1)
     cfg = MatchConfig(patch_sample=3000, patch_iterations=8, patch_levels_mm=(40.0, 25.0, 15.0))
     kw = dict(config=cfg, rng=0)
-    d0, i0 = patch_field(src_xyz, normals, tgt_xyz, tnormals, 1.0, **kw)
-    d1, i1 = patch_field(
-        src_xyz,
-        normals,
-        tgt_xyz,
-        tnormals,
-        1.0,
-        source_colors=src_col,
-        target_colors=tgt_col,
-        **kw,
-    )
+    src, tgt = PointCloud(src_xyz, normals=normals), PointCloud(tgt_xyz, normals=tnormals)
+    d0, i0 = patch_field(src, tgt, 1.0, **kw)
+    d1, i1 = patch_field(src.replace(colors=src_col), tgt.replace(colors=tgt_col), 1.0, **kw)
     e0 = np.linalg.norm(d0 - truth, axis=1)[inner[i0]].mean()
     e1 = np.linalg.norm(d1 - truth, axis=1)[inner[i1]].mean()
     assert e0 > 2.5  # geometry alone: a flat sheet shows no slide
     assert e1 < 0.25 * e0
     # without the target's colours the term is off: the same field as geometry alone
-    d2, _ = patch_field(src_xyz, normals, tgt_xyz, tnormals, 1.0, source_colors=src_col, **kw)
+    d2, _ = patch_field(src.replace(colors=src_col), tgt, 1.0, **kw)
     assert np.allclose(d2, d0)
 
 
@@ -139,7 +131,7 @@ def test_an_anchor_carries_a_slide_the_surface_cannot_show(rng):
     anchor = (np.array([a]), src.xyz[[a]] + [6.0, 0.0, 0.0])
     near = np.linalg.norm(src.xyz[:, :2], axis=1) < 15.0
 
-    args = (src.xyz, src.normals, tgt.xyz, tgt.normals, 1.0)
+    args = (src, tgt, 1.0)
     kw = {"config": MatchConfig(patch_sample=3000, anchor=1.0), "rng": 0}  # 5 iterations, as run
     free, idx0 = patch_field(*args, **kw)
     pulled, idx = patch_field(*args, **kw, anchors=anchor)
@@ -163,14 +155,13 @@ def test_no_sample_pairs_with_a_target_border_point(rng):
     xyz, _ = _bumpy_sheet(0.0, rng)
     cloud = estimate_normals(PointCloud(xyz), orientation="viewpoint", viewpoint=[0, 0, 500])
     border = np.any(np.abs(cloud.xyz[:, :2]) > 52, axis=1)
-    tgt = cloud.xyz + 1.2 * border[:, None] * cloud.normals
+    tgt = cloud.replace(xyz=cloud.xyz + 1.2 * border[:, None] * cloud.normals)
     cfg = MatchConfig(patch_sample=3000, patch_iterations=8)
     edge = np.any(np.abs(cloud.xyz[:, :2]) > 55, axis=1)
 
     def edge_motion(target_border):
         disp, idx = patch_field(
-            cloud.xyz, cloud.normals, tgt, cloud.normals, 1.0, cfg, rng=1,
-            target_border=target_border,
+            cloud, tgt, 1.0, cfg, rng=1, target_border=target_border
         )  # fmt: skip
         return np.linalg.norm(disp[edge[idx]], axis=1).mean()
 

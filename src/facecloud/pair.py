@@ -14,15 +14,18 @@ from dataclasses import replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from facecloud.cloud import PointCloud, as_rng, median_spacing, surfel_radii
+from facecloud.cloud import as_rng, surfel_radii
 from facecloud.config import Config
 from facecloud.global_motion import global_motion
+from facecloud.keyframe import Prepared
 from facecloud.local import local_motion
 from facecloud.local.blanks import backward, target_only, vanishing
+from facecloud.local.context import Pair
 from facecloud.local.crossfade import digest
 from facecloud.local.crossfade import swap as crossfade_swap
 from facecloud.local.motion import both_ways
-from facecloud.local.pairing import Landmarks, landmarks_in
+from facecloud.local.pairing import Landmarks
+from facecloud.local.search import KDTreeIndex
 from facecloud.registration.head import HeadAndTorso
 from facecloud.segment import Articulation, Segment
 
@@ -30,21 +33,21 @@ __all__ = ["segment"]
 
 
 def segment(
-    source: PointCloud,
-    target: PointCloud,
+    source: Prepared,
+    target: Prepared,
     config: Config | None = None,
     T_target_source: ArrayLike | None = None,
     rng: np.random.Generator | int | None = None,
     landmarks: tuple[Landmarks, Landmarks] | None = None,
-    neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] | None = None,
     *,
     force: bool = False,
     what: str = "source and target",
 ) -> Segment:
-    """One keyframe pair, prepared clouds (normals present) -> a :class:`~facecloud.segment.Segment`.
+    """One prepared keyframe pair -> a :class:`~facecloud.segment.Segment`.
 
     Local motion and blanks are computed in the source's head frame (the target moved
-    there by ``T_target_source``'s inverse).
+    there by ``T_target_source``'s inverse: :meth:`Pair.in_head_frame
+    <facecloud.local.context.Pair.in_head_frame>`).
 
     With the cross-fade (``[morph] crossfade``) the motion is estimated both
     ways (:func:`facecloud.local.motion.both_ways`): the source's points move
@@ -55,8 +58,10 @@ def segment(
 
     Parameters
     ----------
-    source, target : PointCloud
-        The prepared pair (normals present), each in its own frame, mm.
+    source, target : Prepared
+        The prepared pair (:class:`~facecloud.keyframe.Prepared`: clouds with normals,
+        each in its own frame, mm; their k-NN graphs, reused instead of searched again,
+        or None). Their colour landmarks are not read: see ``landmarks``.
     config : Config, optional
         Default ``Config()``; its ``registration``, ``match``, ``landmarks`` and ``morph``
         sections are used.
@@ -68,10 +73,7 @@ def segment(
     landmarks : (Landmarks, Landmarks), optional
         (source's, target's), each in its own cloud's frame: from a file, or from colour
         (:class:`~facecloud.local.colour.ColourLandmarks`, which also start the rigid
-        stage).
-    neighbours : (graph, graph), optional
-        (source's, target's) k-NN graphs from the normals stage (``(n, k) intp``, the
-        point itself first), reused instead of searched again.
+        stage); :func:`facecloud.local.pairing.pair_landmarks` makes them.
     force, what
         As for :func:`~facecloud.global_motion.global_motion` (when it aligns).
 
@@ -86,16 +88,19 @@ def segment(
     Raises
     ------
     AlignmentError, DegenerateError
-        As for :func:`~facecloud.global_motion.global_motion` (only when ``T_target_source`` is not given).
+        As for :func:`~facecloud.global_motion.global_motion` (only when
+        ``T_target_source`` is not given).
     """
     config = config or Config()
     mc = config.morph
-    digests = digest(source), digest(target)
+    digests = digest(source.cloud), digest(target.cloud)
     same = digests[0] == digests[1]  # a scan morphed with itself
-    motion = (
-        global_motion(
-            source,
-            target,
+    neighbours = source.neighbours, target.neighbours
+    motion = None
+    if T_target_source is None:
+        motion = global_motion(
+            source.cloud,
+            target.cloud,
             config,
             as_rng(rng),
             landmarks,
@@ -103,51 +108,32 @@ def segment(
             what=what,
             neighbours=neighbours,
         )
-        if T_target_source is None
-        else None
-    )
     T = motion.T_target_source if motion is not None else np.asarray(T_target_source, float)
-    T_source_target = np.linalg.inv(T)
-    tgt = target.transform(T_source_target)  # work in the source's head frame
-    if (source.colors is None) != (target.colors is None):
-        source, tgt = source.replace(colors=None), tgt.replace(colors=None)
-    starts = (None, None) if motion is None else motion.starts(source, tgt)
-    marks = landmarks_in(landmarks, T_source_target)
-    spacing = median_spacing(tgt.xyz, neighbours=None if neighbours is None else neighbours[1])
+    pair = Pair.in_head_frame(
+        source.cloud, target.cloud, T, config, rng, landmarks, neighbours, motion
+    )
     tgt_tree = None
     if mc.crossfade and not same:  # both scans' points, each moving along its own motion
-        from facecloud.local.search import KDTreeIndex
-
         with ThreadPoolExecutor(max_workers=2) as pool:  # one index each, for every stage
-            indexes = tuple(pool.map(KDTreeIndex, (source.xyz, tgt.xyz)))
-        (fwd, landed), (bwd, back) = both_ways(
-            source, tgt, config.match, config.landmarks, mc, rng, marks, neighbours, indexes, starts
-        )
-        extra = backward(tgt, bwd, back, landed, source, spacing, mc, indexes[0].tree)
-        tgt_tree = indexes[1].tree
+            clouds = pair.source.cloud.xyz, pair.target.cloud.xyz
+            pair = pair.indexed(tuple(pool.map(KDTreeIndex, clouds)))
+        (fwd, landed), (bwd, back) = both_ways(pair)
+        extra = backward(pair, bwd, back, landed)
+        tgt_tree = pair.target.index.tree
     else:
-        fwd, landed = _local(source, tgt, config, rng, marks, neighbours, starts)
-        extra = target_only(source, tgt, fwd, landed, config.match, mc, spacing)
+        fwd, landed = local_motion(pair)
+        extra = target_only(pair, fwd, landed)
+    src, spacing = pair.source.cloud, pair.target.spacing
     swap = radius = None
     with ThreadPoolExecutor(max_workers=1) as pool:  # beside this thread
-        vanish = pool.submit(vanishing, landed, tgt, spacing, mc, tgt_tree)
+        vanish = pool.submit(vanishing, landed, pair.target.cloud, spacing, mc, tgt_tree)
         if mc.crossfade:
-            radius = pool.submit(_radii, source, target, extra, neighbours)
+            radius = pool.submit(_radii, source, target, extra)
             forward = digests[0] <= digests[1]
             swap = crossfade_swap(
-                source, target, T, landed, extra, spacing, mc.blank_spacings, forward
+                src, target.cloud, T, landed, extra, spacing, mc.blank_spacings, forward
             )
-        seg = Segment.join(
-            source,
-            fwd,
-            extra,
-            T,
-            vanish.result(),
-            mc.fade_time,
-            swap,
-            mc.dissolve_time,
-            mc.swap_overlap,
-        )
+        seg = Segment.join(src, fwd, extra, T, vanish.result(), swap, mc)
         if motion is not None and motion.articulated:
             seg = replace(seg, articulation=_articulation(motion, extra))
         if not mc.crossfade:
@@ -166,18 +152,10 @@ def _articulation(motion: HeadAndTorso, extra) -> Articulation:
     return Articulation(D, np.concatenate(shares))
 
 
-def _radii(source, target, extra, neighbours) -> NDArray[np.float64]:
+def _radii(source: Prepared, target: Prepared, extra) -> NDArray[np.float64]:
     """Each point's splat radius in its own scan: the source's, then ``extra``'s (the
     target points that join)."""
-    nb_src, nb_tgt = neighbours or (None, None)
-    r = [surfel_radii(source.xyz, neighbours=nb_src)]
+    r = [surfel_radii(source.cloud.xyz, neighbours=source.neighbours)]
     if extra is not None:
-        r.append(surfel_radii(target.xyz, neighbours=nb_tgt)[extra.index])
+        r.append(surfel_radii(target.cloud.xyz, neighbours=target.neighbours)[extra.index])
     return np.concatenate(r)
-
-
-def _local(src, tgt, config: Config, rng, landmarks, neighbours, starts=(None, None)):
-    """:func:`facecloud.local.local_motion` with this config's sections."""
-    return local_motion(
-        src, tgt, config.match, config.landmarks, config.morph, rng, landmarks, neighbours, starts
-    )

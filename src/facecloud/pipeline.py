@@ -10,6 +10,10 @@ Per keyframe pair (source ``P``, target ``Q``)::
                    backward along its own motion)
     segment        stage 6: eq. 2 increments + rigid motion  facecloud.pair.segment -> Segment
 
+The stages after the global motion share one :class:`~facecloud.local.context.Pair`
+(both prepared keyframes in the source's head frame: cloud, k-NN graph, k-d index,
+spacing, landmarks, start; and the settings), built once per pair.
+
 A frame at local time ``u`` in [0, 1] is ``T(u) (P + u D)`` where ``T(u)`` is
 the rigid motion interpolated from identity to ``T_target_source`` and ``D``
 the local displacement of eq. 2; with ``MorphConfig.stabilize`` the frames stay
@@ -28,6 +32,7 @@ holds: one scan per place, at a keyframe time that prepared keyframe).
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
+from itertools import pairwise
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -39,7 +44,8 @@ from facecloud.errors import InputError
 from facecloud.global_motion import global_motion
 from facecloud.keyframe import Prepared, prepare, prepare_keyframes
 from facecloud.local import local_motion
-from facecloud.local.pairing import landmarks_in, load_file_landmarks, pair_landmarks
+from facecloud.local.context import Pair
+from facecloud.local.pairing import load_file_landmarks, pair_landmarks
 from facecloud.pair import segment
 from facecloud.results import SHOWN, Animation, MatchResult, frame_times, segments_for
 from facecloud.segment import Segment
@@ -104,37 +110,22 @@ def match(
     AlignmentError
         An unreliable global motion, unless ``force``.
     DegenerateError
-        As for :func:`prepare_keyframe` and :func:`global_motion`.
+        As for :func:`~facecloud.keyframe.prepare_keyframe` and :func:`global_motion`.
     """
     config = config or Config()
     gen = as_rng(rng)
     check_pair(source, target)
     p_src, p_tgt = prepare_keyframes([source, target], config, gen)
-    src, kept, nb_src = p_src.cloud, p_src.kept, p_src.neighbours
-    tgt, nb_tgt = p_tgt.cloud, p_tgt.neighbours
-    check_units(src, tgt, neighbours=(nb_src, nb_tgt))
+    src, tgt, graphs = p_src.cloud, p_tgt.cloud, (p_src.neighbours, p_tgt.neighbours)
+    check_units(src, tgt, neighbours=graphs)
     lms = load_file_landmarks(config, 2)
-    pair = pair_landmarks(None if lms is None else lms[:2], (p_src.landmarks, p_tgt.landmarks))
-    motion = global_motion(src, tgt, config, gen, pair, force=force, neighbours=(nb_src, nb_tgt))
+    marks = pair_landmarks(None if lms is None else lms[:2], (p_src.landmarks, p_tgt.landmarks))
+    motion = global_motion(src, tgt, config, gen, marks, force=force, neighbours=graphs)
     T = motion.T_target_source
-    tgt_s = tgt.transform(np.linalg.inv(T))
-    if (src.colors is None) != (tgt_s.colors is None):
-        src, tgt_s = src.replace(colors=None), tgt_s.replace(colors=None)
-    marks = landmarks_in(pair, np.linalg.inv(T))
-    starts = motion.starts(src, tgt_s)
-    fwd, landed = local_motion(
-        src,
-        tgt_s,
-        config.match,
-        config.landmarks,
-        config.morph,
-        gen,
-        marks,
-        (nb_src, nb_tgt),
-        starts,
-    )
+    pair = Pair.in_head_frame(src, tgt, T, config, gen, marks, graphs, motion)
+    fwd, landed = local_motion(pair)
     return MatchResult(
-        kept=kept,
+        kept=p_src.kept,
         target_xyz=landed @ T[:3, :3].T + T[:3, 3],
         weight=np.clip(fwd.weight, 0.0, 1.0),
         T_target_source=T,
@@ -194,26 +185,23 @@ def animate(
         check_pair(clouds[i], clouds[i + 1], f"keyframes {i} and {i + 1}")
     lms = load_file_landmarks(config, K)
     keyframes = prepare_keyframes(clouds, config, gen)
-    prepared = [p.cloud for p in keyframes]
-    graphs = [p.neighbours for p in keyframes]
-    for i in range(K - 1):
-        check_units(prepared[i], prepared[i + 1], f"keyframes {i} and {i + 1}", graphs[i : i + 2])
+    for i, (a, b) in enumerate(pairwise(keyframes)):
+        check_units(a.cloud, b.cloud, f"keyframes {i} and {i + 1}", (a.neighbours, b.neighbours))
     out: list[Segment | None] = [None] * (K - 1)
     # head frame of keyframe s expressed in keyframe 0's frame (for stabilised output)
     T0: list[NDArray[np.float64]] = [np.eye(4)]
     for s in range(max(needed) + 1):
         if s in needed or config.morph.stabilize:
-            pair = pair_landmarks(
+            marks = pair_landmarks(
                 None if lms is None else lms[s : s + 2],
                 (keyframes[s].landmarks, keyframes[s + 1].landmarks),
             )
             out[s] = segment(
-                prepared[s],
-                prepared[s + 1],
+                keyframes[s],
+                keyframes[s + 1],
                 config,
                 rng=gen,
-                landmarks=pair,
-                neighbours=(graphs[s], graphs[s + 1]),
+                landmarks=marks,
                 force=force,
                 what=f"keyframes {s} and {s + 1}",
             )
@@ -221,7 +209,7 @@ def animate(
         if s in needed and progress:
             progress(needed.index(s) + 1, len(needed))
     return Animation(
-        tuple(out), tuple(T0), stabilize=config.morph.stabilize, camera=prepared[0].camera
+        tuple(out), tuple(T0), stabilize=config.morph.stabilize, camera=keyframes[0].cloud.camera
     )
 
 

@@ -464,7 +464,7 @@ def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: s
     generator gives the same result)."""
     from facecloud.local import local_motion
     from facecloud.local.blanks import target_only, vanishing
-    from facecloud.local.pairing import landmarks_in
+    from facecloud.local.context import Pair
     from facecloud.pipeline import global_motion
 
     source, target = base.cloud, expr.cloud
@@ -473,22 +473,14 @@ def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: s
         source, target, config, gen, landmarks, force=force, what=what, neighbours=neighbours
     )
     T = motion.T_target_source
-    T_source_target = np.linalg.inv(T)
-    tgt = target.transform(T_source_target)
-    if (source.colors is None) != (tgt.colors is None):
-        source, tgt = source.replace(colors=None), tgt.replace(colors=None)
-    starts = motion.starts(source, tgt)
-    marks = landmarks_in(landmarks, T_source_target)
-    spacing = median_spacing(tgt.xyz, neighbours=expr.neighbours)
-    fwd, landed = local_motion(
-        source, tgt, config.match, config.landmarks, config.morph, gen, marks, neighbours, starts
-    )
-    extra = target_only(source, tgt, fwd, landed, config.match, config.morph, spacing)
-    vanish = vanishing(landed, tgt, spacing, config.morph)
+    pair = Pair.in_head_frame(source, target, T, config, gen, landmarks, neighbours, motion)
+    fwd, landed = local_motion(pair)
+    extra = target_only(pair, fwd, landed)
+    vanish = vanishing(landed, pair.target.cloud, pair.target.spacing, config.morph)
     radii = None
     if extra is not None:
         radii = surfel_radii(target.xyz, neighbours=expr.neighbours)[extra.index]
-    return _Part(T, fwd, extra, vanish, radii, source.colors is not None)
+    return _Part(T, fwd, extra, vanish, radii, pair.source.cloud.colors is not None)
 
 
 def _assemble(base, parts: list[_Part], names, fade_time: float) -> Rig:

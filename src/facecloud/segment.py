@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from facecloud.cloud import PointCloud
+from facecloud.config import MorphConfig
 from facecloud.errors import InputError
 from facecloud.registration import interpolate_rigid
 
@@ -165,14 +166,13 @@ class Segment:
         extra: TargetOnly | None,
         T_target_source: NDArray[np.float64],
         vanish: NDArray[np.bool_] | None = None,
-        fade_time: float = 1.0,
         swap: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
-        dissolve_time: float = 0.05,
-        overlap: float = 0.3,
+        morph: MorphConfig | None = None,
     ) -> Segment:
         """The source's points moved by ``forward``, followed by the target-only points ``extra``.
 
-        A fade takes ``fade_time`` of the segment (in (0, 1]): fading in, the
+        With ``morph``'s ``fade_time``, ``dissolve_time`` and ``overlap`` (its
+        ``swap_overlap``): a fade takes ``fade_time`` of the segment (in (0, 1]): fading in, the
         opacity is ``clip(u / fade_time)``; fading out, ``clip((1 - u) / fade_time)``.
 
         ``swap`` (the cross-fade, beyond the paper): swap times in [0, 1] of the
@@ -206,12 +206,12 @@ class Segment:
         vanish : (n,) bool, optional
             The source points that fade out; with it the target-only points fade in.
             None (and no ``swap``): no fades, every point opaque.
-        fade_time : float
-            In (0, 1].
         swap : ((n,) float64, (e,) float64), optional
             The swap times (see above); None: no cross-fade.
-        dissolve_time, overlap : float
-            Fractions of the segment (see above); used only with ``swap``.
+        morph : MorphConfig, optional
+            Default ``MorphConfig()``: ``fade_time`` in (0, 1]; ``dissolve_time`` and
+            ``swap_overlap`` (``overlap`` above), fractions of the segment used only
+            with ``swap``.
 
         Returns
         -------
@@ -225,6 +225,8 @@ class Segment:
             ``fade_time`` outside (0, 1], or (with ``swap``) ``dissolve_time <= 0``,
             ``overlap < 0`` or ``2 overlap + dissolve_time >= 1``.
         """
+        morph = morph or MorphConfig()
+        fade_time, dissolve_time, overlap = morph.fade_time, morph.dissolve_time, morph.swap_overlap
         xyz0, d_xyz = source.xyz, forward.d_xyz
         nrm0, d_nrm = source.normals, forward.d_normals
         col0, d_col = source.colors, forward.d_colors

@@ -300,28 +300,27 @@ def run(
         progress = sys.stderr.isatty()
     out.mkdir(parents=True, exist_ok=True)
     with _lock(out):
-        return _run(
-            manifest, out, client, scheduler, workers, threads_per_worker, retries, progress, log
-        )
+        cluster = (client, scheduler, workers, threads_per_worker)
+        return _run(manifest, out, cluster, retries, progress, log)
 
 
 def _run(
     manifest: Manifest,
     out: Path,
-    client: Any,
-    scheduler: str | None,
-    workers: int | None,
-    threads_per_worker: int | None,
+    cluster: tuple[Any, str | None, int | None, int | None],
     retries: int,
     progress: bool,
     log: Callable[[str], None] | None,
 ) -> BatchReport:
+    """:func:`run` with ``out``'s lock held; ``cluster``: ``(client, scheduler, workers,
+    threads_per_worker)`` as given to :func:`run`."""
+    client, scheduler = cluster[:2]
     _clean(out)
     start, started = time.perf_counter(), time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     results: dict[str, dict[str, Any]] = {}
     info: dict[str, Any] = {}
     try:
-        with _connect(client, scheduler, workers, threads_per_worker) as (c, where):
+        with _connect(*cluster) as (c, where):
             info["scheduler"] = c.scheduler.address
             info["workers"] = len(c.nthreads())
             with _follower(progress, log, len(manifest.jobs)) as follow:

@@ -1,5 +1,6 @@
 """Stage 5: local face motion (paper section 3), in the order the data flows.
 
+context     one pair's shared facts: each keyframe's cloud, graph, index, spacing, landmarks
 search      the paper's density-adaptive "octree grids" (and a k-d tree) behind one interface
 landmarks   eye and mouth corners and the lips from curvature discontinuities
 fissure     ... read off the openings a scan shows (mouth, eyes)
@@ -20,6 +21,7 @@ contract names its frame. Lengths are in the clouds' unit (mm for the shipped
 scanners; the landmark thresholds assume mm).
 """
 
+from facecloud.local.context import Pair, Side
 from facecloud.local.correct import Correspondences, correct_correspondences
 from facecloud.local.landing import LocalMap, local_map
 from facecloud.local.motion import METHODS, local_motion
@@ -28,6 +30,8 @@ __all__ = [
     "METHODS",
     "Correspondences",
     "LocalMap",
+    "Pair",
+    "Side",
     "correct_correspondences",
     "local_map",
     "local_motion",

@@ -24,7 +24,8 @@ from scipy.spatial import cKDTree
 
 from facecloud.cloud import PointCloud
 from facecloud.config import MatchConfig, MorphConfig
-from facecloud.local.landing import LocalMap, local_map, surface_behind
+from facecloud.local.context import Pair
+from facecloud.local.landing import LocalMap, TargetSearch, local_map, surface_behind
 
 __all__ = [
     "TargetOnly",
@@ -73,15 +74,7 @@ class TargetOnly:
     uncovered: NDArray[np.bool_]
 
 
-def target_only(
-    source: PointCloud,
-    target: PointCloud,
-    forward: LocalMap,
-    landed: NDArray[np.float64],
-    match: MatchConfig,
-    morph: MorphConfig,
-    spacing: float,
-) -> TargetOnly | None:
+def target_only(pair: Pair, forward: LocalMap, landed: NDArray[np.float64]) -> TargetOnly | None:
     """The target points no landed source point covers, and their start; None when there are none.
 
     A target point is uncovered when no landed source point lies within
@@ -91,27 +84,25 @@ def target_only(
 
     Parameters
     ----------
-    source : PointCloud
-        The source (n points), in the source's head frame, with normals.
-    target : PointCloud
-        The target (m points), same frame, with normals (colours on both or neither).
+    pair : Pair
+        The source (n points) and the target (m points), in the source's head frame,
+        with normals (colours on both or neither)
+        (:class:`~facecloud.local.context.Pair`); its ``match`` (:func:`field_start`'s
+        re-landing), ``morph`` (``blank_spacings``, ``h`` and :func:`field_start`'s
+        ``hidden_spacings``, ``lift_spacings``) and the target's spacing (the unit of
+        the thresholds) are used.
     forward : LocalMap
         The source's local motion onto the target (its ``weight`` is used).
     landed : (n, 3) float64
         Where each source point is at u=1 (normalised weights).
-    match : MatchConfig
-        The correspondence settings of :func:`field_start`'s re-landing.
-    morph : MorphConfig
-        ``blank_spacings``, ``h`` and :func:`field_start`'s ``hidden_spacings``,
-        ``lift_spacings``.
-    spacing : float
-        The target's median spacing (the unit of the thresholds).
 
     Returns
     -------
     TargetOnly or None
         The ``e`` uncovered target points (all ``uncovered``), or None when ``e`` is 0.
     """
+    source, target, morph = pair.source.cloud, pair.target.cloud, pair.morph
+    spacing = pair.target.spacing
     landed_tree = cKDTree(landed)
     d, _ = landed_tree.query(target.xyz, k=1, workers=-1)
     blank = d > morph.blank_spacings * spacing
@@ -126,7 +117,7 @@ def target_only(
     w_nb = 1.0 / np.maximum(dist, 1e-3 * spacing)
     w_nb /= w_nb.sum(axis=1, keepdims=True)
     start = extra.xyz - np.einsum("nk,nkd->nd", w_nb, (landed - source.xyz)[nb])
-    start = field_start(extra, source, start, match, morph, spacing)
+    start = field_start(extra, source, start, pair.match, morph, spacing)
     n_start = extra.normals
     c_start = extra.colors
     w_extra = 0.5 * np.einsum("nk,nk->n", w_nb, forward.weight[nb])
@@ -146,14 +137,7 @@ def target_only(
 
 
 def backward(
-    target: PointCloud,
-    motion: LocalMap,
-    back: NDArray[np.float64],
-    landed: NDArray[np.float64],
-    source: PointCloud,
-    spacing: float,
-    morph: MorphConfig,
-    source_tree: cKDTree | None = None,
+    pair: Pair, motion: LocalMap, back: NDArray[np.float64], landed: NDArray[np.float64]
 ) -> TargetOnly:
     """Every target point, moving backward along its own motion onto the source (the cross-fade).
 
@@ -168,23 +152,18 @@ def backward(
 
     Parameters
     ----------
-    target : PointCloud
-        The target (m points), in the source's head frame, with normals (colours
-        on both or neither).
+    pair : Pair
+        The source (n points) and the target (m points), in the source's head frame,
+        with normals (colours on both or neither)
+        (:class:`~facecloud.local.context.Pair`); its ``morph`` (``blank_spacings``,
+        ``fade_spacings`` and ``hidden_spacings``), the target's spacing (the unit of
+        the thresholds) and the source's index (built when None) are used.
     motion : LocalMap
         The target's local motion onto the source (its eq. 2 increments, m rows).
     back : (m, 3) float64
         Where each target point lands on the source.
     landed : (n, 3) float64
         Where each source point lands on the target.
-    source : PointCloud
-        The source (n points), same frame, with normals.
-    spacing : float
-        The target's median spacing (the unit of the thresholds).
-    morph : MorphConfig
-        ``blank_spacings``, ``fade_spacings`` and ``hidden_spacings``.
-    source_tree : scipy.spatial.cKDTree, optional
-        A k-d tree of ``source.xyz``; built when not given.
 
     Returns
     -------
@@ -192,9 +171,11 @@ def backward(
         All ``m`` target points in order (``index`` is ``arange(m)``), ``weight`` the
         motion's; colours only when the target and ``motion`` have them.
     """
+    source, target, morph = pair.source.cloud, pair.target.cloud, pair.morph
+    spacing = pair.target.spacing
     d, _ = cKDTree(landed).query(target.xyz, k=1, workers=-1)
     uncovered = d > morph.blank_spacings * spacing
-    tree = cKDTree(source.xyz) if source_tree is None else source_tree
+    tree = cKDTree(source.xyz) if pair.source.index is None else pair.source.index.tree
     alone = np.flatnonzero(uncovered)
     held = np.zeros(len(target), dtype=bool)
     if len(alone):
@@ -321,7 +302,12 @@ def field_start(
     lift = np.flatnonzero(~hidden & (off > morph.lift_spacings * spacing))
     if len(lift):
         back = local_map(
-            extra.select(lift), source, match, morph.h, guess=extra.xyz[lift], spacing=spacing
+            extra.select(lift),
+            source,
+            match,
+            morph.h,
+            guess=extra.xyz[lift],
+            search=TargetSearch(spacing),
         )
         reach = np.linalg.norm(extra.xyz[lift] - start[lift], axis=1)
         ok = np.linalg.norm(back.d_xyz, axis=1) <= 2.0 * reach + 3.0 * spacing

@@ -26,7 +26,7 @@ from facecloud.interpolation import Weights, interpolate, interpolate_normals, r
 from facecloud.local.correct import correspondences_within
 from facecloud.local.search import KDTreeIndex
 
-__all__ = ["LocalMap", "land_on_surface", "local_map", "surface_behind"]
+__all__ = ["LocalMap", "TargetSearch", "land_on_surface", "local_map", "surface_behind"]
 
 
 @dataclass(frozen=True)
@@ -54,6 +54,30 @@ class LocalMap:
     weight: NDArray[np.float64]
 
 
+@dataclass(frozen=True, eq=False)
+class TargetSearch:
+    """How :func:`local_map` searches the target: what one pair's searches share.
+
+    Attributes
+    ----------
+    spacing : float or None
+        The unit of the thresholds; None: the source's median spacing (the target's
+        when the source has fewer than 2 points).
+    labels : ((n,) int64, (m,) int64) or None
+        Face-partition labels of the source and the target: correspondences only
+        within equal labels.
+    index : KDTreeIndex or None
+        A k-d tree of the target's points; built when None.
+    neighbours : (m, >= k) intp or None
+        The target's k-NN graph (the point itself first, ascending); searched when None.
+    """
+
+    spacing: float | None = None
+    labels: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None
+    index: KDTreeIndex | None = None
+    neighbours: NDArray[np.intp] | None = None
+
+
 def local_map(
     src: PointCloud,
     tgt: PointCloud,
@@ -62,10 +86,7 @@ def local_map(
     weights: Weights = "normalized",
     guess: NDArray[np.float64] | None = None,
     deformed: PointCloud | None = None,
-    labels: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None,
-    spacing: float | None = None,
-    target_index: KDTreeIndex | None = None,
-    target_neighbours: NDArray[np.intp] | None = None,
+    search: TargetSearch | None = None,
 ) -> LocalMap:
     """Correct corresponding points + RBF weights -> the eq. 2 increments of ``src`` toward ``tgt``.
 
@@ -93,17 +114,9 @@ def local_map(
         The source after a non-rigid deformation (same points, same order):
         correspondences are searched from it, its normals are eq. 3's features and
         its points are the guess.
-    labels : ((n,) int64, (m,) int64), optional
-        Face-partition labels of the source and the target: correspondences only
-        within equal labels.
-    spacing : float, optional
-        The unit of the thresholds; default the source's median spacing (the
-        target's when the source has fewer than 2 points).
-    target_index : KDTreeIndex, optional
-        A k-d tree of ``tgt.xyz``; built when not given.
-    target_neighbours : (m, >= k) intp, optional
-        The target's k-NN graph (the point itself first, ascending); searched when
-        not given.
+    search : TargetSearch, optional
+        The unit of the thresholds, the partition labels and the target's index and
+        k-NN graph (:class:`TargetSearch`); default ``TargetSearch()``.
 
     Returns
     -------
@@ -116,13 +129,16 @@ def local_map(
         No source point, fewer than 2 target points, or ``target_neighbours`` whose
         rows are not the target's (:func:`~facecloud.local.correct.correct_correspondences`).
     """
+    search = search or TargetSearch()
+    spacing = search.spacing
     if spacing is None:
         spacing = median_spacing(src.xyz if len(src) >= 2 else tgt.xyz)
     probe = src if deformed is None else deformed
+    target_index = search.index
     if target_index is None:
         target_index = KDTreeIndex(tgt.xyz)
     corr = correspondences_within(
-        probe.xyz, tgt.xyz, config, spacing, labels, target_index, target_neighbours
+        probe.xyz, tgt.xyz, config, spacing, search.labels, target_index, search.neighbours
     )
     if deformed is not None:
         guess = deformed.xyz
@@ -139,7 +155,10 @@ def local_map(
         guess = np.where((corr.step == 3)[:, None], src.xyz, np.einsum("nk,nkd->nd", w_norm, qx))
     if config.landing_eps_spacings > 0:
         w_norm = _near_guess(w_norm, qx, guess, spacing, config.landing_eps_spacings)
-    q, hole = _land(qx, qn, w_norm, guess, probe, src, target_index.tree, spacing, config)
+    view = None if src.camera is None else src.camera.position
+    q, hole = _land(
+        (qx, qn, w_norm), guess, probe.normals, view, target_index.tree, spacing, config
+    )
     w = w_norm if weights == "normalized" else rbf_weights(fp, fq, h, "printed")[0]
     d_xyz = interpolate(src.xyz, q, w, 1.0) - src.xyz
     d_nrm = interpolate_normals(src.normals, qn, w, 1.0) - src.normals
@@ -167,22 +186,22 @@ def _near_guess(w, qx, guess, spacing: float, eps: float):
 
 
 def _land(
-    qx: NDArray[np.float64],
-    qn: NDArray[np.float64],
-    w: NDArray[np.float64],
+    sets: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]],
     guess: NDArray[np.float64],
-    probe: PointCloud,
-    src: PointCloud,
+    probe_normals: NDArray[np.float64],
+    view: NDArray[np.float64] | None,
     tree: cKDTree,
     spacing: float,
     config: MatchConfig,
 ) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
     """The corresponding sets moved so that eq. 2 lands on the surface, and the points over holes.
 
-    qx, qn : (n, k, 3) corresponding points and normals; w : (n, k) normalised
-    weights; guess : (n, 3). Returns ``Q'`` (n, k, 3) and the indices of the
-    points that hang over a hole of missing data (not an opening).
+    sets: ``qx``, ``qn`` (n, k, 3) corresponding points and normals and ``w`` (n, k)
+    normalised weights; guess : (n, 3); probe_normals : (n, 3) the searching points'
+    normals; view: the source's sensor position or None. Returns ``Q'`` (n, k, 3) and
+    the indices of the points that hang over a hole of missing data (not an opening).
     """
+    qx, qn, w = sets
     q = land_on_surface(qx, w, qn, guess)
     # points left hanging over a gap of the target: an opening (surface behind it,
     # e.g. the inside of an opening mouth) must not be hidden, so those land on its rim
@@ -191,9 +210,8 @@ def _land(
     hang = np.flatnonzero(gap > config.gap_spacings * spacing)
     opening = np.zeros(len(q), dtype=bool)
     if len(hang):
-        view = None if src.camera is None else src.camera.position
         opening[hang] = surface_behind(
-            landed[hang], probe.normals[hang], tree, spacing, view, gap=gap[hang]
+            landed[hang], probe_normals[hang], tree, spacing, view, gap=gap[hang]
         )
         if opening.any():
             q = land_on_surface(qx, w, qn, guess, opening=opening)

@@ -21,16 +21,17 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from facecloud.cloud import PointCloud, median_spacing
-from facecloud.config import LandmarkConfig, MatchConfig, MorphConfig
+from facecloud.cloud import PointCloud
+from facecloud.config import MatchConfig
+from facecloud.local.context import Pair
 from facecloud.local.field import smooth_field
-from facecloud.local.landing import LocalMap, local_map
+from facecloud.local.landing import LocalMap, TargetSearch, local_map
 from facecloud.local.partition import Constraints, constraints, detected
 from facecloud.local.search import KDTreeIndex
 
@@ -63,17 +64,12 @@ def _patch(src, tgt, match, cons, spacing, indexes, rng) -> PointCloud | None:
     from facecloud.preprocess import find_boundary
 
     disp, sample = patch_field(
-        src.xyz,
-        src.normals,
-        tgt.xyz,
-        tgt.normals,
+        src,
+        tgt,
         spacing,
         match,
-        target_tree=indexes[1].tree,
-        source_tree=None if indexes[0] is None else indexes[0].tree,
+        trees=(None if indexes[0] is None else indexes[0].tree, indexes[1].tree),
         rng=rng,
-        source_colors=src.colors,
-        target_colors=tgt.colors,
         anchors=None if cons is None else cons.anchors,
         target_border=find_boundary(tgt, depth_jump=10.0 * spacing, tree=indexes[1].tree),
     )
@@ -86,18 +82,9 @@ METHODS: dict[str, Guess] = {"paper": _paper, "patch": _patch}
 """``MatchConfig.method`` -> the function that guesses the motion before the correct corresponding points."""
 
 
-def local_motion(
-    src: PointCloud,
-    tgt: PointCloud,
-    match: MatchConfig,
-    detection: LandmarkConfig,
-    interpolation: MorphConfig,
-    rng: np.random.Generator | int | None = None,
-    landmarks: tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]] | None = None,
-    neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] | None = None,
-    starts: tuple[PointCloud | None, PointCloud | None] = (None, None),
-) -> tuple[LocalMap, NDArray[np.float64]]:
-    """The local motion of ``src`` onto ``tgt`` (same frame, the rigid motion removed).
+def local_motion(pair: Pair) -> tuple[LocalMap, NDArray[np.float64]]:
+    """The local motion of the pair's source onto its target (same frame, the rigid motion
+    removed).
 
     With ``match.symmetric`` (beyond the paper) the motion is estimated both
     ways and each source point's guess is :func:`fuse`'s mean of the forward
@@ -106,36 +93,23 @@ def local_motion(
 
     Parameters
     ----------
-    src, tgt : PointCloud
+    pair : Pair
         The source (n points) and the target (m points), with normals, both in the
-        source's head frame, same unit (mm for the shipped scanners).
-    match : MatchConfig
-        The method (:data:`METHODS`) and its settings; ``match.smooth`` sweeps of
-        :func:`~facecloud.local.field.smooth_field` between the searches.
-    detection : LandmarkConfig
-        Landmark detection (for the face partition's constraints).
-    interpolation : MorphConfig
-        Eq. 3's width ``h`` (0 = from the data) and eq. 2's ``weights``.
-    rng : numpy.random.Generator, int or None
-        Randomness of the method's guess (:func:`facecloud.cloud.as_rng`).
-    landmarks : (dict, dict), optional
-        Given landmarks, from a file or from colour
-        (:class:`~facecloud.local.colour.ColourLandmarks`): the source's and the
-        target's ``name -> (3,) float64`` in this frame; names missing from them are
-        detected (:func:`facecloud.local.partition.constraints`).
-    neighbours : ((n, k) intp or None, (m, k) intp or None), optional
-        The normals stage's k-NN graphs of the source and the target (the point
-        itself first, ascending), reused instead of searched.
-    starts : (PointCloud or None, PointCloud or None)
-        The source's and the target's points (same orders, this frame) where the
-        global motion puts them when it is not one rigid motion
-        (:meth:`facecloud.registration.head.HeadAndTorso.starts`), or None; the
-        searches start there, the increments stay relative to ``src`` (and ``tgt``).
+        source's head frame, same unit (mm for the shipped scanners)
+        (:class:`~facecloud.local.context.Pair`). Used: ``match`` (the method,
+        :data:`METHODS`, and its settings; ``match.smooth`` sweeps of
+        :func:`~facecloud.local.field.smooth_field` between the searches);
+        ``detection`` (the face partition's constraints); ``morph`` (eq. 3's width
+        ``h``, 0 = from the data, and eq. 2's ``weights``); ``rng`` (the method's
+        guess); each side's ``landmarks`` (names missing from them are detected,
+        :func:`facecloud.local.partition.constraints`), ``neighbours`` (reused instead
+        of searched), ``index`` (built when None) and ``start`` (the searches start
+        there, the increments stay relative to the side's cloud).
 
     Returns
     -------
     LocalMap
-        The eq. 2 increments of ``src`` at t=1 (with ``interpolation.weights``) and
+        The eq. 2 increments of the source at t=1 (with ``morph.weights``) and
         their confidences.
     (n, 3) float64
         Where every source point is at t=1 with normalised weights (this frame).
@@ -145,17 +119,15 @@ def local_motion(
     InputError
         ``match.method`` is not in :data:`METHODS`.
     """
-    _check_method(match)
-    if not match.symmetric:
-        return _one_way(
-            src, tgt, match, detection, interpolation, rng, landmarks, neighbours, start=starts[0]
-        )[:2]
-    args = (src, tgt, match, detection, interpolation, rng, landmarks, neighbours)
+    _check_method(pair.match)
+    if not pair.match.symmetric:
+        return _one_way(pair)[:2]
     with ThreadPoolExecutor(max_workers=2) as pool:
-        (fwd, landed, again), (bwd, back, _) = _estimates(pool, *args, starts=starts)
+        (fwd, landed, again), (bwd, back, _) = _estimates(pool, pair)
+    src, tgt, start = pair.source.cloud, pair.target.cloud, pair.source.start
     guess = fuse(src.xyz, landed, fwd.weight, tgt.xyz, back, bwd.weight, again.spacing)
     # the target's last search is not needed here
-    return again((src if starts[0] is None else starts[0]).replace(xyz=guess))
+    return again((src if start is None else start).replace(xyz=guess))
 
 
 ONE_WAY_AT_A_TIME = 2_500_000
@@ -165,18 +137,10 @@ directions one after the other: a 2M + 2M pair peaked at 8.7 GB with both at onc
 
 
 def both_ways(
-    src: PointCloud,
-    tgt: PointCloud,
-    match: MatchConfig,
-    detection: LandmarkConfig,
-    interpolation: MorphConfig,
-    rng: np.random.Generator | int | None = None,
-    landmarks: tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]] | None = None,
-    neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] | None = None,
-    indexes: tuple[KDTreeIndex, KDTreeIndex] | None = None,
-    starts: tuple[PointCloud | None, PointCloud | None] = (None, None),
+    pair: Pair,
 ) -> tuple[tuple[LocalMap, NDArray[np.float64]], tuple[LocalMap, NDArray[np.float64]]]:
-    """The local motion of ``src`` onto ``tgt`` and that of ``tgt`` onto ``src``.
+    """The local motion of the pair's source onto its target and that of the target onto
+    the source.
 
     With ``match.symmetric`` (beyond the paper) each is :func:`fuse`'s mean of its
     own estimate and the inverse of the other, from which the correct corresponding
@@ -186,11 +150,10 @@ def both_ways(
 
     Parameters
     ----------
-    src, tgt, match, detection, interpolation, rng, landmarks, neighbours, starts
-        As for :func:`local_motion` (``landmarks``, ``neighbours`` and ``starts``
-        ordered source's, target's; the backward direction swaps them).
-    indexes : (KDTreeIndex, KDTreeIndex), optional
-        K-d tree indexes of ``src.xyz`` and ``tgt.xyz``; built when not given.
+    pair : Pair
+        As for :func:`local_motion` (the backward direction is :meth:`Pair.swapped
+        <facecloud.local.context.Pair.swapped>`); the sides' k-d tree indexes are
+        built when None.
 
     Returns
     -------
@@ -204,21 +167,21 @@ def both_ways(
     InputError
         ``match.method`` is not in :data:`METHODS`.
     """
-    _check_method(match)
-    args = (src, tgt, match, detection, interpolation, rng, landmarks, neighbours, indexes)
+    _check_method(pair.match)
+    src, tgt = pair.source.cloud, pair.target.cloud
     # k-d tree queries release the GIL: two directions at once, unless that would hold two
     # directions' working arrays at once for a large pair (the same results either way)
     workers = 1 if len(src) + len(tgt) > ONE_WAY_AT_A_TIME else 2
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        (fwd, landed, again_f), (bwd, back, again_b) = _estimates(pool, *args, starts=starts)
-        if not match.symmetric:
+        (fwd, landed, again_f), (bwd, back, again_b) = _estimates(pool, pair)
+        if not pair.match.symmetric:
             return (fwd, landed), (bwd, back)
 
         def fused(again, cloud, start, own, own_w, other, there, there_w):
             guess = fuse(cloud.xyz, own, own_w, other.xyz, there, there_w, again.spacing)
             return again((cloud if start is None else start).replace(xyz=guess))
 
-        s0, s1 = starts
+        s0, s1 = pair.source.start, pair.target.start
         f = pool.submit(fused, again_f, src, s0, landed, fwd.weight, tgt, back, bwd.weight)
         b = pool.submit(fused, again_b, tgt, s1, back, bwd.weight, src, landed, fwd.weight)
         return f.result(), b.result()
@@ -231,49 +194,27 @@ def _check_method(match: MatchConfig) -> None:
         raise InputError(f"match.method must be one of {sorted(METHODS)}, got {match.method!r}")
 
 
-def _estimates(
-    pool,
-    src,
-    tgt,
-    match,
-    detection,
-    interpolation,
-    rng,
-    landmarks,
-    neighbours,
-    indexes=None,
-    starts=(None, None),
-):
-    """:func:`_one_way` of ``src`` onto ``tgt`` and of ``tgt`` onto ``src``, in ``pool``'s
-    two threads; ``starts``: each direction's ``start``.
+def _estimates(pool, pair: Pair):
+    """:func:`_one_way` of the pair and of the pair swapped, in ``pool``'s two threads.
 
-    With ``match.symmetric`` each stops before its last search (``final=False``),
-    which comes after :func:`fuse`.
+    The sides' indexes are built when None. With ``match.symmetric`` each stops before
+    its last search (``final=False``), which comes after :func:`fuse`.
     """
     from facecloud.cloud import as_rng
 
-    gen_f, gen_b = as_rng(rng).spawn(2)  # one generator per direction: the threads interleave
-    final = not match.symmetric
-    if indexes is None:
-        indexes = tuple(pool.map(KDTreeIndex, (src.xyz, tgt.xyz)))
-    trees = indexes[0].tree, indexes[1].tree
-    found = detected(src, tgt, match, detection, landmarks, trees)  # once, for both directions
-    ways = [
-        (src, tgt, match, detection, interpolation, gen_f, landmarks, neighbours, final, found),
-        (
-            tgt,
-            src,
-            match,
-            detection,
-            interpolation,
-            gen_b,
-            *map(_swapped, (landmarks, neighbours)),
-            final,
-            _swapped(found),
-        ),
-    ]
-    each = (indexes, indexes[::-1])  # (the way's source, its target)
-    return list(pool.map(lambda a, ix, st: _one_way(*a, indexes=ix, start=st), ways, each, starts))
+    gen_f, gen_b = as_rng(pair.rng).spawn(2)  # one generator per direction: the threads interleave
+    final = not pair.match.symmetric
+    if pair.source.index is None or pair.target.index is None:
+        pair = pair.indexed(
+            tuple(pool.map(KDTreeIndex, (pair.source.cloud.xyz, pair.target.cloud.xyz)))
+        )
+    src, tgt = pair.source, pair.target
+    trees = src.index.tree, tgt.index.tree
+    found = detected(
+        src.cloud, tgt.cloud, pair.match, pair.detection, pair.landmarks, trees
+    )  # once, for both directions
+    ways = [(replace(pair, rng=gen_f), found), (pair.swapped(gen_b), _swapped(found))]
+    return list(pool.map(lambda way: _one_way(*way, final=final), ways))
 
 
 def fuse(
@@ -345,57 +286,47 @@ class _Search:
     match: MatchConfig
     h: float
     weights: str
-    shared: dict  # local_map's labels, spacing, target_index, target_neighbours
+    search: TargetSearch
 
     @property
     def spacing(self) -> float:
-        return self.shared["spacing"]
+        return self.search.spacing
 
     def __call__(self, deformed: PointCloud | None) -> tuple[LocalMap, NDArray[np.float64]]:
-        src, tgt, match, h = self.src, self.tgt, self.match, self.h
-        fwd = local_map(src, tgt, match, h, self.weights, deformed=deformed, **self.shared)
+        src, tgt, match, h, search = self.src, self.tgt, self.match, self.h, self.search
+        fwd = local_map(src, tgt, match, h, self.weights, deformed=deformed, search=search)
         if self.weights == "normalized":
             return fwd, src.xyz + fwd.d_xyz
-        landing = local_map(src, tgt, match, h, deformed=deformed, **self.shared)
+        landing = local_map(src, tgt, match, h, deformed=deformed, search=search)
         return fwd, src.xyz + landing.d_xyz
 
 
-def _one_way(
-    src,
-    tgt,
-    match,
-    detection,
-    interpolation,
-    rng,
-    landmarks,
-    neighbours,
-    final=True,
-    found=None,
-    indexes=None,
-    start=None,
-):
-    """The motion of ``src`` onto ``tgt`` alone: (increments, landing (n, 3), :class:`_Search`).
+def _one_way(pair: Pair, found=None, final=True):
+    """The motion of the pair's source onto its target alone: (increments, landing (n, 3),
+    :class:`_Search`).
 
     With ``final`` the last search's. Without it, when the field is smoothed, the
     smoothed field's landing and the map it was smoothed from (whose ``weight``
     are the confidences): the estimate :func:`fuse` averages before the last search.
-    ``found``: the pair's detected landmarks (:func:`~facecloud.local.partition.detected`);
-    ``indexes``: k-d tree indexes of ``src.xyz`` and ``tgt.xyz`` (built when not given).
-    ``start``: ``src`` moved by the global motion (see :func:`local_motion`), or None.
+    ``found``: the pair's detected landmarks (:func:`~facecloud.local.partition.detected`).
+    The target's index is built when None, the source's is not.
     """
-    source_index, index = indexes or (None, KDTreeIndex(tgt.xyz))  # index: every pass's
+    src, tgt, match, rng = pair.source.cloud, pair.target.cloud, pair.match, pair.rng
+    source_index = pair.source.index
+    index = KDTreeIndex(tgt.xyz) if pair.target.index is None else pair.target.index
     source_tree = None if source_index is None else source_index.tree
-    cons = constraints(src, tgt, match, detection, landmarks, found, source_tree)
-    nb_src, nb_tgt = neighbours or (None, None)
-    sp = median_spacing(src.xyz, neighbours=nb_src)
+    cons = constraints(src, tgt, match, pair.detection, pair.landmarks, found, source_tree)
+    nb_src, nb_tgt = pair.neighbours
+    sp = pair.source.spacing
+    start = pair.source.start
     if start is None:
         deformed = METHODS[match.method](src, tgt, match, cons, sp, (source_index, index), rng)
     else:  # the method's guess from the start (its own source index: the points moved)
         deformed = METHODS[match.method](start, tgt, match, cons, sp, (None, index), rng)
         deformed = start if deformed is None else deformed
     labels = None if cons is None else cons.labels
-    shared = dict(labels=labels, spacing=sp, target_index=index, target_neighbours=nb_tgt)
-    h = interpolation.h
+    search = TargetSearch(sp, labels, index, nb_tgt)
+    h = pair.morph.h
     if match.smooth > 0:
         # smooth the field of landing points over the source's neighbour graph
         # (confidence-weighted), then search again from the smoothed positions
@@ -405,13 +336,13 @@ def _one_way(
             match,
             h,
             deformed=deformed,
-            **shared,
+            search=search,
         )
         d = smooth_field(src.xyz, first.d_xyz, first.weight, match.smooth, nb_src, k=match.smooth_k)
         deformed = src.replace(
             xyz=src.xyz + d, normals=src.normals if deformed is None else deformed.normals
         )
-    again = _Search(src, tgt, match, h, interpolation.weights, shared)
+    again = _Search(src, tgt, match, h, pair.morph.weights, search)
     if not final and match.smooth > 0:
         return first, deformed.xyz, again
     fwd, landed = again(deformed)

@@ -29,11 +29,13 @@ How the defaults were chosen: docs/experiments/local-motion.md.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from facecloud.cloud import as_points, as_rng
+from facecloud.cloud import PointCloud, as_points, as_rng
 from facecloud.config import MatchConfig
 from facecloud.errors import InputError
 from facecloud.registration.system import TUKEY_C, mad_scale, normal_equations, robust_weights
@@ -122,18 +124,13 @@ def intensity_gradient(
 
 
 def patch_field(
-    source_xyz: ArrayLike,
-    source_normals: ArrayLike,
-    target_xyz: ArrayLike,
-    target_normals: ArrayLike,
+    source: PointCloud,
+    target: PointCloud,
     spacing: float,
     config: MatchConfig | None = None,
     *,
-    target_tree: cKDTree | None = None,
-    source_tree: cKDTree | None = None,
+    trees: tuple[cKDTree | None, cKDTree | None] = (None, None),
     rng: np.random.Generator | int | None = None,
-    source_colors: ArrayLike | None = None,
-    target_colors: ArrayLike | None = None,
     anchors: tuple[ArrayLike, ArrayLike] | None = None,
     target_border: ArrayLike | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
@@ -143,11 +140,13 @@ def patch_field(
 
     Parameters
     ----------
-    source_xyz, source_normals : (n, 3) array_like
-        The source and its unit normals, already rigidly aligned into the target's
-        frame (after the global motion).
-    target_xyz, target_normals : (m, 3) array_like
-        The target and its unit normals.
+    source : PointCloud
+        The source (n points) with unit normals, already rigidly aligned into the
+        target's frame (after the global motion).
+    target : PointCloud
+        The target (m points) with unit normals. With colours (RGB in [0, 1]) on both
+        (and ``patch_color > 0``) each sampled point also contributes a photometric
+        row (:func:`intensity_gradient`).
     spacing : float
         Median point spacing, in the clouds' unit (sets the correspondence gates).
     config : MatchConfig, optional
@@ -166,14 +165,11 @@ def patch_field(
         radius; ``anchor`` how many times the mean of what one sample's rows weigh
         (their squared directions) an anchor's rows weigh; ``anchor_min_radius_mm``
         the smallest radius at which anchors pull.
-    target_tree, source_tree : scipy.spatial.cKDTree, optional
-        K-d trees of ``target_xyz`` and ``source_xyz``, built when not given (the
+    trees : (scipy.spatial.cKDTree or None, scipy.spatial.cKDTree or None)
+        K-d trees of the source's and the target's points, built when None (the
         source's only for the photometric rows).
     rng : numpy.random.Generator, int or None
         Draws the sample (when ``n > patch_sample``).
-    source_colors, target_colors : (n, 3), (m, 3) array_like, optional
-        RGB in [0, 1]. With both (and ``patch_color > 0``) each sampled point also
-        contributes a photometric row (:func:`intensity_gradient`).
     anchors : ((a,) int, (a, 3) float), optional
         Landmark pairs, source indices and target positions (the target's frame),
         that pull the sampled source points (the indices join the sample) toward
@@ -194,13 +190,14 @@ def patch_field(
     Raises
     ------
     InputError
-        A cloud or ``anchors[1]`` is not ``(., 3)``, or ``target_border`` is not ``(m,)``.
+        A cloud without normals, ``anchors[1]`` not ``(., 3)``, or ``target_border``
+        not ``(m,)``.
     """
+    if source.normals is None or target.normals is None:
+        raise InputError("patch_field needs normals on the source and the target")
     cfg = config or MatchConfig()
-    src = as_points(source_xyz, "source_xyz")
-    nrm = as_points(source_normals, "source_normals")
-    tgt = as_points(target_xyz, "target_xyz")
-    tnrm = as_points(target_normals, "target_normals")
+    src, nrm = source.xyz, source.normals
+    tgt, tnrm = target.xyz, target.normals
     gen = as_rng(rng)
     idx = np.arange(len(src))
     if len(src) > cfg.patch_sample:
@@ -213,31 +210,45 @@ def patch_field(
         pull = (np.searchsorted(idx, a_idx), a_pos)
     X = src[idx].copy()
     N = nrm[idx].copy()
-    tree = cKDTree(tgt) if target_tree is None else target_tree
+    tree = cKDTree(tgt) if trees[1] is None else trees[1]
     border = None if target_border is None else np.asarray(target_border, dtype=bool)
     if border is not None and border.shape != (len(tgt),):
         raise InputError(f"target_border must be ({len(tgt)},) bool, got {border.shape}")
     photo = None
-    if cfg.patch_color > 0 and source_colors is not None and target_colors is not None:
-        photo = _Photometric(
-            src, nrm, source_colors, tgt, tnrm, target_colors, idx, spacing, tree, source_tree
-        )
+    if cfg.patch_color > 0 and source.colors is not None and target.colors is not None:
+        photo = _Photometric(source, target, idx, spacing, (trees[0], tree))
+    fit = _Fit(tgt, tnrm, tree, spacing, cfg, border, photo, pull)
     levels = tuple(cfg.patch_levels_mm)
     per_level = np.broadcast_to(np.asarray(cfg.patch_iterations, dtype=int), (len(levels),))
     for R, n_it in zip(levels, per_level, strict=True):
-        X, N = _fit_level(
-            X, N, tgt, tnrm, tree, spacing, float(R), int(n_it), cfg, photo, pull, border
-        )
+        X, N = _fit_level(X, N, fit, float(R), int(n_it))
     return X - src[idx], idx
 
 
-def _fit_level(X, N, tgt, tnrm, tree, spacing, R: float, n_it: int, cfg, photo, pull, border):
+@dataclass(frozen=True, eq=False)
+class _Fit:
+    """What every level's rows see: the target's points (m, 3), normals (m, 3), k-d tree
+    and border (m,) bool or None; the spacing; the settings; the photometric rows' data
+    (or None) and the anchors (sample positions, target points; or None)."""
+
+    tgt: NDArray[np.float64]
+    tnrm: NDArray[np.float64]
+    tree: cKDTree
+    spacing: float
+    cfg: MatchConfig
+    border: NDArray[np.bool_] | None
+    photo: _Photometric | None
+    pull: tuple[NDArray[np.intp], NDArray[np.float64]] | None
+
+
+def _fit_level(X, N, fit: _Fit, R: float, n_it: int):
     """``n_it`` iterations at patch radius ``R``: the moved sample points (s, 3) and normals (s, 3).
 
     Nodes are a voxel subsample of the current positions (edge R / 2); each
     iteration re-pairs, solves every node's twist, adds momentum, couples
     neighbouring nodes and blends the twists onto the points.
     """
+    cfg, pull = fit.cfg, fit.pull
     nodes = _voxel_nodes(X, 0.5 * R)
     M = len(nodes)
     k = min(cfg.patch_neighbours, M)
@@ -249,7 +260,7 @@ def _fit_level(X, N, tgt, tnrm, tree, spacing, R: float, n_it: int, cfg, photo, 
         dn, kn = node_tree.query(X, k=k)
         dn, kn = dn.reshape(len(X), k), kn.reshape(len(X), k)
         w = np.exp(-((dn / R) ** 2)) * (dn < 1.5 * R)
-        paired = _rows(X, N, tgt, tnrm, tree, spacing, R, cfg, photo, border)
+        paired = _rows(X, N, fit, R)
         if paired is None:
             break
         blocks, ok = paired
@@ -284,20 +295,21 @@ class _Photometric:
     lands, on first use, and cached.
     """
 
-    def __init__(
-        self, src, nrm, source_colors, tgt, tnrm, target_colors, idx, spacing, tree, source_tree
-    ):
-        self.tgt, self.tnrm, self.tree, self.spacing = tgt, tnrm, tree, spacing
-        self.ti = np.asarray(target_colors, float).mean(axis=1)
+    def __init__(self, source: PointCloud, target: PointCloud, idx, spacing: float, trees):
+        """``idx``: the sampled source points; ``trees``: (the source's k-d tree or None,
+        the target's)."""
+        tgt = target.xyz
+        self.tgt, self.tnrm, self.tree, self.spacing = tgt, target.normals, trees[1], spacing
+        self.ti = np.asarray(target.colors, float).mean(axis=1)
         self.ct, self.gt = np.zeros(len(tgt)), np.zeros((len(tgt), 3))
         self.done = np.zeros(len(tgt), dtype=bool)
         self.cs, _ = intensity_gradient(
-            src,
-            nrm,
-            np.asarray(source_colors, float).mean(axis=1),
+            source.xyz,
+            source.normals,
+            np.asarray(source.colors, float).mean(axis=1),
             2.0 * spacing,
             at=idx,
-            tree=source_tree,
+            tree=trees[0],
         )
 
     def at(self, j: NDArray[np.intp]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -311,9 +323,7 @@ class _Photometric:
         return self.ct[j], self.gt[j]
 
 
-def _rows(
-    X, N, tgt, tnrm, tree, spacing, R, cfg: MatchConfig, photo, border=None
-) -> tuple[list[Block], NDArray[np.bool_]] | None:
+def _rows(X, N, fit: _Fit, R: float) -> tuple[list[Block], NDArray[np.bool_]] | None:
     """The point-to-plane rows of every sample (and its photometric rows) and which samples paired.
 
     None with fewer than 6 pairs.
@@ -324,8 +334,16 @@ def _rows(
     never drops below the gate's (the points that moved are the ones with large
     residuals, and a scale from the mostly still majority would reject them).
     """
+    tgt, tnrm, spacing, cfg, photo, border = (
+        fit.tgt,
+        fit.tnrm,
+        fit.spacing,
+        fit.cfg,
+        fit.photo,
+        fit.border,
+    )
     # one thread: scipy starts threads per call, which costs more than a few thousand queries
-    d, j = tree.query(X, k=1)
+    d, j = fit.tree.query(X, k=1)
     q, nq = tgt[j], tnrm[j]
     r = np.einsum("ij,ij->i", X - q, nq)
     gate = max(3.0 * spacing, 0.25 * R)

@@ -74,14 +74,14 @@ def run_icp(
     tgt: PreparedTarget,
     T: NDArray[np.float64],
     cfg: RegistrationConfig,
-    d_start: float,
-    d_end: float,
+    distances: tuple[float, float],
     max_iter: int,
     *,
     rigid: bool,
     tolerance: float | None = None,
 ) -> Run:
-    """Iterate correspondences -> robust weights -> Cholesky step from ``T``, distance ``d_start`` shrinking to ``d_end``.
+    """Iterate correspondences -> robust weights -> Cholesky step from ``T``, the
+    correspondence distance shrinking from ``distances[0]`` to ``distances[1]``.
 
     Stops when a step is below ``tolerance`` at the final distance, or when the poses
     cycle (at the cycle's mean).
@@ -97,8 +97,8 @@ def run_icp(
     cfg : RegistrationConfig
         ``kernel``, ``shrink``, ``max_normal_angle_deg``, ``degenerate_ratio``, the rigid
         weighting's settings and ``tolerance``.
-    d_start, d_end : float
-        The first and last correspondence distance (cloud unit).
+    distances : (float, float)
+        ``(d_start, d_end)``: the first and last correspondence distance (cloud unit).
     max_iter : int
         The iteration limit.
     rigid : bool
@@ -116,6 +116,7 @@ def run_icp(
     RunFailed
         Fewer than ``MIN_POINTS`` pairs are left, or their geometry leaves a motion free.
     """
+    d_start, d_end = distances
     tol = cfg.tolerance if tolerance is None else tolerance
     T = T.copy()
     s = tgt.spacing

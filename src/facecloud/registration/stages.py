@@ -83,8 +83,7 @@ class Stages:
             self.tgt,
             T0,
             self.cfg,
-            self.d_coarse,
-            self.d_fine,
+            (self.d_coarse, self.d_fine),
             12,
             rigid=False,
             tolerance=1e-3,
@@ -121,8 +120,7 @@ class Stages:
                 self.tgt,
                 T0,
                 cfg,
-                self.d_fine,
-                self.d_end,
+                (self.d_fine, self.d_end),
                 cfg.max_iterations,
                 rigid=cfg.rigid_weighting,
             )
@@ -143,15 +141,14 @@ class Stages:
             tgt,
             T0,
             cfg,
-            self.d_fine,
-            d_end,
+            (self.d_fine, d_end),
             n_it,
             rigid=True,
             tolerance=_NARROW_TOL * cfg.tolerance,
         )
-        run = run_icp(self.fine, tgt, run0.T, cfg, d_end, d_end, n_it, rigid=True)
+        run = run_icp(self.fine, tgt, run0.T, cfg, (d_end, d_end), n_it, rigid=True)
         if rotation_angle_deg(run.T @ np.linalg.inv(run0.T)) > cfg.rigid_wide_max_change_deg:
-            run = run_icp(narrow, tgt, run0.T, cfg, d_end, d_end, n_it, rigid=True)
+            run = run_icp(narrow, tgt, run0.T, cfg, (d_end, d_end), n_it, rigid=True)
         return dataclasses.replace(run, iterations=run0.iterations + run.iterations)
 
 
