@@ -462,10 +462,10 @@ def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: s
     """One expression against the neutral (prepared keyframes): the non-cross-fade branch
     of :func:`facecloud.pair.segment` (the same calls in the same order, so the same
     generator gives the same result)."""
+    from facecloud.global_motion import global_motion
     from facecloud.local import local_motion
     from facecloud.local.blanks import target_only, vanishing
     from facecloud.local.context import Pair
-    from facecloud.pipeline import global_motion
 
     source, target = base.cloud, expr.cloud
     neighbours = (base.neighbours, expr.neighbours)
