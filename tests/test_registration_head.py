@@ -90,6 +90,32 @@ def test_a_nod_with_the_shoulders_still():
     assert motion.head.fitness > whole.fitness + 0.1
 
 
+def test_a_half_turn_seen_from_the_front_with_head_turns():
+    """3GXDQET turns ~46 deg (the colour face mesh's Kabsch fit) from front to 5QQ4PNS: the
+    head's fit from its first two starts settles on the cheek (under 15 deg); with
+    ``head_turns`` a head-turn start finds the turn, which the target's sensor sees better."""
+    import dataclasses
+
+    from facecloud.registration.result import seen_fitness
+
+    d = need(DATA / "rap3df" / "subject_3GXDQET")
+    cfg = Config()
+    a, b = (
+        prepare(read(d / f"{c}_depth.png"), cfg, np.random.default_rng(0))[0]
+        for c in ("front", "5QQ4PNS")
+    )
+    plain = head_and_torso(a, b, cfg.registration, rng=0).head
+    turns = dataclasses.replace(cfg.registration, head_turns=True)
+    motion = head_and_torso(a, b, turns, rng=0)
+    assert rotation_angle_deg(plain.T_target_source) < 15.0
+    assert 35.0 < rotation_angle_deg(motion.head.T_target_source) < 60.0
+    head = a.select(np.flatnonzero(motion.source_weight >= 0.5))
+    assert seen_fitness(motion.head, head, b, turns) > seen_fitness(plain, head, b, turns)
+    no_colour = (a.replace(colors=None), b.replace(colors=None))
+    again = head_and_torso(*no_colour, turns, rng=0).head
+    assert rotation_angle_deg(again.T_target_source) < 15.0  # eq. 1's starts only
+
+
 def test_colour_distance_judges_the_session(rng):
     from facecloud.cloud import PointCloud
     from facecloud.config import RegistrationConfig

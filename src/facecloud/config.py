@@ -401,6 +401,11 @@ class RegistrationConfig:
         allowed="[1, inf)",
         internal="starts",
     )
+    head_turns: bool = setting(
+        False,
+        "head fit, colour on both scans: also refine the head-turn starts, keep the pose the target's sensor sees best",
+        internal="starts",
+    )
 
 
 @dataclass

@@ -8,9 +8,11 @@ were, and one rigid motion cannot fit both. :func:`head_and_torso` fits each its
   between the nose tip and the shoulders, in the sensor frame) onto the target's head and
   neck (weight above 0), first start its centroid on the target head's centroid; then
   again from the inverse of the target's head fitted onto the source's, and the pose with
-  the higher :func:`~facecloud.registration.result.seen_fitness` is kept. This is the face's global
-  motion ``T_target_source``: the one the frames interpolate rigidly (eq. 1) and the one
-  its reliability is judged on;
+  the higher :func:`~facecloud.registration.result.seen_fitness` is kept; with ``[registration]
+  head_turns`` and colour on both scans, the head-turn starts too (``_turned``: a face seen
+  from the front settles on a head turned 45-60 deg's cheek from the first two). This is the
+  face's global motion ``T_target_source``: the one the frames interpolate rigidly (eq. 1)
+  and the one its reliability is judged on;
 * the **torso** (the other points) onto the target's torso, first start the identity (a
   torso the sensor saw in one place), then the head's motion (a sensor that moved).
 
@@ -55,6 +57,9 @@ MIN_PART = 200
 """a head or torso of fewer points is not fitted on its own"""
 SAMPLE = 4000
 """about this many points (an even subsample) find the nose tip's row"""
+TURN_FITNESS_SHARE = 0.9
+"""with ``head_turns``, a head-turn start's pose is kept only with at least this share of the
+pose it replaces' fitness (a pose that hides the head from the target's sensor sees little)"""
 
 
 def head_weight(cloud: PointCloud, spacing: float | None = None) -> NDArray[np.float64] | None:
@@ -316,11 +321,53 @@ def _head(
         other = align(head_src, top, cfg, init=np.linalg.inv(back.T_target_source), rng=gen)
     except DegenerateError:
         return head
-    if seen_fitness(other, head_src, target, cfg, tree) > seen_fitness(
-        head, head_src, target, cfg, tree
-    ):
-        return other
-    return head
+    best = max((head, other), key=lambda r: seen_fitness(r, head_src, target, cfg, tree))
+    if cfg.head_turns and source.colors is not None and target.colors is not None:
+        best = _turned(head_src, top, target.xyz[ht], best, cfg, gen, tree, target)
+    return best
+
+
+def _turned(
+    head_src: PointCloud,
+    top,
+    head_tgt_xyz: NDArray[np.float64],
+    best: RegistrationResult,
+    cfg: RegistrationConfig,
+    gen: np.random.Generator,
+    tree,
+    target: PointCloud,
+) -> RegistrationResult:
+    """``best``, or the fine stage's result from one of the head-turn starts whose seen
+    fitness is higher and whose fitness is at least ``TURN_FITNESS_SHARE`` of ``best``'s.
+
+    The starts (:func:`~facecloud.registration.starts.candidates`' turns: the source head's
+    turn axis on the target head's, turned by ``+-k restart_angle_deg``, ``k = 1 ..
+    restart_turns``) go straight to the fine stage (from ``max_correspondence_spacings``):
+    the coarse stage's wider reach slides a turned head back onto the cheek it settled on.
+    ``top``: the target's head and neck (PreparedTarget); ``head_tgt_xyz``: the target
+    head's points; ``tree``: a cKDTree of ``target.xyz``.
+    """
+    from facecloud.registration.icp import RunFailed
+    from facecloud.registration.stages import build_stages
+    from facecloud.registration.starts import candidates
+
+    stages = build_stages(head_src, head_src.xyz, top, cfg, gen)
+    turns = max(cfg.restart_turns, 1)
+    starts = candidates(
+        head_src.xyz, head_tgt_xyz, best.T_target_source, cfg.restart_angle_deg, turns
+    )
+    score = seen_fitness(best, head_src, target, cfg, tree)
+    for T0 in starts[4 : 4 + 2 * turns]:
+        try:
+            res = stages.refine(T0, best.restarts)
+        except RunFailed:
+            continue
+        if res.fitness < TURN_FITNESS_SHARE * best.fitness:
+            continue
+        seen = seen_fitness(res, head_src, target, cfg, tree)
+        if seen > score:
+            best, score = res, seen
+    return best
 
 
 def _torso(
