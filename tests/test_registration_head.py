@@ -93,7 +93,8 @@ def test_a_nod_with_the_shoulders_still():
 def test_a_half_turn_seen_from_the_front_with_head_turns():
     """3GXDQET turns ~46 deg (the colour face mesh's Kabsch fit) from front to 5QQ4PNS: the
     head's fit from its first two starts settles on the cheek (under 15 deg); with
-    ``head_turns`` a head-turn start finds the turn, which the target's sensor sees better."""
+    ``head_turns`` (the default) a head-turn start finds the turn, which the target's sensor
+    sees better; without colour the head-turn starts are not tried."""
     import dataclasses
 
     from facecloud.registration.result import seen_fitness
@@ -104,8 +105,9 @@ def test_a_half_turn_seen_from_the_front_with_head_turns():
         prepare(read(d / f"{c}_depth.png"), cfg, np.random.default_rng(0))[0]
         for c in ("front", "5QQ4PNS")
     )
-    plain = head_and_torso(a, b, cfg.registration, rng=0).head
-    turns = dataclasses.replace(cfg.registration, head_turns=True)
+    turns = cfg.registration
+    assert turns.head_turns  # the default
+    plain = head_and_torso(a, b, dataclasses.replace(turns, head_turns=False), rng=0).head
     motion = head_and_torso(a, b, turns, rng=0)
     assert rotation_angle_deg(plain.T_target_source) < 15.0
     assert 35.0 < rotation_angle_deg(motion.head.T_target_source) < 60.0

@@ -402,7 +402,7 @@ class RegistrationConfig:
         internal="starts",
     )
     head_turns: bool = setting(
-        False,
+        True,
         "head fit, colour on both scans: also refine the head-turn starts, keep the pose the target's sensor sees best",
         internal="starts",
     )
