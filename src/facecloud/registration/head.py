@@ -340,7 +340,7 @@ def _turned(
     """``best``, or the fine stage's result from one of the head-turn starts whose seen
     fitness is higher and whose fitness is at least ``TURN_FITNESS_SHARE`` of ``best``'s.
 
-    The starts (:func:`~facecloud.registration.starts.candidates`' turns: the source head's
+    The starts (:func:`~facecloud.registration.starts.turn_starts`: the source head's
     turn axis on the target head's, turned by ``+-k restart_angle_deg``, ``k = 1 ..
     restart_turns``) go straight to the fine stage (from ``max_correspondence_spacings``):
     the coarse stage's wider reach slides a turned head back onto the cheek it settled on.
@@ -349,15 +349,12 @@ def _turned(
     """
     from facecloud.registration.icp import RunFailed
     from facecloud.registration.stages import build_stages
-    from facecloud.registration.starts import candidates
+    from facecloud.registration.starts import turn_starts
 
     stages = build_stages(head_src, head_src.xyz, top, cfg, gen)
-    turns = max(cfg.restart_turns, 1)
-    starts = candidates(
-        head_src.xyz, head_tgt_xyz, best.T_target_source, cfg.restart_angle_deg, turns
-    )
+    starts = turn_starts(head_src.xyz, head_tgt_xyz, cfg.restart_angle_deg, cfg.restart_turns)
     score = seen_fitness(best, head_src, target, cfg, tree)
-    for T0 in starts[4 : 4 + 2 * turns]:
+    for T0 in starts:
         try:
             res = stages.refine(T0, best.restarts)
         except RunFailed:

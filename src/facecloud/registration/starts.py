@@ -222,6 +222,38 @@ def _better(a: RegistrationResult, b: RegistrationResult, cfg: RegistrationConfi
     return a.fitness > b.fitness
 
 
+def turn_starts(
+    src: NDArray[np.float64], tgt: NDArray[np.float64], angle_deg: float, turns: int = 1
+) -> list[NDArray[np.float64]]:
+    """Head-turn starts (4, 4): the source's turn axis (:func:`turn_axis`) onto the target's,
+    turned about it by ``+k * angle_deg`` then ``-k * angle_deg``, for ``k = 1 .. max(turns, 1)``.
+
+    Parameters
+    ----------
+    src, tgt : (n, 3), (m, 3) float64
+        The clouds' points, each in its own frame (cloud frame, y vertical).
+    angle_deg : float
+        The turn step, degrees.
+    turns : int
+        Turn steps each way (at least 1 is used).
+
+    Returns
+    -------
+    list of (4, 4) float64
+        ``2 max(turns, 1)`` rigid starts ``T_target_source``.
+    """
+    y_axis = np.eye(3)[1]
+    ps, pt = turn_axis(src), turn_axis(tgt)
+    out = []
+    for k in range(1, max(turns, 1) + 1):
+        for sign in (1, -1):
+            T = np.eye(4)
+            T[:3, :3] = Rotation.from_rotvec(sign * np.radians(k * angle_deg) * y_axis).as_matrix()
+            T[:3, 3] = pt - T[:3, :3] @ ps
+            out.append(T)
+    return out
+
+
 def candidates(
     src: NDArray[np.float64],
     tgt: NDArray[np.float64],
@@ -265,14 +297,8 @@ def candidates(
         T[:3, :3] = R
         T[:3, 3] = ct - R @ cs
         out.append(T)
-    x_axis, y_axis = np.eye(3)[:2]
-    ps, pt = turn_axis(src), turn_axis(tgt)
-    for k in range(1, max(turns, 1) + 1):
-        for sign in (1, -1):
-            T = np.eye(4)
-            T[:3, :3] = Rotation.from_rotvec(sign * np.radians(k * angle_deg) * y_axis).as_matrix()
-            T[:3, 3] = pt - T[:3, :3] @ ps
-            out.append(T)
+    out += turn_starts(src, tgt, angle_deg, turns)
+    x_axis = np.eye(3)[0]
     c = first[:3, :3] @ cs + first[:3, 3]
     for sign in (1, -1):
         dR = Rotation.from_rotvec(sign * np.radians(angle_deg) * x_axis).as_matrix()
