@@ -118,6 +118,27 @@ def test_a_half_turn_seen_from_the_front_with_head_turns():
     assert rotation_angle_deg(again.T_target_source) < 15.0  # eq. 1's starts only
 
 
+def test_a_head_that_fits_well_tries_no_head_turn_starts(monkeypatch):
+    """1NDPQ4Y front -> 0Z4ARAV (a few deg): the head's fit is well above
+    ``TURNS_BELOW_FITNESS``, so the six head-turn fine stages are not run."""
+    import facecloud.registration.head as head_module
+
+    d = need(DATA / "rap3df" / "subject_1NDPQ4Y")
+    cfg = Config()
+    a, b = (
+        prepare(read(d / f"{c}_depth.png"), cfg, np.random.default_rng(0))[0]
+        for c in ("front", "0Z4ARAV")
+    )
+    called = []
+    monkeypatch.setattr(head_module, "_turned", lambda *args: called.append(1) or args[3])
+    motion = head_and_torso(a, b, cfg.registration, rng=0)
+    assert motion.head.fitness >= head_module.TURNS_BELOW_FITNESS
+    assert not called
+    monkeypatch.setattr(head_module, "TURNS_BELOW_FITNESS", 1.01)  # every fit: tried
+    head_and_torso(a, b, cfg.registration, rng=0)
+    assert called
+
+
 def test_colour_distance_judges_the_session(rng):
     from facecloud.cloud import PointCloud
     from facecloud.config import RegistrationConfig

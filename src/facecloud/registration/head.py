@@ -9,7 +9,8 @@ were, and one rigid motion cannot fit both. :func:`head_and_torso` fits each its
   neck (weight above 0), first start its centroid on the target head's centroid; then
   again from the inverse of the target's head fitted onto the source's, and the pose with
   the higher :func:`~facecloud.registration.result.seen_fitness` is kept; with ``[registration]
-  head_turns`` and colour on both scans, the head-turn starts too (``_turned``: a face seen
+  head_turns``, colour on both scans and a fitness below ``TURNS_BELOW_FITNESS``, the
+  head-turn starts too (``_turned``: a face seen
   from the front settles on a head turned 45-60 deg's cheek from the first two). This is the
   face's global motion ``T_target_source``: the one the frames interpolate rigidly (eq. 1)
   and the one its reliability is judged on;
@@ -57,6 +58,10 @@ MIN_PART = 200
 """a head or torso of fewer points is not fitted on its own"""
 SAMPLE = 4000
 """about this many points (an even subsample) find the nose tip's row"""
+TURNS_BELOW_FITNESS = 0.7
+"""with ``head_turns``, the head-turn starts are tried only when the head's fit has a fitness
+below this: a face laid on a turned head's cheek fits 0.47-0.56 of the head's points (the ten
+RAP3DF people's tuning part), and above 0.6 the starts moved no pose by more than 0.3 deg"""
 TURN_FITNESS_SHARE = 0.9
 """with ``head_turns``, a head-turn start's pose is kept only with at least this share of the
 pose it replaces' fitness (a pose that hides the head from the target's sensor sees little)"""
@@ -322,7 +327,12 @@ def _head(
     except DegenerateError:
         return head
     best = max((head, other), key=lambda r: seen_fitness(r, head_src, target, cfg, tree))
-    if cfg.head_turns and source.colors is not None and target.colors is not None:
+    if (
+        cfg.head_turns
+        and source.colors is not None
+        and target.colors is not None
+        and best.fitness < TURNS_BELOW_FITNESS
+    ):
         best = _turned(head_src, top, target.xyz[ht], best, cfg, gen, tree, target)
     return best
 
