@@ -1,12 +1,14 @@
 """Stage 6: RBF interpolation of position, normal and colour (paper eq. 2 and eq. 3).
 
 :func:`rbf_weights` is eq. 3 with the Gaussian ``phi``, :func:`interpolate` is eq. 2 and
-:func:`interpolate_normals` eq. 2 on unit normals. The frames between two keyframes are
-made by :class:`facecloud.segment.Segment` from the increments these give.
+:func:`interpolate_normals` eq. 2 on unit normals; :class:`Increments` holds eq. 2's
+result for many points (start values and the increments to time 1), from which
+:class:`facecloud.segment.Segment` makes the frames between two keyframes.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -14,9 +16,38 @@ from numpy.typing import ArrayLike, NDArray
 
 from facecloud.errors import InputError
 
-__all__ = ["Weights", "interpolate", "interpolate_normals", "rbf_weights"]
+__all__ = ["Increments", "Weights", "interpolate", "interpolate_normals", "rbf_weights"]
 
 Weights = Literal["normalized", "printed"]
+
+
+@dataclass(frozen=True)
+class Increments:
+    """Eq. 2 for ``m`` points, evaluated once: their values at u = 0 and the increments to u = 1.
+
+    At local time ``u`` a point is ``xyz0 + u * d_xyz`` (eq. 2's ``P_i + t sum_j w_ij
+    (Q_ij - P_i)`` with the sum, the increment, computed once), its normal ``normals0 + u *
+    d_normals`` renormalised, its colour ``colors0 + u * d_colors``. All in one frame and unit.
+
+    Attributes
+    ----------
+    xyz0, d_xyz : (m, 3) float64
+        The points at u = 0 and their increments.
+    normals0, d_normals : (m, 3) float64
+        The unit normals at u = 0 and their increments.
+    colors0, d_colors : (m, 3) float64 or None
+        RGB in [0, 1] at u = 0 and the increments; None without colour.
+    weight : (m,) float64
+        Each point's confidence in [0, 1].
+    """
+
+    xyz0: NDArray[np.float64]
+    d_xyz: NDArray[np.float64]
+    normals0: NDArray[np.float64]
+    d_normals: NDArray[np.float64]
+    colors0: NDArray[np.float64] | None
+    d_colors: NDArray[np.float64] | None
+    weight: NDArray[np.float64]
 
 
 _ROWS = 1 << 16  # rows of the features' differences at a time

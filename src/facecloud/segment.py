@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from facecloud.cloud import PointCloud
 from facecloud.config import MorphConfig
 from facecloud.errors import InputError
+from facecloud.interpolation import Increments
 from facecloud.registration import interpolate_rigid
 
 if TYPE_CHECKING:
@@ -100,28 +101,23 @@ class Articulation:
 
 
 @dataclass(frozen=True)
-class Segment:
+class Segment(Increments):
     """Everything needed to make the frames between two keyframes (in the source's head frame).
 
     The frame at local time ``u`` is ``T(u) (xyz0 + u d_xyz)``. The first ``n_source``
     rows are the source points, the rest the target points that join the segment (those
     no source point covers, or with the cross-fade all of them).
 
+    The points, normals, colours and weights are :class:`~facecloud.interpolation.Increments`
+    of ``m`` points in the source's head frame (mm).
+
     Attributes
     ----------
-    xyz0, d_xyz : (m, 3) float64
-        The points at u=0 and their eq. 2 increments, in the source's head frame (mm).
-    normals0, d_normals : (m, 3) float64
-        The normals at u=0 and their increments (the frame renormalises them).
-    colors0, d_colors : (m, 3) float64 or None
-        The colours at u=0 (in [0, 1]) and their increments; None: no colour.
     T_target_source : (4, 4) float64
         The global motion (source's head frame -> target's frame); ``T(u)`` interpolates
         it from the identity.
     n_source : int
         How many of the first rows are source points.
-    weight : (m,) float64
-        Each point's confidence in [0, 1].
     opacity0, d_opacity : (m,) float64 or None
         The opacity at u=0 and its increment (a point fading in goes 0 -> 1, one fading
         out 1 -> 0); frames then carry an ``opacity`` attribute.
@@ -142,15 +138,8 @@ class Segment:
         ``T(u) (xyz0 + u d_xyz + offsets(u))`` (:class:`Articulation`; normals alike).
     """
 
-    xyz0: NDArray[np.float64]
-    d_xyz: NDArray[np.float64]
-    normals0: NDArray[np.float64]
-    d_normals: NDArray[np.float64]
-    colors0: NDArray[np.float64] | None
-    d_colors: NDArray[np.float64] | None
     T_target_source: NDArray[np.float64]
     n_source: int
-    weight: NDArray[np.float64]
     opacity0: NDArray[np.float64] | None = None
     d_opacity: NDArray[np.float64] | None = None
     radius: NDArray[np.float64] | None = None

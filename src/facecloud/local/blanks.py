@@ -24,6 +24,7 @@ from scipy.spatial import cKDTree
 
 from facecloud.cloud import PointCloud
 from facecloud.config import MatchConfig, MorphConfig
+from facecloud.interpolation import Increments
 from facecloud.local.context import Pair
 from facecloud.local.landing import LocalMap, TargetSearch, local_map, surface_behind
 
@@ -38,24 +39,15 @@ __all__ = [
 
 
 @dataclass(frozen=True)
-class TargetOnly:
+class TargetOnly(Increments):
     """Target points that join a segment, as eq. 2 increments from their start.
 
-    All in the source's head frame, the clouds' unit; the frame at ``u`` has
-    ``xyz0 + u * d_xyz`` (and likewise normals and colours).
+    :class:`~facecloud.interpolation.Increments` of ``e`` points, in the source's head
+    frame, the clouds' unit: ``xyz0`` where they are at u=0, ``xyz0 + d_xyz`` their own
+    place (u=1), and likewise their normals and colours.
 
     Attributes
     ----------
-    xyz0 : (e, 3) float64
-        Where the points are at u=0.
-    d_xyz : (e, 3) float64
-        Their increments: ``xyz0 + d_xyz`` is their own place (u=1).
-    normals0, d_normals : (e, 3) float64
-        Their normals at u=0 and the increments to their own.
-    colors0, d_colors : (e, 3) float64 or None
-        RGB in [0, 1] at u=0 and the increments; None without colour.
-    weight : (e,) float64
-        Confidence in [0, 1].
     index : (e,) intp
         The points' indices in the target.
     uncovered : (e,) bool
@@ -63,13 +55,6 @@ class TargetOnly:
         cross-fade the others swap with the source's points).
     """
 
-    xyz0: NDArray[np.float64]
-    d_xyz: NDArray[np.float64]
-    normals0: NDArray[np.float64]
-    d_normals: NDArray[np.float64]
-    colors0: NDArray[np.float64] | None
-    d_colors: NDArray[np.float64] | None
-    weight: NDArray[np.float64]
     index: NDArray[np.intp]
     uncovered: NDArray[np.bool_]
 
