@@ -70,11 +70,15 @@ def test_morph_says_what_it_wrote(tmp_path, small_pair):
     ), line
 
 
-def test_morph_bar_counts_frames_with_time_left(tmp_path, small_pair):
+def test_morph_bar_counts_frames_with_elapsed_time(tmp_path, small_pair):
+    """The frames bar on a terminal: done / total and the elapsed time. Whether a redraw
+    falls between two frames with an estimate depends on the machine's speed (40 frames of
+    this pair take 0.6 s), so the time left is checked on the bar itself, without timing:
+    ``test_cli_promises.test_the_bar_shows_time_left_only_with_an_estimate``."""
     code, seen = _on_a_terminal("morph", *small_pair, "--frames", "40", "--out", tmp_path / "f")
     assert code == 0, seen
     assert re.search(r"frames .*\b\d+/40\b", seen), seen  # frames done / total
-    assert "left" in seen and re.search(r"\d:\d\d:\d\d", seen)  # elapsed and time left
+    assert re.search(r"\d:\d\d:\d\d", seen), seen  # elapsed
     assert "wrote 40 frames" in seen
 
 
