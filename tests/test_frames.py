@@ -28,8 +28,9 @@ def test_every_keyframe_time_shows_that_keyframe(sequence):
     prepared = [p.cloud for p in prepare_keyframes(sequence, config, np.random.default_rng(0))]
     frames = morph(sequence, [0.0, 0.999, 1.0, 2.0], config, rng=0)
     # at t = 0 and t = 1 (segment 1's start) exactly the prepared keyframe's points are shown
-    np.testing.assert_array_equal(shown(frames[0]), prepared[0].xyz)
-    np.testing.assert_array_equal(shown(frames[2]), prepared[1].xyz)
+    # (to a rounding: a segment computed the other way round ends there, moved by T T^-1)
+    for frame, key in ((frames[0], prepared[0]), (frames[2], prepared[1])):
+        np.testing.assert_allclose(shown(frame), key.xyz, rtol=0, atol=1e-9)
     for frame, key in ((frames[1], prepared[1]), (frames[3], prepared[2])):
         # arriving at a keyframe: every shown point lies on that keyframe's surface...
         d, _ = cKDTree(key.xyz).query(shown(frame))
@@ -111,3 +112,77 @@ def test_crossfade_swaps_every_place_once_and_both_ways_alike(sequence):
     spacing = median_spacing(shown(h_ab))
     d = cKDTree(shown(h_ba)).query(shown(h_ab))[0].mean()
     assert d < 0.16 * spacing
+
+
+def _random_segment(rng, n=40, e=30, articulated=True):
+    """A segment of random increments: n source rows, e target rows, fades and a torso."""
+    from scipy.spatial.transform import Rotation
+
+    from facecloud.segment import Articulation, Segment
+
+    m = n + e
+    T, D = np.eye(4), np.eye(4)
+    T[:3, :3], T[:3, 3] = Rotation.from_rotvec([0.1, -0.3, 0.2]).as_matrix(), [5.0, -2.0, 30.0]
+    D[:3, :3], D[:3, 3] = Rotation.from_rotvec([0.0, 0.15, -0.05]).as_matrix(), [1.0, 3.0, -2.0]
+    nrm = rng.normal(size=(m, 3))
+    return Segment(
+        xyz0=rng.normal(size=(m, 3)) * 40,
+        d_xyz=rng.normal(size=(m, 3)) * 3,
+        normals0=nrm / np.linalg.norm(nrm, axis=1, keepdims=True),
+        d_normals=rng.normal(size=(m, 3)) * 0.1,
+        colors0=rng.uniform(size=(m, 3)),
+        d_colors=rng.normal(size=(m, 3)) * 0.2,
+        weight=rng.uniform(size=m),
+        T_target_source=T,
+        n_source=n,
+        opacity0=np.r_[np.full(n, 1.5), np.full(e, -0.5)],
+        d_opacity=np.r_[np.full(n, -2.0), np.full(e, 2.0)],
+        radius=rng.uniform(1.0, 2.0, size=m),
+        shown0=np.r_[np.full(n, 1.5), np.full(e, -0.5)],
+        d_shown=np.r_[np.full(n, -2.0), np.full(e, 2.0)],
+        articulation=Articulation(D, rng.uniform(size=m)) if articulated else None,
+    )
+
+
+@pytest.mark.parametrize("articulated", [False, True])
+def test_a_reversed_segment_runs_the_same_frames_backward(articulated):
+    seg = _random_segment(np.random.default_rng(3), articulated=articulated)
+    rev = seg.reversed()
+    n, m = seg.n_source, len(seg.xyz0)
+    order = np.r_[n:m, 0:n]
+    assert rev.n_source == m - n
+    np.testing.assert_allclose(rev.T_target_source @ seg.T_target_source, np.eye(4), atol=1e-12)
+    for u in (0.0, 0.2, 0.5, 0.73, 1.0):
+        a, b = rev.frame(u), seg.frame(1.0 - u)
+        np.testing.assert_allclose(a.xyz, b.xyz[order], atol=1e-9)
+        np.testing.assert_allclose(a.normals, b.normals[order], atol=1e-12)
+        np.testing.assert_allclose(a.colors, b.colors[order], atol=1e-12)
+        np.testing.assert_allclose(
+            a.attributes["opacity"], b.attributes["opacity"][order], atol=1e-6
+        )
+        if u != 0.5:
+            np.testing.assert_allclose(rev.shown(u), seg.shown(1.0 - u)[order], atol=1e-6)
+    twice = rev.reversed()  # and back: the segment itself
+    for u in (0.0, 0.4, 1.0):
+        np.testing.assert_allclose(twice.frame(u).xyz, seg.frame(u).xyz, atol=1e-9)
+
+
+def test_b_to_a_is_a_to_b_run_backward(sequence):
+    """With the cross-fade one motion serves both directions: every frame of B -> A is the
+    frame of A -> B at 1 - t (the same points, the same files)."""
+    config = Config()
+    a, b = sequence[:2]
+    ts = [0.0, 0.3, 0.5, 1.0]
+    ab = animate([a, b], config, rng=0)
+    ba = animate([b, a], config, rng=0)
+    for t in ts:
+        one, other = ba.frame(t), ab.frame(1.0 - t)
+        order = np.lexsort(one.xyz.T)
+        back = np.lexsort(other.xyz.T)
+        np.testing.assert_allclose(one.xyz[order], other.xyz[back], atol=1e-6)
+        np.testing.assert_allclose(one.colors[order], other.colors[back], atol=1e-9)
+        if t != 0.5:
+            f, g = ba.frame_file(t), ab.frame_file(1.0 - t)
+            assert len(f) == len(g)
+            d, _ = cKDTree(g.xyz).query(f.xyz)
+            assert d.max() < 1e-6

@@ -49,7 +49,11 @@ def segment(
     there by ``T_target_source``'s inverse: :meth:`Pair.in_head_frame
     <facecloud.local.context.Pair.in_head_frame>`).
 
-    With the cross-fade (``[morph] crossfade``) the motion is estimated both
+    With the cross-fade (``[morph] crossfade``) the pair is computed in one order
+    whichever way it is asked for (the keyframe with more points as the source, a tie
+    to the first by :func:`~facecloud.local.crossfade.digest`) and the other order is
+    that segment reversed (:meth:`~facecloud.segment.Segment.reversed`): B -> A is
+    A -> B run backward, frame for frame (beyond the paper). The motion is estimated both
     ways (:func:`facecloud.local.motion.both_ways`): the source's points move
     along the forward motion, every target point backward along its own
     (:func:`facecloud.local.blanks.backward`; those the source's surface hides,
@@ -95,6 +99,18 @@ def segment(
     mc = config.morph
     digests = digest(source.cloud), digest(target.cloud)
     same = digests[0] == digests[1]  # a scan morphed with itself
+    if mc.crossfade and _second(source, target, digests):  # one motion for both directions
+        back = segment(
+            target,
+            source,
+            config,
+            None if T_target_source is None else np.linalg.inv(T_target_source),
+            rng,
+            None if landmarks is None else (landmarks[1], landmarks[0]),
+            force=force,
+            what=what,
+        )
+        return back.reversed()
     neighbours = source.neighbours, target.neighbours
     motion = None
     if T_target_source is None:
@@ -129,16 +145,22 @@ def segment(
         vanish = pool.submit(vanishing, landed, pair.target.cloud, spacing, mc, tgt_tree)
         if mc.crossfade:
             radius = pool.submit(_radii, source, target, extra)
-            forward = digests[0] <= digests[1]
-            swap = crossfade_swap(
-                src, target.cloud, T, landed, extra, spacing, mc.blank_spacings, forward
-            )
+            swap = crossfade_swap(src, landed, extra, spacing, mc.blank_spacings)
         seg = Segment.join(src, fwd, extra, T, vanish.result(), swap, mc)
         if motion is not None and motion.articulated:
             seg = replace(seg, articulation=_articulation(motion, extra))
         if not mc.crossfade:
             return seg
         return replace(seg, radius=radius.result())
+
+
+def _second(source: Prepared, target: Prepared, digests: tuple[bytes, bytes]) -> bool:
+    """Whether :func:`segment` computes the pair the other way round: the keyframe with
+    more points is the source, a tie goes to the first by digest. The count decides where
+    it can, so that a scan whose coordinates changed by a rounding (mm to m and back)
+    keeps its role."""
+    n_source, n_target = len(source.cloud), len(target.cloud)
+    return n_target > n_source or (n_target == n_source and digests[1] < digests[0])
 
 
 def _articulation(motion: HeadAndTorso, extra) -> Articulation:

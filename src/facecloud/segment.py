@@ -130,9 +130,10 @@ class Segment(Increments):
         The same kind of ramps for a frame *file* (:meth:`shown`), where each place holds
         one scan at a time: with the cross-fade a swapping point swaps at once (over
         :data:`FILE_SWAP`) at its swap time ``sigma`` (not over ``dissolve_time`` at
-        ``sigma +- overlap``), and a source point with no one to swap with fades out over
-        the last ``dissolve_time`` when the target's points swap in (so that the file at
-        u = 1 holds the target's points alone); otherwise the opacity ramps themselves.
+        ``sigma +- overlap``); a source point with no one to swap with fades out over
+        the last ``dissolve_time`` when the target's points swap in, in the frames and
+        the files (so that both at u = 1 hold the target's points alone); without the
+        cross-fade the opacity ramps themselves.
     articulation : Articulation or None
         A torso moving apart from the head; the frame at ``u`` is then
         ``T(u) (xyz0 + u d_xyz + offsets(u))`` (:class:`Articulation`; normals alike).
@@ -177,9 +178,9 @@ class Segment(Increments):
         ``2 overlap + dissolve_time < 1``. The frame files' ramps (``shown0``,
         ``d_shown``): a source point that swaps goes, an extra point comes, at once at
         ``sigma`` (over :data:`FILE_SWAP`), so that where both scans are shown at once
-        the file holds the one the swap has reached; when some
-        source points swap, those with no one to swap with (that do not vanish)
-        fade out over the last ``dissolve_time``: the file at u = 0 holds exactly
+        the file holds the one the swap has reached. When some source points swap,
+        those with no one to swap with (that do not vanish) fade out over the last
+        ``dissolve_time``, in both ramps: the frame and the file at u = 0 hold exactly
         the source's points, at u = 1 exactly the target's.
 
         Parameters
@@ -265,7 +266,8 @@ class Segment(Increments):
                 shown0[out], d_shown[out] = 0.5 + sig[out] / FILE_SWAP, -1.0 / FILE_SWAP
                 shown0[into], d_shown[into] = 0.5 - sig[into] / FILE_SWAP, 1.0 / FILE_SWAP
                 alone = np.concatenate([~gone & ~np.isfinite(swap[0]), np.zeros(e, bool)])
-                if out.any():
+                if out.any():  # frames and files at u = 1: the target's points alone
+                    opacity0[alone], d_opacity[alone] = 1.0 / dt, -1.0 / dt
                     shown0[alone], d_shown[alone] = 1.0 / dt, -1.0 / dt
         return cls(
             xyz0=xyz0,
@@ -281,6 +283,62 @@ class Segment(Increments):
             d_opacity=d_opacity,
             shown0=shown0,
             d_shown=d_shown,
+        )
+
+    def reversed(self) -> Segment:
+        """The same segment run backward: the target's points first, in the target's frame.
+
+        ``r.frame(u)`` is ``self.frame(1 - u)`` (positions, normals, colours, opacity; the
+        rows reordered: ``self``'s target rows first) and ``r.shown(u)`` is
+        ``self.shown(1 - u)`` (except at ``u = 0.5`` exactly, where either scan's points
+        take a place first). Exact because ``T(u)`` is the screw motion
+        (:func:`facecloud.registration.interpolate_rigid`): ``T^-u = T^(1-u) T^-1``.
+        The torso's relative motion becomes ``T D^-1 T^-1`` (:class:`Articulation`).
+
+        Returns
+        -------
+        Segment
+            ``m`` rows in ``self``'s target's frame (``T_target_source`` its inverse),
+            ``n_source`` the number of ``self``'s target rows.
+        """
+        n, m = self.n_source, len(self.xyz0)
+        order = np.r_[n:m, 0:n]
+        T = np.asarray(self.T_target_source, dtype=np.float64)
+        R, t = T[:3, :3], T[:3, 3]
+
+        def back(start, inc, R=None, t=0.0):  # start and increment of the reversed rows
+            if start is None:
+                return None, None
+            end, inc = start + inc, -inc
+            if R is not None:
+                end, inc = end @ R.T + t, inc @ R.T
+            return end[order], inc[order]
+
+        xyz0, d_xyz = back(self.xyz0, self.d_xyz, R, t)
+        nrm0, d_nrm = back(self.normals0, self.d_normals, R)
+        col0, d_col = back(self.colors0, self.d_colors)
+        opacity0, d_opacity = back(self.opacity0, self.d_opacity)
+        shown0, d_shown = back(self.shown0, self.d_shown)
+        articulation = None
+        if self.articulation is not None:
+            D = T @ np.linalg.inv(self.articulation.D) @ np.linalg.inv(T)
+            articulation = Articulation(D, np.asarray(self.articulation.torso)[order])
+        return Segment(
+            xyz0=xyz0,
+            d_xyz=d_xyz,
+            normals0=nrm0,
+            d_normals=d_nrm,
+            colors0=col0,
+            d_colors=d_col,
+            weight=np.asarray(self.weight)[order],
+            T_target_source=np.linalg.inv(T),
+            n_source=m - n,
+            opacity0=opacity0,
+            d_opacity=d_opacity,
+            radius=None if self.radius is None else np.asarray(self.radius)[order],
+            shown0=shown0,
+            d_shown=d_shown,
+            articulation=articulation,
         )
 
     def shown(self, u: float) -> NDArray[np.float32] | None:

@@ -3,10 +3,11 @@
 With ``[morph] crossfade`` a segment holds both scans' points, each moving along its own
 motion (:func:`facecloud.local.motion.both_ways`, :func:`facecloud.local.blanks.backward`),
 and they swap place by place: :func:`swap` gives every point its swap time from one
-smooth field (:func:`swap_field`, value noise of :func:`swap_times`), in the frame of the
-keyframe whose points come first by :func:`digest`, so that B -> A swaps each place at
-``1 -`` the time A -> B does; :meth:`facecloud.segment.Segment.join` turns the times
-into opacity ramps.
+smooth field (:func:`swap_field`, value noise of :func:`swap_times`) in the source's
+frame; :meth:`facecloud.segment.Segment.join` turns the times into opacity ramps. A pair
+is computed in one order and the other direction is that segment reversed
+(:func:`facecloud.pair.segment`), so B -> A swaps each place at ``1 -`` the time A -> B
+does.
 """
 
 from __future__ import annotations
@@ -101,24 +102,21 @@ def digest(cloud: PointCloud) -> bytes:
     return hashlib.blake2b(np.ascontiguousarray(cloud.xyz).tobytes(), digest_size=16).digest()
 
 
-def swap(source, target, T, landed, extra, spacing, blank_spacings, forward):
+def swap(source, landed, extra, spacing, blank_spacings):
     """The cross-fade's swap times of the source points and of ``extra``'s.
 
     One smooth field (:func:`swap_field`, lattice :data:`SWAP_CELL_SPACINGS` spacings)
-    in the frame of the keyframe whose points come first by :func:`digest`, so that
-    B -> A swaps each place at ``1 -`` the time A -> B does
-    (:meth:`facecloud.segment.Segment.join` turns the times into opacity ramps). A
-    source point with no joined, covered target point within ``blank_spacings`` of
-    its landing has no one to swap with: NaN, it stays.
+    in the source's frame, at the source points and at ``extra``'s starts
+    (:meth:`facecloud.segment.Segment.join` turns the times into opacity ramps). The
+    other direction of a pair is this one reversed (:func:`facecloud.pair.segment`), so
+    B -> A swaps each place at ``1 -`` the time A -> B does. A source point with no
+    joined, covered target point within ``blank_spacings`` of its landing has no one
+    to swap with: NaN, it stays.
 
     Parameters
     ----------
     source : PointCloud
         The source (n points), in the source's head frame.
-    target : PointCloud
-        The target (m points), in its own frame.
-    T : (4, 4) float64
-        ``T_target_source``: the source's head frame -> the target's frame.
     landed : (n, 3) float64
         Where the source's points land at t=1, in the source's head frame.
     extra : TargetOnly or None
@@ -128,8 +126,6 @@ def swap(source, target, T, landed, extra, spacing, blank_spacings, forward):
         The target's median spacing.
     blank_spacings : float
         How near a joined point must be to a landing to swap with it, in spacings.
-    forward : bool
-        The source's points come first by :func:`digest` (the field in its frame).
 
     Returns
     -------
@@ -142,12 +138,7 @@ def swap(source, target, T, landed, extra, spacing, blank_spacings, forward):
     cell = SWAP_CELL_SPACINGS * spacing
     if extra is None:
         return np.full(len(source), np.nan), np.zeros(0)
-    if forward:  # the source's frame; time runs forward
-        t_src, t_extra = swap_field(source.xyz, cell), swap_field(extra.xyz0, cell)
-    else:
-        at_src = landed @ T[:3, :3].T + T[:3, 3]  # where the source points land, target's frame
-        t_src = 1.0 - swap_field(at_src, cell)
-        t_extra = 1.0 - swap_field(target.xyz[extra.index], cell)
+    t_src, t_extra = swap_field(source.xyz, cell), swap_field(extra.xyz0, cell)
     covered = ~extra.uncovered
     if covered.any():
         d, _ = cKDTree((extra.xyz0 + extra.d_xyz)[covered]).query(landed, k=1, workers=-1)
