@@ -68,7 +68,10 @@ opacity >= 0.5):
   A -> B and the frame at t = 1 of B -> A, which both show keyframe A (A's own points;
   with ``[morph] crossfade = false``, B's points landed on A plus A's target-only
   points): what the metric gives for two faithful frames of one surface (0 when both
-  hold the same points).
+  hold the same points). With the cross-fade (the default) B -> A is A -> B reversed
+  (:meth:`facecloud.segment.Segment.reversed`): every one of these is then 0 to rounding,
+  a check that the reversal holds; with ``[morph] crossfade = false`` they compare two
+  motions estimated apart.
 
 Targets (the issues): stray <= 0.1 % on every pair, jump <= 0.6 s, identity <= 0.02 s
 (colour: unchanged, shown as <= 0.5 levels), speckle <= 2x the scans', symmetry <= 0.5 s
