@@ -59,6 +59,15 @@ opacity >= 0.5):
   have 0-0.6 per mille, ~0-35 pixels; without a floor the ratio of a frame with a
   dozen stray pixels over a scan with none is infinite. With it, "2x" means at most
   1 per mille where the scans are clean.)
+* the two scans at half-way (#23): in the frame at t = 0.5 (every row), the source's points
+  moved forward half-way and the target's moved backward half-way, where both show the face
+  (a point's nearest of the other scan within ``AGREE_SPACINGS`` = 3 s): their symmetric
+  mean distance (s) and colour difference (levels), and the share of points so paired.
+  One face from both scans gives the sampling's distance and the captures' own colour
+  difference; a mouth that cross-fades (an open smile on a closed one) gives more of both.
+  The same over the mouth and the eyes alone (the source's and the target's points within
+  0.75 of a feature's width of its centre, from MediaPipe's face mesh on each scan's colour,
+  whatever the config: :func:`features`; skipped without the landmarks extra).
 * symmetry (#12): the frame at t = 0.5 of A -> B and that of B -> A. Distance: the mean of
   the two directed mean nearest-neighbour distances, in the pair's mean s; colour: the
   same over |RGB difference to the nearest point| (mean of the three channels, levels of
@@ -112,7 +121,7 @@ from facecloud.cloud import PointCloud
 from facecloud.config import Config, load_config
 from facecloud.errors import AlignmentError
 from facecloud.io import read
-from facecloud.pipeline import frame_times, morph, prepare
+from facecloud.pipeline import animate, frame_times, morph, prepare
 from facecloud.render import fit_camera, render
 
 
@@ -139,6 +148,8 @@ SPECKLE_ALPHA = 0.75
 SPECKLE_ERODE = 2
 SPECKLE_WIDTH = 1.5  # raw spacings: wider blobs are gaps, not speckle
 SPECKLE_FLOOR = 0.5  # per mille: about the worst scan render's own
+AGREE_SPACINGS = 3.0  # two_scans: a point's partner of the other scan lies within this
+FEATURE_CACHE: dict = {}  # keyframe name -> its colour landmarks (features)
 TARGETS = {
     "stray%": 0.1,
     "jump": 0.6,
@@ -415,8 +426,9 @@ def run_direction(
 ) -> tuple[dict, tuple[PointCloud, PointCloud, PointCloud]]:
     """A -> B at t = 0, 0.5, 1: strays and coverage at both ends, speckle; the three frames."""
     t0 = time.perf_counter()
-    f0, half, f1 = morph([a.cloud, b.cloud], [0.0, 0.5, 1.0], CONFIG, rng=args.seed)
-    row = {"time_s": time.perf_counter() - t0}
+    animation = animate([a.cloud, b.cloud], CONFIG, rng=args.seed)
+    f0, half, f1 = (animation.frame(t) for t in (0.0, 0.5, 1.0))
+    row = {"time_s": time.perf_counter() - t0, "n_source": animation.segments[0].n_source}
     row["t0"] = at_keyframe(f0, a, prepared)
     row["t1"] = at_keyframe(f1, b, prepared)
     if renders is not None:
@@ -448,6 +460,74 @@ def symmetry(fwd: PointCloud, bwd: PointCloud, spacing: float) -> dict:
     }
 
 
+def two_scans(
+    half: PointCloud, n_source: int, spacing: float, masks: tuple[np.ndarray, np.ndarray] | None
+) -> dict:
+    """The two scans' points in one half-way frame (every row, shown or not): the source's
+    moved forward half-way, the target's backward. Where both show the face (a point's
+    nearest of the other scan within ``AGREE_SPACINGS``), the symmetric mean distance
+    (in ``spacing``) and colour difference (levels) between them, and the share of points
+    that have a partner: one face from both scans, or two (a mouth that cross-fades).
+    ``masks``: (source rows, target rows) of the mouth and eyes (:func:`features`): the
+    same over those rows (partners from every row) as ``feat``, ``feat_colour``."""
+    xyz, col = half.xyz, half.colors
+    parts = (np.arange(n_source), np.arange(n_source, len(half)))
+    out = {}
+    for key, keep in (("two", None), ("feat", masks)):
+        if key == "feat" and masks is None:
+            out |= {"feat": float("nan"), "feat_colour": float("nan")}
+            continue
+        dist, colour, paired = [], [], []
+        for side, (mine, other) in enumerate((parts, parts[::-1])):
+            if keep is not None:
+                mine = mine[keep[side]]
+            d, j = cKDTree(xyz[other]).query(xyz[mine], workers=-1)
+            near = d <= AGREE_SPACINGS * spacing
+            paired.append(float(np.mean(near)))
+            dist.append(float(np.mean(d[near])) / spacing)
+            if col is not None:
+                diff = np.abs(col[mine][near] - col[other][j[near]]).mean(axis=1) * 255.0
+                colour.append(float(np.mean(diff)))
+        out[key] = float(np.mean(dist))
+        out[f"{key}_colour"] = float(np.mean(colour)) if colour else float("nan")
+        if key == "two":
+            out["two_paired"] = float(np.mean(paired))
+    return out
+
+
+FEATURES = {
+    "mouth": ("mouth_left", "mouth_right", "lip_upper_inner", "lip_lower_inner"),
+    "eye right": ("eye_right_outer", "eye_right_inner"),
+    "eye left": ("eye_left_inner", "eye_left_outer"),
+}
+
+
+def features(key: Keyframe, xyz: np.ndarray, cache: dict) -> np.ndarray | None:
+    """(n,) bool: the points ``xyz`` (the keyframe's prepared points, its frame) within
+    0.75 of a feature's width of its centre, for the mouth and the eyes (FEATURES), from
+    MediaPipe's face mesh on the keyframe's colour (whatever the config; the landmarks
+    extra); None without a face found."""
+    from facecloud.config import LandmarkConfig
+    from facecloud.local.colour import available, detect_colour_landmarks
+
+    if key.name not in cache:
+        marks = None
+        if available() and key.cloud.colors is not None:
+            marks = detect_colour_landmarks(key.cloud, LandmarkConfig(colour="on"))
+        cache[key.name] = marks
+    marks = cache[key.name]
+    if marks is None:
+        return None
+    keep = np.zeros(len(xyz), bool)
+    for names in FEATURES.values():
+        if not all(n in marks for n in names[:2]):
+            continue
+        pts = np.array([marks[n] for n in names if n in marks])
+        width = np.linalg.norm(np.asarray(marks[names[0]]) - np.asarray(marks[names[1]]))
+        keep |= np.linalg.norm(xyz - pts.mean(axis=0), axis=1) <= 0.75 * width
+    return keep if keep.any() else None
+
+
 def run_pair(a: Keyframe, b: Keyframe, args, prepared, renders) -> dict:
     row = {"pair": f"{a.name}->{b.name.split()[-1]}", "spacing_a": a.spacing}
     row["spacing_b"] = b.spacing
@@ -456,6 +536,10 @@ def run_pair(a: Keyframe, b: Keyframe, args, prepared, renders) -> dict:
     row["bwd"], ba = run_direction(b, a, args, prepared, renders)
     if "symmetry" not in args.skip:
         row |= symmetry(ab[1], ba[1], 0.5 * (a.spacing + b.spacing))
+        n = row["fwd"]["n_source"]
+        masks = features(a, ab[0].xyz[:n], FEATURE_CACHE), features(b, ab[2].xyz[n:], FEATURE_CACHE)
+        masks = None if masks[0] is None or masks[1] is None else masks
+        row |= two_scans(ab[1], n, 0.5 * (a.spacing + b.spacing), masks)
         # the metric's floor: A -> B at t=0 and B -> A at t=1 both show keyframe A
         floor, floor_colour = nn_both(ab[0], ba[2])
         row |= {"sym_floor": floor / a.spacing, "sym_floor_colour": floor_colour}
@@ -686,15 +770,19 @@ def print_pairs(rows: list[dict]) -> None:
         print("\n## Half-way frames of A->B and B->A (#12)\n")
         print(
             "| pair | s mm a/b | distance (s) | colour (levels) | after rigid snap (s) | snap (deg) "
-            "| floor: keyframe A both ways (s) | floor colour (levels) |"
+            "| floor: keyframe A both ways (s) | floor colour (levels) "
+            "| two scans: distance (s) | colour (levels) | paired | mouth, eyes: distance (s) "
+            "| colour (levels) |"
         )
-        print("|---|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for r in rows:
             if "sym" in r:
                 print(
                     f"| {r['pair']} | {r['spacing_a']:.2f}/{r['spacing_b']:.2f} | {r['sym']:.2f} "
                     f"| {fmt(r['sym_colour'], 1)} | {r['sym_rigid']:.2f} | {r['snap_deg']:.2f} "
-                    f"| {r['sym_floor']:.2f} | {fmt(r['sym_floor_colour'], 1)} |"
+                    f"| {r['sym_floor']:.2f} | {fmt(r['sym_floor_colour'], 1)} "
+                    f"| {r['two']:.2f} | {fmt(r['two_colour'], 1)} | {r['two_paired']:.2f} "
+                    f"| {fmt(r['feat'])} | {fmt(r['feat_colour'], 1)} |"
                 )
 
 
@@ -765,6 +853,12 @@ def summary(pairs: list[dict], seqs: list[dict], ident: list[dict]) -> dict:
             add(g, "symmetry after rigid snap (s)", r["sym_rigid"])
             add(g, "symmetry floor: keyframe A both ways (s)", r["sym_floor"])
             add(g, "symmetry floor colour (levels)", r["sym_floor_colour"])
+            add(g, "half-way, the two scans: distance (s)", r["two"])
+            add(g, "half-way, the two scans: colour (levels)", r["two_colour"])
+            add(g, "half-way, the two scans: share paired", r["two_paired"])
+            if np.isfinite(r["feat"]):
+                add(g, "half-way, the two scans, mouth and eyes: distance (s)", r["feat"])
+                add(g, "half-way, the two scans, mouth and eyes: colour (levels)", r["feat_colour"])
     for r in seqs:
         g = group(r["sequence"])
         K = sum(1 for k in r if k.startswith("t") and k[1:].isdigit())
@@ -791,7 +885,7 @@ def summary(pairs: list[dict], seqs: list[dict], ident: list[dict]) -> dict:
         "symmetry (s)": TARGETS["sym"],
         "symmetry colour (levels)": TARGETS["sym_colour"],
     }
-    worst_is_min = {"cov% (keyframe times)"}
+    worst_is_min = {"cov% (keyframe times)", "half-way, the two scans: share paired"}
     out = {}
     for g, d in vals.items():
         for key, v in d.items():
