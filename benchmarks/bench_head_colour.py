@@ -5,8 +5,10 @@ For every same-face pair ``front <-> capture`` of the ten shared RAP3DF people, 
 
 * the head fit: :func:`facecloud.pipeline.global_motion` (``head_and_torso``) on the pair as
   ``facecloud morph A B`` prepares it (:func:`facecloud.pipeline.prepare_keyframes` with
-  ``--seed``; with the default ``[landmarks] colour = "off"`` no landmark start), ``force=True``
-  so that an unreliable fit is measured too;
+  ``--seed``), ``force=True`` so that an unreliable fit is measured too. With the default
+  ``[landmarks] colour = "auto"`` and the extra installed the fit starts from the same face
+  mesh the reference is made of; ``--set landmarks.colour=off`` measures the shape-only fit
+  (what BENCHMARK.md reports: an independent check);
 * the reference: a rigid Kabsch fit (trimmed, :func:`facecloud.registration.starts.landmark_start`)
   of the MediaPipe face-mesh points lifted to 3D on both scans
   (:mod:`facecloud.local.colour`, detected on the scans as read whatever the config says)
@@ -18,7 +20,7 @@ For every same-face pair ``front <-> capture`` of the ten shared RAP3DF people, 
   how far the two motions put the source's landmark centroid apart (mm).
 
 Summaries per part: median and worst ``err``, and how many directions are off by more than
-10 deg. ``--set registration.KEY=VALUE`` (repeatable) changes a setting; ``--json PATH``
+10 deg. ``--set SECTION.KEY=VALUE`` (repeatable) changes a setting; ``--json PATH``
 writes the rows.
 
 Usage::
@@ -187,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--captures", nargs="*", default=[], help="only these captures (with front)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--set", action="append", default=[], help="registration.KEY=VALUE")
+    ap.add_argument("--set", action="append", default=[], help="SECTION.KEY=VALUE, e.g. landmarks.colour=off")
     ap.add_argument("--json", type=Path, help="write the rows here")
     args = ap.parse_args(argv)
     rows = run(args)

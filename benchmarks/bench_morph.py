@@ -275,7 +275,7 @@ def evaluate(
             Tm = T
             if extra in ("colour", "colour-nodense"):  # landmarks from colour, as morph finds them
                 cfg.match.partition = config.match.partition
-                cfg.landmarks.colour = "auto"  # the default is "off"
+                cfg.landmarks.colour = "auto"  # as the default, whatever --config says
                 cfg.landmarks.colour_dense = extra == "colour"
                 marks = (colour_landmarks(src_raw, cfg), colour_landmarks(tgt_raw, cfg))
                 if marks[0] is None or marks[1] is None:

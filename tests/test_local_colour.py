@@ -116,10 +116,11 @@ def test_mediapipe_finds_the_synthetic_face():
     errors = [np.linalg.norm(found[k] - truth.source_landmarks[k]) for k in LANDMARKS if k in found]
     assert len(errors) >= 7 and np.mean(errors) < 5.0
     cfg = Config()
-    assert prepare_keyframe(src, cfg, np.random.default_rng(0)).landmarks is None  # default off
-    cfg.landmarks.colour = "auto"
+    assert cfg.landmarks.colour == "auto"  # the default: used where the extra is installed
     p = prepare_keyframe(src, cfg, np.random.default_rng(0))
     assert isinstance(p.landmarks, ColourLandmarks) and len(p.landmarks) == len(found)
+    cfg.landmarks.colour = "off"
+    assert prepare_keyframe(src, cfg, np.random.default_rng(0)).landmarks is None
 
 
 def test_pair_gate_drops_a_misplaced_point():

@@ -572,8 +572,8 @@ class LandmarkConfig:
     """
 
     colour: Literal["auto", "on", "off"] = setting(
-        "off",
-        "landmarks from a colour scan's face (MediaPipe, extra [landmarks]): 'auto', 'on' (required) or 'off'",
+        "auto",
+        "landmarks from a colour scan's face (MediaPipe, extra [landmarks]): 'auto' (if installed), 'on' or 'off'",
     )
     colour_dense: bool = setting(
         True,

@@ -47,7 +47,7 @@ class Prepared:
     landmarks : ColourLandmarks or None
         The landmarks found in the input's colour
         (:class:`~facecloud.local.colour.ColourLandmarks`, the input's frame), or None
-        (no colour, ``[landmarks] colour = "off"``, no extra, no face).
+        (no colour, ``[landmarks] colour = "off"``, no extra with ``"auto"``, no face).
     """
 
     cloud: PointCloud
