@@ -189,7 +189,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--captures", nargs="*", default=[], help="only these captures (with front)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--set", action="append", default=[], help="SECTION.KEY=VALUE, e.g. landmarks.colour=off")
+    ap.add_argument(
+        "--set", action="append", default=[], help="SECTION.KEY=VALUE, e.g. landmarks.colour=off"
+    )
     ap.add_argument("--json", type=Path, help="write the rows here")
     args = ap.parse_args(argv)
     rows = run(args)

@@ -145,3 +145,21 @@ def test_native_stderr_is_muted_for_the_block_and_restored(capfd):
         os.write(2, b"from C++\n")
     os.write(2, b"after\n")
     assert capfd.readouterr().err == "before\nafter\n"
+
+
+def test_the_relief_search_median_is_nanmedian():
+    """``_row_median`` (one sort, NaN last) gives ``np.nanmedian``'s values, nan where a row
+    has no finite value."""
+    import warnings
+
+    rng = np.random.default_rng(0)
+    for trial in range(100):
+        a = rng.normal(size=(rng.integers(1, 30), rng.integers(1, 40)))
+        a[rng.uniform(size=a.shape) < rng.uniform()] = np.nan
+        if trial % 7 == 0:
+            a[0] = np.nan
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # all-nan rows
+            ref = np.nanmedian(a, axis=-1, keepdims=True)
+        got = colour._row_median(a, np.isfinite(a).sum(axis=-1))
+        np.testing.assert_array_equal(got, ref)

@@ -417,8 +417,8 @@ def _relief_corr(depth, r0, c0, relief, shifts) -> NDArray[np.float64]:
     v = np.isfinite(z)
     n = v.sum(axis=-1)
     with np.errstate(all="ignore"):
-        med = np.nanmedian(z, axis=-1, keepdims=True)
-        mad = 1.4826 * np.nanmedian(np.abs(z - med), axis=-1, keepdims=True)
+        med = _row_median(z, n)
+        mad = 1.4826 * _row_median(np.abs(z - med), n)
         y = np.where(v, np.clip(z, med - 3 * mad, med + 3 * mad), 0.0)
         x = np.where(v, relief, 0.0)
         cnt = np.maximum(n, 1)[:, None]
@@ -426,6 +426,15 @@ def _relief_corr(depth, r0, c0, relief, shifts) -> NDArray[np.float64]:
         ym = np.where(v, y - y.sum(-1, keepdims=True) / cnt, 0.0)
         corr = np.sum(xm * ym, -1) / np.sqrt(np.sum(xm * xm, -1) * np.sum(ym * ym, -1))
     return np.where((n >= _MIN_FILLED * z.shape[1]) & np.isfinite(corr), corr, -np.inf)
+
+
+def _row_median(a: NDArray[np.float64], n: NDArray[np.intp]) -> NDArray[np.float64]:
+    """(s, 1) each row's median over its finite values (``n`` of them; nan where none):
+    ``np.nanmedian(a, axis=-1, keepdims=True)`` by one sort, NaN sorted last."""
+    srt = np.sort(a, axis=-1)
+    rows = np.arange(len(a))
+    lo, hi = srt[rows, np.maximum(n - 1, 0) // 2], srt[rows, n // 2]
+    return np.where(n > 0, (lo + hi) / 2.0, np.nan)[:, None]
 
 
 def _depth_image(cloud: PointCloud) -> NDArray[np.float64]:
