@@ -315,9 +315,19 @@ def _one_way(pair: Pair, found=None, final=True):
     source_index = pair.source.index
     index = KDTreeIndex(tgt.xyz) if pair.target.index is None else pair.target.index
     source_tree = None if source_index is None else source_index.tree
-    cons = constraints(src, tgt, match, pair.detection, pair.landmarks, found, source_tree)
-    nb_src, nb_tgt = pair.neighbours
     sp = pair.source.spacing
+    cons = constraints(
+        src,
+        tgt,
+        match,
+        pair.detection,
+        pair.landmarks,
+        found,
+        source_tree,
+        target_tree=index.tree,
+        spacings=(sp, pair.target.spacing),
+    )
+    nb_src, nb_tgt = pair.neighbours
     start = pair.source.start
     if start is None:
         deformed = METHODS[match.method](src, tgt, match, cons, sp, (source_index, index), rng)

@@ -151,6 +151,8 @@ def constraints(
     given: tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]] | None = None,
     found: tuple[Landmarks, Landmarks] | None = None,
     source_tree: cKDTree | None = None,
+    target_tree: cKDTree | None = None,
+    spacings: tuple[float, float] | None = None,
 ) -> Constraints | None:
     """The landmark constraints of one pair, or None when the match uses none.
 
@@ -177,8 +179,11 @@ def constraints(
         names merged in); names they lack are detected (:func:`detected`).
     found : (Landmarks, Landmarks), optional
         What :func:`detected` returned for this pair already (not detected again).
-    source_tree : scipy.spatial.cKDTree, optional
-        A k-d tree of ``src.xyz``; built when not given.
+    source_tree, target_tree : scipy.spatial.cKDTree, optional
+        k-d trees of ``src.xyz`` and ``tgt.xyz``; built when not given.
+    spacings : (float, float), optional
+        The clouds' median spacings (:func:`facecloud.cloud.median_spacing`); measured
+        when not given.
 
     Returns
     -------
@@ -201,7 +206,9 @@ def constraints(
         labels = (partition(src, lm[0]).astype(np.int64), partition(tgt, lm[1]).astype(np.int64))
     idx = landmark_points(src, lm[0], tree=source_tree)
     target_marks = np.array([lm[1][k] for k in LANDMARKS])
-    colour = _colour_anchors(src, tgt, marks, match, detection)
+    colour = _colour_anchors(
+        src, tgt, marks, match, detection, (source_tree, target_tree), spacings
+    )
     noses = float(np.linalg.norm(lm[0]["nose_tip"] - lm[1]["nose_tip"]))
     keep = [
         i
@@ -238,10 +245,14 @@ def _file_names(marks: dict[str, NDArray[np.float64]]) -> set[str]:
     return set(marks.given) if isinstance(marks, ColourLandmarks) else set(marks)
 
 
-def _colour_anchors(src, tgt, marks, match: MatchConfig, detection: LandmarkConfig):
+def _colour_anchors(
+    src, tgt, marks, match: MatchConfig, detection: LandmarkConfig, trees, spacings
+):
     """(named landmarks to anchor, further source indices (d,), their target positions (d, 3))
     from colour landmarks on both scans; nothing without them. A face-mesh point anchors the
-    source point nearest it, moved by the pair's displacement (a scan matched to itself stays)."""
+    source point nearest it, moved by the pair's displacement (a scan matched to itself stays).
+    ``trees``: the clouds' k-d trees (each None: built); ``spacings``: their median spacings
+    (None: measured)."""
     from facecloud.local.colour import MEDIAPIPE, ColourLandmarks, dense_indices, pair_gate
 
     none = (set(), np.zeros(0, dtype=np.intp), np.zeros((0, 3)))
@@ -253,10 +264,12 @@ def _colour_anchors(src, tgt, marks, match: MatchConfig, detection: LandmarkConf
     s_pos = marks[0].dense[np.searchsorted(marks[0].dense_index, common)]
     t_pos = marks[1].dense[np.searchsorted(marks[1].dense_index, common)]
     # on both prepared clouds (not trimmed away with a border)
-    reach = 3.0 * median_spacing(src.xyz)
-    ds, i_src = cKDTree(src.xyz).query(s_pos)
-    dt, _ = cKDTree(tgt.xyz).query(t_pos)
-    ok &= (ds <= reach) & (dt <= 3.0 * median_spacing(tgt.xyz))
+    s_tree = cKDTree(src.xyz) if trees[0] is None else trees[0]
+    t_tree = cKDTree(tgt.xyz) if trees[1] is None else trees[1]
+    s_sp, t_sp = spacings or (median_spacing(src.xyz), median_spacing(tgt.xyz))
+    ds, i_src = s_tree.query(s_pos)
+    dt, _ = t_tree.query(t_pos)
+    ok &= (ds <= 3.0 * s_sp) & (dt <= 3.0 * t_sp)
     passed = {int(m) for m in common[ok]}
     named = {
         k
