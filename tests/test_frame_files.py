@@ -163,3 +163,39 @@ def test_a_batch_job_writes_all_points_from_its_settings(keyframes, tmp_path):
         assert (folder / "segments.npz").is_file() is not all_points
     assert len(set(sizes[True])) == 1  # every point, the same count through the segment
     assert all(a < b for a, b in zip(sizes[False], sizes[True], strict=True))
+
+
+def test_a_morph_folder_says_where_each_keyframes_landmarks_came_from(
+    keyframes, animation, tmp_path
+):
+    """``motion.json`` records each keyframe's landmark source, so that two machines (one with
+    the landmarks extra) that give two answers say why; read back with the folder."""
+    import json
+
+    from facecloud.io.morph_folder import read_animation
+    from facecloud.local.colour import available
+
+    expected = "colour" if available() else "shape"  # the synthetic scans carry colour
+    assert animation.landmarks == (expected,) * 3
+    times = [0.0, 1.0, 2.0]
+    write_frames([animation.frame(t) for t in times], times, tmp_path / "f", motion=animation)
+    record = json.loads((tmp_path / "f" / "motion.json").read_text())
+    assert record["landmarks"] == [expected] * 3
+    assert read_animation(tmp_path / "f").landmarks == (expected,) * 3
+    off = Config()
+    off.landmarks.colour = "off"
+    assert animate(keyframes, off, 0, segments=[0]).landmarks == ("shape",) * 3
+
+
+def test_landmarks_from_a_file_are_named_so(keyframes, tmp_path):
+    import json
+
+    from facecloud.local.colour import available
+
+    marks = tmp_path / "marks.json"
+    nose = keyframes[0].xyz[np.argmin(keyframes[0].xyz[:, 2])].tolist()  # nearest the sensor
+    marks.write_text(json.dumps({"keyframes": [{"nose_tip": nose}, {}, {}]}))
+    cfg = Config()
+    cfg.match.landmarks = str(marks)
+    other = "colour" if available() else "shape"
+    assert animate(keyframes, cfg, 0, segments=[0]).landmarks == ("file", other, other)

@@ -208,8 +208,16 @@ def animate(
             T0.append(T0[-1] @ np.linalg.inv(out[s].T_target_source))
         if s in needed and progress:
             progress(needed.index(s) + 1, len(needed))
+    sources = tuple(
+        "file" if lms is not None and lms[i] else "colour" if k.landmarks is not None else "shape"
+        for i, k in enumerate(keyframes)
+    )
     return Animation(
-        tuple(out), tuple(T0), stabilize=config.morph.stabilize, camera=keyframes[0].cloud.camera
+        tuple(out),
+        tuple(T0),
+        stabilize=config.morph.stabilize,
+        camera=keyframes[0].cloud.camera,
+        landmarks=sources,
     )
 
 

@@ -63,12 +63,18 @@ class Animation:
     camera : Camera or None
         Keyframe 0's sensor, in the frames' frame (keyframe 0's; every frame carries it,
         so a frame is seen from where its scans were), or None.
+    landmarks : tuple of str
+        Where each keyframe's landmarks came from: ``"file"`` (``[match] landmarks``),
+        ``"colour"`` (MediaPipe's face mesh on its colour, ``[landmarks] colour`` with the
+        extra installed) or ``"shape"`` (neither: what the motion detects in the shape);
+        empty when not known.
     """
 
     segments: tuple[Segment | None, ...]
     T_keyframe0: tuple[NDArray[np.float64], ...]
     stabilize: bool = False
     camera: Camera | None = None
+    landmarks: tuple[str, ...] = ()
 
     @property
     def n_keyframes(self) -> int:

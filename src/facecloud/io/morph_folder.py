@@ -36,6 +36,7 @@ def read_motion(folder: Path) -> dict[str, Any] | None:
             )
             for e in data["segments"]
         }
+        landmarks = tuple(str(x) for x in data.get("landmarks", ()))
     except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError):
         raise InputError(
             'expected {"keyframes": K, "stabilize": bool, "segments": [{"segment": s, '
@@ -49,6 +50,7 @@ def read_motion(folder: Path) -> dict[str, Any] | None:
         "stabilize": stabilize,
         "segments": segs,
         "opacity": read_ramps(folder),
+        "landmarks": landmarks,
     }
 
 
@@ -137,7 +139,11 @@ def read_animation(folder: str | os.PathLike[str]) -> Animation | None:
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise InputError(f"not a morph's segments ({exc})", path) from None
     return Animation(
-        tuple(segments), tuple(T0), stabilize=motion["stabilize"], camera=read_camera(folder)
+        tuple(segments),
+        tuple(T0),
+        stabilize=motion["stabilize"],
+        camera=read_camera(folder),
+        landmarks=motion["landmarks"],
     )
 
 

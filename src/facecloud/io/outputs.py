@@ -452,7 +452,9 @@ def motion_record(animation: Animation) -> dict:
     dict
         ``{"keyframes": K, "stabilize": bool, "segments": [{"segment": s,
         "T_target_source": 4x4, "T_keyframe0": 4x4}, ...]}`` for every computed segment
-        ``s`` (keyframes ``s``, ``s + 1``). A frame at time ``t`` of segment ``s``
+        ``s`` (keyframes ``s``, ``s + 1``), and ``"landmarks"``: where each keyframe's
+        came from (:attr:`Animation.landmarks <facecloud.results.Animation>`; left out when
+        not known). A frame at time ``t`` of segment ``s``
         (``u = t - s``) is ``T_keyframe0 @ (xyz0 + u d_xyz)`` with ``stabilize``, else
         ``T(u) (xyz0 + u d_xyz)``, ``T(u)`` the screw motion from the identity to
         ``T_target_source`` (:func:`facecloud.registration.interpolate_rigid`).
@@ -468,11 +470,14 @@ def motion_record(animation: Animation) -> dict:
                 "T_keyframe0": np.asarray(animation.T_keyframe0[s], float).tolist(),
             }
         )
-    return {
+    record = {
         "keyframes": animation.n_keyframes,
         "stabilize": bool(animation.stabilize),
         "segments": segments,
     }
+    if animation.landmarks:
+        record["landmarks"] = list(animation.landmarks)
+    return record
 
 
 def opacity_record(animation: Animation) -> dict[str, NDArray[np.float32]]:
