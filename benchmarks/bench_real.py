@@ -470,29 +470,34 @@ def two_scans(
     that have a partner: one face from both scans, or two (a mouth that cross-fades).
     ``masks``: (source rows, target rows) of the mouth and eyes (:func:`features`): the
     same over those rows (partners from every row) as ``feat``, ``feat_colour``."""
-    xyz, col = half.xyz, half.colors
     parts = (np.arange(n_source), np.arange(n_source, len(half)))
-    out = {}
-    for key, keep in (("two", None), ("feat", masks)):
-        if key == "feat" and masks is None:
-            out |= {"feat": float("nan"), "feat_colour": float("nan")}
-            continue
-        dist, colour, paired = [], [], []
-        for side, (mine, other) in enumerate((parts, parts[::-1])):
-            if keep is not None:
-                mine = mine[keep[side]]
-            d, j = cKDTree(xyz[other]).query(xyz[mine], workers=-1)
-            near = d <= AGREE_SPACINGS * spacing
-            paired.append(float(np.mean(near)))
-            dist.append(float(np.mean(d[near])) / spacing)
-            if col is not None:
-                diff = np.abs(col[mine][near] - col[other][j[near]]).mean(axis=1) * 255.0
-                colour.append(float(np.mean(diff)))
-        out[key] = float(np.mean(dist))
-        out[f"{key}_colour"] = float(np.mean(colour)) if colour else float("nan")
-        if key == "two":
-            out["two_paired"] = float(np.mean(paired))
-    return out
+    two, two_colour, paired = _agree(half, parts, None, spacing)
+    out = {"two": two, "two_colour": two_colour, "two_paired": paired}
+    feat = (float("nan"),) * 2 if masks is None else _agree(half, parts, masks, spacing)[:2]
+    return out | {"feat": feat[0], "feat_colour": feat[1]}
+
+
+def _agree(half: PointCloud, parts, keep, spacing: float) -> tuple[float, float, float]:
+    """(distance in ``spacing``, colour levels, share paired) of :func:`two_scans`, each the
+    mean of the two directions; ``keep``: (source, target) row masks of the points asked."""
+    dist, colour, paired = [], [], []
+    for side, (mine, other) in enumerate((parts, parts[::-1])):
+        if keep is not None:
+            mine = mine[keep[side]]
+        d, j = cKDTree(half.xyz[other]).query(half.xyz[mine], workers=-1)
+        near = d <= AGREE_SPACINGS * spacing
+        paired.append(float(np.mean(near)))
+        dist.append(float(np.mean(d[near])) / spacing)
+        if half.colors is not None:
+            c = half.colors
+            colour.append(
+                float(np.mean(np.abs(c[mine][near] - c[other][j[near]]).mean(axis=1))) * 255.0
+            )
+    return (
+        float(np.mean(dist)),
+        float(np.mean(colour)) if colour else float("nan"),
+        float(np.mean(paired)),
+    )
 
 
 FEATURES = {
