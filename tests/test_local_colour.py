@@ -136,6 +136,42 @@ def test_pair_gate_drops_a_misplaced_point():
     assert not ok[14] and ok.sum() >= 460
 
 
+def test_pair_gate_is_the_per_point_median_of_the_mesh_neighbours():
+    """Against the definition: each common point's displacement to the median of its face-mesh
+    neighbours' (among the common points), checked with at least two of them."""
+    pytest.importorskip("mediapipe")
+    from mediapipe.python.solutions.face_mesh import FACEMESH_TESSELATION
+
+    rng = np.random.default_rng(7)
+    base = rng.normal(size=(468, 3)) * 30.0
+    by_neighbours = 0
+    for _ in range(20):
+        ia = np.flatnonzero(rng.random(468) < rng.uniform(0.3, 1.0))
+        ib = np.flatnonzero(rng.random(468) < rng.uniform(0.3, 1.0))
+        moved = base + rng.normal(0.0, rng.uniform(0.0, 4.0), (468, 3))
+        moved[rng.random(468) < 0.1] += [0.0, 15.0, 0.0]  # misplaced on one scan
+        reach = rng.uniform(10.0, 30.0)
+        common, ok = colour.pair_gate(
+            ColourLandmarks({}, base[ia], ia), ColourLandmarks({}, moved[ib], ib), reach
+        )
+        np.testing.assert_array_equal(common, np.intersect1d(ia, ib))
+        d = moved[common] - base[common]
+        pos = {int(m): j for j, m in enumerate(common)}
+        nbs = [[] for _ in common]
+        for a, b in FACEMESH_TESSELATION:
+            if a in pos and b in pos:
+                nbs[pos[a]].append(pos[b])
+                nbs[pos[b]].append(pos[a])
+        want = np.linalg.norm(d, axis=1) <= reach
+        near = want.copy()
+        for j, nb in enumerate(nbs):
+            if len(nb) >= 2:
+                want[j] &= np.linalg.norm(d[j] - np.median(d[nb], axis=0)) <= colour._AGREE_MM
+        np.testing.assert_array_equal(ok, want)
+        by_neighbours += int(np.sum(near & ~want))
+    assert by_neighbours > 100  # the neighbour test decided many of them
+
+
 def test_native_stderr_is_muted_for_the_block_and_restored(capfd):
     """MediaPipe's graph writes its start-up lines straight to file descriptor 2."""
     import os

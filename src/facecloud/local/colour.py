@@ -78,6 +78,8 @@ MEDIAPIPE = {
 MIN_SIDE_PX = 480
 """the colour image is upscaled (bicubic, whole factors up to 8) until its short side has this many pixels"""
 
+_MESH_POINTS = 468
+"""points of MediaPipe's face mesh (without the iris refinement)"""
 _WINDOW = 2
 """a landmark's depth: a plane fitted to the (2 w + 1)^2 pixels around it"""
 _MIN_FILLED = 0.6
@@ -504,15 +506,24 @@ def pair_gate(
     common, i_s, i_t = np.intersect1d(source.dense_index, target.dense_index, return_indices=True)
     d = target.dense[i_t] - source.dense[i_s]
     ok = np.linalg.norm(d, axis=1) <= reach_mm
-    where = {int(m): j for j, m in enumerate(common)}
-    nbs: list[list[int]] = [[] for _ in common]
-    for a, b in _face_mesh_module().FACEMESH_TESSELATION:
-        if a in where and b in where:
-            nbs[where[a]].append(where[b])
-            nbs[where[b]].append(where[a])
-    for j, nb in enumerate(nbs):
-        if len(nb) >= 2:
-            ok[j] &= bool(np.linalg.norm(d[j] - np.median(d[nb], axis=0)) <= _AGREE_MM)
+    where = np.full(_MESH_POINTS, -1, dtype=np.intp)
+    where[common] = np.arange(len(common))
+    j, nb = where[_edges()].T
+    both = (j >= 0) & (nb >= 0)
+    j, nb = j[both], nb[both]
+    # each point's neighbours' displacements, padded with nan: (c, most, 3)
+    order = np.argsort(j, kind="stable")
+    j, nb = j[order], nb[order]
+    count = np.bincount(j, minlength=len(common))
+    slot = np.arange(len(j)) - np.repeat(np.cumsum(count) - count, count)
+    around = np.full((len(common), max(int(count.max(initial=0)), 1), 3), np.nan)
+    around[j, slot] = d[nb]
+    srt = np.sort(around, axis=1)  # nan last
+    rows = np.arange(len(common))
+    lo, hi = srt[rows, np.maximum(count - 1, 0) // 2], srt[rows, count // 2]
+    median = (lo + hi) / 2.0
+    checked = count >= 2
+    ok[checked] &= np.linalg.norm(d[checked] - median[checked], axis=1) <= _AGREE_MM
     return common, ok
 
 
@@ -520,6 +531,14 @@ def pair_gate(
 
 _LOCK = threading.Lock()
 _STATE: dict[str, Any] = {}
+
+
+def _edges() -> NDArray[np.intp]:
+    """(2 e, 2) the face mesh's triangulation as directed edges (point, neighbour), both ways."""
+    if "edges" not in _STATE:
+        e = np.array(sorted(_face_mesh_module().FACEMESH_TESSELATION), dtype=np.intp)
+        _STATE["edges"] = np.concatenate([e, e[:, ::-1]])
+    return _STATE["edges"]
 
 
 def _face_mesh(image: NDArray[np.uint8]) -> NDArray[np.float64] | None:
