@@ -259,3 +259,68 @@ def test_an_articulated_morph_replays_from_its_folder(tmp_path):
         p = next(p for p in pieces if p.t_lo <= t <= p.t_hi)
         err = np.linalg.norm(p.frame(t).xyz - anim.frame(t).xyz, axis=1)
         assert np.percentile(err, 99) < 0.2  # mm
+
+
+def test_a_turned_head_is_fitted_on_its_face():
+    """2XUNTVA turns ~44 deg from front to AAVZ0GL (the colour face mesh of the front:
+    41 deg by Kabsch): over the whole head, hair and outline slide like a sphere and the fit
+    stops at about half the turn; refined on the face (here the points within 70 mm of the
+    nose tip) it finds the turn, from the source's face or fitted back from the target's."""
+    from facecloud.preprocess.region import face_centre
+
+    d = need(DATA / "rap3df" / "subject_2XUNTVA")
+    cfg = Config()
+    a, b = (
+        prepare(read(d / f"{c}_depth.png"), cfg, np.random.default_rng(0))[0]
+        for c in ("front", "AAVZ0GL")
+    )
+
+    def face(c):
+        return c.xyz[np.linalg.norm(c.xyz - face_centre(c), axis=1) < 70.0]
+
+    plain = head_and_torso(a, b, cfg.registration, rng=0)
+    ahead = head_and_torso(a, b, cfg.registration, rng=0, faces=(face(a), None))
+    back = head_and_torso(a, b, cfg.registration, rng=0, faces=(None, face(b)))
+    assert rotation_angle_deg(plain.T_target_source) < 30.0
+    assert 38.0 < rotation_angle_deg(ahead.T_target_source) < 52.0
+    between = ahead.T_target_source @ np.linalg.inv(back.T_target_source)
+    assert rotation_angle_deg(between) < 2.0
+    # the pose's fitness and correspondences are over the whole head
+    head = np.flatnonzero(ahead.source_weight >= 0.5)
+    assert len(ahead.head.correspondences) == round(ahead.head.fitness * len(head))
+    # what the motion is judged on, and the torso, are the head's own fit's: unchanged
+    assert ahead.judged is not None and ahead.evidence is ahead.judged
+    np.testing.assert_array_equal(ahead.evidence.T_target_source, plain.T_target_source)
+    assert ahead.seen == plain.seen and plain.evidence is plain.head
+    np.testing.assert_array_equal(ahead.torso.T_target_source, plain.torso.T_target_source)
+
+
+def test_a_face_fit_that_turns_the_head_away_is_not_kept(rng, monkeypatch):
+    """``_on_face`` replaces the head's pose only while the head's seen fitness keeps
+    ``FACE_SEEN_SHARE`` of its own: a face fit that flips the head is dropped."""
+    import dataclasses
+
+    import facecloud.registration.head as head_module
+
+    cloud, _ = bust(rng)
+    c, s = np.cos(0.2), np.sin(0.2)
+    T = np.eye(4)
+    T[:3, :3] = [[c, 0, s], [0, 1, 0], [-s, 0, c]]
+    moved = cloud.replace(xyz=cloud.xyz @ T[:3, :3].T)
+    cfg = Config().registration
+    w = head_weight(cloud)
+    face = cloud.xyz[cloud.xyz[:, 1] < 60.0]
+    start = align(cloud.select(np.flatnonzero(w >= 0.5)), moved, cfg, init=T, rng=0)
+    args = (cloud, moved, (w, w), (face, None), start, cfg, np.random.default_rng(0), (2.5, 2.5))
+    refined = head_module._on_face(*args)
+    assert refined is not start
+    assert rotation_angle_deg(refined.T_target_source @ np.linalg.inv(T)) < 0.5
+    real_align = head_module.align
+    flip = np.diag([-1.0, 1.0, -1.0, 1.0])  # half a turn about the vertical
+
+    def turned_away(*a, **kw):
+        res = real_align(*a, **kw)
+        return dataclasses.replace(res, T_target_source=res.T_target_source @ flip)
+
+    monkeypatch.setattr(head_module, "align", turned_away)
+    assert head_module._on_face(*args) is start

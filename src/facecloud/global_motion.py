@@ -35,6 +35,7 @@ def global_motion(
     force: bool = False,
     what: str = "source and target",
     neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] | None = None,
+    faces: tuple[Landmarks | None, Landmarks | None] | None = None,
 ) -> HeadAndTorso:
     """The global face motion of a prepared pair: the registration stage (eq. 1).
 
@@ -62,6 +63,10 @@ def global_motion(
     neighbours : (graph, graph), optional
         The normals stage's k-NN graphs (source's, target's; each ``(n, k) intp`` or None),
         for the spacings.
+    faces : (ColourLandmarks or None, ColourLandmarks or None), optional
+        Each keyframe's own colour landmarks, whether or not the other has any: their
+        face-mesh points (``dense``) are the face the head's pose is refined on
+        (:func:`~facecloud.registration.head.head_and_torso`). Default: ``landmarks``.
 
     Returns
     -------
@@ -102,12 +107,19 @@ def global_motion(
             None if g is None else median_spacing(c.xyz, neighbours=g)
             for c, g in zip((source, target), nb, strict=True)
         )
+        face_xyz = tuple(getattr(m, "dense", None) for m in faces or landmarks or (None, None))
         motion = head_and_torso(
-            source, target, config.registration, rng=rng, guesses=guesses, spacings=spacings
+            source,
+            target,
+            config.registration,
+            rng=rng,
+            guesses=guesses,
+            spacings=spacings,
+            faces=face_xyz,
         )
     except DegenerateError as exc:  # "source shape cannot be aligned uniquely": of which pair
         raise about(exc, what) from None
-    result = motion.head
+    result = motion.evidence  # the head's own fit: is it one face?
     problem = unreliable(result, config.registration, seen=motion.seen)
     if problem is not None and not force:
         raise AlignmentError(

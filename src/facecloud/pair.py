@@ -123,6 +123,7 @@ def segment(
             force=force,
             what=what,
             neighbours=neighbours,
+            faces=(source.landmarks, target.landmarks),
         )
     T = motion.T_target_source if motion is not None else np.asarray(T_target_source, float)
     pair = Pair.in_head_frame(

@@ -120,7 +120,10 @@ def match(
     check_units(src, tgt, neighbours=graphs)
     lms = load_file_landmarks(config, 2)
     marks = pair_landmarks(None if lms is None else lms[:2], (p_src.landmarks, p_tgt.landmarks))
-    motion = global_motion(src, tgt, config, gen, marks, force=force, neighbours=graphs)
+    faces = p_src.landmarks, p_tgt.landmarks
+    motion = global_motion(
+        src, tgt, config, gen, marks, force=force, neighbours=graphs, faces=faces
+    )
     T = motion.T_target_source
     pair = Pair.in_head_frame(src, tgt, T, config, gen, marks, graphs, motion)
     fwd, landed = local_motion(pair)

@@ -470,7 +470,15 @@ def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: s
     source, target = base.cloud, expr.cloud
     neighbours = (base.neighbours, expr.neighbours)
     motion = global_motion(
-        source, target, config, gen, landmarks, force=force, what=what, neighbours=neighbours
+        source,
+        target,
+        config,
+        gen,
+        landmarks,
+        force=force,
+        what=what,
+        neighbours=neighbours,
+        faces=(base.landmarks, expr.landmarks),
     )
     T = motion.T_target_source
     pair = Pair.in_head_frame(source, target, T, config, gen, landmarks, neighbours, motion)

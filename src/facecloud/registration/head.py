@@ -11,8 +11,10 @@ were, and one rigid motion cannot fit both. :func:`head_and_torso` fits each its
   the higher :func:`~facecloud.registration.result.seen_fitness` is kept; with ``[registration]
   head_turns``, colour on both scans and a fitness below ``TURNS_BELOW_FITNESS``, the
   head-turn starts too (``_turned``: a face seen
-  from the front settles on a head turned 45-60 deg's cheek from the first two). This is the
-  face's global motion ``T_target_source``: the one the frames interpolate rigidly (eq. 1)
+  from the front settles on a head turned 45-60 deg's cheek from the first two); then, where
+  the colour face mesh lifted on either scan, refined on the face (``_on_face``: the hair
+  and outline of a turned head slide like a sphere) and judged over the head again. This is
+  the face's global motion ``T_target_source``: the one the frames interpolate rigidly (eq. 1)
   and the one its reliability is judged on;
 * the **torso** (the other points) onto the target's torso, first start the identity (a
   torso the sensor saw in one place), then the head's motion (a sensor that moved).
@@ -30,6 +32,7 @@ wider than the narrowest above it), is all head: the motion is the whole cloud's
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +43,7 @@ from facecloud.config import RegistrationConfig
 from facecloud.registration.result import (
     RegistrationResult,
     judged_fitness,
+    rescored,
     seen_fitness,
     unreliable,
 )
@@ -62,6 +66,12 @@ TURNS_BELOW_FITNESS = 0.7
 """with ``head_turns``, the head-turn starts are tried only when the head's fit has a fitness
 below this: a face laid on a turned head's cheek fits 0.47-0.56 of the head's points (the ten
 RAP3DF people's tuning part), and above 0.6 the starts moved no pose by more than 0.3 deg"""
+FACE_SPACINGS = 3.0
+"""the face the head's pose is refined on: the source's head points within this many of its
+median spacings of the face's points (the colour face mesh lifted on the source)"""
+FACE_SEEN_SHARE = 0.9
+"""the pose refined on the face is kept only with at least this share of the head's pose's
+seen fitness over the head (a face region too small to hold the pose turns it away)"""
 TURN_FITNESS_SHARE = 0.9
 """with ``head_turns``, a head-turn start's pose is kept only with at least this share of the
 pose it replaces' fitness (a pose that hides the head from the target's sensor sees little)"""
@@ -154,7 +164,8 @@ class HeadAndTorso:
     Attributes
     ----------
     head : RegistrationResult
-        The head's motion ``T_target_source`` (source frame -> target frame); the whole
+        The head's motion ``T_target_source`` (source frame -> target frame), refined on
+        the face where a face is known (:func:`head_and_torso`'s ``faces``); the whole
         cloud's when either scan is all head.
     torso : RegistrationResult or None
         The torso's motion, fitted on the torsos alone; None when either scan is all head
@@ -162,10 +173,11 @@ class HeadAndTorso:
     source_weight, target_weight : (n,), (m,) float64 or None
         :func:`head_weight` of each scan (None: all head).
     seen : float or None
-        :func:`~facecloud.registration.result.judged_fitness` of the head's motion: with
-        colour on both scans and ``head.fitness`` below ``min_fitness``, its fitness over
-        the head points the target's sensor sees, what the motion is judged on then; else
-        None.
+        :func:`~facecloud.registration.result.judged_fitness` of :attr:`evidence`: with
+        colour on both scans and its fitness below ``min_fitness``, its fitness over the
+        head points the target's sensor sees, what the motion is judged on then; else None.
+    judged : RegistrationResult or None
+        The head's own fit when ``head`` is its pose refined on the face; None: ``head``.
     """
 
     head: RegistrationResult
@@ -173,6 +185,14 @@ class HeadAndTorso:
     source_weight: NDArray[np.float64] | None = None
     target_weight: NDArray[np.float64] | None = None
     seen: float | None = None
+    judged: RegistrationResult | None = None
+
+    @property
+    def evidence(self) -> RegistrationResult:
+        """The fit the motion's reliability is judged on: the head's best rigid fit over the
+        head (:attr:`judged`, else :attr:`head`), so that refining the pose on the face
+        changes where the head goes, not whether the scans show one face."""
+        return self.judged if self.judged is not None else self.head
 
     @property
     def T_target_source(self) -> NDArray[np.float64]:
@@ -238,6 +258,7 @@ def head_and_torso(
     rng: np.random.Generator | int | None = None,
     guesses=(),
     spacings: tuple[float | None, float | None] = (None, None),
+    faces: tuple[NDArray[np.float64] | None, NDArray[np.float64] | None] = (None, None),
 ) -> HeadAndTorso:
     """The head's and the torso's rigid motions of ``source`` onto ``target``.
 
@@ -254,13 +275,19 @@ def head_and_torso(
         landmarks' Kabsch start).
     spacings : (float or None, float or None)
         The scans' median spacings when known.
+    faces : ((k, 3) float64 or None, (l, 3) float64 or None)
+        Points of each scan's face in its own frame (the colour face mesh lifted on it,
+        :attr:`~facecloud.local.colour.ColourLandmarks.dense`): the head's pose is refined
+        on the head points near the source's face, or when the source has none on the
+        target's, fitted back (``_on_face``).
 
     Returns
     -------
     HeadAndTorso
         When either scan is all head (:func:`head_weight` None), or either part has
-        fewer than ``MIN_PART`` points, exactly ``align(source, target, config, rng=rng,
-        guesses=guesses)`` as its head and no torso. ``seen`` as
+        fewer than ``MIN_PART`` points, ``align(source, target, config, rng=rng,
+        guesses=guesses)`` (refined on the face, the whole cloud its head) as its head
+        and no torso. ``seen`` as
         :func:`~facecloud.registration.result.judged_fitness` gives it.
 
     Raises
@@ -282,15 +309,20 @@ def head_and_torso(
     if parts is None:
         whole = prepare_target(target, denoise_k=cfg.denoise_k)
         res = align(source, whole, cfg, rng=gen, guesses=guesses)
-        return HeadAndTorso(res, seen=judged_fitness(res, source, target, cfg, whole.tree))
+        ones = np.ones(len(source)), np.ones(len(target))
+        posed = _on_face(source, target, ones, faces, res, cfg, gen, spacings)
+        seen = judged_fitness(res, source, target, cfg, whole.tree)
+        return HeadAndTorso(posed, seen=seen, judged=None if posed is res else res)
     hs, ht = parts
     from scipy.spatial import cKDTree
 
     tree = cKDTree(target.xyz)
     head_src = source.select(np.flatnonzero(hs))
     head = _head(source, target, (ws, wt), cfg, gen, guesses, tree)
+    posed = _on_face(source, target, (ws, wt), faces, head, cfg, gen, spacings)
     torso = _torso(source, target, (hs, ht), head, cfg, gen)
-    return HeadAndTorso(head, torso, ws, wt, judged_fitness(head, head_src, target, cfg, tree))
+    seen = judged_fitness(head, head_src, target, cfg, tree)
+    return HeadAndTorso(posed, torso, ws, wt, seen, None if posed is head else head)
 
 
 def _head(
@@ -335,6 +367,69 @@ def _head(
     ):
         best = _turned(head_src, top, target.xyz[ht], best, cfg, gen, tree, target)
     return best
+
+
+def _on_face(
+    source: PointCloud,
+    target: PointCloud,
+    weights: tuple[NDArray[np.float64], NDArray[np.float64]],
+    faces: tuple[NDArray[np.float64] | None, NDArray[np.float64] | None],
+    head: RegistrationResult,
+    cfg: RegistrationConfig,
+    gen: np.random.Generator,
+    spacings: tuple[float | None, float | None],
+) -> RegistrationResult:
+    """``head``'s pose refined on the face, judged over the whole head.
+
+    ICP (:func:`align`) of the source head's points within ``FACE_SPACINGS`` spacings of
+    the source's face onto the target's head and neck (``weight > 0``), from ``head``'s
+    motion; when the source has no face, the target's face onto the source's head and neck
+    from its inverse, inverted. Then :func:`rescored` over the source's head onto the
+    target's head and neck. The face is the part of the head that turns with it: the hair,
+    ears and outline of a head seen turned 40 deg are near a sphere, slide under ICP and
+    pull a fit over the whole head to half the turn (RAP3DF 2XUNTVA front -> AAVZ0GL: 22 deg
+    on the head, 44 deg on the face). ``head`` itself when neither scan has a face, fewer
+    than ``MIN_PART`` points lie near it, the face leaves a motion free, or the refined
+    pose's :func:`~facecloud.registration.result.seen_fitness` over the head is below
+    ``FACE_SEEN_SHARE`` of ``head``'s."""
+    from scipy.spatial import cKDTree
+
+    from facecloud.errors import DegenerateError
+
+    ws, wt = weights
+    clouds, heads = (source, target), (ws, wt)
+    side = next((i for i in (0, 1) if faces[i] is not None and len(faces[i])), None)
+    if side is None:
+        return head
+    moving, fixed = clouds[side], clouds[1 - side]
+    own = moving.select(np.flatnonzero(heads[side] >= 0.5))
+    s = spacings[side] if spacings[side] is not None else median_spacing(own.xyz)
+    d, _ = cKDTree(faces[side]).query(own.xyz, distance_upper_bound=FACE_SPACINGS * s)
+    near = np.flatnonzero(np.isfinite(d))
+    if len(near) < MIN_PART:
+        return head
+    onto = prepare_target(
+        fixed.select(np.flatnonzero(heads[1 - side] > 0.0)), denoise_k=cfg.denoise_k
+    )
+    T0 = head.T_target_source if side == 0 else np.linalg.inv(head.T_target_source)
+    try:
+        fit = align(own.select(near), onto, cfg, init=T0, rng=gen.spawn(1)[0])
+    except DegenerateError:
+        return head
+    if side == 1:
+        fit = dataclasses.replace(fit, T_target_source=np.linalg.inv(fit.T_target_source))
+    top = (
+        onto
+        if side == 0
+        else prepare_target(target.select(np.flatnonzero(wt > 0.0)), denoise_k=cfg.denoise_k)
+    )
+    head_src = source.select(np.flatnonzero(ws >= 0.5))
+    refined = rescored(fit, head_src.xyz, top, cfg)
+    if seen_fitness(refined, head_src, target, cfg) < FACE_SEEN_SHARE * seen_fitness(
+        head, head_src, target, cfg
+    ):
+        return head
+    return refined
 
 
 def _turned(

@@ -3,6 +3,7 @@ whether it is good enough to build on (:func:`unreliable`, :func:`alignment_prob
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,6 +24,7 @@ __all__ = [
     "colour_problem",
     "finish",
     "judged_fitness",
+    "rescored",
     "seen_by",
     "seen_fitness",
     "unreliable",
@@ -165,6 +167,31 @@ def finish(
         correspondences=np.column_stack([idx, j[ok]]).astype(np.intp),
         spacing=tgt.spacing,
         restarts=restarts,
+    )
+
+
+def rescored(
+    result: RegistrationResult,
+    src_xyz: NDArray[np.float64],
+    tgt: PreparedTarget,
+    cfg: RegistrationConfig,
+) -> RegistrationResult:
+    """``result``'s motion judged over other source points: its ``fitness``,
+    ``correspondences`` and ``inlier_rmse`` over all of ``src_xyz`` (n, 3; source's frame),
+    as :func:`finish` computes them (the RMSE over every point rather than a sample). The
+    pose, convergence, iterations and restarts stay ``result``'s."""
+    d_end = cfg.min_correspondence_spacings * tgt.spacing
+    T = result.T_target_source
+    moved = src_xyz @ T[:3, :3].T + T[:3, 3]
+    dist, j = tgt.tree.query(moved, distance_upper_bound=d_end, workers=workers(len(moved)))
+    ok = np.isfinite(dist)
+    r = np.einsum("ij,ij->i", moved[ok] - tgt.xyz[j[ok]], tgt.normals_at(j[ok]))
+    return dataclasses.replace(
+        result,
+        fitness=float(ok.mean()) if len(ok) else 0.0,
+        inlier_rmse=float(np.sqrt(np.mean(r * r))) if len(r) else 0.0,
+        correspondences=np.column_stack([np.flatnonzero(ok), j[ok]]).astype(np.intp),
+        spacing=tgt.spacing,
     )
 
 
