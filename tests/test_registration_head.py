@@ -310,17 +310,29 @@ def test_a_face_fit_that_turns_the_head_away_is_not_kept(rng, monkeypatch):
     cfg = Config().registration
     w = head_weight(cloud)
     face = cloud.xyz[cloud.xyz[:, 1] < 60.0]
-    start = align(cloud.select(np.flatnonzero(w >= 0.5)), moved, cfg, init=T, rng=0)
-    args = (cloud, moved, (w, w), (face, None), start, cfg, np.random.default_rng(0), (2.5, 2.5))
+    from scipy.spatial import cKDTree
+
+    from facecloud.registration.target import prepare_target
+
+    fitted = align(cloud.select(np.flatnonzero(w >= 0.5)), moved, cfg, init=T, rng=0)
+    assert fitted.fitness >= head_module.FACE_BELOW_FITNESS
+    tops = None, prepare_target(moved.select(np.flatnonzero(w > 0.0)))
+    rest = cfg, np.random.default_rng(0), (2.5, 2.5), cKDTree(moved.xyz)
+    # a head that fits well is not refined
+    assert head_module._on_face((cloud, moved), (w, w), tops, (face, None), fitted, *rest) is fitted
+    start = dataclasses.replace(fitted, fitness=0.5)  # as a head laid on a cheek fits
+    args = ((cloud, moved), (w, w), tops, (face, None), start, *rest)
     refined = head_module._on_face(*args)
     assert refined is not start
     assert rotation_angle_deg(refined.T_target_source @ np.linalg.inv(T)) < 0.5
-    real_align = head_module.align
+    from facecloud.registration.stages import Stages
+
+    real_refine = Stages.refine
     flip = np.diag([-1.0, 1.0, -1.0, 1.0])  # half a turn about the vertical
 
-    def turned_away(*a, **kw):
-        res = real_align(*a, **kw)
+    def turned_away(self, T0, restarts):
+        res = real_refine(self, T0, restarts)
         return dataclasses.replace(res, T_target_source=res.T_target_source @ flip)
 
-    monkeypatch.setattr(head_module, "align", turned_away)
+    monkeypatch.setattr(Stages, "refine", turned_away)
     assert head_module._on_face(*args) is start

@@ -48,7 +48,7 @@ from facecloud.registration.result import (
     unreliable,
 )
 from facecloud.registration.starts import align
-from facecloud.registration.target import prepare_target
+from facecloud.registration.target import PreparedTarget, prepare_target
 
 __all__ = ["HeadAndTorso", "head_and_torso", "head_of", "head_weight"]
 
@@ -69,6 +69,10 @@ RAP3DF people's tuning part), and above 0.6 the starts moved no pose by more tha
 FACE_SPACINGS = 3.0
 """the face the head's pose is refined on: the source's head points within this many of its
 median spacings of the face's points (the colour face mesh lifted on the source)"""
+FACE_BELOW_FITNESS = 0.8
+"""the head's pose is refined on the face only when its fitness over the head is below this:
+above it the face moved no pose of the ten RAP3DF people's tuning part by more than 1.6 deg
+(nor the synthetic scans': 0.04 deg), below it by up to 26 deg (a 44 deg turn fitted at 22)"""
 FACE_SEEN_SHARE = 0.9
 """the pose refined on the face is kept only with at least this share of the head's pose's
 seen fitness over the head (a face region too small to hold the pose turns it away)"""
@@ -310,7 +314,8 @@ def head_and_torso(
         whole = prepare_target(target, denoise_k=cfg.denoise_k)
         res = align(source, whole, cfg, rng=gen, guesses=guesses)
         ones = np.ones(len(source)), np.ones(len(target))
-        posed = _on_face(source, target, ones, faces, res, cfg, gen, spacings)
+        tops = (None, whole)
+        posed = _on_face((source, target), ones, tops, faces, res, cfg, gen, spacings, whole.tree)
         seen = judged_fitness(res, source, target, cfg, whole.tree)
         return HeadAndTorso(posed, seen=seen, judged=None if posed is res else res)
     hs, ht = parts
@@ -318,8 +323,12 @@ def head_and_torso(
 
     tree = cKDTree(target.xyz)
     head_src = source.select(np.flatnonzero(hs))
-    head = _head(source, target, (ws, wt), cfg, gen, guesses, tree)
-    posed = _on_face(source, target, (ws, wt), faces, head, cfg, gen, spacings)
+    tops = tuple(  # each scan's head and neck, what the other's head is fitted onto
+        prepare_target(c.select(np.flatnonzero(w > 0.0)), denoise_k=cfg.denoise_k)
+        for c, w in ((source, ws), (target, wt))
+    )
+    head = _head(source, target, (ws, wt), cfg, gen, guesses, tree, tops)
+    posed = _on_face((source, target), (ws, wt), tops, faces, head, cfg, gen, spacings, tree)
     torso = _torso(source, target, (hs, ht), head, cfg, gen)
     seen = judged_fitness(head, head_src, target, cfg, tree)
     return HeadAndTorso(posed, torso, ws, wt, seen, None if posed is head else head)
@@ -333,25 +342,26 @@ def _head(
     gen: np.random.Generator,
     guesses,
     tree,
+    tops,
 ) -> RegistrationResult:
     """The source's head onto the target's head and neck (their weight above 0, so that the
     restarts' turns and principal axes are the head's, not the shoulders'), from head
     centroid on head centroid; then again from the inverse of the target's head fitted onto
     the source's (a head that turned far finds its pose from one side and settles on its
     cheek from the other). The pose with the higher seen fitness wins (``tree``: a
-    ``cKDTree`` of ``target.xyz``)."""
+    ``cKDTree`` of ``target.xyz``; ``tops``: the source's and the target's head and neck,
+    PreparedTargets)."""
     from facecloud.errors import DegenerateError
 
     ws, wt = weights
     hs, ht = ws >= 0.5, wt >= 0.5
-    top = prepare_target(target.select(np.flatnonzero(wt > 0.0)), denoise_k=cfg.denoise_k)
+    top_src, top = tops
     head_src = source.select(np.flatnonzero(hs))
     init = np.eye(4)
     init[:3, 3] = target.xyz[ht].mean(axis=0) - head_src.xyz.mean(axis=0)
     head = align(head_src, top, cfg, init=init, rng=gen, guesses=guesses)
     try:
         head_tgt = target.select(np.flatnonzero(ht))
-        top_src = prepare_target(source.select(np.flatnonzero(ws > 0.0)), denoise_k=cfg.denoise_k)
         back_init = np.eye(4)
         back_init[:3, 3] = source.xyz[hs].mean(axis=0) - head_tgt.xyz.mean(axis=0)
         back = align(head_tgt, top_src, cfg, init=back_init, rng=gen)
@@ -370,66 +380,67 @@ def _head(
 
 
 def _on_face(
-    source: PointCloud,
-    target: PointCloud,
+    clouds: tuple[PointCloud, PointCloud],
     weights: tuple[NDArray[np.float64], NDArray[np.float64]],
+    tops: tuple[PreparedTarget | None, PreparedTarget],
     faces: tuple[NDArray[np.float64] | None, NDArray[np.float64] | None],
     head: RegistrationResult,
     cfg: RegistrationConfig,
     gen: np.random.Generator,
     spacings: tuple[float | None, float | None],
+    tree,
 ) -> RegistrationResult:
     """``head``'s pose refined on the face, judged over the whole head.
 
-    ICP (:func:`align`) of the source head's points within ``FACE_SPACINGS`` spacings of
-    the source's face onto the target's head and neck (``weight > 0``), from ``head``'s
-    motion; when the source has no face, the target's face onto the source's head and neck
-    from its inverse, inverted. Then :func:`rescored` over the source's head onto the
-    target's head and neck. The face is the part of the head that turns with it: the hair,
-    ears and outline of a head seen turned 40 deg are near a sphere, slide under ICP and
-    pull a fit over the whole head to half the turn (RAP3DF 2XUNTVA front -> AAVZ0GL: 22 deg
-    on the head, 44 deg on the face). ``head`` itself when neither scan has a face, fewer
-    than ``MIN_PART`` points lie near it, the face leaves a motion free, or the refined
-    pose's :func:`~facecloud.registration.result.seen_fitness` over the head is below
-    ``FACE_SEEN_SHARE`` of ``head``'s."""
+    Eq. 1's coarse and fine stages (:class:`~facecloud.registration.stages.Stages`, no
+    restarts) of the source head's points within ``FACE_SPACINGS`` spacings of the source's
+    face onto the target's head and neck, from ``head``'s motion; when the source has no
+    face, the target's face onto the source's head and neck from its inverse, inverted.
+    Then :func:`rescored` over the source's head onto the target's head and neck. The face
+    is the part of the head that turns with it: the hair, ears and outline of a head seen
+    turned 40 deg are near a sphere, slide under ICP and pull a fit over the whole head to
+    half the turn (RAP3DF 2XUNTVA front -> AAVZ0GL: 22 deg on the head, 44 deg on the
+    face).
+
+    ``clouds``: (source, target); ``weights``: their head weights; ``tops``: their head and
+    neck as PreparedTargets (the source's None: prepared here when needed); ``tree``: a
+    ``cKDTree`` of ``target.xyz``. Returns ``head`` itself when its fitness is at least
+    ``FACE_BELOW_FITNESS``, neither scan has a face, fewer than ``MIN_PART`` points lie near
+    it, the fit fails, or the refined pose's
+    :func:`~facecloud.registration.result.seen_fitness` over the head is below
+    ``FACE_SEEN_SHARE`` of ``head``'s.
+    """
     from scipy.spatial import cKDTree
 
     from facecloud.errors import DegenerateError
+    from facecloud.registration.icp import RunFailed
+    from facecloud.registration.stages import build_stages
 
-    ws, wt = weights
-    clouds, heads = (source, target), (ws, wt)
     side = next((i for i in (0, 1) if faces[i] is not None and len(faces[i])), None)
-    if side is None:
+    if side is None or head.fitness >= FACE_BELOW_FITNESS:
         return head
-    moving, fixed = clouds[side], clouds[1 - side]
-    own = moving.select(np.flatnonzero(heads[side] >= 0.5))
-    s = spacings[side] if spacings[side] is not None else median_spacing(own.xyz)
-    d, _ = cKDTree(faces[side]).query(own.xyz, distance_upper_bound=FACE_SPACINGS * s)
-    near = np.flatnonzero(np.isfinite(d))
+    (source, target), (ws, _) = clouds, weights
+    top_src, top = tops
+    if side == 1 and top_src is None:
+        top_src = prepare_target(source.select(np.flatnonzero(ws > 0.0)), denoise_k=cfg.denoise_k)
+    moving = clouds[side].select(np.flatnonzero(weights[side] >= 0.5))
+    s = spacings[side] if spacings[side] is not None else median_spacing(moving.xyz)
+    d, _ = cKDTree(faces[side]).query(moving.xyz, distance_upper_bound=FACE_SPACINGS * s)
+    near = moving.select(np.flatnonzero(np.isfinite(d)))
     if len(near) < MIN_PART:
         return head
-    onto = prepare_target(
-        fixed.select(np.flatnonzero(heads[1 - side] > 0.0)), denoise_k=cfg.denoise_k
-    )
     T0 = head.T_target_source if side == 0 else np.linalg.inv(head.T_target_source)
     try:
-        fit = align(own.select(near), onto, cfg, init=T0, rng=gen.spawn(1)[0])
-    except DegenerateError:
+        stages = build_stages(near, near.xyz, top if side == 0 else top_src, cfg, gen.spawn(1)[0])
+        fit = stages.refine(stages.quick(T0).T, head.restarts)
+    except (RunFailed, DegenerateError):
         return head
     if side == 1:
         fit = dataclasses.replace(fit, T_target_source=np.linalg.inv(fit.T_target_source))
-    top = (
-        onto
-        if side == 0
-        else prepare_target(target.select(np.flatnonzero(wt > 0.0)), denoise_k=cfg.denoise_k)
-    )
     head_src = source.select(np.flatnonzero(ws >= 0.5))
     refined = rescored(fit, head_src.xyz, top, cfg)
-    if seen_fitness(refined, head_src, target, cfg) < FACE_SEEN_SHARE * seen_fitness(
-        head, head_src, target, cfg
-    ):
-        return head
-    return refined
+    ours, theirs = (seen_fitness(r, head_src, target, cfg, tree) for r in (refined, head))
+    return refined if ours >= FACE_SEEN_SHARE * theirs else head
 
 
 def _turned(

@@ -176,16 +176,18 @@ def rescored(
     tgt: PreparedTarget,
     cfg: RegistrationConfig,
 ) -> RegistrationResult:
-    """``result``'s motion judged over other source points: its ``fitness``,
-    ``correspondences`` and ``inlier_rmse`` over all of ``src_xyz`` (n, 3; source's frame),
-    as :func:`finish` computes them (the RMSE over every point rather than a sample). The
+    """``result``'s motion judged over other source points ``src_xyz`` (n, 3; source's
+    frame), as :func:`finish` judges a run: ``fitness`` and ``correspondences`` over all of
+    them, ``inlier_rmse`` over an even subsample of about ``config.sample_points``. The
     pose, convergence, iterations and restarts stay ``result``'s."""
     d_end = cfg.min_correspondence_spacings * tgt.spacing
     T = result.T_target_source
     moved = src_xyz @ T[:3, :3].T + T[:3, 3]
     dist, j = tgt.tree.query(moved, distance_upper_bound=d_end, workers=workers(len(moved)))
     ok = np.isfinite(dist)
-    r = np.einsum("ij,ij->i", moved[ok] - tgt.xyz[j[ok]], tgt.normals_at(j[ok]))
+    few = np.arange(0, len(moved), max(1, len(moved) // max(cfg.sample_points, 1)))
+    few = few[ok[few]]
+    r = np.einsum("ij,ij->i", moved[few] - tgt.xyz[j[few]], tgt.normals_at(j[few]))
     return dataclasses.replace(
         result,
         fitness=float(ok.mean()) if len(ok) else 0.0,
