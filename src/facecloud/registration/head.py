@@ -12,10 +12,11 @@ were, and one rigid motion cannot fit both. :func:`head_and_torso` fits each its
   head_turns``, colour on both scans and a fitness below ``TURNS_BELOW_FITNESS``, the
   head-turn starts too (``_turned``: a face seen
   from the front settles on a head turned 45-60 deg's cheek from the first two); then, where
-  the colour face mesh lifted on either scan, refined on the face (``_on_face``: the hair
-  and outline of a turned head slide like a sphere) and judged over the head again. This is
-  the face's global motion ``T_target_source``: the one the frames interpolate rigidly (eq. 1)
-  and the one its reliability is judged on;
+  the colour face mesh lifted on either scan and that fit covers less than
+  ``FACE_BELOW_FITNESS`` of the head, refined on the face (``_on_face``: the hair and outline
+  of a turned head slide like a sphere). The refined pose is the face's global motion
+  ``T_target_source``, the one the frames interpolate rigidly (eq. 1); the head's own fit is
+  the one its reliability is judged on (:attr:`HeadAndTorso.evidence`);
 * the **torso** (the other points) onto the target's torso, first start the identity (a
   torso the sensor saw in one place), then the head's motion (a sensor that moved).
 
