@@ -5,9 +5,11 @@ For every same-face pair ``front <-> capture`` of the ten shared RAP3DF people, 
 
 * the head fit: :func:`facecloud.pipeline.global_motion` (``head_and_torso``) on the pair as
   ``facecloud morph A B`` prepares it (:func:`facecloud.pipeline.prepare_keyframes` with
-  ``--seed``), ``force=True`` so that an unreliable fit is measured too. With the default
-  ``[landmarks] colour = "auto"`` and the extra installed the fit starts from the same face
-  mesh the reference is made of; ``--set landmarks.colour=off`` measures the shape-only fit
+  ``--seed``), ``force=True`` so that an unreliable fit is measured too: ``err`` of the pose
+  the frames use (``HeadAndTorso.head``), ``fit`` and ``seen`` of the fit the pair is judged on
+  (``HeadAndTorso.evidence``). With the default ``[landmarks] colour = "auto"`` and the extra
+  installed the fit starts from, and is refined near, the same face mesh the reference is made
+  of; ``--set landmarks.colour=off`` measures the shape-only fit
   (what BENCHMARK.md reports: an independent check);
 * the reference: a rigid Kabsch fit (trimmed, :func:`facecloud.registration.starts.landmark_start`)
   of the MediaPipe face-mesh points lifted to 3D on both scans
@@ -127,7 +129,7 @@ def run(args) -> list[dict]:
                     "common": len(P),
                     "res_med": med,
                     "res_p90": p90,
-                    "fitness": motion.head.fitness,
+                    "fitness": motion.evidence.fitness,  # what the pair is judged on
                     "seen": motion.seen,
                     "time_s": dt,
                 }
