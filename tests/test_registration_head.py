@@ -296,8 +296,9 @@ def test_a_turned_head_is_fitted_on_its_face():
 
 
 def test_a_face_fit_that_turns_the_head_away_is_not_kept(rng, monkeypatch):
-    """``_on_face`` replaces the head's pose only while the head's seen fitness keeps
-    ``FACE_SEEN_SHARE`` of its own: a face fit that flips the head is dropped."""
+    """``_on_face`` replaces the head's pose only where the face fits better and the head's
+    seen fitness keeps ``FACE_SEEN_SHARE`` of its own: a face fit that flips the head is
+    dropped, and so is one from a pose the face already fits."""
     import dataclasses
 
     import facecloud.registration.head as head_module
@@ -320,11 +321,16 @@ def test_a_face_fit_that_turns_the_head_away_is_not_kept(rng, monkeypatch):
     rest = cfg, np.random.default_rng(0), (2.5, 2.5), cKDTree(moved.xyz)
     # a head that fits well is not refined
     assert head_module._on_face((cloud, moved), (w, w), tops, (face, None), fitted, *rest) is fitted
-    start = dataclasses.replace(fitted, fitness=0.5)  # as a head laid on a cheek fits
+    off = np.eye(4)  # a pose 6 mm short, fitting as little as a head laid on a cheek does
+    off[2, 3] = 6.0
+    start = dataclasses.replace(fitted, T_target_source=T @ off, fitness=0.5)
     args = ((cloud, moved), (w, w), tops, (face, None), start, *rest)
     refined = head_module._on_face(*args)
     assert refined is not start
     assert rotation_angle_deg(refined.T_target_source @ np.linalg.inv(T)) < 0.5
+    assert np.linalg.norm(refined.T_target_source[:3, 3] - T[:3, 3]) < 0.5  # mm
+    right = dataclasses.replace(fitted, fitness=0.5)  # the face fits it already: kept
+    assert head_module._on_face((cloud, moved), (w, w), tops, (face, None), right, *rest) is right
     from facecloud.registration.stages import Stages
 
     real_refine = Stages.refine

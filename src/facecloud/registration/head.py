@@ -74,6 +74,11 @@ FACE_BELOW_FITNESS = 0.8
 """the head's pose is refined on the face only when its fitness over the head is below this:
 above it the face moved no pose of the ten RAP3DF people's tuning part by more than 1.6 deg
 (nor the synthetic scans': 0.04 deg), below it by up to 26 deg (a 44 deg turn fitted at 22)"""
+FACE_GAIN = 0.02
+"""the pose refined on the face is kept only when it fits the face better: its seen fitness over
+the face points at least this much above the head's pose's (the tuning part: the turns the head
+fit at half 0.09-0.22 above, the pairs whose pose moved without a better face 0.00-0.01, and
+those moved the neck's blend into white pixels at t = 0.5)"""
 FACE_SEEN_SHARE = 0.9
 """the pose refined on the face is kept only with at least this share of the head's pose's
 seen fitness over the head (a face region too small to hold the pose turns it away)"""
@@ -407,9 +412,10 @@ def _on_face(
     neck as PreparedTargets (the source's None: prepared here when needed); ``tree``: a
     ``cKDTree`` of ``target.xyz``. Returns ``head`` itself when its fitness is at least
     ``FACE_BELOW_FITNESS``, neither scan has a face, fewer than ``MIN_PART`` points lie near
-    it, the fit fails, or the refined pose's
-    :func:`~facecloud.registration.result.seen_fitness` over the head is below
-    ``FACE_SEEN_SHARE`` of ``head``'s.
+    it, the fit fails, the refined pose's
+    :func:`~facecloud.registration.result.seen_fitness` over the face points is not
+    ``FACE_GAIN`` above ``head``'s, or over the head is below ``FACE_SEEN_SHARE`` of
+    ``head``'s.
     """
     from scipy.spatial import cKDTree
 
@@ -435,6 +441,12 @@ def _on_face(
         stages = build_stages(near, near.xyz, top if side == 0 else top_src, cfg, gen.spawn(1)[0])
         fit = stages.refine(stages.quick(T0).T, head.restarts)
     except (RunFailed, DegenerateError):
+        return head
+    fixed, at_start = clouds[1 - side], dataclasses.replace(fit, T_target_source=T0)
+    ours, theirs = (
+        seen_fitness(r, near, fixed, cfg, tree if side == 0 else None) for r in (fit, at_start)
+    )
+    if ours < theirs + FACE_GAIN:  # the face fits no better: keep the head's pose
         return head
     if side == 1:
         fit = dataclasses.replace(fit, T_target_source=np.linalg.inv(fit.T_target_source))
