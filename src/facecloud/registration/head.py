@@ -13,8 +13,8 @@ were, and one rigid motion cannot fit both. :func:`head_and_torso` fits each its
   head-turn starts too (``_turned``: a face seen
   from the front settles on a head turned 45-60 deg's cheek from the first two); then, where
   the colour face mesh lifted on either scan and that fit covers less than
-  ``FACE_BELOW_FITNESS`` of the head, refined on the face (``_on_face``: the hair and outline
-  of a turned head slide like a sphere). The refined pose is the face's global motion
+  ``FACE_BELOW_FITNESS`` of the head, refined on the face where that fits the face better
+  (``_on_face``: the hair and outline of a turned head slide like a sphere). The refined pose is the face's global motion
   ``T_target_source``, the one the frames interpolate rigidly (eq. 1); the head's own fit is
   the one its reliability is judged on (:attr:`HeadAndTorso.evidence`);
 * the **torso** (the other points) onto the target's torso, first start the identity (a
