@@ -197,5 +197,5 @@ def test_the_relief_search_median_is_nanmedian():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # all-nan rows
             ref = np.nanmedian(a, axis=-1, keepdims=True)
-        got = colour._row_median(a, np.isfinite(a).sum(axis=-1))
+        got = colour._row_median(a, np.isfinite(a).sum(axis=-1))[:, None]
         np.testing.assert_array_equal(got, ref)

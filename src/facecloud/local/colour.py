@@ -419,8 +419,8 @@ def _relief_corr(depth, r0, c0, relief, shifts) -> NDArray[np.float64]:
     v = np.isfinite(z)
     n = v.sum(axis=-1)
     with np.errstate(all="ignore"):
-        med = _row_median(z, n)
-        mad = 1.4826 * _row_median(np.abs(z - med), n)
+        med = _row_median(z, n)[:, None]
+        mad = 1.4826 * _row_median(np.abs(z - med), n)[:, None]
         y = np.where(v, np.clip(z, med - 3 * mad, med + 3 * mad), 0.0)
         x = np.where(v, relief, 0.0)
         cnt = np.maximum(n, 1)[:, None]
@@ -431,12 +431,14 @@ def _relief_corr(depth, r0, c0, relief, shifts) -> NDArray[np.float64]:
 
 
 def _row_median(a: NDArray[np.float64], n: NDArray[np.intp]) -> NDArray[np.float64]:
-    """(s, 1) each row's median over its finite values (``n`` of them; nan where none):
-    ``np.nanmedian(a, axis=-1, keepdims=True)`` by one sort, NaN sorted last."""
-    srt = np.sort(a, axis=-1)
+    """Each row's median along axis 1 over its finite values (``n[i]`` of row ``i``, the
+    rest nan): ``np.nanmedian(a, axis=1)`` by one sort, NaN sorted last. ``a`` (s, k, ...)
+    -> (s, ...); nan where ``n`` is 0."""
+    srt = np.sort(a, axis=1)
     rows = np.arange(len(a))
     lo, hi = srt[rows, np.maximum(n - 1, 0) // 2], srt[rows, n // 2]
-    return np.where(n > 0, (lo + hi) / 2.0, np.nan)[:, None]
+    none = (n == 0).reshape((-1,) + (1,) * (lo.ndim - 1))
+    return np.where(none, np.nan, (lo + hi) / 2.0)
 
 
 def _depth_image(cloud: PointCloud) -> NDArray[np.float64]:
@@ -518,10 +520,7 @@ def pair_gate(
     slot = np.arange(len(j)) - np.repeat(np.cumsum(count) - count, count)
     around = np.full((len(common), max(int(count.max(initial=0)), 1), 3), np.nan)
     around[j, slot] = d[nb]
-    srt = np.sort(around, axis=1)  # nan last
-    rows = np.arange(len(common))
-    lo, hi = srt[rows, np.maximum(count - 1, 0) // 2], srt[rows, count // 2]
-    median = (lo + hi) / 2.0
+    median = _row_median(around, count)
     checked = count >= 2
     ok[checked] &= np.linalg.norm(d[checked] - median[checked], axis=1) <= _AGREE_MM
     return common, ok

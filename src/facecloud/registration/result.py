@@ -146,27 +146,42 @@ def finish(
     RegistrationResult
         With ``fitness``, ``correspondences`` and ``inlier_rmse`` as described there.
     """
+    # the RMSE on the sample's inliers: their target normals are already known
+    return RegistrationResult(
+        run.T,
+        run.converged,
+        run.iterations,
+        *_scores(run.T, src_xyz, sample.raw, tgt, cfg),
+        restarts=restarts,
+    )
+
+
+def _scores(
+    T: NDArray[np.float64],
+    src_xyz: NDArray[np.float64],
+    rmse_xyz: NDArray[np.float64],
+    tgt: PreparedTarget,
+    cfg: RegistrationConfig,
+) -> tuple[float, float, NDArray[np.intp], float]:
+    """(fitness, inlier_rmse, correspondences, spacing) of motion ``T``: the fitness and
+    correspondences over all of ``src_xyz``, the point-to-plane RMSE over the inliers of
+    ``rmse_xyz`` (both (n, 3), source's frame), within ``min_correspondence_spacings``."""
     d_end = cfg.min_correspondence_spacings * tgt.spacing
-    R, t = run.T[:3, :3], run.T[:3, 3]
+    R, t = T[:3, :3], T[:3, 3]
     dist, j = tgt.tree.query(
         src_xyz @ R.T + t, distance_upper_bound=d_end, workers=workers(len(src_xyz))
     )
     ok = np.isfinite(dist)
     idx = np.flatnonzero(ok)
-    # point-to-plane RMSE on the sample's inliers (their target normals are already known)
-    Xs = sample.raw @ R.T + t
+    Xs = rmse_xyz @ R.T + t
     ds, js = tgt.tree.query(Xs, distance_upper_bound=d_end, workers=workers(len(Xs)))
     oks = np.isfinite(ds)
     r = np.einsum("ij,ij->i", Xs[oks] - tgt.xyz[js[oks]], tgt.normals_at(js[oks]))
-    return RegistrationResult(
-        T_target_source=run.T,
-        converged=run.converged,
-        iterations=run.iterations,
-        fitness=len(idx) / len(src_xyz),
-        inlier_rmse=float(np.sqrt(np.mean(r * r))) if len(r) else 0.0,
-        correspondences=np.column_stack([idx, j[ok]]).astype(np.intp),
-        spacing=tgt.spacing,
-        restarts=restarts,
+    return (
+        len(idx) / len(src_xyz) if len(src_xyz) else 0.0,
+        float(np.sqrt(np.mean(r * r))) if len(r) else 0.0,
+        np.column_stack([idx, j[ok]]).astype(np.intp),
+        tgt.spacing,
     )
 
 
@@ -180,20 +195,10 @@ def rescored(
     frame), as :func:`finish` judges a run: ``fitness`` and ``correspondences`` over all of
     them, ``inlier_rmse`` over an even subsample of about ``config.sample_points``. The
     pose, convergence, iterations and restarts stay ``result``'s."""
-    d_end = cfg.min_correspondence_spacings * tgt.spacing
-    T = result.T_target_source
-    moved = src_xyz @ T[:3, :3].T + T[:3, 3]
-    dist, j = tgt.tree.query(moved, distance_upper_bound=d_end, workers=workers(len(moved)))
-    ok = np.isfinite(dist)
-    few = np.arange(0, len(moved), max(1, len(moved) // max(cfg.sample_points, 1)))
-    few = few[ok[few]]
-    r = np.einsum("ij,ij->i", moved[few] - tgt.xyz[j[few]], tgt.normals_at(j[few]))
+    few = src_xyz[:: max(1, len(src_xyz) // max(cfg.sample_points, 1))]
+    fitness, rmse, pairs, spacing = _scores(result.T_target_source, src_xyz, few, tgt, cfg)
     return dataclasses.replace(
-        result,
-        fitness=float(ok.mean()) if len(ok) else 0.0,
-        inlier_rmse=float(np.sqrt(np.mean(r * r))) if len(r) else 0.0,
-        correspondences=np.column_stack([np.flatnonzero(ok), j[ok]]).astype(np.intp),
-        spacing=tgt.spacing,
+        result, fitness=fitness, inlier_rmse=rmse, correspondences=pairs, spacing=spacing
     )
 
 
