@@ -288,11 +288,36 @@ def test_a_turned_head_is_fitted_on_its_face():
     # the pose's fitness and correspondences are over the whole head
     head = np.flatnonzero(ahead.source_weight >= 0.5)
     assert len(ahead.head.correspondences) == round(ahead.head.fitness * len(head))
-    # what the motion is judged on, and the torso, are the head's own fit's: unchanged
+    # the fit the motion is judged on, and the torso, are the head's own fit's: unchanged;
+    # the face, fitted better, may only raise the seen fitness judged
     assert ahead.judged is not None and ahead.evidence is ahead.judged
     np.testing.assert_array_equal(ahead.evidence.T_target_source, plain.T_target_source)
-    assert ahead.seen == plain.seen and plain.evidence is plain.head
+    assert ahead.seen >= plain.seen and plain.evidence is plain.head
     np.testing.assert_array_equal(ahead.torso.T_target_source, plain.torso.T_target_source)
+
+
+def test_a_head_under_long_hair_is_judged_on_its_face():
+    """6BPKZTY front -> MM7IM2P (a tilt and a smile, long curly hair that the Kinect
+    measures in holes): over the head the seen fitness is under ``min_fitness`` and the
+    morph was refused; over the face (here the points within 70 mm of the nose tip), at the
+    pose refined on it, it is well above. Judged on the higher of the two, the pair passes;
+    without the face the same fit is refused as before."""
+    from facecloud.preprocess.region import face_centre
+    from facecloud.registration.result import unreliable
+
+    d = need(DATA / "rap3df" / "subject_6BPKZTY")
+    cfg = Config()
+    a, b = (
+        prepare(read(d / f"{c}_depth.png"), cfg, np.random.default_rng(0))[0]
+        for c in ("front", "MM7IM2P")
+    )
+    face = a.xyz[np.linalg.norm(a.xyz - face_centre(a), axis=1) < 70.0]
+    plain = head_and_torso(a, b, cfg.registration, rng=0)
+    ahead = head_and_torso(a, b, cfg.registration, rng=0, faces=(face, None))
+    assert plain.seen < cfg.registration.min_fitness <= 0.6 < ahead.seen
+    assert unreliable(plain.evidence, cfg.registration, seen=plain.seen) is not None
+    assert unreliable(ahead.evidence, cfg.registration, seen=ahead.seen) is None
+    np.testing.assert_array_equal(ahead.evidence.T_target_source, plain.T_target_source)
 
 
 def test_a_face_fit_that_turns_the_head_away_is_not_kept(rng, monkeypatch):
@@ -319,18 +344,21 @@ def test_a_face_fit_that_turns_the_head_away_is_not_kept(rng, monkeypatch):
     assert fitted.fitness >= head_module.FACE_BELOW_FITNESS
     tops = None, prepare_target(moved.select(np.flatnonzero(w > 0.0)))
     rest = cfg, np.random.default_rng(0), (2.5, 2.5), cKDTree(moved.xyz)
-    # a head that fits well is not refined
-    assert head_module._on_face((cloud, moved), (w, w), tops, (face, None), fitted, *rest) is fitted
+    # a head that fits well is not refined, nor its face judged
+    on_face = head_module._on_face((cloud, moved), (w, w), tops, (face, None), fitted, *rest)
+    assert on_face[0] is fitted and on_face[1] is None
     off = np.eye(4)  # a pose 6 mm short, fitting as little as a head laid on a cheek does
     off[2, 3] = 6.0
     start = dataclasses.replace(fitted, T_target_source=T @ off, fitness=0.5)
     args = ((cloud, moved), (w, w), tops, (face, None), start, *rest)
-    refined = head_module._on_face(*args)
-    assert refined is not start
+    refined, face_seen = head_module._on_face(*args)
+    assert refined is not start and face_seen > 0.9
     assert rotation_angle_deg(refined.T_target_source @ np.linalg.inv(T)) < 0.5
     assert np.linalg.norm(refined.T_target_source[:3, 3] - T[:3, 3]) < 0.5  # mm
     right = dataclasses.replace(fitted, fitness=0.5)  # the face fits it already: kept
-    assert head_module._on_face((cloud, moved), (w, w), tops, (face, None), right, *rest) is right
+    assert (
+        head_module._on_face((cloud, moved), (w, w), tops, (face, None), right, *rest)[0] is right
+    )
     from facecloud.registration.stages import Stages
 
     real_refine = Stages.refine
@@ -341,4 +369,29 @@ def test_a_face_fit_that_turns_the_head_away_is_not_kept(rng, monkeypatch):
         return dataclasses.replace(res, T_target_source=res.T_target_source @ flip)
 
     monkeypatch.setattr(Stages, "refine", turned_away)
-    assert head_module._on_face(*args) is start
+    kept, face_seen = head_module._on_face(*args)
+    assert kept is start and face_seen < 0.9  # the face at the start's pose, 6 mm short
+
+
+def test_the_face_raises_the_judged_fitness_only_with_colour(rng):
+    """``judged_fitness``: below ``min_fitness`` with colour on both scans, the higher of
+    the head's seen fitness and the face's; without colour (no session to judge) the whole
+    fit's fitness, face or not; at or above ``min_fitness`` the fitness itself."""
+    import dataclasses
+
+    from facecloud.registration.result import judged_fitness, seen_fitness
+
+    cloud, _ = bust(rng)
+    cfg = Config().registration
+    fit = align(cloud, cloud, cfg, rng=0)
+    off = fit.T_target_source.copy()
+    off[2, 3] += 4.5  # mm: a pose short of the surface, fitting part of the head
+    low = dataclasses.replace(fit, T_target_source=off, fitness=0.3)
+    grey = cloud.replace(colors=np.full((len(cloud), 3), 0.5))
+    seen = seen_fitness(low, grey, grey, cfg)
+    assert 0.05 < seen < 0.9
+    assert judged_fitness(low, grey, grey, cfg) == seen
+    assert judged_fitness(low, grey, grey, cfg, face=seen - 0.05) == seen
+    assert judged_fitness(low, grey, grey, cfg, face=0.95) == 0.95
+    assert judged_fitness(low, cloud, cloud, cfg, face=0.95) is None
+    assert judged_fitness(fit, grey, grey, cfg, face=0.1) is None

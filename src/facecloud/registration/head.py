@@ -16,7 +16,10 @@ were, and one rigid motion cannot fit both. :func:`head_and_torso` fits each its
   ``FACE_BELOW_FITNESS`` of the head, refined on the face where that fits the face better
   (``_on_face``: the hair and outline of a turned head slide like a sphere). The refined pose is the face's global motion
   ``T_target_source``, the one the frames interpolate rigidly (eq. 1); the head's own fit is
-  the one its reliability is judged on (:attr:`HeadAndTorso.evidence`);
+  the one its reliability is judged on (:attr:`HeadAndTorso.evidence`), over the head or,
+  where the face was fitted and fits better, over the face at the refined pose
+  (:attr:`HeadAndTorso.seen`: long hair, which the sensor measures in holes, lowers the
+  head's fitness, not the skin's);
 * the **torso** (the other points) onto the target's torso, first start the identity (a
   torso the sensor saw in one place), then the head's motion (a sensor that moved).
 
@@ -185,7 +188,8 @@ class HeadAndTorso:
     seen : float or None
         :func:`~facecloud.registration.result.judged_fitness` of :attr:`evidence`: with
         colour on both scans and its fitness below ``min_fitness``, its fitness over the
-        head points the target's sensor sees, what the motion is judged on then; else None.
+        head points the target's sensor sees, or over the face at :attr:`head`'s pose where
+        the face was fitted and fits better, what the motion is judged on then; else None.
     judged : RegistrationResult or None
         The head's own fit when ``head`` is its pose refined on the face; None: ``head``.
     """
@@ -321,8 +325,10 @@ def head_and_torso(
         res = align(source, whole, cfg, rng=gen, guesses=guesses)
         ones = np.ones(len(source)), np.ones(len(target))
         tops = (None, whole)
-        posed = _on_face((source, target), ones, tops, faces, res, cfg, gen, spacings, whole.tree)
-        seen = judged_fitness(res, source, target, cfg, whole.tree)
+        posed, face = _on_face(
+            (source, target), ones, tops, faces, res, cfg, gen, spacings, whole.tree
+        )
+        seen = judged_fitness(res, source, target, cfg, whole.tree, face)
         return HeadAndTorso(posed, seen=seen, judged=None if posed is res else res)
     hs, ht = parts
     from scipy.spatial import cKDTree
@@ -334,9 +340,9 @@ def head_and_torso(
         for c, w in ((source, ws), (target, wt))
     )
     head = _head(source, target, (ws, wt), cfg, gen, guesses, tree, tops)
-    posed = _on_face((source, target), (ws, wt), tops, faces, head, cfg, gen, spacings, tree)
+    posed, face = _on_face((source, target), (ws, wt), tops, faces, head, cfg, gen, spacings, tree)
     torso = _torso(source, target, (hs, ht), head, cfg, gen)
-    seen = judged_fitness(head, head_src, target, cfg, tree)
+    seen = judged_fitness(head, head_src, target, cfg, tree, face)
     return HeadAndTorso(posed, torso, ws, wt, seen, None if posed is head else head)
 
 
@@ -395,8 +401,9 @@ def _on_face(
     gen: np.random.Generator,
     spacings: tuple[float | None, float | None],
     tree,
-) -> RegistrationResult:
-    """``head``'s pose refined on the face, judged over the whole head.
+) -> tuple[RegistrationResult, float | None]:
+    """``head``'s pose refined on the face, judged over the whole head, and how well the
+    face fits there.
 
     Eq. 1's coarse and fine stages (:class:`~facecloud.registration.stages.Stages`, no
     restarts) of the source head's points within ``FACE_SPACINGS`` spacings of the source's
@@ -410,12 +417,15 @@ def _on_face(
 
     ``clouds``: (source, target); ``weights``: their head weights; ``tops``: their head and
     neck as PreparedTargets (the source's None: prepared here when needed); ``tree``: a
-    ``cKDTree`` of ``target.xyz``. Returns ``head`` itself when its fitness is at least
+    ``cKDTree`` of ``target.xyz``.
+
+    Returns the pose and the :func:`~facecloud.registration.result.seen_fitness` over the
+    face points at that pose (None when the face was not fitted). The pose is ``head``
+    itself (its face's seen fitness None) when its fitness is at least
     ``FACE_BELOW_FITNESS``, neither scan has a face, fewer than ``MIN_PART`` points lie near
-    it, the fit fails, the refined pose's
-    :func:`~facecloud.registration.result.seen_fitness` over the face points is not
-    ``FACE_GAIN`` above ``head``'s, or over the head is below ``FACE_SEEN_SHARE`` of
-    ``head``'s.
+    it or the fit fails; ``head`` too (with its face's seen fitness) when the refined pose's
+    over the face points is not ``FACE_GAIN`` above ``head``'s, or over the head is below
+    ``FACE_SEEN_SHARE`` of ``head``'s.
     """
     from scipy.spatial import cKDTree
 
@@ -425,7 +435,7 @@ def _on_face(
 
     side = next((i for i in (0, 1) if faces[i] is not None and len(faces[i])), None)
     if side is None or head.fitness >= FACE_BELOW_FITNESS:
-        return head
+        return head, None
     (source, target), (ws, _) = clouds, weights
     top_src, top = tops
     if side == 1 and top_src is None:
@@ -435,25 +445,25 @@ def _on_face(
     d, _ = cKDTree(faces[side]).query(moving.xyz, distance_upper_bound=FACE_SPACINGS * s)
     near = moving.select(np.flatnonzero(np.isfinite(d)))
     if len(near) < MIN_PART:
-        return head
+        return head, None
     T0 = head.T_target_source if side == 0 else np.linalg.inv(head.T_target_source)
     try:
         stages = build_stages(near, near.xyz, top if side == 0 else top_src, cfg, gen.spawn(1)[0])
         fit = stages.refine(stages.quick(T0).T, head.restarts)
     except (RunFailed, DegenerateError):
-        return head
+        return head, None
     fixed, at_start = clouds[1 - side], dataclasses.replace(fit, T_target_source=T0)
     ours, theirs = (
         seen_fitness(r, near, fixed, cfg, tree if side == 0 else None) for r in (fit, at_start)
     )
     if ours < theirs + FACE_GAIN:  # the face fits no better: keep the head's pose
-        return head
+        return head, theirs
     if side == 1:
         fit = dataclasses.replace(fit, T_target_source=np.linalg.inv(fit.T_target_source))
     head_src = source.select(np.flatnonzero(ws >= 0.5))
     refined = rescored(fit, head_src.xyz, top, cfg)
-    ours, theirs = (seen_fitness(r, head_src, target, cfg, tree) for r in (refined, head))
-    return refined if ours >= FACE_SEEN_SHARE * theirs else head
+    on_head = [seen_fitness(r, head_src, target, cfg, tree) for r in (refined, head)]
+    return (refined, ours) if on_head[0] >= FACE_SEEN_SHARE * on_head[1] else (head, theirs)
 
 
 def _turned(

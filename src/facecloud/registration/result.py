@@ -374,19 +374,35 @@ def judged_fitness(
     target: PointCloud,
     config: RegistrationConfig,
     tree=None,
+    face: float | None = None,
 ) -> float | None:
     """The fitness a motion is judged on in place of ``result.fitness``, or None (judge
     ``result.fitness``): the one rule of :func:`unreliable`'s ``seen``.
 
     With colour on both scans (whose session :func:`colour_distance` judges) and
     ``result.fitness`` below ``config.min_fitness``, the :func:`seen_fitness`: the head is
-    judged on what the target's sensor could show of it. Without colour the whole fit is
-    the only evidence that the scans show one face, and stays. Arguments as for
-    :func:`seen_fitness`.
+    judged on what the target's sensor could show of it; with ``face``, the higher of that
+    and ``face``. Without colour the whole fit is the only evidence that the scans show one
+    face, and stays.
+
+    Parameters
+    ----------
+    result, source, target, config, tree
+        As for :func:`seen_fitness`.
+    face : float, optional
+        The :func:`seen_fitness` over the head's face alone (its points near the colour
+        face mesh: the skin, where long hair and its holes lower the head's), at the pose
+        the frames use (:func:`~facecloud.registration.head.head_and_torso`).
+
+    Returns
+    -------
+    float or None
+        In [0, 1], or None when ``result.fitness`` is judged.
     """
     if result.fitness >= config.min_fitness or source.colors is None or target.colors is None:
         return None
-    return seen_fitness(result, source, target, config, tree)
+    seen = seen_fitness(result, source, target, config, tree)
+    return seen if face is None else max(seen, face)
 
 
 def alignment_problem(
