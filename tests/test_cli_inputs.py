@@ -139,15 +139,47 @@ def test_library_raises_alignment_error_with_the_result(small_pair, strict):
 
 def test_align_exits_3_when_not_reliable_and_still_prints(tmp_path, small_pair):
     a, b = small_pair
-    cfg = tmp_path / "short.toml"
-    cfg.write_text("[registration]\nmax_iterations = 1\n")
-    res = run_cli("align", a, b, "-c", cfg, "--out", tmp_path / "T.json")
-    one_error_line(res, "did not converge", code=3)
-    assert json.loads(res.stdout)["converged"] is False
-    assert json.loads((tmp_path / "T.json").read_text())["converged"] is False
-    forced = run_cli("align", a, b, "-c", cfg, "--force")
+    strict = tmp_path / "strict.toml"
+    strict.write_text("[registration]\nmin_fitness = 0.999\n")
+    res = run_cli("align", a, b, "-c", strict, "--out", tmp_path / "T.json")
+    one_error_line(res, "unreliable", "min_fitness 0.999", code=3)
+    assert json.loads(res.stdout) == json.loads((tmp_path / "T.json").read_text())
+    forced = run_cli("align", a, b, "-c", strict, "--force")
     assert forced.returncode == 0 and "facecloud: warning:" in forced.stderr
     assert run_cli("align", a, b).returncode == 0
+    # an ICP stopped before it converged, its last motion satisfactory: a warning, as morph
+    short = tmp_path / "short.toml"
+    short.write_text("[registration]\nmax_iterations = 1\nmin_fitness = 0.1\n")
+    res = run_cli("align", a, b, "-c", short)
+    assert res.returncode == 0 and json.loads(res.stdout)["converged"] is False
+    assert res.stderr.strip().startswith("facecloud: warning:") and "did not converge" in res.stderr
+
+
+def test_align_finds_and_judges_the_motion_as_morph_does(tmp_path, data_dir):
+    """2XUNTVA front -> AAVZ0GL, a head turned ~44 deg with the shoulders in view: one rigid
+    fit of the raw clouds was flagged (seen fitness 0.38 < min_fitness); ``morph`` fits the
+    head and the torso apart and morphs it. ``align`` now prepares both scans and fits and
+    judges them as ``match`` and ``morph`` do: exit 0, the head's turn, the torso's own
+    motion, what the library's ``pipeline.align`` returns."""
+    from conftest import need
+    from facecloud.pipeline import align
+
+    d = need(data_dir / "rap3df" / "subject_2XUNTVA")
+    a, b = d / "front_depth.png", d / "AAVZ0GL_depth.png"
+    res = run_cli("align", a, b, "--out", tmp_path / "T.json")
+    assert res.returncode == 0, res.stderr
+    printed = json.loads(res.stdout)
+    assert printed == json.loads((tmp_path / "T.json").read_text())
+    assert 20.0 < printed["rotation_deg"] < 60.0
+    assert (
+        printed["torso"] is not None and printed["torso"]["rotation_deg"] < printed["rotation_deg"]
+    )
+    motion, problem = align(read(a), read(b), rng=0)
+    assert problem is None
+    np.testing.assert_allclose(printed["T_target_source"], motion.T_target_source, atol=1e-9)
+    # two people's fronts: refused by the same decision (their colours), exit 3
+    other = need(data_dir / "rap3df" / "subject_1NDPQ4Y" / "front_depth.png")
+    one_error_line(run_cli("align", a, other), "unreliable", "max_colour_distance", code=3)
 
 
 def test_spacetime_face_against_a_kinect_head_is_refused(tmp_path, data_dir):

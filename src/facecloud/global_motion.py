@@ -22,7 +22,7 @@ from facecloud.local.pairing import Landmarks, rigid_start
 from facecloud.registration.head import HeadAndTorso, head_and_torso
 from facecloud.registration.result import colour_problem, unreliable
 
-__all__ = ["global_motion", "head_transform"]
+__all__ = ["global_motion", "head_transform", "motion_problem"]
 
 
 def global_motion(
@@ -120,7 +120,7 @@ def global_motion(
     except DegenerateError as exc:  # "source shape cannot be aligned uniquely": of which pair
         raise about(exc, what) from None
     result = motion.evidence  # the head's own fit: is it one face?
-    problem = unreliable(result, config.registration, seen=motion.seen)
+    problem = motion_problem(source, target, motion, config, colours=False)
     if problem is not None and not force:
         raise AlignmentError(
             f"{what}: the global face motion is unreliable ({problem}); the scans may not "
@@ -169,3 +169,42 @@ def head_transform(
     """
     motion = global_motion(source, target, config, rng, landmarks, force=force, what=what)
     return np.asarray(motion.T_target_source, dtype=np.float64)
+
+
+def motion_problem(
+    source: PointCloud,
+    target: PointCloud,
+    motion: HeadAndTorso,
+    config: Config,
+    *,
+    colours: bool = True,
+) -> str | None:
+    """Why a pair's global motion is refused, or None: the one decision of
+    :func:`global_motion` (``morph``, ``match``, ``batch``) and of ``facecloud align``.
+
+    First the scans' colours (:func:`~facecloud.registration.result.colour_problem`, which
+    :func:`global_motion` checks before any ICP), then the head's own fit
+    (:attr:`~facecloud.registration.head.HeadAndTorso.evidence`) judged by
+    :func:`~facecloud.registration.result.unreliable` with
+    :attr:`~facecloud.registration.head.HeadAndTorso.seen` in place of its fitness.
+
+    Parameters
+    ----------
+    source, target : PointCloud
+        The prepared pair ``motion`` was fitted on, each in its own frame.
+    motion : HeadAndTorso
+        Their global motion (:func:`global_motion` with ``force``).
+    config : Config
+        Its ``registration`` thresholds.
+    colours : bool
+        Judge the colours too (False: they were judged already).
+
+    Returns
+    -------
+    str or None
+        The problems, each naming its value and the ``[registration]`` setting.
+    """
+    refused = colour_problem(source, target, config.registration) if colours else None
+    fit = unreliable(motion.evidence, config.registration, seen=motion.seen)
+    problems = [p for p in (refused, fit) if p is not None]
+    return "; ".join(problems) if problems else None

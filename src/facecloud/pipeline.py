@@ -1,4 +1,4 @@
-"""The thin composition of the stages: :func:`match` (one pair) and :func:`morph` (an animation).
+"""The thin composition of the stages: :func:`align` and :func:`match` (one pair), :func:`morph` (an animation).
 
 Per keyframe pair (source ``P``, target ``Q``)::
 
@@ -41,12 +41,13 @@ from facecloud.checks import check_pair, check_times, check_units
 from facecloud.cloud import PointCloud, as_rng
 from facecloud.config import Config
 from facecloud.errors import InputError
-from facecloud.global_motion import global_motion
+from facecloud.global_motion import global_motion, motion_problem
 from facecloud.keyframe import Prepared, prepare, prepare_keyframes
 from facecloud.local import local_motion
 from facecloud.local.context import Pair
 from facecloud.local.pairing import load_file_landmarks, pair_landmarks
 from facecloud.pair import segment
+from facecloud.registration.head import HeadAndTorso
 from facecloud.results import SHOWN, Animation, MatchResult, frame_times, segments_for
 from facecloud.segment import Segment
 
@@ -55,6 +56,7 @@ __all__ = [
     "Animation",
     "MatchResult",
     "Prepared",
+    "align",
     "animate",
     "frame_times",
     "global_motion",
@@ -114,6 +116,67 @@ def match(
     """
     config = config or Config()
     gen = as_rng(rng)
+    (p_src, p_tgt), marks, motion = _aligned(source, target, config, gen, force)
+    src, tgt, graphs = p_src.cloud, p_tgt.cloud, (p_src.neighbours, p_tgt.neighbours)
+    T = motion.T_target_source
+    pair = Pair.in_head_frame(src, tgt, T, config, gen, marks, graphs, motion)
+    fwd, landed = local_motion(pair)
+    return MatchResult(
+        kept=p_src.kept,
+        target_xyz=landed @ T[:3, :3].T + T[:3, 3],
+        weight=np.clip(fwd.weight, 0.0, 1.0),
+        T_target_source=T,
+    )
+
+
+def align(
+    source: PointCloud,
+    target: PointCloud,
+    config: Config | None = None,
+    rng: np.random.Generator | int | None = None,
+) -> tuple[HeadAndTorso, str | None]:
+    """The global face motion of two scans as read, as :func:`match` and :func:`morph` find
+    and judge it, and why it is unreliable.
+
+    Both scans are prepared (:func:`prepare_keyframes`: preprocessing, normals, colour
+    landmarks) and the head's and the torso's rigid motions fitted
+    (:func:`~facecloud.global_motion.global_motion`, eq. 1); nothing is refused here.
+
+    Parameters
+    ----------
+    source, target : PointCloud
+        Two scans as read, each in its own frame, mm.
+    config : Config, optional
+        Default ``Config()``.
+    rng : numpy.random.Generator or int, optional
+        Drives the random parts of preprocessing and registration.
+
+    Returns
+    -------
+    HeadAndTorso
+        The head's motion ``T_target_source`` (source frame -> target frame; the prepared
+        points are the input's, so the frames are the input's) and the torso's, if any.
+    str or None
+        Why :func:`match` and :func:`morph` would refuse the pair without ``force``
+        (:func:`~facecloud.global_motion.motion_problem`); None: reliable.
+
+    Raises
+    ------
+    InputError, DegenerateError
+        As for :func:`match`.
+    """
+    import warnings
+
+    config = config or Config()
+    with warnings.catch_warnings():  # what they would say is returned, once
+        warnings.simplefilter("ignore", UserWarning)
+        (p_src, p_tgt), _, motion = _aligned(source, target, config, as_rng(rng), True)
+    return motion, motion_problem(p_src.cloud, p_tgt.cloud, motion, config)
+
+
+def _aligned(source, target, config: Config, gen, force: bool):
+    """Stages 2-4 of a pair as read: ``((source, target) Prepared, their landmarks, the
+    HeadAndTorso)``; with ``force`` an unreliable motion only warns."""
     check_pair(source, target)
     p_src, p_tgt = prepare_keyframes([source, target], config, gen)
     src, tgt, graphs = p_src.cloud, p_tgt.cloud, (p_src.neighbours, p_tgt.neighbours)
@@ -124,15 +187,7 @@ def match(
     motion = global_motion(
         src, tgt, config, gen, marks, force=force, neighbours=graphs, faces=faces
     )
-    T = motion.T_target_source
-    pair = Pair.in_head_frame(src, tgt, T, config, gen, marks, graphs, motion)
-    fwd, landed = local_motion(pair)
-    return MatchResult(
-        kept=p_src.kept,
-        target_xyz=landed @ T[:3, :3].T + T[:3, 3],
-        weight=np.clip(fwd.weight, 0.0, 1.0),
-        T_target_source=T,
-    )
+    return (p_src, p_tgt), marks, motion
 
 
 def animate(

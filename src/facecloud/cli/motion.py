@@ -27,7 +27,7 @@ from facecloud.cli._common import (
     render_settings,
     report_done,
 )
-from facecloud.errors import FaceCloudError, about
+from facecloud.errors import FaceCloudError
 
 
 @app.command("align")
@@ -35,7 +35,7 @@ from facecloud.errors import FaceCloudError, about
 @click.argument("target", type=PATH)
 @click.option("--out", "-o", type=PATH, default=None, help="Also write the JSON here.")
 @config_option
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the source sampling.")
+@pipeline_seed
 @click.option("--force", is_flag=True, help="Exit 0 even when the result is not reliable.")
 @click.pass_context
 def align_cmd(
@@ -47,44 +47,53 @@ def align_cmd(
     seed: int,
     force: bool,
 ) -> None:
-    """Global face motion: the rigid T_target_source taking SOURCE onto TARGET (robust point-to-plane ICP).
+    """Global face motion: the rigid T_target_source taking SOURCE onto TARGET, found and
+    judged as match and morph do (both scans prepared; robust point-to-plane ICP of the head,
+    and of the torso on head-and-shoulders scans).
 
-    Prints JSON: T_target_source (4x4, maps source points into the target
+    Prints JSON: the head's T_target_source (4x4, maps source points into the target
     frame), converged, iterations, fitness, inlier_rmse, the number of
-    correspondences, rotation_deg, translation, spacing, restarts.
+    correspondences, rotation_deg, translation, spacing, restarts; seen_fitness (what
+    the fit is judged on in place of fitness, or null) and torso (the torso's own
+    motion, the same fields, or null).
 
-    Exit code 3 (after printing and writing the JSON) when ICP did not converge
-    or the fit is not satisfactory (fitness below [registration] min_fitness,
-    inlier RMSE above max_rmse_spacings); --force exits 0.
+    Exit code 3 (after printing and writing the JSON) when the motion is one match
+    and morph refuse (colours of different sessions, fitness below [registration]
+    min_fitness, inlier RMSE above max_rmse_spacings); --force exits 0. An ICP that
+    did not converge to a satisfactory motion is a warning, as for morph.
 
     Example: facecloud align neutral.ply smile.ply --out T.json
     """
     from facecloud._atomic import atomic_open
     from facecloud.io import read
-    from facecloud.registration import align
-    from facecloud.registration.result import alignment_problem
+    from facecloud.pipeline import align
 
     if out is not None:
         check_out_file(out, "--out")
-    cfg = read_settings(config).registration
     clouds = read(source), read(target)
     try:
-        result = align(*clouds, cfg, rng=seed)
+        motion, problem = align(*clouds, read_settings(config), rng=seed)
     except FaceCloudError as exc:
-        raise _name_keyframes(about(exc, "source and target"), [source, target]) from None
-    summary = result.to_dict()
+        raise _name_keyframes(exc, [source, target]) from None
+    summary = motion.head.to_dict() | {
+        "seen_fitness": motion.seen,
+        "torso": None if motion.torso is None else motion.torso.to_dict(),
+    }
     print_json(summary)
     if out is not None:
         with atomic_open(out, "w") as f:
             f.write(json.dumps(summary, indent=2) + "\n")
-    problem = alignment_problem(result, cfg, *clouds)
-    if problem is None and not result.converged:
-        problem = f"ICP did not converge in {result.iterations} iterations"
     if problem is not None:
         level = "warning" if force else "error"
         click.echo(f"facecloud: {level}: {source} onto {target}: unreliable: {problem}", err=True)
         if not force:
             ctx.exit(EXIT_UNRELIABLE)
+    elif not motion.evidence.converged:  # as morph: a satisfactory last motion is used
+        click.echo(
+            f"facecloud: warning: {source} onto {target}: ICP did not converge in "
+            f"{motion.evidence.iterations} iterations; its last motion is satisfactory",
+            err=True,
+        )
 
 
 def _name_keyframes(exc: FaceCloudError, names: list[Path]) -> FaceCloudError:

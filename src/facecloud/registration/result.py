@@ -1,5 +1,6 @@
 """What :func:`align` returns: the rigid motion and how well it fits (fitness, inlier RMSE);
-whether it is good enough to build on (:func:`unreliable`, :func:`alignment_problem`)."""
+whether it is good enough to build on (:func:`unreliable`, :func:`colour_problem`; the one
+decision on a pair's global motion: :func:`facecloud.global_motion.motion_problem`)."""
 
 from __future__ import annotations
 
@@ -19,7 +20,6 @@ from facecloud.registration.target import PreparedTarget, workers
 
 __all__ = [
     "RegistrationResult",
-    "alignment_problem",
     "colour_distance",
     "colour_problem",
     "finish",
@@ -403,41 +403,6 @@ def judged_fitness(
         return None
     seen = seen_fitness(result, source, target, config, tree)
     return seen if face is None else max(seen, face)
-
-
-def alignment_problem(
-    result: RegistrationResult,
-    config: RegistrationConfig,
-    source: PointCloud | None = None,
-    target: PointCloud | None = None,
-) -> str | None:
-    """Why a registration result is too poor to build on, or None.
-
-    The one decision, :func:`facecloud.registration.result.unreliable` (also the restarts'
-    criterion), and, given the two scans ``result`` moved and was moved onto,
-    :func:`colour_problem` and the fitness
-    :func:`~facecloud.registration.result.judged_fitness` puts in place of
-    ``result.fitness``, as :func:`facecloud.global_motion.global_motion` judges.
-
-    Parameters
-    ----------
-    result : RegistrationResult
-        A rigid fit of ``source`` onto ``target``.
-    config : RegistrationConfig
-        The thresholds (``min_fitness``, ``max_colour_distance``, ...).
-    source, target : PointCloud, optional
-        The two scans; without both only ``unreliable`` is asked.
-
-    Returns
-    -------
-    str or None
-        The problems joined by ``"; "``, or None when the result is satisfactory.
-    """
-    if source is None or target is None:
-        return unreliable(result, config)
-    seen = judged_fitness(result, source, target, config)
-    problems = [colour_problem(source, target, config), unreliable(result, config, seen)]
-    return "; ".join(p for p in problems if p) or None
 
 
 def colour_problem(
