@@ -535,8 +535,8 @@ def run_settle(seeds) -> None:
 
     ``registration.align`` on the raw range images of subject_1NDPQ4Y, front -> each other
     capture, one run per seed; "tolerance alone" sets ``icp.SETTLE_SPACINGS`` to 0 (the poses
-    are the same either way: only the flag differs, and with it ``facecloud align``'s exit
-    code and ``morph``'s warning).
+    are the same either way: only the flag differs, and with it the warning of ``facecloud
+    align`` and ``morph``).
     """
     from facecloud.io import read
     from facecloud.registration import icp
