@@ -17,7 +17,7 @@ were, and one rigid motion cannot fit both. :func:`head_and_torso` fits each its
   (``_on_face``: the hair and outline of a turned head slide like a sphere). The refined pose is the face's global motion
   ``T_target_source``, the one the frames interpolate rigidly (eq. 1); the head's own fit is
   the one its reliability is judged on (:attr:`HeadAndTorso.evidence`), over the head or,
-  where the face was fitted and fits better, over the face at the refined pose
+  where the face was fitted and fits better, over the face at the pose the frames use
   (:attr:`HeadAndTorso.seen`: long hair, which the sensor measures in holes, lowers the
   head's fitness, not the skin's);
 * the **torso** (the other points) onto the target's torso, first start the identity (a
