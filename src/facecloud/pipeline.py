@@ -165,18 +165,17 @@ def align(
     InputError, DegenerateError
         As for :func:`match`.
     """
-    import warnings
-
     config = config or Config()
-    with warnings.catch_warnings():  # what they would say is returned, once
-        warnings.simplefilter("ignore", UserWarning)
-        (p_src, p_tgt), _, motion = _aligned(source, target, config, as_rng(rng), True)
+    (p_src, p_tgt), _, motion = _aligned(source, target, config, as_rng(rng), True, quiet=True)
     return motion, motion_problem(p_src.cloud, p_tgt.cloud, motion, config)
 
 
-def _aligned(source, target, config: Config, gen, force: bool):
+def _aligned(source, target, config: Config, gen, force: bool, quiet: bool = False):
     """Stages 2-4 of a pair as read: ``((source, target) Prepared, their landmarks, the
-    HeadAndTorso)``; with ``force`` an unreliable motion only warns."""
+    HeadAndTorso)``; with ``force`` an unreliable motion only warns, with ``quiet`` (the
+    caller judges it) the global motion does not warn either."""
+    import warnings
+
     check_pair(source, target)
     p_src, p_tgt = prepare_keyframes([source, target], config, gen)
     src, tgt, graphs = p_src.cloud, p_tgt.cloud, (p_src.neighbours, p_tgt.neighbours)
@@ -184,9 +183,12 @@ def _aligned(source, target, config: Config, gen, force: bool):
     lms = load_file_landmarks(config, 2)
     marks = pair_landmarks(None if lms is None else lms[:2], (p_src.landmarks, p_tgt.landmarks))
     faces = p_src.landmarks, p_tgt.landmarks
-    motion = global_motion(
-        src, tgt, config, gen, marks, force=force, neighbours=graphs, faces=faces
-    )
+    with warnings.catch_warnings():
+        if quiet:  # what they would say, the caller says once
+            warnings.simplefilter("ignore", UserWarning)
+        motion = global_motion(
+            src, tgt, config, gen, marks, force=force, neighbours=graphs, faces=faces
+        )
     return (p_src, p_tgt), marks, motion
 
 
