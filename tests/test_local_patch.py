@@ -117,6 +117,13 @@ def test_intensity_gradient_of_a_ramp_on_a_tilted_plane(rng):
     assert np.allclose(g, 0.01 * u - 0.02 * v, atol=2e-3)
     assert np.abs(g @ n).max() < 1e-9  # in the tangent plane
     assert np.allclose(cs, c[at], atol=2e-3)  # a linear ramp survives the smoothing
+    # the normals stage's graph in place of the search: the same planes
+    graph = cKDTree(xyz).query(xyz, k=16)[1]
+    cs2, g2 = intensity_gradient(xyz, np.tile(n, (len(xyz), 1)), c, 2.0, at=at, neighbours=graph)
+    assert np.allclose(cs2, cs, rtol=0, atol=1e-12) and np.allclose(g2, g, rtol=0, atol=1e-12)
+    # a graph of another size is not used
+    cs3, _ = intensity_gradient(xyz, np.tile(n, (len(xyz), 1)), c, 2.0, at=at, neighbours=graph[1:])
+    assert np.allclose(cs3, cs, rtol=0, atol=1e-12)
 
 
 def test_an_anchor_carries_a_slide_the_surface_cannot_show(rng):

@@ -45,20 +45,22 @@ Guess = Callable[
         Constraints | None,
         float,
         tuple[KDTreeIndex | None, KDTreeIndex],
+        tuple[NDArray[np.intp] | None, NDArray[np.intp] | None],
         np.random.Generator | int | None,
     ],
     PointCloud | None,
 ]
 """(source, target, match settings, constraints, spacing, (the source's k-d tree index or
-None, the target's), rng) -> the deformed source, or None."""
+None, the target's), (their k-NN graphs of the normals stage, or None), rng) -> the
+deformed source, or None."""
 
 
-def _paper(src, tgt, match, cons, spacing, indexes, rng) -> PointCloud | None:
+def _paper(src, tgt, match, cons, spacing, indexes, graphs, rng) -> PointCloud | None:
     """The paper: no guess, the correct corresponding points from the rigidly aligned source."""
     return None
 
 
-def _patch(src, tgt, match, cons, spacing, indexes, rng) -> PointCloud | None:
+def _patch(src, tgt, match, cons, spacing, indexes, graphs, rng) -> PointCloud | None:
     """Coarse-to-fine local rigid patches, anchored on the trusted landmark pairs."""
     from facecloud.local.patch import carry_field, patch_field
     from facecloud.preprocess import find_boundary
@@ -69,6 +71,7 @@ def _patch(src, tgt, match, cons, spacing, indexes, rng) -> PointCloud | None:
         spacing,
         match,
         trees=(None if indexes[0] is None else indexes[0].tree, indexes[1].tree),
+        neighbours=graphs,
         rng=rng,
         anchors=None if cons is None else cons.anchors,
         target_border=find_boundary(tgt, depth_jump=10.0 * spacing, tree=indexes[1].tree),
@@ -329,10 +332,11 @@ def _one_way(pair: Pair, found=None, final=True):
     )
     nb_src, nb_tgt = pair.neighbours
     start = pair.source.start
+    guess = METHODS[match.method]
     if start is None:
-        deformed = METHODS[match.method](src, tgt, match, cons, sp, (source_index, index), rng)
-    else:  # the method's guess from the start (its own source index: the points moved)
-        deformed = METHODS[match.method](start, tgt, match, cons, sp, (None, index), rng)
+        deformed = guess(src, tgt, match, cons, sp, (source_index, index), (nb_src, nb_tgt), rng)
+    else:  # the method's guess from the start (its own source index and graph: the points moved)
+        deformed = guess(start, tgt, match, cons, sp, (None, index), (None, nb_tgt), rng)
         deformed = start if deformed is None else deformed
     labels = None if cons is None else cons.labels
     search = TargetSearch(sp, labels, index, nb_tgt)

@@ -61,6 +61,7 @@ def intensity_gradient(
     at: ArrayLike | None = None,
     k: int = 16,
     tree: cKDTree | None = None,
+    neighbours: NDArray[np.intp] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Local intensity and its gradient in the tangent plane (Park et al. 2017).
 
@@ -84,6 +85,9 @@ def intensity_gradient(
         Neighbours per point (clipped to ``m``), the point itself included.
     tree : scipy.spatial.cKDTree, optional
         A k-d tree of ``xyz``; built when not given.
+    neighbours : (m, k) intp, optional
+        The ``k`` nearest neighbours of every point of ``xyz``, ascending, itself first
+        (the normals stage's graph); used instead of searching when exactly ``(m, k)``.
 
     Returns
     -------
@@ -101,25 +105,33 @@ def intensity_gradient(
     nrm = as_points(normals, "normals")
     c = np.asarray(intensity, dtype=np.float64).reshape(len(pts))
     at = np.arange(len(pts)) if at is None else np.asarray(at, dtype=np.intp)
-    tree = cKDTree(pts) if tree is None else tree
     k = min(k, len(pts))
-    d, nb = tree.query(pts[at], k=k, workers=-1 if len(at) > 10_000 else 1)
-    d, nb = d.reshape(len(at), k), nb.reshape(len(at), k)
-    w = np.exp(-((d / width) ** 2))
+    if neighbours is not None and neighbours.shape == (len(pts), k):
+        nb = neighbours[at]
+        off = pts[nb] - pts[at][:, None, :]
+        d2 = np.einsum("nkj,nkj->nk", off, off)
+    else:
+        tree = cKDTree(pts) if tree is None else tree
+        d, nb = tree.query(pts[at], k=k, workers=-1 if len(at) > 10_000 else 1)
+        d, nb = d.reshape(len(at), k), nb.reshape(len(at), k)
+        off = pts[nb] - pts[at][:, None, :]
+        d2 = d * d
+    w = np.exp(-d2 / (width * width))
     n = nrm[at]
     # a tangent basis (u, v) per point
     helper = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
     u = np.cross(n, helper)
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     v = np.cross(n, u)
-    off = pts[nb] - pts[at][:, None, :]
     basis = np.stack(
         [np.ones((len(at), k)), np.einsum("nkj,nj->nk", off, u), np.einsum("nkj,nj->nk", off, v)],
         axis=2,
     )
-    A = np.einsum("nk,nki,nkj->nij", w, basis, basis)
+    weighted = basis * w[..., None]
+    A = np.matmul(weighted.transpose(0, 2, 1), basis)
     A += (1e-9 + 1e-6 * np.trace(A, axis1=1, axis2=2))[:, None, None] * np.eye(3)
-    sol = np.linalg.solve(A, np.einsum("nk,nki,nk->ni", w, basis, c[nb])[..., None])[..., 0]
+    b = np.einsum("nki,nk->ni", weighted, c[nb])
+    sol = np.linalg.solve(A, b[..., None])[..., 0]
     return sol[:, 0], sol[:, 1:2] * u + sol[:, 2:3] * v
 
 
@@ -130,6 +142,7 @@ def patch_field(
     config: MatchConfig | None = None,
     *,
     trees: tuple[cKDTree | None, cKDTree | None] = (None, None),
+    neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] = (None, None),
     rng: np.random.Generator | int | None = None,
     anchors: tuple[ArrayLike, ArrayLike] | None = None,
     target_border: ArrayLike | None = None,
@@ -168,6 +181,10 @@ def patch_field(
     trees : (scipy.spatial.cKDTree or None, scipy.spatial.cKDTree or None)
         K-d trees of the source's and the target's points, built when None (the
         source's only for the photometric rows).
+    neighbours : ((n, 16) intp or None, (m, 16) intp or None)
+        The 16-nearest-neighbour graphs of the source's and the target's points (the
+        normals stage's, itself first), searched when None; used only by the
+        photometric rows (:func:`intensity_gradient`).
     rng : numpy.random.Generator, int or None
         Draws the sample (when ``n > patch_sample``).
     anchors : ((a,) int, (a, 3) float), optional
@@ -216,7 +233,7 @@ def patch_field(
         raise InputError(f"target_border must be ({len(tgt)},) bool, got {border.shape}")
     photo = None
     if cfg.patch_color > 0 and source.colors is not None and target.colors is not None:
-        photo = _Photometric(source, target, idx, spacing, (trees[0], tree))
+        photo = _Photometric(source, target, idx, spacing, (trees[0], tree), neighbours)
     fit = _Fit(tgt, tnrm, tree, spacing, cfg, border, photo, pull)
     levels = tuple(cfg.patch_levels_mm)
     per_level = np.broadcast_to(np.asarray(cfg.patch_iterations, dtype=int), (len(levels),))
@@ -295,11 +312,14 @@ class _Photometric:
     lands, on first use, and cached.
     """
 
-    def __init__(self, source: PointCloud, target: PointCloud, idx, spacing: float, trees):
+    def __init__(
+        self, source: PointCloud, target: PointCloud, idx, spacing: float, trees, neighbours
+    ):
         """``idx``: the sampled source points; ``trees``: (the source's k-d tree or None,
-        the target's)."""
+        the target's); ``neighbours``: their k-NN graphs or None (:func:`patch_field`)."""
         tgt = target.xyz
         self.tgt, self.tnrm, self.tree, self.spacing = tgt, target.normals, trees[1], spacing
+        self.graph = neighbours[1]
         self.ti = np.asarray(target.colors, float).mean(axis=1)
         self.ct, self.gt = np.zeros(len(tgt)), np.zeros((len(tgt), 3))
         self.done = np.zeros(len(tgt), dtype=bool)
@@ -310,6 +330,7 @@ class _Photometric:
             2.0 * spacing,
             at=idx,
             tree=trees[0],
+            neighbours=neighbours[0],
         )
 
     def at(self, j: NDArray[np.intp]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -317,7 +338,13 @@ class _Photometric:
         new = np.unique(j[~self.done[j]])
         if len(new):
             self.ct[new], self.gt[new] = intensity_gradient(
-                self.tgt, self.tnrm, self.ti, 2.0 * self.spacing, at=new, tree=self.tree
+                self.tgt,
+                self.tnrm,
+                self.ti,
+                2.0 * self.spacing,
+                at=new,
+                tree=self.tree,
+                neighbours=self.graph,
             )
             self.done[new] = True
         return self.ct[j], self.gt[j]
