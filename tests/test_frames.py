@@ -138,6 +138,7 @@ def _random_segment(rng, n=40, e=30, articulated=True):
         opacity0=np.r_[np.full(n, 1.5), np.full(e, -0.5)],
         d_opacity=np.r_[np.full(n, -2.0), np.full(e, 2.0)],
         radius=rng.uniform(1.0, 2.0, size=m),
+        d_radius=rng.uniform(-0.5, 0.5, size=m),
         shown0=np.r_[np.full(n, 1.5), np.full(e, -0.5)],
         d_shown=np.r_[np.full(n, -2.0), np.full(e, 2.0)],
         articulation=Articulation(D, rng.uniform(size=m)) if articulated else None,
@@ -160,11 +161,44 @@ def test_a_reversed_segment_runs_the_same_frames_backward(articulated):
         np.testing.assert_allclose(
             a.attributes["opacity"], b.attributes["opacity"][order], atol=1e-6
         )
+        np.testing.assert_allclose(a.attributes["radius"], b.attributes["radius"][order], atol=1e-6)
         if u != 0.5:
             np.testing.assert_allclose(rev.shown(u), seg.shown(1.0 - u)[order], atol=1e-6)
     twice = rev.reversed()  # and back: the segment itself
     for u in (0.0, 0.4, 1.0):
         np.testing.assert_allclose(twice.frame(u).xyz, seg.frame(u).xyz, atol=1e-9)
+
+
+def test_splats_grow_with_the_stretch_of_the_motion_and_keep_their_scans_radii_at_keyframes():
+    """A source grid pulled apart to twice its spacing (x) and a target grid squeezed onto
+    half of it: each row's radius is its own scan's at its own keyframe and grows with its
+    neighbourhood's stretch toward the other's (capped), never shrinks."""
+    from facecloud.pair import STRETCH_CAP, stretched_radii
+
+    g = np.stack(np.meshgrid(np.arange(20.0), np.arange(20.0)), -1).reshape(-1, 2)
+    src = np.column_stack([g, np.zeros(len(g))])
+    tgt = src + np.array([100.0, 0.0, 0.0])
+    n = len(src)
+    pulled = src * [2.0, 1.0, 1.0]  # x spacing doubled at u = 1
+    squeezed = tgt * [0.5, 1.0, 1.0] - [50.0, 0.0, 0.0]  # the target's start, x spacing halved
+    xyz0 = np.vstack([src, squeezed])
+    d_xyz = np.vstack([pulled - src, tgt - squeezed])
+    m = len(xyz0)
+    r = np.full(m, 1.5)
+    r0, d_r = stretched_radii(xyz0, xyz0 + d_xyz, n, r)
+    inner = np.all((g > 1) & (g < 18), axis=1)  # away from the grid's edges
+    at = lambda u: r0 + u * d_r  # noqa: E731
+    # the source: its own radius at u = 0; at u = 1 grown by the median neighbour stretch
+    np.testing.assert_allclose(at(0.0)[:n], 1.5)
+    stretch = at(1.0)[:n][inner] / 1.5
+    assert np.all((stretch > 1.2) & (stretch <= 2.0 + 1e-9))
+    # the target: its own radius at u = 1; squeezed at u = 0, so it does not grow
+    np.testing.assert_allclose(at(1.0)[n:], 1.5)
+    np.testing.assert_allclose(at(0.0)[n:], 1.5)
+    # a stretch past the cap is capped
+    end = np.vstack([src * [9.0, 9.0, 1.0], tgt])
+    r0, d_r = stretched_radii(xyz0, end, n, r)
+    np.testing.assert_allclose((r0 + d_r)[:n][inner], 1.5 * STRETCH_CAP)
 
 
 def test_b_to_a_is_a_to_b_run_backward(sequence):

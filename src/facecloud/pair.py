@@ -13,13 +13,14 @@ from dataclasses import replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
 
 from facecloud.cloud import as_rng, surfel_radii
 from facecloud.config import Config
 from facecloud.global_motion import global_motion
 from facecloud.keyframe import Prepared
 from facecloud.local import local_motion
-from facecloud.local.blanks import backward, target_only, vanishing
+from facecloud.local.blanks import TargetOnly, backward, target_only, vanishing
 from facecloud.local.context import Pair
 from facecloud.local.crossfade import digest
 from facecloud.local.crossfade import swap as crossfade_swap
@@ -29,7 +30,15 @@ from facecloud.local.search import KDTreeIndex
 from facecloud.registration.head import HeadAndTorso
 from facecloud.segment import Articulation, Segment
 
-__all__ = ["segment"]
+__all__ = ["STRETCH_CAP", "segment", "stretched_radii"]
+
+STRETCH_CAP = 3.0
+"""The most a splat grows with the stretch of its neighbourhood (:func:`stretched_radii`).
+Chosen on the tuning part of ``benchmarks/bench_real.py``'s ten people (the speckle of
+frames at t = 0.5); see docs/experiments/frames-faithful.md."""
+
+STRETCH_NEIGHBOURS = 8
+"""Neighbours in a point's own scan whose distances measure its stretch."""
 
 
 def segment(
@@ -145,14 +154,15 @@ def segment(
     with ThreadPoolExecutor(max_workers=1) as pool:  # beside this thread
         vanish = pool.submit(vanishing, landed, pair.target.cloud, spacing, mc, tgt_tree)
         if mc.crossfade:
-            radius = pool.submit(_radii, source, target, extra)
+            radius = pool.submit(_radii, source, target, fwd, extra)
             swap = crossfade_swap(src, landed, extra, spacing, mc.blank_spacings)
         seg = Segment.join(src, fwd, extra, T, vanish.result(), swap, mc)
         if motion is not None and motion.articulated:
             seg = replace(seg, articulation=_articulation(motion, extra))
         if not mc.crossfade:
             return seg
-        return replace(seg, radius=radius.result())
+        r0, d_r = radius.result()
+        return replace(seg, radius=r0, d_radius=d_r)
 
 
 def _second(source: Prepared, target: Prepared, digests: tuple[bytes, bytes]) -> bool:
@@ -175,10 +185,93 @@ def _articulation(motion: HeadAndTorso, extra) -> Articulation:
     return Articulation(D, np.concatenate(shares))
 
 
-def _radii(source: Prepared, target: Prepared, extra) -> NDArray[np.float64]:
-    """Each point's splat radius in its own scan: the source's, then ``extra``'s (the
-    target points that join)."""
-    r = [surfel_radii(source.cloud.xyz, neighbours=source.neighbours)]
+def stretched_radii(
+    start: NDArray[np.float64],
+    end: NDArray[np.float64],
+    n_source: int,
+    radius: NDArray[np.float64],
+    neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] = (None, None),
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Each point's splat radius along a cross-fade's segment: its own scan's at its own
+    keyframe, grown toward the other's with the stretch of its neighbourhood.
+
+    A point's stretch is the median distance to its :data:`STRETCH_NEIGHBOURS` nearest
+    neighbours of its own scan at the other keyframe's time over the same at its own (the
+    source's rows: u = 1 over u = 0; the target's: u = 0 over u = 1; positions
+    ``xyz0 + u d_xyz``, the rigid motion and the torso's articulation left out), clipped
+    to ``[1, STRETCH_CAP]``. The radius goes linearly from ``r`` at the point's own time to
+    ``r`` times its stretch at the other's. A distance between two points on straight
+    paths is convex in ``u``, so at every ``u`` between the radius grows at least as the
+    neighbourhood does (capped): splats the motion spreads apart still meet, and at each
+    keyframe time the shown points keep their own scan's radii.
+
+    Parameters
+    ----------
+    start, end : (m, 3) float64
+        A segment's rows at u = 0 and u = 1 (``xyz0``, ``xyz0 + d_xyz``): ``n_source``
+        source points, then every target point in the target's order (the cross-fade's).
+    n_source : int
+        How many rows are the source's.
+    radius : (m,) float64
+        Each row's radius in its own scan (:func:`facecloud.cloud.surfel_radii`).
+    neighbours : (graph or None, graph or None)
+        The source's and the target's k-NN graphs (``(n, >= 9)`` and ``(m - n, >= 9)``
+        intp, the point itself first); searched when None or of another shape.
+
+    Returns
+    -------
+    radius0 : (m,) float64
+        The radii at u = 0.
+    d_radius : (m,) float64
+        Their increments to u = 1.
+    """
+    n, m = n_source, len(start)
+    x0, x1 = np.asarray(start, dtype=np.float64), np.asarray(end, dtype=np.float64)
+    grow = np.ones(m)
+    for lo, hi, graph, own, other in ((0, n, neighbours[0], x0, x1), (n, m, neighbours[1], x1, x0)):
+        a, b = own[lo:hi], other[lo:hi]
+        k = min(STRETCH_NEIGHBOURS, len(a) - 1)
+        if k < 1:
+            continue
+        if graph is None or graph.shape[0] != len(a) or graph.shape[1] < k + 1:
+            graph = cKDTree(a).query(a, k=k + 1, workers=-1)[1]
+        nb = graph[:, 1 : k + 1]
+        d_own, d_other = (_median_distance(x, nb) for x in (a, b))
+        grow[lo:hi] = np.clip(d_other / np.maximum(d_own, 1e-12), 1.0, STRETCH_CAP)
+    r = np.asarray(radius, dtype=np.float64)
+    source = np.arange(m) < n
+    d_radius = np.where(source, 1.0, -1.0) * r * (grow - 1.0)
+    return np.where(source, r, r * grow), d_radius
+
+
+def _median_distance(xyz: NDArray[np.float64], nb: NDArray[np.intp]) -> NDArray[np.float64]:
+    """(n,) the median distance from each point of ``xyz`` (n, 3) to its neighbours ``nb``
+    (n, k): ``np.median`` of the norms, one coordinate at a time."""
+    d2 = np.zeros(nb.shape)
+    for x in np.ascontiguousarray(xyz.T):
+        t = x[nb]
+        t -= x[:, None]
+        t *= t
+        d2 += t
+    k = d2.shape[1]
+    mid = np.sort(d2, axis=1)
+    return 0.5 * (np.sqrt(mid[:, (k - 1) // 2]) + np.sqrt(mid[:, k // 2]))
+
+
+def _radii(
+    source: Prepared, target: Prepared, forward, extra: TargetOnly | None
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The cross-fade's splat radii at u = 0 and their increments (:func:`stretched_radii`):
+    each point's in its own scan, the source's, then ``extra``'s (the target points that
+    join: every one with the cross-fade, the uncovered ones for a scan morphed with itself)."""
+    src = source.cloud.xyz
+    r, start, end = [surfel_radii(src, neighbours=source.neighbours)], [src], [src + forward.d_xyz]
+    graph = None
     if extra is not None:
         r.append(surfel_radii(target.cloud.xyz, neighbours=target.neighbours)[extra.index])
-    return np.concatenate(r)
+        start.append(extra.xyz0)
+        end.append(extra.xyz0 + extra.d_xyz)
+        if len(extra.index) == len(target.cloud):  # every target point, in order
+            graph = target.neighbours
+    r, start, end = (np.concatenate(a) for a in (r, start, end))
+    return stretched_radii(start, end, len(src), r, (source.neighbours, graph))

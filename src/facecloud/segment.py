@@ -121,11 +121,15 @@ class Segment(Increments):
     opacity0, d_opacity : (m,) float64 or None
         The opacity at u=0 and its increment (a point fading in goes 0 -> 1, one fading
         out 1 -> 0); frames then carry an ``opacity`` attribute.
-    radius : (m,) float64 or None
-        Each point's splat radius (mm; :func:`facecloud.cloud.surfel_radii` in its own
-        keyframe), carried by the frames as a ``radius`` attribute, which the renderer
+    radius, d_radius : (m,) float64 or None
+        Each point's splat radius at u = 0 (mm) and its increment (None: constant), carried
+        by the frames as a ``radius`` attribute, ``radius + u d_radius``, which the renderer
         uses instead of sizing splats from the frame's own neighbours (two scans' points
-        shown together are twice as dense as either).
+        shown together are twice as dense as either). At its own keyframe's time a point
+        has its radius in its own scan (:func:`facecloud.cloud.surfel_radii`); toward the
+        other's it grows with the stretch of its neighbourhood
+        (:func:`facecloud.pair.stretched_radii`), so that splats do not part where the motion
+        spreads the points.
     shown0, d_shown : (m,) float64 or None
         The same kind of ramps for a frame *file* (:meth:`shown`), where each place holds
         one scan at a time: with the cross-fade a swapping point swaps at once (over
@@ -144,6 +148,7 @@ class Segment(Increments):
     opacity0: NDArray[np.float64] | None = None
     d_opacity: NDArray[np.float64] | None = None
     radius: NDArray[np.float64] | None = None
+    d_radius: NDArray[np.float64] | None = None
     shown0: NDArray[np.float64] | None = None
     d_shown: NDArray[np.float64] | None = None
     articulation: Articulation | None = None
@@ -307,7 +312,7 @@ class Segment(Increments):
         R, t = T[:3, :3], T[:3, 3]
 
         def back(start, inc, R=None, t=0.0):  # start and increment of the reversed rows
-            if start is None:
+            if start is None or inc is None:
                 return None, None
             end, inc = start + inc, -inc
             if R is not None:
@@ -319,6 +324,9 @@ class Segment(Increments):
         col0, d_col = back(self.colors0, self.d_colors)
         opacity0, d_opacity = back(self.opacity0, self.d_opacity)
         shown0, d_shown = back(self.shown0, self.d_shown)
+        radius, d_radius = back(self.radius, self.d_radius)
+        if self.radius is not None and self.d_radius is None:  # constant radii
+            radius = np.asarray(self.radius)[order]
         articulation = None
         if self.articulation is not None:
             D = T @ np.linalg.inv(self.articulation.D) @ np.linalg.inv(T)
@@ -335,7 +343,8 @@ class Segment(Increments):
             n_source=m - n,
             opacity0=opacity0,
             d_opacity=d_opacity,
-            radius=None if self.radius is None else np.asarray(self.radius)[order],
+            radius=radius,
+            d_radius=d_radius,
             shown0=shown0,
             d_shown=d_shown,
             articulation=articulation,
@@ -379,10 +388,15 @@ class Segment(Increments):
                         continue
                     # squared distance to each partner at u: |a + u b|^2, a, b their offsets
                     d2 = a2[todo] + u * (2.0 * ab[todo] + u * b2[todo])
-                    r2 = (self.radius[todo] ** 2)[:, None]
+                    r2 = (self._radius(u)[todo] ** 2)[:, None]
                     held = (f[near[todo]] >= 0.5) & (d2 <= r2)
                     f[todo[~held.any(axis=1)]] = 1.0
         return f.astype(np.float32)
+
+    def _radius(self, u: float) -> NDArray[np.float64]:
+        """(m,) the splat radii at local time ``u`` (``radius`` must be set)."""
+        r = np.asarray(self.radius, dtype=np.float64)
+        return r if self.d_radius is None else r + u * np.asarray(self.d_radius)
 
     @cached_property
     def _bases(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -460,7 +474,7 @@ class Segment(Increments):
             opacity[opacity < 1.0 / 512] = 0.0  # float dust of a ramp's end: not shown at all
             attributes["opacity"] = opacity.astype(np.float32)
         if self.radius is not None:
-            attributes["radius"] = self.radius.astype(np.float32)
+            attributes["radius"] = self._radius(u).astype(np.float32)
         for a in (xyz, nrm, colors, *attributes.values()):
             if a is not None:
                 a.flags.writeable = False

@@ -131,6 +131,7 @@ def read_animation(folder: str | os.PathLike[str]) -> Animation | None:
                     opacity0=None if ramp is None else ramp[0],
                     d_opacity=None if ramp is None else ramp[1],
                     radius=get("radius"),
+                    d_radius=get("d_radius"),
                     shown0=get("shown0"),
                     d_shown=get("d_shown"),
                     articulation=None if D is None else Articulation(D.reshape(4, 4), torso),
@@ -166,7 +167,7 @@ def _check_segment(seg: Any) -> None:
         v = getattr(seg, name)
         if v is not None and v.shape != (m, 3):
             raise ValueError(f"{name} has shape {v.shape}, expected ({m}, 3)")
-    for name in ("weight", "opacity0", "d_opacity", "radius", "shown0", "d_shown"):
+    for name in ("weight", "opacity0", "d_opacity", "radius", "d_radius", "shown0", "d_shown"):
         v = getattr(seg, name)
         if v is not None and v.shape != (m,):
             raise ValueError(f"{name} has shape {v.shape}, expected ({m},)")

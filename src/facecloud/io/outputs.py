@@ -516,7 +516,7 @@ def segment_record(animation: Animation) -> dict[str, NDArray]:
         ``s{s}_<field>``: ``xyz0``, ``d_xyz`` (m, 3) float64 and, when present, the file
         ramps ``shown0``, ``d_shown`` (m,) float64; ``normals0``, ``d_normals`` and, when
         present, ``colors0``, ``d_colors`` (m, 3) float32, ``weight`` and, when present,
-        ``radius`` (m,) float32; ``n_source`` () int64; with an articulation
+        ``radius``, ``d_radius`` (m,) float32; ``n_source`` () int64; with an articulation
         (:class:`~facecloud.segment.Articulation`) ``D`` (4, 4) and ``torso`` (m,)
         float64. With ``motion.json`` and
         ``opacity.npz`` it gives back every frame
@@ -524,7 +524,7 @@ def segment_record(animation: Animation) -> dict[str, NDArray]:
     """
     out: dict[str, NDArray] = {}
     exact = ("xyz0", "d_xyz", "shown0", "d_shown")
-    rest = ("normals0", "d_normals", "colors0", "d_colors", "weight", "radius")
+    rest = ("normals0", "d_normals", "colors0", "d_colors", "weight", "radius", "d_radius")
     for s, seg in enumerate(animation.segments):
         if seg is None:
             continue
