@@ -111,7 +111,9 @@ def test_render_of_a_folder_replays_every_point(animation, tmp_path):
         np.testing.assert_allclose(again.xyz, frame.xyz, atol=1e-9 * np.abs(frame.xyz).max())
         np.testing.assert_allclose(again.attributes["opacity"], frame.attributes["opacity"])
         # the splats' radii, which grow along the segment with the motion's stretch
-        np.testing.assert_allclose(again.attributes["radius"], frame.attributes["radius"], rtol=1e-6)
+        np.testing.assert_allclose(
+            again.attributes["radius"], frame.attributes["radius"], rtol=1e-6
+        )
     settings = RenderConfig(width=160, height=120, fps=5)
     for name in ("own", "all"):
         render_files([tmp_path / name], tmp_path / f"{name}.gif", settings)
