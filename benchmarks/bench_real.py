@@ -55,10 +55,11 @@ opacity >= 0.5):
   skin) is speckle: cracks where splats part. Wider blobs are gaps: missing data in a
   scan, tears in a frame. Both per thousand face pixels (per mille). The speckle
   ratio divides a frame's by the scan's (at t = 0.5 the mean of both scans'), the
-  scan's floored at 0.5 per mille, and takes the largest of the three. (Scan renders
-  have 0-0.6 per mille, ~0-35 pixels; without a floor the ratio of a frame with a
-  dozen stray pixels over a scan with none is infinite. With it, "2x" means at most
-  1 per mille where the scans are clean.)
+  scan's floored at 0.1 per mille (#22's 0.01 % of the silhouette), and takes the
+  largest of the three. (Scan renders have 0-0.6 per mille, ~0-35 pixels; without a
+  floor the ratio of a frame with a few stray pixels over a scan with none is
+  infinite. With it, "2x" means at most 0.2 per mille, ~15 pixels, where the scans
+  are clean.)
 * the two scans at half-way (#23): in the frame at t = 0.5 (every row), the source's points
   moved forward half-way and the target's moved backward half-way, where both show the face
   (a point's nearest of the other scan within ``AGREE_SPACINGS`` = 3 s): their symmetric
@@ -147,7 +148,7 @@ RENDER_SIZE = 512
 SPECKLE_ALPHA = 0.75
 SPECKLE_ERODE = 2
 SPECKLE_WIDTH = 1.5  # raw spacings: wider blobs are gaps, not speckle
-SPECKLE_FLOOR = 0.5  # per mille: about the worst scan render's own
+SPECKLE_FLOOR = 0.1  # per mille: #22's floor, 0.01 % of the silhouette
 AGREE_SPACINGS = 3.0  # two_scans: a point's partner of the other scan lies within this
 FEATURE_CACHE: dict = {}  # keyframe name -> its colour landmarks (features)
 TARGETS = {
