@@ -235,22 +235,28 @@ def stretched_radii(
             continue
         if graph is None or graph.shape[0] != len(a) or graph.shape[1] < k + 1:
             graph = cKDTree(a).query(a, k=k + 1, workers=-1)[1]
-        nb = graph[:, 1 : k + 1]
-        d_own, d_other = (_median_distance(x, nb) for x in (a, b))
-        grow[lo:hi] = np.clip(d_other / np.maximum(d_own, 1e-12), 1.0, STRETCH_CAP)
+        step = 1 << 18  # rows at a time: (rows, k) temporaries of ~16 MB
+        for c in range(0, len(a), step):
+            nb = graph[c : c + step, 1 : k + 1]
+            d_own, d_other = (_median_distance(x, nb, c) for x in (a, b))
+            ratio = d_other / np.maximum(d_own, 1e-12)
+            grow[lo + c : lo + c + len(nb)] = np.clip(ratio, 1.0, STRETCH_CAP)
     r = np.asarray(radius, dtype=np.float64)
     source = np.arange(m) < n
     d_radius = np.where(source, 1.0, -1.0) * r * (grow - 1.0)
     return np.where(source, r, r * grow), d_radius
 
 
-def _median_distance(xyz: NDArray[np.float64], nb: NDArray[np.intp]) -> NDArray[np.float64]:
-    """(n,) the median distance from each point of ``xyz`` (n, 3) to its neighbours ``nb``
-    (n, k): ``np.median`` of the norms, one coordinate at a time."""
+def _median_distance(
+    xyz: NDArray[np.float64], nb: NDArray[np.intp], first: int = 0
+) -> NDArray[np.float64]:
+    """(r,) the median distance from the points ``first .. first + r`` of ``xyz`` (n, 3) to
+    their neighbours ``nb`` (r, k) (indices into ``xyz``): ``np.median`` of the norms, one
+    coordinate at a time."""
     d2 = np.zeros(nb.shape)
     for x in np.ascontiguousarray(xyz.T):
         t = x[nb]
-        t -= x[:, None]
+        t -= x[first : first + len(nb), None]
         t *= t
         d2 += t
     k = d2.shape[1]
