@@ -235,10 +235,11 @@ def stretched_radii(
             continue
         if graph is None or graph.shape[0] != len(a) or graph.shape[1] < k + 1:
             graph = cKDTree(a).query(a, k=k + 1, workers=-1)[1]
+        coords = np.ascontiguousarray(a.T), np.ascontiguousarray(b.T)  # (3, rows) each
         step = 1 << 18  # rows at a time: (rows, k) temporaries of ~16 MB
         for c in range(0, len(a), step):
             nb = graph[c : c + step, 1 : k + 1]
-            d_own, d_other = (_median_distance(x, nb, c) for x in (a, b))
+            d_own, d_other = (_median_distance(x, nb, c) for x in coords)
             ratio = d_other / np.maximum(d_own, 1e-12)
             grow[lo + c : lo + c + len(nb)] = np.clip(ratio, 1.0, STRETCH_CAP)
     r = np.asarray(radius, dtype=np.float64)
@@ -248,13 +249,13 @@ def stretched_radii(
 
 
 def _median_distance(
-    xyz: NDArray[np.float64], nb: NDArray[np.intp], first: int = 0
+    coords: NDArray[np.float64], nb: NDArray[np.intp], first: int = 0
 ) -> NDArray[np.float64]:
-    """(r,) the median distance from the points ``first .. first + r`` of ``xyz`` (n, 3) to
-    their neighbours ``nb`` (r, k) (indices into ``xyz``): ``np.median`` of the norms, one
-    coordinate at a time."""
+    """(r,) the median distance from the points ``first .. first + r`` of ``coords`` (3, n:
+    the points' x, y and z rows) to their neighbours ``nb`` (r, k) (indices into the points):
+    ``np.median`` of the norms, one coordinate at a time."""
     d2 = np.zeros(nb.shape)
-    for x in np.ascontiguousarray(xyz.T):
+    for x in coords:
         t = x[nb]
         t -= x[first : first + len(nb), None]
         t *= t

@@ -382,13 +382,14 @@ class Segment(Increments):
                 near, a2, ab, b2 = self._partners
                 n = self.n_source
                 parts = (waiting[waiting < n], waiting[waiting >= n])  # the source's, the target's
+                radius = self._radius(u)
                 for side in (0, 1) if u < 0.5 else (1, 0):
                     todo = parts[side]
                     if not len(todo):
                         continue
                     # squared distance to each partner at u: |a + u b|^2, a, b their offsets
                     d2 = a2[todo] + u * (2.0 * ab[todo] + u * b2[todo])
-                    r2 = (self._radius(u)[todo] ** 2)[:, None]
+                    r2 = (radius[todo] ** 2)[:, None]
                     held = (f[near[todo]] >= 0.5) & (d2 <= r2)
                     f[todo[~held.any(axis=1)]] = 1.0
         return f.astype(np.float32)
