@@ -55,3 +55,33 @@ def test_a_kinect_capture_is_denoised_when_prepared():
     s1, n1 = noise_scale(done.cloud.xyz, done.cloud.normals, done.neighbours)
     assert n0 > 0.3 * s0 and n1 / s1 < 0.6 * n0 / s0, (n0 / s0, n1 / s1)
     assert np.linalg.norm(done.cloud.xyz - plain.cloud.xyz, axis=1).max() <= 4.4 * n0
+
+
+def test_a_denoised_scan_keeps_the_discs_its_sensor_sampled():
+    """Denoising draws a noisy scan's neighbours together along the rays; its discs keep
+    the sizes of the points as the sensor saw them (the ``radius`` attribute), and a
+    cross-fade's frame at t = 0 shows them at exactly those sizes."""
+    from facecloud.cloud import surfel_radii
+    from facecloud.keyframe import prepare_keyframe
+    from facecloud.pair import segment
+
+    noisy_a = _face(0.6)
+    noisy_b = scan(face_mesh("neutral"), noise=0.6, outlier_fraction=0.0, holes=0, rng=4)
+    off = Config()
+    off.preprocess.denoise = "off"
+    plain = prepare_keyframe(noisy_a, off, np.random.default_rng(0))
+    done = prepare_keyframe(noisy_a, Config(), np.random.default_rng(0))
+    assert np.array_equal(plain.kept, done.kept)
+    assert "radius" not in plain.cloud.attributes  # not denoised: sized on its own points
+    seen = surfel_radii(plain.cloud.xyz, neighbours=plain.neighbours)
+    np.testing.assert_allclose(done.cloud.attributes["radius"], seen)
+    moved = surfel_radii(done.cloud.xyz, neighbours=done.neighbours)
+    assert moved.mean() < 0.97 * seen.mean(), (moved.mean(), seen.mean())
+    other = prepare_keyframe(noisy_b, Config(), np.random.default_rng(1))
+    seg = segment(done, other, Config(), rng=0, force=True)
+    assert seg.radius is not None and seg.n_source == len(done.cloud)
+    first = seg.frame(0.0)
+    n = len(done.cloud)
+    shown = np.asarray(first.attributes["opacity"])[:n] > 0
+    assert shown.mean() > 0.9
+    np.testing.assert_allclose(np.asarray(first.attributes["radius"])[:n][shown], seen[shown])

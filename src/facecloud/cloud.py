@@ -29,6 +29,7 @@ __all__ = [
     "as_rng",
     "median_spacing",
     "radii_from_distances",
+    "splat_radii",
     "surfel_radii",
 ]
 
@@ -501,6 +502,30 @@ def surfel_radii(
         tree = cKDTree(pts) if tree is None else tree
         d, _ = tree.query(pts, k=k + 1, workers=-1)
     return scale * radii_from_distances(d)
+
+
+def splat_radii(
+    cloud: PointCloud, neighbours: NDArray[np.intp] | None = None
+) -> NDArray[np.float64]:
+    """Each point's disc radius: the cloud's own ``radius`` attribute when it has one (a
+    denoised scan's, sized where the sensor saw its points; a cross-fade's frame), else
+    :func:`surfel_radii` of its points.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        At least 2 points without a ``radius`` attribute.
+    neighbours : (n, >= 7) intp, optional
+        Its k-NN graph, as for :func:`surfel_radii`.
+
+    Returns
+    -------
+    (n,) float64
+        Radii in the cloud's unit.
+    """
+    if "radius" in cloud.attributes:
+        return np.asarray(cloud.attributes["radius"], dtype=np.float64).reshape(len(cloud))
+    return surfel_radii(cloud.xyz, neighbours=neighbours)
 
 
 def radii_from_distances(d: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from facecloud.cloud import as_rng, surfel_radii
+from facecloud.cloud import as_rng, splat_radii
 from facecloud.config import Config
 from facecloud.global_motion import global_motion
 from facecloud.keyframe import Prepared
@@ -213,7 +213,7 @@ def stretched_radii(
     n_source : int
         How many rows are the source's.
     radius : (m,) float64
-        Each row's radius in its own scan (:func:`facecloud.cloud.surfel_radii`).
+        Each row's radius in its own scan (:func:`facecloud.cloud.splat_radii`).
     neighbours : (graph or None, graph or None)
         The source's and the target's k-NN graphs (``(n, >= 9)`` and ``(m - n, >= 9)``
         intp, the point itself first); searched when None or of another shape.
@@ -272,10 +272,11 @@ def _radii(
     each point's in its own scan, the source's, then ``extra``'s (the target points that
     join: every one with the cross-fade, the uncovered ones for a scan morphed with itself)."""
     src = source.cloud.xyz
-    r, start, end = [surfel_radii(src, neighbours=source.neighbours)], [src], [src + forward.d_xyz]
+    r = [splat_radii(source.cloud, neighbours=source.neighbours)]
+    start, end = [src], [src + forward.d_xyz]
     graph = None
     if extra is not None:
-        r.append(surfel_radii(target.cloud.xyz, neighbours=target.neighbours)[extra.index])
+        r.append(splat_radii(target.cloud, neighbours=target.neighbours)[extra.index])
         start.append(extra.xyz0)
         end.append(extra.xyz0 + extra.d_xyz)
         if len(extra.index) == len(target.cloud):  # every target point, in order

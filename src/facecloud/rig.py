@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from facecloud._atomic import atomic_open
-from facecloud.cloud import Camera, PointCloud, as_rng, median_spacing, surfel_radii
+from facecloud.cloud import Camera, PointCloud, as_rng, median_spacing, splat_radii
 from facecloud.config import Config
 from facecloud.errors import InputError
 
@@ -487,7 +487,7 @@ def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: s
     vanish = vanishing(landed, pair.target.cloud, pair.target.spacing, config.morph)
     radii = None
     if extra is not None:
-        radii = surfel_radii(target.xyz, neighbours=expr.neighbours)[extra.index]
+        radii = splat_radii(target, neighbours=expr.neighbours)[extra.index]
     return _Part(T, fwd, extra, vanish, radii, pair.source.cloud.colors is not None)
 
 
@@ -516,7 +516,7 @@ def _assemble(base, parts: list[_Part], names, fade_time: float) -> Rig:
     xyz0[:n], nrm0[:n] = neutral.xyz, neutral.normals
     if colours:
         col0[:n] = neutral.colors
-    radius[:n] = surfel_radii(neutral.xyz, neighbours=base.neighbours)
+    radius[:n] = splat_radii(neutral, neighbours=base.neighbours)
     for k, p in enumerate(parts):
         d_xyz[k, :n], d_nrm[k, :n] = p.forward.d_xyz, p.forward.d_normals
         if colours:

@@ -149,6 +149,8 @@ def preprocess_cmd(
     if normals or cfg.preprocess.denoise != "off":
         fitted, _, denoised = planes(clean, cfg.preprocess, cfg.normals.k, cfg.normals.orientation)
         clean = fitted if normals else clean.replace(xyz=fitted.xyz)
+        if "radius" in fitted.attributes:  # a denoised scan's discs, sized where it was seen
+            clean = clean.with_attributes(radius=fitted.attributes["radius"])
     write(clean, dst)
     print_json(
         {

@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from facecloud.cloud import PointCloud
+from facecloud.cloud import PointCloud, surfel_radii
 from facecloud.config import PreprocessConfig
 from facecloud.errors import InputError
 from facecloud.normals import Orientation, normals_and_neighbours
@@ -204,6 +204,11 @@ def planes(
     -------
     cloud : PointCloud
         With normals and the ``curvature`` attribute (of the moved points when denoised).
+        A denoised cloud also carries each point's splat radius where the sensor saw it
+        (the ``radius`` attribute, :func:`facecloud.cloud.surfel_radii` of the points
+        before they moved): denoising draws neighbours together along the rays, and discs
+        sized on the moved points part where the scan is sparse (hair seen at a grazing
+        angle), which the scan's own discs cover.
     neighbours : (n, k) intp
         Its k-NN graph.
     denoised : bool
@@ -216,6 +221,7 @@ def planes(
     fitted, graph = normals_and_neighbours(cloud, k=k, orientation=orientation)
     if not noisy(fitted, graph, config):
         return fitted, graph, False
+    radius = surfel_radii(fitted.xyz, neighbours=graph)
     moved = denoise(fitted, graph, iterations=config.denoise_iterations)
     fitted, graph = normals_and_neighbours(moved, k=k, orientation=orientation)
-    return fitted, graph, True
+    return fitted.with_attributes(radius=radius), graph, True

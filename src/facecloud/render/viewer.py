@@ -451,12 +451,10 @@ def surfel(cloud: PointCloud) -> NDArray[np.float64]:
         points, sized in their own scan), else :func:`~facecloud.cloud.surfel_radii` (one
         point: 1% of its extent, at least 0.01).
     """
-    from facecloud.cloud import surfel_radii
+    from facecloud.cloud import splat_radii
 
-    if "radius" in cloud.attributes:
-        return np.asarray(cloud.attributes["radius"], dtype=np.float64).reshape(len(cloud))
-    if len(cloud) > 1:
-        return surfel_radii(cloud.xyz)
+    if len(cloud) > 1 or "radius" in cloud.attributes:
+        return splat_radii(cloud)
     return np.full(1, 0.01 * max(float(np.ptp(cloud.xyz, axis=0).max()), 1.0))
 
 
