@@ -220,3 +220,24 @@ def test_b_to_a_is_a_to_b_run_backward(sequence):
             assert len(f) == len(g)
             d, _ = cKDTree(g.xyz).query(f.xyz)
             assert d.max() < 1e-6
+
+
+def test_a_cross_fade_frame_names_each_points_scan_for_the_renderer(sequence):
+    """A frame's ``layer`` is 0 for the source's points and 1 for the joined target's; at a
+    keyframe time only one scan shows, and the frame renders as it would without layers."""
+    from facecloud.render import fit_camera, render
+
+    animation = animate(sequence[:2], Config(), rng=0)
+    n = animation.segments[0].n_source
+    half = animation.frame(0.5)
+    layer = np.asarray(half.attributes["layer"])
+    assert len(half) > n and np.array_equal(layer, (np.arange(len(half)) >= n).astype(np.uint8))
+    start = animation.frame(0.0)
+    camera = fit_camera(start, width=160, height=160)
+    plain = start.replace(attributes={k: v for k, v in start.attributes.items() if k != "layer"})
+    assert np.array_equal(render(start, camera), render(plain, camera))
+    # at t = 0.5 both scans show: the layered coverage is never below the single surface's
+    a = render(half, camera, return_alpha=True)[..., 3].astype(int)
+    unlayered = half.replace(attributes={k: v for k, v in half.attributes.items() if k != "layer"})
+    b = render(unlayered, camera, return_alpha=True)[..., 3].astype(int)
+    assert (a >= b - 1).all() and a.sum() > b.sum()

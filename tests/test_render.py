@@ -492,6 +492,43 @@ def test_coverage_is_relative_to_the_median():
     assert a[0, 0] == 0 and a[0, 2] == 1 and a[1, 2] == 1 and 0 < a[0, 1] < 1
 
 
+def test_layered_coverage_keeps_a_surface_only_one_layer_shows_opaque():
+    """Five samplings of one plane (a morph frame's scans, here five), four of them over
+    its left three quarters only: as one surface the right quarter would be judged against
+    the fivefold weight and let the background through (below half covered, which the
+    crack filling leaves); with the layers it is as covered as one sampling's own render."""
+    rng = np.random.default_rng(5)
+    parts = []
+    for k, right in enumerate((50.0, 25.0, 25.0, 25.0, 25.0)):
+        g = np.arange(-50.0, 50.0 + 1e-9, 2.0) + 0.37 * k  # each its own sampling
+        x, y = np.meshgrid(g[g <= right], g)
+        z = 500.0 + rng.normal(0.0, 0.05, x.size)
+        parts.append(np.column_stack([x.ravel(), y.ravel(), z]))
+    xyz = np.concatenate(parts)
+    layer = np.concatenate([np.full(len(p), k, np.uint8) for k, p in enumerate(parts)])
+    radius = np.concatenate([surfel_radii(p) for p in parts])  # each sized in its own scan
+    flat = PointCloud(
+        xyz=xyz,
+        normals=np.tile([0.0, 0.0, -1.0], (len(xyz), 1)),
+        attributes={"radius": radius},
+    )
+    cam = Camera(1000.0, 1000.0, 127.5, 127.5, 256, 256)  # the plane: pixels 27-228
+    alone = flat.with_attributes(layer=layer)
+    plain = render(flat, cam, return_alpha=True)[..., 3] / 255.0
+    layered = render(alone, cam, return_alpha=True)[..., 3] / 255.0
+    own = render(flat.select(layer == 0), cam, return_alpha=True)[..., 3] / 255.0
+    # the right quarter, away from its edges (x in 31-44 mm, |y| < 40 mm)
+    cols, rows = slice(190, 216), slice(48, 208)
+    assert own[rows, cols].min() > 0.99
+    assert layered[rows, cols].min() > 0.99
+    assert plain[rows, cols].mean() < 0.6, plain[rows, cols].mean()
+    # one layer alone renders as without the attribute
+    one = flat.select(layer == 0)
+    assert np.array_equal(
+        render(one.with_attributes(layer=np.zeros(len(one), np.uint8)), cam), render(one, cam)
+    )
+
+
 def test_roll_turns_the_picture_counter_clockwise():
     cloud = ellipsoid_scan(60)
     cam0, cam90 = fit_camera(cloud), fit_camera(cloud, roll=90)

@@ -447,8 +447,9 @@ class Segment(Increments):
             ``m`` points (mm), moved by ``T(u)`` out of the source's head frame (at
             ``u = 1`` into the target's; kept there with ``stabilize``); unit normals,
             colours clipped to [0, 1] (or None), ``opacity`` (float32, below 1/512 set
-            to 0) and ``radius`` (float32) attributes when the segment has them; no
-            camera. Arrays read-only.
+            to 0) and ``radius`` (float32) attributes when the segment has them, and
+            ``layer`` (uint8: 0 for the source's points, 1 for the joined target points)
+            when it has joined points; no camera. Arrays read-only.
         """
         # the arrays are made in place and handed to the cloud read-only (no copies)
         xyz = np.multiply(self.d_xyz, u)
@@ -476,6 +477,10 @@ class Segment(Increments):
             attributes["opacity"] = opacity.astype(np.float32)
         if self.radius is not None:
             attributes["radius"] = self._radius(u).astype(np.float32)
+        if len(xyz) > self.n_source:  # which scan a point comes from: the renderer's layers
+            layer = np.zeros(len(xyz), np.uint8)
+            layer[self.n_source :] = 1
+            attributes["layer"] = layer
         for a in (xyz, nrm, colors, *attributes.values()):
             if a is not None:
                 a.flags.writeable = False

@@ -64,9 +64,11 @@ def _compose(
     background: Sequence[float],
     return_alpha: bool,
     opacity: NDArray[np.float32] | None = None,
+    reference: float | None = None,
 ) -> NDArray[np.uint8]:
-    """The 8-bit image: colour over ``background`` by coverage (times ``opacity`` (H, W) if given)."""
-    alpha = coverage(weight)
+    """The 8-bit image: colour over ``background`` by coverage (times ``opacity`` (H, W) if
+    given; ``reference`` as for :func:`~facecloud.render.splatting.coverage`)."""
+    alpha = coverage(weight, reference)
     if opacity is None:
         rgb, alpha = fill_cracks(rgb, alpha)
     else:  # the opacity fills the cracks as the colour does
@@ -175,7 +177,10 @@ def render(
         Non-empty, finite. Points without colour are drawn in :data:`SKIN`; without normals,
         normals are fitted (k=10 plane fits). A per-point ``opacity`` attribute in [0, 1]
         (morph frames: points fading in or out) scales each surfel's weight; points at 0 are
-        left out.
+        left out. A ``layer`` attribute (a morph frame's: which of its two scans a point
+        comes from) makes the coverage the sum of each layer's own (see
+        :func:`~facecloud.render.splatting.splat`): where one scan alone shows the skin, it
+        is as covered as in that scan's render.
     camera : Camera, optional
         The exact camera (its own width and height; the view arguments are then ignored).
         Default: :func:`fit_camera` on the cloud, i.e. the view of the scan's own sensor
@@ -225,10 +230,16 @@ def render(
                 return_alpha,
             )
     normals, colors, radii = _surfels(cloud, camera, radius_scale)
-    rgb, weight = splat(cloud.xyz, normals, colors, radii, camera, shading=shading, opacity=opacity)
+    layers = cloud.attributes.get("layer")
+    if layers is not None and len(np.unique(layers)) < 2:  # one layer: the plain coverage
+        layers = None
+    rgb, weight = splat(
+        cloud.xyz, normals, colors, radii, camera, shading=shading, opacity=opacity, layers=layers
+    )
+    reference = None if layers is None else 1.0  # a layered weight counts closed layers
     if opacity is not None:
-        return _compose(rgb[..., :3], weight, background, return_alpha, rgb[..., 3])
-    return _compose(rgb, weight, background, return_alpha)
+        return _compose(rgb[..., :3], weight, background, return_alpha, rgb[..., 3], reference)
+    return _compose(rgb, weight, background, return_alpha, reference=reference)
 
 
 OVERLAY_COLORS = ((0.9, 0.08, 0.08), (0.1, 0.25, 0.95), (0.06, 0.06, 0.06))

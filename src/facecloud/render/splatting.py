@@ -23,7 +23,10 @@ the two-pass visibility) in plain vectorised numpy:
 5. Colour is the normalised sum ``sum(w c) / sum(w)`` over the visible
    fragments; the summed weight of all fragments, relative to its typical
    value, gives the coverage (alpha) used to blend the silhouette into the
-   background (:func:`_normalise`, :func:`coverage`).
+   background (:func:`_normalise`, :func:`coverage`). A morph frame holds two
+   scans of one face, twice the weight where both show it: with ``layers``
+   each scan's weight is taken relative to its own typical value and the
+   coverages add (:func:`_layered`).
 6. Footprints of nearly edge-on discs are tilted back to at most ~73 degrees
    from the view (shading keeps the true normal), so noisy normals cannot
    shrink a splat to a line (:func:`_orient`).
@@ -89,6 +92,7 @@ def splat(
     depth_offset: float = 1.0,
     return_depth: bool = False,
     opacity: ArrayLike | None = None,
+    layers: ArrayLike | None = None,
 ) -> tuple[NDArray[np.float32], ...]:
     """Splat oriented discs into the image of ``camera``: the renderer's core, on plain arrays.
 
@@ -100,6 +104,10 @@ def splat(
         its visible fragments' (those weighing a quarter of its heaviest or more),
         returned as a fourth channel of ``rgb``; splats below 0.5 do not hide
         what lies behind them (a point fading in or out over a surface)
+    layers : (n,) int or None: which surface each point samples (a morph frame's two
+        scans); the coverage is then the sum of each layer's own, in units of that
+        layer's median weight (see ``weight``), so that where only one scan shows the
+        skin it is as covered as in that scan's own render
 
     Returns
     -------
@@ -111,7 +119,10 @@ def splat(
         included (so a front splat that only grazes a pixel with its tail
         does not open a hole there): about ``1.2`` inside one closed surface
         whatever its sampling density, falling to 0 at the silhouette (see
-        :func:`coverage`).
+        :func:`coverage`). With ``layers``: the sum over the layers of each one's
+        weight over its median on the pixels it covers (about 1 inside one closed
+        layer, 2 where two coincide); a layer covering less than a tenth of the pixels
+        the largest covers is measured by the largest's median.
     depth : (H, W) float32, only with ``return_depth``
         Front depth (camera z) plus the visibility offset; inf where empty.
 
@@ -134,7 +145,12 @@ def splat(
         opacity = np.clip(np.asarray(opacity, dtype=np.float64).reshape(-1), 0.0, 1.0)
         if len(opacity) != len(pts):
             raise InputError(f"splat: opacity has {len(opacity)} values for {len(pts)} points")
-    s = _project(pts, nrm, col, rad, camera, opacity)
+    if layers is not None:
+        layers = np.asarray(layers).reshape(-1)
+        if len(layers) != len(pts):
+            raise InputError(f"splat: layers has {len(layers)} values for {len(pts)} points")
+        _, layers = np.unique(layers, return_inverse=True)
+    s = _project(pts, nrm, col, rad, camera, opacity, layers)
     if not len(s.p):
         empty = (np.zeros((H, W, 3), np.float32), np.zeros((H, W), np.float32))
         return (*empty, np.full((H, W), np.inf, np.float32)) if return_depth else empty
@@ -144,7 +160,7 @@ def splat(
         fp = fp._replace(eps=np.where(s.o < 0.5, _FAR, fp.eps).astype(np.float32))
         shaded = np.concatenate([shaded, s.o[:, None]], axis=1).astype(np.float32)
     win = _windows(s.u0, s.v0, fp.va, fp.vc, W, H)
-    zbuf, wall, fragments = _visibility_pass(fp, win, W, H)
+    zbuf, wall, fragments = _visibility_pass(fp, win, W, H, s.layer)
     rgb_sum, wsum = _accumulate(fragments, zbuf, shaded, H * W)
     if s.o is not None:
         rgb_sum[-1] = _most_opaque(fragments, wsum, s.o) * wsum
@@ -166,6 +182,7 @@ class _Splats(NamedTuple):
     fx: np.float32  # focal lengths, pixels
     fy: np.float32
     o: NDArray[np.float32] | None = None  # (m,) opacity in [0, 1], or None (all opaque)
+    layer: NDArray[np.intp] | None = None  # (m,) surface label 0..L-1, or None (one surface)
 
 
 def _project(
@@ -175,6 +192,7 @@ def _project(
     rad: NDArray[np.float64],
     camera: Camera,
     opacity: NDArray[np.float64] | None = None,
+    layers: NDArray[np.intp] | None = None,
 ) -> _Splats:
     """Step 1: the discs in the camera frame, projected; those that cannot reach the image culled.
 
@@ -203,7 +221,8 @@ def _project(
         p, n, r, u0, v0 = p[keep], n[keep], r[keep], u0[keep], v0[keep]
         col = col[keep]
     o = None if opacity is None else opacity[keep].astype(np.float32)
-    return _Splats(p, n, r, u0, v0, col, fx, fy, o)
+    layer = None if layers is None else layers[keep]
+    return _Splats(p, n, r, u0, v0, col, fx, fy, o, layer)
 
 
 def _orient(
@@ -340,26 +359,55 @@ _Fragments = tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32], N
 
 
 def _visibility_pass(
-    fp: _Footprints, win: _Windows, W: int, H: int
+    fp: _Footprints, win: _Windows, W: int, H: int, layer: NDArray[np.intp] | None = None
 ) -> tuple[NDArray[np.float32], NDArray[np.float32], list[_Fragments]]:
     """Step 5: rasterise every splat; per pixel, the front depth and the coverage.
 
     Returns ``(zbuf, wall, fragments)``: ``zbuf`` (H*W + 1,) float32 the
     smallest ``depth + eps`` of the fragments inside a footprint (inf where
     none, ``_FAR`` or more where only outside ones), ``wall`` (H*W + 1,)
-    float32 the summed weight of every fragment, hidden or not, and the
-    fragments, block by block, for :func:`_accumulate`. Index ``H*W`` is a
+    float32 the summed weight of every fragment, hidden or not (with ``layer``,
+    the splats' labels (m,): each layer's sum over its median, :func:`_layered`), and
+    the fragments, block by block, for :func:`_accumulate`. Index ``H*W`` is a
     spare pixel collecting the fragments that fall off the image.
     """
     zbuf = np.full(H * W + 1, np.inf, np.float32)
-    wall = np.zeros(H * W + 1, np.float32)  # coverage: every fragment, hidden or not
+    n_layers = 1 if layer is None else int(layer.max(initial=0)) + 1
+    wall = np.zeros((n_layers, H * W + 1), np.float32)  # coverage: every fragment, hidden or not
     fragments = []
     for m, ou, ov in _blocks(win.nu, win.nv):
         pix, depth, w, front = _rasterise(fp, win, m, ou, ov, W, H)
         np.minimum.at(zbuf, pix, front.ravel())
-        np.add.at(wall, pix, w.ravel())
+        if layer is None:
+            np.add.at(wall[0], pix, w.ravel())
+        else:
+            at = np.broadcast_to(layer[m, None, None], w.shape).ravel()
+            np.add.at(wall, (at, pix), w.ravel())
         fragments.append((pix, depth, w, m))
-    return zbuf, wall, fragments
+    return zbuf, (wall[0] if layer is None else _layered(wall)), fragments
+
+
+def _layered(wall: NDArray[np.float32]) -> NDArray[np.float32]:
+    """(size,) the layers' summed weights (L, size) each over its median on the pixels it
+    covers (the spare last pixel left out); a layer covering less than a tenth of what the
+    largest covers takes the largest's median."""
+    covered = (wall[:, :-1] > 0).sum(axis=1)
+    largest = int(np.argmax(covered))
+    if covered[largest] == 0:
+        return wall.sum(axis=0)
+
+    def median(k: int) -> float:
+        row = wall[k, :-1]
+        return float(np.median(row[row > 0]))
+
+    ref = median(largest)
+    out = np.zeros(wall.shape[1], np.float32)
+    for k in range(len(wall)):
+        if covered[k] == 0:
+            continue
+        m = median(k) if 10 * covered[k] >= covered[largest] else ref
+        out += wall[k] / np.float32(m)
+    return out
 
 
 def _blocks(
@@ -487,23 +535,25 @@ def _normalise(
     return image, weight, zbuf[:-1].reshape(H, W)
 
 
-def coverage(weight: NDArray[np.float32]) -> NDArray[np.float32]:
+def coverage(weight: NDArray[np.float32], reference: float | None = None) -> NDArray[np.float32]:
     """Alpha from the summed splat weight of :func:`splat`.
 
     Parameters
     ----------
     weight : (H, W) float32
         Summed weight per pixel (0 where nothing landed).
+    reference : float, optional
+        The weight inside one closed surface; default its median over the covered pixels
+        (1 for a layered :func:`splat`'s weight).
 
     Returns
     -------
     (H, W) float32
-        In [0, 1]: full where the weight reaches half its median over the covered pixels (a
-        closed surface sits near the median), proportionally less toward the silhouette, 0
-        where nothing landed.
+        In [0, 1]: full where the weight reaches half the reference, proportionally less
+        toward the silhouette, 0 where nothing landed.
     """
     covered = weight[weight > 0]
     if not covered.size:
         return np.zeros_like(weight)
-    ref = 0.5 * float(np.median(covered))
+    ref = 0.5 * (float(np.median(covered)) if reference is None else reference)
     return np.clip(weight / ref, 0.0, 1.0).astype(np.float32)
