@@ -380,9 +380,9 @@ def _visibility_pass(
         np.minimum.at(zbuf, pix, front.ravel())
         if layer is None:
             np.add.at(wall[0], pix, w.ravel())
-        else:
-            at = np.broadcast_to(layer[m, None, None], w.shape).ravel()
-            np.add.at(wall, (at, pix), w.ravel())
+        else:  # one flat index per (layer, pixel)
+            at = np.broadcast_to(layer[m, None, None] * (H * W + 1), w.shape).ravel() + pix
+            np.add.at(wall.reshape(-1), at, w.ravel())
         fragments.append((pix, depth, w, m))
     return zbuf, (wall[0] if layer is None else _layered(wall)), fragments
 
