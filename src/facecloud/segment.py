@@ -126,7 +126,7 @@ class Segment(Increments):
         by the frames as a ``radius`` attribute, ``radius + u d_radius``, which the renderer
         uses instead of sizing splats from the frame's own neighbours (two scans' points
         shown together are twice as dense as either). At its own keyframe's time a point
-        has its radius in its own scan (:func:`facecloud.cloud.surfel_radii`); toward the
+        has its radius in its own scan (:func:`facecloud.cloud.splat_radii`); toward the
         other's it grows with the stretch of its neighbourhood
         (:func:`facecloud.pair.stretched_radii`), so that splats do not part where the motion
         spreads the points.

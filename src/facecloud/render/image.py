@@ -231,8 +231,8 @@ def render(
             )
     normals, colors, radii = _surfels(cloud, camera, radius_scale)
     layers = cloud.attributes.get("layer")
-    if layers is not None and len(np.unique(layers)) < 2:  # one layer: the plain coverage
-        layers = None
+    if layers is not None and np.min(layers) == np.max(layers):
+        layers = None  # one layer: the plain coverage
     rgb, weight = splat(
         cloud.xyz, normals, colors, radii, camera, shading=shading, opacity=opacity, layers=layers
     )
