@@ -188,7 +188,7 @@ def test_splats_grow_with_the_stretch_of_the_motion_and_keep_their_scans_radii_a
     r0, d_r = stretched_radii(xyz0, xyz0 + d_xyz, n, r)
     inner = np.all((g > 1) & (g < 18), axis=1)  # away from the grid's edges
     at = lambda u: r0 + u * d_r  # noqa: E731
-    # the source: its own radius at u = 0; at u = 1 grown by the median neighbour stretch
+    # the source: its own radius at u = 0; at u = 1 grown by its farthest neighbour's stretch
     np.testing.assert_allclose(at(0.0)[:n], 1.5)
     stretch = at(1.0)[:n][inner] / 1.5
     assert np.all((stretch > 1.2) & (stretch <= 2.0 + 1e-9))
@@ -199,6 +199,28 @@ def test_splats_grow_with_the_stretch_of_the_motion_and_keep_their_scans_radii_a
     end = np.vstack([src * [9.0, 9.0, 1.0], tgt])
     r0, d_r = stretched_radii(xyz0, end, n, r)
     np.testing.assert_allclose((r0 + d_r)[:n][inner], 1.5 * STRETCH_CAP)
+
+
+def test_splats_grow_on_both_edges_of_a_tear_and_nowhere_else():
+    """A source grid whose right half moves 2 spacings away from its left half: the splats
+    of the two columns along the tear grow (they must reach across it), those of the
+    columns farther away, whose neighbourhoods move rigidly, keep their radius."""
+    from facecloud.pair import stretched_radii
+
+    g = np.stack(np.meshgrid(np.arange(20.0), np.arange(20.0)), -1).reshape(-1, 2)
+    src = np.column_stack([g, np.zeros(len(g))])
+    right = g[:, 0] >= 10
+    end = src + np.where(right, 2.0, 0.0)[:, None] * [1.0, 0.0, 0.0]
+    r = np.full(len(src), 1.5)
+    r0, d_r = stretched_radii(src, end, len(src), r)
+    grow = (r0 + d_r) / r0
+    rows = (g[:, 1] > 1) & (g[:, 1] < 18)
+    edge = rows & np.isin(g[:, 0], (9.0, 10.0))
+    far = rows & ((g[:, 0] < 7) | (g[:, 0] > 12)) & (g[:, 0] > 1) & (g[:, 0] < 18)
+    # the farthest of 8 neighbours across the tear: (3, 1) instead of (1, 1) apart
+    np.testing.assert_allclose(grow[edge], np.sqrt(10.0) / np.sqrt(2.0))
+    np.testing.assert_allclose(grow[far], 1.0)
+    np.testing.assert_allclose(r0, 1.5)
 
 
 def test_b_to_a_is_a_to_b_run_backward(sequence):

@@ -195,15 +195,18 @@ def stretched_radii(
     """Each point's splat radius along a cross-fade's segment: its own scan's at its own
     keyframe, grown toward the other's with the stretch of its neighbourhood.
 
-    A point's stretch is the median distance to its :data:`STRETCH_NEIGHBOURS` nearest
-    neighbours of its own scan at the other keyframe's time over the same at its own (the
-    source's rows: u = 1 over u = 0; the target's: u = 0 over u = 1; positions
+    A point's stretch is the distance to the farthest of its :data:`STRETCH_NEIGHBOURS`
+    nearest neighbours of its own scan at the other keyframe's time over the same at its
+    own (the source's rows: u = 1 over u = 0; the target's: u = 0 over u = 1; positions
     ``xyz0 + u d_xyz``, the rigid motion and the torso's articulation left out), clipped
-    to ``[1, STRETCH_CAP]``. The radius goes linearly from ``r`` at the point's own time to
-    ``r`` times its stretch at the other's. A distance between two points on straight
-    paths is convex in ``u``, so at every ``u`` between the radius grows at least as the
-    neighbourhood does (capped): splats the motion spreads apart still meet, and at each
-    keyframe time the shown points keep their own scan's radii.
+    to ``[1, STRETCH_CAP]``: the farthest, so that along a tear (the motion parting two
+    pieces of one scan) the points of both edges grow, though most of their neighbours
+    stay on their own side. The radius goes linearly from ``r`` at the point's own time
+    to ``r`` times its stretch at the other's. A distance between two points on straight
+    paths is convex in ``u`` (and so is the largest of several), so at every ``u`` between
+    the radius grows at least as the neighbourhood does (capped): splats the motion
+    spreads apart still meet, and at each keyframe time the shown points keep their own
+    scan's radii.
 
     Parameters
     ----------
@@ -239,7 +242,7 @@ def stretched_radii(
         step = 1 << 18  # rows at a time: (rows, k) temporaries of ~16 MB
         for c in range(0, len(a), step):
             nb = graph[c : c + step, 1 : k + 1]
-            d_own, d_other = (_median_distance(x, nb, c) for x in coords)
+            d_own, d_other = (_farthest_distance(x, nb, c) for x in coords)
             ratio = d_other / np.maximum(d_own, 1e-12)
             grow[lo + c : lo + c + len(nb)] = np.clip(ratio, 1.0, STRETCH_CAP)
     r = np.asarray(radius, dtype=np.float64)
@@ -248,21 +251,19 @@ def stretched_radii(
     return np.where(source, r, r * grow), d_radius
 
 
-def _median_distance(
+def _farthest_distance(
     coords: NDArray[np.float64], nb: NDArray[np.intp], first: int = 0
 ) -> NDArray[np.float64]:
-    """(r,) the median distance from the points ``first .. first + r`` of ``coords`` (3, n:
-    the points' x, y and z rows) to their neighbours ``nb`` (r, k) (indices into the points):
-    ``np.median`` of the norms, one coordinate at a time."""
+    """(r,) the distance from each of the points ``first .. first + r`` of ``coords`` (3, n:
+    the points' x, y and z rows) to the farthest of its neighbours ``nb`` (r, k) (indices
+    into the points), one coordinate at a time."""
     d2 = np.zeros(nb.shape)
     for x in coords:
         t = x[nb]
         t -= x[first : first + len(nb), None]
         t *= t
         d2 += t
-    k = d2.shape[1]
-    mid = np.sort(d2, axis=1)
-    return 0.5 * (np.sqrt(mid[:, (k - 1) // 2]) + np.sqrt(mid[:, k // 2]))
+    return np.sqrt(d2.max(axis=1))
 
 
 def _radii(
