@@ -70,6 +70,25 @@ def test_morph_says_what_it_wrote(tmp_path, small_pair):
     ), line
 
 
+def test_convert_render_and_view_say_what_they_wrote(tmp_path, small_pair):
+    """The one line on stderr of the commands that write one file: the file, what is in it
+    (points; image size; file size), the time."""
+    cloud, png, page = tmp_path / "a.ply", tmp_path / "a.png", tmp_path / "a.html"
+    expected = [
+        (("convert", small_pair[0], cloud), rf"wrote {re.escape(str(cloud))}: \d+ points"),
+        (
+            ("render", cloud, "--out", png, "--width", "40", "--height", "30"),
+            rf"wrote {re.escape(str(png))} \(40 x 30, \d+ (B|kB)\)",
+        ),
+        (("view", cloud, "--out", page), rf"wrote {re.escape(str(page))} \(\d+(\.\d)? (kB|MB)\)"),
+    ]
+    for args, message in expected:
+        res = run_cli(*args)
+        assert res.returncode == 0, res.stderr
+        line = res.stderr.strip().splitlines()[-1]
+        assert re.fullmatch(message + r" in \d+\.\d s", line), (args[0], line)
+
+
 def test_morph_bar_counts_frames_with_elapsed_time(tmp_path, small_pair):
     """The frames bar on a terminal: done / total and the elapsed time. Whether a redraw
     falls between two frames with an estimate depends on the machine's speed (40 frames of

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import click
@@ -11,7 +12,9 @@ from facecloud.cli._common import (
     app,
     check_out_file,
     config_option,
+    file_size,
     render_settings,
+    report_done,
 )
 
 
@@ -95,6 +98,7 @@ def render_cmd(
     from facecloud.render import render_files
     from facecloud.render.animation import ANIMATION_SUFFIXES, IMAGE_SUFFIXES
 
+    started = time.perf_counter()
     check_out_file(out, "--out", IMAGE_SUFFIXES + ANIMATION_SUFFIXES)
     given = {
         "width": width,
@@ -106,6 +110,7 @@ def render_cmd(
     }
     settings = render_settings(config, given)
     render_files(inputs, out, settings, overlay=overlay, progress=True)
+    report_done(f"wrote {out} ({settings.width} x {settings.height}, {file_size(out)})", started)
 
 
 @app.command("view")
@@ -146,6 +151,8 @@ def view_cmd(
     """
     from facecloud.render import view_files
 
+    started = time.perf_counter()
     check_out_file(out, "--out", (".html", ".htm"))
     settings = render_settings(config, {"fps": fps, "roll": roll})
     view_files(inputs, out, settings, progress=True)
+    report_done(f"wrote {out} ({file_size(out)})", started)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import click
@@ -14,6 +15,7 @@ from facecloud.cli._common import (
     config_option,
     print_json,
     read_settings,
+    report_done,
 )
 
 
@@ -57,6 +59,7 @@ def convert_cmd(src: Path, dst: Path, ascii_: bool, scale: float | None) -> None
     from facecloud.errors import InputError
     from facecloud.io import WRITE_EXTENSIONS, read, write
 
+    started = time.perf_counter()
     if scale is not None and not (math.isfinite(scale) and scale > 0):
         raise InputError(f"--scale must be a positive number, got {scale}")
     check_out_file(dst, "DST", WRITE_EXTENSIONS)
@@ -64,6 +67,7 @@ def convert_cmd(src: Path, dst: Path, ascii_: bool, scale: float | None) -> None
     if scale is not None:
         cloud = cloud.scaled(scale)
     write(cloud, dst, binary=not ascii_)
+    report_done(f"wrote {dst}: {len(cloud)} points", started)
 
 
 @app.command("dump-config")
