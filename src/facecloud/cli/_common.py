@@ -182,9 +182,9 @@ def report_done(message: str, started: float) -> None:
 def file_size(path: Path) -> str:
     """A file's size for a person: ``"812 kB"``, ``"3.3 MB"`` (powers of 1000)."""
     size = path.stat().st_size
-    if size < 1_000_000:
-        return f"{max(size, 1) / 1000:.0f} kB" if size >= 1000 else f"{size} B"
-    return f"{size / 1e6:.1f} MB"
+    if size < 1000:
+        return f"{size} B"
+    return f"{size / 1000:.0f} kB" if size < 1_000_000 else f"{size / 1e6:.1f} MB"
 
 
 # -- commands ---------------------------------------------------------------------------
