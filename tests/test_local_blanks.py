@@ -64,3 +64,34 @@ def test_backward_points_run_from_their_landing_and_hidden_ones_wait(rng):
     np.testing.assert_allclose(extra.xyz0[n:], cavity)  # the cavity waits in place...
     assert not extra.uncovered[:n].any() and extra.uncovered[n:].all()  # ...and fades in
     np.testing.assert_array_equal(extra.index, np.arange(len(tgt)))
+
+
+def test_skin_behind_a_hand_that_came_in_stays_and_skin_the_face_hides_moves(rng):
+    """A hand only the target shows (no source point lands near it) in front of part of the
+    face: the source points it hides from the target's sensor stay (they are not seen
+    moving); without the hand nothing is held, though the same skin may be out of sight."""
+    from facecloud.local.blanks import behind_new_surface
+
+    view = [0, 0, 500]
+    src = estimate_normals(PointCloud(dome(rng)), orientation="viewpoint", viewpoint=view)
+    g = np.arange(-6.0, 6.0 + 1e-9, 1.0)
+    u, v = (a.ravel() for a in np.meshgrid(g, g))
+    hand = np.column_stack([u + 10.0, v, np.full(u.size, 90.0)])  # ~40 mm in front of the skin
+    face = PointCloud(src.xyz.copy(), normals=src.normals)
+    with_hand = PointCloud(
+        np.vstack([face.xyz, hand]),
+        normals=np.vstack([face.normals, np.tile([0.0, 0.0, 1.0], (u.size, 1))]),
+    )
+    landed = src.xyz  # every source point lands on its own place of the face
+    held = behind_new_surface(src, with_hand, landed, 1.0, MorphConfig())
+    # no camera: toward the sensor is along the normals, which spread from the dome's centre
+    # (a point at x reaches the hand's plane near 1.8 x): the hand (x 4-16) hides x ~ 2-9
+    x, y = src.xyz[:, 0], src.xyz[:, 1]
+    under = (x >= 3.0) & (x <= 8.0) & (np.abs(y) <= 3.0)
+    outside = (x < 0.0) | (x > 12.0) | (np.abs(y) > 8.0)
+    assert held[under].all() and not held[outside].any()
+    assert not behind_new_surface(src, face, landed, 1.0, MorphConfig()).any()
+    # the same hand in the source too (points land on it): what it hides is hidden by
+    # surface both scans show, like a turned head's far cheek, and moves as found
+    both = PointCloud(with_hand.xyz.copy(), normals=with_hand.normals)
+    assert not behind_new_surface(both, with_hand, both.xyz, 1.0, MorphConfig()).any()

@@ -20,10 +20,17 @@ from facecloud.config import Config
 from facecloud.global_motion import global_motion
 from facecloud.keyframe import Prepared
 from facecloud.local import local_motion
-from facecloud.local.blanks import TargetOnly, backward, target_only, vanishing
+from facecloud.local.blanks import (
+    TargetOnly,
+    backward,
+    behind_new_surface,
+    target_only,
+    vanishing,
+)
 from facecloud.local.context import Pair
 from facecloud.local.crossfade import digest
 from facecloud.local.crossfade import swap as crossfade_swap
+from facecloud.local.landing import LocalMap
 from facecloud.local.motion import both_ways
 from facecloud.local.pairing import Landmarks
 from facecloud.local.search import KDTreeIndex
@@ -144,6 +151,7 @@ def segment(
             clouds = pair.source.cloud.xyz, pair.target.cloud.xyz
             pair = pair.indexed(tuple(pool.map(KDTreeIndex, clouds)))
         (fwd, landed), (bwd, back) = both_ways(pair)
+        fwd, landed = _stay_behind_new_surface(pair, fwd, landed)
         extra = backward(pair, bwd, back, landed)
         tgt_tree = pair.target.index.tree
     else:
@@ -264,6 +272,30 @@ def _farthest_distance(
         t *= t
         d2 += t
     return np.sqrt(d2.max(axis=1))
+
+
+def _stay_behind_new_surface(
+    pair: Pair, forward: LocalMap, landed: NDArray[np.float64]
+) -> tuple[LocalMap, NDArray[np.float64]]:
+    """The source points that surface only the target shows hides
+    (:func:`facecloud.local.blanks.behind_new_surface`) keep their place, normal and colour,
+    and land on themselves (so they fade out); the rest as given."""
+    held = behind_new_surface(
+        pair.source.cloud, pair.target.cloud, landed, pair.target.spacing, pair.morph
+    )
+    if not held.any():
+        return forward, landed
+
+    def still(v):
+        return None if v is None else np.where(held[:, None], 0.0, v)
+
+    forward = replace(
+        forward,
+        d_xyz=still(forward.d_xyz),
+        d_normals=still(forward.d_normals),
+        d_colors=still(forward.d_colors),
+    )
+    return forward, np.where(held[:, None], pair.source.cloud.xyz, landed)
 
 
 def _radii(

@@ -31,11 +31,15 @@ from facecloud.local.landing import LocalMap, TargetSearch, local_map, surface_b
 __all__ = [
     "TargetOnly",
     "backward",
+    "behind_new_surface",
     "field_start",
     "hidden_by",
     "target_only",
     "vanishing",
 ]
+
+NEW_SURFACE_MIN = 10
+"""Fewer target points than this that no source point lands near are no surface that came in."""
 
 
 @dataclass(frozen=True)
@@ -188,6 +192,48 @@ def backward(
         index=np.arange(len(target)),
         uncovered=uncovered,
     )
+
+
+def behind_new_surface(
+    source: PointCloud,
+    target: PointCloud,
+    landed: NDArray[np.float64],
+    spacing: float,
+    morph: MorphConfig,
+) -> NDArray[np.bool_]:
+    """True for the source points that surface only the target shows hides from its sensor.
+
+    Surface only the target shows: target points with no landed source point within
+    ``morph.blank_spacings * spacing`` (a hand come in front of the neck), at least
+    :data:`NEW_SURFACE_MIN` of them. What it hides (:func:`hidden_by`, with its
+    ``hidden_spacings``) is skin the target's sensor could not see, not skin that moved:
+    it stays where the source has it (and fades out) rather than follow the motion found
+    around it. Skin hidden by the face itself (the far cheek of a turned head) is not
+    counted: it turns with the head.
+
+    Parameters
+    ----------
+    source : PointCloud
+        The source (n points) with normals, in the source's head frame.
+    target : PointCloud
+        The target (m points), same frame; its ``camera`` (the sensor) when known, else
+        its normals, says which way is toward the sensor.
+    landed : (n, 3) float64
+        Where each source point lands on the target at t=1.
+    spacing : float
+        The target's median spacing (the unit of the thresholds).
+    morph : MorphConfig
+        ``blank_spacings`` and ``hidden_spacings``.
+
+    Returns
+    -------
+    (n,) bool
+    """
+    d, _ = cKDTree(landed).query(target.xyz, k=1, workers=-1)
+    new = d > morph.blank_spacings * spacing
+    if new.sum() < NEW_SURFACE_MIN:
+        return np.zeros(len(source), dtype=bool)
+    return hidden_by(source, target.select(new), spacing, morph)
 
 
 def hidden_by(
