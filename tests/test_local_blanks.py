@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import dome, on_dome
-from facecloud.cloud import PointCloud
+from facecloud.cloud import Camera, PointCloud
 from facecloud.config import Config, MatchConfig, MorphConfig
 from facecloud.local.blanks import field_start
 from facecloud.local.context import Pair
@@ -91,6 +91,14 @@ def test_skin_behind_a_hand_that_came_in_stays_and_skin_the_face_hides_moves(rng
     outside = (x < 0.0) | (x > 12.0) | (np.abs(y) > 8.0)
     assert held[under].all() and not held[outside].any()
     assert not behind_new_surface(src, face, landed, 1.0, MorphConfig()).any()
+    # with the target's sensor known (at z = 500): the hand's shadow from there, 10 % wider
+    T = np.eye(4)
+    T[2, 3] = 500.0
+    sensor = Camera(fx=500.0, fy=500.0, cx=100.0, cy=100.0, width=200, height=200, T_cloud_camera=T)
+    seen = behind_new_surface(src, with_hand.replace(camera=sensor), landed, 1.0, MorphConfig())
+    under = (x >= 6.0) & (x <= 15.0) & (np.abs(y) <= 5.0)
+    outside = (x < 3.0) | (x > 19.0) | (np.abs(y) > 8.0)
+    assert seen[under].all() and not seen[outside].any()
     # the same hand in the source too (points land on it): what it hides is hidden by
     # surface both scans show, like a turned head's far cheek, and moves as found
     both = PointCloud(with_hand.xyz.copy(), normals=with_hand.normals)

@@ -231,9 +231,25 @@ def behind_new_surface(
     """
     d, _ = cKDTree(landed).query(target.xyz, k=1, workers=-1)
     new = d > morph.blank_spacings * spacing
+    held = np.zeros(len(source), dtype=bool)
     if new.sum() < NEW_SURFACE_MIN:
-        return np.zeros(len(source), dtype=bool)
-    return hidden_by(source, target.select(new), spacing, morph)
+        return held
+    surface = target.select(new)
+    maybe = np.arange(len(source))
+    if target.camera is not None:  # only points whose sensor ray passes by the new surface
+        o = target.camera.position
+        rays = surface.xyz - o
+        depth = np.linalg.norm(rays, axis=1)
+        seen = cKDTree(rays / depth[:, None])
+        mine = source.xyz - o
+        mine /= np.linalg.norm(mine, axis=1, keepdims=True)
+        reach = 2.0 * spacing / float(np.median(depth))  # radians: two spacings at its depth
+        d, _ = seen.query(mine, k=1, distance_upper_bound=reach, workers=-1)
+        maybe = np.flatnonzero(np.isfinite(d))
+        if not len(maybe):
+            return held
+    held[maybe] = hidden_by(source.select(maybe), surface, spacing, morph)
+    return held
 
 
 def hidden_by(
