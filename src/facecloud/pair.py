@@ -24,13 +24,14 @@ from facecloud.local.blanks import (
     TargetOnly,
     backward,
     behind_new_surface,
+    cover_distance,
+    hold,
     target_only,
     vanishing,
 )
 from facecloud.local.context import Pair
 from facecloud.local.crossfade import digest
 from facecloud.local.crossfade import swap as crossfade_swap
-from facecloud.local.landing import LocalMap
 from facecloud.local.motion import both_ways
 from facecloud.local.pairing import Landmarks
 from facecloud.local.search import KDTreeIndex
@@ -151,8 +152,13 @@ def segment(
             clouds = pair.source.cloud.xyz, pair.target.cloud.xyz
             pair = pair.indexed(tuple(pool.map(KDTreeIndex, clouds)))
         (fwd, landed), (bwd, back) = both_ways(pair)
-        fwd, landed = _stay_behind_new_surface(pair, fwd, landed)
-        extra = backward(pair, bwd, back, landed)
+        # skin behind surface only the target shows (a hand come in) stays and fades
+        cover = cover_distance(landed, pair.target.cloud)
+        src = pair.source.cloud
+        held = behind_new_surface(src, pair.target.cloud, landed, pair.target.spacing, mc, cover)
+        if held.any():
+            fwd, landed, cover = hold(fwd, held), np.where(held[:, None], src.xyz, landed), None
+        extra = backward(pair, bwd, back, landed, cover)
         tgt_tree = pair.target.index.tree
     else:
         fwd, landed = local_motion(pair)
@@ -272,30 +278,6 @@ def _farthest_distance(
         t *= t
         d2 += t
     return np.sqrt(d2.max(axis=1))
-
-
-def _stay_behind_new_surface(
-    pair: Pair, forward: LocalMap, landed: NDArray[np.float64]
-) -> tuple[LocalMap, NDArray[np.float64]]:
-    """The source points that surface only the target shows hides
-    (:func:`facecloud.local.blanks.behind_new_surface`) keep their place, normal and colour,
-    and land on themselves (so they fade out); the rest as given."""
-    held = behind_new_surface(
-        pair.source.cloud, pair.target.cloud, landed, pair.target.spacing, pair.morph
-    )
-    if not held.any():
-        return forward, landed
-
-    def still(v):
-        return None if v is None else np.where(held[:, None], 0.0, v)
-
-    forward = replace(
-        forward,
-        d_xyz=still(forward.d_xyz),
-        d_normals=still(forward.d_normals),
-        d_colors=still(forward.d_colors),
-    )
-    return forward, np.where(held[:, None], pair.source.cloud.xyz, landed)
 
 
 def _radii(

@@ -16,7 +16,7 @@ points the source's surface hides wait in place), and
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,8 +32,10 @@ __all__ = [
     "TargetOnly",
     "backward",
     "behind_new_surface",
+    "cover_distance",
     "field_start",
     "hidden_by",
+    "hold",
     "target_only",
     "vanishing",
 ]
@@ -126,7 +128,11 @@ def target_only(pair: Pair, forward: LocalMap, landed: NDArray[np.float64]) -> T
 
 
 def backward(
-    pair: Pair, motion: LocalMap, back: NDArray[np.float64], landed: NDArray[np.float64]
+    pair: Pair,
+    motion: LocalMap,
+    back: NDArray[np.float64],
+    landed: NDArray[np.float64],
+    cover: NDArray[np.float64] | None = None,
 ) -> TargetOnly:
     """Every target point, moving backward along its own motion onto the source (the cross-fade).
 
@@ -153,6 +159,8 @@ def backward(
         Where each target point lands on the source.
     landed : (n, 3) float64
         Where each source point lands on the target.
+    cover : (m,) float64, optional
+        :func:`cover_distance` of ``landed`` and the target, when already known.
 
     Returns
     -------
@@ -162,7 +170,7 @@ def backward(
     """
     source, target, morph = pair.source.cloud, pair.target.cloud, pair.morph
     spacing = pair.target.spacing
-    d, _ = cKDTree(landed).query(target.xyz, k=1, workers=-1)
+    d = cover_distance(landed, target) if cover is None else cover
     uncovered = d > morph.blank_spacings * spacing
     tree = cKDTree(source.xyz) if pair.source.index is None else pair.source.index.tree
     alone = np.flatnonzero(uncovered)
@@ -173,14 +181,11 @@ def backward(
     if gone is not None:
         uncovered |= gone
 
-    def still(v):  # the held points' increments: none
-        return None if v is None else np.where(held[:, None], 0.0, v)
-
-    d_xyz, d_normals = still(motion.d_xyz), still(motion.d_normals)
+    motion = hold(motion, held)
+    d_xyz, d_normals = motion.d_xyz, motion.d_normals
     colors0 = d_colors = None
     if target.colors is not None and motion.d_colors is not None:
-        d_colors = still(motion.d_colors)
-        colors0, d_colors = target.colors + d_colors, -d_colors
+        colors0, d_colors = target.colors + motion.d_colors, -motion.d_colors
     return TargetOnly(
         xyz0=target.xyz + d_xyz,
         d_xyz=-d_xyz,
@@ -200,6 +205,7 @@ def behind_new_surface(
     landed: NDArray[np.float64],
     spacing: float,
     morph: MorphConfig,
+    cover: NDArray[np.float64] | None = None,
 ) -> NDArray[np.bool_]:
     """True for the source points that surface only the target shows hides from its sensor.
 
@@ -224,12 +230,14 @@ def behind_new_surface(
         The target's median spacing (the unit of the thresholds).
     morph : MorphConfig
         ``blank_spacings`` and ``hidden_spacings``.
+    cover : (m,) float64, optional
+        :func:`cover_distance` of ``landed`` and ``target``, when already known.
 
     Returns
     -------
     (n,) bool
     """
-    d, _ = cKDTree(landed).query(target.xyz, k=1, workers=-1)
+    d = cover_distance(landed, target) if cover is None else cover
     new = d > morph.blank_spacings * spacing
     held = np.zeros(len(source), dtype=bool)
     if new.sum() < NEW_SURFACE_MIN:
@@ -250,6 +258,27 @@ def behind_new_surface(
             return held
     held[maybe] = hidden_by(source.select(maybe), surface, spacing, morph)
     return held
+
+
+def cover_distance(landed: NDArray[np.float64], target: PointCloud) -> NDArray[np.float64]:
+    """(m,) float64: how far each target point lies from the nearest landed source point."""
+    return cKDTree(landed).query(target.xyz, k=1, workers=-1)[0]
+
+
+def hold(motion: LocalMap, held: NDArray[np.bool_]) -> LocalMap:
+    """``motion`` with no increments (position, normal, colour) for the ``held`` points."""
+    if not held.any():
+        return motion
+
+    def still(v):
+        return None if v is None else np.where(held[:, None], 0.0, v)
+
+    return replace(
+        motion,
+        d_xyz=still(motion.d_xyz),
+        d_normals=still(motion.d_normals),
+        d_colors=still(motion.d_colors),
+    )
 
 
 def hidden_by(
