@@ -39,7 +39,7 @@ Usage::
     .venv/bin/python benchmarks/bench_morph.py quality [--cpd] [--methods nn,paper,patch,oracle]
     .venv/bin/python benchmarks/bench_morph.py speed
     .venv/bin/python benchmarks/bench_morph.py glue [--size 200]   # needs open3d (extra "bench")
-    .venv/bin/python benchmarks/bench_morph.py generalise [--part tuning|validation] [--only ict]
+    .venv/bin/python benchmarks/bench_morph.py generalise [--part tuning|validation] [--only ict] [--texture]
     .venv/bin/python benchmarks/bench_morph.py unorganised   # the pairs as plain PLY (#22)
 
 ``generalise`` (issue #12): compound expressions (ICT-FaceKit channels and the procedural
@@ -49,6 +49,9 @@ turns of 30-60 deg, in a TUNING part and a VALIDATION part that share no channel
 seed, Spacetime pair or turn (see ``GENERALISE``); each part's means are printed apart.
 Per pair also the rigid error (rotation, translation at the target face's centroid)
 against the still-skin oracle (:func:`still_skin_oracle`) and each method's p90.
+``--texture``: the ICT and Spacetime scans carry a skin texture that moves with the skin
+(:func:`skin_texture`), as real captures carry colour (a diagnostic: the suite's scans have
+none).
 """
 
 from __future__ import annotations
@@ -947,10 +950,23 @@ def ict_animation(mix: str, warped: bool = False):
     return blend, d["triangles"]
 
 
-def make_case(case: Case):
+def skin_texture(vertices: np.ndarray, seed: int = 11) -> np.ndarray:
+    """(V, 3) colours in [0, 1] that move with the skin: a skin tone times ``1 + 0.2 z``,
+    ``z`` a unit-variance random field over the vertices smoothed twice over 8 neighbours
+    (blotches of ~5 mm on ICT's 2.7 mm edges)."""
+    z = np.random.default_rng(seed).standard_normal(len(vertices))
+    _, nb = cKDTree(vertices).query(vertices, k=8)
+    for _ in range(2):
+        z = z[nb].mean(axis=1)
+    z = (z - z.mean()) / z.std()
+    return np.clip(np.array([0.80, 0.62, 0.52]) * (1.0 + 0.2 * z[:, None]), 0.0, 1.0)
+
+
+def make_case(case: Case, texture: bool = False):
     """(source scan, target scan, truth, surface_at) of one case; ``surface_at(t)`` is the
     true surface at frame time t: each channel on its own curve, the head on the
-    interpolated motion (Spacetime: the vertices on straight lines)."""
+    interpolated motion (Spacetime: the vertices on straight lines). ``texture``: the
+    mesh cases' scans carry :func:`skin_texture` (the procedural face's stay grey)."""
     from facecloud.synthetic import default_face_pose, face_mesh, pose_in_front
 
     gen = np.random.default_rng(case.seed)
@@ -967,6 +983,7 @@ def make_case(case: Case):
             F,
             head_motion=_motion(case, centre, apply(P, V0).mean(axis=0), gen),
             rng=gen,
+            colors=skin_texture(V0) if texture else None,
         )
         return src, tgt, truth, None
     mix = MIXES[case.what]
@@ -998,6 +1015,7 @@ def make_case(case: Case):
             rng=gen,
             T_camera_mesh=P,
             landmarks=ict_landmarks(),
+            colors=skin_texture(blend(None)) if texture else None,
         )
 
         def surface(tau):
@@ -1082,7 +1100,7 @@ def generalise(args) -> None:
             continue
         if args.only and args.only not in case.name:
             continue
-        src_raw, tgt_raw, truth, surface_at = make_case(case)
+        src_raw, tgt_raw, truth, surface_at = make_case(case, args.texture)
         row = evaluate(
             case.name,
             src_raw,
@@ -1329,6 +1347,7 @@ def main() -> None:
     gs.add_argument("--methods", default="nn,patch,oracle,oracle-scan")
     gs.add_argument("--part", default="both", choices=["tuning", "validation", "both"])
     gs.add_argument("--only", default="", help="a substring of the case names")
+    gs.add_argument("--texture", action="store_true", help="mesh cases' scans with a skin texture")
     gs.add_argument("--config", default="", help="a facecloud TOML config the methods run with")
     gs.add_argument("--json", default="")
     un = sub.add_parser("unorganised", help="virtual scans as plain PLY: border, blanks (#22)")

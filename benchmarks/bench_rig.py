@@ -34,13 +34,28 @@ Metrics (mm, lower is better):
           of the expressions with a non-zero weight, at their true places in the
           mix) with no shown point within 2.5 spacings
 
+With ``--texture`` every scan carries a skin texture that moves with the skin (per-vertex
+colours: a smoothed random grey field, 20 % contrast, on a skin tone; :func:`skin_texture`), as
+real captures carry colour: the patch stage's photometric rows then see the skin slide.
+
+Slide (``slide``): how much of the skin's true slide along the surface the mixes need, and
+which slide the scans' shapes prefer. Each expression's landings put at a fraction ``f`` of
+the true motion and back on the true expression surface (exact closest points; the
+neutral scan's noise kept), then: the mixes' accuracy over the neutral points / the
+oracle's, each one-hot's correspondence error, and the distortion of each expression's map
+over the 8-nearest-neighbour graph of the neutral's clean points where the skin moves > 3 mm
+(edge strain, mean ``| |e'| / |e| - 1 |``; ARAP energy, ``sum |e' - R e|^2 / sum |e|^2`` with
+each point's best rotation ``R``, what as-rigid-as-possible and embedded-deformation priors
+minimise).
+
 Speed: a rig of ~40k points (the same ICT scans at 240 x 240 pixels, focal 1638 px): the median
 time of ``Rig.blend``; ``facecloud animate`` of 100, 300 and 1000 frames (wall time,
 peak RSS of the command).
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_rig.py quality [--identity shared|held-out]
+    .venv/bin/python benchmarks/bench_rig.py quality [--identity shared|held-out] [--texture]
+    .venv/bin/python benchmarks/bench_rig.py slide [--identity shared|held-out]
     .venv/bin/python benchmarks/bench_rig.py speed
 """
 
@@ -59,7 +74,16 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from bench_morph import _B, DATA, apply, ict_landmarks, snap, surface_distance, warp_identity
+from bench_morph import (
+    _B,
+    DATA,
+    apply,
+    ict_landmarks,
+    skin_texture,
+    snap,
+    surface_distance,
+    warp_identity,
+)
 from facecloud.cloud import as_rng, median_spacing
 from facecloud.config import Config
 from facecloud.global_motion import head_transform
@@ -104,7 +128,7 @@ def blendshapes(warped: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return N, np.stack([S - N for S in shapes]), d["triangles"]
 
 
-def scans(warped: bool, seed: int, camera=None):
+def scans(warped: bool, seed: int, camera=None, texture: bool = False):
     """The neutral + three expression scans of one identity, and what the truth needs."""
     N, D, tri = blendshapes(warped)
     P = pose_in_front(N, frame="y_up")
@@ -116,6 +140,7 @@ def scans(warped: bool, seed: int, camera=None):
         T_camera_mesh=P,
         landmarks=ict_landmarks(),
         camera=camera,
+        colors=skin_texture(N) if texture else None,
     )
     return clouds, N, D, tri, P
 
@@ -131,9 +156,9 @@ def nn_increments(base, prepared, config, seed) -> np.ndarray:
     return np.stack(out)
 
 
-def quality(identity: str) -> dict:
+def quality(identity: str, texture: bool = False) -> dict:
     warped, seed = IDENTITIES[identity]
-    clouds, N, D, tri, P = scans(warped, seed)
+    clouds, N, D, tri, P = scans(warped, seed, texture=texture)
     config = Config()
     t0 = time.perf_counter()
     rig = Rig.build(clouds[0], clouds[1:], config, names=list(EXPRESSIONS), rng=0)
@@ -234,6 +259,7 @@ def quality(identity: str) -> dict:
         summary[group] = s
     out = {
         "identity": identity,
+        "texture": texture,
         "points": len(rig),
         "neutral_points": n,
         "spacing": spacing,
@@ -251,6 +277,118 @@ def quality(identity: str) -> dict:
             flush=True,
         )
     return out
+
+
+def closest_on_triangles(p, a, b, c):
+    """The closest point to ``p`` on each triangle ``(a, b, c)`` (arrays (..., 3); Ericson 2004, 5.1.5)."""
+
+    def dot(u, v):
+        return np.einsum("...d,...d->...", u, v)
+
+    ab, ac = b - a, c - a
+    d1, d2 = dot(ab, p - a), dot(ac, p - a)
+    d3, d4 = dot(ab, p - b), dot(ac, p - b)
+    d5, d6 = dot(ab, p - c), dot(ac, p - c)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    denom = np.maximum(va + vb + vc, 1e-300)
+    out = a + (vb / denom)[..., None] * ab + (vc / denom)[..., None] * ac  # inside
+    # the edges, then the corners, each overriding what it covers
+    s = (d4 - d3) / np.maximum((d4 - d3) + (d5 - d6), 1e-300)
+    out = np.where(
+        ((va <= 0) & (d4 >= d3) & (d5 >= d6))[..., None], b + s[..., None] * (c - b), out
+    )
+    s = d2 / np.maximum(d2 - d6, 1e-300)
+    out = np.where(((vb <= 0) & (d2 >= 0) & (d6 <= 0))[..., None], a + s[..., None] * ac, out)
+    s = d1 / np.maximum(d1 - d3, 1e-300)
+    out = np.where(((vc <= 0) & (d1 >= 0) & (d3 <= 0))[..., None], a + s[..., None] * ab, out)
+    out = np.where(((d6 >= 0) & (d5 <= d6))[..., None], c, out)
+    out = np.where(((d3 >= 0) & (d4 <= d3))[..., None], b, out)
+    return np.where(((d1 <= 0) & (d2 <= 0))[..., None], a, out)
+
+
+def closest_on_mesh(V, tri, x, k: int = 12) -> np.ndarray:
+    """Each point of ``x`` (n, 3) moved to its closest point on the mesh ``(V, tri)`` (among
+    the triangles of its ``k`` nearest dense samples)."""
+    faces = V[tri]
+    _, j = cKDTree(np.einsum("bk,fkd->fbd", _B, faces).reshape(-1, 3)).query(x, k=k, workers=-1)
+    f = faces[j // len(_B)]  # (n, k, 3, 3)
+    p = np.broadcast_to(x[:, None], (*f.shape[:2], 3))
+    q = closest_on_triangles(p, f[..., 0, :], f[..., 1, :], f[..., 2, :])
+    return q[np.arange(len(x)), np.argmin(np.linalg.norm(q - p, axis=2), axis=1)]
+
+
+def distortion(p: np.ndarray, q: np.ndarray, nb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per point of the map ``p -> q`` over the graph ``nb`` (n, k): (edge strain, ARAP energy)."""
+    E0, E = p[nb] - p[:, None], q[nb] - q[:, None]
+    L0 = np.linalg.norm(E0, axis=2)
+    strain = np.abs(np.linalg.norm(E, axis=2) / L0 - 1.0).mean(axis=1)
+    U, _, Vt = np.linalg.svd(np.einsum("nki,nkj->nij", E0, E))  # best rotation R = V U^T
+    Vt[:, 2] *= np.sign(np.linalg.det(U @ Vt))[:, None]
+    R = np.einsum("nji,nkj->nik", Vt, U)
+    arap = np.sum(np.linalg.norm(E - np.einsum("nij,nkj->nki", R, E0), axis=2) ** 2, axis=1)
+    return strain, arap / np.sum(L0**2, axis=1)
+
+
+SLIDES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.67, 0.5, 0.0)
+
+
+def slide(identity: str) -> dict:
+    warped, seed = IDENTITIES[identity]
+    clouds, N, D, tri, P = scans(warped, seed)
+    base = prepare_keyframes(clouds, Config(), as_rng(0))[0].cloud
+    f_idx, bary = base.attributes["face_index"], base.attributes["barycentric"]
+    clean = surface_points(apply(P, N), tri, f_idx, bary)
+    ok = np.isfinite(clean).all(axis=1)
+    clean, noise = clean[ok], base.xyz[ok] - clean[ok]
+    surfaces = [apply(P, N + D[k]) for k in range(len(EXPRESSIONS))]
+    motion = [surface_points(V, tri, f_idx[ok], bary[ok]) - clean for V in surfaces]
+    _, nb = cKDTree(clean).query(clean, k=9)
+    nb = nb[:, 1:]
+    mixes = {m: np.asarray(w) for m, (g, w) in MIXES.items() if g != "half"}
+    refs = {}
+    for mix, w in mixes.items():
+        V = apply(P, N + np.tensordot(w, D, axes=1))
+        faces = V[tri]
+        refs[mix] = (cKDTree(np.einsum("bk,fkd->fbd", _B, faces).reshape(-1, 3)), faces)
+    rows = []
+    for f in SLIDES:
+        land = [
+            clean + m if f == 1.0 else closest_on_mesh(V, tri, clean + f * m)
+            for V, m in zip(surfaces, motion, strict=True)
+        ]
+        row = {"f": f}
+        for name, m, q in zip(EXPRESSIONS, motion, land, strict=True):
+            moving = np.linalg.norm(m, axis=1) > 3.0
+            strain, arap = distortion(clean, q, nb)
+            err = np.linalg.norm(q - clean - m, axis=1)
+            row[name] = {
+                "corr": float(err.mean()),
+                "corr_moving": float(err[moving].mean()),
+                "strain%": float(100 * strain[moving].mean()),
+                "arap%": float(100 * arap[moving].mean()),
+            }
+        accs = []
+        for mix, w in mixes.items():
+            tree, faces = refs[mix]
+            for pts in (
+                clean + noise + sum(wk * (q - clean) for wk, q in zip(w, land, strict=True)),
+                clean + noise + sum(wk * m for wk, m in zip(w, motion, strict=True)),
+            ):
+                accs.append(
+                    float(np.mean(surface_distance(apply(snap(pts, tree), pts), tree, faces)))
+                )
+        row["mixes/oracle"] = float(np.mean(accs[0::2]) / np.mean(accs[1::2]))
+        rows.append(row)
+        print(
+            f"{identity:8s} f {f:.2f}: mixes / oracle {row['mixes/oracle']:.3f}x; "
+            + "; ".join(
+                f"{n} corr {row[n]['corr_moving']:.2f} mm, strain {row[n]['strain%']:.1f} %, "
+                f"ARAP {row[n]['arap%']:.2f} %"
+                for n in EXPRESSIONS
+            ),
+            flush=True,
+        )
+    return {"identity": identity, "rows": rows}
 
 
 def speed() -> dict:
@@ -315,13 +453,16 @@ def speed() -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("what", choices=("quality", "speed"))
+    ap.add_argument("what", choices=("quality", "slide", "speed"))
     ap.add_argument("--identity", choices=tuple(IDENTITIES), default=None)
+    ap.add_argument("--texture", action="store_true", help="quality: scans with a skin texture")
     ap.add_argument("--json", type=Path, default=None, help="Also write the results here.")
     args = ap.parse_args()
+    ids = [args.identity] if args.identity else list(IDENTITIES)
     if args.what == "quality":
-        ids = [args.identity] if args.identity else list(IDENTITIES)
-        result = [quality(i) for i in ids]
+        result = [quality(i, args.texture) for i in ids]
+    elif args.what == "slide":
+        result = [slide(i) for i in ids]
     else:
         result = speed()
     if args.json:
