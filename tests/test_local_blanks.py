@@ -37,7 +37,9 @@ def test_target_only_points_start_on_the_source_surface_unless_hidden_far_behind
 
 def test_backward_points_run_from_their_landing_and_hidden_ones_wait(rng):
     """Every target point joins from where it lands on the source; a cavity far behind the
-    source's surface that no source point reaches holds still and fades in."""
+    source's surface that no source point reaches, that faces the source's sensor and lands
+    on the skin in front of it, holds still and fades in; the same cavity landing beside
+    itself, or facing away (the back of a head), moves."""
     from facecloud.local.blanks import backward
     from facecloud.local.landing import LocalMap
 
@@ -48,22 +50,34 @@ def test_backward_points_run_from_their_landing_and_hidden_ones_wait(rng):
     skin = np.column_stack([u + 10.0, v, np.sqrt(50.0**2 - (u + 10.0) ** 2 - v**2)])
     cavity = np.column_stack([u - 10.0, v, np.full(u.size, 30.0)])  # ~19 mm behind the skin
     tgt = PointCloud(np.vstack([skin, cavity]), normals=np.tile([0.0, 0.0, 1.0], (2 * u.size, 1)))
+    n = u.size
     shift = np.tile([1.5, 0.0, 0.0], (len(tgt), 1))  # where the motion says they come from
-    motion = LocalMap(
-        d_xyz=-shift, d_normals=np.zeros_like(shift), d_colors=None, weight=np.ones(len(tgt))
-    )
-    back = tgt.xyz - shift
+    above = cavity.copy()
+    above[:, 2] = np.sqrt(50.0**2 - cavity[:, 0] ** 2 - cavity[:, 1] ** 2)  # the skin in front
     landed = src.xyz  # the source's points land where they are: on the skin, not the cavity
     morph = MorphConfig()
     pair = Pair.of(src, tgt, Config(morph=morph))
     assert pair.target.spacing == pytest.approx(1.0, rel=1e-3)  # the unit of the thresholds
-    extra = backward(pair, motion, back, landed)
-    n = u.size
-    np.testing.assert_allclose(extra.xyz0 + extra.d_xyz, tgt.xyz)  # at u=1 each is itself
-    np.testing.assert_allclose(extra.xyz0[:n], skin - shift[:n])  # the skin runs from its landing
-    np.testing.assert_allclose(extra.xyz0[n:], cavity)  # the cavity waits in place...
-    assert not extra.uncovered[:n].any() and extra.uncovered[n:].all()  # ...and fades in
-    np.testing.assert_array_equal(extra.index, np.arange(len(tgt)))
+    # the cavity facing away from the source's sensor (no camera: its normals say the way)
+    away = tgt.replace(normals=tgt.normals * np.r_[np.ones(n), -np.ones(n)][:, None])
+    for target, cavity_lands_on, waits in (
+        (tgt, above, True),
+        (tgt, cavity - shift[n:], False),
+        (away, above, False),
+    ):
+        pair = Pair.of(src, target, Config(morph=morph))
+        back = np.vstack([skin - shift[:n], cavity_lands_on])
+        d = back - target.xyz
+        motion = LocalMap(
+            d_xyz=d, d_normals=np.zeros_like(d), d_colors=None, weight=np.ones(len(target))
+        )
+        extra = backward(pair, motion, back, landed)
+        np.testing.assert_allclose(extra.xyz0 + extra.d_xyz, target.xyz)  # at u=1 each is itself
+        np.testing.assert_allclose(extra.xyz0[:n], skin - shift[:n])  # skin runs from its landing
+        # the cavity waits in place (and fades in), or runs from beside itself
+        np.testing.assert_allclose(extra.xyz0[n:], cavity if waits else cavity_lands_on)
+        assert not extra.uncovered[:n].any() and extra.uncovered[n:].all()
+        np.testing.assert_array_equal(extra.index, np.arange(len(target)))
 
 
 def test_skin_behind_a_hand_that_came_in_stays_and_skin_the_face_hides_moves(rng):

@@ -13,7 +13,7 @@ from conftest import cap, moved
 from facecloud.cloud import PointCloud
 from facecloud.config import Config
 from facecloud.errors import InputError
-from facecloud.pipeline import frame_times, match, morph, prepare
+from facecloud.pipeline import frame_times, match, morph, prepare, prepare_keyframes, segment
 
 
 def surface(
@@ -134,6 +134,33 @@ def test_opening_mouth_leaves_no_blank_in_any_frame(rng):
         inside = (np.abs(f[:, 0]) < 20) & (np.abs(f[:, 1]) < 20)
         cells = {tuple(c) for c in np.floor(f[inside, :2] / 2.5).astype(int)}
         assert len(cells) == 16 * 16
+
+
+def test_an_opening_jaw_follows_the_truth_when_the_open_scan_has_more_points():
+    """The procedural face's jaw opening, scanned: the open scan has more points, so the pair
+    is computed open -> closed and run backward. The inside of the mouth, which only the
+    open scan shows, waits where it is while it fades (it does not start on the closed lips
+    and cross the air): the frames stay on the true in-between surface."""
+    from facecloud.registration import interpolate_rigid
+    from facecloud.synthetic import scan_pair
+
+    src, tgt, truth = scan_pair("neutral", "jaw_open", rng=3)
+    closed, opened = prepare_keyframes([src, tgt], Config(), np.random.default_rng(1))
+    assert len(opened.cloud) > len(closed.cloud)
+    T = truth.T_target_source
+    seg = segment(closed, opened, Config(), T_target_source=T, rng=1)
+    g = np.linspace(0.0, 1.0, 7)
+    bary = np.array([(a, b, 1.0 - a - b) for a in g for b in g if a + b <= 1.0 + 1e-9])
+    back = np.linalg.inv(T)
+    target_in_source = truth.target_vertices @ back[:3, :3].T + back[:3, 3]
+    for t in (0.25, 0.5, 0.75):
+        M = interpolate_rigid(T, t)
+        V = ((1 - t) * truth.source_vertices + t * target_in_source) @ M[:3, :3].T + M[:3, 3]
+        dense = np.einsum("bk,fkd->fbd", bary, V[truth.triangles]).reshape(-1, 3)
+        frame = seg.frame(t)
+        shown = np.asarray(frame.attributes["opacity"]) >= 0.5
+        d = near(frame.xyz[shown], dense)
+        assert d.mean() < 0.2 and np.percentile(d, 99) < 4.0, (t, d.mean(), np.percentile(d, 99))
 
 
 def test_bad_input_raises_input_error(rng):

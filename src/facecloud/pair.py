@@ -28,6 +28,7 @@ from facecloud.local.blanks import (
     hold,
     target_only,
     vanishing,
+    waiting,
 )
 from facecloud.local.context import Pair
 from facecloud.local.crossfade import digest
@@ -152,10 +153,13 @@ def segment(
             clouds = pair.source.cloud.xyz, pair.target.cloud.xyz
             pair = pair.indexed(tuple(pool.map(KDTreeIndex, clouds)))
         (fwd, landed), (bwd, back) = both_ways(pair)
-        # skin behind surface only the target shows (a hand come in) stays and fades
+        # skin behind surface only the target shows (a hand come in) stays and fades, and
+        # so does surface only the source shows behind the target's (inside a mouth)
         cover = cover_distance(landed, pair.target.cloud)
-        src = pair.source.cloud
-        held = behind_new_surface(src, pair.target.cloud, landed, pair.target.spacing, mc, cover)
+        src, tgt, spacing = pair.source.cloud, pair.target.cloud, pair.target.spacing
+        held = behind_new_surface(src, tgt, landed, spacing, mc, cover)
+        away = cover_distance(back, src)
+        held |= waiting(src, tgt, landed, away, spacing, mc, pair.target.index.tree)
         if held.any():
             fwd, landed, cover = hold(fwd, held), np.where(held[:, None], src.xyz, landed), None
         extra = backward(pair, bwd, back, landed, cover)

@@ -38,6 +38,7 @@ __all__ = [
     "hold",
     "target_only",
     "vanishing",
+    "waiting",
 ]
 
 NEW_SURFACE_MIN = 10
@@ -173,10 +174,7 @@ def backward(
     d = cover_distance(landed, target) if cover is None else cover
     uncovered = d > morph.blank_spacings * spacing
     tree = cKDTree(source.xyz) if pair.source.index is None else pair.source.index.tree
-    alone = np.flatnonzero(uncovered)
-    held = np.zeros(len(target), dtype=bool)
-    if len(alone):
-        held[alone] = hidden_by(target.select(alone), source, spacing, morph, tree)
+    held = waiting(target, source, back, d, spacing, morph, tree)
     gone = vanishing(back, source, spacing, morph, tree)
     if gone is not None:
         uncovered |= gone
@@ -197,6 +195,67 @@ def backward(
         index=np.arange(len(target)),
         uncovered=uncovered,
     )
+
+
+def waiting(
+    cloud: PointCloud,
+    other: PointCloud,
+    landing: NDArray[np.float64],
+    cover: NDArray[np.float64],
+    spacing: float,
+    morph: MorphConfig,
+    tree: cKDTree | None = None,
+) -> NDArray[np.bool_]:
+    """True for the points of surface only ``cloud`` shows that ``other``'s surface hides.
+
+    Points no landing of ``other``'s points nears (``cover`` farther than
+    ``morph.blank_spacings * spacing``), that ``other``'s surface hides from its sensor
+    (:func:`hidden_by`: the inside of a mouth that opens, behind the other scan's
+    closed lips), that face that sensor (normals within 60 deg of the way to it, when
+    ``other`` has a camera) and
+    whose own ``landing`` lies that far (``morph.hidden_spacings``) toward it, across the
+    air in front of them: they have no place on ``other`` to go to or come from, and
+    wait where they are (:func:`hold`) and fade. Skin that the other's surface hides but
+    whose landing moves along the face (under a jaw that opens) moves, and so does skin
+    that faces away from that sensor (the crown of a head turned away from it). Either scan of a pair can hold them (the target's in
+    :func:`backward`, the source's in :func:`facecloud.pair.segment`), so that a pair
+    and its reverse treat the inside of a mouth alike.
+
+    Parameters
+    ----------
+    cloud, other : PointCloud
+        The two scans, same frame, with normals; ``other``'s ``camera`` (its sensor)
+        when known, else ``cloud``'s normals, says which way is toward it.
+    landing : (n, 3) float64
+        Where each point of ``cloud`` lands on ``other``.
+    cover : (n,) float64
+        :func:`cover_distance` of ``other``'s landings on ``cloud`` and ``cloud``.
+    spacing : float
+        The unit of the thresholds (the target's median spacing).
+    morph : MorphConfig
+        ``blank_spacings`` and ``hidden_spacings``.
+    tree : cKDTree, optional
+        Of ``other``'s points.
+
+    Returns
+    -------
+    (n,) bool
+    """
+    depth = morph.hidden_spacings * spacing
+    alone = cover > morph.blank_spacings * spacing
+    x = cloud.xyz
+    if other.camera is None:
+        toward = cloud.normals
+    else:
+        toward = other.camera.position - x
+        toward = toward / np.maximum(np.linalg.norm(toward, axis=1, keepdims=True), 1e-12)
+    alone &= np.einsum("ij,ij->i", landing - x, toward) >= depth  # across the air to it
+    alone &= np.einsum("ij,ij->i", cloud.normals, toward) > 0.5  # facing it: behind, not beyond
+    alone = np.flatnonzero(alone)
+    held = np.zeros(len(cloud), dtype=bool)
+    if len(alone):
+        held[alone] = hidden_by(cloud.select(alone), other, spacing, morph, tree)
+    return held
 
 
 def behind_new_surface(
