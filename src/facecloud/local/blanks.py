@@ -210,16 +210,16 @@ def waiting(
 
     Points no landing of ``other``'s points nears (``cover`` farther than
     ``morph.blank_spacings * spacing``), that ``other``'s surface hides from its sensor
-    (:func:`hidden_by`: the inside of a mouth that opens, behind the other scan's
-    closed lips), that face that sensor (normals within 60 deg of the way to it, when
-    ``other`` has a camera) and
-    whose own ``landing`` lies that far (``morph.hidden_spacings``) toward it, across the
-    air in front of them: they have no place on ``other`` to go to or come from, and
-    wait where they are (:func:`hold`) and fade. Skin that the other's surface hides but
-    whose landing moves along the face (under a jaw that opens) moves, and so does skin
-    that faces away from that sensor (the crown of a head turned away from it). Either scan of a pair can hold them (the target's in
-    :func:`backward`, the source's in :func:`facecloud.pair.segment`), so that a pair
-    and its reverse treat the inside of a mouth alike.
+    (:func:`hidden_by`: the inside of a mouth that opens, behind the other scan's closed
+    lips), that face that sensor (normals within 60 deg of the way to it, when ``other``
+    has a camera) and whose own ``landing`` lies ``morph.hidden_spacings`` or more toward
+    it, across the air in front of them, have no place on ``other`` to go to or come
+    from: they wait where they are (:func:`hold`) and fade. Skin the other's surface
+    hides whose landing moves along the face (under a jaw that opens) moves, and so does
+    skin facing away from that sensor (the crown of a head turned away from it). Either
+    scan of a pair holds them (the target's in :func:`backward`, the source's in
+    :func:`facecloud.pair.segment`), so that a pair and its reverse treat the inside of a
+    mouth alike.
 
     Parameters
     ----------
