@@ -97,3 +97,26 @@ def test_points_far_over_a_hole_keep_their_guess_instead_of_the_rims_plane(rng):
     assert on_dome(landed[middle]).max() < 0.1
     ring = np.hypot(xyz[:, 0], xyz[:, 1]) > 22.0
     assert on_dome(landed[ring]).max() < 0.1  # the rest still lands on the target
+
+
+def test_points_near_a_holes_rim_move_from_the_rims_plane_toward_their_guess_by_a_step(rng):
+    """Between 3 and 10 spacings over a hole of missing data a point lands on the rim's
+    tangent plane moved toward its guess by at most ``hole_step_spacings``: nearer the curved
+    surface than the plane, never farther from it than the step."""
+    from dataclasses import replace
+
+    xyz = dome(rng)
+    r = np.hypot(xyz[:, 0], xyz[:, 1])
+    view = [0, 0, 500]
+    src = estimate_normals(PointCloud(xyz), orientation="viewpoint", viewpoint=view)
+    tgt = estimate_normals(PointCloud(xyz[r >= 18.0]), orientation="viewpoint", viewpoint=view)
+    lands = {}
+    for step in (0.0, MatchConfig().hole_step_spacings):
+        cfg = replace(MatchConfig(), hole_step_spacings=step)
+        m = local_map(src, tgt, cfg, guess=src.xyz, search=TargetSearch(1.0))
+        lands[step] = src.xyz + m.d_xyz
+    plane, stepped = lands[0.0], lands[MatchConfig().hole_step_spacings]
+    near_rim = (r > 18.0 - 9.0) & (r < 18.0 - 4.0)  # 4-9 spacings from the target's points
+    moved = np.linalg.norm(stepped[near_rim] - plane[near_rim], axis=1)
+    assert moved.max() <= MatchConfig().hole_step_spacings + 1e-9
+    assert on_dome(stepped[near_rim]).mean() < 0.5 * on_dome(plane[near_rim]).mean()

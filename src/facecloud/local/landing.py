@@ -8,8 +8,10 @@ rather than inside its curvature. Two rules for points that land over a gap
 of the target (a landing point farther than ``MatchConfig.gap_spacings`` from
 it): over an opening (:func:`surface_behind`: the target has surface behind,
 e.g. the inside of an opening mouth) the point lands on the opening's rim;
-farther than ``MatchConfig.hole_far_spacings`` over a hole of missing data it
-keeps the guess, and over any hole it keeps its own colour.
+over a hole of missing data it lands on the rim's tangent plane moved toward the
+guess by up to ``MatchConfig.hole_step_spacings`` (farther than
+``MatchConfig.hole_far_spacings`` over the hole: at the guess), and keeps its own
+colour.
 """
 
 from __future__ import annotations
@@ -102,7 +104,7 @@ def local_map(
     config : MatchConfig
         The correspondence settings (``k``, ``eps1_spacings``, ``eps2_spacings``,
         ``search``) and the landing's (``landing_eps_spacings``, ``gap_spacings``,
-        ``hole_far_spacings``).
+        ``hole_step_spacings``, ``hole_far_spacings``).
     h : float
         Eq. 3's width; 0 = from the data (:func:`facecloud.interpolation.rbf_weights`).
     weights : "normalized" | "printed"
@@ -219,13 +221,20 @@ def _land(
         if opening.any():
             del q  # the sets are landed again from ``qx``
             q = land_on_surface(qx, w, qn, guess, opening=opening)
-        # far over a hole of missing data the rim's tangent plane, extrapolated, leaves
-        # the surface: those keep the guess, the (smoothed) field's own extrapolation
-        # of the motion around them
-        far = hang[~opening[hang] & (gap[hang] > config.hole_far_spacings * spacing)]
-        if len(far):
-            short = np.asarray(guess)[far] - np.einsum("nk,nkd->nd", w[far], q[far])
-            q[far] += short[:, None, :]
+        # over a hole of missing data the rim's tangent plane, extrapolated, leaves the
+        # surface: the landing moves toward the guess (the smoothed field's own
+        # extrapolation of the motion around it), by up to ``hole_step_spacings`` near
+        # the rim (past a scan's edge the guess itself may stray), all the way far out
+        over = hang[~opening[hang]]
+        if len(over):
+            step = np.asarray(guess)[over] - np.einsum("nk,nkd->nd", w[over], q[over])
+            size = np.maximum(np.linalg.norm(step, axis=1), 1e-300)
+            reach = np.where(
+                gap[over] > config.hole_far_spacings * spacing,
+                np.inf,
+                config.hole_step_spacings * spacing,
+            )
+            q[over] += (step * np.minimum(1.0, reach / size)[:, None])[:, None, :]
     return q, hang[~opening[hang]]
 
 
