@@ -174,3 +174,22 @@ def test_no_sample_pairs_with_a_target_border_point(rng):
 
     assert edge_motion(None) > 0.5  # pulled onto the bad band
     assert edge_motion(border) < 0.3  # carried by the sheet inside, which does not move
+
+
+def test_colour_rows_do_not_slide_the_skin_toward_a_change_of_light(rng):
+    """The same painted sheet, still, its second capture lit anew: darker overall and
+    brighter toward +x (the light's gain 0.55 .. 0.95 across the sheet). Each patch fits
+    the change of light as its own brightness, offset and gradient, so the paint holds
+    the skin still (compared raw, the rows pull it ~100 mm toward where the new light
+    matches the paint)."""
+    src_xyz, src_col = _painted_plane(rng)
+    tgt_xyz, tgt_col = _painted_plane(rng)
+    light = 0.75 + 0.004 * tgt_xyz[:, :1]
+    tgt_col = np.clip(tgt_col * light - 0.05, 0.0, 1.0)
+    normals = np.tile([0.0, 0.0, 1.0], (len(src_xyz), 1))
+    src = PointCloud(src_xyz, normals=normals, colors=src_col)
+    tgt = PointCloud(tgt_xyz, normals=normals.copy(), colors=tgt_col)
+    inner = np.all(np.abs(src_xyz[:, :2]) < 35, axis=1)
+    cfg = MatchConfig(patch_sample=3000, patch_iterations=8, patch_levels_mm=(40.0, 25.0, 15.0))
+    d, i = patch_field(src, tgt, 1.0, cfg, rng=0)
+    assert np.linalg.norm(d, axis=1)[inner[i]].mean() < 2.5

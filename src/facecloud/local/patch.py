@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.sparse import csr_matrix
 from scipy.spatial import cKDTree
 
 from facecloud.cloud import PointCloud, as_points, as_rng
@@ -283,7 +284,8 @@ def _fit_level(X, N, fit: _Fit, R: float, n_it: int):
         blocks, ok = paired
         if pull is not None and cfg.anchor_min_radius_mm <= R:
             blocks += _anchor_rows(X, blocks, ok, pull, cfg.anchor)
-        x = _node_twists(X, nodes, kn, w, blocks, R, cfg.patch_damping)
+        photometric = None if fit.photo is None else 1  # _rows' second block
+        x = _node_twists(X, nodes, kn, w, blocks, R, cfg.patch_damping, photometric)
         x = x + cfg.patch_momentum * prev
         for _ in range(2):  # couple neighbouring patches (as-rigid-as-possible, cheaply)
             x = 0.5 * x + 0.5 * x[node_nb].mean(axis=1)
@@ -410,14 +412,40 @@ def _anchor_rows(X, blocks: list[Block], ok, pull, anchor: float) -> list[Block]
     return out
 
 
-def _node_twists(X, nodes, kn, w, blocks: list[Block], R: float, damping: float):
+def _node_twists(
+    X, nodes, kn, w, blocks: list[Block], R: float, damping: float, photometric: int | None = None
+):
     """(M, 6) each node's damped Gauss-Newton twist (rotation, translation) about its centre.
 
     Every row of every block serves the ``k`` nodes blended at its sample (weights
     ``w`` times the row's): eq. 1 about each node, one 6x6 system per node,
     Levenberg-damped by ``damping`` times its trace (rotation scaled by R).
+
+    ``photometric``: the index of the photometric block. Its rows compare the two scans'
+    intensities, which differ by more than the skin's motion: the light stays in the room
+    while the face turns (each patch of skin is shaded anew) and the camera's exposure
+    changes between captures. So each node fits them with a brightness of its own, an
+    offset plus a gradient across the patch (``beta + gamma . (p - c) / R``, four
+    unknowns), eliminated from its system (the Schur complement): what the rows tell of
+    the motion is what an affine change of light cannot explain, the skin's own detail.
     """
-    C, b = normal_equations(
+    rest = [blk for i, blk in enumerate(blocks) if i != photometric]
+    C, b = _system(X, nodes, kn, w, rest)
+    if photometric is not None:
+        C_ph, b_ph = _system(X, nodes, kn, w, [blocks[photometric]])
+        B, E, er = _brightness(X, nodes, kn, w, blocks[photometric], R)
+        Ei = np.linalg.inv(E)
+        C = C + C_ph - np.einsum("gpi,gpq,gqj->gij", B, Ei, B)
+        b = b + b_ph + np.einsum("gpi,gpq,gq->gi", B, Ei, er)
+    diag = np.array([R * R] * 3 + [1.0] * 3)
+    lam = damping * np.trace(C, axis1=1, axis2=2) / 6.0 + 1e-12
+    C[:, np.arange(6), np.arange(6)] += lam[:, None] * diag
+    return np.linalg.solve(C, b[..., None])[..., 0]
+
+
+def _system(X, nodes, kn, w, blocks: list[Block]):
+    """Every node's eq. 1 normal equations ``(M, 6, 6), (M, 6)`` over ``blocks``' rows."""
+    return normal_equations(
         np.concatenate([X[at] for at, *_ in blocks]),
         np.concatenate([d_ for _, d_, _, _ in blocks]),
         np.concatenate([r_ for _, _, r_, _ in blocks]),
@@ -426,10 +454,35 @@ def _node_twists(X, nodes, kn, w, blocks: list[Block], R: float, damping: float)
         n_groups=len(nodes),
         centres=nodes,
     )
-    diag = np.array([R * R] * 3 + [1.0] * 3)
-    lam = damping * np.trace(C, axis1=1, axis2=2) / 6.0 + 1e-12
-    C[:, np.arange(6), np.arange(6)] += lam[:, None] * diag
-    return np.linalg.solve(C, b[..., None])[..., 0]
+
+
+_BRIGHTNESS_RIDGE = 1e-6
+"""Added to each node's brightness system (in the photometric rows' weight units, which
+``patch_color * spacing**2`` makes ~1e4-1e7 per row): negligible where rows see it."""
+
+
+def _brightness(X, nodes, kn, w, block: Block, R: float):
+    """The coupling of each node's brightness unknowns ``theta`` (offset, gradient) with
+    its twist: a row's residual is ``r + a . x + e . theta`` with ``e = (1, (p - c) / R)``.
+    Returns ``B = sum W e a^T`` (M, 4, 6), ``E = sum W e e^T`` (M, 4, 4, regularised) and
+    ``sum W e r`` (M, 4), the sums over each node's rows (``W`` their blend times weight)."""
+    at, d, r, v = block
+    W = w[at] * v[:, None]  # (rows, k)
+    g = kn[at]
+    P = X[at][:, None, :] - nodes[g]  # (rows, k, 3): each row about each of its nodes
+    a = np.concatenate(
+        [np.cross(P, d[:, None, :]), np.broadcast_to(d[:, None, :], P.shape)], axis=2
+    )
+    e = np.concatenate([np.ones((*P.shape[:2], 1)), P / R], axis=2)
+    M = len(nodes)
+    S = csr_matrix((W.ravel(), (g.ravel(), np.arange(W.size))), shape=(M, W.size))
+
+    def summed(x):  # (rows, k, ...) weighted by W, summed into the nodes: (M, ...)
+        return (S @ x.reshape(W.size, -1)).reshape((M, *x.shape[2:]))
+
+    # a ridge for the nodes whose rows cannot see every brightness direction (none, or a line)
+    E = summed(e[..., :, None] * e[..., None, :]) + _BRIGHTNESS_RIDGE * np.eye(4)
+    return summed(e[..., :, None] * a[..., None, :]), E, summed(e * r[:, None, None])
 
 
 def carry_field(
