@@ -285,7 +285,7 @@ def _fit_level(X, N, fit: _Fit, R: float, n_it: int):
         if pull is not None and cfg.anchor_min_radius_mm <= R:
             blocks += _anchor_rows(X, blocks, ok, pull, cfg.anchor)
         photometric = None if fit.photo is None else 1  # _rows' second block
-        x = _node_twists(X, nodes, kn, w, blocks, R, cfg.patch_damping, photometric)
+        x = _node_twists(X, N, nodes, kn, w, blocks, R, cfg.patch_damping, photometric)
         x = x + cfg.patch_momentum * prev
         for _ in range(2):  # couple neighbouring patches (as-rigid-as-possible, cheaply)
             x = 0.5 * x + 0.5 * x[node_nb].mean(axis=1)
@@ -413,7 +413,15 @@ def _anchor_rows(X, blocks: list[Block], ok, pull, anchor: float) -> list[Block]
 
 
 def _node_twists(
-    X, nodes, kn, w, blocks: list[Block], R: float, damping: float, photometric: int | None = None
+    X,
+    N,
+    nodes,
+    kn,
+    w,
+    blocks: list[Block],
+    R: float,
+    damping: float,
+    photometric: int | None = None,
 ):
     """(M, 6) each node's damped Gauss-Newton twist (rotation, translation) about its centre.
 
@@ -425,15 +433,15 @@ def _node_twists(
     intensities, which differ by more than the skin's motion: the light stays in the room
     while the face turns (each patch of skin is shaded anew) and the camera's exposure
     changes between captures. So each node fits them with a brightness of its own, an
-    offset plus a gradient across the patch (``beta + gamma . (p - c) / R``, four
-    unknowns), eliminated from its system (the Schur complement): what the rows tell of
+    offset plus a gradient across the patch's tangent plane (three unknowns,
+    :func:`_brightness`), eliminated from its system (the Schur complement): what the rows tell of
     the motion is what an affine change of light cannot explain, the skin's own detail.
     """
     rest = [blk for i, blk in enumerate(blocks) if i != photometric]
     C, b = _system(X, nodes, kn, w, rest)
     if photometric is not None:
         C_ph, b_ph = _system(X, nodes, kn, w, [blocks[photometric]])
-        B, E, er = _brightness(X, nodes, kn, w, blocks[photometric], R)
+        B, E, er = _brightness(X, N, nodes, kn, w, blocks[photometric], R)
         Ei = np.linalg.inv(E)
         C = C + C_ph - np.einsum("gpi,gpq,gqj->gij", B, Ei, B)
         b = b + b_ph + np.einsum("gpi,gpq,gq->gi", B, Ei, er)
@@ -457,31 +465,48 @@ def _system(X, nodes, kn, w, blocks: list[Block]):
 
 
 _BRIGHTNESS_RIDGE = 1e-6
-"""Added to each node's brightness system (in the photometric rows' weight units, which
-``patch_color * spacing**2`` makes ~1e4-1e7 per row): negligible where rows see it."""
+"""Added to each node's brightness system, relative to its mean diagonal."""
 
 
-def _brightness(X, nodes, kn, w, block: Block, R: float):
-    """The coupling of each node's brightness unknowns ``theta`` (offset, gradient) with
-    its twist: a row's residual is ``r + a . x + e . theta`` with ``e = (1, (p - c) / R)``.
-    Returns ``B = sum W e a^T`` (M, 4, 6), ``E = sum W e e^T`` (M, 4, 4, regularised) and
-    ``sum W e r`` (M, 4), the sums over each node's rows (``W`` their blend times weight)."""
+def _brightness(X, N, nodes, kn, w, block: Block, R: float):
+    """The coupling of each node's brightness unknowns ``theta`` (offset, gradient in the
+    patch's tangent plane) with its twist: a row's residual is ``r + a . x + e . theta``
+    with ``e = (1, (p - c) . u / R, (p - c) . v / R)``, ``(u, v)`` spanning the plane normal
+    to the mean of the node's samples' normals ``N``. Returns ``B = sum W e a^T``
+    (M, 3, 6), ``E = sum W e e^T`` (M, 3, 3, regularised) and ``sum W e r`` (M, 3), the sums
+    over each node's rows (``W`` their blend times weight)."""
     at, d, r, v = block
     W = w[at] * v[:, None]  # (rows, k)
     g = kn[at]
-    P = X[at][:, None, :] - nodes[g]  # (rows, k, 3): each row about each of its nodes
-    a = np.concatenate(
-        [np.cross(P, d[:, None, :]), np.broadcast_to(d[:, None, :], P.shape)], axis=2
-    )
-    e = np.concatenate([np.ones((*P.shape[:2], 1)), P / R], axis=2)
     M = len(nodes)
     S = csr_matrix((W.ravel(), (g.ravel(), np.arange(W.size))), shape=(M, W.size))
 
     def summed(x):  # (rows, k, ...) weighted by W, summed into the nodes: (M, ...)
         return (S @ x.reshape(W.size, -1)).reshape((M, *x.shape[2:]))
 
-    # a ridge for the nodes whose rows cannot see every brightness direction (none, or a line)
-    E = summed(e[..., :, None] * e[..., None, :]) + _BRIGHTNESS_RIDGE * np.eye(4)
+    normal = summed(np.broadcast_to(N[at][:, None, :], (*g.shape, 3)))
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    helper = np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    tu = np.cross(normal, helper)
+    tu /= np.maximum(np.linalg.norm(tu, axis=1, keepdims=True), 1e-12)
+    tv = np.cross(normal, tu)
+    P = X[at][:, None, :] - nodes[g]  # (rows, k, 3): each row about each of its nodes
+    a = np.concatenate(
+        [np.cross(P, d[:, None, :]), np.broadcast_to(d[:, None, :], P.shape)], axis=2
+    )
+    e = np.stack(
+        [
+            np.ones(g.shape),
+            np.einsum("rkj,rkj->rk", P, tu[g]) / R,
+            np.einsum("rkj,rkj->rk", P, tv[g]) / R,
+        ],
+        axis=2,
+    )
+    E = summed(e[..., :, None] * e[..., None, :])
+    # a ridge, relative to the node's own rows, for nodes that cannot see every direction
+    E += (_BRIGHTNESS_RIDGE * np.trace(E, axis1=1, axis2=2) / 3.0 + 1e-300)[:, None, None] * np.eye(
+        3
+    )
     return summed(e[..., :, None] * a[..., None, :]), E, summed(e * r[:, None, None])
 
 
