@@ -118,12 +118,7 @@ def intensity_gradient(
         off = pts[nb] - pts[at][:, None, :]
         d2 = d * d
     w = np.exp(-d2 / (width * width))
-    n = nrm[at]
-    # a tangent basis (u, v) per point
-    helper = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    u = np.cross(n, helper)
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    v = np.cross(n, u)
+    u, v = _tangent_basis(nrm[at])
     basis = np.stack(
         [np.ones((len(at), k)), np.einsum("nkj,nj->nk", off, u), np.einsum("nkj,nj->nk", off, v)],
         axis=2,
@@ -352,6 +347,15 @@ class _Photometric:
         return self.ct[j], self.gt[j]
 
 
+def _tangent_basis(normals: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(u, v), each (a, 3): unit vectors spanning the planes normal to unit ``normals`` (a, 3)
+    (zero for a zero normal)."""
+    helper = np.where(np.abs(normals[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    u = np.cross(normals, helper)
+    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)  # 0 for a zero normal
+    return u, np.cross(normals, u)
+
+
 def _rows(X, N, fit: _Fit, R: float) -> tuple[list[Block], NDArray[np.bool_]] | None:
     """The point-to-plane rows of every sample (and its photometric rows) and which samples paired.
 
@@ -434,8 +438,9 @@ def _node_twists(
     while the face turns (each patch of skin is shaded anew) and the camera's exposure
     changes between captures. So each node fits them with a brightness of its own, an
     offset plus a gradient across the patch's tangent plane (three unknowns,
-    :func:`_brightness`), eliminated from its system (the Schur complement): what the rows tell of
-    the motion is what an affine change of light cannot explain, the skin's own detail.
+    :func:`_brightness`), eliminated from its system (the Schur complement): what the
+    rows tell of the motion is what an affine change of light cannot explain, the skin's
+    own detail.
     """
     rest = [blk for i, blk in enumerate(blocks) if i != photometric]
     C, b = _system(X, nodes, kn, w, rest)
@@ -486,10 +491,7 @@ def _brightness(X, N, nodes, kn, w, block: Block, R: float):
 
     normal = summed(np.broadcast_to(N[at][:, None, :], (*g.shape, 3)))
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
-    helper = np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    tu = np.cross(normal, helper)
-    tu /= np.maximum(np.linalg.norm(tu, axis=1, keepdims=True), 1e-12)
-    tv = np.cross(normal, tu)
+    tu, tv = _tangent_basis(normal)
     P = X[at][:, None, :] - nodes[g]  # (rows, k, 3): each row about each of its nodes
     a = np.concatenate(
         [np.cross(P, d[:, None, :]), np.broadcast_to(d[:, None, :], P.shape)], axis=2
@@ -504,9 +506,8 @@ def _brightness(X, N, nodes, kn, w, block: Block, R: float):
     )
     E = summed(e[..., :, None] * e[..., None, :])
     # a ridge, relative to the node's own rows, for nodes that cannot see every direction
-    E += (_BRIGHTNESS_RIDGE * np.trace(E, axis1=1, axis2=2) / 3.0 + 1e-300)[:, None, None] * np.eye(
-        3
-    )
+    ridge = _BRIGHTNESS_RIDGE * np.trace(E, axis1=1, axis2=2) / 3.0 + 1e-300
+    E += ridge[:, None, None] * np.eye(3)
     return summed(e[..., :, None] * a[..., None, :]), E, summed(e * r[:, None, None])
 
 
