@@ -32,6 +32,7 @@ __all__ = [
     "normals_and_neighbours",
     "orient_normals",
     "smallest_eigenvector",
+    "tangent_basis",
 ]
 
 Orientation = Literal["auto", "viewpoint", "propagate", "none"]
@@ -90,6 +91,27 @@ def fit_planes(
         curvature[lo:hi] = np.divide(w[:, 0], total, out=np.zeros(hi - lo), where=total > 0)
         neighbours[lo:hi] = idx
     return normals, np.clip(curvature, 0.0, 1.0 / 3.0), neighbours
+
+
+def tangent_basis(normals: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Two unit vectors spanning the plane normal to each of ``normals``.
+
+    Parameters
+    ----------
+    normals : (m, 3) float
+        Unit normals (a zero row gives zero vectors).
+
+    Returns
+    -------
+    u, v : (m, 3) float64
+        ``u`` orthogonal to the normal and to the axis it is least aligned with among x
+        and y, ``v = n x u``.
+    """
+    n = np.asarray(normals, dtype=np.float64)
+    helper = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    u = np.cross(n, helper)
+    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+    return u, np.cross(n, u)
 
 
 def smallest_eigenvector(

@@ -39,6 +39,7 @@ from scipy.spatial import cKDTree
 from facecloud.cloud import PointCloud, as_points, as_rng
 from facecloud.config import MatchConfig
 from facecloud.errors import InputError
+from facecloud.normals import tangent_basis
 from facecloud.registration.system import TUKEY_C, mad_scale, normal_equations, robust_weights
 
 __all__ = ["carry_field", "intensity_gradient", "patch_field"]
@@ -118,7 +119,7 @@ def intensity_gradient(
         off = pts[nb] - pts[at][:, None, :]
         d2 = d * d
     w = np.exp(-d2 / (width * width))
-    u, v = _tangent_basis(nrm[at])
+    u, v = tangent_basis(nrm[at])
     basis = np.stack(
         [np.ones((len(at), k)), np.einsum("nkj,nj->nk", off, u), np.einsum("nkj,nj->nk", off, v)],
         axis=2,
@@ -347,15 +348,6 @@ class _Photometric:
         return self.ct[j], self.gt[j]
 
 
-def _tangent_basis(normals: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """(u, v), each (a, 3): unit vectors spanning the planes normal to unit ``normals`` (a, 3)
-    (zero for a zero normal)."""
-    helper = np.where(np.abs(normals[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    u = np.cross(normals, helper)
-    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)  # 0 for a zero normal
-    return u, np.cross(normals, u)
-
-
 def _rows(X, N, fit: _Fit, R: float) -> tuple[list[Block], NDArray[np.bool_]] | None:
     """The point-to-plane rows of every sample (and its photometric rows) and which samples paired.
 
@@ -491,7 +483,7 @@ def _brightness(X, N, nodes, kn, w, block: Block, R: float):
 
     normal = summed(np.broadcast_to(N[at][:, None, :], (*g.shape, 3)))
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
-    tu, tv = _tangent_basis(normal)
+    tu, tv = tangent_basis(normal)
     P = X[at][:, None, :] - nodes[g]  # (rows, k, 3): each row about each of its nodes
     a = np.concatenate(
         [np.cross(P, d[:, None, :]), np.broadcast_to(d[:, None, :], P.shape)], axis=2

@@ -108,7 +108,7 @@ def _geometric_boundary(
     makes a border point. Neighbours with ``valid`` False are ignored.
     ``rows`` (m,) are the points tested (default: all).
     """
-    from facecloud.normals import smallest_eigenvector
+    from facecloud.normals import smallest_eigenvector, tangent_basis
 
     n = len(nb)
     run = max(1, round(max_angle_gap / (2 * np.pi / _SECTORS)))
@@ -126,10 +126,7 @@ def _geometric_boundary(
         cov = np.matmul((near * wn).transpose(0, 2, 1), near)
         cov -= s1[:, :, None] * s1[:, None, :] / np.maximum(wn.sum(axis=1), 1.0)[:, :, None]
         _, normal = smallest_eigenvector(cov)
-        helper = np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-        u = np.cross(normal, helper)
-        u /= np.linalg.norm(u, axis=1, keepdims=True)
-        v = np.cross(normal, u)
+        u, v = tangent_basis(normal)
         uv = np.matmul(vec, np.stack([u, v], axis=2))  # (m, k, 2) tangent coordinates
         ang = np.arctan2(uv[..., 1], uv[..., 0])
         sector = ((ang + np.pi) * (_SECTORS / (2 * np.pi))).astype(np.uint64) % _SECTORS
