@@ -128,6 +128,7 @@ def appearance(subjects: list[str]) -> list[dict]:
     import dataclasses
     import importlib.util
 
+    from facecloud.io.rangeimage import captured_colors
     from facecloud.local.colour import detect_colour_landmarks
     from facecloud.registration.result import colour_distance
     from facecloud.registration.starts import landmark_start
@@ -142,7 +143,7 @@ def appearance(subjects: list[str]) -> list[dict]:
             cloud = read(DATA / "rap3df" / subject / f"{capture}_depth.png")
             prepared = prepare(cloud, cfg, np.random.default_rng(0))[0]
             marks = detect_colour_landmarks(cloud, lc) if faces else None
-            cache[subject, capture] = (prepared.colors, marks)
+            cache[subject, capture] = (captured_colors(prepared), marks)
         return cache[subject, capture]
 
     pairs = [("same", part(s), (s, "front"), (s, c)) for s in subjects for c in captures(s)[1:]]

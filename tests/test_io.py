@@ -24,6 +24,7 @@ from facecloud.io import (
     write,
     write_range_image,
 )
+from facecloud.io.rangeimage import captured_colors
 
 SPACETIME = ["neutral", "smile", "disgust", "surprise"]
 RAP = DATA / "rap3df"
@@ -239,7 +240,7 @@ def test_rap3df_front_found_by_name() -> None:
     assert intr is not None and intr.name == "front_intrinsics.json"
     cloud = read(depth)
     assert cloud.camera is not None and cloud.colors is not None
-    assert set(cloud.attributes) == {"pixel"}
+    assert set(cloud.attributes) == {"pixel", "unseen_colour"}
 
 
 @pytest.mark.parametrize(
@@ -265,7 +266,10 @@ def test_rap3df_range_images(depth_path: Path) -> None:
     np.testing.assert_allclose(cloud.xyz[:, 0], (c - spec["cx"]) * z / spec["fx"])
     np.testing.assert_allclose(cloud.xyz[:, 1], (r - spec["cy"]) * z / spec["fy"])
     rgb = iio.imread(depth_path.with_name(depth_path.name.replace("_depth", "_color")))
-    np.testing.assert_allclose(cloud.colors, rgb[r, c, :3] / 255.0)
+    np.testing.assert_allclose(captured_colors(cloud), rgb[r, c, :3] / 255.0)
+    unseen = cloud.attributes["unseen_colour"]  # black in the file, filled in the cloud
+    assert not rgb[r[unseen], c[unseen], :3].any() and cloud.colors[unseen].any(axis=1).all()
+    np.testing.assert_allclose(cloud.colors[~unseen], rgb[r[~unseen], c[~unseen], :3] / 255.0)
 
 
 def test_scan_descriptor_json_and_toml(tmp_path: Path) -> None:
@@ -309,6 +313,35 @@ def test_from_depth_backprojects_and_moves_to_cloud_frame() -> None:
         from_depth(depth, cam, np.zeros((2, 3, 3)))
     with pytest.raises(InputError, match="intrinsics"):
         from_depth(np.ones((3, 3)), cam)
+
+
+def test_colour_the_sensor_did_not_see_takes_its_neighbours_and_black_surfaces_stay() -> None:
+    """A black strip beside a depth step amid lit skin (what a colour camera beside the depth
+    camera cannot see) takes the nearest seen colour, even 12 pixels wide (passes); a dark
+    surface (a beard: black among dark pixels) stays black; the histogram test and the face
+    mesh see the colours as captured."""
+    from facecloud.registration.result import colour_distance
+
+    h, w = 40, 60
+    color = np.zeros((h, w, 3), dtype=np.uint8)
+    color[:, :] = (200, 150, 120)  # skin
+    color[:, 20:32] = 0  # the unseen strip, 12 px wide
+    color[25:, 40:] = (30, 25, 20)  # a dark beard ...
+    color[30:38, 45:55] = 0  # ... with black in it
+    cam = Camera(50.0, 50.0, w / 2, h / 2, w, h)
+    c = from_depth(np.full((h, w), 800.0), cam, color)
+    unseen = c.attributes["unseen_colour"].reshape(h, w)
+    strip = np.zeros((h, w), dtype=bool)
+    strip[:, 20:32] = True
+    np.testing.assert_array_equal(unseen, strip)
+    filled = c.colors.reshape(h, w, 3)
+    np.testing.assert_allclose(filled[:, 20:32], np.broadcast_to([200, 150, 120], (h, 12, 3)) / 255)
+    np.testing.assert_array_equal(filled[30:38, 45:55], 0.0)  # the beard's black stays
+    as_captured = captured_colors(c)
+    np.testing.assert_allclose(as_captured.reshape(h, w, 3), color / 255.0)
+    assert colour_distance(as_captured, color.reshape(-1, 3) / 255.0) == 0.0
+    grey = from_depth(np.full((h, w), 800.0), cam)  # no colour: nothing to fill
+    assert grey.colors is None and "unseen_colour" not in grey.attributes
 
 
 def test_open3d_intrinsics_layout(tmp_path: Path) -> None:

@@ -11,6 +11,14 @@ Pixels with depth 0, negative or non-finite carry no data and give no point.
 Each point keeps its pixel as the ``pixel`` attribute ((n, 2) int32, row and
 col), so later stages can use the image grid.
 
+Colour the sensor did not see: a colour camera beside the depth camera has no
+view of the strip beside each depth step (beside the nose, along the face's
+and jaw's edges), and registered depth-camera images hold pure black (0, 0, 0)
+there. :func:`fill_unseen_colour` gives those points the colour of the nearest
+seen pixel and marks them in the ``unseen_colour`` attribute ((n,) bool), so
+that the session test that compares colour histograms still sees the colours
+as captured (:func:`captured_colors`), and so does the face mesh.
+
 Files: a depth image is a 16-bit PNG (integer units, mm for the shipped
 Kinect data), a float or integer TIFF, or a 2-d ``.npy``; an 8-bit image is
 refused (a preview or a colour image, not depth). Intrinsics come
@@ -51,12 +59,23 @@ from facecloud.errors import FaceCloudError, FormatError, InputError
 from facecloud.io import _common as c
 
 __all__ = [
+    "captured_colors",
+    "fill_unseen_colour",
     "find_siblings",
     "from_depth",
     "read_range_image",
     "read_scan",
     "write_range_image",
 ]
+
+UNSEEN_WINDOW = 5
+"""pixels on a side of the window whose seen pixels say whether a black pixel was lit"""
+UNSEEN_LIT = 0.25
+"""mean intensity of a window's seen pixels above which its black pixel was not seen"""
+UNSEEN_REACH = 8.0
+"""pixels: how far a colour is carried to an unseen pixel"""
+UNSEEN_PASSES = 4
+"""rounds of :func:`fill_unseen_colour`, each reaching one window further into a wide strip"""
 
 FACE_DEPTH_MM = (100.0, 5000.0)
 """A face scan's median depth lies in this range, mm (close-range scanners to room-size depth cameras)."""
@@ -147,7 +166,90 @@ def from_depth(
             )
         colors = c.colors_to_unit(col[rows, cols, :3], Path("<colour image>"), "colour")
     pixel = np.column_stack([rows, cols]).astype(np.int32)
-    return PointCloud(xyz=xyz, colors=colors, attributes={"pixel": pixel}, camera=camera)
+    attributes: dict[str, NDArray[Any]] = {"pixel": pixel}
+    if colors is not None:
+        colors, attributes["unseen_colour"] = fill_unseen_colour(colors, pixel, (h, w))
+    return PointCloud(xyz=xyz, colors=colors, attributes=attributes, camera=camera)
+
+
+def fill_unseen_colour(
+    colors: NDArray[np.float64], pixel: NDArray[np.integer], shape: tuple[int, int]
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Colour for the depth pixels the colour camera did not see.
+
+    A pure-black point (0, 0, 0) whose :data:`UNSEEN_WINDOW` square of pixels holds seen
+    points of mean intensity above :data:`UNSEEN_LIT` lies amid lit skin or cloth, so its
+    black is the registration's "no view" (the strip beside a depth step), not a dark
+    surface: it takes the colour of the nearest seen pixel within :data:`UNSEEN_REACH`
+    pixels. :data:`UNSEEN_PASSES` rounds, each counting the filled pixels as seen, reach
+    into strips wider than the window. Black beards, hair and shirts (dark neighbours)
+    stay black.
+
+    Parameters
+    ----------
+    colors : (n, 3) float64
+        RGB in [0, 1] of the points.
+    pixel : (n, 2) integer
+        Each point's row and column (distinct).
+    shape : (h, w)
+        The image's size.
+
+    Returns
+    -------
+    colors : (n, 3) float64
+        A copy, the unseen points filled.
+    unseen : (n,) bool
+        The points filled.
+    """
+    from scipy import ndimage
+
+    rows, cols = pixel[:, 0], pixel[:, 1]
+    image = np.zeros((*shape, 3))
+    image[rows, cols] = colors
+    valid = np.zeros(shape, dtype=bool)
+    valid[rows, cols] = True
+    black = valid & ~image.any(axis=2)
+    seen = valid & ~black
+    unseen = np.zeros(shape, dtype=bool)
+    intensity = image.mean(axis=2)
+    for _ in range(UNSEEN_PASSES):
+        count = ndimage.uniform_filter(seen.astype(np.float64), UNSEEN_WINDOW, mode="constant")
+        total = ndimage.uniform_filter(
+            np.where(seen, intensity, 0.0), UNSEEN_WINDOW, mode="constant"
+        )
+        lit = (count > 0.5 / UNSEEN_WINDOW**2) & (total > UNSEEN_LIT * count)
+        new = black & ~unseen & lit
+        if not new.any():
+            break
+        reach, (near_r, near_c) = ndimage.distance_transform_edt(~seen, return_indices=True)
+        new &= reach <= UNSEEN_REACH
+        image[new] = image[near_r[new], near_c[new]]
+        intensity[new] = intensity[near_r[new], near_c[new]]
+        seen |= new
+        unseen |= new
+    return image[rows, cols], unseen[rows, cols]
+
+
+def captured_colors(cloud: PointCloud) -> NDArray[np.float64] | None:
+    """A scan's colours as its sensor delivered them: black where the colour camera had no
+    view (the ``unseen_colour`` points that :func:`fill_unseen_colour`
+    filled): what the session test's histograms and the face mesh look at.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+
+    Returns
+    -------
+    (n, 3) float64 or None
+        ``cloud.colors`` (a copy when points are put back to black); None without colour.
+    """
+    unseen = cloud.attributes.get("unseen_colour")
+    if cloud.colors is None or unseen is None or not np.any(unseen):
+        return cloud.colors
+    colors = cloud.colors.copy()
+    colors[np.asarray(unseen, dtype=bool)] = 0.0
+    return colors
 
 
 # -- files ---------------------------------------------------------------------------

@@ -48,6 +48,7 @@ from numpy.typing import NDArray
 from facecloud.cloud import PointCloud
 from facecloud.config import LandmarkConfig
 from facecloud.errors import InputError
+from facecloud.io.rangeimage import captured_colors
 
 __all__ = [
     "MEDIAPIPE",
@@ -200,7 +201,8 @@ def dense_indices() -> NDArray[np.intp]:
 def colour_image(cloud: PointCloud) -> tuple[NDArray[np.uint8], NDArray[np.bool_]] | None:
     """The colour image rebuilt from a range-image cloud's pixels, or None.
 
-    Pixels without a point take the points' median colour; points whose pixel lies
+    The colours as captured (:func:`~facecloud.io.rangeimage.captured_colors`: black where
+    the colour camera had no view). Pixels without a point take the points' median colour; points whose pixel lies
     outside the camera's image are left out. None when the cloud lacks colours, the
     ``pixel`` attribute or a camera, or is empty.
 
@@ -222,9 +224,10 @@ def colour_image(cloud: PointCloud) -> tuple[NDArray[np.uint8], NDArray[np.bool_
     H, W = cloud.camera.height, cloud.camera.width
     pix = np.asarray(pix, dtype=np.intp)
     inside = (pix[:, 0] >= 0) & (pix[:, 0] < H) & (pix[:, 1] >= 0) & (pix[:, 1] < W)
+    colors = captured_colors(cloud)
     image = np.empty((H, W, 3))
-    image[:] = np.median(cloud.colors, axis=0)
-    image[pix[inside, 0], pix[inside, 1]] = cloud.colors[inside]
+    image[:] = np.median(colors, axis=0)
+    image[pix[inside, 0], pix[inside, 1]] = colors[inside]
     has = np.zeros((H, W), dtype=bool)
     has[pix[inside, 0], pix[inside, 1]] = True
     return np.round(image * 255.0).astype(np.uint8), has

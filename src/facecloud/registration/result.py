@@ -13,6 +13,7 @@ from numpy.typing import NDArray
 
 from facecloud.cloud import PointCloud
 from facecloud.config import RegistrationConfig
+from facecloud.io.rangeimage import captured_colors
 from facecloud.registration.icp import Run
 from facecloud.registration.motion import rotation_angle_deg
 from facecloud.registration.sampling import Source
@@ -424,7 +425,7 @@ def colour_problem(
         :func:`~facecloud.registration.result.colour_distance` is above
         ``config.max_colour_distance``; None otherwise, and when either has no colour.
     """
-    d = colour_distance(source.colors, target.colors)
+    d = colour_distance(captured_colors(source), captured_colors(target))
     if not d > config.max_colour_distance:  # NaN: no colour on one
         return None
     return (
