@@ -124,6 +124,17 @@ def test_intensity_gradient_of_a_ramp_on_a_tilted_plane(rng):
     # a graph of another size is not used
     cs3, _ = intensity_gradient(xyz, np.tile(n, (len(xyz), 1)), c, 2.0, at=at, neighbours=graph[1:])
     assert np.allclose(cs3, cs, rtol=0, atol=1e-12)
+    # colour the sensor did not see (black, a fifth of the points) is left out of the planes
+    unseen = rng.random(len(xyz)) < 0.2
+    dark = np.where(unseen, 0.0, c)
+    at_seen = at[~unseen[at]]
+    cs4, g4 = intensity_gradient(
+        xyz, np.tile(n, (len(xyz), 1)), dark, 2.0, at=at_seen, seen=~unseen
+    )
+    assert np.allclose(g4, 0.01 * u - 0.02 * v, atol=3e-3)
+    assert np.allclose(cs4, c[at_seen], atol=3e-3)
+    cs5, _ = intensity_gradient(xyz, np.tile(n, (len(xyz), 1)), dark, 2.0, at=at_seen)
+    assert np.abs(cs5 - c[at_seen]).mean() > 0.03  # counted in, the black darkens the planes
 
 
 def test_an_anchor_carries_a_slide_the_surface_cannot_show(rng):

@@ -64,6 +64,7 @@ def intensity_gradient(
     k: int = 16,
     tree: cKDTree | None = None,
     neighbours: NDArray[np.intp] | None = None,
+    seen: NDArray[np.bool_] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Local intensity and its gradient in the tangent plane (Park et al. 2017).
 
@@ -90,6 +91,9 @@ def intensity_gradient(
     neighbours : (m, k) intp, optional
         The ``k`` nearest neighbours of every point of ``xyz``, ascending, itself first
         (the normals stage's graph); used instead of searching when exactly ``(m, k)``.
+    seen : (m,) bool, optional
+        The points whose colour the sensor saw; the others carry no weight (an evaluated
+        point whose neighbours are all unseen gets ``c`` and ``g`` near 0).
 
     Returns
     -------
@@ -119,6 +123,8 @@ def intensity_gradient(
         off = pts[nb] - pts[at][:, None, :]
         d2 = d * d
     w = np.exp(-d2 / (width * width))
+    if seen is not None:
+        w = w * seen[nb]
     u, v = tangent_basis(nrm[at])
     basis = np.stack(
         [np.ones((len(at), k)), np.einsum("nkj,nj->nk", off, u), np.einsum("nkj,nj->nk", off, v)],
@@ -303,11 +309,20 @@ Block = tuple[
 """(which samples, directions (a, 3), residuals (a,), weights (a,)): one kind of eq. 1 row."""
 
 
+def _seen_colour(cloud: PointCloud) -> NDArray[np.bool_] | None:
+    """(n,) bool: the points whose colour the sensor saw (not ``unseen_colour``,
+    :func:`facecloud.io.rangeimage.fill_unseen_colour`); None when all were."""
+    unseen = cloud.attributes.get("unseen_colour")
+    return None if unseen is None else ~np.asarray(unseen, dtype=bool)
+
+
 class _Photometric:
     """The photometric rows' data: the samples' smoothed intensity, the target's intensity planes.
 
     The target's planes (:func:`intensity_gradient`) are computed where a sample
-    lands, on first use, and cached.
+    lands, on first use, and cached. Colour the sensor did not see (``unseen_colour``,
+    filled from its neighbours) is no evidence: such points enter neither plane, and a
+    sample whose own point or target point is one has no photometric row.
     """
 
     def __init__(
@@ -321,6 +336,8 @@ class _Photometric:
         self.ti = np.asarray(target.colors, float).mean(axis=1)
         self.ct, self.gt = np.zeros(len(tgt)), np.zeros((len(tgt), 3))
         self.done = np.zeros(len(tgt), dtype=bool)
+        seen_s, self.seen_t = _seen_colour(source), _seen_colour(target)
+        self.row_s = None if seen_s is None else seen_s[idx]
         self.cs, _ = intensity_gradient(
             source.xyz,
             source.normals,
@@ -329,6 +346,7 @@ class _Photometric:
             at=idx,
             tree=trees[0],
             neighbours=neighbours[0],
+            seen=seen_s,
         )
 
     def at(self, j: NDArray[np.intp]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -343,6 +361,7 @@ class _Photometric:
                 at=new,
                 tree=self.tree,
                 neighbours=self.graph,
+                seen=self.seen_t,
             )
             self.done[new] = True
         return self.ct[j], self.gt[j]
@@ -385,9 +404,12 @@ def _rows(X, N, fit: _Fit, R: float) -> tuple[list[Block], NDArray[np.bool_]] | 
         # projection on q's tangent plane minus X's own; d(rc)/d(motion) = g
         c, g = photo.at(j)
         rc = c + np.einsum("ij,ij->i", g, X - q) - photo.cs
-        sc = max(mad_scale(rc[ok]), 0.02)
+        okc = ok if photo.row_s is None else ok & photo.row_s
+        if photo.seen_t is not None:
+            okc = okc & photo.seen_t[j]
+        sc = max(mad_scale(rc[okc]), 0.02) if okc.any() else 0.02
         lam_c = cfg.patch_color * spacing**2
-        blocks.append((every, g, rc, lam_c * robust_weights(rc, "tukey", sc) * ok))
+        blocks.append((every, g, rc, lam_c * robust_weights(rc, "tukey", sc) * okc))
     return blocks, ok
 
 
