@@ -117,3 +117,38 @@ def test_skin_behind_a_hand_that_came_in_stays_and_skin_the_face_hides_moves(rng
     # surface both scans show, like a turned head's far cheek, and moves as found
     both = PointCloud(with_hand.xyz.copy(), normals=with_hand.normals)
     assert not behind_new_surface(both, with_hand, both.xyz, 1.0, MorphConfig()).any()
+
+
+def test_a_target_point_starts_with_the_colour_of_the_source_skin_that_lands_on_it(rng):
+    """The forward motion's landings carry the source's colours onto the target points they
+    cover (a landing on the point itself dominates); points no moving landing covers, and
+    landings of held points, carry nothing."""
+    from facecloud.local.blanks import carried_colors
+
+    g = np.arange(0.0, 20.0)
+    tgt_xyz = np.column_stack([a.ravel() for a in np.meshgrid(g, g)] + [np.zeros(400)])
+    target = PointCloud(tgt_xyz, colors=np.full((400, 3), 0.2))
+    order = rng.permutation(400)  # each source point lands on one target point
+    landed = tgt_xyz[order] + rng.normal(0.0, 0.01, (400, 3))
+    ramp = np.clip(
+        landed[:, :1] / 20.0, 0.0, 1.0
+    )  # the source's colour: a ramp over where its skin lands
+    src_colors = np.hstack([ramp, 1.0 - ramp, np.full((400, 1), 0.5)])
+    src_colors[0] = 1.0  # one white point amid the ramp
+    source = PointCloud(rng.normal(size=(400, 3)), colors=src_colors)
+    moving = np.ones(400, dtype=bool)
+    moving[1] = False  # held in place: its landing carries nothing
+    colors, carried = carried_colors(source, landed, moving, target, 1.0, 1.3)
+    assert carried.all()
+    inner = (tgt_xyz[:, :2] >= 2).all(axis=1) & (tgt_xyz[:, :2] <= 17).all(axis=1)
+    for special in tgt_xyz[order[:2]]:  # away from the white and the held point
+        inner &= np.linalg.norm(tgt_xyz - special, axis=1) > 1.5
+    np.testing.assert_allclose(colors[inner, 0], tgt_xyz[inner, 0] / 20.0, atol=0.02)
+    assert colors[order[0]].min() > 0.75  # the landing on the point itself dominates
+    # no moving landing within reach: nothing carried, the point's own colour
+    colors2, carried2 = carried_colors(
+        source, landed + np.array([0.0, 0.0, 5.0]), moving, target, 1.0, 1.3
+    )
+    assert not carried2.any()
+    np.testing.assert_array_equal(colors2, target.colors)
+    assert carried_colors(source.replace(colors=None), landed, moving, target, 1.0, 1.3) is None

@@ -24,6 +24,7 @@ from facecloud.local.blanks import (
     TargetOnly,
     backward,
     behind_new_surface,
+    carried_colors,
     cover_distance,
     hold,
     target_only,
@@ -75,7 +76,9 @@ def segment(
     ways (:func:`facecloud.local.motion.both_ways`): the source's points move
     along the forward motion, every target point backward along its own
     (:func:`facecloud.local.blanks.backward`; those the source's surface hides,
-    held still), and the two scans swap place by place. A scan morphed with
+    held still), starting with the colour of the source's skin that the forward motion
+    carries onto them where it covers them (:func:`facecloud.local.blanks.carried_colors`),
+    and the two scans swap place by place. A scan morphed with
     itself (the same points) joins only blanks, as without the cross-fade.
 
     Parameters
@@ -162,6 +165,11 @@ def segment(
         held |= waiting(src, tgt, landed, away, spacing, mc, pair.target.index.tree)
         if held.any():
             fwd, landed, cover = hold(fwd, held), np.where(held[:, None], src.xyz, landed), None
+        carried = carried_colors(src, landed, ~held, tgt, spacing, mc.blank_spacings)
+        if carried is not None and bwd.d_colors is not None:  # one motion's colours
+            colors, where = carried
+            d_colors = np.where(where[:, None], colors - tgt.colors, bwd.d_colors)
+            bwd = replace(bwd, d_colors=d_colors)
         extra = backward(pair, bwd, back, landed, cover)
         tgt_tree = pair.target.index.tree
     else:

@@ -32,6 +32,7 @@ __all__ = [
     "TargetOnly",
     "backward",
     "behind_new_surface",
+    "carried_colors",
     "cover_distance",
     "field_start",
     "hidden_by",
@@ -317,6 +318,59 @@ def behind_new_surface(
             return held
     held[maybe] = hidden_by(source.select(maybe), surface, spacing, morph)
     return held
+
+
+def carried_colors(
+    source: PointCloud,
+    landed: NDArray[np.float64],
+    moving: NDArray[np.bool_],
+    target: PointCloud,
+    spacing: float,
+    reach_spacings: float,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]] | None:
+    """The colour of the source's skin that the forward motion carries onto each target point.
+
+    A target point's colour at u = 0, where it starts on the source, is that of the source
+    points whose landings lie nearest it (the 6 nearest of the ``moving`` ones, weights
+    ``1 / (d + 0.3 spacing)^2``, so a landing on the point itself dominates): the same
+    skin's colour as the source's layer shows there, so that where both scans show a place
+    the two layers agree in colour along the segment (one motion, beyond the paper).
+
+    Parameters
+    ----------
+    source : PointCloud
+        The source (n points), with colours.
+    landed : (n, 3) float64
+        Where each source point lands on the target (same frame as ``target``).
+    moving : (n,) bool
+        The source points that move (not held in place).
+    target : PointCloud
+        The target (m points), with colours.
+    spacing : float
+        The target's median spacing (the unit of the weights and of the reach).
+    reach_spacings : float
+        A target point takes the carried colour only when a moving landing lies within
+        this many spacings (the cover test's ``MorphConfig.blank_spacings``).
+
+    Returns
+    -------
+    colors : (m, 3) float64
+        The carried colours (the point's own where none is carried).
+    carried : (m,) bool
+        Where a colour was carried.
+    None when either cloud has no colour or no source point moves.
+    """
+    idx = np.flatnonzero(moving)
+    if source.colors is None or target.colors is None or not len(idx):
+        return None
+    k = min(6, len(idx))
+    d, j = cKDTree(landed[idx]).query(target.xyz, k=k, workers=-1)
+    d, j = d.reshape(len(target), k), idx[j.reshape(len(target), k)]
+    w = 1.0 / (d + 0.3 * spacing) ** 2
+    w /= w.sum(axis=1, keepdims=True)
+    carried = d[:, 0] <= reach_spacings * spacing
+    colors = np.where(carried[:, None], np.einsum("ik,ikj->ij", w, source.colors[j]), target.colors)
+    return colors, carried
 
 
 def cover_distance(landed: NDArray[np.float64], target: PointCloud) -> NDArray[np.float64]:
