@@ -65,6 +65,7 @@ __all__ = [
     "from_depth",
     "read_range_image",
     "read_scan",
+    "seen_colour",
     "write_range_image",
 ]
 
@@ -244,12 +245,20 @@ def captured_colors(cloud: PointCloud) -> NDArray[np.float64] | None:
     (n, 3) float64 or None
         ``cloud.colors`` (a copy when points are put back to black); None without colour.
     """
-    unseen = cloud.attributes.get("unseen_colour")
-    if cloud.colors is None or unseen is None or not np.any(unseen):
+    seen = seen_colour(cloud)
+    if cloud.colors is None or seen is None or seen.all():
         return cloud.colors
     colors = cloud.colors.copy()
-    colors[np.asarray(unseen, dtype=bool)] = 0.0
+    colors[~seen] = 0.0
     return colors
+
+
+def seen_colour(cloud: PointCloud) -> NDArray[np.bool_] | None:
+    """(n,) bool: the points whose colour the sensor saw (not marked ``unseen_colour`` by
+    :func:`fill_unseen_colour`); None when the cloud carries no such mark (a cloud that
+    did not come from a range image with colour: every colour is taken as seen)."""
+    unseen = cloud.attributes.get("unseen_colour")
+    return None if unseen is None else ~np.asarray(unseen, dtype=bool).reshape(len(cloud))
 
 
 # -- files ---------------------------------------------------------------------------

@@ -202,9 +202,9 @@ def colour_image(cloud: PointCloud) -> tuple[NDArray[np.uint8], NDArray[np.bool_
     """The colour image rebuilt from a range-image cloud's pixels, or None.
 
     The colours as captured (:func:`~facecloud.io.rangeimage.captured_colors`: black where
-    the colour camera had no view). Pixels without a point take the points' median colour; points whose pixel lies
-    outside the camera's image are left out. None when the cloud lacks colours, the
-    ``pixel`` attribute or a camera, or is empty.
+    the colour camera had no view). Pixels without a point take the points' median
+    colour; points whose pixel lies outside the camera's image are left out. None when
+    the cloud lacks colours, the ``pixel`` attribute or a camera, or is empty.
 
     Parameters
     ----------

@@ -39,6 +39,7 @@ from scipy.spatial import cKDTree
 from facecloud.cloud import PointCloud, as_points, as_rng
 from facecloud.config import MatchConfig
 from facecloud.errors import InputError
+from facecloud.io.rangeimage import seen_colour
 from facecloud.normals import tangent_basis
 from facecloud.registration.system import TUKEY_C, mad_scale, normal_equations, robust_weights
 
@@ -309,20 +310,14 @@ Block = tuple[
 """(which samples, directions (a, 3), residuals (a,), weights (a,)): one kind of eq. 1 row."""
 
 
-def _seen_colour(cloud: PointCloud) -> NDArray[np.bool_] | None:
-    """(n,) bool: the points whose colour the sensor saw (not ``unseen_colour``,
-    :func:`facecloud.io.rangeimage.fill_unseen_colour`); None when all were."""
-    unseen = cloud.attributes.get("unseen_colour")
-    return None if unseen is None else ~np.asarray(unseen, dtype=bool)
-
-
 class _Photometric:
     """The photometric rows' data: the samples' smoothed intensity, the target's intensity planes.
 
     The target's planes (:func:`intensity_gradient`) are computed where a sample
-    lands, on first use, and cached. Colour the sensor did not see (``unseen_colour``,
-    filled from its neighbours) is no evidence: such points enter neither plane, and a
-    sample whose own point or target point is one has no photometric row.
+    lands, on first use, and cached. Colour the sensor did not see
+    (:func:`~facecloud.io.rangeimage.seen_colour`, filled from its neighbours) is no
+    evidence: such points enter neither plane, and a sample whose own point or target
+    point is one has no photometric row.
     """
 
     def __init__(
@@ -336,7 +331,7 @@ class _Photometric:
         self.ti = np.asarray(target.colors, float).mean(axis=1)
         self.ct, self.gt = np.zeros(len(tgt)), np.zeros((len(tgt), 3))
         self.done = np.zeros(len(tgt), dtype=bool)
-        seen_s, self.seen_t = _seen_colour(source), _seen_colour(target)
+        seen_s, self.seen_t = seen_colour(source), seen_colour(target)
         self.row_s = None if seen_s is None else seen_s[idx]
         self.cs, _ = intensity_gradient(
             source.xyz,
