@@ -158,6 +158,14 @@ def test_colour_distance_judges_the_session(rng):
     assert "max_colour_distance 0.24" in colour_problem(a, other, cfg)
     assert colour_problem(a, other.replace(colors=None), cfg) is None  # not judged
     assert colour_problem(a, other, RegistrationConfig(max_colour_distance=1.0)) is None
+    # colour the sensor did not see counts as delivered (black), not as filled: a capture
+    # whose black strips were filled with skin is judged as the raw capture is
+    black = rng.random(2000) < 0.1
+    raw = PointCloud(xyz, colors=np.where(black[:, None], 0.0, skin))
+    filled = raw.replace(colors=skin).with_attributes(unseen_colour=black)
+    strict = RegistrationConfig(max_colour_distance=0.05)  # the black strips' 10 % count
+    assert colour_problem(filled, same, strict) == colour_problem(raw, same, strict) is not None
+    assert colour_problem(raw.replace(colors=skin), same, strict) is None  # unmarked: not so
 
 
 def test_two_people_refused_before_the_icp():
