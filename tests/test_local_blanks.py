@@ -119,11 +119,12 @@ def test_skin_behind_a_hand_that_came_in_stays_and_skin_the_face_hides_moves(rng
     assert not behind_new_surface(both, with_hand, both.xyz, 1.0, MorphConfig()).any()
 
 
-def test_a_target_point_starts_with_the_colour_of_the_source_skin_that_lands_on_it(rng):
-    """The forward motion's landings carry the source's colours onto the target points they
-    cover (a landing on the point itself dominates); points no moving landing covers, and
-    landings of held points, carry nothing."""
-    from facecloud.local.blanks import carried_colors
+def test_a_target_point_starts_where_and_with_the_colour_the_forward_motion_carries_onto_it(rng):
+    """The forward motion's landings carry the source's skin onto the target points they
+    cover: its place (the motion's inverse, on the source's surface) and its colour (a
+    landing on the point itself dominates); points no moving landing covers, and landings
+    of held points, carry nothing."""
+    from facecloud.local.blanks import carried
 
     g = np.arange(0.0, 20.0)
     tgt_xyz = np.column_stack([a.ravel() for a in np.meshgrid(g, g)] + [np.zeros(400)])
@@ -135,20 +136,26 @@ def test_a_target_point_starts_with_the_colour_of_the_source_skin_that_lands_on_
     )  # the source's colour: a ramp over where its skin lands
     src_colors = np.hstack([ramp, 1.0 - ramp, np.full((400, 1), 0.5)])
     src_colors[0] = 1.0  # one white point amid the ramp
-    source = PointCloud(rng.normal(size=(400, 3)), colors=src_colors)
+    # the source: the target's plane moved by 3 along z and slid by 0.4 along x
+    src_xyz = landed + np.array([0.4, 0.0, 3.0])
+    src_xyz[:, 2] = 3.0
+    normals = np.tile([0.0, 0.0, 1.0], (400, 1))
+    source = PointCloud(src_xyz, normals=normals, colors=src_colors)
     moving = np.ones(400, dtype=bool)
     moving[1] = False  # held in place: its landing carries nothing
-    colors, carried = carried_colors(source, landed, moving, target, 1.0, 1.3)
-    assert carried.all()
+    out = carried(source, landed, moving, target, 1.0, 1.3)
+    assert out.where.all()
     inner = (tgt_xyz[:, :2] >= 2).all(axis=1) & (tgt_xyz[:, :2] <= 17).all(axis=1)
     for special in tgt_xyz[order[:2]]:  # away from the white and the held point
         inner &= np.linalg.norm(tgt_xyz - special, axis=1) > 1.5
-    np.testing.assert_allclose(colors[inner, 0], tgt_xyz[inner, 0] / 20.0, atol=0.02)
-    assert colors[order[0]].min() > 0.75  # the landing on the point itself dominates
-    # no moving landing within reach: nothing carried, the point's own colour
-    colors2, carried2 = carried_colors(
-        source, landed + np.array([0.0, 0.0, 5.0]), moving, target, 1.0, 1.3
-    )
-    assert not carried2.any()
-    np.testing.assert_array_equal(colors2, target.colors)
-    assert carried_colors(source.replace(colors=None), landed, moving, target, 1.0, 1.3) is None
+    np.testing.assert_allclose(out.colors[inner, 0], tgt_xyz[inner, 0] / 20.0, atol=0.02)
+    assert out.colors[order[0]].min() > 0.75  # the landing on the point itself dominates
+    # the start: the inverse of the motion (slid back), on the source's plane z = 3
+    np.testing.assert_allclose(out.start[inner], tgt_xyz[inner] + [0.4, 0.0, 3.0], atol=0.05)
+    # no moving landing within reach: nothing carried, the point's own place and colour
+    far = carried(source, landed + np.array([0.0, 0.0, 5.0]), moving, target, 1.0, 1.3)
+    assert not far.where.any()
+    np.testing.assert_array_equal(far.colors, target.colors)
+    np.testing.assert_array_equal(far.start, target.xyz)
+    assert carried(source.replace(colors=None), landed, moving, target, 1.0, 1.3).colors is None
+    assert carried(source, landed, np.zeros(400, dtype=bool), target, 1.0, 1.3) is None

@@ -24,7 +24,7 @@ from facecloud.local.blanks import (
     TargetOnly,
     backward,
     behind_new_surface,
-    carried_colors,
+    carried,
     cover_distance,
     hold,
     target_only,
@@ -76,9 +76,10 @@ def segment(
     ways (:func:`facecloud.local.motion.both_ways`): the source's points move
     along the forward motion, every target point backward along its own
     (:func:`facecloud.local.blanks.backward`; those the source's surface hides,
-    held still), starting with the colour of the source's skin that the forward motion
-    carries onto them where it covers them (:func:`facecloud.local.blanks.carried_colors`),
-    and the two scans swap place by place. A scan morphed with
+    held still); where the forward motion covers a target point, the point starts half-way
+    between its own backward landing and the forward motion's inverse, with the colour of
+    the source's skin that lands on it (:func:`facecloud.local.blanks.carried`), and the
+    two scans swap place by place. A scan morphed with
     itself (the same points) joins only blanks, as without the cross-fade.
 
     Parameters
@@ -165,11 +166,17 @@ def segment(
         held |= waiting(src, tgt, landed, away, spacing, mc, pair.target.index.tree)
         if held.any():
             fwd, landed, cover = hold(fwd, held), np.where(held[:, None], src.xyz, landed), None
-        carried = carried_colors(src, landed, ~held, tgt, spacing, mc.blank_spacings)
-        if carried is not None and bwd.d_colors is not None:  # one motion's colours
-            colors, where = carried
-            d_colors = np.where(where[:, None], colors - tgt.colors, bwd.d_colors)
-            bwd = replace(bwd, d_colors=d_colors)
+        fwd_carries = carried(
+            src, landed, ~held, tgt, spacing, mc.blank_spacings, pair.source.index.tree
+        )
+        if fwd_carries is not None:  # one motion: where the forward motion's skin starts
+            at = fwd_carries.where[:, None]
+            back = np.where(at, 0.5 * (back + fwd_carries.start), back)
+            bwd = replace(bwd, d_xyz=back - tgt.xyz)
+            if fwd_carries.colors is not None and bwd.d_colors is not None:
+                bwd = replace(
+                    bwd, d_colors=np.where(at, fwd_carries.colors - tgt.colors, bwd.d_colors)
+                )
         extra = backward(pair, bwd, back, landed, cover)
         tgt_tree = pair.target.index.tree
     else:

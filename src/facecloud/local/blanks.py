@@ -17,6 +17,7 @@ points the source's surface hides wait in place), and
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,10 +30,11 @@ from facecloud.local.context import Pair
 from facecloud.local.landing import LocalMap, TargetSearch, local_map, surface_behind
 
 __all__ = [
+    "Carried",
     "TargetOnly",
     "backward",
     "behind_new_surface",
-    "carried_colors",
+    "carried",
     "cover_distance",
     "field_start",
     "hidden_by",
@@ -320,57 +322,81 @@ def behind_new_surface(
     return held
 
 
-def carried_colors(
+class Carried(NamedTuple):
+    """What the forward motion carries onto each of the target's m points
+    (:func:`carried`)."""
+
+    start: NDArray[np.float64]
+    """(m, 3) where the source's skin that lands on the point lies: the inverse of the
+    forward motion, on the source's surface (the point's own position where none lands)"""
+    colors: NDArray[np.float64] | None
+    """(m, 3) that skin's colour (the point's own where none lands); None without colours"""
+    where: NDArray[np.bool_]
+    """(m,) bool: a moving source point's landing lies within reach of the point"""
+
+
+def carried(
     source: PointCloud,
     landed: NDArray[np.float64],
     moving: NDArray[np.bool_],
     target: PointCloud,
     spacing: float,
     reach_spacings: float,
-) -> tuple[NDArray[np.float64], NDArray[np.bool_]] | None:
-    """The colour of the source's skin that the forward motion carries onto each target point.
+    tree: cKDTree | None = None,
+) -> Carried | None:
+    """Where, and with what colour, the forward motion's source skin lies for each target point.
 
-    A target point's colour at u = 0, where it starts on the source, is that of the source
-    points whose landings lie nearest it (the 6 nearest of the ``moving`` ones, weights
-    ``1 / (d + 0.3 spacing)^2``, so a landing on the point itself dominates): the same
-    skin's colour as the source's layer shows there, so that where both scans show a place
-    the two layers agree in colour along the segment (one motion, beyond the paper).
+    The inverse of the forward motion at a target point ``q``: over the 6 ``moving``
+    source points whose landings ``l_j`` lie nearest it (weights ``1 / (d + 0.3
+    spacing)^2``, so a landing on the point itself dominates), the mean of ``s_j + (q -
+    l_j)``, put on the source's surface (the nearest source point's tangent plane), and
+    the mean of their colours. The cross-fade starts each covered target point half-way
+    between its own backward landing and this, with this colour, so that the two layers of
+    a place come from nearly the same skin (one motion, beyond the paper).
 
     Parameters
     ----------
     source : PointCloud
-        The source (n points), with colours.
+        The source (n points) with normals.
     landed : (n, 3) float64
         Where each source point lands on the target (same frame as ``target``).
     moving : (n,) bool
         The source points that move (not held in place).
     target : PointCloud
-        The target (m points), with colours.
+        The target (m points).
     spacing : float
         The target's median spacing (the unit of the weights and of the reach).
     reach_spacings : float
-        A target point takes the carried colour only when a moving landing lies within
-        this many spacings (the cover test's ``MorphConfig.blank_spacings``).
+        A target point is covered when a moving landing lies within this many spacings
+        (the cover test's ``MorphConfig.blank_spacings``).
+    tree : scipy.spatial.cKDTree, optional
+        A k-d tree of the source's points; built when not given.
 
     Returns
     -------
-    colors : (m, 3) float64
-        The carried colours (the point's own where none is carried).
-    carried : (m,) bool
-        Where a colour was carried.
-    None when either cloud has no colour or no source point moves.
+    Carried or None
+        None when no source point moves.
     """
     idx = np.flatnonzero(moving)
-    if source.colors is None or target.colors is None or not len(idx):
+    if not len(idx):
         return None
     k = min(6, len(idx))
     d, j = cKDTree(landed[idx]).query(target.xyz, k=k, workers=-1)
     d, j = d.reshape(len(target), k), idx[j.reshape(len(target), k)]
     w = 1.0 / (d + 0.3 * spacing) ** 2
     w /= w.sum(axis=1, keepdims=True)
-    carried = d[:, 0] <= reach_spacings * spacing
-    colors = np.where(carried[:, None], np.einsum("ik,ikj->ij", w, source.colors[j]), target.colors)
-    return colors, carried
+    where = d[:, 0] <= reach_spacings * spacing
+    q = target.xyz
+    inverse = np.einsum("ik,ikj->ij", w, source.xyz[j] + (q[:, None, :] - landed[j]))
+    _, near = (cKDTree(source.xyz) if tree is None else tree).query(inverse, k=1, workers=-1)
+    n = source.normals[near]
+    inverse -= np.einsum("ij,ij->i", inverse - source.xyz[near], n)[:, None] * n
+    start = np.where(where[:, None], inverse, q)
+    colors = None
+    if source.colors is not None and target.colors is not None:
+        mixed = np.einsum("ik,ikj->ij", w, source.colors[j])
+        colors = np.where(where[:, None], mixed, target.colors)
+    return Carried(start, colors, where)
 
 
 def cover_distance(landed: NDArray[np.float64], target: PointCloud) -> NDArray[np.float64]:
