@@ -82,35 +82,41 @@ def test_a_wide_gap_is_looked_through_with_a_wider_beam():
     assert not behind(hole, [0.0, 0.0, 0.0], wide=True)  # the hole's own rim is not "behind"
 
 
-def test_points_over_a_hole_move_with_the_nearest_skin_that_landed(rng):
-    """Over a hole of missing data the rim's tangent plane, extrapolated, leaves a curved
-    surface; with ``move_holes`` those points move with the skin that landed instead."""
+def test_points_far_over_a_hole_keep_their_guess_instead_of_the_rims_plane(rng):
+    """A rim's tangent plane, extrapolated far across a hole of missing data, leaves a curved surface."""
+
     xyz = dome(rng)
-    r = np.hypot(xyz[:, 0], xyz[:, 1])
-    shift = np.array([0.0, 0.0, -3.0])  # the target: the dome moved 3 mm, a hole in its top
+    hole = np.hypot(xyz[:, 0], xyz[:, 1]) < 18.0  # no data there in the target, nothing behind
     view = [0, 0, 500]
     src = estimate_normals(PointCloud(xyz), orientation="viewpoint", viewpoint=view)
-    tgt = estimate_normals(
-        PointCloud(xyz[r >= 18.0] + shift), orientation="viewpoint", viewpoint=view
-    )
-    cfg = MatchConfig()
-    maps = [
-        local_map(src, tgt, cfg, guess=src.xyz + shift, search=TargetSearch(1.0), move_holes=m)
-        for m in (False, True)
-    ]
-    plane, moved = (src.xyz + m.d_xyz for m in maps)
+    tgt = estimate_normals(PointCloud(xyz[~hole]), orientation="viewpoint", viewpoint=view)
+    m = local_map(src, tgt, MatchConfig(), guess=src.xyz, search=TargetSearch(1.0))
+    landed = src.xyz + m.d_xyz
+    middle = np.hypot(xyz[:, 0], xyz[:, 1]) < 6.0  # > 10 spacings from any target point
+    # the rim's plane would put them ~2 mm off the dome (12+ mm out over a 50 mm sphere)
+    assert on_dome(landed[middle]).max() < 0.1
+    ring = np.hypot(xyz[:, 0], xyz[:, 1]) > 22.0
+    assert on_dome(landed[ring]).max() < 0.1  # the rest still lands on the target
 
-    def off(p):
-        return on_dome(p - shift)
 
-    middle = r < 6.0  # > 12 spacings from any target point
-    assert off(plane[middle]).min() > 1.0  # the rim's plane, 12+ mm out over a 50 mm sphere
-    hang = cKDTree(tgt.xyz).query(plane)[0] > cfg.gap_spacings
-    assert hang[middle].all() and not hang[r > 19.0].any()
-    # moved by the rim's 3 mm: on the moved dome (its points' noise 0.02 mm)
-    assert off(moved[hang]).mean() < 0.05 and off(moved[hang]).max() < 0.2
-    np.testing.assert_array_equal(moved[~hang], plane[~hang])  # the rest as they landed
-    # a shift turns no normal: what is left is the noise of the normals along the hole's rim
-    turn = [np.abs(m.d_normals[hang]).max() for m in maps]
-    assert turn[1] < 0.06 < turn[0]
-    np.testing.assert_array_equal(maps[1].weight, maps[0].weight)
+def test_points_near_a_holes_rim_move_from_the_rims_plane_toward_their_guess_by_a_step(rng):
+    """Between 3 and 10 spacings over a hole of missing data a point lands on the rim's
+    tangent plane moved toward its guess by at most ``hole_step_spacings``: nearer the curved
+    surface than the plane, never farther from it than the step."""
+    from dataclasses import replace
+
+    xyz = dome(rng)
+    r = np.hypot(xyz[:, 0], xyz[:, 1])
+    view = [0, 0, 500]
+    src = estimate_normals(PointCloud(xyz), orientation="viewpoint", viewpoint=view)
+    tgt = estimate_normals(PointCloud(xyz[r >= 18.0]), orientation="viewpoint", viewpoint=view)
+    lands = {}
+    for step in (0.0, MatchConfig().hole_step_spacings):
+        cfg = replace(MatchConfig(), hole_step_spacings=step)
+        m = local_map(src, tgt, cfg, guess=src.xyz, search=TargetSearch(1.0))
+        lands[step] = src.xyz + m.d_xyz
+    plane, stepped = lands[0.0], lands[MatchConfig().hole_step_spacings]
+    near_rim = (r > 18.0 - 9.0) & (r < 18.0 - 4.0)  # 4-9 spacings from the target's points
+    moved = np.linalg.norm(stepped[near_rim] - plane[near_rim], axis=1)
+    assert moved.max() <= MatchConfig().hole_step_spacings + 1e-9
+    assert on_dome(stepped[near_rim]).mean() < 0.5 * on_dome(plane[near_rim]).mean()

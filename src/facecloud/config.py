@@ -487,6 +487,18 @@ class MatchConfig:
         allowed="[0, inf)",
         internal="correct",
     )
+    hole_step_spacings: float = setting(
+        1.0,
+        "a point over a hole moves at most this many spacings from the rim's plane to the field's guess",
+        allowed="[0, inf)",
+        internal="correct",
+    )
+    hole_far_spacings: float = setting(
+        10.0,
+        "a point landing farther than this many spacings over a hole keeps the field's guess",
+        allowed="[0, inf)",
+        internal="correct",
+    )
     smooth_k: int = setting(
         16,
         "neighbours of each point in the smoothing sweeps, count",

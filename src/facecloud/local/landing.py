@@ -8,9 +8,10 @@ rather than inside its curvature. Two rules for points that land over a gap
 of the target (a landing point farther than ``MatchConfig.gap_spacings`` from
 it): over an opening (:func:`surface_behind`: the target has surface behind,
 e.g. the inside of an opening mouth) the point lands on the opening's rim;
-over a hole of missing data it lands on the rim's tangent plane and keeps its own
-colour; in the motion's last search (``move_holes``) such a point moves instead with
-the nearest skin that landed (beyond the paper).
+over a hole of missing data it lands on the rim's tangent plane moved toward the
+guess by up to ``MatchConfig.hole_step_spacings`` (farther than
+``MatchConfig.hole_far_spacings`` over the hole: at the guess), and keeps its own
+colour.
 """
 
 from __future__ import annotations
@@ -88,7 +89,6 @@ def local_map(
     guess: NDArray[np.float64] | None = None,
     deformed: PointCloud | None = None,
     search: TargetSearch | None = None,
-    move_holes: bool = False,
 ) -> LocalMap:
     """Correct corresponding points + RBF weights -> the eq. 2 increments of ``src`` toward ``tgt``.
 
@@ -103,7 +103,8 @@ def local_map(
         frame and unit.
     config : MatchConfig
         The correspondence settings (``k``, ``eps1_spacings``, ``eps2_spacings``,
-        ``search``) and the landing's (``landing_eps_spacings``, ``gap_spacings``).
+        ``search``) and the landing's (``landing_eps_spacings``, ``gap_spacings``,
+        ``hole_step_spacings``, ``hole_far_spacings``).
     h : float
         Eq. 3's width; 0 = from the data (:func:`facecloud.interpolation.rbf_weights`).
     weights : "normalized" | "printed"
@@ -118,13 +119,6 @@ def local_map(
     search : TargetSearch, optional
         The unit of the thresholds, the partition labels and the target's index and
         k-NN graph (:class:`TargetSearch`); default ``TargetSearch()``.
-    move_holes : bool
-        The points landing over a hole of missing data take the position and normal
-        increments of the :data:`MOVE_WITH` nearest source points that land within 1.5
-        spacings of the target (weights ``1 / (d + spacing)^2``, distances between the
-        source points): skin the target does not show moves with the skin around it
-        (the motion's last search; beyond the paper). Otherwise they stay on the rim's
-        tangent plane.
 
     Returns
     -------
@@ -165,14 +159,12 @@ def local_map(
     if config.landing_eps_spacings > 0:
         w_norm = _near_guess(w_norm, qx, guess, spacing, config.landing_eps_spacings)
     view = None if src.camera is None else src.camera.position
-    q, hole, gap = _land(
+    q, hole = _land(
         (qx, qn, w_norm), guess, probe.normals, view, target_index.tree, spacing, config
     )
     w = w_norm if w_printed is None else w_printed
     d_xyz = interpolate(src.xyz, q, w, 1.0) - src.xyz
     d_nrm = interpolate_normals(src.normals, qn, w, 1.0) - src.normals
-    if move_holes:
-        d_xyz, d_nrm = _moved_with_landed((d_xyz, d_nrm), src.xyz, hole, gap, spacing)
     d_col = None
     if use_color:
         d_col = interpolate(src.colors, qc, w, 1.0) - src.colors
@@ -206,15 +198,13 @@ def _land(
     tree: cKDTree,
     spacing: float,
     config: MatchConfig,
-) -> tuple[NDArray[np.float64], NDArray[np.intp], NDArray[np.float64]]:
+) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
     """The corresponding sets moved so that eq. 2 lands on the surface, and the points over holes.
 
     sets: ``qx``, ``qn`` (n, k, 3) corresponding points and normals and ``w`` (n, k)
     normalised weights; guess : (n, 3); probe_normals : (n, 3) the searching points'
-    normals; view: the source's sensor position or None. Returns ``Q'`` (n, k, 3), the
-    indices of the points that hang over a hole of missing data (not an opening) and
-    each landing's distance to the target (n,), before the points over an opening
-    moved to its rim.
+    normals; view: the source's sensor position or None. Returns ``Q'`` (n, k, 3) and
+    the indices of the points that hang over a hole of missing data (not an opening).
     """
     qx, qn, w = sets
     q = land_on_surface(qx, w, qn, guess)
@@ -231,7 +221,21 @@ def _land(
         if opening.any():
             del q  # the sets are landed again from ``qx``
             q = land_on_surface(qx, w, qn, guess, opening=opening)
-    return q, hang[~opening[hang]], gap
+        # over a hole of missing data the rim's tangent plane, extrapolated, leaves the
+        # surface: the landing moves toward the guess (the smoothed field's own
+        # extrapolation of the motion around it), by up to ``hole_step_spacings`` near
+        # the rim (past a scan's edge the guess itself may stray), all the way far out
+        over = hang[~opening[hang]]
+        if len(over):
+            step = np.asarray(guess)[over] - np.einsum("nk,nkd->nd", w[over], q[over])
+            size = np.maximum(np.linalg.norm(step, axis=1), 1e-300)
+            reach = np.where(
+                gap[over] > config.hole_far_spacings * spacing,
+                np.inf,
+                config.hole_step_spacings * spacing,
+            )
+            q[over] += (step * np.minimum(1.0, reach / size)[:, None])[:, None, :]
+    return q, hang[~opening[hang]]
 
 
 def surface_behind(
@@ -351,31 +355,3 @@ def land_on_surface(
         length = np.linalg.norm(tangential[rows], axis=1)
         tangential[rows] *= np.minimum(1.0, radius / np.maximum(length, 1e-300))[:, None]
     return q + tangential[:, None, :]
-
-
-MOVE_WITH = 8
-"""How many landed points a point over a hole moves with (:func:`local_map`'s ``move_holes``)."""
-
-
-def _moved_with_landed(
-    increments: tuple[NDArray[np.float64], ...],
-    xyz: NDArray[np.float64],
-    hole: NDArray[np.intp],
-    gap: NDArray[np.float64],
-    spacing: float,
-) -> tuple[NDArray[np.float64], ...]:
-    """``increments`` (each (n, 3)) with the ``hole`` rows replaced by the weighted mean of
-    those of the :data:`MOVE_WITH` nearest points (in ``xyz``) that land within 1.5
-    ``spacing`` of the target (``gap``); unchanged when fewer than that many landed."""
-    on = gap <= 1.5 * spacing
-    if not len(hole) or on.sum() < MOVE_WITH:
-        return increments
-    d, j = cKDTree(xyz[on]).query(xyz[hole], k=MOVE_WITH, workers=-1)
-    w = 1.0 / (d + spacing) ** 2
-    w /= w.sum(axis=1, keepdims=True)
-    out = []
-    for values in increments:
-        values = values.copy()
-        values[hole] = np.einsum("nk,nkd->nd", w, values[on][j])
-        out.append(values)
-    return tuple(out)

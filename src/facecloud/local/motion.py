@@ -11,9 +11,7 @@ In order:
    alone), ``"patch"`` coarse-to-fine local rigid patches
    (:mod:`facecloud.local.patch`);
 3. the correct corresponding points from there (:func:`facecloud.local.landing.local_map`),
-   their field smoothed (``MatchConfig.smooth`` sweeps) and searched again, where the
-   points landing over a hole of the target move with the nearest skin that landed
-   (``local_map``'s ``move_holes``);
+   their field smoothed (``MatchConfig.smooth`` sweeps) and searched again;
 4. with ``MatchConfig.symmetric`` (beyond the paper), 2-3 the other way too,
    the two fused (:func:`fuse`) and searched once more;
 5. eq. 2's increments at t=1 with eq. 3's weights.
@@ -299,11 +297,11 @@ class _Search:
 
     def __call__(self, deformed: PointCloud | None) -> tuple[LocalMap, NDArray[np.float64]]:
         src, tgt, match, h, search = self.src, self.tgt, self.match, self.h, self.search
-        args = dict(deformed=deformed, search=search, move_holes=True)
-        fwd = local_map(src, tgt, match, h, self.weights, **args)
+        fwd = local_map(src, tgt, match, h, self.weights, deformed=deformed, search=search)
         if self.weights == "normalized":
             return fwd, src.xyz + fwd.d_xyz
-        return fwd, src.xyz + local_map(src, tgt, match, h, **args).d_xyz
+        landing = local_map(src, tgt, match, h, deformed=deformed, search=search)
+        return fwd, src.xyz + landing.d_xyz
 
 
 def _one_way(pair: Pair, found=None, final=True):
