@@ -26,6 +26,14 @@ installed, ``landmarks``, the median distance (mm) between the two raw scans' co
 face-mesh points (``facecloud.local.colour``) after their robust Kabsch fit
 (``registration.starts.landmark_start``).
 
+``--poses``: instead, every ordered pair of one person's captures (front and the others
+alike): the head's motion as ``morph`` finds it (``facecloud.pipeline.prepare_keyframes``,
+``global_motion`` with ``force``), its angle to the composition of the two captures'
+motions from the front (a pose more than 10 deg from it is "wrong"; pairs with the front
+are taken as right), the two colour face meshes' median distance under it
+(``facecloud.registration.result.face_mesh_distance``, mm; with mediapipe) and the verdict
+(``motion_problem``): what ``[registration] max_face_mesh_mm`` is chosen on (tuning).
+
 ``--combinations acc.json``: from a saved run, a logistic fit on the tuning rows (same vs
 different) of every combination of 1-3 statistics, its errors on the tuning rows at the
 threshold half-way between the classes (or 0), the gap between them, and its errors on the
@@ -39,6 +47,7 @@ Usage::
     .venv/bin/python benchmarks/bench_acceptance.py                   # ~10 min on 2 busy cores
     .venv/bin/python benchmarks/bench_acceptance.py --only 3GXDQET --json acc.json
     .venv/bin/python benchmarks/bench_acceptance.py --appearance      # ~20 s, needs mediapipe
+    .venv/bin/python benchmarks/bench_acceptance.py --poses           # ~6 min, needs mediapipe
 """
 
 from __future__ import annotations
@@ -246,6 +255,70 @@ def quantiles(v: list[float]) -> str:
     return " / ".join(f"{x:.2f}" for x in q)
 
 
+def poses(subjects: list[str], cfg: Config) -> list[dict]:
+    """``--poses``: every ordered pair of one person's captures (see the module docstring)."""
+    from facecloud.global_motion import global_motion, motion_problem
+    from facecloud.pipeline import prepare_keyframes
+    from facecloud.registration.motion import rotation_angle_deg
+    from facecloud.registration.result import face_mesh_distance
+
+    rows = []
+    for s in subjects:
+        kept = {
+            c: prepare_keyframes(
+                [read(DATA / "rap3df" / s / f"{c}_depth.png")], cfg, np.random.default_rng(0)
+            )[0]
+            for c in captures(s)
+        }
+        motions = {}
+        for a in kept:
+            for b in kept:
+                if a == b:
+                    continue
+                pa, pb = kept[a], kept[b]
+                faces = pa.landmarks, pb.landmarks
+                motion = global_motion(
+                    pa.cloud, pb.cloud, cfg, np.random.default_rng(0), force=True, faces=faces
+                )
+                motions[a, b] = motion.T_target_source
+                mesh = face_mesh_distance(motion.T_target_source, *faces)
+                problem = motion_problem(pa.cloud, pb.cloud, motion, cfg, faces=faces)
+                rows.append(
+                    {
+                        "part": part(s),
+                        "case": f"{s[8:]} {a}->{b}",
+                        "pair": [a, b],
+                        "deg": rotation_angle_deg(motion.T_target_source),
+                        "mesh_mm": None if mesh is None else mesh[0],
+                        "mesh_points": None if mesh is None else mesh[1],
+                        "problem": problem,
+                    }
+                )
+        for r in rows[-len(motions) :]:
+            a, b = r["pair"]
+            if "front" in (a, b):
+                r["pose_err_deg"] = 0.0
+                continue
+            composed = motions["front", b] @ np.linalg.inv(motions["front", a])
+            r["pose_err_deg"] = rotation_angle_deg(motions[a, b] @ np.linalg.inv(composed))
+            print(json.dumps(r), flush=True)
+    for pt in ("tuning", "validation"):
+        for label, sel in (("right", lambda e: e <= 10.0), ("wrong", lambda e: e > 10.0)):
+            label += " (<= 10 deg from the front's composition)" if label == "right" else " (> 10)"
+            g = [r for r in rows if r["part"] == pt and sel(r["pose_err_deg"])]
+            mesh = [r["mesh_mm"] for r in g if r["mesh_mm"] is not None]
+            refused = sum(r["problem"] is not None for r in g)
+            print(
+                f"| {pt} | {label} | {len(g)} | "
+                f"{len(mesh)} | {quantiles(mesh) if mesh else '-'} | {refused} |"
+            )
+    print(
+        "(columns: part, poses, directions, with a face mesh on both, its distance mm "
+        "min / 10 % / median / 90 % / max, refused)"
+    )
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -254,6 +327,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--skip-different", action="store_true")
     p.add_argument("--combinations", default="", help="a saved --json run: search decisions")
     p.add_argument("--appearance", action="store_true", help="colour histograms and landmarks only")
+    p.add_argument("--poses", action="store_true", help="every capture pair's head motion")
     p.add_argument("--json", default="")
     args = p.parse_args(argv)
     only = [s for s in args.only.split(",") if s]
@@ -267,8 +341,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.combinations:
         combinations(json.loads(Path(args.combinations).read_text()))
         return 0
-    if args.appearance:
-        rows = appearance(subjects)
+    if args.appearance or args.poses:
+        rows = appearance(subjects) if args.appearance else poses(subjects, cfg)
         if args.json:
             Path(args.json).write_text(json.dumps(rows, indent=1))
         return 0

@@ -69,3 +69,49 @@ def test_same_scan_is_accepted_at_identity():
     assert acc.head.fitness > 0.99
     assert acc.residual_median < 0.05
     np.testing.assert_allclose(acc.head.T_target_source, np.eye(4), atol=1e-4)  # mm
+
+
+def test_a_head_motion_that_the_colour_face_meshes_contradict_is_refused(rng):
+    """The face meshes of one face follow a right head motion and not a wrong one."""
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    from facecloud.local.colour import ColourLandmarks
+    from facecloud.registration.result import face_mesh_distance, face_mesh_problem
+
+    face = rng.uniform([-70, -100, 750], [70, 100, 800], (300, 3))  # a face-sized patch, mm
+    index = np.arange(0, 600, 2)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("y", 40, degrees=True).as_matrix()
+    T[:3, 3] = [300.0, 0.0, 150.0]
+    seen = face @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 5.0, face.shape)  # lifting errors
+    source, target = ColourLandmarks({}, face, index), ColourLandmarks({}, seen, index)
+    cfg = Config().registration
+    d, n = face_mesh_distance(T, source, target)
+    assert d < 10.0 and n == 300
+    assert face_mesh_problem(T, source, target, cfg) is None
+    wrong = T.copy()  # the head turned 40 deg less: ICP's slide toward more overlap
+    wrong[:3, :3] = Rotation.from_euler("y", 0, degrees=True).as_matrix()
+    problem = face_mesh_problem(wrong, source, target, cfg)
+    assert problem is not None and "max_face_mesh_mm 45" in problem
+    assert face_mesh_problem(wrong, source, target, replace(cfg, max_face_mesh_mm=0.0)) is None
+    few = ColourLandmarks({}, seen[:9], index[:9])  # too few shared points to judge
+    assert face_mesh_distance(wrong, source, few) is None
+    assert face_mesh_problem(wrong, source, ColourLandmarks({"nose_tip": seen[0]}), cfg) is None
+
+
+def test_a_real_head_turned_80_deg_between_two_captures_is_refused_not_torn():
+    """07RI3W42UF turned left and turned right: ICP slides to a 16 deg pose (the faces say
+    ~79 deg); the face meshes refuse it, and each capture from the front is accepted."""
+    import pytest
+
+    pytest.importorskip("mediapipe", reason="the colour face mesh needs facecloud[landmarks]")
+    from facecloud.pipeline import align
+
+    folder = need(DATA / "rap3df" / "subject_07RI3W42UF")
+    left, right, front = (read(folder / f"{c}_depth.png") for c in ("left", "right", "front"))
+    _, problem = align(left, right, Config(), rng=0)
+    assert problem is not None and "face meshes" in problem
+    for capture in (left, right):
+        assert align(front, capture, Config(), rng=0)[1] is None

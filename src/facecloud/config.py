@@ -384,6 +384,11 @@ class RegistrationConfig:
         "colour histograms' total variation above this = another person or session, refused; 1 = off",
         allowed="[0, 1]",
     )
+    max_face_mesh_mm: float = setting(
+        45.0,
+        "head motions leaving the colour face meshes farther apart (median, mm) are wrong, refused; 0 = off",
+        allowed="[0, inf)",
+    )
     max_restarts: int = setting(
         4,
         "extra starts (principal axes, head turns, nods) tried at most, count",

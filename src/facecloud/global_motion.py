@@ -4,7 +4,8 @@ keyframe pair (eq. 1), refused when unreliable.
 :func:`global_motion` gives the head's and, on head-and-shoulders scans, the torso's
 motion (:func:`facecloud.registration.head.head_and_torso`), with the pair's colour
 landmarks as a restart and the one acceptance test of a registration
-(:func:`facecloud.registration.result.unreliable`, :func:`~facecloud.registration.result.colour_problem`);
+(:func:`facecloud.registration.result.unreliable`, :func:`~facecloud.registration.result.colour_problem`,
+:func:`~facecloud.registration.result.face_mesh_problem`);
 :func:`head_transform` the head's ``T_target_source`` alone.
 """
 
@@ -20,7 +21,7 @@ from facecloud.config import Config
 from facecloud.errors import AlignmentError, DegenerateError, about
 from facecloud.local.pairing import Landmarks, rigid_start
 from facecloud.registration.head import HeadAndTorso, head_and_torso
-from facecloud.registration.result import colour_problem, unreliable
+from facecloud.registration.result import colour_problem, face_mesh_problem, unreliable
 
 __all__ = ["global_motion", "head_transform", "motion_problem"]
 
@@ -80,7 +81,9 @@ def global_motion(
         Unless ``force``: the scans' colours differ (:func:`~facecloud.registration.result.colour_problem`, checked before
         any ICP), or the head's motion is not satisfactory (too low a fitness, with colour
         on both over the head points the target's sensor sees, or too large an inlier RMSE
-        for ``config.registration``; :func:`facecloud.registration.result.unreliable`).
+        for ``config.registration``; :func:`facecloud.registration.result.unreliable`), or
+        it leaves the two colour face meshes of ``faces`` too far apart
+        (:func:`~facecloud.registration.result.face_mesh_problem`).
         With ``force`` it warns instead (``UserWarning``, one line naming ``what``).
     DegenerateError
         A shape leaves a rigid motion free, or no start led to an alignment
@@ -120,7 +123,9 @@ def global_motion(
     except DegenerateError as exc:  # "source shape cannot be aligned uniquely": of which pair
         raise about(exc, what) from None
     result = motion.evidence  # the head's own fit: is it one face?
-    problem = motion_problem(source, target, motion, config, colours=False)
+    problem = motion_problem(
+        source, target, motion, config, colours=False, faces=faces or landmarks
+    )
     if problem is not None and not force:
         raise AlignmentError(
             f"{what}: the global face motion is unreliable ({problem}); the scans may not "
@@ -178,6 +183,7 @@ def motion_problem(
     config: Config,
     *,
     colours: bool = True,
+    faces: tuple[Landmarks | None, Landmarks | None] | None = None,
 ) -> str | None:
     """Why a pair's global motion is refused, or None: the one decision of
     :func:`global_motion` (``morph``, ``match``, ``batch``) and of ``facecloud align``.
@@ -186,7 +192,9 @@ def motion_problem(
     :func:`global_motion` checks before any ICP), then the head's own fit
     (:attr:`~facecloud.registration.head.HeadAndTorso.evidence`) judged by
     :func:`~facecloud.registration.result.unreliable` with
-    :attr:`~facecloud.registration.head.HeadAndTorso.seen` in place of its fitness.
+    :attr:`~facecloud.registration.head.HeadAndTorso.seen` in place of its fitness, then
+    whether the head's motion carries one scan's colour face mesh onto the other's
+    (:func:`~facecloud.registration.result.face_mesh_problem`; beyond the paper).
 
     Parameters
     ----------
@@ -198,6 +206,8 @@ def motion_problem(
         Its ``registration`` thresholds.
     colours : bool
         Judge the colours too (False: they were judged already).
+    faces : (ColourLandmarks or None, ColourLandmarks or None), optional
+        Each scan's own colour landmarks (own frame); their face meshes are compared.
 
     Returns
     -------
@@ -206,5 +216,7 @@ def motion_problem(
     """
     refused = colour_problem(source, target, config.registration) if colours else None
     fit = unreliable(motion.evidence, config.registration, seen=motion.seen)
-    problems = [p for p in (refused, fit) if p is not None]
+    meshes = faces or (None, None)
+    face = face_mesh_problem(motion.T_target_source, *meshes, config.registration)
+    problems = [p for p in (refused, fit, face) if p is not None]
     return "; ".join(problems) if problems else None

@@ -167,7 +167,8 @@ def align(
     """
     config = config or Config()
     (p_src, p_tgt), _, motion = _aligned(source, target, config, as_rng(rng), True, quiet=True)
-    return motion, motion_problem(p_src.cloud, p_tgt.cloud, motion, config)
+    faces = p_src.landmarks, p_tgt.landmarks
+    return motion, motion_problem(p_src.cloud, p_tgt.cloud, motion, config, faces=faces)
 
 
 def _aligned(source, target, config: Config, gen, force: bool, quiet: bool = False):

@@ -1,5 +1,6 @@
 """What :func:`align` returns: the rigid motion and how well it fits (fitness, inlier RMSE);
-whether it is good enough to build on (:func:`unreliable`, :func:`colour_problem`; the one
+whether it is good enough to build on (:func:`unreliable`, :func:`colour_problem`,
+:func:`face_mesh_problem`; the one
 decision on a pair's global motion: :func:`facecloud.global_motion.motion_problem`)."""
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ __all__ = [
     "RegistrationResult",
     "colour_distance",
     "colour_problem",
+    "face_mesh_distance",
+    "face_mesh_problem",
     "finish",
     "judged_fitness",
     "rescored",
@@ -431,4 +434,83 @@ def colour_problem(
     return (
         f"colour histograms {d:.2f} apart > [registration] max_colour_distance "
         f"{config.max_colour_distance:g}"
+    )
+
+
+MIN_FACE_MESH = 10
+"""face-mesh points both scans must have lifted for :func:`face_mesh_distance`"""
+
+
+def face_mesh_distance(
+    T_target_source: NDArray[np.float64], source_mesh: Any, target_mesh: Any
+) -> tuple[float, int] | None:
+    """How far apart a head motion leaves the two scans' colour face meshes.
+
+    Parameters
+    ----------
+    T_target_source : (4, 4) float64
+        The head's motion, source's frame -> target's.
+    source_mesh, target_mesh : ColourLandmarks or None
+        Each scan's colour landmarks (:class:`~facecloud.local.colour.ColourLandmarks`,
+        own frame, mm): their face-mesh points ``dense`` and MediaPipe ``dense_index``.
+
+    Returns
+    -------
+    (float, int) or None
+        The median distance (mm) between the target's face-mesh points and the source's
+        moved by the motion, over the indices both lifted, and how many; None when either
+        has no face mesh or they share fewer than :data:`MIN_FACE_MESH` points.
+    """
+    meshes = source_mesh, target_mesh
+    if any(getattr(m, "dense", None) is None for m in meshes):
+        return None
+    common, ia, ib = np.intersect1d(
+        source_mesh.dense_index, target_mesh.dense_index, return_indices=True
+    )
+    if len(common) < MIN_FACE_MESH:
+        return None
+    T = np.asarray(T_target_source, dtype=np.float64)
+    moved = source_mesh.dense[ia] @ T[:3, :3].T + T[:3, 3]
+    return float(np.median(np.linalg.norm(moved - target_mesh.dense[ib], axis=1))), len(common)
+
+
+def face_mesh_problem(
+    T_target_source: NDArray[np.float64],
+    source_mesh: Any,
+    target_mesh: Any,
+    config: RegistrationConfig,
+) -> str | None:
+    """Why the head's motion contradicts the faces themselves, or None.
+
+    The colour face meshes (MediaPipe on each scan's colour, lifted to 3D) are the same
+    anatomy on both scans: a right head motion leaves them 3-35 mm apart (expressions,
+    turned faces' lifting errors), a wrong one (ICP's pose of a head that turned
+    60-80 deg between the scans, which slides the surfaces for more overlap) 52-153 mm
+    (``benchmarks/bench_acceptance.py --poses``, BENCHMARK.md). Judged above
+    ``config.max_face_mesh_mm`` (0: off); None without a face mesh on both
+    (:func:`face_mesh_distance`).
+
+    Parameters
+    ----------
+    T_target_source : (4, 4) float64
+        The head's motion, source's frame -> target's.
+    source_mesh, target_mesh : ColourLandmarks or None
+        As for :func:`face_mesh_distance`.
+    config : RegistrationConfig
+        ``max_face_mesh_mm``.
+
+    Returns
+    -------
+    str or None
+        The problem, naming the distance and the ``[registration]`` setting.
+    """
+    if config.max_face_mesh_mm <= 0:
+        return None
+    found = face_mesh_distance(T_target_source, source_mesh, target_mesh)
+    if found is None or found[0] <= config.max_face_mesh_mm:
+        return None
+    return (
+        f"the head's motion leaves the colour face meshes {found[0]:.0f} mm apart (median of "
+        f"{found[1]} points) > [registration] max_face_mesh_mm {config.max_face_mesh_mm:g}: "
+        "a wrong pose, the head turned too far between the scans (a keyframe between them helps)"
     )
