@@ -101,17 +101,22 @@ def test_a_head_motion_that_the_colour_face_meshes_contradict_is_refused(rng):
     assert face_mesh_problem(wrong, source, ColourLandmarks({"nose_tip": seen[0]}), cfg) is None
 
 
-def test_a_real_head_turned_80_deg_between_two_captures_is_refused_not_torn():
-    """07RI3W42UF turned left and turned right: ICP slides to a 16 deg pose (the faces say
-    ~79 deg); the face meshes refuse it, and each capture from the front is accepted."""
+def test_a_real_head_turned_80_deg_between_two_captures_gets_the_faces_pose_not_icps():
+    """07RI3W42UF turned left and turned right: ICP alone slides to a 16 deg pose, its
+    face meshes 79 mm apart; the face meshes' own pose, refined on the face, is the turn that
+    the two captures' motions from the front compose to (~79 deg)."""
     import pytest
 
     pytest.importorskip("mediapipe", reason="the colour face mesh needs facecloud[landmarks]")
     from facecloud.pipeline import align
+    from facecloud.registration.motion import rotation_angle_deg
 
     folder = need(DATA / "rap3df" / "subject_07RI3W42UF")
     left, right, front = (read(folder / f"{c}_depth.png") for c in ("left", "right", "front"))
-    _, problem = align(left, right, Config(), rng=0)
-    assert problem is not None and "face meshes" in problem
-    for capture in (left, right):
-        assert align(front, capture, Config(), rng=0)[1] is None
+    motion, problem = align(left, right, Config(), rng=0)
+    assert problem is None
+    to_left, to_right = (align(front, c, Config(), rng=0) for c in (left, right))
+    assert to_left[1] is None and to_right[1] is None
+    composed = to_right[0].T_target_source @ np.linalg.inv(to_left[0].T_target_source)
+    assert rotation_angle_deg(composed) > 70.0
+    assert rotation_angle_deg(motion.T_target_source @ np.linalg.inv(composed)) < 8.0

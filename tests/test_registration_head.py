@@ -403,3 +403,37 @@ def test_the_face_raises_the_judged_fitness_only_with_colour(rng):
     assert judged_fitness(low, grey, grey, cfg, face=0.95) == 0.95
     assert judged_fitness(low, cloud, cloud, cfg, face=0.95) is None
     assert judged_fitness(fit, grey, grey, cfg, face=0.1) is None
+
+
+def test_a_head_refined_from_a_start_on_its_face_keeps_a_turn_icp_slides_away_from():
+    """07RI3W42UF turned left -> turned right (~79 deg, the composition of both captures'
+    motions from the front): searched, the head slides to about a fifth of the turn; refined
+    from the composed pose on the face (``head_start``), it stays at the turn."""
+    d = need(DATA / "rap3df" / "subject_07RI3W42UF")
+    cfg = Config()
+    front, left, right = (
+        prepare(read(d / f"{c}_depth.png"), cfg, np.random.default_rng(0))[0]
+        for c in ("front", "left", "right")
+    )
+    from facecloud.preprocess.region import face_centre
+
+    def face(c):
+        return c.xyz[np.linalg.norm(c.xyz - face_centre(c), axis=1) < 70.0]
+
+    to_left, to_right = (
+        head_and_torso(front, c, cfg.registration, rng=0, faces=(face(front), None))
+        for c in (left, right)
+    )
+    composed = to_right.T_target_source @ np.linalg.inv(to_left.T_target_source)
+    assert rotation_angle_deg(composed) > 70.0
+    searched = head_and_torso(left, right, cfg.registration, rng=0, faces=(face(left), None))
+    started = head_and_torso(
+        left, right, cfg.registration, rng=0, faces=(face(left), None), head_start=composed
+    )
+    assert rotation_angle_deg(searched.T_target_source @ np.linalg.inv(composed)) > 40.0
+    # (the composition carries both captures' own errors, a few degrees)
+    assert rotation_angle_deg(started.T_target_source @ np.linalg.inv(composed)) < 12.0
+    # judged on the head's own fit at that pose, over the whole head
+    head = np.flatnonzero(started.source_weight >= 0.5)
+    assert started.evidence is started.head
+    assert len(started.head.correspondences) == round(started.head.fitness * len(head))

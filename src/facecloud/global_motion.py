@@ -12,6 +12,7 @@ landmarks as a restart and the one acceptance test of a registration
 from __future__ import annotations
 
 import warnings
+from functools import partial
 
 import numpy as np
 from numpy.typing import NDArray
@@ -110,16 +111,17 @@ def global_motion(
             None if g is None else median_spacing(c.xyz, neighbours=g)
             for c, g in zip((source, target), nb, strict=True)
         )
-        face_xyz = tuple(getattr(m, "dense", None) for m in faces or landmarks or (None, None))
-        motion = head_and_torso(
-            source,
-            target,
-            config.registration,
-            rng=rng,
-            guesses=guesses,
-            spacings=spacings,
-            faces=face_xyz,
-        )
+        meshes = faces or landmarks or (None, None)
+        face_xyz = tuple(getattr(m, "dense", None) for m in meshes)
+        fit = partial(head_and_torso, source, target, config.registration, rng=rng)
+        motion = fit(guesses=guesses, spacings=spacings, faces=face_xyz)
+        if start is not None and face_mesh_problem(
+            motion.T_target_source, *meshes, config.registration
+        ):  # ICP's pose contradicts the faces (a head turned far, the surfaces slid for
+            # overlap): the face meshes' own pose, refined on the face, where it agrees
+            again = fit(spacings=spacings, faces=face_xyz, head_start=start)
+            if not face_mesh_problem(again.T_target_source, *meshes, config.registration):
+                motion = again
     except DegenerateError as exc:  # "source shape cannot be aligned uniquely": of which pair
         raise about(exc, what) from None
     result = motion.evidence  # the head's own fit: is it one face?

@@ -273,6 +273,7 @@ def head_and_torso(
     guesses=(),
     spacings: tuple[float | None, float | None] = (None, None),
     faces: tuple[NDArray[np.float64] | None, NDArray[np.float64] | None] = (None, None),
+    head_start: NDArray[np.float64] | None = None,
 ) -> HeadAndTorso:
     """The head's and the torso's rigid motions of ``source`` onto ``target``.
 
@@ -294,6 +295,10 @@ def head_and_torso(
         :attr:`~facecloud.local.colour.ColourLandmarks.dense`): the head's pose is refined
         on the head points near the source's face, or when the source has none on the
         target's, fitted back (``_on_face``).
+    head_start : (4, 4) float64, optional
+        Instead of the head's search (``_head``, its restarts and ``guesses``): its pose
+        refined from this start on the source's head points near the source's face
+        (``faces[0]``; the whole head without one), no restarts (``_from_start``).
 
     Returns
     -------
@@ -322,9 +327,16 @@ def head_and_torso(
 
     if parts is None:
         whole = prepare_target(target, denoise_k=cfg.denoise_k)
-        res = align(source, whole, cfg, rng=gen, guesses=guesses)
         ones = np.ones(len(source)), np.ones(len(target))
         tops = (None, whole)
+        started = None
+        if head_start is not None:
+            started = _from_start(source, whole, faces[0], head_start, cfg, gen, spacings[0])
+        if started is not None:
+            return HeadAndTorso(
+                started, seen=judged_fitness(started, source, target, cfg, whole.tree)
+            )
+        res = align(source, whole, cfg, rng=gen, guesses=guesses)
         posed, face = _on_face(
             (source, target), ones, tops, faces, res, cfg, gen, spacings, whole.tree
         )
@@ -339,11 +351,51 @@ def head_and_torso(
         prepare_target(c.select(np.flatnonzero(w > 0.0)), denoise_k=cfg.denoise_k)
         for c, w in ((source, ws), (target, wt))
     )
-    head = _head(source, target, (ws, wt), cfg, gen, guesses, tree, tops)
-    posed, face = _on_face((source, target), (ws, wt), tops, faces, head, cfg, gen, spacings, tree)
+    head = None
+    if head_start is not None:
+        head = _from_start(head_src, tops[1], faces[0], head_start, cfg, gen, spacings[0])
+        posed, face = head, None
+    if head is None:
+        head = _head(source, target, (ws, wt), cfg, gen, guesses, tree, tops)
+        posed, face = _on_face(
+            (source, target), (ws, wt), tops, faces, head, cfg, gen, spacings, tree
+        )
     torso = _torso(source, target, (hs, ht), head, cfg, gen)
     seen = judged_fitness(head, head_src, target, cfg, tree, face)
     return HeadAndTorso(posed, torso, ws, wt, seen, None if posed is head else head)
+
+
+def _from_start(
+    head_src: PointCloud,
+    top: PreparedTarget,
+    face: NDArray[np.float64] | None,
+    start: NDArray[np.float64],
+    cfg: RegistrationConfig,
+    gen: np.random.Generator,
+    spacing: float | None,
+) -> RegistrationResult | None:
+    """The head's pose refined from ``start`` (eq. 1's coarse and fine stages, no restarts)
+    on ``head_src``'s points within ``FACE_SPACINGS`` spacings of ``face`` (all of them
+    without a face or with fewer than ``MIN_PART`` near it), onto ``top`` (the target's head
+    and neck), then :func:`rescored` over the whole head; None when the fit fails."""
+    from scipy.spatial import cKDTree
+
+    from facecloud.errors import DegenerateError
+    from facecloud.registration.icp import RunFailed
+    from facecloud.registration.stages import build_stages
+
+    moving = head_src
+    if face is not None and len(face):
+        s = spacing if spacing is not None else median_spacing(head_src.xyz)
+        d, _ = cKDTree(face).query(head_src.xyz, distance_upper_bound=FACE_SPACINGS * s)
+        near = head_src.select(np.flatnonzero(np.isfinite(d)))
+        moving = near if len(near) >= MIN_PART else head_src
+    try:
+        stages = build_stages(moving, moving.xyz, top, cfg, gen.spawn(1)[0])
+        fit = stages.refine(stages.quick(np.asarray(start, dtype=np.float64)).T, 0)
+    except (RunFailed, DegenerateError):
+        return None
+    return rescored(fit, head_src.xyz, top, cfg)
 
 
 def _head(
