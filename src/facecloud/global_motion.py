@@ -115,11 +115,12 @@ def global_motion(
         face_xyz = tuple(getattr(m, "dense", None) for m in meshes)
         fit = partial(head_and_torso, source, target, config.registration, rng=rng)
         motion = fit(guesses=guesses, spacings=spacings, faces=face_xyz)
-        if start is not None and face_mesh_problem(
+        mesh_start = rigid_start(meshes)
+        if mesh_start is not None and face_mesh_problem(
             motion.T_target_source, *meshes, config.registration
         ):  # ICP's pose contradicts the faces (a head turned far, the surfaces slid for
             # overlap): the face meshes' own pose, refined on the face, where it agrees
-            again = fit(spacings=spacings, faces=face_xyz, head_start=start)
+            again = fit(spacings=spacings, faces=face_xyz, head_start=mesh_start)
             if not face_mesh_problem(again.T_target_source, *meshes, config.registration):
                 motion = again
     except DegenerateError as exc:  # "source shape cannot be aligned uniquely": of which pair
