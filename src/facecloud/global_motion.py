@@ -46,7 +46,11 @@ def global_motion(
     (:func:`facecloud.registration.head.head_and_torso`; beyond the paper). With colour
     landmarks on both their robust Kabsch fit
     (:func:`facecloud.registration.starts.landmark_start`) is the head's first restart
-    when its first start's result is not satisfactory.
+    when its first start's result is not satisfactory; where the head's pose leaves the
+    two face meshes more than ``[registration] max_face_mesh_mm`` apart (ICP's slide on a
+    head turned far between the scans), the head is refitted on its face from the meshes'
+    own Kabsch pose (``head_and_torso``'s ``head_start``) and that pose is kept where the
+    meshes agree with it (beyond the paper).
 
     Parameters
     ----------
