@@ -27,6 +27,7 @@ from facecloud.local.blanks import (
     carried,
     cover_distance,
     hold,
+    nearest_landings,
     target_only,
     vanishing,
     waiting,
@@ -159,15 +160,17 @@ def segment(
         (fwd, landed), (bwd, back) = both_ways(pair)
         # skin behind surface only the target shows (a hand come in) stays and fades, and
         # so does surface only the source shows behind the target's (inside a mouth)
-        cover = cover_distance(landed, pair.target.cloud)
+        nearest = nearest_landings(landed, pair.target.cloud)  # for the cover and the carry
+        cover = nearest[0][:, 0]
         src, tgt, spacing = pair.source.cloud, pair.target.cloud, pair.target.spacing
         held = behind_new_surface(src, tgt, landed, spacing, mc, cover)
         away = cover_distance(back, src)
         held |= waiting(src, tgt, landed, away, spacing, mc, pair.target.index.tree)
         if held.any():
             fwd, landed, cover = hold(fwd, held), np.where(held[:, None], src.xyz, landed), None
+            nearest = None
         fwd_carries = carried(
-            src, landed, ~held, tgt, spacing, mc.blank_spacings, pair.source.index.tree
+            src, landed, ~held, tgt, spacing, mc.blank_spacings, pair.source.index.tree, nearest
         )
         if fwd_carries is not None:  # one motion: where the forward motion's skin starts
             at = fwd_carries.where[:, None]

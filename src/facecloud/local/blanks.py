@@ -39,6 +39,7 @@ __all__ = [
     "field_start",
     "hidden_by",
     "hold",
+    "nearest_landings",
     "target_only",
     "vanishing",
     "waiting",
@@ -343,6 +344,7 @@ def carried(
     spacing: float,
     reach_spacings: float,
     tree: cKDTree | None = None,
+    nearest: tuple[NDArray[np.float64], NDArray[np.intp]] | None = None,
 ) -> Carried | None:
     """Where, and with what colour, the forward motion's source skin lies for each target point.
 
@@ -371,6 +373,9 @@ def carried(
         (the cover test's ``MorphConfig.blank_spacings``).
     tree : scipy.spatial.cKDTree, optional
         A k-d tree of the source's points; built when not given.
+    nearest : ((m, k) float64, (m, k) intp), optional
+        :func:`nearest_landings` of ``landed`` and ``target``, when every source point moves
+        (searched here otherwise).
 
     Returns
     -------
@@ -380,9 +385,11 @@ def carried(
     idx = np.flatnonzero(moving)
     if not len(idx):
         return None
-    k = min(6, len(idx))
-    d, j = cKDTree(landed[idx]).query(target.xyz, k=k, workers=-1)
-    d, j = d.reshape(len(target), k), idx[j.reshape(len(target), k)]
+    if nearest is not None and len(idx) == len(landed):
+        d, j = nearest
+    else:
+        d, j = nearest_landings(landed[idx], target)
+        j = idx[j]
     w = 1.0 / (d + 0.3 * spacing) ** 2
     w /= w.sum(axis=1, keepdims=True)
     where = d[:, 0] <= reach_spacings * spacing
@@ -402,6 +409,20 @@ def carried(
 def cover_distance(landed: NDArray[np.float64], target: PointCloud) -> NDArray[np.float64]:
     """(m,) float64: how far each target point lies from the nearest landed source point."""
     return cKDTree(landed).query(target.xyz, k=1, workers=-1)[0]
+
+
+CARRY_K = 6
+"""landings :func:`carried` averages over at each target point"""
+
+
+def nearest_landings(
+    landed: NDArray[np.float64], target: PointCloud
+) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+    """The ``min(CARRY_K, n)`` landings nearest each target point: distances and indices
+    into ``landed``, each (m, k), ascending; the first column is :func:`cover_distance`."""
+    k = min(CARRY_K, len(landed))
+    d, j = cKDTree(landed).query(target.xyz, k=k, workers=-1)
+    return d.reshape(len(target), k), j.reshape(len(target), k)
 
 
 def hold(motion: LocalMap, held: NDArray[np.bool_]) -> LocalMap:

@@ -365,6 +365,16 @@ def head_and_torso(
     return HeadAndTorso(posed, torso, ws, wt, seen, None if posed is head else head)
 
 
+def _near_face(cloud: PointCloud, face: NDArray[np.float64], spacing: float | None) -> PointCloud:
+    """``cloud``'s points within ``FACE_SPACINGS`` spacings (``spacing``, the cloud's median
+    when None) of a point of ``face``."""
+    from scipy.spatial import cKDTree
+
+    s = spacing if spacing is not None else median_spacing(cloud.xyz)
+    d, _ = cKDTree(face).query(cloud.xyz, distance_upper_bound=FACE_SPACINGS * s)
+    return cloud.select(np.flatnonzero(np.isfinite(d)))
+
+
 def _from_start(
     head_src: PointCloud,
     top: PreparedTarget,
@@ -378,17 +388,13 @@ def _from_start(
     on ``head_src``'s points within ``FACE_SPACINGS`` spacings of ``face`` (all of them
     without a face or with fewer than ``MIN_PART`` near it), onto ``top`` (the target's head
     and neck), then :func:`rescored` over the whole head; None when the fit fails."""
-    from scipy.spatial import cKDTree
-
     from facecloud.errors import DegenerateError
     from facecloud.registration.icp import RunFailed
     from facecloud.registration.stages import build_stages
 
     moving = head_src
     if face is not None and len(face):
-        s = spacing if spacing is not None else median_spacing(head_src.xyz)
-        d, _ = cKDTree(face).query(head_src.xyz, distance_upper_bound=FACE_SPACINGS * s)
-        near = head_src.select(np.flatnonzero(np.isfinite(d)))
+        near = _near_face(head_src, face, spacing)
         moving = near if len(near) >= MIN_PART else head_src
     try:
         stages = build_stages(moving, moving.xyz, top, cfg, gen.spawn(1)[0])
@@ -479,7 +485,6 @@ def _on_face(
     over the face points is not ``FACE_GAIN`` above ``head``'s, or over the head is below
     ``FACE_SEEN_SHARE`` of ``head``'s.
     """
-    from scipy.spatial import cKDTree
 
     from facecloud.errors import DegenerateError
     from facecloud.registration.icp import RunFailed
@@ -492,10 +497,9 @@ def _on_face(
     top_src, top = tops
     if side == 1 and top_src is None:
         top_src = prepare_target(source.select(np.flatnonzero(ws > 0.0)), denoise_k=cfg.denoise_k)
-    moving = clouds[side].select(np.flatnonzero(weights[side] >= 0.5))
-    s = spacings[side] if spacings[side] is not None else median_spacing(moving.xyz)
-    d, _ = cKDTree(faces[side]).query(moving.xyz, distance_upper_bound=FACE_SPACINGS * s)
-    near = moving.select(np.flatnonzero(np.isfinite(d)))
+    near = _near_face(
+        clouds[side].select(np.flatnonzero(weights[side] >= 0.5)), faces[side], spacings[side]
+    )
     if len(near) < MIN_PART:
         return head, None
     T0 = head.T_target_source if side == 0 else np.linalg.inv(head.T_target_source)
