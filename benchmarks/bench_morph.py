@@ -41,6 +41,7 @@ Usage::
     .venv/bin/python benchmarks/bench_morph.py glue [--size 200]   # needs open3d (extra "bench")
     .venv/bin/python benchmarks/bench_morph.py generalise [--part tuning|validation] [--only ict] [--texture]
     .venv/bin/python benchmarks/bench_morph.py unorganised   # the pairs as plain PLY (#22)
+    .venv/bin/python benchmarks/bench_morph.py colour-turns  # colour anchors across head turns
 
 ``generalise`` (issue #12): compound expressions (ICT-FaceKit channels and the procedural
 face's controls, several at once, each on its own easing curve, so the true in-between
@@ -894,6 +895,23 @@ GENERALISE: tuple[Case, ...] = (
 )
 """The suite. Tuning and validation share no channel mix, seed, Spacetime pair or turn."""
 
+COLOUR_TURNS: tuple[Case, ...] = tuple(
+    Case(part, "procedural", mix, seed, turn_deg=deg)
+    for part, mix, cases in (
+        ("tuning", "laugh", ((350, 0), (351, 20), (352, -30), (353, 40), (354, -45), (355, 50))),
+        ("tuning", "laugh", ((321, 35), (322, -45), (323, 50), (324, 0))),
+        (
+            "validation",
+            "frown-pucker",
+            ((450, 0), (451, -20), (452, 30), (453, -40), (454, 45), (455, -50), (456, 55)),
+        ),
+        ("validation", "frown-pucker", ((457, 0),)),
+    )
+    for seed, deg in cases
+)
+"""``colour-turns``: the procedural face (whose scans carry colour that MediaPipe finds a face
+in) turned 0-55 deg between its two scans (a turn of 0: a random head motion of 10 deg)."""
+
 
 def warp_identity(V: np.ndarray) -> np.ndarray:
     """A smooth warp of the ICT face (mm, y up): another face shape for validation (a
@@ -1149,6 +1167,44 @@ def generalise(args) -> None:
         Path(args.json).write_text(json.dumps(rows, indent=1))
 
 
+def colour_turns(args) -> None:
+    """Colour anchors across head turns: ``patch`` (shape) against ``patch+colour`` (the
+    MediaPipe landmarks as ``morph`` uses them) on :data:`COLOUR_TURNS`, per case and per
+    part (means), with each pair's view angle (:func:`facecloud.local.partition.view_angle`)."""
+    from facecloud.local.partition import view_angle
+
+    methods = ["patch", "patch+colour"]
+    config = _config(args)
+    rows: dict[str, list[dict]] = {"tuning": [], "validation": []}
+    for case in COLOUR_TURNS:
+        src_raw, tgt_raw, truth, surface_at = make_case(case)
+        row = evaluate(
+            case.name, src_raw, tgt_raw, truth, methods, config, 0, surface_at=surface_at
+        )
+        marks = colour_landmarks(src_raw, config)
+        face = marks.dense if marks is not None else src_raw.xyz
+        row["view_deg"] = view_angle(src_raw, tgt_raw.transform(truth.T_source_target), face)
+        rows[case.part].append(row)
+        print(
+            f"[{case.part}] {case.name} (seed {case.seed}), views {row['view_deg']:.1f} deg apart: "
+            + " | ".join(
+                f"{m} corr {row[m]['corr']:.2f} frame {row[m]['frame']:.3f}" for m in methods
+            ),
+            flush=True,
+        )
+    for part, have in rows.items():
+        print(
+            f"{part} ({len(have)} pairs), means: "
+            + " | ".join(
+                f"{m} corr {np.mean([r[m]['corr'] for r in have]):.3f} "
+                f"frame {np.mean([r[m]['frame'] for r in have]):.3f}"
+                for m in methods
+            )
+        )
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+
+
 def print_generalise_targets(rows: list[dict], method: str = "patch") -> None:
     """The #12 targets on the subsets they are stated for, per part (ratios of means)."""
 
@@ -1350,6 +1406,9 @@ def main() -> None:
     gs.add_argument("--texture", action="store_true", help="mesh cases' scans with a skin texture")
     gs.add_argument("--config", default="", help="a facecloud TOML config the methods run with")
     gs.add_argument("--json", default="")
+    ct = sub.add_parser("colour-turns", help="colour anchors across head turns (#23)")
+    ct.add_argument("--config", default="", help="a facecloud TOML config the methods run with")
+    ct.add_argument("--json", default="")
     un = sub.add_parser("unorganised", help="virtual scans as plain PLY: border, blanks (#22)")
     un.add_argument("--only", default="")
     un.add_argument(
@@ -1362,6 +1421,7 @@ def main() -> None:
     commands["generalise"] = generalise
     commands["glue"] = glue
     commands["unorganised"] = unorganised
+    commands["colour-turns"] = colour_turns
     commands[args.cmd](args)
 
 

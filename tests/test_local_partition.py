@@ -146,3 +146,65 @@ def test_constraints_reuse_the_detected_landmarks_either_way_round(face_pair, mo
     np.testing.assert_array_equal(fresh[0].labels[0], fresh[1].labels[1])
     assert len(np.unique(fresh[0].labels[0])) == 4  # eyes, mouth and the rest
     assert detected(src, tgt_s, MatchConfig(anchor=0.0), detection) is None  # nothing to detect
+
+
+def _seen_from(cloud: PointCloud, centre: np.ndarray, deg: float) -> PointCloud:
+    """``cloud`` with its sensor turned ``deg`` about ``centre`` (about an axis across the
+    sensor's ray, so that the ray turns by ``deg``)."""
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    T = np.asarray(cloud.camera.T_cloud_camera)
+    ray = T[:3, 3] - centre
+    axis = np.cross(ray, [1.0, 0.0, 0.0])
+    Y = np.eye(4)
+    Y[:3, :3] = Rotation.from_rotvec(np.radians(deg) * axis / np.linalg.norm(axis)).as_matrix()
+    Y[:3, 3] = centre - Y[:3, :3] @ centre
+    return cloud.replace(camera=replace(cloud.camera, T_cloud_camera=Y @ T))
+
+
+def test_view_angle_is_the_turn_between_the_sensors_seen_from_the_face(face_pair):
+    from facecloud.local.partition import view_angle
+
+    src, _, _ = face_pair
+    face = src.xyz[:500]
+    centre = face.mean(axis=0)
+    assert view_angle(src, src, face) == pytest.approx(0.0, abs=1e-6)
+    for deg in (20.0, 40.0, -55.0):
+        assert view_angle(src, _seen_from(src, centre, deg), face) == pytest.approx(abs(deg))
+    assert view_angle(src, src.replace(camera=None), face) is None
+
+
+def test_colour_anchors_are_left_out_between_views_turned_far_apart(face_pair, monkeypatch):
+    """MediaPipe's meshes of a face seen from directions more than ``[match] anchor_view_deg``
+    apart do not anchor the local motion (on the procedural face turned 40-55 deg they put
+    the correspondences 2-7x farther off than the shape alone); nearer views do."""
+    from facecloud.config import LandmarkConfig
+    from facecloud.local import colour
+    from facecloud.local.colour import ColourLandmarks
+    from facecloud.local.partition import constraints
+
+    src, tgt, truth = face_pair
+    tgt_s = tgt.transform(truth.T_source_target)
+    R, t = truth.T_source_target[:3, :3], truth.T_source_target[:3, 3]
+    lm_s = {k: np.asarray(truth.source_landmarks[k]) for k in LANDMARKS}
+    lm_t = {k: R @ np.asarray(truth.target_landmarks[k]) + t for k in LANDMARKS}
+    idx = np.arange(0, 400, 4)  # a face mesh's worth of points, MediaPipe's lips and eyes
+    mesh = src.xyz[np.linspace(0, len(src) - 1, len(idx)).astype(int)]
+    # the gate's neighbour test needs MediaPipe's triangulation: every pair passes here
+    monkeypatch.setattr(colour, "pair_gate", lambda a, b, reach: (idx, np.ones(len(idx), bool)))
+    monkeypatch.setattr(colour, "dense_indices", lambda: idx)
+    marks = (ColourLandmarks(lm_s, mesh, idx), ColourLandmarks(lm_t, mesh, idx))
+    match_cfg, detection = MatchConfig(), LandmarkConfig()
+    centre = mesh.mean(axis=0)
+
+    def anchored(target: PointCloud) -> int:
+        cons = constraints(src, target, match_cfg, detection, marks)
+        return 0 if cons is None or cons.anchors is None else len(cons.anchors[0])
+
+    near = anchored(_seen_from(tgt_s, centre, 20.0))
+    far = anchored(_seen_from(tgt_s, centre, match_cfg.anchor_view_deg + 10.0))
+    assert near > 0.9 * len(idx) and far < 0.1 * len(idx)
+    match_cfg.anchor_view_deg = 180.0
+    assert anchored(_seen_from(tgt_s, centre, 45.0)) == near

@@ -258,6 +258,9 @@ def _colour_anchors(
     none = (set(), np.zeros(0, dtype=np.intp), np.zeros((0, 3)))
     if not all(isinstance(m, ColourLandmarks) for m in marks):
         return none
+    angle = view_angle(src, tgt, marks[0].dense)
+    if angle is not None and angle > match.anchor_view_deg:
+        return none
     common, ok = pair_gate(marks[0], marks[1], match.anchor_reach_mm)
     if not ok.any():
         return none
@@ -281,6 +284,35 @@ def _colour_anchors(
     dense = np.isin(common, dense_indices()) & ~np.isin(common, list(MEDIAPIPE.values())) & ok
     i_d = i_src[dense].astype(np.intp)
     return named, i_d, src.xyz[i_d] + (t_pos - s_pos)[dense]
+
+
+def view_angle(src: PointCloud, tgt: PointCloud, face: NDArray[np.float64]) -> float | None:
+    """The angle between the directions from a face to the two clouds' sensors, or None.
+
+    In the frame both clouds are in (the source's head frame): a head turned 40 deg
+    between two captures by one still sensor is seen from directions 40 deg apart.
+
+    Parameters
+    ----------
+    src, tgt : PointCloud
+        In one frame; their cameras (``T_cloud_camera``) give the sensors' centres.
+    face : (k, 3) float64
+        Points of the face (their centroid is the face); none: the source's centroid.
+
+    Returns
+    -------
+    float or None
+        Degrees in [0, 180]; None when a cloud has no camera or a sensor sits on the face.
+    """
+    if src.camera is None or tgt.camera is None:
+        return None
+    centre = np.mean(face if len(face) else src.xyz, axis=0)
+    rays = [np.asarray(c.T_cloud_camera)[:3, 3] - centre for c in (src.camera, tgt.camera)]
+    norms = [float(np.linalg.norm(r)) for r in rays]
+    if min(norms) <= 0.0:
+        return None
+    cos = float(np.dot(rays[0], rays[1])) / (norms[0] * norms[1])
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
 def trusted(
