@@ -159,7 +159,8 @@ def constraints(
     Landmarks are used when ``match.partition`` is set, landmarks are given, or the
     "patch" method anchors (``match.anchor > 0``); the partition labels when
     ``match.partition`` is set or landmarks come from a file (colour landmarks alone
-    anchor but do not partition). With colour landmarks on both scans the anchors
+    anchor but do not partition). With colour landmarks on both scans, seen from
+    directions at most ``match.anchor_view_deg`` apart (:func:`view_angle`), the anchors
     are the named pairs that pass :func:`facecloud.local.colour.pair_gate` (and lie
     on both prepared clouds), and with ``detection.colour_dense`` also the gated
     pairs of the lips', eyes', brows' and nose's face-mesh points.
@@ -170,7 +171,7 @@ def constraints(
         Prepared clouds (normals), n and m points, in the same frame.
     match : MatchConfig
         ``partition``, ``method``, ``anchor``, ``anchor_nose_agree_mm``,
-        ``anchor_reach_mm``.
+        ``anchor_reach_mm``, ``anchor_view_deg``.
     detection : LandmarkConfig
         Landmark detection, and ``colour_dense``.
     given : (dict, dict), optional
@@ -249,8 +250,11 @@ def _colour_anchors(
     src, tgt, marks, match: MatchConfig, detection: LandmarkConfig, trees, spacings
 ):
     """(named landmarks to anchor, further source indices (d,), their target positions (d, 3))
-    from colour landmarks on both scans; nothing without them. A face-mesh point anchors the
-    source point nearest it, moved by the pair's displacement (a scan matched to itself stays).
+    from colour landmarks on both scans; nothing without them, or when the sensors saw the
+    face from directions more than ``match.anchor_view_deg`` apart (MediaPipe's meshes of two
+    such views disagree by more than the face moves: ``bench_morph.py colour-turns``). A
+    face-mesh point anchors the source point nearest it, moved by the pair's displacement (a
+    scan matched to itself stays).
     ``trees``: the clouds' k-d trees (each None: built); ``spacings``: their median spacings
     (None: measured)."""
     from facecloud.local.colour import MEDIAPIPE, ColourLandmarks, dense_indices, pair_gate
