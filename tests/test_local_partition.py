@@ -176,14 +176,12 @@ def test_view_angle_is_the_turn_between_the_sensors_seen_from_the_face(face_pair
     assert view_angle(src, src.replace(camera=None), face) is None
 
 
-def test_colour_anchors_are_left_out_between_views_turned_far_apart(face_pair, monkeypatch):
-    """MediaPipe's meshes of a face seen from directions more than ``[match] anchor_view_deg``
-    apart do not anchor the local motion (on the procedural face turned 40-55 deg they put
-    the correspondences 2-7x farther off than the shape alone); nearer views do."""
-    from facecloud.config import LandmarkConfig
+def _colour_marks(face_pair, monkeypatch):
+    """(source, target in the source's frame, colour landmarks of both, mesh indices): the
+    face pair's true landmarks and 100 of the source's points as a face mesh that does not
+    move; the pair gate (which needs MediaPipe's triangulation) passes every pair."""
     from facecloud.local import colour
     from facecloud.local.colour import ColourLandmarks
-    from facecloud.local.partition import constraints
 
     src, tgt, truth = face_pair
     tgt_s = tgt.transform(truth.T_source_target)
@@ -192,12 +190,21 @@ def test_colour_anchors_are_left_out_between_views_turned_far_apart(face_pair, m
     lm_t = {k: R @ np.asarray(truth.target_landmarks[k]) + t for k in LANDMARKS}
     idx = np.arange(0, 400, 4)  # a face mesh's worth of points, MediaPipe's lips and eyes
     mesh = src.xyz[np.linspace(0, len(src) - 1, len(idx)).astype(int)]
-    # the gate's neighbour test needs MediaPipe's triangulation: every pair passes here
     monkeypatch.setattr(colour, "pair_gate", lambda a, b, reach: (idx, np.ones(len(idx), bool)))
     monkeypatch.setattr(colour, "dense_indices", lambda: idx)
-    marks = (ColourLandmarks(lm_s, mesh, idx), ColourLandmarks(lm_t, mesh, idx))
+    return src, tgt_s, (ColourLandmarks(lm_s, mesh, idx), ColourLandmarks(lm_t, mesh, idx)), idx
+
+
+def test_colour_anchors_are_left_out_between_views_turned_far_apart(face_pair, monkeypatch):
+    """MediaPipe's meshes of a face seen from directions more than ``[match] anchor_view_deg``
+    apart do not anchor the local motion (on the procedural face turned 40-55 deg they put
+    the correspondences 2-7x farther off than the shape alone); nearer views do."""
+    from facecloud.config import LandmarkConfig
+    from facecloud.local.partition import constraints
+
+    src, tgt_s, marks, idx = _colour_marks(face_pair, monkeypatch)
     match_cfg, detection = MatchConfig(), LandmarkConfig()
-    centre = mesh.mean(axis=0)
+    centre = marks[0].dense.mean(axis=0)
 
     def anchored(target: PointCloud) -> int:
         cons = constraints(src, target, match_cfg, detection, marks)
@@ -208,3 +215,23 @@ def test_colour_anchors_are_left_out_between_views_turned_far_apart(face_pair, m
     assert near > 0.9 * len(idx) and far < 0.1 * len(idx)
     match_cfg.anchor_view_deg = 180.0
     assert anchored(_seen_from(tgt_s, centre, 45.0)) == near
+
+
+def test_colour_anchors_pull_with_their_own_weight(face_pair, monkeypatch):
+    """The colour face mesh's pairs weigh ``[match] anchor_colour`` (0: none of them), a
+    landmark file's ``anchor``."""
+    from facecloud.config import LandmarkConfig
+    from facecloud.local.partition import constraints
+
+    src, tgt_s, marks, idx = _colour_marks(face_pair, monkeypatch)
+    match_cfg, detection = MatchConfig(anchor=20.0, anchor_colour=5.0), LandmarkConfig()
+    cons = constraints(src, tgt_s, match_cfg, detection, marks)
+    assert cons.anchors is not None and len(cons.anchors) == 3
+    np.testing.assert_array_equal(cons.anchors[2], 5.0)
+    assert len(cons.anchors[0]) > 0.9 * len(idx)
+    match_cfg.anchor_colour = 0.0
+    assert constraints(src, tgt_s, match_cfg, detection, marks).anchors is None
+    files = tuple({k: v for k, v in m.items()} for m in marks)  # the same names from a file
+    from_file = constraints(src, tgt_s, match_cfg, detection, files).anchors
+    assert from_file is not None and len(from_file[0]) == len(LANDMARKS)
+    np.testing.assert_array_equal(from_file[2], 20.0)

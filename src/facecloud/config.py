@@ -570,6 +570,12 @@ class MatchConfig:
         allowed="[0, inf)",
         internal="patch",
     )
+    anchor_colour: float = setting(
+        5.0,
+        "weight of the colour face mesh's anchors (as anchor's); 0 = none",
+        allowed="[0, inf)",
+        internal="patch",
+    )
     anchor_view_deg: float = setting(
         35.0,
         "colour anchors only when the sensors saw the face from directions at most this far apart, deg",

@@ -93,13 +93,14 @@ class Constraints:
     labels : ((n,) int64, (m,) int64) or None
         The source's and the target's partition labels: correspondences only within
         equal labels.
-    anchors : ((a,) intp, (a, 3) float64) or None
-        Source indices and target positions (the pair's frame): the pairs trusted
-        to anchor the "patch" method (see :func:`trusted`).
+    anchors : ((a,) intp, (a, 3) float64, (a,) float64) or None
+        Source indices, target positions (the pair's frame) and weights (``[match]
+        anchor``, or ``anchor_colour`` for the colour face mesh's pairs): the pairs
+        trusted to anchor the "patch" method (see :func:`trusted`).
     """
 
     labels: tuple[NDArray[np.int64], NDArray[np.int64]] | None
-    anchors: tuple[NDArray[np.intp], NDArray[np.float64]] | None
+    anchors: tuple[NDArray[np.intp], NDArray[np.float64], NDArray[np.float64]] | None
 
 
 def detected(
@@ -224,13 +225,18 @@ def constraints(
         or k in colour[0]
     ]
     a_idx, a_pos = idx[keep], target_marks[keep].copy()
+    a_w = np.full(len(keep), match.anchor)
     for j, i in enumerate(keep):  # a colour pair moves its point by the pair's displacement
         if LANDMARKS[i] in colour[0]:
             k = LANDMARKS[i]
             a_pos[j] = src.xyz[idx[i]] + lm[1][k] - lm[0][k]
+            a_w[j] = match.anchor_colour
     if len(colour[1]):
         a_idx, a_pos = np.concatenate([a_idx, colour[1]]), np.concatenate([a_pos, colour[2]])
-    anchors = (a_idx, a_pos) if use_anchors and len(a_idx) else None
+        a_w = np.concatenate([a_w, np.full(len(colour[1]), match.anchor_colour)])
+    pull = a_w > 0
+    a_idx, a_pos, a_w = a_idx[pull], a_pos[pull], a_w[pull]
+    anchors = (a_idx, a_pos, a_w) if use_anchors and len(a_idx) else None
     return Constraints(labels=labels, anchors=anchors)
 
 

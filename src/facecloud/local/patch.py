@@ -148,7 +148,7 @@ def patch_field(
     trees: tuple[cKDTree | None, cKDTree | None] = (None, None),
     neighbours: tuple[NDArray[np.intp] | None, NDArray[np.intp] | None] = (None, None),
     rng: np.random.Generator | int | None = None,
-    anchors: tuple[ArrayLike, ArrayLike] | None = None,
+    anchors: tuple[ArrayLike, ...] | None = None,
     target_border: ArrayLike | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
     """Displacements that carry source points onto the target, estimated on a subsample.
@@ -191,10 +191,12 @@ def patch_field(
         photometric rows (:func:`intensity_gradient`).
     rng : numpy.random.Generator, int or None
         Draws the sample (when ``n > patch_sample``).
-    anchors : ((a,) int, (a, 3) float), optional
+    anchors : ((a,) int, (a, 3) float[, (a,) float]), optional
         Landmark pairs, source indices and target positions (the target's frame),
         that pull the sampled source points (the indices join the sample) toward
-        the target positions with point-to-point rows.
+        the target positions with point-to-point rows; the third, each pair's weight
+        in place of ``anchor`` (what :func:`facecloud.local.partition.constraints`
+        gives the colour face mesh's pairs).
     target_border : (m,) bool array_like, optional
         The target's border points (holes, image edge, depth jumps:
         :func:`facecloud.preprocess.find_boundary`), which no sample pairs with:
@@ -227,8 +229,11 @@ def patch_field(
     if anchors is not None:
         a_idx = np.asarray(anchors[0], dtype=np.intp)
         a_pos = as_points(anchors[1], "anchor positions")
+        a_w = np.full(len(a_idx), cfg.anchor)
+        if len(anchors) > 2:
+            a_w = np.broadcast_to(np.asarray(anchors[2], dtype=np.float64), (len(a_idx),))
         idx = np.union1d(idx, a_idx)
-        pull = (np.searchsorted(idx, a_idx), a_pos)
+        pull = (np.searchsorted(idx, a_idx), a_pos, a_w)
     X = src[idx].copy()
     N = nrm[idx].copy()
     tree = cKDTree(tgt) if trees[1] is None else trees[1]
@@ -250,7 +255,7 @@ def patch_field(
 class _Fit:
     """What every level's rows see: the target's points (m, 3), normals (m, 3), k-d tree
     and border (m,) bool or None; the spacing; the settings; the photometric rows' data
-    (or None) and the anchors (sample positions, target points; or None)."""
+    (or None) and the anchors (sample positions, target points, weights; or None)."""
 
     tgt: NDArray[np.float64]
     tnrm: NDArray[np.float64]
@@ -259,7 +264,7 @@ class _Fit:
     cfg: MatchConfig
     border: NDArray[np.bool_] | None
     photo: _Photometric | None
-    pull: tuple[NDArray[np.intp], NDArray[np.float64]] | None
+    pull: tuple[NDArray[np.intp], NDArray[np.float64], NDArray[np.float64]] | None
 
 
 def _fit_level(X, N, fit: _Fit, R: float, n_it: int):
@@ -286,7 +291,7 @@ def _fit_level(X, N, fit: _Fit, R: float, n_it: int):
             break
         blocks, ok = paired
         if pull is not None and cfg.anchor_min_radius_mm <= R:
-            blocks += _anchor_rows(X, blocks, ok, pull, cfg.anchor)
+            blocks += _anchor_rows(X, blocks, ok, pull)
         photometric = None if fit.photo is None else 1  # _rows' second block
         x = _node_twists(X, N, nodes, kn, w, blocks, R, cfg.patch_damping, photometric)
         x = x + cfg.patch_momentum * prev
@@ -408,20 +413,21 @@ def _rows(X, N, fit: _Fit, R: float) -> tuple[list[Block], NDArray[np.bool_]] | 
     return blocks, ok
 
 
-def _anchor_rows(X, blocks: list[Block], ok, pull, anchor: float) -> list[Block]:
-    """Three point-to-point rows per anchor, weighing ``anchor`` times an average sample's.
+def _anchor_rows(X, blocks: list[Block], ok, pull) -> list[Block]:
+    """Three point-to-point rows per anchor, each weighing its weight times an average
+    sample's rows.
 
     What a sample's rows tell about its translation is the weighted sum of
     their squared directions, so colour rows do not drown the anchors.
     """
-    at, pos = pull
+    at, pos, weight = pull
     info = sum(v * np.einsum("ij,ij->i", d_, d_) for _, d_, _, v in blocks)
-    aw = anchor * max(float(np.mean(info[ok])) if ok.any() else 1.0, 1e-12)
+    aw = weight * max(float(np.mean(info[ok])) if ok.any() else 1.0, 1e-12)
     out: list[Block] = []
     for axis in range(3):
         e = np.zeros((len(at), 3))
         e[:, axis] = 1.0
-        out.append((at, e, X[at, axis] - pos[:, axis], np.full(len(at), aw)))
+        out.append((at, e, X[at, axis] - pos[:, axis], aw))
     return out
 
 
