@@ -29,7 +29,7 @@ Metrics (mm, lower is better):
 * acc     mean distance of the shown points (opacity >= 0.5) to the true surface after
           a rigid snap onto it (as ``bench_morph``'s frames; printed in brackets and
           stored as ``acc_unsnapped``: without it, the capture's rigid error included);
-          for ``rig`` also over its neutral points and its expression-only points apart
+          for ``rig`` also over its neutral points and its expressions' rows apart
 * blank%  points of the true surface that the scans saw (the neutral's and those
           of the expressions with a non-zero weight, at their true places in the
           mix) with no shown point within 2.5 spacings
@@ -52,8 +52,18 @@ Speed: a rig of ~40k points (the same ICT scans at 240 x 240 pixels, focal 1638 
 time of ``Rig.blend``; ``facecloud animate`` of 100, 300 and 1000 frames (wall time,
 peak RSS of the command).
 
+Real captures (``real``): the ten RAP3DF people of ``bench_real.py`` (its tuning and
+validation parts, reported apart), each a rig of its front (the neutral) and every other
+capture. No truth: a one-hot blend at w = 1 against the capture it names, moved into the
+neutral's head frame by the rig's head motion (both prepared as the rig prepares them):
+*off*, the share of the shown points (opacity >= 0.5) farther than 1.5 of the capture's
+spacings from its points; *uncovered*, the share of the capture's points with no shown point
+within 2.5 spacings. ``--renders DIR`` also renders, per capture, the blends at 0.5, 1 and
+1.3, and each rig's mix of every expression at 0.5, to look at.
+
 Usage::
 
+    .venv/bin/python benchmarks/bench_rig.py real [--only 3GXDQET,...] [--renders DIR]
     .venv/bin/python benchmarks/bench_rig.py quality [--identity shared|held-out] [--texture]
     .venv/bin/python benchmarks/bench_rig.py slide [--identity shared|held-out]
     .venv/bin/python benchmarks/bench_rig.py speed
@@ -227,7 +237,7 @@ def quality(identity: str, texture: bool = False) -> dict:
         own_acc = "-" if r["acc_own_points"] is None else f"{r['acc_own_points']:.3f}"
         print(
             f"{'':8s} {'':18s} rig's neutral points {r['acc_neutral_points']:.3f} mm, "
-            f"its {r['own_shown']} expression-only points {own_acc} mm",
+            f"its {r['own_shown']} rows of the expressions {own_acc} mm",
             flush=True,
         )
     summary = {}
@@ -391,6 +401,75 @@ def slide(identity: str) -> dict:
     return {"identity": identity, "rows": rows}
 
 
+def real(only: str, renders: Path | None) -> dict:
+    """The one-hot blends of rigs of the RAP3DF people against their captures (see the
+    module docstring); returns {"rows": [...], "parts": {part: means}}."""
+    import facecloud
+    from bench_real import TUNING_SUBJECTS, VALIDATION_SUBJECTS
+
+    rows = []
+    for subject in (*TUNING_SUBJECTS, *VALIDATION_SUBJECTS):
+        folder = DATA / "rap3df" / subject
+        if not folder.is_dir() or (only and not any(o in subject for o in only.split(","))):
+            continue
+        part = "validation" if subject in VALIDATION_SUBJECTS else "tuning"
+        names = sorted(p.name[: -len("_depth.png")] for p in folder.glob("*_depth.png"))
+        names = [n for n in names if n != "front"]
+        scans = [facecloud.read(folder / f"{n}_depth.png") for n in ("front", *names)]
+        config = Config()
+        rig = Rig.build(scans[0], scans[1:], config, names=names, rng=0, force=True)
+        prepared = prepare_keyframes(scans, config, as_rng(0))
+        for k, name in enumerate(names):
+            capture = prepared[k + 1].cloud
+            y = apply(np.linalg.inv(rig.T_expression_neutral[k]), capture.xyz)
+            s = median_spacing(capture.xyz)
+            blend = rig.blend(np.eye(len(names))[k])
+            x = blend.xyz[np.asarray(blend.attributes["opacity"]) >= 0.5]
+            off = float(np.mean(cKDTree(y).query(x, workers=-1)[0] > 1.5 * s) * 100)
+            uncovered = float(np.mean(cKDTree(x).query(y, workers=-1)[0] > 2.5 * s) * 100)
+            rows.append(
+                {
+                    "subject": subject[8:],
+                    "capture": name,
+                    "part": part,
+                    "off%": off,
+                    "uncovered%": uncovered,
+                    "shown": len(x),
+                    "capture_points": len(y),
+                }
+            )
+            print(
+                f"{part:10s} {subject[8:]:10s} {name:8s} shown {len(x):6d} (capture {len(y):6d}): "
+                f"off {off:5.2f} %  uncovered {uncovered:5.2f} %",
+                flush=True,
+            )
+        if renders is not None:  # as `facecloud blend --render` does
+            from facecloud.render import render_files
+            from facecloud.results import shown_points
+
+            renders.mkdir(parents=True, exist_ok=True)
+            eye = np.eye(len(names))
+            weights = {f"{n}_{w:g}": w * eye[k] for k, n in enumerate(names) for w in (0.5, 1, 1.3)}
+            weights["all_0.5"] = np.full(len(names), 0.5)
+            for label, w in weights.items():
+                cloud = rig.blend(w)
+                ply = renders / f"{subject[8:]}_{label}.ply"
+                facecloud.write(shown_points(cloud, cloud.attributes["opacity"]), ply)
+                render_files([ply], ply.with_suffix(".png"))
+                ply.unlink()
+    parts = {}
+    for part in ("tuning", "validation"):
+        sel = [r for r in rows if r["part"] == part]
+        if sel:
+            parts[part] = {k: float(np.mean([r[k] for r in sel])) for k in ("off%", "uncovered%")}
+            worst = max(r["off%"] for r in sel)
+            print(
+                f"{part:10s} {len(sel)} captures: off {parts[part]['off%']:.2f} % (worst "
+                f"{worst:.2f}), uncovered {parts[part]['uncovered%']:.2f} %"
+            )
+    return {"rows": rows, "parts": parts}
+
+
 def speed() -> dict:
     camera = default_camera(240, 240, 1400.0 * 1.17)
     clouds = scans(False, 500, camera)[0]
@@ -453,7 +532,9 @@ def speed() -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("what", choices=("quality", "slide", "speed"))
+    ap.add_argument("what", choices=("quality", "slide", "speed", "real"))
+    ap.add_argument("--only", default="", help="real: comma-separated subject ids")
+    ap.add_argument("--renders", type=Path, default=None, help="real: render blends here")
     ap.add_argument("--identity", choices=tuple(IDENTITIES), default=None)
     ap.add_argument("--texture", action="store_true", help="quality: scans with a skin texture")
     ap.add_argument("--json", type=Path, default=None, help="Also write the results here.")
@@ -463,6 +544,8 @@ def main() -> None:
         result = [quality(i, args.texture) for i in ids]
     elif args.what == "slide":
         result = [slide(i) for i in ids]
+    elif args.what == "real":
+        result = real(args.only, args.renders)
     else:
         result = speed()
     if args.json:

@@ -1,24 +1,29 @@
 """An expression rig: new expressions as linear mixes of captured ones (beyond the paper).
 
-Every expression scan ``Q_k`` is matched once to one neutral scan ``P`` (stages 2-5
-of :mod:`facecloud.pipeline`, the rigid head motion of each capture taken out), and
-the rig stores, in the neutral's head frame and point order, each expression's
-per-point increments ``D_k`` (the eq. 2 increments at t = 1 of the neutral's points
-toward ``Q_k``). A blend of weights ``w`` is then::
+Every expression scan ``Q_k`` is matched once to one neutral scan ``P``: the morph's
+segment of the pair (:func:`facecloud.pair.segment`, stages 2-6 of
+:mod:`facecloud.pipeline`), in the neutral's head frame (each capture's rigid head
+motion taken out). The rig keeps, in that frame, the neutral's points and each
+expression's segment rows (with the cross-fade, ``[morph] crossfade``, every point of
+``Q_k``, starting where it lies on the neutral's surface; without, only the surface
+the neutral does not show), and per expression every row's increments ``D_k`` (the
+eq. 2 increments at t = 1). A blend of weights ``w`` is then::
 
-    X(w) = P + sum_k w_k D_k        (positions; normals and colours the same way,
+    X(w) = X0 + sum_k w_k D_k       (positions; normals and colours the same way,
                                      normals renormalised, colours clipped to [0, 1])
 
-Each expression also brings the surface only its scan shows (teeth, inner lips:
-the target-only points of :func:`facecloud.local.blanks.target_only`), which
-appears with its expression's weight and follows the other expressions' motion
-of the neutral surface around it. Opacity follows the morph's fades with
-``u = w_k`` (``[morph] fade_time`` ``f``): expression k's own points are at
-``clip(w_k / f, 0, 1)``; a neutral point whose landing in expression k has no
-surface there (``[morph] fade_spacings``) is at ``clip((1 - w_k) / f, 0, 1)``
-(the smallest over such k). So a one-hot weight ``w_k = u`` in [0, 1] gives
-exactly the stabilised morph frame of the pair (neutral, ``Q_k``) at ``u`` made
-with ``[morph] crossfade = false`` (:meth:`facecloud.segment.Segment.frame`).
+Expression k's rows move with its own increments for ``w_k`` and, for every other
+expression, with that expression's motion of the neutral surface around their start.
+Opacity: each row has, per expression, the segment's frame-file ramp
+(:attr:`facecloud.segment.Segment.shown0`, ``d_shown``) read at ``u = w_k`` (rows of
+another expression: always 1), and shows the smallest over the expressions. So a one-hot
+weight ``w_k = u`` in [0, 1] gives exactly the stabilised morph frame file of the pair
+(neutral, ``Q_k``) at ``u`` (:meth:`facecloud.segment.Segment.frame` and
+:meth:`~facecloud.segment.Segment.shown`, without the latter's hold of a swapping point
+that no shown point of the other scan replaces, and with every point's radius its own
+scan's): at ``w_k = 1`` the capture's own points, colours and all. The torso's own rigid
+path (:class:`facecloud.segment.Articulation`) is left out: it moves on the straight
+line of the increments.
 
 Weights may lie outside [0, 1] (exaggerate, invert) up to ``|w| <= MAX_WEIGHT``;
 mixes that sum past 1 are allowed.
@@ -43,8 +48,7 @@ from facecloud.config import Config
 from facecloud.errors import InputError
 
 if TYPE_CHECKING:
-    from facecloud.local.blanks import TargetOnly
-    from facecloud.local.landing import LocalMap
+    from facecloud.segment import Segment
 
 __all__ = ["FORMAT", "MAX_WEIGHT", "Rig", "is_rig_file", "parse_weights", "read_track"]
 
@@ -52,8 +56,9 @@ MAX_WEIGHT = 2.0
 """The largest ``|w_k|`` a blend accepts: beyond it the displacement is extrapolated
 too far from anything captured to mean anything (an error, exit code 2 on the command line)."""
 
-FORMAT = "facecloud-rig/1"
-"""The ``format`` entry of a saved rig (``.rig.npz``)."""
+FORMAT = "facecloud-rig/2"
+"""The ``format`` entry of a saved rig (``.rig.npz``). :meth:`Rig.load` also reads
+``facecloud-rig/1`` (opacity from ``owner``, ``vanish`` and ``fade_time``)."""
 
 Progress = Callable[[int, int], object]
 
@@ -79,16 +84,15 @@ class Rig:
     d_colors : (K, m, 3) float64 or None
         Each expression's colour increments.
     owner : (m,) int64
-        -1 for the neutral's points, k for expression k's own points.
-    vanish : (K, m) bool
-        The neutral points that fade out with expression k.
+        -1 for the neutral's points, k for expression k's rows.
+    shown0, d_shown : (K, m) float64
+        Each row's opacity ramp per expression: ``clip(shown0[k] + w_k d_shown[k], 0, 1)``
+        (a point shown whatever ``w_k``: 1 and 0); the blend shows the smallest over k.
     radius : (m,) float64
         Each point's splat radius in its own scan (the rig's unit).
     T_expression_neutral : (K, 4, 4) float64
         Each capture's rigid head motion (neutral's frame -> expression scan's frame),
         taken out of ``d_xyz``.
-    fade_time : float
-        The morph's ``fade_time`` in (0, 1] the opacities ramp with.
     n_neutral : int
         How many of the first rows are the neutral's points.
     camera : Camera or None
@@ -104,10 +108,10 @@ class Rig:
     colors0: NDArray[np.float64] | None
     d_colors: NDArray[np.float64] | None
     owner: NDArray[np.int64]
-    vanish: NDArray[np.bool_]
+    shown0: NDArray[np.float64]
+    d_shown: NDArray[np.float64]
     radius: NDArray[np.float64]
     T_expression_neutral: NDArray[np.float64]
-    fade_time: float
     n_neutral: int
     camera: Camera | None = None
 
@@ -143,10 +147,9 @@ class Rig:
         expressions : sequence of PointCloud
             At least one expression scan of the same face, the same unit.
         config : Config, optional
-            The pipeline's settings (``[match]``, ``[morph] fade_time``,
-            ``blank_spacings``, ``fade_spacings``, ``hidden_spacings``, ``lift_spacings``
-            apply; ``crossfade`` does not: the rig keeps the neutral's points and each
-            expression's target-only ones). Default ``Config()``.
+            The pipeline's settings, as :func:`facecloud.pair.segment` uses them
+            (``[morph] stabilize`` does not apply: a rig is in the neutral's head frame).
+            Default ``Config()``.
         names : sequence of str, optional
             One per expression (default ``expr0``, ...): non-empty, distinct, without
             ``,`` ``=`` or spaces, not ``time``.
@@ -196,7 +199,7 @@ class Rig:
             parts.append(_expression(base, p, config, gen, pair, force, f"neutral and {name}"))
             if progress:
                 progress(k + 1, len(expressions))
-        return _assemble(base, parts, names, config.morph.fade_time)
+        return _assemble(base, parts, names)
 
     # -- blending ---------------------------------------------------------------------
 
@@ -241,47 +244,56 @@ class Rig:
                 )
         return w
 
-    def blend(self, weights: ArrayLike | Mapping[str, float]) -> PointCloud:
-        """The cloud of ``X(w) = P + sum_k w_k D_k`` (see the module docstring), (m,) points.
+    def blend(
+        self, weights: ArrayLike | Mapping[str, float], *, shown_only: bool = False
+    ) -> PointCloud:
+        """The cloud of ``X(w) = X0 + sum_k w_k D_k`` (see the module docstring).
 
         Parameters
         ----------
         weights : (K,) array_like or mapping of str to float
             As for :meth:`weights`.
+        shown_only : bool
+            Only the points a blend file holds (as
+            :func:`facecloud.results.shown_points` keeps them: opacity at least
+            :data:`facecloud.results.SHOWN`, with an ``alpha`` attribute first when the
+            rig has colours), mixed alone: the hidden rows cost nothing.
 
         Returns
         -------
         PointCloud
-            ``m`` points in the neutral's head frame with unit normals, colours clipped to
-            [0, 1] (when the scans have them), the rig's camera, and the attributes
-            ``opacity`` (m,) float32 in [0, 1] (0: not shown by ``render`` and ``view``)
-            and ``radius`` (m,) float32, each point's splat size, as a morph frame has.
+            ``m`` points (fewer with ``shown_only``; the rows' order) in the neutral's head
+            frame with unit normals, colours clipped to [0, 1] (when the scans have them),
+            the rig's camera, and the attributes ``opacity`` float32 in [0, 1] (0: not
+            shown by ``render`` and ``view``) and ``radius`` float32, each point's splat
+            size, as a morph frame has.
 
         Raises
         ------
         InputError
             As for :meth:`weights`.
         """
+        from facecloud.results import SHOWN, shown_points
+
         w = self.weights(weights)
-        on = np.flatnonzero(w != 0.0)
-        xyz = self.xyz0.copy()
-        nrm = self.normals0.copy()
-        col = None if self.colors0 is None else self.colors0.copy()
-        for k in on:  # a few (m, 3) multiply-adds: faster than one (K, m, 3) contraction
-            xyz += w[k] * self.d_xyz[k]
-            nrm += w[k] * self.d_normals[k]
+        opacity = self.opacity(w).astype(np.float32)
+        rows = np.flatnonzero(opacity >= SHOWN) if shown_only else slice(None)
+        xyz = self.xyz0[rows].copy()
+        nrm = self.normals0[rows].copy()
+        col = None if self.colors0 is None else self.colors0[rows].copy()
+        for k in np.flatnonzero(w != 0.0):  # a few (m, 3) multiply-adds, not a contraction
+            xyz += w[k] * self.d_xyz[k, rows]
+            nrm += w[k] * self.d_normals[k, rows]
             if col is not None:
-                col += w[k] * self.d_colors[k]
+                col += w[k] * self.d_colors[k, rows]
         nrm /= np.maximum(np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None], 1e-12)
         if col is not None:
             np.clip(col, 0.0, 1.0, out=col)
-        attributes = {
-            "opacity": self.opacity(w).astype(np.float32),
-            "radius": self.radius.astype(np.float32),
-        }
-        return PointCloud(
+        attributes = {"opacity": opacity[rows], "radius": self.radius[rows].astype(np.float32)}
+        cloud = PointCloud(
             xyz=xyz, normals=nrm, colors=col, attributes=attributes, camera=self.camera
         )
+        return shown_points(cloud, attributes["opacity"]) if shown_only else cloud
 
     def opacity(self, weights: ArrayLike) -> NDArray[np.float64]:
         """Each point's opacity at the weights (see the module docstring).
@@ -297,13 +309,10 @@ class Rig:
             In [0, 1]; values below 1/512 set to 0.
         """
         w = np.asarray(weights, dtype=np.float64)
-        f = self.fade_time
         out = np.ones(len(self))
-        mine = self.owner >= 0
-        out[mine] = np.clip(w[self.owner[mine]] / f, 0.0, 1.0)
-        for k in np.flatnonzero(w > 1.0 - f):  # only then does a vanishing point fade
-            gone = self.vanish[k]
-            out[gone] = np.minimum(out[gone], np.clip((1.0 - w[k]) / f, 0.0, 1.0))
+        for k in range(len(w)):
+            np.minimum(out, self.shown0[k] + w[k] * self.d_shown[k], out=out)
+        np.clip(out, 0.0, 1.0, out=out)
         out[out < 1.0 / 512] = 0.0  # float dust of a ramp's end, as a morph frame's
         return out
 
@@ -330,10 +339,10 @@ class Rig:
             "normals0": self.normals0,
             "d_normals": self.d_normals,
             "owner": self.owner,
-            "vanish": self.vanish,
+            "shown0": self.shown0,
+            "d_shown": self.d_shown,
             "radius": self.radius,
             "T_expression_neutral": self.T_expression_neutral,
-            "fade_time": np.array(self.fade_time),
             "n_neutral": np.array(self.n_neutral),
         }
         if self.colors0 is not None:
@@ -359,21 +368,23 @@ class Rig:
         Returns
         -------
         Rig
-            Its arrays as float64 (``owner`` int64, ``vanish`` bool), checked consistent.
+            Its arrays as float64 (``owner`` int64), checked consistent.
 
         Raises
         ------
         InputError
             Naming the file: missing, not an ``.npz`` with the rig's ``format``, missing
             arrays, a bad camera record, shapes that disagree, non-finite values, bad
-            names or ``fade_time``.
+            names (or, in a ``facecloud-rig/1`` file, a bad ``fade_time``).
         """
         path = Path(path)
         try:
             with np.load(path, allow_pickle=False) as z:
-                if "format" not in z.files or str(z["format"]) != FORMAT:
+                if "format" not in z.files or str(z["format"]) not in (FORMAT, _FORMAT_1):
                     raise InputError(f"not a facecloud rig (expected format {FORMAT!r})", path)
                 a = {k: z[k] for k in z.files}
+            if str(a["format"]) == _FORMAT_1:
+                a.update(_ramps_of_format_1(a, path))
         except InputError:
             raise
         except FileNotFoundError:
@@ -395,10 +406,10 @@ class Rig:
                 colors0=a["colors0"].astype(np.float64) if "colors0" in a else None,
                 d_colors=a["d_colors"].astype(np.float64) if "d_colors" in a else None,
                 owner=a["owner"].astype(np.int64),
-                vanish=a["vanish"].astype(bool),
+                shown0=a["shown0"].astype(np.float64),
+                d_shown=a["d_shown"].astype(np.float64),
                 radius=a["radius"].astype(np.float64),
                 T_expression_neutral=a["T_expression_neutral"].astype(np.float64),
-                fade_time=float(a["fade_time"]),
                 n_neutral=int(a["n_neutral"]),
                 camera=camera,
             )
@@ -420,7 +431,8 @@ class Rig:
             "d_xyz": (self.d_xyz, (K, m, 3)),
             "d_normals": (self.d_normals, (K, m, 3)),
             "owner": (self.owner, (m,)),
-            "vanish": (self.vanish, (K, m)),
+            "shown0": (self.shown0, (K, m)),
+            "d_shown": (self.d_shown, (K, m)),
             "radius": (self.radius, (m,)),
             "T_expression_neutral": (self.T_expression_neutral, (K, 4, 4)),
         }
@@ -438,8 +450,6 @@ class Rig:
             return f"{K} expressions and {self.n_neutral} neutral points of {m}"
         if self.owner.min(initial=-1) < -1 or self.owner.max(initial=-1) >= K:
             return "owner out of range"
-        if not 0.0 < self.fade_time <= 1.0:
-            return f"fade_time {self.fade_time} not in (0, 1]"
         try:
             check_names(self.names, K)
         except InputError as exc:
@@ -447,62 +457,74 @@ class Rig:
         return None
 
 
+_FORMAT_1 = "facecloud-rig/1"
+
+
+def _ramps_of_format_1(a: dict, path: Path) -> dict[str, NDArray[np.float64]]:
+    """A ``facecloud-rig/1`` file's opacity as ramps: expression k's own points
+    ``clip(w_k / f)``, the neutral points that vanish with it ``clip((1 - w_k) / f)``."""
+    try:
+        owner, vanish, f = a["owner"], a["vanish"].astype(bool), float(a["fade_time"])
+    except KeyError as exc:
+        raise InputError(f"a facecloud rig without {exc.args[0]!r}", path) from None
+    if not 0.0 < f <= 1.0:
+        raise InputError(f"not a valid facecloud rig: fade_time {f} not in (0, 1]", path)
+    K = len(vanish)
+    mine = owner[None, :] == np.arange(K)[:, None]
+    shown0 = np.where(mine, 0.0, np.where(vanish, 1.0 / f, 1.0))
+    d_shown = np.where(mine, 1.0 / f, np.where(vanish, -1.0 / f, 0.0))
+    return {"shown0": shown0, "d_shown": d_shown}
+
+
+def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: str) -> _Part:
+    """One expression against the neutral (prepared keyframes): the morph's segment of
+    the pair (:func:`facecloud.pair.segment`, the same calls, so the same generator gives
+    the same result), its rows' splat radii in their own scans and its head motion."""
+    from scipy.spatial import cKDTree
+
+    from facecloud.pair import segment
+
+    seg = segment(base, expr, config, None, gen, landmarks, force=force, what=what)
+    T = np.asarray(seg.T_target_source, dtype=np.float64)
+    n = seg.n_source  # the neutral's rows; the rest are the expression's points at u = 1
+    own = splat_radii(expr.cloud, neighbours=expr.neighbours)
+    Ti = np.linalg.inv(T)
+    ends = seg.xyz0[n:] + seg.d_xyz[n:]
+    _, idx = cKDTree(expr.cloud.xyz @ Ti[:3, :3].T + Ti[:3, 3]).query(ends, workers=-1)
+    return _Part(T, seg, own[np.asarray(idx, dtype=np.intp)], seg.colors0 is not None)
+
+
 class _Part(NamedTuple):
     """One expression matched to the neutral (see :func:`_expression`)."""
 
     T: NDArray[np.float64]  # (4, 4) the capture's head motion, neutral -> expression scan
-    forward: LocalMap  # the neutral's increments toward it (its head frame)
-    extra: TargetOnly | None  # its target-only points
-    vanish: NDArray[np.bool_] | None  # (n,) the neutral points that fade out
-    radii: NDArray[np.float64] | None  # (e,) the target-only points' splat radii
+    segment: Segment  # the morph's segment neutral -> expression, in the neutral's head frame
+    radii: NDArray[np.float64]  # (e,) the expression's rows' splat radii in their own scan
     colours: bool  # both scans have colour
 
 
-def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: str) -> _Part:
-    """One expression against the neutral (prepared keyframes): the non-cross-fade branch
-    of :func:`facecloud.pair.segment` (the same calls in the same order, so the same
-    generator gives the same result)."""
-    from facecloud.global_motion import global_motion
-    from facecloud.local import local_motion
-    from facecloud.local.blanks import target_only, vanishing
-    from facecloud.local.context import Pair
-
-    source, target = base.cloud, expr.cloud
-    neighbours = (base.neighbours, expr.neighbours)
-    motion = global_motion(
-        source,
-        target,
-        config,
-        gen,
-        landmarks,
-        force=force,
-        what=what,
-        neighbours=neighbours,
-        faces=(base.landmarks, expr.landmarks),
-    )
-    T = motion.T_target_source
-    pair = Pair.in_head_frame(source, target, T, config, gen, landmarks, neighbours, motion)
-    fwd, landed = local_motion(pair)
-    extra = target_only(pair, fwd, landed)
-    vanish = vanishing(landed, pair.target.cloud, pair.target.spacing, config.morph)
-    radii = None
-    if extra is not None:
-        radii = splat_radii(target, neighbours=expr.neighbours)[extra.index]
-    return _Part(T, fwd, extra, vanish, radii, pair.source.cloud.colors is not None)
+def _ramps(seg: Segment) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A segment's frame-file opacity ramps (``shown0``, ``d_shown``; all ones without fades)."""
+    if seg.shown0 is None:
+        m = len(seg.xyz0)
+        return np.ones(m), np.zeros(m)
+    return np.asarray(seg.shown0, dtype=np.float64), np.asarray(seg.d_shown, dtype=np.float64)
 
 
-def _assemble(base, parts: list[_Part], names, fade_time: float) -> Rig:
-    """The rig's arrays from each expression's parts (see :func:`_expression`).
+def _assemble(base, parts: list[_Part], names) -> Rig:
+    """The rig's arrays from each expression's segment (see :func:`_expression`).
 
-    An expression's own points follow the other expressions' motion of the neutral
-    surface around their start: the inverse-distance mean of the increments of the 8
-    nearest neutral points (positions and normals; their colour stays their own)."""
+    The neutral's rows take each expression's increments and file ramps of its segment's
+    neutral rows; expression k's rows take its segment's other rows (increments, ramps)
+    for k, and for every other expression the inverse-distance mean of the increments of
+    the 8 nearest neutral points around their start (positions and normals; their colour
+    stays their own; always shown as far as that expression goes)."""
     from scipy.spatial import cKDTree
 
     neutral = base.cloud
     n, K = len(neutral), len(parts)
     colours = neutral.colors is not None and all(p.colours for p in parts)
-    sizes = [0 if p.extra is None else len(p.extra.xyz0) for p in parts]
+    sizes = [len(p.segment.xyz0) - n for p in parts]
     m = n + sum(sizes)
     xyz0 = np.empty((m, 3))
     nrm0 = np.empty((m, 3))
@@ -511,35 +533,36 @@ def _assemble(base, parts: list[_Part], names, fade_time: float) -> Rig:
     d_nrm = np.zeros((K, m, 3))
     d_col = np.zeros((K, m, 3)) if colours else None
     owner = np.full(m, -1, dtype=np.int64)
-    vanish = np.zeros((K, m), dtype=bool)
+    shown0, d_shown = np.ones((K, m)), np.zeros((K, m))
     radius = np.empty(m)
     xyz0[:n], nrm0[:n] = neutral.xyz, neutral.normals
     if colours:
         col0[:n] = neutral.colors
     radius[:n] = splat_radii(neutral, neighbours=base.neighbours)
-    for k, p in enumerate(parts):
-        d_xyz[k, :n], d_nrm[k, :n] = p.forward.d_xyz, p.forward.d_normals
-        if colours:
-            d_col[k, :n] = p.forward.d_colors
-        if p.vanish is not None:
-            vanish[k, :n] = p.vanish
     tree = cKDTree(neutral.xyz)
     spacing = median_spacing(neutral.xyz, neighbours=base.neighbours)
     at = n
     for k, p in enumerate(parts):
-        extra = p.extra
-        if extra is None:
-            continue
-        rows = slice(at, at + len(extra.xyz0))
-        at += len(extra.xyz0)
-        xyz0[rows], nrm0[rows] = extra.xyz0, extra.normals0
-        d_xyz[k, rows], d_nrm[k, rows] = extra.d_xyz, extra.d_normals
+        seg, a, b = p.segment, *_ramps(p.segment)
+        d_xyz[k, :n], d_nrm[k, :n] = seg.d_xyz[:n], seg.d_normals[:n]
         if colours:
-            col0[rows], d_col[k, rows] = extra.colors0, extra.d_colors
+            d_col[k, :n] = seg.d_colors[:n]
+        shown0[k, :n], d_shown[k, :n] = a[:n], b[:n]
+        rows = slice(at, at + sizes[k])
+        at += sizes[k]
+        xyz0[rows], nrm0[rows] = seg.xyz0[n:], seg.normals0[n:]
+        d_xyz[k, rows], d_nrm[k, rows] = seg.d_xyz[n:], seg.d_normals[n:]
+        if colours:
+            col0[rows], d_col[k, rows] = seg.colors0[n:], seg.d_colors[n:]
+        shown0[k, rows], d_shown[k, rows] = a[n:], b[n:]
         owner[rows] = k
         radius[rows] = p.radii
-        dist, nb = tree.query(extra.xyz0, k=min(8, n), workers=-1)
-        dist, nb = dist.reshape(len(extra.xyz0), -1), nb.reshape(len(extra.xyz0), -1)
+    for k in range(K):  # each expression's rows under the others' motion of the neutral
+        rows = np.flatnonzero(owner == k)
+        if not len(rows):
+            continue
+        dist, nb = tree.query(xyz0[rows], k=min(8, n), workers=-1)
+        dist, nb = dist.reshape(len(rows), -1), nb.reshape(len(rows), -1)
         w_nb = 1.0 / np.maximum(dist, 1e-3 * spacing)
         w_nb /= w_nb.sum(axis=1, keepdims=True)
         for j in range(K):
@@ -556,10 +579,10 @@ def _assemble(base, parts: list[_Part], names, fade_time: float) -> Rig:
         colors0=col0,
         d_colors=d_col,
         owner=owner,
-        vanish=vanish,
+        shown0=shown0,
+        d_shown=d_shown,
         radius=radius,
         T_expression_neutral=T,
-        fade_time=float(fade_time),
         n_neutral=n,
         camera=base.cloud.camera,
     )
@@ -732,14 +755,14 @@ def is_rig_file(path: str | os.PathLike[str]) -> bool:
     Returns
     -------
     bool
-        True for an existing ``.npz`` file whose ``format`` entry is :data:`FORMAT`;
-        False otherwise (also when it cannot be read).
+        True for an existing ``.npz`` file whose ``format`` entry is :data:`FORMAT` (or
+        the older ``facecloud-rig/1``); False otherwise (also when it cannot be read).
     """
     path = Path(path)
     if not path.is_file() or path.suffix.lower() != ".npz":
         return False
     try:
         with np.load(path, allow_pickle=False) as z:
-            return "format" in z.files and str(z["format"]) == FORMAT
+            return "format" in z.files and str(z["format"]) in (FORMAT, _FORMAT_1)
     except (OSError, ValueError):
         return False

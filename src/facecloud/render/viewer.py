@@ -767,8 +767,8 @@ def rig_viewer_html(
     Stored once, whatever the number of frames anyone plays: positions at w = 0 as float32,
     each expression's position increments as int16 over their largest magnitude (error <=
     max |d| / 65534), normals and their increments as int8 (increments over 2), colours as
-    uint8 and their increments as int8 (over 1), the opacity's inputs (owner int16, vanish
-    uint8), sprite radii as uint8 relative to the largest.
+    uint8 and their increments as int8 (over 1), the opacity ramps (``shown0``, ``d_shown``)
+    as float32, sprite radii as uint8 relative to the largest.
     """
     from facecloud.rig import MAX_WEIGHT
 
@@ -788,7 +788,6 @@ def rig_viewer_html(
         "names": list(rig.names),
         "limit": MAX_WEIGHT,
         "n": m,
-        "fade_time": rig.fade_time,
         "xyz0": blobs.add(rig.xyz0.astype("<f4")),
         "d_xyz": [b for b, _ in d_pos],
         "d_xyz_scale": [s for _, s in d_pos],
@@ -804,8 +803,8 @@ def rig_viewer_html(
             blobs.add(np.clip(np.rint(rig.d_colors[k] * 127.0), -127, 127).astype(np.int8))
             for k in range(K)
         ],
-        "owner": blobs.add(rig.owner.astype("<i2")),
-        "vanish": [blobs.add(rig.vanish[k].astype(np.uint8)) for k in range(K)],
+        "shown0": [blobs.add(rig.shown0[k].astype("<f4")) for k in range(K)],
+        "d_shown": [blobs.add(rig.d_shown[k].astype("<f4")) for k in range(K)],
         "rad": blobs.add(np.clip(np.rint(rig.radius / r_max * 255.0), 1, 255).astype(np.uint8)),
     }
     ends = [rig.blend(np.zeros(K))] + [rig.blend(np.eye(K)[k]) for k in range(K)]

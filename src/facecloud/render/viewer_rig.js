@@ -2,13 +2,13 @@
   // page (facecloud.render.viewer.rig_viewer_html), in the scope of its other code.
   // ---- an expression rig: X(w) = X0 + sum_k w_k D_k (facecloud.rig.Rig.blend), per slider ----
   const rig = (function () {
-    const K = R.names.length, n = R.n, f = R.fade_time;
+    const K = R.names.length, n = R.n;
     function arr(Type, blob) { const u8 = decode(data.blobs[blob]); return new Type(u8.buffer, 0, u8.byteLength / Type.BYTES_PER_ELEMENT); }
     const xyz0 = arr(Float32Array, R.xyz0), nrm0 = arr(Int8Array, R.nrm0), col0 = arr(Uint8Array, R.col0);
     const dX = R.d_xyz.map(function (b) { return arr(Int16Array, b); });
     const dN = R.d_nrm.map(function (b) { return arr(Int8Array, b); });
     const dC = R.d_col ? R.d_col.map(function (b) { return arr(Int8Array, b); }) : null;
-    const owner = arr(Int16Array, R.owner), vanish = R.vanish.map(function (b) { return arr(Uint8Array, b); });
+    const S0 = R.shown0.map(function (b) { return arr(Float32Array, b); }), dS = R.d_shown.map(function (b) { return arr(Float32Array, b); });
     const P = new Float32Array(3 * n), N = new Float32Array(3 * n), C = new Float32Array(3 * n), A = new Float32Array(n);
     const buf = { pos: gl.createBuffer(), nrm: gl.createBuffer(), col: gl.createBuffer(), alpha: gl.createBuffer(), rad: gl.createBuffer() };
     gl.bindBuffer(gl.ARRAY_BUFFER, buf.rad);
@@ -27,10 +27,9 @@
       for (let i = 0; i < n; i++) {
         const a = 3 * i, len = Math.hypot(N[a], N[a + 1], N[a + 2]) || 1;
         N[a] /= len; N[a + 1] /= len; N[a + 2] /= len;
-        let o = owner[i] >= 0 ? Math.min(Math.max(weights[owner[i]] / f, 0), 1) : 1;
-        for (let k = 0; k < K; k++) {
-          if (weights[k] > 1 - f && vanish[k][i]) o = Math.min(o, Math.min(Math.max((1 - weights[k]) / f, 0), 1));
-        }
+        let o = 1;  // the smallest of the expressions' ramps (facecloud.rig.Rig.opacity)
+        for (let k = 0; k < K; k++) o = Math.min(o, S0[k][i] + weights[k] * dS[k][i]);
+        o = Math.max(o, 0);
         A[i] = o < 1 / 512 ? 0 : o;
       }
       for (let i = 0; i < 3 * n; i++) C[i] = Math.min(Math.max(C[i], 0), 1);
