@@ -165,6 +165,36 @@ def test_a_rig_saves_and_loads_exactly(rig, rig_file, tmp_path):
         Rig.load(tmp_path / "cut.npz")
 
 
+def test_a_rig_of_the_first_format_still_loads(scans, tmp_path):
+    """``facecloud-rig/1`` files (opacity from ``owner``, ``vanish``, ``fade_time``) load with
+    the same blends: a rig made without the cross-fade has exactly those fades."""
+    config = Config()
+    config.morph.crossfade = False
+    rig = Rig.build(scans[0], scans[1:], config, names=["smile", "jaw_open"], rng=0)
+    f = config.morph.fade_time
+    arrays = dict(np.load(rig.save(tmp_path / "new.rig.npz")))
+    d_shown = arrays.pop("d_shown")
+    arrays.pop("shown0")
+    assert set(np.unique(d_shown)) <= {-1.0 / f, 0.0, 1.0 / f}
+    arrays |= {
+        "format": np.array("facecloud-rig/1"),
+        "vanish": d_shown < 0,
+        "fade_time": np.array(f),
+    }
+    old = tmp_path / "old.rig.npz"
+    np.savez(old, **arrays)
+    assert is_rig_file(old)
+    again = Rig.load(old)
+    for w in ([0.6, 0.4], [1.0, 0.0], [0.95, 1.3], [-0.5, 2.0]):
+        np.testing.assert_array_equal(
+            again.blend(w).attributes["opacity"], rig.blend(w).attributes["opacity"]
+        )
+    arrays["fade_time"] = np.array(0.0)
+    np.savez(old, **arrays)
+    with pytest.raises(InputError, match=r"old.rig.npz: .*fade_time 0"):
+        Rig.load(old)
+
+
 def test_names_are_checked(scans):
     for names, fragment in ((["a", "a"], "twice"), (["time", "b"], "'time'"), (["a"], "2")):
         with pytest.raises(InputError, match=fragment):
