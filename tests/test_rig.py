@@ -49,12 +49,14 @@ def _shown(cloud):
 
 def test_one_hot_blend_is_the_stabilised_morph_frame(scans, rig):
     """w = (u, 0) is the morph neutral -> smile at u without the head motion (the default
-    cross-fade), exactly: the segment's rows, and what its frame file shows; the same
-    generator drives both."""
+    cross-fade) with nothing waiting in place (the rig's ``[morph] hidden_spacings``),
+    exactly: the segment's rows, and what its frame file shows; the same generator
+    drives both."""
     from facecloud.pipeline import animate
 
     config = Config()
     config.morph.stabilize = True
+    config.morph.hidden_spacings = np.inf
     segment = animate([scans[0], scans[1]], config, rng=0).segments[0]
     assert segment.articulation is None  # the synthetic head has no torso
     rows = len(segment.xyz0)  # the neutral's points, then smile's: the rig's first rows
@@ -493,13 +495,16 @@ def test_rig_sliders_in_headless_chromium(rig, rig_file, tmp_path):
             opened = _png(canvas.screenshot())
             assert np.abs(opened - first).sum(axis=2).astype(bool).mean() > 0.01
             assert "1.00" in page.inner_text("#rig")
-            # the page's blend is the library's (float32 positions, int16 increments)
+            # the page's blend is the library's: float32 positions (~1e-4 mm at 1.5 m),
+            # int16 increments over each expression's largest (half a step each)
+            steps = np.abs(rig.d_xyz).max(axis=(1, 2)) / 32767
             for w in ([0.0, 1.0], [1.3, -0.5], [-MAX_WEIGHT, MAX_WEIGHT]):
                 page.evaluate(f"window.facecloudViewer.setWeights({json.dumps(w)})")
                 xyz = np.array(page.evaluate("window.facecloudViewer.positions()")).reshape(-1, 3)
                 alpha = np.array(page.evaluate("window.facecloudViewer.opacity()"))
                 ref = rig.blend(w)
-                assert np.abs(xyz - ref.xyz).max() < 2e-3, w
+                tol = 0.5 * float(np.abs(w) @ steps) + 3e-4
+                assert np.abs(xyz - ref.xyz).max() < tol, (w, tol)
                 np.testing.assert_allclose(alpha, ref.attributes["opacity"], atol=1e-6)
         finally:
             browser.close()

@@ -3,7 +3,10 @@
 Every expression scan ``Q_k`` is matched once to one neutral scan ``P``: the morph's
 segment of the pair (:func:`facecloud.pair.segment`, stages 2-6 of
 :mod:`facecloud.pipeline`), in the neutral's head frame (each capture's rigid head
-motion taken out). The rig keeps, in that frame, the neutral's points and each
+motion taken out), with nothing waiting in place (``[morph] hidden_spacings``
+infinite: a point a morph holds still while the other scan's surface hides it,
+:func:`facecloud.local.blanks.waiting`, moves with the motion found; a mix has no
+time to wait in). The rig keeps, in that frame, the neutral's points and each
 expression's segment rows (with the cross-fade, ``[morph] crossfade``, every point of
 ``Q_k``, starting where it lies on the neutral's surface; without, only the surface
 the neutral does not show), and per expression every row's increments ``D_k`` (the
@@ -18,7 +21,7 @@ Opacity: each row has, per expression, the segment's frame-file ramp
 (:attr:`facecloud.segment.Segment.shown0`, ``d_shown``) read at ``u = w_k`` (rows of
 another expression: always 1), and shows the smallest over the expressions. So a one-hot
 weight ``w_k = u`` in [0, 1] gives exactly the stabilised morph frame file of the pair
-(neutral, ``Q_k``) at ``u`` (:meth:`facecloud.segment.Segment.frame` and
+(neutral, ``Q_k``) at ``u`` made with that setting (:meth:`facecloud.segment.Segment.frame` and
 :meth:`~facecloud.segment.Segment.shown`, without the latter's hold of a swapping point
 that no shown point of the other scan replaces, and with every point's radius its own
 scan's): at ``w_k = 1`` the capture's own points, colours and all. The torso's own rigid
@@ -33,9 +36,10 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -147,9 +151,9 @@ class Rig:
         expressions : sequence of PointCloud
             At least one expression scan of the same face, the same unit.
         config : Config, optional
-            The pipeline's settings, as :func:`facecloud.pair.segment` uses them
-            (``[morph] stabilize`` does not apply: a rig is in the neutral's head frame).
-            Default ``Config()``.
+            The pipeline's settings, as :func:`facecloud.pair.segment` uses them, but
+            for ``[morph] hidden_spacings`` (infinite: nothing waits) and ``stabilize``
+            (a rig is in the neutral's head frame). Default ``Config()``.
         names : sequence of str, optional
             One per expression (default ``expr0``, ...): non-empty, distinct, without
             ``,`` ``=`` or spaces, not ``time``.
@@ -186,6 +190,7 @@ class Rig:
         for name, expr in zip(names, expressions, strict=True):
             check_pair(neutral, expr, f"neutral and {name}")
         gen = as_rng(rng)
+        config = replace(config, morph=replace(config.morph, hidden_spacings=math.inf))
         lms = load_file_landmarks(config, len(expressions) + 1)
         prepared = prepare_keyframes([neutral, *expressions], config, gen)
         base = prepared[0]
