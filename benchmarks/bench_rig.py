@@ -166,6 +166,12 @@ def nn_increments(base, prepared, config, seed) -> np.ndarray:
     return np.stack(out)
 
 
+def _mean_shown(values: list[float]) -> float:
+    """The mean of the values that are not NaN (NaN: nothing of that kind shown), or NaN."""
+    shown = [v for v in values if not np.isnan(v)]
+    return float(np.mean(shown)) if shown else float("nan")
+
+
 def quality(identity: str, texture: bool = False) -> dict:
     warped, seed = IDENTITIES[identity]
     clouds, N, D, tri, P = scans(warped, seed, texture=texture)
@@ -221,7 +227,10 @@ def quality(identity: str, texture: bool = False) -> dict:
             }
             if method == "rig":  # the neutral's points and the expressions' own, apart
                 dist = surface_distance(pts, tree, faces)
-                row[method]["acc_neutral_points"] = float(np.mean(dist[~own]))
+                # NaN where none is shown (a one-hot blend shows the expression's scan)
+                row[method]["acc_neutral_points"] = (
+                    float(np.mean(dist[~own])) if (~own).any() else float("nan")
+                )
                 row[method]["acc_own_points"] = float(np.mean(dist[own])) if own.any() else None
                 row[method]["own_shown"] = int(own.sum())
         rows.append(row)
@@ -249,8 +258,8 @@ def quality(identity: str, texture: bool = False) -> dict:
                 "acc": float(np.mean([r[method]["acc"] for r in sel])),
                 **(
                     {
-                        "acc_neutral_points": float(
-                            np.mean([r["rig"]["acc_neutral_points"] for r in sel])
+                        "acc_neutral_points": _mean_shown(
+                            [r["rig"]["acc_neutral_points"] for r in sel]
                         )
                     }
                     if method == "rig"

@@ -118,21 +118,6 @@ def test_blends_are_linear_in_the_weights(rig):
     assert np.all(inv.attributes["radius"] > 0)
 
 
-def test_shown_only_blend_is_what_a_blend_file_holds(rig):
-    from facecloud.results import shown_points
-
-    for w in ([0.6, 0.4], [1.0, 0.0], [0.0, 1.3], [-0.5, 0.5]):
-        full = rig.blend(w)
-        want, got = shown_points(full, full.attributes["opacity"]), rig.blend(w, shown_only=True)
-        assert 0 < len(got) < len(full)
-        np.testing.assert_allclose(got.xyz, want.xyz, atol=1e-12)
-        np.testing.assert_allclose(got.normals, want.normals, atol=1e-12)
-        np.testing.assert_allclose(got.colors, want.colors, atol=1e-12)
-        assert list(got.attributes) == list(want.attributes) == ["alpha", "opacity", "radius"]
-        for name in got.attributes:
-            np.testing.assert_array_equal(got.attributes[name], want.attributes[name])
-
-
 def test_weights_are_checked(rig):
     assert rig.weights({"jaw_open": 0.5}).tolist() == [0.0, 0.5]
     with pytest.raises(InputError, match="unknown expression 'frown'"):

@@ -249,56 +249,47 @@ class Rig:
                 )
         return w
 
-    def blend(
-        self, weights: ArrayLike | Mapping[str, float], *, shown_only: bool = False
-    ) -> PointCloud:
-        """The cloud of ``X(w) = X0 + sum_k w_k D_k`` (see the module docstring).
+    def blend(self, weights: ArrayLike | Mapping[str, float]) -> PointCloud:
+        """The cloud of ``X(w) = X0 + sum_k w_k D_k`` (see the module docstring), (m,) points.
 
         Parameters
         ----------
         weights : (K,) array_like or mapping of str to float
             As for :meth:`weights`.
-        shown_only : bool
-            Only the points a blend file holds (as
-            :func:`facecloud.results.shown_points` keeps them: opacity at least
-            :data:`facecloud.results.SHOWN`, with an ``alpha`` attribute first when the
-            rig has colours), mixed alone: the hidden rows cost nothing.
 
         Returns
         -------
         PointCloud
-            ``m`` points (fewer with ``shown_only``; the rows' order) in the neutral's head
-            frame with unit normals, colours clipped to [0, 1] (when the scans have them),
-            the rig's camera, and the attributes ``opacity`` float32 in [0, 1] (0: not
-            shown by ``render`` and ``view``) and ``radius`` float32, each point's splat
-            size, as a morph frame has.
+            ``m`` points in the neutral's head frame with unit normals, colours clipped to
+            [0, 1] (when the scans have them), the rig's camera, and the attributes
+            ``opacity`` (m,) float32 in [0, 1] (0: not shown by ``render`` and ``view``)
+            and ``radius`` (m,) float32, each point's splat size, as a morph frame has
+            (:func:`facecloud.results.shown_points` keeps what a blend file holds).
 
         Raises
         ------
         InputError
             As for :meth:`weights`.
         """
-        from facecloud.results import SHOWN, shown_points
-
         w = self.weights(weights)
-        opacity = self.opacity(w).astype(np.float32)
-        rows = np.flatnonzero(opacity >= SHOWN) if shown_only else slice(None)
-        xyz = self.xyz0[rows].copy()
-        nrm = self.normals0[rows].copy()
-        col = None if self.colors0 is None else self.colors0[rows].copy()
+        xyz = self.xyz0.copy()
+        nrm = self.normals0.copy()
+        col = None if self.colors0 is None else self.colors0.copy()
         for k in np.flatnonzero(w != 0.0):  # a few (m, 3) multiply-adds, not a contraction
-            xyz += w[k] * self.d_xyz[k, rows]
-            nrm += w[k] * self.d_normals[k, rows]
+            xyz += w[k] * self.d_xyz[k]
+            nrm += w[k] * self.d_normals[k]
             if col is not None:
-                col += w[k] * self.d_colors[k, rows]
+                col += w[k] * self.d_colors[k]
         nrm /= np.maximum(np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None], 1e-12)
         if col is not None:
             np.clip(col, 0.0, 1.0, out=col)
-        attributes = {"opacity": opacity[rows], "radius": self.radius[rows].astype(np.float32)}
-        cloud = PointCloud(
+        attributes = {
+            "opacity": self.opacity(w).astype(np.float32),
+            "radius": self.radius.astype(np.float32),
+        }
+        return PointCloud(
             xyz=xyz, normals=nrm, colors=col, attributes=attributes, camera=self.camera
         )
-        return shown_points(cloud, attributes["opacity"]) if shown_only else cloud
 
     def opacity(self, weights: ArrayLike) -> NDArray[np.float64]:
         """Each point's opacity at the weights (see the module docstring).

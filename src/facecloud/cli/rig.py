@@ -175,7 +175,7 @@ def blend_cmd(
       facecloud blend neutral.ply smile.ply --weights 1.3 --out big_smile.ply --render big.png
     """
     from facecloud.io import write
-    from facecloud.results import SHOWN
+    from facecloud.results import SHOWN, shown_points
     from facecloud.rig import Rig, is_rig_file, parse_weights
 
     started = time.perf_counter()
@@ -201,7 +201,8 @@ def blend_cmd(
         w = rig.weights(parse_weights(weights, rig.names))
     except InputError as exc:
         raise InputError(f"--weights: {exc.reason}") from None
-    written = rig.blend(w, shown_only=not all_points)
+    cloud = rig.blend(w)
+    written = cloud if all_points else shown_points(cloud, cloud.attributes["opacity"])
     write(written, out)
     also = ""
     if render is not None:
@@ -209,7 +210,7 @@ def blend_cmd(
 
         render_files([out], render, settings)
         also = f", rendered {render}"
-    shown = int((written.attributes["opacity"] >= SHOWN).sum())
+    shown = int((cloud.attributes["opacity"] >= SHOWN).sum())
     report_done(f"wrote {out}: {len(written)} points ({shown} shown){also}", started)
 
 
@@ -257,6 +258,7 @@ def animate_cmd(
     import contextlib
 
     from facecloud.io.outputs import FrameWriter, check_frame_folder
+    from facecloud.results import shown_points
     from facecloud.rig import Rig, read_track
 
     started = time.perf_counter()
@@ -278,8 +280,9 @@ def animate_cmd(
 
             anim = stack.enter_context(AnimationWriter(render, settings))
         for i, (t, w) in enumerate(zip(times, weights, strict=True)):
-            cloud = rig.blend(w, shown_only=not all_points)
-            writer.write(cloud, float(t))
+            cloud = rig.blend(w)
+            opacity = cloud.attributes["opacity"]
+            writer.write(cloud if all_points else shown_points(cloud, opacity), float(t))
             if anim is not None:
                 anim.append(cloud)
             if report:
