@@ -19,14 +19,15 @@ Expression k's rows move with its own increments for ``w_k`` and, for every othe
 expression, with that expression's motion of the neutral surface around their start.
 Opacity: each row has, per expression, the segment's frame-file ramp
 (:attr:`facecloud.segment.Segment.shown0`, ``d_shown``) read at ``u = w_k`` (rows of
-another expression: always 1), and shows the smallest over the expressions. So a one-hot
-weight ``w_k = u`` in [0, 1] gives exactly the stabilised morph frame file of the pair
-(neutral, ``Q_k``) at ``u`` made with that setting (:meth:`facecloud.segment.Segment.frame` and
-:meth:`~facecloud.segment.Segment.shown`, without the latter's hold of a swapping point
-that no shown point of the other scan replaces, and with every point's radius its own
-scan's): at ``w_k = 1`` the capture's own points, colours and all. The torso's own rigid
-path (:class:`facecloud.segment.Articulation`) is left out: it moves on the straight
-line of the increments.
+another expression: always 1), and shows the smallest over the expressions. So a
+one-hot weight ``w_k = u`` in [0, 1] gives exactly the stabilised morph frame file of
+the pair (neutral, ``Q_k``) at ``u`` made with that setting
+(:meth:`facecloud.segment.Segment.frame` and :meth:`~facecloud.segment.Segment.shown`,
+without the latter's hold of a swapping point that no shown point of the other scan
+replaces, and with every point's radius its own scan's): at ``w_k = 1`` the capture's
+own points, colours and all. The torso's own rigid path
+(:class:`facecloud.segment.Articulation`) is left out: it moves on the straight line of
+the increments.
 
 Weights may lie outside [0, 1] (exaggerate, invert) up to ``|w| <= MAX_WEIGHT``;
 mixes that sum past 1 are allowed.
