@@ -58,8 +58,11 @@ capture. No truth: a one-hot blend at w = 1 against the capture it names, moved 
 neutral's head frame by the rig's head motion (both prepared as the rig prepares them):
 *off*, the share of the shown points (opacity >= 0.5) farther than 1.5 of the capture's
 spacings from its points; *uncovered*, the share of the capture's points with no shown point
-within 2.5 spacings. ``--renders DIR`` also renders, per capture, the blends at 0.5, 1 and
-1.3, and each rig's mix of every expression at 0.5, to look at.
+within 2.5 spacings. The blends at 0.5, 1 and 1.3 of each capture, the mix of every
+expression at 0.5 and the neutral scan are rendered with the neutral's view (``fit_camera``,
+512 x 512), their *speckle* and *gaps* per mille of the face as ``bench_real.py`` counts
+them (under-covered pixels in blobs at most 3 raw spacings wide, and wider: cracks, and
+tears or missing data); ``--renders DIR`` keeps the renders, to look at.
 
 Usage::
 
@@ -411,12 +414,23 @@ def slide(identity: str) -> dict:
 
 
 def real(only: str, renders: Path | None) -> dict:
-    """The one-hot blends of rigs of the RAP3DF people against their captures (see the
-    module docstring); returns {"rows": [...], "parts": {part: means}}."""
-    import facecloud
-    from bench_real import TUNING_SUBJECTS, VALIDATION_SUBJECTS
+    """The one-hot blends of rigs of the RAP3DF people against their captures, and the
+    blends' renders (see the module docstring); returns {"rows": [...] (per capture),
+    "blends": [...] (per render), "parts": {part: means}}."""
+    import imageio.v3 as iio
 
-    rows = []
+    import facecloud
+    from bench_real import (
+        RENDER_SIZE,
+        TUNING_SUBJECTS,
+        VALIDATION_SUBJECTS,
+        per_mille,
+        speckle_masks,
+    )
+    from facecloud.render import fit_camera, render
+    from facecloud.results import shown_points
+
+    rows, blends = [], []
     for subject in (*TUNING_SUBJECTS, *VALIDATION_SUBJECTS):
         folder = DATA / "rap3df" / subject
         if not folder.is_dir() or (only and not any(o in subject for o in only.split(","))):
@@ -452,31 +466,60 @@ def real(only: str, renders: Path | None) -> dict:
                 f"off {off:5.2f} %  uncovered {uncovered:5.2f} %",
                 flush=True,
             )
-        if renders is not None:  # as `facecloud blend --render` does
-            from facecloud.render import render_files
-            from facecloud.results import shown_points
-
-            renders.mkdir(parents=True, exist_ok=True)
-            eye = np.eye(len(names))
-            weights = {f"{n}_{w:g}": w * eye[k] for k, n in enumerate(names) for w in (0.5, 1, 1.3)}
-            weights["all_0.5"] = np.full(len(names), 0.5)
-            for label, w in weights.items():
+        # the blends' renders against the neutral scan's (bench_real.py's speckle and gaps)
+        neutral = prepared[0].cloud
+        cam = fit_camera(neutral, width=RENDER_SIZE, height=RENDER_SIZE)
+        Tc = np.linalg.inv(cam.T_cloud_camera)
+        spacing_px = (
+            median_spacing(neutral.xyz)
+            * cam.fx
+            / float(np.median(neutral.xyz @ Tc[2, :3] + Tc[2, 3]))
+        )
+        eye = np.eye(len(names))
+        weights = {"scan": None, "all_0.5": np.full(len(names), 0.5)}
+        weights |= {f"{n}_{w:g}": w * eye[k] for k, n in enumerate(names) for w in (0.5, 1, 1.3)}
+        for label, w in weights.items():
+            if w is None:
+                cloud = neutral
+            else:
                 cloud = rig.blend(w)
-                ply = renders / f"{subject[8:]}_{label}.ply"
-                facecloud.write(shown_points(cloud, cloud.attributes["opacity"]), ply)
-                render_files([ply], ply.with_suffix(".png"))
-                ply.unlink()
+                cloud = shown_points(cloud, cloud.attributes["opacity"])
+            image = render(cloud, cam, return_alpha=True)
+            face, speck, gaps = speckle_masks(image, spacing_px)
+            kind = label if label in ("scan", "all_0.5") else "w=" + label.rsplit("_", 1)[1]
+            blends.append(
+                {
+                    "subject": subject[8:],
+                    "part": part,
+                    "blend": label,
+                    "kind": kind,
+                    "speckle": per_mille(speck, face),
+                    "gaps": per_mille(gaps, face),
+                }
+            )
+            if renders is not None:
+                renders.mkdir(parents=True, exist_ok=True)
+                iio.imwrite(renders / f"{subject[8:]}_{label}.png", image[..., :3])
     parts = {}
     for part in ("tuning", "validation"):
         sel = [r for r in rows if r["part"] == part]
-        if sel:
-            parts[part] = {k: float(np.mean([r[k] for r in sel])) for k in ("off%", "uncovered%")}
-            worst = max(r["off%"] for r in sel)
+        if not sel:
+            continue
+        parts[part] = {k: float(np.mean([r[k] for r in sel])) for k in ("off%", "uncovered%")}
+        worst = max(r["off%"] for r in sel)
+        print(
+            f"{part:10s} {len(sel)} captures: off {parts[part]['off%']:.2f} % (worst "
+            f"{worst:.2f}), uncovered {parts[part]['uncovered%']:.2f} %"
+        )
+        for kind in ("scan", "w=0.5", "w=1", "w=1.3", "all_0.5"):
+            sel = [b for b in blends if b["part"] == part and b["kind"] == kind]
+            sp, gp = [b["speckle"] for b in sel], [b["gaps"] for b in sel]
+            parts[part][kind] = {"speckle": float(np.mean(sp)), "gaps": float(np.mean(gp))}
             print(
-                f"{part:10s} {len(sel)} captures: off {parts[part]['off%']:.2f} % (worst "
-                f"{worst:.2f}), uncovered {parts[part]['uncovered%']:.2f} %"
+                f"{part:10s} {kind:8s} renders ({len(sel)}): speckle {np.mean(sp):.3f} per mille "
+                f"(worst {max(sp):.3f}), gaps {np.mean(gp):.2f} (worst {max(gp):.2f})"
             )
-    return {"rows": rows, "parts": parts}
+    return {"rows": rows, "blends": blends, "parts": parts}
 
 
 def speed() -> dict:
