@@ -67,6 +67,9 @@ def test_one_hot_blend_is_the_stabilised_morph_frame(scans, rig):
         np.testing.assert_allclose(blend.xyz[:rows], frame.xyz, atol=1e-9)
         np.testing.assert_allclose(blend.normals[:rows], frame.normals, atol=1e-9)
         np.testing.assert_allclose(blend.colors[:rows], frame.colors, atol=1e-9)
+        np.testing.assert_allclose(  # the splats grow as the segment's (float32 both)
+            blend.attributes["radius"][:rows], frame.attributes["radius"], rtol=1e-6
+        )
         shown = np.clip(segment.shown0 + u * segment.d_shown, 0.0, 1.0)
         shown[shown < 1.0 / 512] = 0.0
         np.testing.assert_allclose(blend.attributes["opacity"][:rows], shown, atol=1e-6)
@@ -161,7 +164,8 @@ def test_a_rig_of_the_first_format_still_loads(scans, tmp_path):
     f = config.morph.fade_time
     arrays = dict(np.load(rig.save(tmp_path / "new.rig.npz")))
     d_shown = arrays.pop("d_shown")
-    arrays.pop("shown0")
+    for name in ("shown0", "grow0", "d_grow"):  # no cross-fade: no growth either
+        assert name == "shown0" or not arrays.pop(name).any()
     assert set(np.unique(d_shown)) <= {-1.0 / f, 0.0, 1.0 / f}
     arrays |= {
         "format": np.array("facecloud-rig/1"),
@@ -173,9 +177,9 @@ def test_a_rig_of_the_first_format_still_loads(scans, tmp_path):
     assert is_rig_file(old)
     again = Rig.load(old)
     for w in ([0.6, 0.4], [1.0, 0.0], [0.95, 1.3], [-0.5, 2.0]):
-        np.testing.assert_array_equal(
-            again.blend(w).attributes["opacity"], rig.blend(w).attributes["opacity"]
-        )
+        a, b = again.blend(w), rig.blend(w)
+        for name in ("opacity", "radius"):
+            np.testing.assert_array_equal(a.attributes[name], b.attributes[name])
     arrays["fade_time"] = np.array(0.0)
     np.savez(old, **arrays)
     with pytest.raises(InputError, match=r"old.rig.npz: .*fade_time 0"):
@@ -439,9 +443,9 @@ def test_rig_page_size_does_not_depend_on_any_frame_count(rig, rig_file, tmp_pat
     html = (tmp_path / "v.html").read_text(encoding="utf-8")
     assert "http://" not in html and "https://" not in html
     assert html == rig_viewer_html(rig, title="facecloud: face.rig.npz")
-    # the rig once, base64: 19 bytes a point (float32 position, int8 normal, uint8 colour,
-    # uint8 radius) + 20 per point and expression (increments, float32 opacity ramp)
-    assert len(html) < 1.4 * len(rig) * (19 + 20 * rig.n_expressions) + 20_000
+    # the rig once, base64: 22 bytes a point (float32 position and radius, int8 normal, uint8
+    # colour) + 28 per point and expression (increments, float32 opacity and radius ramps)
+    assert len(html) < 1.4 * len(rig) * (22 + 28 * rig.n_expressions) + 20_000
 
 
 @pytest.mark.browser
@@ -487,10 +491,12 @@ def test_rig_sliders_in_headless_chromium(rig, rig_file, tmp_path):
                 page.evaluate(f"window.facecloudViewer.setWeights({json.dumps(w)})")
                 xyz = np.array(page.evaluate("window.facecloudViewer.positions()")).reshape(-1, 3)
                 alpha = np.array(page.evaluate("window.facecloudViewer.opacity()"))
+                radii = np.array(page.evaluate("window.facecloudViewer.radii()"))
                 ref = rig.blend(w)
                 tol = 0.5 * float(np.abs(w) @ steps) + 3e-4
                 assert np.abs(xyz - ref.xyz).max() < tol, (w, tol)
                 np.testing.assert_allclose(alpha, ref.attributes["opacity"], atol=1e-6)
+                np.testing.assert_allclose(radii, ref.attributes["radius"], rtol=1e-5)
         finally:
             browser.close()
     assert errors == []

@@ -24,8 +24,9 @@ one-hot weight ``w_k = u`` in [0, 1] gives exactly the stabilised morph frame fi
 the pair (neutral, ``Q_k``) at ``u`` made with that setting
 (:meth:`facecloud.segment.Segment.frame` and :meth:`~facecloud.segment.Segment.shown`,
 without the latter's hold of a swapping point that no shown point of the other scan
-replaces, and with every point's radius its own scan's): at ``w_k = 1`` the capture's
-own points, colours and all. The torso's own rigid path
+replaces): at ``w_k = 1`` the capture's own points, colours and all. Splat radii
+grow as the segment's do (:func:`facecloud.pair.stretched_radii`): each row's own scan's
+radius plus, per expression, its segment's growth at ``u = w_k`` where positive. The torso's own rigid path
 (:class:`facecloud.segment.Articulation`) is left out: it moves on the straight line of
 the increments.
 
@@ -95,6 +96,10 @@ class Rig:
         (a point shown whatever ``w_k``: 1 and 0); the blend shows the smallest over k.
     radius : (m,) float64
         Each point's splat radius in its own scan (the rig's unit).
+    grow0, d_grow : (K, m) float64
+        Each row's splat growth per expression, ``grow0[k] + w_k d_grow[k]`` (its segment's
+        radius at ``u = w_k`` less ``radius``); a blend's radius is ``radius`` plus the sum
+        of the positive ones.
     T_expression_neutral : (K, 4, 4) float64
         Each capture's rigid head motion (neutral's frame -> expression scan's frame),
         taken out of ``d_xyz``.
@@ -116,6 +121,8 @@ class Rig:
     shown0: NDArray[np.float64]
     d_shown: NDArray[np.float64]
     radius: NDArray[np.float64]
+    grow0: NDArray[np.float64]
+    d_grow: NDArray[np.float64]
     T_expression_neutral: NDArray[np.float64]
     n_neutral: int
     camera: Camera | None = None
@@ -264,8 +271,9 @@ class Rig:
             ``m`` points in the neutral's head frame with unit normals, colours clipped to
             [0, 1] (when the scans have them), the rig's camera, and the attributes
             ``opacity`` (m,) float32 in [0, 1] (0: not shown by ``render`` and ``view``)
-            and ``radius`` (m,) float32, each point's splat size, as a morph frame has
-            (:func:`facecloud.results.shown_points` keeps what a blend file holds).
+            and ``radius`` (m,) float32, each point's splat size (:meth:`radii`), as a
+            morph frame has (:func:`facecloud.results.shown_points` keeps what a blend file
+            holds).
 
         Raises
         ------
@@ -286,11 +294,31 @@ class Rig:
             np.clip(col, 0.0, 1.0, out=col)
         attributes = {
             "opacity": self.opacity(w).astype(np.float32),
-            "radius": self.radius.astype(np.float32),
+            "radius": self.radii(w).astype(np.float32),
         }
         return PointCloud(
             xyz=xyz, normals=nrm, colors=col, attributes=attributes, camera=self.camera
         )
+
+    def radii(self, weights: ArrayLike) -> NDArray[np.float64]:
+        """Each point's splat radius at the weights: ``radius`` plus each expression's
+        growth ``grow0[k] + w_k d_grow[k]`` where positive (see the class docstring).
+
+        Parameters
+        ----------
+        weights : (K,) array_like of float
+            Already checked (:meth:`weights`); not checked here.
+
+        Returns
+        -------
+        (m,) float64
+            At least ``radius``.
+        """
+        w = np.asarray(weights, dtype=np.float64)
+        out = self.radius.copy()
+        for k in range(len(w)):
+            out += np.maximum(self.grow0[k] + w[k] * self.d_grow[k], 0.0)
+        return out
 
     def opacity(self, weights: ArrayLike) -> NDArray[np.float64]:
         """Each point's opacity at the weights (see the module docstring).
@@ -339,6 +367,8 @@ class Rig:
             "shown0": self.shown0,
             "d_shown": self.d_shown,
             "radius": self.radius,
+            "grow0": self.grow0,
+            "d_grow": self.d_grow,
             "T_expression_neutral": self.T_expression_neutral,
             "n_neutral": np.array(self.n_neutral),
         }
@@ -406,6 +436,8 @@ class Rig:
                 shown0=a["shown0"].astype(np.float64),
                 d_shown=a["d_shown"].astype(np.float64),
                 radius=a["radius"].astype(np.float64),
+                grow0=a["grow0"].astype(np.float64),
+                d_grow=a["d_grow"].astype(np.float64),
                 T_expression_neutral=a["T_expression_neutral"].astype(np.float64),
                 n_neutral=int(a["n_neutral"]),
                 camera=camera,
@@ -431,6 +463,8 @@ class Rig:
             "shown0": (self.shown0, (K, m)),
             "d_shown": (self.d_shown, (K, m)),
             "radius": (self.radius, (m,)),
+            "grow0": (self.grow0, (K, m)),
+            "d_grow": (self.d_grow, (K, m)),
             "T_expression_neutral": (self.T_expression_neutral, (K, 4, 4)),
         }
         if self.colors0 is not None or self.d_colors is not None:
@@ -459,7 +493,8 @@ _FORMAT_1 = "facecloud-rig/1"
 
 def _ramps_of_format_1(a: dict, path: Path) -> dict[str, NDArray[np.float64]]:
     """A ``facecloud-rig/1`` file's opacity as ramps: expression k's own points
-    ``clip(w_k / f)``, the neutral points that vanish with it ``clip((1 - w_k) / f)``."""
+    ``clip(w_k / f)``, the neutral points that vanish with it ``clip((1 - w_k) / f)``; no
+    splat growth."""
     try:
         owner, vanish, f = a["owner"], a["vanish"].astype(bool), float(a["fade_time"])
     except KeyError as exc:
@@ -470,7 +505,8 @@ def _ramps_of_format_1(a: dict, path: Path) -> dict[str, NDArray[np.float64]]:
     mine = owner[None, :] == np.arange(K)[:, None]
     shown0 = np.where(mine, 0.0, np.where(vanish, 1.0 / f, 1.0))
     d_shown = np.where(mine, 1.0 / f, np.where(vanish, -1.0 / f, 0.0))
-    return {"shown0": shown0, "d_shown": d_shown}
+    zero = np.zeros(vanish.shape)  # its splats kept their own scan's radius
+    return {"shown0": shown0, "d_shown": d_shown, "grow0": zero, "d_grow": zero}
 
 
 def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: str) -> _Part:
@@ -531,6 +567,7 @@ def _assemble(base, parts: list[_Part], names) -> Rig:
     d_col = np.zeros((K, m, 3)) if colours else None
     owner = np.full(m, -1, dtype=np.int64)
     shown0, d_shown = np.ones((K, m)), np.zeros((K, m))
+    grow0, d_grow = np.zeros((K, m)), np.zeros((K, m))
     radius = np.empty(m)
     xyz0[:n], nrm0[:n] = neutral.xyz, neutral.normals
     if colours:
@@ -554,6 +591,11 @@ def _assemble(base, parts: list[_Part], names) -> Rig:
         shown0[k, rows], d_shown[k, rows] = a[n:], b[n:]
         owner[rows] = k
         radius[rows] = p.radii
+        if seg.radius is not None:  # the cross-fade's radii: r0 + u d_radius
+            r0 = np.asarray(seg.radius, dtype=np.float64)
+            dr = np.zeros_like(r0) if seg.d_radius is None else np.asarray(seg.d_radius)
+            grow0[k, :n], d_grow[k, :n] = r0[:n] - radius[:n], dr[:n]
+            grow0[k, rows], d_grow[k, rows] = r0[n:] - radius[rows], dr[n:]
     for k in range(K):  # each expression's rows under the others' motion of the neutral
         rows = np.flatnonzero(owner == k)
         if not len(rows):
@@ -579,6 +621,8 @@ def _assemble(base, parts: list[_Part], names) -> Rig:
         shown0=shown0,
         d_shown=d_shown,
         radius=radius,
+        grow0=grow0,
+        d_grow=d_grow,
         T_expression_neutral=T,
         n_neutral=n,
         camera=base.cloud.camera,

@@ -768,7 +768,8 @@ def rig_viewer_html(
     each expression's position increments as int16 over their largest magnitude (error <=
     max |d| / 65534), normals and their increments as int8 (increments over 2), colours as
     uint8 and their increments as int8 (over 1), the opacity ramps (``shown0``, ``d_shown``)
-    as float32, sprite radii as uint8 relative to the largest.
+    and the splat radii with their growth (``radius``, ``grow0``, ``d_grow``) as float32; the
+    page draws the radii as uint8 relative to the largest any weights within the limit give.
     """
     from facecloud.rig import MAX_WEIGHT
 
@@ -783,7 +784,9 @@ def rig_viewer_html(
     from facecloud.render.image import SKIN
 
     col0 = np.tile(np.asarray(SKIN, float), (m, 1)) if rig.colors0 is None else rig.colors0
-    r_max = float(rig.radius.max()) or 1.0
+    # the largest radius any weights within the sliders' limit give (the uint8 radii's unit)
+    reach = np.maximum(rig.grow0 + MAX_WEIGHT * np.abs(rig.d_grow), 0.0).sum(axis=0)
+    r_max = float((rig.radius + reach).max()) or 1.0
     entry = {
         "names": list(rig.names),
         "limit": MAX_WEIGHT,
@@ -805,7 +808,9 @@ def rig_viewer_html(
         ],
         "shown0": [blobs.add(rig.shown0[k].astype("<f4")) for k in range(K)],
         "d_shown": [blobs.add(rig.d_shown[k].astype("<f4")) for k in range(K)],
-        "rad": blobs.add(np.clip(np.rint(rig.radius / r_max * 255.0), 1, 255).astype(np.uint8)),
+        "rad": blobs.add(rig.radius.astype("<f4")),
+        "grow0": [blobs.add(rig.grow0[k].astype("<f4")) for k in range(K)],
+        "d_grow": [blobs.add(rig.d_grow[k].astype("<f4")) for k in range(K)],
     }
     ends = [rig.blend(np.zeros(K))] + [rig.blend(np.eye(K)[k]) for k in range(K)]
     shown = [c.select(np.asarray(c.attributes["opacity"]) > 0) for c in ends]

@@ -9,10 +9,10 @@
     const dN = R.d_nrm.map(function (b) { return arr(Int8Array, b); });
     const dC = R.d_col ? R.d_col.map(function (b) { return arr(Int8Array, b); }) : null;
     const S0 = R.shown0.map(function (b) { return arr(Float32Array, b); }), dS = R.d_shown.map(function (b) { return arr(Float32Array, b); });
+    const r0 = arr(Float32Array, R.rad), G0 = R.grow0.map(function (b) { return arr(Float32Array, b); }), dG = R.d_grow.map(function (b) { return arr(Float32Array, b); });
     const P = new Float32Array(3 * n), N = new Float32Array(3 * n), C = new Float32Array(3 * n), A = new Float32Array(n);
+    const Rf = new Float32Array(n), Rb = new Uint8Array(n);
     const buf = { pos: gl.createBuffer(), nrm: gl.createBuffer(), col: gl.createBuffer(), alpha: gl.createBuffer(), rad: gl.createBuffer() };
-    gl.bindBuffer(gl.ARRAY_BUFFER, buf.rad);
-    gl.bufferData(gl.ARRAY_BUFFER, decode(data.blobs[R.rad]), gl.STATIC_DRAW);
     const weights = new Array(K).fill(0);
     function blend() {
       P.set(xyz0);
@@ -28,17 +28,23 @@
         const a = 3 * i, len = Math.hypot(N[a], N[a + 1], N[a + 2]) || 1;
         N[a] /= len; N[a + 1] /= len; N[a + 2] /= len;
         let o = 1;  // the smallest of the expressions' ramps (facecloud.rig.Rig.opacity)
-        for (let k = 0; k < K; k++) o = Math.min(o, S0[k][i] + weights[k] * dS[k][i]);
+        let r = r0[i];  // and the splat radius, each expression's positive growth added (Rig.radii)
+        for (let k = 0; k < K; k++) {
+          o = Math.min(o, S0[k][i] + weights[k] * dS[k][i]);
+          r += Math.max(G0[k][i] + weights[k] * dG[k][i], 0);
+        }
         o = Math.max(o, 0);
         A[i] = o < 1 / 512 ? 0 : o;
+        Rf[i] = r;
+        Rb[i] = Math.min(Math.max(Math.round(r / data.radius_max * 255), 1), 255);
       }
       for (let i = 0; i < 3 * n; i++) C[i] = Math.min(Math.max(C[i], 0), 1);
-      [[buf.pos, P], [buf.nrm, N], [buf.col, C], [buf.alpha, A]].forEach(function (e) {
+      [[buf.pos, P], [buf.nrm, N], [buf.col, C], [buf.alpha, A], [buf.rad, Rb]].forEach(function (e) {
         gl.bindBuffer(gl.ARRAY_BUFFER, e[0]);
         gl.bufferData(gl.ARRAY_BUFFER, e[1], gl.DYNAMIC_DRAW);
       });
     }
-    return { K: K, n: n, weights: weights, blend: blend, buf: buf, P: P, A: A, dirty: true };
+    return { K: K, n: n, weights: weights, blend: blend, buf: buf, P: P, A: A, R: Rf, dirty: true };
   })();
   function rigControls() {  // one slider per expression instead of the time line
     [playBtn, time, tlabel].forEach(function (e) { e.style.display = "none"; });
@@ -65,6 +71,7 @@
     };
     api.positions = function () { return Array.from(rig.P); };
     api.opacity = function () { return Array.from(rig.A); };
+    api.radii = function () { return Array.from(rig.R); };
     msg.textContent = rig.K + " expression" + (rig.K > 1 ? "s" : "") + ", " + rig.n +
       " points - sliders: weights, drag: orbit, wheel: zoom, double-click: reset";
   }
