@@ -56,13 +56,17 @@ Real captures (``real``): the ten RAP3DF people of ``bench_real.py`` (its tuning
 validation parts, reported apart), each a rig of its front (the neutral) and every other
 capture. No truth: a one-hot blend at w = 1 against the capture it names, moved into the
 neutral's head frame by the rig's head motion (both prepared as the rig prepares them):
-*off*, the share of the shown points (opacity >= 0.5) farther than 1.5 of the capture's
-spacings from its points; *uncovered*, the share of the capture's points with no shown point
-within 2.5 spacings. The blends at 0.5, 1 and 1.3 of each capture, the mix of every
+of the shown points (opacity >= 0.5), those farther than 1.5 of the capture's spacings from
+its points, split in *off* (where the capture's sensor could have seen them) and *filled*
+(facing away from it by more than 75 deg, or more than 3 spacings behind the capture's
+surface along its rays: :func:`unseen_by`), shares of the shown points; *uncovered*, the
+share of the capture's points with no shown point within 2.5 spacings. The blends at 0.5, 1 and 1.3 of each capture, the mix of every
 expression at 0.5 and the neutral scan are rendered with the neutral's view (``fit_camera``,
 512 x 512), their *speckle* and *gaps* per mille of the face as ``bench_real.py`` counts
 them (under-covered pixels in blobs at most 3 raw spacings wide, and wider: cracks, and
-tears or missing data); ``--renders DIR`` keeps the renders, to look at.
+tears or missing data), and *missing*, the share of the neutral's render (its silhouette,
+holes filled) that the blend's leaves uncovered (a turned capture's far side; also the
+face's own change of outline); ``--renders DIR`` keeps the renders, to look at.
 
 Usage::
 
@@ -413,6 +417,30 @@ def slide(identity: str) -> dict:
     return {"identity": identity, "rows": rows}
 
 
+def unseen_by(capture, T, x, normals, spacing: float) -> np.ndarray:
+    """Which points ``x`` (neutral's head frame, (m, 3), with unit ``normals``) the
+    capture's sensor could not have seen once moved by ``T`` (neutral -> capture): facing
+    it at more than 75 deg, or projecting within 1.5 pixels of a capture point more than
+    3 ``spacing`` nearer to the sensor (behind the capture's surface)."""
+    cam = capture.camera
+    p = apply(T, x)
+    ray = cam.position - p
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    facing = np.einsum("ij,ij->i", normals @ T[:3, :3].T, ray) >= np.cos(np.radians(75.0))
+    Tc = np.linalg.inv(cam.T_cloud_camera)
+
+    def uvz(q):
+        c = apply(Tc, q)
+        return np.column_stack([cam.fx * c[:, 0] / c[:, 2], cam.fy * c[:, 1] / c[:, 2]]), c[:, 2]
+
+    (uv_c, z_c), (uv_x, z_x) = uvz(capture.xyz), uvz(p)
+    d, j = cKDTree(uv_c).query(uv_x, distance_upper_bound=1.5, workers=-1)
+    hit = np.isfinite(d)
+    behind = np.zeros(len(x), dtype=bool)
+    behind[hit] = z_x[hit] > z_c[j[hit]] + 3.0 * spacing
+    return ~facing | behind
+
+
 def real(only: str, renders: Path | None) -> dict:
     """The one-hot blends of rigs of the RAP3DF people against their captures, and the
     blends' renders (see the module docstring); returns {"rows": [...] (per capture),
@@ -447,8 +475,12 @@ def real(only: str, renders: Path | None) -> dict:
             y = apply(np.linalg.inv(rig.T_expression_neutral[k]), capture.xyz)
             s = median_spacing(capture.xyz)
             blend = rig.blend(np.eye(len(names))[k])
-            x = blend.xyz[np.asarray(blend.attributes["opacity"]) >= 0.5]
-            off = float(np.mean(cKDTree(y).query(x, workers=-1)[0] > 1.5 * s) * 100)
+            on = np.asarray(blend.attributes["opacity"]) >= 0.5
+            x = blend.xyz[on]
+            away = cKDTree(y).query(x, workers=-1)[0] > 1.5 * s
+            hid = unseen_by(capture, rig.T_expression_neutral[k], x, blend.normals[on], s)
+            off = float(np.mean(away & ~hid) * 100)
+            filled = float(np.mean(away & hid) * 100)
             uncovered = float(np.mean(cKDTree(x).query(y, workers=-1)[0] > 2.5 * s) * 100)
             rows.append(
                 {
@@ -456,6 +488,7 @@ def real(only: str, renders: Path | None) -> dict:
                     "capture": name,
                     "part": part,
                     "off%": off,
+                    "filled%": filled,
                     "uncovered%": uncovered,
                     "shown": len(x),
                     "capture_points": len(y),
@@ -463,7 +496,7 @@ def real(only: str, renders: Path | None) -> dict:
             )
             print(
                 f"{part:10s} {subject[8:]:10s} {name:8s} shown {len(x):6d} (capture {len(y):6d}): "
-                f"off {off:5.2f} %  uncovered {uncovered:5.2f} %",
+                f"off {off:5.2f} %  filled {filled:5.2f} %  uncovered {uncovered:5.2f} %",
                 flush=True,
             )
         # the blends' renders against the neutral scan's (bench_real.py's speckle and gaps)
@@ -486,6 +519,8 @@ def real(only: str, renders: Path | None) -> dict:
                 cloud = shown_points(cloud, cloud.attributes["opacity"])
             image = render(cloud, cam, return_alpha=True)
             face, speck, gaps = speckle_masks(image, spacing_px)
+            if w is None:
+                scan_face = face
             kind = label if label in ("scan", "all_0.5") else "w=" + label.rsplit("_", 1)[1]
             blends.append(
                 {
@@ -495,6 +530,7 @@ def real(only: str, renders: Path | None) -> dict:
                     "kind": kind,
                     "speckle": per_mille(speck, face),
                     "gaps": per_mille(gaps, face),
+                    "missing": per_mille(scan_face & (image[..., 3] < 128), scan_face),
                 }
             )
             if renders is not None:
@@ -505,19 +541,27 @@ def real(only: str, renders: Path | None) -> dict:
         sel = [r for r in rows if r["part"] == part]
         if not sel:
             continue
-        parts[part] = {k: float(np.mean([r[k] for r in sel])) for k in ("off%", "uncovered%")}
+        keys = ("off%", "filled%", "uncovered%")
+        parts[part] = {k: float(np.mean([r[k] for r in sel])) for k in keys}
         worst = max(r["off%"] for r in sel)
         print(
             f"{part:10s} {len(sel)} captures: off {parts[part]['off%']:.2f} % (worst "
-            f"{worst:.2f}), uncovered {parts[part]['uncovered%']:.2f} %"
+            f"{worst:.2f}), filled {parts[part]['filled%']:.2f} % (most "
+            f"{max(r['filled%'] for r in sel):.2f}), uncovered {parts[part]['uncovered%']:.2f} %"
         )
         for kind in ("scan", "w=0.5", "w=1", "w=1.3", "all_0.5"):
             sel = [b for b in blends if b["part"] == part and b["kind"] == kind]
             sp, gp = [b["speckle"] for b in sel], [b["gaps"] for b in sel]
-            parts[part][kind] = {"speckle": float(np.mean(sp)), "gaps": float(np.mean(gp))}
+            ms = [b["missing"] for b in sel]
+            parts[part][kind] = {
+                "speckle": float(np.mean(sp)),
+                "gaps": float(np.mean(gp)),
+                "missing": float(np.mean(ms)),
+            }
             print(
                 f"{part:10s} {kind:8s} renders ({len(sel)}): speckle {np.mean(sp):.3f} per mille "
-                f"(worst {max(sp):.3f}), gaps {np.mean(gp):.2f} (worst {max(gp):.2f})"
+                f"(worst {max(sp):.3f}), gaps {np.mean(gp):.2f} (worst {max(gp):.2f}), "
+                f"missing {np.mean(ms):.1f} (worst {max(ms):.1f})"
             )
     return {"rows": rows, "blends": blends, "parts": parts}
 

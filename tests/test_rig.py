@@ -51,7 +51,8 @@ def test_one_hot_blend_is_the_stabilised_morph_frame(scans, rig):
     """w = (u, 0) is the morph neutral -> smile at u without the head motion (the default
     cross-fade) with nothing waiting in place (the rig's ``[morph] hidden_spacings``),
     exactly: the segment's rows, and what its frame file shows; the same generator
-    drives both."""
+    drives both; but for the neutral's rows the rig keeps where the capture's sensor could
+    not see them (shown, their own colour: ``test_one_hot_blend_at_1_...``)."""
     from facecloud.pipeline import animate
 
     config = Config()
@@ -62,27 +63,67 @@ def test_one_hot_blend_is_the_stabilised_morph_frame(scans, rig):
     rows = len(segment.xyz0)  # the neutral's points, then smile's: the rig's first rows
     assert rows == rig.n_neutral + int((rig.owner == 0).sum())
     assert segment.n_source == rig.n_neutral
+    n = rig.n_neutral
+    kept = np.zeros(rows, dtype=bool)  # shown at u = 1 in the rig, gone in the segment
+    kept[:n] = (rig.shown0[0, :n] + rig.d_shown[0, :n] >= 1.0) & (
+        segment.shown0[:n] + segment.d_shown[:n] <= 0.0
+    )
+    assert 0 < kept.sum() < 0.01 * n, kept.sum()
     for u in (0.0, 0.3, 0.7, 1.0):
         frame, blend = segment.frame(u, stabilize=True), rig.blend([u, 0.0])
         np.testing.assert_allclose(blend.xyz[:rows], frame.xyz, atol=1e-9)
         np.testing.assert_allclose(blend.normals[:rows], frame.normals, atol=1e-9)
-        np.testing.assert_allclose(blend.colors[:rows], frame.colors, atol=1e-9)
+        np.testing.assert_allclose(blend.colors[:rows][~kept], frame.colors[~kept], atol=1e-9)
+        np.testing.assert_allclose(
+            blend.colors[:n][kept[:n]], scans_colours(rig)[kept[:n]], atol=1e-9
+        )
         np.testing.assert_allclose(  # the splats grow as the segment's (float32 both)
             blend.attributes["radius"][:rows], frame.attributes["radius"], rtol=1e-6
         )
         shown = np.clip(segment.shown0 + u * segment.d_shown, 0.0, 1.0)
         shown[shown < 1.0 / 512] = 0.0
+        shown[kept] = 1.0
         np.testing.assert_allclose(blend.attributes["opacity"][:rows], shown, atol=1e-6)
         assert not np.any(blend.attributes["opacity"][rows:])  # jaw_open's rows: hidden
         # the file the morph writes holds the same points, but for the few it holds in
         # place where no point of the other scan replaces them yet (Segment.shown)
         held = (segment.shown(u) >= 0.5) != (shown >= 0.5)
-        assert held.mean() < 0.01, held.mean()
+        assert held[~kept].mean() < 0.01, held.mean()
+
+
+def scans_colours(rig):
+    """The neutral's own colours (its rows at w = 0)."""
+    return rig.colors0[: rig.n_neutral]
+
+
+def _unseen_by(capture, xyz, normals, spacing):
+    """Which points (capture's frame, unit ``normals``) its camera could not see: facing
+    away by more than 75 deg, or projecting onto a capture pixel (within 0.75 pixel of a
+    capture point's projection) more than 2 spacings nearer the sensor."""
+    cam = capture.camera
+    ray = cam.position - xyz
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    away = np.einsum("ij,ij->i", normals, ray) < np.cos(np.radians(75.0))
+    T = np.linalg.inv(cam.T_cloud_camera)
+
+    def pixels(p):
+        c = p @ T[:3, :3].T + T[:3, 3]
+        return np.column_stack([cam.fx * c[:, 0] / c[:, 2], cam.fy * c[:, 1] / c[:, 2]]), c[:, 2]
+
+    (uv, z), (uv_x, z_x) = pixels(capture.xyz), pixels(xyz)
+    d, j = cKDTree(uv).query(uv_x, distance_upper_bound=0.75)
+    hit = np.isfinite(d)
+    behind = np.zeros(len(xyz), dtype=bool)
+    behind[hit] = z_x[hit] > z[j[hit]] + 2.0 * spacing
+    return away | behind
 
 
 def test_one_hot_blend_at_1_is_the_capture_and_at_0_the_neutral(scans, rig):
     """At w_k = 1 a blend shows the expression scan's own prepared points, colours and
-    all, in the neutral's head frame (its head motion taken out); at w = 0 the neutral's."""
+    all, in the neutral's head frame (its head motion taken out), and of the neutral's
+    only rows its sensor could not have seen (facing away, or behind the capture's
+    surface), in their own colour; at w = 0 the neutral's."""
+    from facecloud.cloud import median_spacing
     from facecloud.keyframe import prepare_keyframes
 
     prepared = prepare_keyframes(scans, Config(), np.random.default_rng(0))
@@ -97,10 +138,41 @@ def test_one_hot_blend_at_1_is_the_capture_and_at_0_the_neutral(scans, rig):
         capture = prepared[k + 1].cloud
         T = np.linalg.inv(rig.T_expression_neutral[k])
         xyz = capture.xyz @ T[:3, :3].T + T[:3, 3]
-        assert on.sum() == len(xyz)
-        d, j = cKDTree(xyz).query(blend.xyz[on])
+        theirs = on & (np.arange(len(on)) >= rig.n_neutral)
+        assert theirs.sum() == len(xyz)
+        d, j = cKDTree(xyz).query(blend.xyz[theirs])
         assert d.max() < 1e-6 and len(np.unique(j)) == len(xyz)
-        np.testing.assert_allclose(blend.colors[on], capture.colors[j], atol=1e-9)
+        np.testing.assert_allclose(blend.colors[theirs], capture.colors[j], atol=1e-9)
+        mine = np.flatnonzero(on[: rig.n_neutral])
+        assert len(mine) < 0.03 * rig.n_neutral, len(mine)
+        np.testing.assert_allclose(blend.colors[mine], scans_colours(rig)[mine], atol=1e-9)
+        R = rig.T_expression_neutral[k]
+        at = blend.xyz[mine] @ R[:3, :3].T + R[:3, 3]  # in the capture's frame
+        s = median_spacing(capture.xyz)
+        assert cKDTree(capture.xyz).query(at)[0].min() > 2.0 * s
+        assert _unseen_by(capture, at, blend.normals[mine] @ R[:3, :3].T, s).all()
+
+
+def test_a_turned_captures_far_side_comes_from_the_neutral():
+    """A capture with the head turned 40 deg: at w = 1 the blend covers the neutral's
+    whole surface (as moved by the expression), where the capture's points alone leave
+    its far side bare."""
+    from facecloud.synthetic import scan_sequence
+
+    clouds, _ = scan_sequence(["neutral", "smile"], head_motion=(40.0, 15.0), rng=3)
+    rig = Rig.build(clouds[0], clouds[1:], rng=0)
+    n = rig.n_neutral
+    blend = rig.blend([1.0])
+    on = np.asarray(blend.attributes["opacity"]) >= 0.5
+    s = float(np.median(rig.radius[:n]))
+    where = blend.xyz[:n]  # the neutral's surface under the expression's motion
+
+    def covered(points):
+        return float(np.mean(cKDTree(points).query(where)[0] < 3.0 * s))
+
+    capture_only = covered(blend.xyz[n:][on[n:]])
+    assert capture_only < 0.97, capture_only
+    assert covered(blend.xyz[on]) > 0.99
 
 
 def test_blends_are_linear_in_the_weights(rig):
@@ -288,10 +360,11 @@ def _snapped(points, V, tri, iterations=10):
     return moved
 
 
-def _errors(ict, w, snap=False):
+def _errors(ict, w, snap=False, neutral_rows=True):
     """(rig, oracle, nn) mean distances (mm) to the true surface of the mix ``w`` (``snap``:
-    each rigidly snapped onto it first, leaving out the captures' rigid error), and the rig's
-    and oracle's blank fractions (scanned surface with no shown point within 2.5 spacings)."""
+    each rigidly snapped onto it first, leaving out the captures' rigid error; without
+    ``neutral_rows``, the rig's expression rows alone), and the rig's and oracle's blank
+    fractions (scanned surface with no shown point within 2.5 spacings)."""
     from facecloud.cloud import median_spacing
     from facecloud.synthetic import surface_points
 
@@ -302,7 +375,10 @@ def _errors(ict, w, snap=False):
     motion = surface_points(V, tri, *skin) - surface_points(_apply(P, N), tri, *skin)
     good = np.isfinite(motion).all(axis=1)
     oracle = base.xyz[good] + motion[good]
-    blend = _shown(rig.blend(w))
+    blend = rig.blend(w)
+    if not neutral_rows:
+        blend = blend.select(np.arange(rig.n_neutral, len(blend)))
+    blend = _shown(blend)
     spacing = median_spacing(base.xyz)
     seen = []
     for k, c in enumerate(clouds):
@@ -322,10 +398,14 @@ def _errors(ict, w, snap=False):
 
 @pytest.mark.parametrize("k", range(3))
 def test_ict_one_hot_reproduces_its_expression(ict, k):
-    """A one-hot blend shows the expression's scan (the test above): within 1.1x the oracle's
-    accuracy once the capture's rigid error is left out (unsnapped 1.07-1.24x: BENCHMARK.md)."""
-    acc, blanks = _errors(ict, np.eye(3)[k], snap=True)
+    """A one-hot blend shows the expression's scan (the test above): its rows within 1.1x
+    the oracle's accuracy once the capture's rigid error is left out (unsnapped 1.07-1.24x:
+    BENCHMARK.md); with the neutral's rows it shows where the capture could not see (their
+    landings the motion's guess, 0.1-0.5 mm off the truth) within 1.2x."""
+    acc, blanks = _errors(ict, np.eye(3)[k], snap=True, neutral_rows=False)
     assert acc["rig"] <= 1.1 * acc["oracle"], acc
+    acc, blanks = _errors(ict, np.eye(3)[k], snap=True)
+    assert acc["rig"] <= 1.2 * acc["oracle"], acc
     assert blanks["rig"] <= 2.0 * blanks["oracle"], blanks
 
 

@@ -24,7 +24,10 @@ one-hot weight ``w_k = u`` in [0, 1] gives exactly the stabilised morph frame fi
 the pair (neutral, ``Q_k``) at ``u`` made with that setting
 (:meth:`facecloud.segment.Segment.frame` and :meth:`~facecloud.segment.Segment.shown`,
 without the latter's hold of a swapping point that no shown point of the other scan
-replaces): at ``w_k = 1`` the capture's own points, colours and all. Splat radii
+replaces), but for the neutral's rows that land where the capture's sensor could not
+see them (facing away from it, or behind its surface: the far side of a turned head,
+skin behind a hand; :func:`_unseen`): those stay shown in their own colour. At
+``w_k = 1`` the capture's own points, colours and all, and those rows. Splat radii
 grow as the segment's do (:func:`facecloud.pair.stretched_radii`): each row's own scan's
 radius plus, per expression, its segment's growth at ``u = w_k`` where positive. The torso's own rigid path
 (:class:`facecloud.segment.Articulation`) is left out: it moves on the straight line of
@@ -523,8 +526,68 @@ def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: s
     own = splat_radii(expr.cloud, neighbours=expr.neighbours)
     Ti = np.linalg.inv(T)
     ends = seg.xyz0[n:] + seg.d_xyz[n:]
+    tree = cKDTree(expr.cloud.xyz)
     _, idx = cKDTree(expr.cloud.xyz @ Ti[:3, :3].T + Ti[:3, 3]).query(ends, workers=-1)
-    return _Part(T, seg, own[np.asarray(idx, dtype=np.intp)], seg.colors0 is not None)
+    unseen = _unseen(seg, expr, tree, config.morph.fade_spacings)
+    return _Part(T, seg, own[np.asarray(idx, dtype=np.intp)], seg.colors0 is not None, unseen)
+
+
+UNSEEN_FACING_DEG = 75.0
+"""a landing whose normal turns farther than this from the ray to the capture's sensor
+faces away from it (:func:`facecloud.registration.result.seen_by`'s angle)"""
+
+
+def _unseen(seg: Segment, expr, tree, fade_spacings: float) -> NDArray[np.bool_]:
+    """The neutral's rows of ``seg`` that fade out by ``u = 1`` where the capture's sensor
+    could not have seen them, (n,) bool.
+
+    A row counts when its landing at ``u = 1`` (in the capture's frame) lies farther than
+    ``fade_spacings`` capture spacings from every capture point and, seen from the
+    capture's camera, either faces away (normal more than :data:`UNSEEN_FACING_DEG` from
+    the ray to the sensor) or lies behind the capture's surface: it projects onto a pixel
+    the capture measured (within 0.75 pixel of a capture point's projection) whose point is
+    nearer the sensor by more than ``fade_spacings`` spacings (the far side of a turned
+    head, skin behind a hand). A landing facing the sensor that it looked through (a mouth
+    that opened) or past (beyond its silhouette) does not count. Without a camera: behind the capture's
+    surface along the landing's normal (:func:`facecloud.local.landing.surface_behind`).
+    """
+    n = seg.n_source
+    a, b = _ramps(seg)
+    gone = a[:n] + b[:n] <= 0.0
+    T = np.asarray(seg.T_target_source, dtype=np.float64)
+    end = (seg.xyz0[:n] + seg.d_xyz[:n]) @ T[:3, :3].T + T[:3, 3]
+    nrm = (seg.normals0[:n] + seg.d_normals[:n]) @ T[:3, :3].T
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
+    spacing = median_spacing(expr.cloud.xyz, neighbours=expr.neighbours)
+    i = np.flatnonzero(gone & (tree.query(end, workers=-1)[0] > fade_spacings * spacing))
+    out = np.zeros(n, dtype=bool)
+    if not len(i):
+        return out
+    camera = expr.cloud.camera
+    if camera is None:
+        from facecloud.local.landing import surface_behind
+
+        out[i] = surface_behind(end[i], nrm[i], tree, spacing, toward=True)
+        return out
+    from scipy.spatial import cKDTree
+
+    ray = camera.position - end[i]
+    ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-300)
+    away = np.einsum("ij,ij->i", nrm[i], ray) < np.cos(np.radians(UNSEEN_FACING_DEG))
+    Tc = np.linalg.inv(camera.T_cloud_camera)
+
+    def pixels(p):  # (m, 2) image coordinates, (m,) depth
+        c = p @ Tc[:3, :3].T + Tc[:3, 3]
+        z = np.maximum(c[:, 2], 1e-9)
+        return np.column_stack([camera.fx * c[:, 0] / z, camera.fy * c[:, 1] / z]), c[:, 2]
+
+    (uv, z), (uv_i, z_i) = pixels(expr.cloud.xyz), pixels(end[i])
+    d, j = cKDTree(uv).query(uv_i, distance_upper_bound=0.75, workers=-1)
+    hit = np.isfinite(d)
+    behind = np.zeros(len(i), dtype=bool)
+    behind[hit] = z_i[hit] > z[j[hit]] + fade_spacings * spacing
+    out[i] = away | behind
+    return out
 
 
 class _Part(NamedTuple):
@@ -534,6 +597,7 @@ class _Part(NamedTuple):
     segment: Segment  # the morph's segment neutral -> expression, in the neutral's head frame
     radii: NDArray[np.float64]  # (e,) the expression's rows' splat radii in their own scan
     colours: bool  # both scans have colour
+    unseen: NDArray[np.bool_]  # (n,) the neutral's rows kept where the capture could not see
 
 
 def _ramps(seg: Segment) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -548,7 +612,7 @@ def _assemble(base, parts: list[_Part], names) -> Rig:
     """The rig's arrays from each expression's segment (see :func:`_expression`).
 
     The neutral's rows take each expression's increments and file ramps of its segment's
-    neutral rows; expression k's rows take its segment's other rows (increments, ramps)
+    neutral rows (but the rows :func:`_unseen` finds: always shown, their colour kept); expression k's rows take its segment's other rows (increments, ramps)
     for k, and for every other expression the inverse-distance mean of the increments of
     the 8 nearest neutral points around their start (positions and normals; their colour
     stays their own; always shown as far as that expression goes)."""
@@ -579,9 +643,10 @@ def _assemble(base, parts: list[_Part], names) -> Rig:
     for k, p in enumerate(parts):
         seg, a, b = p.segment, *_ramps(p.segment)
         d_xyz[k, :n], d_nrm[k, :n] = seg.d_xyz[:n], seg.d_normals[:n]
-        if colours:
-            d_col[k, :n] = seg.d_colors[:n]
+        if colours:  # what the capture could not see keeps the neutral's colour
+            d_col[k, :n] = np.where(p.unseen[:, None], 0.0, seg.d_colors[:n])
         shown0[k, :n], d_shown[k, :n] = a[:n], b[:n]
+        shown0[k, :n][p.unseen], d_shown[k, :n][p.unseen] = 1.0, 0.0
         rows = slice(at, at + sizes[k])
         at += sizes[k]
         xyz0[rows], nrm0[rows] = seg.xyz0[n:], seg.normals0[n:]
