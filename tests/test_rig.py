@@ -153,13 +153,16 @@ def test_one_hot_blend_at_1_is_the_capture_and_at_0_the_neutral(scans, rig):
         assert _unseen_by(capture, at, blend.normals[mine] @ R[:3, :3].T, s).all()
 
 
-def test_a_turned_captures_far_side_comes_from_the_neutral():
+@pytest.mark.parametrize("camera", [True, False], ids=["range images", "plain clouds"])
+def test_a_turned_captures_far_side_comes_from_the_neutral(camera):
     """A capture with the head turned 40 deg: at w = 1 the blend covers the neutral's
     whole surface (as moved by the expression), where the capture's points alone leave
-    its far side bare."""
+    its far side bare; without cameras or pixel grids too (the sensor taken in front)."""
     from facecloud.synthetic import scan_sequence
 
     clouds, _ = scan_sequence(["neutral", "smile"], head_motion=(40.0, 15.0), rng=3)
+    if not camera:
+        clouds = [c.replace(camera=None, attributes={}) for c in clouds]
     rig = Rig.build(clouds[0], clouds[1:], rng=0)
     n = rig.n_neutral
     blend = rig.blend([1.0])

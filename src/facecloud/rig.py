@@ -548,8 +548,10 @@ def _unseen(seg: Segment, expr, tree, fade_spacings: float) -> NDArray[np.bool_]
     the capture measured (within 0.75 pixel of a capture point's projection) whose point is
     nearer the sensor by more than ``fade_spacings`` spacings (the far side of a turned
     head, skin behind a hand). A landing facing the sensor that it looked through (a mouth
-    that opened) or past (beyond its silhouette) does not count. Without a camera: behind the capture's
-    surface along the landing's normal (:func:`facecloud.local.landing.surface_behind`).
+    that opened) or past (beyond its silhouette) does not count. Without a camera the sensor
+    is taken in front of the capture (:func:`_viewpoint`), and behind its surface means the
+    capture's surface between the landing and it
+    (:func:`facecloud.local.landing.surface_behind`).
     """
     n = seg.n_source
     a, b = _ramps(seg)
@@ -564,16 +566,17 @@ def _unseen(seg: Segment, expr, tree, fade_spacings: float) -> NDArray[np.bool_]
     if not len(i):
         return out
     camera = expr.cloud.camera
+    eye = _viewpoint(expr.cloud) if camera is None else camera.position
+    ray = eye - end[i]
+    ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-300)
+    away = np.einsum("ij,ij->i", nrm[i], ray) < np.cos(np.radians(UNSEEN_FACING_DEG))
     if camera is None:
         from facecloud.local.landing import surface_behind
 
-        out[i] = surface_behind(end[i], nrm[i], tree, spacing, toward=True)
+        out[i] = away | surface_behind(end[i], nrm[i], tree, spacing, eye, toward=True)
         return out
     from scipy.spatial import cKDTree
 
-    ray = camera.position - end[i]
-    ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-300)
-    away = np.einsum("ij,ij->i", nrm[i], ray) < np.cos(np.radians(UNSEEN_FACING_DEG))
     Tc = np.linalg.inv(camera.T_cloud_camera)
 
     def pixels(p):  # (m, 2) image coordinates, (m,) depth
@@ -588,6 +591,15 @@ def _unseen(seg: Segment, expr, tree, fade_spacings: float) -> NDArray[np.bool_]
     behind[hit] = z_i[hit] > z[j[hit]] + fade_spacings * spacing
     out[i] = away | behind
     return out
+
+
+def _viewpoint(cloud: PointCloud) -> NDArray[np.float64]:
+    """Where a scan without a camera was most likely seen from, (3,): in front of it along
+    the mean of its normals (which face the sensor) at 5 bounding-sphere radii, as
+    :func:`facecloud.render.fit_camera` places its view."""
+    from facecloud.render.camera import fit_camera
+
+    return fit_camera(cloud, width=64, height=64).position
 
 
 class _Part(NamedTuple):
