@@ -624,10 +624,11 @@ def _assemble(base, parts: list[_Part], names) -> Rig:
     """The rig's arrays from each expression's segment (see :func:`_expression`).
 
     The neutral's rows take each expression's increments and file ramps of its segment's
-    neutral rows (but the rows :func:`_unseen` finds: always shown, their colour kept); expression k's rows take its segment's other rows (increments, ramps)
-    for k, and for every other expression the inverse-distance mean of the increments of
-    the 8 nearest neutral points around their start (positions and normals; their colour
-    stays their own; always shown as far as that expression goes)."""
+    neutral rows (but the rows :func:`_unseen` finds: always shown, their colour kept);
+    expression k's rows take its segment's other rows (increments, ramps) for k, and for
+    every other expression the inverse-distance mean of the increments of the 8 nearest
+    neutral points around their start (positions and normals; their colour stays their
+    own; always shown as far as that expression goes)."""
     from scipy.spatial import cKDTree
 
     neutral = base.cloud
