@@ -75,7 +75,7 @@ def test_one_hot_blend_is_the_stabilised_morph_frame(scans, rig):
         np.testing.assert_allclose(blend.normals[:rows], frame.normals, atol=1e-9)
         np.testing.assert_allclose(blend.colors[:rows][~kept], frame.colors[~kept], atol=1e-9)
         np.testing.assert_allclose(
-            blend.colors[:n][kept[:n]], scans_colours(rig)[kept[:n]], atol=1e-9
+            blend.colors[:n][kept[:n]], _neutral_colours(rig)[kept[:n]], atol=1e-9
         )
         np.testing.assert_allclose(  # the splats grow as the segment's (float32 both)
             blend.attributes["radius"][:rows], frame.attributes["radius"], rtol=1e-6
@@ -91,7 +91,7 @@ def test_one_hot_blend_is_the_stabilised_morph_frame(scans, rig):
         assert held[~kept].mean() < 0.01, held.mean()
 
 
-def scans_colours(rig):
+def _neutral_colours(rig):
     """The neutral's own colours (its rows at w = 0)."""
     return rig.colors0[: rig.n_neutral]
 
@@ -145,7 +145,7 @@ def test_one_hot_blend_at_1_is_the_capture_and_at_0_the_neutral(scans, rig):
         np.testing.assert_allclose(blend.colors[theirs], capture.colors[j], atol=1e-9)
         mine = np.flatnonzero(on[: rig.n_neutral])
         assert len(mine) < 0.03 * rig.n_neutral, len(mine)
-        np.testing.assert_allclose(blend.colors[mine], scans_colours(rig)[mine], atol=1e-9)
+        np.testing.assert_allclose(blend.colors[mine], _neutral_colours(rig)[mine], atol=1e-9)
         R = rig.T_expression_neutral[k]
         at = blend.xyz[mine] @ R[:3, :3].T + R[:3, 3]  # in the capture's frame
         s = median_spacing(capture.xyz)
