@@ -524,10 +524,9 @@ def _expression(base, expr, config: Config, gen, landmarks, force: bool, what: s
     T = np.asarray(seg.T_target_source, dtype=np.float64)
     n = seg.n_source  # the neutral's rows; the rest are the expression's points at u = 1
     own = splat_radii(expr.cloud, neighbours=expr.neighbours)
-    Ti = np.linalg.inv(T)
-    ends = seg.xyz0[n:] + seg.d_xyz[n:]
+    ends = (seg.xyz0[n:] + seg.d_xyz[n:]) @ T[:3, :3].T + T[:3, 3]  # in the capture's frame
     tree = cKDTree(expr.cloud.xyz)
-    _, idx = cKDTree(expr.cloud.xyz @ Ti[:3, :3].T + Ti[:3, 3]).query(ends, workers=-1)
+    _, idx = tree.query(ends, workers=-1)
     unseen = _unseen(seg, expr, tree, config.morph.fade_spacings)
     return _Part(T, seg, own[np.asarray(idx, dtype=np.intp)], seg.colors0 is not None, unseen)
 
