@@ -595,6 +595,46 @@ def test_a_scan_in_metres_is_refused_and_convert_scale_fixes_it(tmp_path, small_
         assert np.median(np.linalg.norm(a - b, axis=1)) < 1e-3  # mm: the same frames
 
 
+@pytest.mark.parametrize(
+    ("scale", "unit", "fix"),
+    [
+        (0.1, "centimetres or inches", "convert --scale 10 IN OUT"),
+        (1 / 25.4, "centimetres or inches", "inches: 25.4"),
+        (1000.0, "micrometres", "convert --scale 0.001 IN OUT"),
+    ],
+    ids=["cm", "inches", "micrometres"],
+)
+def test_a_scan_in_another_unit_is_refused_with_its_factor(tmp_path, small_pair, scale, unit, fix):
+    """A face in cm (ICT-FaceKit's unit) was morphed with the mm settings without a word
+    (the Spacetime pairs' correspondences 1.3-1.6x as far off at 1/10 scale); one in
+    micrometres (the Basel Face Model's) alike. Now refused as metres are, the factor named."""
+    from facecloud.io import read, write
+
+    other = []
+    for p in small_pair:
+        o = tmp_path / f"{p.stem}_{scale:g}.ply"
+        write(read(p).scaled(scale), o)
+        other.append(o)
+    res = run_cli("morph", *other, "--frames", "3", "--out", tmp_path / "o")
+    one_error_line(res, f"{other[0]}: looks like {unit}, not millimetres", fix)
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_unit_check_passes_a_small_face_crop_in_mm():
+    """The smallest the check lets through is a crop of a face in mm (a mouth, ~60 mm)."""
+    import numpy as np
+
+    from facecloud.checks import MIN_FACE_MM, check_millimetres
+    from facecloud.cloud import PointCloud
+    from facecloud.errors import InputError
+
+    rng = np.random.default_rng(0)
+    crop = PointCloud(rng.uniform(0.0, 1.0, (500, 3)) * [50.0, 30.0, 10.0])  # 2-98 %: ~55 mm
+    check_millimetres(crop)
+    with pytest.raises(InputError, match="centimetres"):
+        check_millimetres(crop.scaled(0.8 * MIN_FACE_MM / 55.0))
+
+
 def test_convert_scale_must_be_positive(tmp_path, small_pair):
     res = run_cli("convert", small_pair[0], tmp_path / "x.ply", "--scale", "-2")
     one_error_line(res, "--scale must be a positive number")

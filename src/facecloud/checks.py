@@ -9,7 +9,14 @@ from numpy.typing import ArrayLike, NDArray
 from facecloud.cloud import PointCloud, median_spacing
 from facecloud.errors import InputError
 
-__all__ = ["MIN_FACE_MM", "check_millimetres", "check_pair", "check_times", "check_units"]
+__all__ = [
+    "MAX_FACE_MM",
+    "MIN_FACE_MM",
+    "check_millimetres",
+    "check_pair",
+    "check_times",
+    "check_units",
+]
 
 
 def check_pair(a: PointCloud, b: PointCloud, what: str = "source and target") -> None:
@@ -36,16 +43,25 @@ def check_pair(a: PointCloud, b: PointCloud, what: str = "source and target") ->
             raise InputError(f"{what}: the {name} cloud has non-finite coordinates")
 
 
-MIN_FACE_MM = 3.0
+MIN_FACE_MM = 50.0
 """A keyframe whose bulk (the 2-98 percentile box of its points) spans less than this
-diagonally cannot be a face in millimetres: :func:`check_millimetres` refuses it."""
+diagonally cannot be a face in millimetres (one in mm spans 100-300; in cm 15-40, in metres
+0.15-0.4): :func:`check_millimetres` refuses it."""
+
+MAX_FACE_MM = 20_000.0
+"""A keyframe whose bulk spans more than this (20 m) diagonally cannot be a face scan in
+millimetres (one in micrometres spans 1e5-3e5): :func:`check_millimetres` refuses it."""
+
+_UNITS = ((3.0, "metres", "1000"), (MIN_FACE_MM, "centimetres or inches", "10 (inches: 25.4)"))
+"""(spans under this, the unit they look like, the factor to mm)."""
 
 
 def check_millimetres(cloud: PointCloud) -> None:
-    """Refuse a keyframe in metres (or any unit that makes a face a few units across).
+    """Refuse a keyframe that is not the size of a face in millimetres.
 
-    The ``*_mm`` settings (patch radii, landmark windows) assume a face scanned in mm;
-    a face in metres spans ~0.2 units, where they would be read as 200 m.
+    The ``*_mm`` settings (patch radii, landmark windows) assume a face scanned in mm: a
+    face in cm spans ~25 units, where a 25 mm patch covers the whole face (correspondences
+    on the Spacetime pairs 1.3-1.6x as far off at 1/10 scale), and a face in metres ~0.2.
 
     Parameters
     ----------
@@ -55,22 +71,29 @@ def check_millimetres(cloud: PointCloud) -> None:
     Raises
     ------
     InputError
-        With the spans and the fix (scale by 1000: ``facecloud convert --scale 1000``)
-        when the 2-98 percentile box of the points is under :data:`MIN_FACE_MM` across
-        (a real face in mm: 100-300; outliers do not count).
+        With the span, the unit it looks like and the fix (``facecloud convert --scale
+        1000`` for metres, ``10`` for cm, ``0.001`` for micrometres) when the 2-98
+        percentile box of the points is under :data:`MIN_FACE_MM` or over
+        :data:`MAX_FACE_MM` across (outliers do not count).
     """
     finite = cloud.xyz[np.all(np.isfinite(cloud.xyz), axis=1)]
     if len(finite) < 2:
         return
     lo, hi = np.percentile(finite, [2.0, 98.0], axis=0)
     span = float(np.linalg.norm(hi - lo))
-    if span < MIN_FACE_MM:
-        raise InputError(
-            f"looks like metres, not millimetres: the points span {span:.3g} units (a face "
-            f"in mm spans 100-300) and lie {median_spacing(finite[:20000]):.3g} apart; "
-            "the *_mm settings assume mm: scale it by 1000 (facecloud convert --scale 1000 "
-            "IN OUT)"
-        )
+    if MIN_FACE_MM <= span <= MAX_FACE_MM:
+        return
+    unit, factor = "micrometres", "0.001"
+    for below, name, scale in _UNITS:
+        if span < below:
+            unit, factor = name, scale
+            break
+    raise InputError(
+        f"looks like {unit}, not millimetres: the points span {span:.3g} units (a face in "
+        f"mm spans 100-300) and lie {median_spacing(finite[:20000]):.3g} apart; the *_mm "
+        f"settings assume mm: scale it by {factor} (facecloud convert --scale {factor.split()[0]} "
+        "IN OUT)"
+    )
 
 
 def check_units(

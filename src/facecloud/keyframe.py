@@ -116,8 +116,8 @@ def prepare_keyframe(
     Raises
     ------
     InputError
-        Fewer than 10 points; the cloud looks like metres (:func:`check_millimetres`); or
-        as raised by preprocessing.
+        Fewer than 10 points; the cloud is not the size of a face in mm (metres, cm,
+        micrometres: :func:`check_millimetres`); or as raised by preprocessing.
     DegenerateError
         Preprocessing left no points, or too few distinct ones.
     """
