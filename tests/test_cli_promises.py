@@ -618,6 +618,10 @@ def test_a_scan_in_another_unit_is_refused_with_its_factor(tmp_path, small_pair,
     res = run_cli("morph", *other, "--frames", "3", "--out", tmp_path / "o")
     one_error_line(res, f"{other[0]}: looks like {unit}, not millimetres", fix)
     assert not (tmp_path / "o").exists()
+    # the rig names the file too (it said "keyframe 1"), here an expression in another unit
+    res = run_cli("rig", small_pair[0], other[1], "--out", tmp_path / "r.rig.npz")
+    one_error_line(res, f"{other[1]}: looks like {unit}", fix)
+    assert not (tmp_path / "r.rig.npz").exists()
 
 
 def test_the_unit_check_passes_a_small_face_crop_in_mm():

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import copy
 import json
 import os
-import re
 import sys
 import time
 from pathlib import Path
@@ -20,6 +18,7 @@ from facecloud.cli._common import (
     check_out_file,
     config_option,
     force_option,
+    name_keyframes,
     parse_frame_times,
     pipeline_seed,
     print_json,
@@ -74,7 +73,7 @@ def align_cmd(
     try:
         motion, problem = align(*clouds, read_settings(config), rng=seed)
     except FaceCloudError as exc:
-        raise _name_keyframes(exc, [source, target]) from None
+        raise name_keyframes(exc, [source, target]) from None
     summary = motion.head.to_dict() | {
         "seen_fitness": motion.seen,
         "torso": None if motion.torso is None else motion.torso.to_dict(),
@@ -94,25 +93,6 @@ def align_cmd(
             f"{motion.evidence.iterations} iterations; its last motion is satisfactory",
             err=True,
         )
-
-
-def _name_keyframes(exc: FaceCloudError, names: list[Path]) -> FaceCloudError:
-    """An error of "keyframe i", "keyframes i and j" (or "source and target") naming the
-    files instead (same class); any other error as it is."""
-    text = str(exc)
-    m = re.match(r"keyframes (\d+) and (\d+): ", text)
-    one = re.match(r"keyframe (\d+): ", text)
-    if m:
-        text = f"{names[int(m[1])]} and {names[int(m[2])]}: " + text[m.end() :]
-    elif one:
-        text = f"{names[int(one[1])]}: " + text[one.end() :]
-    elif text.startswith("source and target: "):
-        text = f"{names[0]} and {names[1]}: " + text[len("source and target: ") :]
-    else:
-        return exc
-    named = copy.copy(exc)
-    named.args = (text,)
-    return named
 
 
 @app.command("match")
@@ -148,7 +128,7 @@ def match_cmd(
     try:
         result = match(read(source), read(target), cfg, rng=seed, force=force)
     except FaceCloudError as exc:
-        raise _name_keyframes(exc, [source, target]) from None
+        raise name_keyframes(exc, [source, target]) from None
     write_match(out, result)
     n_kept = int(result.kept.sum())
     report_done(
@@ -260,7 +240,7 @@ def morph_cmd(
                 clouds, cfg, seed, needed, bar.task("aligning + matching"), force=force
             )
         except FaceCloudError as exc:
-            raise _name_keyframes(exc, list(keyframes)) from None
+            raise name_keyframes(exc, list(keyframes)) from None
         sizes = _write_morph(
             animation, times, out, overwrite, renders, settings, bar, cfg.morph.all_points
         )

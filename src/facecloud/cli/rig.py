@@ -18,6 +18,7 @@ from facecloud.cli._common import (
     check_out_file,
     config_option,
     force_option,
+    name_keyframes,
     pipeline_seed,
     read_settings,
     render_settings,
@@ -51,7 +52,7 @@ def _names(names: str | None, files: tuple[Path, ...]) -> list[str]:
 
 def _build(scans: tuple[Path, ...], names: str | None, config, seed: int, force: bool, bar):
     """A rig from NEUTRAL EXPR... files; an unreliable head motion names the two files."""
-    from facecloud.errors import AlignmentError
+    from facecloud.errors import AlignmentError, FaceCloudError
     from facecloud.io import read
     from facecloud.rig import Rig
 
@@ -74,6 +75,8 @@ def _build(scans: tuple[Path, ...], names: str | None, config, seed: int, force:
         for name, path in zip(expr_names, scans[1:], strict=True):
             text = text.replace(f"neutral and {name}: ", f"{scans[0]} and {path}: ")
         raise AlignmentError(text, getattr(exc, "result", None)) from None
+    except FaceCloudError as exc:  # "keyframe i" (0: the neutral) named by its file
+        raise name_keyframes(exc, list(scans)) from None
 
 
 @app.command("rig")
