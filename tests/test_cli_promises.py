@@ -643,3 +643,21 @@ def test_convert_scale_must_be_positive(tmp_path, small_pair):
     res = run_cli("convert", small_pair[0], tmp_path / "x.ply", "--scale", "-2")
     one_error_line(res, "--scale must be a positive number")
     assert not (tmp_path / "x.ply").exists()
+
+
+def test_info_warns_of_a_scan_in_another_unit(tmp_path, small_pair):
+    """`info` says what `morph` will refuse (exit 0, the JSON as ever, one warning line)."""
+    import json
+
+    from facecloud.io import read, write
+
+    cm = tmp_path / "a_cm.ply"
+    write(read(small_pair[0]).scaled(0.1), cm)
+    res = run_cli("info", cm, small_pair[1])
+    assert res.returncode == 0, res.stderr
+    assert [d["file"] for d in json.loads(res.stdout)] == [str(cm), str(small_pair[1])]
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(
+        f"facecloud: warning: {cm}: looks like centimetres"
+    )
+    assert "convert --scale 10" in lines[0]

@@ -24,11 +24,25 @@ from facecloud.cli._common import (
 def info(files: tuple[Path, ...]) -> None:
     """Point count, bounds, median spacing and attributes of each FILE.
 
+    A FILE of 10 points or more that is not the size of a face in mm (match, morph
+    and rig refuse it) gets a warning: the unit it looks like, the factor for
+    convert --scale.
+
     Example: facecloud info scan.ply subject/front_depth.png
     """
+    from facecloud.checks import check_millimetres
+    from facecloud.errors import InputError
     from facecloud.io import describe, read
 
-    out = [describe(read(f), f) for f in files]
+    out = []
+    for f in files:
+        cloud = read(f)
+        out.append(describe(cloud, f))
+        try:
+            if len(cloud) >= 10:  # as few as a keyframe may have
+                check_millimetres(cloud)
+        except InputError as exc:
+            click.echo(f"facecloud: warning: {f}: {exc}", err=True)
     print_json(out[0] if len(out) == 1 else out)
 
 
