@@ -269,6 +269,25 @@ def test_a_bad_job_fails_alone_and_the_report_names_it(scans, tmp_path, client):
     assert not [p for p in out.iterdir() if p.name.startswith(".") and p.name != LOCK]
 
 
+def test_a_failed_jobs_error_names_the_keyframes_file(scans, tmp_path, client):
+    """The pipeline's "keyframe 1: ..." becomes the file's name in the report (here a
+    keyframe in cm, which every command refuses)."""
+    from facecloud.cli import app
+    from facecloud.io import read, write
+
+    write(read(scans / "s1_1.ply").scaled(0.1), tmp_path / "s1_1_cm.ply")
+    job = {"name": "in_cm", "keyframes": [str(scans / "s1_0.ply"), "s1_1_cm.ply"]}
+    path = manifest(tmp_path, [job], {"frames": 3})
+    out = tmp_path / "out"
+    res = CliRunner().invoke(
+        app, ["batch", str(path), "--out", str(out), "--scheduler", client.scheduler.address]
+    )
+    assert res.exit_code == 1, res.output
+    (record,) = json.loads((out / "report.json").read_text())["jobs"]
+    assert record["status"] == "failed"
+    assert record["error"].startswith(f"{tmp_path / 's1_1_cm.ply'}: looks like centimetres")
+
+
 def test_a_rerun_does_no_work_and_redoes_only_what_changed(scans, tmp_path, client):
     jobs = [pair(3, "a"), pair(4, "b")]
     out = tmp_path / "out"

@@ -8,6 +8,8 @@ expected, so the line is enough to fix the input.
 from __future__ import annotations
 
 import copy
+import re
+from collections.abc import Sequence
 from os import PathLike
 from typing import Any
 
@@ -69,6 +71,25 @@ def about(exc: FaceCloudError, what: str) -> FaceCloudError:
     new = copy.copy(exc)
     new.args = (f"{what}: {exc}",)
     return new
+
+
+def name_keyframes(exc: FaceCloudError, names: Sequence[str | PathLike[str]]) -> FaceCloudError:
+    """An error of "keyframe i", "keyframes i and j" (or "source and target") naming the
+    files ``names[i]`` instead (same class and attributes); any other error as it is."""
+    text = str(exc)
+    m = re.match(r"keyframes (\d+) and (\d+): ", text)
+    one = re.match(r"keyframe (\d+): ", text)
+    if m:
+        text = f"{names[int(m[1])]} and {names[int(m[2])]}: " + text[m.end() :]
+    elif one:
+        text = f"{names[int(one[1])]}: " + text[one.end() :]
+    elif text.startswith("source and target: "):
+        text = f"{names[0]} and {names[1]}: " + text[len("source and target: ") :]
+    else:
+        return exc
+    named = copy.copy(exc)
+    named.args = (text,)
+    return named
 
 
 def optional_import(module: str, extra: str) -> Any:

@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from facecloud.batch.manifest import JOB_FILE, VIEWER, config_from_dict
-from facecloud.errors import FaceCloudError
+from facecloud.errors import FaceCloudError, name_keyframes
 
 __all__ = [
     "morph_to_folder",
@@ -114,7 +114,10 @@ def morph_to_folder(
     clouds = [read(p) for p in keyframes]
     read_s = time.perf_counter() - clock
     times = frame_times(len(keyframes), frames) if at is None else np.asarray(at, np.float64)
-    animation = animate(clouds, config, seed, segments_for(times, len(keyframes)))
+    try:
+        animation = animate(clouds, config, seed, segments_for(times, len(keyframes)))
+    except FaceCloudError as exc:  # "keyframe i" named by its file
+        raise name_keyframes(exc, keyframes) from None
     del clouds
     morph_s = time.perf_counter() - clock - read_s
     writer = write_morph(

@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import copy
 import json
-import re
 import time
 from pathlib import Path
 from typing import Any
 
 import click
 
-from facecloud.errors import FaceCloudError, InputError, OutputError
+from facecloud.errors import InputError, OutputError
 
 EXIT_ERROR = 2
 EXIT_UNRELIABLE = 3
@@ -174,25 +172,6 @@ def render_settings(config: Path | None, given: dict[str, Any]):
 
 def print_json(data: object) -> None:
     click.echo(json.dumps(data, indent=2))
-
-
-def name_keyframes(exc: FaceCloudError, names: list[Path]) -> FaceCloudError:
-    """An error of "keyframe i", "keyframes i and j" (or "source and target") naming the
-    files instead (same class); any other error as it is."""
-    text = str(exc)
-    m = re.match(r"keyframes (\d+) and (\d+): ", text)
-    one = re.match(r"keyframe (\d+): ", text)
-    if m:
-        text = f"{names[int(m[1])]} and {names[int(m[2])]}: " + text[m.end() :]
-    elif one:
-        text = f"{names[int(one[1])]}: " + text[one.end() :]
-    elif text.startswith("source and target: "):
-        text = f"{names[0]} and {names[1]}: " + text[len("source and target: ") :]
-    else:
-        return exc
-    named = copy.copy(exc)
-    named.args = (text,)
-    return named
 
 
 def report_done(message: str, started: float) -> None:

@@ -18,7 +18,6 @@ from facecloud.cli._common import (
     check_out_file,
     config_option,
     force_option,
-    name_keyframes,
     parse_frame_times,
     pipeline_seed,
     print_json,
@@ -26,7 +25,7 @@ from facecloud.cli._common import (
     render_settings,
     report_done,
 )
-from facecloud.errors import FaceCloudError
+from facecloud.errors import FaceCloudError, name_keyframes
 
 
 @app.command("align")

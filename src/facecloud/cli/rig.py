@@ -18,13 +18,12 @@ from facecloud.cli._common import (
     check_out_file,
     config_option,
     force_option,
-    name_keyframes,
     pipeline_seed,
     read_settings,
     render_settings,
     report_done,
 )
-from facecloud.errors import InputError
+from facecloud.errors import InputError, name_keyframes
 
 CLOUD_SUFFIXES = (".ply", ".pcd", ".npz")
 names_option = click.option(
