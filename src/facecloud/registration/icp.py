@@ -256,8 +256,11 @@ def _spread(history: list[NDArray[np.float64]], c: NDArray[np.float64], radius: 
 def _moved(E: NDArray[np.float64], c: NDArray[np.float64], radius: float) -> float:
     """How far the motion ``E`` (4, 4) moves things: its arc length at ``radius`` plus the
     shift of the point ``c``."""
-    turn = np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec()) * radius
-    return float(turn + np.linalg.norm(E[:3, :3] @ c + E[:3, 3] - c))
+    R = E[:3, :3]
+    # the angle from sin and cos (atan2: as accurate near 0 and pi as the rotation vector)
+    sin = 0.5 * np.linalg.norm((R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]))
+    turn = np.arctan2(sin, 0.5 * (np.trace(R) - 1.0)) * radius
+    return float(turn + np.linalg.norm(R @ c + E[:3, 3] - c))
 
 
 def _mean_pose(Ts: list[NDArray[np.float64]]) -> NDArray[np.float64]:

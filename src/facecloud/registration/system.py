@@ -22,6 +22,7 @@ __all__ = [
     "MIN_POINTS",
     "TUKEY_C",
     "check_shape",
+    "linear_quantile",
     "mad_scale",
     "normal_equations",
     "point_to_plane_system",
@@ -355,4 +356,30 @@ def robust_scale(r: NDArray[np.float64], spacing: float, quantile: float = 0.5) 
         The quantile of ``|r|`` over that of ``|N(0, 1)|``, at least ``1e-3 * spacing``.
     """
     z = float(ndtri(0.5 + 0.5 * quantile))  # quantile of |N(0, 1)|
-    return max(float(np.quantile(np.abs(r), quantile)) / z, 1e-3 * spacing)
+    return max(linear_quantile(np.abs(r), quantile) / z, 1e-3 * spacing)
+
+
+def linear_quantile(x: NDArray[np.float64], q: float) -> float:
+    """``np.quantile(x, q)`` (its default, linear method) to the last bit, for finite ``x``
+    of at least one value: two order statistics by one partition, without the general
+    function's dispatch (an ICP iteration asks for two or three).
+
+    Parameters
+    ----------
+    x : (m,) float64
+        Finite values, m >= 1.
+    q : float
+        In [0, 1].
+
+    Returns
+    -------
+    float
+    """
+    v = q * (len(x) - 1)
+    lo = int(np.floor(v))
+    hi = min(lo + 1, len(x) - 1)
+    part = np.partition(x, (lo, hi))
+    a, b = part[lo], part[hi]
+    g = v - lo
+    d = b - a
+    return float(b - d * (1.0 - g) if g >= 0.5 else a + d * g)  # numpy's lerp

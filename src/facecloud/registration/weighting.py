@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 
 from facecloud.config import RegistrationConfig
 from facecloud.registration.sampling import Source, WidePatches
-from facecloud.registration.system import TUKEY_C, robust_scale, robust_weights
+from facecloud.registration.system import TUKEY_C, linear_quantile, robust_scale, robust_weights
 
 __all__ = ["rigid_weights"]
 
@@ -103,5 +103,5 @@ def _border(
     """The ``ok`` points' share of the narrow weight left in their wide patches, over its 90th percentile, clipped to [floor, 1]."""
     # skin bordering what moved: 1 amid still skin, low next to a moving jaw
     share = wide.average(np.where(ok, w_narrow, 0.0), ok)[ok]
-    ref = max(float(np.quantile(share, 0.9)), 1e-12)
+    ref = max(linear_quantile(share, 0.9), 1e-12)
     return np.clip(share / ref, floor, 1.0)
