@@ -129,3 +129,16 @@ def test_robust_weights_downweight_outliers():
     assert np.all(robust_weights(r, "tukey")[-2:] == 0)
     with pytest.raises(InputError):
         robust_weights(r, "bogus")
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 10, 1001, 3000])
+def test_linear_quantile_is_numpys_to_the_last_bit(n):
+    """The ICP's quantile (one partition) gives np.quantile's value exactly, so that the
+    robust scales, and every motion, are the same as with np.quantile."""
+    from facecloud.registration.system import linear_quantile
+
+    rng = np.random.default_rng(n)
+    for q in (0.0, 0.1, 0.25, 1 / 3, 0.5, 0.75, 0.9, 1.0):
+        for _ in range(20):
+            x = np.abs(rng.normal(size=n)) * rng.uniform(0.01, 100.0)
+            assert linear_quantile(x, q) == float(np.quantile(x, q))
