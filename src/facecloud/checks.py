@@ -52,8 +52,11 @@ MAX_FACE_MM = 20_000.0
 """A keyframe whose bulk spans more than this (20 m) diagonally cannot be a face scan in
 millimetres (one in micrometres spans 1e5-3e5): :func:`check_millimetres` refuses it."""
 
-_UNITS = ((3.0, "metres", "1000"), (MIN_FACE_MM, "centimetres or inches", "10 (inches: 25.4)"))
-"""(spans under this, the unit they look like, the factor to mm)."""
+_UNITS = (
+    (3.0, "metres", "1000", ""),
+    (MIN_FACE_MM, "centimetres or inches", "10", " (inches: 25.4)"),
+)
+"""(spans under this, the unit they look like, the factor to mm, another unit's factor)."""
 
 
 def check_millimetres(cloud: PointCloud) -> None:
@@ -83,15 +86,13 @@ def check_millimetres(cloud: PointCloud) -> None:
     span = float(np.linalg.norm(hi - lo))
     if MIN_FACE_MM <= span <= MAX_FACE_MM:
         return
-    unit, factor = "micrometres", "0.001"
-    for below, name, scale in _UNITS:
-        if span < below:
-            unit, factor = name, scale
-            break
+    unit, factor, other = next(
+        ((u, f, o) for below, u, f, o in _UNITS if span < below), ("micrometres", "0.001", "")
+    )
     raise InputError(
         f"looks like {unit}, not millimetres: the points span {span:.3g} units (a face in "
         f"mm spans 100-300) and lie {median_spacing(finite[:20000]):.3g} apart; the *_mm "
-        f"settings assume mm: scale it by {factor} (facecloud convert --scale {factor.split()[0]} "
+        f"settings assume mm: scale it by {factor}{other} (facecloud convert --scale {factor} "
         "IN OUT)"
     )
 
